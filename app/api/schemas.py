@@ -1,0 +1,108 @@
+"""Request / response bodies of the REST API (pydantic; they drive the OpenAPI spec).
+
+Every number is validated finite; sizes are bounded so a request cannot make
+the server allocate without limit. Parameter patches are validated by the
+scene schema itself (:mod:`tissue.scene`), so the API, the GUI and scene files
+accept exactly the same values.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+BoundedForce = Annotated[float, Field(ge=-1e6, le=1e6, allow_inf_nan=False)]
+MAX_STEPS_PER_REQUEST = 100_000
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+    scene: str
+    frame_ms_median: float
+    fps: float
+    version: str
+
+
+class SceneInfo(BaseModel):
+    name: str
+    title: str
+    description: str
+
+
+class SceneRequest(_Strict):
+    name: Annotated[str, Field(min_length=1, max_length=256)] = Field(
+        description="a built-in scene name, or a file (scene .toml or data file) under the "
+        "server's data directory, given relative to it"
+    )
+
+
+class SceneLoaded(BaseModel):
+    name: str
+    title: str
+    particles: int
+    lattice: list[int]
+    frames: int
+
+
+class State(BaseModel):
+    time: float = Field(description="simulation time, s")
+    frame: int
+    positions: list[list[float]] = Field(description="physics particles, (N, 3)")
+    rest_positions: list[list[float]]
+    residual: float = Field(description="max |F| over free particles")
+    kinetic_energy: float
+    physics_active: bool
+
+
+class ForceRequest(_Strict):
+    particle: Annotated[int, Field(ge=0, le=10_000_000)]
+    force: tuple[BoundedForce, BoundedForce, BoundedForce]
+
+
+class Forces(BaseModel):
+    forces: list[ForceRequest]
+
+
+class StepRequest(_Strict):
+    steps: Annotated[int, Field(ge=1, le=MAX_STEPS_PER_REQUEST)] = 1
+
+
+class StepResult(BaseModel):
+    steps: int
+    time: float
+    residual: float
+    wall_seconds: float
+
+
+class PlaybackRequest(_Strict):
+    playing: bool | None = None
+    frame: Annotated[int, Field(ge=0, le=10_000_000)] | None = None
+    speed: Annotated[float, Field(ge=0.0, le=10.0, allow_inf_nan=False)] | None = None
+
+
+class Playback(BaseModel):
+    playing: bool
+    frame: int
+    frames: int
+    speed: float
+
+
+class Params(BaseModel):
+    """The adjustable parameters: the ``geometry``, ``physics``, ``interaction`` and
+    ``playback`` tables of the scene schema (see README, scene format)."""
+
+    model_config = ConfigDict(extra="forbid")
+    geometry: dict[str, Any] | None = None
+    physics: dict[str, Any] | None = None
+    interaction: dict[str, Any] | None = None
+    playback: dict[str, Any] | None = None
+
+
+class ErrorBody(BaseModel):
+    detail: str

@@ -1,0 +1,385 @@
+"""Headless Chromium for the viewer: screenshots, the screenshot API and browser tests.
+
+Drives Debian's ``/usr/bin/chromium`` through Playwright (never ``playwright
+install``: the browser comes from the system package). The launch flags are the
+ones measured to render WebGL here (software rendering through ANGLE +
+SwiftShader, see the project's design notes). Every launch gets a fresh
+temporary user-data directory, and page URLs get ``?fixedDpr=1`` so a
+screenshot is exactly ``width x height`` pixels.
+
+What the page exposes (viser 1.1.1 client, pinned):
+
+- ``window.__viserMutable.nodeRefFromName[name]`` - the THREE.Object3D of a
+  scene node (the client's own end-to-end test hook),
+- ``window.__viserTestpoints.rendererInfo`` - three.js ``renderer.info``
+  (``render.frame`` counts drawn frames),
+- ``window.__tissueTexture`` - installed by ``app/viewer.py`` (see
+  ``static/viewer_texture.js``): per-mesh texture-attachment state and draw
+  statistics.
+
+The viser client shows a "Software WebGL rendering detected" notification in
+the top left under SwiftShader; :func:`hide_overlays` hides notifications (and,
+optionally, the GUI panel) with a style sheet so screenshots show the tissue
+only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import shutil
+import tempfile
+import time
+from collections.abc import Iterator
+from typing import Any
+from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
+
+CHROMIUM_PATH = "/usr/bin/chromium"
+
+#: Measured to give working (software) WebGL in headless Chromium here.
+CHROMIUM_FLAGS: tuple[str, ...] = (
+    "--headless=new",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--disable-dev-shm-usage",
+    "--use-gl=angle",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+)
+
+DEFAULT_MESH_NAME = "/tissue/surface"
+
+#: Hides viser's notification stack (the software-WebGL notice sits top left).
+_HIDE_NOTIFICATIONS_CSS = """
+.mantine-Notifications-root, [class*="mantine-Notifications-root"] {
+  display: none !important;
+}
+"""
+def chromium_available(path: str = CHROMIUM_PATH) -> bool:
+    """True when the system Chromium binary exists and is executable."""
+    return shutil.which(path) is not None
+
+
+def viewer_url(url: str, **params: str | int | float) -> str:
+    """``url`` with ``fixedDpr=1`` (and any extra query ``params``) added.
+
+    Values already in the URL are kept unless overridden by ``params``;
+    sequences such as camera vectors must already be formatted ``"x,y,z"``.
+    """
+    parts = urlsplit(url)
+    query = dict(parse_qsl(parts.query, keep_blank_values=True))
+    query.setdefault("fixedDpr", "1")
+    for key, value in params.items():
+        query[key] = str(value)
+    # viser reads e.g. initialCameraPosition=1,2,3 unescaped; keep commas readable.
+    return urlunsplit(parts._replace(query=urlencode(query, safe=",")))
+
+
+@contextlib.contextmanager
+def launch_context(
+    width: int = 1280,
+    height: int = 800,
+    *,
+    executable_path: str = CHROMIUM_PATH,
+    extra_args: tuple[str, ...] = (),
+) -> Iterator[Any]:
+    """A Playwright persistent browser context on a fresh temporary profile.
+
+    Yields a ``playwright.sync_api.BrowserContext`` (one Chromium process);
+    open pages with ``context.new_page()``. The profile directory is deleted
+    on exit. Raises ``FileNotFoundError`` when Chromium is missing.
+    """
+    if not chromium_available(executable_path):
+        raise FileNotFoundError(
+            f"Chromium not found at {executable_path!r}: install Debian's 'chromium' "
+            "package (never `playwright install`)."
+        )
+    from playwright.sync_api import sync_playwright
+
+    profile = tempfile.mkdtemp(prefix="tissue-chromium-")
+    try:
+        with sync_playwright() as pw:
+            context = pw.chromium.launch_persistent_context(
+                profile,
+                executable_path=executable_path,
+                headless=True,
+                args=[*CHROMIUM_FLAGS, *extra_args],
+                viewport={"width": int(width), "height": int(height)},
+                device_scale_factor=1,
+                service_workers="block",
+            )
+            try:
+                yield context
+            finally:
+                context.close()
+    finally:
+        shutil.rmtree(profile, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def headless_page(
+    url: str,
+    width: int = 1280,
+    height: int = 800,
+    *,
+    context: Any = None,
+    block_external: bool = True,
+    timeout: float = 30.0,
+) -> Iterator[Any]:
+    """Open ``url`` (with ``?fixedDpr=1``) in headless Chromium; yield the Page.
+
+    ``context``: reuse an existing browser context (from :func:`launch_context`)
+    instead of launching a browser; the page is closed on exit either way.
+    ``block_external``: abort every request that does not go to 127.0.0.1 /
+    localhost / ::1 (the viewer must work offline). ``timeout`` in seconds for
+    the page load. The caller then usually calls :func:`wait_for_scene_ready`.
+    """
+    with contextlib.ExitStack() as stack:
+        if context is None:
+            context = stack.enter_context(launch_context(width, height))
+        page = context.new_page()
+        stack.callback(_close_quietly, page)
+        page.set_viewport_size({"width": int(width), "height": int(height)})
+        if block_external:
+            page.route("**/*", route_local_only)
+        page.goto(viewer_url(url), wait_until="load", timeout=timeout * 1000.0)
+        yield page
+
+
+def _close_quietly(page: Any) -> None:
+    with contextlib.suppress(Exception):
+        page.close()
+
+
+def is_local_url(url: str) -> bool:
+    """True for URLs served from this machine (or inline data / blob URLs)."""
+    parts = urlsplit(url)
+    if parts.scheme in ("data", "blob", "about", "chrome-error"):
+        return True
+    return parts.hostname in ("127.0.0.1", "localhost", "::1")
+
+
+def route_local_only(route: Any) -> None:
+    """Playwright route handler: continue local requests (:func:`is_local_url`), abort others."""
+    if is_local_url(route.request.url):
+        route.continue_()
+    else:
+        route.abort()
+
+
+_READY_JS = """
+(args) => {
+  const vm = window.__viserMutable;
+  if (!vm || !vm.nodeRefFromName) return false;
+  const root = vm.nodeRefFromName[args.name];
+  if (!root) return false;
+  let mesh = null;
+  root.traverse((o) => {
+    if (mesh === null && o.isMesh && o.material && o.material.isMeshStandardMaterial) mesh = o;
+  });
+  if (mesh === null || !mesh.geometry.attributes.position) return false;
+  if (args.textured) {
+    const uv = mesh.geometry.attributes.uv;
+    const pos = mesh.geometry.attributes.position;
+    if (!mesh.material.map || !uv || uv.count !== pos.count) return false;
+    if (!mesh.material.map.image) return false;
+  }
+  // Require frames drawn after the mesh (and texture) were in place.
+  const info = window.__viserTestpoints && window.__viserTestpoints.rendererInfo;
+  const frame = info ? info.render.frame : 0;
+  const key = "__tissueReadyFrame_" + args.name + (args.textured ? "_tex" : "");
+  if (window[key] === undefined) { window[key] = frame; }
+  if (typeof vm.requestRender === "function") vm.requestRender();
+  return frame >= window[key] + args.frames;
+}
+"""
+
+
+def wait_for_scene_ready(
+    page: Any,
+    timeout: float = 30.0,
+    *,
+    mesh_name: str = DEFAULT_MESH_NAME,
+    textured: bool = True,
+    frames: int = 2,
+) -> float:
+    """Block until the viewer has drawn the mesh ``mesh_name``; return seconds waited.
+
+    Ready means: the scene node exists in the page's three.js scene graph (via
+    ``window.__viserMutable.nodeRefFromName``), it holds a mesh with a
+    position buffer, with ``textured`` also a ``material.map`` with a decoded
+    image and a UV attribute of matching length, and ``frames`` further
+    frames were drawn after that (three.js ``renderer.info.render.frame``).
+    Raises ``TimeoutError`` (with the page's state) after ``timeout`` seconds.
+    """
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    t0 = time.perf_counter()
+    try:
+        page.wait_for_function(
+            _READY_JS,
+            arg={"name": mesh_name, "textured": bool(textured), "frames": int(frames)},
+            timeout=timeout * 1000.0,
+            polling=100,
+        )
+    except PlaywrightTimeout as exc:
+        state = mesh_state(page, mesh_name)
+        raise TimeoutError(
+            f"viewer scene not ready after {timeout:.1f} s: mesh {mesh_name!r} state {state}"
+        ) from exc
+    return time.perf_counter() - t0
+
+
+_MESH_STATE_JS = """
+(name) => {
+  const vm = window.__viserMutable;
+  const out = {viser: !!vm, node: false, mesh: false, vertices: 0, uv: 0, map: false,
+               mapImage: false, mapWidth: 0, mapHeight: 0, visible: false,
+               frame: -1, keeper: null};
+  const info = window.__viserTestpoints && window.__viserTestpoints.rendererInfo;
+  if (info) out.frame = info.render.frame;
+  if (!vm || !vm.nodeRefFromName) return out;
+  const root = vm.nodeRefFromName[name];
+  if (!root) return out;
+  out.node = true;
+  let mesh = null;
+  root.traverse((o) => {
+    if (mesh === null && o.isMesh && o.material && o.material.isMeshStandardMaterial) mesh = o;
+  });
+  if (mesh === null) return out;
+  out.mesh = true;
+  let vis = true;
+  for (let o = mesh; o; o = o.parent) { if (!o.visible) vis = false; }
+  out.visible = vis;
+  const g = mesh.geometry;
+  out.vertices = g.attributes.position ? g.attributes.position.count : 0;
+  out.uv = g.attributes.uv ? g.attributes.uv.count : 0;
+  const map = mesh.material.map;
+  out.map = !!map;
+  if (map && map.image) {
+    out.mapImage = true;
+    out.mapWidth = map.image.width || 0;
+    out.mapHeight = map.image.height || 0;
+  }
+  const K = window.__tissueTexture;
+  if (K && K.stats[name]) {
+    const s = K.stats[name];
+    out.keeper = {attached: s.attached, renders: s.renders, updates: s.updates, key: s.key};
+  }
+  return out;
+}
+"""
+
+
+def mesh_state(page: Any, mesh_name: str = DEFAULT_MESH_NAME) -> dict:
+    """The three.js state of the viewer mesh as the page sees it (a plain dict).
+
+    Keys: ``viser`` (client hook present), ``node``, ``mesh``, ``visible``,
+    ``vertices`` (position count), ``uv`` (uv count, 0 when absent), ``map``
+    (material has a texture), ``mapImage``, ``mapWidth``, ``mapHeight``,
+    ``frame`` (frames drawn), ``keeper`` (texture keeper stats or None).
+    """
+    return page.evaluate(_MESH_STATE_JS, mesh_name)
+
+
+_RATE_JS = """
+async (args) => {
+  const K = window.__tissueTexture;
+  const s = K && K.stats[args.name];
+  const info = window.__viserTestpoints && window.__viserTestpoints.rendererInfo;
+  if (!s || !info) return null;
+  const u0 = s.updates, f0 = info.render.frame, t0 = performance.now();
+  await new Promise((r) => setTimeout(r, args.ms));
+  const dt = (performance.now() - t0) / 1000.0;
+  return {seconds: dt, updates: s.updates - u0, frames: info.render.frame - f0,
+          updates_per_s: (s.updates - u0) / dt, frames_per_s: (info.render.frame - f0) / dt};
+}
+"""
+
+
+def measure_update_rate(
+    page: Any, seconds: float = 5.0, mesh_name: str = DEFAULT_MESH_NAME
+) -> dict | None:
+    """Streamed vertex updates actually drawn by the page, per second.
+
+    Counts changes of the mesh's position-attribute version seen right before
+    each draw (hook installed by ``static/viewer_texture.js``), over
+    ``seconds`` of wall time. Returns ``{"seconds", "updates", "frames",
+    "updates_per_s", "frames_per_s"}`` or None when the keeper is absent.
+    """
+    return page.evaluate(_RATE_JS, {"name": mesh_name, "ms": float(seconds) * 1000.0})
+
+
+_HIDE_GUI_JS = """
+() => {
+  // Hide every element that is neither an ancestor nor a descendant of the
+  // 3D canvas (the GUI panel, title bar, notifications), independent of the
+  // client's hashed class names.
+  const vm = window.__viserMutable;
+  const canvas = vm && vm.canvas;
+  if (!canvas) return 0;
+  let hidden = 0;
+  for (let node = canvas; node && node !== document.body; node = node.parentElement) {
+    const parent = node.parentElement;
+    if (!parent) break;
+    for (const sib of parent.children) {
+      if (sib === node || sib.tagName === "CANVAS" || sib.contains(vm.canvas2d)) continue;
+      if (sib.tagName === "STYLE" || sib.tagName === "SCRIPT") continue;
+      sib.style.setProperty("visibility", "hidden", "important");
+      hidden += 1;
+    }
+  }
+  return hidden;
+}
+"""
+
+
+def hide_overlays(page: Any, *, gui: bool = False) -> None:
+    """Hide viser's notifications (the software-WebGL notice) and optionally the GUI.
+
+    Notifications: a style sheet on ``.mantine-Notifications-root``. ``gui=True``
+    also hides everything outside the 3D canvas's own ancestor chain (control
+    panel, title bar). Nothing is removed, so the viewer keeps working.
+    """
+    page.add_style_tag(content=_HIDE_NOTIFICATIONS_CSS)
+    if gui:
+        page.evaluate(_HIDE_GUI_JS)
+
+
+_CANVAS_JS = """
+() => {
+  const vm = window.__viserMutable;
+  if (!vm || !vm.canvas) return null;
+  // viser creates its WebGL context with preserveDrawingBuffer: true, so the
+  // last drawn frame can be read back at any time.
+  return vm.canvas.toDataURL("image/png");
+}
+"""
+
+
+def canvas_png(page: Any, background: tuple[int, int, int] = (255, 255, 255)) -> bytes:
+    """PNG bytes of the 3D canvas only (what WebGL drew; no DOM overlay at all).
+
+    Transparent pixels are composited over ``background`` (RGB 0-255).
+    Raises RuntimeError when the page has no viser canvas.
+    """
+    import base64
+    import io
+
+    from PIL import Image
+
+    data_url = page.evaluate(_CANVAS_JS)
+    if not data_url or "," not in data_url:
+        raise RuntimeError("page has no viser canvas to read back")
+    raw = base64.b64decode(data_url.split(",", 1)[1])
+    with Image.open(io.BytesIO(raw)) as im:
+        rgba = im.convert("RGBA")
+    out = Image.new("RGBA", rgba.size, (*background, 255))
+    out.alpha_composite(rgba)
+    buf = io.BytesIO()
+    out.convert("RGB").save(buf, format="PNG")
+    return buf.getvalue()

@@ -1,0 +1,220 @@
+"""The ``tissue`` command line.
+
+Each subcommand is a small function that parses nothing itself and calls the
+library (``tissue/``) or the app modules, imported lazily so that
+``tissue --help`` and batch commands start fast and never load the viewer
+stack they do not use. User errors (:class:`tissue.errors.TissueError`) exit
+with status 2 and a one-paragraph message, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+
+from tissue.errors import TissueError
+
+EXIT_USER_ERROR = 2
+
+
+def _print_json(obj: object) -> None:
+    sys.stdout.write(json.dumps(obj, allow_nan=False) + "\n")
+    sys.stdout.flush()
+
+
+# --------------------------------------------------------------------- commands
+def cmd_scenes(args: argparse.Namespace) -> int:
+    from tissue.scene import builtin_scene_names, resolve_scene
+
+    rows = []
+    for name in builtin_scene_names():
+        sc = resolve_scene(name)
+        rows.append({"name": name, "title": sc.title, "description": sc.description})
+    if args.json:
+        _print_json(rows)
+    else:
+        width = max(len(r["name"]) for r in rows)
+        for r in rows:
+            print(f"{r['name']:<{width}}  {r['title']}")
+    return 0
+
+
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from tissue.experiments import load_experiment
+
+    module = load_experiment(args.name)
+    result = module.run()
+    if args.plot:
+        if not hasattr(module, "plot"):
+            raise TissueError(f"experiment {args.name.upper()} has no plot")
+        module.plot(result, args.plot)
+    if args.json:
+        _print_json(result)
+    else:
+        summary = getattr(module, "summary", None)
+        print(summary(result) if summary else json.dumps(result, indent=2, allow_nan=False))
+        if args.plot:
+            print(f"plot written to {args.plot}")
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from tissue.batch import run_batch
+
+    result = run_batch(
+        args.scene,
+        steps=args.steps,
+        until_equilibrium=args.until_equilibrium,
+        tol=args.tol,
+        max_steps=args.max_steps,
+        progress=not args.json and sys.stderr.isatty() or args.progress,
+    )
+    if args.json:
+        _print_json(result)
+    else:
+        for key in ("scene", "steps", "time", "residual", "converged", "wall_seconds"):
+            if key in result:
+                print(f"{key:>14}: {result[key]}")
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from tissue.batch import export_scene
+
+    for path in export_scene(args.scene, args.out, frame=args.frame, steps=args.steps):
+        print(f"wrote {path}")
+    return 0
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from app.server import serve
+
+    return serve(
+        scene=args.scene,
+        host=args.host,
+        port=args.port,
+        api_port=args.api_port,
+        headless=args.headless,
+        token=args.token,
+        data_dir=args.data_dir,
+    )
+
+
+def cmd_screenshot(args: argparse.Namespace) -> int:
+    from app.screenshot import screenshot_scene
+
+    path = screenshot_scene(
+        args.scene,
+        args.out,
+        width=args.width,
+        height=args.height,
+        frame=args.frame,
+        view=args.view,
+        base=not args.no_base,
+    )
+    print(f"wrote {path}")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from tissue.bench import main as bench_main
+
+    return bench_main(quick=args.quick, json_path=args.json, plot_dir=args.plot,
+                      stability=args.stability)
+
+
+def cmd_accuracy(args: argparse.Namespace) -> int:
+    from tissue.accuracy import main as accuracy_main
+
+    return accuracy_main(json_path=args.json, plot_path=args.plot, quick=args.quick)
+
+
+# ----------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="tissue",
+        description="Heart soft-tissue simulator: Bezier surfaces through measured points, "
+        "a mass-spring model, a browser viewer (viser) and a REST API.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    def add(name: str, func: Callable[[argparse.Namespace], int], help_: str):
+        p = sub.add_parser(name, help=help_, description=help_)
+        p.set_defaults(func=func)
+        return p
+
+    p = add("serve", cmd_serve, "run the viewer and the REST API")
+    p.add_argument("--scene", default="heart", help="built-in scene name, scene .toml or data file")
+    p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8080, help="viewer port (default 8080)")
+    p.add_argument("--api-port", type=int, default=8000, help="REST API port (default 8000)")
+    p.add_argument("--headless", action="store_true", help="never open a browser or read stdin")
+    p.add_argument("--token", default=None,
+                   help="token required by state-changing REST calls (env TISSUE_TOKEN); "
+                        "mandatory with a non-loopback --host")
+    p.add_argument("--data-dir", default=None,
+                   help="folder the API may load scene/data files from (default: none)")
+
+    p = add("screenshot", cmd_screenshot, "render a scene in headless Chromium to a PNG")
+    p.add_argument("--scene", default="heart")
+    p.add_argument("--out", required=True, help="output PNG path")
+    p.add_argument("--width", type=int, default=1280)
+    p.add_argument("--height", type=int, default=800)
+    p.add_argument("--frame", type=int, default=0, help="data frame to show")
+    p.add_argument("--view", choices=["front", "top", "side"], default="front")
+    p.add_argument("--no-base", action="store_true", help="base surface off")
+
+    p = add("scenes", cmd_scenes, "list the built-in scenes")
+    p.add_argument("--json", action="store_true")
+
+    p = add("run", cmd_run, "run a scene in batch (no browser)")
+    p.add_argument("scene")
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--steps", type=int, help="number of physics steps")
+    g.add_argument("--until-equilibrium", action="store_true", help="run until the residual < tol")
+    p.add_argument("--tol", type=float, default=1e-6, help="residual force tolerance")
+    p.add_argument("--max-steps", type=int, default=1_000_000)
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--progress", action="store_true", help="force the progress bar")
+
+    p = add("export", cmd_export, "export a scene's surface to GLB / OBJ / PLY / STL")
+    p.add_argument("scene")
+    p.add_argument("--out", required=True, help="output file; the format follows the suffix")
+    p.add_argument("--frame", type=int, default=0)
+    p.add_argument("--steps", type=int, default=0, help="physics steps to run before exporting")
+
+    p = add("experiment", cmd_experiment, "run one of the article's experiments E1..E7")
+    p.add_argument("name", help="E1 .. E7")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--plot", metavar="FILE.png", help="draw the experiment's figure")
+
+    p = add("bench", cmd_bench, "benchmarks (JSON output)")
+    p.add_argument("--quick", action="store_true", help="small sizes, under a minute")
+    p.add_argument("--json", metavar="FILE", help="write the JSON here (default: stdout)")
+    p.add_argument("--plot", metavar="DIR", help="write plots to this folder")
+    p.add_argument("--stability", action="store_true", help="run the full stability matrix")
+
+    p = add("accuracy", cmd_accuracy, "error-vs-cost fronts of the integrators")
+    p.add_argument("--json", metavar="FILE")
+    p.add_argument("--plot", metavar="FILE.png")
+    p.add_argument("--quick", action="store_true")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except TissueError as exc:
+        print(f"tissue: error: {exc}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

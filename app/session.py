@@ -1,0 +1,206 @@
+"""One running scene: a :class:`tissue.simulation.Simulation` and the thread that steps it.
+
+Threads (DESIGN.md): viser runs GUI callbacks on a thread pool and FastAPI runs
+handlers on its own loop / pool. None of them touch the simulation. They post
+commands here; the simulation thread runs them between frames, in order, with
+"latest wins" for keyed commands (a drag update replaces the previous,
+not-yet-applied update of the same drag). A caller that needs an answer
+(``call``) waits on a future the simulation thread completes.
+
+After each frame the thread publishes an immutable :class:`FrameInfo`
+(reads never block on the simulation) and calls the frame listeners (the
+viewer's mesh update). An exception inside a frame is logged, the simulation
+restores its last good state, and the loop keeps running.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import threading
+import time
+from collections import OrderedDict, deque
+from collections.abc import Callable, Hashable
+from concurrent.futures import Future
+from typing import Any
+
+import numpy as np
+
+from tissue.simulation import FrameInfo
+
+log = logging.getLogger("tissue.session")
+
+
+Listener = Callable[[FrameInfo], None]
+
+
+class SimulationSession:
+    """Steps one simulation at ``fps`` frames per second in its own thread."""
+
+    def __init__(self, sim: Any, fps: float = 60.0, name: str = "sim") -> None:
+        self._sim = sim
+        self.fps = float(fps)
+        self._name = name
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._keyed: OrderedDict[Hashable, Callable[[Any], Any]] = OrderedDict()
+        self._queue: deque[tuple[Callable[[Any], Any], Future | None]] = deque()
+        self._listeners: list[Listener] = []
+        self._scene_listeners: list[Callable[[Any], None]] = []
+        self._thread: threading.Thread | None = None
+        self._running = threading.Event()
+        self._latest: FrameInfo | None = None
+        self._frame_times: deque[float] = deque(maxlen=240)
+        self._tick_times: deque[float] = deque(maxlen=240)
+        self._seq = 0
+
+    # ---------------------------------------------------------------- lifecycle
+    def start(self) -> None:
+        if self._thread is not None:
+            return
+        self._running.set()
+        self._publish(self._sim.frame_info(), 0.0)
+        self._thread = threading.Thread(target=self._loop, name=f"{self._name}-loop", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        self._running.clear()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # ---------------------------------------------------------------- commands
+    def post(self, fn: Callable[[Any], Any], key: Hashable | None = None) -> None:
+        """Run ``fn(sim)`` in the simulation thread before the next frame.
+
+        With a ``key``, a later post with the same key replaces this one if it
+        has not run yet (latest wins)."""
+        with self._lock:
+            if key is None:
+                self._queue.append((fn, None))
+            else:
+                self._keyed.pop(key, None)
+                self._keyed[key] = fn
+        self._wake.set()
+
+    def call(self, fn: Callable[[Any], Any], timeout: float = 30.0) -> Any:
+        """Run ``fn(sim)`` in the simulation thread and return its result (or raise its error)."""
+        if not self.running:
+            # Not started (tests, batch): run inline, there is no other thread.
+            return fn(self._sim)
+        fut: Future = Future()
+        with self._lock:
+            self._queue.append((fn, fut))
+        self._wake.set()
+        return fut.result(timeout=timeout)
+
+    def add_listener(self, fn: Listener) -> None:
+        with self._lock:
+            self._listeners.append(fn)
+
+    def add_scene_listener(self, fn: Callable[[Any], None]) -> None:
+        """``fn(sim)`` runs in the simulation thread after a new scene is swapped in."""
+        with self._lock:
+            self._scene_listeners.append(fn)
+
+    def replace_simulation(self, sim: Any) -> None:
+        """Swap in a new (already built) simulation; runs in the simulation thread."""
+
+        def swap(_old: Any) -> None:
+            self._sim = sim
+            for fn in list(self._scene_listeners):
+                fn(sim)
+            self._publish(sim.frame_info(), 0.0)
+
+        self.call(swap)
+
+    # ---------------------------------------------------------------- reading
+    def latest(self) -> FrameInfo:
+        """The last published frame (never blocks on the simulation)."""
+        info = self._latest
+        assert info is not None, "session not started"
+        return info
+
+    @property
+    def simulation(self) -> Any:
+        """The simulation object. Read-only use outside the simulation thread
+        (e.g. static metadata); anything mutable goes through post / call."""
+        return self._sim
+
+    def stats(self) -> dict[str, float]:
+        """Server-side frame time (median ms) and achieved frame rate."""
+        ft = list(self._frame_times)
+        ticks = list(self._tick_times)
+        rate = (len(ticks) - 1) / (ticks[-1] - ticks[0]) if len(ticks) > 2 else 0.0
+        return {
+            "frame_ms_median": float(np.median(ft)) if ft else 0.0,
+            "frame_ms_max": float(np.max(ft)) if ft else 0.0,
+            "fps": rate,
+            "target_fps": self.fps,
+        }
+
+    # ---------------------------------------------------------------- loop
+    def _drain(self) -> None:
+        with self._lock:
+            keyed = list(self._keyed.values())
+            self._keyed.clear()
+            queued = list(self._queue)
+            self._queue.clear()
+        for fn, fut in queued:
+            self._run_command(fn, fut)
+        for fn in keyed:
+            self._run_command(fn, None)
+
+    def _run_command(self, fn: Callable[[Any], Any], fut: Future | None) -> None:
+        try:
+            result = fn(self._sim)
+        except BaseException as exc:  # noqa: BLE001 - reported to the caller or logged
+            if fut is not None:
+                fut.set_exception(exc)
+            else:
+                log.warning("command failed: %s", exc)
+            return
+        if fut is not None:
+            fut.set_result(result)
+
+    def _publish(self, info: FrameInfo, frame_ms: float) -> None:
+        self._seq += 1
+        info = dataclasses.replace(info, seq=self._seq, frame_ms=frame_ms)
+        self._latest = info
+        for fn in list(self._listeners):
+            try:
+                fn(info)
+            except Exception:  # noqa: BLE001 - a listener must not stop the loop
+                log.exception("frame listener failed")
+
+    def _loop(self) -> None:
+        period = 1.0 / self.fps
+        next_tick = time.perf_counter()
+        while self._running.is_set():
+            now = time.perf_counter()
+            if now < next_tick:
+                # Between frames: run commands as they arrive, advance only on the tick.
+                self._wake.wait(next_tick - now)
+                self._wake.clear()
+                self._drain()
+                continue
+            t0 = now
+            self._drain()
+            try:
+                info = self._sim.advance(period)
+            except Exception as exc:  # noqa: BLE001 - keep the loop alive
+                log.exception("frame failed; restoring the last good state")
+                self._sim.restore_last_good(f"frame failed: {exc}")
+                info = self._sim.frame_info()
+            ms = (time.perf_counter() - t0) * 1e3
+            self._frame_times.append(ms)
+            self._tick_times.append(t0)
+            self._publish(info, ms)
+            next_tick += period
+            if next_tick < time.perf_counter() - period:
+                next_tick = time.perf_counter()  # fell behind: no catch-up burst

@@ -1,0 +1,156 @@
+// Texture attachment for the streamed tissue mesh (viser 1.1.1, pinned).
+//
+// Sent by app/viewer.py through viser's private RunJavascriptMessage, once per
+// client (on connect) and again on every topology change. The Python side
+// appends "(CONFIG);" to this file, so the file is ONE function expression.
+//
+// Why: viser's add_mesh_simple streams positions in place (cheap) but has no
+// UVs and no texture. The texture travels once inside a hidden carrier GLB
+// (GLTFLoader decodes it into a THREE.Texture, flipY = false, sRGB); the UVs
+// travel in CONFIG (base64 float32, already flipped to glTF's convention).
+// This keeper attaches both to the simple mesh's THREE objects, found through
+// window.__viserMutable.nodeRefFromName (the client's own e2e-test hook), and
+// re-attaches whenever viser re-creates the mesh, the material or the
+// geometry (new client, same-name re-add, vertex-count change).
+//
+// CONFIG = {mesh: scene name of the simple mesh, tex: scene name of the
+//           hidden carrier GLB, uv: base64 of (V, 2) float32, count: V,
+//           key: topology id (int)}
+(function (cfg) {
+  const w = window;
+  let K = w.__tissueTexture;
+  if (!K) {
+    K = w.__tissueTexture = {
+      entries: {}, // mesh name -> {cfg, uvAttr}
+      stats: {}, // mesh name -> {renders, updates, lastVersion, t0, attached}
+      loop: false,
+    };
+
+    const decodeF32 = (b64) => {
+      const bin = atob(b64);
+      const bytes = new Uint8Array(bin.length);
+      for (let i = 0; i < bin.length; i++) bytes[i] = bin.charCodeAt(i);
+      return new Float32Array(bytes.buffer);
+    };
+
+    // The simple mesh: BasicMesh renders <group><mesh standard material/>...
+    // (a ShadowMesh sibling uses ShadowMaterial, outlines use a ShaderMaterial).
+    const findSurface = (root) => {
+      let found = null;
+      root.traverse((o) => {
+        if (found === null && o.isMesh && o.material && o.material.isMeshStandardMaterial) {
+          found = o;
+        }
+      });
+      return found;
+    };
+    const findTexture = (root) => {
+      let found = null;
+      root.traverse((o) => {
+        if (found === null && o.isMesh && o.material && o.material.map) found = o.material.map;
+      });
+      return found;
+    };
+
+    // Make `mesh` textured for entry `e`. Returns true when something changed.
+    const ensure = (name, mesh) => {
+      const e = K.entries[name];
+      const vm = w.__viserMutable;
+      if (!e || !vm || !vm.nodeRefFromName) return false;
+      const geom = mesh.geometry;
+      const mat = mesh.material;
+      const pos = geom && geom.attributes.position;
+      if (!pos || !mat) return false;
+      const st = K.stats[name];
+      let changed = false;
+      if (pos.count !== e.cfg.count) {
+        // Topology in transition (new mesh or new UVs not here yet). A stale
+        // UV attribute of the wrong length would make the draw fail: drop it
+        // and show the mesh untextured for these frames instead.
+        const uv = geom.attributes.uv;
+        if (uv && uv.count !== pos.count) {
+          geom.deleteAttribute("uv");
+          mat.map = null;
+          mat.needsUpdate = true;
+          changed = true;
+        }
+        if (st) st.attached = false;
+        return changed;
+      }
+      const texRoot = vm.nodeRefFromName[e.cfg.tex];
+      const tex = texRoot ? findTexture(texRoot) : null;
+      if (e.uvAttr === null) e.uvAttr = new pos.constructor(e.uv, 2);
+      if (geom.attributes.uv !== e.uvAttr) {
+        geom.setAttribute("uv", e.uvAttr);
+        changed = true;
+      }
+      if (tex !== null && mat.map !== tex) {
+        mat.map = tex;
+        // White base colour: the texture is shown as is (lit, not tinted).
+        if (mat.color) mat.color.setRGB(1, 1, 1);
+        mat.needsUpdate = true;
+        changed = true;
+      }
+      if (st) st.attached = tex !== null && mat.map === tex && geom.attributes.uv === e.uvAttr;
+      return changed;
+    };
+
+    const hook = (name, mesh) => {
+      if (mesh.__tissueHooked === name) return;
+      mesh.__tissueHooked = name;
+      const prev = mesh.onBeforeRender;
+      // Runs right before this mesh is drawn: re-attach synchronously (no
+      // frame drawn without the texture once it is available) and count
+      // position-buffer versions, i.e. streamed updates actually drawn.
+      mesh.onBeforeRender = function (...args) {
+        ensure(name, this);
+        const st = K.stats[name];
+        if (st) {
+          st.renders += 1;
+          const v = this.geometry.attributes.position.version;
+          if (v !== st.lastVersion) {
+            st.lastVersion = v;
+            st.updates += 1;
+            st.updateTimes.push(performance.now());
+            if (st.updateTimes.length > 600) st.updateTimes.shift();
+          }
+        }
+        if (typeof prev === "function") prev.apply(this, args);
+      };
+    };
+
+    const tick = () => {
+      const vm = w.__viserMutable;
+      if (vm && vm.nodeRefFromName) {
+        for (const name of Object.keys(K.entries)) {
+          const root = vm.nodeRefFromName[name];
+          if (!root) continue;
+          const mesh = findSurface(root);
+          if (mesh === null) continue;
+          hook(name, mesh);
+          if (ensure(name, mesh) && typeof vm.requestRender === "function") vm.requestRender();
+        }
+      }
+      requestAnimationFrame(tick);
+    };
+
+    K.register = (c) => {
+      K.entries[c.mesh] = { cfg: c, uv: decodeF32(c.uv), uvAttr: null };
+      if (!K.stats[c.mesh]) {
+        K.stats[c.mesh] = {
+          renders: 0, updates: 0, lastVersion: -1, updateTimes: [], attached: false,
+        };
+      }
+      K.stats[c.mesh].key = c.key;
+      K.stats[c.mesh].attached = false;
+    };
+    K.unregister = (name) => {
+      delete K.entries[name];
+    };
+    if (!K.loop) {
+      K.loop = true;
+      requestAnimationFrame(tick);
+    }
+  }
+  if (cfg) K.register(cfg);
+})

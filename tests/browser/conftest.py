@@ -1,0 +1,181 @@
+"""Fixtures for the browser tests: a streaming demo viewer and headless Chromium pages.
+
+Skip rule: tests marked ``browser`` are skipped ONLY when /usr/bin/chromium is
+missing AND the environment variable CI is unset. Under CI they run, and fail
+when Chromium is missing.
+
+One viser server and one Chromium process per test module (module-scoped
+fixtures); the software-WebGL page load costs ~3-5 s, so pages are shared
+where a test does not need its own.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import socket
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+
+from app.browser import (
+    chromium_available,
+    launch_context,
+    route_local_only,
+    viewer_url,
+    wait_for_scene_ready,
+)
+from app.viewer import (
+    DemoStreamer,
+    TissueViewer,
+    create_server,
+    demo_texture,
+    grid_surface,
+    grid_topology,
+    server_url,
+)
+
+VIEW_W, VIEW_H = 960, 640
+RESOLUTION = 64
+
+
+def pytest_collection_modifyitems(config, items):
+    if chromium_available() or os.environ.get("CI"):
+        return
+    skip = pytest.mark.skip(reason="/usr/bin/chromium missing (and CI unset)")
+    for item in items:
+        if item.get_closest_marker("browser") is not None:
+            item.add_marker(skip)
+
+
+def free_port() -> int:
+    """A port that was free a moment ago (viser moves to +1 if it is taken meanwhile)."""
+    with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_STREAM)) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class DragLog:
+    """Thread-safe record of drag callbacks: (client_id, phase, hit (3,), pointer (3,))."""
+
+    events: list[tuple[int, str, np.ndarray, np.ndarray]] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    changed: threading.Condition = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.changed = threading.Condition(self.lock)
+
+    def __call__(self, client_id: int, phase: str, hit: np.ndarray, pointer: np.ndarray) -> None:
+        with self.changed:
+            self.events.append((client_id, phase, hit.copy(), pointer.copy()))
+            self.changed.notify_all()
+
+    def clear(self) -> None:
+        with self.lock:
+            self.events.clear()
+
+    def wait_for_phase(self, phase: str, timeout: float) -> bool:
+        with self.changed:
+            return self.changed.wait_for(
+                lambda: any(e[1] == phase for e in self.events), timeout=timeout
+            )
+
+    def snapshot(self) -> list[tuple[int, str, np.ndarray, np.ndarray]]:
+        with self.lock:
+            return list(self.events)
+
+
+@dataclass
+class DemoApp:
+    """A running server + TissueViewer + streaming thread."""
+
+    server: object
+    viewer: TissueViewer
+    streamer: DemoStreamer
+    url: str
+    drags: DragLog
+
+
+def start_demo(*, attach_texture: bool = True, fps: float = 60.0) -> DemoApp:
+    """Start a server on a free local port streaming the wavy demo grid."""
+    server = create_server("127.0.0.1", free_port())
+    faces, uv = grid_topology(RESOLUTION)
+    drags = DragLog()
+    viewer = TissueViewer(
+        server,
+        faces,
+        uv,
+        demo_texture(),
+        grid_surface(RESOLUTION, 0.0),
+        on_drag=drags,
+        attach_texture=attach_texture,
+    )
+    viewer.set_view("front")
+    streamer = DemoStreamer(viewer, RESOLUTION, fps).start()
+    return DemoApp(server, viewer, streamer, server_url(server), drags)
+
+
+def stop_demo(app: DemoApp) -> None:
+    app.streamer.stop()
+    app.server.stop()
+
+
+@pytest.fixture(scope="module")
+def demo_app():
+    """Module-wide demo viewer streaming a moving textured surface at 60 fps."""
+    app = start_demo()
+    try:
+        yield app
+    finally:
+        stop_demo(app)
+
+
+@pytest.fixture(scope="module")
+def browser_context():
+    """One headless Chromium (persistent context, fresh profile) per module."""
+    with launch_context(VIEW_W, VIEW_H) as ctx:
+        yield ctx
+
+
+@dataclass
+class PageRecord:
+    """A page plus every request URL and websocket URL it made."""
+
+    page: object
+    requests: list[str]
+    websockets: list[str]
+
+
+def open_page(context, url: str, *, textured: bool = True, timeout: float = 45.0) -> PageRecord:
+    """Open ``url`` in a new page of ``context``, recording requests, and wait until ready."""
+    page = context.new_page()
+    page.set_viewport_size({"width": VIEW_W, "height": VIEW_H})
+    requests: list[str] = []
+    websockets: list[str] = []
+    page.on("request", lambda r: requests.append(r.url))
+    page.on("websocket", lambda ws: websockets.append(ws.url))
+    page.on("worker", lambda w: requests.append(w.url))
+    # Abort anything non-local (it is recorded first and fails the offline test).
+    page.route("**/*", route_local_only)
+    page.goto(viewer_url(url), wait_until="load", timeout=timeout * 1000.0)
+    wait_for_scene_ready(page, timeout, textured=textured)
+    return PageRecord(page, requests, websockets)
+
+
+@pytest.fixture(scope="module")
+def page_record(browser_context, demo_app):
+    """The module's main page on the demo viewer, scene ready (texture attached)."""
+    rec = open_page(browser_context, demo_app.url)
+    try:
+        yield rec
+    finally:
+        with contextlib.suppress(Exception):
+            rec.page.close()
+
+
+@pytest.fixture(scope="module")
+def page(page_record):
+    return page_record.page

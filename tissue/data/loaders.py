@@ -1,0 +1,335 @@
+"""Frame-sequence loaders and validation (SPEC 1.4).
+
+A frame sequence is a float64 array ``(F, m, n, 3)``: F frames, each an
+m x n lattice of measured surface points ``(x, y, z)`` in data units (mm for
+the sample). ``[f, i, j]`` is the point in lattice row i (the u direction) and
+column j (the v direction) of frame f. Requirements: F >= 1, m >= 2, n >= 2,
+the same lattice size in every frame, every value finite.
+
+File formats (:func:`load_frames` picks by suffix):
+
+``.csv``
+    A header naming the columns ``frame,i,j,x,y,z`` (any order, names
+    case-insensitive, extra columns ignored), then one row per point::
+
+        frame,i,j,x,y,z
+        0,0,0,2.449,-5.161,43.124
+        0,0,1,5.597,-5.083,42.853
+        ...
+
+    Rows may come in any order; blank lines and lines starting with ``#`` are
+    skipped. ``frame``, ``i`` and ``j`` are integers, each numbered
+    consecutively from 0 (or each from 1); the lattice size is taken from the
+    largest i and j. Completeness is strict: every (frame, i, j) must appear
+    exactly once.
+``.npy``
+    A real numeric array of shape (F, m, n, 3), or (m, n, 3) for one frame
+    (loaded with ``allow_pickle=False``).
+``.json``
+    ``{"frames": [frame, ...]}`` (other keys ignored) or a plain list of
+    frames, each frame a list of m rows, each row a list of n points
+    ``[x, y, z]``; a single frame (a list of rows of points) is accepted too.
+
+Every problem raises :class:`tissue.errors.DataError` whose message names the
+file, the line / frame / point, the offending value and what was expected.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from tissue.errors import DataError
+
+__all__ = ["load_frames", "validate_frames", "CSV_COLUMNS"]
+
+#: Required CSV columns.
+CSV_COLUMNS = ("frame", "i", "j", "x", "y", "z")
+
+
+def validate_frames(arr, source: str = "<array>") -> np.ndarray:
+    """Check and normalise a frame sequence.
+
+    arr : array-like (F, m, n, 3) or (m, n, 3) (one frame), real numbers.
+    source : name used in error messages (a file name or "<array>").
+    Returns a new (F, m, n, 3) float64 C-contiguous array. Raises DataError.
+    """
+    try:
+        a = np.asarray(arr)
+    except (TypeError, ValueError) as exc:
+        raise DataError(f"{source}: not a numeric array ({exc})") from None
+    if a.dtype == object:
+        raise DataError(
+            f"{source}: ragged or non-numeric data (object array of shape {a.shape}): "
+            f"expected (frames, m, n, 3) numbers"
+        )
+    if a.dtype.kind not in "biuf":
+        raise DataError(f"{source}: values of type {a.dtype}: expected real numbers")
+    if a.ndim == 3:
+        a = a[None]
+    if a.ndim != 4 or a.shape[-1] != 3:
+        raise DataError(
+            f"{source}: array of shape {tuple(np.shape(arr))}: expected (frames, m, n, 3) "
+            f"or (m, n, 3) with 3 coordinates x, y, z last"
+        )
+    f, m, n, _ = a.shape
+    if f < 1:
+        raise DataError(f"{source}: 0 frames: expected at least 1 frame")
+    if m < 2 or n < 2:
+        raise DataError(f"{source}: lattice of {m} x {n} points: expected at least 2 x 2")
+    out = np.array(a, dtype=np.float64, order="C")
+    bad = ~np.isfinite(out)
+    if bad.any():
+        fi, i, j, c = np.argwhere(bad)[0]
+        raise DataError(
+            f"{source}: frame {fi}, point (i={i}, j={j}), {'xyz'[c]} = {out[fi, i, j, c]}: "
+            f"expected a finite number"
+        )
+    return out
+
+
+def load_frames(path) -> np.ndarray:
+    """Load and validate a frame sequence from .csv, .npy or .json.
+
+    path : str or Path. Returns (F, m, n, 3) float64. Raises DataError (missing
+    file, unknown suffix, unparsable content, incomplete or inconsistent
+    lattice, non-finite values); see the module docstring for the formats.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise DataError(f"{path}: file not found")
+    if not path.is_file():
+        raise DataError(f"{path}: not a regular file")
+    suffix = path.suffix.lower()
+    if suffix == ".csv":
+        return _load_csv(path)
+    if suffix == ".npy":
+        return _load_npy(path)
+    if suffix == ".json":
+        return _load_json(path)
+    raise DataError(f"{path}: unsupported file type {suffix or '(none)'!r}: expected .csv, .npy or .json")
+
+
+# ----------------------------------------------------------------------------- NPY
+
+
+def _load_npy(path: Path) -> np.ndarray:
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError) as exc:
+        raise DataError(f"{path}: not a readable NPY file ({exc})") from None
+    if not isinstance(arr, np.ndarray):
+        raise DataError(f"{path}: NPZ archive or non-array content: expected a single .npy array")
+    return validate_frames(arr, source=str(path))
+
+
+# ----------------------------------------------------------------------------- JSON
+
+
+def _load_json(path: Path) -> np.ndarray:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DataError(f"{path}: cannot read as UTF-8 text ({exc})") from None
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise DataError(f"{path}: invalid JSON at line {exc.lineno}, column {exc.colno}: {exc.msg}") from None
+    if isinstance(doc, dict):
+        if "frames" not in doc:
+            raise DataError(
+                f"{path}: JSON object without a 'frames' key (keys: {sorted(doc)[:8]}): "
+                f'expected {{"frames": [[[[x, y, z], ...], ...], ...]}}'
+            )
+        frames = doc["frames"]
+    else:
+        frames = doc
+    if not isinstance(frames, list):
+        raise DataError(f"{path}: 'frames' is a {type(frames).__name__}: expected a list of frames")
+    if not frames:
+        raise DataError(f"{path}: 0 frames: expected at least 1 frame")
+    # one frame given directly: [[ [x,y,z], ...], ...]
+    try:
+        single = _is_number(frames[0][0][0])
+    except (TypeError, IndexError, KeyError):
+        single = False
+    if single:
+        frames = [frames]
+    src = str(path)
+    ref = None
+    out = []
+    for f, frame in enumerate(frames):
+        if not isinstance(frame, list) or not frame:
+            raise DataError(f"{src}: frame {f} is {_describe(frame)}: expected a list of lattice rows")
+        if ref is None:
+            if not isinstance(frame[0], list):
+                raise DataError(f"{src}: frame {f}, row 0 is {_describe(frame[0])}: expected a list of points")
+            ref = (len(frame), len(frame[0]))
+            if ref[0] < 2 or ref[1] < 2:
+                raise DataError(f"{src}: frame {f} has a {ref[0]} x {ref[1]} lattice: expected at least 2 x 2")
+        m, n = ref
+        if len(frame) != m:
+            raise DataError(
+                f"{src}: frame {f} has {len(frame)} rows: expected {m} (the {m} x {n} lattice of frame 0)"
+            )
+        rows = []
+        for i, row in enumerate(frame):
+            if not isinstance(row, list):
+                raise DataError(f"{src}: frame {f}, row {i} is {_describe(row)}: expected a list of points")
+            if len(row) != n:
+                raise DataError(
+                    f"{src}: frame {f}, row {i} has {len(row)} points: expected {n} "
+                    f"(the {m} x {n} lattice of frame 0)"
+                )
+            pts = []
+            for j, pt in enumerate(row):
+                if not isinstance(pt, list) or len(pt) != 3:
+                    raise DataError(
+                        f"{src}: frame {f}, point (i={i}, j={j}) is {_describe(pt)}: "
+                        f"expected [x, y, z] (3 numbers)"
+                    )
+                for c, val in enumerate(pt):
+                    if not _is_number(val):
+                        raise DataError(
+                            f"{src}: frame {f}, point (i={i}, j={j}), {'xyz'[c]} = {val!r}: "
+                            f"expected a number"
+                        )
+                pts.append(pt)
+            rows.append(pts)
+        out.append(rows)
+    return validate_frames(np.array(out, dtype=np.float64), source=src)
+
+
+def _is_number(val) -> bool:
+    return isinstance(val, int | float) and not isinstance(val, bool)
+
+
+def _describe(val) -> str:
+    if isinstance(val, list):
+        return f"a list of {len(val)}"
+    text = repr(val)
+    return f"{type(val).__name__} {text[:40]}"
+
+
+# ----------------------------------------------------------------------------- CSV
+
+
+def _load_csv(path: Path) -> np.ndarray:
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DataError(f"{path}: cannot read as UTF-8 text ({exc})") from None
+    src = str(path)
+    records = [
+        (no, row)
+        for no, row in enumerate(csv.reader(text.splitlines()), start=1)
+        if row and any(c.strip() for c in row) and not row[0].lstrip().startswith("#")
+    ]
+    if not records:
+        raise DataError(f"{src}: empty file: expected a header {','.join(CSV_COLUMNS)} and rows")
+    header_line, header = records[0]
+    names = [c.strip().lower() for c in header]
+    missing = [c for c in CSV_COLUMNS if c not in names]
+    if missing:
+        raise DataError(
+            f"{src}: line {header_line}: header {header} lacks column(s) {', '.join(missing)}: "
+            f"expected a header naming {','.join(CSV_COLUMNS)}"
+        )
+    dup = sorted({c for c in CSV_COLUMNS if names.count(c) > 1})
+    if dup:
+        raise DataError(f"{src}: line {header_line}: column(s) {', '.join(dup)} appear twice in the header")
+    col = {c: names.index(c) for c in CSV_COLUMNS}
+    if len(records) == 1:
+        raise DataError(f"{src}: header only, no data rows: expected at least one frame of points")
+    count = len(records) - 1
+    idx = np.empty((count, 3), dtype=np.int64)
+    xyz = np.empty((count, 3), dtype=np.float64)
+    lines = np.empty(count, dtype=np.int64)
+    for r, (no, row) in enumerate(records[1:]):
+        if len(row) != len(header):
+            raise DataError(
+                f"{src}: line {no}: {len(row)} values, expected {len(header)} ({','.join(header)})"
+            )
+        lines[r] = no
+        for k, name in enumerate(("frame", "i", "j")):
+            raw = row[col[name]].strip()
+            try:
+                val = int(raw)
+            except ValueError:
+                try:
+                    fval = float(raw)
+                except ValueError:
+                    fval = math.nan
+                if not (math.isfinite(fval) and fval == int(fval)):
+                    raise DataError(
+                        f"{src}: line {no}, column {name}: {raw!r} is not an integer index"
+                    ) from None
+                val = int(fval)
+            if val < 0:
+                raise DataError(f"{src}: line {no}, column {name}: {val} is negative: expected >= 0")
+            idx[r, k] = val
+        for k, name in enumerate(("x", "y", "z")):
+            raw = row[col[name]].strip()
+            try:
+                val = float(raw)
+            except ValueError:
+                raise DataError(f"{src}: line {no}, column {name}: {raw!r} is not a number") from None
+            if not math.isfinite(val):
+                raise DataError(
+                    f"{src}: line {no} (frame {idx[r, 0]}, i={idx[r, 1]}, j={idx[r, 2]}), "
+                    f"column {name}: {raw!r}: expected a finite number"
+                )
+            xyz[r, k] = val
+    # index bases and sizes
+    sizes, bases = [], []
+    for k, name in enumerate(("frame", "i", "j")):
+        lo, hi = int(idx[:, k].min()), int(idx[:, k].max())
+        if lo not in (0, 1):
+            row = int(np.argmin(idx[:, k]))
+            raise DataError(
+                f"{src}: column {name} starts at {lo} (line {lines[row]}): expected numbering from 0 (or 1)"
+            )
+        present = np.zeros(hi - lo + 1, dtype=bool)
+        present[idx[:, k] - lo] = True
+        if not present.all():
+            gap = int(np.argmin(present)) + lo
+            raise DataError(
+                f"{src}: column {name}: no row has {name} = {gap} (values run from {lo} to {hi}): "
+                f"expected consecutive numbers"
+            )
+        idx[:, k] -= lo
+        sizes.append(hi - lo + 1)
+        bases.append(lo)
+    f, m, n = sizes
+    if m < 2 or n < 2:
+        raise DataError(f"{src}: lattice of {m} x {n} points (from i and j): expected at least 2 x 2")
+    flat = (idx[:, 0] * m + idx[:, 1]) * n + idx[:, 2]
+    seen = np.full(f * m * n, -1, dtype=np.int64)
+    order = np.argsort(flat, kind="stable")
+    sorted_flat = flat[order]
+    dups = np.nonzero(sorted_flat[1:] == sorted_flat[:-1])[0]
+    if dups.size:
+        a, b = order[dups[0]], order[dups[0] + 1]
+        fr, i, j = idx[a] + bases
+        raise DataError(
+            f"{src}: lines {lines[a]} and {lines[b]} both give frame {fr}, i={i}, j={j}: "
+            f"expected each point exactly once"
+        )
+    seen[flat] = np.arange(count)
+    if count != f * m * n:
+        hole = int(np.argmax(seen < 0))
+        fr, rem = divmod(hole, m * n)
+        i, j = divmod(rem, n)
+        have = int(np.count_nonzero(seen[fr * m * n : (fr + 1) * m * n] >= 0))
+        raise DataError(
+            f"{src}: frame {fr + bases[0]} has {have} of {m * n} points: point "
+            f"i={i + bases[1]}, j={j + bases[2]} is missing; expected a complete {m} x {n} "
+            f"lattice in each of the {f} frames ({f * m * n} rows, found {count})"
+        )
+    out = np.empty((f * m * n, 3), dtype=np.float64)
+    out[flat] = xyz
+    return validate_frames(out.reshape(f, m, n, 3), source=src)

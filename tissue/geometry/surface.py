@@ -1,0 +1,124 @@
+"""DisplaySurface: a data / physics lattice -> refined, textured display mesh (SPEC 1.3-1.5).
+
+Per frame::
+
+    S = W @ X.reshape(m*n, 3)                       smooth surface, (R*R, 3)
+    N = normalize((W_u X) x (W_v X))                its unit normals
+    V = S + b[:, None] * N      (base surface on)   displaced vertices
+    V = S                       (base surface off)  exactly the plain surface
+
+``W, W_u, W_v`` come from :func:`tissue.geometry.operators.surface_operator`
+(cached). The faces, UVs and the base-surface offsets ``b`` (R*R,) are
+computed once. Vertex order: ``a * R + b`` for ``u = a/(R-1), v = b/(R-1)``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tissue.errors import ParameterError
+from tissue.geometry.base_surface import BaseSurface
+from tissue.geometry.mesh import grid_faces, grid_uv, vertex_normals
+from tissue.geometry.operators import MAX_RESOLUTION, SurfaceOperator, surface_operator
+
+__all__ = ["DisplaySurface"]
+
+
+class DisplaySurface:
+    """Refined display surface for an m x n lattice.
+
+    Parameters
+    ----------
+    m, n : lattice size (>= 2 each)
+    resolution : R, the display grid is R x R (2 <= R <= MAX_RESOLUTION)
+    base : BaseSurface or None (the detail field; enabled when given)
+    method : "auto" | "bezier" | "piecewise" (see :mod:`tissue.geometry.operators`)
+
+    Attributes
+    ----------
+    operator : SurfaceOperator (shared, cached)
+    faces : (2 (R-1)^2, 3) int32, oriented along S_u x S_v
+    uv : (R*R, 2) float64, UV = (u, v)
+    base_enabled : bool, settable (True needs a base surface)
+    """
+
+    def __init__(self, m: int, n: int, resolution: int, base: BaseSurface | None = None,
+                 method: str = "auto"):
+        if isinstance(resolution, bool) or not isinstance(resolution, int | np.integer) or not (
+            2 <= resolution <= MAX_RESOLUTION
+        ):
+            raise ParameterError(
+                f"display resolution: got {resolution!r}, expected an integer in [2, {MAX_RESOLUTION}]"
+            )
+        if base is not None and not isinstance(base, BaseSurface):
+            raise ParameterError(f"base: got {type(base).__name__}, expected BaseSurface or None")
+        self.resolution = int(resolution)
+        self.operator: SurfaceOperator = surface_operator(m, n, self.resolution, self.resolution,
+                                                          method)
+        self.m, self.n = self.operator.m, self.operator.n
+        self.faces = grid_faces(self.resolution, self.resolution)
+        self.uv = grid_uv(self.resolution, self.resolution)
+        self.faces.setflags(write=False)
+        self.uv.setflags(write=False)
+        self._base = base
+        self._offsets = None
+        if base is not None:
+            self._offsets = base.offsets(self.operator.u, self.operator.v).ravel()
+            self._offsets.setflags(write=False)
+        self._base_enabled = base is not None
+
+    @property
+    def method(self) -> str:
+        return self.operator.method
+
+    @property
+    def base(self) -> BaseSurface | None:
+        return self._base
+
+    @property
+    def base_offsets(self) -> np.ndarray | None:
+        """(R*R,) float64 offsets along the normal (None without a base surface)."""
+        return self._offsets
+
+    @property
+    def base_enabled(self) -> bool:
+        return self._base_enabled
+
+    @base_enabled.setter
+    def base_enabled(self, value: bool) -> None:
+        value = bool(value)
+        if value and self._base is None:
+            raise ParameterError("base_enabled: no base surface was given to this DisplaySurface")
+        self._base_enabled = value
+
+    def evaluate(self, lattice) -> np.ndarray:
+        """Display vertices for one lattice.
+
+        lattice : (m, n, 3) float64 -> (R*R, 3) float64. With the base surface
+        off this is exactly ``operator.apply(lattice)``.
+        """
+        smooth = self.operator.apply(lattice)
+        if not self._base_enabled:
+            return smooth
+        return smooth + self._offsets[:, None] * self.operator.normals(lattice)
+
+    def normals(self, lattice, vertices=None) -> np.ndarray:
+        """Unit vertex normals, (R*R, 3) float64.
+
+        Base off: analytic ``normalize(W_u X x W_v X)``. Base on: area-weighted
+        normals of the displaced mesh (``vertices`` reused when given).
+        """
+        if not self._base_enabled:
+            return self.operator.normals(lattice)
+        if vertices is None:
+            vertices = self.evaluate(lattice)
+        return vertex_normals(vertices, self.faces)
+
+    def evaluate_with_normals(self, lattice) -> tuple[np.ndarray, np.ndarray]:
+        """``(vertices, normals)`` for one lattice, each (R*R, 3) float64 (one pass)."""
+        smooth = self.operator.apply(lattice)
+        n_smooth = self.operator.normals(lattice)
+        if not self._base_enabled:
+            return smooth, n_smooth
+        vertices = smooth + self._offsets[:, None] * n_smooth
+        return vertices, vertex_normals(vertices, self.faces)

@@ -1,0 +1,243 @@
+"""Time integrators with one interface: ``step(state_in, state_out, control, dt) -> state_out``.
+
+    explicit    the article's scheme (SPEC 2.3), order 1:
+                    a = F(x, v) / m;  x' = x + v dt + a dt^2 / 2;  v' = v + a dt
+                (needs damping to be stable, see tissue.physics.stability)
+    symplectic  semi-implicit Euler, order 1:  v' = v + a(x, v) dt;  x' = x + v' dt
+    verlet      velocity Verlet, order 2:
+                    x' = x + v dt + a dt^2/2;  a' = F(x', v + a dt)/m;  v' = v + (a + a') dt/2
+                (velocity-dependent forces evaluated at the Euler-predicted velocity)
+    implicit    backward Euler linearised once per step (Baraff & Witkin 1998), order 1:
+                    (M - dt C - dt^2 K) dv = dt (F + dt K v);  v' = v + dv;  x' = x + dt v'
+                K = dF/dx (with the stiffness laws' derivatives), C = dF/dv, sparse,
+                solved on the free particles by CG with a Jacobi preconditioner
+                (``solver="cg"``) or a direct sparse solve (``solver="direct"``).
+
+Fixed particles are prescribed (x = model.rest, v = model.anchor_velocity):
+they get zero inverse mass in the explicit schemes and are eliminated from the
+implicit system (their velocity change moved to the right-hand side).
+After every step the virtual springs' direction flags are updated from the new
+state, ``t`` advances, and a non-finite value raises SimulationDiverged; the
+input state is never written, so it is the last good state. (Passing the same
+State as input and output is allowed but then loses that guarantee.)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from types import MappingProxyType
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from tissue.errors import ParameterError
+from tissue.physics.forces import compute_forces, force_jacobians, update_directions
+from tissue.physics.stability import SimulationDiverged
+from tissue.physics.state import State
+
+__all__ = [
+    "INTEGRATORS",
+    "ArticleExplicit",
+    "ImplicitEuler",
+    "Integrator",
+    "SymplecticEuler",
+    "VelocityVerlet",
+    "make_integrator",
+]
+
+
+class Integrator:
+    """Base class. Constructed with the model; holds only scratch buffers (no physics state)."""
+
+    name = "base"
+    #: global order of accuracy in dt
+    order = 1
+
+    def __init__(self, model):
+        self.model = model
+        self._f = np.zeros((model.n, 3))
+        self.force_evaluations = 0
+
+    def step(self, state_in: State, state_out: State, control=None, dt: float = 1e-3) -> State:
+        """Advance ``state_in`` by ``dt`` (time) into ``state_out``; returns ``state_out``."""
+        if not (dt > 0 and np.isfinite(dt)):
+            raise ParameterError(f"dt: expected a finite time step > 0, got {dt!r}")
+        t0 = state_in.t
+        self._advance(state_in, state_out, control, float(dt))
+        self._finish(state_out, t0, dt)
+        return state_out
+
+    def _advance(self, s, out, control, dt):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def _accel(self, state, control) -> np.ndarray:
+        F = compute_forces(self.model, state, control, out=self._f)
+        self.force_evaluations += 1
+        return F * self.model.inv_mass[:, None]
+
+    def _finish(self, out: State, t0: float, dt: float) -> None:
+        model = self.model
+        model.apply_fixed(out)
+        if not out.is_finite():
+            bad = np.nonzero(~(np.isfinite(out.x).all(1) & np.isfinite(out.v).all(1)))[0]
+            raise SimulationDiverged(
+                f"{self.name} step at t={t0:.6g} with dt={dt:.6g} produced non-finite values "
+                f"(first particle {int(bad[0])}, {len(bad)} in all): reduce dt (see "
+                "tissue.physics.stability.critical_dt), add damping or lower the stiffness; "
+                "the input state is the last good one",
+                t=t0,
+                dt=dt,
+            )
+        update_directions(model, out)
+        out.t = t0 + dt
+
+
+class ArticleExplicit(Integrator):
+    """The article's explicit scheme (SPEC 2.3): ``x += v dt + a dt^2/2``, ``v += a dt``."""
+
+    name = "explicit"
+    order = 1
+
+    def _advance(self, s, out, control, dt):
+        a = self._accel(s, control)
+        np.copyto(out.extending, s.extending)
+        out.x[:] = s.x + s.v * dt + (0.5 * dt * dt) * a
+        out.v[:] = s.v + a * dt
+
+
+class SymplecticEuler(Integrator):
+    """Semi-implicit Euler: ``v' = v + a(x, v) dt``, ``x' = x + v' dt``."""
+
+    name = "symplectic"
+    order = 1
+
+    def _advance(self, s, out, control, dt):
+        a = self._accel(s, control)
+        np.copyto(out.extending, s.extending)
+        out.v[:] = s.v + a * dt
+        out.x[:] = s.x + out.v * dt
+
+
+class VelocityVerlet(Integrator):
+    """Velocity Verlet (two force evaluations per step; second order also with damping)."""
+
+    name = "verlet"
+    order = 2
+
+    def __init__(self, model):
+        super().__init__(model)
+        self._mid = model.initial_state()
+
+    def _advance(self, s, out, control, dt):
+        a0 = self._accel(s, control).copy()
+        mid = self._mid
+        mid.x[:] = s.x + s.v * dt + (0.5 * dt * dt) * a0
+        mid.v[:] = s.v + a0 * dt  # predicted velocity for velocity-dependent forces
+        np.copyto(mid.extending, s.extending)
+        mid.t = s.t + dt
+        self.model.apply_fixed(mid)
+        a1 = self._accel(mid, control)
+        np.copyto(out.extending, s.extending)
+        out.v[:] = s.v + (0.5 * dt) * (a0 + a1)
+        out.x[:] = mid.x
+
+
+class ImplicitEuler(Integrator):
+    """Linearised backward Euler (Baraff-Witkin) with a sparse solve on the free particles.
+
+    solver: ``"cg"`` (Jacobi-preconditioned conjugate gradients, ``cg_rtol``,
+    ``cg_maxiter``; falls back to a direct solve if CG does not converge) or
+    ``"direct"`` (scipy.sparse.linalg.spsolve).
+    definite: clamp compressive terms of K so the matrix stays SPD (default True,
+    required for CG; the linearisation is then inexact for compressed springs).
+    After a step, ``last_iterations`` holds the CG iteration count (0 for direct).
+    """
+
+    name = "implicit"
+    order = 1
+
+    def __init__(self, model, solver: str = "cg", cg_rtol: float = 1e-10, cg_maxiter: int | None = None,
+                 definite: bool = True):  # fmt: skip
+        super().__init__(model)
+        if solver not in ("cg", "direct"):
+            raise ParameterError(f"solver: expected 'cg' or 'direct', got {solver!r}")
+        self.solver = solver
+        self.cg_rtol = float(cg_rtol)
+        self.cg_maxiter = cg_maxiter
+        self.definite = bool(definite)
+        self.last_iterations = 0
+        free = model.free_index
+        self._fdofs = (3 * free[:, None] + np.arange(3)).ravel()
+        fixed = np.nonzero(model.fixed)[0]
+        self._cdofs = (3 * fixed[:, None] + np.arange(3)).ravel()
+        self._mass3 = np.repeat(model.mass, 3)
+
+    def _advance(self, s, out, control, dt):
+        model = self.model
+        F = compute_forces(model, s, control, out=self._f)
+        self.force_evaluations += 1
+        Kx, Cv = force_jacobians(model, s, control, definite=self.definite)
+        v0 = s.v.reshape(-1)
+        A = (sp.diags(self._mass3) - dt * Cv - (dt * dt) * Kx).tocsr()
+        b = dt * (F.reshape(-1) + dt * (Kx @ v0))
+        fd, cd = self._fdofs, self._cdofs
+        dv = np.zeros_like(v0)
+        if len(cd):
+            dv[cd] = model.anchor_velocity.reshape(-1)[cd] - v0[cd]
+        if len(fd):
+            A_ff = A[fd][:, fd]
+            b_f = b[fd]
+            if len(cd):
+                b_f = b_f - A[fd][:, cd] @ dv[cd]
+            dv[fd] = self._solve(A_ff, b_f)
+        np.copyto(out.extending, s.extending)
+        out.v[:] = (v0 + dv).reshape(-1, 3)
+        out.x[:] = s.x + dt * out.v
+
+    def _solve(self, A, b):
+        if self.solver == "direct":
+            self.last_iterations = 0
+            return spla.spsolve(A.tocsc(), b)
+        diag = A.diagonal()
+        if np.any(diag <= 0) or not np.isfinite(diag).all():
+            self.last_iterations = 0
+            return spla.spsolve(A.tocsc(), b)
+        inv = 1.0 / diag
+        M = spla.LinearOperator(A.shape, matvec=lambda r: inv * r, dtype=np.float64)
+        count = [0]
+
+        def cb(_xk):
+            count[0] += 1
+
+        x0 = inv * b
+        sol, info = spla.cg(A, b, x0=x0, rtol=self.cg_rtol, atol=0.0, maxiter=self.cg_maxiter,
+                            M=M, callback=cb)  # fmt: skip
+        self.last_iterations = count[0]
+        if info != 0:
+            return spla.spsolve(A.tocsc(), b)
+        return sol
+
+
+#: integrator classes by name (read-only)
+INTEGRATORS: Mapping[str, type[Integrator]] = MappingProxyType(
+    {
+        "explicit": ArticleExplicit,
+        "symplectic": SymplecticEuler,
+        "verlet": VelocityVerlet,
+        "implicit": ImplicitEuler,
+    }
+)
+
+
+def make_integrator(name: str, model, **options) -> Integrator:
+    """Integrator by name: ``"explicit"`` (article), ``"symplectic"``, ``"verlet"``, ``"implicit"``.
+
+    options go to the constructor (implicit: solver, cg_rtol, cg_maxiter, definite).
+    """
+    if isinstance(name, Integrator):
+        return name
+    cls = INTEGRATORS.get(name)
+    if cls is None:
+        raise ParameterError(f"integrator: unknown name {name!r}; expected one of {list(INTEGRATORS)}")
+    return cls(model, **options)
