@@ -29,6 +29,7 @@ import contextlib
 import shutil
 import tempfile
 import time
+import uuid
 from collections.abc import Iterator
 from typing import Any
 from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
@@ -188,13 +189,20 @@ _READY_JS = """
     if (!mesh.material.map || !uv || uv.count !== pos.count) return false;
     if (!mesh.material.map.image) return false;
   }
-  // Require frames drawn after the mesh (and texture) were in place.
+  if (args.textured) {
+    // With the texture keeper installed, also require its own verdict.
+    const K = window.__tissueTexture;
+    const st = K && K.stats[args.name];
+    if (st && !st.attached) return false;
+  }
+  // Require frames drawn after the mesh (and texture) were first seen in
+  // place during THIS wait (args.token is unique per call).
   const info = window.__viserTestpoints && window.__viserTestpoints.rendererInfo;
   const frame = info ? info.render.frame : 0;
-  const key = "__tissueReadyFrame_" + args.name + (args.textured ? "_tex" : "");
-  if (window[key] === undefined) { window[key] = frame; }
+  const marks = (window.__tissueReadyMarks = window.__tissueReadyMarks || {});
+  if (marks[args.token] === undefined) marks[args.token] = frame;
   if (typeof vm.requestRender === "function") vm.requestRender();
-  return frame >= window[key] + args.frames;
+  return frame >= marks[args.token] + args.frames;
 }
 """
 
@@ -222,7 +230,12 @@ def wait_for_scene_ready(
     try:
         page.wait_for_function(
             _READY_JS,
-            arg={"name": mesh_name, "textured": bool(textured), "frames": int(frames)},
+            arg={
+                "name": mesh_name,
+                "textured": bool(textured),
+                "frames": int(frames),
+                "token": uuid.uuid4().hex,
+            },
             timeout=timeout * 1000.0,
             polling=100,
         )
@@ -268,7 +281,8 @@ _MESH_STATE_JS = """
   const K = window.__tissueTexture;
   if (K && K.stats[name]) {
     const s = K.stats[name];
-    out.keeper = {attached: s.attached, renders: s.renders, updates: s.updates, key: s.key};
+    out.keeper = {attached: s.attached, renders: s.renders, updates: s.updates, key: s.key,
+                  untexturedRenders: s.untexturedRenders};
   }
   return out;
 }

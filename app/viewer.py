@@ -37,6 +37,8 @@ from __future__ import annotations
 
 import argparse
 import base64
+import contextlib
+import io
 import json
 import logging
 import math
@@ -54,7 +56,6 @@ from viser import _messages as viser_messages  # private: RunJavascriptMessage
 log = logging.getLogger(__name__)
 
 MESH_NAME = "/tissue/surface"
-TEXTURE_CARRIER_NAME = "/tissue/texture_carrier"
 POINTS_NAME = "/tissue/data_points"
 LINES_PREFIX = "/tissue/lines"
 ARROW_NAME = "/tissue/drag_arrow"
@@ -85,8 +86,12 @@ def create_server(
 
     viser silently moves to port + 1 (+2, ...) when ``port`` is busy: read the
     real one with ``server.get_port()`` (or :func:`server_url`).
+    ``verbose=False`` also swallows viser's start-up URL panel (printed to
+    stdout during construction, whatever its own ``verbose`` says).
     """
-    server = viser.ViserServer(host=host, port=int(port), label=label, verbose=verbose)
+    quiet = contextlib.nullcontext() if verbose else contextlib.redirect_stdout(io.StringIO())
+    with quiet:
+        server = viser.ViserServer(host=host, port=int(port), label=label, verbose=verbose)
     # The share button reaches the internet; the viewer works offline.
     server.gui.configure_theme(show_share_button=False, dark_mode=False)
     return server
@@ -240,7 +245,8 @@ def _as_vertices(vertices: np.ndarray) -> np.ndarray:
     v = np.asarray(vertices)
     if v.ndim != 2 or v.shape[1] != 3:
         raise ValueError(f"vertices: expected (V, 3) array, got shape {v.shape}")
-    v32 = np.ascontiguousarray(v, dtype=np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):
+        v32 = np.ascontiguousarray(v, dtype=np.float32)
     _check_finite("vertices (as float32)", v32)
     return v32
 
@@ -303,11 +309,13 @@ def run_javascript(client: viser.ClientHandle, source: str) -> None:
     """Run ``source`` in one client's page (viser private API, pinned viser==1.1.1).
 
     Uses ``viser._messages.RunJavascriptMessage`` (the client runs it with
-    ``new Function(source)()``) queued on ``client._websock_connection``.
+    ``new Function(source)()``) queued on ``client._websock_connection``, then
+    flushed so it is on the wire before any later scene message.
     """
     client._websock_connection.queue_message(  # noqa: SLF001 - private viser API
         viser_messages.RunJavascriptMessage(source=source)
     )
+    client.flush()
 
 
 # --------------------------------------------------------------------------- viewer
@@ -344,7 +352,7 @@ class TissueViewer:
     ) -> None:
         self.server = server
         self.name = name
-        self.carrier_name = TEXTURE_CARRIER_NAME
+        self.carrier_name = f"{name}_texture"
         self.attach_texture = bool(attach_texture)
         self._lock = threading.RLock()
         self._drag_cb: DragCallback | None = on_drag
@@ -427,7 +435,8 @@ class TissueViewer:
             if self._closed or v.shape != self._last_good.shape:
                 self.n_rejected += 1
                 return False
-            v32 = v.astype(np.float32, copy=False)
+            with np.errstate(over="ignore", invalid="ignore"):
+                v32 = v.astype(np.float32, copy=False)
             if not np.isfinite(v32).all():
                 self.n_rejected += 1
                 return False
@@ -452,12 +461,14 @@ class TissueViewer:
             self._topology_key += 1
             self._faces, self._uv = f, u
             self._keeper_js = _keeper_source(self.name, self.carrier_name, u, self._topology_key)
+            clients = list(self.server.get_clients().values())
+            # UVs first (the keeper holds UV sets per vertex count, so the old
+            # mesh keeps its own until the new one arrives), then the mesh.
+            for client in clients:
+                self._send_keeper(client)
             self._mesh.remove()
             self._mesh = self._add_mesh(verts, f)
             self._last_good = verts.copy()
-            clients = list(self.server.get_clients().values())
-        for client in clients:
-            self._send_keeper(client)
 
     def set_texture(self, texture: np.ndarray) -> None:
         """Replace the texture image, (H, W, 3) uint8 (sent once to every client)."""
@@ -489,7 +500,7 @@ class TissueViewer:
     # ---------------------------------------------------------------- clients
 
     def _send_keeper(self, client: viser.ClientHandle) -> None:
-        if not self.attach_texture:
+        if not self.attach_texture or self._closed:
             return
         with self._lock:
             source = self._keeper_js
@@ -650,21 +661,26 @@ class TissueViewer:
         with self._lock:
             if radius is None:
                 radius = 0.008 * surface_frame(self._last_good, self._faces)[4]
-            head_len = min(6.0 * radius, 0.5 * length) if length > 0 else 6.0 * radius
+            head_len = float(min(6.0 * radius, 0.5 * length) if length > 0 else 6.0 * radius)
             h = self._arrow_handle
+            if h is not None and h.shaft_radius == float(radius) and tuple(h.colors) == color:
+                # In place: a drag updates the arrow every frame.
+                h.points = pts
+                h.head_length = head_len
+                h.visible = True
+                return
             if h is not None:
                 h.remove()
             self._arrow_handle = self.server.scene.add_arrows(
                 ARROW_NAME, pts, colors=color, shaft_radius=float(radius),
-                head_radius=float(2.5 * radius), head_length=float(head_len),
+                head_radius=float(2.5 * radius), head_length=head_len,
             )
 
     def hide_force_arrow(self) -> None:
-        """Remove the drag-force arrow."""
+        """Hide the drag-force arrow (kept for the next drag)."""
         with self._lock:
             if self._arrow_handle is not None:
-                self._arrow_handle.remove()
-                self._arrow_handle = None
+                self._arrow_handle.visible = False
 
     # ---------------------------------------------------------------- camera
 

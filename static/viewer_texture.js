@@ -15,14 +15,15 @@
 //
 // CONFIG = {mesh: scene name of the simple mesh, tex: scene name of the
 //           hidden carrier GLB, uv: base64 of (V, 2) float32, count: V,
-//           key: topology id (int)}
+//           key: topology id (int, increasing)}
+// Re-sending the same CONFIG is harmless (idempotent).
 (function (cfg) {
   const w = window;
   let K = w.__tissueTexture;
   if (!K) {
     K = w.__tissueTexture = {
-      entries: {}, // mesh name -> {cfg, uvAttr}
-      stats: {}, // mesh name -> {renders, updates, lastVersion, t0, attached}
+      entries: {}, // mesh name -> [{cfg, uv, uvAttr}] (latest few topologies)
+      stats: {}, // mesh name -> {renders, untexturedRenders, updates, attached, key, ...}
       loop: false,
     };
 
@@ -52,21 +53,26 @@
       return found;
     };
 
-    // Make `mesh` textured for entry `e`. Returns true when something changed.
+    // Make `mesh` textured with the UV set registered for its vertex count.
+    // Several UV sets per mesh name are kept (the latest few topologies), so
+    // it does not matter whether a topology change's new mesh or its new UVs
+    // reach this client first. Returns true when something changed.
     const ensure = (name, mesh) => {
-      const e = K.entries[name];
+      const sets = K.entries[name];
       const vm = w.__viserMutable;
-      if (!e || !vm || !vm.nodeRefFromName) return false;
+      if (!sets || !vm || !vm.nodeRefFromName) return false;
       const geom = mesh.geometry;
       const mat = mesh.material;
       const pos = geom && geom.attributes.position;
       if (!pos || !mat) return false;
       const st = K.stats[name];
+      let e = null;
+      for (const cand of sets) if (cand.cfg.count === pos.count) e = cand; // latest wins
       let changed = false;
-      if (pos.count !== e.cfg.count) {
-        // Topology in transition (new mesh or new UVs not here yet). A stale
-        // UV attribute of the wrong length would make the draw fail: drop it
-        // and show the mesh untextured for these frames instead.
+      if (e === null) {
+        // UVs for this vertex count not here yet. A stale UV attribute of the
+        // wrong length would make the draw fail: drop it and show the mesh
+        // untextured for these frames instead.
         const uv = geom.attributes.uv;
         if (uv && uv.count !== pos.count) {
           geom.deleteAttribute("uv");
@@ -91,7 +97,10 @@
         mat.needsUpdate = true;
         changed = true;
       }
-      if (st) st.attached = tex !== null && mat.map === tex && geom.attributes.uv === e.uvAttr;
+      if (st) {
+        st.attached = tex !== null && mat.map === tex && geom.attributes.uv === e.uvAttr;
+        st.key = e.cfg.key;
+      }
       return changed;
     };
 
@@ -107,6 +116,7 @@
         const st = K.stats[name];
         if (st) {
           st.renders += 1;
+          if (!st.attached) st.untexturedRenders += 1;
           const v = this.geometry.attributes.position.version;
           if (v !== st.lastVersion) {
             st.lastVersion = v;
@@ -135,17 +145,17 @@
     };
 
     K.register = (c) => {
-      K.entries[c.mesh] = { cfg: c, uv: decodeF32(c.uv), uvAttr: null };
+      const sets = (K.entries[c.mesh] = K.entries[c.mesh] || []);
+      if (sets.some((e) => e.cfg.key === c.key && e.cfg.count === c.count)) return;
+      sets.push({ cfg: c, uv: decodeF32(c.uv), uvAttr: null });
+      sets.sort((a, b) => a.cfg.key - b.cfg.key);
+      while (sets.length > 4) sets.shift();
       if (!K.stats[c.mesh]) {
         K.stats[c.mesh] = {
-          renders: 0, updates: 0, lastVersion: -1, updateTimes: [], attached: false,
+          renders: 0, untexturedRenders: 0, updates: 0, lastVersion: -1, updateTimes: [],
+          attached: false, key: -1,
         };
       }
-      K.stats[c.mesh].key = c.key;
-      K.stats[c.mesh].attached = false;
-    };
-    K.unregister = (name) => {
-      delete K.entries[name];
     };
     if (!K.loop) {
       K.loop = true;

@@ -157,7 +157,7 @@ class Simulation:
         self.time = scene.playback.frame / scene.data.fps
         rest = self._rest_lattice(self._data_frame)
         self._build_physics(rest, keep_state=False)
-        self._good = self.state.copy()
+        self._remember_good()
         self._active = False
 
     # ------------------------------------------------------------------ building
@@ -293,7 +293,7 @@ class Simulation:
 
     def _move_rest(self, t: float) -> None:
         """Move the rest lattice to playback time t, carrying the particles with it."""
-        self.time = t
+        self.time = t % (len(self.frames) / self.scene.data.fps)  # the sequence loops
         self._data_frame = self._frame_data(t)
         old = self.model.rest
         rest = self._rest_lattice(self._data_frame)
@@ -332,7 +332,7 @@ class Simulation:
             dev = np.abs(x - self.model.rest).max(initial=0.0)
             ok = dev < RUNAWAY_FACTOR * self._length_scale
         if ok:
-            self._good.copy_from(self.state)
+            self._remember_good()
             return True
         self.restore_last_good(
             f"the step diverged (dt = {self.scene.physics.dt:g} s with "
@@ -340,9 +340,21 @@ class Simulation:
             "substeps or damping, or choose the implicit integrator")
         return False
 
+    def _remember_good(self) -> None:
+        """Keep the current state as the last good one, as a deviation from its rest lattice."""
+        self._good = self.state.copy()
+        self._good.x -= self.model.rest
+
     def restore_last_good(self, message: str) -> None:
-        """Put back the last finite, bounded state (velocities zeroed) and keep a message."""
+        """Put back the last finite, bounded state (velocities zeroed) and keep a message.
+
+        The deviation from rest is restored on the current rest lattice (playback
+        may have moved it since)."""
+        if self._good.n != self.model.n:
+            self._good = self.model.initial_state()
+            self._good.x -= self.model.rest
         self.state.copy_from(self._good)
+        self.state.x += self.model.rest
         self.state.v[:] = 0.0
         self.message = message
 
@@ -355,6 +367,8 @@ class Simulation:
         if self._active:
             self._substeps(self.scene.physics.substeps)
             self._check_good()
+        else:
+            self._remember_good()
         return self.frame_info((time.perf_counter() - t0) * 1e3)
 
     def step(self, steps: int) -> dict:
@@ -378,7 +392,7 @@ class Simulation:
         self._move_rest(self.scene.playback.frame / self.scene.data.fps)
         self.state = self.model.initial_state()
         self._scratch = self.state.copy()
-        self._good = self.state.copy()
+        self._remember_good()
         self.message = ""
         self.params_version += 1
 
@@ -463,7 +477,7 @@ class Simulation:
             self.display.base_enabled = bool(bs.enabled and self._base is not None)
         if new.physics != old.physics:
             self._build_physics(self.model.lattice(self.model.rest).copy(), keep_state=True)
-            self._good = self.state.copy()
+            self._remember_good()
         if new.interaction != old.interaction:
             it = new.interaction
             for d in self._drags.values():

@@ -183,7 +183,7 @@ def generate_texture(size: int = TEXTURE_SIZE, seed: int = TEXTURE_SEED) -> np.n
     rgb = rgb * (1.0 - 0.9 * vessel[..., None]) + vessel_rgb * (0.9 * vessel[..., None])
 
     # --- fine grain
-    rgb += rng.normal(0.0, 2.5, rgb.shape)
+    rgb += rng.normal(0.0, 1.0, rgb.shape)
     return np.clip(np.round(rgb), 0, 255).astype(np.uint8)
 
 

@@ -109,6 +109,25 @@ def assert_texture_on_streamed_mesh(page, n_vertices: int) -> dict:
     return st
 
 
+def wait_for_mesh(page, n_vertices: int, timeout: float = 20.0) -> None:
+    """Wait until the streamed mesh has ``n_vertices`` positions, a map and matching uv."""
+    page.wait_for_function(
+        """(n) => {
+          const root = window.__viserMutable.nodeRefFromName["/tissue/surface"];
+          let mesh = null;
+          if (root) root.traverse((o) => {
+            if (!mesh && o.isMesh && o.material.isMeshStandardMaterial) mesh = o;
+          });
+          const g = mesh && mesh.geometry;
+          return !!(g && g.attributes.position.count === n && mesh.material.map &&
+                    g.attributes.uv && g.attributes.uv.count === n);
+        }""",
+        arg=n_vertices,
+        timeout=timeout * 1000.0,
+        polling=100,
+    )
+
+
 # ----------------------------------------------------------------------------- tests
 
 
@@ -134,7 +153,7 @@ def test_textured_mesh_visible_in_every_screenshot_while_streaming(page, demo_ap
         images.append(np.asarray(Image.open(io.BytesIO(png)).convert("L"), dtype=np.int16))
         if k == 0:
             Image.open(io.BytesIO(png)).save("/tmp/tissue_browser_stream_0.png")
-        page.wait_for_timeout(600)
+        page.wait_for_timeout(300)
     # It is streaming: the browser applied new vertex frames between shots ...
     assert versions[-1] > versions[0], f"positions never updated: {versions}"
     # ... and the picture changes (the surface moves).
@@ -180,9 +199,10 @@ def test_drag_on_mesh_fires_callback_in_drag_direction(page, demo_app):
     right = np.asarray(geo["right"])
     page.mouse.move(x0, y0)
     page.mouse.down()
-    for k in range(1, 13):
-        page.mouse.move(x0 + 12 * k, y0, steps=2)
-        page.wait_for_timeout(70)
+    # Each input event waits for a (software-rendered) frame: keep moves few.
+    for k in range(1, 7):
+        page.mouse.move(x0 + 25 * k, y0)
+        page.wait_for_timeout(60)
     page.mouse.up()
     assert demo_app.drags.wait_for_phase("end", timeout=5.0), demo_app.drags.snapshot()
     events = demo_app.drags.snapshot()
@@ -233,24 +253,14 @@ def test_two_pages_see_the_same_mesh(browser_context, page, demo_app):
 def test_topology_change_keeps_texture(page, demo_app):
     """set_topology (a new display resolution) re-creates the mesh; the texture follows."""
     app = demo_app
+    before = mesh_state(page)["keeper"]
     try:
         app.streamer.pause()
         faces, uv = grid_topology(32)
         app.viewer.set_topology(faces, uv, grid_surface(32, 0.3))
         app.streamer.resolution = 32
         app.streamer.resume()
-        page.wait_for_function(
-            """() => {
-              const root = window.__viserMutable.nodeRefFromName["/tissue/surface"];
-              let mesh = null;
-              if (root) root.traverse((o) => { if (!mesh && o.isMesh && o.material.isMeshStandardMaterial) mesh = o; });
-              return mesh && mesh.geometry.attributes.position.count === 1024 &&
-                     mesh.material.map && mesh.geometry.attributes.uv &&
-                     mesh.geometry.attributes.uv.count === 1024;
-            }""",
-            timeout=20000,
-            polling=100,
-        )
+        wait_for_mesh(page, 32 * 32)
         page.wait_for_timeout(800)
         assert_texture_on_streamed_mesh(page, 32 * 32)
         assert_textured_tissue(tissue_stats(canvas_png(page)), "after set_topology(32)")
@@ -260,8 +270,13 @@ def test_topology_change_keeps_texture(page, demo_app):
         app.viewer.set_topology(faces, uv, grid_surface(64, 0.0))
         app.streamer.resolution = 64
         app.streamer.resume()
+    wait_for_mesh(page, 64 * 64)
     wait_for_scene_ready(page, 20.0)
     assert_texture_on_streamed_mesh(page, 64 * 64)
+    after = mesh_state(page)["keeper"]
+    assert after["key"] == app.viewer._topology_key and after["renders"] > before["renders"], (before, after)
+    # The UVs reach the page before the new mesh: no frame was drawn untextured.
+    assert after["untexturedRenders"] == before["untexturedRenders"], (before, after)
 
 
 def test_updates_reach_the_browser(page, demo_app):

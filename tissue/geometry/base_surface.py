@@ -10,9 +10,10 @@ follows the frames::
 
 The field is stored on its own ``(h, w)`` grid, ``heights[a, b]`` at
 ``u = a/(h-1)``, ``v = b/(w-1)``, and resampled smoothly to any evaluation grid
-by an interpolating cubic B-spline (``scipy.ndimage.map_coordinates``,
-``order=3``, ``mode="mirror"``: it passes through the grid values and has zero
-normal slope at the borders).
+by an interpolating bicubic spline (``scipy.interpolate.RectBivariateSpline``,
+``kx = ky = 3``, ``s = 0``: it passes through the grid values, is C2, and its
+FITPACK end conditions keep the slope at the borders; a grid axis with fewer
+than 4 values uses degree ``size - 1`` there).
 
 Sources:
 
@@ -34,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 from scipy import ndimage
+from scipy.interpolate import RectBivariateSpline
 from scipy.spatial import cKDTree
 
 from tissue.errors import DataError, ParameterError
@@ -71,6 +73,11 @@ class BaseSurface:
         arr.setflags(write=False)
         self._heights = arr
         self.source = source
+        h, w = arr.shape
+        self._spline = RectBivariateSpline(
+            np.linspace(0.0, 1.0, h), np.linspace(0.0, 1.0, w), arr,
+            kx=min(3, h - 1), ky=min(3, w - 1), s=0,
+        )
 
     @property
     def heights(self) -> np.ndarray:
@@ -95,24 +102,25 @@ class BaseSurface:
     def sample(self, u, v) -> np.ndarray:
         """Offsets at the points ``(u_k, v_k)``: u, v (K,) float64 in [0, 1] -> (K,) float64.
 
-        Bicubic B-spline interpolation of the grid (parameters clipped to [0, 1]).
+        Bicubic spline interpolation of the grid (parameters clipped to [0, 1]).
         """
         u = np.clip(np.asarray(u, dtype=np.float64), 0.0, 1.0)
         v = np.clip(np.asarray(v, dtype=np.float64), 0.0, 1.0)
         if u.shape != v.shape:
             raise ParameterError(f"sample: u shape {u.shape} != v shape {v.shape}")
-        h, w = self._heights.shape
-        coords = np.stack([u.ravel() * (h - 1), v.ravel() * (w - 1)])
-        out = ndimage.map_coordinates(self._heights, coords, order=3, mode="mirror")
-        return out.reshape(u.shape)
+        return self._spline.ev(u.ravel(), v.ravel()).reshape(u.shape)
 
     def offsets(self, u, v) -> np.ndarray:
         """Offsets on the grid u x v: u (Ru,), v (Rv,) float64 -> (Ru, Rv) float64.
 
         Flatten with ``.ravel()`` to match ``SurfaceOperator.apply``'s (Ru*Rv,) layout.
         """
-        u = np.asarray(u, dtype=np.float64)
-        v = np.asarray(v, dtype=np.float64)
+        u = np.clip(np.asarray(u, dtype=np.float64), 0.0, 1.0)
+        v = np.clip(np.asarray(v, dtype=np.float64), 0.0, 1.0)
+        if u.ndim != 1 or v.ndim != 1:
+            raise ParameterError(f"offsets: u {u.shape}, v {v.shape}, expected 1-D arrays")
+        if np.all(np.diff(u) > 0) and np.all(np.diff(v) > 0):
+            return self._spline(u, v, grid=True)
         uu, vv = np.meshgrid(u, v, indexing="ij")
         return self.sample(uu, vv)
 

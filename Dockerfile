@@ -1,0 +1,28 @@
+# tissue: the viewer (port 8080) and the REST API (port 8000), headless, in one container.
+# Build: docker build -t tissue .   Run: docker run -p 8080:8080 -p 8000:8000 -e TISSUE_TOKEN=... tissue
+# (These development machines have no Docker engine; the image is kept simple and is not built in CI.)
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    NUMBA_CACHE_DIR=/tmp/numba-cache
+
+# Debian's chromium renders screenshots (tissue screenshot, GET /api/screenshot.png).
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends chromium fonts-dejavu-core \
+    && rm -rf /var/lib/apt/lists/*
+
+WORKDIR /opt/tissue
+COPY pyproject.toml README.md ./
+COPY tissue ./tissue
+COPY app ./app
+COPY static ./static
+RUN pip install -e .
+
+RUN useradd --create-home --uid 1000 tissue
+USER tissue
+
+EXPOSE 8080 8000
+# A non-loopback host needs a token: pass TISSUE_TOKEN at `docker run -e TISSUE_TOKEN=...`.
+CMD ["tissue", "serve", "--host", "0.0.0.0", "--headless", "--port", "8080", "--api-port", "8000"]
