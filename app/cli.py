@@ -9,12 +9,19 @@ with status 2 and a one-paragraph message, never a traceback.
 
 from __future__ import annotations
 
-import argparse
-import json
-import sys
+import os
+
+# One BLAS thread: the per-frame products are tall and thin, and on these 2-core machines
+# OpenBLAS's threads cost 7-40 ms per 256 x 256 surface instead of ~1 ms (measured, see
+# README "Performance"). Set before numpy loads; a user's own setting wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import sys  # noqa: E402
 from collections.abc import Callable, Sequence
 
-from tissue.errors import TissueError
+from tissue.errors import TissueError  # noqa: E402
 
 EXIT_USER_ERROR = 2
 

@@ -25,7 +25,13 @@ import viser.uplot
 
 from app.session import SimulationSession
 from tissue.physics.params import FAMILY_NAMES
-from tissue.scene import INTEGRATOR_NAMES, LAW_NAMES, MAX_DISPLAY_RESOLUTION, MAX_SUBSTEPS
+from tissue.scene import (
+    ACCURACY_NAMES,
+    INTEGRATOR_NAMES,
+    LAW_NAMES,
+    MAX_DISPLAY_RESOLUTION,
+    MAX_SUBSTEPS,
+)
 
 log = logging.getLogger("tissue.gui")
 
@@ -177,6 +183,10 @@ class TissueGui:
                     self._overlay_checkbox(fam, f"show {fam}")
         with gui.add_folder("Physics", expand_by_default=False):
             self._bind(Control(("physics", "enabled"), "physics on", "checkbox"), params)
+            self._bind(Control(("physics", "accuracy"), "accuracy", "dropdown",
+                               options=ACCURACY_NAMES, hint="fast / balanced / accurate pick "
+                               "the integrator, dt and substeps; manual uses the values below"),
+                       params)
             self._bind(Control(("physics", "integrator"), "integrator", "dropdown",
                                options=INTEGRATOR_NAMES), params)
             self._bind(Control(("physics", "dt"), "dt (s)", "number", 1e-6, 0.1, 1e-5), params)

@@ -900,6 +900,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--resolution", type=int, default=64)
     parser.add_argument("--fps", type=float, default=60.0)
     parser.add_argument("--seconds", type=float, default=0.0, help="stop after S s (0: run until Ctrl-C)")
+    parser.add_argument(
+        "--measure-browser", type=float, default=0.0, metavar="S",
+        help="connect a headless Chromium and count vertex updates it draws over S s",
+    )
     args = parser.parse_args(argv)
     if not args.demo:
         parser.print_help()
@@ -909,7 +913,14 @@ def main(argv: list[str] | None = None) -> int:
     _, viewer, streamer = demo_surface(server, resolution=args.resolution, fps=args.fps)
     print(f"viewer: {server_url(server)}", flush=True)
     try:
-        if args.seconds > 0:
+        if args.measure_browser > 0:
+            from app.browser import headless_page, measure_update_rate, wait_for_scene_ready
+
+            with headless_page(server_url(server)) as page:
+                ready = wait_for_scene_ready(page, 60.0)
+                rate = measure_update_rate(page, args.measure_browser)
+            print(f"headless browser: scene ready after {ready:.1f} s; {rate}", flush=True)
+        elif args.seconds > 0:
             time.sleep(args.seconds)
         else:
             while True:

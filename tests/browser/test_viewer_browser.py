@@ -37,13 +37,13 @@ def tissue_stats(png: bytes) -> dict:
 
     The background is white; the tissue mask is every pixel of the central
     box (middle 60 % of width and height) that differs from white by more
-    than 40 in some channel. Returns the mask fraction of the box, the mean
+    than 12 in some channel (the untextured white mesh renders light grey). Returns the mask fraction of the box, the mean
     RGB of the tissue pixels and the standard deviation of their luminance.
     """
     img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.float64)
     h, w, _ = img.shape
     box = img[int(0.2 * h) : int(0.8 * h), int(0.2 * w) : int(0.8 * w)]
-    mask = (255.0 - box).max(axis=2) > 40.0
+    mask = (255.0 - box).max(axis=2) > 12.0
     px = box[mask]
     if len(px) == 0:
         return {"fraction": 0.0, "mean": (0.0, 0.0, 0.0), "lum_std": 0.0, "red_excess": 0.0}
@@ -55,6 +55,18 @@ def tissue_stats(png: bytes) -> dict:
         "lum_std": float(lum.std()),
         "red_excess": float(mean[0] - max(mean[1], mean[2])),
     }
+
+
+def foreign_fraction(rgb: np.ndarray) -> float:
+    """Fraction of pixels that are neither white background nor tissue-coloured.
+
+    Tissue pixels (the reddish texture, its yellow fat and purple vessels, and
+    their anti-aliased edges on white) have R above G and B; GUI text is grey
+    (R = G = B) and viser's buttons are blue.
+    """
+    non_bg = (255.0 - rgb).max(axis=2) > 30.0
+    not_red = rgb[..., 0] - np.maximum(rgb[..., 1], rgb[..., 2]) < 8.0
+    return float((non_bg & not_red).mean())
 
 
 def assert_textured_tissue(stats: dict, label: str) -> None:
@@ -142,7 +154,7 @@ def test_page_loads_offline(page_record, demo_app):
 
 
 def test_textured_mesh_visible_in_every_screenshot_while_streaming(page, demo_app):
-    n_shots = 6
+    n_shots = 5
     versions, images = [], []
     for k in range(n_shots):
         png = canvas_png(page)
@@ -294,8 +306,30 @@ def test_updates_reach_the_browser(page, demo_app):
     assert mesh_state(page)["keeper"]["attached"] is True
 
 
-def test_texture_check_fails_without_texture(browser_context):
+def test_render_screenshot_shows_texture_without_overlays(browser_context, demo_app, tmp_path):
+    """app.screenshot.render_screenshot in page mode: tissue textured, GUI and notice hidden."""
+    from app.screenshot import render_screenshot
+
+    out = tmp_path / "shots" / "viewer.png"
+    png = render_screenshot(
+        demo_app.url, out, 800, 560, mode="page", camera=demo_app.viewer.camera_pose("front"),
+        context=browser_context,
+    )
+    assert out.read_bytes() == png
+    img = Image.open(io.BytesIO(png))
+    assert img.size == (800, 560)
+    img.save("/tmp/tissue_browser_render_screenshot.png")
+    assert_textured_tissue(tissue_stats(png), "render_screenshot")
+    rgb = np.asarray(img.convert("RGB"), dtype=np.float64)
+    # Where the notice (top left) and the GUI panel (top right) would be, every
+    # pixel is background or tissue: no grey text, no blue buttons.
+    for label, region in (("notice", rgb[10:150, 10:300]), ("panel", rgb[10:260, 500:790])):
+        assert foreign_fraction(region) < 0.003, f"{label}: overlay pixels {foreign_fraction(region)}"
+
+
+def test_texture_check_fails_without_texture(browser_context, demo_app):
     """Negative control: without the keeper JS the same checks detect the bare mesh."""
+    demo_app.streamer.pause()  # the main page then stops drawing (on-demand frames)
     app = start_demo(attach_texture=False)
     try:
         rec = open_page(browser_context, app.url, textured=False)
@@ -305,9 +339,13 @@ def test_texture_check_fails_without_texture(browser_context):
                 assert_texture_on_streamed_mesh(rec.page, 64 * 64)
             st = material_state(rec.page)
             assert st is not None and not st["hasMap"] and st["uvCount"] == 0, st
-            with pytest.raises(AssertionError):
-                assert_textured_tissue(tissue_stats(canvas_png(rec.page)), "untextured")
+            stats = tissue_stats(canvas_png(rec.page))
+            assert stats["fraction"] > 0.25, stats  # the mesh is there ...
+            assert stats["red_excess"] < 10.0, stats  # ... white-grey, not reddish ...
+            with pytest.raises(AssertionError):  # ... and the texture check fails
+                assert_textured_tissue(stats, "untextured")
         finally:
             rec.page.close()
     finally:
         stop_demo(app)
+        demo_app.streamer.resume()

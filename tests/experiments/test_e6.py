@@ -47,3 +47,9 @@ def test_bad_options():
         e6.run(repeats=0)
     with pytest.raises(ParameterError, match="resolution"):
         e6.run(resolution=1)
+
+
+def test_summary_mentions_numbers():
+    res = e6.run(repeats=1, frames=5, resolution=8)
+    text = e6.summary(res)
+    assert "speedup" in text and f"{res['speedup']:.2f}x" in text and "SYNTHETIC" in text

@@ -64,3 +64,19 @@ def test_bad_arguments():
         grid_faces(1, 4)
     with pytest.raises(ParameterError, match=r"\(N, 3\)"):
         vertex_normals(np.zeros((4, 2)), np.zeros((1, 3), int))
+
+
+def test_grid_vertex_normals_match_analytic_and_mesh_normals():
+    from tissue.geometry.mesh import grid_vertex_normals
+
+    r = 64
+    op = surface_operator(3, 3, r, r)
+    V = op.apply(FIRST_FRAME)
+    g = grid_vertex_normals(V, r, r)
+    np.testing.assert_allclose(np.linalg.norm(g, axis=1), 1.0, atol=1e-14)
+    err = np.abs(g - op.normals(FIRST_FRAME)).max(1).reshape(r, r)
+    assert err[1:-1, 1:-1].max() < 1e-4 and err.max() < 2e-2
+    fv = vertex_normals(V, grid_faces(r, r)).reshape(r, r, 3)
+    assert np.abs(g.reshape(r, r, 3) - fv)[1:-1, 1:-1].max() < 1e-3
+    with pytest.raises(ParameterError, match=r"expected \(4096, 3\)"):
+        grid_vertex_normals(V[:-1], r, r)

@@ -42,3 +42,16 @@ def test_bad_arguments():
         DisplaySurface(3, 3, 8, base=np.zeros((4, 4)))
     with pytest.raises(ParameterError, match=r"expected \(3, 3, 3\)"):
         DisplaySurface(3, 3, 8).evaluate(np.zeros((4, 4, 3)))
+
+
+def test_set_base_replaces_and_removes():
+    from tissue.geometry.base_surface import BaseSurface
+
+    ds = DisplaySurface(3, 3, 8)
+    plain = ds.evaluate(FIRST_FRAME)
+    ds.set_base(BaseSurface(np.full((4, 4), 0.5)))
+    assert ds.base_enabled
+    V = ds.evaluate(FIRST_FRAME)
+    np.testing.assert_allclose(np.linalg.norm(V - plain, axis=1), 0.5, atol=1e-12)
+    ds.set_base(None)
+    assert not ds.base_enabled and (ds.evaluate(FIRST_FRAME) == plain).all()

@@ -33,7 +33,7 @@ import numpy as np
 
 from tissue.errors import ParameterError
 
-__all__ = ["run", "plot", "play_naive", "play_reparam"]
+__all__ = ["run", "plot", "summary", "play_naive", "play_reparam"]
 
 ARTICLE_FPS = {"naive": 250.0, "reparam": 280.0}
 
@@ -193,3 +193,20 @@ def plot(result: dict, path) -> None:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def summary(result: dict) -> str:
+    """A few human-readable lines for the CLI."""
+    o = result["options"]
+    return "\n".join([
+        f"E6 re-parameterized vs naive surface ({o['frames']} frames, {o['m']}x{o['n']} lattice, "
+        f"{o['resolution']}x{o['resolution']} grid, {o['repeats']} runs; {result['data']})",
+        f"  same shape: max |naive - reparam| = {result['max_abs_diff']:.3g} "
+        f"(relative {result['max_rel_diff']:.3g})",
+        f"  naive   : {result['naive_fps']:10.0f} fps (median wall clock), "
+        f"{result['naive_cpu_fps']:10.0f} fps (CPU time)",
+        f"  reparam : {result['reparam_fps']:10.0f} fps (median wall clock), "
+        f"{result['reparam_cpu_fps']:10.0f} fps (CPU time)",
+        f"  speedup : {result['speedup']:.2f}x wall, {result['cpu_speedup']:.2f}x CPU "
+        f"(article: about {ARTICLE_FPS['reparam'] / ARTICLE_FPS['naive']:.2f}x, rendering included)",
+    ])

@@ -18,7 +18,7 @@ import numpy as np
 
 from tissue.errors import ParameterError
 
-__all__ = ["grid_faces", "grid_uv", "face_normals", "vertex_normals"]
+__all__ = ["grid_faces", "grid_uv", "face_normals", "vertex_normals", "grid_vertex_normals"]
 
 
 def _res(name: str, r) -> int:
@@ -86,3 +86,41 @@ def vertex_normals(vertices, faces) -> np.ndarray:
     res = np.zeros_like(out)
     np.divide(out, norm, out=res, where=norm > 0)
     return res
+
+
+def grid_vertex_normals(vertices, ru: int, rv: int) -> np.ndarray:
+    """Unit normals of an ru x rv grid mesh from its own vertices (finite differences).
+
+    ``t_u = x[a+1, b] - x[a-1, b]``, ``t_v = x[a, b+1] - x[a, b-1]`` (one-sided at
+    the borders), ``n = normalize(t_u x t_v)``: oriented like ``S_u x S_v`` and
+    like :func:`grid_faces`. Much cheaper than :func:`vertex_normals` for the
+    structured display grid, with the same limit as the grid is refined.
+
+    vertices : (ru*rv, 3) float64, row-major (u index slow) -> (ru*rv, 3) float64.
+    """
+    ru, rv = _res("ru", ru), _res("rv", rv)
+    x = np.asarray(vertices, dtype=np.float64)
+    if x.shape != (ru * rv, 3):
+        raise ParameterError(f"vertices: got shape {x.shape}, expected ({ru * rv}, 3)")
+    g = x.reshape(ru, rv, 3)
+    tu = np.empty_like(g)
+    tu[1:-1] = g[2:] - g[:-2]
+    tu[0] = g[1] - g[0]
+    tu[-1] = g[-1] - g[-2]
+    tv = np.empty_like(g)
+    tv[:, 1:-1] = g[:, 2:] - g[:, :-2]
+    tv[:, 0] = g[:, 1] - g[:, 0]
+    tv[:, -1] = g[:, -1] - g[:, -2]
+    return unit_cross(tu.reshape(-1, 3), tv.reshape(-1, 3))
+
+
+def unit_cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``normalize(a x b)`` row-wise: a, b (N, 3) float64 -> (N, 3); zero where a x b = 0."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    norm = np.sqrt(np.einsum("ij,ij->i", out, out))[:, None]
+    np.divide(out, norm, out=out, where=norm > 0)
+    out[norm[:, 0] == 0] = 0.0
+    return out

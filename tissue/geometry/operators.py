@@ -118,6 +118,7 @@ __all__ = [
     "catmull_rom_derivative_matrix",
     "axis_operator",
     "measure_conditioning",
+    "clear_operator_cache",
 ]
 
 #: Highest polynomial degree a single interpolating patch is trusted with
@@ -343,20 +344,15 @@ class SurfaceOperator:
 
         Where the tangents are parallel (degenerate lattice) the normal is 0.
         """
+        from tissue.geometry.mesh import unit_cross
+
         su, sv = self.partials(D)
-        return _normalize(np.cross(su, sv))
+        return unit_cross(su, sv)
 
     @property
     def shape(self) -> tuple[int, int]:
         """(ru*rv, m*n): the shape of W."""
         return (self.ru * self.rv, self.m * self.n)
-
-
-def _normalize(vec: np.ndarray) -> np.ndarray:
-    norm = np.linalg.norm(vec, axis=-1, keepdims=True)
-    out = np.zeros_like(vec)
-    np.divide(vec, norm, out=out, where=norm > 0)
-    return out
 
 
 def surface_operator(m: int, n: int, ru: int, rv: int, method: str = "auto") -> SurfaceOperator:
@@ -384,7 +380,12 @@ def surface_operator(m: int, n: int, ru: int, rv: int, method: str = "auto") -> 
     return _surface_operator_cached(m, n, ru, rv, concrete)
 
 
-@lru_cache(maxsize=32)
+def clear_operator_cache() -> None:
+    """Drop every cached operator (large resolutions hold tens of MiB each)."""
+    _surface_operator_cached.cache_clear()
+
+
+@lru_cache(maxsize=16)
 def _surface_operator_cached(m: int, n: int, ru: int, rv: int, method: str) -> SurfaceOperator:
     u = uniform_nodes(ru)
     v = uniform_nodes(rv)

@@ -18,7 +18,7 @@ import numpy as np
 
 from tissue.errors import ParameterError
 from tissue.geometry.base_surface import BaseSurface
-from tissue.geometry.mesh import grid_faces, grid_uv, vertex_normals
+from tissue.geometry.mesh import grid_faces, grid_uv, grid_vertex_normals
 from tissue.geometry.operators import MAX_RESOLUTION, SurfaceOperator, surface_operator
 
 __all__ = ["DisplaySurface"]
@@ -50,8 +50,6 @@ class DisplaySurface:
             raise ParameterError(
                 f"display resolution: got {resolution!r}, expected an integer in [2, {MAX_RESOLUTION}]"
             )
-        if base is not None and not isinstance(base, BaseSurface):
-            raise ParameterError(f"base: got {type(base).__name__}, expected BaseSurface or None")
         self.resolution = int(resolution)
         self.operator: SurfaceOperator = surface_operator(m, n, self.resolution, self.resolution,
                                                           method)
@@ -60,12 +58,23 @@ class DisplaySurface:
         self.uv = grid_uv(self.resolution, self.resolution)
         self.faces.setflags(write=False)
         self.uv.setflags(write=False)
-        self._base = base
+        self._base = None
         self._offsets = None
+        self._base_enabled = False
+        self.set_base(base)
+
+    def set_base(self, base: BaseSurface | None) -> None:
+        """Replace the base surface (None removes it); enables it when one is given.
+
+        The offsets ``b`` (R*R,) are resampled once here.
+        """
+        if base is not None and not isinstance(base, BaseSurface):
+            raise ParameterError(f"base: got {type(base).__name__}, expected BaseSurface or None")
+        offsets = None
         if base is not None:
-            self._offsets = base.offsets(self.operator.u, self.operator.v).ravel()
-            self._offsets.setflags(write=False)
-        self._base_enabled = base is not None
+            offsets = base.offsets(self.operator.u, self.operator.v).ravel()
+            offsets.setflags(write=False)
+        self._base, self._offsets, self._base_enabled = base, offsets, base is not None
 
     @property
     def method(self) -> str:
@@ -105,14 +114,16 @@ class DisplaySurface:
     def normals(self, lattice, vertices=None) -> np.ndarray:
         """Unit vertex normals, (R*R, 3) float64.
 
-        Base off: analytic ``normalize(W_u X x W_v X)``. Base on: area-weighted
-        normals of the displaced mesh (``vertices`` reused when given).
+        Base off: analytic ``normalize(W_u X x W_v X)``. Base on: normals of
+        the displaced mesh itself (central differences of its grid vertices,
+        :func:`tissue.geometry.mesh.grid_vertex_normals`; ``vertices`` reused
+        when given).
         """
         if not self._base_enabled:
             return self.operator.normals(lattice)
         if vertices is None:
             vertices = self.evaluate(lattice)
-        return vertex_normals(vertices, self.faces)
+        return grid_vertex_normals(vertices, self.resolution, self.resolution)
 
     def evaluate_with_normals(self, lattice) -> tuple[np.ndarray, np.ndarray]:
         """``(vertices, normals)`` for one lattice, each (R*R, 3) float64 (one pass)."""
@@ -121,4 +132,4 @@ class DisplaySurface:
         if not self._base_enabled:
             return smooth, n_smooth
         vertices = smooth + self._offsets[:, None] * n_smooth
-        return vertices, vertex_normals(vertices, self.faces)
+        return vertices, grid_vertex_normals(vertices, self.resolution, self.resolution)

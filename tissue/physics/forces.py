@@ -218,8 +218,7 @@ def compute_forces(model, state, control=None, out: np.ndarray | None = None) ->
     if control is not None:
         if control.forces is not None:
             out += control.forces
-        dr = control.drag
-        if dr is not None:
+        for dr in control.all_drags():
             drag_forces(
                 x, v, dr.indices, dr.weights, dr.offsets, dr.target,
                 dr.stiffness, dr.damping, dr.max_force, out,
@@ -285,8 +284,9 @@ def potential_energy(model, state, control=None) -> float:
     if control is not None:
         if control.forces is not None:
             U -= float(np.sum(control.forces * x))
-        dr = control.drag
-        if dr is not None and dr.stiffness > 0:
+        for dr in control.all_drags():
+            if dr.stiffness <= 0:
+                continue
             r = np.linalg.norm(dr.target[None, :] + dr.offsets - x[dr.indices], axis=1)
             rc = dr.max_force / dr.stiffness
             quad = 0.5 * dr.stiffness * r * r
@@ -398,8 +398,7 @@ def force_jacobians(
         crow.append(dofs)
         ccol.append(dofs)
         cval.append(-model.global_damping * np.repeat(model.mass, 3))
-    if control is not None and control.drag is not None:
-        dr = control.drag
+    for dr in control.all_drags() if control is not None else ():
         rvec = dr.stiffness * (dr.target[None, :] + dr.offsets - x[dr.indices])
         if dr.damping:
             rvec = rvec - dr.damping * v[dr.indices]

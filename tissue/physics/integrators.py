@@ -53,6 +53,9 @@ class Integrator:
     name = "base"
     #: global order of accuracy in dt
     order = 1
+    #: "numpy" (reference) or "numba" (tissue.physics.fast); set by set_backend / make_integrator
+    backend = "numpy"
+    _fast = None
 
     def __init__(self, model):
         self.model = model
@@ -64,9 +67,22 @@ class Integrator:
         if not (dt > 0 and np.isfinite(dt)):
             raise ParameterError(f"dt: expected a finite time step > 0, got {dt!r}")
         t0 = state_in.t
+        if self._fast is not None:  # compiled backend (issue 5); 0 = not handled, use the reference
+            evals = self._fast.step(self, state_in, state_out, control, float(dt))
+            if evals:
+                self.force_evaluations += evals
+                return state_out
         self._advance(state_in, state_out, control, float(dt))
         self._finish(state_out, t0, dt)
         return state_out
+
+    def set_backend(self, backend: str = "auto") -> Integrator:
+        """``"numpy"`` (reference), ``"numba"`` (compiled, tissue.physics.fast) or ``"auto"``
+        (numba when importable and the laws are built-in, else numpy). Returns self."""
+        from tissue.physics import fast
+
+        self.backend, self._fast = fast.attach(self, backend)
+        return self
 
     def _advance(self, s, out, control, dt):  # pragma: no cover - abstract
         raise NotImplementedError
@@ -230,14 +246,15 @@ INTEGRATORS: Mapping[str, type[Integrator]] = MappingProxyType(
 )
 
 
-def make_integrator(name: str, model, **options) -> Integrator:
+def make_integrator(name: str, model, backend: str = "auto", **options) -> Integrator:
     """Integrator by name: ``"explicit"`` (article), ``"symplectic"``, ``"verlet"``, ``"implicit"``.
 
-    options go to the constructor (implicit: solver, cg_rtol, cg_maxiter, definite).
+    backend: ``"auto"`` (numba when importable, else numpy), ``"numba"`` or ``"numpy"``
+    (the reference). options go to the constructor (implicit: solver, cg_rtol, cg_maxiter, definite).
     """
     if isinstance(name, Integrator):
         return name
     cls = INTEGRATORS.get(name)
     if cls is None:
         raise ParameterError(f"integrator: unknown name {name!r}; expected one of {list(INTEGRATORS)}")
-    return cls(model, **options)
+    return cls(model, **options).set_backend(backend)

@@ -155,10 +155,17 @@ class DragForce:
 
 @dataclass
 class Control:
-    """External inputs: constant forces (N, 3) float64 or None, and an optional drag."""
+    """External inputs: constant forces (N, 3) float64 or None, an optional drag, and any
+    number of further simultaneous drags (one per browser client), all summed."""
 
     forces: np.ndarray | None = None
     drag: DragForce | None = None
+    drags: tuple[DragForce, ...] = ()
+
+    def all_drags(self) -> tuple[DragForce, ...]:
+        """``drag`` (if set) followed by ``drags``: every drag acting this step."""
+        extra = tuple(d for d in self.drags if d is not None)
+        return extra if self.drag is None else (self.drag,) + extra
 
     @classmethod
     def point_force(cls, n: int, index: int, force) -> Control:
