@@ -81,22 +81,33 @@ class TissueServer:
         self._uvicorn = None
         self._api_thread: threading.Thread | None = None
         self._topology = -1
-        self._last_overlay = 0.0
+        self.session: SimulationSession | None = None
 
     # ------------------------------------------------------------------ lifecycle
+    def prepare(self) -> SimulationSession:
+        """Build the simulation and its (not yet running) session; user errors surface
+        here, before any port opens."""
+        if self.session is None:
+            sim = build_simulation(self.scene_spec)
+            self.session = SimulationSession(sim, fps=sim.scene.playback.fps)
+        return self.session
+
     def start(self) -> TissueServer:
         from app.gui import TissueGui
         from app.viewer import TissueViewer, create_server, server_url
 
-        sim = build_simulation(self.scene_spec)  # user errors surface before any port opens
-        self.session = SimulationSession(sim, fps=sim.scene.playback.fps)
+        sim = self.prepare().simulation
         self.viser = create_server(self.host, self.port)
         self.viewer_url = server_url(self.viser)
         info = sim.frame_info()
         self.viewer = TissueViewer(self.viser, sim.display.faces, sim.display.uv, load_texture(),
                                    info.vertices, on_drag=self._on_drag)
         self._topology = info.topology
-        self.viewer.set_view("front")
+        pose = self.viewer.set_view("front")
+        # A key light from the viewer's side and a soft fill, so the base surface's relief reads.
+        self.viser.scene.add_light_directional("/lights/key", intensity=1.6,
+                                               position=tuple(pose.position - pose.look_at))
+        self.viser.scene.add_light_ambient("/lights/fill", intensity=0.6)
         self.gui = TissueGui(self.viser, self.session, on_view=lambda v: self.viewer.set_view(v))
         self.session.add_listener(self._on_frame)
         self.session.start()
@@ -128,7 +139,7 @@ class TissueServer:
         self.api_url = f"http://{shown}:{port}/"
 
     def stop(self) -> None:
-        if getattr(self, "session", None) is not None:
+        if self.session is not None:
             self.session.stop()
         if self._uvicorn is not None:
             self._uvicorn.should_exit = True

@@ -38,6 +38,7 @@ from __future__ import annotations
 import argparse
 import base64
 import contextlib
+import functools
 import io
 import json
 import logging
@@ -69,7 +70,7 @@ DragPhase = Literal["start", "update", "end"]
 DragCallback = Callable[[int, str, np.ndarray, np.ndarray], None]
 
 #: Tilt of the "top" / "side" views away from the surface normal, degrees.
-OBLIQUE_VIEW_DEG = 65.0
+OBLIQUE_VIEW_DEG = 50.0
 
 
 # --------------------------------------------------------------------------- server
@@ -180,7 +181,7 @@ def camera_for_surface(
     *,
     uv: np.ndarray | None = None,
     fov_deg: float = 50.0,
-    margin: float = 1.15,
+    margin: float = 0.8,
     flip_normal: bool = False,
 ) -> CameraPose:
     """A camera that frames the surface, looking at its centroid from its normal side.
@@ -302,7 +303,12 @@ def _keeper_source(mesh_name: str, carrier_name: str, uv: np.ndarray, key: int) 
         "count": int(len(uv)),
         "key": int(key),
     }
-    return KEEPER_JS_PATH.read_text(encoding="utf-8") + "(" + json.dumps(cfg) + ");\n"
+    return _keeper_js_text() + "(" + json.dumps(cfg) + ");\n"
+
+
+@functools.cache
+def _keeper_js_text() -> str:
+    return KEEPER_JS_PATH.read_text(encoding="utf-8")
 
 
 def run_javascript(client: viser.ClientHandle, source: str) -> None:
@@ -427,7 +433,9 @@ class TissueViewer:
         Cast to float32 here. A frame with NaN / inf (before or after the
         cast) or the wrong vertex count is refused: the last good frame stays
         on screen and False is returned. True when the frame was sent.
-        About 0.1 ms server side at 64 x 64 (measured, see the report).
+        Toggling the base surface is just a different vertex array here.
+        Cost: about 0.17 ms median at 64 x 64 (0.25 ms at 128 x 128), measured
+        on the shared 2-core dev machine.
         """
         t0 = time.perf_counter()
         v = np.asarray(vertices)
@@ -490,12 +498,17 @@ class TissueViewer:
             for handle in [self._mesh, self._carrier, self._points_handle, self._arrow_handle,
                            *self._line_handles.values()]:
                 if handle is not None:
-                    try:
+                    with contextlib.suppress(Exception):  # already removed
                         handle.remove()
-                    except Exception:  # already removed
-                        pass
             self._line_handles.clear()
             self._points_handle = self._arrow_handle = None
+        # viser has no public way to unregister connect hooks (private lists).
+        for hooks, cb in (
+            (getattr(self.server, "_client_connect_cb", None), self._on_connect),
+            (getattr(self.server, "_client_disconnect_cb", None), self._on_disconnect),
+        ):
+            with contextlib.suppress(ValueError, AttributeError):
+                hooks.remove(cb)
 
     # ---------------------------------------------------------------- clients
 

@@ -27,7 +27,10 @@ from scipy import ndimage
 
 from tissue.errors import DataError, ParameterError
 
-__all__ = ["TEXTURE_PATH", "TEXTURE_SIZE", "TEXTURE_SEED", "generate_texture", "load_texture"]
+__all__ = [
+    "TEXTURE_PATH", "TEXTURE_SIZE", "TEXTURE_SEED", "generate_texture", "load_texture",
+    "vessel_centrelines",
+]
 
 #: The repository's texture file (the static/ directory sits beside tissue/).
 TEXTURE_PATH = Path(__file__).resolve().parent.parent / "static" / "tissue_texture.png"
@@ -112,6 +115,21 @@ def _worley_septa(rng, size: int, cell: float) -> tuple[np.ndarray, np.ndarray]:
     return septa, shade[idx[:, 0]].reshape(size, size)
 
 
+def vessel_centrelines(seed: int = TEXTURE_SEED) -> list[tuple[np.ndarray, np.ndarray, int]]:
+    """The texture's vessel centre lines in texture coordinates, so that other layers
+    (the generated base surface) can follow the vessels the texture shows.
+
+    Returns [(uv (K, 2) float64, radius (K,) float64 in uv units, level int)],
+    with UV = (x / size, 1 - y / size) of the image (v = 0 at the bottom row, the
+    OpenGL / trimesh convention the mesh UVs use). Independent of the image size.
+    """
+    out = []
+    for pts, radii, level in _vessel_paths(np.random.default_rng([seed, 1]), TEXTURE_SIZE):
+        uv = np.stack([pts[:, 0] / TEXTURE_SIZE, 1.0 - pts[:, 1] / TEXTURE_SIZE], axis=1)
+        out.append((uv, radii / TEXTURE_SIZE, level))
+    return out
+
+
 def generate_texture(size: int = TEXTURE_SIZE, seed: int = TEXTURE_SEED) -> np.ndarray:
     """Generate the tissue texture: (size, size, 3) uint8 RGB, deterministic in (size, seed).
 
@@ -148,7 +166,7 @@ def generate_texture(size: int = TEXTURE_SIZE, seed: int = TEXTURE_SEED) -> np.n
     vessel = np.zeros((size, size))
     centre = np.zeros((size, size))
     near = np.zeros((size, size))
-    paths = _vessel_paths(rng, size)
+    paths = _vessel_paths(np.random.default_rng([seed, 1]), size)
     for level in range(3):
         mask = np.ones((size, size), dtype=bool)
         rad = np.zeros((size, size))

@@ -37,7 +37,9 @@ from app.viewer import (
     server_url,
 )
 
-VIEW_W, VIEW_H = 960, 640
+VIEW_W, VIEW_H = 800, 560
+#: Extra pages are smaller: software WebGL cost grows with the pixel count.
+SMALL_W, SMALL_H = 640, 448
 RESOLUTION = 64
 
 
@@ -149,10 +151,17 @@ class PageRecord:
     websockets: list[str]
 
 
-def open_page(context, url: str, *, textured: bool = True, timeout: float = 45.0) -> PageRecord:
+def open_page(
+    context,
+    url: str,
+    *,
+    textured: bool = True,
+    timeout: float = 45.0,
+    size: tuple[int, int] = (VIEW_W, VIEW_H),
+) -> PageRecord:
     """Open ``url`` in a new page of ``context``, recording requests, and wait until ready."""
     page = context.new_page()
-    page.set_viewport_size({"width": VIEW_W, "height": VIEW_H})
+    page.set_viewport_size({"width": size[0], "height": size[1]})
     requests: list[str] = []
     websockets: list[str] = []
     page.on("request", lambda r: requests.append(r.url))

@@ -24,7 +24,7 @@ from app.browser import (
 )
 from app.viewer import grid_surface, grid_topology
 
-from .conftest import open_page, start_demo, stop_demo
+from .conftest import SMALL_H, SMALL_W, open_page, start_demo, stop_demo
 
 pytestmark = pytest.mark.browser
 
@@ -181,9 +181,9 @@ def test_software_webgl_notice_hidden_from_page_screenshots(page):
     assert not notices.first.is_visible()
     png = page.screenshot(type="png")
     img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), dtype=np.float64)
-    # The notice sat at the top left (about 20em x 9em); now that area is background.
-    corner = img[10:150, 10:300]
-    assert (255.0 - corner).max(axis=2).mean() < 5.0
+    # The notice sat at the top left (about 20em x 9em); now that area shows
+    # only background or tissue.
+    assert foreign_fraction(img[10:150, 10:300]) < 0.003
 
 
 def test_drag_on_mesh_fires_callback_in_drag_direction(page, demo_app):
@@ -235,7 +235,7 @@ def test_drag_on_mesh_fires_callback_in_drag_direction(page, demo_app):
 
 
 def test_two_pages_see_the_same_mesh(browser_context, page, demo_app):
-    second = open_page(browser_context, demo_app.url)
+    second = open_page(browser_context, demo_app.url, size=(SMALL_W, SMALL_H))
     try:
         demo_app.streamer.pause()
         expected = demo_app.viewer.vertices
@@ -312,18 +312,19 @@ def test_render_screenshot_shows_texture_without_overlays(browser_context, demo_
 
     out = tmp_path / "shots" / "viewer.png"
     png = render_screenshot(
-        demo_app.url, out, 800, 560, mode="page", camera=demo_app.viewer.camera_pose("front"),
+        demo_app.url, out, SMALL_W, SMALL_H, mode="page", camera=demo_app.viewer.camera_pose("front"),
         context=browser_context,
     )
     assert out.read_bytes() == png
     img = Image.open(io.BytesIO(png))
-    assert img.size == (800, 560)
+    assert img.size == (SMALL_W, SMALL_H)
+    w = SMALL_W
     img.save("/tmp/tissue_browser_render_screenshot.png")
     assert_textured_tissue(tissue_stats(png), "render_screenshot")
     rgb = np.asarray(img.convert("RGB"), dtype=np.float64)
     # Where the notice (top left) and the GUI panel (top right) would be, every
     # pixel is background or tissue: no grey text, no blue buttons.
-    for label, region in (("notice", rgb[10:150, 10:300]), ("panel", rgb[10:260, 500:790])):
+    for label, region in (("notice", rgb[10:150, 10:300]), ("panel", rgb[10:260, w - 300 : w - 10])):
         assert foreign_fraction(region) < 0.003, f"{label}: overlay pixels {foreign_fraction(region)}"
 
 
@@ -332,7 +333,7 @@ def test_texture_check_fails_without_texture(browser_context, demo_app):
     demo_app.streamer.pause()  # the main page then stops drawing (on-demand frames)
     app = start_demo(attach_texture=False)
     try:
-        rec = open_page(browser_context, app.url, textured=False)
+        rec = open_page(browser_context, app.url, textured=False, size=(SMALL_W, SMALL_H))
         try:
             rec.page.wait_for_timeout(500)
             with pytest.raises(AssertionError):

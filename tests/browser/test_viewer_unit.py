@@ -16,6 +16,7 @@ import pytest
 
 from app.viewer import (
     MESH_NAME,
+    OBLIQUE_VIEW_DEG,
     TissueViewer,
     _keeper_source,
     camera_for_surface,
@@ -167,13 +168,24 @@ def test_camera_front_looks_along_normal_with_texture_up():
     for view in ("top", "side"):
         p = camera_for_surface(verts, faces, view, uv=uv)
         dv = (p.position - p.look_at) / np.linalg.norm(p.position - p.look_at)
-        assert 0.3 < dv @ n < 0.6, (view, dv)  # tilted 65 degrees, still on the normal side
+        tilt = math.cos(math.radians(OBLIQUE_VIEW_DEG))
+        assert dv @ n == pytest.approx(tilt, abs=0.02), (view, dv)  # tilted, normal side
         assert abs(p.up @ dv) < 1e-9
     with pytest.raises(ValueError):
         camera_for_surface(verts, faces, "back")
     params = pose.url_params()
     assert set(params) == {"initialCameraPosition", "initialCameraLookAt", "initialCameraUp"}
     assert len(params["initialCameraPosition"].split(",")) == 3
+
+
+def test_close_unregisters_client_hooks(server):
+    faces, uv = grid_topology(4)
+    n_before = len(server._client_connect_cb)
+    v = TissueViewer(server, faces, uv, procedural_texture(16), grid_surface(4), name="/t/close")
+    assert len(server._client_connect_cb) == n_before + 1
+    v.close()
+    assert len(server._client_connect_cb) == n_before
+    assert v.update(grid_surface(4)) is False
 
 
 def test_server_is_local_and_busy_port_shifts(server):

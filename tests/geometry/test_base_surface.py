@@ -68,7 +68,21 @@ def test_generated_prior_deterministic_vessel_like():
     assert a.heights.max() > 0.3  # the ridge
     row = a.heights[64]
     assert (row > 0.2).sum() < 0.4 * row.size  # a narrow ridge, not a plateau
-    assert np.abs(a.heights[10:30, 90:110]).max() < 0.15  # fine relief away from vessels
+    # The ridges follow the texture's vessels: high on a main vessel's centre line,
+    # only fine relief far from every vessel.
+    from scipy.spatial import cKDTree
+
+    from tissue.texture import vessel_centrelines
+
+    lines = vessel_centrelines()
+    main = next(uv for uv, _r, level in lines if level == 0)
+    inside = main[(main > 0.1).all(axis=1) & (main < 0.9).all(axis=1)]
+    assert np.median(a.sample(inside[:, 0], inside[:, 1])) > 0.25
+    g = np.linspace(0, 1, 128)
+    grid = np.stack(np.meshgrid(g, g, indexing="ij"), axis=-1).reshape(-1, 2)
+    every = np.concatenate([uv for uv, _r, _lev in lines])
+    far = cKDTree(every).query(grid)[0].reshape(128, 128) > 0.2
+    assert far.any() and np.abs(a.heights[far]).max() < 0.15
 
 
 def test_grid_and_points_files(tmp_path):

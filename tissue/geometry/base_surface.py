@@ -329,39 +329,39 @@ def generated_prior(
 ) -> BaseSurface:
     """A deterministic detail field for the built-in sample (a ~6 mm x 6 mm patch, mm).
 
-    * a vessel-like ridge crossing the patch along a gently curving path
-      ``v_c(u) = 0.40 + 0.10 sin(2.4 u + 0.3) + 0.06 u`` with a Gaussian profile
-      ``ridge_height * exp(-d^2 / (2 * 0.05^2))`` (d = distance in (u, v) to the
-      path, 0.05 ~ 0.3 mm), tapering by 30 % along u;
-    * a thinner branch leaving it at u ~ 0.55 towards (1.0, 0.88), height
-      ``branch_height``, width 0.03;
+    The ridges follow the vessels that the tissue texture draws
+    (:func:`tissue.texture.vessel_centrelines`), so relief and image agree:
+
+    * each main vessel (level 0) is a ridge ``ridge_height * exp(-d^2 / (2 w^2))``
+      (d = distance in (u, v) to its centre line, ``w = max(2.5 r, 0.03)`` with r
+      the vessel radius, so the ridge is resolved on a 64 x 64 display grid),
+      tapering with the vessel;
+    * each first branch (level 1) the same with ``branch_height``;
     * fine relief: seeded Gaussian noise smoothed over ~1/40 of the patch,
       scaled to a peak of ``relief`` and made zero-mean.
 
-    Default peak-to-peak amplitude ~0.55 mm. Returns a BaseSurface of shape
-    (resolution, resolution); the same arguments always give the same field.
+    Heights in data units (mm) along the surface normal. Default peak-to-peak
+    amplitude ~0.55 mm. Returns a BaseSurface of shape (resolution, resolution),
+    ``heights[a, b]`` at ``u = a / (res - 1)``, ``v = b / (res - 1)``; the same
+    arguments always give the same field.
     """
+    from tissue.texture import vessel_centrelines
+
     if isinstance(resolution, bool) or not isinstance(resolution, int) or resolution < 8:
         raise ParameterError(f"prior resolution: got {resolution!r}, expected an integer >= 8")
     g = np.linspace(0.0, 1.0, resolution)
     uu, vv = np.meshgrid(g, g, indexing="ij")
     pts = np.stack([uu.ravel(), vv.ravel()], axis=1)
-
-    def tube(path: np.ndarray, height: np.ndarray, width: float) -> np.ndarray:
-        # Gaussian of the distance to the densely sampled path, height of the nearest sample
-        dist, k = cKDTree(path).query(pts)
-        return (height[k] * np.exp(-(dist**2) / (2 * width**2))).reshape(resolution, resolution)
-
-    s = np.linspace(-0.05, 1.05, 400)
-    main = np.stack([s, 0.40 + 0.10 * np.sin(2.4 * s + 0.3) + 0.06 * s], axis=1)
-    main_h = ridge_height * (1.0 - 0.3 * np.clip(s, 0.0, 1.0))
-    b = np.linspace(0.0, 1.0, 200)
-    start = np.array([0.55, 0.40 + 0.10 * np.sin(2.4 * 0.55 + 0.3) + 0.06 * 0.55])
-    end = np.array([1.05, 0.88])
-    bend = np.array([0.0, 0.08])
-    branch = start + b[:, None] * (end - start) + (b * (1 - b))[:, None] * bend
-    branch_h = branch_height * (0.6 + 0.4 * np.clip(b * 4.0, 0.0, 1.0))
-    field = np.maximum(tube(main, main_h, 0.05), tube(branch, branch_h, 0.03))
+    field = np.zeros(resolution * resolution)
+    for uv, radius, level in vessel_centrelines():
+        if level > 1:
+            continue
+        top = ridge_height if level == 0 else branch_height
+        dist, k = cKDTree(uv).query(pts)
+        width = np.maximum(2.5 * radius[k], 0.03)
+        taper = radius[k] / radius.max()
+        field = np.maximum(field, top * taper * np.exp(-(dist**2) / (2 * width**2)))
+    field = field.reshape(resolution, resolution)
 
     rng = np.random.default_rng(seed)
     noise = ndimage.gaussian_filter(rng.standard_normal((resolution, resolution)),

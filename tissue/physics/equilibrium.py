@@ -15,13 +15,17 @@ Which virtual-spring law does a static solve use? A static state has no
 velocity, so the direction of motion is undefined; the branch is frozen for
 the whole solve: ``branch="state"`` uses the flags in the given state
 (initial states are flagged extending), ``"creep"`` forces the extending law
-(loading), ``"relax"`` the shortening law (unloading). The result's flags are
-the branch used.
+(loading), ``"relax"`` the shortening law (unloading; with
+``VirtualParams.continuous`` the particles still extending switch at their
+current offsets, i.e. the relaxation law is scaled to start where the creep
+law left off, exactly as a dynamic release would). The result's flags are the
+branch used.
 """
 
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,7 +33,13 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from tissue.errors import ParameterError
-from tissue.physics.forces import compute_forces, force_jacobians, potential_energy, residual
+from tissue.physics.forces import (
+    compute_forces,
+    force_jacobians,
+    potential_energy,
+    relax_scales,
+    residual,
+)
 from tissue.physics.integrators import Integrator, make_integrator
 from tissue.physics.stability import SimulationDiverged, critical_dt
 from tissue.physics.state import State
@@ -88,18 +98,20 @@ def run_to_equilibrium(
     max_steps: int = 1_000_000,
     check_every: int = 10,
     dt_safety: float = 0.2,
+    backend: str = "auto",
 ) -> EquilibriumResult:
     """Step from ``state`` until ``residual <= tol`` and ``max speed <= vtol`` (default vtol = tol).
 
     integrator: name or instance; dt: time step (default ``dt_safety *
     critical_dt``, Gershgorin bound at the start state); the criterion is
     checked every ``check_every`` steps. Raises SimulationDiverged on
-    non-finite values. The input state is not modified.
+    non-finite values. The input state is not modified. backend: for a named
+    integrator, ``"auto"`` | ``"numba"`` | ``"numpy"`` (see make_integrator).
     """
     if tol <= 0:
         raise ParameterError(f"tol: expected a tolerance > 0, got {tol!r}")
     vtol = tol if vtol is None else float(vtol)
-    integ = make_integrator(integrator, model)
+    integ = make_integrator(integrator, model, backend=backend)
     if dt is None:
         dtc = critical_dt(model, state, control)
         dt = dt_safety * (dtc if np.isfinite(dtc) else 1.0)
@@ -157,8 +169,15 @@ def static_solve(
     s.v[:] = 0.0
     if branch == "creep":
         s.extending[:] = True
+        s.relax_scale[:] = 1.0
     elif branch == "relax":
-        s.extending[:] = False
+        new = np.zeros(model.n, dtype=bool)
+        if model.virtual is not None and model.virtual.continuous:
+            s.relax_scale[:] = relax_scales(
+                s.x, model.rest, s.extending, new, s.relax_scale,
+                model.creep, model.relax, model.virtual.eps,
+            )  # fmt: skip
+        s.extending[:] = new
     fd = (3 * model.free_index[:, None] + np.arange(3)).ravel()
     F = compute_forces(model, s, control)
     res = residual(model, s, control, F)
@@ -178,7 +197,8 @@ def static_solve(
         for _attempt in range(30):
             A = (K + sp.diags(mu * dscale)).tocsc() if mu > 0 else K.tocsc()
             try:
-                with np.errstate(all="ignore"):
+                with np.errstate(all="ignore"), warnings.catch_warnings():
+                    warnings.simplefilter("ignore", spla.MatrixRankWarning)
                     dx = spla.spsolve(A, Ff)
             except RuntimeError:
                 dx = None
@@ -191,6 +211,7 @@ def static_solve(
                 trial.x[:] = s.x
                 trial.x.reshape(-1)[fd] += alpha * dx
                 trial.extending[:] = s.extending
+                trial.relax_scale[:] = s.relax_scale
                 E1 = potential_energy(model, trial, control)
                 F1 = compute_forces(model, trial, control)
                 f1 = F1.reshape(-1)[fd]

@@ -42,6 +42,8 @@ or directly: :func:`compute_forces` (same signature as the reference) and
 from __future__ import annotations
 
 import math
+import os
+import types
 
 import numpy as np
 
@@ -93,10 +95,17 @@ _SCHEME_MODE = {"explicit": _MODE_EXPLICIT, "symplectic": _MODE_SYMPLECTIC}
 
 
 def resolve_backend(backend: str = "auto") -> str:
-    """``"auto"`` -> ``"numba"`` when numba imports, else ``"numpy"``; validates the name."""
+    """``"auto"`` -> ``"numba"`` when numba imports, else ``"numpy"``; validates the name.
+
+    The environment variable ``TISSUE_BACKEND`` (``numpy`` | ``numba``) overrides ``"auto"``
+    (e.g. to run a whole application on the reference path).
+    """
     if backend not in BACKENDS:
         raise ParameterError(f"backend: expected one of {list(BACKENDS)}, got {backend!r}")
     if backend == "auto":
+        env = os.environ.get("TISSUE_BACKEND", "").strip().lower()
+        if env in ("numpy", "numba"):
+            return resolve_backend(env)
         return "numba" if NUMBA_AVAILABLE else "numpy"
     if backend == "numba" and not NUMBA_AVAILABLE:
         raise ParameterError("backend: 'numba' requested but numba is not importable; use 'numpy'")
@@ -202,150 +211,149 @@ def _drag_pass(x, v, idx, w, offs, did, targets, stiff, damp, maxf, out):
         out[i, 2] += ws * r2
 
 
-@njit(cache=True, fastmath=False, inline="always")
-def _particle_one(i, mode, dt, x, v, v0, F, buf, a0, mass, inv_mass, fixed, gravity, use_gravity,
-                  anchors, anchor_v, ext_in, virtual_on, creep, relax, eps, cvirt, gamma,
-                  fext, has_fext, x_out, v_out, ext_out, a_out):  # fmt: skip
-    """Total force on particle i, then (mode > 0) one integration stage. Returns 1 if non-finite."""
-    f0 = F[i, 0]
-    f1 = F[i, 1]
-    f2 = F[i, 2]
-    for t in range(buf.shape[0]):
-        f0 += buf[t, i, 0]
-        f1 += buf[t, i, 1]
-        f2 += buf[t, i, 2]
-        buf[t, i, 0] = 0.0
-        buf[t, i, 1] = 0.0
-        buf[t, i, 2] = 0.0
-    m = mass[i]
-    if use_gravity:
-        f0 += m * gravity[0]
-        f1 += m * gravity[1]
-        f2 += m * gravity[2]
-    if virtual_on and not fixed[i]:
-        d0 = x[i, 0] - anchors[i, 0]
-        d1 = x[i, 1] - anchors[i, 1]
-        d2 = x[i, 2] - anchors[i, 2]
-        ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-        if ext_in[i]:
-            h1, h2, h3 = creep[0], creep[1], creep[2]
-        else:
-            h1, h2, h3 = relax[0], relax[1], relax[2]
-        s = ln / eps
-        if s < 1.0:
-            r_over_l = s * (3.0 - 2.0 * s) / eps
-        else:
-            r_over_l = 1.0 / ln
-        phi_l = h1 * ln + h2 + h3 * r_over_l
-        g0 = -phi_l * d0
-        g1 = -phi_l * d1
-        g2 = -phi_l * d2
-        if cvirt != 0.0:
-            g0 -= cvirt * (v[i, 0] - anchor_v[i, 0])
-            g1 -= cvirt * (v[i, 1] - anchor_v[i, 1])
-            g2 -= cvirt * (v[i, 2] - anchor_v[i, 2])
-        f0 += g0
-        f1 += g1
-        f2 += g2
-    if gamma != 0.0:
-        gm = gamma * m
-        f0 -= gm * v[i, 0]
-        f1 -= gm * v[i, 1]
-        f2 -= gm * v[i, 2]
-    if has_fext:
-        f0 += fext[i, 0]
-        f1 += fext[i, 1]
-        f2 += fext[i, 2]
-    if mode == 0:
-        a_out[i, 0] = f0
-        a_out[i, 1] = f1
-        a_out[i, 2] = f2
-        return 0
-    im = inv_mass[i]
-    ax = f0 * im
-    ay = f1 * im
-    az = f2 * im
-    half = 0.5 * dt * dt
-    if mode == 1:  # article explicit
-        xo0 = x[i, 0] + v[i, 0] * dt + half * ax
-        xo1 = x[i, 1] + v[i, 1] * dt + half * ay
-        xo2 = x[i, 2] + v[i, 2] * dt + half * az
-        vo0 = v[i, 0] + ax * dt
-        vo1 = v[i, 1] + ay * dt
-        vo2 = v[i, 2] + az * dt
-    elif mode == 2:  # symplectic Euler
-        vo0 = v[i, 0] + ax * dt
-        vo1 = v[i, 1] + ay * dt
-        vo2 = v[i, 2] + az * dt
-        xo0 = x[i, 0] + vo0 * dt
-        xo1 = x[i, 1] + vo1 * dt
-        xo2 = x[i, 2] + vo2 * dt
-    elif mode == 3:  # Verlet stage 1: a0 and the predicted (mid) state
-        a_out[i, 0] = ax
-        a_out[i, 1] = ay
-        a_out[i, 2] = az
-        xo0 = x[i, 0] + v[i, 0] * dt + half * ax
-        xo1 = x[i, 1] + v[i, 1] * dt + half * ay
-        xo2 = x[i, 2] + v[i, 2] * dt + half * az
-        vo0 = v[i, 0] + ax * dt
-        vo1 = v[i, 1] + ay * dt
-        vo2 = v[i, 2] + az * dt
-    else:  # Verlet stage 2: forces at mid, x' = mid x, v' = v0 + dt/2 (a0 + a1)
-        hd = 0.5 * dt
-        vo0 = v0[i, 0] + hd * (a0[i, 0] + ax)
-        vo1 = v0[i, 1] + hd * (a0[i, 1] + ay)
-        vo2 = v0[i, 2] + hd * (a0[i, 2] + az)
-        xo0 = x[i, 0]
-        xo1 = x[i, 1]
-        xo2 = x[i, 2]
-    if fixed[i]:
-        xo0, xo1, xo2 = anchors[i, 0], anchors[i, 1], anchors[i, 2]
-        vo0, vo1, vo2 = anchor_v[i, 0], anchor_v[i, 1], anchor_v[i, 2]
-    x_out[i, 0] = xo0
-    x_out[i, 1] = xo1
-    x_out[i, 2] = xo2
-    v_out[i, 0] = vo0
-    v_out[i, 1] = vo1
-    v_out[i, 2] = vo2
-    prev = ext_in[i]
-    if virtual_on and mode != 3:
-        sd = ((vo0 - anchor_v[i, 0]) * (xo0 - anchors[i, 0]) + (vo1 - anchor_v[i, 1]) * (xo1 - anchors[i, 1])
-              + (vo2 - anchor_v[i, 2]) * (xo2 - anchors[i, 2]))  # fmt: skip
-        if sd > 0.0:
-            ext_out[i] = True
-        elif sd < 0.0:
-            ext_out[i] = False
-        else:
-            ext_out[i] = prev
-    else:
-        ext_out[i] = prev
-    ok = (math.isfinite(xo0) and math.isfinite(xo1) and math.isfinite(xo2) and math.isfinite(vo0)
-          and math.isfinite(vo1) and math.isfinite(vo2))  # fmt: skip
-    return 0 if ok else 1
+def _particle_loop(mode, dt, x, v, v0, F, buf, a0, mass, inv_mass, fixed, gravity, use_gravity,
+                   anchors, anchor_v, ext_in, virtual_on, creep, relax, eps, cvirt, gamma,
+                   fext, has_fext, x_out, v_out, ext_out, a_out):  # fmt: skip
+    """Per particle i: total force, then (mode > 0) one integration stage; returns the non-finite count.
 
-
-@njit(cache=True, fastmath=False)
-def _particle_pass_serial(mode, dt, x, v, v0, F, buf, a0, mass, inv_mass, fixed, gravity, use_gravity,
-                          anchors, anchor_v, ext_in, virtual_on, creep, relax, eps, cvirt, gamma,
-                          fext, has_fext, x_out, v_out, ext_out, a_out):  # fmt: skip
-    nbad = 0
-    for i in range(len(x)):
-        nbad += _particle_one(i, mode, dt, x, v, v0, F, buf, a0, mass, inv_mass, fixed, gravity,
-                              use_gravity, anchors, anchor_v, ext_in, virtual_on, creep, relax, eps,
-                              cvirt, gamma, fext, has_fext, x_out, v_out, ext_out, a_out)  # fmt: skip
-    return nbad
-
-
-@njit(cache=True, fastmath=False, parallel=True)
-def _particle_pass_parallel(mode, dt, x, v, v0, F, buf, a0, mass, inv_mass, fixed, gravity,
-                            use_gravity, anchors, anchor_v, ext_in, virtual_on, creep, relax, eps,
-                            cvirt, gamma, fext, has_fext, x_out, v_out, ext_out, a_out):  # fmt: skip
+    mode 0 forces only (into a_out); 1 explicit; 2 symplectic; 3 Verlet stage 1 (a0 -> a_out,
+    predicted state -> x_out, v_out); 4 Verlet stage 2 (forces at the predicted state x, v;
+    v' = v0 + dt/2 (a0 + a1), x' = x). The loop body is written out (no helper call with
+    array arguments: numba would reference-count each of them per particle).
+    """
     nbad = 0
     for i in prange(len(x)):
-        nbad += _particle_one(i, mode, dt, x, v, v0, F, buf, a0, mass, inv_mass, fixed, gravity,
-                              use_gravity, anchors, anchor_v, ext_in, virtual_on, creep, relax, eps,
-                              cvirt, gamma, fext, has_fext, x_out, v_out, ext_out, a_out)  # fmt: skip
+        f0 = F[i, 0]
+        f1 = F[i, 1]
+        f2 = F[i, 2]
+        for t in range(buf.shape[0]):
+            f0 += buf[t, i, 0]
+            f1 += buf[t, i, 1]
+            f2 += buf[t, i, 2]
+            buf[t, i, 0] = 0.0
+            buf[t, i, 1] = 0.0
+            buf[t, i, 2] = 0.0
+        m = mass[i]
+        if use_gravity:
+            f0 += m * gravity[0]
+            f1 += m * gravity[1]
+            f2 += m * gravity[2]
+        if virtual_on and not fixed[i]:
+            d0 = x[i, 0] - anchors[i, 0]
+            d1 = x[i, 1] - anchors[i, 1]
+            d2 = x[i, 2] - anchors[i, 2]
+            ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            if ext_in[i]:
+                h1, h2, h3 = creep[0], creep[1], creep[2]
+            else:
+                h1, h2, h3 = relax[0], relax[1], relax[2]
+            s = ln / eps
+            if s < 1.0:
+                r_over_l = s * (3.0 - 2.0 * s) / eps
+            else:
+                r_over_l = 1.0 / ln
+            phi_l = h1 * ln + h2 + h3 * r_over_l
+            g0 = -phi_l * d0
+            g1 = -phi_l * d1
+            g2 = -phi_l * d2
+            if cvirt != 0.0:
+                g0 -= cvirt * (v[i, 0] - anchor_v[i, 0])
+                g1 -= cvirt * (v[i, 1] - anchor_v[i, 1])
+                g2 -= cvirt * (v[i, 2] - anchor_v[i, 2])
+            f0 += g0
+            f1 += g1
+            f2 += g2
+        if gamma != 0.0:
+            gm = gamma * m
+            f0 -= gm * v[i, 0]
+            f1 -= gm * v[i, 1]
+            f2 -= gm * v[i, 2]
+        if has_fext:
+            f0 += fext[i, 0]
+            f1 += fext[i, 1]
+            f2 += fext[i, 2]
+        if mode == 0:
+            a_out[i, 0] = f0
+            a_out[i, 1] = f1
+            a_out[i, 2] = f2
+            continue
+        im = inv_mass[i]
+        ax = f0 * im
+        ay = f1 * im
+        az = f2 * im
+        half = 0.5 * dt * dt
+        if mode == 1:  # article explicit
+            xo0 = x[i, 0] + v[i, 0] * dt + half * ax
+            xo1 = x[i, 1] + v[i, 1] * dt + half * ay
+            xo2 = x[i, 2] + v[i, 2] * dt + half * az
+            vo0 = v[i, 0] + ax * dt
+            vo1 = v[i, 1] + ay * dt
+            vo2 = v[i, 2] + az * dt
+        elif mode == 2:  # symplectic Euler
+            vo0 = v[i, 0] + ax * dt
+            vo1 = v[i, 1] + ay * dt
+            vo2 = v[i, 2] + az * dt
+            xo0 = x[i, 0] + vo0 * dt
+            xo1 = x[i, 1] + vo1 * dt
+            xo2 = x[i, 2] + vo2 * dt
+        elif mode == 3:  # Verlet stage 1: a0 and the predicted (mid) state
+            a_out[i, 0] = ax
+            a_out[i, 1] = ay
+            a_out[i, 2] = az
+            xo0 = x[i, 0] + v[i, 0] * dt + half * ax
+            xo1 = x[i, 1] + v[i, 1] * dt + half * ay
+            xo2 = x[i, 2] + v[i, 2] * dt + half * az
+            vo0 = v[i, 0] + ax * dt
+            vo1 = v[i, 1] + ay * dt
+            vo2 = v[i, 2] + az * dt
+        else:  # Verlet stage 2: forces at mid, x' = mid x, v' = v0 + dt/2 (a0 + a1)
+            hd = 0.5 * dt
+            vo0 = v0[i, 0] + hd * (a0[i, 0] + ax)
+            vo1 = v0[i, 1] + hd * (a0[i, 1] + ay)
+            vo2 = v0[i, 2] + hd * (a0[i, 2] + az)
+            xo0 = x[i, 0]
+            xo1 = x[i, 1]
+            xo2 = x[i, 2]
+        if fixed[i]:
+            xo0, xo1, xo2 = anchors[i, 0], anchors[i, 1], anchors[i, 2]
+            vo0, vo1, vo2 = anchor_v[i, 0], anchor_v[i, 1], anchor_v[i, 2]
+        x_out[i, 0] = xo0
+        x_out[i, 1] = xo1
+        x_out[i, 2] = xo2
+        v_out[i, 0] = vo0
+        v_out[i, 1] = vo1
+        v_out[i, 2] = vo2
+        prev = ext_in[i]
+        if virtual_on and mode != 3:
+            sd = ((vo0 - anchor_v[i, 0]) * (xo0 - anchors[i, 0]) + (vo1 - anchor_v[i, 1]) * (xo1 - anchors[i, 1])
+                  + (vo2 - anchor_v[i, 2]) * (xo2 - anchors[i, 2]))  # fmt: skip
+            if sd > 0.0:
+                ext_out[i] = True
+            elif sd < 0.0:
+                ext_out[i] = False
+            else:
+                ext_out[i] = prev
+        else:
+            ext_out[i] = prev
+        ok = (math.isfinite(xo0) and math.isfinite(xo1) and math.isfinite(xo2) and math.isfinite(vo0)
+              and math.isfinite(vo1) and math.isfinite(vo2))  # fmt: skip
+        if not ok:
+            nbad += 1
     return nbad
+
+
+def _clone(fn, name):
+    """A copy of a plain function under another name (two dispatchers, two cache entries)."""
+    g = types.FunctionType(fn.__code__, fn.__globals__, name, fn.__defaults__, fn.__closure__)
+    g.__qualname__ = name
+    g.__doc__ = fn.__doc__
+    return g
+
+
+_particle_pass_serial = njit(cache=True, fastmath=False)(_clone(_particle_loop, "_particle_pass_serial"))
+_particle_pass_parallel = njit(cache=True, fastmath=False, parallel=True)(
+    _clone(_particle_loop, "_particle_pass_parallel")
+)
 
 
 # ----------------------------------------------------------------- implicit (matrix-free)
@@ -427,11 +435,12 @@ def _implicit_diag_virtual(x, anchors, ext_in, fixed, creep, relax, eps, cvirt, 
         Dg[i, 5] += alpha * e1 * e2
 
 
-@njit(cache=True, fastmath=False, inline="always")
-def _bmul(B, r, p0, p1, p2):
-    return (B[r, 0] * p0 + B[r, 3] * p1 + B[r, 4] * p2,
-            B[r, 3] * p0 + B[r, 1] * p1 + B[r, 5] * p2,
-            B[r, 4] * p0 + B[r, 5] * p1 + B[r, 2] * p2)  # fmt: skip
+@njit(cache=True, fastmath=False)
+def _bmul(bxx, byy, bzz, bxy, bxz, byz, p0, p1, p2):
+    """Symmetric 3x3 block (xx yy zz xy xz yz) times (p0, p1, p2); scalars only (no refcounts)."""
+    return (bxx * p0 + bxy * p1 + bxz * p2,
+            bxy * p0 + byy * p1 + byz * p2,
+            bxz * p0 + byz * p1 + bzz * p2)  # fmt: skip
 
 
 @njit(cache=True, fastmath=False)
@@ -440,14 +449,16 @@ def _amul(p, pairs, Bs, Dg, mass, fixed, y):
     n = len(p)
     for i in range(n):
         m = mass[i]
-        q0, q1, q2 = _bmul(Dg, i, p[i, 0], p[i, 1], p[i, 2])
+        q0, q1, q2 = _bmul(Dg[i, 0], Dg[i, 1], Dg[i, 2], Dg[i, 3], Dg[i, 4], Dg[i, 5],
+                           p[i, 0], p[i, 1], p[i, 2])
         y[i, 0] = m * p[i, 0] + q0
         y[i, 1] = m * p[i, 1] + q1
         y[i, 2] = m * p[i, 2] + q2
     for s in range(len(pairs)):
         a = pairs[s, 0]
         b = pairs[s, 1]
-        q0, q1, q2 = _bmul(Bs, s, p[a, 0] - p[b, 0], p[a, 1] - p[b, 1], p[a, 2] - p[b, 2])
+        q0, q1, q2 = _bmul(Bs[s, 0], Bs[s, 1], Bs[s, 2], Bs[s, 3], Bs[s, 4], Bs[s, 5],
+                           p[a, 0] - p[b, 0], p[a, 1] - p[b, 1], p[a, 2] - p[b, 2])
         y[a, 0] += q0
         y[a, 1] += q1
         y[a, 2] += q2
@@ -567,14 +578,16 @@ def _amul_full(p, pairs, Bs, Dg, mass, y):
     n = len(p)
     for i in range(n):
         m = mass[i]
-        q0, q1, q2 = _bmul(Dg, i, p[i, 0], p[i, 1], p[i, 2])
+        q0, q1, q2 = _bmul(Dg[i, 0], Dg[i, 1], Dg[i, 2], Dg[i, 3], Dg[i, 4], Dg[i, 5],
+                           p[i, 0], p[i, 1], p[i, 2])
         y[i, 0] = m * p[i, 0] + q0
         y[i, 1] = m * p[i, 1] + q1
         y[i, 2] = m * p[i, 2] + q2
     for s in range(len(pairs)):
         a = pairs[s, 0]
         b = pairs[s, 1]
-        q0, q1, q2 = _bmul(Bs, s, p[a, 0] - p[b, 0], p[a, 1] - p[b, 1], p[a, 2] - p[b, 2])
+        q0, q1, q2 = _bmul(Bs[s, 0], Bs[s, 1], Bs[s, 2], Bs[s, 3], Bs[s, 4], Bs[s, 5],
+                           p[a, 0] - p[b, 0], p[a, 1] - p[b, 1], p[a, 2] - p[b, 2])
         y[a, 0] += q0
         y[a, 1] += q1
         y[a, 2] += q2
@@ -594,7 +607,8 @@ def _amul_free(p, pairs, Bs, Dg, mass, fixed, y):
             y[i, 2] = 0.0
             continue
         m = mass[i]
-        q0, q1, q2 = _bmul(Dg, i, p[i, 0], p[i, 1], p[i, 2])
+        q0, q1, q2 = _bmul(Dg[i, 0], Dg[i, 1], Dg[i, 2], Dg[i, 3], Dg[i, 4], Dg[i, 5],
+                           p[i, 0], p[i, 1], p[i, 2])
         y[i, 0] = m * p[i, 0] + q0
         y[i, 1] = m * p[i, 1] + q1
         y[i, 2] = m * p[i, 2] + q2
@@ -609,7 +623,8 @@ def _amul_free(p, pairs, Bs, Dg, mass, fixed, y):
         pb0 = 0.0 if fb else p[b, 0]
         pb1 = 0.0 if fb else p[b, 1]
         pb2 = 0.0 if fb else p[b, 2]
-        q0, q1, q2 = _bmul(Bs, s, pa0 - pb0, pa1 - pb1, pa2 - pb2)
+        q0, q1, q2 = _bmul(Bs[s, 0], Bs[s, 1], Bs[s, 2], Bs[s, 3], Bs[s, 4], Bs[s, 5],
+                           pa0 - pb0, pa1 - pb1, pa2 - pb2)
         if not fa:
             y[a, 0] += q0
             y[a, 1] += q1
@@ -625,14 +640,16 @@ def _stiffness_times(v, pairs, Bs_k, Dg_k, y):
     """y = -K v from the pure-stiffness blocks (dt^2 scaling removed by the caller)."""
     n = len(v)
     for i in range(n):
-        q0, q1, q2 = _bmul(Dg_k, i, v[i, 0], v[i, 1], v[i, 2])
+        q0, q1, q2 = _bmul(Dg_k[i, 0], Dg_k[i, 1], Dg_k[i, 2], Dg_k[i, 3], Dg_k[i, 4], Dg_k[i, 5],
+                           v[i, 0], v[i, 1], v[i, 2])
         y[i, 0] = q0
         y[i, 1] = q1
         y[i, 2] = q2
     for s in range(len(pairs)):
         a = pairs[s, 0]
         b = pairs[s, 1]
-        q0, q1, q2 = _bmul(Bs_k, s, v[a, 0] - v[b, 0], v[a, 1] - v[b, 1], v[a, 2] - v[b, 2])
+        q0, q1, q2 = _bmul(Bs_k[s, 0], Bs_k[s, 1], Bs_k[s, 2], Bs_k[s, 3], Bs_k[s, 4], Bs_k[s, 5],
+                           v[a, 0] - v[b, 0], v[a, 1] - v[b, 1], v[a, 2] - v[b, 2])
         y[a, 0] += q0
         y[a, 1] += q1
         y[a, 2] += q2
@@ -872,7 +889,7 @@ class FastKernel:
         if virtual_on:
             _implicit_diag_virtual(s.x, m.rest, s.extending, m.fixed, m.creep, m.relax, eps, 0.0, 1.0, Dk)
         drag_blocks = _drag_blocks(s.x, s.v, control)
-        for idx, Dk6, Dc6 in drag_blocks:
+        for idx, Dk6, _Dc6 in drag_blocks:
             np.add.at(Dk, idx, Dk6)
         kv = w["kv"]
         _stiffness_times(s.v, sp_.pairs, Bk, Dk, kv)  # kv = -K v

@@ -30,6 +30,7 @@ __all__ = [
     "force_jacobians",
     "kinetic_energy",
     "potential_energy",
+    "relax_scales",
     "residual",
     "spring_forces",
     "spring_geometry",
@@ -107,9 +108,10 @@ def spring_forces(
     return out
 
 
-def _virtual_coeffs(extending, creep, relax):
+def _virtual_coeffs(extending, relax_scale, creep, relax):
+    """Per-particle (h1, h2, h3): creep where extending, else relax * relax_scale."""
     ext = extending[:, None]
-    h = np.where(ext, creep[None, :], relax[None, :])
+    h = np.where(ext, creep[None, :], relax[None, :] * relax_scale[:, None])
     return h[:, 0], h[:, 1], h[:, 2]
 
 
@@ -119,6 +121,7 @@ def virtual_forces(
     anchors: np.ndarray,
     anchor_v: np.ndarray,
     extending: np.ndarray,
+    relax_scale: np.ndarray,
     free_index: np.ndarray,
     creep: np.ndarray,
     relax: np.ndarray,
@@ -131,13 +134,14 @@ def virtual_forces(
     ``F_i = -phi(l_i) e_i - c (v_i - v_anchor,i)`` with ``d_i = x_i - anchor_i``,
     ``l_i = |d_i|``, ``e_i = d_i / l_i`` and
     ``phi = h1 l^2 + h2 l + h3 ramp(l/eps)``, (h1, h2, h3) = ``creep`` (3,) where
-    ``extending[i]`` else ``relax`` (3,). anchors, anchor_v: (N, 3) float64;
-    extending (N,) bool; free_index (F,) int64; eps (length) > 0; c >= 0.
+    ``extending[i]`` else ``relax_scale[i] * relax`` (3,). anchors, anchor_v:
+    (N, 3) float64; extending (N,) bool; relax_scale (N,) float64; free_index
+    (F,) int64; eps (length) > 0; c >= 0.
     """
     idx = free_index
     d = x[idx] - anchors[idx]
     ln = np.sqrt(np.einsum("ij,ij->i", d, d))
-    h1, h2, h3 = _virtual_coeffs(extending[idx], creep, relax)
+    h1, h2, h3 = _virtual_coeffs(extending[idx], relax_scale[idx], creep, relax)
     _, _, phi_l = virtual_magnitude(ln, h1, h2, h3, eps)
     f = -phi_l[:, None] * d
     if c and v is not None:
@@ -210,7 +214,8 @@ def compute_forces(model, state, control=None, out: np.ndarray | None = None) ->
     vp = model.virtual
     if vp is not None:
         virtual_forces(
-            x, v, model.rest, model.anchor_velocity, state.extending, model.free_index,
+            x, v, model.rest, model.anchor_velocity, state.extending, state.relax_scale,
+            model.free_index,
             model.creep, model.relax, vp.eps, vp.c, out,
         )  # fmt: skip
     if model.global_damping:
@@ -226,13 +231,50 @@ def compute_forces(model, state, control=None, out: np.ndarray | None = None) ->
     return out
 
 
+def relax_scales(
+    x: np.ndarray,
+    anchors: np.ndarray,
+    previous: np.ndarray,
+    new: np.ndarray,
+    scale: np.ndarray,
+    creep: np.ndarray,
+    relax: np.ndarray,
+    eps: float,
+) -> np.ndarray:
+    """Relaxation-law factors after a direction update, (N,) float64.
+
+    A particle switching extend -> shorten (``previous & ~new``) gets
+    ``phi_creep(l) / phi_relax(l)`` at its current offset l (1 where phi_relax = 0),
+    so the virtual force is continuous; one switching to extending gets 1;
+    the others keep ``scale``.
+    """
+    out = np.where(new & ~previous, 1.0, scale)
+    sw = np.nonzero(previous & ~new)[0]
+    if len(sw):
+        d = x[sw] - anchors[sw]
+        ln = np.sqrt(np.einsum("ij,ij->i", d, d))
+        pc, _, _ = virtual_magnitude(ln, creep[0], creep[1], creep[2], eps)
+        pr, _, _ = virtual_magnitude(ln, relax[0], relax[1], relax[2], eps)
+        out[sw] = np.divide(pc, pr, out=np.ones_like(pc), where=pr > _TINY)
+    return out
+
+
 def update_directions(model, state) -> None:
-    """Update ``state.extending`` (N,) bool in place from the sign test (see virtual_directions)."""
-    if model.virtual is None:
+    """Update ``state.extending`` (and ``relax_scale``) in place from the sign test.
+
+    See :func:`virtual_directions` and :func:`relax_scales`
+    (the latter only with ``VirtualParams.continuous``).
+    """
+    vp = model.virtual
+    if vp is None:
         return
-    state.extending[:] = virtual_directions(
-        state.x, state.v, model.rest, model.anchor_velocity, state.extending
-    )
+    new = virtual_directions(state.x, state.v, model.rest, model.anchor_velocity, state.extending)
+    if vp.continuous:
+        state.relax_scale[:] = relax_scales(
+            state.x, model.rest, state.extending, new, state.relax_scale,
+            model.creep, model.relax, vp.eps,
+        )  # fmt: skip
+    state.extending[:] = new
 
 
 def residual(model, state, control=None, forces: np.ndarray | None = None) -> float:
@@ -277,7 +319,9 @@ def potential_energy(model, state, control=None) -> float:
         idx = model.free_index
         d = x[idx] - model.rest[idx]
         ln = np.sqrt(np.einsum("ij,ij->i", d, d))
-        h1, h2, h3 = _virtual_coeffs(state.extending[idx], model.creep, model.relax)
+        h1, h2, h3 = _virtual_coeffs(
+            state.extending[idx], state.relax_scale[idx], model.creep, model.relax
+        )
         U += float(np.sum(virtual_energy(ln, h1, h2, h3, vp.eps)))
     if model.gravity.any():
         U -= float(np.sum(model.mass * (x @ model.gravity)))
@@ -380,7 +424,9 @@ def force_jacobians(
         ln = np.sqrt(np.einsum("ij,ij->i", d, d))
         inv_l = np.divide(1.0, ln, out=np.zeros_like(ln), where=ln > _TINY)
         e = d * inv_l[:, None]
-        h1, h2, h3 = _virtual_coeffs(state.extending[idx], model.creep, model.relax)
+        h1, h2, h3 = _virtual_coeffs(
+            state.extending[idx], state.relax_scale[idx], model.creep, model.relax
+        )
         _, dphi, phi_l = virtual_magnitude(ln, h1, h2, h3, vp.eps)
         ee = e[:, :, None] * e[:, None, :]
         B = -((dphi - phi_l)[:, None, None] * ee + phi_l[:, None, None] * eye[None])

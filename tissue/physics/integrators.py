@@ -67,7 +67,7 @@ class Integrator:
         if not (dt > 0 and np.isfinite(dt)):
             raise ParameterError(f"dt: expected a finite time step > 0, got {dt!r}")
         t0 = state_in.t
-        if self._fast is not None:  # compiled backend (issue 5); 0 = not handled, use the reference
+        if self._fast is not None and self._fast_handles():  # compiled backend (issue 5)
             evals = self._fast.step(self, state_in, state_out, control, float(dt))
             if evals:
                 self.force_evaluations += evals
@@ -75,6 +75,18 @@ class Integrator:
         self._advance(state_in, state_out, control, float(dt))
         self._finish(state_out, t0, dt)
         return state_out
+
+    def _fast_handles(self) -> bool:
+        """Whether the compiled kernel implements this model's features.
+
+        The continuous virtual-spring switch (``VirtualParams.continuous``, the
+        per-particle ``State.relax_scale``) needs ``supports_relax_scale = True``
+        on the kernel; until then such models run on the NumPy reference.
+        """
+        vp = self.model.virtual
+        if vp is not None and vp.continuous:
+            return bool(getattr(self._fast, "supports_relax_scale", False))
+        return True
 
     def set_backend(self, backend: str = "auto") -> Integrator:
         """``"numpy"`` (reference), ``"numba"`` (compiled, tissue.physics.fast) or ``"auto"``
@@ -117,7 +129,6 @@ class ArticleExplicit(Integrator):
 
     def _advance(self, s, out, control, dt):
         a = self._accel(s, control)
-        np.copyto(out.extending, s.extending)
         out.x[:] = s.x + s.v * dt + (0.5 * dt * dt) * a
         out.v[:] = s.v + a * dt
 
@@ -130,7 +141,6 @@ class SymplecticEuler(Integrator):
 
     def _advance(self, s, out, control, dt):
         a = self._accel(s, control)
-        np.copyto(out.extending, s.extending)
         out.v[:] = s.v + a * dt
         out.x[:] = s.x + out.v * dt
 
@@ -151,10 +161,10 @@ class VelocityVerlet(Integrator):
         mid.x[:] = s.x + s.v * dt + (0.5 * dt * dt) * a0
         mid.v[:] = s.v + a0 * dt  # predicted velocity for velocity-dependent forces
         np.copyto(mid.extending, s.extending)
+        np.copyto(mid.relax_scale, s.relax_scale)
         mid.t = s.t + dt
         self.model.apply_fixed(mid)
         a1 = self._accel(mid, control)
-        np.copyto(out.extending, s.extending)
         out.v[:] = s.v + (0.5 * dt) * (a0 + a1)
         out.x[:] = mid.x
 
@@ -207,7 +217,6 @@ class ImplicitEuler(Integrator):
             if len(cd):
                 b_f = b_f - A[fd][:, cd] @ dv[cd]
             dv[fd] = self._solve(A_ff, b_f)
-        np.copyto(out.extending, s.extending)
         out.v[:] = (v0 + dv).reshape(-1, 3)
         out.x[:] = s.x + dt * out.v
 

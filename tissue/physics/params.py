@@ -34,6 +34,7 @@ __all__ = [
     "PhysicsParams",
     "VirtualParams",
     "default_families",
+    "experiment_config",
 ]
 
 #: spring families in build order
@@ -117,16 +118,30 @@ class VirtualParams:
     ``creep = (h1, h2, h3)`` while the spring extends (``(v - v_anchor).(x - anchor) > 0``)
     and ``relax`` while it shortens; damping force ``-c (v - v_anchor)``.
     Units: h1 force/length^2, h2 force/length, h3 force, eps length, c force*time/length.
+
+    continuous: at each extend -> shorten switch, scale the relaxation law by
+        ``s = phi_creep(l_s) / phi_relax(l_s)`` (kept until the next switch) so the
+        force is continuous (a Masing-type unloading curve from the turning point,
+        still reaching zero at rest). ``False`` is the article's plain switch: the
+        force then jumps at every reversal, and in a coupled lattice this relay
+        settles on a limit cycle (relax stiffer than creep: energy
+        ``oint (phi_r - phi_c) dl`` is gained per cycle) or chatters (relax
+        softer) instead of reaching equilibrium (measured on E2: no convergence
+        in 30 000 steps for any damping tried). With ``continuous`` the model
+        is passive when ``phi_relax / phi_creep`` does not decrease with l
+        (e.g. ``h1_r / h1_c >= h2_r / h2_c`` with h3 = 0).
+
     Defaults are ours: creep soft at small offsets and stiffening (large early
-    offset under a small force, flattening as it grows), relaxation stiffer (fast
-    first recovery, slowing near rest).
+    offset under a small force, flattening as it grows); relaxation with a
+    stronger quadratic term (fast first recovery, slowing near rest).
     """
 
     enabled: bool = True
     creep: tuple[float, float, float] = (1.0, 0.5, 0.0)
-    relax: tuple[float, float, float] = (2.0, 2.0, 0.05)
+    relax: tuple[float, float, float] = (3.0, 1.0, 0.0)
     c: float = 1.0
     eps: float = 0.05
+    continuous: bool = True
 
     @property
     def active(self) -> bool:
@@ -257,3 +272,28 @@ class PhysicsParams:
         params = cls(families=fams, virtual=virtual, **table)
         params.validate()
         return params
+
+
+def experiment_config(path, options: Mapping[str, Any] | None = None) -> dict:
+    """Read an experiment scene file (plain TOML) and apply run options.
+
+    path: the ``tissue/scenes/experiments/eN.toml`` file. ``options`` override
+    keys of its ``[run]`` table by name (``run(dt=0.01)``); an unknown name
+    raises ParameterError listing the accepted ones. Returns the whole table.
+    """
+    import tomllib
+    from pathlib import Path
+
+    p = Path(path)
+    try:
+        cfg = tomllib.loads(p.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ParameterError(f"{p}: cannot read the experiment scene: {exc}") from exc
+    run = cfg.setdefault("run", {})
+    for key, value in (options or {}).items():
+        if key not in run:
+            raise ParameterError(
+                f"{p.name}: unknown option {key!r}; expected one of {sorted(run)} (the [run] table)"
+            )
+        run[key] = value
+    return cfg

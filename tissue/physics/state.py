@@ -3,9 +3,11 @@
 State
     x (N, 3) float64 positions (length), v (N, 3) float64 velocities
     (length/time), extending (N,) bool: the virtual springs' direction flags
-    (True = extending, creep law; False = shortening, relaxation law), t the
-    time (float). Integrators read one State and write another (two buffers,
-    swapped by the caller).
+    (True = extending, creep law; False = shortening, relaxation law),
+    relax_scale (N,) float64: the factor on the relaxation law set at the
+    last extend -> shorten switch (1 when not used), t the time (float).
+    Integrators read one State and write another (two buffers, swapped by the
+    caller).
 
 Control
     forces (N, 3) float64 constant external forces (force units) or None, and an
@@ -29,13 +31,19 @@ class State:
 
     x: (N, 3) float64 positions; v: (N, 3) float64 velocities;
     extending: (N,) bool (True = the virtual spring extends -> creep law);
-    t: time (float).
+    relax_scale: (N,) float64 factor on the relaxation law (see
+    VirtualParams.continuous), ones by default; t: time (float).
     """
 
     x: np.ndarray
     v: np.ndarray
     extending: np.ndarray
+    relax_scale: np.ndarray | None = None
     t: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.relax_scale is None:
+            self.relax_scale = np.ones(len(self.x))
 
     @classmethod
     def at_rest(cls, positions: np.ndarray) -> State:
@@ -50,13 +58,14 @@ class State:
 
     def copy(self) -> State:
         """Deep copy (new arrays)."""
-        return State(self.x.copy(), self.v.copy(), self.extending.copy(), self.t)
+        return State(self.x.copy(), self.v.copy(), self.extending.copy(), self.relax_scale.copy(), self.t)
 
     def copy_from(self, other: State) -> State:
         """Copy ``other``'s values into this state's arrays (no allocation); returns self."""
         np.copyto(self.x, other.x)
         np.copyto(self.v, other.v)
         np.copyto(self.extending, other.extending)
+        np.copyto(self.relax_scale, other.relax_scale)
         self.t = other.t
         return self
 

@@ -1,0 +1,652 @@
+"""Load test: many viewer clients plus REST polling against a real ``tissue serve``.
+
+``tissue load [--minutes 5] [--clients 10] [--rest-hz 20] [--scene heart] [--json FILE]``
+
+Starts ``tissue serve --headless`` as a child process on free 127.0.0.1 ports
+(so the resident memory measured is the server's alone), then, from this
+process, for the whole run:
+
+- ``--clients`` websocket viewer clients: each speaks viser's protocol as far as
+  a browser must to count as connected (the ``viser-v<version>`` subprotocol
+  and one camera message), then reads every message the server streams and
+  counts messages and bytes. Client 0 also decodes every message (viser's
+  hybrid wire format: zstd-compressed msgpack + raw arrays), counts the mesh
+  vertex updates it received and checks that every number in them is finite.
+- one REST poller: ``GET /api/state`` at ``--rest-hz`` (latency, status,
+  finite positions) and ``GET /api/health`` once a second (the server's own
+  frame rate: its simulation loop's achieved frames per second).
+- the server's resident set size (RSS, MiB) every ``--sample`` seconds.
+
+The JSON report (``--json FILE``; a summary goes to stdout) holds RSS over
+time, frame rates, REST latency, errors, and the verdict (``passed``): no
+errors, no client disconnected, no stall (a REST answer and a websocket
+message at least every ``STALL_LIMIT_S``), RSS growth after warm-up below
+``--max-growth-mb``, and the median server frame rate at least
+``FPS_HELD_FRACTION`` of its target. Exit status 0 when passed, 1 when not,
+2 for bad options.
+
+The building blocks (:class:`ServerProcess`, :class:`ViewerClient`,
+:func:`decode_frame`, :func:`count_nonfinite`) are shared with ``tissue soak``
+(:mod:`app.soak`) and the reliability tests. Only 127.0.0.1 is ever used.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tissue.errors import ParameterError
+
+LOCALHOST = "127.0.0.1"
+MESH_NAME = "/tissue/surface"
+STALL_LIMIT_S = 2.0
+FPS_HELD_FRACTION = 0.8
+START_TIMEOUT_S = 90.0
+
+
+# ----------------------------------------------------------------------- viser wire format
+def viser_subprotocol() -> str:
+    """The websocket subprotocol a viser client of this server's version offers."""
+    import viser
+
+    return f"viser-v{viser.__version__}"
+
+
+def encode_client_message(message: Any) -> bytes:
+    """A client -> server viser message (a ``viser._messages.Message``) as plain msgpack."""
+    import msgspec
+
+    return msgspec.msgpack.encode(message.as_serializable_dict())
+
+
+def camera_message(position=(0.0, 0.0, 150.0), look_at=(0.0, 0.0, 0.0)) -> bytes:
+    """The camera report a browser sends first; viser counts a client as connected after it."""
+    from viser import _messages as vm
+
+    msg = vm.ViewerCameraMessage(
+        wxyz=(1.0, 0.0, 0.0, 0.0), position=tuple(map(float, position)), fov=0.9, near=0.01,
+        far=10_000.0, image_height=480, image_width=640, look_at=tuple(map(float, look_at)),
+        up_direction=(0.0, 1.0, 0.0))
+    return encode_client_message(msg)
+
+
+def drag_message(phase: str, hit, pointer, name: str = MESH_NAME) -> bytes:
+    """A left-button drag message on scene node ``name``, as a browser sends it.
+
+    phase "start" | "update" | "end"; hit (3,) world point on the surface
+    (viser's ``start_position``), pointer (3,) the pointer on the drag plane
+    (``end_position``), data units (mm for the sample)."""
+    from viser import _messages as vm
+
+    msg = vm.SceneNodeDragMessage(
+        phase=phase, name=name, instance_index=None,
+        start_position=tuple(float(x) for x in np.asarray(hit).reshape(3)),
+        start_screen_pos=(0.0, 0.0),
+        end_position=tuple(float(x) for x in np.asarray(pointer).reshape(3)),
+        end_screen_pos=(0.0, 0.0), button="left", modifier=None)
+    return encode_client_message(msg)
+
+
+def decode_frame(raw: bytes) -> tuple[list[dict], list[memoryview]]:
+    """Split one server -> client websocket frame into (messages, binary buffers).
+
+    Layout (viser 1.1.1): [8 B msgpack length][8 B compressed length][zstd
+    msgpack {"messages", "binaryBufferLengths", ...}][each buffer 8-byte
+    aligned]. Arrays inside messages are placeholders ``{"__binary_index": i,
+    "dtype": "<f4"}`` pointing into the buffers."""
+    import msgspec
+    import zstandard
+
+    inner_len = int.from_bytes(raw[0:8], "little")
+    clen = int.from_bytes(raw[8:16], "little")
+    inner = msgspec.msgpack.decode(
+        zstandard.ZstdDecompressor().decompress(raw[16:16 + clen], max_output_size=inner_len))
+    off = 16 + clen
+    view = memoryview(raw)
+    bufs = []
+    for n in inner.get("binaryBufferLengths", ()):
+        off += (8 - off % 8) % 8
+        bufs.append(view[off:off + n])
+        off += n
+    return list(inner.get("messages", ())), bufs
+
+
+def count_nonfinite(obj: Any, buffers: Sequence[memoryview]) -> int:
+    """Number of NaN / inf values in a decoded message (numbers and float arrays)."""
+    if isinstance(obj, float):
+        return 0 if math.isfinite(obj) else 1
+    if isinstance(obj, dict):
+        if "__binary_index" in obj:
+            dtype = np.dtype(obj.get("dtype", "u1"))
+            if dtype.kind != "f":
+                return 0
+            arr = np.frombuffer(buffers[int(obj["__binary_index"])], dtype=dtype)
+            return int(arr.size - np.count_nonzero(np.isfinite(arr)))
+        return sum(count_nonfinite(v, buffers) for v in obj.values())
+    if isinstance(obj, list | tuple):
+        return sum(count_nonfinite(v, buffers) for v in obj)
+    return 0
+
+
+# ----------------------------------------------------------------------- viewer client
+class ViewerClient:
+    """One websocket viewer client (no rendering): connects, reads and counts.
+
+    ``decode=True`` decodes every frame: ``mesh_updates`` counts vertex updates
+    of :data:`MESH_NAME`, ``nonfinite`` counts NaN / inf numbers received,
+    ``types`` counts message types. ``gaps_max_s`` is the longest wait between
+    two frames once streaming started."""
+
+    def __init__(self, url: str, *, decode: bool = False, name: str = "client") -> None:
+        self.url = url.replace("http://", "ws://").replace("https://", "wss://")
+        self.decode = decode
+        self.name = name
+        self.ws: Any = None
+        self.messages = 0
+        self.bytes = 0
+        self.mesh_updates = 0
+        self.nonfinite = 0
+        self.types: dict[str, int] = {}
+        self.theme: dict | None = None
+        self.errors: list[str] = []
+        self.closed_by_server = False
+        self.gap_max_s = 0.0
+        self._last = 0.0
+        self._task: asyncio.Task | None = None
+
+    async def connect(self, timeout: float = 15.0, origin: str | None = None) -> None:
+        import websockets
+
+        headers = {"Origin": origin} if origin else None
+        self.ws = await asyncio.wait_for(websockets.connect(
+            self.url, subprotocols=[viser_subprotocol()], max_size=None, open_timeout=timeout,
+            additional_headers=headers, ping_interval=None), timeout)
+        await self.ws.send(camera_message())
+        self._last = time.perf_counter()
+        self._task = asyncio.ensure_future(self._read())
+
+    async def _read(self) -> None:
+        import websockets
+
+        try:
+            async for raw in self.ws:
+                now = time.perf_counter()
+                if self.messages:
+                    self.gap_max_s = max(self.gap_max_s, now - self._last)
+                self._last = now
+                self.messages += 1
+                self.bytes += len(raw)
+                if self.decode:
+                    self._inspect(raw)
+            self.closed_by_server = True
+        except websockets.ConnectionClosed:
+            self.closed_by_server = True
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - reported in the load report
+            self.errors.append(f"{self.name}: {type(exc).__name__}: {exc}")
+
+    def _inspect(self, raw: bytes) -> None:
+        try:
+            msgs, bufs = decode_frame(raw)
+        except Exception as exc:  # noqa: BLE001 - a frame we cannot decode is an error
+            self.errors.append(f"{self.name}: undecodable frame: {exc}")
+            return
+        for m in msgs:
+            typ = str(m.get("type"))
+            self.types[typ] = self.types.get(typ, 0) + 1
+            if typ == "SceneNodeUpdateMessage" and m.get("name") == MESH_NAME and \
+                    "vertices" in (m.get("updates") or {}):
+                self.mesh_updates += 1
+            elif typ == "ThemeConfigurationMessage":
+                self.theme = m
+            self.nonfinite += count_nonfinite(m, bufs)
+
+    async def send(self, data: bytes) -> None:
+        await self.ws.send(data)
+
+    async def drag(self, phase: str, hit, pointer) -> None:
+        await self.send(drag_message(phase, hit, pointer))
+
+    def stalled_for(self) -> float:
+        """Seconds since the last frame."""
+        return time.perf_counter() - self._last
+
+    async def close(self, abrupt: bool = False) -> None:
+        """Close politely, or ``abrupt=True``: drop the TCP connection without a close
+        frame (what a crashed or killed browser does)."""
+        if self.ws is None:
+            return
+        if abrupt:
+            self.ws.transport.abort()
+        else:
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(self.ws.close(), 5.0)
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await self._task
+        self.ws = None
+
+
+# ----------------------------------------------------------------------- server process
+def free_port() -> int:
+    """A 127.0.0.1 port that was free a moment ago (viser moves on to +1 when it is taken)."""
+    with contextlib.closing(socket.socket(socket.AF_INET, socket.SOCK_STREAM)) as s:
+        s.bind((LOCALHOST, 0))
+        return int(s.getsockname()[1])
+
+
+class ServerProcess:
+    """``tissue serve --headless`` in a child process on free 127.0.0.1 ports.
+
+    ``start()`` waits for both printed URLs; ``rss_mb()`` is the child's
+    resident set size (MiB); ``stop()`` sends SIGTERM (the documented way to
+    stop it) and returns the exit status. stderr goes to ``log_path`` (a temp
+    file by default); ``log()`` reads it."""
+
+    def __init__(self, scene: str = "heart", *, extra_args: Sequence[str] = (),
+                 env: dict | None = None, log_path: str | Path | None = None,
+                 host: str = LOCALHOST) -> None:
+        self.scene = scene
+        self.extra_args = list(extra_args)
+        self.env = env
+        self.host = host
+        self.log_path = Path(log_path) if log_path else Path(
+            tempfile.mkstemp(prefix="tissue-serve-", suffix=".log")[1])
+        self.proc: subprocess.Popen | None = None
+        self.viewer_url = ""
+        self.api_url = ""
+        self.stdout_lines: list[str] = []
+        self._ready = threading.Event()
+
+    def command(self) -> list[str]:
+        return [sys.executable, "-m", "app.cli", "serve", "--headless", "--scene", self.scene,
+                "--host", self.host, "--port", str(free_port()), "--api-port", str(free_port()),
+                *self.extra_args]
+
+    def start(self, timeout: float = START_TIMEOUT_S) -> ServerProcess:
+        env = dict(os.environ if self.env is None else self.env)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        self._log = open(self.log_path, "w", encoding="utf-8")  # noqa: SIM115 - closed in stop
+        self.proc = subprocess.Popen(self.command(), stdout=subprocess.PIPE, stderr=self._log,
+                                     stdin=subprocess.DEVNULL, text=True, env=env)
+        threading.Thread(target=self._read_stdout, daemon=True).start()
+        deadline = time.time() + timeout
+        while time.time() < deadline and not self._ready.is_set():
+            if self.proc.poll() is not None:
+                break
+            self._ready.wait(0.1)
+        if not self._ready.is_set():
+            code = self.proc.poll()
+            self.stop()
+            raise RuntimeError(f"tissue serve did not start (exit {code}): {self.log()[-2000:]}")
+        return self
+
+    def _read_stdout(self) -> None:
+        assert self.proc is not None and self.proc.stdout is not None
+        for line in self.proc.stdout:
+            line = line.rstrip("\n")
+            self.stdout_lines.append(line)
+            if line.startswith("viewer:"):
+                self.viewer_url = line.split(None, 1)[1].strip()
+            elif line.startswith("api:"):
+                self.api_url = line.split()[1].strip()
+            if self.viewer_url and self.api_url:
+                self._ready.set()
+
+    @property
+    def pid(self) -> int:
+        assert self.proc is not None
+        return self.proc.pid
+
+    def rss_mb(self) -> float:
+        import psutil
+
+        return psutil.Process(self.pid).memory_info().rss / 2**20
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self, timeout: float = 20.0) -> int | None:
+        if self.proc is None:
+            return None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(10)
+        with contextlib.suppress(Exception):
+            self._log.close()
+        return self.proc.returncode
+
+    def log(self) -> str:
+        try:
+            return self.log_path.read_text(encoding="utf-8", errors="replace")
+        except OSError:
+            return ""
+
+    def __enter__(self) -> ServerProcess:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+def log_problems(text: str) -> list[str]:
+    """Lines of a server log that report a problem (tracebacks, errors, warnings)."""
+    keys = ("Traceback", "ERROR", "Error", "WARNING", "Exception")
+    return [ln for ln in text.splitlines() if any(k in ln for k in keys)]
+
+
+# ----------------------------------------------------------------------- helpers
+def percentiles(values: Sequence[float]) -> dict[str, float]:
+    """median / p95 / max of a list (zeros when empty)."""
+    if not values:
+        return {"median": 0.0, "p95": 0.0, "max": 0.0, "n": 0}
+    a = np.asarray(values, dtype=float)
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)),
+            "max": float(a.max()), "n": int(a.size)}
+
+
+def rss_growth(samples: Sequence[tuple[float, float]], warmup_s: float) -> dict[str, float]:
+    """RSS growth after warm-up: median of the last quarter minus median of the first
+    quarter of the samples taken after ``warmup_s`` (MiB), and the least-squares slope
+    (MiB per minute) over the same samples."""
+    pts = [(t, m) for t, m in samples if t >= warmup_s] or list(samples)
+    if len(pts) < 2:
+        return {"growth_mb": 0.0, "slope_mb_per_min": 0.0}
+    q = max(1, len(pts) // 4)
+    first = statistics.median(m for _, m in pts[:q])
+    last = statistics.median(m for _, m in pts[-q:])
+    t = np.array([p[0] for p in pts])
+    m = np.array([p[1] for p in pts])
+    slope = float(np.polyfit(t, m, 1)[0] * 60.0) if np.ptp(t) > 0 else 0.0
+    return {"growth_mb": float(last - first), "slope_mb_per_min": slope}
+
+
+class RestPoller:
+    """``GET /api/state`` at ``hz`` and ``/api/health`` every second (httpx, async)."""
+
+    def __init__(self, api_url: str, hz: float, t0: float) -> None:
+        self.api_url = api_url.rstrip("/")
+        self.hz = hz
+        self.t0 = t0
+        self.latency_ms: list[float] = []
+        self.health_ms: list[float] = []
+        self.fps: list[tuple[float, float]] = []
+        self.target_fps = 0.0
+        self.ok = 0
+        self.errors: list[str] = []
+        self.nonfinite = 0
+        self.gap_max_s = 0.0
+        self._last_ok = time.perf_counter()
+        self.last_state: dict | None = None
+
+    def _gap(self) -> None:
+        now = time.perf_counter()
+        self.gap_max_s = max(self.gap_max_s, now - self._last_ok)
+        self._last_ok = now
+
+    async def run(self, stop: asyncio.Event) -> None:
+        import httpx
+
+        period = 1.0 / self.hz
+        next_t = time.perf_counter()
+        next_health = next_t
+        async with httpx.AsyncClient(base_url=self.api_url, timeout=10.0) as client:
+            while not stop.is_set():
+                now = time.perf_counter()
+                if now >= next_health:
+                    next_health += 1.0
+                    await self._health(client)
+                t = time.perf_counter()
+                try:
+                    r = await client.get("/api/state")
+                    ms = (time.perf_counter() - t) * 1e3
+                    if r.status_code != 200:
+                        self.errors.append(f"{self._t():.1f}s GET /api/state -> {r.status_code}")
+                    else:
+                        st = r.json()
+                        pos = np.asarray(st["positions"], dtype=float)
+                        self.nonfinite += int(pos.size - np.count_nonzero(np.isfinite(pos)))
+                        self.latency_ms.append(ms)
+                        self.ok += 1
+                        self.last_state = st
+                        self._gap()
+                except Exception as exc:  # noqa: BLE001 - counted as an error
+                    self.errors.append(f"{self._t():.1f}s GET /api/state: {type(exc).__name__}: "
+                                       f"{exc}")
+                next_t += period
+                delay = next_t - time.perf_counter()
+                if delay > 0:
+                    with contextlib.suppress(asyncio.TimeoutError):
+                        await asyncio.wait_for(stop.wait(), delay)
+                else:
+                    next_t = time.perf_counter()
+
+    async def _health(self, client: Any) -> None:
+        t = time.perf_counter()
+        try:
+            r = await client.get("/api/health")
+            self.health_ms.append((time.perf_counter() - t) * 1e3)
+            if r.status_code != 200:
+                self.errors.append(f"{self._t():.1f}s GET /api/health -> {r.status_code}")
+                return
+            h = r.json()
+            self.fps.append((round(self._t(), 2), float(h["fps"])))
+            self._gap()
+        except Exception as exc:  # noqa: BLE001 - counted as an error
+            self.errors.append(f"{self._t():.1f}s GET /api/health: {type(exc).__name__}: {exc}")
+
+    def _t(self) -> float:
+        return time.perf_counter() - self.t0
+
+
+async def sample_rss(server: ServerProcess, t0: float, every: float, out: list,
+                     stop: asyncio.Event) -> None:
+    """Append (seconds since t0, RSS MiB) every ``every`` seconds until ``stop``."""
+    while not stop.is_set():
+        with contextlib.suppress(Exception):
+            out.append((round(time.perf_counter() - t0, 2), round(server.rss_mb(), 2)))
+        with contextlib.suppress(asyncio.TimeoutError):
+            await asyncio.wait_for(stop.wait(), every)
+
+
+def _check_options(seconds: float, clients: int, rest_hz: float, sample_s: float) -> None:
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise ParameterError(f"duration {seconds!r} s: expected a positive number")
+    if not 1 <= clients <= 100:
+        raise ParameterError(f"--clients {clients}: expected 1..100")
+    if not (math.isfinite(rest_hz) and 0 < rest_hz <= 200):
+        raise ParameterError(f"--rest-hz {rest_hz}: expected 0 < rate <= 200")
+    if not (math.isfinite(sample_s) and 0.1 <= sample_s <= 600):
+        raise ParameterError(f"--sample {sample_s}: expected 0.1..600 s")
+
+
+# ----------------------------------------------------------------------- the load test
+async def _load(server: ServerProcess, seconds: float, n_clients: int, rest_hz: float,
+                sample_s: float) -> dict:
+    t0 = time.perf_counter()
+    stop = asyncio.Event()
+    rss: list[tuple[float, float]] = []
+    clients = [ViewerClient(server.viewer_url, decode=(i == 0), name=f"client-{i}")
+               for i in range(n_clients)]
+    errors: list[str] = []
+    for c in clients:
+        try:
+            await c.connect()
+        except Exception as exc:  # noqa: BLE001 - reported
+            errors.append(f"{c.name}: could not connect: {type(exc).__name__}: {exc}")
+    poller = RestPoller(server.api_url, rest_hz, t0)
+    tasks = [asyncio.ensure_future(poller.run(stop)),
+             asyncio.ensure_future(sample_rss(server, t0, sample_s, rss, stop))]
+    stall_s = 0.0
+    end = t0 + seconds
+    while time.perf_counter() < end:
+        await asyncio.sleep(min(0.5, max(0.0, end - time.perf_counter())))
+        live = [c for c in clients if c.ws is not None and not c.closed_by_server]
+        if live:
+            stall_s = max(stall_s, min(c.stalled_for() for c in live))
+        if not server.alive():
+            errors.append(f"{time.perf_counter() - t0:.1f}s: the server process exited")
+            break
+    stop.set()
+    await asyncio.gather(*tasks, return_exceptions=True)
+    elapsed = time.perf_counter() - t0
+    per_client = []
+    for c in clients:
+        per_client.append({
+            "name": c.name, "messages": c.messages, "bytes": c.bytes,
+            "messages_per_s": c.messages / elapsed, "mib_per_s": c.bytes / elapsed / 2**20,
+            "max_gap_s": c.gap_max_s, "disconnected": c.closed_by_server})
+        errors.extend(c.errors)
+    c0 = clients[0]
+    for c in clients:
+        await c.close()
+    return {"elapsed_s": elapsed, "rss": rss, "clients": per_client, "poller": poller,
+            "errors": errors, "stall_s": stall_s, "mesh_updates": c0.mesh_updates,
+            "nonfinite_ws": c0.nonfinite, "message_types": c0.types}
+
+
+def run_load(seconds: float = 300.0, clients: int = 10, rest_hz: float = 20.0,
+             scene: str = "heart", sample_s: float = 5.0, warmup_s: float | None = None,
+             max_growth_mb: float = 50.0) -> dict:
+    """Run the load test against a fresh ``tissue serve`` child process; returns the report.
+
+    seconds: duration; clients: websocket viewer clients; rest_hz: ``/api/state`` polls
+    per second; sample_s: RSS sampling period (s); warmup_s: samples before this are
+    left out of the growth figure (default: 20 % of the run, at most 60 s);
+    max_growth_mb: RSS growth (MiB) after warm-up that still passes."""
+    _check_options(seconds, clients, rest_hz, sample_s)
+    warm = min(60.0, 0.2 * seconds) if warmup_s is None else float(warmup_s)
+    server = ServerProcess(scene)
+    server.start()
+    try:
+        rss_start = server.rss_mb()
+        res = asyncio.run(_load(server, seconds, clients, rest_hz, sample_s))
+        rss_end = server.rss_mb() if server.alive() else None
+    finally:
+        code = server.stop()
+    problems = log_problems(server.log())
+    poller: RestPoller = res["poller"]
+    elapsed = res["elapsed_s"]
+    fps_vals = [f for _, f in poller.fps[2:]] or [f for _, f in poller.fps]
+    target = 60.0
+    growth = rss_growth(res["rss"], warm)
+    client_rates = [c["messages_per_s"] for c in res["clients"]]
+    errors = res["errors"] + poller.errors + [f"server log: {ln}" for ln in problems[:50]]
+    report = {
+        "command": "load",
+        "scene": scene,
+        "duration_s": round(elapsed, 2),
+        "clients": clients,
+        "rest_hz": rest_hz,
+        "server_pid_exit_code": code,
+        "rss_mb": {"start": round(rss_start, 2), "end": None if rss_end is None else round(rss_end, 2),
+                   "max": max((m for _, m in res["rss"]), default=rss_start),
+                   "warmup_s": warm, **growth, "samples": res["rss"]},
+        "server_fps": {**percentiles(fps_vals), "min": min(fps_vals, default=0.0),
+                       "target": target, "samples": poller.fps},
+        "viewer": {
+            "mesh_updates_per_s_client0": res["mesh_updates"] / elapsed,
+            "messages_per_s": percentiles(client_rates),
+            "mib_per_s_total": sum(c["mib_per_s"] for c in res["clients"]),
+            "max_gap_s": max((c["max_gap_s"] for c in res["clients"]), default=0.0),
+            "disconnected": sum(c["disconnected"] for c in res["clients"]),
+            "nonfinite_values_client0": res["nonfinite_ws"],
+            "message_types_client0": res["message_types"],
+            "per_client": res["clients"],
+        },
+        "rest": {"requests_ok": poller.ok, "achieved_hz": poller.ok / elapsed,
+                 "latency_ms": percentiles(poller.latency_ms),
+                 "health_latency_ms": percentiles(poller.health_ms),
+                 "max_gap_s": poller.gap_max_s, "nonfinite_values": poller.nonfinite},
+        "errors": errors[:200],
+        "error_count": len(errors),
+    }
+    checks = {
+        "no_errors": not errors,
+        "no_disconnects": report["viewer"]["disconnected"] == 0,
+        "no_stall": max(poller.gap_max_s, report["viewer"]["max_gap_s"], res["stall_s"])
+        < STALL_LIMIT_S,
+        "finite": res["nonfinite_ws"] == 0 and poller.nonfinite == 0,
+        "memory_bounded": growth["growth_mb"] < max_growth_mb,
+        "frame_rate_held": report["server_fps"]["median"] >= FPS_HELD_FRACTION * target,
+        "rest_rate_held": poller.ok / elapsed >= 0.8 * rest_hz,
+    }
+    report["checks"] = checks
+    report["passed"] = all(checks.values())
+    return report
+
+
+def write_report(report: dict, json_path: str | None) -> None:
+    """Write the report as JSON to ``json_path`` (``-`` or None: stdout)."""
+    text = json.dumps(report, indent=2, allow_nan=False)
+    if json_path and json_path != "-":
+        _check_json_path(json_path)
+        Path(json_path).expanduser().write_text(text + "\n", encoding="utf-8")
+    else:
+        sys.stdout.write(text + "\n")
+
+
+def _check_json_path(json_path: str | None) -> None:
+    if json_path and json_path != "-":
+        parent = Path(json_path).expanduser().resolve().parent
+        if not parent.is_dir():
+            raise ParameterError(f"--json {json_path}: directory {parent} does not exist")
+
+
+def main(minutes: float = 5.0, clients: int = 10, rest_hz: float = 20.0, scene: str = "heart",
+         json_path: str | None = None, sample_s: float = 5.0, seconds: float | None = None,
+         max_growth_mb: float = 50.0) -> int:
+    """``tissue load``: run, write the JSON, print a summary; 0 when every check passed."""
+    duration = float(seconds) if seconds is not None else float(minutes) * 60.0
+    _check_options(duration, clients, rest_hz, sample_s)
+    _check_json_path(json_path)
+    from tissue.scene import resolve_scene
+
+    resolve_scene(scene)  # a bad scene is a user error before anything starts
+    report = run_load(duration, clients, rest_hz, scene, sample_s, max_growth_mb=max_growth_mb)
+    if json_path:
+        write_report(report, json_path)
+    out = sys.stderr if not json_path or json_path == "-" else sys.stdout
+    r, f, v = report["rss_mb"], report["server_fps"], report["viewer"]
+    print(f"load: {clients} clients + REST {rest_hz:g} Hz for {report['duration_s']:.0f} s "
+          f"({scene})", file=out)
+    print(f"  RSS MiB start {r['start']:.1f} end {r['end'] or 0:.1f} max {r['max']:.1f} "
+          f"growth after warm-up {r['growth_mb']:+.1f} ({r['slope_mb_per_min']:+.2f}/min)",
+          file=out)
+    print(f"  server fps median {f['median']:.1f} min {f['min']:.1f} (target {f['target']:.0f}); "
+          f"client 0 mesh updates {v['mesh_updates_per_s_client0']:.1f}/s; "
+          f"{v['mib_per_s_total']:.1f} MiB/s to all clients", file=out)
+    rest = report["rest"]
+    print(f"  REST {rest['achieved_hz']:.1f} Hz, latency median "
+          f"{rest['latency_ms']['median']:.1f} ms p95 {rest['latency_ms']['p95']:.1f} ms max "
+          f"{rest['latency_ms']['max']:.1f} ms", file=out)
+    print(f"  errors {report['error_count']}, checks {report['checks']}, "
+          f"{'PASSED' if report['passed'] else 'FAILED'}", file=out)
+    return 0 if report["passed"] else 1
+
+
+__all__ = ["ServerProcess", "ViewerClient", "RestPoller", "decode_frame", "count_nonfinite",
+           "drag_message", "camera_message", "run_load", "main", "free_port", "rss_growth",
+           "log_problems", "percentiles", "write_report"]

@@ -1,0 +1,268 @@
+"""The compiled (numba) backend equals the NumPy reference (tissue.physics.fast).
+
+Every law, the virtual springs' creep / relaxation branches (and the h3 ramp
+near l = 0), spring / virtual / global damping, gravity, fixed particles with
+a moving rest lattice, several simultaneous drags (clamped and not), external
+forces, and every integrator. Tolerance: 1e-12 relative to the largest value
+(the kernels sum in another order, so bitwise equality is not expected);
+implicit Euler 1e-10 (both solve the same system by CG to rtol 1e-13).
+"""
+
+import numpy as np
+import pytest
+
+from tissue.errors import ParameterError
+from tissue.physics import fast
+from tissue.physics.forces import compute_forces
+from tissue.physics.integrators import make_integrator
+from tissue.physics.laws import LinearLaw
+from tissue.physics.model import build_model
+from tissue.physics.params import FamilyParams, PhysicsParams, VirtualParams
+from tissue.physics.stability import SimulationDiverged
+from tissue.physics.state import Control, DragForce
+
+pytestmark = pytest.mark.skipif(not fast.NUMBA_AVAILABLE, reason="numba not importable")
+
+LAWS = ("linear", "dynamic", "exponential")
+SCHEMES = ("explicit", "symplectic", "verlet", "implicit")
+
+
+def rel(a, b):
+    scale = max(np.abs(a).max(), np.abs(b).max(), 1e-300)
+    return float(np.abs(a - b).max() / scale)
+
+
+def random_model(law, seed=0, shape=(7, 6), fixed="corners", virtual=True, damping=True,
+                 gravity=(0.0, 0.0, -2.0), eps=0.3):
+    rng = np.random.default_rng(seed)
+    P, Q = shape
+    g = np.stack(np.meshgrid(np.arange(P) * 1.0, np.arange(Q) * 0.8, indexing="ij"), -1)
+    lat = np.concatenate([g + 0.05 * rng.standard_normal((P, Q, 2)),
+                          0.2 * rng.standard_normal((P, Q, 1))], -1)
+    h = {"linear": 0.0, "dynamic": 3.0, "exponential": 0.8}[law]
+    c = 0.3 if damping else 0.0
+    fams = {name: FamilyParams(k=k, c=c * k / 10, law=law, h=h)
+            for name, k in (("structural", 10.0), ("shear", 5.0), ("bending", 2.0),
+                            ("reinforcing", 3.0))}
+    vp = VirtualParams(enabled=virtual, creep=(1.0, 0.5, 0.3), relax=(2.0, 2.0, 0.05),
+                       c=0.7 if damping else 0.0, eps=eps)
+    params = PhysicsParams(families=fams, virtual=vp, mass=rng.uniform(0.5, 2.0, (P, Q)),
+                           fixed=fixed, global_damping=0.3 if damping else 0.0, gravity=gravity)
+    model = build_model(lat, params)
+    for name, sl in model.families.items():  # per-spring stiffness (regions)
+        model.set_family_values(name, k=model.springs.k[sl] * rng.uniform(0.5, 1.5, sl.stop - sl.start))
+    # a moving rest lattice: anchors and fixed particles have a velocity
+    model.set_rest(lat + 0.01 * rng.standard_normal(lat.shape), dt=0.01)
+    return model
+
+
+def random_state(model, seed=1, scale=0.3):
+    rng = np.random.default_rng(seed)
+    s = model.initial_state()
+    s.x += scale * rng.standard_normal(s.x.shape)
+    s.v = rng.standard_normal(s.x.shape)
+    s.extending = rng.random(model.n) < 0.5
+    model.apply_fixed(s)
+    return s
+
+
+def drags_for(model, state):
+    x = state.x
+    free = model.free
+    d1 = DragForce.grab(x, x[model.n // 3], 1.5, target=x[model.n // 3] + 2.0, stiffness=30.0,
+                        damping=0.5, max_force=5.0, free=free)  # clamped
+    d2 = DragForce.grab(x, x[2 * model.n // 3], 1.2, target=x[2 * model.n // 3] - 0.01,
+                        stiffness=20.0, damping=0.0, max_force=1e3, free=free)  # not clamped
+    return d1, d2
+
+
+def full_control(model, state, seed=2):
+    rng = np.random.default_rng(seed)
+    d1, d2 = drags_for(model, state)
+    return Control(forces=rng.standard_normal((model.n, 3)), drag=d1, drags=(d2,))
+
+
+@pytest.mark.parametrize("law", LAWS)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_forces_equal_reference(law, seed):
+    model = random_model(law, seed)
+    state = random_state(model, seed + 10)
+    control = full_control(model, state, seed + 20)
+    ref = compute_forces(model, state, control)
+    got = fast.compute_forces(model, state, control)
+    assert np.isfinite(ref).all()
+    assert rel(got, ref) < 1e-12
+
+
+@pytest.mark.parametrize("law", LAWS)
+@pytest.mark.parametrize("scheme", SCHEMES)
+def test_step_equal_reference(law, scheme):
+    model = random_model(law, 3)
+    state = random_state(model, 4)
+    control = full_control(model, state)
+    opts = {"cg_rtol": 1e-13} if scheme == "implicit" else {}
+    ref = make_integrator(scheme, model, backend="numpy", **opts)
+    got = make_integrator(scheme, model, backend="numba", **opts)
+    assert ref.backend == "numpy" and got.backend == "numba"
+    a, b = state.copy(), state.copy()
+    ref.step(state, a, control, 5e-3)
+    got.step(state, b, control, 5e-3)
+    tol = 1e-10 if scheme == "implicit" else 1e-12
+    assert rel(b.x, a.x) < tol and rel(b.v, a.v) < tol
+    assert np.array_equal(a.extending, b.extending)
+    assert a.t == b.t == pytest.approx(5e-3)
+    assert got.force_evaluations == ref.force_evaluations
+
+
+@pytest.mark.parametrize("scheme", SCHEMES)
+def test_trajectory_equal_reference(scheme):
+    """50 steps of a loaded, dragged model: the two backends stay together."""
+    model = random_model("dynamic", 5)
+    state = random_state(model, 6, scale=0.1)
+    control = full_control(model, state)
+    opts = {"cg_rtol": 1e-13} if scheme == "implicit" else {}
+    outs = []
+    for backend in ("numpy", "numba"):
+        integ = make_integrator(scheme, model, backend=backend, **opts)
+        a, b = state.copy(), state.copy()
+        for _ in range(50):
+            integ.step(a, b, control, 2e-3)
+            a, b = b, a
+        outs.append(a)
+    assert rel(outs[1].x, outs[0].x) < 1e-10
+    assert rel(outs[1].v, outs[0].v) < 1e-9
+    assert np.array_equal(outs[0].extending, outs[1].extending)
+
+
+@pytest.mark.parametrize("virtual,damping", [(True, True), (True, False), (False, True), (False, False)])
+def test_virtual_and_damping_switches(virtual, damping):
+    model = random_model("linear", 7, virtual=virtual, damping=damping, gravity=(0, 0, 0))
+    state = random_state(model, 8)
+    for control in (None, Control()):
+        assert rel(fast.compute_forces(model, state, control), compute_forces(model, state, control)) < 1e-12
+
+
+def test_creep_relax_branches_and_ramp():
+    """Particles inside the h3 ramp (l < eps), on their anchor (l = 0), extending and shortening."""
+    model = random_model("linear", 9, eps=0.5)
+    state = model.initial_state()
+    rng = np.random.default_rng(0)
+    free = model.free_index
+    offs = rng.standard_normal((len(free), 3))
+    offs /= np.linalg.norm(offs, axis=1)[:, None]
+    radii = np.linspace(0.0, 1.0, len(free))  # 0 (on the anchor) .. beyond eps
+    state.x[free] = model.rest[free] + radii[:, None] * offs
+    state.v[free] = np.where(rng.random(len(free))[:, None] < 0.5, 1.0, -1.0) * offs  # out / in
+    model.apply_fixed(state)
+    for flag in (True, False):
+        state.extending[:] = flag
+        assert rel(fast.compute_forces(model, state), compute_forces(model, state)) < 1e-12
+    for backend in ("numpy", "numba"):
+        integ = make_integrator("symplectic", model, backend=backend)
+        out = state.copy()
+        integ.step(state, out, None, 1e-3)
+        if backend == "numpy":
+            ref = out
+    assert np.array_equal(out.extending, ref.extending)
+    sd = np.einsum("ij,ij->i", ref.v[free] - model.anchor_velocity[free], ref.x[free] - model.rest[free])
+    assert np.array_equal(ref.extending[free][sd != 0], sd[sd != 0] > 0)
+    assert ref.extending[free].any() and not ref.extending[free].all()
+
+
+@pytest.mark.parametrize("fixed", ["corners", "border", "none", [0, 5, 17]])
+def test_fixed_particles(fixed):
+    model = random_model("dynamic", 11, fixed=fixed)
+    state = random_state(model, 12)
+    control = full_control(model, state)
+    for scheme in SCHEMES:
+        integ = make_integrator(scheme, model, backend="numba")
+        out = state.copy()
+        integ.step(state, out, control, 1e-3)
+        f = model.fixed
+        assert np.array_equal(out.x[f], model.rest[f])
+        assert np.array_equal(out.v[f], model.anchor_velocity[f])
+    assert rel(fast.compute_forces(model, state, control), compute_forces(model, state, control)) < 1e-12
+
+
+def test_multiple_drags_sum():
+    model = random_model("linear", 13)
+    state = random_state(model, 14)
+    d1, d2 = drags_for(model, state)
+    both = compute_forces(model, state, Control(drags=(d1, d2)))
+    separate = compute_forces(model, state, Control(drag=d1)) + compute_forces(model, state, Control(drag=d2))
+    none = compute_forces(model, state, None)
+    np.testing.assert_allclose(both - none, (separate - 2 * none), atol=1e-12 * np.abs(both).max())
+    assert rel(fast.compute_forces(model, state, Control(drags=(d1, d2))), both) < 1e-12
+    assert rel(fast.compute_forces(model, state, Control(drag=d2, drags=(d1,))), both) < 1e-12
+
+
+def test_coincident_particles_no_nan():
+    """Zero-length springs (two particles on top of each other) give no force and no NaN."""
+    model = random_model("exponential", 15)
+    state = random_state(model, 16)
+    state.x[8] = state.x[9]
+    state.x[model.free_index[3]] = model.rest[model.free_index[3]]  # virtual spring at l = 0
+    ref = compute_forces(model, state)
+    got = fast.compute_forces(model, state)
+    assert np.isfinite(got).all()
+    assert rel(got, ref) < 1e-12
+
+
+def test_parallel_kernel_equals_serial():
+    model = random_model("dynamic", 17, shape=(12, 12))
+    state = random_state(model, 18)
+    control = full_control(model, state)
+    ser = fast.FastKernel(model, parallel=False)
+    par = fast.FastKernel(model, parallel=True)
+    assert rel(par.forces(state, control), ser.forces(state, control)) < 1e-12
+    a, b = state.copy(), state.copy()
+    ser.step("verlet", state, a, control, 1e-3)
+    par.step("verlet", state, b, control, 1e-3)
+    assert rel(a.x, b.x) < 1e-12 and rel(a.v, b.v) < 1e-12
+    # the private buffers are re-zeroed: a second call gives the same forces
+    assert rel(par.forces(state, control), ser.forces(state, control)) < 1e-12
+
+
+def test_divergence_raises_like_reference():
+    model = random_model("linear", 19, damping=False)
+    state = random_state(model, 20)
+    state.x[model.free_index[0]] = np.inf
+    for backend in ("numpy", "numba"):
+        integ = make_integrator("explicit", model, backend=backend)
+        out = state.copy()
+        with pytest.raises(SimulationDiverged, match="non-finite"), np.errstate(invalid="ignore"):
+            integ.step(state, out, None, 1e-3)
+
+
+def test_custom_law_falls_back_to_numpy():
+    class Soft(LinearLaw):
+        name = "soft"
+        code = -1
+
+    model = random_model("linear", 21)
+    params = model.params
+    params.families["bending"] = FamilyParams(k=2.0, law=Soft())
+    custom = build_model(model.lattice(model.rest), params)
+    assert make_integrator("symplectic", custom, backend="auto").backend == "numpy"
+    with pytest.raises(ParameterError, match="custom"):
+        make_integrator("symplectic", custom, backend="numba")
+    state = random_state(custom, 22)
+    assert rel(fast.compute_forces(custom, state), compute_forces(custom, state)) < 1e-12
+
+
+def test_backend_names():
+    model = random_model("linear", 23)
+    assert make_integrator("explicit", model).backend == "numba"  # auto
+    assert make_integrator("explicit", model, backend="numpy")._fast is None
+    with pytest.raises(ParameterError, match="backend"):
+        make_integrator("explicit", model, backend="cuda")
+    assert fast.resolve_backend("auto") == "numba"
+
+
+def test_direct_solver_uses_reference():
+    model = random_model("linear", 24)
+    state = random_state(model, 25)
+    a, b = state.copy(), state.copy()
+    make_integrator("implicit", model, backend="numpy", solver="direct").step(state, a, None, 1e-2)
+    make_integrator("implicit", model, backend="numba", solver="direct").step(state, b, None, 1e-2)
+    assert np.array_equal(a.x, b.x)

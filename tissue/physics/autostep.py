@@ -1,0 +1,452 @@
+"""Automatic step choice: an accuracy (or a tolerance) -> integrator, dt, substeps (issue 5).
+
+The user asks for ``accuracy = "fast" | "balanced" | "accurate"`` (relative
+position-error tolerances :data:`ACCURACY_TOLERANCES`) or a tolerance; the
+simulation must advance ``frame_dt`` of model time per display frame (real
+time), so ``dt = frame_dt / substeps``. :func:`choose_step` picks the cheapest
+``(integrator, substeps)`` whose error meets the tolerance:
+
+1. Stability: ``lambda_K = lambda_max(M^-1 K)`` (power iteration, see
+   tissue.physics.stability) and ``lambda_C`` (Gershgorin bound of
+   ``M^-1 C``, the damping). The leapfrog-type schemes (symplectic Euler,
+   velocity Verlet) are linearly stable for the worst mode while
+   ``lambda_K dt^2 + 2 lambda_C dt < 4``, i.e.
+
+       dt < dt_crit = (sqrt(lambda_C^2 + 4 lambda_K) - lambda_C) / lambda_K
+
+   (``= 2 / sqrt(lambda_K)`` undamped). They are only tried with
+   ``dt <= STABILITY_SAFETY * dt_crit``. Implicit Euler is unconditionally
+   stable. The article's explicit scheme is never chosen automatically: its
+   undamped modes grow at every dt (see stability.py), so it is never the
+   cheapest SAFE choice; use ``accuracy = "manual"`` for it.
+2. Error: measured, on this model, by a short pilot ("the measured front"):
+   a step probe load on the free particle nearest the lattice centre, from
+   rest, over :data:`PILOT_FRAMES` frames; the error of a setting is
+   ``max_i |x_i - x_ref,i| / max_i |x_ref,i - x_0,i|`` at the end, against a
+   velocity-Verlet reference refined until its own (Richardson) error is
+   below tol / 20. For each integrator the substep count is raised from the
+   stable minimum by the order-p prediction ``n' = 1.15 n (e / tol)^(1/p)``
+   until the error meets the tolerance.
+3. Cost: median wall time per step of each integrator on this model
+   (measured in the pilot) times the substeps; the cheapest wins.
+
+The choice is a :class:`StepChoice` (integrator, dt, substeps, est_error,
+dt_crit, reason, ...) with a JSON-friendly :meth:`StepChoice.to_dict`.
+``tissue bench`` compares it with the cheapest hand-tuned setting on a
+different transient (a drag) -- see tissue/bench.py.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from tissue.errors import ParameterError
+from tissue.physics.integrators import make_integrator
+from tissue.physics.stability import SimulationDiverged, lambda_max
+from tissue.physics.state import Control
+
+__all__ = [
+    "ACCURACY_TOLERANCES",
+    "AUTO_INTEGRATORS",
+    "PILOT_FRAMES",
+    "STABILITY_SAFETY",
+    "StepChoice",
+    "GuardDecision",
+    "choose_step",
+    "explicit_article_dt",
+    "guard_step",
+    "damped_critical_dt",
+    "parse_accuracy",
+    "pilot_error",
+]
+
+#: relative position-error tolerance of each accuracy level
+ACCURACY_TOLERANCES = {"fast": 1e-2, "balanced": 1e-3, "accurate": 1e-4}
+
+#: integrators the automatic choice considers (order of accuracy in dt)
+AUTO_INTEGRATORS = {"symplectic": 1, "verlet": 2, "implicit": 1}
+
+#: leapfrog schemes are tried only at dt <= STABILITY_SAFETY * dt_crit
+STABILITY_SAFETY = 0.9
+
+#: length of the pilot transient, in display frames
+PILOT_FRAMES = 4
+
+#: most substeps per frame the choice may use (= tissue.scene.MAX_SUBSTEPS)
+MAX_SUBSTEPS = 1000
+
+#: a pilot is abandoned (error model only) past this many integrator steps in all
+PILOT_STEP_BUDGET = 60_000
+
+#: ... or past this many seconds of pilot runs; later candidates are then predicted by the
+#: order-p error model from their last measured point (marked "predicted")
+PILOT_TIME_BUDGET = 3.0
+
+
+@dataclass
+class StepChoice:
+    """The automatic (or manual) step setting.
+
+    integrator: name; dt: time step (s); substeps: steps per frame
+    (``dt * substeps = frame_dt``); est_error: estimated relative position
+    error (measured by the pilot; NaN when not measured); dt_crit: predicted
+    leapfrog stability limit (s, inf without stiffness); tolerance: the
+    requested relative error; accuracy: the level asked for; reason: one
+    sentence on why; candidates: per integrator what the pilot found
+    (substeps, error, cost per frame in microseconds); choose_ms: time the
+    choice took.
+    """
+
+    integrator: str
+    dt: float
+    substeps: int
+    est_error: float
+    dt_crit: float
+    tolerance: float
+    accuracy: str
+    reason: str
+    candidates: list = field(default_factory=list)
+    choose_ms: float = 0.0
+
+    def to_dict(self) -> dict:
+        """JSON-friendly dict (inf / NaN as strings)."""
+        d = asdict(self)
+        for key in ("est_error", "dt_crit"):
+            v = d[key]
+            if not math.isfinite(v):
+                d[key] = str(v)
+        return d
+
+
+def parse_accuracy(accuracy) -> tuple[str, float | None]:
+    """``"fast" | "balanced" | "accurate" | "manual"``, a float tolerance, or ``"tol:1e-4"``.
+
+    Returns ``(label, tolerance)``; tolerance None for manual. Raises ParameterError.
+    """
+    if isinstance(accuracy, (int, float)) and not isinstance(accuracy, bool):
+        tol = float(accuracy)
+        label = f"tol:{tol:g}"
+    elif isinstance(accuracy, str) and accuracy in ACCURACY_TOLERANCES:
+        return accuracy, ACCURACY_TOLERANCES[accuracy]
+    elif accuracy == "manual":
+        return "manual", None
+    elif isinstance(accuracy, str) and accuracy.startswith("tol:"):
+        try:
+            tol = float(accuracy[4:])
+        except ValueError:
+            tol = float("nan")
+        label = accuracy
+    else:
+        raise ParameterError(
+            f"accuracy: expected 'fast', 'balanced', 'accurate', 'manual', a tolerance or "
+            f"'tol:<number>', got {accuracy!r}"
+        )
+    if not (math.isfinite(tol) and 0.0 < tol < 1.0):
+        raise ParameterError(f"accuracy: expected a relative tolerance in (0, 1), got {accuracy!r}")
+    return label, tol
+
+
+def damped_critical_dt(model, state=None, control=None, iterations: int = 60) -> tuple[float, float, float]:
+    """Leapfrog stability limit with damping, ``(dt_crit, lambda_K, lambda_C)``.
+
+    ``dt_crit = (sqrt(lambda_C^2 + 4 lambda_K) - lambda_C) / lambda_K`` (s): the
+    worst mode's limit of symplectic Euler for ``x'' = -lambda_K x - lambda_C x'``
+    (characteristic polynomial ``z^2 - (2 - h c - h^2 k) z + (1 - h c)``:
+    stable iff ``h^2 k + 2 h c < 4``). lambda_K (1/s^2) by power iteration,
+    lambda_C (1/s) by its Gershgorin bound (an upper bound: conservative).
+    """
+    lam_k = lambda_max(model, state, control, method="power", iterations=iterations)
+    lam_c = _lambda_c(model, state, control)
+    if lam_k <= 0:
+        return (float("inf") if lam_c <= 0 else 2.0 / lam_c), lam_k, lam_c
+    return (math.sqrt(lam_c * lam_c + 4.0 * lam_k) - lam_c) / lam_k, lam_k, lam_c
+
+
+def _lambda_c(model, state, control) -> float:
+    from tissue.physics.forces import force_jacobians
+
+    if len(model.free_index) == 0:
+        return 0.0
+    st = model.initial_state() if state is None else state
+    _, Cv = force_jacobians(model, st, control)
+    dofs = (3 * model.free_index[:, None] + np.arange(3)).ravel()
+    C = abs(-Cv[dofs][:, dofs]).tocsr()
+    s = 1.0 / np.sqrt(np.repeat(model.mass[model.free_index], 3))
+    row = s * (C @ s)
+    return float(row.max()) if len(row) else 0.0
+
+
+def _probe(model, scale: float | None = None) -> Control:
+    """Step load on the free particle nearest the lattice centre (the pilot's excitation)."""
+    P, Q = model.shape
+    free = model.free_index
+    if len(free) == 0:
+        return Control()
+    ij = np.stack(np.divmod(free, Q), axis=1).astype(float)
+    centre = np.array([(P - 1) / 2.0, (Q - 1) / 2.0])
+    i = int(free[np.argmin(((ij - centre) ** 2).sum(1))])
+    if scale is None:
+        s = model.springs
+        kmax = float(s.k.max()) if s.count else 1.0
+        span = float(np.median(s.rest)) if s.count else 1.0
+        scale = 0.05 * kmax * max(span, 1e-12)  # about 5 % strain of a structural spring
+    f = np.zeros((model.n, 3))
+    # along the local normal (out of the surface): the soft direction
+    normal = _normal_at(model, i)
+    f[i] = scale * normal
+    return Control(forces=f)
+
+
+def _normal_at(model, i):
+    lat = model.lattice(model.rest)
+    P, Q = model.shape
+    a, b = divmod(i, Q)
+    du = lat[min(a + 1, P - 1), b] - lat[max(a - 1, 0), b]
+    dv = lat[a, min(b + 1, Q - 1)] - lat[a, max(b - 1, 0)]
+    n = np.cross(du, dv)
+    nn = np.linalg.norm(n)
+    return n / nn if nn > 0 else np.array([0.0, 0.0, 1.0])
+
+
+def _run(model, integ, state, control, dt, steps):
+    a, b = state.copy(), state.copy()
+    for _ in range(steps):
+        integ.step(a, b, control, dt)
+        a, b = b, a
+    return a
+
+
+def pilot_error(model, integrator: str, substeps: int, frame_dt: float, control=None,
+                frames: int = PILOT_FRAMES, reference=None, backend: str = "auto"):  # fmt: skip
+    """Relative position error of ``(integrator, substeps)`` over ``frames`` frames, and the reference.
+
+    control: excitation (default: the probe step load). reference: an already
+    computed reference State (else computed here). Returns ``(error, reference,
+    seconds_per_step)``; error is inf when the run diverges.
+    """
+    control = _probe(model) if control is None else control
+    start = model.initial_state()
+    if reference is None:
+        reference = _reference(model, start, control, frame_dt, frames, 1e-6)[0]
+    integ = make_integrator(integrator, model, backend=backend)
+    steps = substeps * frames
+    t0 = time.perf_counter()
+    try:
+        with np.errstate(all="ignore"):
+            end = _run(model, integ, start, control, frame_dt / substeps, steps)
+    except SimulationDiverged:
+        return float("inf"), reference, (time.perf_counter() - t0) / steps
+    per_step = (time.perf_counter() - t0) / steps
+    return _rel_error(end.x, reference.x, start.x), reference, per_step
+
+
+def _rel_error(x, xref, x0) -> float:
+    amp = float(np.abs(xref - x0).max())
+    err = float(np.abs(x - xref).max())
+    if not math.isfinite(err):
+        return float("inf")
+    return err / amp if amp > 0 else (0.0 if err == 0 else float("inf"))
+
+
+def _reference(model, start, control, frame_dt, frames, tol, n0=None, backend="auto", deadline=None):
+    """Velocity Verlet refined (x2) until its Richardson error estimate is below tol/20."""
+    deadline = time.perf_counter() + PILOT_TIME_BUDGET if deadline is None else deadline
+    dtc, _, _ = damped_critical_dt(model)
+    n = n0 or max(8, int(math.ceil(frame_dt / (0.25 * dtc))) if math.isfinite(dtc) else 8)
+    integ = make_integrator("verlet", model, backend=backend)
+    prev = _run(model, integ, start, control, frame_dt / n, n * frames)
+    used = n * frames
+    est = float("inf")
+    for _ in range(6):
+        n *= 2
+        cur = _run(model, integ, start, control, frame_dt / n, n * frames)
+        used += n * frames
+        est = _rel_error(prev.x, cur.x, start.x) / 3.0  # error of cur ~ |prev - cur| / (2^2 - 1)
+        prev = cur
+        if est < tol / 20.0 or used > 4 * PILOT_STEP_BUDGET or time.perf_counter() > deadline:
+            break
+    return prev, est, n
+
+
+def choose_step(model, accuracy="balanced", frame_dt: float = 1.0 / 60.0, manual=None,
+                control=None, backend: str = "auto") -> StepChoice:  # fmt: skip
+    """Pick integrator, dt and substeps for ``accuracy`` with ``dt * substeps = frame_dt``.
+
+    model: Model; accuracy: ``"fast" | "balanced" | "accurate"``, a tolerance
+    (float or ``"tol:1e-4"``) or ``"manual"`` with ``manual = (integrator, dt,
+    substeps)`` passed through. frame_dt: model time per display frame (s).
+    control: the pilot's excitation (default: a probe step load). Returns a
+    StepChoice. Never raises for a hard model: when no setting meets the
+    tolerance within MAX_SUBSTEPS it returns the most accurate one tried and
+    says so in ``reason``.
+    """
+    t_start = time.perf_counter()
+    label, tol = parse_accuracy(accuracy)
+    if not (frame_dt > 0 and math.isfinite(frame_dt)):
+        raise ParameterError(f"frame_dt: expected a finite time > 0, got {frame_dt!r}")
+    dtc, lam_k, lam_c = damped_critical_dt(model)
+    if tol is None:
+        if manual is None:
+            raise ParameterError("accuracy 'manual': pass manual=(integrator, dt, substeps)")
+        name, dt, sub = manual
+        return StepChoice(integrator=name, dt=float(dt), substeps=int(sub), est_error=float("nan"),
+                          dt_crit=dtc, tolerance=float("nan"), accuracy="manual",
+                          reason="manual: integrator, dt and substeps as given",
+                          choose_ms=(time.perf_counter() - t_start) * 1e3)  # fmt: skip
+    if len(model.free_index) == 0 or not math.isfinite(dtc) and lam_c == 0:
+        return StepChoice(integrator="symplectic", dt=frame_dt, substeps=1, est_error=0.0,
+                          dt_crit=dtc, tolerance=tol, accuracy=label,
+                          reason="nothing to integrate (no free particle or no stiffness): one step per frame",
+                          choose_ms=(time.perf_counter() - t_start) * 1e3)  # fmt: skip
+    control = _probe(model) if control is None else control
+    start = model.initial_state()
+    deadline = time.perf_counter() + PILOT_TIME_BUDGET
+    ref, ref_err, _ = _reference(model, start, control, frame_dt, PILOT_FRAMES, tol, backend=backend,
+                                 deadline=deadline)  # fmt: skip
+    candidates = []
+    budget = [PILOT_STEP_BUDGET]
+    for name, order in AUTO_INTEGRATORS.items():
+        if name == "implicit":
+            n = 1
+        else:
+            n = max(1, int(math.ceil(frame_dt / (STABILITY_SAFETY * dtc))))
+        best = None
+        tried = []
+        predicted = False
+        for _attempt in range(6):
+            if n > MAX_SUBSTEPS or n * PILOT_FRAMES > budget[0]:
+                break
+            if best is not None and time.perf_counter() > deadline and math.isfinite(best[1]):
+                # out of pilot time: order-p prediction from the last measured point
+                n0, e0, ps0 = best
+                n = min(MAX_SUBSTEPS, int(math.ceil(n0 * (e0 / tol) ** (1.0 / order))))
+                best = (n, e0 * (n0 / n) ** order, ps0)
+                predicted = True
+                break
+            err, _, per_step = pilot_error(model, name, n, frame_dt, control, reference=ref,
+                                           backend=backend)  # fmt: skip
+            budget[0] -= n * PILOT_FRAMES
+            tried.append({"substeps": n, "error": err})
+            best = (n, err, per_step)
+            if err <= tol:
+                break
+            if not math.isfinite(err):
+                n = 2 * n
+            else:
+                n_new = int(math.ceil(1.15 * n * (err / tol) ** (1.0 / order)))
+                n = min(max(n_new, n + 1), MAX_SUBSTEPS if n < MAX_SUBSTEPS else n + 1)
+        if best is None:
+            continue
+        n_b, err_b, per_step_b = best
+        candidates.append({"integrator": name, "substeps": n_b, "error": err_b,
+                           "meets": bool(err_b <= tol), "step_us": per_step_b * 1e6,
+                           "frame_us": per_step_b * n_b * 1e6, "tried": tried,
+                           "predicted": predicted})  # fmt: skip
+    ok = [c for c in candidates if c["meets"]]
+    if ok:
+        pick = min(ok, key=lambda c: c["frame_us"])
+        reason = (f"cheapest setting meeting relative error {tol:g} in the pilot "
+                  f"({PILOT_FRAMES} frames, probe step load): {pick['integrator']} x {pick['substeps']} "
+                  f"substeps, {pick['frame_us']:.0f} us/frame")  # fmt: skip
+    elif candidates:
+        pick = min(candidates, key=lambda c: (c["error"], c["frame_us"]))
+        reason = (f"no setting within {MAX_SUBSTEPS} substeps met {tol:g}; most accurate tried: "
+                  f"{pick['integrator']} x {pick['substeps']} (error {pick['error']:.2g})")  # fmt: skip
+    else:
+        pick = {"integrator": "implicit", "substeps": 1, "error": float("nan")}
+        reason = "pilot budget exhausted before any run: implicit Euler, one step per frame"
+    for c in candidates:
+        for key in ("error",):
+            if not math.isfinite(c[key]):
+                c[key] = str(c[key])
+        for t in c["tried"]:
+            if not math.isfinite(t["error"]):
+                t["error"] = str(t["error"])
+    err = pick["error"]
+    err = float(err) if not isinstance(err, str) else float("inf")
+    return StepChoice(integrator=pick["integrator"], dt=frame_dt / pick["substeps"],
+                      substeps=int(pick["substeps"]), est_error=err, dt_crit=dtc, tolerance=tol,
+                      accuracy=label, reason=reason, candidates=candidates,
+                      choose_ms=(time.perf_counter() - t_start) * 1e3)  # fmt: skip
+
+
+@dataclass
+class GuardDecision:
+    """What :func:`guard_step` makes of a requested (integrator, dt).
+
+    integrator, dt, substeps: the setting to run for one requested step of
+    ``dt * substeps`` (substeps > 1 = split); action: ``"ok"`` |
+    ``"substepped"`` | ``"implicit"`` (switched to implicit Euler) |
+    ``"symplectic"`` (switched from the article's scheme); message: why.
+    """
+
+    integrator: str
+    dt: float
+    substeps: int
+    action: str
+    message: str
+
+
+def explicit_article_dt(model, lam_k: float | None = None) -> float:
+    """Stability limit of the article's explicit scheme for the worst mode (s); 0 = unstable at any dt.
+
+    Per mode (stiffness k = omega^2, damping rate c) the scheme
+    ``x' = x + h v + h^2 a / 2, v' = v + h a`` has the matrix
+    ``[[1 - h^2 k/2, h - h^2 c/2], [-h k, 1 - h c]]``, det ``1 - h c + h^2 k/2``,
+    trace ``2 - h c - h^2 k/2``: stable iff ``h < 2 c / k`` and ``h < 2 / c``.
+    With mass-proportional damping gamma (global) and stiffness-proportional
+    beta = min over families of c/k (the springs' damping), ``c >= gamma + beta k``:
+    ``h < 2 gamma / lambda_K + 2 beta`` at the stiffest mode.
+    """
+    if lam_k is None:
+        lam_k = lambda_max(model, method="power")
+    if lam_k <= 0:
+        return float("inf")
+    s = model.springs
+    gamma = float(model.global_damping)
+    beta = float(np.min(s.c / np.where(s.k > 0, s.k, np.inf))) if s.count else 0.0
+    return 2.0 * gamma / lam_k + 2.0 * beta
+
+
+def guard_step(model, integrator: str, dt: float, max_substeps: int = MAX_SUBSTEPS) -> GuardDecision:
+    """Make a requested step safe: split it, or switch integrator, so it cannot blow up.
+
+    Leapfrog schemes (symplectic, verlet): split into
+    ``ceil(dt / (STABILITY_SAFETY dt_crit))`` substeps (damped dt_crit, see
+    :func:`damped_critical_dt`); past ``max_substeps`` switch to implicit Euler.
+    The article's explicit scheme: split below :func:`explicit_article_dt`, or
+    switch to symplectic Euler (then guarded as above) when that limit is 0 or
+    needs too many substeps. Implicit Euler is returned as is.
+    """
+    if not (dt > 0 and math.isfinite(dt)):
+        raise ParameterError(f"dt: expected a finite time step > 0, got {dt!r}")
+    if integrator == "implicit":
+        return GuardDecision("implicit", dt, 1, "ok", "implicit Euler: unconditionally stable")
+    dtc, lam_k, _lam_c = damped_critical_dt(model)
+    if integrator == "explicit":
+        lim = explicit_article_dt(model, lam_k)
+        lim = min(lim, dtc)
+        if lim > 0 and dt <= STABILITY_SAFETY * lim:
+            return GuardDecision("explicit", dt, 1, "ok", f"dt {dt:.3g} below the article scheme's limit {lim:.3g}")
+        if lim > 0 and math.ceil(dt / (STABILITY_SAFETY * lim)) <= max_substeps:
+            n = int(math.ceil(dt / (STABILITY_SAFETY * lim)))
+            return GuardDecision("explicit", dt / n, n, "substepped",
+                                 f"dt {dt:.3g} above the article scheme's limit {lim:.3g}: {n} substeps")
+        sub = guard_step(model, "symplectic", dt, max_substeps)
+        why = ("is unstable at every dt for this model (not enough damping)" if lim <= 0 else
+               f"needs more than {max_substeps} substeps (limit {lim:.3g} s)")
+        return GuardDecision(sub.integrator, sub.dt, sub.substeps, "symplectic" if sub.integrator == "symplectic"
+                             else sub.action, f"the article's explicit scheme {why}: {sub.message}")  # fmt: skip
+    if not math.isfinite(dtc) or dt <= STABILITY_SAFETY * dtc:
+        return GuardDecision(integrator, dt, 1, "ok", f"dt {dt:.3g} below {STABILITY_SAFETY} x dt_crit {dtc:.3g}")
+    n = int(math.ceil(dt / (STABILITY_SAFETY * dtc)))
+    if n <= max_substeps:
+        return GuardDecision(integrator, dt / n, n, "substepped",
+                             f"dt {dt:.3g} above {STABILITY_SAFETY} x dt_crit {dtc:.3g}: split into {n} substeps")
+    return GuardDecision("implicit", dt, 1, "implicit",
+                         f"dt {dt:.3g} would need {n} > {max_substeps} substeps of {integrator} "
+                         f"(dt_crit {dtc:.3g}): implicit Euler instead")
