@@ -138,6 +138,22 @@ def cmd_accuracy(args: argparse.Namespace) -> int:
     return accuracy_main(json_path=args.json, plot_path=args.plot, quick=args.quick)
 
 
+def cmd_load(args: argparse.Namespace) -> int:
+    from app.load import main as load_main
+
+    return load_main(minutes=args.minutes, seconds=args.seconds, clients=args.clients,
+                     rest_hz=args.rest_hz, scene=args.scene, json_path=args.json,
+                     sample_s=args.sample)
+
+
+def cmd_soak(args: argparse.Namespace) -> int:
+    from app.soak import main as soak_main
+
+    return soak_main(minutes=args.minutes, seconds=args.seconds, seed=args.seed, tol=args.tol,
+                     settle_s=args.settle, scene=args.scene, json_path=args.json,
+                     sample_s=args.sample)
+
+
 # ----------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -208,6 +224,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--plot", metavar="FILE.png")
     p.add_argument("--quick", action="store_true")
+
+    p = add("load", cmd_load, "load test: viewer clients + REST polling against a fresh server")
+    p.add_argument("--minutes", type=float, default=5.0, help="duration (default 5)")
+    p.add_argument("--seconds", type=float, default=None, help="duration in seconds (overrides)")
+    p.add_argument("--clients", type=int, default=10, help="websocket viewer clients (default 10)")
+    p.add_argument("--rest-hz", type=float, default=20.0, help="GET /api/state rate (default 20)")
+    p.add_argument("--scene", default="heart")
+    p.add_argument("--sample", type=float, default=5.0, help="RSS sampling period, s")
+    p.add_argument("--json", metavar="FILE", help="write the JSON report here ('-': stdout)")
+
+    p = add("soak", cmd_soak, "soak test: random drags and releases on the beating scene")
+    p.add_argument("--minutes", type=float, default=30.0, help="duration (default 30)")
+    p.add_argument("--seconds", type=float, default=None, help="duration in seconds (overrides)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the drags")
+    p.add_argument("--tol", type=float, default=0.01,
+                   help="deviation from rest that counts as settled (data units, default 0.01)")
+    p.add_argument("--settle", type=float, default=5.0, help="seconds a release may take")
+    p.add_argument("--scene", default="heart")
+    p.add_argument("--sample", type=float, default=10.0, help="RSS sampling period, s")
+    p.add_argument("--json", metavar="FILE", help="write the JSON report here ('-': stdout)")
     return parser
 
 

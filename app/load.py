@@ -56,6 +56,7 @@ from tissue.errors import ParameterError
 LOCALHOST = "127.0.0.1"
 MESH_NAME = "/tissue/surface"
 STALL_LIMIT_S = 2.0
+GAP_REPORT_S = 0.5  # waits longer than this are listed (with their time) in the report
 FPS_HELD_FRACTION = 0.8
 START_TIMEOUT_S = 90.0
 
@@ -167,6 +168,7 @@ class ViewerClient:
         self.errors: list[str] = []
         self.closed_by_server = False
         self.gap_max_s = 0.0
+        self.gaps: list[tuple[float, float]] = []  # (unix time at the end, gap s) > GAP_REPORT_S
         self._last = 0.0
         self._task: asyncio.Task | None = None
 
@@ -188,7 +190,10 @@ class ViewerClient:
             async for raw in self.ws:
                 now = time.perf_counter()
                 if self.messages:
-                    self.gap_max_s = max(self.gap_max_s, now - self._last)
+                    gap = now - self._last
+                    self.gap_max_s = max(self.gap_max_s, gap)
+                    if gap > GAP_REPORT_S and len(self.gaps) < 100:
+                        self.gaps.append((round(time.time(), 2), round(gap, 3)))
                 self._last = now
                 self.messages += 1
                 self.bytes += len(raw)
@@ -398,12 +403,16 @@ class RestPoller:
         self.errors: list[str] = []
         self.nonfinite = 0
         self.gap_max_s = 0.0
+        self.gaps: list[tuple[float, float]] = []
         self._last_ok = time.perf_counter()
         self.last_state: dict | None = None
 
     def _gap(self) -> None:
         now = time.perf_counter()
-        self.gap_max_s = max(self.gap_max_s, now - self._last_ok)
+        gap = now - self._last_ok
+        self.gap_max_s = max(self.gap_max_s, gap)
+        if gap > GAP_REPORT_S and len(self.gaps) < 100:
+            self.gaps.append((round(time.time(), 2), round(gap, 3)))
         self._last_ok = now
 
     async def run(self, stop: asyncio.Event) -> None:
@@ -517,7 +526,7 @@ async def _load(server: ServerProcess, seconds: float, n_clients: int, rest_hz: 
         per_client.append({
             "name": c.name, "messages": c.messages, "bytes": c.bytes,
             "messages_per_s": c.messages / elapsed, "mib_per_s": c.bytes / elapsed / 2**20,
-            "max_gap_s": c.gap_max_s, "disconnected": c.closed_by_server})
+            "max_gap_s": c.gap_max_s, "gaps": c.gaps, "disconnected": c.closed_by_server})
         errors.extend(c.errors)
     c0 = clients[0]
     for c in clients:
@@ -538,6 +547,8 @@ def run_load(seconds: float = 300.0, clients: int = 10, rest_hz: float = 20.0,
     max_growth_mb: RSS growth (MiB) after warm-up that still passes."""
     _check_options(seconds, clients, rest_hz, sample_s)
     warm = min(60.0, 0.2 * seconds) if warmup_s is None else float(warmup_s)
+    machine = {"cpus": os.cpu_count(), "loadavg_start": os.getloadavg(),
+               "started_unix": round(time.time(), 2)}
     server = ServerProcess(scene)
     server.start()
     try:
@@ -546,6 +557,7 @@ def run_load(seconds: float = 300.0, clients: int = 10, rest_hz: float = 20.0,
         rss_end = server.rss_mb() if server.alive() else None
     finally:
         code = server.stop()
+    machine["loadavg_end"] = os.getloadavg()
     problems = log_problems(server.log())
     poller: RestPoller = res["poller"]
     elapsed = res["elapsed_s"]
@@ -579,7 +591,9 @@ def run_load(seconds: float = 300.0, clients: int = 10, rest_hz: float = 20.0,
         "rest": {"requests_ok": poller.ok, "achieved_hz": poller.ok / elapsed,
                  "latency_ms": percentiles(poller.latency_ms),
                  "health_latency_ms": percentiles(poller.health_ms),
-                 "max_gap_s": poller.gap_max_s, "nonfinite_values": poller.nonfinite},
+                 "max_gap_s": poller.gap_max_s, "gaps": poller.gaps,
+                 "nonfinite_values": poller.nonfinite},
+        "machine": machine,
         "errors": errors[:200],
         "error_count": len(errors),
     }

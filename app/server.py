@@ -45,10 +45,30 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+def check_bindable(host: str) -> int:
+    """The address family of ``host`` if this machine can bind it, else ParameterError.
+
+    (viser binds in its own thread: an address it cannot bind would otherwise hang the
+    start-up with a traceback in that thread.)"""
+    try:
+        infos = socket.getaddrinfo(host, None, type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError) as exc:
+        raise ParameterError(f"--host {host!r}: not a valid address ({exc})") from None
+    family = infos[0][0]
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        try:
+            s.bind((host, 0))
+        except OSError as exc:
+            raise ParameterError(f"--host {host}: cannot bind it on this machine "
+                                 f"({exc.strerror or exc})") from None
+    return family
+
+
 def free_port(host: str, start: int, tries: int = 50) -> int:
     """The first port >= ``start`` that can be bound on ``host``."""
-    for port in range(start, start + tries):
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+    family = check_bindable(host)
+    for port in range(start, min(start + tries, 65536)):
+        with socket.socket(family, socket.SOCK_STREAM) as s:
             try:
                 s.bind((host, port))
             except OSError:
@@ -68,6 +88,10 @@ class TissueServer:
             raise ParameterError(
                 f"--host {host} exposes the server beyond this machine: give a token with "
                 "--token or $TISSUE_TOKEN (required for every state-changing REST call)")
+        for flag, value in (("--port", port), ("--api-port", api_port)):
+            if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 65535:
+                raise ParameterError(f"{flag} {value!r}: expected a TCP port 1..65535")
+        check_bindable(host)
         ddir = Path(data_dir).expanduser().resolve() if data_dir else None
         if ddir is not None and not ddir.is_dir():
             raise ParameterError(f"--data-dir {data_dir}: not a directory")

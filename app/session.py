@@ -30,6 +30,9 @@ from tissue.simulation import FrameInfo
 
 log = logging.getLogger("tissue.session")
 
+#: A frame error that repeats is logged with its traceback at most this often (s).
+FAILURE_LOG_PERIOD_S = 10.0
+
 
 Listener = Callable[[FrameInfo], None]
 
@@ -53,6 +56,9 @@ class SimulationSession:
         self._frame_times: deque[float] = deque(maxlen=240)
         self._tick_times: deque[float] = deque(maxlen=240)
         self._seq = 0
+        self.failures = 0  # frames that raised (each restored the last good state)
+        self._last_failure = ""
+        self._last_failure_log = 0.0
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> None:
@@ -178,6 +184,25 @@ class SimulationSession:
             except Exception:  # noqa: BLE001 - a listener must not stop the loop
                 log.exception("frame listener failed")
 
+    def _recover(self, exc: Exception) -> FrameInfo:
+        """A frame raised: log it (a repeating error once per ``FAILURE_LOG_PERIOD_S``, not
+        60 tracebacks a second), restore the last good state, and return a frame to
+        publish. If even that fails, the last published frame is published again: the
+        loop never dies."""
+        self.failures += 1
+        text = f"{type(exc).__name__}: {exc}"
+        now = time.perf_counter()
+        if text != self._last_failure or now - self._last_failure_log > FAILURE_LOG_PERIOD_S:
+            log.error("frame failed (%d failures so far); restoring the last good state",
+                      self.failures, exc_info=exc)
+            self._last_failure, self._last_failure_log = text, now
+        try:
+            self._sim.restore_last_good(f"frame failed: {exc}")
+            return self._sim.frame_info()
+        except Exception:  # noqa: BLE001 - keep the loop alive whatever happens
+            log.exception("could not restore the last good state; showing the last frame")
+            return self._latest
+
     def _loop(self) -> None:
         period = 1.0 / self.fps
         next_tick = time.perf_counter()
@@ -194,9 +219,7 @@ class SimulationSession:
             try:
                 info = self._sim.advance(period)
             except Exception as exc:  # noqa: BLE001 - keep the loop alive
-                log.exception("frame failed; restoring the last good state")
-                self._sim.restore_last_good(f"frame failed: {exc}")
-                info = self._sim.frame_info()
+                info = self._recover(exc)
             ms = (time.perf_counter() - t0) * 1e3
             self._frame_times.append(ms)
             self._tick_times.append(t0)

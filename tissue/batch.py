@@ -35,6 +35,8 @@ def run_batch(spec: str, steps: int | None = None, until_equilibrium: bool = Fal
     """
     if steps is not None and steps < 0:
         raise ParameterError(f"--steps {steps}: expected >= 0")
+    if max_steps < 1:
+        raise ParameterError(f"--max-steps {max_steps}: expected >= 1")
     if not (np.isfinite(tol) and tol > 0):
         raise ParameterError(f"--tol {tol}: expected a positive number")
     sim: Simulation = build_simulation(spec)

@@ -46,6 +46,7 @@ __all__ = [
     "bench_model",
     "main",
     "measure_bandwidth",
+    "growth_rate",
     "measured_dt_limit",
     "run_bench",
     "side_by_side",
@@ -53,6 +54,8 @@ __all__ = [
 ]
 
 FULL_SIZES = (16, 32, 64, 128, 256)
+#: the NumPy/scipy implicit step is only timed up to this N (it takes seconds per step beyond)
+NUMPY_IMPLICIT_MAX_N = 128
 QUICK_SIZES = (16, 32, 64)
 
 
@@ -163,7 +166,7 @@ def _explicit_floor_bytes(model) -> int:
 
 
 # ----------------------------------------------------------------------------- parts
-def bench_explicit(sizes, rounds=7, log=print):
+def bench_explicit(sizes, rounds=7, log=print, prange_sizes=None):
     """Rows {"n", "backend", "median_us", "springs", "particles", "speedup", "ns_per_spring"}."""
     from tissue.physics import fast
     from tissue.physics.integrators import make_integrator
@@ -175,7 +178,7 @@ def bench_explicit(sizes, rounds=7, log=print):
         fns = {"numpy": _step_fn(make_integrator("symplectic", model, backend="numpy"), state, None, 1e-4)}
         if fast.NUMBA_AVAILABLE:
             for label, par in (("numba", False), ("numba-prange", True)):
-                if par and threads < 2:
+                if par and (threads < 2 or (prange_sizes is not None and N not in prange_sizes)):
                     continue
                 integ = make_integrator("symplectic", model, backend="numba")
                 integ._fast = fast.FastKernel(model, parallel=par)
@@ -187,7 +190,7 @@ def bench_explicit(sizes, rounds=7, log=print):
                          "particles": model.n, "speedup": med["numpy"] / t,
                          "ns_per_spring": t * 1e9 / max(model.springs.count, 1),
                          "threads": threads if name == "numba-prange" else 1})  # fmt: skip
-        log("explicit N=%d: " % N + ", ".join(f"{k} {v * 1e6:.0f} us" for k, v in med.items()))
+        log(f"explicit N={N}: " + ", ".join(f"{k} {v * 1e6:.0f} us" for k, v in med.items()))
     return rows
 
 
@@ -226,14 +229,17 @@ def bench_implicit(sizes, rounds=5, log=print):
         model, state = bench_model(N)
         fns, integs = {}, {}
         backends = ["numpy"] + (["numba"] if fast.NUMBA_AVAILABLE else [])
+        if N > NUMPY_IMPLICIT_MAX_N:  # the scipy reference takes seconds per step there
+            backends = [b for b in backends if b != "numpy"]
         for be in backends:
             integs[be] = make_integrator("implicit", model, backend=be, cg_rtol=1e-8)
             fns[be] = _step_fn(integs[be], state, None, 2e-3)
         med = side_by_side(fns, rounds=rounds if N < 128 else 3, block_s=0.05)
         for be, t in med.items():
             rows.append({"n": N, "backend": be, "median_us": t * 1e6, "springs": model.springs.count,
-                         "cg_iterations": int(integs[be].last_iterations), "speedup": med["numpy"] / t})
-        log("implicit N=%d: " % N + ", ".join(f"{k} {v * 1e6:.0f} us" for k, v in med.items()))
+                         "cg_iterations": int(integs[be].last_iterations),
+                         "speedup": med["numpy"] / t if "numpy" in med else None})
+        log(f"implicit N={N}: " + ", ".join(f"{k} {v * 1e6:.0f} us" for k, v in med.items()))
     return rows
 
 
@@ -356,20 +362,20 @@ print(json.dumps({"import_s": t_import, "build_s": t_build, "first_frame_s": t_f
 def bench_startup(repeats=3, log=print):
     """Fresh-process start-up to the first physics frame (heart scene, a drag active), warm cache.
 
-    Rows {"backend", "first_frame_s" (median), "import_s", "build_s", "runs"}; one
-    extra unmeasured run first fills the numba cache.
+    Rows {"backend", "first_frame_s" (median), "import_s", "build_s", "runs"}. The numba
+    cache is warm: run_bench calls fast.warmup() (and the kernels compile on import of a
+    cached module) before this part.
     """
     rows = []
     for be in ("numba", "numpy"):
         env = dict(os.environ, TISSUE_BACKEND=be)
         runs = []
-        for k in range(repeats + 1):
+        for _k in range(repeats):
             out = subprocess.run([sys.executable, "-c", _STARTUP_CODE], env=env, capture_output=True,
                                  text=True, timeout=300)  # fmt: skip
             if out.returncode != 0:
                 raise TissueError(f"startup bench failed: {out.stderr[-2000:]}")
-            if k > 0:
-                runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
+            runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
         row = {"backend": runs[0]["backend"], "runs": len(runs)}
         for key in ("import_s", "build_s", "first_frame_s"):
             row[key] = float(np.median([r[key] for r in runs]))
@@ -428,10 +434,12 @@ def bench_scene_cost(N=64, rounds=7, log=print):
 
 # ----------------------------------------------------------------------------- autostep vs hand-tuned
 def _drag_transient(model, frames):
-    """A drag of the centre particle 1 length unit along the normal, held for ``frames`` frames."""
+    """The test drag: a particle a quarter of the way across the lattice (NOT the pilot's
+    centre particle) pulled towards a point (0.3, 0, 1) away, held for ``frames`` frames."""
     from tissue.physics.state import Control, DragForce
 
-    i = model.n // 2 + model.shape[1] // 2
+    P, Q = model.shape
+    i = (P // 4) * Q + Q // 3
     x = model.rest
     free = model.free
     drag = DragForce.grab(x, x[i], radius=1.5 * float(np.median(model.springs.rest)),
@@ -511,23 +519,28 @@ def bench_autostep(quick, log=print):
     per_step.update(meds)
     for level in levels:
         tol = ACCURACY_TOLERANCES[level]
-        choice = choose_step(model, level, frame_dt)
+        it = scene.interaction
+        choice = choose_step(model, level, frame_dt, interaction=(it.drag_stiffness, it.drag_damping, it.max_force))
         auto_err, _ = err_of(choice.integrator, choice.substeps)
         auto_cost = per_step[choice.integrator] * choice.substeps
         best = None
         hand = []
-        for name in ("explicit", "symplectic", "verlet", "implicit"):
-            lo, hi = 0, len(SUBSTEP_GRID) - 1
-            if err_of(name, SUBSTEP_GRID[hi])[0] > tol:
-                hand.append({"integrator": name, "substeps": None, "meets": False})
+        # cheapest per step first; a setting costing more than the best found so far cannot win,
+        # so the grid is cut there (keeps the search short)
+        for name in sorted(("explicit", "symplectic", "verlet", "implicit"), key=lambda k: per_step[k]):
+            grid = [n for n in SUBSTEP_GRID if best is None or per_step[name] * n < best[2]]
+            lo, hi = 0, len(grid) - 1
+            if not grid or err_of(name, grid[hi])[0] > tol:
+                hand.append({"integrator": name, "substeps": None, "meets": False,
+                             "note": "no cheaper setting meets the tolerance"})
                 continue
             while lo < hi:
                 mid = (lo + hi) // 2
-                if err_of(name, SUBSTEP_GRID[mid])[0] <= tol:
+                if err_of(name, grid[mid])[0] <= tol:
                     hi = mid
                 else:
                     lo = mid + 1
-            n = SUBSTEP_GRID[lo]
+            n = grid[lo]
             cost = per_step[name] * n
             hand.append({"integrator": name, "substeps": n, "error": err_of(name, n)[0],
                          "frame_us": cost * 1e6, "meets": True})  # fmt: skip
@@ -549,41 +562,74 @@ def bench_autostep(quick, log=print):
 
 
 # ----------------------------------------------------------------------------- stability
-def measured_dt_limit(model, integrator="symplectic", steps=1500, lo=None, hi=None, iters=14, seed=0):
-    """Largest dt for which ``steps`` steps from a random perturbation stay bounded (bisection).
+def growth_rate(model, integrator, dt, steps=1500, seed=0, amp=1e-6):
+    """Asymptotic log-amplification per step of the linearised step map at rest (1/step).
 
-    Bounded: the deviation from rest never exceeds 100 x the initial one and
-    stays finite. Returns the midpoint of the final bracket (s).
+    A tiny random perturbation (positions and velocities, size ``amp`` so the model
+    stays linear) is stepped ``steps`` times and renormalised every 25 steps (power
+    iteration of the step map); the rate is the mean log growth over the second half.
+    > 0: unstable; a diverged (non-finite) run counts as +inf.
     """
     from tissue.physics.integrators import make_integrator
-    from tissue.physics.stability import SimulationDiverged, critical_dt
+    from tissue.physics.stability import SimulationDiverged
 
     rng = np.random.default_rng(seed)
-    s0 = model.initial_state()
-    s0.x += 1e-3 * rng.standard_normal(s0.x.shape)
-    model.apply_fixed(s0)
-    amp0 = float(np.abs(s0.x - model.rest).max())
     integ = make_integrator(integrator, model)
+    a = model.initial_state()
+    a.x += amp * rng.standard_normal(a.x.shape)
+    a.v += (amp / dt) * rng.standard_normal(a.x.shape)
+    model.apply_fixed(a)
+    b = a.copy()
+
+    def size(st):
+        return math.sqrt(float(np.sum((st.x - model.rest) ** 2) + dt * dt * float(np.sum(st.v**2))))
+
+    logs = []
+    n0 = size(a)
+    try:
+        with np.errstate(all="ignore"):
+            for k in range(1, steps + 1):
+                integ.step(a, b, None, dt)
+                a, b = b, a
+                if k % 25 == 0:
+                    n1 = size(a)
+                    if not (math.isfinite(n1) and n1 > 0):
+                        return float("inf")
+                    logs.append(math.log(n1 / n0) / 25.0)
+                    scale = amp / n1
+                    a.x[:] = model.rest + (a.x - model.rest) * scale
+                    a.v *= scale
+                    n0 = size(a)
+    except SimulationDiverged:
+        return float("inf")
+    tail = logs[len(logs) // 2:]
+    return float(np.mean(tail)) if tail else 0.0
+
+
+def measured_dt_limit(model, integrator="symplectic", steps=1500, lo=None, hi=None, iters=14, seed=0,
+                      tol=2e-5):  # fmt: skip
+    """Largest dt whose linearised step map does not grow (bisection on :func:`growth_rate`).
+
+    Stable: asymptotic growth rate <= ``tol`` per step (a sharp test for the leapfrog
+    schemes, and the right one for the article's scheme whose instability near its
+    limit is slow). Returns the midpoint of the final bracket (s).
+    """
+    from tissue.physics.stability import critical_dt
+
     guess = critical_dt(model, method="power")
+    if not math.isfinite(guess):
+        guess = 1.0
     lo = 0.5 * guess if lo is None else lo
     hi = 2.0 * guess if hi is None else hi
 
     def stable(dt):
-        a, b = s0.copy(), s0.copy()
-        try:
-            with np.errstate(all="ignore"):
-                for k in range(steps):
-                    integ.step(a, b, None, dt)
-                    a, b = b, a
-                    if k % 50 == 0 and float(np.abs(a.x - model.rest).max()) > 100 * amp0:
-                        return False
-        except SimulationDiverged:
-            return False
-        return float(np.abs(a.x - model.rest).max()) <= 100 * amp0
+        return growth_rate(model, integrator, dt, steps, seed) <= tol
 
     while not stable(lo) and lo > 1e-12:
+        hi = lo
         lo *= 0.5
-    while stable(hi):
+    while stable(hi) and hi < 1e6:
+        lo = hi
         hi *= 2.0
     for _ in range(iters):
         mid = 0.5 * (lo + hi)
@@ -610,34 +656,40 @@ def _plane_model(N=8, k=1.0, mass=1.0, c=0.0, gamma=0.0, law="linear", virtual=N
 
 
 def _run_guarded(model, integrator, dt, steps, control=None, bound=None):
-    """Run ``steps`` requested steps of dt through guard_step; outcome dict."""
-    from tissue.physics.autostep import guard_step
-    from tissue.physics.integrators import make_integrator
+    """Run ``steps`` requested steps of dt through GuardedStepper (guard_step + re-guard on
+    divergence); outcome dict: bounded | auto-<action> | refused | FAIL."""
+    from tissue.physics.autostep import GuardedStepper
+    from tissue.physics.stability import SimulationDiverged
 
-    g = guard_step(model, integrator, dt)
-    integ = make_integrator(g.integrator, model)
-    a, b = model.initial_state(), model.initial_state()
+    stepper = GuardedStepper(model, integrator, dt)
+    first = stepper.decision
+    a = model.initial_state()
     rng = np.random.default_rng(1)
     a.x += 1e-3 * rng.standard_normal(a.x.shape)
     model.apply_fixed(a)
     size = float(np.linalg.norm(np.ptp(model.rest, axis=0))) or 1.0
     bound = 50.0 * size if bound is None else bound
     t0 = time.perf_counter()
-    total = steps * g.substeps
     worst = 0.0
-    for k in range(total):
-        integ.step(a, b, control, g.dt)
-        a, b = b, a
-        if k % 64 == 0 or k == total - 1:
-            worst = max(worst, float(np.abs(a.x - model.rest).max()))
-            if not (math.isfinite(worst) and worst <= bound):
-                break
+    try:
+        for k in range(steps):
+            a = stepper.advance(a, control)
+            if k % 8 == 0 or k == steps - 1:
+                worst = max(worst, float(np.abs(a.x - model.rest).max()))
+                if not (math.isfinite(worst) and worst <= bound):
+                    break
+    except SimulationDiverged as exc:
+        return {"outcome": "refused", "message": str(exc), "finite": True,
+                "seconds": time.perf_counter() - t0}
     finite = bool(a.is_finite())
     ok = finite and worst <= bound
-    outcome = ("bounded" if g.action == "ok" else "auto-" + g.action) if ok else "FAIL"
-    return {"outcome": outcome, "integrator": g.integrator, "dt": g.dt, "substeps": g.substeps,
-            "finite": finite, "max_deviation": worst, "bound": bound, "message": g.message,
-            "seconds": time.perf_counter() - t0}  # fmt: skip
+    d = stepper.decision
+    action = first.action if stepper.regards == 0 else "re-guarded"
+    outcome = ("bounded" if action == "ok" else "auto-" + action) if ok else "FAIL"
+    msg = first.message + ("; " + "; ".join(stepper.messages[-2:]) if stepper.messages else "")
+    return {"outcome": outcome, "integrator": d.integrator, "dt": d.dt, "substeps": d.substeps,
+            "finite": finite, "max_deviation": worst, "bound": bound, "message": msg,
+            "regards": stepper.regards, "seconds": time.perf_counter() - t0}  # fmt: skip
 
 
 def _refused(fn):
@@ -650,8 +702,9 @@ def _refused(fn):
 
 def stability_matrix(quick: bool = False, log=print) -> list:
     """The stability matrix (issue 5). Every row: {"case", "outcome", ...}; outcome is
-    ``bounded`` | ``auto-substepped`` | ``auto-implicit`` | ``auto-symplectic`` | ``refused``
-    | ``FAIL`` (never expected). ``quick``: the CI subset (small lattices, fewer steps)."""
+    ``bounded`` | ``auto-substepped`` | ``auto-implicit`` | ``auto-symplectic`` |
+    ``auto-re-guarded`` (a step diverged under load and was redone with more substeps /
+    implicit) | ``refused`` | ``FAIL`` (never expected). ``quick``: the CI subset (small lattices, fewer steps)."""
     rows = []
     steps = 100 if quick else 400
     N = 6 if quick else 10
@@ -689,8 +742,9 @@ def stability_matrix(quick: bool = False, log=print) -> list:
             f[model.n // 2 + N // 2, 2] = F
             control = Control(forces=f)
             try:
-                st = static_solve(model, model.initial_state(), control, tol=1e-6 * F, max_iter=100)
-                static_dev = float(np.abs(st.state.x - model.rest).max())
+                with np.errstate(all="ignore"):
+                    st = static_solve(model, model.initial_state(), control, tol=1e-6 * F, max_iter=100)
+                static_dev = float(np.abs(st.state.x - model.rest).max()) if st.converged else float("nan")
             except TissueError:
                 static_dev = float("nan")
             bound = 3.0 * static_dev if math.isfinite(static_dev) else None
@@ -892,19 +946,28 @@ def run_bench(quick: bool = False, stability: bool = False, log=print) -> dict:
               "numba": fast.NUMBA_AVAILABLE, "load_avg": list(os.getloadavg())}}  # fmt: skip
     if fast.NUMBA_AVAILABLE:
         result["numba_warmup_s"] = fast.warmup()
-    result["explicit"] = bench_explicit(sizes, rounds=5 if quick else 7, log=log)
-    result["floor"] = bench_floor(max(sizes), result["explicit"], log=log)
-    result["implicit"] = bench_implicit(sizes if not quick else (16, 32), rounds=3 if quick else 5, log=log)
-    result["geometry"] = bench_geometry(quick, log=log)
-    result["frame"] = bench_frame(rounds=5 if quick else 7, log=log)
-    result["startup"] = bench_startup(repeats=1 if quick else 3, log=log)
-    result["scene_cost"] = bench_scene_cost(N=32 if quick else 64, rounds=5, log=log)
-    result["autostep"] = bench_autostep(quick, log=log)
+    timings = result["part_seconds"] = {}
+
+    def part(name, fn):
+        t = time.perf_counter()
+        result[name] = fn()
+        timings[name] = time.perf_counter() - t
+
+    part("explicit", lambda: bench_explicit(sizes, rounds=5 if quick else 7, log=log,
+                                            prange_sizes=(max(sizes),) if quick else None))
+    part("floor", lambda: bench_floor(max(sizes), result["explicit"], log=log))
+    part("implicit", lambda: bench_implicit(sizes if not quick else (16, 32), rounds=3 if quick else 5, log=log))
+    part("geometry", lambda: bench_geometry(quick, log=log))
+    part("frame", lambda: bench_frame(rounds=5 if quick else 7, log=log))
+    part("startup", lambda: bench_startup(repeats=1 if quick else 3, log=log))
+    part("scene_cost", lambda: bench_scene_cost(N=32 if quick else 64, rounds=5, log=log))
+    part("autostep", lambda: bench_autostep(quick, log=log))
     if stability:
         log("stability matrix:")
-        result["stability"] = stability_matrix(quick=False, log=log)
+        part("stability", lambda: stability_matrix(quick=False, log=log))
         log("dt limits:")
-        result["dt_limits"] = dt_limit_table(quick=False, log=log)
+        part("dt_limits", lambda: dt_limit_table(quick=False, log=log))
+    log("part seconds: " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()))
     result["elapsed_s"] = time.perf_counter() - t0
     return result
 

@@ -42,6 +42,7 @@ from tissue.physics import forces as F
 from tissue.physics.integrators import make_integrator
 from tissue.physics.model import Model, build_model
 from tissue.physics.params import FamilyParams, PhysicsParams, VirtualParams
+from tissue.physics.stability import SimulationDiverged
 from tissue.physics.state import Control, DragForce
 from tissue.scene import FAMILY_NAMES, Scene, scene_from_dict
 
@@ -179,6 +180,16 @@ class Simulation:
         ph = self.scene.physics
         old = getattr(self, "state", None)
         self.model: Model = build_model(rest_lattice, physics_params(self.scene))
+        self.step_choice = None
+        if ph.accuracy != "manual":  # issue 5: pick integrator / dt / substeps for the accuracy
+            from tissue.physics.autostep import choose_step
+
+            it = self.scene.interaction
+            self.step_choice = choose_step(self.model, ph.accuracy, 1.0 / self.scene.playback.fps,
+                                           interaction=(it.drag_stiffness, it.drag_damping, it.max_force))
+            # written into the scene so params() / the GUI / the API show what was picked
+            ph.integrator, ph.dt, ph.substeps = (self.step_choice.integrator, self.step_choice.dt,
+                                                 self.step_choice.substeps)
         self.integrator = make_integrator(ph.integrator, self.model)
         if keep_state and old is not None and old.n == self.model.n:
             self.state = old
@@ -211,8 +222,8 @@ class Simulation:
             forces = np.zeros((self.model.n, 3))
             for i, f in self._loads.items():
                 forces[i] += f
-        drags = tuple(self._drags.values())
-        return Control(forces=forces, drag=drags[-1] if drags else None)  # TODO multi-drag
+        # Every client's drag is its own force, all summed (issue 4).
+        return Control(forces=forces, drags=tuple(self._drags.values()))
 
     def set_load(self, particle: int, force) -> None:
         """Constant external force (3,) on physics particle ``particle`` (replaces its load)."""
@@ -316,14 +327,21 @@ class Simulation:
             return False
         return True
 
-    def _substeps(self, count: int) -> None:
+    def _substeps(self, count: int) -> bool:
+        """``count`` integrator steps; False (last good state restored) when one diverged."""
         ph = self.scene.physics
         control = self._control()
         state, scratch = self.state, self._scratch
-        for _ in range(count):
-            self.integrator.step(state, scratch, control, ph.dt)
-            state, scratch = scratch, state
+        try:
+            for _ in range(count):
+                self.integrator.step(state, scratch, control, ph.dt)
+                state, scratch = scratch, state
+        except SimulationDiverged as exc:
+            # The integrator raised mid-loop: ``self.state`` may be the half-written buffer.
+            self.restore_last_good(f"{exc} (restored the last good state)")
+            return False
         self.state, self._scratch = state, scratch
+        return True
 
     def _check_good(self) -> bool:
         x = self.state.x
@@ -365,8 +383,8 @@ class Simulation:
             self._move_rest(self.time + wall_dt * self.speed)
         self._active = self._needs_physics()
         if self._active:
-            self._substeps(self.scene.physics.substeps)
-            self._check_good()
+            if self._substeps(self.scene.physics.substeps):
+                self._check_good()
         else:
             self._remember_good()
         return self.frame_info((time.perf_counter() - t0) * 1e3)
@@ -379,7 +397,8 @@ class Simulation:
         chunk = max(1, self.scene.physics.substeps)
         while done < steps:
             n = min(chunk, steps - done)
-            self._substeps(n)
+            if not self._substeps(n):
+                break
             done += n
             if not self._check_good():
                 break
@@ -422,7 +441,8 @@ class Simulation:
 
     def describe(self) -> dict:
         return {"name": self.scene.name, "title": self.scene.title, "particles": self.model.n,
-                "lattice": list(self.shape), "frames": len(self.frames)}
+                "lattice": list(self.shape), "frames": len(self.frames),
+                "step_choice": None if self.step_choice is None else self.step_choice.to_dict()}
 
     # ------------------------------------------------------------------ parameters
     def params(self) -> dict:
@@ -443,7 +463,12 @@ class Simulation:
             raise SceneError(f"params: unknown table(s) {sorted(unknown)}; expected geometry, "
                              "physics, interaction, playback")
         patch = copy.deepcopy(patch)
-        frame = (patch.get("playback") or {}).pop("frame", None)
+        pb = patch.get("playback")
+        frame = pb.pop("frame", None) if isinstance(pb, dict) else None
+        if isinstance(frame, float) and frame.is_integer():
+            frame = int(frame)
+        if frame is not None and (isinstance(frame, bool) or not isinstance(frame, int)):
+            raise SceneError(f"params: playback.frame = {frame!r}: expected an integer frame index")
         current = self.scene.model_dump(mode="python")
         merged = _deep_merge(current, patch)
         new = scene_from_dict(merged, source="params", path=self.scene.path)

@@ -9,9 +9,11 @@ state-changing calls need the token when the server has one.
 from __future__ import annotations
 
 import hmac
+import ipaddress
 import time
 from pathlib import Path, PurePosixPath
 from typing import Annotated, Literal
+from urllib.parse import urlsplit
 
 from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Query, Request
 from fastapi.middleware.cors import CORSMiddleware
@@ -21,7 +23,15 @@ import tissue
 from app.api import schemas as s
 from app.context import AppContext
 from tissue.errors import TissueError
-from tissue.scene import builtin_scene_names, resolve_scene
+from tissue.scene import Scene, builtin_scene_names, resolve_scene
+
+#: ``POST /api/step`` runs in slices of at most this much simulation-thread time, so frames,
+#: drags and other requests interleave with a long request (reliability issue 6).
+STEP_SLICE_S = 0.01
+#: Wall-clock budget of one ``POST /api/step``: it returns the steps done by then.
+STEP_BUDGET_S = 60.0
+#: Scene / base-surface ``source`` values that name no file.
+NO_FILE_SOURCES = ("sample", "generated", "", "none")
 
 MESH_MEDIA = {
     "glb": "model/gltf-binary",
@@ -75,13 +85,60 @@ def resolve_scene_request(ctx: AppContext, name: str) -> str:
             "(the server has no data directory for files)",
         )
     root = data_dir.resolve()
-    target = (root / pure).resolve()
+    try:
+        target = (root / pure).resolve()
+        is_file = target.is_file()
+    except (OSError, ValueError) as exc:  # NUL byte, name too long, ...
+        raise HTTPException(status_code=422, detail=f"scene {name!r}: not a usable file name "
+                            f"({exc})") from None
     if not target.is_relative_to(root):
         raise HTTPException(status_code=403, detail=f"scene {name!r} is outside the data directory")
-    if not target.is_file():
+    if not is_file:
         raise HTTPException(status_code=422, detail=f"scene {name!r}: no such file in the data "
                             "directory")
     return str(target)
+
+
+def check_scene_files(ctx: AppContext, scene: Scene, what: str) -> None:
+    """Refuse (403) a scene whose data or base-surface file lies outside the data directory.
+
+    A scene file inside the data directory may name other files (``data.source``,
+    ``geometry.base_surface.source``, resolved relative to the scene file): the
+    API opens them only when they, symlinks resolved, are inside it too."""
+    root = ctx.settings.data_dir.resolve() if ctx.settings.data_dir else None
+    for field, src in (("data.source", scene.data.source),
+                       ("geometry.base_surface.source", scene.geometry.base_surface.source)):
+        if src in NO_FILE_SOURCES:
+            continue
+        try:
+            target = scene.resolve(src).resolve()
+        except (OSError, ValueError) as exc:
+            raise HTTPException(status_code=422, detail=f"{what}: {field} = {src!r}: not a "
+                                f"usable file name ({exc})") from None
+        if root is None or not target.is_relative_to(root):
+            raise HTTPException(status_code=403, detail=f"{what}: {field} = {src!r} is outside "
+                                "the server's data directory; the API reads only files in it")
+
+
+def _step_slice(remaining: int):
+    """A simulation-thread command: up to ``remaining`` steps, for at most ``STEP_SLICE_S``.
+
+    Returns (steps done, diverged, last ``Simulation.step`` answer)."""
+
+    def run(sim):
+        t_end = time.perf_counter() + STEP_SLICE_S
+        chunk = max(1, min(sim.scene.physics.substeps, remaining))
+        done = 0
+        while True:
+            n = min(chunk, remaining - done)
+            out = sim.step(n)
+            done += out["steps"]
+            if out["steps"] < n:
+                return done, True, out
+            if done >= remaining or time.perf_counter() >= t_end:
+                return done, False, out
+
+    return run
 
 
 def build_router() -> APIRouter:
@@ -107,6 +164,8 @@ def build_router() -> APIRouter:
             responses={422: {"model": s.ErrorBody}, 403: {"model": s.ErrorBody}})
     def load_scene(body: s.SceneRequest, ctx: Ctx):
         spec = resolve_scene_request(ctx, body.name)
+        if spec not in builtin_scene_names():
+            check_scene_files(ctx, resolve_scene(spec), f"scene {body.name!r}")
         sim = ctx.build_simulation(spec)  # validates; raises TissueError -> 422, old scene stays
         ctx.session.replace_simulation(sim)
         return s.SceneLoaded(**sim.describe())
@@ -126,7 +185,16 @@ def build_router() -> APIRouter:
              responses={422: {"model": s.ErrorBody}})
     def patch_params(body: s.Params, ctx: Ctx):
         patch = body.model_dump(exclude_none=True)
-        return ctx.session.call(lambda sim: sim.update_params(patch))
+
+        def apply(sim):
+            src = ((patch.get("geometry") or {}).get("base_surface") or {}).get("source")
+            if isinstance(src, str) and src != sim.scene.geometry.base_surface.source:
+                probe = sim.scene.model_copy(deep=True)
+                probe.geometry.base_surface.source = src
+                check_scene_files(ctx, probe, "params")
+            return sim.update_params(patch)
+
+        return ctx.session.call(apply)
 
     @r.get("/forces", response_model=s.Forces)
     def get_forces(ctx: Ctx):
@@ -152,9 +220,16 @@ def build_router() -> APIRouter:
     @r.post("/step", response_model=s.StepResult, dependencies=write,
             responses={422: {"model": s.ErrorBody}})
     def step(body: s.StepRequest, ctx: Ctx):
+        """Run ``steps`` physics steps now, in slices of ``STEP_SLICE_S`` simulation-thread
+        time (frames and other requests run between slices). Stops early when a step
+        diverges (the last good state is restored) or after ``STEP_BUDGET_S`` seconds;
+        ``steps`` in the answer is the number done."""
         t0 = time.perf_counter()
-        out = ctx.session.call(lambda sim: sim.step(body.steps), timeout=120.0)
-        return s.StepResult(steps=body.steps, time=out["time"], residual=out["residual"],
+        done, diverged, out = 0, False, None
+        while done < body.steps and not diverged and time.perf_counter() - t0 < STEP_BUDGET_S:
+            n, diverged, out = ctx.session.call(_step_slice(body.steps - done))
+            done += n
+        return s.StepResult(steps=done, time=out["time"], residual=out["residual"],
                             wall_seconds=time.perf_counter() - t0)
 
     @r.post("/reset", response_model=s.Playback, dependencies=write)
@@ -199,6 +274,28 @@ def build_router() -> APIRouter:
     return r
 
 
+def _origin_allowed(origin: str, request: Request, allowed: list[str], bind_host: str) -> bool:
+    """The viewer's origin, or the API's own (same scheme-less host:port as the request's
+    Host). On a loopback bind the Host must be a loopback name too, so a DNS-rebound
+    foreign name (``evil.example`` resolving to 127.0.0.1) does not count as our own."""
+    if origin in allowed:
+        return True
+    host = request.headers.get("host", "")
+    if urlsplit(origin).netloc != host:
+        return False
+    name = urlsplit(f"//{host}").hostname or ""
+    return _loopback(name) or not _loopback(bind_host)
+
+
+def _loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 def create_api(ctx: AppContext) -> FastAPI:
     api = FastAPI(
         title="tissue REST API",
@@ -211,6 +308,18 @@ def create_api(ctx: AppContext) -> FastAPI:
     api.add_middleware(CORSMiddleware, allow_origins=origins, allow_methods=["GET", "POST",
                        "PATCH", "DELETE"], allow_headers=["Authorization", "Content-Type",
                        "X-Tissue-Token"], allow_credentials=False)
+
+    @api.middleware("http")
+    async def _no_cross_site_writes(request: Request, call_next):
+        # CORS only hides answers: a foreign page can still *send* a simple POST (e.g.
+        # /api/reset, no body) to 127.0.0.1. Browsers send Origin with every such request:
+        # refuse state changes from origins other than the viewer's and the API's own.
+        origin = request.headers.get("origin")
+        if request.method not in ("GET", "HEAD", "OPTIONS") and origin is not None and \
+                not _origin_allowed(origin, request, origins, ctx.settings.host):
+            return JSONResponse(status_code=403, content={
+                "detail": f"cross-origin {request.method} from {origin} refused"})
+        return await call_next(request)
 
     @api.exception_handler(TissueError)
     async def _user_error(_request: Request, exc: TissueError):

@@ -105,4 +105,7 @@ class Params(BaseModel):
 
 
 class ErrorBody(BaseModel):
-    detail: str
+    """A refusal. ``detail`` is a message (user errors: file, field, value, expectation), or
+    FastAPI's list of request-validation errors (each with ``loc``, ``msg``, ``input``)."""
+
+    detail: str | list[dict[str, Any]]

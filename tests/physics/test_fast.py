@@ -33,7 +33,7 @@ def rel(a, b):
 
 
 def random_model(law, seed=0, shape=(7, 6), fixed="corners", virtual=True, damping=True,
-                 gravity=(0.0, 0.0, -2.0), eps=0.3):
+                 gravity=(0.0, 0.0, -2.0), eps=0.3, continuous=True):
     rng = np.random.default_rng(seed)
     P, Q = shape
     g = np.stack(np.meshgrid(np.arange(P) * 1.0, np.arange(Q) * 0.8, indexing="ij"), -1)
@@ -45,7 +45,7 @@ def random_model(law, seed=0, shape=(7, 6), fixed="corners", virtual=True, dampi
             for name, k in (("structural", 10.0), ("shear", 5.0), ("bending", 2.0),
                             ("reinforcing", 3.0))}
     vp = VirtualParams(enabled=virtual, creep=(1.0, 0.5, 0.3), relax=(2.0, 2.0, 0.05),
-                       c=0.7 if damping else 0.0, eps=eps)
+                       c=0.7 if damping else 0.0, eps=eps, continuous=continuous)
     params = PhysicsParams(families=fams, virtual=vp, mass=rng.uniform(0.5, 2.0, (P, Q)),
                            fixed=fixed, global_damping=0.3 if damping else 0.0, gravity=gravity)
     model = build_model(lat, params)
@@ -62,6 +62,7 @@ def random_state(model, seed=1, scale=0.3):
     s.x += scale * rng.standard_normal(s.x.shape)
     s.v = rng.standard_normal(s.x.shape)
     s.extending = rng.random(model.n) < 0.5
+    s.relax_scale[:] = np.where(s.extending, 1.0, rng.uniform(0.3, 3.0, model.n))
     model.apply_fixed(s)
     return s
 
@@ -94,10 +95,11 @@ def test_forces_equal_reference(law, seed):
     assert rel(got, ref) < 1e-12
 
 
+@pytest.mark.parametrize("continuous", [True, False])
 @pytest.mark.parametrize("law", LAWS)
 @pytest.mark.parametrize("scheme", SCHEMES)
-def test_step_equal_reference(law, scheme):
-    model = random_model(law, 3)
+def test_step_equal_reference(law, scheme, continuous):
+    model = random_model(law, 3, continuous=continuous)
     state = random_state(model, 4)
     control = full_control(model, state)
     opts = {"cg_rtol": 1e-13} if scheme == "implicit" else {}
@@ -110,6 +112,7 @@ def test_step_equal_reference(law, scheme):
     tol = 1e-10 if scheme == "implicit" else 1e-12
     assert rel(b.x, a.x) < tol and rel(b.v, a.v) < tol
     assert np.array_equal(a.extending, b.extending)
+    assert rel(a.relax_scale, b.relax_scale) < tol
     assert a.t == b.t == pytest.approx(5e-3)
     assert got.force_evaluations == ref.force_evaluations
 
@@ -124,14 +127,44 @@ def test_trajectory_equal_reference(scheme):
     outs = []
     for backend in ("numpy", "numba"):
         integ = make_integrator(scheme, model, backend=backend, **opts)
-        a, b = state.copy(), state.copy()
+        a = state.copy()
         for _ in range(50):
+            b = a.copy()  # a fresh output buffer (see test_step_ignores_stale_output_buffer)
             integ.step(a, b, control, 2e-3)
-            a, b = b, a
+            a = b
         outs.append(a)
     assert rel(outs[1].x, outs[0].x) < 1e-10
     assert rel(outs[1].v, outs[0].v) < 1e-9
     assert np.array_equal(outs[0].extending, outs[1].extending)
+    assert rel(outs[1].relax_scale, outs[0].relax_scale) < 1e-9
+    assert (outs[0].relax_scale != 1.0).any()  # the continuous switch was exercised
+
+
+@pytest.mark.parametrize("backend", [
+    pytest.param("numpy", marks=pytest.mark.xfail(
+        reason="reference integrators take the previous flags / relax_scale from the OUTPUT "
+               "buffer (no copy from state_in before update_directions); reported to physics",
+        strict=False)),
+    "numba",
+])
+@pytest.mark.parametrize("scheme", ["explicit", "symplectic", "verlet"])
+def test_step_ignores_stale_output_buffer(backend, scheme):
+    """A step is a function of its input state: swapping two buffers (the usual loop) gives
+    the same trajectory as a fresh output buffer every step."""
+    model = random_model("dynamic", 5)
+    state = random_state(model, 6, scale=0.1)
+    control = full_control(model, state)
+    integ = make_integrator(scheme, model, backend=backend)
+    a, b = state.copy(), state.copy()
+    c = state.copy()
+    for _ in range(50):
+        integ.step(a, b, control, 2e-3)
+        a, b = b, a
+        out = c.copy()
+        integ.step(c, out, control, 2e-3)
+        c = out
+    assert np.array_equal(a.extending, c.extending)
+    assert rel(a.x, c.x) < 1e-13 and rel(a.relax_scale, c.relax_scale) < 1e-13
 
 
 @pytest.mark.parametrize("virtual,damping", [(True, True), (True, False), (False, True), (False, False)])

@@ -127,12 +127,17 @@ def plot(result: dict, path) -> None:
     ax2 = fig.add_subplot(1, 2, 2)
     disp = np.linalg.norm(xl - x0, axis=1)
     err = np.abs(np.asarray(result["recovered"]) - x0).max(axis=1)
-    ax2.bar(np.arange(1, 10) - 0.2, disp, 0.4, label="|loaded - initial| (mm)", color="tab:red")
-    ax2.bar(np.arange(1, 10) + 0.2, np.maximum(err, 1e-16), 0.4, label="max |recovered - initial| (mm)",
+    moved = disp > 0  # the fixed corners do not move at all: no bars, marked "fixed"
+    pts = np.arange(1, 10)
+    ax2.bar(pts[moved] - 0.2, disp[moved], 0.4, label="|loaded - initial| (mm)", color="tab:red")
+    ax2.bar(pts[moved] + 0.2, np.maximum(err[moved], 1e-16), 0.4, label="max |recovered - initial| (mm)",
             color="tab:green")  # fmt: skip
+    for p in pts[~moved]:
+        ax2.text(p, 1e-3, "fixed", ha="center", va="top", rotation=90, fontsize=7, color="0.4")
     ax2.set_yscale("log")
     ax2.axhline(1e-3, color="k", ls=":", lw=1, label="1e-3 requirement")
     ax2.set_xticks(range(1, 10))
+    ax2.set_xlim(0.4, 9.6)
     ax2.set_xlabel("point")
     ax2.legend(fontsize=7)
     ax2.set_title(

@@ -6,9 +6,9 @@ simulation must advance ``frame_dt`` of model time per display frame (real
 time), so ``dt = frame_dt / substeps``. :func:`choose_step` picks the cheapest
 ``(integrator, substeps)`` whose error meets the tolerance:
 
-1. Stability: ``lambda_K = lambda_max(M^-1 K)`` (power iteration, see
-   tissue.physics.stability) and ``lambda_C`` (Gershgorin bound of
-   ``M^-1 C``, the damping). The leapfrog-type schemes (symplectic Euler,
+1. Stability: ``lambda_K = lambda_max(M^-1 K)`` (power iteration, as
+   tissue.physics.stability) and ``lambda_C``, the damping rate of that
+   stiffest mode (Rayleigh quotient of ``M^-1 C`` on its vector). The leapfrog-type schemes (symplectic Euler,
    velocity Verlet) are linearly stable for the worst mode while
    ``lambda_K dt^2 + 2 lambda_C dt < 4``, i.e.
 
@@ -20,8 +20,8 @@ time), so ``dt = frame_dt / substeps``. :func:`choose_step` picks the cheapest
    undamped modes grow at every dt (see stability.py), so it is never the
    cheapest SAFE choice; use ``accuracy = "manual"`` for it.
 2. Error: measured, on this model, by a short pilot ("the measured front"):
-   a step probe load on the free particle nearest the lattice centre, from
-   rest, over :data:`PILOT_FRAMES` frames; the error of a setting is
+   a drag (the viewer's pull, the scene's drag settings) of the free particle
+   nearest the lattice centre, from rest, over :data:`PILOT_FRAMES` frames; the error of a setting is
    ``max_i |x_i - x_ref,i| / max_i |x_ref,i - x_0,i|`` at the end, against a
    velocity-Verlet reference refined until its own (Richardson) error is
    below tol / 20. For each integrator the substep count is raised from the
@@ -56,6 +56,7 @@ __all__ = [
     "STABILITY_SAFETY",
     "StepChoice",
     "GuardDecision",
+    "GuardedStepper",
     "choose_step",
     "explicit_article_dt",
     "guard_step",
@@ -154,34 +155,50 @@ def damped_critical_dt(model, state=None, control=None, iterations: int = 60) ->
     """Leapfrog stability limit with damping, ``(dt_crit, lambda_K, lambda_C)``.
 
     ``dt_crit = (sqrt(lambda_C^2 + 4 lambda_K) - lambda_C) / lambda_K`` (s): the
-    worst mode's limit of symplectic Euler for ``x'' = -lambda_K x - lambda_C x'``
+    limit of symplectic Euler for the stiffest mode ``x'' = -lambda_K x - lambda_C x'``
     (characteristic polynomial ``z^2 - (2 - h c - h^2 k) z + (1 - h c)``:
-    stable iff ``h^2 k + 2 h c < 4``). lambda_K (1/s^2) by power iteration,
-    lambda_C (1/s) by its Gershgorin bound (an upper bound: conservative).
+    stable iff ``h^2 k + 2 h c < 4``). lambda_K (1/s^2): power iteration on
+    ``M^-1/2 K M^-1/2``; lambda_C (1/s): the damping of that same mode, the
+    Rayleigh quotient ``y^T M^-1/2 C M^-1/2 y`` of its (unit) iteration vector
+    y. Without stiffness: ``2 / lambda_C`` (inf without damping either).
     """
-    lam_k = lambda_max(model, state, control, method="power", iterations=iterations)
-    lam_c = _lambda_c(model, state, control)
+    from tissue.physics.forces import force_jacobians
+
+    free = model.free_index
+    if len(free) == 0:
+        return float("inf"), 0.0, 0.0
+    st = model.initial_state() if state is None else state
+    Kx, Cv = force_jacobians(model, st, control, definite=True)
+    dofs = (3 * free[:, None] + np.arange(3)).ravel()
+    K = (-Kx[dofs][:, dofs]).tocsr()
+    C = (-Cv[dofs][:, dofs]).tocsr()
+    s = 1.0 / np.sqrt(np.repeat(model.mass[free], 3))
+    y = np.random.default_rng(12345).standard_normal(len(dofs))
+    y /= np.linalg.norm(y)
+    lam_k = 0.0
+    for _ in range(iterations):
+        z = s * (K @ (s * y))
+        nz = np.linalg.norm(z)
+        if nz == 0 or not np.isfinite(nz):
+            break
+        lam_k = float(y @ z)
+        y = z / nz
+    lam_k = max(lam_k, 0.0)
+    lam_c = max(float(y @ (s * (C @ (s * y)))), 0.0) if C.nnz else 0.0
     if lam_k <= 0:
         return (float("inf") if lam_c <= 0 else 2.0 / lam_c), lam_k, lam_c
     return (math.sqrt(lam_c * lam_c + 4.0 * lam_k) - lam_c) / lam_k, lam_k, lam_c
 
 
-def _lambda_c(model, state, control) -> float:
-    from tissue.physics.forces import force_jacobians
+def _probe(model, interaction=None) -> Control:
+    """The pilot's excitation: a drag (the viewer's pull) of the free particle nearest the
+    lattice centre towards a point one median spring length out along the surface normal.
 
-    if len(model.free_index) == 0:
-        return 0.0
-    st = model.initial_state() if state is None else state
-    _, Cv = force_jacobians(model, st, control)
-    dofs = (3 * model.free_index[:, None] + np.arange(3)).ravel()
-    C = abs(-Cv[dofs][:, dofs]).tocsr()
-    s = 1.0 / np.sqrt(np.repeat(model.mass[model.free_index], 3))
-    row = s * (C @ s)
-    return float(row.max()) if len(row) else 0.0
+    interaction: ``(stiffness, damping, max_force)`` of the scene's drag; default
+    ``(k_max, 0, 0.5 k_max l_median)`` from the model's own stiffest spring.
+    """
+    from tissue.physics.state import DragForce
 
-
-def _probe(model, scale: float | None = None) -> Control:
-    """Step load on the free particle nearest the lattice centre (the pilot's excitation)."""
     P, Q = model.shape
     free = model.free_index
     if len(free) == 0:
@@ -189,16 +206,14 @@ def _probe(model, scale: float | None = None) -> Control:
     ij = np.stack(np.divmod(free, Q), axis=1).astype(float)
     centre = np.array([(P - 1) / 2.0, (Q - 1) / 2.0])
     i = int(free[np.argmin(((ij - centre) ** 2).sum(1))])
-    if scale is None:
-        s = model.springs
-        kmax = float(s.k.max()) if s.count else 1.0
-        span = float(np.median(s.rest)) if s.count else 1.0
-        scale = 0.05 * kmax * max(span, 1e-12)  # about 5 % strain of a structural spring
-    f = np.zeros((model.n, 3))
-    # along the local normal (out of the surface): the soft direction
-    normal = _normal_at(model, i)
-    f[i] = scale * normal
-    return Control(forces=f)
+    s = model.springs
+    kmax = float(s.k.max()) if s.count else 1.0
+    span = max(float(np.median(s.rest)) if s.count else 1.0, 1e-12)
+    stiffness, damping, max_force = interaction if interaction is not None else (kmax, 0.0, 0.5 * kmax * span)
+    x = model.rest
+    drag = DragForce.grab(x, x[i], radius=1.5 * span, target=x[i] + span * _normal_at(model, i),
+                          stiffness=stiffness, damping=damping, max_force=max_force, free=model.free)
+    return Control(drags=(drag,))
 
 
 def _normal_at(model, i):
@@ -273,13 +288,14 @@ def _reference(model, start, control, frame_dt, frames, tol, n0=None, backend="a
 
 
 def choose_step(model, accuracy="balanced", frame_dt: float = 1.0 / 60.0, manual=None,
-                control=None, backend: str = "auto") -> StepChoice:  # fmt: skip
+                control=None, backend: str = "auto", interaction=None) -> StepChoice:  # fmt: skip
     """Pick integrator, dt and substeps for ``accuracy`` with ``dt * substeps = frame_dt``.
 
     model: Model; accuracy: ``"fast" | "balanced" | "accurate"``, a tolerance
     (float or ``"tol:1e-4"``) or ``"manual"`` with ``manual = (integrator, dt,
     substeps)`` passed through. frame_dt: model time per display frame (s).
-    control: the pilot's excitation (default: a probe step load). Returns a
+    control: the pilot's excitation (default: a drag of the centre particle, see _probe,
+    with ``interaction = (stiffness, damping, max_force)``, the scene's drag). Returns a
     StepChoice. Never raises for a hard model: when no setting meets the
     tolerance within MAX_SUBSTEPS it returns the most accurate one tried and
     says so in ``reason``.
@@ -302,7 +318,7 @@ def choose_step(model, accuracy="balanced", frame_dt: float = 1.0 / 60.0, manual
                           dt_crit=dtc, tolerance=tol, accuracy=label,
                           reason="nothing to integrate (no free particle or no stiffness): one step per frame",
                           choose_ms=(time.perf_counter() - t_start) * 1e3)  # fmt: skip
-    control = _probe(model) if control is None else control
+    control = _probe(model, interaction) if control is None else control
     start = model.initial_state()
     deadline = time.perf_counter() + PILOT_TIME_BUDGET
     ref, ref_err, _ = _reference(model, start, control, frame_dt, PILOT_FRAMES, tol, backend=backend,
@@ -350,7 +366,7 @@ def choose_step(model, accuracy="balanced", frame_dt: float = 1.0 / 60.0, manual
     if ok:
         pick = min(ok, key=lambda c: c["frame_us"])
         reason = (f"cheapest setting meeting relative error {tol:g} in the pilot "
-                  f"({PILOT_FRAMES} frames, probe step load): {pick['integrator']} x {pick['substeps']} "
+                  f"({PILOT_FRAMES} frames, probe drag): {pick['integrator']} x {pick['substeps']} "
                   f"substeps, {pick['frame_us']:.0f} us/frame")  # fmt: skip
     elif candidates:
         pick = min(candidates, key=lambda c: (c["error"], c["frame_us"]))
@@ -412,7 +428,8 @@ def explicit_article_dt(model, lam_k: float | None = None) -> float:
     return 2.0 * gamma / lam_k + 2.0 * beta
 
 
-def guard_step(model, integrator: str, dt: float, max_substeps: int = MAX_SUBSTEPS) -> GuardDecision:
+def guard_step(model, integrator: str, dt: float, max_substeps: int = MAX_SUBSTEPS, state=None,
+               control=None, safety: float = STABILITY_SAFETY) -> GuardDecision:  # fmt: skip
     """Make a requested step safe: split it, or switch integrator, so it cannot blow up.
 
     Leapfrog schemes (symplectic, verlet): split into
@@ -420,33 +437,94 @@ def guard_step(model, integrator: str, dt: float, max_substeps: int = MAX_SUBSTE
     :func:`damped_critical_dt`); past ``max_substeps`` switch to implicit Euler.
     The article's explicit scheme: split below :func:`explicit_article_dt`, or
     switch to symplectic Euler (then guarded as above) when that limit is 0 or
-    needs too many substeps. Implicit Euler is returned as is.
+    needs too many substeps. Implicit Euler is returned as is. state / control:
+    where the stiffness is linearised (default: the rest state; a loaded
+    state of a stiffening law is stiffer). safety: fraction of dt_crit used.
     """
     if not (dt > 0 and math.isfinite(dt)):
         raise ParameterError(f"dt: expected a finite time step > 0, got {dt!r}")
     if integrator == "implicit":
         return GuardDecision("implicit", dt, 1, "ok", "implicit Euler: unconditionally stable")
-    dtc, lam_k, _lam_c = damped_critical_dt(model)
+    dtc, lam_k, _lam_c = damped_critical_dt(model, state, control)
     if integrator == "explicit":
         lim = explicit_article_dt(model, lam_k)
         lim = min(lim, dtc)
-        if lim > 0 and dt <= STABILITY_SAFETY * lim:
+        if lim > 0 and dt <= safety * lim:
             return GuardDecision("explicit", dt, 1, "ok", f"dt {dt:.3g} below the article scheme's limit {lim:.3g}")
-        if lim > 0 and math.ceil(dt / (STABILITY_SAFETY * lim)) <= max_substeps:
-            n = int(math.ceil(dt / (STABILITY_SAFETY * lim)))
+        if lim > 0 and math.ceil(dt / (safety * lim)) <= max_substeps:
+            n = int(math.ceil(dt / (safety * lim)))
             return GuardDecision("explicit", dt / n, n, "substepped",
                                  f"dt {dt:.3g} above the article scheme's limit {lim:.3g}: {n} substeps")
-        sub = guard_step(model, "symplectic", dt, max_substeps)
+        sub = guard_step(model, "symplectic", dt, max_substeps, state, control, safety)
         why = ("is unstable at every dt for this model (not enough damping)" if lim <= 0 else
                f"needs more than {max_substeps} substeps (limit {lim:.3g} s)")
         return GuardDecision(sub.integrator, sub.dt, sub.substeps, "symplectic" if sub.integrator == "symplectic"
                              else sub.action, f"the article's explicit scheme {why}: {sub.message}")  # fmt: skip
-    if not math.isfinite(dtc) or dt <= STABILITY_SAFETY * dtc:
-        return GuardDecision(integrator, dt, 1, "ok", f"dt {dt:.3g} below {STABILITY_SAFETY} x dt_crit {dtc:.3g}")
-    n = int(math.ceil(dt / (STABILITY_SAFETY * dtc)))
+    if not math.isfinite(dtc) or dt <= safety * dtc:
+        return GuardDecision(integrator, dt, 1, "ok", f"dt {dt:.3g} below {safety} x dt_crit {dtc:.3g}")
+    n = int(math.ceil(dt / (safety * dtc)))
     if n <= max_substeps:
         return GuardDecision(integrator, dt / n, n, "substepped",
-                             f"dt {dt:.3g} above {STABILITY_SAFETY} x dt_crit {dtc:.3g}: split into {n} substeps")
+                             f"dt {dt:.3g} above {safety} x dt_crit {dtc:.3g}: split into {n} substeps")
     return GuardDecision("implicit", dt, 1, "implicit",
                          f"dt {dt:.3g} would need {n} > {max_substeps} substeps of {integrator} "
                          f"(dt_crit {dtc:.3g}): implicit Euler instead")
+
+
+class GuardedStepper:
+    """Run requested steps of ``dt`` safely: guard_step first, and on a divergence re-guard
+    at the last good state (its stiffness: stiffening laws under load) with half the safety
+    factor, up to ``retries`` times, then implicit Euler. Never returns a non-finite state;
+    raises SimulationDiverged with a clear message only when implicit Euler fails too.
+
+    model, integrator (name), dt (s, one requested step), backend. ``decision`` is the
+    GuardDecision in force; ``regards`` counts the re-guards (see ``messages``).
+    """
+
+    def __init__(self, model, integrator: str, dt: float, backend: str = "auto", retries: int = 3):
+        self.model = model
+        self.requested = (integrator, float(dt))
+        self.backend = backend
+        self.retries = int(retries)
+        self.regards = 0
+        self.messages: list[str] = []
+        self._set(guard_step(model, integrator, dt))
+
+    def _set(self, decision: GuardDecision) -> None:
+        self.decision = decision
+        self.integrator = make_integrator(decision.integrator, self.model, backend=self.backend)
+        self._buf = None
+
+    def advance(self, state, control=None):
+        """One requested step from ``state`` (not modified); returns a new State."""
+        safety = STABILITY_SAFETY
+        for attempt in range(self.retries + 2):
+            d = self.decision
+            a = state.copy()
+            b = state.copy()
+            try:
+                with np.errstate(all="ignore"):
+                    for _ in range(d.substeps):
+                        self.integrator.step(a, b, control, d.dt)
+                        a, b = b, a
+                return a
+            except SimulationDiverged as exc:
+                self.regards += 1
+                name, dt = self.requested
+                if d.integrator == "implicit" and attempt > 0:
+                    raise SimulationDiverged(
+                        f"{name} dt={dt:g}: diverged even with implicit Euler after {self.regards} "
+                        f"re-guards ({exc}); the model is too stiff for this load: lower the load, "
+                        "the stiffness law's growth (h) or dt", t=state.t, dt=dt) from None
+                safety *= 0.5
+                if attempt >= self.retries:
+                    new = GuardDecision("implicit", dt, max(1, d.substeps), "implicit",
+                                        f"diverged {self.regards} times: implicit Euler")
+                else:
+                    new = guard_step(self.model, name, dt, state=state, control=control, safety=safety)
+                    if new.substeps <= d.substeps and new.integrator == d.integrator:
+                        new = GuardDecision(d.integrator, dt / (2 * d.substeps), 2 * d.substeps,
+                                            "substepped", f"diverged: {2 * d.substeps} substeps")
+                self.messages.append(f"step at t={state.t:.4g} diverged; re-guarded: {new.message}")
+                self._set(new)
+        raise SimulationDiverged(f"{self.requested}: could not be stabilised", t=state.t)  # pragma: no cover

@@ -81,9 +81,12 @@ __all__ = [
 #: backend names accepted by make_integrator(..., backend=...)
 BACKENDS = ("auto", "numpy", "numba")
 
-#: springs above which the prange kernels are used (2-core measurement: the
-#: serial kernel wins below ~1e5 springs, i.e. N < ~110 lattices)
-PARALLEL_MIN_SPRINGS = 120_000
+#: springs above which the prange kernels are used by default. Measured with ``tissue bench``
+#: on the shared 2-core machines (load average 5-7 from other jobs): a prange region then
+#: costs ~10 ms of thread hand-off (12 ms per step at N = 16..64 against 0.04-0.6 ms serial),
+#: so the default is serial everywhere; pass ``FastKernel(model, parallel=True)`` on an idle
+#: multi-core machine (bench reports both).
+PARALLEL_MIN_SPRINGS = 10**12
 
 #: integrator names the fused kernel implements
 FUSED_SCHEMES = ("explicit", "symplectic", "verlet", "implicit")
@@ -191,6 +194,23 @@ def _spring_pass_parallel(x, v, pairs, rest, k, c, h, seg_lo, seg_hi, seg_code, 
 
 
 @njit(cache=True, fastmath=False)
+def _phi(ln, h1, h2, h3, eps):
+    """Virtual spring magnitude ``h1 l^2 + h2 l + h3 ramp(l / eps)`` (laws.virtual_magnitude)."""
+    s = ln / eps
+    sc = s if s < 1.0 else 1.0
+    return h1 * ln * ln + h2 * ln + h3 * (sc * sc * (3.0 - 2.0 * sc))
+
+
+@njit(cache=True, fastmath=False)
+def _switch_scale(d0, d1, d2, creep, relax, eps):
+    """``phi_creep(l) / phi_relax(l)`` at an extend -> shorten switch (1 where phi_relax = 0)."""
+    ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    pc = _phi(ln, creep[0], creep[1], creep[2], eps)
+    pr = _phi(ln, relax[0], relax[1], relax[2], eps)
+    return pc / pr if pr > _TINY else 1.0
+
+
+@njit(cache=True, fastmath=False)
 def _drag_pass(x, v, idx, w, offs, did, targets, stiff, damp, maxf, out):
     """Add every drag entry q: f = w r min(1, max_force/|r|), r = k (target + off - x) - c v."""
     for q in range(len(idx)):
@@ -212,13 +232,15 @@ def _drag_pass(x, v, idx, w, offs, did, targets, stiff, damp, maxf, out):
 
 
 def _particle_loop(mode, dt, x, v, v0, F, buf, a0, mass, inv_mass, fixed, gravity, use_gravity,
-                   anchors, anchor_v, ext_in, virtual_on, creep, relax, eps, cvirt, gamma,
-                   fext, has_fext, x_out, v_out, ext_out, a_out):  # fmt: skip
+                   anchors, anchor_v, ext_in, sc_in, virtual_on, continuous, creep, relax, eps, cvirt,
+                   gamma, fext, has_fext, x_out, v_out, ext_out, sc_out, a_out):  # fmt: skip
     """Per particle i: total force, then (mode > 0) one integration stage; returns the non-finite count.
 
     mode 0 forces only (into a_out); 1 explicit; 2 symplectic; 3 Verlet stage 1 (a0 -> a_out,
     predicted state -> x_out, v_out); 4 Verlet stage 2 (forces at the predicted state x, v;
-    v' = v0 + dt/2 (a0 + a1), x' = x). The loop body is written out (no helper call with
+    v' = v0 + dt/2 (a0 + a1), x' = x). Virtual springs: creep law where ext_in, else
+    sc_in * relax; after the stage (mode != 3) the direction flag and, with ``continuous``,
+    the relaxation factor are updated as forces.update_directions / relax_scales do. The loop body is written out (no helper call with
     array arguments: numba would reference-count each of them per particle).
     """
     nbad = 0
@@ -246,7 +268,8 @@ def _particle_loop(mode, dt, x, v, v0, F, buf, a0, mass, inv_mass, fixed, gravit
             if ext_in[i]:
                 h1, h2, h3 = creep[0], creep[1], creep[2]
             else:
-                h1, h2, h3 = relax[0], relax[1], relax[2]
+                sci = sc_in[i]
+                h1, h2, h3 = relax[0] * sci, relax[1] * sci, relax[2] * sci
             s = ln / eps
             if s < 1.0:
                 r_over_l = s * (3.0 - 2.0 * s) / eps
@@ -324,17 +347,23 @@ def _particle_loop(mode, dt, x, v, v0, F, buf, a0, mass, inv_mass, fixed, gravit
         v_out[i, 1] = vo1
         v_out[i, 2] = vo2
         prev = ext_in[i]
+        sco = sc_in[i]
+        new = prev
         if virtual_on and mode != 3:
             sd = ((vo0 - anchor_v[i, 0]) * (xo0 - anchors[i, 0]) + (vo1 - anchor_v[i, 1]) * (xo1 - anchors[i, 1])
                   + (vo2 - anchor_v[i, 2]) * (xo2 - anchors[i, 2]))  # fmt: skip
             if sd > 0.0:
-                ext_out[i] = True
+                new = True
             elif sd < 0.0:
-                ext_out[i] = False
-            else:
-                ext_out[i] = prev
-        else:
-            ext_out[i] = prev
+                new = False
+            if continuous:
+                if new and not prev:
+                    sco = 1.0
+                elif prev and not new:
+                    sco = _switch_scale(xo0 - anchors[i, 0], xo1 - anchors[i, 1], xo2 - anchors[i, 2],
+                                        creep, relax, eps)  # fmt: skip
+        ext_out[i] = new
+        sc_out[i] = sco
         ok = (math.isfinite(xo0) and math.isfinite(xo1) and math.isfinite(xo2) and math.isfinite(vo0)
               and math.isfinite(vo1) and math.isfinite(vo2))  # fmt: skip
         if not ok:
@@ -397,7 +426,7 @@ def _implicit_blocks(x, pairs, rest, k, c, h, seg_lo, seg_hi, seg_code, dt, defi
 
 
 @njit(cache=True, fastmath=False)
-def _implicit_diag_virtual(x, anchors, ext_in, fixed, creep, relax, eps, cvirt, dt, Dg):
+def _implicit_diag_virtual(x, anchors, ext_in, sc_in, fixed, creep, relax, eps, cvirt, dt, Dg):
     """Add the virtual springs' blocks dt^2 Kv + dt c I (Kv = phi' e e^T + phi/l (I - e e^T)) to Dg (N, 6)."""
     dt2 = dt * dt
     for i in range(len(x)):
@@ -414,7 +443,8 @@ def _implicit_diag_virtual(x, anchors, ext_in, fixed, creep, relax, eps, cvirt, 
         if ext_in[i]:
             h1, h2, h3 = creep[0], creep[1], creep[2]
         else:
-            h1, h2, h3 = relax[0], relax[1], relax[2]
+            sci = sc_in[i]
+            h1, h2, h3 = relax[0] * sci, relax[1] * sci, relax[2] * sci
         s = ln / eps
         if s < 1.0:
             sc = s
@@ -659,7 +689,8 @@ def _stiffness_times(v, pairs, Bs_k, Dg_k, y):
 
 
 @njit(cache=True, fastmath=False)
-def _implicit_finish(x, v, dv, dt, fixed, anchors, anchor_v, ext_in, virtual_on, x_out, v_out, ext_out):
+def _implicit_finish(x, v, dv, dt, fixed, anchors, anchor_v, ext_in, sc_in, virtual_on, continuous, creep,
+                     relax, eps, x_out, v_out, ext_out, sc_out):  # fmt: skip
     nbad = 0
     for i in range(len(x)):
         vo0 = v[i, 0] + dv[i, 0]
@@ -678,12 +709,23 @@ def _implicit_finish(x, v, dv, dt, fixed, anchors, anchor_v, ext_in, virtual_on,
         v_out[i, 1] = vo1
         v_out[i, 2] = vo2
         prev = ext_in[i]
+        sco = sc_in[i]
+        new = prev
         if virtual_on:
             sd = ((vo0 - anchor_v[i, 0]) * (xo0 - anchors[i, 0]) + (vo1 - anchor_v[i, 1]) * (xo1 - anchors[i, 1])
                   + (vo2 - anchor_v[i, 2]) * (xo2 - anchors[i, 2]))  # fmt: skip
-            ext_out[i] = True if sd > 0.0 else (False if sd < 0.0 else prev)
-        else:
-            ext_out[i] = prev
+            if sd > 0.0:
+                new = True
+            elif sd < 0.0:
+                new = False
+            if continuous:
+                if new and not prev:
+                    sco = 1.0
+                elif prev and not new:
+                    sco = _switch_scale(xo0 - anchors[i, 0], xo1 - anchors[i, 1], xo2 - anchors[i, 2],
+                                        creep, relax, eps)  # fmt: skip
+        ext_out[i] = new
+        sc_out[i] = sco
         if not (math.isfinite(xo0) and math.isfinite(xo1) and math.isfinite(xo2) and math.isfinite(vo0)
                 and math.isfinite(vo1) and math.isfinite(vo2)):  # fmt: skip
             nbad += 1
@@ -693,6 +735,12 @@ def _implicit_finish(x, v, dv, dt, fixed, anchors, anchor_v, ext_in, virtual_on,
 # ---------------------------------------------------------------------------
 # Python side
 # ---------------------------------------------------------------------------
+
+
+def _scale_of(state, default):
+    """The state's relax_scale (N,) float64, or ``default`` (ones) for states without one."""
+    sc = getattr(state, "relax_scale", None)
+    return default if sc is None else sc
 
 
 def _control_drags(control) -> list:
@@ -721,6 +769,8 @@ class FastKernel:
         self.model = model
         s = model.springs
         self.supported = all(law.code in (0, 1, 2) for _n, law, _a, _b in s.segments)
+        #: the continuous creep/relax switch (State.relax_scale) is implemented
+        self.supports_relax_scale = True
         threads = numba.get_num_threads()
         if parallel is None:
             parallel = threads > 1 and s.count >= PARALLEL_MIN_SPRINGS
@@ -731,9 +781,14 @@ class FastKernel:
         self._mx = np.zeros((n, 3))
         self._mv = np.zeros((n, 3))
         self._mext = np.zeros(n, dtype=bool)
+        self._msc = np.ones(n)
+        self._msc2 = np.ones(n)
+        self._ones = np.ones(n)
         self._buf = np.zeros((threads - 1 if self.parallel else 0, n, 3))
         self._dummy3 = np.zeros((1, 3))
         self._segkey = None
+        self._drag_key = None
+        self._drag_pack = None
         self._implicit = None
         self._segments()
 
@@ -762,15 +817,26 @@ class FastKernel:
         drags = _control_drags(control)
         if not drags:
             return
-        idx = np.concatenate([d.indices for d in drags]).astype(np.int64)
-        w = np.concatenate([d.weights for d in drags])
-        offs = np.concatenate([d.offsets for d in drags])
-        did = np.concatenate([np.full(len(d.indices), j, np.int64) for j, d in enumerate(drags)])
-        targets = np.array([d.target for d in drags], dtype=np.float64).reshape(-1, 3)
-        stiff = np.array([d.stiffness for d in drags], dtype=np.float64)
-        damp = np.array([d.damping for d in drags], dtype=np.float64)
-        maxf = np.array([d.max_force for d in drags], dtype=np.float64)
-        _drag_pass(x, v, idx, w, offs, did, targets, stiff, damp, maxf, out)
+        # indices / weights / offsets are fixed per DragForce (packed once); target, stiffness,
+        # damping and max_force may change between calls (move_drag) and are read every time
+        key = tuple((id(d), id(d.indices), id(d.weights), id(d.offsets)) for d in drags)
+        if key != self._drag_key:
+            self._drag_pack = (
+                np.concatenate([d.indices for d in drags]).astype(np.int64),
+                np.concatenate([d.weights for d in drags]),
+                np.ascontiguousarray(np.concatenate([d.offsets for d in drags])),
+                np.concatenate([np.full(len(d.indices), j, np.int64) for j, d in enumerate(drags)]),
+                np.zeros((len(drags), 3)),
+                np.zeros((4, len(drags))),
+            )
+            self._drag_key = key
+        idx, w, offs, did, targets, par = self._drag_pack
+        for j, d in enumerate(drags):
+            targets[j] = d.target
+            par[0, j] = d.stiffness
+            par[1, j] = d.damping
+            par[2, j] = d.max_force
+        _drag_pass(x, v, idx, w, offs, did, targets, par[0], par[1], par[2], out)
 
     def _spring_pass(self, x, v, out):
         s = self.model.springs
@@ -783,17 +849,21 @@ class FastKernel:
         else:
             _spring_pass_serial(x, v, s.pairs, s.rest, s.k, s.c, s.h, lo, hi, code, out)
 
-    def _particle_pass(self, mode, dt, x, v, v0, ext_in, fext, has_fext, x_out, v_out, ext_out, a_out):
+    def _virtual(self):
+        vp = self.model.virtual
+        if vp is None:
+            return False, False, 1.0, 0.0
+        return True, bool(getattr(vp, "continuous", False)), float(vp.eps), float(vp.c)
+
+    def _particle_pass(self, mode, dt, x, v, v0, ext_in, sc_in, fext, has_fext, x_out, v_out, ext_out,
+                       sc_out, a_out):  # fmt: skip
         m = self.model
-        vp = m.virtual
-        virtual_on = vp is not None
-        eps = vp.eps if virtual_on else 1.0
-        cvirt = float(vp.c) if virtual_on else 0.0
+        virtual_on, continuous, eps, cvirt = self._virtual()
         kern = _particle_pass_parallel if self.parallel else _particle_pass_serial
         return kern(mode, dt, x, v, v0, self._F, self._buf, self._a0, m.mass, m.inv_mass, m.fixed,
-                    m.gravity, bool(m.gravity.any()), m.rest, m.anchor_velocity, ext_in, virtual_on,
-                    m.creep, m.relax, float(eps), cvirt, float(m.global_damping), fext, has_fext,
-                    x_out, v_out, ext_out, a_out)  # fmt: skip
+                    m.gravity, bool(m.gravity.any()), m.rest, m.anchor_velocity, ext_in, sc_in,
+                    virtual_on, continuous, m.creep, m.relax, eps, cvirt, float(m.global_damping),
+                    fext, has_fext, x_out, v_out, ext_out, sc_out, a_out)  # fmt: skip
 
     # ------------------------------------------------------------------ API
     def forces(self, state, control=None, out: np.ndarray | None = None) -> np.ndarray:
@@ -805,8 +875,8 @@ class FastKernel:
         self._spring_pass(x, v, F)
         self._add_drags(x, v, control, F)
         fext, has = self._fext(control)
-        self._particle_pass(_MODE_FORCES, 0.0, x, v, v, state.extending, fext, has,
-                            self._mx, self._mv, self._mext, out)  # fmt: skip
+        self._particle_pass(_MODE_FORCES, 0.0, x, v, v, state.extending, _scale_of(state, self._ones),
+                            fext, has, self._mx, self._mv, self._mext, self._msc, out)  # fmt: skip
         return out
 
     def step(self, integrator, state_in, state_out, control, dt: float) -> int:
@@ -821,23 +891,25 @@ class FastKernel:
             return 0
         t0 = state_in.t
         x, v, ext = state_in.x, state_in.v, state_in.extending
+        sc = _scale_of(state_in, self._ones)
+        sc_out = _scale_of(state_out, self._msc2)
         fext, has = self._fext(control)
         F = self._F
         if name in _SCHEME_MODE:
             self._spring_pass(x, v, F)
             self._add_drags(x, v, control, F)
-            nbad = self._particle_pass(_SCHEME_MODE[name], dt, x, v, v, ext, fext, has,
-                                       state_out.x, state_out.v, state_out.extending, self._a0)  # fmt: skip
+            nbad = self._particle_pass(_SCHEME_MODE[name], dt, x, v, v, ext, sc, fext, has, state_out.x,
+                                       state_out.v, state_out.extending, sc_out, self._a0)  # fmt: skip
             evals = 1
         elif name == "verlet":
-            mx, mv, mext = self._mx, self._mv, self._mext
+            mx, mv, mext, msc = self._mx, self._mv, self._mext, self._msc
             self._spring_pass(x, v, F)
             self._add_drags(x, v, control, F)
-            self._particle_pass(_MODE_VERLET1, dt, x, v, v, ext, fext, has, mx, mv, mext, self._a0)
+            self._particle_pass(_MODE_VERLET1, dt, x, v, v, ext, sc, fext, has, mx, mv, mext, msc, self._a0)
             self._spring_pass(mx, mv, F)
             self._add_drags(mx, mv, control, F)
-            nbad = self._particle_pass(_MODE_VERLET2, dt, mx, mv, v, ext, fext, has,
-                                       state_out.x, state_out.v, state_out.extending, self._a0)  # fmt: skip
+            nbad = self._particle_pass(_MODE_VERLET2, dt, mx, mv, v, ext, sc, fext, has, state_out.x,
+                                       state_out.v, state_out.extending, sc_out, self._a0)  # fmt: skip
             evals = 2
         else:
             if getattr(integrator, "solver", "cg") != "cg":
@@ -876,10 +948,8 @@ class FastKernel:
         lo, hi, code = self._segments()
         definite = bool(getattr(integ, "definite", True))
         F = self.forces(s, control, out=w["r"].copy())
-        vp = m.virtual
-        virtual_on = vp is not None
-        eps = float(vp.eps) if virtual_on else 1.0
-        cvirt = float(vp.c) if virtual_on else 0.0
+        virtual_on, continuous, eps, cvirt = self._virtual()
+        sc = _scale_of(s, self._ones)
         # pure stiffness blocks (dt = 1, c = 0 -> B = J) for the K v term of the right-hand side
         Bk, Dk = w["Bk"], w["Dk"]
         zero_c = np.zeros(sp_.count) if "zc" not in w or len(w["zc"]) != sp_.count else w["zc"]
@@ -887,7 +957,7 @@ class FastKernel:
         _implicit_blocks(s.x, sp_.pairs, sp_.rest, sp_.k, zero_c, sp_.h, lo, hi, code, 1.0, definite, Bk)
         Dk[:] = 0.0
         if virtual_on:
-            _implicit_diag_virtual(s.x, m.rest, s.extending, m.fixed, m.creep, m.relax, eps, 0.0, 1.0, Dk)
+            _implicit_diag_virtual(s.x, m.rest, s.extending, sc, m.fixed, m.creep, m.relax, eps, 0.0, 1.0, Dk)
         drag_blocks = _drag_blocks(s.x, s.v, control)
         for idx, Dk6, _Dc6 in drag_blocks:
             np.add.at(Dk, idx, Dk6)
@@ -899,7 +969,7 @@ class FastKernel:
         _implicit_blocks(s.x, sp_.pairs, sp_.rest, sp_.k, sp_.c, sp_.h, lo, hi, code, dt, definite, Bs)
         Dg[:] = 0.0
         if virtual_on:
-            _implicit_diag_virtual(s.x, m.rest, s.extending, m.fixed, m.creep, m.relax, eps, cvirt, dt, Dg)
+            _implicit_diag_virtual(s.x, m.rest, s.extending, sc, m.fixed, m.creep, m.relax, eps, cvirt, dt, Dg)
         for idx, Dk6, Dc6 in drag_blocks:
             np.add.at(Dg, idx, (dt * dt) * Dk6 + dt * Dc6)
         if m.global_damping:
@@ -916,8 +986,9 @@ class FastKernel:
             integ._finish(out, s.t, dt)
             out.t = s.t  # step() adds dt again
             return 0, integ.last_iterations
-        nbad = _implicit_finish(s.x, s.v, w["dv"], dt, m.fixed, m.rest, m.anchor_velocity,
-                                s.extending, virtual_on, out.x, out.v, out.extending)  # fmt: skip
+        nbad = _implicit_finish(s.x, s.v, w["dv"], dt, m.fixed, m.rest, m.anchor_velocity, s.extending,
+                                sc, virtual_on, continuous, m.creep, m.relax, eps, out.x, out.v,
+                                out.extending, _scale_of(out, self._msc2))  # fmt: skip
         return nbad, iters
 
 

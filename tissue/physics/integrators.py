@@ -72,7 +72,11 @@ class Integrator:
             if evals:
                 self.force_evaluations += evals
                 return state_out
-        self._advance(state_in, state_out, control, float(dt))
+        if state_out is not state_in:  # the direction update compares with the input's flags
+            np.copyto(state_out.extending, state_in.extending)
+            np.copyto(state_out.relax_scale, state_in.relax_scale)
+        with np.errstate(over="ignore", invalid="ignore"):  # non-finite -> SimulationDiverged
+            self._advance(state_in, state_out, control, float(dt))
         self._finish(state_out, t0, dt)
         return state_out
 

@@ -131,14 +131,16 @@ class VirtualParams:
         is passive when ``phi_relax / phi_creep`` does not decrease with l
         (e.g. ``h1_r / h1_c >= h2_r / h2_c`` with h3 = 0).
 
-    Defaults are ours: creep soft at small offsets and stiffening (large early
-    offset under a small force, flattening as it grows); relaxation with a
-    stronger quadratic term (fast first recovery, slowing near rest).
+    Defaults are ours (the E2 values): creep soft at small offsets and
+    stiffening (large early offset under a small force, flattening as it
+    grows); relaxation with a dominant quadratic term (scaled from the turning
+    point: steeper there -> fast first recovery; small linear term -> slowing
+    near rest), which also makes the loop dissipative.
     """
 
     enabled: bool = True
     creep: tuple[float, float, float] = (1.0, 0.5, 0.0)
-    relax: tuple[float, float, float] = (3.0, 1.0, 0.0)
+    relax: tuple[float, float, float] = (3.0, 0.2, 0.02)
     c: float = 1.0
     eps: float = 0.05
     continuous: bool = True

@@ -1,0 +1,258 @@
+"""The whole app in a real headless Chromium: `tissue serve`'s server with the heart scene.
+
+A real mouse drag on the tissue moves it in the drag direction (read back through the
+REST API) and release lets it return; a GUI control change reaches the model; the
+base-surface toggle changes the rendered image; two pages see the same tissue; a page
+closed mid-drag leaves no force behind.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import time
+
+import httpx
+import numpy as np
+import pytest
+from PIL import Image
+
+from app.browser import canvas_png, hide_overlays, launch_context
+from app.server import TissueServer
+
+from .conftest import SMALL_H, SMALL_W, VIEW_H, VIEW_W, free_port, open_page
+
+pytestmark = pytest.mark.browser
+
+
+@pytest.fixture(scope="module")
+def app_server():
+    srv = TissueServer("heart", port=free_port(), api_port=free_port()).start()
+    srv.drag_log = []  # every drag phase viser delivered, for failure messages
+
+    def logged(client_id, phase, hit, pointer):
+        srv.drag_log.append((client_id, phase))
+        srv._on_drag(client_id, phase, hit, pointer)
+
+    srv.viewer.set_drag_callback(logged)
+    try:
+        yield srv
+    finally:
+        srv.stop()
+
+
+@pytest.fixture(scope="module")
+def api(app_server):
+    with httpx.Client(base_url=app_server.api_url, timeout=30) as client:
+        yield client
+
+
+@pytest.fixture(scope="module")
+def context():
+    with launch_context(VIEW_W, VIEW_H) as ctx:
+        yield ctx
+
+
+@pytest.fixture(scope="module")
+def page(context, app_server):
+    rec = open_page(context, app_server.viewer_url)
+    hide_overlays(rec.page)
+    try:
+        yield rec.page
+    finally:
+        with contextlib.suppress(Exception):
+            rec.page.close()
+
+
+def _wait(pred, timeout=10.0, step=0.1):
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if pred():
+            return True
+        time.sleep(step)
+    return False
+
+
+_SCREEN_JS = """
+(pts) => {
+  const vm = window.__viserMutable, cam = vm.camera;
+  const node = vm.nodeRefFromName["/tissue/surface"];
+  node.updateWorldMatrix(true, false);
+  const rect = vm.canvas.getBoundingClientRect();
+  const q = node.getWorldQuaternion(cam.quaternion.clone()).invert();
+  const right = cam.position.clone().setFromMatrixColumn(cam.matrixWorld, 0).applyQuaternion(q);
+  const out = pts.map(([x, y, z]) => {
+    const p = cam.position.clone().set(x, y, z).applyMatrix4(node.matrixWorld).project(cam);
+    return [rect.left + (p.x + 1) / 2 * rect.width, rect.top + (1 - p.y) / 2 * rect.height];
+  });
+  return {screen: out, right: [right.x, right.y, right.z]};
+}
+"""
+
+
+def _screen(page, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Screen pixels (K, 2) of world points (K, 3) and the camera's right vector in world.
+
+    Waits until the page's camera has settled (a newly connected page applies the
+    server's initial camera a moment after its scene is ready)."""
+    pts = np.asarray(points, float).tolist()
+    prev = None
+    for _ in range(30):
+        out = page.evaluate(_SCREEN_JS, pts)
+        cur = np.asarray(out["screen"])
+        if prev is not None and np.abs(cur - prev).max() < 0.5:
+            return cur, np.asarray(out["right"])
+        prev = cur
+        page.wait_for_timeout(200)
+    raise AssertionError(f"the page's camera never settled: {prev}")
+
+
+def _state(api) -> dict:
+    st = api.get("/api/state").json()
+    st["positions"] = np.asarray(st["positions"])
+    st["rest_positions"] = np.asarray(st["rest_positions"])
+    return st
+
+
+def _drag_ids(app_server) -> list[str]:
+    return app_server.session.call(lambda sim: sim.drag_ids())
+
+
+@pytest.fixture
+def paused(api):
+    """Playback held still, so that every deviation from rest is the drag's."""
+    api.post("/api/playback", json={"playing": False})
+    yield
+    api.post("/api/playback", json={"playing": True})
+
+
+def test_mouse_drag_moves_the_tissue_and_release_lets_it_return(page, api, app_server, paused):
+    st = _state(api)
+    centre = st["positions"][8 * 16 + 8]  # a particle near the middle of the 16 x 16 lattice
+    screen, right = _screen(page, centre[None])
+    x0, y0 = screen[0]
+    page.mouse.move(x0, y0)
+    page.mouse.down()
+    for k in range(1, 6):
+        page.mouse.move(x0 + 30 * k, y0)
+        page.wait_for_timeout(80)
+    assert _wait(lambda: len(_drag_ids(app_server)) == 1, 10), (
+        f"the drag did not reach the model: viser delivered {app_server.drag_log[-5:]}")
+    moved = {}
+
+    def pulled():
+        s = _state(api)
+        dev = s["positions"] - s["rest_positions"]
+        k = int(np.argmax(np.linalg.norm(dev, axis=1)))
+        moved.update(dev=dev[k], along=float(dev[k] @ right))
+        return moved["along"] > 0.1
+
+    assert _wait(pulled, 10), f"tissue did not move right: {moved}"
+    assert moved["along"] > 0.5 * np.linalg.norm(moved["dev"]), moved  # mostly along the drag
+    page.mouse.up()
+    assert _wait(lambda: _drag_ids(app_server) == [], 10), "release did not remove the force"
+
+    def returned():
+        s = _state(api)
+        return np.abs(s["positions"] - s["rest_positions"]).max() < 1e-3
+
+    assert _wait(returned, 20), "the tissue did not return to rest after release"
+
+
+def _set_gui_number(page, label: str, value: float) -> None:
+    """Type a value into the number box of the GUI control labelled ``label``."""
+    box = page.evaluate(
+        """(label) => {
+          const lab = Array.from(document.querySelectorAll('label'))
+                           .find(l => l.innerText.trim() === label);
+          if (!lab) return null;
+          let row = lab;
+          for (let i = 0; i < 6 && row; i++) {
+            row = row.parentElement;
+            const inp = row && row.querySelector('input[type=text]');
+            if (inp) { inp.setAttribute('data-test-target', label); return true; }
+          }
+          return null;
+        }""",
+        label,
+    )
+    assert box, f"no GUI number box for {label!r}"
+    inp = page.locator(f'input[data-test-target="{label}"]')
+    inp.click()
+    inp.fill(str(value))
+    inp.press("Enter")
+
+
+def test_gui_control_change_reaches_the_model(page, api):
+    _set_gui_number(page, "drag stiffness (force/mm)", 33)
+    assert _wait(lambda: api.get("/api/params").json()["interaction"]["drag_stiffness"] == 33, 10)
+    # ... and a change through the API shows in the GUI.
+    api.patch("/api/params", json={"interaction": {"drag_stiffness": 21}})
+    assert _wait(lambda: page.evaluate(
+        """() => Array.from(document.querySelectorAll('input[type=text]'))
+                      .some(i => i.getAttribute('data-test-target') ===
+                                 'drag stiffness (force/mm)' && i.value === '21')"""), 10)
+
+
+def _canvas(page) -> np.ndarray:
+    return np.asarray(Image.open(io.BytesIO(canvas_png(page))).convert("RGB"), dtype=np.float64)
+
+
+def test_base_surface_toggle_changes_the_rendered_image(page, api, paused):
+    try:
+        page.wait_for_timeout(1500)
+        a, b = _canvas(page), (page.wait_for_timeout(700), _canvas(page))[1]
+        still = np.abs(a - b).mean()
+        page.get_by_label("base surface").click()
+        assert _wait(lambda: api.get("/api/params").json()["geometry"]["base_surface"]["enabled"]
+                     is False, 10)
+        page.wait_for_timeout(1500)
+        c = _canvas(page)
+        changed = np.abs(a - c).mean()
+        assert changed > 3 * still + 0.5, (still, changed)
+    finally:
+        api.patch("/api/params", json={"geometry": {"base_surface": {"enabled": True}}})
+
+
+_POSITIONS_JS = """
+() => {
+  const root = window.__viserMutable.nodeRefFromName["/tissue/surface"];
+  let mesh = null;
+  root.traverse((o) => { if (!mesh && o.isMesh) mesh = o; });
+  return Array.from(mesh.geometry.attributes.position.array.slice(0, 3 * 200));
+}
+"""
+
+
+def test_two_pages_see_the_same_tissue(context, page, api, app_server, paused):
+    second = open_page(context, app_server.viewer_url, size=(SMALL_W, SMALL_H))
+    try:
+        page.wait_for_timeout(1500)
+        a = np.asarray(page.evaluate(_POSITIONS_JS))
+        b = np.asarray(second.page.evaluate(_POSITIONS_JS))
+        server = app_server.viewer.vertices.reshape(-1)[: 3 * 200]
+        np.testing.assert_allclose(a, b, atol=1e-5)
+        np.testing.assert_allclose(a, server, atol=1e-5)
+    finally:
+        second.page.close()
+
+
+def test_a_page_closed_mid_drag_leaves_no_force(context, api, app_server):
+    # The heart keeps beating here: a drag must start and end cleanly while it moves.
+    rec = open_page(context, app_server.viewer_url)
+    hide_overlays(rec.page)
+    st = _state(api)
+    screen, _right = _screen(rec.page, st["positions"][8 * 16 + 8][None])
+    x0, y0 = screen[0]
+    rec.page.mouse.move(x0 - 5, y0)
+    rec.page.wait_for_timeout(300)
+    rec.page.mouse.move(x0, y0)
+    rec.page.wait_for_timeout(300)
+    rec.page.mouse.down()
+    for k in range(1, 4):
+        rec.page.mouse.move(x0, y0 - 25 * k)
+        rec.page.wait_for_timeout(80)
+    assert _wait(lambda: len(_drag_ids(app_server)) == 1, 10), (
+        f"the drag did not start: viser delivered {app_server.drag_log[-5:]}, press at {screen}")
+    rec.page.close()  # no mouse up: the browser goes away mid-drag
+    assert _wait(lambda: _drag_ids(app_server) == [], 15), "a force was left behind"

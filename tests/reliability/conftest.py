@@ -1,0 +1,85 @@
+"""Shared helpers for the reliability tests (issue 6).
+
+- :func:`tissue` runs the real ``tissue`` command in a subprocess (as a user does).
+- :func:`make_api` builds the REST API in-process on a started simulation
+  session (no sockets), like tests/app/test_api.py.
+- ``live_server``: one in-process :class:`app.server.TissueServer` (viewer +
+  API + simulation thread) per module on free 127.0.0.1 ports, for websocket
+  and HTTP tests that need the real thing but want to poke at its internals.
+
+Only 127.0.0.1 is ever connected to.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from app.load import free_port
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def tissue(*args: str, timeout: float = 60.0, env: dict | None = None,
+           cwd: str | Path | None = None) -> subprocess.CompletedProcess:
+    """``python -m app.cli ARGS`` (the ``tissue`` command) with captured text output."""
+    full_env = dict(os.environ)
+    full_env.pop("TISSUE_TOKEN", None)
+    if env:
+        full_env.update(env)
+    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True,
+                          text=True, timeout=timeout, env=full_env, cwd=cwd or REPO)
+
+
+def wait_for(pred, timeout: float = 10.0, every: float = 0.02) -> bool:
+    """Poll ``pred()`` until it is true or ``timeout`` seconds pass."""
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        if pred():
+            return True
+        time.sleep(every)
+    return bool(pred())
+
+
+def make_api(token=None, data_dir=None, viewer_origin=None, scene="heart", host="127.0.0.1",
+             screenshot=None):
+    """(TestClient, session) for the REST API on a started session of ``scene``."""
+    from fastapi.testclient import TestClient
+
+    from app.api import create_api
+    from app.context import AppContext, Settings
+    from app.session import SimulationSession
+    from tissue.simulation import build_simulation
+
+    sim = build_simulation(scene)
+    session = SimulationSession(sim, fps=60)
+    session.start()
+    settings = Settings(host=host, token=token, data_dir=Path(data_dir) if data_dir else None,
+                        viewer_origin=viewer_origin)
+    ctx = AppContext(session=session, settings=settings, build_simulation=build_simulation,
+                     screenshot_png=screenshot)
+    return TestClient(create_api(ctx), raise_server_exceptions=False), session
+
+
+@pytest.fixture
+def api():
+    client, session = make_api()
+    yield client
+    session.stop()
+
+
+@pytest.fixture(scope="module")
+def live_server():
+    """An in-process TissueServer (viewer + REST API + simulation thread) on 127.0.0.1."""
+    from app.server import TissueServer
+
+    srv = TissueServer("heart", "127.0.0.1", free_port(), free_port()).start()
+    try:
+        yield srv
+    finally:
+        srv.stop()

@@ -1,0 +1,96 @@
+"""Issue 6.2: schemathesis against the live OpenAPI spec of the REST API.
+
+The app is the real one (``create_api``) on a started simulation session of the
+built-in heart scene, called in-process (ASGI) to stay fast; schemathesis reads
+``/openapi.json`` from it and generates valid and invalid requests for every
+operation (positive and negative modes, its coverage and fuzzing phases).
+Checks: no 5xx (``not_a_server_error``), answers that match the documented
+schemas and content types, and no hang (every call must answer within the
+transport timeout). Screenshots are off (``screenshot_png=None``: the route's
+documented 503), so no browser is launched. ``POST /api/step`` runs with a
+2-second budget so a fuzzed ``steps`` cannot make the suite slow (the budget is
+part of what is tested: the answer says how many steps were done).
+
+Examples per operation: ``FUZZ_EXAMPLES`` (environment ``TISSUE_FUZZ_EXAMPLES``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+import pytest
+import schemathesis
+from hypothesis import HealthCheck, settings
+from schemathesis.checks import not_a_server_error
+from schemathesis.specs.openapi.checks import (
+    content_type_conformance,
+    response_schema_conformance,
+)
+
+import app.api.app as api_module
+from app.api import create_api
+from app.context import AppContext, Settings
+from app.session import SimulationSession
+from tissue.simulation import build_simulation
+
+FUZZ_EXAMPLES = int(os.environ.get("TISSUE_FUZZ_EXAMPLES", "25"))
+CALL_TIMEOUT_S = 20.0
+
+
+# The app is built at import (schemathesis reads its spec at collection); the simulation
+# session and the data directory are attached by the module fixture below.
+_CTX = AppContext(session=None, settings=Settings(), build_simulation=build_simulation,
+                  screenshot_png=None)
+_APP = create_api(_CTX)
+schema = schemathesis.openapi.from_asgi("/openapi.json", _APP)
+schema.config.generation.update(max_examples=FUZZ_EXAMPLES)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def fuzz_app(tmp_path_factory):
+    data = tmp_path_factory.mktemp("fuzz_data")
+    np.save(data / "frames.npy", np.random.default_rng(0).normal(size=(3, 3, 3, 3)))
+    (data / "bad.toml").write_text("name = 1\n")
+    session = SimulationSession(build_simulation("heart"), fps=60)
+    session.start()
+    _CTX.session = session
+    _CTX.settings = Settings(data_dir=data)
+    mp = pytest.MonkeyPatch()
+    mp.setattr(api_module, "STEP_BUDGET_S", 2.0)
+    yield _APP, session
+    mp.undo()
+    session.stop()
+
+
+@schema.parametrize()
+@settings(max_examples=FUZZ_EXAMPLES, deadline=None, database=None,
+          suppress_health_check=list(HealthCheck))
+def test_api_fuzz_no_server_errors_no_hangs(case, fuzz_app):
+    _app, session = fuzz_app
+    case.call_and_validate(
+        checks=[not_a_server_error, response_schema_conformance, content_type_conformance],
+        timeout=CALL_TIMEOUT_S)
+    assert session.running, "the simulation thread died"
+
+
+def test_after_fuzzing_the_server_still_works(fuzz_app):
+    """Runs after the fuzz cases (file order): the loop runs and the state is finite."""
+    from fastapi.testclient import TestClient
+
+    app, session = fuzz_app
+    client = TestClient(app)
+    seq = session.latest().seq
+    h = client.get("/api/health")
+    assert h.status_code == 200 and h.json()["status"] == "ok"
+    st = client.get("/api/state").json()
+    assert all(math.isfinite(v) for p in st["positions"] for v in p)
+    assert client.post("/api/reset").status_code == 200
+    assert client.get("/api/health").status_code == 200
+    import time
+
+    t0 = time.time()
+    while session.latest().seq <= seq + 3 and time.time() - t0 < 10:
+        time.sleep(0.05)
+    assert session.latest().seq > seq + 3, "frames stopped after fuzzing"
