@@ -264,11 +264,11 @@ class ServerProcess:
     ``start()`` waits for both printed URLs; ``rss_mb()`` is the child's
     resident set size (MiB); ``stop()`` sends SIGTERM (the documented way to
     stop it) and returns the exit status. stderr goes to ``log_path`` (a temp
-    file by default); ``log()`` reads it."""
+    file by default); ``log()`` reads it. ``host=None`` leaves ``--host`` to its default."""
 
     def __init__(self, scene: str = "heart", *, extra_args: Sequence[str] = (),
                  env: dict | None = None, log_path: str | Path | None = None,
-                 host: str = LOCALHOST) -> None:
+                 host: str | None = LOCALHOST) -> None:
         self.scene = scene
         self.extra_args = list(extra_args)
         self.env = env
@@ -282,8 +282,9 @@ class ServerProcess:
         self._ready = threading.Event()
 
     def command(self) -> list[str]:
+        host = [] if self.host is None else ["--host", self.host]
         return [sys.executable, "-m", "app.cli", "serve", "--headless", "--scene", self.scene,
-                "--host", self.host, "--port", str(free_port()), "--api-port", str(free_port()),
+                *host, "--port", str(free_port()), "--api-port", str(free_port()),
                 *self.extra_args]
 
     def start(self, timeout: float = START_TIMEOUT_S) -> ServerProcess:

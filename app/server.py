@@ -7,6 +7,7 @@ steps the scene and streams the mesh. Callbacks only post commands.
 
 from __future__ import annotations
 
+import asyncio
 import io
 import ipaddress
 import logging
@@ -122,6 +123,7 @@ class TissueServer:
 
         sim = self.prepare().simulation
         self.viser = create_server(self.host, self.port)
+        self.viser.on_client_connect(self._refuse_foreign_origin)
         self.viewer_url = server_url(self.viser)
         info = sim.frame_info()
         self.viewer = TissueViewer(self.viser, sim.display.faces, sim.display.uv, load_texture(),
@@ -173,6 +175,26 @@ class TissueServer:
             self.viser.stop()
 
     # ------------------------------------------------------------------ events
+    async def _refuse_foreign_origin(self, client) -> None:
+        """viser 1.1.1 accepts websocket upgrades from any ``Origin``: a page on another
+        site could drive the GUI and drag the tissue. A client whose Origin is present and
+        not the viewer's own (same rule as the REST API) is dropped as soon as viser
+        registers it (its first camera message), before its other messages are handled.
+        Non-browser clients send no Origin and are kept. (Private viser API, pinned.)"""
+        from app.api.app import same_origin
+
+        conn = self.viser._websock_server._live_connections.get(client.client_id)  # noqa: SLF001
+        if conn is None or conn.request is None:
+            return
+        origin = conn.request.headers.get("Origin")
+        if origin is None or same_origin(origin, conn.request.headers.get("Host", ""),
+                                         self.host):
+            return
+        log.warning("refused a viewer connection from origin %s", origin)
+        with self.viser._client_lock:  # noqa: SLF001 - its messages now find no client
+            self.viser._connected_clients.pop(client.client_id, None)  # noqa: SLF001
+        asyncio.ensure_future(conn.close(1008, "origin not allowed"))
+
     def _on_drag(self, client_id: int, phase: str, hit: np.ndarray, pointer: np.ndarray) -> None:
         """viser drag event -> a command for the simulation thread (no physics here)."""
         key = f"client-{client_id}"

@@ -112,8 +112,8 @@ def transient_front(scene: str = "heart", T: float = 0.5, quick: bool = False, l
         for k in kk:
             dt_target = dtc * 2.0 ** (-k)
             steps = max(1, int(math.ceil(T / dt_target)))
-            if steps > (60_000 if quick else 200_000):
-                continue
+            if steps > (60_000 if quick else 200_000) or (name == "verlet" and steps >= n_ref):
+                continue  # too long, or the reference run itself
             dt = T / steps
             st, wall = _run(model, name, dt, steps, control)
             if st is None:

@@ -157,12 +157,12 @@ def _numba_threads() -> int:
 def _explicit_floor_bytes(model) -> int:
     """Bytes an explicit (symplectic) step must move at least (see the module doc / README).
 
-    springs: pairs 2 x int64 + rest, k, c, h float64 = 48 B each (read once);
+    springs: pairs 2 x int32 (the kernel's copy) + rest, k, c, h float64 = 40 B each (read once);
     particles: x, v read (48 B) and written (48 B), anchors + anchor velocity
     (48 B), mass + inverse mass (16 B), fixed flag, virtual flag read + write (3 B).
     The force accumulator (N x 3 float64) is scratch, not counted.
     """
-    return int(model.springs.count * 48 + model.n * (48 + 48 + 48 + 16 + 3))
+    return int(model.springs.count * 40 + model.n * (48 + 48 + 48 + 16 + 3))
 
 
 # ----------------------------------------------------------------------------- parts
@@ -194,28 +194,58 @@ def bench_explicit(sizes, rounds=7, log=print, prange_sizes=None):
     return rows
 
 
-def bench_floor(N, explicit_rows, log=print):
-    """Memory-traffic floor of the explicit step at N x N vs the measured kernel."""
-    model, _ = bench_model(N)
-    bw = measure_bandwidth()
+def bench_floor(N, explicit_rows, rounds=9, log=print):
+    """Memory-traffic floor of the explicit step at N x N vs the measured kernel.
+
+    floor = bytes the step must move (see _explicit_floor_bytes) / bandwidth. The
+    bandwidth is measured in the same rounds as the kernel (paired, so both see the
+    same machine load) by copying a 64 MiB array (DRAM, not cache: read + write = 2 x
+    size), so per round ``ratio = t_step / (bytes / bandwidth)``; the median of the
+    per-round ratios is reported, with a separate 256 MiB copy bandwidth for context.
+    (For small N the step's data sits in cache and can beat this DRAM floor.)
+    """
+    from tissue.physics import fast
+    from tissue.physics.integrators import make_integrator
+
+    model, state = bench_model(N)
     nbytes = _explicit_floor_bytes(model)
-    floor_us = nbytes / bw * 1e6
-    out = {"n": N, "bandwidth_GBps": bw / 1e9, "bytes_per_step": nbytes, "floor_us": floor_us,
-           "springs": model.springs.count, "particles": model.n}  # fmt: skip
-    for r in explicit_rows:
-        if r["n"] == N and r["backend"] != "numpy":
-            out[f"{r['backend']}_us"] = r["median_us"]
-            out[f"{r['backend']}_ratio"] = r["median_us"] / floor_us
-    best = [r["median_us"] for r in explicit_rows if r["n"] == N and r["backend"] != "numpy"]
-    if best:
-        out["best_us"] = min(best)
-        out["ratio"] = min(best) / floor_us
+    bw_big = measure_bandwidth()
+    out = {"n": N, "bytes_per_step": nbytes, "springs": model.springs.count, "particles": model.n,
+           "bandwidth_256MiB_GBps": bw_big / 1e9}  # fmt: skip
+    if not fast.NUMBA_AVAILABLE:
+        return out
+    src = np.ones(64 * 2**20 // 8)
+    dst = np.empty_like(src)
+    step = _step_fn(make_integrator("symplectic", model, backend="numba"), state, None, 1e-4)
+    step()
+    np.copyto(dst, src)
+    t_step, t_copy, ratios = [], [], []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        for _ in range(2):
+            np.copyto(dst, src)
+        tc = (time.perf_counter() - t0) / 2
+        k = 5
+        t0 = time.perf_counter()
+        for _ in range(k):
+            step()
+        ts = (time.perf_counter() - t0) / k
+        t_copy.append(tc)
+        t_step.append(ts)
+        ratios.append(ts / (nbytes * tc / (2 * src.nbytes)))
+    tc, ts = float(np.median(t_copy)), float(np.median(t_step))
+    bw = 2 * src.nbytes / tc
+    floor = nbytes / bw
+    out.update({"bandwidth_GBps": bw / 1e9, "floor_us": floor * 1e6, "numba_us": ts * 1e6,
+                "ratio": float(np.median(ratios)), "ratio_min": float(np.min(ratios)),
+                "ratio_max": float(np.max(ratios))})  # fmt: skip
     out["arithmetic"] = (
-        f"{model.springs.count} springs x 48 B + {model.n} particles x 163 B = {nbytes / 1e6:.2f} MB "
-        f"per step; / {bw / 1e9:.2f} GB/s (np.copyto of 256 MiB, 2 x size per copy) = {floor_us:.0f} us"
+        f"{model.springs.count} springs x 40 B + {model.n} particles x 163 B = {nbytes / 1e6:.2f} MB "
+        f"per step; / {bw / 1e9:.2f} GB/s (np.copyto of a 64 MiB array, paired with the kernel, "
+        f"2 x size per copy; 256 MiB copy: {bw_big / 1e9:.2f} GB/s) = {floor * 1e6:.0f} us"
     )
-    log(f"floor N={N}: {out['arithmetic']}; measured best {out.get('best_us', float('nan')):.0f} us "
-        f"= {out.get('ratio', float('nan')):.2f} x floor")  # fmt: skip
+    log(f"floor N={N}: {out['arithmetic']}; numba step {ts * 1e6:.0f} us; median paired ratio "
+        f"{out['ratio']:.2f} (min {out['ratio_min']:.2f}, max {out['ratio_max']:.2f})")  # fmt: skip
     return out
 
 
@@ -448,27 +478,26 @@ def _drag_transient(model, frames):
     return Control(drags=(drag,))
 
 
-def _transient_error(model, integrator, substeps, frame_dt, frames, control, ref_x, backend="auto"):
+def _transient_error(model, integrator, substeps, frame_dt, frames, control, ref_traj, backend="auto"):
+    """Trajectory error (autostep's metric: worst frame, relative to the largest displacement)."""
+    from tissue.physics.autostep import _rel_error, _run
     from tissue.physics.integrators import make_integrator
     from tissue.physics.stability import SimulationDiverged
 
     integ = make_integrator(integrator, model, backend=backend)
-    a, b = model.initial_state(), model.initial_state()
-    x0 = a.x.copy()
-    dt = frame_dt / substeps
+    start = model.initial_state()
     t0 = time.perf_counter()
     try:
         with np.errstate(all="ignore"):
-            for _ in range(substeps * frames):
-                integ.step(a, b, control, dt)
-                a, b = b, a
+            traj = _run(model, integ, start, control, frame_dt / substeps, substeps, frames)
     except SimulationDiverged:
         return float("inf"), (time.perf_counter() - t0) / (substeps * frames)
     per = (time.perf_counter() - t0) / (substeps * frames)
-    amp = float(np.abs(ref_x - x0).max())
-    err = float(np.abs(a.x - ref_x).max()) / amp
-    return (err if math.isfinite(err) else float("inf")), per
+    return _rel_error(traj, ref_traj, start.x), per
 
+
+#: accuracy levels bench_autostep compares (tests may shorten it)
+AUTOSTEP_LEVELS = ("fast", "balanced", "accurate")
 
 SUBSTEP_GRID = (1, 2, 3, 4, 5, 6, 8, 10, 12, 16, 20, 24, 32, 40, 48, 64, 80, 96, 128, 160, 192, 256,
                 320, 384, 512, 640, 768, 1000)
@@ -478,8 +507,9 @@ def bench_autostep(quick, log=print):
     """Auto choice vs the cheapest hand-tuned (integrator, substeps) meeting the same tolerance.
 
     Model: the heart scene's physics (16 x 16). Test transient (NOT the
-    pilot's): a drag held for 0.5 s (30 frames); reference: velocity Verlet at
-    4096 substeps per frame. Hand-tuned: for every integrator the smallest
+    pilot's: another particle, another target, 3x longer): a drag held for 0.5 s
+    (30 frames; --quick 15); error: the trajectory error over those frames (the
+    pilot's metric); reference: velocity Verlet at 4096 substeps per frame. Hand-tuned: for every integrator the smallest
     substep count of SUBSTEP_GRID meeting the tolerance (bisection, the error
     being monotone in the substeps), cost = measured time per step x substeps.
     """
@@ -495,14 +525,12 @@ def bench_autostep(quick, log=print):
     frames = 15 if quick else 30
     control = _drag_transient(model, frames)
     ref_sub = 2048 if quick else 4096
-    integ = make_integrator("verlet", model)
-    a, b = model.initial_state(), model.initial_state()
-    for _ in range(ref_sub * frames):
-        integ.step(a, b, control, frame_dt / ref_sub)
-        a, b = b, a
-    ref_x = a.x.copy()
+    from tissue.physics.autostep import _run
+
+    ref_x = _run(model, make_integrator("verlet", model), model.initial_state(), control,
+                 frame_dt / ref_sub, ref_sub, frames)  # reference trajectory (frames, N, 3)
     rows = []
-    levels = ("fast", "balanced", "accurate")
+    levels = AUTOSTEP_LEVELS
     cache = {}
 
     def err_of(name, n):
@@ -565,24 +593,31 @@ def bench_autostep(quick, log=print):
 def growth_rate(model, integrator, dt, steps=1500, seed=0, amp=1e-6):
     """Asymptotic log-amplification per step of the linearised step map at rest (1/step).
 
-    A tiny random perturbation (positions and velocities, size ``amp`` so the model
-    stays linear) is stepped ``steps`` times and renormalised every 25 steps (power
-    iteration of the step map); the rate is the mean log growth over the second half.
+    A tiny random position perturbation (size ``amp`` so the model stays linear) is
+    stepped ``steps`` times and renormalised every 25 steps (power iteration of the
+    step map); the rate is the mean log growth of the energy norm over the second half.
     > 0: unstable; a diverged (non-finite) run counts as +inf.
     """
+    from tissue.physics.forces import force_jacobians
     from tissue.physics.integrators import make_integrator
     from tissue.physics.stability import SimulationDiverged
 
     rng = np.random.default_rng(seed)
     integ = make_integrator(integrator, model)
     a = model.initial_state()
+    Kx, _ = force_jacobians(model, a)
+    K = (-Kx).tocsr()
+    m3 = np.repeat(model.mass, 3)
     a.x += amp * rng.standard_normal(a.x.shape)
-    a.v += (amp / dt) * rng.standard_normal(a.x.shape)
     model.apply_fixed(a)
     b = a.copy()
 
     def size(st):
-        return math.sqrt(float(np.sum((st.x - model.rest) ** 2) + dt * dt * float(np.sum(st.v**2))))
+        # energy norm sqrt(v^T M v + dx^T K dx): constant for an undamped linear oscillation,
+        # so slow modes do not fake a growth over a short run
+        dx = (st.x - model.rest).reshape(-1)
+        vv = st.v.reshape(-1)
+        return math.sqrt(max(float(vv @ (m3 * vv)) + float(dx @ (K @ dx)), 0.0))
 
     logs = []
     n0 = size(a)
@@ -607,12 +642,13 @@ def growth_rate(model, integrator, dt, steps=1500, seed=0, amp=1e-6):
 
 
 def measured_dt_limit(model, integrator="symplectic", steps=1500, lo=None, hi=None, iters=14, seed=0,
-                      tol=2e-5):  # fmt: skip
+                      tol=1e-3):  # fmt: skip
     """Largest dt whose linearised step map does not grow (bisection on :func:`growth_rate`).
 
-    Stable: asymptotic growth rate <= ``tol`` per step (a sharp test for the leapfrog
-    schemes, and the right one for the article's scheme whose instability near its
-    limit is slow). Returns the midpoint of the final bracket (s).
+    Stable: asymptotic growth rate <= ``tol`` per step. The leapfrog schemes jump from
+    ~0 (their modified energy oscillates: |rate| < 1e-3) to > 0.2 just past the limit,
+    so the default tol = 1e-3 is sharp; the article's scheme grows slowly near its
+    limit: use tol ~ 1e-6 and ~4000 steps there. Returns the midpoint of the final bracket (s).
     """
     from tissue.physics.stability import critical_dt
 
@@ -667,8 +703,7 @@ def _run_guarded(model, integrator, dt, steps, control=None, bound=None):
     rng = np.random.default_rng(1)
     a.x += 1e-3 * rng.standard_normal(a.x.shape)
     model.apply_fixed(a)
-    size = float(np.linalg.norm(np.ptp(model.rest, axis=0))) or 1.0
-    bound = 50.0 * size if bound is None else bound
+    bound = stepper.bound if bound is None else bound  # the runaway criterion (as tissue.simulation)
     t0 = time.perf_counter()
     worst = 0.0
     try:
@@ -747,9 +782,9 @@ def stability_matrix(quick: bool = False, log=print) -> list:
                 static_dev = float(np.abs(st.state.x - model.rest).max()) if st.converged else float("nan")
             except TissueError:
                 static_dev = float("nan")
-            bound = 3.0 * static_dev if math.isfinite(static_dev) else None
-            add(f"force {F:g} law={law}", _run_guarded(model, "symplectic", 1e-3, steps, control, bound),
-                static_deviation=static_dev)  # fmt: skip
+            res = _run_guarded(model, "symplectic", 1e-3, steps, control)
+            add(f"force {F:g} law={law}", res, static_deviation=static_dev,
+                overshoot=res.get("max_deviation", float("nan")) / static_dev)  # fmt: skip
     # damping extremes
     add("zero damping symplectic", _run_guarded(_plane_model(N, k=10.0, c=0.0, gamma=0.0), "symplectic", 0.05, steps))
     add("zero damping article explicit", _run_guarded(_plane_model(N, k=10.0, c=0.0, gamma=0.0), "explicit", 0.01, steps))
@@ -871,6 +906,9 @@ def _plots(result: dict, plot_dir: Path) -> list:
     fl = result.get("floor")
     if fl:
         ax.loglog([fl["n"]], [fl["floor_us"]], "k*", ms=12, label="memory-traffic floor")
+    ns = sorted({r["n"] for r in result["explicit"]})
+    ax.set_xticks(ns, [str(n) for n in ns])
+    ax.minorticks_off()
     ax.set_xlabel("lattice N (N x N particles)")
     ax.set_ylabel("median time per step (us)")
     ax.set_title("one step, median of interleaved rounds")
@@ -881,6 +919,9 @@ def _plots(result: dict, plot_dir: Path) -> list:
         for meth, style in (("naive", "o-"), ("operator", "s--")):
             rs = [r for r in result["geometry"] if r["data"] == data and r["method"] == meth]
             ax.loglog([r["r"] for r in rs], [r["median_us"] for r in rs], style, label=f"{data} {meth}")
+    rs_ = sorted({r["r"] for r in result["geometry"]})
+    ax.set_xticks(rs_, [str(r) for r in rs_])
+    ax.minorticks_off()
     ax.set_xlabel("display resolution R (R x R)")
     ax.set_ylabel("median time per frame (us)")
     ax.set_title("surface per frame: naive vs operator")
@@ -926,8 +967,8 @@ def _table(result: dict) -> str:
         lines.append(f"  {N:>4} {rs['numpy']['springs']:>8} {vals}  {best:6.1f}x")
     if result.get("floor"):
         fl = result["floor"]
-        lines.append(f"floor N={fl['n']}: {fl['arithmetic']}; best kernel {fl.get('best_us', float('nan')):.0f} us"
-                     f" = {fl.get('ratio', float('nan')):.2f} x floor")
+        lines.append(f"floor N={fl['n']}: {fl.get('arithmetic', '')}; numba step {fl.get('numba_us', float('nan')):.0f} us"
+                     f" = {fl.get('ratio', float('nan')):.2f} x floor (median of paired rounds)")
     lines.append("implicit step (CG), median us:")
     for N in sorted({r["n"] for r in result["implicit"]}):
         rs = {r["backend"]: r for r in result["implicit"] if r["n"] == N}

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hmac
 import ipaddress
+import tempfile
 import time
 from pathlib import Path, PurePosixPath
 from typing import Annotated, Literal
@@ -41,7 +42,9 @@ MESH_MEDIA = {
 }
 
 
-def _ctx(request: Request) -> AppContext:
+async def _ctx(request: Request) -> AppContext:
+    # async: FastAPI runs sync dependencies on its worker threads; this one must not wait
+    # for a free thread (GET /api/health stays answerable when all of them are busy).
     return request.app.state.ctx
 
 
@@ -120,6 +123,17 @@ def check_scene_files(ctx: AppContext, scene: Scene, what: str) -> None:
                                 "the server's data directory; the API reads only files in it")
 
 
+def mesh_file_bytes(vertices, faces, uv, fmt: str) -> bytes:
+    """One surface file's bytes (what ``Simulation.export_bytes`` writes), from arrays:
+    vertices (V, 3) float64, faces (F, 3) int, uv (V, 2) float64."""
+    from tissue.export import export_mesh
+
+    with tempfile.TemporaryDirectory() as tmp:
+        main = Path(tmp) / f"tissue.{fmt}"
+        export_mesh(vertices, faces, uv, None, main)
+        return main.read_bytes()
+
+
 def _step_slice(remaining: int):
     """A simulation-thread command: up to ``remaining`` steps, for at most ``STEP_SLICE_S``.
 
@@ -146,7 +160,9 @@ def build_router() -> APIRouter:
     write = [Depends(require_token)]
 
     @r.get("/health", response_model=s.Health)
-    def health(ctx: Ctx):
+    async def health(ctx: Ctx):
+        # async: it only reads published numbers, so it answers on the event loop even when
+        # every worker thread waits on the simulation (e.g. many long POST /api/step).
         st = ctx.session.stats()
         return s.Health(status="ok", scene=ctx.session.simulation.scene.name,
                         frame_ms_median=st["frame_ms_median"], fps=st["fps"],
@@ -255,7 +271,11 @@ def build_router() -> APIRouter:
 
     @r.get("/mesh", responses={200: {"content": {m: {} for m in MESH_MEDIA.values()}}})
     def mesh(ctx: Ctx, format: Literal["glb", "obj", "ply", "stl"] = "glb"):
-        data = ctx.session.call(lambda sim: sim.export_bytes(format))
+        # Only the snapshot runs in the simulation thread (~1 ms); encoding the file (a GLB
+        # with its texture: ~0.7 s) runs here, so the viewer does not freeze meanwhile.
+        verts, faces, uv = ctx.session.call(
+            lambda sim: (sim.vertices(), sim.display.faces.copy(), sim.display.uv.copy()))
+        data = mesh_file_bytes(verts, faces, uv, format)
         return Response(content=data, media_type=MESH_MEDIA[format], headers={
             "Content-Disposition": f'attachment; filename="tissue.{format}"'})
 
@@ -275,15 +295,17 @@ def build_router() -> APIRouter:
 
 
 def _origin_allowed(origin: str, request: Request, allowed: list[str], bind_host: str) -> bool:
-    """The viewer's origin, or the API's own (same scheme-less host:port as the request's
-    Host). On a loopback bind the Host must be a loopback name too, so a DNS-rebound
+    """The viewer's origin, or the API's own (see :func:`same_origin`)."""
+    return origin in allowed or same_origin(origin, request.headers.get("host", ""), bind_host)
+
+
+def same_origin(origin: str, host_header: str, bind_host: str) -> bool:
+    """Whether a browser ``Origin`` is the server's own: the same host:port as the request's
+    ``Host``. On a loopback bind the Host must be a loopback name too, so a DNS-rebound
     foreign name (``evil.example`` resolving to 127.0.0.1) does not count as our own."""
-    if origin in allowed:
-        return True
-    host = request.headers.get("host", "")
-    if urlsplit(origin).netloc != host:
+    if urlsplit(origin).netloc != host_header:
         return False
-    name = urlsplit(f"//{host}").hostname or ""
+    name = urlsplit(f"//{host_header}").hostname or ""
     return _loopback(name) or not _loopback(bind_host)
 
 

@@ -20,7 +20,7 @@ from PIL import Image
 from app.browser import canvas_png, hide_overlays, launch_context
 from app.server import TissueServer
 
-from .conftest import SMALL_H, SMALL_W, VIEW_H, VIEW_W, free_port, open_page
+from .conftest import SMALL_H, SMALL_W, free_port, open_page
 
 pytestmark = pytest.mark.browser
 
@@ -47,15 +47,19 @@ def api(app_server):
         yield client
 
 
+#: Wider than the demo pages, so the GUI panel (right) leaves the tissue uncovered.
+APP_W, APP_H = 1100, 640
+
+
 @pytest.fixture(scope="module")
 def context():
-    with launch_context(VIEW_W, VIEW_H) as ctx:
+    with launch_context(APP_W, APP_H) as ctx:
         yield ctx
 
 
 @pytest.fixture(scope="module")
 def page(context, app_server):
-    rec = open_page(context, app_server.viewer_url)
+    rec = open_page(context, app_server.viewer_url, size=(APP_W, APP_H))
     hide_overlays(rec.page)
     try:
         yield rec.page
@@ -107,11 +111,50 @@ def _screen(page, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     raise AssertionError(f"the page's camera never settled: {prev}")
 
 
+def _grab_point(page, positions: np.ndarray, dx: float, dy: float, moves: int):
+    """An interior particle whose press point and whole drag path (or the mirrored
+    path, -dx, -dy) are on the 3D canvas (not under the GUI panel; the beating
+    heart moves a few mm). Returns (screen point (2,), camera right (3,), sign):
+    drag by ``sign * (dx, dy)`` per move."""
+    n = int(round(np.sqrt(len(positions))))
+    interior = [i * n + j for i in range(3, n - 3) for j in range(3, n - 3)]
+    mid = (n // 2) * n + n // 2
+    interior.sort(key=lambda k: abs(k // n - mid // n) + abs(k % n - mid % n))
+    screen, right = _screen(page, positions[interior])
+    for sign in (1.0, -1.0):
+        for x, y in screen:
+            path = [[x + sign * dx * t, y + sign * dy * t] for t in range(moves + 1)]
+            on_canvas = page.evaluate(
+                """(pts) => pts.every(([x, y]) => {
+                     const e = document.elementFromPoint(x, y);
+                     return !!e && e.tagName === 'CANVAS';
+                   })""", path)
+            if on_canvas:
+                return np.array([x, y]), right, sign
+    raise AssertionError("no particle with a drag path on the canvas")
+
+
 def _state(api) -> dict:
     st = api.get("/api/state").json()
     st["positions"] = np.asarray(st["positions"])
     st["rest_positions"] = np.asarray(st["rest_positions"])
     return st
+
+
+def _press_and_move(page, x0: float, y0: float, dx: float, dy: float, moves: int = 5) -> None:
+    """Hover, press the left button and move in steps (the button stays down).
+
+    Software WebGL draws a few frames per second and each input event waits for
+    one: hover first so the pointer is over the mesh before the press."""
+    page.mouse.move(x0 - 3, y0)
+    page.wait_for_timeout(250)
+    page.mouse.move(x0, y0)
+    page.wait_for_timeout(250)
+    page.mouse.down()
+    page.wait_for_timeout(150)
+    for k in range(1, moves + 1):
+        page.mouse.move(x0 + dx * k, y0 + dy * k, steps=3)
+        page.wait_for_timeout(80)
 
 
 def _drag_ids(app_server) -> list[str]:
@@ -128,15 +171,10 @@ def paused(api):
 
 def test_mouse_drag_moves_the_tissue_and_release_lets_it_return(page, api, app_server, paused):
     st = _state(api)
-    centre = st["positions"][8 * 16 + 8]  # a particle near the middle of the 16 x 16 lattice
-    screen, right = _screen(page, centre[None])
-    x0, y0 = screen[0]
-    page.mouse.move(x0, y0)
-    page.mouse.down()
-    for k in range(1, 6):
-        page.mouse.move(x0 + 30 * k, y0)
-        page.wait_for_timeout(80)
-    assert _wait(lambda: len(_drag_ids(app_server)) == 1, 10), (
+    (x0, y0), right, sign = _grab_point(page, st["positions"], 30, 0, 5)
+    right = sign * right  # the drag's direction in the world
+    _press_and_move(page, x0, y0, sign * 30, 0)
+    assert _wait(lambda: len(_drag_ids(app_server)) == 1, 20), (
         f"the drag did not reach the model: viser delivered {app_server.drag_log[-5:]}")
     moved = {}
 
@@ -194,26 +232,6 @@ def test_gui_control_change_reaches_the_model(page, api):
                                  'drag stiffness (force/mm)' && i.value === '21')"""), 10)
 
 
-def _canvas(page) -> np.ndarray:
-    return np.asarray(Image.open(io.BytesIO(canvas_png(page))).convert("RGB"), dtype=np.float64)
-
-
-def test_base_surface_toggle_changes_the_rendered_image(page, api, paused):
-    try:
-        page.wait_for_timeout(1500)
-        a, b = _canvas(page), (page.wait_for_timeout(700), _canvas(page))[1]
-        still = np.abs(a - b).mean()
-        page.get_by_label("base surface").click()
-        assert _wait(lambda: api.get("/api/params").json()["geometry"]["base_surface"]["enabled"]
-                     is False, 10)
-        page.wait_for_timeout(1500)
-        c = _canvas(page)
-        changed = np.abs(a - c).mean()
-        assert changed > 3 * still + 0.5, (still, changed)
-    finally:
-        api.patch("/api/params", json={"geometry": {"base_surface": {"enabled": True}}})
-
-
 _POSITIONS_JS = """
 () => {
   const root = window.__viserMutable.nodeRefFromName["/tissue/surface"];
@@ -224,10 +242,44 @@ _POSITIONS_JS = """
 """
 
 
+def _synced(page, app_server, timeout: float = 30.0) -> None:
+    """Wait until the page shows the server's last frame (software WebGL lags)."""
+    def same():
+        got = np.asarray(page.evaluate(_POSITIONS_JS))
+        want = app_server.viewer.vertices.reshape(-1)[: len(got)]
+        return len(got) == len(want) and np.abs(got - want).max() < 1e-5
+
+    assert _wait(same, timeout, 0.25), "the page never caught up with the server's frame"
+    page.wait_for_timeout(500)  # and drew it
+
+
+def _canvas(page) -> np.ndarray:
+    return np.asarray(Image.open(io.BytesIO(canvas_png(page))).convert("RGB"), dtype=np.float64)
+
+
+def test_base_surface_toggle_changes_the_rendered_image(page, api, app_server, paused):
+    try:
+        _synced(page, app_server)
+        a, b = _canvas(page), (page.wait_for_timeout(700), _canvas(page))[1]
+        still = np.abs(a - b).mean()
+        page.get_by_label("base surface").click()
+        assert _wait(lambda: api.get("/api/params").json()["geometry"]["base_surface"]["enabled"]
+                     is False, 10)
+        _synced(page, app_server)
+        c = _canvas(page)
+        changed = np.abs(a - c).mean()
+        assert changed > 3 * still + 0.5, (still, changed)
+    finally:
+        api.patch("/api/params", json={"geometry": {"base_surface": {"enabled": True}}})
+
+
+
+
 def test_two_pages_see_the_same_tissue(context, page, api, app_server, paused):
     second = open_page(context, app_server.viewer_url, size=(SMALL_W, SMALL_H))
     try:
-        page.wait_for_timeout(1500)
+        _synced(page, app_server)
+        _synced(second.page, app_server)
         a = np.asarray(page.evaluate(_POSITIONS_JS))
         b = np.asarray(second.page.evaluate(_POSITIONS_JS))
         server = app_server.viewer.vertices.reshape(-1)[: 3 * 200]
@@ -239,20 +291,12 @@ def test_two_pages_see_the_same_tissue(context, page, api, app_server, paused):
 
 def test_a_page_closed_mid_drag_leaves_no_force(context, api, app_server):
     # The heart keeps beating here: a drag must start and end cleanly while it moves.
-    rec = open_page(context, app_server.viewer_url)
+    rec = open_page(context, app_server.viewer_url, size=(APP_W, APP_H))
     hide_overlays(rec.page)
     st = _state(api)
-    screen, _right = _screen(rec.page, st["positions"][8 * 16 + 8][None])
-    x0, y0 = screen[0]
-    rec.page.mouse.move(x0 - 5, y0)
-    rec.page.wait_for_timeout(300)
-    rec.page.mouse.move(x0, y0)
-    rec.page.wait_for_timeout(300)
-    rec.page.mouse.down()
-    for k in range(1, 4):
-        rec.page.mouse.move(x0, y0 - 25 * k)
-        rec.page.wait_for_timeout(80)
-    assert _wait(lambda: len(_drag_ids(app_server)) == 1, 10), (
-        f"the drag did not start: viser delivered {app_server.drag_log[-5:]}, press at {screen}")
+    (x0, y0), _right, sign = _grab_point(rec.page, st["positions"], 0, -25, 3)
+    _press_and_move(rec.page, x0, y0, 0, sign * -25, moves=3)
+    assert _wait(lambda: len(_drag_ids(app_server)) == 1, 20), (
+        f"the drag did not start: viser delivered {app_server.drag_log[-5:]}, press at {(x0, y0)}")
     rec.page.close()  # no mouse up: the browser goes away mid-drag
     assert _wait(lambda: _drag_ids(app_server) == [], 15), "a force was left behind"

@@ -112,7 +112,7 @@ def test_explicit_article_limit_predicted():
 
     model = plane(N=5, c=0.0, gamma=2.0, virtual=False)
     pred = explicit_article_dt(model)
-    meas = measured_dt_limit(model, "explicit", steps=1500, lo=0.3 * pred, hi=3.0 * pred, iters=12)
+    meas = measured_dt_limit(model, "explicit", steps=4000, lo=0.3 * pred, hi=3.0 * pred, iters=10, tol=1e-6)
     assert abs(meas / pred - 1.0) < 0.10
 
 
@@ -140,3 +140,26 @@ def test_guarded_stepper_refuses_clearly():
         for _ in range(500):
             s = stepper.advance(s, Control(forces=f))
     assert s.is_finite()  # the last returned state is good
+
+
+def test_simulation_uses_the_choice():
+    """tissue.simulation: accuracy != "manual" picks the step and shows it (params / describe)."""
+    from tissue.scene import resolve_scene
+    from tissue.simulation import Simulation
+
+    scene = resolve_scene("heart").model_copy(deep=True)
+    scene.physics.accuracy = "fast"
+    sim = Simulation(scene)
+    choice = sim.describe()["step_choice"]
+    ph = sim.params()["physics"]
+    assert (ph["integrator"], ph["substeps"]) == (choice["integrator"], choice["substeps"])
+    assert ph["dt"] * ph["substeps"] == pytest.approx(1.0 / scene.playback.fps)
+    assert sim.integrator.name == choice["integrator"]
+    assert choice["est_error"] <= ACCURACY_TOLERANCES["fast"]
+    sim.begin_drag("t", sim.model.rest[100])
+    sim.move_drag("t", sim.model.rest[100] + 0.5)
+    for _ in range(10):
+        info = sim.advance(1.0 / 60.0)
+    assert info.message == "" and np.isfinite(info.vertices).all()
+    manual = resolve_scene("heart")
+    assert Simulation(manual).describe()["step_choice"] is None

@@ -129,7 +129,7 @@ def test_trajectory_equal_reference(scheme):
         integ = make_integrator(scheme, model, backend=backend, **opts)
         a = state.copy()
         for _ in range(50):
-            b = a.copy()  # a fresh output buffer (see test_step_ignores_stale_output_buffer)
+            b = a.copy()  # a fresh output buffer (buffer swapping: test_step_ignores_stale_output_buffer)
             integ.step(a, b, control, 2e-3)
             a = b
         outs.append(a)
@@ -140,13 +140,7 @@ def test_trajectory_equal_reference(scheme):
     assert (outs[0].relax_scale != 1.0).any()  # the continuous switch was exercised
 
 
-@pytest.mark.parametrize("backend", [
-    pytest.param("numpy", marks=pytest.mark.xfail(
-        reason="reference integrators take the previous flags / relax_scale from the OUTPUT "
-               "buffer (no copy from state_in before update_directions); reported to physics",
-        strict=False)),
-    "numba",
-])
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
 @pytest.mark.parametrize("scheme", ["explicit", "symplectic", "verlet"])
 def test_step_ignores_stale_output_buffer(backend, scheme):
     """A step is a function of its input state: swapping two buffers (the usual loop) gives

@@ -79,6 +79,14 @@ def live_server():
     from app.server import TissueServer
 
     srv = TissueServer("heart", "127.0.0.1", free_port(), free_port()).start()
+
+    def warm_up(sim):  # compile the physics kernels (numba) before any timing matters
+        sim.begin_drag("warm-up", sim.state.x[120])
+        sim.step(32)
+        sim.end_drag("warm-up")
+        sim.reset()
+
+    srv.session.call(warm_up, timeout=300)
     try:
         yield srv
     finally:

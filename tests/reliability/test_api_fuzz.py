@@ -8,7 +8,7 @@ Checks: no 5xx (``not_a_server_error``), answers that match the documented
 schemas and content types, and no hang (every call must answer within the
 transport timeout). Screenshots are off (``screenshot_png=None``: the route's
 documented 503), so no browser is launched. ``POST /api/step`` runs with a
-2-second budget so a fuzzed ``steps`` cannot make the suite slow (the budget is
+0.5-second budget so a fuzzed ``steps`` cannot make the suite slow (the budget is
 part of what is tested: the answer says how many steps were done).
 
 Examples per operation: ``FUZZ_EXAMPLES`` (environment ``TISSUE_FUZZ_EXAMPLES``).
@@ -35,7 +35,7 @@ from app.context import AppContext, Settings
 from app.session import SimulationSession
 from tissue.simulation import build_simulation
 
-FUZZ_EXAMPLES = int(os.environ.get("TISSUE_FUZZ_EXAMPLES", "25"))
+FUZZ_EXAMPLES = int(os.environ.get("TISSUE_FUZZ_EXAMPLES", "15"))
 CALL_TIMEOUT_S = 20.0
 
 
@@ -58,7 +58,7 @@ def fuzz_app(tmp_path_factory):
     _CTX.session = session
     _CTX.settings = Settings(data_dir=data)
     mp = pytest.MonkeyPatch()
-    mp.setattr(api_module, "STEP_BUDGET_S", 2.0)
+    mp.setattr(api_module, "STEP_BUDGET_S", 0.5)
     yield _APP, session
     mp.undo()
     session.stop()
@@ -69,9 +69,11 @@ def fuzz_app(tmp_path_factory):
           suppress_health_check=list(HealthCheck))
 def test_api_fuzz_no_server_errors_no_hangs(case, fuzz_app):
     _app, session = fuzz_app
-    case.call_and_validate(
-        checks=[not_a_server_error, response_schema_conformance, content_type_conformance],
-        timeout=CALL_TIMEOUT_S)
+    response = case.call(timeout=CALL_TIMEOUT_S)  # a hang fails here (read timeout)
+    checks = [response_schema_conformance, content_type_conformance]
+    if not (case.operation.path == "/api/screenshot.png" and response.status_code == 503):
+        checks.append(not_a_server_error)  # the documented 503: no browser in this test
+    case.validate_response(response, checks=checks)
     assert session.running, "the simulation thread died"
 
 

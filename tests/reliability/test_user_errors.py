@@ -128,10 +128,22 @@ def _cases(f, tmp):
     ]
 
 
+#: Run in-process (``app.cli.main``, the same code minus the interpreter start) to keep
+#: the suite short; every other case runs as a subprocess.
+IN_PROCESS = {"field-nan", "lattice-limit", "scene-name", "base-file-missing", "scene-not-utf8",
+              "scene-is-dir", "csv-word", "csv-incomplete", "npy-shape", "json-ragged",
+              "tol-nan", "export-dir", "export-frame", "screenshot-height", "soak-tol"}
+
+
 @pytest.fixture(scope="module")
-def results(tmp_path_factory):
+def case_files(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("user_errors")
-    cases = _cases(_files(tmp), tmp)
+    return {c[0]: c for c in _cases(_files(tmp), tmp)}
+
+
+@pytest.fixture(scope="module")
+def results(case_files):
+    cases = [c for cid, c in case_files.items() if cid not in IN_PROCESS]
     with ThreadPoolExecutor(max_workers=3) as pool:
         outs = list(pool.map(lambda c: tissue(*c[1], timeout=90), cases))
     return {c[0]: (c, out) for c, out in zip(cases, outs, strict=True)}
@@ -145,14 +157,31 @@ class _Names(dict):
 CASE_IDS = [c[0] for c in _cases(_Names(), Path("/x"))]
 
 
-@pytest.mark.parametrize("case_id", CASE_IDS)
+def _check(argv, code, stdout, stderr, needles):
+    assert code == 2, f"{argv}: exit {code}\n{stderr[-2000:]}"
+    assert "Traceback" not in stderr and "Traceback" not in stdout, stderr
+    for needle in needles:
+        assert needle in stderr, f"{argv}: {needle!r} not in\n{stderr}"
+    assert len(stderr) < 4000, "a user error is a short message, not a dump"
+
+
+@pytest.mark.parametrize("case_id", [c for c in CASE_IDS if c not in IN_PROCESS])
 def test_user_error_exits_2_with_a_message_and_no_traceback(results, case_id):
     (_, argv, needles), out = results[case_id]
-    assert out.returncode == 2, f"{argv}: exit {out.returncode}\n{out.stderr[-2000:]}"
-    assert "Traceback" not in out.stderr and "Traceback" not in out.stdout, out.stderr
-    for needle in needles:
-        assert needle in out.stderr, f"{argv}: {needle!r} not in\n{out.stderr}"
-    assert len(out.stderr) < 4000, "a user error is a short message, not a dump"
+    _check(argv, out.returncode, out.stdout, out.stderr, needles)
+
+
+@pytest.mark.parametrize("case_id", sorted(IN_PROCESS))
+def test_user_error_in_process_exits_2_with_a_message(case_files, case_id, capsys):
+    from app.cli import main
+
+    _, argv, needles = case_files[case_id]
+    try:
+        code = main(argv)
+    except SystemExit as exc:  # argparse
+        code = exc.code
+    out = capsys.readouterr()
+    _check(argv, code, out.out, out.err, needles)
 
 
 # ------------------------------------------------------------------------------ the API

@@ -16,13 +16,14 @@ time), so ``dt = frame_dt / substeps``. :func:`choose_step` picks the cheapest
 
    (``= 2 / sqrt(lambda_K)`` undamped). They are only tried with
    ``dt <= STABILITY_SAFETY * dt_crit``. Implicit Euler is unconditionally
-   stable. The article's explicit scheme is never chosen automatically: its
-   undamped modes grow at every dt (see stability.py), so it is never the
-   cheapest SAFE choice; use ``accuracy = "manual"`` for it.
+   stable. The article's explicit scheme grows its undamped modes at every dt
+   (see stability.py); it is tried only below :func:`explicit_article_dt`
+   (a bound from the model's damping), i.e. on damped models.
 2. Error: measured, on this model, by a short pilot ("the measured front"):
    a drag (the viewer's pull, the scene's drag settings) of the free particle
-   nearest the lattice centre, from rest, over :data:`PILOT_FRAMES` frames; the error of a setting is
-   ``max_i |x_i - x_ref,i| / max_i |x_ref,i - x_0,i|`` at the end, against a
+   nearest the lattice centre, from rest, over :data:`PILOT_FRAMES` frames; the error of a
+   setting is the worst frame's ``max_i |x_i - x_ref,i|`` over the largest displacement
+   ``max |x_ref - x_0|`` (trajectory error, frames as displayed), against a
    velocity-Verlet reference refined until its own (Richardson) error is
    below tol / 20. For each integrator the substep count is raised from the
    stable minimum by the order-p prediction ``n' = 1.15 n (e / tol)^(1/p)``
@@ -68,14 +69,16 @@ __all__ = [
 #: relative position-error tolerance of each accuracy level
 ACCURACY_TOLERANCES = {"fast": 1e-2, "balanced": 1e-3, "accurate": 1e-4}
 
-#: integrators the automatic choice considers (order of accuracy in dt)
-AUTO_INTEGRATORS = {"symplectic": 1, "verlet": 2, "implicit": 1}
+#: integrators the automatic choice considers (order of accuracy in dt); the article's
+#: explicit scheme only where explicit_article_dt says it is stable (damped models)
+AUTO_INTEGRATORS = {"explicit": 1, "symplectic": 1, "verlet": 2, "implicit": 1}
 
 #: leapfrog schemes are tried only at dt <= STABILITY_SAFETY * dt_crit
 STABILITY_SAFETY = 0.9
 
-#: length of the pilot transient, in display frames
-PILOT_FRAMES = 4
+#: length of the pilot transient, in display frames (10 frames = 1/6 s at 60 fps: long
+#: enough that the error is not dominated by the first few steps of the pull)
+PILOT_FRAMES = 10
 
 #: most substeps per frame the choice may use (= tissue.scene.MAX_SUBSTEPS)
 MAX_SUBSTEPS = 1000
@@ -227,21 +230,27 @@ def _normal_at(model, i):
     return n / nn if nn > 0 else np.array([0.0, 0.0, 1.0])
 
 
-def _run(model, integ, state, control, dt, steps):
+def _run(model, integ, state, control, dt, substeps, frames):
+    """Positions at the end of every frame, (frames, N, 3) float64 (``substeps`` steps of dt each)."""
     a, b = state.copy(), state.copy()
-    for _ in range(steps):
-        integ.step(a, b, control, dt)
-        a, b = b, a
-    return a
+    out = np.empty((frames, model.n, 3))
+    for f in range(frames):
+        for _ in range(substeps):
+            integ.step(a, b, control, dt)
+            a, b = b, a
+        out[f] = a.x
+    return out
 
 
 def pilot_error(model, integrator: str, substeps: int, frame_dt: float, control=None,
                 frames: int = PILOT_FRAMES, reference=None, backend: str = "auto"):  # fmt: skip
-    """Relative position error of ``(integrator, substeps)`` over ``frames`` frames, and the reference.
+    """Relative trajectory error of ``(integrator, substeps)`` over ``frames`` frames, and the reference.
 
-    control: excitation (default: the probe step load). reference: an already
-    computed reference State (else computed here). Returns ``(error, reference,
-    seconds_per_step)``; error is inf when the run diverges.
+    Error = ``max_frames max_i |x_i - x_ref,i| / max_frames max_i |x_ref,i - x_i(0)|``
+    (the worst position error over the frames shown, relative to the largest
+    displacement). control: excitation (default: the probe drag). reference: an
+    already computed reference trajectory (frames, N, 3) (else computed here).
+    Returns ``(error, reference, seconds_per_step)``; error is inf when the run diverges.
     """
     control = _probe(model) if control is None else control
     start = model.initial_state()
@@ -252,35 +261,36 @@ def pilot_error(model, integrator: str, substeps: int, frame_dt: float, control=
     t0 = time.perf_counter()
     try:
         with np.errstate(all="ignore"):
-            end = _run(model, integ, start, control, frame_dt / substeps, steps)
+            traj = _run(model, integ, start, control, frame_dt / substeps, substeps, frames)
     except SimulationDiverged:
         return float("inf"), reference, (time.perf_counter() - t0) / steps
     per_step = (time.perf_counter() - t0) / steps
-    return _rel_error(end.x, reference.x, start.x), reference, per_step
+    return _rel_error(traj, reference, start.x), reference, per_step
 
 
-def _rel_error(x, xref, x0) -> float:
-    amp = float(np.abs(xref - x0).max())
-    err = float(np.abs(x - xref).max())
+def _rel_error(traj, ref, x0) -> float:
+    """``max |traj - ref| / max |ref - x0|`` over frames and particles (inf when non-finite)."""
+    amp = float(np.abs(ref - x0[None]).max())
+    err = float(np.abs(traj - ref).max())
     if not math.isfinite(err):
         return float("inf")
     return err / amp if amp > 0 else (0.0 if err == 0 else float("inf"))
 
 
 def _reference(model, start, control, frame_dt, frames, tol, n0=None, backend="auto", deadline=None):
-    """Velocity Verlet refined (x2) until its Richardson error estimate is below tol/20."""
+    """Velocity-Verlet trajectory refined (x2) until its Richardson error estimate is below tol/20."""
     deadline = time.perf_counter() + PILOT_TIME_BUDGET if deadline is None else deadline
     dtc, _, _ = damped_critical_dt(model)
     n = n0 or max(8, int(math.ceil(frame_dt / (0.25 * dtc))) if math.isfinite(dtc) else 8)
     integ = make_integrator("verlet", model, backend=backend)
-    prev = _run(model, integ, start, control, frame_dt / n, n * frames)
+    prev = _run(model, integ, start, control, frame_dt / n, n, frames)
     used = n * frames
     est = float("inf")
     for _ in range(6):
         n *= 2
-        cur = _run(model, integ, start, control, frame_dt / n, n * frames)
+        cur = _run(model, integ, start, control, frame_dt / n, n, frames)
         used += n * frames
-        est = _rel_error(prev.x, cur.x, start.x) / 3.0  # error of cur ~ |prev - cur| / (2^2 - 1)
+        est = _rel_error(prev, cur, start.x) / 3.0  # error of cur ~ |prev - cur| / (2^2 - 1)
         prev = cur
         if est < tol / 20.0 or used > 4 * PILOT_STEP_BUDGET or time.perf_counter() > deadline:
             break
@@ -328,6 +338,11 @@ def choose_step(model, accuracy="balanced", frame_dt: float = 1.0 / 60.0, manual
     for name, order in AUTO_INTEGRATORS.items():
         if name == "implicit":
             n = 1
+        elif name == "explicit":
+            lim = min(explicit_article_dt(model, lam_k), dtc)
+            if not lim > 0:
+                continue
+            n = max(1, int(math.ceil(frame_dt / (STABILITY_SAFETY * lim))))
         else:
             n = max(1, int(math.ceil(frame_dt / (STABILITY_SAFETY * dtc))))
         best = None
@@ -415,8 +430,9 @@ def explicit_article_dt(model, lam_k: float | None = None) -> float:
     ``[[1 - h^2 k/2, h - h^2 c/2], [-h k, 1 - h c]]``, det ``1 - h c + h^2 k/2``,
     trace ``2 - h c - h^2 k/2``: stable iff ``h < 2 c / k`` and ``h < 2 / c``.
     With mass-proportional damping gamma (global) and stiffness-proportional
-    beta = min over families of c/k (the springs' damping), ``c >= gamma + beta k``:
-    ``h < 2 gamma / lambda_K + 2 beta`` at the stiffest mode.
+    beta = min over the springs of c/k (and the virtual springs' c / h2),
+    ``c >= gamma + beta k`` (C >= gamma M + beta K at rest): ``h < 2 gamma /
+    lambda_K + 2 beta`` at the stiffest mode (a bound: C and K do not commute).
     """
     if lam_k is None:
         lam_k = lambda_max(model, method="power")
@@ -424,7 +440,12 @@ def explicit_article_dt(model, lam_k: float | None = None) -> float:
         return float("inf")
     s = model.springs
     gamma = float(model.global_damping)
-    beta = float(np.min(s.c / np.where(s.k > 0, s.k, np.inf))) if s.count else 0.0
+    ratios = [float(np.min(s.c / np.where(s.k > 0, s.k, np.inf)))] if s.count else []
+    vp = model.virtual
+    if vp is not None:  # virtual springs: stiffness ~h2 (+ ramp) per particle, damping c
+        kv = max(vp.creep[1], vp.relax[1] * 3.0, 1e-300)  # relax may be scaled (continuous switch)
+        ratios.append(float(vp.c) / kv)
+    beta = min(ratios) if ratios else 0.0
     return 2.0 * gamma / lam_k + 2.0 * beta
 
 
@@ -477,12 +498,18 @@ class GuardedStepper:
     factor, up to ``retries`` times, then implicit Euler. Never returns a non-finite state;
     raises SimulationDiverged with a clear message only when implicit Euler fails too.
 
-    model, integrator (name), dt (s, one requested step), backend. ``decision`` is the
+    A result farther than ``runaway`` x the lattice diagonal from rest counts as a
+    divergence too (as in tissue.simulation). model, integrator (name), dt (s, one
+    requested step), backend. ``decision`` is the
     GuardDecision in force; ``regards`` counts the re-guards (see ``messages``).
     """
 
-    def __init__(self, model, integrator: str, dt: float, backend: str = "auto", retries: int = 3):
+    def __init__(self, model, integrator: str, dt: float, backend: str = "auto", retries: int = 3,
+                 runaway: float = 50.0):  # fmt: skip
         self.model = model
+        size = float(np.linalg.norm(np.ptp(model.rest, axis=0))) if model.n else 1.0
+        #: a result farther than this from rest (length) counts as diverged (runaway)
+        self.bound = runaway * (size if size > 0 else 1.0)
         self.requested = (integrator, float(dt))
         self.backend = backend
         self.retries = int(retries)
@@ -496,9 +523,16 @@ class GuardedStepper:
         self._buf = None
 
     def advance(self, state, control=None):
-        """One requested step from ``state`` (not modified); returns a new State."""
+        """One requested step from ``state`` (not modified); returns a new State.
+
+        On a divergence: re-guard at ``state`` with half the safety factor (``retries``
+        times, at least doubling the substeps), then implicit Euler with the substeps
+        doubled on each further failure (3 times); then SimulationDiverged (clear message).
+        """
         safety = STABILITY_SAFETY
-        for attempt in range(self.retries + 2):
+        name, dt = self.requested
+        implicit_tries = 0
+        while True:
             d = self.decision
             a = state.copy()
             b = state.copy()
@@ -507,24 +541,36 @@ class GuardedStepper:
                     for _ in range(d.substeps):
                         self.integrator.step(a, b, control, d.dt)
                         a, b = b, a
+                dev = float(np.abs(a.x - self.model.rest).max()) if self.model.n else 0.0
+                if not dev <= self.bound:
+                    raise SimulationDiverged(f"runaway: deviation {dev:.3g} > {self.bound:.3g}", t=state.t, dt=d.dt)
                 return a
             except SimulationDiverged as exc:
                 self.regards += 1
-                name, dt = self.requested
-                if d.integrator == "implicit" and attempt > 0:
-                    raise SimulationDiverged(
-                        f"{name} dt={dt:g}: diverged even with implicit Euler after {self.regards} "
-                        f"re-guards ({exc}); the model is too stiff for this load: lower the load, "
-                        "the stiffness law's growth (h) or dt", t=state.t, dt=dt) from None
-                safety *= 0.5
-                if attempt >= self.retries:
-                    new = GuardDecision("implicit", dt, max(1, d.substeps), "implicit",
-                                        f"diverged {self.regards} times: implicit Euler")
+                if d.integrator == "implicit":
+                    implicit_tries += 1
+                    if implicit_tries > 3 or 2 * d.substeps > 64 * MAX_SUBSTEPS:
+                        raise SimulationDiverged(
+                            f"{name} dt={dt:g}: diverged even with implicit Euler at {d.substeps} "
+                            f"substeps after {self.regards} re-guards ({exc}); the model is too stiff "
+                            "for this load: lower the load, the stiffness law's growth (h) or dt",
+                            t=state.t, dt=dt) from None  # fmt: skip
+                    n = 2 * d.substeps
+                    new = GuardDecision("implicit", dt / n, n, "implicit", f"implicit Euler, {n} substeps")
+                elif self.regards > self.retries:
+                    n = max(1, d.substeps)
+                    new = GuardDecision("implicit", dt / n, n, "implicit",
+                                        f"diverged {self.regards} times: implicit Euler, {n} substeps")
                 else:
+                    safety *= 0.5
                     new = guard_step(self.model, name, dt, state=state, control=control, safety=safety)
-                    if new.substeps <= d.substeps and new.integrator == d.integrator:
-                        new = GuardDecision(d.integrator, dt / (2 * d.substeps), 2 * d.substeps,
-                                            "substepped", f"diverged: {2 * d.substeps} substeps")
+                    if new.integrator == d.integrator and new.substeps < 2 * d.substeps:
+                        n = 2 * d.substeps
+                        if n <= MAX_SUBSTEPS:
+                            new = GuardDecision(d.integrator, dt / n, n, "substepped",
+                                                f"diverged: {n} substeps")
+                        else:
+                            new = GuardDecision("implicit", dt / d.substeps, d.substeps, "implicit",
+                                                f"diverged at {d.substeps} substeps: implicit Euler")
                 self.messages.append(f"step at t={state.t:.4g} diverged; re-guarded: {new.message}")
                 self._set(new)
-        raise SimulationDiverged(f"{self.requested}: could not be stabilised", t=state.t)  # pragma: no cover

@@ -244,6 +244,7 @@ def _particle_loop(mode, dt, x, v, v0, F, buf, a0, mass, inv_mass, fixed, gravit
     array arguments: numba would reference-count each of them per particle).
     """
     nbad = 0
+    inv_eps = 1.0 / eps
     for i in prange(len(x)):
         f0 = F[i, 0]
         f1 = F[i, 1]
@@ -270,9 +271,9 @@ def _particle_loop(mode, dt, x, v, v0, F, buf, a0, mass, inv_mass, fixed, gravit
             else:
                 sci = sc_in[i]
                 h1, h2, h3 = relax[0] * sci, relax[1] * sci, relax[2] * sci
-            s = ln / eps
+            s = ln * inv_eps
             if s < 1.0:
-                r_over_l = s * (3.0 - 2.0 * s) / eps
+                r_over_l = s * (3.0 - 2.0 * s) * inv_eps
             else:
                 r_over_l = 1.0 / ln
             phi_l = h1 * ln + h2 + h3 * r_over_l
@@ -789,6 +790,8 @@ class FastKernel:
         self._segkey = None
         self._drag_key = None
         self._drag_pack = None
+        self._p32_src = None
+        self._p32 = np.zeros((0, 2), np.int32)
         self._implicit = None
         self._segments()
 
@@ -838,16 +841,25 @@ class FastKernel:
             par[2, j] = d.max_force
         _drag_pass(x, v, idx, w, offs, did, targets, par[0], par[1], par[2], out)
 
+    def _pairs32(self):
+        """The spring pairs as int32 (8 B per spring instead of 16: less memory traffic)."""
+        p = self.model.springs.pairs
+        if self._p32_src is not p or self._p32.shape != p.shape:
+            self._p32 = np.ascontiguousarray(p, dtype=np.int32)
+            self._p32_src = p
+        return self._p32
+
     def _spring_pass(self, x, v, out):
         s = self.model.springs
         lo, hi, code = self._segments()
         out[:] = 0.0
         if s.count == 0:
             return
+        pairs = self._pairs32()
         if self.parallel:
-            _spring_pass_parallel(x, v, s.pairs, s.rest, s.k, s.c, s.h, lo, hi, code, out, self._buf)
+            _spring_pass_parallel(x, v, pairs, s.rest, s.k, s.c, s.h, lo, hi, code, out, self._buf)
         else:
-            _spring_pass_serial(x, v, s.pairs, s.rest, s.k, s.c, s.h, lo, hi, code, out)
+            _spring_pass_serial(x, v, pairs, s.rest, s.k, s.c, s.h, lo, hi, code, out)
 
     def _virtual(self):
         vp = self.model.virtual

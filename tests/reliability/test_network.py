@@ -1,0 +1,192 @@
+"""Issue 6.4: network defaults. The real ``tissue serve`` binds 127.0.0.1 unless told
+otherwise; ``--host 0.0.0.0`` prints a warning and needs a token (flag or
+``$TISSUE_TOKEN``) for every state-changing REST call; viser's share button is off;
+CORS is restrictive and cross-site writes (a foreign page's "simple" POST, a DNS-rebound
+host name) are refused. Every connection goes to 127.0.0.1.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import secrets
+
+import httpx
+import psutil
+import pytest
+import websockets
+
+from app.load import ServerProcess, ViewerClient
+from app.server import TissueServer
+from tissue.errors import ParameterError
+
+from .conftest import tissue
+
+EVIL = "http://evil.example"
+
+
+def _listening(pid: int) -> list[tuple[str, int]]:
+    return [(c.laddr.ip, c.laddr.port) for c in psutil.Process(pid).net_connections("inet")
+            if c.status == psutil.CONN_LISTEN]
+
+
+def _port(url: str) -> int:
+    return int(url.rstrip("/").rsplit(":", 1)[1])
+
+
+@pytest.fixture(scope="module")
+def default_server():
+    srv = ServerProcess("heart", host=None)  # no --host: the default
+    srv.start()
+    yield srv
+    srv.stop()
+
+
+def test_default_bind_is_loopback_only(default_server):
+    socks = _listening(default_server.pid)
+    ports = {p for _, p in socks}
+    assert _port(default_server.viewer_url) in ports and _port(default_server.api_url) in ports
+    assert socks and all(ip == "127.0.0.1" for ip, _ in socks), socks
+
+
+def test_viser_share_button_is_off(default_server):
+    async def theme():
+        c = ViewerClient(default_server.viewer_url, decode=True)
+        await c.connect()
+        for _ in range(100):
+            if c.theme is not None:
+                break
+            await asyncio.sleep(0.05)
+        await c.close()
+        return c.theme
+
+    t = asyncio.run(theme())
+    assert t is not None, "no theme message received"
+    assert t["show_share_button"] is False
+
+
+def test_cors_preflight_from_a_foreign_origin_gets_no_allow_origin(default_server):
+    api = default_server.api_url.rstrip("/")
+    r = httpx.options(f"{api}/api/reset", headers={
+        "Origin": EVIL, "Access-Control-Request-Method": "POST"})
+    assert "access-control-allow-origin" not in r.headers, dict(r.headers)
+    r = httpx.get(f"{api}/api/health", headers={"Origin": EVIL})
+    assert r.status_code == 200 and "access-control-allow-origin" not in r.headers
+
+
+def test_cors_allows_the_viewer_origin(default_server):
+    api = default_server.api_url.rstrip("/")
+    viewer = default_server.viewer_url.rstrip("/")
+    r = httpx.options(f"{api}/api/reset", headers={
+        "Origin": viewer, "Access-Control-Request-Method": "POST"})
+    assert r.headers.get("access-control-allow-origin") == viewer
+
+
+def test_cross_site_simple_post_is_refused(default_server):
+    """A foreign page can send a CORS-"simple" POST (no preflight) to 127.0.0.1: it must
+    not reset the simulation."""
+    api = default_server.api_url.rstrip("/")
+    with httpx.Client(base_url=api) as c:
+        assert c.post("/api/forces", json={"particle": 100, "force": [0, 0, 1]}).status_code == 200
+        r = c.post("/api/reset", headers={"Origin": EVIL, "Content-Type": "text/plain"})
+        assert r.status_code == 403, r.text
+        r = c.delete("/api/forces", headers={"Origin": EVIL})
+        assert r.status_code == 403
+        # DNS rebinding: the browser thinks it talks to evil.example (Host and Origin agree).
+        port = _port(api)
+        r = c.post("/api/reset", headers={"Origin": f"http://evil.example:{port}",
+                                          "Host": f"evil.example:{port}"})
+        assert r.status_code == 403
+        assert c.get("/api/forces").json()["forces"] == [{"particle": 100,
+                                                          "force": [0.0, 0.0, 1.0]}]
+        # Same-origin pages (the API's own /docs) and the viewer's origin may write.
+        assert c.post("/api/reset", headers={"Origin": api}).status_code == 200
+        viewer = default_server.viewer_url.rstrip("/")
+        assert c.delete("/api/forces", headers={"Origin": viewer}).status_code == 200
+        assert c.get("/api/forces").json()["forces"] == []
+
+
+def test_viewer_websocket_from_a_foreign_origin_is_dropped_and_cannot_drag(default_server):
+    """viser itself accepts any Origin; the server drops such clients on registration."""
+    api = default_server.api_url.rstrip("/")
+
+    async def attempt(origin):
+        c = ViewerClient(default_server.viewer_url)
+        await c.connect(origin=origin, timeout=10)
+        st = httpx.get(f"{api}/api/state").json()
+        hit = st["positions"][120]
+        refused = False
+        for _ in range(15):  # drag as hard as it can right after its camera message
+            try:
+                await c.drag("start", hit, [hit[0], hit[1], hit[2] + 3.0])
+            except websockets.ConnectionClosed:
+                refused = True
+                break
+            await asyncio.sleep(0.02)
+        await asyncio.sleep(0.5)
+        st = httpx.get(f"{api}/api/state").json()
+        dev = max(abs(a - b) for p, r in zip(st["positions"], st["rest_positions"], strict=True)
+                  for a, b in zip(p, r, strict=True))
+        closed = refused or c.closed_by_server
+        if not closed:
+            await c.drag("end", hit, hit)
+        await c.close()
+        return closed, dev
+
+    closed, dev = asyncio.run(attempt(EVIL))
+    assert closed, "the foreign-origin viewer connection must be closed"
+    assert dev == 0.0, "its drag reached the simulation"
+    closed, dev = asyncio.run(attempt(default_server.viewer_url.rstrip("/")))
+    assert not closed and dev > 0.05, "the viewer's own origin works (and drags)"
+    httpx.post(f"{api}/api/reset")
+
+
+def test_exposed_host_without_token_refuses_to_start():
+    out = tissue("serve", "--headless", "--host", "0.0.0.0", "--port", "18931", timeout=60)
+    assert out.returncode == 2
+    assert "WARNING" in out.stderr and "0.0.0.0" in out.stderr
+    assert "token" in out.stderr and "TISSUE_TOKEN" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_exposed_host_token_from_flag_or_environment(monkeypatch):
+    monkeypatch.delenv("TISSUE_TOKEN", raising=False)
+    with pytest.raises(ParameterError, match="token"):
+        TissueServer(host="0.0.0.0")
+    assert TissueServer(host="0.0.0.0", token="flag-token").token == "flag-token"
+    monkeypatch.setenv("TISSUE_TOKEN", "env-token")
+    assert TissueServer(host="0.0.0.0").token == "env-token"
+
+
+def test_exposed_host_requires_the_token_for_every_write():
+    token = secrets.token_urlsafe(16)
+    env = {**os.environ, "TISSUE_TOKEN": token}
+    srv = ServerProcess("heart", host="0.0.0.0", env=env)  # token from the environment
+    srv.start()
+    try:
+        assert "WARNING" in srv.log() and "0.0.0.0" in srv.log()
+        assert any(ip == "0.0.0.0" for ip, _ in _listening(srv.pid))
+        api = f"http://127.0.0.1:{_port(srv.api_url)}"
+        writes = [("POST", "/api/reset", None), ("DELETE", "/api/forces", None),
+                  ("POST", "/api/forces", {"particle": 1, "force": [0, 0, 1]}),
+                  ("POST", "/api/step", {"steps": 1}),
+                  ("POST", "/api/playback", {"playing": False}),
+                  ("PATCH", "/api/params", {"physics": {"mass": 0.02}}),
+                  ("POST", "/api/scene", {"name": "heart"})]
+        with httpx.Client(base_url=api, timeout=30) as c:
+            assert c.get("/api/health").status_code == 200  # reads need no token
+            assert c.get("/api/state").status_code == 200
+            for method, path, body in writes:
+                for headers in ({}, {"Authorization": "Bearer wrong"},
+                                {"X-Tissue-Token": token[:-1]}, {"Authorization": token}):
+                    r = c.request(method, path, json=body, headers=headers)
+                    assert r.status_code == 401, (method, path, headers, r.status_code)
+                    assert token not in r.text
+            assert c.get("/api/params").json()["physics"]["mass"] == 0.01
+            for i, (method, path, body) in enumerate(writes):
+                headers = ({"Authorization": f"Bearer {token}"} if i % 2 else
+                           {"X-Tissue-Token": token})
+                r = c.request(method, path, json=body, headers=headers)
+                assert r.status_code == 200, (method, path, r.text)
+    finally:
+        srv.stop()

@@ -1,0 +1,78 @@
+"""``tissue bench --quick``-style smoke test: the JSON structure (no timing assertions).
+
+Uses an even smaller internal size list (8, 12) and one accuracy level to stay well under 60 s.
+"""
+
+import json
+
+import pytest
+
+import tissue.bench as bench
+
+
+@pytest.fixture(scope="module")
+def result(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("bench")
+    mp = pytest.MonkeyPatch()
+    mp.setattr(bench, "QUICK_SIZES", (8, 12))
+    mp.setattr(bench, "AUTOSTEP_LEVELS", ("balanced",))
+    try:
+        code = bench.main(quick=True, json_path=str(tmp / "bench.json"), plot_dir=str(tmp / "plots"))
+    finally:
+        mp.undo()
+    data = json.loads((tmp / "bench.json").read_text())
+    return code, data, tmp
+
+
+def test_exit_code_and_plots(result):
+    code, _, tmp = result
+    assert code == 0
+    for name in ("bench_speed.png", "bench_frame.png"):
+        p = tmp / "plots" / name
+        assert p.exists() and p.stat().st_size > 10_000
+
+
+def test_explicit_rows(result):
+    _, data, _ = result
+    rows = data["explicit"]
+    assert {r["n"] for r in rows} == {8, 12}
+    backends = {r["backend"] for r in rows}
+    assert {"numpy", "numba"} <= backends
+    for r in rows:
+        assert set(r) >= {"n", "backend", "median_us", "springs", "particles", "speedup", "ns_per_spring"}
+        assert r["median_us"] > 0 and r["springs"] > 0 and r["particles"] == r["n"] ** 2
+    numpy_rows = [r for r in rows if r["backend"] == "numpy"]
+    assert all(r["speedup"] == pytest.approx(1.0) for r in numpy_rows)
+
+
+def test_floor(result):
+    _, data, _ = result
+    fl = data["floor"]
+    assert fl["n"] == 12 and fl["bandwidth_GBps"] > 0 and fl["bytes_per_step"] > 0
+    assert fl["floor_us"] == pytest.approx(fl["bytes_per_step"] / (fl["bandwidth_GBps"] * 1e9) * 1e6, rel=1e-2)
+    assert "GB/s" in fl["arithmetic"] and fl["ratio"] > 0
+
+
+def test_other_parts(result):
+    _, data, _ = result
+    assert {r["backend"] for r in data["implicit"]} >= {"numpy", "numba"}
+    assert all(r["cg_iterations"] >= 1 for r in data["implicit"])
+    geo = data["geometry"]
+    assert {r["data"] for r in geo} == {"3x3", "4x4", "8x8"}
+    assert {r["method"] for r in geo} == {"naive", "operator"}
+    phases = {(r["phase"], r["backend"]) for r in data["frame"]}
+    for ph in ("drag", "substeps", "surface", "payload", "frame_total", "fps"):
+        assert (ph, "numba") in phases and (ph, "numpy") in phases
+    st = {r["backend"]: r for r in data["startup"]}
+    assert set(st) == {"numba", "numpy"} and all(r["first_frame_s"] > 0 for r in st.values())
+    cases = {r["case"] for r in data["scene_cost"]}
+    assert {"structural only", "all families, virtual off", "frame at rest", "surface only"} <= cases
+    rest = next(r for r in data["scene_cost"] if r["case"] == "frame at rest")
+    assert rest["physics_active"] is False  # a scene at rest does not step the physics
+    auto = data["autostep"]
+    assert [r["accuracy"] for r in auto] == ["balanced"]
+    a = auto[0]
+    assert a["auto_integrator"] in ("symplectic", "verlet", "implicit") and a["auto_substeps"] >= 1
+    assert a["auto_meets"] is True and "cost_ratio" in a and a["hand"]
+    assert set(data["part_seconds"]) >= {"explicit", "floor", "implicit", "geometry", "frame", "startup",
+                                         "scene_cost", "autostep"}
