@@ -261,10 +261,17 @@ class TissueGui:
         self._update_plots(info, sim)
         st = self.session.stats()
         msg = f"\n\n**{info.message}**" if info.message else ""
+        ph = sim.scene.physics
+        step = f"{ph.integrator}, dt = {ph.dt:.3g} s x {ph.substeps}"
+        if ph.accuracy != "manual" or ph.tolerance is not None:
+            choice = sim.step_choice
+            step += (" (choosing...)" if choice is None else
+                     f" (auto {choice.accuracy}: est. error {choice.est_error:.1e})")
         self.status.content = (
             f"frame {info.frame} / {len(sim.frames)} &nbsp; t = {info.time:.2f} s  \n"
             f"physics: {'running' if info.physics_active else 'at rest (skipped)'}, "
             f"{sim.model.n} particles, {len(sim.model.springs.pairs)} springs  \n"
+            f"step: {step}  \n"
             f"server frame {st['frame_ms_median']:.2f} ms (median), {st['fps']:.0f} fps"
             f"{msg}")
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from tissue.errors import SceneError
+from tissue.physics.autostep import damped_critical_dt
 from tissue.scene import scene_from_dict
 from tissue.simulation import Simulation, build_simulation
 
@@ -144,3 +145,19 @@ def test_scene_data_file(tmp_path):
     s = build_simulation(str(p))
     assert s.shape == (3, 3) and len(s.frames) == 2
     assert np.isfinite(s.advance(1 / 60).vertices).all()
+
+
+def test_automatic_step_choice_runs_off_thread_and_is_applied_between_frames():
+    s = _small(accuracy="fast")
+    ph = s.scene.physics
+    assert s.step_choice is None and ph.integrator == "symplectic"  # provisional, stable
+    dtc = damped_critical_dt(s.model)[0]
+    assert ph.dt <= 0.5 * dtc + 1e-12
+    s.wait_for_step_choice(120)
+    assert s.step_choice is not None and s.step_choice.accuracy == "fast"
+    assert (ph.integrator, ph.dt, ph.substeps) == (
+        s.step_choice.integrator, s.step_choice.dt, s.step_choice.substeps)
+    assert s.params()["physics"]["integrator"] == s.step_choice.integrator
+    s.set_load(14, [0.0, 0.0, 1.0])
+    info = s.advance(1 / 60)
+    assert np.isfinite(info.vertices).all() and info.message == ""

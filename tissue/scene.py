@@ -101,7 +101,11 @@ class PhysicsSpec(_Strict):
     integrator: Literal["explicit", "symplectic", "verlet", "implicit"] = "symplectic"
     dt: Annotated[float, Field(gt=0.0, le=1.0, allow_inf_nan=False)] = 1e-3
     substeps: Annotated[int, Field(ge=1, le=MAX_SUBSTEPS)] = 16
-    accuracy: Literal["fast", "balanced", "accurate", "manual"] = "manual"
+    accuracy: Literal["fast", "balanced", "accurate", "manual"] = Field(
+        "manual", description="fast / balanced / accurate (relative position error 1e-2 / 1e-3 / "
+        "1e-4): the simulation picks integrator, dt and substeps; manual uses them as given")
+    tolerance: Annotated[float, Field(gt=0.0, lt=1.0, allow_inf_nan=False)] | None = Field(
+        None, description="a relative position-error tolerance; overrides accuracy when set")
     structural: FamilySpec = FamilySpec()
     shear: FamilySpec = FamilySpec()
     bending: FamilySpec = FamilySpec()

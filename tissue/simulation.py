@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import copy
 import tempfile
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -44,7 +45,7 @@ from tissue.physics.model import Model, build_model
 from tissue.physics.params import FamilyParams, PhysicsParams, VirtualParams
 from tissue.physics.stability import SimulationDiverged
 from tissue.physics.state import Control, DragForce
-from tissue.scene import FAMILY_NAMES, Scene, scene_from_dict
+from tissue.scene import FAMILY_NAMES, MAX_SUBSTEPS, Scene, scene_from_dict
 
 # A state whose deviation from rest exceeds this many lattice diagonals has blown up.
 RUNAWAY_FACTOR = 50.0
@@ -181,15 +182,9 @@ class Simulation:
         old = getattr(self, "state", None)
         self.model: Model = build_model(rest_lattice, physics_params(self.scene))
         self.step_choice = None
-        if ph.accuracy != "manual":  # issue 5: pick integrator / dt / substeps for the accuracy
-            from tissue.physics.autostep import choose_step
-
-            it = self.scene.interaction
-            self.step_choice = choose_step(self.model, ph.accuracy, 1.0 / self.scene.playback.fps,
-                                           interaction=(it.drag_stiffness, it.drag_damping, it.max_force))
-            # written into the scene so params() / the GUI / the API show what was picked
-            ph.integrator, ph.dt, ph.substeps = (self.step_choice.integrator, self.step_choice.dt,
-                                                 self.step_choice.substeps)
+        self._choice_pending = None
+        if ph.accuracy != "manual" or ph.tolerance is not None:
+            self._start_step_choice()
         self.integrator = make_integrator(ph.integrator, self.model)
         if keep_state and old is not None and old.n == self.model.n:
             self.state = old
@@ -198,6 +193,68 @@ class Simulation:
         self._scratch = self.state.copy()
         size = np.ptp(self.model.rest, axis=0)
         self._length_scale = float(np.linalg.norm(size)) or 1.0
+
+    # ------------------------------------------------------------------ automatic step
+    def _start_step_choice(self) -> None:
+        """Issue 5: pick integrator / dt / substeps for the scene's accuracy.
+
+        The pilot runs that measure the error take 0.3-5 s, so they run on a
+        worker thread on their own copy of the model; until the answer comes, a
+        provisional setting that is stable by the stability estimate is used
+        (symplectic Euler at half the damped critical step). The answer is
+        applied between frames (:meth:`_apply_step_choice`)."""
+        from concurrent.futures import Future
+
+        from tissue.physics.autostep import damped_critical_dt
+
+        ph = self.scene.physics
+        frame_dt = 1.0 / self.scene.playback.fps
+        dtc = damped_critical_dt(self.model)[0]
+        sub = 1 if not np.isfinite(dtc) else int(np.ceil(frame_dt / (0.5 * dtc)))
+        sub = min(max(sub, 1), MAX_SUBSTEPS)
+        ph.integrator, ph.substeps, ph.dt = "symplectic", sub, min(frame_dt / sub, 1.0)
+        accuracy = ph.tolerance if ph.tolerance is not None else ph.accuracy
+        it = self.scene.interaction
+        rest = self.model.lattice(self.model.rest).copy()
+        params = physics_params(self.scene)
+        future: Future = Future()
+
+        def work() -> None:
+            from tissue.physics.autostep import choose_step
+
+            try:
+                future.set_result(choose_step(
+                    build_model(rest, params), accuracy, frame_dt,
+                    interaction=(it.drag_stiffness, it.drag_damping, it.max_force)))
+            except BaseException as exc:  # noqa: BLE001 - reported by _apply_step_choice
+                future.set_exception(exc)
+
+        self._choice_pending = future
+        threading.Thread(target=work, name="step-choice", daemon=True).start()
+
+    def _apply_step_choice(self) -> None:
+        """Apply a finished automatic step choice (simulation thread, between frames)."""
+        future = self._choice_pending
+        if future is None or not future.done():
+            return
+        self._choice_pending = None
+        try:
+            choice = future.result()
+        except Exception as exc:  # noqa: BLE001 - the safe provisional setting stays
+            self.message = f"automatic step choice failed, keeping the safe setting: {exc}"
+            return
+        self.step_choice = choice
+        ph = self.scene.physics
+        # written into the scene so params() / the GUI / the API show what was picked
+        ph.integrator, ph.dt, ph.substeps = choice.integrator, choice.dt, choice.substeps
+        self.integrator = make_integrator(ph.integrator, self.model)
+        self.params_version += 1
+
+    def wait_for_step_choice(self, timeout: float = 60.0) -> None:
+        """Block until a pending automatic step choice is applied (batch runs, tests)."""
+        if self._choice_pending is not None:
+            self._choice_pending.result(timeout)
+            self._apply_step_choice()
 
     def _rest_lattice(self, data: np.ndarray) -> np.ndarray:
         if self._phys_op is None:
@@ -379,6 +436,7 @@ class Simulation:
     def advance(self, wall_dt: float) -> FrameInfo:
         """One display frame of ``wall_dt`` seconds (playback, then physics)."""
         t0 = time.perf_counter()
+        self._apply_step_choice()
         if self.playing and self.speed > 0:
             self._move_rest(self.time + wall_dt * self.speed)
         self._active = self._needs_physics()
