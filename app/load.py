@@ -405,8 +405,21 @@ class RestPoller:
         self.nonfinite = 0
         self.gap_max_s = 0.0
         self.gaps: list[tuple[float, float]] = []
+        self.retries = 0
         self._last_ok = time.perf_counter()
         self.last_state: dict | None = None
+
+    async def get(self, client: Any, path: str) -> Any:
+        """GET ``path``, retried once when the server closed an idle keep-alive connection
+        just as it was reused (an HTTP/1.1 race every client meets; counted in
+        ``retries``, not an error unless the retry fails too)."""
+        import httpx
+
+        try:
+            return await client.get(path)
+        except httpx.RemoteProtocolError:
+            self.retries += 1
+            return await client.get(path)
 
     def _gap(self) -> None:
         now = time.perf_counter()
@@ -430,7 +443,7 @@ class RestPoller:
                     await self._health(client)
                 t = time.perf_counter()
                 try:
-                    r = await client.get("/api/state")
+                    r = await self.get(client, "/api/state")
                     ms = (time.perf_counter() - t) * 1e3
                     if r.status_code != 200:
                         self.errors.append(f"{self._t():.1f}s GET /api/state -> {r.status_code}")
@@ -456,7 +469,7 @@ class RestPoller:
     async def _health(self, client: Any) -> None:
         t = time.perf_counter()
         try:
-            r = await client.get("/api/health")
+            r = await self.get(client, "/api/health")
             self.health_ms.append((time.perf_counter() - t) * 1e3)
             if r.status_code != 200:
                 self.errors.append(f"{self._t():.1f}s GET /api/health -> {r.status_code}")
@@ -593,6 +606,7 @@ def run_load(seconds: float = 300.0, clients: int = 10, rest_hz: float = 20.0,
                  "latency_ms": percentiles(poller.latency_ms),
                  "health_latency_ms": percentiles(poller.health_ms),
                  "max_gap_s": poller.gap_max_s, "gaps": poller.gaps,
+                 "keepalive_retries": poller.retries,
                  "nonfinite_values": poller.nonfinite},
         "machine": machine,
         "errors": errors[:200],

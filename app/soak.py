@@ -91,10 +91,17 @@ class _Api:
         self.client = client
         self.errors: list[str] = []
         self.nonfinite = 0
+        self.retries = 0
 
     async def state(self) -> dict | None:
+        import httpx
+
         try:
-            r = await self.client.get("/api/state")
+            try:
+                r = await self.client.get("/api/state")
+            except httpx.RemoteProtocolError:  # an idle keep-alive connection closed: retry once
+                self.retries += 1
+                r = await self.client.get("/api/state")
         except Exception as exc:  # noqa: BLE001 - counted
             self.errors.append(f"GET /api/state: {type(exc).__name__}: {exc}")
             return None
@@ -111,7 +118,8 @@ async def _soak(server: ServerProcess, seconds: float, seed: int, tol: float, se
                 sample_s: float) -> dict:
     import httpx
 
-    rng = random.Random(seed)
+    rng = random.Random(seed)  # the plan: particles, pulls, holds, releases, idles
+    noise = random.Random(seed + 1)  # the pointer's wobble (its count depends on timing)
     t0 = time.perf_counter()
     stop = asyncio.Event()
     rss: list[tuple[float, float]] = []
@@ -125,7 +133,7 @@ async def _soak(server: ServerProcess, seconds: float, seed: int, tol: float, se
 
         async def health_loop() -> None:
             while not stop.is_set():
-                await health._health(http)
+                await health._health(http)  # retries a dropped keep-alive once, too
                 with contextlib.suppress(asyncio.TimeoutError):
                     await asyncio.wait_for(stop.wait(), 5.0)
 
@@ -163,7 +171,7 @@ async def _soak(server: ServerProcess, seconds: float, seed: int, tol: float, se
             t_hold = time.perf_counter()
             next_poll = t_hold
             while time.perf_counter() - t_hold < hold:
-                wobble = np.array([rng.gauss(0, 0.02 * diag) for _ in range(3)])
+                wobble = np.array([noise.gauss(0, 0.02 * diag) for _ in range(3)])
                 await client.drag("update", hit, target + wobble)
                 if time.perf_counter() >= next_poll:
                     next_poll += 0.1
@@ -224,6 +232,7 @@ async def _soak(server: ServerProcess, seconds: float, seed: int, tol: float, se
         errors += api.errors + health.errors + ws_errors
         return {"elapsed_s": time.perf_counter() - t0, "rss": rss, "drags": drags,
                 "errors": errors, "nonfinite": nonfinite_ws + api.nonfinite, "fps": health.fps,
+                "keepalive_retries": api.retries + health.retries,
                 "diag_mm": diag, "candidates": len(candidates)}
 
 
@@ -301,6 +310,7 @@ def run_soak(seconds: float = 1800.0, seed: int = 0, tol: float = 0.01, settle_s
         "server_fps": {**percentiles(fps_vals), "min": min(fps_vals, default=0.0),
                        "target": 60.0, "samples": res["fps"]},
         "server_exit_code": code,
+        "keepalive_retries": res["keepalive_retries"],
         "machine": machine,
         "errors": errors[:200],
         "error_count": len(errors),

@@ -163,7 +163,11 @@ def test_camera_front_looks_along_normal_with_texture_up():
     d = pose.position - pose.look_at
     np.testing.assert_allclose(pose.look_at, centroid)
     assert d @ n / np.linalg.norm(d) > 0.99
-    assert np.linalg.norm(d) * math.sin(math.radians(25.0)) >= radius
+    # The whole patch fits the vertical field of view (its in-plane extent, not
+    # the bounding sphere: the camera frames the surface tightly).
+    half_height = np.abs((verts - centroid) @ b).max()
+    assert np.linalg.norm(d) * math.tan(math.radians(25.0)) >= half_height
+    assert np.linalg.norm(d) * math.sin(math.radians(25.0)) < radius  # and not loosely
     np.testing.assert_allclose(pose.up, b, atol=1e-9)
     for view in ("top", "side"):
         p = camera_for_surface(verts, faces, view, uv=uv)

@@ -150,6 +150,7 @@ def test_simulation_uses_the_choice():
     scene = resolve_scene("heart").model_copy(deep=True)
     scene.physics.accuracy = "fast"
     sim = Simulation(scene)
+    sim.wait_for_step_choice(120)  # the pilot runs off the simulation thread
     choice = sim.describe()["step_choice"]
     ph = sim.params()["physics"]
     assert (ph["integrator"], ph["substeps"]) == (choice["integrator"], choice["substeps"])

@@ -41,14 +41,14 @@ def test_load_short(tmp_path):
 
 def test_soak_short(tmp_path):
     out_json = tmp_path / "soak.json"
-    out = tissue("soak", "--seconds", "25", "--seed", "0", "--sample", "2",
+    out = tissue("soak", "--seconds", "25", "--seed", "1", "--sample", "2",
                  "--json", str(out_json), timeout=150)
     assert out.returncode in (0, 1), out.stderr
     assert "Traceback" not in out.stderr
     r = json.loads(out_json.read_text())
     assert r["errors"] == [], r["errors"]
     assert r["drags"] >= 4
-    assert r["releases"]["disconnect"] >= 1, "seed 0 releases one drag by disconnecting"
+    assert r["releases"]["disconnect"] >= 1, "seed 1 releases drags 2 and 3 by disconnecting"
     assert r["checks"]["every_release_settled"], r["unsettled"]
     assert r["checks"]["no_drift"], r["drifted"]
     assert r["checks"]["drags_pulled"], r["no_pull"]
