@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import platform
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -67,10 +68,14 @@ def _int_option(name: str, value, minimum: int) -> int:
     return int(value)
 
 
-def run(repeats: int = 10, frames: int = 800, resolution: int = 64, m: int = 3, n: int = 3) -> dict:
+SCENE = Path(__file__).resolve().parent.parent / "scenes" / "experiments" / "e6.toml"
+
+
+def run(**options) -> dict:
     """Run E6 and return a JSON-serialisable dict.
 
-    Options: repeats (runs per method, >= 1), frames (frames per run, >= 1),
+    Options (defaults in ``tissue/scenes/experiments/e6.toml``, ``[run]``):
+    repeats (runs per method, >= 1), frames (frames per run, >= 1),
     resolution (R, the R x R grid), m, n (lattice of the synthetic sample).
     Keys: max_abs_diff, max_rel_diff, naive_fps, reparam_fps, speedup,
     naive_ms_per_frame, reparam_ms_per_frame, runs {"naive": [...],
@@ -82,12 +87,14 @@ def run(repeats: int = 10, frames: int = 800, resolution: int = 64, m: int = 3, 
     from tissue.geometry.bernstein import collocation_matrix
     from tissue.geometry.bezier import grid_bernstein_matrices
     from tissue.geometry.operators import surface_operator
+    from tissue.physics.params import experiment_config
 
-    repeats = _int_option("repeats", repeats, 1)
-    frames = _int_option("frames", frames, 1)
-    resolution = _int_option("resolution", resolution, 2)
-    m = _int_option("m", m, 2)
-    n = _int_option("n", n, 2)
+    cfg = experiment_config(SCENE, options)["run"]
+    repeats = _int_option("repeats", cfg["repeats"], 1)
+    frames = _int_option("frames", cfg["frames"], 1)
+    resolution = _int_option("resolution", cfg["resolution"], 2)
+    m = _int_option("m", cfg["m"], 2)
+    n = _int_option("n", cfg["n"], 2)
 
     data = sample_sequence(frames, m, n)
     am, an = collocation_matrix(m), collocation_matrix(n)
