@@ -37,6 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from tissue.bench import jsonable
+
 __all__ = ["equilibrium_times", "main", "run_accuracy", "transient_front"]
 
 INTEGRATORS = ("explicit", "symplectic", "verlet", "implicit")
@@ -308,18 +310,6 @@ def plot(result: dict, path) -> None:
     plt.close(fig)
 
 
-def _jsonable(obj):
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return str(obj)
-    return obj
-
-
 def main(json_path=None, plot_path=None, quick: bool = False) -> int:
     """``tissue accuracy``: run both regimes, write JSON (file or stdout) and the plot; exit 0."""
 
@@ -331,11 +321,11 @@ def main(json_path=None, plot_path=None, quick: bool = False) -> int:
         Path(plot_path).parent.mkdir(parents=True, exist_ok=True)
         plot(result, plot_path)
         log(f"wrote {plot_path}")
-    text = json.dumps(_jsonable(result), indent=1)
+    text = json.dumps(jsonable(result), indent=1)
     if json_path is None:
         print(text)
     else:
         Path(json_path).write_text(text)
         log(f"wrote {json_path}")
-    log(json.dumps(_jsonable(result["summary"]), indent=1))
+    log(json.dumps(jsonable(result["summary"]), indent=1))
     return 0

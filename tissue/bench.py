@@ -1013,11 +1013,12 @@ def run_bench(quick: bool = False, stability: bool = False, log=print) -> dict:
     return result
 
 
-def _jsonable(obj):
+def jsonable(obj):
+    """``obj`` with numpy scalars as Python numbers and inf / NaN as strings (for JSON)."""
     if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
+        return [jsonable(v) for v in obj]
     if isinstance(obj, np.generic):
         obj = obj.item()
     if isinstance(obj, float) and not math.isfinite(obj):
@@ -1032,7 +1033,7 @@ def main(quick: bool = False, json_path=None, plot_dir=None, stability: bool = F
     def log(msg):
         print(msg, file=sys.stderr if json_path is None else sys.stdout, flush=True)
 
-    result = _jsonable(run_bench(quick=quick, stability=stability, log=log))
+    result = jsonable(run_bench(quick=quick, stability=stability, log=log))
     log(_table(result))
     text = json.dumps(result, indent=1)
     if json_path is None:

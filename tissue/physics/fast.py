@@ -477,26 +477,8 @@ def _bmul(bxx, byy, bzz, bxy, bxz, byz, p0, p1, p2):
 @njit(cache=True, fastmath=False)
 def _amul(p, pairs, Bs, Dg, mass, fixed, y):
     """y = A p with A = M + sum_s B_s (graph Laplacian form) + Dg, rows of fixed particles zeroed."""
-    n = len(p)
-    for i in range(n):
-        m = mass[i]
-        q0, q1, q2 = _bmul(Dg[i, 0], Dg[i, 1], Dg[i, 2], Dg[i, 3], Dg[i, 4], Dg[i, 5],
-                           p[i, 0], p[i, 1], p[i, 2])
-        y[i, 0] = m * p[i, 0] + q0
-        y[i, 1] = m * p[i, 1] + q1
-        y[i, 2] = m * p[i, 2] + q2
-    for s in range(len(pairs)):
-        a = pairs[s, 0]
-        b = pairs[s, 1]
-        q0, q1, q2 = _bmul(Bs[s, 0], Bs[s, 1], Bs[s, 2], Bs[s, 3], Bs[s, 4], Bs[s, 5],
-                           p[a, 0] - p[b, 0], p[a, 1] - p[b, 1], p[a, 2] - p[b, 2])
-        y[a, 0] += q0
-        y[a, 1] += q1
-        y[a, 2] += q2
-        y[b, 0] -= q0
-        y[b, 1] -= q1
-        y[b, 2] -= q2
-    for i in range(n):
+    _amul_full(p, pairs, Bs, Dg, mass, y)
+    for i in range(len(p)):
         if fixed[i]:
             y[i, 0] = 0.0
             y[i, 1] = 0.0
