@@ -74,7 +74,7 @@ class FamilySpec(_Strict):
 
     enabled: bool = True
     k: NonNeg = Field(1.0, description="small-strain stiffness k0, force per length")
-    c: NonNeg = Field(0.0, description="damping, force per velocity")
+    c: NonNeg = Field(0.1, description="damping, force per velocity")
     law: Literal["linear", "dynamic", "exponential"] = "linear"
     h: NonNeg = Field(0.0, description="nonlinearity: dynamic law f = (k + h|dl|) dl")
 
@@ -85,7 +85,7 @@ class VirtualSpec(_Strict):
     enabled: bool = True
     creep: tuple[NonNeg, NonNeg, NonNeg] = (0.0, 1.0, 0.0)
     relax: tuple[NonNeg, NonNeg, NonNeg] = (0.0, 1.0, 0.0)
-    c: NonNeg = 0.0
+    c: NonNeg = 0.1
     eps: Positive = 1e-3
 
 
@@ -97,7 +97,7 @@ class PhysicsSpec(_Strict):
     ] | Literal["data"] = "data"
     mass: Positive = Field(1.0, description="mass per particle")
     fixed: Literal["corners", "border", "none"] | list[Annotated[int, Field(ge=0)]] = "corners"
-    global_damping: NonNeg = 0.0
+    global_damping: NonNeg = Field(2.0, description="mass-proportional damping rate, 1/s")
     integrator: Literal["explicit", "symplectic", "verlet", "implicit"] = "symplectic"
     dt: Annotated[float, Field(gt=0.0, le=1.0, allow_inf_nan=False)] = 1e-3
     substeps: Annotated[int, Field(ge=1, le=MAX_SUBSTEPS)] = 16

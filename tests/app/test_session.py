@@ -62,9 +62,12 @@ def test_a_failing_frame_restores_and_the_loop_keeps_running():
         assert _wait(lambda: calls["n"] > 10)
         info = session.latest()
         assert np.isfinite(info.vertices).all()
-        assert np.isfinite(sim.state.x).all()
-        assert "injected" in sim.message
-        assert np.abs(sim.state.x - sim.model.rest).max() < 1e-6  # restored at rest
+        # read the state in the simulation thread (never mid-frame)
+        finite, message, dev = session.call(lambda s: (
+            bool(np.isfinite(s.state.x).all()), s.message,
+            float(np.abs(s.state.x - s.model.rest).max())))
+        assert finite and "injected" in message
+        assert dev < 1e-6  # restored at rest
     finally:
         session.stop()
 
