@@ -20,7 +20,8 @@ message it receives), and repeats until the time is up:
    units, mm for the sample) or ``--settle`` seconds pass (a failure), and
    until the physics is skipped again (exactly at rest);
 5. idle ``U(0.2, 1.5)`` s still polling: the deviation must stay below
-   ``tol`` (no drift).
+   ``tol`` (no drift; judged on the drags that pulled while held: a drag a
+   starved server applies only after its hold is counted as ``late``).
 
 Also sampled: the server's RSS (MiB) every ``--sample`` s and its frame rate
 (``/api/health``). The JSON report has every drag (particle, pull, release
@@ -271,8 +272,12 @@ def run_soak(seconds: float = 1800.0, seed: int = 0, tol: float = 0.01, settle_s
     problems = log_problems(server.log())
     drags = res["drags"]
     unsettled = [d for d in drags if d["settle_s"] is None]
-    drifted = [d for d in drags if d["dev_idle_max_mm"] >= tol]
     no_pull = [d for d in drags if d["dev_during_drag_mm"] < tol]
+    # A drag the server applied only after its hold (a starved event loop delivers its
+    # start late, then its end: in order) pulls during the next idle time: that is a late
+    # drag, not drift. Drift is judged on the drags that pulled while held.
+    late = [d for d in no_pull if max(d["dev_idle_max_mm"], d["dev_at_release_mm"] or 0) >= tol]
+    drifted = [d for d in drags if d["dev_idle_max_mm"] >= tol and d not in no_pull]
     settle = [d["settle_s"] for d in drags if d["settle_s"] is not None]
     exact = [d["exact_rest_s"] for d in drags if d["exact_rest_s"] is not None]
     half = len(settle) // 2
@@ -299,10 +304,12 @@ def run_soak(seconds: float = 1800.0, seed: int = 0, tol: float = 0.01, settle_s
         "exact_rest_s": {**percentiles(exact), "count": len(exact)},
         "settle_s_first_half_median": float(np.median(settle[:half])) if half else None,
         "settle_s_second_half_median": float(np.median(settle[half:])) if half else None,
-        "max_dev_after_settle_mm": max((d["dev_idle_max_mm"] for d in drags), default=0.0),
+        "max_dev_after_settle_mm": max((d["dev_idle_max_mm"] for d in drags
+                                        if d not in no_pull), default=0.0),
         "unsettled": unsettled[:50],
         "drifted": drifted[:50],
         "no_pull": no_pull[:50],
+        "late": late[:50],
         "rss_mb": {"start": round(rss_start, 2),
                    "end": None if rss_end is None else round(rss_end, 2),
                    "max": max((m for _, m in res["rss"]), default=rss_start),

@@ -300,3 +300,13 @@ def test_a_page_closed_mid_drag_leaves_no_force(context, api, app_server):
         f"the drag did not start: viser delivered {app_server.drag_log[-5:]}, press at {(x0, y0)}")
     rec.page.close()  # no mouse up: the browser goes away mid-drag
     assert _wait(lambda: _drag_ids(app_server) == [], 15), "a force was left behind"
+
+
+def test_api_screenshot_is_a_real_render_of_the_tissue(page, api):
+    r = api.get("/api/screenshot.png", params={"width": 480, "height": 320}, timeout=120)
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+    img = np.asarray(Image.open(io.BytesIO(r.content)).convert("RGB"), dtype=np.float64)
+    assert img.shape == (320, 480, 3)
+    red = (img[..., 0] > img[..., 1] + 40) & (img[..., 0] > img[..., 2] + 30)
+    assert red.mean() > 0.1, f"no tissue in the render: {red.mean():.3f} reddish"
+    assert img[red].std() > 5  # textured, not a flat colour
