@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from app.session import SimulationSession
@@ -40,4 +40,3 @@ class AppContext:
     settings: Settings
     build_simulation: Callable[[str], object]  # scene spec -> Simulation (validated)
     screenshot_png: Callable[[int, int], bytes] | None = None
-    extra: dict = field(default_factory=dict)

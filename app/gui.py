@@ -40,7 +40,7 @@ PLOT_PERIOD_S = 0.2
 
 
 @dataclass(frozen=True)
-class Control:
+class ParamControl:
     """One GUI control bound to a parameter path, e.g. ("physics", "structural", "k")."""
 
     path: tuple[str, ...]
@@ -53,28 +53,28 @@ class Control:
     hint: str | None = None
 
 
-def _family_controls(name: str) -> list[Control]:
+def _family_controls(name: str) -> list[ParamControl]:
     p = ("physics", name)
     return [
-        Control(p + ("enabled",), "enabled", "checkbox"),
-        Control(p + ("k",), "k (force/mm)", "slider", 0.0, 200.0, 0.5,
+        ParamControl(p + ("enabled",), "enabled", "checkbox"),
+        ParamControl(p + ("k",), "k (force/mm)", "slider", 0.0, 200.0, 0.5,
                 hint="small-strain stiffness k0"),
-        Control(p + ("c",), "c (force s/mm)", "slider", 0.0, 2.0, 0.01,
+        ParamControl(p + ("c",), "c (force s/mm)", "slider", 0.0, 2.0, 0.01,
                 hint="damping along the spring"),
-        Control(p + ("law",), "law", "dropdown", options=LAW_NAMES,
+        ParamControl(p + ("law",), "law", "dropdown", options=LAW_NAMES,
                 hint="linear f = k dl; dynamic f = (k + h|dl|) dl; exponential"),
-        Control(p + ("h",), "h", "slider", 0.0, 200.0, 0.5, hint="nonlinearity of the law"),
+        ParamControl(p + ("h",), "h", "slider", 0.0, 200.0, 0.5, hint="nonlinearity of the law"),
     ]
 
 
-def _virtual_controls() -> list[Control]:
+def _virtual_controls() -> list[ParamControl]:
     p = ("physics", "virtual")
-    out = [Control(p + ("enabled",), "enabled", "checkbox")]
+    out = [ParamControl(p + ("enabled",), "enabled", "checkbox")]
     for law, word in (("creep", "extending"), ("relax", "shortening")):
         for i, coef in enumerate(("h1 (force/mm^2)", "h2 (force/mm)", "h3 (force)")):
-            out.append(Control(p + (law, str(i)), f"{law} {coef}", "slider", 0.0, 20.0, 0.01,
+            out.append(ParamControl(p + (law, str(i)), f"{law} {coef}", "slider", 0.0, 20.0, 0.01,
                                hint=f"f = h1 l^2 + h2 l + h3 while {word}"))
-    out.append(Control(p + ("c",), "c (force s/mm)", "slider", 0.0, 2.0, 0.01))
+    out.append(ParamControl(p + ("c",), "c (force s/mm)", "slider", 0.0, 2.0, 0.01))
     return out
 
 
@@ -117,7 +117,7 @@ class TissueGui:
         self._build(params)
 
     # ------------------------------------------------------------------ building
-    def _bind(self, c: Control, params: dict) -> Any:
+    def _bind(self, c: ParamControl, params: dict) -> Any:
         gui = self.server.gui
         value = _get(params, c.path)
         if c.kind == "checkbox":
@@ -153,7 +153,7 @@ class TissueGui:
     def _build(self, params: dict) -> None:
         gui = self.server.gui
         with gui.add_folder("Playback"):
-            self._bind(Control(("playback", "playing"), "playing", "checkbox"), params)
+            self._bind(ParamControl(("playback", "playing"), "playing", "checkbox"), params)
             sim = self.session.simulation
             nframes = len(sim.frames)
             self.frame_slider = gui.add_slider("frame", min=0, max=max(nframes - 1, 1), step=1,
@@ -166,15 +166,15 @@ class TissueGui:
                 k = int(self.frame_slider.value)
                 self.session.post(lambda s: s.set_playback(frame=k), key=("frame",))
 
-            self._bind(Control(("playback", "speed"), "speed (x real time)", "slider", 0.0, 4.0,
+            self._bind(ParamControl(("playback", "speed"), "speed (x real time)", "slider", 0.0, 4.0,
                                0.05), params)
             gui.add_markdown("Data: *synthetic* sample (800 frames generated from the "
                              "article's first frame)" if sim.scene.data.source == "sample"
                              else f"Data: `{sim.scene.data.source}`")
         with gui.add_folder("Geometry"):
-            self._bind(Control(("geometry", "resolution"), "refinement R", "slider", 4,
+            self._bind(ParamControl(("geometry", "resolution"), "refinement R", "slider", 4,
                                MAX_DISPLAY_RESOLUTION, 1, hint="display grid R x R"), params)
-            self._bind(Control(("geometry", "base_surface", "enabled"), "base surface",
+            self._bind(ParamControl(("geometry", "base_surface", "enabled"), "base surface",
                                "checkbox", hint="superpose the prior detail field"), params)
             for key, label in (("points", "show data points"), ("lattice", "show lattice")):
                 self._overlay_checkbox(key, label)
@@ -182,19 +182,19 @@ class TissueGui:
                 for fam in FAMILY_NAMES:
                     self._overlay_checkbox(fam, f"show {fam}")
         with gui.add_folder("Physics", expand_by_default=False):
-            self._bind(Control(("physics", "enabled"), "physics on", "checkbox"), params)
-            self._bind(Control(("physics", "accuracy"), "accuracy", "dropdown",
+            self._bind(ParamControl(("physics", "enabled"), "physics on", "checkbox"), params)
+            self._bind(ParamControl(("physics", "accuracy"), "accuracy", "dropdown",
                                options=ACCURACY_NAMES, hint="fast / balanced / accurate pick "
                                "the integrator, dt and substeps; manual uses the values below"),
                        params)
-            self._bind(Control(("physics", "integrator"), "integrator", "dropdown",
+            self._bind(ParamControl(("physics", "integrator"), "integrator", "dropdown",
                                options=INTEGRATOR_NAMES), params)
-            self._bind(Control(("physics", "dt"), "dt (s)", "number", 1e-6, 0.1, 1e-5), params)
-            self._bind(Control(("physics", "substeps"), "substeps / frame", "slider", 1,
+            self._bind(ParamControl(("physics", "dt"), "dt (s)", "number", 1e-6, 0.1, 1e-5), params)
+            self._bind(ParamControl(("physics", "substeps"), "substeps / frame", "slider", 1,
                                min(MAX_SUBSTEPS, 200), 1), params)
-            self._bind(Control(("physics", "mass"), "mass / particle", "number", 1e-4, 100.0,
+            self._bind(ParamControl(("physics", "mass"), "mass / particle", "number", 1e-4, 100.0,
                                1e-3), params)
-            self._bind(Control(("physics", "global_damping"), "global damping (1/s)", "slider",
+            self._bind(ParamControl(("physics", "global_damping"), "global damping (1/s)", "slider",
                                0.0, 50.0, 0.1), params)
             for fam in FAMILY_NAMES:
                 with gui.add_folder(fam.capitalize(), expand_by_default=False):
@@ -210,11 +210,11 @@ class TissueGui:
                 self.session.post(lambda s: s.reset())
 
         with gui.add_folder("Interaction"):
-            self._bind(Control(("interaction", "drag_stiffness"), "drag stiffness (force/mm)",
+            self._bind(ParamControl(("interaction", "drag_stiffness"), "drag stiffness (force/mm)",
                                "slider", 0.0, 200.0, 0.5), params)
-            self._bind(Control(("interaction", "max_force"), "force limit", "slider", 0.1,
+            self._bind(ParamControl(("interaction", "max_force"), "force limit", "slider", 0.1,
                                500.0, 0.1), params)
-            self._bind(Control(("interaction", "radius"), "grab radius (mm)", "slider", 0.0,
+            self._bind(ParamControl(("interaction", "radius"), "grab radius (mm)", "slider", 0.0,
                                5.0, 0.05), params)
             if self._on_view is not None:
                 view = gui.add_dropdown("camera", ("front", "top", "side"), initial_value="front")
