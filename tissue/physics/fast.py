@@ -211,30 +211,6 @@ def _switch_scale(d0, d1, d2, creep, relax, eps):
 
 
 @njit(cache=True, fastmath=False)
-def _direction(prev, sco, x0, x1, x2, v0, v1, v2, anchor, anchor_v, continuous, creep, relax, eps):
-    """Virtual-spring direction flag and relaxation scale after a step (SPEC 2.2).
-
-    Extending (creep law) when ``(v - v_anchor) . (x - anchor) > 0``, shortening
-    (relaxation law) when < 0, unchanged at 0. With ``continuous``, an
-    extend -> shorten switch scales the relaxation law to ``phi_creep / phi_relax``
-    at the current offset and a shorten -> extend switch resets the scale to 1.
-    Returns (extending, scale)."""
-    d0, d1, d2 = x0 - anchor[0], x1 - anchor[1], x2 - anchor[2]
-    sd = (v0 - anchor_v[0]) * d0 + (v1 - anchor_v[1]) * d1 + (v2 - anchor_v[2]) * d2
-    new = prev
-    if sd > 0.0:
-        new = True
-    elif sd < 0.0:
-        new = False
-    if continuous:
-        if new and not prev:
-            sco = 1.0
-        elif prev and not new:
-            sco = _switch_scale(d0, d1, d2, creep, relax, eps)
-    return new, sco
-
-
-@njit(cache=True, fastmath=False)
 def _drag_pass(x, v, idx, w, offs, did, targets, stiff, damp, maxf, out):
     """Add every drag entry q: f = w r min(1, max_force/|r|), r = k (target + off - x) - c v."""
     for q in range(len(idx)):
@@ -371,12 +347,24 @@ def _particle_loop(mode, dt, x, v, v0, F, buf, a0, mass, inv_mass, fixed, gravit
         v_out[i, 0] = vo0
         v_out[i, 1] = vo1
         v_out[i, 2] = vo2
+        prev = ext_in[i]
+        sco = sc_in[i]
+        new = prev
         if virtual_on and mode != 3:
-            ext_out[i], sc_out[i] = _direction(ext_in[i], sc_in[i], xo0, xo1, xo2, vo0, vo1, vo2,
-                                               anchors[i], anchor_v[i], continuous, creep, relax,
-                                               eps)  # fmt: skip
-        else:
-            ext_out[i], sc_out[i] = ext_in[i], sc_in[i]
+            sd = ((vo0 - anchor_v[i, 0]) * (xo0 - anchors[i, 0]) + (vo1 - anchor_v[i, 1]) * (xo1 - anchors[i, 1])
+                  + (vo2 - anchor_v[i, 2]) * (xo2 - anchors[i, 2]))  # fmt: skip
+            if sd > 0.0:
+                new = True
+            elif sd < 0.0:
+                new = False
+            if continuous:
+                if new and not prev:
+                    sco = 1.0
+                elif prev and not new:
+                    sco = _switch_scale(xo0 - anchors[i, 0], xo1 - anchors[i, 1], xo2 - anchors[i, 2],
+                                        creep, relax, eps)  # fmt: skip
+        ext_out[i] = new
+        sc_out[i] = sco
         ok = (math.isfinite(xo0) and math.isfinite(xo1) and math.isfinite(xo2) and math.isfinite(vo0)
               and math.isfinite(vo1) and math.isfinite(vo2))  # fmt: skip
         if not ok:
@@ -703,12 +691,24 @@ def _implicit_finish(x, v, dv, dt, fixed, anchors, anchor_v, ext_in, sc_in, virt
         v_out[i, 0] = vo0
         v_out[i, 1] = vo1
         v_out[i, 2] = vo2
+        prev = ext_in[i]
+        sco = sc_in[i]
+        new = prev
         if virtual_on:
-            ext_out[i], sc_out[i] = _direction(ext_in[i], sc_in[i], xo0, xo1, xo2, vo0, vo1, vo2,
-                                               anchors[i], anchor_v[i], continuous, creep, relax,
-                                               eps)  # fmt: skip
-        else:
-            ext_out[i], sc_out[i] = ext_in[i], sc_in[i]
+            sd = ((vo0 - anchor_v[i, 0]) * (xo0 - anchors[i, 0]) + (vo1 - anchor_v[i, 1]) * (xo1 - anchors[i, 1])
+                  + (vo2 - anchor_v[i, 2]) * (xo2 - anchors[i, 2]))  # fmt: skip
+            if sd > 0.0:
+                new = True
+            elif sd < 0.0:
+                new = False
+            if continuous:
+                if new and not prev:
+                    sco = 1.0
+                elif prev and not new:
+                    sco = _switch_scale(xo0 - anchors[i, 0], xo1 - anchors[i, 1], xo2 - anchors[i, 2],
+                                        creep, relax, eps)  # fmt: skip
+        ext_out[i] = new
+        sc_out[i] = sco
         if not (math.isfinite(xo0) and math.isfinite(xo1) and math.isfinite(xo2) and math.isfinite(vo0)
                 and math.isfinite(vo1) and math.isfinite(vo2)):  # fmt: skip
             nbad += 1
