@@ -37,7 +37,7 @@ def test_explicit_rows(result):
     rows = data["explicit"]
     assert {r["n"] for r in rows} == {8, 12}
     backends = {r["backend"] for r in rows}
-    assert {"numpy", "numba"} <= backends
+    assert {"numpy", "numba", "numba-pairs"} <= backends
     for r in rows:
         assert set(r) >= {"n", "backend", "median_us", "springs", "particles", "speedup", "ns_per_spring"}
         assert r["median_us"] > 0 and r["springs"] > 0 and r["particles"] == r["n"] ** 2
@@ -50,7 +50,10 @@ def test_floor(result):
     fl = data["floor"]
     assert fl["n"] == 12 and fl["bandwidth_GBps"] > 0 and fl["bytes_per_step"] > 0
     assert fl["floor_us"] == pytest.approx(fl["bytes_per_step"] / (fl["bandwidth_GBps"] * 1e9) * 1e6, rel=1e-2)
-    assert "GB/s" in fl["arithmetic"] and fl["ratio"] > 0
+    assert "GB/s" in fl["arithmetic"] and fl["ratio"] > 0 and fl["ratio_cold"] > 0
+    # the lattice kernel reads no index pairs: 32 B per spring + 179 B per particle
+    assert fl["springs_with_pairs"] == 0
+    assert fl["bytes_per_step"] == fl["springs"] * 32 + fl["particles"] * 179
 
 
 def test_other_parts(result):

@@ -7,10 +7,11 @@ never single timings):
     explicit    one symplectic-Euler step of an N x N lattice (all four
                 families, dynamic law on the structural springs, virtual
                 springs, damping), NumPy reference vs the numba kernel (serial
-                and prange), N = 16, 32, 64, 128, 256 (--quick: 16, 32, 64)
+                lattice kernel, serial index-pair kernel "numba-pairs", and
+                prange), N = 16, 32, 64, 128, 256 (--quick: 16, 32, 64)
     floor       memory-traffic floor of the explicit step at the largest N:
                 bytes that must move per step / bandwidth of a NumPy copy of a
-                256 MiB array measured in the same run
+                64 MiB array measured in rounds paired with the kernel
     implicit    one implicit-Euler step (CG), NumPy (scipy) vs numba (matrix-free)
     geometry    naive (solve + evaluate) vs operator (one product) per frame,
                 3x3, 4x4, 8x8 data, R = 16..256
@@ -46,6 +47,7 @@ __all__ = [
     "bench_model",
     "main",
     "measure_bandwidth",
+    "measure_read_bandwidth",
     "growth_rate",
     "measured_dt_limit",
     "run_bench",
@@ -91,7 +93,10 @@ def measure_bandwidth(mib: int = 256, rounds: int = 7) -> float:
     """Memory bandwidth (bytes/s) of ``np.copyto`` on a ``mib`` MiB float64 array.
 
     Counted as 2 x size per copy (read + write; STREAM convention, the
-    write-allocate read not counted). Median of ``rounds``.
+    write-allocate read not counted). Median of ``rounds``. On these machines a
+    copy of 256 MiB or more uses non-temporal stores (glibc's large-copy path, no
+    write-allocate) and reaches ~1.5x the bandwidth of a 64 MiB copy, which an
+    ordinary-store kernel cannot; bench_floor therefore divides by the 64 MiB copy.
     """
     n = mib * 2**20 // 8
     src = np.ones(n)
@@ -103,6 +108,18 @@ def measure_bandwidth(mib: int = 256, rounds: int = 7) -> float:
         np.copyto(dst, src)
         ts.append(time.perf_counter() - t0)
     return 2.0 * n * 8 / float(np.median(ts))
+
+
+def measure_read_bandwidth(mib: int = 256, rounds: int = 7) -> float:
+    """Read-only memory bandwidth (bytes/s) of ``np.sum`` over a ``mib`` MiB float64 array (median)."""
+    a = np.ones(mib * 2**20 // 8)
+    a.sum()
+    ts = []
+    for _ in range(rounds):
+        t0 = time.perf_counter()
+        a.sum()
+        ts.append(time.perf_counter() - t0)
+    return a.nbytes / float(np.median(ts))
 
 
 def bench_model(N: int, families=("structural", "shear", "bending", "reinforcing"), virtual=True,
@@ -154,15 +171,27 @@ def _numba_threads() -> int:
         return 1
 
 
-def _explicit_floor_bytes(model) -> int:
-    """Bytes an explicit (symplectic) step must move at least (see the module doc / README).
+#: bytes per spring the step must read: rest, k, c, h float64 (+ 2 x uint32 pair indices for
+#: springs the lattice kernel does not cover); bytes per particle: x, v read (48) and written
+#: (48), anchors + anchor velocity (48), mass + inverse mass (16), fixed flag (1), virtual
+#: direction flag read + write (2), relaxation factor read + write (16)
+FLOOR_SPRING_BYTES, FLOOR_PAIR_BYTES, FLOOR_PARTICLE_BYTES = 32, 8, 48 + 48 + 48 + 16 + 1 + 2 + 16
 
-    springs: pairs 2 x int32 (the kernel's copy) + rest, k, c, h float64 = 40 B each (read once);
-    particles: x, v read (48 B) and written (48 B), anchors + anchor velocity
-    (48 B), mass + inverse mass (16 B), fixed flag, virtual flag read + write (3 B).
-    The force accumulator (N x 3 float64) is scratch, not counted.
+
+def _explicit_floor_bytes(model, kernel=None) -> tuple[int, int]:
+    """``(bytes, springs read with their index pairs)``: what an explicit step must move at least.
+
+    Per spring 32 B (+ 8 B of index pairs for the springs outside the lattice blocks of
+    ``kernel``, a FastKernel; all of them without one); per particle 179 B (see
+    FLOOR_PARTICLE_BYTES). The force accumulator and the SoA copies are scratch (cache
+    resident row by row), not counted.
     """
-    return int(model.springs.count * 40 + model.n * (48 + 48 + 48 + 16 + 3))
+    S = model.springs.count
+    paired = S
+    if kernel is not None:
+        blocks, _generic = kernel.layout()
+        paired = S - int(sum((b[3] - b[2]) * (b[5] - b[4]) for b in blocks))
+    return int(S * FLOOR_SPRING_BYTES + paired * FLOOR_PAIR_BYTES + model.n * FLOOR_PARTICLE_BYTES), paired
 
 
 # ----------------------------------------------------------------------------- parts
@@ -177,11 +206,12 @@ def bench_explicit(sizes, rounds=7, log=print, prange_sizes=None):
         model, state = bench_model(N)
         fns = {"numpy": _step_fn(make_integrator("symplectic", model, backend="numpy"), state, None, 1e-4)}
         if fast.NUMBA_AVAILABLE:
-            for label, par in (("numba", False), ("numba-prange", True)):
+            for label, par, lattice in (("numba", False, True), ("numba-pairs", False, False),
+                                        ("numba-prange", True, True)):  # fmt: skip
                 if par and (threads < 2 or (prange_sizes is not None and N not in prange_sizes)):
                     continue
                 integ = make_integrator("symplectic", model, backend="numba")
-                integ._fast = fast.FastKernel(model, parallel=par)
+                integ._fast = fast.FastKernel(model, parallel=par, lattice=lattice)
                 fns[label] = _step_fn(integ, state, None, 1e-4)
         block = 0.05 if N >= 128 else 0.02
         med = side_by_side(fns, rounds=rounds if N < 256 else max(3, rounds - 2), block_s=block)
@@ -201,51 +231,69 @@ def bench_floor(N, explicit_rows, rounds=9, log=print):
     bandwidth is measured in the same rounds as the kernel (paired, so both see the
     same machine load) by copying a 64 MiB array (DRAM, not cache: read + write = 2 x
     size), so per round ``ratio = t_step / (bytes / bandwidth)``; the median of the
-    per-round ratios is reported, with a separate 256 MiB copy bandwidth for context.
+    per-round ratios is reported, with the read-only and 256 MiB copy bandwidths for
+    context. Each round times the first step after the copy apart (``ratio_cold``: its
+    data comes back from DRAM) from the next five (``ratio``: a stepping loop, whose data
+    may partly stay in the last-level cache between steps, as in the application).
     (For small N the step's data sits in cache and can beat this DRAM floor.)
     """
     from tissue.physics import fast
     from tissue.physics.integrators import make_integrator
 
     model, state = bench_model(N)
-    nbytes = _explicit_floor_bytes(model)
+    integ = make_integrator("symplectic", model, backend="numba") if fast.NUMBA_AVAILABLE else None
+    nbytes, paired = _explicit_floor_bytes(model, getattr(integ, "_fast", None))
     bw_big = measure_bandwidth()
+    bw_read = measure_read_bandwidth()
     out = {"n": N, "bytes_per_step": nbytes, "springs": model.springs.count, "particles": model.n,
-           "bandwidth_256MiB_GBps": bw_big / 1e9}  # fmt: skip
-    if not fast.NUMBA_AVAILABLE:
+           "springs_with_pairs": paired, "bandwidth_256MiB_GBps": bw_big / 1e9,
+           "read_bandwidth_256MiB_GBps": bw_read / 1e9}  # fmt: skip
+    if integ is None:
         return out
     src = np.ones(64 * 2**20 // 8)
     dst = np.empty_like(src)
-    step = _step_fn(make_integrator("symplectic", model, backend="numba"), state, None, 1e-4)
+    step = _step_fn(integ, state, None, 1e-4)
     step()
     np.copyto(dst, src)
-    t_step, t_copy, ratios = [], [], []
+    t_step, t_cold, t_copy, ratios, cold = [], [], [], [], []
     for _ in range(rounds):
         t0 = time.perf_counter()
         for _ in range(2):
             np.copyto(dst, src)
         tc = (time.perf_counter() - t0) / 2
+        t0 = time.perf_counter()
+        step()  # the first step after the copy: its data comes back from DRAM
+        t1 = time.perf_counter() - t0
         k = 5
         t0 = time.perf_counter()
         for _ in range(k):
             step()
         ts = (time.perf_counter() - t0) / k
+        floor_round = nbytes * tc / (2 * src.nbytes)
         t_copy.append(tc)
         t_step.append(ts)
-        ratios.append(ts / (nbytes * tc / (2 * src.nbytes)))
+        t_cold.append(t1)
+        ratios.append(ts / floor_round)
+        cold.append(t1 / floor_round)
     tc, ts = float(np.median(t_copy)), float(np.median(t_step))
     bw = 2 * src.nbytes / tc
     floor = nbytes / bw
     out.update({"bandwidth_GBps": bw / 1e9, "floor_us": floor * 1e6, "numba_us": ts * 1e6,
                 "ratio": float(np.median(ratios)), "ratio_min": float(np.min(ratios)),
-                "ratio_max": float(np.max(ratios))})  # fmt: skip
+                "ratio_max": float(np.max(ratios)), "numba_cold_us": float(np.median(t_cold)) * 1e6,
+                "ratio_cold": float(np.median(cold))})  # fmt: skip
+    pairs = f" + {paired} x {FLOOR_PAIR_BYTES} B (index pairs)" if paired else ""
     out["arithmetic"] = (
-        f"{model.springs.count} springs x 40 B + {model.n} particles x 163 B = {nbytes / 1e6:.2f} MB "
-        f"per step; / {bw / 1e9:.2f} GB/s (np.copyto of a 64 MiB array, paired with the kernel, "
-        f"2 x size per copy; 256 MiB copy: {bw_big / 1e9:.2f} GB/s) = {floor * 1e6:.0f} us"
+        f"{model.springs.count} springs x {FLOOR_SPRING_BYTES} B{pairs} + {model.n} particles x "
+        f"{FLOOR_PARTICLE_BYTES} B = {nbytes / 1e6:.2f} MB per step; / {bw / 1e9:.2f} GB/s (np.copyto "
+        f"of a 64 MiB array, paired with the kernel, 2 x size per copy; read-only sum of 256 MiB: "
+        f"{bw_read / 1e9:.2f} GB/s; 256 MiB copy, non-temporal stores: {bw_big / 1e9:.2f} GB/s) "
+        f"= {floor * 1e6:.0f} us"
     )
-    log(f"floor N={N}: {out['arithmetic']}; numba step {ts * 1e6:.0f} us; median paired ratio "
-        f"{out['ratio']:.2f} (min {out['ratio_min']:.2f}, max {out['ratio_max']:.2f})")  # fmt: skip
+    log(f"floor N={N}: {out['arithmetic']}; numba step {ts * 1e6:.0f} us (steady: steps 2-6 after "
+        f"the copy); median paired ratio {out['ratio']:.2f} (min {out['ratio_min']:.2f}, max "
+        f"{out['ratio_max']:.2f}); first step after the copy {out['numba_cold_us']:.0f} us = "
+        f"{out['ratio_cold']:.2f} x floor")  # fmt: skip
     return out
 
 
@@ -955,20 +1003,24 @@ def _plots(result: dict, plot_dir: Path) -> list:
 
 
 # ----------------------------------------------------------------------------- main
+_TABLE_BACKENDS = ("numpy", "numba", "numba-pairs", "numba-prange")
+
+
 def _table(result: dict) -> str:
     lines = ["explicit step (symplectic), median us:",
-             f"  {'N':>4} {'springs':>8} " + " ".join(f"{b:>13}" for b in ("numpy", "numba", "numba-prange"))
+             f"  {'N':>4} {'springs':>8} " + " ".join(f"{b:>13}" for b in _TABLE_BACKENDS)
              + "  speedup(best)"]  # fmt: skip
     for N in sorted({r["n"] for r in result["explicit"]}):
         rs = {r["backend"]: r for r in result["explicit"] if r["n"] == N}
         vals = " ".join(f"{rs[b]['median_us']:13.0f}" if b in rs else f"{'-':>13}"
-                        for b in ("numpy", "numba", "numba-prange"))  # fmt: skip
+                        for b in _TABLE_BACKENDS)  # fmt: skip
         best = max(r["speedup"] for b, r in rs.items() if b != "numpy") if len(rs) > 1 else 1.0
         lines.append(f"  {N:>4} {rs['numpy']['springs']:>8} {vals}  {best:6.1f}x")
     if result.get("floor"):
         fl = result["floor"]
         lines.append(f"floor N={fl['n']}: {fl.get('arithmetic', '')}; numba step {fl.get('numba_us', float('nan')):.0f} us"
-                     f" = {fl.get('ratio', float('nan')):.2f} x floor (median of paired rounds)")
+                     f" = {fl.get('ratio', float('nan')):.2f} x floor (median of paired rounds; the first step"
+                     f" after the copy: {fl.get('ratio_cold', float('nan')):.2f} x)")
     lines.append("implicit step (CG), median us:")
     for N in sorted({r["n"] for r in result["implicit"]}):
         rs = {r["backend"]: r for r in result["implicit"] if r["n"] == N}

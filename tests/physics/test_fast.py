@@ -293,3 +293,99 @@ def test_direct_solver_uses_reference():
     make_integrator("implicit", model, backend="numpy", solver="direct").step(state, a, None, 1e-2)
     make_integrator("implicit", model, backend="numba", solver="direct").step(state, b, None, 1e-2)
     assert np.array_equal(a.x, b.x)
+
+
+# ---------------------------------------------------------------- spring layouts (lattice / pairs)
+
+
+def test_layout_lattice_for_full_families_pairs_otherwise():
+    """Families with every spring built run through the lattice kernel; skipped springs
+    (both ends fixed) send that family through the index-pair kernel."""
+    corners = fast.FastKernel(random_model("linear", 30))
+    blocks, (lo, _hi, _code) = corners.layout()
+    assert len(blocks) == 8 and len(lo) == 0  # 4 families x 2 offsets
+    assert blocks[:, 6].min() == 0 and (blocks[:, 3] - blocks[:, 2]).min() > 0
+    border = fast.FastKernel(random_model("linear", 30, fixed="border"))
+    blocks, (lo, _hi, _code) = border.layout()
+    assert len(blocks) == 0 and len(lo) == 4
+    # particles 0 and 1 fixed: only the structural spring between them is skipped
+    mixed = fast.FastKernel(random_model("linear", 30, fixed=[0, 1]))
+    blocks, (lo, _hi, _code) = mixed.layout()
+    assert len(lo) == 1 and len(blocks) == 6
+    forced = fast.FastKernel(random_model("linear", 30), lattice=False)
+    assert len(forced.layout()[0]) == 0
+    # the exponential law (an expm1 call per spring) always takes the index-pair kernel
+    blocks, (lo, _hi, _code) = fast.FastKernel(random_model("exponential", 30)).layout()
+    assert len(blocks) == 0 and len(lo) == 4
+
+
+@pytest.mark.parametrize("fixed", ["corners", "border", [0, 1]])
+@pytest.mark.parametrize("law", LAWS)
+@pytest.mark.parametrize("lattice", [True, False])
+def test_both_layouts_equal_reference(law, fixed, lattice):
+    model = random_model(law, 31, fixed=fixed)
+    state = random_state(model, 32)
+    control = full_control(model, state)
+    kern = fast.FastKernel(model, lattice=lattice)
+    assert rel(kern.forces(state, control), compute_forces(model, state, control)) < 1e-12
+    ref = make_integrator("verlet", model, backend="numpy")
+    a, b = state.copy(), state.copy()
+    ref.step(state, a, control, 2e-3)
+    assert kern.step("verlet", state, b, control, 2e-3) == 2
+    assert rel(b.x, a.x) < 1e-12 and rel(b.v, a.v) < 1e-12
+    assert np.array_equal(a.extending, b.extending) and rel(a.relax_scale, b.relax_scale) < 1e-12
+
+
+@pytest.mark.parametrize("shape", [(1, 6), (6, 1), (2, 2), (3, 3), (2, 9)])
+def test_thin_and_tiny_lattices(shape):
+    """Lattices with fewer rows / columns than a family's offsets: empty blocks are left out."""
+    model = random_model("dynamic", 33, shape=shape, fixed="none")
+    state = random_state(model, 34)
+    assert rel(fast.compute_forces(model, state), compute_forces(model, state)) < 1e-12
+    for scheme in ("explicit", "symplectic"):
+        a, b = state.copy(), state.copy()
+        make_integrator(scheme, model, backend="numpy").step(state, a, None, 1e-3)
+        make_integrator(scheme, model, backend="numba").step(state, b, None, 1e-3)
+        assert rel(b.x, a.x) < 1e-12 and rel(b.v, a.v) < 1e-12
+
+
+def test_parallel_lattice_and_pairs_equal_serial():
+    model = random_model("dynamic", 35, shape=(13, 11), fixed=[0, 1])  # mixed layout, odd bands
+    state = random_state(model, 36)
+    control = full_control(model, state)
+    ser = fast.FastKernel(model, parallel=False)
+    for lattice in (True, False):
+        par = fast.FastKernel(model, parallel=True, lattice=lattice)
+        for _ in range(2):  # the private buffers are re-zeroed between calls
+            assert rel(par.forces(state, control), ser.forces(state, control)) < 1e-12
+
+
+def test_state_at_rest_and_other_memory_layouts():
+    """Every virtual spring at l = 0 (the initial state) gives no NaN; Fortran-ordered or
+    sliced arrays (not C-contiguous) go through the NumPy reference with the same result."""
+    model = random_model("linear", 37)
+    rest = model.initial_state()
+    f = fast.compute_forces(model, rest)
+    assert np.isfinite(f).all() and rel(f, compute_forces(model, rest)) < 1e-12
+    state = random_state(model, 38)
+    odd = state.copy()
+    odd.x = np.asfortranarray(state.x)
+    odd.v = np.concatenate([state.v, state.v], axis=1)[:, :3]  # a strided view
+    assert not odd.x.flags.c_contiguous and not odd.v.flags.c_contiguous
+    kern = fast.FastKernel(model)
+    assert rel(kern.forces(odd), compute_forces(model, state)) < 1e-12
+    assert kern.step("symplectic", odd, odd.copy(), None, 1e-3) == 0  # not handled: the caller's reference
+    a, b = state.copy(), state.copy()
+    make_integrator("symplectic", model, backend="numpy").step(state, a, None, 1e-3)
+    make_integrator("symplectic", model, backend="numba").step(odd, b, None, 1e-3)
+    assert rel(b.x, a.x) < 1e-12
+
+
+def test_interrupted_call_leaves_no_partial_forces():
+    """A bad control (wrong force shape) raises after the spring pass: the next call starts from zero."""
+    model = random_model("linear", 39)
+    state = random_state(model, 40)
+    kern = fast.FastKernel(model)
+    with pytest.raises(ParameterError, match="control.forces"):
+        kern.forces(state, Control(forces=np.zeros((3, 3))))
+    assert rel(kern.forces(state), compute_forces(model, state)) < 1e-12

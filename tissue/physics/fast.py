@@ -2,25 +2,38 @@
 
 The NumPy code in :mod:`tissue.physics.forces` / :mod:`tissue.physics.integrators`
 is the REFERENCE; this module computes the same quantities with numba kernels
-(``@njit(cache=True, fastmath=False)``) and is tested equal to it to 1e-12
-(relative) for every law, the virtual springs (creep / relaxation), damping,
-fixed particles and drags (tests/physics/test_fast.py).
+(``@njit(**_JIT)``: cached, no fast-math, NumPy's error model) and is tested equal
+to it to 1e-12 (relative) for every law, the virtual springs (creep / relaxation),
+damping, fixed particles and drags, on both spring layouts (tests/physics/test_fast.py).
 
 Design (chosen by measurement, see ``tissue bench``):
 
-* springs: ONE pass over the flat :class:`~tissue.physics.model.SpringSet`
-  (in its own order, which is cache friendly), computing each spring once and
-  scattering ``+g e`` / ``-g e`` to its two ends. The law is constant over a
-  segment (one family), so the per-spring law code is never read. Parallel
-  variant (``prange``): the spring range is cut into T contiguous chunks, chunk
-  0 scatters into the force buffer and chunk t > 0 into a private buffer
-  ``buf[t-1]`` (privatised scatter, no atomics, no colouring needed); the
-  particle pass adds and re-zeroes the private buffers.
-* particles: one pass that adds gravity, the virtual body spring (creep /
-  relaxation branch, C1 ramp of h3), the global damping, the external forces,
-  and then -- fused -- integrates (explicit / symplectic / Verlet stages),
-  imposes the fixed particles, checks finiteness and updates the virtual
-  springs' direction flags. A whole explicit step is two passes over memory.
+* springs, lattice layout (every linear or dynamic family whose springs are
+  exactly ``family_pairs(shape, name)``: the usual case, e.g. corners fixed): the
+  springs of one lattice offset (di, dj) form a block whose row i joins two
+  contiguous particle ranges, so no index arrays are read. Positions and
+  velocities are copied to SoA rows (x, y, z apart) just before a row is
+  first needed; a block row's forces are computed by a loop without calls,
+  views or data-dependent branches, with unsigned indices, which LLVM
+  vectorizes (AVX2 ``vsqrtpd`` / ``vdivpd``), then added to the a-row and
+  subtracted from the b-row of the SoA force accumulator. All blocks are swept row by row, so the rows in use stay
+  in cache. ``tissue bench`` runs the index-pair kernel on the same models
+  (``numba-pairs`` rows) for comparison.
+* springs, generic layout (the exponential law, whose expm1 call keeps a loop
+  scalar; springs skipped between fixed particles; hand-made spring sets): ONE pass over the flat :class:`~tissue.physics.model.SpringSet`
+  (uint32 pairs), computing each spring once and scattering ``+g e`` / ``-g e``
+  to its two ends; the law is constant over a segment (one family).
+* parallel variants (``prange``): lattice row bands, or contiguous spring
+  chunks; band / chunk 0 scatters into the force buffer and t > 0 into a
+  private buffer ``buf[t-1]`` (privatised scatter, no atomics, no colouring);
+  the particle pass adds and re-zeroes the private buffers.
+* particles: one pass in chunks of _CHUNK particles, each in three short
+  loops: total force (gravity, the virtual body spring with its creep / relax
+  law chosen by a select, the global damping, external forces); the
+  integration stage (explicit / symplectic / Verlet), fixed particles and the
+  finiteness test; the virtual springs' direction flags and relaxation
+  factors (computed branch-free: the direction of a particle is
+  unpredictable). A whole explicit step is two passes over memory.
 * drags: a short serial pass over the (few) grabbed particles, any number of
   drags (``Control.drag`` and ``Control.drags``).
 * implicit Euler: matrix-free. Per step the 3x3 spring blocks
@@ -93,6 +106,11 @@ FUSED_SCHEMES = ("explicit", "symplectic", "verlet", "implicit")
 
 _TINY = 1e-300
 
+#: numba options of every kernel: cached, no fast-math (IEEE results, comparable to the
+#: reference), NumPy's error model (x / 0 gives inf / NaN like the reference instead of a
+#: ZeroDivisionError check: no branch per division, so loops can vectorize)
+_JIT = {"cache": True, "fastmath": False, "error_model": "numpy"}
+
 _MODE_FORCES, _MODE_EXPLICIT, _MODE_SYMPLECTIC, _MODE_VERLET1, _MODE_VERLET2 = 0, 1, 2, 3, 4
 _SCHEME_MODE = {"explicit": _MODE_EXPLICIT, "symplectic": _MODE_SYMPLECTIC}
 
@@ -120,7 +138,7 @@ def resolve_backend(backend: str = "auto") -> str:
 # ---------------------------------------------------------------------------
 
 
-@njit(cache=True, fastmath=False)
+@njit(**_JIT)
 def _law(code, dl, k, h):
     """Scalar law force f(dl; k, h): 0 linear, 1 dynamic, 2 exponential (see laws.py)."""
     if code == 0:
@@ -133,7 +151,7 @@ def _law(code, dl, k, h):
     return sgn * k * val
 
 
-@njit(cache=True, fastmath=False)
+@njit(**_JIT)
 def _law_derivative(code, dl, k, h):
     """df/ddl of :func:`_law`."""
     if code == 0:
@@ -143,9 +161,13 @@ def _law_derivative(code, dl, k, h):
     return k * math.exp(h * abs(dl))
 
 
-@njit(cache=True, fastmath=False)
+@njit(**_JIT)
 def _springs_range(lo, hi, code, x, v, pairs, rest, k, c, h, out):
-    """Scatter the forces of springs lo..hi-1 (one law ``code``) into out (N, 3)."""
+    """Scatter the forces of springs lo..hi-1 (one law ``code``) into out (3, N) float64 (SoA).
+
+    x, v (N, 3) float64; pairs (S, 2) uint32 (unsigned: no negative-index wrap-around code).
+    Spring force on a: ``g e`` with ``g = f(l - rest) + c (v_b - v_a).e``, ``e = (x_b - x_a)/l``.
+    """
     for s in range(lo, hi):
         a = pairs[s, 0]
         b = pairs[s, 1]
@@ -164,21 +186,21 @@ def _springs_range(lo, hi, code, x, v, pairs, rest, k, c, h, out):
         f0 = g * e0
         f1 = g * e1
         f2 = g * e2
-        out[a, 0] += f0
-        out[a, 1] += f1
-        out[a, 2] += f2
-        out[b, 0] -= f0
-        out[b, 1] -= f1
-        out[b, 2] -= f2
+        out[0, a] += f0
+        out[1, a] += f1
+        out[2, a] += f2
+        out[0, b] -= f0
+        out[1, b] -= f1
+        out[2, b] -= f2
 
 
-@njit(cache=True, fastmath=False)
+@njit(**_JIT)
 def _spring_pass_serial(x, v, pairs, rest, k, c, h, seg_lo, seg_hi, seg_code, out):
     for q in range(len(seg_lo)):
         _springs_range(seg_lo[q], seg_hi[q], seg_code[q], x, v, pairs, rest, k, c, h, out)
 
 
-@njit(cache=True, fastmath=False, parallel=True)
+@njit(**_JIT, parallel=True)
 def _spring_pass_parallel(x, v, pairs, rest, k, c, h, seg_lo, seg_hi, seg_code, out, buf):
     T = buf.shape[0] + 1
     S = len(pairs)
@@ -193,26 +215,126 @@ def _spring_pass_parallel(x, v, pairs, rest, k, c, h, seg_lo, seg_hi, seg_code, 
                 _springs_range(lo, hi, seg_code[q], x, v, pairs, rest, k, c, h, target)
 
 
-@njit(cache=True, fastmath=False)
-def _phi(ln, h1, h2, h3, eps):
-    """Virtual spring magnitude ``h1 l^2 + h2 l + h3 ramp(l / eps)`` (laws.virtual_magnitude)."""
-    s = ln / eps
-    sc = s if s < 1.0 else 1.0
-    return h1 * ln * ln + h2 * ln + h3 * (sc * sc * (3.0 - 2.0 * sc))
+# ----------------------------------------------------------------- lattice (stencil) springs
 
 
-@njit(cache=True, fastmath=False)
-def _switch_scale(d0, d1, d2, creep, relax, eps):
-    """``phi_creep(l) / phi_relax(l)`` at an extend -> shorten switch (1 where phi_relax = 0)."""
+@njit(**_JIT)
+def _transpose_rows(x, v, XS, VS, lo, hi):
+    """XS[:, q] = x[q], VS[:, q] = v[q] for particles lo..hi-1 (x, v (N, 3); XS, VS (3, N))."""
+    for q in range(lo, hi):
+        XS[0, q] = x[q, 0]
+        XS[1, q] = x[q, 1]
+        XS[2, q] = x[q, 2]
+        VS[0, q] = v[q, 0]
+        VS[1, q] = v[q, 1]
+        VS[2, q] = v[q, 2]
+
+
+@njit(**_JIT)
+def _lattice_rows(r0, r1, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, row, lazy):
+    """Scatter the springs whose a end lies in lattice rows r0..r1-1 into out (3, N) float64.
+
+    blocks (B, 8) int64 rows ``(di, dj, i0, i1, j0, j1, base, code)``: the springs
+    ``(i, j) - (i + di, j + dj)`` for i0 <= i < i1, j0 <= j < j1 are stored row-major
+    from index ``base`` (the layout of ``model.family_pairs``), so a block row is W = j1 - j0
+    consecutive springs joining two contiguous particle ranges: no index arrays are read.
+    Laws 0 (linear) and 1 (dynamic) only. Per block row, the forces on the a ends go to
+    row (3, Q) scratch by a loop without calls or data-dependent branches (same equation
+    as :func:`_springs_range`; unsigned indices, so LLVM vectorizes it: vsqrtpd /
+    vdivpd), then are added to the a range and
+    subtracted from the b range of out. All blocks are swept row by row (rows
+    i - reach .. i + reach stay in cache). XS, VS (3, N): SoA copies of x, v (N, 3); with
+    ``lazy`` the rows are copied here just before they are first needed (``reach`` =
+    max |di|), else the caller has filled them. No views, no calls in the loops (numba
+    reference-counts every array view and call argument).
+    """
+    P = len(x) // Q
+    done = 0
+    for i in range(r0, r1):
+        if lazy:
+            need = min(P, i + reach + 1)
+            if need > done:
+                _transpose_rows(x, v, XS, VS, done * Q, need * Q)
+                done = need
+        for r in range(len(blocks)):
+            di = blocks[r, 0]
+            i0 = blocks[r, 2]
+            i1 = blocks[r, 3]
+            if i < i0 or i >= i1:
+                continue
+            j0 = blocks[r, 4]
+            W = np.uint64(blocks[r, 5] - j0)
+            s0 = np.uint64(blocks[r, 6] + (i - i0) * (blocks[r, 5] - j0))
+            a0 = np.uint64(i * Q + j0)
+            b0 = np.uint64((i + di) * Q + j0 + blocks[r, 1])
+            hm = 1.0 if blocks[r, 7] == 1 else 0.0  # linear: (k + 0 |dl|) dl == k dl
+            for jj in range(W):
+                a = a0 + jj
+                b = b0 + jj
+                s = s0 + jj
+                d0 = XS[0, b] - XS[0, a]
+                d1 = XS[1, b] - XS[1, a]
+                d2 = XS[2, b] - XS[2, a]
+                ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+                inv = 1.0 / ln if ln > _TINY else 0.0
+                e0 = d0 * inv
+                e1 = d1 * inv
+                e2 = d2 * inv
+                dl = ln - rest[s]
+                g = (k[s] + hm * h[s] * abs(dl)) * dl
+                cj = c[s]
+                dmp = cj * ((VS[0, b] - VS[0, a]) * e0 + (VS[1, b] - VS[1, a]) * e1 + (VS[2, b] - VS[2, a]) * e2)
+                g += dmp if cj != 0.0 else 0.0
+                row[0, jj] = g * e0
+                row[1, jj] = g * e1
+                row[2, jj] = g * e2
+            for cc in range(3):
+                for jj in range(W):
+                    out[cc, a0 + jj] += row[cc, jj]
+                for jj in range(W):
+                    out[cc, b0 + jj] -= row[cc, jj]
+
+
+@njit(**_JIT)
+def _lattice_pass_serial(Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, rows):
+    _lattice_rows(0, len(x) // Q, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, rows[0], True)
+
+
+@njit(**_JIT, parallel=True)
+def _lattice_pass_parallel(Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, buf, rows):
+    """Row bands in parallel: band 0 into out, band t > 0 into buf[t - 1] (privatised scatter)."""
+    n = len(x)
+    T = buf.shape[0] + 1
+    for t in prange(T):
+        _transpose_rows(x, v, XS, VS, t * n // T, (t + 1) * n // T)
+    P = n // Q
+    for t in prange(T):
+        target = out if t == 0 else buf[t - 1]
+        _lattice_rows(t * P // T, (t + 1) * P // T, Q, blocks, reach, x, v, XS, VS, rest, k, c, h,
+                      target, rows[t], False)  # fmt: skip
+
+
+@njit(**_JIT)
+def _switch_scale(d0, d1, d2, c1, c2, c3, r1, r2, r3, inv_eps):
+    """``phi_creep(l) / phi_relax(l)`` at an extend -> shorten switch (1 where phi_relax = 0).
+
+    (d0, d1, d2): offset from the anchor (length), l its norm; ``phi(l) = h1 l^2 + h2 l +
+    h3 ramp(l / eps)`` (laws.virtual_magnitude) with the creep (c1, c2, c3) and relax
+    (r1, r2, r3) coefficients; the ramp ``s^2 (3 - 2 s)``, s = min(l / eps, 1), is shared.
+    Scalars only (no array arguments: no reference counting in the particle loop).
+    """
     ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-    pc = _phi(ln, creep[0], creep[1], creep[2], eps)
-    pr = _phi(ln, relax[0], relax[1], relax[2], eps)
+    s = ln * inv_eps
+    sc = s if s < 1.0 else 1.0
+    ramp = sc * sc * (3.0 - 2.0 * sc)
+    pc = c1 * ln * ln + c2 * ln + c3 * ramp
+    pr = r1 * ln * ln + r2 * ln + r3 * ramp
     return pc / pr if pr > _TINY else 1.0
 
 
-@njit(cache=True, fastmath=False)
+@njit(**_JIT)
 def _drag_pass(x, v, idx, w, offs, did, targets, stiff, damp, maxf, out):
-    """Add every drag entry q: f = w r min(1, max_force/|r|), r = k (target + off - x) - c v."""
+    """Add every drag entry q to out (3, N): f = w r min(1, max_force/|r|), r = k (target + off - x) - c v."""
     for q in range(len(idx)):
         i = idx[q]
         j = did[q]
@@ -226,9 +348,13 @@ def _drag_pass(x, v, idx, w, offs, did, targets, stiff, damp, maxf, out):
         n = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
         scale = maxf[j] / n if n > maxf[j] else 1.0
         ws = w[q] * scale
-        out[i, 0] += ws * r0
-        out[i, 1] += ws * r1
-        out[i, 2] += ws * r2
+        out[0, i] += ws * r0
+        out[1, i] += ws * r1
+        out[2, i] += ws * r2
+
+
+#: particles per chunk of the particle pass (both phases of a chunk run while it is in L1)
+_CHUNK = 256
 
 
 def _particle_loop(mode, dt, x, v, v0, F, buf, a0, mass, inv_mass, fixed, gravity, use_gravity,
@@ -240,135 +366,170 @@ def _particle_loop(mode, dt, x, v, v0, F, buf, a0, mass, inv_mass, fixed, gravit
     predicted state -> x_out, v_out); 4 Verlet stage 2 (forces at the predicted state x, v;
     v' = v0 + dt/2 (a0 + a1), x' = x). Virtual springs: creep law where ext_in, else
     sc_in * relax; after the stage (mode != 3) the direction flag and, with ``continuous``,
-    the relaxation factor are updated as forces.update_directions / relax_scales do. The loop body is written out (no helper call with
-    array arguments: numba would reference-count each of them per particle).
+    the relaxation factor are updated as forces.update_directions / relax_scales do.
+
+    F (3, N) float64: the spring and drag forces (SoA), re-zeroed here as they are read, as
+    are the parallel scatter's private buffers buf (T - 1, 3, N). x, v, ... (N, 3) float64,
+    C-ordered (read through flat views). The particles go in chunks of _CHUNK, each in
+    three short loops: (1) the total force into F (gravity, virtual spring, damping,
+    external force), (2) the integration stage, fixed particles and the finiteness test,
+    (3) the direction flags and relaxation factors. The loops use unsigned indices and
+    selects instead of per-particle branches (the creep / relax state of a particle is
+    unpredictable), so LLVM vectorizes them; terms switched off are multiplied by zero
+    (exact for finite values). No calls with array arguments and no views inside the
+    loops (numba reference-counts each of them).
     """
     nbad = 0
+    n = len(x)
+    # flat (3N,) views: one data pointer per array in the loops
+    xf, vf, v0f, a0f = x.reshape(-1), v.reshape(-1), v0.reshape(-1), a0.reshape(-1)
+    anf, avf, fef = anchors.reshape(-1), anchor_v.reshape(-1), fext.reshape(-1)
+    xof, vof, aof = x_out.reshape(-1), v_out.reshape(-1), a_out.reshape(-1)
     inv_eps = 1.0 / eps
-    for i in prange(len(x)):
-        f0 = F[i, 0]
-        f1 = F[i, 1]
-        f2 = F[i, 2]
-        for t in range(buf.shape[0]):
-            f0 += buf[t, i, 0]
-            f1 += buf[t, i, 1]
-            f2 += buf[t, i, 2]
-            buf[t, i, 0] = 0.0
-            buf[t, i, 1] = 0.0
-            buf[t, i, 2] = 0.0
-        m = mass[i]
-        if use_gravity:
-            f0 += m * gravity[0]
-            f1 += m * gravity[1]
-            f2 += m * gravity[2]
-        if virtual_on and not fixed[i]:
-            d0 = x[i, 0] - anchors[i, 0]
-            d1 = x[i, 1] - anchors[i, 1]
-            d2 = x[i, 2] - anchors[i, 2]
-            ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-            if ext_in[i]:
-                h1, h2, h3 = creep[0], creep[1], creep[2]
-            else:
+    half = 0.5 * dt * dt
+    hd = 0.5 * dt
+    # the small parameter arrays as scalars (loaded once); switched-off terms as zero factors
+    gx = gravity[0] if use_gravity else 0.0
+    gy = gravity[1] if use_gravity else 0.0
+    gz = gravity[2] if use_gravity else 0.0
+    cr1, cr2, cr3 = creep[0], creep[1], creep[2]
+    rl1, rl2, rl3 = relax[0], relax[1], relax[2]
+    u1 = np.uint64(1)
+    u2 = np.uint64(2)
+    u3 = np.uint64(3)
+    T = buf.shape[0]
+    nchunks = (n + _CHUNK - 1) // _CHUNK
+    for cb in prange(nchunks):
+        c0 = np.uint64(cb * _CHUNK)
+        c1 = np.uint64(min(n, cb * _CHUNK + _CHUNK))
+        # ---- (1) total force
+        for t in range(T):
+            for i in range(c0, c1):
+                F[0, i] += buf[t, 0, i]
+                F[1, i] += buf[t, 1, i]
+                F[2, i] += buf[t, 2, i]
+                buf[t, 0, i] = 0.0
+                buf[t, 1, i] = 0.0
+                buf[t, 2, i] = 0.0
+        if virtual_on:
+            for i in range(c0, c1):
+                p = u3 * i
+                d0 = xf[p] - anf[p]
+                d1 = xf[p + u1] - anf[p + u1]
+                d2 = xf[p + u2] - anf[p + u2]
+                ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+                e_in = ext_in[i]
                 sci = sc_in[i]
-                h1, h2, h3 = relax[0] * sci, relax[1] * sci, relax[2] * sci
-            s = ln * inv_eps
-            if s < 1.0:
-                r_over_l = s * (3.0 - 2.0 * s) * inv_eps
-            else:
-                r_over_l = 1.0 / ln
-            phi_l = h1 * ln + h2 + h3 * r_over_l
-            g0 = -phi_l * d0
-            g1 = -phi_l * d1
-            g2 = -phi_l * d2
-            if cvirt != 0.0:
-                g0 -= cvirt * (v[i, 0] - anchor_v[i, 0])
-                g1 -= cvirt * (v[i, 1] - anchor_v[i, 1])
-                g2 -= cvirt * (v[i, 2] - anchor_v[i, 2])
-            f0 += g0
-            f1 += g1
-            f2 += g2
-        if gamma != 0.0:
+                h1 = cr1 if e_in else rl1 * sci
+                h2 = cr2 if e_in else rl2 * sci
+                h3 = cr3 if e_in else rl3 * sci
+                s = ln * inv_eps
+                inv_l = 1.0 / ln
+                r_over_l = s * (3.0 - 2.0 * s) * inv_eps if s < 1.0 else inv_l
+                phi_l = h1 * ln + h2 + h3 * r_over_l
+                w = 0.0 if fixed[i] else 1.0
+                F[0, i] -= w * (phi_l * d0 + cvirt * (vf[p] - avf[p]))
+                F[1, i] -= w * (phi_l * d1 + cvirt * (vf[p + u1] - avf[p + u1]))
+                F[2, i] -= w * (phi_l * d2 + cvirt * (vf[p + u2] - avf[p + u2]))
+        for i in range(c0, c1):
+            p = u3 * i
+            m = mass[i]
             gm = gamma * m
-            f0 -= gm * v[i, 0]
-            f1 -= gm * v[i, 1]
-            f2 -= gm * v[i, 2]
+            F[0, i] += m * gx - gm * vf[p]
+            F[1, i] += m * gy - gm * vf[p + u1]
+            F[2, i] += m * gz - gm * vf[p + u2]
         if has_fext:
-            f0 += fext[i, 0]
-            f1 += fext[i, 1]
-            f2 += fext[i, 2]
+            for i in range(c0, c1):
+                p = u3 * i
+                F[0, i] += fef[p]
+                F[1, i] += fef[p + u1]
+                F[2, i] += fef[p + u2]
+        # ---- (2) integration stage, fixed particles, finiteness; F re-zeroed
+        bad = 0
+        for i in range(c0, c1):
+            p = u3 * i
+            f0 = F[0, i]
+            f1 = F[1, i]
+            f2 = F[2, i]
+            F[0, i] = 0.0
+            F[1, i] = 0.0
+            F[2, i] = 0.0
+            if mode == 0:
+                aof[p] = f0
+                aof[p + u1] = f1
+                aof[p + u2] = f2
+                continue
+            im = inv_mass[i]
+            ax = f0 * im
+            ay = f1 * im
+            az = f2 * im
+            if mode == 1 or mode == 3:  # article explicit / Verlet stage 1 (predicted state)
+                xo0 = xf[p] + vf[p] * dt + half * ax
+                xo1 = xf[p + u1] + vf[p + u1] * dt + half * ay
+                xo2 = xf[p + u2] + vf[p + u2] * dt + half * az
+                vo0 = vf[p] + ax * dt
+                vo1 = vf[p + u1] + ay * dt
+                vo2 = vf[p + u2] + az * dt
+                if mode == 3:
+                    aof[p] = ax
+                    aof[p + u1] = ay
+                    aof[p + u2] = az
+            elif mode == 2:  # symplectic Euler
+                vo0 = vf[p] + ax * dt
+                vo1 = vf[p + u1] + ay * dt
+                vo2 = vf[p + u2] + az * dt
+                xo0 = xf[p] + vo0 * dt
+                xo1 = xf[p + u1] + vo1 * dt
+                xo2 = xf[p + u2] + vo2 * dt
+            else:  # Verlet stage 2: forces at mid, x' = mid x, v' = v0 + dt/2 (a0 + a1)
+                vo0 = v0f[p] + hd * (a0f[p] + ax)
+                vo1 = v0f[p + u1] + hd * (a0f[p + u1] + ay)
+                vo2 = v0f[p + u2] + hd * (a0f[p + u2] + az)
+                xo0 = xf[p]
+                xo1 = xf[p + u1]
+                xo2 = xf[p + u2]
+            fx = fixed[i]
+            xo0 = anf[p] if fx else xo0
+            xo1 = anf[p + u1] if fx else xo1
+            xo2 = anf[p + u2] if fx else xo2
+            vo0 = avf[p] if fx else vo0
+            vo1 = avf[p + u1] if fx else vo1
+            vo2 = avf[p + u2] if fx else vo2
+            xof[p] = xo0
+            xof[p + u1] = xo1
+            xof[p + u2] = xo2
+            vof[p] = vo0
+            vof[p + u1] = vo1
+            vof[p + u2] = vo2
+            # x * 0 is 0 for a finite x and NaN for inf / NaN: one test, no branch per component
+            chk = xo0 * 0.0 + xo1 * 0.0 + xo2 * 0.0 + vo0 * 0.0 + vo1 * 0.0 + vo2 * 0.0
+            bad += 0 if chk == 0.0 else 1
+        nbad += bad
         if mode == 0:
-            a_out[i, 0] = f0
-            a_out[i, 1] = f1
-            a_out[i, 2] = f2
             continue
-        im = inv_mass[i]
-        ax = f0 * im
-        ay = f1 * im
-        az = f2 * im
-        half = 0.5 * dt * dt
-        if mode == 1:  # article explicit
-            xo0 = x[i, 0] + v[i, 0] * dt + half * ax
-            xo1 = x[i, 1] + v[i, 1] * dt + half * ay
-            xo2 = x[i, 2] + v[i, 2] * dt + half * az
-            vo0 = v[i, 0] + ax * dt
-            vo1 = v[i, 1] + ay * dt
-            vo2 = v[i, 2] + az * dt
-        elif mode == 2:  # symplectic Euler
-            vo0 = v[i, 0] + ax * dt
-            vo1 = v[i, 1] + ay * dt
-            vo2 = v[i, 2] + az * dt
-            xo0 = x[i, 0] + vo0 * dt
-            xo1 = x[i, 1] + vo1 * dt
-            xo2 = x[i, 2] + vo2 * dt
-        elif mode == 3:  # Verlet stage 1: a0 and the predicted (mid) state
-            a_out[i, 0] = ax
-            a_out[i, 1] = ay
-            a_out[i, 2] = az
-            xo0 = x[i, 0] + v[i, 0] * dt + half * ax
-            xo1 = x[i, 1] + v[i, 1] * dt + half * ay
-            xo2 = x[i, 2] + v[i, 2] * dt + half * az
-            vo0 = v[i, 0] + ax * dt
-            vo1 = v[i, 1] + ay * dt
-            vo2 = v[i, 2] + az * dt
-        else:  # Verlet stage 2: forces at mid, x' = mid x, v' = v0 + dt/2 (a0 + a1)
-            hd = 0.5 * dt
-            vo0 = v0[i, 0] + hd * (a0[i, 0] + ax)
-            vo1 = v0[i, 1] + hd * (a0[i, 1] + ay)
-            vo2 = v0[i, 2] + hd * (a0[i, 2] + az)
-            xo0 = x[i, 0]
-            xo1 = x[i, 1]
-            xo2 = x[i, 2]
-        if fixed[i]:
-            xo0, xo1, xo2 = anchors[i, 0], anchors[i, 1], anchors[i, 2]
-            vo0, vo1, vo2 = anchor_v[i, 0], anchor_v[i, 1], anchor_v[i, 2]
-        x_out[i, 0] = xo0
-        x_out[i, 1] = xo1
-        x_out[i, 2] = xo2
-        v_out[i, 0] = vo0
-        v_out[i, 1] = vo1
-        v_out[i, 2] = vo2
-        prev = ext_in[i]
-        sco = sc_in[i]
-        new = prev
-        if virtual_on and mode != 3:
-            sd = ((vo0 - anchor_v[i, 0]) * (xo0 - anchors[i, 0]) + (vo1 - anchor_v[i, 1]) * (xo1 - anchors[i, 1])
-                  + (vo2 - anchor_v[i, 2]) * (xo2 - anchors[i, 2]))  # fmt: skip
-            if sd > 0.0:
-                new = True
-            elif sd < 0.0:
-                new = False
+        # ---- (3) direction flags and relaxation factors from the new state
+        if not virtual_on or mode == 3:
+            for i in range(c0, c1):
+                ext_out[i] = ext_in[i]
+                sc_out[i] = sc_in[i]
+            continue
+        for i in range(c0, c1):
+            p = u3 * i
+            q0 = xof[p] - anf[p]
+            q1 = xof[p + u1] - anf[p + u1]
+            q2 = xof[p + u2] - anf[p + u2]
+            sd = (vof[p] - avf[p]) * q0 + (vof[p + u1] - avf[p + u1]) * q1 + (vof[p + u2] - avf[p + u2]) * q2
+            # integer flags and selects: the direction of a particle is unpredictable
+            pv = np.int64(ext_in[i])
+            nw = np.int64(sd > 0.0) | (pv & np.int64(not sd < 0.0))
+            ext_out[i] = nw != 0
+            sco = sc_in[i]
             if continuous:
-                if new and not prev:
-                    sco = 1.0
-                elif prev and not new:
-                    sco = _switch_scale(xo0 - anchors[i, 0], xo1 - anchors[i, 1], xo2 - anchors[i, 2],
-                                        creep, relax, eps)  # fmt: skip
-        ext_out[i] = new
-        sc_out[i] = sco
-        ok = (math.isfinite(xo0) and math.isfinite(xo1) and math.isfinite(xo2) and math.isfinite(vo0)
-              and math.isfinite(vo1) and math.isfinite(vo2))  # fmt: skip
-        if not ok:
-            nbad += 1
+                # extend -> shorten gets phi_creep(l) / phi_relax(l), shorten -> extend 1
+                sw = _switch_scale(q0, q1, q2, cr1, cr2, cr3, rl1, rl2, rl3, inv_eps)
+                sco = sw if (pv & (1 - nw)) != 0 else sco
+                sco = 1.0 if (nw & (1 - pv)) != 0 else sco
+            sc_out[i] = sco
     return nbad
 
 
@@ -380,8 +541,8 @@ def _clone(fn, name):
     return g
 
 
-_particle_pass_serial = njit(cache=True, fastmath=False)(_clone(_particle_loop, "_particle_pass_serial"))
-_particle_pass_parallel = njit(cache=True, fastmath=False, parallel=True)(
+_particle_pass_serial = njit(**_JIT)(_clone(_particle_loop, "_particle_pass_serial"))
+_particle_pass_parallel = njit(**_JIT, parallel=True)(
     _clone(_particle_loop, "_particle_pass_parallel")
 )
 
@@ -389,7 +550,7 @@ _particle_pass_parallel = njit(cache=True, fastmath=False, parallel=True)(
 # ----------------------------------------------------------------- implicit (matrix-free)
 
 
-@njit(cache=True, fastmath=False)
+@njit(**_JIT)
 def _implicit_blocks(x, pairs, rest, k, c, h, seg_lo, seg_hi, seg_code, dt, definite, Bs):
     """Per spring the symmetric block B_s = dt c e e^T + dt^2 J_s, stored (S, 6): xx yy zz xy xz yz."""
     dt2 = dt * dt
@@ -426,7 +587,7 @@ def _implicit_blocks(x, pairs, rest, k, c, h, seg_lo, seg_hi, seg_code, dt, defi
             Bs[s, 5] = alpha * e1 * e2
 
 
-@njit(cache=True, fastmath=False)
+@njit(**_JIT)
 def _implicit_diag_virtual(x, anchors, ext_in, sc_in, fixed, creep, relax, eps, cvirt, dt, Dg):
     """Add the virtual springs' blocks dt^2 Kv + dt c I (Kv = phi' e e^T + phi/l (I - e e^T)) to Dg (N, 6)."""
     dt2 = dt * dt
@@ -466,7 +627,7 @@ def _implicit_diag_virtual(x, anchors, ext_in, sc_in, fixed, creep, relax, eps, 
         Dg[i, 5] += alpha * e1 * e2
 
 
-@njit(cache=True, fastmath=False)
+@njit(**_JIT)
 def _bmul(bxx, byy, bzz, bxy, bxz, byz, p0, p1, p2):
     """Symmetric 3x3 block (xx yy zz xy xz yz) times (p0, p1, p2); scalars only (no refcounts)."""
     return (bxx * p0 + bxy * p1 + bxz * p2,
@@ -474,7 +635,7 @@ def _bmul(bxx, byy, bzz, bxy, bxz, byz, p0, p1, p2):
             bxz * p0 + byz * p1 + bzz * p2)  # fmt: skip
 
 
-@njit(cache=True, fastmath=False)
+@njit(**_JIT)
 def _amul(p, pairs, Bs, Dg, mass, fixed, y):
     """y = A p with A = M + sum_s B_s (graph Laplacian form) + Dg, rows of fixed particles zeroed."""
     _amul_full(p, pairs, Bs, Dg, mass, y)
@@ -485,7 +646,7 @@ def _amul(p, pairs, Bs, Dg, mass, fixed, y):
             y[i, 2] = 0.0
 
 
-@njit(cache=True, fastmath=False)
+@njit(**_JIT)
 def _implicit_solve(x, v, F, pairs, Bs, Dg, mass, fixed, anchor_v, dt, rtol, maxiter, dv,
                     r, z, p, ap, diag):  # fmt: skip
     """Solve ``(M - dt C - dt^2 K) dv = dt F`` for the free particles, dv prescribed on the fixed ones.
@@ -585,7 +746,7 @@ def _implicit_solve(x, v, F, pairs, Bs, Dg, mass, fixed, anchor_v, dt, rtol, max
                 p[i, c3] = z[i, c3] + beta * p[i, c3]
 
 
-@njit(cache=True, fastmath=False)
+@njit(**_JIT)
 def _amul_full(p, pairs, Bs, Dg, mass, y):
     """y = A p over all particles (no row masking)."""
     n = len(p)
@@ -609,7 +770,7 @@ def _amul_full(p, pairs, Bs, Dg, mass, y):
         y[b, 2] -= q2
 
 
-@njit(cache=True, fastmath=False)
+@njit(**_JIT)
 def _amul_free(p, pairs, Bs, Dg, mass, fixed, y):
     """y = A_ff p_f: p's fixed rows are treated as zero, y's fixed rows are zeroed."""
     n = len(p)
@@ -648,7 +809,7 @@ def _amul_free(p, pairs, Bs, Dg, mass, fixed, y):
             y[b, 2] -= q2
 
 
-@njit(cache=True, fastmath=False)
+@njit(**_JIT)
 def _stiffness_times(v, pairs, Bs_k, Dg_k, y):
     """y = -K v from the pure-stiffness blocks (dt^2 scaling removed by the caller)."""
     n = len(v)
@@ -671,7 +832,7 @@ def _stiffness_times(v, pairs, Bs_k, Dg_k, y):
         y[b, 2] -= q2
 
 
-@njit(cache=True, fastmath=False)
+@njit(**_JIT)
 def _implicit_finish(x, v, dv, dt, fixed, anchors, anchor_v, ext_in, sc_in, virtual_on, continuous, creep,
                      relax, eps, x_out, v_out, ext_out, sc_out):  # fmt: skip
     nbad = 0
@@ -706,7 +867,8 @@ def _implicit_finish(x, v, dv, dt, fixed, anchors, anchor_v, ext_in, sc_in, virt
                     sco = 1.0
                 elif prev and not new:
                     sco = _switch_scale(xo0 - anchors[i, 0], xo1 - anchors[i, 1], xo2 - anchors[i, 2],
-                                        creep, relax, eps)  # fmt: skip
+                                        creep[0], creep[1], creep[2], relax[0], relax[1], relax[2],
+                                        1.0 / eps)  # fmt: skip
         ext_out[i] = new
         sc_out[i] = sco
         if not (math.isfinite(xo0) and math.isfinite(xo1) and math.isfinite(xo2) and math.isfinite(vo0)
@@ -726,6 +888,11 @@ def _scale_of(state, default):
     return default if sc is None else sc
 
 
+def _c_contiguous(*arrays) -> bool:
+    """True when every array is C-contiguous float64 (the kernels' flat-view requirement)."""
+    return all(a.flags.c_contiguous and a.dtype == np.float64 for a in arrays)
+
+
 def _control_drags(control) -> list:
     if control is None:
         return []
@@ -740,16 +907,19 @@ class FastKernel:
     model: a built Model (its arrays are read at every call, so ``set_rest``,
     ``set_family_values`` and playback stay in effect). parallel: True / False /
     None (auto: prange kernels when numba has > 1 thread and the model has at
-    least :data:`PARALLEL_MIN_SPRINGS` springs).
+    least :data:`PARALLEL_MIN_SPRINGS` springs). lattice: use the lattice (stencil)
+    kernel for the families laid out as ``family_pairs`` (default); False sends every
+    spring through the index-pair kernel (for comparison and tests).
 
     ``supported`` is False when a family uses a custom law (code -1): callers
     then keep the NumPy reference.
     """
 
-    def __init__(self, model, parallel: bool | None = None):
+    def __init__(self, model, parallel: bool | None = None, lattice: bool = True):
         if not NUMBA_AVAILABLE:
             raise ParameterError("backend 'numba': numba is not importable")
         self.model = model
+        self.lattice = bool(lattice)  # False: every family through the index-pair kernel
         s = model.springs
         self.supported = all(law.code in (0, 1, 2) for _n, law, _a, _b in s.segments)
         #: the continuous creep/relax switch (State.relax_scale) is implemented
@@ -759,7 +929,11 @@ class FastKernel:
             parallel = threads > 1 and s.count >= PARALLEL_MIN_SPRINGS
         self.parallel = bool(parallel) and threads > 1
         n = model.n
-        self._F = np.zeros((n, 3))
+        self._F = np.zeros((3, n))  # spring + drag force accumulator (SoA), zero between steps
+        self._dirty = False  # True while _F holds a partial sum (a pass was interrupted)
+        self._XS = np.zeros((3, n))  # SoA copies of x and v for the lattice kernel
+        self._VS = np.zeros((3, n))
+        self._rows = np.zeros((threads if self.parallel else 1, 3, model.shape[1]))
         self._a0 = np.zeros((n, 3))
         self._mx = np.zeros((n, 3))
         self._mv = np.zeros((n, 3))
@@ -767,9 +941,10 @@ class FastKernel:
         self._msc = np.ones(n)
         self._msc2 = np.ones(n)
         self._ones = np.ones(n)
-        self._buf = np.zeros((threads - 1 if self.parallel else 0, n, 3))
+        self._buf = np.zeros((threads - 1 if self.parallel else 0, 3, n))
         self._dummy3 = np.zeros((1, 3))
         self._segkey = None
+        self._layout_key = None
         self._drag_key = None
         self._drag_pack = None
         self._p32_src = None
@@ -824,24 +999,74 @@ class FastKernel:
         _drag_pass(x, v, idx, w, offs, did, targets, par[0], par[1], par[2], out)
 
     def _pairs32(self):
-        """The spring pairs as int32 (8 B per spring instead of 16: less memory traffic)."""
+        """The spring pairs as uint32 (8 B per spring instead of 16: less memory traffic)."""
         p = self.model.springs.pairs
         if self._p32_src is not p or self._p32.shape != p.shape:
-            self._p32 = np.ascontiguousarray(p, dtype=np.int32)
+            self._p32 = np.ascontiguousarray(p, dtype=np.uint32)
             self._p32_src = p
         return self._p32
 
-    def _spring_pass(self, x, v, out):
+    def layout(self):
+        """``(blocks (B, 8) int64, generic (lo, hi, code) arrays)``: how the springs are swept.
+
+        A family with a linear or dynamic law whose springs are exactly
+        ``model.family_pairs(shape, name)`` (every spring built: nothing skipped) runs
+        through the lattice kernel, one block per lattice offset (see
+        :func:`_lattice_rows`); any other segment (the exponential law, whose expm1 call
+        keeps a loop scalar; springs skipped between fixed particles; a hand-made
+        SpringSet) through the generic index-pair kernel. Cached per spring set.
+        """
         s = self.model.springs
-        lo, hi, code = self._segments()
-        out[:] = 0.0
+        key = (id(s), id(s.pairs), s.segments)
+        if key != self._layout_key:
+            from tissue.physics.model import family_pairs
+            from tissue.physics.params import FAMILY_OFFSETS
+
+            P, Q = self.model.shape
+            blocks, glo, ghi, gcode = [], [], [], []
+            for name, law, lo, hi in s.segments:
+                stencil = self.lattice and name in FAMILY_OFFSETS and law.code in (0, 1)
+                expected = family_pairs((P, Q), name)[0] if stencil else None
+                if expected is None or not np.array_equal(s.pairs[lo:hi], expected):
+                    glo.append(lo), ghi.append(hi), gcode.append(law.code)
+                    continue
+                base = lo
+                for di, dj in FAMILY_OFFSETS[name]:
+                    i0, i1 = max(0, -di), min(P, P - di)
+                    j0, j1 = max(0, -dj), min(Q, Q - dj)
+                    if i1 > i0 and j1 > j0:
+                        blocks.append((di, dj, i0, i1, j0, j1, base, law.code))
+                        base += (i1 - i0) * (j1 - j0)
+            self._blocks = np.array(blocks, dtype=np.int64).reshape(-1, 8)
+            self._reach = int(np.abs(self._blocks[:, 0]).max()) if len(blocks) else 0
+            self._generic = (np.array(glo, np.int64), np.array(ghi, np.int64), np.array(gcode, np.int64))
+            self._layout_key = key
+        return self._blocks, self._generic
+
+    def _spring_pass(self, x, v, out):
+        """Spring forces into out (3, N): the lattice blocks, then any generic segments."""
+        s = self.model.springs
+        if self._dirty:  # an earlier call stopped between the passes: start from zero
+            out[:] = 0.0
+            self._buf[:] = 0.0
+        self._dirty = True
         if s.count == 0:
             return
-        pairs = self._pairs32()
-        if self.parallel:
-            _spring_pass_parallel(x, v, pairs, s.rest, s.k, s.c, s.h, lo, hi, code, out, self._buf)
-        else:
-            _spring_pass_serial(x, v, pairs, s.rest, s.k, s.c, s.h, lo, hi, code, out)
+        blocks, (lo, hi, code) = self.layout()
+        Q = self.model.shape[1]
+        if len(blocks):
+            if self.parallel:
+                _lattice_pass_parallel(Q, blocks, self._reach, x, v, self._XS, self._VS, s.rest, s.k, s.c,
+                                       s.h, out, self._buf, self._rows)  # fmt: skip
+            else:
+                _lattice_pass_serial(Q, blocks, self._reach, x, v, self._XS, self._VS, s.rest, s.k, s.c,
+                                     s.h, out, self._rows)  # fmt: skip
+        if len(lo):
+            pairs = self._pairs32()
+            if self.parallel:
+                _spring_pass_parallel(x, v, pairs, s.rest, s.k, s.c, s.h, lo, hi, code, out, self._buf)
+            else:
+                _spring_pass_serial(x, v, pairs, s.rest, s.k, s.c, s.h, lo, hi, code, out)
 
     def _virtual(self):
         vp = self.model.virtual
@@ -854,6 +1079,7 @@ class FastKernel:
         m = self.model
         virtual_on, continuous, eps, cvirt = self._virtual()
         kern = _particle_pass_parallel if self.parallel else _particle_pass_serial
+        self._dirty = False  # the particle pass reads and re-zeroes _F and _buf
         return kern(mode, dt, x, v, v0, self._F, self._buf, self._a0, m.mass, m.inv_mass, m.fixed,
                     m.gravity, bool(m.gravity.any()), m.rest, m.anchor_velocity, ext_in, sc_in,
                     virtual_on, continuous, m.creep, m.relax, eps, cvirt, float(m.global_damping),
@@ -864,7 +1090,11 @@ class FastKernel:
         """Total force (N, 3) float64, equal to forces.compute_forces (same conventions)."""
         x, v = state.x, state.v
         if out is None:
-            out = np.zeros_like(x)
+            out = np.zeros((self.model.n, 3))
+        if not _c_contiguous(x, v, out):  # the kernels take flat views: other layouts via NumPy
+            from tissue.physics.forces import compute_forces as reference
+
+            return reference(self.model, state, control, out)
         F = self._F
         self._spring_pass(x, v, F)
         self._add_drags(x, v, control, F)
@@ -883,6 +1113,8 @@ class FastKernel:
         name = getattr(integrator, "name", integrator)
         if not self.supported or name not in FUSED_SCHEMES:
             return 0
+        if not _c_contiguous(state_in.x, state_in.v, state_out.x, state_out.v):
+            return 0  # the kernels take flat views of C-ordered (N, 3) arrays
         t0 = state_in.t
         x, v, ext = state_in.x, state_in.v, state_in.extending
         sc = _scale_of(state_in, self._ones)
