@@ -62,7 +62,7 @@ def test_other_parts(result):
     assert all(r["cg_iterations"] >= 1 for r in data["implicit"])
     geo = data["geometry"]
     assert {r["data"] for r in geo} == {"3x3", "4x4", "8x8"}
-    assert {r["method"] for r in geo} == {"naive", "operator"}
+    assert {r["method"] for r in geo} == {"naive", "operator", "W-product"}
     phases = {(r["phase"], r["backend"]) for r in data["frame"]}
     for ph in ("drag", "substeps", "surface", "payload", "frame_total", "fps"):
         assert (ph, "numba") in phases and (ph, "numpy") in phases

@@ -13,8 +13,8 @@ never single timings):
                 bytes that must move per step / bandwidth of a NumPy copy of a
                 64 MiB array measured in rounds paired with the kernel
     implicit    one implicit-Euler step (CG), NumPy (scipy) vs numba (matrix-free)
-    geometry    naive (solve + evaluate) vs operator (one product) per frame,
-                3x3, 4x4, 8x8 data, R = 16..256
+    geometry    naive (solve + evaluate) vs the operator (through its factors, and as
+                one product W @ D) per frame, 3x3, 4x4, 8x8 data, R = 16..256
     frame       one interactive frame split into phases (drag, substeps,
                 surface, vertex payload) at 32 x 32 physics / 64 x 64 display /
                 16 substeps, both backends
@@ -322,7 +322,12 @@ def bench_implicit(sizes, rounds=5, log=print):
 
 
 def bench_geometry(quick, log=print):
-    """Rows {"data", "r", "method": "naive" | "operator", "median_us", "speedup"} per frame."""
+    """Rows {"data", "r", "method", "median_us", "speedup"} per frame.
+
+    method: "naive" (solve for the control points, then evaluate), "operator" (the
+    precomputed operator applied through its 1-D factors, what the app runs) and
+    "W-product" (the same operator as one product with the (R^2, m n) matrix W).
+    """
     from tissue.geometry.bezier import naive_surface
     from tissue.geometry.operators import surface_operator
 
@@ -334,8 +339,10 @@ def bench_geometry(quick, log=print):
         D = np.concatenate([D, 0.1 * rng.standard_normal((m, m, 1))], -1)
         for R in rs:
             op = surface_operator(m, m, R, R)
+            flat = D.reshape(-1, 3)
             med = side_by_side({"naive": lambda D=D, R=R: naive_surface(D, R, R),
-                                "operator": lambda D=D, op=op: op.apply(D)},
+                                "operator": lambda D=D, op=op: op.apply(D),
+                                "W-product": lambda flat=flat, op=op: np.asarray(op.W @ flat)},
                                rounds=5, block_s=0.01)  # fmt: skip
             for name, t in med.items():
                 rows.append({"data": f"{m}x{m}", "r": R, "method": name, "median_us": t * 1e6,
@@ -381,10 +388,10 @@ def bench_frame(rounds=7, log=print):
         def drag_phase(sim=sim, target=target, be=be):
             sim.move_drag("bench", target)
             control = sim._control()
-            out = np.zeros_like(sim.state.x)
-            if be == "numba":
-                sim.integrator._fast._add_drags(sim.state.x, sim.state.v, control, out)
+            if be == "numba":  # the kernel's force accumulator is SoA, (3, N)
+                sim.integrator._fast._add_drags(sim.state.x, sim.state.v, control, np.zeros((3, sim.model.n)))
             else:
+                out = np.zeros_like(sim.state.x)
                 for d in control.all_drags():
                     drag_forces(sim.state.x, sim.state.v, d.indices, d.weights, d.offsets, d.target,
                                 d.stiffness, d.damping, d.max_force, out)  # fmt: skip
@@ -963,16 +970,18 @@ def _plots(result: dict, plot_dir: Path) -> list:
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
     ax = axes[1]
-    for data in sorted({r["data"] for r in result["geometry"]}):
-        for meth, style in (("naive", "o-"), ("operator", "s--")):
+    for k, data in enumerate(sorted({r["data"] for r in result["geometry"]})):
+        for meth, style in (("naive", "o-"), ("operator", "s--"), ("W-product", "^:")):
             rs = [r for r in result["geometry"] if r["data"] == data and r["method"] == meth]
-            ax.loglog([r["r"] for r in rs], [r["median_us"] for r in rs], style, label=f"{data} {meth}")
+            if rs:
+                ax.loglog([r["r"] for r in rs], [r["median_us"] for r in rs], style, color=f"C{k}",
+                          label=f"{data} {meth}")  # fmt: skip
     rs_ = sorted({r["r"] for r in result["geometry"]})
     ax.set_xticks(rs_, [str(r) for r in rs_])
     ax.minorticks_off()
     ax.set_xlabel("display resolution R (R x R)")
     ax.set_ylabel("median time per frame (us)")
-    ax.set_title("surface per frame: naive vs operator")
+    ax.set_title("surface per frame: naive vs operator (factors / one W product)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()

@@ -475,7 +475,11 @@ class Simulation:
 
     # ------------------------------------------------------------------ reading
     def residual(self) -> float:
-        return float(F.residual(self.model, self.state, self._control()))
+        """Equilibrium residual max |F| over the free particles (force units), with the
+        integrator's backend (the compiled force sum in the interactive loop)."""
+        control = self._control()
+        forces = self.integrator.forces(self.state, control)
+        return float(F.residual(self.model, self.state, control, forces=forces))
 
     def vertices(self) -> np.ndarray:
         """Display vertices (R*R, 3) float64 of the current particle positions."""

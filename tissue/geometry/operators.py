@@ -287,15 +287,18 @@ def _readonly(mat):
 def _separable(A, B, D) -> np.ndarray:
     """``kron(A, B) @ D.reshape(m*n, 3)`` without forming the Kronecker product.
 
-    A : (ru, m), B : (rv, n), dense or CSR; D : (m, n, 3) -> (ru*rv, 3) float64,
-    row-major (u slow): ``S[a*rv + b] = sum_ij A[a, i] B[b, j] D[i, j]``.
+    A : (ru, m), B : (rv, n) float64; D : (m, n, 3) -> (ru*rv, 3) float64, row-major
+    (u slow): ``S[a*rv + b] = sum_ij A[a, i] B[b, j] D[i, j]``. First the small
+    ``V[i, b] = sum_j B[b, j] D[i, j]`` (m, rv, 3), then ONE product
+    ``A @ V.reshape(m, rv*3)`` whose (ru, rv*3) result already is the output layout:
+    the (ru*rv, m*n) W is never read and nothing of size R^2 is copied.
     """
     D = np.asarray(D, dtype=np.float64)
     m, n = D.shape[:2]
     ru, rv = A.shape[0], B.shape[0]
-    t = np.asarray(A @ D.reshape(m, n * 3)).reshape(ru, n, 3)
-    t = np.asarray(B @ t.transpose(1, 0, 2).reshape(n, ru * 3))  # (rv, ru*3)
-    return np.ascontiguousarray(t.reshape(rv, ru, 3).transpose(1, 0, 2)).reshape(ru * rv, 3)
+    V = np.asarray(B @ D.transpose(1, 0, 2).reshape(n, m * 3))  # (rv, m*3)
+    V = V.reshape(rv, m, 3).transpose(1, 0, 2).reshape(m, rv * 3)
+    return np.asarray(A @ V).reshape(ru * rv, 3)
 
 
 @dataclass(frozen=True, eq=False)
@@ -311,7 +314,8 @@ class SurfaceOperator:
     W : (ru*rv, m*n) float64, ndarray ("bezier") or scipy.sparse CSR ("piecewise")
     Wu, Wv : same shape and type: d/du and d/dv of the surface
         (data units per unit parameter).
-    Lu, Lv, dLu, dLv : the 1-D factors, (ru, m) / (rv, n), dense or CSR:
+    Lu, Lv, dLu, dLv : the 1-D factors, (ru, m) / (rv, n) float64 ndarrays (dense:
+        they are small, and a dense product is the faster one):
         ``W = kron(Lu, Lv)``, ``Wu = kron(dLu, Lv)``, ``Wv = kron(Lu, dLv)``.
 
     All arrays are read-only (the operator is shared through the cache).
@@ -345,21 +349,17 @@ class SurfaceOperator:
         """Surface samples ``S = W @ D.reshape(m*n, 3)``.
 
         D : (m, n, 3) float64 lattice -> (ru*rv, 3) float64, row-major (u slow).
-        A dense ("bezier") operator is one product ``W @ D``; a sparse ("piecewise")
-        one is evaluated through its factors, ``S = Lu D Lv^T`` per coordinate (the
-        same numbers up to rounding, 2-4x cheaper at 8 x 8 .. 16 x 16 and R = 256;
-        for the small dense operators the single product is the faster one).
+        Evaluated through the precomputed factors, ``S = Lu D Lv^T`` per coordinate
+        (:func:`_separable`: two small matrix products, no solve; the same numbers as
+        ``W @ D`` up to rounding). Measured (``tissue bench``, geometry): 3-7x faster
+        than the single product ``W @ D`` at R = 256, within ~2 us of it at R = 16.
         """
-        flat = self._flat(D)
-        if self.method == "bezier":
-            return np.asarray(self.W @ flat)
+        self._flat(D)
         return _separable(self.Lu, self.Lv, D)
 
     def partials(self, D) -> tuple[np.ndarray, np.ndarray]:
         """Tangents ``(S_u, S_v) = (W_u D, W_v D)``, each (ru*rv, 3) float64."""
-        flat = self._flat(D)
-        if self.method == "bezier":
-            return np.asarray(self.Wu @ flat), np.asarray(self.Wv @ flat)
+        self._flat(D)
         return _separable(self.dLu, self.Lv, D), _separable(self.Lu, self.dLv, D)
 
     def normals(self, D) -> np.ndarray:
@@ -424,6 +424,7 @@ def _surface_operator_cached(m: int, n: int, ru: int, rv: int, method: str) -> S
         wv = sp.kron(lu, dlv, format="csr")
         for mat in (w, wu, wv):
             mat.eliminate_zeros()
+    lu, lv, dlu, dlv = (f.toarray() if sp.issparse(f) else np.asarray(f) for f in (lu, lv, dlu, dlv))
     for arr in (u, v, w, wu, wv, lu, lv, dlu, dlv):
         _readonly(arr)
     return SurfaceOperator(m, n, ru, rv, method, u, v, w, wu, wv, lu, lv, dlu, dlv)

@@ -80,6 +80,13 @@ class Integrator:
         self._finish(state_out, t0, dt)
         return state_out
 
+    def forces(self, state: State, control=None) -> np.ndarray:
+        """Total force (N, 3) float64 on ``state`` with this integrator's backend (the
+        compiled kernel when attached, else the NumPy reference; equal to 1e-12)."""
+        if self._fast is not None and self._fast_handles():
+            return self._fast.forces(state, control)
+        return compute_forces(self.model, state, control)
+
     def _fast_handles(self) -> bool:
         """Whether the compiled kernel implements this model's features.
 
