@@ -94,9 +94,9 @@ def measure_bandwidth(mib: int = 256, rounds: int = 7) -> float:
 
     Counted as 2 x size per copy (read + write; STREAM convention, the
     write-allocate read not counted). Median of ``rounds``. On these machines a
-    copy of 256 MiB or more uses non-temporal stores (glibc's large-copy path, no
-    write-allocate) and reaches ~1.5x the bandwidth of a 64 MiB copy, which an
-    ordinary-store kernel cannot; bench_floor therefore divides by the 64 MiB copy.
+    copy of 256 MiB or more reaches ~1.7x the bandwidth of a 64 or 128 MiB copy (most
+    likely glibc's non-temporal large-copy path, without write-allocate), which an
+    ordinary-store kernel cannot use; bench_floor therefore divides by the 64 MiB copy.
     """
     n = mib * 2**20 // 8
     src = np.ones(n)
@@ -1057,7 +1057,7 @@ def run_bench(quick: bool = False, stability: bool = False, log=print) -> dict:
 
     part("explicit", lambda: bench_explicit(sizes, rounds=5 if quick else 7, log=log,
                                             prange_sizes=(max(sizes),) if quick else None))
-    part("floor", lambda: bench_floor(max(sizes), result["explicit"], log=log))
+    part("floor", lambda: bench_floor(max(sizes), result["explicit"], rounds=15, log=log))
     part("implicit", lambda: bench_implicit(sizes if not quick else (16, 32), rounds=3 if quick else 5, log=log))
     part("geometry", lambda: bench_geometry(quick, log=log))
     part("frame", lambda: bench_frame(rounds=5 if quick else 7, log=log))

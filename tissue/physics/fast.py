@@ -95,10 +95,11 @@ __all__ = [
 BACKENDS = ("auto", "numpy", "numba")
 
 #: springs above which the prange kernels are used by default. Measured with ``tissue bench``
-#: on the shared 2-core machines (load average 5-7 from other jobs): a prange region then
-#: costs ~10 ms of thread hand-off (12 ms per step at N = 16..64 against 0.04-0.6 ms serial),
-#: so the default is serial everywhere; pass ``FastKernel(model, parallel=True)`` on an idle
-#: multi-core machine (bench reports both).
+#: on the shared 2-core machines: under load (load average 5-7 from other jobs) a prange
+#: region costs ~10 ms of thread hand-off (12 ms per step at N = 16..64 against 0.04-0.6 ms
+#: serial); idle, the 2-thread lattice kernel is slower than the serial one up to N = 128 and
+#: 1.05-1.5x faster at N = 256. So the default is serial everywhere; pass
+#: ``FastKernel(model, parallel=True)`` on an idle multi-core machine (bench reports both).
 PARALLEL_MIN_SPRINGS = 10**12
 
 #: integrator names the fused kernel implements
