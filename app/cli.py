@@ -20,8 +20,9 @@ import argparse  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
 from collections.abc import Callable, Sequence
+from pathlib import Path  # noqa: E402
 
-from tissue.errors import TissueError  # noqa: E402
+from tissue.errors import ParameterError, TissueError  # noqa: E402
 
 EXIT_USER_ERROR = 2
 
@@ -247,10 +248,32 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: options that name an output FILE (written at the end of a long run: checked first)
+OUTPUT_FILE_OPTIONS = ("json", "plot", "out")
+
+
+def check_output_paths(args: argparse.Namespace) -> None:
+    """Refuse an output file whose folder does not exist before any work is done.
+
+    ``--json FILE`` / ``--plot FILE.png`` / ``--out FILE`` (``-`` = stdout, flags ignored);
+    ``tissue bench --plot DIR`` names a folder, which is created.
+    """
+    for opt in OUTPUT_FILE_OPTIONS:
+        val = getattr(args, opt, None)
+        if not isinstance(val, str) or val == "-" or (opt == "plot" and args.command == "bench"):
+            continue
+        folder = Path(val).expanduser().parent
+        if not folder.is_dir():
+            raise ParameterError(f"--{opt} {val}: folder {folder} does not exist")
+        if Path(val).is_dir():
+            raise ParameterError(f"--{opt} {val}: is a folder, expected a file name")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        check_output_paths(args)
         return int(args.func(args) or 0)
     except TissueError as exc:
         print(f"tissue: error: {exc}", file=sys.stderr)

@@ -125,6 +125,14 @@ def _cases(f, tmp):
         ("soak-tol", ["soak", "--tol", "-1"], ["--tol", "positive"]),
         ("soak-json-dir", ["soak", "--json", str(tmp / "no" / "r.json")], ["does not exist"]),
         ("unknown-command", ["frobnicate"], ["invalid choice: 'frobnicate'"]),
+        # output files are checked before a long run starts, not when it ends
+        ("bench-json-dir", ["bench", "--json", str(tmp / "no" / "b.json")],
+         ["--json", "no/b.json", "does not exist"]),
+        ("accuracy-plot-dir", ["accuracy", "--plot", str(tmp / "no" / "a.png")],
+         ["--plot", "does not exist"]),
+        ("experiment-plot-dir", ["experiment", "E1", "--plot", str(tmp / "no" / "e.png")],
+         ["--plot", "does not exist"]),
+        ("json-is-folder", ["accuracy", "--json", str(tmp)], ["--json", "is a folder"]),
     ]
 
 
@@ -132,7 +140,8 @@ def _cases(f, tmp):
 #: the suite short; every other case runs as a subprocess.
 IN_PROCESS = {"field-nan", "lattice-limit", "scene-name", "base-file-missing", "scene-not-utf8",
               "scene-is-dir", "csv-word", "csv-incomplete", "npy-shape", "json-ragged",
-              "tol-nan", "export-dir", "export-frame", "screenshot-height", "soak-tol"}
+              "tol-nan", "export-dir", "export-frame", "screenshot-height", "soak-tol",
+              "bench-json-dir", "accuracy-plot-dir", "experiment-plot-dir", "json-is-folder"}
 
 
 @pytest.fixture(scope="module")

@@ -163,6 +163,16 @@ def _law_derivative(code, dl, k, h):
 
 
 @njit(**_JIT)
+def _unit(d0, d1, d2):
+    """``(l, 1/l, e0, e1, e2)`` of the vector d (length): its norm, inverse norm and unit
+    direction ``e = d / l``; ``1/l`` and e are 0 for l <= 1e-300 (coincident ends: no
+    direction, no force). Scalars only (inlined; loops calling it still vectorize)."""
+    ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    inv = 1.0 / ln if ln > _TINY else 0.0
+    return ln, inv, d0 * inv, d1 * inv, d2 * inv
+
+
+@njit(**_JIT)
 def _springs_range(lo, hi, code, x, v, pairs, rest, k, c, h, out):
     """Scatter the forces of springs lo..hi-1 (one law ``code``) into out (3, N) float64 (SoA).
 
@@ -175,11 +185,7 @@ def _springs_range(lo, hi, code, x, v, pairs, rest, k, c, h, out):
         d0 = x[b, 0] - x[a, 0]
         d1 = x[b, 1] - x[a, 1]
         d2 = x[b, 2] - x[a, 2]
-        ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-        inv = 1.0 / ln if ln > _TINY else 0.0
-        e0 = d0 * inv
-        e1 = d1 * inv
-        e2 = d2 * inv
+        ln, inv, e0, e1, e2 = _unit(d0, d1, d2)
         g = _law(code, ln - rest[s], k[s], h[s])
         cs = c[s]
         if cs != 0.0:
@@ -276,11 +282,7 @@ def _lattice_rows(r0, r1, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, ro
                 d0 = XS[0, b] - XS[0, a]
                 d1 = XS[1, b] - XS[1, a]
                 d2 = XS[2, b] - XS[2, a]
-                ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-                inv = 1.0 / ln if ln > _TINY else 0.0
-                e0 = d0 * inv
-                e1 = d1 * inv
-                e2 = d2 * inv
+                ln, inv, e0, e1, e2 = _unit(d0, d1, d2)
                 dl = ln - rest[s]
                 g = (k[s] + hm * h[s] * abs(dl)) * dl
                 cj = c[s]
@@ -331,6 +333,24 @@ def _switch_scale(d0, d1, d2, c1, c2, c3, r1, r2, r3, inv_eps):
     pc = c1 * ln * ln + c2 * ln + c3 * ramp
     pr = r1 * ln * ln + r2 * ln + r3 * ramp
     return pc / pr if pr > _TINY else 1.0
+
+
+@njit(**_JIT)
+def _direction_update(prev, sco, sd, q0, q1, q2, continuous, cr1, cr2, cr3, rl1, rl2, rl3, inv_eps):
+    """``(flag, relaxation factor)`` of one virtual spring after a step, as
+    forces.update_directions / relax_scales: extending where ``sd = (v - v_anchor).(x -
+    anchor)`` > 0, shortening where < 0, unchanged at 0; with ``continuous`` an extend ->
+    shorten switch gets ``phi_creep(l) / phi_relax(l)`` (:func:`_switch_scale`, offset
+    (q0, q1, q2)), shorten -> extend gets 1, otherwise ``sco`` stays. Integer flags and
+    selects, no branches (a particle's direction is unpredictable); scalars only.
+    """
+    pv = np.int64(prev)
+    nw = np.int64(sd > 0.0) | (pv & np.int64(not sd < 0.0))
+    if continuous:
+        sw = _switch_scale(q0, q1, q2, cr1, cr2, cr3, rl1, rl2, rl3, inv_eps)
+        sco = sw if (pv & (1 - nw)) != 0 else sco
+        sco = 1.0 if (nw & (1 - pv)) != 0 else sco
+    return nw != 0, sco
 
 
 @njit(**_JIT)
@@ -520,17 +540,8 @@ def _particle_loop(mode, dt, x, v, v0, F, buf, a0, mass, inv_mass, fixed, gravit
             q1 = xof[p + u1] - anf[p + u1]
             q2 = xof[p + u2] - anf[p + u2]
             sd = (vof[p] - avf[p]) * q0 + (vof[p + u1] - avf[p + u1]) * q1 + (vof[p + u2] - avf[p + u2]) * q2
-            # integer flags and selects: the direction of a particle is unpredictable
-            pv = np.int64(ext_in[i])
-            nw = np.int64(sd > 0.0) | (pv & np.int64(not sd < 0.0))
-            ext_out[i] = nw != 0
-            sco = sc_in[i]
-            if continuous:
-                # extend -> shorten gets phi_creep(l) / phi_relax(l), shorten -> extend 1
-                sw = _switch_scale(q0, q1, q2, cr1, cr2, cr3, rl1, rl2, rl3, inv_eps)
-                sco = sw if (pv & (1 - nw)) != 0 else sco
-                sco = 1.0 if (nw & (1 - pv)) != 0 else sco
-            sc_out[i] = sco
+            ext_out[i], sc_out[i] = _direction_update(ext_in[i], sc_in[i], sd, q0, q1, q2, continuous,
+                                                      cr1, cr2, cr3, rl1, rl2, rl3, inv_eps)  # fmt: skip
     return nbad
 
 
@@ -563,11 +574,7 @@ def _implicit_blocks(x, pairs, rest, k, c, h, seg_lo, seg_hi, seg_code, dt, defi
             d0 = x[b, 0] - x[a, 0]
             d1 = x[b, 1] - x[a, 1]
             d2 = x[b, 2] - x[a, 2]
-            ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-            inv = 1.0 / ln if ln > _TINY else 0.0
-            e0 = d0 * inv
-            e1 = d1 * inv
-            e2 = d2 * inv
+            ln, inv, e0, e1, e2 = _unit(d0, d1, d2)
             dl = ln - rest[s]
             g = _law(code, dl, k[s], h[s])
             df = _law_derivative(code, dl, k[s], h[s])
@@ -598,11 +605,7 @@ def _implicit_diag_virtual(x, anchors, ext_in, sc_in, fixed, creep, relax, eps, 
         d0 = x[i, 0] - anchors[i, 0]
         d1 = x[i, 1] - anchors[i, 1]
         d2 = x[i, 2] - anchors[i, 2]
-        ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-        inv = 1.0 / ln if ln > _TINY else 0.0
-        e0 = d0 * inv
-        e1 = d1 * inv
-        e2 = d2 * inv
+        ln, inv, e0, e1, e2 = _unit(d0, d1, d2)
         if ext_in[i]:
             h1, h2, h3 = creep[0], creep[1], creep[2]
         else:
@@ -853,23 +856,14 @@ def _implicit_finish(x, v, dv, dt, fixed, anchors, anchor_v, ext_in, sc_in, virt
         v_out[i, 0] = vo0
         v_out[i, 1] = vo1
         v_out[i, 2] = vo2
-        prev = ext_in[i]
-        sco = sc_in[i]
-        new = prev
+        new, sco = ext_in[i], sc_in[i]
         if virtual_on:
-            sd = ((vo0 - anchor_v[i, 0]) * (xo0 - anchors[i, 0]) + (vo1 - anchor_v[i, 1]) * (xo1 - anchors[i, 1])
-                  + (vo2 - anchor_v[i, 2]) * (xo2 - anchors[i, 2]))  # fmt: skip
-            if sd > 0.0:
-                new = True
-            elif sd < 0.0:
-                new = False
-            if continuous:
-                if new and not prev:
-                    sco = 1.0
-                elif prev and not new:
-                    sco = _switch_scale(xo0 - anchors[i, 0], xo1 - anchors[i, 1], xo2 - anchors[i, 2],
-                                        creep[0], creep[1], creep[2], relax[0], relax[1], relax[2],
-                                        1.0 / eps)  # fmt: skip
+            q0 = xo0 - anchors[i, 0]
+            q1 = xo1 - anchors[i, 1]
+            q2 = xo2 - anchors[i, 2]
+            sd = (vo0 - anchor_v[i, 0]) * q0 + (vo1 - anchor_v[i, 1]) * q1 + (vo2 - anchor_v[i, 2]) * q2
+            new, sco = _direction_update(new, sco, sd, q0, q1, q2, continuous, creep[0], creep[1], creep[2],
+                                         relax[0], relax[1], relax[2], 1.0 / eps)  # fmt: skip
         ext_out[i] = new
         sc_out[i] = sco
         if not (math.isfinite(xo0) and math.isfinite(xo1) and math.isfinite(xo2) and math.isfinite(vo0)
