@@ -550,6 +550,33 @@ async def _load(server: ServerProcess, seconds: float, n_clients: int, rest_hz: 
             "nonfinite_ws": c0.nonfinite, "message_types": c0.types}
 
 
+def run_with_server(scene: str, body, warm: float) -> dict:
+    """Start a fresh ``tissue serve`` child on ``scene``, ``asyncio.run(body(server))``, stop it.
+
+    body: async function of the ServerProcess whose result has an ``"rss"`` list of
+    (seconds, MiB) samples. warm: seconds of samples left out of the growth figure.
+    Returns ``{"res": body's result, "machine": cpus and load averages before / after,
+    "rss_mb": {start, end, max, warmup_s, growth..., samples}, "exit_code", "problems":
+    error lines of the child's log}`` (shared by the load and soak reports).
+    """
+    machine = {"cpus": os.cpu_count(), "loadavg_start": os.getloadavg(),
+               "started_unix": round(time.time(), 2)}
+    server = ServerProcess(scene)
+    server.start()
+    try:
+        rss_start = server.rss_mb()
+        res = asyncio.run(body(server))
+        rss_end = server.rss_mb() if server.alive() else None
+    finally:
+        code = server.stop()
+    machine["loadavg_end"] = os.getloadavg()
+    rss = {"start": round(rss_start, 2), "end": None if rss_end is None else round(rss_end, 2),
+           "max": max((m for _, m in res["rss"]), default=rss_start), "warmup_s": warm,
+           **rss_growth(res["rss"], warm), "samples": res["rss"]}
+    return {"res": res, "machine": machine, "rss_mb": rss, "exit_code": code,
+            "problems": log_problems(server.log())}
+
+
 def run_load(seconds: float = 300.0, clients: int = 10, rest_hz: float = 20.0,
              scene: str = "heart", sample_s: float = 5.0, warmup_s: float | None = None,
              max_growth_mb: float = 50.0) -> dict:
@@ -561,23 +588,12 @@ def run_load(seconds: float = 300.0, clients: int = 10, rest_hz: float = 20.0,
     max_growth_mb: RSS growth (MiB) after warm-up that still passes."""
     _check_options(seconds, clients, rest_hz, sample_s)
     warm = min(60.0, 0.2 * seconds) if warmup_s is None else float(warmup_s)
-    machine = {"cpus": os.cpu_count(), "loadavg_start": os.getloadavg(),
-               "started_unix": round(time.time(), 2)}
-    server = ServerProcess(scene)
-    server.start()
-    try:
-        rss_start = server.rss_mb()
-        res = asyncio.run(_load(server, seconds, clients, rest_hz, sample_s))
-        rss_end = server.rss_mb() if server.alive() else None
-    finally:
-        code = server.stop()
-    machine["loadavg_end"] = os.getloadavg()
-    problems = log_problems(server.log())
+    run = run_with_server(scene, lambda server: _load(server, seconds, clients, rest_hz, sample_s), warm)
+    res, problems, rss = run["res"], run["problems"], run["rss_mb"]
     poller: RestPoller = res["poller"]
     elapsed = res["elapsed_s"]
     fps_vals = [f for _, f in poller.fps[2:]] or [f for _, f in poller.fps]
     target = 60.0
-    growth = rss_growth(res["rss"], warm)
     client_rates = [c["messages_per_s"] for c in res["clients"]]
     errors = res["errors"] + poller.errors + [f"server log: {ln}" for ln in problems[:50]]
     report = {
@@ -586,10 +602,8 @@ def run_load(seconds: float = 300.0, clients: int = 10, rest_hz: float = 20.0,
         "duration_s": round(elapsed, 2),
         "clients": clients,
         "rest_hz": rest_hz,
-        "server_pid_exit_code": code,
-        "rss_mb": {"start": round(rss_start, 2), "end": None if rss_end is None else round(rss_end, 2),
-                   "max": max((m for _, m in res["rss"]), default=rss_start),
-                   "warmup_s": warm, **growth, "samples": res["rss"]},
+        "server_pid_exit_code": run["exit_code"],
+        "rss_mb": rss,
         "server_fps": {**percentiles(fps_vals), "min": min(fps_vals, default=0.0),
                        "target": target, "samples": poller.fps},
         "viewer": {
@@ -608,7 +622,7 @@ def run_load(seconds: float = 300.0, clients: int = 10, rest_hz: float = 20.0,
                  "max_gap_s": poller.gap_max_s, "gaps": poller.gaps,
                  "keepalive_retries": poller.retries,
                  "nonfinite_values": poller.nonfinite},
-        "machine": machine,
+        "machine": run["machine"],
         "errors": errors[:200],
         "error_count": len(errors),
     }
@@ -618,7 +632,7 @@ def run_load(seconds: float = 300.0, clients: int = 10, rest_hz: float = 20.0,
         "no_stall": max(poller.gap_max_s, report["viewer"]["max_gap_s"], res["stall_s"])
         < STALL_LIMIT_S,
         "finite": res["nonfinite_ws"] == 0 and poller.nonfinite == 0,
-        "memory_bounded": growth["growth_mb"] < max_growth_mb,
+        "memory_bounded": rss["growth_mb"] < max_growth_mb,
         "frame_rate_held": report["server_fps"]["median"] >= FPS_HELD_FRACTION * target,
         "rest_rate_held": poller.ok / elapsed >= 0.8 * rest_hz,
     }

@@ -40,7 +40,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import os
 import random
 import sys
 import time
@@ -53,9 +52,8 @@ from app.load import (
     ServerProcess,
     ViewerClient,
     _check_json_path,
-    log_problems,
     percentiles,
-    rss_growth,
+    run_with_server,
     sample_rss,
     write_report,
 )
@@ -258,18 +256,8 @@ def run_soak(seconds: float = 1800.0, seed: int = 0, tol: float = 0.01, settle_s
     figure (default 20 % of the run, at most 120 s)."""
     _check(seconds, tol, settle_s, sample_s)
     warm = min(120.0, 0.2 * seconds) if warmup_s is None else float(warmup_s)
-    machine = {"cpus": os.cpu_count(), "loadavg_start": os.getloadavg(),
-               "started_unix": round(time.time(), 2)}
-    server = ServerProcess(scene)
-    server.start()
-    try:
-        rss_start = server.rss_mb()
-        res = asyncio.run(_soak(server, seconds, seed, tol, settle_s, sample_s))
-        rss_end = server.rss_mb() if server.alive() else None
-    finally:
-        code = server.stop()
-    machine["loadavg_end"] = os.getloadavg()
-    problems = log_problems(server.log())
+    run = run_with_server(scene, lambda server: _soak(server, seconds, seed, tol, settle_s, sample_s), warm)
+    res, problems = run["res"], run["problems"]
     drags = res["drags"]
     unsettled = [d for d in drags if d["settle_s"] is None]
     no_pull = [d for d in drags if d["dev_during_drag_mm"] < tol]
@@ -281,7 +269,6 @@ def run_soak(seconds: float = 1800.0, seed: int = 0, tol: float = 0.01, settle_s
     settle = [d["settle_s"] for d in drags if d["settle_s"] is not None]
     exact = [d["exact_rest_s"] for d in drags if d["exact_rest_s"] is not None]
     half = len(settle) // 2
-    growth = rss_growth(res["rss"], warm)
     errors = res["errors"] + [f"server log: {ln}" for ln in problems[:50]]
     if res["nonfinite"]:
         errors.append(f"{res['nonfinite']} non-finite values reached the client / REST")
@@ -310,15 +297,12 @@ def run_soak(seconds: float = 1800.0, seed: int = 0, tol: float = 0.01, settle_s
         "drifted": drifted[:50],
         "no_pull": no_pull[:50],
         "late": late[:50],
-        "rss_mb": {"start": round(rss_start, 2),
-                   "end": None if rss_end is None else round(rss_end, 2),
-                   "max": max((m for _, m in res["rss"]), default=rss_start),
-                   "warmup_s": warm, **growth, "samples": res["rss"]},
+        "rss_mb": run["rss_mb"],
         "server_fps": {**percentiles(fps_vals), "min": min(fps_vals, default=0.0),
                        "target": 60.0, "samples": res["fps"]},
-        "server_exit_code": code,
+        "server_exit_code": run["exit_code"],
         "keepalive_retries": res["keepalive_retries"],
-        "machine": machine,
+        "machine": run["machine"],
         "errors": errors[:200],
         "error_count": len(errors),
         "per_drag": drags,
@@ -330,7 +314,7 @@ def run_soak(seconds: float = 1800.0, seed: int = 0, tol: float = 0.01, settle_s
         # the same frame on a starved machine) pulls nothing; a broken drag path pulls never.
         "drags_pulled": len(no_pull) <= PULL_MISS_FRACTION * len(drags),
         "no_errors": not errors,
-        "memory_bounded": growth["growth_mb"] < max_growth_mb,
+        "memory_bounded": run["rss_mb"]["growth_mb"] < max_growth_mb,
     }
     # Reported, not judged here (the load test judges it): drags make the physics run.
     report["frame_rate_held"] = report["server_fps"]["median"] >= FPS_HELD_FRACTION * 60.0

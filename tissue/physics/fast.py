@@ -752,7 +752,10 @@ def _implicit_solve(x, v, F, pairs, Bs, Dg, mass, fixed, anchor_v, dt, rtol, max
 
 @njit(**_JIT)
 def _amul_full(p, pairs, Bs, Dg, mass, y):
-    """y = A p over all particles (no row masking)."""
+    """y = A p over all particles (no row masking), A = diag(mass) + Lap(Bs) + blockdiag(Dg).
+
+    p, y (N, 3); Bs (S, 6), Dg (N, 6) symmetric 3x3 blocks. With mass = 0 and the pure
+    stiffness blocks this is ``-K p`` (the implicit right-hand side's ``K v`` term)."""
     n = len(p)
     for i in range(n):
         m = mass[i]
@@ -811,29 +814,6 @@ def _amul_free(p, pairs, Bs, Dg, mass, fixed, y):
             y[b, 0] -= q0
             y[b, 1] -= q1
             y[b, 2] -= q2
-
-
-@njit(**_JIT)
-def _stiffness_times(v, pairs, Bs_k, Dg_k, y):
-    """y = -K v from the pure-stiffness blocks (dt^2 scaling removed by the caller)."""
-    n = len(v)
-    for i in range(n):
-        q0, q1, q2 = _bmul(Dg_k[i, 0], Dg_k[i, 1], Dg_k[i, 2], Dg_k[i, 3], Dg_k[i, 4], Dg_k[i, 5],
-                           v[i, 0], v[i, 1], v[i, 2])
-        y[i, 0] = q0
-        y[i, 1] = q1
-        y[i, 2] = q2
-    for s in range(len(pairs)):
-        a = pairs[s, 0]
-        b = pairs[s, 1]
-        q0, q1, q2 = _bmul(Bs_k[s, 0], Bs_k[s, 1], Bs_k[s, 2], Bs_k[s, 3], Bs_k[s, 4], Bs_k[s, 5],
-                           v[a, 0] - v[b, 0], v[a, 1] - v[b, 1], v[a, 2] - v[b, 2])
-        y[a, 0] += q0
-        y[a, 1] += q1
-        y[a, 2] += q2
-        y[b, 0] -= q0
-        y[b, 1] -= q1
-        y[b, 2] -= q2
 
 
 @njit(**_JIT)
@@ -936,6 +916,7 @@ class FastKernel:
         self._msc = np.ones(n)
         self._msc2 = np.ones(n)
         self._ones = np.ones(n)
+        self._zero_mass = np.zeros(n)  # _amul_full without M: the stiffness product K v
         self._buf = np.zeros((threads - 1 if self.parallel else 0, 3, n))
         self._dummy3 = np.zeros((1, 3))
         self._segkey = None
@@ -1183,7 +1164,7 @@ class FastKernel:
         for idx, Dk6, _Dc6 in drag_blocks:
             np.add.at(Dk, idx, Dk6)
         kv = w["kv"]
-        _stiffness_times(s.v, sp_.pairs, Bk, Dk, kv)  # kv = -K v
+        _amul_full(s.v, sp_.pairs, Bk, Dk, self._zero_mass, kv)  # kv = -K v (no mass term)
         rhs = F - dt * kv  # F + dt K v
         # system blocks: A = M + Lap(dt c ee^T + dt^2 J) + diag(dt^2 Kv + dt (cv + gamma m))
         Bs, Dg = w["Bs"], w["Dg"]
