@@ -640,17 +640,6 @@ def _bmul(bxx, byy, bzz, bxy, bxz, byz, p0, p1, p2):
 
 
 @njit(**_JIT)
-def _amul(p, pairs, Bs, Dg, mass, fixed, y):
-    """y = A p with A = M + sum_s B_s (graph Laplacian form) + Dg, rows of fixed particles zeroed."""
-    _amul_full(p, pairs, Bs, Dg, mass, y)
-    for i in range(len(p)):
-        if fixed[i]:
-            y[i, 0] = 0.0
-            y[i, 1] = 0.0
-            y[i, 2] = 0.0
-
-
-@njit(**_JIT)
 def _implicit_solve(x, v, F, pairs, Bs, Dg, mass, fixed, anchor_v, dt, rtol, maxiter, dv,
                     r, z, p, ap, diag):  # fmt: skip
     """Solve ``(M - dt C - dt^2 K) dv = dt F`` for the free particles, dv prescribed on the fixed ones.
