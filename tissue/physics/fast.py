@@ -563,8 +563,15 @@ _particle_pass_parallel = njit(**_JIT, parallel=True)(
 
 
 @njit(**_JIT)
-def _implicit_blocks(x, pairs, rest, k, c, h, seg_lo, seg_hi, seg_code, dt, definite, Bs):
-    """Per spring the symmetric block B_s = dt c e e^T + dt^2 J_s, stored (S, 6): xx yy zz xy xz yz."""
+def _implicit_blocks(x, v, pairs, rest, k, c, h, seg_lo, seg_hi, seg_code, dt, definite, Bs, kv):
+    """Per spring the symmetric block B_s = dt c e e^T + dt^2 J_s, stored (S, 6): xx yy zz xy xz yz,
+    and -- in the same pass -- the springs' part of ``-K v`` added to kv (N, 3):
+    ``kv[a] += J_s (v_a - v_b)``, ``kv[b] -= J_s (v_a - v_b)``.
+
+    J_s = f' e e^T + (g/l)(I - e e^T) (force/length), with ``definite`` both factors
+    clamped at 0 (the reference's ``definite=True`` linearisation). x, v (N, 3) float64;
+    pairs (S, 2) uint32.
+    """
     dt2 = dt * dt
     for q in range(len(seg_lo)):
         code = seg_code[q]
@@ -593,6 +600,19 @@ def _implicit_blocks(x, pairs, rest, k, c, h, seg_lo, seg_hi, seg_code, dt, defi
             Bs[s, 3] = alpha * e0 * e1
             Bs[s, 4] = alpha * e0 * e2
             Bs[s, 5] = alpha * e1 * e2
+            w0 = v[a, 0] - v[b, 0]
+            w1 = v[a, 1] - v[b, 1]
+            w2 = v[a, 2] - v[b, 2]
+            ew = (df - gl) * (e0 * w0 + e1 * w1 + e2 * w2)
+            q0 = ew * e0 + gl * w0
+            q1 = ew * e1 + gl * w1
+            q2 = ew * e2 + gl * w2
+            kv[a, 0] += q0
+            kv[a, 1] += q1
+            kv[a, 2] += q2
+            kv[b, 0] -= q0
+            kv[b, 1] -= q1
+            kv[b, 2] -= q2
 
 
 @njit(**_JIT)
@@ -906,6 +926,8 @@ class FastKernel:
         self._msc2 = np.ones(n)
         self._ones = np.ones(n)
         self._zero_mass = np.zeros(n)  # _amul_full without M: the stiffness product K v
+        self._no_pairs = np.zeros((0, 2), np.uint32)  # ... and without springs: Dk v only
+        self._no_blocks = np.zeros((0, 6))
         self._buf = np.zeros((threads - 1 if self.parallel else 0, 3, n))
         self._dummy3 = np.zeros((1, 3))
         self._segkey = None
@@ -1129,23 +1151,22 @@ class FastKernel:
         if self._implicit is None:
             S = m.springs.count
             self._implicit = {
-                "Bs": np.zeros((S, 6)), "Bk": np.zeros((S, 6)), "Dg": np.zeros((n, 6)),
+                "Bs": np.zeros((S, 6)), "Dg": np.zeros((n, 6)),
                 "Dk": np.zeros((n, 6)), "dv": np.zeros((n, 3)), "r": np.zeros((n, 3)),
                 "z": np.zeros((n, 3)), "p": np.zeros((n, 3)), "ap": np.zeros((n, 3)),
                 "diag": np.zeros((n, 3)), "kv": np.zeros((n, 3)),
             }  # fmt: skip
         w = self._implicit
         sp_ = m.springs
+        pairs = self._pairs32()  # unsigned: no negative-index wrap-around code in the loops
         lo, hi, code = self._segments()
         definite = bool(getattr(integ, "definite", True))
         F = self.forces(s, control, out=w["r"].copy())
         virtual_on, continuous, eps, cvirt = self._virtual()
         sc = _scale_of(s, self._ones)
-        # pure stiffness blocks (dt = 1, c = 0 -> B = J) for the K v term of the right-hand side
-        Bk, Dk = w["Bk"], w["Dk"]
-        zero_c = np.zeros(sp_.count) if "zc" not in w or len(w["zc"]) != sp_.count else w["zc"]
-        w["zc"] = zero_c
-        _implicit_blocks(s.x, sp_.pairs, sp_.rest, sp_.k, zero_c, sp_.h, lo, hi, code, 1.0, definite, Bk)
+        # -K v of the right-hand side: the particle blocks (virtual springs, drags; dt = 1,
+        # no damping) here, the springs' part while their system blocks are built below
+        Dk = w["Dk"]
         Dk[:] = 0.0
         if virtual_on:
             _implicit_diag_virtual(s.x, m.rest, s.extending, sc, m.fixed, m.creep, m.relax, eps, 0.0, 1.0, Dk)
@@ -1153,11 +1174,11 @@ class FastKernel:
         for idx, Dk6, _Dc6 in drag_blocks:
             np.add.at(Dk, idx, Dk6)
         kv = w["kv"]
-        _amul_full(s.v, sp_.pairs, Bk, Dk, self._zero_mass, kv)  # kv = -K v (no mass term)
-        rhs = F - dt * kv  # F + dt K v
+        _amul_full(s.v, self._no_pairs, self._no_blocks, Dk, self._zero_mass, kv)  # kv = Dk v
         # system blocks: A = M + Lap(dt c ee^T + dt^2 J) + diag(dt^2 Kv + dt (cv + gamma m))
         Bs, Dg = w["Bs"], w["Dg"]
-        _implicit_blocks(s.x, sp_.pairs, sp_.rest, sp_.k, sp_.c, sp_.h, lo, hi, code, dt, definite, Bs)
+        _implicit_blocks(s.x, s.v, pairs, sp_.rest, sp_.k, sp_.c, sp_.h, lo, hi, code, dt, definite, Bs, kv)
+        rhs = F - dt * kv  # F + dt K v (kv = -K v)
         Dg[:] = 0.0
         if virtual_on:
             _implicit_diag_virtual(s.x, m.rest, s.extending, sc, m.fixed, m.creep, m.relax, eps, cvirt, dt, Dg)
@@ -1169,7 +1190,7 @@ class FastKernel:
             Dg[:, 1] += gm
             Dg[:, 2] += gm
         maxiter = integ.cg_maxiter if getattr(integ, "cg_maxiter", None) else 10 * 3 * n
-        iters = _implicit_solve(s.x, s.v, rhs, sp_.pairs, Bs, Dg, m.mass, m.fixed, m.anchor_velocity,
+        iters = _implicit_solve(s.x, s.v, rhs, pairs, Bs, Dg, m.mass, m.fixed, m.anchor_velocity,
                                 dt, float(integ.cg_rtol), int(maxiter), w["dv"], w["r"], w["z"],
                                 w["p"], w["ap"], w["diag"])  # fmt: skip
         if iters < 0:  # CG failed: the reference's fallback (direct solve) through NumPy
