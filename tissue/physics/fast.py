@@ -1004,8 +1004,8 @@ class FastKernel:
         SpringSet) through the generic index-pair kernel. Cached per spring set.
         """
         s = self.model.springs
-        key = (id(s), id(s.pairs), s.segments)
-        if key != self._layout_key:
+        key = (s.pairs, s.segments)  # holds the pairs array: an id cannot be reused while cached
+        if self._layout_key is None or key[0] is not self._layout_key[0] or key[1] != self._layout_key[1]:
             from tissue.physics.model import family_pairs
             from tissue.physics.params import FAMILY_OFFSETS
 
