@@ -97,8 +97,8 @@ BACKENDS = ("auto", "numpy", "numba")
 #: springs above which the prange kernels are used by default. Measured with ``tissue bench``
 #: on the shared 2-core machines: under load (load average 5-7 from other jobs) a prange
 #: region costs ~10 ms of thread hand-off (12 ms per step at N = 16..64 against 0.04-0.6 ms
-#: serial); idle, the 2-thread lattice kernel is slower than the serial one up to N = 128 and
-#: 1.05-1.5x faster at N = 256. So the default is serial everywhere; pass
+#: serial); idle, the 2-thread lattice kernel was 0.8-1.2x the serial time at N = 64..128
+#: and 0.7-0.95x at N = 256, depending on the run. So the default is serial everywhere; pass
 #: ``FastKernel(model, parallel=True)`` on an idle multi-core machine (bench reports both).
 PARALLEL_MIN_SPRINGS = 10**12
 
