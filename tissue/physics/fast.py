@@ -16,13 +16,14 @@ Design (chosen by measurement, see ``tissue bench``):
   first needed; a block row's forces are computed by a loop without calls,
   views or data-dependent branches, with unsigned indices, which LLVM
   vectorizes (AVX2 ``vsqrtpd`` / ``vdivpd``), then added to the a-row and
-  subtracted from the b-row of the SoA force accumulator. All blocks are swept row by row, so the rows in use stay
-  in cache. ``tissue bench`` runs the index-pair kernel on the same models
-  (``numba-pairs`` rows) for comparison.
+  subtracted from the b-row of the SoA force accumulator. All blocks are swept
+  row by row, so the rows in use stay in cache. ``tissue bench`` runs the
+  index-pair kernel on the same models (``numba-pairs`` rows) for comparison.
 * springs, generic layout (the exponential law, whose expm1 call keeps a loop
-  scalar; springs skipped between fixed particles; hand-made spring sets): ONE pass over the flat :class:`~tissue.physics.model.SpringSet`
-  (uint32 pairs), computing each spring once and scattering ``+g e`` / ``-g e``
-  to its two ends; the law is constant over a segment (one family).
+  scalar; springs skipped between fixed particles; hand-made spring sets): ONE
+  pass over the flat :class:`~tissue.physics.model.SpringSet` (uint32 pairs),
+  computing each spring once and scattering ``+g e`` / ``-g e`` to its two
+  ends; the law is constant over a segment (one family).
 * parallel variants (``prange``): lattice row bands, or contiguous spring
   chunks; band / chunk 0 scatters into the force buffer and t > 0 into a
   private buffer ``buf[t-1]`` (privatised scatter, no atomics, no colouring);
@@ -246,14 +247,13 @@ def _lattice_rows(r0, r1, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, ro
     from index ``base`` (the layout of ``model.family_pairs``), so a block row is W = j1 - j0
     consecutive springs joining two contiguous particle ranges: no index arrays are read.
     Laws 0 (linear) and 1 (dynamic) only. Per block row, the forces on the a ends go to
-    row (3, Q) scratch by a loop without calls or data-dependent branches (same equation
-    as :func:`_springs_range`; unsigned indices, so LLVM vectorizes it: vsqrtpd /
-    vdivpd), then are added to the a range and
-    subtracted from the b range of out. All blocks are swept row by row (rows
-    i - reach .. i + reach stay in cache). XS, VS (3, N): SoA copies of x, v (N, 3); with
-    ``lazy`` the rows are copied here just before they are first needed (``reach`` =
-    max |di|), else the caller has filled them. No views, no calls in the loops (numba
-    reference-counts every array view and call argument).
+    row (3, Q) scratch by a loop without data-dependent branches (same equation as
+    :func:`_springs_range`; unsigned indices, so LLVM vectorizes it: vsqrtpd / vdivpd),
+    then are added to the a range and subtracted from the b range of out. All blocks are
+    swept row by row (rows i - reach .. i + reach stay in cache). XS, VS (3, N): SoA
+    copies of x, v (N, 3); with ``lazy`` the rows are copied here just before they are
+    first needed (``reach`` = max |di|), else the caller has filled them. No array views
+    and no calls with array arguments in the loops (numba reference-counts each of them).
     """
     P = len(x) // Q
     done = 0
@@ -763,8 +763,9 @@ def _implicit_solve(x, v, F, pairs, Bs, Dg, mass, fixed, anchor_v, dt, rtol, max
 def _amul_full(p, pairs, Bs, Dg, mass, y):
     """y = A p over all particles (no row masking), A = diag(mass) + Lap(Bs) + blockdiag(Dg).
 
-    p, y (N, 3); Bs (S, 6), Dg (N, 6) symmetric 3x3 blocks. With mass = 0 and the pure
-    stiffness blocks this is ``-K p`` (the implicit right-hand side's ``K v`` term)."""
+    p, y (N, 3); Bs (S, 6), Dg (N, 6) symmetric 3x3 blocks. With mass = 0, no springs and
+    the particles' pure stiffness blocks it gives their part of ``-K p`` (the implicit
+    right-hand side's ``K v`` term; _implicit_blocks adds the springs' part)."""
     n = len(p)
     for i in range(n):
         m = mass[i]
