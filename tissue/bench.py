@@ -287,7 +287,7 @@ def bench_floor(N, explicit_rows, rounds=9, log=print):
         f"{model.springs.count} springs x {FLOOR_SPRING_BYTES} B{pairs} + {model.n} particles x "
         f"{FLOOR_PARTICLE_BYTES} B = {nbytes / 1e6:.2f} MB per step; / {bw / 1e9:.2f} GB/s (np.copyto "
         f"of a 64 MiB array, paired with the kernel, 2 x size per copy; read-only sum of 256 MiB: "
-        f"{bw_read / 1e9:.2f} GB/s; 256 MiB copy, non-temporal stores: {bw_big / 1e9:.2f} GB/s) "
+        f"{bw_read / 1e9:.2f} GB/s; 256 MiB copy, likely non-temporal stores: {bw_big / 1e9:.2f} GB/s) "
         f"= {floor * 1e6:.0f} us"
     )
     log(f"floor N={N}: {out['arithmetic']}; numba step {ts * 1e6:.0f} us (steady: steps 2-6 after "
