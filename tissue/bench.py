@@ -942,6 +942,17 @@ def dt_limit_table(quick: bool = False, log=print) -> list:
 
 
 # ----------------------------------------------------------------------------- plots
+def _finish_axis(ax, ticks, xlabel: str, ylabel: str, title: str) -> None:
+    """Log-log axis of a bench plot: the measured sizes as ticks, labels, grid, legend."""
+    ax.set_xticks(ticks, [str(t) for t in ticks])
+    ax.minorticks_off()
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7)
+
+
 def _plots(result: dict, plot_dir: Path) -> list:
     import matplotlib
 
@@ -961,14 +972,8 @@ def _plots(result: dict, plot_dir: Path) -> list:
     fl = result.get("floor")
     if fl:
         ax.loglog([fl["n"]], [fl["floor_us"]], "k*", ms=12, label="memory-traffic floor")
-    ns = sorted({r["n"] for r in result["explicit"]})
-    ax.set_xticks(ns, [str(n) for n in ns])
-    ax.minorticks_off()
-    ax.set_xlabel("lattice N (N x N particles)")
-    ax.set_ylabel("median time per step (us)")
-    ax.set_title("one step, median of interleaved rounds")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
+    _finish_axis(ax, sorted({r["n"] for r in result["explicit"]}), "lattice N (N x N particles)",
+                 "median time per step (us)", "one step, median of interleaved rounds")
     ax = axes[1]
     for k, data in enumerate(sorted({r["data"] for r in result["geometry"]})):
         for meth, style in (("naive", "o-"), ("operator", "s--"), ("W-product", "^:")):
@@ -976,14 +981,8 @@ def _plots(result: dict, plot_dir: Path) -> list:
             if rs:
                 ax.loglog([r["r"] for r in rs], [r["median_us"] for r in rs], style, color=f"C{k}",
                           label=f"{data} {meth}")  # fmt: skip
-    rs_ = sorted({r["r"] for r in result["geometry"]})
-    ax.set_xticks(rs_, [str(r) for r in rs_])
-    ax.minorticks_off()
-    ax.set_xlabel("display resolution R (R x R)")
-    ax.set_ylabel("median time per frame (us)")
-    ax.set_title("surface per frame: naive vs operator (factors / one W product)")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
+    _finish_axis(ax, sorted({r["r"] for r in result["geometry"]}), "display resolution R (R x R)",
+                 "median time per frame (us)", "surface per frame: naive vs operator (factors / one W product)")
     fig.tight_layout()
     p = plot_dir / "bench_speed.png"
     fig.savefig(p, dpi=110)
