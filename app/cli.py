@@ -97,7 +97,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from app.server import serve
+    from tissue_app.server import serve
 
     return serve(
         scene=args.scene,
@@ -111,7 +111,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def cmd_screenshot(args: argparse.Namespace) -> int:
-    from app.screenshot import screenshot_scene
+    from tissue_app.screenshot import screenshot_scene
 
     path = screenshot_scene(
         args.scene,
@@ -140,7 +140,7 @@ def cmd_accuracy(args: argparse.Namespace) -> int:
 
 
 def cmd_load(args: argparse.Namespace) -> int:
-    from app.load import main as load_main
+    from tissue_app.load import main as load_main
 
     return load_main(minutes=args.minutes, seconds=args.seconds, clients=args.clients,
                      rest_hz=args.rest_hz, scene=args.scene, json_path=args.json,
@@ -148,7 +148,7 @@ def cmd_load(args: argparse.Namespace) -> int:
 
 
 def cmd_soak(args: argparse.Namespace) -> int:
-    from app.soak import main as soak_main
+    from tissue_app.soak import main as soak_main
 
     return soak_main(minutes=args.minutes, seconds=args.seconds, seed=args.seed, tol=args.tol,
                      settle_s=args.settle, scene=args.scene, json_path=args.json,

@@ -7,7 +7,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from app.session import SimulationSession
+from tissue_app.session import SimulationSession
 
 TOKEN_ENV = "TISSUE_TOKEN"
 

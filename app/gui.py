@@ -23,7 +23,6 @@ import numpy as np
 import viser
 import viser.uplot
 
-from app.session import SimulationSession
 from tissue.physics.params import FAMILY_NAMES
 from tissue.scene import (
     ACCURACY_NAMES,
@@ -32,6 +31,7 @@ from tissue.scene import (
     MAX_DISPLAY_RESOLUTION,
     MAX_SUBSTEPS,
 )
+from tissue_app.session import SimulationSession
 
 log = logging.getLogger("tissue.gui")
 

@@ -27,7 +27,7 @@ message at least every ``STALL_LIMIT_S``), RSS growth after warm-up below
 
 The building blocks (:class:`ServerProcess`, :class:`ViewerClient`,
 :func:`decode_frame`, :func:`count_nonfinite`) are shared with ``tissue soak``
-(:mod:`app.soak`) and the reliability tests. Only 127.0.0.1 is ever used.
+(:mod:`tissue_app.soak`) and the reliability tests. Only 127.0.0.1 is ever used.
 """
 
 from __future__ import annotations
@@ -283,7 +283,7 @@ class ServerProcess:
 
     def command(self) -> list[str]:
         host = [] if self.host is None else ["--host", self.host]
-        return [sys.executable, "-m", "app.cli", "serve", "--headless", "--scene", self.scene,
+        return [sys.executable, "-m", "tissue_app.cli", "serve", "--headless", "--scene", self.scene,
                 *host, "--port", str(free_port()), "--api-port", str(free_port()),
                 *self.extra_args]
 

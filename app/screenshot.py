@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import Any, Literal
 
-from app.browser import (
+from tissue_app.browser import (
     DEFAULT_MESH_NAME,
     canvas_png,
     headless_page,
@@ -47,15 +47,15 @@ def render_screenshot(
         mode: ``"canvas"`` - the WebGL canvas alone; ``"page"`` - a page
             screenshot with notifications hidden (and the GUI panel too unless
             ``show_gui``).
-        camera: optional pose with ``url_params()`` (``app.viewer.CameraPose``)
+        camera: optional pose with ``url_params()`` (``tissue_app.viewer.CameraPose``)
             passed as viser's ``initialCameraPosition/LookAt/Up`` URL parameters
             (they take priority over the server's initial camera).
-        mesh_name / textured: what :func:`app.browser.wait_for_scene_ready`
+        mesh_name / textured: what :func:`tissue_app.browser.wait_for_scene_ready`
             waits for.
         timeout: seconds for page load plus scene readiness.
         settle: extra seconds after readiness (software WebGL draws a few
             frames per second).
-        context: reuse a browser context from ``app.browser.launch_context``.
+        context: reuse a browser context from ``tissue_app.browser.launch_context``.
 
     Raises TimeoutError when the scene does not become ready, FileNotFoundError
     when Chromium is missing.
@@ -103,8 +103,8 @@ def screenshot_scene(
     nothing drawn over the tissue) to ``out_path``. Raises TissueError for a
     bad scene, size or frame before anything starts.
     """
-    from app.server import TissueServer
     from tissue.errors import ParameterError
+    from tissue_app.server import TissueServer
 
     for name, val in (("width", width), ("height", height)):
         if not 64 <= int(val) <= 4096:

@@ -1,7 +1,7 @@
 """``tissue serve``: the viewer (viser) and the REST API (FastAPI) in one process.
 
 Threads: viser's own (websocket server, GUI callbacks), uvicorn's (the API),
-and one simulation thread (:class:`app.session.SimulationSession`) that
+and one simulation thread (:class:`tissue_app.session.SimulationSession`) that
 steps the scene and streams the mesh. Callbacks only post commands.
 """
 
@@ -20,12 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
-from app.api import create_api
-from app.context import AppContext, Settings
-from app.session import SimulationSession
 from tissue.errors import ParameterError, TissueError
 from tissue.simulation import FrameInfo, Simulation, build_simulation
 from tissue.texture import load_texture
+from tissue_app.api import create_api
+from tissue_app.context import AppContext, Settings
+from tissue_app.session import SimulationSession
 
 log = logging.getLogger("tissue.server")
 
@@ -118,8 +118,8 @@ class TissueServer:
         return self.session
 
     def start(self) -> TissueServer:
-        from app.gui import TissueGui
-        from app.viewer import TissueViewer, create_server, server_url
+        from tissue_app.gui import TissueGui
+        from tissue_app.viewer import TissueViewer, create_server, server_url
 
         sim = self.prepare().simulation
         self.viser = create_server(self.host, self.port)
@@ -181,7 +181,7 @@ class TissueServer:
         not the viewer's own (same rule as the REST API) is dropped as soon as viser
         registers it (its first camera message), before its other messages are handled.
         Non-browser clients send no Origin and are kept. (Private viser API, pinned.)"""
-        from app.api.app import same_origin
+        from tissue_app.api.app import same_origin
 
         conn = self.viser._websock_server._live_connections.get(client.client_id)  # noqa: SLF001
         if conn is None or conn.request is None:
@@ -251,7 +251,7 @@ class TissueServer:
             buf = io.BytesIO()
             Image.fromarray(np.asarray(img)[..., :3]).save(buf, format="PNG")
             return buf.getvalue()
-        from app.screenshot import render_screenshot
+        from tissue_app.screenshot import render_screenshot
 
         return render_screenshot(self.viewer_url, None, width, height,
                                  camera=self.viewer.camera_pose("front"))

@@ -47,12 +47,13 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Literal
 
 import numpy as np
 import viser
 from viser import _messages as viser_messages  # private: RunJavascriptMessage
+
+from tissue.texture import STATIC_PATH
 
 log = logging.getLogger(__name__)
 
@@ -61,7 +62,7 @@ POINTS_NAME = "/tissue/data_points"
 LINES_PREFIX = "/tissue/lines"
 ARROW_NAME = "/tissue/drag_arrow"
 
-STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
+STATIC_DIR = STATIC_PATH  # the installed package data tissue.static (static/ in the repository)
 KEEPER_JS_PATH = STATIC_DIR / "viewer_texture.js"
 
 View = Literal["front", "top", "side"]
@@ -905,8 +906,8 @@ def demo_surface(
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m app.viewer --demo [--host H] [--port P] [--resolution R] [--seconds S]``."""
-    parser = argparse.ArgumentParser(prog="python -m app.viewer", description=__doc__.split("\n")[0])
+    """``python -m tissue_app.viewer --demo [--host H] [--port P] [--resolution R] [--seconds S]``."""
+    parser = argparse.ArgumentParser(prog="python -m tissue_app.viewer", description=__doc__.split("\n")[0])
     parser.add_argument("--demo", action="store_true", help="stream a wavy textured grid")
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, default=8080)
@@ -927,7 +928,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"viewer: {server_url(server)}", flush=True)
     try:
         if args.measure_browser > 0:
-            from app.browser import headless_page, measure_update_rate, wait_for_scene_ready
+            from tissue_app.browser import headless_page, measure_update_rate, wait_for_scene_ready
 
             with headless_page(server_url(server)) as page:
                 ready = wait_for_scene_ready(page, 60.0)

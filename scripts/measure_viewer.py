@@ -16,8 +16,8 @@ import time
 
 import numpy as np
 
-from app.browser import headless_page, measure_update_rate, wait_for_scene_ready
-from app.server import TissueServer
+from tissue_app.browser import headless_page, measure_update_rate, wait_for_scene_ready
+from tissue_app.server import TissueServer
 
 
 def main() -> None:

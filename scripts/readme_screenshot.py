@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from app.screenshot import render_screenshot
-from app.server import TissueServer
+from tissue_app.screenshot import render_screenshot
+from tissue_app.server import TissueServer
 
 
 def main(out: str = "docs/screenshot.png") -> None:

@@ -5,7 +5,7 @@ import pathlib
 import subprocess
 import sys
 
-FORBIDDEN = ("viser", "fastapi", "uvicorn", "starlette", "app")
+FORBIDDEN = ("viser", "fastapi", "uvicorn", "starlette", "app", "tissue_app", "tissue_tools")
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 

@@ -20,6 +20,7 @@ missing.
 
 from __future__ import annotations
 
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -32,8 +33,10 @@ __all__ = [
     "vessel_centrelines",
 ]
 
-#: The repository's texture file (the static/ directory sits beside tissue/).
-TEXTURE_PATH = Path(__file__).resolve().parent.parent / "static" / "tissue_texture.png"
+#: The installed assets (package data ``tissue.static``; ``static/`` in the repository).
+STATIC_PATH = Path(str(resources.files("tissue.static")))
+#: The texture file, shipped in every install (editable or wheel).
+TEXTURE_PATH = STATIC_PATH / "tissue_texture.png"
 TEXTURE_SIZE = 1024
 TEXTURE_SEED = 2493  # the article's number in Applied Sciences 13
 

@@ -21,10 +21,10 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse, Response
 
 import tissue
-from app.api import schemas as s
-from app.context import AppContext
 from tissue.errors import TissueError
 from tissue.scene import Scene, builtin_scene_names, resolve_scene
+from tissue_app.api import schemas as s
+from tissue_app.context import AppContext
 
 #: ``POST /api/step`` runs in slices of at most this much simulation-thread time, so frames,
 #: drags and other requests interleave with a long request (reliability issue 6).

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from app.api import create_api
-from app.context import AppContext, Settings
-from app.session import SimulationSession
 from tissue.simulation import build_simulation
+from tissue_app.api import create_api
+from tissue_app.context import AppContext, Settings
+from tissue_app.session import SimulationSession
 
 
 def _client(token=None, data_dir=None):

@@ -8,7 +8,7 @@ import pytest
 
 
 def tissue(*args, timeout=120):
-    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "tissue_app.cli", *args], capture_output=True,
                           text=True, timeout=timeout)
 
 

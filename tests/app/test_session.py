@@ -5,8 +5,8 @@ import time
 
 import numpy as np
 
-from app.session import SimulationSession
 from tissue.simulation import build_simulation
+from tissue_app.session import SimulationSession
 
 
 def _wait(pred, timeout=5.0):

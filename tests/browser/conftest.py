@@ -20,14 +20,14 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
-from app.browser import (
+from tissue_app.browser import (
     chromium_available,
     launch_context,
     route_local_only,
     viewer_url,
     wait_for_scene_ready,
 )
-from app.viewer import (
+from tissue_app.viewer import (
     DemoStreamer,
     TissueViewer,
     create_server,

@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from app.browser import canvas_png, hide_overlays, launch_context
-from app.server import TissueServer
+from tissue_app.browser import canvas_png, hide_overlays, launch_context
+from tissue_app.server import TissueServer
 
 from .conftest import SMALL_H, SMALL_W, free_port, open_page
 

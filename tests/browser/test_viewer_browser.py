@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from app.browser import (
+from tissue_app.browser import (
     canvas_png,
     hide_overlays,
     is_local_url,
@@ -22,7 +22,7 @@ from app.browser import (
     mesh_state,
     wait_for_scene_ready,
 )
-from app.viewer import grid_surface, grid_topology
+from tissue_app.viewer import grid_surface, grid_topology
 
 from .conftest import SMALL_H, SMALL_W, open_page, start_demo, stop_demo
 
@@ -307,8 +307,8 @@ def test_updates_reach_the_browser(page, demo_app):
 
 
 def test_render_screenshot_shows_texture_without_overlays(browser_context, demo_app, tmp_path):
-    """app.screenshot.render_screenshot in page mode: tissue textured, GUI and notice hidden."""
-    from app.screenshot import render_screenshot
+    """tissue_app.screenshot.render_screenshot in page mode: tissue textured, GUI and notice hidden."""
+    from tissue_app.screenshot import render_screenshot
 
     out = tmp_path / "shots" / "viewer.png"
     png = render_screenshot(

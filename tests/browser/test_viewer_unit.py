@@ -14,7 +14,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from app.viewer import (
+from tissue_app.viewer import (
     MESH_NAME,
     OBLIQUE_VIEW_DEG,
     TissueViewer,

@@ -3,7 +3,7 @@
 - :func:`tissue` runs the real ``tissue`` command in a subprocess (as a user does).
 - :func:`make_api` builds the REST API in-process on a started simulation
   session (no sockets), like tests/app/test_api.py.
-- ``live_server``: one in-process :class:`app.server.TissueServer` (viewer +
+- ``live_server``: one in-process :class:`tissue_app.server.TissueServer` (viewer +
   API + simulation thread) per module on free 127.0.0.1 ports, for websocket
   and HTTP tests that need the real thing but want to poke at its internals.
 
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from app.load import free_port
+from tissue_app.load import free_port
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -32,7 +32,7 @@ def tissue(*args: str, timeout: float = 60.0, env: dict | None = None,
     full_env.pop("TISSUE_TOKEN", None)
     if env:
         full_env.update(env)
-    return subprocess.run([sys.executable, "-m", "app.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "tissue_app.cli", *args], capture_output=True,
                           text=True, timeout=timeout, env=full_env, cwd=cwd or REPO)
 
 
@@ -51,10 +51,10 @@ def make_api(token=None, data_dir=None, viewer_origin=None, scene="heart", host=
     """(TestClient, session) for the REST API on a started session of ``scene``."""
     from fastapi.testclient import TestClient
 
-    from app.api import create_api
-    from app.context import AppContext, Settings
-    from app.session import SimulationSession
     from tissue.simulation import build_simulation
+    from tissue_app.api import create_api
+    from tissue_app.context import AppContext, Settings
+    from tissue_app.session import SimulationSession
 
     sim = build_simulation(scene)
     session = SimulationSession(sim, fps=60)
@@ -76,7 +76,7 @@ def api():
 @pytest.fixture(scope="module")
 def live_server():
     """An in-process TissueServer (viewer + REST API + simulation thread) on 127.0.0.1."""
-    from app.server import TissueServer
+    from tissue_app.server import TissueServer
 
     srv = TissueServer("heart", "127.0.0.1", free_port(), free_port()).start()
 

@@ -29,11 +29,11 @@ from schemathesis.specs.openapi.checks import (
     response_schema_conformance,
 )
 
-import app.api.app as api_module
-from app.api import create_api
-from app.context import AppContext, Settings
-from app.session import SimulationSession
+import tissue_app.api.app as api_module
 from tissue.simulation import build_simulation
+from tissue_app.api import create_api
+from tissue_app.context import AppContext, Settings
+from tissue_app.session import SimulationSession
 
 FUZZ_EXAMPLES = int(os.environ.get("TISSUE_FUZZ_EXAMPLES", "15"))
 CALL_TIMEOUT_S = 20.0

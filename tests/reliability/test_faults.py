@@ -20,9 +20,9 @@ import httpx
 import numpy as np
 import pytest
 
-import app.api.app as api_module
-from app.load import ViewerClient
+import tissue_app.api.app as api_module
 from tissue.physics.stability import SimulationDiverged
+from tissue_app.load import ViewerClient
 
 from .conftest import wait_for
 

@@ -16,9 +16,9 @@ import psutil
 import pytest
 import websockets
 
-from app.load import ServerProcess, ViewerClient
-from app.server import TissueServer
 from tissue.errors import ParameterError
+from tissue_app.load import ServerProcess, ViewerClient
+from tissue_app.server import TissueServer
 
 from .conftest import tissue
 

@@ -136,7 +136,7 @@ def _cases(f, tmp):
     ]
 
 
-#: Run in-process (``app.cli.main``, the same code minus the interpreter start) to keep
+#: Run in-process (``tissue_app.cli.main``, the same code minus the interpreter start) to keep
 #: the suite short; every other case runs as a subprocess.
 IN_PROCESS = {"field-nan", "lattice-limit", "scene-name", "base-file-missing", "scene-not-utf8",
               "scene-is-dir", "csv-word", "csv-incomplete", "npy-shape", "json-ragged",
@@ -182,7 +182,7 @@ def test_user_error_exits_2_with_a_message_and_no_traceback(results, case_id):
 
 @pytest.mark.parametrize("case_id", sorted(IN_PROCESS))
 def test_user_error_in_process_exits_2_with_a_message(case_files, case_id, capsys):
-    from app.cli import main
+    from tissue_app.cli import main
 
     _, argv, needles = case_files[case_id]
     try:
