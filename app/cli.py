@@ -107,6 +107,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         headless=args.headless,
         token=args.token,
         data_dir=args.data_dir,
+        allow_hosts=tuple(args.allow_host),
     )
 
 
@@ -170,15 +171,20 @@ def build_parser() -> argparse.ArgumentParser:
         p.set_defaults(func=func)
         return p
 
-    p = add("serve", cmd_serve, "run the viewer and the REST API")
+    p = add("serve", cmd_serve, "run the viewer and the REST API (one port)")
     p.add_argument("--scene", default="heart", help="built-in scene name, scene .toml or data file")
     p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8080, help="viewer port (default 8080)")
-    p.add_argument("--api-port", type=int, default=8000, help="REST API port (default 8000)")
+    p.add_argument("--port", type=int, default=8080,
+                   help="port of the viewer and the REST API (default 8080)")
+    p.add_argument("--api-port", type=int, default=None,
+                   help="deprecated and ignored: the API is served on --port under /api")
+    p.add_argument("--allow-host", action="append", default=[], metavar="NAME",
+                   help="also answer to this Host name (e.g. the name a reverse proxy "
+                        "forwards; repeatable). Other names are refused (DNS rebinding)")
     p.add_argument("--headless", action="store_true", help="never open a browser or read stdin")
     p.add_argument("--token", default=None,
-                   help="token required by state-changing REST calls (env TISSUE_TOKEN); "
-                        "mandatory with a non-loopback --host")
+                   help="token every request needs (env TISSUE_TOKEN; the browser opens "
+                        "/?token=T once); mandatory with a non-loopback --host")
     p.add_argument("--data-dir", default=None,
                    help="folder the API may load scene/data files from (default: none)")
 

@@ -16,20 +16,28 @@ TOKEN_ENV = "TISSUE_TOKEN"
 class Settings:
     """Server settings fixed at start-up.
 
-    token: required by every state-changing REST call when set (``--token`` or
-        ``$TISSUE_TOKEN``); mandatory when binding a non-loopback host.
+    token: required by every request (REST, viewer page and websocket) when set
+        (``--token`` or ``$TISSUE_TOKEN``); mandatory when binding a non-loopback host.
     data_dir: the only folder (besides the built-in scenes) the API may read
         scene and data files from; ``None`` means built-in scenes only.
+    allowed_hosts: the ``Host`` values the front answers to
+        (:func:`tissue_app.front.allowed_hosts`); ``None`` skips the check (in-process
+        test clients only). port: the front's port.
     """
 
     host: str = "127.0.0.1"
     token: str | None = None
     data_dir: Path | None = None
-    viewer_origin: str | None = None
+    allowed_hosts: frozenset[str] | None = None
+    port: int = 0
 
     @staticmethod
     def token_from(flag: str | None) -> str | None:
         return flag or os.environ.get(TOKEN_ENV) or None
+
+
+class ScreenshotBusy(RuntimeError):
+    """A screenshot is already being rendered (the API answers 429)."""
 
 
 @dataclass

@@ -172,13 +172,16 @@ class ViewerClient:
         self._last = 0.0
         self._task: asyncio.Task | None = None
 
-    async def connect(self, timeout: float = 15.0, origin: str | None = None) -> None:
+    async def connect(self, timeout: float = 15.0, origin: str | None = None,
+                      token: str | None = None) -> None:
         import websockets
 
-        headers = {"Origin": origin} if origin else None
+        headers = {"Origin": origin} if origin else {}
+        if token:
+            headers["Authorization"] = f"Bearer {token}"
         self.ws = await asyncio.wait_for(websockets.connect(
             self.url, subprotocols=[viser_subprotocol()], max_size=None, open_timeout=timeout,
-            additional_headers=headers, ping_interval=None), timeout)
+            additional_headers=headers or None, ping_interval=None), timeout)
         await self.ws.send(camera_message())
         self._last = time.perf_counter()
         self._task = asyncio.ensure_future(self._read())

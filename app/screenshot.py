@@ -97,7 +97,7 @@ def screenshot_scene(
 ) -> Path:
     """``tissue screenshot``: render a scene at data frame ``frame`` in headless Chromium.
 
-    Starts the viewer for ``scene`` on a free local port (no REST API), holds
+    Starts the viewer for ``scene`` on a free local port, holds
     playback at ``frame`` with the base surface on or off, points the camera
     (``view``: front / top / side), and writes the canvas (texture visible,
     nothing drawn over the tissue) to ``out_path``. Raises TissueError for a
@@ -116,7 +116,7 @@ def screenshot_scene(
         raise ParameterError(f"--out {out}: expected a .png file")
     if not out.parent.exists():
         raise ParameterError(f"--out {out}: directory {out.parent} does not exist")
-    srv = TissueServer(scene, port=8080, api=False)
+    srv = TissueServer(scene, port=8080)
     srv.prepare()
 
     def hold(sim) -> None:

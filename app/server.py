@@ -1,22 +1,27 @@
-"""``tissue serve``: the viewer (viser) and the REST API (FastAPI) in one process.
+"""``tissue serve``: the viewer (viser) and the REST API (FastAPI) behind one port.
 
-Threads: viser's own (websocket server, GUI callbacks), uvicorn's (the API),
+The public ``--host:--port`` is one ASGI app (:mod:`tissue_app.front`): the REST API
+under ``/api``, the viewer's files, and a websocket proxy to viser, which listens on
+127.0.0.1 on a port of its own and accepts only the front's connections. The front
+checks Host, Origin and the token before anything reaches the API or viser.
+
+Threads: viser's own (websocket server, GUI callbacks), uvicorn's (the front),
 and one simulation thread (:class:`tissue_app.session.SimulationSession`) that
 steps the scene and streams the mesh. Callbacks only post commands.
 """
 
 from __future__ import annotations
 
-import asyncio
-import io
 import ipaddress
 import logging
+import secrets
 import signal
 import socket
 import sys
 import threading
 import time
 from pathlib import Path
+from urllib.parse import quote
 
 import numpy as np
 
@@ -24,7 +29,15 @@ from tissue.errors import ParameterError, TissueError
 from tissue.simulation import FrameInfo, Simulation, build_simulation
 from tissue.texture import load_texture
 from tissue_app.api import create_api
-from tissue_app.context import AppContext, Settings
+from tissue_app.context import AppContext, ScreenshotBusy, Settings
+from tissue_app.front import (
+    CLIENT_MAX_MESSAGE,
+    PING_INTERVAL_S,
+    PING_TIMEOUT_S,
+    add_viewer_routes,
+    allowed_hosts,
+    guard_upstream,
+)
 from tissue_app.session import SimulationSession
 
 log = logging.getLogger("tissue.server")
@@ -35,6 +48,11 @@ FAMILY_COLORS = {
     "bending": (30, 160, 60),
     "reinforcing": (200, 60, 200),
 }
+#: A drag that gets no update for this long ends (the client is alive but silent, e.g. a
+#: lost "end"); a client that stops answering is disconnected sooner (tissue_app.front).
+DRAG_LEASE_S = 20.0
+#: ``GET /api/screenshot.png``: one render at a time; a second request waits this long.
+SCREENSHOT_WAIT_S = 2.0
 
 
 def is_loopback(host: str) -> bool:
@@ -79,33 +97,45 @@ def free_port(host: str, start: int, tries: int = 50) -> int:
 
 
 class TissueServer:
-    """A running viewer + API for one scene at a time. ``start()`` / ``stop()``."""
+    """A running viewer + API for one scene at a time, on one port. ``start()`` / ``stop()``.
+
+    ``viewer_url`` and ``api_url`` are the same origin (``http://HOST:PORT/``);
+    ``allow_hosts``: extra ``Host`` names the front answers to (``--allow-host``, e.g.
+    the name a reverse proxy forwards). ``api_port`` is accepted for compatibility and
+    ignored (the API is served on ``port``)."""
 
     def __init__(self, scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
-                 api_port: int = 8000, token: str | None = None, data_dir: str | None = None,
-                 api: bool = True) -> None:
+                 api_port: int | None = None, token: str | None = None,
+                 data_dir: str | None = None, allow_hosts: tuple[str, ...] = ()) -> None:
         token = Settings.token_from(token)
         if not is_loopback(host) and not token:
             raise ParameterError(
                 f"--host {host} exposes the server beyond this machine: give a token with "
-                "--token or $TISSUE_TOKEN (required for every state-changing REST call)")
+                "--token or $TISSUE_TOKEN (required for every request to the viewer and API)")
         for flag, value in (("--port", port), ("--api-port", api_port)):
+            if value is None and flag == "--api-port":
+                continue
             if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 65535:
                 raise ParameterError(f"{flag} {value!r}: expected a TCP port 1..65535")
+        for name in allow_hosts:
+            if not name or any(c in name for c in "/ @?#"):
+                raise ParameterError(f"--allow-host {name!r}: expected a host name "
+                                     "(optionally name:port)")
         check_bindable(host)
         ddir = Path(data_dir).expanduser().resolve() if data_dir else None
         if ddir is not None and not ddir.is_dir():
             raise ParameterError(f"--data-dir {data_dir}: not a directory")
-        self.host, self.port, self.api_port = host, port, api_port
+        self.host, self.port = host, port
+        self.allow_hosts = tuple(allow_hosts)
         self.scene_spec = scene
         self.token = token
         self.data_dir = ddir
-        self.with_api = api
         self.viewer_url = ""
         self.api_url = ""
         self._uvicorn = None
-        self._api_thread: threading.Thread | None = None
+        self._front_thread: threading.Thread | None = None
         self._topology = -1
+        self._screenshot_lock = threading.Lock()
         self.session: SimulationSession | None = None
 
     # ------------------------------------------------------------------ lifecycle
@@ -119,12 +149,12 @@ class TissueServer:
 
     def start(self) -> TissueServer:
         from tissue_app.gui import TissueGui
-        from tissue_app.viewer import TissueViewer, create_server, server_url
+        from tissue_app.viewer import TissueViewer, create_server
 
         sim = self.prepare().simulation
-        self.viser = create_server(self.host, self.port)
-        self.viser.on_client_connect(self._refuse_foreign_origin)
-        self.viewer_url = server_url(self.viser)
+        secret = secrets.token_urlsafe(32)
+        self.viser = create_server("127.0.0.1", 0)  # loopback, a free port: the front's upstream
+        guard_upstream(self.viser, secret)
         info = sim.frame_info()
         self.viewer = TissueViewer(self.viser, sim.display.faces, sim.display.uv, load_texture(),
                                    info.vertices, on_drag=self._on_drag)
@@ -137,64 +167,47 @@ class TissueServer:
         self.gui = TissueGui(self.viser, self.session, on_view=lambda v: self.viewer.set_view(v))
         self.session.add_listener(self._on_frame)
         self.session.start()
-        if self.with_api:
-            self._start_api()
+        self._start_front(secret)
         return self
 
-    def _start_api(self) -> None:
+    def _start_front(self, secret: str) -> None:
         import uvicorn
 
-        origin = self.viewer_url.rstrip("/")
+        port = free_port(self.host, self.port)
         settings = Settings(host=self.host, token=self.token, data_dir=self.data_dir,
-                            viewer_origin=origin)
+                            allowed_hosts=allowed_hosts(self.host, port, self.allow_hosts),
+                            port=port)
         ctx = AppContext(session=self.session, settings=settings,
                          build_simulation=build_simulation, screenshot_png=self.screenshot_png)
         api = create_api(ctx)
-        port = free_port(self.host, self.api_port)
+        add_viewer_routes(api, self.viser.get_port(), secret)
         config = uvicorn.Config(api, host=self.host, port=port, log_level="warning",
-                                access_log=False, lifespan="off")
+                                access_log=False, lifespan="off", proxy_headers=False,
+                                server_header=False, ws_ping_interval=PING_INTERVAL_S,
+                                ws_ping_timeout=PING_TIMEOUT_S, ws_max_size=CLIENT_MAX_MESSAGE)
         self._uvicorn = uvicorn.Server(config)
-        self._api_thread = threading.Thread(target=self._uvicorn.run, name="api", daemon=True)
-        self._api_thread.start()
+        self._front_thread = threading.Thread(target=self._uvicorn.run, name="front",
+                                              daemon=True)
+        self._front_thread.start()
         deadline = time.time() + 10
         while not self._uvicorn.started and time.time() < deadline:
             time.sleep(0.02)
         if not self._uvicorn.started:
-            raise TissueError(f"the REST API did not start on {self.host}:{port}")
+            raise TissueError(f"the server did not start on {self.host}:{port}")
         shown = "127.0.0.1" if self.host in ("0.0.0.0", "::") else self.host
-        self.api_url = f"http://{shown}:{port}/"
+        self.viewer_url = self.api_url = f"http://{shown}:{port}/"
 
     def stop(self) -> None:
         if self.session is not None:
             self.session.stop()
         if self._uvicorn is not None:
             self._uvicorn.should_exit = True
-            if self._api_thread is not None:
-                self._api_thread.join(5)
+            if self._front_thread is not None:
+                self._front_thread.join(5)
         if getattr(self, "viser", None) is not None:
             self.viser.stop()
 
     # ------------------------------------------------------------------ events
-    async def _refuse_foreign_origin(self, client) -> None:
-        """viser 1.1.1 accepts websocket upgrades from any ``Origin``: a page on another
-        site could drive the GUI and drag the tissue. A client whose Origin is present and
-        not the viewer's own (same rule as the REST API) is dropped as soon as viser
-        registers it (its first camera message), before its other messages are handled.
-        Non-browser clients send no Origin and are kept. (Private viser API, pinned.)"""
-        from tissue_app.api.app import same_origin
-
-        conn = self.viser._websock_server._live_connections.get(client.client_id)  # noqa: SLF001
-        if conn is None or conn.request is None:
-            return
-        origin = conn.request.headers.get("Origin")
-        if origin is None or same_origin(origin, conn.request.headers.get("Host", ""),
-                                         self.host):
-            return
-        log.warning("refused a viewer connection from origin %s", origin)
-        with self.viser._client_lock:  # noqa: SLF001 - its messages now find no client
-            self.viser._connected_clients.pop(client.client_id, None)  # noqa: SLF001
-        asyncio.ensure_future(conn.close(1008, "origin not allowed"))
-
     def _on_drag(self, client_id: int, phase: str, hit: np.ndarray, pointer: np.ndarray) -> None:
         """viser drag event -> a command for the simulation thread (no physics here)."""
         key = f"client-{client_id}"
@@ -208,6 +221,7 @@ class TissueServer:
     def _on_frame(self, info: FrameInfo) -> None:
         """Runs in the simulation thread after every frame: stream the mesh."""
         sim: Simulation = self.session.simulation
+        self.viewer.expire_drags(DRAG_LEASE_S)
         if info.topology != self._topology:
             self._topology = info.topology
             self.viewer.set_topology(sim.display.faces, sim.display.uv, info.vertices)
@@ -242,32 +256,36 @@ class TissueServer:
 
     # ------------------------------------------------------------------ rendering
     def screenshot_png(self, width: int, height: int) -> bytes:
-        """A real render: through a connected browser, else a headless one started here."""
-        from PIL import Image
-
-        clients = list(self.viser.get_clients().values())
-        if clients:
-            img = clients[0].get_render(height=height, width=width, transport_format="png")
-            buf = io.BytesIO()
-            Image.fromarray(np.asarray(img)[..., :3]).save(buf, format="PNG")
-            return buf.getvalue()
+        """A real render in a headless Chromium this method starts and owns (never a
+        viewer's browser), through the front (with the token when set). One at a time:
+        a second call waits ``SCREENSHOT_WAIT_S``, then raises :class:`ScreenshotBusy`."""
         from tissue_app.screenshot import render_screenshot
 
-        return render_screenshot(self.viewer_url, None, width, height,
-                                 camera=self.viewer.camera_pose("front"))
+        if not self._screenshot_lock.acquire(timeout=SCREENSHOT_WAIT_S):
+            raise ScreenshotBusy("another screenshot is being rendered; try again")
+        try:
+            url = self.viewer_url + (f"?token={quote(self.token, safe='')}" if self.token else "")
+            return render_screenshot(url, None, width, height,
+                                     camera=self.viewer.camera_pose("front"))
+        finally:
+            self._screenshot_lock.release()
 
 
 def serve(scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
-          api_port: int = 8000, headless: bool = False, token: str | None = None,
-          data_dir: str | None = None) -> int:
-    """Run until Ctrl-C / SIGTERM. Prints both real URLs (ports may have shifted)."""
+          api_port: int | None = None, headless: bool = False, token: str | None = None,
+          data_dir: str | None = None, allow_hosts: tuple[str, ...] = ()) -> int:
+    """Run until Ctrl-C / SIGTERM. Prints the real URL (a busy port moves to the next)."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if not is_loopback(host):
         print(f"WARNING: binding {host}: the viewer and API are reachable from other machines; "
-              "state-changing REST calls require the token.", file=sys.stderr)
-    srv = TissueServer(scene, host, port, api_port, token=token, data_dir=data_dir).start()
+              "every request needs the token.", file=sys.stderr)
+    srv = TissueServer(scene, host, port, api_port, token=token, data_dir=data_dir,
+                       allow_hosts=allow_hosts).start()
     print(f"viewer: {srv.viewer_url}", flush=True)
     print(f"api:    {srv.api_url}  (OpenAPI: {srv.api_url}docs)", flush=True)
+    if srv.token:
+        print(f"token set: open {srv.viewer_url}?token=<TOKEN> once in the browser; API "
+              "clients send 'Authorization: Bearer <TOKEN>'", flush=True)
     stop = threading.Event()
 
     def _stop(_sig, _frm) -> None:

@@ -56,6 +56,7 @@ class SimulationSession:
         self._frame_times: deque[float] = deque(maxlen=240)
         self._tick_times: deque[float] = deque(maxlen=240)
         self._seq = 0
+        self._published_at = time.perf_counter()
         self.failures = 0  # frames that raised (each restored the last good state)
         self._last_failure = ""
         self._last_failure_log = 0.0
@@ -139,7 +140,8 @@ class SimulationSession:
         return self._sim
 
     def stats(self) -> dict[str, float]:
-        """Server-side frame time (median ms) and achieved frame rate."""
+        """Server-side frame time (median ms), achieved frame rate, and ``frame_age_s``:
+        seconds since the last frame was published (grows when the loop is stuck)."""
         ft = list(self._frame_times)
         ticks = list(self._tick_times)
         rate = (len(ticks) - 1) / (ticks[-1] - ticks[0]) if len(ticks) > 2 else 0.0
@@ -148,6 +150,7 @@ class SimulationSession:
             "frame_ms_max": float(np.max(ft)) if ft else 0.0,
             "fps": rate,
             "target_fps": self.fps,
+            "frame_age_s": time.perf_counter() - self._published_at,
         }
 
     # ---------------------------------------------------------------- loop
@@ -178,6 +181,7 @@ class SimulationSession:
         self._seq += 1
         info = dataclasses.replace(info, seq=self._seq, frame_ms=frame_ms)
         self._latest = info
+        self._published_at = time.perf_counter()
         for fn in list(self._listeners):
             try:
                 fn(info)

@@ -363,7 +363,8 @@ class TissueViewer:
         self.attach_texture = bool(attach_texture)
         self._lock = threading.RLock()
         self._drag_cb: DragCallback | None = on_drag
-        self._active_drags: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # client id -> (hit, pointer, perf_counter time of its last start / update)
+        self._active_drags: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
         self._topology_key = 0
         self._closed = False
         self.n_updates = 0
@@ -544,7 +545,8 @@ class TissueViewer:
         pointer_point (3,) float64: the pointer projected on the camera-facing
         plane through the hit point (``end_position``). Called on viser's event
         loop: only post a command (no physics, no blocking). A client that
-        disconnects mid-drag gets a synthetic "end".
+        disconnects mid-drag gets a synthetic "end", as does one whose drag outlives
+        its lease (:meth:`expire_drags`).
         """
         self._drag_cb = callback
 
@@ -555,8 +557,21 @@ class TissueViewer:
             if phase == "end":
                 self._active_drags.pop(client_id, None)
             else:
-                self._active_drags[client_id] = (hit_a, ptr_a)
+                self._active_drags[client_id] = (hit_a, ptr_a, time.perf_counter())
         self._call_drag(client_id, phase, hit_a, ptr_a)
+
+    def expire_drags(self, lease_s: float) -> list[int]:
+        """End (synthetic "end") every drag whose last start / update is older than
+        ``lease_s`` seconds; returns their client ids. The drag lease: a client that holds
+        a drag without a single pointer update for that long loses it."""
+        now = time.perf_counter()
+        with self._lock:
+            stale = [cid for cid, d in self._active_drags.items() if now - d[2] > lease_s]
+            ended = [(cid, self._active_drags.pop(cid)) for cid in stale]
+        for cid, (hit, ptr, _t) in ended:
+            log.info("drag of client %s ended: no update for %.0f s", cid, lease_s)
+            self._call_drag(cid, "end", hit, ptr)
+        return stale
 
     def _call_drag(self, client_id: int, phase: str, hit: np.ndarray, ptr: np.ndarray) -> None:
         cb = self._drag_cb

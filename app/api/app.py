@@ -2,29 +2,30 @@
 
 Handlers never run physics: they read the last published frame, or post a
 command to the simulation thread (``session.call`` / ``session.post``) and wait
-for its answer. User errors become 422 with a message naming the problem;
-state-changing calls need the token when the server has one.
+for its answer. User errors become 422 with a message naming the problem.
+Every request passes :class:`tissue_app.front.Guard` first (Host, Origin, and the
+token when the server has one: reads too; only ``/api/health`` is public).
+Expensive reads are bounded: one screenshot at a time, ``MESH_CONCURRENCY`` mesh
+exports at a time, 429 beyond.
 """
 
 from __future__ import annotations
 
-import hmac
-import ipaddress
 import tempfile
+import threading
 import time
 from pathlib import Path, PurePosixPath
 from typing import Annotated, Literal
-from urllib.parse import urlsplit
 
-from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Query, Request
-from fastapi.middleware.cors import CORSMiddleware
+from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request
 from fastapi.responses import JSONResponse, Response
 
 import tissue
 from tissue.errors import TissueError
 from tissue.scene import Scene, builtin_scene_names, resolve_scene
 from tissue_app.api import schemas as s
-from tissue_app.context import AppContext
+from tissue_app.context import AppContext, ScreenshotBusy
+from tissue_app.front import Guard, Policy, is_authenticated
 
 #: ``POST /api/step`` runs in slices of at most this much simulation-thread time, so frames,
 #: drags and other requests interleave with a long request (reliability issue 6).
@@ -33,6 +34,12 @@ STEP_SLICE_S = 0.01
 STEP_BUDGET_S = 60.0
 #: Scene / base-surface ``source`` values that name no file.
 NO_FILE_SOURCES = ("sample", "generated", "", "none")
+
+#: ``/api/health`` says "degraded" when the loop has not published a frame for this long.
+HEALTH_STALE_S = 2.0
+#: ``GET /api/mesh``: exports encoded at once (each ~0.7 s of CPU for a GLB); more get 429.
+MESH_CONCURRENCY = 2
+MESH_WAIT_S = 1.0
 
 MESH_MEDIA = {
     "glb": "model/gltf-binary",
@@ -49,22 +56,6 @@ async def _ctx(request: Request) -> AppContext:
 
 
 Ctx = Annotated[AppContext, Depends(_ctx)]
-
-
-def require_token(
-    request: Request,
-    authorization: Annotated[str | None, Header()] = None,
-    x_tissue_token: Annotated[str | None, Header()] = None,
-) -> None:
-    """State-changing calls: ``Authorization: Bearer <token>`` or ``X-Tissue-Token``."""
-    token = request.app.state.ctx.settings.token
-    if token is None:
-        return
-    given = x_tissue_token
-    if authorization and authorization.lower().startswith("bearer "):
-        given = authorization[7:].strip()
-    if not given or not hmac.compare_digest(given.encode(), token.encode()):
-        raise HTTPException(status_code=401, detail="missing or wrong token")
 
 
 def resolve_scene_request(ctx: AppContext, name: str) -> str:
@@ -157,14 +148,19 @@ def _step_slice(remaining: int):
 
 def build_router() -> APIRouter:
     r = APIRouter(prefix="/api")
-    write = [Depends(require_token)]
+    mesh_slots = threading.BoundedSemaphore(MESH_CONCURRENCY)
 
     @r.get("/health", response_model=s.Health)
-    async def health(ctx: Ctx):
+    async def health(ctx: Ctx, request: Request):
+        """Needs no token; the scene name only to an authenticated caller. "degraded" when
+        the simulation loop has not published a frame for ``HEALTH_STALE_S``."""
         # async: it only reads published numbers, so it answers on the event loop even when
         # every worker thread waits on the simulation (e.g. many long POST /api/step).
         st = ctx.session.stats()
-        return s.Health(status="ok", scene=ctx.session.simulation.scene.name,
+        age = st["frame_age_s"]
+        return s.Health(status="ok" if age <= HEALTH_STALE_S else "degraded",
+                        scene=ctx.session.simulation.scene.name if is_authenticated(request)
+                        else None, frame_age_s=age,
                         frame_ms_median=st["frame_ms_median"], fps=st["fps"],
                         version=tissue.__version__)
 
@@ -176,7 +172,7 @@ def build_router() -> APIRouter:
             out.append(s.SceneInfo(name=name, title=sc.title, description=sc.description))
         return out
 
-    @r.post("/scene", response_model=s.SceneLoaded, dependencies=write,
+    @r.post("/scene", response_model=s.SceneLoaded,
             responses={422: {"model": s.ErrorBody}, 403: {"model": s.ErrorBody}})
     def load_scene(body: s.SceneRequest, ctx: Ctx):
         spec = resolve_scene_request(ctx, body.name)
@@ -197,7 +193,7 @@ def build_router() -> APIRouter:
     def get_params(ctx: Ctx):
         return ctx.session.call(lambda sim: sim.params())
 
-    @r.patch("/params", response_model=s.Params, dependencies=write,
+    @r.patch("/params", response_model=s.Params,
              responses={422: {"model": s.ErrorBody}})
     def patch_params(body: s.Params, ctx: Ctx):
         patch = body.model_dump(exclude_none=True)
@@ -216,7 +212,7 @@ def build_router() -> APIRouter:
     def get_forces(ctx: Ctx):
         return {"forces": ctx.session.call(lambda sim: sim.loads())}
 
-    @r.post("/forces", response_model=s.Forces, dependencies=write,
+    @r.post("/forces", response_model=s.Forces,
             responses={422: {"model": s.ErrorBody}})
     def add_force(body: s.ForceRequest, ctx: Ctx):
         def apply(sim):
@@ -225,7 +221,7 @@ def build_router() -> APIRouter:
 
         return {"forces": ctx.session.call(apply)}
 
-    @r.delete("/forces", response_model=s.Forces, dependencies=write)
+    @r.delete("/forces", response_model=s.Forces)
     def clear_forces(ctx: Ctx):
         def apply(sim):
             sim.clear_loads()
@@ -233,7 +229,7 @@ def build_router() -> APIRouter:
 
         return {"forces": ctx.session.call(apply)}
 
-    @r.post("/step", response_model=s.StepResult, dependencies=write,
+    @r.post("/step", response_model=s.StepResult,
             responses={422: {"model": s.ErrorBody}})
     def step(body: s.StepRequest, ctx: Ctx):
         """Run ``steps`` physics steps now, in slices of ``STEP_SLICE_S`` simulation-thread
@@ -248,7 +244,7 @@ def build_router() -> APIRouter:
         return s.StepResult(steps=done, time=out["time"], residual=out["residual"],
                             wall_seconds=time.perf_counter() - t0)
 
-    @r.post("/reset", response_model=s.Playback, dependencies=write)
+    @r.post("/reset", response_model=s.Playback)
     def reset(ctx: Ctx):
         def apply(sim):
             sim.reset()
@@ -260,7 +256,7 @@ def build_router() -> APIRouter:
     def get_playback(ctx: Ctx):
         return ctx.session.call(lambda sim: sim.playback())
 
-    @r.post("/playback", response_model=s.Playback, dependencies=write,
+    @r.post("/playback", response_model=s.Playback,
             responses={422: {"model": s.ErrorBody}})
     def playback(body: s.PlaybackRequest, ctx: Ctx):
         def apply(sim):
@@ -269,24 +265,40 @@ def build_router() -> APIRouter:
 
         return ctx.session.call(apply)
 
-    @r.get("/mesh", responses={200: {"content": {m: {} for m in MESH_MEDIA.values()}}})
+    @r.get("/mesh", responses={200: {"content": {m: {} for m in MESH_MEDIA.values()}},
+                               429: {"model": s.ErrorBody}})
     def mesh(ctx: Ctx, format: Literal["glb", "obj", "ply", "stl"] = "glb"):
-        # Only the snapshot runs in the simulation thread (~1 ms); encoding the file (a GLB
-        # with its texture: ~0.7 s) runs here, so the viewer does not freeze meanwhile.
-        verts, faces, uv = ctx.session.call(
-            lambda sim: (sim.vertices(), sim.display.faces.copy(), sim.display.uv.copy()))
-        data = mesh_file_bytes(verts, faces, uv, format)
+        """At most ``MESH_CONCURRENCY`` exports at once; a request that finds no free slot
+        within ``MESH_WAIT_S`` gets 429."""
+        if not mesh_slots.acquire(timeout=MESH_WAIT_S):
+            raise HTTPException(status_code=429, detail="too many mesh exports at once; "
+                                "try again", headers={"Retry-After": "1"})
+        try:
+            # Only the snapshot runs in the simulation thread (~1 ms); encoding the file (a
+            # GLB with its texture: ~0.7 s) runs here, so the viewer does not freeze.
+            verts, faces, uv = ctx.session.call(
+                lambda sim: (sim.vertices(), sim.display.faces.copy(), sim.display.uv.copy()))
+            data = mesh_file_bytes(verts, faces, uv, format)
+        finally:
+            mesh_slots.release()
         return Response(content=data, media_type=MESH_MEDIA[format], headers={
             "Content-Disposition": f'attachment; filename="tissue.{format}"'})
 
     @r.get("/screenshot.png", responses={200: {"content": {"image/png": {}}},
+                                         429: {"model": s.ErrorBody},
                                          503: {"model": s.ErrorBody}})
-    def screenshot(ctx: Ctx, width: Annotated[int, Query(ge=64, le=4096)] = 1280,
-                   height: Annotated[int, Query(ge=64, le=4096)] = 800):
+    def screenshot(ctx: Ctx,
+                   width: Annotated[int, Query(ge=64, le=s.MAX_SCREENSHOT_SIDE)] = 1280,
+                   height: Annotated[int, Query(ge=64, le=s.MAX_SCREENSHOT_SIDE)] = 800):
+        """One render at a time (a second request waits briefly, then 429), in a headless
+        browser the server owns; each side 64..``MAX_SCREENSHOT_SIDE`` pixels."""
         if ctx.screenshot_png is None:
             raise HTTPException(status_code=503, detail="screenshots are not available")
         try:
             png = ctx.screenshot_png(width, height)
+        except ScreenshotBusy as exc:
+            raise HTTPException(status_code=429, detail=str(exc),
+                                headers={"Retry-After": "5"}) from None
         except TimeoutError as exc:
             raise HTTPException(status_code=503, detail=f"screenshot timed out: {exc}") from None
         return Response(content=png, media_type="image/png")
@@ -294,54 +306,18 @@ def build_router() -> APIRouter:
     return r
 
 
-def _origin_allowed(origin: str, request: Request, allowed: list[str], bind_host: str) -> bool:
-    """The viewer's origin, or the API's own (see :func:`same_origin`)."""
-    return origin in allowed or same_origin(origin, request.headers.get("host", ""), bind_host)
-
-
-def same_origin(origin: str, host_header: str, bind_host: str) -> bool:
-    """Whether a browser ``Origin`` is the server's own: the same host:port as the request's
-    ``Host``. On a loopback bind the Host must be a loopback name too, so a DNS-rebound
-    foreign name (``evil.example`` resolving to 127.0.0.1) does not count as our own."""
-    if urlsplit(origin).netloc != host_header:
-        return False
-    name = urlsplit(f"//{host_header}").hostname or ""
-    return _loopback(name) or not _loopback(bind_host)
-
-
-def _loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
 def create_api(ctx: AppContext) -> FastAPI:
     api = FastAPI(
         title="tissue REST API",
         version=tissue.__version__,
-        description="Control and read the running soft-tissue simulation. State-changing calls "
-        "need the server's token when it has one (`Authorization: Bearer <token>`).",
+        description="Control and read the running soft-tissue simulation. When the server has "
+        "a token every route except /api/health needs it (`Authorization: Bearer <token>`).",
     )
     api.state.ctx = ctx
-    origins = [ctx.settings.viewer_origin] if ctx.settings.viewer_origin else []
-    api.add_middleware(CORSMiddleware, allow_origins=origins, allow_methods=["GET", "POST",
-                       "PATCH", "DELETE"], allow_headers=["Authorization", "Content-Type",
-                       "X-Tissue-Token"], allow_credentials=False)
-
-    @api.middleware("http")
-    async def _no_cross_site_writes(request: Request, call_next):
-        # CORS only hides answers: a foreign page can still *send* a simple POST (e.g.
-        # /api/reset, no body) to 127.0.0.1. Browsers send Origin with every such request:
-        # refuse state changes from origins other than the viewer's and the API's own.
-        origin = request.headers.get("origin")
-        if request.method not in ("GET", "HEAD", "OPTIONS") and origin is not None and \
-                not _origin_allowed(origin, request, origins, ctx.settings.host):
-            return JSONResponse(status_code=403, content={
-                "detail": f"cross-origin {request.method} from {origin} refused"})
-        return await call_next(request)
+    st = ctx.settings
+    # Host / Origin / token checks for every request (one place: tissue_app.front.Guard).
+    api.add_middleware(Guard, policy=Policy(token=st.token, hosts=st.allowed_hosts,
+                                            port=st.port, wildcard=st.host in ("0.0.0.0", "::")))
 
     @api.exception_handler(TissueError)
     async def _user_error(_request: Request, exc: TissueError):

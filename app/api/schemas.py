@@ -15,6 +15,8 @@ from pydantic import BaseModel, ConfigDict, Field
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 BoundedForce = Annotated[float, Field(ge=-1e6, le=1e6, allow_inf_nan=False)]
 MAX_STEPS_PER_REQUEST = 100_000
+#: ``GET /api/screenshot.png``: width and height limit, pixels (software WebGL; one at a time).
+MAX_SCREENSHOT_SIDE = 2048
 
 
 class _Strict(BaseModel):
@@ -22,8 +24,10 @@ class _Strict(BaseModel):
 
 
 class Health(BaseModel):
-    status: Literal["ok"]
-    scene: str
+    status: Literal["ok", "degraded"] = Field(
+        description='"degraded" when the simulation loop has not published a frame for 2 s')
+    scene: str | None = Field(description="the scene's name; null without the token")
+    frame_age_s: float = Field(description="seconds since the loop published its last frame")
     frame_ms_median: float
     fps: float
     version: str
