@@ -1,6 +1,6 @@
 """One running scene: a :class:`tissue.simulation.Simulation` and the thread that steps it.
 
-Threads (DESIGN.md): viser runs GUI callbacks on a thread pool and FastAPI runs
+Threads (docs/design.md): viser runs GUI callbacks on a thread pool and FastAPI runs
 handlers on its own loop / pool. None of them touch the simulation. They post
 commands here; the simulation thread runs them between frames, in order, with
 "latest wins" for keyed commands (a drag update replaces the previous,

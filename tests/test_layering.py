@@ -1,4 +1,4 @@
-"""The library never pulls in the GUI / web stack (DESIGN.md, layers)."""
+"""The library never pulls in the GUI / web stack (docs/design.md, three wings)."""
 
 import ast
 import pathlib

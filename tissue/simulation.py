@@ -1,6 +1,6 @@
 """One scene end to end: data frames -> rest lattice -> physics -> display surface.
 
-Per display frame (DESIGN.md, "One frame, end to end"):
+Per display frame (docs/design.md, "One frame, end to end"):
 
 1. Playback time ``t`` advances by ``dt_wall * speed``; the data frame is
    ``D(t)``, linearly interpolated between the two recorded frames around
