@@ -1,5 +1,6 @@
-# tissue: the viewer (port 8080) and the REST API (port 8000), headless, in one container.
-# Build: docker build -t tissue .   Run: docker run -p 8080:8080 -p 8000:8000 -e TISSUE_TOKEN=... tissue
+# tissue: the viewer and the REST API on one port (8080), headless, in one container.
+# Build: docker build -t tissue .   Run: docker run -p 8080:8080 -e TISSUE_TOKEN=... tissue
+# then open http://HOST:8080/?token=... once in the browser (README "Exposure").
 # (These development machines have no Docker engine; the image is kept simple and is not built in CI.)
 FROM python:3.11-slim
 
@@ -23,6 +24,6 @@ RUN pip install -e .
 RUN useradd --create-home --uid 1000 tissue
 USER tissue
 
-EXPOSE 8080 8000
-# A non-loopback host needs a token: pass TISSUE_TOKEN at `docker run -e TISSUE_TOKEN=...`.
-CMD ["tissue", "serve", "--host", "0.0.0.0", "--headless", "--port", "8080", "--api-port", "8000"]
+EXPOSE 8080
+# Refuses to start without a token: every request (viewer page, websocket, REST) needs it.
+CMD ["sh", "-c", "if [ -z \"$TISSUE_TOKEN\" ]; then echo 'tissue: error: set TISSUE_TOKEN (docker run -e TISSUE_TOKEN=...): the container serves on 0.0.0.0' >&2; exit 2; fi; exec tissue serve --host 0.0.0.0 --headless --port 8080"]

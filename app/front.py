@@ -47,10 +47,12 @@ PUBLIC_PATHS = frozenset({"/api/health"})
 #: Header the front sends upstream; viser drops websocket connections without it.
 UPSTREAM_HEADER = "X-Tissue-Upstream"
 #: A viewer connection whose client takes longer than this to accept one message
-#: (it stopped reading: crashed, suspended, unplugged) is closed and its drag ended.
-SEND_STALL_S = 4.0
+#: (it stopped reading: crashed, suspended, unplugged; or it receives < ~25 kB/s) is
+#: closed and its drag ended. While the mesh streams this is what detects a dead client
+#: (once the socket buffers are full, a few seconds at 60 frames/s).
+SEND_STALL_S = 2.0
 #: uvicorn's websocket keepalive: a ping every ``PING_INTERVAL_S``, a pong due within
-#: ``PING_TIMEOUT_S`` (a client that stops answering is dropped within ~6 s).
+#: ``PING_TIMEOUT_S``: a silent client on an idle stream is dropped within ~6 s.
 PING_INTERVAL_S = 2.0
 PING_TIMEOUT_S = 4.0
 #: Largest client -> server websocket message (camera, GUI and drag messages are < 1 kB).
@@ -287,8 +289,10 @@ async def proxy_viewer_socket(ws, upstream_url: str, secret: str) -> None:
         for t in tasks:
             t.cancel()
         await asyncio.gather(*tasks, return_exceptions=True)
-        with contextlib.suppress(Exception):
-            await asyncio.wait_for(upstream.close(), 2.0)
+        # Abort, not a close handshake: the upstream may be paused (its reader stopped with
+        # the stalled client), so viser's close reply could never arrive. viser sees the
+        # connection drop at once and runs its disconnect hooks (the drag ends).
+        upstream.transport.abort()
         with contextlib.suppress(Exception):
             await asyncio.wait_for(ws.close(1001), 1.0)
 

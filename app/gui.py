@@ -7,12 +7,19 @@ frame listener notices the bumped ``params_version`` and sets the controls'
 values; programmatic assignments arrive with ``event.client is None`` and are
 not posted back.
 
+Validation: viser applies whatever value a websocket message carries (no slider
+bounds, no dropdown options). Each control's new value is checked against the
+control's own range / options (:func:`control_refusal`), then applied through the
+scene schema (``Simulation.update_params``, the path ``PATCH /api/params`` takes);
+a refused value is reported in Status and the control reverted for every viewer.
+
 Folders: Playback, Geometry, Physics, Interaction, Plots, Status.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import time
 from collections import deque
 from collections.abc import Callable
@@ -78,6 +85,22 @@ def _virtual_controls() -> list[ParamControl]:
     return out
 
 
+def control_refusal(c: ParamControl, value: Any) -> str | None:
+    """Why ``value`` is not one that control ``c`` itself offers (None when it is one):
+    a checkbox takes a bool, a dropdown one of its options, a slider / number a finite
+    number in [lo, hi]."""
+    if c.kind == "checkbox":
+        ok = isinstance(value, bool)
+    elif c.kind == "dropdown":
+        ok = isinstance(value, str) and value in c.options
+    else:
+        ok = isinstance(value, int | float) and not isinstance(value, bool) and \
+            math.isfinite(value) and c.lo <= value <= c.hi
+    return None if ok else f"{value!r} is outside the control's range " + (
+        f"({', '.join(c.options)})" if c.kind == "dropdown" else
+        "(true / false)" if c.kind == "checkbox" else f"[{c.lo:g}, {c.hi:g}]")
+
+
 def _get(d: dict, path: tuple[str, ...]) -> Any:
     for key in path:
         d = d[int(key)] if isinstance(d, list | tuple) else d[key]
@@ -137,16 +160,24 @@ class TissueGui:
         def _(event: viser.GuiEvent, c=c, h=h) -> None:
             if event.client is None:  # our own sync assignment
                 return
-            self._post_param(c.path, h.value)
+            self._post_param(c, h.value)
 
         return h
 
-    def _post_param(self, path: tuple[str, ...], value: Any) -> None:
+    def _post_param(self, c: ParamControl, value: Any) -> None:
+        """Apply one control's new value in the simulation thread, or refuse and revert it."""
+        path = c.path
+        problem = control_refusal(c, value)
+
         def apply(sim):
             try:
+                if problem is not None:
+                    raise ValueError(problem)
                 sim.update_params(_patch(path, value, sim.params()))
             except Exception as exc:  # noqa: BLE001 - shown in the GUI, state unchanged
                 sim.message = f"{'.'.join(path)} = {value!r} refused: {exc}"
+                log.warning("GUI value refused: %s", sim.message)
+                self._sync(sim.params(), only=path)
 
         self.session.post(apply, key=("param",) + path)
 
@@ -163,7 +194,10 @@ class TissueGui:
             def _(event: viser.GuiEvent) -> None:
                 if event.client is None:
                     return
-                k = int(self.frame_slider.value)
+                k = self.frame_slider.value
+                if not isinstance(k, int) or not 0 <= k < len(self.session.simulation.frames):
+                    log.warning("GUI frame %r refused", k)
+                    return
                 self.session.post(lambda s: s.set_playback(frame=k), key=("frame",))
 
             self._bind(ParamControl(("playback", "speed"), "speed (x real time)", "slider", 0.0, 4.0,
@@ -221,7 +255,8 @@ class TissueGui:
 
                 @view.on_update
                 def _(_event: viser.GuiEvent) -> None:
-                    self._on_view(view.value)
+                    if view.value in ("front", "top", "side"):
+                        self._on_view(view.value)
 
         with gui.add_folder("Plots", expand_by_default=False):
             empty = (np.zeros(1), np.zeros(1))
@@ -275,8 +310,11 @@ class TissueGui:
             f"server frame {st['frame_ms_median']:.2f} ms (median), {st['fps']:.0f} fps"
             f"{msg}")
 
-    def _sync(self, params: dict) -> None:
+    def _sync(self, params: dict, only: tuple[str, ...] | None = None) -> None:
+        """Set the controls (or just the one at path ``only``) to ``params``' values."""
         for path, h in self._handles.items():
+            if only is not None and path != only:
+                continue
             try:
                 value = _get(params, path)
                 if isinstance(h.value, bool):

@@ -102,10 +102,13 @@ def test_scene_from_data_dir(tmp_path):
         session.stop()
 
 
-def test_token_required_for_writes_only():
+def test_token_required_for_reads_and_writes():
     client, session = _client(token="s3cret")
     try:
-        assert client.get("/api/state").status_code == 200
+        assert client.get("/api/state").status_code == 401
+        assert client.get("/api/state", headers={"Authorization": "Bearer s3cret"}).status_code == 200
+        health = client.get("/api/health").json()  # public, but shows no scene data
+        assert health["status"] == "ok" and health["scene"] is None
         assert client.delete("/api/forces").status_code == 401
         assert client.delete("/api/forces", headers={"Authorization": "Bearer nope"}).status_code == 401
         assert client.delete("/api/forces", headers={"Authorization": "Bearer s3cret"}).status_code == 200

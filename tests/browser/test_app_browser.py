@@ -27,7 +27,7 @@ pytestmark = pytest.mark.browser
 
 @pytest.fixture(scope="module")
 def app_server():
-    srv = TissueServer("heart", port=free_port(), api_port=free_port()).start()
+    srv = TissueServer("heart", port=free_port()).start()
     srv.drag_log = []  # every drag phase viser delivered, for failure messages
 
     def logged(client_id, phase, hit, pointer):

@@ -46,7 +46,7 @@ def wait_for(pred, timeout: float = 10.0, every: float = 0.02) -> bool:
     return bool(pred())
 
 
-def make_api(token=None, data_dir=None, viewer_origin=None, scene="heart", host="127.0.0.1",
+def make_api(token=None, data_dir=None, scene="heart", host="127.0.0.1",
              screenshot=None):
     """(TestClient, session) for the REST API on a started session of ``scene``."""
     from fastapi.testclient import TestClient
@@ -59,8 +59,7 @@ def make_api(token=None, data_dir=None, viewer_origin=None, scene="heart", host=
     sim = build_simulation(scene)
     session = SimulationSession(sim, fps=60)
     session.start()
-    settings = Settings(host=host, token=token, data_dir=Path(data_dir) if data_dir else None,
-                        viewer_origin=viewer_origin)
+    settings = Settings(host=host, token=token, data_dir=Path(data_dir) if data_dir else None)
     ctx = AppContext(session=session, settings=settings, build_simulation=build_simulation,
                      screenshot_png=screenshot)
     return TestClient(create_api(ctx), raise_server_exceptions=False), session
@@ -78,7 +77,7 @@ def live_server():
     """An in-process TissueServer (viewer + REST API + simulation thread) on 127.0.0.1."""
     from tissue_app.server import TissueServer
 
-    srv = TissueServer("heart", "127.0.0.1", free_port(), free_port()).start()
+    srv = TissueServer("heart", "127.0.0.1", free_port()).start()
 
     def warm_up(sim):  # compile the physics kernels (numba) before any timing matters
         sim.begin_drag("warm-up", sim.state.x[120])
