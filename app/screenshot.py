@@ -126,7 +126,7 @@ def screenshot_scene(
     srv.session.call(hold)  # not started yet: runs inline, before the first frame
     srv.start()
     try:
-        render_screenshot(srv.viewer_url, out, width, height,
+        render_screenshot(srv.login_url(), out, width, height,
                           camera=srv.viewer.camera_pose(view), timeout=timeout)
     finally:
         srv.stop()

@@ -152,7 +152,8 @@ class TissueServer:
         from tissue_app.viewer import TissueViewer, create_server
 
         sim = self.prepare().simulation
-        secret = secrets.token_urlsafe(32)
+        # The front proves itself to viser with this (viser listens on loopback only).
+        self.upstream_secret = secret = secrets.token_urlsafe(32)
         self.viser = create_server("127.0.0.1", 0)  # loopback, a free port: the front's upstream
         guard_upstream(self.viser, secret)
         info = sim.frame_info()
@@ -255,6 +256,11 @@ class TissueServer:
                 self.viewer.hide_lines(fam)
 
     # ------------------------------------------------------------------ rendering
+    def login_url(self) -> str:
+        """The viewer URL a browser opens first: with ``?token=`` when the server has one
+        (the front sets its cookie and redirects to the plain URL)."""
+        return self.viewer_url + (f"?token={quote(self.token, safe='')}" if self.token else "")
+
     def screenshot_png(self, width: int, height: int) -> bytes:
         """A real render in a headless Chromium this method starts and owns (never a
         viewer's browser), through the front (with the token when set). One at a time:
@@ -264,8 +270,7 @@ class TissueServer:
         if not self._screenshot_lock.acquire(timeout=SCREENSHOT_WAIT_S):
             raise ScreenshotBusy("another screenshot is being rendered; try again")
         try:
-            url = self.viewer_url + (f"?token={quote(self.token, safe='')}" if self.token else "")
-            return render_screenshot(url, None, width, height,
+            return render_screenshot(self.login_url(), None, width, height,
                                      camera=self.viewer.camera_pose("front"))
         finally:
             self._screenshot_lock.release()

@@ -25,7 +25,7 @@ def main() -> None:
     ap.add_argument("--scene", default="heart-fine")
     ap.add_argument("--seconds", type=float, default=15.0)
     args = ap.parse_args()
-    srv = TissueServer(args.scene, port=8190, api=False).start()
+    srv = TissueServer(args.scene, port=8190).start()
     try:
         def grab(sim) -> None:
             k = (sim.shape[0] // 2) * sim.shape[1] + sim.shape[1] // 2
@@ -33,7 +33,7 @@ def main() -> None:
             sim.begin_drag("measure", p, target=p + np.array([0.0, 0.0, 1.5]))
 
         srv.session.call(grab)
-        with headless_page(srv.viewer_url, 800, 600) as page:
+        with headless_page(srv.login_url(), 800, 600) as page:
             wait_for_scene_ready(page, 60)
             time.sleep(2.0)
             srv.session._frame_times.clear()  # measure only the window below

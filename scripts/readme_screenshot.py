@@ -32,7 +32,7 @@ def main(out: str = "docs/screenshot.png") -> None:
 
         srv.session.call(pull)
         time.sleep(2.0)
-        render_screenshot(srv.viewer_url, out, 1280, 760, mode="page", show_gui=True,
+        render_screenshot(srv.login_url(), out, 1280, 760, mode="page", show_gui=True,
                           camera=camera, settle=1.5)
     finally:
         srv.stop()

@@ -24,10 +24,15 @@ from .conftest import SMALL_H, SMALL_W, free_port, open_page
 
 pytestmark = pytest.mark.browser
 
+#: The server runs with a token, as an exposed one must: the first page opens
+#: ``/?token=...`` (the front sets its cookie and redirects), later pages of the same
+#: browser context need only the cookie; REST calls send the bearer header.
+TOKEN = "browser-test-token"
+
 
 @pytest.fixture(scope="module")
 def app_server():
-    srv = TissueServer("heart", port=free_port()).start()
+    srv = TissueServer("heart", port=free_port(), token=TOKEN).start()
     srv.drag_log = []  # every drag phase viser delivered, for failure messages
 
     def logged(client_id, phase, hit, pointer):
@@ -43,7 +48,8 @@ def app_server():
 
 @pytest.fixture(scope="module")
 def api(app_server):
-    with httpx.Client(base_url=app_server.api_url, timeout=30) as client:
+    with httpx.Client(base_url=app_server.api_url, timeout=30,
+                      headers={"Authorization": f"Bearer {TOKEN}"}) as client:
         yield client
 
 
@@ -59,7 +65,8 @@ def context():
 
 @pytest.fixture(scope="module")
 def page(context, app_server):
-    rec = open_page(context, app_server.viewer_url, size=(APP_W, APP_H))
+    rec = open_page(context, f"{app_server.viewer_url}?token={TOKEN}", size=(APP_W, APP_H))
+    assert "token" not in rec.page.url, "the login redirect must drop the token from the URL"
     hide_overlays(rec.page)
     try:
         yield rec.page

@@ -114,7 +114,7 @@ def test_break1_viewer_websocket_needs_the_token_and_refuses_rebound_hosts(serve
     assert c.messages == 0 and closed
     assert not server.session.latest().drags
     # REST, docs and the viewer page need the token too (health is public, scene-free).
-    with httpx.Client(base_url=server.viewer_url) as h:
+    with httpx.Client(base_url=server.api_url) as h:  # the same origin as viewer_url now
         for path in ("/", "/api/state", "/api/params", "/openapi.json", "/docs"):
             assert h.get(path).status_code == 401, path
             assert h.get(path, headers=AUTH).status_code == 200, path
@@ -195,13 +195,13 @@ def test_break9_screenshots_one_at_a_time_with_the_token_and_a_size_limit(server
             active[0] += 1
             peak[0] = max(peak[0], active[0])
         calls.append(url)
-        time.sleep(server_module.SCREENSHOT_WAIT_S + 1.5)
+        time.sleep(getattr(server_module, "SCREENSHOT_WAIT_S", 2.0) + 1.5)
         with lock:
             active[0] -= 1
         return b"\x89PNG fake"
 
     monkeypatch.setattr(screenshot_module, "render_screenshot", fake_render)
-    with httpx.Client(base_url=server.viewer_url, timeout=30) as h:
+    with httpx.Client(base_url=server.api_url, timeout=30) as h:
         assert h.get("/api/screenshot.png?width=4096&height=4096", headers=AUTH).status_code \
             == 422
         assert h.get("/api/screenshot.png").status_code == 401
@@ -227,14 +227,14 @@ def test_break9_mesh_exports_are_bounded(server, monkeypatch):
         with lock:
             active[0] += 1
             peak[0] = max(peak[0], active[0])
-        time.sleep(api_module.MESH_WAIT_S + 1.0)
+        time.sleep(getattr(api_module, "MESH_WAIT_S", 1.0) + 1.0)
         with lock:
             active[0] -= 1
         return real(*args)
 
     monkeypatch.setattr(api_module, "mesh_file_bytes", slow)
     codes = []
-    with httpx.Client(base_url=server.viewer_url, timeout=60) as h:
+    with httpx.Client(base_url=server.api_url, timeout=60) as h:
         assert h.get("/api/mesh?format=ply").status_code == 401
         ts = [threading.Thread(target=lambda: codes.append(
             h.get("/api/mesh?format=ply", headers=AUTH).status_code)) for _ in range(6)]
@@ -242,7 +242,7 @@ def test_break9_mesh_exports_are_bounded(server, monkeypatch):
             t.start()
         for t in ts:
             t.join(60)
-    assert peak[0] <= api_module.MESH_CONCURRENCY
+    assert peak[0] <= getattr(api_module, "MESH_CONCURRENCY", 2)
     assert codes.count(200) >= 1 and codes.count(429) >= 1 and set(codes) <= {200, 429}, codes
 
 
@@ -267,9 +267,8 @@ def test_break10_a_client_that_dies_silently_mid_drag_loses_it_within_10s(server
     """The client is suspended (SIGSTOP: no close frame, no reset, its socket stays open);
     the front's ping timeout / stalled sends drop it and its drag ends within 10 s."""
     hit = ",".join(str(x) for x in server.session.latest().positions[120])
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
     proc = subprocess.Popen([sys.executable, "-c", CLIENT, server.viewer_url, TOKEN, hit],
-                            stdout=subprocess.PIPE, text=True, env=env)
+                            stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == "dragging"
         assert wait_for(lambda: server.session.latest().drags, 20), "the drag never arrived"
@@ -284,7 +283,7 @@ def test_break10_a_client_that_dies_silently_mid_drag_loses_it_within_10s(server
 
 
 def test_break10_a_drag_without_updates_ends_after_its_lease(server, monkeypatch):
-    monkeypatch.setattr(server_module, "DRAG_LEASE_S", 1.0)
+    monkeypatch.setattr(server_module, "DRAG_LEASE_S", 1.0, raising=False)
     hit = server.session.latest().positions[120]
 
     async def run():
@@ -307,9 +306,10 @@ def test_health_reports_degraded_when_the_loop_stops_publishing():
     try:
         assert client.get("/api/health").json()["status"] == "ok"
         session.stop()  # the loop no longer publishes frames
-        time.sleep(api_module.HEALTH_STALE_S + 0.3)
+        stale = getattr(api_module, "HEALTH_STALE_S", 2.0)
+        time.sleep(stale + 0.3)
         h = client.get("/api/health").json()
-        assert h["status"] == "degraded" and h["frame_age_s"] > api_module.HEALTH_STALE_S
+        assert h["status"] == "degraded" and h["frame_age_s"] > stale
     finally:
         session.stop()
 

@@ -1,8 +1,9 @@
 """Issue 6.4: network defaults. The real ``tissue serve`` binds 127.0.0.1 unless told
 otherwise; ``--host 0.0.0.0`` prints a warning and needs a token (flag or
-``$TISSUE_TOKEN``) for every state-changing REST call; viser's share button is off;
-CORS is restrictive and cross-site writes (a foreign page's "simple" POST, a DNS-rebound
-host name) are refused. Every connection goes to 127.0.0.1.
+``$TISSUE_TOKEN``) for every request; viser's share button is off; the viewer and the
+API share one origin and foreign origins (a foreign page's "simple" POST, a DNS-rebound
+host name) are refused. Every connection goes to 127.0.0.1. (Issue 11's exposure breaks:
+tests/reliability/test_exposure.py.)
 """
 
 from __future__ import annotations
@@ -65,21 +66,21 @@ def test_viser_share_button_is_off(default_server):
     assert t["show_share_button"] is False
 
 
-def test_cors_preflight_from_a_foreign_origin_gets_no_allow_origin(default_server):
+def test_a_foreign_origin_gets_no_answer_and_no_allow_origin(default_server):
     api = default_server.api_url.rstrip("/")
     r = httpx.options(f"{api}/api/reset", headers={
         "Origin": EVIL, "Access-Control-Request-Method": "POST"})
-    assert "access-control-allow-origin" not in r.headers, dict(r.headers)
-    r = httpx.get(f"{api}/api/health", headers={"Origin": EVIL})
-    assert r.status_code == 200 and "access-control-allow-origin" not in r.headers
+    assert r.status_code == 403 and "access-control-allow-origin" not in r.headers
+    r = httpx.get(f"{api}/api/state", headers={"Origin": EVIL})
+    assert r.status_code == 403 and "positions" not in r.text
 
 
-def test_cors_allows_the_viewer_origin(default_server):
+def test_viewer_and_api_share_one_origin(default_server):
+    assert default_server.viewer_url == default_server.api_url
     api = default_server.api_url.rstrip("/")
-    viewer = default_server.viewer_url.rstrip("/")
-    r = httpx.options(f"{api}/api/reset", headers={
-        "Origin": viewer, "Access-Control-Request-Method": "POST"})
-    assert r.headers.get("access-control-allow-origin") == viewer
+    assert httpx.get(f"{api}/api/health", headers={"Origin": api}).status_code == 200
+    page = httpx.get(f"{api}/", headers={"Origin": api})
+    assert page.status_code == 200 and "<html" in page.text.lower()
 
 
 def test_cross_site_simple_post_is_refused(default_server):
@@ -96,48 +97,41 @@ def test_cross_site_simple_post_is_refused(default_server):
         port = _port(api)
         r = c.post("/api/reset", headers={"Origin": f"http://evil.example:{port}",
                                           "Host": f"evil.example:{port}"})
-        assert r.status_code == 403
+        assert r.status_code == 400
         assert c.get("/api/forces").json()["forces"] == [{"particle": 100,
                                                           "force": [0.0, 0.0, 1.0]}]
-        # Same-origin pages (the API's own /docs) and the viewer's origin may write.
+        # Same-origin pages (the viewer, the API's own /docs) may write.
         assert c.post("/api/reset", headers={"Origin": api}).status_code == 200
-        viewer = default_server.viewer_url.rstrip("/")
-        assert c.delete("/api/forces", headers={"Origin": viewer}).status_code == 200
+        assert c.delete("/api/forces", headers={"Origin": api}).status_code == 200
         assert c.get("/api/forces").json()["forces"] == []
 
 
-def test_viewer_websocket_from_a_foreign_origin_is_dropped_and_cannot_drag(default_server):
-    """viser itself accepts any Origin; the server drops such clients on registration."""
+def test_viewer_websocket_from_a_foreign_origin_is_refused_and_cannot_drag(default_server):
+    """Refused at the handshake (the front), so it never reaches viser."""
     api = default_server.api_url.rstrip("/")
 
     async def attempt(origin):
         c = ViewerClient(default_server.viewer_url)
-        await c.connect(origin=origin, timeout=10)
-        st = httpx.get(f"{api}/api/state").json()
-        hit = st["positions"][120]
-        refused = False
-        for _ in range(15):  # drag as hard as it can right after its camera message
-            try:
-                await c.drag("start", hit, [hit[0], hit[1], hit[2] + 3.0])
-            except websockets.ConnectionClosed:
-                refused = True
-                break
+        try:
+            await c.connect(origin=origin, timeout=10)
+        except websockets.InvalidStatus as exc:
+            return exc.response.status_code, 0.0
+        hit = httpx.get(f"{api}/api/state").json()["positions"][120]
+        for _ in range(15):
+            await c.drag("start", hit, [hit[0], hit[1], hit[2] + 3.0])
             await asyncio.sleep(0.02)
         await asyncio.sleep(0.5)
         st = httpx.get(f"{api}/api/state").json()
         dev = max(abs(a - b) for p, r in zip(st["positions"], st["rest_positions"], strict=True)
                   for a, b in zip(p, r, strict=True))
-        closed = refused or c.closed_by_server
-        if not closed:
-            await c.drag("end", hit, hit)
+        await c.drag("end", hit, hit)
         await c.close()
-        return closed, dev
+        return None, dev
 
-    closed, dev = asyncio.run(attempt(EVIL))
-    assert closed, "the foreign-origin viewer connection must be closed"
-    assert dev == 0.0, "its drag reached the simulation"
-    closed, dev = asyncio.run(attempt(default_server.viewer_url.rstrip("/")))
-    assert not closed and dev > 0.05, "the viewer's own origin works (and drags)"
+    status, dev = asyncio.run(attempt(EVIL))
+    assert status == 403 and dev == 0.0
+    status, dev = asyncio.run(attempt(api))
+    assert status is None and dev > 0.05, "the viewer's own origin works (and drags)"
     httpx.post(f"{api}/api/reset")
 
 
@@ -158,7 +152,7 @@ def test_exposed_host_token_from_flag_or_environment(monkeypatch):
     assert TissueServer(host="0.0.0.0").token == "env-token"
 
 
-def test_exposed_host_requires_the_token_for_every_write():
+def test_exposed_host_requires_the_token_for_every_request():
     token = secrets.token_urlsafe(16)
     env = {**os.environ, "TISSUE_TOKEN": token}
     srv = ServerProcess("heart", host="0.0.0.0", env=env)  # token from the environment
@@ -167,6 +161,7 @@ def test_exposed_host_requires_the_token_for_every_write():
         assert "WARNING" in srv.log() and "0.0.0.0" in srv.log()
         assert any(ip == "0.0.0.0" for ip, _ in _listening(srv.pid))
         api = f"http://127.0.0.1:{_port(srv.api_url)}"
+        assert srv.api_url == srv.viewer_url and "?token=<TOKEN>" in "\n".join(srv.stdout_lines)
         writes = [("POST", "/api/reset", None), ("DELETE", "/api/forces", None),
                   ("POST", "/api/forces", {"particle": 1, "force": [0, 0, 1]}),
                   ("POST", "/api/step", {"steps": 1}),
@@ -174,15 +169,18 @@ def test_exposed_host_requires_the_token_for_every_write():
                   ("PATCH", "/api/params", {"physics": {"mass": 0.02}}),
                   ("POST", "/api/scene", {"name": "heart"})]
         with httpx.Client(base_url=api, timeout=30) as c:
-            assert c.get("/api/health").status_code == 200  # reads need no token
-            assert c.get("/api/state").status_code == 200
+            assert c.get("/api/health").status_code == 200  # health needs no token
+            assert c.get("/api/health").json()["scene"] is None  # ... and shows no scene
+            for path in ("/api/state", "/api/params", "/", "/docs", "/openapi.json"):
+                assert c.get(path).status_code == 401, path  # reads need it too
             for method, path, body in writes:
                 for headers in ({}, {"Authorization": "Bearer wrong"},
                                 {"X-Tissue-Token": token[:-1]}, {"Authorization": token}):
                     r = c.request(method, path, json=body, headers=headers)
                     assert r.status_code == 401, (method, path, headers, r.status_code)
                     assert token not in r.text
-            assert c.get("/api/params").json()["physics"]["mass"] == 0.01
+            assert c.get("/api/params", headers={"Authorization": f"Bearer {token}"}
+                         ).json()["physics"]["mass"] == 0.01
             for i, (method, path, body) in enumerate(writes):
                 headers = ({"Authorization": f"Bearer {token}"} if i % 2 else
                            {"X-Tissue-Token": token})
