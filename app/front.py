@@ -47,10 +47,10 @@ PUBLIC_PATHS = frozenset({"/api/health"})
 #: Header the front sends upstream; viser drops websocket connections without it.
 UPSTREAM_HEADER = "X-Tissue-Upstream"
 #: A viewer connection whose client takes longer than this to accept one message
-#: (it stopped reading: crashed, suspended, unplugged; or it receives < ~25 kB/s) is
+#: (it stopped reading: crashed, suspended, unplugged; or it takes < ~17 kB/s) is
 #: closed and its drag ended. While the mesh streams this is what detects a dead client
 #: (once the socket buffers are full, a few seconds at 60 frames/s).
-SEND_STALL_S = 2.0
+SEND_STALL_S = 3.0
 #: uvicorn's websocket keepalive: a ping every ``PING_INTERVAL_S``, a pong due within
 #: ``PING_TIMEOUT_S``: a silent client on an idle stream is dropped within ~6 s.
 PING_INTERVAL_S = 2.0
