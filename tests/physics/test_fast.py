@@ -331,7 +331,8 @@ def test_both_layouts_equal_reference(law, fixed, lattice):
     ref = make_integrator("verlet", model, backend="numpy")
     a, b = state.copy(), state.copy()
     ref.step(state, a, control, 2e-3)
-    assert kern.step("verlet", state, b, control, 2e-3) == 2
+    res = kern.step("verlet", state, b, control, 2e-3)
+    assert res.status == fast.StepResult.OK and res.evaluations == 2
     assert rel(b.x, a.x) < 1e-12 and rel(b.v, a.v) < 1e-12
     assert np.array_equal(a.extending, b.extending) and rel(a.relax_scale, b.relax_scale) < 1e-12
 
@@ -374,7 +375,8 @@ def test_state_at_rest_and_other_memory_layouts():
     assert not odd.x.flags.c_contiguous and not odd.v.flags.c_contiguous
     kern = fast.FastKernel(model)
     assert rel(kern.forces(odd), compute_forces(model, state)) < 1e-12
-    assert kern.step("symplectic", odd, odd.copy(), None, 1e-3) == 0  # not handled: the caller's reference
+    res = kern.step("symplectic", odd, odd.copy(), None, 1e-3)
+    assert res.status == fast.StepResult.FALLBACK  # not handled: the caller's reference
     a, b = state.copy(), state.copy()
     make_integrator("symplectic", model, backend="numpy").step(state, a, None, 1e-3)
     make_integrator("symplectic", model, backend="numba").step(odd, b, None, 1e-3)
@@ -389,3 +391,65 @@ def test_interrupted_call_leaves_no_partial_forces():
     with pytest.raises(ParameterError, match="control.forces"):
         kern.forces(state, Control(forces=np.zeros((3, 3))))
     assert rel(kern.forces(state), compute_forces(model, state)) < 1e-12
+
+
+# ------------------------------------------------- the seam: status from the kernel, handled by the integrator
+
+
+def _diverging(seed=19):
+    model = random_model("linear", seed, damping=False)
+    state = random_state(model, seed + 1)
+    state.x[model.free_index[3]] = np.inf
+    return model, state
+
+
+@pytest.mark.parametrize("scheme", ["explicit", "symplectic", "verlet"])
+def test_one_divergence_message_for_both_backends(scheme):
+    model, state = _diverging()
+    msgs = {}
+    for backend in ("numpy", "numba"):
+        integ = make_integrator(scheme, model, backend=backend)
+        with pytest.raises(SimulationDiverged) as err, np.errstate(invalid="ignore", over="ignore"):
+            integ.step(state, state.copy(), None, 1e-3)
+        msgs[backend] = str(err.value)
+    assert msgs["numba"] == msgs["numpy"]
+    assert "non-finite values (first particle " in msgs["numba"]
+
+
+def test_kernel_reports_status_and_leaves_time_to_the_caller():
+    model, state = _diverging()
+    kern = fast.FastKernel(model)
+    out = state.copy()
+    with np.errstate(invalid="ignore", over="ignore"):
+        res = kern.step("symplectic", state, out, None, 1e-3)
+    assert res.status == fast.StepResult.NONFINITE
+    bad = np.nonzero(~(np.isfinite(out.x).all(1) & np.isfinite(out.v).all(1)))[0]
+    assert model.free_index[3] in bad  # (the inf spreads to its spring neighbours)
+    assert res.first_bad == bad[0] and res.bad_count == len(bad) and res.evaluations == 1
+    res = kern.step("implicit", state, out, None, 1e-3)  # implicit has its own entry point
+    assert res.status == fast.StepResult.FALLBACK and "implicit" in res.reason
+    good = random_state(model, 20)
+    out = good.copy()
+    out.t = 7.0
+    res = kern.implicit_step(good, out, None, 1e-3, cg_rtol=1e-10, cg_maxiter=None)
+    assert res.status == fast.StepResult.OK and res.iterations > 0 and res.evaluations == 1
+    assert out.t == 7.0 and np.isfinite(out.x).all()
+
+
+def test_cg_failure_falls_back_like_the_reference():
+    """cg_maxiter=1 cannot converge: the kernel says FALLBACK and the integrator runs the
+    reference (whose own CG fails too and solves directly): the reference's state."""
+    model = random_model("dynamic", 41)
+    state = random_state(model, 42)
+    control = full_control(model, state)
+    kern = fast.FastKernel(model)
+    res = kern.implicit_step(state, state.copy(), control, 5e-3, cg_rtol=1e-13, cg_maxiter=1)
+    assert res.status == fast.StepResult.FALLBACK and "CG" in res.reason
+    opts = {"cg_rtol": 1e-13, "cg_maxiter": 1}
+    a, b = state.copy(), state.copy()
+    make_integrator("implicit", model, backend="numpy", **opts).step(state, a, control, 5e-3)
+    got = make_integrator("implicit", model, backend="numba", **opts)
+    got.step(state, b, control, 5e-3)
+    assert got.backend == "numba"
+    assert rel(b.x, a.x) < 1e-12 and rel(b.v, a.v) < 1e-12 and b.t == a.t
+    assert np.array_equal(a.extending, b.extending)

@@ -55,6 +55,7 @@ class Integrator:
     order = 1
     #: "numpy" (reference) or "numba" (tissue.physics.fast); set by set_backend / make_integrator
     backend = "numpy"
+    #: the compiled kernel (tissue.physics.fast.FastKernel) or None (NumPy reference)
     _fast = None
 
     def __init__(self, model):
@@ -67,45 +68,47 @@ class Integrator:
         if not (dt > 0 and np.isfinite(dt)):
             raise ParameterError(f"dt: expected a finite time step > 0, got {dt!r}")
         t0 = state_in.t
-        if self._fast is not None and self._fast_handles():  # compiled backend (issue 5)
-            evals = self._fast.step(self, state_in, state_out, control, float(dt))
-            if evals:
-                self.force_evaluations += evals
-                return state_out
+        dt = float(dt)
+        if self._fast is not None:  # compiled backend (tissue.physics.fast)
+            res = self._kernel_step(state_in, state_out, control, dt)  # a fast.StepResult or None
+            if res is not None:
+                self.force_evaluations += res.evaluations
+                if res.status == res.NONFINITE:
+                    raise self._diverged(t0, dt, res.first_bad, res.bad_count)
+                if res.status == res.OK:
+                    state_out.t = t0 + dt
+                    return state_out
+            # None or FALLBACK (res.reason says why): the NumPy reference below does this step
         if state_out is not state_in:  # the direction update compares with the input's flags
             np.copyto(state_out.extending, state_in.extending)
             np.copyto(state_out.relax_scale, state_in.relax_scale)
         with np.errstate(over="ignore", invalid="ignore"):  # non-finite -> SimulationDiverged
-            self._advance(state_in, state_out, control, float(dt))
+            self._advance(state_in, state_out, control, dt)
         self._finish(state_out, t0, dt)
         return state_out
 
     def forces(self, state: State, control=None) -> np.ndarray:
         """Total force (N, 3) float64 on ``state`` with this integrator's backend (the
         compiled kernel when attached, else the NumPy reference; equal to 1e-12)."""
-        if self._fast is not None and self._fast_handles():
+        if self._fast is not None:
             return self._fast.forces(state, control)
         return compute_forces(self.model, state, control)
 
-    def _fast_handles(self) -> bool:
-        """Whether the compiled kernel implements this model's features.
-
-        The continuous virtual-spring switch (``VirtualParams.continuous``, the
-        per-particle ``State.relax_scale``) needs ``supports_relax_scale = True``
-        on the kernel; until then such models run on the NumPy reference.
-        """
-        vp = self.model.virtual
-        if vp is not None and vp.continuous:
-            return bool(getattr(self._fast, "supports_relax_scale", False))
-        return True
-
     def set_backend(self, backend: str = "auto") -> Integrator:
         """``"numpy"`` (reference), ``"numba"`` (compiled, tissue.physics.fast) or ``"auto"``
-        (numba when importable and the laws are built-in, else numpy). Returns self."""
+        (numba when importable and the laws are built-in, else numpy). Returns self.
+
+        Imported here, not at the top: ``import tissue`` stays free of numba's import time;
+        the dependency is one way (integrators -> fast, never back)."""
         from tissue.physics import fast
 
-        self.backend, self._fast = fast.attach(self, backend)
+        self.backend, self._fast = fast.select_kernel(self.model, backend)
         return self
+
+    def _kernel_step(self, s, out, control, dt):
+        """This scheme's step on the compiled kernel: a ``fast.StepResult``, or None when
+        this integrator's settings need the NumPy reference (explicit schemes: the fused step)."""
+        return self._fast.step(self.name, s, out, control, dt)
 
     def _advance(self, s, out, control, dt):  # pragma: no cover - abstract
         raise NotImplementedError
@@ -120,16 +123,20 @@ class Integrator:
         model.apply_fixed(out)
         if not out.is_finite():
             bad = np.nonzero(~(np.isfinite(out.x).all(1) & np.isfinite(out.v).all(1)))[0]
-            raise SimulationDiverged(
-                f"{self.name} step at t={t0:.6g} with dt={dt:.6g} produced non-finite values "
-                f"(first particle {int(bad[0])}, {len(bad)} in all): reduce dt (see "
-                "tissue.physics.stability.critical_dt), add damping or lower the stiffness; "
-                "the input state is the last good one",
-                t=t0,
-                dt=dt,
-            )
+            raise self._diverged(t0, dt, int(bad[0]), len(bad))
         update_directions(model, out)
         out.t = t0 + dt
+
+    def _diverged(self, t0: float, dt: float, first: int, count: int) -> SimulationDiverged:
+        """The one divergence error of every integrator and backend (the input state is intact)."""
+        return SimulationDiverged(
+            f"{self.name} step at t={t0:.6g} with dt={dt:.6g} produced non-finite values "
+            f"(first particle {first}, {count} in all): reduce dt (see "
+            "tissue.physics.stability.critical_dt), add damping or lower the stiffness; "
+            "the input state is the last good one",
+            t=t0,
+            dt=dt,
+        )
 
 
 class ArticleExplicit(Integrator):
@@ -209,6 +216,14 @@ class ImplicitEuler(Integrator):
         fixed = np.nonzero(model.fixed)[0]
         self._cdofs = (3 * fixed[:, None] + np.arange(3)).ravel()
         self._mass3 = np.repeat(model.mass, 3)
+
+    def _kernel_step(self, s, out, control, dt):
+        if self.solver != "cg":
+            return None  # the direct sparse solve: the NumPy reference
+        res = self._fast.implicit_step(s, out, control, dt, cg_rtol=self.cg_rtol,
+                                       cg_maxiter=self.cg_maxiter, definite=self.definite)  # fmt: skip
+        self.last_iterations = res.iterations
+        return res
 
     def _advance(self, s, out, control, dt):
         model = self.model

@@ -1,0 +1,44 @@
+"""numba, optional: the one place that imports it (``NUMBA_AVAILABLE``, ``njit``, ``prange``).
+
+Without numba (``import numba`` fails) ``njit`` returns the plain Python function and
+``prange`` is ``range``, so the kernel modules still import; nothing runs them then
+(:func:`tissue.physics.fast.resolve_backend` turns ``"auto"`` into ``"numpy"`` with one
+warning and refuses an explicit ``"numba"``).
+
+Every kernel is compiled with :data:`JIT` (``cache=True``: the machine code is stored
+in ``__pycache__`` next to each module and reloaded by later processes). numba checks a
+cached kernel against the timestamp of ITS OWN file only: after editing a scalar helper
+another module inlines (``springs._unit`` / ``_law``, ``particles._direction_update``),
+touch or clear the caller's cache (``find tissue -name '*.nbi' -delete``).
+"""
+
+from __future__ import annotations
+
+try:
+    import numba
+    from numba import njit, prange
+
+    NUMBA_AVAILABLE = True
+except ImportError:  # exercised by tests/physics/test_fast_optional.py (numba blocked)
+    numba = None
+    NUMBA_AVAILABLE = False
+
+    def njit(*args, **kwargs):  # type: ignore[no-redef]
+        """Stand-in for numba.njit: the function itself (never called without numba)."""
+        if args and callable(args[0]):
+            return args[0]
+        return lambda f: f
+
+    prange = range
+
+__all__ = ["JIT", "NUMBA_AVAILABLE", "njit", "num_threads", "prange"]
+
+#: numba options of every kernel: cached, no fast-math (IEEE results, comparable to the
+#: reference), NumPy's error model (x / 0 gives inf / NaN like the reference instead of a
+#: ZeroDivisionError check: no branch per division, so loops can vectorize)
+JIT = {"cache": True, "fastmath": False, "error_model": "numpy"}
+
+
+def num_threads() -> int:
+    """numba's thread count (1 without numba)."""
+    return numba.get_num_threads() if NUMBA_AVAILABLE else 1

@@ -1,0 +1,208 @@
+"""Spring pass of the compiled backend: the spring forces scattered into a (3, N) accumulator.
+
+Spring force on end a of spring s = (a, b) (the reference: tissue.physics.forces):
+``g e`` with ``g = f(l - rest; k, h) + c (v_b - v_a).e``, ``e = (x_b - x_a) / l``, l = |x_b - x_a|
+(force units; lengths, velocities as in the model); end b gets ``-g e``. f is the law:
+0 linear ``k dl``, 1 dynamic ``(k + h |dl|) dl``, 2 exponential ``sign(dl) k expm1(h |dl|) / h``.
+
+Two layouts (chosen per family by :meth:`FastKernel.layout <tissue.physics.fast.kernel.FastKernel.layout>`):
+
+* lattice (stencil): the springs of one lattice offset (di, dj) form a block whose row i
+  joins two contiguous particle ranges, so no index arrays are read
+  (:func:`_lattice_rows`, linear and dynamic laws);
+* index pairs: one pass over the flat SpringSet (uint32 pairs), each spring once
+  (:func:`_springs_range`, every law).
+
+Both have a serial and a ``prange`` variant (privatised scatter: thread 0 into ``out``,
+thread t > 0 into ``buf[t - 1]``; the particle pass adds and re-zeroes ``buf``).
+The scalar helpers :func:`_law`, :func:`_law_derivative`, :func:`_unit` are shared with
+the implicit pass.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from tissue.physics.fast._numba import JIT, njit, prange
+
+#: lengths at or below this have no direction (coincident ends: no force)
+TINY = 1e-300
+
+
+@njit(**JIT)
+def _law(code, dl, k, h):
+    """Scalar law force f(dl; k, h): 0 linear, 1 dynamic, 2 exponential (see laws.py)."""
+    if code == 0:
+        return k * dl
+    if code == 1:
+        return (k + h * abs(dl)) * dl
+    a = abs(dl)
+    val = a if h == 0.0 else math.expm1(h * a) / h
+    sgn = 1.0 if dl > 0.0 else (-1.0 if dl < 0.0 else 0.0)
+    return sgn * k * val
+
+
+@njit(**JIT)
+def _law_derivative(code, dl, k, h):
+    """df/ddl of :func:`_law`."""
+    if code == 0:
+        return k
+    if code == 1:
+        return k + 2.0 * h * abs(dl)
+    return k * math.exp(h * abs(dl))
+
+
+@njit(**JIT)
+def _unit(d0, d1, d2):
+    """``(l, 1/l, e0, e1, e2)`` of the vector d (length): its norm, inverse norm and unit
+    direction ``e = d / l``; ``1/l`` and e are 0 for l <= 1e-300 (coincident ends: no
+    direction, no force). Scalars only (inlined; loops calling it still vectorize)."""
+    ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    inv = 1.0 / ln if ln > TINY else 0.0
+    return ln, inv, d0 * inv, d1 * inv, d2 * inv
+
+
+@njit(**JIT)
+def _springs_range(lo, hi, code, x, v, pairs, rest, k, c, h, out):
+    """Scatter the forces of springs lo..hi-1 (one law ``code``) into out (3, N) float64 (SoA).
+
+    x, v (N, 3) float64; pairs (S, 2) uint32 (unsigned: no negative-index wrap-around code).
+    Spring force on a: ``g e`` with ``g = f(l - rest) + c (v_b - v_a).e``, ``e = (x_b - x_a)/l``.
+    """
+    for s in range(lo, hi):
+        a = pairs[s, 0]
+        b = pairs[s, 1]
+        d0 = x[b, 0] - x[a, 0]
+        d1 = x[b, 1] - x[a, 1]
+        d2 = x[b, 2] - x[a, 2]
+        ln, inv, e0, e1, e2 = _unit(d0, d1, d2)
+        g = _law(code, ln - rest[s], k[s], h[s])
+        cs = c[s]
+        if cs != 0.0:
+            g += cs * ((v[b, 0] - v[a, 0]) * e0 + (v[b, 1] - v[a, 1]) * e1 + (v[b, 2] - v[a, 2]) * e2)
+        f0 = g * e0
+        f1 = g * e1
+        f2 = g * e2
+        out[0, a] += f0
+        out[1, a] += f1
+        out[2, a] += f2
+        out[0, b] -= f0
+        out[1, b] -= f1
+        out[2, b] -= f2
+
+
+@njit(**JIT)
+def _spring_pass_serial(x, v, pairs, rest, k, c, h, seg_lo, seg_hi, seg_code, out):
+    for q in range(len(seg_lo)):
+        _springs_range(seg_lo[q], seg_hi[q], seg_code[q], x, v, pairs, rest, k, c, h, out)
+
+
+@njit(**JIT, parallel=True)
+def _spring_pass_parallel(x, v, pairs, rest, k, c, h, seg_lo, seg_hi, seg_code, out, buf):
+    T = buf.shape[0] + 1
+    S = len(pairs)
+    for t in prange(T):
+        c0 = t * S // T
+        c1 = (t + 1) * S // T
+        target = out if t == 0 else buf[t - 1]
+        for q in range(len(seg_lo)):
+            lo = max(seg_lo[q], c0)
+            hi = min(seg_hi[q], c1)
+            if lo < hi:
+                _springs_range(lo, hi, seg_code[q], x, v, pairs, rest, k, c, h, target)
+
+
+# ----------------------------------------------------------------- lattice (stencil) springs
+
+
+@njit(**JIT)
+def _transpose_rows(x, v, XS, VS, lo, hi):
+    """XS[:, q] = x[q], VS[:, q] = v[q] for particles lo..hi-1 (x, v (N, 3); XS, VS (3, N))."""
+    for q in range(lo, hi):
+        XS[0, q] = x[q, 0]
+        XS[1, q] = x[q, 1]
+        XS[2, q] = x[q, 2]
+        VS[0, q] = v[q, 0]
+        VS[1, q] = v[q, 1]
+        VS[2, q] = v[q, 2]
+
+
+@njit(**JIT)
+def _lattice_rows(r0, r1, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, row, lazy):
+    """Scatter the springs whose a end lies in lattice rows r0..r1-1 into out (3, N) float64.
+
+    blocks (B, 8) int64 rows ``(di, dj, i0, i1, j0, j1, base, code)``: the springs
+    ``(i, j) - (i + di, j + dj)`` for i0 <= i < i1, j0 <= j < j1 are stored row-major
+    from index ``base`` (the layout of ``model.family_pairs``), so a block row is W = j1 - j0
+    consecutive springs joining two contiguous particle ranges: no index arrays are read.
+    Laws 0 (linear) and 1 (dynamic) only. Per block row, the forces on the a ends go to
+    row (3, Q) scratch by a loop without data-dependent branches (same equation as
+    :func:`_springs_range`; unsigned indices, so LLVM vectorizes it: vsqrtpd / vdivpd),
+    then are added to the a range and subtracted from the b range of out. All blocks are
+    swept row by row (rows i - reach .. i + reach stay in cache). XS, VS (3, N): SoA
+    copies of x, v (N, 3); with ``lazy`` the rows are copied here just before they are
+    first needed (``reach`` = max |di|), else the caller has filled them. No array views
+    and no calls with array arguments in the loops (numba reference-counts each of them).
+    """
+    P = len(x) // Q
+    done = 0
+    for i in range(r0, r1):
+        if lazy:
+            need = min(P, i + reach + 1)
+            if need > done:
+                _transpose_rows(x, v, XS, VS, done * Q, need * Q)
+                done = need
+        for r in range(len(blocks)):
+            di = blocks[r, 0]
+            i0 = blocks[r, 2]
+            i1 = blocks[r, 3]
+            if i < i0 or i >= i1:
+                continue
+            j0 = blocks[r, 4]
+            W = np.uint64(blocks[r, 5] - j0)
+            s0 = np.uint64(blocks[r, 6] + (i - i0) * (blocks[r, 5] - j0))
+            a0 = np.uint64(i * Q + j0)
+            b0 = np.uint64((i + di) * Q + j0 + blocks[r, 1])
+            hm = 1.0 if blocks[r, 7] == 1 else 0.0  # linear: (k + 0 |dl|) dl == k dl
+            for jj in range(W):
+                a = a0 + jj
+                b = b0 + jj
+                s = s0 + jj
+                d0 = XS[0, b] - XS[0, a]
+                d1 = XS[1, b] - XS[1, a]
+                d2 = XS[2, b] - XS[2, a]
+                ln, inv, e0, e1, e2 = _unit(d0, d1, d2)
+                dl = ln - rest[s]
+                g = (k[s] + hm * h[s] * abs(dl)) * dl
+                cj = c[s]
+                dmp = cj * ((VS[0, b] - VS[0, a]) * e0 + (VS[1, b] - VS[1, a]) * e1 + (VS[2, b] - VS[2, a]) * e2)
+                g += dmp if cj != 0.0 else 0.0
+                row[0, jj] = g * e0
+                row[1, jj] = g * e1
+                row[2, jj] = g * e2
+            for cc in range(3):
+                for jj in range(W):
+                    out[cc, a0 + jj] += row[cc, jj]
+                for jj in range(W):
+                    out[cc, b0 + jj] -= row[cc, jj]
+
+
+@njit(**JIT)
+def _lattice_pass_serial(Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, rows):
+    _lattice_rows(0, len(x) // Q, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, rows[0], True)
+
+
+@njit(**JIT, parallel=True)
+def _lattice_pass_parallel(Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, buf, rows):
+    """Row bands in parallel: band 0 into out, band t > 0 into buf[t - 1] (privatised scatter)."""
+    n = len(x)
+    T = buf.shape[0] + 1
+    for t in prange(T):
+        _transpose_rows(x, v, XS, VS, t * n // T, (t + 1) * n // T)
+    P = n // Q
+    for t in prange(T):
+        target = out if t == 0 else buf[t - 1]
+        _lattice_rows(t * P // T, (t + 1) * P // T, Q, blocks, reach, x, v, XS, VS, rest, k, c, h,
+                      target, rows[t], False)  # fmt: skip
