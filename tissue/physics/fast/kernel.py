@@ -59,7 +59,7 @@ EXPLICIT_SCHEMES = ("explicit", "symplectic", "verlet")
 _SCHEME_MODE = {"explicit": MODE_EXPLICIT, "symplectic": MODE_SYMPLECTIC}
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class StepResult:
     """What a kernel step did.
 
@@ -87,10 +87,15 @@ def _c_contiguous(*arrays) -> bool:
     return all(a.flags.c_contiguous and a.dtype == np.float64 for a in arrays)
 
 
+#: the OK results of the explicit steps, built once (a StepResult is immutable; building one
+#: per step costs ~1 us, 4 % of a 16 x 16 step)
+_OK_EVALS = (None, StepResult(StepResult.OK, 1), StepResult(StepResult.OK, 2))
+
+
 def _outcome(nbad: int, state_out, evaluations: int, iterations: int = 0) -> StepResult:
     """OK, or NONFINITE with the first particle whose x or v is not finite."""
     if not nbad:
-        return StepResult(StepResult.OK, evaluations, iterations)
+        return _OK_EVALS[evaluations] if not iterations else StepResult(StepResult.OK, evaluations, iterations)
     bad = np.nonzero(~(np.isfinite(state_out.x).all(1) & np.isfinite(state_out.v).all(1)))[0]
     return StepResult(StepResult.NONFINITE, evaluations, iterations,
                       first_bad=int(bad[0]) if len(bad) else -1, bad_count=int(nbad))  # fmt: skip
