@@ -19,7 +19,7 @@ try:
     from numba import njit, prange
 
     NUMBA_AVAILABLE = True
-except ImportError:  # exercised by tests/physics/test_fast_optional.py (numba blocked)
+except ImportError:  # exercised by tests/physics/test_fast_package.py (numba blocked)
     numba = None
     NUMBA_AVAILABLE = False
 

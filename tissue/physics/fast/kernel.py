@@ -117,7 +117,7 @@ class FastKernel:
 
     def __init__(self, model, parallel: bool | None = None, lattice: bool = True):
         if not NUMBA_AVAILABLE:
-            raise ParameterError("backend 'numba': numba is not importable")
+            raise ParameterError("backend 'numba': numba is not importable (pip install numba)")
         self.model = model
         self.lattice = bool(lattice)  # False: every family through the index-pair kernel
         s = model.springs
