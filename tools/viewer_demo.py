@@ -1,0 +1,957 @@
+"""The viser viewer: a textured, smooth-shaded tissue mesh streamed every frame.
+
+How the texture gets onto a streamed mesh (viser 1.1.1, pinned exactly):
+
+viser's ``scene.add_mesh_simple`` handle takes new ``.vertices`` every frame
+and the browser updates its GL buffers in place, but that mesh has one colour,
+no UVs and no texture; textured GLBs are re-sent whole on every change and
+flicker. So:
+
+1. The texture image is sent ONCE inside a tiny hidden "carrier" GLB (a
+   textured quad, ``scene.add_glb(..., visible=False)``); the browser's
+   GLTFLoader decodes it into a THREE.Texture (sRGB, ``flipY = false``).
+2. The streamed surface is an ``add_mesh_simple`` mesh (white, smooth,
+   double-sided); ``update()`` assigns its ``.vertices``.
+3. A small JavaScript keeper (``static/viewer_texture.js``) is sent to each
+   client through viser's PRIVATE ``_messages.RunJavascriptMessage`` (queued on
+   the client's private ``_websock_connection``), with the UVs (base64
+   float32). It finds both nodes through ``window.__viserMutable
+   .nodeRefFromName`` (the client's e2e-test hook), sets ``geometry.uv`` and
+   ``material.map`` on the simple mesh, and re-attaches from the mesh's
+   ``onBeforeRender`` whenever viser re-creates geometry or material.
+
+Late joiners: scene nodes replay from viser's buffer; the keeper JS is sent
+per client from ``server.on_client_connect`` (never broadcast, so stale UVs
+never pile up in the replay buffer). ``tests/browser`` fails if the texture is
+not on the streamed mesh.
+
+Units: whatever the data uses (the sample heart data is in millimetres).
+Arrays: positions (V, 3) float64 in the library, cast to float32 here.
+
+Threads: ``update()`` / ``set_topology()`` may be called from the simulation
+thread; a lock serialises handle swaps. Drag callbacks run on viser's event
+loop (``async``, so phases arrive in order) and must only post a command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import contextlib
+import functools
+import io
+import json
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import viser
+from viser import _messages as viser_messages  # private: RunJavascriptMessage
+
+from tissue.texture import STATIC_PATH
+
+log = logging.getLogger(__name__)
+
+MESH_NAME = "/tissue/surface"
+POINTS_NAME = "/tissue/data_points"
+LINES_PREFIX = "/tissue/lines"
+ARROW_NAME = "/tissue/drag_arrow"
+
+STATIC_DIR = STATIC_PATH  # the installed package data tissue.static (static/ in the repository)
+KEEPER_JS_PATH = STATIC_DIR / "viewer_texture.js"
+
+View = Literal["front", "top", "side"]
+DragPhase = Literal["start", "update", "end"]
+#: on_drag(client_id, phase, hit_point (3,) float64, pointer_point (3,) float64)
+DragCallback = Callable[[int, str, np.ndarray, np.ndarray], None]
+
+#: Tilt of the "top" / "side" views away from the surface normal, degrees.
+OBLIQUE_VIEW_DEG = 50.0
+
+
+# --------------------------------------------------------------------------- server
+
+
+def create_server(
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    *,
+    label: str | None = "Heart soft tissue",
+    verbose: bool = False,
+) -> viser.ViserServer:
+    """Start a viser server bound to ``host`` (default 127.0.0.1), share button off.
+
+    viser silently moves to port + 1 (+2, ...) when ``port`` is busy: read the
+    real one with ``server.get_port()`` (or :func:`server_url`).
+    ``verbose=False`` also swallows viser's start-up URL panel (printed to
+    stdout during construction, whatever its own ``verbose`` says).
+    """
+    quiet = contextlib.nullcontext() if verbose else contextlib.redirect_stdout(io.StringIO())
+    with quiet:
+        server = viser.ViserServer(host=host, port=int(port), label=label, verbose=verbose)
+    # The share button reaches the internet; the viewer works offline.
+    server.gui.configure_theme(show_share_button=False, dark_mode=False)
+    return server
+
+
+def server_url(server: viser.ViserServer, host: str | None = None) -> str:
+    """``http://HOST:PORT/`` of a running server, with the real (possibly shifted) port.
+
+    A server bound to 0.0.0.0 is reported as 127.0.0.1 (reachable locally).
+    """
+    h = host or server.get_host()
+    if h in ("0.0.0.0", "::", ""):
+        h = "127.0.0.1"
+    return f"http://{h}:{server.get_port()}/"
+
+
+# --------------------------------------------------------------------------- camera
+
+
+@dataclass(frozen=True)
+class CameraPose:
+    """A camera placement: ``position`` and ``look_at`` (3,) world points, ``up`` (3,) unit."""
+
+    position: np.ndarray
+    look_at: np.ndarray
+    up: np.ndarray
+
+    def url_params(self) -> dict[str, str]:
+        """viser URL parameters (``initialCameraPosition`` ...) for this pose."""
+
+        def fmt(v: np.ndarray) -> str:
+            return ",".join(f"{float(x):.6g}" for x in v)
+
+        return {
+            "initialCameraPosition": fmt(self.position),
+            "initialCameraLookAt": fmt(self.look_at),
+            "initialCameraUp": fmt(self.up),
+        }
+
+
+def surface_frame(
+    vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
+    """Centroid, unit normal, two in-plane unit axes and bounding radius of a surface.
+
+    vertices (V, 3) float, faces (F, 3) int, uv (V, 2) optional. The normal
+    is the area-weighted mean face normal ``n = sum_f (b - a) x (c - a)``,
+    normalised (the side the faces' winding points to). ``b_axis`` is the
+    in-plane direction in which the texture's v grows (``sum_i (v_i - mean v)
+    d_i`` projected on the plane, so the texture shows upright), or without
+    usable uv the principal in-plane direction (PCA); ``a_axis = b_axis x n``
+    so (a, b, n) is right-handed. Radius: max vertex distance from the
+    centroid (vertex units). Returns (centroid, n, a_axis, b_axis) each (3,)
+    float64, and radius float.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    centroid = v.mean(axis=0)
+    cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    n = cross.sum(axis=0)
+    norm = np.linalg.norm(n)
+    n = n / norm if norm > 0 else np.array([0.0, 0.0, 1.0])
+    d = v - centroid
+    d_plane = d - np.outer(d @ n, n)
+    b_axis = np.zeros(3)
+    if uv is not None and len(uv) == len(v):
+        vv = np.asarray(uv, dtype=np.float64)[:, 1]
+        b_axis = (vv - vv.mean()) @ d_plane
+    if np.linalg.norm(b_axis) < 1e-12 * max(1.0, float(np.abs(d).max(initial=0.0))):
+        _, _, vt = np.linalg.svd(d_plane, full_matrices=False)
+        b_axis = vt[1] if len(vt) > 1 else vt[0]
+    b_axis = b_axis - (b_axis @ n) * n
+    if np.linalg.norm(b_axis) < 1e-12:
+        helper = np.array([0.0, 1.0, 0.0]) if abs(n[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+        b_axis = helper - (helper @ n) * n
+    b_axis = b_axis / np.linalg.norm(b_axis)
+    a_axis = np.cross(b_axis, n)
+    radius = float(np.linalg.norm(d, axis=1).max()) if len(v) else 1.0
+    return centroid, n, a_axis, b_axis, max(radius, 1e-9)
+
+
+def camera_for_surface(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    view: View = "front",
+    *,
+    uv: np.ndarray | None = None,
+    fov_deg: float = 50.0,
+    margin: float = 0.8,
+    flip_normal: bool = False,
+) -> CameraPose:
+    """A camera that frames the surface, looking at its centroid from its normal side.
+
+    vertices (V, 3), faces (F, 3), uv (V, 2) optional (see
+    :func:`surface_frame`; with uv the texture's v axis points up). ``view``:
+    ``"front"`` along the normal; ``"top"`` tilted ``OBLIQUE_VIEW_DEG`` from
+    the normal towards the surface's in-plane ``b`` axis (looking down over
+    its upper edge); ``"side"`` tilted the same towards the in-plane ``a``
+    axis. Distance ``d = margin * radius / sin(fov / 2)`` so the bounding
+    sphere fits in the vertical field of view ``fov_deg``.
+    """
+    centroid, n, a_axis, b_axis, radius = surface_frame(vertices, faces, uv)
+    if flip_normal:
+        n, b_axis = -n, -b_axis
+    tilt = math.radians(OBLIQUE_VIEW_DEG)
+    if view == "front":
+        direction, up = n, b_axis
+    elif view == "top":
+        direction = math.cos(tilt) * n + math.sin(tilt) * b_axis
+        up = -math.sin(tilt) * n + math.cos(tilt) * b_axis
+    elif view == "side":
+        direction = math.cos(tilt) * n + math.sin(tilt) * a_axis
+        up = b_axis
+    else:
+        raise ValueError(f"view must be 'front', 'top' or 'side', got {view!r}")
+    dist = margin * radius / math.sin(math.radians(fov_deg) / 2.0)
+    return CameraPose(
+        position=centroid + dist * direction, look_at=centroid, up=up / np.linalg.norm(up)
+    )
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _check_finite(name: str, arr: np.ndarray) -> None:
+    if not np.isfinite(arr).all():
+        bad = int(np.flatnonzero(~np.isfinite(arr).reshape(len(arr), -1).all(axis=1))[0])
+        raise ValueError(f"{name}: row {bad} is not finite ({arr[bad]!r}); expected finite values")
+
+
+def _as_faces(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    f = np.asarray(faces)
+    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
+        raise ValueError(f"faces: expected (F, 3) integer array, got {f.shape} {f.dtype}")
+    if len(f) and (f.min() < 0 or f.max() >= n_vertices):
+        raise ValueError(
+            f"faces: indices must be in [0, {n_vertices}), got [{f.min()}, {f.max()}]"
+        )
+    return np.ascontiguousarray(f, dtype=np.uint32)
+
+
+def _as_uv(uv: np.ndarray, n_vertices: int) -> np.ndarray:
+    u = np.asarray(uv, dtype=np.float64)
+    if u.shape != (n_vertices, 2):
+        raise ValueError(f"uv: expected ({n_vertices}, 2), got {u.shape}")
+    _check_finite("uv", u)
+    return u
+
+
+def _as_vertices(vertices: np.ndarray) -> np.ndarray:
+    v = np.asarray(vertices)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vertices: expected (V, 3) array, got shape {v.shape}")
+    with np.errstate(over="ignore", invalid="ignore"):
+        v32 = np.ascontiguousarray(v, dtype=np.float32)
+    _check_finite("vertices (as float32)", v32)
+    return v32
+
+
+def _as_texture(texture: np.ndarray) -> np.ndarray:
+    t = np.asarray(texture)
+    if t.ndim != 3 or t.shape[2] != 3 or t.dtype != np.uint8:
+        raise ValueError(f"texture: expected (H, W, 3) uint8, got {t.shape} {t.dtype}")
+    return np.ascontiguousarray(t)
+
+
+def texture_carrier_glb(texture: np.ndarray) -> bytes:
+    """A GLB holding one tiny textured quad whose material's base colour texture is ``texture``.
+
+    texture (H, W, 3) uint8, stored as PNG (no Draco: its decoder would be
+    fetched from the internet). Only the decoded texture is used by the
+    browser; the quad itself stays hidden.
+    """
+    import trimesh
+    from PIL import Image
+
+    tex = _as_texture(texture)
+    quad = np.array([[0, 0, 0], [1e-3, 0, 0], [1e-3, 1e-3, 0], [0, 1e-3, 0]], dtype=np.float64)
+    quad_uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=np.float64)
+    material = trimesh.visual.material.PBRMaterial(
+        baseColorTexture=Image.fromarray(tex, mode="RGB"),
+        metallicFactor=0.0,
+        roughnessFactor=1.0,
+    )
+    mesh = trimesh.Trimesh(
+        vertices=quad,
+        faces=np.array([[0, 1, 2], [0, 2, 3]]),
+        visual=trimesh.visual.TextureVisuals(uv=quad_uv, material=material),
+        process=False,
+    )
+    return mesh.export(file_type="glb")
+
+
+def _keeper_source(mesh_name: str, carrier_name: str, uv: np.ndarray, key: int) -> str:
+    """The keeper JS (static/viewer_texture.js) called with this mesh's config.
+
+    uv (V, 2) in the OpenGL / trimesh convention (v = 0 is the BOTTOM row of
+    the texture image) is flipped to glTF's (v = 0 top row) because the
+    carrier's texture comes from GLTFLoader with ``flipY = false``.
+    """
+    gl_uv = np.empty((len(uv), 2), dtype=np.float32)
+    gl_uv[:, 0] = uv[:, 0]
+    gl_uv[:, 1] = 1.0 - uv[:, 1]
+    cfg = {
+        "mesh": mesh_name,
+        "tex": carrier_name,
+        "uv": base64.b64encode(gl_uv.tobytes()).decode("ascii"),
+        "count": int(len(uv)),
+        "key": int(key),
+    }
+    return _keeper_js_text() + "(" + json.dumps(cfg) + ");\n"
+
+
+@functools.cache
+def _keeper_js_text() -> str:
+    return KEEPER_JS_PATH.read_text(encoding="utf-8")
+
+
+def run_javascript(client: viser.ClientHandle, source: str) -> None:
+    """Run ``source`` in one client's page (viser private API, pinned viser==1.1.1).
+
+    Uses ``viser._messages.RunJavascriptMessage`` (the client runs it with
+    ``new Function(source)()``) queued on ``client._websock_connection``, then
+    flushed so it is on the wire before any later scene message.
+    """
+    client._websock_connection.queue_message(  # noqa: SLF001 - private viser API
+        viser_messages.RunJavascriptMessage(source=source)
+    )
+    client.flush()
+
+
+# --------------------------------------------------------------------------- viewer
+
+
+class TissueViewer:
+    """A textured, smooth-shaded surface mesh whose vertices stream every frame.
+
+    Args:
+        server: a running ``viser.ViserServer`` (see :func:`create_server`).
+        faces: (F, 3) int triangle indices into the vertices (consistent winding).
+        uv: (V, 2) float texture coordinates in [0, 1], OpenGL / trimesh
+            convention (v = 0 is the bottom row of the texture image).
+        texture: (H, W, 3) uint8 RGB image.
+        vertices: (V, 3) float initial positions (data units, e.g. mm).
+        name: scene-node name of the streamed mesh.
+        on_drag: optional ``on_drag(client_id, phase, hit_point, pointer_point)``
+            (see :meth:`set_drag_callback`).
+        attach_texture: False shows the plain white mesh (no keeper JS sent);
+            used by the browser tests' negative control.
+    """
+
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        faces: np.ndarray,
+        uv: np.ndarray,
+        texture: np.ndarray,
+        vertices: np.ndarray,
+        *,
+        name: str = MESH_NAME,
+        on_drag: DragCallback | None = None,
+        attach_texture: bool = True,
+    ) -> None:
+        self.server = server
+        self.name = name
+        self.carrier_name = f"{name}_texture"
+        self.attach_texture = bool(attach_texture)
+        self._lock = threading.RLock()
+        self._drag_cb: DragCallback | None = on_drag
+        self._active_drags: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._topology_key = 0
+        self._closed = False
+        self.n_updates = 0
+        self.n_rejected = 0
+        self.last_update_ms = 0.0
+        self._line_handles: dict[str, viser.LineSegmentsHandle] = {}
+        self._points_handle: viser.PointCloudHandle | None = None
+        self._arrow_handle: viser.ArrowsHandle | None = None
+
+        verts = _as_vertices(vertices)
+        self._faces = _as_faces(faces, len(verts))
+        self._uv = _as_uv(uv, len(verts))
+        self._last_good = verts.copy()
+        self._carrier = server.scene.add_glb(
+            self.carrier_name, texture_carrier_glb(texture), visible=False,
+            cast_shadow=False, receive_shadow=False,
+        )
+        self._mesh = self._add_mesh(verts, self._faces)
+        self._keeper_js = _keeper_source(self.name, self.carrier_name, self._uv, 0)
+
+        server.on_client_connect(self._on_connect)
+        server.on_client_disconnect(self._on_disconnect)
+        for client in list(server.get_clients().values()):
+            self._send_keeper(client)
+
+    # ---------------------------------------------------------------- mesh
+
+    def _add_mesh(self, verts32: np.ndarray, faces: np.ndarray) -> viser.MeshHandle:
+        handle = self.server.scene.add_mesh_simple(
+            self.name,
+            vertices=verts32,
+            faces=faces,
+            color=(255, 255, 255),
+            flat_shading=False,
+            side="double",
+            material="standard",
+            cast_shadow=False,
+            receive_shadow=False,
+        )
+
+        @handle.on_drag("left")
+        async def _drag(event: viser.SceneNodeDragEvent) -> None:
+            self._forward_drag(
+                event.client_id, event.phase, event.start_position, event.end_position
+            )
+
+        return handle
+
+    @property
+    def mesh_handle(self) -> viser.MeshHandle:
+        """The current ``add_mesh_simple`` handle (replaced by :meth:`set_topology`)."""
+        return self._mesh
+
+    @property
+    def vertices(self) -> np.ndarray:
+        """The last frame sent to the browser, (V, 3) float32 (a copy)."""
+        with self._lock:
+            return self._last_good.copy()
+
+    @property
+    def faces(self) -> np.ndarray:
+        """Current triangles, (F, 3) uint32 (a copy)."""
+        return self._faces.copy()
+
+    def update(self, vertices: np.ndarray) -> bool:
+        """Stream one frame: vertices (V, 3) float (float64 from the library).
+
+        Cast to float32 here. A frame with NaN / inf (before or after the
+        cast) or the wrong vertex count is refused: the last good frame stays
+        on screen and False is returned. True when the frame was sent.
+        Toggling the base surface is just a different vertex array here.
+        Cost: about 0.17 ms median at 64 x 64 (0.25 ms at 128 x 128), measured
+        on the shared 2-core dev machine.
+        """
+        t0 = time.perf_counter()
+        v = np.asarray(vertices)
+        with self._lock:
+            if self._closed or v.shape != self._last_good.shape:
+                self.n_rejected += 1
+                return False
+            with np.errstate(over="ignore", invalid="ignore"):
+                v32 = v.astype(np.float32, copy=False)
+            if not np.isfinite(v32).all():
+                self.n_rejected += 1
+                return False
+            self._mesh.vertices = v32
+            self._last_good[...] = v32
+            self.n_updates += 1
+        self.last_update_ms = (time.perf_counter() - t0) * 1000.0
+        return True
+
+    def set_topology(self, faces: np.ndarray, uv: np.ndarray, vertices: np.ndarray) -> None:
+        """Replace the mesh (e.g. a new display resolution): faces (F, 3) int,
+        uv (V, 2) float (OpenGL convention), vertices (V, 3) float.
+
+        The mesh is re-created under the same name (drag callback kept) and
+        every connected client gets the keeper JS with the new UVs; the
+        texture itself is not re-sent.
+        """
+        verts = _as_vertices(vertices)
+        f = _as_faces(faces, len(verts))
+        u = _as_uv(uv, len(verts))
+        with self._lock:
+            self._topology_key += 1
+            self._faces, self._uv = f, u
+            self._keeper_js = _keeper_source(self.name, self.carrier_name, u, self._topology_key)
+            clients = list(self.server.get_clients().values())
+            # UVs first (the keeper holds UV sets per vertex count, so the old
+            # mesh keeps its own until the new one arrives), then the mesh.
+            for client in clients:
+                self._send_keeper(client)
+            self._mesh.remove()
+            self._mesh = self._add_mesh(verts, f)
+            self._last_good = verts.copy()
+
+    def set_texture(self, texture: np.ndarray) -> None:
+        """Replace the texture image, (H, W, 3) uint8 (sent once to every client)."""
+        glb = texture_carrier_glb(texture)
+        with self._lock:
+            self._carrier.remove()
+            self._carrier = self.server.scene.add_glb(
+                self.carrier_name, glb, visible=False, cast_shadow=False, receive_shadow=False
+            )
+
+    def set_visible(self, visible: bool) -> None:
+        """Show / hide the tissue surface."""
+        self._mesh.visible = bool(visible)
+
+    def close(self) -> None:
+        """Remove every scene node this viewer added (the server keeps running)."""
+        with self._lock:
+            self._closed = True
+            for handle in [self._mesh, self._carrier, self._points_handle, self._arrow_handle,
+                           *self._line_handles.values()]:
+                if handle is not None:
+                    with contextlib.suppress(Exception):  # already removed
+                        handle.remove()
+            self._line_handles.clear()
+            self._points_handle = self._arrow_handle = None
+        # viser has no public way to unregister connect hooks (private lists).
+        for hooks, cb in (
+            (getattr(self.server, "_client_connect_cb", None), self._on_connect),
+            (getattr(self.server, "_client_disconnect_cb", None), self._on_disconnect),
+        ):
+            with contextlib.suppress(ValueError, AttributeError):
+                hooks.remove(cb)
+
+    # ---------------------------------------------------------------- clients
+
+    def _send_keeper(self, client: viser.ClientHandle) -> None:
+        if not self.attach_texture or self._closed:
+            return
+        with self._lock:
+            source = self._keeper_js
+        try:
+            run_javascript(client, source)
+        except Exception:  # client gone meanwhile
+            log.debug("could not send texture keeper to client %s", client.client_id)
+
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        self._send_keeper(client)
+
+    def _on_disconnect(self, client: viser.ClientHandle) -> None:
+        # A client that leaves mid-drag never sends "end": synthesise it so no
+        # force is left behind.
+        with self._lock:
+            last = self._active_drags.pop(client.client_id, None)
+        if last is not None:
+            self._call_drag(client.client_id, "end", last[0], last[1])
+
+    # ---------------------------------------------------------------- drag
+
+    def set_drag_callback(self, callback: DragCallback | None) -> None:
+        """Set ``callback(client_id, phase, hit_point, pointer_point)`` for drags on the mesh.
+
+        phase: "start" | "update" | "end". hit_point (3,) float64: world point
+        where the press hit the surface (viser's ``start_position``, live).
+        pointer_point (3,) float64: the pointer projected on the camera-facing
+        plane through the hit point (``end_position``). Called on viser's event
+        loop: only post a command (no physics, no blocking). A client that
+        disconnects mid-drag gets a synthetic "end".
+        """
+        self._drag_cb = callback
+
+    def _forward_drag(self, client_id: int, phase: str, hit, pointer) -> None:
+        hit_a = np.asarray(hit, dtype=np.float64).reshape(3)
+        ptr_a = np.asarray(pointer, dtype=np.float64).reshape(3)
+        with self._lock:
+            if phase == "end":
+                self._active_drags.pop(client_id, None)
+            else:
+                self._active_drags[client_id] = (hit_a, ptr_a)
+        self._call_drag(client_id, phase, hit_a, ptr_a)
+
+    def _call_drag(self, client_id: int, phase: str, hit: np.ndarray, ptr: np.ndarray) -> None:
+        cb = self._drag_cb
+        if cb is None:
+            return
+        try:
+            cb(client_id, phase, hit, ptr)
+        except Exception:
+            log.exception("drag callback failed (client %s, phase %s)", client_id, phase)
+
+    # ---------------------------------------------------------------- overlays
+
+    def show_points(
+        self,
+        points: np.ndarray,
+        *,
+        color: tuple[int, int, int] = (40, 90, 255),
+        size: float | None = None,
+    ) -> None:
+        """Show (or move) the data points: points (N, 3) float, size in scene units.
+
+        Default size: 1.5 % of the surface's bounding radius.
+        """
+        p = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+        if not np.isfinite(p).all():
+            return
+        with self._lock:
+            if size is None:
+                size = 0.03 * surface_frame(self._last_good, self._faces)[4]
+            h = self._points_handle
+            if h is not None and h.points.shape == p.shape and h.point_size == size:
+                h.points = p
+                h.visible = True
+                return
+            if h is not None:
+                h.remove()
+            self._points_handle = self.server.scene.add_point_cloud(
+                POINTS_NAME, p, colors=color, point_size=float(size),
+                point_shape="circle", precision="float32",
+            )
+
+    def hide_points(self) -> None:
+        """Hide the data points (kept for a cheap re-show)."""
+        if self._points_handle is not None:
+            self._points_handle.visible = False
+
+    def show_lines(
+        self,
+        family: str,
+        points: np.ndarray,
+        pairs: np.ndarray | None = None,
+        *,
+        color: tuple[int, int, int] = (30, 30, 30),
+        thickness: float = 1.5,
+    ) -> None:
+        """Show (or move) one line family, e.g. the lattice or a spring family.
+
+        Either ``points`` (S, 2, 3) segment end points, or ``points`` (N, 3)
+        with ``pairs`` (S, 2) int indices (the spring index arrays).
+        ``thickness`` in screen pixels. One scene node per family:
+        ``/tissue/lines/<family>``.
+        """
+        p = np.asarray(points, dtype=np.float32)
+        if pairs is not None:
+            idx = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+            segs = p.reshape(-1, 3)[idx]
+        else:
+            segs = p.reshape(-1, 2, 3)
+        if not np.isfinite(segs).all():
+            return
+        name = f"{LINES_PREFIX}/{family}"
+        with self._lock:
+            h = self._line_handles.get(family)
+            if h is not None and h.points.shape == segs.shape:
+                h.points = segs
+                h.visible = True
+                return
+            if h is not None:
+                h.remove()
+            if len(segs) == 0:
+                self._line_handles.pop(family, None)
+                return
+            self._line_handles[family] = self.server.scene.add_line_segments(
+                name, segs, colors=color, thickness=float(thickness), thickness_units="screen"
+            )
+
+    def hide_lines(self, family: str | None = None) -> None:
+        """Hide one line family, or all of them with ``family=None``."""
+        with self._lock:
+            handles = (
+                list(self._line_handles.values())
+                if family is None
+                else [h for f, h in self._line_handles.items() if f == family]
+            )
+        for h in handles:
+            h.visible = False
+
+    def show_force_arrow(
+        self,
+        start: np.ndarray,
+        end: np.ndarray,
+        *,
+        color: tuple[int, int, int] = (255, 200, 0),
+        radius: float | None = None,
+    ) -> None:
+        """Show the drag force as an arrow from ``start`` (3,) to ``end`` (3,) (scene units).
+
+        ``radius``: shaft radius, default 0.8 % of the surface's bounding
+        radius; head radius 2.5x, head length 6x the shaft radius (shortened
+        for short arrows).
+        """
+        pts = np.stack([np.asarray(start, np.float32), np.asarray(end, np.float32)])[None]
+        if not np.isfinite(pts).all():
+            return
+        length = float(np.linalg.norm(pts[0, 1] - pts[0, 0]))
+        with self._lock:
+            if radius is None:
+                radius = 0.008 * surface_frame(self._last_good, self._faces)[4]
+            head_len = float(min(6.0 * radius, 0.5 * length) if length > 0 else 6.0 * radius)
+            h = self._arrow_handle
+            if h is not None and h.shaft_radius == float(radius) and tuple(h.colors) == color:
+                # In place: a drag updates the arrow every frame.
+                h.points = pts
+                h.head_length = head_len
+                h.visible = True
+                return
+            if h is not None:
+                h.remove()
+            self._arrow_handle = self.server.scene.add_arrows(
+                ARROW_NAME, pts, colors=color, shaft_radius=float(radius),
+                head_radius=float(2.5 * radius), head_length=head_len,
+            )
+
+    def hide_force_arrow(self) -> None:
+        """Hide the drag-force arrow (kept for the next drag)."""
+        with self._lock:
+            if self._arrow_handle is not None:
+                self._arrow_handle.visible = False
+
+    # ---------------------------------------------------------------- camera
+
+    def camera_pose(self, view: View = "front", *, fov_deg: float = 50.0) -> CameraPose:
+        """The :func:`camera_for_surface` pose for the current frame."""
+        with self._lock:
+            return camera_for_surface(
+                self._last_good, self._faces, view, uv=self._uv, fov_deg=fov_deg
+            )
+
+    def set_view(
+        self,
+        view: View = "front",
+        *,
+        client: viser.ClientHandle | None = None,
+        fov_deg: float = 50.0,
+    ) -> CameraPose:
+        """Point cameras at the surface (see :func:`camera_for_surface`).
+
+        ``client=None`` sets the initial camera for clients that join later and
+        moves every connected client's camera; otherwise only ``client``'s.
+        """
+        pose = self.camera_pose(view, fov_deg=fov_deg)
+        if client is None:
+            cam = self.server.initial_camera
+            cam.fov = math.radians(fov_deg)
+            cam.up = pose.up
+            cam.position = pose.position
+            cam.look_at = pose.look_at
+            targets = list(self.server.get_clients().values())
+        else:
+            targets = [client]
+        for c in targets:
+            try:
+                with c.atomic():
+                    c.camera.fov = math.radians(fov_deg)
+                    c.camera.up_direction = pose.up
+                    c.camera.position = pose.position
+                    c.camera.look_at = pose.look_at
+            except Exception:
+                log.debug("could not move camera of client %s", c.client_id)
+        return pose
+
+
+# --------------------------------------------------------------------------- demo
+
+
+def grid_surface(resolution: int = 64, t: float = 0.0, *, size: float = 10.0) -> np.ndarray:
+    """A wavy grid for demos and browser tests: vertices (R*R, 3) float64.
+
+    Row-major (u index slow), x = size * (u - 0.5), y = size * (v - 0.5),
+    z = 0.06 size [sin(2 pi (u + 0.6 t)) + cos(2 pi (1.5 v - 0.4 t))] in the
+    units of ``size``; ``t`` in seconds.
+    """
+    r = int(resolution)
+    u, v = np.meshgrid(np.linspace(0.0, 1.0, r), np.linspace(0.0, 1.0, r), indexing="ij")
+    z = 0.06 * size * (
+        np.sin(2 * np.pi * (u + 0.6 * t)) + np.cos(2 * np.pi * (1.5 * v - 0.4 * t))
+    )
+    return np.stack([size * (u - 0.5), size * (v - 0.5), z], axis=-1).reshape(-1, 3)
+
+
+def grid_topology(resolution: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    """Faces (2 (R-1)^2, 3) int32 and uv (R*R, 2) float64 of :func:`grid_surface`.
+
+    Winding gives normal = dS/du x dS/dv (+z for the flat grid); uv = (u, v).
+    """
+    r = int(resolution)
+    i, j = np.meshgrid(np.arange(r - 1), np.arange(r - 1), indexing="ij")
+    a = (i * r + j).ravel()
+    b, c, d = a + r, a + r + 1, a + 1
+    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)]).astype(np.int32)
+    u, v = np.meshgrid(np.linspace(0.0, 1.0, r), np.linspace(0.0, 1.0, r), indexing="ij")
+    return faces, np.stack([u.ravel(), v.ravel()], axis=1)
+
+
+def procedural_texture(size: int = 512) -> np.ndarray:
+    """A reddish tissue-like texture, (size, size, 3) uint8 (deterministic).
+
+    Muscle-fibre stripes, a coarse 8 x 8 light/dark checker (shows the
+    orientation) and a yellow-ish marker in the top-left corner.
+    """
+    y, x = np.mgrid[0:size, 0:size] / size
+    fibres = 0.5 + 0.5 * np.sin(2 * np.pi * (14 * x + 3 * np.sin(2 * np.pi * y)))
+    checker = ((np.floor(8 * x) + np.floor(8 * y)) % 2).astype(np.float64)
+    r = 150 + 60 * fibres + 25 * checker
+    g = 35 + 30 * fibres * (1 - checker) + 10 * checker
+    b = 45 + 25 * fibres
+    img = np.stack([r, g, b], axis=-1)
+    img[: size // 8, : size // 8] = (240, 200, 60)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def demo_texture() -> np.ndarray:
+    """static/tissue_texture.png when present and readable, else :func:`procedural_texture`."""
+    path = STATIC_DIR / "tissue_texture.png"
+    if path.exists():
+        try:
+            from PIL import Image
+
+            with Image.open(path) as im:
+                return np.asarray(im.convert("RGB"), dtype=np.uint8)
+        except Exception:
+            log.warning("could not read %s, using a procedural texture", path)
+    return procedural_texture()
+
+
+class DemoStreamer:
+    """Streams :func:`grid_surface` into a :class:`TissueViewer` at ``fps`` on a thread.
+
+    ``start()`` / ``stop()``, ``pause()`` / ``resume()`` (the last frame stays
+    on screen); ``frames`` counts frames sent, ``update_ms`` collects
+    server-side ``update()`` times (ms), ``last_vertices`` is the last frame
+    sent, (V, 3) float64.
+    """
+
+    def __init__(self, viewer: TissueViewer, resolution: int = 64, fps: float = 60.0) -> None:
+        self.viewer = viewer
+        self.resolution = int(resolution)
+        self.fps = float(fps)
+        self.frames = 0
+        self.update_ms: list[float] = []
+        self.last_vertices: np.ndarray | None = None
+        self._stop = threading.Event()
+        self._running = threading.Event()
+        self._running.set()
+        self._idle = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def pause(self, timeout: float = 2.0) -> None:
+        """Stop sending frames; returns once the streaming thread is idle."""
+        self._idle.clear()
+        self._running.clear()
+        self._idle.wait(timeout)
+
+    def resume(self) -> None:
+        """Continue streaming after :meth:`pause`."""
+        self._running.set()
+
+    def start(self) -> DemoStreamer:
+        self._thread = threading.Thread(target=self._run, name="demo-streamer", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._running.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+
+    def _run(self) -> None:
+        period = 1.0 / self.fps
+        t_start = time.perf_counter()
+        next_t = t_start
+        while not self._stop.is_set():
+            if not self._running.is_set():
+                self._idle.set()
+                self._running.wait()
+                next_t = time.perf_counter()
+                continue
+            now = time.perf_counter()
+            verts = grid_surface(self.resolution, now - t_start)
+            t0 = time.perf_counter()
+            self.viewer.update(verts)
+            self.last_vertices = verts
+            self.update_ms.append((time.perf_counter() - t0) * 1000.0)
+            if len(self.update_ms) > 10000:
+                del self.update_ms[:5000]
+            self.frames += 1
+            next_t += period
+            delay = next_t - time.perf_counter()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                next_t = time.perf_counter()
+
+
+def demo_surface(
+    server: viser.ViserServer | None = None,
+    *,
+    resolution: int = 64,
+    fps: float = 60.0,
+    texture: np.ndarray | None = None,
+) -> tuple[viser.ViserServer, TissueViewer, DemoStreamer]:
+    """Start a wavy textured grid streaming at ``fps``; returns (server, viewer, streamer).
+
+    Creates a server on 127.0.0.1:8080 (or the next free port) unless one is
+    given. Drags print to the log and show an arrow from hit to pointer.
+    """
+    if server is None:
+        server = create_server()
+    faces, uv = grid_topology(resolution)
+    viewer = TissueViewer(
+        server, faces, uv, demo_texture() if texture is None else texture,
+        grid_surface(resolution, 0.0),
+    )
+
+    def on_drag(client_id: int, phase: str, hit: np.ndarray, pointer: np.ndarray) -> None:
+        log.info("drag client=%s %s hit=%s pointer=%s", client_id, phase, hit, pointer)
+        if phase == "end":
+            viewer.hide_force_arrow()
+        else:
+            viewer.show_force_arrow(hit, pointer)
+
+    viewer.set_drag_callback(on_drag)
+    viewer.set_view("front")
+    streamer = DemoStreamer(viewer, resolution, fps).start()
+    return server, viewer, streamer
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m tissue_app.viewer --demo [--host H] [--port P] [--resolution R] [--seconds S]``."""
+    parser = argparse.ArgumentParser(prog="python -m tissue_app.viewer", description=__doc__.split("\n")[0])
+    parser.add_argument("--demo", action="store_true", help="stream a wavy textured grid")
+    parser.add_argument("--host", default="127.0.0.1")
+    parser.add_argument("--port", type=int, default=8080)
+    parser.add_argument("--resolution", type=int, default=64)
+    parser.add_argument("--fps", type=float, default=60.0)
+    parser.add_argument("--seconds", type=float, default=0.0, help="stop after S s (0: run until Ctrl-C)")
+    parser.add_argument(
+        "--measure-browser", type=float, default=0.0, metavar="S",
+        help="connect a headless Chromium and count vertex updates it draws over S s",
+    )
+    args = parser.parse_args(argv)
+    if not args.demo:
+        parser.print_help()
+        return 2
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    server = create_server(args.host, args.port)
+    _, viewer, streamer = demo_surface(server, resolution=args.resolution, fps=args.fps)
+    print(f"viewer: {server_url(server)}", flush=True)
+    try:
+        if args.measure_browser > 0:
+            from tissue_app.browser import headless_page, measure_update_rate, wait_for_scene_ready
+
+            with headless_page(server_url(server)) as page:
+                ready = wait_for_scene_ready(page, 60.0)
+                rate = measure_update_rate(page, args.measure_browser)
+            print(f"headless browser: scene ready after {ready:.1f} s; {rate}", flush=True)
+        elif args.seconds > 0:
+            time.sleep(args.seconds)
+        else:
+            while True:
+                time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        streamer.stop()
+        ms = np.array(streamer.update_ms or [0.0])
+        print(
+            f"frames sent: {streamer.frames}, update() median {np.median(ms):.3f} ms, "
+            f"p95 {np.percentile(ms, 95):.3f} ms, rejected {viewer.n_rejected}",
+            flush=True,
+        )
+        server.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
