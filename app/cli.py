@@ -1,9 +1,10 @@
 """The ``tissue`` command line.
 
 Each subcommand is a small function that parses nothing itself and calls the
-library (``tissue/``) or the app modules, imported lazily so that
-``tissue --help`` and batch commands start fast and never load the viewer
-stack they do not use. User errors (:class:`tissue.errors.TissueError`) exit
+library (``tissue/``), the app modules or the instruments (``tissue_tools``),
+imported lazily so that ``tissue --help`` and batch commands start fast and
+never load the viewer stack they do not use; a command whose optional wing
+(extra) is not installed exits 2 with one line naming the extra (:func:`load_wing`). User errors (:class:`tissue.errors.TissueError`) exit
 with status 2 and a one-paragraph message, never a traceback.
 """
 
@@ -17,14 +18,51 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import importlib  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Sequence  # noqa: E402
 from pathlib import Path  # noqa: E402
+from types import ModuleType  # noqa: E402
 
 from tissue.errors import ParameterError, TissueError  # noqa: E402
 
 EXIT_USER_ERROR = 2
+
+
+#: the optional wings: extra -> (what it is called, the third-party modules it installs that the
+#: commands import lazily, deep inside; pyproject's extras, tests/test_packaging.py checks)
+WINGS = {
+    "app": ("the app", ("viser", "fastapi", "uvicorn", "playwright", "matplotlib")),
+    "tools": ("the instruments", ("viser", "httpx", "psutil", "websockets", "msgspec", "zstandard",
+                                  "matplotlib")),
+}
+FIRST_PARTY = ("tissue", "tissue_app", "tissue_tools")
+
+
+class MissingExtra(Exception):
+    """An optional wing is not installed: the one-line message says which extra to install."""
+
+
+def load_wing(command: str, extra: str, module: str) -> ModuleType:
+    """Import ``module`` for ``tissue COMMAND`` and check its wing ``extra`` is installed.
+
+    A missing third-party module (at import, or among the wing's modules that the command
+    imports later) raises :class:`MissingExtra` with one line, e.g. ``tissue bench needs
+    the instruments: pip install 'tissue-sim[tools]'``; a missing first-party module is a
+    real bug and propagates.
+    """
+    label, needs = WINGS[extra]
+    try:
+        mod = importlib.import_module(module)
+        for name in needs:
+            importlib.import_module(name)
+    except ImportError as exc:
+        if (exc.name or "").split(".")[0] in FIRST_PARTY or exc.name is None:
+            raise
+        raise MissingExtra(f"tissue {command} needs {label}: pip install 'tissue-sim[{extra}]'"
+                           ) from exc
+    return mod
 
 
 def _print_json(obj: object) -> None:
@@ -57,6 +95,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if args.plot:
         if not hasattr(module, "plot"):
             raise TissueError(f"experiment {args.name.upper()} has no plot")
+        load_wing("experiment --plot", "app", "matplotlib")
         module.plot(result, args.plot)
     if args.json:
         _print_json(result)
@@ -97,7 +136,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    from tissue_app.server import serve
+    serve = load_wing("serve", "app", "tissue_app.server").serve
 
     return serve(
         scene=args.scene,
@@ -111,8 +150,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def cmd_screenshot(args: argparse.Namespace) -> int:
-    from tissue_app.screenshot import screenshot_scene
-
+    screenshot_scene = load_wing("screenshot", "app", "tissue_app.server").screenshot_scene
     path = screenshot_scene(
         args.scene,
         args.out,
@@ -127,29 +165,25 @@ def cmd_screenshot(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from tissue.bench import main as bench_main
-
+    bench_main = load_wing("bench", "tools", "tissue_tools.bench").main
     return bench_main(quick=args.quick, json_path=args.json, plot_dir=args.plot,
                       stability=args.stability)
 
 
 def cmd_accuracy(args: argparse.Namespace) -> int:
-    from tissue.accuracy import main as accuracy_main
-
+    accuracy_main = load_wing("accuracy", "tools", "tissue_tools.accuracy").main
     return accuracy_main(json_path=args.json, plot_path=args.plot, quick=args.quick)
 
 
 def cmd_load(args: argparse.Namespace) -> int:
-    from tissue_app.load import main as load_main
-
+    load_main = load_wing("load", "tools", "tissue_tools.load").main
     return load_main(minutes=args.minutes, seconds=args.seconds, clients=args.clients,
                      rest_hz=args.rest_hz, scene=args.scene, json_path=args.json,
                      sample_s=args.sample)
 
 
 def cmd_soak(args: argparse.Namespace) -> int:
-    from tissue_app.soak import main as soak_main
-
+    soak_main = load_wing("soak", "tools", "tissue_tools.soak").main
     return soak_main(minutes=args.minutes, seconds=args.seconds, seed=args.seed, tol=args.tol,
                      settle_s=args.settle, scene=args.scene, json_path=args.json,
                      sample_s=args.sample)
@@ -277,6 +311,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except TissueError as exc:
         print(f"tissue: error: {exc}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except MissingExtra as exc:
+        print(exc, file=sys.stderr)
         return EXIT_USER_ERROR
     except KeyboardInterrupt:
         return 130

@@ -5,6 +5,11 @@ mesh is drawn with its texture, and writes a PNG in which nothing covers the
 tissue: by default the 3D canvas only (read back from WebGL, so no DOM
 overlay can be in it); ``mode="page"`` keeps the page (GUI panel optional)
 but hides viser's "software WebGL" notification.
+
+It renders a URL and knows nothing of the server: ``tissue screenshot``
+(:func:`tissue_app.server.screenshot_scene`) and ``GET /api/screenshot.png``
+(:meth:`tissue_app.server.TissueServer.screenshot_png`) start or own the server
+and call it (one direction only: server -> screenshot -> browser).
 """
 
 from __future__ import annotations
@@ -82,52 +87,3 @@ def render_screenshot(
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_bytes(png)
     return png
-
-
-def screenshot_scene(
-    scene: str,
-    out_path: str | Path,
-    width: int = 1280,
-    height: int = 800,
-    *,
-    frame: int = 0,
-    view: str = "front",
-    base: bool = True,
-    timeout: float = 90.0,
-) -> Path:
-    """``tissue screenshot``: render a scene at data frame ``frame`` in headless Chromium.
-
-    Starts the viewer for ``scene`` on a free local port (no REST API), holds
-    playback at ``frame`` with the base surface on or off, points the camera
-    (``view``: front / top / side), and writes the canvas (texture visible,
-    nothing drawn over the tissue) to ``out_path``. Raises TissueError for a
-    bad scene, size or frame before anything starts.
-    """
-    from tissue.errors import ParameterError
-    from tissue_app.server import TissueServer
-
-    for name, val in (("width", width), ("height", height)):
-        if not 64 <= int(val) <= 4096:
-            raise ParameterError(f"--{name} {val}: expected 64..4096 pixels")
-    if view not in ("front", "top", "side"):
-        raise ParameterError(f"--view {view!r}: expected front, top or side")
-    out = Path(out_path)
-    if out.suffix.lower() != ".png":
-        raise ParameterError(f"--out {out}: expected a .png file")
-    if not out.parent.exists():
-        raise ParameterError(f"--out {out}: directory {out.parent} does not exist")
-    srv = TissueServer(scene, port=8080, api=False)
-    srv.prepare()
-
-    def hold(sim) -> None:
-        sim.set_playback(playing=False, frame=frame)
-        sim.update_params({"geometry": {"base_surface": {"enabled": bool(base)}}})
-
-    srv.session.call(hold)  # not started yet: runs inline, before the first frame
-    srv.start()
-    try:
-        render_screenshot(srv.viewer_url, out, width, height,
-                          camera=srv.viewer.camera_pose(view), timeout=timeout)
-    finally:
-        srv.stop()
-    return out

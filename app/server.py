@@ -25,6 +25,7 @@ from tissue.simulation import FrameInfo, Simulation, build_simulation
 from tissue.texture import load_texture
 from tissue_app.api import create_api
 from tissue_app.context import AppContext, Settings
+from tissue_app.screenshot import render_screenshot
 from tissue_app.session import SimulationSession
 
 log = logging.getLogger("tissue.server")
@@ -251,8 +252,6 @@ class TissueServer:
             buf = io.BytesIO()
             Image.fromarray(np.asarray(img)[..., :3]).save(buf, format="PNG")
             return buf.getvalue()
-        from tissue_app.screenshot import render_screenshot
-
         return render_screenshot(self.viewer_url, None, width, height,
                                  camera=self.viewer.camera_pose("front"))
 
@@ -284,3 +283,49 @@ def serve(scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
         srv.stop()
         print("stopped", flush=True)
     return 0
+
+
+def screenshot_scene(
+    scene: str,
+    out_path: str | Path,
+    width: int = 1280,
+    height: int = 800,
+    *,
+    frame: int = 0,
+    view: str = "front",
+    base: bool = True,
+    timeout: float = 90.0,
+) -> Path:
+    """``tissue screenshot``: render a scene at data frame ``frame`` in headless Chromium.
+
+    Starts the viewer for ``scene`` on a free local port (no REST API), holds
+    playback at ``frame`` with the base surface on or off, points the camera
+    (``view``: front / top / side), and writes the canvas (texture visible,
+    nothing drawn over the tissue) to ``out_path``. Raises TissueError for a
+    bad scene, size or frame before anything starts.
+    """
+    for name, val in (("width", width), ("height", height)):
+        if not 64 <= int(val) <= 4096:
+            raise ParameterError(f"--{name} {val}: expected 64..4096 pixels")
+    if view not in ("front", "top", "side"):
+        raise ParameterError(f"--view {view!r}: expected front, top or side")
+    out = Path(out_path)
+    if out.suffix.lower() != ".png":
+        raise ParameterError(f"--out {out}: expected a .png file")
+    if not out.parent.exists():
+        raise ParameterError(f"--out {out}: directory {out.parent} does not exist")
+    srv = TissueServer(scene, port=8080, api=False)
+    srv.prepare()
+
+    def hold(sim) -> None:
+        sim.set_playback(playing=False, frame=frame)
+        sim.update_params({"geometry": {"base_surface": {"enabled": bool(base)}}})
+
+    srv.session.call(hold)  # not started yet: runs inline, before the first frame
+    srv.start()
+    try:
+        render_screenshot(srv.viewer_url, out, width, height,
+                          camera=srv.viewer.camera_pose(view), timeout=timeout)
+    finally:
+        srv.stop()
+    return out

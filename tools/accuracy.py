@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tissue.bench import jsonable
+from tissue_tools.bench.common import jsonable
 
 __all__ = ["equilibrium_times", "main", "run_accuracy", "transient_front"]
 
@@ -51,7 +51,7 @@ def _scene_model(name: str):
         from tissue.simulation import Simulation
 
         return Simulation(resolve_scene("heart")).model
-    from tissue.bench import bench_model
+    from tissue_tools.bench.common import bench_model
 
     return bench_model(16)[0]
 

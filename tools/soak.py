@@ -4,7 +4,7 @@
 
 Starts ``tissue serve --headless`` as a child process on free 127.0.0.1 ports
 (the scene beats: playback on), connects one websocket viewer client that
-speaks viser's protocol (:class:`tissue_app.load.ViewerClient`, decoding every
+speaks viser's protocol (:class:`tissue_tools.load.ViewerClient`, decoding every
 message it receives), and repeats until the time is up:
 
 1. pick a random interior particle (never on the border, never a fixed one)
@@ -47,17 +47,17 @@ import time
 import numpy as np
 
 from tissue.errors import ParameterError
-from tissue_app.load import (
+from tissue_tools.load import (
     FPS_HELD_FRACTION,
     RestPoller,
     ServerProcess,
-    ViewerClient,
     _check_json_path,
     percentiles,
     run_with_server,
     sample_rss,
     write_report,
 )
+from tissue_tools.viser_client import ViewerClient
 
 ABRUPT_FRACTION = 0.2
 PULL_MISS_FRACTION = 0.05

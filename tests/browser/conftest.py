@@ -27,15 +27,8 @@ from tissue_app.browser import (
     viewer_url,
     wait_for_scene_ready,
 )
-from tissue_app.viewer import (
-    DemoStreamer,
-    TissueViewer,
-    create_server,
-    demo_texture,
-    grid_surface,
-    grid_topology,
-    server_url,
-)
+from tissue_app.viewer import TissueViewer, create_server, server_url
+from tissue_tools.viewer_demo import DemoStreamer, demo_texture, grid_surface, grid_topology
 
 VIEW_W, VIEW_H = 800, 560
 #: Extra pages are smaller: software WebGL cost grows with the pixel count.

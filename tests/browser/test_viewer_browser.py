@@ -22,7 +22,7 @@ from tissue_app.browser import (
     mesh_state,
     wait_for_scene_ready,
 )
-from tissue_app.viewer import grid_surface, grid_topology
+from tissue_tools.viewer_demo import grid_surface, grid_topology
 
 from .conftest import SMALL_H, SMALL_W, open_page, start_demo, stop_demo
 

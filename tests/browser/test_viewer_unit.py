@@ -21,13 +21,11 @@ from tissue_app.viewer import (
     _keeper_source,
     camera_for_surface,
     create_server,
-    grid_surface,
-    grid_topology,
-    procedural_texture,
     server_url,
     surface_frame,
     texture_carrier_glb,
 )
+from tissue_tools.viewer_demo import grid_surface, grid_topology, procedural_texture
 
 from .conftest import free_port
 

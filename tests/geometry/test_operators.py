@@ -9,7 +9,6 @@ from tissue.geometry.operators import (
     _catmull_rom_rows,
     catmull_rom_matrix,
     lagrange_matrix,
-    measure_conditioning,
     resolve_method,
     surface_operator,
 )
@@ -165,23 +164,6 @@ def test_operator_normals_orthogonal_to_tangents(method):
     np.testing.assert_allclose(np.linalg.norm(nrm, axis=1), 1.0, atol=1e-14)
     assert np.abs((nrm * su).sum(1)).max() < 1e-12 * np.abs(su).max()
     assert np.abs((nrm * sv).sum(1)).max() < 1e-12 * np.abs(sv).max()
-
-
-def test_measurement_supports_the_chosen_degree():
-    d = MAX_SINGLE_PATCH_DEGREE
-    rows = measure_conditioning(range(2, 10), samples=2001, noise_draws=20)
-    by_degree = {r["degree"]: r for r in rows}
-    conds = [r["cond"] for r in rows]
-    assert all(b > a for a, b in zip(conds, conds[1:], strict=False))  # grows with degree
-    assert conds[-1] > 100 * conds[0]
-    for k in range(2, d + 1):  # trusted: no overshoot, small noise gain
-        assert by_degree[k]["runge_overshoot_pct"] < 1.0
-        assert by_degree[k]["bump_overshoot_pct"] < 1.0
-        assert by_degree[k]["lebesgue"] < 2.0
-    nxt = by_degree[d + 1]  # first untrusted degree: overshoot > 10 %, piecewise much better
-    assert nxt["runge_overshoot_pct"] > 10 and nxt["bump_overshoot_pct"] > 10
-    assert nxt["cr_bump_overshoot_pct"] < nxt["bump_overshoot_pct"] / 5
-    assert all(r["cr_lebesgue"] < 1.3 for r in rows)
 
 
 def test_bad_arguments():

@@ -108,7 +108,7 @@ def test_guard_step_actions():
 
 def test_explicit_article_limit_predicted():
     """The article's scheme with mass-proportional damping: dt < 2 gamma / lambda_max (within 10 %)."""
-    from tissue.bench import measured_dt_limit
+    from tissue_tools.bench.stability import measured_dt_limit
 
     model = plane(N=5, c=0.0, gamma=2.0, virtual=False)
     pred = explicit_article_dt(model)

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from tissue_app.load import free_port
+from tissue_tools.load import free_port
 
 REPO = Path(__file__).resolve().parents[2]
 

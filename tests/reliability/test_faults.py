@@ -22,7 +22,7 @@ import pytest
 
 import tissue_app.api.app as api_module
 from tissue.physics.stability import SimulationDiverged
-from tissue_app.load import ViewerClient
+from tissue_tools.viser_client import ViewerClient
 
 from .conftest import wait_for
 

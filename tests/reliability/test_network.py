@@ -17,8 +17,9 @@ import pytest
 import websockets
 
 from tissue.errors import ParameterError
-from tissue_app.load import ServerProcess, ViewerClient
 from tissue_app.server import TissueServer
+from tissue_tools.load import ServerProcess
+from tissue_tools.viser_client import ViewerClient
 
 from .conftest import tissue
 

@@ -35,52 +35,15 @@ Two families of 1-D operators:
     borders. Each output point depends on at most 4 x 4 data points:
     ``W`` is a ``scipy.sparse`` CSR matrix.
 
-Conditioning measurement (decides ``MAX_SINGLE_PATCH_DEGREE``)
---------------------------------------------------------------
-Measured with :func:`measure_conditioning` (1-D, degree d = count - 1,
-uniform nodes, 20001 evaluation points; the 2-D tensor product squares the
-Lebesgue constant). ``cond`` = 2-norm condition number of the Bernstein
-collocation matrix; ``Leb`` = Lebesgue constant max_t sum_k |L_k(t)| (worst-case
-amplification of data errors between nodes; ``Leb^2`` is the 2-D value);
-``runge%`` = overshoot of the interpolant of ``f(t) = 1/(1 + 25 (2t-1)^2)``
-beyond the function's own range [1/26, 1], in % of that range; ``rungeErr`` =
-max |p - f|; ``bump%`` = the same overshoot for ``exp(-((t-0.5)/0.2)^2)``;
-``noise`` = max |p(noisy) - p(clean)| / sigma, mean over 200 seeded Gaussian
-noise draws; ``smoothErr`` = max |p - f| for the analytic
-``f = sin(2 pi t) + 0.5 cos(3t)``. The ``CR:`` columns repeat the measurement
-for the piecewise (Catmull-Rom) operator on the same nodes::
-
-    deg      cond    Leb  Leb^2  runge%  rungeErr  bump%  noise  smoothErr | CR: Leb  runge%  rungeErr  bump%  noise  smoothErr
-      2      2.32   1.25   1.56     0.0     0.646    0.0   1.35    1.1e+00 |    1.25     0.0     0.646    0.0   1.35    1.1e+00
-      3      5.05   1.63   2.66     0.0     0.707    0.0   1.60    2.6e-01 |    1.25     0.0     0.707    0.0   1.54    1.4e-01
-      4      11.8   2.21   4.87    43.5     0.438   30.9   1.81    1.8e-01 |    1.25     5.4     0.246    0.6   1.61    9.6e-02
-      5      28.6   3.11   9.65     9.8     0.433   15.9   2.19    2.7e-02 |    1.25     1.8     0.450    2.9   1.66    5.3e-02
-      6      71.1   4.55   20.7    15.0     0.617    0.0   2.55    1.9e-02 |    1.25     0.2     0.100    2.2   1.82    4.2e-02
-      7       179   6.93     48     1.4     0.247    0.0   3.24    1.7e-03 |    1.25     0.0     0.277    1.3   1.81    3.1e-02
-      8       458  10.95    120   108.0     1.045   11.5   4.65    1.2e-03 |    1.25     0.0     0.030    0.8   1.85    2.3e-02
-      9  1.18e+03  17.85    319    30.6     0.300    6.8   7.26    7.2e-05 |    1.25     0.0     0.173    0.4   1.89    1.7e-02
-     10  3.04e+03  29.90    894    99.7     1.916    0.0  11.94    5.2e-05 |    1.25     0.0     0.018    0.3   1.98    1.3e-02
-     11   7.9e+03  51.21 2.62e+03     8.1     0.557    0.0  19.97    2.2e-06 |    1.25     0.0     0.111    0.1   1.96    1.0e-02
-     12  2.06e+04  89.32 7.98e+03   380.6     3.663    2.4  35.22    1.6e-06 |    1.25     0.0     0.021    0.1   2.03    8.1e-03
-     13  5.39e+04 158.10 2.5e+04   110.9     1.070    1.5  53.10    5.1e-08 |    1.25     0.0     0.074    0.0   2.04    6.5e-03
-     14  1.42e+05 283.21 8.02e+04   648.6     7.195    0.0  98.93    3.7e-08 |    1.25     0.0     0.020    0.0   2.02    5.3e-03
-     15  3.72e+05 512.35 2.63e+05   119.5     2.108    0.0 184.55    9.2e-10 |    1.25     0.0     0.050    0.0   2.10    4.3e-03
-
-Decision: ``MAX_SINGLE_PATCH_DEGREE = 3``.
-Up to degree 3 a single patch has no overshoot on either test function,
-its Lebesgue constant is at most 1.63 (2-D: 2.7) and the collocation matrix is
-well conditioned (cond <= 5.05). From degree 4 on it overshoots the Runge data
-by 43 % and the bump by 31 % of their range (piecewise: 5.4 % and 0.6 %), its
-noise amplification grows geometrically (Lebesgue 2.2, 3.1, 4.6, 6.9, 11, ...;
-2-D squared: 4.9, 9.6, 21, 48, 120, ...; cond x ~2.6 per degree, 3.7e5 at 15)
-while the piecewise operator stays at 1.25 (2-D 1.56) for every size. The
-single patch is more accurate only for well-resolved analytic data (the
-``smoothErr`` column, ``sin(2 pi t) + 0.5 cos(3t)``) and only from degree 5,
-and there the piecewise error is already small (5.3e-2 at degree 5, 1.7e-2
-at 9, for an amplitude ~1.5). So the article's 3 x 3 (biquadratic) and
-SPEC's 4 x 4 (bicubic) lattices stay single Bezier patches; 5 x 5 and larger
-go piecewise under ``method="auto"``. ``method="bezier"`` still forces a
-single patch at any size (e.g. to reproduce the oscillation).
+Conditioning (decides ``MAX_SINGLE_PATCH_DEGREE``)
+---------------------------------------------------
+``MAX_SINGLE_PATCH_DEGREE = 3``: up to degree 3 a single patch has no overshoot on
+the Runge and bump test functions, its Lebesgue constant is at most 1.63 and the
+collocation matrix's condition number at most 5.05; from degree 4 on it overshoots
+by 30-40 % of the data range and its noise amplification grows geometrically,
+while the piecewise operator's Lebesgue constant stays 1.25 at every size. The
+measurement (table and reasoning) is in docs/conditioning.md, measured with
+``tissue_tools.conditioning.measure_conditioning``.
 
 ``method="auto"`` uses ``"bezier"`` while both degrees ``m-1`` and ``n-1`` are at
 most ``MAX_SINGLE_PATCH_DEGREE`` and ``"piecewise"`` otherwise.
@@ -117,7 +80,6 @@ __all__ = [
     "catmull_rom_matrix",
     "catmull_rom_derivative_matrix",
     "axis_operator",
-    "measure_conditioning",
     "clear_operator_cache",
 ]
 
@@ -428,49 +390,3 @@ def _surface_operator_cached(m: int, n: int, ru: int, rv: int, method: str) -> S
     for arr in (u, v, w, wu, wv, lu, lv, dlu, dlv):
         _readonly(arr)
     return SurfaceOperator(m, n, ru, rv, method, u, v, w, wu, wv, lu, lv, dlu, dlv)
-
-
-# ----------------------------------------------------------------------------- measurement
-
-
-def measure_conditioning(degrees=range(2, 16), samples: int = 20001, noise_draws: int = 200):
-    """Measure single-patch conditioning against degree (see the module docstring).
-
-    Returns a list of dicts (JSON-serialisable), one per degree, with keys
-    ``degree, cond, lebesgue, runge_overshoot_pct, runge_max_err,
-    bump_overshoot_pct, noise_gain, smooth_max_err`` and the same with the prefix
-    ``cr_`` for the piecewise (Catmull-Rom) operator on the same nodes. Deterministic (seeded noise).
-    """
-    t = np.linspace(0.0, 1.0, samples)
-
-    def runge(x):
-        return 1.0 / (1.0 + 25.0 * (2.0 * x - 1.0) ** 2)
-
-    def bump(x):
-        return np.exp(-(((x - 0.5) / 0.2) ** 2))
-
-    def smooth(x):
-        return np.sin(2.0 * np.pi * x) + 0.5 * np.cos(3.0 * x)
-
-    def overshoot(p, lo, hi):
-        return 100.0 * max(0.0, float(p.max()) - hi, lo - float(p.min())) / (hi - lo)
-
-    rng = np.random.default_rng(12345)
-    rows = []
-    for d in degrees:
-        count = d + 1
-        nodes = uniform_nodes(count)
-        noise = rng.standard_normal((noise_draws, count))
-        entry = {"degree": int(d), "cond": float(np.linalg.cond(collocation_matrix(count)))}
-        for prefix, op in (("", lagrange_matrix(count, t)), ("cr_", catmull_rom_matrix(count, t))):
-            pr = op @ runge(nodes)
-            pb = op @ bump(nodes)
-            pn = noise @ op.T
-            entry[prefix + "lebesgue"] = float(np.abs(op).sum(axis=1).max())
-            entry[prefix + "runge_overshoot_pct"] = overshoot(pr, 1.0 / 26.0, 1.0)
-            entry[prefix + "runge_max_err"] = float(np.abs(pr - runge(t)).max())
-            entry[prefix + "bump_overshoot_pct"] = overshoot(pb, float(bump(0.0)), 1.0)
-            entry[prefix + "noise_gain"] = float(np.abs(pn).max(axis=1).mean())
-            entry[prefix + "smooth_max_err"] = float(np.abs(op @ smooth(nodes) - smooth(t)).max())
-        rows.append(entry)
-    return rows

@@ -7,7 +7,8 @@ import json
 
 import pytest
 
-import tissue.bench as bench
+import tissue_tools.bench as bench
+import tissue_tools.bench.autostep as bench_autostep
 
 
 @pytest.fixture(scope="module")
@@ -15,7 +16,7 @@ def result(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("bench")
     mp = pytest.MonkeyPatch()
     mp.setattr(bench, "QUICK_SIZES", (8, 12))
-    mp.setattr(bench, "AUTOSTEP_LEVELS", ("balanced",))
+    mp.setattr(bench_autostep, "AUTOSTEP_LEVELS", ("balanced",))
     try:
         code = bench.main(quick=True, json_path=str(tmp / "bench.json"), plot_dir=str(tmp / "plots"))
     finally:

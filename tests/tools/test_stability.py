@@ -5,7 +5,7 @@ import math
 
 import pytest
 
-from tissue.bench import dt_limit_table, stability_matrix
+from tissue_tools.bench.stability import dt_limit_table, stability_matrix
 
 ALLOWED = {"bounded", "auto-substepped", "auto-implicit", "auto-symplectic", "auto-re-guarded", "refused"}
 

@@ -1,0 +1,180 @@
+"""``tissue bench`` application parts: one interactive frame split into phases, fresh-process
+start-up to the first frame, and what a scene costs with parts of the model switched off
+(microseconds / seconds, medians)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+from tissue.errors import TissueError
+from tissue_tools.bench.common import bench_model, side_by_side, step_fn
+
+
+def _frame_sim(backend: str, physics=(32, 32), resolution=64, substeps=16):
+    from tissue.physics.integrators import make_integrator
+    from tissue.scene import resolve_scene
+    from tissue.simulation import Simulation
+
+    scene = resolve_scene("heart")
+    scene = scene.model_copy(deep=True)
+    scene.physics.lattice = physics
+    scene.physics.substeps = substeps
+    scene.physics.dt = 1.0 / 60.0 / substeps
+    scene.geometry.resolution = resolution
+    scene.playback.playing = False
+    sim = Simulation(scene)
+    sim.integrator = make_integrator(scene.physics.integrator, sim.model, backend=backend)
+    centre = sim.model.rest[sim.model.n // 2 + physics[1] // 2]
+    sim.begin_drag("bench", centre)
+    sim.move_drag("bench", centre + np.array([0.0, 0.0, 1.0]))
+    return sim
+
+
+def bench_frame(rounds=7, log=print):
+    """Rows {"phase", "backend", "median_us"} of one interactive frame (drag active)."""
+    from tissue.physics import fast
+    from tissue.physics.forces import drag_forces
+
+    rows = []
+    backends = ["numpy"] + (["numba"] if fast.NUMBA_AVAILABLE else [])
+    sims = {be: _frame_sim(be) for be in backends}
+    fns = {}
+    for be, sim in sims.items():
+        sub = sim.scene.physics.substeps
+        target = sim._drags["bench"].target.copy()
+
+        def drag_phase(sim=sim, target=target, be=be):
+            sim.move_drag("bench", target)
+            control = sim._control()
+            if be == "numba":  # the kernel's force accumulator is SoA, (3, N)
+                sim.integrator._fast._add_drags(sim.state.x, sim.state.v, control, np.zeros((3, sim.model.n)))
+            else:
+                out = np.zeros_like(sim.state.x)
+                for d in control.all_drags():
+                    drag_forces(sim.state.x, sim.state.v, d.indices, d.weights, d.offsets, d.target,
+                                d.stiffness, d.damping, d.max_force, out)  # fmt: skip
+
+        def substeps_phase(sim=sim, sub=sub):
+            sim._substeps(sub)
+            sim.state.x[:] = sim.model.rest  # stay near the same state every call
+            sim.state.v[:] = 0.0
+
+        def surface_phase(sim=sim):
+            sim.display.evaluate(sim.model.lattice(sim.state.x))
+
+        verts = sim.vertices()
+
+        def payload_phase(verts=verts):
+            np.ascontiguousarray(verts, dtype=np.float32).tobytes()
+
+        def frame_total(sim=sim):
+            sim.advance(1.0 / 60.0)
+            sim.state.x[:] = sim.model.rest
+            sim.state.v[:] = 0.0
+
+        for phase, fn in (("drag", drag_phase), ("substeps", substeps_phase), ("surface", surface_phase),
+                          ("payload", payload_phase), ("frame_total", frame_total)):  # fmt: skip
+            fns[(phase, be)] = fn
+    med = side_by_side(fns, rounds=rounds, block_s=0.02)
+    for (phase, be), t in med.items():
+        rows.append({"phase": phase, "backend": be, "median_us": t * 1e6, "physics": "32x32",
+                     "display": "64x64", "substeps": 16})
+    for be in backends:
+        tot = med[("frame_total", be)]
+        rows.append({"phase": "fps", "backend": be, "median_us": tot * 1e6, "fps": 1.0 / tot})
+    log("frame: " + ", ".join(f"{p}/{b} {t * 1e6:.0f} us" for (p, b), t in med.items()))
+    return rows
+
+
+_STARTUP_CODE = r"""
+import time, json, os
+t0 = time.perf_counter()
+from tissue.simulation import build_simulation
+t_import = time.perf_counter() - t0
+sim = build_simulation("heart")
+t_build = time.perf_counter() - t0
+sim.begin_drag("s", sim.model.rest[sim.model.n // 2])
+sim.move_drag("s", sim.model.rest[sim.model.n // 2] + 0.5)
+sim.advance(1.0 / 60.0)
+t_first = time.perf_counter() - t0
+print(json.dumps({"import_s": t_import, "build_s": t_build, "first_frame_s": t_first,
+                  "backend": sim.integrator.backend}))
+"""
+
+
+def bench_startup(repeats=3, log=print):
+    """Fresh-process start-up to the first physics frame (heart scene, a drag active), warm cache.
+
+    Rows {"backend", "first_frame_s" (median), "import_s", "build_s", "runs"}. The numba
+    cache is warm: run_bench calls fast.warmup() (and the kernels compile on import of a
+    cached module) before this part.
+    """
+    rows = []
+    for be in ("numba", "numpy"):
+        env = dict(os.environ, TISSUE_BACKEND=be)
+        runs = []
+        for _k in range(repeats):
+            out = subprocess.run([sys.executable, "-c", _STARTUP_CODE], env=env, capture_output=True,
+                                 text=True, timeout=300)  # fmt: skip
+            if out.returncode != 0:
+                raise TissueError(f"startup bench failed: {out.stderr[-2000:]}")
+            runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
+        row = {"backend": runs[0]["backend"], "runs": len(runs)}
+        for key in ("import_s", "build_s", "first_frame_s"):
+            row[key] = float(np.median([r[key] for r in runs]))
+        row["median_us"] = row["first_frame_s"] * 1e6
+        rows.append(row)
+        log(f"startup {row['backend']}: first frame {row['first_frame_s']:.2f} s "
+            f"(import {row['import_s']:.2f}, build {row['build_s']:.2f})")
+    return rows
+
+
+def bench_scene_cost(N=64, rounds=7, log=print):
+    """Only what a scene requires: step cost with families / virtual springs off, and a frame at rest."""
+    from tissue.physics import fast
+    from tissue.physics.integrators import make_integrator
+
+    rows = []
+    cases = {
+        "all families + virtual": dict(),
+        "structural + shear only": dict(families=("structural", "shear")),
+        "structural only": dict(families=("structural",)),
+        "all families, virtual off": dict(virtual=False),
+    }
+    backends = ["numpy"] + (["numba"] if fast.NUMBA_AVAILABLE else [])
+    fns, springs = {}, {}
+    for case, kw in cases.items():
+        model, state = bench_model(N, **kw)
+        springs[case] = model.springs.count
+        for be in backends:
+            fns[(case, be)] = step_fn(make_integrator("symplectic", model, backend=be), state, None, 1e-4)
+    med = side_by_side(fns, rounds=rounds, block_s=0.02)
+    for be in backends:
+        base = med[("all families + virtual", be)]
+        for case in cases:
+            t = med[(case, be)]
+            rows.append({"case": case, "backend": be, "n": N, "springs": springs[case],
+                         "median_us": t * 1e6, "relative_time": t / base,
+                         "relative_springs": springs[case] / springs["all families + virtual"]})
+    # a scene at rest: nothing to simulate -> the frame costs the surface evaluation only
+    from tissue.scene import resolve_scene
+    from tissue.simulation import Simulation
+
+    scene = resolve_scene("heart").model_copy(deep=True)
+    scene.playback.playing = False
+    sim = Simulation(scene)
+    lattice = sim.model.lattice(sim.state.x)
+    m2 = side_by_side({"frame at rest": lambda: sim.advance(1.0 / 60.0),
+                       "surface only": lambda: sim.display.evaluate(lattice),
+                       "vertices + frame info": lambda: sim.frame_info()}, rounds=rounds, block_s=0.02)
+    for case, t in m2.items():
+        rows.append({"case": case, "backend": sim.integrator.backend, "n": sim.shape[0],
+                     "median_us": t * 1e6, "relative_time": t / m2["vertices + frame info"],
+                     "physics_active": bool(sim._active)})  # fmt: skip
+    log("scene cost: " + "; ".join(f"{r['case']}/{r['backend']} {r['median_us']:.0f} us" for r in rows))
+    return rows
