@@ -17,8 +17,11 @@ WORKDIR /opt/tissue
 COPY pyproject.toml README.md ./
 COPY tissue ./tissue
 COPY app ./app
+COPY tools ./tools
 COPY static ./static
-RUN pip install -e .
+# not editable: the static files install as package data (tissue.static); the app extra only
+# (tools/ is copied because the distribution lists its package; its extra is not installed)
+RUN pip install '.[app]'
 
 RUN useradd --create-home --uid 1000 tissue
 USER tissue

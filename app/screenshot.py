@@ -52,7 +52,7 @@ def render_screenshot(
         mode: ``"canvas"`` - the WebGL canvas alone; ``"page"`` - a page
             screenshot with notifications hidden (and the GUI panel too unless
             ``show_gui``).
-        camera: optional pose with ``url_params()`` (``tissue_app.viewer.CameraPose``)
+        camera: optional pose with ``url_params()`` (``tissue_app.camera.CameraPose``)
             passed as viser's ``initialCameraPosition/LookAt/Up`` URL parameters
             (they take priority over the server's initial camera).
         mesh_name / textured: what :func:`tissue_app.browser.wait_for_scene_ready`

@@ -14,15 +14,13 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from tissue_app.camera import OBLIQUE_VIEW_DEG, camera_for_surface, surface_frame
 from tissue_app.viewer import (
     MESH_NAME,
-    OBLIQUE_VIEW_DEG,
     TissueViewer,
     _keeper_source,
-    camera_for_surface,
     create_server,
     server_url,
-    surface_frame,
     texture_carrier_glb,
 )
 from tissue_tools.viewer_demo import grid_surface, grid_topology, procedural_texture
