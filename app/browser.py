@@ -300,34 +300,6 @@ def mesh_state(page: Any, mesh_name: str = DEFAULT_MESH_NAME) -> dict:
     return page.evaluate(_MESH_STATE_JS, mesh_name)
 
 
-_RATE_JS = """
-async (args) => {
-  const K = window.__tissueTexture;
-  const s = K && K.stats[args.name];
-  const info = window.__viserTestpoints && window.__viserTestpoints.rendererInfo;
-  if (!s || !info) return null;
-  const u0 = s.updates, f0 = info.render.frame, t0 = performance.now();
-  await new Promise((r) => setTimeout(r, args.ms));
-  const dt = (performance.now() - t0) / 1000.0;
-  return {seconds: dt, updates: s.updates - u0, frames: info.render.frame - f0,
-          updates_per_s: (s.updates - u0) / dt, frames_per_s: (info.render.frame - f0) / dt};
-}
-"""
-
-
-def measure_update_rate(
-    page: Any, seconds: float = 5.0, mesh_name: str = DEFAULT_MESH_NAME
-) -> dict | None:
-    """Streamed vertex updates actually drawn by the page, per second.
-
-    Counts changes of the mesh's position-attribute version seen right before
-    each draw (hook installed by ``static/viewer_texture.js``), over
-    ``seconds`` of wall time. Returns ``{"seconds", "updates", "frames",
-    "updates_per_s", "frames_per_s"}`` or None when the keeper is absent.
-    """
-    return page.evaluate(_RATE_JS, {"name": mesh_name, "ms": float(seconds) * 1000.0})
-
-
 _HIDE_GUI_JS = """
 () => {
   // Hide every element that is neither an ancestor nor a descendant of the

@@ -31,6 +31,10 @@ Arrays: positions (V, 3) float64 in the library, cast to float32 here.
 Threads: ``update()`` / ``set_topology()`` may be called from the simulation
 thread; a lock serialises handle swaps. Drag callbacks run on viser's event
 loop (``async``, so phases arrive in order) and must only post a command.
+
+Size (~630 lines): one class and the private-API plumbing it needs (carrier GLB, keeper JS,
+frame validation) kept together so the pinned-viser surface is in one file; the camera
+framing is in :mod:`tissue_app.camera`, the demo in :mod:`tissue_tools.viewer_demo`.
 """
 
 from __future__ import annotations

@@ -16,8 +16,9 @@ import time
 
 import numpy as np
 
-from tissue_app.browser import headless_page, measure_update_rate, wait_for_scene_ready
+from tissue_app.browser import headless_page, wait_for_scene_ready
 from tissue_app.server import TissueServer
+from tissue_tools.viewer_demo import measure_update_rate
 
 
 def main() -> None:

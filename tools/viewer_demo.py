@@ -2,7 +2,8 @@
 
 ``python -m tissue_tools.viewer_demo [--host H] [--port P] [--resolution R] [--fps F]
 [--seconds S] [--measure-browser S]`` streams :func:`grid_surface` at ``--fps`` (no physics);
-``--measure-browser S`` connects a headless Chromium and counts the vertex updates it draws.
+``--measure-browser S`` connects a headless Chromium and counts the vertex updates it draws
+(:func:`measure_update_rate`, also used by scripts/measure_viewer.py and the browser tests).
 The browser tests use the same pieces as fixtures (:func:`grid_surface`, :func:`grid_topology`,
 :func:`procedural_texture`, :func:`demo_texture`, :class:`DemoStreamer`).
 
@@ -20,6 +21,7 @@ import time
 import numpy as np
 import viser
 
+from tissue_app.browser import DEFAULT_MESH_NAME
 from tissue_app.viewer import STATIC_DIR, TissueViewer, create_server, server_url
 
 log = logging.getLogger(__name__)
@@ -188,6 +190,34 @@ def demo_surface(
     return server, viewer, streamer
 
 
+_RATE_JS = """
+async (args) => {
+  const K = window.__tissueTexture;
+  const s = K && K.stats[args.name];
+  const info = window.__viserTestpoints && window.__viserTestpoints.rendererInfo;
+  if (!s || !info) return null;
+  const u0 = s.updates, f0 = info.render.frame, t0 = performance.now();
+  await new Promise((r) => setTimeout(r, args.ms));
+  const dt = (performance.now() - t0) / 1000.0;
+  return {seconds: dt, updates: s.updates - u0, frames: info.render.frame - f0,
+          updates_per_s: (s.updates - u0) / dt, frames_per_s: (info.render.frame - f0) / dt};
+}
+"""
+
+
+def measure_update_rate(
+    page, seconds: float = 5.0, mesh_name: str = DEFAULT_MESH_NAME
+) -> dict | None:
+    """Streamed vertex updates actually drawn by the page, per second.
+
+    Counts changes of the mesh's position-attribute version seen right before
+    each draw (hook installed by ``static/viewer_texture.js``), over
+    ``seconds`` of wall time. Returns ``{"seconds", "updates", "frames",
+    "updates_per_s", "frames_per_s"}`` or None when the keeper is absent.
+    """
+    return page.evaluate(_RATE_JS, {"name": mesh_name, "ms": float(seconds) * 1000.0})
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python -m tissue_tools.viewer_demo [--host H] [--port P] [--resolution R] [--seconds S]``."""
     parser = argparse.ArgumentParser(prog="python -m tissue_tools.viewer_demo",
@@ -208,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"viewer: {server_url(server)}", flush=True)
     try:
         if args.measure_browser > 0:
-            from tissue_app.browser import headless_page, measure_update_rate, wait_for_scene_ready
+            from tissue_app.browser import headless_page, wait_for_scene_ready
 
             with headless_page(server_url(server)) as page:
                 ready = wait_for_scene_ready(page, 60.0)

@@ -18,11 +18,10 @@ from tissue_app.browser import (
     canvas_png,
     hide_overlays,
     is_local_url,
-    measure_update_rate,
     mesh_state,
     wait_for_scene_ready,
 )
-from tissue_tools.viewer_demo import grid_surface, grid_topology
+from tissue_tools.viewer_demo import grid_surface, grid_topology, measure_update_rate
 
 from .conftest import SMALL_H, SMALL_W, open_page, start_demo, stop_demo
 

@@ -34,7 +34,7 @@ time), so ``dt = frame_dt / substeps``. :func:`choose_step` picks the cheapest
 The choice is a :class:`StepChoice` (integrator, dt, substeps, est_error,
 dt_crit, reason, ...) with a JSON-friendly :meth:`StepChoice.to_dict`.
 ``tissue bench`` compares it with the cheapest hand-tuned setting on a
-different transient (a drag) -- see tissue/bench.py.
+different transient (a drag) -- see tools/bench/autostep.py.
 """
 
 from __future__ import annotations
