@@ -31,11 +31,14 @@ Arrays: positions (V, 3) float64 in the library, cast to float32 here.
 Threads: ``update()`` / ``set_topology()`` may be called from the simulation
 thread; a lock serialises handle swaps. Drag callbacks run on viser's event
 loop (``async``, so phases arrive in order) and must only post a command.
+
+Size (~630 lines): one class and the private-API plumbing it needs (carrier GLB, keeper JS,
+frame validation) kept together so the pinned-viser surface is in one file; the camera
+framing is in :mod:`tissue_app.camera`, the demo in :mod:`tissue_tools.viewer_demo`.
 """
 
 from __future__ import annotations
 
-import argparse
 import base64
 import contextlib
 import functools
@@ -46,7 +49,6 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -54,6 +56,7 @@ import viser
 from viser import _messages as viser_messages  # private: RunJavascriptMessage
 
 from tissue.texture import STATIC_PATH
+from tissue_app.camera import CameraPose, View, camera_for_surface, surface_frame
 
 log = logging.getLogger(__name__)
 
@@ -65,13 +68,9 @@ ARROW_NAME = "/tissue/drag_arrow"
 STATIC_DIR = STATIC_PATH  # the installed package data tissue.static (static/ in the repository)
 KEEPER_JS_PATH = STATIC_DIR / "viewer_texture.js"
 
-View = Literal["front", "top", "side"]
 DragPhase = Literal["start", "update", "end"]
 #: on_drag(client_id, phase, hit_point (3,) float64, pointer_point (3,) float64)
 DragCallback = Callable[[int, str, np.ndarray, np.ndarray], None]
-
-#: Tilt of the "top" / "side" views away from the surface normal, degrees.
-OBLIQUE_VIEW_DEG = 50.0
 
 
 # --------------------------------------------------------------------------- server
@@ -108,111 +107,6 @@ def server_url(server: viser.ViserServer, host: str | None = None) -> str:
     if h in ("0.0.0.0", "::", ""):
         h = "127.0.0.1"
     return f"http://{h}:{server.get_port()}/"
-
-
-# --------------------------------------------------------------------------- camera
-
-
-@dataclass(frozen=True)
-class CameraPose:
-    """A camera placement: ``position`` and ``look_at`` (3,) world points, ``up`` (3,) unit."""
-
-    position: np.ndarray
-    look_at: np.ndarray
-    up: np.ndarray
-
-    def url_params(self) -> dict[str, str]:
-        """viser URL parameters (``initialCameraPosition`` ...) for this pose."""
-
-        def fmt(v: np.ndarray) -> str:
-            return ",".join(f"{float(x):.6g}" for x in v)
-
-        return {
-            "initialCameraPosition": fmt(self.position),
-            "initialCameraLookAt": fmt(self.look_at),
-            "initialCameraUp": fmt(self.up),
-        }
-
-
-def surface_frame(
-    vertices: np.ndarray, faces: np.ndarray, uv: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
-    """Centroid, unit normal, two in-plane unit axes and bounding radius of a surface.
-
-    vertices (V, 3) float, faces (F, 3) int, uv (V, 2) optional. The normal
-    is the area-weighted mean face normal ``n = sum_f (b - a) x (c - a)``,
-    normalised (the side the faces' winding points to). ``b_axis`` is the
-    in-plane direction in which the texture's v grows (``sum_i (v_i - mean v)
-    d_i`` projected on the plane, so the texture shows upright), or without
-    usable uv the principal in-plane direction (PCA); ``a_axis = b_axis x n``
-    so (a, b, n) is right-handed. Radius: max vertex distance from the
-    centroid (vertex units). Returns (centroid, n, a_axis, b_axis) each (3,)
-    float64, and radius float.
-    """
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    centroid = v.mean(axis=0)
-    cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = cross.sum(axis=0)
-    norm = np.linalg.norm(n)
-    n = n / norm if norm > 0 else np.array([0.0, 0.0, 1.0])
-    d = v - centroid
-    d_plane = d - np.outer(d @ n, n)
-    b_axis = np.zeros(3)
-    if uv is not None and len(uv) == len(v):
-        vv = np.asarray(uv, dtype=np.float64)[:, 1]
-        b_axis = (vv - vv.mean()) @ d_plane
-    if np.linalg.norm(b_axis) < 1e-12 * max(1.0, float(np.abs(d).max(initial=0.0))):
-        _, _, vt = np.linalg.svd(d_plane, full_matrices=False)
-        b_axis = vt[1] if len(vt) > 1 else vt[0]
-    b_axis = b_axis - (b_axis @ n) * n
-    if np.linalg.norm(b_axis) < 1e-12:
-        helper = np.array([0.0, 1.0, 0.0]) if abs(n[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
-        b_axis = helper - (helper @ n) * n
-    b_axis = b_axis / np.linalg.norm(b_axis)
-    a_axis = np.cross(b_axis, n)
-    radius = float(np.linalg.norm(d, axis=1).max()) if len(v) else 1.0
-    return centroid, n, a_axis, b_axis, max(radius, 1e-9)
-
-
-def camera_for_surface(
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    view: View = "front",
-    *,
-    uv: np.ndarray | None = None,
-    fov_deg: float = 50.0,
-    margin: float = 0.8,
-    flip_normal: bool = False,
-) -> CameraPose:
-    """A camera that frames the surface, looking at its centroid from its normal side.
-
-    vertices (V, 3), faces (F, 3), uv (V, 2) optional (see
-    :func:`surface_frame`; with uv the texture's v axis points up). ``view``:
-    ``"front"`` along the normal; ``"top"`` tilted ``OBLIQUE_VIEW_DEG`` from
-    the normal towards the surface's in-plane ``b`` axis (looking down over
-    its upper edge); ``"side"`` tilted the same towards the in-plane ``a``
-    axis. Distance ``d = margin * radius / sin(fov / 2)`` so the bounding
-    sphere fits in the vertical field of view ``fov_deg``.
-    """
-    centroid, n, a_axis, b_axis, radius = surface_frame(vertices, faces, uv)
-    if flip_normal:
-        n, b_axis = -n, -b_axis
-    tilt = math.radians(OBLIQUE_VIEW_DEG)
-    if view == "front":
-        direction, up = n, b_axis
-    elif view == "top":
-        direction = math.cos(tilt) * n + math.sin(tilt) * b_axis
-        up = -math.sin(tilt) * n + math.cos(tilt) * b_axis
-    elif view == "side":
-        direction = math.cos(tilt) * n + math.sin(tilt) * a_axis
-        up = b_axis
-    else:
-        raise ValueError(f"view must be 'front', 'top' or 'side', got {view!r}")
-    dist = margin * radius / math.sin(math.radians(fov_deg) / 2.0)
-    return CameraPose(
-        position=centroid + dist * direction, look_at=centroid, up=up / np.linalg.norm(up)
-    )
 
 
 # --------------------------------------------------------------------------- helpers
@@ -737,221 +631,3 @@ class TissueViewer:
             except Exception:
                 log.debug("could not move camera of client %s", c.client_id)
         return pose
-
-
-# --------------------------------------------------------------------------- demo
-
-
-def grid_surface(resolution: int = 64, t: float = 0.0, *, size: float = 10.0) -> np.ndarray:
-    """A wavy grid for demos and browser tests: vertices (R*R, 3) float64.
-
-    Row-major (u index slow), x = size * (u - 0.5), y = size * (v - 0.5),
-    z = 0.06 size [sin(2 pi (u + 0.6 t)) + cos(2 pi (1.5 v - 0.4 t))] in the
-    units of ``size``; ``t`` in seconds.
-    """
-    r = int(resolution)
-    u, v = np.meshgrid(np.linspace(0.0, 1.0, r), np.linspace(0.0, 1.0, r), indexing="ij")
-    z = 0.06 * size * (
-        np.sin(2 * np.pi * (u + 0.6 * t)) + np.cos(2 * np.pi * (1.5 * v - 0.4 * t))
-    )
-    return np.stack([size * (u - 0.5), size * (v - 0.5), z], axis=-1).reshape(-1, 3)
-
-
-def grid_topology(resolution: int = 64) -> tuple[np.ndarray, np.ndarray]:
-    """Faces (2 (R-1)^2, 3) int32 and uv (R*R, 2) float64 of :func:`grid_surface`.
-
-    Winding gives normal = dS/du x dS/dv (+z for the flat grid); uv = (u, v).
-    """
-    r = int(resolution)
-    i, j = np.meshgrid(np.arange(r - 1), np.arange(r - 1), indexing="ij")
-    a = (i * r + j).ravel()
-    b, c, d = a + r, a + r + 1, a + 1
-    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)]).astype(np.int32)
-    u, v = np.meshgrid(np.linspace(0.0, 1.0, r), np.linspace(0.0, 1.0, r), indexing="ij")
-    return faces, np.stack([u.ravel(), v.ravel()], axis=1)
-
-
-def procedural_texture(size: int = 512) -> np.ndarray:
-    """A reddish tissue-like texture, (size, size, 3) uint8 (deterministic).
-
-    Muscle-fibre stripes, a coarse 8 x 8 light/dark checker (shows the
-    orientation) and a yellow-ish marker in the top-left corner.
-    """
-    y, x = np.mgrid[0:size, 0:size] / size
-    fibres = 0.5 + 0.5 * np.sin(2 * np.pi * (14 * x + 3 * np.sin(2 * np.pi * y)))
-    checker = ((np.floor(8 * x) + np.floor(8 * y)) % 2).astype(np.float64)
-    r = 150 + 60 * fibres + 25 * checker
-    g = 35 + 30 * fibres * (1 - checker) + 10 * checker
-    b = 45 + 25 * fibres
-    img = np.stack([r, g, b], axis=-1)
-    img[: size // 8, : size // 8] = (240, 200, 60)
-    return np.clip(img, 0, 255).astype(np.uint8)
-
-
-def demo_texture() -> np.ndarray:
-    """static/tissue_texture.png when present and readable, else :func:`procedural_texture`."""
-    path = STATIC_DIR / "tissue_texture.png"
-    if path.exists():
-        try:
-            from PIL import Image
-
-            with Image.open(path) as im:
-                return np.asarray(im.convert("RGB"), dtype=np.uint8)
-        except Exception:
-            log.warning("could not read %s, using a procedural texture", path)
-    return procedural_texture()
-
-
-class DemoStreamer:
-    """Streams :func:`grid_surface` into a :class:`TissueViewer` at ``fps`` on a thread.
-
-    ``start()`` / ``stop()``, ``pause()`` / ``resume()`` (the last frame stays
-    on screen); ``frames`` counts frames sent, ``update_ms`` collects
-    server-side ``update()`` times (ms), ``last_vertices`` is the last frame
-    sent, (V, 3) float64.
-    """
-
-    def __init__(self, viewer: TissueViewer, resolution: int = 64, fps: float = 60.0) -> None:
-        self.viewer = viewer
-        self.resolution = int(resolution)
-        self.fps = float(fps)
-        self.frames = 0
-        self.update_ms: list[float] = []
-        self.last_vertices: np.ndarray | None = None
-        self._stop = threading.Event()
-        self._running = threading.Event()
-        self._running.set()
-        self._idle = threading.Event()
-        self._thread: threading.Thread | None = None
-
-    def pause(self, timeout: float = 2.0) -> None:
-        """Stop sending frames; returns once the streaming thread is idle."""
-        self._idle.clear()
-        self._running.clear()
-        self._idle.wait(timeout)
-
-    def resume(self) -> None:
-        """Continue streaming after :meth:`pause`."""
-        self._running.set()
-
-    def start(self) -> DemoStreamer:
-        self._thread = threading.Thread(target=self._run, name="demo-streamer", daemon=True)
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._running.set()
-        if self._thread is not None:
-            self._thread.join(timeout=5.0)
-
-    def _run(self) -> None:
-        period = 1.0 / self.fps
-        t_start = time.perf_counter()
-        next_t = t_start
-        while not self._stop.is_set():
-            if not self._running.is_set():
-                self._idle.set()
-                self._running.wait()
-                next_t = time.perf_counter()
-                continue
-            now = time.perf_counter()
-            verts = grid_surface(self.resolution, now - t_start)
-            t0 = time.perf_counter()
-            self.viewer.update(verts)
-            self.last_vertices = verts
-            self.update_ms.append((time.perf_counter() - t0) * 1000.0)
-            if len(self.update_ms) > 10000:
-                del self.update_ms[:5000]
-            self.frames += 1
-            next_t += period
-            delay = next_t - time.perf_counter()
-            if delay > 0:
-                self._stop.wait(delay)
-            else:
-                next_t = time.perf_counter()
-
-
-def demo_surface(
-    server: viser.ViserServer | None = None,
-    *,
-    resolution: int = 64,
-    fps: float = 60.0,
-    texture: np.ndarray | None = None,
-) -> tuple[viser.ViserServer, TissueViewer, DemoStreamer]:
-    """Start a wavy textured grid streaming at ``fps``; returns (server, viewer, streamer).
-
-    Creates a server on 127.0.0.1:8080 (or the next free port) unless one is
-    given. Drags print to the log and show an arrow from hit to pointer.
-    """
-    if server is None:
-        server = create_server()
-    faces, uv = grid_topology(resolution)
-    viewer = TissueViewer(
-        server, faces, uv, demo_texture() if texture is None else texture,
-        grid_surface(resolution, 0.0),
-    )
-
-    def on_drag(client_id: int, phase: str, hit: np.ndarray, pointer: np.ndarray) -> None:
-        log.info("drag client=%s %s hit=%s pointer=%s", client_id, phase, hit, pointer)
-        if phase == "end":
-            viewer.hide_force_arrow()
-        else:
-            viewer.show_force_arrow(hit, pointer)
-
-    viewer.set_drag_callback(on_drag)
-    viewer.set_view("front")
-    streamer = DemoStreamer(viewer, resolution, fps).start()
-    return server, viewer, streamer
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m tissue_app.viewer --demo [--host H] [--port P] [--resolution R] [--seconds S]``."""
-    parser = argparse.ArgumentParser(prog="python -m tissue_app.viewer", description=__doc__.split("\n")[0])
-    parser.add_argument("--demo", action="store_true", help="stream a wavy textured grid")
-    parser.add_argument("--host", default="127.0.0.1")
-    parser.add_argument("--port", type=int, default=8080)
-    parser.add_argument("--resolution", type=int, default=64)
-    parser.add_argument("--fps", type=float, default=60.0)
-    parser.add_argument("--seconds", type=float, default=0.0, help="stop after S s (0: run until Ctrl-C)")
-    parser.add_argument(
-        "--measure-browser", type=float, default=0.0, metavar="S",
-        help="connect a headless Chromium and count vertex updates it draws over S s",
-    )
-    args = parser.parse_args(argv)
-    if not args.demo:
-        parser.print_help()
-        return 2
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
-    server = create_server(args.host, args.port)
-    _, viewer, streamer = demo_surface(server, resolution=args.resolution, fps=args.fps)
-    print(f"viewer: {server_url(server)}", flush=True)
-    try:
-        if args.measure_browser > 0:
-            from tissue_app.browser import headless_page, measure_update_rate, wait_for_scene_ready
-
-            with headless_page(server_url(server)) as page:
-                ready = wait_for_scene_ready(page, 60.0)
-                rate = measure_update_rate(page, args.measure_browser)
-            print(f"headless browser: scene ready after {ready:.1f} s; {rate}", flush=True)
-        elif args.seconds > 0:
-            time.sleep(args.seconds)
-        else:
-            while True:
-                time.sleep(1.0)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        streamer.stop()
-        ms = np.array(streamer.update_ms or [0.0])
-        print(
-            f"frames sent: {streamer.frames}, update() median {np.median(ms):.3f} ms, "
-            f"p95 {np.percentile(ms, 95):.3f} ms, rejected {viewer.n_rejected}",
-            flush=True,
-        )
-        server.stop()
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
