@@ -38,6 +38,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import parse_qsl, urlencode, urlsplit
 
+from fastapi import WebSocket
+
 log = logging.getLogger("tissue.front")
 
 COOKIE_NAME = "tissue_session"
@@ -203,7 +205,7 @@ class Guard:
 
     async def _login(self, scope, receive, send, query: dict[str, str]) -> None:
         """``GET /?token=T``: set the cookie and redirect to the URL without the token."""
-        from starlette.responses import RedirectResponse
+        from fastapi.responses import RedirectResponse
 
         given = query.pop(TOKEN_PARAM)
         if not hmac.compare_digest(given.encode(), self.policy.token.encode()):
@@ -215,7 +217,7 @@ class Guard:
         await resp(scope, receive, send)
 
     async def _refuse(self, scope, receive, send, status: int, detail: str) -> None:
-        from starlette.responses import HTMLResponse, JSONResponse
+        from fastapi.responses import HTMLResponse, JSONResponse
 
         if scope["type"] == "websocket":
             # Before accept: the server answers the handshake with HTTP 403.
@@ -242,7 +244,7 @@ def viser_client_dir() -> Path:
 
 
 async def proxy_viewer_socket(ws, upstream_url: str, secret: str) -> None:
-    """Pump one viewer websocket (Starlette ``ws``) to viser's and back until either ends.
+    """Pump one viewer websocket (``ws``, a FastAPI / Starlette WebSocket) to viser's and back until either ends.
 
     Both directions run as tasks; no queue beyond the sockets' own buffers (a message
     is read only after the previous one was handed on). A client that does not take a
@@ -300,16 +302,15 @@ async def proxy_viewer_socket(ws, upstream_url: str, secret: str) -> None:
 def add_viewer_routes(api, upstream_port: int, secret: str) -> None:
     """Serve the viewer (files + websocket proxy to viser on 127.0.0.1:``upstream_port``)
     from ``api`` (the FastAPI app), after its own routes."""
-    from starlette.routing import Mount, WebSocketRoute
-    from starlette.staticfiles import StaticFiles
+    from fastapi.staticfiles import StaticFiles
 
     url = f"ws://127.0.0.1:{upstream_port}/"
 
-    async def socket(ws) -> None:
+    async def socket(ws: WebSocket) -> None:
         await proxy_viewer_socket(ws, url, secret)
 
-    api.router.routes.append(WebSocketRoute("/{path:path}", socket))
-    api.router.routes.append(Mount("/", StaticFiles(directory=viser_client_dir(), html=True)))
+    api.add_api_websocket_route("/{path:path}", socket)
+    api.mount("/", StaticFiles(directory=viser_client_dir(), html=True))
 
 
 def guard_upstream(viser_server, secret: str) -> None:

@@ -28,6 +28,7 @@ import numpy as np
 from tissue.errors import ParameterError, TissueError
 from tissue.simulation import FrameInfo, Simulation, build_simulation
 from tissue.texture import load_texture
+from tissue_app import screenshot as _screenshot
 from tissue_app.api import create_api
 from tissue_app.context import AppContext, ScreenshotBusy, Settings
 from tissue_app.front import (
@@ -265,13 +266,11 @@ class TissueServer:
         """A real render in a headless Chromium this method starts and owns (never a
         viewer's browser), through the front (with the token when set). One at a time:
         a second call waits ``SCREENSHOT_WAIT_S``, then raises :class:`ScreenshotBusy`."""
-        from tissue_app.screenshot import render_screenshot
-
         if not self._screenshot_lock.acquire(timeout=SCREENSHOT_WAIT_S):
             raise ScreenshotBusy("another screenshot is being rendered; try again")
         try:
-            return render_screenshot(self.login_url(), None, width, height,
-                                     camera=self.viewer.camera_pose("front"))
+            return _screenshot.render_screenshot(self.login_url(), None, width, height,
+                                                 camera=self.viewer.camera_pose("front"))
         finally:
             self._screenshot_lock.release()
 
@@ -307,3 +306,49 @@ def serve(scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
         srv.stop()
         print("stopped", flush=True)
     return 0
+
+
+def screenshot_scene(
+    scene: str,
+    out_path: str | Path,
+    width: int = 1280,
+    height: int = 800,
+    *,
+    frame: int = 0,
+    view: str = "front",
+    base: bool = True,
+    timeout: float = 90.0,
+) -> Path:
+    """``tissue screenshot``: render a scene at data frame ``frame`` in headless Chromium.
+
+    Starts the viewer for ``scene`` on a free local port, holds
+    playback at ``frame`` with the base surface on or off, points the camera
+    (``view``: front / top / side), and writes the canvas (texture visible,
+    nothing drawn over the tissue) to ``out_path``. Raises TissueError for a
+    bad scene, size or frame before anything starts.
+    """
+    for name, val in (("width", width), ("height", height)):
+        if not 64 <= int(val) <= 4096:
+            raise ParameterError(f"--{name} {val}: expected 64..4096 pixels")
+    if view not in ("front", "top", "side"):
+        raise ParameterError(f"--view {view!r}: expected front, top or side")
+    out = Path(out_path)
+    if out.suffix.lower() != ".png":
+        raise ParameterError(f"--out {out}: expected a .png file")
+    if not out.parent.exists():
+        raise ParameterError(f"--out {out}: directory {out.parent} does not exist")
+    srv = TissueServer(scene, port=8080)
+    srv.prepare()
+
+    def hold(sim) -> None:
+        sim.set_playback(playing=False, frame=frame)
+        sim.update_params({"geometry": {"base_surface": {"enabled": bool(base)}}})
+
+    srv.session.call(hold)  # not started yet: runs inline, before the first frame
+    srv.start()
+    try:
+        _screenshot.render_screenshot(srv.login_url(), out, width, height,
+                                      camera=srv.viewer.camera_pose(view), timeout=timeout)
+    finally:
+        srv.stop()
+    return out

@@ -20,8 +20,9 @@ import numpy as np
 import websockets
 
 from tissue_app.front import UPSTREAM_HEADER
-from tissue_app.load import MESH_NAME, camera_message, decode_frame, free_port, viser_subprotocol
 from tissue_app.server import TissueServer
+from tissue_tools.load import free_port
+from tissue_tools.viser_client import MESH_NAME, camera_message, decode_frame, viser_subprotocol
 
 TOKEN = "measure-front-token"
 

@@ -18,7 +18,7 @@ from tissue_app.server import TissueServer
 
 
 def main(out: str = "docs/screenshot.png") -> None:
-    srv = TissueServer("heart", port=8180, api=False).start()
+    srv = TissueServer("heart", port=8180).start()
     try:
         camera = srv.viewer.camera_pose("side")
 

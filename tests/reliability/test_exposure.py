@@ -30,7 +30,8 @@ import websockets
 import tissue_app.api.app as api_module
 import tissue_app.screenshot as screenshot_module
 import tissue_app.server as server_module
-from tissue_app.load import ViewerClient, encode_client_message, free_port
+from tissue_tools.load import free_port
+from tissue_tools.viser_client import ViewerClient, encode_client_message
 
 from .conftest import REPO, make_api, wait_for
 
@@ -249,7 +250,7 @@ def test_break9_mesh_exports_are_bounded(server, monkeypatch):
 CLIENT = """
 import asyncio, sys, time
 import numpy as np
-from tissue_app.load import ViewerClient
+from tissue_tools.viser_client import ViewerClient
 async def main():
     c = ViewerClient(sys.argv[1])
     await c.connect(token=sys.argv[2])
