@@ -57,6 +57,8 @@ SEND_STALL_S = 3.0
 #: ``PING_TIMEOUT_S``: a silent client on an idle stream is dropped within ~6 s.
 PING_INTERVAL_S = 2.0
 PING_TIMEOUT_S = 4.0
+#: Messages from viser waiting to be sent to one client (each ~50 kB at 64 x 64).
+DOWN_QUEUE = 4
 #: Largest client -> server websocket message (camera, GUI and drag messages are < 1 kB).
 CLIENT_MAX_MESSAGE = 1 << 20
 
@@ -246,8 +248,8 @@ def viser_client_dir() -> Path:
 async def proxy_viewer_socket(ws, upstream_url: str, secret: str) -> None:
     """Pump one viewer websocket (``ws``, a FastAPI / Starlette WebSocket) to viser's and back until either ends.
 
-    Both directions run as tasks; no queue beyond the sockets' own buffers (a message
-    is read only after the previous one was handed on). A client that does not take a
+    Both directions run as tasks, viser -> client through a queue of ``DOWN_QUEUE``
+    messages (bounded: a slow client slows viser's sender for it). A client that does not take a
     message within ``SEND_STALL_S`` has stopped reading: both ends are closed, viser sees
     the disconnect and the viewer ends that client's drag."""
     import websockets
@@ -265,8 +267,19 @@ async def proxy_viewer_socket(ws, upstream_url: str, secret: str) -> None:
         return
     await ws.accept(subprotocol=proto)
 
-    async def down() -> None:
+    # viser -> client in two tasks joined by a small bounded queue, so reading the next
+    # message from viser overlaps sending the previous one (one task doing both in turn
+    # halved the messages a client got); a full queue stops the reader, which stops viser's
+    # sender for this client (viser then coalesces its updates, as for a slow browser).
+    queue: asyncio.Queue = asyncio.Queue(DOWN_QUEUE)
+
+    async def read_upstream() -> None:
         async for msg in upstream:
+            await queue.put(msg)
+
+    async def down() -> None:
+        while True:
+            msg = await queue.get()
             if isinstance(msg, bytes):
                 await asyncio.wait_for(ws.send_bytes(msg), SEND_STALL_S)
             else:
@@ -280,7 +293,7 @@ async def proxy_viewer_socket(ws, upstream_url: str, secret: str) -> None:
             data = msg.get("bytes")
             await upstream.send(data if data is not None else msg.get("text", ""))
 
-    tasks = [asyncio.create_task(down()), asyncio.create_task(up())]
+    tasks = [asyncio.create_task(t()) for t in (read_upstream, down, up)]
     try:
         done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
         for t in done:

@@ -72,12 +72,12 @@ def api():
     session.stop()
 
 
-@pytest.fixture(scope="module")
-def live_server():
-    """An in-process TissueServer (viewer + REST API + simulation thread) on 127.0.0.1."""
+def start_live_server(token: str | None = None):
+    """A started in-process TissueServer (viewer + REST API behind the front + simulation
+    thread) on 127.0.0.1, physics kernels compiled; the caller stops it."""
     from tissue_app.server import TissueServer
 
-    srv = TissueServer("heart", "127.0.0.1", free_port()).start()
+    srv = TissueServer("heart", "127.0.0.1", free_port(), token=token).start()
 
     def warm_up(sim):  # compile the physics kernels (numba) before any timing matters
         sim.begin_drag("warm-up", sim.state.x[120])
@@ -86,6 +86,13 @@ def live_server():
         sim.reset()
 
     srv.session.call(warm_up, timeout=300)
+    return srv
+
+
+@pytest.fixture(scope="module")
+def live_server():
+    """An in-process server without a token (:func:`start_live_server`)."""
+    srv = start_live_server()
     try:
         yield srv
     finally:

@@ -30,10 +30,9 @@ import websockets
 import tissue_app.api.app as api_module
 import tissue_app.screenshot as screenshot_module
 import tissue_app.server as server_module
-from tissue_tools.load import free_port
 from tissue_tools.viser_client import ViewerClient, encode_client_message
 
-from .conftest import REPO, make_api, wait_for
+from .conftest import REPO, make_api, start_live_server, wait_for
 
 TOKEN = "t0k-" + "x" * 20
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -42,17 +41,7 @@ EVIL = "evil.example"
 
 @pytest.fixture(scope="module")
 def srv():
-    from tissue_app.server import TissueServer
-
-    s = TissueServer("heart", "127.0.0.1", free_port(), token=TOKEN).start()
-
-    def warm_up(sim):  # compile the physics kernels (numba) before any timing matters
-        sim.begin_drag("warm-up", sim.state.x[120])
-        sim.step(32)
-        sim.end_drag("warm-up")
-        sim.reset()
-
-    s.session.call(warm_up, timeout=300)
+    s = start_live_server(token=TOKEN)
     try:
         yield s
     finally:
