@@ -261,12 +261,13 @@ class TissueGui:
         self._update_plots(info, sim)
         st = self.session.stats()
         msg = f"\n\n**{info.message}**" if info.message else ""
-        ph = sim.scene.physics
-        step = f"{ph.integrator}, dt = {ph.dt:.3g} s x {ph.substeps}"
-        if ph.accuracy != "manual" or ph.tolerance is not None:
+        ph, st_ = sim.scene.physics, sim.step_setting
+        step = f"{st_.integrator}, dt = {st_.dt:.3g} s x {st_.substeps} ({st_.source})"
+        if st_.source != "manual":
             choice = sim.step_choice
-            step += (" (choosing...)" if choice is None else
-                     f" (auto {choice.accuracy}: est. error {choice.est_error:.1e})")
+            step += (" choosing..." if choice is None else
+                     f", auto {choice.accuracy}: est. error {choice.est_error:.1e}")
+            step += f"  \nasked: {ph.integrator}, dt = {ph.dt:.3g} s x {ph.substeps}"
         self.status.content = (
             f"frame {info.frame} / {len(sim.frames)} &nbsp; t = {info.time:.2f} s  \n"
             f"physics: {'running' if info.physics_active else 'at rest (skipped)'}, "
@@ -299,10 +300,9 @@ class TissueGui:
             force = float(np.linalg.norm(loads[0]["force"]))
             disp = float(np.linalg.norm(info.positions[i] - info.rest_positions[i]))
         elif info.drags:
-            anchor, target = next(iter(info.drags.values()))
-            it = sim.scene.interaction
-            force = min(it.drag_stiffness * float(np.linalg.norm(target - anchor)), it.max_force)
-            idx = int(np.argmin(np.linalg.norm(info.positions - anchor, axis=1)))
+            drag = next(iter(info.drags.values()))
+            force = float(np.linalg.norm(drag.force))
+            idx = int(np.argmin(np.linalg.norm(info.positions - drag.anchor, axis=1)))
             disp = float(np.linalg.norm(info.positions[idx] - info.rest_positions[idx]))
         h["force"].append(force)
         h["disp"].append(disp)

@@ -214,8 +214,8 @@ class TissueServer:
         else:
             self.viewer.update(info.vertices)
         if info.drags:
-            anchor, target = next(iter(info.drags.values()))
-            self.viewer.show_force_arrow(anchor, target)
+            drag = next(iter(info.drags.values()))
+            self.viewer.show_force_arrow(drag.anchor, drag.target)
         else:
             self.viewer.hide_force_arrow()
         self._overlays(info, sim)

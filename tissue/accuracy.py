@@ -38,10 +38,11 @@ from pathlib import Path
 import numpy as np
 
 from tissue.bench import jsonable
+from tissue.names import INTEGRATOR_NAMES
 
 __all__ = ["equilibrium_times", "main", "run_accuracy", "transient_front"]
 
-INTEGRATORS = ("explicit", "symplectic", "verlet", "implicit")
+INTEGRATORS = INTEGRATOR_NAMES
 TOLERANCES = (1e-2, 1e-3, 1e-4, 1e-5, 1e-6)
 
 

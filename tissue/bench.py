@@ -885,7 +885,7 @@ def stability_matrix(quick: bool = False, log=print) -> list:
     # NaN / inf in data and inputs
     from tissue.data.loaders import validate_frames
     from tissue.physics.model import build_model
-    from tissue.physics.params import PhysicsParams
+    from tissue.physics.params import default_params
 
     bad = np.zeros((2, 3, 3, 3))
     bad[1, 1, 1, 2] = np.nan
@@ -895,8 +895,10 @@ def stability_matrix(quick: bool = False, log=print) -> list:
     add("inf in data frames", _refused(lambda: validate_frames(bad2, "bench")))
     lat_nan = lat.copy()
     lat_nan[2, 2, 0] = np.nan
-    add("NaN rest lattice", _refused(lambda: build_model(lat_nan, PhysicsParams())))
-    add("NaN mass", _refused(lambda: build_model(lat, PhysicsParams(mass=float("nan")))))
+    add("NaN rest lattice", _refused(lambda: build_model(lat_nan, default_params())))
+    nan_mass = default_params()
+    nan_mass.mass = float("nan")
+    add("NaN mass", _refused(lambda: build_model(lat, nan_mass)))
     add("negative stiffness", _refused(lambda: _plane_model(N, k=-1.0)))
     add("dt = inf", _refused(lambda: _run_guarded(_plane_model(N), "symplectic", float("inf"), 1)))
     from tissue.scene import resolve_scene

@@ -24,17 +24,18 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from tissue.errors import SceneError
+from tissue.names import (
+    ACCURACY_NAMES,
+    FAMILY_NAMES,
+    FIXED_NAMES,
+    INTEGRATOR_NAMES,
+    LAW_NAMES,
+    MAX_DISPLAY_RESOLUTION,
+    MAX_PHYSICS_LATTICE,
+    MAX_SUBSTEPS,
+)
 
 DATA_SUFFIXES = (".csv", ".npy", ".json")
-FAMILY_NAMES = ("structural", "shear", "bending", "reinforcing")
-LAW_NAMES = ("linear", "dynamic", "exponential")
-INTEGRATOR_NAMES = ("explicit", "symplectic", "verlet", "implicit")
-ACCURACY_NAMES = ("fast", "balanced", "accurate", "manual")
-
-# Limits that keep memory and per-frame work bounded (REST input passes through here too).
-MAX_DISPLAY_RESOLUTION = 256
-MAX_PHYSICS_LATTICE = 256
-MAX_SUBSTEPS = 1000
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 NonNeg = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
@@ -69,48 +70,95 @@ class GeometrySpec(_Strict):
     base_surface: BaseSurfaceSpec = BaseSurfaceSpec()
 
 
+#: The defaults of a bare scene are the built-in heart's (issue 12): a scene that states only
+#: ``name`` simulates like ``tissue/scenes/heart.toml``. Values are ours (the article gives
+#: none): k in force/length, c in force*time/length, h per the law (dynamic: force/length^2).
+FAMILY_DEFAULTS: dict[str, dict[str, Any]] = {
+    "structural": {"k": 40.0, "c": 0.3, "law": "dynamic", "h": 20.0},
+    "shear": {"k": 20.0, "c": 0.2, "law": "linear", "h": 0.0},
+    "bending": {"k": 8.0, "c": 0.02, "law": "linear", "h": 0.0},
+    "reinforcing": {"k": 8.0, "c": 0.02, "law": "linear", "h": 0.0},
+}
+
+
 class FamilySpec(_Strict):
-    """One spring family (SPEC 2): f = law(dl) + c * (relative velocity along the spring)."""
+    """One spring family (SPEC 2): f = law(dl) + c * (relative velocity along the spring).
+
+    No field defaults here: a family's defaults are its row of :data:`FAMILY_DEFAULTS`,
+    filled in by :class:`PhysicsSpec` for the keys a scene leaves out."""
 
     enabled: bool = True
-    k: NonNeg = Field(1.0, description="small-strain stiffness k0, force per length")
-    c: NonNeg = Field(0.1, description="damping, force per velocity")
-    law: Literal["linear", "dynamic", "exponential"] = "linear"
-    h: NonNeg = Field(0.0, description="nonlinearity: dynamic law f = (k + h|dl|) dl")
+    k: NonNeg = Field(description="small-strain stiffness k0, force per length")
+    c: NonNeg = Field(description="damping, force per velocity")
+    law: Literal[LAW_NAMES]  # type: ignore[valid-type]
+    h: NonNeg = Field(description="nonlinearity: dynamic law f = (k + h|dl|) dl; exponential b")
 
 
 class VirtualSpec(_Strict):
-    """SPEC 2.2 virtual body springs: f = h1 l^2 + h2 l + h3 (ramped below eps) + c v."""
+    """SPEC 2.2 virtual body springs: f = h1 l^2 + h2 l + h3 (ramped below eps) + c v.
+
+    creep = (h1, h2, h3) while the spring extends, relax while it shortens (h1
+    force/length^2, h2 force/length, h3 force); eps (length) ramps h3 to zero at
+    rest; continuous scales the relaxation law at each extend -> shorten switch so the
+    force is continuous (``false`` is the article's plain switch, see
+    :class:`tissue.physics.params.VirtualParams`). Defaults: the heart's (ours)."""
 
     enabled: bool = True
-    creep: tuple[NonNeg, NonNeg, NonNeg] = (0.0, 1.0, 0.0)
-    relax: tuple[NonNeg, NonNeg, NonNeg] = (0.0, 1.0, 0.0)
+    creep: tuple[NonNeg, NonNeg, NonNeg] = (2.0, 1.0, 0.02)
+    relax: tuple[NonNeg, NonNeg, NonNeg] = (2.0, 1.5, 0.02)
     c: NonNeg = 0.1
-    eps: Positive = 1e-3
+    eps: Positive = 0.05
+    continuous: bool = True
+
+
+def _family_field(name: str):
+    return Field(default_factory=lambda: FamilySpec(**FAMILY_DEFAULTS[name]))
 
 
 class PhysicsSpec(_Strict):
+    """The physics model and its step (SPEC 2). The only user-facing definition of the
+    physics: the model is built from it by :func:`tissue.physics.params.physics_model_params`.
+
+    ``integrator`` / ``dt`` / ``substeps`` are what the user asked for; with an
+    ``accuracy`` other than manual (or a ``tolerance``) the simulation chooses its own
+    step and shows it beside these (``Simulation.step_setting``), leaving them as set.
+    Defaults: the built-in heart's (16 x 16 particles, 1/960 s x 16 substeps = real time
+    at 60 frames/s; mass and damping ours)."""
+
     enabled: bool = True
     lattice: tuple[
         Annotated[int, Field(ge=2, le=MAX_PHYSICS_LATTICE)],
         Annotated[int, Field(ge=2, le=MAX_PHYSICS_LATTICE)],
-    ] | Literal["data"] = "data"
-    mass: Positive = Field(1.0, description="mass per particle")
-    fixed: Literal["corners", "border", "none"] | list[Annotated[int, Field(ge=0)]] = "corners"
-    global_damping: NonNeg = Field(2.0, description="mass-proportional damping rate, 1/s")
-    integrator: Literal["explicit", "symplectic", "verlet", "implicit"] = "symplectic"
-    dt: Annotated[float, Field(gt=0.0, le=1.0, allow_inf_nan=False)] = 1e-3
+    ] | Literal["data"] = (16, 16)
+    mass: Positive = Field(0.01, description="mass per particle")
+    fixed: Literal[FIXED_NAMES] | list[Annotated[int, Field(ge=0)]] = "corners"  # type: ignore[valid-type]
+    global_damping: NonNeg = Field(5.0, description="mass-proportional damping rate, 1/s")
+    integrator: Literal[INTEGRATOR_NAMES] = "symplectic"  # type: ignore[valid-type]
+    dt: Annotated[float, Field(gt=0.0, le=1.0, allow_inf_nan=False)] = 1.0 / 960.0
     substeps: Annotated[int, Field(ge=1, le=MAX_SUBSTEPS)] = 16
-    accuracy: Literal["fast", "balanced", "accurate", "manual"] = Field(
+    accuracy: Literal[ACCURACY_NAMES] = Field(  # type: ignore[valid-type]
         "manual", description="fast / balanced / accurate (relative position error 1e-2 / 1e-3 / "
         "1e-4): the simulation picks integrator, dt and substeps; manual uses them as given")
     tolerance: Annotated[float, Field(gt=0.0, lt=1.0, allow_inf_nan=False)] | None = Field(
         None, description="a relative position-error tolerance; overrides accuracy when set")
-    structural: FamilySpec = FamilySpec()
-    shear: FamilySpec = FamilySpec()
-    bending: FamilySpec = FamilySpec()
-    reinforcing: FamilySpec = FamilySpec()
+    structural: FamilySpec = _family_field("structural")
+    shear: FamilySpec = _family_field("shear")
+    bending: FamilySpec = _family_field("bending")
+    reinforcing: FamilySpec = _family_field("reinforcing")
     virtual: VirtualSpec = VirtualSpec()
+
+    @model_validator(mode="before")
+    @classmethod
+    def _family_defaults(cls, data: Any) -> Any:
+        """A family table fills in only what it states; the rest is its default row."""
+        if not isinstance(data, dict):
+            return data
+        out = dict(data)
+        for name in FAMILY_NAMES:
+            given = out.get(name)
+            if isinstance(given, dict):
+                out[name] = {**FAMILY_DEFAULTS[name], **given}
+        return out
 
 
 class LoadSpec(_Strict):
@@ -121,12 +169,13 @@ class LoadSpec(_Strict):
 
 
 class InteractionSpec(_Strict):
-    """Point-and-drag: a spring pulling the picked particles towards the pointer."""
+    """Point-and-drag: a spring pulling the picked particles towards the pointer
+    (defaults: the heart's, ours)."""
 
-    drag_stiffness: NonNeg = 50.0
-    drag_damping: NonNeg = 1.0
-    max_force: Positive = 200.0
-    radius: NonNeg = Field(0.0, description="falloff radius (data units); 0 = nearest particle only")
+    drag_stiffness: NonNeg = 20.0
+    drag_damping: NonNeg = 0.1
+    max_force: Positive = 40.0
+    radius: NonNeg = Field(1.0, description="falloff radius (data units); 0 = nearest particle only")
 
 
 class PlaybackSpec(_Strict):
@@ -200,10 +249,12 @@ class Scene(_Strict):
 
 
 # ---------------------------------------------------------------------- errors
-def _format_validation_error(err: ValidationError, source: str) -> str:
+def format_validation_error(err: ValidationError, source: str, prefix: str = "") -> str:
+    """One line per error: ``source: field.path = value: what was expected``
+    (``prefix`` is prepended to the field path, e.g. ``"physics."``)."""
     lines = []
     for e in err.errors():
-        loc = ".".join(str(x) for x in e.get("loc", ())) or "(top level)"
+        loc = prefix + ".".join(str(x) for x in e.get("loc", ())) or "(top level)"
         msg = e.get("msg", "invalid")
         if "input" in e and e.get("type") not in ("missing",):
             value = e["input"]
@@ -227,7 +278,7 @@ def scene_from_dict(data: dict[str, Any], source: str = "<scene>", path: str | N
     try:
         scene = Scene.model_validate({**data, "path": path})
     except ValidationError as err:
-        raise SceneError(_format_validation_error(err, source)) from None
+        raise SceneError(format_validation_error(err, source)) from None
     return scene
 
 

@@ -39,13 +39,14 @@ from tissue.errors import DataError, ParameterError, SceneError, TissueError
 from tissue.geometry.base_surface import BaseSurface, generated_prior
 from tissue.geometry.operators import surface_operator
 from tissue.geometry.surface import DisplaySurface
+from tissue.names import MAX_SUBSTEPS
 from tissue.physics import forces as F
 from tissue.physics.integrators import make_integrator
 from tissue.physics.model import Model, build_model
-from tissue.physics.params import FamilyParams, PhysicsParams, VirtualParams
+from tissue.physics.params import physics_model_params
 from tissue.physics.stability import SimulationDiverged
 from tissue.physics.state import Control, DragForce
-from tissue.scene import FAMILY_NAMES, MAX_SUBSTEPS, Scene, scene_from_dict
+from tissue.scene import Scene, scene_from_dict
 
 # A state whose deviation from rest exceeds this many lattice diagonals has blown up.
 RUNAWAY_FACTOR = 50.0
@@ -75,22 +76,43 @@ class FrameInfo:
     topology: int
     params_version: int
     message: str = ""
-    drags: dict = field(default_factory=dict)  # drag id -> (anchor point (3,), force (3,))
+    drags: dict[str, DragInfo] = field(default_factory=dict)  # drag id -> DragInfo
 
 
-def physics_params(scene: Scene) -> PhysicsParams:
-    """The physics model's parameters from a scene's ``[physics]`` table."""
-    ph = scene.physics
-    fams = {}
-    for name in FAMILY_NAMES:
-        spec = getattr(ph, name)
-        fams[name] = FamilyParams(enabled=spec.enabled, k=spec.k, c=spec.c, law=spec.law, h=spec.h)
-    v = ph.virtual
-    virtual = VirtualParams(enabled=v.enabled, creep=tuple(v.creep), relax=tuple(v.relax),
-                            c=v.c, eps=v.eps)
-    fixed = ph.fixed if isinstance(ph.fixed, str) else list(ph.fixed)
-    return PhysicsParams(families=fams, virtual=virtual, mass=ph.mass, fixed=fixed,
-                         global_damping=ph.global_damping)
+@dataclass(frozen=True)
+class DragInfo:
+    """One active drag as a frame shows it.
+
+    anchor: (3,) float64, the weighted mean position of the grabbed particles (data units);
+    target: (3,) float64, where the pointer pulls them (data units);
+    force: (3,) float64, the total drag force on the grabbed particles (force units),
+    ``sum_q f_q`` with ``f_q`` of :func:`tissue.physics.forces.drag_forces` (spring towards
+    the target, damping, capped at max_force), as the physics applies it."""
+
+    anchor: np.ndarray
+    target: np.ndarray
+    force: np.ndarray
+
+
+@dataclass(frozen=True)
+class StepSetting:
+    """The step the simulation loop uses, owned by the simulation (issue 10).
+
+    The user's ``physics.integrator / dt / substeps`` stay as the user set them;
+    this is what runs: ``source`` is ``"manual"`` (the user's values),
+    ``"provisional"`` (a safe setting while the automatic choice measures) or
+    ``"chosen"`` (the automatic choice's answer); ``reason`` says why. dt in
+    seconds, substeps per display frame."""
+
+    integrator: str
+    dt: float
+    substeps: int
+    source: str
+    reason: str = ""
+
+    def to_dict(self) -> dict:
+        return {"integrator": self.integrator, "dt": self.dt, "substeps": self.substeps,
+                "source": self.source, "reason": self.reason}
 
 
 def load_scene_frames(scene: Scene) -> np.ndarray:
@@ -180,12 +202,14 @@ class Simulation:
     def _build_physics(self, rest_lattice: np.ndarray, keep_state: bool) -> None:
         ph = self.scene.physics
         old = getattr(self, "state", None)
-        self.model: Model = build_model(rest_lattice, physics_params(self.scene))
+        self.model: Model = build_model(rest_lattice, physics_model_params(self.scene.physics))
         self.step_choice = None
         self._choice_pending = None
+        self.step_setting = StepSetting(ph.integrator, ph.dt, ph.substeps, "manual",
+                                        "physics.accuracy = manual: dt and substeps as set")
         if ph.accuracy != "manual" or ph.tolerance is not None:
             self._start_step_choice()
-        self.integrator = make_integrator(ph.integrator, self.model)
+        self.integrator = make_integrator(self.step_setting.integrator, self.model)
         if keep_state and old is not None and old.n == self.model.n:
             self.state = old
         else:
@@ -212,11 +236,13 @@ class Simulation:
         dtc = damped_critical_dt(self.model)[0]
         sub = 1 if not np.isfinite(dtc) else int(np.ceil(frame_dt / (0.5 * dtc)))
         sub = min(max(sub, 1), MAX_SUBSTEPS)
-        ph.integrator, ph.substeps, ph.dt = "symplectic", sub, min(frame_dt / sub, 1.0)
+        self.step_setting = StepSetting(
+            "symplectic", min(frame_dt / sub, 1.0), sub, "provisional",
+            "symplectic Euler at half the damped critical step while the choice measures")
         accuracy = ph.tolerance if ph.tolerance is not None else ph.accuracy
         it = self.scene.interaction
         rest = self.model.lattice(self.model.rest).copy()
-        params = physics_params(self.scene)
+        params = physics_model_params(self.scene.physics)
         future: Future = Future()
 
         def work() -> None:
@@ -244,10 +270,10 @@ class Simulation:
             self.message = f"automatic step choice failed, keeping the safe setting: {exc}"
             return
         self.step_choice = choice
-        ph = self.scene.physics
-        # written into the scene so params() / the GUI / the API show what was picked
-        ph.integrator, ph.dt, ph.substeps = choice.integrator, choice.dt, choice.substeps
-        self.integrator = make_integrator(ph.integrator, self.model)
+        # the simulation's own setting: the user's physics.* stay as they set them
+        self.step_setting = StepSetting(choice.integrator, choice.dt, choice.substeps, "chosen",
+                                        choice.reason)
+        self.integrator = make_integrator(choice.integrator, self.model)
         self.params_version += 1
 
     def wait_for_step_choice(self, timeout: float = 60.0) -> None:
@@ -386,12 +412,12 @@ class Simulation:
 
     def _substeps(self, count: int) -> bool:
         """``count`` integrator steps; False (last good state restored) when one diverged."""
-        ph = self.scene.physics
+        dt = self.step_setting.dt
         control = self._control()
         state, scratch = self.state, self._scratch
         try:
             for _ in range(count):
-                self.integrator.step(state, scratch, control, ph.dt)
+                self.integrator.step(state, scratch, control, dt)
                 state, scratch = scratch, state
         except SimulationDiverged as exc:
             # The integrator raised mid-loop: ``self.state`` may be the half-written buffer.
@@ -410,8 +436,8 @@ class Simulation:
             self._remember_good()
             return True
         self.restore_last_good(
-            f"the step diverged (dt = {self.scene.physics.dt:g} s with "
-            f"{self.scene.physics.integrator}): restored the last good state; lower dt, raise "
+            f"the step diverged (dt = {self.step_setting.dt:g} s with "
+            f"{self.step_setting.integrator}): restored the last good state; lower dt, raise "
             "substeps or damping, or choose the implicit integrator")
         return False
 
@@ -441,7 +467,7 @@ class Simulation:
             self._move_rest(self.time + wall_dt * self.speed)
         self._active = self._needs_physics()
         if self._active:
-            if self._substeps(self.scene.physics.substeps):
+            if self._substeps(self.step_setting.substeps):
                 self._check_good()
         else:
             self._remember_good()
@@ -452,7 +478,7 @@ class Simulation:
         if steps < 0:
             raise ParameterError(f"steps {steps}: expected >= 0")
         done = 0
-        chunk = max(1, self.scene.physics.substeps)
+        chunk = max(1, self.step_setting.substeps)
         while done < steps:
             n = min(chunk, steps - done)
             if not self._substeps(n):
@@ -492,7 +518,11 @@ class Simulation:
         drags = {}
         for key, d in self._drags.items():
             p = np.average(self.state.x[d.indices], axis=0, weights=d.weights)
-            drags[key] = (p, np.asarray(d.target, float).copy())
+            out = F.drag_forces(self.state.x, self.state.v, d.indices, d.weights, d.offsets,
+                                np.asarray(d.target, float), d.stiffness, d.damping, d.max_force,
+                                np.zeros_like(self.state.x))
+            f = out[d.indices].sum(axis=0)
+            drags[key] = DragInfo(p, np.asarray(d.target, float).copy(), np.asarray(f, float))
         return FrameInfo(
             seq=0, time=self.time, frame=self.frame, vertices=self.vertices(),
             positions=self.state.x.copy(), rest_positions=self.model.rest.copy(),
@@ -509,10 +539,12 @@ class Simulation:
     # ------------------------------------------------------------------ parameters
     def params(self) -> dict:
         """The adjustable tables of the scene (``geometry``, ``physics``, ``interaction``,
-        ``playback``), with the live playback values."""
+        ``playback``), with the live playback values, and ``step``: the step the loop
+        uses (:class:`StepSetting`, read-only)."""
         d = self.scene.model_dump(mode="json", include={"geometry", "physics", "interaction",
                                                         "playback"})
         d["playback"]["frame"] = self.frame
+        d["step"] = self.step_setting.to_dict()
         return d
 
     def update_params(self, patch: dict) -> dict:
@@ -520,6 +552,9 @@ class Simulation:
 
         Validated by the scene schema first: a bad value raises SceneError and
         changes nothing. Returns the new parameters."""
+        if "step" in patch:
+            raise SceneError("params: step is read-only (the step the simulation uses); set "
+                             "physics.integrator / dt / substeps, or physics.accuracy")
         unknown = set(patch) - {"geometry", "physics", "interaction", "playback"}
         if unknown:
             raise SceneError(f"params: unknown table(s) {sorted(unknown)}; expected geometry, "
@@ -603,4 +638,4 @@ def build_simulation(spec: str | Scene) -> Simulation:
         raise SceneError(f"{scene.path or scene.name}: {exc}") from None
 
 
-__all__ = ["FrameInfo", "Simulation", "build_simulation", "physics_params"]
+__all__ = ["DragInfo", "FrameInfo", "Simulation", "StepSetting", "build_simulation"]

@@ -141,7 +141,7 @@ def _step_slice(remaining: int):
 
     def run(sim):
         t_end = time.perf_counter() + STEP_SLICE_S
-        chunk = max(1, min(sim.scene.physics.substeps, remaining))
+        chunk = max(1, min(sim.step_setting.substeps, remaining))
         done = 0
         while True:
             n = min(chunk, remaining - done)

@@ -95,13 +95,16 @@ class Playback(BaseModel):
 
 class Params(BaseModel):
     """The adjustable parameters: the ``geometry``, ``physics``, ``interaction`` and
-    ``playback`` tables of the scene schema (see README, scene format)."""
+    ``playback`` tables of the scene schema (see README, scene format), and ``step``,
+    read-only: the step the simulation uses (``integrator``, ``dt``, ``substeps``,
+    ``source`` manual / provisional / chosen, ``reason``); a PATCH naming it is refused."""
 
     model_config = ConfigDict(extra="forbid")
     geometry: dict[str, Any] | None = None
     physics: dict[str, Any] | None = None
     interaction: dict[str, Any] | None = None
     playback: dict[str, Any] | None = None
+    step: dict[str, Any] | None = Field(None, description="read-only: the step in use")
 
 
 class ErrorBody(BaseModel):

@@ -19,15 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
+from tissue.names import FAMILY_NAMES
 from tissue.physics.forces import compute_forces
 from tissue.physics.model import build_model
-from tissue.physics.params import (
-    FAMILY_NAMES,
-    FamilyParams,
-    PhysicsParams,
-    VirtualParams,
-    experiment_config,
-)
+from tissue.physics.params import experiment_config, experiment_physics
 from tissue.physics.state import State
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "experiments" / "e1.toml"
@@ -50,9 +45,10 @@ def restoring_force(lattice: np.ndarray, family: str, k: float, law: str, move) 
     Only ``family`` is built (stiffness k, the given law, no damping, no
     virtual springs, nothing fixed); the other particles stay at rest.
     """
-    fams = {name: FamilyParams(enabled=(name == family), k=k, c=0.0, law=law) for name in FAMILY_NAMES}
-    params = PhysicsParams(families=fams, virtual=VirtualParams(enabled=False), fixed="none")
-    model = build_model(lattice, params)
+    table = {name: {"enabled": name == family, "k": k, "c": 0.0, "law": law, "h": 0.0}
+             for name in FAMILY_NAMES}
+    table.update(fixed="none", virtual={"enabled": False})
+    model = build_model(lattice, experiment_physics(table, "e1.toml"))
     P, Q = model.shape
     centre = (P // 2) * Q + Q // 2
     state = State.at_rest(model.rest)

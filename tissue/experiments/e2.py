@@ -26,7 +26,7 @@ import numpy as np
 from tissue.errors import ParameterError
 from tissue.physics.equilibrium import run_to_equilibrium, static_solve
 from tissue.physics.model import build_model
-from tissue.physics.params import PhysicsParams, experiment_config
+from tissue.physics.params import experiment_config, experiment_physics
 from tissue.physics.state import Control
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "experiments" / "e2.toml"
@@ -39,7 +39,7 @@ def setup(cfg: dict):
     pts = np.asarray(cfg["points"], dtype=np.float64)
     if pts.shape != (9, 3):
         raise ParameterError(f"e2.toml: points: expected 9 points [x, y, z], got shape {pts.shape}")
-    model = build_model(pts.reshape(3, 3, 3), PhysicsParams.from_dict(cfg["physics"], "e2.toml: physics"))
+    model = build_model(pts.reshape(3, 3, 3), experiment_physics(cfg["physics"], "e2.toml"))
     point = int(cfg["load"]["point"])
     control = Control.point_force(model.n, point - 1, cfg["load"]["force"])
     return model, control

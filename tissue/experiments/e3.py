@@ -27,7 +27,7 @@ import numpy as np
 
 from tissue.physics.equilibrium import run_to_equilibrium, static_solve
 from tissue.physics.model import build_model
-from tissue.physics.params import PhysicsParams, experiment_config
+from tissue.physics.params import experiment_config, experiment_physics
 from tissue.physics.state import Control
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "experiments" / "e3.toml"
@@ -61,16 +61,15 @@ def diagonal_mirror(positions: np.ndarray, lat0: np.ndarray) -> np.ndarray:
 
 def _params(cfg: dict, bending: float, reinforcing: float, structural=None, shear=None, virtual=None):
     ph = copy.deepcopy(cfg["physics"])
-    fams = ph.setdefault("families", {})
-    fams.setdefault("bending", {})["k"] = float(bending)
-    fams.setdefault("reinforcing", {})["k"] = float(reinforcing)
+    ph.setdefault("bending", {})["k"] = float(bending)
+    ph.setdefault("reinforcing", {})["k"] = float(reinforcing)
     if structural is not None:
-        fams.setdefault("structural", {})["k"] = float(structural)
+        ph.setdefault("structural", {})["k"] = float(structural)
     if shear is not None:
-        fams.setdefault("shear", {})["k"] = float(shear)
+        ph.setdefault("shear", {})["k"] = float(shear)
     if virtual is not None:
         ph.setdefault("virtual", {})["enabled"] = bool(virtual)
-    return PhysicsParams.from_dict(ph, "e3.toml: physics")
+    return experiment_physics(ph, "e3.toml")
 
 
 def _measures(x, lat0, idx, force):

@@ -20,9 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
+from tissue.names import FAMILY_NAMES
 from tissue.physics.equilibrium import static_solve
 from tissue.physics.model import build_model
-from tissue.physics.params import PhysicsParams, experiment_config
+from tissue.physics.params import PhysicsParams, experiment_config, experiment_physics
 from tissue.physics.state import Control
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "experiments" / "e4.toml"
@@ -32,13 +33,11 @@ __all__ = ["SCENE", "plot", "run", "sweep"]
 
 def _params(cfg: dict, law: str) -> PhysicsParams:
     ph = copy.deepcopy(cfg["physics"])
-    fams = {}
     hk = float(cfg["families"]["h_over_k"])
-    for name in ("structural", "shear", "bending", "reinforcing"):
+    for name in FAMILY_NAMES:
         k = float(cfg["families"][name])
-        fams[name] = {"k": k, "c": 0.0, "law": law, "h": hk * k if law == "dynamic" else 0.0}
-    ph["families"] = fams
-    return PhysicsParams.from_dict(ph, "e4.toml: physics")
+        ph[name] = {"k": k, "c": 0.0, "law": law, "h": hk * k if law == "dynamic" else 0.0}
+    return experiment_physics(ph, "e4.toml")
 
 
 def sweep(model, point: int, direction, forces, tol: float, max_iter: int):

@@ -34,7 +34,7 @@ from tissue.physics.equilibrium import static_solve
 from tissue.physics.integrators import make_integrator
 from tissue.physics.laws import virtual_magnitude
 from tissue.physics.model import build_model
-from tissue.physics.params import PhysicsParams, experiment_config
+from tissue.physics.params import experiment_config, experiment_physics
 from tissue.physics.state import Control
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "experiments" / "e5.toml"
@@ -104,7 +104,7 @@ def run(**options) -> dict:
     every = int(rc["sample_every"])
     t_load, t_rel, t_cyc = float(rc["t_load"]), float(rc["t_release"]), float(rc["cycle_time"])
 
-    two = build_model(lat, PhysicsParams.from_dict(cfg["physics"], "e5.toml: physics"))
+    two = build_model(lat, experiment_physics(cfg["physics"], "e5.toml"))
     vp = two.virtual
     # linear law: secant stiffness of the creep law at the two-law loaded offset of the point
     st = static_solve(two, two.initial_state(), Control.point_force(two.n, point, F), branch="creep")
@@ -113,7 +113,7 @@ def run(**options) -> dict:
     h2 = float(phi[0] / lstar)
     ph = copy.deepcopy(cfg["physics"])
     ph["virtual"] = {**ph["virtual"], "creep": [0.0, h2, 0.0], "relax": [0.0, h2, 0.0]}
-    lin = build_model(lat, PhysicsParams.from_dict(ph, "e5.toml: physics (linear)"))
+    lin = build_model(lat, experiment_physics(ph, "e5.toml (linear)"))
 
     def step_load(t):
         return F if t < t_load - 1e-12 else np.zeros(3)

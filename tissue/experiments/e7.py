@@ -25,7 +25,7 @@ import numpy as np
 
 from tissue.physics.equilibrium import run_to_equilibrium
 from tissue.physics.model import build_model
-from tissue.physics.params import PhysicsParams, experiment_config
+from tissue.physics.params import experiment_config, experiment_physics
 from tissue.physics.state import Control
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "experiments" / "e7.toml"
@@ -80,7 +80,7 @@ def run(**options) -> dict:
     cfg = experiment_config(SCENE, options)
     rc = cfg["run"]
     lat = np.asarray(cfg["points"], dtype=float).reshape(3, 3, 3)
-    model = build_model(lat, PhysicsParams.from_dict(cfg["physics"], "e7.toml: physics"))
+    model = build_model(lat, experiment_physics(cfg["physics"], "e7.toml"))
     point = int(cfg["load"]["point"]) - 1
     control = Control.point_force(model.n, point, cfg["load"]["force"])
     eq = run_to_equilibrium(

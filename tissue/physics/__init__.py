@@ -1,6 +1,6 @@
 """The article's mass-spring model: parameters, model, forces, integrators, equilibrium.
 
-    params        FamilyParams, VirtualParams, PhysicsParams (dataclasses, from_dict for TOML)
+    params        FamilyParams, VirtualParams, PhysicsParams (the model's value; physics_model_params(spec))
     laws          stiffness laws (linear, dynamic, exponential) and the virtual-spring law
     model         build_model / build_model_from_data -> Model (flat SpringSet), set_rest
     state         State (x, v, extending, t), Control (forces, DragForce)
@@ -27,7 +27,7 @@ from tissue.physics.params import (
     FamilyParams,
     PhysicsParams,
     VirtualParams,
-    default_families,
+    physics_model_params,
 )
 from tissue.physics.stability import SimulationDiverged, critical_dt, lambda_max
 from tissue.physics.state import Control, DragForce, State
@@ -52,7 +52,7 @@ __all__ = [
     "build_model_from_data",
     "compute_forces",
     "critical_dt",
-    "default_families",
+    "physics_model_params",
     "force_jacobians",
     "get_law",
     "kinetic_energy",

@@ -46,6 +46,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from tissue.errors import ParameterError
+from tissue.names import ACCURACY_TOLERANCES, MAX_SUBSTEPS
 from tissue.physics.integrators import make_integrator
 from tissue.physics.stability import SimulationDiverged, lambda_max
 from tissue.physics.state import Control
@@ -66,9 +67,6 @@ __all__ = [
     "pilot_error",
 ]
 
-#: relative position-error tolerance of each accuracy level
-ACCURACY_TOLERANCES = {"fast": 1e-2, "balanced": 1e-3, "accurate": 1e-4}
-
 #: integrators the automatic choice considers (order of accuracy in dt); the article's
 #: explicit scheme only where explicit_article_dt says it is stable (damped models)
 AUTO_INTEGRATORS = {"explicit": 1, "symplectic": 1, "verlet": 2, "implicit": 1}
@@ -80,8 +78,6 @@ STABILITY_SAFETY = 0.9
 #: enough that the error is not dominated by the first few steps of the pull)
 PILOT_FRAMES = 10
 
-#: most substeps per frame the choice may use (= tissue.scene.MAX_SUBSTEPS)
-MAX_SUBSTEPS = 1000
 
 #: a pilot is abandoned (error model only) past this many integrator steps in all
 PILOT_STEP_BUDGET = 60_000

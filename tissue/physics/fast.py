@@ -1282,14 +1282,15 @@ def warmup() -> float:
 
     from tissue.physics.integrators import make_integrator
     from tissue.physics.model import build_model
-    from tissue.physics.params import FamilyParams, PhysicsParams
+    from tissue.physics.params import FamilyParams, PhysicsParams, VirtualParams
 
     t0 = time.perf_counter()
     grid = np.stack(np.meshgrid(np.arange(4.0), np.arange(4.0), indexing="ij"), -1)
     lat = np.concatenate([grid, np.zeros((4, 4, 1))], -1)
     fams = {"structural": FamilyParams(k=1.0, c=0.1), "shear": FamilyParams(k=1.0, law="dynamic", h=1.0),
             "bending": FamilyParams(k=1.0, law="exponential", h=0.5)}  # fmt: skip
-    model = build_model(lat, PhysicsParams(families=fams, global_damping=0.1))
+    vp = VirtualParams(creep=(1.0, 0.5, 0.0), relax=(3.0, 0.2, 0.02), c=1.0)
+    model = build_model(lat, PhysicsParams(families=fams, virtual=vp, global_damping=0.1))
     for name in FUSED_SCHEMES:
         integ = make_integrator(name, model, backend="numba")
         a, b = model.initial_state(), model.initial_state()

@@ -22,8 +22,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from tissue.errors import ParameterError
+from tissue.names import FAMILY_NAMES
 from tissue.physics.laws import StiffnessLaw, get_law
-from tissue.physics.params import FAMILY_NAMES, FAMILY_OFFSETS, PhysicsParams
+from tissue.physics.params import FAMILY_OFFSETS, PhysicsParams, default_params
 from tissue.physics.state import State
 
 __all__ = [
@@ -146,7 +147,7 @@ class Model:
     """
 
     def __init__(self, rest_lattice: np.ndarray, params: PhysicsParams):
-        params.validate()
+        params.check()
         lattice = _check_lattice(rest_lattice)
         P, Q = lattice.shape[:2]
         self.params = params
@@ -318,8 +319,9 @@ class Model:
 
 
 def build_model(rest_lattice: np.ndarray, params: PhysicsParams | None = None) -> Model:
-    """Build a Model from a rest lattice (P, Q, 3) float64 and PhysicsParams (defaults if None)."""
-    return Model(rest_lattice, params if params is not None else PhysicsParams())
+    """Build a Model from a rest lattice (P, Q, 3) float64 and PhysicsParams (None: the scene
+    schema's defaults, :func:`tissue.physics.params.default_params`)."""
+    return Model(rest_lattice, params if params is not None else default_params())
 
 
 def sample_rest_lattice(data_lattice: np.ndarray, shape: tuple[int, int], operator=None) -> np.ndarray:
@@ -360,7 +362,7 @@ def build_model_from_data(
         from tissue.geometry.operators import surface_operator
 
         operator = surface_operator(m, n, shape[0], shape[1])
-    model = Model(sample_rest_lattice(data, shape, operator), params if params is not None else PhysicsParams())
+    model = Model(sample_rest_lattice(data, shape, operator), params if params is not None else default_params())
     model.data_operator = operator
     model.data_shape = (m, n)
     return model

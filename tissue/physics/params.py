@@ -1,30 +1,39 @@
-"""Parameters of the mass-spring model (plain dataclasses) and their validation.
+"""The physics model's parameters: an internal, already-validated value.
+
+The user-facing definition of the physics, with the only defaults, is the
+scene schema :class:`tissue.scene.PhysicsSpec`; :func:`physics_model_params`
+is the one function that turns it into these dataclasses, which the model is
+built from. Code that builds a model directly (tests, benchmarks, experiments
+with their own lattice) states its values; the fields' defaults here are
+neutral (no damping, no virtual springs, unit mass, a unit linear spring), not
+a second set of physics choices. The model checks only what it cannot survive
+(:meth:`PhysicsParams.check`: non-finite or negative numbers, unknown names).
 
 Units are the data's (the sample heart data is in millimetres); forces are in
-model units, time in model seconds. Defaults are OUR choices (the article gives
-no values for them); every experiment scene file states its own values.
+model units, time in model seconds.
 
     FamilyParams   one spring family (structural / shear / bending / reinforcing)
     VirtualParams  virtual body springs (creep / relaxation law, damping, ramp)
     PhysicsParams  everything: families, virtual springs, masses, fixed particles,
                    global damping, gravity
 
-``PhysicsParams.from_dict`` reads the plain-dict form used by TOML scene files
-(``[physics]``, ``[physics.families.structural]``, ``[physics.virtual]``) and
-rejects unknown keys with a :class:`ParameterError` naming the field.
+Experiment files (``tissue/scenes/experiments/eN.toml``) state their physics in
+the scene dialect (``[physics]``, ``[physics.structural]``, ``[physics.virtual]``)
+and are read by :func:`experiment_config` / :func:`experiment_physics`.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Any
 
 import numpy as np
 
 from tissue.errors import ParameterError
+from tissue.names import FAMILY_NAMES, FIXED_NAMES
 from tissue.physics.laws import StiffnessLaw, get_law
 
 __all__ = [
@@ -33,12 +42,12 @@ __all__ = [
     "FamilyParams",
     "PhysicsParams",
     "VirtualParams",
-    "default_families",
+    "default_params",
     "experiment_config",
+    "experiment_physics",
+    "physics_model_params",
 ]
 
-#: spring families in build order
-FAMILY_NAMES: tuple[str, ...] = ("structural", "shear", "bending", "reinforcing")
 
 #: lattice offsets (di, dj) of each family: particle (i, j) joins (i + di, j + dj)
 FAMILY_OFFSETS: Mapping[str, tuple[tuple[int, int], ...]] = MappingProxyType(
@@ -94,8 +103,8 @@ class FamilyParams:
             return False
         return not (self.k_field is not None and not np.any(np.asarray(self.k_field)))
 
-    def validate(self, name: str = "family") -> None:
-        """Raise ParameterError for out-of-range values (names the field)."""
+    def check(self, name: str = "family") -> None:
+        """Raise ParameterError for values the model cannot use (names the field)."""
         _finite(self.k, f"{name}.k")
         _finite(self.c, f"{name}.c")
         law = get_law(self.law, f"{name}.law")
@@ -131,17 +140,14 @@ class VirtualParams:
         is passive when ``phi_relax / phi_creep`` does not decrease with l
         (e.g. ``h1_r / h1_c >= h2_r / h2_c`` with h3 = 0).
 
-    Defaults are ours (the E2 values): creep soft at small offsets and
-    stiffening (large early offset under a small force, flattening as it
-    grows); relaxation with a dominant quadratic term (scaled from the turning
-    point: steeper there -> fast first recovery; small linear term -> slowing
-    near rest), which also makes the loop dissipative.
+    The defaults are neutral: all coefficients zero (``VirtualParams()`` builds
+    nothing); the scene defaults are in :class:`tissue.scene.VirtualSpec`.
     """
 
     enabled: bool = True
-    creep: tuple[float, float, float] = (1.0, 0.5, 0.0)
-    relax: tuple[float, float, float] = (3.0, 0.2, 0.02)
-    c: float = 1.0
+    creep: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    relax: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    c: float = 0.0
     eps: float = 0.05
     continuous: bool = True
 
@@ -150,8 +156,8 @@ class VirtualParams:
         """True when enabled and any coefficient or the damping is non-zero."""
         return self.enabled and (any(self.creep) or any(self.relax) or self.c != 0.0)
 
-    def validate(self, name: str = "virtual") -> None:
-        """Raise ParameterError for out-of-range values."""
+    def check(self, name: str = "virtual") -> None:
+        """Raise ParameterError for values the model cannot use."""
         for key in ("creep", "relax"):
             val = getattr(self, key)
             if len(val) != 3:
@@ -164,22 +170,12 @@ class VirtualParams:
             raise ParameterError(f"{name}.eps: expected a ramp length > 0, got {self.eps!r}")
 
 
-def default_families() -> dict[str, FamilyParams]:
-    """Our default families (the article gives no values): k in force/length, c in force*time/length."""
-    return {
-        "structural": FamilyParams(k=10.0, c=0.5),
-        "shear": FamilyParams(k=5.0, c=0.25),
-        "bending": FamilyParams(k=2.0, c=0.1),
-        "reinforcing": FamilyParams(k=2.0, c=0.1),
-    }
-
-
 @dataclass
 class PhysicsParams:
     """All parameters of one mass-spring model.
 
-    families: family name -> FamilyParams (missing names are not built).
-    virtual: VirtualParams.
+    families: family name -> FamilyParams (missing names are not built); no default.
+    virtual: VirtualParams; no default (``VirtualParams(enabled=False)`` for none).
     mass: per-particle mass (mass units), a float or an array of shape (P, Q) / (N,).
     fixed: ``"corners"`` | ``"border"`` | ``"none"`` | list of flat particle
         indices (row-major ``i * Q + j``). Fixed particles follow the rest lattice.
@@ -189,16 +185,17 @@ class PhysicsParams:
         (they cannot act on a free particle).
     """
 
-    families: dict[str, FamilyParams] = field(default_factory=default_families)
-    virtual: VirtualParams = field(default_factory=VirtualParams)
+    families: dict[str, FamilyParams]
+    virtual: VirtualParams
     mass: float | np.ndarray = 1.0
     fixed: str | list[int] = "corners"
     global_damping: float = 0.0
     gravity: tuple[float, float, float] = (0.0, 0.0, 0.0)
     skip_fixed_springs: bool = True
 
-    def validate(self) -> None:
-        """Check every field; raise ParameterError naming the first bad one."""
+    def check(self) -> None:
+        """Raise ParameterError naming the first value the model cannot use (a guard for
+        code that builds PhysicsParams directly; scene input is validated by the schema)."""
         for name, fam in self.families.items():
             if name not in FAMILY_NAMES:
                 raise ParameterError(
@@ -206,13 +203,13 @@ class PhysicsParams:
                 )
             if not isinstance(fam, FamilyParams):
                 raise ParameterError(f"families.{name}: expected FamilyParams, got {type(fam).__name__}")
-            fam.validate(f"families.{name}")
-        self.virtual.validate()
+            fam.check(f"families.{name}")
+        self.virtual.check()
         m = np.asarray(self.mass, dtype=np.float64)
         if not np.all(np.isfinite(m)) or np.any(m <= 0):
             raise ParameterError(f"mass: expected finite masses > 0, got {self.mass!r}")
         if isinstance(self.fixed, str):
-            if self.fixed not in ("corners", "border", "none"):
+            if self.fixed not in FIXED_NAMES:
                 raise ParameterError(
                     f"fixed: expected 'corners', 'border', 'none' or a list of indices, got {self.fixed!r}"
                 )
@@ -222,58 +219,47 @@ class PhysicsParams:
         for g in self.gravity:
             _finite(g, "gravity", minimum=None)
 
-    # ------------------------------------------------------------------ dict / TOML
-    @classmethod
-    def from_dict(cls, table: Mapping[str, Any], where: str = "physics") -> PhysicsParams:
-        """Build from a plain dict (a TOML table). Unknown keys raise ParameterError.
 
-        Missing families take our defaults; ``{"families": {"shear": {"enabled": false}}}``
-        switches one off. ``families.<name>.k_field`` may be a nested list (P x Q).
-        """
-        table = dict(table)
-        known = {f.name for f in fields(cls)}
-        for key in table:
-            if key not in known:
-                raise ParameterError(f"{where}.{key}: unknown physics parameter; expected one of {sorted(known)}")
-        fams = default_families()
-        fam_table = table.pop("families", {}) or {}
-        fam_fields = {f.name for f in fields(FamilyParams)}
-        for name, ft in fam_table.items():
-            if name not in FAMILY_NAMES:
-                raise ParameterError(
-                    f"{where}.families.{name}: unknown spring family; expected one of {list(FAMILY_NAMES)}"
-                )
-            ft = dict(ft)
-            for key in ft:
-                if key not in fam_fields:
-                    raise ParameterError(
-                        f"{where}.families.{name}.{key}: unknown family parameter; expected one of {sorted(fam_fields)}"
-                    )
-            for key in ("k_field", "c_field"):
-                if ft.get(key) is not None:
-                    ft[key] = np.asarray(ft[key], dtype=np.float64)
-            if "direction_scale" in ft:
-                ft["direction_scale"] = tuple(ft["direction_scale"])
-            base = fams[name]
-            fams[name] = FamilyParams(**{**base.__dict__, **ft})
-        vt = dict(table.pop("virtual", {}) or {})
-        v_fields = {f.name for f in fields(VirtualParams)}
-        for key in vt:
-            if key not in v_fields:
-                raise ParameterError(
-                    f"{where}.virtual.{key}: unknown virtual-spring parameter; expected one of {sorted(v_fields)}"
-                )
-        for key in ("creep", "relax"):
-            if key in vt:
-                vt[key] = tuple(float(x) for x in vt[key])
-        virtual = VirtualParams(**vt)
-        if "gravity" in table:
-            table["gravity"] = tuple(table["gravity"])
-        if "mass" in table and not np.isscalar(table["mass"]):
-            table["mass"] = np.asarray(table["mass"], dtype=np.float64)
-        params = cls(families=fams, virtual=virtual, **table)
-        params.validate()
-        return params
+
+def physics_model_params(spec) -> PhysicsParams:
+    """The model's parameters from a validated :class:`tissue.scene.PhysicsSpec`.
+
+    The one place the scene schema becomes the model's value (scenes, the
+    simulation, the step choice, the experiments all come through here). The
+    physics lattice, step and accuracy fields are the simulation's, not the model's.
+    """
+    fams = {}
+    for name in FAMILY_NAMES:
+        f = getattr(spec, name)
+        fams[name] = FamilyParams(enabled=f.enabled, k=f.k, c=f.c, law=f.law, h=f.h)
+    v = spec.virtual
+    virtual = VirtualParams(enabled=v.enabled, creep=tuple(v.creep), relax=tuple(v.relax),
+                            c=v.c, eps=v.eps, continuous=v.continuous)
+    fixed = spec.fixed if isinstance(spec.fixed, str) else list(spec.fixed)
+    return PhysicsParams(families=fams, virtual=virtual, mass=spec.mass, fixed=fixed,
+                         global_damping=spec.global_damping)
+
+
+def default_params() -> PhysicsParams:
+    """The scene schema's default physics (the built-in heart's) as the model's value."""
+    from tissue.scene import PhysicsSpec
+
+    return physics_model_params(PhysicsSpec())
+
+
+def experiment_physics(table: Mapping[str, Any], source: str = "physics") -> PhysicsParams:
+    """An experiment's ``[physics]`` table (scene dialect) through the scene schema.
+
+    Raises ParameterError naming ``source``, the field and the value."""
+    from pydantic import ValidationError
+
+    from tissue.scene import PhysicsSpec, format_validation_error
+
+    try:
+        spec = PhysicsSpec.model_validate(dict(table))
+    except ValidationError as err:
+        raise ParameterError(format_validation_error(err, source, prefix="physics.")) from None
+    return physics_model_params(spec)
 
 
 def experiment_config(path, options: Mapping[str, Any] | None = None) -> dict:
@@ -281,7 +267,9 @@ def experiment_config(path, options: Mapping[str, Any] | None = None) -> dict:
 
     path: the ``tissue/scenes/experiments/eN.toml`` file. ``options`` override
     keys of its ``[run]`` table by name (``run(dt=0.01)``); an unknown name
-    raises ParameterError listing the accepted ones. Returns the whole table.
+    raises ParameterError listing the accepted ones. A ``[physics]`` table is
+    checked through the scene schema here (:func:`experiment_physics`), so a bad
+    value is refused on load naming the file and field. Returns the whole table.
     """
     import tomllib
     from pathlib import Path
@@ -291,6 +279,8 @@ def experiment_config(path, options: Mapping[str, Any] | None = None) -> dict:
         cfg = tomllib.loads(p.read_text())
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise ParameterError(f"{p}: cannot read the experiment scene: {exc}") from exc
+    if "physics" in cfg:
+        experiment_physics(cfg["physics"], p.name)
     run = cfg.setdefault("run", {})
     for key, value in (options or {}).items():
         if key not in run:
