@@ -37,8 +37,12 @@ def test_non_finite_numbers_refused(value):
 
 
 def test_load_index_out_of_range_refused():
+    # the default physics lattice is the heart's 16 x 16 = 256 particles
+    with pytest.raises(SceneError, match=r"loads\[0\].particle = 256 is out of range"):
+        scene_from_dict({"name": "x", "loads": [{"particle": 256, "force": [0, 0, 1]}]})
     with pytest.raises(SceneError, match=r"loads\[0\].particle = 9 is out of range"):
-        scene_from_dict({"name": "x", "loads": [{"particle": 9, "force": [0, 0, 1]}]})
+        scene_from_dict({"name": "x", "physics": {"lattice": "data"},
+                         "loads": [{"particle": 9, "force": [0, 0, 1]}]})
 
 
 def test_invalid_toml_names_file(tmp_path):

@@ -143,21 +143,27 @@ def test_scene_data_file(tmp_path):
     p = tmp_path / "two.npy"
     np.save(p, frames)
     s = build_simulation(str(p))
-    assert s.shape == (3, 3) and len(s.frames) == 2
+    assert s.data_shape == (3, 3) and len(s.frames) == 2
+    assert s.shape == (16, 16)  # the default physics lattice: the built-in heart's
     assert np.isfinite(s.advance(1 / 60).vertices).all()
 
 
 def test_automatic_step_choice_runs_off_thread_and_is_applied_between_frames():
     s = _small(accuracy="fast")
-    ph = s.scene.physics
-    assert s.step_choice is None and ph.integrator == "symplectic"  # provisional, stable
+    asked = s.scene.physics.model_copy()
+    st = s.step_setting
+    assert s.step_choice is None and (st.integrator, st.source) == ("symplectic", "provisional")
     dtc = damped_critical_dt(s.model)[0]
-    assert ph.dt <= 0.5 * dtc + 1e-12
+    assert st.dt <= 0.5 * dtc + 1e-12  # provisional, stable
     s.wait_for_step_choice(120)
-    assert s.step_choice is not None and s.step_choice.accuracy == "fast"
-    assert (ph.integrator, ph.dt, ph.substeps) == (
-        s.step_choice.integrator, s.step_choice.dt, s.step_choice.substeps)
-    assert s.params()["physics"]["integrator"] == s.step_choice.integrator
+    c = s.step_choice
+    assert c is not None and c.accuracy == "fast"
+    st = s.step_setting
+    assert (st.integrator, st.dt, st.substeps, st.source) == (c.integrator, c.dt, c.substeps, "chosen")
+    assert s.params()["step"]["integrator"] == c.integrator
+    assert s.scene.physics == asked  # the user's physics.integrator / dt / substeps untouched
+    with pytest.raises(SceneError, match="step is read-only"):
+        s.update_params({"step": {"dt": 0.1}})
     s.set_load(14, [0.0, 0.0, 1.0])
     info = s.advance(1 / 60)
     assert np.isfinite(info.vertices).all() and info.message == ""

@@ -761,6 +761,7 @@ def _run_guarded(model, integrator, dt, steps, control=None, bound=None):
     bound = stepper.bound if bound is None else bound  # the runaway criterion (as tissue.simulation)
     t0 = time.perf_counter()
     worst = 0.0
+    k = 0
     try:
         for k in range(steps):
             a = stepper.advance(a, control)
@@ -768,8 +769,8 @@ def _run_guarded(model, integrator, dt, steps, control=None, bound=None):
                 worst = max(worst, float(np.abs(a.x - model.rest).max()))
                 if not (math.isfinite(worst) and worst <= bound):
                     break
-    except SimulationDiverged as exc:
-        return {"outcome": "refused", "message": str(exc), "finite": True,
+    except SimulationDiverged as exc:  # accepted up front, diverged mid-run (stopped cleanly)
+        return {"outcome": "diverged", "message": str(exc), "finite": True, "steps_done": k,
                 "seconds": time.perf_counter() - t0}
     finite = bool(a.is_finite())
     ok = finite and worst <= bound
@@ -794,7 +795,9 @@ def stability_matrix(quick: bool = False, log=print) -> list:
     """The stability matrix (issue 5). Every row: {"case", "outcome", ...}; outcome is
     ``bounded`` | ``auto-substepped`` | ``auto-implicit`` | ``auto-symplectic`` |
     ``auto-re-guarded`` (a step diverged under load and was redone with more substeps /
-    implicit) | ``refused`` | ``FAIL`` (never expected). ``quick``: the CI subset (small lattices, fewer steps)."""
+    implicit) | ``refused`` (refused up front: the input was rejected) | ``diverged`` (accepted,
+    then a step diverged mid-run after ``steps_done`` steps and the run stopped cleanly with a
+    finite state) | ``FAIL`` (never expected). ``quick``: the CI subset (small lattices, fewer steps)."""
     rows = []
     steps = 100 if quick else 400
     N = 6 if quick else 10

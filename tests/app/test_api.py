@@ -76,6 +76,16 @@ def test_params_roundtrip_and_refusal(api):
     assert api.get("/api/params").json()["physics"]["shear"]["k"] == 7.5
 
 
+def test_params_show_the_step_in_use_read_only(api):
+    p = api.get("/api/params").json()
+    ph = p["physics"]
+    assert p["step"] == {"integrator": ph["integrator"], "dt": ph["dt"], "substeps": ph["substeps"],
+                         "source": "manual", "reason": p["step"]["reason"]}
+    r = api.patch("/api/params", json={"step": {"dt": 0.5}})
+    assert r.status_code == 422 and "step is read-only" in r.json()["detail"]
+    assert api.get("/api/params").json()["step"] == p["step"]
+
+
 def test_bad_scene_is_refused_and_current_scene_stays(api):
     r = api.post("/api/scene", json={"name": "nope"})
     assert r.status_code == 422 and "unknown scene" in r.json()["detail"]
@@ -96,7 +106,7 @@ def test_scene_from_data_dir(tmp_path):
         assert r.status_code == 422 and "physics.dt" in r.json()["detail"]
         assert client.get("/api/health").json()["scene"] == "heart"
         r = client.post("/api/scene", json={"name": "seq.npy"})
-        assert r.status_code == 200 and r.json()["lattice"] == [3, 3]
+        assert r.status_code == 200 and r.json()["lattice"] == [16, 16]  # the default physics
         assert client.get("/api/health").json()["scene"] == "seq"
     finally:
         session.stop()

@@ -44,6 +44,7 @@ def test_e3_reports_the_claim_honestly(result, tmp_path):
     assert result["claim_parts"] == {"along_force": a["along_force"] > b["along_force"],
                                      "oblique": abs(a["oblique"]) > abs(b["oblique"])}  # fmt: skip
     assert result["claim_holds"] == all(result["claim_parts"].values())
+    assert result["claim_holds"] is True  # with the stated model the article's claim holds
     assert result["claim_parts"]["oblique"]  # the stiff reinforcing spring to corner 16 pulls obliquely
     e3.plot(result, tmp_path / "e3.png")
     with Image.open(tmp_path / "e3.png") as img:

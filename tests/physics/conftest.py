@@ -23,6 +23,21 @@ def lattice(P=4, Q=5, seed=0, noise=0.1):
     return lat + noise * rng.standard_normal(lat.shape)
 
 
+def e2_virtual(**kw) -> VirtualParams:
+    """E2's virtual springs (tissue/scenes/experiments/e2.toml), stated here: the tests need a
+    fixed model, not whatever the scene defaults become."""
+    return VirtualParams(**{"creep": (1.0, 0.5, 0.0), "relax": (3.0, 0.2, 0.02), "c": 1.0,
+                            "eps": 0.05, **kw})
+
+
+def e2_params(**kw) -> PhysicsParams:
+    """E2's model (the article's 3 x 3 data setup): families k 10 / 5 / 2 / 2, c 0.5 / 0.25 /
+    0.1 / 0.1, linear; E2's virtual springs; unit mass, corners fixed, no global damping."""
+    fams = {"structural": FamilyParams(k=10.0, c=0.5), "shear": FamilyParams(k=5.0, c=0.25),
+            "bending": FamilyParams(k=2.0, c=0.1), "reinforcing": FamilyParams(k=2.0, c=0.1)}
+    return PhysicsParams(**{"families": fams, "virtual": e2_virtual(), **kw})
+
+
 def mixed_params(fixed="corners", virtual=True, damping=True, continuous=True, creep=(1.0, 0.5, 0.3),
                  relax=(2.0, 0.8, 0.1), eps=0.2, global_damping=None, mass=1.0, gravity=(0.0, 0.0, 0.0)):  # fmt: skip
     """Every family with a different law; virtual springs with distinct branches."""

@@ -76,12 +76,28 @@ def test_choose_step_meets_tolerance(accuracy):
     assert d["integrator"] == choice.integrator and isinstance(d["candidates"], list)
 
 
-def test_stricter_accuracy_costs_more_and_errs_less():
+def test_stricter_accuracy_costs_more_and_errs_less(monkeypatch):
+    """Asserts only what does not depend on wall time: which candidate is cheapest is
+    measured (us per frame) and may differ under load (it once picked explicit, which the
+    old cost table did not list: KeyError), so the test compares each integrator's own
+    pilot result, with the pilot's time budget out of the way (no deadline cut-offs)."""
+    from tissue.physics import autostep
+
+    monkeypatch.setattr(autostep, "PILOT_TIME_BUDGET", 1e9)
     model = plane()
     fast_, acc = choose_step(model, "fast"), choose_step(model, "accurate")
-    assert acc.est_error <= fast_.est_error
-    evals = {"symplectic": 1, "verlet": 2, "implicit": 4}
-    assert acc.substeps * evals[acc.integrator] >= fast_.substeps * evals[fast_.integrator]
+    assert acc.est_error <= ACCURACY_TOLERANCES["accurate"] < ACCURACY_TOLERANCES["fast"]
+    assert fast_.est_error <= ACCURACY_TOLERANCES["fast"]
+    by_fast = {c["integrator"]: c for c in fast_.candidates if c["meets"]}
+    by_acc = {c["integrator"]: c for c in acc.candidates if c["meets"]}
+    assert acc.integrator in by_acc and fast_.integrator in by_fast
+    common = set(by_fast) & set(by_acc)
+    assert common
+    for name in common:  # the same scheme needs at least as many substeps for the stricter level
+        assert by_acc[name]["substeps"] >= by_fast[name]["substeps"], name
+        assert by_acc[name]["error"] <= by_fast[name]["error"] or (
+            by_acc[name]["substeps"] == by_fast[name]["substeps"]), name
+    assert any(by_acc[n]["substeps"] > by_fast[n]["substeps"] for n in common)
 
 
 def test_manual_passes_through():
@@ -152,9 +168,14 @@ def test_simulation_uses_the_choice():
     sim = Simulation(scene)
     sim.wait_for_step_choice(120)  # the pilot runs off the simulation thread
     choice = sim.describe()["step_choice"]
-    ph = sim.params()["physics"]
-    assert (ph["integrator"], ph["substeps"]) == (choice["integrator"], choice["substeps"])
-    assert ph["dt"] * ph["substeps"] == pytest.approx(1.0 / scene.playback.fps)
+    params = sim.params()
+    step, ph = params["step"], params["physics"]
+    assert (step["integrator"], step["substeps"], step["source"]) == (
+        choice["integrator"], choice["substeps"], "chosen")
+    assert step["dt"] * step["substeps"] == pytest.approx(1.0 / scene.playback.fps)
+    # the user's own values stay as the scene set them
+    assert (ph["integrator"], ph["dt"], ph["substeps"]) == (
+        scene.physics.integrator, scene.physics.dt, scene.physics.substeps)
     assert sim.integrator.name == choice["integrator"]
     assert choice["est_error"] <= ACCURACY_TOLERANCES["fast"]
     sim.begin_drag("t", sim.model.rest[100])

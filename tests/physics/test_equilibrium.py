@@ -10,12 +10,12 @@ from tissue.physics.model import build_model
 from tissue.physics.params import FamilyParams, PhysicsParams, VirtualParams
 from tissue.physics.state import Control
 
-from .conftest import lattice, mixed_params
+from .conftest import e2_params, e2_virtual, lattice, mixed_params
 
 
 @pytest.fixture
 def loaded(article_lattice):
-    model = build_model(article_lattice, PhysicsParams())
+    model = build_model(article_lattice, e2_params())
     return model, Control.point_force(model.n, 4, (0.0, 10.0, 20.0))
 
 
@@ -37,8 +37,8 @@ def test_dynamic_equilibrium_meets_both_criteria_and_matches_newton(loaded, sche
 
 
 def test_static_solve_branches_give_the_creep_and_relaxation_equilibria(article_lattice):
-    vp = VirtualParams(creep=(1.0, 0.5, 0.0), relax=(3.0, 1.0, 0.0), continuous=False)
-    model = build_model(article_lattice, PhysicsParams(virtual=vp))
+    vp = e2_virtual(creep=(1.0, 0.5, 0.0), relax=(3.0, 1.0, 0.0), continuous=False)
+    model = build_model(article_lattice, e2_params(virtual=vp))
     ctrl = Control.point_force(model.n, 4, (0.0, 10.0, 20.0))
     c = static_solve(model, model.initial_state(), ctrl, branch="creep")
     r = static_solve(model, model.initial_state(), ctrl, branch="relax")
@@ -47,7 +47,7 @@ def test_static_solve_branches_give_the_creep_and_relaxation_equilibria(article_
     d = [np.linalg.norm(s.state.x[4] - model.rest[4]) for s in (c, r)]
     assert d[0] > d[1] + 0.1  # the stiffer relaxation law holds the point closer to rest
     # with the continuous switch, "relax" from a loaded creep state is continuous: same equilibrium
-    model2 = build_model(article_lattice, PhysicsParams(virtual=VirtualParams(creep=vp.creep, relax=vp.relax)))
+    model2 = build_model(article_lattice, e2_params(virtual=e2_virtual(creep=vp.creep, relax=vp.relax)))
     c2 = static_solve(model2, model2.initial_state(), ctrl, branch="creep")
     r2 = static_solve(model2, c2.state, ctrl, branch="relax")
     assert r2.converged and r2.steps <= 1

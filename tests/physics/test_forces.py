@@ -14,7 +14,7 @@ from tissue.physics.model import build_model
 from tissue.physics.params import FamilyParams, PhysicsParams, VirtualParams
 from tissue.physics.state import Control, DragForce, State
 
-from .conftest import lattice, random_state
+from .conftest import e2_virtual, lattice, random_state
 
 
 def _control(model, clamped):
@@ -107,7 +107,7 @@ def test_coincident_particles_and_zero_length_springs_give_no_nan():
     lat[1, 1] = lat[1, 2]  # a zero rest-length spring
     fams = {n: FamilyParams(k=1.0, c=0.5, law=law, h=1.0) for n, law in
             (("structural", "linear"), ("shear", "dynamic"), ("bending", "exponential"))}  # fmt: skip
-    model = build_model(lat, PhysicsParams(families=fams, fixed="none"))
+    model = build_model(lat, PhysicsParams(families=fams, virtual=e2_virtual(), fixed="none"))
     s = model.initial_state()
     s.v[:] = 1.0
     F = compute_forces(model, s)

@@ -5,9 +5,9 @@ import pytest
 
 from tissue.errors import ParameterError
 from tissue.physics.model import build_model, build_model_from_data, family_pairs, fixed_mask
-from tissue.physics.params import FamilyParams, PhysicsParams, VirtualParams
+from tissue.physics.params import FamilyParams, PhysicsParams, VirtualParams, physics_model_params
 
-from .conftest import lattice, mixed_params
+from .conftest import e2_params, e2_virtual, lattice, mixed_params
 
 
 @pytest.mark.parametrize(
@@ -30,7 +30,7 @@ def test_family_pair_counts_and_offsets(family, count):
 
 
 def test_article_lattice_builds_only_useful_springs(article_lattice):
-    model = build_model(article_lattice, PhysicsParams())
+    model = build_model(article_lattice, e2_params())
     # 3 x 3, corners fixed: reinforcing springs join corner to corner -> not built;
     # bending keeps the two springs through the centre row / column
     assert set(model.families) == {"structural", "shear", "bending"}
@@ -39,7 +39,7 @@ def test_article_lattice_builds_only_useful_springs(article_lattice):
     np.testing.assert_allclose(
         model.springs.rest, np.linalg.norm(model.rest[model.springs.pairs[:, 1]] - model.rest[model.springs.pairs[:, 0]], axis=1)
     )
-    keep_all = build_model(article_lattice, PhysicsParams(skip_fixed_springs=False))
+    keep_all = build_model(article_lattice, e2_params(skip_fixed_springs=False))
     assert "reinforcing" in keep_all.families
 
 
@@ -63,7 +63,7 @@ def test_fixed_masks_and_errors():
     with pytest.raises(ParameterError, match="index 12 out of range 0..11"):
         fixed_mask((3, 4), [12])
     with pytest.raises(ParameterError, match="fixed"):
-        build_model(lattice(3, 3), PhysicsParams(fixed="edges"))
+        build_model(lattice(3, 3), e2_params(fixed="edges"))
 
 
 def test_per_spring_values_direction_scale_and_fields():
@@ -71,7 +71,7 @@ def test_per_spring_values_direction_scale_and_fields():
     field = np.ones((P, Q))
     field[:, 2:] = 3.0  # a stiffer region
     fams = {"structural": FamilyParams(k=2.0, direction_scale=(1.0, 5.0), k_field=field)}
-    model = build_model(lattice(P, Q, noise=0), PhysicsParams(families=fams, fixed="none"))
+    model = build_model(lattice(P, Q, noise=0), PhysicsParams(families=fams, virtual=e2_virtual(), fixed="none"))
     s = model.springs
     di = np.divmod(s.pairs[:, 1], Q)[0] - np.divmod(s.pairs[:, 0], Q)[0]
     ja, jb = s.pairs[:, 0] % Q, s.pairs[:, 1] % Q
@@ -105,7 +105,7 @@ def test_set_rest_moves_rest_lengths_anchors_and_fixed_particles():
 
 
 def test_physics_lattice_sampled_on_the_interpolating_surface(article_lattice):
-    model = build_model_from_data(article_lattice, PhysicsParams(), shape=(5, 5))
+    model = build_model_from_data(article_lattice, e2_params(), shape=(5, 5))
     assert model.shape == (5, 5)
     rest = model.lattice(model.rest)
     # uniform (u, v) grid through the data: corners and the centre are data points
@@ -114,26 +114,24 @@ def test_physics_lattice_sampled_on_the_interpolating_surface(article_lattice):
     moved = article_lattice + 1.0
     model.set_data(moved)
     np.testing.assert_allclose(model.lattice(model.rest)[4, 0], moved[2, 0], atol=1e-12)
-    same = build_model_from_data(article_lattice, PhysicsParams())
+    same = build_model_from_data(article_lattice, e2_params())
     np.testing.assert_array_equal(same.rest, article_lattice.reshape(-1, 3))
 
 
-def test_params_from_dict_and_validation():
-    p = PhysicsParams.from_dict(
-        {"mass": 2.0, "fixed": [0, 1], "families": {"shear": {"k": 3.0, "law": "dynamic", "h": 1.0},
-                                                    "bending": {"enabled": False}},
-         "virtual": {"creep": [1, 2, 3], "eps": 0.1}}  # fmt: skip
-    )
+def test_params_come_from_the_scene_schema_and_the_model_guards_its_inputs():
+    from tissue.scene import PhysicsSpec
+
+    spec = PhysicsSpec.model_validate(
+        {"mass": 2.0, "fixed": [0, 1], "shear": {"k": 3.0, "law": "dynamic", "h": 1.0},
+         "bending": {"enabled": False}, "virtual": {"creep": [1, 2, 3], "eps": 0.1}})  # fmt: skip
+    p = physics_model_params(spec)
     assert p.families["shear"].k == 3.0 and p.families["shear"].law == "dynamic"
-    assert p.families["structural"].k == 10.0  # default kept
-    assert p.virtual.creep == (1.0, 2.0, 3.0)
-    with pytest.raises(ParameterError, match=r"physics\.families\.shear\.stiffness: unknown family parameter"):
-        PhysicsParams.from_dict({"families": {"shear": {"stiffness": 1.0}}})
-    with pytest.raises(ParameterError, match=r"physics\.dampin: unknown physics parameter"):
-        PhysicsParams.from_dict({"dampin": 1.0})
+    assert p.families["structural"].k == PhysicsSpec().structural.k  # the schema's default kept
+    assert not p.families["bending"].enabled
+    assert p.virtual.creep == (1.0, 2.0, 3.0) and (p.mass, p.fixed) == (2.0, [0, 1])
     with pytest.raises(ParameterError, match=r"families\.structural\.k: expected a value >= 0"):
-        PhysicsParams.from_dict({"families": {"structural": {"k": -1.0}}})
+        build_model(lattice(3, 3), e2_params(families={"structural": FamilyParams(k=-1.0)}))
     with pytest.raises(ParameterError, match=r"virtual\.eps"):
-        PhysicsParams.from_dict({"virtual": {"eps": 0.0}})
+        e2_params(virtual=e2_virtual(eps=0.0)).check()
     with pytest.raises(ParameterError, match="mass"):
-        PhysicsParams(mass=0.0).validate()
+        e2_params(mass=0.0).check()

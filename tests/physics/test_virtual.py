@@ -11,6 +11,8 @@ from tissue.physics.model import build_model
 from tissue.physics.params import PhysicsParams, VirtualParams
 from tissue.physics.state import Control
 
+from .conftest import e2_params
+
 CREEP = (1.0, 0.5, 0.0)
 RELAX = (4.0, 1.0, 0.05)
 EPS = 0.05
@@ -100,7 +102,7 @@ def test_plain_switch_relay_does_not_settle_in_the_coupled_lattice(article_latti
     results = {}
     for cont in (False, True):
         vp = VirtualParams(creep=(1.0, 0.5, 0.0), relax=(3.0, 1.0, 0.0), c=1.0, eps=0.05, continuous=cont)
-        model = build_model(article_lattice, PhysicsParams(virtual=vp))
+        model = build_model(article_lattice, e2_params(virtual=vp))
         ctrl = Control.point_force(model.n, 4, (0.0, 10.0, 20.0))
         results[cont] = run_to_equilibrium(model, model.initial_state(), ctrl, dt=0.02, tol=1e-6,
                                            max_steps=4000, backend="numpy")  # fmt: skip
