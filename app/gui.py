@@ -23,9 +23,9 @@ import numpy as np
 import viser
 import viser.uplot
 
-from tissue.physics.params import FAMILY_NAMES
-from tissue.scene import (
+from tissue.names import (
     ACCURACY_NAMES,
+    FAMILY_NAMES,
     INTEGRATOR_NAMES,
     LAW_NAMES,
     MAX_DISPLAY_RESOLUTION,

@@ -87,3 +87,16 @@ def test_names_match_the_registries():
     assert schema["properties"]["integrator"]["enum"] == list(names.INTEGRATOR_NAMES)
     assert schema["properties"]["substeps"]["maximum"] == names.MAX_SUBSTEPS
 
+
+
+def test_the_readme_scene_example_lists_the_defaults():
+    import pathlib
+    import re
+    import tomllib
+
+    text = (pathlib.Path(__file__).resolve().parent.parent / "README.md").read_text()
+    block = re.search(r"## Scene format.*?```toml\n(.*?)```", text, re.S).group(1)
+    example = scene_from_dict(tomllib.loads(block))
+    bare = scene_from_dict({"name": "heart", "loads": [dict(ld) for ld in tomllib.loads(block)["loads"]]})
+    tables = {"data", "geometry", "physics", "loads", "interaction", "playback"}
+    assert example.model_dump(include=tables) == bare.model_dump(include=tables)

@@ -6,7 +6,7 @@ import pytest
 from tissue.errors import SceneError
 from tissue.physics.autostep import damped_critical_dt
 from tissue.scene import scene_from_dict
-from tissue.simulation import Simulation, build_simulation
+from tissue.simulation import DragInfo, Simulation, build_simulation
 
 
 @pytest.fixture
@@ -67,7 +67,13 @@ def test_drag_pulls_towards_the_target_and_release_removes_it(sim):
         info = sim.advance(1 / 60)
     moved = sim.state.x[120] - sim.model.rest[120]
     assert moved[2] > 0.1 and abs(moved[2]) > abs(moved[0])
-    assert "a" in info.drags
+    drag = info.drags["a"]
+    assert isinstance(drag, DragInfo) and drag.anchor.shape == drag.target.shape == drag.force.shape == (3,)
+    np.testing.assert_array_equal(drag.target, target)
+    # the force is the one the physics applies: towards the target, at most max_force
+    it = sim.scene.interaction
+    assert np.dot(drag.force, drag.target - drag.anchor) > 0
+    assert 0 < np.linalg.norm(drag.force) <= it.max_force * (1 + 1e-12)
     sim.end_drag("a")
     assert sim.drag_ids() == []
     assert sim._control().drag is None

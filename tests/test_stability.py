@@ -7,7 +7,12 @@ import pytest
 
 from tissue.bench import dt_limit_table, stability_matrix
 
-ALLOWED = {"bounded", "auto-substepped", "auto-implicit", "auto-symplectic", "auto-re-guarded", "refused"}
+ALLOWED = {"bounded", "auto-substepped", "auto-implicit", "auto-symplectic", "auto-re-guarded", "refused",
+           "diverged"}
+#: the cases whose input is bad: refused up front, before any step
+REFUSED_UP_FRONT = {"NaN in data frames", "inf in data frames", "NaN rest lattice", "NaN mass",
+                    "negative stiffness", "dt = inf", "NaN load via Simulation.set_load",
+                    "inf drag point", "NaN dt in scene"}
 
 
 @pytest.fixture(scope="module")
@@ -23,6 +28,18 @@ def test_every_case_bounded_substepped_or_refused(matrix):
         assert r["finite"] is True, r["case"]
         if "max_deviation" in r:
             assert math.isfinite(r["max_deviation"]) and r["max_deviation"] <= r["bound"], r["case"]
+
+
+def test_diverged_mid_run_is_told_from_refused_up_front(matrix):
+    refused = {r["case"] for r in matrix if r["outcome"] == "refused"}
+    assert refused == REFUSED_UP_FRONT
+    for r in matrix:
+        if r["outcome"] == "refused":
+            assert "steps_done" not in r, r["case"]  # no step was taken
+        if r["outcome"] == "diverged":  # accepted, ran, then stopped cleanly
+            assert r["steps_done"] >= 1 and r["finite"] is True and "diverged" in r["message"], r
+    # a million-unit force on linear springs outruns even implicit Euler's re-guards
+    assert {r["case"] for r in matrix if r["outcome"] == "diverged"} == {"force 1e+06 law=linear"}
 
 
 def test_matrix_covers_the_issue(matrix):

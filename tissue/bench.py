@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from tissue.errors import DataError, ParameterError, SceneError, TissueError
+from tissue.names import ACCURACY_TOLERANCES, INTEGRATOR_NAMES, LAW_NAMES
 
 __all__ = [
     "bench_model",
@@ -552,7 +553,7 @@ def _transient_error(model, integrator, substeps, frame_dt, frames, control, ref
 
 
 #: accuracy levels bench_autostep compares (tests may shorten it)
-AUTOSTEP_LEVELS = ("fast", "balanced", "accurate")
+AUTOSTEP_LEVELS = tuple(ACCURACY_TOLERANCES)
 
 SUBSTEP_GRID = (1, 2, 3, 4, 5, 6, 8, 10, 12, 16, 20, 24, 32, 40, 48, 64, 80, 96, 128, 160, 192, 256,
                 320, 384, 512, 640, 768, 1000)
@@ -597,7 +598,7 @@ def bench_autostep(quick, log=print):
     per_step = {}
     st = model.initial_state()
     meds = side_by_side({name: _step_fn(make_integrator(name, model), st, control, frame_dt / 64)
-                         for name in ("explicit", "symplectic", "verlet", "implicit")},
+                         for name in INTEGRATOR_NAMES},
                         rounds=5, block_s=0.02)  # fmt: skip
     per_step.update(meds)
     for level in levels:
@@ -610,7 +611,7 @@ def bench_autostep(quick, log=print):
         hand = []
         # cheapest per step first; a setting costing more than the best found so far cannot win,
         # so the grid is cut there (keeps the search short)
-        for name in sorted(("explicit", "symplectic", "verlet", "implicit"), key=lambda k: per_step[k]):
+        for name in sorted(INTEGRATOR_NAMES, key=lambda k: per_step[k]):
             grid = [n for n in SUBSTEP_GRID if best is None or per_step[name] * n < best[2]]
             lo, hi = 0, len(grid) - 1
             if not grid or err_of(name, grid[hi])[0] > tol:
@@ -825,7 +826,7 @@ def stability_matrix(quick: bool = False, log=print) -> list:
         add(f"{integ} k=1e3 dt=0.05", _run_guarded(model, integ, 0.05, steps // 4), integrator_requested=integ)
     # large forces
     for F in (1e3, 1e6):
-        for law in ("linear", "dynamic", "exponential"):
+        for law in LAW_NAMES:
             model = _plane_model(N, k=10.0, mass=1.0, c=0.5, gamma=1.0, law=law,
                                  h={"linear": 0.0, "dynamic": 5.0, "exponential": 0.5}[law])
             from tissue.physics.equilibrium import static_solve

@@ -55,7 +55,7 @@ def test_e1_directionality_claim(tmp_path):
             f = r[fam]["force"]
             m = res["moves"][move]
             assert sum(a * b for a, b in zip(f, m, strict=True)) < 0
-            assert abs(f[2]) < 1e-12
+            assert_close(f[2], 0.0, f"E1 {move} {fam} out-of-plane force", ROUNDOFF)
     assert dia["bending"]["force"][0] == dia["bending"]["force"][1]
     out = tmp_path / "e1.png"
     e1.plot(res, out)

@@ -3,6 +3,7 @@ import json
 import numpy as np
 import pytest
 from PIL import Image
+from tolerances import SYMMETRY, assert_close
 
 from tissue.errors import ParameterError
 from tissue.experiments import e3
@@ -26,12 +27,12 @@ def test_e3_equilibria_are_symmetric_about_the_diagonal_through_point_6(result):
     for case in ("A", "B"):
         x = np.array(result[case]["positions"])
         assert x.shape == (16, 3) and result[case]["converged"]
-        np.testing.assert_allclose(e3.diagonal_mirror(x, lat0), x, atol=1e-9)
+        assert_close(e3.diagonal_mirror(x, lat0), x, f"E3 {case} mirror symmetry", SYMMETRY)
         # the in-plane displacement of point 6 lies on the diagonal: dx = -dz
         d = result[case]["displacement"]
-        assert d[0] == pytest.approx(-d[2], abs=1e-9)
+        assert_close(d[0], -d[2], f"E3 {case} in-plane displacement dx = -dz", SYMMETRY)
         assert d[1] > 1.0  # moved along the force
-    assert result["symmetry_error"] < 1e-9
+    assert_close(result["symmetry_error"], 0.0, "E3 reported symmetry error", SYMMETRY)
     # the mirror map itself is not trivial: an asymmetric perturbation is detected
     x = np.array(result["A"]["positions"])
     x[1, 1] += 0.1

@@ -2,6 +2,7 @@ import json
 
 import numpy as np
 from PIL import Image
+from tolerances import SOLVER, assert_close
 
 from tissue.experiments import e5
 
@@ -24,12 +25,12 @@ def test_e5_creep_and_relaxation(tmp_path):
     assert two[-1] < 0.1 * s["two_law"]["loaded_offset"]
     # the quasi-static cycle: creep up, relaxation down -> a hysteresis loop (linear: none)
     assert s["two_law"]["static_loop_area"] > 0.1
-    assert abs(s["linear"]["static_loop_area"]) < 1e-6
+    assert_close(s["linear"]["static_loop_area"], 0.0, "E5 linear-law loop area", SOLVER)
     cs = res["cycle_static"]
     n = len(cs["force"])
     up, down = np.array(cs["offset_two_law"][: n // 2]), np.array(cs["offset_two_law"][n // 2 + 1:][::-1])
     assert np.all(down[1:] >= up[1:] - 1e-9)  # unloading offsets at or beyond loading ones
-    assert cs["offset_two_law"][-1] < 1e-6  # the loop closes at rest
+    assert_close(cs["offset_two_law"][-1], 0.0, "E5 offset at the end of the cycle", SOLVER)
     e5.plot(res, tmp_path / "e5.png")
     with Image.open(tmp_path / "e5.png") as img:
         assert img.format == "PNG"

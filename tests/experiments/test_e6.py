@@ -3,6 +3,7 @@ import json
 import numpy as np
 import pytest
 from PIL import Image
+from tolerances import ROUNDOFF, assert_close
 
 from tissue.data.sample import sample_sequence
 from tissue.errors import ParameterError
@@ -17,8 +18,9 @@ def test_run_small_result(tmp_path):
     json.dumps(res)  # serialisable
     for key in ("max_abs_diff", "naive_fps", "reparam_fps", "speedup", "runs"):
         assert key in res
-    assert res["max_abs_diff"] < 1e-12 * 50  # data ~ 45 mm: same shape to rounding
-    assert res["max_rel_diff"] < 1e-12
+    # data ~ 45 mm: the same shape to rounding
+    assert_close(res["max_abs_diff"], 0.0, "E6 naive vs re-parameterized, mm", 50 * ROUNDOFF)
+    assert_close(res["max_rel_diff"], 0.0, "E6 naive vs re-parameterized, relative", ROUNDOFF)
     assert len(res["runs"]["naive"]) == len(res["runs"]["reparam"]) == 3
     assert res["naive_fps"] == pytest.approx(np.median(res["runs"]["naive"]))
     assert res["speedup"] == pytest.approx(res["reparam_fps"] / res["naive_fps"])
@@ -35,11 +37,11 @@ def test_play_functions_match_library_methods():
     bu, bv = grid_bernstein_matrices(m, n, r, r)
     out = np.empty((r * r, 3))
     e6.play_naive(frames, collocation_matrix(m), collocation_matrix(n), np.kron(bu, bv), out)
-    np.testing.assert_allclose(out, naive_surface(frames[-1], r, r), atol=1e-12)
+    assert_close(out, naive_surface(frames[-1], r, r), "E6 play_naive vs naive_surface", ROUNDOFF)
     w = surface_operator(m, n, r, r, "bezier").W
     e6.play_reparam(frames, w, out)
-    np.testing.assert_allclose(out, surface_operator(m, n, r, r, "bezier").apply(frames[-1]),
-                               atol=1e-12)
+    assert_close(out, surface_operator(m, n, r, r, "bezier").apply(frames[-1]),
+                 "E6 play_reparam vs the operator", ROUNDOFF)
 
 
 def test_bad_options():

@@ -2,6 +2,7 @@ import json
 
 import numpy as np
 from PIL import Image
+from tolerances import SOLVER, assert_close
 
 from tissue.experiments import e7
 from tissue.geometry.mesh import grid_faces
@@ -13,10 +14,10 @@ def test_max_neighbour_normal_angle():
     u, v = np.meshgrid(np.linspace(0, 1, ru), np.linspace(0, 1, rv), indexing="ij")
     flat = np.stack([u.ravel(), v.ravel(), np.zeros(ru * rv)], 1)
     f = grid_faces(ru, rv)
-    assert e7.max_neighbour_normal_angle(flat, f) < 1e-6
+    assert_close(e7.max_neighbour_normal_angle(flat, f), 0.0, "E7 crease of a flat grid, deg", SOLVER)
     folded = flat.copy()
     folded[:, 2] = np.where(flat[:, 0] > 0.5, (flat[:, 0] - 0.5) * np.tan(np.radians(30)), 0.0)
-    assert abs(e7.max_neighbour_normal_angle(folded, f) - 30.0) < 1e-6
+    assert_close(e7.max_neighbour_normal_angle(folded, f), 30.0, "E7 crease of a 30 deg fold, deg", SOLVER)
 
 
 def test_e7_surface_stays_smooth_while_deforming(tmp_path):

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from tolerances import SOLVER, SYMMETRY, assert_close
 
 from tissue.errors import ParameterError
 from tissue.physics.equilibrium import max_speed, run_to_equilibrium, static_solve
@@ -32,7 +33,7 @@ def test_dynamic_equilibrium_meets_both_criteria_and_matches_newton(loaded, sche
     assert np.array_equal(start.x, model.rest)  # input untouched
     st = static_solve(model, start, ctrl, branch="creep", tol=1e-10)
     assert st.converged and st.steps < 20 and st.residual <= 1e-10
-    np.testing.assert_allclose(eq.state.x, st.state.x, atol=1e-5)
+    assert_close(eq.state.x, st.state.x, "dynamic vs Newton equilibrium", 10 * SOLVER)
     assert np.linalg.norm(st.state.x[4] - model.rest[4]) > 1.0  # the loaded point moved
 
 
@@ -51,7 +52,7 @@ def test_static_solve_branches_give_the_creep_and_relaxation_equilibria(article_
     c2 = static_solve(model2, model2.initial_state(), ctrl, branch="creep")
     r2 = static_solve(model2, c2.state, ctrl, branch="relax")
     assert r2.converged and r2.steps <= 1
-    np.testing.assert_allclose(r2.state.x, c2.state.x, atol=1e-9)
+    assert_close(r2.state.x, c2.state.x, "continuous switch: relax vs creep equilibrium", SYMMETRY)
 
 
 def test_static_solve_handles_a_singular_start():

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from tolerances import ROUNDOFF, SYMMETRY, assert_close
 
 from tissue.errors import ParameterError
 from tissue.physics.forces import kinetic_energy, potential_energy, total_momentum
@@ -65,7 +66,7 @@ def test_momentum_is_conserved_without_fixed_points_or_virtual_springs(make_mode
     opts = {"solver": "direct"} if scheme == "implicit" else {}
     s1 = integrate(model, s, scheme, 0.01, 200, **opts)
     scale = np.abs(model.mass[:, None] * s.v).sum()
-    np.testing.assert_allclose(total_momentum(model, s1), p0, atol=1e-11 * scale)
+    assert_close(total_momentum(model, s1), p0, f"{scheme} total momentum", 10 * ROUNDOFF * scale)
     assert np.abs(s1.v - s.v).max() > 1e-3  # something happened
 
 
@@ -74,9 +75,10 @@ def test_implicit_cg_matches_direct_and_conserves_momentum(make_model):
     s = random_state(model, dv=0.8)
     a = integrate(model, s, "implicit", 0.05, 20, solver="cg", cg_rtol=1e-12)
     b = integrate(model, s, "implicit", 0.05, 20, solver="direct")
-    np.testing.assert_allclose(a.x, b.x, atol=1e-9)
+    assert_close(a.x, b.x, "implicit CG vs direct positions", SYMMETRY)
     scale = np.abs(model.mass[:, None] * s.v).sum()
-    np.testing.assert_allclose(total_momentum(model, a), total_momentum(model, s), atol=1e-9 * scale)
+    assert_close(total_momentum(model, a), total_momentum(model, s), "implicit CG total momentum",
+                 SYMMETRY * scale)
 
 
 def test_undamped_symplectic_euler_keeps_energy_bounded():

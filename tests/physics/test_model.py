@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from tolerances import ROUNDOFF, assert_close
 
 from tissue.errors import ParameterError
 from tissue.physics.model import build_model, build_model_from_data, family_pairs, fixed_mask
@@ -110,10 +111,10 @@ def test_physics_lattice_sampled_on_the_interpolating_surface(article_lattice):
     rest = model.lattice(model.rest)
     # uniform (u, v) grid through the data: corners and the centre are data points
     for (a, b), (c, d) in (((0, 0), (0, 0)), ((4, 4), (2, 2)), ((2, 2), (1, 1)), ((0, 4), (0, 2))):
-        np.testing.assert_allclose(rest[a, b], article_lattice[c, d], atol=1e-12)
+        assert_close(rest[a, b], article_lattice[c, d], f"physics lattice {a, b} on data {c, d}", 50 * ROUNDOFF)
     moved = article_lattice + 1.0
     model.set_data(moved)
-    np.testing.assert_allclose(model.lattice(model.rest)[4, 0], moved[2, 0], atol=1e-12)
+    assert_close(model.lattice(model.rest)[4, 0], moved[2, 0], "corner after set_data", 50 * ROUNDOFF)
     same = build_model_from_data(article_lattice, e2_params())
     np.testing.assert_array_equal(same.rest, article_lattice.reshape(-1, 3))
 

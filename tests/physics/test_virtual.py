@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from tolerances import SOLVER, assert_close
 
 from tissue.physics.equilibrium import run_to_equilibrium
 from tissue.physics.forces import compute_forces, virtual_directions
@@ -93,7 +94,8 @@ def test_release_returns_exactly_to_rest_through_the_relaxation_law():
     assert phi(CREEP, lc) == pytest.approx(3.0, rel=1e-8)  # loaded along the creep law
     back = run_to_equilibrium(model, load.state, None, integrator="symplectic", dt=0.02, tol=1e-7, backend="numpy")
     assert back.converged and not back.state.extending[0]
-    assert np.abs(back.state.x).max() < 1e-6  # h3 is ramped: the rest state is an exact equilibrium
+    # h3 is ramped: the rest state is an exact equilibrium
+    assert_close(back.state.x, 0.0, "position after release", SOLVER)
 
 
 def test_plain_switch_relay_does_not_settle_in_the_coupled_lattice(article_lattice):
