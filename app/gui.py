@@ -261,9 +261,9 @@ class TissueGui:
         self._update_plots(info, sim)
         st = self.session.stats()
         msg = f"\n\n**{info.message}**" if info.message else ""
-        ph, st_ = sim.scene.physics, sim.step_setting
-        step = f"{st_.integrator}, dt = {st_.dt:.3g} s x {st_.substeps} ({st_.source})"
-        if st_.source != "manual":
+        ph, used = sim.scene.physics, sim.step_setting
+        step = f"{used.integrator}, dt = {used.dt:.3g} s x {used.substeps} ({used.source})"
+        if used.source != "manual":
             choice = sim.step_choice
             step += (" choosing..." if choice is None else
                      f", auto {choice.accuracy}: est. error {choice.est_error:.1e}")

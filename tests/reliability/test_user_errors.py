@@ -251,7 +251,7 @@ def test_after_refusals_a_good_file_still_loads(tmp_path):
     try:
         assert client.post("/api/scene", json={"name": "bad_field.toml"}).status_code == 422
         ok = client.post("/api/scene", json={"name": "good.npy"})
-        assert ok.status_code == 200 and ok.json()["lattice"] == [3, 3], ok.text
+        assert ok.status_code == 200 and ok.json()["lattice"] == [16, 16], ok.text  # default physics
         assert client.get("/api/health").json()["scene"] == "good"
     finally:
         session.stop()
