@@ -69,6 +69,8 @@ def _module_level(tree: ast.AST) -> set[ast.AST]:
 
 def _third_party_imports(folder: str, module_level_only: bool = False) -> dict[str, list[str]]:
     first_party = {"tissue", "tissue_app", "tissue_tools", "tests"}
+    # tests/ is on pytest's pythonpath: its own helper modules (tolerances.py, ...) are local
+    first_party |= {p.stem for p in (ROOT / "tests").glob("*.py")}
     found: dict[str, list[str]] = {}
     for path in sorted((ROOT / folder).rglob("*.py")):
         tree = ast.parse(path.read_text(), filename=str(path))

@@ -70,12 +70,13 @@ with warnings.catch_warnings(record=True) as caught:
     from tissue.physics import fast
     from tissue.physics.integrators import make_integrator
     from tissue.physics.model import build_model
-    from tissue.physics.params import FamilyParams, PhysicsParams
+    from tissue.physics.params import FamilyParams, PhysicsParams, VirtualParams
     from tissue.simulation import build_simulation
     assert not fast.NUMBA_AVAILABLE
     grid = np.stack(np.meshgrid(np.arange(5.0), np.arange(5.0), indexing="ij"), -1)
     lat = np.concatenate([grid, np.zeros((5, 5, 1))], -1)
-    params = PhysicsParams(families={"structural": FamilyParams(k=1.0, c=0.1)}, global_damping=0.5,
+    params = PhysicsParams(families={"structural": FamilyParams(k=1.0, c=0.1)},
+                           virtual=VirtualParams(enabled=False), global_damping=0.5,
                            gravity=(0.0, 0.0, -1.0))
     model = build_model(lat, params)
     backends = []
