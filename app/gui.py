@@ -30,9 +30,9 @@ import numpy as np
 import viser
 import viser.uplot
 
-from tissue.physics.params import FAMILY_NAMES
-from tissue.scene import (
+from tissue.names import (
     ACCURACY_NAMES,
+    FAMILY_NAMES,
     INTEGRATOR_NAMES,
     LAW_NAMES,
     MAX_DISPLAY_RESOLUTION,
@@ -296,12 +296,13 @@ class TissueGui:
         self._update_plots(info, sim)
         st = self.session.stats()
         msg = f"\n\n**{info.message}**" if info.message else ""
-        ph = sim.scene.physics
-        step = f"{ph.integrator}, dt = {ph.dt:.3g} s x {ph.substeps}"
-        if ph.accuracy != "manual" or ph.tolerance is not None:
+        ph, used = sim.scene.physics, sim.step_setting
+        step = f"{used.integrator}, dt = {used.dt:.3g} s x {used.substeps} ({used.source})"
+        if used.source != "manual":
             choice = sim.step_choice
-            step += (" (choosing...)" if choice is None else
-                     f" (auto {choice.accuracy}: est. error {choice.est_error:.1e})")
+            step += (" choosing..." if choice is None else
+                     f", auto {choice.accuracy}: est. error {choice.est_error:.1e}")
+            step += f"  \nasked: {ph.integrator}, dt = {ph.dt:.3g} s x {ph.substeps}"
         self.status.content = (
             f"frame {info.frame} / {len(sim.frames)} &nbsp; t = {info.time:.2f} s  \n"
             f"physics: {'running' if info.physics_active else 'at rest (skipped)'}, "
@@ -337,10 +338,9 @@ class TissueGui:
             force = float(np.linalg.norm(loads[0]["force"]))
             disp = float(np.linalg.norm(info.positions[i] - info.rest_positions[i]))
         elif info.drags:
-            anchor, target = next(iter(info.drags.values()))
-            it = sim.scene.interaction
-            force = min(it.drag_stiffness * float(np.linalg.norm(target - anchor)), it.max_force)
-            idx = int(np.argmin(np.linalg.norm(info.positions - anchor, axis=1)))
+            drag = next(iter(info.drags.values()))
+            force = float(np.linalg.norm(drag.force))
+            idx = int(np.argmin(np.linalg.norm(info.positions - drag.anchor, axis=1)))
             disp = float(np.linalg.norm(info.positions[idx] - info.rest_positions[idx]))
         h["force"].append(force)
         h["disp"].append(disp)
