@@ -4,7 +4,7 @@ Starts `tissue serve --headless` on a free port (or uses --url of one you run),
 reads the state, puts a constant load on a particle, steps the physics, and reads
 the displacement back; then removes the load and resets.
 
-    python examples/04_rest_client.py [--url http://127.0.0.1:8000/] [--token T]
+    python examples/04_rest_client.py [--url http://127.0.0.1:8080/] [--token T]
 """
 
 import argparse
@@ -26,7 +26,7 @@ def free_port() -> int:
 
 def start_server() -> tuple[subprocess.Popen, str]:
     """`tissue serve --headless` on free ports; returns (process, REST base URL)."""
-    ports = ["--port", str(free_port()), "--api-port", str(free_port())]
+    ports = ["--port", str(free_port())]
     proc = subprocess.Popen(
         [sys.executable, "-m", "tissue_app.cli", "serve", "--headless", *ports],
         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
