@@ -150,6 +150,9 @@ class Scene(_Strict):
     loads: list[LoadSpec] = []
     interaction: InteractionSpec = InteractionSpec()
     playback: PlaybackSpec = PlaybackSpec()
+    measurement: str | None = Field(
+        None, description="a measurement JSON file (relative to this file) whose measured "
+        "points the viewer can overlay (tissue calibrate)")
     path: str | None = Field(None, exclude=True)
 
     @field_validator("name")

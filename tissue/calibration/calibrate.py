@@ -1,0 +1,172 @@
+"""Calibration: fit a scene's physics parameters to a measurement (issue 14).
+
+Nonlinear least squares, ``scipy.optimize.least_squares(method="trf")`` with
+bounds, on the residuals of :class:`tissue.calibration.problem.Problem`
+(equilibria by the static solver with IFT gradients, time series by the
+integrators). Several starts (the scene's values, then log-uniform guesses
+within a factor 10 of them, clipped to the bounds, seeded) run as independent
+tasks of :func:`tissue.studies.runner.run_tasks`; the best (least cost) wins.
+At the optimum: standard errors, correlation matrix and identifiability
+warnings (:func:`tissue.calibration.stats.fit_statistics`), the distance of
+every measured point (length units), wall time and number of solves.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from tissue.calibration.measurement import Load, LoadCase, Measurement, measurement_from_dict
+from tissue.calibration.parameters import FitParam, parse_fit
+from tissue.calibration.problem import Problem, equilibrium
+from tissue.calibration.stats import fit_statistics
+from tissue.errors import ParameterError, TissueError
+from tissue.physics.stability import SimulationDiverged
+from tissue.scene import Scene
+from tissue.studies.runner import run_tasks
+from tissue.studies.scenes import scene_from_toml, scene_model, scene_to_toml, scene_with
+
+__all__ = ["calibrate", "fit_task", "fitted_scene", "start_points", "synthetic_measurement"]
+
+
+def start_points(x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, starts: int,
+                 seed: int = 0) -> list[np.ndarray]:
+    """Initial guesses (each (P,)): ``x0`` itself, then ``x0 * 10^U(-1, 1)`` (1 where x0 = 0)."""
+    if starts < 1:
+        raise ParameterError(f"--starts {starts}: expected >= 1")
+    rng = np.random.default_rng(seed)
+    base = np.where(x0 > 0, x0, 1.0)
+    pts = [x0] + [base * 10.0 ** rng.uniform(-1.0, 1.0, len(x0)) for _ in range(starts - 1)]
+    return [np.clip(p, lo, hi) for p in pts]
+
+
+def _fit(prob: Problem, x0: np.ndarray, max_nfev: int) -> dict:
+    t0, s0 = time.perf_counter(), prob.solves
+    out = {"x0": x0.tolist(), "x": None, "cost": None, "nfev": 0, "njev": 0, "success": False}
+    try:
+        res = least_squares(prob.residuals, x0, jac=prob.jacobian,
+                            bounds=(prob.lower, prob.upper), method="trf", x_scale="jac",
+                            ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=max_nfev)
+        out.update(x=res.x.tolist(), cost=float(2.0 * res.cost), nfev=int(res.nfev),
+                   njev=int(res.njev or 0), success=bool(res.status > 0), message=res.message)
+    except (TissueError, SimulationDiverged, np.linalg.LinAlgError, RuntimeError) as exc:
+        out["message"] = f"{type(exc).__name__}: {exc}"
+    out.update(solves=prob.solves - s0, wall_time=time.perf_counter() - t0)
+    return out
+
+
+def fit_task(task: dict) -> dict:
+    """One start of a calibration as a study task (plain data in, plain data out).
+
+    task: ``{"scene": TOML text, "measurement": dict (with its rest lattice),
+    "params": [[name, path, lo, hi], ...], "x0": [P], "gradient", "max_nfev"}``.
+    """
+    scene = scene_from_toml(task["scene"], "calibration task scene")
+    meas = measurement_from_dict(task["measurement"], "calibration task measurement")
+    params = [FitParam(*p) for p in task["params"]]
+    prob = Problem(scene, meas, params, gradient=task["gradient"])
+    return _fit(prob, np.asarray(task["x0"], dtype=np.float64), int(task["max_nfev"]))
+
+
+def _clean(x):
+    return float(x) if x is not None and math.isfinite(x) else None
+
+
+def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitParam],
+              starts: int = 1, seed: int = 0, scheduler: str | None = "serial",
+              gradient: str = "ift", max_nfev: int = 100, workers: int | None = None,
+              progress: Callable[[int, int], None] | None = None) -> dict:
+    """Fit ``fit`` parameters of ``scene`` to ``measurement``; returns a JSON-ready report.
+
+    Report keys: ``parameters`` [{name, value, stderr, initial, lo, hi}],
+    ``correlation`` (P x P), ``warnings``, ``unidentifiable``, ``residual``
+    {rms, max, points [{case, time, particle, residual}]} (length units),
+    ``cost`` (sum of squared weighted residuals), ``dof``, ``sigma_scale``,
+    ``absolute_sigma``, ``starts`` (each start's result), ``solves``,
+    ``wall_time`` (s), ``gradient``, ``runner`` (scheduler timings).
+    """
+    t0 = time.perf_counter()
+    params = parse_fit(fit) if fit and isinstance(fit[0], str) else list(fit)
+    prob = Problem(scene, measurement, params, gradient=gradient)
+    x0 = prob.initial()
+    points = start_points(x0, prob.lower, prob.upper, starts, seed)
+    meas = measurement.model_dump(mode="json")
+    meas["rest"] = prob.rest.tolist()  # the task needs no file
+    text = scene_to_toml(scene)
+    rows = [[q.name, q.path, q.lo, q.hi] for q in params]
+    tasks = [{"scene": text, "measurement": meas, "params": rows, "x0": p.tolist(),
+              "gradient": gradient, "max_nfev": max_nfev} for p in points]
+    info: dict = {}
+    results = run_tasks(fit_task, tasks, scheduler=scheduler, workers=workers,
+                        progress=progress, info=info)
+    good = [r for r in results if r["x"] is not None]
+    if not good:
+        raise ParameterError("calibration failed from every start: "
+                             + "; ".join(r.get("message", "") for r in results))
+    best = min(good, key=lambda r: r["cost"])
+    p = np.asarray(best["x"])
+    r = prob.residuals(p)
+    J = prob.jacobian(p)
+    names = [q.name for q in params]
+    st = fit_statistics(J, r, names, prob.absolute_sigma)
+    pts = prob.point_residuals(p)
+    dist = np.array([q["residual"] for q in pts])
+    return {
+        "parameters": [{"name": q.name, "value": float(v), "stderr": se, "initial": float(i),
+                        "lo": _clean(q.lo), "hi": _clean(q.hi)}
+                       for q, v, se, i in zip(params, p, st["stderr"], x0, strict=True)],
+        "correlation": st["correlation"],
+        "warnings": st["warnings"],
+        "unidentifiable": st["unidentifiable"],
+        "residual": {"rms": float(np.sqrt(np.mean(dist ** 2))), "max": float(dist.max()),
+                     "points": pts, "units": measurement.units},
+        "cost": float(r @ r),
+        "dof": st["dof"],
+        "sigma_scale": st["sigma_scale"],
+        "absolute_sigma": prob.absolute_sigma,
+        "singular_values": st["singular_values"],
+        "starts": results,
+        "best_start": results.index(best),
+        "solves": int(sum(s["solves"] for s in results) + prob.solves),
+        "wall_time": time.perf_counter() - t0,
+        "gradient": gradient,
+        "runner": info,
+    }
+
+
+def fitted_scene(scene: Scene, report: dict, measurement_file: str | None = None) -> Scene:
+    """``scene`` with the report's fitted values (and the measurement file it came from)."""
+    values = {f"physics.{p['name']}": p["value"] for p in report["parameters"]}
+    if measurement_file is not None:
+        values["measurement"] = measurement_file
+    return scene_with(scene, values, source="fitted scene")
+
+
+def synthetic_measurement(scene: Scene, rest: np.ndarray, cases: list[list[tuple[int, tuple]]],
+                          noise: float = 0.0, seed: int = 0, measured=None,
+                          sigma: float | None = None) -> Measurement:
+    """Measurements made by the model itself: the scene's equilibria under ``cases``.
+
+    rest: (P, Q, 3) rest lattice (kept in the measurement); cases: per case a
+    list of (particle, force (3,)); noise: standard deviation of the Gaussian
+    noise added to every coordinate (length); measured: particle indices that
+    are measured (default all); sigma: the sigma written into the file.
+    """
+    rng = np.random.default_rng(seed)
+    model = scene_model(scene, rest)
+    idx = set(range(model.n) if measured is None else measured)
+    out = []
+    for k, loads in enumerate(cases):
+        f = np.zeros((model.n, 3))
+        for i, force in loads:
+            f[i] += force
+        x = equilibrium(model, f)[0].x + noise * rng.standard_normal((model.n, 3))
+        out.append(LoadCase(name=f"case {k}", loads=[Load(particle=i, force=tuple(force))
+                                                      for i, force in loads],
+                            positions=[tuple(x[i]) if i in idx else None
+                                       for i in range(model.n)]))
+    return Measurement(rest=np.asarray(rest).tolist(), sigma=sigma, cases=out)

@@ -1,0 +1,172 @@
+"""Measurement files for calibration (issue 14): tracked points at rest and under known loads.
+
+A measurement is one JSON object (schema: ``docs/measurement.schema.json``,
+regenerate with ``python -m tissue.calibration.measurement``):
+
+    rest     optional (m, n, 3) rest lattice, row-major; absent = the scene's rest lattice
+    sigma    optional default standard deviation of every measured coordinate (length, mm)
+    cases    load cases: ``loads`` [{particle, force}] and ``positions``: one entry per
+             particle (row-major), ``[x, y, z]`` or ``null`` (not measured), the measured
+             static equilibrium under those loads; optional ``sigma``
+    series   time series: the model starts at equilibrium under ``initial_loads`` (none =
+             at rest), ``loads`` act from t = 0 on (creep: a load; relaxation: none), and
+             ``positions[k]`` are measured at ``times[k]`` (s); optional ``sigma``
+
+Units: lengths in the data's units (mm for the sample), forces in model units,
+times in seconds. Every number must be finite. Validation errors name the file,
+the field path (``cases.0.positions.4``) and the value (CLI exit 2, REST 422).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from tissue.errors import DataError
+from tissue.scene import _format_validation_error
+
+__all__ = ["LoadCase", "Measurement", "TimeSeries", "load_measurement", "measurement_from_dict",
+           "measurement_schema"]
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Positive = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+Vec3 = tuple[Finite, Finite, Finite]
+Points = list[Vec3 | None]
+
+#: size limits that bound the work of one calibration (REST input passes through here)
+MAX_PARTICLES = 256 * 256
+MAX_TIMES = 10_000
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class Load(_Strict):
+    """A constant external force (force units) on one particle (row-major index)."""
+
+    particle: Annotated[int, Field(ge=0, lt=MAX_PARTICLES)]
+    force: Vec3
+
+
+class LoadCase(_Strict):
+    """Measured static equilibrium under constant loads."""
+
+    name: str = ""
+    loads: list[Load] = Field(default_factory=list)
+    positions: Points = Field(description="one [x, y, z] or null per particle, row-major (length)")
+    sigma: Positive | None = Field(None, description="standard deviation of each coordinate")
+
+    @model_validator(mode="after")
+    def _some_measured(self) -> LoadCase:
+        if all(p is None for p in self.positions):
+            raise ValueError("positions: every entry is null; measure at least one point")
+        return self
+
+
+class TimeSeries(_Strict):
+    """Measured positions over time after a change of loads (creep or relaxation)."""
+
+    name: str = ""
+    initial_loads: list[Load] = Field(default_factory=list,
+                                      description="loads at equilibrium before t = 0")
+    loads: list[Load] = Field(default_factory=list, description="loads from t = 0 on")
+    times: list[Annotated[float, Field(ge=0.0, allow_inf_nan=False)]] = Field(
+        min_length=1, max_length=MAX_TIMES, description="strictly increasing (s)")
+    positions: list[Points] = Field(description="positions[k]: the particles at times[k]")
+    sigma: Positive | None = None
+
+    @model_validator(mode="after")
+    def _consistent(self) -> TimeSeries:
+        if any(b <= a for a, b in zip(self.times, self.times[1:], strict=False)):
+            raise ValueError("times: expected strictly increasing times")
+        if len(self.positions) != len(self.times):
+            raise ValueError(f"positions: {len(self.positions)} rows for {len(self.times)} times")
+        if all(p is None for row in self.positions for p in row):
+            raise ValueError("positions: every entry is null; measure at least one point")
+        return self
+
+
+class Measurement(_Strict):
+    """A whole measurement file."""
+
+    name: str = ""
+    description: str = ""
+    units: str = Field("mm", description="length unit of every position and sigma")
+    rest: list[list[Vec3]] | None = Field(
+        None, description="(m, n, 3) rest lattice, row-major; absent = the scene's")
+    sigma: Positive | None = Field(None, description="default standard deviation (length)")
+    cases: list[LoadCase] = Field(default_factory=list)
+    series: list[TimeSeries] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Measurement:
+        if not self.cases and not self.series:
+            raise ValueError("cases / series: a measurement needs at least one load case or "
+                             "time series")
+        if self.rest is not None:
+            m, n = len(self.rest), len(self.rest[0]) if self.rest else 0
+            if m < 2 or n < 2 or any(len(row) != n for row in self.rest):
+                raise ValueError(f"rest: expected an m x n lattice (m, n >= 2) of [x, y, z], got "
+                                 f"rows of lengths {[len(r) for r in self.rest][:8]}")
+            self.check_particles(m * n)
+        return self
+
+    def check_particles(self, n: int) -> None:
+        """Raise ValueError naming the field when a case does not fit N = ``n`` particles."""
+        rows = [(f"cases.{i}.positions", c.positions) for i, c in enumerate(self.cases)]
+        rows += [(f"series.{i}.positions.{k}", row) for i, s in enumerate(self.series)
+                 for k, row in enumerate(s.positions)]
+        loads = [(f"cases.{i}.loads.{j}", ld) for i, c in enumerate(self.cases)
+                 for j, ld in enumerate(c.loads)]
+        loads += [(f"series.{i}.{kind}.{j}", ld) for i, s in enumerate(self.series)
+                  for kind in ("loads", "initial_loads") for j, ld in enumerate(getattr(s, kind))]
+        for where, row in rows:
+            if len(row) != n:
+                raise ValueError(f"{where}: {len(row)} entries, expected one per particle ({n})")
+        for where, load in loads:
+            if load.particle >= n:
+                raise ValueError(f"{where}.particle = {load.particle}: out of range 0..{n - 1}")
+
+
+def measurement_from_dict(data: Any, source: str = "<measurement>") -> Measurement:
+    """Validate a parsed JSON object; DataError naming ``source``, the field and the value."""
+    if not isinstance(data, dict):
+        raise DataError(f"{source}: a measurement must be a JSON object, got "
+                        f"{type(data).__name__}")
+    try:
+        return Measurement.model_validate(data)
+    except ValidationError as err:
+        raise DataError(_format_validation_error(err, source)) from None
+
+
+def load_measurement(path: str | Path) -> Measurement:
+    """Read and validate a measurement JSON file."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise DataError(f"{p}: measurement file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DataError(f"{p}: cannot read the measurement file ({exc})") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise DataError(f"{p}: invalid JSON at line {exc.lineno}, column {exc.colno}: "
+                        f"{exc.msg}") from None
+    return measurement_from_dict(data, source=str(p))
+
+
+def measurement_schema() -> dict:
+    """The JSON schema of a measurement file (what ``docs/measurement.schema.json`` holds)."""
+    schema = Measurement.model_json_schema()
+    schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
+    schema["title"] = "tissue measurement"
+    return schema
+
+
+if __name__ == "__main__":  # python -m tissue.calibration.measurement > docs/measurement.schema.json
+    print(json.dumps(measurement_schema(), indent=2))

@@ -1,0 +1,306 @@
+"""The least-squares problem of a calibration: residuals and their Jacobian.
+
+Residuals (dimensionless, one per measured coordinate):
+
+    r = (x_model(p) - x_measured) / sigma
+
+Load cases: ``x_model`` is the static equilibrium ``F(x*, p) = 0`` under the
+case's loads (Newton, :func:`tissue.physics.equilibrium.static_solve`, creep
+branch: loading from rest). Its derivative comes from the implicit function
+theorem through the static solver's Jacobian, never from re-solving:
+
+    dF/dx dx*/dp + dF/dp = 0   =>   dx*/dp = -(dF/dx)^-1 dF/dp   (free coordinates)
+
+``dF/dx`` is :func:`tissue.physics.forces.force_jacobians` at ``x*`` (one sparse
+LU per case and Jacobian), ``dF/dp`` a central difference of the FORCE sum at
+the fixed ``x*`` (cheap; exact for k and the virtual coefficients, in which the
+force is linear). Time series: ``x_model(t_k)`` from the scene's integrator at
+its ``dt`` (linear interpolation between steps), derivatives by forward
+differences of whole simulations (P + 1 simulations per Jacobian).
+
+Shapes: a model has N particles; ``p`` is (P,) float64 in the scene's units;
+``r`` (M,), ``J`` (M, P) float64.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse.linalg as spla
+
+from tissue.calibration.measurement import Load, Measurement
+from tissue.calibration.parameters import FitParam
+from tissue.errors import DataError, ParameterError
+from tissue.physics.equilibrium import static_solve
+from tissue.physics.forces import compute_forces, force_jacobians
+from tissue.physics.integrators import make_integrator
+from tissue.physics.state import Control
+from tissue.scene import Scene
+from tissue.studies.scenes import get_path, scene_model, scene_rest_lattice, scene_with
+
+__all__ = ["MAX_SERIES_STEPS", "Problem", "equilibrium", "simulate"]
+
+#: integrator steps one time series may take per simulation (bounds the work)
+MAX_SERIES_STEPS = 2_000_000
+
+
+@dataclass
+class _Target:
+    """Measured positions of one case / one series time: flat dof indices (K,) into 3N,
+    the measured values (K,) and sigma (length)."""
+
+    dofs: np.ndarray
+    values: np.ndarray
+    sigma: float
+    particles: np.ndarray  # (K // 3,) particle of every measured point
+
+
+def _target(points, sigma: float) -> _Target:
+    idx = np.array([i for i, p in enumerate(points) if p is not None], dtype=np.int64)
+    vals = np.array([points[i] for i in idx], dtype=np.float64).reshape(-1)
+    dofs = (3 * idx[:, None] + np.arange(3)).reshape(-1)
+    return _Target(dofs, vals, sigma, idx)
+
+
+def _forces(loads: list[Load], n: int) -> np.ndarray:
+    f = np.zeros((n, 3))
+    for load in loads:
+        f[load.particle] += load.force
+    return f
+
+
+
+def equilibrium(model, forces: np.ndarray, warm: np.ndarray | None = None):
+    """Static equilibrium F(x) = 0 under constant ``forces`` (N, 3) (creep branch: loading).
+
+    warm: optional start positions (N, 3); the rest state is tried when Newton
+    does not converge from them. Returns (state, control, number of solves).
+    """
+    control = Control(forces=forces) if forces.any() else None
+    tol = 1e-10 * max(1.0, float(np.abs(forces).max(initial=0.0)))
+    solves = 0
+    for start in ((warm, None) if warm is not None else (None,)):
+        state = model.initial_state()
+        if start is not None:
+            state.x[:] = start
+        res = static_solve(model, state, control, tol=tol, branch="creep")
+        solves += 1
+        if res.converged:
+            break
+    if not np.isfinite(res.state.x).all():
+        raise ParameterError("calibration: the static solve diverged")
+    return res.state, control, solves
+
+
+def simulate(model, initial_forces: np.ndarray, forces: np.ndarray, times: np.ndarray,
+             integrator: str, dt: float) -> np.ndarray:
+    """Positions (T, N, 3) at ``times`` (T,) s after the loads change at t = 0.
+
+    Starts at the static equilibrium under ``initial_forces`` (N, 3) (at rest when
+    zero), at zero velocity; ``forces`` (N, 3) act from t = 0; the integrator
+    steps at ``dt`` (s) and positions are interpolated linearly between steps.
+    """
+    state = equilibrium(model, initial_forces)[0] if initial_forces.any() else model.initial_state()
+    state.v[:] = 0.0
+    control = Control(forces=forces) if forces.any() else None
+    integ = make_integrator(integrator, model)
+    a, b = state.copy(), state.copy()
+    prev = a.x.copy()
+    out = np.empty((len(times), model.n, 3))
+    steps = 0
+    for k, t in enumerate(times):
+        while steps * dt < t - 1e-9 * dt:
+            prev[:] = a.x
+            integ.step(a, b, control, dt)
+            a, b = b, a
+            steps += 1
+        w = (steps * dt - t) / dt if steps else 0.0
+        out[k] = w * prev + (1.0 - w) * a.x
+    if not np.isfinite(out).all():
+        raise ParameterError("calibration: a time-series simulation diverged")
+    return out
+
+
+class Problem:
+    """Residuals and Jacobian of fitting ``params`` of ``scene`` to ``measurement``.
+
+    gradient: ``"ift"`` (implicit function theorem, default) or ``"fd"`` (forward
+    differences of whole solves, for comparison). ``solves`` counts static solves
+    and simulations done so far.
+    """
+
+    def __init__(self, scene: Scene, measurement: Measurement, params: list[FitParam],
+                 gradient: str = "ift") -> None:
+        if gradient not in ("ift", "fd"):
+            raise ParameterError(f"gradient: expected 'ift' or 'fd', got {gradient!r}")
+        self.scene, self.measurement, self.params, self.gradient = scene, measurement, params, gradient
+        rest = (np.asarray(measurement.rest, dtype=np.float64) if measurement.rest is not None
+                else scene_rest_lattice(scene))
+        self.rest = rest
+        self.n = rest.shape[0] * rest.shape[1]
+        try:
+            measurement.check_particles(self.n)
+        except ValueError as exc:
+            raise DataError(f"measurement: {exc} (the model has {rest.shape[0]} x "
+                            f"{rest.shape[1]} particles)") from None
+        items = [*measurement.cases, *measurement.series]
+        self.absolute_sigma = all((it.sigma or measurement.sigma) is not None for it in items)
+        sig = [float(it.sigma or measurement.sigma or 1.0) for it in items]
+        self.cases = [(_forces(c.loads, self.n), _target(c.positions, s))
+                      for c, s in zip(measurement.cases, sig, strict=False)]
+        self.series = [(_forces(s.initial_loads, self.n), _forces(s.loads, self.n),
+                        np.asarray(s.times, dtype=np.float64),
+                        [_target(row, sg) for row in s.positions])
+                       for s, sg in zip(measurement.series, sig[len(self.cases):], strict=True)]
+        dt = scene.physics.dt
+        for i, s in enumerate(measurement.series):
+            if s.times[-1] / dt > MAX_SERIES_STEPS:
+                raise DataError(f"measurement: series.{i}.times ends at {s.times[-1]} s = "
+                                f"{s.times[-1] / dt:.0f} steps of dt = {dt}: more than "
+                                f"{MAX_SERIES_STEPS}")
+        self.solves = 0
+        self._warm: dict[int, np.ndarray] = {}
+        self._last: tuple[bytes, object, list] | None = None
+
+    # ------------------------------------------------------------------ parameters
+    def initial(self) -> np.ndarray:
+        """The scene's current values of the fitted parameters, (P,) float64."""
+        return np.array([float(get_path(self.scene, q.path)) for q in self.params])
+
+    @property
+    def lower(self) -> np.ndarray:
+        return np.array([q.lo for q in self.params])
+
+    @property
+    def upper(self) -> np.ndarray:
+        return np.array([q.hi for q in self.params])
+
+    def scene_at(self, p: np.ndarray) -> Scene:
+        """The scene with the fitted parameters set to ``p`` (validated)."""
+        return scene_with(self.scene, {q.path: float(v) for q, v in zip(self.params, p,
+                                                                        strict=True)},
+                          source="calibration")
+
+    def model_at(self, p: np.ndarray):
+        return scene_model(self.scene_at(p), self.rest)
+
+    # ------------------------------------------------------------------ model runs
+    def _equilibrium(self, model, forces: np.ndarray, warm: np.ndarray | None = None):
+        state, control, solves = equilibrium(model, forces, warm)
+        self.solves += solves
+        return state, control
+
+    def _simulate(self, model, series) -> np.ndarray:
+        f0, f1, times, _ = series
+        self.solves += 1 + int(f0.any())
+        ph = self.scene.physics
+        return simulate(model, f0, f1, times, ph.integrator, ph.dt)
+
+    def _series_residuals(self, model) -> list[np.ndarray]:
+        out = []
+        for ser in self.series:
+            xs = self._simulate(model, ser)
+            for x, tg in zip(xs, ser[3], strict=True):
+                out.append((x.reshape(-1)[tg.dofs] - tg.values) / tg.sigma)
+        return out
+
+    def residuals(self, p: np.ndarray) -> np.ndarray:
+        """r(p), (M,) float64; remembers the equilibria for :meth:`jacobian` at the same p."""
+        p = np.asarray(p, dtype=np.float64)
+        model = self.model_at(p)
+        states, out = [], []
+        for ci, (forces, tg) in enumerate(self.cases):
+            state, control = self._equilibrium(model, forces, self._warm.get(ci))
+            self._warm[ci] = state.x.copy()
+            states.append((state, control))
+            out.append((state.x.reshape(-1)[tg.dofs] - tg.values) / tg.sigma)
+        out += self._series_residuals(model)
+        self._last = (p.tobytes(), model, states)
+        return np.concatenate(out)
+
+    def jacobian(self, p: np.ndarray) -> np.ndarray:
+        """dr/dp, (M, P) float64 (IFT for load cases, forward differences for time series)."""
+        p = np.asarray(p, dtype=np.float64)
+        if self._last is None or self._last[0] != p.tobytes():
+            self.residuals(p)
+        _, model, states = self._last
+        blocks = []
+        if self.cases:
+            if self.gradient == "ift":
+                blocks += [self._ift(p, model, st, ctl, tg)
+                           for (st, ctl), (_, tg) in zip(states, self.cases, strict=True)]
+            else:
+                blocks.append(self._fd(p, lambda m: self._case_residuals(m), states))
+        if self.series:
+            blocks.append(self._fd(p, self._series_residuals, None))
+        return np.vstack(blocks)
+
+    def _case_residuals(self, model) -> list[np.ndarray]:
+        out = []
+        for ci, (forces, tg) in enumerate(self.cases):
+            state, _ = self._equilibrium(model, forces, self._warm.get(ci))
+            out.append((state.x.reshape(-1)[tg.dofs] - tg.values) / tg.sigma)
+        return out
+
+    def _step(self, p: np.ndarray, j: int) -> float:
+        return 1e-6 * max(abs(float(p[j])), 1e-3)
+
+    def _fd(self, p, residual_fn, states) -> np.ndarray:
+        """Forward differences of whole solves / simulations: (M_part, P)."""
+        base = np.concatenate(residual_fn(self._last[1]))
+        cols = []
+        for j in range(len(p)):
+            h = self._step(p, j)
+            q = p.copy()
+            q[j] = p[j] + h if p[j] + h <= self.params[j].hi else p[j] - h
+            cols.append((np.concatenate(residual_fn(self.model_at(q))) - base) / (q[j] - p[j]))
+        return np.stack(cols, axis=1)
+
+    def _ift(self, p, model, state, control, tg: _Target) -> np.ndarray:
+        """dr/dp of one load case by the implicit function theorem, (K, P)."""
+        fd = (3 * model.free_index[:, None] + np.arange(3)).reshape(-1)
+        Kx, _ = force_jacobians(model, state, control)
+        lu = spla.splu(Kx.tocsr()[fd][:, fd].tocsc())
+        dF = np.empty((len(fd), len(p)))
+        for j, q in enumerate(self.params):
+            h = self._step(p, j)
+            lo = p[j] - h if p[j] - h >= max(q.lo, 0.0) else p[j]
+            hi = p[j] + h
+            plus, minus = p.copy(), p.copy()
+            plus[j], minus[j] = hi, lo
+            fp = compute_forces(self.model_at(plus), state, control).reshape(-1)
+            fm = (compute_forces(self.model_at(minus), state, control).reshape(-1) if lo != p[j]
+                  else compute_forces(model, state, control).reshape(-1))
+            dF[:, j] = (fp - fm)[fd] / (hi - lo)
+        dx = np.zeros((3 * model.n, len(p)))
+        dx[fd] = -lu.solve(dF)
+        return dx[tg.dofs] / tg.sigma
+
+    # ------------------------------------------------------------------ report helpers
+    def point_residuals(self, p: np.ndarray) -> list[dict]:
+        """Distance |x_model - x_measured| (length) of every measured point at ``p``."""
+        model = self.model_at(p)
+        out = []
+        for ci, (forces, tg) in enumerate(self.cases):
+            state, _ = self._equilibrium(model, forces, self._warm.get(ci))
+            d = state.x.reshape(-1)[tg.dofs].reshape(-1, 3) - tg.values.reshape(-1, 3)
+            name = self.measurement.cases[ci].name or f"case {ci}"
+            out += [{"case": name, "time": None, "particle": int(i),
+                     "residual": float(math.sqrt(float(v @ v)))}
+                    for i, v in zip(tg.particles, d, strict=True)]
+        for si, ser in enumerate(self.series):
+            xs = self._simulate(model, ser)
+            name = self.measurement.series[si].name or f"series {si}"
+            for x, t, tg in zip(xs, ser[2], ser[3], strict=True):
+                d = x.reshape(-1)[tg.dofs].reshape(-1, 3) - tg.values.reshape(-1, 3)
+                out += [{"case": name, "time": float(t), "particle": int(i),
+                         "residual": float(math.sqrt(float(v @ v)))}
+                        for i, v in zip(tg.particles, d, strict=True)]
+        return out
+
+    def equilibria(self, p: np.ndarray) -> list[np.ndarray]:
+        """Model equilibrium positions (N, 3) of every load case at ``p`` (for plots)."""
+        model = self.model_at(p)
+        return [self._equilibrium(model, f)[0].x.copy() for f, _ in self.cases]
