@@ -155,6 +155,23 @@ def cmd_soak(args: argparse.Namespace) -> int:
                      sample_s=args.sample)
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from tissue.calibration.report import main as calibrate_main
+
+    return calibrate_main(args.measurement, args.scene, args.fit, starts=args.starts,
+                          seed=args.seed, scheduler=args.scheduler, json_path=args.json,
+                          plot_path=args.plot, out=args.out, gradient=args.gradient)
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from tissue.studies.sweep import main as sweep_main
+
+    metrics = [m for spec in args.metric or [] for m in spec.split(",") if m]
+    return sweep_main(args.scene, args.vary, metrics=metrics or None, scheduler=args.scheduler,
+                      json_path=args.json, csv_path=args.csv, plot_path=args.plot,
+                      tol=args.tol, max_steps=args.max_steps, workers=args.workers)
+
+
 # ----------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -226,6 +243,39 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", metavar="FILE.png")
     p.add_argument("--quick", action="store_true")
 
+    p = add("calibrate", cmd_calibrate, "fit physics parameters to a measurement file")
+    p.add_argument("measurement", help="measurement JSON (docs/measurement.schema.json)")
+    p.add_argument("--scene", required=True, help="built-in scene name or scene .toml")
+    p.add_argument("--fit", action="append", required=True, metavar="P[,P...]",
+                   help="parameters, e.g. structural.k,bending.k,virtual.creep "
+                        "(bounds: structural.k=0.1:100)")
+    p.add_argument("--starts", type=int, default=1, help="multi-start: initial guesses")
+    p.add_argument("--seed", type=int, default=0, help="seed of the multi-start guesses")
+    p.add_argument("--scheduler", default="serial",
+                   help="serial (default), local (a Dask LocalCluster) or tcp://host:8786")
+    p.add_argument("--gradient", choices=["ift", "fd"], default="ift",
+                   help="equilibrium gradients: implicit function theorem or finite differences")
+    p.add_argument("--json", metavar="FILE", help="write the report here ('-': stdout)")
+    p.add_argument("--plot", metavar="FILE.png", help="measured vs fitted positions, residuals")
+    p.add_argument("--out", metavar="FITTED.toml", help="write the scene with the fitted values")
+
+    p = add("sweep", cmd_sweep, "parameter study over varied scene fields (Dask)")
+    p.add_argument("scene")
+    p.add_argument("--vary", action="append", required=True, metavar="FIELD=SPEC",
+                   help="physics.structural.k=10:100:10 (stop included) or "
+                        "physics.integrator=symplectic,verlet")
+    p.add_argument("--metric", action="append", metavar="M[,M...]",
+                   help="equilibrium_error, wall_time, max_displacement, steps, converged")
+    p.add_argument("--scheduler", default=None,
+                   help="Dask scheduler address (default: an embedded LocalCluster; "
+                        "'serial' runs in this process)")
+    p.add_argument("--workers", type=int, default=None, help="LocalCluster workers (default: cores)")
+    p.add_argument("--tol", type=float, default=1e-6, help="equilibrium tolerance (force)")
+    p.add_argument("--max-steps", type=int, default=100_000)
+    p.add_argument("--json", metavar="FILE", help="write the results here (and a CSV beside it)")
+    p.add_argument("--csv", metavar="FILE", help="write the results as CSV")
+    p.add_argument("--plot", metavar="FILE.png")
+
     p = add("load", cmd_load, "load test: viewer clients + REST polling against a fresh server")
     p.add_argument("--minutes", type=float, default=5.0, help="duration (default 5)")
     p.add_argument("--seconds", type=float, default=None, help="duration in seconds (overrides)")
@@ -249,7 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 #: options that name an output FILE (written at the end of a long run: checked first)
-OUTPUT_FILE_OPTIONS = ("json", "plot", "out")
+OUTPUT_FILE_OPTIONS = ("json", "plot", "out", "csv")
 
 
 def check_output_paths(args: argparse.Namespace) -> None:

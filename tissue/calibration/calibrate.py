@@ -87,7 +87,8 @@ def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitP
     {rms, max, points [{case, time, particle, residual}]} (length units),
     ``cost`` (sum of squared weighted residuals), ``dof``, ``sigma_scale``,
     ``absolute_sigma``, ``starts`` (each start's result), ``solves``,
-    ``wall_time`` (s), ``gradient``, ``runner`` (scheduler timings).
+    ``wall_time`` (s), ``gradient``, ``runner`` (scheduler timings), ``cases``
+    [{name, measured (N x 3 or null), fitted (N x 3)}] and ``rest`` (N x 3).
     """
     t0 = time.perf_counter()
     params = parse_fit(fit) if fit and isinstance(fit[0], str) else list(fit)
@@ -115,6 +116,10 @@ def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitP
     st = fit_statistics(J, r, names, prob.absolute_sigma)
     pts = prob.point_residuals(p)
     dist = np.array([q["residual"] for q in pts])
+    cases = [{"name": c.name or f"case {i}", "measured": [None if q is None else list(q)
+                                                         for q in c.positions],
+              "fitted": x.tolist()}
+             for i, (c, x) in enumerate(zip(measurement.cases, prob.equilibria(p), strict=True))]
     return {
         "parameters": [{"name": q.name, "value": float(v), "stderr": se, "initial": float(i),
                         "lo": _clean(q.lo), "hi": _clean(q.hi)}
@@ -135,6 +140,9 @@ def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitP
         "wall_time": time.perf_counter() - t0,
         "gradient": gradient,
         "runner": info,
+        "cases": cases,
+        "rest": prob.rest.reshape(-1, 3).tolist(),
+        "rest_shape": list(prob.rest.shape[:2]),
     }
 
 
@@ -148,13 +156,14 @@ def fitted_scene(scene: Scene, report: dict, measurement_file: str | None = None
 
 def synthetic_measurement(scene: Scene, rest: np.ndarray, cases: list[list[tuple[int, tuple]]],
                           noise: float = 0.0, seed: int = 0, measured=None,
-                          sigma: float | None = None) -> Measurement:
+                          sigma: float | None = None, include_rest: bool = True) -> Measurement:
     """Measurements made by the model itself: the scene's equilibria under ``cases``.
 
     rest: (P, Q, 3) rest lattice (kept in the measurement); cases: per case a
     list of (particle, force (3,)); noise: standard deviation of the Gaussian
     noise added to every coordinate (length); measured: particle indices that
-    are measured (default all); sigma: the sigma written into the file.
+    are measured (default all); sigma: the sigma written into the file;
+    include_rest: write ``rest`` (else the measurement uses the scene's).
     """
     rng = np.random.default_rng(seed)
     model = scene_model(scene, rest)
@@ -169,4 +178,5 @@ def synthetic_measurement(scene: Scene, rest: np.ndarray, cases: list[list[tuple
                                                       for i, force in loads],
                             positions=[tuple(x[i]) if i in idx else None
                                        for i in range(model.n)]))
-    return Measurement(rest=np.asarray(rest).tolist(), sigma=sigma, cases=out)
+    return Measurement(rest=np.asarray(rest).tolist() if include_rest else None, sigma=sigma,
+                       cases=out)

@@ -70,12 +70,13 @@ def fit_statistics(J: np.ndarray, r: np.ndarray, names: list[str],
     s2 = 1.0
     if not absolute_sigma:
         s2 = float(r @ r) / dof if dof > 0 else math.nan
-    cov = np.full((p, p), math.nan)
+    unit = np.full((p, p), math.nan)  # (J^T J)^-1: its correlations do not depend on s^2
     live_idx = np.nonzero(~dead)[0]
-    cov[np.ix_(live_idx, live_idx)] = s2 * cov_s / np.outer(norms[live_idx], norms[live_idx])
-    se = np.sqrt(np.diag(cov))
+    unit[np.ix_(live_idx, live_idx)] = cov_s / np.outer(norms[live_idx], norms[live_idx])
+    u = np.sqrt(np.diag(unit))
+    se = math.sqrt(s2) * u if s2 == s2 else np.full(p, math.nan)
     with np.errstate(invalid="ignore", divide="ignore"):
-        corr = cov / np.outer(se, se)
+        corr = unit / np.outer(u, u)
     for i in range(p):
         for j in range(i + 1, p):
             c = corr[i, j]
