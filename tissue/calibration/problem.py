@@ -229,7 +229,8 @@ class Problem:
         blocks = []
         if self.cases:
             if self.gradient == "ift":
-                blocks += [self._ift(p, model, st, ctl, tg)
+                perturbed = self._perturbed(p)
+                blocks += [self._ift(model, st, ctl, tg, perturbed)
                            for (st, ctl), (_, tg) in zip(states, self.cases, strict=True)]
             else:
                 blocks.append(self._fd(p, lambda m: self._case_residuals(m), states))
@@ -258,23 +259,34 @@ class Problem:
             cols.append((np.concatenate(residual_fn(self.model_at(q))) - base) / (q[j] - p[j]))
         return np.stack(cols, axis=1)
 
-    def _ift(self, p, model, state, control, tg: _Target) -> np.ndarray:
-        """dr/dp of one load case by the implicit function theorem, (K, P)."""
-        fd = (3 * model.free_index[:, None] + np.arange(3)).reshape(-1)
-        Kx, _ = force_jacobians(model, state, control)
-        lu = spla.splu(Kx.tocsr()[fd][:, fd].tocsc())
-        dF = np.empty((len(fd), len(p)))
+    def _perturbed(self, p: np.ndarray) -> list[tuple[float, float, object, object]]:
+        """Per parameter j: (p_j - h, p_j + h, model there, model at p_j + h); the lower
+        point is p_j itself (model None) when p_j - h would leave the bounds."""
+        out = []
         for j, q in enumerate(self.params):
             h = self._step(p, j)
             lo = p[j] - h if p[j] - h >= max(q.lo, 0.0) else p[j]
-            hi = p[j] + h
             plus, minus = p.copy(), p.copy()
-            plus[j], minus[j] = hi, lo
-            fp = compute_forces(self.model_at(plus), state, control).reshape(-1)
-            fm = (compute_forces(self.model_at(minus), state, control).reshape(-1) if lo != p[j]
-                  else compute_forces(model, state, control).reshape(-1))
+            plus[j], minus[j] = p[j] + h, lo
+            out.append((lo, p[j] + h, self.model_at(minus) if lo != p[j] else None,
+                        self.model_at(plus)))
+        return out
+
+    def _ift(self, model, state, control, tg: _Target, perturbed) -> np.ndarray:
+        """dr/dp of one load case by the implicit function theorem, (K, P).
+
+        ``dx*/dp = -(dF/dx)^-1 dF/dp`` on the free coordinates, dF/dp a central
+        difference of the force at the fixed equilibrium ``state`` (``perturbed``
+        from :meth:`_perturbed`)."""
+        fd = (3 * model.free_index[:, None] + np.arange(3)).reshape(-1)
+        Kx, _ = force_jacobians(model, state, control)
+        lu = spla.splu(Kx.tocsr()[fd][:, fd].tocsc())
+        dF = np.empty((len(fd), len(perturbed)))
+        for j, (lo, hi, m_lo, m_hi) in enumerate(perturbed):
+            fp = compute_forces(m_hi, state, control).reshape(-1)
+            fm = compute_forces(m_lo if m_lo is not None else model, state, control).reshape(-1)
             dF[:, j] = (fp - fm)[fd] / (hi - lo)
-        dx = np.zeros((3 * model.n, len(p)))
+        dx = np.zeros((3 * model.n, len(perturbed)))
         dx[fd] = -lu.solve(dF)
         return dx[tg.dofs] / tg.sigma
 
@@ -303,4 +315,5 @@ class Problem:
     def equilibria(self, p: np.ndarray) -> list[np.ndarray]:
         """Model equilibrium positions (N, 3) of every load case at ``p`` (for plots)."""
         model = self.model_at(p)
-        return [self._equilibrium(model, f)[0].x.copy() for f, _ in self.cases]
+        return [self._equilibrium(model, f, self._warm.get(i))[0].x.copy()
+                for i, (f, _) in enumerate(self.cases)]

@@ -1,0 +1,183 @@
+"""Calibration (issue 14): exact recovery, noise coverage, IFT gradients, identifiability."""
+
+import json
+import pathlib
+
+import numpy as np
+import pytest
+
+from tissue.calibration.calibrate import calibrate, synthetic_measurement
+from tissue.calibration.measurement import measurement_from_dict, measurement_schema
+from tissue.calibration.parameters import parse_fit
+from tissue.calibration.problem import Problem
+from tissue.errors import DataError, ParameterError
+from tissue.scene import scene_from_dict
+from tissue.studies.scenes import scene_from_toml, scene_to_toml, scene_with
+
+ROOT = pathlib.Path(__file__).resolve().parents[2]
+
+#: a planar 3 x 3 grid (spacing 1 mm) in the x-z plane
+GRID = np.array([[[x, 0.0, z] for x in (0.0, 1.0, 2.0)] for z in (0.0, 1.0, 2.0)])
+CASES = [[(4, (0.0, 10.0, 20.0))], [(1, (0.0, -5.0, 10.0)), (7, (5.0, 0.0, 0.0))],
+         [(3, (0.0, 0.0, 15.0))]]
+
+
+def _scene(**physics):
+    ph = {"global_damping": 0.0, "structural": {"k": 10.0}, "shear": {"k": 5.0},
+          "bending": {"k": 2.0}, "virtual": {"creep": [1.0, 0.5, 0.0]}}
+    ph.update(physics)
+    return scene_from_dict({"name": "calib-test", "physics": ph})
+
+
+def _rest(scene):
+    from tissue.studies.scenes import scene_rest_lattice
+
+    return scene_rest_lattice(scene)
+
+
+TRUTH = {"structural.k": 12.0, "shear.k": 4.0, "bending.k": 3.0, "virtual.creep.0": 1.5,
+         "virtual.creep.1": 0.8}
+
+
+@pytest.mark.parametrize("names", [["structural.k", "bending.k"],
+                                   ["structural.k", "bending.k", "virtual.creep.1"],
+                                   list(TRUTH)])
+def test_noise_free_measurements_are_recovered_to_1e6(names):
+    guess = _scene()
+    truth = scene_with(guess, {f"physics.{n}": TRUTH[n] for n in names})
+    meas = synthetic_measurement(truth, _rest(guess), CASES)
+    rep = calibrate(guess, meas, names)
+    for p in rep["parameters"]:
+        assert p["value"] == pytest.approx(TRUTH[p["name"]], rel=1e-6), p
+    assert rep["residual"]["max"] < 1e-6
+    assert rep["warnings"] == []
+
+
+def test_ift_gradient_equals_finite_differences_of_whole_solves():
+    scene = _scene()
+    meas = synthetic_measurement(scene, _rest(scene), CASES, noise=0.05, seed=1)
+    prob = Problem(scene, meas, parse_fit(["structural.k", "bending.k", "virtual.creep",
+                                           "shear.k"]))
+    p = prob.initial() * 1.3 + 0.1
+    J = prob.jacobian(p)
+    fd = np.empty_like(J)
+    for j in range(len(p)):
+        h = 1e-5 * max(abs(p[j]), 1e-3)
+        a, b = p.copy(), p.copy()
+        a[j] += h
+        b[j] -= h
+        fd[:, j] = (prob.residuals(a) - prob.residuals(b)) / (2 * h)
+    assert np.abs(J - fd).max() <= 1e-4 * np.abs(J).max()
+    assert np.abs(J).max() > 0
+
+
+def test_standard_errors_cover_the_truth_under_noise():
+    """0.05 mm noise, given as sigma: every true value within 3 standard errors in >= 90 % of
+    the trials. CI runs 10 seeded trials (3 x 3 lattice, 3 parameters, a few seconds); the
+    README's closing figures run 50."""
+    guess = _scene()
+    names = ["structural.k", "bending.k", "virtual.creep.1"]
+    truth = scene_with(guess, {f"physics.{n}": TRUTH[n] for n in names})
+    rest = _rest(guess)
+    hits = 0
+    trials = 10
+    for seed in range(trials):
+        meas = synthetic_measurement(truth, rest, CASES, noise=0.05, seed=seed, sigma=0.05)
+        rep = calibrate(guess, meas, names)
+        hits += all(abs(p["value"] - TRUTH[p["name"]]) <= 3 * p["stderr"]
+                    for p in rep["parameters"])
+    assert hits >= 0.9 * trials
+
+
+def test_identifiability_warning_fires_for_an_unseparable_pair_and_not_otherwise():
+    # Only the centre free (border fixed) on a planar grid: structural and shear springs
+    # give the same in-plane stiffness 2 k I, so a small in-plane load sees only k_s + k_sh.
+    border = _scene(fixed="border")
+    small = [[(4, (0.1, 0.0, 0.05))]]
+    rep = calibrate(border, synthetic_measurement(border, GRID, small), ["structural.k",
+                                                                          "shear.k"])
+    assert any("structural.k and shear.k" in w for w in rep["warnings"]), rep["warnings"]
+    assert rep["unidentifiable"] == ["shear.k", "structural.k"]
+    corners = _scene()
+    three = small + [[(1, (0.0, 0.1, 0.05))], [(5, (0.05, 0.0, 0.1))]]
+    rep = calibrate(corners, synthetic_measurement(corners, GRID, three), ["structural.k",
+                                                                            "shear.k"])
+    assert rep["warnings"] == [] and rep["unidentifiable"] == []
+    assert abs(rep["correlation"][0][1]) < 0.5
+
+
+def test_a_parameter_without_effect_is_named():
+    scene = _scene()
+    rep = calibrate(scene, synthetic_measurement(scene, GRID, CASES[:1]),
+                    ["structural.k", "structural.c"])
+    assert any(w.startswith("structural.c has no effect") for w in rep["warnings"])
+    assert rep["parameters"][1]["stderr"] is None
+
+
+def test_time_series_fit_recovers_virtual_damping():
+    scene = _scene(integrator="verlet", dt=0.01, virtual={"creep": [1.0, 0.5, 0.0], "c": 1.0})
+    rest = _rest(scene)
+    truth = scene_with(scene, {"physics.virtual.c": 2.0})
+    from tissue.calibration.problem import simulate
+
+    model = __import__("tissue.studies.scenes", fromlist=["x"]).scene_model(truth, rest)
+    f = np.zeros((9, 3))
+    f[4] = (0.0, 10.0, 20.0)
+    times = np.linspace(0.0, 2.0, 9)
+    xs = simulate(model, np.zeros((9, 3)), f, times, "verlet", 0.01)
+    meas = measurement_from_dict({"series": [{"loads": [{"particle": 4, "force": [0, 10, 20]}],
+                                              "times": times.tolist(),
+                                              "positions": xs.tolist()}]})
+    rep = calibrate(scene, meas, ["virtual.c=0.1:10"])
+    assert rep["parameters"][0]["value"] == pytest.approx(2.0, rel=1e-5)
+
+
+def test_multistart_runs_every_start_and_keeps_the_best():
+    guess = _scene()
+    truth = scene_with(guess, {"physics.structural.k": 12.0})
+    rep = calibrate(guess, synthetic_measurement(truth, _rest(guess), CASES), ["structural.k"],
+                    starts=3, seed=4)
+    assert len(rep["starts"]) == 3
+    assert rep["parameters"][0]["value"] == pytest.approx(12.0, rel=1e-6)
+    assert rep["starts"][rep["best_start"]]["cost"] == min(s["cost"] for s in rep["starts"])
+
+
+@pytest.mark.parametrize("doc, field", [
+    ({"cases": [{"loads": [], "positions": [[0, 0, "x"]]}]}, "cases.0.positions.0"),
+    ({"cases": []}, "a measurement needs at least one"),
+    ({"series": [{"times": [0, 1], "positions": [[[0, 0, 0]]]}]}, "positions: 1 rows for 2"),
+    ({"cases": [{"positions": [None]}]}, "every entry is null"),
+    ({"cases": [{"positions": [[0, 0, 0]]}], "bogus": 1}, "bogus"),
+])
+def test_bad_measurements_name_the_field(doc, field):
+    with pytest.raises(DataError, match="m.json") as err:
+        measurement_from_dict(doc, "m.json")
+    assert field in str(err.value)
+
+
+def test_measurement_that_does_not_fit_the_model_names_the_field():
+    meas = measurement_from_dict({"cases": [{"positions": [[0, 0, 0]] * 4}]})
+    with pytest.raises(DataError, match=r"cases.0.positions: 4 entries, expected .* \(9\)"):
+        Problem(_scene(), meas, parse_fit("structural.k"))
+
+
+def test_bad_fit_names_are_refused():
+    for bad in ("structural.q", "virtual.creep.3", "structural.k=5:1", "mass,mass"):
+        with pytest.raises(ParameterError):
+            parse_fit(bad)
+    assert [p.name for p in parse_fit("virtual.creep,mass")] == [
+        "virtual.creep.0", "virtual.creep.1", "virtual.creep.2", "mass"]
+
+
+def test_committed_schema_is_the_generated_one():
+    committed = json.loads((ROOT / "docs" / "measurement.schema.json").read_text())
+    assert committed == measurement_schema()
+
+
+def test_example_measurement_is_valid_and_scene_toml_round_trips():
+    from tissue.calibration.measurement import load_measurement
+
+    meas = load_measurement(ROOT / "examples" / "calibration" / "e2_measurement.json")
+    assert len(meas.cases) == 3
+    scene = _scene()
+    assert scene_from_toml(scene_to_toml(scene)) == scene
