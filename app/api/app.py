@@ -353,4 +353,7 @@ def create_api(ctx: AppContext) -> FastAPI:
                                                       "in time; try again"})
 
     api.include_router(build_router())
+    from tissue_app.api.calibrate import build_calibrate_router  # imports this module
+
+    api.include_router(build_calibrate_router())
     return api

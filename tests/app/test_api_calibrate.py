@@ -1,0 +1,71 @@
+"""POST /api/calibrate: a background job with progress and a result (issue 14)."""
+
+import json
+import pathlib
+import time
+
+import pytest
+from fastapi.testclient import TestClient
+
+from tissue.simulation import build_simulation
+from tissue_app.api import create_api
+from tissue_app.context import AppContext, Settings
+from tissue_app.session import SimulationSession
+
+E2 = pathlib.Path(__file__).resolve().parents[2] / "examples" / "calibration"
+FIT = ["structural.k", "shear.k", "bending.k", "virtual.creep.1"]
+
+
+@pytest.fixture
+def api():
+    sim = build_simulation(str(E2 / "e2.toml"))
+    session = SimulationSession(sim, fps=60)
+    session.start()
+    ctx = AppContext(session=session, settings=Settings(token="t0k", data_dir=E2),
+                     build_simulation=build_simulation)
+    yield TestClient(create_api(ctx), headers={"Authorization": "Bearer t0k"})
+    session.stop()
+
+
+def _wait(api, job_id, timeout=120.0):
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < timeout:
+        st = api.get(f"/api/calibrate/{job_id}").json()
+        if st["status"] in ("done", "failed"):
+            return st
+        assert 0.0 <= st["progress"] <= 1.0
+        time.sleep(0.05)
+    raise AssertionError("calibration job did not finish")
+
+
+def test_job_lifecycle_with_a_file_and_the_viewer_keeps_running(api):
+    r = api.post("/api/calibrate", json={"measurement": "e2_measurement.json", "fit": FIT})
+    assert r.status_code == 202, r.text
+    job = r.json()
+    t0 = api.get("/api/state").json()["time"]
+    assert api.get("/api/health").status_code == 200  # answers while the job runs
+    st = _wait(api, job["id"])
+    assert st["status"] == "done", st["error"]
+    assert st["progress"] == 1.0
+    values = {p["name"]: p for p in st["result"]["parameters"]}
+    assert abs(values["structural.k"]["value"] - 10.0) <= 3 * values["structural.k"]["stderr"]
+    json.dumps(st, allow_nan=False)  # no NaN reaches a client
+    assert api.get("/api/state").json()["time"] >= t0
+
+
+def test_inline_measurement_bad_input_and_limits(api):
+    meas = json.loads((E2 / "e2_measurement.json").read_text())
+    bad = {**meas, "cases": [{**meas["cases"][0], "sigma": -1}]}
+    r = api.post("/api/calibrate", json={"measurement": bad, "fit": FIT})
+    assert r.status_code == 422 and "cases.0.sigma" in r.json()["detail"]
+    r = api.post("/api/calibrate", json={"measurement": meas, "fit": ["structural.q"]})
+    assert r.status_code == 422 and "structural.q" in r.json()["detail"]
+    r = api.post("/api/calibrate", json={"measurement": "../e2.toml", "fit": FIT})
+    assert r.status_code == 403
+    assert api.get("/api/calibrate/nope").status_code == 404
+    r = api.post("/api/calibrate", json={"measurement": meas, "fit": FIT},
+                 headers={"Authorization": "Bearer wrong"})
+    assert r.status_code == 401
+    codes = [api.post("/api/calibrate", json={"measurement": meas, "fit": FIT,
+                                              "starts": 4}).status_code for _ in range(3)]
+    assert codes == [202, 202, 429]
