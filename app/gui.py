@@ -111,7 +111,7 @@ class TissueGui:
         self._last_plot = 0.0
         self._hist: dict[str, deque] = {k: deque(maxlen=PLOT_POINTS) for k in
                                          ("t", "residual", "ke", "force", "disp")}
-        self.overlays: dict[str, bool] = {"points": False, "lattice": False}
+        self.overlays: dict[str, bool] = {"points": False, "lattice": False, "measured": False}
         self.overlays.update({f: False for f in FAMILY_NAMES})
         params = session.call(lambda sim: sim.params())
         self._build(params)
@@ -178,6 +178,8 @@ class TissueGui:
                                "checkbox", hint="superpose the prior detail field"), params)
             for key, label in (("points", "show data points"), ("lattice", "show lattice")):
                 self._overlay_checkbox(key, label)
+            if sim.scene.measurement:  # the scene names a measurement file (tissue calibrate)
+                self._overlay_checkbox("measured", "show measured points")
             with gui.add_folder("Springs", expand_by_default=False):
                 for fam in FAMILY_NAMES:
                     self._overlay_checkbox(fam, f"show {fam}")

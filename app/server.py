@@ -106,6 +106,7 @@ class TissueServer:
         self._uvicorn = None
         self._api_thread: threading.Thread | None = None
         self._topology = -1
+        self._measurement: tuple[str, object] | None = None  # (path, Measurement or None)
         self.session: SimulationSession | None = None
 
     # ------------------------------------------------------------------ lifecycle
@@ -227,6 +228,11 @@ class TissueServer:
             self.viewer.show_points(sim.data_points())
         else:
             self.viewer.hide_points()
+        measured = self._measured_points(sim) if ov["measured"] else None
+        if measured is not None and len(measured):
+            self.viewer.show_points(measured, color=(255, 140, 0), key="measured")
+        else:
+            self.viewer.hide_points("measured")
         if ov["lattice"]:
             pairs = sim.model.springs.pairs[sim.model.families.get("structural", slice(0, 0))]
             self.viewer.show_lines("lattice", info.positions, pairs, color=(60, 60, 60))
@@ -239,6 +245,27 @@ class TissueServer:
                                        color=color)
             else:
                 self.viewer.hide_lines(fam)
+
+    def _measured_points(self, sim: Simulation):
+        """The scene's measurement file's points for the current loads (K, 3), or None.
+
+        The file is read once per scene file name (in the simulation thread, when the
+        overlay is first shown); a bad file shows nothing and logs why."""
+        from tissue.calibration.measurement import load_measurement, measured_points
+
+        if not sim.scene.measurement:
+            return None
+        path = str(sim.scene.resolve(sim.scene.measurement))
+        if self._measurement is None or self._measurement[0] != path:
+            try:
+                self._measurement = (path, load_measurement(path))
+            except TissueError as exc:
+                log.warning("measurement overlay: %s", exc)
+                self._measurement = (path, None)
+        meas = self._measurement[1]
+        if meas is None:
+            return None
+        return measured_points(meas, {ld["particle"]: ld["force"] for ld in sim.loads()})
 
     # ------------------------------------------------------------------ rendering
     def screenshot_png(self, width: int, height: int) -> bytes:

@@ -370,7 +370,7 @@ class TissueViewer:
         self.n_rejected = 0
         self.last_update_ms = 0.0
         self._line_handles: dict[str, viser.LineSegmentsHandle] = {}
-        self._points_handle: viser.PointCloudHandle | None = None
+        self._points_handles: dict[str, viser.PointCloudHandle] = {}
         self._arrow_handle: viser.ArrowsHandle | None = None
 
         verts = _as_vertices(vertices)
@@ -496,13 +496,14 @@ class TissueViewer:
         """Remove every scene node this viewer added (the server keeps running)."""
         with self._lock:
             self._closed = True
-            for handle in [self._mesh, self._carrier, self._points_handle, self._arrow_handle,
-                           *self._line_handles.values()]:
+            for handle in [self._mesh, self._carrier, self._arrow_handle,
+                           *self._points_handles.values(), *self._line_handles.values()]:
                 if handle is not None:
                     with contextlib.suppress(Exception):  # already removed
                         handle.remove()
             self._line_handles.clear()
-            self._points_handle = self._arrow_handle = None
+            self._points_handles.clear()
+            self._arrow_handle = None
         # viser has no public way to unregister connect hooks (private lists).
         for hooks, cb in (
             (getattr(self.server, "_client_connect_cb", None), self._on_connect),
@@ -575,10 +576,13 @@ class TissueViewer:
         *,
         color: tuple[int, int, int] = (40, 90, 255),
         size: float | None = None,
+        key: str = "data",
     ) -> None:
-        """Show (or move) the data points: points (N, 3) float, size in scene units.
+        """Show (or move) a point set: points (N, 3) float, size in scene units.
 
-        Default size: 1.5 % of the surface's bounding radius.
+        key: which set (``"data"``: the data points, ``"measured"``: a measurement's
+        points); one scene node per key. Default size: 1.5 % of the surface's
+        bounding radius.
         """
         p = np.asarray(points, dtype=np.float32).reshape(-1, 3)
         if not np.isfinite(p).all():
@@ -586,22 +590,24 @@ class TissueViewer:
         with self._lock:
             if size is None:
                 size = 0.03 * surface_frame(self._last_good, self._faces)[4]
-            h = self._points_handle
+            h = self._points_handles.get(key)
             if h is not None and h.points.shape == p.shape and h.point_size == size:
                 h.points = p
                 h.visible = True
                 return
             if h is not None:
                 h.remove()
-            self._points_handle = self.server.scene.add_point_cloud(
-                POINTS_NAME, p, colors=color, point_size=float(size),
+            name = POINTS_NAME if key == "data" else f"{POINTS_NAME}_{key}"
+            self._points_handles[key] = self.server.scene.add_point_cloud(
+                name, p, colors=color, point_size=float(size),
                 point_shape="circle", precision="float32",
             )
 
-    def hide_points(self) -> None:
-        """Hide the data points (kept for a cheap re-show)."""
-        if self._points_handle is not None:
-            self._points_handle.visible = False
+    def hide_points(self, key: str = "data") -> None:
+        """Hide a point set (kept for a cheap re-show)."""
+        h = self._points_handles.get(key)
+        if h is not None:
+            h.visible = False
 
     def show_lines(
         self,

@@ -23,13 +23,14 @@ import json
 from pathlib import Path
 from typing import Annotated, Any
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from tissue.errors import DataError
 from tissue.scene import _format_validation_error
 
-__all__ = ["LoadCase", "Measurement", "TimeSeries", "load_measurement", "measurement_from_dict",
-           "measurement_schema"]
+__all__ = ["LoadCase", "Measurement", "TimeSeries", "load_measurement", "measured_points",
+           "measurement_from_dict", "measurement_schema"]
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Positive = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
@@ -158,6 +159,26 @@ def load_measurement(path: str | Path) -> Measurement:
         raise DataError(f"{p}: invalid JSON at line {exc.lineno}, column {exc.colno}: "
                         f"{exc.msg}") from None
     return measurement_from_dict(data, source=str(p))
+
+
+def measured_points(measurement: Measurement, loads: dict[int, Any]) -> np.ndarray:
+    """The measured points (K, 3) float64 of the load case matching ``loads``.
+
+    loads: particle -> force (3,) now acting (e.g. ``Simulation.loads``); the case
+    with exactly these loads is chosen, else the first case (the rest lattice, or
+    an empty array, when there are no cases). For the viewer's overlay.
+    """
+    def key(items):
+        return sorted((int(i), tuple(float(c) for c in f)) for i, f in items)
+
+    now = key(loads.items())
+    cases = measurement.cases
+    case = next((c for c in cases if key((ld.particle, ld.force) for ld in c.loads) == now),
+                cases[0] if cases else None)
+    if case is None:
+        rest = measurement.rest or []
+        return np.array([p for row in rest for p in row], dtype=np.float64).reshape(-1, 3)
+    return np.array([p for p in case.positions if p is not None], dtype=np.float64).reshape(-1, 3)
 
 
 def measurement_schema() -> dict:
