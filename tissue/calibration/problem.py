@@ -162,7 +162,8 @@ class Problem:
                                 f"{MAX_SERIES_STEPS}")
         self.solves = 0
         self._warm: dict[int, np.ndarray] = {}
-        self._last: tuple[bytes, object, list] | None = None
+        #: (p bytes, model, case equilibria, case residuals, series residuals) at the last p
+        self._last: tuple | None = None
 
     # ------------------------------------------------------------------ parameters
     def initial(self) -> np.ndarray:
@@ -216,16 +217,18 @@ class Problem:
             self._warm[ci] = state.x.copy()
             states.append((state, control))
             out.append((state.x.reshape(-1)[tg.dofs] - tg.values) / tg.sigma)
+        ncase = sum(len(x) for x in out)
         out += self._series_residuals(model)
-        self._last = (p.tobytes(), model, states)
-        return np.concatenate(out)
+        r = np.concatenate(out)
+        self._last = (p.tobytes(), model, states, r[:ncase], r[ncase:])
+        return r
 
     def jacobian(self, p: np.ndarray) -> np.ndarray:
         """dr/dp, (M, P) float64 (IFT for load cases, forward differences for time series)."""
         p = np.asarray(p, dtype=np.float64)
         if self._last is None or self._last[0] != p.tobytes():
             self.residuals(p)
-        _, model, states = self._last
+        _, model, states, r_cases, r_series = self._last
         blocks = []
         if self.cases:
             if self.gradient == "ift":
@@ -233,9 +236,9 @@ class Problem:
                 blocks += [self._ift(model, st, ctl, tg, perturbed)
                            for (st, ctl), (_, tg) in zip(states, self.cases, strict=True)]
             else:
-                blocks.append(self._fd(p, lambda m: self._case_residuals(m), states))
+                blocks.append(self._fd(p, self._case_residuals, r_cases))
         if self.series:
-            blocks.append(self._fd(p, self._series_residuals, None))
+            blocks.append(self._fd(p, self._series_residuals, r_series))
         return np.vstack(blocks)
 
     def _case_residuals(self, model) -> list[np.ndarray]:
@@ -248,9 +251,8 @@ class Problem:
     def _step(self, p: np.ndarray, j: int) -> float:
         return 1e-6 * max(abs(float(p[j])), 1e-3)
 
-    def _fd(self, p, residual_fn, states) -> np.ndarray:
-        """Forward differences of whole solves / simulations: (M_part, P)."""
-        base = np.concatenate(residual_fn(self._last[1]))
+    def _fd(self, p, residual_fn, base: np.ndarray) -> np.ndarray:
+        """Forward differences of whole solves / simulations around ``base`` = r(p): (M_part, P)."""
         cols = []
         for j in range(len(p)):
             h = self._step(p, j)
