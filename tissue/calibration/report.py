@@ -19,6 +19,7 @@ from tissue.calibration.measurement import load_measurement
 from tissue.scene import Scene, resolve_scene
 from tissue.studies.runner import terminal_progress
 from tissue.studies.scenes import scene_to_toml, scene_with
+from tissue.studies.sweep import write_json
 
 __all__ = ["main", "plot_report", "summary", "write_fitted_scene"]
 
@@ -116,12 +117,7 @@ def main(measurement: str, scene: str, fit: list[str], starts: int = 1, seed: in
                        gradient=gradient, progress=terminal_progress("starts"))
     print(summary(report))
     if json_path:
-        text = json.dumps(report, allow_nan=False, indent=1)
-        if json_path == "-":
-            print(text)
-        else:
-            Path(json_path).write_text(text, encoding="utf-8")
-            print(f"report written to {json_path}")
+        write_json(report, json_path)
     if plot_path:
         plot_report(report, plot_path)
         print(f"plot written to {plot_path}")

@@ -42,7 +42,7 @@ from tissue.studies.scenes import (
     scene_with,
 )
 
-__all__ = ["METRICS", "main", "parse_vary", "sweep", "sweep_point"]
+__all__ = ["METRICS", "main", "parse_vary", "sweep", "sweep_point", "write_json"]
 
 METRICS = ("equilibrium_error", "max_displacement", "wall_time", "steps", "converged")
 #: varied fields that change the rest lattice (the worker then computes it itself)
@@ -202,6 +202,16 @@ def plot_sweep(result: dict, path: str, metrics: list[str]) -> None:
     plt.close(fig)
 
 
+def write_json(obj: dict, path: str) -> None:
+    """Write ``obj`` as JSON (no NaN) to ``path``, or print it when path is ``-``."""
+    text = json.dumps(obj, allow_nan=False, indent=1)
+    if path == "-":
+        print(text)
+    else:
+        Path(path).write_text(text, encoding="utf-8")
+        print(f"JSON written to {path}")
+
+
 def main(scene: str, vary: list[str], metrics: list[str] | None = None,
          scheduler: str | None = None, json_path: str | None = None,
          csv_path: str | None = None, plot_path: str | None = None, tol: float = 1e-6,
@@ -223,13 +233,9 @@ def main(scene: str, vary: list[str], metrics: list[str] | None = None,
     print(f"{len(result['points'])} points on {r['scheduler']} ({r['workers']} workers): "
           f"start {r['start_s']:.2f} s, run {r['run_s']:.2f} s, total {result['wall_time']:.2f} s")
     if json_path:
-        text = json.dumps(result, allow_nan=False, indent=1)
-        if json_path == "-":
-            print(text)
-        else:
-            Path(json_path).write_text(text, encoding="utf-8")
+        write_json(result, json_path)
+        if json_path != "-":
             csv_path = csv_path or str(Path(json_path).with_suffix(".csv"))
-            print(f"results written to {json_path}")
     if csv_path:
         write_csv(result, csv_path)
         print(f"CSV written to {csv_path}")
