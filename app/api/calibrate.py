@@ -7,8 +7,10 @@ the running scene and queues a job: 202 with its id. ``GET
 ``progress`` (0..1, starts finished) and, when done, the calibration report.
 One job runs at a time on its own thread (numpy / scipy work, never on the
 simulation thread or the event loop); ``MAX_PENDING`` jobs may wait or run,
-more are refused with 429. The last ``KEEP_JOBS`` jobs are kept. Starting a
-job needs the token when the server has one.
+more are refused with 429. ``DELETE /api/calibrate/{id}`` cancels a job (a
+queued one never starts, a running one stops after its current start). The
+last ``KEEP_JOBS`` jobs are kept. Starting and cancelling need the token when
+the server has one.
 """
 
 from __future__ import annotations
@@ -53,11 +55,15 @@ class JobCreated(BaseModel):
 
 class JobState(BaseModel):
     id: str
-    status: str = Field(description="queued | running | done | failed")
+    status: str = Field(description="queued | running | done | failed | cancelled")
     progress: float
     created: float
     error: str | None = None
     result: dict[str, Any] | None = None
+
+
+class _Cancelled(Exception):
+    pass
 
 
 class CalibrationJobs:
@@ -96,6 +102,13 @@ class CalibrationJobs:
             job = self._jobs.get(job_id)
             return dict(job) if job is not None else None
 
+    def cancel(self, job_id: str) -> dict | None:
+        with self._lock:
+            job = self._jobs.get(job_id)
+            if job is not None and job["status"] in ("queued", "running"):
+                job["status"] = "cancelled"
+            return dict(job) if job is not None else None
+
     def _set(self, job: dict, **values) -> None:
         with self._lock:
             job.update(values)
@@ -103,15 +116,23 @@ class CalibrationJobs:
     def _work(self) -> None:
         while True:
             job, scene, measurement, fit, starts, seed = self._queue.get()
-            self._set(job, status="running")
+            with self._lock:
+                if job["status"] == "cancelled":
+                    continue
+                job["status"] = "running"
 
             def progress(done: int, total: int, job=job) -> None:
-                self._set(job, progress=done / max(total, 1))
+                with self._lock:
+                    if job["status"] == "cancelled":
+                        raise _Cancelled
+                    job["progress"] = done / max(total, 1)
 
             try:
                 result = calibrate(scene, measurement, fit, starts=starts, seed=seed,
                                    scheduler="serial", progress=progress)
                 self._set(job, status="done", progress=1.0, result=result)
+            except _Cancelled:
+                pass
             except TissueError as exc:
                 self._set(job, status="failed", error=str(exc))
             except Exception as exc:  # noqa: BLE001 - a bug must not kill the worker thread
@@ -140,6 +161,15 @@ def build_calibrate_router() -> APIRouter:
            responses={404: {"description": "no such job"}})
     def status(job_id: str):
         job = jobs.get(job_id)
+        if job is None:
+            raise HTTPException(status_code=404, detail=f"no calibration job {job_id!r}")
+        return job
+
+    @r.delete("/calibrate/{job_id}", response_model=JobState,
+              dependencies=[Depends(require_token)],
+              responses={404: {"description": "no such job"}})
+    def cancel(job_id: str):
+        job = jobs.cancel(job_id)
         if job is None:
             raise HTTPException(status_code=404, detail=f"no calibration job {job_id!r}")
         return job

@@ -69,3 +69,16 @@ def test_inline_measurement_bad_input_and_limits(api):
     codes = [api.post("/api/calibrate", json={"measurement": meas, "fit": FIT,
                                               "starts": 4}).status_code for _ in range(3)]
     assert codes == [202, 202, 429]
+
+
+def test_a_cancelled_job_stops(api):
+    meas = json.loads((E2 / "e2_measurement.json").read_text())
+    ids = [api.post("/api/calibrate", json={"measurement": meas, "fit": FIT, "starts": 8}
+                    ).json()["id"] for _ in range(2)]
+    for job_id in ids:
+        assert api.delete(f"/api/calibrate/{job_id}").json()["status"] == "cancelled"
+    assert api.delete("/api/calibrate/nope").status_code == 404
+    time.sleep(0.5)
+    assert api.post("/api/calibrate", json={"measurement": meas, "fit": FIT[:1]}
+                    ).status_code == 202  # the cancelled ones no longer count
+    assert [api.get(f"/api/calibrate/{i}").json()["status"] for i in ids] == ["cancelled"] * 2
