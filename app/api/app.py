@@ -110,7 +110,8 @@ def check_scene_files(ctx: AppContext, scene: Scene, what: str) -> None:
     API opens them only when they, symlinks resolved, are inside it too."""
     root = ctx.settings.data_dir.resolve() if ctx.settings.data_dir else None
     for field, src in (("data.source", scene.data.source),
-                       ("geometry.base_surface.source", scene.geometry.base_surface.source)):
+                       ("geometry.base_surface.source", scene.geometry.base_surface.source),
+                       ("measurement", scene.measurement or "")):
         if src in NO_FILE_SOURCES:
             continue
         try:

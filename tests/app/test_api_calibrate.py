@@ -16,14 +16,19 @@ E2 = pathlib.Path(__file__).resolve().parents[2] / "examples" / "calibration"
 FIT = ["structural.k", "shear.k", "bending.k", "virtual.creep.1"]
 
 
-@pytest.fixture
-def api():
+def _api(data_dir):
     sim = build_simulation(str(E2 / "e2.toml"))
     session = SimulationSession(sim, fps=60)
     session.start()
-    ctx = AppContext(session=session, settings=Settings(token="t0k", data_dir=E2),
+    ctx = AppContext(session=session, settings=Settings(token="t0k", data_dir=data_dir),
                      build_simulation=build_simulation)
-    yield TestClient(create_api(ctx), headers={"Authorization": "Bearer t0k"})
+    return TestClient(create_api(ctx), headers={"Authorization": "Bearer t0k"}), session
+
+
+@pytest.fixture
+def api():
+    client, session = _api(E2)
+    yield client
     session.stop()
 
 
@@ -82,3 +87,13 @@ def test_a_cancelled_job_stops(api):
     assert api.post("/api/calibrate", json={"measurement": meas, "fit": FIT[:1]}
                     ).status_code == 202  # the cancelled ones no longer count
     assert [api.get(f"/api/calibrate/{i}").json()["status"] for i in ids] == ["cancelled"] * 2
+
+
+def test_a_scene_naming_a_measurement_outside_the_data_dir_is_refused(tmp_path):
+    (tmp_path / "s.toml").write_text('name = "x"\nmeasurement = "/etc/hostname"\n')
+    client, session = _api(tmp_path)
+    try:
+        r = client.post("/api/scene", json={"name": "s.toml"})
+        assert r.status_code == 403 and "measurement" in r.json()["detail"]
+    finally:
+        session.stop()
