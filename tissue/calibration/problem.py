@@ -89,8 +89,9 @@ def equilibrium(model, forces: np.ndarray, warm: np.ndarray | None = None):
         solves += 1
         if res.converged:
             break
-    if not np.isfinite(res.state.x).all():
-        raise ParameterError("calibration: the static solve diverged")
+    if not np.isfinite(res.state.x).all() or res.residual > 1e3 * tol:
+        raise ParameterError(f"calibration: the static solve did not converge (residual "
+                             f"{res.residual:.3g} after {res.steps} Newton iterations)")
     return res.state, control, solves
 
 
