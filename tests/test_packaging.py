@@ -40,7 +40,9 @@ DIST_OF = {"PIL": "pillow"}
 #: folder -> the extras its modules may rely on (the core dependencies always)
 WING_EXTRAS = {"tissue": (), "app": ("app",), "tools": ("tools",), "tests": ("test",)}
 #: third-party modules the library may import lazily (inside a function) for an optional feature
-LIBRARY_OPTIONAL = {"matplotlib": "experiment plots; `tissue experiment --plot` checks the app extra"}
+LIBRARY_OPTIONAL = {"matplotlib": "experiment plots; `tissue experiment --plot` checks the app extra",
+                    "distributed": "parallel studies (tissue.studies.runner); `tissue sweep` and "
+                                   "`tissue calibrate --scheduler` check the studies extra"}
 
 
 def _requirement_names(reqs: list[str], extras: dict) -> set[str]:
