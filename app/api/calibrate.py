@@ -157,21 +157,20 @@ def build_calibrate_router() -> APIRouter:
         job = jobs.submit(scene, meas, body.fit, body.starts, body.seed)
         return JSONResponse(status_code=202, content={"id": job["id"], "status": job["status"]})
 
-    @r.get("/calibrate/{job_id}", response_model=JobState,
-           responses={404: {"description": "no such job"}})
-    def status(job_id: str):
-        job = jobs.get(job_id)
+    def found(job: dict | None, job_id: str) -> dict:
         if job is None:
             raise HTTPException(status_code=404, detail=f"no calibration job {job_id!r}")
         return job
 
-    @r.delete("/calibrate/{job_id}", response_model=JobState,
-              dependencies=[Depends(require_token)],
-              responses={404: {"description": "no such job"}})
+    missing = {404: {"description": "no such job"}}
+
+    @r.get("/calibrate/{job_id}", response_model=JobState, responses=missing)
+    def status(job_id: str):
+        return found(jobs.get(job_id), job_id)
+
+    @r.delete("/calibrate/{job_id}", response_model=JobState, responses=missing,
+              dependencies=[Depends(require_token)])
     def cancel(job_id: str):
-        job = jobs.cancel(job_id)
-        if job is None:
-            raise HTTPException(status_code=404, detail=f"no calibration job {job_id!r}")
-        return job
+        return found(jobs.cancel(job_id), job_id)
 
     return r

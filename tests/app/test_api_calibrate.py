@@ -71,9 +71,11 @@ def test_inline_measurement_bad_input_and_limits(api):
     r = api.post("/api/calibrate", json={"measurement": meas, "fit": FIT},
                  headers={"Authorization": "Bearer wrong"})
     assert r.status_code == 401
-    codes = [api.post("/api/calibrate", json={"measurement": meas, "fit": FIT,
-                                              "starts": 4}).status_code for _ in range(3)]
-    assert codes == [202, 202, 429]
+    answers = [api.post("/api/calibrate", json={"measurement": meas, "fit": FIT, "starts": 4})
+               for _ in range(3)]
+    assert [a.status_code for a in answers] == [202, 202, 429]
+    for a in answers[:2]:  # leave no work running behind the next tests
+        api.delete(f"/api/calibrate/{a.json()['id']}")
 
 
 def test_a_cancelled_job_stops(api):
