@@ -173,7 +173,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def cmd_accuracy(args: argparse.Namespace) -> int:
     accuracy_main = load_wing("accuracy", "tools", "tissue_tools.accuracy").main
-    return accuracy_main(json_path=args.json, plot_path=args.plot, quick=args.quick)
+    if args.scheduler != "serial":
+        load_wing(f"accuracy --scheduler {args.scheduler}", "studies", "distributed")
+    return accuracy_main(json_path=args.json, plot_path=args.plot, quick=args.quick,
+                         scheduler=None if args.scheduler == "local" else args.scheduler)
 
 
 def cmd_load(args: argparse.Namespace) -> int:
@@ -288,6 +291,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("accuracy", cmd_accuracy, "error-vs-cost fronts of the integrators")
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--plot", metavar="FILE.png")
+    p.add_argument("--scheduler", default="serial",
+                   help="serial (default: every run timed alone), local (a Dask LocalCluster, "
+                        "one scene per worker) or tcp://host:8786")
     p.add_argument("--quick", action="store_true")
 
     p = add("calibrate", cmd_calibrate, "fit physics parameters to a measurement file")

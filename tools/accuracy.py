@@ -29,6 +29,7 @@ Equilibrium
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import sys
@@ -209,21 +210,35 @@ def _front(rows):
     return out
 
 
-def run_accuracy(quick: bool = False, log=print) -> dict:
-    """Both regimes on the standard scenes; JSON-serialisable."""
+def scene_fronts(task: dict, log=None) -> dict:
+    """One scene's transient front and equilibrium times: a study task
+    (``{"scene": built-in name, "quick": bool}``, see tissue.studies.runner)."""
     from tissue.physics import fast
 
+    log = log or (lambda _msg: None)
     if fast.NUMBA_AVAILABLE:
         fast.warmup()  # compile / load every kernel before anything is timed
+    sc, quick = task["scene"], bool(task["quick"])
+    tr = transient_front(sc, T=0.25 if quick else 0.5, quick=quick, log=log)
+    tr["front"] = [{"integrator": r["integrator"], "dt": r["dt"], "error": r["error"], "wall_s": r["wall_s"]}
+                   for r in _front(tr["rows"])]
+    return {"transient": tr, "equilibrium": equilibrium_times(sc, quick=quick, log=log)}
+
+
+def run_accuracy(quick: bool = False, log=print, scheduler: str | None = "serial") -> dict:
+    """Both regimes on the standard scenes; JSON-serialisable.
+
+    Each scene is one task of :func:`tissue.studies.runner.run_tasks`; the default
+    ``scheduler="serial"`` times every run alone on this machine (workers sharing
+    cores would distort the wall-time axis of the fronts)."""
+    from tissue.studies.runner import run_tasks
+
     t0 = time.perf_counter()
     scenes = ("heart",) if quick else ("heart", "lattice")
-    out = {"quick": bool(quick), "transient": [], "equilibrium": []}
-    for sc in scenes:
-        tr = transient_front(sc, T=0.25 if quick else 0.5, quick=quick, log=log)
-        tr["front"] = [{"integrator": r["integrator"], "dt": r["dt"], "error": r["error"], "wall_s": r["wall_s"]}
-                       for r in _front(tr["rows"])]
-        out["transient"].append(tr)
-        out["equilibrium"].append(equilibrium_times(sc, quick=quick, log=log))
+    fn = functools.partial(scene_fronts, log=log) if scheduler == "serial" else scene_fronts
+    parts = run_tasks(fn, [{"scene": sc, "quick": quick} for sc in scenes], scheduler=scheduler)
+    out = {"quick": bool(quick), "transient": [p["transient"] for p in parts],
+           "equilibrium": [p["equilibrium"] for p in parts]}
     out["summary"] = _summary(out)
     out["elapsed_s"] = time.perf_counter() - t0
     return out
@@ -310,13 +325,13 @@ def plot(result: dict, path) -> None:
     plt.close(fig)
 
 
-def main(json_path=None, plot_path=None, quick: bool = False) -> int:
+def main(json_path=None, plot_path=None, quick: bool = False, scheduler: str | None = "serial") -> int:
     """``tissue accuracy``: run both regimes, write JSON (file or stdout) and the plot; exit 0."""
 
     def log(msg):
         print(msg, file=sys.stderr if json_path is None else sys.stdout, flush=True)
 
-    result = run_accuracy(quick=quick, log=log)
+    result = run_accuracy(quick=quick, log=log, scheduler=scheduler)
     if plot_path is not None:
         Path(plot_path).parent.mkdir(parents=True, exist_ok=True)
         plot(result, plot_path)
