@@ -24,6 +24,7 @@ import tissue
 from tissue.errors import TissueError
 from tissue.scene import Scene, builtin_scene_names, resolve_scene
 from tissue_app.api import schemas as s
+from tissue_app.api.calibrate import build_calibrate_router
 from tissue_app.context import AppContext
 
 #: ``POST /api/step`` runs in slices of at most this much simulation-thread time, so frames,
@@ -354,7 +355,5 @@ def create_api(ctx: AppContext) -> FastAPI:
                                                       "in time; try again"})
 
     api.include_router(build_router())
-    from tissue_app.api.calibrate import build_calibrate_router  # imports this module
-
-    api.include_router(build_calibrate_router())
+    api.include_router(build_calibrate_router(_ctx, require_token, resolve_scene_request))
     return api

@@ -20,6 +20,7 @@ import threading
 import time
 import uuid
 from collections import OrderedDict
+from collections.abc import Callable
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException
@@ -30,7 +31,6 @@ from tissue.calibration.calibrate import calibrate
 from tissue.calibration.measurement import Measurement, load_measurement, measurement_from_dict
 from tissue.calibration.parameters import parse_fit
 from tissue.errors import TissueError
-from tissue_app.api.app import Ctx, require_token, resolve_scene_request
 
 MAX_PENDING = 2
 KEEP_JOBS = 8
@@ -139,7 +139,11 @@ class CalibrationJobs:
                 self._set(job, status="failed", error=f"internal error: {type(exc).__name__}")
 
 
-def build_calibrate_router() -> APIRouter:
+def build_calibrate_router(get_ctx: Callable, require_token: Callable,
+                           resolve_file: Callable) -> APIRouter:
+    """The routes; ``get_ctx`` is the app's context dependency, ``require_token`` its token
+    check and ``resolve_file(ctx, name)`` its data-directory file resolution
+    (:mod:`tissue_app.api.app` passes them: this module does not import it)."""
     r = APIRouter(prefix="/api")
     jobs = CalibrationJobs()
 
@@ -147,9 +151,9 @@ def build_calibrate_router() -> APIRouter:
             dependencies=[Depends(require_token)],
             responses={422: {"description": "bad measurement or fit"},
                        429: {"description": "too many jobs"}})
-    def start(body: CalibrateRequest, ctx: Ctx):
+    def start(body: CalibrateRequest, ctx=Depends(get_ctx)):
         if isinstance(body.measurement, str):
-            meas = load_measurement(resolve_scene_request(ctx, body.measurement))
+            meas = load_measurement(resolve_file(ctx, body.measurement))
         else:
             meas = measurement_from_dict(body.measurement, "measurement")
         parse_fit(body.fit)  # a bad name is a 422 now, not a failed job
