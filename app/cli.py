@@ -36,6 +36,7 @@ WINGS = {
     "app": ("the app", ("viser", "fastapi", "uvicorn", "playwright", "matplotlib")),
     "tools": ("the instruments", ("viser", "httpx", "psutil", "websockets", "msgspec", "zstandard",
                                   "matplotlib")),
+    "studies": ("Dask", ("distributed",)),
 }
 FIRST_PARTY = ("tissue", "tissue_app", "tissue_tools")
 
@@ -173,7 +174,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 def cmd_accuracy(args: argparse.Namespace) -> int:
     accuracy_main = load_wing("accuracy", "tools", "tissue_tools.accuracy").main
-    return accuracy_main(json_path=args.json, plot_path=args.plot, quick=args.quick)
+    if args.scheduler != "serial":
+        load_wing(f"accuracy --scheduler {args.scheduler}", "studies", "distributed")
+    return accuracy_main(json_path=args.json, plot_path=args.plot, quick=args.quick,
+                         scheduler=None if args.scheduler == "local" else args.scheduler)
 
 
 def cmd_load(args: argparse.Namespace) -> int:
@@ -188,6 +192,35 @@ def cmd_soak(args: argparse.Namespace) -> int:
     return soak_main(minutes=args.minutes, seconds=args.seconds, seed=args.seed, tol=args.tol,
                      settle_s=args.settle, scene=args.scene, json_path=args.json,
                      sample_s=args.sample)
+
+
+def _study_wings(command: str, args: argparse.Namespace) -> None:
+    """Check the extras a study command will need before it starts working."""
+    if args.scheduler != "serial":
+        load_wing(f"{command} --scheduler {args.scheduler or 'local'}", "studies", "distributed")
+    if args.plot:
+        load_wing(f"{command} --plot", "app", "matplotlib")
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from tissue.calibration.report import main as calibrate_main
+
+    _study_wings("calibrate", args)
+
+    return calibrate_main(args.measurement, args.scene, args.fit, starts=args.starts,
+                          seed=args.seed, scheduler=args.scheduler, json_path=args.json,
+                          plot_path=args.plot, out=args.out, gradient=args.gradient)
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from tissue.studies.sweep import main as sweep_main
+
+    _study_wings("sweep", args)
+
+    metrics = [m for spec in args.metric or [] for m in spec.split(",") if m]
+    return sweep_main(args.scene, args.vary, metrics=metrics or None, scheduler=args.scheduler,
+                      json_path=args.json, csv_path=args.csv, plot_path=args.plot,
+                      tol=args.tol, max_steps=args.max_steps, workers=args.workers)
 
 
 # ----------------------------------------------------------------------- parser
@@ -264,7 +297,43 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("accuracy", cmd_accuracy, "error-vs-cost fronts of the integrators")
     p.add_argument("--json", metavar="FILE")
     p.add_argument("--plot", metavar="FILE.png")
+    p.add_argument("--scheduler", default="serial",
+                   help="serial (default: every run timed alone), local (a Dask LocalCluster, "
+                        "one scene per worker) or tcp://host:8786")
     p.add_argument("--quick", action="store_true")
+
+    p = add("calibrate", cmd_calibrate, "fit physics parameters to a measurement file")
+    p.add_argument("measurement", help="measurement JSON (docs/measurement.schema.json)")
+    p.add_argument("--scene", required=True, help="built-in scene name or scene .toml")
+    p.add_argument("--fit", action="append", required=True, metavar="P[,P...]",
+                   help="parameters, e.g. structural.k,bending.k,virtual.creep "
+                        "(bounds: structural.k=0.1:100)")
+    p.add_argument("--starts", type=int, default=1, help="multi-start: initial guesses")
+    p.add_argument("--seed", type=int, default=0, help="seed of the multi-start guesses")
+    p.add_argument("--scheduler", default="serial",
+                   help="serial (default), local (a Dask LocalCluster) or tcp://host:8786")
+    p.add_argument("--gradient", choices=["ift", "fd"], default="ift",
+                   help="equilibrium gradients: implicit function theorem or finite differences")
+    p.add_argument("--json", metavar="FILE", help="write the report here ('-': stdout)")
+    p.add_argument("--plot", metavar="FILE.png", help="measured vs fitted positions, residuals")
+    p.add_argument("--out", metavar="FITTED.toml", help="write the scene with the fitted values")
+
+    p = add("sweep", cmd_sweep, "parameter study over varied scene fields (Dask)")
+    p.add_argument("scene")
+    p.add_argument("--vary", action="append", required=True, metavar="FIELD=SPEC",
+                   help="physics.structural.k=10:100:10 (stop included) or "
+                        "physics.integrator=symplectic,verlet")
+    p.add_argument("--metric", action="append", metavar="M[,M...]",
+                   help="equilibrium_error, wall_time, max_displacement, steps, converged")
+    p.add_argument("--scheduler", default=None,
+                   help="Dask scheduler address (default: an embedded LocalCluster; "
+                        "'serial' runs in this process)")
+    p.add_argument("--workers", type=int, default=None, help="LocalCluster workers (default: cores)")
+    p.add_argument("--tol", type=float, default=1e-6, help="equilibrium tolerance (force)")
+    p.add_argument("--max-steps", type=int, default=100_000)
+    p.add_argument("--json", metavar="FILE", help="write the results here (and a CSV beside it)")
+    p.add_argument("--csv", metavar="FILE", help="write the results as CSV")
+    p.add_argument("--plot", metavar="FILE.png")
 
     p = add("load", cmd_load, "load test: viewer clients + REST polling against a fresh server")
     p.add_argument("--minutes", type=float, default=5.0, help="duration (default 5)")
@@ -289,7 +358,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 #: options that name an output FILE (written at the end of a long run: checked first)
-OUTPUT_FILE_OPTIONS = ("json", "plot", "out")
+OUTPUT_FILE_OPTIONS = ("json", "plot", "out", "csv")
 
 
 def check_output_paths(args: argparse.Namespace) -> None:

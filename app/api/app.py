@@ -24,6 +24,7 @@ import tissue
 from tissue.errors import TissueError
 from tissue.scene import Scene, builtin_scene_names, resolve_scene
 from tissue_app.api import schemas as s
+from tissue_app.api.calibrate import build_calibrate_router
 from tissue_app.context import AppContext, ScreenshotBusy
 from tissue_app.front import Guard, Policy, is_authenticated
 
@@ -101,7 +102,8 @@ def check_scene_files(ctx: AppContext, scene: Scene, what: str) -> None:
     API opens them only when they, symlinks resolved, are inside it too."""
     root = ctx.settings.data_dir.resolve() if ctx.settings.data_dir else None
     for field, src in (("data.source", scene.data.source),
-                       ("geometry.base_surface.source", scene.geometry.base_surface.source)):
+                       ("geometry.base_surface.source", scene.geometry.base_surface.source),
+                       ("measurement", scene.measurement or "")):
         if src in NO_FILE_SOURCES:
             continue
         try:
@@ -329,4 +331,5 @@ def create_api(ctx: AppContext) -> FastAPI:
                                                       "in time; try again"})
 
     api.include_router(build_router())
+    api.include_router(build_calibrate_router(_ctx, resolve_scene_request))
     return api
