@@ -23,7 +23,7 @@ CASES = [[(4, (0.0, 10.0, 20.0))], [(1, (0.0, -5.0, 10.0)), (7, (5.0, 0.0, 0.0))
 
 
 def _scene(**physics):
-    ph = {"global_damping": 0.0, "structural": {"k": 10.0}, "shear": {"k": 5.0},
+    ph = {"lattice": "data", "mass": 1.0, "global_damping": 0.0, "structural": {"k": 10.0}, "shear": {"k": 5.0},
           "bending": {"k": 2.0}, "virtual": {"creep": [1.0, 0.5, 0.0]}}
     ph.update(physics)
     return scene_from_dict({"name": "calib-test", "physics": ph})

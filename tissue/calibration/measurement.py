@@ -27,7 +27,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from tissue.errors import DataError
-from tissue.scene import _format_validation_error
+from tissue.scene import format_validation_error
 
 __all__ = ["LoadCase", "Measurement", "TimeSeries", "load_measurement", "measured_points",
            "measurement_from_dict", "measurement_schema"]
@@ -141,7 +141,7 @@ def measurement_from_dict(data: Any, source: str = "<measurement>") -> Measureme
     try:
         return Measurement.model_validate(data)
     except ValidationError as err:
-        raise DataError(_format_validation_error(err, source)) from None
+        raise DataError(format_validation_error(err, source)) from None
 
 
 def load_measurement(path: str | Path) -> Measurement:
