@@ -100,8 +100,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if args.json:
         _print_json(result)
     else:
-        summary = getattr(module, "summary", None)
-        print(summary(result) if summary else json.dumps(result, indent=2, allow_nan=False))
+        print(module.summary(result))  # every experiment has one (tests/app/test_cli.py)
         if args.plot:
             print(f"plot written to {args.plot}")
     return 0
@@ -308,7 +307,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         check_output_paths(args)
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, inside the handler, not at exit
+        return code
     except TissueError as exc:
         print(f"tissue: error: {exc}", file=sys.stderr)
         return EXIT_USER_ERROR
@@ -317,6 +318,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USER_ERROR
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:
+        # ``tissue ... | head`` closed our stdout: stop quietly (no traceback, also not at the
+        # interpreter's final flush, hence stdout onto /dev/null), like other Unix tools.
+        _silence_stdout()
+        return 141  # 128 + SIGPIPE, what a shell reports for a tool killed by the signal
+
+
+def _silence_stdout() -> None:
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):  # stdout already closed or not a real file
+        pass
+    finally:
+        os.close(devnull)
 
 
 if __name__ == "__main__":

@@ -26,12 +26,22 @@ def _progress(done: int, total: int, residual: float, stream=sys.stderr) -> None
     stream.flush()
 
 
+def _at_rest(sim: Simulation, tol: float, residual: float | None = None) -> bool:
+    """Equilibrium test: the largest speed (length/s) and the residual max |F| over free
+    particles (force units) both below ``tol`` (the residual is computed only when needed)."""
+    if float(np.abs(sim.state.v).max(initial=0.0)) >= tol:
+        return False
+    return (sim.residual() if residual is None else residual) < tol
+
+
 def run_batch(spec: str, steps: int | None = None, until_equilibrium: bool = False,
               tol: float = 1e-6, max_steps: int = 1_000_000, progress: bool = False) -> dict:
     """Run a scene in batch and return a JSON-ready summary.
 
     Returns ``{"scene", "steps", "time", "residual", "max_speed", "converged",
-    "wall_seconds", "positions"}`` with positions (N, 3) as nested lists.
+    "wall_seconds", "positions"}`` with positions (N, 3) as nested lists; with
+    ``until_equilibrium``, ``steps`` is the exact number of steps to the first state at
+    rest (0 for a scene that starts at rest).
     """
     if steps is not None and steps < 0:
         raise ParameterError(f"--steps {steps}: expected >= 0")
@@ -44,18 +54,29 @@ def run_batch(spec: str, steps: int | None = None, until_equilibrium: bool = Fal
     total = steps if steps is not None else max_steps
     chunk = max(1, min(1000, total // 100 or 1))
     done = 0
-    converged = False
+    converged = until_equilibrium and _at_rest(sim, tol)  # a scene at rest runs 0 steps
     t0 = time.perf_counter()
-    while done < total:
+    while done < total and not converged:
         n = min(chunk, total - done)
+        before = sim.state.copy() if until_equilibrium else None
         out = sim.step(n)
-        done += out["steps"]
         if sim.message:
+            done += out["steps"]
             break
-        speed = float(np.abs(sim.state.v).max(initial=0.0))
-        if until_equilibrium and out["residual"] < tol and speed < tol:
+        if until_equilibrium and _at_rest(sim, tol, out["residual"]):
+            # Converged inside this chunk: replay it from its start one step at a time (the
+            # integration is deterministic) so that ``steps`` is the first step at rest.
+            sim.state.copy_from(before)
+            k = 0
+            while k < n:
+                sim.step(1)
+                k += 1
+                if _at_rest(sim, tol):
+                    break
+            done += k
             converged = True
             break
+        done += out["steps"]
         if progress:
             _progress(done, total, out["residual"])
     if progress:

@@ -16,6 +16,7 @@ forces in model units, masses in model units per particle.
 
 from __future__ import annotations
 
+import difflib
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -249,15 +250,62 @@ class Scene(_Strict):
 
 
 # ---------------------------------------------------------------------- errors
-def format_validation_error(err: ValidationError, source: str, prefix: str = "") -> str:
-    """One line per error: ``source: field.path = value: what was expected``
-    (``prefix`` is prepended to the field path, e.g. ``"physics."``)."""
+def _model_at(loc: tuple, root: type[BaseModel]) -> type[BaseModel] | None:
+    """The schema model that holds the field at ``loc`` (a pydantic error location), or None."""
+    model: Any = root
+    for key in loc:
+        if isinstance(key, int):  # a list item: the model stays the item's
+            continue
+        field = model.model_fields.get(key) if isinstance(model, type) else None
+        if field is None:
+            return None
+        model = _submodel(field.annotation)
+        if model is None:
+            return None
+    return model
+
+
+def _submodel(annotation: Any) -> type[BaseModel] | None:
+    """The BaseModel inside an annotation such as ``FamilySpec`` or ``list[LoadSpec]``."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    for arg in getattr(annotation, "__args__", ()):
+        found = _submodel(arg)
+        if found is not None:
+            return found
+    return None
+
+
+def _unknown_key_message(loc: tuple, root: type[BaseModel]) -> str:
+    """"unknown key; did you mean 'x'?" from the valid keys at that level (difflib)."""
+    model = _model_at(loc[:-1], root)
+    valid = [k for k in (model.model_fields if model else {}) if k != "path"]
+    close = difflib.get_close_matches(str(loc[-1]), valid, n=1, cutoff=0.6)
+    hint = f"did you mean {close[0]!r}?" if close else f"valid keys: {', '.join(valid)}"
+    return f"unknown key ({hint})" if valid else "unknown key"
+
+
+def format_validation_error(err: ValidationError, source: str, prefix: str = "",
+                            root: type[BaseModel] | None = None) -> str:
+    """One line per error: ``source: field.path = value: what was expected``.
+
+    ``prefix`` is prepended to the field path (e.g. ``"physics."``) and ``root`` is the schema
+    model validated (default :class:`Scene`): an unknown key names the closest valid key at its
+    level ("did you mean ..."). A value is shown only when it is a scalar (never a table's repr).
+    """
+    root = root or Scene
     lines = []
     for e in err.errors():
-        loc = prefix + ".".join(str(x) for x in e.get("loc", ())) or "(top level)"
-        msg = e.get("msg", "invalid")
-        if "input" in e and e.get("type") not in ("missing",):
-            value = e["input"]
+        loc_t = tuple(e.get("loc", ()))
+        loc = prefix + "".join(f"[{x}]" if isinstance(x, int) else f".{x}" for x in loc_t
+                               ).lstrip(".") or "(top level)"
+        kind = e.get("type")
+        msg = e.get("msg", "invalid").removeprefix("Value error, ")
+        if kind == "extra_forbidden" and loc_t:
+            lines.append(f"{source}: {loc}: {_unknown_key_message(loc_t, root)}")
+            continue
+        value = e.get("input")
+        if "input" in e and kind != "missing" and not isinstance(value, dict | list):
             text = repr(value)
             if len(text) > 80:
                 text = text[:77] + "..."

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tissue.experiments import claim_table
 from tissue.names import FAMILY_NAMES
 from tissue.physics.forces import compute_forces
 from tissue.physics.model import build_model
@@ -27,7 +28,7 @@ from tissue.physics.state import State
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "experiments" / "e1.toml"
 
-__all__ = ["SCENE", "planar_grid", "plot", "restoring_force", "run"]
+__all__ = ["SCENE", "planar_grid", "plot", "restoring_force", "run", "summary"]
 
 
 def planar_grid(size: int, spacing: float) -> np.ndarray:
@@ -101,3 +102,16 @@ def plot(result: dict, path) -> None:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def summary(result: dict) -> str:
+    """The CLI's human summary: the restoring forces and the claim's verdict."""
+    lat, dia = result["lateral"], result["diagonal"]
+    return claim_table("E1: spring directionality (5 x 5 unit grid, k = 1)", [
+        (f"lateral move: bending {lat['bending']['magnitude']:.3g}, reinforcing "
+         f"{lat['reinforcing']['magnitude']:.3g}", "bending restores more",
+         lat["bending"]["magnitude"] > lat["reinforcing"]["magnitude"]),
+        (f"diagonal move: bending {dia['bending']['magnitude']:.3g}, reinforcing "
+         f"{dia['reinforcing']['magnitude']:.3g}", "reinforcing restores more",
+         dia["reinforcing"]["magnitude"] > dia["bending"]["magnitude"]),
+    ])

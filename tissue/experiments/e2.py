@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tissue.experiments import claim_table
 from tissue.errors import ParameterError
 from tissue.physics.equilibrium import run_to_equilibrium, static_solve
 from tissue.physics.model import build_model
@@ -31,7 +32,7 @@ from tissue.physics.state import Control
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "experiments" / "e2.toml"
 
-__all__ = ["SCENE", "plot", "run", "setup"]
+__all__ = ["SCENE", "plot", "run", "setup", "summary"]
 
 
 def setup(cfg: dict):
@@ -148,3 +149,15 @@ def plot(result: dict, path) -> None:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def summary(result: dict) -> str:
+    """The CLI's human summary: loaded displacement, recovery error, the claim's verdict."""
+    return claim_table(f"E2: load {result['force']} on point {result['point']} and recovery "
+                       f"({result['integrator']}, dt = {result['dt']:.3g} s)", [
+        (f"point {result['point']} loaded |d| = {result['loaded_displacement_norm']:.4g} mm "
+         f"({result['steps_loaded']} steps)", "reaches an equilibrium", bool(result["converged"])),
+        (f"max |recovered - initial| = {result['recovered_max_error']:.2g} mm "
+         f"({result['steps_recovered']} steps)", "recovers the initial shape (< 1e-3 mm)",
+         result["recovered_max_error"] < 1e-3),
+    ])

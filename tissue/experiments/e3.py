@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tissue.experiments import claim_table
 from tissue.physics.equilibrium import run_to_equilibrium, static_solve
 from tissue.physics.model import build_model
 from tissue.physics.params import experiment_config, experiment_physics
@@ -32,7 +33,7 @@ from tissue.physics.state import Control
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "experiments" / "e3.toml"
 
-__all__ = ["SCENE", "diagonal_mirror", "lattice", "plot", "run"]
+__all__ = ["SCENE", "diagonal_mirror", "lattice", "plot", "run", "summary"]
 
 
 def lattice(cfg: dict) -> np.ndarray:
@@ -204,3 +205,16 @@ def plot(result: dict, path) -> None:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def summary(result: dict) -> str:
+    """The CLI's human summary: point 6's displacement in cases A and B, the verdict."""
+    a, b = result["A"], result["B"]
+    rows = [(f"along the force: A {a['along_force']:.4g}, B {b['along_force']:.4g} mm",
+             "A (reinforcing 10) moves more", a["along_force"] > b["along_force"]),
+            (f"oblique (diagonal): A {a['oblique']:.4g}, B {b['oblique']:.4g} mm",
+             "A moves more obliquely", a["oblique"] > b["oblique"])]
+    for s in result.get("sensitivity", []):
+        rows.append((f"sensitivity {s['name']}", "same verdict", bool(s["claim_holds"])))
+    return claim_table("E3: reinforcing vs bending stiffness (4 x 4 lattice, force on point "
+                       f"{result['point']})", rows)

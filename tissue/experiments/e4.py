@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tissue.experiments import claim_table
 from tissue.names import FAMILY_NAMES
 from tissue.physics.equilibrium import static_solve
 from tissue.physics.model import build_model
@@ -28,7 +29,7 @@ from tissue.physics.state import Control
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "experiments" / "e4.toml"
 
-__all__ = ["SCENE", "plot", "run", "sweep"]
+__all__ = ["SCENE", "plot", "run", "summary", "sweep"]
 
 
 def _params(cfg: dict, law: str) -> PhysicsParams:
@@ -110,3 +111,16 @@ def plot(result: dict, path) -> None:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def summary(result: dict) -> str:
+    """The CLI's human summary: displacements per force for both laws, the verdict."""
+    f, lin, dyn = result["forces"], result["linear"], result["dynamic"]
+    return claim_table(f"E4: force vs displacement of point {result['point']} "
+                       f"(static equilibria, h = {result['h_over_k']:g} k)", [
+        (f"largest force {f[-1]:.3g}: classical {lin[-1]:.4g} mm, dynamic {dyn[-1]:.4g} mm",
+         "parameter dynamics displaces less", bool(result["dynamic_smaller"])),
+        (f"gap {result['gap'][1]:.3g} -> {result['gap'][-1]:.3g} mm over {len(f)} forces",
+         "the gap grows with the force", bool(result["gap_grows"])),
+        ("Newton solves", "all converged", bool(result["converged"])),
+    ])

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tissue.experiments import claim_table
 from tissue.physics.equilibrium import static_solve
 from tissue.physics.integrators import make_integrator
 from tissue.physics.laws import virtual_magnitude
@@ -39,7 +40,7 @@ from tissue.physics.state import Control
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "experiments" / "e5.toml"
 
-__all__ = ["SCENE", "plot", "run", "simulate"]
+__all__ = ["SCENE", "plot", "run", "simulate", "summary"]
 
 
 def simulate(model, point: int, force_of_t, t_end: float, dt: float, integrator: str, backend: str,
@@ -220,3 +221,20 @@ def plot(result: dict, path) -> None:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def summary(result: dict) -> str:
+    """The CLI's human summary: loop areas and recovery of both virtual-spring laws."""
+    s2, sl = result["summary"]["two_law"], result["summary"]["linear"]
+    fe = result["final_error"]
+    return claim_table("E5: creep and relaxation of the virtual body springs", [
+        (f"cycle loop area: two-law {s2['cycle_loop_area']:.3g}, linear "
+         f"{sl['cycle_loop_area']:.3g} (force mm)", "two laws give a hysteresis loop",
+         s2["cycle_loop_area"] > sl["cycle_loop_area"]),
+        (f"static loop area: two-law {s2['static_loop_area']:.3g}, linear "
+         f"{sl['static_loop_area']:.3g}", "the laws' own hysteresis (no viscous lag)",
+         s2["static_loop_area"] > sl["static_loop_area"]),
+        (f"loaded offset {s2['loaded_offset']:.4g} mm; max distance to rest at the end "
+         f"{fe['two_law']:.2g} mm", "returns to rest after release (< 1e-3 mm)",
+         fe["two_law"] < 1e-3),
+    ])

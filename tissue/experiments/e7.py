@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tissue.experiments import claim_table
 from tissue.physics.equilibrium import run_to_equilibrium
 from tissue.physics.model import build_model
 from tissue.physics.params import experiment_config, experiment_physics
@@ -30,7 +31,7 @@ from tissue.physics.state import Control
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "experiments" / "e7.toml"
 
-__all__ = ["SCENE", "display_surface", "max_neighbour_normal_angle", "plot", "run"]
+__all__ = ["SCENE", "display_surface", "max_neighbour_normal_angle", "plot", "run", "summary"]
 
 
 def max_neighbour_normal_angle(vertices: np.ndarray, faces: np.ndarray) -> float:
@@ -171,3 +172,21 @@ def plot(result: dict, path) -> None:
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+def summary(result: dict) -> str:
+    """The CLI's human summary: crease angles of the coarse mesh vs the displayed surface."""
+    ang = result["angle_by_resolution"]
+    return claim_table(f"E7: force {result['force']} on a coarse 3 x 3 mesh, displayed at "
+                       f"R = {result['resolution']} ({result['method']})", [
+        (f"equilibrium after {result['steps']} steps, max displacement "
+         f"{result['max_displacement']:.4g} mm", "the coarse mesh becomes stable",
+         bool(result["converged"])),
+        (f"largest crease after: display {result['max_normal_angle_deg_after']:.3g} deg, coarse "
+         f"mesh {result['coarse_max_normal_angle_deg_after']:.3g} deg",
+         "the displayed surface stays smooth",
+         result["max_normal_angle_deg_after"] < result["coarse_max_normal_angle_deg_after"]),
+        (f"crease vs R {ang['R'][0]}..{ang['R'][-1]}: {ang['after'][0]:.3g} -> "
+         f"{ang['after'][-1]:.3g} deg", "falls as the display is refined",
+         all(b < a for a, b in zip(ang["after"], ang["after"][1:], strict=False))),
+    ])

@@ -258,7 +258,8 @@ def experiment_physics(table: Mapping[str, Any], source: str = "physics") -> Phy
     try:
         spec = PhysicsSpec.model_validate(dict(table))
     except ValidationError as err:
-        raise ParameterError(format_validation_error(err, source, prefix="physics.")) from None
+        raise ParameterError(format_validation_error(err, source, prefix="physics.",
+                                                     root=PhysicsSpec)) from None
     return physics_model_params(spec)
 
 
