@@ -304,6 +304,9 @@ def format_validation_error(err: ValidationError, source: str, prefix: str = "",
         if kind == "extra_forbidden" and loc_t:
             lines.append(f"{source}: {loc}: {_unknown_key_message(loc_t, root)}")
             continue
+        if not loc_t:  # a whole-scene check: its message names the fields itself
+            lines.append(f"{source}: {msg}")
+            continue
         value = e.get("input")
         if "input" in e and kind != "missing" and not isinstance(value, dict | list):
             text = repr(value)

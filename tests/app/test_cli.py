@@ -53,3 +53,77 @@ def test_user_errors_exit_2_without_traceback(args, needle):
     assert out.returncode == 2
     assert needle in out.stderr
     assert "Traceback" not in out.stderr
+
+
+# ----------------------------------------------------------------- issue 12: output and errors
+def test_experiment_without_json_prints_a_claim_table():
+    out = tissue("experiment", "E1")
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert lines[0].startswith("E1:") and "measured" in lines[1] and "claim" in lines[1]
+    assert sum(line.rstrip().endswith("holds") for line in lines) == 2
+    assert not out.stdout.lstrip().startswith("{")  # not the JSON object
+    js = tissue("experiment", "E1", "--json")
+    assert json.loads(js.stdout)["claim_holds"] is True
+
+
+@pytest.mark.parametrize("name", ["E1", "E2", "E3", "E4", "E5", "E6", "E7"])
+def test_every_experiment_has_a_summary(name):
+    from tissue.experiments import load_experiment
+
+    assert callable(getattr(load_experiment(name), "summary", None))
+
+
+@pytest.mark.parametrize("args", [("run", "heart", "--steps", "1", "--json"),
+                                  ("scenes",), ("--help",)])
+def test_a_pipe_closed_early_prints_no_traceback(args):
+    proc = subprocess.Popen([sys.executable, "-m", "tissue_app.cli", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # the reader went away before anything was written (`| true`)
+    err = proc.stderr.read().decode()
+    proc.wait(timeout=120)
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err
+    assert proc.returncode in (0, 141)
+
+
+def _small_loaded_scene(tmp_path):
+    path = tmp_path / "small.toml"
+    path.write_text('name = "small"\n[physics]\nlattice = [4, 4]\nintegrator = "symplectic"\n'
+                    '[[loads]]\nparticle = 5\nforce = [0.0, 0.0, 0.5]\n')
+    return str(path)
+
+
+def test_until_equilibrium_counts_real_steps(tmp_path):
+    rest = json.loads(tissue("run", "heart", "--until-equilibrium", "--tol", "1e-3",
+                             "--json").stdout)
+    assert rest["converged"] and rest["steps"] == 0  # the heart starts at rest
+    scene = _small_loaded_scene(tmp_path)
+    res = json.loads(tissue("run", scene, "--until-equilibrium", "--tol", "1e-3", "--json").stdout)
+    n = res["steps"]
+    assert res["converged"] and n > 0 and n % 1000 != 0
+    before = json.loads(tissue("run", scene, "--steps", str(n - 1), "--json").stdout)
+    at = json.loads(tissue("run", scene, "--steps", str(n), "--json").stdout)
+    assert max(before["residual"], before["max_speed"]) >= 1e-3  # not yet at rest one step before
+    assert at["positions"] == res["positions"]
+
+
+def test_unknown_scene_key_suggests_the_closest(tmp_path):
+    path = tmp_path / "typo.toml"
+    path.write_text('name = "x"\n[physics.strucural]\nk = 3\n[interaction]\nradiuss = 1.0\n')
+    out = tissue("run", str(path), "--steps", "1")
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert "physics.strucural: unknown key (did you mean 'structural'?)" in out.stderr
+    assert "interaction.radiuss: unknown key (did you mean 'radius'?)" in out.stderr
+
+
+def test_range_error_names_the_field_not_a_table(tmp_path):
+    path = tmp_path / "range.toml"
+    path.write_text('name = "x"\n[physics]\ndt = 5.0\n[[loads]]\nparticle = 999\n'
+                    'force = [0.0, 0.0, 1.0]\n')
+    out = tissue("run", str(path), "--steps", "1")
+    assert out.returncode == 2
+    assert "physics.dt = 5.0: Input should be less than or equal to 1" in out.stderr
+    path.write_text('name = "x"\n[[loads]]\nparticle = 999\nforce = [0.0, 0.0, 1.0]\n')
+    out = tissue("run", str(path), "--steps", "1")
+    assert "loads[0].particle = 999 is out of range" in out.stderr
+    assert "{" not in out.stderr  # no dict repr of the scene
