@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tissue.experiments import claim_table
 from tissue.errors import ParameterError
+from tissue.experiments import claim_table
 from tissue.physics.equilibrium import run_to_equilibrium, static_solve
 from tissue.physics.model import build_model
 from tissue.physics.params import experiment_config, experiment_physics
