@@ -18,7 +18,9 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import contextlib  # noqa: E402
 import importlib  # noqa: E402
+import io  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
 from collections.abc import Callable, Sequence  # noqa: E402
@@ -150,15 +152,18 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 def cmd_screenshot(args: argparse.Namespace) -> int:
     screenshot_scene = load_wing("screenshot", "app", "tissue_app.server").screenshot_scene
-    path = screenshot_scene(
-        args.scene,
-        args.out,
-        width=args.width,
-        height=args.height,
-        frame=args.frame,
-        view=args.view,
-        base=not args.no_base,
-    )
+    # viser prints to stdout on its own ("(viser) Server stopped", from its server thread,
+    # which stop() joins): the command's output is its one line, so stdout is held meanwhile.
+    with contextlib.redirect_stdout(io.StringIO()):
+        path = screenshot_scene(
+            args.scene,
+            args.out,
+            width=args.width,
+            height=args.height,
+            frame=args.frame,
+            view=args.view,
+            base=not args.no_base,
+        )
     print(f"wrote {path}")
     return 0
 

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import logging
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -31,11 +30,11 @@ from tissue.names import (
     MAX_DISPLAY_RESOLUTION,
     MAX_SUBSTEPS,
 )
+from tissue_app.plots import WINDOW_S, PlotHistory, engineering_exponent, scaled_label
 from tissue_app.session import SimulationSession
 
 log = logging.getLogger("tissue.gui")
 
-PLOT_POINTS = 300
 PLOT_PERIOD_S = 0.2
 
 
@@ -109,8 +108,9 @@ class TissueGui:
         self._handles: dict[tuple[str, ...], Any] = {}
         self._params_version = -1
         self._last_plot = 0.0
-        self._hist: dict[str, deque] = {k: deque(maxlen=PLOT_POINTS) for k in
-                                         ("t", "residual", "ke", "force", "disp")}
+        self._hist = PlotHistory()
+        self._exp: dict[str, int] = {}  # plot -> engineering exponent in use
+        self._labels: dict[str, tuple[str, str]] = {}  # plot -> axis labels sent
         self.overlays: dict[str, bool] = {"points": False, "lattice": False}
         self.overlays.update({f: False for f in FAMILY_NAMES})
         params = session.call(lambda sim: sim.params())
@@ -224,19 +224,7 @@ class TissueGui:
                     self._on_view(view.value)
 
         with gui.add_folder("Plots", expand_by_default=False):
-            empty = (np.zeros(1), np.zeros(1))
-            self.plot_residual = gui.add_uplot(
-                empty, (viser.uplot.Series(label="t (s)"),
-                        viser.uplot.Series(label="residual |F| max", stroke="red", width=2)),
-                title="Residual force", aspect=2.0)
-            self.plot_ke = gui.add_uplot(
-                empty, (viser.uplot.Series(label="t (s)"),
-                        viser.uplot.Series(label="kinetic energy", stroke="blue", width=2)),
-                title="Kinetic energy", aspect=2.0)
-            self.plot_fd = gui.add_uplot(
-                empty, (viser.uplot.Series(label="displacement (mm)"),
-                        viser.uplot.Series(label="force", stroke="green", width=2)),
-                mode=2, title="Loaded point: force vs displacement", aspect=2.0)
+            self._build_plots()
         with gui.add_folder("Status"):
             self.status = gui.add_markdown("starting...")
 
@@ -288,26 +276,72 @@ class TissueGui:
             except Exception:  # noqa: BLE001 - a control out of range must not stop syncing
                 log.debug("could not sync %s", path)
 
+    # ------------------------------------------------------------------ plots
+    #: (handle attribute, title, y name, y unit, colour); x is wall time, -WINDOW_S .. 0 s
+    _TIME_PLOTS = (("plot_residual", "Residual force max |F|", "residual", "force units", "red"),
+                   ("plot_ke", "Kinetic energy", "kinetic energy", "force mm", "blue"))
+
+    def _build_plots(self) -> None:
+        """Scientific plots (issue 12): numeric x axes (never uPlot's clock time), units and
+        engineering factors in the labels (app/plots.py says why), data scaled to match."""
+        gui = self.server.gui
+        empty2 = (np.zeros(1), np.zeros(1))
+        x_time = {"x": {"time": False, "range": (-WINDOW_S, 0.0)}}
+        for attr, title, name, unit, colour in self._TIME_PLOTS:
+            handle = gui.add_uplot(
+                empty2, (viser.uplot.Series(label="t (s)"),
+                         viser.uplot.Series(label=name, stroke=colour, width=2)),
+                scales=x_time, axes=self._axes(f"wall time (s, 0 = now, last {WINDOW_S:g} s)",
+                                               scaled_label(name, unit, 0)),
+                title=title, aspect=2.0)
+            setattr(self, attr, handle)
+        self.plot_fd = gui.add_uplot(
+            (np.zeros(1), np.zeros(1), np.zeros(1)),
+            (viser.uplot.Series(label="displacement"),
+             viser.uplot.Series(label="loading", stroke="green", width=2),
+             viser.uplot.Series(label="unloading", stroke="orange", width=2, dash=(6.0, 4.0))),
+            scales={"x": {"time": False}},
+            axes=self._axes(scaled_label("displacement", "mm", 0),
+                            scaled_label("force", "force units", 0)),
+            title="Loaded / dragged point: force vs displacement", aspect=2.0)
+
+    @staticmethod
+    def _axes(xlabel: str, ylabel: str) -> tuple:
+        return (viser.uplot.Axis(label=xlabel), viser.uplot.Axis(label=ylabel, size=60))
+
+    def _set_axes(self, handle, key: str, xlabel: str, ylabel: str) -> None:
+        """Re-send a chart's axes only when a label changes (uPlot rebuilds the chart)."""
+        if self._labels.get(key) != (xlabel, ylabel):
+            self._labels[key] = (xlabel, ylabel)
+            handle.axes = self._axes(xlabel, ylabel)
+
     def _update_plots(self, info, sim) -> None:
+        now = time.monotonic()
         h = self._hist
-        h["t"].append(info.time)
-        h["residual"].append(info.residual)
-        h["ke"].append(info.kinetic_energy)
+        h.add(now, float(info.residual), float(info.kinetic_energy))
+        key, particle, force = None, -1, 0.0
         loads = sim.loads()
-        force, disp = 0.0, 0.0
-        if loads:
-            i = loads[0]["particle"]
-            force = float(np.linalg.norm(loads[0]["force"]))
-            disp = float(np.linalg.norm(info.positions[i] - info.rest_positions[i]))
-        elif info.drags:
-            drag = next(iter(info.drags.values()))
-            force = float(np.linalg.norm(drag.force))
-            idx = int(np.argmin(np.linalg.norm(info.positions - drag.anchor, axis=1)))
-            disp = float(np.linalg.norm(info.positions[idx] - info.rest_positions[idx]))
-        h["force"].append(force)
-        h["disp"].append(disp)
-        t = np.asarray(h["t"])
-        self.plot_residual.data = (t, np.asarray(h["residual"]))
-        self.plot_ke.data = (t, np.asarray(h["ke"]))
-        order = np.argsort(np.asarray(h["disp"]))
-        self.plot_fd.data = (np.asarray(h["disp"])[order], np.asarray(h["force"])[order])
+        if info.drags:
+            drag_id, drag = next(iter(info.drags.items()))
+            key, force = ("drag", drag_id), float(np.linalg.norm(drag.force))
+            particle = int(np.argmin(np.linalg.norm(info.positions - drag.anchor, axis=1)))
+        elif loads:
+            particle = int(loads[0]["particle"])
+            key, force = ("load", particle), float(np.linalg.norm(loads[0]["force"]))
+        h.track(now, key, particle, force, info.positions, info.rest_positions)
+
+        t, residual, ke = h.series(now)
+        xlabel = f"wall time (s, 0 = now, last {WINDOW_S:g} s)"
+        for (attr, _title, name, unit, _c), y in zip(self._TIME_PLOTS, (residual, ke),
+                                                      strict=True):
+            e = self._exp[attr] = engineering_exponent(y, self._exp.get(attr))
+            handle = getattr(self, attr)
+            self._set_axes(handle, attr, xlabel, scaled_label(name, unit, e))
+            handle.data = (t, y / 10.0**e)
+        x, up, down = h.fd.branches()
+        ex = self._exp["fd_x"] = engineering_exponent(x, self._exp.get("fd_x"))
+        ey = self._exp["fd_y"] = engineering_exponent(np.concatenate([up, down]),
+                                                      self._exp.get("fd_y"))
+        self._set_axes(self.plot_fd, "fd", scaled_label("displacement", "mm", ex),
+                       scaled_label("force", "force units", ey))
+        self.plot_fd.data = (x / 10.0**ex, up / 10.0**ey, down / 10.0**ey)

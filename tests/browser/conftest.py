@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
+import timing
 
 from tissue_app.browser import (
     chromium_available,
@@ -34,6 +35,9 @@ VIEW_W, VIEW_H = 800, 560
 #: Extra pages are smaller: software WebGL cost grows with the pixel count.
 SMALL_W, SMALL_H = 640, 448
 RESOLUTION = 64
+#: seconds a page may take to show the textured scene on the reference machine (idle share of
+#: this 2-core VM: ~3-5 s; the margin covers a burst of other work)
+READY_S = 45.0
 
 
 def pytest_collection_modifyitems(config, items):
@@ -149,10 +153,12 @@ def open_page(
     url: str,
     *,
     textured: bool = True,
-    timeout: float = 45.0,
+    timeout: float | None = None,
     size: tuple[int, int] = (VIEW_W, VIEW_H),
 ) -> PageRecord:
-    """Open ``url`` in a new page of ``context``, recording requests, and wait until ready."""
+    """Open ``url`` in a new page of ``context``, recording requests, and wait until ready
+    (``timeout`` default: 45 s on the reference machine, scaled by tests/timing.py)."""
+    timeout = timing.limit(READY_S) if timeout is None else timeout
     page = context.new_page()
     page.set_viewport_size({"width": size[0], "height": size[1]})
     requests: list[str] = []

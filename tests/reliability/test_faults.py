@@ -19,6 +19,7 @@ import time
 import httpx
 import numpy as np
 import pytest
+import timing
 
 import tissue_app.api.app as api_module
 from tissue.physics.stability import SimulationDiverged
@@ -319,10 +320,10 @@ def test_api_and_viewer_stay_responsive_during_a_long_step(server, monkeypatch):
     assert 0 < body["steps"] < 100_000, "the request stops at its time budget"
     assert 3.5 < body["wall_seconds"] < 15
     assert len(health) >= 5
-    assert max(health) < 1.0, health
-    assert max(params) < 2.0, params
-    assert fps > 15, f"frames kept coming during the step: {fps:.1f}/s"
-    assert mesh_rate > 10, f"the viewer kept streaming: {mesh_rate:.1f} updates/s"
+    assert max(health) < timing.limit(1.0), health
+    assert max(params) < timing.limit(2.0), params
+    assert fps > timing.rate(15), f"frames kept coming during the step: {fps:.1f}/s"
+    assert mesh_rate > timing.rate(10), f"the viewer kept streaming: {mesh_rate:.1f} updates/s"
 
 
 def test_health_answers_while_every_worker_thread_waits_on_long_steps(server, monkeypatch):

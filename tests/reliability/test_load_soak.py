@@ -5,13 +5,17 @@ child on free 127.0.0.1 ports, and read the JSON reports. The full-length runs
 (``tissue load --minutes 5``, ``tissue soak --minutes 30``) are documented in the
 README; their figures are in the issue's closing note.
 
-These machines are shared (2 cores, other jobs): the frame-rate bound here is loose
-(a deadlock or a stalled loop still fails it), the strict one is in the full runs.
+These machines are shared (2 cores, other jobs): the rate and gap bounds here are loose
+(a deadlock or a stalled loop still fails them) and scale with the session's measured
+baseline (tests/timing.py: a loaded machine gives a slow pass); the strict ones are in the
+full runs.
 """
 
 from __future__ import annotations
 
 import json
+
+import timing
 
 from .conftest import tissue
 
@@ -19,7 +23,7 @@ from .conftest import tissue
 def test_load_short(tmp_path):
     out_json = tmp_path / "load.json"
     out = tissue("load", "--seconds", "10", "--clients", "3", "--sample", "1",
-                 "--json", str(out_json), timeout=150)
+                 "--json", str(out_json), timeout=timing.limit(150))
     assert out.returncode in (0, 1), out.stderr
     assert "Traceback" not in out.stderr
     r = json.loads(out_json.read_text())
@@ -27,11 +31,13 @@ def test_load_short(tmp_path):
     assert r["errors"] == [], r["errors"]
     assert r["viewer"]["disconnected"] == 0
     assert r["viewer"]["nonfinite_values_client0"] == 0 and r["rest"]["nonfinite_values"] == 0
-    assert r["viewer"]["max_gap_s"] < 5 and r["rest"]["max_gap_s"] < 5, "a stall"
-    assert r["viewer"]["mesh_updates_per_s_client0"] > 10
-    assert all(c["messages"] > 50 for c in r["viewer"]["per_client"])
-    assert r["rest"]["requests_ok"] > 100 and r["rest"]["achieved_hz"] > 10
-    assert r["server_fps"]["median"] > 20
+    gap = timing.limit(5)
+    assert r["viewer"]["max_gap_s"] < gap and r["rest"]["max_gap_s"] < gap, "a stall"
+    assert r["viewer"]["mesh_updates_per_s_client0"] > timing.rate(10)
+    assert all(c["messages"] > 10 * timing.rate(5) for c in r["viewer"]["per_client"])
+    assert r["rest"]["requests_ok"] > 10 * timing.rate(10)
+    assert r["rest"]["achieved_hz"] > timing.rate(10)
+    assert r["server_fps"]["median"] > timing.rate(20)
     samples = r["rss_mb"]["samples"]
     assert len(samples) >= 8 and all(m > 50 for _, m in samples)
     assert r["rss_mb"]["growth_mb"] < 50
@@ -42,7 +48,7 @@ def test_load_short(tmp_path):
 def test_soak_short(tmp_path):
     out_json = tmp_path / "soak.json"
     out = tissue("soak", "--seconds", "25", "--seed", "1", "--sample", "2",
-                 "--json", str(out_json), timeout=150)
+                 "--json", str(out_json), timeout=timing.limit(150))
     assert out.returncode in (0, 1), out.stderr
     assert "Traceback" not in out.stderr
     r = json.loads(out_json.read_text())

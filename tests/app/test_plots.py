@@ -1,0 +1,68 @@
+"""The live plots' data (app/plots.py): wall-time window, engineering units, branches."""
+
+import numpy as np
+import pytest
+
+from tissue_app.plots import (
+    RELEASE_S,
+    WINDOW_S,
+    PlotHistory,
+    engineering_exponent,
+    scaled_label,
+)
+
+
+@pytest.mark.parametrize(("vmax", "exp"), [(0.0, 0), (2.5, 0), (999.0, 0), (1000.0, 3),
+                                           (1.2e-3, -3), (4e-7, -9), (3e-5, -6)])
+def test_engineering_exponent_brings_the_max_into_1_to_1000(vmax, exp):
+    e = engineering_exponent(np.array([0.0, vmax]))
+    assert e == exp and e % 3 == 0
+    if vmax:
+        assert 1.0 <= vmax / 10.0**e < 1000.0
+
+
+def test_engineering_exponent_keeps_its_value_near_a_boundary():
+    assert engineering_exponent(np.array([0.9e-3]), current=-3) == -3  # no flapping
+    assert engineering_exponent(np.array([0.9e-3]), current=None) == -6
+    assert scaled_label("kinetic energy", "force mm", -6) == "kinetic energy (x1e-6 force mm)"
+    assert scaled_label("residual", "force units", 0) == "residual (force units)"
+
+
+def test_time_series_is_a_rolling_wall_time_window():
+    h = PlotHistory()
+    for k in range(200):  # 20 s at 10 samples/s
+        h.add(100.0 + 0.1 * k, residual=1.0, kinetic_energy=2.0)
+    t, res, ke = h.series(now=100.0 + 19.9)
+    assert t[-1] == pytest.approx(0.0) and t[0] >= -WINDOW_S - 1e-9
+    assert np.all(np.diff(t) > 0) and len(t) == len(res) == len(ke) <= 101
+
+
+def test_force_displacement_has_loading_and_unloading_branches():
+    h = PlotHistory()
+    rest = np.zeros((4, 3))
+    pos = np.zeros((4, 3))
+    for k in range(11):  # pull out to 1 mm with a force rising to 10
+        pos[2] = (0.0, 0.0, 0.1 * k)
+        h.track(float(k), ("drag", "a"), 2, 1.0 * k, pos, rest)
+    for k in range(9, 4, -1):  # ease back to 0.5 mm
+        pos[2] = (0.0, 0.0, 0.1 * k)
+        h.track(20.0 - k, ("drag", "a"), 2, 0.8 * k, pos, rest)
+    x, up, down = h.fd.branches()
+    assert np.all(np.diff(x) >= 0) and x.max() == pytest.approx(1.0)
+    assert up.max() == pytest.approx(10.0) and np.interp(0.5, x, up) == pytest.approx(5.0)
+    assert np.interp(0.5, x, down) == pytest.approx(4.0)  # unloading lies below loading
+    # released: followed with force 0 for RELEASE_S, then frozen
+    pos[2] = (0.0, 0.0, 0.2)
+    h.track(30.0, None, -1, 0.0, pos, rest)
+    n = len(h.fd.samples)
+    assert h.fd.samples[-1] == (pytest.approx(0.2), 0.0, False)
+    h.track(31.0 + RELEASE_S, None, -1, 0.0, pos, rest)
+    assert len(h.fd.samples) == n
+    # a new drag starts a new record
+    h.track(40.0, ("drag", "b"), 1, 3.0, pos, rest)
+    assert len(h.fd.samples) == 1 and h.fd.particle == 1
+
+
+def test_no_samples_give_zero_finite_data():
+    x, up, down = PlotHistory().fd.branches()
+    assert all(np.isfinite(a).all() and len(a) == 1 for a in (x, up, down))

@@ -1,0 +1,139 @@
+"""The GUI's live plots read as scientific plots (issue 12), checked in a real Chromium.
+
+The test opens the Plots folder of `tissue serve`'s viewer, puts a constant load on a
+particle through the REST API, and reads every uPlot instance in the page (viser's own
+end-to-end hook ``window.__viserTestpoints.uplots``): its data, its x scale and the tick
+labels uPlot drew. On the branch start's plots this fails: the x axes were clock times
+over looping playback time, the energy ticks read "0.001, 0, 0", and "force vs
+displacement" was a uPlot mode-2 chart fed aligned data (nothing drawn).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+
+import httpx
+import pytest
+import timing
+
+from tissue_app.browser import hide_overlays, launch_context, route_local_only, viewer_url
+from tissue_app.plots import WINDOW_S
+from tissue_app.server import TissueServer
+
+from .conftest import free_port
+
+pytestmark = pytest.mark.browser
+
+W, H = 800, 700  # the GUI panel at its full width; software WebGL costs grow with pixels
+
+_CHARTS_JS = """
+() => {
+  const reg = (window.__viserTestpoints || {}).uplots || {};
+  return Object.values(reg).map(({chart}) => ({
+    title: chart.root.querySelector('.u-title')?.textContent || '',
+    mode: chart.mode,
+    time: chart.scales.x.time,
+    labels: chart.axes.map((a) => a.label || ''),
+    ticks: chart.axes.map((a) => (a._values || []).map(String)),
+    series: chart.series.map((s) => s.label),
+    data: chart.data.map((col) => Array.from(col)),
+  }));
+}
+"""
+
+
+@pytest.fixture(scope="module")
+def app_server():
+    srv = TissueServer("heart", port=free_port(), api_port=free_port()).start()
+    try:
+        yield srv
+    finally:
+        srv.stop()
+
+
+@pytest.fixture(scope="module")
+def page(app_server):
+    """The viewer page; the plots need the GUI only, so no wait for the 3D scene."""
+    with launch_context(W, H) as ctx:
+        pg = ctx.new_page()
+        pg.set_viewport_size({"width": W, "height": H})
+        pg.route("**/*", route_local_only)
+        pg.goto(viewer_url(app_server.viewer_url), wait_until="load",
+                timeout=timing.limit(30) * 1000)
+        hide_overlays(pg)
+        try:
+            yield pg
+        finally:
+            with contextlib.suppress(Exception):
+                pg.close()
+
+
+def _charts(page, want: int = 3) -> dict[str, dict]:
+    t0, timeout = time.time(), timing.limit(30)
+    charts: list = []
+    while time.time() - t0 < timeout:
+        charts = page.evaluate(_CHARTS_JS)
+        if len(charts) >= want and all(len(c["data"][0]) > 3 for c in charts):
+            break
+        page.wait_for_timeout(300)
+    assert len(charts) >= want, f"only {len(charts)} charts in the page"
+    return {c["title"]: c for c in charts}
+
+
+def _open_folder(page, label: str) -> None:
+    """Click a GUI folder's header (in the page: a pointer click waits for a quiet main
+    thread, which software WebGL on a loaded machine may not give for a long time)."""
+    page.wait_for_function(
+        """(label) => Array.from(document.querySelectorAll('.mantine-Paper-root'))
+             .some((e) => e.childNodes.length && e.childNodes[0].nodeType === 3 &&
+                          e.childNodes[0].textContent.trim() === label)""",
+        arg=label, timeout=timing.limit(45) * 1000.0, polling=200)
+    assert page.evaluate(
+        """(label) => {
+             const el = Array.from(document.querySelectorAll('.mantine-Paper-root'))
+               .find((e) => e.childNodes.length && e.childNodes[0].nodeType === 3 &&
+                            e.childNodes[0].textContent.trim() === label);
+             if (el) el.click();
+             return !!el;
+           }""", label), f"no folder {label!r}"
+
+
+def _by_word(charts: dict[str, dict], word: str) -> dict:
+    return next(c for title, c in charts.items() if word in title.lower())
+
+
+def test_plots_have_numeric_axes_units_and_data(page, app_server):
+    with httpx.Client(base_url=app_server.api_url, timeout=30) as api:
+        api.post("/api/forces", json={"particle": 136, "force": [0.0, 0.0, 2.0]})
+        try:
+            _open_folder(page, "Plots")
+            page.wait_for_timeout(3000)  # a few plot periods with the load on
+            charts = _charts(page)
+        finally:
+            api.delete("/api/forces")
+    residual, energy = _by_word(charts, "residual"), _by_word(charts, "energy")
+    fd = _by_word(charts, "displacement")
+    for c in (residual, energy, fd):
+        assert c["mode"] == 1 and c["time"] is False, c["title"]  # numbers, not clock times
+        assert all(c["labels"]), f"{c['title']}: every axis has a label {c['labels']}"
+        for ticks in c["ticks"]:
+            assert not any(":" in t or "/" in t for t in ticks), f"clock-time ticks {ticks}"
+    for c in (residual, energy):
+        x = c["data"][0]
+        assert -WINDOW_S - 1.0 <= x[0] and x[-1] <= 0.0, f"x is wall time, -10..0 s: {x[:3]}"
+        assert all(b > a for a, b in zip(x, x[1:], strict=False)), "x never runs backwards"
+        assert "(s" in c["labels"][0]
+        y_ticks = c["ticks"][1]
+        assert len(y_ticks) == len(set(y_ticks)) >= 2, f"readable y ticks {y_ticks}"
+    assert "energy" in energy["labels"][1]
+    x, loading, unloading = fd["data"]
+    assert fd["series"][1:] == ["loading", "unloading"]
+    assert "mm" in fd["labels"][0] and "force" in fd["labels"][1]
+    assert max(x) > 0.0 and max(loading) > 0.0, "force vs displacement shows the load"
+    assert abs(max(loading) - 2.0 * 10.0 ** -_exp(fd["labels"][1])) < 1e-6
+
+
+def _exp(label: str) -> int:
+    """The engineering exponent in a label such as 'force (x1e-3 force units)'."""
+    return int(label.split("x1e")[1].split()[0]) if "x1e" in label else 0
