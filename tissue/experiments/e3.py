@@ -214,7 +214,8 @@ def summary(result: dict) -> str:
              "A (reinforcing 10) moves more", a["along_force"] > b["along_force"]),
             (f"oblique (diagonal): A {a['oblique']:.4g}, B {b['oblique']:.4g} mm",
              "A moves more obliquely", a["oblique"] > b["oblique"])]
-    for s in result.get("sensitivity", []):
-        rows.append((f"sensitivity {s['name']}", "same verdict", bool(s["claim_holds"])))
+    for s in result.get("sensitivity", []):  # stiffnesses the article does not state
+        parts = ", ".join(f"{k} {'A > B' if v else 'A <= B'}" for k, v in s["claim_parts"].items())
+        rows.append((f"{s['name']}: {parts}", "both parts hold here too", bool(s["claim_holds"])))
     return claim_table("E3: reinforcing vs bending stiffness (4 x 4 lattice, force on point "
                        f"{result['point']})", rows)

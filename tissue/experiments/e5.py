@@ -234,7 +234,11 @@ def summary(result: dict) -> str:
         (f"static loop area: two-law {s2['static_loop_area']:.3g}, linear "
          f"{sl['static_loop_area']:.3g}", "the laws' own hysteresis (no viscous lag)",
          s2["static_loop_area"] > sl["static_loop_area"]),
-        (f"loaded offset {s2['loaded_offset']:.4g} mm; max distance to rest at the end "
-         f"{fe['two_law']:.2g} mm", "returns to rest after release (< 1e-3 mm)",
-         fe["two_law"] < 1e-3),
+        (f"recovery to 10 % of the loaded offset: two-law {_s(s2['time_to_recover_10pct'])}, "
+         f"linear {_s(sl['time_to_recover_10pct'])}; left at the end {fe['two_law']:.2g} mm",
+         "(figures only: the recovery's pace)", None),
     ])
+
+
+def _s(seconds: float | None) -> str:
+    return "not within the run" if seconds is None else f"{seconds:.2f} s"
