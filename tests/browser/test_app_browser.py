@@ -15,6 +15,7 @@ import time
 import httpx
 import numpy as np
 import pytest
+import timing
 from PIL import Image
 
 from tissue_app.browser import canvas_png, hide_overlays, launch_context
@@ -69,7 +70,8 @@ def page(context, app_server):
 
 
 def _wait(pred, timeout=10.0, step=0.1):
-    t0 = time.time()
+    """Poll ``pred`` for ``timeout`` reference seconds (scaled by tests/timing.py)."""
+    t0, timeout = time.time(), timing.limit(timeout)
     while time.time() - t0 < timeout:
         if pred():
             return True
