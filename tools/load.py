@@ -94,7 +94,7 @@ class ServerProcess:
     def command(self) -> list[str]:
         host = [] if self.host is None else ["--host", self.host]
         return [sys.executable, "-m", "tissue_app.cli", "serve", "--headless", "--scene", self.scene,
-                *host, "--port", str(free_port()), "--api-port", str(free_port()),
+                *host, "--port", str(free_port()),
                 *self.extra_args]
 
     def start(self, timeout: float = START_TIMEOUT_S) -> ServerProcess:

@@ -134,13 +134,18 @@ class ViewerClient:
         self._last = 0.0
         self._task: asyncio.Task | None = None
 
-    async def connect(self, timeout: float = 15.0, origin: str | None = None) -> None:
+    async def connect(self, timeout: float = 15.0, origin: str | None = None,
+                      token: str | None = None) -> None:
+        """Open the websocket (``origin``: an Origin header to send; ``token``: the
+        server's token, sent as ``Authorization: Bearer``) and send the camera message."""
         import websockets
 
-        headers = {"Origin": origin} if origin else None
+        headers = {"Origin": origin} if origin else {}
+        if token:
+            headers["Authorization"] = f"Bearer {token}"
         self.ws = await asyncio.wait_for(websockets.connect(
             self.url, subprotocols=[viser_subprotocol()], max_size=None, open_timeout=timeout,
-            additional_headers=headers, ping_interval=None), timeout)
+            additional_headers=headers or None, ping_interval=None), timeout)
         await self.ws.send(camera_message())
         self._last = time.perf_counter()
         self._task = asyncio.ensure_future(self._read())
