@@ -45,7 +45,7 @@ _CHARTS_JS = """
 
 @pytest.fixture(scope="module")
 def app_server():
-    srv = TissueServer("heart", port=free_port(), api_port=free_port()).start()
+    srv = TissueServer("heart", port=free_port()).start()  # the API on the same origin
     try:
         yield srv
     finally:
