@@ -74,7 +74,10 @@ def _charts(page, want: int = 3) -> dict[str, dict]:
     charts: list = []
     while time.time() - t0 < timeout:
         charts = page.evaluate(_CHARTS_JS)
-        if len(charts) >= want and all(len(c["data"][0]) > 3 for c in charts):
+        # drawn: data, and tick labels on both axes (a chart whose axis label changed is
+        # rebuilt by uPlot and has none until its next draw)
+        if len(charts) >= want and all(len(c["data"][0]) > 3 and
+                                       all(len(t) >= 2 for t in c["ticks"]) for c in charts):
             break
         page.wait_for_timeout(300)
     assert len(charts) >= want, f"only {len(charts)} charts in the page"
