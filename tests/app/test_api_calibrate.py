@@ -62,7 +62,7 @@ def test_inline_measurement_bad_input_and_limits(api):
     meas = json.loads((E2 / "e2_measurement.json").read_text())
     bad = {**meas, "cases": [{**meas["cases"][0], "sigma": -1}]}
     r = api.post("/api/calibrate", json={"measurement": bad, "fit": FIT})
-    assert r.status_code == 422 and "cases.0.sigma" in r.json()["detail"]
+    assert r.status_code == 422 and "cases[0].sigma" in r.json()["detail"]
     r = api.post("/api/calibrate", json={"measurement": meas, "fit": ["structural.q"]})
     assert r.status_code == 422 and "structural.q" in r.json()["detail"]
     r = api.post("/api/calibrate", json={"measurement": "../e2.toml", "fit": FIT})

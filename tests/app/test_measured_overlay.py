@@ -28,7 +28,7 @@ def test_measured_points_follow_the_current_loads():
 
 
 def test_overlay_toggle_shows_the_measured_points():
-    srv = TissueServer(str(E2 / "e2.toml"), port=_free_port(), api=False).start()
+    srv = TissueServer(str(E2 / "e2.toml"), port=_free_port()).start()
     try:
         assert "measured" in srv.gui.overlays
         srv.gui.overlays["measured"] = True

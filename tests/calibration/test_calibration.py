@@ -143,7 +143,7 @@ def test_multistart_runs_every_start_and_keeps_the_best():
 
 
 @pytest.mark.parametrize("doc, field", [
-    ({"cases": [{"loads": [], "positions": [[0, 0, "x"]]}]}, "cases.0.positions.0"),
+    ({"cases": [{"loads": [], "positions": [[0, 0, "x"]]}]}, "cases[0].positions[0]"),
     ({"cases": []}, "a measurement needs at least one"),
     ({"series": [{"times": [0, 1], "positions": [[[0, 0, 0]]]}]}, "positions: 1 rows for 2"),
     ({"cases": [{"positions": [None]}]}, "every entry is null"),
@@ -157,7 +157,7 @@ def test_bad_measurements_name_the_field(doc, field):
 
 def test_measurement_that_does_not_fit_the_model_names_the_field():
     meas = measurement_from_dict({"cases": [{"positions": [[0, 0, 0]] * 4}]})
-    with pytest.raises(DataError, match=r"cases.0.positions: 4 entries, expected .* \(9\)"):
+    with pytest.raises(DataError, match=r"cases\[0\].positions: 4 entries, expected .* \(9\)"):
         Problem(_scene(), meas, parse_fit("structural.k"))
 
 

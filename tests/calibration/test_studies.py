@@ -98,7 +98,7 @@ def test_calibrate_cli_bad_measurement_exits_2_naming_the_field(tmp_path, capsys
     assert main(["calibrate", str(bad), "--scene", str(E2 / "e2.toml"), "--fit",
                  "structural.k"]) == 2
     err = capsys.readouterr().err
-    assert "m.json" in err and "cases.0.loads.0.force" in err
+    assert "m.json" in err and "cases[0].loads[0].force" in err
 
 
 def test_library_imports_without_dask():

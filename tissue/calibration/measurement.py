@@ -14,7 +14,7 @@ regenerate with ``python -m tissue.calibration.measurement``):
 
 Units: lengths in the data's units (mm for the sample), forces in model units,
 times in seconds. Every number must be finite. Validation errors name the file,
-the field path (``cases.0.positions.4``) and the value (CLI exit 2, REST 422).
+the field path (``cases[0].positions[4]``, as the scene schema writes it) and the value (CLI exit 2, REST 422).
 """
 
 from __future__ import annotations
@@ -118,12 +118,12 @@ class Measurement(_Strict):
 
     def check_particles(self, n: int) -> None:
         """Raise ValueError naming the field when a case does not fit N = ``n`` particles."""
-        rows = [(f"cases.{i}.positions", c.positions) for i, c in enumerate(self.cases)]
-        rows += [(f"series.{i}.positions.{k}", row) for i, s in enumerate(self.series)
+        rows = [(f"cases[{i}].positions", c.positions) for i, c in enumerate(self.cases)]
+        rows += [(f"series[{i}].positions[{k}]", row) for i, s in enumerate(self.series)
                  for k, row in enumerate(s.positions)]
-        loads = [(f"cases.{i}.loads.{j}", ld) for i, c in enumerate(self.cases)
+        loads = [(f"cases[{i}].loads[{j}]", ld) for i, c in enumerate(self.cases)
                  for j, ld in enumerate(c.loads)]
-        loads += [(f"series.{i}.{kind}.{j}", ld) for i, s in enumerate(self.series)
+        loads += [(f"series[{i}].{kind}[{j}]", ld) for i, s in enumerate(self.series)
                   for kind in ("loads", "initial_loads") for j, ld in enumerate(getattr(s, kind))]
         for where, row in rows:
             if len(row) != n:
