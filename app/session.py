@@ -75,6 +75,9 @@ class SimulationSession:
         if self._thread is not None:
             self._thread.join(timeout)
             self._thread = None
+        close = getattr(self._sim, "close", None)
+        if close is not None:
+            close()
 
     @property
     def running(self) -> bool:
@@ -96,14 +99,20 @@ class SimulationSession:
 
     def call(self, fn: Callable[[Any], Any], timeout: float = 30.0) -> Any:
         """Run ``fn(sim)`` in the simulation thread and return its result (or raise its error)."""
+        return self.submit(fn).result(timeout=timeout)
+
+    def submit(self, fn: Callable[[Any], Any]) -> Future:
+        """Queue ``fn(sim)`` for the simulation thread; the future gets its result. An async
+        caller awaits it (``asyncio.wrap_future``) without holding a worker thread."""
+        fut: Future = Future()
         if not self.running:
             # Not started (tests, batch): run inline, there is no other thread.
-            return fn(self._sim)
-        fut: Future = Future()
+            self._run_command(fn, fut)
+            return fut
         with self._lock:
             self._queue.append((fn, fut))
         self._wake.set()
-        return fut.result(timeout=timeout)
+        return fut
 
     def add_listener(self, fn: Listener) -> None:
         with self._lock:
@@ -117,8 +126,11 @@ class SimulationSession:
     def replace_simulation(self, sim: Any) -> None:
         """Swap in a new (already built) simulation; runs in the simulation thread."""
 
-        def swap(_old: Any) -> None:
+        def swap(old: Any) -> None:
             self._sim = sim
+            close = getattr(old, "close", None)
+            if close is not None:
+                close()  # a scene switch cancels the old scene's background work (issue 11)
             for fn in list(self._scene_listeners):
                 fn(sim)
             self._publish(sim.frame_info(), 0.0)

@@ -27,6 +27,17 @@ FIXED_NAMES: tuple[str, ...] = ("corners", "border", "none")
 MAX_DISPLAY_RESOLUTION = 256
 MAX_PHYSICS_LATTICE = 256
 MAX_SUBSTEPS = 1000
+#: constant loads of a scene (each a particle and a force)
+MAX_LOADS = 1024
+# Data files (issue 11): checked before reading / decoding, so a file cannot take unbounded
+# memory or time. A data lattice is limited like the physics lattice.
+MAX_DATA_LATTICE = MAX_PHYSICS_LATTICE
+#: points of a whole frame sequence (frames x m x n): 2 M points = 48 MB as float64
+MAX_DATA_POINTS = 2_000_000
+#: bytes of one data or base-surface file
+MAX_DATA_FILE_BYTES = 64 * 1024 * 1024
+#: pixels of a height image (decoded to float64: 32 MB at the limit)
+MAX_IMAGE_PIXELS = 2048 * 2048
 
 __all__ = [
     "ACCURACY_NAMES",
@@ -35,7 +46,12 @@ __all__ = [
     "FIXED_NAMES",
     "INTEGRATOR_NAMES",
     "LAW_NAMES",
+    "MAX_DATA_FILE_BYTES",
+    "MAX_DATA_LATTICE",
+    "MAX_DATA_POINTS",
     "MAX_DISPLAY_RESOLUTION",
+    "MAX_IMAGE_PIXELS",
+    "MAX_LOADS",
     "MAX_PHYSICS_LATTICE",
     "MAX_SUBSTEPS",
 ]

@@ -31,6 +31,7 @@ from tissue.names import (
     INTEGRATOR_NAMES,
     LAW_NAMES,
     MAX_DISPLAY_RESOLUTION,
+    MAX_LOADS,
     MAX_PHYSICS_LATTICE,
     MAX_SUBSTEPS,
 )
@@ -131,7 +132,9 @@ class PhysicsSpec(_Strict):
         Annotated[int, Field(ge=2, le=MAX_PHYSICS_LATTICE)],
     ] | Literal["data"] = (16, 16)
     mass: Positive = Field(0.01, description="mass per particle")
-    fixed: Literal[FIXED_NAMES] | list[Annotated[int, Field(ge=0)]] = "corners"  # type: ignore[valid-type]
+    fixed: Literal[FIXED_NAMES] | Annotated[  # type: ignore[valid-type]
+        list[Annotated[int, Field(ge=0, lt=MAX_PHYSICS_LATTICE**2)]],
+        Field(max_length=MAX_PHYSICS_LATTICE**2)] = "corners"
     global_damping: NonNeg = Field(5.0, description="mass-proportional damping rate, 1/s")
     integrator: Literal[INTEGRATOR_NAMES] = "symplectic"  # type: ignore[valid-type]
     dt: Annotated[float, Field(gt=0.0, le=1.0, allow_inf_nan=False)] = 1.0 / 960.0
@@ -196,7 +199,7 @@ class Scene(_Strict):
     data: DataSpec = DataSpec()
     geometry: GeometrySpec = GeometrySpec()
     physics: PhysicsSpec = PhysicsSpec()
-    loads: list[LoadSpec] = []
+    loads: Annotated[list[LoadSpec], Field(max_length=MAX_LOADS)] = []
     interaction: InteractionSpec = InteractionSpec()
     playback: PlaybackSpec = PlaybackSpec()
     path: str | None = Field(None, exclude=True)

@@ -20,6 +20,9 @@ A frame with nothing to simulate (no loads, no drag, particles at rest within
 non-finite or runaway state restores the last good state and reports a
 message; no non-finite vertex ever leaves this module.
 
+Size: ~615 lines, the one pipeline object (its file loading lives in
+:mod:`tissue.data.scene_files`, its step-choice thread in :mod:`tissue.pilot`).
+
 Arrays: positions (N, 3) float64, N = P * Q, row-major ``i * Q + j``;
 vertices (R * R, 3) float64. Units: data units (mm for the sample), seconds.
 """
@@ -28,54 +31,32 @@ from __future__ import annotations
 
 import copy
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
+from tissue.budget import WATCHDOG_MS, check_frame_work
+from tissue.data.scene_files import load_base_surface, load_scene_frames
 from tissue.errors import DataError, ParameterError, SceneError, TissueError
-from tissue.geometry.base_surface import BaseSurface, generated_prior
 from tissue.geometry.operators import surface_operator
 from tissue.geometry.surface import DisplaySurface
-from tissue.names import MAX_SUBSTEPS
+from tissue.names import MAX_LOADS, MAX_SUBSTEPS
 from tissue.physics import forces as F
 from tissue.physics.integrators import make_integrator
 from tissue.physics.model import Model, build_model
 from tissue.physics.params import physics_model_params
 from tissue.physics.stability import SimulationDiverged
 from tissue.physics.state import Control, DragForce
+from tissue.pilot import PilotRunner
 from tissue.records import DragInfo, FrameInfo, StepSetting
 from tissue.scene import Scene, scene_from_dict
 
 # A state whose deviation from rest exceeds this many lattice diagonals has blown up.
 RUNAWAY_FACTOR = 50.0
-
-
-def load_scene_frames(scene: Scene) -> np.ndarray:
-    """The scene's frame sequence, (F, m, n, 3) float64."""
-    from tissue.data.loaders import load_frames
-    from tissue.data.sample import sample_sequence
-
-    if scene.data.source == "sample":
-        m, n = scene.data.lattice
-        return sample_sequence(scene.data.frames, m, n)
-    path = scene.resolve(scene.data.source)
-    return load_frames(path)
-
-
-def load_base_surface(scene: Scene) -> BaseSurface | None:
-    """The scene's base surface (SPEC 1.5), or None when it has none."""
-    spec = scene.geometry.base_surface
-    src = spec.source
-    if src == "generated":
-        return generated_prior()
-    if src in ("", "none"):
-        return None
-    path = scene.resolve(src)
-    if path.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"):
-        return BaseSurface.from_height_image(path, scale=spec.scale)
-    return BaseSurface.from_points_file(path)
+#: What an integrator step may raise on a hopeless state, handled like a divergence: the
+#: implicit solver's SuperLU ``RuntimeError`` (singular factor), a CG breakdown, overflow.
+STEP_FAILURES = (SimulationDiverged, RuntimeError, ArithmeticError, np.linalg.LinAlgError)
 
 
 def _deep_merge(base: dict, patch: dict) -> dict:
@@ -100,6 +81,9 @@ class Simulation:
         shape = (m, n) if scene.physics.lattice == "data" else scene.physics.lattice
         self.shape = (int(shape[0]), int(shape[1]))
         self._check_scene_indices()
+        self._check_work(scene, "scene")
+        self._pilot = PilotRunner()
+        self.watchdog_cuts = 0  # frames / step calls the watchdog cut between substeps
         self._phys_op = (
             None if self.shape == self.data_shape
             else surface_operator(m, n, self.shape[0], self.shape[1], scene.geometry.method)
@@ -129,6 +113,17 @@ class Simulation:
                 raise SceneError(f"{self.scene.name}: loads particle {load.particle} out of range "
                                  f"0..{n - 1} for the {self.shape[0]} x {self.shape[1]} lattice")
 
+    def _check_work(self, scene: Scene, what: str) -> None:
+        """Refuse (SceneError) a manual step setting over the per-frame work budget."""
+        ph = scene.physics
+        if ph.accuracy == "manual" and ph.tolerance is None:
+            check_frame_work(self.shape[0] * self.shape[1], ph.substeps, ph.integrator,
+                             f"{what}: physics.substeps")
+
+    def close(self) -> None:
+        """Stop background work (the step-choice pilot); the simulation stays readable."""
+        self._pilot.cancel()
+
     def _build_display(self) -> None:
         g = self.scene.geometry
         self.display = DisplaySurface(self.shape[0], self.shape[1], g.resolution, self._base,
@@ -141,7 +136,7 @@ class Simulation:
         old = getattr(self, "state", None)
         self.model: Model = build_model(rest_lattice, physics_model_params(self.scene.physics))
         self.step_choice = None
-        self._choice_pending = None
+        self._pilot.cancel()
         self.step_setting = StepSetting(ph.integrator, ph.dt, ph.substeps, "manual",
                                         "physics.accuracy = manual: dt and substeps as set")
         if ph.accuracy != "manual" or ph.tolerance is not None:
@@ -160,12 +155,11 @@ class Simulation:
         """Issue 5: pick integrator / dt / substeps for the scene's accuracy.
 
         The pilot runs that measure the error take 0.3-5 s, so they run on a
-        worker thread on their own copy of the model; until the answer comes, a
+        worker thread on their own copy of the model (:class:`tissue.pilot.PilotRunner`:
+        one at a time, a new one cancels the old); until the answer comes, a
         provisional setting that is stable by the stability estimate is used
-        (symplectic Euler at half the damped critical step). The answer is
-        applied between frames (:meth:`_apply_step_choice`)."""
-        from concurrent.futures import Future
-
+        (symplectic Euler at half the damped critical step), itself checked against
+        the work budget. The answer is applied between frames (:meth:`_apply_step_choice`)."""
         from tissue.physics.autostep import damped_critical_dt
 
         ph = self.scene.physics
@@ -176,31 +170,19 @@ class Simulation:
         self.step_setting = StepSetting(
             "symplectic", min(frame_dt / sub, 1.0), sub, "provisional",
             "symplectic Euler at half the damped critical step while the choice measures")
+        check_frame_work(self.model.n, sub, "symplectic",
+                         f"physics.accuracy = {ph.accuracy}: the provisional step")
         accuracy = ph.tolerance if ph.tolerance is not None else ph.accuracy
         it = self.scene.interaction
-        rest = self.model.lattice(self.model.rest).copy()
-        params = physics_model_params(self.scene.physics)
-        future: Future = Future()
-
-        def work() -> None:
-            from tissue.physics.autostep import choose_step
-
-            try:
-                future.set_result(choose_step(
-                    build_model(rest, params), accuracy, frame_dt,
-                    interaction=(it.drag_stiffness, it.drag_damping, it.max_force)))
-            except BaseException as exc:  # noqa: BLE001 - reported by _apply_step_choice
-                future.set_exception(exc)
-
-        self._choice_pending = future
-        threading.Thread(target=work, name="step-choice", daemon=True).start()
+        self._pilot.start(self.model.lattice(self.model.rest).copy(),
+                          physics_model_params(self.scene.physics), accuracy, frame_dt,
+                          (it.drag_stiffness, it.drag_damping, it.max_force))
 
     def _apply_step_choice(self) -> None:
         """Apply a finished automatic step choice (simulation thread, between frames)."""
-        future = self._choice_pending
-        if future is None or not future.done():
+        future = self._pilot.take()
+        if future is None:
             return
-        self._choice_pending = None
         try:
             choice = future.result()
         except Exception as exc:  # noqa: BLE001 - the safe provisional setting stays
@@ -215,8 +197,8 @@ class Simulation:
 
     def wait_for_step_choice(self, timeout: float = 60.0) -> None:
         """Block until a pending automatic step choice is applied (batch runs, tests)."""
-        if self._choice_pending is not None:
-            self._choice_pending.result(timeout)
+        if self._pilot.pending:
+            self._pilot.wait(timeout)
             self._apply_step_choice()
 
     def _rest_lattice(self, data: np.ndarray) -> np.ndarray:
@@ -253,6 +235,9 @@ class Simulation:
         if not np.isfinite(f).all():
             raise ParameterError(f"force {list(force)}: expected finite numbers")
         if np.any(f != 0.0):
+            if particle not in self._loads and len(self._loads) >= MAX_LOADS:
+                raise ParameterError(f"particle {particle}: already {MAX_LOADS} loads (the "
+                                     "limit); clear some first")
             self._loads[int(particle)] = f
         else:
             self._loads.pop(int(particle), None)
@@ -347,21 +332,33 @@ class Simulation:
             return False
         return True
 
-    def _substeps(self, count: int) -> bool:
-        """``count`` integrator steps; False (last good state restored) when one diverged."""
+    def _substeps(self, count: int) -> int:
+        """Up to ``count`` integrator steps; returns the number done, -1 when one diverged
+        (the last good state is restored). The watchdog: once ``WATCHDOG_MS`` have passed,
+        the remaining steps are skipped (checked between steps; ``watchdog_cuts`` counts it)."""
         dt = self.step_setting.dt
         control = self._control()
         state, scratch = self.state, self._scratch
+        deadline = time.perf_counter() + WATCHDOG_MS * 1e-3
+        done = 0
         try:
-            for _ in range(count):
-                self.integrator.step(state, scratch, control, dt)
-                state, scratch = scratch, state
-        except SimulationDiverged as exc:
+            with np.errstate(all="ignore"):  # a non-finite result is caught by _check_good
+                while done < count:
+                    self.integrator.step(state, scratch, control, dt)
+                    state, scratch = scratch, state
+                    done += 1
+                    if done < count and time.perf_counter() > deadline:
+                        self.watchdog_cuts += 1
+                        self.message = (f"the frame ran over {WATCHDOG_MS:.0f} ms: {done} of "
+                                        f"{count} steps done (lower substeps or the lattice)")
+                        break
+        except STEP_FAILURES as exc:
             # The integrator raised mid-loop: ``self.state`` may be the half-written buffer.
-            self.restore_last_good(f"{exc} (restored the last good state)")
-            return False
+            self.restore_last_good(f"the step failed ({type(exc).__name__}: {exc}): restored "
+                                   "the last good state; lower dt, loads or stiffness")
+            return -1
         self.state, self._scratch = state, scratch
-        return True
+        return done
 
     def _check_good(self) -> bool:
         x = self.state.x
@@ -404,7 +401,7 @@ class Simulation:
             self._move_rest(self.time + wall_dt * self.speed)
         self._active = self._needs_physics()
         if self._active:
-            if self._substeps(self.step_setting.substeps):
+            if self._substeps(self.step_setting.substeps) >= 0:
                 self._check_good()
         else:
             self._remember_good()
@@ -414,16 +411,20 @@ class Simulation:
         """Run ``steps`` physics steps now, without advancing playback (e.g. while paused)."""
         if steps < 0:
             raise ParameterError(f"steps {steps}: expected >= 0")
-        done = 0
+        done, stopped = 0, False
         chunk = max(1, self.step_setting.substeps)
         while done < steps:
             n = min(chunk, steps - done)
-            if not self._substeps(n):
+            k = self._substeps(n)
+            stopped = k < n
+            if k < 0 or not self._check_good():
+                stopped = True
                 break
-            done += n
-            if not self._check_good():
+            done += k
+            if stopped:  # the watchdog cut it
                 break
-        return {"steps": done, "time": self.state.t, "residual": self.residual()}
+        return {"steps": done, "time": self.state.t, "residual": self.residual(),
+                "stopped": stopped}
 
     def reset(self) -> None:
         """Back to the scene's start: frame, particles at rest, loads as in the scene, no drag."""
@@ -439,10 +440,23 @@ class Simulation:
     # ------------------------------------------------------------------ reading
     def residual(self) -> float:
         """Equilibrium residual max |F| over the free particles (force units), with the
-        integrator's backend (the compiled force sum in the interactive loop)."""
+        integrator's backend (the compiled force sum in the interactive loop).
+
+        Never NaN / inf: a state whose forces are not finite (e.g. an exponential law
+        overflowing) is replaced by the last good one, then by the rest state, with a message."""
         control = self._control()
-        forces = self.integrator.forces(self.state, control)
-        return float(F.residual(self.model, self.state, control, forces=forces))
+        for fallback in ("last good", "rest", None):
+            with np.errstate(all="ignore"):
+                forces = self.integrator.forces(self.state, control)
+                r = float(F.residual(self.model, self.state, control, forces=forces))
+            if np.isfinite(r) or fallback is None:
+                break
+            if fallback == "rest":
+                self._good = self.model.initial_state()
+                self._good.x -= self.model.rest
+            self.restore_last_good(f"the forces were not finite (residual {r}): restored the "
+                                   f"{fallback} state; lower the loads or the stiffness law")
+        return r if np.isfinite(r) else 0.0
 
     def vertices(self) -> np.ndarray:
         """Display vertices (R*R, 3) float64 of the current particle positions."""
@@ -452,6 +466,13 @@ class Simulation:
         return v
 
     def frame_info(self, frame_ms: float = 0.0) -> FrameInfo:
+        # the residual first: a state with non-finite forces is restored by it (no NaN out)
+        residual = self.residual() if self._active or self._loads else 0.0
+        with np.errstate(all="ignore"):
+            ke = float(F.kinetic_energy(self.model, self.state))
+        if not np.isfinite(ke):
+            self.restore_last_good("the kinetic energy overflowed: restored the last good state")
+            ke = float(F.kinetic_energy(self.model, self.state))
         drags = {}
         for key, d in self._drags.items():
             p = np.average(self.state.x[d.indices], axis=0, weights=d.weights)
@@ -463,8 +484,7 @@ class Simulation:
         return FrameInfo(
             seq=0, time=self.time, frame=self.frame, vertices=self.vertices(),
             positions=self.state.x.copy(), rest_positions=self.model.rest.copy(),
-            residual=self.residual() if self._active or self._loads else 0.0,
-            kinetic_energy=float(F.kinetic_energy(self.model, self.state)),
+            residual=residual, kinetic_energy=ke if np.isfinite(ke) else 0.0,
             physics_active=self._active, frame_ms=frame_ms, topology=self.topology,
             params_version=self.params_version, message=self.message, drags=drags)
 
@@ -509,32 +529,53 @@ class Simulation:
         old = self.scene
         if new.physics.lattice != old.physics.lattice:
             raise SceneError("params: physics.lattice cannot change while running; load a scene")
+        if frame is not None and not 0 <= frame < len(self.frames):
+            raise SceneError(f"params: playback.frame = {frame}: expected 0..{len(self.frames) - 1}")
+        if new != old:
+            self._check_work(new, "params")  # refused before anything is applied
+            snapshot = dict(self.__dict__)
+            self.scene = new
+            self._stage = "params"
+            try:
+                self._apply_changes(old, new)
+            except Exception as exc:  # noqa: BLE001 - any failure rolls the whole change back
+                self._roll_back(snapshot, old)
+                if isinstance(exc, TissueError):
+                    raise
+                raise SceneError(f"{self._stage}: {type(exc).__name__}: {exc} (nothing "
+                                 "changed)") from None
+            self.params_version += 1
         if frame is not None:
-            self.set_playback(frame=int(frame))  # validates the index against the frames
-        if new == old:
-            return self.params()
-        self.scene = new
-        try:
-            self._apply_changes(old, new)
-        except TissueError:
-            self.scene = old
-            self._apply_changes(new, old)
-            raise
-        self.params_version += 1
+            self.set_playback(frame=int(frame))
         return self.params()
 
+    def _roll_back(self, snapshot: dict, old: Scene) -> None:
+        """Put back every attribute as it was before a failed :meth:`update_params`."""
+        self.__dict__.clear()
+        self.__dict__.update(snapshot)
+        bs = old.geometry.base_surface
+        self.display.base_enabled = bool(bs.enabled and self._base is not None)
+        it = old.interaction
+        for d in self._drags.values():
+            d.stiffness, d.damping, d.max_force = it.drag_stiffness, it.drag_damping, it.max_force
+        if self.step_setting.source == "provisional":  # its pilot was cancelled: start again
+            self._start_step_choice()
+
     def _apply_changes(self, old: Scene, new: Scene) -> None:
+        self._stage = "params: geometry.resolution"
         if new.geometry.resolution != old.geometry.resolution or (
                 new.geometry.method != old.geometry.method):
             self._build_display()
         if new.geometry.base_surface != old.geometry.base_surface:
             bs = new.geometry.base_surface
+            self._stage = f"params: geometry.base_surface.source = {bs.source!r}"
             if (bs.source, bs.scale) != (old.geometry.base_surface.source,
                                          old.geometry.base_surface.scale):
                 self._base = load_base_surface(new)
                 self._build_display()
             self.display.base_enabled = bool(bs.enabled and self._base is not None)
         if new.physics != old.physics:
+            self._stage = "params: physics"
             self._build_physics(self.model.lattice(self.model.rest).copy(), keep_state=True)
             self._remember_good()
         if new.interaction != old.interaction:

@@ -8,6 +8,7 @@ state-changing calls need the token when the server has one.
 
 from __future__ import annotations
 
+import asyncio
 import hmac
 import ipaddress
 import tempfile
@@ -24,6 +25,7 @@ import tissue
 from tissue.errors import TissueError
 from tissue.scene import Scene, builtin_scene_names, resolve_scene
 from tissue_app.api import schemas as s
+from tissue_app.api.limits import BodySizeLimit, StepQueue
 from tissue_app.context import AppContext
 
 #: ``POST /api/step`` runs in slices of at most this much simulation-thread time, so frames,
@@ -147,7 +149,7 @@ def _step_slice(remaining: int):
             n = min(chunk, remaining - done)
             out = sim.step(n)
             done += out["steps"]
-            if out["steps"] < n:
+            if out["stopped"]:  # diverged (state restored) or cut by the watchdog
                 return done, True, out
             if done >= remaining or time.perf_counter() >= t_end:
                 return done, False, out
@@ -164,9 +166,11 @@ def build_router() -> APIRouter:
         # async: it only reads published numbers, so it answers on the event loop even when
         # every worker thread waits on the simulation (e.g. many long POST /api/step).
         st = ctx.session.stats()
-        return s.Health(status="ok", scene=ctx.session.simulation.scene.name,
+        sim = ctx.session.simulation
+        return s.Health(status="ok", scene=sim.scene.name,
                         frame_ms_median=st["frame_ms_median"], fps=st["fps"],
-                        version=tissue.__version__)
+                        version=tissue.__version__,
+                        watchdog_cuts=getattr(sim, "watchdog_cuts", 0))
 
     @r.get("/scenes", response_model=list[s.SceneInfo])
     def scenes():
@@ -234,17 +238,28 @@ def build_router() -> APIRouter:
         return {"forces": ctx.session.call(apply)}
 
     @r.post("/step", response_model=s.StepResult, dependencies=write,
-            responses={422: {"model": s.ErrorBody}})
-    def step(body: s.StepRequest, ctx: Ctx):
+            responses={422: {"model": s.ErrorBody}, 429: {"model": s.ErrorBody}})
+    async def step(body: s.StepRequest, request: Request, ctx: Ctx):
         """Run ``steps`` physics steps now, in slices of ``STEP_SLICE_S`` simulation-thread
         time (frames and other requests run between slices). Stops early when a step
-        diverges (the last good state is restored) or after ``STEP_BUDGET_S`` seconds;
-        ``steps`` in the answer is the number done."""
-        t0 = time.perf_counter()
-        done, diverged, out = 0, False, None
-        while done < body.steps and not diverged and time.perf_counter() - t0 < STEP_BUDGET_S:
-            n, diverged, out = ctx.session.call(_step_slice(body.steps - done))
-            done += n
+        diverges (the last good state is restored), when the watchdog cuts a slice, or
+        after ``STEP_BUDGET_S`` seconds; ``steps`` in the answer is the number done.
+        At most ``MAX_PENDING_STEPS`` calls run at once: more get 429 (try again later).
+        async: it awaits the simulation thread without holding a worker thread."""
+        queue: StepQueue = request.app.state.step_queue
+        if not queue.try_enter():
+            raise HTTPException(status_code=429, headers={"Retry-After": "1"}, detail=(
+                f"{queue.limit} step calls are already running; try again when one is done"))
+        try:
+            t0 = time.perf_counter()
+            done, stopped, out = 0, False, None
+            while done < body.steps and not stopped and \
+                    time.perf_counter() - t0 < STEP_BUDGET_S:
+                n, stopped, out = await asyncio.wait_for(asyncio.wrap_future(
+                    ctx.session.submit(_step_slice(body.steps - done))), 30.0)
+                done += n
+        finally:
+            queue.leave()
         return s.StepResult(steps=done, time=out["time"], residual=out["residual"],
                             wall_seconds=time.perf_counter() - t0)
 
@@ -326,6 +341,7 @@ def create_api(ctx: AppContext) -> FastAPI:
         "need the server's token when it has one (`Authorization: Bearer <token>`).",
     )
     api.state.ctx = ctx
+    api.state.step_queue = StepQueue()
     origins = [ctx.settings.viewer_origin] if ctx.settings.viewer_origin else []
     api.add_middleware(CORSMiddleware, allow_origins=origins, allow_methods=["GET", "POST",
                        "PATCH", "DELETE"], allow_headers=["Authorization", "Content-Type",
@@ -353,4 +369,6 @@ def create_api(ctx: AppContext) -> FastAPI:
                                                       "in time; try again"})
 
     api.include_router(build_router())
+    # last added = outermost: the body limit runs before anything reads the body
+    api.add_middleware(BodySizeLimit)
     return api

@@ -27,6 +27,8 @@ class Health(BaseModel):
     frame_ms_median: float
     fps: float
     version: str
+    watchdog_cuts: int = Field(0, description="frames and step calls the simulation "
+                               "thread's watchdog cut between substeps (over their time budget)")
 
 
 class SceneInfo(BaseModel):

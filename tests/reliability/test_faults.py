@@ -147,7 +147,7 @@ def test_an_exception_in_one_step_is_logged_restored_and_the_loop_keeps_running(
     def flaky(*args, **kwargs):
         calls["n"] += 1
         if calls["n"] == 40:
-            raise RuntimeError("injected integrator failure")
+            raise IndexError("injected integrator failure")  # a bug (RuntimeError = solver failure, handled like divergence)
         return real(*args, **kwargs)
 
     monkeypatch.setattr(sim.integrator, "step", flaky)

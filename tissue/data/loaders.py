@@ -30,6 +30,12 @@ File formats (:func:`load_frames` picks by suffix):
     frames, each frame a list of m rows, each row a list of n points
     ``[x, y, z]``; a single frame (a list of rows of points) is accepted too.
 
+Limits (``tissue.names``, issue 11), checked before the content is parsed so
+peak memory stays bounded: at most ``MAX_DATA_FILE_BYTES`` bytes per file, a
+lattice of at most ``MAX_DATA_LATTICE`` points a side and ``MAX_DATA_POINTS``
+points in the whole sequence (an NPY's shape is read from its header; CSV
+indices are checked row by row).
+
 Every problem raises :class:`tissue.errors.DataError` whose message names the
 file, the line / frame / point, the offending value and what was expected.
 """
@@ -44,6 +50,7 @@ from pathlib import Path
 import numpy as np
 
 from tissue.errors import DataError
+from tissue.names import MAX_DATA_FILE_BYTES, MAX_DATA_LATTICE, MAX_DATA_POINTS
 
 __all__ = ["load_frames", "validate_frames", "CSV_COLUMNS"]
 
@@ -77,10 +84,7 @@ def validate_frames(arr, source: str = "<array>") -> np.ndarray:
             f"or (m, n, 3) with 3 coordinates x, y, z last"
         )
     f, m, n, _ = a.shape
-    if f < 1:
-        raise DataError(f"{source}: 0 frames: expected at least 1 frame")
-    if m < 2 or n < 2:
-        raise DataError(f"{source}: lattice of {m} x {n} points: expected at least 2 x 2")
+    check_sequence_shape(f, m, n, source)
     out = np.array(a, dtype=np.float64, order="C")
     bad = ~np.isfinite(out)
     if bad.any():
@@ -90,6 +94,28 @@ def validate_frames(arr, source: str = "<array>") -> np.ndarray:
             f"expected a finite number"
         )
     return out
+
+
+def check_sequence_shape(f: int, m: int, n: int, source: str) -> None:
+    """Raise DataError unless F >= 1 frames of an m x n lattice are within the limits."""
+    if f < 1:
+        raise DataError(f"{source}: 0 frames: expected at least 1 frame")
+    if m < 2 or n < 2:
+        raise DataError(f"{source}: lattice of {m} x {n} points: expected at least 2 x 2")
+    if m > MAX_DATA_LATTICE or n > MAX_DATA_LATTICE:
+        raise DataError(f"{source}: lattice of {m} x {n} points: expected at most "
+                        f"{MAX_DATA_LATTICE} x {MAX_DATA_LATTICE}")
+    if f * m * n > MAX_DATA_POINTS:
+        raise DataError(f"{source}: {f} frames of {m} x {n} = {f * m * n} points: expected at "
+                        f"most {MAX_DATA_POINTS} points in the sequence")
+
+
+def check_file_size(path: Path, what: str = "data file") -> None:
+    """Raise DataError when ``path`` is larger than ``MAX_DATA_FILE_BYTES``."""
+    size = path.stat().st_size
+    if size > MAX_DATA_FILE_BYTES:
+        raise DataError(f"{path}: {what} of {size} bytes: expected at most "
+                        f"{MAX_DATA_FILE_BYTES} bytes")
 
 
 def load_frames(path) -> np.ndarray:
@@ -105,19 +131,42 @@ def load_frames(path) -> np.ndarray:
     if not path.is_file():
         raise DataError(f"{path}: not a regular file")
     suffix = path.suffix.lower()
-    if suffix == ".csv":
-        return _load_csv(path)
-    if suffix == ".npy":
-        return _load_npy(path)
-    if suffix == ".json":
-        return _load_json(path)
+    loader = {".csv": _load_csv, ".npy": _load_npy, ".json": _load_json}.get(suffix)
+    if loader is not None:
+        check_file_size(path)
+        try:
+            return loader(path)
+        except MemoryError:
+            raise DataError(f"{path}: too large to load in memory") from None
+        except (csv.Error, RecursionError, OverflowError) as exc:
+            raise DataError(f"{path}: not a readable {suffix[1:].upper()} file ({exc})") from None
     raise DataError(f"{path}: unsupported file type {suffix or '(none)'!r}: expected .csv, .npy or .json")
 
 
 # ----------------------------------------------------------------------------- NPY
 
 
+def npy_header(path: Path) -> tuple[tuple[int, ...], np.dtype]:
+    """(shape, dtype) of an NPY file from its header, without reading the data."""
+    try:
+        with open(path, "rb") as fh:
+            version = np.lib.format.read_magic(fh)
+            read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                    else np.lib.format.read_array_header_2_0)
+            shape, _fortran, dtype = read(fh)
+    except (OSError, ValueError, EOFError, SyntaxError, TypeError) as exc:
+        raise DataError(f"{path}: not a readable NPY file ({exc})") from None
+    return tuple(int(d) for d in shape), dtype
+
+
 def _load_npy(path: Path) -> np.ndarray:
+    shape, dtype = npy_header(path)
+    if dtype.hasobject:
+        raise DataError(f"{path}: not a readable NPY file (it holds Python objects; pickles are "
+                        "refused): expected real numbers")
+    if len(shape) in (3, 4) and shape[-1] == 3:
+        f, m, n = (1, *shape[:2]) if len(shape) == 3 else shape[:3]
+        check_sequence_shape(f, m, n, str(path))
     try:
         arr = np.load(path, allow_pickle=False)
     except (OSError, ValueError, EOFError) as exc:
@@ -220,15 +269,15 @@ def _describe(val) -> str:
 
 def _load_csv(path: Path) -> np.ndarray:
     try:
-        text = path.read_text(encoding="utf-8-sig")
+        with open(path, encoding="utf-8-sig", newline="") as fh:
+            records = [
+                (no, row)
+                for no, row in enumerate(csv.reader(fh), start=1)
+                if row and any(c.strip() for c in row) and not row[0].lstrip().startswith("#")
+            ]
     except (OSError, UnicodeDecodeError) as exc:
         raise DataError(f"{path}: cannot read as UTF-8 text ({exc})") from None
     src = str(path)
-    records = [
-        (no, row)
-        for no, row in enumerate(csv.reader(text.splitlines()), start=1)
-        if row and any(c.strip() for c in row) and not row[0].lstrip().startswith("#")
-    ]
     if not records:
         raise DataError(f"{src}: empty file: expected a header {','.join(CSV_COLUMNS)} and rows")
     header_line, header = records[0]
@@ -271,6 +320,10 @@ def _load_csv(path: Path) -> np.ndarray:
                 val = int(fval)
             if val < 0:
                 raise DataError(f"{src}: line {no}, column {name}: {val} is negative: expected >= 0")
+            most = MAX_DATA_POINTS if name == "frame" else MAX_DATA_LATTICE
+            if val > most:
+                raise DataError(f"{src}: line {no}, column {name}: {val} is too large: expected "
+                                f"at most {most} (the data limits)")
             idx[r, k] = val
         for k, name in enumerate(("x", "y", "z")):
             raw = row[col[name]].strip()
@@ -305,8 +358,7 @@ def _load_csv(path: Path) -> np.ndarray:
         sizes.append(hi - lo + 1)
         bases.append(lo)
     f, m, n = sizes
-    if m < 2 or n < 2:
-        raise DataError(f"{src}: lattice of {m} x {n} points (from i and j): expected at least 2 x 2")
+    check_sequence_shape(f, m, n, f"{src} (from frame, i and j)")
     flat = (idx[:, 0] * m + idx[:, 1]) * n + idx[:, 2]
     seen = np.full(f * m * n, -1, dtype=np.int64)
     order = np.argsort(flat, kind="stable")

@@ -31,6 +31,7 @@ Sources:
 from __future__ import annotations
 
 import csv
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -38,7 +39,9 @@ from scipy import ndimage
 from scipy.interpolate import RectBivariateSpline
 from scipy.spatial import cKDTree
 
+from tissue.data.loaders import check_file_size, npy_header
 from tissue.errors import DataError, ParameterError
+from tissue.names import MAX_IMAGE_PIXELS
 
 __all__ = ["BaseSurface", "generated_prior"]
 
@@ -151,8 +154,22 @@ class BaseSurface:
             raise ParameterError(f"kind: got {kind!r}, expected 'auto', 'points' or 'grid'")
         if not path.is_file():
             raise DataError(f"{path}: base-surface file not found")
+        check_file_size(path, "base-surface file")
         suffix = path.suffix.lower()
+        try:
+            return cls._from_file(path, suffix, kind, resolution)
+        except MemoryError:
+            raise DataError(f"{path}: too large to load in memory") from None
+        except (csv.Error, OverflowError) as exc:
+            raise DataError(f"{path}: not a readable base-surface file ({exc})") from None
+
+    @classmethod
+    def _from_file(cls, path: Path, suffix: str, kind: str, resolution: int) -> BaseSurface:
         if suffix == ".npy":
+            shape, _dtype = npy_header(path)
+            if int(np.prod(shape)) > 3 * MAX_IMAGE_PIXELS:
+                raise DataError(f"{path}: NPY array of shape {shape}: expected at most "
+                                f"{MAX_IMAGE_PIXELS} grid values (or points)")
             try:
                 arr = np.load(path, allow_pickle=False)
             except (OSError, ValueError) as exc:
@@ -283,8 +300,16 @@ class BaseSurface:
             raise ParameterError(f"zero: got {zero!r}, expected 'mean', 'min' or 'none'")
         if not path.is_file():
             raise DataError(f"{path}: height image not found")
+        check_file_size(path, "height image")
         try:
-            with Image.open(path) as img:
+            with warnings.catch_warnings():  # PIL's own bomb warning: our limit is lower
+                warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+                img = Image.open(path)
+            with img:
+                w, h = img.size  # from the header: refuse before decoding
+                if w * h > MAX_IMAGE_PIXELS:
+                    raise DataError(f"{path}: image of {w} x {h} pixels: expected at most "
+                                    f"{MAX_IMAGE_PIXELS} pixels (e.g. 2048 x 2048)")
                 img.load()
                 if img.mode in ("I;16", "I;16B", "I;16L", "I"):
                     g = np.asarray(img, dtype=np.float64)
@@ -292,8 +317,9 @@ class BaseSurface:
                 else:
                     g = np.asarray(img.convert("L"), dtype=np.float64)
                     full = 255.0
-        except (OSError, UnidentifiedImageError) as exc:
-            raise DataError(f"{path}: not a readable image ({exc})") from None
+        except (OSError, UnidentifiedImageError, Image.DecompressionBombError, ValueError,
+                SyntaxError, MemoryError) as exc:  # PIL raises SyntaxError for some bad headers
+            raise DataError(f"{path}: not a readable image ({type(exc).__name__}: {exc})") from None
         if g.ndim != 2 or g.shape[0] < 2 or g.shape[1] < 2:
             raise DataError(f"{path}: image size {g.shape}, expected at least 2 x 2 pixels")
         h = scale * (g / full)

@@ -57,6 +57,7 @@ __all__ = [
     "PILOT_FRAMES",
     "STABILITY_SAFETY",
     "StepChoice",
+    "StepChoiceCancelled",
     "GuardDecision",
     "GuardedStepper",
     "choose_step",
@@ -226,12 +227,21 @@ def _normal_at(model, i):
     return n / nn if nn > 0 else np.array([0.0, 0.0, 1.0])
 
 
-def _run(model, integ, state, control, dt, substeps, frames):
-    """Positions at the end of every frame, (frames, N, 3) float64 (``substeps`` steps of dt each)."""
+class StepChoiceCancelled(Exception):
+    """The step choice was cancelled (a newer choice or a scene switch superseded it)."""
+
+
+def _run(model, integ, state, control, dt, substeps, frames, cancel=None):
+    """Positions at the end of every frame, (frames, N, 3) float64 (``substeps`` steps of dt each).
+
+    cancel: an object with ``is_set()`` (a ``threading.Event``), checked before every step;
+    when set, raises :class:`StepChoiceCancelled` (issue 11: a pilot never outlives its use)."""
     a, b = state.copy(), state.copy()
     out = np.empty((frames, model.n, 3))
     for f in range(frames):
         for _ in range(substeps):
+            if cancel is not None and cancel.is_set():
+                raise StepChoiceCancelled("step choice cancelled")
             integ.step(a, b, control, dt)
             a, b = b, a
         out[f] = a.x
@@ -239,25 +249,28 @@ def _run(model, integ, state, control, dt, substeps, frames):
 
 
 def pilot_error(model, integrator: str, substeps: int, frame_dt: float, control=None,
-                frames: int = PILOT_FRAMES, reference=None, backend: str = "auto"):  # fmt: skip
+                frames: int = PILOT_FRAMES, reference=None, backend: str = "auto",
+                cancel=None):  # fmt: skip
     """Relative trajectory error of ``(integrator, substeps)`` over ``frames`` frames, and the reference.
 
     Error = ``max_frames max_i |x_i - x_ref,i| / max_frames max_i |x_ref,i - x_i(0)|``
     (the worst position error over the frames shown, relative to the largest
     displacement). control: excitation (default: the probe drag). reference: an
     already computed reference trajectory (frames, N, 3) (else computed here).
+    cancel: see :func:`_run`.
     Returns ``(error, reference, seconds_per_step)``; error is inf when the run diverges.
     """
     control = _probe(model) if control is None else control
     start = model.initial_state()
     if reference is None:
-        reference = _reference(model, start, control, frame_dt, frames, 1e-6)[0]
+        reference = _reference(model, start, control, frame_dt, frames, 1e-6, cancel=cancel)[0]
     integ = make_integrator(integrator, model, backend=backend)
     steps = substeps * frames
     t0 = time.perf_counter()
     try:
         with np.errstate(all="ignore"):
-            traj = _run(model, integ, start, control, frame_dt / substeps, substeps, frames)
+            traj = _run(model, integ, start, control, frame_dt / substeps, substeps, frames,
+                        cancel)
     except SimulationDiverged:
         return float("inf"), reference, (time.perf_counter() - t0) / steps
     per_step = (time.perf_counter() - t0) / steps
@@ -273,18 +286,19 @@ def _rel_error(traj, ref, x0) -> float:
     return err / amp if amp > 0 else (0.0 if err == 0 else float("inf"))
 
 
-def _reference(model, start, control, frame_dt, frames, tol, n0=None, backend="auto", deadline=None):
+def _reference(model, start, control, frame_dt, frames, tol, n0=None, backend="auto", deadline=None,
+               cancel=None):
     """Velocity-Verlet trajectory refined (x2) until its Richardson error estimate is below tol/20."""
     deadline = time.perf_counter() + PILOT_TIME_BUDGET if deadline is None else deadline
     dtc, _, _ = damped_critical_dt(model)
     n = n0 or max(8, int(math.ceil(frame_dt / (0.25 * dtc))) if math.isfinite(dtc) else 8)
     integ = make_integrator("verlet", model, backend=backend)
-    prev = _run(model, integ, start, control, frame_dt / n, n, frames)
+    prev = _run(model, integ, start, control, frame_dt / n, n, frames, cancel)
     used = n * frames
     est = float("inf")
     for _ in range(6):
         n *= 2
-        cur = _run(model, integ, start, control, frame_dt / n, n, frames)
+        cur = _run(model, integ, start, control, frame_dt / n, n, frames, cancel)
         used += n * frames
         est = _rel_error(prev, cur, start.x) / 3.0  # error of cur ~ |prev - cur| / (2^2 - 1)
         prev = cur
@@ -294,7 +308,8 @@ def _reference(model, start, control, frame_dt, frames, tol, n0=None, backend="a
 
 
 def choose_step(model, accuracy="balanced", frame_dt: float = 1.0 / 60.0, manual=None,
-                control=None, backend: str = "auto", interaction=None) -> StepChoice:  # fmt: skip
+                control=None, backend: str = "auto", interaction=None,
+                cancel=None) -> StepChoice:  # fmt: skip
     """Pick integrator, dt and substeps for ``accuracy`` with ``dt * substeps = frame_dt``.
 
     model: Model; accuracy: ``"fast" | "balanced" | "accurate"``, a tolerance
@@ -302,7 +317,8 @@ def choose_step(model, accuracy="balanced", frame_dt: float = 1.0 / 60.0, manual
     substeps)`` passed through. frame_dt: model time per display frame (s).
     control: the pilot's excitation (default: a drag of the centre particle, see _probe,
     with ``interaction = (stiffness, damping, max_force)``, the scene's drag). Returns a
-    StepChoice. Never raises for a hard model: when no setting meets the
+    StepChoice. cancel: a ``threading.Event``; once set, the pilot stops within one
+    integrator step and raises :class:`StepChoiceCancelled`. Never raises for a hard model: when no setting meets the
     tolerance within MAX_SUBSTEPS it returns the most accurate one tried and
     says so in ``reason``.
     """
@@ -328,7 +344,7 @@ def choose_step(model, accuracy="balanced", frame_dt: float = 1.0 / 60.0, manual
     start = model.initial_state()
     deadline = time.perf_counter() + PILOT_TIME_BUDGET
     ref, ref_err, _ = _reference(model, start, control, frame_dt, PILOT_FRAMES, tol, backend=backend,
-                                 deadline=deadline)  # fmt: skip
+                                 deadline=deadline, cancel=cancel)  # fmt: skip
     candidates = []
     budget = [PILOT_STEP_BUDGET]
     for name, order in AUTO_INTEGRATORS.items():
@@ -355,7 +371,7 @@ def choose_step(model, accuracy="balanced", frame_dt: float = 1.0 / 60.0, manual
                 predicted = True
                 break
             err, _, per_step = pilot_error(model, name, n, frame_dt, control, reference=ref,
-                                           backend=backend)  # fmt: skip
+                                           backend=backend, cancel=cancel)  # fmt: skip
             budget[0] -= n * PILOT_FRAMES
             tried.append({"substeps": n, "error": err})
             best = (n, err, per_step)
