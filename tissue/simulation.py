@@ -411,20 +411,20 @@ class Simulation:
         """Run ``steps`` physics steps now, without advancing playback (e.g. while paused)."""
         if steps < 0:
             raise ParameterError(f"steps {steps}: expected >= 0")
-        done, stopped = 0, False
+        done, diverged, cut = 0, False, False
         chunk = max(1, self.step_setting.substeps)
         while done < steps:
             n = min(chunk, steps - done)
             k = self._substeps(n)
-            stopped = k < n
             if k < 0 or not self._check_good():
-                stopped = True
+                diverged = True
                 break
             done += k
-            if stopped:  # the watchdog cut it
+            if k < n:  # the watchdog cut it
+                cut = True
                 break
         return {"steps": done, "time": self.state.t, "residual": self.residual(),
-                "stopped": stopped}
+                "diverged": diverged, "cut": cut}
 
     def reset(self) -> None:
         """Back to the scene's start: frame, particles at rest, loads as in the scene, no drag."""

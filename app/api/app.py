@@ -20,6 +20,7 @@ from urllib.parse import urlsplit
 from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Query, Request
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse, Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 import tissue
 from tissue.errors import TissueError
@@ -149,8 +150,10 @@ def _step_slice(remaining: int):
             n = min(chunk, remaining - done)
             out = sim.step(n)
             done += out["steps"]
-            if out["stopped"]:  # diverged (state restored) or cut by the watchdog
+            if out["diverged"]:  # the last good state is restored: the request stops
                 return done, True, out
+            if out["cut"]:  # the watchdog cut this slice: the next slice goes on
+                return done, False, out
             if done >= remaining or time.perf_counter() >= t_end:
                 return done, False, out
 
@@ -158,7 +161,9 @@ def _step_slice(remaining: int):
 
 
 def build_router() -> APIRouter:
-    r = APIRouter(prefix="/api")
+    # every route may answer 400 (a body that is not JSON) and 413 (a body over the limit)
+    r = APIRouter(prefix="/api", responses={400: {"model": s.ErrorBody},
+                                            413: {"model": s.ErrorBody}})
     write = [Depends(require_token)]
 
     @r.get("/health", response_model=s.Health)
@@ -203,7 +208,7 @@ def build_router() -> APIRouter:
 
     @r.patch("/params", response_model=s.Params, dependencies=write,
              responses={422: {"model": s.ErrorBody}})
-    def patch_params(body: s.Params, ctx: Ctx):
+    def patch_params(body: s.ParamsPatch, ctx: Ctx):
         patch = body.model_dump(exclude_none=True)
 
         def apply(sim):
@@ -242,8 +247,7 @@ def build_router() -> APIRouter:
     async def step(body: s.StepRequest, request: Request, ctx: Ctx):
         """Run ``steps`` physics steps now, in slices of ``STEP_SLICE_S`` simulation-thread
         time (frames and other requests run between slices). Stops early when a step
-        diverges (the last good state is restored), when the watchdog cuts a slice, or
-        after ``STEP_BUDGET_S`` seconds; ``steps`` in the answer is the number done.
+        diverges (the last good state is restored) or after ``STEP_BUDGET_S`` seconds; ``steps`` in the answer is the number done.
         At most ``MAX_PENDING_STEPS`` calls run at once: more get 429 (try again later).
         async: it awaits the simulation thread without holding a worker thread."""
         queue: StepQueue = request.app.state.step_queue
@@ -362,6 +366,16 @@ def create_api(ctx: AppContext) -> FastAPI:
     @api.exception_handler(TissueError)
     async def _user_error(_request: Request, exc: TissueError):
         return JSONResponse(status_code=422, content={"detail": str(exc)})
+
+    @api.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException):
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:  # list every method of the path, not only the matched route
+            methods = sorted({m for rt in api.routes if getattr(rt, "path", None) ==
+                              request.url.path for m in (getattr(rt, "methods", None) or ())})
+            headers["Allow"] = ", ".join(methods)
+        return JSONResponse(status_code=exc.status_code, content={"detail": exc.detail},
+                            headers=headers)
 
     @api.exception_handler(TimeoutError)
     async def _timeout(_request: Request, exc: TimeoutError):

@@ -10,10 +10,12 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, Strict
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-BoundedForce = Annotated[float, Field(ge=-1e6, le=1e6, allow_inf_nan=False)]
+# Strict: a JSON ``false`` is not the number 0 (schemathesis' negative checks, issue 11)
+Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
+BoundedForce = Annotated[float, Strict(), Field(ge=-1e6, le=1e6, allow_inf_nan=False)]
+Index = Annotated[int, Field(ge=0, le=10_000_000)]
 MAX_STEPS_PER_REQUEST = 100_000
 
 
@@ -63,7 +65,7 @@ class State(BaseModel):
 
 
 class ForceRequest(_Strict):
-    particle: Annotated[int, Field(ge=0, le=10_000_000)]
+    particle: Index
     force: tuple[BoundedForce, BoundedForce, BoundedForce]
 
 
@@ -83,9 +85,9 @@ class StepResult(BaseModel):
 
 
 class PlaybackRequest(_Strict):
-    playing: bool | None = None
-    frame: Annotated[int, Field(ge=0, le=10_000_000)] | None = None
-    speed: Annotated[float, Field(ge=0.0, le=10.0, allow_inf_nan=False)] | None = None
+    playing: Annotated[bool, Strict()] | None = None
+    frame: Index | None = None
+    speed: Annotated[float, Strict(), Field(ge=0.0, le=10.0, allow_inf_nan=False)] | None = None
 
 
 class Playback(BaseModel):
@@ -107,6 +109,18 @@ class Params(BaseModel):
     interaction: dict[str, Any] | None = None
     playback: dict[str, Any] | None = None
     step: dict[str, Any] | None = Field(None, description="read-only: the step in use")
+
+
+class ParamsPatch(BaseModel):
+    """A partial parameter change: any of the ``geometry``, ``physics``, ``interaction`` and
+    ``playback`` tables, each partial (validated by the scene schema, so every bound is the
+    scene format's; see README). ``step`` is read-only and not accepted here."""
+
+    model_config = ConfigDict(extra="forbid")
+    geometry: dict[str, Any] | None = None
+    physics: dict[str, Any] | None = None
+    interaction: dict[str, Any] | None = None
+    playback: dict[str, Any] | None = None
 
 
 class ErrorBody(BaseModel):

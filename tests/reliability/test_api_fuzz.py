@@ -4,8 +4,8 @@ The app is the real one (``create_api``) on a started simulation session of the
 built-in heart scene, called in-process (ASGI) to stay fast; schemathesis reads
 ``/openapi.json`` from it and generates valid and invalid requests for every
 operation (positive and negative modes, its coverage and fuzzing phases).
-Checks: no 5xx (``not_a_server_error``), answers that match the documented
-schemas and content types, and no hang (every call must answer within the
+Checks: all of schemathesis' (issue 11: ``--checks all``), except where a bound depends on
+the running scene (``DYNAMIC_BOUNDS``: README, "REST API limits"), and no hang (every call must answer within the
 transport timeout). Screenshots are off (``screenshot_png=None``: the route's
 documented 503), so no browser is launched. ``POST /api/step`` runs with a
 0.5-second budget so a fuzzed ``steps`` cannot make the suite slow (the budget is
@@ -24,10 +24,7 @@ import pytest
 import schemathesis
 from hypothesis import HealthCheck, settings
 from schemathesis.checks import not_a_server_error
-from schemathesis.specs.openapi.checks import (
-    content_type_conformance,
-    response_schema_conformance,
-)
+from schemathesis.specs.openapi.checks import positive_data_acceptance
 
 import tissue_app.api.app as api_module
 from tissue.simulation import build_simulation
@@ -37,6 +34,8 @@ from tissue_app.session import SimulationSession
 
 FUZZ_EXAMPLES = int(os.environ.get("TISSUE_FUZZ_EXAMPLES", "15"))
 CALL_TIMEOUT_S = 20.0
+#: operations whose valid inputs depend on the running scene (see the test)
+DYNAMIC_BOUNDS = ("/api/scene", "/api/params", "/api/forces", "/api/playback")
 
 
 # The app is built at import (schemathesis reads its spec at collection); the simulation
@@ -70,10 +69,16 @@ def fuzz_app(tmp_path_factory):
 def test_api_fuzz_no_server_errors_no_hangs(case, fuzz_app):
     _app, session = fuzz_app
     response = case.call(timeout=CALL_TIMEOUT_S)  # a hang fails here (read timeout)
-    checks = [response_schema_conformance, content_type_conformance]
-    if not (case.operation.path == "/api/screenshot.png" and response.status_code == 503):
-        checks.append(not_a_server_error)  # the documented 503: no browser in this test
-    case.validate_response(response, checks=checks)
+    excluded = []
+    if case.operation.path == "/api/screenshot.png" and response.status_code == 503:
+        excluded.append(not_a_server_error)  # the documented 503: no browser in this test
+    if case.operation.path in DYNAMIC_BOUNDS:
+        # bounds that depend on the running scene are a documented 422 (README, "REST API
+        # limits"): a file name that is not there, a particle / frame index past the scene's
+        # counts, a parameter table key or value the scene schema refuses
+        excluded.append(positive_data_acceptance)
+    # issue 11: every check schemathesis has (``--checks all``), see README for exclusions
+    case.validate_response(response, excluded_checks=excluded)
     assert session.running, "the simulation thread died"
 
 
