@@ -15,9 +15,17 @@ from concurrent.futures import ThreadPoolExecutor
 import pytest
 
 from tests.reliability.bad_files import write_bad_files
-from tests.reliability.conftest import make_api, tissue, wait_for
+from tests.reliability.conftest import make_api as _make_api
+from tests.reliability.conftest import tissue, wait_for
 
 TOKEN = {"Authorization": "Bearer T"}
+
+
+def make_api(**kw):
+    """The in-process API with token T, the client sending it on every request."""
+    client, session = _make_api(**kw)
+    client.headers.update(TOKEN)
+    return client, session
 
 
 def _pilots() -> int:
@@ -26,7 +34,7 @@ def _pilots() -> int:
 
 # ---------------------------------------------------------------- break 2: pilot threads
 def test_break2_at_most_one_pilot_and_a_scene_switch_cancels_it():
-    client, session = make_api(token="T")
+    client, session = make_api()
     try:
         for tol in ("fast", "balanced", "accurate", "fast", "balanced", "accurate", "fast",
                     "balanced", "accurate"):
@@ -47,7 +55,7 @@ def _finite_json(text: str) -> None:
 
 
 def test_break4_no_nan_reaches_a_client_and_the_solver_failure_is_handled():
-    client, session = make_api(token="T")
+    client, session = make_api()
     try:
         others = {f: {"k": 0.0} for f in ("shear", "bending", "reinforcing")}
         patch = {"physics": {"integrator": "implicit", "dt": 0.01, "substeps": 1,
@@ -77,7 +85,7 @@ def test_break4_no_nan_reaches_a_client_and_the_solver_failure_is_handled():
 
 # ---------------------------------------------------------------- break 5: long steps
 def test_break5_concurrent_long_steps_are_bounded_and_readers_are_not_starved():
-    client, session = make_api(token="T")
+    client, session = make_api()
     try:
         t0 = time.perf_counter()
         assert client.get("/api/state").status_code == 200
@@ -106,7 +114,7 @@ def test_break6_a_scene_over_the_work_budget_is_refused_before_it_is_applied(tmp
     (tmp_path / "wedge.toml").write_text(
         'name = "wedge"\n[physics]\nlattice = [256, 256]\nintegrator = "implicit"\n'
         'substeps = 1000\naccuracy = "manual"\n[[loads]]\nparticle = 100\nforce = [0, 0, 1]\n')
-    client, session = make_api(token="T", data_dir=tmp_path)
+    client, session = make_api(data_dir=tmp_path)
     try:
         r = client.post("/api/scene", json={"name": "wedge.toml"}, headers=TOKEN)
         assert r.status_code == 422, r.text
@@ -147,7 +155,7 @@ def test_break6_the_watchdog_cuts_a_long_frame_between_substeps(monkeypatch):
 
 # ---------------------------------------------------------------- break 7: body size, lists
 def test_break7_big_bodies_are_refused_with_413_before_they_are_read():
-    client, session = make_api(token="T")
+    client, session = make_api()
     try:
         big = b'{"physics": {"fixed": [' + b"0," * 2_500_000 + b'0]}}'
         t0 = time.perf_counter()
@@ -193,7 +201,7 @@ def bad_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def bad_api(bad_dir):
-    client, session = make_api(token="T", data_dir=bad_dir)
+    client, session = make_api(data_dir=bad_dir)
     yield client
     session.stop()
 

@@ -25,9 +25,16 @@ from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 from hypothesis.stateful import RuleBasedStateMachine, invariant, rule, run_state_machine_as_test
 
-from tests.reliability.conftest import make_api
+from tests.reliability.conftest import make_api as _make_api
 
 TOKEN = {"Authorization": "Bearer T"}
+
+
+def make_api(**kw):
+    """The in-process API with token T, the client sending it on every request."""
+    client, session = _make_api(**kw)
+    client.headers.update(TOKEN)
+    return client, session
 SECONDS = float(os.environ.get("TISSUE_FUZZ_SECONDS", "60"))
 THREAD_MARGIN = 8
 
@@ -128,8 +135,8 @@ class Fuzz(RuleBasedStateMachine):
 def test_stateful_fuzz_two_clients():
     from fastapi.testclient import TestClient
 
-    client, session = make_api(token="T")
-    other = TestClient(client.app, raise_server_exceptions=False)
+    client, session = make_api()
+    other = TestClient(client.app, raise_server_exceptions=False, headers=TOKEN)
     client.get("/api/health")
     other.get("/api/health")
     fig = {"actions": 0, "status": collections.Counter(), "health_max_s": 0.0,
