@@ -10,12 +10,21 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, Strict
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, Strict
 
 # Strict: a JSON ``false`` is not the number 0 (schemathesis' negative checks, issue 11)
 Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
 BoundedForce = Annotated[float, Strict(), Field(ge=-1e6, le=1e6, allow_inf_nan=False)]
-Index = Annotated[int, Field(ge=0, le=10_000_000)]
+
+
+def _not_bool(v: Any) -> Any:
+    if isinstance(v, bool):
+        raise ValueError("expected an integer, not true / false")
+    return v
+
+
+# an integer that may arrive as 7.0 (JSON Schema allows it) but not as true / false
+Index = Annotated[int, BeforeValidator(_not_bool), Field(ge=0, le=10_000_000)]
 MAX_STEPS_PER_REQUEST = 100_000
 #: ``GET /api/screenshot.png``: width and height limit, pixels (software WebGL; one at a time).
 MAX_SCREENSHOT_SIDE = 2048
@@ -78,7 +87,7 @@ class Forces(BaseModel):
 
 
 class StepRequest(_Strict):
-    steps: Annotated[int, Field(ge=1, le=MAX_STEPS_PER_REQUEST)] = 1
+    steps: Annotated[int, BeforeValidator(_not_bool), Field(ge=1, le=MAX_STEPS_PER_REQUEST)] = 1
 
 
 class StepResult(BaseModel):

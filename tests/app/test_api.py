@@ -82,7 +82,8 @@ def test_params_show_the_step_in_use_read_only(api):
     assert p["step"] == {"integrator": ph["integrator"], "dt": ph["dt"], "substeps": ph["substeps"],
                          "source": "manual", "reason": p["step"]["reason"]}
     r = api.patch("/api/params", json={"step": {"dt": 0.5}})
-    assert r.status_code == 422 and "step is read-only" in r.json()["detail"]
+    # the PATCH body has no ``step`` (issue 11: the schema says what is accepted): 422 naming it
+    assert r.status_code == 422 and ["body", "step"] in [e["loc"] for e in r.json()["detail"]]
     assert api.get("/api/params").json()["step"] == p["step"]
 
 

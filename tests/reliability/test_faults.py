@@ -326,8 +326,9 @@ def test_api_and_viewer_stay_responsive_during_a_long_step(server, monkeypatch):
 
 
 def test_health_answers_while_every_worker_thread_waits_on_long_steps(server, monkeypatch):
-    """50 concurrent long POST /api/step occupy all of the API's worker threads (40): the
-    health check still answers (it runs on the event loop)."""
+    """50 concurrent long POST /api/step (before issue 11 they occupied all 40 worker
+    threads; now 4 run, awaiting the simulation thread, and 46 get 429): the health check
+    answers in time."""
     monkeypatch.setattr(api_module, "STEP_BUDGET_S", 4.0)
     api = server.api_url.rstrip("/")
     codes = []
@@ -350,4 +351,5 @@ def test_health_answers_while_every_worker_thread_waits_on_long_steps(server, mo
     for t in threads:
         t.join(120)
     assert max(lat) < 2.0, lat  # without a free thread it would wait ~3 s for the budget
-    assert codes.count(200) == 50, codes
+    # issue 11: at most MAX_PENDING_STEPS run at once, the rest are refused at once (429)
+    assert len(codes) == 50 and set(codes) <= {200, 429} and codes.count(429) >= 40, codes
