@@ -24,7 +24,8 @@ def _not_bool(v: Any) -> Any:
 
 
 # an integer that may arrive as 7.0 (JSON Schema allows it) but not as true / false
-Index = Annotated[int, BeforeValidator(_not_bool), Field(ge=0, le=10_000_000)]
+# (the Field first: after a BeforeValidator pydantic leaves the bounds out of the JSON schema)
+Index = Annotated[int, Field(ge=0, le=10_000_000), BeforeValidator(_not_bool)]
 MAX_STEPS_PER_REQUEST = 100_000
 #: ``GET /api/screenshot.png``: width and height limit, pixels (software WebGL; one at a time).
 MAX_SCREENSHOT_SIDE = 2048
@@ -87,7 +88,7 @@ class Forces(BaseModel):
 
 
 class StepRequest(_Strict):
-    steps: Annotated[int, BeforeValidator(_not_bool), Field(ge=1, le=MAX_STEPS_PER_REQUEST)] = 1
+    steps: Annotated[int, Field(ge=1, le=MAX_STEPS_PER_REQUEST), BeforeValidator(_not_bool)] = 1
 
 
 class StepResult(BaseModel):
