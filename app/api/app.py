@@ -11,6 +11,7 @@ exports at a time, 429 beyond.
 
 from __future__ import annotations
 
+import asyncio
 import tempfile
 import threading
 import time
@@ -19,12 +20,14 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request
 from fastapi.responses import JSONResponse, Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 import tissue
 from tissue.errors import TissueError
 from tissue.scene import Scene, builtin_scene_names, resolve_scene
 from tissue_app.api import schemas as s
 from tissue_app.api.calibrate import build_calibrate_router
+from tissue_app.api.limits import BodySizeLimit, StepQueue
 from tissue_app.context import AppContext, ScreenshotBusy
 from tissue_app.front import Guard, Policy, is_authenticated
 
@@ -140,8 +143,10 @@ def _step_slice(remaining: int):
             n = min(chunk, remaining - done)
             out = sim.step(n)
             done += out["steps"]
-            if out["steps"] < n:
+            if out["diverged"]:  # the last good state is restored: the request stops
                 return done, True, out
+            if out["cut"]:  # the watchdog cut this slice: the next slice goes on
+                return done, False, out
             if done >= remaining or time.perf_counter() >= t_end:
                 return done, False, out
 
@@ -149,7 +154,9 @@ def _step_slice(remaining: int):
 
 
 def build_router() -> APIRouter:
-    r = APIRouter(prefix="/api")
+    # every route may answer 400 (a body that is not JSON) and 413 (a body over the limit)
+    r = APIRouter(prefix="/api", responses={400: {"model": s.ErrorBody},
+                                            413: {"model": s.ErrorBody}})
     mesh_slots = threading.BoundedSemaphore(MESH_CONCURRENCY)
 
     @r.get("/health", response_model=s.Health)
@@ -160,11 +167,13 @@ def build_router() -> APIRouter:
         # every worker thread waits on the simulation (e.g. many long POST /api/step).
         st = ctx.session.stats()
         age = st["frame_age_s"]
+        sim = ctx.session.simulation
         return s.Health(status="ok" if age <= HEALTH_STALE_S else "degraded",
-                        scene=ctx.session.simulation.scene.name if is_authenticated(request)
-                        else None, frame_age_s=age,
+                        scene=sim.scene.name if is_authenticated(request) else None,
+                        frame_age_s=age,
                         frame_ms_median=st["frame_ms_median"], fps=st["fps"],
-                        version=tissue.__version__)
+                        version=tissue.__version__,
+                        watchdog_cuts=getattr(sim, "watchdog_cuts", 0))
 
     @r.get("/scenes", response_model=list[s.SceneInfo])
     def scenes():
@@ -197,7 +206,7 @@ def build_router() -> APIRouter:
 
     @r.patch("/params", response_model=s.Params,
              responses={422: {"model": s.ErrorBody}})
-    def patch_params(body: s.Params, ctx: Ctx):
+    def patch_params(body: s.ParamsPatch, ctx: Ctx):
         patch = body.model_dump(exclude_none=True)
 
         def apply(sim):
@@ -232,17 +241,27 @@ def build_router() -> APIRouter:
         return {"forces": ctx.session.call(apply)}
 
     @r.post("/step", response_model=s.StepResult,
-            responses={422: {"model": s.ErrorBody}})
-    def step(body: s.StepRequest, ctx: Ctx):
+            responses={422: {"model": s.ErrorBody}, 429: {"model": s.ErrorBody}})
+    async def step(body: s.StepRequest, request: Request, ctx: Ctx):
         """Run ``steps`` physics steps now, in slices of ``STEP_SLICE_S`` simulation-thread
         time (frames and other requests run between slices). Stops early when a step
-        diverges (the last good state is restored) or after ``STEP_BUDGET_S`` seconds;
-        ``steps`` in the answer is the number done."""
-        t0 = time.perf_counter()
-        done, diverged, out = 0, False, None
-        while done < body.steps and not diverged and time.perf_counter() - t0 < STEP_BUDGET_S:
-            n, diverged, out = ctx.session.call(_step_slice(body.steps - done))
-            done += n
+        diverges (the last good state is restored) or after ``STEP_BUDGET_S`` seconds; ``steps`` in the answer is the number done.
+        At most ``MAX_PENDING_STEPS`` calls run at once: more get 429 (try again later).
+        async: it awaits the simulation thread without holding a worker thread."""
+        queue: StepQueue = request.app.state.step_queue
+        if not queue.try_enter():
+            raise HTTPException(status_code=429, headers={"Retry-After": "1"}, detail=(
+                f"{queue.limit} step calls are already running; try again when one is done"))
+        try:
+            t0 = time.perf_counter()
+            done, stopped, out = 0, False, None
+            while done < body.steps and not stopped and \
+                    time.perf_counter() - t0 < STEP_BUDGET_S:
+                n, stopped, out = await asyncio.wait_for(asyncio.wrap_future(
+                    ctx.session.submit(_step_slice(body.steps - done))), 30.0)
+                done += n
+        finally:
+            queue.leave()
         return s.StepResult(steps=done, time=out["time"], residual=out["residual"],
                             wall_seconds=time.perf_counter() - t0)
 
@@ -316,6 +335,7 @@ def create_api(ctx: AppContext) -> FastAPI:
         "a token every route except /api/health needs it (`Authorization: Bearer <token>`).",
     )
     api.state.ctx = ctx
+    api.state.step_queue = StepQueue()
     st = ctx.settings
     # Host / Origin / token checks for every request (one place: tissue_app.front.Guard).
     api.add_middleware(Guard, policy=Policy(token=st.token, hosts=st.allowed_hosts,
@@ -325,6 +345,16 @@ def create_api(ctx: AppContext) -> FastAPI:
     async def _user_error(_request: Request, exc: TissueError):
         return JSONResponse(status_code=422, content={"detail": str(exc)})
 
+    @api.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException):
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:  # list every method of the path, not only the matched route
+            methods = sorted({m for rt in api.routes if getattr(rt, "path", None) ==
+                              request.url.path for m in (getattr(rt, "methods", None) or ())})
+            headers["Allow"] = ", ".join(methods)
+        return JSONResponse(status_code=exc.status_code, content={"detail": exc.detail},
+                            headers=headers)
+
     @api.exception_handler(TimeoutError)
     async def _timeout(_request: Request, exc: TimeoutError):
         return JSONResponse(status_code=503, content={"detail": "the simulation did not answer "
@@ -332,4 +362,6 @@ def create_api(ctx: AppContext) -> FastAPI:
 
     api.include_router(build_router())
     api.include_router(build_calibrate_router(_ctx, resolve_scene_request))
+    # last added = outermost: the body limit runs before anything reads the body
+    api.add_middleware(BodySizeLimit)
     return api

@@ -10,10 +10,22 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, Strict
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-BoundedForce = Annotated[float, Field(ge=-1e6, le=1e6, allow_inf_nan=False)]
+# Strict: a JSON ``false`` is not the number 0 (schemathesis' negative checks, issue 11)
+Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
+BoundedForce = Annotated[float, Strict(), Field(ge=-1e6, le=1e6, allow_inf_nan=False)]
+
+
+def _not_bool(v: Any) -> Any:
+    if isinstance(v, bool):
+        raise ValueError("expected an integer, not true / false")
+    return v
+
+
+# an integer that may arrive as 7.0 (JSON Schema allows it) but not as true / false
+# (the Field first: after a BeforeValidator pydantic leaves the bounds out of the JSON schema)
+Index = Annotated[int, Field(ge=0, le=10_000_000), BeforeValidator(_not_bool)]
 MAX_STEPS_PER_REQUEST = 100_000
 #: ``GET /api/screenshot.png``: width and height limit, pixels (software WebGL; one at a time).
 MAX_SCREENSHOT_SIDE = 2048
@@ -31,6 +43,8 @@ class Health(BaseModel):
     frame_ms_median: float
     fps: float
     version: str
+    watchdog_cuts: int = Field(0, description="frames and step calls the simulation "
+                               "thread's watchdog cut between substeps (over their time budget)")
 
 
 class SceneInfo(BaseModel):
@@ -65,7 +79,7 @@ class State(BaseModel):
 
 
 class ForceRequest(_Strict):
-    particle: Annotated[int, Field(ge=0, le=10_000_000)]
+    particle: Index
     force: tuple[BoundedForce, BoundedForce, BoundedForce]
 
 
@@ -74,7 +88,7 @@ class Forces(BaseModel):
 
 
 class StepRequest(_Strict):
-    steps: Annotated[int, Field(ge=1, le=MAX_STEPS_PER_REQUEST)] = 1
+    steps: Annotated[int, Field(ge=1, le=MAX_STEPS_PER_REQUEST), BeforeValidator(_not_bool)] = 1
 
 
 class StepResult(BaseModel):
@@ -85,9 +99,9 @@ class StepResult(BaseModel):
 
 
 class PlaybackRequest(_Strict):
-    playing: bool | None = None
-    frame: Annotated[int, Field(ge=0, le=10_000_000)] | None = None
-    speed: Annotated[float, Field(ge=0.0, le=10.0, allow_inf_nan=False)] | None = None
+    playing: Annotated[bool, Strict()] | None = None
+    frame: Index | None = None
+    speed: Annotated[float, Strict(), Field(ge=0.0, le=10.0, allow_inf_nan=False)] | None = None
 
 
 class Playback(BaseModel):
@@ -109,6 +123,18 @@ class Params(BaseModel):
     interaction: dict[str, Any] | None = None
     playback: dict[str, Any] | None = None
     step: dict[str, Any] | None = Field(None, description="read-only: the step in use")
+
+
+class ParamsPatch(BaseModel):
+    """A partial parameter change: any of the ``geometry``, ``physics``, ``interaction`` and
+    ``playback`` tables, each partial (validated by the scene schema, so every bound is the
+    scene format's; see README). ``step`` is read-only and not accepted here."""
+
+    model_config = ConfigDict(extra="forbid")
+    geometry: dict[str, Any] | None = None
+    physics: dict[str, Any] | None = None
+    interaction: dict[str, Any] | None = None
+    playback: dict[str, Any] | None = None
 
 
 class ErrorBody(BaseModel):
