@@ -59,7 +59,7 @@ def run_batch(spec: str, steps: int | None = None, until_equilibrium: bool = Fal
     while done < total and not converged:
         n = min(chunk, total - done)
         before = sim.state.copy() if until_equilibrium else None
-        out = sim.step(n)
+        out = sim.step(n, watchdog=False)  # a batch run has no frame to keep
         if sim.message:
             done += out["steps"]
             break
@@ -69,7 +69,7 @@ def run_batch(spec: str, steps: int | None = None, until_equilibrium: bool = Fal
             sim.state.copy_from(before)
             k = 0
             while k < n:
-                sim.step(1)
+                sim.step(1, watchdog=False)
                 k += 1
                 if _at_rest(sim, tol):
                     break
@@ -102,5 +102,5 @@ def export_scene(spec: str, out: str, frame: int = 0, steps: int = 0) -> list[st
     sim = build_simulation(spec)
     sim.set_playback(playing=False, frame=frame)
     if steps:
-        sim.step(steps)
+        sim.step(steps, watchdog=False)
     return [str(p) for p in sim.export(out)]

@@ -332,14 +332,15 @@ class Simulation:
             return False
         return True
 
-    def _substeps(self, count: int) -> int:
+    def _substeps(self, count: int, watchdog: bool = True) -> int:
         """Up to ``count`` integrator steps; returns the number done, -1 when one diverged
-        (the last good state is restored). The watchdog: once ``WATCHDOG_MS`` have passed,
-        the remaining steps are skipped (checked between steps; ``watchdog_cuts`` counts it)."""
+        (the last good state is restored). The watchdog (``watchdog=True``, the interactive
+        loop): once ``WATCHDOG_MS`` have passed, the remaining steps are skipped (checked
+        between steps; ``watchdog_cuts`` counts it). Batch runs pass ``watchdog=False``."""
         dt = self.step_setting.dt
         control = self._control()
         state, scratch = self.state, self._scratch
-        deadline = time.perf_counter() + WATCHDOG_MS * 1e-3
+        deadline = time.perf_counter() + WATCHDOG_MS * 1e-3 if watchdog else float("inf")
         done = 0
         try:
             with np.errstate(all="ignore"):  # a non-finite result is caught by _check_good
@@ -407,15 +408,17 @@ class Simulation:
             self._remember_good()
         return self.frame_info((time.perf_counter() - t0) * 1e3)
 
-    def step(self, steps: int) -> dict:
-        """Run ``steps`` physics steps now, without advancing playback (e.g. while paused)."""
+    def step(self, steps: int, watchdog: bool = True) -> dict:
+        """Run ``steps`` physics steps now, without advancing playback (e.g. while paused).
+
+        ``watchdog=False`` (batch runs: no frame to keep) never cuts a chunk for time."""
         if steps < 0:
             raise ParameterError(f"steps {steps}: expected >= 0")
         done, diverged, cut = 0, False, False
         chunk = max(1, self.step_setting.substeps)
         while done < steps:
             n = min(chunk, steps - done)
-            k = self._substeps(n)
+            k = self._substeps(n, watchdog)
             if k < 0 or not self._check_good():
                 diverged = True
                 break
