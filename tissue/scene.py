@@ -121,8 +121,17 @@ class LoadSpec(_Strict):
 
 
 class InteractionSpec(_Strict):
-    """Point-and-drag: a spring pulling the picked particles towards the pointer."""
+    """Point-and-drag: a spring pulling the picked particles towards the pointer.
 
+    ``auto`` (default): stiffness, force limit and grab radius are derived from the model
+    at each grab (:mod:`tissue.physics.drag`); the three numbers below are used only with
+    ``auto = false``. ``lift``: the pull also rises towards the viewer by ``lift`` times
+    the pointer's offset (on the pointer's ray; 0 = in the camera-facing plane)."""
+
+    auto: bool = Field(True, description="derive drag stiffness, force limit and grab radius "
+                                         "from the model at each grab")
+    lift: Annotated[float, Field(ge=0.0, le=5.0, allow_inf_nan=False)] = Field(
+        1.0, description="rise towards the viewer per unit of pointer offset")
     drag_stiffness: NonNeg = 50.0
     drag_damping: NonNeg = 1.0
     max_force: Positive = 200.0
