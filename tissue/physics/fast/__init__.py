@@ -165,7 +165,7 @@ def warmup() -> float:
     so this package never imports the integrators.
     """
     from tissue.physics.model import build_model
-    from tissue.physics.params import FamilyParams, PhysicsParams
+    from tissue.physics.params import FamilyParams, PhysicsParams, VirtualParams
 
     if not NUMBA_AVAILABLE:
         raise ParameterError("warmup: numba is not importable (pip install numba)")
@@ -174,7 +174,8 @@ def warmup() -> float:
     lat = np.concatenate([grid, np.zeros((4, 4, 1))], -1)
     fams = {"structural": FamilyParams(k=1.0, c=0.1), "shear": FamilyParams(k=1.0, law="dynamic", h=1.0),
             "bending": FamilyParams(k=1.0, law="exponential", h=0.5)}  # fmt: skip
-    model = build_model(lat, PhysicsParams(families=fams, global_damping=0.1))
+    vp = VirtualParams(creep=(1.0, 0.5, 0.0), relax=(3.0, 0.2, 0.02), c=1.0)
+    model = build_model(lat, PhysicsParams(families=fams, virtual=vp, global_damping=0.1))
     kern = FastKernel(model)
     a, b = model.initial_state(), model.initial_state()
     kern.forces(a)
