@@ -71,9 +71,8 @@ def test_drag_pulls_towards_the_target_and_release_removes_it(sim):
     assert isinstance(drag, DragInfo) and drag.anchor.shape == drag.target.shape == drag.force.shape == (3,)
     np.testing.assert_array_equal(drag.target, target)
     # the force is the one the physics applies: towards the target, at most max_force
-    it = sim.scene.interaction
     assert np.dot(drag.force, drag.target - drag.anchor) > 0
-    assert 0 < np.linalg.norm(drag.force) <= it.max_force * (1 + 1e-12)
+    assert 0 < np.linalg.norm(drag.force) <= drag.setting.max_force * (1 + 1e-12)
     sim.end_drag("a")
     assert sim.drag_ids() == []
     assert sim._control().drag is None

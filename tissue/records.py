@@ -42,15 +42,22 @@ class FrameInfo:
 class DragInfo:
     """One active drag as a frame shows it.
 
-    anchor: (3,) float64, the weighted mean position of the grabbed particles (data units);
-    target: (3,) float64, where the pointer pulls them (data units);
+    anchor: (3,) float64, the grabbed material point now, ``sum_q w_q (x_q - o_q)`` (the
+    grab-time hit point moved with the grabbed particles; data units);
+    target: (3,) float64, where the pointer pulls it (data units);
     force: (3,) float64, the total drag force on the grabbed particles (force units),
     ``sum_q f_q`` with ``f_q`` of :func:`tissue.physics.forces.drag_forces` (spring towards
-    the target, damping, capped at max_force), as the physics applies it."""
+    the target, damping, capped at max_force), as the physics applies it;
+    rest: (3,) float64, where the grabbed point would be without the drag (the hit point
+    carried with the beating rest lattice): ``anchor - rest`` is the drag's displacement;
+    setting: the :class:`tissue.physics.drag.DragSetting` in use (stiffness, force limit,
+    radius; derived from the model or the scene's numbers)."""
 
     anchor: np.ndarray
     target: np.ndarray
     force: np.ndarray
+    rest: np.ndarray | None = None
+    setting: object = None
 
 
 @dataclass(frozen=True)

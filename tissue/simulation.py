@@ -44,6 +44,7 @@ from tissue.physics.integrators import make_integrator
 from tissue.physics.model import Model, build_model
 from tissue.physics.params import physics_model_params
 from tissue.physics.stability import SimulationDiverged
+from tissue.physics.drag import DragSetting, Grab, auto_drag_setting, lifted_target
 from tissue.physics.state import Control, DragForce
 from tissue.records import DragInfo, FrameInfo, StepSetting
 from tissue.scene import Scene, scene_from_dict
@@ -111,7 +112,7 @@ class Simulation:
         self.time = 0.0
         self._loads: dict[int, np.ndarray] = {load.particle: np.array(load.force, float)
                                               for load in scene.loads}
-        self._drags: dict[str, DragForce] = {}
+        self._drags: dict[str, Grab] = {}
         self.message = ""
         self.frame = 0
         self._data_frame = self._frame_data(scene.playback.frame / scene.data.fps)
@@ -243,7 +244,7 @@ class Simulation:
             for i, f in self._loads.items():
                 forces[i] += f
         # Every client's drag is its own force, all summed (issue 4).
-        return Control(forces=forces, drags=tuple(self._drags.values()))
+        return Control(forces=forces, drags=tuple(g.force for g in self._drags.values()))
 
     def set_load(self, particle: int, force) -> None:
         """Constant external force (3,) on physics particle ``particle`` (replaces its load)."""
@@ -263,22 +264,41 @@ class Simulation:
     def loads(self) -> list[dict]:
         return [{"particle": i, "force": f.tolist()} for i, f in sorted(self._loads.items())]
 
-    def begin_drag(self, drag_id: str, hit_point, target=None) -> None:
-        """Grab the particles nearest the world point ``hit_point`` (3,) for drag ``drag_id``."""
-        it = self.scene.interaction
+    def begin_drag(self, drag_id: str, hit_point, target=None, eye=None) -> None:
+        """Grab the tissue at the world point ``hit_point`` (3,) for drag ``drag_id``.
+
+        ``target`` (3,): the pointer on the camera-facing plane through the hit point
+        (default: the hit point); ``eye`` (3,): the camera position, for the lift towards
+        the viewer (:func:`tissue.physics.drag.lifted_target`; None: no lift). With
+        ``interaction.auto`` the stiffness, force limit and radius come from the model at
+        the grab point (:func:`tissue.physics.drag.auto_drag_setting`)."""
         hit = np.asarray(hit_point, dtype=np.float64).reshape(3)
         if not np.isfinite(hit).all():
             raise ParameterError(f"drag point {hit.tolist()}: expected finite coordinates")
-        self._drags[drag_id] = DragForce.grab(
-            self.state.x, hit, radius=it.radius, target=hit if target is None else target,
-            stiffness=it.drag_stiffness, damping=it.drag_damping, max_force=it.max_force,
+        setting = self._drag_setting(hit)
+        force = DragForce.grab(
+            self.state.x, hit, radius=setting.radius, target=hit,
+            stiffness=setting.stiffness, damping=setting.damping, max_force=setting.max_force,
             free=self.model.free)
+        self._drags[drag_id] = Grab(force, hit, setting)
+        if target is not None:
+            self.move_drag(drag_id, target, eye)
 
-    def move_drag(self, drag_id: str, target) -> None:
-        drag = self._drags.get(drag_id)
+    def _drag_setting(self, hit: np.ndarray) -> DragSetting:
+        it = self.scene.interaction
+        if it.auto:
+            return auto_drag_setting(self.model, self.state, hit, it.drag_damping)
+        return DragSetting(it.drag_stiffness, it.max_force, it.radius, it.drag_damping)
+
+    def move_drag(self, drag_id: str, target, eye=None) -> None:
+        """Pull drag ``drag_id`` towards the world point ``target`` (3,) (see begin_drag)."""
+        grab = self._drags.get(drag_id)
         tgt = np.asarray(target, dtype=np.float64).reshape(3)
-        if drag is not None and np.isfinite(tgt).all():
-            drag.target = tgt
+        if grab is None or not np.isfinite(tgt).all():
+            return
+        if eye is not None and np.isfinite(np.asarray(eye, dtype=np.float64)).all():
+            tgt = lifted_target(grab.hit, tgt, eye, self.scene.interaction.lift)
+        grab.pull_to(tgt)
 
     def end_drag(self, drag_id: str) -> None:
         self._drags.pop(drag_id, None)
@@ -331,6 +351,8 @@ class Simulation:
         delta = rest.reshape(-1, 3) - old
         self.model.set_rest(rest)
         self.state.x += delta
+        for grab in self._drags.values():
+            grab.carry_by(delta)  # the grabbed material point beats with the heart
 
     # ------------------------------------------------------------------ stepping
     def _needs_physics(self) -> bool:
@@ -453,13 +475,14 @@ class Simulation:
 
     def frame_info(self, frame_ms: float = 0.0) -> FrameInfo:
         drags = {}
-        for key, d in self._drags.items():
-            p = np.average(self.state.x[d.indices], axis=0, weights=d.weights)
+        for key, g in self._drags.items():
+            d = g.force
             out = F.drag_forces(self.state.x, self.state.v, d.indices, d.weights, d.offsets,
                                 np.asarray(d.target, float), d.stiffness, d.damping, d.max_force,
                                 np.zeros_like(self.state.x))
             f = out[d.indices].sum(axis=0)
-            drags[key] = DragInfo(p, np.asarray(d.target, float).copy(), np.asarray(f, float))
+            drags[key] = DragInfo(g.anchor(self.state.x), np.asarray(d.target, float).copy(),
+                                  np.asarray(f, float), g.rest.copy(), g.setting)
         return FrameInfo(
             seq=0, time=self.time, frame=self.frame, vertices=self.vertices(),
             positions=self.state.x.copy(), rest_positions=self.model.rest.copy(),
@@ -539,7 +562,11 @@ class Simulation:
             self._remember_good()
         if new.interaction != old.interaction:
             it = new.interaction
-            for d in self._drags.values():
+            for g in self._drags.values():
+                if g.setting.source == "model":
+                    g.force.damping = it.drag_damping
+                    continue
+                d = g.force
                 d.stiffness, d.damping, d.max_force = (it.drag_stiffness, it.drag_damping,
                                                        it.max_force)
 

@@ -46,7 +46,7 @@ def bench_frame(rounds=7, log=print):
     fns = {}
     for be, sim in sims.items():
         sub = sim.scene.physics.substeps
-        target = sim._drags["bench"].target.copy()
+        target = sim._drags["bench"].force.target.copy()
 
         def drag_phase(sim=sim, target=target, be=be):
             sim.move_drag("bench", target)
