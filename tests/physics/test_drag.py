@@ -1,0 +1,132 @@
+"""The poke (issue 12): the default drag visibly deforms the tissue, from the model's numbers.
+
+A 150 px pull from the centre at the default front camera (1280 x 800, fov 50 deg) is a
+1.5 mm pointer offset on the heart patch. On the branch start (stiffness 20, cap 40,
+radius 1 mm: ``interaction.auto = false`` here) the grabbed point moved 0.19 mm (13 %);
+the derived setting must move it by at least half the pointer's offset.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tissue.physics.drag import (
+    GRAB_RADIUS_SPACINGS,
+    STIFFNESS_RATIO,
+    effective_stiffness,
+    grab_weights,
+    lattice_spacing,
+    lifted_target,
+)
+from tissue.simulation import build_simulation
+
+POINTER_OFFSET_MM = 1.5  # 150 px at the default front camera (measured: 0.0102 mm / px)
+
+
+@pytest.fixture()
+def sim():
+    s = build_simulation("heart")
+    s.set_playback(playing=False)
+    return s
+
+
+def _centre(sim) -> int:
+    P, Q = sim.shape
+    return (P // 2) * Q + Q // 2
+
+
+def _camera(sim):
+    """A front camera: eye on the normal side, and an in-plane unit direction."""
+    x = sim.state.x
+    n = np.cross(x[-1] - x[0], x[sim.shape[1] - 1] - x[(sim.shape[0] - 1) * sim.shape[1]])
+    n /= np.linalg.norm(n)
+    p = x[_centre(sim)]
+    inplane = x[_centre(sim) + 1] - p
+    inplane -= (inplane @ n) * n
+    return p + 15.0 * n, inplane / np.linalg.norm(inplane), n
+
+
+def _pull(sim, offset_mm: float, frames: int = 240, eye=True):
+    p = sim.state.x[_centre(sim)].copy()
+    e, right, _n = _camera(sim)
+    sim.begin_drag("d", p, target=p + offset_mm * right, eye=e if eye else None)
+    for _ in range(frames):
+        info = sim.advance(1 / 60)
+    return info.drags["d"], info
+
+
+def test_default_pull_moves_the_grab_point_by_most_of_the_pointer_offset(sim):
+    drag, info = _pull(sim, POINTER_OFFSET_MM)
+    moved = np.linalg.norm(drag.anchor - drag.rest)
+    assert drag.setting.source == "model"
+    assert moved >= 0.5 * POINTER_OFFSET_MM, (moved, drag.setting)
+    assert not info.message
+
+
+def test_the_branch_start_numbers_barely_moved_it(sim):
+    # the control: the old defaults (the scene's fixed numbers, the target in the camera
+    # plane) give the invisible poke
+    sim.update_params({"interaction": {"auto": False}})
+    drag, _ = _pull(sim, POINTER_OFFSET_MM, eye=False)
+    assert drag.setting.source == "scene"
+    assert np.linalg.norm(drag.anchor - drag.rest) < 0.25 * POINTER_OFFSET_MM
+
+
+def test_a_hard_pull_is_limited_by_the_force_cap(sim):
+    drag, _ = _pull(sim, 4 * POINTER_OFFSET_MM)
+    assert np.linalg.norm(drag.force) <= drag.setting.max_force * (1 + 1e-9)
+    assert np.linalg.norm(drag.force) > 0.95 * drag.setting.max_force
+
+
+def test_the_pull_rises_towards_the_viewer_and_bends_smoothly(sim):
+    e, _right, n = _camera(sim)
+    drag, info = _pull(sim, POINTER_OFFSET_MM)
+    lift = (drag.anchor - drag.rest) @ n
+    assert lift > 0.2 * POINTER_OFFSET_MM, lift  # a drag across the surface lifts it
+    # no one-vertex spike: the ring one lattice spacing away follows the grabbed point
+    c = _centre(sim)
+    Q = sim.shape[1]
+    dev = np.linalg.norm(info.positions - info.rest_positions, axis=1)
+    ring = [c - 1, c + 1, c - Q, c + Q]
+    assert dev[ring].min() > 0.5 * dev[c], (dev[c], dev[ring])
+    # without the eye the target stays in the camera plane (no lift)
+    p = np.zeros(3)
+    np.testing.assert_array_equal(lifted_target(p, np.array([1.0, 0, 0]), None, 1.0), [1, 0, 0])
+    t = lifted_target(p, np.array([1.0, 0, 0]), np.array([1.0, 0, 10.0]), 1.0)
+    np.testing.assert_allclose(t, [1, 0, 1])  # on the ray to the eye, |d| towards it
+
+
+def test_the_grab_holds_a_material_point_while_the_heart_beats(sim):
+    sim.set_playback(playing=True)
+    drag0, _ = _pull(sim, POINTER_OFFSET_MM, frames=30)
+    pull0 = drag0.target - drag0.rest
+    rest0 = drag0.rest
+    for _ in range(60):  # one second of beating with the pointer still
+        info = sim.advance(1 / 60)
+    drag = info.drags["d"]
+    assert np.linalg.norm(drag.rest - rest0) > 0.2  # the heart moved the grabbed point's rest
+    np.testing.assert_allclose(drag.target - drag.rest, pull0, atol=1e-12)  # same pull
+    # the rest point is the grabbed particles' weighted rest position, carried
+    g = sim._drags["d"].force
+    np.testing.assert_allclose(drag.rest, g.weights @ (info.rest_positions[g.indices] - g.offsets),
+                               atol=1e-9)
+
+
+def test_settings_come_from_the_tissue_stiffness(sim):
+    h = lattice_spacing(sim.model)
+    c = sim.state.x[_centre(sim)]
+    drag, _ = _pull(sim, 0.05, frames=300, eye=False)  # small: the linear regime
+    s = drag.setting
+    assert s.radius == pytest.approx(GRAB_RADIUS_SPACINGS * h)
+    idx, w = grab_weights(sim.model.rest, c, s.radius, sim.model.free)
+    kt = effective_stiffness(sim.model, sim.state, idx, w)
+    assert s.stiffness == pytest.approx(STIFFNESS_RATIO * s.tissue_stiffness)
+    # the condensed stiffness predicts the small in-plane pull: a spring k_d in series
+    # with the tissue's stiffness along the pull moves the point by k_d / (k_d + k_t)
+    u = drag.target - drag.rest
+    e = u / np.linalg.norm(u)
+    k_along = 1.0 / (e @ np.linalg.solve(kt, e))
+    predicted = s.stiffness / (s.stiffness + k_along)
+    measured = ((drag.anchor - drag.rest) @ e) / np.linalg.norm(u)
+    assert measured == pytest.approx(predicted, abs=0.08), (measured, predicted)
