@@ -18,6 +18,12 @@ View = Literal["front", "top", "side"]
 #: Tilt of the "top" / "side" views away from the surface normal, degrees.
 OBLIQUE_VIEW_DEG = 50.0
 
+#: viser 1.1.1's control panel (measured in headless Chromium at 1280 x 800): 320 px wide,
+#: floating 15 px from the right edge of the canvas, so the right 335 px are covered.
+PANEL_PX = 335.0
+#: The page size the server's initial camera is framed for (the screenshots' default).
+DEFAULT_PAGE = (1280, 800)
+
 
 @dataclass(frozen=True)
 class CameraPose:
@@ -90,6 +96,9 @@ def camera_for_surface(
     fov_deg: float = 50.0,
     margin: float = 0.8,
     flip_normal: bool = False,
+    extent: np.ndarray | None = None,
+    page: tuple[int, int] | None = None,
+    panel_px: float = 0.0,
 ) -> CameraPose:
     """A camera that frames the surface, looking at its centroid from its normal side.
 
@@ -100,6 +109,13 @@ def camera_for_surface(
     its upper edge); ``"side"`` tilted the same towards the in-plane ``a``
     axis. Distance ``d = margin * radius / sin(fov / 2)`` so the bounding
     sphere fits in the vertical field of view ``fov_deg``.
+
+    With ``extent`` (K, 3) points (e.g. the surface over the whole playback cycle) and
+    ``page = (width, height)`` pixels, the camera is instead framed on those points:
+    the smallest distance at which every point projects inside ``margin`` of the free
+    part of the canvas, the left ``width - panel_px`` pixels (the GUI panel covers the
+    right ``panel_px``), with the look-at moved along the camera's right so the points
+    are centred in that free part (:func:`fit_points`).
     """
     centroid, n, a_axis, b_axis, radius = surface_frame(vertices, faces, uv)
     if flip_normal:
@@ -115,7 +131,110 @@ def camera_for_surface(
         up = b_axis
     else:
         raise ValueError(f"view must be 'front', 'top' or 'side', got {view!r}")
+    up = up / np.linalg.norm(up)
+    if extent is not None and page is not None:
+        return fit_points(np.asarray(extent, dtype=np.float64).reshape(-1, 3), direction, up,
+                          fov_deg=fov_deg, page=page, panel_px=panel_px, margin=margin)
     dist = margin * radius / math.sin(math.radians(fov_deg) / 2.0)
-    return CameraPose(
-        position=centroid + dist * direction, look_at=centroid, up=up / np.linalg.norm(up)
-    )
+    return CameraPose(position=centroid + dist * direction, look_at=centroid, up=up)
+
+
+def project_ndc(pose: CameraPose, points: np.ndarray, fov_deg: float,
+                aspect: float) -> np.ndarray:
+    """Normalised device coordinates (K, 2) of points (K, 3) for a perspective camera
+    (vertical field of view ``fov_deg``, ``aspect`` = width / height); -1..1 on screen
+    (x to the right, y up). Points behind the camera get +-inf."""
+    fwd = pose.look_at - pose.position
+    fwd = fwd / np.linalg.norm(fwd)
+    right = np.cross(fwd, pose.up)
+    right /= np.linalg.norm(right)
+    up = np.cross(right, fwd)
+    d = np.asarray(points, dtype=np.float64).reshape(-1, 3) - pose.position
+    z = d @ fwd
+    ty = math.tan(math.radians(fov_deg) / 2.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = (d @ right) / (z * ty * aspect)
+        y = (d @ up) / (z * ty)
+    bad = z <= 0
+    x[bad], y[bad] = np.inf, np.inf
+    return np.stack([x, y], axis=1)
+
+
+def fit_points(points: np.ndarray, direction: np.ndarray, up: np.ndarray, *,
+               fov_deg: float, page: tuple[int, int], panel_px: float = 0.0,
+               margin: float = 0.8) -> CameraPose:
+    """A camera looking along ``-direction`` (3,) unit with ``up`` (3,) unit that frames
+    points (K, 3) in the part of a ``page = (width, height)`` px canvas left of a panel
+    ``panel_px`` wide: in NDC the free part is ``x in [-1, 1 - 2 phi]``, ``phi =
+    panel_px / width``; every point ends within ``margin`` of its half-extents around its
+    centre. The look-at is the points' box centre moved along the camera's right by
+    ``phi d tan(hfov / 2)`` (so that centre projects to the free part's centre); the
+    distance ``d`` is the smallest that fits (bisection; perspective exact)."""
+    w, h = float(page[0]), float(page[1])
+    aspect = w / h
+    phi = min(max(float(panel_px) / w, 0.0), 0.45)
+    right = np.cross(-direction, up)
+    right /= np.linalg.norm(right)
+    centre = 0.5 * (points.min(axis=0) + points.max(axis=0))
+    span = float(np.linalg.norm(np.ptp(points, axis=0))) or 1.0
+    tx = math.tan(math.radians(fov_deg) / 2.0) * aspect
+
+    def pose_at(d: float) -> CameraPose:
+        look = centre + phi * d * tx * right
+        return CameraPose(position=look + d * direction, look_at=look, up=up)
+
+    def fits(d: float) -> bool:
+        ndc = project_ndc(pose_at(d), points, fov_deg, aspect)
+        return bool(np.all(np.abs(ndc[:, 0] + phi) <= margin * (1.0 - phi))
+                    and np.all(np.abs(ndc[:, 1]) <= margin))
+
+    lo, hi = 0.05 * span, 0.5 * span
+    while not fits(hi) and hi < 1e4 * span:
+        lo, hi = hi, 2.0 * hi
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if fits(mid) else (mid, hi)
+    return pose_at(hi)
+
+
+class Follower:
+    """"Follow the tissue": a low-passed shift of the tissue's centroid since framing.
+
+    ``shift`` (3,) float64 (data units) follows ``centroid - reference`` through a
+    first-order low-pass with time constant ``tau`` seconds,
+    ``s += (1 - exp(-dt / tau)) (c - c_ref - s)``: with ``tau = 0.5`` s the slow
+    respiratory slide (0.25 Hz, ~3.4 mm) is followed (gain 0.79) while the heartbeat
+    (1.2 Hz) is damped to a quarter, so the view does not shake with every beat. The
+    viewer shows the tissue moved by ``-shift`` (the same picture as a camera moved by
+    ``+shift``, without racing the browser's own camera updates). Off: the shift stays
+    where it is.
+    """
+
+    def __init__(self, tau: float = 0.5) -> None:
+        self.tau = float(tau)
+        self.enabled = True
+        self.shift = np.zeros(3)
+        self._ref: np.ndarray | None = None
+        self._t: float | None = None
+
+    def reset(self, reference: np.ndarray, centroid: np.ndarray) -> None:
+        """Frame again: hold the tissue at ``reference`` (3,) (e.g. its mean position over
+        the playback cycle, the middle of the framed box), starting from the current
+        ``centroid`` (3,) (shift = centroid - reference, so nothing jumps)."""
+        self._ref = np.asarray(reference, dtype=np.float64).reshape(3).copy()
+        self.shift = np.asarray(centroid, dtype=np.float64).reshape(3) - self._ref
+        self._t = None
+
+    def step(self, centroid: np.ndarray, now: float) -> bool:
+        """Advance to wall time ``now`` (s) with the current centroid (3,); True when the
+        shift changed."""
+        if not self.enabled or self._ref is None:
+            self._t = now
+            return False
+        dt = 0.0 if self._t is None else max(0.0, now - self._t)
+        self._t = now
+        if dt == 0.0:
+            return False
+        alpha = 1.0 - math.exp(-dt / self.tau)
+        self.shift = self.shift + alpha * (np.asarray(centroid, float) - self._ref - self.shift)
+        return True

@@ -102,10 +102,12 @@ class TissueGui:
     """Builds the control panel on ``server.gui`` and keeps it in sync with the simulation."""
 
     def __init__(self, server: viser.ViserServer, session: SimulationSession,
-                 on_view: Callable[[str], None] | None = None) -> None:
+                 on_view: Callable[[str], None] | None = None,
+                 on_follow: Callable[[bool], None] | None = None) -> None:
         self.server = server
         self.session = session
         self._on_view = on_view
+        self._on_follow = on_follow
         self._handles: dict[tuple[str, ...], Any] = {}
         self._params_version = -1
         self._last_plot = 0.0
@@ -210,6 +212,11 @@ class TissueGui:
                 self.session.post(lambda s: s.reset())
 
         with gui.add_folder("Interaction"):
+            self._bind(ParamControl(("interaction", "auto"), "drag from the model", "checkbox",
+                                    hint="stiffness, force limit and grab radius derived from "
+                                    "the tissue at each grab; off uses the three below"), params)
+            self._bind(ParamControl(("interaction", "lift"), "lift towards viewer", "slider", 0.0,
+                                    2.0, 0.05), params)
             self._bind(ParamControl(("interaction", "drag_stiffness"), "drag stiffness (force/mm)",
                                "slider", 0.0, 200.0, 0.5), params)
             self._bind(ParamControl(("interaction", "max_force"), "force limit", "slider", 0.1,
@@ -222,6 +229,13 @@ class TissueGui:
                 @view.on_update
                 def _(_event: viser.GuiEvent) -> None:
                     self._on_view(view.value)
+            if self._on_follow is not None:
+                follow = gui.add_checkbox("follow the tissue", True, hint="keep the sliding "
+                                          "patch in view (the heartbeat is smoothed out)")
+
+                @follow.on_update
+                def _(_event: viser.GuiEvent) -> None:
+                    self._on_follow(bool(follow.value))
 
         with gui.add_folder("Plots", expand_by_default=False):
             empty = (np.zeros(1), np.zeros(1))

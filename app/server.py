@@ -130,12 +130,16 @@ class TissueServer:
         self.viewer = TissueViewer(self.viser, sim.display.faces, sim.display.uv, load_texture(),
                                    info.vertices, on_drag=self._on_drag)
         self._topology = info.topology
+        # Framed on the patch over its whole playback cycle, clear of the GUI panel.
+        self.viewer.set_extent(sim.cycle_points())
         pose = self.viewer.set_view("front")
         # A key light from the viewer's side and a soft fill, so the base surface's relief reads.
         self.viser.scene.add_light_directional("/lights/key", intensity=1.6,
                                                position=tuple(pose.position - pose.look_at))
         self.viser.scene.add_light_ambient("/lights/fill", intensity=0.6)
-        self.gui = TissueGui(self.viser, self.session, on_view=lambda v: self.viewer.set_view(v))
+        self.gui = TissueGui(self.viser, self.session, on_view=lambda v: self.viewer.set_view(v),
+                             on_follow=self.viewer.set_follow)
+        self.session.add_scene_listener(self._on_scene)
         self.session.add_listener(self._on_frame)
         self.session.start()
         if self.with_api:
@@ -196,13 +200,21 @@ class TissueServer:
             self.viser._connected_clients.pop(client.client_id, None)  # noqa: SLF001
         asyncio.ensure_future(conn.close(1008, "origin not allowed"))
 
+    def _on_scene(self, sim: Simulation) -> None:
+        """A new scene (simulation thread): frame the camera on it."""
+        self.viewer.set_extent(sim.cycle_points())
+        self.viewer.set_view("front")
+
     def _on_drag(self, client_id: int, phase: str, hit: np.ndarray, pointer: np.ndarray) -> None:
-        """viser drag event -> a command for the simulation thread (no physics here)."""
+        """viser drag event -> a command for the simulation thread (no physics here).
+
+        The client's camera position goes along for the pull's lift towards the viewer."""
         key = f"client-{client_id}"
+        eye = self.viewer.client_eye(client_id) if phase != "end" else None
         if phase == "start":
-            self.session.post(lambda s: s.begin_drag(key, hit, target=pointer))
+            self.session.post(lambda s: s.begin_drag(key, hit, target=pointer, eye=eye))
         elif phase == "update":
-            self.session.post(lambda s: s.move_drag(key, pointer), key=("drag", key))
+            self.session.post(lambda s: s.move_drag(key, pointer, eye), key=("drag", key))
         else:
             self.session.post(lambda s: s.end_drag(key))
 
@@ -216,9 +228,9 @@ class TissueServer:
             self.viewer.update(info.vertices)
         if info.drags:
             drag = next(iter(info.drags.values()))
-            self.viewer.show_force_arrow(drag.anchor, drag.target)
+            self.viewer.show_drag(drag.anchor, drag.target)
         else:
-            self.viewer.hide_force_arrow()
+            self.viewer.hide_drag()
         self._overlays(info, sim)
         self.gui.on_frame(info, sim)
 

@@ -56,17 +56,31 @@ import viser
 from viser import _messages as viser_messages  # private: RunJavascriptMessage
 
 from tissue.texture import STATIC_PATH
-from tissue_app.camera import CameraPose, View, camera_for_surface, surface_frame
+from tissue_app.camera import (
+    DEFAULT_PAGE,
+    PANEL_PX,
+    CameraPose,
+    Follower,
+    View,
+    camera_for_surface,
+    surface_frame,
+)
 
 log = logging.getLogger(__name__)
 
+ROOT_NAME = "/tissue"  # every tissue node hangs under this frame (moved by "follow")
 MESH_NAME = "/tissue/surface"
 POINTS_NAME = "/tissue/data_points"
 LINES_PREFIX = "/tissue/lines"
 ARROW_NAME = "/tissue/drag_arrow"
+GRAB_NAME = "/tissue/drag_grab"
+TARGET_NAME = "/tissue/drag_target"
 
 STATIC_DIR = STATIC_PATH  # the installed package data tissue.static (static/ in the repository)
 KEEPER_JS_PATH = STATIC_DIR / "viewer_texture.js"
+
+#: The follow shift is re-sent when it moved more than this (data units: 0.1 um).
+FOLLOW_SEND_TOL = 1e-4
 
 DragPhase = Literal["start", "update", "end"]
 #: on_drag(client_id, phase, hit_point (3,) float64, pointer_point (3,) float64)
@@ -157,9 +171,11 @@ def _as_texture(texture: np.ndarray) -> np.ndarray:
 def texture_carrier_glb(texture: np.ndarray) -> bytes:
     """A GLB holding one tiny textured quad whose material's base colour texture is ``texture``.
 
-    texture (H, W, 3) uint8, stored as PNG (no Draco: its decoder would be
-    fetched from the internet). Only the decoded texture is used by the
-    browser; the quad itself stays hidden.
+    texture (H, W, 3) uint8, stored as JPEG (trimesh re-encodes it at quality 75: 113 KB
+    for the 1024 x 1024 texture instead of a 1.3 MB PNG, so it
+    arrives and decodes sooner; no Draco: its decoder would be fetched from the
+    internet). Only the decoded texture is used by the browser; the quad itself stays
+    hidden.
     """
     import trimesh
     from PIL import Image
@@ -167,8 +183,11 @@ def texture_carrier_glb(texture: np.ndarray) -> bytes:
     tex = _as_texture(texture)
     quad = np.array([[0, 0, 0], [1e-3, 0, 0], [1e-3, 1e-3, 0], [0, 1e-3, 0]], dtype=np.float64)
     quad_uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=np.float64)
+    buf = io.BytesIO()
+    Image.fromarray(tex, mode="RGB").save(buf, format="JPEG", quality=92)
+    image = Image.open(io.BytesIO(buf.getvalue()))  # format JPEG: trimesh keeps the bytes
     material = trimesh.visual.material.PBRMaterial(
-        baseColorTexture=Image.fromarray(tex, mode="RGB"),
+        baseColorTexture=image,
         metallicFactor=0.0,
         roughnessFactor=1.0,
     )
@@ -262,10 +281,18 @@ class TissueViewer:
         self._closed = False
         self.n_updates = 0
         self.n_rejected = 0
+        self.n_unchanged = 0
         self.last_update_ms = 0.0
         self._line_handles: dict[str, viser.LineSegmentsHandle] = {}
         self._points_handle: viser.PointCloudHandle | None = None
         self._arrow_handle: viser.ArrowsHandle | None = None
+        self._marker_handles: dict[str, viser.IcosphereHandle] = {}
+        self._extent: np.ndarray | None = None  # (K, 3) points to keep in view
+        self.follower = Follower()
+        self._drag_shift: dict[int, np.ndarray] = {}  # client -> follow shift at its grab
+        self._sent_shift = np.zeros(3)
+        # The frame all tissue nodes hang under; "follow" moves it by -shift.
+        self._root = server.scene.add_frame(ROOT_NAME, show_axes=False)
 
         verts = _as_vertices(vertices)
         self._faces = _as_faces(faces, len(verts))
@@ -291,6 +318,9 @@ class TissueViewer:
             vertices=verts32,
             faces=faces,
             color=(255, 255, 255),
+            # Transparent until the keeper JS attaches the texture (then opaque): the
+            # first visible frame is the textured tissue, never a white ghost.
+            opacity=0.0 if self.attach_texture else None,
             flat_shading=False,
             side="double",
             material="standard",
@@ -327,7 +357,9 @@ class TissueViewer:
 
         Cast to float32 here. A frame with NaN / inf (before or after the
         cast) or the wrong vertex count is refused: the last good frame stays
-        on screen and False is returned. True when the frame was sent.
+        on screen and False is returned. True when the frame is on screen: a frame
+        equal to the last one is not sent again (``n_unchanged``), so a paused scene at
+        rest sends nothing and a loading page is not kept busy (60 x 49 KB/s at 64 x 64).
         Toggling the base surface is just a different vertex array here.
         Cost: about 0.17 ms median at 64 x 64 (0.25 ms at 128 x 128), measured
         on the shared 2-core dev machine.
@@ -343,9 +375,14 @@ class TissueViewer:
             if not np.isfinite(v32).all():
                 self.n_rejected += 1
                 return False
-            self._mesh.vertices = v32
-            self._last_good[...] = v32
-            self.n_updates += 1
+            if np.array_equal(v32, self._last_good):
+                self.n_unchanged += 1
+            else:
+                self._mesh.vertices = v32
+                self._last_good[...] = v32
+                self.n_updates += 1
+            if self.follower.step(v32.mean(axis=0, dtype=np.float64), t0):
+                self._place_root()
         self.last_update_ms = (time.perf_counter() - t0) * 1000.0
         return True
 
@@ -391,11 +428,12 @@ class TissueViewer:
         with self._lock:
             self._closed = True
             for handle in [self._mesh, self._carrier, self._points_handle, self._arrow_handle,
-                           *self._line_handles.values()]:
+                           *self._line_handles.values(), *self._marker_handles.values()]:
                 if handle is not None:
                     with contextlib.suppress(Exception):  # already removed
                         handle.remove()
             self._line_handles.clear()
+            self._marker_handles.clear()
             self._points_handle = self._arrow_handle = None
         # viser has no public way to unregister connect hooks (private lists).
         for hooks, cb in (
@@ -443,14 +481,40 @@ class TissueViewer:
         self._drag_cb = callback
 
     def _forward_drag(self, client_id: int, phase: str, hit, pointer) -> None:
-        hit_a = np.asarray(hit, dtype=np.float64).reshape(3)
-        ptr_a = np.asarray(pointer, dtype=np.float64).reshape(3)
+        # viser gives world points; the tissue is drawn moved by -shift ("follow"), so its
+        # own coordinates are world + shift, with the shift of the grab's start for the
+        # whole drag (the pointer's offset is what the user sees on screen).
+        with self._lock:
+            if phase == "start" or client_id not in self._drag_shift:
+                self._drag_shift[client_id] = self.follower.shift.copy()
+            shift = self._drag_shift[client_id]
+        hit_a = np.asarray(hit, dtype=np.float64).reshape(3) + shift
+        ptr_a = np.asarray(pointer, dtype=np.float64).reshape(3) + shift
         with self._lock:
             if phase == "end":
                 self._active_drags.pop(client_id, None)
+                self._drag_shift.pop(client_id, None)
             else:
                 self._active_drags[client_id] = (hit_a, ptr_a)
         self._call_drag(client_id, phase, hit_a, ptr_a)
+
+    def _place_root(self, force: bool = False) -> None:
+        """Move the tissue frame to ``-shift`` when it moved more than FOLLOW_SEND_TOL."""
+        shift = self.follower.shift
+        if force or np.abs(shift - self._sent_shift).max() > FOLLOW_SEND_TOL:
+            self._root.position = tuple(-shift)
+            self._sent_shift = shift.copy()
+
+    def client_eye(self, client_id: int) -> np.ndarray | None:
+        """A client's camera position (3,) in the tissue's coordinates (None when unknown),
+        for the drag's lift towards the viewer."""
+        client = self.server.get_clients().get(client_id)
+        if client is None:
+            return None
+        with self._lock:
+            shift = self._drag_shift.get(client_id, self.follower.shift)
+        eye = np.asarray(client.camera.position, dtype=np.float64).reshape(3) + shift
+        return eye if np.isfinite(eye).all() else None
 
     def _call_drag(self, client_id: int, phase: str, hit: np.ndarray, ptr: np.ndarray) -> None:
         cb = self._drag_cb
@@ -584,6 +648,35 @@ class TissueViewer:
                 head_radius=float(2.5 * radius), head_length=head_len,
             )
 
+    def show_drag(self, grab: np.ndarray, target: np.ndarray) -> None:
+        """Show a drag: a sphere on the grabbed point ``grab`` (3,), one on the ``target``
+        (3,) it is pulled towards, and the pull arrow between them (tissue coordinates).
+
+        Sphere radii 2.5 % (grab, dark red) and 2 % (target, yellow) of the surface's
+        bounding radius; moved in place while the drag lasts."""
+        pts = {GRAB_NAME: np.asarray(grab, np.float64), TARGET_NAME: np.asarray(target, np.float64)}
+        if not all(np.isfinite(p).all() for p in pts.values()):
+            return
+        self.show_force_arrow(pts[GRAB_NAME], pts[TARGET_NAME])
+        with self._lock:
+            size = surface_frame(self._last_good, self._faces)[4]
+            for name, (frac, color) in ((GRAB_NAME, (0.025, (150, 20, 30))),
+                                        (TARGET_NAME, (0.02, (255, 200, 0)))):
+                h = self._marker_handles.get(name)
+                if h is None:
+                    h = self._marker_handles[name] = self.server.scene.add_icosphere(
+                        name, radius=float(frac * size), color=color, subdivisions=2,
+                        cast_shadow=False, receive_shadow=False)
+                h.position = tuple(pts[name])
+                h.visible = True
+
+    def hide_drag(self) -> None:
+        """Hide the drag's spheres and arrow (kept for the next drag)."""
+        self.hide_force_arrow()
+        with self._lock:
+            for h in self._marker_handles.values():
+                h.visible = False
+
     def hide_force_arrow(self) -> None:
         """Hide the drag-force arrow (kept for the next drag)."""
         with self._lock:
@@ -592,12 +685,34 @@ class TissueViewer:
 
     # ---------------------------------------------------------------- camera
 
-    def camera_pose(self, view: View = "front", *, fov_deg: float = 50.0) -> CameraPose:
-        """The :func:`camera_for_surface` pose for the current frame."""
+    def set_extent(self, points: np.ndarray | None) -> None:
+        """Points (K, 3) the camera must keep in view (e.g. the surface over the whole
+        playback cycle, :meth:`tissue.simulation.Simulation.cycle_points`); None: the
+        current frame's bounding sphere."""
         with self._lock:
-            return camera_for_surface(
-                self._last_good, self._faces, view, uv=self._uv, fov_deg=fov_deg
-            )
+            self._extent = None if points is None else np.asarray(points, np.float64).copy()
+
+    def camera_pose(self, view: View = "front", *, fov_deg: float = 50.0,
+                    page: tuple[int, int] | None = DEFAULT_PAGE,
+                    panel_px: float = PANEL_PX) -> CameraPose:
+        """The :func:`camera_for_surface` pose for the current frame, in world coordinates
+        (not following: the frozen "follow" shift applied). With an extent (:meth:`set_extent`) and ``page``
+        (width, height px) it frames the extent left of a GUI panel ``panel_px`` wide
+        (0 for a canvas without the panel)."""
+        with self._lock:
+            pose = camera_for_surface(
+                self._last_good, self._faces, view, uv=self._uv, fov_deg=fov_deg,
+                extent=self._extent, page=page if self._extent is not None else None,
+                panel_px=panel_px)
+            # Following, the tissue is held around the extent's middle: frame the extent
+            # itself. Not following, the tissue stays moved by the frozen shift.
+            shift = np.zeros(3) if self.follower.enabled else self.follower.shift.copy()
+        return CameraPose(pose.position - shift, pose.look_at - shift, pose.up)
+
+    def set_follow(self, enabled: bool) -> None:
+        """"Follow the tissue" on / off (on: the view keeps the sliding patch in place;
+        off: the tissue moves in a still view from where it is now)."""
+        self.follower.enabled = bool(enabled)
 
     def set_view(
         self,
@@ -611,6 +726,13 @@ class TissueViewer:
         ``client=None`` sets the initial camera for clients that join later and
         moves every connected client's camera; otherwise only ``client``'s.
         """
+        # Framing starts the follow afresh: the tissue is held (smoothly) at the middle
+        # of the framed extent, starting from where it is now.
+        with self._lock:
+            now = self._last_good.mean(axis=0, dtype=np.float64)
+            ref = now if self._extent is None else self._extent.mean(axis=0)
+            self.follower.reset(ref, now if self.follower.enabled else ref)
+            self._place_root(force=True)
         pose = self.camera_pose(view, fov_deg=fov_deg)
         if client is None:
             cam = self.server.initial_camera

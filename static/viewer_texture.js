@@ -17,6 +17,12 @@
 //           hidden carrier GLB, uv: base64 of (V, 2) float32, count: V,
 //           key: topology id (int, increasing)}
 // Re-sending the same CONFIG is harmless (idempotent).
+//
+// First seconds: the server adds the mesh fully transparent (opacity 0), so a page
+// never shows it untextured (the white "ghost" of headless software WebGL, where the
+// carrier's texture is decoded seconds after the mesh arrives). show() makes it opaque
+// in the same synchronous step that attaches the texture and UVs, and hide() makes it
+// transparent again whenever they are missing (a topology change in flight).
 (function (cfg) {
   const w = window;
   let K = w.__tissueTexture;
@@ -57,6 +63,25 @@
     // Several UV sets per mesh name are kept (the latest few topologies), so
     // it does not matter whether a topology change's new mesh or its new UVs
     // reach this client first. Returns true when something changed.
+    const show = (mat) => {
+      if (mat.opacity !== 1 || mat.transparent) {
+        mat.opacity = 1;
+        mat.transparent = false;
+        mat.needsUpdate = true;
+        return true;
+      }
+      return false;
+    };
+    const hide = (mat) => {
+      if (mat.opacity !== 0) {
+        mat.opacity = 0;
+        mat.transparent = true;
+        mat.needsUpdate = true;
+        return true;
+      }
+      return false;
+    };
+
     const ensure = (name, mesh) => {
       const sets = K.entries[name];
       const vm = w.__viserMutable;
@@ -80,6 +105,7 @@
           mat.needsUpdate = true;
           changed = true;
         }
+        if (hide(mat)) changed = true;
         if (st) st.attached = false;
         return changed;
       }
@@ -97,8 +123,11 @@
         mat.needsUpdate = true;
         changed = true;
       }
+      const attached = tex !== null && mat.map === tex && geom.attributes.uv === e.uvAttr;
+      if (attached ? show(mat) : hide(mat)) changed = true;
       if (st) {
-        st.attached = tex !== null && mat.map === tex && geom.attributes.uv === e.uvAttr;
+        if (attached && !st.attached && st.firstTextured < 0) st.firstTextured = performance.now();
+        st.attached = attached;
         st.key = e.cfg.key;
       }
       return changed;
@@ -116,7 +145,7 @@
         const st = K.stats[name];
         if (st) {
           st.renders += 1;
-          if (!st.attached) st.untexturedRenders += 1;
+          if (!st.attached && this.material.opacity > 0) st.untexturedRenders += 1;
           const v = this.geometry.attributes.position.version;
           if (v !== st.lastVersion) {
             st.lastVersion = v;
@@ -153,7 +182,7 @@
       if (!K.stats[c.mesh]) {
         K.stats[c.mesh] = {
           renders: 0, untexturedRenders: 0, updates: 0, lastVersion: -1, updateTimes: [],
-          attached: false, key: -1,
+          attached: false, key: -1, firstTextured: -1, // performance.now() of the first attach
         };
       }
     };

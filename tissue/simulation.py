@@ -40,11 +40,11 @@ from tissue.geometry.operators import surface_operator
 from tissue.geometry.surface import DisplaySurface
 from tissue.names import MAX_SUBSTEPS
 from tissue.physics import forces as F
+from tissue.physics.drag import DragSetting, Grab, auto_drag_setting, lifted_target
 from tissue.physics.integrators import make_integrator
 from tissue.physics.model import Model, build_model
 from tissue.physics.params import physics_model_params
 from tissue.physics.stability import SimulationDiverged
-from tissue.physics.drag import DragSetting, Grab, auto_drag_setting, lifted_target
 from tissue.physics.state import Control, DragForce
 from tissue.records import DragInfo, FrameInfo, StepSetting
 from tissue.scene import Scene, scene_from_dict
@@ -317,6 +317,18 @@ class Simulation:
     @property
     def speed(self) -> float:
         return self.scene.playback.speed
+
+    def cycle_points(self, samples: int = 32, stride: int = 4) -> np.ndarray:
+        """The display surface at rest over the whole playback cycle, (K, 3) float64: every
+        ``stride``-th vertex per grid direction (and the last row / column) at ``samples``
+        evenly spaced data frames. What a camera must keep in view (camera framing)."""
+        R = self.display.resolution
+        keep = np.unique(np.r_[np.arange(0, R, stride), R - 1])
+        idx = (keep[:, None] * R + keep[None, :]).reshape(-1)
+        nf = len(self.frames)
+        ks = np.unique(np.linspace(0, nf, max(1, samples), endpoint=False).astype(int))
+        return np.concatenate([self.display.evaluate(self._rest_lattice(self.frames[k]))[idx]
+                               for k in ks])
 
     def data_points(self) -> np.ndarray:
         """The current (interpolated) data frame's measured points, (m*n, 3) float64."""
