@@ -150,18 +150,31 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def cmd_screenshot(args: argparse.Namespace) -> int:
-    screenshot_scene = load_wing("screenshot", "app", "tissue_app.server").screenshot_scene
-    path = screenshot_scene(
+    screenshot_scene = load_wing("screenshot", "app", "tissue_app.shots").screenshot_scene
+    paths = screenshot_scene(
         args.scene,
         args.out,
         width=args.width,
         height=args.height,
         frame=args.frame,
+        frames=args.frames,
         view=args.view,
         base=not args.no_base,
     )
-    print(f"wrote {path}")
+    for path in paths:
+        print(f"wrote {path}")
     return 0
+
+
+def _frame_list(text: str) -> list[int]:
+    try:
+        frames = [int(k) for k in text.split(",") if k.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected frame numbers separated by commas, e.g. 10,20,30") from None
+    if not frames:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected at least one frame")
+    return frames
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -222,6 +235,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--width", type=int, default=1280)
     p.add_argument("--height", type=int, default=800)
     p.add_argument("--frame", type=int, default=0, help="data frame to show")
+    p.add_argument("--frames", type=_frame_list, default=None,
+                   help="several frames from one browser, e.g. 10,20,30: writes OUT_10.png ...")
     p.add_argument("--view", choices=["front", "top", "side"], default="front")
     p.add_argument("--no-base", action="store_true", help="base surface off")
 

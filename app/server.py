@@ -8,6 +8,7 @@ steps the scene and streams the mesh. Callbacks only post commands.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import io
 import ipaddress
 import logging
@@ -23,7 +24,6 @@ import numpy as np
 from tissue.errors import ParameterError, TissueError
 from tissue.simulation import FrameInfo, Simulation, build_simulation
 from tissue.texture import load_texture
-from tissue_app.api import create_api
 from tissue_app.context import AppContext, Settings
 from tissue_app.screenshot import render_screenshot
 from tissue_app.session import SimulationSession
@@ -149,6 +149,8 @@ class TissueServer:
     def _start_api(self) -> None:
         import uvicorn
 
+        from tissue_app.api import create_api  # FastAPI: ~1 s of imports a screenshot skips
+
         origin = self.viewer_url.rstrip("/")
         settings = Settings(host=self.host, token=self.token, data_dir=self.data_dir,
                             viewer_origin=origin)
@@ -177,7 +179,10 @@ class TissueServer:
             if self._api_thread is not None:
                 self._api_thread.join(5)
         if getattr(self, "viser", None) is not None:
-            self.viser.stop()
+            # viser prints "(viser) Server stopped" on stdout: not ours to show (a
+            # `tissue screenshot` prints only what it wrote).
+            with contextlib.redirect_stdout(io.StringIO()):
+                self.viser.stop()
 
     # ------------------------------------------------------------------ events
     async def _refuse_foreign_origin(self, client) -> None:
@@ -295,49 +300,3 @@ def serve(scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
         srv.stop()
         print("stopped", flush=True)
     return 0
-
-
-def screenshot_scene(
-    scene: str,
-    out_path: str | Path,
-    width: int = 1280,
-    height: int = 800,
-    *,
-    frame: int = 0,
-    view: str = "front",
-    base: bool = True,
-    timeout: float = 90.0,
-) -> Path:
-    """``tissue screenshot``: render a scene at data frame ``frame`` in headless Chromium.
-
-    Starts the viewer for ``scene`` on a free local port (no REST API), holds
-    playback at ``frame`` with the base surface on or off, points the camera
-    (``view``: front / top / side), and writes the canvas (texture visible,
-    nothing drawn over the tissue) to ``out_path``. Raises TissueError for a
-    bad scene, size or frame before anything starts.
-    """
-    for name, val in (("width", width), ("height", height)):
-        if not 64 <= int(val) <= 4096:
-            raise ParameterError(f"--{name} {val}: expected 64..4096 pixels")
-    if view not in ("front", "top", "side"):
-        raise ParameterError(f"--view {view!r}: expected front, top or side")
-    out = Path(out_path)
-    if out.suffix.lower() != ".png":
-        raise ParameterError(f"--out {out}: expected a .png file")
-    if not out.parent.exists():
-        raise ParameterError(f"--out {out}: directory {out.parent} does not exist")
-    srv = TissueServer(scene, port=8080, api=False)
-    srv.prepare()
-
-    def hold(sim) -> None:
-        sim.set_playback(playing=False, frame=frame)
-        sim.update_params({"geometry": {"base_surface": {"enabled": bool(base)}}})
-
-    srv.session.call(hold)  # not started yet: runs inline, before the first frame
-    srv.start()
-    try:
-        render_screenshot(srv.viewer_url, out, width, height,
-                          camera=srv.viewer.camera_pose(view), timeout=timeout)
-    finally:
-        srv.stop()
-    return out
