@@ -1,0 +1,172 @@
+"""Issue 12 in a real headless Chromium at the default page size (1280 x 800): the poke is
+visible, the first visible frame is the textured tissue, the camera keeps the tissue clear
+of the GUI panel (screenshots from one browser: test_screenshots_browser.py).
+
+Each fails on the branch start: a 150 px mouse drag moved the grabbed point by 13 % of
+the pointer's offset; the mesh was drawn white for seconds before its texture; the
+patch's right part went under the panel.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+
+import numpy as np
+import pytest
+
+from tissue_app.browser import hide_overlays, launch_context, route_local_only, viewer_url
+from tissue_app.server import TissueServer
+
+from .conftest import free_port
+from .test_app_browser import _grab_point, _press_and_move, _screen, _wait
+
+pytestmark = pytest.mark.browser
+
+PAGE_W, PAGE_H = 1280, 800
+
+#: Installed before the page's own scripts: every animation frame, is the tissue mesh drawn
+#: (visible, not fully transparent) without its texture? And when is it first drawn textured?
+_FIRST_FRAMES_JS = """
+(() => {
+  const rec = (window.__firstFrames = {ghostFrames: 0, firstTextured: -1, firstDrawn: -1});
+  const tick = () => {
+    const vm = window.__viserMutable;
+    const root = vm && vm.nodeRefFromName && vm.nodeRefFromName["/tissue/surface"];
+    if (root) {
+      let mesh = null;
+      root.traverse((o) => {
+        if (!mesh && o.isMesh && o.material && o.material.isMeshStandardMaterial) mesh = o;
+      });
+      let vis = !!mesh;
+      for (let o = mesh; o; o = o.parent) if (!o.visible) vis = false;
+      if (vis && mesh.material.opacity > 0) {
+        const now = performance.now();
+        if (rec.firstDrawn < 0) rec.firstDrawn = now;
+        if (mesh.material.map && mesh.material.map.image) {
+          if (rec.firstTextured < 0) rec.firstTextured = now;
+        } else {
+          rec.ghostFrames += 1;
+        }
+      }
+    }
+    if (rec.firstTextured < 0) requestAnimationFrame(tick);
+  };
+  requestAnimationFrame(tick);
+})();
+"""
+
+
+@pytest.fixture(scope="module")
+def server():
+    srv = TissueServer("heart", port=free_port(), api=False).start()
+    srv.drag_log = []
+
+    def logged(client_id, phase, hit, pointer):
+        srv.drag_log.append((phase, hit.copy(), pointer.copy()))
+        srv._on_drag(client_id, phase, hit, pointer)
+
+    srv.viewer.set_drag_callback(logged)
+    try:
+        yield srv
+    finally:
+        srv.stop()
+
+
+@pytest.fixture(scope="module")
+def page(server):
+    with launch_context(PAGE_W, PAGE_H) as ctx:
+        pg = ctx.new_page()
+        pg.route("**/*", route_local_only)
+        pg.add_init_script(_FIRST_FRAMES_JS)
+        pg.goto(viewer_url(server.viewer_url), wait_until="load", timeout=60_000)
+        try:
+            yield pg
+        finally:
+            with contextlib.suppress(Exception):
+                pg.close()
+
+
+def _textured(page) -> None:
+    page.wait_for_function("() => window.__firstFrames && window.__firstFrames.firstTextured > 0",
+                           timeout=120_000, polling=200)
+
+
+def test_the_first_visible_frame_is_the_textured_tissue(page):
+    _textured(page)
+    rec = page.evaluate("() => window.__firstFrames")
+    nav = page.evaluate("() => performance.getEntriesByType('navigation')[0].loadEventEnd")
+    print(f"\nfirst textured frame {rec['firstTextured'] / 1000:.2f} s after navigation "
+          f"(page load {nav / 1000:.2f} s); untextured frames drawn: {rec['ghostFrames']}")
+    assert rec["ghostFrames"] == 0, rec
+    assert rec["firstDrawn"] == rec["firstTextured"], rec
+
+
+def _panel_left(page) -> float:
+    """The left edge (px) of viser's control panel: the box holding the GUI's labels."""
+    return page.evaluate("""() => {
+      const lab = Array.from(document.querySelectorAll('label'))
+                       .find(l => l.innerText.trim() === 'playing');
+      let e = lab, best = null;
+      while (e && e !== document.body) {
+        const r = e.getBoundingClientRect();
+        if (r.height > 300 && r.width < 0.6 * window.innerWidth) { best = r; break; }
+        e = e.parentElement;
+      }
+      return best ? best.left : -1;
+    }""")
+
+
+def test_the_camera_keeps_the_whole_cycle_clear_of_the_panel(page, server):
+    _textured(page)
+    hide_overlays(page)
+    left = _panel_left(page)
+    assert 0 < left < PAGE_W, left
+    # the patch over its whole playback cycle, as drawn (the "follow" frame applied)
+    # (_screen projects tissue coordinates through the mesh's world matrix: the follow
+    # frame included)
+    pts = server.session.simulation.cycle_points(samples=16, stride=8)
+    server.session.call(lambda s: s.set_playback(playing=False))  # the follow frame settles
+    try:
+        time.sleep(3.0)
+        screen, _ = _screen(page, pts)
+    finally:
+        server.session.call(lambda s: s.set_playback(playing=True))
+    x, y = screen[:, 0], screen[:, 1]
+    assert x.min() > 0 and y.min() > 0 and y.max() < PAGE_H, (x.min(), y.min(), y.max())
+    assert x.max() < left, f"tissue reaches x = {x.max():.0f} px, the panel starts at {left:.0f}"
+
+
+def test_a_150px_drag_moves_the_grab_point_most_of_the_pointer_offset(page, server):
+    _textured(page)
+    hide_overlays(page)
+    server.session.call(lambda s: s.set_playback(playing=False))
+    try:
+        st = server.session.latest()
+        (x0, y0), _right, sign = _grab_point(page, st.positions, 30, 0, 5)
+        server.drag_log.clear()
+        _press_and_move(page, x0, y0, sign * 30, 0)  # 5 x 30 px = 150 px
+        assert _wait(lambda: bool(server.session.latest().drags), 30), server.drag_log[-3:]
+        pointer = {}
+
+        def followed():
+            moves = [e for e in server.drag_log if e[0] in ("start", "update")]
+            if not moves:
+                return False
+            hit, ptr = server.drag_log[0][1], moves[-1][2]
+            drag = next(iter(server.session.latest().drags.values()))
+            pointer.update(offset=float(np.linalg.norm(ptr - hit)),
+                           moved=float(np.linalg.norm(drag.anchor - drag.rest)))
+            return pointer["offset"] > 0 and pointer["moved"] >= 0.5 * pointer["offset"]
+
+        ok = _wait(followed, 20, 0.25)
+        print(f"\n150 px drag: pointer offset {pointer.get('offset', 0):.2f} mm, grab point moved "
+              f"{pointer.get('moved', 0):.2f} mm")
+        assert ok, pointer
+        # the grab point and the target are shown
+        assert server.viewer._marker_handles and all(
+            h.visible for h in server.viewer._marker_handles.values())
+        page.mouse.up()
+        assert _wait(lambda: not server.session.latest().drags, 15), "release kept the drag"
+    finally:
+        server.session.call(lambda s: s.set_playback(playing=True))
