@@ -91,9 +91,14 @@ class Screenshotter:
     """
 
     def __init__(self, scene: str = "heart", width: int = 1280, height: int = 800, *,
-                 base: bool = True, timeout: float = 90.0, frames: tuple[int, ...] = ()) -> None:
+                 base: bool = True, timeout: float = 90.0, frames: tuple[int, ...] = (),
+                 view: str = "front") -> None:
         _check_size(width, height)
+        if view not in VIEWS:
+            raise ParameterError(f"--view {view!r}: expected front, top or side")
         self._check_frames = tuple(int(k) for k in frames)
+        # the page opens on the first frame and view asked for: its first shot is a read-back
+        self._shown = (self._check_frames[0] if self._check_frames else 0, view)
         self.scene, self.width, self.height = scene, int(width), int(height)
         self.base, self.timeout = bool(base), float(timeout)
         self.timings: dict[str, float] = {}
@@ -113,10 +118,10 @@ class Screenshotter:
         for k in self._check_frames:
             if not 0 <= k < nf:
                 raise ParameterError(f"--frame {k}: expected 0..{nf - 1} ({nf} frames)")
-        base = self.base
+        base, first = self.base, self._shown[0]
 
         def hold(sim) -> None:
-            sim.set_playback(playing=False)
+            sim.set_playback(playing=False, frame=first)
             sim.update_params({"geometry": {"base_surface": {"enabled": base}}})
 
         srv.session.call(hold)  # not started yet: runs inline
@@ -143,8 +148,8 @@ class Screenshotter:
                 raise errors[0]
             self._srv = srv
             srv.viewer.set_follow(False)
-            srv.viewer.set_view("front")
-            pose = self._pose("front")
+            srv.viewer.set_view(self._shown[1])
+            pose = self._pose(self._shown[1])
             page = ctx.new_page()
             page.set_viewport_size({"width": self.width, "height": self.height})
             page.route("**/*", route_local_only)
@@ -195,41 +200,49 @@ class Screenshotter:
         if view not in VIEWS:
             raise ParameterError(f"--view {view!r}: expected front, top or side")
         t0 = time.perf_counter()
+        want = (self._shown[0] if frame is None else int(frame), view)
+        if want != self._shown:
+            self._show(*want, t0)
+            self._shown = want
+        png = canvas_png(self._page)
+        if out is not None:
+            path = Path(out)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(png)
+        self._n += 1
+        self.timings[f"shot{self._n}"] = time.perf_counter() - t0
+        return png
+
+    def _show(self, frame: int, view: str, t0: float) -> None:
+        """Move playback to ``frame`` and the camera to ``view``; return once the page has
+        drawn that frame's vertices from that camera (two frames after they are in place)."""
         session, viewer = self._srv.session, self._srv.viewer
-        if frame is not None:
-            session.call(lambda sim: sim.set_playback(playing=False, frame=int(frame)))
+        session.call(lambda sim: sim.set_playback(playing=False, frame=frame))
         verts = session.call(lambda sim: sim.vertices()).astype(np.float32)
-        pose = self._pose(view)
-        clients = list(self._srv.viser.get_clients().values())
-        for client in clients:
-            with client.atomic():
-                client.camera.up_direction = pose.up
-                client.camera.position = pose.position
-                client.camera.look_at = pose.look_at
-        self._wait_camera(clients, pose.position, t0)
+        if view != self._shown[1]:
+            pose = self._pose(view)
+            clients = list(self._srv.viser.get_clients().values())
+            for client in clients:
+                with client.atomic():
+                    client.camera.up_direction = pose.up
+                    client.camera.position = pose.position
+                    client.camera.look_at = pose.look_at
+            self._wait_camera(clients, pose.position, t0)
         idx = np.linspace(0, len(verts) - 1, _SAMPLE).astype(int)
         # float32 vertices as sent; the page's buffer holds them exactly, bar the follow
         # frame (off here) - compare loosely in data units.
         tol = 1e-4 * float(np.ptp(verts, axis=0).max() or 1.0)
-        self._n += 1
         from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
         try:
             self._page.wait_for_function(
                 _SHOWS_JS, arg={"name": viewer.name, "idx": idx.tolist(),
                                 "xyz": verts[idx].reshape(-1).tolist(), "tol": tol,
-                                "token": f"shot-{self._n}"},
+                                "token": f"shot-{self._n}-{frame}-{view}"},
                 timeout=self.timeout * 1000.0, polling=50)
         except PlaywrightTimeout as exc:
             raise TimeoutError(f"the page did not show frame {frame} ({view}) within "
                                f"{self.timeout:.0f} s") from exc
-        png = canvas_png(self._page)
-        if out is not None:
-            path = Path(out)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_bytes(png)
-        self.timings[f"shot{self._n}"] = time.perf_counter() - t0
-        return png
 
 
 def frame_paths(out: str | Path, frames: list[int]) -> list[Path]:
@@ -270,7 +283,8 @@ def screenshot_scene(
     if not ks:
         raise ParameterError("--frames: expected at least one frame")
     paths = frame_paths(out, ks)
-    with Screenshotter(scene, width, height, base=base, timeout=timeout, frames=ks) as shots:
+    with Screenshotter(scene, width, height, base=base, timeout=timeout, frames=ks,
+                       view=view) as shots:
         for k, path in zip(ks, paths, strict=True):
             shots.shot(path, frame=k, view=view)
     return paths

@@ -1,42 +1,83 @@
-"""Render docs/screenshot.png for the README: the heart scene being dragged, GUI visible.
+"""Render the README's pictures: the heart scene with a drag held (side and front view, GUI
+shown) and the plots panel, as a new user sees them in the browser.
 
-    .venv/bin/python scripts/readme_screenshot.py [OUT.png]
+    .venv/bin/python scripts/readme_screenshot.py [OUT_DIR]   # default docs/
 
-Starts the app's server (no REST API), pauses playback at frame 120, pulls an interior
-particle out of the surface (towards the viewer's side, seen from the side view) with a drag posted to the simulation (as a mouse drag would),
-and takes a page screenshot in headless Chromium with the control panel shown.
+Writes ``screenshot.png`` (side view), ``screenshot_front.png`` and ``screenshot_plots.png``.
+Starts the app's server (no REST API) at 1280 x 800 (the default page), pauses playback at
+frame 120 and holds a drag at the patch's centre exactly as a 150 px mouse pull to the
+right would make it (the pointer on the camera-facing plane through the grab point, the
+camera position for the lift), then takes page screenshots in headless Chromium.
 """
 
+from __future__ import annotations
+
+import math
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from tissue_app.screenshot import render_screenshot
+from tissue_app.browser import hide_overlays, launch_context, route_local_only, viewer_url
+from tissue_app.browser import wait_for_scene_ready as ready
 from tissue_app.server import TissueServer
 
+W, H = 1280, 800
+PULL_PX = 150.0
 
-def main(out: str = "docs/screenshot.png") -> None:
+
+def _pull(srv, pose) -> None:
+    """Hold a drag at the centre particle, as a PULL_PX mouse move to the right would."""
+    eye, look = pose.position, pose.look_at
+    fwd = (look - eye) / np.linalg.norm(look - eye)
+    right = np.cross(fwd, pose.up)
+    right /= np.linalg.norm(right)
+
+    def grab(sim) -> None:
+        sim.set_playback(playing=False, frame=120)
+        P, Q = sim.shape
+        hit = sim.state.x[(P // 2) * Q + Q // 2].copy()
+        depth = float((hit - eye) @ fwd)
+        mm_per_px = 2.0 * depth * math.tan(math.radians(25.0)) / H  # fov 50 deg
+        sim.begin_drag("readme", hit, target=hit + PULL_PX * mm_per_px * right, eye=eye)
+
+    srv.session.call(grab)
+
+
+def _shot(ctx, srv, pose, out: Path, *, plots: bool = False) -> None:
+    page = ctx.new_page()
+    page.route("**/*", route_local_only)
+    page.goto(viewer_url(srv.viewer_url, **pose.url_params()), wait_until="load",
+              timeout=90_000)
+    hide_overlays(page)
+    ready(page, 120)
+    if plots:
+        page.get_by_text("Plots", exact=True).first.click()
+        page.wait_for_timeout(3000)  # a few plot updates
+    page.wait_for_timeout(2000)  # software WebGL draws a few frames per second
+    page.screenshot(path=str(out))
+    page.close()
+    print(f"wrote {out.resolve()}")
+
+
+def main(out_dir: str = "docs") -> None:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
     srv = TissueServer("heart", port=8180, api=False).start()
     try:
-        camera = srv.viewer.camera_pose("side")
-
-        def pull(sim) -> None:
-            sim.set_playback(playing=False, frame=120)
-            p = sim.state.x[6 * sim.shape[1] + 7]
-            normals = sim.display.operator.normals(sim.model.lattice(sim.model.rest))
-            n = normals.reshape(-1, 3).mean(axis=0)
-            n *= np.sign(n @ (camera.position - p)) / np.linalg.norm(n)  # out, viewer's side
-            sim.begin_drag("readme", p, target=p + 3.0 * n)
-
-        srv.session.call(pull)
-        time.sleep(2.0)
-        render_screenshot(srv.viewer_url, out, 1280, 760, mode="page", show_gui=True,
-                          camera=camera, settle=1.5)
+        with launch_context(W, H) as ctx:
+            for view, name in (("side", "screenshot.png"), ("front", "screenshot_front.png")):
+                srv.session.call(lambda sim: sim.end_all_drags())
+                srv.viewer.set_view(view)
+                pose = srv.viewer.camera_pose(view)
+                _pull(srv, pose)
+                time.sleep(2.0)  # the tissue follows the pull
+                _shot(ctx, srv, pose, out / name)
+            _shot(ctx, srv, srv.viewer.camera_pose("front"), out / "screenshot_plots.png",
+                  plots=True)
     finally:
         srv.stop()
-    print(f"wrote {Path(out).resolve()}")
 
 
 if __name__ == "__main__":

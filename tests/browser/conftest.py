@@ -118,6 +118,22 @@ def stop_demo(app: DemoApp) -> None:
     app.server.stop()
 
 
+def start_logged_server(*, api: bool = True):
+    """`tissue serve`'s server (heart scene, free ports) whose ``drag_log`` records every
+    drag phase viser delivered, as (client_id, phase, hit (3,), pointer (3,))."""
+    from tissue_app.server import TissueServer
+
+    srv = TissueServer("heart", port=free_port(), api_port=free_port(), api=api).start()
+    srv.drag_log = []
+
+    def logged(client_id, phase, hit, pointer):
+        srv.drag_log.append((client_id, phase, hit.copy(), pointer.copy()))
+        srv._on_drag(client_id, phase, hit, pointer)
+
+    srv.viewer.set_drag_callback(logged)
+    return srv
+
+
 @pytest.fixture(scope="module")
 def demo_app():
     """Module-wide demo viewer streaming a moving textured surface at 60 fps."""

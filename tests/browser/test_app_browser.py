@@ -18,23 +18,15 @@ import pytest
 from PIL import Image
 
 from tissue_app.browser import canvas_png, hide_overlays, launch_context
-from tissue_app.server import TissueServer
 
-from .conftest import SMALL_H, SMALL_W, free_port, open_page
+from .conftest import SMALL_H, SMALL_W, open_page, start_logged_server
 
 pytestmark = pytest.mark.browser
 
 
 @pytest.fixture(scope="module")
 def app_server():
-    srv = TissueServer("heart", port=free_port(), api_port=free_port()).start()
-    srv.drag_log = []  # every drag phase viser delivered, for failure messages
-
-    def logged(client_id, phase, hit, pointer):
-        srv.drag_log.append((client_id, phase))
-        srv._on_drag(client_id, phase, hit, pointer)
-
-    srv.viewer.set_drag_callback(logged)
+    srv = start_logged_server()  # drag_log: every drag phase viser delivered
     try:
         yield srv
     finally:

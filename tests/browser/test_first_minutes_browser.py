@@ -16,9 +16,8 @@ import numpy as np
 import pytest
 
 from tissue_app.browser import hide_overlays, launch_context, route_local_only, viewer_url
-from tissue_app.server import TissueServer
 
-from .conftest import free_port
+from .conftest import start_logged_server
 from .test_app_browser import _grab_point, _press_and_move, _screen, _wait
 
 pytestmark = pytest.mark.browser
@@ -59,14 +58,7 @@ _FIRST_FRAMES_JS = """
 
 @pytest.fixture(scope="module")
 def server():
-    srv = TissueServer("heart", port=free_port(), api=False).start()
-    srv.drag_log = []
-
-    def logged(client_id, phase, hit, pointer):
-        srv.drag_log.append((phase, hit.copy(), pointer.copy()))
-        srv._on_drag(client_id, phase, hit, pointer)
-
-    srv.viewer.set_drag_callback(logged)
+    srv = start_logged_server(api=False)
     try:
         yield srv
     finally:
@@ -150,10 +142,10 @@ def test_a_150px_drag_moves_the_grab_point_most_of_the_pointer_offset(page, serv
         pointer = {}
 
         def followed():
-            moves = [e for e in server.drag_log if e[0] in ("start", "update")]
+            moves = [e for e in server.drag_log if e[1] in ("start", "update")]
             if not moves:
                 return False
-            hit, ptr = server.drag_log[0][1], moves[-1][2]
+            hit, ptr = moves[0][2], moves[-1][3]
             drag = next(iter(server.session.latest().drags.values()))
             pointer.update(offset=float(np.linalg.norm(ptr - hit)),
                            moved=float(np.linalg.norm(drag.anchor - drag.rest)))

@@ -33,6 +33,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse.linalg as spla
 
+from tissue.physics.state import grab_weights
+
 __all__ = [
     "GRAB_RADIUS_SPACINGS",
     "LOCAL_RINGS",
@@ -83,31 +85,6 @@ def lattice_spacing(model) -> float:
     lat = model.rest.reshape(P, Q, 3)
     d = np.linalg.norm(np.diff(lat, axis=1), axis=2) if Q > 1 else np.ones(1)
     return float(np.median(d)) or 1.0
-
-
-def grab_weights(positions: np.ndarray, point: np.ndarray, radius: float,
-                 free: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Particles grabbed at ``point`` (3,): (indices (K,) int64, weights (K,) float64 summing to 1).
-
-    Weight ``(1 - (d / radius)^2)^2`` for particles within ``radius`` of the point
-    (length), the nearest free particle always included; ``free`` (N,) bool mask of
-    grabbable particles."""
-    x = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
-    p = np.asarray(point, dtype=np.float64).reshape(3)
-    d = np.linalg.norm(x - p, axis=1)
-    if free is not None:
-        d = np.where(np.asarray(free, dtype=bool), d, np.inf)
-    if not np.isfinite(d).any():
-        from tissue.errors import ParameterError
-
-        raise ParameterError("drag: no grabbable particle (all are fixed)")
-    w = np.zeros(len(x))
-    if radius > 0:
-        inside = d < radius
-        w[inside] = (1.0 - (d[inside] / radius) ** 2) ** 2
-    w[int(np.argmin(d))] = 1.0
-    idx = np.nonzero(w > 0)[0]
-    return idx, w[idx] / w[idx].sum()
 
 
 def effective_stiffness(model, state, indices: np.ndarray, weights: np.ndarray,

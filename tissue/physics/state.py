@@ -22,7 +22,7 @@ import numpy as np
 
 from tissue.errors import ParameterError
 
-__all__ = ["Control", "DragForce", "State"]
+__all__ = ["Control", "DragForce", "State", "grab_weights"]
 
 
 @dataclass
@@ -72,6 +72,29 @@ class State:
     def is_finite(self) -> bool:
         """True when every position and velocity is finite."""
         return bool(np.isfinite(self.x).all() and np.isfinite(self.v).all())
+
+
+def grab_weights(positions: np.ndarray, point: np.ndarray, radius: float,
+                 free: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Particles grabbed at ``point`` (3,): (indices (K,) int64, weights (K,) float64 summing to 1).
+
+    positions (N, 3) float64. Weight ``(1 - (d / radius)^2)^2`` for particles within
+    ``radius`` (length) of the point, the nearest grabbable particle weight 1 whatever
+    the radius; ``free`` (N,) bool mask of grabbable particles."""
+    x = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+    p = np.asarray(point, dtype=np.float64).reshape(3)
+    d = np.linalg.norm(x - p, axis=1)
+    if free is not None:
+        d = np.where(np.asarray(free, dtype=bool), d, np.inf)
+    if not np.isfinite(d).any():
+        raise ParameterError("drag: no grabbable particle (all are fixed)")
+    w = np.zeros(len(x))
+    if radius > 0:
+        inside = d < radius
+        w[inside] = (1.0 - (d[inside] / radius) ** 2) ** 2
+    w[int(np.argmin(d))] = 1.0
+    idx = np.nonzero(w > 0)[0]
+    return idx, w[idx] / w[idx].sum()
 
 
 @dataclass
@@ -139,21 +162,10 @@ class DragForce:
         """
         x = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
         p = np.asarray(point, dtype=np.float64).reshape(3)
-        d = np.linalg.norm(x - p, axis=1)
-        if free is not None:
-            d = np.where(np.asarray(free, dtype=bool), d, np.inf)
-        if not np.isfinite(d).any():
-            raise ParameterError("drag: no grabbable particle (all are fixed)")
-        nearest = int(np.argmin(d))
-        w = np.zeros(len(x))
-        if radius > 0:
-            inside = d < radius
-            w[inside] = (1.0 - (d[inside] / radius) ** 2) ** 2
-        w[nearest] = 1.0
-        idx = np.nonzero(w > 0)[0]
+        idx, w = grab_weights(x, p, radius, free)
         return cls(
             indices=idx,
-            weights=w[idx],
+            weights=w,
             target=p if target is None else target,
             offsets=x[idx] - p,
             stiffness=stiffness,
