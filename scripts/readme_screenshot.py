@@ -56,7 +56,7 @@ def _shot(ctx, srv, pose, out: Path, *, plots: bool = False) -> None:
         page.get_by_text("Plots", exact=True).first.click()
         page.wait_for_timeout(3000)  # a few plot updates
     page.wait_for_timeout(2000)  # software WebGL draws a few frames per second
-    page.screenshot(path=str(out))
+    page.screenshot(path=str(out), timeout=180_000)
     page.close()
     print(f"wrote {out.resolve()}")
 

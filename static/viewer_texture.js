@@ -63,19 +63,24 @@
     // Several UV sets per mesh name are kept (the latest few topologies), so
     // it does not matter whether a topology change's new mesh or its new UVs
     // reach this client first. Returns true when something changed.
+    // material.visible = false also keeps three.js from compiling the untextured
+    // shader at all (in software WebGL a program costs up to a second): the first
+    // program built is the textured one.
     const show = (mat) => {
-      if (mat.opacity !== 1 || mat.transparent) {
+      if (mat.opacity !== 1 || mat.transparent || !mat.visible) {
         mat.opacity = 1;
         mat.transparent = false;
+        mat.visible = true;
         mat.needsUpdate = true;
         return true;
       }
       return false;
     };
     const hide = (mat) => {
-      if (mat.opacity !== 0) {
+      if (mat.opacity !== 0 || mat.visible) {
         mat.opacity = 0;
         mat.transparent = true;
+        mat.visible = false;
         mat.needsUpdate = true;
         return true;
       }
