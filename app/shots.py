@@ -112,7 +112,7 @@ class Screenshotter:
         from tissue_app.server import TissueServer, free_port
 
         t0 = time.perf_counter()
-        srv = TissueServer(self.scene, port=free_port("127.0.0.1", 8090), api=False)
+        srv = TissueServer(self.scene, port=free_port("127.0.0.1", 8090))
         srv.prepare()  # a bad scene or frame fails here, before a browser starts
         nf = len(srv.session.simulation.frames)
         for k in self._check_frames:
@@ -153,7 +153,7 @@ class Screenshotter:
             page = ctx.new_page()
             page.set_viewport_size({"width": self.width, "height": self.height})
             page.route("**/*", route_local_only)
-            page.goto(viewer_url(srv.viewer_url, **pose.url_params()), wait_until="load",
+            page.goto(viewer_url(srv.login_url(), **pose.url_params()), wait_until="load",
                       timeout=self.timeout * 1000.0)
             self.timings["page"] = time.perf_counter() - t0
             hide_overlays(page)

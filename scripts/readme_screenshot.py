@@ -48,7 +48,7 @@ def _pull(srv, pose) -> None:
 def _shot(ctx, srv, pose, out: Path, *, plots: bool = False) -> None:
     page = ctx.new_page()
     page.route("**/*", route_local_only)
-    page.goto(viewer_url(srv.viewer_url, **pose.url_params()), wait_until="load",
+    page.goto(viewer_url(srv.login_url(), **pose.url_params()), wait_until="load",
               timeout=90_000)
     hide_overlays(page)
     ready(page, 120)
@@ -64,7 +64,7 @@ def _shot(ctx, srv, pose, out: Path, *, plots: bool = False) -> None:
 def main(out_dir: str = "docs") -> None:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    srv = TissueServer("heart", port=8180, api=False).start()
+    srv = TissueServer("heart", port=8180).start()
     try:
         with launch_context(W, H) as ctx:
             for view, name in (("side", "screenshot.png"), ("front", "screenshot_front.png")):

@@ -118,12 +118,12 @@ def stop_demo(app: DemoApp) -> None:
     app.server.stop()
 
 
-def start_logged_server(*, api: bool = True):
-    """`tissue serve`'s server (heart scene, free ports) whose ``drag_log`` records every
+def start_logged_server(*, token: str | None = None):
+    """`tissue serve`'s server (heart scene, a free port) whose ``drag_log`` records every
     drag phase viser delivered, as (client_id, phase, hit (3,), pointer (3,))."""
     from tissue_app.server import TissueServer
 
-    srv = TissueServer("heart", port=free_port(), api_port=free_port(), api=api).start()
+    srv = TissueServer("heart", port=free_port(), token=token).start()
     srv.drag_log = []
 
     def logged(client_id, phase, hit, pointer):

@@ -23,10 +23,15 @@ from .conftest import SMALL_H, SMALL_W, open_page, start_logged_server
 
 pytestmark = pytest.mark.browser
 
+#: The server runs with a token, as an exposed one must: the first page opens
+#: ``/?token=...`` (the front sets its cookie and redirects), later pages of the same
+#: browser context need only the cookie; REST calls send the bearer header.
+TOKEN = "browser-test-token"
+
 
 @pytest.fixture(scope="module")
 def app_server():
-    srv = start_logged_server()  # drag_log: every drag phase viser delivered
+    srv = start_logged_server(token=TOKEN)  # drag_log: every drag phase viser delivered
     try:
         yield srv
     finally:
@@ -35,7 +40,8 @@ def app_server():
 
 @pytest.fixture(scope="module")
 def api(app_server):
-    with httpx.Client(base_url=app_server.api_url, timeout=30) as client:
+    with httpx.Client(base_url=app_server.api_url, timeout=30,
+                      headers={"Authorization": f"Bearer {TOKEN}"}) as client:
         yield client
 
 
@@ -51,7 +57,8 @@ def context():
 
 @pytest.fixture(scope="module")
 def page(context, app_server):
-    rec = open_page(context, app_server.viewer_url, size=(APP_W, APP_H))
+    rec = open_page(context, f"{app_server.viewer_url}?token={TOKEN}", size=(APP_W, APP_H))
+    assert "token" not in rec.page.url, "the login redirect must drop the token from the URL"
     hide_overlays(rec.page)
     try:
         yield rec.page

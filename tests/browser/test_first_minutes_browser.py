@@ -58,7 +58,7 @@ _FIRST_FRAMES_JS = """
 
 @pytest.fixture(scope="module")
 def server():
-    srv = start_logged_server(api=False)
+    srv = start_logged_server()
     try:
         yield srv
     finally:
