@@ -7,7 +7,8 @@ overlay can be in it); ``mode="page"`` keeps the page (GUI panel optional)
 but hides viser's "software WebGL" notification.
 
 It renders a URL and knows nothing of the server: ``tissue screenshot``
-(:func:`tissue_app.server.screenshot_scene`) and ``GET /api/screenshot.png``
+(:func:`tissue_app.shots.screenshot_scene`, one browser for many shots) and
+``GET /api/screenshot.png``
 (:meth:`tissue_app.server.TissueServer.screenshot_png`) start or own the server
 and call it (one direction only: server -> screenshot -> browser).
 """

@@ -32,9 +32,10 @@ Threads: ``update()`` / ``set_topology()`` may be called from the simulation
 thread; a lock serialises handle swaps. Drag callbacks run on viser's event
 loop (``async``, so phases arrive in order) and must only post a command.
 
-Size (~630 lines): one class and the private-API plumbing it needs (carrier GLB, keeper JS,
-frame validation) kept together so the pinned-viser surface is in one file; the camera
-framing is in :mod:`tissue_app.camera`, the demo in :mod:`tissue_tools.viewer_demo`.
+Size (~770 lines): one class and the private-API plumbing it needs (carrier GLB, keeper JS,
+frame validation) kept together so the pinned-viser surface is in one file, plus the
+drag's markers and the "follow" frame (issue 12); the camera framing and the follow's
+low-pass are in :mod:`tissue_app.camera`, the demo in :mod:`tissue_tools.viewer_demo`.
 """
 
 from __future__ import annotations
@@ -667,15 +668,15 @@ class TissueViewer:
         """Show a drag: a sphere on the grabbed point ``grab`` (3,), one on the ``target``
         (3,) it is pulled towards, and the pull arrow between them (tissue coordinates).
 
-        Sphere radii 2.5 % (grab, dark red) and 2 % (target, yellow) of the surface's
-        bounding radius; moved in place while the drag lasts."""
+        Sphere radii 3 % (grab, cyan: it sits on the red tissue) and 2 % (target,
+        yellow) of the surface's bounding radius; moved in place while the drag lasts."""
         pts = {GRAB_NAME: np.asarray(grab, np.float64), TARGET_NAME: np.asarray(target, np.float64)}
         if not all(np.isfinite(p).all() for p in pts.values()):
             return
         self.show_force_arrow(pts[GRAB_NAME], pts[TARGET_NAME])
         with self._lock:
             size = surface_frame(self._last_good, self._faces)[4]
-            for name, (frac, color) in ((GRAB_NAME, (0.025, (150, 20, 30))),
+            for name, (frac, color) in ((GRAB_NAME, (0.03, (0, 200, 255))),
                                         (TARGET_NAME, (0.02, (255, 200, 0)))):
                 h = self._marker_handles.get(name)
                 if h is None:

@@ -53,7 +53,10 @@ def _shot(ctx, srv, pose, out: Path, *, plots: bool = False) -> None:
     hide_overlays(page)
     ready(page, 120)
     if plots:
-        page.get_by_text("Plots", exact=True).first.click()
+        # fold the other open folders so the three plots fit in the panel
+        for folder in ("Playback", "Geometry", "Interaction", "Plots"):
+            page.get_by_text(folder, exact=True).first.click()
+            page.wait_for_timeout(500)
         page.wait_for_timeout(3000)  # a few plot updates
     page.wait_for_timeout(2000)  # software WebGL draws a few frames per second
     page.screenshot(path=str(out), timeout=180_000)
