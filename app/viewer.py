@@ -283,7 +283,6 @@ class TissueViewer:
         self._closed = False
         self.n_updates = 0
         self.n_rejected = 0
-        self.n_unchanged = 0
         self.last_update_ms = 0.0
         self._line_handles: dict[str, viser.LineSegmentsHandle] = {}
         self._points_handle: viser.PointCloudHandle | None = None
@@ -359,9 +358,7 @@ class TissueViewer:
 
         Cast to float32 here. A frame with NaN / inf (before or after the
         cast) or the wrong vertex count is refused: the last good frame stays
-        on screen and False is returned. True when the frame is on screen: a frame
-        equal to the last one is not sent again (``n_unchanged``), so a paused scene at
-        rest sends nothing and a loading page is not kept busy (60 x 49 KB/s at 64 x 64).
+        on screen and False is returned. True when the frame was sent.
         Toggling the base surface is just a different vertex array here.
         Cost: about 0.17 ms median at 64 x 64 (0.25 ms at 128 x 128), measured
         on the shared 2-core dev machine.
@@ -377,12 +374,9 @@ class TissueViewer:
             if not np.isfinite(v32).all():
                 self.n_rejected += 1
                 return False
-            if np.array_equal(v32, self._last_good):
-                self.n_unchanged += 1
-            else:
-                self._mesh.vertices = v32
-                self._last_good[...] = v32
-                self.n_updates += 1
+            self._mesh.vertices = v32
+            self._last_good[...] = v32
+            self.n_updates += 1
             if self.follower.step(v32.mean(axis=0, dtype=np.float64), t0):
                 self._place_root()
         self.last_update_ms = (time.perf_counter() - t0) * 1000.0
@@ -516,7 +510,11 @@ class TissueViewer:
             return None
         with self._lock:
             shift = self._drag_shift.get(client_id, self.follower.shift)
-        eye = np.asarray(client.camera.position, dtype=np.float64).reshape(3) + shift
+        try:
+            cam = client.camera.position
+        except AssertionError:  # viser: this client never reported a camera (no browser)
+            return None
+        eye = np.asarray(cam, dtype=np.float64).reshape(3) + shift
         return eye if np.isfinite(eye).all() else None
 
     def expire_drags(self, lease_s: float) -> list[int]:
