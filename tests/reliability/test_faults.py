@@ -69,7 +69,7 @@ def test_a_client_that_disconnects_mid_drag_leaves_no_force(server, how):
     async def run():
         c = await _client(server)
         info = server.session.latest()
-        hit = info.positions[120]
+        hit = info.positions[120] - server.viewer.follower.shift  # tissue -> world (follow)
         await _hold(c, hit, hit + PULL, 0.6)
         pulled = server.session.latest()
         assert pulled.drags, "the drag did not reach the simulation"
@@ -85,11 +85,16 @@ def test_a_client_that_disconnects_mid_drag_leaves_no_force(server, how):
 
 
 def test_each_client_drags_on_its_own_and_a_disconnect_removes_only_its_drag(server):
+    # These wire-level pulls run along the view direction (a browser's pointer stays in the
+    # camera plane); without lift each target is exactly what the client sent.
+    server.session.call(lambda s: s.update_params({"interaction": {"lift": 0.0}}))
+
     async def run():
         a = await _client(server)
         b = await _client(server)
         info = server.session.latest()
-        ha, hb = info.positions[68], info.positions[187]
+        shift = server.viewer.follower.shift  # tissue -> world: the follow frame
+        ha, hb = info.positions[68] - shift, info.positions[187] - shift
         await a.drag("start", ha, ha + PULL)
         await b.drag("start", hb, hb - PULL)
         for _ in range(20):
@@ -112,7 +117,10 @@ def test_each_client_drags_on_its_own_and_a_disconnect_removes_only_its_drag(ser
         await a.drag("end", ha, ha + PULL)
         await a.close()
 
-    asyncio.run(run())
+    try:
+        asyncio.run(run())
+    finally:
+        server.session.call(lambda s: s.update_params({"interaction": {"lift": 1.0}}))
     assert wait_for(lambda: _at_rest(server), 15)
 
 
@@ -124,7 +132,7 @@ def _drag_in_background(srv, seconds):
         async def run():
             c = await _client(srv)
             box["client"] = c
-            hit = srv.session.latest().positions[120]
+            hit = srv.session.latest().positions[120] - srv.viewer.follower.shift
             await _hold(c, hit, hit + PULL, seconds)
             await c.drag("end", hit, hit + PULL)
             await asyncio.sleep(0.3)
