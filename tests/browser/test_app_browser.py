@@ -161,10 +161,13 @@ def _drag_ids(app_server) -> list[str]:
 
 
 @pytest.fixture
-def paused(api):
-    """Playback held still, so that every deviation from rest is the drag's."""
+def paused(api, app_server):
+    """Playback held still, so that every deviation from rest is the drag's (and the view:
+    "follow the tissue" off, so its low-pass does not move the picture after the pause)."""
     api.post("/api/playback", json={"playing": False})
+    app_server.viewer.set_follow(False)
     yield
+    app_server.viewer.set_follow(True)
     api.post("/api/playback", json={"playing": True})
 
 
