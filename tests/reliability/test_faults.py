@@ -19,6 +19,7 @@ import time
 import httpx
 import numpy as np
 import pytest
+import timing
 
 import tissue_app.api.app as api_module
 from tissue.physics.stability import SimulationDiverged
@@ -155,7 +156,7 @@ def test_an_exception_in_one_step_is_logged_restored_and_the_loop_keeps_running(
     def flaky(*args, **kwargs):
         calls["n"] += 1
         if calls["n"] == 40:
-            raise RuntimeError("injected integrator failure")
+            raise IndexError("injected integrator failure")  # a bug (RuntimeError = solver failure, handled like divergence)
         return real(*args, **kwargs)
 
     monkeypatch.setattr(sim.integrator, "step", flaky)
@@ -327,15 +328,16 @@ def test_api_and_viewer_stay_responsive_during_a_long_step(server, monkeypatch):
     assert 0 < body["steps"] < 100_000, "the request stops at its time budget"
     assert 3.5 < body["wall_seconds"] < 15
     assert len(health) >= 5
-    assert max(health) < 1.0, health
-    assert max(params) < 2.0, params
-    assert fps > 15, f"frames kept coming during the step: {fps:.1f}/s"
-    assert mesh_rate > 10, f"the viewer kept streaming: {mesh_rate:.1f} updates/s"
+    assert max(health) < timing.limit(1.0), health
+    assert max(params) < timing.limit(2.0), params
+    assert fps > timing.rate(15), f"frames kept coming during the step: {fps:.1f}/s"
+    assert mesh_rate > timing.rate(10), f"the viewer kept streaming: {mesh_rate:.1f} updates/s"
 
 
 def test_health_answers_while_every_worker_thread_waits_on_long_steps(server, monkeypatch):
-    """50 concurrent long POST /api/step occupy all of the API's worker threads (40): the
-    health check still answers (it runs on the event loop)."""
+    """50 concurrent long POST /api/step (before issue 11 they occupied all 40 worker
+    threads; now 4 run, awaiting the simulation thread, and 46 get 429): the health check
+    answers in time."""
     monkeypatch.setattr(api_module, "STEP_BUDGET_S", 4.0)
     api = server.api_url.rstrip("/")
     codes = []
@@ -358,4 +360,5 @@ def test_health_answers_while_every_worker_thread_waits_on_long_steps(server, mo
     for t in threads:
         t.join(120)
     assert max(lat) < 2.0, lat  # without a free thread it would wait ~3 s for the budget
-    assert codes.count(200) == 50, codes
+    # issue 11: at most MAX_PENDING_STEPS run at once, the rest are refused at once (429)
+    assert len(codes) == 50 and set(codes) <= {200, 429} and codes.count(429) >= 40, codes
