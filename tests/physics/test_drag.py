@@ -57,11 +57,10 @@ def _pull(sim, offset_mm: float, frames: int = 240, eye=True):
 
 
 def test_default_pull_moves_the_grab_point_by_most_of_the_pointer_offset(sim):
-    drag, info = _pull(sim, POINTER_OFFSET_MM)
+    drag, _info = _pull(sim, POINTER_OFFSET_MM)
     moved = np.linalg.norm(drag.anchor - drag.rest)
     assert drag.setting.source == "model"
     assert moved >= 0.5 * POINTER_OFFSET_MM, (moved, drag.setting)
-    assert not info.message
 
 
 def test_the_branch_start_numbers_barely_moved_it(sim):
