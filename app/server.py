@@ -12,6 +12,8 @@ steps the scene and streams the mesh. Callbacks only post commands.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import ipaddress
 import logging
 import secrets
@@ -162,12 +164,16 @@ class TissueServer:
         self.viewer = TissueViewer(self.viser, sim.display.faces, sim.display.uv, load_texture(),
                                    info.vertices, on_drag=self._on_drag)
         self._topology = info.topology
+        # Framed on the patch over its whole playback cycle, clear of the GUI panel.
+        self.viewer.set_extent(sim.cycle_points())
         pose = self.viewer.set_view("front")
         # A key light from the viewer's side and a soft fill, so the base surface's relief reads.
         self.viser.scene.add_light_directional("/lights/key", intensity=1.6,
                                                position=tuple(pose.position - pose.look_at))
         self.viser.scene.add_light_ambient("/lights/fill", intensity=0.6)
-        self.gui = TissueGui(self.viser, self.session, on_view=lambda v: self.viewer.set_view(v))
+        self.gui = TissueGui(self.viser, self.session, on_view=lambda v: self.viewer.set_view(v),
+                             on_follow=self.viewer.set_follow)
+        self.session.add_scene_listener(self._on_scene)
         self.session.add_listener(self._on_frame)
         self.session.start()
         self._start_front(secret)
@@ -208,16 +214,27 @@ class TissueServer:
             if self._front_thread is not None:
                 self._front_thread.join(5)
         if getattr(self, "viser", None) is not None:
-            self.viser.stop()
+            # viser prints "(viser) Server stopped" on stdout: not ours to show (a
+            # `tissue screenshot` prints only what it wrote).
+            with contextlib.redirect_stdout(io.StringIO()):
+                self.viser.stop()
 
     # ------------------------------------------------------------------ events
+    def _on_scene(self, sim: Simulation) -> None:
+        """A new scene (simulation thread): frame the camera on it."""
+        self.viewer.set_extent(sim.cycle_points())
+        self.viewer.set_view("front")
+
     def _on_drag(self, client_id: int, phase: str, hit: np.ndarray, pointer: np.ndarray) -> None:
-        """viser drag event -> a command for the simulation thread (no physics here)."""
+        """viser drag event -> a command for the simulation thread (no physics here).
+
+        The client's camera position goes along for the pull's lift towards the viewer."""
         key = f"client-{client_id}"
+        eye = self.viewer.client_eye(client_id) if phase != "end" else None
         if phase == "start":
-            self.session.post(lambda s: s.begin_drag(key, hit, target=pointer))
+            self.session.post(lambda s: s.begin_drag(key, hit, target=pointer, eye=eye))
         elif phase == "update":
-            self.session.post(lambda s: s.move_drag(key, pointer), key=("drag", key))
+            self.session.post(lambda s: s.move_drag(key, pointer, eye), key=("drag", key))
         else:
             self.session.post(lambda s: s.end_drag(key))
 
@@ -232,9 +249,9 @@ class TissueServer:
             self.viewer.update(info.vertices)
         if info.drags:
             drag = next(iter(info.drags.values()))
-            self.viewer.show_force_arrow(drag.anchor, drag.target)
+            self.viewer.show_drag(drag.anchor, drag.target)
         else:
-            self.viewer.hide_force_arrow()
+            self.viewer.hide_drag()
         self._overlays(info, sim)
         self.gui.on_frame(info, sim)
 
@@ -334,48 +351,3 @@ def serve(scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
         print("stopped", flush=True)
     return 0
 
-
-def screenshot_scene(
-    scene: str,
-    out_path: str | Path,
-    width: int = 1280,
-    height: int = 800,
-    *,
-    frame: int = 0,
-    view: str = "front",
-    base: bool = True,
-    timeout: float = 90.0,
-) -> Path:
-    """``tissue screenshot``: render a scene at data frame ``frame`` in headless Chromium.
-
-    Starts the viewer for ``scene`` on a free local port, holds
-    playback at ``frame`` with the base surface on or off, points the camera
-    (``view``: front / top / side), and writes the canvas (texture visible,
-    nothing drawn over the tissue) to ``out_path``. Raises TissueError for a
-    bad scene, size or frame before anything starts.
-    """
-    for name, val in (("width", width), ("height", height)):
-        if not 64 <= int(val) <= 4096:
-            raise ParameterError(f"--{name} {val}: expected 64..4096 pixels")
-    if view not in ("front", "top", "side"):
-        raise ParameterError(f"--view {view!r}: expected front, top or side")
-    out = Path(out_path)
-    if out.suffix.lower() != ".png":
-        raise ParameterError(f"--out {out}: expected a .png file")
-    if not out.parent.exists():
-        raise ParameterError(f"--out {out}: directory {out.parent} does not exist")
-    srv = TissueServer(scene, port=8080)
-    srv.prepare()
-
-    def hold(sim) -> None:
-        sim.set_playback(playing=False, frame=frame)
-        sim.update_params({"geometry": {"base_surface": {"enabled": bool(base)}}})
-
-    srv.session.call(hold)  # not started yet: runs inline, before the first frame
-    srv.start()
-    try:
-        _screenshot.render_screenshot(srv.login_url(), out, width, height,
-                                      camera=srv.viewer.camera_pose(view), timeout=timeout)
-    finally:
-        srv.stop()
-    return out

@@ -19,9 +19,8 @@ import timing
 from PIL import Image
 
 from tissue_app.browser import canvas_png, hide_overlays, launch_context
-from tissue_app.server import TissueServer
 
-from .conftest import SMALL_H, SMALL_W, free_port, open_page
+from .conftest import SMALL_H, SMALL_W, open_page, start_logged_server
 
 pytestmark = pytest.mark.browser
 
@@ -33,14 +32,7 @@ TOKEN = "browser-test-token"
 
 @pytest.fixture(scope="module")
 def app_server():
-    srv = TissueServer("heart", port=free_port(), token=TOKEN).start()
-    srv.drag_log = []  # every drag phase viser delivered, for failure messages
-
-    def logged(client_id, phase, hit, pointer):
-        srv.drag_log.append((client_id, phase))
-        srv._on_drag(client_id, phase, hit, pointer)
-
-    srv.viewer.set_drag_callback(logged)
+    srv = start_logged_server(token=TOKEN)  # drag_log: every drag phase viser delivered
     try:
         yield srv
     finally:
@@ -171,10 +163,13 @@ def _drag_ids(app_server) -> list[str]:
 
 
 @pytest.fixture
-def paused(api):
-    """Playback held still, so that every deviation from rest is the drag's."""
+def paused(api, app_server):
+    """Playback held still, so that every deviation from rest is the drag's (and the view:
+    "follow the tissue" off, so its low-pass does not move the picture after the pause)."""
     api.post("/api/playback", json={"playing": False})
+    app_server.viewer.set_follow(False)
     yield
+    app_server.viewer.set_follow(True)
     api.post("/api/playback", json={"playing": True})
 
 
