@@ -167,7 +167,7 @@ def cmd_screenshot(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     bench_main = load_wing("bench", "tools", "tissue_tools.bench").main
     return bench_main(quick=args.quick, json_path=args.json, plot_dir=args.plot,
-                      stability=args.stability)
+                      stability=args.stability, peers=args.peers)
 
 
 def cmd_accuracy(args: argparse.Namespace) -> int:
@@ -254,6 +254,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", metavar="FILE", help="write the JSON here (default: stdout)")
     p.add_argument("--plot", metavar="DIR", help="write plots to this folder")
     p.add_argument("--stability", action="store_true", help="run the full stability matrix")
+    p.add_argument("--peers", action="store_true",
+                   help="also step the same lattice with NumPy, numba, Warp-CPU, Taichi-CPU (extra [bench])")
 
     p = add("accuracy", cmd_accuracy, "error-vs-cost fronts of the integrators")
     p.add_argument("--json", metavar="FILE")

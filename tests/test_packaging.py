@@ -36,9 +36,10 @@ def test_no_generic_top_level_import_name():
 
 
 #: import name -> distribution name, where they differ
-DIST_OF = {"PIL": "pillow"}
+DIST_OF = {"PIL": "pillow", "warp": "warp-lang"}
 #: folder -> the extras its modules may rely on (the core dependencies always)
-WING_EXTRAS = {"tissue": (), "app": ("app",), "tools": ("tools",), "tests": ("test",)}
+#: (tools: "bench" holds the optional peers of `tissue bench --peers`, imported lazily)
+WING_EXTRAS = {"tissue": (), "app": ("app",), "tools": ("tools", "bench"), "tests": ("test",)}
 #: third-party modules the library may import lazily (inside a function) for an optional feature
 LIBRARY_OPTIONAL = {"matplotlib": "experiment plots; `tissue experiment --plot` checks the app extra"}
 

@@ -94,15 +94,17 @@ class Integrator:
             return self._fast.forces(state, control)
         return compute_forces(self.model, state, control)
 
-    def set_backend(self, backend: str = "auto") -> Integrator:
+    def set_backend(self, backend: str = "auto", precision: str = "float64") -> Integrator:
         """``"numpy"`` (reference), ``"numba"`` (compiled, tissue.physics.fast) or ``"auto"``
         (numba when importable and the laws are built-in, else numpy). Returns self.
+        ``precision``: the compiled kernel's, ``"float64"`` or ``"float32"`` (its float32
+        spring path; the reference is float64).
 
         Imported here, not at the top: ``import tissue`` stays free of numba's import time;
         the dependency is one way (integrators -> fast, never back)."""
         from tissue.physics import fast
 
-        self.backend, self._fast = fast.select_kernel(self.model, backend)
+        self.backend, self._fast = fast.select_kernel(self.model, backend, precision)
         return self
 
     def _kernel_step(self, s, out, control, dt):
@@ -281,15 +283,18 @@ INTEGRATORS: Mapping[str, type[Integrator]] = MappingProxyType(
 )
 
 
-def make_integrator(name: str, model, backend: str = "auto", **options) -> Integrator:
+def make_integrator(name: str, model, backend: str = "auto", precision: str = "float64",
+                    **options) -> Integrator:  # fmt: skip
     """Integrator by name: ``"explicit"`` (article), ``"symplectic"``, ``"verlet"``, ``"implicit"``.
 
     backend: ``"auto"`` (numba when importable, else numpy), ``"numba"`` or ``"numpy"``
-    (the reference). options go to the constructor (implicit: solver, cg_rtol, cg_maxiter, definite).
+    (the reference). precision: the compiled kernel's (``"float64"`` | ``"float32"``, see
+    tissue.physics.fast.FastKernel). options go to the constructor (implicit: solver,
+    cg_rtol, cg_maxiter, definite).
     """
     if isinstance(name, Integrator):
         return name
     cls = INTEGRATORS.get(name)
     if cls is None:
         raise ParameterError(f"integrator: unknown name {name!r}; expected one of {list(INTEGRATORS)}")
-    return cls(model, **options).set_backend(backend)
+    return cls(model, **options).set_backend(backend, precision)

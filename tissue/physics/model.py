@@ -48,6 +48,8 @@ class SpringSet:
     family: (S,) int64 index into FAMILY_NAMES.
     segments: tuple of (family name, law, start, stop): contiguous slices that
     share one law (one per built family).
+    version: bumped whenever rest / k / c change in place (set_rest, set_family_values),
+    so copies (the compiled kernel's float32 parameters) know when to refresh.
     """
 
     pairs: np.ndarray
@@ -58,6 +60,7 @@ class SpringSet:
     law_code: np.ndarray
     family: np.ndarray
     segments: tuple[tuple[str, StiffnessLaw, int, int], ...]
+    version: int = 0
 
     @property
     def count(self) -> int:
@@ -251,6 +254,7 @@ class Model:
         p = self.springs.pairs
         d = self.rest[p[:, 1]] - self.rest[p[:, 0]]
         self.springs.rest[:] = np.sqrt(np.einsum("ij,ij->i", d, d))
+        self.springs.version += 1
 
     # ------------------------------------------------------------------ playback
     def set_rest(self, rest_lattice: np.ndarray, dt: float | None = None) -> None:
@@ -308,6 +312,7 @@ class Model:
             self.springs.k[sl] = k
         if c is not None:
             self.springs.c[sl] = c
+        self.springs.version += 1
 
     def __repr__(self) -> str:
         fams = ", ".join(f"{k}:{v.stop - v.start}" for k, v in self.families.items())

@@ -24,11 +24,15 @@ never single timings):
                 meets the same tolerance on a drag transient
     stability   (--stability: the whole matrix; otherwise not run) see
                 :func:`stability_matrix`
+    peers       (--peers) the project's explicit step beside NumPy (bincount, sparse),
+                plain numba, Warp-CPU and Taichi-CPU on the same lattice, N = 64, 128,
+                256 (--quick: 16, 32), the memory-traffic floor per size; see
+                :mod:`tissue_tools.bench.peers` (Warp / Taichi: the optional extra ``bench``)
 
-``main(quick, json_path, plot_dir, stability)`` is what ``tissue bench`` calls. One module per
+``main(quick, json_path, plot_dir, stability, peers)`` is what ``tissue bench`` calls. One module per
 concern: ``common`` (timing helpers, the bench model), ``kernel`` (explicit, floor, implicit),
 ``geometry``, ``frame`` (frame, startup, scene_cost), ``autostep``, ``stability`` (the matrix,
-the dt limits), ``report`` (plots, table).
+the dt limits), ``peers`` (the peer kernels), ``report`` (plots, table).
 JSON: one object with the lists above (rows ``{"n", "backend", "median_us", ...}``).
 """
 
@@ -56,7 +60,12 @@ QUICK_SIZES = (16, 32, 64)
 
 
 
-def run_bench(quick: bool = False, stability: bool = False, log=print) -> dict:
+PEER_SIZES = (64, 128, 256)
+
+QUICK_PEER_SIZES = (16, 32)
+
+
+def run_bench(quick: bool = False, stability: bool = False, log=print, peers: bool = False) -> dict:
     """All bench parts; returns the JSON-serialisable result."""
     from tissue.physics import fast
 
@@ -82,6 +91,11 @@ def run_bench(quick: bool = False, stability: bool = False, log=print) -> dict:
     part("startup", lambda: bench_startup(repeats=1 if quick else 3, log=log))
     part("scene_cost", lambda: bench_scene_cost(N=32 if quick else 64, rounds=5, log=log))
     part("autostep", lambda: bench_autostep(quick, log=log))
+    if peers:
+        from tissue_tools.bench.peers import bench_peers
+
+        part("peers", lambda: bench_peers(QUICK_PEER_SIZES if quick else PEER_SIZES,
+                                          rounds=5 if quick else 7, log=log))  # fmt: skip
     if stability:
         log("stability matrix:")
         part("stability", lambda: stability_matrix(quick=False, log=log))
@@ -92,14 +106,15 @@ def run_bench(quick: bool = False, stability: bool = False, log=print) -> dict:
     return result
 
 
-def main(quick: bool = False, json_path=None, plot_dir=None, stability: bool = False) -> int:
+def main(quick: bool = False, json_path=None, plot_dir=None, stability: bool = False,
+         peers: bool = False) -> int:  # fmt: skip
     """``tissue bench``: run, write the JSON (file or stdout), plots; exit code 0 (1 if a
     stability case FAILed)."""
 
     def log(msg):
         print(msg, file=sys.stderr if json_path is None else sys.stdout, flush=True)
 
-    result = jsonable(run_bench(quick=quick, stability=stability, log=log))
+    result = jsonable(run_bench(quick=quick, stability=stability, log=log, peers=peers))
     log(text_table(result))
     text = json.dumps(result, indent=1)
     if json_path is None:

@@ -32,17 +32,20 @@ FLOOR_SPRING_BYTES, FLOOR_PAIR_BYTES, FLOOR_PARTICLE_BYTES = 32, 8, 48 + 48 + 48
 def _explicit_floor_bytes(model, kernel=None) -> tuple[int, int]:
     """``(bytes, springs read with their index pairs)``: what an explicit step must move at least.
 
-    Per spring 32 B (+ 8 B of index pairs for the springs outside the lattice blocks of
-    ``kernel``, a FastKernel; all of them without one); per particle 179 B (see
-    FLOOR_PARTICLE_BYTES). The force accumulator and the SoA copies are scratch (cache
-    resident row by row), not counted.
+    Per spring 32 B (16 B for a float32 ``kernel``: its float32 parameter copies) + 8 B of
+    index pairs for the springs outside the lattice blocks of ``kernel``, a FastKernel (all
+    of them without one); per particle 179 B (see FLOOR_PARTICLE_BYTES: the state stays
+    float64). The force accumulator and the SoA copies are scratch (cache resident row by
+    row), not counted.
     """
     S = model.springs.count
     paired = S
+    spring_bytes = FLOOR_SPRING_BYTES
     if kernel is not None:
         blocks, _generic = kernel.layout()
         paired = S - int(sum((b[3] - b[2]) * (b[5] - b[4]) for b in blocks))
-    return int(S * FLOOR_SPRING_BYTES + paired * FLOOR_PAIR_BYTES + model.n * FLOOR_PARTICLE_BYTES), paired
+        spring_bytes //= 2 if kernel.precision == "float32" else 1
+    return int(S * spring_bytes + paired * FLOOR_PAIR_BYTES + model.n * FLOOR_PARTICLE_BYTES), paired
 
 
 def bench_explicit(sizes, rounds=7, log=print, prange_sizes=None):

@@ -72,7 +72,51 @@ def write_plots(result: dict, plot_dir: Path) -> list:
         fig.savefig(p, dpi=110)
         plt.close(fig)
         paths.append(p)
+    if result.get("peers", {}).get("rows"):
+        paths.append(_peer_plot(result["peers"], plot_dir, plt))
     return paths
+
+
+def _peer_plot(peers: dict, plot_dir: Path, plt) -> Path:
+    """bench_peers.png: time per step of every contender vs N, and the floor per size."""
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    rows = peers["rows"]
+    for be in dict.fromkeys(r["backend"] for r in rows):
+        rs = [r for r in rows if r["backend"] == be]
+        style = "o-" if be.startswith("tissue") else "s--"
+        ax.loglog([r["n"] for r in rs], [r["median_us"] for r in rs], style, label=be)
+    fl = peers.get("floor") or []
+    if fl:
+        ax.loglog([f["n"] for f in fl], [f["floor_us"] for f in fl], "k*:", ms=10,
+                  label=f"memory-traffic floor (float64, {fl[-1]['bandwidth_GBps']:.1f} GB/s)")
+    _finish_axis(ax, sorted({r["n"] for r in rows}), "lattice N (N x N particles)",
+                 "median time per step (us)", "one explicit step: the project vs its peers (same lattice)")
+    fig.tight_layout()
+    p = plot_dir / "bench_peers.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p
+
+
+def peer_table(peers: dict) -> str:
+    """The peer rows as text: median us per contender and its ratio to the project (float64)."""
+    rows = peers.get("rows") or []
+    if not rows:
+        return "peers: " + "; ".join(f"{k}: {v}" for k, v in peers.get("skipped", {}).items())
+    names = list(dict.fromkeys(r["backend"] for r in rows))
+    lines = ["peers: one explicit step, median us (ratio = time / tissue float64; > 1: tissue is faster):",
+             f"  {'N':>4} " + " ".join(f"{b:>16}" for b in names) + "  floor us (GB/s)"]
+    floors = {f["n"]: f for f in peers.get("floor", [])}
+    for N in sorted({r["n"] for r in rows}):
+        rs = {r["backend"]: r for r in rows if r["n"] == N}
+        vals = " ".join(f"{rs[b]['median_us']:9.0f} ({rs[b]['ratio_vs_tissue']:4.2f})" if b in rs
+                        else f"{'-':>16}" for b in names)  # fmt: skip
+        f = floors.get(N)
+        tail = f"  {f['floor_us']:.0f} ({f['bandwidth_GBps']:.1f}); tissue {f['tissue_ratio']:.2f}x floor" if f else ""
+        lines.append(f"  {N:>4} {vals}{tail}")
+    for k, v in peers.get("skipped", {}).items():
+        lines.append(f"  skipped {k}: {v}")
+    return "\n".join(lines)
 
 
 _TABLE_BACKENDS = ("numpy", "numba", "numba-pairs", "numba-prange")
@@ -98,4 +142,6 @@ def text_table(result: dict) -> str:
         rs = {r["backend"]: r for r in result["implicit"] if r["n"] == N}
         lines.append(f"  {N:>4} " + ", ".join(f"{b} {r['median_us']:.0f} ({r['cg_iterations']} it)"
                                                for b, r in rs.items()))
+    if result.get("peers"):
+        lines.append(peer_table(result["peers"]))
     return "\n".join(lines)

@@ -38,8 +38,11 @@ back to the NumPy reference, raises the one divergence message).
 Backends: ``make_integrator(name, model, backend="auto" | "numba" | "numpy")``.
 ``"auto"`` is numba when it imports; without numba it is the NumPy reference with one
 warning (:class:`NumbaMissingWarning`), and ``"numba"`` raises a ParameterError.
-Threads: numba's default thread count; the parallel kernels only above
-:data:`PARALLEL_MIN_SPRINGS` springs.
+Threads: measured per model (:mod:`.threads`): models with at least
+:data:`PARALLEL_MIN_SPRINGS` springs time their first steps serial and parallel
+(interleaved) and keep the faster, re-checking when the step time drifts;
+``TISSUE_THREADS=1 | k | auto`` forces. Precision: ``FastKernel(model, precision="float32")``
+runs the spring pass in float32 (parameters, SoA copies, accumulator), see :class:`FastKernel`.
 """
 
 from __future__ import annotations
@@ -55,6 +58,7 @@ from tissue.physics.fast._numba import NUMBA_AVAILABLE
 from tissue.physics.fast.kernel import (
     EXPLICIT_SCHEMES,
     PARALLEL_MIN_SPRINGS,
+    PRECISIONS,
     FastKernel,
     StepResult,
 )
@@ -65,6 +69,7 @@ __all__ = [
     "FUSED_SCHEMES",
     "NUMBA_AVAILABLE",
     "PARALLEL_MIN_SPRINGS",
+    "PRECISIONS",
     "FastKernel",
     "NumbaMissingWarning",
     "StepResult",
@@ -117,17 +122,22 @@ def resolve_backend(backend: str = "auto") -> str:
     return backend
 
 
-def select_kernel(model, backend: str = "auto") -> tuple[str, FastKernel | None]:
+def select_kernel(model, backend: str = "auto", precision: str = "float64") -> tuple[str, FastKernel | None]:
     """Resolve ``backend`` for ``model``; returns ``(backend name, FastKernel | None)``.
+
+    ``precision`` (``"float64"`` | ``"float32"``) is the kernel's (see :class:`FastKernel`);
+    the NumPy reference is always float64.
 
     ``"numpy"`` -> ("numpy", None). ``"numba"`` / ``"auto"`` -> a kernel when the
     model's laws are all built-in, else the NumPy reference (auto) or a
     ParameterError (numba requested explicitly).
     """
+    if precision not in PRECISIONS:
+        raise ParameterError(f"precision: expected one of {list(PRECISIONS)}, got {precision!r}")
     name = resolve_backend(backend)
     if name == "numpy":
         return "numpy", None
-    kern = FastKernel(model)
+    kern = FastKernel(model, precision=precision)
     if not kern.supported:
         if backend == "numba":
             raise ParameterError(
@@ -175,10 +185,11 @@ def warmup() -> float:
     fams = {"structural": FamilyParams(k=1.0, c=0.1), "shear": FamilyParams(k=1.0, law="dynamic", h=1.0),
             "bending": FamilyParams(k=1.0, law="exponential", h=0.5)}  # fmt: skip
     model = build_model(lat, PhysicsParams(families=fams, global_damping=0.1))
-    kern = FastKernel(model)
-    a, b = model.initial_state(), model.initial_state()
-    kern.forces(a)
-    for scheme in EXPLICIT_SCHEMES:
-        kern.step(scheme, a, b, None, 1e-3)
-    kern.implicit_step(a, b, None, 1e-3, cg_rtol=1e-10)
+    for prec in PRECISIONS:
+        kern = FastKernel(model, parallel=False, precision=prec)
+        a, b = model.initial_state(), model.initial_state()
+        kern.forces(a)
+        for scheme in EXPLICIT_SCHEMES:
+            kern.step(scheme, a, b, None, 1e-3)
+        kern.implicit_step(a, b, None, 1e-3, cg_rtol=1e-10)
     return time.perf_counter() - t0

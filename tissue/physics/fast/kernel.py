@@ -12,6 +12,7 @@ output state; the time ``t`` is the caller's.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,16 +43,14 @@ from tissue.physics.fast.springs import (
     _spring_pass_parallel,
     _spring_pass_serial,
 )
+from tissue.physics.fast.threads import PARALLEL_MIN_SPRINGS, default_choice, threads_setting
 
-__all__ = ["EXPLICIT_SCHEMES", "PARALLEL_MIN_SPRINGS", "FastKernel", "StepResult"]
+__all__ = ["EXPLICIT_SCHEMES", "PARALLEL_MIN_SPRINGS", "PRECISIONS", "FastKernel", "StepResult"]
 
-#: springs above which the prange kernels are used by default. Measured with ``tissue bench``
-#: on the shared 2-core machines: under load (load average 5-7 from other jobs) a prange
-#: region costs ~10 ms of thread hand-off (12 ms per step at N = 16..64 against 0.04-0.6 ms
-#: serial); idle, the 2-thread lattice kernel was 0.8-1.2x the serial time at N = 64..128
-#: and 0.7-0.95x at N = 256, depending on the run. So the default is serial everywhere; pass
-#: ``FastKernel(model, parallel=True)`` on an idle multi-core machine (bench reports both).
-PARALLEL_MIN_SPRINGS = 10**12
+#: the kernel's precisions (``physics.precision``): float64 everywhere, or the float32 spring
+#: path (spring parameters, the SoA position / velocity copies and the force accumulator in
+#: float32; the state and the integration stay float64, see :class:`FastKernel`)
+PRECISIONS = ("float64", "float32")
 
 #: schemes :meth:`FastKernel.step` implements (implicit Euler: :meth:`FastKernel.implicit_step`)
 EXPLICIT_SCHEMES = ("explicit", "symplectic", "verlet")
@@ -101,37 +100,61 @@ def _outcome(nbad: int, state_out, evaluations: int, iterations: int = 0) -> Ste
                       first_bad=int(bad[0]) if len(bad) else -1, bad_count=int(nbad))  # fmt: skip
 
 
+def _compiled_count() -> int:
+    """Compiled specialisations of the explicit passes (a change: the last call compiled or
+    loaded one from the cache, so its time is not a step time)."""
+    return sum(len(d.signatures) for d in (_lattice_pass_serial, _lattice_pass_parallel,
+                                           _particle_pass_serial, _particle_pass_parallel))  # fmt: skip
+
+
 class FastKernel:
     """Compiled force sum and fused integrator steps for one Model.
 
     model: a built Model (its arrays are read at every call, so ``set_rest``,
-    ``set_family_values`` and playback stay in effect). parallel: True / False /
-    None (auto: prange kernels when numba has > 1 thread and the model has at
-    least :data:`PARALLEL_MIN_SPRINGS` springs). lattice: use the lattice (stencil)
-    kernel for the families laid out as ``family_pairs`` (default); False sends every
-    spring through the index-pair kernel (for comparison and tests).
+    ``set_family_values`` and playback stay in effect). parallel: True / False force the
+    prange / serial passes; None (default) lets a :class:`~tissue.physics.fast.threads.ThreadChoice`
+    pick per step from measurement (``TISSUE_THREADS`` = 1 | k | auto forces it; see
+    :mod:`tissue.physics.fast.threads`). lattice: use the lattice (stencil) kernel for the
+    families laid out as ``family_pairs`` (default); False sends every spring through the
+    index-pair kernel (for comparison and tests).
+
+    precision: ``"float64"`` (default) or ``"float32"``: the spring pass reads float32
+    copies of rest / k / c / h (refreshed when ``model.springs.version`` changes), works on
+    float32 SoA copies of x, v and scatters into a float32 force accumulator (16 instead of
+    32 B per spring read per step); the particle pass adds the particle forces to it
+    (float32-rounded total force) and integrates in float64. The public arrays (State x, v,
+    the forces returned) stay float64: the kernel converts at its edge. The implicit step's
+    system blocks stay float64.
 
     ``supported`` is False when a family uses a custom law (code -1): callers
-    then keep the NumPy reference.
+    then keep the NumPy reference. ``threads`` is the chunk count of the parallel passes,
+    ``choice`` the ThreadChoice (``choice.describe()``: the current mode).
     """
 
-    def __init__(self, model, parallel: bool | None = None, lattice: bool = True):
+    def __init__(self, model, parallel: bool | None = None, lattice: bool = True,
+                 precision: str = "float64"):  # fmt: skip
         if not NUMBA_AVAILABLE:
             raise ParameterError("backend 'numba': numba is not importable (pip install numba)")
+        if precision not in PRECISIONS:
+            raise ParameterError(f"precision: expected one of {list(PRECISIONS)}, got {precision!r}")
         self.model = model
+        self.precision = precision
         self.lattice = bool(lattice)  # False: every family through the index-pair kernel
         s = model.springs
         self.supported = all(law.code in (0, 1, 2) for _n, law, _a, _b in s.segments)
-        threads = num_threads()
-        if parallel is None:
-            parallel = threads > 1 and s.count >= PARALLEL_MIN_SPRINGS
-        self.parallel = bool(parallel) and threads > 1
+        forced = threads_setting() if parallel is None else None
+        threads = forced if forced is not None and forced > 1 else num_threads()
+        self.threads = threads
+        self.choice = default_choice(s.count, threads, parallel)
+        self._par = self.choice.parallel_next()
         n = model.n
-        self._F = np.zeros((3, n))  # spring + drag force accumulator (SoA), zero between steps
+        ft = np.float32 if precision == "float32" else np.float64
+        self._F = np.zeros((3, n), ft)  # spring + drag force accumulator (SoA), zero between steps
         self._dirty = False  # True while _F holds a partial sum (a pass was interrupted)
-        self._XS = np.zeros((3, n))  # SoA copies of x and v for the lattice kernel
-        self._VS = np.zeros((3, n))
-        self._rows = np.zeros((threads if self.parallel else 1, 3, model.shape[1]))
+        self._XS = np.zeros((3, n), ft)  # SoA copies of x and v for the lattice kernel
+        self._VS = np.zeros((3, n), ft)
+        may_par = threads > 1 and (self.choice.timing or self._par)
+        self._rows = np.zeros((threads if may_par else 1, 3, model.shape[1]), ft)
         self._a0 = np.zeros((n, 3))
         self._mx = np.zeros((n, 3))
         self._mv = np.zeros((n, 3))
@@ -140,7 +163,8 @@ class FastKernel:
         self._zero_mass = np.zeros(n)  # _amul_full without M: the stiffness product K v
         self._no_pairs = np.zeros((0, 2), np.uint32)  # ... and without springs: Dk v only
         self._no_blocks = np.zeros((0, 6))
-        self._buf = np.zeros((threads - 1 if self.parallel else 0, 3, n))
+        self._buf = np.zeros((threads - 1 if may_par else 0, 3, n), ft)  # the parallel scatter's
+        self._no_buf = np.zeros((0, 3, n), ft)  # ... private buffers; serial passes read none
         self._dummy3 = np.zeros((1, 3))
         self._segkey = None
         self._layout_key = None
@@ -148,8 +172,15 @@ class FastKernel:
         self._drag_pack = None
         self._p32_src = None
         self._p32 = np.zeros((0, 2), np.int32)
+        self._params_key = None
+        self._params = None
         self._implicit = None
         self._segments()
+
+    @property
+    def parallel(self) -> bool:
+        """True when the next passes run the prange variants (the current thread choice)."""
+        return self._par
 
     # ------------------------------------------------------------------ packing
     def _segments(self):
@@ -205,6 +236,19 @@ class FastKernel:
             self._p32_src = p
         return self._p32
 
+    def spring_params(self):
+        """``(rest, k, c, h)`` (S,) arrays the spring pass reads: the model's float64 arrays,
+        or (precision float32) float32 copies refreshed when the spring set or its version
+        changes."""
+        s = self.model.springs
+        if self.precision == "float64":
+            return s.rest, s.k, s.c, s.h
+        key = (id(s), s.version, s.count)
+        if key != self._params_key:
+            self._params = tuple(np.ascontiguousarray(a, dtype=np.float32) for a in (s.rest, s.k, s.c, s.h))
+            self._params_key = key
+        return self._params
+
     def layout(self):
         """``(blocks (B, 8) int64, generic (lo, hi, code) arrays)``: how the springs are swept.
 
@@ -252,20 +296,21 @@ class FastKernel:
         if s.count == 0:
             return
         blocks, (lo, hi, code) = self.layout()
+        rest, k, c, h = self.spring_params()
         Q = self.model.shape[1]
         if len(blocks):
-            if self.parallel:
-                _lattice_pass_parallel(Q, blocks, self._reach, x, v, self._XS, self._VS, s.rest, s.k, s.c,
-                                       s.h, out, self._buf, self._rows)  # fmt: skip
+            if self._par:
+                _lattice_pass_parallel(Q, blocks, self._reach, x, v, self._XS, self._VS, rest, k, c, h,
+                                       out, self._buf, self._rows)  # fmt: skip
             else:
-                _lattice_pass_serial(Q, blocks, self._reach, x, v, self._XS, self._VS, s.rest, s.k, s.c,
-                                     s.h, out, self._rows)  # fmt: skip
+                _lattice_pass_serial(Q, blocks, self._reach, x, v, self._XS, self._VS, rest, k, c, h,
+                                     out, self._rows)  # fmt: skip
         if len(lo):
             pairs = self._pairs32()
-            if self.parallel:
-                _spring_pass_parallel(x, v, pairs, s.rest, s.k, s.c, s.h, lo, hi, code, out, self._buf)
+            if self._par:
+                _spring_pass_parallel(x, v, pairs, rest, k, c, h, lo, hi, code, out, self._buf)
             else:
-                _spring_pass_serial(x, v, pairs, s.rest, s.k, s.c, s.h, lo, hi, code, out)
+                _spring_pass_serial(x, v, pairs, rest, k, c, h, lo, hi, code, out)
 
     def _virtual(self):
         vp = self.model.virtual
@@ -277,9 +322,9 @@ class FastKernel:
                        sc_out, a_out):  # fmt: skip
         m = self.model
         virtual_on, continuous, eps, cvirt = self._virtual()
-        kern = _particle_pass_parallel if self.parallel else _particle_pass_serial
+        kern = _particle_pass_parallel if self._par else _particle_pass_serial
         self._dirty = False  # the particle pass reads and re-zeroes _F and _buf
-        return kern(mode, dt, x, v, v0, self._F, self._buf, self._a0, m.mass, m.inv_mass, m.fixed,
+        return kern(mode, dt, x, v, v0, self._F, self._buf if self._par else self._no_buf, self._a0, m.mass, m.inv_mass, m.fixed,
                     m.gravity, bool(m.gravity.any()), m.rest, m.anchor_velocity, ext_in, sc_in,
                     virtual_on, continuous, m.creep, m.relax, eps, cvirt, float(m.global_damping),
                     fext, has_fext, x_out, v_out, ext_out, sc_out, a_out)  # fmt: skip
@@ -307,8 +352,23 @@ class FastKernel:
         into ``state_out`` (States; x, v, extending, relax_scale written, t left alone).
 
         FALLBACK for another scheme or arrays that are not C-ordered float64 (the
-        kernels take flat views); NONFINITE when the result holds inf / NaN.
+        kernels take flat views); NONFINITE when the result holds inf / NaN. With an
+        automatic thread choice (``self.choice.timing``) the step is timed and reported to
+        it, which picks the serial or parallel passes of the next step.
         """
+        ch = self.choice
+        if not ch.timing:
+            return self._step(scheme, state_in, state_out, control, dt)
+        calibrating = ch.phase == "calibrating"
+        before = _compiled_count() if calibrating else 0
+        t0 = time.perf_counter()
+        res = self._step(scheme, state_in, state_out, control, dt)
+        elapsed = time.perf_counter() - t0
+        ch.record(self._par, elapsed, compiled=calibrating and _compiled_count() != before)
+        self._par = ch.parallel_next()
+        return res
+
+    def _step(self, scheme, state_in, state_out, control, dt):
         if scheme not in EXPLICIT_SCHEMES:
             return StepResult(StepResult.FALLBACK, reason=f"scheme {scheme!r} has no fused step")
         if not _c_contiguous(state_in.x, state_in.v, state_out.x, state_out.v):
