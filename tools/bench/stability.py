@@ -13,6 +13,7 @@ import time
 import numpy as np
 
 from tissue.errors import DataError, ParameterError, SceneError, TissueError
+from tissue.names import LAW_NAMES
 
 
 def growth_rate(model, integrator, dt, steps=1500, seed=0, amp=1e-6):
@@ -118,7 +119,7 @@ def _plane_model(N=8, k=1.0, mass=1.0, c=0.0, gamma=0.0, law="linear", virtual=N
 
 def _run_guarded(model, integrator, dt, steps, control=None, bound=None):
     """Run ``steps`` requested steps of dt through GuardedStepper (guard_step + re-guard on
-    divergence); outcome dict: bounded | auto-<action> | refused | FAIL."""
+    divergence); outcome dict: bounded | auto-<action> | diverged | FAIL."""
     from tissue.physics.autostep import GuardedStepper
     from tissue.physics.stability import SimulationDiverged
 
@@ -131,6 +132,7 @@ def _run_guarded(model, integrator, dt, steps, control=None, bound=None):
     bound = stepper.bound if bound is None else bound  # the runaway criterion (as tissue.simulation)
     t0 = time.perf_counter()
     worst = 0.0
+    k = 0
     try:
         for k in range(steps):
             a = stepper.advance(a, control)
@@ -138,8 +140,8 @@ def _run_guarded(model, integrator, dt, steps, control=None, bound=None):
                 worst = max(worst, float(np.abs(a.x - model.rest).max()))
                 if not (math.isfinite(worst) and worst <= bound):
                     break
-    except SimulationDiverged as exc:
-        return {"outcome": "refused", "message": str(exc), "finite": True,
+    except SimulationDiverged as exc:  # accepted up front, diverged mid-run (stopped cleanly)
+        return {"outcome": "diverged", "message": str(exc), "finite": True, "steps_done": k,
                 "seconds": time.perf_counter() - t0}
     finite = bool(a.is_finite())
     ok = finite and worst <= bound
@@ -164,7 +166,9 @@ def stability_matrix(quick: bool = False, log=print) -> list:
     """The stability matrix (issue 5). Every row: {"case", "outcome", ...}; outcome is
     ``bounded`` | ``auto-substepped`` | ``auto-implicit`` | ``auto-symplectic`` |
     ``auto-re-guarded`` (a step diverged under load and was redone with more substeps /
-    implicit) | ``refused`` | ``FAIL`` (never expected). ``quick``: the CI subset (small lattices, fewer steps)."""
+    implicit) | ``refused`` (refused up front: the input was rejected) | ``diverged`` (accepted,
+    then a step diverged mid-run after ``steps_done`` steps and the run stopped cleanly with a
+    finite state) | ``FAIL`` (never expected). ``quick``: the CI subset (small lattices, fewer steps)."""
     rows = []
     steps = 100 if quick else 400
     N = 6 if quick else 10
@@ -192,7 +196,7 @@ def stability_matrix(quick: bool = False, log=print) -> list:
         add(f"{integ} k=1e3 dt=0.05", _run_guarded(model, integ, 0.05, steps // 4), integrator_requested=integ)
     # large forces
     for F in (1e3, 1e6):
-        for law in ("linear", "dynamic", "exponential"):
+        for law in LAW_NAMES:
             model = _plane_model(N, k=10.0, mass=1.0, c=0.5, gamma=1.0, law=law,
                                  h={"linear": 0.0, "dynamic": 5.0, "exponential": 0.5}[law])
             from tissue.physics.equilibrium import static_solve
@@ -255,7 +259,7 @@ def stability_matrix(quick: bool = False, log=print) -> list:
     # NaN / inf in data and inputs
     from tissue.data.loaders import validate_frames
     from tissue.physics.model import build_model
-    from tissue.physics.params import PhysicsParams
+    from tissue.physics.params import default_params
 
     bad = np.zeros((2, 3, 3, 3))
     bad[1, 1, 1, 2] = np.nan
@@ -265,8 +269,10 @@ def stability_matrix(quick: bool = False, log=print) -> list:
     add("inf in data frames", _refused(lambda: validate_frames(bad2, "bench")))
     lat_nan = lat.copy()
     lat_nan[2, 2, 0] = np.nan
-    add("NaN rest lattice", _refused(lambda: build_model(lat_nan, PhysicsParams())))
-    add("NaN mass", _refused(lambda: build_model(lat, PhysicsParams(mass=float("nan")))))
+    add("NaN rest lattice", _refused(lambda: build_model(lat_nan, default_params())))
+    nan_mass = default_params()
+    nan_mass.mass = float("nan")
+    add("NaN mass", _refused(lambda: build_model(lat, nan_mass)))
     add("negative stiffness", _refused(lambda: _plane_model(N, k=-1.0)))
     add("dt = inf", _refused(lambda: _run_guarded(_plane_model(N), "symplectic", float("inf"), 1)))
     from tissue.scene import resolve_scene
