@@ -20,6 +20,8 @@ INTEGRATOR_NAMES: tuple[str, ...] = ("explicit", "symplectic", "verlet", "implic
 ACCURACY_TOLERANCES = MappingProxyType({"fast": 1e-2, "balanced": 1e-3, "accurate": 1e-4})
 #: the ``physics.accuracy`` choices: the named tolerances, or "manual" (dt / substeps as given)
 ACCURACY_NAMES: tuple[str, ...] = (*ACCURACY_TOLERANCES, "manual")
+#: the compiled kernel's precisions (``physics.precision``; tissue.physics.fast.PRECISIONS)
+PRECISION_NAMES: tuple[str, ...] = ("float64", "float32")
 #: the named sets of fixed particles (``physics.fixed`` also takes a list of indices)
 FIXED_NAMES: tuple[str, ...] = ("corners", "border", "none")
 
@@ -38,4 +40,5 @@ __all__ = [
     "MAX_DISPLAY_RESOLUTION",
     "MAX_PHYSICS_LATTICE",
     "MAX_SUBSTEPS",
+    "PRECISION_NAMES",
 ]

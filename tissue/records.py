@@ -61,17 +61,19 @@ class StepSetting:
     this is what runs: ``source`` is ``"manual"`` (the user's values),
     ``"provisional"`` (a safe setting while the automatic choice measures) or
     ``"chosen"`` (the automatic choice's answer); ``reason`` says why. dt in
-    seconds, substeps per display frame."""
+    seconds, substeps per display frame; precision the compiled kernel's
+    (``"float64"`` | ``"float32"``, issue 15)."""
 
     integrator: str
     dt: float
     substeps: int
     source: str
     reason: str = ""
+    precision: str = "float64"
 
     def to_dict(self) -> dict:
         return {"integrator": self.integrator, "dt": self.dt, "substeps": self.substeps,
-                "source": self.source, "reason": self.reason}
+                "source": self.source, "reason": self.reason, "precision": self.precision}
 
 
 __all__ = ["DragInfo", "FrameInfo", "StepSetting"]

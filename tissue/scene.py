@@ -33,6 +33,7 @@ from tissue.names import (
     MAX_DISPLAY_RESOLUTION,
     MAX_PHYSICS_LATTICE,
     MAX_SUBSTEPS,
+    PRECISION_NAMES,
 )
 
 DATA_SUFFIXES = (".csv", ".npy", ".json")
@@ -141,6 +142,10 @@ class PhysicsSpec(_Strict):
         "1e-4): the simulation picks integrator, dt and substeps; manual uses them as given")
     tolerance: Annotated[float, Field(gt=0.0, lt=1.0, allow_inf_nan=False)] | None = Field(
         None, description="a relative position-error tolerance; overrides accuracy when set")
+    precision: Literal[PRECISION_NAMES] = Field(  # type: ignore[valid-type]
+        "float64", description="the compiled kernel's spring path: float64, or float32 (half the "
+        "spring bytes, relative error ~1e-5; see README Performance); manual accuracy only: the "
+        "automatic choice picks its own (float32 only for tolerances >= 1e-3)")
     structural: FamilySpec = _family_field("structural")
     shear: FamilySpec = _family_field("shear")
     bending: FamilySpec = _family_field("bending")

@@ -143,10 +143,12 @@ class Simulation:
         self.step_choice = None
         self._choice_pending = None
         self.step_setting = StepSetting(ph.integrator, ph.dt, ph.substeps, "manual",
-                                        "physics.accuracy = manual: dt and substeps as set")
+                                        "physics.accuracy = manual: dt and substeps as set",
+                                        ph.precision)
         if ph.accuracy != "manual" or ph.tolerance is not None:
             self._start_step_choice()
-        self.integrator = make_integrator(self.step_setting.integrator, self.model)
+        self.integrator = make_integrator(self.step_setting.integrator, self.model,
+                                          precision=self.step_setting.precision)
         if keep_state and old is not None and old.n == self.model.n:
             self.state = old
         else:
@@ -209,8 +211,8 @@ class Simulation:
         self.step_choice = choice
         # the simulation's own setting: the user's physics.* stay as they set them
         self.step_setting = StepSetting(choice.integrator, choice.dt, choice.substeps, "chosen",
-                                        choice.reason)
-        self.integrator = make_integrator(choice.integrator, self.model)
+                                        choice.reason, choice.precision)
+        self.integrator = make_integrator(choice.integrator, self.model, precision=choice.precision)
         self.params_version += 1
 
     def wait_for_step_choice(self, timeout: float = 60.0) -> None:

@@ -87,6 +87,28 @@ PILOT_STEP_BUDGET = 60_000
 PILOT_TIME_BUDGET = 3.0
 
 
+#: the smallest relative position-error tolerance that may run the float32 spring path: its
+#: error against float64 is <= 3e-5 relative on the accuracy front (``tissue accuracy``:
+#: transient error at T and equilibrium error, docs/accuracy.json), i.e. <= 3 % of this
+#: tolerance, so "fast" (1e-2) and "balanced" (1e-3) may get it and "accurate" (1e-4) never
+FLOAT32_MIN_TOLERANCE = 1e-3
+
+#: springs from which the float32 path is faster than float64 (``tissue bench --peers``: the
+#: spring parameters stop fitting the caches, halving their bytes pays; below, the
+#: conversions cost more than they save)
+FLOAT32_MIN_SPRINGS = 100_000
+
+
+def choose_precision(tolerance: float | None, springs: int) -> str:
+    """The kernel precision the automatic step choice uses: ``"float32"`` when the
+    tolerance allows it (``tolerance >= FLOAT32_MIN_TOLERANCE``; None: manual, never) and
+    the model is large enough for it to pay (``springs >= FLOAT32_MIN_SPRINGS``), else
+    ``"float64"``."""
+    if tolerance is None or not tolerance >= FLOAT32_MIN_TOLERANCE:
+        return "float64"
+    return "float32" if springs >= FLOAT32_MIN_SPRINGS else "float64"
+
+
 @dataclass
 class StepChoice:
     """The automatic (or manual) step setting.
@@ -98,7 +120,8 @@ class StepChoice:
     requested relative error; accuracy: the level asked for; reason: one
     sentence on why; candidates: per integrator what the pilot found
     (substeps, error, cost per frame in microseconds); choose_ms: time the
-    choice took.
+    choice took; precision: the compiled kernel's (``"float64"``, or ``"float32"``
+    where :func:`choose_precision` allows and it pays).
     """
 
     integrator: str
@@ -111,6 +134,7 @@ class StepChoice:
     reason: str
     candidates: list = field(default_factory=list)
     choose_ms: float = 0.0
+    precision: str = "float64"
 
     def to_dict(self) -> dict:
         """JSON-friendly dict (inf / NaN as strings)."""
@@ -395,10 +419,13 @@ def choose_step(model, accuracy="balanced", frame_dt: float = 1.0 / 60.0, manual
                 t["error"] = str(t["error"])
     err = pick["error"]
     err = float(err) if not isinstance(err, str) else float("inf")
+    precision = choose_precision(tol, model.springs.count) if pick["integrator"] != "implicit" else "float64"
+    if precision == "float32":
+        reason += f"; float32 spring path (tolerance {tol:g} >= {FLOAT32_MIN_TOLERANCE:g}, {model.springs.count} springs)"
     return StepChoice(integrator=pick["integrator"], dt=frame_dt / pick["substeps"],
                       substeps=int(pick["substeps"]), est_error=err, dt_crit=dtc, tolerance=tol,
                       accuracy=label, reason=reason, candidates=candidates,
-                      choose_ms=(time.perf_counter() - t_start) * 1e3)  # fmt: skip
+                      choose_ms=(time.perf_counter() - t_start) * 1e3, precision=precision)  # fmt: skip
 
 
 @dataclass

@@ -232,9 +232,6 @@ def warp_step(L: PeerLattice):
         c1.launch()
         c2.launch()
 
-    with contextlib.redirect_stdout(sys.stderr):  # the module build log
-        step()
-
     return step, (x, v)
 
 
@@ -318,7 +315,8 @@ def peer_steppers(L: PeerLattice, names=PEER_NAMES, log=print) -> tuple[dict, di
                              f"(pip install 'tissue-sim[bench]'): {exc}")  # fmt: skip
             log(f"peers: {name} skipped: {skipped[name]}")
             continue
-        fn()
+        with contextlib.redirect_stdout(sys.stderr):  # warp's module build log
+            fn()
         compile_s[name] = time.perf_counter() - t0
         fns[name] = fn
     return fns, compile_s, skipped

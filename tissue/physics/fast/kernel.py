@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from tissue.errors import ParameterError
+from tissue.names import PRECISION_NAMES
 from tissue.physics.fast._numba import NUMBA_AVAILABLE, num_threads
 from tissue.physics.fast.implicit import (
     _amul_full,
@@ -50,7 +51,7 @@ __all__ = ["EXPLICIT_SCHEMES", "PARALLEL_MIN_SPRINGS", "PRECISIONS", "FastKernel
 #: the kernel's precisions (``physics.precision``): float64 everywhere, or the float32 spring
 #: path (spring parameters, the SoA position / velocity copies and the force accumulator in
 #: float32; the state and the integration stay float64, see :class:`FastKernel`)
-PRECISIONS = ("float64", "float32")
+PRECISIONS = PRECISION_NAMES
 
 #: schemes :meth:`FastKernel.step` implements (implicit Euler: :meth:`FastKernel.implicit_step`)
 EXPLICIT_SCHEMES = ("explicit", "symplectic", "verlet")

@@ -10,8 +10,12 @@ kernel decides per model from its own steps:
    the trial at once (one stalled step is the whole price under a CPU hog). Parallel is
    chosen only if its mean step time is below ``margin`` x the serial mean.
 2. settled: the chosen mode's step time is followed by an exponential average; when it
-   drifts by more than ``drift`` (relative) from its calibrated value, or every
-   ``recheck_s`` seconds, calibration runs again.
+   drifts by more than ``drift`` (relative) from its calibrated value in the direction
+   that could change the answer (parallel got slower: the cores got busy; serial got
+   faster: they may have become idle), or every ``recheck_s`` seconds, calibration runs
+   again - but only while the time lost in parallel trials that did not pay stays below
+   ``budget`` (2 %) of all the stepping time so far. That bounds what the choice can cost
+   against plain serial: one stalled trial step, then at most 2 % of the run.
 
 ``TISSUE_THREADS`` forces: ``1`` serial, ``2`` (or any k > 1) parallel with k chunks,
 ``auto`` (the default) the measurement above. Models below :data:`PARALLEL_MIN_SPRINGS`
@@ -68,9 +72,12 @@ class ThreadChoice:
 
     def __init__(self, candidate: bool, forced: bool | None = None, trials: int = 4,
                  margin: float = 0.9, drift: float = 0.25, recheck_s: float = 20.0,
-                 clock=time.perf_counter):  # fmt: skip
+                 budget: float = 0.02, clock=time.perf_counter):  # fmt: skip
         self.trials, self.margin, self.drift, self.recheck_s = int(trials), float(margin), float(drift), recheck_s
+        self.budget = float(budget)
         self.clock = clock
+        self.spent = 0.0  # seconds of all timed steps
+        self.lost = 0.0  # seconds parallel trial steps took beyond the serial mean
         self.history: list[tuple[float, str, float, float | None]] = []
         if forced is not None or not candidate:
             self.phase = "fixed"
@@ -96,6 +103,8 @@ class ThreadChoice:
     def _settle(self, mode: str) -> None:
         ser = sum(self._serial) / len(self._serial)
         par = sum(self._parallel) / len(self._parallel) if self._parallel else None
+        if mode == "serial" and par is not None:
+            self.lost += max(0.0, par - ser) * len(self._parallel)
         self.mode = mode
         self.phase = "settled"
         self._ref = par if mode == "parallel" else ser
@@ -108,6 +117,7 @@ class ThreadChoice:
         that call compiled or loaded a kernel (its time is not a measurement, dropped)."""
         if not self.timing or compiled:
             return
+        self.spent += seconds
         if parallel and self._first_parallel:  # thread-pool start-up, not a step time
             self._first_parallel = False
             return
@@ -125,8 +135,9 @@ class ThreadChoice:
                 self._settle("parallel" if par < self.margin * ser else "serial")
             return
         self._avg += 0.1 * (seconds - self._avg)
-        off = abs(self._avg / self._ref - 1.0) if self._ref > 0 else 0.0
-        if off > self.drift or self.clock() - self._since > self.recheck_s:
+        ratio = self._avg / self._ref if self._ref > 0 else 1.0
+        drifted = ratio > 1.0 + self.drift if self.mode == "parallel" else ratio < 1.0 - self.drift
+        if (drifted or self.clock() - self._since > self.recheck_s) and self.lost <= self.budget * self.spent:
             self._start()
 
     def describe(self) -> dict:
