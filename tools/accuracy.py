@@ -15,6 +15,8 @@ Transient
     wall time is the run's own (numba backend). A run that diverges or ends
     with error > 1 is reported ``"unstable": true`` with its dt -- never
     omitted.
+Precision
+    The float32 spring path against float64 on both regimes (see :func:`precision_errors`).
 Equilibrium
     A constant load on the centre particle along the surface normal
     (0.2 k_max l_median, about 20 % strain of the stiffest spring) from rest; wall time until ``residual <= tol |F|``
@@ -40,7 +42,7 @@ import numpy as np
 from tissue.names import INTEGRATOR_NAMES
 from tissue_tools.bench.common import jsonable
 
-__all__ = ["equilibrium_times", "main", "run_accuracy", "transient_front"]
+__all__ = ["equilibrium_times", "main", "precision_errors", "run_accuracy", "transient_front"]
 
 INTEGRATORS = INTEGRATOR_NAMES
 TOLERANCES = (1e-2, 1e-3, 1e-4, 1e-5, 1e-6)
@@ -68,12 +70,12 @@ def _drag_control(model):
     return Control(drags=(drag,))
 
 
-def _run(model, integrator, dt, steps, control):
+def _run(model, integrator, dt, steps, control, precision="float64"):
     """(final State or None if diverged, wall seconds)."""
     from tissue.physics.integrators import make_integrator
     from tissue.physics.stability import SimulationDiverged
 
-    integ = make_integrator(integrator, model)
+    integ = make_integrator(integrator, model, precision=precision)
     a, b = model.initial_state(), model.initial_state()
     t0 = time.perf_counter()
     try:
@@ -199,6 +201,62 @@ def equilibrium_times(scene: str = "heart", quick: bool = False, log=print) -> d
     return {"scene": scene, "load": fmag, "dt_crit": dtc, "rows": rows}
 
 
+def precision_errors(scene: str = "heart", T: float = 0.5, quick: bool = False, log=print) -> dict:
+    """The float32 spring path against float64 (``physics.precision``, issue 15).
+
+    Per explicit integrator at dt = 0.5 dt_crit: the transient of :func:`transient_front`
+    (the drag held for T) in both precisions -> ``transient_error`` = ``max |x32(T) -
+    x64(T)| / max |x64(T) - x(0)|``, beside ``float64_error`` (float64 against the Verlet
+    reference at dt_crit / 256: the discretisation error the float32 error adds to); and
+    the equilibrium under the constant load of :func:`equilibrium_times` (``steps`` steps,
+    run until the float64 residual is below 1e-6 of the load) -> ``equilibrium_error`` =
+    ``max |x32 - x64| / max |x64 - x(0)|``. Wall times of both runs (numba backend).
+    """
+    from tissue.physics import fast
+    from tissue.physics.autostep import _normal_at, damped_critical_dt
+    from tissue.physics.state import Control
+
+    if not fast.NUMBA_AVAILABLE:
+        return {"scene": scene, "rows": [], "skipped": "numba is not importable"}
+    model = _scene_model(scene)
+    control = _drag_control(model)
+    dtc = damped_critical_dt(model)[0]
+    x0 = model.initial_state().x
+    n_ref = int(math.ceil(T / (dtc / (128 if quick else 256))))
+    ref, _ = _run(model, "verlet", T / n_ref, n_ref, control)
+    i = model.n // 2 + model.shape[1] // 2
+    fmag = 0.2 * float(model.springs.k.max()) * float(np.median(model.springs.rest))
+    forces = np.zeros((model.n, 3))
+    forces[i] = fmag * _normal_at(model, i)
+    load = Control(forces=forces)
+    rows = []
+    for name in ("explicit", "symplectic", "verlet"):
+        dt_target = 0.5 * dtc if name != "explicit" else 0.25 * dtc
+        steps = max(1, int(math.ceil(T / dt_target)))
+        dt = T / steps
+        a, w64 = _run(model, name, dt, steps, control, "float64")
+        b, w32 = _run(model, name, dt, steps, control, "float32")
+        if a is None or b is None:
+            rows.append({"integrator": name, "dt_over_crit": dt / dtc, "unstable": True})
+            continue
+        amp = float(np.abs(a.x - x0).max())
+        eq_steps = int(math.ceil((4.0 if quick else 8.0) / dt))  # long enough to settle (damped)
+        e64, _ = _run(model, name, dt, eq_steps, load, "float64")
+        e32, _ = _run(model, name, dt, eq_steps, load, "float32")
+        eq_amp = float(np.abs(e64.x - x0).max())
+        rows.append({"integrator": name, "dt": dt, "dt_over_crit": dt / dtc, "T": T, "steps": steps,
+                     "transient_error": float(np.abs(b.x - a.x).max()) / amp,
+                     "float64_error": float(np.abs(a.x - ref.x).max()) / float(np.abs(ref.x - x0).max()),
+                     "equilibrium_error": float(np.abs(e32.x - e64.x).max()) / eq_amp,
+                     "equilibrium_steps": eq_steps, "wall_float64_s": w64, "wall_float32_s": w32,
+                     "unstable": False})  # fmt: skip
+    log(f"precision {scene}: " + "; ".join(
+        f"{r['integrator']} float32 vs float64: transient {r['transient_error']:.2g} (float64 vs ref "
+        f"{r['float64_error']:.2g}), equilibrium {r['equilibrium_error']:.2g}"
+        for r in rows if not r["unstable"]))  # fmt: skip
+    return {"scene": scene, "T": T, "dt_crit": dtc, "rows": rows}
+
+
 def _front(rows):
     """Pareto front (error vs wall time) of the stable rows."""
     pts = sorted((r for r in rows if not r["unstable"]), key=lambda r: r["wall_s"])
@@ -218,8 +276,9 @@ def run_accuracy(quick: bool = False, log=print) -> dict:
         fast.warmup()  # compile / load every kernel before anything is timed
     t0 = time.perf_counter()
     scenes = ("heart",) if quick else ("heart", "lattice")
-    out = {"quick": bool(quick), "transient": [], "equilibrium": []}
+    out = {"quick": bool(quick), "transient": [], "equilibrium": [], "precision": []}
     for sc in scenes:
+        out["precision"].append(precision_errors(sc, T=0.25 if quick else 0.5, quick=quick, log=log))
         tr = transient_front(sc, T=0.25 if quick else 0.5, quick=quick, log=log)
         tr["front"] = [{"integrator": r["integrator"], "dt": r["dt"], "error": r["error"], "wall_s": r["wall_s"]}
                        for r in _front(tr["rows"])]

@@ -52,9 +52,10 @@ def test_floor(result):
     assert fl["n"] == 12 and fl["bandwidth_GBps"] > 0 and fl["bytes_per_step"] > 0
     assert fl["floor_us"] == pytest.approx(fl["bytes_per_step"] / (fl["bandwidth_GBps"] * 1e9) * 1e6, rel=1e-2)
     assert "GB/s" in fl["arithmetic"] and fl["ratio"] > 0 and fl["ratio_cold"] > 0
-    # the lattice kernel reads no index pairs: 32 B per spring + 179 B per particle
-    assert fl["springs_with_pairs"] == 0
-    assert fl["bytes_per_step"] == fl["springs"] * 32 + fl["particles"] * 179
+    # the lattice kernel reads no index pairs: 24 B per spring (+ 8 B of h for the
+    # dynamic-law springs; linear ones read none) + 179 B per particle
+    assert fl["springs_with_pairs"] == 0 and 0 < fl["springs_with_law"] < fl["springs"]
+    assert fl["bytes_per_step"] == fl["springs"] * 24 + fl["springs_with_law"] * 8 + fl["particles"] * 179
 
 
 def test_other_parts(result):

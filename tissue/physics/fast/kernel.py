@@ -39,6 +39,7 @@ from tissue.physics.fast.particles import (
     _particle_pass_serial,
 )
 from tissue.physics.fast.springs import (
+    LATTICE_CONSTANTS,
     _lattice_pass_parallel,
     _lattice_pass_serial,
     _spring_pass_parallel,
@@ -150,6 +151,7 @@ class FastKernel:
         self._par = self.choice.parallel_next()
         n = model.n
         ft = np.float32 if precision == "float32" else np.float64
+        self._consts = LATTICE_CONSTANTS[precision]
         self._F = np.zeros((3, n), ft)  # spring + drag force accumulator (SoA), zero between steps
         self._dirty = False  # True while _F holds a partial sum (a pass was interrupted)
         self._XS = np.zeros((3, n), ft)  # SoA copies of x and v for the lattice kernel
@@ -302,10 +304,10 @@ class FastKernel:
         if len(blocks):
             if self._par:
                 _lattice_pass_parallel(Q, blocks, self._reach, x, v, self._XS, self._VS, rest, k, c, h,
-                                       out, self._buf, self._rows)  # fmt: skip
+                                       out, self._buf, self._rows, *self._consts)  # fmt: skip
             else:
                 _lattice_pass_serial(Q, blocks, self._reach, x, v, self._XS, self._VS, rest, k, c, h,
-                                     out, self._rows)  # fmt: skip
+                                     out, self._rows, *self._consts)  # fmt: skip
         if len(lo):
             pairs = self._pairs32()
             if self._par:

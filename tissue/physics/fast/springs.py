@@ -30,6 +30,10 @@ from tissue.physics.fast._numba import JIT, njit, prange
 #: lengths at or below this have no direction (coincident ends: no force)
 TINY = 1e-300
 
+#: (one, tiny) constants of the lattice kernel per scratch precision: float32 (its tiny:
+#: 1e-38, near float32's smallest normal) keeps the spring arithmetic in float32 lanes
+LATTICE_CONSTANTS = {"float64": (1.0, TINY), "float32": (np.float32(1.0), np.float32(1e-38))}
+
 
 @njit(**JIT)
 def _law(code, dl, k, h):
@@ -130,7 +134,7 @@ def _transpose_rows(x, v, XS, VS, lo, hi):
 
 
 @njit(**JIT)
-def _lattice_rows(r0, r1, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, row, lazy):
+def _lattice_rows(r0, r1, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, row, lazy, one, tiny):
     """Scatter the springs whose a end lies in lattice rows r0..r1-1 into out (3, N) float64.
 
     blocks (B, 8) int64 rows ``(di, dj, i0, i1, j0, j1, base, code)``: the springs
@@ -147,6 +151,7 @@ def _lattice_rows(r0, r1, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, ro
     and no calls with array arguments in the loops (numba reference-counts each of them).
     """
     P = len(x) // Q
+    zero = one - one  # one, tiny: scalars of the scratch precision (float32 math stays float32)
     done = 0
     for i in range(r0, r1):
         if lazy:
@@ -165,23 +170,47 @@ def _lattice_rows(r0, r1, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, ro
             s0 = np.uint64(blocks[r, 6] + (i - i0) * (blocks[r, 5] - j0))
             a0 = np.uint64(i * Q + j0)
             b0 = np.uint64((i + di) * Q + j0 + blocks[r, 1])
-            hm = 1.0 if blocks[r, 7] == 1 else 0.0  # linear: (k + 0 |dl|) dl == k dl
-            for jj in range(W):
-                a = a0 + jj
-                b = b0 + jj
-                s = s0 + jj
-                d0 = XS[0, b] - XS[0, a]
-                d1 = XS[1, b] - XS[1, a]
-                d2 = XS[2, b] - XS[2, a]
-                ln, inv, e0, e1, e2 = _unit(d0, d1, d2)
-                dl = ln - rest[s]
-                g = (k[s] + hm * h[s] * abs(dl)) * dl
-                cj = c[s]
-                dmp = cj * ((VS[0, b] - VS[0, a]) * e0 + (VS[1, b] - VS[1, a]) * e1 + (VS[2, b] - VS[2, a]) * e2)
-                g += dmp if cj != 0.0 else 0.0
-                row[0, jj] = g * e0
-                row[1, jj] = g * e1
-                row[2, jj] = g * e2
+            if blocks[r, 7] == 1:  # dynamic: (k + h |dl|) dl
+                for jj in range(W):
+                    a = a0 + jj
+                    b = b0 + jj
+                    s = s0 + jj
+                    d0 = XS[0, b] - XS[0, a]
+                    d1 = XS[1, b] - XS[1, a]
+                    d2 = XS[2, b] - XS[2, a]
+                    ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+                    inv = one / ln if ln > tiny else zero
+                    e0 = d0 * inv
+                    e1 = d1 * inv
+                    e2 = d2 * inv
+                    dl = ln - rest[s]
+                    g = (k[s] + h[s] * abs(dl)) * dl
+                    cj = c[s]
+                    dmp = cj * ((VS[0, b] - VS[0, a]) * e0 + (VS[1, b] - VS[1, a]) * e1 + (VS[2, b] - VS[2, a]) * e2)
+                    g += dmp if cj != zero else zero
+                    row[0, jj] = g * e0
+                    row[1, jj] = g * e1
+                    row[2, jj] = g * e2
+            else:  # linear: k dl (h is not read)
+                for jj in range(W):
+                    a = a0 + jj
+                    b = b0 + jj
+                    s = s0 + jj
+                    d0 = XS[0, b] - XS[0, a]
+                    d1 = XS[1, b] - XS[1, a]
+                    d2 = XS[2, b] - XS[2, a]
+                    ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+                    inv = one / ln if ln > tiny else zero
+                    e0 = d0 * inv
+                    e1 = d1 * inv
+                    e2 = d2 * inv
+                    g = k[s] * (ln - rest[s])
+                    cj = c[s]
+                    dmp = cj * ((VS[0, b] - VS[0, a]) * e0 + (VS[1, b] - VS[1, a]) * e1 + (VS[2, b] - VS[2, a]) * e2)
+                    g += dmp if cj != zero else zero
+                    row[0, jj] = g * e0
+                    row[1, jj] = g * e1
+                    row[2, jj] = g * e2
             for cc in range(3):
                 for jj in range(W):
                     out[cc, a0 + jj] += row[cc, jj]
@@ -190,12 +219,12 @@ def _lattice_rows(r0, r1, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, ro
 
 
 @njit(**JIT)
-def _lattice_pass_serial(Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, rows):
-    _lattice_rows(0, len(x) // Q, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, rows[0], True)
+def _lattice_pass_serial(Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, rows, one, tiny):
+    _lattice_rows(0, len(x) // Q, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, rows[0], True, one, tiny)
 
 
 @njit(**JIT, parallel=True)
-def _lattice_pass_parallel(Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, buf, rows):
+def _lattice_pass_parallel(Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, buf, rows, one, tiny):
     """Row bands in parallel: band 0 into out, band t > 0 into buf[t - 1] (privatised scatter)."""
     n = len(x)
     T = buf.shape[0] + 1
@@ -205,4 +234,4 @@ def _lattice_pass_parallel(Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, b
     for t in prange(T):
         target = out if t == 0 else buf[t - 1]
         _lattice_rows(t * P // T, (t + 1) * P // T, Q, blocks, reach, x, v, XS, VS, rest, k, c, h,
-                      target, rows[t], False)  # fmt: skip
+                      target, rows[t], False, one, tiny)  # fmt: skip
