@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from tissue.errors import DataError, ParameterError, SceneError, TissueError
+from tissue.frame_budget import FrameBudget
 from tissue.geometry.base_surface import BaseSurface, generated_prior
 from tissue.geometry.operators import surface_operator
 from tissue.geometry.surface import DisplaySurface
@@ -140,6 +141,7 @@ class Simulation:
         ph = self.scene.physics
         old = getattr(self, "state", None)
         self.model: Model = build_model(rest_lattice, physics_model_params(self.scene.physics))
+        self.frame_budget = FrameBudget()  # large lattices: fewer substeps, never a frozen loop
         self.step_choice = None
         self._choice_pending = None
         self.step_setting = StepSetting(ph.integrator, ph.dt, ph.substeps, "manual",
@@ -213,6 +215,7 @@ class Simulation:
         self.step_setting = StepSetting(choice.integrator, choice.dt, choice.substeps, "chosen",
                                         choice.reason, choice.precision)
         self.integrator = make_integrator(choice.integrator, self.model, precision=choice.precision)
+        self.frame_budget = FrameBudget(enabled=self.frame_budget.enabled)  # another step: re-measure
         self.params_version += 1
 
     def wait_for_step_choice(self, timeout: float = 60.0) -> None:
@@ -349,9 +352,10 @@ class Simulation:
             return False
         return True
 
-    def _substeps(self, count: int) -> bool:
-        """``count`` integrator steps; False (last good state restored) when one diverged."""
-        dt = self.step_setting.dt
+    def _substeps(self, count: int, dt: float | None = None) -> bool:
+        """``count`` integrator steps of ``dt`` (default: the step setting's); False (last
+        good state restored) when one diverged."""
+        dt = self.step_setting.dt if dt is None else dt
         control = self._control()
         state, scratch = self.state, self._scratch
         try:
@@ -399,14 +403,22 @@ class Simulation:
         self.message = message
 
     def advance(self, wall_dt: float) -> FrameInfo:
-        """One display frame of ``wall_dt`` seconds (playback, then physics)."""
+        """One display frame of ``wall_dt`` seconds (playback, then physics). The physics
+        runs the step setting's substeps while they fit the frame budget; on a lattice too
+        large for that, fewer and longer steps within the stability guard (slower than real
+        time if need be; ``frame_budget.note`` says so): see :mod:`tissue.frame_budget`."""
         t0 = time.perf_counter()
         self._apply_step_choice()
         if self.playing and self.speed > 0:
             self._move_rest(self.time + wall_dt * self.speed)
         self._active = self._needs_physics()
         if self._active:
-            if self._substeps(self.step_setting.substeps):
+            st = self.step_setting
+            n, dt = self.frame_budget.plan(st.integrator, st.substeps, st.dt, self.model)
+            t1 = time.perf_counter()
+            ok = self._substeps(n, dt)
+            self.frame_budget.record(n, time.perf_counter() - t1)
+            if ok:
                 self._check_good()
         else:
             self._remember_good()
@@ -473,7 +485,8 @@ class Simulation:
     def describe(self) -> dict:
         return {"name": self.scene.name, "title": self.scene.title, "particles": self.model.n,
                 "lattice": list(self.shape), "frames": len(self.frames),
-                "step_choice": None if self.step_choice is None else self.step_choice.to_dict()}
+                "step_choice": None if self.step_choice is None else self.step_choice.to_dict(),
+                "frame_budget": self.frame_budget.describe()}
 
     # ------------------------------------------------------------------ parameters
     def params(self) -> dict:

@@ -1,0 +1,61 @@
+"""Large lattices stay interactive (tissue.frame_budget, issue 15): a frame whose substeps
+do not fit the budget runs fewer, longer steps within the stability guard, never freezing."""
+
+import math
+
+import numpy as np
+
+from tissue.frame_budget import FrameBudget
+from tissue.physics.autostep import STABILITY_SAFETY, damped_critical_dt
+from tissue.scene import resolve_scene
+from tissue.simulation import Simulation
+
+
+class _Model:  # plan() needs the model only for the guard, which these tests set
+    pass
+
+
+def test_full_substeps_while_they_fit():
+    b = FrameBudget(budget_s=0.02)
+    assert b.plan("symplectic", 16, 1e-3, _Model()) == (16, 1e-3)  # nothing measured yet
+    b.record(16, 0.016)  # 1 ms per step: 16 ms fit in 20 ms
+    assert b.plan("symplectic", 16, 1e-3, _Model()) == (16, 1e-3) and b.note == "" and b.speed == 1.0
+
+
+def test_fewer_steps_longer_within_the_guard_then_slower_than_real_time():
+    b = FrameBudget(budget_s=0.02)
+    b.record(16, 0.064)  # 4 ms per step: 5 fit
+    b._dt_guard = 5e-3  # the stability guard allows 5 x the set dt
+    n, dt = b.plan("symplectic", 16, 1e-3, _Model())
+    assert n == 5 and math.isclose(dt, 16e-3 / 5) and b.speed == 1.0  # real time kept
+    b._dt_guard = 2e-3  # a stiffer model: the guard caps dt, the model runs slower
+    n, dt = b.plan("symplectic", 16, 1e-3, _Model())
+    assert n == 5 and dt == 2e-3 and math.isclose(b.speed, 10e-3 / 16e-3)
+    assert "5 of 16 substeps" in b.note and "0.62 x real time" in b.note
+    b.record(5, 0.002)  # steps got cheap again: back to the full setting (averaged)
+    for _ in range(20):
+        b.record(5, 0.002)
+    assert b.plan("symplectic", 16, 1e-3, _Model()) == (16, 1e-3)
+
+
+def test_a_large_lattice_keeps_its_frame_rate_and_stays_stable():
+    scene = resolve_scene("heart").model_copy(deep=True)
+    scene.physics.lattice = (96, 96)
+    scene.playback.playing = False
+    sim = Simulation(scene)
+    centre = sim.model.rest[sim.model.n // 2 + 48]
+    sim.begin_drag("t", centre)
+    sim.move_drag("t", centre + np.array([0.0, 0.0, 1.0]))
+    sim.frame_budget.enabled = False
+    full = [sim.advance(1 / 60).frame_ms for _ in range(4)][1:]  # the measured baseline
+    t_full = float(np.median(full))
+    sim.frame_budget = FrameBudget(budget_s=t_full / 4e3)  # a quarter of a full frame's time
+    frames = [sim.advance(1 / 60) for _ in range(8)]
+    ms = float(np.median([f.frame_ms for f in frames[2:]]))
+    guard = STABILITY_SAFETY * damped_critical_dt(sim.model)[0]
+    assert ms < 0.6 * t_full, (ms, t_full, sim.frame_budget.describe())
+    assert "substeps per frame" in sim.frame_budget.note
+    assert sim.frame_budget._dt_guard == guard
+    assert np.isfinite(sim.state.x).all() and frames[-1].physics_active
+    assert not sim.message  # no divergence, nothing restored
+    assert np.abs(sim.state.x - sim.model.rest).max() > 1e-3  # the drag still moves the tissue
