@@ -100,3 +100,17 @@ def test_a_missing_peer_is_skipped_with_the_extra_named(monkeypatch):
     assert set(fns) == {"numpy-bincount"}
     assert "tissue-sim[bench]" in skipped["warp-cpu"] and "warp-lang" in skipped["warp-cpu"]
     assert logs and "skipped" in logs[0]
+
+
+def test_interactive_rows_and_the_largest_lattice():
+    from tissue_tools.bench.interactive import bench_interactive, largest_interactive
+
+    rows = bench_interactive((8, 12), frames=2)
+    assert {(r["n"], r["precision"]) for r in rows} == {(8, "float64"), (8, "float32"), (12, "float64"),
+                                                         (12, "float32")}
+    for r in rows:
+        assert r["substeps"] == 16 and r["full_ms"] > 0 and r["fps_full"] == pytest.approx(1e3 / r["full_ms"])
+        assert 1 <= r["substeps_run"] <= 16 and r["speed"] <= 1.0
+    fast_enough = [r["n"] for r in rows if r["precision"] == "float64" and r["fps_full"] >= 1.0]
+    assert largest_interactive(rows, 1.0) == max(fast_enough)
+    assert largest_interactive(rows, 1e9) is None

@@ -28,6 +28,9 @@ never single timings):
                 plain numba, Warp-CPU and Taichi-CPU on the same lattice, N = 64, 128,
                 256 (--quick: 16, 32), the memory-traffic floor per size; see
                 :mod:`tissue_tools.bench.peers` (Warp / Taichi: the optional extra ``bench``)
+    interactive (--peers) frame time of the heart scene at N x N physics, 16 substeps,
+                float64 / float32, without and with the frame budget (the largest
+                lattice at 60 and 30 frames/s): :mod:`tissue_tools.bench.interactive`
 
 ``main(quick, json_path, plot_dir, stability, peers)`` is what ``tissue bench`` calls. One module per
 concern: ``common`` (timing helpers, the bench model), ``kernel`` (explicit, floor, implicit),
@@ -92,10 +95,13 @@ def run_bench(quick: bool = False, stability: bool = False, log=print, peers: bo
     part("scene_cost", lambda: bench_scene_cost(N=32 if quick else 64, rounds=5, log=log))
     part("autostep", lambda: bench_autostep(quick, log=log))
     if peers:
+        from tissue_tools.bench.interactive import INTERACTIVE_SIZES, bench_interactive
         from tissue_tools.bench.peers import bench_peers
 
         part("peers", lambda: bench_peers(QUICK_PEER_SIZES if quick else PEER_SIZES,
                                           rounds=5 if quick else 7, log=log))  # fmt: skip
+        part("interactive", lambda: bench_interactive((16, 32) if quick else INTERACTIVE_SIZES,
+                                                      frames=3 if quick else 9, log=log))  # fmt: skip
     if stability:
         log("stability matrix:")
         part("stability", lambda: stability_matrix(quick=False, log=log))

@@ -144,4 +144,15 @@ def text_table(result: dict) -> str:
                                                for b, r in rs.items()))
     if result.get("peers"):
         lines.append(peer_table(result["peers"]))
+    if result.get("interactive"):
+        from tissue_tools.bench.interactive import largest_interactive
+
+        rows = result["interactive"]
+        lines.append("interactive (heart scene, 16 substeps, drag): ms/frame full -> with the budget (substeps)")
+        for r in rows:
+            extra = f" -> {r['budget_ms']:.1f} ({r['substeps_run']})" if "budget_ms" in r else ""
+            lines.append(f"  {r['n']:>4} {r['precision']:>8} {r['full_ms']:8.1f}{extra}")
+        for prec in dict.fromkeys(r["precision"] for r in rows):
+            lines.append(f"  largest {prec}: 60 fps N = {largest_interactive(rows, 60, prec)}, "
+                         f"30 fps N = {largest_interactive(rows, 30, prec)}")
     return "\n".join(lines)

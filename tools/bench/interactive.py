@@ -1,0 +1,101 @@
+"""``tissue bench --peers`` part ``interactive``: the largest physics lattice that keeps 60 and
+30 frames/s with the default scene's substeps, and what the frame budget does beyond it.
+
+For each N the built-in heart scene with an N x N physics lattice (its own integrator, dt and
+16 substeps per frame, a drag held on the centre so the physics runs every frame) advances
+``frames`` frames of 1/60 s through :meth:`Simulation.advance` (playback paused: the physics,
+the display surface and the frame record, i.e. what the viewer's loop calls). Rows per
+(N, variant): ``full_ms`` the median frame time with the frame budget off (all substeps),
+``fps_full`` = 1000 / full_ms; ``budget_ms`` / ``substeps_run`` / ``speed`` with the budget on
+(:mod:`tissue.frame_budget`). Variants: ``float64`` and ``float32`` (physics.precision).
+Works on older trees too (no precision, no frame budget: those rows are skipped), so the
+same function measures the "before" of a checkout (``python -m tissue_tools.bench.interactive``).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+
+__all__ = ["INTERACTIVE_SIZES", "bench_interactive", "largest_interactive"]
+
+INTERACTIVE_SIZES = (16, 32, 48, 64, 96, 128, 192, 256)
+
+
+def _sim(N: int, precision: str):
+    from tissue.scene import resolve_scene
+    from tissue.simulation import Simulation
+
+    scene = resolve_scene("heart").model_copy(deep=True)
+    scene.physics.lattice = (N, N)
+    if precision != "float64":
+        scene.physics.precision = precision
+    scene.playback.playing = False
+    sim = Simulation(scene)
+    centre = sim.model.rest[sim.model.n // 2 + N // 2]
+    sim.begin_drag("bench", centre)
+    sim.move_drag("bench", centre + np.array([0.0, 0.0, 1.0]))
+    return sim
+
+
+def _frames(sim, frames: int) -> list[float]:
+    out = []
+    for _ in range(frames):
+        out.append(sim.advance(1.0 / 60.0).frame_ms)
+    return out
+
+
+def bench_interactive(sizes=INTERACTIVE_SIZES, frames: int = 9, precisions=("float64", "float32"),
+                      log=print) -> list[dict]:  # fmt: skip
+    """Rows ``{"n", "precision", "substeps", "full_ms", "fps_full", "budget_ms", "fps_budget",
+    "substeps_run", "speed"}`` (medians over ``frames`` frames after two warm-up frames)."""
+    from tissue.scene import PhysicsSpec
+
+    has_precision = "precision" in PhysicsSpec.model_fields
+    rows = []
+    for N in sizes:
+        for prec in precisions:
+            if prec != "float64" and not has_precision:
+                continue
+            sim = _sim(N, prec)
+            budget = getattr(sim, "frame_budget", None)
+            if budget is not None:
+                budget.enabled = False
+            _frames(sim, 2)  # compile, calibrate the thread choice
+            full = float(np.median(_frames(sim, frames)))
+            row = {"n": N, "precision": prec, "substeps": sim.step_setting.substeps, "full_ms": full,
+                   "fps_full": 1e3 / full}  # fmt: skip
+            if budget is not None:
+                budget.enabled = True
+                _frames(sim, 2)
+                ms, runs = [], []
+                for _ in range(frames):
+                    info = sim.advance(1.0 / 60.0)
+                    ms.append(info.frame_ms)
+                    runs.append(sim.frame_budget.plan(sim.step_setting.integrator, sim.step_setting.substeps,
+                                                      sim.step_setting.dt, sim.model)[0])  # fmt: skip
+                row.update(budget_ms=float(np.median(ms)), fps_budget=1e3 / float(np.median(ms)),
+                           substeps_run=int(np.median(runs)), speed=sim.frame_budget.speed,
+                           note=sim.frame_budget.note)  # fmt: skip
+            rows.append(row)
+            log(f"interactive N={N} {prec}: {full:.1f} ms/frame = {1e3 / full:.0f} fps at "
+                f"{row['substeps']} substeps" + (f"; with the budget {row['budget_ms']:.1f} ms, "
+                f"{row['substeps_run']} substeps, speed {row['speed']:.2f}" if "budget_ms" in row else ""))
+            if full > 400:  # the next size would take seconds per frame: stop here
+                break
+    return rows
+
+
+def largest_interactive(rows, fps: float, precision: str = "float64") -> int | None:
+    """The largest N whose full-substep frame rate is >= fps (None if none)."""
+    ok = [r["n"] for r in rows if r["precision"] == precision and r["fps_full"] >= fps]
+    return max(ok) if ok else None
+
+
+if __name__ == "__main__":  # python -m tissue_tools.bench.interactive [N ...] (e.g. on a checkout)
+    sizes = tuple(int(a) for a in sys.argv[1:]) or INTERACTIVE_SIZES
+    res = bench_interactive(sizes, log=lambda m: print(m, file=sys.stderr, flush=True))
+    print(json.dumps({"rows": res, "largest_60fps": largest_interactive(res, 60),
+                      "largest_30fps": largest_interactive(res, 30)}, indent=1))
