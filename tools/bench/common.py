@@ -13,12 +13,16 @@ import time
 import numpy as np
 
 
-def side_by_side(fns: dict, rounds: int = 7, block_s: float = 0.02, max_calls: int = 2000) -> dict:
+def side_by_side(fns: dict, rounds: int = 7, block_s: float = 0.02, max_calls: int = 2000,
+                 cpu: dict | None = None) -> dict:  # fmt: skip
     """Median seconds per call of each callable, measured in interleaved rounds.
 
     fns: name -> zero-argument callable. Each round times a block of calls of
     every contender (order rotated per round), the block length calibrated so
-    it lasts about ``block_s``. Returns name -> median seconds per call.
+    it lasts about ``block_s``. Returns name -> median seconds per call (wall clock).
+    ``cpu``: a dict to fill with name -> median CPU seconds per call of the calling thread
+    (``time.thread_time``: robust on a loaded machine, where wall time includes the time
+    the thread waits for a core; meaningless for a contender that works on other threads).
     """
     calls = {}
     for name, fn in fns.items():
@@ -28,15 +32,20 @@ def side_by_side(fns: dict, rounds: int = 7, block_s: float = 0.02, max_calls: i
         dt = max(time.perf_counter() - t0, 1e-7)
         calls[name] = int(min(max_calls, max(1, round(block_s / dt))))
     times = {name: [] for name in fns}
+    cpu_times = {name: [] for name in fns}
     names = list(fns)
     for r in range(rounds):
         order = names[r % len(names):] + names[: r % len(names)]
         for name in order:
             fn, k = fns[name], calls[name]
+            c0 = time.thread_time()
             t0 = time.perf_counter()
             for _ in range(k):
                 fn()
             times[name].append((time.perf_counter() - t0) / k)
+            cpu_times[name].append((time.thread_time() - c0) / k)
+    if cpu is not None:
+        cpu.update({name: float(np.median(t)) for name, t in cpu_times.items()})
     return {name: float(np.median(t)) for name, t in times.items()}
 
 

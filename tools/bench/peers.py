@@ -57,6 +57,10 @@ PEER_NAMES = ("numpy-bincount", "numpy-sparse", "numba-plain", "warp-cpu", "taic
 #: the peers' linear virtual spring and damping (force units per length, per velocity; 1/s)
 PEER_KV, PEER_CV, PEER_GAMMA = 1.0, 0.1, 1.0
 
+#: peers whose loops run on their own worker threads (their calling thread's CPU time is not
+#: their cost: no cpu_us for them)
+MULTITHREADED_PEERS = ("taichi-cpu",)
+
 #: the step the peers and the project take (s)
 PEER_DT = 1e-4
 
@@ -341,8 +345,9 @@ def bench_peers(sizes=(64, 128, 256), rounds=7, log=print, names=PEER_NAMES) -> 
     """The peer comparison: ``{"rows": [...], "skipped": {...}, "floor": [...]}``.
 
     rows ``{"n", "backend", "median_us", "springs", "particles", "compile_s",
-    "ratio_vs_tissue"}`` (peer time / the project's float64 time: > 1 means the project is
-    faster); floor rows ``{"n", "bytes_per_step", "bandwidth_GBps", "floor_us",
+    "ratio_vs_tissue", "cpu_us", "cpu_ratio_vs_tissue"}`` (peer time / the project's float64
+    time: > 1 means the project is faster; ``cpu_*``: the calling thread's CPU time, robust
+    under load, None for the multi-threaded Taichi); floor rows ``{"n", "bytes_per_step", "bandwidth_GBps", "floor_us",
     "tissue_ratio", "tissue_float32_ratio"}`` with the bandwidth of a 64 MiB copy measured
     right after that size's rounds (see bench_floor for the byte count).
     """
@@ -359,12 +364,16 @@ def bench_peers(sizes=(64, 128, 256), rounds=7, log=print, names=PEER_NAMES) -> 
         skipped.update(skip)
         fns.update(peers)
         block = 0.05 if N >= 128 else 0.02
-        med = side_by_side(fns, rounds=rounds if N < 256 else max(3, rounds - 2), block_s=block)
+        cpu = {}
+        med = side_by_side(fns, rounds=rounds if N < 256 else max(3, rounds - 2), block_s=block, cpu=cpu)
         base = med["tissue"]
         for name, t in med.items():
+            threaded = name in MULTITHREADED_PEERS  # its loops run on worker threads
             rows.append({"n": N, "backend": name, "median_us": t * 1e6, "springs": L.springs,
                          "particles": L.n, "compile_s": compile_s.get(name),
-                         "ratio_vs_tissue": t / base})  # fmt: skip
+                         "ratio_vs_tissue": t / base,
+                         "cpu_us": None if threaded else cpu[name] * 1e6,
+                         "cpu_ratio_vs_tissue": None if threaded else cpu[name] / cpu["tissue"]})  # fmt: skip
         bw = measure_bandwidth(mib=64)
         b64 = _explicit_floor_bytes(kerns["float64"].model, kerns["float64"])[0]
         b32 = _explicit_floor_bytes(kerns["float32"].model, kerns["float32"])[0]

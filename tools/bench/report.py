@@ -98,19 +98,24 @@ def _peer_plot(peers: dict, plot_dir: Path, plt) -> Path:
     return p
 
 
+def _fmt(v) -> str:
+    return "   -" if v is None else f"{v:4.2f}"
+
+
 def peer_table(peers: dict) -> str:
     """The peer rows as text: median us per contender and its ratio to the project (float64)."""
     rows = peers.get("rows") or []
     if not rows:
         return "peers: " + "; ".join(f"{k}: {v}" for k, v in peers.get("skipped", {}).items())
     names = list(dict.fromkeys(r["backend"] for r in rows))
-    lines = ["peers: one explicit step, median us (ratio = time / tissue float64; > 1: tissue is faster):",
-             f"  {'N':>4} " + " ".join(f"{b:>16}" for b in names) + "  floor us (GB/s)"]
+    lines = ["peers: one explicit step, median wall us (wall ratio / CPU ratio = time / tissue float64; "
+             "> 1: tissue is faster; CPU: the calling thread's, - for Taichi's worker threads):",
+             f"  {'N':>4} " + " ".join(f"{b:>22}" for b in names) + "  floor us (GB/s)"]
     floors = {f["n"]: f for f in peers.get("floor", [])}
     for N in sorted({r["n"] for r in rows}):
         rs = {r["backend"]: r for r in rows if r["n"] == N}
-        vals = " ".join(f"{rs[b]['median_us']:9.0f} ({rs[b]['ratio_vs_tissue']:4.2f})" if b in rs
-                        else f"{'-':>16}" for b in names)  # fmt: skip
+        vals = " ".join(f"{rs[b]['median_us']:9.0f} ({rs[b]['ratio_vs_tissue']:4.2f}/{_fmt(rs[b].get('cpu_ratio_vs_tissue'))})"
+                        if b in rs else f"{'-':>22}" for b in names)  # fmt: skip
         f = floors.get(N)
         tail = f"  {f['floor_us']:.0f} ({f['bandwidth_GBps']:.1f}); tissue {f['tissue_ratio']:.2f}x floor" if f else ""
         lines.append(f"  {N:>4} {vals}{tail}")

@@ -154,8 +154,10 @@ class FastKernel:
         self._consts = LATTICE_CONSTANTS[precision]
         self._F = np.zeros((3, n), ft)  # spring + drag force accumulator (SoA), zero between steps
         self._dirty = False  # True while _F holds a partial sum (a pass was interrupted)
-        self._XS = np.zeros((3, n), ft)  # SoA copies of x and v for the lattice kernel
+        self._XS = np.zeros((3, n), ft)  # SoA copies of x and v for the parallel lattice kernel
         self._VS = np.zeros((3, n), ft)
+        self._ft = ft
+        self._ring = None  # (XS, VS) rings of 2 reach + 1 rows for the serial lattice kernel
         may_par = threads > 1 and (self.choice.timing or self._par)
         self._rows = np.zeros((threads if may_par else 1, 3, model.shape[1]), ft)
         self._a0 = np.zeros((n, 3))
@@ -306,7 +308,10 @@ class FastKernel:
                 _lattice_pass_parallel(Q, blocks, self._reach, x, v, self._XS, self._VS, rest, k, c, h,
                                        out, self._buf, self._rows, *self._consts)  # fmt: skip
             else:
-                _lattice_pass_serial(Q, blocks, self._reach, x, v, self._XS, self._VS, rest, k, c, h,
+                rows = min(self.model.shape[0], 2 * self._reach + 1)
+                if self._ring is None or self._ring[0].shape[1] != rows * Q:
+                    self._ring = (np.zeros((3, rows * Q), self._ft), np.zeros((3, rows * Q), self._ft))
+                _lattice_pass_serial(Q, blocks, self._reach, x, v, *self._ring, rest, k, c, h,
                                      out, self._rows, *self._consts)  # fmt: skip
         if len(lo):
             pairs = self._pairs32()

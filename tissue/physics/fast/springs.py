@@ -134,6 +134,23 @@ def _transpose_rows(x, v, XS, VS, lo, hi):
 
 
 @njit(**JIT)
+def _transpose_ring(x, v, XS, VS, r_lo, r_hi, Q):
+    """Lattice rows r_lo..r_hi-1 of x, v (N, 3) into slots ``r % R`` of XS, VS (3, R * Q)
+    (a ring of R rows; R = P: the plain SoA copy)."""
+    R = XS.shape[1] // Q
+    for r in range(r_lo, r_hi):
+        base = (r % R) * Q
+        q0 = r * Q
+        for j in range(Q):
+            XS[0, base + j] = x[q0 + j, 0]
+            XS[1, base + j] = x[q0 + j, 1]
+            XS[2, base + j] = x[q0 + j, 2]
+            VS[0, base + j] = v[q0 + j, 0]
+            VS[1, base + j] = v[q0 + j, 1]
+            VS[2, base + j] = v[q0 + j, 2]
+
+
+@njit(**JIT)
 def _lattice_rows(r0, r1, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, row, lazy, one, tiny):
     """Scatter the springs whose a end lies in lattice rows r0..r1-1 into out (3, N) float64.
 
@@ -145,19 +162,22 @@ def _lattice_rows(r0, r1, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, ro
     row (3, Q) scratch by a loop without data-dependent branches (same equation as
     :func:`_springs_range`; unsigned indices, so LLVM vectorizes it: vsqrtpd / vdivpd),
     then are added to the a range and subtracted from the b range of out. All blocks are
-    swept row by row (rows i - reach .. i + reach stay in cache). XS, VS (3, N): SoA
-    copies of x, v (N, 3); with ``lazy`` the rows are copied here just before they are
-    first needed (``reach`` = max |di|), else the caller has filled them. No array views
+    swept row by row (rows i - reach .. i + reach stay in cache). XS, VS (3, R Q): SoA
+    copies of x, v (N, 3), lattice row r in slot ``r % R``: R = P (every row; the parallel
+    pass fills them first) or, with ``lazy``, a ring of R = 2 reach + 1 rows (``reach`` =
+    max |di|) filled here just before a row is first needed, so the copies stay in L1 / L2
+    instead of costing 48 B per particle of memory traffic. No array views
     and no calls with array arguments in the loops (numba reference-counts each of them).
     """
     P = len(x) // Q
+    R = XS.shape[1] // Q  # rows of the SoA ring (P: no wrap)
     zero = one - one  # one, tiny: scalars of the scratch precision (float32 math stays float32)
     done = 0
     for i in range(r0, r1):
         if lazy:
             need = min(P, i + reach + 1)
             if need > done:
-                _transpose_rows(x, v, XS, VS, done * Q, need * Q)
+                _transpose_ring(x, v, XS, VS, done, need, Q)
                 done = need
         for r in range(len(blocks)):
             di = blocks[r, 0]
@@ -170,10 +190,12 @@ def _lattice_rows(r0, r1, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, ro
             s0 = np.uint64(blocks[r, 6] + (i - i0) * (blocks[r, 5] - j0))
             a0 = np.uint64(i * Q + j0)
             b0 = np.uint64((i + di) * Q + j0 + blocks[r, 1])
+            xa0 = np.uint64((i % R) * Q + j0)  # the same particles' slots in the SoA ring
+            xb0 = np.uint64(((i + di) % R) * Q + j0 + blocks[r, 1])
             if blocks[r, 7] == 1:  # dynamic: (k + h |dl|) dl
                 for jj in range(W):
-                    a = a0 + jj
-                    b = b0 + jj
+                    a = xa0 + jj
+                    b = xb0 + jj
                     s = s0 + jj
                     d0 = XS[0, b] - XS[0, a]
                     d1 = XS[1, b] - XS[1, a]
@@ -193,8 +215,8 @@ def _lattice_rows(r0, r1, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, ro
                     row[2, jj] = g * e2
             else:  # linear: k dl (h is not read)
                 for jj in range(W):
-                    a = a0 + jj
-                    b = b0 + jj
+                    a = xa0 + jj
+                    b = xb0 + jj
                     s = s0 + jj
                     d0 = XS[0, b] - XS[0, a]
                     d1 = XS[1, b] - XS[1, a]
