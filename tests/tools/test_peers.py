@@ -59,11 +59,12 @@ def test_numpy_and_numba_peers_step_the_stated_equations(name, lattice, referenc
     assert np.abs(x - reference).max() <= 1e-12 * np.abs(reference).max()
 
 
-@pytest.mark.parametrize("name,module", [("warp-cpu", "warp"), ("taichi-cpu", "taichi")])
-def test_warp_and_taichi_peers_step_the_stated_equations(name, module, lattice, reference):
+@pytest.mark.parametrize("name,module,tol", [("warp-cpu", "warp", 1e-12), ("taichi-cpu", "taichi", 1e-12),
+                                             ("warp-cpu-float32", "warp", 1e-5)])  # float32 state
+def test_warp_and_taichi_peers_step_the_stated_equations(name, module, tol, lattice, reference):
     pytest.importorskip(module, reason=f"{module} is the optional extra 'bench' (pip install 'tissue-sim[bench]')")
     x = _final_x(name, lattice)
-    assert np.abs(x - reference).max() <= 1e-12 * np.abs(reference).max()
+    assert np.abs(x - reference).max() <= tol * np.abs(reference).max()
 
 
 def test_same_spring_count_and_layout_as_the_bench_model(lattice):

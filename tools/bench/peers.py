@@ -33,8 +33,9 @@ Peers (each written as its own documentation writes a mass-spring step, as fast 
   with the particle loop, ``ti.sync()`` after each step (taichi parallelises the outermost
   loops over its CPU threads).
 
-All in float64 (the project's library precision; ``--peers`` also runs ``precision=float32``
-rows of the project's kernel). Compile / JIT time is measured separately (first call) and
+All in float64 (the project's library precision), and ``warp-cpu-float32`` (the same Warp
+kernels on vec3f / float32) beside the project's ``precision=float32`` row
+(``tissue-float32``: float32 spring path, float64 state). Compile / JIT time is measured separately (first call) and
 reported as ``compile_s``; timings are medians of interleaved rounds (``side_by_side``).
 Without warp / taichi their rows are skipped with a message (``skipped`` rows).
 """
@@ -52,7 +53,7 @@ from tissue_tools.bench.common import bench_model, measure_bandwidth, side_by_si
 __all__ = ["PEER_NAMES", "PeerLattice", "bench_peers", "peer_lattice", "peer_steppers"]
 
 #: every peer row, in table order
-PEER_NAMES = ("numpy-bincount", "numpy-sparse", "numba-plain", "warp-cpu", "taichi-cpu")
+PEER_NAMES = ("numpy-bincount", "numpy-sparse", "numba-plain", "warp-cpu", "warp-cpu-float32", "taichi-cpu")
 
 #: the peers' linear virtual spring and damping (force units per length, per velocity; 1/s)
 PEER_KV, PEER_CV, PEER_GAMMA = 1.0, 0.1, 1.0
@@ -187,56 +188,40 @@ def numba_plain_step(L: PeerLattice):
 # ----------------------------------------------------------------- Warp (CPU)
 
 
-def warp_step(L: PeerLattice):
-    """Warp on the CPU: spring kernel with atomics + integrate kernel, recorded launches."""
+def warp_step(L: PeerLattice, precision: str = "float64"):
+    """Warp on the CPU: spring kernel with atomics + integrate kernel, recorded launches
+    (the kernels: :mod:`tissue_tools.bench.peers_warp`)."""
     import warp as wp
+
+    from tissue_tools.bench.peers_warp import warp_kernels
 
     wp.config.quiet = True
     with contextlib.redirect_stdout(sys.stderr):  # warp's banner would corrupt JSON on stdout
         wp.init()
-
-    @wp.kernel
-    def springs(x: wp.array(dtype=wp.vec3d), v: wp.array(dtype=wp.vec3d), pairs: wp.array(dtype=wp.int32, ndim=2),
-                rest: wp.array(dtype=wp.float64), ke: wp.array(dtype=wp.float64), kd: wp.array(dtype=wp.float64),
-                f: wp.array(dtype=wp.vec3d)):  # fmt: skip
-        s = wp.tid()
-        a = pairs[s, 0]
-        b = pairs[s, 1]
-        d = x[b] - x[a]
-        ln = wp.length(d)
-        e = d / ln
-        g = ke[s] * (ln - rest[s]) + kd[s] * wp.dot(v[b] - v[a], e)
-        wp.atomic_add(f, a, g * e)
-        wp.atomic_sub(f, b, g * e)
-
-    @wp.kernel
-    def integrate(x: wp.array(dtype=wp.vec3d), v: wp.array(dtype=wp.vec3d), x0: wp.array(dtype=wp.vec3d),
-                  m: wp.array(dtype=wp.float64), inv_m: wp.array(dtype=wp.float64), f: wp.array(dtype=wp.vec3d),
-                  kv: wp.float64, cv: wp.float64, gamma: wp.float64, dt: wp.float64):  # fmt: skip
-        i = wp.tid()
-        fi = f[i] - kv * (x[i] - x0[i]) - (cv + gamma * m[i]) * v[i]
-        f[i] = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
-        vi = v[i] + fi * (inv_m[i] * dt)
-        v[i] = vi
-        x[i] = x[i] + vi * dt
-
+    springs, integrate, vec, scal = warp_kernels(precision)
+    npf = np.float32 if precision == "float32" else np.float64
     dev = "cpu"
-    x = wp.array(L.x, dtype=wp.vec3d, device=dev)
-    v = wp.array(L.v, dtype=wp.vec3d, device=dev)
-    x0 = wp.array(L.x0, dtype=wp.vec3d, device=dev)
+    x = wp.array(L.x.astype(npf), dtype=vec, device=dev)
+    v = wp.array(L.v.astype(npf), dtype=vec, device=dev)
+    x0 = wp.array(L.x0.astype(npf), dtype=vec, device=dev)
     pairs = wp.array(L.pairs, dtype=wp.int32, device=dev)
-    rest, ke, kd = (wp.array(a, dtype=wp.float64, device=dev) for a in (L.rest, L.k, L.c))
-    m, inv_m = wp.array(L.m, dtype=wp.float64, device=dev), wp.array(L.inv_m, dtype=wp.float64, device=dev)
-    f = wp.zeros(L.n, dtype=wp.vec3d, device=dev)
+    rest, ke, kd, m, inv_m = (wp.array(a.astype(npf), dtype=scal, device=dev)
+                              for a in (L.rest, L.k, L.c, L.m, L.inv_m))  # fmt: skip
+    f = wp.zeros(L.n, dtype=vec, device=dev)
     c1 = wp.launch(springs, dim=L.springs, inputs=[x, v, pairs, rest, ke, kd, f], device=dev, record_cmd=True)
-    c2 = wp.launch(integrate, dim=L.n, inputs=[x, v, x0, m, inv_m, f, wp.float64(PEER_KV), wp.float64(PEER_CV),
-                   wp.float64(PEER_GAMMA), wp.float64(PEER_DT)], device=dev, record_cmd=True)  # fmt: skip
+    c2 = wp.launch(integrate, dim=L.n, inputs=[x, v, x0, m, inv_m, f, scal(PEER_KV), scal(PEER_CV),
+                   scal(PEER_GAMMA), scal(PEER_DT)], device=dev, record_cmd=True)  # fmt: skip
 
     def step():
         c1.launch()
         c2.launch()
 
     return step, (x, v)
+
+
+def warp32_step(L: PeerLattice):
+    """:func:`warp_step` in float32 (vec3f): the peer of the project's float32 path."""
+    return warp_step(L, "float32")
 
 
 # ----------------------------------------------------------------- Taichi (CPU)
@@ -296,11 +281,12 @@ _PEER_BUILDERS = {
     "numpy-sparse": numpy_sparse_step,
     "numba-plain": numba_plain_step,
     "warp-cpu": warp_step,
+    "warp-cpu-float32": warp32_step,
     "taichi-cpu": taichi_step,
 }
 
 #: the optional extra each peer needs (pip name of the package)
-_PEER_EXTRA = {"warp-cpu": "warp-lang", "taichi-cpu": "taichi"}
+_PEER_EXTRA = {"warp-cpu": "warp-lang", "warp-cpu-float32": "warp-lang", "taichi-cpu": "taichi"}
 
 
 def peer_steppers(L: PeerLattice, names=PEER_NAMES, log=print) -> tuple[dict, dict, dict]:
