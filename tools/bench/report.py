@@ -161,3 +161,40 @@ def text_table(result: dict) -> str:
             lines.append(f"  largest {prec}: 60 fps N = {largest_interactive(rows, 60, prec)}, "
                          f"30 fps N = {largest_interactive(rows, 30, prec)}")
     return "\n".join(lines)
+
+
+def markdown_tables(result: dict) -> str:
+    """The README's peer, floor and interactive tables (markdown) from a bench result with
+    ``--peers`` (so the README's figures are the committed JSON's)."""
+    peers = result.get("peers") or {}
+    rows = peers.get("rows") or []
+    out = []
+    if rows:
+        names = list(dict.fromkeys(r["backend"] for r in rows))
+        floors = {f["n"]: f for f in peers.get("floor", [])}
+        out.append("| N x N | springs | " + " | ".join(names) + " | floor (float64) | tissue / floor |")
+        out.append("|---" * (len(names) + 4) + "|")
+        for N in sorted({r["n"] for r in rows}):
+            rs = {r["backend"]: r for r in rows if r["n"] == N}
+            cells = []
+            for b in names:
+                r = rs.get(b)
+                if r is None:
+                    cells.append("-")
+                    continue
+                cpu = r.get("cpu_ratio_vs_tissue")
+                ratio = f"{r['ratio_vs_tissue']:.2f}x" + ("" if cpu is None or b == "tissue" else f" / {cpu:.2f}x")
+                cells.append(f"{r['median_us']:,.0f} us" + ("" if b == "tissue" else f" ({ratio})"))
+            f = floors.get(N, {})
+            fl = f"{f['floor_us']:,.0f} us at {f['bandwidth_GBps']:.1f} GB/s" if f else "-"
+            fr = f"{f['tissue_ratio']:.2f}x (float32: {f['tissue_float32_ratio']:.2f}x)" if f else "-"
+            out.append(f"| {N} | {rs['tissue']['springs']:,} | " + " | ".join(cells) + f" | {fl} | {fr} |")
+    inter = result.get("interactive") or []
+    if inter:
+        out.append("")
+        out.append("| N x N | precision | ms per frame (16 substeps) | frames/s | with the budget: ms (substeps, model speed) |")
+        out.append("|---|---|---|---|---|")
+        for r in inter:
+            bud = (f"{r['budget_ms']:.1f} ({r['substeps_run']}, {r['speed']:.2f}x)" if "budget_ms" in r else "-")
+            out.append(f"| {r['n']} | {r['precision']} | {r['full_ms']:.1f} | {r['fps_full']:.0f} | {bud} |")
+    return "\n".join(out)

@@ -192,6 +192,8 @@ def _lattice_rows(r0, r1, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, ro
             b0 = np.uint64((i + di) * Q + j0 + blocks[r, 1])
             xa0 = np.uint64((i % R) * Q + j0)  # the same particles' slots in the SoA ring
             xb0 = np.uint64(((i + di) % R) * Q + j0 + blocks[r, 1])
+            # two copies of the block-row loop on purpose: the linear one has no h load at all
+            # (8 B per spring less traffic) without relying on LLVM unswitching the law test
             if blocks[r, 7] == 1:  # dynamic: (k + h |dl|) dl
                 for jj in range(W):
                     a = xa0 + jj
