@@ -24,7 +24,8 @@ def test_full_substeps_while_they_fit():
 
 def test_fewer_steps_longer_within_the_guard_then_slower_than_real_time():
     b = FrameBudget(budget_s=0.02)
-    b.record(16, 0.064)  # 4 ms per step: 5 fit
+    for _ in range(3):
+        b.record(16, 0.064)  # 4 ms per step: 5 fit
     b._dt_guard = 5e-3  # the stability guard allows 5 x the set dt
     n, dt = b.plan("symplectic", 16, 1e-3, _Model())
     assert n == 5 and math.isclose(dt, 16e-3 / 5) and b.speed == 1.0  # real time kept
@@ -32,9 +33,13 @@ def test_fewer_steps_longer_within_the_guard_then_slower_than_real_time():
     n, dt = b.plan("symplectic", 16, 1e-3, _Model())
     assert n == 5 and dt == 2e-3 and math.isclose(b.speed, 10e-3 / 16e-3)
     assert "5 of 16 substeps" in b.note and "0.62 x real time" in b.note
-    b.record(5, 0.002)  # steps got cheap again: back to the full setting (averaged)
-    for _ in range(20):
+    b.record(5, 0.002)  # steps got cheap again: back to the full setting (the median follows)
+    assert b.plan("symplectic", 16, 1e-3, _Model())[0] == 5  # one cheap frame is not enough
+    for _ in range(8):
         b.record(5, 0.002)
+    assert b.plan("symplectic", 16, 1e-3, _Model()) == (16, 1e-3)
+    for _ in range(3):
+        b.record(16, 1.0)  # a few load spikes do not cut the substeps
     assert b.plan("symplectic", 16, 1e-3, _Model()) == (16, 1e-3)
 
 

@@ -8,15 +8,21 @@ stability guard allows: ``dt' = min(T / n, max(dt, dt_guard))`` with ``dt_guard 
 dt_crit`` (:func:`tissue.physics.autostep.damped_critical_dt`; implicit Euler: no limit).
 When ``n dt' < T`` the model runs slower than real time (``speed = n dt' / T`` < 1, said
 in :attr:`FrameBudget.note`) instead of the frame rate collapsing: the loop never freezes.
-The step cost is an exponential average of measured steps, so the plan follows the machine
-(and grows back to the full substeps when steps get cheaper). Times in seconds.
+The step cost is the median over the last :data:`COST_FRAMES` frames of each frame's wall time
+per step (one load spike does not cut the substeps), so the plan follows the machine and grows
+back to the full substeps when steps get cheaper. Times in seconds.
 """
 
 from __future__ import annotations
 
 import math
 
-__all__ = ["PHYSICS_BUDGET_S", "FrameBudget"]
+import numpy as np
+
+__all__ = ["COST_FRAMES", "PHYSICS_BUDGET_S", "FrameBudget"]
+
+#: frames whose per-step cost the plan takes the median of
+COST_FRAMES = 9
 
 #: physics time per frame that keeps a frame at >= 30 frames/s (33 ms) with room for the
 #: surface, the payload and the viewer
@@ -34,7 +40,8 @@ class FrameBudget:
     def __init__(self, budget_s: float = PHYSICS_BUDGET_S, enabled: bool = True):
         self.budget_s = float(budget_s)
         self.enabled = bool(enabled)
-        self.step_s = 0.0  # exponential average of one step's wall time (0: not measured yet)
+        self.step_s = 0.0  # median wall time of one step over the last frames (0: not measured yet)
+        self._costs: list[float] = []
         self.speed = 1.0
         self.note = ""
         self._dt_guard: float | None = None
@@ -67,8 +74,8 @@ class FrameBudget:
         """Account ``steps`` steps that took ``seconds`` of wall time."""
         if steps <= 0 or not seconds >= 0:
             return
-        per = seconds / steps
-        self.step_s = per if self.step_s == 0.0 else self.step_s + 0.3 * (per - self.step_s)
+        self._costs = [*self._costs[-(COST_FRAMES - 1):], seconds / steps]
+        self.step_s = float(np.median(self._costs))
 
     def describe(self) -> dict:
         return {"step_ms": self.step_s * 1e3, "speed": self.speed, "note": self.note,
