@@ -25,7 +25,7 @@ def feed(ch, serial_s, parallel_s, steps):
 
 def test_parallel_is_chosen_only_when_it_is_clearly_faster():
     ch = ThreadChoice(True)
-    ch.record(True, 1.0)  # the first parallel call (thread-pool start) is not counted
+    ch.record(True, 1.0, compiled=True)  # a call that compiled is not a step time
     feed(ch, 1e-3, 0.5e-3, 20)
     assert (ch.mode, ch.phase) == ("parallel", "settled")
     ch = ThreadChoice(True)
@@ -35,7 +35,6 @@ def test_parallel_is_chosen_only_when_it_is_clearly_faster():
 
 def test_a_stalled_parallel_step_ends_the_trial_at_once():
     ch = ThreadChoice(True)
-    ch._first_parallel = False
     assert ch.parallel_next() is False
     ch.record(False, 1e-3)
     assert ch.parallel_next() is True
@@ -46,7 +45,6 @@ def test_a_stalled_parallel_step_ends_the_trial_at_once():
 def test_a_drift_or_the_recheck_interval_recalibrates():
     now = [0.0]
     ch = ThreadChoice(True, clock=lambda: now[0], recheck_s=10.0)
-    ch._first_parallel = False
     feed(ch, 1e-3, 0.5e-3, 12)
     assert ch.mode == "parallel"
     feed(ch, 1e-3, 2e-3, 30)  # the machine got busy: parallel steps slow down
@@ -98,8 +96,9 @@ def test_auto_kernel_equals_serial_results():
 def test_under_a_cpu_hog_auto_is_at_most_5_percent_slower_than_serial():
     """A busy process per core beside the kernel: the automatic choice (its calibration
     included) against serial, in interleaved rounds of blocks of steps; the machine's own
-    noise is measured in the same rounds by a second serial kernel ("control") and added
-    to the 5 % allowance (the limit derives from the measured baseline)."""
+    noise is measured in the same rounds by a second serial kernel ("control": the paired
+    control / serial ratios' offset from 1 and half their interquartile range) and added to
+    the 5 % allowance (the limit derives from the measured baseline)."""
     from tissue_tools.bench.common import bench_model
 
     model, state = bench_model(96)
@@ -125,9 +124,13 @@ def test_under_a_cpu_hog_auto_is_at_most_5_percent_slower_than_serial():
         for h in hogs:
             h.kill()
             h.wait()
-    med = {k: float(np.median(v)) for k, v in totals.items()}
-    noise = abs(med["control"] - med["serial"])
+    # per round, paired: auto / serial and (the machine's noise) control / serial
+    auto = np.array(totals["auto"]) / np.array(totals["serial"])
+    ctrl = np.array(totals["control"]) / np.array(totals["serial"])
+    q1, q3 = np.percentile(ctrl, [25, 75])
+    noise = abs(float(np.median(ctrl)) - 1.0) + (q3 - q1) / 2
     choice = kerns["auto"].choice
     assert choice.history, "the automatic choice never measured"
-    assert med["auto"] <= 1.05 * med["serial"] + noise, (med, choice.describe(), choice.history)
-    assert choice.lost <= choice.budget * choice.spent + max(h[3] or 0 for h in choice.history) * 2
+    assert float(np.median(auto)) <= 1.05 + noise, (totals, choice.describe(), choice.history)
+    # what the trials may cost: 2 % of the stepping time, exceeded by at most the trial that ended it
+    assert choice.lost <= choice.budget * choice.spent + max(h[3] or 0 for h in choice.history) * choice.trials

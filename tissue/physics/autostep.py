@@ -88,9 +88,10 @@ PILOT_TIME_BUDGET = 3.0
 
 
 #: the smallest relative position-error tolerance that may run the float32 spring path: its
-#: error against float64 is <= 3e-5 relative on the accuracy front (``tissue accuracy``:
-#: transient error at T and equilibrium error, docs/accuracy.json), i.e. <= 3 % of this
-#: tolerance, so "fast" (1e-2) and "balanced" (1e-3) may get it and "accurate" (1e-4) never
+#: error against float64 is <= 5e-6 relative on the accuracy front (``tissue accuracy``,
+#: key ``precision``: transient error at T and equilibrium error, docs/accuracy.json), i.e.
+#: <= 0.5 % of this tolerance, so "fast" (1e-2) and "balanced" (1e-3) may get it; "accurate"
+#: (1e-4) never does (its whole budget stays with the discretisation error)
 FLOAT32_MIN_TOLERANCE = 1e-3
 
 #: springs from which the float32 path is faster than float64 (``tissue bench --peers``: the

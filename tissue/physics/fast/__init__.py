@@ -171,7 +171,8 @@ def compute_forces(model, state, control=None, out: np.ndarray | None = None,
 def warmup() -> float:
     """Compile (or load from the cache) every kernel on a tiny model; returns the seconds taken.
 
-    Drives a FastKernel directly (every scheme, both spring layouts, the implicit CG),
+    Drives a FastKernel directly (every scheme, both spring layouts, the implicit CG, both
+    precisions, the parallel variants when numba has more than one thread),
     so this package never imports the integrators.
     """
     from tissue.physics.model import build_model
@@ -193,4 +194,8 @@ def warmup() -> float:
         for scheme in EXPLICIT_SCHEMES:
             kern.step(scheme, a, b, None, 1e-3)
         kern.implicit_step(a, b, None, 1e-3, cg_rtol=1e-10)
+        par = FastKernel(model, parallel=True, precision=prec)  # what the thread choice may try
+        if par.parallel:
+            for scheme in EXPLICIT_SCHEMES:
+                par.step(scheme, a, b, None, 1e-3)
     return time.perf_counter() - t0

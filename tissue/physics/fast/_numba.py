@@ -31,7 +31,7 @@ except ImportError:  # exercised by tests/physics/test_fast_package.py (numba bl
 
     prange = range
 
-__all__ = ["JIT", "NUMBA_AVAILABLE", "njit", "num_threads", "prange"]
+__all__ = ["JIT", "NUMBA_AVAILABLE", "njit", "num_threads", "prange", "start_thread_pool"]
 
 #: numba options of every kernel: cached, no fast-math (IEEE results, comparable to the
 #: reference), NumPy's error model (x / 0 gives inf / NaN like the reference instead of a
@@ -42,3 +42,18 @@ JIT = {"cache": True, "fastmath": False, "error_model": "numpy"}
 def num_threads() -> int:
     """numba's thread count (1 without numba)."""
     return numba.get_num_threads() if NUMBA_AVAILABLE else 1
+
+
+@njit(cache=True, parallel=True)
+def _touch_pool(a):
+    for i in prange(len(a)):
+        a[i] += 1.0
+
+
+def start_thread_pool() -> None:
+    """Launch numba's worker threads now (the first parallel region pays that once per
+    process), so a kernel's timed serial / parallel trials measure steps, not the launch."""
+    if NUMBA_AVAILABLE and num_threads() > 1:
+        import numpy as np
+
+        _touch_pool(np.zeros(2 * num_threads()))

@@ -19,7 +19,7 @@ import numpy as np
 
 from tissue.errors import ParameterError
 from tissue.names import PRECISION_NAMES
-from tissue.physics.fast._numba import NUMBA_AVAILABLE, num_threads
+from tissue.physics.fast._numba import NUMBA_AVAILABLE, num_threads, start_thread_pool
 from tissue.physics.fast.implicit import (
     _amul_full,
     _implicit_blocks,
@@ -148,6 +148,8 @@ class FastKernel:
         threads = forced if forced is not None and forced > 1 else num_threads()
         self.threads = threads
         self.choice = default_choice(s.count, threads, parallel)
+        if self.choice.timing:
+            start_thread_pool()  # the pool's one-time launch is not a trial step
         self._par = self.choice.parallel_next()
         n = model.n
         ft = np.float32 if precision == "float32" else np.float64

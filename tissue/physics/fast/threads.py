@@ -85,7 +85,6 @@ class ThreadChoice:
             self.timing = False
         else:
             self.timing = True
-            self._first_parallel = True  # the first parallel call starts numba's thread pool
             self._start()
 
     def _start(self) -> None:
@@ -118,9 +117,6 @@ class ThreadChoice:
         if not self.timing or compiled:
             return
         self.spent += seconds
-        if parallel and self._first_parallel:  # thread-pool start-up, not a step time
-            self._first_parallel = False
-            return
         if self.phase == "calibrating":
             if parallel:
                 self._parallel.append(seconds)
