@@ -257,14 +257,15 @@ class TissueViewer:
         self.attach_texture = bool(attach_texture)
         self._lock = threading.RLock()
         self._drag_cb: DragCallback | None = on_drag
-        self._active_drags: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # client id -> (hit, pointer, perf_counter time of its last start / update)
+        self._active_drags: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
         self._topology_key = 0
         self._closed = False
         self.n_updates = 0
         self.n_rejected = 0
         self.last_update_ms = 0.0
         self._line_handles: dict[str, viser.LineSegmentsHandle] = {}
-        self._points_handle: viser.PointCloudHandle | None = None
+        self._points_handles: dict[str, viser.PointCloudHandle] = {}
         self._arrow_handle: viser.ArrowsHandle | None = None
 
         verts = _as_vertices(vertices)
@@ -390,13 +391,14 @@ class TissueViewer:
         """Remove every scene node this viewer added (the server keeps running)."""
         with self._lock:
             self._closed = True
-            for handle in [self._mesh, self._carrier, self._points_handle, self._arrow_handle,
-                           *self._line_handles.values()]:
+            for handle in [self._mesh, self._carrier, self._arrow_handle,
+                           *self._points_handles.values(), *self._line_handles.values()]:
                 if handle is not None:
                     with contextlib.suppress(Exception):  # already removed
                         handle.remove()
             self._line_handles.clear()
-            self._points_handle = self._arrow_handle = None
+            self._points_handles.clear()
+            self._arrow_handle = None
         # viser has no public way to unregister connect hooks (private lists).
         for hooks, cb in (
             (getattr(self.server, "_client_connect_cb", None), self._on_connect),
@@ -438,7 +440,8 @@ class TissueViewer:
         pointer_point (3,) float64: the pointer projected on the camera-facing
         plane through the hit point (``end_position``). Called on viser's event
         loop: only post a command (no physics, no blocking). A client that
-        disconnects mid-drag gets a synthetic "end".
+        disconnects mid-drag gets a synthetic "end", as does one whose drag outlives
+        its lease (:meth:`expire_drags`).
         """
         self._drag_cb = callback
 
@@ -449,8 +452,21 @@ class TissueViewer:
             if phase == "end":
                 self._active_drags.pop(client_id, None)
             else:
-                self._active_drags[client_id] = (hit_a, ptr_a)
+                self._active_drags[client_id] = (hit_a, ptr_a, time.perf_counter())
         self._call_drag(client_id, phase, hit_a, ptr_a)
+
+    def expire_drags(self, lease_s: float) -> list[int]:
+        """End (synthetic "end") every drag whose last start / update is older than
+        ``lease_s`` seconds; returns their client ids. The drag lease: a client that holds
+        a drag without a single pointer update for that long loses it."""
+        now = time.perf_counter()
+        with self._lock:
+            stale = [cid for cid, d in self._active_drags.items() if now - d[2] > lease_s]
+            ended = [(cid, self._active_drags.pop(cid)) for cid in stale]
+        for cid, (hit, ptr, _t) in ended:
+            log.info("drag of client %s ended: no update for %.0f s", cid, lease_s)
+            self._call_drag(cid, "end", hit, ptr)
+        return stale
 
     def _call_drag(self, client_id: int, phase: str, hit: np.ndarray, ptr: np.ndarray) -> None:
         cb = self._drag_cb
@@ -469,10 +485,13 @@ class TissueViewer:
         *,
         color: tuple[int, int, int] = (40, 90, 255),
         size: float | None = None,
+        key: str = "data",
     ) -> None:
-        """Show (or move) the data points: points (N, 3) float, size in scene units.
+        """Show (or move) a point set: points (N, 3) float, size in scene units.
 
-        Default size: 1.5 % of the surface's bounding radius.
+        key: which set (``"data"``: the data points, ``"measured"``: a measurement's
+        points); one scene node per key. Default size: 1.5 % of the surface's
+        bounding radius.
         """
         p = np.asarray(points, dtype=np.float32).reshape(-1, 3)
         if not np.isfinite(p).all():
@@ -480,22 +499,24 @@ class TissueViewer:
         with self._lock:
             if size is None:
                 size = 0.03 * surface_frame(self._last_good, self._faces)[4]
-            h = self._points_handle
+            h = self._points_handles.get(key)
             if h is not None and h.points.shape == p.shape and h.point_size == size:
                 h.points = p
                 h.visible = True
                 return
             if h is not None:
                 h.remove()
-            self._points_handle = self.server.scene.add_point_cloud(
-                POINTS_NAME, p, colors=color, point_size=float(size),
+            name = POINTS_NAME if key == "data" else f"{POINTS_NAME}_{key}"
+            self._points_handles[key] = self.server.scene.add_point_cloud(
+                name, p, colors=color, point_size=float(size),
                 point_shape="circle", precision="float32",
             )
 
-    def hide_points(self) -> None:
-        """Hide the data points (kept for a cheap re-show)."""
-        if self._points_handle is not None:
-            self._points_handle.visible = False
+    def hide_points(self, key: str = "data") -> None:
+        """Hide a point set (kept for a cheap re-show)."""
+        h = self._points_handles.get(key)
+        if h is not None:
+            h.visible = False
 
     def show_lines(
         self,

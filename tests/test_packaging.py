@@ -41,7 +41,9 @@ DIST_OF = {"PIL": "pillow", "warp": "warp-lang"}
 #: (tools: "bench" holds the optional peers of `tissue bench --peers`, imported lazily)
 WING_EXTRAS = {"tissue": (), "app": ("app",), "tools": ("tools", "bench"), "tests": ("test",)}
 #: third-party modules the library may import lazily (inside a function) for an optional feature
-LIBRARY_OPTIONAL = {"matplotlib": "experiment plots; `tissue experiment --plot` checks the app extra"}
+LIBRARY_OPTIONAL = {"matplotlib": "experiment plots; `tissue experiment --plot` checks the app extra",
+                    "distributed": "parallel studies (tissue.studies.runner); `tissue sweep` and "
+                                   "`tissue calibrate --scheduler` check the studies extra"}
 
 
 def _requirement_names(reqs: list[str], extras: dict) -> set[str]:
