@@ -18,7 +18,9 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import contextlib  # noqa: E402
 import importlib  # noqa: E402
+import io  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
 from collections.abc import Callable, Sequence  # noqa: E402
@@ -101,8 +103,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     if args.json:
         _print_json(result)
     else:
-        summary = getattr(module, "summary", None)
-        print(summary(result) if summary else json.dumps(result, indent=2, allow_nan=False))
+        print(module.summary(result))  # every experiment has one (tests/app/test_cli.py)
         if args.plot:
             print(f"plot written to {args.plot}")
     return 0
@@ -153,15 +154,18 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 def cmd_screenshot(args: argparse.Namespace) -> int:
     screenshot_scene = load_wing("screenshot", "app", "tissue_app.server").screenshot_scene
-    path = screenshot_scene(
-        args.scene,
-        args.out,
-        width=args.width,
-        height=args.height,
-        frame=args.frame,
-        view=args.view,
-        base=not args.no_base,
-    )
+    # viser prints to stdout on its own ("(viser) Server stopped", from its server thread,
+    # which stop() joins): the command's output is its one line, so stdout is held meanwhile.
+    with contextlib.redirect_stdout(io.StringIO()):
+        path = screenshot_scene(
+            args.scene,
+            args.out,
+            width=args.width,
+            height=args.height,
+            frame=args.frame,
+            view=args.view,
+            base=not args.no_base,
+        )
     print(f"wrote {path}")
     return 0
 
@@ -382,10 +386,12 @@ def check_output_paths(args: argparse.Namespace) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
     try:
+        args = parser.parse_args(argv)  # (--help into a closed pipe raises here)
         check_output_paths(args)
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, inside the handler, not at exit
+        return code
     except TissueError as exc:
         print(f"tissue: error: {exc}", file=sys.stderr)
         return EXIT_USER_ERROR
@@ -394,6 +400,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USER_ERROR
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:
+        # ``tissue ... | head`` closed our stdout: stop quietly (no traceback, also not at the
+        # interpreter's final flush, hence stdout onto /dev/null), like other Unix tools.
+        _silence_stdout()
+        return 141  # 128 + SIGPIPE, what a shell reports for a tool killed by the signal
+
+
+def _silence_stdout() -> None:
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):  # stdout already closed or not a real file
+        pass
+    finally:
+        os.close(devnull)
 
 
 if __name__ == "__main__":
