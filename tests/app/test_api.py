@@ -80,7 +80,7 @@ def test_params_show_the_step_in_use_read_only(api):
     p = api.get("/api/params").json()
     ph = p["physics"]
     assert p["step"] == {"integrator": ph["integrator"], "dt": ph["dt"], "substeps": ph["substeps"],
-                         "source": "manual", "reason": p["step"]["reason"]}
+                         "source": "manual", "reason": p["step"]["reason"], "precision": ph["precision"]}
     r = api.patch("/api/params", json={"step": {"dt": 0.5}})
     assert r.status_code == 422 and "step is read-only" in r.json()["detail"]
     assert api.get("/api/params").json()["step"] == p["step"]
