@@ -39,6 +39,7 @@ import numpy as np
 from tissue.budget import WATCHDOG_MS, check_frame_work
 from tissue.data.scene_files import load_base_surface, load_scene_frames
 from tissue.errors import DataError, ParameterError, SceneError, TissueError
+from tissue.frame_budget import FrameBudget
 from tissue.geometry.operators import surface_operator
 from tissue.geometry.surface import DisplaySurface
 from tissue.names import MAX_LOADS, MAX_SUBSTEPS
@@ -136,13 +137,16 @@ class Simulation:
         ph = self.scene.physics
         old = getattr(self, "state", None)
         self.model: Model = build_model(rest_lattice, physics_model_params(self.scene.physics))
+        self.frame_budget = FrameBudget()  # large lattices: fewer substeps, never a frozen loop
         self.step_choice = None
         self._pilot.cancel()
         self.step_setting = StepSetting(ph.integrator, ph.dt, ph.substeps, "manual",
-                                        "physics.accuracy = manual: dt and substeps as set")
+                                        "physics.accuracy = manual: dt and substeps as set",
+                                        ph.precision)
         if ph.accuracy != "manual" or ph.tolerance is not None:
             self._start_step_choice()
-        self.integrator = make_integrator(self.step_setting.integrator, self.model)
+        self.integrator = make_integrator(self.step_setting.integrator, self.model,
+                                          precision=self.step_setting.precision)
         if keep_state and old is not None and old.n == self.model.n:
             self.state = old
         else:
@@ -192,8 +196,9 @@ class Simulation:
         self.step_choice = choice
         # the simulation's own setting: the user's physics.* stay as they set them
         self.step_setting = StepSetting(choice.integrator, choice.dt, choice.substeps, "chosen",
-                                        choice.reason)
-        self.integrator = make_integrator(choice.integrator, self.model)
+                                        choice.reason, choice.precision)
+        self.integrator = make_integrator(choice.integrator, self.model, precision=choice.precision)
+        self.frame_budget = FrameBudget(enabled=self.frame_budget.enabled)  # another step: re-measure
         self.params_version += 1
 
     def wait_for_step_choice(self, timeout: float = 60.0) -> None:
@@ -366,12 +371,13 @@ class Simulation:
             return False
         return True
 
-    def _substeps(self, count: int, watchdog: bool = True) -> int:
-        """Up to ``count`` integrator steps; returns the number done, -1 when one diverged
-        (the last good state is restored). The watchdog (``watchdog=True``, the interactive
-        loop): once ``WATCHDOG_MS`` have passed, the remaining steps are skipped (checked
-        between steps; ``watchdog_cuts`` counts it). Batch runs pass ``watchdog=False``."""
-        dt = self.step_setting.dt
+    def _substeps(self, count: int, dt: float | None = None, watchdog: bool = True) -> int:
+        """Up to ``count`` integrator steps of ``dt`` (default: the step setting's); returns
+        the number done, -1 when one diverged (the last good state is restored). The watchdog
+        (``watchdog=True``, the interactive loop): once ``WATCHDOG_MS`` have passed, the
+        remaining steps are skipped (checked between steps; ``watchdog_cuts`` counts it).
+        Batch runs pass ``watchdog=False``."""
+        dt = self.step_setting.dt if dt is None else dt
         control = self._control()
         state, scratch = self.state, self._scratch
         deadline = time.perf_counter() + WATCHDOG_MS * 1e-3 if watchdog else float("inf")
@@ -429,14 +435,22 @@ class Simulation:
         self.message = message
 
     def advance(self, wall_dt: float) -> FrameInfo:
-        """One display frame of ``wall_dt`` seconds (playback, then physics)."""
+        """One display frame of ``wall_dt`` seconds (playback, then physics). The physics
+        runs the step setting's substeps while they fit the frame budget; on a lattice too
+        large for that, fewer and longer steps within the stability guard (slower than real
+        time if need be; ``frame_budget.note`` says so): see :mod:`tissue.frame_budget`."""
         t0 = time.perf_counter()
         self._apply_step_choice()
         if self.playing and self.speed > 0:
             self._move_rest(self.time + wall_dt * self.speed)
         self._active = self._needs_physics()
         if self._active:
-            if self._substeps(self.step_setting.substeps) >= 0:
+            st = self.step_setting
+            n, dt = self.frame_budget.plan(st.integrator, st.substeps, st.dt, self.model)
+            t1 = time.perf_counter()
+            done = self._substeps(n, dt)
+            self.frame_budget.record(max(done, 0), time.perf_counter() - t1)
+            if done >= 0:
                 self._check_good()
         else:
             self._remember_good()
@@ -452,7 +466,7 @@ class Simulation:
         chunk = max(1, self.step_setting.substeps)
         while done < steps:
             n = min(chunk, steps - done)
-            k = self._substeps(n, watchdog)
+            k = self._substeps(n, watchdog=watchdog)
             if k < 0 or not self._check_good():
                 diverged = True
                 break
@@ -529,7 +543,8 @@ class Simulation:
     def describe(self) -> dict:
         return {"name": self.scene.name, "title": self.scene.title, "particles": self.model.n,
                 "lattice": list(self.shape), "frames": len(self.frames),
-                "step_choice": None if self.step_choice is None else self.step_choice.to_dict()}
+                "step_choice": None if self.step_choice is None else self.step_choice.to_dict(),
+                "frame_budget": self.frame_budget.describe()}
 
     # ------------------------------------------------------------------ parameters
     def params(self) -> dict:

@@ -80,7 +80,7 @@ def test_params_show_the_step_in_use_read_only(api):
     p = api.get("/api/params").json()
     ph = p["physics"]
     assert p["step"] == {"integrator": ph["integrator"], "dt": ph["dt"], "substeps": ph["substeps"],
-                         "source": "manual", "reason": p["step"]["reason"]}
+                         "source": "manual", "reason": p["step"]["reason"], "precision": ph["precision"]}
     r = api.patch("/api/params", json={"step": {"dt": 0.5}})
     # the PATCH body has no ``step`` (issue 11: the schema says what is accepted): 422 naming it
     assert r.status_code == 422 and ["body", "step"] in [e["loc"] for e in r.json()["detail"]]

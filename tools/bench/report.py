@@ -72,7 +72,56 @@ def write_plots(result: dict, plot_dir: Path) -> list:
         fig.savefig(p, dpi=110)
         plt.close(fig)
         paths.append(p)
+    if result.get("peers", {}).get("rows"):
+        paths.append(_peer_plot(result["peers"], plot_dir, plt))
     return paths
+
+
+def _peer_plot(peers: dict, plot_dir: Path, plt) -> Path:
+    """bench_peers.png: time per step of every contender vs N, and the floor per size."""
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    rows = peers["rows"]
+    for be in dict.fromkeys(r["backend"] for r in rows):
+        rs = [r for r in rows if r["backend"] == be]
+        style = "o-" if be.startswith("tissue") else "s--"
+        ax.loglog([r["n"] for r in rs], [r["median_us"] for r in rs], style, label=be)
+    fl = peers.get("floor") or []
+    if fl:
+        ax.loglog([f["n"] for f in fl], [f["floor_us"] for f in fl], "k*:", ms=10,
+                  label=f"memory-traffic floor (float64, {fl[-1]['bandwidth_GBps']:.1f} GB/s)")
+    _finish_axis(ax, sorted({r["n"] for r in rows}), "lattice N (N x N particles)",
+                 "median time per step (us)", "one explicit step: the project vs its peers (same lattice)")
+    fig.tight_layout()
+    p = plot_dir / "bench_peers.png"
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    return p
+
+
+def _fmt(v) -> str:
+    return "   -" if v is None else f"{v:4.2f}"
+
+
+def peer_table(peers: dict) -> str:
+    """The peer rows as text: median us per contender and its ratio to the project (float64)."""
+    rows = peers.get("rows") or []
+    if not rows:
+        return "peers: " + "; ".join(f"{k}: {v}" for k, v in peers.get("skipped", {}).items())
+    names = list(dict.fromkeys(r["backend"] for r in rows))
+    lines = ["peers: one explicit step, median wall us (wall ratio / CPU ratio = time / tissue float64; "
+             "> 1: tissue is faster; CPU: the calling thread's, - for Taichi's worker threads):",
+             f"  {'N':>4} " + " ".join(f"{b:>22}" for b in names) + "  floor us (GB/s)"]
+    floors = {f["n"]: f for f in peers.get("floor", [])}
+    for N in sorted({r["n"] for r in rows}):
+        rs = {r["backend"]: r for r in rows if r["n"] == N}
+        vals = " ".join(f"{rs[b]['median_us']:9.0f} ({rs[b]['ratio_vs_tissue']:4.2f}/{_fmt(rs[b].get('cpu_ratio_vs_tissue'))})"
+                        if b in rs else f"{'-':>22}" for b in names)  # fmt: skip
+        f = floors.get(N)
+        tail = f"  {f['floor_us']:.0f} ({f['bandwidth_GBps']:.1f}); tissue {f['tissue_ratio']:.2f}x floor" if f else ""
+        lines.append(f"  {N:>4} {vals}{tail}")
+    for k, v in peers.get("skipped", {}).items():
+        lines.append(f"  skipped {k}: {v}")
+    return "\n".join(lines)
 
 
 _TABLE_BACKENDS = ("numpy", "numba", "numba-pairs", "numba-prange")
@@ -98,4 +147,54 @@ def text_table(result: dict) -> str:
         rs = {r["backend"]: r for r in result["implicit"] if r["n"] == N}
         lines.append(f"  {N:>4} " + ", ".join(f"{b} {r['median_us']:.0f} ({r['cg_iterations']} it)"
                                                for b, r in rs.items()))
+    if result.get("peers"):
+        lines.append(peer_table(result["peers"]))
+    if result.get("interactive"):
+        from tissue_tools.bench.interactive import largest_interactive
+
+        rows = result["interactive"]
+        lines.append("interactive (heart scene, 16 substeps, drag): ms/frame full -> with the budget (substeps)")
+        for r in rows:
+            extra = f" -> {r['budget_ms']:.1f} ({r['substeps_run']})" if "budget_ms" in r else ""
+            lines.append(f"  {r['n']:>4} {r['precision']:>8} {r['full_ms']:8.1f}{extra}")
+        for prec in dict.fromkeys(r["precision"] for r in rows):
+            lines.append(f"  largest {prec}: 60 fps N = {largest_interactive(rows, 60, prec)}, "
+                         f"30 fps N = {largest_interactive(rows, 30, prec)}")
     return "\n".join(lines)
+
+
+def markdown_tables(result: dict) -> str:
+    """The README's peer, floor and interactive tables (markdown) from a bench result with
+    ``--peers`` (so the README's figures are the committed JSON's)."""
+    peers = result.get("peers") or {}
+    rows = peers.get("rows") or []
+    out = []
+    if rows:
+        names = list(dict.fromkeys(r["backend"] for r in rows))
+        floors = {f["n"]: f for f in peers.get("floor", [])}
+        out.append("| N x N | springs | " + " | ".join(names) + " | floor (float64) | tissue / floor |")
+        out.append("|---" * (len(names) + 4) + "|")
+        for N in sorted({r["n"] for r in rows}):
+            rs = {r["backend"]: r for r in rows if r["n"] == N}
+            cells = []
+            for b in names:
+                r = rs.get(b)
+                if r is None:
+                    cells.append("-")
+                    continue
+                cpu = r.get("cpu_ratio_vs_tissue")
+                ratio = f"{r['ratio_vs_tissue']:.2f}x" + ("" if cpu is None or b == "tissue" else f" / {cpu:.2f}x")
+                cells.append(f"{r['median_us']:,.0f} us" + ("" if b == "tissue" else f" ({ratio})"))
+            f = floors.get(N, {})
+            fl = f"{f['floor_us']:,.0f} us at {f['bandwidth_GBps']:.1f} GB/s" if f else "-"
+            fr = f"{f['tissue_ratio']:.2f}x (float32: {f['tissue_float32_ratio']:.2f}x)" if f else "-"
+            out.append(f"| {N} | {rs['tissue']['springs']:,} | " + " | ".join(cells) + f" | {fl} | {fr} |")
+    inter = result.get("interactive") or []
+    if inter:
+        out.append("")
+        out.append("| N x N | precision | ms per frame (16 substeps) | frames/s | with the budget: ms (substeps, model speed) |")
+        out.append("|---|---|---|---|---|")
+        for r in inter:
+            bud = (f"{r['budget_ms']:.1f} ({r['substeps_run']}, {r['speed']:.2f}x)" if "budget_ms" in r else "-")
+            out.append(f"| {r['n']} | {r['precision']} | {r['full_ms']:.1f} | {r['fps_full']:.0f} | {bud} |")
+    return "\n".join(out)
