@@ -138,14 +138,20 @@ def test_keeper_source_flips_v_for_gltf_texture():
 def test_texture_carrier_glb_holds_the_image_and_no_draco():
     import trimesh
 
-    tex = procedural_texture(64)
+    from tissue.texture import load_texture
+
+    tex = load_texture()  # the real 1024 x 1024 texture: the carrier stores it as JPEG
     glb = texture_carrier_glb(tex)
     assert glb[:4] == b"glTF"
     assert b"draco" not in glb.lower()
+    assert b"image/jpeg" in glb and len(glb) < 0.2 * tex.nbytes  # compressed, not a raw PNG
     scene = trimesh.load(io.BytesIO(glb), file_type="glb")
     (mesh,) = scene.geometry.values()
-    image = np.asarray(mesh.visual.material.baseColorTexture.convert("RGB"))
-    np.testing.assert_array_equal(image, tex)
+    image = np.asarray(mesh.visual.material.baseColorTexture.convert("RGB")).astype(float)
+    assert image.shape == tex.shape
+    # lossy but faithful: PSNR measured 38.8 dB (JPEG quality as re-encoded by trimesh)
+    psnr = 10 * np.log10(255.0**2 / np.mean((image - tex) ** 2))
+    assert psnr > 33.0, psnr
 
 
 def test_camera_front_looks_along_normal_with_texture_up():
