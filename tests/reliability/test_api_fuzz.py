@@ -35,7 +35,7 @@ from tissue_app.session import SimulationSession
 FUZZ_EXAMPLES = int(os.environ.get("TISSUE_FUZZ_EXAMPLES", "15"))
 CALL_TIMEOUT_S = 20.0
 #: operations whose valid inputs depend on the running scene (see the test)
-DYNAMIC_BOUNDS = ("/api/scene", "/api/params", "/api/forces", "/api/playback")
+DYNAMIC_BOUNDS = ("/api/scene", "/api/params", "/api/forces", "/api/playback", "/api/calibrate")
 
 
 # The app is built at import (schemathesis reads its spec at collection); the simulation

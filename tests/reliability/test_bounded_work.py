@@ -144,6 +144,9 @@ def test_break6_the_watchdog_cuts_a_long_frame_between_substeps(monkeypatch):
     sim.advance(1 / 60)
     one = time.perf_counter() - t0
     sim.step_setting = sim.step_setting.__class__("symplectic", 1e-5, 1000, "manual", "test")
+    # The frame budget would plan fewer substeps before the frame starts; the watchdog is the
+    # backstop when the steps cost more than planned (a load spike): plan all of them here.
+    monkeypatch.setattr(sim.frame_budget, "plan", lambda _integ, n, dt, _model: (n, dt))
     monkeypatch.setattr(simmod, "WATCHDOG_MS", max(20.0, 2e3 * one))
     t0 = time.perf_counter()
     sim.advance(1 / 60)

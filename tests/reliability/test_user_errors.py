@@ -67,7 +67,7 @@ def _cases(f, tmp):
         ("field-type", ["run", f["bad_type.toml"], "--steps", "1"],
          ["bad_type.toml", "physics.dt", "'fast'", "valid number"]),
         ("field-unknown", ["run", f["unknown_key.toml"], "--steps", "1"],
-         ["unknown_key.toml", "bogus", "Extra inputs are not permitted"]),
+         ["unknown_key.toml", "bogus", "unknown key"]),
         ("field-range", ["run", f["range.toml"], "--steps", "1"],
          ["range.toml", "physics.substeps", "= 0", "greater than or equal to 1"]),
         ("field-nan", ["run", f["nan_dt.toml"], "--steps", "1"], ["physics.dt", "nan"]),
