@@ -144,7 +144,9 @@ def build_calibrate_router(get_ctx: Callable, resolve_file: Callable) -> APIRout
     its data-directory file resolution (:mod:`tissue_app.api.app` passes them: this module
     does not import it). The token, Host and Origin are checked for every route by the app's
     front (:class:`tissue_app.front.Guard`)."""
-    r = APIRouter(prefix="/api")
+    # like every route: 400 (a body that is not JSON) and 413 (a body over the size limit)
+    r = APIRouter(prefix="/api", responses={400: {"description": "a body that is not JSON"},
+                                            413: {"description": "a body over the size limit"}})
     jobs = CalibrationJobs()
 
     @r.post("/calibrate", status_code=202, response_model=JobCreated,
