@@ -26,6 +26,7 @@ from typing import Annotated, Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from tissue.data.loaders import read_json
 from tissue.errors import DataError
 from tissue.scene import format_validation_error
 
@@ -147,17 +148,7 @@ def measurement_from_dict(data: Any, source: str = "<measurement>") -> Measureme
 def load_measurement(path: str | Path) -> Measurement:
     """Read and validate a measurement JSON file."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise DataError(f"{p}: measurement file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DataError(f"{p}: cannot read the measurement file ({exc})") from None
-    try:
-        data = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise DataError(f"{p}: invalid JSON at line {exc.lineno}, column {exc.colno}: "
-                        f"{exc.msg}") from None
+    data = read_json(p, "measurement file")  # size-limited like every data file
     return measurement_from_dict(data, source=str(p))
 
 

@@ -179,15 +179,25 @@ def _load_npy(path: Path) -> np.ndarray:
 # ----------------------------------------------------------------------------- JSON
 
 
-def _load_json(path: Path) -> np.ndarray:
+def read_json(path: Path, what: str = "data file"):
+    """The parsed JSON document of ``path`` (at most ``MAX_DATA_FILE_BYTES``); DataError naming
+    the file and the line / column of a syntax error. Shared by every JSON input file."""
     try:
+        check_file_size(path, what)
         text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise DataError(f"{path}: {what} not found") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise DataError(f"{path}: cannot read as UTF-8 text ({exc})") from None
     try:
-        doc = json.loads(text)
+        return json.loads(text)
     except json.JSONDecodeError as exc:
-        raise DataError(f"{path}: invalid JSON at line {exc.lineno}, column {exc.colno}: {exc.msg}") from None
+        raise DataError(f"{path}: invalid JSON at line {exc.lineno}, column {exc.colno}: "
+                        f"{exc.msg}") from None
+
+
+def _load_json(path: Path) -> np.ndarray:
+    doc = read_json(path)
     if isinstance(doc, dict):
         if "frames" not in doc:
             raise DataError(
