@@ -107,6 +107,9 @@ def cmd_serve(args: argparse.Namespace) -> int:
         headless=args.headless,
         token=args.token,
         data_dir=args.data_dir,
+        mode=args.mode,
+        max_sessions=args.max_sessions,
+        idle_minutes=args.idle_minutes,
     )
 
 
@@ -140,6 +143,12 @@ def cmd_accuracy(args: argparse.Namespace) -> int:
 
 
 def cmd_load(args: argparse.Namespace) -> int:
+    if args.mode == "private":
+        from tissue_app.capacity import main as capacity_main
+
+        return capacity_main(clients=args.clients, minutes=args.minutes, seconds=args.seconds,
+                             scene=args.scene, json_path=args.json, sample_s=args.sample,
+                             sweep=args.sweep)
     from tissue_app.load import main as load_main
 
     return load_main(minutes=args.minutes, seconds=args.seconds, clients=args.clients,
@@ -181,6 +190,15 @@ def build_parser() -> argparse.ArgumentParser:
                         "mandatory with a non-loopback --host")
     p.add_argument("--data-dir", default=None,
                    help="folder the API may load scene/data files from (default: none)")
+    p.add_argument("--mode", choices=["shared", "private"], default=None,
+                   help="shared: one tissue for every browser (the projector); private: a "
+                   "tissue per browser tab (default: the scene's [serve] mode, else shared)")
+    p.add_argument("--max-sessions", type=int, default=16,
+                   help="most sessions (tissues) this process runs; a tab beyond it is told "
+                   "the class is full (default 16)")
+    p.add_argument("--idle-minutes", type=float, default=5.0,
+                   help="release a session with no tab and no REST use for this long "
+                   "(default 5; fractions allowed)")
 
     p = add("screenshot", cmd_screenshot, "render a scene in headless Chromium to a PNG")
     p.add_argument("--scene", default="heart")
@@ -234,6 +252,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scene", default="heart")
     p.add_argument("--sample", type=float, default=5.0, help="RSS sampling period, s")
     p.add_argument("--json", metavar="FILE", help="write the JSON report here ('-': stdout)")
+    p.add_argument("--mode", choices=["shared", "private"], default="shared",
+                   help="private: every client its own session, each dragging its own tissue "
+                   "(capacity: per-client updates/s, per-session frame time, CPU, RSS)")
+    p.add_argument("--sweep", metavar="N,N,...", default=None,
+                   help="private mode: one fresh server per client count; prints the table")
 
     p = add("soak", cmd_soak, "soak test: random drags and releases on the beating scene")
     p.add_argument("--minutes", type=float, default=30.0, help="duration (default 30)")

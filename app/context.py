@@ -6,6 +6,7 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from tissue_app.session import SimulationSession
 
@@ -40,3 +41,6 @@ class AppContext:
     settings: Settings
     build_simulation: Callable[[str], object]  # scene spec -> Simulation (validated)
     screenshot_png: Callable[[int, int], bytes] | None = None
+    #: every session of the process (a :class:`tissue_app.sessions.SessionManager`); None:
+    #: only ``session`` (tests that build an API around one session).
+    sessions: Any = None

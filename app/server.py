@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from tissue.errors import ParameterError, TissueError
-from tissue.simulation import FrameInfo, Simulation, build_simulation
+from tissue.simulation import build_simulation
 from tissue.texture import load_texture
 from tissue_app.api import create_api
 from tissue_app.context import AppContext, Settings
@@ -29,12 +29,19 @@ from tissue_app.session import SimulationSession
 
 log = logging.getLogger("tissue.server")
 
-FAMILY_COLORS = {
-    "structural": (20, 20, 20),
-    "shear": (40, 120, 220),
-    "bending": (30, 160, 60),
-    "reinforcing": (200, 60, 200),
-}
+FULL_NOTICE = ("## The class is full\n\nThis server already runs {n} tissues (`--max-sessions`)."
+               " Close another tab, or try again in a few minutes.")
+
+
+def show_full_notice(client, max_sessions: int) -> None:
+    """Tell a tab beyond ``--max-sessions`` why it gets no tissue (a modal, not a hang)."""
+    text = FULL_NOTICE.format(n=max_sessions)
+    try:
+        client.gui.add_markdown(text)
+        with client.gui.add_modal("Class full"):
+            client.gui.add_markdown(text)
+    except Exception:  # noqa: BLE001 - the tab left meanwhile
+        log.debug("could not show the full notice to client %s", client.client_id)
 
 
 def is_loopback(host: str) -> bool:
@@ -83,8 +90,12 @@ class TissueServer:
 
     def __init__(self, scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
                  api_port: int = 8000, token: str | None = None, data_dir: str | None = None,
-                 api: bool = True) -> None:
+                 api: bool = True, mode: str = "shared", max_sessions: int = 16,
+                 idle_minutes: float = 5.0) -> None:
+        from tissue_app.sessions import check_limits
+
         token = Settings.token_from(token)
+        check_limits(mode, max_sessions, idle_minutes)
         if not is_loopback(host) and not token:
             raise ParameterError(
                 f"--host {host} exposes the server beyond this machine: give a token with "
@@ -101,6 +112,9 @@ class TissueServer:
         self.token = token
         self.data_dir = ddir
         self.with_api = api
+        self.mode, self.max_sessions, self.idle_minutes = mode, max_sessions, idle_minutes
+        self.sessions = None
+        self.view = None  # shared mode: the SessionView on server.scene / server.gui
         self.viewer_url = ""
         self.api_url = ""
         self._uvicorn = None
@@ -118,28 +132,65 @@ class TissueServer:
         return self.session
 
     def start(self) -> TissueServer:
-        from tissue_app.gui import TissueGui
-        from tissue_app.viewer import TissueViewer, create_server, server_url
+        from tissue_app.sessions import SessionManager
+        from tissue_app.viewer import create_server, server_url
 
-        sim = self.prepare().simulation
+        self.prepare()
         self.viser = create_server(self.host, self.port)
         self.viser.on_client_connect(self._refuse_foreign_origin)
         self.viewer_url = server_url(self.viser)
-        info = sim.frame_info()
-        self.viewer = TissueViewer(self.viser, sim.display.faces, sim.display.uv, load_texture(),
-                                   info.vertices, on_drag=self._on_drag)
-        self._topology = info.topology
-        pose = self.viewer.set_view("front")
-        # A key light from the viewer's side and a soft fill, so the base surface's relief reads.
+        self._texture = load_texture()
+        self.sessions = SessionManager(build_simulation, self.scene_spec, mode=self.mode,
+                                       max_sessions=self.max_sessions,
+                                       idle_minutes=self.idle_minutes, show=self._show)
+        default = self.sessions.start(self.session)
+        if self.mode == "shared":
+            # One tissue for every browser, on the shared (replayed) scene and GUI.
+            default.views[-1] = self._show(self.viser, default)
+            self.view = default.views[-1]
+            self.viewer, self.gui = self.view.viewer, self.view.gui
+        else:
+            self.viser.on_client_connect(self._on_tab_connect)
+            self.viser.on_client_disconnect(self._on_tab_disconnect)
+        # A key light from the viewer's side and a soft fill, so the base surface's relief
+        # reads (shared by all tabs: nothing private).
+        pose = self._front_pose()
         self.viser.scene.add_light_directional("/lights/key", intensity=1.6,
                                                position=tuple(pose.position - pose.look_at))
         self.viser.scene.add_light_ambient("/lights/fill", intensity=0.6)
-        self.gui = TissueGui(self.viser, self.session, on_view=lambda v: self.viewer.set_view(v))
-        self.session.add_listener(self._on_frame)
-        self.session.start()
         if self.with_api:
             self._start_api()
         return self
+
+    def _front_pose(self):
+        from tissue_app.viewer import camera_for_surface
+
+        sim = self.session.simulation
+        return camera_for_surface(sim.frame_info().vertices, sim.display.faces, "front",
+                                  uv=sim.display.uv)
+
+    def _show(self, target, entry):
+        """The viewer + GUI of session ``entry`` on ``target`` (the server or one tab)."""
+        from tissue_app.tab import SessionView
+
+        return SessionView(target, entry.session, self._texture,
+                           label=f"**session** `{entry.id}` ({self.mode})")
+
+    def _on_tab_connect(self, client) -> None:
+        """Private mode, viser's thread pool: a new tab gets its own session (building it
+        takes up to ~1 s), or a notice when the class is full."""
+        from tissue_app.tab import ClientTarget
+
+        if client.client_id not in self.viser.get_clients():
+            return  # refused (foreign origin) or gone already
+        entry = self.sessions.attach(ClientTarget(client), client.client_id)
+        if entry is None:
+            show_full_notice(client, self.sessions.max_sessions)
+        elif client.client_id not in self.viser.get_clients():
+            self.sessions.detach(client.client_id)  # left while its session was built
+
+    def _on_tab_disconnect(self, client) -> None:
+        self.sessions.detach(client.client_id)
 
     def _start_api(self) -> None:
         import uvicorn
@@ -147,8 +198,12 @@ class TissueServer:
         origin = self.viewer_url.rstrip("/")
         settings = Settings(host=self.host, token=self.token, data_dir=self.data_dir,
                             viewer_origin=origin)
+        # Private mode: no page shows the default session, and a headless page would be a
+        # new tab with a tissue of its own, so screenshots are a shared-mode feature.
         ctx = AppContext(session=self.session, settings=settings,
-                         build_simulation=build_simulation, screenshot_png=self.screenshot_png)
+                         build_simulation=build_simulation,
+                         screenshot_png=self.screenshot_png if self.mode == "shared" else None,
+                         sessions=self.sessions)
         api = create_api(ctx)
         port = free_port(self.host, self.api_port)
         config = uvicorn.Config(api, host=self.host, port=port, log_level="warning",
@@ -165,6 +220,8 @@ class TissueServer:
         self.api_url = f"http://{shown}:{port}/"
 
     def stop(self) -> None:
+        if getattr(self, "sessions", None) is not None:
+            self.sessions.stop()
         if self.session is not None:
             self.session.stop()
         if self._uvicorn is not None:
@@ -196,49 +253,8 @@ class TissueServer:
         asyncio.ensure_future(conn.close(1008, "origin not allowed"))
 
     def _on_drag(self, client_id: int, phase: str, hit: np.ndarray, pointer: np.ndarray) -> None:
-        """viser drag event -> a command for the simulation thread (no physics here)."""
-        key = f"client-{client_id}"
-        if phase == "start":
-            self.session.post(lambda s: s.begin_drag(key, hit, target=pointer))
-        elif phase == "update":
-            self.session.post(lambda s: s.move_drag(key, pointer), key=("drag", key))
-        else:
-            self.session.post(lambda s: s.end_drag(key))
-
-    def _on_frame(self, info: FrameInfo) -> None:
-        """Runs in the simulation thread after every frame: stream the mesh."""
-        sim: Simulation = self.session.simulation
-        if info.topology != self._topology:
-            self._topology = info.topology
-            self.viewer.set_topology(sim.display.faces, sim.display.uv, info.vertices)
-        else:
-            self.viewer.update(info.vertices)
-        if info.drags:
-            anchor, target = next(iter(info.drags.values()))
-            self.viewer.show_force_arrow(anchor, target)
-        else:
-            self.viewer.hide_force_arrow()
-        self._overlays(info, sim)
-        self.gui.on_frame(info, sim)
-
-    def _overlays(self, info: FrameInfo, sim: Simulation) -> None:
-        ov = self.gui.overlays
-        if ov["points"]:
-            self.viewer.show_points(sim.data_points())
-        else:
-            self.viewer.hide_points()
-        if ov["lattice"]:
-            pairs = sim.model.springs.pairs[sim.model.families.get("structural", slice(0, 0))]
-            self.viewer.show_lines("lattice", info.positions, pairs, color=(60, 60, 60))
-        else:
-            self.viewer.hide_lines("lattice")
-        for fam, color in FAMILY_COLORS.items():
-            sl = sim.model.families.get(fam)
-            if ov[fam] and sl is not None:
-                self.viewer.show_lines(fam, info.positions, sim.model.springs.pairs[sl],
-                                       color=color)
-            else:
-                self.viewer.hide_lines(fam)
+        """Shared mode: a viser drag event on the shared tissue (see SessionView.on_drag)."""
+        self.view.on_drag(client_id, phase, hit, pointer)
 
     # ------------------------------------------------------------------ rendering
     def screenshot_png(self, width: int, height: int) -> bytes:
@@ -259,15 +275,26 @@ class TissueServer:
 
 def serve(scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
           api_port: int = 8000, headless: bool = False, token: str | None = None,
-          data_dir: str | None = None) -> int:
-    """Run until Ctrl-C / SIGTERM. Prints both real URLs (ports may have shifted)."""
+          data_dir: str | None = None, mode: str | None = None, max_sessions: int = 16,
+          idle_minutes: float = 5.0) -> int:
+    """Run until Ctrl-C / SIGTERM. Prints both real URLs (ports may have shifted).
+
+    mode: "shared" | "private" (see :mod:`tissue_app.sessions`); None: the scene file's
+    ``[serve] mode``, else shared."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if not is_loopback(host):
         print(f"WARNING: binding {host}: the viewer and API are reachable from other machines; "
               "state-changing REST calls require the token.", file=sys.stderr)
-    srv = TissueServer(scene, host, port, api_port, token=token, data_dir=data_dir).start()
+    srv = TissueServer(scene, host, port, api_port, token=token, data_dir=data_dir,
+                       mode=mode or "shared", max_sessions=max_sessions,
+                       idle_minutes=idle_minutes)
+    if mode is None:
+        srv.mode = srv.prepare().simulation.scene.serve.mode
+    srv.start()
     print(f"viewer: {srv.viewer_url}", flush=True)
     print(f"api:    {srv.api_url}  (OpenAPI: {srv.api_url}docs)", flush=True)
+    print(f"mode:   {srv.mode} (max {srv.max_sessions} sessions, idle ones released after "
+          f"{srv.idle_minutes:g} min)", flush=True)
     stop = threading.Event()
 
     def _stop(_sig, _frm) -> None:

@@ -109,6 +109,12 @@ class SimulationSession:
         with self._lock:
             self._listeners.append(fn)
 
+    def remove_listener(self, fn: Listener) -> None:
+        """Stop calling ``fn`` after frames (a viewer that went away); unknown ``fn``: no-op."""
+        with self._lock:
+            if fn in self._listeners:
+                self._listeners.remove(fn)
+
     def add_scene_listener(self, fn: Callable[[Any], None]) -> None:
         """``fn(sim)`` runs in the simulation thread after a new scene is swapped in."""
         with self._lock:
@@ -139,12 +145,14 @@ class SimulationSession:
         return self._sim
 
     def stats(self) -> dict[str, float]:
-        """Server-side frame time (median ms) and achieved frame rate."""
+        """Server-side frame time (median / p95 / max ms over the last 240 frames) and the
+        achieved frame rate."""
         ft = list(self._frame_times)
         ticks = list(self._tick_times)
         rate = (len(ticks) - 1) / (ticks[-1] - ticks[0]) if len(ticks) > 2 else 0.0
         return {
             "frame_ms_median": float(np.median(ft)) if ft else 0.0,
+            "frame_ms_p95": float(np.percentile(ft, 95)) if ft else 0.0,
             "frame_ms_max": float(np.max(ft)) if ft else 0.0,
             "fps": rate,
             "target_fps": self.fps,

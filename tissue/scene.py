@@ -138,6 +138,13 @@ class PlaybackSpec(_Strict):
     )
 
 
+class ServeSpec(_Strict):
+    """How ``tissue serve`` shows the scene when its ``--mode`` is not given."""
+
+    mode: Literal["shared", "private"] = Field(
+        "shared", description="shared: one tissue for every browser; private: one per tab")
+
+
 class Scene(_Strict):
     """A whole scene. ``path`` is where it was read from (for resolving relative files)."""
 
@@ -150,6 +157,7 @@ class Scene(_Strict):
     loads: list[LoadSpec] = []
     interaction: InteractionSpec = InteractionSpec()
     playback: PlaybackSpec = PlaybackSpec()
+    serve: ServeSpec = ServeSpec()
     path: str | None = Field(None, exclude=True)
 
     @field_validator("name")

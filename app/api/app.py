@@ -12,6 +12,7 @@ import hmac
 import ipaddress
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path, PurePosixPath
 from typing import Annotated, Literal
 from urllib.parse import urlsplit
@@ -24,6 +25,7 @@ import tissue
 from tissue.errors import TissueError
 from tissue.scene import Scene, builtin_scene_names, resolve_scene
 from tissue_app.api import schemas as s
+from tissue_app.api.sessions import build_sessions_router, health_sessions, session_context
 from tissue_app.context import AppContext
 
 #: ``POST /api/step`` runs in slices of at most this much simulation-thread time, so frames,
@@ -45,7 +47,8 @@ MESH_MEDIA = {
 async def _ctx(request: Request) -> AppContext:
     # async: FastAPI runs sync dependencies on its worker threads; this one must not wait
     # for a free thread (GET /api/health stays answerable when all of them are busy).
-    return request.app.state.ctx
+    # Under /api/sessions/{session_id}/... it is that session's context.
+    return session_context(request)
 
 
 Ctx = Annotated[AppContext, Depends(_ctx)]
@@ -155,26 +158,32 @@ def _step_slice(remaining: int):
     return run
 
 
-def build_router() -> APIRouter:
-    r = APIRouter(prefix="/api")
+def build_router(prefix: str = "/api", server_routes: bool = True,
+                 dependencies: Sequence = ()) -> APIRouter:
+    """The routes of one session: today's ``/api/...`` act on the default session, the same
+    routes under ``/api/sessions/{session_id}/...`` on that one (``Ctx`` resolves it, see
+    :mod:`tissue_app.api.sessions`). ``server_routes``: also the routes about the server
+    rather than a session (health, scenes)."""
+    r = APIRouter(prefix=prefix, dependencies=list(dependencies))
     write = [Depends(require_token)]
 
-    @r.get("/health", response_model=s.Health)
-    async def health(ctx: Ctx):
-        # async: it only reads published numbers, so it answers on the event loop even when
-        # every worker thread waits on the simulation (e.g. many long POST /api/step).
-        st = ctx.session.stats()
-        return s.Health(status="ok", scene=ctx.session.simulation.scene.name,
-                        frame_ms_median=st["frame_ms_median"], fps=st["fps"],
-                        version=tissue.__version__)
+    if server_routes:
+        @r.get("/health", response_model=s.Health)
+        async def health(ctx: Ctx):
+            # async: it only reads published numbers, so it answers on the event loop even
+            # when every worker thread waits on the simulation (e.g. many POST /api/step).
+            st = ctx.session.stats()
+            return s.Health(status="ok", scene=ctx.session.simulation.scene.name,
+                            frame_ms_median=st["frame_ms_median"], fps=st["fps"],
+                            version=tissue.__version__, **health_sessions(ctx))
 
-    @r.get("/scenes", response_model=list[s.SceneInfo])
-    def scenes():
-        out = []
-        for name in builtin_scene_names():
-            sc = resolve_scene(name)
-            out.append(s.SceneInfo(name=name, title=sc.title, description=sc.description))
-        return out
+        @r.get("/scenes", response_model=list[s.SceneInfo])
+        def scenes():
+            out = []
+            for name in builtin_scene_names():
+                sc = resolve_scene(name)
+                out.append(s.SceneInfo(name=name, title=sc.title, description=sc.description))
+            return out
 
     @r.post("/scene", response_model=s.SceneLoaded, dependencies=write,
             responses={422: {"model": s.ErrorBody}, 403: {"model": s.ErrorBody}})
@@ -353,4 +362,5 @@ def create_api(ctx: AppContext) -> FastAPI:
                                                       "in time; try again"})
 
     api.include_router(build_router())
+    api.include_router(build_sessions_router(build_router, require_token))
     return api

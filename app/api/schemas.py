@@ -21,12 +21,40 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+class SessionLoad(BaseModel):
+    """One session of this process (``GET /api/sessions``)."""
+
+    id: str
+    mode: Literal["shared", "private"]
+    origin: Literal["default", "tab", "rest"]
+    clients: int = Field(description="browser tabs showing it")
+    client_ids: list[int]
+    created: float = Field(description="unix time")
+    idle_s: float = Field(description="seconds without a tab or REST use (0 while a tab shows it)")
+    scene: str
+    frame_ms: float = Field(description="server frame time, median of the last 240 frames, ms")
+    frame_ms_p95: float
+    fps: float = Field(description="achieved simulation frames per second")
+
+
 class Health(BaseModel):
     status: Literal["ok"]
     scene: str
     frame_ms_median: float
     fps: float
     version: str
+    mode: Literal["shared", "private"] = "shared"
+    sessions: int = Field(1, description="sessions running in this process")
+    max_sessions: int = 1
+    accepting: bool = Field(True, description="whether this replica can take another session "
+                            "(a balancer's readiness signal; also GET /api/ready)")
+    session_load: list[SessionLoad] = []
+
+
+class Ready(BaseModel):
+    accepting: bool
+    sessions: int
+    max_sessions: int
 
 
 class SceneInfo(BaseModel):

@@ -1,0 +1,114 @@
+"""``/api/sessions``: list, create and release sessions, and every session route under
+``/api/sessions/{id}/...`` (the same handlers as today's ``/api/...``, which act on the
+``default`` session).
+
+The session-scoped routes are :func:`tissue_app.api.app.build_router` with a dependency
+that resolves ``{session_id}`` to an :class:`~tissue_app.context.AppContext` whose
+``session`` is that session (404 when unknown); every such call counts as use for the idle
+clock. ``GET /api/ready`` answers 503 when this replica cannot take another session (a
+balancer's readiness probe).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, HTTPException, Path, Request
+from fastapi.responses import JSONResponse
+
+from tissue_app.api import schemas as s
+from tissue_app.context import AppContext
+
+
+def health_sessions(ctx: AppContext) -> dict:
+    """The session part of ``GET /api/health`` (sessions, their load, ``accepting``)."""
+    m = ctx.sessions
+    if m is None:
+        return {}
+    loads = m.list()
+    return {"mode": m.mode, "sessions": len(loads), "max_sessions": m.max_sessions,
+            "accepting": m.accepting, "session_load": loads}
+
+
+def _manager(request: Request):
+    m = request.app.state.ctx.sessions
+    if m is None:
+        raise HTTPException(status_code=404, detail="this server has a single session "
+                            "(no session manager): use /api/... directly")
+    return m
+
+
+def session_context(request: Request) -> AppContext:
+    """The AppContext a route acts on: the server's (default session), or under
+    ``/api/sessions/{session_id}/...`` a copy whose ``session`` is that one (404 when
+    unknown). Such a call counts as use for the session's idle clock."""
+    ctx: AppContext = request.app.state.ctx
+    sid = request.path_params.get("session_id")
+    if sid is None:
+        return ctx
+    entry = _manager(request).get(sid)
+    if entry is None:
+        raise HTTPException(status_code=404, detail=f"no session {sid!r} (it may have been "
+                            "released for idleness); GET /api/sessions lists them")
+    return dataclasses.replace(ctx, session=entry.session,
+                               screenshot_png=ctx.screenshot_png if entry.id == "default"
+                               else None)
+
+
+async def _session_path(session_id: Annotated[str, Path(max_length=64)]) -> None:
+    """Declares ``{session_id}`` for the OpenAPI schema (resolved by :func:`session_context`)."""
+
+
+def build_sessions_router(session_routes: Callable[..., APIRouter],
+                          require_token: Callable) -> APIRouter:
+    """``/api/sessions`` and ``/api/ready``, plus ``session_routes`` (the per-session
+    router builder) mounted under ``/api/sessions/{session_id}``; ``require_token``: the
+    dependency guarding state-changing calls."""
+    r = APIRouter(prefix="/api")
+    write = [Depends(require_token)]
+
+    @r.get("/ready", response_model=s.Ready, responses={503: {"model": s.Ready}})
+    async def ready(request: Request):
+        m = request.app.state.ctx.sessions
+        if m is None:
+            return s.Ready(accepting=True, sessions=1, max_sessions=1)
+        body = s.Ready(accepting=m.accepting, sessions=m.count(), max_sessions=m.max_sessions)
+        if not body.accepting:
+            return JSONResponse(status_code=503, content=body.model_dump())
+        return body
+
+    @r.get("/sessions", response_model=list[s.SessionLoad])
+    async def list_sessions(request: Request):
+        return _manager(request).list()
+
+    @r.post("/sessions", response_model=s.SessionLoad, status_code=201, dependencies=write,
+            responses={503: {"model": s.ErrorBody}})
+    def create_session(request: Request):
+        """A new session (REST only until a client drives it): 201 with its id, 503 when
+        the server runs ``--max-sessions`` already."""
+        from tissue_app.sessions import SessionLimitError
+
+        m = _manager(request)
+        try:
+            entry = m.create(origin="rest")
+        except SessionLimitError as exc:
+            raise HTTPException(status_code=503, detail=str(exc),
+                                headers={"Retry-After": "30"}) from None
+        return entry.summary(m.mode)
+
+    @r.delete("/sessions/{session_id}", status_code=204, dependencies=write,
+              responses={404: {"model": s.ErrorBody}, 409: {"model": s.ErrorBody}})
+    def delete_session(session_id: str, request: Request):
+        m = _manager(request)
+        try:
+            found = m.delete(session_id)
+        except ValueError as exc:
+            raise HTTPException(status_code=409, detail=str(exc)) from None
+        if not found:
+            raise HTTPException(status_code=404, detail=f"no session {session_id!r}")
+
+    r.include_router(session_routes(prefix="/sessions/{session_id}", server_routes=False,
+                                    dependencies=[Depends(_session_path)]))
+    return r

@@ -1,0 +1,405 @@
+"""Capacity of one machine in private mode: N viewer tabs, each dragging its own tissue.
+
+``tissue load --mode private --clients N [--minutes M | --seconds S] [--json FILE]``
+
+Starts ``tissue serve --headless --mode private --max-sessions N+1`` as a child process on
+free 127.0.0.1 ports, then from this process:
+
+- N websocket viewer clients (:class:`TabClient`, viser's protocol as far as a browser
+  speaks it): each gets its own session, learns its scope from the messages it receives
+  (the streamed mesh's ``owner``, its first vertices), and drags its own tissue: a press on
+  a surface vertex near the middle, a pointer circling around it at ``DRAG_HZ`` updates per
+  second for ``DRAG_S`` seconds, a release, ``REST_S`` at rest, again. Each decodes every
+  frame and counts mesh vertex updates (and NaN / inf values).
+- ``GET /api/sessions`` once a second: every session's server frame time (median / p95 of
+  its last 240 frames) and achieved frame rate.
+- the server's CPU time (user + system, psutil) and resident set size every ``--sample``
+  seconds.
+
+The report: per-client mesh updates/s, per-session frame time percentiles, CPU (% of one
+core and ms of CPU per frame per session) and RSS over time, errors, and ``held``: whether
+every client kept at least ``TARGET_UPDATES_PER_S`` updates/s. ``--sweep 1,2,4,8`` runs one
+fresh server per N and prints the capacity table (the README's). The load generator runs
+on the same machine and its CPU is reported too (``client_cpu_pct``): on a small machine it
+competes with the server, so the figures are a lower bound of the server alone.
+
+Exit status: 0 when every client held the target rate and there were no errors, 1 when
+not, 2 for bad options.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import os
+import time
+
+import numpy as np
+
+from tissue.errors import ParameterError
+from tissue_app.load import (
+    MESH_NAME,
+    ServerProcess,
+    ViewerClient,
+    decode_frame,
+    encode_client_message,
+    log_problems,
+    percentiles,
+    write_report,
+)
+
+TARGET_UPDATES_PER_S = 30.0
+DRAG_HZ = 30.0
+DRAG_S = 3.0
+REST_S = 1.0
+#: Pull of the drag: the pointer sits this fraction of the surface's radius off the press.
+PULL = 0.15
+#: Seconds at the start left out of the rates (session build, JIT, first frames).
+WARMUP_S = 5.0
+
+
+def private_drag_message(phase: str, hit, pointer, owner: str, name: str = MESH_NAME) -> bytes:
+    """A left-button drag on the client-scoped node ``name`` of scope ``owner`` (viser echoes
+    the dragged variant's owner so the server dispatches to that client's scene only)."""
+    from viser import _messages as vm
+
+    msg = vm.SceneNodeDragMessage(
+        phase=phase, name=name, instance_index=None,
+        start_position=tuple(float(x) for x in np.asarray(hit).reshape(3)),
+        start_screen_pos=(0.0, 0.0),
+        end_position=tuple(float(x) for x in np.asarray(pointer).reshape(3)),
+        end_screen_pos=(0.0, 0.0), button="left", modifier=None, owner=owner)
+    return encode_client_message(msg)
+
+
+class TabClient(ViewerClient):
+    """A viewer client that knows its own tissue: ``owner`` (the scope id of the streamed
+    mesh it was sent), ``vertices`` (V, 3) float32 of the first mesh it received, and
+    ``session_id`` (from the panel's session label). Counts mesh updates from ``t_count``
+    on (``counted``)."""
+
+    def __init__(self, url: str, name: str = "client") -> None:
+        super().__init__(url, decode=True, name=name)
+        self.owner: str | None = None
+        self.vertices: np.ndarray | None = None
+        self.session_id: str | None = None
+        self.full_notice = False
+        self.t_count = math.inf
+        self.counted = 0
+
+    def _inspect(self, raw: bytes) -> None:
+        before = self.mesh_updates
+        super()._inspect(raw)
+        if self.mesh_updates > before and time.perf_counter() >= self.t_count:
+            self.counted += self.mesh_updates - before
+        if self.owner is not None and self.session_id is not None:
+            return
+        try:
+            msgs, bufs = decode_frame(raw)
+        except Exception:  # noqa: BLE001 - counted by the base class
+            return
+        for m in msgs:
+            typ = m.get("type")
+            if typ == "MeshMessage" and m.get("name") == MESH_NAME and self.owner is None:
+                self.owner = str(m.get("owner", ""))
+                v = (m.get("props") or {}).get("vertices")
+                if isinstance(v, dict) and "__binary_index" in v:
+                    self.vertices = np.frombuffer(bufs[int(v["__binary_index"])],
+                                                  dtype=v.get("dtype", "<f4")).reshape(-1, 3)
+            elif typ == "GuiMarkdownMessage":
+                text = str((m.get("props") or {}).get("_markdown", ""))
+                if "**session** `" in text:
+                    self.session_id = text.split("`")[1]
+                elif "class is full" in text:
+                    self.full_notice = True
+
+    async def drag_own(self, phase: str, hit, pointer) -> None:
+        await self.send(private_drag_message(phase, hit, pointer, self.owner or ""))
+
+
+async def _drive(client: TabClient, stop: asyncio.Event, phase0: float) -> None:
+    """Drag the client's own tissue until ``stop``: press, circle, release, rest."""
+    await asyncio.sleep(phase0)
+    while not stop.is_set() and (client.vertices is None or client.owner is None):
+        await asyncio.sleep(0.1)
+    if client.vertices is None:
+        return
+    v = client.vertices.astype(np.float64)
+    centre = v.mean(axis=0)
+    i = int(np.argmin(np.linalg.norm(v - centre, axis=1)))
+    hit = v[i]
+    radius = float(np.linalg.norm(v - centre, axis=1).max())
+    n = np.cross(v[1] - v[0], v[-1] - v[0])
+    n = n / (np.linalg.norm(n) or 1.0)
+    a = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+    a /= np.linalg.norm(a)
+    b = np.cross(n, a)
+    while not stop.is_set():
+        with contextlib.suppress(Exception):
+            await client.drag_own("start", hit, hit)
+            t0 = time.perf_counter()
+            while not stop.is_set() and time.perf_counter() - t0 < DRAG_S:
+                ang = 2 * math.pi * (time.perf_counter() - t0) / DRAG_S
+                ptr = hit + PULL * radius * (0.6 * n + math.cos(ang) * a + math.sin(ang) * b)
+                await client.drag_own("update", hit, ptr)
+                await asyncio.sleep(1.0 / DRAG_HZ)
+            await client.drag_own("end", hit, hit)
+        with contextlib.suppress(asyncio.TimeoutError):
+            await asyncio.wait_for(stop.wait(), REST_S)
+
+
+async def _poll_sessions(api_url: str, t0: float, out: list, errors: list,
+                         stop: asyncio.Event) -> None:
+    import httpx
+
+    async with httpx.AsyncClient(base_url=api_url.rstrip("/"), timeout=10.0) as http:
+        while not stop.is_set():
+            try:
+                r = await http.get("/api/sessions")
+                if r.status_code == 200:
+                    out.append((round(time.perf_counter() - t0, 2), r.json()))
+                else:
+                    errors.append(f"GET /api/sessions -> {r.status_code}")
+            except Exception as exc:  # noqa: BLE001 - reported
+                errors.append(f"GET /api/sessions: {type(exc).__name__}: {exc}")
+            with contextlib.suppress(asyncio.TimeoutError):
+                await asyncio.wait_for(stop.wait(), 1.0)
+
+
+async def _sample_process(pid: int, t0: float, every: float, out: list,
+                          stop: asyncio.Event) -> None:
+    """(s since t0, RSS MiB, server CPU % of one core since the last sample, this process's
+    CPU %) every ``every`` seconds."""
+    import psutil
+
+    srv, me = psutil.Process(pid), psutil.Process(os.getpid())
+    last = (time.perf_counter(), sum(srv.cpu_times()[:2]), sum(me.cpu_times()[:2]))
+    while not stop.is_set():
+        with contextlib.suppress(asyncio.TimeoutError):
+            await asyncio.wait_for(stop.wait(), every)
+        with contextlib.suppress(Exception):
+            now = (time.perf_counter(), sum(srv.cpu_times()[:2]), sum(me.cpu_times()[:2]))
+            dt = now[0] - last[0]
+            out.append((round(now[0] - t0, 2), round(srv.memory_info().rss / 2**20, 1),
+                        round(100 * (now[1] - last[1]) / dt, 1),
+                        round(100 * (now[2] - last[2]) / dt, 1)))
+            last = now
+
+
+async def _run(server: ServerProcess, seconds: float, n: int, sample_s: float) -> dict:
+    t0 = time.perf_counter()
+    stop = asyncio.Event()
+    errors: list[str] = []
+    clients = [TabClient(server.viewer_url, name=f"client-{i}") for i in range(n)]
+    for c in clients:
+        try:
+            await c.connect()
+        except Exception as exc:  # noqa: BLE001 - reported
+            errors.append(f"{c.name}: could not connect: {type(exc).__name__}: {exc}")
+    sessions: list = []
+    proc: list = []
+    tasks = [asyncio.ensure_future(_drive(c, stop, 0.05 * i)) for i, c in enumerate(clients)]
+    tasks += [asyncio.ensure_future(_poll_sessions(server.api_url, t0, sessions, errors, stop)),
+              asyncio.ensure_future(_sample_process(server.pid, t0, sample_s, proc, stop))]
+    t_count = t0 + min(WARMUP_S, 0.3 * seconds)
+    for c in clients:
+        c.t_count = t_count
+    end = t0 + seconds
+    dragged: dict[str, bool] = {}
+    while time.perf_counter() < end and server.alive():
+        await asyncio.sleep(min(0.5, max(0.0, end - time.perf_counter())))
+        if end - time.perf_counter() < 0.2 * seconds and not dragged:
+            dragged = await _physics_active(server.api_url, clients)
+    if not server.alive():
+        errors.append("the server process exited")
+    stop.set()
+    await asyncio.gather(*tasks, return_exceptions=True)
+    counted_s = time.perf_counter() - t_count
+    for c in clients:
+        errors.extend(c.errors)
+        await c.close()
+    return {"clients": clients, "counted_s": counted_s, "sessions": sessions, "proc": proc,
+            "errors": errors, "dragged": dragged}
+
+
+async def _physics_active(api_url: str, clients: list[TabClient]) -> dict[str, bool]:
+    """Whether each client's own session runs physics now (its drag reached it), read
+    through ``/api/sessions/{id}/state``: sampled a few times over ~1.5 s (the drags rest
+    ``REST_S`` between circles)."""
+    import httpx
+
+    out: dict[str, bool] = {}
+    async with httpx.AsyncClient(base_url=api_url.rstrip("/"), timeout=10.0) as http:
+        for _ in range(6):
+            for c in clients:
+                if c.session_id and not out.get(c.session_id):
+                    r = await http.get(f"/api/sessions/{c.session_id}/state")
+                    out[c.session_id] = r.status_code == 200 and r.json()["physics_active"]
+            await asyncio.sleep(0.25)
+    return out
+
+
+def run_private(clients: int = 4, seconds: float = 60.0, scene: str = "heart",
+                sample_s: float = 2.0) -> dict:
+    """One capacity run against a fresh private-mode server; returns the report."""
+    server = ServerProcess(scene, extra_args=["--mode", "private", "--max-sessions",
+                                              str(clients + 1)])
+    server.start()
+    try:
+        res = asyncio.run(_run(server, seconds, clients, sample_s))
+    finally:
+        code = server.stop()
+    problems = log_problems(server.log())
+    cl: list[TabClient] = res["clients"]
+    rates = [c.counted / res["counted_s"] for c in cl]
+    last = res["sessions"][-1][1] if res["sessions"] else []
+    tabs = [s for s in last if s["origin"] == "tab"]
+    steady = [p for p in res["proc"] if p[0] >= min(WARMUP_S, 0.3 * seconds)] or res["proc"]
+    cpu = float(np.median([p[2] for p in steady])) if steady else 0.0
+    fps = sum(s["fps"] for s in tabs) or 1.0
+    ms_per_frame = 10.0 * cpu / fps  # cpu % of one core -> ms of CPU per second / frames
+    errors = res["errors"] + [f"server log: {ln}" for ln in problems[:50]]
+    p95 = [s["frame_ms_p95"] for s in tabs]
+    report = {
+        "command": "load --mode private", "scene": scene, "clients": clients,
+        "duration_s": seconds, "counted_s": round(res["counted_s"], 2),
+        "cpus": os.cpu_count(), "exit_code": code,
+        "updates_per_s": {**percentiles(rates), "min": min(rates, default=0.0),
+                          "per_client": [round(r, 2) for r in rates]},
+        "target_updates_per_s": TARGET_UPDATES_PER_S,
+        "held": bool(rates) and min(rates) >= TARGET_UPDATES_PER_S and not errors,
+        "sessions_seen": len(tabs), "distinct_owners": len({c.owner for c in cl}),
+        "sessions_dragged": sum(res["dragged"].values()),
+        "session_frame_ms": {"median": [round(s["frame_ms"], 3) for s in tabs],
+                             "p95": [round(x, 3) for x in p95],
+                             "p95_max": max(p95, default=0.0)},
+        "session_fps": [round(s["fps"], 1) for s in tabs],
+        "server_cpu_pct_one_core": cpu, "cpu_ms_per_session_frame": round(ms_per_frame, 3),
+        "client_cpu_pct_one_core": float(np.median([p[3] for p in steady])) if steady else 0.0,
+        "rss_mb": {"samples": [(p[0], p[1]) for p in res["proc"]],
+                   "max": max((p[1] for p in res["proc"]), default=0.0)},
+        "cpu_samples": [(p[0], p[2]) for p in res["proc"]],
+        "nonfinite": sum(c.nonfinite for c in cl),
+        "errors": errors[:200], "error_count": len(errors),
+    }
+    report["passed"] = report["held"] and report["nonfinite"] == 0 and \
+        report["sessions_dragged"] == clients
+    return report
+
+
+def compare_scheduling(n: int = 8, seconds: float = 10.0, scene: str = "heart",
+                       fps: float = 60.0) -> dict:
+    """Thread-per-session against one thread stepping every session round-robin, without a
+    viewer: ``n`` simulations of ``scene``, each with a drag held (physics active), for
+    ``seconds`` each way. Returns per way: CPU % of one core (this process), achieved frames
+    per second per session (median, min) and frame time p50 / p95 (ms), the time of one
+    ``advance`` + publish. Run it with nothing else on the machine."""
+    import psutil
+
+    from tissue.simulation import build_simulation
+    from tissue_app.session import SimulationSession
+
+    def sims() -> list:
+        out = []
+        for _ in range(n):
+            sim = build_simulation(scene)
+            v = sim.frame_info().vertices
+            hit = v[len(v) // 2]
+            sim.begin_drag("probe", hit, target=hit + np.array([0.0, 0.0, 3.0]))
+            out.append(sim)
+        return out
+
+    me = psutil.Process(os.getpid())
+    result: dict = {"sessions": n, "seconds": seconds, "cpus": os.cpu_count()}
+    # thread per session (what the server does)
+    sessions = [SimulationSession(s, fps=fps, name=f"bench-{i}") for i, s in enumerate(sims())]
+    c0, t0 = sum(me.cpu_times()[:2]), time.perf_counter()
+    for s in sessions:
+        s.start()
+    time.sleep(seconds)
+    stats = [s.stats() for s in sessions]
+    c1, t1 = sum(me.cpu_times()[:2]), time.perf_counter()
+    for s in sessions:
+        s.stop()
+    result["thread_per_session"] = {
+        "cpu_pct": round(100 * (c1 - c0) / (t1 - t0), 1),
+        "fps_median": float(np.median([st["fps"] for st in stats])),
+        "fps_min": float(min(st["fps"] for st in stats)),
+        "frame_ms_p50": float(np.median([st["frame_ms_median"] for st in stats])),
+        "frame_ms_p95": float(max(st["frame_ms_p95"] for st in stats))}
+    # one thread, round-robin: every session advanced once per tick
+    pool = sims()
+    period = 1.0 / fps
+    frames, times = [0] * n, []
+    c0, t0 = sum(me.cpu_times()[:2]), time.perf_counter()
+    next_tick = t0
+    while time.perf_counter() - t0 < seconds:
+        now = time.perf_counter()
+        if now < next_tick:
+            time.sleep(next_tick - now)
+        for i, sim in enumerate(pool):
+            f0 = time.perf_counter()
+            sim.advance(period)
+            times.append((time.perf_counter() - f0) * 1e3)
+            frames[i] += 1
+        next_tick += period
+        if next_tick < time.perf_counter() - period:
+            next_tick = time.perf_counter()
+    c1, t1 = sum(me.cpu_times()[:2]), time.perf_counter()
+    result["round_robin_one_thread"] = {
+        "cpu_pct": round(100 * (c1 - c0) / (t1 - t0), 1),
+        "fps_median": float(np.median(frames)) / (t1 - t0),
+        "fps_min": float(min(frames)) / (t1 - t0),
+        "frame_ms_p50": float(np.median(times)), "frame_ms_p95": float(np.percentile(times, 95))}
+    return result
+
+
+def _check(clients: int, seconds: float, sample_s: float) -> None:
+    if not 1 <= clients <= 200:
+        raise ParameterError(f"--clients {clients}: expected 1..200")
+    if not (math.isfinite(seconds) and seconds >= 5):
+        raise ParameterError(f"duration {seconds!r} s: expected at least 5 s")
+    if not (math.isfinite(sample_s) and 0.2 <= sample_s <= 60):
+        raise ParameterError(f"--sample {sample_s}: expected 0.2..60 s")
+
+
+def table_row(r: dict) -> str:
+    """One line of the README capacity table."""
+    u = r["updates_per_s"]
+    return (f"| {r['clients']} | {u['min']:.1f} / {u['median']:.1f} | "
+            f"{r['session_frame_ms']['p95_max']:.2f} | {r['server_cpu_pct_one_core']:.0f} % | "
+            f"{r['cpu_ms_per_session_frame']:.2f} | {r['rss_mb']['max']:.0f} | "
+            f"{'yes' if r['held'] else 'no'} |")
+
+
+TABLE_HEAD = ("| clients | updates/s per client (min / median) | p95 frame ms (worst session) "
+              "| server CPU (one core = 100 %) | CPU ms per session frame | RSS MiB | all >= 30/s |\n"
+              "|---|---|---|---|---|---|---|")
+
+
+def main(clients: int = 4, minutes: float = 1.0, seconds: float | None = None,
+         scene: str = "heart", json_path: str | None = None, sample_s: float = 2.0,
+         sweep: str | None = None) -> int:
+    """``tissue load --mode private``: one run (or a sweep), the JSON, a summary."""
+    duration = float(seconds) if seconds is not None else float(minutes) * 60.0
+    counts = [int(x) for x in sweep.split(",")] if sweep else [clients]
+    for n in counts:
+        _check(n, duration, sample_s)
+    from tissue.scene import resolve_scene
+
+    resolve_scene(scene)
+    reports = []
+    print(TABLE_HEAD, flush=True)
+    for n in counts:
+        r = run_private(n, duration, scene, sample_s)
+        reports.append(r)
+        print(table_row(r), flush=True)
+        for e in r["errors"][:5]:
+            print(f"  error: {e}", flush=True)
+    if json_path:
+        write_report(reports[0] if len(reports) == 1 else {"runs": reports}, json_path)
+    return 0 if all(r["passed"] for r in reports) else 1
+
+
+__all__ = ["TabClient", "private_drag_message", "run_private", "main", "table_row"]

@@ -1,0 +1,280 @@
+"""The sessions of one server process: a tissue for the class, or one per browser tab.
+
+Modes (``tissue serve --mode``; a scene file may set ``[serve] mode``):
+
+- ``shared`` (default, the lecturer's projector): one session, ``"default"``, shown on
+  ``server.scene`` / ``server.gui`` to every browser; every drag, PATCH and reset is seen
+  by all.
+- ``private``: every browser tab gets its own session (its own simulation, parameters,
+  drags, playback and plots) shown on that tab's ``client.scene`` / ``client.gui`` only.
+  The ``"default"`` session still exists for today's REST routes (``/api/state`` ...);
+  nobody's tab shows it.
+
+Every session is one :class:`~tissue_app.session.SimulationSession` (its own simulation
+thread: thread-per-session was measured against a round-robin pool, see README
+"Classroom"). A session lives in this process only and nothing is written to disk, so
+replicas behind a balancer with sticky websocket routing share nothing (``deploy/``).
+
+Limits: ``max_sessions`` counts every session (the default one included); a tab beyond it
+gets a "class is full" notice instead of a tissue, ``POST /api/sessions`` a 503.
+A session with no viewer and no REST use for ``idle_s`` seconds is released (the default
+session never is). Thread safety: one lock guards the table; building a simulation (up to
+~1 s) happens outside it, on the caller's thread (viser's pool for a tab, a worker for
+REST).
+"""
+
+from __future__ import annotations
+
+import logging
+import secrets
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from tissue.errors import ParameterError
+from tissue_app.session import SimulationSession
+
+log = logging.getLogger("tissue.sessions")
+
+Mode = Literal["shared", "private"]
+MODES: tuple[str, ...] = ("shared", "private")
+DEFAULT_ID = "default"
+#: How often the reaper looks for idle sessions (s); a smaller idle limit checks faster.
+REAP_PERIOD_S = 5.0
+
+
+class SessionLimitError(Exception):
+    """No room for another session (``max_sessions`` reached)."""
+
+
+@dataclass
+class Session:
+    """One tissue: its id, simulation session, and the viewers showing it.
+
+    ``origin``: "default" | "tab" (made for a browser tab) | "rest" (POST /api/sessions).
+    ``clients``: viser client ids whose tab shows this session. ``last_used``: monotonic
+    time of the last REST call or client event (the idle clock)."""
+
+    id: str
+    session: SimulationSession
+    origin: str
+    created: float = field(default_factory=time.time)
+    last_used: float = field(default_factory=time.monotonic)
+    clients: set[int] = field(default_factory=set)
+    views: dict[int, Any] = field(default_factory=dict)  # client id (or -1: shared) -> view
+
+    def touch(self) -> None:
+        self.last_used = time.monotonic()
+
+    def idle_s(self) -> float:
+        return 0.0 if self.clients else time.monotonic() - self.last_used
+
+    def summary(self, mode: str) -> dict:
+        st = self.session.stats()
+        return {"id": self.id, "mode": mode, "origin": self.origin,
+                "clients": len(self.clients), "client_ids": sorted(self.clients),
+                "created": self.created, "idle_s": round(self.idle_s(), 3),
+                "scene": self.session.simulation.scene.name,
+                "frame_ms": st["frame_ms_median"], "frame_ms_p95": st["frame_ms_p95"],
+                "fps": st["fps"]}
+
+
+def check_limits(mode: str, max_sessions: int, idle_minutes: float) -> None:
+    """ParameterError naming the flag when a limit is out of range."""
+    if mode not in MODES:
+        raise ParameterError(f"--mode {mode!r}: expected one of {', '.join(MODES)}")
+    if isinstance(max_sessions, bool) or not isinstance(max_sessions, int) or \
+            not 1 <= max_sessions <= 1000:
+        raise ParameterError(f"--max-sessions {max_sessions!r}: expected 1..1000")
+    if not (isinstance(idle_minutes, int | float) and 0 < idle_minutes <= 24 * 60):
+        raise ParameterError(f"--idle-minutes {idle_minutes!r}: expected 0 < minutes <= 1440")
+
+
+class SessionManager:
+    """The table of sessions of one process.
+
+    build: scene spec -> Simulation (validated); scene: the spec every new session starts
+    from; show: ``show(target, session)`` -> a view object with ``close()`` (builds the
+    viewer + GUI on a viser target; None for a REST-only manager, e.g. in tests)."""
+
+    def __init__(self, build: Callable[[str], Any], scene: str, *, mode: str = "shared",
+                 max_sessions: int = 16, idle_minutes: float = 5.0,
+                 show: Callable[[Any, Session], Any] | None = None) -> None:
+        check_limits(mode, max_sessions, idle_minutes)
+        self.build = build
+        self.scene = scene
+        self.mode = mode
+        self.max_sessions = max_sessions
+        self.idle_s = float(idle_minutes) * 60.0
+        self.show = show
+        self._lock = threading.Lock()
+        self._sessions: dict[str, Session] = {}
+        self._reserved = 0  # sessions being built (counted against the limit)
+        self._by_client: dict[int, str] = {}
+        self._stop = threading.Event()
+        self._reaper: threading.Thread | None = None
+        self.refused = 0  # tabs / POSTs turned away because the class was full
+        self.released = 0  # sessions released for idleness
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self, default: SimulationSession | None = None) -> Session:
+        """Create (or adopt) the default session, start it and the idle reaper."""
+        sess = default or self._new_simulation_session(DEFAULT_ID)
+        entry = Session(DEFAULT_ID, sess, "default")
+        with self._lock:
+            self._sessions[DEFAULT_ID] = entry
+        sess.start()
+        self._reaper = threading.Thread(target=self._reap_loop, name="session-reaper",
+                                        daemon=True)
+        self._reaper.start()
+        return entry
+
+    def stop(self) -> None:
+        self._stop.set()
+        with self._lock:
+            entries = list(self._sessions.values())
+            self._sessions.clear()
+            self._by_client.clear()
+        for e in entries:
+            self._close(e)
+        if self._reaper is not None:
+            self._reaper.join(5)
+
+    # ------------------------------------------------------------------ table
+    @property
+    def default(self) -> Session:
+        return self._sessions[DEFAULT_ID]
+
+    def get(self, sid: str, touch: bool = True) -> Session | None:
+        with self._lock:
+            entry = self._sessions.get(sid)
+        if entry is not None and touch:
+            entry.touch()
+        return entry
+
+    def for_client(self, client_id: int) -> Session | None:
+        with self._lock:
+            sid = self._by_client.get(int(client_id))
+            return self._sessions.get(sid) if sid else None
+
+    def list(self) -> list[dict]:
+        with self._lock:
+            entries = list(self._sessions.values())
+        return [e.summary(self.mode) for e in entries]
+
+    def count(self) -> int:
+        with self._lock:
+            return len(self._sessions) + self._reserved
+
+    @property
+    def accepting(self) -> bool:
+        """Whether this process can take another session (the balancer's readiness)."""
+        return self.count() < self.max_sessions
+
+    def create(self, origin: str = "rest") -> Session:
+        """A new session on the server's scene, started. SessionLimitError when full."""
+        with self._lock:
+            if len(self._sessions) + self._reserved >= self.max_sessions:
+                self.refused += 1
+                raise SessionLimitError(
+                    f"the server is full: {self.max_sessions} sessions (--max-sessions)")
+            self._reserved += 1
+            sid = secrets.token_hex(4)
+            while sid in self._sessions:
+                sid = secrets.token_hex(4)
+        try:
+            sess = self._new_simulation_session(sid)
+        except BaseException:
+            with self._lock:
+                self._reserved -= 1
+            raise
+        entry = Session(sid, sess, origin)
+        with self._lock:
+            self._reserved -= 1
+            self._sessions[sid] = entry
+        sess.start()
+        log.info("session %s created (%s); %d sessions", sid, origin, self.count())
+        return entry
+
+    def delete(self, sid: str) -> bool:
+        """Release a session (not the default one: ValueError). False if unknown."""
+        if sid == DEFAULT_ID:
+            raise ValueError("the default session cannot be deleted")
+        with self._lock:
+            entry = self._sessions.pop(sid, None)
+            if entry is None:
+                return False
+            for cid in entry.clients:
+                self._by_client.pop(cid, None)
+        self._close(entry)
+        log.info("session %s released; %d sessions", sid, self.count())
+        return True
+
+    # ------------------------------------------------------------------ browser tabs
+    def attach(self, target: Any, client_id: int) -> Session | None:
+        """A browser tab connected. Shared mode: it watches the default session (already on
+        ``server.scene``). Private mode: a new session shown on ``target`` (the tab's
+        :class:`~tissue_app.tab.ClientTarget`); None when the class is full."""
+        if self.mode == "shared":
+            entry = self.default
+        else:
+            try:
+                entry = self.create(origin="tab")
+            except SessionLimitError:
+                return None
+            if self.show is not None:
+                entry.views[client_id] = self.show(target, entry)
+        with self._lock:
+            entry.clients.add(int(client_id))
+            self._by_client[int(client_id)] = entry.id
+        entry.touch()
+        return entry
+
+    def detach(self, client_id: int) -> None:
+        """A tab went away: its view stops; its session stays until idle (a REST client may
+        still use it) and is then released."""
+        with self._lock:
+            sid = self._by_client.pop(int(client_id), None)
+            entry = self._sessions.get(sid) if sid else None
+            if entry is not None:
+                entry.clients.discard(int(client_id))
+        if entry is None:
+            return
+        view = entry.views.pop(int(client_id), None)
+        if view is not None:
+            view.close()
+        entry.touch()
+
+    # ------------------------------------------------------------------ internals
+    def _new_simulation_session(self, sid: str) -> SimulationSession:
+        sim = self.build(self.scene)
+        return SimulationSession(sim, fps=sim.scene.playback.fps, name=f"sim-{sid}")
+
+    @staticmethod
+    def _close(entry: Session) -> None:
+        for view in list(entry.views.values()):
+            try:
+                view.close()
+            except Exception:  # noqa: BLE001 - release the rest anyway
+                log.exception("closing a view of session %s failed", entry.id)
+        entry.views.clear()
+        entry.session.stop()
+
+    def reap(self) -> list[str]:
+        """Release every session idle for ``idle_s`` (no tab, no REST use); their ids."""
+        with self._lock:
+            idle = [e.id for e in self._sessions.values()
+                    if e.id != DEFAULT_ID and not e.clients and e.idle_s() >= self.idle_s]
+        done = [sid for sid in idle if self.delete(sid)]
+        self.released += len(done)
+        return done
+
+    def _reap_loop(self) -> None:
+        period = min(REAP_PERIOD_S, max(0.2, self.idle_s / 4))
+        while not self._stop.wait(period):
+            try:
+                self.reap()
+            except Exception:  # noqa: BLE001 - the reaper must keep running
+                log.exception("reaping idle sessions failed")

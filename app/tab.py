@@ -1,0 +1,170 @@
+"""One session shown on one viser target: the streamed mesh, the control panel, the overlays.
+
+A *target* is what :class:`tissue_app.viewer.TissueViewer` and
+:class:`tissue_app.gui.TissueGui` draw on. In shared mode it is the
+``viser.ViserServer`` itself (``server.scene`` / ``server.gui``: one tissue for every
+browser, replayed to late joiners). In private mode it is a :class:`ClientTarget`: one
+browser tab's ``client.scene`` / ``client.gui`` (viser's per-client scene and GUI), so
+nothing of that tab's tissue ever reaches another tab or the shared replay buffer.
+
+:class:`SessionView` is the frame listener of one session on one target (runs in the
+session's simulation thread): it streams the vertices, the drag arrow, the overlays and the
+GUI status. Drags on its mesh become commands for that session only (docs/design.md,
+"Threads").
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from tissue.simulation import FrameInfo, Simulation
+from tissue_app.session import SimulationSession
+
+log = logging.getLogger("tissue.tab")
+
+FAMILY_COLORS = {
+    "structural": (20, 20, 20),
+    "shear": (40, 120, 220),
+    "bending": (30, 160, 60),
+    "reinforcing": (200, 60, 200),
+}
+
+
+class _NoInitialCamera:
+    """Stands in for ``server.initial_camera`` on a client target: the viewer moves the
+    client's own camera instead (a late joiner of a private tab does not exist)."""
+
+    def __setattr__(self, _name: str, _value: Any) -> None:
+        return None
+
+
+class ClientTarget:
+    """One browser tab (a ``viser.ClientHandle``) with the part of the server interface
+    :class:`~tissue_app.viewer.TissueViewer` and :class:`~tissue_app.gui.TissueGui` use:
+    ``scene``, ``gui``, ``get_clients()``, ``on_client_connect`` /
+    ``on_client_disconnect`` and ``initial_camera``.
+
+    The client is connected when the target is made, so a connect hook has nothing to wait
+    for; disconnect hooks run from :meth:`disconnected` (called by the session manager
+    from viser's disconnect hook)."""
+
+    def __init__(self, client: Any) -> None:
+        self.client = client
+        self.client_id = int(client.client_id)
+        self.scene = client.scene
+        self.gui = client.gui
+        self.initial_camera = _NoInitialCamera()
+        self._gone = False
+        self._client_connect_cb: list[Callable] = []
+        self._client_disconnect_cb: list[Callable] = []
+
+    def get_clients(self) -> dict[int, Any]:
+        return {} if self._gone else {self.client_id: self.client}
+
+    def on_client_connect(self, cb: Callable) -> Callable:
+        self._client_connect_cb.append(cb)
+        return cb
+
+    def on_client_disconnect(self, cb: Callable) -> Callable:
+        self._client_disconnect_cb.append(cb)
+        return cb
+
+    def disconnected(self) -> None:
+        """The tab went away: run the disconnect hooks once (e.g. the viewer's synthetic
+        drag end)."""
+        if self._gone:
+            return
+        self._gone = True
+        for cb in list(self._client_disconnect_cb):
+            try:
+                cb(self.client)
+            except Exception:  # noqa: BLE001 - one hook must not stop the others
+                log.exception("disconnect hook failed")
+
+
+class SessionView:
+    """The viewer + control panel of ``session`` on ``target`` (a server or a
+    :class:`ClientTarget`), kept in step with the session by a frame listener.
+
+    ``label``: markdown shown at the top of the panel (the session id, so a REST client can
+    address the tissue this page shows: ``/api/sessions/{id}/...``)."""
+
+    def __init__(self, target: Any, session: SimulationSession, texture: np.ndarray,
+                 label: str = "") -> None:
+        from tissue_app.gui import TissueGui
+        from tissue_app.viewer import TissueViewer
+
+        self.target = target
+        self.session = session
+        sim = session.simulation
+        info = sim.frame_info()
+        if label:
+            self.label = target.gui.add_markdown(label)
+        self.viewer = TissueViewer(target, sim.display.faces, sim.display.uv, texture,
+                                   info.vertices, on_drag=self.on_drag)
+        self._topology = info.topology
+        self.pose = self.viewer.set_view("front")
+        self.gui = TissueGui(target, session, on_view=lambda v: self.viewer.set_view(v))
+        self._closed = False
+        session.add_listener(self.on_frame)
+
+    def close(self) -> None:
+        """Stop streaming (the target's nodes are left to the target: a gone client's scene
+        goes with it)."""
+        self._closed = True
+        self.session.remove_listener(self.on_frame)
+        if isinstance(self.target, ClientTarget):
+            self.target.disconnected()
+
+    # ------------------------------------------------------------------ events
+    def on_drag(self, client_id: int, phase: str, hit: np.ndarray, pointer: np.ndarray) -> None:
+        """viser drag event -> a command for this session's simulation thread (no physics
+        here). One drag per client id, so two pages on a shared tissue drag separately."""
+        key = f"client-{client_id}"
+        if phase == "start":
+            self.session.post(lambda s: s.begin_drag(key, hit, target=pointer))
+        elif phase == "update":
+            self.session.post(lambda s: s.move_drag(key, pointer), key=("drag", key))
+        else:
+            self.session.post(lambda s: s.end_drag(key))
+
+    def on_frame(self, info: FrameInfo) -> None:
+        """Runs in the simulation thread after every frame: stream the mesh."""
+        if self._closed:
+            return
+        sim: Simulation = self.session.simulation
+        if info.topology != self._topology:
+            self._topology = info.topology
+            self.viewer.set_topology(sim.display.faces, sim.display.uv, info.vertices)
+        else:
+            self.viewer.update(info.vertices)
+        if info.drags:
+            anchor, target = next(iter(info.drags.values()))
+            self.viewer.show_force_arrow(anchor, target)
+        else:
+            self.viewer.hide_force_arrow()
+        self._overlays(info, sim)
+        self.gui.on_frame(info, sim)
+
+    def _overlays(self, info: FrameInfo, sim: Simulation) -> None:
+        ov = self.gui.overlays
+        if ov["points"]:
+            self.viewer.show_points(sim.data_points())
+        else:
+            self.viewer.hide_points()
+        if ov["lattice"]:
+            pairs = sim.model.springs.pairs[sim.model.families.get("structural", slice(0, 0))]
+            self.viewer.show_lines("lattice", info.positions, pairs, color=(60, 60, 60))
+        else:
+            self.viewer.hide_lines("lattice")
+        for fam, color in FAMILY_COLORS.items():
+            sl = sim.model.families.get(fam)
+            if ov[fam] and sl is not None:
+                self.viewer.show_lines(fam, info.positions, sim.model.springs.pairs[sl],
+                                       color=color)
+            else:
+                self.viewer.hide_lines(fam)

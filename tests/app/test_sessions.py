@@ -1,0 +1,144 @@
+"""Sessions: the manager's table and limits, and /api/sessions through the REST API
+(in-process, TestClient; no viewer). Real websocket tabs: tests/app/test_private_mode.py."""
+
+import time
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from tissue.errors import ParameterError
+from tissue.simulation import build_simulation
+from tissue_app.api import create_api
+from tissue_app.context import AppContext, Settings
+from tissue_app.sessions import SessionLimitError, SessionManager, check_limits
+
+
+def _wait(pred, timeout=10.0):
+    end = time.time() + timeout
+    while time.time() < end:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return pred()
+
+
+@pytest.fixture
+def manager():
+    m = SessionManager(build_simulation, "heart", mode="private", max_sessions=3,
+                       idle_minutes=60)
+    m.start()
+    yield m
+    m.stop()
+
+
+@pytest.fixture
+def api(manager):
+    ctx = AppContext(session=manager.default.session, settings=Settings(token="t0k"),
+                     build_simulation=build_simulation, sessions=manager)
+    return TestClient(create_api(ctx), headers={"Authorization": "Bearer t0k"})
+
+
+def test_limits_are_checked_with_the_flag_named():
+    for args, flag in ((("class", 4, 5.0), "--mode"), (("private", 0, 5.0), "--max-sessions"),
+                       (("private", 4, 0.0), "--idle-minutes"),
+                       (("private", 4, float("nan")), "--idle-minutes")):
+        with pytest.raises(ParameterError, match=flag):
+            check_limits(*args)
+
+
+def test_create_counts_against_the_limit_and_delete_frees(manager):
+    a = manager.create()
+    b = manager.create()
+    assert a.id != b.id and manager.count() == 3 and not manager.accepting
+    with pytest.raises(SessionLimitError):
+        manager.create()
+    assert manager.refused == 1
+    assert manager.delete(a.id) and manager.accepting
+    assert not manager.delete(a.id)
+    with pytest.raises(ValueError):
+        manager.delete("default")
+    assert not a.session.running  # its thread stopped
+
+
+def test_idle_sessions_are_released_and_used_ones_kept():
+    m = SessionManager(build_simulation, "heart", mode="private", max_sessions=4,
+                       idle_minutes=0.01)  # 0.6 s
+    m.start()
+    try:
+        idle = m.create()
+        kept = m.create()
+        t_end = time.time() + 1.5
+        while time.time() < t_end:  # REST use keeps `kept` alive
+            assert m.get(kept.id) is not None
+            time.sleep(0.1)
+        assert _wait(lambda: m.get(idle.id, touch=False) is None, 5)
+        assert m.get(kept.id, touch=False) is not None and m.released >= 1
+        assert m.get("default", touch=False) is not None  # never released
+    finally:
+        m.stop()
+
+
+def test_sessions_rest_list_create_delete_and_limits(api):
+    r = api.get("/api/sessions")
+    assert r.status_code == 200 and [s["id"] for s in r.json()] == ["default"]
+    r = api.post("/api/sessions")
+    assert r.status_code == 201
+    sid = r.json()["id"]
+    assert r.json()["origin"] == "rest" and r.json()["clients"] == 0
+    assert api.post("/api/sessions").status_code == 201
+    full = api.post("/api/sessions")
+    assert full.status_code == 503 and "--max-sessions" in full.json()["detail"]
+    assert api.get("/api/ready").status_code == 503
+    h = api.get("/api/health").json()
+    assert h["sessions"] == 3 and h["accepting"] is False and h["mode"] == "private"
+    assert {s["id"] for s in h["session_load"]} >= {"default", sid}
+    assert api.delete(f"/api/sessions/{sid}").status_code == 204
+    assert api.delete(f"/api/sessions/{sid}").status_code == 404
+    assert api.delete("/api/sessions/default").status_code == 409
+    assert api.get(f"/api/sessions/{sid}/state").status_code == 404
+    assert api.get("/api/ready").json()["accepting"] is True
+
+
+def test_session_writes_need_the_token(api):
+    bare = TestClient(api.app)
+    assert bare.post("/api/sessions").status_code == 401
+    assert bare.get("/api/sessions").status_code == 200
+
+
+def test_a_patch_load_and_reset_in_one_session_never_change_another(api):
+    a = api.post("/api/sessions").json()["id"]
+    b = api.post("/api/sessions").json()["id"]
+    for sid in (a, b):
+        api.post(f"/api/sessions/{sid}/playback", json={"playing": False})
+    base = api.get(f"/api/sessions/{b}/params").json()
+    r = api.patch(f"/api/sessions/{a}/params", json={"interaction": {"drag_stiffness": 17}})
+    assert r.status_code == 200 and r.json()["interaction"]["drag_stiffness"] == 17
+    assert api.get(f"/api/sessions/{b}/params").json() == base
+    assert api.get("/api/params").json()["interaction"]["drag_stiffness"] == \
+        base["interaction"]["drag_stiffness"]
+    # a load plus steps moves only a's particle
+    before_b = np.array(api.get(f"/api/sessions/{b}/state").json()["positions"])
+    assert api.post(f"/api/sessions/{a}/forces",
+                    json={"particle": 120, "force": [0, 0, 5]}).status_code == 200
+    assert api.post(f"/api/sessions/{a}/step", json={"steps": 300}).json()["steps"] == 300
+    assert api.get(f"/api/sessions/{b}/forces").json() == {"forces": []}
+    time.sleep(0.1)
+    pa = np.array(api.get(f"/api/sessions/{a}/state").json()["positions"])
+    pb = np.array(api.get(f"/api/sessions/{b}/state").json()["positions"])
+    ra = np.array(api.get(f"/api/sessions/{a}/state").json()["rest_positions"])
+    assert np.linalg.norm(pa[120] - ra[120]) > 0.05
+    assert np.allclose(pb, before_b)
+    # a reset of b leaves a's load
+    assert api.post(f"/api/sessions/{b}/reset").status_code == 200
+    assert len(api.get(f"/api/sessions/{a}/forces").json()["forces"]) == 1
+    assert api.get(f"/api/sessions/{a}/playback").json()["playing"] is False
+
+
+def test_session_routes_are_in_the_openapi_schema(api):
+    paths = api.get("/openapi.json").json()["paths"]
+    assert "/api/sessions" in paths and "/api/ready" in paths
+    assert "/api/sessions/{session_id}/state" in paths
+    assert "/api/sessions/{session_id}/health" not in paths  # a server route, not a session's
+    params = paths["/api/sessions/{session_id}/params"]["patch"]["parameters"]
+    assert any(p["name"] == "session_id" and p["in"] == "path" for p in params)
