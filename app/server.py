@@ -133,13 +133,13 @@ class TissueServer:
 
     def start(self) -> TissueServer:
         from tissue_app.sessions import SessionManager
-        from tissue_app.viewer import create_server, server_url
+        from tissue_app.viewer import create_server, server_url, texture_carrier_glb
 
         self.prepare()
         self.viser = create_server(self.host, self.port)
         self.viser.on_client_connect(self._refuse_foreign_origin)
         self.viewer_url = server_url(self.viser)
-        self._texture = load_texture()
+        self._texture = texture_carrier_glb(load_texture())  # encoded once for every tab
         self.sessions = SessionManager(build_simulation, self.scene_spec, mode=self.mode,
                                        max_sessions=self.max_sessions,
                                        idle_minutes=self.idle_minutes, show=self._show)

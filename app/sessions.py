@@ -224,11 +224,11 @@ class SessionManager:
                 entry = self.create(origin="tab")
             except SessionLimitError:
                 return None
-            if self.show is not None:
-                entry.views[client_id] = self.show(target, entry)
         with self._lock:
             entry.clients.add(int(client_id))
             self._by_client[int(client_id)] = entry.id
+        if self.mode == "private" and self.show is not None:
+            entry.views[int(client_id)] = self.show(target, entry)
         entry.touch()
         return entry
 

@@ -93,7 +93,7 @@ class SessionView:
     ``label``: markdown shown at the top of the panel (the session id, so a REST client can
     address the tissue this page shows: ``/api/sessions/{id}/...``)."""
 
-    def __init__(self, target: Any, session: SimulationSession, texture: np.ndarray,
+    def __init__(self, target: Any, session: SimulationSession, texture: np.ndarray | bytes,
                  label: str = "") -> None:
         from tissue_app.gui import TissueGui
         from tissue_app.viewer import TissueViewer

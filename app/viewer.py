@@ -336,7 +336,9 @@ class TissueViewer:
         faces: (F, 3) int triangle indices into the vertices (consistent winding).
         uv: (V, 2) float texture coordinates in [0, 1], OpenGL / trimesh
             convention (v = 0 is the bottom row of the texture image).
-        texture: (H, W, 3) uint8 RGB image.
+        texture: (H, W, 3) uint8 RGB image, or the carrier GLB bytes of one
+            (:func:`texture_carrier_glb`: encoding takes ~1 s at 1024 x 1024, so a
+            server with a viewer per tab encodes once).
         vertices: (V, 3) float initial positions (data units, e.g. mm).
         name: scene-node name of the streamed mesh.
         on_drag: optional ``on_drag(client_id, phase, hit_point, pointer_point)``
@@ -350,7 +352,7 @@ class TissueViewer:
         server: viser.ViserServer,
         faces: np.ndarray,
         uv: np.ndarray,
-        texture: np.ndarray,
+        texture: np.ndarray | bytes,
         vertices: np.ndarray,
         *,
         name: str = MESH_NAME,
@@ -377,8 +379,9 @@ class TissueViewer:
         self._faces = _as_faces(faces, len(verts))
         self._uv = _as_uv(uv, len(verts))
         self._last_good = verts.copy()
+        glb = texture if isinstance(texture, bytes) else texture_carrier_glb(texture)
         self._carrier = server.scene.add_glb(
-            self.carrier_name, texture_carrier_glb(texture), visible=False,
+            self.carrier_name, glb, visible=False,
             cast_shadow=False, receive_shadow=False,
         )
         self._mesh = self._add_mesh(verts, self._faces)
