@@ -172,10 +172,13 @@ class ViewerClient:
         self._last = 0.0
         self._task: asyncio.Task | None = None
 
-    async def connect(self, timeout: float = 15.0, origin: str | None = None) -> None:
+    async def connect(self, timeout: float = 15.0, origin: str | None = None,
+                      headers: dict[str, str] | None = None) -> None:
+        """Open the websocket (``origin``: an ``Origin`` header; ``headers``: more, e.g. a
+        balancer's routing cookie) and send the first camera message."""
         import websockets
 
-        headers = {"Origin": origin} if origin else None
+        headers = {**({"Origin": origin} if origin else {}), **(headers or {})} or None
         self.ws = await asyncio.wait_for(websockets.connect(
             self.url, subprotocols=[viser_subprotocol()], max_size=None, open_timeout=timeout,
             additional_headers=headers, ping_interval=None), timeout)

@@ -1,0 +1,45 @@
+# A class of any size: identical tissue replicas behind nginx with sticky routing.
+#
+#   export TISSUE_TOKEN=$(python3 -c 'import secrets; print(secrets.token_urlsafe(24))')
+#   docker compose -f deploy/compose.yaml up --build
+#   open http://localhost:8088/   (every tab its own tissue; REST under /api/...)
+#
+# Each replica runs `tissue serve --mode private` (a tissue per browser tab) and holds its
+# sessions in memory only (nothing on disk is shared), so replicas are interchangeable; the
+# proxy keeps one browser on one replica (deploy/nginx/tissue.conf). Size: README "Classroom"
+# (sessions per replica at >= 30 updates/s; a class of 200 is ~200 / that number replicas).
+# To add a replica: copy a replica-N service and add it to both upstreams of tissue.conf.
+
+x-replica: &replica
+  build:
+    context: ..
+    dockerfile: Dockerfile
+  image: tissue:latest
+  command: ["tissue", "serve", "--host", "0.0.0.0", "--headless", "--port", "8080",
+            "--api-port", "8000", "--mode", "private", "--max-sessions", "16",
+            "--idle-minutes", "10"]
+  environment:
+    # Required by a non-loopback bind; state-changing REST calls need it.
+    TISSUE_TOKEN: ${TISSUE_TOKEN:?set TISSUE_TOKEN (see the top of this file)}
+  expose: ["8080", "8000"]
+  restart: unless-stopped
+  healthcheck:
+    test: ["CMD", "python3", "-c",
+           "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/api/health', timeout=3)"]
+    interval: 10s
+    timeout: 5s
+    retries: 3
+    start_period: 30s
+
+services:
+  replica-1: *replica
+  replica-2: *replica
+  replica-3: *replica
+
+  proxy:
+    image: nginx:1.27-alpine
+    ports: ["8088:80"]
+    volumes:
+      - ./nginx/tissue.conf:/etc/nginx/conf.d/default.conf:ro
+    depends_on: [replica-1, replica-2, replica-3]
+    restart: unless-stopped

@@ -1,0 +1,48 @@
+# Identical tissue replicas, a tissue per browser tab (--mode private). A session lives in one
+# pod's memory only, so pods are interchangeable and the Ingress keeps a browser on its pod
+# (ingress.yaml). A pod that runs --max-sessions sessions answers 503 on /api/ready and
+# leaves the Service's endpoints until one is released: new browsers go to the others.
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: tissue
+  labels: {app.kubernetes.io/name: tissue}
+spec:
+  replicas: 3
+  selector:
+    matchLabels: {app.kubernetes.io/name: tissue}
+  template:
+    metadata:
+      labels: {app.kubernetes.io/name: tissue}
+    spec:
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 1000
+      containers:
+        - name: tissue
+          image: tissue:latest
+          imagePullPolicy: IfNotPresent
+          args: ["tissue", "serve", "--host", "0.0.0.0", "--headless", "--port", "8080",
+                 "--api-port", "8000", "--mode", "private", "--max-sessions", "16",
+                 "--idle-minutes", "10"]
+          env:
+            - name: TISSUE_TOKEN
+              valueFrom:
+                secretKeyRef: {name: tissue-token, key: token}
+          ports:
+            - {name: viewer, containerPort: 8080}
+            - {name: api, containerPort: 8000}
+          readinessProbe:
+            # 200 while the pod can take another session, 503 when it is full.
+            httpGet: {path: /api/ready, port: api}
+            periodSeconds: 5
+            failureThreshold: 1
+          livenessProbe:
+            httpGet: {path: /api/health, port: api}
+            initialDelaySeconds: 30
+            periodSeconds: 20
+            failureThreshold: 3
+          resources:
+            # Two cores hold the README's measured capacity; memory: base + MiB per session.
+            requests: {cpu: "2", memory: 1Gi}
+            limits: {memory: 2Gi}

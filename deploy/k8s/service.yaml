@@ -1,0 +1,14 @@
+apiVersion: v1
+kind: Service
+metadata:
+  name: tissue
+  labels: {app.kubernetes.io/name: tissue}
+spec:
+  selector: {app.kubernetes.io/name: tissue}
+  # In-cluster clients (no Ingress): one client address stays on one pod, both ports.
+  sessionAffinity: ClientIP
+  sessionAffinityConfig:
+    clientIP: {timeoutSeconds: 10800}
+  ports:
+    - {name: viewer, port: 8080, targetPort: viewer}
+    - {name: api, port: 8000, targetPort: api}
