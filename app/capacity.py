@@ -245,11 +245,13 @@ def run_private(clients: int = 4, seconds: float = 60.0, scene: str = "heart",
     """One capacity run against a fresh private-mode server; returns the report."""
     server = ServerProcess(scene, extra_args=["--mode", "private", "--max-sessions",
                                               str(clients + 1)])
+    load_start = os.getloadavg()
     server.start()
     try:
         res = asyncio.run(_run(server, seconds, clients, sample_s))
     finally:
         code = server.stop()
+    load_end = os.getloadavg()
     problems = log_problems(server.log())
     cl: list[TabClient] = res["clients"]
     rates = [c.counted / res["counted_s"] for c in cl]
@@ -265,6 +267,8 @@ def run_private(clients: int = 4, seconds: float = 60.0, scene: str = "heart",
         "command": "load --mode private", "scene": scene, "clients": clients,
         "duration_s": seconds, "counted_s": round(res["counted_s"], 2),
         "cpus": os.cpu_count(), "exit_code": code,
+        # The machine's load averages (1, 5, 15 min): other work on it lowers the rates.
+        "loadavg_start": load_start, "loadavg_end": load_end,
         "updates_per_s": {**percentiles(rates), "min": min(rates, default=0.0),
                           "per_client": [round(r, 2) for r in rates]},
         "target_updates_per_s": TARGET_UPDATES_PER_S,
@@ -370,12 +374,12 @@ def table_row(r: dict) -> str:
     return (f"| {r['clients']} | {u['min']:.1f} / {u['median']:.1f} | "
             f"{r['session_frame_ms']['p95_max']:.2f} | {r['server_cpu_pct_one_core']:.0f} % | "
             f"{r['cpu_ms_per_session_frame']:.2f} | {r['rss_mb']['max']:.0f} | "
-            f"{'yes' if r['held'] else 'no'} |")
+            f"{'yes' if r['held'] else 'no'} | {r['loadavg_end'][0]:.1f} |")
 
 
 TABLE_HEAD = ("| clients | updates/s per client (min / median) | p95 frame ms (worst session) "
-              "| server CPU (one core = 100 %) | CPU ms per session frame | RSS MiB | all >= 30/s |\n"
-              "|---|---|---|---|---|---|---|")
+              "| server CPU (one core = 100 %) | CPU ms per session frame | RSS MiB | all >= 30/s "
+              "| machine load (1 min) |\n|---|---|---|---|---|---|---|---|")
 
 
 def main(clients: int = 4, minutes: float = 1.0, seconds: float | None = None,
@@ -402,4 +406,55 @@ def main(clients: int = 4, minutes: float = 1.0, seconds: float | None = None,
     return 0 if all(r["passed"] for r in reports) else 1
 
 
-__all__ = ["TabClient", "private_drag_message", "run_private", "main", "table_row"]
+
+
+def measure_memory(counts: tuple[int, ...] = (1, 5, 10), scene: str = "heart",
+                   settle_s: float = 3.0) -> dict:
+    """Server RSS (MiB) with ``counts`` sessions: made by REST (``POST /api/sessions``: a
+    simulation and its thread, no viewer) and by viewer tabs (plus the tab's viewer, GUI and
+    websocket buffers). One fresh private-mode server per kind; RSS read ``settle_s`` after
+    each step. Returns {"rest": {n: MiB}, "tab": {n: MiB}, "base": {kind: MiB}} and the
+    per-session slopes (MiB per session, least squares)."""
+    import httpx
+
+    top = max(counts)
+    out: dict = {"rest": {}, "tab": {}, "base": {}}
+    for kind in ("rest", "tab"):
+        server = ServerProcess(scene, extra_args=["--mode", "private", "--max-sessions",
+                                                  str(top + 1)])
+        server.start()
+        try:
+            time.sleep(settle_s)
+            out["base"][kind] = round(server.rss_mb(), 1)
+
+            async def grow(server=server, kind=kind) -> None:
+                tabs: list[TabClient] = []
+                made = 0
+                async with httpx.AsyncClient(base_url=server.api_url.rstrip("/"),
+                                             timeout=30) as http:
+                    for n in counts:
+                        while made < n:
+                            if kind == "rest":
+                                (await http.post("/api/sessions")).raise_for_status()
+                            else:
+                                c = TabClient(server.viewer_url, name=f"tab-{made}")
+                                await c.connect()
+                                tabs.append(c)
+                            made += 1
+                        await asyncio.sleep(settle_s)
+                        out[kind][n] = round(server.rss_mb(), 1)
+                for c in tabs:
+                    await c.close()
+
+            asyncio.run(grow())
+        finally:
+            server.stop()
+    for kind in ("rest", "tab"):
+        xs = np.array([0, *out[kind]], dtype=float)
+        ys = np.array([out["base"][kind], *out[kind].values()], dtype=float)
+        out[f"{kind}_mb_per_session"] = round(float(np.polyfit(xs, ys, 1)[0]), 2)
+    return out
+
+
+__all__ = ["TabClient", "private_drag_message", "run_private", "main", "table_row",
+           "compare_scheduling", "measure_memory"]

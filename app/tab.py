@@ -110,6 +110,7 @@ class SessionView:
         self.pose = self.viewer.set_view("front")
         self.gui = TissueGui(target, session, on_view=lambda v: self.viewer.set_view(v))
         self._closed = False
+        self._sent: np.ndarray | None = None  # the vertices last streamed, (V, 3) float64
         session.add_listener(self.on_frame)
 
     def close(self) -> None:
@@ -140,8 +141,12 @@ class SessionView:
         if info.topology != self._topology:
             self._topology = info.topology
             self.viewer.set_topology(sim.display.faces, sim.display.uv, info.vertices)
-        else:
-            self.viewer.update(info.vertices)
+            self._sent = None
+        elif self._sent is None or not np.array_equal(info.vertices, self._sent):
+            # A tissue at rest (paused, nothing to simulate) sends nothing: ~10 us to compare
+            # instead of a websocket message per frame per tab.
+            if self.viewer.update(info.vertices):
+                self._sent = np.array(info.vertices, copy=True)
         if info.drags:
             anchor, target = next(iter(info.drags.values()))
             self.viewer.show_force_arrow(anchor, target)
