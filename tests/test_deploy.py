@@ -138,7 +138,7 @@ def balanced(tmp_path_factory):
         if os.environ.get("CI"):
             pytest.fail("nginx is missing (CI installs nginx-light, see .ci/run)")
         pytest.skip("nginx missing (and CI unset)")
-    from tissue_app.load import ServerProcess, free_port
+    from tissue_tools.load import ServerProcess, free_port
 
     prefix = tmp_path_factory.mktemp("nginx")
     servers = [ServerProcess("heart", extra_args=["--mode", "private", "--max-sessions", "16"])
@@ -169,7 +169,7 @@ def balanced(tmp_path_factory):
 
 
 def test_nginx_keeps_a_browser_on_one_replica(balanced):
-    from tissue_app.capacity import TabClient
+    from tissue_tools.capacity import TabClient
 
     url, servers = balanced
     first = httpx.get(url + "/")

@@ -12,9 +12,9 @@ import httpx
 import numpy as np
 import pytest
 
-from tissue_app.capacity import TabClient
-from tissue_app.load import free_port
 from tissue_app.server import TissueServer
+from tissue_tools.capacity import TabClient
+from tissue_tools.load import free_port
 
 
 def _wait(pred, timeout=20.0):
@@ -73,7 +73,8 @@ async def _connect(url: str, n: int) -> list[TabClient]:
         await c.connect()
     ok = await _await(lambda: all(c.owner is not None and c.session_id and c.vertices is not None
                                   for c in clients), 60)
-    assert ok, [(c.owner, c.session_id, c.errors) for c in clients]
+    assert ok, [(c.owner, c.session_id, c.errors, c.types.get("GuiMarkdownMessage"),
+                 c.messages) for c in clients]
     return clients
 
 

@@ -38,15 +38,12 @@ import time
 import numpy as np
 
 from tissue.errors import ParameterError
-from tissue_app.load import (
+from tissue_tools.load import ServerProcess, log_problems, percentiles, write_report
+from tissue_tools.viser_client import (
     MESH_NAME,
-    ServerProcess,
     ViewerClient,
     decode_frame,
     encode_client_message,
-    log_problems,
-    percentiles,
-    write_report,
 )
 
 TARGET_UPDATES_PER_S = 30.0
