@@ -164,7 +164,7 @@ class TissueServer:
         return self
 
     def _front_pose(self):
-        from tissue_app.viewer import camera_for_surface
+        from tissue_app.camera import camera_for_surface
 
         sim = self.session.simulation
         return camera_for_surface(sim.frame_info().vertices, sim.display.faces, "front",

@@ -33,6 +33,7 @@ import asyncio
 import contextlib
 import math
 import os
+import re
 import time
 
 import numpy as np
@@ -47,6 +48,8 @@ from tissue_tools.viser_client import (
 )
 
 TARGET_UPDATES_PER_S = 30.0
+#: The panel's session label (tissue_app.server: ``**session** `<id>` (<mode>)``).
+SESSION_LABEL = re.compile(r"session\W+([0-9a-f]{8}|default)\W")
 DRAG_HZ = 30.0
 DRAG_S = 3.0
 REST_S = 1.0
@@ -82,6 +85,7 @@ class TabClient(ViewerClient):
         self.vertices: np.ndarray | None = None
         self.session_id: str | None = None
         self.full_notice = False
+        self.markdown: list[str] = []  # the panel's markdown texts received (first 200 chars)
         self.t_count = math.inf
         self.counted = 0
 
@@ -106,8 +110,10 @@ class TabClient(ViewerClient):
                                                   dtype=v.get("dtype", "<f4")).reshape(-1, 3)
             elif typ == "GuiMarkdownMessage":
                 text = str((m.get("props") or {}).get("_markdown", ""))
-                if "**session** `" in text:
-                    self.session_id = text.split("`")[1]
+                self.markdown.append(text[:200])
+                found = SESSION_LABEL.search(text)
+                if found:
+                    self.session_id = found.group(1)
                 elif "class is full" in text:
                     self.full_notice = True
 

@@ -73,8 +73,8 @@ async def _connect(url: str, n: int) -> list[TabClient]:
         await c.connect()
     ok = await _await(lambda: all(c.owner is not None and c.session_id and c.vertices is not None
                                   for c in clients), 60)
-    assert ok, [(c.owner, c.session_id, c.errors, c.types.get("GuiMarkdownMessage"),
-                 c.messages) for c in clients]
+    assert ok, [(c.owner, c.session_id, c.errors, c.markdown) for c in clients
+                if c.session_id is None or c.owner is None]
     return clients
 
 

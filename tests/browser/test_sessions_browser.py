@@ -15,9 +15,20 @@ from tissue_app.browser import hide_overlays, launch_context
 from tissue_app.server import TissueServer
 
 from .conftest import free_port, open_page
-from .test_app_browser import _POSITIONS_JS, APP_H, APP_W, _grab_point, _press_and_move, _wait
+from .test_app_browser import APP_H, APP_W, _grab_point, _press_and_move, _wait
 
 pytestmark = pytest.mark.browser
+
+#: Every vertex the page draws, (3 V,) (software WebGL under load: pages get 90 s to be ready).
+_ALL_POSITIONS_JS = """
+() => {
+  const root = window.__viserMutable.nodeRefFromName["/tissue/surface"];
+  let mesh = null;
+  root.traverse((o) => { if (!mesh && o.isMesh) mesh = o; });
+  return Array.from(mesh.geometry.attributes.position.array);
+}
+"""
+PAGE_TIMEOUT_S = 90.0
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +67,8 @@ def _drags(srv: TissueServer, sid: str) -> list[str]:
 
 
 def _two_pages(context, srv):
-    pages = [open_page(context, srv.viewer_url, size=(APP_W, APP_H)) for _ in range(2)]
+    pages = [open_page(context, srv.viewer_url, size=(APP_W, APP_H), timeout=PAGE_TIMEOUT_S)
+             for _ in range(2)]
     for rec in pages:
         hide_overlays(rec.page)
     return pages
@@ -104,13 +116,20 @@ def test_shared_mode_a_drag_in_one_page_moves_the_tissue_both_pages_show(context
         with httpx.Client(base_url=srv.api_url, timeout=30) as api:
             api.post("/api/playback", json={"playing": False})
             a, b = pages
-            rest = np.asarray(b.page.evaluate(_POSITIONS_JS))
+
+            def b_synced():  # page B shows the paused frame (software WebGL lags)
+                got = np.asarray(b.page.evaluate(_ALL_POSITIONS_JS))
+                want = srv.viewer.vertices.reshape(-1)
+                return len(got) == len(want) and np.abs(got - want).max() < 1e-5
+
+            assert _wait(b_synced, 30, 0.25), "page B never showed the paused frame"
+            rest = np.asarray(b.page.evaluate(_ALL_POSITIONS_JS))
             _drag_in(a.page, api, "default")
             assert _wait(lambda: _drags(srv, "default") != [], 20), "the drag did not reach the model"
             assert _wait(lambda: _deviation(api, "default") > 0.1, 10), "the tissue did not move"
 
             def b_moved():
-                return np.abs(np.asarray(b.page.evaluate(_POSITIONS_JS)) - rest).max() > 0.05
+                return np.abs(np.asarray(b.page.evaluate(_ALL_POSITIONS_JS)) - rest).max() > 0.05
 
             assert _wait(b_moved, 30, 0.25), "page B does not show page A's drag"
             a.page.mouse.up()
