@@ -148,8 +148,8 @@ class SessionView:
             if self.viewer.update(info.vertices):
                 self._sent = np.array(info.vertices, copy=True)
         if info.drags:
-            anchor, target = next(iter(info.drags.values()))
-            self.viewer.show_force_arrow(anchor, target)
+            drag = next(iter(info.drags.values()))
+            self.viewer.show_force_arrow(drag.anchor, drag.target)
         else:
             self.viewer.hide_force_arrow()
         self._overlays(info, sim)

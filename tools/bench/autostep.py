@@ -8,6 +8,7 @@ import time
 
 import numpy as np
 
+from tissue.names import ACCURACY_TOLERANCES, INTEGRATOR_NAMES
 from tissue_tools.bench.common import side_by_side, step_fn
 
 
@@ -45,7 +46,7 @@ def _transient_error(model, integrator, substeps, frame_dt, frames, control, ref
 
 
 #: accuracy levels bench_autostep compares (tests may shorten it)
-AUTOSTEP_LEVELS = ("fast", "balanced", "accurate")
+AUTOSTEP_LEVELS = tuple(ACCURACY_TOLERANCES)
 
 SUBSTEP_GRID = (1, 2, 3, 4, 5, 6, 8, 10, 12, 16, 20, 24, 32, 40, 48, 64, 80, 96, 128, 160, 192, 256,
                 320, 384, 512, 640, 768, 1000)
@@ -90,7 +91,7 @@ def bench_autostep(quick, log=print):
     per_step = {}
     st = model.initial_state()
     meds = side_by_side({name: step_fn(make_integrator(name, model), st, control, frame_dt / 64)
-                         for name in ("explicit", "symplectic", "verlet", "implicit")},
+                         for name in INTEGRATOR_NAMES},
                         rounds=5, block_s=0.02)  # fmt: skip
     per_step.update(meds)
     for level in levels:
@@ -103,7 +104,7 @@ def bench_autostep(quick, log=print):
         hand = []
         # cheapest per step first; a setting costing more than the best found so far cannot win,
         # so the grid is cut there (keeps the search short)
-        for name in sorted(("explicit", "symplectic", "verlet", "implicit"), key=lambda k: per_step[k]):
+        for name in sorted(INTEGRATOR_NAMES, key=lambda k: per_step[k]):
             grid = [n for n in SUBSTEP_GRID if best is None or per_step[name] * n < best[2]]
             lo, hi = 0, len(grid) - 1
             if not grid or err_of(name, grid[hi])[0] > tol:
