@@ -14,15 +14,6 @@ from tissue_app.context import AppContext, Settings
 from tissue_app.sessions import SessionLimitError, SessionManager, check_limits
 
 
-def _wait(pred, timeout=10.0):
-    end = time.time() + timeout
-    while time.time() < end:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return pred()
-
-
 @pytest.fixture
 def manager():
     m = SessionManager(build_simulation, "heart", mode="private", max_sessions=3,
@@ -72,7 +63,8 @@ def test_idle_sessions_are_released_and_used_ones_kept():
         while time.time() < t_end:  # REST use keeps `kept` alive
             assert m.get(kept.id) is not None
             time.sleep(0.1)
-        assert _wait(lambda: m.get(idle.id, touch=False) is None, 5)
+        assert m.reap() in ([idle.id], [])  # the reaper thread may have been first
+        assert m.get(idle.id, touch=False) is None
         assert m.get(kept.id, touch=False) is not None and m.released >= 1
         assert m.get("default", touch=False) is not None  # never released
     finally:
