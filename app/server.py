@@ -116,6 +116,7 @@ class TissueServer:
         self.mode, self.max_sessions, self.idle_minutes = mode, max_sessions, idle_minutes
         self.sessions = None
         self.view = None  # shared mode: the SessionView on server.scene / server.gui
+        self.viewer = self.gui = None  # shared mode: that view's viewer and control panel
         self.viewer_url = ""
         self.api_url = ""
         self._uvicorn = None
@@ -167,7 +168,7 @@ class TissueServer:
         from tissue_app.camera import camera_for_surface
 
         sim = self.session.simulation
-        return camera_for_surface(sim.frame_info().vertices, sim.display.faces, "front",
+        return camera_for_surface(self.session.latest().vertices, sim.display.faces, "front",
                                   uv=sim.display.uv)
 
     def _show(self, target, entry):

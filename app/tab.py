@@ -101,7 +101,9 @@ class SessionView:
         self.target = target
         self.session = session
         sim = session.simulation
-        info = sim.frame_info()
+        # The last published frame: the session's thread is already stepping (a frame read
+        # from the simulation here could be half a step).
+        info = session.latest() if session.running else sim.frame_info()
         if label:
             self.label = target.gui.add_markdown(label)
         self.viewer = TissueViewer(target, sim.display.faces, sim.display.uv, texture,
