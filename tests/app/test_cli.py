@@ -47,6 +47,10 @@ def test_export_writes_a_loadable_file(tmp_path):
     (("run", "nope", "--steps", "1"), "unknown scene 'nope'"),
     (("experiment", "E9"), "unknown experiment 'E9'"),
     (("export", "heart", "--out", "/tmp/x.xyz"), "unknown format"),
+    (("serve", "--headless", "--max-sessions", "0"), "--max-sessions 0: expected 1..1000"),
+    (("serve", "--headless", "--idle-minutes", "-1"), "--idle-minutes -1.0"),
+    (("serve", "--headless", "--mode", "class"), "invalid choice: 'class'"),
+    (("load", "--mode", "private", "--clients", "0"), "--clients 0: expected 1..200"),
 ])
 def test_user_errors_exit_2_without_traceback(args, needle):
     out = tissue(*args)
