@@ -112,7 +112,7 @@ class SessionView:
         self.pose = self.viewer.set_view("front")
         self.gui = TissueGui(target, session, on_view=lambda v: self.viewer.set_view(v))
         self._closed = False
-        self._sent: np.ndarray | None = None  # the vertices last streamed, (V, 3) float64
+        self._sent: np.ndarray | None = np.array(info.vertices)  # last streamed, (V, 3) float64
         session.add_listener(self.on_frame)
 
     def close(self) -> None:

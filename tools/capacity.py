@@ -108,8 +108,12 @@ class TabClient(ViewerClient):
                 if isinstance(v, dict) and "__binary_index" in v:
                     self.vertices = np.frombuffer(bufs[int(v["__binary_index"])],
                                                   dtype=v.get("dtype", "<f4")).reshape(-1, 3)
-            elif typ == "GuiMarkdownMessage":
-                text = str((m.get("props") or {}).get("_markdown", ""))
+            elif typ in ("GuiMarkdownMessage", "GuiUpdateMessage"):
+                # the content comes with the element, or (set a moment later) in an update
+                src = m.get("props") if typ == "GuiMarkdownMessage" else m.get("updates")
+                if not isinstance(src, dict) or "_markdown" not in src:
+                    continue
+                text = str(src["_markdown"])
                 self.markdown.append(text[:200])
                 found = SESSION_LABEL.search(text)
                 if found:

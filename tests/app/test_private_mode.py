@@ -42,8 +42,16 @@ def _server(mode: str, **kw) -> TissueServer:
 
 
 @pytest.fixture(scope="module")
-def private_server():
-    srv = _server("private", max_sessions=12)
+def private_server(tmp_path_factory):
+    """Private mode on the heart scene held still: tabs at rest send no mesh updates, so ten
+    of them stay cheap on a busy machine (a drag makes its own tissue move and stream)."""
+    from tissue.scene import builtin_scene_path
+
+    scene = tmp_path_factory.mktemp("scene") / "heart-still.toml"
+    scene.write_text(builtin_scene_path("heart").read_text().replace(
+        'name = "heart"', 'name = "heart-still"') + "\n[playback]\nplaying = false\n")
+    srv = TissueServer(str(scene), port=free_port(), api_port=free_port(), mode="private",
+                       max_sessions=12).start()
     yield srv
     srv.stop()
 
@@ -73,6 +81,9 @@ async def _connect(url: str, n: int) -> list[TabClient]:
         await c.connect()
     ok = await _await(lambda: all(c.owner is not None and c.session_id and c.vertices is not None
                                   for c in clients), 60)
+    if not ok:
+        for c in clients:
+            await c.close()
     assert ok, [(c.owner, c.session_id, c.errors, c.markdown) for c in clients
                 if c.session_id is None or c.owner is None]
     return clients
@@ -89,6 +100,9 @@ def _isolation(srv: TissueServer, n: int) -> None:
                 assert listed[c.session_id]["client_ids"] == [int(c.owner)]
             # every tab drags its own tissue in turn: only its own session gets the drag
             for i, c in enumerate(clients):
+                # a still tissue streams nothing: the tabs not dragged yet got no update
+                assert all(d.mesh_updates == 0 for d in clients[i:]), \
+                    [d.mesh_updates for d in clients]
                 hit = c.vertices[len(c.vertices) // 2].astype(float)
                 await c.drag_own("start", hit, hit + np.array([0.0, 0.0, 4.0]))
                 ok = await _await(lambda c=c: _drags(srv)[c.session_id] != [], 10)
@@ -97,10 +111,9 @@ def _isolation(srv: TissueServer, n: int) -> None:
                 assert holding == {c.session_id}, (i, holding)
                 await c.drag_own("end", hit, hit)
                 assert await _await(lambda c=c: _drags(srv)[c.session_id] == [], 10)
-            counts = [c.mesh_updates for c in clients]
-            assert await _await(lambda: all(c.mesh_updates > n0 + 10
-                                            for c, n0 in zip(clients, counts, strict=True)), 20)
-            for c in clients:  # every tab kept streaming, nothing non-finite
+            # every tab streamed its own drag, nothing non-finite
+            assert await _await(lambda: all(c.mesh_updates > 5 for c in clients), 20)
+            for c in clients:
                 assert c.errors == [] and c.nonfinite == 0, (c.name, c.errors)
         finally:
             for c in clients:
