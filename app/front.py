@@ -17,8 +17,9 @@ Design (README "Exposure"): viser 1.1.1 has no authentication hook, so it listen
    the HttpOnly, SameSite=Strict cookie that ``GET /?token=T`` sets before redirecting to
    the same URL without the token. Compared with :func:`hmac.compare_digest`.
 
-``GET /api/health`` needs no token (for container health checks); it shows the scene name
-only to an authenticated caller. Without a token (loopback only) checks 1 and 2 still apply.
+``GET /api/health`` and ``GET /api/ready`` need no token (container health checks, a
+balancer's readiness probe); health shows the scene name and the sessions' ids only to an
+authenticated caller. Without a token (loopback only) checks 1 and 2 still apply.
 
 Refusals: HTTP 400 (Host), 403 (Origin), 401 (token; a browser asking for a page gets a
 small login form); a refused websocket handshake is answered 403 and nothing is proxied.
@@ -45,7 +46,7 @@ log = logging.getLogger("tissue.front")
 COOKIE_NAME = "tissue_session"
 TOKEN_PARAM = "token"
 #: Paths that answer without the token (they show no scene data to an unauthenticated caller).
-PUBLIC_PATHS = frozenset({"/api/health"})
+PUBLIC_PATHS = frozenset({"/api/health", "/api/ready"})
 #: Header the front sends upstream; viser drops websocket connections without it.
 UPSTREAM_HEADER = "X-Tissue-Upstream"
 #: A viewer connection whose client takes longer than this to accept one message

@@ -6,8 +6,13 @@ under ``/api``, the viewer's files, and a websocket proxy to viser, which listen
 checks Host, Origin and the token before anything reaches the API or viser.
 
 Threads: viser's own (websocket server, GUI callbacks), uvicorn's (the front),
-and one simulation thread (:class:`tissue_app.session.SimulationSession`) that
-steps the scene and streams the mesh. Callbacks only post commands.
+and one simulation thread per session (:class:`tissue_app.session.SimulationSession`)
+that steps its scene and streams its mesh. Callbacks only post commands.
+
+Sessions (:mod:`tissue_app.sessions`): ``--mode shared`` shows the ``default`` session
+to every browser on viser's shared scene and GUI; ``--mode private`` gives every browser
+tab a session of its own on that tab's ``client.scene`` / ``client.gui``
+(:class:`tissue_app.tab.SessionView`).
 """
 
 from __future__ import annotations
@@ -25,10 +30,8 @@ import time
 from pathlib import Path
 from urllib.parse import quote
 
-import numpy as np
-
 from tissue.errors import ParameterError, TissueError
-from tissue.simulation import FrameInfo, Simulation, build_simulation
+from tissue.simulation import build_simulation
 from tissue.texture import load_texture
 from tissue_app import screenshot as _screenshot
 from tissue_app.api import create_api
@@ -45,17 +48,21 @@ from tissue_app.session import SimulationSession
 
 log = logging.getLogger("tissue.server")
 
-FAMILY_COLORS = {
-    "structural": (20, 20, 20),
-    "shear": (40, 120, 220),
-    "bending": (30, 160, 60),
-    "reinforcing": (200, 60, 200),
-}
-#: A drag that gets no update for this long ends (the client is alive but silent, e.g. a
-#: lost "end"); a client that stops answering is disconnected sooner (tissue_app.front).
-DRAG_LEASE_S = 20.0
 #: ``GET /api/screenshot.png``: one render at a time; a second request waits this long.
 SCREENSHOT_WAIT_S = 2.0
+FULL_NOTICE = ("## The class is full\n\nThis server already runs {n} tissues (`--max-sessions`)."
+               " Close another tab, or try again in a few minutes.")
+
+
+def show_full_notice(client, max_sessions: int) -> None:
+    """Tell a tab beyond ``--max-sessions`` why it gets no tissue (a modal, not a hang)."""
+    text = FULL_NOTICE.format(n=max_sessions)
+    try:
+        client.gui.add_markdown(text)
+        with client.gui.add_modal("Class full"):
+            client.gui.add_markdown(text)
+    except Exception:  # noqa: BLE001 - the tab left meanwhile
+        log.debug("could not show the full notice to client %s", client.client_id)
 
 
 def is_loopback(host: str) -> bool:
@@ -105,12 +112,18 @@ class TissueServer:
     ``viewer_url`` and ``api_url`` are the same origin (``http://HOST:PORT/``);
     ``allow_hosts``: extra ``Host`` names the front answers to (``--allow-host``, e.g.
     the name a reverse proxy forwards). ``api_port`` is accepted for compatibility and
-    ignored (the API is served on ``port``)."""
+    ignored (the API is served on ``port``). ``mode``: "shared" | "private", with
+    ``max_sessions`` and ``idle_minutes`` (:mod:`tissue_app.sessions`)."""
 
     def __init__(self, scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
                  api_port: int | None = None, token: str | None = None,
-                 data_dir: str | None = None, allow_hosts: tuple[str, ...] = ()) -> None:
+                 data_dir: str | None = None, allow_hosts: tuple[str, ...] = (),
+                 mode: str = "shared", max_sessions: int = 16,
+                 idle_minutes: float = 5.0) -> None:
+        from tissue_app.sessions import check_limits
+
         token = Settings.token_from(token)
+        check_limits(mode, max_sessions, idle_minutes)
         if not is_loopback(host) and not token:
             raise ParameterError(
                 f"--host {host} exposes the server beyond this machine: give a token with "
@@ -133,13 +146,15 @@ class TissueServer:
         self.scene_spec = scene
         self.token = token
         self.data_dir = ddir
+        self.mode, self.max_sessions, self.idle_minutes = mode, max_sessions, idle_minutes
+        self.sessions = None  # the SessionManager, from start()
+        self.view = None  # shared mode: the SessionView on viser's shared scene / GUI
+        self.viewer = self.gui = None  # shared mode: that view's viewer and control panel
         self.viewer_url = ""
         self.api_url = ""
         self._uvicorn = None
         self._front_thread: threading.Thread | None = None
-        self._topology = -1
         self._screenshot_lock = threading.Lock()
-        self._measurement: tuple[str, object] | None = None  # (path, Measurement or None)
         self.session: SimulationSession | None = None
 
     # ------------------------------------------------------------------ lifecycle
@@ -152,32 +167,64 @@ class TissueServer:
         return self.session
 
     def start(self) -> TissueServer:
-        from tissue_app.gui import TissueGui
-        from tissue_app.viewer import TissueViewer, create_server
+        from tissue_app.sessions import SessionManager
+        from tissue_app.viewer import create_server, texture_carrier_glb
 
-        sim = self.prepare().simulation
+        self.prepare()
         # The front proves itself to viser with this (viser listens on loopback only).
         self.upstream_secret = secret = secrets.token_urlsafe(32)
         self.viser = create_server("127.0.0.1", 0)  # loopback, a free port: the front's upstream
         guard_upstream(self.viser, secret)
-        info = sim.frame_info()
-        self.viewer = TissueViewer(self.viser, sim.display.faces, sim.display.uv, load_texture(),
-                                   info.vertices, on_drag=self._on_drag)
-        self._topology = info.topology
-        # Framed on the patch over its whole playback cycle, clear of the GUI panel.
-        self.viewer.set_extent(sim.cycle_points())
-        pose = self.viewer.set_view("front")
-        # A key light from the viewer's side and a soft fill, so the base surface's relief reads.
+        self._texture = texture_carrier_glb(load_texture())  # encoded once for every tab
+        self.sessions = SessionManager(build_simulation, self.scene_spec, mode=self.mode,
+                                       max_sessions=self.max_sessions,
+                                       idle_minutes=self.idle_minutes, show=self._show)
+        default = self.sessions.start(self.session)
+        if self.mode == "shared":
+            # One tissue for every browser, on the shared (replayed) scene and GUI.
+            self.view = default.views[-1] = self._show(self.viser, default)
+            self.viewer, self.gui = self.view.viewer, self.view.gui
+        else:
+            self.viser.on_client_connect(self._on_tab_connect)
+            self.viser.on_client_disconnect(self._on_tab_disconnect)
+        # A key light from the viewer's side and a soft fill, so the base surface's relief
+        # reads (shared by all tabs: nothing private).
+        pose = self._front_pose()
         self.viser.scene.add_light_directional("/lights/key", intensity=1.6,
                                                position=tuple(pose.position - pose.look_at))
         self.viser.scene.add_light_ambient("/lights/fill", intensity=0.6)
-        self.gui = TissueGui(self.viser, self.session, on_view=lambda v: self.viewer.set_view(v),
-                             on_follow=self.viewer.set_follow)
-        self.session.add_scene_listener(self._on_scene)
-        self.session.add_listener(self._on_frame)
-        self.session.start()
         self._start_front(secret)
         return self
+
+    def _front_pose(self):
+        from tissue_app.camera import camera_for_surface
+
+        sim = self.session.simulation
+        info = self.session.latest() if self.session.running else sim.frame_info()
+        return camera_for_surface(info.vertices, sim.display.faces, "front", uv=sim.display.uv)
+
+    def _show(self, target, entry):
+        """The viewer + GUI of session ``entry`` on ``target`` (the server or one tab)."""
+        from tissue_app.tab import SessionView
+
+        return SessionView(target, entry.session, self._texture,
+                           label=f"**session** `{entry.id}` ({self.mode})")
+
+    def _on_tab_connect(self, client) -> None:
+        """Private mode, viser's thread pool: a new tab gets its own session (building it
+        takes up to ~1 s), or a notice when the class is full."""
+        from tissue_app.tab import ClientTarget
+
+        if client.client_id not in self.viser.get_clients():
+            return  # gone already
+        entry = self.sessions.attach(ClientTarget(client), client.client_id)
+        if entry is None:
+            show_full_notice(client, self.sessions.max_sessions)
+        elif client.client_id not in self.viser.get_clients():
+            self.sessions.detach(client.client_id)  # left while its session was built
+
+    def _on_tab_disconnect(self, client) -> None:
+        self.sessions.detach(client.client_id)
 
     def _start_front(self, secret: str) -> None:
         import uvicorn
@@ -186,8 +233,12 @@ class TissueServer:
         settings = Settings(host=self.host, token=self.token, data_dir=self.data_dir,
                             allowed_hosts=allowed_hosts(self.host, port, self.allow_hosts),
                             port=port)
+        # Private mode: no page shows the default session, and a headless page would be a
+        # new tab with a tissue of its own, so screenshots are a shared-mode feature.
         ctx = AppContext(session=self.session, settings=settings,
-                         build_simulation=build_simulation, screenshot_png=self.screenshot_png)
+                         build_simulation=build_simulation,
+                         screenshot_png=self.screenshot_png if self.mode == "shared" else None,
+                         sessions=self.sessions)
         api = create_api(ctx)
         add_viewer_routes(api, self.viser.get_port(), secret)
         config = uvicorn.Config(api, host=self.host, port=port, log_level="warning",
@@ -207,6 +258,8 @@ class TissueServer:
         self.viewer_url = self.api_url = f"http://{shown}:{port}/"
 
     def stop(self) -> None:
+        if self.sessions is not None:
+            self.sessions.stop()
         if self.session is not None:
             self.session.stop()
         if self._uvicorn is not None:
@@ -218,87 +271,6 @@ class TissueServer:
             # `tissue screenshot` prints only what it wrote).
             with contextlib.redirect_stdout(io.StringIO()):
                 self.viser.stop()
-
-    # ------------------------------------------------------------------ events
-    def _on_scene(self, sim: Simulation) -> None:
-        """A new scene (simulation thread): frame the camera on it."""
-        self.viewer.set_extent(sim.cycle_points())
-        self.viewer.set_view("front")
-
-    def _on_drag(self, client_id: int, phase: str, hit: np.ndarray, pointer: np.ndarray) -> None:
-        """viser drag event -> a command for the simulation thread (no physics here).
-
-        The client's camera position goes along for the pull's lift towards the viewer."""
-        key = f"client-{client_id}"
-        eye = self.viewer.client_eye(client_id) if phase != "end" else None
-        if phase == "start":
-            self.session.post(lambda s: s.begin_drag(key, hit, target=pointer, eye=eye))
-        elif phase == "update":
-            self.session.post(lambda s: s.move_drag(key, pointer, eye), key=("drag", key))
-        else:
-            self.session.post(lambda s: s.end_drag(key))
-
-    def _on_frame(self, info: FrameInfo) -> None:
-        """Runs in the simulation thread after every frame: stream the mesh."""
-        sim: Simulation = self.session.simulation
-        self.viewer.expire_drags(DRAG_LEASE_S)
-        if info.topology != self._topology:
-            self._topology = info.topology
-            self.viewer.set_topology(sim.display.faces, sim.display.uv, info.vertices)
-        else:
-            self.viewer.update(info.vertices)
-        if info.drags:
-            drag = next(iter(info.drags.values()))
-            self.viewer.show_drag(drag.anchor, drag.target)
-        else:
-            self.viewer.hide_drag()
-        self._overlays(info, sim)
-        self.gui.on_frame(info, sim)
-
-    def _overlays(self, info: FrameInfo, sim: Simulation) -> None:
-        ov = self.gui.overlays
-        if ov["points"]:
-            self.viewer.show_points(sim.data_points())
-        else:
-            self.viewer.hide_points()
-        measured = self._measured_points(sim) if ov["measured"] else None
-        if measured is not None and len(measured):
-            self.viewer.show_points(measured, color=(255, 140, 0), key="measured")
-        else:
-            self.viewer.hide_points("measured")
-        if ov["lattice"]:
-            pairs = sim.model.springs.pairs[sim.model.families.get("structural", slice(0, 0))]
-            self.viewer.show_lines("lattice", info.positions, pairs, color=(60, 60, 60))
-        else:
-            self.viewer.hide_lines("lattice")
-        for fam, color in FAMILY_COLORS.items():
-            sl = sim.model.families.get(fam)
-            if ov[fam] and sl is not None:
-                self.viewer.show_lines(fam, info.positions, sim.model.springs.pairs[sl],
-                                       color=color)
-            else:
-                self.viewer.hide_lines(fam)
-
-    def _measured_points(self, sim: Simulation):
-        """The scene's measurement file's points for the current loads (K, 3), or None.
-
-        The file is read once per scene file name (in the simulation thread, when the
-        overlay is first shown); a bad file shows nothing and logs why."""
-        from tissue.calibration.measurement import load_measurement, measured_points
-
-        if not sim.scene.measurement:
-            return None
-        path = str(sim.scene.resolve(sim.scene.measurement))
-        if self._measurement is None or self._measurement[0] != path:
-            try:
-                self._measurement = (path, load_measurement(path))
-            except TissueError as exc:
-                log.warning("measurement overlay: %s", exc)
-                self._measurement = (path, None)
-        meas = self._measurement[1]
-        if meas is None:
-            return None
-        return measured_points(meas, {ld["particle"]: ld["force"] for ld in sim.loads()})
 
     # ------------------------------------------------------------------ rendering
     def login_url(self) -> str:
@@ -321,16 +293,26 @@ class TissueServer:
 
 def serve(scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
           api_port: int | None = None, headless: bool = False, token: str | None = None,
-          data_dir: str | None = None, allow_hosts: tuple[str, ...] = ()) -> int:
-    """Run until Ctrl-C / SIGTERM. Prints the real URL (a busy port moves to the next)."""
+          data_dir: str | None = None, allow_hosts: tuple[str, ...] = (),
+          mode: str | None = None, max_sessions: int = 16, idle_minutes: float = 5.0) -> int:
+    """Run until Ctrl-C / SIGTERM. Prints the real URL (a busy port moves to the next).
+
+    mode: "shared" | "private" (see :mod:`tissue_app.sessions`); None: the scene file's
+    ``[serve] mode``, else shared."""
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if not is_loopback(host):
         print(f"WARNING: binding {host}: the viewer and API are reachable from other machines; "
               "every request needs the token.", file=sys.stderr)
     srv = TissueServer(scene, host, port, api_port, token=token, data_dir=data_dir,
-                       allow_hosts=allow_hosts).start()
+                       allow_hosts=allow_hosts, mode=mode or "shared",
+                       max_sessions=max_sessions, idle_minutes=idle_minutes)
+    if mode is None:
+        srv.mode = srv.prepare().simulation.scene.serve.mode
+    srv.start()
     print(f"viewer: {srv.viewer_url}", flush=True)
     print(f"api:    {srv.api_url}  (OpenAPI: {srv.api_url}docs)", flush=True)
+    print(f"mode:   {srv.mode} (max {srv.max_sessions} sessions, idle ones released after "
+          f"{srv.idle_minutes:g} min)", flush=True)
     if srv.token:
         print(f"token set: open {srv.viewer_url}?token=<TOKEN> once in the browser; API "
               "clients send 'Authorization: Bearer <TOKEN>'", flush=True)

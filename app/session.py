@@ -119,10 +119,22 @@ class SimulationSession:
         with self._lock:
             self._listeners.append(fn)
 
+    def remove_listener(self, fn: Listener) -> None:
+        """Stop calling ``fn`` after frames (a viewer that went away); unknown ``fn``: no-op."""
+        with self._lock:
+            if fn in self._listeners:
+                self._listeners.remove(fn)
+
     def add_scene_listener(self, fn: Callable[[Any], None]) -> None:
         """``fn(sim)`` runs in the simulation thread after a new scene is swapped in."""
         with self._lock:
             self._scene_listeners.append(fn)
+
+    def remove_scene_listener(self, fn: Callable[[Any], None]) -> None:
+        """Stop calling ``fn`` on a scene switch; unknown ``fn``: no-op."""
+        with self._lock:
+            if fn in self._scene_listeners:
+                self._scene_listeners.remove(fn)
 
     def replace_simulation(self, sim: Any) -> None:
         """Swap in a new (already built) simulation; runs in the simulation thread."""
@@ -152,13 +164,15 @@ class SimulationSession:
         return self._sim
 
     def stats(self) -> dict[str, float]:
-        """Server-side frame time (median ms), achieved frame rate, and ``frame_age_s``:
-        seconds since the last frame was published (grows when the loop is stuck)."""
+        """Server-side frame time (median / p95 / max ms over the last 240 frames), the
+        achieved frame rate, and ``frame_age_s``: seconds since the last frame was published
+        (grows when the loop is stuck)."""
         ft = list(self._frame_times)
         ticks = list(self._tick_times)
         rate = (len(ticks) - 1) / (ticks[-1] - ticks[0]) if len(ticks) > 2 else 0.0
         return {
             "frame_ms_median": float(np.median(ft)) if ft else 0.0,
+            "frame_ms_p95": float(np.percentile(ft, 95)) if ft else 0.0,
             "frame_ms_max": float(np.max(ft)) if ft else 0.0,
             "fps": rate,
             "target_fps": self.fps,

@@ -36,7 +36,8 @@ def test_no_generic_top_level_import_name():
 
 
 #: import name -> distribution name, where they differ
-DIST_OF = {"PIL": "pillow", "warp": "warp-lang"}
+DIST_OF = {"PIL": "pillow", "warp": "warp-lang", "yaml": "pyyaml",
+           "check_jsonschema": "check-jsonschema", "kubernetes_validate": "kubernetes-validate"}
 #: folder -> the extras its modules may rely on (the core dependencies always)
 #: (tools: "bench" holds the optional peers of `tissue bench --peers`, imported lazily)
 WING_EXTRAS = {"tissue": (), "app": ("app",), "tools": ("tools", "bench"), "tests": ("test",)}

@@ -205,6 +205,13 @@ class PlaybackSpec(_Strict):
     )
 
 
+class ServeSpec(_Strict):
+    """How ``tissue serve`` shows the scene when its ``--mode`` is not given."""
+
+    mode: Literal["shared", "private"] = Field(
+        "shared", description="shared: one tissue for every browser; private: one per tab")
+
+
 class Scene(_Strict):
     """A whole scene. ``path`` is where it was read from (for resolving relative files)."""
 
@@ -220,6 +227,7 @@ class Scene(_Strict):
     measurement: str | None = Field(
         None, description="a measurement JSON file (relative to this file) whose measured "
         "points the viewer can overlay (tissue calibrate)")
+    serve: ServeSpec = ServeSpec()
     path: str | None = Field(None, exclude=True)
 
     @field_validator("name")

@@ -135,12 +135,13 @@ class ViewerClient:
         self._task: asyncio.Task | None = None
 
     async def connect(self, timeout: float = 15.0, origin: str | None = None,
-                      token: str | None = None) -> None:
+                      token: str | None = None, headers: dict[str, str] | None = None) -> None:
         """Open the websocket (``origin``: an Origin header to send; ``token``: the
-        server's token, sent as ``Authorization: Bearer``) and send the camera message."""
+        server's token, sent as ``Authorization: Bearer``; ``headers``: more, e.g. a
+        balancer's routing cookie) and send the camera message."""
         import websockets
 
-        headers = {"Origin": origin} if origin else {}
+        headers = {**({"Origin": origin} if origin else {}), **(headers or {})}
         if token:
             headers["Authorization"] = f"Bearer {token}"
         self.ws = await asyncio.wait_for(websockets.connect(

@@ -15,6 +15,7 @@ import asyncio
 import tempfile
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path, PurePosixPath
 from typing import Annotated, Literal
 
@@ -28,6 +29,7 @@ from tissue.scene import Scene, builtin_scene_names, resolve_scene
 from tissue_app.api import schemas as s
 from tissue_app.api.calibrate import build_calibrate_router
 from tissue_app.api.limits import BodySizeLimit, StepQueue
+from tissue_app.api.sessions import build_sessions_router, health_sessions, session_context
 from tissue_app.context import AppContext, ScreenshotBusy
 from tissue_app.front import Guard, Policy, is_authenticated
 
@@ -56,7 +58,8 @@ MESH_MEDIA = {
 async def _ctx(request: Request) -> AppContext:
     # async: FastAPI runs sync dependencies on its worker threads; this one must not wait
     # for a free thread (GET /api/health stays answerable when all of them are busy).
-    return request.app.state.ctx
+    # Under /api/sessions/{session_id}/... it is that session's context.
+    return session_context(request)
 
 
 Ctx = Annotated[AppContext, Depends(_ctx)]
@@ -153,35 +156,45 @@ def _step_slice(remaining: int):
     return run
 
 
-def build_router() -> APIRouter:
+def build_router(prefix: str = "/api", server_routes: bool = True,
+                 dependencies: Sequence = ()) -> APIRouter:
+    """The routes of one session: today's ``/api/...`` act on the default session, the same
+    routes under ``/api/sessions/{session_id}/...`` on that one (``Ctx`` resolves it, see
+    :mod:`tissue_app.api.sessions`). ``server_routes``: also the routes about the server
+    rather than a session (health, scenes). The token is checked before any route, by
+    :class:`tissue_app.front.Guard`."""
     # every route may answer 400 (a body that is not JSON) and 413 (a body over the limit)
-    r = APIRouter(prefix="/api", responses={400: {"model": s.ErrorBody},
-                                            413: {"model": s.ErrorBody}})
-    mesh_slots = threading.BoundedSemaphore(MESH_CONCURRENCY)
+    r = APIRouter(prefix=prefix, dependencies=list(dependencies),
+                  responses={400: {"model": s.ErrorBody}, 413: {"model": s.ErrorBody}})
 
-    @r.get("/health", response_model=s.Health)
-    async def health(ctx: Ctx, request: Request):
-        """Needs no token; the scene name only to an authenticated caller. "degraded" when
-        the simulation loop has not published a frame for ``HEALTH_STALE_S``."""
-        # async: it only reads published numbers, so it answers on the event loop even when
-        # every worker thread waits on the simulation (e.g. many long POST /api/step).
-        st = ctx.session.stats()
-        age = st["frame_age_s"]
-        sim = ctx.session.simulation
-        return s.Health(status="ok" if age <= HEALTH_STALE_S else "degraded",
-                        scene=sim.scene.name if is_authenticated(request) else None,
-                        frame_age_s=age,
-                        frame_ms_median=st["frame_ms_median"], fps=st["fps"],
-                        version=tissue.__version__,
-                        watchdog_cuts=getattr(sim, "watchdog_cuts", 0))
+    if server_routes:
+        @r.get("/health", response_model=s.Health)
+        async def health(ctx: Ctx, request: Request):
+            """Needs no token; the scene name and the sessions' ids only to an
+            authenticated caller. "degraded" when the default session's loop has not
+            published a frame for ``HEALTH_STALE_S``. ``accepting``: whether this replica
+            can take another session (a balancer's readiness)."""
+            # async: it only reads published numbers, so it answers on the event loop even
+            # when every worker thread waits on the simulation (e.g. many POST /api/step).
+            st = ctx.session.stats()
+            age = st["frame_age_s"]
+            sim = ctx.session.simulation
+            authed = is_authenticated(request)
+            return s.Health(status="ok" if age <= HEALTH_STALE_S else "degraded",
+                            scene=sim.scene.name if authed else None,
+                            frame_age_s=age,
+                            frame_ms_median=st["frame_ms_median"], fps=st["fps"],
+                            version=tissue.__version__,
+                            watchdog_cuts=getattr(sim, "watchdog_cuts", 0),
+                            **health_sessions(ctx, detail=authed))
 
-    @r.get("/scenes", response_model=list[s.SceneInfo])
-    def scenes():
-        out = []
-        for name in builtin_scene_names():
-            sc = resolve_scene(name)
-            out.append(s.SceneInfo(name=name, title=sc.title, description=sc.description))
-        return out
+        @r.get("/scenes", response_model=list[s.SceneInfo])
+        def scenes():
+            out = []
+            for name in builtin_scene_names():
+                sc = resolve_scene(name)
+                out.append(s.SceneInfo(name=name, title=sc.title, description=sc.description))
+            return out
 
     @r.post("/scene", response_model=s.SceneLoaded,
             responses={422: {"model": s.ErrorBody}, 403: {"model": s.ErrorBody}})
@@ -288,9 +301,10 @@ def build_router() -> APIRouter:
 
     @r.get("/mesh", responses={200: {"content": {m: {} for m in MESH_MEDIA.values()}},
                                429: {"model": s.ErrorBody}})
-    def mesh(ctx: Ctx, format: Literal["glb", "obj", "ply", "stl"] = "glb"):
+    def mesh(ctx: Ctx, request: Request, format: Literal["glb", "obj", "ply", "stl"] = "glb"):
         """At most ``MESH_CONCURRENCY`` exports at once; a request that finds no free slot
         within ``MESH_WAIT_S`` gets 429."""
+        mesh_slots = request.app.state.mesh_slots  # one bound for every session's route
         if not mesh_slots.acquire(timeout=MESH_WAIT_S):
             raise HTTPException(status_code=429, detail="too many mesh exports at once; "
                                 "try again", headers={"Retry-After": "1"})
@@ -336,6 +350,7 @@ def create_api(ctx: AppContext) -> FastAPI:
     )
     api.state.ctx = ctx
     api.state.step_queue = StepQueue()
+    api.state.mesh_slots = threading.BoundedSemaphore(MESH_CONCURRENCY)
     st = ctx.settings
     # Host / Origin / token checks for every request (one place: tissue_app.front.Guard).
     api.add_middleware(Guard, policy=Policy(token=st.token, hosts=st.allowed_hosts,
@@ -362,6 +377,7 @@ def create_api(ctx: AppContext) -> FastAPI:
 
     api.include_router(build_router())
     api.include_router(build_calibrate_router(_ctx, resolve_scene_request))
+    api.include_router(build_sessions_router(build_router))
     # last added = outermost: the body limit runs before anything reads the body
     api.add_middleware(BodySizeLimit)
     return api

@@ -35,6 +35,22 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+class SessionLoad(BaseModel):
+    """One session of this process (``GET /api/sessions``)."""
+
+    id: str
+    mode: Literal["shared", "private"]
+    origin: Literal["default", "tab", "rest"]
+    clients: int = Field(description="browser tabs showing it")
+    client_ids: list[int]
+    created: float = Field(description="unix time")
+    idle_s: float = Field(description="seconds without a tab or REST use (0 while a tab shows it)")
+    scene: str
+    frame_ms: float = Field(description="server frame time, median of the last 240 frames, ms")
+    frame_ms_p95: float
+    fps: float = Field(description="achieved simulation frames per second")
+
+
 class Health(BaseModel):
     status: Literal["ok", "degraded"] = Field(
         description='"degraded" when the simulation loop has not published a frame for 2 s')
@@ -45,6 +61,19 @@ class Health(BaseModel):
     version: str
     watchdog_cuts: int = Field(0, description="frames and step calls the simulation "
                                "thread's watchdog cut between substeps (over their time budget)")
+    mode: Literal["shared", "private"] = "shared"
+    sessions: int = Field(1, description="sessions running in this process")
+    max_sessions: int = 1
+    accepting: bool = Field(True, description="whether this replica can take another session "
+                            "(a balancer's readiness signal; also GET /api/ready)")
+    session_load: list[SessionLoad] = Field(
+        [], description="each session's load; empty without the token")
+
+
+class Ready(BaseModel):
+    accepting: bool
+    sessions: int
+    max_sessions: int
 
 
 class SceneInfo(BaseModel):

@@ -1,0 +1,224 @@
+"""One session shown on one viser target: the streamed mesh, the control panel, the overlays.
+
+A *target* is what :class:`tissue_app.viewer.TissueViewer` and
+:class:`tissue_app.gui.TissueGui` draw on. In shared mode it is the
+``viser.ViserServer`` itself (``server.scene`` / ``server.gui``: one tissue for every
+browser, replayed to late joiners). In private mode it is a :class:`ClientTarget`: one
+browser tab's ``client.scene`` / ``client.gui`` (viser's per-client scene and GUI), so
+nothing of that tab's tissue ever reaches another tab or the shared replay buffer.
+
+:class:`SessionView` is the frame listener of one session on one target (runs in the
+session's simulation thread): it streams the vertices, the drag arrow, the overlays and the
+GUI status. Drags on its mesh become commands for that session only (docs/design.md,
+"Threads").
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from tissue.errors import TissueError
+from tissue.simulation import FrameInfo, Simulation
+from tissue_app.session import SimulationSession
+
+log = logging.getLogger("tissue.tab")
+
+#: A drag that gets no update for this long ends (the client is alive but silent, e.g. a
+#: lost "end"); a client that stops answering is disconnected sooner (tissue_app.front).
+DRAG_LEASE_S = 20.0
+
+FAMILY_COLORS = {
+    "structural": (20, 20, 20),
+    "shear": (40, 120, 220),
+    "bending": (30, 160, 60),
+    "reinforcing": (200, 60, 200),
+}
+
+
+class _NoInitialCamera:
+    """Stands in for ``server.initial_camera`` on a client target: the viewer moves the
+    client's own camera instead (a late joiner of a private tab does not exist)."""
+
+    def __setattr__(self, _name: str, _value: Any) -> None:
+        return None
+
+
+class ClientTarget:
+    """One browser tab (a ``viser.ClientHandle``) with the part of the server interface
+    :class:`~tissue_app.viewer.TissueViewer` and :class:`~tissue_app.gui.TissueGui` use:
+    ``scene``, ``gui``, ``get_clients()``, ``on_client_connect`` /
+    ``on_client_disconnect`` and ``initial_camera``.
+
+    The client is connected when the target is made, so a connect hook has nothing to wait
+    for; disconnect hooks run from :meth:`disconnected` (called by the session manager
+    from viser's disconnect hook)."""
+
+    def __init__(self, client: Any) -> None:
+        self.client = client
+        self.client_id = int(client.client_id)
+        self.scene = client.scene
+        self.gui = client.gui
+        self.initial_camera = _NoInitialCamera()
+        self._gone = False
+        self._client_connect_cb: list[Callable] = []
+        self._client_disconnect_cb: list[Callable] = []
+
+    def get_clients(self) -> dict[int, Any]:
+        return {} if self._gone else {self.client_id: self.client}
+
+    def on_client_connect(self, cb: Callable) -> Callable:
+        self._client_connect_cb.append(cb)
+        return cb
+
+    def on_client_disconnect(self, cb: Callable) -> Callable:
+        self._client_disconnect_cb.append(cb)
+        return cb
+
+    def disconnected(self) -> None:
+        """The tab went away: run the disconnect hooks once (e.g. the viewer's synthetic
+        drag end)."""
+        if self._gone:
+            return
+        self._gone = True
+        for cb in list(self._client_disconnect_cb):
+            try:
+                cb(self.client)
+            except Exception:  # noqa: BLE001 - one hook must not stop the others
+                log.exception("disconnect hook failed")
+
+
+class SessionView:
+    """The viewer + control panel of ``session`` on ``target`` (a server or a
+    :class:`ClientTarget`), kept in step with the session by a frame listener.
+
+    ``label``: markdown shown at the top of the panel (the session id, so a REST client can
+    address the tissue this page shows: ``/api/sessions/{id}/...``)."""
+
+    def __init__(self, target: Any, session: SimulationSession, texture: np.ndarray | bytes,
+                 label: str = "") -> None:
+        from tissue_app.gui import TissueGui
+        from tissue_app.viewer import TissueViewer
+
+        self.target = target
+        self.session = session
+        sim = session.simulation
+        # The last published frame: the session's thread is already stepping (a frame read
+        # from the simulation here could be half a step).
+        info = session.latest() if session.running else sim.frame_info()
+        if label:
+            self.label = target.gui.add_markdown(label)
+        self.viewer = TissueViewer(target, sim.display.faces, sim.display.uv, texture,
+                                   info.vertices, on_drag=self.on_drag)
+        self._topology = info.topology
+        # Framed on the patch over its whole playback cycle, clear of the GUI panel.
+        self.viewer.set_extent(sim.cycle_points())
+        self.pose = self.viewer.set_view("front")
+        self.gui = TissueGui(target, session, on_view=lambda v: self.viewer.set_view(v),
+                             on_follow=self.viewer.set_follow)
+        self._closed = False
+        self._sent: np.ndarray | None = np.array(info.vertices)  # last streamed, (V, 3) float64
+        self._measurement: tuple[str, object] | None = None  # (path, Measurement or None)
+        session.add_scene_listener(self.on_scene)
+        session.add_listener(self.on_frame)
+
+    def close(self) -> None:
+        """Stop streaming (the target's nodes are left to the target: a gone client's scene
+        goes with it)."""
+        self._closed = True
+        self.session.remove_listener(self.on_frame)
+        self.session.remove_scene_listener(self.on_scene)
+        if isinstance(self.target, ClientTarget):
+            self.target.disconnected()
+
+    # ------------------------------------------------------------------ events
+    def on_drag(self, client_id: int, phase: str, hit: np.ndarray, pointer: np.ndarray) -> None:
+        """viser drag event -> a command for this session's simulation thread (no physics
+        here). One drag per client id, so two pages on a shared tissue drag separately.
+        The client's camera position goes along for the pull's lift towards the viewer."""
+        key = f"client-{client_id}"
+        eye = self.viewer.client_eye(client_id) if phase != "end" else None
+        if phase == "start":
+            self.session.post(lambda s: s.begin_drag(key, hit, target=pointer, eye=eye))
+        elif phase == "update":
+            self.session.post(lambda s: s.move_drag(key, pointer, eye), key=("drag", key))
+        else:
+            self.session.post(lambda s: s.end_drag(key))
+
+    def on_scene(self, sim: Simulation) -> None:
+        """A new scene (simulation thread): frame the camera on it."""
+        if self._closed:
+            return
+        self.viewer.set_extent(sim.cycle_points())
+        self.viewer.set_view("front")
+
+    def on_frame(self, info: FrameInfo) -> None:
+        """Runs in the simulation thread after every frame: stream the mesh."""
+        if self._closed:
+            return
+        sim: Simulation = self.session.simulation
+        self.viewer.expire_drags(DRAG_LEASE_S)
+        if info.topology != self._topology:
+            self._topology = info.topology
+            self.viewer.set_topology(sim.display.faces, sim.display.uv, info.vertices)
+            self._sent = None
+        elif self._sent is None or not np.array_equal(info.vertices, self._sent):
+            # A tissue at rest (paused, nothing to simulate) sends nothing: ~10 us to compare
+            # instead of a websocket message per frame per tab.
+            if self.viewer.update(info.vertices):
+                self._sent = np.array(info.vertices, copy=True)
+        if info.drags:
+            drag = next(iter(info.drags.values()))
+            self.viewer.show_drag(drag.anchor, drag.target)
+        else:
+            self.viewer.hide_drag()
+        self._overlays(info, sim)
+        self.gui.on_frame(info, sim)
+
+    def _overlays(self, info: FrameInfo, sim: Simulation) -> None:
+        ov = self.gui.overlays
+        if ov["points"]:
+            self.viewer.show_points(sim.data_points())
+        else:
+            self.viewer.hide_points()
+        measured = self._measured_points(sim) if ov["measured"] else None
+        if measured is not None and len(measured):
+            self.viewer.show_points(measured, color=(255, 140, 0), key="measured")
+        else:
+            self.viewer.hide_points("measured")
+        if ov["lattice"]:
+            pairs = sim.model.springs.pairs[sim.model.families.get("structural", slice(0, 0))]
+            self.viewer.show_lines("lattice", info.positions, pairs, color=(60, 60, 60))
+        else:
+            self.viewer.hide_lines("lattice")
+        for fam, color in FAMILY_COLORS.items():
+            sl = sim.model.families.get(fam)
+            if ov[fam] and sl is not None:
+                self.viewer.show_lines(fam, info.positions, sim.model.springs.pairs[sl],
+                                       color=color)
+            else:
+                self.viewer.hide_lines(fam)
+
+    def _measured_points(self, sim: Simulation):
+        """The scene's measurement file's points for the current loads (K, 3), or None.
+
+        The file is read once per scene file name (in the simulation thread, when the
+        overlay is first shown); a bad file shows nothing and logs why."""
+        from tissue.calibration.measurement import load_measurement, measured_points
+
+        if not sim.scene.measurement:
+            return None
+        path = str(sim.scene.resolve(sim.scene.measurement))
+        if self._measurement is None or self._measurement[0] != path:
+            try:
+                self._measurement = (path, load_measurement(path))
+            except TissueError as exc:
+                log.warning("measurement overlay: %s", exc)
+                self._measurement = (path, None)
+        meas = self._measurement[1]
+        if meas is None:
+            return None
+        return measured_points(meas, {ld["particle"]: ld["force"] for ld in sim.loads()})
