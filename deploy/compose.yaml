@@ -2,13 +2,16 @@
 #
 #   export TISSUE_TOKEN=$(python3 -c 'import secrets; print(secrets.token_urlsafe(24))')
 #   docker compose -f deploy/compose.yaml up --build
-#   open http://localhost:8088/   (every tab its own tissue; REST under /api/...)
+#   open http://localhost:8088/?token=$TISSUE_TOKEN   (every tab its own tissue; REST: /api/...)
+#
+# Served under another name than localhost:8088, set TISSUE_PUBLIC_HOST to the name:port the
+# browsers use (each replica refuses other Host names: DNS rebinding).
 #
 # Each replica runs `tissue serve --mode private` (a tissue per browser tab) and holds its
 # sessions in memory only (nothing on disk is shared), so replicas are interchangeable; the
 # proxy keeps one browser on one replica (deploy/nginx/tissue.conf). Size: README "Classroom"
 # (sessions per replica at >= 30 updates/s; a class of 200 is ~200 / that number replicas).
-# To add a replica: copy a replica-N service and add it to both upstreams of tissue.conf.
+# To add a replica: copy a replica-N service and add it to the upstream of tissue.conf.
 
 x-replica: &replica
   build:
@@ -16,16 +19,16 @@ x-replica: &replica
     dockerfile: Dockerfile
   image: tissue:latest
   command: ["tissue", "serve", "--host", "0.0.0.0", "--headless", "--port", "8080",
-            "--api-port", "8000", "--mode", "private", "--max-sessions", "16",
-            "--idle-minutes", "10"]
+            "--allow-host", "${TISSUE_PUBLIC_HOST:-localhost:8088}",
+            "--mode", "private", "--max-sessions", "16", "--idle-minutes", "10"]
   environment:
-    # Required by a non-loopback bind; state-changing REST calls need it.
+    # Required by a non-loopback bind; every request but /api/health and /api/ready needs it.
     TISSUE_TOKEN: ${TISSUE_TOKEN:?set TISSUE_TOKEN (see the top of this file)}
-  expose: ["8080", "8000"]
+  expose: ["8080"]
   restart: unless-stopped
   healthcheck:
     test: ["CMD", "python3", "-c",
-           "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/api/health', timeout=3)"]
+           "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8080/api/health', timeout=3)"]
     interval: 10s
     timeout: 5s
     retries: 3

@@ -74,11 +74,14 @@ def test_compose_runs_private_replicas_behind_the_sticky_proxy():
     assert any("nginx/tissue.conf" in v for v in proxy["volumes"])
     conf = (DEPLOY / "nginx" / "tissue.conf").read_text()
     ups = dict(re.findall(r"upstream (\w+) \{(.*?)\}", conf, re.S))
-    assert set(ups) == {"tissue_viewer", "tissue_api"}
-    for port, name in (("8080", "tissue_viewer"), ("8000", "tissue_api")):
-        body = ups[name]
-        assert "hash $tissue_route;" in body and "consistent" not in body
-        assert re.findall(r"server ([\w-]+):(\d+);", body) == [(r, port) for r in replicas]
+    assert set(ups) == {"tissue"}  # one port per replica: page, websocket and /api
+    body = ups["tissue"]
+    assert "hash $tissue_route;" in body and "consistent" not in body
+    assert re.findall(r"server ([\w-]+):(\d+);", body) == [(r, "8080") for r in replicas]
+    assert "proxy_set_header Host $http_host;" in conf  # the replicas check the public Host
+    for n in replicas:
+        cmd = doc["services"][n]["command"]
+        assert "--allow-host" in cmd and "--api-port" not in cmd
 
 
 def test_kubernetes_manifests_validate_and_a_broken_one_does_not():
@@ -107,6 +110,9 @@ def test_kubernetes_readiness_token_and_affinity():
     assert env["TISSUE_TOKEN"]["valueFrom"]["secretKeyRef"]["name"] == \
         docs["Secret"]["metadata"]["name"]
     assert "--mode" in c["args"] and c["args"][c["args"].index("--mode") + 1] == "private"
+    # the pods answer to the Ingress' host name (their front refuses other Host names)
+    hosts = [r["host"] for r in docs["Ingress"]["spec"]["rules"]]
+    assert c["args"][c["args"].index("--allow-host") + 1] in hosts
     assert docs["Service"]["spec"]["sessionAffinity"] == "ClientIP"
     ann = docs["Ingress"]["metadata"]["annotations"]
     assert ann["nginx.ingress.kubernetes.io/affinity"] == "cookie"
@@ -116,14 +122,11 @@ def test_kubernetes_readiness_token_and_affinity():
 # ------------------------------------------------------------------ a real proxy
 
 
-def _local_conf(conf: str, viewers: list[str], apis: list[str], port: int, prefix: Path) -> str:
+def _local_conf(conf: str, replicas: list[str], port: int, prefix: Path) -> str:
     """deploy/nginx/tissue.conf with the replicas replaced by local servers and a listen port
     of our own, wrapped in a minimal nginx.conf (everything else as shipped)."""
-    conf = re.sub(r"(upstream tissue_viewer \{\s*hash \$tissue_route;).*?\}",
-                  lambda m: m.group(1) + "".join(f"\n    server {v};" for v in viewers) + "\n}",
-                  conf, flags=re.S)
-    conf = re.sub(r"(upstream tissue_api \{\s*hash \$tissue_route;).*?\}",
-                  lambda m: m.group(1) + "".join(f"\n    server {a};" for a in apis) + "\n}",
+    conf = re.sub(r"(upstream tissue \{\s*hash \$tissue_route;).*?\}",
+                  lambda m: m.group(1) + "".join(f"\n    server {v};" for v in replicas) + "\n}",
                   conf, flags=re.S)
     conf = conf.replace("listen 80;", f"listen 127.0.0.1:{port};")
     return (f"worker_processes 1;\npid {prefix}/nginx.pid;\nerror_log {prefix}/error.log;\n"
@@ -141,15 +144,16 @@ def balanced(tmp_path_factory):
     from tissue_tools.load import ServerProcess, free_port
 
     prefix = tmp_path_factory.mktemp("nginx")
-    servers = [ServerProcess("heart", extra_args=["--mode", "private", "--max-sessions", "16"])
+    port = free_port()
+    # the replicas answer to the proxy's public name, as deploy/compose.yaml configures them
+    servers = [ServerProcess("heart", extra_args=["--mode", "private", "--max-sessions", "16",
+                                                  "--allow-host", f"127.0.0.1:{port}"])
                for _ in range(2)]
     for s in servers:
         s.start()
-    port = free_port()
     hostports = [s.viewer_url.split("//")[1].rstrip("/") for s in servers]
-    apis = [s.api_url.split("//")[1].rstrip("/") for s in servers]
     conf = prefix / "nginx.conf"
-    conf.write_text(_local_conf((DEPLOY / "nginx" / "tissue.conf").read_text(), hostports, apis,
+    conf.write_text(_local_conf((DEPLOY / "nginx" / "tissue.conf").read_text(), hostports,
                                 port, prefix))
     proc = subprocess.Popen([NGINX, "-c", str(conf), "-p", str(prefix), "-g", "daemon off;"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)

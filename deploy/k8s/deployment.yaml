@@ -22,23 +22,24 @@ spec:
         - name: tissue
           image: tissue:latest
           imagePullPolicy: IfNotPresent
+          # --allow-host: the name the Ingress serves (ingress.yaml `host`); the kubelet's
+          # probes use the pod IP, which a 0.0.0.0 bind accepts.
           args: ["tissue", "serve", "--host", "0.0.0.0", "--headless", "--port", "8080",
-                 "--api-port", "8000", "--mode", "private", "--max-sessions", "16",
-                 "--idle-minutes", "10"]
+                 "--allow-host", "tissue.example.org",
+                 "--mode", "private", "--max-sessions", "16", "--idle-minutes", "10"]
           env:
             - name: TISSUE_TOKEN
               valueFrom:
                 secretKeyRef: {name: tissue-token, key: token}
           ports:
-            - {name: viewer, containerPort: 8080}
-            - {name: api, containerPort: 8000}
+            - {name: http, containerPort: 8080}  # the viewer, its websocket and /api
           readinessProbe:
             # 200 while the pod can take another session, 503 when it is full.
-            httpGet: {path: /api/ready, port: api}
+            httpGet: {path: /api/ready, port: http}
             periodSeconds: 5
             failureThreshold: 1
           livenessProbe:
-            httpGet: {path: /api/health, port: api}
+            httpGet: {path: /api/health, port: http}
             initialDelaySeconds: 30
             periodSeconds: 20
             failureThreshold: 3

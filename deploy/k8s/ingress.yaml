@@ -1,8 +1,7 @@
 # ingress-nginx with cookie affinity: a browser's page, websocket and REST calls stay on the
 # pod that holds its session. Websockets need the long timeouts (a tab may stay open for a
-# lecture). While the viewer and the API listen on two ports they are two backends here;
-# the affinity cookie is per backend, so a REST client that drives a tab's session should
-# address that pod (GET /api/sessions there lists it).
+# lecture). The viewer, its websocket and /api are one port of one backend, so the affinity
+# cookie keeps a browser's REST calls on its pod too (a script sends the cookie it got).
 apiVersion: networking.k8s.io/v1
 kind: Ingress
 metadata:
@@ -18,17 +17,12 @@ metadata:
 spec:
   ingressClassName: nginx
   rules:
-    - http:
+    - host: tissue.example.org  # also the pods' --allow-host (deployment.yaml)
+      http:
         paths:
-          - path: /api
-            pathType: Prefix
-            backend:
-              service:
-                name: tissue
-                port: {name: api}
           - path: /
             pathType: Prefix
             backend:
               service:
                 name: tissue
-                port: {name: viewer}
+                port: {name: http}

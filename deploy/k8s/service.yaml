@@ -5,10 +5,9 @@ metadata:
   labels: {app.kubernetes.io/name: tissue}
 spec:
   selector: {app.kubernetes.io/name: tissue}
-  # In-cluster clients (no Ingress): one client address stays on one pod, both ports.
+  # In-cluster clients (no Ingress): one client address stays on one pod.
   sessionAffinity: ClientIP
   sessionAffinityConfig:
     clientIP: {timeoutSeconds: 10800}
   ports:
-    - {name: viewer, port: 8080, targetPort: viewer}
-    - {name: api, port: 8000, targetPort: api}
+    - {name: http, port: 8080, targetPort: http}

@@ -92,10 +92,19 @@ def test_sessions_rest_list_create_delete_and_limits(api):
     assert api.get("/api/ready").json()["accepting"] is True
 
 
-def test_session_writes_need_the_token(api):
+def test_sessions_need_the_token_but_readiness_and_health_do_not(api):
     bare = TestClient(api.app)
+    sid = api.post("/api/sessions").json()["id"]
     assert bare.post("/api/sessions").status_code == 401
-    assert bare.get("/api/sessions").status_code == 200
+    assert bare.get("/api/sessions").status_code == 401
+    assert bare.get(f"/api/sessions/{sid}/state").status_code == 401
+    assert bare.delete(f"/api/sessions/{sid}").status_code == 401
+    assert bare.get("/api/ready").status_code == 200
+    health = bare.get("/api/health").json()
+    # a balancer sees the count and whether this replica accepts; not the ids (or the scene)
+    assert health["sessions"] == 2 and health["session_load"] == [] and health["scene"] is None
+    authed = api.get("/api/health").json()
+    assert {e["id"] for e in authed["session_load"]} == {"default", sid}
 
 
 def test_a_patch_load_and_reset_in_one_session_never_change_another(api):

@@ -132,7 +132,7 @@ def start_logged_server(*, token: str | None = None):
 
     def logged(client_id, phase, hit, pointer):
         srv.drag_log.append((client_id, phase, hit.copy(), pointer.copy()))
-        srv._on_drag(client_id, phase, hit, pointer)
+        srv.view.on_drag(client_id, phase, hit, pointer)
 
     srv.viewer.set_drag_callback(logged)
     return srv
