@@ -66,8 +66,10 @@ def build_sessions_router(session_routes: Callable[..., APIRouter]) -> APIRouter
     """``/api/sessions`` and ``/api/ready``, plus ``session_routes`` (the per-session
     router builder) mounted under ``/api/sessions/{session_id}``. The token (when the
     server has one) is checked before any of them by :class:`tissue_app.front.Guard`."""
-    # every route may answer 400 (a body that is not JSON) and 413 (a body over the limit)
+    # every route may answer 400 (a body that is not JSON) and 413 (a body over the limit),
+    # and 404: an unknown (or released) session, or a server without a session manager
     r = APIRouter(prefix="/api", responses={400: {"model": s.ErrorBody},
+                                            404: {"model": s.ErrorBody},
                                             413: {"model": s.ErrorBody}})
 
     @r.get("/ready", response_model=s.Ready, responses={503: {"model": s.Ready}})

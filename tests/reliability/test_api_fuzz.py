@@ -31,11 +31,14 @@ from tissue.simulation import build_simulation
 from tissue_app.api import create_api
 from tissue_app.context import AppContext, Settings
 from tissue_app.session import SimulationSession
+from tissue_app.sessions import SessionManager
 
 FUZZ_EXAMPLES = int(os.environ.get("TISSUE_FUZZ_EXAMPLES", "15"))
 CALL_TIMEOUT_S = 20.0
 #: operations whose valid inputs depend on the running scene (see the test)
 DYNAMIC_BOUNDS = ("/api/scene", "/api/params", "/api/forces", "/api/playback", "/api/calibrate")
+#: sessions the fuzzed POST /api/sessions may create (then 503): bounded work
+FUZZ_MAX_SESSIONS = 3
 
 
 # The app is built at import (schemathesis reads its spec at collection); the simulation
@@ -53,14 +56,17 @@ def fuzz_app(tmp_path_factory):
     np.save(data / "frames.npy", np.random.default_rng(0).normal(size=(3, 3, 3, 3)))
     (data / "bad.toml").write_text("name = 1\n")
     session = SimulationSession(build_simulation("heart"), fps=60)
-    session.start()
+    manager = SessionManager(build_simulation, "heart", mode="private",
+                             max_sessions=FUZZ_MAX_SESSIONS, idle_minutes=60)
+    manager.start(session)
     _CTX.session = session
+    _CTX.sessions = manager
     _CTX.settings = Settings(data_dir=data)
     mp = pytest.MonkeyPatch()
     mp.setattr(api_module, "STEP_BUDGET_S", 0.5)
     yield _APP, session
     mp.undo()
-    session.stop()
+    manager.stop()
 
 
 @schema.parametrize()
@@ -72,7 +78,14 @@ def test_api_fuzz_no_server_errors_no_hangs(case, fuzz_app):
     excluded = []
     if case.operation.path == "/api/screenshot.png" and response.status_code == 503:
         excluded.append(not_a_server_error)  # the documented 503: no browser in this test
-    if case.operation.path in DYNAMIC_BOUNDS:
+    if case.operation.path == "/api/sessions" and response.status_code == 503:
+        assert "full" in response.json()["detail"]
+        excluded.append(not_a_server_error)  # the documented 503: FUZZ_MAX_SESSIONS reached
+    if case.operation.path in DYNAMIC_BOUNDS or (
+            case.operation.path.startswith("/api/sessions/{session_id}")
+            and response.status_code == 404):
+        # (under /api/sessions/{session_id}/ a generated id names no session: the
+        # documented 404; the routes themselves are fuzzed under /api/...)
         # bounds that depend on the running scene are a documented 422 (README, "REST API
         # limits"): a file name that is not there, a particle / frame index past the scene's
         # counts, a parameter table key or value the scene schema refuses

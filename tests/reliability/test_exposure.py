@@ -30,6 +30,7 @@ import websockets
 import tissue_app.api.app as api_module
 import tissue_app.screenshot as screenshot_module
 import tissue_app.server as server_module
+import tissue_app.tab as tab_module
 from tissue_tools.viser_client import ViewerClient, encode_client_message
 
 from .conftest import REPO, make_api, start_live_server, wait_for
@@ -273,7 +274,7 @@ def test_break10_a_client_that_dies_silently_mid_drag_loses_it_within_10s(server
 
 
 def test_break10_a_drag_without_updates_ends_after_its_lease(server, monkeypatch):
-    monkeypatch.setattr(server_module, "DRAG_LEASE_S", 1.0, raising=False)
+    monkeypatch.setattr(tab_module, "DRAG_LEASE_S", 1.0)
     hit = server.session.latest().positions[120]
 
     async def run():
