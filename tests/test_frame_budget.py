@@ -4,7 +4,10 @@ do not fit the budget runs fewer, longer steps within the stability guard, never
 import math
 
 import numpy as np
+import pytest
 
+from tissue.budget import WATCHDOG_MS, check_step_work, frame_work_ms, step_ms
+from tissue.errors import SceneError
 from tissue.frame_budget import FrameBudget
 from tissue.physics.autostep import STABILITY_SAFETY, damped_critical_dt
 from tissue.scene import resolve_scene
@@ -43,7 +46,10 @@ def test_fewer_steps_longer_within_the_guard_then_slower_than_real_time():
     assert b.plan("symplectic", 16, 1e-3, _Model()) == (16, 1e-3)
 
 
-def test_a_large_lattice_keeps_its_frame_rate_and_stays_stable():
+def test_a_large_lattice_keeps_its_frame_rate_and_stays_stable(monkeypatch):
+    # serial kernel: the thread choice's parallel trials (a stalled region under load costs
+    # ~20 ms) would make the measured baseline and the budgeted frames incomparable
+    monkeypatch.setenv("TISSUE_THREADS", "1")
     scene = resolve_scene("heart").model_copy(deep=True)
     scene.physics.lattice = (96, 96)
     scene.playback.playing = False
@@ -62,5 +68,42 @@ def test_a_large_lattice_keeps_its_frame_rate_and_stays_stable():
     assert "substeps per frame" in sim.frame_budget.note
     assert sim.frame_budget._dt_guard == guard
     assert np.isfinite(sim.state.x).all() and frames[-1].physics_active
-    assert not sim.message  # no divergence, nothing restored
+    assert "restored" not in sim.message  # no divergence (a watchdog cut under load may be said)
     assert np.abs(sim.state.x - sim.model.rest).max() > 1e-3  # the drag still moves the tissue
+
+
+def test_the_policy_refuses_only_what_one_step_cannot_bound():
+    """tissue.budget: any substeps count is the frame budget's to schedule; one step over the
+    watchdog is refused, naming the lattice and the integrator, with what would fit."""
+    for integ in ("symplectic", "explicit", "verlet"):
+        check_step_work((256, 256), integ, "scene")  # the largest lattice: one step fits
+    assert frame_work_ms(128 * 128, 16, "symplectic") < 50.0  # the 128 x 128 heart was refused
+    check_step_work((128, 128), "implicit", "scene")
+    with pytest.raises(SceneError) as err:
+        check_step_work((256, 256), "implicit", "params")
+    msg = str(err.value)
+    assert msg.startswith("params: physics.lattice = 256 x 256 with physics.integrator = implicit")
+    assert f"over the {WATCHDOG_MS:.0f} ms" in msg and "symplectic" in msg
+    side = int(msg.split("at most ")[1].split(" x ")[0])
+    assert step_ms(side**2, "implicit") <= WATCHDOG_MS < step_ms((side + 1) ** 2, "implicit")
+    assert step_ms(256**2, "implicit") == pytest.approx(8 * step_ms(128**2, "implicit"))  # CG: x side
+
+
+def test_many_substeps_on_a_large_lattice_are_scheduled_from_the_first_frame(monkeypatch):
+    monkeypatch.setenv("TISSUE_THREADS", "1")  # no parallel trial steps in the frames timed
+    scene = resolve_scene("heart").model_copy(deep=True)
+    scene.physics.lattice = (128, 128)
+    scene.physics.substeps = 1000  # refused before issue 15's policy (~4 s per frame estimated)
+    scene.playback.playing = False
+    sim = Simulation(scene)
+    assert sim.frame_budget.step_s == pytest.approx(step_ms(sim.model.n, "symplectic") * 1e-3)
+    centre = sim.model.rest[sim.model.n // 2 + 64]
+    sim.begin_drag("t", centre)
+    sim.move_drag("t", centre + np.array([0.0, 0.0, 1.0]))
+    planned = sim.frame_budget.plan("symplectic", 1000, scene.physics.dt, sim.model)[0]
+    assert 1 <= planned < 1000  # planned on the estimate before anything was measured
+    sim.advance(1 / 60)  # the first call loads the compiled kernels (the watchdog may cut it)
+    sim.message = ""
+    info = sim.advance(1 / 60)
+    assert info.physics_active and "of 1000 substeps per frame" in info.message, info.message
+    assert np.isfinite(sim.state.x).all()

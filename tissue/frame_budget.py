@@ -10,7 +10,10 @@ When ``n dt' < T`` the model runs slower than real time (``speed = n dt' / T`` <
 in :attr:`FrameBudget.note`) instead of the frame rate collapsing: the loop never freezes.
 The step cost is the median over the last :data:`COST_FRAMES` frames of each frame's wall time
 per step (one load spike does not cut the substeps), so the plan follows the machine and grows
-back to the full substeps when steps get cheaper. Times in seconds.
+back to the full substeps when steps get cheaper; before the first frame is measured it is
+``prior_s`` (the simulation passes :func:`tissue.budget.step_ms`, an idle machine's estimate,
+so a first frame of a huge setting is planned too; the watchdog cuts it if the machine is
+slower). What is accepted, scheduled or refused: :mod:`tissue.budget`. Times in seconds.
 """
 
 from __future__ import annotations
@@ -33,14 +36,15 @@ class FrameBudget:
     """Plans the substeps of each frame within ``budget_s`` of physics (see the module doc).
 
     ``plan(integrator, substeps, dt, model) -> (n, dt')``; ``record(n, seconds)`` after the
-    steps ran. ``note`` is "" at full substeps, else one sentence (substeps, dt, speed);
+    steps ran. ``prior_s``: the step cost assumed until a frame is measured (0: full
+    substeps). ``note`` is "" at full substeps, else one sentence (substeps, dt, speed);
     ``speed`` the model-time / real-time ratio of the last plan (1.0 at full substeps).
     """
 
-    def __init__(self, budget_s: float = PHYSICS_BUDGET_S, enabled: bool = True):
+    def __init__(self, budget_s: float = PHYSICS_BUDGET_S, enabled: bool = True, prior_s: float = 0.0):
         self.budget_s = float(budget_s)
         self.enabled = bool(enabled)
-        self.step_s = 0.0  # median wall time of one step over the last frames (0: not measured yet)
+        self.step_s = float(prior_s)  # median s per step over the last frames (until then: the prior)
         self._costs: list[float] = []
         self.speed = 1.0
         self.note = ""

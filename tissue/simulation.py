@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tissue.budget import WATCHDOG_MS, check_frame_work
+from tissue.budget import WATCHDOG_MS, check_step_work, step_ms
 from tissue.data.scene_files import load_base_surface, load_scene_frames
 from tissue.errors import DataError, ParameterError, SceneError, TissueError
 from tissue.frame_budget import FrameBudget
@@ -116,11 +116,16 @@ class Simulation:
                                  f"0..{n - 1} for the {self.shape[0]} x {self.shape[1]} lattice")
 
     def _check_work(self, scene: Scene, what: str) -> None:
-        """Refuse (SceneError) a manual step setting over the per-frame work budget."""
+        """Refuse (SceneError) a manual setting whose ONE step no frame budget can bound
+        (:mod:`tissue.budget`: any substeps count is scheduled by the frame budget)."""
         ph = scene.physics
         if ph.accuracy == "manual" and ph.tolerance is None:
-            check_frame_work(self.shape[0] * self.shape[1], ph.substeps, ph.integrator,
-                             f"{what}: physics.substeps")
+            check_step_work(self.shape, ph.integrator, what)
+
+    def _new_frame_budget(self, enabled: bool = True) -> FrameBudget:
+        """A frame budget for the step in use, its first frame planned on the estimate."""
+        return FrameBudget(enabled=enabled,
+                           prior_s=step_ms(self.model.n, self.step_setting.integrator) * 1e-3)
 
     def close(self) -> None:
         """Stop background work (the step-choice pilot); the simulation stays readable."""
@@ -137,7 +142,6 @@ class Simulation:
         ph = self.scene.physics
         old = getattr(self, "state", None)
         self.model: Model = build_model(rest_lattice, physics_model_params(self.scene.physics))
-        self.frame_budget = FrameBudget()  # large lattices: fewer substeps, never a frozen loop
         self.step_choice = None
         self._pilot.cancel()
         self.step_setting = StepSetting(ph.integrator, ph.dt, ph.substeps, "manual",
@@ -147,6 +151,7 @@ class Simulation:
             self._start_step_choice()
         self.integrator = make_integrator(self.step_setting.integrator, self.model,
                                           precision=self.step_setting.precision)
+        self.frame_budget = self._new_frame_budget()  # large lattices: never a frozen loop
         if keep_state and old is not None and old.n == self.model.n:
             self.state = old
         else:
@@ -175,8 +180,8 @@ class Simulation:
         self.step_setting = StepSetting(
             "symplectic", min(frame_dt / sub, 1.0), sub, "provisional",
             "symplectic Euler at half the damped critical step while the choice measures")
-        check_frame_work(self.model.n, sub, "symplectic",
-                         f"physics.accuracy = {ph.accuracy}: the provisional step")
+        check_step_work(self.shape, "symplectic",
+                        f"physics.accuracy = {ph.accuracy}: the provisional step")
         accuracy = ph.tolerance if ph.tolerance is not None else ph.accuracy
         it = self.scene.interaction
         self._pilot.start(self.model.lattice(self.model.rest).copy(),
@@ -193,12 +198,17 @@ class Simulation:
         except Exception as exc:  # noqa: BLE001 - the safe provisional setting stays
             self.message = f"automatic step choice failed, keeping the safe setting: {exc}"
             return
+        try:  # a choice whose one step no frame budget can bound is not applied
+            check_step_work(self.shape, choice.integrator, "automatic step choice")
+        except SceneError as exc:
+            self.message = f"{exc}; keeping the safe provisional setting"
+            return
         self.step_choice = choice
         # the simulation's own setting: the user's physics.* stay as they set them
         self.step_setting = StepSetting(choice.integrator, choice.dt, choice.substeps, "chosen",
                                         choice.reason, choice.precision)
         self.integrator = make_integrator(choice.integrator, self.model, precision=choice.precision)
-        self.frame_budget = FrameBudget(enabled=self.frame_budget.enabled)  # another step: re-measure
+        self.frame_budget = self._new_frame_budget(self.frame_budget.enabled)  # another step: re-measure
         self.params_version += 1
 
     def wait_for_step_choice(self, timeout: float = 60.0) -> None:
@@ -538,7 +548,8 @@ class Simulation:
             positions=self.state.x.copy(), rest_positions=self.model.rest.copy(),
             residual=residual, kinetic_energy=ke if np.isfinite(ke) else 0.0,
             physics_active=self._active, frame_ms=frame_ms, topology=self.topology,
-            params_version=self.params_version, message=self.message, drags=drags)
+            params_version=self.params_version, drags=drags,
+            message=self.message or (self.frame_budget.note if self._active else ""))
 
     def describe(self) -> dict:
         return {"name": self.scene.name, "title": self.scene.title, "particles": self.model.n,

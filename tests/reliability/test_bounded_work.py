@@ -110,22 +110,33 @@ def test_break5_concurrent_long_steps_are_bounded_and_readers_are_not_starved():
 
 
 # ---------------------------------------------------------------- break 6: work budget, watchdog
+# Issue 15 changed the policy (tissue/budget.py): any substeps count is scheduled by the frame
+# budget, so what is refused is ONE step over the watchdog (an implicit solve on a huge lattice);
+# the wedge below is still refused, now for its lattice x integrator, and the patch that is
+# refused is the one that makes one step unbounded (substeps alone are accepted).
 def test_break6_a_scene_over_the_work_budget_is_refused_before_it_is_applied(tmp_path):
     (tmp_path / "wedge.toml").write_text(
         'name = "wedge"\n[physics]\nlattice = [256, 256]\nintegrator = "implicit"\n'
         'substeps = 1000\naccuracy = "manual"\n[[loads]]\nparticle = 100\nforce = [0, 0, 1]\n')
+    (tmp_path / "big.toml").write_text(
+        'name = "big"\n[physics]\nlattice = [256, 256]\n[playback]\nplaying = false\n')
     client, session = make_api(data_dir=tmp_path)
     try:
         r = client.post("/api/scene", json={"name": "wedge.toml"}, headers=TOKEN)
         assert r.status_code == 422, r.text
-        assert "physics.substeps" in r.text and "budget" in r.text
+        assert "physics.lattice" in r.text and "physics.integrator" in r.text and "budget" in r.text
+        r = client.post("/api/scene", json={"name": "big.toml"}, headers=TOKEN)
+        assert r.status_code == 200, r.text
         before = client.get("/api/params").json()
         r = client.patch("/api/params", json={"physics": {"integrator": "implicit",
-                         "substeps": 1000, "accuracy": "manual"}}, headers=TOKEN)
+                         "accuracy": "manual"}}, headers=TOKEN)
         assert r.status_code == 422, r.text
-        assert "budget" in r.text
+        assert "physics.integrator = implicit" in r.text and "budget" in r.text
         after = client.get("/api/params").json()
         assert (after["physics"], after["step"]) == (before["physics"], before["step"])
+        r = client.patch("/api/params", json={"physics": {"substeps": 1000}}, headers=TOKEN)
+        assert r.status_code == 200, r.text  # scheduled by the frame budget, not refused
+        assert r.json()["step"]["substeps"] == 1000
         assert client.post("/api/scene", json={"name": "heart"}, headers=TOKEN).status_code == 200
     finally:
         session.stop()

@@ -81,3 +81,14 @@ def test_other_parts(result):
     assert a["auto_meets"] is True and "cost_ratio" in a and a["hand"]
     assert set(data["part_seconds"]) >= {"explicit", "floor", "implicit", "geometry", "frame", "startup",
                                          "scene_cost", "autostep"}
+
+
+def test_step_cost_rows_beside_the_policy_table(result):
+    from tissue.budget import cost_ns
+
+    _, data, _ = result
+    rows = data["step_cost"]
+    assert {(r["n"], r["integrator"]) for r in rows} == {
+        (n, i) for n in (16, 32) for i in ("symplectic", "explicit", "verlet", "implicit")}
+    for r in rows:
+        assert 0 < r["min_ns"] <= r["median_ns"] and r["table_ns"] == cost_ns(r["integrator"], r["n"] ** 2)

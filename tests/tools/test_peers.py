@@ -115,3 +115,24 @@ def test_interactive_rows_and_the_largest_lattice():
     fast_enough = [r["n"] for r in rows if r["precision"] == "float64" and r["fps_full"] >= 1.0]
     assert largest_interactive(rows, 1.0) == max(fast_enough)
     assert largest_interactive(rows, 1e9) is None
+
+
+def test_a_refused_interactive_size_is_a_row_with_the_reason(monkeypatch):
+    """The work policy may refuse a size (tissue.budget): the bench goes on with a row that
+    says why, and the largest-lattice figures skip it."""
+    from tissue.errors import SceneError
+    from tissue_tools.bench import interactive
+    from tissue_tools.bench.report import markdown_tables
+
+    real = interactive._sim
+
+    def sim(N, prec):
+        if N == 12:
+            raise SceneError("scene: physics.lattice = 12 x 12 ... over the 100 ms work budget")
+        return real(N, prec)
+
+    monkeypatch.setattr(interactive, "_sim", sim)
+    rows = interactive.bench_interactive((8, 12), frames=2, precisions=("float64",), log=lambda m: None)
+    assert [r["n"] for r in rows] == [8, 12] and "budget" in rows[1]["refused"]
+    assert interactive.largest_interactive(rows, 1.0) == 8
+    assert "| 12 | float64 | refused: scene: physics.lattice" in markdown_tables({"interactive": rows})

@@ -22,6 +22,8 @@ never single timings):
     scene_cost  only what a scene requires: families off, virtual off, at rest
     autostep    the automatic choice vs the cheapest hand-tuned setting that
                 meets the same tolerance on a drag transient
+    step_cost   ns per particle-step of each integrator beside the work policy's
+                table (tissue.budget.COST_NS): :mod:`tissue_tools.bench.step_cost`
     stability   (--stability: the whole matrix; otherwise not run) see
                 :func:`stability_matrix`
     peers       (--peers) the project's explicit step beside NumPy (bincount, sparse),
@@ -54,6 +56,7 @@ from tissue_tools.bench.geometry import bench_geometry
 from tissue_tools.bench.kernel import bench_explicit, bench_floor, bench_implicit
 from tissue_tools.bench.report import text_table, write_plots
 from tissue_tools.bench.stability import dt_limit_table, stability_matrix
+from tissue_tools.bench.step_cost import STEP_COST_SIZES, bench_step_cost
 
 __all__ = ["main", "run_bench"]
 
@@ -94,6 +97,8 @@ def run_bench(quick: bool = False, stability: bool = False, log=print, peers: bo
     part("startup", lambda: bench_startup(repeats=1 if quick else 3, log=log))
     part("scene_cost", lambda: bench_scene_cost(N=32 if quick else 64, rounds=5, log=log))
     part("autostep", lambda: bench_autostep(quick, log=log))
+    part("step_cost", lambda: bench_step_cost((16, 32) if quick else STEP_COST_SIZES,
+                                              seconds=0.2 if quick else 1.0, log=log))  # fmt: skip
     if peers:
         from tissue_tools.bench.interactive import INTERACTIVE_SIZES, bench_interactive
         from tissue_tools.bench.peers import bench_peers

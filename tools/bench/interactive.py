@@ -49,8 +49,12 @@ def _frames(sim, frames: int) -> list[float]:
 
 def bench_interactive(sizes=INTERACTIVE_SIZES, frames: int = 9, precisions=("float64", "float32"),
                       log=print) -> list[dict]:  # fmt: skip
-    """Rows ``{"n", "precision", "substeps", "full_ms", "fps_full", "budget_ms", "fps_budget",
-    "substeps_run", "speed"}`` (medians over ``frames`` frames after two warm-up frames)."""
+    """Rows ``{"n", "precision", "substeps", "full_ms", "fps_full", "watchdog_cuts", "budget_ms",
+    "fps_budget", "substeps_run", "speed"}`` (medians over ``frames`` frames after two warm-up
+    frames; ``watchdog_cuts``: full-substep frames the watchdog cut, so ``full_ms`` is a lower
+    bound there), or ``{"n", "precision", "refused"}`` for a scene the work policy refuses
+    (:mod:`tissue.budget`): the bench never stops on one."""
+    from tissue.errors import TissueError
     from tissue.scene import PhysicsSpec
 
     has_precision = "precision" in PhysicsSpec.model_fields
@@ -59,14 +63,19 @@ def bench_interactive(sizes=INTERACTIVE_SIZES, frames: int = 9, precisions=("flo
         for prec in precisions:
             if prec != "float64" and not has_precision:
                 continue
-            sim = _sim(N, prec)
+            try:
+                sim = _sim(N, prec)
+            except TissueError as exc:  # refused by the work policy (tissue.budget): a row, no crash
+                rows.append({"n": N, "precision": prec, "refused": str(exc)})
+                log(f"interactive N={N} {prec}: refused: {exc}")
+                continue
             budget = getattr(sim, "frame_budget", None)
             if budget is not None:
                 budget.enabled = False
             _frames(sim, 2)  # compile, calibrate the thread choice
             full = float(np.median(_frames(sim, frames)))
             row = {"n": N, "precision": prec, "substeps": sim.step_setting.substeps, "full_ms": full,
-                   "fps_full": 1e3 / full}  # fmt: skip
+                   "fps_full": 1e3 / full, "watchdog_cuts": sim.watchdog_cuts}  # fmt: skip
             if budget is not None:
                 budget.enabled = True
                 _frames(sim, 2)
@@ -90,7 +99,7 @@ def bench_interactive(sizes=INTERACTIVE_SIZES, frames: int = 9, precisions=("flo
 
 def largest_interactive(rows, fps: float, precision: str = "float64") -> int | None:
     """The largest N whose full-substep frame rate is >= fps (None if none)."""
-    ok = [r["n"] for r in rows if r["precision"] == precision and r["fps_full"] >= fps]
+    ok = [r["n"] for r in rows if r["precision"] == precision and r.get("fps_full", 0.0) >= fps]
     return max(ok) if ok else None
 
 

@@ -147,6 +147,11 @@ def text_table(result: dict) -> str:
         rs = {r["backend"]: r for r in result["implicit"] if r["n"] == N}
         lines.append(f"  {N:>4} " + ", ".join(f"{b} {r['median_us']:.0f} ({r['cg_iterations']} it)"
                                                for b, r in rs.items()))
+    if result.get("step_cost"):
+        lines.append("step cost (ns per particle-step, fastest / median; the work policy's table):")
+        for r in result["step_cost"]:
+            lines.append(f"  {r['n']:>4} {r['integrator']:>10} {r['min_ns']:7.0f} / {r['median_ns']:7.0f}; "
+                         f"table {r['table_ns']:.0f}")
     if result.get("peers"):
         lines.append(peer_table(result["peers"]))
     if result.get("interactive"):
@@ -155,6 +160,9 @@ def text_table(result: dict) -> str:
         rows = result["interactive"]
         lines.append("interactive (heart scene, 16 substeps, drag): ms/frame full -> with the budget (substeps)")
         for r in rows:
+            if "refused" in r:
+                lines.append(f"  {r['n']:>4} {r['precision']:>8} refused: {r['refused']}")
+                continue
             extra = f" -> {r['budget_ms']:.1f} ({r['substeps_run']})" if "budget_ms" in r else ""
             lines.append(f"  {r['n']:>4} {r['precision']:>8} {r['full_ms']:8.1f}{extra}")
         for prec in dict.fromkeys(r["precision"] for r in rows):
@@ -195,6 +203,9 @@ def markdown_tables(result: dict) -> str:
         out.append("| N x N | precision | ms per frame (16 substeps) | frames/s | with the budget: ms (substeps, model speed) |")
         out.append("|---|---|---|---|---|")
         for r in inter:
+            if "refused" in r:
+                out.append(f"| {r['n']} | {r['precision']} | refused: {r['refused']} | - | - |")
+                continue
             bud = (f"{r['budget_ms']:.1f} ({r['substeps_run']}, {r['speed']:.2f}x)" if "budget_ms" in r else "-")
             out.append(f"| {r['n']} | {r['precision']} | {r['full_ms']:.1f} | {r['fps_full']:.0f} | {bud} |")
     return "\n".join(out)
