@@ -79,7 +79,9 @@ def test_same_spring_count_and_layout_as_the_bench_model(lattice):
 def test_bench_peers_rows_ratios_and_floor():
     out = peers.bench_peers((8,), rounds=1, names=("numpy-bincount", "numba-plain"))
     rows = {r["backend"]: r for r in out["rows"]}
-    assert set(rows) == {"tissue", "tissue-float32", "numpy-bincount", "numba-plain"}
+    assert set(rows) == {"tissue", "tissue-serial", "tissue-float32", "numpy-bincount", "numba-plain"}
+    assert rows["numba-plain"]["cpu_ratio_vs_tissue"] == pytest.approx(
+        rows["numba-plain"]["cpu_us"] / rows["tissue-serial"]["cpu_us"])
     assert rows["tissue"]["ratio_vs_tissue"] == pytest.approx(1.0)
     for r in rows.values():
         assert r["median_us"] > 0 and r["springs"] == rows["tissue"]["springs"] and r["particles"] == 64
@@ -88,6 +90,7 @@ def test_bench_peers_rows_ratios_and_floor():
     (fl,) = out["floor"]
     assert fl["bytes_per_step_float32"] < fl["bytes_per_step"] and fl["bandwidth_GBps"] > 0
     assert fl["tissue_ratio"] == pytest.approx(rows["tissue"]["median_us"] / fl["floor_us"])
+    assert fl["threads"]["float64"]["mode"] == "serial"  # 8 x 8: below the parallel threshold
     assert "numpy-bincount" in peer_table(out)
 
 

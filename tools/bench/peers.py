@@ -13,7 +13,8 @@ fixed corners) with their natural model, one symplectic-Euler step::
 forces in model units, lengths as the lattice, dt = 1e-4 s). The project's row is its
 richer model (dynamic law on the structural springs, creep / relax virtual springs with
 direction flags, the finiteness check) through ``make_integrator("symplectic", backend=
-"numba")``.
+"numba")`` as a user gets it (the automatic serial / parallel choice; ``tissue-serial``: the
+serial kernel forced, beside it).
 
 Peers (each written as its own documentation writes a mass-spring step, as fast as it allows):
 
@@ -313,17 +314,22 @@ def peer_steppers(L: PeerLattice, names=PEER_NAMES, log=print) -> tuple[dict, di
 
 
 def _project_steppers(N: int, precisions=("float64", "float32")) -> tuple[dict, dict]:
-    """The project's symplectic step on bench_model(N) (serial lattice kernel) per precision:
-    ``(name -> stepper, precision -> FastKernel)``; names ``tissue`` and ``tissue-float32``."""
+    """The project's symplectic step on bench_model(N) as a user gets it (the automatic thread
+    choice, :mod:`tissue.physics.fast.threads`) per precision, and the serial kernel beside it:
+    ``(name -> stepper, precision -> FastKernel)``; names ``tissue``, ``tissue-float32`` (auto)
+    and ``tissue-serial`` (float64, serial passes forced)."""
     from tissue.physics import fast
     from tissue.physics.integrators import make_integrator
 
     model, state = bench_model(N)
     fns, kerns = {}, {}
     for prec in precisions:
-        integ = make_integrator("symplectic", model, backend="numba")
-        integ._fast = kerns[prec] = fast.FastKernel(model, parallel=False, precision=prec)
+        integ = make_integrator("symplectic", model, backend="numba", precision=prec)
+        kerns[prec] = integ._fast  # the default kernel: TISSUE_THREADS / the measured choice
         fns["tissue" if prec == "float64" else f"tissue-{prec}"] = step_fn(integ, state, None, PEER_DT)
+    ser = make_integrator("symplectic", model, backend="numba")
+    ser._fast = fast.FastKernel(model, parallel=False)
+    fns["tissue-serial"] = step_fn(ser, state, None, PEER_DT)
     return fns, kerns
 
 
@@ -332,10 +338,13 @@ def bench_peers(sizes=(64, 128, 256), rounds=7, log=print, names=PEER_NAMES) -> 
 
     rows ``{"n", "backend", "median_us", "springs", "particles", "compile_s",
     "ratio_vs_tissue", "cpu_us", "cpu_ratio_vs_tissue"}`` (peer time / the project's float64
-    time: > 1 means the project is faster; ``cpu_*``: the calling thread's CPU time, robust
-    under load, None for the multi-threaded Taichi); floor rows ``{"n", "bytes_per_step", "bandwidth_GBps", "floor_us",
-    "tissue_ratio", "tissue_float32_ratio"}`` with the bandwidth of a 64 MiB copy measured
-    right after that size's rounds (see bench_floor for the byte count).
+    time as a user gets it, ``tissue``: > 1 means the project is faster; ``cpu_*``: the
+    calling thread's CPU time, robust under load, over the serial kernel's (``tissue-serial``),
+    None for what runs on worker threads: Taichi, and a ``tissue`` row whose thread choice
+    ended parallel); floor rows ``{"n", "threads", "bytes_per_step", "bandwidth_GBps",
+    "floor_us", "tissue_ratio", "tissue_float32_ratio"}`` with the bandwidth of a 64 MiB copy
+    measured right after that size's rounds (see bench_floor for the byte count) and
+    ``threads`` the thread choice each ``tissue`` row ended with (``choice.describe()``).
     """
     from tissue.physics import fast
     from tissue_tools.bench.kernel import _explicit_floor_bytes
@@ -353,21 +362,24 @@ def bench_peers(sizes=(64, 128, 256), rounds=7, log=print, names=PEER_NAMES) -> 
         cpu = {}
         med = side_by_side(fns, rounds=rounds if N < 256 else max(3, rounds - 2), block_s=block, cpu=cpu)
         base = med["tissue"]
+        par = {f"tissue{'' if p == 'float64' else '-' + p}" for p, k in kerns.items() if k.parallel}
         for name, t in med.items():
-            threaded = name in MULTITHREADED_PEERS  # its loops run on worker threads
+            threaded = name in MULTITHREADED_PEERS or name in par  # loops on worker threads
             rows.append({"n": N, "backend": name, "median_us": t * 1e6, "springs": L.springs,
                          "particles": L.n, "compile_s": compile_s.get(name),
                          "ratio_vs_tissue": t / base,
                          "cpu_us": None if threaded else cpu[name] * 1e6,
-                         "cpu_ratio_vs_tissue": None if threaded else cpu[name] / cpu["tissue"]})  # fmt: skip
+                         "cpu_ratio_vs_tissue": None if threaded else cpu[name] / cpu["tissue-serial"]})  # fmt: skip
         bw = measure_bandwidth(mib=64)
         b64 = _explicit_floor_bytes(kerns["float64"].model, kerns["float64"])[0]
         b32 = _explicit_floor_bytes(kerns["float32"].model, kerns["float32"])[0]
-        floors.append({"n": N, "bytes_per_step": b64, "bytes_per_step_float32": b32,
+        floors.append({"n": N, "threads": {p: k.choice.describe() for p, k in kerns.items()},
+                       "bytes_per_step": b64, "bytes_per_step_float32": b32,
                        "bandwidth_GBps": bw / 1e9, "floor_us": b64 / bw * 1e6,
                        "floor_float32_us": b32 / bw * 1e6, "tissue_ratio": base / (b64 / bw),
                        "tissue_float32_ratio": med["tissue-float32"] / (b32 / bw)})  # fmt: skip
         fl = floors[-1]
         log(f"peers N={N}: " + ", ".join(f"{k} {v * 1e6:.0f} us ({v / base:.2f}x)" for k, v in med.items())
-            + f"; floor {fl['floor_us']:.0f} us at {bw / 1e9:.2f} GB/s (tissue {fl['tissue_ratio']:.2f}x floor)")
+            + f"; floor {fl['floor_us']:.0f} us at {bw / 1e9:.2f} GB/s (tissue {fl['tissue_ratio']:.2f}x floor)"
+            + f"; tissue threads: {fl['threads']['float64']['mode']}")
     return {"rows": rows, "skipped": skipped, "floor": floors}
