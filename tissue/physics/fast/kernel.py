@@ -151,15 +151,15 @@ class FastKernel:
         if self.choice.timing:
             start_thread_pool()  # the pool's one-time launch is not a trial step
         self._par = self.choice.parallel_next()
+        self._warm = False  # True after the first step (it first-touches the buffers' pages)
         n = model.n
         ft = np.float32 if precision == "float32" else np.float64
         self._consts = LATTICE_CONSTANTS[precision]
         self._F = np.zeros((3, n), ft)  # spring + drag force accumulator (SoA), zero between steps
         self._dirty = False  # True while _F holds a partial sum (a pass was interrupted)
-        self._XS = np.zeros((3, n), ft)  # SoA copies of x and v for the parallel lattice kernel
-        self._VS = np.zeros((3, n), ft)
         self._ft = ft
         self._ring = None  # (XS, VS) rings of 2 reach + 1 rows for the serial lattice kernel
+        self._pring = None  # ... and (T, 3, R Q) per-band rings for the parallel one
         may_par = threads > 1 and (self.choice.timing or self._par)
         self._rows = np.zeros((threads if may_par else 1, 3, model.shape[1]), ft)
         self._a0 = np.zeros((n, 3))
@@ -306,11 +306,14 @@ class FastKernel:
         rest, k, c, h = self.spring_params()
         Q = self.model.shape[1]
         if len(blocks):
+            rows = min(self.model.shape[0], 2 * self._reach + 1)
             if self._par:
-                _lattice_pass_parallel(Q, blocks, self._reach, x, v, self._XS, self._VS, rest, k, c, h,
+                T = self._buf.shape[0] + 1
+                if self._pring is None or self._pring[0].shape != (T, 3, rows * Q):
+                    self._pring = (np.zeros((T, 3, rows * Q), self._ft), np.zeros((T, 3, rows * Q), self._ft))
+                _lattice_pass_parallel(Q, blocks, self._reach, x, v, *self._pring, rest, k, c, h,
                                        out, self._buf, self._rows, *self._consts)  # fmt: skip
             else:
-                rows = min(self.model.shape[0], 2 * self._reach + 1)
                 if self._ring is None or self._ring[0].shape[1] != rows * Q:
                     self._ring = (np.zeros((3, rows * Q), self._ft), np.zeros((3, rows * Q), self._ft))
                 _lattice_pass_serial(Q, blocks, self._reach, x, v, *self._ring, rest, k, c, h,
@@ -374,7 +377,11 @@ class FastKernel:
         t0 = time.perf_counter()
         res = self._step(scheme, state_in, state_out, control, dt)
         elapsed = time.perf_counter() - t0
-        ch.record(self._par, elapsed, compiled=calibrating and _compiled_count() != before)
+        # not a step time: a call that compiled (or loaded) a kernel, or the kernel's first step
+        # (page faults on its fresh buffers: measured 5-10x a warm step at N = 64)
+        cold = not self._warm or (calibrating and _compiled_count() != before)
+        self._warm = True
+        ch.record(self._par, elapsed, compiled=cold)
         self._par = ch.parallel_next()
         return res
 

@@ -122,18 +122,6 @@ def _spring_pass_parallel(x, v, pairs, rest, k, c, h, seg_lo, seg_hi, seg_code, 
 
 
 @njit(**JIT)
-def _transpose_rows(x, v, XS, VS, lo, hi):
-    """XS[:, q] = x[q], VS[:, q] = v[q] for particles lo..hi-1 (x, v (N, 3); XS, VS (3, N))."""
-    for q in range(lo, hi):
-        XS[0, q] = x[q, 0]
-        XS[1, q] = x[q, 1]
-        XS[2, q] = x[q, 2]
-        VS[0, q] = v[q, 0]
-        VS[1, q] = v[q, 1]
-        VS[2, q] = v[q, 2]
-
-
-@njit(**JIT)
 def _transpose_ring(x, v, XS, VS, r_lo, r_hi, Q):
     """Lattice rows r_lo..r_hi-1 of x, v (N, 3) into slots ``r % R`` of XS, VS (3, R * Q)
     (a ring of R rows; R = P: the plain SoA copy)."""
@@ -151,7 +139,7 @@ def _transpose_ring(x, v, XS, VS, r_lo, r_hi, Q):
 
 
 @njit(**JIT)
-def _lattice_rows(r0, r1, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, row, lazy, one, tiny):
+def _lattice_rows(r0, r1, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, row, one, tiny):
     """Scatter the springs whose a end lies in lattice rows r0..r1-1 into out (3, N) float64.
 
     blocks (B, 8) int64 rows ``(di, dj, i0, i1, j0, j1, base, code)``: the springs
@@ -162,23 +150,22 @@ def _lattice_rows(r0, r1, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, ro
     row (3, Q) scratch by a loop without data-dependent branches (same equation as
     :func:`_springs_range`; unsigned indices, so LLVM vectorizes it: vsqrtpd / vdivpd),
     then are added to the a range and subtracted from the b range of out. All blocks are
-    swept row by row (rows i - reach .. i + reach stay in cache). XS, VS (3, R Q): SoA
-    copies of x, v (N, 3), lattice row r in slot ``r % R``: R = P (every row; the parallel
-    pass fills them first) or, with ``lazy``, a ring of R = 2 reach + 1 rows (``reach`` =
-    max |di|) filled here just before a row is first needed, so the copies stay in L1 / L2
-    instead of costing 48 B per particle of memory traffic. No array views
+    swept row by row (rows i - reach .. i + reach stay in cache). XS, VS (3, R Q): a ring of
+    SoA copies of x, v (N, 3), lattice row r in slot ``r % R``, R = min(P, 2 reach + 1)
+    (``reach`` = max |di|), filled here just before a row is first needed (from row r0 -
+    reach on), so the copies stay in L1 / L2 instead of costing 48 B per particle of memory
+    traffic. No array views
     and no calls with array arguments in the loops (numba reference-counts each of them).
     """
     P = len(x) // Q
     R = XS.shape[1] // Q  # rows of the SoA ring (P: no wrap)
     zero = one - one  # one, tiny: scalars of the scratch precision (float32 math stays float32)
-    done = 0
+    done = max(0, r0 - reach)  # the ring's first row: the lowest row a spring of row r0 reaches
     for i in range(r0, r1):
-        if lazy:
-            need = min(P, i + reach + 1)
-            if need > done:
-                _transpose_ring(x, v, XS, VS, done, need, Q)
-                done = need
+        need = min(P, i + reach + 1)
+        if need > done:
+            _transpose_ring(x, v, XS, VS, done, need, Q)
+            done = need
         for r in range(len(blocks)):
             di = blocks[r, 0]
             i0 = blocks[r, 2]
@@ -244,18 +231,19 @@ def _lattice_rows(r0, r1, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, ro
 
 @njit(**JIT)
 def _lattice_pass_serial(Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, rows, one, tiny):
-    _lattice_rows(0, len(x) // Q, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, rows[0], True, one, tiny)
+    _lattice_rows(0, len(x) // Q, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, rows[0], one, tiny)
 
 
 @njit(**JIT, parallel=True)
 def _lattice_pass_parallel(Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, buf, rows, one, tiny):
-    """Row bands in parallel: band 0 into out, band t > 0 into buf[t - 1] (privatised scatter)."""
-    n = len(x)
+    """Row bands in parallel: band 0 into out, band t > 0 into buf[t - 1] (privatised scatter).
+
+    XS, VS (T, 3, R Q): each band's own SoA ring (R = 2 reach + 1 rows, filled lazily as in the
+    serial pass, from ``reach`` rows before its first row), so one parallel region per pass
+    and no full SoA copy of x, v (48 B per particle of memory traffic less)."""
     T = buf.shape[0] + 1
-    for t in prange(T):
-        _transpose_rows(x, v, XS, VS, t * n // T, (t + 1) * n // T)
-    P = n // Q
+    P = len(x) // Q
     for t in prange(T):
         target = out if t == 0 else buf[t - 1]
-        _lattice_rows(t * P // T, (t + 1) * P // T, Q, blocks, reach, x, v, XS, VS, rest, k, c, h,
-                      target, rows[t], False, one, tiny)  # fmt: skip
+        _lattice_rows(t * P // T, (t + 1) * P // T, Q, blocks, reach, x, v, XS[t], VS[t], rest, k, c, h,
+                      target, rows[t], one, tiny)  # fmt: skip
