@@ -79,7 +79,9 @@ def test_same_spring_count_and_layout_as_the_bench_model(lattice):
 def test_bench_peers_rows_ratios_and_floor():
     out = peers.bench_peers((8,), rounds=1, names=("numpy-bincount", "numba-plain"))
     rows = {r["backend"]: r for r in out["rows"]}
-    assert set(rows) == {"tissue", "tissue-float32", "numpy-bincount", "numba-plain"}
+    assert set(rows) == {"tissue", "tissue-serial", "tissue-float32", "numpy-bincount", "numba-plain"}
+    assert rows["numba-plain"]["cpu_ratio_vs_tissue"] == pytest.approx(
+        rows["numba-plain"]["cpu_us"] / rows["tissue-serial"]["cpu_us"])
     assert rows["tissue"]["ratio_vs_tissue"] == pytest.approx(1.0)
     for r in rows.values():
         assert r["median_us"] > 0 and r["springs"] == rows["tissue"]["springs"] and r["particles"] == 64
@@ -88,6 +90,7 @@ def test_bench_peers_rows_ratios_and_floor():
     (fl,) = out["floor"]
     assert fl["bytes_per_step_float32"] < fl["bytes_per_step"] and fl["bandwidth_GBps"] > 0
     assert fl["tissue_ratio"] == pytest.approx(rows["tissue"]["median_us"] / fl["floor_us"])
+    assert fl["threads"]["float64"]["mode"] == "serial"  # 8 x 8: below the parallel threshold
     assert "numpy-bincount" in peer_table(out)
 
 
@@ -115,3 +118,24 @@ def test_interactive_rows_and_the_largest_lattice():
     fast_enough = [r["n"] for r in rows if r["precision"] == "float64" and r["fps_full"] >= 1.0]
     assert largest_interactive(rows, 1.0) == max(fast_enough)
     assert largest_interactive(rows, 1e9) is None
+
+
+def test_a_refused_interactive_size_is_a_row_with_the_reason(monkeypatch):
+    """The work policy may refuse a size (tissue.budget): the bench goes on with a row that
+    says why, and the largest-lattice figures skip it."""
+    from tissue.errors import SceneError
+    from tissue_tools.bench import interactive
+    from tissue_tools.bench.report import markdown_tables
+
+    real = interactive._sim
+
+    def sim(N, prec):
+        if N == 12:
+            raise SceneError("scene: physics.lattice = 12 x 12 ... over the 100 ms work budget")
+        return real(N, prec)
+
+    monkeypatch.setattr(interactive, "_sim", sim)
+    rows = interactive.bench_interactive((8, 12), frames=2, precisions=("float64",), log=lambda m: None)
+    assert [r["n"] for r in rows] == [8, 12] and "budget" in rows[1]["refused"]
+    assert interactive.largest_interactive(rows, 1.0) == 8
+    assert "| 12 | float64 | refused: scene: physics.lattice" in markdown_tables({"interactive": rows})
