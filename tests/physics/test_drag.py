@@ -129,3 +129,34 @@ def test_settings_come_from_the_tissue_stiffness(sim):
     predicted = s.stiffness / (s.stiffness + k_along)
     measured = ((drag.anchor - drag.rest) @ e) / np.linalg.norm(u)
     assert measured == pytest.approx(predicted, abs=0.08), (measured, predicted)
+
+
+def _faces_folded(v: np.ndarray, under: np.ndarray, faces: np.ndarray) -> int:
+    """Faces of the mesh v (V, 3) that face against the same faces of ``under``."""
+    def normals(x):
+        a = x[faces[:, 0]]
+        return np.cross(x[faces[:, 1]] - a, x[faces[:, 2]] - a)
+    return int(((normals(v) * normals(under)).sum(1) <= 0.0).sum())
+
+
+def test_a_pull_at_the_force_cap_does_not_fold_the_displayed_sheet(sim):
+    # 4 mm (about 400 px at the default camera): the force cap holds the pull. The
+    # sheet bends to radii of ~0.35 mm near the grab, under the base surface's 0.49 mm
+    # ridge: with the relief laid along the normal as it was, 10 displayed triangles
+    # turned over (the relief past the centre of curvature). Measured on the branch
+    # start: 10-20 folded faces for 1.5-6 mm pulls.
+    drag, info = _pull(sim, 4.0, frames=300)
+    assert np.linalg.norm(drag.force) > 0.95 * drag.setting.max_force  # at the cap
+    disp = sim.display
+    shape = (*sim.shape, 3)
+    smooth = disp.operator.apply(info.positions.reshape(shape))
+    smooth_rest = disp.operator.apply(info.rest_positions.reshape(shape))
+    assert _faces_folded(info.vertices.astype(np.float64), smooth, disp.faces) == 0
+    assert _faces_folded(smooth, smooth_rest, disp.faces) == 0  # nor the sheet itself
+    # the relief is kept wherever it does not fold: at rest exactly, here almost everywhere
+    lat0 = info.rest_positions.reshape(shape)
+    s0, n0 = disp.operator.apply(lat0), disp.operator.normals(lat0)
+    assert disp.fold_free_offsets(s0, n0) is disp.base_offsets
+    n = disp.operator.normals(info.positions.reshape(shape))
+    kept = disp.fold_free_offsets(smooth, n) == disp.base_offsets
+    assert kept.mean() > 0.98, kept.mean()

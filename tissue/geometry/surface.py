@@ -4,7 +4,9 @@ Per frame::
 
     S = W @ X.reshape(m*n, 3)                       smooth surface, (R*R, 3)
     N = normalize((W_u X) x (W_v X))                its unit normals
-    V = S + b[:, None] * N      (base surface on)   displaced vertices
+    V = S + b'[:, None] * N     (base surface on)   displaced vertices, b' = b limited
+                                                    where the surface bends tighter than
+                                                    the relief is high (no fold)
     V = S                       (base surface off)  exactly the plain surface
 
 ``W, W_u, W_v`` come from :func:`tissue.geometry.operators.surface_operator`
@@ -21,7 +23,11 @@ from tissue.geometry.base_surface import BaseSurface
 from tissue.geometry.mesh import grid_faces, grid_uv, grid_vertex_normals
 from tissue.geometry.operators import MAX_RESOLUTION, SurfaceOperator, surface_operator
 
-__all__ = ["DisplaySurface"]
+__all__ = ["FOLD_ITERATIONS", "DisplaySurface"]
+
+#: Halvings of the relief at a folded triangle's corners before it is flattened there
+#: (:meth:`DisplaySurface.fold_free_offsets`).
+FOLD_ITERATIONS = 6
 
 
 class DisplaySurface:
@@ -109,7 +115,8 @@ class DisplaySurface:
         smooth = self.operator.apply(lattice)
         if not self._base_enabled:
             return smooth
-        return smooth + self._offsets[:, None] * self.operator.normals(lattice)
+        normals = self.operator.normals(lattice)
+        return smooth + self.fold_free_offsets(smooth, normals)[:, None] * normals
 
     def normals(self, lattice, vertices=None) -> np.ndarray:
         """Unit vertex normals, (R*R, 3) float64.
@@ -131,5 +138,42 @@ class DisplaySurface:
         n_smooth = self.operator.normals(lattice)
         if not self._base_enabled:
             return smooth, n_smooth
-        vertices = smooth + self._offsets[:, None] * n_smooth
+        vertices = smooth + self.fold_free_offsets(smooth, n_smooth)[:, None] * n_smooth
         return vertices, grid_vertex_normals(vertices, self.resolution, self.resolution)
+
+    def fold_free_offsets(self, smooth: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """The base offsets ``b`` (R*R,) float64, reduced where the relief would fold the
+        displayed surface over itself (issue 12: a capped pull folded the sheet).
+
+        ``V = S + b N`` is a surface only while the relief stays on its side of the
+        centres of curvature: where the sheet bends tighter than the relief is high
+        (``b k <= -1``, ``k`` the normal curvature, 1/length; a pull bends the 1 mm
+        lattice to radii of 0.35 mm under a 0.49 mm ridge) the displaced triangles turn
+        over. A solid layer cannot do that; it is squeezed. So every triangle of ``V``
+        must face the way the same triangle of ``S`` faces (positive dot product of the
+        two face normals); the offsets at the corners of a triangle that does not are
+        halved, up to ``FOLD_ITERATIONS`` times (then set to 0 there: ``V = S`` cannot
+        fold against ``S``). Anywhere the relief does not fold (at rest, the whole heart
+        patch) ``b`` is returned exactly.
+
+        smooth, normals: (R*R, 3) float64, ``S`` and its unit normals ``N``.
+        """
+        b = self._offsets
+        f = self.faces
+        ref = _face_normals(smooth, f)
+        out = b
+        for it in range(FOLD_ITERATIONS + 1):
+            folded = (_face_normals(smooth + out[:, None] * normals, f) * ref).sum(1) <= 0.0
+            if not folded.any():
+                return out
+            if out is b:
+                out = b.copy()
+            corners = np.unique(f[folded])
+            out[corners] *= 0.5 if it < FOLD_ITERATIONS - 1 else 0.0
+        return out
+
+
+def _face_normals(v: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unnormalised face normals (F, 3) of vertices v (V, 3) and faces (F, 3)."""
+    a = v[faces[:, 0]]
+    return np.cross(v[faces[:, 1]] - a, v[faces[:, 2]] - a)
