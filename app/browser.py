@@ -207,13 +207,23 @@ _READY_JS = """
 """
 
 
+#: The stages of :func:`wait_for_scene_ready`, in order: the viser client has booted (its
+#: test hook exists), the scene replay has created the mesh node, the mesh is drawable
+#: (textured when asked), and frames were drawn with it.
+READY_STAGES = ("client", "mesh", "texture", "drawn")
+
+_CLIENT_JS = "() => !!(window.__viserMutable && window.__viserMutable.nodeRefFromName)"
+_NODE_JS = "(name) => !!window.__viserMutable.nodeRefFromName[name]"
+
+
 def wait_for_scene_ready(
     page: Any,
     timeout: float = 30.0,
     *,
     mesh_name: str = DEFAULT_MESH_NAME,
     textured: bool = True,
-    frames: int = 2,
+    frames: int = 1,
+    stages: dict[str, float] | None = None,
 ) -> float:
     """Block until the viewer has drawn the mesh ``mesh_name``; return seconds waited.
 
@@ -221,29 +231,39 @@ def wait_for_scene_ready(
     ``window.__viserMutable.nodeRefFromName``), it holds a mesh with a
     position buffer, with ``textured`` also a ``material.map`` with a decoded
     image and a UV attribute of matching length, and ``frames`` further
-    frames were drawn after that (three.js ``renderer.info.render.frame``).
-    Raises ``TimeoutError`` (with the page's state) after ``timeout`` seconds.
+    frames were drawn after that (three.js ``renderer.info.render.frame``;
+    the counter is read between frames, so one frame is a complete draw in
+    the canvas, which keeps its drawing buffer).
+    ``stages``: a dict that receives the seconds each of :data:`READY_STAGES` took
+    (the page is polled every 50 ms: a real readiness signal, no fixed sleeps).
+    Raises ``TimeoutError`` (with the page's state and the stage) after ``timeout`` s.
     """
     from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
     t0 = time.perf_counter()
-    try:
-        page.wait_for_function(
-            _READY_JS,
-            arg={
-                "name": mesh_name,
-                "textured": bool(textured),
-                "frames": int(frames),
-                "token": uuid.uuid4().hex,
-            },
-            timeout=timeout * 1000.0,
-            polling=100,
-        )
-    except PlaywrightTimeout as exc:
-        state = mesh_state(page, mesh_name)
-        raise TimeoutError(
-            f"viewer scene not ready after {timeout:.1f} s: mesh {mesh_name!r} state {state}"
-        ) from exc
+    steps = (
+        ("client", _CLIENT_JS, None),
+        ("mesh", _NODE_JS, mesh_name),
+        ("texture", _READY_JS, {"name": mesh_name, "textured": bool(textured), "frames": 0,
+                                "token": uuid.uuid4().hex}),
+        ("drawn", _READY_JS, {"name": mesh_name, "textured": bool(textured),
+                              "frames": int(frames), "token": uuid.uuid4().hex}),
+    )
+    t_stage = t0
+    for stage, js, arg in steps:
+        left = max(0.05, timeout - (time.perf_counter() - t0))
+        try:
+            page.wait_for_function(js, arg=arg, timeout=left * 1000.0, polling=50)
+        except PlaywrightTimeout as exc:
+            state = mesh_state(page, mesh_name)
+            raise TimeoutError(
+                f"viewer scene not ready after {timeout:.1f} s (waiting for {stage!r}): "
+                f"mesh {mesh_name!r} state {state}"
+            ) from exc
+        now = time.perf_counter()
+        if stages is not None:
+            stages[stage] = now - t_stage
+        t_stage = now
     return time.perf_counter() - t0
 
 
@@ -337,12 +357,21 @@ def hide_overlays(page: Any, *, gui: bool = False) -> None:
 
 
 _CANVAS_JS = """
-() => {
+(bg) => {
   const vm = window.__viserMutable;
   if (!vm || !vm.canvas) return null;
   // viser creates its WebGL context with preserveDrawingBuffer: true, so the
-  // last drawn frame can be read back at any time.
-  return vm.canvas.toDataURL("image/png");
+  // last drawn frame can be read back at any time. Composited over an opaque
+  // background here, in the page (a 2D canvas), so Python gets the final PNG.
+  const src = vm.canvas;
+  const out = document.createElement("canvas");
+  out.width = src.width;
+  out.height = src.height;
+  const g = out.getContext("2d");
+  g.fillStyle = bg;
+  g.fillRect(0, 0, out.width, out.height);
+  g.drawImage(src, 0, 0);
+  return out.toDataURL("image/png");
 }
 """
 
@@ -350,22 +379,15 @@ _CANVAS_JS = """
 def canvas_png(page: Any, background: tuple[int, int, int] = (255, 255, 255)) -> bytes:
     """PNG bytes of the 3D canvas only (what WebGL drew; no DOM overlay at all).
 
-    Transparent pixels are composited over ``background`` (RGB 0-255).
-    Raises RuntimeError when the page has no viser canvas.
+    Transparent pixels are composited over ``background`` (RGB 0-255) in the page, which
+    also encodes the PNG (RGBA, alpha 255 everywhere; decoding and re-encoding it in
+    Python cost 0.3 s per 1280 x 800 shot). Raises RuntimeError when the page has no
+    viser canvas.
     """
     import base64
-    import io
 
-    from PIL import Image
-
-    data_url = page.evaluate(_CANVAS_JS)
+    r, g, b = (int(c) for c in background)
+    data_url = page.evaluate(_CANVAS_JS, f"rgb({r},{g},{b})")
     if not data_url or "," not in data_url:
         raise RuntimeError("page has no viser canvas to read back")
-    raw = base64.b64decode(data_url.split(",", 1)[1])
-    with Image.open(io.BytesIO(raw)) as im:
-        rgba = im.convert("RGBA")
-    out = Image.new("RGBA", rgba.size, (*background, 255))
-    out.alpha_composite(rgba)
-    buf = io.BytesIO()
-    out.convert("RGB").save(buf, format="PNG")
-    return buf.getvalue()
+    return base64.b64decode(data_url.split(",", 1)[1])

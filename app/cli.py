@@ -156,6 +156,7 @@ def cmd_screenshot(args: argparse.Namespace) -> int:
     screenshot_scene = load_wing("screenshot", "app", "tissue_app.shots").screenshot_scene
     # viser prints to stdout on its own ("(viser) Server stopped", from its server thread,
     # which stop() joins): the command's output is its "wrote" lines, so stdout is held.
+    timings: dict[str, float] = {}
     with contextlib.redirect_stdout(io.StringIO()):
         paths = screenshot_scene(
             args.scene,
@@ -166,10 +167,36 @@ def cmd_screenshot(args: argparse.Namespace) -> int:
             frames=args.frames,
             view=args.view,
             base=not args.no_base,
+            timings=timings,
         )
     for path in paths:
         print(f"wrote {path}")
+    if args.timings:
+        _print_timings(timings)
     return 0
+
+
+def _process_age_s() -> float | None:
+    """Seconds since this process started (Linux /proc), None elsewhere."""
+    try:
+        with open("/proc/self/stat") as f:
+            ticks = int(f.read().rsplit(")", 1)[1].split()[19])
+        with open("/proc/uptime") as f:
+            uptime = float(f.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+    return uptime - ticks / os.sysconf("SC_CLK_TCK")
+
+
+def _print_timings(timings: dict[str, float]) -> None:
+    """``--timings``: one JSON object on stderr, seconds per phase (see
+    ``tissue_app.shots.Screenshotter.timings``) plus ``total`` since the process started
+    (Python's own start and the imports included)."""
+    out = {k: round(v, 3) for k, v in timings.items()}
+    age = _process_age_s()
+    if age is not None:
+        out["total"] = round(age, 3)
+    print(json.dumps(out), file=sys.stderr)
 
 
 def _frame_list(text: str) -> list[int]:
@@ -282,6 +309,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="several frames from one browser, e.g. 10,20,30: writes OUT_10.png ...")
     p.add_argument("--view", choices=["front", "top", "side"], default="front")
     p.add_argument("--no-base", action="store_true", help="base surface off")
+    p.add_argument("--timings", action="store_true",
+                   help="print where the time went (JSON, seconds per phase) to stderr")
 
     p = add("scenes", cmd_scenes, "list the built-in scenes")
     p.add_argument("--json", action="store_true")

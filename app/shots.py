@@ -59,13 +59,13 @@ _SHOWS_JS = """
       if (Math.abs(pos[3 * a.idx[k] + c] - a.xyz[3 * k + c]) > a.tol) return false;
     }
   }
-  // then two more frames drawn with this state
+  // then one more frame drawn with this state (the counter is read between frames)
   const info = window.__viserTestpoints && window.__viserTestpoints.rendererInfo;
   const frame = info ? info.render.frame : 0;
   const marks = (window.__tissueShotMarks = window.__tissueShotMarks || {});
   if (marks[a.token] === undefined) marks[a.token] = frame;
   if (typeof vm.requestRender === "function") vm.requestRender();
-  return frame >= marks[a.token] + 2;
+  return frame >= marks[a.token] + 1;
 }
 """
 
@@ -86,8 +86,17 @@ class Screenshotter:
         timeout: seconds for the start (page load and scene ready) and for each shot.
 
     Use as a context manager; :meth:`shot` renders one frame. Raises TissueError for a
-    bad scene or size before anything starts, FileNotFoundError when Chromium is
-    missing, TimeoutError when the page does not show the scene.
+    bad scene or size (a bad size before anything starts), FileNotFoundError when
+    Chromium is missing, TimeoutError when the page does not show the scene.
+
+    :attr:`timings` (seconds): ``import_server``, ``scene`` (build), ``server`` (viewer,
+    GUI, front) run in one thread while ``browser`` (Chromium's launch, from the start)
+    runs in this one; ``wait_server`` is what the browser then waited for the server;
+    ``page_load`` (the viser client's files), ``page_client`` (its boot),
+    ``page_mesh`` (the scene replay until the mesh node exists), ``page_texture``
+    (until the texture is attached), ``page_drawn`` (one frame drawn with it);
+    ``start`` (all of that); per shot ``shotK`` (all of it) and ``shotK_png`` (the
+    read-back); ``close``.
     """
 
     def __init__(self, scene: str = "heart", width: int = 1280, height: int = 800, *,
@@ -108,63 +117,86 @@ class Screenshotter:
         self._n = 0
 
     # ---------------------------------------------------------------- lifecycle
-    def __enter__(self) -> Screenshotter:
+    def _prepare(self) -> Any:
+        """Build the scene and start its server (the screenshot-server thread): every
+        phase's seconds go to :attr:`timings`. Returns the running TissueServer."""
+        t = time.perf_counter()
         from tissue_app.server import TissueServer, free_port
 
-        t0 = time.perf_counter()
+        self.timings["import_server"] = (t1 := time.perf_counter()) - t
         srv = TissueServer(self.scene, port=free_port("127.0.0.1", 8090))
-        srv.prepare()  # a bad scene or frame fails here, before a browser starts
-        nf = len(srv.session.simulation.frames)
-        for k in self._check_frames:
-            if not 0 <= k < nf:
-                raise ParameterError(f"--frame {k}: expected 0..{nf - 1} ({nf} frames)")
-        base, first = self.base, self._shown[0]
+        try:
+            srv.prepare()  # a bad scene fails here (the browser launch is then cut short)
+            nf = len(srv.session.simulation.frames)
+            for k in self._check_frames:
+                if not 0 <= k < nf:
+                    raise ParameterError(f"--frame {k}: expected 0..{nf - 1} ({nf} frames)")
+            base, first = self.base, self._shown[0]
 
-        def hold(sim) -> None:
-            sim.set_playback(playing=False, frame=first)
-            sim.update_params({"geometry": {"base_surface": {"enabled": base}}})
+            def hold(sim) -> None:
+                sim.set_playback(playing=False, frame=first)
+                sim.update_params({"geometry": {"base_surface": {"enabled": base}}})
 
-        srv.session.call(hold)  # not started yet: runs inline
-        self.timings["scene"] = time.perf_counter() - t0
+            srv.session.call(hold)  # not started yet: runs inline
+            self.timings["scene"] = (t2 := time.perf_counter()) - t1
+            srv.start()
+            srv.viewer.set_follow(False)
+            srv.viewer.set_view(self._shown[1])
+            self.timings["server"] = time.perf_counter() - t2
+        except BaseException:
+            srv.stop()
+            raise
+        return srv
+
+    def __enter__(self) -> Screenshotter:
+        t0 = time.perf_counter()
+        result: list[Any] = []
         errors: list[BaseException] = []
 
-        def start() -> None:
+        def prepare() -> None:
             try:
-                srv.start()
+                result.append(self._prepare())
             except BaseException as exc:  # noqa: BLE001 - re-raised in the caller
                 errors.append(exc)
 
-        # Chromium launches here while the viewer starts in another thread.
-        starter = threading.Thread(target=start, name="screenshot-server", daemon=True)
+        # Chromium launches in this thread (Playwright's sync API stays in the thread that
+        # started it) while another one imports the server, builds the scene and starts it.
+        starter = threading.Thread(target=prepare, name="screenshot-server", daemon=True)
         starter.start()
         stack = contextlib.ExitStack()
         try:
-            stack.callback(srv.stop)
-            stack.callback(starter.join, 30)
+            stack.callback(self._stop_server, starter)
             ctx = stack.enter_context(launch_context(self.width, self.height))
             self.timings["browser"] = time.perf_counter() - t0
             starter.join()
             if errors:
                 raise errors[0]
-            self._srv = srv
-            srv.viewer.set_follow(False)
-            srv.viewer.set_view(self._shown[1])
+            srv = self._srv = result[0]
+            self.timings["wait_server"] = (t1 := time.perf_counter()) - t0 - self.timings["browser"]
             pose = self._pose(self._shown[1])
             page = ctx.new_page()
             page.set_viewport_size({"width": self.width, "height": self.height})
             page.route("**/*", route_local_only)
             page.goto(viewer_url(srv.login_url(), **pose.url_params()), wait_until="load",
                       timeout=self.timeout * 1000.0)
-            self.timings["page"] = time.perf_counter() - t0
+            self.timings["page_load"] = time.perf_counter() - t1
             hide_overlays(page)
-            wait_for_scene_ready(page, self.timeout)
-            self.timings["ready"] = time.perf_counter() - t0
+            stages: dict[str, float] = {}
+            wait_for_scene_ready(page, self.timeout, stages=stages)
+            self.timings.update({f"page_{k}": v for k, v in stages.items()})
+            self.timings["start"] = time.perf_counter() - t0
             self._page = page
         except BaseException:
             stack.close()
             raise
         self._stack = stack
         return self
+
+    def _stop_server(self, starter: threading.Thread) -> None:
+        starter.join(30)
+        if self._srv is not None:
+            self._srv.stop()
+            self._srv = None
 
     def __exit__(self, *exc: object) -> None:
         self.close()
@@ -174,7 +206,9 @@ class Screenshotter:
         stack, self._stack = self._stack, None
         self._page = None
         if stack is not None:
+            t = time.perf_counter()
             stack.close()
+            self.timings["close"] = time.perf_counter() - t
 
     # ---------------------------------------------------------------- shots
     def _pose(self, view: str):
@@ -204,7 +238,9 @@ class Screenshotter:
         if want != self._shown:
             self._show(*want, t0)
             self._shown = want
+        t1 = time.perf_counter()
         png = canvas_png(self._page)
+        self.timings[f"shot{self._n + 1}_png"] = time.perf_counter() - t1
         if out is not None:
             path = Path(out)
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -215,7 +251,7 @@ class Screenshotter:
 
     def _show(self, frame: int, view: str, t0: float) -> None:
         """Move playback to ``frame`` and the camera to ``view``; return once the page has
-        drawn that frame's vertices from that camera (two frames after they are in place)."""
+        drawn that frame's vertices from that camera (one frame after they are in place)."""
         session, viewer = self._srv.session, self._srv.viewer
         session.call(lambda sim: sim.set_playback(playing=False, frame=frame))
         verts = session.call(lambda sim: sim.vertices()).astype(np.float32)
@@ -264,13 +300,15 @@ def screenshot_scene(
     view: str = "front",
     base: bool = True,
     timeout: float = 90.0,
+    timings: dict[str, float] | None = None,
 ) -> list[Path]:
     """``tissue screenshot``: render a scene at data frame ``frame`` (or each of
     ``frames``, written as ``OUT_K.png``) in headless Chromium from ``view``.
 
     The canvas only (texture visible, nothing drawn over the tissue). Raises
     TissueError for a bad scene, size, view, frame or output path before anything
-    starts. Returns the files written."""
+    starts. Returns the files written; ``timings`` (a dict) receives
+    :attr:`Screenshotter.timings`."""
     _check_size(width, height)
     if view not in VIEWS:
         raise ParameterError(f"--view {view!r}: expected front, top or side")
@@ -287,6 +325,8 @@ def screenshot_scene(
                        view=view) as shots:
         for k, path in zip(ks, paths, strict=True):
             shots.shot(path, frame=k, view=view)
+    if timings is not None:
+        timings.update(shots.timings)
     return paths
 
 
