@@ -85,6 +85,13 @@ def interior_particles(n: int, params: dict) -> list[int]:
     return out or [i for i in range(n) if i not in fixed_set]
 
 
+def grab_point(client: ViewerClient, state: dict, i: int) -> np.ndarray:
+    """The world point (3,) a browser's pointer gives on particle ``i`` of an
+    ``/api/state`` answer: its position in the tissue's coordinates moved by the follow
+    frame the client last heard of (the viewer adds the follow shift back to drags)."""
+    return client.world(state["positions"][i])
+
+
 class _Api:
     def __init__(self, client) -> None:
         self.client = client
@@ -155,7 +162,7 @@ async def _soak(server: ServerProcess, seconds: float, seed: int, tol: float, se
                 await asyncio.sleep(0.5)
                 continue
             i = rng.choice(candidates)
-            hit = np.asarray(st["positions"][i], dtype=float)
+            hit = grab_point(client, st, i)
             d = np.array([rng.gauss(0, 1) for _ in range(3)])
             d /= np.linalg.norm(d) or 1.0
             pull = rng.uniform(0.1, 0.4) * diag

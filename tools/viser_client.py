@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 MESH_NAME = "/tissue/surface"
+ROOT_NAME = "/tissue"  # the frame the tissue hangs under; "follow the tissue" moves it
 GAP_REPORT_S = 0.5  # waits longer than this are listed (with their time) in the report
 
 
@@ -127,6 +128,7 @@ class ViewerClient:
         self.nonfinite = 0
         self.types: dict[str, int] = {}
         self.theme: dict | None = None
+        self.root_position = np.zeros(3)  # the ROOT_NAME frame's position, as last sent
         self.errors: list[str] = []
         self.closed_by_server = False
         self.gap_max_s = 0.0
@@ -188,6 +190,8 @@ class ViewerClient:
                 self.mesh_updates += 1
             elif typ == "ThemeConfigurationMessage":
                 self.theme = m
+            elif typ == "SetPositionMessage" and m.get("name") == ROOT_NAME:
+                self.root_position = np.asarray(m["position"], dtype=float).reshape(3)
             self.nonfinite += count_nonfinite(m, bufs)
 
     async def send(self, data: bytes) -> None:
@@ -195,6 +199,12 @@ class ViewerClient:
 
     async def drag(self, phase: str, hit, pointer) -> None:
         await self.send(drag_message(phase, hit, pointer))
+
+    def world(self, point) -> np.ndarray:
+        """A point (3,) in the tissue's coordinates (``/api/state``) -> the world point a
+        browser's pointer reports on it: the tissue is drawn under the ROOT_NAME frame,
+        which "follow the tissue" moves (needs ``decode=True`` to hear it move)."""
+        return np.asarray(point, dtype=float).reshape(3) + self.root_position
 
     def stalled_for(self) -> float:
         """Seconds since the last frame."""
