@@ -28,8 +28,12 @@ PULL_PX = 150.0
 
 
 def _pull(srv, pose) -> None:
-    """Hold a drag at the centre particle, as a PULL_PX mouse move to the right would."""
-    eye, look = pose.position, pose.look_at
+    """Hold a drag at the centre particle, as a PULL_PX mouse move to the right would.
+
+    The camera pose is in world coordinates; the simulation's are the tissue's, which
+    "follow the tissue" draws moved by ``-shift``: the eye is moved back by ``+shift``."""
+    shift = srv.viewer.follower.shift.copy()
+    eye, look = pose.position + shift, pose.look_at + shift
     fwd = (look - eye) / np.linalg.norm(look - eye)
     right = np.cross(fwd, pose.up)
     right /= np.linalg.norm(right)
@@ -59,9 +63,23 @@ def _shot(ctx, srv, pose, out: Path, *, plots: bool = False) -> None:
             page.wait_for_timeout(500)
         page.wait_for_timeout(3000)  # a few plot updates
     page.wait_for_timeout(2000)  # software WebGL draws a few frames per second
-    page.screenshot(path=str(out), timeout=180_000)
+    png = page.screenshot(timeout=180_000)
     page.close()
-    print(f"wrote {out.resolve()}")
+    _save_small(png, out)
+    print(f"wrote {out.resolve()} ({out.stat().st_size // 1024} kB)")
+
+
+def _save_small(png: bytes, out: Path) -> None:
+    """The page screenshot as a 256-colour PNG (dithered): 70-140 kB instead of 190-380 kB
+    for the repository, the picture the same to the eye."""
+    import io
+
+    from PIL import Image
+
+    with Image.open(io.BytesIO(png)) as im:
+        q = im.convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT,
+                                       dither=Image.Dither.FLOYDSTEINBERG)
+    q.save(out, optimize=True)
 
 
 def main(out_dir: str = "docs") -> None:

@@ -8,8 +8,13 @@ from __future__ import annotations
 import time
 
 import pytest
+import timing
 
 pytestmark = pytest.mark.browser
+
+#: what a further shot costs on the reference machine (idle share of this 2-core VM:
+#: 0.2-0.6 s at 640 x 400 measured; the issue's target is 2 s at 1280 x 800)
+FURTHER_SHOT_S = 2.0
 
 
 def test_further_screenshots_from_one_browser_are_fast(tmp_path):
@@ -30,5 +35,11 @@ def test_further_screenshots_from_one_browser_are_fast(tmp_path):
     with Image.open(tmp_path / "a.png") as im:
         assert im.size == (640, 400)
     assert first != (tmp_path / "f200.png").read_bytes()  # another frame, another picture
-    # a further shot costs a fraction of starting one (measured in the same run)
-    assert max(times) < 0.5 * start, (start, times)
+    # a further shot costs a fraction of starting one (measured in the same run), and
+    # at most the reference figure scaled by this machine's slowness (tests/timing.py)
+    assert max(times) < 0.3 * start, (start, times)
+    assert max(times) < timing.limit(FURTHER_SHOT_S), (times, timing.slowness())
+    # the start's phases are all reported (tissue screenshot --timings prints them)
+    for key in ("import_server", "scene", "server", "browser", "page_load", "page_client",
+                "page_mesh", "page_texture", "page_drawn", "start", "shot1_png", "close"):
+        assert shots.timings[key] >= 0.0, key
