@@ -309,9 +309,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", choices=["shared", "private"], default=None,
                    help="shared: one tissue for every browser (the projector); private: a "
                    "tissue per browser tab (default: the scene's [serve] mode, else shared)")
-    p.add_argument("--max-sessions", type=int, default=16,
-                   help="most sessions (tissues) this process runs; a tab beyond it is told "
-                   "the class is full (default 16)")
+    p.add_argument("--max-sessions", type=int, default=None,
+                   help="most sessions (tissues) this process runs, the default one included; "
+                   "a tab beyond it is told the class is full (default 5: 4 tabs at >= 30 "
+                   "updates/s; README Classroom)")
     p.add_argument("--idle-minutes", type=float, default=5.0,
                    help="release a session with no tab and no REST use for this long "
                    "(default 5; fractions allowed)")

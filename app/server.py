@@ -118,11 +118,12 @@ class TissueServer:
     def __init__(self, scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
                  api_port: int | None = None, token: str | None = None,
                  data_dir: str | None = None, allow_hosts: tuple[str, ...] = (),
-                 mode: str = "shared", max_sessions: int = 16,
+                 mode: str = "shared", max_sessions: int | None = None,
                  idle_minutes: float = 5.0) -> None:
-        from tissue_app.sessions import check_limits
+        from tissue_app.sessions import DEFAULT_MAX_SESSIONS, check_limits
 
         token = Settings.token_from(token)
+        max_sessions = DEFAULT_MAX_SESSIONS if max_sessions is None else max_sessions
         check_limits(mode, max_sessions, idle_minutes)
         if not is_loopback(host) and not token:
             raise ParameterError(
@@ -244,7 +245,11 @@ class TissueServer:
         config = uvicorn.Config(api, host=self.host, port=port, log_level="warning",
                                 access_log=False, lifespan="off", proxy_headers=False,
                                 server_header=False, ws_ping_interval=PING_INTERVAL_S,
-                                ws_ping_timeout=PING_TIMEOUT_S, ws_max_size=CLIENT_MAX_MESSAGE)
+                                ws_ping_timeout=PING_TIMEOUT_S, ws_max_size=CLIENT_MAX_MESSAGE,
+                                # no permessage-deflate: it cost the front ~0.2 core per
+                                # streaming tab for little gain on float32 vertex data
+                                # (viser's own server does not compress either)
+                                ws_per_message_deflate=False)
         self._uvicorn = uvicorn.Server(config)
         self._front_thread = threading.Thread(target=self._uvicorn.run, name="front",
                                               daemon=True)
@@ -294,7 +299,8 @@ class TissueServer:
 def serve(scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
           api_port: int | None = None, headless: bool = False, token: str | None = None,
           data_dir: str | None = None, allow_hosts: tuple[str, ...] = (),
-          mode: str | None = None, max_sessions: int = 16, idle_minutes: float = 5.0) -> int:
+          mode: str | None = None, max_sessions: int | None = None,
+          idle_minutes: float = 5.0) -> int:
     """Run until Ctrl-C / SIGTERM. Prints the real URL (a busy port moves to the next).
 
     mode: "shared" | "private" (see :mod:`tissue_app.sessions`); None: the scene file's

@@ -32,6 +32,8 @@ log = logging.getLogger("tissue.session")
 
 #: A frame error that repeats is logged with its traceback at most this often (s).
 FAILURE_LOG_PERIOD_S = 10.0
+#: a dormant loop looks at its dormancy this often (s) even without a command
+DORMANT_POLL_S = 1.0
 
 
 Listener = Callable[[FrameInfo], None]
@@ -52,6 +54,7 @@ class SimulationSession:
         self._scene_listeners: list[Callable[[Any], None]] = []
         self._thread: threading.Thread | None = None
         self._running = threading.Event()
+        self._dormant = False
         self._latest: FrameInfo | None = None
         self._frame_times: deque[float] = deque(maxlen=240)
         self._tick_times: deque[float] = deque(maxlen=240)
@@ -85,6 +88,17 @@ class SimulationSession:
         return self._thread is not None and self._thread.is_alive()
 
     # ---------------------------------------------------------------- commands
+    @property
+    def dormant(self) -> bool:
+        return self._dormant
+
+    def set_dormant(self, dormant: bool) -> None:
+        """Dormant: the loop still runs every command as it arrives, but advances no frame
+        (the session's clock stops): a session nobody watches or calls costs no CPU.
+        Waking resumes the frames from where they stopped (no catch-up)."""
+        self._dormant = bool(dormant)
+        self._wake.set()
+
     def post(self, fn: Callable[[Any], Any], key: Hashable | None = None) -> None:
         """Run ``fn(sim)`` in the simulation thread before the next frame.
 
@@ -163,10 +177,10 @@ class SimulationSession:
         (e.g. static metadata); anything mutable goes through post / call."""
         return self._sim
 
-    def stats(self) -> dict[str, float]:
+    def stats(self) -> dict[str, float | bool]:
         """Server-side frame time (median / p95 / max ms over the last 240 frames), the
-        achieved frame rate, and ``frame_age_s``: seconds since the last frame was published
-        (grows when the loop is stuck)."""
+        achieved frame rate, ``frame_age_s``: seconds since the last frame was published
+        (grows when the loop is stuck, or while dormant), and ``dormant``."""
         ft = list(self._frame_times)
         ticks = list(self._tick_times)
         rate = (len(ticks) - 1) / (ticks[-1] - ticks[0]) if len(ticks) > 2 else 0.0
@@ -177,6 +191,7 @@ class SimulationSession:
             "fps": rate,
             "target_fps": self.fps,
             "frame_age_s": time.perf_counter() - self._published_at,
+            "dormant": self._dormant,
         }
 
     # ---------------------------------------------------------------- loop
@@ -237,6 +252,12 @@ class SimulationSession:
         period = 1.0 / self.fps
         next_tick = time.perf_counter()
         while self._running.is_set():
+            if self._dormant:
+                self._wake.wait(DORMANT_POLL_S)  # a command or set_dormant wakes it
+                self._wake.clear()
+                self._drain()
+                next_tick = time.perf_counter()
+                continue
             now = time.perf_counter()
             if now < next_tick:
                 # Between frames: run commands as they arrive, advance only on the tick.

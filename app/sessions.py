@@ -18,7 +18,10 @@ replicas behind a balancer with sticky websocket routing share nothing (``deploy
 Limits: ``max_sessions`` counts every session (the default one included); a tab beyond it
 gets a "class is full" notice instead of a tissue, ``POST /api/sessions`` a 503.
 A session with no viewer and no REST use for ``idle_s`` seconds is released (the default
-session never is). Thread safety: one lock guards the table; building a simulation (up to
+session never is). In private mode a session with no tab and no REST use for
+``DORMANT_S`` goes dormant first (:meth:`SimulationSession.set_dormant`: its clock stops and
+it costs no CPU; the default session, which no tab shows, spends most of its life so) and
+wakes on its next REST call or tab. Thread safety: one lock guards the table; building a simulation (up to
 ~1 s) happens outside it, on the caller's thread (viser's pool for a tab, a worker for
 REST).
 """
@@ -43,6 +46,12 @@ MODES: tuple[str, ...] = ("shared", "private")
 DEFAULT_ID = "default"
 #: How often the reaper looks for idle sessions (s); a smaller idle limit checks faster.
 REAP_PERIOD_S = 5.0
+#: Private mode: a session without a tab or REST use for this long goes dormant (s).
+DORMANT_S = 10.0
+#: ``--max-sessions`` default: the dormant default session + 4 tabs. One process holds about
+#: 4 dragging tabs at >= 30 mesh updates/s (README "Classroom": it is bound by Python's GIL
+#: at ~1.2 cores, whatever the core count); more tabs: more processes (deploy/).
+DEFAULT_MAX_SESSIONS = 5
 
 
 class SessionLimitError(Exception):
@@ -66,7 +75,10 @@ class Session:
     views: dict[int, Any] = field(default_factory=dict)  # client id (or -1: shared) -> view
 
     def touch(self) -> None:
+        """Count as used now (the idle clock restarts) and wake the session if dormant."""
         self.last_used = time.monotonic()
+        if self.session.dormant:
+            self.session.set_dormant(False)
 
     def idle_s(self) -> float:
         return 0.0 if self.clients else time.monotonic() - self.last_used
@@ -78,7 +90,7 @@ class Session:
                 "created": self.created, "idle_s": round(self.idle_s(), 3),
                 "scene": self.session.simulation.scene.name,
                 "frame_ms": st["frame_ms_median"], "frame_ms_p95": st["frame_ms_p95"],
-                "fps": st["fps"]}
+                "fps": 0.0 if st["dormant"] else st["fps"], "dormant": st["dormant"]}
 
 
 def check_limits(mode: str, max_sessions: int, idle_minutes: float) -> None:
@@ -100,7 +112,7 @@ class SessionManager:
     viewer + GUI on a viser target; None for a REST-only manager, e.g. in tests)."""
 
     def __init__(self, build: Callable[[str], Any], scene: str, *, mode: str = "shared",
-                 max_sessions: int = 16, idle_minutes: float = 5.0,
+                 max_sessions: int = DEFAULT_MAX_SESSIONS, idle_minutes: float = 5.0,
                  show: Callable[[Any, Session], Any] | None = None) -> None:
         check_limits(mode, max_sessions, idle_minutes)
         self.build = build
@@ -269,10 +281,24 @@ class SessionManager:
                     if e.id != DEFAULT_ID and not e.clients and e.idle_s() >= self.idle_s]
         done = [sid for sid in idle if self.delete(sid)]
         self.released += len(done)
+        self.doze()
         return done
 
+    def doze(self) -> list[str]:
+        """Private mode: put every session without a tab and unused for ``DORMANT_S`` to
+        sleep (no frames, no CPU) until its next use; their ids."""
+        if self.mode != "private":
+            return []
+        with self._lock:
+            entries = [e for e in self._sessions.values()
+                       if not e.clients and not e.session.dormant and e.idle_s() >= DORMANT_S]
+        for e in entries:
+            e.session.set_dormant(True)
+            log.info("session %s dormant (no tab, no REST use for %.0f s)", e.id, DORMANT_S)
+        return [e.id for e in entries]
+
     def _reap_loop(self) -> None:
-        period = min(REAP_PERIOD_S, max(0.2, self.idle_s / 4))
+        period = min(REAP_PERIOD_S, max(0.2, min(self.idle_s, DORMANT_S) / 4))
         while not self._stop.wait(period):
             try:
                 self.reap()

@@ -324,6 +324,7 @@ class TissueViewer:
         self._faces = _as_faces(faces, len(verts))
         self._uv = _as_uv(uv, len(verts))
         self._last_good = verts.copy()
+        self._radius: float | None = None  # bounding radius for marker sizes (_marker_scale)
         glb = texture if isinstance(texture, bytes) else texture_carrier_glb(texture)
         self._carrier = server.scene.add_glb(
             self.carrier_name, glb, visible=False,
@@ -431,6 +432,7 @@ class TissueViewer:
             self._mesh.remove()
             self._mesh = self._add_mesh(verts, f)
             self._last_good = verts.copy()
+            self._radius = None
 
     def set_texture(self, texture: np.ndarray) -> None:
         """Replace the texture image, (H, W, 3) uint8 (sent once to every client)."""
@@ -588,7 +590,7 @@ class TissueViewer:
             return
         with self._lock:
             if size is None:
-                size = 0.03 * surface_frame(self._last_good, self._faces)[4]
+                size = 0.03 * self._marker_scale()
             h = self._points_handles.get(key)
             if h is not None and h.points.shape == p.shape and h.point_size == size:
                 h.points = p
@@ -679,7 +681,7 @@ class TissueViewer:
         length = float(np.linalg.norm(pts[0, 1] - pts[0, 0]))
         with self._lock:
             if radius is None:
-                radius = 0.008 * surface_frame(self._last_good, self._faces)[4]
+                radius = 0.008 * self._marker_scale()
             head_len = float(min(6.0 * radius, 0.5 * length) if length > 0 else 6.0 * radius)
             h = self._arrow_handle
             if h is not None and h.shaft_radius == float(radius) and tuple(h.colors) == color:
@@ -695,6 +697,15 @@ class TissueViewer:
                 head_radius=float(2.5 * radius), head_length=head_len,
             )
 
+    def _marker_scale(self) -> float:
+        """The surface's bounding radius (scene units) that sizes points, arrows and drag
+        spheres: measured once per topology (a full :func:`surface_frame` costs ~0.5 ms at
+        64 x 64, twice a frame while a drag is shown), so markers keep their size while the
+        tissue beats. Call with ``self._lock`` held."""
+        if self._radius is None:
+            self._radius = float(surface_frame(self._last_good, self._faces)[4])
+        return self._radius
+
     def show_drag(self, grab: np.ndarray, target: np.ndarray) -> None:
         """Show a drag: a sphere on the grabbed point ``grab`` (3,), one on the ``target``
         (3,) it is pulled towards, and the pull arrow between them (tissue coordinates).
@@ -706,7 +717,7 @@ class TissueViewer:
             return
         self.show_force_arrow(pts[GRAB_NAME], pts[TARGET_NAME])
         with self._lock:
-            size = surface_frame(self._last_good, self._faces)[4]
+            size = self._marker_scale()
             for name, (frac, color) in ((GRAB_NAME, (0.03, (0, 200, 255))),
                                         (TARGET_NAME, (0.02, (255, 200, 0)))):
                 h = self._marker_handles.get(name)

@@ -180,7 +180,7 @@ def build_router(prefix: str = "/api", server_routes: bool = True,
             age = st["frame_age_s"]
             sim = ctx.session.simulation
             authed = is_authenticated(request)
-            return s.Health(status="ok" if age <= HEALTH_STALE_S else "degraded",
+            return s.Health(status="ok" if age <= HEALTH_STALE_S or st["dormant"] else "degraded",
                             scene=sim.scene.name if authed else None,
                             frame_age_s=age,
                             frame_ms_median=st["frame_ms_median"], fps=st["fps"],

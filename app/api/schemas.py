@@ -48,12 +48,15 @@ class SessionLoad(BaseModel):
     scene: str
     frame_ms: float = Field(description="server frame time, median of the last 240 frames, ms")
     frame_ms_p95: float
-    fps: float = Field(description="achieved simulation frames per second")
+    fps: float = Field(description="achieved simulation frames per second (0 while dormant)")
+    dormant: bool = Field(False, description="private mode: no tab and no REST use for a while, "
+                          "so no frames (no CPU) until the next call or tab")
 
 
 class Health(BaseModel):
     status: Literal["ok", "degraded"] = Field(
-        description='"degraded" when the simulation loop has not published a frame for 2 s')
+        description='"degraded" when the simulation loop has not published a frame for 2 s '
+        '(a dormant default session is "ok")')
     scene: str | None = Field(description="the scene's name; null without the token")
     frame_age_s: float = Field(description="seconds since the loop published its last frame")
     frame_ms_median: float

@@ -21,6 +21,9 @@ from fastapi.responses import JSONResponse
 from tissue_app.api import schemas as s
 from tissue_app.context import AppContext
 
+#: routes that read about the server, not use a session (a probe must not wake one)
+UNTOUCHED = ("/api/health", "/api/ready", "/api/sessions", "/api/scenes")
+
 
 def health_sessions(ctx: AppContext, detail: bool = True) -> dict:
     """The session part of ``GET /api/health``: mode, how many sessions, ``accepting``,
@@ -48,6 +51,8 @@ def session_context(request: Request) -> AppContext:
     ctx: AppContext = request.app.state.ctx
     sid = request.path_params.get("session_id")
     if sid is None:
+        if ctx.sessions is not None and not request.url.path.startswith(UNTOUCHED):
+            ctx.sessions.default.touch()  # /api/...: the default session is used (and woken)
         return ctx
     entry = _manager(request).get(sid)
     if entry is None:

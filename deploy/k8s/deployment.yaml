@@ -26,7 +26,7 @@ spec:
           # probes use the pod IP, which a 0.0.0.0 bind accepts.
           args: ["tissue", "serve", "--host", "0.0.0.0", "--headless", "--port", "8080",
                  "--allow-host", "tissue.example.org",
-                 "--mode", "private", "--max-sessions", "16", "--idle-minutes", "10"]
+                 "--mode", "private", "--max-sessions", "5", "--idle-minutes", "10"]
           env:
             - name: TISSUE_TOKEN
               valueFrom:
@@ -44,6 +44,8 @@ spec:
             periodSeconds: 20
             failureThreshold: 3
           resources:
-            # Two cores hold the README's measured capacity; memory: base + MiB per session.
-            requests: {cpu: "2", memory: 1Gi}
-            limits: {memory: 2Gi}
+            # One process uses at most ~1.2 cores (Python's GIL) for its 4 tabs at >= 30
+            # updates/s (README "Classroom"): many small pods, one or two per core.
+            # Memory: ~280 MiB base + ~5 MiB per tab session.
+            requests: {cpu: "1200m", memory: 512Mi}
+            limits: {memory: 1Gi}

@@ -143,3 +143,36 @@ def test_session_routes_are_in_the_openapi_schema(api):
     assert "/api/sessions/{session_id}/health" not in paths  # a server route, not a session's
     params = paths["/api/sessions/{session_id}/params"]["patch"]["parameters"]
     assert any(p["name"] == "session_id" and p["in"] == "path" for p in params)
+
+
+def test_an_unused_private_session_sleeps_and_a_rest_call_wakes_it(monkeypatch):
+    """Private mode: the default session (no tab shows it) and any session without a tab or
+    REST use go dormant after DORMANT_S: no frames, so no CPU; the next call wakes them."""
+    import tissue_app.sessions as sessions_module
+
+    monkeypatch.setattr(sessions_module, "DORMANT_S", 0.3)
+    m = SessionManager(build_simulation, "heart", mode="private", max_sessions=3,
+                       idle_minutes=60)
+    m.start()
+    try:
+        ctx = AppContext(session=m.default.session, settings=Settings(),
+                         build_simulation=build_simulation, sessions=m)
+        client = TestClient(create_api(ctx))
+        sid = client.post("/api/sessions").json()["id"]
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not all(e["dormant"] for e in m.list()):
+            time.sleep(0.1)
+        assert all(e["dormant"] and e["fps"] == 0.0 for e in m.list()), m.list()
+        seq = m.default.session.latest().seq
+        time.sleep(0.5)
+        assert m.default.session.latest().seq == seq, "a dormant session advanced"
+        health = client.get("/api/health").json()
+        assert health["status"] == "ok" and m.default.session.dormant  # a probe wakes nothing
+        t0 = client.get("/api/state").json()["time"]  # the default session is used: it wakes
+        assert not m.default.session.dormant and m.get(sid, touch=False).session.dormant
+        time.sleep(0.3)
+        assert client.get("/api/state").json()["time"] > t0, "the woken session runs again"
+        client.get(f"/api/sessions/{sid}/state")
+        assert not m.get(sid, touch=False).session.dormant
+    finally:
+        m.stop()

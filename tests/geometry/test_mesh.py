@@ -80,3 +80,13 @@ def test_grid_vertex_normals_match_analytic_and_mesh_normals():
     assert np.abs(g.reshape(r, r, 3) - fv)[1:-1, 1:-1].max() < 1e-3
     with pytest.raises(ParameterError, match=r"expected \(4096, 3\)"):
         grid_vertex_normals(V[:-1], r, r)
+
+
+def test_grid_face_normals_equal_the_gathered_ones_in_face_order():
+    from tissue.geometry.mesh import face_normals, grid_face_normals
+
+    rng = np.random.default_rng(3)
+    for ru, rv in ((2, 2), (5, 3), (16, 16)):
+        v = rng.normal(size=(ru * rv, 3))
+        np.testing.assert_array_equal(grid_face_normals(v, ru, rv),
+                                      face_normals(v, grid_faces(ru, rv)))

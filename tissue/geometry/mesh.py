@@ -44,6 +44,27 @@ def grid_faces(ru: int, rv: int) -> np.ndarray:
     return faces.astype(np.int32)
 
 
+def grid_face_normals(vertices: np.ndarray, ru: int, rv: int) -> np.ndarray:
+    """:func:`face_normals` of the :func:`grid_faces` triangles, from slices of the grid
+    (no index gathers: ~5x faster at 64 x 64, for per-frame use).
+
+    vertices : (ru*rv, 3) float64 -> (2 (ru-1)(rv-1), 3) float64, in the order of
+    ``grid_faces(ru, rv)``: lower ``(v00, v10, v11)`` then upper ``(v00, v11, v01)`` of each
+    cell, normal ``(x1 - x0) x (x2 - x0)``.
+    """
+    g = np.asarray(vertices, dtype=np.float64).reshape(ru, rv, 3)
+    v00 = g[:-1, :-1]
+    d10 = g[1:, :-1] - v00
+    d11 = g[1:, 1:] - v00
+    d01 = g[:-1, 1:] - v00
+    out = np.empty((ru - 1, rv - 1, 2, 3))
+    for k, (a, b) in enumerate(((d10, d11), (d11, d01))):
+        out[:, :, k, 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+        out[:, :, k, 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+        out[:, :, k, 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out.reshape(-1, 3)
+
+
 def grid_uv(ru: int, rv: int) -> np.ndarray:
     """Texture coordinates ``(u, v)`` of each grid vertex: (ru*rv, 2) float64 in [0, 1]."""
     ru, rv = _res("ru", ru), _res("rv", rv)

@@ -20,7 +20,7 @@ import numpy as np
 
 from tissue.errors import ParameterError
 from tissue.geometry.base_surface import BaseSurface
-from tissue.geometry.mesh import grid_faces, grid_uv, grid_vertex_normals
+from tissue.geometry.mesh import grid_face_normals, grid_faces, grid_uv, grid_vertex_normals
 from tissue.geometry.operators import MAX_RESOLUTION, SurfaceOperator, surface_operator
 
 __all__ = ["FOLD_ITERATIONS", "DisplaySurface"]
@@ -160,10 +160,12 @@ class DisplaySurface:
         """
         b = self._offsets
         f = self.faces
-        ref = _face_normals(smooth, f)
+        r = self.resolution
+        ref = grid_face_normals(smooth, r, r)
         out = b
         for it in range(FOLD_ITERATIONS + 1):
-            folded = (_face_normals(smooth + out[:, None] * normals, f) * ref).sum(1) <= 0.0
+            folded = np.einsum("ij,ij->i", grid_face_normals(smooth + out[:, None] * normals, r, r),
+                               ref) <= 0.0
             if not folded.any():
                 return out
             if out is b:
@@ -171,9 +173,3 @@ class DisplaySurface:
             corners = np.unique(f[folded])
             out[corners] *= 0.5 if it < FOLD_ITERATIONS - 1 else 0.0
         return out
-
-
-def _face_normals(v: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Unnormalised face normals (F, 3) of vertices v (V, 3) and faces (F, 3)."""
-    a = v[faces[:, 0]]
-    return np.cross(v[faces[:, 1]] - a, v[faces[:, 2]] - a)

@@ -35,8 +35,9 @@ __all__ = ["JIT", "NUMBA_AVAILABLE", "njit", "num_threads", "prange", "start_thr
 
 #: numba options of every kernel: cached, no fast-math (IEEE results, comparable to the
 #: reference), NumPy's error model (x / 0 gives inf / NaN like the reference instead of a
-#: ZeroDivisionError check: no branch per division, so loops can vectorize)
-JIT = {"cache": True, "fastmath": False, "error_model": "numpy"}
+#: ZeroDivisionError check: no branch per division, so loops can vectorize), and no GIL
+#: (the kernels touch arrays only: other sessions' threads run Python meanwhile)
+JIT = {"cache": True, "fastmath": False, "error_model": "numpy", "nogil": True}
 
 
 def num_threads() -> int:
