@@ -26,7 +26,7 @@ spec:
           # probes use the pod IP, which a 0.0.0.0 bind accepts.
           args: ["tissue", "serve", "--host", "0.0.0.0", "--headless", "--port", "8080",
                  "--allow-host", "tissue.example.org",
-                 "--mode", "private", "--max-sessions", "5", "--idle-minutes", "10"]
+                 "--mode", "private", "--max-sessions", "4", "--idle-minutes", "10"]
           env:
             - name: TISSUE_TOKEN
               valueFrom:
@@ -44,7 +44,7 @@ spec:
             periodSeconds: 20
             failureThreshold: 3
           resources:
-            # One process uses at most ~1.2 cores (Python's GIL) for its 4 tabs at >= 30
+            # One process uses at most ~1.2 cores (Python's GIL) for its 3 tabs at >= 30
             # updates/s (README "Classroom"): many small pods, one or two per core.
             # Memory: ~280 MiB base + ~5 MiB per tab session.
             requests: {cpu: "1200m", memory: 512Mi}
