@@ -137,6 +137,16 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _workers_arg(text: str) -> int | None:
+    """``--workers``: a count, or ``auto`` (None: one per core in private mode)."""
+    if text == "auto":
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number or auto") from None
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     serve = load_wing("serve", "app", "tissue_app.server").serve
 
@@ -152,6 +162,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
         mode=args.mode,
         max_sessions=args.max_sessions,
         idle_minutes=args.idle_minutes,
+        workers=args.workers,
+        session_prefix=args.session_prefix,
     )
 
 
@@ -232,7 +244,7 @@ def cmd_load(args: argparse.Namespace) -> int:
         capacity_main = load_wing("load", "tools", "tissue_tools.capacity").main
         return capacity_main(clients=args.clients, minutes=args.minutes, seconds=args.seconds,
                              scene=args.scene, json_path=args.json, sample_s=args.sample,
-                             sweep=args.sweep)
+                             sweep=args.sweep, workers=args.workers)
     load_main = load_wing("load", "tools", "tissue_tools.load").main
     return load_main(minutes=args.minutes, seconds=args.seconds, clients=args.clients,
                      rest_hz=args.rest_hz, scene=args.scene, json_path=args.json,
@@ -316,6 +328,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--idle-minutes", type=float, default=5.0,
                    help="release a session with no tab and no REST use for this long "
                    "(default 5; fractions allowed)")
+    p.add_argument("--workers", type=_workers_arg, default=None, metavar="N|auto",
+                   help="private mode: processes holding the sessions, behind the one port "
+                   "(default auto: one per core; each holds --max-sessions)")
+    p.add_argument("--session-prefix", default="", help=argparse.SUPPRESS)  # a worker's "wK-"
 
     p = add("screenshot", cmd_screenshot, "render a scene in headless Chromium to a PNG")
     p.add_argument("--scene", default="heart")
@@ -416,6 +432,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "(capacity: per-client updates/s, per-session frame time, CPU, RSS)")
     p.add_argument("--sweep", metavar="N,N,...", default=None,
                    help="private mode: one fresh server per client count; prints the table")
+    p.add_argument("--workers", default="auto", metavar="N|auto",
+                   help="private mode: the server's --workers (default auto: one per core)")
 
     p = add("soak", cmd_soak, "soak test: random drags and releases on the beating scene")
     p.add_argument("--minutes", type=float, default=30.0, help="duration (default 30)")

@@ -52,3 +52,6 @@ class AppContext:
     #: every session of the process (a :class:`tissue_app.sessions.SessionManager`); None:
     #: only ``session`` (tests that build an API around one session).
     sessions: Any = None
+    #: the worker processes of a ``--workers N`` private-mode server
+    #: (:class:`tissue_app.workers.WorkerPool`); None: this process only.
+    workers: Any = None

@@ -246,7 +246,7 @@ def viser_client_dir() -> Path:
     return Path(viser.__file__).resolve().parent / "client" / "build"
 
 
-async def proxy_viewer_socket(ws, upstream_url: str, secret: str) -> None:
+async def proxy_viewer_socket(ws, upstream_url: str, headers: dict[str, str]) -> None:
     """Pump one viewer websocket (``ws``, a FastAPI / Starlette WebSocket) to viser's and back until either ends.
 
     Both directions run as tasks, viser -> client through a queue of ``DOWN_QUEUE``
@@ -261,7 +261,7 @@ async def proxy_viewer_socket(ws, upstream_url: str, secret: str) -> None:
         upstream = await websockets.connect(
             upstream_url, subprotocols=[proto] if proto else None, max_size=None,
             compression=None, ping_interval=None, open_timeout=10,
-            additional_headers={UPSTREAM_HEADER: secret})
+            additional_headers=headers)
     except (OSError, TimeoutError, websockets.InvalidHandshake) as exc:
         log.warning("viewer upstream unavailable: %s", exc)
         await ws.close(1011)
@@ -313,15 +313,21 @@ async def proxy_viewer_socket(ws, upstream_url: str, secret: str) -> None:
             await asyncio.wait_for(ws.close(1001), 1.0)
 
 
-def add_viewer_routes(api, upstream_port: int, secret: str) -> None:
+def add_viewer_routes(api, upstream_port: int, secret: str, pool=None) -> None:
     """Serve the viewer (files + websocket proxy to viser on 127.0.0.1:``upstream_port``)
-    from ``api`` (the FastAPI app), after its own routes."""
+    from ``api`` (the FastAPI app), after its own routes. ``pool``: a
+    :class:`tissue_app.workers.WorkerPool`, whose :meth:`~WorkerPool.pick` may send a new
+    viewer to a worker process's front instead."""
     from fastapi.staticfiles import StaticFiles
 
     url = f"ws://127.0.0.1:{upstream_port}/"
 
     async def socket(ws: WebSocket) -> None:
-        await proxy_viewer_socket(ws, url, secret)
+        worker = pool.pick() if pool is not None else None
+        if worker is None:
+            await proxy_viewer_socket(ws, url, {UPSTREAM_HEADER: secret})
+        else:
+            await proxy_viewer_socket(ws, worker.url.replace("http", "ws", 1), pool.headers())
 
     api.add_api_websocket_route("/{path:path}", socket)
     api.mount("/", StaticFiles(directory=viser_client_dir(), html=True))

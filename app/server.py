@@ -21,6 +21,7 @@ import contextlib
 import io
 import ipaddress
 import logging
+import re
 import secrets
 import signal
 import socket
@@ -119,12 +120,16 @@ class TissueServer:
                  api_port: int | None = None, token: str | None = None,
                  data_dir: str | None = None, allow_hosts: tuple[str, ...] = (),
                  mode: str = "shared", max_sessions: int | None = None,
-                 idle_minutes: float = 5.0) -> None:
+                 idle_minutes: float = 5.0, workers: int = 1, session_prefix: str = "") -> None:
         from tissue_app.sessions import DEFAULT_MAX_SESSIONS, check_limits
+        from tissue_app.workers import check_workers
 
         token = Settings.token_from(token)
         max_sessions = DEFAULT_MAX_SESSIONS if max_sessions is None else max_sessions
         check_limits(mode, max_sessions, idle_minutes)
+        check_workers(workers, mode)
+        if not re.fullmatch(r"(w\d{1,2}-)?", session_prefix):
+            raise ParameterError(f"--session-prefix {session_prefix!r}: expected wK- (a worker's)")
         if not is_loopback(host) and not token:
             raise ParameterError(
                 f"--host {host} exposes the server beyond this machine: give a token with "
@@ -148,6 +153,8 @@ class TissueServer:
         self.token = token
         self.data_dir = ddir
         self.mode, self.max_sessions, self.idle_minutes = mode, max_sessions, idle_minutes
+        self.workers, self.session_prefix = workers, session_prefix
+        self.pool = None  # the WorkerPool of a --workers N server, from start()
         self.sessions = None  # the SessionManager, from start()
         self.view = None  # shared mode: the SessionView on viser's shared scene / GUI
         self.viewer = self.gui = None  # shared mode: that view's viewer and control panel
@@ -179,7 +186,8 @@ class TissueServer:
         self._texture = texture_carrier_glb(load_texture())  # encoded once for every tab
         self.sessions = SessionManager(build_simulation, self.scene_spec, mode=self.mode,
                                        max_sessions=self.max_sessions,
-                                       idle_minutes=self.idle_minutes, show=self._show)
+                                       idle_minutes=self.idle_minutes, show=self._show,
+                                       id_prefix=self.session_prefix)
         default = self.sessions.start(self.session)
         if self.mode == "shared":
             # One tissue for every browser, on the shared (replayed) scene and GUI.
@@ -194,8 +202,26 @@ class TissueServer:
         self.viser.scene.add_light_directional("/lights/key", intensity=1.6,
                                                position=tuple(pose.position - pose.look_at))
         self.viser.scene.add_light_ambient("/lights/fill", intensity=0.6)
+        if self.workers > 1:
+            from tissue_app.workers import WorkerPool
+
+            self.pool = WorkerPool(self.workers, self._worker_argv(),
+                                   local_room=lambda: self.sessions.room)
         self._start_front(secret)
+        if self.pool is not None:
+            self.pool.start()
+            if not self.pool.wait_ready():
+                dead = [w.index for w in self.pool.workers if not w.alive]
+                self.stop()
+                raise TissueError(f"--workers {self.workers}: worker process(es) {dead} did "
+                                  "not start")
         return self
+
+    def _worker_argv(self) -> list[str]:
+        """The flags a worker process gets besides host, port, mode and token."""
+        argv = ["--scene", str(self.scene_spec), "--max-sessions", str(self.max_sessions),
+                "--idle-minutes", repr(float(self.idle_minutes))]
+        return argv + (["--data-dir", str(self.data_dir)] if self.data_dir else [])
 
     def _front_pose(self):
         from tissue_app.camera import camera_for_surface
@@ -239,9 +265,9 @@ class TissueServer:
         ctx = AppContext(session=self.session, settings=settings,
                          build_simulation=build_simulation,
                          screenshot_png=self.screenshot_png if self.mode == "shared" else None,
-                         sessions=self.sessions)
+                         sessions=self.sessions, workers=self.pool)
         api = create_api(ctx)
-        add_viewer_routes(api, self.viser.get_port(), secret)
+        add_viewer_routes(api, self.viser.get_port(), secret, pool=self.pool)
         config = uvicorn.Config(api, host=self.host, port=port, log_level="warning",
                                 access_log=False, lifespan="off", proxy_headers=False,
                                 server_header=False, ws_ping_interval=PING_INTERVAL_S,
@@ -263,6 +289,8 @@ class TissueServer:
         self.viewer_url = self.api_url = f"http://{shown}:{port}/"
 
     def stop(self) -> None:
+        if self.pool is not None:
+            self.pool.stop()
         if self.sessions is not None:
             self.sessions.stop()
         if self.session is not None:
@@ -300,24 +328,35 @@ def serve(scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
           api_port: int | None = None, headless: bool = False, token: str | None = None,
           data_dir: str | None = None, allow_hosts: tuple[str, ...] = (),
           mode: str | None = None, max_sessions: int | None = None,
-          idle_minutes: float = 5.0) -> int:
+          idle_minutes: float = 5.0, workers: int | None = None,
+          session_prefix: str = "") -> int:
     """Run until Ctrl-C / SIGTERM. Prints the real URL (a busy port moves to the next).
 
     mode: "shared" | "private" (see :mod:`tissue_app.sessions`); None: the scene file's
-    ``[serve] mode``, else shared."""
+    ``[serve] mode``, else shared. workers: processes of a private-mode server
+    (:mod:`tissue_app.workers`); None: one per core in private mode, else 1.
+    session_prefix: this process's session-id prefix (a worker's, set by its pool)."""
+    from tissue_app.workers import auto_workers, check_workers
+
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("httpx").setLevel(logging.WARNING)  # the worker pool's status reads
     if not is_loopback(host):
         print(f"WARNING: binding {host}: the viewer and API are reachable from other machines; "
               "every request needs the token.", file=sys.stderr)
     srv = TissueServer(scene, host, port, api_port, token=token, data_dir=data_dir,
                        allow_hosts=allow_hosts, mode=mode or "shared",
-                       max_sessions=max_sessions, idle_minutes=idle_minutes)
+                       max_sessions=max_sessions, idle_minutes=idle_minutes,
+                       session_prefix=session_prefix)
     if mode is None:
         srv.mode = srv.prepare().simulation.scene.serve.mode
+    srv.workers = (auto_workers() if srv.mode == "private" else 1) if workers is None \
+        else workers
+    check_workers(srv.workers, srv.mode)
     srv.start()
     print(f"viewer: {srv.viewer_url}", flush=True)
     print(f"api:    {srv.api_url}  (OpenAPI: {srv.api_url}docs)", flush=True)
-    print(f"mode:   {srv.mode} (max {srv.max_sessions} sessions, idle ones released after "
+    print(f"mode:   {srv.mode} (max {srv.max_sessions} sessions per process, "
+          f"{srv.workers} process{'es' if srv.workers > 1 else ''}, idle ones released after "
           f"{srv.idle_minutes:g} min)", flush=True)
     if srv.token:
         print(f"token set: open {srv.viewer_url}?token=<TOKEN> once in the browser; API "

@@ -113,8 +113,10 @@ class SessionManager:
 
     def __init__(self, build: Callable[[str], Any], scene: str, *, mode: str = "shared",
                  max_sessions: int = DEFAULT_MAX_SESSIONS, idle_minutes: float = 5.0,
-                 show: Callable[[Any, Session], Any] | None = None) -> None:
+                 show: Callable[[Any, Session], Any] | None = None,
+                 id_prefix: str = "") -> None:
         check_limits(mode, max_sessions, idle_minutes)
+        self.id_prefix = id_prefix  # a worker process's "wK-" (tissue_app.workers)
         self.build = build
         self.scene = scene
         self.mode = mode
@@ -181,6 +183,11 @@ class SessionManager:
             return len(self._sessions) + self._reserved
 
     @property
+    def room(self) -> int:
+        """Sessions this process can still start."""
+        return max(0, self.max_sessions - self.count())
+
+    @property
     def accepting(self) -> bool:
         """Whether this process can take another session (the balancer's readiness)."""
         return self.count() < self.max_sessions
@@ -193,9 +200,9 @@ class SessionManager:
                 raise SessionLimitError(
                     f"the server is full: {self.max_sessions} sessions (--max-sessions)")
             self._reserved += 1
-            sid = secrets.token_hex(4)
+            sid = self.id_prefix + secrets.token_hex(4)
             while sid in self._sessions:
-                sid = secrets.token_hex(4)
+                sid = self.id_prefix + secrets.token_hex(4)
         try:
             sess = self._new_simulation_session(sid)
         except BaseException:

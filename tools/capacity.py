@@ -49,7 +49,7 @@ from tissue_tools.viser_client import (
 
 TARGET_UPDATES_PER_S = 30.0
 #: The panel's session label (tissue_app.server: ``**session** `<id>` (<mode>)``).
-SESSION_LABEL = re.compile(r"session\W+([0-9a-f]{8}|default)\W")
+SESSION_LABEL = re.compile(r"session\W+((?:w\d{1,2}-)?[0-9a-f]{8}|default)\W")
 DRAG_HZ = 30.0
 DRAG_S = 3.0
 REST_S = 1.0
@@ -177,18 +177,27 @@ async def _poll_sessions(api_url: str, t0: float, out: list, errors: list,
 async def _sample_process(pid: int, t0: float, every: float, out: list,
                           stop: asyncio.Event) -> None:
     """(s since t0, RSS MiB, server CPU % of one core since the last sample, this process's
-    CPU %) every ``every`` seconds."""
+    CPU %) every ``every`` seconds. The server's figures include its worker processes
+    (``--workers``: its children)."""
     import psutil
 
     srv, me = psutil.Process(pid), psutil.Process(os.getpid())
-    last = (time.perf_counter(), sum(srv.cpu_times()[:2]), sum(me.cpu_times()[:2]))
+    procs = [srv, *srv.children(recursive=True)]
+
+    def cpu() -> float:
+        return sum(sum(p.cpu_times()[:2]) for p in procs)
+
+    def rss() -> float:
+        return sum(p.memory_info().rss for p in procs)
+
+    last = (time.perf_counter(), cpu(), sum(me.cpu_times()[:2]))
     while not stop.is_set():
         with contextlib.suppress(asyncio.TimeoutError):
             await asyncio.wait_for(stop.wait(), every)
         with contextlib.suppress(Exception):
-            now = (time.perf_counter(), sum(srv.cpu_times()[:2]), sum(me.cpu_times()[:2]))
+            now = (time.perf_counter(), cpu(), sum(me.cpu_times()[:2]))
             dt = now[0] - last[0]
-            out.append((round(now[0] - t0, 2), round(srv.memory_info().rss / 2**20, 1),
+            out.append((round(now[0] - t0, 2), round(rss() / 2**20, 1),
                         round(100 * (now[1] - last[1]) / dt, 1),
                         round(100 * (now[2] - last[2]) / dt, 1)))
             last = now
@@ -248,10 +257,11 @@ async def _physics_active(api_url: str, clients: list[TabClient]) -> dict[str, b
 
 
 def run_private(clients: int = 4, seconds: float = 60.0, scene: str = "heart",
-                sample_s: float = 2.0) -> dict:
-    """One capacity run against a fresh private-mode server; returns the report."""
+                sample_s: float = 2.0, workers: str = "auto") -> dict:
+    """One capacity run against a fresh private-mode server (``workers``: its
+    ``--workers``, each process allowed every client); returns the report."""
     server = ServerProcess(scene, extra_args=["--mode", "private", "--max-sessions",
-                                              str(clients + 1)])
+                                              str(clients + 1), "--workers", str(workers)])
     load_start = os.getloadavg()
     server.start()
     try:
@@ -271,7 +281,7 @@ def run_private(clients: int = 4, seconds: float = 60.0, scene: str = "heart",
     errors = res["errors"] + [f"server log: {ln}" for ln in problems[:50]]
     p95 = [s["frame_ms_p95"] for s in tabs]
     report = {
-        "command": "load --mode private", "scene": scene, "clients": clients,
+        "command": "load --mode private", "scene": scene, "clients": clients, "workers": workers,
         "duration_s": seconds, "counted_s": round(res["counted_s"], 2),
         "cpus": os.cpu_count(), "exit_code": code,
         # The machine's load averages (1, 5, 15 min): other work on it lowers the rates.
@@ -391,7 +401,7 @@ TABLE_HEAD = ("| clients | updates/s per client (min / median) | p95 frame ms (w
 
 def main(clients: int = 4, minutes: float = 1.0, seconds: float | None = None,
          scene: str = "heart", json_path: str | None = None, sample_s: float = 2.0,
-         sweep: str | None = None) -> int:
+         sweep: str | None = None, workers: str = "auto") -> int:
     """``tissue load --mode private``: one run (or a sweep), the JSON, a summary."""
     duration = float(seconds) if seconds is not None else float(minutes) * 60.0
     counts = [int(x) for x in sweep.split(",")] if sweep else [clients]
@@ -403,7 +413,7 @@ def main(clients: int = 4, minutes: float = 1.0, seconds: float | None = None,
     reports = []
     print(TABLE_HEAD, flush=True)
     for n in counts:
-        r = run_private(n, duration, scene, sample_s)
+        r = run_private(n, duration, scene, sample_s, workers)
         reports.append(r)
         print(table_row(r), flush=True)
         for e in r["errors"][:5]:

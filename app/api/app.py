@@ -353,6 +353,10 @@ def create_api(ctx: AppContext) -> FastAPI:
     api.state.mesh_slots = threading.BoundedSemaphore(MESH_CONCURRENCY)
     st = ctx.settings
     # Host / Origin / token checks for every request (one place: tissue_app.front.Guard).
+    if ctx.workers is not None:  # added before the Guard: it runs inside it (token checked)
+        from tissue_app.workers import WorkerRoutes
+
+        api.add_middleware(WorkerRoutes, pool=ctx.workers)
     api.add_middleware(Guard, policy=Policy(token=st.token, hosts=st.allowed_hosts,
                                             port=st.port, wildcard=st.host in ("0.0.0.0", "::")))
 

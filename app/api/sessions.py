@@ -25,15 +25,47 @@ from tissue_app.context import AppContext
 UNTOUCHED = ("/api/health", "/api/ready", "/api/sessions", "/api/scenes")
 
 
+def counts(ctx: AppContext) -> tuple[int, int, bool]:
+    """(sessions, max_sessions, accepting) of this server: its process and its workers'."""
+    m, pool = ctx.sessions, ctx.workers
+    n, most, ok = m.count(), m.max_sessions, m.accepting
+    if pool is not None:
+        wn, wmost, wok = pool.totals()
+        n, most, ok = n + wn, most + wmost, ok or wok
+    return n, most, ok
+
+
+def all_sessions(ctx: AppContext) -> list[dict]:
+    """Every session's summary: this process's, then each live worker's (``GET
+    /api/sessions`` of its front; a worker that does not answer is left out)."""
+    out = ctx.sessions.list()
+    pool = ctx.workers
+    if pool is not None:
+        import httpx
+
+        for w in pool.workers:
+            if not w.alive:
+                continue
+            try:
+                theirs = httpx.get(w.url + "api/sessions", headers=pool.headers(),
+                                   timeout=5.0).json()
+            except (httpx.HTTPError, ValueError):
+                continue
+            # a worker's own "default" session is reachable by nobody (/api/... is ours)
+            out += [e for e in theirs if e.get("id") != "default"]
+    return out
+
+
 def health_sessions(ctx: AppContext, detail: bool = True) -> dict:
-    """The session part of ``GET /api/health``: mode, how many sessions, ``accepting``,
-    and with ``detail`` (an authenticated caller) each session's load and id."""
+    """The session part of ``GET /api/health``: mode, how many sessions (every process of
+    a ``--workers`` server), ``accepting``, and with ``detail`` (an authenticated caller)
+    this process's sessions' load and ids (``GET /api/sessions`` lists every process's)."""
     m = ctx.sessions
     if m is None:
         return {}
-    loads = m.list()
-    return {"mode": m.mode, "sessions": len(loads), "max_sessions": m.max_sessions,
-            "accepting": m.accepting, "session_load": loads if detail else []}
+    n, most, ok = counts(ctx)
+    return {"mode": m.mode, "sessions": n, "max_sessions": most,
+            "accepting": ok, "session_load": m.list() if detail else []}
 
 
 def _manager(request: Request):
@@ -79,17 +111,19 @@ def build_sessions_router(session_routes: Callable[..., APIRouter]) -> APIRouter
 
     @r.get("/ready", response_model=s.Ready, responses={503: {"model": s.Ready}})
     async def ready(request: Request):
-        m = request.app.state.ctx.sessions
-        if m is None:
+        ctx = request.app.state.ctx
+        if ctx.sessions is None:
             return s.Ready(accepting=True, sessions=1, max_sessions=1)
-        body = s.Ready(accepting=m.accepting, sessions=m.count(), max_sessions=m.max_sessions)
+        n, most, ok = counts(ctx)
+        body = s.Ready(accepting=ok, sessions=n, max_sessions=most)
         if not body.accepting:
             return JSONResponse(status_code=503, content=body.model_dump())
         return body
 
     @r.get("/sessions", response_model=list[s.SessionLoad])
-    async def list_sessions(request: Request):
-        return _manager(request).list()
+    def list_sessions(request: Request):
+        _manager(request)
+        return all_sessions(request.app.state.ctx)
 
     @r.post("/sessions", response_model=s.SessionLoad, status_code=201,
             responses={503: {"model": s.ErrorBody}})
@@ -99,6 +133,15 @@ def build_sessions_router(session_routes: Callable[..., APIRouter]) -> APIRouter
         from tissue_app.sessions import SessionLimitError
 
         m = _manager(request)
+        pool = request.app.state.ctx.workers
+        worker = pool.pick() if pool is not None else None
+        if worker is not None:  # a worker process has more room: it makes the session
+            import httpx
+
+            r = httpx.post(worker.url + "api/sessions", headers=pool.headers(), timeout=60.0)
+            if r.status_code != 201:
+                raise HTTPException(status_code=r.status_code, detail=r.json().get("detail"))
+            return r.json()
         try:
             entry = m.create(origin="rest")
         except SessionLimitError as exc:
