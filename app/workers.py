@@ -67,8 +67,14 @@ def check_workers(workers: int, mode: str) -> None:
 
 
 def auto_workers() -> int:
-    """``--workers auto``: one process per core (each uses ~1.2 cores at most)."""
-    return max(1, min(MAX_WORKERS, os.cpu_count() or 1))
+    """``--workers auto``: one process per core this process may run on (its CPU affinity;
+    a container's CPU quota is not seen: set ``--workers`` there), each uses ~1.2 cores at
+    most."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    return max(1, min(MAX_WORKERS, cores))
 
 
 def worker_of(session_id: str) -> int:

@@ -26,7 +26,7 @@ spec:
           # probes use the pod IP, which a 0.0.0.0 bind accepts.
           args: ["tissue", "serve", "--host", "0.0.0.0", "--headless", "--port", "8080",
                  "--allow-host", "tissue.example.org",
-                 "--mode", "private", "--max-sessions", "4", "--idle-minutes", "10"]
+                 "--mode", "private", "--workers", "2", "--max-sessions", "4", "--idle-minutes", "10"]
           env:
             - name: TISSUE_TOKEN
               valueFrom:
@@ -44,8 +44,8 @@ spec:
             periodSeconds: 20
             failureThreshold: 3
           resources:
-            # One process uses at most ~1.2 cores (Python's GIL) for its 3 tabs at >= 30
-            # updates/s (README "Classroom"): many small pods, one or two per core.
-            # Memory: ~280 MiB base + ~5 MiB per tab session.
-            requests: {cpu: "1200m", memory: 512Mi}
-            limits: {memory: 1Gi}
+            # --workers 2: two processes (one uses at most ~1.2 cores: Python's GIL), 3 tabs
+            # each at >= 30 updates/s (README "Classroom"); set --workers to the pod's cores
+            # (it cannot see a CPU quota). Memory: ~280 MiB per process + ~9 MiB per tab.
+            requests: {cpu: "2", memory: 1Gi}
+            limits: {memory: 2Gi}
