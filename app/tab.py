@@ -105,17 +105,23 @@ class SessionView:
 
         self.target = target
         self.session = session
-        sim = session.simulation
-        # The last published frame: the session's thread is already stepping (a frame read
-        # from the simulation here could be half a step).
-        info = session.latest() if session.running else sim.frame_info()
+
+        def snapshot(sim):
+            """What the view starts from, read in one go (the frame, its mesh, the extent
+            of the whole playback cycle)."""
+            return sim.frame_info(), sim.display.faces, sim.display.uv, sim.cycle_points()
+
+        # A running session is read in its own thread (between frames): a scene or
+        # resolution change there cannot swap the display under this read.
+        info, faces, uv, extent = (session.call(snapshot) if session.running
+                                   else snapshot(session.simulation))
         if label:
             self.label = target.gui.add_markdown(label)
-        self.viewer = TissueViewer(target, sim.display.faces, sim.display.uv, texture,
-                                   info.vertices, on_drag=self.on_drag)
+        self.viewer = TissueViewer(target, faces, uv, texture, info.vertices,
+                                   on_drag=self.on_drag)
         self._topology = info.topology
         # Framed on the patch over its whole playback cycle, clear of the GUI panel.
-        self.viewer.set_extent(sim.cycle_points())
+        self.viewer.set_extent(extent)
         self.pose = self.viewer.set_view("front")
         self.gui = TissueGui(target, session, on_view=lambda v: self.viewer.set_view(v),
                              on_follow=self.viewer.set_follow)

@@ -76,3 +76,16 @@ def limit(seconds: float) -> float:
 def rate(per_second: float) -> float:
     """A minimum rate (frames or updates per second) for this machine: divided by slowness."""
     return per_second / slowness()
+
+
+async def until(pred, timeout: float) -> bool:
+    """Poll ``pred()`` every 50 ms for ``limit(timeout)`` seconds, yielding to the event loop
+    between tries (websocket clients read meanwhile); whether it came true."""
+    import asyncio
+
+    end = time.time() + limit(timeout)
+    while time.time() < end:
+        await asyncio.sleep(0.05)
+        if pred():
+            return True
+    return bool(pred())

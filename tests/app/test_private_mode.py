@@ -11,6 +11,7 @@ import time
 import httpx
 import numpy as np
 import pytest
+from timing import until
 
 from tissue_app.server import TissueServer
 from tissue_tools.capacity import TabClient
@@ -28,12 +29,7 @@ def _wait(pred, timeout=20.0):
 
 async def _await(pred, timeout=30.0):
     """Poll ``pred()``, yielding to the event loop (the clients' readers) between tries."""
-    end = time.time() + timeout
-    while time.time() < end:
-        await asyncio.sleep(0.05)
-        if pred():
-            return True
-    return pred()
+    return await until(pred, timeout)
 
 
 def _server(mode: str, **kw) -> TissueServer:

@@ -9,27 +9,18 @@ from __future__ import annotations
 import asyncio
 import subprocess
 import sys
-import time
 
 import httpx
 import numpy as np
 import psutil
 import pytest
+from timing import until
 
 from tissue.scene import builtin_scene_path
 from tissue_tools.capacity import TabClient
 from tissue_tools.load import ServerProcess
 
 TOKEN = "workers-test-token"
-
-
-async def _until(pred, timeout=60.0):
-    end = time.time() + timeout
-    while time.time() < end:
-        await asyncio.sleep(0.05)
-        if pred():
-            return True
-    return pred()
 
 
 @pytest.fixture(scope="module")
@@ -59,8 +50,8 @@ def test_tabs_spread_over_the_workers_and_stay_isolated(two_workers):
         for t in tabs:
             await t.connect(token=TOKEN)
         try:
-            assert await _until(lambda: all(t.session_id and t.vertices is not None
-                                            for t in tabs)), [t.errors for t in tabs]
+            assert await until(lambda: all(t.session_id and t.vertices is not None
+                                           for t in tabs), 60), [t.errors for t in tabs]
             ids = [t.session_id for t in tabs]
             assert len(set(ids)) == 4
             # both processes hold tabs: the worker's ids carry its prefix
@@ -74,10 +65,10 @@ def test_tabs_spread_over_the_workers_and_stay_isolated(two_workers):
                 def active():
                     return {s: http.get(f"/api/sessions/{s}/state").json()["physics_active"]
                             for s in ids}
-                assert await _until(lambda t=t: active()[t.session_id], 20), i
+                assert await until(lambda t=t: active()[t.session_id], 20), i
                 assert [s for s, a in active().items() if a] == [t.session_id], (i, active())
                 await t.drag_own("end", hit, hit)
-                assert await _until(lambda t=t: not active()[t.session_id], 30), i
+                assert await until(lambda t=t: not active()[t.session_id], 30), i
         finally:
             for t in tabs:
                 await t.close()
