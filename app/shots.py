@@ -70,6 +70,33 @@ _SHOWS_JS = """
 """
 
 
+def hold_pull(srv: Any, pose: Any, pull_px: float = 150.0, page_h: int = 800, *,
+              frame: int = 120, drag_id: str = "pull", fov_deg: float = 50.0) -> None:
+    """Pause ``srv`` (a started TissueServer) at data frame ``frame`` and hold a drag at
+    the centre particle exactly as a ``pull_px`` mouse move to the right would make it
+    on a page ``page_h`` px high seen from ``pose`` (a CameraPose, world coordinates):
+    the pointer on the camera-facing plane through the grab point, the camera position
+    for the lift. The README's pictures and the browser tests use it.
+
+    The simulation's coordinates are the tissue's, which "follow the tissue" draws moved
+    by ``-shift``: the eye is moved back by ``+shift``."""
+    shift = srv.viewer.follower.shift.copy()
+    eye, look = pose.position + shift, pose.look_at + shift
+    fwd = (look - eye) / np.linalg.norm(look - eye)
+    right = np.cross(fwd, pose.up)
+    right /= np.linalg.norm(right)
+
+    def grab(sim) -> None:
+        sim.set_playback(playing=False, frame=frame)
+        P, Q = sim.shape
+        hit = sim.state.x[(P // 2) * Q + Q // 2].copy()
+        depth = float((hit - eye) @ fwd)
+        mm_per_px = 2.0 * depth * np.tan(np.radians(fov_deg / 2.0)) / page_h
+        sim.begin_drag(drag_id, hit, target=hit + pull_px * mm_per_px * right, eye=eye)
+
+    srv.session.call(grab)
+
+
 def _check_size(width: int, height: int) -> None:
     for name, val in (("width", width), ("height", height)):
         if isinstance(val, bool) or not isinstance(val, int) or not 64 <= val <= 4096:

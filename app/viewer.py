@@ -325,6 +325,7 @@ class TissueViewer:
         self._uv = _as_uv(uv, len(verts))
         self._last_good = verts.copy()
         self._radius: float | None = None  # bounding radius for marker sizes (_marker_scale)
+        self._grab_vertex: int | None = None  # the drawn vertex the grab sphere sits on
         glb = texture if isinstance(texture, bytes) else texture_carrier_glb(texture)
         self._carrier = server.scene.add_glb(
             self.carrier_name, glb, visible=False,
@@ -433,6 +434,7 @@ class TissueViewer:
             self._mesh = self._add_mesh(verts, f)
             self._last_good = verts.copy()
             self._radius = None
+            self._grab_vertex = None
 
     def set_texture(self, texture: np.ndarray) -> None:
         """Replace the texture image, (H, W, 3) uint8 (sent once to every client)."""
@@ -707,14 +709,25 @@ class TissueViewer:
         return self._radius
 
     def show_drag(self, grab: np.ndarray, target: np.ndarray) -> None:
-        """Show a drag: a sphere on the grabbed point ``grab`` (3,), one on the ``target``
-        (3,) it is pulled towards, and the pull arrow between them (tissue coordinates).
+        """Show a drag: a sphere on the grabbed point, one on the ``target`` (3,) it is
+        pulled towards, and the pull arrow between them (tissue coordinates).
 
-        Sphere radii 3 % (grab, cyan: it sits on the red tissue) and 2 % (target,
-        yellow) of the surface's bounding radius; moved in place while the drag lasts."""
+        ``grab`` (3,) is the grabbed material point (:class:`tissue.records.DragInfo`
+        ``anchor``); the sphere is drawn on the displayed surface instead, at the mesh
+        vertex nearest to it when the drag started (kept for the whole drag, so it moves
+        with the drawn tissue): with the base surface on the drawn vertices lie up to the
+        relief's height off the smooth surface the lattice spans, and a sphere on the
+        lattice point sat under the relief, hidden. Sphere radii 3 % (grab, cyan: it
+        sits on the red tissue) and 2 % (target, yellow) of the surface's bounding
+        radius; moved in place while the drag lasts."""
         pts = {GRAB_NAME: np.asarray(grab, np.float64), TARGET_NAME: np.asarray(target, np.float64)}
         if not all(np.isfinite(p).all() for p in pts.values()):
             return
+        with self._lock:
+            if self._grab_vertex is None:
+                d2 = ((self._last_good - pts[GRAB_NAME]) ** 2).sum(axis=1)
+                self._grab_vertex = int(np.argmin(d2))
+            pts[GRAB_NAME] = self._last_good[self._grab_vertex].astype(np.float64)
         self.show_force_arrow(pts[GRAB_NAME], pts[TARGET_NAME])
         with self._lock:
             size = self._marker_scale()
@@ -732,6 +745,7 @@ class TissueViewer:
         """Hide the drag's spheres and arrow (kept for the next drag)."""
         self.hide_force_arrow()
         with self._lock:
+            self._grab_vertex = None
             for h in self._marker_handles.values():
                 h.visible = False
 

@@ -12,41 +12,17 @@ camera position for the lift), then takes page screenshots in headless Chromium.
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from tissue_app.browser import hide_overlays, launch_context, route_local_only, viewer_url
 from tissue_app.browser import wait_for_scene_ready as ready
 from tissue_app.server import TissueServer
+from tissue_app.shots import hold_pull
 
 W, H = 1280, 800
 PULL_PX = 150.0
-
-
-def _pull(srv, pose) -> None:
-    """Hold a drag at the centre particle, as a PULL_PX mouse move to the right would.
-
-    The camera pose is in world coordinates; the simulation's are the tissue's, which
-    "follow the tissue" draws moved by ``-shift``: the eye is moved back by ``+shift``."""
-    shift = srv.viewer.follower.shift.copy()
-    eye, look = pose.position + shift, pose.look_at + shift
-    fwd = (look - eye) / np.linalg.norm(look - eye)
-    right = np.cross(fwd, pose.up)
-    right /= np.linalg.norm(right)
-
-    def grab(sim) -> None:
-        sim.set_playback(playing=False, frame=120)
-        P, Q = sim.shape
-        hit = sim.state.x[(P // 2) * Q + Q // 2].copy()
-        depth = float((hit - eye) @ fwd)
-        mm_per_px = 2.0 * depth * math.tan(math.radians(25.0)) / H  # fov 50 deg
-        sim.begin_drag("readme", hit, target=hit + PULL_PX * mm_per_px * right, eye=eye)
-
-    srv.session.call(grab)
 
 
 def _shot(ctx, srv, pose, out: Path, *, plots: bool = False) -> None:
@@ -92,7 +68,7 @@ def main(out_dir: str = "docs") -> None:
                 srv.session.call(lambda sim: sim.end_all_drags())
                 srv.viewer.set_view(view)
                 pose = srv.viewer.camera_pose(view)
-                _pull(srv, pose)
+                hold_pull(srv, pose, PULL_PX, H, drag_id="readme")
                 time.sleep(2.0)  # the tissue follows the pull
                 _shot(ctx, srv, pose, out / name)
             _shot(ctx, srv, srv.viewer.camera_pose("front"), out / "screenshot_plots.png",

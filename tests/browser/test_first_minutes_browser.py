@@ -162,3 +162,42 @@ def test_a_150px_drag_moves_the_grab_point_most_of_the_pointer_offset(page, serv
         assert _wait(lambda: not server.session.latest().drags, 15), "release kept the drag"
     finally:
         server.session.call(lambda s: s.set_playback(playing=True))
+
+
+def _cyan_pixels(png: bytes, centre: np.ndarray, half: int = 30) -> int:
+    """Pixels of the grab sphere's cyan (0, 200, 255), lit or shaded, within ``half`` px
+    of ``centre`` (x, y) in a page screenshot; the tissue's texture has none."""
+    import io
+
+    from PIL import Image
+
+    with Image.open(io.BytesIO(png)) as im:
+        a = np.asarray(im.convert("RGB"), dtype=np.int32)
+    x, y = (int(round(c)) for c in centre)
+    r = a[max(y - half, 0):y + half, max(x - half, 0):x + half]
+    red, green, blue = r[..., 0], r[..., 1], r[..., 2]
+    return int(((blue > 120) & (green > 0.55 * blue) & (red < 0.45 * blue)).sum())
+
+
+def test_the_grab_sphere_shows_on_the_textured_tissue(page, server):
+    """The cyan grab sphere is drawn on the displayed surface (base surface on), not on
+    the lattice's smooth surface under the relief (hidden: ~0 cyan pixels at the branch
+    start for the README's 150 px pull at the centre)."""
+    from tissue_app.shots import hold_pull
+    from tissue_app.viewer import GRAB_NAME
+
+    _textured(page)
+    hide_overlays(page)
+    try:
+        hold_pull(server, server.viewer.camera_pose("front"), 150.0, PAGE_H, drag_id="sphere")
+        assert _wait(lambda: server.session.latest().drags and GRAB_NAME in
+                     server.viewer._marker_handles, 30)
+        time.sleep(3.0)  # the tissue follows the pull; the follow frame settles
+        grab = np.asarray(server.viewer._marker_handles[GRAB_NAME].position, float)
+        (centre,), _ = _screen(page, grab[None])
+        page.wait_for_timeout(1500)
+        n = _cyan_pixels(page.screenshot(timeout=120_000), centre)
+        print(f"\ngrab sphere at {centre.round(0)} px: {n} cyan pixels around it")
+        assert n >= 30, f"the grab sphere is hidden: {n} cyan pixels near {centre}"
+    finally:
+        server.session.call(lambda s: (s.end_all_drags(), s.set_playback(playing=True)))
