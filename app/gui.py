@@ -43,6 +43,8 @@ from tissue_app.session import SimulationSession
 log = logging.getLogger("tissue.gui")
 
 PLOT_PERIOD_S = 0.2
+#: width / height of each live plot: ~280 x 175 px in the GUI panel's default width
+PLOT_ASPECT = 1.6
 
 
 @dataclass(frozen=True)
@@ -332,8 +334,10 @@ class TissueGui:
 
     # ------------------------------------------------------------------ plots
     #: (handle attribute, title, y name, y unit, colour); x is wall time, -WINDOW_S .. 0 s
-    _TIME_PLOTS = (("plot_residual", "Residual force max |F|", "residual", "force units", "red"),
-                   ("plot_ke", "Kinetic energy", "kinetic energy", "force mm", "blue"))
+    _TIME_PLOTS = (("plot_residual", "Residual force max |F| (fu: force units)", "|F|", "fu",
+                    "red"),
+                   ("plot_ke", "Kinetic energy E (fu mm)", "E", "fu mm", "blue"))
+    _T_LABEL = f"t (s, 0 = now, last {WINDOW_S:g} s)"
 
     def _build_plots(self) -> None:
         """Scientific plots (issue 12): numeric x axes (never uPlot's clock time), units and
@@ -345,9 +349,8 @@ class TissueGui:
             handle = gui.add_uplot(
                 empty2, (viser.uplot.Series(label="t (s)"),
                          viser.uplot.Series(label=name, stroke=colour, width=2)),
-                scales=x_time, axes=self._axes(f"wall time (s, 0 = now, last {WINDOW_S:g} s)",
-                                               scaled_label(name, unit, 0)),
-                title=title, aspect=2.0)
+                scales=x_time, axes=self._axes(self._T_LABEL, scaled_label(name, unit, 0)),
+                title=title, aspect=PLOT_ASPECT)
             setattr(self, attr, handle)
         self.plot_fd = gui.add_uplot(
             (np.zeros(1), np.zeros(1), np.zeros(1)),
@@ -355,13 +358,20 @@ class TissueGui:
              viser.uplot.Series(label="loading", stroke="green", width=2),
              viser.uplot.Series(label="unloading", stroke="orange", width=2, dash=(6.0, 4.0))),
             scales={"x": {"time": False}},
-            axes=self._axes(scaled_label("displacement", "mm", 0),
-                            scaled_label("force", "force units", 0)),
-            title="Loaded / dragged point: force vs displacement", aspect=2.0)
+            axes=self._axes(scaled_label("displacement", "mm", 0), scaled_label("|f|", "fu", 0)),
+            title="Loaded / dragged point: force |f| (fu) vs displacement", aspect=PLOT_ASPECT)
 
     @staticmethod
     def _axes(xlabel: str, ylabel: str) -> tuple:
-        return (viser.uplot.Axis(label=xlabel), viser.uplot.Axis(label=ylabel, size=60))
+        """Compact axes, so a chart in the panel's default width (~280 px) has a plot area
+        ~120 px high: the y label (11 px, about 20 characters) fits along it and uPlot
+        puts a y tick every >= 18 px (3 or more). uPlot's defaults (bold 12 px, 30 px
+        label rows, a tick every >= 30 px) left 60 px: one or two ticks, a clipped label."""
+        font = "11px system-ui, -apple-system, sans-serif"
+        return (viser.uplot.Axis(label=xlabel, size=30, labelSize=16, font=font,
+                                 labelFont=font),
+                viser.uplot.Axis(label=ylabel, size=48, labelSize=16, space=18, font=font,
+                                 labelFont=font))
 
     def _set_axes(self, handle, key: str, xlabel: str, ylabel: str) -> None:
         """Re-send a chart's axes only when a label changes (uPlot rebuilds the chart)."""
@@ -385,7 +395,7 @@ class TissueGui:
         h.track(now, key, particle, force, info.positions, info.rest_positions)
 
         t, residual, ke = h.series(now)
-        xlabel = f"wall time (s, 0 = now, last {WINDOW_S:g} s)"
+        xlabel = self._T_LABEL
         for (attr, _title, name, unit, _c), y in zip(self._TIME_PLOTS, (residual, ke),
                                                       strict=True):
             e = self._exp[attr] = engineering_exponent(y, self._exp.get(attr))
@@ -397,5 +407,5 @@ class TissueGui:
         ey = self._exp["fd_y"] = engineering_exponent(np.concatenate([up, down]),
                                                       self._exp.get("fd_y"))
         self._set_axes(self.plot_fd, "fd", scaled_label("displacement", "mm", ex),
-                       scaled_label("force", "force units", ey))
+                       scaled_label("|f|", "fu", ey))
         self.plot_fd.data = (x / 10.0**ex, up / 10.0**ey, down / 10.0**ey)

@@ -20,8 +20,10 @@ Tick labels: uPlot's default number format shows at most three decimals, so
 small values read "0.001, 0, 0"; and a JavaScript tick formatter cannot travel
 through viser's JSON. Each series is therefore scaled to engineering units
 (:func:`engineering_exponent`: a power of 1000 that brings the largest value
-into 1 .. 1000) and the axis label names the factor, e.g. ``kinetic energy
-(x1e-6 force mm)``.
+into 1 .. 1000) and the axis label names the factor in a short form, e.g.
+``E (1e-6 fu mm)`` (fu: the model's force unit). The y label runs along a chart
+~120 px high in the GUI panel's default width: it must stay short (about 20
+characters at 11 px), the chart's title says the rest.
 """
 
 from __future__ import annotations
@@ -55,8 +57,8 @@ def engineering_exponent(values: np.ndarray, current: int | None = None) -> int:
 
 
 def scaled_label(name: str, unit: str, exponent: int) -> str:
-    """Axis label with the engineering factor, e.g. ``residual (x1e-3 force)``."""
-    factor = "" if exponent == 0 else f"x1e{exponent} "
+    """Axis label with the engineering factor, e.g. ``|F| (1e-3 fu)``."""
+    factor = "" if exponent == 0 else f"1e{exponent} "
     return f"{name} ({factor}{unit})" if (factor or unit) else name
 
 

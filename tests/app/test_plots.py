@@ -24,8 +24,8 @@ def test_engineering_exponent_brings_the_max_into_1_to_1000(vmax, exp):
 def test_engineering_exponent_keeps_its_value_near_a_boundary():
     assert engineering_exponent(np.array([0.9e-3]), current=-3) == -3  # no flapping
     assert engineering_exponent(np.array([0.9e-3]), current=None) == -6
-    assert scaled_label("kinetic energy", "force mm", -6) == "kinetic energy (x1e-6 force mm)"
-    assert scaled_label("residual", "force units", 0) == "residual (force units)"
+    assert scaled_label("E", "fu mm", -6) == "E (1e-6 fu mm)"
+    assert scaled_label("|F|", "fu", 0) == "|F| (fu)"
 
 
 def test_time_series_is_a_rolling_wall_time_window():

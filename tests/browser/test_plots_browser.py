@@ -129,14 +129,71 @@ def test_plots_have_numeric_axes_units_and_data(page, app_server):
         assert "(s" in c["labels"][0]
         y_ticks = c["ticks"][1]
         assert len(y_ticks) == len(set(y_ticks)) >= 2, f"readable y ticks {y_ticks}"
-    assert "energy" in energy["labels"][1]
+    assert "energy" in energy["title"].lower() and energy["labels"][1].startswith("E (")
     x, loading, unloading = fd["data"]
     assert fd["series"][1:] == ["loading", "unloading"]
-    assert "mm" in fd["labels"][0] and "force" in fd["labels"][1]
+    assert "mm" in fd["labels"][0] and "fu" in fd["labels"][1]
     assert max(x) > 0.0 and max(loading) > 0.0, "force vs displacement shows the load"
     assert abs(max(loading) - 2.0 * 10.0 ** -_exp(fd["labels"][1])) < 1e-6
 
 
 def _exp(label: str) -> int:
-    """The engineering exponent in a label such as 'force (x1e-3 force units)'."""
-    return int(label.split("x1e")[1].split()[0]) if "x1e" in label else 0
+    """The engineering exponent in a label such as '|f| (1e-3 fu)'."""
+    return int(label.split("(1e")[1].split()[0]) if "(1e" in label else 0
+
+
+#: Per chart, its y axis as uPlot drew it on the canvas (axis labels and ticks are canvas
+#: text, not DOM): the label's and the widest tick's widths in the axis fonts, the plot
+#: area's height, the axis' size (device pixels).
+_Y_AXIS_JS = """
+() => Object.values((window.__viserTestpoints || {}).uplots || {}).map(({chart}) => {
+  const c = document.createElement('canvas').getContext('2d');
+  const font = (f) => (Array.isArray(f) ? f[0] : f);
+  const ax = chart.axes[1];
+  c.font = font(ax.labelFont);
+  const labelW = c.measureText(ax.label || '').width;
+  c.font = font(ax.font);
+  const ticks = (ax._values || []).map(String).filter((v) => v.trim());
+  const pxr = window.devicePixelRatio || 1;
+  return {title: chart.root.querySelector('.u-title')?.textContent || '', label: ax.label,
+          ticks, labelW: labelW, plotH: chart.bbox.height / pxr, room: ax._size -
+          (ax.ticks && ax.ticks.show !== false ? ax.ticks.size : 0) - ax.gap,
+          tickW: Math.max(0, ...ticks.map((v) => c.measureText(v).width))};
+})
+"""
+
+
+_SHOWN_JS = """() => Object.values((window.__viserTestpoints || {}).uplots || {})
+                 .some(({chart}) => chart.root.getBoundingClientRect().height > 0)"""
+
+
+def test_every_y_axis_shows_its_whole_label_and_three_ticks(page, app_server):
+    """At the GUI panel's default width each chart's y label fits along its plot area and
+    it has >= 3 numeric ticks that fit beside it. Fails on the branch start: plot areas
+    60 px high, labels 120-220 px long ('residual (x1e-15 fo...' cut), 1-2 ticks."""
+    with httpx.Client(base_url=app_server.api_url, timeout=30) as api:
+        api.post("/api/forces", json={"particle": 136, "force": [0.0, 0.0, 2.0]})
+        try:
+            if not page.evaluate(_SHOWN_JS):  # open (an earlier test may have opened it)
+                _open_folder(page, "Plots")
+            _charts(page)  # drawn, with data
+            page.wait_for_timeout(2000)
+            axes = page.evaluate(_Y_AXIS_JS)
+        finally:
+            api.delete("/api/forces")
+    assert len(axes) >= 3, axes
+    for a in axes:
+        print(f"\n{a['title']}: y label {a['label']!r} {a['labelW']:.0f} px along a "
+              f"{a['plotH']:.0f} px plot, ticks {a['ticks']}")
+        assert a["labelW"] <= a["plotH"], f"{a['title']}: y label cut off {a}"
+        assert len(a["ticks"]) >= 3, f"{a['title']}: y ticks {a['ticks']}"
+        assert all(_is_number(t) for t in a["ticks"]), a["ticks"]
+        assert a["tickW"] <= a["room"], f"{a['title']}: tick labels wider than the axis {a}"
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text.replace("\u2212", "-").replace(",", ""))
+    except ValueError:
+        return False
+    return True
