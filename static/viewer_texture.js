@@ -195,6 +195,31 @@
       K.loop = true;
       requestAnimationFrame(tick);
     }
+
+    // Not texture work, but this is the one script the viewer injects: viser 1.1.1's
+    // Slider (client/src/components/Slider.tsx) sets its `dragging` state on mousedown,
+    // disables its hint Tooltip while it is set (`hintDisabled={dragging}`), and clears
+    // it only on a window "mouseup" (or Mantine's onChangeEnd). A press that ends without
+    // a mouseup (pointercancel: the browser took the pointer, touch / pen; dragend: a
+    // native drag-and-drop of selected text; a pointerup whose compatibility mouseup
+    // never came) left it set: that slider's tooltip never showed again until the next
+    // click anywhere. Such an ending gets a synthetic window mouseup (window listeners
+    // only: viser's Slider and MultiSlider end their drag; Mantine's own listeners are on
+    // the document and do not see it).
+    let pendingUp = null;
+    const endPress = () => {
+      pendingUp = null;
+      w.dispatchEvent(new MouseEvent("mouseup"));
+    };
+    w.addEventListener("mouseup", () => {
+      if (pendingUp !== null) clearTimeout(pendingUp);
+      pendingUp = null;
+    }, true);
+    w.addEventListener("pointerup", (e) => {
+      if (e.pointerType === "mouse" && pendingUp === null) pendingUp = setTimeout(endPress, 0);
+    }, true);
+    w.addEventListener("pointercancel", endPress, true);
+    w.addEventListener("dragend", endPress, true);
   }
   if (cfg) K.register(cfg);
 })

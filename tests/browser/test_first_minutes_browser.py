@@ -201,3 +201,92 @@ def test_the_grab_sphere_shows_on_the_textured_tissue(page, server):
         assert n >= 30, f"the grab sphere is hidden: {n} cyan pixels near {centre}"
     finally:
         server.session.call(lambda s: (s.end_all_drags(), s.set_playback(playing=True)))
+
+
+#: The "refinement R" slider's hint tooltip is on screen.
+_TIP_JS = """() => Array.from(document.querySelectorAll('.mantine-Tooltip-tooltip'))
+  .some((e) => e.textContent.includes('display grid') && e.getBoundingClientRect().height > 0)"""
+
+#: viser's Slider component state `dragging` (React hook: a boolean state followed by the
+#: effect on [dragging]) of the slider under the point (x, y); it disables the hint.
+_DRAGGING_JS = """([x, y]) => {
+  const el = document.elementFromPoint(x, y);
+  const key = el && Object.keys(el).find((k) => k.startsWith('__reactFiber$'));
+  for (let f = key ? el[key] : null; f; f = f.return) {
+    const h = f.memoizedState;
+    if (typeof f.type === 'function' && h && typeof h.memoizedState === 'boolean' && h.next &&
+        h.next.memoizedState && h.next.memoizedState.deps &&
+        h.next.memoizedState.deps.length === 1) return h.memoizedState;
+  }
+  return null;
+}"""
+
+
+def _r_slider(page) -> dict:
+    """The bounding box of the "refinement R" slider (the Mantine Slider on its row)."""
+    box = page.get_by_text("refinement R", exact=True).first.bounding_box()
+    mid = box["y"] + box["height"] / 2
+    roots = page.locator(".mantine-Slider-root")
+    for i in range(roots.count()):
+        b = roots.nth(i).bounding_box()
+        if b and abs(b["y"] + b["height"] / 2 - mid) < 15:
+            return b
+    raise AssertionError("no slider on the 'refinement R' row")
+
+
+def _tooltip_on_hover(page, x: float, y: float, timeout_s: float = 15.0) -> bool:
+    """Hover (x, y) and wait for the R slider's tooltip (the page renders a few frames a
+    second in software WebGL: the 500 ms open delay takes seconds)."""
+    page.mouse.move(x, y)
+    t0 = time.time()
+    while time.time() - t0 < timeout_s:
+        page.wait_for_timeout(250)
+        if page.evaluate(_TIP_JS):
+            return True
+        page.mouse.move(x + 1, y)
+        page.mouse.move(x, y)
+    return False
+
+
+def test_slider_tooltips_come_back_after_a_drag(page, server):
+    """Drags of "refinement R" released below the slider (each a mesh rebuild), then a
+    hover: the tooltip shows. Then a press that ends without a mouseup (a pointercancel:
+    the browser took the pointer), which left viser's Slider `dragging` (its hint
+    disabled) on for good at the branch start: the keeper's window mouseup ends it."""
+    _textured(page)
+    hide_overlays(page)
+    sb = _r_slider(page)
+    cx, cy = sb["x"] + 0.3 * sb["width"], sb["y"] + sb["height"] / 2
+    r0 = server.session.simulation.scene.geometry.resolution
+    try:
+        for k in range(3):
+            x0 = sb["x"] + sb["width"] * (0.2 + 0.1 * k)
+            page.mouse.move(x0, cy)
+            page.mouse.down()
+            for s in range(1, 6):
+                page.mouse.move(x0 + 8 * s, cy + 12 * s)
+            page.mouse.up()
+            page.wait_for_timeout(1000)  # a few frames: the release is handled
+            assert page.evaluate(_DRAGGING_JS, [cx, cy]) is False, f"drag {k}: still dragging"
+            assert _tooltip_on_hover(page, cx, cy), f"drag {k}: no tooltip on hover"
+        # a lost mouseup: React's onMouseDown on the slider's root (not its track, so
+        # Mantine does not start scrubbing), then the press is cancelled
+        page.mouse.move(20, PAGE_H - 20)
+        page.evaluate("""([x, y]) => {
+          const root = Array.from(document.querySelectorAll('.mantine-Slider-root')).find((e) => {
+            const r = e.getBoundingClientRect();
+            return Math.abs(r.top + r.height / 2 - y) < 15 && r.left < x && x < r.right;
+          });
+          const o = {bubbles: true, cancelable: true, clientX: x, clientY: y, pointerType: 'mouse'};
+          root.dispatchEvent(new PointerEvent('pointerdown', o));
+          root.dispatchEvent(new MouseEvent('mousedown', o));
+        }""", [cx, cy])
+        assert page.evaluate(_DRAGGING_JS, [cx, cy]) is True, "the press did not start a drag"
+        page.evaluate("""([x, y]) => document.elementFromPoint(x, y).dispatchEvent(
+          new PointerEvent('pointercancel', {bubbles: true, pointerType: 'mouse'}))""", [cx, cy])
+        page.wait_for_timeout(500)
+        assert page.evaluate(_DRAGGING_JS, [cx, cy]) is False, "pointercancel left it dragging"
+        assert _tooltip_on_hover(page, cx, cy), "no tooltip after a cancelled press"
+    finally:
+        page.mouse.move(20, PAGE_H - 20)
+        server.session.post(lambda s: s.update_params({"geometry": {"resolution": r0}}))
