@@ -43,8 +43,8 @@ from tissue_app.session import SimulationSession
 log = logging.getLogger("tissue.gui")
 
 PLOT_PERIOD_S = 0.2
-#: width / height of each live plot: ~280 x 175 px in the GUI panel's default width
-PLOT_ASPECT = 1.6
+#: width / height of each live plot: ~280 x 156 px in the GUI panel's default width
+PLOT_ASPECT = 1.8
 
 
 @dataclass(frozen=True)
@@ -344,13 +344,17 @@ class TissueGui:
         engineering factors in the labels (app/plots.py says why), data scaled to match."""
         gui = self.server.gui
         empty2 = (np.zeros(1), np.zeros(1))
-        x_time = {"x": {"time": False, "range": (-WINDOW_S, 0.0)}}
+        # y from 0 (both are >= 0) to 10 % over the top: a steady value near 9.462e-24
+        # otherwise got a range so tight that every tick read "9.462"
+        x_time = {"x": {"time": False, "range": (-WINDOW_S, 0.0)},
+                  "y": {"range": {"min": {"pad": 0.0, "soft": 0.0, "mode": 2},
+                                  "max": {"pad": 0.1, "soft": 0.0, "mode": 3}}}}
         for attr, title, name, unit, colour in self._TIME_PLOTS:
             handle = gui.add_uplot(
                 empty2, (viser.uplot.Series(label="t (s)"),
                          viser.uplot.Series(label=name, stroke=colour, width=2)),
                 scales=x_time, axes=self._axes(self._T_LABEL, scaled_label(name, unit, 0)),
-                title=title, aspect=PLOT_ASPECT)
+                title=title, aspect=PLOT_ASPECT, legend={"show": False})
             setattr(self, attr, handle)
         self.plot_fd = gui.add_uplot(
             (np.zeros(1), np.zeros(1), np.zeros(1)),
@@ -359,12 +363,12 @@ class TissueGui:
              viser.uplot.Series(label="unloading", stroke="orange", width=2, dash=(6.0, 4.0))),
             scales={"x": {"time": False}},
             axes=self._axes(scaled_label("displacement", "mm", 0), scaled_label("|f|", "fu", 0)),
-            title="Loaded / dragged point: force |f| (fu) vs displacement", aspect=PLOT_ASPECT)
+            title="Loaded / dragged point: |f| vs displacement", aspect=PLOT_ASPECT)
 
     @staticmethod
     def _axes(xlabel: str, ylabel: str) -> tuple:
         """Compact axes, so a chart in the panel's default width (~280 px) has a plot area
-        ~120 px high: the y label (11 px, about 20 characters) fits along it and uPlot
+        ~110 px high: the y label (11 px, about 20 characters) fits along it and uPlot
         puts a y tick every >= 18 px (3 or more). uPlot's defaults (bold 12 px, 30 px
         label rows, a tick every >= 30 px) left 60 px: one or two ticks, a clipped label."""
         font = "11px system-ui, -apple-system, sans-serif"

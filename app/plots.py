@@ -22,7 +22,7 @@ through viser's JSON. Each series is therefore scaled to engineering units
 (:func:`engineering_exponent`: a power of 1000 that brings the largest value
 into 1 .. 1000) and the axis label names the factor in a short form, e.g.
 ``E (1e-6 fu mm)`` (fu: the model's force unit). The y label runs along a chart
-~120 px high in the GUI panel's default width: it must stay short (about 20
+~110 px high in the GUI panel's default width: it must stay short (about 20
 characters at 11 px), the chart's title says the rest.
 """
 

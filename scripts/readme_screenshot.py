@@ -38,6 +38,9 @@ def _shot(ctx, srv, pose, out: Path, *, plots: bool = False) -> None:
             page.get_by_text(folder, exact=True).first.click()
             page.wait_for_timeout(500)
         page.wait_for_timeout(3000)  # a few plot updates
+        # the Plots folder at the top of the panel: its three charts in view
+        page.get_by_text("Plots", exact=True).first.evaluate(
+            "(e) => e.scrollIntoView({block: 'start'})")
     page.wait_for_timeout(2000)  # software WebGL draws a few frames per second
     png = page.screenshot(timeout=180_000)
     page.close()

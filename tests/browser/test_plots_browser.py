@@ -186,7 +186,7 @@ def test_every_y_axis_shows_its_whole_label_and_three_ticks(page, app_server):
         print(f"\n{a['title']}: y label {a['label']!r} {a['labelW']:.0f} px along a "
               f"{a['plotH']:.0f} px plot, ticks {a['ticks']}")
         assert a["labelW"] <= a["plotH"], f"{a['title']}: y label cut off {a}"
-        assert len(a["ticks"]) >= 3, f"{a['title']}: y ticks {a['ticks']}"
+        assert len(set(a["ticks"])) == len(a["ticks"]) >= 3, f"{a['title']}: y ticks {a['ticks']}"
         assert all(_is_number(t) for t in a["ticks"]), a["ticks"]
         assert a["tickW"] <= a["room"], f"{a['title']}: tick labels wider than the axis {a}"
 
