@@ -45,6 +45,9 @@ log = logging.getLogger("tissue.gui")
 PLOT_PERIOD_S = 0.2
 #: width / height of each live plot: ~280 x 156 px in the GUI panel's default width
 PLOT_ASPECT = 1.8
+#: uPlot padding (top, right, bottom, left px): room for the top y tick's label, which
+#: uPlot centres on the plot area's top edge (half of it was cut off)
+PLOT_PADDING = (10, 12, 4, 4)
 
 
 @dataclass(frozen=True)
@@ -354,7 +357,7 @@ class TissueGui:
                 empty2, (viser.uplot.Series(label="t (s)"),
                          viser.uplot.Series(label=name, stroke=colour, width=2)),
                 scales=x_time, axes=self._axes(self._T_LABEL, scaled_label(name, unit, 0)),
-                title=title, aspect=PLOT_ASPECT, legend={"show": False})
+                title=title, aspect=PLOT_ASPECT, padding=PLOT_PADDING, legend={"show": False})
             setattr(self, attr, handle)
         self.plot_fd = gui.add_uplot(
             (np.zeros(1), np.zeros(1), np.zeros(1)),
@@ -363,7 +366,7 @@ class TissueGui:
              viser.uplot.Series(label="unloading", stroke="orange", width=2, dash=(6.0, 4.0))),
             scales={"x": {"time": False}},
             axes=self._axes(scaled_label("displacement", "mm", 0), scaled_label("|f|", "fu", 0)),
-            title="Loaded / dragged point: |f| vs displacement", aspect=PLOT_ASPECT)
+            title="Loaded / dragged point: |f| vs displacement", aspect=PLOT_ASPECT, padding=PLOT_PADDING)
 
     @staticmethod
     def _axes(xlabel: str, ylabel: str) -> tuple:
