@@ -16,6 +16,7 @@ import pytest
 
 from tissue_app.camera import OBLIQUE_VIEW_DEG, camera_for_surface, surface_frame
 from tissue_app.viewer import (
+    GRAB_NAME,
     MESH_NAME,
     TissueViewer,
     _keeper_source,
@@ -106,6 +107,22 @@ def test_set_topology_replaces_mesh_and_keeps_drag(viewer):
     assert viewer.mesh_handle._impl.drag_cb, "drag callback lost on set_topology"
     assert viewer.update(grid_surface(8, 0.1)) is True
     assert viewer.update(grid_surface(16, 0.1)) is False
+
+
+def test_grab_sphere_sits_on_the_drawn_vertex_nearest_the_grab_for_the_whole_drag(viewer):
+    frame = grid_surface(16, 0.0)
+    viewer.update(frame)
+    k = 5 * 16 + 7
+    under = frame[k] - np.array([0.0, 0.0, 0.3])  # a grab point under the drawn surface
+    viewer.show_drag(under, under + 1.0)
+    np.testing.assert_allclose(viewer._marker_handles[GRAB_NAME].position, frame[k], atol=1e-6)
+    moved = frame + np.array([0.5, 0.0, 0.0])  # the drawn tissue moves: the sphere with it
+    viewer.update(moved)
+    viewer.show_drag(under + 10.0, under + 1.0)  # the same drag: the vertex is kept
+    np.testing.assert_allclose(viewer._marker_handles[GRAB_NAME].position, moved[k], atol=1e-6)
+    viewer.hide_drag()
+    viewer.show_drag(moved[3], moved[3] + 1.0)  # a new drag picks its own vertex
+    np.testing.assert_allclose(viewer._marker_handles[GRAB_NAME].position, moved[3], atol=1e-6)
 
 
 def test_drag_forwarding_and_disconnect_releases(viewer):
