@@ -323,7 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "tissue per browser tab (default: the scene's [serve] mode, else shared)")
     p.add_argument("--max-sessions", type=int, default=None,
                    help="most sessions (tissues) this process runs, the default one included; "
-                   "a tab beyond it is told the class is full (default 4: 3 tabs at >= 30 "
+                   "a tab beyond it is told the class is full (default 5: 4 tabs at >= 30 "
                    "updates/s; README Classroom)")
     p.add_argument("--idle-minutes", type=float, default=5.0,
                    help="release a session with no tab and no REST use for this long "

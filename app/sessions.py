@@ -48,10 +48,11 @@ DEFAULT_ID = "default"
 REAP_PERIOD_S = 5.0
 #: Private mode: a session without a tab or REST use for this long goes dormant (s).
 DORMANT_S = 10.0
-#: ``--max-sessions`` default: the dormant default session + 3 tabs. One process holds about
-#: 3 dragging tabs at >= 30 mesh updates/s (README "Classroom": it is bound by Python's GIL
-#: at ~1.2 cores, whatever the core count); more tabs: more processes (deploy/).
-DEFAULT_MAX_SESSIONS = 4
+#: ``--max-sessions`` default, per process: the dormant default session + 4 tabs. A process
+#: with a core of its own holds 4 dragging tabs at >= 30 mesh updates/s (README "Classroom":
+#: 8 on 2 cores with ``--workers 2``; one process alone is bound by Python's GIL at ~1.2
+#: cores and holds 3); more tabs: more processes (``--workers``, deploy/).
+DEFAULT_MAX_SESSIONS = 5
 
 
 class SessionLimitError(Exception):

@@ -26,7 +26,7 @@ spec:
           # probes use the pod IP, which a 0.0.0.0 bind accepts.
           args: ["tissue", "serve", "--host", "0.0.0.0", "--headless", "--port", "8080",
                  "--allow-host", "tissue.example.org",
-                 "--mode", "private", "--workers", "2", "--max-sessions", "4", "--idle-minutes", "10"]
+                 "--mode", "private", "--workers", "2", "--max-sessions", "5", "--idle-minutes", "10"]
           env:
             - name: TISSUE_TOKEN
               valueFrom:
@@ -44,7 +44,7 @@ spec:
             periodSeconds: 20
             failureThreshold: 3
           resources:
-            # --workers 2: two processes (one uses at most ~1.2 cores: Python's GIL), 3 tabs
+            # --workers 2: two processes (one uses at most ~1.2 cores: Python's GIL), 4 tabs
             # each at >= 30 updates/s (README "Classroom"); set --workers to the pod's cores
             # (it cannot see a CPU quota). Memory: ~280 MiB per process + ~9 MiB per tab.
             requests: {cpu: "2", memory: 1Gi}
