@@ -150,7 +150,8 @@ def build_calibrate_router(get_ctx: Callable, resolve_file: Callable) -> APIRout
     jobs = CalibrationJobs()
 
     @r.post("/calibrate", status_code=202, response_model=JobCreated,
-            responses={422: {"description": "bad measurement or fit"},
+            responses={403: {"description": "a measurement file outside --data-dir"},
+                       422: {"description": "bad measurement or fit"},
                        429: {"description": "too many jobs"}})
     def start(body: CalibrateRequest, ctx=Depends(get_ctx)):
         if isinstance(body.measurement, str):
