@@ -14,7 +14,13 @@ import pytest
 
 from tissue.errors import ParameterError
 from tissue.physics import fast
-from tissue.physics.fast.threads import ABORT_FACTOR, ThreadChoice, default_choice, threads_setting
+from tissue.physics.fast.threads import (
+    ABORT_FACTOR,
+    ThreadChoice,
+    cpu_idle_seconds,
+    default_choice,
+    threads_setting,
+)
 
 
 def feed(ch, serial_s, parallel_s, steps):
@@ -23,28 +29,79 @@ def feed(ch, serial_s, parallel_s, steps):
         ch.record(par, parallel_s if par else serial_s)
 
 
+def quick(**kw):
+    """A ThreadChoice without the serial window and with no idle-core reading (always tries)."""
+    return ThreadChoice(True, window_s=0.0, idle=lambda: None, **kw)
+
+
 def test_parallel_is_chosen_only_when_it_is_clearly_faster():
-    ch = ThreadChoice(True)
+    ch = quick()
     ch.record(True, 1.0, compiled=True)  # a call that compiled is not a step time
     feed(ch, 1e-3, 0.5e-3, 20)
     assert (ch.mode, ch.phase) == ("parallel", "settled")
-    ch = ThreadChoice(True)
+    ch = quick()
     feed(ch, 1e-3, 0.95e-3, 20)  # 5 % faster is inside the margin: serial
     assert ch.mode == "serial"
 
 
+def test_serial_samples_come_in_one_block_before_any_parallel_step():
+    """numba's OpenMP workers spin ~2 ms after a region: a serial step right after a parallel
+    one is slowed by them, so calibration takes its serial samples first."""
+    ch = quick()
+    seen = []
+    for _ in range(2 * ch.trials):
+        seen.append(ch.parallel_next())
+        ch.record(seen[-1], 0.5e-3 if seen[-1] else 1e-3)
+    assert seen == [False] * ch.trials + [True] * ch.trials
+    assert ch.mode == "parallel" and ch.history[-1][2] == 1e-3
+
+
 def test_a_stalled_parallel_step_ends_the_trial_at_once():
-    ch = ThreadChoice(True)
-    assert ch.parallel_next() is False
-    ch.record(False, 1e-3)
+    ch = quick()
+    for _ in range(ch.trials):
+        assert ch.parallel_next() is False
+        ch.record(False, 1e-3)
     assert ch.parallel_next() is True
     ch.record(True, ABORT_FACTOR * 1e-3 * 1.01)
     assert (ch.mode, ch.phase) == ("serial", "settled") and ch.parallel_next() is False
 
 
+def test_busy_cores_mean_serial_without_a_single_parallel_step():
+    """Over the serial window the machine's idle CPU time is read: under 0.5 idle cores
+    (a CPU hog per core) no parallel step runs at all; with a core idle the trial runs."""
+    now, idle = [0.0], [0.0]
+    ch = ThreadChoice(True, window_s=0.2, clock=lambda: now[0], idle=lambda: idle[0])
+    ran = []
+    for _ in range(300):  # serial steps of 1 ms, 0.1 idle cores beside them
+        ran.append(ch.parallel_next())
+        now[0] += 1e-3
+        idle[0] += 0.1e-3
+        ch.record(ran[-1], 1e-3)
+        if ch.phase == "settled":
+            break
+    assert not any(ran) and (ch.mode, ch.busy) == ("serial", 1)
+    assert ch.idle_cores == pytest.approx(0.1) and ch.history[-1][3] is None and ch.lost == 0.0
+    ch = ThreadChoice(True, window_s=0.2, clock=lambda: now[0], idle=lambda: idle[0])
+    for _ in range(400):  # a whole core idle: after the window, parallel trials
+        par = ch.parallel_next()
+        now[0] += 1e-3
+        idle[0] += 1e-3
+        ch.record(par, 0.4e-3 if par else 1e-3)
+    assert ch.busy == 0 and ch.mode == "parallel" and ch.idle_cores == pytest.approx(1.0)
+
+
+def test_cpu_idle_seconds_reads_proc_stat(tmp_path):
+    stat = tmp_path / "stat"
+    stat.write_text("cpu  100 0 50 700 30 0 0 0 0 0\ncpu0 50 0 25 350 15 0 0 0 0 0\n")
+    assert cpu_idle_seconds(str(stat)) == pytest.approx(730 / os.sysconf("SC_CLK_TCK"))
+    assert cpu_idle_seconds(str(tmp_path / "missing")) is None
+    stat.write_text("garbage\n")
+    assert cpu_idle_seconds(str(stat)) is None
+
+
 def test_a_drift_or_the_recheck_interval_recalibrates():
     now = [0.0]
-    ch = ThreadChoice(True, clock=lambda: now[0], recheck_s=10.0)
+    ch = quick(clock=lambda: now[0], recheck_s=10.0)
     feed(ch, 1e-3, 0.5e-3, 12)
     assert ch.mode == "parallel"
     feed(ch, 1e-3, 2e-3, 30)  # the machine got busy: parallel steps slow down
@@ -98,25 +155,33 @@ def test_under_a_cpu_hog_auto_is_at_most_5_percent_slower_than_serial():
     included) against serial, in interleaved rounds of blocks of steps; the machine's own
     noise is measured in the same rounds by a second serial kernel ("control": the paired
     control / serial ratios' offset from 1 and half their interquartile range) and added to
-    the 5 % allowance (the limit derives from the measured baseline)."""
+    the 5 % allowance (the limit derives from the measured baseline). A block lasts ~40 ms
+    of serial stepping (several scheduler slices: one preemption of a few ms does not decide
+    a round's ratio, as it did with 25-step blocks of ~10 ms)."""
     from tissue_tools.bench.common import bench_model
 
     model, state = bench_model(96)
     fast.FastKernel(model, parallel=True).step("symplectic", state, state.copy(), None, 1e-4)  # compile
-    fast.FastKernel(model, parallel=False).step("symplectic", state, state.copy(), None, 1e-4)
+    probe = fast.FastKernel(model, parallel=False)
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(os.cpu_count() or 2)]
     try:
         time.sleep(0.3)
+        out = state.copy()
+        probe.step("symplectic", state, out, None, 1e-4)
+        t0 = time.perf_counter()
+        for _ in range(10):
+            probe.step("symplectic", state, out, None, 1e-4)
+        steps = int(min(400, max(25, 0.04 / ((time.perf_counter() - t0) / 10))))
         kerns = {"auto": fast.FastKernel(model), "serial": fast.FastKernel(model, parallel=False),
                  "control": fast.FastKernel(model, parallel=False)}
         outs = {k: [state.copy(), state.copy()] for k in kerns}
         totals = {k: [] for k in kerns}
         names = list(kerns)
-        for r in range(15):  # interleaved rounds, order rotated
+        for r in range(21):  # interleaved rounds, order rotated
             for name in names[r % 3:] + names[: r % 3]:
                 a, b = outs[name]
                 t0 = time.perf_counter()
-                for _ in range(25):
+                for _ in range(steps):
                     kerns[name].step("symplectic", a, b, None, 1e-4)
                     a, b = b, a
                 totals[name].append(time.perf_counter() - t0)
@@ -130,7 +195,11 @@ def test_under_a_cpu_hog_auto_is_at_most_5_percent_slower_than_serial():
     q1, q3 = np.percentile(ctrl, [25, 75])
     noise = abs(float(np.median(ctrl)) - 1.0) + (q3 - q1) / 2
     choice = kerns["auto"].choice
+    print(f"auto / serial median {np.median(auto):.3f} (limit {1.05 + noise:.3f}, {steps} steps a block): "
+          f"{np.round(auto, 2).tolist()}; {choice.describe()}")
     assert choice.history, "the automatic choice never measured"
-    assert float(np.median(auto)) <= 1.05 + noise, (totals, choice.describe(), choice.history)
+    assert float(np.median(auto)) <= 1.05 + noise, (np.round(auto, 2).tolist(), noise, choice.describe())
     # what the trials may cost: 2 % of the stepping time, exceeded by at most the trial that ended it
     assert choice.lost <= choice.budget * choice.spent + max(h[3] or 0 for h in choice.history) * choice.trials
+    if choice.idle_cores is not None:  # the hogs left no core idle (Linux): not one parallel step
+        assert choice.busy >= 1 and choice.lost == 0.0 and choice.mode == "serial", choice.describe()

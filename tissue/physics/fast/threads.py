@@ -5,17 +5,26 @@ the other cores are busy (a thread of the region waits for a time slice: measure
 per step under load on the shared 2-core machines, against 0.04-0.6 ms serial). So the
 kernel decides per model from its own steps:
 
-1. calibrating: the first steps alternate serial / parallel (``trials`` of each); a
-   parallel step slower than :data:`ABORT_FACTOR` x the slowest serial step so far ends
-   the trial at once (one stalled step is the whole price under a CPU hog). Parallel is
-   chosen only if its mean step time is below ``margin`` x the serial mean.
+1. calibrating: the first steps run serial (at least ``trials`` of them, and for at least
+   ``window_s`` seconds) while the machine's idle CPU time is read (Linux ``/proc/stat``,
+   :func:`cpu_idle_seconds`). When less than ``min_idle`` cores stood idle beside the
+   caller over that window, the other cores are busy: serial is chosen without any parallel
+   step (a region there waits for time slices of busy cores). Otherwise ``trials`` parallel
+   steps follow; one slower than :data:`ABORT_FACTOR` x the slowest of the last ``trials``
+   serial steps ends the trial at once (one stalled step is the whole price). Parallel is
+   chosen only if its mean step time is below ``margin`` x the serial median. The serial
+   steps come first and in one block: a serial step right after a parallel one shares the
+   cores with numba's OpenMP workers, which spin ~2 ms after each region (libgomp's default
+   wait policy; measured), so interleaved serial samples were inflated up to 2.5x and
+   triggered false "serial got faster" re-checks, each costing a stalled trial.
 2. settled: the chosen mode's step time is followed by an exponential average; when it
    drifts by more than ``drift`` (relative) from its calibrated value in the direction
    that could change the answer (parallel got slower: the cores got busy; serial got
    faster: they may have become idle), or every ``recheck_s`` seconds, calibration runs
    again - but only while the time lost in parallel trials that did not pay stays below
    ``budget`` (2 %) of all the stepping time so far. That bounds what the choice can cost
-   against plain serial: one stalled trial step, then at most 2 % of the run.
+   against plain serial: nothing while the machine is busy, else one stalled trial step,
+   then at most 2 % of the run.
 
 ``TISSUE_THREADS`` forces: ``1`` serial, ``2`` (or any k > 1) parallel with k chunks,
 ``auto`` (the default) the measurement above. Models below :data:`PARALLEL_MIN_SPRINGS`
@@ -30,14 +39,29 @@ import time
 
 from tissue.errors import ParameterError
 
-__all__ = ["ABORT_FACTOR", "PARALLEL_MIN_SPRINGS", "ThreadChoice", "threads_setting"]
+__all__ = ["ABORT_FACTOR", "PARALLEL_MIN_SPRINGS", "ThreadChoice", "cpu_idle_seconds", "threads_setting"]
 
 #: springs below which a model always runs serial (N = 48: ~17 000 springs; a 2-thread
 #: region's hand-off is ~5-20 us idle, a step there ~150 us)
 PARALLEL_MIN_SPRINGS = 16_000
 
-#: a parallel trial step slower than this x the slowest serial one ends the trial
+#: a parallel trial step slower than this x the slowest recent serial one ends the trial
 ABORT_FACTOR = 1.5
+
+#: /proc/stat counts in USER_HZ ticks (100 per second on Linux)
+_TICK_S = 1.0 / (os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100)
+
+
+def cpu_idle_seconds(path: str = "/proc/stat") -> float | None:
+    """Idle CPU seconds of the whole machine since boot, summed over its cores (the ``idle``
+    and ``iowait`` columns of the ``cpu`` line of ``/proc/stat``, in USER_HZ ticks: 10 ms
+    resolution), or None where that file does not exist or does not parse (not Linux)."""
+    try:
+        with open(path, encoding="ascii") as f:
+            fields = f.readline().split()
+        return (int(fields[4]) + int(fields[5])) * _TICK_S if fields[0] == "cpu" else None
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def threads_setting(env: str | None = None) -> int | None:
@@ -67,17 +91,27 @@ class ThreadChoice:
     forced): :meth:`parallel_next` returns ``forced`` (False by default) and nothing is
     timed (``timing`` is False). ``mode`` is ``"serial"`` / ``"parallel"`` (the current
     choice), ``phase`` ``"calibrating"`` / ``"settled"`` / ``"fixed"``; ``history`` the
-    decisions ``(time, mode, serial mean s, parallel mean s or None)`` (last 20).
+    decisions ``(time, mode, serial median s, parallel mean s or None)`` (last 20; None:
+    no parallel trial, the other cores were busy); ``idle_cores`` the idle cores measured
+    over the last calibration's serial window (None: not measurable here); ``busy`` how
+    many calibrations found the machine busy and ran no parallel step. ``clock`` (seconds)
+    and ``idle`` (idle CPU seconds of the machine, or None) are injectable for tests.
     """
+
+    #: serial samples kept per calibration (the median and the abort reference use them)
+    KEEP = 64
 
     def __init__(self, candidate: bool, forced: bool | None = None, trials: int = 4,
                  margin: float = 0.9, drift: float = 0.25, recheck_s: float = 20.0,
-                 budget: float = 0.02, clock=time.perf_counter):  # fmt: skip
+                 budget: float = 0.02, window_s: float = 0.2, min_idle: float = 0.5,
+                 clock=time.perf_counter, idle=cpu_idle_seconds):  # fmt: skip
         self.trials, self.margin, self.drift, self.recheck_s = int(trials), float(margin), float(drift), recheck_s
-        self.budget = float(budget)
-        self.clock = clock
+        self.budget, self.window_s, self.min_idle = float(budget), float(window_s), float(min_idle)
+        self.clock, self.idle = clock, idle
         self.spent = 0.0  # seconds of all timed steps
-        self.lost = 0.0  # seconds parallel trial steps took beyond the serial mean
+        self.lost = 0.0  # seconds parallel trial steps took beyond the serial median
+        self.busy = 0
+        self.idle_cores: float | None = None
         self.history: list[tuple[float, str, float, float | None]] = []
         if forced is not None or not candidate:
             self.phase = "fixed"
@@ -92,15 +126,20 @@ class ThreadChoice:
         self.mode = "serial"
         self._serial: list[float] = []
         self._parallel: list[float] = []
+        self._trying = False  # True once the serial window is done and the cores were idle
+        self._t0, self._idle0 = self.clock(), self.idle()
 
     def parallel_next(self) -> bool:
         """True when the next step should run the parallel variant."""
         if self.phase == "calibrating":
-            return len(self._parallel) < len(self._serial)  # serial, parallel, serial, ...
+            return self._trying
         return self.mode == "parallel"
 
+    def _serial_median(self) -> float:
+        return sorted(self._serial)[len(self._serial) // 2]
+
     def _settle(self, mode: str) -> None:
-        ser = sum(self._serial) / len(self._serial)
+        ser = self._serial_median()
         par = sum(self._parallel) / len(self._parallel) if self._parallel else None
         if mode == "serial" and par is not None:
             self.lost += max(0.0, par - ser) * len(self._parallel)
@@ -111,6 +150,17 @@ class ThreadChoice:
         self._since = self.clock()
         self.history = [*self.history[-19:], (self._since, mode, ser, par)]
 
+    def _window_done(self) -> None:
+        """After the serial window: try parallel, or settle serial when the cores are busy."""
+        elapsed = self.clock() - self._t0
+        now = self.idle() if self._idle0 is not None else None
+        self.idle_cores = None if now is None or elapsed <= 0 else (now - self._idle0) / elapsed
+        if self.idle_cores is not None and self.idle_cores < self.min_idle:
+            self.busy += 1
+            self._settle("serial")
+        else:
+            self._trying = True
+
     def record(self, parallel: bool, seconds: float, compiled: bool = False) -> None:
         """Account one step of ``seconds`` run with the ``parallel`` variant; ``compiled``:
         that call compiled or loaded a kernel (its time is not a measurement, dropped)."""
@@ -118,17 +168,17 @@ class ThreadChoice:
             return
         self.spent += seconds
         if self.phase == "calibrating":
-            if parallel:
-                self._parallel.append(seconds)
-                if seconds > ABORT_FACTOR * max(self._serial):
-                    self._settle("serial")  # a stalled region: no more trials now
-                    return
-            else:
-                self._serial.append(seconds)
-            if len(self._parallel) >= self.trials:
-                ser = sum(self._serial) / len(self._serial)
+            if not parallel:
+                self._serial = [*self._serial[1 - self.KEEP:], seconds]
+                if len(self._serial) >= self.trials and self.clock() - self._t0 >= self.window_s:
+                    self._window_done()
+                return
+            self._parallel.append(seconds)
+            if seconds > ABORT_FACTOR * max(self._serial[-self.trials:]):
+                self._settle("serial")  # a stalled region: no more trials now
+            elif len(self._parallel) >= self.trials:
                 par = sum(self._parallel) / len(self._parallel)
-                self._settle("parallel" if par < self.margin * ser else "serial")
+                self._settle("parallel" if par < self.margin * self._serial_median() else "serial")
             return
         self._avg += 0.1 * (seconds - self._avg)
         ratio = self._avg / self._ref if self._ref > 0 else 1.0
@@ -138,7 +188,7 @@ class ThreadChoice:
 
     def describe(self) -> dict:
         """The current choice as a plain dict (for FrameInfo / logs / the bench JSON)."""
-        out = {"mode": self.mode, "phase": self.phase}
+        out = {"mode": self.mode, "phase": self.phase, "idle_cores": self.idle_cores, "busy": self.busy}
         if self.history:
             _t, _m, ser, par = self.history[-1]
             out.update(serial_us=ser * 1e6, parallel_us=None if par is None else par * 1e6)
