@@ -155,9 +155,10 @@ def test_under_a_cpu_hog_auto_is_at_most_5_percent_slower_than_serial():
     included) against serial, in interleaved rounds of blocks of steps; the machine's own
     noise is measured in the same rounds by a second serial kernel ("control": the paired
     control / serial ratios' offset from 1 and half their interquartile range) and added to
-    the 5 % allowance (the limit derives from the measured baseline). A block lasts ~40 ms
-    of serial stepping (several scheduler slices: one preemption of a few ms does not decide
-    a round's ratio, as it did with 25-step blocks of ~10 ms)."""
+    the 5 % allowance (the limit derives from the measured baseline). 31 rounds; a block lasts
+    ~30 ms of serial stepping (several scheduler slices: one preemption of a few ms does not decide
+    a round's ratio, as it did with 25-step blocks of ~10 ms). The same check on the calling
+    thread's CPU time (robust to preemption) bounds the choice's per-step bookkeeping."""
     from tissue_tools.bench.common import bench_model
 
     model, state = bench_model(96)
@@ -167,38 +168,45 @@ def test_under_a_cpu_hog_auto_is_at_most_5_percent_slower_than_serial():
     try:
         time.sleep(0.3)
         out = state.copy()
-        probe.step("symplectic", state, out, None, 1e-4)
-        t0 = time.perf_counter()
-        for _ in range(10):
+        step_s = []
+        for _ in range(30):  # a serial step's time beside the hogs (the median: preemptions aside)
+            t0 = time.perf_counter()
             probe.step("symplectic", state, out, None, 1e-4)
-        steps = int(min(400, max(25, 0.04 / ((time.perf_counter() - t0) / 10))))
+            step_s.append(time.perf_counter() - t0)
+        steps = int(min(400, max(25, 0.03 / float(np.median(step_s)))))
         kerns = {"auto": fast.FastKernel(model), "serial": fast.FastKernel(model, parallel=False),
                  "control": fast.FastKernel(model, parallel=False)}
         outs = {k: [state.copy(), state.copy()] for k in kerns}
         totals = {k: [] for k in kerns}
+        cpus = {k: [] for k in kerns}  # the calling thread's CPU time: the per-step bookkeeping
         names = list(kerns)
-        for r in range(21):  # interleaved rounds, order rotated
+        for r in range(31):  # interleaved rounds, order rotated
             for name in names[r % 3:] + names[: r % 3]:
                 a, b = outs[name]
-                t0 = time.perf_counter()
+                c0, t0 = time.thread_time(), time.perf_counter()
                 for _ in range(steps):
                     kerns[name].step("symplectic", a, b, None, 1e-4)
                     a, b = b, a
                 totals[name].append(time.perf_counter() - t0)
+                cpus[name].append(time.thread_time() - c0)
     finally:
         for h in hogs:
             h.kill()
             h.wait()
-    # per round, paired: auto / serial and (the machine's noise) control / serial
-    auto = np.array(totals["auto"]) / np.array(totals["serial"])
-    ctrl = np.array(totals["control"]) / np.array(totals["serial"])
-    q1, q3 = np.percentile(ctrl, [25, 75])
-    noise = abs(float(np.median(ctrl)) - 1.0) + (q3 - q1) / 2
+    def paired(t):  # per round, paired: auto / serial and (the machine's noise) control / serial
+        auto, ctrl = np.array(t["auto"]) / np.array(t["serial"]), np.array(t["control"]) / np.array(t["serial"])
+        q1, q3 = np.percentile(ctrl, [25, 75])
+        return auto, abs(float(np.median(ctrl)) - 1.0) + (q3 - q1) / 2
+
+    auto, noise = paired(totals)
+    auto_cpu, noise_cpu = paired(cpus)
     choice = kerns["auto"].choice
-    print(f"auto / serial median {np.median(auto):.3f} (limit {1.05 + noise:.3f}, {steps} steps a block): "
+    print(f"auto / serial median {np.median(auto):.3f} (limit {1.05 + noise:.3f}; CPU {np.median(auto_cpu):.3f},"
+          f" limit {1.05 + noise_cpu:.3f}; {steps} steps a block): "
           f"{np.round(auto, 2).tolist()}; {choice.describe()}")
     assert choice.history, "the automatic choice never measured"
     assert float(np.median(auto)) <= 1.05 + noise, (np.round(auto, 2).tolist(), noise, choice.describe())
+    assert float(np.median(auto_cpu)) <= 1.05 + noise_cpu, (np.round(auto_cpu, 2).tolist(), noise_cpu)
     # what the trials may cost: 2 % of the stepping time, exceeded by at most the trial that ended it
     assert choice.lost <= choice.budget * choice.spent + max(h[3] or 0 for h in choice.history) * choice.trials
     if choice.idle_cores is not None:  # the hogs left no core idle (Linux): not one parallel step
