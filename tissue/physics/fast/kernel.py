@@ -151,7 +151,7 @@ class FastKernel:
         if self.choice.timing:
             start_thread_pool()  # the pool's one-time launch is not a trial step
         self._par = self.choice.parallel_next()
-        self._warm = False  # True after the first step (it first-touches the buffers' pages)
+        self._ran: set[bool] = set()  # the variants (parallel True / False) stepped so far
         n = model.n
         ft = np.float32 if precision == "float32" else np.float64
         self._consts = LATTICE_CONSTANTS[precision]
@@ -372,15 +372,17 @@ class FastKernel:
         ch = self.choice
         if not ch.timing:
             return self._step(scheme, state_in, state_out, control, dt)
-        calibrating = ch.phase == "calibrating"
-        before = _compiled_count() if calibrating else 0
+        # only a variant's first step in this kernel can compile (or load) it: counting the
+        # specialisations costs ~13 us (measured, N = 64: a step is ~150 us), so not every step
+        first = self._par not in self._ran
+        before = _compiled_count() if first else 0
         t0 = time.perf_counter()
         res = self._step(scheme, state_in, state_out, control, dt)
         elapsed = time.perf_counter() - t0
         # not a step time: a call that compiled (or loaded) a kernel, or the kernel's first step
         # (page faults on its fresh buffers: measured 5-10x a warm step at N = 64)
-        cold = not self._warm or (calibrating and _compiled_count() != before)
-        self._warm = True
+        cold = not self._ran or (first and _compiled_count() != before)
+        self._ran.add(self._par)
         ch.record(self._par, elapsed, compiled=cold)
         self._par = ch.parallel_next()
         return res

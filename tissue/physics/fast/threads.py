@@ -170,7 +170,7 @@ class ThreadChoice:
         if self.phase == "calibrating":
             if not parallel:
                 self._serial = [*self._serial[1 - self.KEEP:], seconds]
-                if len(self._serial) >= self.trials and self.clock() - self._t0 >= self.window_s:
+                if not self._trying and len(self._serial) >= self.trials and self.clock() - self._t0 >= self.window_s:
                     self._window_done()
                 return
             self._parallel.append(seconds)
