@@ -140,10 +140,12 @@ def test_auto_kernel_equals_serial_results():
     assert auto.choice.timing  # 64 x 64 has enough springs to be measured
     a, b = state.copy(), state.copy()
     a2, b2 = state.copy(), state.copy()
-    for _ in range(12):  # through calibration: serial and parallel steps alternate
-        auto.step("symplectic", a, a2, None, 1e-4)
-        ser.step("symplectic", b, b2, None, 1e-4)
+    steps = 0
+    while steps < 12 or (auto.choice.phase == "calibrating" and steps < 20_000):
+        auto.step("symplectic", a, a2, None, 1e-4)  # through calibration: serial, then parallel trials
+        ser.step("symplectic", b, b2, None, 1e-4)  # (unless the other cores are busy)
         a, a2, b, b2 = a2, a, b2, b
+        steps += 1
     assert np.abs(a.x - b.x).max() <= 1e-12 * np.abs(b.x).max()
     assert auto.choice.phase == "settled"
 
