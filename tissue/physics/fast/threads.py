@@ -15,8 +15,10 @@ kernel decides per model from its own steps:
    chosen only if its mean step time is below ``margin`` x the serial median. The serial
    steps come first and in one block: a serial step right after a parallel one shares the
    cores with numba's OpenMP workers, which spin ~2 ms after each region (libgomp's default
-   wait policy; measured), so interleaved serial samples were inflated up to 2.5x and
-   triggered false "serial got faster" re-checks, each costing a stalled trial.
+   wait policy; measured), so interleaved serial samples were inflated (a serial step
+   right after a parallel one: 1.9-2.7x the median serial step at load 9.5, N = 96 / 64)
+   and fired false "serial got faster" re-checks, each costing another trial. The window
+   counts from the choice's start (a kernel's construction: its first, cold step is in it).
 2. settled: the chosen mode's step time is followed by an exponential average; when it
    drifts by more than ``drift`` (relative) from its calibrated value in the direction
    that could change the answer (parallel got slower: the cores got busy; serial got
