@@ -14,7 +14,7 @@ import numpy as np
 
 
 def side_by_side(fns: dict, rounds: int = 7, block_s: float = 0.02, max_calls: int = 2000,
-                 cpu: dict | None = None) -> dict:  # fmt: skip
+                 cpu: dict | None = None, shuffle: bool = False) -> dict:  # fmt: skip
     """Median seconds per call of each callable, measured in interleaved rounds.
 
     fns: name -> zero-argument callable. Each round times a block of calls of
@@ -23,6 +23,10 @@ def side_by_side(fns: dict, rounds: int = 7, block_s: float = 0.02, max_calls: i
     ``cpu``: a dict to fill with name -> median CPU seconds per call of the calling thread
     (``time.thread_time``: robust on a loaded machine, where wall time includes the time
     the thread waits for a core; meaningless for a contender that works on other threads).
+    ``shuffle``: each round in a new order (seeded permutation) instead of the rotation, in
+    which every contender always follows the same one: in the peer bench the row after
+    ``taichi-cpu`` ran up to 1.25x slower at N = 128, in CPU time as well as wall, whichever
+    row it was (measured by swapping ``tissue`` and ``tissue-serial``; cause not found).
     """
     calls = {}
     for name, fn in fns.items():
@@ -34,8 +38,9 @@ def side_by_side(fns: dict, rounds: int = 7, block_s: float = 0.02, max_calls: i
     times = {name: [] for name in fns}
     cpu_times = {name: [] for name in fns}
     names = list(fns)
+    rng = np.random.default_rng(0)
     for r in range(rounds):
-        order = names[r % len(names):] + names[: r % len(names)]
+        order = [names[i] for i in rng.permutation(len(names))] if shuffle else names[r % len(names):] + names[: r % len(names)]
         for name in order:
             fn, k = fns[name], calls[name]
             c0 = time.thread_time()

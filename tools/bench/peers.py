@@ -360,7 +360,8 @@ def bench_peers(sizes=(64, 128, 256), rounds=7, log=print, names=PEER_NAMES) -> 
         fns.update(peers)
         block = 0.05 if N >= 128 else 0.02
         cpu = {}
-        med = side_by_side(fns, rounds=rounds if N < 256 else max(3, rounds - 2), block_s=block, cpu=cpu)
+        med = side_by_side(fns, rounds=rounds if N < 256 else max(3, rounds - 2), block_s=block, cpu=cpu,
+                           shuffle=True)  # fmt: skip
         base = med["tissue"]
         par = {f"tissue{'' if p == 'float64' else '-' + p}" for p, k in kerns.items() if k.parallel}
         for name, t in med.items():
