@@ -90,6 +90,23 @@ def test_busy_cores_mean_serial_without_a_single_parallel_step():
     assert ch.busy == 0 and ch.mode == "parallel" and ch.idle_cores == pytest.approx(1.0)
 
 
+def test_the_serial_window_starts_at_the_first_step_not_at_construction():
+    """A kernel built seconds before it steps (the bench builds every contender first) still
+    gets a whole window of serial samples: its first, slower steps do not decide alone."""
+    now = [0.0]
+    ch = ThreadChoice(True, window_s=0.2, clock=lambda: now[0], idle=lambda: None)
+    now[0] = 5.0
+    for t in (3e-3, 2e-3, 2e-3, 2e-3):  # cold first steps
+        now[0] += t
+        ch.record(False, t)
+    assert ch.parallel_next() is False  # not yet: 0.2 s of steps first
+    for _ in range(400):  # warm: serial 1 ms, parallel 1.5 ms
+        par = ch.parallel_next()
+        now[0] += 1.5e-3 if par else 1e-3
+        ch.record(par, 1.5e-3 if par else 1e-3)
+    assert ch.mode == "serial" and ch.history[-1][2] == 1e-3 and ch.history[-1][3] == 1.5e-3
+
+
 def test_cpu_idle_seconds_reads_proc_stat(tmp_path):
     stat = tmp_path / "stat"
     stat.write_text("cpu  100 0 50 700 30 0 0 0 0 0\ncpu0 50 0 25 350 15 0 0 0 0 0\n")

@@ -18,7 +18,9 @@ kernel decides per model from its own steps:
    wait policy; measured), so interleaved serial samples were inflated (a serial step
    right after a parallel one: 1.9-2.7x the median serial step at load 9.5, N = 96 / 64)
    and fired false "serial got faster" re-checks, each costing another trial. The window
-   counts from the choice's start (a kernel's construction: its first, cold step is in it).
+   starts at the first measured step (not at the kernel's construction: in the peer bench
+   the kernels are built seconds before their first steps, so the window was over after 4
+   cold samples, 2.4x the warm serial step, and parallel was chosen where it did not pay).
 2. settled: the chosen mode's step time is followed by an exponential average; when it
    drifts by more than ``drift`` (relative) from its calibrated value in the direction
    that could change the answer (parallel got slower: the cores got busy; serial got
@@ -129,7 +131,7 @@ class ThreadChoice:
         self._serial: list[float] = []
         self._parallel: list[float] = []
         self._trying = False  # True once the serial window is done and the cores were idle
-        self._t0, self._idle0 = self.clock(), self.idle()
+        self._t0, self._idle0 = self.clock(), None  # (re)set at the first serial sample
 
     def parallel_next(self) -> bool:
         """True when the next step should run the parallel variant."""
@@ -171,6 +173,8 @@ class ThreadChoice:
         self.spent += seconds
         if self.phase == "calibrating":
             if not parallel:
+                if not self._serial:  # the window starts at the first measured step
+                    self._t0, self._idle0 = self.clock(), self.idle()
                 self._serial = [*self._serial[1 - self.KEEP:], seconds]
                 if not self._trying and len(self._serial) >= self.trials and self.clock() - self._t0 >= self.window_s:
                     self._window_done()
