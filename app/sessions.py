@@ -191,7 +191,7 @@ class SessionManager:
     @property
     def accepting(self) -> bool:
         """Whether this process can take another session (the balancer's readiness)."""
-        return self.count() < self.max_sessions
+        return self.room > 0
 
     def create(self, origin: str = "rest") -> Session:
         """A new session on the server's scene, started. SessionLimitError when full."""

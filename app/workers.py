@@ -34,9 +34,9 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
-from tissue.errors import ParameterError, TissueError
+from tissue.errors import ParameterError
 
 log = logging.getLogger("tissue.workers")
 
@@ -93,7 +93,6 @@ class Worker:
     sessions: int = 0
     max_sessions: int = 0
     alive: bool = False
-    polled: float = field(default_factory=time.monotonic)
 
     @property
     def room(self) -> int:
@@ -229,7 +228,7 @@ class WorkerPool:
             return
         with self._lock:
             w.sessions, w.max_sessions = int(body["sessions"]), int(body["max_sessions"])
-            w.alive, w.polled = True, time.monotonic()
+            w.alive = True
 
 
 def _free_port() -> int:
@@ -291,16 +290,3 @@ class WorkerRoutes:
         keep = {h: r.headers[h] for h in ("content-type", "content-disposition", "retry-after")
                 if h in r.headers}
         await Response(r.content, status_code=r.status_code, headers=keep)(scope, receive, send)
-
-
-def start_pool(workers: int, argv: list[str], local_room) -> WorkerPool | None:
-    """A started pool for ``workers > 1`` (TissueError when a child cannot start), else
-    None."""
-    if workers <= 1:
-        return None
-    pool = WorkerPool(workers, argv, local_room).start()
-    if not pool.wait_ready():
-        dead = [w.index for w in pool.workers if not w.alive]
-        pool.stop()
-        raise TissueError(f"--workers {workers}: worker process(es) {dead} did not start")
-    return pool
