@@ -33,7 +33,7 @@ def rel(a, b):
 
 
 def random_model(law, seed=0, shape=(7, 6), fixed="corners", virtual=True, damping=True,
-                 gravity=(0.0, 0.0, -2.0), eps=0.3, continuous=True):
+                 gravity=(0.0, 0.0, -2.0), eps=0.3, continuous=True, regions=True):
     rng = np.random.default_rng(seed)
     P, Q = shape
     g = np.stack(np.meshgrid(np.arange(P) * 1.0, np.arange(Q) * 0.8, indexing="ij"), -1)
@@ -49,7 +49,7 @@ def random_model(law, seed=0, shape=(7, 6), fixed="corners", virtual=True, dampi
     params = PhysicsParams(families=fams, virtual=vp, mass=rng.uniform(0.5, 2.0, (P, Q)),
                            fixed=fixed, global_damping=0.3 if damping else 0.0, gravity=gravity)
     model = build_model(lat, params)
-    for name, sl in model.families.items():  # per-spring stiffness (regions)
+    for name, sl in model.families.items() if regions else ():  # per-spring stiffness (regions)
         model.set_family_values(name, k=model.springs.k[sl] * rng.uniform(0.5, 1.5, sl.stop - sl.start))
     # a moving rest lattice: anchors and fixed particles have a velocity
     model.set_rest(lat + 0.01 * rng.standard_normal(lat.shape), dt=0.01)
@@ -335,6 +335,44 @@ def test_both_layouts_equal_reference(law, fixed, lattice):
     assert res.status == fast.StepResult.OK and res.evaluations == 2
     assert rel(b.x, a.x) < 1e-12 and rel(b.v, a.v) < 1e-12
     assert np.array_equal(a.extending, b.extending) and rel(a.relax_scale, b.relax_scale) < 1e-12
+
+
+@pytest.mark.parametrize("parallel", [False, True])
+def test_block_constants_follow_the_coefficients(parallel):
+    """A block whose springs share k, c, h reads only rest per spring; per-spring values
+    (set_family_values with an array) switch that family's blocks to the per-spring arrays,
+    a scalar switches them back; a linear family's h (ignored by its law) never matters.
+    Forces and steps equal the reference in every state."""
+    model = random_model("dynamic", 37, regions=False)
+    fams = {name: FamilyParams(k=k, c=0.1 * k, law="dynamic" if name == "structural" else "linear",
+                               h=3.0 if name == "structural" else 9.0)  # h of a linear law: unused
+            for name, k in (("structural", 10.0), ("shear", 5.0), ("bending", 2.0), ("reinforcing", 3.0))}
+    model = build_model(model.lattice(model.rest), PhysicsParams(families=fams, virtual=VirtualParams(c=0.2)))
+    state = random_state(model, 38)
+    kern = fast.FastKernel(model, parallel=parallel)
+    blocks, _generic = kern.layout()
+    assert len(blocks) == 8
+
+    def check(uniform):
+        bc = kern.block_coefficients()
+        assert bc[:, 3].tolist() == uniform
+        assert rel(kern.forces(state), compute_forces(model, state)) < 1e-12
+        a, b = state.copy(), state.copy()
+        make_integrator("symplectic", model, backend="numpy").step(state, a, None, 1e-3)
+        assert kern.step("symplectic", state, b, None, 1e-3).status == fast.StepResult.OK
+        assert rel(b.x, a.x) < 1e-12 and rel(b.v, a.v) < 1e-12
+        return bc
+
+    bc = check([1.0] * 8)
+    assert bc[:2, :3].tolist() == [[10.0, 1.0, 3.0]] * 2  # structural: dynamic, its h
+    assert bc[2:, 2].tolist() == [0.0] * 6  # linear blocks: h 0 whatever the array holds
+    sl = model.families["shear"]
+    model.set_family_values("shear", k=np.linspace(4.0, 6.0, sl.stop - sl.start))
+    check([1.0, 1.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0])
+    model.set_family_values("shear", k=5.5)
+    assert check([1.0] * 8)[2, 0] == 5.5
+    model.set_rest(model.lattice(model.rest) * 1.01)  # a new rest state: constants kept, rest read
+    check([1.0] * 8)
 
 
 @pytest.mark.parametrize("shape", [(1, 6), (6, 1), (2, 2), (3, 3), (2, 9)])

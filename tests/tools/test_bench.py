@@ -5,6 +5,7 @@ Uses an even smaller internal size list (8, 12) and one accuracy level to stay w
 
 import json
 
+import numpy as np
 import pytest
 
 import tissue_tools.bench as bench
@@ -52,10 +53,31 @@ def test_floor(result):
     assert fl["n"] == 12 and fl["bandwidth_GBps"] > 0 and fl["bytes_per_step"] > 0
     assert fl["floor_us"] == pytest.approx(fl["bytes_per_step"] / (fl["bandwidth_GBps"] * 1e9) * 1e6, rel=1e-2)
     assert "GB/s" in fl["arithmetic"] and fl["ratio"] > 0 and fl["ratio_cold"] > 0
-    # the lattice kernel reads no index pairs: 24 B per spring (+ 8 B of h for the
-    # dynamic-law springs; linear ones read none) + 179 B per particle
-    assert fl["springs_with_pairs"] == 0 and 0 < fl["springs_with_law"] < fl["springs"]
-    assert fl["bytes_per_step"] == fl["springs"] * 24 + fl["springs_with_law"] * 8 + fl["particles"] * 179
+    # the lattice kernel reads no index pairs, and the bench model's families share one k, c, h
+    # each (read once per block): 8 B (rest) per spring + 179 B per particle
+    assert fl["springs_with_pairs"] == 0 and fl["springs_with_law"] == 0
+    assert fl["springs_shared"] == fl["springs"] and "8 B (rest)" in fl["arithmetic"]
+    assert fl["bytes_per_step"] == fl["springs"] * 8 + fl["particles"] * 179
+
+
+def test_floor_bytes_follow_the_kernels_reads():
+    """Per-spring coefficients cost their 24 B (+ 8 B of h for a dynamic law), index pairs 8 B
+    more, the float32 path half the spring bytes."""
+    from tissue.physics import fast
+    from tissue_tools.bench.common import bench_model
+    from tissue_tools.bench.kernel import _explicit_floor_bytes
+
+    model, _state = bench_model(8)
+    S, n = model.springs.count, model.n
+    dynamic = int((model.springs.law_code == 1).sum())
+    assert 0 < dynamic < S
+    assert _explicit_floor_bytes(model) == (S * 24 + dynamic * 8 + S * 8 + n * 179, S)  # no kernel: pairs
+    kern = fast.FastKernel(model)
+    assert _explicit_floor_bytes(model, kern) == (S * 8 + n * 179, 0)
+    assert _explicit_floor_bytes(model, fast.FastKernel(model, precision="float32")) == (S * 4 + n * 179, 0)
+    sl = model.families["structural"]
+    model.set_family_values("structural", k=np.linspace(9.0, 11.0, sl.stop - sl.start))
+    assert _explicit_floor_bytes(model, kern) == ((S - dynamic) * 8 + dynamic * 32 + n * 179, 0)
 
 
 def test_other_parts(result):

@@ -79,7 +79,8 @@ def test_same_spring_count_and_layout_as_the_bench_model(lattice):
 def test_bench_peers_rows_ratios_and_floor():
     out = peers.bench_peers((8,), rounds=1, names=("numpy-bincount", "numba-plain"))
     rows = {r["backend"]: r for r in out["rows"]}
-    assert set(rows) == {"tissue", "tissue-serial", "tissue-float32", "numpy-bincount", "numba-plain"}
+    assert set(rows) == {"tissue", "tissue-serial", "tissue-float32", "tissue-per-spring", "numpy-bincount",
+                         "numba-plain"}
     assert rows["numba-plain"]["cpu_ratio_vs_tissue"] == pytest.approx(
         rows["numba-plain"]["cpu_us"] / rows["tissue-serial"]["cpu_us"])
     assert rows["tissue"]["ratio_vs_tissue"] == pytest.approx(1.0)
@@ -91,7 +92,19 @@ def test_bench_peers_rows_ratios_and_floor():
     assert fl["bytes_per_step_float32"] < fl["bytes_per_step"] and fl["bandwidth_GBps"] > 0
     assert fl["tissue_ratio"] == pytest.approx(rows["tissue"]["median_us"] / fl["floor_us"])
     assert fl["threads"]["float64"]["mode"] == "serial"  # 8 x 8: below the parallel threshold
+    assert fl["threads"]["per-spring"]["mode"] == "serial"
     assert "numpy-bincount" in peer_table(out)
+
+
+def test_the_per_spring_row_reads_per_spring_coefficients():
+    """``tissue-per-spring``: every spring its own k and c, so no lattice block shares them;
+    the ``tissue`` row's blocks all do."""
+    fns, kerns = peers._project_steppers(8)
+    assert "tissue-per-spring" in fns
+    assert kerns["per-spring"].block_coefficients()[:, 3].max() == 0.0
+    assert kerns["float64"].block_coefficients()[:, 3].min() == 1.0
+    k = kerns["per-spring"].model.springs.k
+    assert len(np.unique(k)) > len(k) // 2
 
 
 def test_a_missing_peer_is_skipped_with_the_extra_named(monkeypatch):

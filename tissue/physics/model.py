@@ -51,6 +51,10 @@ class SpringSet:
     share one law (one per built family).
     version: bumped whenever rest / k / c change in place (set_rest, set_family_values),
     so copies (the compiled kernel's float32 parameters) know when to refresh.
+    coef_version: bumped whenever k / c / h change in place (set_family_values; not by a
+    new rest state), so what is derived from the coefficients alone (the compiled kernel's
+    per-block constants) is not recomputed at every playback frame. Code that writes k, c
+    or h directly bumps both counters.
     """
 
     pairs: np.ndarray
@@ -62,6 +66,7 @@ class SpringSet:
     family: np.ndarray
     segments: tuple[tuple[str, StiffnessLaw, int, int], ...]
     version: int = 0
+    coef_version: int = 0
 
     @property
     def count(self) -> int:
@@ -314,6 +319,7 @@ class Model:
         if c is not None:
             self.springs.c[sl] = c
         self.springs.version += 1
+        self.springs.coef_version += 1
 
     def __repr__(self) -> str:
         fams = ", ".join(f"{k}:{v.stop - v.start}" for k, v in self.families.items())

@@ -14,7 +14,7 @@ import numpy as np
 
 
 def side_by_side(fns: dict, rounds: int = 7, block_s: float = 0.02, max_calls: int = 2000,
-                 cpu: dict | None = None, shuffle: bool = False) -> dict:  # fmt: skip
+                 cpu: dict | None = None, shuffle: bool = False, gap_s: float = 0.01) -> dict:  # fmt: skip
     """Median seconds per call of each callable, measured in interleaved rounds.
 
     fns: name -> zero-argument callable. Each round times a block of calls of
@@ -26,7 +26,12 @@ def side_by_side(fns: dict, rounds: int = 7, block_s: float = 0.02, max_calls: i
     ``shuffle``: each round in a new order (seeded permutation) instead of the rotation, in
     which every contender always follows the same one: in the peer bench the row after
     ``taichi-cpu`` ran up to 1.25x slower at N = 128, in CPU time as well as wall, whichever
-    row it was (measured by swapping ``tissue`` and ``tissue-serial``; cause not found).
+    row it was (measured by swapping ``tissue`` and ``tissue-serial``).
+    ``gap_s``: a pause before every block, so worker threads a previous contender left
+    spinning (Taichi's CPU threads, libgomp's OpenMP pool keep spinning for milliseconds
+    after their last loop) have parked and do not share the cores with the next block: the
+    likely cause of the slow row after ``taichi-cpu`` (a serial kernel's row ran 1.16x the
+    time, CPU time as well, of the same kernel's other row in one peer run at N = 64).
     """
     calls = {}
     for name, fn in fns.items():
@@ -43,6 +48,7 @@ def side_by_side(fns: dict, rounds: int = 7, block_s: float = 0.02, max_calls: i
         order = [names[i] for i in rng.permutation(len(names))] if shuffle else names[r % len(names):] + names[: r % len(names)]
         for name in order:
             fn, k = fns[name], calls[name]
+            time.sleep(gap_s)
             c0 = time.thread_time()
             t0 = time.perf_counter()
             for _ in range(k):

@@ -24,32 +24,52 @@ NUMPY_IMPLICIT_MAX_N = 128
 
 #: bytes per spring the step must read: rest, k, c float64, + h for the springs of a dynamic
 #: law (the lattice kernel reads no h for linear ones; + 2 x uint32 pair indices for springs
-#: the lattice kernel does not cover); bytes per particle: x, v read (48) and written (48),
+#: the lattice kernel does not cover); a lattice block whose springs share k, c, h reads only
+#: rest (FLOOR_REST_BYTES); bytes per particle: x, v read (48) and written (48),
 #: anchors + anchor velocity (48), mass + inverse mass (16), fixed flag (1), virtual
 #: direction flag read + write (2), relaxation factor read + write (16)
-FLOOR_SPRING_BYTES, FLOOR_LAW_BYTES, FLOOR_PAIR_BYTES = 24, 8, 8
+FLOOR_SPRING_BYTES, FLOOR_LAW_BYTES, FLOOR_PAIR_BYTES, FLOOR_REST_BYTES = 24, 8, 8, 8
 FLOOR_PARTICLE_BYTES = 48 + 48 + 48 + 16 + 1 + 2 + 16
+
+
+def _floor_terms(model, kernel=None) -> dict:
+    """The spring counts behind :func:`_explicit_floor_bytes`: ``springs``, ``shared`` (in a
+    lattice block of ``kernel`` whose springs share k, c, h: rest only), ``with_law`` (the
+    others with a dynamic law: + h), ``paired`` (outside the lattice blocks: + index pairs)."""
+    s = model.springs
+    law = s.law_code != 0
+    shared = np.zeros(s.count, bool)
+    paired = s.count
+    if kernel is not None:
+        blocks, _generic = kernel.layout()
+        covered = 0
+        for (_di, _dj, i0, i1, j0, j1, base, _code), uniform in zip(blocks, kernel.block_coefficients()[:, 3],
+                                                                  strict=True):  # fmt: skip
+            size = (i1 - i0) * (j1 - j0)
+            shared[base : base + size] = bool(uniform)
+            covered += size
+        paired = s.count - int(covered)
+    return {"springs": s.count, "shared": int(shared.sum()), "with_law": int((law & ~shared).sum()),
+            "paired": paired}  # fmt: skip
 
 
 def _explicit_floor_bytes(model, kernel=None) -> tuple[int, int]:
     """``(bytes, springs read with their index pairs)``: what an explicit step must move at least.
 
-    Per spring 24 B (rest, k, c) + 8 B (h) for the springs whose law is not linear, halved
-    for a float32 ``kernel`` (its float32 parameter copies); + 8 B of index pairs for the
-    springs outside the lattice blocks of ``kernel``, a FastKernel (all of them without
-    one); per particle 179 B (see FLOOR_PARTICLE_BYTES: the state stays float64). The
-    force accumulator and the SoA copies are scratch (cache resident row by row), not
-    counted.
+    Per spring 24 B (rest, k, c) + 8 B (h) for the springs whose law is not linear; with a
+    ``kernel`` (a FastKernel), 8 B (rest) for the springs of its lattice blocks that share
+    their k, c, h (``kernel.block_coefficients()``), the spring bytes halved for a float32
+    kernel (its float32 parameter copies), and + 8 B of index pairs for the springs outside
+    its lattice blocks (all of them without a kernel); per particle 179 B (see
+    FLOOR_PARTICLE_BYTES: the state stays float64). The force accumulator and the SoA
+    copies are scratch (cache resident row by row), not counted.
     """
-    S = model.springs.count
-    paired = S
-    with_law = int(np.count_nonzero(model.springs.law_code != 0))
-    spring_bytes = S * FLOOR_SPRING_BYTES + with_law * FLOOR_LAW_BYTES
-    if kernel is not None:
-        blocks, _generic = kernel.layout()
-        paired = S - int(sum((b[3] - b[2]) * (b[5] - b[4]) for b in blocks))
-        spring_bytes //= 2 if kernel.precision == "float32" else 1
-    return int(spring_bytes + paired * FLOOR_PAIR_BYTES + model.n * FLOOR_PARTICLE_BYTES), paired
+    t = _floor_terms(model, kernel)
+    spring_bytes = ((t["springs"] - t["shared"]) * FLOOR_SPRING_BYTES + t["shared"] * FLOOR_REST_BYTES
+                    + t["with_law"] * FLOOR_LAW_BYTES)  # fmt: skip
+    if kernel is not None and kernel.precision == "float32":
+        spring_bytes //= 2
+    return int(spring_bytes + t["paired"] * FLOOR_PAIR_BYTES + model.n * FLOOR_PARTICLE_BYTES), t["paired"]
 
 
 def bench_explicit(sizes, rounds=7, log=print, prange_sizes=None):
@@ -140,10 +160,11 @@ def bench_floor(N, explicit_rows, rounds=9, log=print):
                 "ratio_max": float(np.max(ratios)), "numba_cold_us": float(np.median(t_cold)) * 1e6,
                 "ratio_cold": float(np.median(cold))})  # fmt: skip
     pairs = f" + {paired} x {FLOOR_PAIR_BYTES} B (index pairs)" if paired else ""
-    with_law = int(np.count_nonzero(model.springs.law_code != 0))
-    out["springs_with_law"] = with_law
+    t = _floor_terms(model, integ._fast)
+    out.update(springs_with_law=t["with_law"], springs_shared=t["shared"])
     out["arithmetic"] = (
-        f"{model.springs.count} springs x {FLOOR_SPRING_BYTES} B + {with_law} dynamic-law springs x "
+        f"{t['shared']} springs sharing their family's k, c, h x {FLOOR_REST_BYTES} B (rest) + "
+        f"{t['springs'] - t['shared']} springs x {FLOOR_SPRING_BYTES} B + {t['with_law']} of them dynamic-law x "
         f"{FLOOR_LAW_BYTES} B{pairs} + {model.n} particles x "
         f"{FLOOR_PARTICLE_BYTES} B = {nbytes / 1e6:.2f} MB per step; / {bw / 1e9:.2f} GB/s (np.copyto "
         f"of a 64 MiB array, paired with the kernel, 2 x size per copy; read-only sum of 256 MiB: "

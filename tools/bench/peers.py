@@ -14,7 +14,10 @@ forces in model units, lengths as the lattice, dt = 1e-4 s). The project's row i
 richer model (dynamic law on the structural springs, creep / relax virtual springs with
 direction flags, the finiteness check) through ``make_integrator("symplectic", backend=
 "numba")`` as a user gets it (the automatic serial / parallel choice; ``tissue-serial``: the
-serial kernel forced, beside it).
+serial kernel forced, beside it). Its families share one k, c, h each (the default: the
+sliders set a family), which the kernel reads once per lattice block instead of per spring;
+``tissue-per-spring`` gives every spring its own k and c (within 10 % of its family's) so the
+kernel reads the per-spring arrays, as the peers do.
 
 Peers (each written as its own documentation writes a mass-spring step, as fast as it allows):
 
@@ -317,7 +320,9 @@ def _project_steppers(N: int, precisions=("float64", "float32")) -> tuple[dict, 
     """The project's symplectic step on bench_model(N) as a user gets it (the automatic thread
     choice, :mod:`tissue.physics.fast.threads`) per precision, and the serial kernel beside it:
     ``(name -> stepper, precision -> FastKernel)``; names ``tissue``, ``tissue-float32`` (auto)
-    and ``tissue-serial`` (float64, serial passes forced)."""
+    ``tissue-serial`` (float64, serial passes forced) and ``tissue-per-spring`` (auto, float64,
+    every spring its own k and c: the per-spring arrays read like the peers read theirs; the
+    bench model's families otherwise share one k, c, h each, read once per lattice block)."""
     from tissue.physics import fast
     from tissue.physics.integrators import make_integrator
 
@@ -330,6 +335,16 @@ def _project_steppers(N: int, precisions=("float64", "float32")) -> tuple[dict, 
     ser = make_integrator("symplectic", model, backend="numba")
     ser._fast = fast.FastKernel(model, parallel=False)
     fns["tissue-serial"] = step_fn(ser, state, None, PEER_DT)
+    # every spring its own k and c (within 10 % of its family's), as the peers read them:
+    # the kernel then reads the (S,) arrays instead of one value per lattice block
+    regions, rstate = bench_model(N)
+    rng = np.random.default_rng(1)
+    for name, sl in regions.families.items():
+        jitter = rng.uniform(0.9, 1.1, sl.stop - sl.start)
+        regions.set_family_values(name, k=regions.springs.k[sl] * jitter, c=regions.springs.c[sl] * jitter)
+    integ = make_integrator("symplectic", regions, backend="numba")
+    kerns["per-spring"] = integ._fast
+    fns["tissue-per-spring"] = step_fn(integ, rstate, None, PEER_DT)
     return fns, kerns
 
 

@@ -181,6 +181,8 @@ class FastKernel:
         self._p32 = np.zeros((0, 2), np.int32)
         self._params_key = None
         self._params = None
+        self._bcoef_key = None
+        self._bcoef = None
         self._implicit = None
         self._segments()
 
@@ -256,6 +258,29 @@ class FastKernel:
             self._params_key = key
         return self._params
 
+    def block_coefficients(self) -> np.ndarray:
+        """``(B, 4)`` array of the scratch precision, one row per lattice block of
+        :meth:`layout`: ``(k, c, h, uniform)``, uniform 1 when every spring of the block has
+        exactly those k, c, h (the default: one value per family), else 0 (the block reads the
+        per-spring arrays: ``set_family_values`` with arrays). Recomputed when the spring set,
+        its layout or ``springs.coef_version`` changes (one pass over k, c, h: not per step,
+        not per playback frame). float32: the float32-rounded values, compared as such.
+        """
+        s = self.model.springs
+        blocks, _generic = self.layout()
+        key = (self._layout_key[0], s.coef_version, s.count)  # holds the pairs array (see layout)
+        if self._bcoef_key is None or key[0] is not self._bcoef_key[0] or key[1:] != self._bcoef_key[1:]:
+            out = np.zeros((len(blocks), 4), self._ft)
+            for r, (_di, _dj, i0, i1, j0, j1, base, code) in enumerate(blocks):
+                sl = slice(base, base + (i1 - i0) * (j1 - j0))
+                # the linear law reads no h (its h is 0 here, whatever the array holds)
+                vals = [np.asarray(a[sl], self._ft) for a in ((s.k, s.c, s.h) if code == 1 else (s.k, s.c))]
+                if all(len(a) and a.min() == a.max() for a in vals):
+                    out[r] = (vals[0][0], vals[1][0], vals[2][0] if code == 1 else 0.0, 1)
+            self._bcoef = out
+            self._bcoef_key = key
+        return self._bcoef
+
     def layout(self):
         """``(blocks (B, 8) int64, generic (lo, hi, code) arrays)``: how the springs are swept.
 
@@ -306,17 +331,18 @@ class FastKernel:
         rest, k, c, h = self.spring_params()
         Q = self.model.shape[1]
         if len(blocks):
+            bc = self.block_coefficients()
             rows = min(self.model.shape[0], 2 * self._reach + 1)
             if self._par:
                 T = self._buf.shape[0] + 1
                 if self._pring is None or self._pring[0].shape != (T, 3, rows * Q):
                     self._pring = (np.zeros((T, 3, rows * Q), self._ft), np.zeros((T, 3, rows * Q), self._ft))
-                _lattice_pass_parallel(Q, blocks, self._reach, x, v, *self._pring, rest, k, c, h,
+                _lattice_pass_parallel(Q, blocks, bc, self._reach, x, v, *self._pring, rest, k, c, h,
                                        out, self._buf, self._rows, *self._consts)  # fmt: skip
             else:
                 if self._ring is None or self._ring[0].shape[1] != rows * Q:
                     self._ring = (np.zeros((3, rows * Q), self._ft), np.zeros((3, rows * Q), self._ft))
-                _lattice_pass_serial(Q, blocks, self._reach, x, v, *self._ring, rest, k, c, h,
+                _lattice_pass_serial(Q, blocks, bc, self._reach, x, v, *self._ring, rest, k, c, h,
                                      out, self._rows, *self._consts)  # fmt: skip
         if len(lo):
             pairs = self._pairs32()

@@ -139,16 +139,41 @@ def _transpose_ring(x, v, XS, VS, r_lo, r_hi, Q):
 
 
 @njit(**JIT)
-def _lattice_rows(r0, r1, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, row, one, tiny):
+def _pair_force(d0, d1, d2, w0, w1, w2, rest, k, c, h, one, tiny):
+    """Force ``(f0, f1, f2) = g e`` on end a of one spring of the linear / dynamic law.
+
+    d = x_b - x_a (length), w = v_b - v_a (length / time); ``g = (k + h |dl|) dl + c w.e``,
+    dl = |d| - rest, e = d / |d| (0 for |d| <= tiny): h = 0 is the linear law exactly. Scalars
+    of one precision (``one``, ``tiny`` of it), no branch on data (a select): inlined into the
+    block-row loops, which LLVM still vectorizes (vsqrtpd / vdivpd).
+    """
+    zero = one - one
+    ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    inv = one / ln if ln > tiny else zero
+    e0 = d0 * inv
+    e1 = d1 * inv
+    e2 = d2 * inv
+    dl = ln - rest
+    g = (k + h * abs(dl)) * dl
+    dmp = c * (w0 * e0 + w1 * e1 + w2 * e2)
+    g += dmp if c != zero else zero
+    return g * e0, g * e1, g * e2
+
+
+@njit(**JIT)
+def _lattice_rows(r0, r1, Q, blocks, bcoef, reach, x, v, XS, VS, rest, k, c, h, out, row, one, tiny):
     """Scatter the springs whose a end lies in lattice rows r0..r1-1 into out (3, N) float64.
 
     blocks (B, 8) int64 rows ``(di, dj, i0, i1, j0, j1, base, code)``: the springs
     ``(i, j) - (i + di, j + dj)`` for i0 <= i < i1, j0 <= j < j1 are stored row-major
     from index ``base`` (the layout of ``model.family_pairs``), so a block row is W = j1 - j0
     consecutive springs joining two contiguous particle ranges: no index arrays are read.
-    Laws 0 (linear) and 1 (dynamic) only. Per block row, the forces on the a ends go to
-    row (3, Q) scratch by a loop without data-dependent branches (same equation as
-    :func:`_springs_range`; unsigned indices, so LLVM vectorizes it: vsqrtpd / vdivpd),
+    Laws 0 (linear) and 1 (dynamic) only. bcoef (B, 4) of the scratch precision: per block
+    ``(k, c, h, uniform)``; uniform != 0 when every spring of the block has those k, c, h
+    (then only ``rest`` is read per spring: 8 B instead of 32), else the (S,) arrays k, c, h
+    are read. Per block row, the forces on the a ends go to
+    row (3, Q) scratch by a loop without data-dependent branches (:func:`_pair_force`, the
+    equation of :func:`_springs_range`; unsigned indices, so LLVM vectorizes it),
     then are added to the a range and subtracted from the b range of out. All blocks are
     swept row by row (rows i - reach .. i + reach stay in cache). XS, VS (3, R Q): a ring of
     SoA copies of x, v (N, 3), lattice row r in slot ``r % R``, R = min(P, 2 reach + 1)
@@ -179,49 +204,39 @@ def _lattice_rows(r0, r1, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, ro
             b0 = np.uint64((i + di) * Q + j0 + blocks[r, 1])
             xa0 = np.uint64((i % R) * Q + j0)  # the same particles' slots in the SoA ring
             xb0 = np.uint64(((i + di) % R) * Q + j0 + blocks[r, 1])
-            # two copies of the block-row loop on purpose: the linear one has no h load at all
-            # (8 B per spring less traffic) without relying on LLVM unswitching the law test
-            if blocks[r, 7] == 1:  # dynamic: (k + h |dl|) dl
+            # three copies of the block-row loop on purpose, one load pattern each (LLVM does not
+            # unswitch them reliably): a block whose springs share k, c, h (bcoef[r, 3] set: the
+            # default, one value per family) reads only rest (8 B per spring); a dynamic one its
+            # four arrays; a linear one no h (h = 0 is exact: (k + 0 |dl|) dl = k dl)
+            if bcoef[r, 3] != zero:
+                kb = bcoef[r, 0]
+                cb = bcoef[r, 1]
+                hb = bcoef[r, 2]
+                for jj in range(W):
+                    a = xa0 + jj
+                    b = xb0 + jj
+                    row[0, jj], row[1, jj], row[2, jj] = _pair_force(
+                        XS[0, b] - XS[0, a], XS[1, b] - XS[1, a], XS[2, b] - XS[2, a],
+                        VS[0, b] - VS[0, a], VS[1, b] - VS[1, a], VS[2, b] - VS[2, a],
+                        rest[s0 + jj], kb, cb, hb, one, tiny)  # fmt: skip
+            elif blocks[r, 7] == 1:  # dynamic: (k + h |dl|) dl
                 for jj in range(W):
                     a = xa0 + jj
                     b = xb0 + jj
                     s = s0 + jj
-                    d0 = XS[0, b] - XS[0, a]
-                    d1 = XS[1, b] - XS[1, a]
-                    d2 = XS[2, b] - XS[2, a]
-                    ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-                    inv = one / ln if ln > tiny else zero
-                    e0 = d0 * inv
-                    e1 = d1 * inv
-                    e2 = d2 * inv
-                    dl = ln - rest[s]
-                    g = (k[s] + h[s] * abs(dl)) * dl
-                    cj = c[s]
-                    dmp = cj * ((VS[0, b] - VS[0, a]) * e0 + (VS[1, b] - VS[1, a]) * e1 + (VS[2, b] - VS[2, a]) * e2)
-                    g += dmp if cj != zero else zero
-                    row[0, jj] = g * e0
-                    row[1, jj] = g * e1
-                    row[2, jj] = g * e2
+                    row[0, jj], row[1, jj], row[2, jj] = _pair_force(
+                        XS[0, b] - XS[0, a], XS[1, b] - XS[1, a], XS[2, b] - XS[2, a],
+                        VS[0, b] - VS[0, a], VS[1, b] - VS[1, a], VS[2, b] - VS[2, a],
+                        rest[s], k[s], c[s], h[s], one, tiny)  # fmt: skip
             else:  # linear: k dl (h is not read)
                 for jj in range(W):
                     a = xa0 + jj
                     b = xb0 + jj
                     s = s0 + jj
-                    d0 = XS[0, b] - XS[0, a]
-                    d1 = XS[1, b] - XS[1, a]
-                    d2 = XS[2, b] - XS[2, a]
-                    ln = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-                    inv = one / ln if ln > tiny else zero
-                    e0 = d0 * inv
-                    e1 = d1 * inv
-                    e2 = d2 * inv
-                    g = k[s] * (ln - rest[s])
-                    cj = c[s]
-                    dmp = cj * ((VS[0, b] - VS[0, a]) * e0 + (VS[1, b] - VS[1, a]) * e1 + (VS[2, b] - VS[2, a]) * e2)
-                    g += dmp if cj != zero else zero
-                    row[0, jj] = g * e0
-                    row[1, jj] = g * e1
-                    row[2, jj] = g * e2
+                    row[0, jj], row[1, jj], row[2, jj] = _pair_force(
+                        XS[0, b] - XS[0, a], XS[1, b] - XS[1, a], XS[2, b] - XS[2, a],
+                        VS[0, b] - VS[0, a], VS[1, b] - VS[1, a], VS[2, b] - VS[2, a],
+                        rest[s], k[s], c[s], zero, one, tiny)  # fmt: skip
             for cc in range(3):
                 for jj in range(W):
                     out[cc, a0 + jj] += row[cc, jj]
@@ -230,12 +245,12 @@ def _lattice_rows(r0, r1, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, ro
 
 
 @njit(**JIT)
-def _lattice_pass_serial(Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, rows, one, tiny):
-    _lattice_rows(0, len(x) // Q, Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, rows[0], one, tiny)
+def _lattice_pass_serial(Q, blocks, bcoef, reach, x, v, XS, VS, rest, k, c, h, out, rows, one, tiny):
+    _lattice_rows(0, len(x) // Q, Q, blocks, bcoef, reach, x, v, XS, VS, rest, k, c, h, out, rows[0], one, tiny)
 
 
 @njit(**JIT, parallel=True)
-def _lattice_pass_parallel(Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, buf, rows, one, tiny):
+def _lattice_pass_parallel(Q, blocks, bcoef, reach, x, v, XS, VS, rest, k, c, h, out, buf, rows, one, tiny):
     """Row bands in parallel: band 0 into out, band t > 0 into buf[t - 1] (privatised scatter).
 
     XS, VS (T, 3, R Q): each band's own SoA ring (R = 2 reach + 1 rows, filled lazily as in the
@@ -245,5 +260,5 @@ def _lattice_pass_parallel(Q, blocks, reach, x, v, XS, VS, rest, k, c, h, out, b
     P = len(x) // Q
     for t in prange(T):
         target = out if t == 0 else buf[t - 1]
-        _lattice_rows(t * P // T, (t + 1) * P // T, Q, blocks, reach, x, v, XS[t], VS[t], rest, k, c, h,
+        _lattice_rows(t * P // T, (t + 1) * P // T, Q, blocks, bcoef, reach, x, v, XS[t], VS[t], rest, k, c, h,
                       target, rows[t], one, tiny)  # fmt: skip
