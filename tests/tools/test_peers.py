@@ -91,6 +91,10 @@ def test_bench_peers_rows_ratios_and_floor():
     (fl,) = out["floor"]
     assert fl["bytes_per_step_float32"] < fl["bytes_per_step"] and fl["bandwidth_GBps"] > 0
     assert fl["tissue_ratio"] == pytest.approx(rows["tissue"]["median_us"] / fl["floor_us"])
+    # every spring its own k, c: the kernel reads them (24 B + 8 B of h for a dynamic law), not rest only
+    assert fl["bytes_per_step_per_spring"] > fl["bytes_per_step"]
+    assert fl["tissue_per_spring_ratio"] == pytest.approx(rows["tissue-per-spring"]["median_us"]
+                                                          / fl["floor_per_spring_us"])
     assert fl["threads"]["float64"]["mode"] == "serial"  # 8 x 8: below the parallel threshold
     assert fl["threads"]["per-spring"]["mode"] == "serial"
     assert "numpy-bincount" in peer_table(out)

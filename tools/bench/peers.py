@@ -345,7 +345,20 @@ def _project_steppers(N: int, precisions=("float64", "float32")) -> tuple[dict, 
     integ = make_integrator("symplectic", regions, backend="numba")
     kerns["per-spring"] = integ._fast
     fns["tissue-per-spring"] = step_fn(integ, rstate, None, PEER_DT)
+    for prec, name in (("float64", "tissue"), ("float32", "tissue-float32"), ("per-spring", "tissue-per-spring")):
+        if prec in kerns:
+            settle(fns[name], kerns[prec])
     return fns, kerns
+
+
+def settle(fn, kernel, max_s: float = 3.0) -> None:
+    """Step ``fn`` alone until ``kernel``'s thread choice has settled (at most ``max_s``),
+    as it does in an application that steps only its own model: calibrated inside the
+    interleaved rounds, its serial window would also see the other contenders' threads
+    (Taichi's keep both cores busy) and read the machine as busy."""
+    t0 = time.perf_counter()
+    while kernel.choice.phase == "calibrating" and time.perf_counter() - t0 < max_s:
+        fn()
 
 
 def bench_peers(sizes=(64, 128, 256), rounds=7, log=print, names=PEER_NAMES) -> dict:
@@ -357,7 +370,8 @@ def bench_peers(sizes=(64, 128, 256), rounds=7, log=print, names=PEER_NAMES) -> 
     calling thread's CPU time, robust under load, over the serial kernel's (``tissue-serial``),
     None for what runs on worker threads: Taichi, and a ``tissue`` row whose thread choice
     ended parallel); floor rows ``{"n", "threads", "bytes_per_step", "bandwidth_GBps",
-    "floor_us", "tissue_ratio", "tissue_float32_ratio"}`` with the bandwidth of a 64 MiB copy
+    "floor_us", "tissue_ratio", "tissue_float32_ratio", "tissue_per_spring_ratio", ...}`` (each
+    row against the bytes its own kernel must move) with the bandwidth of a 64 MiB copy
     measured right after that size's rounds (see bench_floor for the byte count) and
     ``threads`` the thread choice each ``tissue`` row ended with (``choice.describe()``).
     """
@@ -389,11 +403,15 @@ def bench_peers(sizes=(64, 128, 256), rounds=7, log=print, names=PEER_NAMES) -> 
         bw = measure_bandwidth(mib=64)
         b64 = _explicit_floor_bytes(kerns["float64"].model, kerns["float64"])[0]
         b32 = _explicit_floor_bytes(kerns["float32"].model, kerns["float32"])[0]
+        bps = _explicit_floor_bytes(kerns["per-spring"].model, kerns["per-spring"])[0]
         floors.append({"n": N, "threads": {p: k.choice.describe() for p, k in kerns.items()},
                        "bytes_per_step": b64, "bytes_per_step_float32": b32,
+                       "bytes_per_step_per_spring": bps,
                        "bandwidth_GBps": bw / 1e9, "floor_us": b64 / bw * 1e6,
-                       "floor_float32_us": b32 / bw * 1e6, "tissue_ratio": base / (b64 / bw),
-                       "tissue_float32_ratio": med["tissue-float32"] / (b32 / bw)})  # fmt: skip
+                       "floor_float32_us": b32 / bw * 1e6, "floor_per_spring_us": bps / bw * 1e6,
+                       "tissue_ratio": base / (b64 / bw),
+                       "tissue_float32_ratio": med["tissue-float32"] / (b32 / bw),
+                       "tissue_per_spring_ratio": med["tissue-per-spring"] / (bps / bw)})  # fmt: skip
         fl = floors[-1]
         log(f"peers N={N}: " + ", ".join(f"{k} {v * 1e6:.0f} us ({v / base:.2f}x)" for k, v in med.items())
             + f"; floor {fl['floor_us']:.0f} us at {bw / 1e9:.2f} GB/s (tissue {fl['tissue_ratio']:.2f}x floor)"

@@ -195,7 +195,8 @@ def markdown_tables(result: dict) -> str:
                 cells.append(f"{r['median_us']:,.0f} us" + ("" if b == "tissue" else f" ({ratio})"))
             f = floors.get(N, {})
             fl = f"{f['floor_us']:,.0f} us at {f['bandwidth_GBps']:.1f} GB/s" if f else "-"
-            fr = f"{f['tissue_ratio']:.2f}x (float32: {f['tissue_float32_ratio']:.2f}x)" if f else "-"
+            ps = f"; per-spring: {f['tissue_per_spring_ratio']:.2f}x" if "tissue_per_spring_ratio" in f else ""
+            fr = f"{f['tissue_ratio']:.2f}x (float32: {f['tissue_float32_ratio']:.2f}x{ps})" if f else "-"
             out.append(f"| {N} | {rs['tissue']['springs']:,} | " + " | ".join(cells) + f" | {fl} | {fr} |")
     inter = result.get("interactive") or []
     if inter:
