@@ -19,7 +19,8 @@ with a token of the pool's own (never the user's) and session ids prefixed ``wK-
 
 Bounds: ``MAX_WORKERS`` processes; each child has the server's ``--max-sessions``; a
 forwarded body is the front's (already limited) body; forwarded calls time out after
-``FORWARD_TIMEOUT_S``. A child that dies or stops answering is routed to no more (its
+``FORWARD_TIMEOUT_S``, and at most ``MAX_FORWARDS`` are in flight (one more: 429 with
+Retry-After, nothing forwarded). A child that dies or stops answering is routed to no more (its
 sessions are gone: 404); stopping the server stops the children (SIGTERM, then kill).
 """
 
@@ -51,6 +52,8 @@ START_TIMEOUT_S = 120.0
 PENDING_S = 2.0
 #: a call forwarded to a child gets this long to answer (s)
 FORWARD_TIMEOUT_S = 60.0
+#: forwarded calls in flight at once (all children together); one more gets 429 at once
+MAX_FORWARDS = 16
 #: session ids of child K start with this (the main process's ids have no prefix)
 PREFIX = "w{k}-"
 _PREFIX_RE = re.compile(r"^w(\d{1,2})-")
@@ -244,9 +247,11 @@ class WorkerRoutes:
     front (same method, path, query and body; the pool's token), everything else to the
     app. An unknown or dead K: 404 like any unknown session."""
 
-    def __init__(self, app, pool: WorkerPool) -> None:
+    def __init__(self, app, pool: WorkerPool, max_forwards: int = MAX_FORWARDS) -> None:
         self.app = app
         self.pool = pool
+        self.max_forwards = max_forwards
+        self.in_flight = 0  # forwarded calls not answered yet (one event loop: no lock)
 
     async def __call__(self, scope, receive, send) -> None:
         path = scope.get("path", "")
@@ -256,7 +261,18 @@ class WorkerRoutes:
         k = worker_of(sid)
         if k == 0:
             return await self.app(scope, receive, send)
-        await self._forward(scope, receive, send, k)
+        if self.in_flight >= self.max_forwards:
+            from fastapi.responses import JSONResponse
+
+            resp = JSONResponse({"detail": f"{self.in_flight} calls to worker sessions are in flight "
+                                 f"(at most {self.max_forwards}); retry shortly"},
+                                status_code=429, headers={"Retry-After": "1"})
+            return await resp(scope, receive, send)
+        self.in_flight += 1
+        try:
+            await self._forward(scope, receive, send, k)
+        finally:
+            self.in_flight -= 1
 
     async def _forward(self, scope, receive, send, k: int) -> None:
         import httpx

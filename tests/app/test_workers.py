@@ -97,3 +97,67 @@ def test_bad_workers_are_one_line_errors(args, problem):
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and problem in r.stderr, r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_forwarded_calls_in_flight_are_bounded(monkeypatch):
+    """At most ``max_forwards`` calls to worker sessions wait on the children at once; one more
+    gets 429 with Retry-After at once (nothing forwarded), and the slot frees when a call ends."""
+    from tissue_app.workers import MAX_FORWARDS, Worker, WorkerRoutes
+
+    assert MAX_FORWARDS >= 1
+    release = asyncio.Event()
+    sent = []
+
+    async def slow_request(self, method, url, **kw):  # a child that answers only when released
+        sent.append(url)
+        await release.wait()
+        return httpx.Response(200, json={"ok": True}, request=httpx.Request(method, url))
+
+    monkeypatch.setattr(httpx.AsyncClient, "request", slow_request)
+
+    class Pool:
+        def worker(self, k):
+            return Worker(index=k, proc=None, url="http://127.0.0.1:9/", alive=True)
+
+        def headers(self):
+            return {}
+
+    async def inner(scope, receive, send):  # the main process's own routes: not used here
+        raise AssertionError("a wK- session call must not reach the local app")
+
+    routes = WorkerRoutes(inner, Pool(), max_forwards=3)
+
+    async def call():
+        out = []
+
+        async def receive():
+            return {"type": "http.request", "body": b"", "more_body": False}
+
+        async def send(msg):
+            out.append(msg)
+
+        scope = {"type": "http", "method": "GET", "path": "/api/sessions/w1-abc/state",
+                 "headers": [], "query_string": b""}
+        await routes(scope, receive, send)
+        start = next(m for m in out if m["type"] == "http.response.start")
+        return start["status"], dict(start["headers"])
+
+    async def scenario():
+        waiting = [asyncio.create_task(call()) for _ in range(3)]
+        await until_async(lambda: routes.in_flight == 3)
+        status, headers = await asyncio.wait_for(call(), 2.0)  # the fourth: refused at once
+        assert status == 429 and headers[b"retry-after"] == b"1"
+        assert len(sent) == 3
+        release.set()
+        assert [s for s, _h in await asyncio.gather(*waiting)] == [200, 200, 200]
+        assert routes.in_flight == 0
+        assert (await call())[0] == 200  # the slots are free again
+
+    async def until_async(cond, timeout=5.0):
+        loop = asyncio.get_running_loop()
+        end = loop.time() + timeout
+        while not cond():
+            assert loop.time() < end, "the forwarded calls never started"
+            await asyncio.sleep(0.01)
+
+    asyncio.run(scenario())
