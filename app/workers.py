@@ -20,8 +20,9 @@ with a token of the pool's own (never the user's) and session ids prefixed ``wK-
 Bounds: ``MAX_WORKERS`` processes; each child has the server's ``--max-sessions``; a
 forwarded body is the front's (already limited) body; forwarded calls time out after
 ``FORWARD_TIMEOUT_S``, and at most ``MAX_FORWARDS`` are in flight (one more: 429 with
-Retry-After, nothing forwarded). A child that dies or stops answering is routed to no more (its
-sessions are gone: 404); stopping the server stops the children (SIGTERM, then kill).
+Retry-After, nothing forwarded). A child that stops answering is routed to no more; one
+that dies loses its sessions (404) and is restarted in its place (at most ``RESPAWN_MAX``
+times per ``RESPAWN_WINDOW_S``); stopping the server stops the children (SIGTERM, then kill).
 """
 
 from __future__ import annotations
@@ -54,6 +55,8 @@ PENDING_S = 2.0
 FORWARD_TIMEOUT_S = 60.0
 #: forwarded calls in flight at once (all children together); one more gets 429 at once
 MAX_FORWARDS = 16
+#: a child that dies is restarted, at most this many times per index per window (s)
+RESPAWN_MAX, RESPAWN_WINDOW_S = 3, 60.0
 #: session ids of child K start with this (the main process's ids have no prefix)
 PREFIX = "w{k}-"
 _PREFIX_RE = re.compile(r"^w(\d{1,2})-")
@@ -96,6 +99,7 @@ class Worker:
     sessions: int = 0
     max_sessions: int = 0
     alive: bool = False
+    gave_up: bool = False  # died too often: not restarted (logged once)
 
     @property
     def room(self) -> int:
@@ -119,26 +123,31 @@ class WorkerPool:
         self._lock = threading.Lock()
         self._poller: threading.Thread | None = None
         self._local_picks: list[float] = []  # when tabs went to the main process (monotonic)
+        self._respawns: dict[int, list[float]] = {}  # child index -> restart times (monotonic)
+        self.respawned = 0  # children restarted so far
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> WorkerPool:
         """Start the children (in parallel) and the status thread; returns at once: a child
         gets tabs once its first status read succeeds."""
-        env = dict(os.environ, TISSUE_TOKEN=self.token, PYTHONUNBUFFERED="1")
-        for k in range(1, self.size):
-            cmd = [sys.executable, "-m", "tissue_app.cli", "serve", "--headless",
-                   "--host", "127.0.0.1", "--port", str(_free_port()), "--mode", "private",
-                   "--workers", "1", "--session-prefix", PREFIX.format(k=k), *self._argv]
-            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                                    stdin=subprocess.DEVNULL, text=True, env=env)
-            w = Worker(k, proc)
-            self.workers.append(w)
-            threading.Thread(target=self._read_url, args=(w,), daemon=True,
-                             name=f"worker-{k}-stdout").start()
+        self.workers = [self._launch(k) for k in range(1, self.size)]
         self._poller = threading.Thread(target=self._poll_loop, name="worker-status",
                                         daemon=True)
         self._poller.start()
         return self
+
+    def _launch(self, k: int) -> Worker:
+        """Start child ``k`` on a free loopback port (its URL is read from its stdout)."""
+        env = dict(os.environ, TISSUE_TOKEN=self.token, PYTHONUNBUFFERED="1")
+        cmd = [sys.executable, "-m", "tissue_app.cli", "serve", "--headless",
+               "--host", "127.0.0.1", "--port", str(_free_port()), "--mode", "private",
+               "--workers", "1", "--session-prefix", PREFIX.format(k=k), *self._argv]
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                                stdin=subprocess.DEVNULL, text=True, env=env)
+        w = Worker(k, proc)
+        threading.Thread(target=self._read_url, args=(w,), daemon=True,
+                         name=f"worker-{k}-stdout").start()
+        return w
 
     def wait_ready(self, timeout: float = START_TIMEOUT_S) -> bool:
         """Wait until every child answered once (or died); whether all are alive."""
@@ -150,7 +159,8 @@ class WorkerPool:
         return all(w.alive for w in self.workers)
 
     def stop(self) -> None:
-        self._stop.set()
+        with self._lock:  # no respawn starts a child after this (see _respawn)
+            self._stop.set()
         for w in self.workers:
             if w.proc.poll() is None:
                 w.proc.send_signal(signal.SIGTERM)
@@ -205,6 +215,29 @@ class WorkerPool:
                 w.url = line.split(None, 1)[1].strip()
         # stdout closed: the child ended
 
+    def _respawn(self, dead: Worker) -> None:
+        """Start a new child in place of ``dead`` (its sessions are lost; new tabs go to
+        the new one), at most ``RESPAWN_MAX`` times per ``RESPAWN_WINDOW_S`` per index, so a
+        child that keeps dying is not restarted in a tight loop. Under the pool's lock, with
+        the stop flag checked there: :meth:`stop` never misses a child started here."""
+        now = time.monotonic()
+        with self._lock:
+            if self._stop.is_set():
+                return
+            times = [t for t in self._respawns.get(dead.index, []) if now - t < RESPAWN_WINDOW_S]
+            self._respawns[dead.index] = times
+            if len(times) >= RESPAWN_MAX:
+                if not dead.gave_up:
+                    log.error("worker %d died %d times within %.0f s: not restarted for now",
+                              dead.index, len(times), RESPAWN_WINDOW_S)
+                dead.gave_up = True
+                return
+            times.append(now)
+            new = self._launch(dead.index)
+            self.workers = [new if w is dead else w for w in self.workers]
+            self.respawned += 1
+        log.warning("worker %d restarted (pid %d)", dead.index, new.proc.pid)
+
     def _poll_loop(self) -> None:
         import httpx
 
@@ -219,6 +252,7 @@ class WorkerPool:
                 log.error("worker %d exited (%s): its sessions are gone", w.index,
                           w.proc.returncode)
             w.alive = False
+            self._respawn(w)
             return
         if not w.url:
             return

@@ -87,6 +87,36 @@ def test_tabs_spread_over_the_workers_and_stay_isolated(two_workers):
     assert http.get("/api/sessions/w9-00000000/state").status_code == 404  # no such worker
 
 
+def test_a_worker_that_dies_is_restarted(two_workers):
+    """SIGKILL worker 1: its sessions are gone (404), a new child takes its place within
+    seconds (the server counts both processes again) and new sessions land on it."""
+    http = httpx.Client(base_url=two_workers.viewer_url, headers={"Authorization": f"Bearer {TOKEN}"},
+                        timeout=30)
+
+    def worker1():
+        return [p for p in psutil.Process(two_workers.proc.pid).children()
+                if "w1-" in " ".join(p.cmdline())]
+
+    def waits(pred, timeout):
+        return asyncio.run(until(pred, timeout))
+
+    (old,) = worker1()
+    made = http.post("/api/sessions")
+    assert made.status_code == 201
+    before = [s["id"] for s in http.get("/api/sessions").json() if s["id"].startswith("w1-")]
+    old.kill()
+    old.wait(10)
+    assert waits(lambda: http.get("/api/ready").json()["max_sessions"] == 3, 10)  # main only
+    assert waits(lambda: [p.pid for p in worker1()] not in ([], [old.pid]), 20)
+    assert waits(lambda: http.get("/api/ready").json()["max_sessions"] == 6, 90)  # both again
+    for sid in before:
+        assert http.get(f"/api/sessions/{sid}/state").status_code == 404
+    ids = [http.post("/api/sessions").json()["id"] for _ in range(2)]
+    assert any(i.startswith("w1-") for i in ids), ids
+    for i in ids + [made.json()["id"]]:
+        http.delete(f"/api/sessions/{i}")
+
+
 @pytest.mark.parametrize("args, problem", [
     (["--workers", "2"], "--mode private"),
     (["--mode", "private", "--workers", "0"], "--workers 0"),
