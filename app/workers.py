@@ -28,6 +28,7 @@ times per ``RESPAWN_WINDOW_S``); stopping the server stops the children (SIGTERM
 from __future__ import annotations
 
 import logging
+import math
 import os
 import re
 import secrets
@@ -72,14 +73,46 @@ def check_workers(workers: int, mode: str) -> None:
                              "use --mode private (a shared tissue lives in one process)")
 
 
-def auto_workers() -> int:
-    """``--workers auto``: one process per core this process may run on (its CPU affinity;
-    a container's CPU quota is not seen: set ``--workers`` there), each uses ~1.2 cores at
-    most."""
+def cpu_quota_cores(root: str = "/sys/fs/cgroup", own: str = "/proc/self/cgroup") -> float | None:
+    """The CPU quota of this process's cgroup in cores (quota / period: a container run with
+    ``--cpus 1.5`` gives 1.5), or None when none is set or it cannot be read. cgroup v2:
+    ``cpu.max`` (``"max 100000"`` = none) of the process's own group (from ``own``), else of
+    the root; v1: ``cpu/cpu.cfs_quota_us`` / ``cpu/cpu.cfs_period_us`` (quota -1 = none)."""
+    group = ""
+    try:
+        with open(own, encoding="ascii") as f:
+            for line in f:
+                if line.startswith("0::"):
+                    group = line[3:].strip().lstrip("/")
+    except OSError:
+        pass
+    try:
+        candidates = [os.path.join(root, group, "cpu.max")] if group else []
+        for path in [*candidates, os.path.join(root, "cpu.max")]:
+            if os.path.exists(path):
+                with open(path, encoding="ascii") as f:
+                    quota, period = f.read().split()[:2]
+                return None if quota == "max" else int(quota) / int(period)
+        with open(os.path.join(root, "cpu", "cpu.cfs_quota_us"), encoding="ascii") as f:
+            quota = int(f.read())
+        with open(os.path.join(root, "cpu", "cpu.cfs_period_us"), encoding="ascii") as f:
+            period = int(f.read())
+        return None if quota <= 0 or period <= 0 else quota / period
+    except (OSError, ValueError):
+        return None
+
+
+def auto_workers(quota=cpu_quota_cores) -> int:
+    """``--workers auto``: one process per core this process may use: its CPU affinity,
+    capped by its cgroup's CPU quota rounded up (a container with ``--cpus 2`` on a
+    16-core host gets 2), each process uses ~1.2 cores at most."""
     try:
         cores = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
         cores = os.cpu_count() or 1
+    q = quota()
+    if q is not None:
+        cores = min(cores, math.ceil(q))
     return max(1, min(MAX_WORKERS, cores))
 
 

@@ -191,3 +191,26 @@ def test_forwarded_calls_in_flight_are_bounded(monkeypatch):
             await asyncio.sleep(0.01)
 
     asyncio.run(scenario())
+
+
+def test_auto_workers_respects_a_container_cpu_quota(tmp_path):
+    from tissue_app.workers import auto_workers, cpu_quota_cores
+
+    def cg(files, own="0::/\n"):
+        root = tmp_path / f"cg{len(list(tmp_path.iterdir()))}"
+        for rel, text in files.items():
+            (root / rel).parent.mkdir(parents=True, exist_ok=True)
+            (root / rel).write_text(text)
+        root.mkdir(exist_ok=True)
+        (root / "self").write_text(own)
+        return cpu_quota_cores(str(root), str(root / "self"))
+
+    assert cg({"cpu.max": "150000 100000\n"}) == 1.5  # cgroup v2, docker --cpus 1.5
+    assert cg({"cpu.max": "max 100000\n"}) is None
+    assert cg({"kubepods/pod1/cpu.max": "200000 100000\n", "cpu.max": "max 100000\n"},
+              own="0::/kubepods/pod1\n") == 2.0  # the process's own group first
+    assert cg({"cpu/cpu.cfs_quota_us": "50000\n", "cpu/cpu.cfs_period_us": "100000\n"}) == 0.5  # v1
+    assert cg({"cpu/cpu.cfs_quota_us": "-1\n", "cpu/cpu.cfs_period_us": "100000\n"}) is None
+    assert cg({}) is None and cg({"cpu.max": "garbage"}) is None
+    assert auto_workers(quota=lambda: 0.5) == 1  # a half-core container: one process
+    assert auto_workers(quota=lambda: None) == auto_workers(quota=lambda: 1e6) >= 1
