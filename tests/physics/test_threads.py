@@ -49,10 +49,10 @@ def test_serial_samples_come_in_one_block_before_any_parallel_step():
     one is slowed by them, so calibration takes its serial samples first."""
     ch = quick()
     seen = []
-    for _ in range(2 * ch.trials):
+    for _ in range(2 * ch.trials + 1):
         seen.append(ch.parallel_next())
         ch.record(seen[-1], 0.5e-3 if seen[-1] else 1e-3)
-    assert seen == [False] * ch.trials + [True] * ch.trials
+    assert seen == [False] * ch.trials + [True] * (ch.trials + 1)  # + the wake-up step
     assert ch.mode == "parallel" and ch.history[-1][2] == 1e-3
 
 
@@ -62,8 +62,22 @@ def test_a_stalled_parallel_step_ends_the_trial_at_once():
         assert ch.parallel_next() is False
         ch.record(False, 1e-3)
     assert ch.parallel_next() is True
+    ch.record(True, 0.5e-3)  # the wake-up step
     ch.record(True, ABORT_FACTOR * 1e-3 * 1.01)
     assert (ch.mode, ch.phase) == ("serial", "settled") and ch.parallel_next() is False
+
+
+def test_the_wake_up_step_of_a_trial_is_not_a_measurement():
+    """After the serial window numba's OpenMP threads sleep: the trial's first parallel step
+    waits for them (measured 2-4x a warm step at N = 64). It neither ends the trial through
+    the abort rule nor counts in the parallel mean."""
+    ch = quick()
+    feed(ch, 1e-3, 0.5e-3, ch.trials)
+    assert ch.parallel_next() is True
+    ch.record(True, 4e-3)  # 4x the serial step: would abort (1.5x) if it were a measurement
+    assert ch.phase == "calibrating" and ch.parallel_next() is True
+    feed(ch, 1e-3, 0.5e-3, ch.trials)
+    assert (ch.mode, ch.phase) == ("parallel", "settled") and ch.history[-1][3] == 0.5e-3
 
 
 def test_busy_cores_mean_serial_without_a_single_parallel_step():

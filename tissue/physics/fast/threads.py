@@ -9,8 +9,11 @@ kernel decides per model from its own steps:
    ``window_s`` seconds) while the machine's idle CPU time is read (Linux ``/proc/stat``,
    :func:`cpu_idle_seconds`). When less than ``min_idle`` cores stood idle beside the
    caller over that window, the other cores are busy: serial is chosen without any parallel
-   step (a region there waits for time slices of busy cores). Otherwise ``trials`` parallel
-   steps follow; one slower than :data:`ABORT_FACTOR` x the slowest of the last ``trials``
+   step (a region there waits for time slices of busy cores). Otherwise one wake-up step
+   and ``trials`` parallel steps follow (the wake-up step is not a measurement: after the
+   serial window numba's OpenMP threads sleep, and the first region waits for them to wake:
+   measured 2-4x a warm parallel step at N = 64, which ended every trial at once through
+   the abort rule below, so parallel was never chosen there); one slower than :data:`ABORT_FACTOR` x the slowest of the last ``trials``
    serial steps ends the trial at once (one stalled step is the whole price). Parallel is
    chosen only if its mean step time is below ``margin`` x the serial median. The serial
    steps come first and in one block: a serial step right after a parallel one shares the
@@ -131,6 +134,7 @@ class ThreadChoice:
         self._serial: list[float] = []
         self._parallel: list[float] = []
         self._trying = False  # True once the serial window is done and the cores were idle
+        self._woke = False  # True once the trial's first (wake-up) parallel step ran
         self._t0, self._idle0 = self.clock(), None  # (re)set at the first serial sample
 
     def parallel_next(self) -> bool:
@@ -178,6 +182,9 @@ class ThreadChoice:
                 self._serial = [*self._serial[1 - self.KEEP:], seconds]
                 if not self._trying and len(self._serial) >= self.trials and self.clock() - self._t0 >= self.window_s:
                     self._window_done()
+                return
+            if not self._woke:  # the region's first step wakes the pool's sleeping threads
+                self._woke = True
                 return
             self._parallel.append(seconds)
             if seconds > ABORT_FACTOR * max(self._serial[-self.trials:]):
