@@ -9,8 +9,10 @@ in-process API on a started simulation session. After every action:
 - ``GET /api/params`` is a valid scene table set (it re-validates through the schema);
 - the thread count stays bounded (baseline + a small margin: at most one pilot).
 
-Runs ``TISSUE_FUZZ_SECONDS`` seconds (default 60; set it higher for a longer run). The
-figures (actions, statuses, worst health time, max threads) are printed at the end.
+Runs ``TISSUE_FUZZ_SECONDS`` seconds (default 20: about 14 runs, 2800 requests on this
+2-core machine, a third of the suite's former 60 s; set it higher for a longer run, e.g.
+``TISSUE_FUZZ_SECONDS=600``). The figures (actions, statuses, worst health time, max
+threads) are printed at the end.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ def make_api(**kw):
     client, session = _make_api(**kw)
     client.headers.update(TOKEN)
     return client, session
-SECONDS = float(os.environ.get("TISSUE_FUZZ_SECONDS", "60"))
+SECONDS = float(os.environ.get("TISSUE_FUZZ_SECONDS", "20"))
 THREAD_MARGIN = 8
 
 numbers = st.one_of(st.floats(allow_nan=False, allow_infinity=False, min_value=-1e6,
