@@ -14,6 +14,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
+import tissue_app.api.app as api_module
 from tests.reliability.bad_files import write_bad_files
 from tests.reliability.conftest import make_api as _make_api
 from tests.reliability.conftest import tissue, wait_for
@@ -84,7 +85,10 @@ def test_break4_no_nan_reaches_a_client_and_the_solver_failure_is_handled():
 
 
 # ---------------------------------------------------------------- break 5: long steps
-def test_break5_concurrent_long_steps_are_bounded_and_readers_are_not_starved():
+def test_break5_concurrent_long_steps_are_bounded_and_readers_are_not_starved(monkeypatch):
+    # each long step ends at a 4 s budget (as in test_faults.py) instead of running its 100 000
+    # steps (~18 s for the four): the readers are measured in the first 2 s either way
+    monkeypatch.setattr(api_module, "STEP_BUDGET_S", 4.0)
     client, session = make_api()
     try:
         t0 = time.perf_counter()
