@@ -1,6 +1,7 @@
 """A wheel built from the repository works from anywhere (issue 12: `pip install <repo>`).
 
-Builds the wheel (``pip wheel --no-deps``) from a copy of the tracked files, checks what it
+The wheel (``pip wheel --no-deps`` of a copy of the tracked files: ``project_wheel`` in
+tests/conftest.py, built once per session and shared with tests/test_wings.py), checks what it
 ships (the static assets as ``tissue.static`` package data; only the top-level names
 tissue, tissue_app, tissue_tools: never a generic ``app``), installs it in a fresh venv and
 runs the installed ``tissue screenshot`` from a temporary folder, then checks the PNG and
@@ -19,7 +20,6 @@ from __future__ import annotations
 
 import io
 import os
-import shutil
 import subprocess
 import sys
 import sysconfig
@@ -29,53 +29,23 @@ from pathlib import Path
 import pytest
 from PIL import Image
 
-ROOT = Path(__file__).resolve().parent.parent
 ALLOWED_TOP = {"tissue", "tissue_app", "tissue_tools"}
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
 
-def _tracked_copy(dst: Path) -> Path:
-    """The repository's tracked files (git ls-files; the tree minus caches without git)."""
-    try:
-        files = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True,
-                               check=True).stdout.decode().split("\0")
-    except (OSError, subprocess.CalledProcessError):
-        ignore = shutil.ignore_patterns(".git", ".venv", "build", "*.egg-info", "__pycache__")
-        shutil.copytree(ROOT, dst, ignore=ignore)
-        return dst
-    for rel in filter(None, files):
-        src = ROOT / rel
-        if src.is_file():
-            (dst / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(src, dst / rel)
-    return dst
-
-
-@pytest.fixture(scope="module")
-def wheel(tmp_path_factory) -> Path:
-    tmp = tmp_path_factory.mktemp("wheel")
-    src = _tracked_copy(tmp / "src")
-    out = subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w",
-                          str(tmp / "dist"), str(src)], capture_output=True, text=True,
-                         timeout=600)
-    assert out.returncode == 0, out.stderr[-2000:]
-    (whl,) = (tmp / "dist").glob("tissue_sim-*.whl")
-    return whl
-
-
-def test_the_wheel_ships_the_assets_under_its_own_names(wheel):
-    names = zipfile.ZipFile(wheel).namelist()
+def test_the_wheel_ships_the_assets_under_its_own_names(project_wheel):
+    names = zipfile.ZipFile(project_wheel).namelist()
     tops = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
     assert tops == ALLOWED_TOP, tops  # no `app`, `tools` or `static` at the top level
     top_level = next(n for n in names if n.endswith(".dist-info/top_level.txt"))
-    assert set(zipfile.ZipFile(wheel).read(top_level).decode().split()) <= ALLOWED_TOP
+    assert set(zipfile.ZipFile(project_wheel).read(top_level).decode().split()) <= ALLOWED_TOP
     for asset in ("tissue/static/viewer_texture.js", "tissue/static/tissue_texture.png",
                   "tissue/scenes/heart.toml"):
         assert asset in names, asset
 
 
-def test_installed_wheel_takes_a_screenshot_from_another_folder(wheel, tmp_path):
+def test_installed_wheel_takes_a_screenshot_from_another_folder(project_wheel, tmp_path):
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True,
                    timeout=300)
@@ -87,7 +57,7 @@ def test_installed_wheel_takes_a_screenshot_from_another_folder(wheel, tmp_path)
     here = {sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]}
     (site / "_deps_from_test_env.pth").write_text("\n".join(sorted(here)) + "\n")
     out = subprocess.run([sys.executable, "-m", "pip", "--python", str(py), "install", "-q",
-                          "--no-deps", "--no-index", str(wheel)], capture_output=True,
+                          "--no-deps", "--no-index", str(project_wheel)], capture_output=True,
                          text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
 

@@ -1,15 +1,18 @@
 """The wings install separately (pyproject extras): the library alone imports and runs; a CLI
 command whose extra is missing exits 2 with one line naming the extra.
 
-``test_library_alone_*`` builds ONE fresh venv per session with only the library
-(``pip install --no-deps --no-build-isolation`` of a copy of the tree, plus numpy scipy pydantic
-trimesh pillow from pip's cache; numba is left out on purpose: the NumPy reference must run).
-About 25 s here; marked slow (it still runs in CI: nothing deselects slow).
+``test_library_alone_*`` builds ONE fresh venv per session with only the library: the
+repository's wheel (``project_wheel``, tests/conftest.py) installed with ``--no-deps``, and
+numpy scipy pydantic trimesh pillow with their own requirements linked in from this
+environment (symlinks of exactly those distributions; numba is left out on purpose: the
+NumPy reference must run). About 2 s here once the wheel is built (installing the
+dependencies from pip's cache into the venv took 17 s); marked slow (it still runs in CI:
+nothing deselects slow).
 """
 
 import json
 import pathlib
-import shutil
+import re
 import subprocess
 import sys
 import venv
@@ -74,26 +77,51 @@ def test_batch_commands_need_no_extra():
 
 
 # ------------------------------------------------------------------ a venv with the library only
+def _distribution_closure(names) -> dict:
+    """The installed distributions ``names`` need (their requirements, recursively; those of
+    an extra left out, other markers kept): {normalised name: importlib.metadata.Distribution}."""
+    from importlib import metadata
+
+    found, todo = {}, list(names)
+    while todo:
+        dist = metadata.distribution(todo.pop())
+        key = dist.metadata["Name"].lower().replace("_", "-")
+        if key in found:
+            continue
+        found[key] = dist
+        for text in dist.requires or []:
+            if "extra ==" not in text.partition(";")[2].replace("extra==", "extra =="):
+                todo.append(re.match(r"[A-Za-z0-9._-]+", text).group(0))
+    return found
+
+
+def _link_distributions(dists: dict, site: pathlib.Path) -> None:
+    """Symlink every top-level file and folder of ``dists`` (packages, ``*.libs``,
+    ``*.dist-info``) from this environment into the venv's ``site`` (no other package of
+    this environment becomes importable there)."""
+    for dist in dists.values():
+        tops = {f.parts[0] for f in dist.files or () if f.parts[0] not in ("..", "__pycache__")}
+        for top in tops:
+            src = pathlib.Path(dist.locate_file(top))
+            if src.exists() and not (site / top).exists():
+                (site / top).symlink_to(src, target_is_directory=src.is_dir())
+
+
 @pytest.fixture(scope="session")
-def library_venv(tmp_path_factory):
-    base = tmp_path_factory.mktemp("library-alone")
-    src = base / "src"
-    src.mkdir()
-    for name in ("pyproject.toml", "README.md"):
-        shutil.copy(ROOT / name, src / name)
-    for folder in ("tissue", "app", "tools", "static"):
-        shutil.copytree(ROOT / folder, src / folder, ignore=shutil.ignore_patterns("__pycache__"))
-    env_dir = base / "venv"
-    venv.create(env_dir, with_pip=True)
+def library_venv(tmp_path_factory, project_wheel):
+    env_dir = tmp_path_factory.mktemp("library-alone") / "venv"
+    venv.create(env_dir, with_pip=False)
     py = env_dir / "bin" / "python"
-
-    def pip(*args):
-        out = subprocess.run([str(py), "-m", "pip", "install", "-q", *args], capture_output=True,
-                             text=True, timeout=300)
-        assert out.returncode == 0, out.stderr[-3000:]
-
-    pip(*LIBRARY_DEPS, "setuptools>=68", "wheel")
-    pip("--no-deps", "--no-build-isolation", str(src))
+    site = pathlib.Path(subprocess.run(
+        [str(py), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+        capture_output=True, text=True, check=True).stdout.strip())
+    deps = _distribution_closure(LIBRARY_DEPS)
+    assert "numba" not in deps and "viser" not in deps, sorted(deps)
+    _link_distributions(deps, site)
+    out = subprocess.run([sys.executable, "-m", "pip", "--python", str(py), "install", "-q",
+                          "--no-deps", "--no-index", str(project_wheel)], capture_output=True,
+                         text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-3000:]
     return env_dir
 
 
