@@ -145,8 +145,11 @@ def balanced(tmp_path_factory):
 
     prefix = tmp_path_factory.mktemp("nginx")
     port = free_port()
-    # the replicas answer to the proxy's public name, as deploy/compose.yaml configures them
+    # the replicas answer to the proxy's public name, as deploy/compose.yaml configures them;
+    # one process each (--workers 1): the routing under test is nginx's, between replicas (a
+    # replica's own worker pool: tests/app/test_workers.py)
     servers = [ServerProcess("heart", extra_args=["--mode", "private", "--max-sessions", "16",
+                                                  "--workers", "1",
                                                   "--allow-host", f"127.0.0.1:{port}"])
                for _ in range(2)]
     for s in servers:
