@@ -146,7 +146,10 @@ def _press_and_move(page, x0: float, y0: float, dx: float, dy: float, moves: int
     """Hover, press the left button and move in steps (the button stays down).
 
     Software WebGL draws a few frames per second and each input event waits for
-    one: hover first so the pointer is over the mesh before the press."""
+    one: hover first so the pointer is over the mesh before the press. The page is
+    brought to the front first: Chromium draws only a window's active tab at full rate
+    (a background tab about one frame per second, measured: 17 s for this drag)."""
+    page.bring_to_front()
     page.mouse.move(x0 - 3, y0)
     page.wait_for_timeout(250)
     page.mouse.move(x0, y0)
