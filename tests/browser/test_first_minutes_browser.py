@@ -258,6 +258,10 @@ def test_slider_tooltips_come_back_after_a_drag(page, server):
     sb = _r_slider(page)
     cx, cy = sb["x"] + 0.3 * sb["width"], sb["y"] + sb["height"] / 2
     r0 = server.session.simulation.scene.geometry.resolution
+    # playback held still: the slider's state is under test, not the beating tissue, and a
+    # still scene draws much faster in software WebGL (each input event and the tooltip's
+    # open delay wait for frames: 34 s for this test while playing, 19 s paused)
+    server.session.call(lambda s: s.set_playback(playing=False))
     try:
         for k in range(3):
             x0 = sb["x"] + sb["width"] * (0.2 + 0.1 * k)
@@ -290,3 +294,4 @@ def test_slider_tooltips_come_back_after_a_drag(page, server):
     finally:
         page.mouse.move(20, PAGE_H - 20)
         server.session.post(lambda s: s.update_params({"geometry": {"resolution": r0}}))
+        server.session.call(lambda s: s.set_playback(playing=True))
