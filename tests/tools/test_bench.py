@@ -1,6 +1,9 @@
 """``tissue bench --quick``-style smoke test: the JSON structure (no timing assertions).
 
-Uses an even smaller internal size list (8, 12) and one accuracy level to stay well under 60 s.
+Uses an even smaller internal size list (8, 12), one accuracy level and a smaller memory
+bandwidth probe (64 MiB, 3 rounds instead of 256 MiB, 7: first-touching 512 MiB took 7 s
+here; the report's ``*_256MiB_*`` figures are then 64 MiB ones, which nothing here reads)
+and 3 floor rounds instead of 15, to stay well under 60 s.
 """
 
 import json
@@ -9,6 +12,8 @@ import pytest
 
 import tissue_tools.bench as bench
 import tissue_tools.bench.autostep as bench_autostep
+import tissue_tools.bench.common as bench_common
+import tissue_tools.bench.kernel as bench_kernel
 
 
 @pytest.fixture(scope="module")
@@ -17,6 +22,11 @@ def result(tmp_path_factory):
     mp = pytest.MonkeyPatch()
     mp.setattr(bench, "QUICK_SIZES", (8, 12))
     mp.setattr(bench_autostep, "AUTOSTEP_LEVELS", ("balanced",))
+    for name in ("measure_bandwidth", "measure_read_bandwidth"):
+        real = getattr(bench_common, name)
+        mp.setattr(bench_kernel, name, lambda real=real: real(mib=64, rounds=3))
+    real_floor = bench_kernel.bench_floor
+    mp.setattr(bench, "bench_floor", lambda N, rows, rounds, log: real_floor(N, rows, 3, log))
     try:
         code = bench.main(quick=True, json_path=str(tmp / "bench.json"), plot_dir=str(tmp / "plots"))
     finally:
