@@ -149,8 +149,24 @@ def demo_app():
 
 
 @pytest.fixture(scope="module")
-def browser_context():
-    """One headless Chromium (persistent context, fresh profile) per module."""
+def bare_demo_app():
+    """Module-wide demo viewer WITHOUT the texture keeper (negative controls), its
+    streamer paused: a test resumes it while it needs the surface moving."""
+    app = start_demo(attach_texture=False)
+    app.streamer.pause()
+    try:
+        yield app
+    finally:
+        stop_demo(app)
+
+
+@pytest.fixture(scope="module")
+def browser_context(demo_app, bare_demo_app):
+    """One headless Chromium (persistent context, fresh profile) per module.
+
+    Started after the demo servers, so it is closed before they stop: a running Chromium
+    keeps an idle pre-connected socket to a server it visited a moment ago, and viser's
+    stop() waits on that socket's handshake (6 s a server)."""
     with launch_context(VIEW_W, VIEW_H) as ctx:
         yield ctx
 

@@ -23,7 +23,7 @@ from tissue_app.browser import (
 )
 from tissue_tools.viewer_demo import grid_surface, grid_topology, measure_update_rate
 
-from .conftest import SMALL_H, SMALL_W, open_page, start_demo, stop_demo
+from .conftest import SMALL_H, SMALL_W, open_page
 
 pytestmark = pytest.mark.browser
 
@@ -327,10 +327,11 @@ def test_render_screenshot_shows_texture_without_overlays(browser_context, demo_
         assert foreign_fraction(region) < 0.003, f"{label}: overlay pixels {foreign_fraction(region)}"
 
 
-def test_texture_check_fails_without_texture(browser_context, demo_app):
+def test_texture_check_fails_without_texture(browser_context, demo_app, bare_demo_app):
     """Negative control: without the keeper JS the same checks detect the bare mesh."""
     demo_app.streamer.pause()  # the main page then stops drawing (on-demand frames)
-    app = start_demo(attach_texture=False)
+    app = bare_demo_app
+    app.streamer.resume()
     try:
         rec = open_page(browser_context, app.url, textured=False, size=(SMALL_W, SMALL_H))
         try:
@@ -347,5 +348,5 @@ def test_texture_check_fails_without_texture(browser_context, demo_app):
         finally:
             rec.page.close()
     finally:
-        stop_demo(app)
+        app.streamer.pause()
         demo_app.streamer.resume()
