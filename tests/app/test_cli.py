@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
@@ -43,10 +44,9 @@ def test_export_writes_a_loadable_file(tmp_path):
     assert len(mesh.vertices) == 64 * 64
 
 
+# (an unknown scene, an unknown experiment and an unknown export format are cases of
+# tests/reliability/test_user_errors.py, with these needles among theirs)
 @pytest.mark.parametrize("args,needle", [
-    (("run", "nope", "--steps", "1"), "unknown scene 'nope'"),
-    (("experiment", "E9"), "unknown experiment 'E9'"),
-    (("export", "heart", "--out", "/tmp/x.xyz"), "unknown format"),
     (("serve", "--headless", "--max-sessions", "0"), "--max-sessions 0: expected 1..1000"),
     (("serve", "--headless", "--idle-minutes", "-1"), "--idle-minutes -1.0"),
     (("serve", "--headless", "--mode", "class"), "invalid choice: 'class'"),
@@ -97,16 +97,22 @@ def _small_loaded_scene(tmp_path):
     return str(path)
 
 
+def _json_runs(*argvs) -> list[dict]:
+    """``tissue ARGV --json`` for each argv, two at a time (independent processes)."""
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        return [json.loads(out.stdout)
+                for out in pool.map(lambda argv: tissue(*argv, "--json"), argvs)]
+
+
 def test_until_equilibrium_counts_real_steps(tmp_path):
-    rest = json.loads(tissue("run", "heart", "--until-equilibrium", "--tol", "1e-3",
-                             "--json").stdout)
-    assert rest["converged"] and rest["steps"] == 0  # the heart starts at rest
     scene = _small_loaded_scene(tmp_path)
-    res = json.loads(tissue("run", scene, "--until-equilibrium", "--tol", "1e-3", "--json").stdout)
+    rest, res = _json_runs(("run", "heart", "--until-equilibrium", "--tol", "1e-3"),
+                           ("run", scene, "--until-equilibrium", "--tol", "1e-3"))
+    assert rest["converged"] and rest["steps"] == 0  # the heart starts at rest
     n = res["steps"]
     assert res["converged"] and n > 0 and n % 1000 != 0
-    before = json.loads(tissue("run", scene, "--steps", str(n - 1), "--json").stdout)
-    at = json.loads(tissue("run", scene, "--steps", str(n), "--json").stdout)
+    before, at = _json_runs(("run", scene, "--steps", str(n - 1)),
+                            ("run", scene, "--steps", str(n)))
     assert max(before["residual"], before["max_speed"]) >= 1e-3  # not yet at rest one step before
     assert at["positions"] == res["positions"]
 
