@@ -1,11 +1,13 @@
 """Every numbered example in examples/ runs as a user would run it (a subprocess) and prints
-what it claims."""
+what it claims. The subprocesses run three at a time (one module fixture, each on its own
+free ports); each example is still its own test."""
 
 import pathlib
 import re
 import socket
 import subprocess
 import sys
+from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
@@ -34,10 +36,22 @@ def test_every_example_is_checked():
     assert [p.name for p in EXAMPLES] == sorted(EXPECT)
 
 
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> dict[str, subprocess.CompletedProcess]:
+    """Every example's finished process, each run in a folder of its own."""
+
+    def run(name):
+        cwd = tmp_path_factory.mktemp(name.removesuffix(".py"))
+        return subprocess.run([sys.executable, str(ROOT / "examples" / name), *EXPECT[name][0]],
+                              cwd=cwd, capture_output=True, text=True, timeout=240)
+
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        return dict(zip(sorted(EXPECT), pool.map(run, sorted(EXPECT)), strict=True))
+
+
 @pytest.mark.parametrize("name", sorted(EXPECT))
-def test_example_runs(name, tmp_path):
-    args, pattern = EXPECT[name]
-    out = subprocess.run([sys.executable, str(ROOT / "examples" / name), *args], cwd=tmp_path,
-                         capture_output=True, text=True, timeout=240)
+def test_example_runs(name, runs):
+    _args, pattern = EXPECT[name]
+    out = runs[name]
     assert out.returncode == 0, out.stderr[-2000:]
     assert re.search(pattern, out.stdout), out.stdout[-2000:]
