@@ -192,6 +192,7 @@ def test_break9_screenshots_one_at_a_time_with_the_token_and_a_size_limit(server
         return b"\x89PNG fake"
 
     monkeypatch.setattr(screenshot_module, "render_screenshot", fake_render)
+    monkeypatch.setattr(server_module, "SCREENSHOT_WAIT_S", 0.5)  # the second waits less
     with httpx.Client(base_url=server.api_url, timeout=30) as h:
         assert h.get("/api/screenshot.png?width=4096&height=4096", headers=AUTH).status_code \
             == 422
@@ -224,6 +225,7 @@ def test_break9_mesh_exports_are_bounded(server, monkeypatch):
         return real(*args)
 
     monkeypatch.setattr(api_module, "mesh_file_bytes", slow)
+    monkeypatch.setattr(api_module, "MESH_WAIT_S", 0.3)  # the refused ones wait less
     codes = []
     with httpx.Client(base_url=server.api_url, timeout=60) as h:
         assert h.get("/api/mesh?format=ply").status_code == 401
