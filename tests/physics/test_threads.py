@@ -31,7 +31,7 @@ def feed(ch, serial_s, parallel_s, steps):
 
 def quick(**kw):
     """A ThreadChoice without the serial window and with no idle-core reading (always tries)."""
-    return ThreadChoice(True, window_s=0.0, idle=lambda: None, **kw)
+    return ThreadChoice(True, window_s=0.0, trial_s=0.0, idle=lambda: None, **kw)
 
 
 def test_parallel_is_chosen_only_when_it_is_clearly_faster():
@@ -65,6 +65,21 @@ def test_a_stalled_parallel_step_ends_the_trial_at_once():
     ch.record(True, 0.5e-3)  # the wake-up step
     ch.record(True, ABORT_FACTOR * 1e-3 * 1.01)
     assert (ch.mode, ch.phase) == ("serial", "settled") and ch.parallel_next() is False
+
+
+def test_a_trial_lasts_trial_s_and_decides_on_the_median():
+    """At least ``trial_s`` seconds of parallel steps (4 are too few on a jittery machine), and
+    one slow step among them (2x: jitter, under the 3x abort rule) does not decide."""
+    now = [0.0]
+    ch = ThreadChoice(True, window_s=0.0, trial_s=0.02, idle=lambda: None, clock=lambda: now[0])
+    feed(ch, 1e-3, 0.7e-3, ch.trials + 1)  # serial samples, the wake-up step
+    steps = 0
+    while ch.phase == "calibrating":
+        ch.record(True, 2e-3 if steps == 3 else 0.7e-3)
+        steps += 1
+    total = 2e-3 + (steps - 1) * 0.7e-3
+    assert steps > 4 and total >= 0.02 > total - 0.7e-3  # 20 ms of steps (27 here), not 4
+    assert ch.mode == "parallel" and ch.history[-1][3] == 0.7e-3  # the median, not the mean
 
 
 def test_the_wake_up_step_of_a_trial_is_not_a_measurement():
@@ -135,9 +150,9 @@ def test_a_drift_or_the_recheck_interval_recalibrates():
     ch = quick(clock=lambda: now[0], recheck_s=10.0)
     feed(ch, 1e-3, 0.5e-3, 12)
     assert ch.mode == "parallel"
-    feed(ch, 1e-3, 2e-3, 30)  # the machine got busy: parallel steps slow down
+    feed(ch, 1e-3, 4e-3, 30)  # the machine got busy: parallel steps stall (4x)
     assert ch.mode == "serial"  # recalibrated (and the stalled trial ended it)
-    feed(ch, 1e-3, 2e-3, 50)
+    feed(ch, 1e-3, 4e-3, 150)  # (long enough that the stalled trial is < 2 % of the stepping)
     assert ch.phase == "settled" and ch.mode == "serial"
     now[0] = 11.0  # the interval: calibrate again, the machine is idle again
     feed(ch, 1e-3, 0.4e-3, 20)

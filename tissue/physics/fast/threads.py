@@ -10,12 +10,15 @@ kernel decides per model from its own steps:
    :func:`cpu_idle_seconds`). When less than ``min_idle`` cores stood idle beside the
    caller over that window, the other cores are busy: serial is chosen without any parallel
    step (a region there waits for time slices of busy cores). Otherwise one wake-up step
-   and ``trials`` parallel steps follow (the wake-up step is not a measurement: after the
-   serial window numba's OpenMP threads sleep, and the first region waits for them to wake:
-   measured 2-4x a warm parallel step at N = 64, which ended every trial at once through
-   the abort rule below, so parallel was never chosen there); one slower than :data:`ABORT_FACTOR` x the slowest of the last ``trials``
-   serial steps ends the trial at once (one stalled step is the whole price). Parallel is
-   chosen only if its mean step time is below ``margin`` x the serial median. The serial
+   and parallel steps follow, at least ``trials`` of them and at least ``trial_s`` seconds
+   of them (the wake-up step is not a measurement: after the serial window numba's OpenMP
+   threads sleep, and the first region waits for them to wake: measured 2-4x a warm
+   parallel step at N = 64, which ended every trial at once through the abort rule below;
+   and 4 steps were too few: steps 2-5 of a trial at N = 128 ran 0.80-0.92x serial, steps
+   6-64 0.80x, so the 10 % margin was a coin toss). One step slower than
+   :data:`ABORT_FACTOR` x the slowest of the last ``trials`` serial steps ends the trial at
+   once (one stalled step is the whole price). Parallel is chosen only if its median step
+   time is below ``margin`` x the serial median. The serial
    steps come first and in one block: a serial step right after a parallel one shares the
    cores with numba's OpenMP workers, which spin ~2 ms after each region (libgomp's default
    wait policy; measured), so interleaved serial samples were inflated (a serial step
@@ -52,8 +55,10 @@ __all__ = ["ABORT_FACTOR", "PARALLEL_MIN_SPRINGS", "ThreadChoice", "cpu_idle_sec
 #: region's hand-off is ~5-20 us idle, a step there ~150 us)
 PARALLEL_MIN_SPRINGS = 16_000
 
-#: a parallel trial step slower than this x the slowest recent serial one ends the trial
-ABORT_FACTOR = 1.5
+#: a parallel trial step slower than this x the slowest recent serial one ends the trial (a
+#: stalled region under load: ~10 ms, 15-250x a serial step; a jittery step of an idle
+#: machine's trial stays under 2x)
+ABORT_FACTOR = 3.0
 
 #: /proc/stat counts in USER_HZ ticks (100 per second on Linux)
 _TICK_S = 1.0 / (os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100)
@@ -98,7 +103,7 @@ class ThreadChoice:
     forced): :meth:`parallel_next` returns ``forced`` (False by default) and nothing is
     timed (``timing`` is False). ``mode`` is ``"serial"`` / ``"parallel"`` (the current
     choice), ``phase`` ``"calibrating"`` / ``"settled"`` / ``"fixed"``; ``history`` the
-    decisions ``(time, mode, serial median s, parallel mean s or None)`` (last 20; None:
+    decisions ``(time, mode, serial median s, parallel median s or None)`` (last 20; None:
     no parallel trial, the other cores were busy); ``idle_cores`` the idle cores measured
     over the last calibration's serial window (None: not measurable here); ``busy`` how
     many calibrations found the machine busy and ran no parallel step. ``clock`` (seconds)
@@ -111,8 +116,9 @@ class ThreadChoice:
     def __init__(self, candidate: bool, forced: bool | None = None, trials: int = 4,
                  margin: float = 0.9, drift: float = 0.25, recheck_s: float = 20.0,
                  budget: float = 0.02, window_s: float = 0.2, min_idle: float = 0.5,
-                 clock=time.perf_counter, idle=cpu_idle_seconds):  # fmt: skip
+                 trial_s: float = 0.02, clock=time.perf_counter, idle=cpu_idle_seconds):  # fmt: skip
         self.trials, self.margin, self.drift, self.recheck_s = int(trials), float(margin), float(drift), recheck_s
+        self.trial_s = float(trial_s)
         self.budget, self.window_s, self.min_idle = float(budget), float(window_s), float(min_idle)
         self.clock, self.idle = clock, idle
         self.spent = 0.0  # seconds of all timed steps
@@ -148,7 +154,7 @@ class ThreadChoice:
 
     def _settle(self, mode: str) -> None:
         ser = self._serial_median()
-        par = sum(self._parallel) / len(self._parallel) if self._parallel else None
+        par = sorted(self._parallel)[len(self._parallel) // 2] if self._parallel else None
         if mode == "serial" and par is not None:
             self.lost += max(0.0, par - ser) * len(self._parallel)
         self.mode = mode
@@ -189,8 +195,8 @@ class ThreadChoice:
             self._parallel.append(seconds)
             if seconds > ABORT_FACTOR * max(self._serial[-self.trials:]):
                 self._settle("serial")  # a stalled region: no more trials now
-            elif len(self._parallel) >= self.trials:
-                par = sum(self._parallel) / len(self._parallel)
+            elif len(self._parallel) >= self.trials and sum(self._parallel) >= self.trial_s:
+                par = sorted(self._parallel)[len(self._parallel) // 2]
                 self._settle("parallel" if par < self.margin * self._serial_median() else "serial")
             return
         self._avg += 0.1 * (seconds - self._avg)
