@@ -178,7 +178,14 @@ def test_every_y_axis_shows_its_whole_label_and_three_ticks(page, app_server):
                 _open_folder(page, "Plots")
             _charts(page)  # drawn, with data
             page.wait_for_timeout(2000)
+            # under load a chart may get its first points late (no range yet: no ticks); wait
+            # for every chart to have its ticks, up to a limit from the machine's baseline
+            end = time.monotonic() + timing.limit(20.0)
             axes = page.evaluate(_Y_AXIS_JS)
+            while time.monotonic() < end and not (
+                    len(axes) >= 3 and all(len(a["ticks"]) >= 3 for a in axes)):
+                page.wait_for_timeout(250)
+                axes = page.evaluate(_Y_AXIS_JS)
         finally:
             api.delete("/api/forces")
     assert len(axes) >= 3, axes
