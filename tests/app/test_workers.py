@@ -100,10 +100,19 @@ def test_a_worker_that_dies_is_restarted(two_workers):
     def waits(pred, timeout):
         return asyncio.run(until(pred, timeout))
 
+    def create():  # the status thread's counts lag by up to a poll (0.5 s)
+        made = []
+        assert waits(lambda: made.append(http.post("/api/sessions")) or made[-1].status_code == 201, 30), \
+            made[-1].text
+        return made[-1].json()["id"]
+
+    for s in http.get("/api/sessions").json():  # the earlier test's tabs: kept until idle
+        if s["id"] != "default":
+            http.delete(f"/api/sessions/{s['id']}")
     (old,) = worker1()
-    made = http.post("/api/sessions")
-    assert made.status_code == 201
-    before = [s["id"] for s in http.get("/api/sessions").json() if s["id"].startswith("w1-")]
+    made = [create(), create()]  # one per process (each goes where there is most room)
+    before = [i for i in made if i.startswith("w1-")]
+    assert before, made
     old.kill()
     old.wait(10)
     assert waits(lambda: http.get("/api/ready").json()["max_sessions"] == 3, 10)  # main only
@@ -111,9 +120,9 @@ def test_a_worker_that_dies_is_restarted(two_workers):
     assert waits(lambda: http.get("/api/ready").json()["max_sessions"] == 6, 90)  # both again
     for sid in before:
         assert http.get(f"/api/sessions/{sid}/state").status_code == 404
-    ids = [http.post("/api/sessions").json()["id"] for _ in range(2)]
+    ids = [create() for _ in range(2)]
     assert any(i.startswith("w1-") for i in ids), ids
-    for i in ids + [made.json()["id"]]:
+    for i in [*ids, *made]:
         http.delete(f"/api/sessions/{i}")
 
 
