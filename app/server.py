@@ -21,7 +21,6 @@ import contextlib
 import io
 import ipaddress
 import logging
-import re
 import secrets
 import signal
 import socket
@@ -122,13 +121,13 @@ class TissueServer:
                  mode: str = "shared", max_sessions: int | None = None,
                  idle_minutes: float = 5.0, workers: int = 1, session_prefix: str = "") -> None:
         from tissue_app.sessions import DEFAULT_MAX_SESSIONS, check_limits
-        from tissue_app.workers import check_workers
+        from tissue_app.workers import PREFIX_RE, check_workers
 
         token = Settings.token_from(token)
         max_sessions = DEFAULT_MAX_SESSIONS if max_sessions is None else max_sessions
         check_limits(mode, max_sessions, idle_minutes)
         check_workers(workers, mode)
-        if not re.fullmatch(r"(w\d{1,2}-)?", session_prefix):
+        if session_prefix and not PREFIX_RE.fullmatch(session_prefix):
             raise ParameterError(f"--session-prefix {session_prefix!r}: expected wK- (a worker's)")
         if not is_loopback(host) and not token:
             raise ParameterError(

@@ -60,7 +60,7 @@ MAX_FORWARDS = 16
 RESPAWN_MAX, RESPAWN_WINDOW_S = 3, 60.0
 #: session ids of child K start with this (the main process's ids have no prefix)
 PREFIX = "w{k}-"
-_PREFIX_RE = re.compile(r"^w(\d{1,2})-")
+PREFIX_RE = re.compile(r"w(\d{1,2})-")
 
 
 def check_workers(workers: int, mode: str) -> None:
@@ -118,7 +118,7 @@ def auto_workers(quota=cpu_quota_cores) -> int:
 
 def worker_of(session_id: str) -> int:
     """The worker index K of a session id (``wK-...``), 0 for the main process's."""
-    m = _PREFIX_RE.match(session_id)
+    m = PREFIX_RE.match(session_id)
     return int(m.group(1)) if m else 0
 
 
@@ -157,7 +157,6 @@ class WorkerPool:
         self._poller: threading.Thread | None = None
         self._local_picks: list[float] = []  # when tabs went to the main process (monotonic)
         self._respawns: dict[int, list[float]] = {}  # child index -> restart times (monotonic)
-        self.respawned = 0  # children restarted so far
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> WorkerPool:
@@ -241,6 +240,17 @@ class WorkerPool:
     def headers(self) -> dict[str, str]:
         return {"Authorization": f"Bearer {self.token}"}
 
+    def call(self, w: Worker, method: str, path: str, timeout: float):
+        """Child ``w``'s REST ``path`` (e.g. ``"api/sessions"``) with the pool's token: the
+        httpx Response, or None when the child does not answer (died, timed out)."""
+        import httpx
+
+        try:
+            return httpx.request(method, w.url + path, headers=self.headers(), timeout=timeout)
+        except httpx.HTTPError as exc:
+            log.warning("worker %d did not answer %s %s: %s", w.index, method, path, exc)
+            return None
+
     # ------------------------------------------------------------------ internals
     def _read_url(self, w: Worker) -> None:
         for line in w.proc.stdout:  # type: ignore[union-attr]
@@ -268,7 +278,6 @@ class WorkerPool:
             times.append(now)
             new = self._launch(dead.index)
             self.workers = [new if w is dead else w for w in self.workers]
-            self.respawned += 1
         log.warning("worker %d restarted (pid %d)", dead.index, new.proc.pid)
 
     def _poll_loop(self) -> None:

@@ -40,19 +40,14 @@ def all_sessions(ctx: AppContext) -> list[dict]:
     /api/sessions`` of its front; a worker that does not answer is left out)."""
     out = ctx.sessions.list()
     pool = ctx.workers
-    if pool is not None:
-        import httpx
-
-        for w in pool.workers:
-            if not w.alive:
-                continue
-            try:
-                theirs = httpx.get(w.url + "api/sessions", headers=pool.headers(),
-                                   timeout=5.0).json()
-            except (httpx.HTTPError, ValueError):
-                continue
-            # a worker's own "default" session is reachable by nobody (/api/... is ours)
-            out += [e for e in theirs if e.get("id") != "default"]
+    for w in pool.workers if pool is not None else ():
+        r = pool.call(w, "GET", "api/sessions", timeout=5.0) if w.alive else None
+        try:
+            theirs = r.json() if r is not None else []
+        except ValueError:
+            continue
+        # a worker's own "default" session is reachable by nobody (/api/... is ours)
+        out += [e for e in theirs if e.get("id") != "default"]
     return out
 
 
@@ -136,11 +131,16 @@ def build_sessions_router(session_routes: Callable[..., APIRouter]) -> APIRouter
         pool = request.app.state.ctx.workers
         worker = pool.pick() if pool is not None else None
         if worker is not None:  # a worker process has more room: it makes the session
-            import httpx
-
-            r = httpx.post(worker.url + "api/sessions", headers=pool.headers(), timeout=60.0)
+            r = pool.call(worker, "POST", "api/sessions", timeout=60.0)
+            if r is None:
+                raise HTTPException(status_code=503, detail=f"worker {worker.index} did not answer",
+                                    headers={"Retry-After": "5"})
             if r.status_code != 201:
-                raise HTTPException(status_code=r.status_code, detail=r.json().get("detail"))
+                try:
+                    detail = r.json().get("detail")
+                except ValueError:  # not the worker's JSON error body
+                    detail = r.text
+                raise HTTPException(status_code=r.status_code, detail=detail)
             return r.json()
         try:
             entry = m.create(origin="rest")

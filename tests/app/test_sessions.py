@@ -176,3 +176,27 @@ def test_an_unused_private_session_sleeps_and_a_rest_call_wakes_it(monkeypatch):
         assert not m.get(sid, touch=False).session.dormant
     finally:
         m.stop()
+
+
+def test_a_worker_that_does_not_answer_is_a_503_not_a_crash(manager):
+    """A ``--workers`` server whose picked worker process is gone: POST /api/sessions answers
+    503 naming the worker (not a 500), GET /api/sessions lists the sessions of the processes
+    that answer."""
+    import socket
+
+    from tissue_app.workers import Worker, WorkerPool
+
+    with socket.socket() as s:  # a loopback port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    pool = WorkerPool(2, [], local_room=lambda: 0)
+    gone = Worker(index=1, proc=None, url=f"http://127.0.0.1:{port}/", sessions=0,
+                  max_sessions=3, alive=True)
+    pool.workers = [gone]
+    ctx = AppContext(session=manager.default.session, settings=Settings(token="t0k"),
+                     build_simulation=build_simulation, sessions=manager, workers=pool)
+    api = TestClient(create_api(ctx), headers={"Authorization": "Bearer t0k"})
+    r = api.post("/api/sessions")
+    assert r.status_code == 503 and "worker 1" in r.json()["detail"], r.text
+    assert r.headers["retry-after"] == "5"
+    assert [e["id"] for e in api.get("/api/sessions").json()] == ["default"]
