@@ -95,6 +95,11 @@ def threads_setting(env: str | None = None) -> int | None:
     return k
 
 
+def _median(values: list[float]) -> float:
+    """The upper median of a non-empty list (no interpolation: one of the samples)."""
+    return sorted(values)[len(values) // 2]
+
+
 class ThreadChoice:
     """Which variant (serial / parallel) the next step runs, learnt from timed steps.
 
@@ -149,12 +154,9 @@ class ThreadChoice:
             return self._trying
         return self.mode == "parallel"
 
-    def _serial_median(self) -> float:
-        return sorted(self._serial)[len(self._serial) // 2]
-
     def _settle(self, mode: str) -> None:
-        ser = self._serial_median()
-        par = sorted(self._parallel)[len(self._parallel) // 2] if self._parallel else None
+        ser = _median(self._serial)
+        par = _median(self._parallel) if self._parallel else None
         if mode == "serial" and par is not None:
             self.lost += max(0.0, par - ser) * len(self._parallel)
         self.mode = mode
@@ -196,8 +198,8 @@ class ThreadChoice:
             if seconds > ABORT_FACTOR * max(self._serial[-self.trials:]):
                 self._settle("serial")  # a stalled region: no more trials now
             elif len(self._parallel) >= self.trials and sum(self._parallel) >= self.trial_s:
-                par = sorted(self._parallel)[len(self._parallel) // 2]
-                self._settle("parallel" if par < self.margin * self._serial_median() else "serial")
+                faster = _median(self._parallel) < self.margin * _median(self._serial)
+                self._settle("parallel" if faster else "serial")
             return
         self._avg += 0.1 * (seconds - self._avg)
         ratio = self._avg / self._ref if self._ref > 0 else 1.0
