@@ -77,17 +77,21 @@ def test_floor_bytes_follow_the_kernels_reads():
     from tissue_tools.bench.common import bench_model
     from tissue_tools.bench.kernel import _explicit_floor_bytes
 
+    def floor(model, kernel=None):  # (bytes, springs read with their index pairs)
+        nbytes, terms = _explicit_floor_bytes(model, kernel)
+        return nbytes, terms["paired"]
+
     model, _state = bench_model(8)
     S, n = model.springs.count, model.n
     dynamic = int((model.springs.law_code == 1).sum())
     assert 0 < dynamic < S
-    assert _explicit_floor_bytes(model) == (S * 24 + dynamic * 8 + S * 8 + n * 179, S)  # no kernel: pairs
+    assert floor(model) == (S * 24 + dynamic * 8 + S * 8 + n * 179, S)  # no kernel: pairs
     kern = fast.FastKernel(model)
-    assert _explicit_floor_bytes(model, kern) == (S * 8 + n * 179, 0)
-    assert _explicit_floor_bytes(model, fast.FastKernel(model, precision="float32")) == (S * 4 + n * 179, 0)
+    assert floor(model, kern) == (S * 8 + n * 179, 0)
+    assert floor(model, fast.FastKernel(model, precision="float32")) == (S * 4 + n * 179, 0)
     sl = model.families["structural"]
     model.set_family_values("structural", k=np.linspace(9.0, 11.0, sl.stop - sl.start))
-    assert _explicit_floor_bytes(model, kern) == ((S - dynamic) * 8 + dynamic * 32 + n * 179, 0)
+    assert floor(model, kern) == ((S - dynamic) * 8 + dynamic * 32 + n * 179, 0)
 
 
 def test_other_parts(result):

@@ -53,8 +53,8 @@ def _floor_terms(model, kernel=None) -> dict:
             "paired": paired}  # fmt: skip
 
 
-def _explicit_floor_bytes(model, kernel=None) -> tuple[int, int]:
-    """``(bytes, springs read with their index pairs)``: what an explicit step must move at least.
+def _explicit_floor_bytes(model, kernel=None) -> tuple[int, dict]:
+    """``(bytes, the spring counts of _floor_terms)``: what an explicit step must move at least.
 
     Per spring 24 B (rest, k, c) + 8 B (h) for the springs whose law is not linear; with a
     ``kernel`` (a FastKernel), 8 B (rest) for the springs of its lattice blocks that share
@@ -69,7 +69,7 @@ def _explicit_floor_bytes(model, kernel=None) -> tuple[int, int]:
                     + t["with_law"] * FLOOR_LAW_BYTES)  # fmt: skip
     if kernel is not None and kernel.precision == "float32":
         spring_bytes //= 2
-    return int(spring_bytes + t["paired"] * FLOOR_PAIR_BYTES + model.n * FLOOR_PARTICLE_BYTES), t["paired"]
+    return int(spring_bytes + t["paired"] * FLOOR_PAIR_BYTES + model.n * FLOOR_PARTICLE_BYTES), t
 
 
 def bench_explicit(sizes, rounds=7, log=print, prange_sizes=None):
@@ -119,7 +119,8 @@ def bench_floor(N, explicit_rows, rounds=9, log=print):
 
     model, state = bench_model(N)
     integ = make_integrator("symplectic", model, backend="numba") if fast.NUMBA_AVAILABLE else None
-    nbytes, paired = _explicit_floor_bytes(model, getattr(integ, "_fast", None))
+    nbytes, t = _explicit_floor_bytes(model, getattr(integ, "_fast", None))
+    paired = t["paired"]
     bw_big = measure_bandwidth()
     bw_read = measure_read_bandwidth()
     out = {"n": N, "bytes_per_step": nbytes, "springs": model.springs.count, "particles": model.n,
@@ -160,7 +161,6 @@ def bench_floor(N, explicit_rows, rounds=9, log=print):
                 "ratio_max": float(np.max(ratios)), "numba_cold_us": float(np.median(t_cold)) * 1e6,
                 "ratio_cold": float(np.median(cold))})  # fmt: skip
     pairs = f" + {paired} x {FLOOR_PAIR_BYTES} B (index pairs)" if paired else ""
-    t = _floor_terms(model, integ._fast)
     out.update(springs_with_law=t["with_law"], springs_shared=t["shared"])
     out["arithmetic"] = (
         f"{t['shared']} springs sharing their family's k, c, h x {FLOOR_REST_BYTES} B (rest) + "
