@@ -306,7 +306,8 @@ class SessionManager:
         return [e.id for e in entries]
 
     def _reap_loop(self) -> None:
-        period = min(REAP_PERIOD_S, max(0.2, min(self.idle_s, DORMANT_S) / 4))
+        soonest = min(self.idle_s, DORMANT_S) if self.mode == "private" else self.idle_s  # doze: private only
+        period = min(REAP_PERIOD_S, max(0.2, soonest / 4))
         while not self._stop.wait(period):
             try:
                 self.reap()
