@@ -399,6 +399,53 @@ def test_parallel_lattice_and_pairs_equal_serial():
             assert rel(par.forces(state, control), ser.forces(state, control)) < 1e-12
 
 
+@pytest.mark.parametrize("bands", [2, 3])
+@pytest.mark.parametrize("scheme", ["explicit", "symplectic", "verlet"])
+def test_banded_parallel_step_equals_serial(monkeypatch, scheme, bands):
+    """The parallel step in one region (tissue.physics.fast.banded): each band integrates its
+    interior rows, the rows around the boundaries after the region. Same result as serial
+    with drags in two bands, external forces, fixed corners, also in place (output = input);
+    a NaN in a band's interior or on a boundary row is counted as serial counts it."""
+    monkeypatch.setenv("TISSUE_THREADS", str(bands))  # k bands (prange over k, whatever the cores)
+    model = random_model("dynamic", 41, shape=(6 * bands + 1, 9))
+    state = random_state(model, 42)
+    control = full_control(model, state)
+    ser = fast.FastKernel(model, parallel=False)
+    par = fast.FastKernel(model)
+    assert par.parallel and par._buf.shape[0] == bands - 1 and par._banded()
+    a, b = state.copy(), state.copy()
+    for _ in range(2):  # the accumulators are zero again after a step
+        assert ser.step(scheme, state, a, control, 1e-3).status == "ok"
+        assert par.step(scheme, state, b, control, 1e-3).status == "ok"
+        assert rel(a.x, b.x) < 1e-12 and rel(a.v, b.v) < 1e-12
+        assert (a.extending == b.extending).all() and rel(a.relax_scale, b.relax_scale) < 1e-12
+    inplace = state.copy()
+    par.step(scheme, inplace, inplace, control, 1e-3)
+    assert rel(a.x, inplace.x) < 1e-12 and rel(a.v, inplace.v) < 1e-12
+    Q = model.shape[1]
+    for row in (2, 6):  # band 0's interior (rows 0..3); around the first boundary (rows 4..7)
+        bad = state.copy()
+        bad.v[row * Q + 4] = np.nan
+        got = par.step(scheme, bad, bad.copy(), None, 1e-3)
+        want = ser.step(scheme, bad, bad.copy(), None, 1e-3)
+        assert got.status == "nonfinite" and (got.first_bad, got.bad_count) == (want.first_bad, want.bad_count)
+
+
+def test_banded_step_needs_lattice_blocks_and_interior_rows(monkeypatch):
+    """Bands thinner than 2 reach + 1 rows, or springs outside the lattice blocks (the
+    exponential law's index pairs): the two-region parallel passes, same result."""
+    monkeypatch.setenv("TISSUE_THREADS", "2")
+    for law, shape in (("dynamic", (9, 8)), ("exponential", (14, 8))):
+        model = random_model(law, 43, shape=shape)
+        state = random_state(model, 44)
+        par = fast.FastKernel(model)
+        assert par.parallel and not par._banded()
+        a, b = state.copy(), state.copy()
+        fast.FastKernel(model, parallel=False).step("symplectic", state, a, None, 1e-3)
+        par.step("symplectic", state, b, None, 1e-3)
+        assert rel(a.x, b.x) < 1e-12 and rel(a.v, b.v) < 1e-12
+
+
 def test_state_at_rest_and_other_memory_layouts():
     """Every virtual spring at l = 0 (the initial state) gives no NaN; Fortran-ordered or
     sliced arrays (not C-contiguous) go through the NumPy reference with the same result."""

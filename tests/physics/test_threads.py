@@ -16,6 +16,7 @@ from tissue.errors import ParameterError
 from tissue.physics import fast
 from tissue.physics.fast.threads import (
     ABORT_FACTOR,
+    ABORT_STEPS,
     ThreadChoice,
     cpu_idle_seconds,
     default_choice,
@@ -56,15 +57,25 @@ def test_serial_samples_come_in_one_block_before_any_parallel_step():
     assert ch.mode == "parallel" and ch.history[-1][2] == 1e-3
 
 
-def test_a_stalled_parallel_step_ends_the_trial_at_once():
+def test_stalled_parallel_steps_end_the_trial_at_once():
+    """ABORT_STEPS slow steps in a row end the trial; one alone (a preempted step on a
+    shared machine) does not: the trial goes on and decides on its median."""
     ch = quick()
     for _ in range(ch.trials):
         assert ch.parallel_next() is False
         ch.record(False, 1e-3)
     assert ch.parallel_next() is True
     ch.record(True, 0.5e-3)  # the wake-up step
+    for _ in range(ABORT_STEPS - 1):
+        ch.record(True, ABORT_FACTOR * 1e-3 * 1.01)
+    assert ch.phase == "calibrating" and ch.parallel_next() is True
     ch.record(True, ABORT_FACTOR * 1e-3 * 1.01)
     assert (ch.mode, ch.phase) == ("serial", "settled") and ch.parallel_next() is False
+    ch = quick()  # one slow step between fast ones: parallel still wins on the median
+    feed(ch, 1e-3, 0.5e-3, ch.trials + 2)  # serial samples, the wake-up step, one trial step
+    ch.record(True, 100e-3)
+    feed(ch, 1e-3, 0.5e-3, ch.trials)
+    assert (ch.mode, ch.phase) == ("parallel", "settled") and ch.history[-1][3] == 0.5e-3
 
 
 def test_a_trial_lasts_trial_s_and_decides_on_the_median():
@@ -152,7 +163,7 @@ def test_a_drift_or_the_recheck_interval_recalibrates():
     assert ch.mode == "parallel"
     feed(ch, 1e-3, 4e-3, 30)  # the machine got busy: parallel steps stall (4x)
     assert ch.mode == "serial"  # recalibrated (and the stalled trial ended it)
-    feed(ch, 1e-3, 4e-3, 150)  # (long enough that the stalled trial is < 2 % of the stepping)
+    feed(ch, 1e-3, 4e-3, 300)  # (long enough that the stalled trial steps are < 2 % of the stepping)
     assert ch.phase == "settled" and ch.mode == "serial"
     now[0] = 11.0  # the interval: calibrate again, the machine is idle again
     feed(ch, 1e-3, 0.4e-3, 20)

@@ -20,6 +20,7 @@ import numpy as np
 from tissue.errors import ParameterError
 from tissue.names import PRECISION_NAMES
 from tissue.physics.fast._numba import NUMBA_AVAILABLE, num_threads, start_thread_pool
+from tissue.physics.fast.banded import _banded_step, band_rows
 from tissue.physics.fast.implicit import (
     _amul_full,
     _implicit_blocks,
@@ -105,7 +106,7 @@ def _outcome(nbad: int, state_out, evaluations: int, iterations: int = 0) -> Ste
 def _compiled_count() -> int:
     """Compiled specialisations of the explicit passes (a change: the last call compiled or
     loaded one from the cache, so its time is not a step time)."""
-    return sum(len(d.signatures) for d in (_lattice_pass_serial, _lattice_pass_parallel,
+    return sum(len(d.signatures) for d in (_lattice_pass_serial, _lattice_pass_parallel, _banded_step,
                                            _particle_pass_serial, _particle_pass_parallel))  # fmt: skip
 
 
@@ -318,13 +319,36 @@ class FastKernel:
             self._layout_key = key
         return self._blocks, self._generic
 
+    def _start_sum(self):
+        """Mark ``_F`` as holding a partial sum from here on; if an earlier call stopped
+        between its passes (``_dirty``), zero ``_F`` and the private buffers first."""
+        if self._dirty:
+            self._F[:] = 0.0
+            self._buf[:] = 0.0
+        self._dirty = True
+
+    def _banded(self) -> bool:
+        """True when the parallel step can run banded: springs, all of them in lattice
+        blocks, and bands of at least 2 reach + 1 rows (:func:`banded.band_rows`)."""
+        if self.model.springs.count == 0:
+            return False
+        blocks, generic = self.layout()
+        return len(blocks) > 0 and len(generic[0]) == 0 and band_rows(self.model.shape[0], self._buf.shape[0] + 1,
+                                                                      self._reach)  # fmt: skip
+
+    def _par_ring(self):
+        """The parallel lattice pass's per-band SoA rings (T, 3, R Q), R = min(P, 2 reach + 1)."""
+        P, Q = self.model.shape
+        T = self._buf.shape[0] + 1
+        rows = min(P, 2 * self._reach + 1)
+        if self._pring is None or self._pring[0].shape != (T, 3, rows * Q):
+            self._pring = (np.zeros((T, 3, rows * Q), self._ft), np.zeros((T, 3, rows * Q), self._ft))
+        return self._pring
+
     def _spring_pass(self, x, v, out):
         """Spring forces into out (3, N): the lattice blocks, then any generic segments."""
         s = self.model.springs
-        if self._dirty:  # an earlier call stopped between the passes: start from zero
-            out[:] = 0.0
-            self._buf[:] = 0.0
-        self._dirty = True
+        self._start_sum()
         if s.count == 0:
             return
         blocks, (lo, hi, code) = self.layout()
@@ -334,10 +358,7 @@ class FastKernel:
             bc = self.block_coefficients()
             rows = min(self.model.shape[0], 2 * self._reach + 1)
             if self._par:
-                T = self._buf.shape[0] + 1
-                if self._pring is None or self._pring[0].shape != (T, 3, rows * Q):
-                    self._pring = (np.zeros((T, 3, rows * Q), self._ft), np.zeros((T, 3, rows * Q), self._ft))
-                _lattice_pass_parallel(Q, blocks, bc, self._reach, x, v, *self._pring, rest, k, c, h,
+                _lattice_pass_parallel(Q, blocks, bc, self._reach, x, v, *self._par_ring(), rest, k, c, h,
                                        out, self._buf, self._rows, *self._consts)  # fmt: skip
             else:
                 if self._ring is None or self._ring[0].shape[1] != rows * Q:
@@ -363,7 +384,7 @@ class FastKernel:
         virtual_on, continuous, eps, cvirt = self._virtual()
         kern = _particle_pass_parallel if self._par else _particle_pass_serial
         self._dirty = False  # the particle pass reads and re-zeroes _F and _buf
-        return kern(mode, dt, x, v, v0, self._F, self._buf if self._par else self._no_buf, self._a0, m.mass, m.inv_mass, m.fixed,
+        return kern(0, m.n, mode, dt, x, v, v0, self._F, self._buf if self._par else self._no_buf, self._a0, m.mass, m.inv_mass, m.fixed,
                     m.gravity, bool(m.gravity.any()), m.rest, m.anchor_velocity, ext_in, sc_in,
                     virtual_on, continuous, m.creep, m.relax, eps, cvirt, float(m.global_damping),
                     fext, has_fext, x_out, v_out, ext_out, sc_out, a_out)  # fmt: skip
@@ -420,22 +441,38 @@ class FastKernel:
             return StepResult(StepResult.FALLBACK, reason="arrays not C-ordered float64")
         x, v, ext, sc = state_in.x, state_in.v, state_in.extending, state_in.relax_scale
         fext, has = self._fext(control)
-        F = self._F
-        self._spring_pass(x, v, F)
-        self._add_drags(x, v, control, F)
+        out = (state_out.x, state_out.v, state_out.extending, state_out.relax_scale)
         if scheme in _SCHEME_MODE:
-            nbad = self._particle_pass(_SCHEME_MODE[scheme], dt, x, v, v, ext, sc, fext, has, state_out.x,
-                                       state_out.v, state_out.extending, state_out.relax_scale,
-                                       self._a0)  # fmt: skip
+            nbad = self._stage(_SCHEME_MODE[scheme], dt, x, v, v, ext, sc, fext, has, control, *out)
             return _outcome(nbad, state_out, 1)
         mx, mv, mext, msc = self._mx, self._mv, self._mext, self._msc  # verlet: predicted state
-        self._particle_pass(MODE_VERLET1, dt, x, v, v, ext, sc, fext, has, mx, mv, mext, msc, self._a0)
-        self._spring_pass(mx, mv, F)
-        self._add_drags(mx, mv, control, F)
-        nbad = self._particle_pass(MODE_VERLET2, dt, mx, mv, v, ext, sc, fext, has, state_out.x,
-                                   state_out.v, state_out.extending, state_out.relax_scale,
-                                   self._a0)  # fmt: skip
+        self._stage(MODE_VERLET1, dt, x, v, v, ext, sc, fext, has, control, mx, mv, mext, msc)
+        nbad = self._stage(MODE_VERLET2, dt, mx, mv, v, ext, sc, fext, has, control, *out)
         return _outcome(nbad, state_out, 2)
+
+    def _stage(self, mode, dt, x, v, v0, ext, sc, fext, has, control, x_out, v_out, ext_out, sc_out):
+        """One integration stage (``mode`` of the particle pass) at (x, v): the spring pass, the
+        drags and the particle pass, or in parallel the banded step (one region, see
+        :mod:`tissue.physics.fast.banded`) when every spring is in a lattice block and each
+        band has an interior row. Returns the non-finite count."""
+        F = self._F
+        if self._par and self._banded():
+            self._start_sum()
+            self._add_drags(x, v, control, F)
+            m = self.model
+            virtual_on, continuous, eps, cvirt = self._virtual()
+            blocks, _generic = self.layout()
+            rest, k, c, h = self.spring_params()
+            self._dirty = False  # the banded step reads and re-zeroes _F and _buf
+            return _banded_step(m.shape[1], blocks, self.block_coefficients(), self._reach, *self._par_ring(), rest,
+                                k, c, h, F, self._buf, self._rows, *self._consts, mode, dt, x, v, v0, self._no_buf,
+                                self._a0, m.mass, m.inv_mass, m.fixed, m.gravity, bool(m.gravity.any()), m.rest,
+                                m.anchor_velocity, ext, sc, virtual_on, continuous, m.creep, m.relax, eps, cvirt,
+                                float(m.global_damping), fext, has, x_out, v_out, ext_out, sc_out,
+                                self._a0)  # fmt: skip
+        self._spring_pass(x, v, F)
+        self._add_drags(x, v, control, F)
+        return self._particle_pass(mode, dt, x, v, v0, ext, sc, fext, has, x_out, v_out, ext_out, sc_out, self._a0)
 
     # ------------------------------------------------------------------ implicit
     def implicit_step(self, state_in, state_out, control, dt: float, *, cg_rtol: float,

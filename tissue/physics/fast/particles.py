@@ -88,10 +88,11 @@ def _drag_pass(x, v, idx, w, offs, did, targets, stiff, damp, maxf, out):
 _CHUNK = 256
 
 
-def _particle_loop(mode, dt, x, v, v0, F, buf, a0, mass, inv_mass, fixed, gravity, use_gravity,
+def _particle_loop(lo, hi, mode, dt, x, v, v0, F, buf, a0, mass, inv_mass, fixed, gravity, use_gravity,
                    anchors, anchor_v, ext_in, sc_in, virtual_on, continuous, creep, relax, eps, cvirt,
                    gamma, fext, has_fext, x_out, v_out, ext_out, sc_out, a_out):  # fmt: skip
-    """Per particle i: total force, then (mode > 0) one integration stage; returns the non-finite count.
+    """Per particle lo <= i < hi: total force, then (mode > 0) one integration stage; returns
+    the non-finite count.
 
     mode 0 forces only (into a_out); 1 explicit; 2 symplectic; 3 Verlet stage 1 (a0 -> a_out,
     predicted state -> x_out, v_out); 4 Verlet stage 2 (forces at the predicted state x, v;
@@ -111,7 +112,6 @@ def _particle_loop(mode, dt, x, v, v0, F, buf, a0, mass, inv_mass, fixed, gravit
     loops (numba reference-counts each of them).
     """
     nbad = 0
-    n = len(x)
     # flat (3N,) views: one data pointer per array in the loops
     xf, vf, v0f, a0f = x.reshape(-1), v.reshape(-1), v0.reshape(-1), a0.reshape(-1)
     anf, avf, fef = anchors.reshape(-1), anchor_v.reshape(-1), fext.reshape(-1)
@@ -129,10 +129,10 @@ def _particle_loop(mode, dt, x, v, v0, F, buf, a0, mass, inv_mass, fixed, gravit
     u2 = np.uint64(2)
     u3 = np.uint64(3)
     T = buf.shape[0]
-    nchunks = (n + _CHUNK - 1) // _CHUNK
+    nchunks = (hi - lo + _CHUNK - 1) // _CHUNK
     for cb in prange(nchunks):
-        c0 = np.uint64(cb * _CHUNK)
-        c1 = np.uint64(min(n, cb * _CHUNK + _CHUNK))
+        c0 = np.uint64(lo + cb * _CHUNK)
+        c1 = np.uint64(min(hi, lo + cb * _CHUNK + _CHUNK))
         # ---- (1) total force
         for t in range(T):
             for i in range(c0, c1):

@@ -15,9 +15,10 @@ kernel decides per model from its own steps:
    threads sleep, and the first region waits for them to wake: measured 2-4x a warm
    parallel step at N = 64, which ended every trial at once through the abort rule below;
    and 4 steps were too few: steps 2-5 of a trial at N = 128 ran 0.80-0.92x serial, steps
-   6-64 0.80x, so the 10 % margin was a coin toss). One step slower than
-   :data:`ABORT_FACTOR` x the slowest of the last ``trials`` serial steps ends the trial at
-   once (one stalled step is the whole price). Parallel is chosen only if its median step
+   6-64 0.80x, so the 10 % margin was a coin toss). :data:`ABORT_STEPS` (2) steps in a
+   row, each slower than :data:`ABORT_FACTOR` x the slowest of the last ``trials`` serial
+   steps, end the trial at once (two stalled steps are the whole price; one alone is a
+   preemption, not a stall). Parallel is chosen only if its median step
    time is below ``margin`` x the serial median. The serial
    steps come first and in one block: a serial step right after a parallel one shares the
    cores with numba's OpenMP workers, which spin ~2 ms after each region (libgomp's default
@@ -49,16 +50,19 @@ import time
 
 from tissue.errors import ParameterError
 
-__all__ = ["ABORT_FACTOR", "PARALLEL_MIN_SPRINGS", "ThreadChoice", "cpu_idle_seconds", "threads_setting"]
+__all__ = ["ABORT_FACTOR", "ABORT_STEPS", "PARALLEL_MIN_SPRINGS", "ThreadChoice", "cpu_idle_seconds", "threads_setting"]
 
 #: springs below which a model always runs serial (N = 48: ~17 000 springs; a 2-thread
 #: region's hand-off is ~5-20 us idle, a step there ~150 us)
 PARALLEL_MIN_SPRINGS = 16_000
 
-#: a parallel trial step slower than this x the slowest recent serial one ends the trial (a
-#: stalled region under load: ~10 ms, 15-250x a serial step; a jittery step of an idle
-#: machine's trial stays under 2x)
+#: ABORT_STEPS parallel trial steps in a row, each slower than ABORT_FACTOR x the slowest
+#: recent serial one, end the trial (a stalled region under load: ~10 ms, 15-250x a serial
+#: step, every step; a jittery step of an idle machine's trial stays under 2x, but one
+#: preempted step among the ~100-800 of a 20 ms trial happens on a shared VM: it ended a
+#: trial at N = 64 whose median was 0.8x serial, so one slow step alone does not abort)
 ABORT_FACTOR = 3.0
+ABORT_STEPS = 2
 
 #: /proc/stat counts in USER_HZ ticks (100 per second on Linux)
 _TICK_S = 1.0 / (os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100)
@@ -146,6 +150,7 @@ class ThreadChoice:
         self._parallel: list[float] = []
         self._trying = False  # True once the serial window is done and the cores were idle
         self._woke = False  # True once the trial's first (wake-up) parallel step ran
+        self._slow = 0  # consecutive trial steps slower than ABORT_FACTOR x serial
         self._t0, self._idle0 = self.clock(), None  # (re)set at the first serial sample
 
     def parallel_next(self) -> bool:
@@ -195,7 +200,9 @@ class ThreadChoice:
                 self._woke = True
                 return
             self._parallel.append(seconds)
-            if seconds > ABORT_FACTOR * max(self._serial[-self.trials:]):
+            slow = seconds > ABORT_FACTOR * max(self._serial[-self.trials:])
+            self._slow = self._slow + 1 if slow else 0
+            if self._slow >= ABORT_STEPS:
                 self._settle("serial")  # a stalled region: no more trials now
             elif len(self._parallel) >= self.trials and sum(self._parallel) >= self.trial_s:
                 faster = _median(self._parallel) < self.margin * _median(self._serial)
