@@ -17,6 +17,7 @@ from tissue.physics import fast
 from tissue.physics.fast.threads import (
     ABORT_FACTOR,
     ABORT_STEPS,
+    WAKE_GAP_S,
     ThreadChoice,
     cpu_idle_seconds,
     default_choice,
@@ -168,6 +169,29 @@ def test_a_drift_or_the_recheck_interval_recalibrates():
     now[0] = 11.0  # the interval: calibrate again, the machine is idle again
     feed(ch, 1e-3, 0.4e-3, 20)
     assert ch.mode == "parallel"
+
+
+def test_a_step_after_a_pause_is_not_a_measurement():
+    """Bursts of steps with pauses between them (the viewer's frames): the first step of a
+    burst waits for the pool's sleeping threads. It neither counts as drift nor as a sample."""
+    now = [0.0]
+
+    def burst(ch, step_s, first_s, pause_s, bursts=40):
+        for _ in range(bursts):
+            now[0] += pause_s
+            for j in range(4):
+                par = ch.parallel_next()
+                t = (first_s if j == 0 else step_s) if par else 1e-3
+                now[0] += t
+                ch.record(par, t)
+
+    ch = quick(clock=lambda: now[0])
+    burst(ch, 0.5e-3, 0.5e-3, 0.0, 5)
+    assert (ch.mode, ch.phase) == ("parallel", "settled")
+    burst(ch, 0.5e-3, 2e-3, 10 * WAKE_GAP_S)  # a slow first step after every pause: dropped
+    assert (ch.mode, ch.phase) == ("parallel", "settled") and ch._avg == pytest.approx(0.5e-3)
+    burst(ch, 0.5e-3, 2e-3, 0.5 * WAKE_GAP_S)  # no pause: the same steps are drift
+    assert ch.phase == "calibrating" or len(ch.history) > 1
 
 
 def test_small_models_and_forced_settings_are_not_timed(monkeypatch):

@@ -50,7 +50,7 @@ import time
 
 from tissue.errors import ParameterError
 
-__all__ = ["ABORT_FACTOR", "ABORT_STEPS", "PARALLEL_MIN_SPRINGS", "ThreadChoice", "cpu_idle_seconds", "threads_setting"]
+__all__ = ["ABORT_FACTOR", "ABORT_STEPS", "PARALLEL_MIN_SPRINGS", "WAKE_GAP_S", "ThreadChoice", "cpu_idle_seconds", "threads_setting"]
 
 #: springs below which a model always runs serial (N = 48: ~17 000 springs; a 2-thread
 #: region's hand-off is ~5-20 us idle, a step there ~150 us)
@@ -63,6 +63,10 @@ PARALLEL_MIN_SPRINGS = 16_000
 #: trial at N = 64 whose median was 0.8x serial, so one slow step alone does not abort)
 ABORT_FACTOR = 3.0
 ABORT_STEPS = 2
+
+#: a step starting more than this (seconds) after the previous one ended is not timed (the
+#: pool's threads went to sleep meanwhile; libgomp spins ~2 ms, then sleeps)
+WAKE_GAP_S = 1e-3
 
 #: /proc/stat counts in USER_HZ ticks (100 per second on Linux)
 _TICK_S = 1.0 / (os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100)
@@ -135,6 +139,7 @@ class ThreadChoice:
         self.busy = 0
         self.idle_cores: float | None = None
         self.history: list[tuple[float, str, float, float | None]] = []
+        self._last_end: float | None = None  # when the last recorded step ended (clock)
         if forced is not None or not candidate:
             self.phase = "fixed"
             self.mode = "parallel" if forced else "serial"
@@ -183,9 +188,17 @@ class ThreadChoice:
             self._trying = True
 
     def record(self, parallel: bool, seconds: float, compiled: bool = False) -> None:
-        """Account one step of ``seconds`` run with the ``parallel`` variant; ``compiled``:
-        that call compiled or loaded a kernel (its time is not a measurement, dropped)."""
-        if not self.timing or compiled:
+        """Account one step of ``seconds`` run with the ``parallel`` variant, just ended;
+        ``compiled``: that call compiled or loaded a kernel. Neither such a step nor one that
+        started more than :data:`WAKE_GAP_S` after the previous one ended is a measurement
+        (dropped): after a pause numba's OpenMP threads sleep and the first region waits for
+        them (measured, N = 64: +50-70 % after a 2-20 ms pause), as after every frame of the
+        viewer, whose substeps come in bursts, or a block of the bench's interleaved rounds;
+        counted, those steps read as "parallel got slower" and fired re-calibrations."""
+        now = self.clock()
+        paused = self._last_end is not None and now - seconds - self._last_end > WAKE_GAP_S
+        self._last_end = now
+        if not self.timing or compiled or paused:
             return
         self.spent += seconds
         if self.phase == "calibrating":
