@@ -3,7 +3,8 @@
 
 For each N the built-in heart scene with an N x N physics lattice (its own integrator, dt and
 16 substeps per frame, a drag held on the centre so the physics runs every frame) advances
-``frames`` frames of 1/60 s through :meth:`Simulation.advance` (playback paused: the physics,
+``frames`` frames of 1/60 s through :meth:`Simulation.advance` after two warm-up frames and the thread
+choice's calibration (playback paused: the physics,
 the display surface and the frame record, i.e. what the viewer's loop calls). Rows per
 (N, variant): ``full_ms`` the median frame time with the frame budget off (all substeps),
 ``fps_full`` = 1000 / full_ms; ``budget_ms`` / ``substeps_run`` / ``speed`` with the budget on
@@ -15,9 +16,15 @@ same function measures the "before" of a checkout (``python -m tissue_tools.benc
 from __future__ import annotations
 
 import json
+import os
 import sys
 
-import numpy as np
+# run as a module (a checkout's "before"): one BLAS thread, as the tissue CLI sets it; with
+# OpenBLAS's pool its spinning threads read as a busy core and the kernel's thread choice stays
+# serial (measured, heart scene N = 256: 38 ms per frame instead of 24)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
 
 __all__ = ["INTERACTIVE_SIZES", "bench_interactive", "largest_interactive"]
 
@@ -38,6 +45,18 @@ def _sim(N: int, precision: str):
     sim.begin_drag("bench", centre)
     sim.move_drag("bench", centre + np.array([0.0, 0.0, 1.0]))
     return sim
+
+
+def _settle(sim, max_s: float = 3.0) -> None:
+    """Advance frames until the physics kernel's thread choice has settled (at most ``max_s``
+    seconds), as in a viewer after its first second: the choice's serial window and parallel
+    trial take ~0.25 s of steps, longer than the two warm-up frames at large N."""
+    import time
+
+    choice = getattr(getattr(sim.integrator, "_fast", None), "choice", None)
+    t0 = time.perf_counter()
+    while choice is not None and choice.phase == "calibrating" and time.perf_counter() - t0 < max_s:
+        sim.advance(1.0 / 60.0)
 
 
 def _frames(sim, frames: int) -> list[float]:
@@ -72,7 +91,8 @@ def bench_interactive(sizes=INTERACTIVE_SIZES, frames: int = 9, precisions=("flo
             budget = getattr(sim, "frame_budget", None)
             if budget is not None:
                 budget.enabled = False
-            _frames(sim, 2)  # compile, calibrate the thread choice
+            _frames(sim, 2)  # compile
+            _settle(sim)
             full = float(np.median(_frames(sim, frames)))
             row = {"n": N, "precision": prec, "substeps": sim.step_setting.substeps, "full_ms": full,
                    "fps_full": 1e3 / full, "watchdog_cuts": sim.watchdog_cuts}  # fmt: skip
