@@ -431,6 +431,22 @@ def test_banded_parallel_step_equals_serial(monkeypatch, scheme, bands):
         assert got.status == "nonfinite" and (got.first_bad, got.bad_count) == (want.first_bad, want.bad_count)
 
 
+def test_banded_step_in_float32(monkeypatch):
+    """The float32 spring path through the banded step: as its serial kernel, to float32
+    rounding (the bands sum in another order)."""
+    monkeypatch.setenv("TISSUE_THREADS", "2")
+    model = random_model("dynamic", 45, shape=(16, 10))
+    state = random_state(model, 46)
+    control = full_control(model, state)
+    ser = fast.FastKernel(model, parallel=False, precision="float32")
+    par = fast.FastKernel(model, precision="float32")
+    assert par.parallel and par._banded()
+    a, b = state.copy(), state.copy()
+    ser.step("symplectic", state, a, control, 1e-3)
+    par.step("symplectic", state, b, control, 1e-3)
+    assert rel(a.x, b.x) < 1e-6 and rel(a.v, b.v) < 1e-5
+
+
 def test_banded_step_needs_lattice_blocks_and_interior_rows(monkeypatch):
     """Bands thinner than 2 reach + 1 rows, or springs outside the lattice blocks (the
     exponential law's index pairs): the two-region parallel passes, same result."""

@@ -194,6 +194,28 @@ def test_a_step_after_a_pause_is_not_a_measurement():
     assert ch.phase == "calibrating" or len(ch.history) > 1
 
 
+def test_an_inconclusive_trial_is_retried_soon():
+    """Parallel faster than serial but by less than the margin: serial for now, asked again
+    after retry_s (a preempted stretch of a 20 ms trial decides such a trial); parallel no
+    faster at all: the next calibration waits recheck_s."""
+    now = [0.0]
+    ch = quick(clock=lambda: now[0], recheck_s=20.0, retry_s=1.0)
+    feed(ch, 1e-3, 0.95e-3, 20)
+    assert (ch.mode, ch.retry) == ("serial", True)
+    now[0] = 0.5
+    feed(ch, 1e-3, 0.6e-3, 1)
+    assert ch.phase == "settled"  # not yet
+    now[0] = 1.5
+    feed(ch, 1e-3, 0.6e-3, 20)  # the retry: parallel clearly faster now
+    assert (ch.mode, ch.phase, ch.retry) == ("parallel", "settled", False) and len(ch.history) == 2
+    ch = quick(clock=lambda: now[0], recheck_s=20.0, retry_s=1.0)
+    feed(ch, 1e-3, 1.1e-3, 20)
+    assert (ch.mode, ch.retry) == ("serial", False)
+    now[0] += 5.0
+    feed(ch, 1e-3, 0.6e-3, 20)
+    assert ch.mode == "serial" and len(ch.history) == 1  # waits recheck_s, not retry_s
+
+
 def test_small_models_and_forced_settings_are_not_timed(monkeypatch):
     assert default_choice(100, 2, None).timing is False
     assert default_choice(10**6, 1, None).timing is False

@@ -353,12 +353,17 @@ def _project_steppers(N: int, precisions=("float64", "float32")) -> tuple[dict, 
 
 def settle(fn, kernel, max_s: float = 3.0) -> None:
     """Step ``fn`` alone until ``kernel``'s thread choice has settled (at most ``max_s``),
-    as it does in an application that steps only its own model: calibrated inside the
-    interleaved rounds, its serial window would also see the other contenders' threads
-    (Taichi's keep both cores busy) and read the machine as busy."""
+    as it does in an application that steps only its own model, then keep that choice
+    through the interleaved rounds (no drift re-check, no 20 s re-check): inside them the
+    serial window also sees the other contenders' threads (Taichi's keep both cores busy)
+    and reads the machine as busy. Measured (two peer runs at N = 64 / 128): the first
+    calibration took parallel at 0.75-0.8x serial, and a re-check in the rounds then settled
+    serial (its serial window at 1.5x the true serial step) for the rest of the run."""
     t0 = time.perf_counter()
-    while kernel.choice.phase == "calibrating" and time.perf_counter() - t0 < max_s:
-        fn()
+    ch = kernel.choice
+    while (ch.phase == "calibrating" or ch.retry) and time.perf_counter() - t0 < max_s:
+        fn()  # (an inconclusive trial is retried after retry_s, as in the application)
+    ch.recheck_s = ch.drift = ch.retry_s = float("inf")
 
 
 def bench_peers(sizes=(64, 128, 256), rounds=7, log=print, names=PEER_NAMES) -> dict:

@@ -31,7 +31,8 @@ kernel decides per model from its own steps:
 2. settled: the chosen mode's step time is followed by an exponential average; when it
    drifts by more than ``drift`` (relative) from its calibrated value in the direction
    that could change the answer (parallel got slower: the cores got busy; serial got
-   faster: they may have become idle), or every ``recheck_s`` seconds, calibration runs
+   faster: they may have become idle), or every ``recheck_s`` seconds (``retry_s`` after an
+   inconclusive trial: parallel faster, but by less than the margin), calibration runs
    again - but only while the time lost in parallel trials that did not pay stays below
    ``budget`` (2 %) of all the stepping time so far. That bounds what the choice can cost
    against plain serial: nothing while the machine is busy, else one stalled trial step,
@@ -119,7 +120,9 @@ class ThreadChoice:
     decisions ``(time, mode, serial median s, parallel median s or None)`` (last 20; None:
     no parallel trial, the other cores were busy); ``idle_cores`` the idle cores measured
     over the last calibration's serial window (None: not measurable here); ``busy`` how
-    many calibrations found the machine busy and ran no parallel step. ``clock`` (seconds)
+    many calibrations found the machine busy and ran no parallel step; ``retry`` True when
+    the last trial was inconclusive (parallel faster by less than the margin: calibrated
+    again after ``retry_s``, not ``recheck_s``). ``clock`` (seconds)
     and ``idle`` (idle CPU seconds of the machine, or None) are injectable for tests.
     """
 
@@ -127,10 +130,12 @@ class ThreadChoice:
     KEEP = 64
 
     def __init__(self, candidate: bool, forced: bool | None = None, trials: int = 4,
-                 margin: float = 0.9, drift: float = 0.25, recheck_s: float = 20.0,
+                 margin: float = 0.9, drift: float = 0.25, recheck_s: float = 20.0, retry_s: float = 1.0,
                  budget: float = 0.02, window_s: float = 0.2, min_idle: float = 0.5,
                  trial_s: float = 0.02, clock=time.perf_counter, idle=cpu_idle_seconds):  # fmt: skip
         self.trials, self.margin, self.drift, self.recheck_s = int(trials), float(margin), float(drift), recheck_s
+        self.retry_s = float(retry_s)
+        self._wait = recheck_s  # seconds from the last decision to the next calibration
         self.trial_s = float(trial_s)
         self.budget, self.window_s, self.min_idle = float(budget), float(window_s), float(min_idle)
         self.clock, self.idle = clock, idle
@@ -139,6 +144,7 @@ class ThreadChoice:
         self.busy = 0
         self.idle_cores: float | None = None
         self.history: list[tuple[float, str, float, float | None]] = []
+        self.retry = False  # the last trial was inconclusive: calibrate again after retry_s
         self._last_end: float | None = None  # when the last recorded step ended (clock)
         if forced is not None or not candidate:
             self.phase = "fixed"
@@ -174,6 +180,10 @@ class ThreadChoice:
         self._ref = par if mode == "parallel" else ser
         self._avg = self._ref
         self._since = self.clock()
+        # a trial whose parallel median was below the serial one but not by the margin is
+        # inconclusive (one preempted stretch of a 20 ms trial decides it): asked again soon
+        self.retry = mode == "serial" and par is not None and par < ser
+        self._wait = self.retry_s if self.retry else self.recheck_s
         self.history = [*self.history[-19:], (self._since, mode, ser, par)]
 
     def _window_done(self) -> None:
@@ -224,7 +234,7 @@ class ThreadChoice:
         self._avg += 0.1 * (seconds - self._avg)
         ratio = self._avg / self._ref if self._ref > 0 else 1.0
         drifted = ratio > 1.0 + self.drift if self.mode == "parallel" else ratio < 1.0 - self.drift
-        if (drifted or self.clock() - self._since > self.recheck_s) and self.lost <= self.budget * self.spent:
+        if (drifted or self.clock() - self._since > self._wait) and self.lost <= self.budget * self.spent:
             self._start()
 
     def describe(self) -> dict:
