@@ -195,9 +195,9 @@ def test_a_step_after_a_pause_is_not_a_measurement():
 
 
 def test_an_inconclusive_trial_is_retried_soon():
-    """Parallel faster than serial but by less than the margin: serial for now, asked again
-    after retry_s (a preempted stretch of a 20 ms trial decides such a trial); parallel no
-    faster at all: the next calibration waits recheck_s."""
+    """Parallel within the margin of serial (5 % faster here): serial for now, asked again
+    after retry_s (a preempted stretch of a 20 ms trial decides such a trial); parallel
+    clearly slower (1.2x): the next calibration waits recheck_s."""
     now = [0.0]
     ch = quick(clock=lambda: now[0], recheck_s=20.0, retry_s=1.0)
     feed(ch, 1e-3, 0.95e-3, 20)
@@ -209,7 +209,7 @@ def test_an_inconclusive_trial_is_retried_soon():
     feed(ch, 1e-3, 0.6e-3, 20)  # the retry: parallel clearly faster now
     assert (ch.mode, ch.phase, ch.retry) == ("parallel", "settled", False) and len(ch.history) == 2
     ch = quick(clock=lambda: now[0], recheck_s=20.0, retry_s=1.0)
-    feed(ch, 1e-3, 1.1e-3, 20)
+    feed(ch, 1e-3, 1.2e-3, 20)
     assert (ch.mode, ch.retry) == ("serial", False)
     now[0] += 5.0
     feed(ch, 1e-3, 0.6e-3, 20)

@@ -32,7 +32,7 @@ kernel decides per model from its own steps:
    drifts by more than ``drift`` (relative) from its calibrated value in the direction
    that could change the answer (parallel got slower: the cores got busy; serial got
    faster: they may have become idle), or every ``recheck_s`` seconds (``retry_s`` after an
-   inconclusive trial: parallel faster, but by less than the margin), calibration runs
+   inconclusive trial: parallel within the margin of serial, either way), calibration runs
    again - but only while the time lost in parallel trials that did not pay stays below
    ``budget`` (2 %) of all the stepping time so far. That bounds what the choice can cost
    against plain serial: nothing while the machine is busy, else one stalled trial step,
@@ -121,8 +121,8 @@ class ThreadChoice:
     no parallel trial, the other cores were busy); ``idle_cores`` the idle cores measured
     over the last calibration's serial window (None: not measurable here); ``busy`` how
     many calibrations found the machine busy and ran no parallel step; ``retry`` True when
-    the last trial was inconclusive (parallel faster by less than the margin: calibrated
-    again after ``retry_s``, not ``recheck_s``). ``clock`` (seconds)
+    the last trial was inconclusive (parallel within the margin of serial, either way:
+    calibrated again after ``retry_s``, not ``recheck_s``). ``clock`` (seconds)
     and ``idle`` (idle CPU seconds of the machine, or None) are injectable for tests.
     """
 
@@ -180,9 +180,11 @@ class ThreadChoice:
         self._ref = par if mode == "parallel" else ser
         self._avg = self._ref
         self._since = self.clock()
-        # a trial whose parallel median was below the serial one but not by the margin is
-        # inconclusive (one preempted stretch of a 20 ms trial decides it): asked again soon
-        self.retry = mode == "serial" and par is not None and par < ser
+        # a trial within the margin either way (parallel median between margin x and 1 /
+        # margin x the serial one) is inconclusive: one preempted stretch of a 20 ms trial
+        # decides it (peer runs at N = 128: trials at 0.96-1.1x serial where the next ones, or
+        # the same kernel a second later, measured 0.55-0.65x): asked again soon
+        self.retry = mode == "serial" and par is not None and par < ser / self.margin
         self._wait = self.retry_s if self.retry else self.recheck_s
         self.history = [*self.history[-19:], (self._since, mode, ser, par)]
 
