@@ -73,7 +73,10 @@ def _explicit_floor_bytes(model, kernel=None) -> tuple[int, dict]:
 
 
 def bench_explicit(sizes, rounds=7, log=print, prange_sizes=None):
-    """Rows {"n", "backend", "median_us", "springs", "particles", "speedup", "ns_per_spring"}."""
+    """Rows {"n", "backend", "median_us", "springs", "particles", "speedup", "ns_per_spring"};
+    backends numpy, numba (serial lattice kernel), numba-pairs (serial, index pairs only),
+    numba-prange (parallel, the banded step: one region) and numba-prange-2regions (parallel,
+    the spring and particle passes as two regions: what the banded step replaced)."""
     from tissue.physics import fast
     from tissue.physics.integrators import make_integrator
 
@@ -83,12 +86,13 @@ def bench_explicit(sizes, rounds=7, log=print, prange_sizes=None):
         model, state = bench_model(N)
         fns = {"numpy": step_fn(make_integrator("symplectic", model, backend="numpy"), state, None, 1e-4)}
         if fast.NUMBA_AVAILABLE:
-            for label, par, lattice in (("numba", False, True), ("numba-pairs", False, False),
-                                        ("numba-prange", True, True)):  # fmt: skip
+            for label, par, lattice, banded in (("numba", False, True, True), ("numba-pairs", False, False, True),
+                                                ("numba-prange", True, True, True),
+                                                ("numba-prange-2regions", True, True, False)):  # fmt: skip
                 if par and (threads < 2 or (prange_sizes is not None and N not in prange_sizes)):
                     continue
                 integ = make_integrator("symplectic", model, backend="numba")
-                integ._fast = fast.FastKernel(model, parallel=par, lattice=lattice)
+                integ._fast = fast.FastKernel(model, parallel=par, lattice=lattice, banded=banded)
                 fns[label] = step_fn(integ, state, None, 1e-4)
         block = 0.05 if N >= 128 else 0.02
         med = side_by_side(fns, rounds=rounds if N < 256 else max(3, rounds - 2), block_s=block)
@@ -96,7 +100,7 @@ def bench_explicit(sizes, rounds=7, log=print, prange_sizes=None):
             rows.append({"n": N, "backend": name, "median_us": t * 1e6, "springs": model.springs.count,
                          "particles": model.n, "speedup": med["numpy"] / t,
                          "ns_per_spring": t * 1e9 / max(model.springs.count, 1),
-                         "threads": threads if name == "numba-prange" else 1})  # fmt: skip
+                         "threads": threads if name.startswith("numba-prange") else 1})  # fmt: skip
         log(f"explicit N={N}: " + ", ".join(f"{k} {v * 1e6:.0f} us" for k, v in med.items()))
     return rows
 

@@ -124,16 +124,16 @@ def peer_table(peers: dict) -> str:
     return "\n".join(lines)
 
 
-_TABLE_BACKENDS = ("numpy", "numba", "numba-pairs", "numba-prange")
+_TABLE_BACKENDS = ("numpy", "numba", "numba-pairs", "numba-prange", "numba-prange-2regions")
 
 
 def text_table(result: dict) -> str:
-    lines = ["explicit step (symplectic), median us:",
-             f"  {'N':>4} {'springs':>8} " + " ".join(f"{b:>13}" for b in _TABLE_BACKENDS)
+    lines = ["explicit step (symplectic), median us (numba-prange: the banded step; -2regions: the passes it replaced):",
+             f"  {'N':>4} {'springs':>8} " + " ".join(f"{b:>{max(13, len(b))}}" for b in _TABLE_BACKENDS)
              + "  speedup(best)"]  # fmt: skip
     for N in sorted({r["n"] for r in result["explicit"]}):
         rs = {r["backend"]: r for r in result["explicit"] if r["n"] == N}
-        vals = " ".join(f"{rs[b]['median_us']:13.0f}" if b in rs else f"{'-':>13}"
+        vals = " ".join(f"{rs[b]['median_us']:{max(13, len(b))}.0f}" if b in rs else f"{'-':>{max(13, len(b))}}"
                         for b in _TABLE_BACKENDS)  # fmt: skip
         best = max(r["speedup"] for b, r in rs.items() if b != "numpy") if len(rs) > 1 else 1.0
         lines.append(f"  {N:>4} {rs['numpy']['springs']:>8} {vals}  {best:6.1f}x")

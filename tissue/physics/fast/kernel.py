@@ -119,7 +119,9 @@ class FastKernel:
     pick per step from measurement (``TISSUE_THREADS`` = 1 | k | auto forces it; see
     :mod:`tissue.physics.fast.threads`). lattice: use the lattice (stencil) kernel for the
     families laid out as ``family_pairs`` (default); False sends every spring through the
-    index-pair kernel (for comparison and tests).
+    index-pair kernel (for comparison and tests). banded: the parallel step as one region
+    (:mod:`tissue.physics.fast.banded`, default, where it applies); False keeps the parallel
+    spring and particle passes as two regions (for comparison and tests).
 
     precision: ``"float64"`` (default) or ``"float32"``: the spring pass reads float32
     copies of rest / k / c / h (refreshed when ``model.springs.version`` changes), works on
@@ -135,7 +137,7 @@ class FastKernel:
     """
 
     def __init__(self, model, parallel: bool | None = None, lattice: bool = True,
-                 precision: str = "float64"):  # fmt: skip
+                 precision: str = "float64", banded: bool = True):  # fmt: skip
         if not NUMBA_AVAILABLE:
             raise ParameterError("backend 'numba': numba is not importable (pip install numba)")
         if precision not in PRECISIONS:
@@ -143,6 +145,7 @@ class FastKernel:
         self.model = model
         self.precision = precision
         self.lattice = bool(lattice)  # False: every family through the index-pair kernel
+        self.banded = bool(banded)  # False: the parallel step as two regions (comparison, tests)
         s = model.springs
         self.supported = all(law.code in (0, 1, 2) for _n, law, _a, _b in s.segments)
         forced = threads_setting() if parallel is None else None
@@ -330,7 +333,7 @@ class FastKernel:
     def _banded(self) -> bool:
         """True when the parallel step can run banded: springs, all of them in lattice
         blocks, and bands of at least 2 reach + 1 rows (:func:`banded.band_rows`)."""
-        if self.model.springs.count == 0:
+        if not self.banded or self.model.springs.count == 0:
             return False
         blocks, generic = self.layout()
         return len(blocks) > 0 and len(generic[0]) == 0 and band_rows(self.model.shape[0], self._buf.shape[0] + 1,
