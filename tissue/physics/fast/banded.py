@@ -17,6 +17,10 @@ integrates, so an output state sharing memory with the input is fine.
 
 Drag forces go into ``out`` before the call: thread t > 0 adds ``out``'s entries of its
 rows to its own accumulator (the particle loop's ``buf`` argument) and zeroes them.
+
+The step compiles ``springs._lattice_rows`` and ``particles._particle_pass_serial`` into
+itself: numba's cache checks only this file's timestamp, so after editing those touch this
+file (or clear ``__pycache__``), as :mod:`tissue.physics.fast._numba` says.
 """
 
 from __future__ import annotations

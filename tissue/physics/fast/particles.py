@@ -107,9 +107,12 @@ def _particle_loop(lo, hi, mode, dt, x, v, v0, F, buf, a0, mass, inv_mass, fixed
     external force), (2) the integration stage, fixed particles and the finiteness test,
     (3) the direction flags and relaxation factors. The loops use unsigned indices and
     selects instead of per-particle branches (the creep / relax state of a particle is
-    unpredictable), so LLVM vectorizes them; terms switched off are multiplied by zero
-    (exact for finite values). No calls with array arguments and no views inside the
-    loops (numba reference-counts each of them).
+    unpredictable); terms switched off are multiplied by zero (exact for finite values).
+    LLVM keeps most of these loops scalar (checked on the optimized IR: its runtime-check
+    limits with this many arrays); written one loop per function it did vectorize them, at
+    the same 11-12 ns per particle (the stride-3 AoS loads and stores cost their shuffles),
+    so they stay fused. No calls with array arguments and no views inside the loops (numba
+    reference-counts each of them).
     """
     nbad = 0
     # flat (3N,) views: one data pointer per array in the loops

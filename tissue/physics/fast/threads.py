@@ -51,7 +51,8 @@ import time
 
 from tissue.errors import ParameterError
 
-__all__ = ["ABORT_FACTOR", "ABORT_STEPS", "PARALLEL_MIN_SPRINGS", "WAKE_GAP_S", "ThreadChoice", "cpu_idle_seconds", "threads_setting"]
+__all__ = ["ABORT_FACTOR", "ABORT_STEPS", "PARALLEL_MIN_SPRINGS", "WAKE_GAP_S", "ThreadChoice", "cpu_idle_seconds",
+           "threads_setting"]
 
 #: springs below which a model always runs serial (N = 48: ~17 000 springs; a 2-thread
 #: region's hand-off is ~5-20 us idle, a step there ~150 us)
@@ -182,8 +183,8 @@ class ThreadChoice:
         self._since = self.clock()
         # a trial within the margin either way (parallel median between margin x and 1 /
         # margin x the serial one) is inconclusive: one preempted stretch of a 20 ms trial
-        # decides it (peer runs at N = 128: trials at 0.96-1.1x serial where the next ones, or
-        # the same kernel a second later, measured 0.55-0.65x): asked again soon
+        # decides it (peer runs at N = 128: first trials at 0.92-1.03x serial where the other
+        # kernels' trials a second later measured 0.55-0.65x): asked again soon
         self.retry = mode == "serial" and par is not None and par < ser / self.margin
         self._wait = self.retry_s if self.retry else self.recheck_s
         self.history = [*self.history[-19:], (self._since, mode, ser, par)]
