@@ -208,11 +208,17 @@ _TIP_JS = """() => Array.from(document.querySelectorAll('.mantine-Tooltip-toolti
   .some((e) => e.textContent.includes('display grid') && e.getBoundingClientRect().height > 0)"""
 
 #: viser's Slider component state `dragging` (React hook: a boolean state followed by the
-#: effect on [dragging]) of the slider under the point (x, y); it disables the hint.
+#: effect on [dragging]) of the slider under the point (x, y); it disables the hint. Read from
+#: the committed tree: a DOM node keeps the fiber it was created with, which after later
+#: renders may be the stale alternate (its state one render old: a CI run read `true` there
+#: after the drag had ended), so the chain whose root is not the root's current is swapped.
 _DRAGGING_JS = """([x, y]) => {
   const el = document.elementFromPoint(x, y);
   const key = el && Object.keys(el).find((k) => k.startsWith('__reactFiber$'));
-  for (let f = key ? el[key] : null; f; f = f.return) {
+  let start = key ? el[key] : null, top = start;
+  while (top && top.return) top = top.return;
+  if (start && top && top.stateNode && top.stateNode.current !== top && start.alternate) start = start.alternate;
+  for (let f = start; f; f = f.return) {
     const h = f.memoizedState;
     if (typeof f.type === 'function' && h && typeof h.memoizedState === 'boolean' && h.next &&
         h.next.memoizedState && h.next.memoizedState.deps &&
@@ -285,11 +291,19 @@ def test_slider_tooltips_come_back_after_a_drag(page, server):
           root.dispatchEvent(new PointerEvent('pointerdown', o));
           root.dispatchEvent(new MouseEvent('mousedown', o));
         }""", [cx, cy])
-        assert page.evaluate(_DRAGGING_JS, [cx, cy]) is True, "the press did not start a drag"
+        # React applies the press's state update on its next render, not inside dispatchEvent
+        # (in one CI run the state was read before it: False)
+        assert _wait(lambda: page.evaluate(_DRAGGING_JS, [cx, cy]) is True, timeout=5.0), \
+            "the press did not start a drag"
+        # a real cancel comes tens of ms after the press at the earliest: let the render that
+        # set the state also run its effects (the Slider's window mouseup listener) first
+        page.wait_for_timeout(300)
         page.evaluate("""([x, y]) => document.elementFromPoint(x, y).dispatchEvent(
           new PointerEvent('pointercancel', {bubbles: true, pointerType: 'mouse'}))""", [cx, cy])
-        page.wait_for_timeout(500)
-        assert page.evaluate(_DRAGGING_JS, [cx, cy]) is False, "pointercancel left it dragging"
+        # polled, not read once after 500 ms: the state changes on React's next render, and a
+        # software-WebGL frame takes 0.1-0.9 s (without the keeper it stays set for good)
+        assert _wait(lambda: page.evaluate(_DRAGGING_JS, [cx, cy]) is False, timeout=5.0), \
+            "pointercancel left it dragging"
         assert _tooltip_on_hover(page, cx, cy), "no tooltip after a cancelled press"
     finally:
         page.mouse.move(20, PAGE_H - 20)

@@ -289,8 +289,17 @@ def test_a_frame_whose_recovery_fails_too_keeps_the_loop_alive(server, monkeypat
 
 
 def test_api_and_viewer_stay_responsive_during_a_long_step(server, monkeypatch):
-    monkeypatch.setattr(api_module, "STEP_BUDGET_S", 4.0)
+    """A 100 000-step call stops at its time budget while health, params, frames and the
+    viewer's stream go on. The budget derives from the measured step rate (half of what the
+    whole call would take, within 1.5-4 s): a fixed 4 s was just under the ~4-4.5 s the call
+    takes here, and a quiet machine finished it inside the budget."""
     api = server.api_url.rstrip("/")
+    with httpx.Client(base_url=api, timeout=60) as c:
+        probe = c.post("/api/step", json={"steps": 3000}).json()
+    full = 100_000 * probe["wall_seconds"] / probe["steps"]
+    budget = min(4.0, max(1.5, 0.5 * full))
+    assert full > 1.2 * budget, f"100 000 steps take {full:.1f} s here: too few to outlast a {budget:.1f} s budget"
+    monkeypatch.setattr(api_module, "STEP_BUDGET_S", budget)
     result = {}
 
     def long_step():
@@ -306,7 +315,7 @@ def test_api_and_viewer_stay_responsive_during_a_long_step(server, monkeypatch):
         t.start()
         async with httpx.AsyncClient(base_url=api, timeout=30) as h:
             await asyncio.sleep(0.3)
-            while t.is_alive() and time.perf_counter() - t0 < 3.5:
+            while t.is_alive() and time.perf_counter() - t0 < budget - 0.3:
                 a = time.perf_counter()
                 assert (await h.get("/api/health")).status_code == 200
                 health.append(time.perf_counter() - a)
@@ -325,8 +334,8 @@ def test_api_and_viewer_stay_responsive_during_a_long_step(server, monkeypatch):
     r = result["r"]
     assert r.status_code == 200, r.text
     body = r.json()
-    assert 0 < body["steps"] < 100_000, "the request stops at its time budget"
-    assert 3.5 < body["wall_seconds"] < 15
+    assert 0 < body["steps"] < 100_000, f"the request stops at its time budget ({budget:.1f} s of {full:.1f} s)"
+    assert budget - 0.1 < body["wall_seconds"] < 15
     assert len(health) >= 5
     assert max(health) < timing.limit(1.0), health
     assert max(params) < timing.limit(2.0), params
