@@ -554,3 +554,22 @@ def test_cg_failure_falls_back_like_the_reference():
     assert got.backend == "numba"
     assert rel(b.x, a.x) < 1e-12 and rel(b.v, a.v) < 1e-12 and b.t == a.t
     assert np.array_equal(a.extending, b.extending)
+
+
+def test_warmup_compiles_the_banded_step(monkeypatch):
+    """fast.warmup() (the bench's and the accuracy front's first call) also runs the banded
+    parallel step, in both precisions: the first trial step of a session would otherwise
+    compile it (~6 s on a fresh install, measured)."""
+    from tissue.physics.fast import kernel as kernel_module
+
+    calls = []
+    real = kernel_module._banded_step
+
+    def spy(*args):
+        calls.append(args[10].dtype)  # the accumulator's dtype: the precision
+        return real(*args)
+
+    monkeypatch.setattr(kernel_module, "_banded_step", spy)
+    fast.warmup()
+    if fast.num_threads() > 1:
+        assert {str(d) for d in calls} == {"float64", "float32"}

@@ -54,7 +54,7 @@ import warnings
 import numpy as np
 
 from tissue.errors import ParameterError
-from tissue.physics.fast._numba import NUMBA_AVAILABLE
+from tissue.physics.fast._numba import NUMBA_AVAILABLE, num_threads
 from tissue.physics.fast.kernel import (
     EXPLICIT_SCHEMES,
     PARALLEL_MIN_SPRINGS,
@@ -62,6 +62,7 @@ from tissue.physics.fast.kernel import (
     FastKernel,
     StepResult,
 )
+from tissue.physics.fast.threads import threads_setting
 
 __all__ = [
     "BACKENDS",
@@ -172,7 +173,8 @@ def warmup() -> float:
     """Compile (or load from the cache) every kernel on a tiny model; returns the seconds taken.
 
     Drives a FastKernel directly (every scheme, both spring layouts, the implicit CG, both
-    precisions, the parallel variants when numba has more than one thread),
+    precisions, the parallel variants when numba has more than one thread: the two-region
+    passes and, on a lattice of 5 rows per thread, the banded step),
     so this package never imports the integrators.
     """
     from tissue.physics.model import build_model
@@ -196,6 +198,20 @@ def warmup() -> float:
         kern.implicit_step(a, b, None, 1e-3, cg_rtol=1e-10)
         par = FastKernel(model, parallel=True, precision=prec)  # what the thread choice may try
         if par.parallel:
+            for scheme in EXPLICIT_SCHEMES:
+                par.step(scheme, a, b, None, 1e-3)
+    # the banded parallel step needs lattice laws only and bands of 2 reach + 1 = 5 rows
+    forced = threads_setting()
+    threads = forced if forced is not None and forced > 1 else num_threads()
+    if threads > 1 and num_threads() > 1:
+        P = 5 * threads
+        grid = np.stack(np.meshgrid(np.arange(float(P)), np.arange(4.0), indexing="ij"), -1)
+        banded = build_model(np.concatenate([grid, np.zeros((P, 4, 1))], -1),
+                             PhysicsParams(families={"structural": fams["structural"], "shear": fams["shear"]},
+                                           virtual=vp, global_damping=0.1))  # fmt: skip
+        for prec in PRECISIONS:
+            par = FastKernel(banded, parallel=True, precision=prec)
+            a, b = banded.initial_state(), banded.initial_state()
             for scheme in EXPLICIT_SCHEMES:
                 par.step(scheme, a, b, None, 1e-3)
     return time.perf_counter() - t0
