@@ -561,6 +561,7 @@ def test_warmup_compiles_the_banded_step(monkeypatch):
     parallel step, in both precisions: the first trial step of a session would otherwise
     compile it (~6 s on a fresh install, measured)."""
     from tissue.physics.fast import kernel as kernel_module
+    from tissue.physics.fast._numba import num_threads
 
     calls = []
     real = kernel_module._banded_step
@@ -571,5 +572,5 @@ def test_warmup_compiles_the_banded_step(monkeypatch):
 
     monkeypatch.setattr(kernel_module, "_banded_step", spy)
     fast.warmup()
-    if fast.num_threads() > 1:
+    if num_threads() > 1:
         assert {str(d) for d in calls} == {"float64", "float32"}

@@ -54,7 +54,7 @@ import warnings
 import numpy as np
 
 from tissue.errors import ParameterError
-from tissue.physics.fast._numba import NUMBA_AVAILABLE, num_threads
+from tissue.physics.fast._numba import NUMBA_AVAILABLE
 from tissue.physics.fast.kernel import (
     EXPLICIT_SCHEMES,
     PARALLEL_MIN_SPRINGS,
@@ -62,7 +62,6 @@ from tissue.physics.fast.kernel import (
     FastKernel,
     StepResult,
 )
-from tissue.physics.fast.threads import threads_setting
 
 __all__ = [
     "BACKENDS",
@@ -200,11 +199,11 @@ def warmup() -> float:
         if par.parallel:
             for scheme in EXPLICIT_SCHEMES:
                 par.step(scheme, a, b, None, 1e-3)
-    # the banded parallel step needs lattice laws only and bands of 2 reach + 1 = 5 rows
-    forced = threads_setting()
-    threads = forced if forced is not None and forced > 1 else num_threads()
-    if threads > 1 and num_threads() > 1:
-        P = 5 * threads
+    # the banded parallel step needs lattice laws only and bands of 2 reach + 1 = 5 rows: a
+    # lattice of 5 rows per band of the last parallel kernel (its band count, TISSUE_THREADS
+    # included)
+    if par.parallel:
+        P = 5 * par.threads
         grid = np.stack(np.meshgrid(np.arange(float(P)), np.arange(4.0), indexing="ij"), -1)
         banded = build_model(np.concatenate([grid, np.zeros((P, 4, 1))], -1),
                              PhysicsParams(families={"structural": fams["structural"], "shear": fams["shear"]},

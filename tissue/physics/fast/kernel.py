@@ -339,13 +339,23 @@ class FastKernel:
         return len(blocks) > 0 and len(generic[0]) == 0 and band_rows(self.model.shape[0], self._buf.shape[0] + 1,
                                                                       self._reach)  # fmt: skip
 
-    def _par_ring(self):
-        """The parallel lattice pass's per-band SoA rings (T, 3, R Q), R = min(P, 2 reach + 1)."""
+    def _ring_shape(self) -> tuple[int, int]:
+        """``(3, R Q)``: one SoA ring of the lattice pass, R = min(P, 2 reach + 1) rows."""
         P, Q = self.model.shape
-        T = self._buf.shape[0] + 1
-        rows = min(P, 2 * self._reach + 1)
-        if self._pring is None or self._pring[0].shape != (T, 3, rows * Q):
-            self._pring = (np.zeros((T, 3, rows * Q), self._ft), np.zeros((T, 3, rows * Q), self._ft))
+        return 3, min(P, 2 * self._reach + 1) * Q
+
+    def _serial_ring(self):
+        """The serial lattice pass's SoA rings of x and v, (3, R Q) each."""
+        shape = self._ring_shape()
+        if self._ring is None or self._ring[0].shape != shape:
+            self._ring = (np.zeros(shape, self._ft), np.zeros(shape, self._ft))
+        return self._ring
+
+    def _par_ring(self):
+        """The parallel lattice pass's per-band SoA rings of x and v, (T, 3, R Q) each."""
+        shape = (self._buf.shape[0] + 1, *self._ring_shape())
+        if self._pring is None or self._pring[0].shape != shape:
+            self._pring = (np.zeros(shape, self._ft), np.zeros(shape, self._ft))
         return self._pring
 
     def _spring_pass(self, x, v, out):
@@ -359,14 +369,11 @@ class FastKernel:
         Q = self.model.shape[1]
         if len(blocks):
             bc = self.block_coefficients()
-            rows = min(self.model.shape[0], 2 * self._reach + 1)
             if self._par:
                 _lattice_pass_parallel(Q, blocks, bc, self._reach, x, v, *self._par_ring(), rest, k, c, h,
                                        out, self._buf, self._rows, *self._consts)  # fmt: skip
             else:
-                if self._ring is None or self._ring[0].shape[1] != rows * Q:
-                    self._ring = (np.zeros((3, rows * Q), self._ft), np.zeros((3, rows * Q), self._ft))
-                _lattice_pass_serial(Q, blocks, bc, self._reach, x, v, *self._ring, rest, k, c, h,
+                _lattice_pass_serial(Q, blocks, bc, self._reach, x, v, *self._serial_ring(), rest, k, c, h,
                                      out, self._rows, *self._consts)  # fmt: skip
         if len(lo):
             pairs = self._pairs32()
@@ -381,16 +388,22 @@ class FastKernel:
             return False, False, 1.0, 0.0
         return True, bool(vp.continuous), float(vp.eps), float(vp.c)
 
-    def _particle_pass(self, mode, dt, x, v, v0, ext_in, sc_in, fext, has_fext, x_out, v_out, ext_out,
-                       sc_out, a_out):  # fmt: skip
+    def _particle_args(self, ext_in, sc_in, fext, has_fext, x_out, v_out, ext_out, sc_out, a_out) -> tuple:
+        """The particle loop's arguments from ``a0`` on (the model's particle arrays and
+        parameters, the stage's inputs and outputs): the tail shared by the particle pass and
+        the banded step."""
         m = self.model
         virtual_on, continuous, eps, cvirt = self._virtual()
+        return (self._a0, m.mass, m.inv_mass, m.fixed, m.gravity, bool(m.gravity.any()), m.rest,
+                m.anchor_velocity, ext_in, sc_in, virtual_on, continuous, m.creep, m.relax, eps, cvirt,
+                float(m.global_damping), fext, has_fext, x_out, v_out, ext_out, sc_out, a_out)  # fmt: skip
+
+    def _particle_pass(self, mode, dt, x, v, v0, ext_in, sc_in, fext, has_fext, x_out, v_out, ext_out,
+                       sc_out, a_out):  # fmt: skip
         kern = _particle_pass_parallel if self._par else _particle_pass_serial
+        tail = self._particle_args(ext_in, sc_in, fext, has_fext, x_out, v_out, ext_out, sc_out, a_out)
         self._dirty = False  # the particle pass reads and re-zeroes _F and _buf
-        return kern(0, m.n, mode, dt, x, v, v0, self._F, self._buf if self._par else self._no_buf, self._a0, m.mass, m.inv_mass, m.fixed,
-                    m.gravity, bool(m.gravity.any()), m.rest, m.anchor_velocity, ext_in, sc_in,
-                    virtual_on, continuous, m.creep, m.relax, eps, cvirt, float(m.global_damping),
-                    fext, has_fext, x_out, v_out, ext_out, sc_out, a_out)  # fmt: skip
+        return kern(0, self.model.n, mode, dt, x, v, v0, self._F, self._buf if self._par else self._no_buf, *tail)
 
     # ------------------------------------------------------------------ API
     def forces(self, state, control=None, out: np.ndarray | None = None) -> np.ndarray:
@@ -462,17 +475,13 @@ class FastKernel:
         if self._par and self._banded():
             self._start_sum()
             self._add_drags(x, v, control, F)
-            m = self.model
-            virtual_on, continuous, eps, cvirt = self._virtual()
             blocks, _generic = self.layout()
             rest, k, c, h = self.spring_params()
+            tail = self._particle_args(ext, sc, fext, has, x_out, v_out, ext_out, sc_out, self._a0)
             self._dirty = False  # the banded step reads and re-zeroes _F and _buf
-            return _banded_step(m.shape[1], blocks, self.block_coefficients(), self._reach, *self._par_ring(), rest,
-                                k, c, h, F, self._buf, self._rows, *self._consts, mode, dt, x, v, v0, self._no_buf,
-                                self._a0, m.mass, m.inv_mass, m.fixed, m.gravity, bool(m.gravity.any()), m.rest,
-                                m.anchor_velocity, ext, sc, virtual_on, continuous, m.creep, m.relax, eps, cvirt,
-                                float(m.global_damping), fext, has, x_out, v_out, ext_out, sc_out,
-                                self._a0)  # fmt: skip
+            return _banded_step(self.model.shape[1], blocks, self.block_coefficients(), self._reach, *self._par_ring(),
+                                rest, k, c, h, F, self._buf, self._rows, *self._consts, mode, dt, x, v, v0,
+                                self._no_buf, *tail)  # fmt: skip
         self._spring_pass(x, v, F)
         self._add_drags(x, v, control, F)
         return self._particle_pass(mode, dt, x, v, v0, ext, sc, fext, has, x_out, v_out, ext_out, sc_out, self._a0)
