@@ -130,6 +130,7 @@ def headless_page(
     context: Any = None,
     block_external: bool = True,
     timeout: float = 30.0,
+    cookies: list[dict] | None = None,
 ) -> Iterator[Any]:
     """Open ``url`` (with ``?fixedDpr=1``) in headless Chromium; yield the Page.
 
@@ -137,11 +138,15 @@ def headless_page(
     instead of launching a browser; the page is closed on exit either way.
     ``block_external``: abort every request that does not go to 127.0.0.1 /
     localhost / ::1 (the viewer must work offline). ``timeout`` in seconds for
-    the page load. The caller then usually calls :func:`wait_for_scene_ready`.
+    the page load. ``cookies``: added to the context first (Playwright's cookie dicts: the
+    server's login cookie, so no token ever sits in a URL an error message may show). The
+    caller then usually calls :func:`wait_for_scene_ready`.
     """
     with contextlib.ExitStack() as stack:
         if context is None:
             context = stack.enter_context(launch_context(width, height))
+        if cookies:
+            context.add_cookies(cookies)
         page = context.new_page()
         stack.callback(_close_quietly, page)
         page.set_viewport_size({"width": int(width), "height": int(height)})

@@ -164,6 +164,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
         idle_minutes=args.idle_minutes,
         workers=args.workers,
         session_prefix=args.session_prefix,
+        token_file=args.token_file,
+        admin_token=args.admin_token,
+        admin_token_file=args.admin_token_file,
+        connections_per_client=args.connections_per_client,
+        sessions_per_client=args.sessions_per_client,
     )
 
 
@@ -314,8 +319,22 @@ def build_parser() -> argparse.ArgumentParser:
                         "forwards; repeatable). Other names are refused (DNS rebinding)")
     p.add_argument("--headless", action="store_true", help="never open a browser or read stdin")
     p.add_argument("--token", default=None,
-                   help="token every request needs (env TISSUE_TOKEN; the browser opens "
-                        "/?token=T once); mandatory with a non-loopback --host")
+                   help="the class token every request needs (>= 16 characters; the browser "
+                        "opens /?token=T once); mandatory with a non-loopback --host. Prefer "
+                        "$TISSUE_TOKEN or --token-file: a flag shows in ps")
+    p.add_argument("--token-file", default=None, metavar="FILE",
+                   help="read the class token from FILE (one line)")
+    p.add_argument("--admin-token", default=None,
+                   help="the lecturer's token: lists, reads and ends every session (env "
+                        "TISSUE_ADMIN_TOKEN; prefer it or --admin-token-file)")
+    p.add_argument("--admin-token-file", default=None, metavar="FILE",
+                   help="read the lecturer's token from FILE (one line)")
+    p.add_argument("--connections-per-client", type=int, default=32, metavar="N",
+                   help="open connections one client address may hold (default 32; raise it "
+                        "behind a reverse proxy, whose address every client shares)")
+    p.add_argument("--sessions-per-client", type=int, default=None, metavar="N",
+                   help="live sessions (tabs and REST) one client address may make per "
+                        "process (default 4)")
     p.add_argument("--data-dir", default=None,
                    help="folder the API may load scene/data files from (default: none)")
     p.add_argument("--mode", choices=["shared", "private"], default=None,

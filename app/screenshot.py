@@ -43,6 +43,7 @@ def render_screenshot(
     timeout: float = 60.0,
     settle: float = 0.3,
     context: Any = None,
+    cookies: list[dict] | None = None,
 ) -> bytes:
     """Render the viewer at ``url`` to a ``width`` x ``height`` PNG; return its bytes.
 
@@ -62,6 +63,7 @@ def render_screenshot(
         settle: extra seconds after readiness (software WebGL draws a few
             frames per second).
         context: reuse a browser context from ``tissue_app.browser.launch_context``.
+        cookies: added to the browser first (the server's login cookie).
 
     Raises TimeoutError when the scene does not become ready, FileNotFoundError
     when Chromium is missing.
@@ -69,7 +71,8 @@ def render_screenshot(
     params = camera.url_params() if camera is not None else {}
     full_url = viewer_url(url, **params)
     t0 = time.perf_counter()
-    with headless_page(full_url, width, height, context=context, timeout=timeout) as page:
+    with headless_page(full_url, width, height, context=context, timeout=timeout,
+                       cookies=cookies) as page:
         hide_overlays(page)
         remaining = max(1.0, timeout - (time.perf_counter() - t0))
         wait_for_scene_ready(page, remaining, mesh_name=mesh_name, textured=textured)

@@ -35,14 +35,26 @@ from tissue.simulation import build_simulation
 from tissue.texture import load_texture
 from tissue_app import screenshot as _screenshot
 from tissue_app.api import create_api
-from tissue_app.context import AppContext, ScreenshotBusy, Settings
+from tissue_app.connections import (
+    FD_RESERVE,
+    HEADER_TIMEOUT_S,
+    PER_CLIENT,
+    ConnectionLimits,
+    guarded_protocols,
+    raise_file_limit,
+)
+from tissue_app.context import TOKEN_HOWTO, AppContext, ScreenshotBusy, Settings, resolve_tokens
 from tissue_app.front import (
     CLIENT_MAX_MESSAGE,
+    COOKIE_NAME,
     PING_INTERVAL_S,
     PING_TIMEOUT_S,
+    Policy,
+    RedactTokens,
     add_viewer_routes,
     allowed_hosts,
     guard_upstream,
+    upstream_identity,
 )
 from tissue_app.session import SimulationSession
 
@@ -50,16 +62,23 @@ log = logging.getLogger("tissue.server")
 
 #: ``GET /api/screenshot.png``: one render at a time; a second request waits this long.
 SCREENSHOT_WAIT_S = 2.0
-FULL_NOTICE = ("## The class is full\n\nThis server already runs {n} tissues (`--max-sessions`)."
-               " Close another tab, or try again in a few minutes.")
+#: an idle keep-alive connection is closed after this long (s)
+KEEP_ALIVE_S = 5.0
+FULL_NOTICE = "## {title}\n\n{why}. Close another tab, or try again in a few minutes."
 
 
-def show_full_notice(client, max_sessions: int) -> None:
-    """Tell a tab beyond ``--max-sessions`` why it gets no tissue (a modal, not a hang)."""
-    text = FULL_NOTICE.format(n=max_sessions)
+def show_full_notice(client, exc: Exception) -> None:
+    """Tell a tab that gets no tissue why (a modal, not a hang): the class is full, or this
+    computer runs its share already."""
+    from tissue_app.sessions import ClientLimitError
+
+    why = str(exc)
+    title = "This computer has its share of tissues" if isinstance(exc, ClientLimitError) \
+        else "The class is full"
+    text = FULL_NOTICE.format(title=title, why=why[:1].upper() + why[1:])
     try:
         client.gui.add_markdown(text)
-        with client.gui.add_modal("Class full"):
+        with client.gui.add_modal("No tissue"):
             client.gui.add_markdown(text)
     except Exception:  # noqa: BLE001 - the tab left meanwhile
         log.debug("could not show the full notice to client %s", client.client_id)
@@ -119,20 +138,32 @@ class TissueServer:
                  api_port: int | None = None, token: str | None = None,
                  data_dir: str | None = None, allow_hosts: tuple[str, ...] = (),
                  mode: str = "shared", max_sessions: int | None = None,
-                 idle_minutes: float = 5.0, workers: int = 1, session_prefix: str = "") -> None:
-        from tissue_app.sessions import DEFAULT_MAX_SESSIONS, check_limits
+                 idle_minutes: float = 5.0, workers: int = 1, session_prefix: str = "",
+                 admin_token: str | None = None, token_file: str | None = None,
+                 admin_token_file: str | None = None,
+                 connections_per_client: int = PER_CLIENT,
+                 sessions_per_client: int | None = None, behind_pool: bool = False) -> None:
+        from tissue_app.sessions import DEFAULT_MAX_SESSIONS, SESSIONS_PER_CLIENT, check_limits
         from tissue_app.workers import PREFIX_RE, check_workers
 
-        token = Settings.token_from(token)
+        token, admin_token = resolve_tokens(token, token_file, admin_token, admin_token_file)
+        sessions_per_client = SESSIONS_PER_CLIENT if sessions_per_client is None \
+            else sessions_per_client
+        if isinstance(connections_per_client, bool) or \
+                not isinstance(connections_per_client, int) or \
+                not 1 <= connections_per_client <= 10_000:
+            raise ParameterError(f"--connections-per-client {connections_per_client!r}: "
+                                 "expected 1..10000")
         max_sessions = DEFAULT_MAX_SESSIONS if max_sessions is None else max_sessions
-        check_limits(mode, max_sessions, idle_minutes)
+        check_limits(mode, max_sessions, idle_minutes, sessions_per_client)
         check_workers(workers, mode)
         if session_prefix and not PREFIX_RE.fullmatch(session_prefix):
             raise ParameterError(f"--session-prefix {session_prefix!r}: expected wK- (a worker's)")
         if not is_loopback(host) and not token:
             raise ParameterError(
                 f"--host {host} exposes the server beyond this machine: give a token with "
-                "--token or $TISSUE_TOKEN (required for every request to the viewer and API)")
+                "$TISSUE_TOKEN or --token-file (or --token, which other users see in ps; "
+                f"{TOKEN_HOWTO}); every request to the viewer and API needs it")
         for flag, value in (("--port", port), ("--api-port", api_port)):
             if value is None and flag == "--api-port":
                 continue
@@ -149,7 +180,10 @@ class TissueServer:
         self.host, self.port = host, port
         self.allow_hosts = tuple(allow_hosts)
         self.scene_spec = scene
-        self.token = token
+        self.token, self.admin_token = token, admin_token
+        self.connections_per_client = connections_per_client
+        self.sessions_per_client = sessions_per_client
+        self.behind_pool = behind_pool
         self.data_dir = ddir
         self.mode, self.max_sessions, self.idle_minutes = mode, max_sessions, idle_minutes
         self.workers, self.session_prefix = workers, session_prefix
@@ -186,7 +220,9 @@ class TissueServer:
         self.sessions = SessionManager(build_simulation, self.scene_spec, mode=self.mode,
                                        max_sessions=self.max_sessions,
                                        idle_minutes=self.idle_minutes, show=self._show,
-                                       id_prefix=self.session_prefix)
+                                       id_prefix=self.session_prefix,
+                                       sessions_per_client=self.sessions_per_client,
+                                       notify=self._notify_tab)
         default = self.sessions.start(self.session)
         if self.mode == "shared":
             # One tissue for every browser, on the shared (replayed) scene and GUI.
@@ -219,7 +255,8 @@ class TissueServer:
     def _worker_argv(self) -> list[str]:
         """The flags a worker process gets besides host, port, mode and token."""
         argv = ["--scene", str(self.scene_spec), "--max-sessions", str(self.max_sessions),
-                "--idle-minutes", repr(float(self.idle_minutes))]
+                "--idle-minutes", repr(float(self.idle_minutes)),
+                "--sessions-per-client", str(self.sessions_per_client)]
         return argv + (["--data-dir", str(self.data_dir)] if self.data_dir else [])
 
     def _front_pose(self):
@@ -237,17 +274,40 @@ class TissueServer:
                            label=f"**session** `{entry.id}` ({self.mode})")
 
     def _on_tab_connect(self, client) -> None:
-        """Private mode, viser's thread pool: a new tab gets its own session (building it
-        takes up to ~1 s), or a notice when the class is full."""
+        """Private mode, viser's thread pool: a new tab gets its browser's session back or a
+        new one (building it takes up to ~1 s), or a notice when there is no room."""
+        from tissue_app.sessions import SessionLimitError
         from tissue_app.tab import ClientTarget
 
         if client.client_id not in self.viser.get_clients():
             return  # gone already
-        entry = self.sessions.attach(ClientTarget(client), client.client_id)
-        if entry is None:
-            show_full_notice(client, self.sessions.max_sessions)
-        elif client.client_id not in self.viser.get_clients():
+        owner, address = upstream_identity(self.viser, client.client_id)
+        try:
+            self.sessions.attach(ClientTarget(client), client.client_id, owner=owner,
+                                 client=address)
+        except SessionLimitError as exc:
+            show_full_notice(client, exc)
+            return
+        if client.client_id not in self.viser.get_clients():
             self.sessions.detach(client.client_id)  # left while its session was built
+
+    def _notify_tab(self, client_id: int, text: str, ended: bool) -> None:
+        """Tell tab ``client_id`` about its session in a modal; ``ended``: the session it
+        showed is gone, so its panel is cleared and a button starts a new one."""
+        client = self.viser.get_clients().get(client_id)
+        if client is None:
+            return
+        if ended:
+            client.gui.reset()
+        with client.gui.add_modal("Your session ended" if ended else "A new session") as modal:
+            client.gui.add_markdown(text)
+            button = client.gui.add_button("Start a new tissue" if ended else "OK")
+
+        @button.on_click
+        def _(_event) -> None:
+            modal.close()
+            if ended:
+                self._on_tab_connect(client)
 
     def _on_tab_disconnect(self, client) -> None:
         self.sessions.detach(client.client_id)
@@ -256,7 +316,8 @@ class TissueServer:
         import uvicorn
 
         port = free_port(self.host, self.port)
-        settings = Settings(host=self.host, token=self.token, data_dir=self.data_dir,
+        settings = Settings(host=self.host, token=self.token, admin_token=self.admin_token,
+                            behind_pool=self.behind_pool, data_dir=self.data_dir,
                             allowed_hosts=allowed_hosts(self.host, port, self.allow_hosts),
                             port=port)
         # Private mode: no page shows the default session, and a headless page would be a
@@ -267,7 +328,14 @@ class TissueServer:
                          sessions=self.sessions, workers=self.pool)
         api = create_api(ctx)
         add_viewer_routes(api, self.viser.get_port(), secret, pool=self.pool)
+        self.connection_limits = limits = ConnectionLimits(
+            per_client=self.connections_per_client,
+            total=max(64, raise_file_limit() - FD_RESERVE), header_timeout_s=HEADER_TIMEOUT_S)
+        http_protocol, ws_protocol = guarded_protocols(limits)
         config = uvicorn.Config(api, host=self.host, port=port, log_level="warning",
+                                http=http_protocol, ws=ws_protocol,
+                                log_config=None,  # uvicorn logs through ours (tokens redacted)
+                                timeout_keep_alive=KEEP_ALIVE_S,
                                 access_log=False, lifespan="off", proxy_headers=False,
                                 server_header=False, ws_ping_interval=PING_INTERVAL_S,
                                 ws_ping_timeout=PING_TIMEOUT_S, ws_max_size=CLIENT_MAX_MESSAGE,
@@ -310,15 +378,25 @@ class TissueServer:
         (the front sets its cookie and redirects to the plain URL)."""
         return self.viewer_url + (f"?token={quote(self.token, safe='')}" if self.token else "")
 
+    def browser_cookies(self) -> list[dict]:
+        """The login cookie for this server's own headless browser (Playwright's form):
+        it authenticates without the token in any URL, so no error or log can show it."""
+        if not self.token:
+            return []
+        return [{"name": COOKIE_NAME, "value": Policy(token=self.token).cookie_value(),
+                 "url": self.viewer_url}]
+
     def screenshot_png(self, width: int, height: int) -> bytes:
         """A real render in a headless Chromium this method starts and owns (never a
-        viewer's browser), through the front (with the token when set). One at a time:
-        a second call waits ``SCREENSHOT_WAIT_S``, then raises :class:`ScreenshotBusy`."""
+        viewer's browser), through the front (with the login cookie when there is a
+        token). One at a time: a second call waits ``SCREENSHOT_WAIT_S``, then raises
+        :class:`ScreenshotBusy`."""
         if not self._screenshot_lock.acquire(timeout=SCREENSHOT_WAIT_S):
             raise ScreenshotBusy("another screenshot is being rendered; try again")
         try:
-            return _screenshot.render_screenshot(self.login_url(), None, width, height,
-                                                 camera=self.viewer.camera_pose("front"))
+            return _screenshot.render_screenshot(self.viewer_url, None, width, height,
+                                                 camera=self.viewer.camera_pose("front"),
+                                                 cookies=self.browser_cookies())
         finally:
             self._screenshot_lock.release()
 
@@ -328,7 +406,10 @@ def serve(scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
           data_dir: str | None = None, allow_hosts: tuple[str, ...] = (),
           mode: str | None = None, max_sessions: int | None = None,
           idle_minutes: float = 5.0, workers: int | None = None,
-          session_prefix: str = "") -> int:
+          session_prefix: str = "", token_file: str | None = None,
+          admin_token: str | None = None, admin_token_file: str | None = None,
+          connections_per_client: int = PER_CLIENT,
+          sessions_per_client: int | None = None) -> int:
     """Run until Ctrl-C / SIGTERM. Prints the real URL (a busy port moves to the next).
 
     mode: "shared" | "private" (see :mod:`tissue_app.sessions`); None: the scene file's
@@ -345,7 +426,12 @@ def serve(scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
     srv = TissueServer(scene, host, port, api_port, token=token, data_dir=data_dir,
                        allow_hosts=allow_hosts, mode=mode or "shared",
                        max_sessions=max_sessions, idle_minutes=idle_minutes,
-                       session_prefix=session_prefix)
+                       session_prefix=session_prefix, token_file=token_file,
+                       admin_token=admin_token, admin_token_file=admin_token_file,
+                       connections_per_client=connections_per_client,
+                       sessions_per_client=sessions_per_client)
+    for handler in logging.getLogger().handlers:  # no log line may carry a token
+        handler.addFilter(RedactTokens(srv.token, srv.admin_token))
     if mode is None:
         srv.mode = srv.prepare().simulation.scene.serve.mode
     srv.workers = (auto_workers() if srv.mode == "private" else 1) if workers is None \

@@ -15,8 +15,18 @@ thread: thread-per-session was measured against a round-robin pool, see README
 "Classroom"). A session lives in this process only and nothing is written to disk, so
 replicas behind a balancer with sticky websocket routing share nothing (``deploy/``).
 
+Ownership: a session belongs to whoever made it: the browser whose tab made it (its signed
+owner cookie, :class:`tissue_app.front.Policy`) and whoever holds its ``key`` (the answer of
+``POST /api/sessions``, sent back as ``X-Session-Key``). The lecturer (the admin token)
+may use and end every session; the class token alone opens no session but one's own
+(:meth:`Session.owned_by`; the routes check it, :mod:`tissue_app.api.sessions`). A tab
+whose session is ended while it shows it, or that comes back after its session was
+released, is told so (``notify``) and offered a new one.
+
 Limits: ``max_sessions`` counts every session (the default one included); a tab beyond it
 gets a "class is full" notice instead of a tissue, ``POST /api/sessions`` a 503.
+``sessions_per_client`` bounds the live sessions one client address made in this process
+(its tabs' and its REST ones; the lecturer's are not counted).
 A session with no viewer and no REST use for ``idle_s`` seconds is released (the default
 session never is). In private mode a session with no tab and no REST use for
 ``DORMANT_S`` goes dormant first (:meth:`SimulationSession.set_dormant`: its clock stops and
@@ -28,10 +38,12 @@ REST).
 
 from __future__ import annotations
 
+import hmac
 import logging
 import secrets
 import threading
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -53,10 +65,18 @@ DORMANT_S = 10.0
 #: 8 on 2 cores with ``--workers 2``; one process alone is bound by Python's GIL at ~1.2
 #: cores and holds 3); more tabs: more processes (``--workers``, deploy/).
 DEFAULT_MAX_SESSIONS = 5
+#: ``--sessions-per-client`` default: live sessions one client address may make per process
+SESSIONS_PER_CLIENT = 4
+#: owners whose session was released or ended, remembered (most recent) to tell their next tab
+REMEMBER_RELEASED = 1024
 
 
 class SessionLimitError(Exception):
     """No room for another session (``max_sessions`` reached)."""
+
+
+class ClientLimitError(SessionLimitError):
+    """This client address already made ``sessions_per_client`` live sessions."""
 
 
 @dataclass
@@ -65,11 +85,17 @@ class Session:
 
     ``origin``: "default" | "tab" (made for a browser tab) | "rest" (POST /api/sessions).
     ``clients``: viser client ids whose tab shows this session. ``last_used``: monotonic
-    time of the last REST call or client event (the idle clock)."""
+    time of the last REST call or client event (the idle clock). ``key``: the secret that
+    makes its holder an owner; ``owner``: the browser-owner id of the tab or REST client
+    that made it (None: unknown); ``client``: the address key of its maker (counted by
+    ``sessions_per_client``; None for the lecturer's and the default session)."""
 
     id: str
     session: SimulationSession
     origin: str
+    owner: str | None = None
+    client: str | None = None
+    key: str = field(default_factory=lambda: secrets.token_urlsafe(24), repr=False)
     created: float = field(default_factory=time.time)
     last_used: float = field(default_factory=time.monotonic)
     clients: set[int] = field(default_factory=set)
@@ -84,6 +110,14 @@ class Session:
     def idle_s(self) -> float:
         return 0.0 if self.clients else time.monotonic() - self.last_used
 
+    def owned_by(self, owner: str | None, key: str | None) -> bool:
+        """Whether a caller with browser-owner id ``owner`` and ``X-Session-Key`` ``key``
+        owns this session (the key compared in constant time)."""
+        if key is not None and hmac.compare_digest(key.encode(), self.key.encode()):
+            return True
+        return owner is not None and self.owner is not None and \
+            hmac.compare_digest(owner.encode(), self.owner.encode())
+
     def summary(self, mode: str) -> dict:
         st = self.session.stats()
         return {"id": self.id, "mode": mode, "origin": self.origin,
@@ -94,7 +128,8 @@ class Session:
                 "fps": 0.0 if st["dormant"] else st["fps"], "dormant": st["dormant"]}
 
 
-def check_limits(mode: str, max_sessions: int, idle_minutes: float) -> None:
+def check_limits(mode: str, max_sessions: int, idle_minutes: float,
+                 sessions_per_client: int = SESSIONS_PER_CLIENT) -> None:
     """ParameterError naming the flag when a limit is out of range."""
     if mode not in MODES:
         raise ParameterError(f"--mode {mode!r}: expected one of {', '.join(MODES)}")
@@ -103,6 +138,9 @@ def check_limits(mode: str, max_sessions: int, idle_minutes: float) -> None:
         raise ParameterError(f"--max-sessions {max_sessions!r}: expected 1..1000")
     if not (isinstance(idle_minutes, int | float) and 0 < idle_minutes <= 24 * 60):
         raise ParameterError(f"--idle-minutes {idle_minutes!r}: expected 0 < minutes <= 1440")
+    if isinstance(sessions_per_client, bool) or not isinstance(sessions_per_client, int) or \
+            not 1 <= sessions_per_client <= 1000:
+        raise ParameterError(f"--sessions-per-client {sessions_per_client!r}: expected 1..1000")
 
 
 class SessionManager:
@@ -110,13 +148,19 @@ class SessionManager:
 
     build: scene spec -> Simulation (validated); scene: the spec every new session starts
     from; show: ``show(target, session)`` -> a view object with ``close()`` (builds the
-    viewer + GUI on a viser target; None for a REST-only manager, e.g. in tests)."""
+    viewer + GUI on a viser target; None for a REST-only manager, e.g. in tests);
+    notify: ``notify(client_id, text, ended)`` tells a tab something about its session
+    (``ended``: the session it showed is gone, offer a new one)."""
 
     def __init__(self, build: Callable[[str], Any], scene: str, *, mode: str = "shared",
                  max_sessions: int = DEFAULT_MAX_SESSIONS, idle_minutes: float = 5.0,
                  show: Callable[[Any, Session], Any] | None = None,
-                 id_prefix: str = "") -> None:
-        check_limits(mode, max_sessions, idle_minutes)
+                 id_prefix: str = "", sessions_per_client: int = SESSIONS_PER_CLIENT,
+                 notify: Callable[[int, str, bool], None] | None = None) -> None:
+        check_limits(mode, max_sessions, idle_minutes, sessions_per_client)
+        self.sessions_per_client = sessions_per_client
+        self.notify = notify
+        self._released: OrderedDict[str, str] = OrderedDict()  # owner -> what happened
         self.id_prefix = id_prefix  # a worker process's "wK-" (tissue_app.workers)
         self.build = build
         self.scene = scene
@@ -174,10 +218,14 @@ class SessionManager:
             sid = self._by_client.get(int(client_id))
             return self._sessions.get(sid) if sid else None
 
-    def list(self) -> list[dict]:
+    def list(self, owner: str | None = None, key: str | None = None,
+             everyone: bool = True) -> list[dict]:
+        """Summaries of every session (``everyone``), else of those that ``owner`` /
+        ``key`` own (:meth:`Session.owned_by`)."""
         with self._lock:
             entries = list(self._sessions.values())
-        return [e.summary(self.mode) for e in entries]
+        return [e.summary(self.mode) for e in entries
+                if everyone or e.owned_by(owner, key)]
 
     def count(self) -> int:
         with self._lock:
@@ -193,13 +241,24 @@ class SessionManager:
         """Whether this process can take another session (the balancer's readiness)."""
         return self.room > 0
 
-    def create(self, origin: str = "rest") -> Session:
-        """A new session on the server's scene, started. SessionLimitError when full."""
+    def create(self, origin: str = "rest", owner: str | None = None,
+               client: str | None = None) -> Session:
+        """A new session on the server's scene, started, belonging to ``owner`` (and the
+        holder of its key). SessionLimitError when full, ClientLimitError when ``client``
+        (the maker's address key; None: not counted) made ``sessions_per_client`` live
+        sessions already."""
         with self._lock:
             if len(self._sessions) + self._reserved >= self.max_sessions:
                 self.refused += 1
                 raise SessionLimitError(
                     f"the server is full: {self.max_sessions} sessions (--max-sessions)")
+            mine = sum(e.client == client for e in self._sessions.values()) \
+                if client is not None else 0
+            if mine >= self.sessions_per_client:
+                self.refused += 1
+                raise ClientLimitError(
+                    f"this computer ({client}) already runs {mine} sessions here "
+                    f"(--sessions-per-client {self.sessions_per_client}); close one first")
             self._reserved += 1
             sid = self.id_prefix + secrets.token_hex(4)
             while sid in self._sessions:
@@ -210,7 +269,7 @@ class SessionManager:
             with self._lock:
                 self._reserved -= 1
             raise
-        entry = Session(sid, sess, origin)
+        entry = Session(sid, sess, origin, owner=owner, client=client)
         with self._lock:
             self._reserved -= 1
             self._sessions[sid] = entry
@@ -218,8 +277,9 @@ class SessionManager:
         log.info("session %s created (%s); %d sessions", sid, origin, self.count())
         return entry
 
-    def delete(self, sid: str) -> bool:
-        """Release a session (not the default one: ValueError). False if unknown."""
+    def delete(self, sid: str, why: str = "it was ended") -> bool:
+        """Release a session (not the default one: ValueError). False if unknown. A tab
+        showing it is told ``why`` and offered a new one (``notify``)."""
         if sid == DEFAULT_ID:
             raise ValueError("the default session cannot be deleted")
         with self._lock:
@@ -228,28 +288,57 @@ class SessionManager:
                 return False
             for cid in entry.clients:
                 self._by_client.pop(cid, None)
+            if entry.owner is not None and not entry.clients:
+                self._remember(entry.owner, why)
         self._close(entry)
-        log.info("session %s released; %d sessions", sid, self.count())
+        for cid in sorted(entry.clients):
+            self._tell(cid, f"Your tissue (session `{sid}`) is gone: {why}.", ended=True)
+        log.info("session %s released (%s); %d sessions", sid, why, self.count())
         return True
 
+    def _remember(self, owner: str, why: str) -> None:
+        """Keep what happened to ``owner``'s session for its next tab (under the lock)."""
+        self._released[owner] = why
+        self._released.move_to_end(owner)
+        while len(self._released) > REMEMBER_RELEASED:
+            self._released.popitem(last=False)
+
+    def _tell(self, client_id: int, text: str, ended: bool) -> None:
+        if self.notify is None:
+            return
+        try:
+            self.notify(client_id, text, ended)
+        except Exception:  # noqa: BLE001 - the tab may have left meanwhile
+            log.exception("telling client %s about its session failed", client_id)
+
     # ------------------------------------------------------------------ browser tabs
-    def attach(self, target: Any, client_id: int) -> Session | None:
+    def attach(self, target: Any, client_id: int, owner: str | None = None,
+               client: str | None = None) -> Session:
         """A browser tab connected. Shared mode: it watches the default session (already on
-        ``server.scene``). Private mode: a new session shown on ``target`` (the tab's
-        :class:`~tissue_app.tab.ClientTarget`); None when the class is full."""
+        ``server.scene``). Private mode: the tab's browser (``owner``) gets back its session
+        that no tab shows (a reload keeps the tissue), else a new session of its own shown
+        on ``target`` (the tab's :class:`~tissue_app.tab.ClientTarget`); SessionLimitError
+        when the class is full or ``client`` runs ``sessions_per_client`` already."""
+        released = None
         if self.mode == "shared":
             entry = self.default
         else:
-            try:
-                entry = self.create(origin="tab")
-            except SessionLimitError:
-                return None
+            with self._lock:
+                entry = next((e for e in self._sessions.values() if owner is not None and
+                              e.origin == "tab" and e.owner == owner and not e.clients), None)
+                released = self._released.pop(owner, None) if owner and entry is None \
+                    else None
+            if entry is None:
+                entry = self.create(origin="tab", owner=owner, client=client)
         with self._lock:
             entry.clients.add(int(client_id))
             self._by_client[int(client_id)] = entry.id
         if self.mode == "private" and self.show is not None:
             entry.views[int(client_id)] = self.show(target, entry)
         entry.touch()
+        if released is not None:
+            self._tell(client_id, f"Your earlier tissue is gone ({released}); this is a new "
+                       "one.", ended=False)
         return entry
 
     def detach(self, client_id: int) -> None:
@@ -287,7 +376,8 @@ class SessionManager:
         with self._lock:
             idle = [e.id for e in self._sessions.values()
                     if e.id != DEFAULT_ID and not e.clients and e.idle_s() >= self.idle_s]
-        done = [sid for sid in idle if self.delete(sid)]
+        why = f"released after {self.idle_s / 60:g} min without a tab or REST use"
+        done = [sid for sid in idle if self.delete(sid, why)]
         self.released += len(done)
         self.doze()
         return done

@@ -201,10 +201,11 @@ class Screenshotter:
             srv = self._srv = result[0]
             self.timings["wait_server"] = (t1 := time.perf_counter()) - t0 - self.timings["browser"]
             pose = self._pose(self._shown[1])
+            ctx.add_cookies(srv.browser_cookies())
             page = ctx.new_page()
             page.set_viewport_size({"width": self.width, "height": self.height})
             page.route("**/*", route_local_only)
-            page.goto(viewer_url(srv.login_url(), **pose.url_params()), wait_until="load",
+            page.goto(viewer_url(srv.viewer_url, **pose.url_params()), wait_until="load",
                       timeout=self.timeout * 1000.0)
             self.timings["page_load"] = time.perf_counter() - t1
             hide_overlays(page)

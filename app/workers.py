@@ -237,10 +237,11 @@ class WorkerPool:
         return (sum(w.sessions for w in live), sum(w.max_sessions for w in live),
                 any(w.room > 0 for w in live))
 
-    def headers(self) -> dict[str, str]:
+    def headers(self, role=None) -> dict[str, str]:
         return {"Authorization": f"Bearer {self.token}"}
 
-    def call(self, w: Worker, method: str, path: str, timeout: float):
+    def call(self, w: Worker, method: str, path: str, timeout: float, scope=None,
+             headers=None):
         """Child ``w``'s REST ``path`` (e.g. ``"api/sessions"``) with the pool's token: the
         httpx Response, or None when the child does not answer (died, timed out)."""
         import httpx

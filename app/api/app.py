@@ -31,7 +31,7 @@ from tissue_app.api.calibrate import build_calibrate_router
 from tissue_app.api.limits import BodySizeLimit, StepQueue
 from tissue_app.api.sessions import build_sessions_router, health_sessions, session_context
 from tissue_app.context import AppContext, ScreenshotBusy
-from tissue_app.front import Guard, Policy, is_authenticated
+from tissue_app.front import Guard, Policy, is_authenticated, redact, role_of
 
 #: ``POST /api/step`` runs in slices of at most this much simulation-thread time, so frames,
 #: drags and other requests interleave with a long request (reliability issue 6).
@@ -180,13 +180,14 @@ def build_router(prefix: str = "/api", server_routes: bool = True,
             age = st["frame_age_s"]
             sim = ctx.session.simulation
             authed = is_authenticated(request)
+            lecturer = role_of(request.scope) == "admin"
             return s.Health(status="ok" if age <= HEALTH_STALE_S or st["dormant"] else "degraded",
                             scene=sim.scene.name if authed else None,
                             frame_age_s=age,
                             frame_ms_median=st["frame_ms_median"], fps=st["fps"],
                             version=tissue.__version__,
                             watchdog_cuts=getattr(sim, "watchdog_cuts", 0),
-                            **health_sessions(ctx, detail=authed))
+                            **health_sessions(ctx, detail=lecturer))
 
         @r.get("/scenes", response_model=list[s.SceneInfo])
         def scenes():
@@ -335,7 +336,9 @@ def build_router(prefix: str = "/api", server_routes: bool = True,
             raise HTTPException(status_code=429, detail=str(exc),
                                 headers={"Retry-After": "5"}) from None
         except TimeoutError as exc:
-            raise HTTPException(status_code=503, detail=f"screenshot timed out: {exc}") from None
+            st = ctx.settings
+            raise HTTPException(status_code=503, detail="screenshot timed out: "
+                                f"{redact(str(exc), (st.token, st.admin_token))}") from None
         return Response(content=png, media_type="image/png")
 
     return r
@@ -357,8 +360,10 @@ def create_api(ctx: AppContext) -> FastAPI:
         from tissue_app.workers import WorkerRoutes
 
         api.add_middleware(WorkerRoutes, pool=ctx.workers)
-    api.add_middleware(Guard, policy=Policy(token=st.token, hosts=st.allowed_hosts,
-                                            port=st.port, wildcard=st.host in ("0.0.0.0", "::")))
+    api.add_middleware(Guard, policy=Policy(token=st.token, admin_token=st.admin_token,
+                                            hosts=st.allowed_hosts, port=st.port,
+                                            wildcard=st.host in ("0.0.0.0", "::"),
+                                            behind_pool=st.behind_pool))
 
     @api.exception_handler(TissueError)
     async def _user_error(_request: Request, exc: TissueError):

@@ -1,10 +1,12 @@
-"""Request limits of the REST API (issue 11): the body size (413) and the long-step queue (429).
+"""Request limits of the REST API: the body's size (413) and deadline (408), the long-step
+queue (429).
 
 :class:`BodySizeLimit` is a plain ASGI middleware: it refuses a declared
 ``Content-Length`` over the limit before reading anything, and counts the bytes
-of a chunked body as they arrive, answering 413 as soon as the count passes
-the limit (the handler sees a client that went away; its answer is dropped). Being ASGI, it works the same
-when the API is mounted inside another app (the viewer's front).
+of a chunked body as they arrive, answering 413 as soon as the running total passes
+the limit, or 408 when the body is not complete ``timeout_s`` after the headers (the
+handler sees a client that went away; its answer is dropped). Being ASGI, it works the
+same when the API is mounted inside another app (the viewer's front).
 
 :class:`StepQueue` bounds the ``POST /api/step`` calls in progress: beyond
 ``limit`` a call is refused with 429 at once instead of waiting (long steps never
@@ -14,23 +16,30 @@ the simulation thread without holding one).
 
 from __future__ import annotations
 
+import asyncio
 import json
+import time
 
-__all__ = ["MAX_BODY_BYTES", "MAX_PENDING_STEPS", "BodySizeLimit", "StepQueue"]
+__all__ = ["BODY_TIMEOUT_S", "MAX_BODY_BYTES", "MAX_PENDING_STEPS", "BodySizeLimit", "StepQueue"]
 
 #: largest request body (bytes); the biggest legitimate one, a PATCH listing every particle
 #: of a 256 x 256 lattice in ``physics.fixed``, is ~0.5 MB
 MAX_BODY_BYTES = 1024 * 1024
 #: ``POST /api/step`` calls in progress at once (more get 429)
 MAX_PENDING_STEPS = 4
+#: seconds from a request's headers to the end of its body (a client that declares a body
+#: and never sends it would hold its connection and a handler otherwise): 408 beyond
+BODY_TIMEOUT_S = 10.0
 
 
 class BodySizeLimit:
     """ASGI middleware: 413 for an HTTP request body over ``max_bytes``."""
 
-    def __init__(self, app, max_bytes: int = MAX_BODY_BYTES) -> None:
+    def __init__(self, app, max_bytes: int = MAX_BODY_BYTES,
+                 timeout_s: float | None = None) -> None:
         self.app = app
         self.max_bytes = int(max_bytes)
+        self.timeout_s = float(BODY_TIMEOUT_S if timeout_s is None else timeout_s)
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -45,14 +54,25 @@ class BodySizeLimit:
         if declared is not None and declared > self.max_bytes:
             return await self._refuse(send, 413, self._message(declared))
         seen = 0
-        started = refused = False
+        started = refused = complete = False
+        deadline = time.monotonic() + self.timeout_s
 
         async def counted_receive():
-            nonlocal seen, refused
+            nonlocal seen, refused, complete
             if refused:
                 return {"type": "http.disconnect"}
-            msg = await receive()
+            if complete:  # after the body only the disconnect can come: no deadline
+                return await receive()
+            try:
+                msg = await asyncio.wait_for(receive(), max(0.0, deadline - time.monotonic()))
+            except TimeoutError:
+                refused = True
+                if not started:
+                    await self._refuse(send, 408, f"the request body did not arrive within "
+                                       f"{self.timeout_s:g} s")
+                return {"type": "http.disconnect"}
             if msg["type"] == "http.request":
+                complete = not msg.get("more_body", False)
                 seen += len(msg.get("body", b""))
                 if seen > self.max_bytes and not started:
                     # answer now; the app sees a client that went away, its answer is dropped
@@ -99,3 +119,5 @@ class StepQueue:
 
     def leave(self) -> None:
         self.active -= 1
+
+

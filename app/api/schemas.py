@@ -53,6 +53,13 @@ class SessionLoad(BaseModel):
                           "so no frames (no CPU) until the next call or tab")
 
 
+class SessionCreated(SessionLoad):
+    """``POST /api/sessions``: the new session and the key that proves its ownership."""
+
+    key: str = Field(description="send it as the header X-Session-Key on this session's "
+                     "routes (/api/sessions/{id}/...); it is shown only here")
+
+
 class Health(BaseModel):
     status: Literal["ok", "degraded"] = Field(
         description='"degraded" when the simulation loop has not published a frame for 2 s '
@@ -70,7 +77,8 @@ class Health(BaseModel):
     accepting: bool = Field(True, description="whether this replica can take another session "
                             "(a balancer's readiness signal; also GET /api/ready)")
     session_load: list[SessionLoad] = Field(
-        [], description="each session's load; empty without the token")
+        [], description="each session's load and id; the lecturer's token only (empty for "
+        "everyone else)")
 
 
 class Ready(BaseModel):

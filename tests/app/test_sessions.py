@@ -23,11 +23,16 @@ def manager():
     m.stop()
 
 
+#: the class token and the lecturer's: these tests act as the lecturer, who sees every session
+CLASS, ADMIN = "class-token-0123456", "admin-token-0123456"
+
+
 @pytest.fixture
 def api(manager):
-    ctx = AppContext(session=manager.default.session, settings=Settings(token="t0k"),
+    ctx = AppContext(session=manager.default.session,
+                     settings=Settings(token=CLASS, admin_token=ADMIN),
                      build_simulation=build_simulation, sessions=manager)
-    return TestClient(create_api(ctx), headers={"Authorization": "Bearer t0k"})
+    return TestClient(create_api(ctx), headers={"Authorization": f"Bearer {ADMIN}"})
 
 
 def test_limits_are_checked_with_the_flag_named():
@@ -193,9 +198,10 @@ def test_a_worker_that_does_not_answer_is_a_503_not_a_crash(manager):
     gone = Worker(index=1, proc=None, url=f"http://127.0.0.1:{port}/", sessions=0,
                   max_sessions=3, alive=True)
     pool.workers = [gone]
-    ctx = AppContext(session=manager.default.session, settings=Settings(token="t0k"),
+    ctx = AppContext(session=manager.default.session,
+                     settings=Settings(token=CLASS, admin_token=ADMIN),
                      build_simulation=build_simulation, sessions=manager, workers=pool)
-    api = TestClient(create_api(ctx), headers={"Authorization": "Bearer t0k"})
+    api = TestClient(create_api(ctx), headers={"Authorization": f"Bearer {ADMIN}"})
     r = api.post("/api/sessions")
     assert r.status_code == 503 and "worker 1" in r.json()["detail"], r.text
     assert r.headers["retry-after"] == "5"

@@ -185,7 +185,7 @@ def test_break9_screenshots_one_at_a_time_with_the_token_and_a_size_limit(server
         with lock:
             active[0] += 1
             peak[0] = max(peak[0], active[0])
-        calls.append(url)
+        calls.append((url, kw.get("cookies")))
         time.sleep(getattr(server_module, "SCREENSHOT_WAIT_S", 2.0) + 1.5)
         with lock:
             active[0] -= 1
@@ -207,7 +207,10 @@ def test_break9_screenshots_one_at_a_time_with_the_token_and_a_size_limit(server
             t.join(30)
     assert sorted(results) == [200, 429], results
     assert peak[0] == 1 and len(calls) == 1
-    assert f"token={TOKEN}" in calls[0], "the server's own browser opens the viewer with the token"
+    url, cookies = calls[0]
+    assert "token" not in url, "no token in a URL (an error message may show it)"
+    assert cookies and cookies[0]["value"] not in ("", TOKEN), \
+        "the server's own browser opens the viewer with the login cookie"
 
 
 def test_break9_mesh_exports_are_bounded(server, monkeypatch):

@@ -148,9 +148,10 @@ def test_exposed_host_token_from_flag_or_environment(monkeypatch):
     monkeypatch.delenv("TISSUE_TOKEN", raising=False)
     with pytest.raises(ParameterError, match="token"):
         TissueServer(host="0.0.0.0")
-    assert TissueServer(host="0.0.0.0", token="flag-token").token == "flag-token"
-    monkeypatch.setenv("TISSUE_TOKEN", "env-token")
-    assert TissueServer(host="0.0.0.0").token == "env-token"
+    assert TissueServer(host="0.0.0.0", token="flag-token-0123456").token == \
+        "flag-token-0123456"
+    monkeypatch.setenv("TISSUE_TOKEN", "env-token-0123456")
+    assert TissueServer(host="0.0.0.0").token == "env-token-0123456"
 
 
 def test_exposed_host_requires_the_token_for_every_request():
