@@ -175,12 +175,17 @@ def test_exposed_host_requires_the_token_for_every_request():
             assert c.get("/api/health").json()["scene"] is None  # ... and shows no scene
             for path in ("/api/state", "/api/params", "/", "/docs", "/openapi.json"):
                 assert c.get(path).status_code == 401, path  # reads need it too
+        # the wrong tokens come from their own address: after a few, its guesses are
+        # throttled (429), which must not hold the right token back from 127.0.0.1
+        with httpx.Client(base_url=api, timeout=30, transport=httpx.HTTPTransport(
+                local_address="127.0.0.2")) as guesser:
             for method, path, body in writes:
                 for headers in ({}, {"Authorization": "Bearer wrong"},
                                 {"X-Tissue-Token": token[:-1]}, {"Authorization": token}):
-                    r = c.request(method, path, json=body, headers=headers)
-                    assert r.status_code == 401, (method, path, headers, r.status_code)
+                    r = guesser.request(method, path, json=body, headers=headers)
+                    assert r.status_code in (401, 429), (method, path, headers, r.status_code)
                     assert token not in r.text
+        with httpx.Client(base_url=api, timeout=30) as c:
             assert c.get("/api/params", headers={"Authorization": f"Bearer {token}"}
                          ).json()["physics"]["mass"] == 0.01
             for i, (method, path, body) in enumerate(writes):

@@ -116,7 +116,7 @@ def _cases(f, tmp):
          ["--port -1", "1..65535"]),
         ("serve-api-port", ["serve", "--headless", "--api-port", "99999"], ["--api-port 99999"]),
         ("serve-host-unbindable", ["serve", "--headless", "--host", "10.255.255.1", "--token",
-                                   "t"], ["10.255.255.1", "cannot bind"]),
+                                   "t" * 16], ["10.255.255.1", "cannot bind"]),
         ("serve-data-dir", ["serve", "--headless", "--data-dir", str(tmp / "nodir")],
          ["--data-dir", "not a directory"]),
         ("serve-scene", ["serve", "--headless", "--scene", f["bad_type.toml"]],
