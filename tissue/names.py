@@ -36,8 +36,13 @@ MAX_LOADS = 1024
 MAX_DATA_LATTICE = MAX_PHYSICS_LATTICE
 #: points of a whole frame sequence (frames x m x n): 2 M points = 48 MB as float64
 MAX_DATA_POINTS = 2_000_000
-#: bytes of one data or base-surface file
+#: largest |coordinate| of a data point or a measurement's rest lattice (data units): squared
+#: spring lengths stay far from float64 overflow (a 1 mm lattice at 1e12 mm still resolves)
+MAX_DATA_COORDINATE = 1e12
+#: bytes of one data, base-surface or measurement file
 MAX_DATA_FILE_BYTES = 64 * 1024 * 1024
+#: bytes of one scene TOML file (the longest ``physics.fixed`` list of 65 536 indices: ~0.5 MB)
+MAX_SCENE_FILE_BYTES = 1024 * 1024
 #: pixels of a height image (decoded to float64: 32 MB at the limit)
 MAX_IMAGE_PIXELS = 2048 * 2048
 
@@ -48,6 +53,7 @@ __all__ = [
     "FIXED_NAMES",
     "INTEGRATOR_NAMES",
     "LAW_NAMES",
+    "MAX_DATA_COORDINATE",
     "MAX_DATA_FILE_BYTES",
     "MAX_DATA_LATTICE",
     "MAX_DATA_POINTS",
@@ -55,6 +61,7 @@ __all__ = [
     "MAX_IMAGE_PIXELS",
     "MAX_LOADS",
     "MAX_PHYSICS_LATTICE",
+    "MAX_SCENE_FILE_BYTES",
     "MAX_SUBSTEPS",
     "PRECISION_NAMES",
 ]

@@ -34,6 +34,7 @@ from tissue.names import (
     MAX_DISPLAY_RESOLUTION,
     MAX_LOADS,
     MAX_PHYSICS_LATTICE,
+    MAX_SCENE_FILE_BYTES,
     MAX_SUBSTEPS,
     PRECISION_NAMES,
 )
@@ -362,18 +363,19 @@ def scene_from_dict(data: dict[str, Any], source: str = "<scene>", path: str | N
 
 
 def load_scene_file(path: str | Path) -> Scene:
-    """Read and validate a TOML scene file."""
+    """Read and validate a TOML scene file: a regular file of at most ``MAX_SCENE_FILE_BYTES``
+    (:func:`tissue.data.files.read_file_text`), nested no deeper than the parser's recursion
+    limit; SceneError naming the file otherwise."""
+    from tissue.data.files import read_file_text
+
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise SceneError(f"{p}: scene file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SceneError(f"{p}: cannot read scene file ({exc})") from None
+    text = read_file_text(p, "scene file", limit=MAX_SCENE_FILE_BYTES, error=SceneError)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise SceneError(f"{p}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise SceneError(f"{p}: not valid TOML: arrays or tables nested too deeply") from None
     return scene_from_dict(data, source=str(p), path=str(p.resolve()))
 
 
@@ -405,8 +407,10 @@ def resolve_scene(spec: str) -> Scene:
         return load_scene_file(builtin_scene_path(spec))
     p = Path(spec).expanduser()
     if p.suffix.lower() in DATA_SUFFIXES:
-        if not p.is_file():
+        if not p.exists():
             raise SceneError(f"{p}: data file not found")
+        if not p.is_file():
+            raise SceneError(f"{p}: cannot read data file: not a regular file")
         return scene_for_data_file(p)
     if p.suffix.lower() == ".toml" or p.exists():
         return load_scene_file(p)

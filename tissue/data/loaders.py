@@ -31,10 +31,13 @@ File formats (:func:`load_frames` picks by suffix):
     ``[x, y, z]``; a single frame (a list of rows of points) is accepted too.
 
 Limits (``tissue.names``, issue 11), checked before the content is parsed so
-peak memory stays bounded: at most ``MAX_DATA_FILE_BYTES`` bytes per file, a
+peak memory stays bounded: a regular file of at most ``MAX_DATA_FILE_BYTES``
+bytes (read with that hard cap, :func:`tissue.data.files.read_file_bytes`, so a
+device, a FIFO or a file whose size ``stat`` misreports cannot take more), a
 lattice of at most ``MAX_DATA_LATTICE`` points a side and ``MAX_DATA_POINTS``
-points in the whole sequence (an NPY's shape is read from its header; CSV
-indices are checked row by row).
+points in the whole sequence (an NPY's shape is read from its header, whose data
+size must match the file; CSV indices are checked row by row). A JSON file nested
+deeper than the parser's recursion limit is an error like any other.
 
 Every problem raises :class:`tissue.errors.DataError` whose message names the
 file, the line / frame / point, the offending value and what was expected.
@@ -43,14 +46,17 @@ file, the line / frame / point, the offending value and what was expected.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
+from tissue.data.files import read_file_bytes, read_file_text
 from tissue.errors import DataError
-from tissue.names import MAX_DATA_FILE_BYTES, MAX_DATA_LATTICE, MAX_DATA_POINTS
+from tissue.names import MAX_DATA_COORDINATE, MAX_DATA_LATTICE, MAX_DATA_POINTS
 
 __all__ = ["load_frames", "validate_frames", "CSV_COLUMNS"]
 
@@ -61,7 +67,8 @@ CSV_COLUMNS = ("frame", "i", "j", "x", "y", "z")
 def validate_frames(arr, source: str = "<array>") -> np.ndarray:
     """Check and normalise a frame sequence.
 
-    arr : array-like (F, m, n, 3) or (m, n, 3) (one frame), real numbers.
+    arr : array-like (F, m, n, 3) or (m, n, 3) (one frame), real numbers, each finite and
+        at most ``MAX_DATA_COORDINATE`` in magnitude.
     source : name used in error messages (a file name or "<array>").
     Returns a new (F, m, n, 3) float64 C-contiguous array. Raises DataError.
     """
@@ -93,6 +100,13 @@ def validate_frames(arr, source: str = "<array>") -> np.ndarray:
             f"{source}: frame {fi}, point (i={i}, j={j}), {'xyz'[c]} = {out[fi, i, j, c]}: "
             f"expected a finite number"
         )
+    far = np.abs(out) > MAX_DATA_COORDINATE
+    if far.any():
+        fi, i, j, c = np.argwhere(far)[0]
+        raise DataError(
+            f"{source}: frame {fi}, point (i={i}, j={j}), {'xyz'[c]} = {out[fi, i, j, c]:.6g}: "
+            f"expected |{'xyz'[c]}| <= {MAX_DATA_COORDINATE:g} (data units)"
+        )
     return out
 
 
@@ -110,14 +124,6 @@ def check_sequence_shape(f: int, m: int, n: int, source: str) -> None:
                         f"most {MAX_DATA_POINTS} points in the sequence")
 
 
-def check_file_size(path: Path, what: str = "data file") -> None:
-    """Raise DataError when ``path`` is larger than ``MAX_DATA_FILE_BYTES``."""
-    size = path.stat().st_size
-    if size > MAX_DATA_FILE_BYTES:
-        raise DataError(f"{path}: {what} of {size} bytes: expected at most "
-                        f"{MAX_DATA_FILE_BYTES} bytes")
-
-
 def load_frames(path) -> np.ndarray:
     """Load and validate a frame sequence from .csv, .npy or .json.
 
@@ -133,12 +139,11 @@ def load_frames(path) -> np.ndarray:
     suffix = path.suffix.lower()
     loader = {".csv": _load_csv, ".npy": _load_npy, ".json": _load_json}.get(suffix)
     if loader is not None:
-        check_file_size(path)
         try:
             return loader(path)
         except MemoryError:
             raise DataError(f"{path}: too large to load in memory") from None
-        except (csv.Error, RecursionError, OverflowError) as exc:
+        except (csv.Error, OverflowError) as exc:
             raise DataError(f"{path}: not a readable {suffix[1:].upper()} file ({exc})") from None
     raise DataError(f"{path}: unsupported file type {suffix or '(none)'!r}: expected .csv, .npy or .json")
 
@@ -146,54 +151,68 @@ def load_frames(path) -> np.ndarray:
 # ----------------------------------------------------------------------------- NPY
 
 
-def npy_header(path: Path) -> tuple[tuple[int, ...], np.dtype]:
-    """(shape, dtype) of an NPY file from its header, without reading the data."""
+def read_npy(path: Path, what: str = "data file",
+             check_shape: Callable[[tuple[int, ...]], None] | None = None) -> np.ndarray:
+    """The array of an NPY file, read with the byte cap of :func:`read_file_bytes`.
+
+    The header is parsed first: objects (pickles) are refused, ``check_shape(shape)`` may
+    refuse the shape, and the data the header claims must fit in the bytes the file holds
+    (else numpy would allocate the claimed array before finding out). DataError naming the
+    file for every problem."""
+    data = read_file_bytes(path, what)
+    fh = io.BytesIO(data)
     try:
-        with open(path, "rb") as fh:
-            version = np.lib.format.read_magic(fh)
-            read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                    else np.lib.format.read_array_header_2_0)
-            shape, _fortran, dtype = read(fh)
-    except (OSError, ValueError, EOFError, SyntaxError, TypeError) as exc:
+        version = np.lib.format.read_magic(fh)
+        read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                else np.lib.format.read_array_header_2_0)
+        shape, _fortran, dtype = read(fh)
+    except (ValueError, EOFError, SyntaxError, TypeError) as exc:
         raise DataError(f"{path}: not a readable NPY file ({exc})") from None
-    return tuple(int(d) for d in shape), dtype
-
-
-def _load_npy(path: Path) -> np.ndarray:
-    shape, dtype = npy_header(path)
+    shape = tuple(int(d) for d in shape)
     if dtype.hasobject:
         raise DataError(f"{path}: not a readable NPY file (it holds Python objects; pickles are "
                         "refused): expected real numbers")
-    if len(shape) in (3, 4) and shape[-1] == 3:
-        f, m, n = (1, *shape[:2]) if len(shape) == 3 else shape[:3]
-        check_sequence_shape(f, m, n, str(path))
+    if check_shape is not None:
+        check_shape(shape)
+    need, have = math.prod(shape) * dtype.itemsize, len(data) - fh.tell()
+    if need > have:
+        raise DataError(f"{path}: not a readable NPY file (its header claims shape {shape}, "
+                        f"{need} bytes of data; the file holds {have})")
+    fh.seek(0)
     try:
-        arr = np.load(path, allow_pickle=False)
+        arr = np.load(fh, allow_pickle=False)
     except (OSError, ValueError, EOFError) as exc:
         raise DataError(f"{path}: not a readable NPY file ({exc})") from None
     if not isinstance(arr, np.ndarray):
         raise DataError(f"{path}: NPZ archive or non-array content: expected a single .npy array")
-    return validate_frames(arr, source=str(path))
+    return arr
+
+
+def _load_npy(path: Path) -> np.ndarray:
+    def frames_shape(shape: tuple[int, ...]) -> None:
+        if len(shape) in (3, 4) and shape[-1] == 3:
+            f, m, n = (1, *shape[:2]) if len(shape) == 3 else shape[:3]
+            check_sequence_shape(f, m, n, str(path))
+
+    return validate_frames(read_npy(path, check_shape=frames_shape), source=str(path))
 
 
 # ----------------------------------------------------------------------------- JSON
 
 
 def read_json(path: Path, what: str = "data file"):
-    """The parsed JSON document of ``path`` (at most ``MAX_DATA_FILE_BYTES``); DataError naming
-    the file and the line / column of a syntax error. Shared by every JSON input file."""
-    try:
-        check_file_size(path, what)
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise DataError(f"{path}: {what} not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DataError(f"{path}: cannot read as UTF-8 text ({exc})") from None
+    """The parsed JSON document of ``path`` (a regular file of at most ``MAX_DATA_FILE_BYTES``,
+    :func:`read_file_text`); DataError naming the file and the line / column of a syntax error,
+    or the nesting that is too deep to parse. Shared by every JSON input file."""
+    text = read_file_text(path, what)
     try:
         return json.loads(text)
     except json.JSONDecodeError as exc:
         raise DataError(f"{path}: invalid JSON at line {exc.lineno}, column {exc.colno}: "
                         f"{exc.msg}") from None
+    except RecursionError:
+        raise DataError(f"{path}: not a readable JSON file (nested too deeply: expected the "
+                        f"few levels of its schema)") from None
 
 
 def _load_json(path: Path) -> np.ndarray:
@@ -278,15 +297,13 @@ def _describe(val) -> str:
 
 
 def _load_csv(path: Path) -> np.ndarray:
-    try:
-        with open(path, encoding="utf-8-sig", newline="") as fh:
-            records = [
-                (no, row)
-                for no, row in enumerate(csv.reader(fh), start=1)
-                if row and any(c.strip() for c in row) and not row[0].lstrip().startswith("#")
-            ]
-    except (OSError, UnicodeDecodeError) as exc:
-        raise DataError(f"{path}: cannot read as UTF-8 text ({exc})") from None
+    text = read_file_text(path, encoding="utf-8-sig")
+    records = [
+        (no, row)
+        for no, row in enumerate(csv.reader(io.StringIO(text, newline="")), start=1)
+        if row and any(c.strip() for c in row) and not row[0].lstrip().startswith("#")
+    ]
+    del text
     src = str(path)
     if not records:
         raise DataError(f"{src}: empty file: expected a header {','.join(CSV_COLUMNS)} and rows")

@@ -31,6 +31,7 @@ Sources:
 from __future__ import annotations
 
 import csv
+import io
 import warnings
 from pathlib import Path
 
@@ -39,7 +40,8 @@ from scipy import ndimage
 from scipy.interpolate import RectBivariateSpline
 from scipy.spatial import cKDTree
 
-from tissue.data.loaders import check_file_size, npy_header
+from tissue.data.files import read_file_bytes, read_file_text
+from tissue.data.loaders import read_npy
 from tissue.errors import DataError, ParameterError
 from tissue.names import MAX_IMAGE_PIXELS
 
@@ -152,9 +154,8 @@ class BaseSurface:
         path = Path(path)
         if kind not in ("auto", "points", "grid"):
             raise ParameterError(f"kind: got {kind!r}, expected 'auto', 'points' or 'grid'")
-        if not path.is_file():
+        if not path.exists():  # not a regular file: refused by the reader, by name
             raise DataError(f"{path}: base-surface file not found")
-        check_file_size(path, "base-surface file")
         suffix = path.suffix.lower()
         try:
             return cls._from_file(path, suffix, kind, resolution)
@@ -166,14 +167,12 @@ class BaseSurface:
     @classmethod
     def _from_file(cls, path: Path, suffix: str, kind: str, resolution: int) -> BaseSurface:
         if suffix == ".npy":
-            shape, _dtype = npy_header(path)
-            if int(np.prod(shape)) > 3 * MAX_IMAGE_PIXELS:
-                raise DataError(f"{path}: NPY array of shape {shape}: expected at most "
-                                f"{MAX_IMAGE_PIXELS} grid values (or points)")
-            try:
-                arr = np.load(path, allow_pickle=False)
-            except (OSError, ValueError) as exc:
-                raise DataError(f"{path}: not a readable NPY file ({exc})") from None
+            def grid_shape(shape: tuple[int, ...]) -> None:
+                if int(np.prod(shape)) > 3 * MAX_IMAGE_PIXELS:
+                    raise DataError(f"{path}: NPY array of shape {shape}: expected at most "
+                                    f"{MAX_IMAGE_PIXELS} grid values (or points)")
+
+            arr = read_npy(path, "base-surface file", check_shape=grid_shape)
             if arr.dtype.kind not in "biuf":
                 raise DataError(f"{path}: NPY dtype {arr.dtype}, expected a real numeric array")
             if arr.ndim != 2:
@@ -194,10 +193,7 @@ class BaseSurface:
 
     @classmethod
     def _from_csv(cls, path: Path, kind: str, resolution: int) -> BaseSurface:
-        try:
-            text = path.read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as exc:
-            raise DataError(f"{path}: cannot read ({exc})") from None
+        text = read_file_text(path, "base-surface file")
         lines = [
             (no, row)
             for no, row in enumerate(csv.reader(text.splitlines()), start=1)
@@ -298,13 +294,13 @@ class BaseSurface:
             raise ParameterError(f"height image scale: got {scale!r}, expected a number > 0 (data units)")
         if zero not in ("mean", "min", "none"):
             raise ParameterError(f"zero: got {zero!r}, expected 'mean', 'min' or 'none'")
-        if not path.is_file():
+        if not path.exists():  # not a regular file: refused by the reader, by name
             raise DataError(f"{path}: height image not found")
-        check_file_size(path, "height image")
+        data = read_file_bytes(path, "height image")
         try:
             with warnings.catch_warnings():  # PIL's own bomb warning: our limit is lower
                 warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-                img = Image.open(path)
+                img = Image.open(io.BytesIO(data))
             with img:
                 w, h = img.size  # from the header: refuse before decoding
                 if w * h > MAX_IMAGE_PIXELS:
@@ -319,7 +315,9 @@ class BaseSurface:
                     full = 255.0
         except (OSError, UnidentifiedImageError, Image.DecompressionBombError, ValueError,
                 SyntaxError, MemoryError) as exc:  # PIL raises SyntaxError for some bad headers
-            raise DataError(f"{path}: not a readable image ({type(exc).__name__}: {exc})") from None
+            detail = ("not an image format PIL knows" if isinstance(exc, UnidentifiedImageError)
+                      else f"{type(exc).__name__}: {exc}")  # PIL's own text names the buffer
+            raise DataError(f"{path}: not a readable image ({detail})") from None
         if g.ndim != 2 or g.shape[0] < 2 or g.shape[1] < 2:
             raise DataError(f"{path}: image size {g.shape}, expected at least 2 x 2 pixels")
         h = scale * (g / full)
