@@ -28,7 +28,12 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field
 
 from tissue.calibration.calibrate import calibrate
-from tissue.calibration.measurement import Measurement, load_measurement, measurement_from_dict
+from tissue.calibration.measurement import (
+    Measurement,
+    check_measurement,
+    load_measurement,
+    measurement_from_dict,
+)
 from tissue.calibration.parameters import parse_fit
 from tissue.errors import TissueError
 
@@ -160,6 +165,9 @@ def build_calibrate_router(get_ctx: Callable, resolve_file: Callable) -> APIRout
             meas = measurement_from_dict(body.measurement, "measurement")
         parse_fit(body.fit)  # a bad name is a 422 now, not a failed job
         scene = ctx.session.call(lambda sim: sim.scene.model_copy(deep=True))
+        # values beyond the scene's bounds are a 422 now, not a job "done" with null results
+        check_measurement(meas, scene, source=body.measurement if isinstance(
+            body.measurement, str) else "measurement")
         job = jobs.submit(scene, meas, body.fit, body.starts, body.seed)
         return JSONResponse(status_code=202, content={"id": job["id"], "status": job["status"]})
 

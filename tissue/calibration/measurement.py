@@ -15,11 +15,26 @@ regenerate with ``python -m tissue.calibration.measurement``):
 Units: lengths in the data's units (mm for the sample), forces in model units,
 times in seconds. Every number must be finite. Validation errors name the file,
 the field path (``cases[0].positions[4]``, as the scene schema writes it) and the value (CLI exit 2, REST 422).
+
+Against the scene (:func:`check_measurement`, before any solve), with ``D`` the
+diagonal of the rest lattice's bounding box and ``c`` its centre (length units;
+a ``rest`` given here has coordinates within ``MAX_DATA_COORDINATE``, 1e12, like
+every data file, and D must be finite and non-zero):
+
+    positions   |p - c| <= POSITION_BOUND * D                (1000 D)
+    sigma       SIGMA_RANGE[0] * D <= sigma <= SIGMA_RANGE[1] * D   (1e-9 D .. 1000 D)
+    forces      |f| <= FORCE_BOUND * k * D                   (1e6 k D)
+
+where ``k`` (force/length) is the stiffest enabled spring family's small-strain
+stiffness (1 when every family is off or has k = 0): ``k D`` is the force that
+stretches that family by the whole lattice. Beyond these, weights ``1 / sigma``
+and squared residuals overflow float64 (cost, RMS and max come out ``inf``/null).
 """
 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -28,9 +43,12 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from tissue.data.loaders import read_json
 from tissue.errors import DataError
-from tissue.scene import format_validation_error
+from tissue.names import FAMILY_NAMES, MAX_DATA_COORDINATE
+from tissue.scene import Scene, format_validation_error
+from tissue.studies.scenes import scene_rest_lattice
 
-__all__ = ["LoadCase", "Measurement", "TimeSeries", "load_measurement", "measured_points",
+__all__ = ["FORCE_BOUND", "POSITION_BOUND", "SIGMA_RANGE", "LoadCase", "Measurement",
+           "TimeSeries", "check_measurement", "load_measurement", "measured_points",
            "measurement_from_dict", "measurement_schema"]
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
@@ -41,6 +59,11 @@ Points = list[Vec3 | None]
 #: size limits that bound the work of one calibration (REST input passes through here)
 MAX_PARTICLES = 256 * 256
 MAX_TIMES = 10_000
+#: value bounds against the scene, in diagonals D of the rest lattice (module docstring)
+POSITION_BOUND = 1e3
+SIGMA_RANGE = (1e-9, 1e3)
+#: ... and in k D, the force that stretches the stiffest spring family by the whole lattice
+FORCE_BOUND = 1e6
 
 
 class _Strict(BaseModel):
@@ -150,6 +173,84 @@ def load_measurement(path: str | Path) -> Measurement:
     p = Path(path)
     data = read_json(p, "measurement file")  # size-limited like every data file
     return measurement_from_dict(data, source=str(p))
+
+
+def _vec(v) -> str:
+    return "[" + ", ".join(f"{c:.6g}" for c in v) + "]"
+
+
+def _lengths(v: np.ndarray) -> np.ndarray:
+    """Euclidean lengths of the rows of ``v`` (K, 3) without overflow (1e300 stays 1e300)."""
+    scale = np.max(np.abs(v), axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        unit = np.where(scale > 0, v / scale, 0.0)
+    return scale[:, 0] * np.linalg.norm(unit, axis=1)
+
+
+def check_measurement(measurement: Measurement, scene: Scene, rest: np.ndarray | None = None,
+                      source: str = "measurement") -> None:
+    """Refuse values a calibration of ``scene`` cannot use (bounds: the module docstring).
+
+    rest: the model's rest lattice (P, Q, 3) or (N, 3) float64, length units; default the
+    measurement's own ``rest``, else the scene's (:func:`scene_rest_lattice`). DataError
+    naming ``source``, the field, the value and the bound."""
+    if rest is None:
+        rest = (np.asarray(measurement.rest, dtype=np.float64) if measurement.rest is not None
+                else scene_rest_lattice(scene))
+    pts = np.asarray(rest, dtype=np.float64).reshape(-1, 3)
+    units = measurement.units
+    far = np.nonzero(np.abs(pts).max(axis=1) > MAX_DATA_COORDINATE)[0]
+    if far.size:  # a scene's own data is checked so when loaded
+        m = np.asarray(rest).shape[1] if np.ndim(rest) == 3 else 1
+        i, j = divmod(int(far[0]), m)
+        raise DataError(f"{source}: rest[{i}][{j}] = {_vec(pts[far[0]])}: expected coordinates "
+                        f"within +-{MAX_DATA_COORDINATE:g} {units}")
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    with np.errstate(over="ignore", invalid="ignore"):
+        diag = float(_lengths((hi - lo)[None])[0])
+        centre = lo / 2 + hi / 2
+    what = "rest" if measurement.rest is not None else "the scene's rest lattice"
+    if not (math.isfinite(diag) and diag > 0):
+        raise DataError(f"{source}: {what}: the lattice's diagonal is {diag:.6g} {units}: "
+                        "expected a finite, non-zero size")
+    of_d = f"the rest lattice's diagonal D = {diag:.6g} {units}"
+    reach = POSITION_BOUND * diag
+    rows = [(f"cases[{i}].positions", c.positions) for i, c in enumerate(measurement.cases)]
+    rows += [(f"series[{i}].positions[{k}]", row) for i, s in enumerate(measurement.series)
+             for k, row in enumerate(s.positions)]
+    for where, row in rows:
+        xyz = np.array([(math.nan,) * 3 if q is None else q for q in row], dtype=np.float64)
+        with np.errstate(over="ignore", invalid="ignore"):
+            dist = _lengths(xyz - centre)
+        far = np.nonzero(dist > reach)[0]  # NaN (not measured) compares False
+        if far.size:
+            j = int(far[0])
+            raise DataError(f"{source}: {where}[{j}] = {_vec(row[j])} is {dist[j]:.6g} {units} "
+                            f"from the rest lattice's centre: expected at most {reach:.6g} "
+                            f"{units} ({POSITION_BOUND:g} x {of_d})")
+    lo_s, hi_s = SIGMA_RANGE[0] * diag, SIGMA_RANGE[1] * diag
+    sigmas = [("sigma", measurement.sigma)]
+    sigmas += [(f"cases[{i}].sigma", c.sigma) for i, c in enumerate(measurement.cases)]
+    sigmas += [(f"series[{i}].sigma", s.sigma) for i, s in enumerate(measurement.series)]
+    for where, sigma in sigmas:
+        if sigma is not None and not lo_s <= sigma <= hi_s:
+            raise DataError(f"{source}: {where} = {sigma:.6g} {units}: expected {lo_s:.3g} .. "
+                            f"{hi_s:.3g} {units} ({SIGMA_RANGE[0]:g} .. {SIGMA_RANGE[1]:g} x "
+                            f"{of_d})")
+    ph = scene.physics
+    ks = [getattr(ph, f).k for f in FAMILY_NAMES if getattr(ph, f).enabled]
+    k = max(ks, default=0.0) or 1.0
+    strongest = FORCE_BOUND * k * diag
+    loads = [(f"cases[{i}].loads[{j}]", ld) for i, c in enumerate(measurement.cases)
+             for j, ld in enumerate(c.loads)]
+    loads += [(f"series[{i}].{kind}[{j}]", ld) for i, s in enumerate(measurement.series)
+              for kind in ("initial_loads", "loads") for j, ld in enumerate(getattr(s, kind))]
+    for where, load in loads:
+        size = float(_lengths(np.array([load.force], dtype=np.float64))[0])
+        if not size <= strongest:
+            raise DataError(f"{source}: {where}.force = {_vec(load.force)} has magnitude "
+                            f"{size:.6g}: expected at most {strongest:.6g} ({FORCE_BOUND:g} x "
+                            f"the stiffest spring family's k = {k:g} x {of_d})")
 
 
 def measured_points(measurement: Measurement, loads: dict[int, Any]) -> np.ndarray:
