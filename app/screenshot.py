@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 from typing import Any, Literal
 
+from tissue.data.files import write_file_bytes
 from tissue_app.browser import (
     DEFAULT_MESH_NAME,
     canvas_png,
@@ -86,5 +87,5 @@ def render_screenshot(
     if out_path is not None:
         out = Path(out_path)
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_bytes(png)
+        write_file_bytes(out, png)
     return png

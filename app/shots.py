@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from tissue.data.files import write_file_bytes
 from tissue.errors import ParameterError, TissueError
 from tissue_app.browser import (
     canvas_png,
@@ -271,7 +272,7 @@ class Screenshotter:
         if out is not None:
             path = Path(out)
             path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_bytes(png)
+            write_file_bytes(path, png)
         self._n += 1
         self.timings[f"shot{self._n}"] = time.perf_counter() - t0
         return png

@@ -12,6 +12,8 @@
 
 UV convention: UV = (u, v), u along the image width, v up the image (OpenGL /
 trimesh convention; glTF's flipped v is handled by trimesh).
+
+Every file is written atomically (:func:`tissue.data.files.write_file_bytes`).
 """
 
 from __future__ import annotations
@@ -20,11 +22,20 @@ from pathlib import Path
 
 import numpy as np
 
+from tissue.data.files import write_file_bytes, write_file_text
 from tissue.errors import DataError, ParameterError
 
-__all__ = ["EXPORT_FORMATS", "export_mesh", "sample_texture"]
+__all__ = ["EXPORT_FORMATS", "export_files", "export_mesh", "sample_texture"]
 
 EXPORT_FORMATS = (".glb", ".obj", ".ply", ".stl")
+
+
+def export_files(path: str | Path) -> list[Path]:
+    """The files :func:`export_mesh` may write for ``path`` (an OBJ's MTL and texture too)."""
+    p = Path(path)
+    if p.suffix.lower() == ".obj":
+        return [p, p.with_name(f"{p.stem}.mtl"), p.with_name(f"{p.stem}_texture.png")]
+    return [p]
 
 
 def _check(vertices, faces, uv, texture_rgb, normals):
@@ -123,7 +134,7 @@ def export_mesh(vertices, faces, uv, texture_rgb, path, normals=None) -> list[Pa
                     doubleSided=True,
                 )
                 visual = trimesh.visual.TextureVisuals(uv=t, material=material)
-            path.write_bytes(mesh(visual).export(file_type="glb"))
+            write_file_bytes(path, mesh(visual).export(file_type="glb"))
         elif suffix == ".obj":
             from trimesh.exchange.obj import export_obj
 
@@ -144,20 +155,20 @@ def export_mesh(vertices, faces, uv, texture_rgb, path, normals=None) -> list[Pa
                 return_texture=True,
                 mtl_name=f"{path.stem}.mtl",
             )
-            path.write_text(text, encoding="utf-8")
-            for name, data in extra.items():
+            for name, data in extra.items():  # the MTL and texture first: the OBJ names them
                 target = path.parent / name
-                target.write_bytes(data)
+                write_file_bytes(target, data)
                 written.append(target)
+            write_file_text(path, text)
         elif suffix == ".ply":
             visual = None
             if t is not None:
                 colours = sample_texture(img, t)
                 rgba = np.concatenate([colours, np.full((len(colours), 1), 255, np.uint8)], axis=1)
                 visual = trimesh.visual.ColorVisuals(vertex_colors=rgba)
-            path.write_bytes(mesh(visual).export(file_type="ply", encoding="binary"))
+            write_file_bytes(path, mesh(visual).export(file_type="ply", encoding="binary"))
         else:  # .stl
-            path.write_bytes(mesh().export(file_type="stl"))
+            write_file_bytes(path, mesh().export(file_type="stl"))
     except OSError as exc:
         raise DataError(f"export file {path}: cannot write ({exc})") from None
     return written

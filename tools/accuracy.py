@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tissue.data.files import atomic_output, write_file_text
 from tissue.names import INTEGRATOR_NAMES
 from tissue_tools.bench.common import jsonable
 
@@ -381,7 +382,8 @@ def plot(result: dict, path) -> None:
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
 
 
@@ -400,7 +402,7 @@ def main(json_path=None, plot_path=None, quick: bool = False, scheduler: str | N
     if json_path is None:
         print(text)
     else:
-        Path(json_path).write_text(text)
+        write_file_text(json_path, text)
         log(f"wrote {json_path}")
     log(json.dumps(jsonable(result["summary"]), indent=1))
     return 0

@@ -51,6 +51,7 @@ from typing import Any
 
 import numpy as np
 
+from tissue.data.files import write_file_text
 from tissue.errors import ParameterError
 from tissue_tools.viser_client import GAP_REPORT_S, ViewerClient
 
@@ -456,7 +457,7 @@ def write_report(report: dict, json_path: str | None) -> None:
     text = json.dumps(report, indent=2, allow_nan=False)
     if json_path and json_path != "-":
         _check_json_path(json_path)
-        Path(json_path).expanduser().write_text(text + "\n", encoding="utf-8")
+        write_file_text(Path(json_path).expanduser(), text + "\n")
     else:
         sys.stdout.write(text + "\n")
 

@@ -15,13 +15,14 @@ from pathlib import Path
 import numpy as np
 
 from tissue.calibration.calibrate import calibrate, fitted_scene
-from tissue.calibration.measurement import load_measurement
+from tissue.calibration.measurement import check_measurement, load_measurement
+from tissue.data.files import atomic_output, write_file_text
 from tissue.scene import Scene, resolve_scene
 from tissue.studies.runner import terminal_progress
 from tissue.studies.scenes import scene_to_toml, scene_with
 from tissue.studies.sweep import write_json
 
-__all__ = ["main", "plot_report", "summary", "write_fitted_scene"]
+__all__ = ["fitted_data_path", "main", "plot_report", "summary", "write_fitted_scene"]
 
 
 def _fmt(x) -> str:
@@ -82,28 +83,36 @@ def plot_report(report: dict, path: str) -> None:
     bx.set_title(f"residuals: RMS {report['residual']['rms']:.3g}, max "
                  f"{report['residual']['max']:.3g}")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
+
+
+def fitted_data_path(out: str) -> Path:
+    """The JSON frame written beside ``--out FITTED.toml`` (``FITTED.data.json``) when the
+    measurement carries its own rest lattice."""
+    return Path(out).with_suffix(".data.json")
 
 
 def write_fitted_scene(scene: Scene, report: dict, out: str, measurement_path: str,
                        own_rest: bool) -> list[str]:
     """Write the fitted scene TOML (and its rest frame when the measurement had one).
 
-    File fields are written as absolute paths (the scene opens from anywhere)."""
+    File fields are written as absolute paths (the scene opens from anywhere); each file is
+    written atomically."""
     out_p = Path(out)
     fitted = fitted_scene(scene, report, str(Path(measurement_path).resolve()))
     written = []
     if own_rest:
-        data_p = out_p.with_suffix(".data.json")
+        data_p = fitted_data_path(out)
         shape = tuple(report["rest_shape"])
         rest = np.asarray(report["rest"]).reshape(shape + (3,))
-        data_p.write_text(json.dumps({"frames": [rest.tolist()]}), encoding="utf-8")
+        write_file_text(data_p, json.dumps({"frames": [rest.tolist()]}))
         written.append(str(data_p))
         fitted = scene_with(fitted, {"data.source": str(data_p.resolve()),
                                      "data.lattice": list(shape), "physics.lattice": "data"},
                             source="fitted scene")
-    out_p.write_text(scene_to_toml(fitted), encoding="utf-8")
+    write_file_text(out_p, scene_to_toml(fitted))
     return [str(out_p)] + written
 
 
@@ -113,6 +122,7 @@ def main(measurement: str, scene: str, fit: list[str], starts: int = 1, seed: in
     """The ``tissue calibrate`` command; returns the exit status."""
     sc = resolve_scene(scene)
     meas = load_measurement(measurement)
+    check_measurement(meas, sc, source=measurement)  # refused now, not null results later
     report = calibrate(sc, meas, fit, starts=starts, seed=seed, scheduler=scheduler,
                        gradient=gradient, progress=terminal_progress("starts"))
     print(summary(report))

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import math
 import tomllib
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,6 +25,7 @@ from tissue.scene import Scene, scene_from_dict
 
 __all__ = [
     "get_path",
+    "scene_input_files",
     "scene_from_toml",
     "scene_model",
     "scene_rest_lattice",
@@ -118,6 +120,21 @@ def scene_to_toml(scene: Scene, absolute_paths: bool = True) -> str:
     out: list[str] = []
     _toml_table(d, "", out)
     return "\n".join(out).lstrip() + "\n"
+
+
+def scene_input_files(scene: Scene) -> list[tuple[str, Path]]:
+    """The files running ``scene`` reads, as (field, path): ``scene`` (the scene file itself, or
+    the data file it was made for), then each :data:`FILE_FIELDS` field naming a file."""
+    out = [("scene", Path(scene.path))] if scene.path else []
+    d = scene.model_dump(mode="json")
+    for fields in FILE_FIELDS:
+        node = d
+        for f in fields[:-1]:
+            node = node.get(f) or {}
+        val = node.get(fields[-1])
+        if isinstance(val, str) and val not in _NO_FILE:
+            out.append((".".join(fields), scene.resolve(val)))
+    return out
 
 
 def scene_from_toml(text: str, source: str = "<scene text>") -> Scene:

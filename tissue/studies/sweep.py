@@ -20,14 +20,17 @@ its integrator and ``dt`` until the residual and the largest speed are below
 from __future__ import annotations
 
 import csv
+import io
 import itertools
 import json
 import math
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
+from tissue.data.files import atomic_output, finite_json, write_file_text
 from tissue.errors import ParameterError
 from tissue.physics.equilibrium import run_to_equilibrium
 from tissue.physics.stability import SimulationDiverged
@@ -42,7 +45,7 @@ from tissue.studies.scenes import (
     scene_with,
 )
 
-__all__ = ["METRICS", "main", "parse_vary", "sweep", "sweep_point", "write_json"]
+__all__ = ["METRICS", "csv_output", "main", "parse_vary", "sweep", "sweep_point", "write_json"]
 
 METRICS = ("equilibrium_error", "max_displacement", "wall_time", "steps", "converged")
 #: varied fields that change the rest lattice (the worker then computes it itself)
@@ -160,14 +163,25 @@ def sweep(scene: Scene, vary: list[tuple[str, list]], scheduler: str | None = No
             "points": points, "runner": info, "wall_time": time.perf_counter() - t0}
 
 
+def csv_output(json_path: str | None, csv_path: str | None) -> str | None:
+    """Where ``tissue sweep`` writes its CSV: ``--csv``, else beside ``--json`` (same name,
+    ``.csv``), else nowhere."""
+    if csv_path:
+        return csv_path
+    if json_path and json_path != "-":
+        return str(Path(json_path).with_suffix(".csv"))
+    return None
+
+
 def write_csv(result: dict, path: str) -> None:
-    """One row per point: the varied fields, then the metrics."""
+    """One row per point: the varied fields, then the metrics (written atomically)."""
     cols = list(result["vary"]) + list(METRICS) + ["diverged"]
-    with open(path, "w", newline="", encoding="utf-8") as fh:
-        w = csv.writer(fh)
-        w.writerow(cols)
-        for pt in result["points"]:
-            w.writerow(["" if pt.get(c) is None else pt.get(c) for c in cols])
+    buf = io.StringIO(newline="")
+    w = csv.writer(buf)
+    w.writerow(cols)
+    for pt in result["points"]:
+        w.writerow(["" if pt.get(c) is None else pt.get(c) for c in cols])
+    write_file_text(path, buf.getvalue())
 
 
 def plot_sweep(result: dict, path: str, metrics: list[str]) -> None:
@@ -198,17 +212,28 @@ def plot_sweep(result: dict, path: str, metrics: list[str]) -> None:
         if others:
             ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
 
 
 def write_json(obj: dict, path: str) -> None:
-    """Write ``obj`` as JSON (no NaN) to ``path``, or print it when path is ``-``."""
-    text = json.dumps(obj, allow_nan=False, indent=1)
+    """Write ``obj`` as JSON to ``path`` (atomically), or print it when path is ``-``.
+
+    A non-finite number is written as null (JSON has no inf / NaN): the fields are named
+    in a warning on stderr and, for a dict, in its ``warnings`` list."""
+    clean, bad = finite_json(obj)
+    if bad:
+        note = (f"{len(bad)} non-finite value(s) written as null: {', '.join(bad[:5])}"
+                + (", ..." if len(bad) > 5 else ""))
+        print(f"warning: {'stdout' if path == '-' else path}: {note}", file=sys.stderr)
+        if isinstance(clean, dict):
+            clean["warnings"] = [*(clean.get("warnings") or []), note]
+    text = json.dumps(clean, allow_nan=False, indent=1)
     if path == "-":
         print(text)
     else:
-        Path(path).write_text(text, encoding="utf-8")
+        write_file_text(path, text)
         print(f"JSON written to {path}")
 
 
@@ -234,8 +259,7 @@ def main(scene: str, vary: list[str], metrics: list[str] | None = None,
           f"start {r['start_s']:.2f} s, run {r['run_s']:.2f} s, total {result['wall_time']:.2f} s")
     if json_path:
         write_json(result, json_path)
-        if json_path != "-":
-            csv_path = csv_path or str(Path(json_path).with_suffix(".csv"))
+    csv_path = csv_output(json_path, csv_path)
     if csv_path:
         write_csv(result, csv_path)
         print(f"CSV written to {csv_path}")

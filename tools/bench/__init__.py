@@ -49,6 +49,7 @@ import sys
 import time
 from pathlib import Path
 
+from tissue.data.files import write_file_text
 from tissue_tools.bench.autostep import bench_autostep
 from tissue_tools.bench.common import jsonable, numba_threads
 from tissue_tools.bench.frame import bench_frame, bench_scene_cost, bench_startup
@@ -131,7 +132,7 @@ def main(quick: bool = False, json_path=None, plot_dir=None, stability: bool = F
     if json_path is None:
         print(text)
     else:
-        Path(json_path).write_text(text)
+        write_file_text(json_path, text)
         log(f"wrote {json_path}")
     if plot_dir is not None:
         for p in write_plots(result, Path(plot_dir)):

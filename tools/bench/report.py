@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from tissue.data.files import atomic_output
+
 
 def _finish_axis(ax, ticks, xlabel: str, ylabel: str, title: str) -> None:
     """Log-log axis of a bench plot: the measured sizes as ticks, labels, grid, legend."""
@@ -50,7 +52,8 @@ def write_plots(result: dict, plot_dir: Path) -> list:
                  "median time per frame (us)", "surface per frame: naive vs operator (factors / one W product)")
     fig.tight_layout()
     p = plot_dir / "bench_speed.png"
-    fig.savefig(p, dpi=110)
+    with atomic_output(p) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
     paths.append(p)
     if result.get("frame"):
@@ -69,7 +72,8 @@ def write_plots(result: dict, plot_dir: Path) -> list:
         ax.legend()
         fig.tight_layout()
         p = plot_dir / "bench_frame.png"
-        fig.savefig(p, dpi=110)
+        with atomic_output(p) as tmp:
+            fig.savefig(tmp, dpi=110)
         plt.close(fig)
         paths.append(p)
     if result.get("peers", {}).get("rows"):
@@ -93,7 +97,8 @@ def _peer_plot(peers: dict, plot_dir: Path, plt) -> Path:
                  "median time per step (us)", "one explicit step: the project vs its peers (same lattice)")
     fig.tight_layout()
     p = plot_dir / "bench_peers.png"
-    fig.savefig(p, dpi=110)
+    with atomic_output(p) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
     return p
 
