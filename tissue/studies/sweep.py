@@ -98,6 +98,15 @@ def parse_vary(specs: list[str]) -> list[tuple[str, list]]:
     return out
 
 
+def _cell(v) -> str:
+    """A table cell: numbers to 6 significant digits (never a cut string), '-' for none."""
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
 def _clean(x):
     if isinstance(x, float) and not math.isfinite(x):
         return None
@@ -252,8 +261,7 @@ def main(scene: str, vary: list[str], metrics: list[str] | None = None,
     paths = list(result["vary"])
     print("  ".join(f"{c:>18}" for c in paths + metrics))
     for pt in result["points"]:
-        print("  ".join(f"{'-' if pt.get(c) is None else str(pt[c])[:18]:>18}"
-                        for c in paths + metrics))
+        print("  ".join(f"{_cell(pt.get(c)):>18}" for c in paths + metrics))
     r = result["runner"]
     print(f"{len(result['points'])} points on {r['scheduler']} ({r['workers']} workers): "
           f"start {r['start_s']:.2f} s, run {r['run_s']:.2f} s, total {result['wall_time']:.2f} s")
