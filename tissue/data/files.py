@@ -76,8 +76,10 @@ def read_file_bytes(path: str | Path, what: str = "data file", limit: int = MAX_
             raise error(f"{p}: {what} of {st.st_size} bytes: expected at most {limit} bytes")
         chunks, total = [], 0
         while True:
+            # the first read asks for the whole file at once (one copy); then chunks
+            want = st.st_size + 1 if not chunks else _CHUNK
             try:
-                chunk = os.read(fd, min(_CHUNK, limit + 1 - total))
+                chunk = os.read(fd, min(want, limit + 1 - total))
             except OSError as exc:
                 raise error(f"{p}: cannot read {what} ({exc.strerror or exc})") from None
             if not chunk:
@@ -109,19 +111,26 @@ def atomic_output(path: str | Path) -> Iterator[Path]:
     fails it is removed and the old ``path`` (if any) is untouched.
 
     The temporary file is created empty (``O_EXCL``: never an existing file or a link) with
-    the permissions a plain ``open(path, "w")`` would give."""
+    the permissions a plain ``open(path, "w")`` would give. An OSError on the way (no such
+    folder, no permission, disk full, also from the writer) is a DataError naming ``path``."""
     p = Path(path).expanduser()
-    tmp = p.with_name(f".{p.stem}.{secrets.token_hex(6)}.tmp{p.suffix}")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o666)
+    tmp = p.with_name(f".{p.stem[:100]}.{secrets.token_hex(6)}.tmp{p.suffix}")
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0),
+                     0o666)
+    except OSError as exc:
+        raise DataError(f"{p}: cannot write ({exc.strerror or exc})") from None
     os.close(fd)
     try:
         yield tmp
         with open(tmp, "rb+") as fh:  # the bytes reach the disk before the name does
             os.fsync(fh.fileno())
         os.replace(tmp, p)
-    except BaseException:
+    except BaseException as exc:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise DataError(f"{p}: cannot write ({exc.strerror or exc})") from None
         raise
 
 

@@ -100,9 +100,8 @@ def validate_frames(arr, source: str = "<array>") -> np.ndarray:
             f"{source}: frame {fi}, point (i={i}, j={j}), {'xyz'[c]} = {out[fi, i, j, c]}: "
             f"expected a finite number"
         )
-    far = np.abs(out) > MAX_DATA_COORDINATE
-    if far.any():
-        fi, i, j, c = np.argwhere(far)[0]
+    if out.size and max(out.max(), -out.min()) > MAX_DATA_COORDINATE:  # two reductions
+        fi, i, j, c = np.argwhere(np.abs(out) > MAX_DATA_COORDINATE)[0]
         raise DataError(
             f"{source}: frame {fi}, point (i={i}, j={j}), {'xyz'[c]} = {out[fi, i, j, c]:.6g}: "
             f"expected |{'xyz'[c]}| <= {MAX_DATA_COORDINATE:g} (data units)"
@@ -153,7 +152,8 @@ def load_frames(path) -> np.ndarray:
 
 def read_npy(path: Path, what: str = "data file",
              check_shape: Callable[[tuple[int, ...]], None] | None = None) -> np.ndarray:
-    """The array of an NPY file, read with the byte cap of :func:`read_file_bytes`.
+    """The array of an NPY file (read-only, its dtype), read with the byte cap of
+    :func:`read_file_bytes`.
 
     The header is parsed first: objects (pickles) are refused, ``check_shape(shape)`` may
     refuse the shape, and the data the header claims must fit in the bytes the file holds
@@ -165,7 +165,7 @@ def read_npy(path: Path, what: str = "data file",
         version = np.lib.format.read_magic(fh)
         read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
                 else np.lib.format.read_array_header_2_0)
-        shape, _fortran, dtype = read(fh)
+        shape, fortran, dtype = read(fh)
     except (ValueError, EOFError, SyntaxError, TypeError) as exc:
         raise DataError(f"{path}: not a readable NPY file ({exc})") from None
     shape = tuple(int(d) for d in shape)
@@ -174,18 +174,16 @@ def read_npy(path: Path, what: str = "data file",
                         "refused): expected real numbers")
     if check_shape is not None:
         check_shape(shape)
-    need, have = math.prod(shape) * dtype.itemsize, len(data) - fh.tell()
+    count, start = math.prod(shape), fh.tell()
+    need, have = count * dtype.itemsize, len(data) - start
     if need > have:
         raise DataError(f"{path}: not a readable NPY file (its header claims shape {shape}, "
                         f"{need} bytes of data; the file holds {have})")
-    fh.seek(0)
-    try:
-        arr = np.load(fh, allow_pickle=False)
-    except (OSError, ValueError, EOFError) as exc:
+    try:  # a read-only view of the bytes read: no second copy
+        flat = np.frombuffer(data, dtype=dtype, count=count, offset=start)
+        return flat.reshape(shape, order="F" if fortran else "C")
+    except ValueError as exc:
         raise DataError(f"{path}: not a readable NPY file ({exc})") from None
-    if not isinstance(arr, np.ndarray):
-        raise DataError(f"{path}: NPZ archive or non-array content: expected a single .npy array")
-    return arr
 
 
 def _load_npy(path: Path) -> np.ndarray:
@@ -297,13 +295,17 @@ def _describe(val) -> str:
 
 
 def _load_csv(path: Path) -> np.ndarray:
-    text = read_file_text(path, encoding="utf-8-sig")
-    records = [
-        (no, row)
-        for no, row in enumerate(csv.reader(io.StringIO(text, newline="")), start=1)
-        if row and any(c.strip() for c in row) and not row[0].lstrip().startswith("#")
-    ]
-    del text
+    data = read_file_bytes(path)
+    try:  # decoded as it is parsed: no second whole copy of the text
+        with io.TextIOWrapper(io.BytesIO(data), encoding="utf-8-sig", newline="") as fh:
+            records = [
+                (no, row)
+                for no, row in enumerate(csv.reader(fh), start=1)
+                if row and any(c.strip() for c in row) and not row[0].lstrip().startswith("#")
+            ]
+    except UnicodeDecodeError as exc:
+        raise DataError(f"{path}: cannot read data file: not UTF-8 text ({exc})") from None
+    del data
     src = str(path)
     if not records:
         raise DataError(f"{src}: empty file: expected a header {','.join(CSV_COLUMNS)} and rows")
