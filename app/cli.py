@@ -6,6 +6,11 @@ imported lazily so that ``tissue --help`` and batch commands start fast and
 never load the viewer stack they do not use; a command whose optional wing
 (extra) is not installed exits 2 with one line naming the extra (:func:`load_wing`). User errors (:class:`tissue.errors.TissueError`) exit
 with status 2 and a one-paragraph message, never a traceback.
+
+Files: :mod:`tissue_app.file_args` says, per command, which arguments name files it
+reads and which name files it writes; its :func:`check_output_paths` refuses, before any
+work, an output that is an input (same path or inode), a symbolic link or not a regular
+file. The writers write atomically (:mod:`tissue.data.files`).
 """
 
 from __future__ import annotations
@@ -24,10 +29,10 @@ import io  # noqa: E402
 import json  # noqa: E402
 import sys  # noqa: E402
 from collections.abc import Callable, Sequence  # noqa: E402
-from pathlib import Path  # noqa: E402
 from types import ModuleType  # noqa: E402
 
-from tissue.errors import ParameterError, TissueError  # noqa: E402
+from tissue.errors import TissueError  # noqa: E402
+from tissue_app.file_args import check_output_paths  # noqa: E402
 
 EXIT_USER_ERROR = 2
 
@@ -69,7 +74,14 @@ def load_wing(command: str, extra: str, module: str) -> ModuleType:
 
 
 def _print_json(obj: object) -> None:
-    sys.stdout.write(json.dumps(obj, allow_nan=False) + "\n")
+    """One JSON line on stdout; a non-finite number is null, named in a warning on stderr."""
+    from tissue.data.files import finite_json
+
+    clean, bad = finite_json(obj)
+    if bad:
+        print(f"warning: {len(bad)} non-finite value(s) printed as null: {', '.join(bad[:5])}",
+              file=sys.stderr)
+    sys.stdout.write(json.dumps(clean, allow_nan=False) + "\n")
     sys.stdout.flush()
 
 
@@ -99,7 +111,10 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         if not hasattr(module, "plot"):
             raise TissueError(f"experiment {args.name.upper()} has no plot")
         load_wing("experiment --plot", "app", "matplotlib")
-        module.plot(result, args.plot)
+        from tissue.data.files import atomic_output
+
+        with atomic_output(args.plot) as tmp:
+            module.plot(result, str(tmp))
     if args.json:
         _print_json(result)
     else:
@@ -465,27 +480,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sample", type=float, default=10.0, help="RSS sampling period, s")
     p.add_argument("--json", metavar="FILE", help="write the JSON report here ('-': stdout)")
     return parser
-
-
-#: options that name an output FILE (written at the end of a long run: checked first)
-OUTPUT_FILE_OPTIONS = ("json", "plot", "out", "csv")
-
-
-def check_output_paths(args: argparse.Namespace) -> None:
-    """Refuse an output file whose folder does not exist before any work is done.
-
-    ``--json FILE`` / ``--plot FILE.png`` / ``--out FILE`` (``-`` = stdout, flags ignored);
-    ``tissue bench --plot DIR`` names a folder, which is created.
-    """
-    for opt in OUTPUT_FILE_OPTIONS:
-        val = getattr(args, opt, None)
-        if not isinstance(val, str) or val == "-" or (opt == "plot" and args.command == "bench"):
-            continue
-        folder = Path(val).expanduser().parent
-        if not folder.is_dir():
-            raise ParameterError(f"--{opt} {val}: folder {folder} does not exist")
-        if Path(val).is_dir():
-            raise ParameterError(f"--{opt} {val}: is a folder, expected a file name")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
