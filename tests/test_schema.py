@@ -62,7 +62,7 @@ def test_a_bare_scene_is_the_builtin_heart():
     bare = scene_from_dict({"name": "heart"})
     for table in ("data", "geometry", "physics", "interaction", "playback"):
         assert getattr(bare, table) == getattr(heart, table), table
-    # issue 12: name plus the README's [[loads]] entry is accepted
+    # name plus docs/scenes.md's [[loads]] entry is accepted
     scene_from_dict({"name": "mine", "loads": [{"particle": 136, "force": [0.0, 0.0, -20.0]}]})
 
 
@@ -89,14 +89,46 @@ def test_names_match_the_registries():
 
 
 
-def test_the_readme_scene_example_lists_the_defaults():
+def _scene_example() -> str:
     import pathlib
     import re
+
+    text = (pathlib.Path(__file__).resolve().parent.parent / "docs" / "scenes.md").read_text()
+    return re.search(r"## Scene format.*?```toml\n(.*?)```", text, re.S).group(1)
+
+
+def test_the_scene_example_lists_the_defaults():
     import tomllib
 
-    text = (pathlib.Path(__file__).resolve().parent.parent / "README.md").read_text()
-    block = re.search(r"## Scene format.*?```toml\n(.*?)```", text, re.S).group(1)
+    block = _scene_example()
     example = scene_from_dict(tomllib.loads(block))
     bare = scene_from_dict({"name": "heart", "loads": [dict(ld) for ld in tomllib.loads(block)["loads"]]})
-    tables = {"data", "geometry", "physics", "loads", "interaction", "playback"}
+    tables = {"data", "geometry", "physics", "loads", "interaction", "playback", "serve"}
     assert example.model_dump(include=tables) == bare.model_dump(include=tables)
+
+
+def test_the_scene_example_names_every_key_of_the_schema():
+    """docs/scenes.md's example shows every key (set, or commented out when it has no default
+    value worth writing): a new schema field without documentation fails here."""
+    import re
+    import typing
+
+    from pydantic import BaseModel
+
+    from tissue.scene import Scene
+
+    def keys(model: type[BaseModel]) -> set[str]:
+        out = set()
+        for name, field in model.model_fields.items():
+            if field.exclude:
+                continue
+            sub = field.annotation
+            if typing.get_origin(sub) is list:  # [[loads]]: the keys of one entry
+                sub = typing.get_args(sub)[0]
+            sub = typing.get_args(sub)[0] if typing.get_origin(sub) is typing.Annotated else sub
+            out |= keys(sub) if isinstance(sub, type) and issubclass(sub, BaseModel) else {name}
+        return out
+
+    block = _scene_example()
+    shown = set(re.findall(r"^#? ?(\w+) *=", block, re.M))
+    assert not keys(Scene) - shown, f"keys missing from docs/scenes.md: {sorted(keys(Scene) - shown)}"
