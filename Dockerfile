@@ -1,6 +1,6 @@
 # tissue: the viewer and the REST API on one port (8080), headless, in one container.
 # Build: docker build -t tissue .   Run: docker run -p 8080:8080 -e TISSUE_TOKEN=... tissue
-# then open http://HOST:8080/?token=... once in the browser (README "Exposure").
+# then open http://HOST:8080/?token=... once in the browser (docs/exposure.md).
 # (These development machines have no Docker engine; the image is kept simple and is not built in CI.)
 FROM python:3.11-slim
 

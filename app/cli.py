@@ -19,7 +19,7 @@ import os
 
 # One BLAS thread: the per-frame products are tall and thin, and on these 2-core machines
 # OpenBLAS's threads cost 7-40 ms per 256 x 256 surface instead of ~1 ms (measured, see
-# README "Performance"). Set before numpy loads; a user's own setting wins.
+# docs/performance.md). Set before numpy loads; a user's own setting wins.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
@@ -358,7 +358,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-sessions", type=int, default=None,
                    help="most sessions (tissues) this process runs, the default one included; "
                    "a tab beyond it is told the class is full (default 5: 4 tabs at >= 30 "
-                   "updates/s; README Classroom)")
+                   "updates/s; docs/classroom.md)")
     p.add_argument("--idle-minutes", type=float, default=5.0,
                    help="release a session with no tab and no REST use for this long "
                    "(default 5; fractions allowed)")

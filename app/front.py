@@ -1,6 +1,6 @@
 """The public front: one ASGI app (FastAPI) on ``--host:--port`` for the REST API and the viewer.
 
-Design (README "Exposure"): viser 1.1.1 has no authentication hook, so it listens on
+Design (docs/exposure.md): viser 1.1.1 has no authentication hook, so it listens on
 127.0.0.1 on a port of its own and this app stands in front of it:
 
 - ``/api/...``, ``/docs``, ``/openapi.json``: the REST API (:mod:`tissue_app.api.app`);

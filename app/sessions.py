@@ -11,8 +11,8 @@ Modes (``tissue serve --mode``; a scene file may set ``[serve] mode``):
   nobody's tab shows it.
 
 Every session is one :class:`~tissue_app.session.SimulationSession` (its own simulation
-thread: thread-per-session was measured against a round-robin pool, see README
-"Classroom"). A session lives in this process only and nothing is written to disk, so
+thread: thread-per-session was measured against a round-robin pool, see
+docs/decisions/classroom.md). A session lives in this process only, nothing is written to disk:
 replicas behind a balancer with sticky websocket routing share nothing (``deploy/``).
 
 Ownership: a session belongs to whoever made it: the browser whose tab made it (its signed
@@ -61,7 +61,7 @@ REAP_PERIOD_S = 5.0
 #: Private mode: a session without a tab or REST use for this long goes dormant (s).
 DORMANT_S = 10.0
 #: ``--max-sessions`` default, per process: the dormant default session + 4 tabs. A process
-#: with a core of its own holds 4 dragging tabs at >= 30 mesh updates/s (README "Classroom":
+#: with a core of its own holds 4 dragging tabs at >= 30 mesh updates/s (docs/classroom.md:
 #: 8 on 2 cores with ``--workers 2``; one process alone is bound by Python's GIL at ~1.2
 #: cores and holds 3); more tabs: more processes (``--workers``, deploy/).
 DEFAULT_MAX_SESSIONS = 5

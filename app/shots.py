@@ -5,8 +5,8 @@
         s.shot("f10.png", frame=10)               # data frame 10, front view
         s.shot("f20_side.png", frame=20, view="side")
 
-Where the time of one ``tissue screenshot`` goes (a fresh process; see the README's
-figures): Python imports, building the scene, starting the viewer, launching Chromium,
+Where the time of one ``tissue screenshot`` goes (a fresh process; see
+docs/viewer.md): Python imports, building the scene, starting the viewer, launching Chromium,
 loading the viser client page, the scene's replay and the texture, then the read-back.
 Here Chromium is launched while the scene builds and the viewer starts (another
 thread), the page loads once, and every further shot only moves playback and the

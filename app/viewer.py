@@ -115,7 +115,7 @@ def create_server(
 
 
 #: Ambient light that stands in for viser's default environment map (its mean brightness
-#: on the tissue: measured on the default scene's front view, see the README "Screenshots").
+#: on the tissue: measured on the default scene's front view, see docs/decisions/viewer.md).
 ENV_FILL_INTENSITY = 0.6
 
 

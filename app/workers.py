@@ -2,7 +2,7 @@
 
 Why: one Python process runs its sessions' loops, viser and the front under one GIL, so it
 holds about 3 dragging tabs at >= 30 mesh updates/s whatever the cores (~1.2 cores busy);
-two processes on the 2-core machine held 4 tabs each at >= 40 (README "Classroom").
+two processes on the 2-core machine held 4 tabs each at >= 40 (docs/classroom.md).
 
 How: the main process (the one public port, its front and its own sessions) starts
 ``N - 1`` child ``tissue serve --mode private`` processes on free 127.0.0.1 ports, each

@@ -9,7 +9,7 @@
 #
 # Each replica runs `tissue serve --mode private` (a tissue per browser tab) and holds its
 # sessions in memory only (nothing on disk is shared), so replicas are interchangeable; the
-# proxy keeps one browser on one replica (deploy/nginx/tissue.conf). Size: README "Classroom"
+# proxy keeps one browser on one replica (deploy/nginx/tissue.conf). Size: docs/classroom.md
 # (sessions per replica at >= 30 updates/s; a class of 200 is ~200 / that number replicas).
 # To add a replica: copy a replica-N service and add it to the upstream of tissue.conf.
 

@@ -1,4 +1,4 @@
-"""Render the README's pictures: the heart scene with a drag held (side and front view, GUI
+"""Render the pictures of the README and docs/viewer.md: the heart scene with a drag held (side and front view, GUI
 shown) and the plots panel, as a new user sees them in the browser.
 
     .venv/bin/python scripts/readme_screenshot.py [OUT_DIR]   # default docs/

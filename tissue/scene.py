@@ -149,7 +149,7 @@ class PhysicsSpec(_Strict):
         None, description="a relative position-error tolerance; overrides accuracy when set")
     precision: Literal[PRECISION_NAMES] = Field(  # type: ignore[valid-type]
         "float64", description="the compiled kernel's spring path: float64, or float32 (half the "
-        "spring bytes, relative error ~1e-5; see README Performance); manual accuracy only: the "
+        "spring bytes, relative error ~1e-5; see docs/performance.md); manual accuracy only: the "
         "automatic choice picks its own (float32 only for tolerances >= 1e-3)")
     structural: FamilySpec = _family_field("structural")
     shear: FamilySpec = _family_field("shear")

@@ -19,7 +19,7 @@ free 127.0.0.1 ports, then from this process:
 The report: per-client mesh updates/s, per-session frame time percentiles, CPU (% of one
 core and ms of CPU per frame per session) and RSS over time, errors, and ``held``: whether
 every client kept at least ``TARGET_UPDATES_PER_S`` updates/s. ``--sweep 1,2,4,8`` runs one
-fresh server per N and prints the capacity table (the README's). The load generator runs
+fresh server per N and prints the capacity table (docs/classroom.md's). The load generator runs
 on the same machine and its CPU is reported too (``client_cpu_pct``): on a small machine it
 competes with the server, so the figures are a lower bound of the server alone.
 
@@ -387,7 +387,7 @@ def _check(clients: int, seconds: float, sample_s: float) -> None:
 
 
 def table_row(r: dict) -> str:
-    """One line of the README capacity table."""
+    """One line of the capacity table in docs/classroom.md."""
     u = r["updates_per_s"]
     return (f"| {r['clients']} | {u['min']:.1f} / {u['median']:.1f} | "
             f"{r['session_frame_ms']['p95_max']:.2f} | {r['server_cpu_pct_one_core']:.0f} % | "

@@ -153,7 +153,7 @@ class Playback(BaseModel):
 
 class Params(BaseModel):
     """The adjustable parameters: the ``geometry``, ``physics``, ``interaction`` and
-    ``playback`` tables of the scene schema (see README, scene format), and ``step``,
+    ``playback`` tables of the scene schema (see docs/scenes.md), and ``step``,
     read-only: the step the simulation uses (``integrator``, ``dt``, ``substeps``,
     ``source`` manual / provisional / chosen, ``reason``); a PATCH naming it is refused."""
 
@@ -168,7 +168,7 @@ class Params(BaseModel):
 class ParamsPatch(BaseModel):
     """A partial parameter change: any of the ``geometry``, ``physics``, ``interaction`` and
     ``playback`` tables, each partial (validated by the scene schema, so every bound is the
-    scene format's; see README). ``step`` is read-only and not accepted here."""
+    scene format's; see docs/scenes.md). ``step`` is read-only and not accepted here."""
 
     model_config = ConfigDict(extra="forbid")
     geometry: dict[str, Any] | None = None

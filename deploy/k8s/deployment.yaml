@@ -45,7 +45,7 @@ spec:
             failureThreshold: 3
           resources:
             # --workers 2: two processes (one uses at most ~1.2 cores: Python's GIL), 4 tabs
-            # each at >= 30 updates/s (README "Classroom"); set --workers to the pod's cores
+            # each at >= 30 updates/s (docs/classroom.md); set --workers to the pod's cores
             # (auto reads the cgroup CPU quota; a request is no quota). Memory: ~280 MiB per process + ~9 MiB per tab.
             requests: {cpu: "2", memory: 1Gi}
             limits: {memory: 2Gi}

@@ -74,7 +74,7 @@ def test_ift_gradient_equals_finite_differences_of_whole_solves():
 def test_standard_errors_cover_the_truth_under_noise():
     """0.05 mm noise, given as sigma: every true value within 3 standard errors in >= 90 % of
     the trials. CI runs 10 seeded trials (3 x 3 lattice, 3 parameters, a few seconds); the
-    README's closing figures run 50."""
+    figures in docs/calibration.md run 50."""
     guess = _scene()
     names = ["structural.k", "bending.k", "virtual.creep.1"]
     truth = scene_with(guess, {f"physics.{n}": TRUTH[n] for n in names})

@@ -5,7 +5,7 @@ built-in heart scene, called in-process (ASGI) to stay fast; schemathesis reads
 ``/openapi.json`` from it and generates valid and invalid requests for every
 operation (positive and negative modes, its coverage and fuzzing phases).
 Checks: all of schemathesis' (issue 11: ``--checks all``), except where a bound depends on
-the running scene (``DYNAMIC_BOUNDS``: README, "REST API limits"), and no hang (every call must answer within the
+the running scene (``DYNAMIC_BOUNDS``: docs/reliability.md, "Fuzz"), and no hang (every call must answer within the
 transport timeout). Screenshots are off (``screenshot_png=None``: the route's
 documented 503), so no browser is launched. ``POST /api/step`` runs with a
 0.5-second budget so a fuzzed ``steps`` cannot make the suite slow (the budget is
@@ -86,11 +86,11 @@ def test_api_fuzz_no_server_errors_no_hangs(case, fuzz_app):
             and response.status_code == 404):
         # (under /api/sessions/{session_id}/ a generated id names no session: the
         # documented 404; the routes themselves are fuzzed under /api/...)
-        # bounds that depend on the running scene are a documented 422 (README, "REST API
-        # limits"): a file name that is not there, a particle / frame index past the scene's
+        # bounds that depend on the running scene are a documented 422 (docs/reliability.md,
+        # "Fuzz"): a file name that is not there, a particle / frame index past the scene's
         # counts, a parameter table key or value the scene schema refuses
         excluded.append(positive_data_acceptance)
-    # issue 11: every check schemathesis has (``--checks all``), see README for exclusions
+    # issue 11: every check schemathesis has (``--checks all``), see docs/reliability.md for exclusions
     case.validate_response(response, excluded_checks=excluded)
     assert session.running, "the simulation thread died"
 

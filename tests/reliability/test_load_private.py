@@ -3,7 +3,7 @@
 Runs the real command (it starts its own ``tissue serve --mode private`` child): first one
 tab alone for a baseline, then three tabs, each dragging its own tissue. The machine is
 shared, so the rate bound is relative to the baseline measured the same minute; the absolute
-capacity (>= 30 updates/s per tab) is the README's full run.
+capacity (>= 30 updates/s per tab) is the full run in docs/classroom.md.
 """
 
 from __future__ import annotations

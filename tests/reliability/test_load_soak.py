@@ -2,8 +2,8 @@
 
 Both run the real commands (subprocesses), which start their own ``tissue serve``
 child on free 127.0.0.1 ports, and read the JSON reports. The full-length runs
-(``tissue load --minutes 5``, ``tissue soak --minutes 30``) are documented in the
-README; their figures are in the issue's closing note.
+(``tissue load --minutes 5``, ``tissue soak --minutes 30``) are documented, with their
+figures, in docs/reliability.md (Load and soak).
 
 These machines are shared (2 cores, other jobs): the rate and gap bounds here are loose
 (a deadlock or a stalled loop still fails them) and scale with the session's measured

@@ -177,8 +177,8 @@ def text_table(result: dict) -> str:
 
 
 def markdown_tables(result: dict) -> str:
-    """The README's peer, floor and interactive tables (markdown) from a bench result with
-    ``--peers`` (so the README's figures are the committed JSON's)."""
+    """The peer, floor and interactive tables (markdown) of docs/performance.md from a bench
+    result with ``--peers`` (so the page's figures are the committed JSON's)."""
     peers = result.get("peers") or {}
     rows = peers.get("rows") or []
     out = []
