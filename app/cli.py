@@ -184,6 +184,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         admin_token_file=args.admin_token_file,
         connections_per_client=args.connections_per_client,
         sessions_per_client=args.sessions_per_client,
+        trusted_proxies=tuple(args.trusted_proxy),
     )
 
 
@@ -345,8 +346,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--admin-token-file", default=None, metavar="FILE",
                    help="read the lecturer's token from FILE (one line)")
     p.add_argument("--connections-per-client", type=int, default=32, metavar="N",
-                   help="open connections one client address may hold (default 32; raise it "
-                        "behind a reverse proxy, whose address every client shares)")
+                   help="open connections one client address may hold (default 32; a "
+                        "--trusted-proxy is exempt)")
+    p.add_argument("--trusted-proxy", action="append", default=[], metavar="ADDR[/BITS]",
+                   help="a reverse proxy in front of this server (repeatable): its "
+                        "X-Forwarded-For names the client, for the per-client bounds")
     p.add_argument("--sessions-per-client", type=int, default=None, metavar="N",
                    help="live sessions (tabs and REST) one client address may make per "
                         "process (default 4)")

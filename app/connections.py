@@ -70,6 +70,44 @@ def client_key(host: str | None) -> str:
     return str(ip)
 
 
+def parse_networks(values, flag: str = "--trusted-proxy") -> tuple:
+    """IP networks from ``ADDR`` / ``ADDR/BITS`` strings; ParameterError naming ``flag``."""
+    from tissue.errors import ParameterError
+
+    out = []
+    for v in values:
+        try:
+            out.append(ipaddress.ip_network(str(v).strip(), strict=False))
+        except ValueError:
+            raise ParameterError(f"{flag} {v!r}: expected an IP address or network "
+                                 "(e.g. 10.0.0.5 or 10.0.0.0/8)") from None
+    return tuple(out)
+
+
+def in_networks(host: str | None, networks) -> bool:
+    """Whether address ``host`` lies in one of ``networks``."""
+    if not host or not networks:
+        return False
+    try:
+        ip = ipaddress.ip_address(host)
+    except ValueError:
+        return False
+    if ip.version == 6 and ip.ipv4_mapped is not None:
+        ip = ip.ipv4_mapped
+    return any(ip.version == n.version and ip in n for n in networks)
+
+
+def forwarded_client(peer: str | None, forwarded_for: str, trusted) -> str:
+    """The client's address key: the peer's, or behind a trusted proxy (``peer`` in
+    ``trusted``) the right-most ``X-Forwarded-For`` hop that is not itself a trusted proxy
+    (the hops to its left are the client's own claims)."""
+    if in_networks(peer, trusted):
+        for hop in reversed([h.strip() for h in forwarded_for.split(",") if h.strip()]):
+            if not in_networks(hop, trusted):
+                return client_key(hop[:64])
+    return client_key(peer)
+
+
 def raise_file_limit() -> int:
     """Raise this process's soft open-file limit to its hard limit (at most 65536); the
     limit in force."""
@@ -130,6 +168,9 @@ class ConnectionLimits:
     per_client: int = PER_CLIENT
     total: int = 1000
     header_timeout_s: float = HEADER_TIMEOUT_S
+    #: trusted proxies (``--trusted-proxy``): every client's connections come from them, so
+    #: they are not held to ``per_client`` (the proxy bounds its clients; ``total`` holds)
+    exempt: tuple = ()
     open: dict[str, set] = field(default_factory=dict)
     refused: int = 0  # connections refused since start (both caps)
     _total: int = 0
@@ -143,7 +184,8 @@ class ConnectionLimits:
         mine = self.open.get(key)
         if mine is not None and transport in mine:
             return True
-        over_client = mine is not None and len(mine) >= self.per_client
+        over_client = mine is not None and len(mine) >= self.per_client and \
+            not in_networks(key, self.exempt)
         if over_client or self._total >= self.total:
             self.refused += 1
             self._log_refusal(key, "per_client" if over_client else "total")

@@ -82,7 +82,8 @@ class Settings:
         (``--token``, ``--token-file`` or ``$TISSUE_TOKEN``); mandatory when binding a
         non-loopback host. admin_token: the lecturer's (every session; see
         :mod:`tissue_app.sessions`). behind_pool: a worker process of a ``--workers``
-        server (its parent front is its only client).
+        server (its parent front is its only client). trusted_proxies: the reverse proxies
+        whose ``X-Forwarded-For`` names the client (``--trusted-proxy``).
     data_dir: the only folder (besides the built-in scenes) the API may read
         scene and data files from; ``None`` means built-in scenes only.
     allowed_hosts: the ``Host`` values the front answers to
@@ -94,6 +95,7 @@ class Settings:
     token: str | None = None
     admin_token: str | None = None
     behind_pool: bool = False
+    trusted_proxies: tuple = ()
     data_dir: Path | None = None
     allowed_hosts: frozenset[str] | None = None
     port: int = 0

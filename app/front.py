@@ -46,7 +46,7 @@ from urllib.parse import parse_qsl, urlencode, urlsplit
 
 from fastapi import WebSocket
 
-from tissue_app.connections import LOG_EVERY_S, RateLimiter, client_key
+from tissue_app.connections import LOG_EVERY_S, RateLimiter, forwarded_client
 
 log = logging.getLogger("tissue.front")
 
@@ -129,6 +129,8 @@ class Policy:
     session). Without any token (loopback only) every caller is the one user and "admin".
     behind_pool: a worker process, whose only token holder is its parent front: the owner
     and client address it forwards (:func:`identity_headers`) are taken as given.
+    trusted_proxies: networks of reverse proxies whose ``X-Forwarded-For`` names the client
+    (:func:`~tissue_app.connections.forwarded_client`; ``--trusted-proxy``).
     secret: signs the browser-owner cookies (one per process)."""
 
     token: str | None = None
@@ -137,6 +139,7 @@ class Policy:
     port: int = 0
     wildcard: bool = False
     behind_pool: bool = False
+    trusted_proxies: tuple = ()
     secret: bytes = field(default_factory=lambda: secrets.token_bytes(32), repr=False)
 
     def cookie_value(self, role: Role = "user") -> str:
@@ -320,7 +323,8 @@ class Guard:
                 origin is not None and urlsplit(origin).scheme not in ("http", "https"):
             log.warning("refused a %s from origin %s", scope["type"], origin)
             return await self._refuse(scope, receive, send, 403, f"origin {origin} refused")
-        client = client_key((scope.get("client") or (None,))[0])
+        client = forwarded_client((scope.get("client") or (None,))[0],
+                                  headers.get("x-forwarded-for", ""), p.trusted_proxies)
         query = dict(parse_qsl(scope.get("query_string", b"").decode("latin-1"),
                                keep_blank_values=True))
         cookies = _cookies(headers.get("cookie", ""))

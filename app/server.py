@@ -41,6 +41,7 @@ from tissue_app.connections import (
     PER_CLIENT,
     ConnectionLimits,
     guarded_protocols,
+    parse_networks,
     raise_file_limit,
 )
 from tissue_app.context import TOKEN_HOWTO, AppContext, ScreenshotBusy, Settings, resolve_tokens
@@ -142,7 +143,8 @@ class TissueServer:
                  admin_token: str | None = None, token_file: str | None = None,
                  admin_token_file: str | None = None,
                  connections_per_client: int = PER_CLIENT,
-                 sessions_per_client: int | None = None, behind_pool: bool = False) -> None:
+                 sessions_per_client: int | None = None, behind_pool: bool = False,
+                 trusted_proxies: tuple[str, ...] = ()) -> None:
         from tissue_app.sessions import DEFAULT_MAX_SESSIONS, SESSIONS_PER_CLIENT, check_limits
         from tissue_app.workers import PREFIX_RE, check_workers
 
@@ -184,6 +186,7 @@ class TissueServer:
         self.connections_per_client = connections_per_client
         self.sessions_per_client = sessions_per_client
         self.behind_pool = behind_pool
+        self.trusted_proxies = parse_networks(trusted_proxies)
         self.data_dir = ddir
         self.mode, self.max_sessions, self.idle_minutes = mode, max_sessions, idle_minutes
         self.workers, self.session_prefix = workers, session_prefix
@@ -318,6 +321,7 @@ class TissueServer:
         port = free_port(self.host, self.port)
         settings = Settings(host=self.host, token=self.token, admin_token=self.admin_token,
                             behind_pool=self.behind_pool, data_dir=self.data_dir,
+                            trusted_proxies=self.trusted_proxies,
                             allowed_hosts=allowed_hosts(self.host, port, self.allow_hosts),
                             port=port)
         # Private mode: no page shows the default session, and a headless page would be a
@@ -330,7 +334,8 @@ class TissueServer:
         add_viewer_routes(api, self.viser.get_port(), secret, pool=self.pool)
         self.connection_limits = limits = ConnectionLimits(
             per_client=self.connections_per_client,
-            total=max(64, raise_file_limit() - FD_RESERVE), header_timeout_s=HEADER_TIMEOUT_S)
+            total=max(64, raise_file_limit() - FD_RESERVE), header_timeout_s=HEADER_TIMEOUT_S,
+            exempt=self.trusted_proxies)
         http_protocol, ws_protocol = guarded_protocols(limits)
         config = uvicorn.Config(api, host=self.host, port=port, log_level="warning",
                                 http=http_protocol, ws=ws_protocol,
@@ -409,7 +414,8 @@ def serve(scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
           session_prefix: str = "", token_file: str | None = None,
           admin_token: str | None = None, admin_token_file: str | None = None,
           connections_per_client: int = PER_CLIENT,
-          sessions_per_client: int | None = None) -> int:
+          sessions_per_client: int | None = None,
+          trusted_proxies: tuple[str, ...] = ()) -> int:
     """Run until Ctrl-C / SIGTERM. Prints the real URL (a busy port moves to the next).
 
     mode: "shared" | "private" (see :mod:`tissue_app.sessions`); None: the scene file's
@@ -429,7 +435,8 @@ def serve(scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
                        session_prefix=session_prefix, token_file=token_file,
                        admin_token=admin_token, admin_token_file=admin_token_file,
                        connections_per_client=connections_per_client,
-                       sessions_per_client=sessions_per_client)
+                       sessions_per_client=sessions_per_client,
+                       trusted_proxies=trusted_proxies)
     for handler in logging.getLogger().handlers:  # no log line may carry a token
         handler.addFilter(RedactTokens(srv.token, srv.admin_token))
     if mode is None:

@@ -20,7 +20,11 @@ x-replica: &replica
   image: tissue:latest
   command: ["tissue", "serve", "--host", "0.0.0.0", "--headless", "--port", "8080",
             "--allow-host", "${TISSUE_PUBLIC_HOST:-localhost:8088}",
-            "--mode", "private", "--workers", "2", "--max-sessions", "5", "--idle-minutes", "10"]
+            "--mode", "private", "--workers", "2", "--max-sessions", "5", "--idle-minutes", "10",
+            # the proxy's X-Forwarded-For names each student (per-client bounds); only the
+            # proxy reaches the replicas (no published port), so its network is trusted
+            "--trusted-proxy", "10.0.0.0/8", "--trusted-proxy", "172.16.0.0/12",
+            "--trusted-proxy", "192.168.0.0/16"]
   environment:
     # Required by a non-loopback bind; every request but /api/health and /api/ready needs it.
     TISSUE_TOKEN: ${TISSUE_TOKEN:?set TISSUE_TOKEN (see the top of this file)}

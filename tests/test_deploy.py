@@ -149,7 +149,8 @@ def balanced(tmp_path_factory):
     # one process each (--workers 1): the routing under test is nginx's, between replicas (a
     # replica's own worker pool: tests/app/test_workers.py)
     servers = [ServerProcess("heart", extra_args=["--mode", "private", "--max-sessions", "16",
-                                                  "--workers", "1",
+                                                  "--workers", "1", "--trusted-proxy",
+                                                  "127.0.0.1", "--sessions-per-client", "16",
                                                   "--allow-host", f"127.0.0.1:{port}"])
                for _ in range(2)]
     for s in servers:

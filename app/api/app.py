@@ -363,7 +363,8 @@ def create_api(ctx: AppContext) -> FastAPI:
     api.add_middleware(Guard, policy=Policy(token=st.token, admin_token=st.admin_token,
                                             hosts=st.allowed_hosts, port=st.port,
                                             wildcard=st.host in ("0.0.0.0", "::"),
-                                            behind_pool=st.behind_pool))
+                                            behind_pool=st.behind_pool,
+                                            trusted_proxies=st.trusted_proxies))
 
     @api.exception_handler(TissueError)
     async def _user_error(_request: Request, exc: TissueError):

@@ -26,7 +26,11 @@ spec:
           # probes use the pod IP, which a 0.0.0.0 bind accepts.
           args: ["tissue", "serve", "--host", "0.0.0.0", "--headless", "--port", "8080",
                  "--allow-host", "tissue.example.org",
-                 "--mode", "private", "--workers", "2", "--max-sessions", "5", "--idle-minutes", "10"]
+                 "--mode", "private", "--workers", "2", "--max-sessions", "5", "--idle-minutes", "10",
+                 # the Ingress controller's X-Forwarded-For names each student (per-client
+                 # bounds); the pods are reached only through it (ClusterIP Service)
+                 "--trusted-proxy", "10.0.0.0/8", "--trusted-proxy", "172.16.0.0/12",
+                 "--trusted-proxy", "192.168.0.0/16"]
           env:
             - name: TISSUE_TOKEN
               valueFrom:

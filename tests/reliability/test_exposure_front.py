@@ -337,3 +337,39 @@ def test_token_files_and_the_admin_token_are_checked(tmp_path):
     big.write_bytes(b"x" * 5000)
     with pytest.raises(ParameterError, match="one line"):
         resolve_tokens(token_file=str(big))
+
+
+def test_a_trusted_proxy_names_the_client_and_an_untrusted_one_cannot():
+    """Behind nginx every student came from the proxy's address, so the per-address bounds
+    counted the whole class as one client; an X-Forwarded-For from anyone else is a claim."""
+    from tissue_app.connections import forwarded_client, parse_networks
+    from tissue_app.front import Guard
+
+    trusted = parse_networks(["127.0.0.1", "10.0.0.0/8"])
+    assert forwarded_client("127.0.0.1", "203.0.113.7", trusted) == "203.0.113.7"
+    # the left hops are the client's own claims: the right-most untrusted hop counts
+    assert forwarded_client("127.0.0.1", "1.2.3.4, 203.0.113.7, 10.1.2.3", trusted) == \
+        "203.0.113.7"
+    assert forwarded_client("198.51.100.9", "203.0.113.7", trusted) == "198.51.100.9"
+    assert forwarded_client("127.0.0.1", "", trusted) == "127.0.0.1"
+    assert forwarded_client("2001:db8::1", "", ()) == "2001:db8::/64"  # a host's /64
+
+    async def client_seen(peer: str, xff: str) -> str:
+        seen = {}
+
+        async def app(scope, receive, send):
+            seen["client"] = scope["tissue_client"]
+
+        guard = Guard(app, Policy(token=TOKEN, trusted_proxies=trusted))
+        await guard({"type": "http", "method": "GET", "path": "/api/state", "query_string": b"",
+                     "client": (peer, 5000), "headers": [
+                         (b"authorization", f"Bearer {TOKEN}".encode()),
+                         (b"x-forwarded-for", xff.encode())]}, None, None)
+        return seen["client"]
+
+    assert asyncio.run(client_seen("127.0.0.1", "203.0.113.7")) == "203.0.113.7"
+    assert asyncio.run(client_seen("198.51.100.9", "203.0.113.7")) == "198.51.100.9"
+    from tissue.errors import ParameterError
+
+    with pytest.raises(ParameterError, match="--trusted-proxy 'nope'"):
+        parse_networks(["nope"])
