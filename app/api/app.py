@@ -27,7 +27,7 @@ import tissue
 from tissue.errors import TissueError
 from tissue.scene import Scene, builtin_scene_names, resolve_scene
 from tissue_app.api import schemas as s
-from tissue_app.api.calibrate import build_calibrate_router
+from tissue_app.api.calibrate import CalibrationJobs, build_calibrate_router
 from tissue_app.api.limits import BodySizeLimit, StepQueue
 from tissue_app.api.sessions import build_sessions_router, health_sessions, session_context
 from tissue_app.context import AppContext, ScreenshotBusy
@@ -385,7 +385,9 @@ def create_api(ctx: AppContext) -> FastAPI:
                                                       "in time; try again"})
 
     api.include_router(build_router())
-    api.include_router(build_calibrate_router(_ctx, resolve_scene_request))
+    api.state.calibration_jobs = CalibrationJobs()  # the server's stop cancels them
+    api.include_router(build_calibrate_router(_ctx, resolve_scene_request,
+                                              api.state.calibration_jobs))
     api.include_router(build_sessions_router(build_router))
     # last added = outermost: the body limit runs before anything reads the body
     api.add_middleware(BodySizeLimit)

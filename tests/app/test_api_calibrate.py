@@ -82,13 +82,18 @@ def test_a_cancelled_job_stops(api):
     meas = json.loads((E2 / "e2_measurement.json").read_text())
     ids = [api.post("/api/calibrate", json={"measurement": meas, "fit": FIT, "starts": 8}
                     ).json()["id"] for _ in range(2)]
-    for job_id in ids:
-        assert api.delete(f"/api/calibrate/{job_id}").json()["status"] == "cancelled"
+    for job_id in ids:  # the running one stops inside its start, the queued one at once
+        assert api.delete(f"/api/calibrate/{job_id}").json()["status"] in ("cancelling",
+                                                                           "cancelled")
     assert api.delete("/api/calibrate/nope").status_code == 404
-    time.sleep(0.5)
-    assert api.post("/api/calibrate", json={"measurement": meas, "fit": FIT[:1]}
-                    ).status_code == 202  # the cancelled ones no longer count
+    t0 = time.perf_counter()
+    while any(api.get(f"/api/calibrate/{i}").json()["status"] != "cancelled" for i in ids):
+        assert time.perf_counter() - t0 < 30, "a cancelled job did not stop"
+        time.sleep(0.05)
+    again = api.post("/api/calibrate", json={"measurement": meas, "fit": FIT[:1]})
+    assert again.status_code == 202  # the cancelled ones no longer count
     assert [api.get(f"/api/calibrate/{i}").json()["status"] for i in ids] == ["cancelled"] * 2
+    api.delete(f"/api/calibrate/{again.json()['id']}")  # no job left running at exit
 
 
 def test_a_scene_naming_a_measurement_outside_the_data_dir_is_refused(tmp_path):

@@ -9,10 +9,16 @@ tasks of :func:`tissue.studies.runner.run_tasks`; the best (least cost) wins.
 At the optimum: standard errors, correlation matrix and identifiability
 warnings (:func:`tissue.calibration.stats.fit_statistics`), the distance of
 every measured point (length units), wall time and number of solves.
+
+A caller that may cancel passes ``should_stop`` (() -> bool, e.g. an Event's ``is_set``):
+the residuals, Jacobians and static solves ask it as they go and raise
+:class:`~tissue.calibration.problem.Cancelled` when it answers True (on a Dask
+scheduler it is asked as each start finishes).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable
@@ -22,7 +28,7 @@ from scipy.optimize import least_squares
 
 from tissue.calibration.measurement import Load, LoadCase, Measurement, measurement_from_dict
 from tissue.calibration.parameters import FitParam, parse_fit
-from tissue.calibration.problem import Problem, equilibrium
+from tissue.calibration.problem import Cancelled, Problem, equilibrium
 from tissue.calibration.stats import fit_statistics
 from tissue.errors import ParameterError, TissueError
 from tissue.physics.stability import SimulationDiverged
@@ -30,7 +36,7 @@ from tissue.scene import Scene
 from tissue.studies.runner import run_tasks
 from tissue.studies.scenes import scene_from_toml, scene_model, scene_to_toml, scene_with
 
-__all__ = ["calibrate", "fit_task", "fitted_scene", "start_points", "synthetic_measurement"]
+__all__ = ["Cancelled", "calibrate", "fit_task", "fitted_scene", "start_points", "synthetic_measurement"]
 
 
 def start_points(x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, starts: int,
@@ -59,16 +65,17 @@ def _fit(prob: Problem, x0: np.ndarray, max_nfev: int) -> dict:
     return out
 
 
-def fit_task(task: dict) -> dict:
+def fit_task(task: dict, should_stop: Callable[[], bool] | None = None) -> dict:
     """One start of a calibration as a study task (plain data in, plain data out).
 
     task: ``{"scene": TOML text, "measurement": dict (with its rest lattice),
-    "params": [[name, path, lo, hi], ...], "x0": [P], "gradient", "max_nfev"}``.
+    "params": [[name, path, lo, hi], ...], "x0": [P], "gradient", "max_nfev"}``;
+    should_stop: see the module docstring (in-process schedulers only).
     """
     scene = scene_from_toml(task["scene"], "calibration task scene")
     meas = measurement_from_dict(task["measurement"], "calibration task measurement")
     params = [FitParam(*p) for p in task["params"]]
-    prob = Problem(scene, meas, params, gradient=task["gradient"])
+    prob = Problem(scene, meas, params, gradient=task["gradient"], should_stop=should_stop)
     return _fit(prob, np.asarray(task["x0"], dtype=np.float64), int(task["max_nfev"]))
 
 
@@ -79,7 +86,8 @@ def _clean(x):
 def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitParam],
               starts: int = 1, seed: int = 0, scheduler: str | None = "serial",
               gradient: str = "ift", max_nfev: int = 100, workers: int | None = None,
-              progress: Callable[[int, int], None] | None = None) -> dict:
+              progress: Callable[[int, int], None] | None = None,
+              should_stop: Callable[[], bool] | None = None) -> dict:
     """Fit ``fit`` parameters of ``scene`` to ``measurement``; returns a JSON-ready report.
 
     Report keys: ``parameters`` [{name, value, stderr, initial, lo, hi}],
@@ -89,10 +97,11 @@ def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitP
     ``absolute_sigma``, ``starts`` (each start's result), ``solves``,
     ``wall_time`` (s), ``gradient``, ``runner`` (scheduler timings), ``cases``
     [{name, measured (N x 3 or null), fitted (N x 3)}] and ``rest`` (N x 3).
+    should_stop: () -> bool; True stops the fit where it is (:class:`Cancelled`).
     """
     t0 = time.perf_counter()
     params = parse_fit(fit) if fit and isinstance(fit[0], str) else list(fit)
-    prob = Problem(scene, measurement, params, gradient=gradient)
+    prob = Problem(scene, measurement, params, gradient=gradient, should_stop=should_stop)
     x0 = prob.initial()
     points = start_points(x0, prob.lower, prob.upper, starts, seed)
     meas = measurement.model_dump(mode="json")
@@ -102,8 +111,19 @@ def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitP
     tasks = [{"scene": text, "measurement": meas, "params": rows, "x0": p.tolist(),
               "gradient": gradient, "max_nfev": max_nfev} for p in points]
     info: dict = {}
-    results = run_tasks(fit_task, tasks, scheduler=scheduler, workers=workers,
-                        progress=progress, info=info)
+    task_fn, report = fit_task, progress
+    if should_stop is not None:
+        if scheduler == "serial":  # the check travels with the task (same process)
+            task_fn = functools.partial(fit_task, should_stop=should_stop)
+
+        def report(done: int, total: int) -> None:  # a Dask run stops between starts
+            if should_stop():
+                raise Cancelled("calibration cancelled")
+            if progress is not None:
+                progress(done, total)
+
+    results = run_tasks(task_fn, tasks, scheduler=scheduler, workers=workers,
+                        progress=report, info=info)
     good = [r for r in results if r["x"] is not None]
     if not good:
         raise ParameterError("calibration failed from every start: "

@@ -20,11 +20,16 @@ differences of whole simulations (P + 1 simulations per Jacobian).
 
 Shapes: a model has N particles; ``p`` is (P,) float64 in the scene's units;
 ``r`` (M,), ``J`` (M, P) float64.
+
+Cancellation: a ``should_stop`` () -> bool is asked before every linear solve of a static
+solve, every case, every ``SERIES_CHECK_STEPS`` integrator steps and every finite-difference
+column; when it answers True the computation raises :class:`Cancelled` (not a user error).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,10 +45,28 @@ from tissue.physics.state import Control
 from tissue.scene import Scene
 from tissue.studies.scenes import get_path, scene_model, scene_rest_lattice, scene_with
 
-__all__ = ["MAX_SERIES_STEPS", "Problem", "equilibrium", "simulate"]
+__all__ = ["MAX_SERIES_STEPS", "Cancelled", "Problem", "equilibrium", "simulate"]
 
 #: integrator steps one time series may take per simulation (bounds the work)
 MAX_SERIES_STEPS = 2_000_000
+#: a time-series simulation asks ``should_stop`` every this many integrator steps
+SERIES_CHECK_STEPS = 256
+
+
+class Cancelled(Exception):
+    """The caller's ``should_stop`` answered True: the calibration stopped where it was."""
+
+
+def _checker(should_stop: Callable[[], bool] | None) -> Callable[[], None] | None:
+    """``should_stop`` as a check that raises :class:`Cancelled` (None: no check)."""
+    if should_stop is None:
+        return None
+
+    def check() -> None:
+        if should_stop():
+            raise Cancelled("calibration cancelled")
+
+    return check
 
 
 @dataclass
@@ -72,11 +95,13 @@ def _forces(loads: list[Load], n: int) -> np.ndarray:
 
 
 
-def equilibrium(model, forces: np.ndarray, warm: np.ndarray | None = None):
+def equilibrium(model, forces: np.ndarray, warm: np.ndarray | None = None,
+                should_stop: Callable[[], bool] | None = None):
     """Static equilibrium F(x) = 0 under constant ``forces`` (N, 3) (creep branch: loading).
 
     warm: optional start positions (N, 3); the rest state is tried when Newton
-    does not converge from them. Returns (state, control, number of solves).
+    does not converge from them. should_stop: asked before every linear solve
+    (:class:`Cancelled` when it answers True). Returns (state, control, number of solves).
     """
     control = Control(forces=forces) if forces.any() else None
     tol = 1e-10 * max(1.0, float(np.abs(forces).max(initial=0.0)))
@@ -85,7 +110,8 @@ def equilibrium(model, forces: np.ndarray, warm: np.ndarray | None = None):
         state = model.initial_state()
         if start is not None:
             state.x[:] = start
-        res = static_solve(model, state, control, tol=tol, branch="creep")
+        res = static_solve(model, state, control, tol=tol, branch="creep",
+                           check=_checker(should_stop))
         solves += 1
         if res.converged:
             break
@@ -96,14 +122,18 @@ def equilibrium(model, forces: np.ndarray, warm: np.ndarray | None = None):
 
 
 def simulate(model, initial_forces: np.ndarray, forces: np.ndarray, times: np.ndarray,
-             integrator: str, dt: float) -> np.ndarray:
+             integrator: str, dt: float,
+             should_stop: Callable[[], bool] | None = None) -> np.ndarray:
     """Positions (T, N, 3) at ``times`` (T,) s after the loads change at t = 0.
 
     Starts at the static equilibrium under ``initial_forces`` (N, 3) (at rest when
     zero), at zero velocity; ``forces`` (N, 3) act from t = 0; the integrator
     steps at ``dt`` (s) and positions are interpolated linearly between steps.
+    should_stop: asked every ``SERIES_CHECK_STEPS`` steps (:class:`Cancelled`).
     """
-    state = equilibrium(model, initial_forces)[0] if initial_forces.any() else model.initial_state()
+    check = _checker(should_stop)
+    state = (equilibrium(model, initial_forces, should_stop=should_stop)[0]
+             if initial_forces.any() else model.initial_state())
     state.v[:] = 0.0
     control = Control(forces=forces) if forces.any() else None
     integ = make_integrator(integrator, model)
@@ -117,6 +147,8 @@ def simulate(model, initial_forces: np.ndarray, forces: np.ndarray, times: np.nd
             integ.step(a, b, control, dt)
             a, b = b, a
             steps += 1
+            if check is not None and steps % SERIES_CHECK_STEPS == 0:
+                check()
         w = (steps * dt - t) / dt if steps else 0.0
         out[k] = w * prev + (1.0 - w) * a.x
     if not np.isfinite(out).all():
@@ -129,11 +161,12 @@ class Problem:
 
     gradient: ``"ift"`` (implicit function theorem, default) or ``"fd"`` (forward
     differences of whole solves, for comparison). ``solves`` counts static solves
-    and simulations done so far.
+    and simulations done so far. should_stop: () -> bool, asked as the computation goes
+    (see the module docstring); True raises :class:`Cancelled`.
     """
 
     def __init__(self, scene: Scene, measurement: Measurement, params: list[FitParam],
-                 gradient: str = "ift") -> None:
+                 gradient: str = "ift", should_stop: Callable[[], bool] | None = None) -> None:
         if gradient not in ("ift", "fd"):
             raise ParameterError(f"gradient: expected 'ift' or 'fd', got {gradient!r}")
         self.scene, self.measurement, self.params, self.gradient = scene, measurement, params, gradient
@@ -162,6 +195,8 @@ class Problem:
                                 f"{s.times[-1] / dt:.0f} steps of dt = {dt}: more than "
                                 f"{MAX_SERIES_STEPS}")
         self.solves = 0
+        self.should_stop = should_stop
+        self._check = _checker(should_stop) or (lambda: None)
         self._warm: dict[int, np.ndarray] = {}
         #: (p bytes, model, case equilibria, case residuals, series residuals) at the last p
         self._last: tuple | None = None
@@ -190,7 +225,8 @@ class Problem:
 
     # ------------------------------------------------------------------ model runs
     def _equilibrium(self, model, forces: np.ndarray, warm: np.ndarray | None = None):
-        state, control, solves = equilibrium(model, forces, warm)
+        self._check()
+        state, control, solves = equilibrium(model, forces, warm, self.should_stop)
         self.solves += solves
         return state, control
 
@@ -198,7 +234,7 @@ class Problem:
         f0, f1, times, _ = series
         self.solves += 1 + int(f0.any())
         ph = self.scene.physics
-        return simulate(model, f0, f1, times, ph.integrator, ph.dt)
+        return simulate(model, f0, f1, times, ph.integrator, ph.dt, self.should_stop)
 
     def _series_residuals(self, model) -> list[np.ndarray]:
         out = []
@@ -256,6 +292,7 @@ class Problem:
         """Forward differences of whole solves / simulations around ``base`` = r(p): (M_part, P)."""
         cols = []
         for j in range(len(p)):
+            self._check()
             h = self._step(p, j)
             q = p.copy()
             q[j] = p[j] + h if p[j] + h <= self.params[j].hi else p[j] - h
@@ -281,6 +318,7 @@ class Problem:
         ``dx*/dp = -(dF/dx)^-1 dF/dp`` on the free coordinates, dF/dp a central
         difference of the force at the fixed equilibrium ``state`` (``perturbed``
         from :meth:`_perturbed`)."""
+        self._check()
         fd = (3 * model.free_index[:, None] + np.arange(3)).reshape(-1)
         Kx, _ = force_jacobians(model, state, control)
         lu = spla.splu(Kx.tocsr()[fd][:, fd].tocsc())

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -151,6 +152,7 @@ def static_solve(
     tol: float = 1e-9,
     max_iter: int = 200,
     branch: str = "state",
+    check: Callable[[], None] | None = None,
 ) -> EquilibriumResult:
     """Static equilibrium ``F(x) = 0`` at ``v = 0`` by damped Newton; returns an EquilibriumResult.
 
@@ -158,7 +160,8 @@ def static_solve(
     positions); branch: ``"state"`` | ``"creep"`` | ``"relax"`` (see module
     doc). tol: residual tolerance (force). Each iteration solves
     ``(K_ff + mu diag(K_ff)) dx = F_f`` (K = -dF/dx, exact), backtracks on the
-    energy, and adapts mu (0 when Newton works).
+    energy, and adapts mu (0 when Newton works). check: called before every linear
+    solve; it may raise to abort the solve (a cancelled calibration stops here).
     """
     if branch not in ("state", "creep", "relax"):
         raise ParameterError(f"branch: expected 'state', 'creep' or 'relax', got {branch!r}")
@@ -195,6 +198,8 @@ def static_solve(
         dscale = np.where(dscale > 0, dscale, max(float(dscale.max(initial=0.0)), 1.0))
         accepted = False
         for _attempt in range(30):
+            if check is not None:
+                check()
             A = (K + sp.diags(mu * dscale)).tocsc() if mu > 0 else K.tocsc()
             try:
                 with np.errstate(all="ignore"), warnings.catch_warnings():
