@@ -212,3 +212,22 @@ def test_ended_jobs_hold_no_measurement_or_scene(api, monkeypatch):
     assert len(measurements) == 7 and len(scenes) == 1 + codes.count(202)
     alive = [r for r in measurements + scenes if r() is not None]
     assert not alive, f"{len(alive)} measurement / scene objects still held by ended jobs"
+
+
+def test_a_model_over_the_job_size_is_refused_before_it_queues(api):
+    """A 65 x 65 inline rest lattice (one static solve ~25 s here, every linear solve of it
+    seconds long) is a 422 naming measurement.rest; 64 x 64 passes validation."""
+    def meas(m: int) -> dict:
+        rest = [[[float(i), float(j), 0.0] for j in range(m)] for i in range(m)]
+        return {"rest": rest, "cases": [{"loads": [{"particle": m + 1, "force": [0, 0, 1]}],
+                                         "positions": [[1.0, 1.0, 0.1]] + [None] * (m * m - 1)}]}
+
+    r = api.post("/api/calibrate", json={"measurement": meas(65), "fit": FIT})
+    assert r.status_code == 422, r.text
+    assert "measurement.rest" in r.json()["detail"] and str(cal.MAX_JOB_PARTICLES) in \
+        r.json()["detail"]
+    assert _wait_stopped(limit(10))
+    ok = api.post("/api/calibrate", json={"measurement": meas(64), "fit": FIT})
+    assert ok.status_code == 202, ok.text
+    assert api.delete(f"/api/calibrate/{ok.json()['id']}").status_code == 200
+    assert _wait_stopped(limit(20))
