@@ -169,6 +169,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         admin_token_file=args.admin_token_file,
         connections_per_client=args.connections_per_client,
         sessions_per_client=args.sessions_per_client,
+        behind_pool=args.behind_pool,
     )
 
 
@@ -351,6 +352,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="private mode: processes holding the sessions, behind the one port "
                    "(default auto: one per core; each holds --max-sessions)")
     p.add_argument("--session-prefix", default="", help=argparse.SUPPRESS)  # a worker's "wK-"
+    p.add_argument("--behind-pool", action="store_true", help=argparse.SUPPRESS)  # a worker
 
     p = add("screenshot", cmd_screenshot, "render a scene in headless Chromium to a PNG")
     p.add_argument("--scene", default="heart")

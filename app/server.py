@@ -409,13 +409,14 @@ def serve(scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
           session_prefix: str = "", token_file: str | None = None,
           admin_token: str | None = None, admin_token_file: str | None = None,
           connections_per_client: int = PER_CLIENT,
-          sessions_per_client: int | None = None) -> int:
+          sessions_per_client: int | None = None, behind_pool: bool = False) -> int:
     """Run until Ctrl-C / SIGTERM. Prints the real URL (a busy port moves to the next).
 
     mode: "shared" | "private" (see :mod:`tissue_app.sessions`); None: the scene file's
     ``[serve] mode``, else shared. workers: processes of a private-mode server
     (:mod:`tissue_app.workers`); None: one per core in private mode, else 1.
-    session_prefix: this process's session-id prefix (a worker's, set by its pool)."""
+    session_prefix: this process's session-id prefix, behind_pool: it is a worker process
+    (both set by its pool, :mod:`tissue_app.workers`)."""
     from tissue_app.workers import auto_workers, check_workers
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -429,7 +430,7 @@ def serve(scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
                        session_prefix=session_prefix, token_file=token_file,
                        admin_token=admin_token, admin_token_file=admin_token_file,
                        connections_per_client=connections_per_client,
-                       sessions_per_client=sessions_per_client)
+                       sessions_per_client=sessions_per_client, behind_pool=behind_pool)
     for handler in logging.getLogger().handlers:  # no log line may carry a token
         handler.addFilter(RedactTokens(srv.token, srv.admin_token))
     if mode is None:

@@ -5,24 +5,34 @@ holds about 3 dragging tabs at >= 30 mesh updates/s whatever the cores (~1.2 cor
 two processes on the 2-core machine held 4 tabs each at >= 40 (README "Classroom").
 
 How: the main process (the one public port, its front and its own sessions) starts
-``N - 1`` child ``tissue serve --mode private`` processes on free 127.0.0.1 ports, each
-with a token of the pool's own (never the user's) and session ids prefixed ``wK-``
-(K = 1 .. N - 1). A status thread reads each child's ``/api/ready`` every
-``POLL_S`` seconds. Then the main process's front:
+``N - 1`` child ``tissue serve --mode private --behind-pool`` processes on free 127.0.0.1
+ports, each with the pool's own two tokens (never the user's: ``$TISSUE_TOKEN`` for a
+student's calls, ``$TISSUE_ADMIN_TOKEN`` for the lecturer's) and session ids prefixed
+``wK-`` (K = 1 .. N - 1). A status thread reads each child's ``/api/ready`` every
+``POLL_S`` seconds; each child's stderr goes to this process's log, prefixed ``worker K:``.
+Then the main process's front:
 
 - gives a new viewer websocket to the process with the most free sessions (its own
   included; :meth:`WorkerPool.pick`) and pumps it there through the child's own front;
-- forwards ``/api/sessions/wK-...`` (a session's routes, ``DELETE``) to child K
-  (:class:`WorkerRoutes`, inside the Guard: the caller's token is checked first);
+- forwards a worker session's routes to child K (:class:`WorkerRoutes`, inside the Guard:
+  the caller's token is checked first). Only ids that match :data:`SESSION_ID_RE` and only
+  the route names of :data:`SESSION_ROUTES` (and ``DELETE`` of the session) are forwarded;
+  the upstream path is built from those two, never from the caller's path, so nothing
+  else of a child (its default session, its docs, its calibration queue) is reachable;
 - merges ``GET /api/sessions``, creates ``POST /api/sessions`` where there is most room,
   and counts every process in ``/api/health`` and ``/api/ready``.
 
 Bounds: ``MAX_WORKERS`` processes; each child has the server's ``--max-sessions``; a
-forwarded body is the front's (already limited) body; forwarded calls time out after
-``FORWARD_TIMEOUT_S``, and at most ``MAX_FORWARDS`` are in flight (one more: 429 with
-Retry-After, nothing forwarded). A child that stops answering is routed to no more; one
-that dies loses its sessions (404) and is restarted in its place (at most ``RESPAWN_MAX``
-times per ``RESPAWN_WINDOW_S``); stopping the server stops the children (SIGTERM, then kill).
+forwarded body is read in full (within the front's size limit and body deadline,
+:class:`tissue_app.api.limits.BodySizeLimit`) before the call takes one of the
+``MAX_FORWARDS`` forwarding slots (one more: 429 with Retry-After, nothing forwarded); a
+forwarded call gets ``FORWARD_TIMEOUT_S`` (``ROUTE_TIMEOUT_S`` for the routes that
+legitimately take longer) and is then answered 503 "worker K did not answer within S s".
+A child that stops answering (its last status read failed, e.g. SIGSTOP) gets no new tabs
+and its sessions answer 503 with Retry-After until it answers again; one that dies loses
+its sessions (404) and is restarted in its place (at most ``RESPAWN_MAX`` times per
+``RESPAWN_WINDOW_S``). Stopping the server stops the children: SIGTERM to all at once, and
+SIGKILL to any still running ``STOP_TIMEOUT_S`` later.
 """
 
 from __future__ import annotations
@@ -37,7 +47,7 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from tissue.errors import ParameterError
 
@@ -52,15 +62,42 @@ START_TIMEOUT_S = 120.0
 #: a tab just sent to a process counts against its room for this long (its session is
 #: being built; then the process's own count has it) (s)
 PENDING_S = 2.0
-#: a call forwarded to a child gets this long to answer (s)
-FORWARD_TIMEOUT_S = 60.0
+#: a tab or session sent to a child counts against its room until the child's status shows
+#: it, or for at most this long (a tab that left before its session was built) (s)
+PICKED_S = 10.0
+#: a call forwarded to a child gets this long to answer (s), unless ``ROUTE_TIMEOUT_S`` names
+#: its route
+FORWARD_TIMEOUT_S = 5.0
+#: routes that legitimately take longer (s): a step runs up to the API's 60 s budget plus
+#: its last slice; loading a scene or a PATCH that rebuilds the model builds a simulation;
+#: an export waits for a slot and encodes the file
+ROUTE_TIMEOUT_S = {"step": 75.0, "scene": 30.0, "params": 30.0, "mesh": 15.0}
 #: forwarded calls in flight at once (all children together); one more gets 429 at once
 MAX_FORWARDS = 16
+#: the per-session routes a worker session forwards, by name (and ``DELETE`` of the session
+#: itself); anything else under a worker session's id is a 404
+SESSION_ROUTES = frozenset({"state", "params", "forces", "step", "reset", "playback",
+                            "scene", "mesh"})
+#: HTTP methods a forwarded call may have (the child's routes answer 405 for the others)
+FORWARD_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE"})
+#: the child's request headers forwarded as they are (with the caller's identity headers)
+FORWARD_HEADERS = (b"content-type", b"accept")
+#: a forwarded ``X-Session-Key`` longer than this is dropped (no key the server makes is)
+MAX_KEY_CHARS = 128
+#: the child's response headers passed back
+ANSWER_HEADERS = ("content-type", "content-disposition", "retry-after", "allow")
+#: stopping the pool: children still running this long after SIGTERM are killed (s)
+STOP_TIMEOUT_S = 2.0
+#: a line of a child's stderr longer than this is cut (characters)
+MAX_LOG_LINE = 2000
 #: a child that dies is restarted, at most this many times per index per window (s)
 RESPAWN_MAX, RESPAWN_WINDOW_S = 3, 60.0
 #: session ids of child K start with this (the main process's ids have no prefix)
 PREFIX = "w{k}-"
-PREFIX_RE = re.compile(r"w(\d{1,2})-")
+PREFIX_RE = re.compile(r"w([1-9][0-9]?)-")
+#: THE session id: ``default``, or what :meth:`tissue_app.sessions.SessionManager.create`
+#: makes (its process's prefix, then 8 hex digits); group 1 is the worker index K
+SESSION_ID_RE = re.compile(r"default|(?:w([1-9][0-9]?)-)?[0-9a-f]{8}")
 
 
 def check_workers(workers: int, mode: str) -> None:
@@ -116,10 +153,13 @@ def auto_workers(quota=cpu_quota_cores) -> int:
     return max(1, min(MAX_WORKERS, cores))
 
 
-def worker_of(session_id: str) -> int:
-    """The worker index K of a session id (``wK-...``), 0 for the main process's."""
-    m = PREFIX_RE.match(session_id)
-    return int(m.group(1)) if m else 0
+def worker_of(session_id: str) -> int | None:
+    """The worker index K of a session id (``wK-...``), 0 for the main process's, None for
+    anything that is not a session id (:data:`SESSION_ID_RE`)."""
+    m = SESSION_ID_RE.fullmatch(session_id)
+    if m is None:
+        return None
+    return int(m.group(1)) if m.group(1) else 0
 
 
 @dataclass
@@ -131,12 +171,19 @@ class Worker:
     url: str = ""  # http://127.0.0.1:PORT/ once started
     sessions: int = 0
     max_sessions: int = 0
-    alive: bool = False
+    alive: bool = False  # its last status read succeeded
     gave_up: bool = False  # died too often: not restarted (logged once)
+    #: when tabs / sessions were sent here that its last status did not count yet (monotonic)
+    picked: list[float] = field(default_factory=list)
 
     @property
     def room(self) -> int:
-        return self.max_sessions - self.sessions if self.alive else 0
+        return self.max_sessions - self.sessions - len(self.picked) if self.alive else 0
+
+    @property
+    def exited(self) -> bool:
+        """The process has ended (its sessions are gone)."""
+        return self.proc is not None and self.proc.poll() is not None
 
 
 class WorkerPool:
@@ -144,11 +191,13 @@ class WorkerPool:
 
     ``argv``: the scene and limit flags every child gets (``--scene``, ``--max-sessions``,
     ``--idle-minutes``, ``--data-dir``); ``local_room``: () -> free sessions of the main
-    process."""
+    process. ``token`` / ``admin_token``: the children's class and lecturer tokens (the
+    pool's own; a forwarded call carries the one of its caller's role)."""
 
     def __init__(self, workers: int, argv: list[str], local_room) -> None:
         self.size = workers
-        self.token = secrets.token_urlsafe(32)  # the children's token: the pool's own
+        self.token = secrets.token_urlsafe(32)
+        self.admin_token = secrets.token_urlsafe(32)
         self._argv = list(argv)
         self._local_room = local_room
         self.workers: list[Worker] = []
@@ -169,42 +218,60 @@ class WorkerPool:
         return self
 
     def _launch(self, k: int) -> Worker:
-        """Start child ``k`` on a free loopback port (its URL is read from its stdout)."""
-        env = dict(os.environ, TISSUE_TOKEN=self.token, PYTHONUNBUFFERED="1")
+        """Start child ``k`` on a free loopback port (its URL is read from its stdout, its
+        stderr goes to this process's log)."""
+        env = dict(os.environ, TISSUE_TOKEN=self.token, TISSUE_ADMIN_TOKEN=self.admin_token,
+                   PYTHONUNBUFFERED="1")
         cmd = [sys.executable, "-m", "tissue_app.cli", "serve", "--headless",
                "--host", "127.0.0.1", "--port", str(_free_port()), "--mode", "private",
-               "--workers", "1", "--session-prefix", PREFIX.format(k=k), *self._argv]
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
-                                stdin=subprocess.DEVNULL, text=True, env=env)
+               "--workers", "1", "--session-prefix", PREFIX.format(k=k), "--behind-pool",
+               *self._argv]
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                stdin=subprocess.DEVNULL, text=True, errors="replace",
+                                env=env)
         w = Worker(k, proc)
         threading.Thread(target=self._read_url, args=(w,), daemon=True,
                          name=f"worker-{k}-stdout").start()
+        threading.Thread(target=pipe_log, args=(proc.stderr, f"worker {k}: "), daemon=True,
+                         name=f"worker-{k}-stderr").start()
         return w
 
     def wait_ready(self, timeout: float = START_TIMEOUT_S) -> bool:
         """Wait until every child answered once (or died); whether all are alive."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            if all(w.alive or w.proc.poll() is not None for w in self.workers):
+            if all(w.alive or w.exited for w in self.workers):
                 break
             time.sleep(0.05)
         return all(w.alive for w in self.workers)
 
-    def stop(self) -> None:
+    def stop(self, timeout: float = STOP_TIMEOUT_S) -> None:
+        """SIGTERM to every child at once (:meth:`terminate`), then :meth:`wait`."""
+        self.terminate()
+        self.wait(timeout)
+
+    def terminate(self) -> None:
+        """Tell every child to stop (SIGTERM) and start none again; returns at once."""
         with self._lock:  # no respawn starts a child after this (see _respawn)
             self._stop.set()
-        for w in self.workers:
+            workers = list(self.workers)
+        for w in workers:
             if w.proc.poll() is None:
                 w.proc.send_signal(signal.SIGTERM)
+
+    def wait(self, timeout: float = STOP_TIMEOUT_S) -> None:
+        """Wait up to ``timeout`` s in all for the children; kill those still running."""
+        deadline = time.monotonic() + timeout
         for w in self.workers:
             try:
-                w.proc.wait(10)
+                w.proc.wait(max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
+                log.warning("worker %d did not stop within %.1f s: killed", w.index, timeout)
                 w.proc.kill()
                 w.proc.wait(5)
             w.alive = False
         if self._poller is not None:
-            self._poller.join(5)
+            self._poller.join(max(0.1, deadline - time.monotonic()))
 
     # ------------------------------------------------------------------ routing
     def pick(self) -> Worker | None:
@@ -221,13 +288,13 @@ class WorkerPool:
             if best is None or best.room <= local:
                 self._local_picks.append(now)
                 return None
-            best.sessions += 1  # count it now: the next tab goes elsewhere before the poll
+            best.picked.append(now)  # counted until its status shows it (see _poll)
             return best
 
     def worker(self, index: int) -> Worker | None:
-        """Child ``index`` if it is alive."""
+        """Child ``index`` (the current process of that index, whatever its state), or None."""
         for w in self.workers:
-            if w.index == index and w.alive:
+            if w.index == index:
                 return w
         return None
 
@@ -237,17 +304,31 @@ class WorkerPool:
         return (sum(w.sessions for w in live), sum(w.max_sessions for w in live),
                 any(w.room > 0 for w in live))
 
-    def headers(self, role=None) -> dict[str, str]:
-        return {"Authorization": f"Bearer {self.token}"}
+    def headers(self, role: str | None = None) -> dict[str, str]:
+        """The child's authorization for a caller of ``role``: the lecturer's ("admin") gets
+        the children's admin token, everyone else their class token."""
+        return {"Authorization": f"Bearer {self.admin_token if role == 'admin' else self.token}"}
+
+    def upstream_headers(self, scope=None, headers: dict[str, str] | None = None
+                         ) -> dict[str, str]:
+        """Headers of a call made for the caller of ASGI ``scope`` (None: the pool itself):
+        its role's token and identity (owner, address), plus ``headers``."""
+        from tissue_app.front import identity_headers, role_of
+
+        who = identity_headers(scope) if scope is not None else {}
+        role = role_of(scope) if scope is not None else None
+        return {**(headers or {}), **who, **self.headers(role)}
 
     def call(self, w: Worker, method: str, path: str, timeout: float, scope=None,
-             headers=None):
-        """Child ``w``'s REST ``path`` (e.g. ``"api/sessions"``) with the pool's token: the
-        httpx Response, or None when the child does not answer (died, timed out)."""
+             headers: dict[str, str] | None = None):
+        """Child ``w``'s REST ``path`` (e.g. ``"api/sessions"``) for the caller of ``scope``
+        (:meth:`upstream_headers`): the httpx Response, or None when the child does not
+        answer (died, timed out)."""
         import httpx
 
         try:
-            return httpx.request(method, w.url + path, headers=self.headers(), timeout=timeout)
+            return httpx.request(method, w.url + path, timeout=timeout,
+                                 headers=self.upstream_headers(scope, headers))
         except httpx.HTTPError as exc:
             log.warning("worker %d did not answer %s %s: %s", w.index, method, path, exc)
             return None
@@ -307,7 +388,13 @@ class WorkerPool:
             w.alive = False
             return
         with self._lock:
-            w.sessions, w.max_sessions = int(body["sessions"]), int(body["max_sessions"])
+            sessions = int(body["sessions"])
+            # the sessions it gained are the picks it has built; a pick it never builds
+            # (the tab left) stops counting after PICKED_S
+            del w.picked[:max(0, sessions - w.sessions)]
+            now = time.monotonic()
+            w.picked = [t for t in w.picked if now - t < PICKED_S]
+            w.sessions, w.max_sessions = sessions, int(body["max_sessions"])
             w.alive = True
 
 
@@ -319,67 +406,158 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+#: a child's log line's first word -> its level (other lines, e.g. a traceback's, keep the
+#: level of the line before)
+_LEVELS = {name: getattr(logging, name) for name in ("DEBUG", "INFO", "WARNING", "ERROR",
+                                                     "CRITICAL")}
+
+
+def pipe_log(stream, prefix: str, logger: logging.Logger = log,
+             max_line: int = MAX_LOG_LINE) -> None:
+    """Log every line of ``stream`` (a child's stderr, text) as ``prefix + line`` at the
+    level its first word names, until the stream ends; a line longer than ``max_line``
+    characters is cut (its rest read and dropped)."""
+    level = logging.INFO
+    while True:
+        line = stream.readline(max_line)
+        if not line:
+            return
+        cut = not line.endswith("\n")
+        while cut:  # the rest of an over-long line
+            more = stream.readline(max_line)
+            if not more or more.endswith("\n"):
+                break
+        text = line.rstrip("\n") + (" [line cut]" if cut else "")
+        word = text.split(" ", 1)[0]
+        level = _LEVELS.get(word, logging.ERROR if text.startswith("Traceback") else level)
+        logger.log(level, "%s%s", prefix, text)
+
+
+def _json(status: int, detail: str, headers: dict[str, str] | None = None):
+    from fastapi.responses import JSONResponse
+
+    return JSONResponse({"detail": detail}, status_code=status, headers=headers)
+
+
 class WorkerRoutes:
-    """ASGI middleware (inside the Guard): ``/api/sessions/wK-...`` calls go to child K's
-    front (same method, path, query and body; the pool's token), everything else to the
-    app. An unknown or dead K: 404 like any unknown session."""
+    """ASGI middleware (inside the Guard): the routes of a worker session
+    (``/api/sessions/wK-XXXXXXXX[/ROUTE]``) go to child K's front; everything else to the app.
+
+    The id must match :data:`SESSION_ID_RE` and ROUTE be one of :data:`SESSION_ROUTES`
+    (the session itself: ``DELETE`` only), else 404 (any ``/api/sessions/X`` with X not a
+    session id included: no path of the caller's reaches a child). The body is read in
+    full before the call takes a forwarding slot (a client that sends headers and no body
+    holds no slot; the front's BodySizeLimit answers 408 / 413). Forwarded: the method,
+    the query, the body, ``content-type``, ``accept``, ``X-Session-Key`` (up to
+    ``MAX_KEY_CHARS``) and the caller's identity and role's token
+    (:meth:`WorkerPool.upstream_headers`). A child whose process ended: 404 (its sessions
+    are gone); one starting, or whose last status read failed: 503 with Retry-After; one
+    that does not answer within the route's timeout: 503 naming it."""
 
     def __init__(self, app, pool: WorkerPool, max_forwards: int = MAX_FORWARDS) -> None:
         self.app = app
         self.pool = pool
         self.max_forwards = max_forwards
         self.in_flight = 0  # forwarded calls not answered yet (one event loop: no lock)
+        self._http = None  # the httpx.AsyncClient of this event loop (made on first use)
 
     async def __call__(self, scope, receive, send) -> None:
         path = scope.get("path", "")
-        if scope["type"] != "http" or not path.startswith("/api/sessions/"):
+        prefix = "/api/sessions/"
+        if scope["type"] != "http" or not path.startswith(prefix):
             return await self.app(scope, receive, send)
-        sid = path[len("/api/sessions/"):].split("/", 1)[0]
+        sid, sep, route = path[len(prefix):].partition("/")
         k = worker_of(sid)
+        if k is None:
+            return await _json(404, f"no session {sid[:80]!r}: a session id is 'default' or "
+                               "like 1a2b3c4d / w1-1a2b3c4d (GET /api/sessions lists "
+                               "yours)")(scope, receive, send)
         if k == 0:
             return await self.app(scope, receive, send)
+        if sep and route not in SESSION_ROUTES:
+            return await _json(404, f"no route {route[:80]!r} of session {sid}; a session has "
+                               f"{', '.join(sorted(SESSION_ROUTES))}")(scope, receive, send)
+        method = scope.get("method", "GET")
+        if route == "" and method != "DELETE" or method not in FORWARD_METHODS:
+            allow = "DELETE" if route == "" else "GET, POST, PATCH, DELETE"
+            return await _json(405, f"{method} is not a method of /api/sessions/{sid}"
+                               + (f"/{route}" if route else ""), {"Allow": allow}
+                               )(scope, receive, send)
+        body = await self._body(receive)
+        if body is None:
+            return None  # the client went away, or the body limit answered it already
         if self.in_flight >= self.max_forwards:
-            from fastapi.responses import JSONResponse
-
-            resp = JSONResponse({"detail": f"{self.in_flight} calls to worker sessions are in flight "
-                                 f"(at most {self.max_forwards}); retry shortly"},
-                                status_code=429, headers={"Retry-After": "1"})
-            return await resp(scope, receive, send)
+            return await _json(429, f"{self.in_flight} calls to worker sessions are in flight "
+                               f"(at most {self.max_forwards}); retry shortly",
+                               {"Retry-After": "1"})(scope, receive, send)
         self.in_flight += 1
         try:
-            await self._forward(scope, receive, send, k)
+            resp = await self._forward(scope, k, sid, route, body)
         finally:
             self.in_flight -= 1
+        await resp(scope, receive, send)
 
-    async def _forward(self, scope, receive, send, k: int) -> None:
-        import httpx
-        from fastapi.responses import JSONResponse, Response
-
-        w = self.pool.worker(k)
-        if w is None:
-            resp = JSONResponse({"detail": f"no session {scope['path'].split('/')[3]!r} "
-                                 "(its worker process is gone); GET /api/sessions lists them"},
-                                status_code=404)
-            return await resp(scope, receive, send)
-        body = b""
+    @staticmethod
+    async def _body(receive) -> bytes | None:
+        """The whole request body, or None when the client disconnected first."""
+        chunks = []
         while True:
             msg = await receive()
-            body += msg.get("body", b"")
+            if msg["type"] == "http.disconnect":
+                return None
+            chunks.append(msg.get("body", b""))
             if not msg.get("more_body"):
-                break
-        headers = {k_.decode("latin-1"): v.decode("latin-1") for k_, v in scope["headers"]
-                   if k_.lower() in (b"content-type", b"accept")}
-        url = w.url.rstrip("/") + scope["path"]
-        qs = scope.get("query_string", b"").decode("latin-1")
+                return b"".join(chunks)
+
+    def _client(self):
+        import asyncio
+
+        import httpx
+
+        loop = asyncio.get_running_loop()
+        if self._http is None or self._http[0] is not loop:
+            self._http = (loop, httpx.AsyncClient(limits=httpx.Limits(
+                max_connections=self.max_forwards, max_keepalive_connections=4)))
+        return self._http[1]
+
+    async def _forward(self, scope, k: int, sid: str, route: str, body: bytes):
+        """The child's answer to the call, or the error response standing in for it."""
+        import asyncio
+        from urllib.parse import parse_qsl
+
+        import httpx
+        from fastapi.responses import Response
+
+        w = self.pool.worker(k)
+        if w is None or w.exited:
+            return _json(404, f"no session {sid!r}: its worker process "
+                         f"{'ended' if w is not None else 'does not exist'}; GET "
+                         "/api/sessions lists yours")
+        if not w.url or not w.alive:
+            why = "is starting" if not w.url else "did not answer its last status check"
+            return _json(503, f"worker {k} {why}; retry shortly", {"Retry-After": "2"})
+        headers = {name.decode("latin-1"): value.decode("latin-1")
+                   for name, value in scope.get("headers", ()) if name in FORWARD_HEADERS}
+        key = dict(scope.get("headers", ())).get(b"x-session-key")
+        if key is not None and len(key) <= MAX_KEY_CHARS:
+            headers["X-Session-Key"] = key.decode("latin-1")
+        query = parse_qsl(scope.get("query_string", b"").decode("latin-1"),
+                          keep_blank_values=True)
+        url = f"{w.url.rstrip('/')}/api/sessions/{sid}" + (f"/{route}" if route else "")
+        timeout = ROUTE_TIMEOUT_S.get(route, FORWARD_TIMEOUT_S)
         try:
-            async with httpx.AsyncClient(timeout=FORWARD_TIMEOUT_S) as http:
-                r = await http.request(scope["method"], url + (f"?{qs}" if qs else ""),
-                                       content=body, headers={**headers,
-                                                              **self.pool.headers()})
+            r = await asyncio.wait_for(self._client().request(
+                scope["method"], url, params=query, content=body, timeout=timeout,
+                headers=self.pool.upstream_headers(scope, headers)), timeout)
+        except (TimeoutError, httpx.TimeoutException):
+            log.warning("worker %d did not answer %s %s within %g s", k, scope["method"],
+                        route or "(session)", timeout)
+            return _json(503, f"worker {k} did not answer within {timeout:g} s; retry "
+                         "shortly", {"Retry-After": "5"})
         except httpx.HTTPError as exc:
-            resp = JSONResponse({"detail": f"worker {k} did not answer: {exc}"},
-                                status_code=503)
-            return await resp(scope, receive, send)
-        keep = {h: r.headers[h] for h in ("content-type", "content-disposition", "retry-after")
-                if h in r.headers}
-        await Response(r.content, status_code=r.status_code, headers=keep)(scope, receive, send)
+            if w.exited:
+                return _json(404, f"no session {sid!r}: its worker process ended")
+            return _json(503, f"worker {k} did not answer: {type(exc).__name__}",
+                         {"Retry-After": "2"})
+        keep = {h: r.headers[h] for h in ANSWER_HEADERS if h in r.headers}
+        return Response(r.content, status_code=r.status_code, headers=keep)

@@ -21,6 +21,7 @@ from tissue_tools.capacity import TabClient
 from tissue_tools.load import ServerProcess
 
 TOKEN = "workers-test-token"
+ADMIN = "workers-admin-token"  # the lecturer's: lists and drives every session
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +30,8 @@ def two_workers(tmp_path_factory):
     scene.write_text(builtin_scene_path("heart").read_text().replace(
         'name = "heart"', 'name = "heart-still"') + "\n[playback]\nplaying = false\n")
     srv = ServerProcess(str(scene), extra_args=["--mode", "private", "--workers", "2",
-                                                "--max-sessions", "3", "--token", TOKEN])
+                                                "--max-sessions", "3", "--token", TOKEN,
+                                                "--admin-token", ADMIN])
     srv.start()
     yield srv
     children = psutil.Process(srv.proc.pid).children(recursive=True)
@@ -40,7 +42,7 @@ def two_workers(tmp_path_factory):
 
 def test_tabs_spread_over_the_workers_and_stay_isolated(two_workers):
     url = two_workers.viewer_url
-    auth = {"Authorization": f"Bearer {TOKEN}"}
+    auth = {"Authorization": f"Bearer {ADMIN}"}
     http = httpx.Client(base_url=url, headers=auth, timeout=30)
     ready = http.get("/api/ready").json()
     assert ready["max_sessions"] == 6 and ready["accepting"]  # 3 per process, 2 processes
@@ -90,7 +92,7 @@ def test_tabs_spread_over_the_workers_and_stay_isolated(two_workers):
 def test_a_worker_that_dies_is_restarted(two_workers):
     """SIGKILL worker 1: its sessions are gone (404), a new child takes its place within
     seconds (the server counts both processes again) and new sessions land on it."""
-    http = httpx.Client(base_url=two_workers.viewer_url, headers={"Authorization": f"Bearer {TOKEN}"},
+    http = httpx.Client(base_url=two_workers.viewer_url, headers={"Authorization": f"Bearer {ADMIN}"},
                         timeout=30)
 
     def worker1():
@@ -158,8 +160,8 @@ def test_forwarded_calls_in_flight_are_bounded(monkeypatch):
         def worker(self, k):
             return Worker(index=k, proc=None, url="http://127.0.0.1:9/", alive=True)
 
-        def headers(self):
-            return {}
+        def upstream_headers(self, scope, headers):
+            return headers
 
     async def inner(scope, receive, send):  # the main process's own routes: not used here
         raise AssertionError("a wK- session call must not reach the local app")
@@ -175,7 +177,7 @@ def test_forwarded_calls_in_flight_are_bounded(monkeypatch):
         async def send(msg):
             out.append(msg)
 
-        scope = {"type": "http", "method": "GET", "path": "/api/sessions/w1-abc/state",
+        scope = {"type": "http", "method": "GET", "path": "/api/sessions/w1-0000abcd/state",
                  "headers": [], "query_string": b""}
         await routes(scope, receive, send)
         start = next(m for m in out if m["type"] == "http.response.start")
