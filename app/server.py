@@ -64,6 +64,10 @@ log = logging.getLogger("tissue.server")
 SCREENSHOT_WAIT_S = 2.0
 #: an idle keep-alive connection is closed after this long (s)
 KEEP_ALIVE_S = 5.0
+#: ``stop()`` (SIGTERM, Ctrl-C) ends the server within about this long (s)
+STOP_BUDGET_S = 2.5
+#: on stop, requests still running get this long before the front closes them (s)
+GRACE_S = 1.0
 FULL_NOTICE = "## {title}\n\n{why}. Close another tab, or try again in a few minutes."
 
 
@@ -193,6 +197,7 @@ class TissueServer:
         self.viewer = self.gui = None  # shared mode: that view's viewer and control panel
         self.viewer_url = ""
         self.api_url = ""
+        self.api = None  # the front's ASGI app (FastAPI), from start()
         self._uvicorn = None
         self._front_thread: threading.Thread | None = None
         self._screenshot_lock = threading.Lock()
@@ -326,7 +331,7 @@ class TissueServer:
                          build_simulation=build_simulation,
                          screenshot_png=self.screenshot_png if self.mode == "shared" else None,
                          sessions=self.sessions, workers=self.pool)
-        api = create_api(ctx)
+        self.api = api = create_api(ctx)
         add_viewer_routes(api, self.viser.get_port(), secret, pool=self.pool)
         self.connection_limits = limits = ConnectionLimits(
             per_client=self.connections_per_client,
@@ -335,7 +340,7 @@ class TissueServer:
         config = uvicorn.Config(api, host=self.host, port=port, log_level="warning",
                                 http=http_protocol, ws=ws_protocol,
                                 log_config=None,  # uvicorn logs through ours (tokens redacted)
-                                timeout_keep_alive=KEEP_ALIVE_S,
+                                timeout_keep_alive=KEEP_ALIVE_S, timeout_graceful_shutdown=GRACE_S,
                                 access_log=False, lifespan="off", proxy_headers=False,
                                 server_header=False, ws_ping_interval=PING_INTERVAL_S,
                                 ws_ping_timeout=PING_TIMEOUT_S, ws_max_size=CLIENT_MAX_MESSAGE,
@@ -355,22 +360,38 @@ class TissueServer:
         shown = "127.0.0.1" if self.host in ("0.0.0.0", "::") else self.host
         self.viewer_url = self.api_url = f"http://{shown}:{port}/"
 
-    def stop(self) -> None:
+    def stop(self, budget: float = STOP_BUDGET_S) -> None:
+        """Stop everything within about ``budget`` seconds: what can be told to stop is told
+        at once (calibration jobs cancelled, worker processes sent SIGTERM, the front asked
+        to exit), then each part is waited for with what is left of the budget (worker
+        processes still running then are killed)."""
+        deadline = time.monotonic() + budget
+
+        def left() -> float:
+            return max(0.1, deadline - time.monotonic())
+
+        jobs = self.api.state.calibration_jobs if self.api is not None else None
+        if jobs is not None:
+            jobs.close()
         if self.pool is not None:
-            self.pool.stop()
+            self.pool.terminate()
+        if self._uvicorn is not None:
+            self._uvicorn.should_exit = True
         if self.sessions is not None:
             self.sessions.stop()
         if self.session is not None:
             self.session.stop()
-        if self._uvicorn is not None:
-            self._uvicorn.should_exit = True
-            if self._front_thread is not None:
-                self._front_thread.join(5)
+        if self._front_thread is not None:
+            self._front_thread.join(left())
         if getattr(self, "viser", None) is not None:
             # viser prints "(viser) Server stopped" on stdout: not ours to show (a
             # `tissue screenshot` prints only what it wrote).
             with contextlib.redirect_stdout(io.StringIO()):
                 self.viser.stop()
+        if jobs is not None:
+            jobs.join(left())
+        if self.pool is not None:
+            self.pool.wait(left())
 
     # ------------------------------------------------------------------ rendering
     def login_url(self) -> str:

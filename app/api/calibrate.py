@@ -157,13 +157,20 @@ class CalibrationJobs:
             job.cancel.set()
 
     def stop(self, timeout: float = STOP_JOIN_S) -> bool:
-        """Cancel every job and refuse new ones; wait up to ``timeout`` s for the running
-        one's thread. Whether no job thread runs any more."""
+        """:meth:`close`, then :meth:`join`."""
+        self.close()
+        return self.join(timeout)
+
+    def close(self) -> None:
+        """Cancel every job and refuse new ones (503); returns at once."""
         with self._lock:
             self._closed = True
             for job in list(self._jobs.values()):
                 self._cancel(job)
-            thread = self._thread
+
+    def join(self, timeout: float = STOP_JOIN_S) -> bool:
+        """Wait up to ``timeout`` s for the job thread to end; whether it has."""
+        thread = self._thread
         if thread is not None:
             thread.join(timeout)
             if thread.is_alive():
