@@ -185,6 +185,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         connections_per_client=args.connections_per_client,
         sessions_per_client=args.sessions_per_client,
         trusted_proxies=tuple(args.trusted_proxy),
+        behind_pool=args.behind_pool,
     )
 
 
@@ -370,6 +371,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="private mode: processes holding the sessions, behind the one port "
                    "(default auto: one per core; each holds --max-sessions)")
     p.add_argument("--session-prefix", default="", help=argparse.SUPPRESS)  # a worker's "wK-"
+    p.add_argument("--behind-pool", action="store_true", help=argparse.SUPPRESS)  # a worker
 
     p = add("screenshot", cmd_screenshot, "render a scene in headless Chromium to a PNG")
     p.add_argument("--scene", default="heart")
