@@ -133,6 +133,9 @@ class PlotHistory:
             self.fd = fd = ForceDisplacement(key=key, particle=particle)
         if fd.key is None or fd.particle < 0:
             return
+        if fd.particle >= len(positions):  # the scene changed under a released record
+            self.fd = ForceDisplacement()
+            return
         if key is None:
             if fd.released_at is None:
                 fd.released_at = now

@@ -104,3 +104,14 @@ def test_a_scene_naming_a_measurement_outside_the_data_dir_is_refused(tmp_path):
         assert r.status_code == 403 and "measurement" in r.json()["detail"]
     finally:
         session.stop()
+
+
+def test_a_load_on_a_particle_the_model_lacks_is_a_422_at_post(api):
+    """The particle count is checked when the job is asked for, not when it runs."""
+    pos = api.get("/api/state").json()["rest_positions"]
+    r = api.post("/api/calibrate", json={"measurement": {"sigma": 0.1, "cases": [
+        {"loads": [{"particle": len(pos) + 6, "force": [0.0, 0.0, 1.0]}], "positions": pos}]},
+        "fit": ["structural.k"]})
+    assert r.status_code == 422, r.text
+    assert f"particle = {len(pos) + 6}" in r.json()["detail"], r.text
+    assert f"0..{len(pos) - 1}" in r.json()["detail"], r.text

@@ -66,3 +66,18 @@ def test_force_displacement_has_loading_and_unloading_branches():
 def test_no_samples_give_zero_finite_data():
     x, up, down = PlotHistory().fd.branches()
     assert all(np.isfinite(a).all() and len(a) == 1 for a in (x, up, down))
+
+
+def test_a_record_outliving_its_scene_is_dropped_not_indexed():
+    """A load on particle 300 of a 20 x 20 scene, released, then a 16 x 16 scene: the next
+    frames must not index particle 300 (it raised IndexError in the GUI's frame loop)."""
+    h = PlotHistory()
+    big = np.zeros((400, 3))
+    h.track(0.0, ("load", 300), 300, 1.0, big + 0.1, big)
+    assert h.fd.particle == 300 and len(h.fd.samples) == 1
+    small = np.zeros((256, 3))
+    for k in range(6):
+        h.track(0.1 * (k + 1), None, -1, 0.0, small, small)
+    assert h.fd.key is None and len(h.fd.samples) == 0
+    h.track(1.0, ("load", 17), 17, 2.0, small + 0.2, small)  # a new record starts cleanly
+    assert h.fd.particle == 17 and len(h.fd.samples) == 1

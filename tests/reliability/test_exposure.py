@@ -297,6 +297,56 @@ def test_break10_a_drag_without_updates_ends_after_its_lease(server, monkeypatch
     assert gone and after < 3.0, after
 
 
+def test_a_drag_whose_updates_keep_coming_outlives_three_leases(server, monkeypatch):
+    """Each update renews the lease: a drag held with an update every 0.2 s for three lease
+    lengths is still on; once the updates stop it ends within about one lease."""
+    monkeypatch.setattr(tab_module, "DRAG_LEASE_S", 1.0)
+    hit = server.session.latest().positions[120]
+
+    async def run():
+        c = ViewerClient(server.viewer_url)
+        await c.connect(token=TOKEN)
+        assert await asyncio.to_thread(wait_for, lambda: server.viser.get_clients(), 10)
+        await c.drag("start", hit, hit + [0, 0, 3.0])
+        assert await asyncio.to_thread(wait_for, lambda: server.session.latest().drags, 5)
+        held = []
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < 3 * tab_module.DRAG_LEASE_S:
+            await c.drag("update", hit, hit + [0, 0, 3.0])
+            await asyncio.sleep(0.2)
+            held.append(bool(server.session.latest().drags))
+        gone = await asyncio.to_thread(wait_for, lambda: not server.session.latest().drags, 5)
+        await c.close()
+        return held, gone
+
+    held, gone = asyncio.run(run())
+    assert all(held[2:]), held  # the first frames may predate the start's publication
+    assert gone
+
+
+def test_reset_removes_user_loads_and_returns_to_rest():
+    """A load added by a client, then reset: no forces, and the positions are the rest
+    positions again (a reset that kept the loads would pull the tissue straight back)."""
+    client, session = make_api()
+    try:
+        assert client.post("/api/playback", json={"playing": False}).status_code == 200
+        assert client.post("/api/forces", json={"particle": 40,
+                                                "force": [0.0, 0.0, 5.0]}).status_code == 200
+        assert client.post("/api/step", json={"steps": 200}).status_code == 200
+        st = client.get("/api/state").json()
+        import numpy as np
+        moved = np.abs(np.array(st["positions"]) - np.array(st["rest_positions"])).max()
+        assert moved > 1e-3  # the load did something
+        assert client.post("/api/reset").status_code == 200
+        assert client.get("/api/forces").json() == {"forces": []}
+        assert client.post("/api/step", json={"steps": 50}).status_code == 200
+        st = client.get("/api/state").json()
+        drift = np.abs(np.array(st["positions"]) - np.array(st["rest_positions"])).max()
+        assert drift < 0.05 * moved, (drift, moved)
+    finally:
+        session.stop()
+
+
 def test_health_reports_degraded_when_the_loop_stops_publishing():
     client, session = make_api()
     try:

@@ -26,7 +26,7 @@ STOP_S = 3.0
 def _measurement(url: str, cases: int = 40) -> dict:
     pos = httpx.get(url + "api/state", headers=LECTURER, timeout=30).json()["rest_positions"]
     return {"sigma": 0.1, "cases": [
-        {"loads": [{"particle": 17 + 7 * c, "force": [0.0, 0.3, 1.0 + 0.01 * c]}],
+        {"loads": [{"particle": 17 + (7 * c) % 200, "force": [0.0, 0.3, 1.0 + 0.01 * c]}],
          "positions": [[x + 0.001 * c for x in q] for q in pos]} for c in range(cases)]}
 
 

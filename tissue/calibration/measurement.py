@@ -199,6 +199,10 @@ def check_measurement(measurement: Measurement, scene: Scene, rest: np.ndarray |
                 else scene_rest_lattice(scene))
     pts = np.asarray(rest, dtype=np.float64).reshape(-1, 3)
     units = measurement.units
+    try:
+        measurement.check_particles(len(pts))
+    except ValueError as err:
+        raise DataError(f"{source}: {err} (the model has {len(pts)} particles)") from None
     far = np.nonzero(np.abs(pts).max(axis=1) > MAX_DATA_COORDINATE)[0]
     if far.size:  # a scene's own data is checked so when loaded
         m = np.asarray(rest).shape[1] if np.ndim(rest) == 3 else 1

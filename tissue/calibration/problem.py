@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse.linalg as spla
 
-from tissue.calibration.measurement import Load, Measurement
+from tissue.calibration.measurement import Load, Measurement, check_measurement
 from tissue.calibration.parameters import FitParam
 from tissue.errors import DataError, ParameterError
 from tissue.physics.equilibrium import static_solve
@@ -174,11 +174,7 @@ class Problem:
                 else scene_rest_lattice(scene))
         self.rest = rest
         self.n = rest.shape[0] * rest.shape[1]
-        try:
-            measurement.check_particles(self.n)
-        except ValueError as exc:
-            raise DataError(f"measurement: {exc} (the model has {rest.shape[0]} x "
-                            f"{rest.shape[1]} particles)") from None
+        check_measurement(measurement, scene, rest)  # counts and bounds: DataError
         items = [*measurement.cases, *measurement.series]
         self.absolute_sigma = all((it.sigma or measurement.sigma) is not None for it in items)
         sig = [float(it.sigma or measurement.sigma or 1.0) for it in items]
