@@ -24,6 +24,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
 import contextlib  # noqa: E402
+import difflib  # noqa: E402
 import importlib  # noqa: E402
 import io  # noqa: E402
 import json  # noqa: E402
@@ -135,6 +136,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         progress=not args.json and sys.stderr.isatty() or args.progress,
     )
+    if result.get("steps") == 0:
+        print(f"tissue run: warning: {args.scene}: nothing to do, the tissue starts at "
+              "equilibrium (the scene has no load: add [[loads]] to it, or push it with "
+              "POST /api/forces in `tissue serve`)", file=sys.stderr)
     if args.json:
         _print_json(result)
     else:
@@ -319,8 +324,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
+    commands: dict[str, argparse.ArgumentParser] = {}
+    parser.set_defaults(commands=commands)
+
     def add(name: str, func: Callable[[argparse.Namespace], int], help_: str):
-        p = sub.add_parser(name, help=help_, description=help_)
+        p = commands[name] = sub.add_parser(name, help=help_, description=help_)
         p.set_defaults(func=func)
         return p
 
@@ -361,8 +369,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="shared: one tissue for every browser (the projector); private: a "
                    "tissue per browser tab (default: the scene's [serve] mode, else shared)")
     p.add_argument("--max-sessions", type=int, default=None,
-                   help="most sessions (tissues) this process runs, the default one included; "
-                   "a tab beyond it is told the class is full (default 5: 4 tabs at >= 30 "
+                   help="most sessions (tissues) this process runs (tabs and REST sessions); "
+                   "a tab beyond it is told the class is full (default 4: 4 tabs at >= 30 "
                    "updates/s; docs/classroom.md)")
     p.add_argument("--idle-minutes", type=float, default=5.0,
                    help="release a session with no tab and no REST use for this long "
@@ -488,9 +496,31 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def refuse_unknown_options(parser: argparse.ArgumentParser, argv: list[str]) -> None:
+    """Exit 2 naming the first option the command does not know (and the nearest one it
+    does), before argparse would complain about a missing required option instead."""
+    commands: dict[str, argparse.ArgumentParser] = parser.get_default("commands")
+    at = next((i for i, tok in enumerate(argv) if tok in commands), None)
+    if at is None:
+        return
+    sub = commands[argv[at]]
+    known = [o for a in sub._actions for o in a.option_strings]
+    for tok in argv[at + 1:]:
+        if tok == "--":
+            return
+        name = tok.split("=", 1)[0]
+        if not name.startswith("--") or name in known:
+            continue
+        if sum(o.startswith(name) for o in known) == 1:  # argparse's unique abbreviation
+            continue
+        near = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
+        sub.error(f"unknown option {name}" + (f" (did you mean {near[0]}?)" if near else ""))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     try:
+        refuse_unknown_options(parser, sys.argv[1:] if argv is None else list(argv))
         args = parser.parse_args(argv)  # (--help into a closed pipe raises here)
         check_output_paths(args)
         code = int(args.func(args) or 0)

@@ -459,6 +459,7 @@ def serve(scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
                        connections_per_client=connections_per_client,
                        sessions_per_client=sessions_per_client,
                        trusted_proxies=trusted_proxies, behind_pool=behind_pool)
+    logging.getLogger("websockets.server").setLevel(logging.WARNING)  # viser's inner port
     for handler in logging.getLogger().handlers:  # no log line may carry a token
         handler.addFilter(RedactTokens(srv.token, srv.admin_token))
     if mode is None:
@@ -468,7 +469,7 @@ def serve(scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
     check_workers(srv.workers, srv.mode)
     srv.start()
     print(f"viewer: {srv.viewer_url}", flush=True)
-    print(f"api:    {srv.api_url}  (OpenAPI: {srv.api_url}docs)", flush=True)
+    print(f"api:    {srv.api_url}api  (its documentation: {srv.api_url}docs)", flush=True)
     print(f"mode:   {srv.mode} (max {srv.max_sessions} sessions per process, "
           f"{srv.workers} process{'es' if srv.workers > 1 else ''}, idle ones released after "
           f"{srv.idle_minutes:g} min)", flush=True)

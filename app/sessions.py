@@ -23,7 +23,8 @@ may use and end every session; the class token alone opens no session but one's 
 whose session is ended while it shows it, or that comes back after its session was
 released, is told so (``notify``) and offered a new one.
 
-Limits: ``max_sessions`` counts every session (the default one included); a tab beyond it
+Limits: ``max_sessions`` counts the sessions users see (in private mode not the hidden
+default one); a tab beyond it
 gets a "class is full" notice instead of a tissue, ``POST /api/sessions`` a 503.
 ``sessions_per_client`` bounds the live sessions one client address made in this process
 (its tabs' and its REST ones; the lecturer's are not counted).
@@ -60,11 +61,12 @@ DEFAULT_ID = "default"
 REAP_PERIOD_S = 5.0
 #: Private mode: a session without a tab or REST use for this long goes dormant (s).
 DORMANT_S = 10.0
-#: ``--max-sessions`` default, per process: the dormant default session + 4 tabs. A process
+#: ``--max-sessions`` default, per process: 4 tabs (private mode's hidden default session is
+#: not counted). A process
 #: with a core of its own holds 4 dragging tabs at >= 30 mesh updates/s (docs/classroom.md:
 #: 8 on 2 cores with ``--workers 2``; one process alone is bound by Python's GIL at ~1.2
 #: cores and holds 3); more tabs: more processes (``--workers``, deploy/).
-DEFAULT_MAX_SESSIONS = 5
+DEFAULT_MAX_SESSIONS = 4
 #: ``--sessions-per-client`` default: live sessions one client address may make per process
 SESSIONS_PER_CLIENT = 4
 #: owners whose session was released or ended, remembered (most recent) to tell their next tab
@@ -228,8 +230,14 @@ class SessionManager:
                 if everyone or e.owned_by(owner, key)]
 
     def count(self) -> int:
+        """Sessions counted against ``max_sessions``: what users count (in private mode the
+        hidden default session, which no tab shows, is not one of them)."""
         with self._lock:
-            return len(self._sessions) + self._reserved
+            return self._counted()
+
+    def _counted(self) -> int:
+        hidden = self.mode == "private" and DEFAULT_ID in self._sessions
+        return len(self._sessions) - hidden + self._reserved
 
     @property
     def room(self) -> int:
@@ -248,7 +256,7 @@ class SessionManager:
         (the maker's address key; None: not counted) made ``sessions_per_client`` live
         sessions already."""
         with self._lock:
-            if len(self._sessions) + self._reserved >= self.max_sessions:
+            if self._counted() >= self.max_sessions:
                 self.refused += 1
                 raise SessionLimitError(
                     f"the server is full: {self.max_sessions} sessions (--max-sessions)")

@@ -124,7 +124,8 @@ class ServerProcess:
             if line.startswith("viewer:"):
                 self.viewer_url = line.split(None, 1)[1].strip()
             elif line.startswith("api:"):
-                self.api_url = line.split()[1].strip()
+                url = line.split()[1].strip()  # http://HOST:PORT/api: the routes' base is /
+                self.api_url = url[:-3] if url.endswith("/api") else url
             if self.viewer_url and self.api_url:
                 self._ready.set()
 

@@ -137,3 +137,30 @@ def test_range_error_names_the_field_not_a_table(tmp_path):
     out = tissue("run", str(path), "--steps", "1")
     assert "loads[0].particle = 999 is out of range" in out.stderr
     assert "{" not in out.stderr  # no dict repr of the scene
+
+
+@pytest.mark.parametrize(("args", "unknown", "near"), [
+    (("run", "heart", "--stpes", "10"), "--stpes", "--steps"),
+    (("screenshot", "--output", "x.png"), "--output", "--out"),
+    (("serve", "--tokn", "x" * 16), "--tokn", "--token"),
+])
+def test_a_misspelled_option_is_named_with_the_nearest(args, unknown, near):
+    """Named before argparse's complaint about a required option the user did give."""
+    out = tissue(*args)
+    assert out.returncode == 2
+    last = out.stderr.strip().splitlines()[-1]
+    assert f"unknown option {unknown} (did you mean {near}?)" in last, out.stderr
+    assert "required" not in out.stderr
+
+
+def test_an_abbreviated_option_still_works():
+    out = tissue("run", "heart", "--step", "3", "--json")
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["steps"] == 3
+
+
+def test_a_run_with_nothing_to_do_says_so():
+    out = tissue("run", "heart", "--until-equilibrium", "--json")
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["steps"] == 0
+    assert "nothing to do" in out.stderr and "[[loads]]" in out.stderr

@@ -160,10 +160,10 @@ def test_rest_drives_the_tissue_a_tab_shows_and_no_other(private):
 
 
 def test_a_tab_beyond_max_sessions_is_told_the_class_is_full():
-    srv = _server("private", max_sessions=2)  # default + one tab
+    srv = _server("private", max_sessions=2)  # two tabs (the hidden default not counted)
     try:
         async def run():
-            (first,) = await _connect(srv.viewer_url, 1)
+            first, second = await _connect(srv.viewer_url, 2)
             late = TabClient(srv.viewer_url, name="late")
             await late.connect()
             assert await _await(lambda: late.full_notice, 20), late.types
@@ -172,6 +172,7 @@ def test_a_tab_beyond_max_sessions_is_told_the_class_is_full():
             assert r.status_code == 503 and r.json()["accepting"] is False
             await late.close()
             await first.close()
+            await second.close()
 
         asyncio.run(run())
         assert srv.sessions.refused == 1

@@ -46,7 +46,8 @@ def test_limits_are_checked_with_the_flag_named():
 def test_create_counts_against_the_limit_and_delete_frees(manager):
     a = manager.create()
     b = manager.create()
-    assert a.id != b.id and manager.count() == 3 and not manager.accepting
+    c = manager.create()  # three besides the hidden default one
+    assert len({a.id, b.id, c.id}) == 3 and manager.count() == 3 and not manager.accepting
     with pytest.raises(SessionLimitError):
         manager.create()
     assert manager.refused == 1
@@ -84,6 +85,7 @@ def test_sessions_rest_list_create_delete_and_limits(api):
     sid = r.json()["id"]
     assert r.json()["origin"] == "rest" and r.json()["clients"] == 0
     assert api.post("/api/sessions").status_code == 201
+    assert api.post("/api/sessions").status_code == 201  # the third: default is not counted
     full = api.post("/api/sessions")
     assert full.status_code == 503 and "--max-sessions" in full.json()["detail"]
     assert api.get("/api/ready").status_code == 503
@@ -107,7 +109,7 @@ def test_sessions_need_the_token_but_readiness_and_health_do_not(api):
     assert bare.get("/api/ready").status_code == 200
     health = bare.get("/api/health").json()
     # a balancer sees the count and whether this replica accepts; not the ids (or the scene)
-    assert health["sessions"] == 2 and health["session_load"] == [] and health["scene"] is None
+    assert health["sessions"] == 1 and health["session_load"] == [] and health["scene"] is None
     authed = api.get("/api/health").json()
     assert {e["id"] for e in authed["session_load"]} == {"default", sid}
 
@@ -206,3 +208,16 @@ def test_a_worker_that_does_not_answer_is_a_503_not_a_crash(manager):
     assert r.status_code == 503 and "worker 1" in r.json()["detail"], r.text
     assert r.headers["retry-after"] == "5"
     assert [e["id"] for e in api.get("/api/sessions").json()] == ["default"]
+
+
+def test_private_max_sessions_counts_the_tabs_a_user_sees():
+    """--max-sessions 2 in private mode: two sessions besides the hidden default one."""
+    m = SessionManager(build_simulation, "heart", mode="private", max_sessions=2)
+    m.start()
+    try:
+        a, b = m.create(owner="o1"), m.create(owner="o2")
+        assert m.count() == 2 and a.id != b.id
+        with pytest.raises(SessionLimitError):
+            m.create(owner="o3")
+    finally:
+        m.stop()
