@@ -34,6 +34,7 @@ from types import ModuleType  # noqa: E402
 
 from tissue.errors import TissueError  # noqa: E402
 from tissue_app.file_args import check_output_paths  # noqa: E402
+from tissue_app.serve_settings import DEFAULTS  # noqa: E402
 
 EXIT_USER_ERROR = 2
 
@@ -170,32 +171,21 @@ def _workers_arg(text: str) -> int | None:
 def cmd_serve(args: argparse.Namespace) -> int:
     serve = load_wing("serve", "app", "tissue_app.server").serve
 
-    return serve(
-        scene=args.scene,
-        host=args.host,
-        port=args.port,
-        api_port=args.api_port,
-        headless=args.headless,
-        token=args.token,
-        data_dir=args.data_dir,
-        allow_hosts=tuple(args.allow_host),
-        mode=args.mode,
-        max_sessions=args.max_sessions,
-        idle_minutes=args.idle_minutes,
-        workers=args.workers,
+    settings = DEFAULTS.replace(  # unset flags keep the default
+        host=args.host, port=args.port, api_port=args.api_port, headless=args.headless,
+        token=args.token, token_file=args.token_file, admin_token=args.admin_token,
+        admin_token_file=args.admin_token_file, data_dir=args.data_dir,
+        allow_hosts=tuple(args.allow_host), mode=args.mode, max_sessions=args.max_sessions,
+        idle_minutes=args.idle_minutes, workers=args.workers,
         session_prefix=args.session_prefix,
-        token_file=args.token_file,
-        admin_token=args.admin_token,
-        admin_token_file=args.admin_token_file,
         connections_per_client=args.connections_per_client,
         sessions_per_client=args.sessions_per_client,
-        trusted_proxies=tuple(args.trusted_proxy),
-        behind_pool=args.behind_pool,
-    )
+        trusted_proxies=tuple(args.trusted_proxy), behind_pool=args.behind_pool)
+    return serve(args.scene, settings)
 
 
 def cmd_screenshot(args: argparse.Namespace) -> int:
-    screenshot_scene = load_wing("screenshot", "app", "tissue_app.shots").screenshot_scene
+    screenshot_scene = load_wing("screenshot", "app", "tissue_app.rendering.shots").screenshot_scene
     # viser prints to stdout on its own ("(viser) Server stopped", from its server thread,
     # which stop() joins): the command's output is its "wrote" lines, so stdout is held.
     timings: dict[str, float] = {}
@@ -232,7 +222,7 @@ def _process_age_s() -> float | None:
 
 def _print_timings(timings: dict[str, float]) -> None:
     """``--timings``: one JSON object on stderr, seconds per phase (see
-    ``tissue_app.shots.Screenshotter.timings``) plus ``total`` since the process started
+    ``tissue_app.rendering.shots.Screenshotter.timings``) plus ``total`` since the process started
     (Python's own start and the imports included)."""
     out = {k: round(v, 3) for k, v in timings.items()}
     age = _process_age_s()
@@ -334,9 +324,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("serve", cmd_serve, "run the viewer and the REST API (one port)")
     p.add_argument("--scene", default="heart", help="built-in scene name, scene .toml or data file")
-    p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8080,
-                   help="port of the viewer and the REST API (default 8080)")
+    p.add_argument("--host", default=DEFAULTS.host, help="bind address (default %(default)s)")
+    p.add_argument("--port", type=int, default=DEFAULTS.port,
+                   help="port of the viewer and the REST API (default %(default)s)")
     p.add_argument("--api-port", type=int, default=None,
                    help="deprecated and ignored: the API is served on --port under /api")
     p.add_argument("--allow-host", action="append", default=[], metavar="NAME",
@@ -354,27 +344,27 @@ def build_parser() -> argparse.ArgumentParser:
                         "TISSUE_ADMIN_TOKEN; prefer it or --admin-token-file)")
     p.add_argument("--admin-token-file", default=None, metavar="FILE",
                    help="read the lecturer's token from FILE (one line)")
-    p.add_argument("--connections-per-client", type=int, default=32, metavar="N",
-                   help="open connections one client address may hold (default 32; a "
+    p.add_argument("--connections-per-client", type=int, default=DEFAULTS.connections_per_client, metavar="N",
+                   help="open connections one client address may hold (default %(default)s; a "
                         "--trusted-proxy is exempt)")
     p.add_argument("--trusted-proxy", action="append", default=[], metavar="ADDR[/BITS]",
                    help="a reverse proxy in front of this server (repeatable): its "
                         "X-Forwarded-For names the client, for the per-client bounds")
-    p.add_argument("--sessions-per-client", type=int, default=None, metavar="N",
+    p.add_argument("--sessions-per-client", type=int, default=DEFAULTS.sessions_per_client, metavar="N",
                    help="live sessions (tabs and REST) one client address may make per "
-                        "process (default 4)")
+                        "process (default %(default)s)")
     p.add_argument("--data-dir", default=None,
                    help="folder the API may load scene/data files from (default: none)")
     p.add_argument("--mode", choices=["shared", "private"], default=None,
                    help="shared: one tissue for every browser (the projector); private: a "
                    "tissue per browser tab (default: the scene's [serve] mode, else shared)")
-    p.add_argument("--max-sessions", type=int, default=None,
+    p.add_argument("--max-sessions", type=int, default=DEFAULTS.max_sessions,
                    help="most sessions (tissues) this process runs (tabs and REST sessions); "
-                   "a tab beyond it is told the class is full (default 4: 4 tabs at >= 30 "
+                   "a tab beyond it is told the class is full (default %(default)s: 4 tabs at >= 30 "
                    "updates/s; docs/classroom.md)")
-    p.add_argument("--idle-minutes", type=float, default=5.0,
+    p.add_argument("--idle-minutes", type=float, default=DEFAULTS.idle_minutes,
                    help="release a session with no tab and no REST use for this long "
-                   "(default 5; fractions allowed)")
+                   "(default %(default)s; fractions allowed)")
     p.add_argument("--workers", type=_workers_arg, default=None, metavar="N|auto",
                    help="private mode: processes holding the sessions, behind the one port "
                    "(default auto: one per core; each holds --max-sessions)")

@@ -62,7 +62,9 @@ def _export_files(args: argparse.Namespace) -> list[tuple[str, str]]:
 
 
 def _screenshot_files(args: argparse.Namespace) -> list[tuple[str, str]]:
-    from tissue_app.shots import frame_paths  # (no third-party import at its module level)
+    from tissue_app.rendering.shots import (
+        frame_paths,  # (no third-party import at its module level)
+    )
 
     if not args.frames or len(args.frames) < 2:
         return []

@@ -1,18 +1,18 @@
 """``tissue serve``: the viewer (viser) and the REST API (FastAPI) behind one port.
 
-The public ``--host:--port`` is one ASGI app (:mod:`tissue_app.front`): the REST API
+The public ``--host:--port`` is one ASGI app (:mod:`tissue_app.web.gateway`): the REST API
 under ``/api``, the viewer's files, and a websocket proxy to viser, which listens on
 127.0.0.1 on a port of its own and accepts only the front's connections. The front
 checks Host, Origin and the token before anything reaches the API or viser.
 
 Threads: viser's own (websocket server, GUI callbacks), uvicorn's (the front),
-and one simulation thread per session (:class:`tissue_app.session.SimulationSession`)
+and one simulation thread per session (:class:`tissue_app.runtime.loop.SimulationLoop`)
 that steps its scene and streams its mesh. Callbacks only post commands.
 
-Sessions (:mod:`tissue_app.sessions`): ``--mode shared`` shows the ``default`` session
+Sessions (:mod:`tissue_app.runtime.sessions`): ``--mode shared`` shows the ``default`` session
 to every browser on viser's shared scene and GUI; ``--mode private`` gives every browser
 tab a session of its own on that tab's ``client.scene`` / ``client.gui``
-(:class:`tissue_app.tab.SessionView`).
+(:class:`tissue_app.viewer.view.TissueView`).
 """
 
 from __future__ import annotations
@@ -33,31 +33,28 @@ from urllib.parse import quote
 from tissue.errors import ParameterError, TissueError
 from tissue.simulation import build_simulation
 from tissue.texture import load_texture
-from tissue_app import screenshot as _screenshot
-from tissue_app.api import create_api
-from tissue_app.connections import (
+from tissue_app.rendering import capture as _screenshot
+from tissue_app.runtime.loop import SimulationLoop
+from tissue_app.serve_settings import DEFAULTS, ServeSettings
+from tissue_app.web.api import create_api
+from tissue_app.web.connections import (
     FD_RESERVE,
     HEADER_TIMEOUT_S,
-    PER_CLIENT,
     ConnectionLimits,
     guarded_protocols,
     parse_networks,
     raise_file_limit,
 )
-from tissue_app.context import TOKEN_HOWTO, AppContext, ScreenshotBusy, Settings, resolve_tokens
-from tissue_app.front import (
+from tissue_app.web.context import TOKEN_HOWTO, AppContext, ScreenshotBusy, Settings, resolve_tokens
+from tissue_app.web.gateway import COOKIE_NAME, Policy, RedactTokens, allowed_hosts
+from tissue_app.web.proxy import (
     CLIENT_MAX_MESSAGE,
-    COOKIE_NAME,
     PING_INTERVAL_S,
     PING_TIMEOUT_S,
-    Policy,
-    RedactTokens,
     add_viewer_routes,
-    allowed_hosts,
     guard_upstream,
     upstream_identity,
 )
-from tissue_app.session import SimulationSession
 
 log = logging.getLogger("tissue.server")
 
@@ -69,26 +66,6 @@ KEEP_ALIVE_S = 5.0
 STOP_BUDGET_S = 2.5
 #: on stop, requests still running get this long before the front closes them (s)
 GRACE_S = 1.0
-FULL_NOTICE = "## {title}\n\n{why}. Close another tab, or try again in a few minutes."
-
-
-def show_full_notice(client, exc: Exception) -> None:
-    """Tell a tab that gets no tissue why (a modal, not a hang): the class is full, or this
-    computer runs its share already."""
-    from tissue_app.sessions import ClientLimitError
-
-    why = str(exc)
-    title = "This computer has its share of tissues" if isinstance(exc, ClientLimitError) \
-        else "The class is full"
-    text = FULL_NOTICE.format(title=title, why=why[:1].upper() + why[1:])
-    try:
-        client.gui.add_markdown(text)
-        with client.gui.add_modal("No tissue"):
-            client.gui.add_markdown(text)
-    except Exception:  # noqa: BLE001 - the tab left meanwhile
-        log.debug("could not show the full notice to client %s", client.client_id)
-
-
 def is_loopback(host: str) -> bool:
     if host in ("localhost", ""):
         return host == "localhost"
@@ -137,30 +114,30 @@ class TissueServer:
     ``allow_hosts``: extra ``Host`` names the front answers to (``--allow-host``, e.g.
     the name a reverse proxy forwards). ``api_port`` is accepted for compatibility and
     ignored (the API is served on ``port``). ``mode``: "shared" | "private", with
-    ``max_sessions`` and ``idle_minutes`` (:mod:`tissue_app.sessions`)."""
+    ``max_sessions`` and ``idle_minutes`` (:mod:`tissue_app.runtime.sessions`)."""
 
-    def __init__(self, scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
-                 api_port: int | None = None, token: str | None = None,
-                 data_dir: str | None = None, allow_hosts: tuple[str, ...] = (),
-                 mode: str = "shared", max_sessions: int | None = None,
-                 idle_minutes: float = 5.0, workers: int = 1, session_prefix: str = "",
-                 admin_token: str | None = None, token_file: str | None = None,
-                 admin_token_file: str | None = None,
-                 connections_per_client: int = PER_CLIENT,
-                 sessions_per_client: int | None = None, behind_pool: bool = False,
-                 trusted_proxies: tuple[str, ...] = ()) -> None:
-        from tissue_app.sessions import DEFAULT_MAX_SESSIONS, SESSIONS_PER_CLIENT, check_limits
-        from tissue_app.workers import PREFIX_RE, check_workers
+    def __init__(self, scene: str = "heart", settings: ServeSettings | None = None,
+                 **options) -> None:
+        """``settings`` (default :data:`~tissue_app.serve_settings.DEFAULTS`), with ``options``
+        (ServeSettings fields, e.g. ``port=0, mode="private"``) replacing its values."""
+        from tissue_app.runtime.sessions import check_limits
+        from tissue_app.runtime.workers import PREFIX_RE, check_workers
 
-        token, admin_token = resolve_tokens(token, token_file, admin_token, admin_token_file)
-        sessions_per_client = SESSIONS_PER_CLIENT if sessions_per_client is None \
-            else sessions_per_client
+        st = (settings or DEFAULTS).replace(**options)
+        self.settings = st
+        host, port, api_port, allow_hosts = st.host, st.port, st.api_port, st.allow_hosts
+        mode, max_sessions, idle_minutes = st.mode or "shared", st.max_sessions, st.idle_minutes
+        workers, session_prefix = st.workers or 1, st.session_prefix
+        connections_per_client, sessions_per_client = st.connections_per_client, \
+            st.sessions_per_client
+        data_dir = st.data_dir
+        token, admin_token = resolve_tokens(st.token, st.token_file, st.admin_token,
+                                            st.admin_token_file)
         if isinstance(connections_per_client, bool) or \
                 not isinstance(connections_per_client, int) or \
                 not 1 <= connections_per_client <= 10_000:
             raise ParameterError(f"--connections-per-client {connections_per_client!r}: "
                                  "expected 1..10000")
-        max_sessions = DEFAULT_MAX_SESSIONS if max_sessions is None else max_sessions
         check_limits(mode, max_sessions, idle_minutes, sessions_per_client)
         check_workers(workers, mode)
         if session_prefix and not PREFIX_RE.fullmatch(session_prefix):
@@ -189,14 +166,14 @@ class TissueServer:
         self.token, self.admin_token = token, admin_token
         self.connections_per_client = connections_per_client
         self.sessions_per_client = sessions_per_client
-        self.behind_pool = behind_pool
-        self.trusted_proxies = parse_networks(trusted_proxies)
+        self.behind_pool = st.behind_pool
+        self.trusted_proxies = parse_networks(st.trusted_proxies)
         self.data_dir = ddir
         self.mode, self.max_sessions, self.idle_minutes = mode, max_sessions, idle_minutes
         self.workers, self.session_prefix = workers, session_prefix
         self.pool = None  # the WorkerPool of a --workers N server, from start()
         self.sessions = None  # the SessionManager, from start()
-        self.view = None  # shared mode: the SessionView on viser's shared scene / GUI
+        self.view = None  # shared mode: the TissueView on viser's shared scene / GUI
         self.viewer = self.gui = None  # shared mode: that view's viewer and control panel
         self.viewer_url = ""
         self.api_url = ""
@@ -204,20 +181,21 @@ class TissueServer:
         self._uvicorn = None
         self._front_thread: threading.Thread | None = None
         self._screenshot_lock = threading.Lock()
-        self.session: SimulationSession | None = None
+        self.loop: SimulationLoop | None = None
 
     # ------------------------------------------------------------------ lifecycle
-    def prepare(self) -> SimulationSession:
+    def prepare(self) -> SimulationLoop:
         """Build the simulation and its (not yet running) session; user errors surface
         here, before any port opens."""
-        if self.session is None:
+        if self.loop is None:
             sim = build_simulation(self.scene_spec)
-            self.session = SimulationSession(sim, fps=sim.scene.playback.fps)
-        return self.session
+            self.loop = SimulationLoop(sim, fps=sim.scene.playback.fps)
+        return self.loop
 
     def start(self) -> TissueServer:
-        from tissue_app.sessions import SessionManager
-        from tissue_app.viewer import create_server, texture_carrier_glb
+        from tissue_app.runtime.sessions import SessionManager
+        from tissue_app.viewer.mesh import create_server, texture_carrier_glb
+        from tissue_app.viewer.tabs import Tabs
 
         self.prepare()
         # The front proves itself to viser with this (viser listens on loopback only).
@@ -225,20 +203,22 @@ class TissueServer:
         self.viser = create_server("127.0.0.1", 0)  # loopback, a free port: the front's upstream
         guard_upstream(self.viser, secret)
         self._texture = texture_carrier_glb(load_texture())  # encoded once for every tab
+        self.tabs = Tabs(self.viser, lambda cid: upstream_identity(self.viser, cid))
         self.sessions = SessionManager(build_simulation, self.scene_spec, mode=self.mode,
                                        max_sessions=self.max_sessions,
                                        idle_minutes=self.idle_minutes, show=self._show,
                                        id_prefix=self.session_prefix,
                                        sessions_per_client=self.sessions_per_client,
-                                       notify=self._notify_tab)
-        default = self.sessions.start(self.session)
+                                       notify=self.tabs.notify)
+        self.tabs.sessions = self.sessions
+        default = self.sessions.start(self.loop)
         if self.mode == "shared":
             # One tissue for every browser, on the shared (replayed) scene and GUI.
             self.view = default.views[-1] = self._show(self.viser, default)
             self.viewer, self.gui = self.view.viewer, self.view.gui
         else:
-            self.viser.on_client_connect(self._on_tab_connect)
-            self.viser.on_client_disconnect(self._on_tab_disconnect)
+            self.viser.on_client_connect(self.tabs.connect)
+            self.viser.on_client_disconnect(self.tabs.disconnect)
         # A key light from the viewer's side and a soft fill, so the base surface's relief
         # reads (shared by all tabs: nothing private).
         pose = self._front_pose()
@@ -246,7 +226,7 @@ class TissueServer:
                                                position=tuple(pose.position - pose.look_at))
         self.viser.scene.add_light_ambient("/lights/fill", intensity=0.6)
         if self.workers > 1:
-            from tissue_app.workers import WorkerPool
+            from tissue_app.runtime.workers import WorkerPool
 
             self.pool = WorkerPool(self.workers, self._worker_argv(),
                                    local_room=lambda: self.sessions.room)
@@ -268,57 +248,18 @@ class TissueServer:
         return argv + (["--data-dir", str(self.data_dir)] if self.data_dir else [])
 
     def _front_pose(self):
-        from tissue_app.camera import camera_for_surface
+        from tissue_app.viewer.camera import camera_for_surface
 
-        sim = self.session.simulation
-        info = self.session.latest() if self.session.running else sim.frame_info()
+        sim = self.loop.simulation
+        info = self.loop.latest() if self.loop.running else sim.frame_info()
         return camera_for_surface(info.vertices, sim.display.faces, "front", uv=sim.display.uv)
 
     def _show(self, target, entry):
         """The viewer + GUI of session ``entry`` on ``target`` (the server or one tab)."""
-        from tissue_app.tab import SessionView
+        from tissue_app.viewer.view import TissueView
 
-        return SessionView(target, entry.session, self._texture,
+        return TissueView(target, entry.loop, self._texture,
                            label=f"**session** `{entry.id}` ({self.mode})")
-
-    def _on_tab_connect(self, client) -> None:
-        """Private mode, viser's thread pool: a new tab gets its browser's session back or a
-        new one (building it takes up to ~1 s), or a notice when there is no room."""
-        from tissue_app.sessions import SessionLimitError
-        from tissue_app.tab import ClientTarget
-
-        if client.client_id not in self.viser.get_clients():
-            return  # gone already
-        owner, address = upstream_identity(self.viser, client.client_id)
-        try:
-            self.sessions.attach(ClientTarget(client), client.client_id, owner=owner,
-                                 client=address)
-        except SessionLimitError as exc:
-            show_full_notice(client, exc)
-            return
-        if client.client_id not in self.viser.get_clients():
-            self.sessions.detach(client.client_id)  # left while its session was built
-
-    def _notify_tab(self, client_id: int, text: str, ended: bool) -> None:
-        """Tell tab ``client_id`` about its session in a modal; ``ended``: the session it
-        showed is gone, so its panel is cleared and a button starts a new one."""
-        client = self.viser.get_clients().get(client_id)
-        if client is None:
-            return
-        if ended:
-            client.gui.reset()
-        with client.gui.add_modal("Your session ended" if ended else "A new session") as modal:
-            client.gui.add_markdown(text)
-            button = client.gui.add_button("Start a new tissue" if ended else "OK")
-
-        @button.on_click
-        def _(_event) -> None:
-            modal.close()
-            if ended:
-                self._on_tab_connect(client)
-
-    def _on_tab_disconnect(self, client) -> None:
-        self.sessions.detach(client.client_id)
 
     def _start_front(self, secret: str) -> None:
         import uvicorn
@@ -331,7 +272,7 @@ class TissueServer:
                             port=port)
         # Private mode: no page shows the default session, and a headless page would be a
         # new tab with a tissue of its own, so screenshots are a shared-mode feature.
-        ctx = AppContext(session=self.session, settings=settings,
+        ctx = AppContext(loop=self.loop, settings=settings,
                          build_simulation=build_simulation,
                          screenshot_png=self.screenshot_png if self.mode == "shared" else None,
                          sessions=self.sessions, workers=self.pool)
@@ -384,8 +325,8 @@ class TissueServer:
             self._uvicorn.should_exit = True
         if self.sessions is not None:
             self.sessions.stop()
-        if self.session is not None:
-            self.session.stop()
+        if self.loop is not None:
+            self.loop.stop()
         if self._front_thread is not None:
             self._front_thread.join(left())
         if getattr(self, "viser", None) is not None:
@@ -427,38 +368,21 @@ class TissueServer:
             self._screenshot_lock.release()
 
 
-def serve(scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
-          api_port: int | None = None, headless: bool = False, token: str | None = None,
-          data_dir: str | None = None, allow_hosts: tuple[str, ...] = (),
-          mode: str | None = None, max_sessions: int | None = None,
-          idle_minutes: float = 5.0, workers: int | None = None,
-          session_prefix: str = "", token_file: str | None = None,
-          admin_token: str | None = None, admin_token_file: str | None = None,
-          connections_per_client: int = PER_CLIENT,
-          sessions_per_client: int | None = None,
-          trusted_proxies: tuple[str, ...] = (), behind_pool: bool = False) -> int:
+def serve(scene: str = "heart", settings: ServeSettings = DEFAULTS) -> int:
     """Run until Ctrl-C / SIGTERM. Prints the real URL (a busy port moves to the next).
 
-    mode: "shared" | "private" (see :mod:`tissue_app.sessions`); None: the scene file's
-    ``[serve] mode``, else shared. workers: processes of a private-mode server
-    (:mod:`tissue_app.workers`); None: one per core in private mode, else 1.
-    session_prefix: this process's session-id prefix, behind_pool: it is a worker process
-    (both set by its pool, :mod:`tissue_app.workers`)."""
-    from tissue_app.workers import auto_workers, check_workers
+    settings.mode None: the scene file's ``[serve] mode``, else shared; settings.workers
+    None: one per core in private mode, else 1 (:mod:`tissue_app.runtime.workers`)."""
+    from tissue_app.runtime.workers import auto_workers, check_workers
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("httpx").setLevel(logging.WARNING)  # the worker pool's status reads
+    host, mode, workers, headless = settings.host, settings.mode, settings.workers, \
+        settings.headless
     if not is_loopback(host):
         print(f"WARNING: binding {host}: the viewer and API are reachable from other machines; "
               "every request needs the token.", file=sys.stderr)
-    srv = TissueServer(scene, host, port, api_port, token=token, data_dir=data_dir,
-                       allow_hosts=allow_hosts, mode=mode or "shared",
-                       max_sessions=max_sessions, idle_minutes=idle_minutes,
-                       session_prefix=session_prefix, token_file=token_file,
-                       admin_token=admin_token, admin_token_file=admin_token_file,
-                       connections_per_client=connections_per_client,
-                       sessions_per_client=sessions_per_client,
-                       trusted_proxies=trusted_proxies, behind_pool=behind_pool)
+    srv = TissueServer(scene, settings)
     logging.getLogger("websockets.server").setLevel(logging.WARNING)  # viser's inner port
     for handler in logging.getLogger().handlers:  # no log line may carry a token
         handler.addFilter(RedactTokens(srv.token, srv.admin_token))

@@ -1,6 +1,6 @@
 // Texture attachment for the streamed tissue mesh (viser 1.1.1, pinned).
 //
-// Sent by app/viewer.py through viser's private RunJavascriptMessage, once per
+// Sent by app/viewer/mesh.py through viser's private RunJavascriptMessage, once per
 // client (on connect) and again on every topology change. The Python side
 // appends "(CONFIG);" to this file, so the file is ONE function expression.
 //

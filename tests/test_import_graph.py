@@ -86,7 +86,7 @@ def cycles(graph: dict[str, set[str]]) -> list[set[str]]:
 def test_the_graph_sees_lazy_and_relative_imports():
     graph = import_graph()
     assert "tissue.scene" in graph["tissue_tools.load"]  # imported inside main()
-    assert "tissue_app.tab" in graph["tissue_app.server"]  # imported inside a method
+    assert "tissue_app.viewer.view" in graph["tissue_app.server"]  # imported inside a method
     assert "tissue.physics.state" in graph["tissue.physics.model"]
 
 

@@ -320,7 +320,7 @@ def compare_scheduling(n: int = 8, seconds: float = 10.0, scene: str = "heart",
     import psutil
 
     from tissue.simulation import build_simulation
-    from tissue_app.session import SimulationSession
+    from tissue_app.runtime.loop import SimulationLoop
 
     def sims() -> list:
         out = []
@@ -335,7 +335,7 @@ def compare_scheduling(n: int = 8, seconds: float = 10.0, scene: str = "heart",
     me = psutil.Process(os.getpid())
     result: dict = {"sessions": n, "seconds": seconds, "cpus": os.cpu_count()}
     # thread per session (what the server does)
-    sessions = [SimulationSession(s, fps=fps, name=f"bench-{i}") for i, s in enumerate(sims())]
+    sessions = [SimulationLoop(s, fps=fps, name=f"bench-{i}") for i, s in enumerate(sims())]
     c0, t0 = sum(me.cpu_times()[:2]), time.perf_counter()
     for s in sessions:
         s.start()

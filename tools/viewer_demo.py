@@ -1,4 +1,4 @@
-"""The viewer demo: a wavy textured grid streamed into a :class:`tissue_app.viewer.TissueViewer`.
+"""The viewer demo: a wavy textured grid streamed into a :class:`tissue_app.viewer.mesh.TissueViewer`.
 
 ``python -m tissue_tools.viewer_demo [--host H] [--port P] [--resolution R] [--fps F]
 [--seconds S] [--measure-browser S]`` streams :func:`grid_surface` at ``--fps`` (no physics);
@@ -21,8 +21,8 @@ import time
 import numpy as np
 import viser
 
-from tissue_app.browser import DEFAULT_MESH_NAME
-from tissue_app.viewer import STATIC_DIR, TissueViewer, create_server, server_url
+from tissue_app.rendering.chromium import DEFAULT_MESH_NAME
+from tissue_app.viewer.mesh import STATIC_DIR, TissueViewer, create_server, server_url
 
 log = logging.getLogger(__name__)
 
@@ -238,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"viewer: {server_url(server)}", flush=True)
     try:
         if args.measure_browser > 0:
-            from tissue_app.browser import headless_page, wait_for_scene_ready
+            from tissue_app.rendering.chromium import headless_page, wait_for_scene_ready
 
             with headless_page(server_url(server)) as page:
                 ready = wait_for_scene_ready(page, 60.0)

@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
-MESH_NAME = "/tissue/surface"
-ROOT_NAME = "/tissue"  # the frame the tissue hangs under; "follow the tissue" moves it
+from tissue_app.viewer import MESH_NAME, ROOT_NAME
+
 GAP_REPORT_S = 0.5  # waits longer than this are listed (with their time) in the report
 
 

@@ -7,16 +7,16 @@ import pytest
 from fastapi.testclient import TestClient
 
 from tissue.simulation import build_simulation
-from tissue_app.api import create_api
-from tissue_app.context import AppContext, Settings
-from tissue_app.session import SimulationSession
+from tissue_app.runtime.loop import SimulationLoop
+from tissue_app.web.api import create_api
+from tissue_app.web.context import AppContext, Settings
 
 
 def _client(token=None, data_dir=None):
     sim = build_simulation("heart")
-    session = SimulationSession(sim, fps=60)
+    session = SimulationLoop(sim, fps=60)
     session.start()
-    ctx = AppContext(session=session, settings=Settings(token=token, data_dir=data_dir),
+    ctx = AppContext(loop=session, settings=Settings(token=token, data_dir=data_dir),
                      build_simulation=build_simulation)
     return TestClient(create_api(ctx)), session
 

@@ -8,9 +8,9 @@ import pytest
 from fastapi.testclient import TestClient
 
 from tissue.simulation import build_simulation
-from tissue_app.api import create_api
-from tissue_app.context import AppContext, Settings
-from tissue_app.session import SimulationSession
+from tissue_app.runtime.loop import SimulationLoop
+from tissue_app.web.api import create_api
+from tissue_app.web.context import AppContext, Settings
 
 E2 = pathlib.Path(__file__).resolve().parents[2] / "examples" / "calibration"
 FIT = ["structural.k", "shear.k", "bending.k", "virtual.creep.1"]
@@ -18,9 +18,9 @@ FIT = ["structural.k", "shear.k", "bending.k", "virtual.creep.1"]
 
 def _api(data_dir):
     sim = build_simulation(str(E2 / "e2.toml"))
-    session = SimulationSession(sim, fps=60)
+    session = SimulationLoop(sim, fps=60)
     session.start()
-    ctx = AppContext(session=session, settings=Settings(token="t0k", data_dir=data_dir),
+    ctx = AppContext(loop=session, settings=Settings(token="t0k", data_dir=data_dir),
                      build_simulation=build_simulation)
     return TestClient(create_api(ctx), headers={"Authorization": "Bearer t0k"}), session
 

@@ -14,7 +14,7 @@ import psutil
 import pytest
 from timing import limit
 
-import tissue_app.api.calibrate as cal
+import tissue_app.web.api.calibrate as cal
 from tests.reliability.conftest import make_api
 from tissue.calibration.problem import equilibrium
 from tissue.studies.scenes import scene_model
@@ -77,7 +77,7 @@ def heart_measurement(api, cases: int = 4) -> dict:
 def one_solve_s(api, meas: dict) -> float:
     """This machine's time for one static solve of the job's model (the unit of work a
     cancel may wait for), the best of two."""
-    scene = api.app.state.ctx.session.call(lambda sim: sim.scene.model_copy(deep=True))
+    scene = api.app.state.ctx.loop.call(lambda sim: sim.scene.model_copy(deep=True))
     model = scene_model(scene, np.asarray(api.get("/api/state").json()["rest_positions"])
                         .reshape(16, 16, 3))
     f = np.zeros((model.n, 3))

@@ -1,9 +1,9 @@
-"""The live plots' data (app/plots.py): wall-time window, engineering units, branches."""
+"""The live plots' data (app/viewer/plots.py): wall-time window, engineering units, branches."""
 
 import numpy as np
 import pytest
 
-from tissue_app.plots import (
+from tissue_app.viewer.plots import (
     RELEASE_S,
     WINDOW_S,
     PlotHistory,

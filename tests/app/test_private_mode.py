@@ -67,7 +67,7 @@ def _drags(srv: TissueServer) -> dict[str, list[str]]:
     out = {}
     for s in srv.sessions.list():
         entry = srv.sessions.get(s["id"], touch=False)
-        out[s["id"]] = entry.session.call(lambda sim: sim.drag_ids())
+        out[s["id"]] = entry.loop.call(lambda sim: sim.drag_ids())
     return out
 
 
@@ -207,7 +207,7 @@ def test_shared_mode_every_tab_drives_the_one_tissue():
                 assert a.owner == b.owner == ""  # the shared scene, not a client's
                 hit = a.vertices[len(a.vertices) // 2].astype(float)
                 await a.drag_own("start", hit, hit + np.array([0.0, 0.0, 4.0]))
-                assert await _await(lambda: srv.session.call(lambda s: s.drag_ids()) != [], 10)
+                assert await _await(lambda: srv.loop.call(lambda s: s.drag_ids()) != [], 10)
                 n0 = b.mesh_updates
                 assert await _await(lambda: b.mesh_updates > n0 + 10, 10)  # b sees it move
                 await a.drag_own("end", hit, hit)

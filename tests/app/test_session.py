@@ -6,7 +6,7 @@ import time
 import numpy as np
 
 from tissue.simulation import build_simulation
-from tissue_app.session import SimulationSession
+from tissue_app.runtime.loop import SimulationLoop
 
 
 def _wait(pred, timeout=5.0):
@@ -19,7 +19,7 @@ def _wait(pred, timeout=5.0):
 
 
 def test_commands_run_in_the_simulation_thread_and_frames_publish():
-    session = SimulationSession(build_simulation("heart"), fps=60)
+    session = SimulationLoop(build_simulation("heart"), fps=60)
     session.start()
     try:
         names = []
@@ -35,7 +35,7 @@ def test_commands_run_in_the_simulation_thread_and_frames_publish():
 
 
 def test_keyed_posts_keep_only_the_latest():
-    session = SimulationSession(build_simulation("heart"), fps=60)  # not started: drain by hand
+    session = SimulationLoop(build_simulation("heart"), fps=60)  # not started: drain by hand
     seen = []
     for i in range(5):
         session.post(lambda sim, i=i: seen.append(i), key="drag")
@@ -45,7 +45,7 @@ def test_keyed_posts_keep_only_the_latest():
 
 def test_a_failing_frame_restores_and_the_loop_keeps_running():
     sim = build_simulation("heart")
-    session = SimulationSession(sim, fps=60)
+    session = SimulationLoop(sim, fps=60)
     calls = {"n": 0}
     real = sim.advance
 
@@ -73,7 +73,7 @@ def test_a_failing_frame_restores_and_the_loop_keeps_running():
 
 
 def test_call_propagates_errors():
-    session = SimulationSession(build_simulation("heart"), fps=60)
+    session = SimulationLoop(build_simulation("heart"), fps=60)
     session.start()
     try:
         try:

@@ -9,9 +9,9 @@ from fastapi.testclient import TestClient
 
 from tissue.errors import ParameterError
 from tissue.simulation import build_simulation
-from tissue_app.api import create_api
-from tissue_app.context import AppContext, Settings
-from tissue_app.sessions import SessionLimitError, SessionManager, check_limits
+from tissue_app.runtime.sessions import SessionLimitError, SessionManager, check_limits
+from tissue_app.web.api import create_api
+from tissue_app.web.context import AppContext, Settings
 
 
 @pytest.fixture
@@ -29,7 +29,7 @@ CLASS, ADMIN = "class-token-0123456", "admin-token-0123456"
 
 @pytest.fixture
 def api(manager):
-    ctx = AppContext(session=manager.default.session,
+    ctx = AppContext(loop=manager.default.loop,
                      settings=Settings(token=CLASS, admin_token=ADMIN),
                      build_simulation=build_simulation, sessions=manager)
     return TestClient(create_api(ctx), headers={"Authorization": f"Bearer {ADMIN}"})
@@ -55,7 +55,7 @@ def test_create_counts_against_the_limit_and_delete_frees(manager):
     assert not manager.delete(a.id)
     with pytest.raises(ValueError):
         manager.delete("default")
-    assert not a.session.running  # its thread stopped
+    assert not a.loop.running  # its thread stopped
 
 
 def test_idle_sessions_are_released_and_used_ones_kept():
@@ -155,14 +155,14 @@ def test_session_routes_are_in_the_openapi_schema(api):
 def test_an_unused_private_session_sleeps_and_a_rest_call_wakes_it(monkeypatch):
     """Private mode: the default session (no tab shows it) and any session without a tab or
     REST use go dormant after DORMANT_S: no frames, so no CPU; the next call wakes them."""
-    import tissue_app.sessions as sessions_module
+    import tissue_app.runtime.sessions as sessions_module
 
     monkeypatch.setattr(sessions_module, "DORMANT_S", 0.3)
     m = SessionManager(build_simulation, "heart", mode="private", max_sessions=3,
                        idle_minutes=60)
     m.start()
     try:
-        ctx = AppContext(session=m.default.session, settings=Settings(),
+        ctx = AppContext(loop=m.default.loop, settings=Settings(),
                          build_simulation=build_simulation, sessions=m)
         client = TestClient(create_api(ctx))
         sid = client.post("/api/sessions").json()["id"]
@@ -170,17 +170,17 @@ def test_an_unused_private_session_sleeps_and_a_rest_call_wakes_it(monkeypatch):
         while time.monotonic() < deadline and not all(e["dormant"] for e in m.list()):
             time.sleep(0.1)
         assert all(e["dormant"] and e["fps"] == 0.0 for e in m.list()), m.list()
-        seq = m.default.session.latest().seq
+        seq = m.default.loop.latest().seq
         time.sleep(0.5)
-        assert m.default.session.latest().seq == seq, "a dormant session advanced"
+        assert m.default.loop.latest().seq == seq, "a dormant session advanced"
         health = client.get("/api/health").json()
-        assert health["status"] == "ok" and m.default.session.dormant  # a probe wakes nothing
+        assert health["status"] == "ok" and m.default.loop.dormant  # a probe wakes nothing
         t0 = client.get("/api/state").json()["time"]  # the default session is used: it wakes
-        assert not m.default.session.dormant and m.get(sid, touch=False).session.dormant
+        assert not m.default.loop.dormant and m.get(sid, touch=False).loop.dormant
         time.sleep(0.3)
         assert client.get("/api/state").json()["time"] > t0, "the woken session runs again"
         client.get(f"/api/sessions/{sid}/state")
-        assert not m.get(sid, touch=False).session.dormant
+        assert not m.get(sid, touch=False).loop.dormant
     finally:
         m.stop()
 
@@ -191,7 +191,7 @@ def test_a_worker_that_does_not_answer_is_a_503_not_a_crash(manager):
     that answer."""
     import socket
 
-    from tissue_app.workers import Worker, WorkerPool
+    from tissue_app.runtime.workers import Worker, WorkerPool
 
     with socket.socket() as s:  # a loopback port nobody listens on
         s.bind(("127.0.0.1", 0))
@@ -200,7 +200,7 @@ def test_a_worker_that_does_not_answer_is_a_503_not_a_crash(manager):
     gone = Worker(index=1, proc=None, url=f"http://127.0.0.1:{port}/", sessions=0,
                   max_sessions=3, alive=True)
     pool.workers = [gone]
-    ctx = AppContext(session=manager.default.session,
+    ctx = AppContext(loop=manager.default.loop,
                      settings=Settings(token=CLASS, admin_token=ADMIN),
                      build_simulation=build_simulation, sessions=manager, workers=pool)
     api = TestClient(create_api(ctx), headers={"Authorization": f"Bearer {ADMIN}"})

@@ -143,7 +143,8 @@ def test_bad_workers_are_one_line_errors(args, problem):
 def test_forwarded_calls_in_flight_are_bounded(monkeypatch):
     """At most ``max_forwards`` calls to worker sessions wait on the children at once; one more
     gets 429 with Retry-After at once (nothing forwarded), and the slot frees when a call ends."""
-    from tissue_app.workers import MAX_FORWARDS, Worker, WorkerRoutes
+    from tissue_app.runtime.workers import Worker
+    from tissue_app.web.forwarding import MAX_FORWARDS, WorkerRoutes
 
     assert MAX_FORWARDS >= 1
     release = asyncio.Event()
@@ -205,7 +206,7 @@ def test_forwarded_calls_in_flight_are_bounded(monkeypatch):
 
 
 def test_auto_workers_respects_a_container_cpu_quota(tmp_path):
-    from tissue_app.workers import auto_workers, cpu_quota_cores
+    from tissue_app.runtime.workers import auto_workers, cpu_quota_cores
 
     def cg(files, own="0::/\n"):
         root = tmp_path / f"cg{len(list(tmp_path.iterdir()))}"

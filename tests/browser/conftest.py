@@ -21,14 +21,14 @@ import numpy as np
 import pytest
 import timing
 
-from tissue_app.browser import (
+from tissue_app.rendering.chromium import (
     chromium_available,
     launch_context,
     route_local_only,
     viewer_url,
     wait_for_scene_ready,
 )
-from tissue_app.viewer import TissueViewer, create_server, server_url
+from tissue_app.viewer.mesh import TissueViewer, create_server, server_url
 from tissue_tools.viewer_demo import DemoStreamer, demo_texture, grid_surface, grid_topology
 
 VIEW_W, VIEW_H = 800, 560

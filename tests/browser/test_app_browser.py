@@ -18,7 +18,7 @@ import pytest
 import timing
 from PIL import Image
 
-from tissue_app.browser import canvas_png, hide_overlays, launch_context
+from tissue_app.rendering.chromium import canvas_png, hide_overlays, launch_context
 
 from .conftest import SMALL_H, SMALL_W, open_page, start_logged_server
 
@@ -162,7 +162,7 @@ def _press_and_move(page, x0: float, y0: float, dx: float, dy: float, moves: int
 
 
 def _drag_ids(app_server) -> list[str]:
-    return app_server.session.call(lambda sim: sim.drag_ids())
+    return app_server.loop.call(lambda sim: sim.drag_ids())
 
 
 @pytest.fixture

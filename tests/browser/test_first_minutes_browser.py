@@ -15,7 +15,12 @@ import time
 import numpy as np
 import pytest
 
-from tissue_app.browser import hide_overlays, launch_context, route_local_only, viewer_url
+from tissue_app.rendering.chromium import (
+    hide_overlays,
+    launch_context,
+    route_local_only,
+    viewer_url,
+)
 
 from .conftest import start_logged_server
 from .test_app_browser import _grab_point, _press_and_move, _screen, _wait
@@ -117,13 +122,13 @@ def test_the_camera_keeps_the_whole_cycle_clear_of_the_panel(page, server):
     # the patch over its whole playback cycle, as drawn (the "follow" frame applied)
     # (_screen projects tissue coordinates through the mesh's world matrix: the follow
     # frame included)
-    pts = server.session.simulation.cycle_points(samples=16, stride=8)
-    server.session.call(lambda s: s.set_playback(playing=False))  # the follow frame settles
+    pts = server.loop.simulation.cycle_points(samples=16, stride=8)
+    server.loop.call(lambda s: s.set_playback(playing=False))  # the follow frame settles
     try:
         time.sleep(3.0)
         screen, _ = _screen(page, pts)
     finally:
-        server.session.call(lambda s: s.set_playback(playing=True))
+        server.loop.call(lambda s: s.set_playback(playing=True))
     x, y = screen[:, 0], screen[:, 1]
     assert x.min() > 0 and y.min() > 0 and y.max() < PAGE_H, (x.min(), y.min(), y.max())
     assert x.max() < left, f"tissue reaches x = {x.max():.0f} px, the panel starts at {left:.0f}"
@@ -132,13 +137,13 @@ def test_the_camera_keeps_the_whole_cycle_clear_of_the_panel(page, server):
 def test_a_150px_drag_moves_the_grab_point_most_of_the_pointer_offset(page, server):
     _textured(page)
     hide_overlays(page)
-    server.session.call(lambda s: s.set_playback(playing=False))
+    server.loop.call(lambda s: s.set_playback(playing=False))
     try:
-        st = server.session.latest()
+        st = server.loop.latest()
         (x0, y0), _right, sign = _grab_point(page, st.positions, 30, 0, 5)
         server.drag_log.clear()
         _press_and_move(page, x0, y0, sign * 30, 0)  # 5 x 30 px = 150 px
-        assert _wait(lambda: bool(server.session.latest().drags), 30), server.drag_log[-3:]
+        assert _wait(lambda: bool(server.loop.latest().drags), 30), server.drag_log[-3:]
         pointer = {}
 
         def followed():
@@ -146,7 +151,7 @@ def test_a_150px_drag_moves_the_grab_point_most_of_the_pointer_offset(page, serv
             if not moves:
                 return False
             hit, ptr = moves[0][2], moves[-1][3]
-            drag = next(iter(server.session.latest().drags.values()))
+            drag = next(iter(server.loop.latest().drags.values()))
             pointer.update(offset=float(np.linalg.norm(ptr - hit)),
                            moved=float(np.linalg.norm(drag.anchor - drag.rest)))
             return pointer["offset"] > 0 and pointer["moved"] >= 0.5 * pointer["offset"]
@@ -159,9 +164,9 @@ def test_a_150px_drag_moves_the_grab_point_most_of_the_pointer_offset(page, serv
         assert server.viewer._marker_handles and all(
             h.visible for h in server.viewer._marker_handles.values())
         page.mouse.up()
-        assert _wait(lambda: not server.session.latest().drags, 15), "release kept the drag"
+        assert _wait(lambda: not server.loop.latest().drags, 15), "release kept the drag"
     finally:
-        server.session.call(lambda s: s.set_playback(playing=True))
+        server.loop.call(lambda s: s.set_playback(playing=True))
 
 
 def _cyan_pixels(png: bytes, centre: np.ndarray, half: int = 30) -> int:
@@ -183,14 +188,14 @@ def test_the_grab_sphere_shows_on_the_textured_tissue(page, server):
     """The cyan grab sphere is drawn on the displayed surface (base surface on), not on
     the lattice's smooth surface under the relief (hidden: ~0 cyan pixels at the branch
     start for the README's 150 px pull at the centre)."""
-    from tissue_app.shots import hold_pull
-    from tissue_app.viewer import GRAB_NAME
+    from tissue_app.rendering.shots import hold_pull
+    from tissue_app.viewer.mesh import GRAB_NAME
 
     _textured(page)
     hide_overlays(page)
     try:
         hold_pull(server, server.viewer.camera_pose("front"), 150.0, PAGE_H, drag_id="sphere")
-        assert _wait(lambda: server.session.latest().drags and GRAB_NAME in
+        assert _wait(lambda: server.loop.latest().drags and GRAB_NAME in
                      server.viewer._marker_handles, 30)
         time.sleep(3.0)  # the tissue follows the pull; the follow frame settles
         grab = np.asarray(server.viewer._marker_handles[GRAB_NAME].position, float)
@@ -200,7 +205,7 @@ def test_the_grab_sphere_shows_on_the_textured_tissue(page, server):
         print(f"\ngrab sphere at {centre.round(0)} px: {n} cyan pixels around it")
         assert n >= 30, f"the grab sphere is hidden: {n} cyan pixels near {centre}"
     finally:
-        server.session.call(lambda s: (s.end_all_drags(), s.set_playback(playing=True)))
+        server.loop.call(lambda s: (s.end_all_drags(), s.set_playback(playing=True)))
 
 
 #: The "refinement R" slider's hint tooltip is on screen.
@@ -263,11 +268,11 @@ def test_slider_tooltips_come_back_after_a_drag(page, server):
     hide_overlays(page)
     sb = _r_slider(page)
     cx, cy = sb["x"] + 0.3 * sb["width"], sb["y"] + sb["height"] / 2
-    r0 = server.session.simulation.scene.geometry.resolution
+    r0 = server.loop.simulation.scene.geometry.resolution
     # playback held still: the slider's state is under test, not the beating tissue, and a
     # still scene draws much faster in software WebGL (each input event and the tooltip's
     # open delay wait for frames: 34 s for this test while playing, 19 s paused)
-    server.session.call(lambda s: s.set_playback(playing=False))
+    server.loop.call(lambda s: s.set_playback(playing=False))
     try:
         for k in range(3):
             x0 = sb["x"] + sb["width"] * (0.2 + 0.1 * k)
@@ -307,5 +312,5 @@ def test_slider_tooltips_come_back_after_a_drag(page, server):
         assert _tooltip_on_hover(page, cx, cy), "no tooltip after a cancelled press"
     finally:
         page.mouse.move(20, PAGE_H - 20)
-        server.session.post(lambda s: s.update_params({"geometry": {"resolution": r0}}))
-        server.session.call(lambda s: s.set_playback(playing=True))
+        server.loop.post(lambda s: s.update_params({"geometry": {"resolution": r0}}))
+        server.loop.call(lambda s: s.set_playback(playing=True))

@@ -17,9 +17,14 @@ import httpx
 import pytest
 import timing
 
-from tissue_app.browser import hide_overlays, launch_context, route_local_only, viewer_url
-from tissue_app.plots import WINDOW_S
+from tissue_app.rendering.chromium import (
+    hide_overlays,
+    launch_context,
+    route_local_only,
+    viewer_url,
+)
 from tissue_app.server import TissueServer
+from tissue_app.viewer.plots import WINDOW_S
 
 from .conftest import free_port
 

@@ -20,7 +20,7 @@ FURTHER_SHOT_S = 2.0
 def test_further_screenshots_from_one_browser_are_fast(tmp_path):
     from PIL import Image
 
-    from tissue_app.shots import Screenshotter
+    from tissue_app.rendering.shots import Screenshotter
 
     t0 = time.perf_counter()
     with Screenshotter("heart", 640, 400) as shots:

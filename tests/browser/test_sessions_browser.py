@@ -11,7 +11,7 @@ import httpx
 import numpy as np
 import pytest
 
-from tissue_app.browser import hide_overlays, launch_context
+from tissue_app.rendering.chromium import hide_overlays, launch_context
 from tissue_app.server import TissueServer
 
 from .conftest import free_port, open_page
@@ -63,7 +63,7 @@ def _deviation(api: httpx.Client, sid: str) -> float:
 
 
 def _drags(srv: TissueServer, sid: str) -> list[str]:
-    return srv.sessions.get(sid, touch=False).session.call(lambda sim: sim.drag_ids())
+    return srv.sessions.get(sid, touch=False).loop.call(lambda sim: sim.drag_ids())
 
 
 def _two_pages(context, srv):

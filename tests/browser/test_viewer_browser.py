@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tissue_app.browser import (
+from tissue_app.rendering.chromium import (
     canvas_png,
     hide_overlays,
     is_local_url,
@@ -306,8 +306,8 @@ def test_updates_reach_the_browser(page, demo_app):
 
 
 def test_render_screenshot_shows_texture_without_overlays(browser_context, demo_app, tmp_path):
-    """tissue_app.screenshot.render_screenshot in page mode: tissue textured, GUI and notice hidden."""
-    from tissue_app.screenshot import render_screenshot
+    """tissue_app.rendering.capture.render_screenshot in page mode: tissue textured, GUI and notice hidden."""
+    from tissue_app.rendering.capture import render_screenshot
 
     out = tmp_path / "shots" / "viewer.png"
     png = render_screenshot(

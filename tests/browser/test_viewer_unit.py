@@ -1,4 +1,4 @@
-"""app/viewer.py without a browser: frame validation, topology, camera, drag plumbing, server.
+"""app/viewer/mesh.py without a browser: frame validation, topology, camera, drag plumbing, server.
 
 (These need a viser server but no Chromium, so they are not marked ``browser``.)
 """
@@ -14,8 +14,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from tissue_app.camera import OBLIQUE_VIEW_DEG, camera_for_surface, surface_frame
-from tissue_app.viewer import (
+from tissue_app.viewer.camera import OBLIQUE_VIEW_DEG, camera_for_surface, surface_frame
+from tissue_app.viewer.mesh import (
     GRAB_NAME,
     MESH_NAME,
     TissueViewer,

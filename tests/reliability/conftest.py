@@ -52,15 +52,15 @@ def make_api(token=None, data_dir=None, scene="heart", host="127.0.0.1",
     from fastapi.testclient import TestClient
 
     from tissue.simulation import build_simulation
-    from tissue_app.api import create_api
-    from tissue_app.context import AppContext, Settings
-    from tissue_app.session import SimulationSession
+    from tissue_app.runtime.loop import SimulationLoop
+    from tissue_app.web.api import create_api
+    from tissue_app.web.context import AppContext, Settings
 
     sim = build_simulation(scene)
-    session = SimulationSession(sim, fps=60)
+    session = SimulationLoop(sim, fps=60)
     session.start()
     settings = Settings(host=host, token=token, data_dir=Path(data_dir) if data_dir else None)
-    ctx = AppContext(session=session, settings=settings, build_simulation=build_simulation,
+    ctx = AppContext(loop=session, settings=settings, build_simulation=build_simulation,
                      screenshot_png=screenshot)
     return TestClient(create_api(ctx), raise_server_exceptions=False), session
 
@@ -77,7 +77,7 @@ def start_live_server(token: str | None = None):
     thread) on 127.0.0.1, physics kernels compiled; the caller stops it."""
     from tissue_app.server import TissueServer
 
-    srv = TissueServer("heart", "127.0.0.1", free_port(), token=token).start()
+    srv = TissueServer("heart", host="127.0.0.1", port=free_port(), token=token).start()
 
     def warm_up(sim):  # compile the physics kernels (numba) before any timing matters
         sim.begin_drag("warm-up", sim.state.x[120])
@@ -85,7 +85,7 @@ def start_live_server(token: str | None = None):
         sim.end_drag("warm-up")
         sim.reset()
 
-    srv.session.call(warm_up, timeout=300)
+    srv.loop.call(warm_up, timeout=300)
     return srv
 
 

@@ -26,12 +26,12 @@ from hypothesis import HealthCheck, settings
 from schemathesis.checks import not_a_server_error
 from schemathesis.specs.openapi.checks import positive_data_acceptance
 
-import tissue_app.api.app as api_module
+import tissue_app.web.api.app as api_module
 from tissue.simulation import build_simulation
-from tissue_app.api import create_api
-from tissue_app.context import AppContext, Settings
-from tissue_app.session import SimulationSession
-from tissue_app.sessions import SessionManager
+from tissue_app.runtime.loop import SimulationLoop
+from tissue_app.runtime.sessions import SessionManager
+from tissue_app.web.api import create_api
+from tissue_app.web.context import AppContext, Settings
 
 FUZZ_EXAMPLES = int(os.environ.get("TISSUE_FUZZ_EXAMPLES", "15"))
 CALL_TIMEOUT_S = 20.0
@@ -43,7 +43,7 @@ FUZZ_MAX_SESSIONS = 3
 
 # The app is built at import (schemathesis reads its spec at collection); the simulation
 # session and the data directory are attached by the module fixture below.
-_CTX = AppContext(session=None, settings=Settings(), build_simulation=build_simulation,
+_CTX = AppContext(loop=None, settings=Settings(), build_simulation=build_simulation,
                   screenshot_png=None)
 _APP = create_api(_CTX)
 schema = schemathesis.openapi.from_asgi("/openapi.json", _APP)
@@ -55,11 +55,11 @@ def fuzz_app(tmp_path_factory):
     data = tmp_path_factory.mktemp("fuzz_data")
     np.save(data / "frames.npy", np.random.default_rng(0).normal(size=(3, 3, 3, 3)))
     (data / "bad.toml").write_text("name = 1\n")
-    session = SimulationSession(build_simulation("heart"), fps=60)
+    session = SimulationLoop(build_simulation("heart"), fps=60)
     manager = SessionManager(build_simulation, "heart", mode="private",
                              max_sessions=FUZZ_MAX_SESSIONS, idle_minutes=60)
     manager.start(session)
-    _CTX.session = session
+    _CTX.loop = session
     _CTX.sessions = manager
     _CTX.settings = Settings(data_dir=data)
     mp = pytest.MonkeyPatch()

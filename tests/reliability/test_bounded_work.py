@@ -14,7 +14,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
-import tissue_app.api.app as api_module
+import tissue_app.web.api.app as api_module
 from tests.reliability.bad_files import write_bad_files
 from tests.reliability.conftest import make_api as _make_api
 from tests.reliability.conftest import tissue, wait_for

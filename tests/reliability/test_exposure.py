@@ -27,10 +27,10 @@ import httpx
 import pytest
 import websockets
 
-import tissue_app.api.app as api_module
-import tissue_app.screenshot as screenshot_module
+import tissue_app.rendering.capture as screenshot_module
 import tissue_app.server as server_module
-import tissue_app.tab as tab_module
+import tissue_app.viewer.view as tab_module
+import tissue_app.web.api.app as api_module
 from tissue_tools.viser_client import ViewerClient, encode_client_message
 
 from .conftest import REPO, make_api, start_live_server, wait_for
@@ -52,7 +52,7 @@ def srv():
 @pytest.fixture
 def server(srv):
     yield srv
-    srv.session.call(lambda sim: (sim.end_all_drags(), sim.clear_loads(), sim.reset()))
+    srv.loop.call(lambda sim: (sim.end_all_drags(), sim.clear_loads(), sim.reset()))
 
 
 def _port(srv) -> int:
@@ -103,7 +103,7 @@ def test_break1_viewer_websocket_needs_the_token_and_refuses_rebound_hosts(serve
 
     c, closed = asyncio.run(direct())
     assert c.messages == 0 and closed
-    assert not server.session.latest().drags
+    assert not server.loop.latest().drags
     # REST, docs and the viewer page need the token too (health is public, scene-free).
     with httpx.Client(base_url=server.api_url) as h:  # the same origin as viewer_url now
         for path in ("/", "/api/state", "/api/params", "/openapi.json", "/docs"):
@@ -144,11 +144,11 @@ def test_break2_gui_refuses_values_its_sliders_forbid(server):
         await c.close()
 
     asyncio.run(run())
-    params = server.session.call(lambda sim: sim.params())
+    params = server.loop.call(lambda sim: sim.params())
     assert params["physics"]["mass"] == 0.01
     assert params["physics"]["integrator"] == "symplectic"
     assert wait_for(lambda: handle.value == 0.01, 5), handle.value
-    assert "refused" in server.session.simulation.message
+    assert "refused" in server.loop.simulation.message
 
 
 def test_break3_foreign_origin_websocket_refused_at_the_handshake(server):
@@ -262,15 +262,15 @@ asyncio.run(main())
 def test_break10_a_client_that_dies_silently_mid_drag_loses_it_within_10s(server):
     """The client is suspended (SIGSTOP: no close frame, no reset, its socket stays open);
     the front's ping timeout / stalled sends drop it and its drag ends within 10 s."""
-    hit = ",".join(str(x) for x in server.session.latest().positions[120])
+    hit = ",".join(str(x) for x in server.loop.latest().positions[120])
     proc = subprocess.Popen([sys.executable, "-c", CLIENT, server.viewer_url, TOKEN, hit],
                             stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == "dragging"
-        assert wait_for(lambda: server.session.latest().drags, 20), "the drag never arrived"
+        assert wait_for(lambda: server.loop.latest().drags, 20), "the drag never arrived"
         os.kill(proc.pid, signal.SIGSTOP)
         t0 = time.perf_counter()
-        assert wait_for(lambda: not server.session.latest().drags, 15)
+        assert wait_for(lambda: not server.loop.latest().drags, 15)
         lost = time.perf_counter() - t0
         assert lost < 10.0, f"the suspended client kept its drag for {lost:.1f} s"
     finally:
@@ -280,16 +280,16 @@ def test_break10_a_client_that_dies_silently_mid_drag_loses_it_within_10s(server
 
 def test_break10_a_drag_without_updates_ends_after_its_lease(server, monkeypatch):
     monkeypatch.setattr(tab_module, "DRAG_LEASE_S", 1.0)
-    hit = server.session.latest().positions[120]
+    hit = server.loop.latest().positions[120]
 
     async def run():
         c = ViewerClient(server.viewer_url)
         await c.connect(token=TOKEN)
         assert await asyncio.to_thread(wait_for, lambda: server.viser.get_clients(), 10)
         await c.drag("start", hit, hit + [0, 0, 3.0])
-        assert await asyncio.to_thread(wait_for, lambda: server.session.latest().drags, 5)
+        assert await asyncio.to_thread(wait_for, lambda: server.loop.latest().drags, 5)
         t0 = time.perf_counter()
-        gone = await asyncio.to_thread(wait_for, lambda: not server.session.latest().drags, 5)
+        gone = await asyncio.to_thread(wait_for, lambda: not server.loop.latest().drags, 5)
         await c.close()
         return gone, time.perf_counter() - t0
 
@@ -301,21 +301,21 @@ def test_a_drag_whose_updates_keep_coming_outlives_three_leases(server, monkeypa
     """Each update renews the lease: a drag held with an update every 0.2 s for three lease
     lengths is still on; once the updates stop it ends within about one lease."""
     monkeypatch.setattr(tab_module, "DRAG_LEASE_S", 1.0)
-    hit = server.session.latest().positions[120]
+    hit = server.loop.latest().positions[120]
 
     async def run():
         c = ViewerClient(server.viewer_url)
         await c.connect(token=TOKEN)
         assert await asyncio.to_thread(wait_for, lambda: server.viser.get_clients(), 10)
         await c.drag("start", hit, hit + [0, 0, 3.0])
-        assert await asyncio.to_thread(wait_for, lambda: server.session.latest().drags, 5)
+        assert await asyncio.to_thread(wait_for, lambda: server.loop.latest().drags, 5)
         held = []
         t0 = time.perf_counter()
         while time.perf_counter() - t0 < 3 * tab_module.DRAG_LEASE_S:
             await c.drag("update", hit, hit + [0, 0, 3.0])
             await asyncio.sleep(0.2)
-            held.append(bool(server.session.latest().drags))
-        gone = await asyncio.to_thread(wait_for, lambda: not server.session.latest().drags, 5)
+            held.append(bool(server.loop.latest().drags))
+        gone = await asyncio.to_thread(wait_for, lambda: not server.loop.latest().drags, 5)
         await c.close()
         return held, gone
 

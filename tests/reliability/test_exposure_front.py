@@ -18,10 +18,10 @@ import httpx
 import pytest
 from timing import limit as scaled
 
-import tissue_app.api.limits as limits_module
-import tissue_app.screenshot as screenshot_module
+import tissue_app.rendering.capture as screenshot_module
 import tissue_app.server as server_module
-from tissue_app.front import AUTH_FAIL_BURST, COOKIE_NAME, Policy
+import tissue_app.web.api.limits as limits_module
+from tissue_app.web.gateway import AUTH_FAIL_BURST, COOKIE_NAME, Policy
 from tissue_tools.load import free_port
 
 from .conftest import tissue, wait_for
@@ -37,7 +37,7 @@ def srv():
     mp = pytest.MonkeyPatch()
     mp.setattr(server_module, "HEADER_TIMEOUT_S", 1.0)  # silent sockets: closed after 1 s
     mp.setattr(limits_module, "BODY_TIMEOUT_S", 1.0)  # a body that never comes: 408 after 1 s
-    s = server_module.TissueServer("heart", "127.0.0.1", free_port(), token=TOKEN,
+    s = server_module.TissueServer("heart", host="127.0.0.1", port=free_port(), token=TOKEN,
                                    admin_token=ADMIN, connections_per_client=PER_CLIENT).start()
     try:
         yield s
@@ -231,7 +231,7 @@ def test_a_chunked_body_over_the_limit_is_refused_on_its_running_total(srv):
     assert r.status_code == 413 and "limit" in r.json()["detail"]
 
     async def asgi():
-        from tissue_app.api.limits import BodySizeLimit
+        from tissue_app.web.api.limits import BodySizeLimit
 
         reached = []
 
@@ -284,7 +284,7 @@ def test_no_token_in_a_screenshot_error_or_the_log(srv, monkeypatch, caplog):
 
 
 def test_a_log_record_that_carries_a_token_is_redacted():
-    from tissue_app.front import RedactTokens
+    from tissue_app.web.gateway import RedactTokens
 
     f = RedactTokens(TOKEN, ADMIN)
     rec = logging.LogRecord("x", logging.ERROR, __file__, 1, "opened %s", (f"/?token={TOKEN}",),
@@ -319,7 +319,7 @@ def test_a_short_token_is_refused_at_start(how, tmp_path):
 
 def test_token_files_and_the_admin_token_are_checked(tmp_path):
     from tissue.errors import ParameterError
-    from tissue_app.context import resolve_tokens
+    from tissue_app.web.context import resolve_tokens
 
     good = tmp_path / "token"
     good.write_text(f"{TOKEN}\n")
@@ -342,8 +342,8 @@ def test_token_files_and_the_admin_token_are_checked(tmp_path):
 def test_a_trusted_proxy_names_the_client_and_an_untrusted_one_cannot():
     """Behind nginx every student came from the proxy's address, so the per-address bounds
     counted the whole class as one client; an X-Forwarded-For from anyone else is a claim."""
-    from tissue_app.connections import forwarded_client, parse_networks
-    from tissue_app.front import Guard
+    from tissue_app.web.connections import forwarded_client, parse_networks
+    from tissue_app.web.gateway import Guard
 
     trusted = parse_networks(["127.0.0.1", "10.0.0.0/8"])
     assert forwarded_client("127.0.0.1", "203.0.113.7", trusted) == "203.0.113.7"

@@ -15,8 +15,8 @@ import httpx
 import pytest
 from timing import until
 
-from tissue_app.front import COOKIE_NAME, OWNER_COOKIE
 from tissue_app.server import TissueServer
+from tissue_app.web.gateway import COOKIE_NAME, OWNER_COOKIE
 from tissue_tools.capacity import TabClient
 from tissue_tools.load import free_port
 from tissue_tools.viser_client import decode_frame, encode_client_message
@@ -109,7 +109,7 @@ def test_session_creation_is_bounded_per_address(server):
 
 
 def test_creation_rate_is_bounded_even_when_sessions_are_ended(server):
-    from tissue_app.api.sessions import CREATE_BURST
+    from tissue_app.web.api.sessions import CREATE_BURST
 
     with _client(server, "127.0.0.6") as churn:
         codes = []

@@ -27,7 +27,8 @@ import httpx
 import pytest
 from timing import limit
 
-import tissue_app.workers as workers_module
+import tissue_app.runtime.workers as workers_module
+import tissue_app.web.forwarding as forwarding_module
 from tissue_app.server import TissueServer
 from tissue_tools.load import free_port
 
@@ -152,13 +153,13 @@ def test_bodies_that_never_come_hold_no_forwarding_slot(pooled):
     """More sockets than forwarding slots send the headers of ``POST .../step`` with
     ``Content-Length: 1000`` and no body: every other call to a worker session still answers
     at once, and each silent socket gets 408 after the body deadline."""
-    from tissue_app.api.limits import BODY_TIMEOUT_S
+    from tissue_app.web.api.limits import BODY_TIMEOUT_S
 
     s1, s2 = pooled.test_sessions[1], pooled.test_sessions[2]
     port = int(pooled.api_url.rstrip("/").rsplit(":", 1)[1])
     silent = []
     try:
-        for _ in range(workers_module.MAX_FORWARDS + 4):
+        for _ in range(forwarding_module.MAX_FORWARDS + 4):
             s = socket.create_connection(("127.0.0.1", port), timeout=limit(30))
             s.sendall((f"POST /api/sessions/{s1}/step HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
                        f"Authorization: Bearer {ADMIN}\r\nContent-Type: application/json\r\n"

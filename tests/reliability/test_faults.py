@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import timing
 
-import tissue_app.api.app as api_module
+import tissue_app.web.api.app as api_module
 from tissue.physics.stability import SimulationDiverged
 from tissue_tools.viser_client import ViewerClient
 
@@ -33,7 +33,7 @@ PULL = np.array([0.0, 0.0, 3.0])
 @pytest.fixture
 def server(live_server):
     yield live_server
-    live_server.session.call(lambda sim: (sim.end_all_drags(), sim.reset()))
+    live_server.loop.call(lambda sim: (sim.end_all_drags(), sim.reset()))
 
 
 def _dev(info) -> float:
@@ -41,7 +41,7 @@ def _dev(info) -> float:
 
 
 def _at_rest(srv) -> bool:
-    info = srv.session.latest()
+    info = srv.loop.latest()
     return _dev(info) == 0.0 and not info.physics_active and not info.drags
 
 
@@ -69,10 +69,10 @@ async def _hold(c: ViewerClient, hit, target, seconds: float) -> None:
 def test_a_client_that_disconnects_mid_drag_leaves_no_force(server, how):
     async def run():
         c = await _client(server)
-        info = server.session.latest()
+        info = server.loop.latest()
         hit = info.positions[120] - server.viewer.follower.shift  # tissue -> world (follow)
         await _hold(c, hit, hit + PULL, 0.6)
-        pulled = server.session.latest()
+        pulled = server.loop.latest()
         assert pulled.drags, "the drag did not reach the simulation"
         assert _dev(pulled) > 0.05
         await c.close(abrupt=(how == "abrupt"))  # never sends "end"
@@ -80,20 +80,20 @@ def test_a_client_that_disconnects_mid_drag_leaves_no_force(server, how):
 
     c = asyncio.run(run())
     assert c.nonfinite == 0
-    assert wait_for(lambda: not server.session.latest().drags, 5), "a drag was left behind"
-    assert server.session.call(lambda sim: sim.drag_ids()) == []
-    assert wait_for(lambda: _at_rest(server), 15), f"not back at rest: {_dev(server.session.latest())}"
+    assert wait_for(lambda: not server.loop.latest().drags, 5), "a drag was left behind"
+    assert server.loop.call(lambda sim: sim.drag_ids()) == []
+    assert wait_for(lambda: _at_rest(server), 15), f"not back at rest: {_dev(server.loop.latest())}"
 
 
 def test_each_client_drags_on_its_own_and_a_disconnect_removes_only_its_drag(server):
     # These wire-level pulls run along the view direction (a browser's pointer stays in the
     # camera plane); without lift each target is exactly what the client sent.
-    server.session.call(lambda s: s.update_params({"interaction": {"lift": 0.0}}))
+    server.loop.call(lambda s: s.update_params({"interaction": {"lift": 0.0}}))
 
     async def run():
         a = await _client(server)
         b = await _client(server)
-        info = server.session.latest()
+        info = server.loop.latest()
         shift = server.viewer.follower.shift  # tissue -> world: the follow frame
         ha, hb = info.positions[68] - shift, info.positions[187] - shift
         await a.drag("start", ha, ha + PULL)
@@ -102,17 +102,17 @@ def test_each_client_drags_on_its_own_and_a_disconnect_removes_only_its_drag(ser
             await a.drag("update", ha, ha + PULL)
             await b.drag("update", hb, hb - PULL)
             await asyncio.sleep(1 / 30)
-        both = server.session.latest()
+        both = server.loop.latest()
         d = both.positions - both.rest_positions
         assert len(both.drags) == 2
         assert d[68, 2] > 0.05 and d[187, 2] < -0.05, "both drags must pull (summed forces)"
         await b.close(abrupt=True)
-        assert await asyncio.to_thread(wait_for, lambda: len(server.session.latest().drags) == 1,
+        assert await asyncio.to_thread(wait_for, lambda: len(server.loop.latest().drags) == 1,
                                        5)
         for _ in range(10):
             await a.drag("update", ha, ha + PULL)
             await asyncio.sleep(1 / 30)
-        one = server.session.latest()
+        one = server.loop.latest()
         d = one.positions - one.rest_positions
         assert d[68, 2] > 0.05, "the remaining client's drag still pulls"
         await a.drag("end", ha, ha + PULL)
@@ -121,7 +121,7 @@ def test_each_client_drags_on_its_own_and_a_disconnect_removes_only_its_drag(ser
     try:
         asyncio.run(run())
     finally:
-        server.session.call(lambda s: s.update_params({"interaction": {"lift": 1.0}}))
+        server.loop.call(lambda s: s.update_params({"interaction": {"lift": 1.0}}))
     assert wait_for(lambda: _at_rest(server), 15)
 
 
@@ -133,7 +133,7 @@ def _drag_in_background(srv, seconds):
         async def run():
             c = await _client(srv)
             box["client"] = c
-            hit = srv.session.latest().positions[120] - srv.viewer.follower.shift
+            hit = srv.loop.latest().positions[120] - srv.viewer.follower.shift
             await _hold(c, hit, hit + PULL, seconds)
             await c.drag("end", hit, hit + PULL)
             await asyncio.sleep(0.3)
@@ -148,8 +148,8 @@ def _drag_in_background(srv, seconds):
 
 def test_an_exception_in_one_step_is_logged_restored_and_the_loop_keeps_running(
         server, monkeypatch, caplog):
-    sim = server.session.simulation
-    failures = server.session.failures
+    sim = server.loop.simulation
+    failures = server.loop.failures
     real = sim.integrator.step
     calls = {"n": 0}
 
@@ -160,25 +160,25 @@ def test_an_exception_in_one_step_is_logged_restored_and_the_loop_keeps_running(
         return real(*args, **kwargs)
 
     monkeypatch.setattr(sim.integrator, "step", flaky)
-    caplog.set_level(logging.ERROR, logger="tissue.session")
+    caplog.set_level(logging.ERROR, logger="tissue.loop")
     t, box = _drag_in_background(server, 1.5)
     assert wait_for(lambda: calls["n"] > 40, 10), "physics did not run"
-    seq = server.session.latest().seq
-    assert wait_for(lambda: server.session.latest().seq > seq + 10, 5), "the loop stopped"
+    seq = server.loop.latest().seq
+    assert wait_for(lambda: server.loop.latest().seq > seq + 10, 5), "the loop stopped"
     t.join(15)
-    assert server.session.failures == failures + 1
+    assert server.loop.failures == failures + 1
     assert "injected integrator failure" in sim.message
     assert any("frame failed" in r.getMessage() and r.exc_info for r in caplog.records)
-    assert server.session.running
-    assert np.isfinite(server.session.latest().positions).all()
+    assert server.loop.running
+    assert np.isfinite(server.loop.latest().positions).all()
     assert box["client"].nonfinite == 0
     assert wait_for(lambda: _at_rest(server), 15)
 
 
 @pytest.mark.parametrize("poison", ["nan-position", "inf-velocity", "diverged"])
 def test_nan_or_inf_once_never_reaches_a_client(server, monkeypatch, poison):
-    sim = server.session.simulation
-    failures = server.session.failures
+    sim = server.loop.simulation
+    failures = server.loop.failures
     real = sim.integrator.step
     calls = {"n": 0}
 
@@ -214,7 +214,7 @@ def test_nan_or_inf_once_never_reaches_a_client(server, monkeypatch, poison):
     stop.set()
     p.join(5)
     assert "restored the last good state" in sim.message
-    assert server.session.failures == failures, "handled inside the simulation, not a crash"
+    assert server.loop.failures == failures, "handled inside the simulation, not a crash"
     assert box["client"].nonfinite == 0 and box["client"].mesh_updates > 10
     assert states and all(r.status_code == 200 for r in states)
     for r in states:
@@ -250,20 +250,20 @@ def test_failing_commands_and_listeners_do_not_stop_the_loop(server):
         if boom["n"] <= 3:
             raise RuntimeError("listener boom")
 
-    server.session.add_listener(bad_listener)
+    server.loop.add_listener(bad_listener)
     try:
-        server.session.post(lambda sim: 1 / 0)
+        server.loop.post(lambda sim: 1 / 0)
         with pytest.raises(ZeroDivisionError):
-            server.session.call(lambda sim: 1 / 0)
-        seq = server.session.latest().seq
-        assert wait_for(lambda: server.session.latest().seq > seq + 10, 5)
-        assert boom["n"] > 3 and server.session.running
+            server.loop.call(lambda sim: 1 / 0)
+        seq = server.loop.latest().seq
+        assert wait_for(lambda: server.loop.latest().seq > seq + 10, 5)
+        assert boom["n"] > 3 and server.loop.running
     finally:
-        server.session._listeners.remove(bad_listener)
+        server.loop._listeners.remove(bad_listener)
 
 
 def test_a_frame_whose_recovery_fails_too_keeps_the_loop_alive(server, monkeypatch, caplog):
-    sim = server.session.simulation
+    sim = server.loop.simulation
     state = {"n": 0}
     real_advance, real_restore = sim.advance, sim.restore_last_good
 
@@ -278,11 +278,11 @@ def test_a_frame_whose_recovery_fails_too_keeps_the_loop_alive(server, monkeypat
             raise RuntimeError("restore failed too")
         return real_restore(msg)
 
-    caplog.set_level(logging.ERROR, logger="tissue.session")
+    caplog.set_level(logging.ERROR, logger="tissue.loop")
     monkeypatch.setattr(sim, "advance", advance)
     monkeypatch.setattr(sim, "restore_last_good", restore)
     assert wait_for(lambda: state["n"] > 80, 10), "the loop died"
-    assert server.session.running
+    assert server.loop.running
     frame_errors = [r for r in caplog.records if "frame failed" in r.getMessage()]
     assert 1 <= len(frame_errors) <= 2, "a repeating error is logged once, not 60 times a second"
     assert any("could not restore" in r.getMessage() for r in caplog.records)
@@ -308,7 +308,7 @@ def test_api_and_viewer_stay_responsive_during_a_long_step(server, monkeypatch):
 
     async def watch():
         c = await _client(server)
-        seq0, mesh0 = server.session.latest().seq, c.mesh_updates
+        seq0, mesh0 = server.loop.latest().seq, c.mesh_updates
         health, params = [], []
         t = threading.Thread(target=long_step, daemon=True)
         t0 = time.perf_counter()
@@ -324,7 +324,7 @@ def test_api_and_viewer_stay_responsive_during_a_long_step(server, monkeypatch):
                 params.append(time.perf_counter() - a)
                 await asyncio.sleep(0.1)
         span = time.perf_counter() - t0
-        frames = server.session.latest().seq - seq0
+        frames = server.loop.latest().seq - seq0
         mesh = c.mesh_updates - mesh0
         await asyncio.to_thread(t.join, 30)
         await c.close()

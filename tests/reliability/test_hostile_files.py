@@ -492,7 +492,7 @@ def test_a_1_mb_nested_body_is_4xx_on_a_real_server(data_dir):
     from tissue_app.server import TissueServer
     from tissue_tools.load import free_port
 
-    srv = TissueServer(str(E2 / "e2.toml"), "127.0.0.1", free_port(),
+    srv = TissueServer(str(E2 / "e2.toml"), host="127.0.0.1", port=free_port(),
                        data_dir=str(data_dir)).start()
     try:
         base = srv.api_url.rstrip("/")

@@ -66,7 +66,7 @@ class Fuzz(RuleBasedStateMachine):
 
     def __init__(self):
         super().__init__()
-        self.clients, self.session, self.base_threads, self.fig = Fuzz.ctx
+        self.clients, self.loop, self.base_threads, self.fig = Fuzz.ctx
 
     def _check(self, r):
         self.fig["status"][r.status_code] += 1
@@ -109,12 +109,12 @@ class Fuzz(RuleBasedStateMachine):
     def drag(self, who, phase, point):
         p = [float(c) for c in point]
         if phase == "start":
-            self.session.post(lambda s: s.begin_drag(who, s.state.x[len(s.state.x) // 2],
+            self.loop.post(lambda s: s.begin_drag(who, s.state.x[len(s.state.x) // 2],
                                                      target=p))
         elif phase == "move":
-            self.session.post(lambda s: s.move_drag(who, p), key=("drag", who))
+            self.loop.post(lambda s: s.move_drag(who, p), key=("drag", who))
         else:
-            self.session.post(lambda s: s.end_drag(who))
+            self.loop.post(lambda s: s.end_drag(who))
 
     @invariant()
     def healthy(self):

@@ -24,13 +24,13 @@ PARTICLE = 120
 
 def test_a_client_drag_grabs_the_particle_it_aimed_at_while_the_view_follows(live_server):
     srv = live_server
-    srv.session.call(lambda sim: (sim.end_all_drags(), sim.reset(),
+    srv.loop.call(lambda sim: (sim.end_all_drags(), sim.reset(),
                                   sim.set_playback(playing=True)))
     srv.viewer.set_follow(True)
     # the patch slides with breathing: wait until the follow frame has moved it noticeably
     assert wait_for(lambda: np.linalg.norm(srv.viewer.follower.shift) > 0.3,
                     timing.limit(20.0)), srv.viewer.follower.shift
-    srv.session.call(lambda sim: sim.set_playback(playing=False))  # hold it there
+    srv.loop.call(lambda sim: sim.set_playback(playing=False))  # hold it there
 
     async def run():
         c = ViewerClient(srv.viewer_url, decode=True, name="wire-drag")
@@ -42,22 +42,22 @@ def test_a_client_drag_grabs_the_particle_it_aimed_at_while_the_view_follows(liv
                     c.root_position, srv.viewer.follower.shift)
                 await asyncio.sleep(0.05)
             shift = srv.viewer.follower.shift.copy()
-            info = srv.session.latest()
+            info = srv.loop.latest()
             p = info.positions[PARTICLE].astype(float)
             hit = grab_point(c, {"positions": info.positions.tolist()}, PARTICLE)  # the soak's aim
             await c.drag("start", hit, hit)
             t0 = time.perf_counter()
-            while not srv.session.latest().drags:
+            while not srv.loop.latest().drags:
                 assert time.perf_counter() - t0 < timing.limit(10.0), "the drag never arrived"
                 await asyncio.sleep(0.05)
-            drag = next(iter(srv.session.latest().drags.values()))
+            drag = next(iter(srv.loop.latest().drags.values()))
             await c.drag("end", hit, hit)
             return p, drag, shift
         finally:
             await c.close()
 
     p, drag, shift = asyncio.run(run())
-    srv.session.call(lambda sim: (sim.end_all_drags(), sim.reset()))
+    srv.loop.call(lambda sim: (sim.end_all_drags(), sim.reset()))
     # the grabbed material point is the aimed particle (its position when grabbed)
     miss = float(np.linalg.norm(drag.rest - p))
     assert miss < 0.1 * float(np.linalg.norm(shift)), (miss, shift)

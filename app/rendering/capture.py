@@ -7,7 +7,7 @@ overlay can be in it); ``mode="page"`` keeps the page (GUI panel optional)
 but hides viser's "software WebGL" notification.
 
 It renders a URL and knows nothing of the server: ``tissue screenshot``
-(:func:`tissue_app.shots.screenshot_scene`, one browser for many shots) and
+(:func:`tissue_app.rendering.shots.screenshot_scene`, one browser for many shots) and
 ``GET /api/screenshot.png``
 (:meth:`tissue_app.server.TissueServer.screenshot_png`) start or own the server
 and call it (one direction only: server -> screenshot -> browser).
@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from tissue.data.files import write_file_bytes
-from tissue_app.browser import (
+from tissue_app.rendering.chromium import (
     DEFAULT_MESH_NAME,
     canvas_png,
     headless_page,
@@ -55,15 +55,15 @@ def render_screenshot(
         mode: ``"canvas"`` - the WebGL canvas alone; ``"page"`` - a page
             screenshot with notifications hidden (and the GUI panel too unless
             ``show_gui``).
-        camera: optional pose with ``url_params()`` (``tissue_app.camera.CameraPose``)
+        camera: optional pose with ``url_params()`` (``tissue_app.viewer.camera.CameraPose``)
             passed as viser's ``initialCameraPosition/LookAt/Up`` URL parameters
             (they take priority over the server's initial camera).
-        mesh_name / textured: what :func:`tissue_app.browser.wait_for_scene_ready`
+        mesh_name / textured: what :func:`tissue_app.rendering.chromium.wait_for_scene_ready`
             waits for.
         timeout: seconds for page load plus scene readiness.
         settle: extra seconds after readiness (software WebGL draws a few
             frames per second).
-        context: reuse a browser context from ``tissue_app.browser.launch_context``.
+        context: reuse a browser context from ``tissue_app.rendering.chromium.launch_context``.
         cookies: added to the browser first (the server's login cookie).
 
     Raises TimeoutError when the scene does not become ready, FileNotFoundError

@@ -1,13 +1,13 @@
 """One session shown on one viser target: the streamed mesh, the control panel, the overlays.
 
-A *target* is what :class:`tissue_app.viewer.TissueViewer` and
-:class:`tissue_app.gui.TissueGui` draw on. In shared mode it is the
+A *target* is what :class:`tissue_app.viewer.mesh.TissueViewer` and
+:class:`tissue_app.viewer.panel.TissueGui` draw on. In shared mode it is the
 ``viser.ViserServer`` itself (``server.scene`` / ``server.gui``: one tissue for every
 browser, replayed to late joiners). In private mode it is a :class:`ClientTarget`: one
 browser tab's ``client.scene`` / ``client.gui`` (viser's per-client scene and GUI), so
 nothing of that tab's tissue ever reaches another tab or the shared replay buffer.
 
-:class:`SessionView` is the frame listener of one session on one target (runs in the
+:class:`TissueView` is the frame listener of one session on one target (runs in the
 session's simulation thread): it streams the vertices, the drag arrow, the overlays and the
 GUI status. Drags on its mesh become commands for that session only (docs/design.md,
 "Threads").
@@ -23,12 +23,12 @@ import numpy as np
 
 from tissue.errors import TissueError
 from tissue.simulation import FrameInfo, Simulation
-from tissue_app.session import SimulationSession
+from tissue_app.runtime.loop import SimulationLoop
 
 log = logging.getLogger("tissue.tab")
 
 #: A drag that gets no update for this long ends (the client is alive but silent, e.g. a
-#: lost "end"); a client that stops answering is disconnected sooner (tissue_app.front).
+#: lost "end"); a client that stops answering is disconnected sooner (tissue_app.web.gateway).
 DRAG_LEASE_S = 20.0
 
 FAMILY_COLORS = {
@@ -49,7 +49,7 @@ class _NoInitialCamera:
 
 class ClientTarget:
     """One browser tab (a ``viser.ClientHandle``) with the part of the server interface
-    :class:`~tissue_app.viewer.TissueViewer` and :class:`~tissue_app.gui.TissueGui` use:
+    :class:`~tissue_app.viewer.mesh.TissueViewer` and :class:`~tissue_app.viewer.panel.TissueGui` use:
     ``scene``, ``gui``, ``get_clients()``, ``on_client_connect`` /
     ``on_client_disconnect`` and ``initial_camera``.
 
@@ -91,20 +91,20 @@ class ClientTarget:
                 log.exception("disconnect hook failed")
 
 
-class SessionView:
+class TissueView:
     """The viewer + control panel of ``session`` on ``target`` (a server or a
     :class:`ClientTarget`), kept in step with the session by a frame listener.
 
     ``label``: markdown shown at the top of the panel (the session id, so a REST client can
     address the tissue this page shows: ``/api/sessions/{id}/...``)."""
 
-    def __init__(self, target: Any, session: SimulationSession, texture: np.ndarray | bytes,
+    def __init__(self, target: Any, session: SimulationLoop, texture: np.ndarray | bytes,
                  label: str = "") -> None:
-        from tissue_app.gui import TissueGui
-        from tissue_app.viewer import TissueViewer
+        from tissue_app.viewer.mesh import TissueViewer
+        from tissue_app.viewer.panel import TissueGui
 
         self.target = target
-        self.session = session
+        self.loop = session
 
         def snapshot(sim):
             """What the view starts from, read in one go (the frame, its mesh, the extent
@@ -135,8 +135,8 @@ class SessionView:
         """Stop streaming (the target's nodes are left to the target: a gone client's scene
         goes with it)."""
         self._closed = True
-        self.session.remove_listener(self.on_frame)
-        self.session.remove_scene_listener(self.on_scene)
+        self.loop.remove_listener(self.on_frame)
+        self.loop.remove_scene_listener(self.on_scene)
         if isinstance(self.target, ClientTarget):
             self.target.disconnected()
 
@@ -148,11 +148,11 @@ class SessionView:
         key = f"client-{client_id}"
         eye = self.viewer.client_eye(client_id) if phase != "end" else None
         if phase == "start":
-            self.session.post(lambda s: s.begin_drag(key, hit, target=pointer, eye=eye))
+            self.loop.post(lambda s: s.begin_drag(key, hit, target=pointer, eye=eye))
         elif phase == "update":
-            self.session.post(lambda s: s.move_drag(key, pointer, eye), key=("drag", key))
+            self.loop.post(lambda s: s.move_drag(key, pointer, eye), key=("drag", key))
         else:
-            self.session.post(lambda s: s.end_drag(key))
+            self.loop.post(lambda s: s.end_drag(key))
 
     def on_scene(self, sim: Simulation) -> None:
         """A new scene (simulation thread): frame the camera on it."""
@@ -165,7 +165,7 @@ class SessionView:
         """Runs in the simulation thread after every frame: stream the mesh."""
         if self._closed:
             return
-        sim: Simulation = self.session.simulation
+        sim: Simulation = self.loop.simulation
         self.viewer.expire_drags(DRAG_LEASE_S)
         if info.topology != self._topology:
             self._topology = info.topology

@@ -10,16 +10,16 @@ Modes (``tissue serve --mode``; a scene file may set ``[serve] mode``):
   The ``"default"`` session still exists for today's REST routes (``/api/state`` ...);
   nobody's tab shows it.
 
-Every session is one :class:`~tissue_app.session.SimulationSession` (its own simulation
+Every session is one :class:`~tissue_app.runtime.loop.SimulationLoop` (its own simulation
 thread: thread-per-session was measured against a round-robin pool, see
 docs/decisions/classroom.md). A session lives in this process only, nothing is written to disk:
 replicas behind a balancer with sticky websocket routing share nothing (``deploy/``).
 
 Ownership: a session belongs to whoever made it: the browser whose tab made it (its signed
-owner cookie, :class:`tissue_app.front.Policy`) and whoever holds its ``key`` (the answer of
+owner cookie, :class:`tissue_app.web.gateway.Policy`) and whoever holds its ``key`` (the answer of
 ``POST /api/sessions``, sent back as ``X-Session-Key``). The lecturer (the admin token)
 may use and end every session; the class token alone opens no session but one's own
-(:meth:`Session.owned_by`; the routes check it, :mod:`tissue_app.api.sessions`). A tab
+(:meth:`Session.owned_by`; the routes check it, :mod:`tissue_app.web.api.sessions`). A tab
 whose session is ended while it shows it, or that comes back after its session was
 released, is told so (``notify``) and offered a new one.
 
@@ -30,7 +30,7 @@ gets a "class is full" notice instead of a tissue, ``POST /api/sessions`` a 503.
 (its tabs' and its REST ones; the lecturer's are not counted).
 A session with no viewer and no REST use for ``idle_s`` seconds is released (the default
 session never is). In private mode a session with no tab and no REST use for
-``DORMANT_S`` goes dormant first (:meth:`SimulationSession.set_dormant`: its clock stops and
+``DORMANT_S`` goes dormant first (:meth:`SimulationLoop.set_dormant`: its clock stops and
 it costs no CPU; the default session, which no tab shows, spends most of its life so) and
 wakes on its next REST call or tab. Thread safety: one lock guards the table; building a simulation (up to
 ~1 s) happens outside it, on the caller's thread (viser's pool for a tab, a worker for
@@ -50,7 +50,8 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from tissue.errors import ParameterError
-from tissue_app.session import SimulationSession
+from tissue_app.runtime.loop import SimulationLoop
+from tissue_app.serve_settings import DEFAULT_MAX_SESSIONS, IDLE_MINUTES, SESSIONS_PER_CLIENT
 
 log = logging.getLogger("tissue.sessions")
 
@@ -61,14 +62,6 @@ DEFAULT_ID = "default"
 REAP_PERIOD_S = 5.0
 #: Private mode: a session without a tab or REST use for this long goes dormant (s).
 DORMANT_S = 10.0
-#: ``--max-sessions`` default, per process: 4 tabs (private mode's hidden default session is
-#: not counted). A process
-#: with a core of its own holds 4 dragging tabs at >= 30 mesh updates/s (docs/classroom.md:
-#: 8 on 2 cores with ``--workers 2``; one process alone is bound by Python's GIL at ~1.2
-#: cores and holds 3); more tabs: more processes (``--workers``, deploy/).
-DEFAULT_MAX_SESSIONS = 4
-#: ``--sessions-per-client`` default: live sessions one client address may make per process
-SESSIONS_PER_CLIENT = 4
 #: owners whose session was released or ended, remembered (most recent) to tell their next tab
 REMEMBER_RELEASED = 1024
 
@@ -93,7 +86,7 @@ class Session:
     ``sessions_per_client``; None for the lecturer's and the default session)."""
 
     id: str
-    session: SimulationSession
+    loop: SimulationLoop
     origin: str
     owner: str | None = None
     client: str | None = None
@@ -106,8 +99,8 @@ class Session:
     def touch(self) -> None:
         """Count as used now (the idle clock restarts) and wake the session if dormant."""
         self.last_used = time.monotonic()
-        if self.session.dormant:
-            self.session.set_dormant(False)
+        if self.loop.dormant:
+            self.loop.set_dormant(False)
 
     def idle_s(self) -> float:
         return 0.0 if self.clients else time.monotonic() - self.last_used
@@ -121,11 +114,11 @@ class Session:
             hmac.compare_digest(owner.encode(), self.owner.encode())
 
     def summary(self, mode: str) -> dict:
-        st = self.session.stats()
+        st = self.loop.stats()
         return {"id": self.id, "mode": mode, "origin": self.origin,
                 "clients": len(self.clients), "client_ids": sorted(self.clients),
                 "created": self.created, "idle_s": round(self.idle_s(), 3),
-                "scene": self.session.simulation.scene.name,
+                "scene": self.loop.simulation.scene.name,
                 "frame_ms": st["frame_ms_median"], "frame_ms_p95": st["frame_ms_p95"],
                 "fps": 0.0 if st["dormant"] else st["fps"], "dormant": st["dormant"]}
 
@@ -155,7 +148,7 @@ class SessionManager:
     (``ended``: the session it showed is gone, offer a new one)."""
 
     def __init__(self, build: Callable[[str], Any], scene: str, *, mode: str = "shared",
-                 max_sessions: int = DEFAULT_MAX_SESSIONS, idle_minutes: float = 5.0,
+                 max_sessions: int = DEFAULT_MAX_SESSIONS, idle_minutes: float = IDLE_MINUTES,
                  show: Callable[[Any, Session], Any] | None = None,
                  id_prefix: str = "", sessions_per_client: int = SESSIONS_PER_CLIENT,
                  notify: Callable[[int, str, bool], None] | None = None) -> None:
@@ -163,7 +156,7 @@ class SessionManager:
         self.sessions_per_client = sessions_per_client
         self.notify = notify
         self._released: OrderedDict[str, str] = OrderedDict()  # owner -> what happened
-        self.id_prefix = id_prefix  # a worker process's "wK-" (tissue_app.workers)
+        self.id_prefix = id_prefix  # a worker process's "wK-" (tissue_app.runtime.workers)
         self.build = build
         self.scene = scene
         self.mode = mode
@@ -180,7 +173,7 @@ class SessionManager:
         self.released = 0  # sessions released for idleness
 
     # ------------------------------------------------------------------ lifecycle
-    def start(self, default: SimulationSession | None = None) -> Session:
+    def start(self, default: SimulationLoop | None = None) -> Session:
         """Create (or adopt) the default session, start it and the idle reaper."""
         sess = default or self._new_simulation_session(DEFAULT_ID)
         entry = Session(DEFAULT_ID, sess, "default")
@@ -325,7 +318,7 @@ class SessionManager:
         """A browser tab connected. Shared mode: it watches the default session (already on
         ``server.scene``). Private mode: the tab's browser (``owner``) gets back its session
         that no tab shows (a reload keeps the tissue), else a new session of its own shown
-        on ``target`` (the tab's :class:`~tissue_app.tab.ClientTarget`); SessionLimitError
+        on ``target`` (the tab's :class:`~tissue_app.viewer.view.ClientTarget`); SessionLimitError
         when the class is full or ``client`` runs ``sessions_per_client`` already."""
         released = None
         if self.mode == "shared":
@@ -365,9 +358,9 @@ class SessionManager:
         entry.touch()
 
     # ------------------------------------------------------------------ internals
-    def _new_simulation_session(self, sid: str) -> SimulationSession:
+    def _new_simulation_session(self, sid: str) -> SimulationLoop:
         sim = self.build(self.scene)
-        return SimulationSession(sim, fps=sim.scene.playback.fps, name=f"sim-{sid}")
+        return SimulationLoop(sim, fps=sim.scene.playback.fps, name=f"sim-{sid}")
 
     @staticmethod
     def _close(entry: Session) -> None:
@@ -377,7 +370,7 @@ class SessionManager:
             except Exception:  # noqa: BLE001 - release the rest anyway
                 log.exception("closing a view of session %s failed", entry.id)
         entry.views.clear()
-        entry.session.stop()
+        entry.loop.stop()
 
     def reap(self) -> list[str]:
         """Release every session idle for ``idle_s`` (no tab, no REST use); their ids."""
@@ -397,9 +390,9 @@ class SessionManager:
             return []
         with self._lock:
             entries = [e for e in self._sessions.values()
-                       if not e.clients and not e.session.dormant and e.idle_s() >= DORMANT_S]
+                       if not e.clients and not e.loop.dormant and e.idle_s() >= DORMANT_S]
         for e in entries:
-            e.session.set_dormant(True)
+            e.loop.set_dormant(True)
             log.info("session %s dormant (no tab, no REST use for %.0f s)", e.id, DORMANT_S)
         return [e.id for e in entries]
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from tissue.simulation import FrameInfo
 
-log = logging.getLogger("tissue.session")
+log = logging.getLogger("tissue.loop")
 
 #: A frame error that repeats is logged with its traceback at most this often (s).
 FAILURE_LOG_PERIOD_S = 10.0
@@ -39,7 +39,7 @@ DORMANT_POLL_S = 1.0
 Listener = Callable[[FrameInfo], None]
 
 
-class SimulationSession:
+class SimulationLoop:
     """Steps one simulation at ``fps`` frames per second in its own thread."""
 
     def __init__(self, sim: Any, fps: float = 60.0, name: str = "sim") -> None:

@@ -3,7 +3,7 @@
 Handlers never run physics: they read the last published frame, or post a
 command to the simulation thread (``session.call`` / ``session.post``) and wait
 for its answer. User errors become 422 with a message naming the problem.
-Every request passes :class:`tissue_app.front.Guard` first (Host, Origin, and the
+Every request passes :class:`tissue_app.web.gateway.Guard` first (Host, Origin, and the
 token when the server has one: reads too; only ``/api/health`` is public).
 Expensive reads are bounded: one screenshot at a time, ``MESH_CONCURRENCY`` mesh
 exports at a time, 429 beyond.
@@ -26,12 +26,12 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 import tissue
 from tissue.errors import TissueError
 from tissue.scene import Scene, builtin_scene_names, resolve_scene
-from tissue_app.api import schemas as s
-from tissue_app.api.calibrate import CalibrationJobs, build_calibrate_router
-from tissue_app.api.limits import BodySizeLimit, StepQueue
-from tissue_app.api.sessions import build_sessions_router, health_sessions, session_context
-from tissue_app.context import AppContext, ScreenshotBusy
-from tissue_app.front import Guard, Policy, is_authenticated, redact, role_of
+from tissue_app.web.api import schemas as s
+from tissue_app.web.api.calibrate import CalibrationJobs, build_calibrate_router
+from tissue_app.web.api.limits import BodySizeLimit, StepQueue
+from tissue_app.web.api.sessions import build_sessions_router, health_sessions, session_context
+from tissue_app.web.context import AppContext, ScreenshotBusy
+from tissue_app.web.gateway import Guard, Policy, is_authenticated, redact, role_of
 
 #: ``POST /api/step`` runs in slices of at most this much simulation-thread time, so frames,
 #: drags and other requests interleave with a long request (reliability issue 6).
@@ -160,9 +160,9 @@ def build_router(prefix: str = "/api", server_routes: bool = True,
                  dependencies: Sequence = ()) -> APIRouter:
     """The routes of one session: today's ``/api/...`` act on the default session, the same
     routes under ``/api/sessions/{session_id}/...`` on that one (``Ctx`` resolves it, see
-    :mod:`tissue_app.api.sessions`). ``server_routes``: also the routes about the server
+    :mod:`tissue_app.web.api.sessions`). ``server_routes``: also the routes about the server
     rather than a session (health, scenes). The token is checked before any route, by
-    :class:`tissue_app.front.Guard`."""
+    :class:`tissue_app.web.gateway.Guard`."""
     # every route may answer 400 (a body that is not JSON) and 413 (a body over the limit)
     r = APIRouter(prefix=prefix, dependencies=list(dependencies),
                   responses={400: {"model": s.ErrorBody}, 413: {"model": s.ErrorBody}})
@@ -176,9 +176,9 @@ def build_router(prefix: str = "/api", server_routes: bool = True,
             can take another session (a balancer's readiness)."""
             # async: it only reads published numbers, so it answers on the event loop even
             # when every worker thread waits on the simulation (e.g. many POST /api/step).
-            st = ctx.session.stats()
+            st = ctx.loop.stats()
             age = st["frame_age_s"]
-            sim = ctx.session.simulation
+            sim = ctx.loop.simulation
             authed = is_authenticated(request)
             lecturer = role_of(request.scope) == "admin"
             return s.Health(status="ok" if age <= HEALTH_STALE_S or st["dormant"] else "degraded",
@@ -204,19 +204,19 @@ def build_router(prefix: str = "/api", server_routes: bool = True,
         if spec not in builtin_scene_names():
             check_scene_files(ctx, resolve_scene(spec), f"scene {body.name!r}")
         sim = ctx.build_simulation(spec)  # validates; raises TissueError -> 422, old scene stays
-        ctx.session.replace_simulation(sim)
+        ctx.loop.replace_simulation(sim)
         return s.SceneLoaded(**sim.describe())
 
     @r.get("/state", response_model=s.State)
     def state(ctx: Ctx):
-        info = ctx.session.latest()
+        info = ctx.loop.latest()
         return s.State(time=info.time, frame=info.frame, positions=info.positions.tolist(),
                        rest_positions=info.rest_positions.tolist(), residual=info.residual,
                        kinetic_energy=info.kinetic_energy, physics_active=info.physics_active)
 
     @r.get("/params", response_model=s.Params)
     def get_params(ctx: Ctx):
-        return ctx.session.call(lambda sim: sim.params())
+        return ctx.loop.call(lambda sim: sim.params())
 
     @r.patch("/params", response_model=s.Params,
              responses={422: {"model": s.ErrorBody}})
@@ -231,11 +231,11 @@ def build_router(prefix: str = "/api", server_routes: bool = True,
                 check_scene_files(ctx, probe, "params")
             return sim.update_params(patch)
 
-        return ctx.session.call(apply)
+        return ctx.loop.call(apply)
 
     @r.get("/forces", response_model=s.Forces)
     def get_forces(ctx: Ctx):
-        return {"forces": ctx.session.call(lambda sim: sim.loads())}
+        return {"forces": ctx.loop.call(lambda sim: sim.loads())}
 
     @r.post("/forces", response_model=s.Forces,
             responses={422: {"model": s.ErrorBody}})
@@ -244,7 +244,7 @@ def build_router(prefix: str = "/api", server_routes: bool = True,
             sim.set_load(body.particle, body.force)
             return sim.loads()
 
-        return {"forces": ctx.session.call(apply)}
+        return {"forces": ctx.loop.call(apply)}
 
     @r.delete("/forces", response_model=s.Forces)
     def clear_forces(ctx: Ctx):
@@ -252,7 +252,7 @@ def build_router(prefix: str = "/api", server_routes: bool = True,
             sim.clear_loads()
             return sim.loads()
 
-        return {"forces": ctx.session.call(apply)}
+        return {"forces": ctx.loop.call(apply)}
 
     @r.post("/step", response_model=s.StepResult,
             responses={422: {"model": s.ErrorBody}, 429: {"model": s.ErrorBody}})
@@ -272,7 +272,7 @@ def build_router(prefix: str = "/api", server_routes: bool = True,
             while done < body.steps and not stopped and \
                     time.perf_counter() - t0 < STEP_BUDGET_S:
                 n, stopped, out = await asyncio.wait_for(asyncio.wrap_future(
-                    ctx.session.submit(_step_slice(body.steps - done))), 30.0)
+                    ctx.loop.submit(_step_slice(body.steps - done))), 30.0)
                 done += n
         finally:
             queue.leave()
@@ -285,11 +285,11 @@ def build_router(prefix: str = "/api", server_routes: bool = True,
             sim.reset()
             return sim.playback()
 
-        return ctx.session.call(apply)
+        return ctx.loop.call(apply)
 
     @r.get("/playback", response_model=s.Playback)
     def get_playback(ctx: Ctx):
-        return ctx.session.call(lambda sim: sim.playback())
+        return ctx.loop.call(lambda sim: sim.playback())
 
     @r.post("/playback", response_model=s.Playback,
             responses={422: {"model": s.ErrorBody}})
@@ -298,7 +298,7 @@ def build_router(prefix: str = "/api", server_routes: bool = True,
             sim.set_playback(playing=body.playing, frame=body.frame, speed=body.speed)
             return sim.playback()
 
-        return ctx.session.call(apply)
+        return ctx.loop.call(apply)
 
     @r.get("/mesh", responses={200: {"content": {m: {} for m in MESH_MEDIA.values()}},
                                429: {"model": s.ErrorBody}})
@@ -312,7 +312,7 @@ def build_router(prefix: str = "/api", server_routes: bool = True,
         try:
             # Only the snapshot runs in the simulation thread (~1 ms); encoding the file (a
             # GLB with its texture: ~0.7 s) runs here, so the viewer does not freeze.
-            verts, faces, uv = ctx.session.call(
+            verts, faces, uv = ctx.loop.call(
                 lambda sim: (sim.vertices(), sim.display.faces.copy(), sim.display.uv.copy()))
             data = mesh_file_bytes(verts, faces, uv, format)
         finally:
@@ -355,9 +355,9 @@ def create_api(ctx: AppContext) -> FastAPI:
     api.state.step_queue = StepQueue()
     api.state.mesh_slots = threading.BoundedSemaphore(MESH_CONCURRENCY)
     st = ctx.settings
-    # Host / Origin / token checks for every request (one place: tissue_app.front.Guard).
+    # Host / Origin / token checks for every request (one place: tissue_app.web.gateway.Guard).
     if ctx.workers is not None:  # added before the Guard: it runs inside it (token checked)
-        from tissue_app.workers import WorkerRoutes
+        from tissue_app.web.forwarding import WorkerRoutes
 
         api.add_middleware(WorkerRoutes, pool=ctx.workers)
     api.add_middleware(Guard, policy=Policy(token=st.token, admin_token=st.admin_token,

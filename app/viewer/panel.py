@@ -37,8 +37,8 @@ from tissue.names import (
     MAX_DISPLAY_RESOLUTION,
     MAX_SUBSTEPS,
 )
-from tissue_app.plots import WINDOW_S, PlotHistory, engineering_exponent, scaled_label
-from tissue_app.session import SimulationSession
+from tissue_app.runtime.loop import SimulationLoop
+from tissue_app.viewer.plots import WINDOW_S, PlotHistory, engineering_exponent, scaled_label
 
 log = logging.getLogger("tissue.gui")
 
@@ -128,11 +128,11 @@ def _patch(path: tuple[str, ...], value: Any, current: dict) -> dict:
 class TissueGui:
     """Builds the control panel on ``server.gui`` and keeps it in sync with the simulation."""
 
-    def __init__(self, server: viser.ViserServer, session: SimulationSession,
+    def __init__(self, server: viser.ViserServer, session: SimulationLoop,
                  on_view: Callable[[str], None] | None = None,
                  on_follow: Callable[[bool], None] | None = None) -> None:
         self.server = server
-        self.session = session
+        self.loop = session
         self._on_view = on_view
         self._on_follow = on_follow
         self._handles: dict[tuple[str, ...], Any] = {}
@@ -186,13 +186,13 @@ class TissueGui:
                 log.warning("GUI value refused: %s", sim.message)
                 self._sync(sim.params(), only=path)
 
-        self.session.post(apply, key=("param",) + path)
+        self.loop.post(apply, key=("param",) + path)
 
     def _build(self, params: dict) -> None:
         gui = self.server.gui
         with gui.add_folder("Playback"):
             self._bind(ParamControl(("playback", "playing"), "playing", "checkbox"), params)
-            sim = self.session.simulation
+            sim = self.loop.simulation
             nframes = len(sim.frames)
             self.frame_slider = gui.add_slider("frame", min=0, max=max(nframes - 1, 1), step=1,
                                                initial_value=0)
@@ -202,10 +202,10 @@ class TissueGui:
                 if event.client is None:
                     return
                 k = self.frame_slider.value
-                if not isinstance(k, int) or not 0 <= k < len(self.session.simulation.frames):
+                if not isinstance(k, int) or not 0 <= k < len(self.loop.simulation.frames):
                     log.warning("GUI frame %r refused", k)
                     return
-                self.session.post(lambda s: s.set_playback(frame=k), key=("frame",))
+                self.loop.post(lambda s: s.set_playback(frame=k), key=("frame",))
 
             self._bind(ParamControl(("playback", "speed"), "speed (x real time)", "slider", 0.0, 4.0,
                                0.05), params)
@@ -250,7 +250,7 @@ class TissueGui:
 
             @reset.on_click
             def _(_event: viser.GuiEvent) -> None:
-                self.session.post(lambda s: s.reset())
+                self.loop.post(lambda s: s.reset())
 
         with gui.add_folder("Interaction"):
             self._bind(ParamControl(("interaction", "auto"), "drag from the model", "checkbox",
@@ -303,7 +303,7 @@ class TissueGui:
         self._last_plot = now
         self.frame_slider.value = int(info.frame)
         self._update_plots(info, sim)
-        st = self.session.stats()
+        st = self.loop.stats()
         msg = f"\n\n**{info.message}**" if info.message else ""
         ph, used = sim.scene.physics, sim.step_setting
         step = f"{used.integrator}, dt = {used.dt:.3g} s x {used.substeps} ({used.source})"
@@ -344,7 +344,7 @@ class TissueGui:
 
     def _build_plots(self) -> None:
         """Scientific plots (issue 12): numeric x axes (never uPlot's clock time), units and
-        engineering factors in the labels (app/plots.py says why), data scaled to match."""
+        engineering factors in the labels (app/viewer/plots.py says why), data scaled to match."""
         gui = self.server.gui
         empty2 = (np.zeros(1), np.zeros(1))
         # y from 0 (both are >= 0) to 10 % over the top: a steady value near 9.462e-24

@@ -3,7 +3,7 @@
 Design (docs/exposure.md): viser 1.1.1 has no authentication hook, so it listens on
 127.0.0.1 on a port of its own and this app stands in front of it:
 
-- ``/api/...``, ``/docs``, ``/openapi.json``: the REST API (:mod:`tissue_app.api.app`);
+- ``/api/...``, ``/docs``, ``/openapi.json``: the REST API (:mod:`tissue_app.web.api.app`);
 - every other ``GET``: viser's bundled client files, read from the installed wheel
   (``viser/client/build``; the same files viser's own HTTP handler serves);
 - a websocket on any path: proxied to viser's websocket (:func:`proxy_viewer_socket`).
@@ -27,8 +27,6 @@ small login form); a refused websocket handshake is answered 403 and nothing is 
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 import hashlib
 import hmac
 import html
@@ -40,13 +38,10 @@ import re
 import secrets
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Literal
 from urllib.parse import parse_qsl, urlencode, urlsplit
 
-from fastapi import WebSocket
-
-from tissue_app.connections import LOG_EVERY_S, RateLimiter, forwarded_client
+from tissue_app.web.connections import LOG_EVERY_S, RateLimiter, forwarded_client
 
 log = logging.getLogger("tissue.front")
 
@@ -63,21 +58,6 @@ AUTH_FAIL_BURST = 5
 AUTH_FAIL_PER_S = 1.0
 #: Paths that answer without the token (they show no scene data to an unauthenticated caller).
 PUBLIC_PATHS = frozenset({"/api/health", "/api/ready"})
-#: Header the front sends upstream; viser drops websocket connections without it.
-UPSTREAM_HEADER = "X-Tissue-Upstream"
-#: A viewer connection whose client takes longer than this to accept one message
-#: (it stopped reading: crashed, suspended, unplugged; or it takes < ~17 kB/s) is
-#: closed and its drag ended. While the mesh streams this is what detects a dead client
-#: (once the socket buffers are full, a few seconds at 60 frames/s).
-SEND_STALL_S = 3.0
-#: uvicorn's websocket keepalive: a ping every ``PING_INTERVAL_S``, a pong due within
-#: ``PING_TIMEOUT_S``: a silent client on an idle stream is dropped within ~6 s.
-PING_INTERVAL_S = 2.0
-PING_TIMEOUT_S = 4.0
-#: Messages from viser waiting to be sent to one client (each ~50 kB at 64 x 64).
-DOWN_QUEUE = 4
-#: Largest client -> server websocket message (camera, GUI and drag messages are < 1 kB).
-CLIENT_MAX_MESSAGE = 1 << 20
 
 
 def _loopback(name: str) -> bool:
@@ -130,7 +110,7 @@ class Policy:
     behind_pool: a worker process, whose only token holder is its parent front: the owner
     and client address it forwards (:func:`identity_headers`) are taken as given.
     trusted_proxies: networks of reverse proxies whose ``X-Forwarded-For`` names the client
-    (:func:`~tissue_app.connections.forwarded_client`; ``--trusted-proxy``).
+    (:func:`~tissue_app.web.connections.forwarded_client`; ``--trusted-proxy``).
     secret: signs the browser-owner cookies (one per process)."""
 
     token: str | None = None
@@ -272,7 +252,7 @@ def owner_of(scope) -> str | None:
 
 
 def client_of(scope) -> str:
-    """The caller's address key (:func:`tissue_app.connections.client_key`)."""
+    """The caller's address key (:func:`tissue_app.web.connections.client_key`)."""
     return scope.get("tissue_client") or "?"
 
 
@@ -298,7 +278,7 @@ class Guard:
     """ASGI middleware applying :class:`Policy` to every HTTP request and websocket.
 
     Wrong tokens (a header or ``?token=``) count against the caller's address in
-    ``failures`` (:class:`~tissue_app.api.limits.RateLimiter`): once its bucket is empty,
+    ``failures`` (:class:`~tissue_app.web.api.limits.RateLimiter`): once its bucket is empty,
     every request presenting a token is answered 429 before the token is compared, so
     guessing runs at ``AUTH_FAIL_PER_S`` per address at most. A wrong cookie is a 401
     but no guess (the cookie is a 256-bit HMAC)."""
@@ -428,128 +408,3 @@ def _cookie_header(name: str, value: str) -> bytes:
 
 
 # --------------------------------------------------------------------- the viewer routes
-def viser_client_dir() -> Path:
-    """The viser client bundle shipped in the viser wheel (what viser's own HTTP serves)."""
-    import viser
-
-    return Path(viser.__file__).resolve().parent / "client" / "build"
-
-
-async def proxy_viewer_socket(ws, upstream_url: str, headers: dict[str, str]) -> None:
-    """Pump one viewer websocket (``ws``, a FastAPI / Starlette WebSocket) to viser's and back until either ends.
-
-    Both directions run as tasks, viser -> client through a queue of ``DOWN_QUEUE``
-    messages (bounded: a slow client slows viser's sender for it). A client that does not take a
-    message within ``SEND_STALL_S`` has stopped reading: both ends are closed, viser sees
-    the disconnect and the viewer ends that client's drag."""
-    import websockets
-
-    offered = ws.scope.get("subprotocols") or []
-    proto = next((p for p in offered if p.startswith("viser-v")), None)
-    try:
-        upstream = await websockets.connect(
-            upstream_url, subprotocols=[proto] if proto else None, max_size=None,
-            compression=None, ping_interval=None, open_timeout=10,
-            additional_headers=headers)
-    except (OSError, TimeoutError, websockets.InvalidHandshake) as exc:
-        log.warning("viewer upstream unavailable: %s", exc)
-        await ws.close(1011)
-        return
-    await ws.accept(subprotocol=proto)
-
-    # viser -> client in two tasks joined by a small bounded queue, so reading the next
-    # message from viser overlaps sending the previous one (one task doing both in turn
-    # halved the messages a client got); a full queue stops the reader, which stops viser's
-    # sender for this client (viser then coalesces its updates, as for a slow browser).
-    queue: asyncio.Queue = asyncio.Queue(DOWN_QUEUE)
-
-    async def read_upstream() -> None:
-        async for msg in upstream:
-            await queue.put(msg)
-
-    async def down() -> None:
-        while True:
-            msg = await queue.get()
-            if isinstance(msg, bytes):
-                await asyncio.wait_for(ws.send_bytes(msg), SEND_STALL_S)
-            else:
-                await asyncio.wait_for(ws.send_text(msg), SEND_STALL_S)
-
-    async def up() -> None:
-        while True:
-            msg = await ws.receive()
-            if msg["type"] == "websocket.disconnect":
-                return
-            data = msg.get("bytes")
-            await upstream.send(data if data is not None else msg.get("text", ""))
-
-    tasks = [asyncio.create_task(t()) for t in (read_upstream, down, up)]
-    try:
-        done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
-        for t in done:
-            if isinstance(t.exception(), TimeoutError):
-                log.warning("viewer client stopped reading for %.0f s: disconnected",
-                            SEND_STALL_S)
-    finally:
-        for t in tasks:
-            t.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
-        # Abort, not a close handshake: the upstream may be paused (its reader stopped with
-        # the stalled client), so viser's close reply could never arrive. viser sees the
-        # connection drop at once and runs its disconnect hooks (the drag ends).
-        upstream.transport.abort()
-        with contextlib.suppress(Exception):
-            await asyncio.wait_for(ws.close(1001), 1.0)
-
-
-def add_viewer_routes(api, upstream_port: int, secret: str, pool=None) -> None:
-    """Serve the viewer (files + websocket proxy to viser on 127.0.0.1:``upstream_port``)
-    from ``api`` (the FastAPI app), after its own routes. ``pool``: a
-    :class:`tissue_app.workers.WorkerPool`, whose :meth:`~WorkerPool.pick` may send a new
-    viewer to a worker process's front instead."""
-    from fastapi.staticfiles import StaticFiles
-
-    url = f"ws://127.0.0.1:{upstream_port}/"
-
-    async def socket(ws: WebSocket) -> None:
-        worker = pool.pick() if pool is not None else None
-        who = identity_headers(ws.scope)  # the tab's owner and address go along
-        if worker is None:
-            await proxy_viewer_socket(ws, url, {UPSTREAM_HEADER: secret, **who})
-        else:
-            await proxy_viewer_socket(ws, worker.url.replace("http", "ws", 1),
-                                      {**pool.headers(role_of(ws.scope)), **who})
-
-    api.add_api_websocket_route("/{path:path}", socket)
-    api.mount("/", StaticFiles(directory=viser_client_dir(), html=True))
-
-
-def upstream_identity(viser_server, client_id: int) -> tuple[str | None, str | None]:
-    """(owner id, client address key) the front sent with viser client ``client_id``'s
-    websocket (:func:`identity_headers`; trusted: viser takes only the front's connections,
-    :func:`guard_upstream`). (None, None) when the connection is gone."""
-    infra = viser_server._websock_server  # noqa: SLF001 - private, pinned viser
-    live = infra._live_connections.get(client_id)  # noqa: SLF001
-    headers = live.request.headers if live is not None and live.request else {}
-    owner, addr = headers.get(OWNER_HEADER), headers.get(CLIENT_HEADER)
-    return (owner if owner and OWNER_RE.fullmatch(owner) else None,
-            addr[:64] if addr else None)
-
-
-def guard_upstream(viser_server, secret: str) -> None:
-    """Make viser's own (loopback) websocket accept only the front's connections.
-
-    An infra-level connect hook runs before viser starts sending or reading anything
-    on a new connection (private viser API, pinned viser==1.1.1): a connection without
-    the front's ``UPSTREAM_HEADER`` secret is closed there, so even a local process that
-    finds viser's port gets no scene and sends no message."""
-    infra = viser_server._websock_server  # noqa: SLF001 - private, pinned viser
-
-    async def check(conn) -> None:
-        live = infra._live_connections.get(conn.client_id)  # noqa: SLF001
-        given = live.request.headers.get(UPSTREAM_HEADER, "") if live and live.request else ""
-        if live is not None and not hmac.compare_digest(given.encode(), secret.encode()):
-            log.warning("refused a direct connection to viser's internal port")
-            await live.close(1008, "connect through the front")
-
-    infra.on_client_connect(check)

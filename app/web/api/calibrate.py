@@ -239,10 +239,10 @@ def job_particles(scene, measurement: Measurement) -> int:
 def build_calibrate_router(get_ctx: Callable, resolve_file: Callable,
                            jobs: CalibrationJobs | None = None) -> APIRouter:
     """The routes; ``get_ctx`` is the app's context dependency and ``resolve_file(ctx, name)``
-    its data-directory file resolution (:mod:`tissue_app.api.app` passes them: this module
+    its data-directory file resolution (:mod:`tissue_app.web.api.app` passes them: this module
     does not import it); ``jobs``: the job table (the app keeps it to stop it with the
     server). The token, Host and Origin are checked for every route by the app's front
-    (:class:`tissue_app.front.Guard`)."""
+    (:class:`tissue_app.web.gateway.Guard`)."""
     # like every route: 400 (a body that is not JSON) and 413 (a body over the size limit)
     r = APIRouter(prefix="/api", responses={400: {"description": "a body that is not JSON"},
                                             413: {"description": "a body over the size limit"}})
@@ -258,7 +258,7 @@ def build_calibrate_router(get_ctx: Callable, resolve_file: Callable,
         else:
             meas = measurement_from_dict(body.measurement, "measurement")
         parse_fit(body.fit)  # a bad name is a 422 now, not a failed job
-        scene = ctx.session.call(lambda sim: sim.scene.model_copy(deep=True))
+        scene = ctx.loop.call(lambda sim: sim.scene.model_copy(deep=True))
         # values beyond the scene's bounds are a 422 now, not a job "done" with null results
         check_measurement(meas, scene, source=body.measurement if isinstance(
             body.measurement, str) else "measurement")

@@ -2,7 +2,7 @@
 
 Pure geometry (NumPy): vertices (V, 3) float64 in data units, faces (F, 3) int, uv (V, 2);
 a :class:`CameraPose` holds (3,) float64 world points. The viewer
-(:meth:`tissue_app.viewer.TissueViewer.camera_pose`) and the screenshots use it.
+(:meth:`tissue_app.viewer.mesh.TissueViewer.camera_pose`) and the screenshots use it.
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from tissue.errors import ParameterError
-from tissue_app.session import SimulationSession
+from tissue_app.runtime.loop import SimulationLoop
 
 TOKEN_ENV = "TISSUE_TOKEN"
 ADMIN_TOKEN_ENV = "TISSUE_ADMIN_TOKEN"
@@ -81,13 +81,13 @@ class Settings:
     token: required by every request (REST, viewer page and websocket) when set
         (``--token``, ``--token-file`` or ``$TISSUE_TOKEN``); mandatory when binding a
         non-loopback host. admin_token: the lecturer's (every session; see
-        :mod:`tissue_app.sessions`). behind_pool: a worker process of a ``--workers``
+        :mod:`tissue_app.runtime.sessions`). behind_pool: a worker process of a ``--workers``
         server (its parent front is its only client). trusted_proxies: the reverse proxies
         whose ``X-Forwarded-For`` names the client (``--trusted-proxy``).
     data_dir: the only folder (besides the built-in scenes) the API may read
         scene and data files from; ``None`` means built-in scenes only.
     allowed_hosts: the ``Host`` values the front answers to
-        (:func:`tissue_app.front.allowed_hosts`); ``None`` skips the check (in-process
+        (:func:`tissue_app.web.gateway.allowed_hosts`); ``None`` skips the check (in-process
         test clients only). port: the front's port.
     """
 
@@ -109,13 +109,13 @@ class ScreenshotBusy(RuntimeError):
 class AppContext:
     """Handles the API needs: the session, settings, and how to build / render."""
 
-    session: SimulationSession
+    loop: SimulationLoop
     settings: Settings
     build_simulation: Callable[[str], object]  # scene spec -> Simulation (validated)
     screenshot_png: Callable[[int, int], bytes] | None = None
-    #: every session of the process (a :class:`tissue_app.sessions.SessionManager`); None:
+    #: every session of the process (a :class:`tissue_app.runtime.sessions.SessionManager`); None:
     #: only ``session`` (tests that build an API around one session).
     sessions: Any = None
     #: the worker processes of a ``--workers N`` private-mode server
-    #: (:class:`tissue_app.workers.WorkerPool`); None: this process only.
+    #: (:class:`tissue_app.runtime.workers.WorkerPool`); None: this process only.
     workers: Any = None

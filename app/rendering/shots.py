@@ -30,7 +30,7 @@ import numpy as np
 
 from tissue.data.files import write_file_bytes
 from tissue.errors import ParameterError, TissueError
-from tissue_app.browser import (
+from tissue_app.rendering.chromium import (
     canvas_png,
     hide_overlays,
     launch_context,
@@ -95,7 +95,7 @@ def hold_pull(srv: Any, pose: Any, pull_px: float = 150.0, page_h: int = 800, *,
         mm_per_px = 2.0 * depth * np.tan(np.radians(fov_deg / 2.0)) / page_h
         sim.begin_drag(drag_id, hit, target=hit + pull_px * mm_per_px * right, eye=eye)
 
-    srv.session.call(grab)
+    srv.loop.call(grab)
 
 
 def _check_size(width: int, height: int) -> None:
@@ -155,7 +155,7 @@ class Screenshotter:
         srv = TissueServer(self.scene, port=free_port("127.0.0.1", 8090))
         try:
             srv.prepare()  # a bad scene fails here (the browser launch is then cut short)
-            nf = len(srv.session.simulation.frames)
+            nf = len(srv.loop.simulation.frames)
             for k in self._check_frames:
                 if not 0 <= k < nf:
                     raise ParameterError(f"--frame {k}: expected 0..{nf - 1} ({nf} frames)")
@@ -165,7 +165,7 @@ class Screenshotter:
                 sim.set_playback(playing=False, frame=first)
                 sim.update_params({"geometry": {"base_surface": {"enabled": base}}})
 
-            srv.session.call(hold)  # not started yet: runs inline
+            srv.loop.call(hold)  # not started yet: runs inline
             self.timings["scene"] = (t2 := time.perf_counter()) - t1
             srv.start()
             srv.viewer.set_follow(False)
@@ -281,7 +281,7 @@ class Screenshotter:
     def _show(self, frame: int, view: str, t0: float) -> None:
         """Move playback to ``frame`` and the camera to ``view``; return once the page has
         drawn that frame's vertices from that camera (one frame after they are in place)."""
-        session, viewer = self._srv.session, self._srv.viewer
+        session, viewer = self._srv.loop, self._srv.viewer
         session.call(lambda sim: sim.set_playback(playing=False, frame=frame))
         verts = session.call(lambda sim: sim.vertices()).astype(np.float32)
         if view != self._shown[1]:

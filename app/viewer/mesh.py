@@ -35,7 +35,7 @@ loop (``async``, so phases arrive in order) and must only post a command.
 Size (~770 lines): one class and the private-API plumbing it needs (carrier GLB, keeper JS,
 frame validation) kept together so the pinned-viser surface is in one file, plus the
 drag's markers and the "follow" frame (issue 12); the camera framing and the follow's
-low-pass are in :mod:`tissue_app.camera`, the demo in :mod:`tissue_tools.viewer_demo`.
+low-pass are in :mod:`tissue_app.viewer.camera`, the demo in :mod:`tissue_tools.viewer_demo`.
 """
 
 from __future__ import annotations
@@ -57,7 +57,8 @@ import viser
 from viser import _messages as viser_messages  # private: RunJavascriptMessage
 
 from tissue.texture import STATIC_PATH
-from tissue_app.camera import (
+from tissue_app.viewer import MESH_NAME, ROOT_NAME
+from tissue_app.viewer.camera import (
     DEFAULT_PAGE,
     PANEL_PX,
     CameraPose,
@@ -69,8 +70,6 @@ from tissue_app.camera import (
 
 log = logging.getLogger(__name__)
 
-ROOT_NAME = "/tissue"  # every tissue node hangs under this frame (moved by "follow")
-MESH_NAME = "/tissue/surface"
 POINTS_NAME = "/tissue/data_points"
 LINES_PREFIX = "/tissue/lines"
 ARROW_NAME = "/tissue/drag_arrow"

@@ -2,13 +2,13 @@
 ``/api/sessions/{id}/...`` (the same handlers as today's ``/api/...``, which act on the
 ``default`` session).
 
-The session-scoped routes are :func:`tissue_app.api.app.build_router` with a dependency
-that resolves ``{session_id}`` to an :class:`~tissue_app.context.AppContext` whose
+The session-scoped routes are :func:`tissue_app.web.api.app.build_router` with a dependency
+that resolves ``{session_id}`` to an :class:`~tissue_app.web.context.AppContext` whose
 ``session`` is that session (404 when unknown); every such call counts as use for the idle
 clock. ``GET /api/ready`` answers 503 when this replica cannot take another session (a
 balancer's readiness probe).
 
-Who may do what (the roles of :class:`tissue_app.front.Policy`):
+Who may do what (the roles of :class:`tissue_app.web.gateway.Policy`):
 
 - the lecturer (role "admin": the admin token, or no token at all on a loopback server)
   lists, reads, drives and ends every session, and the ``default`` one behind ``/api/...``;
@@ -30,10 +30,10 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, Header, HTTPException, Path, Request
 from fastapi.responses import JSONResponse
 
-from tissue_app.api import schemas as s
-from tissue_app.connections import RateLimiter
-from tissue_app.context import AppContext
-from tissue_app.front import client_of, owner_of, role_of
+from tissue_app.web.api import schemas as s
+from tissue_app.web.connections import RateLimiter
+from tissue_app.web.context import AppContext
+from tissue_app.web.gateway import client_of, owner_of, role_of
 
 #: routes that read about the server, not use a session (a probe must not wake one)
 UNTOUCHED = ("/api/health", "/api/ready", "/api/sessions", "/api/scenes")
@@ -133,7 +133,7 @@ def session_context(request: Request) -> AppContext:
                             "have been released for idleness; send its X-Session-Key); "
                             "GET /api/sessions lists yours")
     entry.touch()
-    return dataclasses.replace(ctx, session=entry.session,
+    return dataclasses.replace(ctx, loop=entry.loop,
                                screenshot_png=ctx.screenshot_png if entry.id == "default"
                                else None)
 
@@ -150,7 +150,7 @@ async def _session_path(
 def build_sessions_router(session_routes: Callable[..., APIRouter]) -> APIRouter:
     """``/api/sessions`` and ``/api/ready``, plus ``session_routes`` (the per-session
     router builder) mounted under ``/api/sessions/{session_id}``. The token (when the
-    server has one) is checked before any of them by :class:`tissue_app.front.Guard`."""
+    server has one) is checked before any of them by :class:`tissue_app.web.gateway.Guard`."""
     # every route may answer 400 (a body that is not JSON) and 413 (a body over the limit),
     # and 404: an unknown (or released) session, or a server without a session manager
     r = APIRouter(prefix="/api", responses={400: {"model": s.ErrorBody},
@@ -182,7 +182,7 @@ def build_sessions_router(session_routes: Callable[..., APIRouter]) -> APIRouter
         """A new session of the caller's (REST only until a client drives it): 201 with its
         ``id`` and ``key`` (send it as ``X-Session-Key`` on the session's routes), 503 when
         the server runs ``--max-sessions`` already, 429 when this address made too many."""
-        from tissue_app.sessions import ClientLimitError, SessionLimitError
+        from tissue_app.runtime.sessions import ClientLimitError, SessionLimitError
 
         m = _manager(request)
         admin, client = is_admin(request), client_of(request.scope)

@@ -13,7 +13,7 @@ What the page exposes (viser 1.1.1 client, pinned):
   scene node (the client's own end-to-end test hook),
 - ``window.__viserTestpoints.rendererInfo`` - three.js ``renderer.info``
   (``render.frame`` counts drawn frames),
-- ``window.__tissueTexture`` - installed by ``app/viewer.py`` (see
+- ``window.__tissueTexture`` - installed by ``app/viewer/mesh.py`` (see
   ``static/viewer_texture.js``): per-mesh texture-attachment state and draw
   statistics.
 
@@ -34,6 +34,8 @@ from collections.abc import Iterator
 from typing import Any
 from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
+from tissue_app.viewer import MESH_NAME as DEFAULT_MESH_NAME
+
 CHROMIUM_PATH = "/usr/bin/chromium"
 
 #: Measured to give working (software) WebGL in headless Chromium here.
@@ -52,7 +54,6 @@ CHROMIUM_FLAGS: tuple[str, ...] = (
     "--enable-unsafe-swiftshader",
 )
 
-DEFAULT_MESH_NAME = "/tissue/surface"
 
 #: Hides viser's notification stack (the software-WebGL notice sits top left).
 _HIDE_NOTIFICATIONS_CSS = """

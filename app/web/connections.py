@@ -16,12 +16,12 @@ of uvicorn's own, given to ``uvicorn.Config(http=..., ws=...)``) that share one
 - a request's headers must be complete within ``header_timeout_s`` of the connection
   opening or of the previous response (a silent or trickling client is closed then);
   between requests uvicorn's own keep-alive timeout applies, and a websocket's liveness
-  is its ping (``tissue_app.front``).
+  is its ping (``tissue_app.web.gateway``).
 
-The request body's own deadline is :data:`tissue_app.api.limits.BODY_TIMEOUT_S` (ASGI level).
+The request body's own deadline is :data:`tissue_app.web.api.limits.BODY_TIMEOUT_S` (ASGI level).
 
 :class:`RateLimiter` is the token bucket per client address behind the failed-token
-throttle (:class:`tissue_app.front.Guard`) and the session-creation bound.
+throttle (:class:`tissue_app.web.gateway.Guard`) and the session-creation bound.
 """
 
 from __future__ import annotations
@@ -38,11 +38,11 @@ from dataclasses import dataclass, field
 from uvicorn.protocols.http.h11_impl import H11Protocol
 from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
 
+from tissue_app.serve_settings import PER_CLIENT
+
 log = logging.getLogger("tissue.front")
 
-#: default open connections per client address: a browser opens <= 6 per host plus one
-#: websocket per tab, so a student with several tabs stays far below it
-PER_CLIENT = 32
+
 #: seconds a connection may take to send a request's headers
 HEADER_TIMEOUT_S = 10.0
 #: a refused address is logged at most this often (s)
