@@ -22,21 +22,14 @@ import logging
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import viser
 import viser.uplot
 
-from tissue.names import (
-    ACCURACY_NAMES,
-    FAMILY_NAMES,
-    INTEGRATOR_NAMES,
-    LAW_NAMES,
-    MAX_DISPLAY_RESOLUTION,
-    MAX_SUBSTEPS,
-)
+from tissue.names import FAMILY_NAMES
+from tissue.spec import ParamControl, controls
 from tissue_app.plots import WINDOW_S, PlotHistory, engineering_exponent, scaled_label
 from tissue_app.session import SimulationSession
 
@@ -50,43 +43,15 @@ PLOT_ASPECT = 1.8
 PLOT_PADDING = (10, 12, 4, 4)
 
 
-@dataclass(frozen=True)
-class ParamControl:
-    """One GUI control bound to a parameter path, e.g. ("physics", "structural", "k")."""
-
-    path: tuple[str, ...]
-    label: str
-    kind: str  # slider | number | checkbox | dropdown
-    lo: float = 0.0
-    hi: float = 1.0
-    step: float = 0.01
-    options: tuple[str, ...] = ()
-    hint: str | None = None
+def _controls(under: tuple[str, ...]) -> list[ParamControl]:
+    """The schema's controls under a path (labels, units, ranges: :func:`tissue.spec.controls`)."""
+    return controls(under)
 
 
-def _family_controls(name: str) -> list[ParamControl]:
-    p = ("physics", name)
-    return [
-        ParamControl(p + ("enabled",), "enabled", "checkbox"),
-        ParamControl(p + ("k",), "k (force/mm)", "slider", 0.0, 200.0, 0.5,
-                hint="small-strain stiffness k0"),
-        ParamControl(p + ("c",), "c (force s/mm)", "slider", 0.0, 2.0, 0.01,
-                hint="damping along the spring"),
-        ParamControl(p + ("law",), "law", "dropdown", options=LAW_NAMES,
-                hint="linear f = k dl; dynamic f = (k + h|dl|) dl; exponential"),
-        ParamControl(p + ("h",), "h", "slider", 0.0, 200.0, 0.5, hint="nonlinearity of the law"),
-    ]
-
-
-def _virtual_controls() -> list[ParamControl]:
-    p = ("physics", "virtual")
-    out = [ParamControl(p + ("enabled",), "enabled", "checkbox")]
-    for law, word in (("creep", "extending"), ("relax", "shortening")):
-        for i, coef in enumerate(("h1 (force/mm^2)", "h2 (force/mm)", "h3 (force)")):
-            out.append(ParamControl(p + (law, str(i)), f"{law} {coef}", "slider", 0.0, 20.0, 0.01,
-                               hint=f"f = h1 l^2 + h2 l + h3 while {word}"))
-    out.append(ParamControl(p + ("c",), "c (force s/mm)", "slider", 0.0, 2.0, 0.01))
-    return out
+def _control(*path: str) -> ParamControl:
+    """The schema's control of one parameter path."""
+    (c,) = controls(tuple(path))
+    return c
 
 
 def control_refusal(c: ParamControl, value: Any) -> str | None:
@@ -99,10 +64,10 @@ def control_refusal(c: ParamControl, value: Any) -> str | None:
         ok = isinstance(value, str) and value in c.options
     else:
         ok = isinstance(value, int | float) and not isinstance(value, bool) and \
-            math.isfinite(value) and c.lo <= value <= c.hi
+            math.isfinite(value) and c.min <= value <= c.max
     return None if ok else f"{value!r} is outside the control's range " + (
         f"({', '.join(c.options)})" if c.kind == "dropdown" else
-        "(true / false)" if c.kind == "checkbox" else f"[{c.lo:g}, {c.hi:g}]")
+        "(true / false)" if c.kind == "checkbox" else f"[{c.min:g}, {c.max:g}]")
 
 
 def _get(d: dict, path: tuple[str, ...]) -> Any:
@@ -111,10 +76,11 @@ def _get(d: dict, path: tuple[str, ...]) -> Any:
     return d
 
 
-def _patch(path: tuple[str, ...], value: Any, current: dict) -> dict:
-    """A nested patch setting ``path`` to ``value`` (tuples replaced whole)."""
+def _patch(path: tuple[str, ...], value: Any, scene) -> dict:
+    """The one-field patch setting ``path`` to ``value``; a tuple item (``creep.0``) sends its
+    tuple with that item replaced, the others read from ``scene`` (the running scene)."""
     if path[-1].isdigit():
-        seq = list(_get(current, path[:-1]))
+        seq = list(_get_attr(scene, path[:-1]))
         seq[int(path[-1])] = value
         path, value = path[:-1], seq
     out: dict = {}
@@ -123,6 +89,12 @@ def _patch(path: tuple[str, ...], value: Any, current: dict) -> dict:
         node = node.setdefault(key, {})
     node[path[-1]] = value
     return out
+
+
+def _get_attr(obj: Any, path: tuple[str, ...]) -> Any:
+    for key in path:
+        obj = getattr(obj, key)
+    return obj
 
 
 class TissueGui:
@@ -151,16 +123,16 @@ class TissueGui:
         gui = self.server.gui
         value = _get(params, c.path)
         if c.kind == "checkbox":
-            h = gui.add_checkbox(c.label, bool(value), hint=c.hint)
+            h = gui.add_checkbox(c.text, bool(value), hint=c.help)
         elif c.kind == "dropdown":
-            h = gui.add_dropdown(c.label, c.options, initial_value=str(value), hint=c.hint)
+            h = gui.add_dropdown(c.text, c.options, initial_value=str(value), hint=c.help)
         elif c.kind == "number":
-            h = gui.add_number(c.label, value, min=c.lo, max=c.hi, step=c.step, hint=c.hint)
+            h = gui.add_number(c.text, value, min=c.min, max=c.max, step=c.step, hint=c.help)
         else:
             integer = isinstance(value, int) and not isinstance(value, bool)
-            lo, hi, st = (int(c.lo), int(c.hi), int(c.step)) if integer else (c.lo, c.hi, c.step)
-            h = gui.add_slider(c.label, min=lo, max=hi, step=st,
-                               initial_value=min(max(value, lo), hi), hint=c.hint)
+            lo, hi, st = (int(c.min), int(c.max), int(c.step)) if integer else (c.min, c.max, c.step)
+            h = gui.add_slider(c.text, min=lo, max=hi, step=st,
+                               initial_value=min(max(value, lo), hi), hint=c.help)
         self._handles[c.path] = h
 
         @h.on_update
@@ -180,7 +152,7 @@ class TissueGui:
             try:
                 if problem is not None:
                     raise ValueError(problem)
-                sim.update_params(_patch(path, value, sim.params()))
+                sim.update_params(_patch(path, value, sim.scene))
             except Exception as exc:  # noqa: BLE001 - shown in the GUI, state unchanged
                 sim.message = f"{'.'.join(path)} = {value!r} refused: {exc}"
                 log.warning("GUI value refused: %s", sim.message)
@@ -191,7 +163,7 @@ class TissueGui:
     def _build(self, params: dict) -> None:
         gui = self.server.gui
         with gui.add_folder("Playback"):
-            self._bind(ParamControl(("playback", "playing"), "playing", "checkbox"), params)
+            self._bind(_control("playback", "playing"), params)
             sim = self.session.simulation
             nframes = len(sim.frames)
             self.frame_slider = gui.add_slider("frame", min=0, max=max(nframes - 1, 1), step=1,
@@ -207,16 +179,13 @@ class TissueGui:
                     return
                 self.session.post(lambda s: s.set_playback(frame=k), key=("frame",))
 
-            self._bind(ParamControl(("playback", "speed"), "speed (x real time)", "slider", 0.0, 4.0,
-                               0.05), params)
+            self._bind(_control("playback", "speed"), params)
             gui.add_markdown("Data: *synthetic* sample (800 frames generated from the "
                              "article's first frame)" if sim.scene.data.source == "sample"
                              else f"Data: `{sim.scene.data.source}`")
         with gui.add_folder("Geometry"):
-            self._bind(ParamControl(("geometry", "resolution"), "refinement R", "slider", 4,
-                               MAX_DISPLAY_RESOLUTION, 1, hint="display grid R x R"), params)
-            self._bind(ParamControl(("geometry", "base_surface", "enabled"), "base surface",
-                               "checkbox", hint="superpose the prior detail field"), params)
+            self._bind(_control("geometry", "resolution"), params)
+            self._bind(_control("geometry", "base_surface", "enabled"), params)
             for key, label in (("points", "show data points"), ("lattice", "show lattice")):
                 self._overlay_checkbox(key, label)
             if sim.scene.measurement:  # the scene names a measurement file (tissue calibrate)
@@ -225,26 +194,19 @@ class TissueGui:
                 for fam in FAMILY_NAMES:
                     self._overlay_checkbox(fam, f"show {fam}")
         with gui.add_folder("Physics", expand_by_default=False):
-            self._bind(ParamControl(("physics", "enabled"), "physics on", "checkbox"), params)
-            self._bind(ParamControl(("physics", "accuracy"), "accuracy", "dropdown",
-                               options=ACCURACY_NAMES, hint="fast / balanced / accurate pick "
-                               "the integrator, dt and substeps; manual uses the values below"),
-                       params)
-            self._bind(ParamControl(("physics", "integrator"), "integrator", "dropdown",
-                               options=INTEGRATOR_NAMES), params)
-            self._bind(ParamControl(("physics", "dt"), "dt (s)", "number", 1e-6, 0.1, 1e-5), params)
-            self._bind(ParamControl(("physics", "substeps"), "substeps / frame", "slider", 1,
-                               min(MAX_SUBSTEPS, 200), 1), params)
-            self._bind(ParamControl(("physics", "mass"), "mass / particle", "number", 1e-4, 100.0,
-                               1e-3), params)
-            self._bind(ParamControl(("physics", "global_damping"), "global damping (1/s)", "slider",
-                               0.0, 50.0, 0.1), params)
+            self._bind(_control("physics", "enabled"), params)
+            self._bind(_control("physics", "accuracy"), params)
+            self._bind(_control("physics", "integrator"), params)
+            self._bind(_control("physics", "dt"), params)
+            self._bind(_control("physics", "substeps"), params)
+            self._bind(_control("physics", "mass"), params)
+            self._bind(_control("physics", "global_damping"), params)
             for fam in FAMILY_NAMES:
                 with gui.add_folder(fam.capitalize(), expand_by_default=False):
-                    for c in _family_controls(fam):
+                    for c in _controls(("physics", fam)):
                         self._bind(c, params)
             with gui.add_folder("Virtual springs", expand_by_default=False):
-                for c in _virtual_controls():
+                for c in _controls(("physics", "virtual")):
                     self._bind(c, params)
             reset = gui.add_button("Reset")
 
@@ -253,17 +215,11 @@ class TissueGui:
                 self.session.post(lambda s: s.reset())
 
         with gui.add_folder("Interaction"):
-            self._bind(ParamControl(("interaction", "auto"), "drag from the model", "checkbox",
-                                    hint="stiffness, force limit and grab radius derived from "
-                                    "the tissue at each grab; off uses the three below"), params)
-            self._bind(ParamControl(("interaction", "lift"), "lift towards viewer", "slider", 0.0,
-                                    2.0, 0.05), params)
-            self._bind(ParamControl(("interaction", "drag_stiffness"), "drag stiffness (force/mm)",
-                               "slider", 0.0, 200.0, 0.5), params)
-            self._bind(ParamControl(("interaction", "max_force"), "force limit", "slider", 0.1,
-                               500.0, 0.1), params)
-            self._bind(ParamControl(("interaction", "radius"), "grab radius (mm)", "slider", 0.0,
-                               5.0, 0.05), params)
+            self._bind(_control("interaction", "auto"), params)
+            self._bind(_control("interaction", "lift"), params)
+            self._bind(_control("interaction", "drag_stiffness"), params)
+            self._bind(_control("interaction", "max_force"), params)
+            self._bind(_control("interaction", "radius"), params)
             if self._on_view is not None:
                 view = gui.add_dropdown("camera", ("front", "top", "side"), initial_value="front")
 
@@ -321,7 +277,9 @@ class TissueGui:
             f"{msg}")
 
     def _sync(self, params: dict, only: tuple[str, ...] | None = None) -> None:
-        """Set the controls (or just the one at path ``only``) to ``params``' values."""
+        """Set the controls (or just the one at path ``only``) to ``params``' values; a
+        control already showing its value is not sent again (one message per change, not
+        one per control), except ``only``: a refused value is reverted for every viewer."""
         for path, h in self._handles.items():
             if only is not None and path != only:
                 continue
@@ -331,6 +289,8 @@ class TissueGui:
                     value = bool(value)
                 elif isinstance(h.value, int) and not isinstance(value, str):
                     value = int(value)
+                if only is None and h.value == value:
+                    continue
                 h.value = value
             except Exception:  # noqa: BLE001 - a control out of range must not stop syncing
                 log.debug("could not sync %s", path)

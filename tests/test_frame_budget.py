@@ -1,4 +1,4 @@
-"""Large lattices stay interactive (tissue.frame_budget, issue 15): a frame whose substeps
+"""Large lattices stay interactive (tissue.stepping.frame_budget, issue 15): a frame whose substeps
 do not fit the budget runs fewer, longer steps within the stability guard, never freezing."""
 
 import math
@@ -6,12 +6,12 @@ import math
 import numpy as np
 import pytest
 
-from tissue.budget import WATCHDOG_MS, check_step_work, frame_work_ms, step_ms
 from tissue.errors import SceneError
-from tissue.frame_budget import FrameBudget
-from tissue.physics.autostep import STABILITY_SAFETY, damped_critical_dt
 from tissue.scene import resolve_scene
 from tissue.simulation import Simulation
+from tissue.stepping.autostep import STABILITY_SAFETY, damped_critical_dt
+from tissue.stepping.budget import WATCHDOG_MS, check_step_work, frame_work_ms, step_ms
+from tissue.stepping.frame_budget import FrameBudget
 
 
 class _Model:  # plan() needs the model only for the guard, which these tests set
@@ -73,7 +73,7 @@ def test_a_large_lattice_keeps_its_frame_rate_and_stays_stable(monkeypatch):
 
 
 def test_the_policy_refuses_only_what_one_step_cannot_bound():
-    """tissue.budget: any substeps count is the frame budget's to schedule; one step over the
+    """tissue.stepping.budget: any substeps count is the frame budget's to schedule; one step over the
     watchdog is refused, naming the lattice and the integrator, with what would fit."""
     for integ in ("symplectic", "explicit", "verlet"):
         check_step_work((256, 256), integ, "scene")  # the largest lattice: one step fits

@@ -76,3 +76,65 @@ def test_importing_every_app_module_loads_no_instrument():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=ROOT)
     assert out.stdout.strip() == "", f"tissue_app imported: {out.stdout.strip()}"
+
+
+# ------------------------------------------------------------------ layers inside the library
+#: tissue's layers, bottom first: a module may import its own layer and the ones below, never
+#: one above (docs/design.md, "Rooms"). Lazy imports inside functions count too.
+LAYERS = (
+    ("tissue", "tissue.errors", "tissue.names", "tissue.files"),  # the base: messages, limits, files
+    ("tissue.spec", "tissue.texture", "tissue.records"),  # the scene's tables, the texture, records
+    ("tissue.geometry",),
+    ("tissue.physics",),
+    ("tissue.stepping",),
+    ("tissue.scene",),
+    ("tissue.data",),
+    ("tissue.playback", "tissue.interaction", "tissue.export"),
+    ("tissue.changes", "tissue.simulation"),
+    ("tissue.batch", "tissue.studies", "tissue.experiments", "tissue.calibration"),
+)
+
+
+def layer_of(module: str) -> int:
+    """The layer of a tissue module: its longest listed prefix."""
+    best, rank = "", -1
+    for i, names in enumerate(LAYERS):
+        for name in names:
+            if (module == name or module.startswith(name + ".")) and len(name) > len(best):
+                best, rank = name, i
+    return rank
+
+
+def upward_imports(graph: dict[str, set[str]]) -> list[str]:
+    """``a -> b`` for every tissue module ``a`` importing a tissue module ``b`` of a higher layer."""
+    out = []
+    for mod, targets in sorted(graph.items()):
+        if mod.split(".")[0] != "tissue":
+            continue
+        for t in sorted(targets):
+            if t.startswith("tissue.") and layer_of(t) > layer_of(mod):
+                out.append(f"{mod} -> {t}")
+    return out
+
+
+def test_every_library_module_has_a_layer():
+    from test_import_graph import modules
+
+    missing = [m for m in modules() if m.split(".")[0] == "tissue" and layer_of(m) < 0]
+    assert missing == []
+
+
+def test_no_library_module_imports_a_layer_above_its_own():
+    """Geometry reads files through tissue.files (not the data loaders above it); physics
+    takes its tables from tissue.spec (the experiment files are read above it)."""
+    from test_import_graph import import_graph
+
+    assert upward_imports(import_graph()) == []
+
+
+def test_the_layer_check_catches_the_breaks_it_guards():
+    graph = {"tissue.geometry.base_surface": {"tissue.data.loaders"},
+             "tissue.physics.params": {"tissue.scene"},
+             "tissue.simulation": {"tissue.physics.model", "tissue.spec"}}
+    assert upward_imports(graph) == ["tissue.geometry.base_surface -> tissue.data.loaders",
+                                     "tissue.physics.params -> tissue.scene"]

@@ -10,10 +10,11 @@ import pytest
 from tissue import names
 from tissue.errors import ParameterError
 from tissue.experiments import EXPERIMENTS, load_experiment
+from tissue.experiments.config import experiment_config, experiment_physics
 from tissue.physics.integrators import INTEGRATORS
 from tissue.physics.laws import LAWS
 from tissue.physics.model import build_model
-from tissue.physics.params import experiment_config, experiment_physics, physics_model_params
+from tissue.physics.params import physics_model_params
 from tissue.scene import (
     PhysicsSpec,
     builtin_scene_names,

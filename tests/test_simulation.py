@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from tissue.errors import SceneError
-from tissue.physics.autostep import damped_critical_dt
 from tissue.scene import scene_from_dict
 from tissue.simulation import DragInfo, Simulation, build_simulation
+from tissue.stepping.autostep import damped_critical_dt
 
 
 @pytest.fixture
@@ -39,7 +39,7 @@ def test_playback_moves_the_rest_lattice_and_loops():
     assert np.abs(s.model.rest - r0).max() > 1e-3  # the heart beats
     s.set_playback(frame=0)
     np.testing.assert_allclose(s.model.rest, r0, atol=1e-12)
-    s._move_rest(len(s.frames) / s.scene.data.fps)  # one full period later: same frame
+    s.move_rest(len(s.frames) / s.scene.data.fps)  # one full period later: same frame
     np.testing.assert_allclose(s.model.rest, r0, atol=1e-9)
     assert s.frame == 0
 
@@ -75,7 +75,7 @@ def test_drag_pulls_towards_the_target_and_release_removes_it(sim):
     assert 0 < np.linalg.norm(drag.force) <= drag.setting.max_force * (1 + 1e-12)
     sim.end_drag("a")
     assert sim.drag_ids() == []
-    assert sim._control().drag is None
+    assert sim.control().drag is None
 
 
 def test_bad_param_patch_changes_nothing(sim):

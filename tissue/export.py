@@ -13,7 +13,7 @@
 UV convention: UV = (u, v), u along the image width, v up the image (OpenGL /
 trimesh convention; glTF's flipped v is handled by trimesh).
 
-Every file is written atomically (:func:`tissue.data.files.write_file_bytes`).
+Every file is written atomically (:func:`tissue.files.write_file_bytes`).
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tissue.data.files import write_file_bytes, write_file_text
 from tissue.errors import DataError, ParameterError
+from tissue.files import write_file_bytes, write_file_text
 
 __all__ = ["EXPORT_FORMATS", "export_files", "export_mesh", "sample_texture"]
 

@@ -2,8 +2,10 @@
 
 A scene names its data (the built-in synthetic sample or a frame-sequence
 file), the display geometry, the physics model and its parameters, constant
-loads, interaction settings and playback. The schema below is the single
-source of truth: the CLI, the viewer and the REST API all validate through it.
+loads, interaction settings and playback. The schema is the single source of
+truth: the CLI, the viewer and the REST API all validate through it. Its tables
+(with every field's default, bounds, unit and label) are :mod:`tissue.spec`; this
+module is the whole scene, its error messages and its files.
 Unknown keys are refused (a typo must not be silently ignored).
 
 Built-in scenes live in ``tissue/scenes/*.toml``; users pass their own by path.
@@ -20,200 +22,55 @@ import difflib
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, Field, ValidationError, field_validator, model_validator
 
 from tissue.errors import SceneError
-from tissue.names import (
-    ACCURACY_NAMES,
-    FAMILY_NAMES,
-    FIXED_NAMES,
-    INTEGRATOR_NAMES,
-    LAW_NAMES,
-    MAX_DISPLAY_RESOLUTION,
-    MAX_LOADS,
-    MAX_PHYSICS_LATTICE,
-    MAX_SCENE_FILE_BYTES,
-    MAX_SUBSTEPS,
-    PRECISION_NAMES,
+from tissue.names import FAMILY_NAMES, MAX_LOADS, MAX_SCENE_FILE_BYTES
+from tissue.spec import (
+    FAMILY_DEFAULTS,
+    BaseSurfaceSpec,
+    DataSpec,
+    FamilySpec,
+    GeometrySpec,
+    InteractionSpec,
+    LoadSpec,
+    PhysicsSpec,
+    PlaybackSpec,
+    ServeSpec,
+    Table,
+    VirtualSpec,
 )
 
 DATA_SUFFIXES = (".csv", ".npy", ".json")
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-NonNeg = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
-Positive = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
-Vec3 = tuple[Finite, Finite, Finite]
+__all__ = [
+    "DATA_SUFFIXES",
+    "FAMILY_DEFAULTS",
+    "FAMILY_NAMES",
+    "BaseSurfaceSpec",
+    "DataSpec",
+    "FamilySpec",
+    "GeometrySpec",
+    "InteractionSpec",
+    "LoadSpec",
+    "PhysicsSpec",
+    "PlaybackSpec",
+    "Scene",
+    "ServeSpec",
+    "VirtualSpec",
+    "builtin_scene_names",
+    "builtin_scene_path",
+    "format_validation_error",
+    "load_scene_file",
+    "resolve_scene",
+    "scene_for_data_file",
+    "scene_from_dict",
+]
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
-
-
-class DataSpec(_Strict):
-    """Where the frames come from."""
-
-    source: str = Field("sample", description='"sample" or a path to a CSV / NPY / JSON sequence')
-    lattice: tuple[Annotated[int, Field(ge=2, le=16)], Annotated[int, Field(ge=2, le=16)]] = (3, 3)
-    frames: Annotated[int, Field(ge=1, le=100_000)] = 800
-    fps: Positive = Field(40.0, description="data frame rate, frames per second")
-
-
-class BaseSurfaceSpec(_Strict):
-    """SPEC 1.5: a fixed detail field added along the smooth surface's normal."""
-
-    enabled: bool = True
-    source: str = Field("generated", description='"generated" (sample prior) or a file path')
-    scale: Finite = Field(1.0, description="height scale, data units (mm) per unit of the file")
-
-
-class GeometrySpec(_Strict):
-    resolution: Annotated[int, Field(ge=2, le=MAX_DISPLAY_RESOLUTION)] = 64
-    method: Literal["auto", "bezier", "piecewise"] = "auto"
-    base_surface: BaseSurfaceSpec = BaseSurfaceSpec()
-
-
-#: The defaults of a bare scene are the built-in heart's (issue 12): a scene that states only
-#: ``name`` simulates like ``tissue/scenes/heart.toml``. Values are ours (the article gives
-#: none): k in force/length, c in force*time/length, h per the law (dynamic: force/length^2).
-FAMILY_DEFAULTS: dict[str, dict[str, Any]] = {
-    "structural": {"k": 40.0, "c": 0.3, "law": "dynamic", "h": 20.0},
-    "shear": {"k": 20.0, "c": 0.2, "law": "linear", "h": 0.0},
-    "bending": {"k": 8.0, "c": 0.02, "law": "linear", "h": 0.0},
-    "reinforcing": {"k": 8.0, "c": 0.02, "law": "linear", "h": 0.0},
-}
-
-
-class FamilySpec(_Strict):
-    """One spring family (SPEC 2): f = law(dl) + c * (relative velocity along the spring).
-
-    No field defaults here: a family's defaults are its row of :data:`FAMILY_DEFAULTS`,
-    filled in by :class:`PhysicsSpec` for the keys a scene leaves out."""
-
-    enabled: bool = True
-    k: NonNeg = Field(description="small-strain stiffness k0, force per length")
-    c: NonNeg = Field(description="damping, force per velocity")
-    law: Literal[LAW_NAMES]  # type: ignore[valid-type]
-    h: NonNeg = Field(description="nonlinearity: dynamic law f = (k + h|dl|) dl; exponential b")
-
-
-class VirtualSpec(_Strict):
-    """SPEC 2.2 virtual body springs: f = h1 l^2 + h2 l + h3 (ramped below eps) + c v.
-
-    creep = (h1, h2, h3) while the spring extends, relax while it shortens (h1
-    force/length^2, h2 force/length, h3 force); eps (length) ramps h3 to zero at
-    rest; continuous scales the relaxation law at each extend -> shorten switch so the
-    force is continuous (``false`` is the article's plain switch, see
-    :class:`tissue.physics.params.VirtualParams`). Defaults: the heart's (ours)."""
-
-    enabled: bool = True
-    creep: tuple[NonNeg, NonNeg, NonNeg] = (2.0, 1.0, 0.02)
-    relax: tuple[NonNeg, NonNeg, NonNeg] = (2.0, 1.5, 0.02)
-    c: NonNeg = 0.1
-    eps: Positive = 0.05
-    continuous: bool = True
-
-
-def _family_field(name: str):
-    return Field(default_factory=lambda: FamilySpec(**FAMILY_DEFAULTS[name]))
-
-
-class PhysicsSpec(_Strict):
-    """The physics model and its step (SPEC 2). The only user-facing definition of the
-    physics: the model is built from it by :func:`tissue.physics.params.physics_model_params`.
-
-    ``integrator`` / ``dt`` / ``substeps`` are what the user asked for; with an
-    ``accuracy`` other than manual (or a ``tolerance``) the simulation chooses its own
-    step and shows it beside these (``Simulation.step_setting``), leaving them as set.
-    Defaults: the built-in heart's (16 x 16 particles, 1/960 s x 16 substeps = real time
-    at 60 frames/s; mass and damping ours)."""
-
-    enabled: bool = True
-    lattice: tuple[
-        Annotated[int, Field(ge=2, le=MAX_PHYSICS_LATTICE)],
-        Annotated[int, Field(ge=2, le=MAX_PHYSICS_LATTICE)],
-    ] | Literal["data"] = (16, 16)
-    mass: Positive = Field(0.01, description="mass per particle")
-    fixed: Literal[FIXED_NAMES] | Annotated[  # type: ignore[valid-type]
-        list[Annotated[int, Field(ge=0, lt=MAX_PHYSICS_LATTICE**2)]],
-        Field(max_length=MAX_PHYSICS_LATTICE**2)] = "corners"
-    global_damping: NonNeg = Field(5.0, description="mass-proportional damping rate, 1/s")
-    integrator: Literal[INTEGRATOR_NAMES] = "symplectic"  # type: ignore[valid-type]
-    dt: Annotated[float, Field(gt=0.0, le=1.0, allow_inf_nan=False)] = 1.0 / 960.0
-    substeps: Annotated[int, Field(ge=1, le=MAX_SUBSTEPS)] = 16
-    accuracy: Literal[ACCURACY_NAMES] = Field(  # type: ignore[valid-type]
-        "manual", description="fast / balanced / accurate (relative position error 1e-2 / 1e-3 / "
-        "1e-4): the simulation picks integrator, dt and substeps; manual uses them as given")
-    tolerance: Annotated[float, Field(gt=0.0, lt=1.0, allow_inf_nan=False)] | None = Field(
-        None, description="a relative position-error tolerance; overrides accuracy when set")
-    precision: Literal[PRECISION_NAMES] = Field(  # type: ignore[valid-type]
-        "float64", description="the compiled kernel's spring path: float64, or float32 (half the "
-        "spring bytes, relative error ~1e-5; see README Performance); manual accuracy only: the "
-        "automatic choice picks its own (float32 only for tolerances >= 1e-3)")
-    structural: FamilySpec = _family_field("structural")
-    shear: FamilySpec = _family_field("shear")
-    bending: FamilySpec = _family_field("bending")
-    reinforcing: FamilySpec = _family_field("reinforcing")
-    virtual: VirtualSpec = VirtualSpec()
-
-    @model_validator(mode="before")
-    @classmethod
-    def _family_defaults(cls, data: Any) -> Any:
-        """A family table fills in only what it states; the rest is its default row."""
-        if not isinstance(data, dict):
-            return data
-        out = dict(data)
-        for name in FAMILY_NAMES:
-            given = out.get(name)
-            if isinstance(given, dict):
-                out[name] = {**FAMILY_DEFAULTS[name], **given}
-        return out
-
-
-class LoadSpec(_Strict):
-    """A constant external force on one physics particle (row-major index)."""
-
-    particle: Annotated[int, Field(ge=0)]
-    force: Vec3
-
-
-class InteractionSpec(_Strict):
-    """Point-and-drag: a spring pulling the picked particles towards the pointer
-    (defaults: the heart's, ours).
-
-    ``auto`` (default): stiffness, force limit and grab radius are derived from the model
-    at each grab (:mod:`tissue.physics.drag`); the three numbers below are used only with
-    ``auto = false``. ``lift``: the pull also rises towards the viewer by ``lift`` times
-    the pointer's offset (on the pointer's ray; 0 = in the camera-facing plane)."""
-
-    auto: bool = Field(True, description="derive drag stiffness, force limit and grab radius "
-                                         "from the model at each grab")
-    lift: Annotated[float, Field(ge=0.0, le=5.0, allow_inf_nan=False)] = Field(
-        1.0, description="rise towards the viewer per unit of pointer offset")
-    drag_stiffness: NonNeg = 20.0
-    drag_damping: NonNeg = 0.1
-    max_force: Positive = 40.0
-    radius: NonNeg = Field(1.0, description="falloff radius (data units); 0 = nearest particle only")
-
-
-class PlaybackSpec(_Strict):
-    playing: bool = True
-    speed: Annotated[float, Field(ge=0.0, le=10.0, allow_inf_nan=False)] = 1.0
-    frame: Annotated[int, Field(ge=0)] = 0
-    fps: Annotated[float, Field(gt=0.0, le=240.0, allow_inf_nan=False)] = Field(
-        60.0, description="simulation / display frame rate"
-    )
-
-
-class ServeSpec(_Strict):
-    """How ``tissue serve`` shows the scene when its ``--mode`` is not given."""
-
-    mode: Literal["shared", "private"] = Field(
-        "shared", description="shared: one tissue for every browser; private: one per tab")
-
-
-class Scene(_Strict):
+class Scene(Table):
     """A whole scene. ``path`` is where it was read from (for resolving relative files)."""
 
     name: str
@@ -364,9 +221,9 @@ def scene_from_dict(data: dict[str, Any], source: str = "<scene>", path: str | N
 
 def load_scene_file(path: str | Path) -> Scene:
     """Read and validate a TOML scene file: a regular file of at most ``MAX_SCENE_FILE_BYTES``
-    (:func:`tissue.data.files.read_file_text`), nested no deeper than the parser's recursion
+    (:func:`tissue.files.read_file_text`), nested no deeper than the parser's recursion
     limit; SceneError naming the file otherwise."""
-    from tissue.data.files import read_file_text
+    from tissue.files import read_file_text
 
     p = Path(path)
     text = read_file_text(p, "scene file", limit=MAX_SCENE_FILE_BYTES, error=SceneError)

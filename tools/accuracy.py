@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tissue.data.files import atomic_output, write_file_text
+from tissue.files import atomic_output, write_file_text
 from tissue.names import INTEGRATOR_NAMES
 from tissue_tools.bench.common import jsonable
 
@@ -72,7 +72,7 @@ def _drag_control(model):
     return Control(drags=(drag,))
 
 
-def _run(model, integrator, dt, steps, control, precision="float64"):
+def run_frames(model, integrator, dt, steps, control, precision="float64"):
     """(final State or None if diverged, wall seconds)."""
     from tissue.physics.integrators import make_integrator
     from tissue.physics.stability import SimulationDiverged
@@ -94,7 +94,7 @@ def _run(model, integrator, dt, steps, control, precision="float64"):
 
 def transient_front(scene: str = "heart", T: float = 0.5, quick: bool = False, log=print) -> dict:
     """Error vs wall time of each integrator over a dt sweep (see the module doc)."""
-    from tissue.physics.autostep import damped_critical_dt
+    from tissue.stepping.autostep import damped_critical_dt
 
     model = _scene_model(scene)
     control = _drag_control(model)
@@ -103,7 +103,7 @@ def transient_front(scene: str = "heart", T: float = 0.5, quick: bool = False, l
 
     def ref_at(div):
         n = int(math.ceil(T / (dtc / div)))
-        st, wall = _run(model, "verlet", T / n, n, control)
+        st, wall = run_frames(model, "verlet", T / n, n, control)
         return st, n, wall
 
     ref_lo, n_lo, _ = ref_at(64 if quick else 128)
@@ -122,7 +122,7 @@ def transient_front(scene: str = "heart", T: float = 0.5, quick: bool = False, l
             if steps > (60_000 if quick else 200_000) or (name == "verlet" and steps >= n_ref):
                 continue  # too long, or the reference run itself
             dt = T / steps
-            st, wall = _run(model, name, dt, steps, control)
+            st, wall = run_frames(model, name, dt, steps, control)
             if st is None:
                 err, unstable = float("inf"), True
             else:
@@ -142,19 +142,19 @@ def transient_front(scene: str = "heart", T: float = 0.5, quick: bool = False, l
 def equilibrium_times(scene: str = "heart", quick: bool = False, log=print) -> dict:
     """Wall time to residual tolerances 1e-2 .. 1e-6 (relative to the load) per integrator + Newton."""
     from tissue.physics import fast
-    from tissue.physics.autostep import _normal_at, damped_critical_dt, guard_step
     from tissue.physics.equilibrium import max_speed, static_solve
     from tissue.physics.forces import residual
     from tissue.physics.integrators import make_integrator
     from tissue.physics.stability import SimulationDiverged
     from tissue.physics.state import Control
+    from tissue.stepping.autostep import damped_critical_dt, guard_step, normal_at
 
     model = _scene_model(scene)
     i = model.n // 2 + model.shape[1] // 2
     sp = model.springs
     fmag = 0.2 * float(sp.k.max()) * float(np.median(sp.rest))  # ~20 % strain of the stiffest spring
     forces = np.zeros((model.n, 3))
-    forces[i] = fmag * _normal_at(model, i)
+    forces[i] = fmag * normal_at(model, i)
     control = Control(forces=forces)
     dtc = damped_critical_dt(model)[0]
     kern = fast.FastKernel(model) if fast.NUMBA_AVAILABLE else None
@@ -215,8 +215,8 @@ def precision_errors(scene: str = "heart", T: float = 0.5, quick: bool = False, 
     ``max |x32 - x64| / max |x64 - x(0)|``. Wall times of both runs (numba backend).
     """
     from tissue.physics import fast
-    from tissue.physics.autostep import _normal_at, damped_critical_dt
     from tissue.physics.state import Control
+    from tissue.stepping.autostep import damped_critical_dt, normal_at
 
     if not fast.NUMBA_AVAILABLE:
         return {"scene": scene, "rows": [], "skipped": "numba is not importable"}
@@ -225,26 +225,26 @@ def precision_errors(scene: str = "heart", T: float = 0.5, quick: bool = False, 
     dtc = damped_critical_dt(model)[0]
     x0 = model.initial_state().x
     n_ref = int(math.ceil(T / (dtc / (128 if quick else 256))))
-    ref, _ = _run(model, "verlet", T / n_ref, n_ref, control)
+    ref, _ = run_frames(model, "verlet", T / n_ref, n_ref, control)
     i = model.n // 2 + model.shape[1] // 2
     fmag = 0.2 * float(model.springs.k.max()) * float(np.median(model.springs.rest))
     forces = np.zeros((model.n, 3))
-    forces[i] = fmag * _normal_at(model, i)
+    forces[i] = fmag * normal_at(model, i)
     load = Control(forces=forces)
     rows = []
     for name in ("explicit", "symplectic", "verlet"):
         dt_target = 0.5 * dtc if name != "explicit" else 0.25 * dtc
         steps = max(1, int(math.ceil(T / dt_target)))
         dt = T / steps
-        a, w64 = _run(model, name, dt, steps, control, "float64")
-        b, w32 = _run(model, name, dt, steps, control, "float32")
+        a, w64 = run_frames(model, name, dt, steps, control, "float64")
+        b, w32 = run_frames(model, name, dt, steps, control, "float32")
         if a is None or b is None:
             rows.append({"integrator": name, "dt_over_crit": dt / dtc, "unstable": True})
             continue
         amp = float(np.abs(a.x - x0).max())
         eq_steps = int(math.ceil((4.0 if quick else 8.0) / dt))  # long enough to settle (damped)
-        e64, _ = _run(model, name, dt, eq_steps, load, "float64")
-        e32, _ = _run(model, name, dt, eq_steps, load, "float32")
+        e64, _ = run_frames(model, name, dt, eq_steps, load, "float64")
+        e32, _ = run_frames(model, name, dt, eq_steps, load, "float32")
         eq_amp = float(np.abs(e64.x - x0).max())
         rows.append({"integrator": name, "dt": dt, "dt_over_crit": dt / dtc, "T": T, "steps": steps,
                      "transient_error": float(np.abs(b.x - a.x).max()) / amp,

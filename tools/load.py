@@ -51,8 +51,8 @@ from typing import Any
 
 import numpy as np
 
-from tissue.data.files import write_file_text
 from tissue.errors import ParameterError
+from tissue.files import write_file_text
 from tissue_tools.viser_client import GAP_REPORT_S, ViewerClient
 
 LOCALHOST = "127.0.0.1"

@@ -221,7 +221,7 @@ def build_router(prefix: str = "/api", server_routes: bool = True,
     @r.patch("/params", response_model=s.Params,
              responses={422: {"model": s.ErrorBody}})
     def patch_params(body: s.ParamsPatch, ctx: Ctx):
-        patch = body.model_dump(exclude_none=True)
+        patch = body.to_patch()
 
         def apply(sim):
             src = ((patch.get("geometry") or {}).get("base_surface") or {}).get("source")

@@ -1,9 +1,9 @@
 """Request / response bodies of the REST API (pydantic; they drive the OpenAPI spec).
 
 Every number is validated finite; sizes are bounded so a request cannot make
-the server allocate without limit. Parameter patches are validated by the
-scene schema itself (:mod:`tissue.scene`), so the API, the GUI and scene files
-accept exactly the same values.
+the server allocate without limit. The parameter bodies are the scene schema's own
+tables (:mod:`tissue.spec`), so the OpenAPI document shows every field and the API,
+the GUI and scene files accept exactly the same values.
 """
 
 from __future__ import annotations
@@ -11,6 +11,8 @@ from __future__ import annotations
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, Strict
+
+from tissue.spec import GeometrySpec, InteractionSpec, PhysicsSpec, PlaybackSpec, partial_model
 
 # Strict: a JSON ``false`` is not the number 0 (schemathesis' negative checks, issue 11)
 Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
@@ -151,30 +153,49 @@ class Playback(BaseModel):
     speed: float
 
 
+class StepInfo(BaseModel):
+    """The step the simulation uses (read-only; :class:`tissue.records.StepSetting`)."""
+
+    integrator: str
+    dt: float = Field(description="time step, s")
+    substeps: int = Field(description="steps per display frame")
+    source: Literal["manual", "provisional", "chosen"]
+    reason: str = ""
+    precision: str = "float64"
+
+
 class Params(BaseModel):
-    """The adjustable parameters: the ``geometry``, ``physics``, ``interaction`` and
-    ``playback`` tables of the scene schema (see README, scene format), and ``step``,
-    read-only: the step the simulation uses (``integrator``, ``dt``, ``substeps``,
-    ``source`` manual / provisional / chosen, ``reason``); a PATCH naming it is refused."""
+    """The adjustable parameters: the scene schema's own ``geometry``, ``physics``,
+    ``interaction`` and ``playback`` tables (:mod:`tissue.spec`: every field with its
+    default, bounds and description; see README, scene format), and ``step``, read-only:
+    the step the simulation uses (``integrator``, ``dt``, ``substeps``, ``source`` manual /
+    provisional / chosen, ``reason``); a PATCH naming it is refused."""
 
     model_config = ConfigDict(extra="forbid")
-    geometry: dict[str, Any] | None = None
-    physics: dict[str, Any] | None = None
-    interaction: dict[str, Any] | None = None
-    playback: dict[str, Any] | None = None
-    step: dict[str, Any] | None = Field(None, description="read-only: the step in use")
+    geometry: GeometrySpec
+    physics: PhysicsSpec
+    interaction: InteractionSpec
+    playback: PlaybackSpec
+    step: StepInfo = Field(description="read-only: the step in use")
 
 
 class ParamsPatch(BaseModel):
     """A partial parameter change: any of the ``geometry``, ``physics``, ``interaction`` and
-    ``playback`` tables, each partial (validated by the scene schema, so every bound is the
-    scene format's; see README). ``step`` is read-only and not accepted here."""
+    ``playback`` tables, each partial: the scene tables with every field optional
+    (:func:`tissue.spec.partial_model`), so every bound is the scene format's (and the whole
+    merged scene is validated again; see README). ``step`` is read-only and not accepted here."""
 
     model_config = ConfigDict(extra="forbid")
-    geometry: dict[str, Any] | None = None
-    physics: dict[str, Any] | None = None
-    interaction: dict[str, Any] | None = None
-    playback: dict[str, Any] | None = None
+    geometry: partial_model(GeometrySpec) | None = None  # type: ignore[valid-type]
+    physics: partial_model(PhysicsSpec) | None = None  # type: ignore[valid-type]
+    interaction: partial_model(InteractionSpec) | None = None  # type: ignore[valid-type]
+    playback: partial_model(PlaybackSpec) | None = None  # type: ignore[valid-type]
+
+    def to_patch(self) -> dict[str, Any]:
+        """The partial dict ``Simulation.update_params`` takes: the fields given, as given (a
+        null inside a table is a value: ``physics.tolerance = null`` clears it); a null
+        table changes nothing."""
+        return {k: v for k, v in self.model_dump(exclude_unset=True).items() if v is not None}
 
 
 class ErrorBody(BaseModel):

@@ -5,7 +5,7 @@ from PIL import Image
 
 from tissue.data.sample import FIRST_FRAME
 from tissue.experiments import e2
-from tissue.physics.params import experiment_config
+from tissue.experiments.config import experiment_config
 
 
 def test_e2_scene_holds_the_article_points():

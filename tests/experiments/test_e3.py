@@ -7,7 +7,7 @@ from tolerances import SYMMETRY, assert_close
 
 from tissue.errors import ParameterError
 from tissue.experiments import e3
-from tissue.physics.params import experiment_config
+from tissue.experiments.config import experiment_config
 
 
 @pytest.fixture(scope="module")

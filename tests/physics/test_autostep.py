@@ -1,4 +1,4 @@
-"""Automatic step choice and the step guard (tissue.physics.autostep)."""
+"""Automatic step choice and the step guard (tissue.stepping.autostep)."""
 
 import math
 
@@ -6,11 +6,13 @@ import numpy as np
 import pytest
 
 from tissue.errors import ParameterError
-from tissue.physics.autostep import (
+from tissue.physics.model import build_model
+from tissue.physics.params import FamilyParams, PhysicsParams, VirtualParams
+from tissue.physics.stability import critical_dt
+from tissue.stepping.autostep import (
     ACCURACY_TOLERANCES,
     AUTO_INTEGRATORS,
     MAX_SUBSTEPS,
-    GuardedStepper,
     StepChoice,
     choose_step,
     damped_critical_dt,
@@ -19,10 +21,6 @@ from tissue.physics.autostep import (
     parse_accuracy,
     pilot_error,
 )
-from tissue.physics.model import build_model
-from tissue.physics.params import FamilyParams, PhysicsParams, VirtualParams
-from tissue.physics.stability import SimulationDiverged, critical_dt
-from tissue.physics.state import Control
 
 
 def plane(N=6, k=10.0, c=0.2, gamma=1.0, mass=0.05, law="linear", h=0.0, virtual=True):
@@ -81,7 +79,7 @@ def test_stricter_accuracy_costs_more_and_errs_less(monkeypatch):
     measured (us per frame) and may differ under load (it once picked explicit, which the
     old cost table did not list: KeyError), so the test compares each integrator's own
     pilot result, with the pilot's time budget out of the way (no deadline cut-offs)."""
-    from tissue.physics import autostep
+    from tissue.stepping import autostep
 
     monkeypatch.setattr(autostep, "PILOT_TIME_BUDGET", 1e9)
     model = plane()
@@ -130,32 +128,6 @@ def test_explicit_article_limit_predicted():
     pred = explicit_article_dt(model)
     meas = measured_dt_limit(model, "explicit", steps=4000, lo=0.3 * pred, hi=3.0 * pred, iters=10, tol=1e-6)
     assert abs(meas / pred - 1.0) < 0.10
-
-
-def test_guarded_stepper_recovers_from_stiffening_under_load():
-    """A dynamic law under a large load stiffens: the rest-state guard is not enough, the
-    stepper re-guards at the loaded state instead of returning NaN."""
-    model = plane(N=5, k=10.0, law="dynamic", h=200.0, c=0.1, gamma=1.0, virtual=False)
-    f = np.zeros((model.n, 3))
-    f[12, 2] = 5e3
-    stepper = GuardedStepper(model, "symplectic", 0.9 * damped_critical_dt(model)[0])
-    s = model.initial_state()
-    for _ in range(200):
-        s = stepper.advance(s, Control(forces=f))
-        assert s.is_finite()
-    assert stepper.regards >= 1 and stepper.messages
-
-
-def test_guarded_stepper_refuses_clearly():
-    model = plane(N=4, k=10.0, law="exponential", h=5.0, c=0.0, gamma=0.0, virtual=False)
-    f = np.zeros((model.n, 3))
-    f[5, 2] = 1e12
-    stepper = GuardedStepper(model, "symplectic", 1e-2)
-    s = model.initial_state()
-    with pytest.raises(SimulationDiverged, match="implicit Euler"):
-        for _ in range(500):
-            s = stepper.advance(s, Control(forces=f))
-    assert s.is_finite()  # the last returned state is good
 
 
 def test_simulation_uses_the_choice():

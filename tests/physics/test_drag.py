@@ -107,7 +107,7 @@ def test_the_grab_holds_a_material_point_while_the_heart_beats(sim):
     assert np.linalg.norm(drag.rest - rest0) > 0.2  # the heart moved the grabbed point's rest
     np.testing.assert_allclose(drag.target - drag.rest, pull0, atol=1e-12)  # same pull
     # the rest point is the grabbed particles' weighted rest position, carried
-    g = sim._drags["d"].force
+    g = sim.interaction.grab("d").force
     np.testing.assert_allclose(drag.rest, g.weights @ (info.rest_positions[g.indices] - g.offsets),
                                atol=1e-9)
 

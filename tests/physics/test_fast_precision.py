@@ -7,15 +7,15 @@ import pytest
 
 from tissue.errors import ParameterError
 from tissue.physics import fast
-from tissue.physics.autostep import FLOAT32_MIN_SPRINGS, FLOAT32_MIN_TOLERANCE, choose_precision
 from tissue.physics.integrators import make_integrator
 from tissue.scene import scene_from_dict
+from tissue.stepping.autostep import FLOAT32_MIN_SPRINGS, FLOAT32_MIN_TOLERANCE, choose_precision
 from tissue_tools.bench.common import bench_model
 
 pytestmark = pytest.mark.skipif(not fast.NUMBA_AVAILABLE, reason="numba not importable")
 
 
-def _run(model, state, precision, steps=300, dt=1e-4, scheme="symplectic"):
+def run_frames(model, state, precision, steps=300, dt=1e-4, scheme="symplectic"):
     integ = make_integrator(scheme, model, backend="numba", precision=precision)
     s = state.copy()
     for _ in range(steps):
@@ -26,8 +26,8 @@ def _run(model, state, precision, steps=300, dt=1e-4, scheme="symplectic"):
 @pytest.mark.parametrize("scheme", ["explicit", "symplectic", "verlet"])
 def test_float32_stays_within_its_measured_error_of_float64(scheme):
     model, state = bench_model(24)
-    a, _ = _run(model, state, "float64", scheme=scheme)
-    b, integ = _run(model, state, "float32", scheme=scheme)
+    a, _ = run_frames(model, state, "float64", scheme=scheme)
+    b, integ = run_frames(model, state, "float32", scheme=scheme)
     assert integ._fast.precision == "float32" and integ._fast._F.dtype == np.float32
     assert b.x.dtype == np.float64 and b.v.dtype == np.float64  # the public arrays stay float64
     moved = np.abs(a.x - state.x).max()

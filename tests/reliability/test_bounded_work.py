@@ -114,7 +114,7 @@ def test_break5_concurrent_long_steps_are_bounded_and_readers_are_not_starved(mo
 
 
 # ---------------------------------------------------------------- break 6: work budget, watchdog
-# Issue 15 changed the policy (tissue/budget.py): any substeps count is scheduled by the frame
+# Issue 15 changed the policy (tissue/stepping/budget.py): any substeps count is scheduled by the frame
 # budget, so what is refused is ONE step over the watchdog (an implicit solve on a huge lattice);
 # the wedge below is still refused, now for its lattice x integrator, and the patch that is
 # refused is the one that makes one step unbounded (substeps alone are accepted).
@@ -149,7 +149,7 @@ def test_break6_a_scene_over_the_work_budget_is_refused_before_it_is_applied(tmp
 
 
 def test_break6_the_watchdog_cuts_a_long_frame_between_substeps(monkeypatch):
-    import tissue.simulation as simmod
+    import tissue.stepping.stepper as simmod
     from tissue.simulation import build_simulation
 
     sim = build_simulation("heart-fine")

@@ -208,7 +208,7 @@ def test_every_command_names_its_file_arguments():
 
 # ------------------------------------------------------------------------ atomic writes
 def test_a_write_replaces_a_symlink_and_leaves_its_target_untouched(tmp_path):
-    from tissue.data.files import write_file_text
+    from tissue.files import write_file_text
 
     target = tmp_path / "target.txt"
     target.write_text("precious\n")
@@ -382,8 +382,8 @@ def test_a_device_or_fifo_input_is_refused_without_reading_it(blocking_results, 
 
 
 def test_the_read_cap_holds_when_stat_says_less(tmp_path):
-    from tissue.data.files import read_file_bytes
     from tissue.errors import DataError
+    from tissue.files import read_file_bytes
 
     maps = Path("/proc/self/maps")  # a regular file whose stat size is 0
     assert maps.stat().st_size == 0 and len(maps.read_bytes()) > 200

@@ -120,7 +120,7 @@ def test_other_parts(result):
 
 
 def test_step_cost_rows_beside_the_policy_table(result):
-    from tissue.budget import cost_ns
+    from tissue.stepping.budget import cost_ns
 
     _, data, _ = result
     rows = data["step_cost"]

@@ -138,7 +138,7 @@ def test_interactive_rows_and_the_largest_lattice():
 
 
 def test_a_refused_interactive_size_is_a_row_with_the_reason(monkeypatch):
-    """The work policy may refuse a size (tissue.budget): the bench goes on with a row that
+    """The work policy may refuse a size (tissue.stepping.budget): the bench goes on with a row that
     says why, and the largest-lattice figures skip it."""
     from tissue.errors import SceneError
     from tissue_tools.bench import interactive

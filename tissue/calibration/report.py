@@ -16,7 +16,7 @@ import numpy as np
 
 from tissue.calibration.calibrate import calibrate, fitted_scene
 from tissue.calibration.measurement import check_measurement, load_measurement
-from tissue.data.files import atomic_output, write_file_text
+from tissue.files import atomic_output, write_file_text
 from tissue.scene import Scene, resolve_scene
 from tissue.studies.runner import terminal_progress
 from tissue.studies.scenes import scene_to_toml, scene_with

@@ -32,7 +32,7 @@ File formats (:func:`load_frames` picks by suffix):
 
 Limits (``tissue.names``, issue 11), checked before the content is parsed so
 peak memory stays bounded: a regular file of at most ``MAX_DATA_FILE_BYTES``
-bytes (read with that hard cap, :func:`tissue.data.files.read_file_bytes`, so a
+bytes (read with that hard cap, :func:`tissue.files.read_file_bytes`, so a
 device, a FIFO or a file whose size ``stat`` misreports cannot take more), a
 lattice of at most ``MAX_DATA_LATTICE`` points a side and ``MAX_DATA_POINTS``
 points in the whole sequence (an NPY's shape is read from its header, whose data
@@ -49,13 +49,12 @@ import csv
 import io
 import json
 import math
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from tissue.data.files import read_file_bytes, read_file_text
 from tissue.errors import DataError
+from tissue.files import read_file_bytes, read_file_text, read_npy
 from tissue.names import MAX_DATA_COORDINATE, MAX_DATA_LATTICE, MAX_DATA_POINTS
 
 __all__ = ["load_frames", "validate_frames", "CSV_COLUMNS"]
@@ -148,42 +147,6 @@ def load_frames(path) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- NPY
-
-
-def read_npy(path: Path, what: str = "data file",
-             check_shape: Callable[[tuple[int, ...]], None] | None = None) -> np.ndarray:
-    """The array of an NPY file (read-only, its dtype), read with the byte cap of
-    :func:`read_file_bytes`.
-
-    The header is parsed first: objects (pickles) are refused, ``check_shape(shape)`` may
-    refuse the shape, and the data the header claims must fit in the bytes the file holds
-    (else numpy would allocate the claimed array before finding out). DataError naming the
-    file for every problem."""
-    data = read_file_bytes(path, what)
-    fh = io.BytesIO(data)
-    try:
-        version = np.lib.format.read_magic(fh)
-        read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
-                else np.lib.format.read_array_header_2_0)
-        shape, fortran, dtype = read(fh)
-    except (ValueError, EOFError, SyntaxError, TypeError) as exc:
-        raise DataError(f"{path}: not a readable NPY file ({exc})") from None
-    shape = tuple(int(d) for d in shape)
-    if dtype.hasobject:
-        raise DataError(f"{path}: not a readable NPY file (it holds Python objects; pickles are "
-                        "refused): expected real numbers")
-    if check_shape is not None:
-        check_shape(shape)
-    count, start = math.prod(shape), fh.tell()
-    need, have = count * dtype.itemsize, len(data) - start
-    if need > have:
-        raise DataError(f"{path}: not a readable NPY file (its header claims shape {shape}, "
-                        f"{need} bytes of data; the file holds {have})")
-    try:  # a read-only view of the bytes read: no second copy
-        flat = np.frombuffer(data, dtype=dtype, count=count, offset=start)
-        return flat.reshape(shape, order="F" if fortran else "C")
-    except ValueError as exc:
-        raise DataError(f"{path}: not a readable NPY file ({exc})") from None
 
 
 def _load_npy(path: Path) -> np.ndarray:

@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 
 from tissue.experiments import claim_table
+from tissue.experiments.config import experiment_config, experiment_physics
 from tissue.names import FAMILY_NAMES
 from tissue.physics.forces import compute_forces
 from tissue.physics.model import build_model
-from tissue.physics.params import experiment_config, experiment_physics
 from tissue.physics.state import State
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "experiments" / "e1.toml"

@@ -25,9 +25,9 @@ import numpy as np
 
 from tissue.errors import ParameterError
 from tissue.experiments import claim_table
+from tissue.experiments.config import experiment_config, experiment_physics
 from tissue.physics.equilibrium import run_to_equilibrium, static_solve
 from tissue.physics.model import build_model
-from tissue.physics.params import experiment_config, experiment_physics
 from tissue.physics.state import Control
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "experiments" / "e2.toml"

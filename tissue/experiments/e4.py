@@ -21,10 +21,11 @@ from pathlib import Path
 import numpy as np
 
 from tissue.experiments import claim_table
+from tissue.experiments.config import experiment_config, experiment_physics
 from tissue.names import FAMILY_NAMES
 from tissue.physics.equilibrium import static_solve
 from tissue.physics.model import build_model
-from tissue.physics.params import PhysicsParams, experiment_config, experiment_physics
+from tissue.physics.params import PhysicsParams
 from tissue.physics.state import Control
 
 SCENE = Path(__file__).resolve().parents[1] / "scenes" / "experiments" / "e4.toml"

@@ -84,10 +84,10 @@ def run(**options) -> dict:
     machine, data, note.
     """
     from tissue.data.sample import SAMPLE_LABEL, sample_sequence
+    from tissue.experiments.config import experiment_config
     from tissue.geometry.bernstein import collocation_matrix
     from tissue.geometry.bezier import grid_bernstein_matrices
     from tissue.geometry.operators import surface_operator
-    from tissue.physics.params import experiment_config
 
     cfg = experiment_config(SCENE, options)["run"]
     repeats = _int_option("repeats", cfg["repeats"], 1)

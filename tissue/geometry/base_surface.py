@@ -40,9 +40,8 @@ from scipy import ndimage
 from scipy.interpolate import RectBivariateSpline
 from scipy.spatial import cKDTree
 
-from tissue.data.files import read_file_bytes, read_file_text
-from tissue.data.loaders import read_npy
 from tissue.errors import DataError, ParameterError
+from tissue.files import read_file_bytes, read_file_text, read_npy
 from tissue.names import MAX_IMAGE_PIXELS
 
 __all__ = ["BaseSurface", "generated_prior"]

@@ -94,6 +94,14 @@ class Integrator:
             return self._fast.forces(state, control)
         return compute_forces(self.model, state, control)
 
+    def notify_model_changed(self) -> None:
+        """The model's coefficients changed in place (spring k / c / h through
+        :meth:`tissue.physics.model.Model.set_family_values`, mass, damping, virtual
+        springs): refresh what this integrator derived from them. The compiled kernel reads
+        the model's arrays at every step and re-derives its spring copies and block constants
+        from ``springs.version`` / ``springs.coef_version``, which ``set_family_values``
+        bumps; its thread choice and compiled code stay."""
+
     def set_backend(self, backend: str = "auto", precision: str = "float64") -> Integrator:
         """``"numpy"`` (reference), ``"numba"`` (compiled, tissue.physics.fast) or ``"auto"``
         (numba when importable and the laws are built-in, else numpy). Returns self.
@@ -218,6 +226,10 @@ class ImplicitEuler(Integrator):
         fixed = np.nonzero(model.fixed)[0]
         self._cdofs = (3 * fixed[:, None] + np.arange(3)).ravel()
         self._mass3 = np.repeat(model.mass, 3)
+
+    def notify_model_changed(self) -> None:
+        """The masses may have changed: the system's mass diagonal is re-read."""
+        self._mass3 = np.repeat(self.model.mass, 3)
 
     def _kernel_step(self, s, out, control, dt):
         if self.solver != "cg":

@@ -177,10 +177,7 @@ class Model:
         self.global_damping = float(params.global_damping)
         self.gravity = np.asarray(params.gravity, dtype=np.float64).reshape(3)
         self._build_springs(params)
-        vp = params.virtual
-        self.virtual = vp if vp.active and self.free.any() else None
-        self.creep = np.asarray(vp.creep, dtype=np.float64)
-        self.relax = np.asarray(vp.relax, dtype=np.float64)
+        self.set_virtual(params.virtual)
         self.data_operator = None
         self.data_shape: tuple[int, int] | None = None
 
@@ -309,8 +306,10 @@ class Model:
         """View of flat positions (N, 3) as the lattice (P, Q, 3)."""
         return np.asarray(x).reshape(self.shape + (3,))
 
-    def set_family_values(self, name: str, k=None, c=None) -> None:
-        """Per-spring stiffness / damping of a built family: scalars or (S_family,) arrays."""
+    def set_family_values(self, name: str, k=None, c=None, h=None) -> None:
+        """Per-spring stiffness / damping / law parameter of a built family, in place:
+        scalars or (S_family,) arrays (force/length, force*time/length, the law's h). Bumps
+        ``springs.version`` and ``springs.coef_version`` so copies refresh."""
         if name not in self.families:
             raise ParameterError(f"family {name!r} is not built in this model; built: {list(self.families)}")
         sl = self.families[name]
@@ -318,8 +317,28 @@ class Model:
             self.springs.k[sl] = k
         if c is not None:
             self.springs.c[sl] = c
+        if h is not None:
+            self.springs.h[sl] = h
         self.springs.version += 1
         self.springs.coef_version += 1
+
+    def set_particle_values(self, mass=None, global_damping=None) -> None:
+        """Masses (scalar or (N,) / (P, Q), mass units, > 0) and the global damping rate
+        (1/time) in place; the inverse masses follow (0 for fixed particles)."""
+        if mass is not None:
+            m = np.broadcast_to(np.asarray(mass, dtype=np.float64).reshape(-1) if np.ndim(mass)
+                                else np.float64(mass), (self.n,))
+            self.mass[:] = m
+            self.inv_mass[:] = np.where(self.fixed, 0.0, 1.0 / self.mass)
+        if global_damping is not None:
+            self.global_damping = float(global_damping)
+
+    def set_virtual(self, vp) -> None:
+        """New virtual-spring values (a VirtualParams) in place: built exactly as at
+        construction (None when inactive or nothing is free)."""
+        self.virtual = vp if vp.active and self.free.any() else None
+        self.creep = np.asarray(vp.creep, dtype=np.float64)
+        self.relax = np.asarray(vp.relax, dtype=np.float64)
 
     def __repr__(self) -> str:
         fams = ", ".join(f"{k}:{v.stop - v.start}" for k, v in self.families.items())

@@ -1,40 +1,43 @@
-"""The physics model's parameters: an internal, already-validated value.
+"""The physics model's parameters: plain values derived from the scene's physics table.
 
-The user-facing definition of the physics, with the only defaults, is the
-scene schema :class:`tissue.scene.PhysicsSpec`; :func:`physics_model_params`
-is the one function that turns it into these dataclasses, which the model is
-built from. Code that builds a model directly (tests, benchmarks, experiments
-with their own lattice) states its values; the fields' defaults here are
-neutral (no damping, no virtual springs, unit mass, a unit linear spring), not
-a second set of physics choices. The model checks only what it cannot survive
-(:meth:`PhysicsParams.check`: non-finite or negative numbers, unknown names).
+The user-facing definition of the physics, with the only defaults, bounds and units, is
+the scene schema (:class:`tissue.spec.PhysicsSpec`, :class:`tissue.spec.FamilySpec`,
+:class:`tissue.spec.VirtualSpec`). The model is built from plain values whose fields ARE
+those tables' fields (the dataclasses below are generated from them, not restated), plus
+what only code can give (per-particle fields, anisotropy, a custom law instance, gravity):
 
-Units are the data's (the sample heart data is in millimetres); forces are in
-model units, time in model seconds.
+    FamilyParams   one spring family: FamilySpec's fields + k_field, c_field, direction_scale
+    VirtualParams  virtual body springs: VirtualSpec's fields
+    PhysicsParams  families, virtual, PhysicsSpec's mass / fixed / global_damping (mass may be
+                   a per-particle array) + gravity, skip_fixed_springs
 
-    FamilyParams   one spring family (structural / shear / bending / reinforcing)
-    VirtualParams  virtual body springs (creep / relaxation law, damping, ramp)
-    PhysicsParams  everything: families, virtual springs, masses, fixed particles,
-                   global damping, gravity
+:func:`physics_model_params` turns a validated PhysicsSpec into these (field by field from the
+table's own field list). Code that builds a model directly (tests, benchmarks, experiments
+with their own lattice) states its values; the defaults here are neutral (no damping, no
+virtual springs, unit mass, a unit linear spring), not a second set of physics choices. The
+model checks only what it cannot survive (``check()``: the table's own bounds, unknown names),
+with a :class:`~tissue.errors.ParameterError` naming the field.
 
-Experiment files (``tissue/scenes/experiments/eN.toml``) state their physics in
-the scene dialect (``[physics]``, ``[physics.structural]``, ``[physics.virtual]``)
-and are read by :func:`experiment_config` / :func:`experiment_physics`.
+Units are the data's (the sample heart data is in millimetres); forces are in model units,
+time in model seconds. Experiment files are read above the physics
+(:mod:`tissue.experiments.config`).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
 from types import MappingProxyType
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
+from pydantic import TypeAdapter, ValidationError
 
 from tissue.errors import ParameterError
 from tissue.names import FAMILY_NAMES, FIXED_NAMES
-from tissue.physics.laws import StiffnessLaw, get_law
+from tissue.physics.laws import get_law
+from tissue.spec import FamilySpec, PhysicsSpec, VirtualSpec
 
 __all__ = [
     "FAMILY_NAMES",
@@ -43,8 +46,6 @@ __all__ = [
     "PhysicsParams",
     "VirtualParams",
     "default_params",
-    "experiment_config",
-    "experiment_physics",
     "physics_model_params",
 ]
 
@@ -59,43 +60,58 @@ FAMILY_OFFSETS: Mapping[str, tuple[tuple[int, int], ...]] = MappingProxyType(
     }
 )
 
-
-def _finite(value: float, name: str, minimum: float | None = 0.0) -> float:
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise ParameterError(f"{name}: expected a number, got {value!r}") from None
-    if not math.isfinite(x):
-        raise ParameterError(f"{name}: expected a finite number, got {value!r}")
-    if minimum is not None and x < minimum:
-        raise ParameterError(f"{name}: expected a value >= {minimum}, got {x!r}")
-    return x
+#: the PhysicsSpec fields the model takes (the rest are the simulation's: lattice, step, accuracy)
+MODEL_FIELDS = ("mass", "fixed", "global_damping")
 
 
-@dataclass
-class FamilyParams:
-    """One spring family.
+def _adapter(spec, name: str) -> TypeAdapter:
+    field = spec.model_fields[name]
+    if not field.metadata:
+        return TypeAdapter(field.annotation)
+    return TypeAdapter(Annotated[(field.annotation, *field.metadata)])
 
-    enabled: build the family at all.
-    k: small-strain stiffness (force/length), >= 0; ``k == 0`` means not built.
-    c: damping along the spring (force*time/length), >= 0: ``c (v_b - v_a).e``.
-    law: ``"linear"`` | ``"dynamic"`` | ``"exponential"`` or a StiffnessLaw instance.
-    h: the law's parameter (dynamic: force/length^2; exponential: b in 1/length).
-    k_field, c_field: optional (P, Q) float64 per-particle multipliers (regions /
-        masks); a spring gets the mean of its two end particles' values.
-    direction_scale: (s_u, s_v) anisotropy multiplier; a spring with lattice
-        offset (di, dj) is scaled by (|di| s_u + |dj| s_v) / (|di| + |dj|).
-    """
 
-    enabled: bool = True
-    k: float = 1.0
-    c: float = 0.0
-    law: str | StiffnessLaw = "linear"
-    h: float = 0.0
-    k_field: np.ndarray | None = None
-    c_field: np.ndarray | None = None
-    direction_scale: tuple[float, float] = (1.0, 1.0)
+def _expected(err: dict) -> str:
+    """A pydantic error as "expected ...", in the words the model's messages use."""
+    ctx, kind = err.get("ctx", {}), err.get("type")
+    words = {"greater_than_equal": "a value >= {ge}", "greater_than": "a value > {gt}",
+             "less_than_equal": "a value <= {le}", "less_than": "a value < {lt}",
+             "finite_number": "a finite number"}
+    if kind in words:
+        return "expected " + words[kind].format(**ctx)
+    if kind in ("float_parsing", "float_type", "int_type", "int_parsing"):
+        return "expected a number"
+    return "expected " + err.get("msg", "a valid value")[0].lower() + err.get("msg", " ")[1:]
 
+
+def _check_fields(obj, adapters: Mapping[str, TypeAdapter], name: str) -> None:
+    """Validate ``obj``'s table fields with the table's own bounds; ParameterError naming
+    ``name.field`` (and the item of a tuple) and the value."""
+    for key, adapter in adapters.items():
+        value = getattr(obj, key)
+        try:
+            adapter.validate_python(value)
+        except ValidationError as exc:
+            err = exc.errors()[0]
+            loc = "".join(f"[{x}]" for x in err.get("loc", ()) if isinstance(x, int))
+            raise ParameterError(f"{name}.{key}{loc}: {_expected(err)}, got {value!r}") from None
+
+
+def _derive(spec, cls_name: str, neutral: Mapping[str, Any], extra=(), bases=(), doc: str = "",
+            required=()):
+    """A dataclass whose fields are ``spec``'s named in ``neutral`` (the table's order,
+    ``neutral`` defaults), after the ``required`` ``(name, type)`` rows and before the
+    ``extra`` ``(name, type, dataclasses.field)`` rows: the plain value the model reads,
+    derived from the table instead of restating it."""
+    fields = [(key, Any, dataclasses.field(default=neutral[key])) for key in spec.model_fields
+              if key in neutral]
+    cls = dataclasses.make_dataclass(cls_name, [*required, *fields, *extra], bases=bases)
+    cls.__module__ = __name__
+    cls.__doc__ = doc
+    return cls
+
+
+class _FamilyMethods:
     @property
     def active(self) -> bool:
         """True when the family is enabled and its stiffness is non-zero."""
@@ -105,10 +121,10 @@ class FamilyParams:
 
     def check(self, name: str = "family") -> None:
         """Raise ParameterError for values the model cannot use (names the field)."""
-        _finite(self.k, f"{name}.k")
-        _finite(self.c, f"{name}.c")
+        _check_fields(self, _FAMILY_ADAPTERS, name)
         law = get_law(self.law, f"{name}.law")
-        _finite(self.h, f"{name}.h", minimum=None)
+        # h's domain is the law's (an exponential law's b may be negative): finite here
+        _finite(self.h, f"{name}.h")
         if law.name == "dynamic" and self.h < 0:
             raise ParameterError(f"{name}.h: dynamic law needs h >= 0, got {self.h!r}")
         if len(self.direction_scale) != 2:
@@ -119,9 +135,53 @@ class FamilyParams:
             _finite(s, f"{name}.direction_scale")
 
 
-@dataclass
-class VirtualParams:
-    """Virtual body springs: zero rest length from each free particle to its rest position.
+def _finite(value, name: str) -> float:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise ParameterError(f"{name}: expected a number, got {value!r}") from None
+    if not math.isfinite(x):
+        raise ParameterError(f"{name}: expected a finite number, got {value!r}")
+    return x
+
+
+_FAMILY_ADAPTERS = MappingProxyType({key: _adapter(FamilySpec, key) for key in ("enabled", "k", "c")})
+
+FamilyParams = _derive(
+    FamilySpec, "FamilyParams", {"enabled": True, "k": 1.0, "c": 0.0, "law": "linear", "h": 0.0},
+    extra=[("k_field", Any, dataclasses.field(default=None)),
+           ("c_field", Any, dataclasses.field(default=None)),
+           ("direction_scale", Any, dataclasses.field(default=(1.0, 1.0)))],
+    bases=(_FamilyMethods,), doc="""One spring family: the fields of :class:`tissue.spec.FamilySpec`
+    (enabled, k force/length, c force*time/length, law, h) with neutral defaults, plus:
+
+    law: also a StiffnessLaw instance; ``k == 0`` means not built.
+    k_field, c_field: optional (P, Q) float64 per-particle multipliers (regions /
+        masks); a spring gets the mean of its two end particles' values.
+    direction_scale: (s_u, s_v) anisotropy multiplier; a spring with lattice
+        offset (di, dj) is scaled by (|di| s_u + |dj| s_v) / (|di| + |dj|).
+    """)
+
+
+class _VirtualMethods:
+    @property
+    def active(self) -> bool:
+        """True when enabled and any coefficient or the damping is non-zero."""
+        return self.enabled and (any(self.creep) or any(self.relax) or self.c != 0.0)
+
+    def check(self, name: str = "virtual") -> None:
+        """Raise ParameterError for values the model cannot use."""
+        _check_fields(self, _VIRTUAL_ADAPTERS, name)
+
+
+_VIRTUAL_ADAPTERS = MappingProxyType({key: _adapter(VirtualSpec, key) for key in VirtualSpec.model_fields})
+
+VirtualParams = _derive(
+    VirtualSpec, "VirtualParams", {"enabled": True, "creep": (0.0, 0.0, 0.0),
+                                   "relax": (0.0, 0.0, 0.0), "c": 0.0, "eps": 0.05,
+                                   "continuous": True},
+    bases=(_VirtualMethods,), doc="""Virtual body springs: zero rest length from each free
+    particle to its rest position; the fields of :class:`tissue.spec.VirtualSpec`.
 
     Magnitude ``phi(l) = h1 l^2 + h2 l + h3 ramp(l/eps)`` (SPEC 2.2), with
     ``creep = (h1, h2, h3)`` while the spring extends (``(v - v_anchor).(x - anchor) > 0``)
@@ -141,58 +201,11 @@ class VirtualParams:
         (e.g. ``h1_r / h1_c >= h2_r / h2_c`` with h3 = 0).
 
     The defaults are neutral: all coefficients zero (``VirtualParams()`` builds
-    nothing); the scene defaults are in :class:`tissue.scene.VirtualSpec`.
-    """
-
-    enabled: bool = True
-    creep: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    relax: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    c: float = 0.0
-    eps: float = 0.05
-    continuous: bool = True
-
-    @property
-    def active(self) -> bool:
-        """True when enabled and any coefficient or the damping is non-zero."""
-        return self.enabled and (any(self.creep) or any(self.relax) or self.c != 0.0)
-
-    def check(self, name: str = "virtual") -> None:
-        """Raise ParameterError for values the model cannot use."""
-        for key in ("creep", "relax"):
-            val = getattr(self, key)
-            if len(val) != 3:
-                raise ParameterError(f"{name}.{key}: expected (h1, h2, h3), got {val!r}")
-            for i, x in enumerate(val):
-                _finite(x, f"{name}.{key}[{i}]")
-        _finite(self.c, f"{name}.c")
-        eps = _finite(self.eps, f"{name}.eps")
-        if eps <= 0:
-            raise ParameterError(f"{name}.eps: expected a ramp length > 0, got {self.eps!r}")
+    nothing); the scene defaults are in :class:`tissue.spec.VirtualSpec`.
+    """)
 
 
-@dataclass
-class PhysicsParams:
-    """All parameters of one mass-spring model.
-
-    families: family name -> FamilyParams (missing names are not built); no default.
-    virtual: VirtualParams; no default (``VirtualParams(enabled=False)`` for none).
-    mass: per-particle mass (mass units), a float or an array of shape (P, Q) / (N,).
-    fixed: ``"corners"`` | ``"border"`` | ``"none"`` | list of flat particle
-        indices (row-major ``i * Q + j``). Fixed particles follow the rest lattice.
-    global_damping: mass-proportional damping rate gamma (1/time): force ``-gamma m v``.
-    gravity: (3,) acceleration (length/time^2), force ``m g``.
-    skip_fixed_springs: do not build springs whose two ends are both fixed
-        (they cannot act on a free particle).
-    """
-
-    families: dict[str, FamilyParams]
-    virtual: VirtualParams
-    mass: float | np.ndarray = 1.0
-    fixed: str | list[int] = "corners"
-    global_damping: float = 0.0
-    gravity: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    skip_fixed_springs: bool = True
-
+class _PhysicsMethods:
     def check(self) -> None:
         """Raise ParameterError naming the first value the model cannot use (a guard for
         code that builds PhysicsParams directly; scene input is validated by the schema)."""
@@ -208,85 +221,54 @@ class PhysicsParams:
         m = np.asarray(self.mass, dtype=np.float64)
         if not np.all(np.isfinite(m)) or np.any(m <= 0):
             raise ParameterError(f"mass: expected finite masses > 0, got {self.mass!r}")
-        if isinstance(self.fixed, str):
-            if self.fixed not in FIXED_NAMES:
-                raise ParameterError(
-                    f"fixed: expected 'corners', 'border', 'none' or a list of indices, got {self.fixed!r}"
-                )
-        _finite(self.global_damping, "global_damping")
+        if isinstance(self.fixed, str) and self.fixed not in FIXED_NAMES:
+            raise ParameterError(
+                f"fixed: expected 'corners', 'border', 'none' or a list of indices, got {self.fixed!r}"
+            )
+        _check_fields(self, _PHYSICS_ADAPTERS, "physics")
         if len(self.gravity) != 3:
             raise ParameterError(f"gravity: expected 3 numbers, got {self.gravity!r}")
         for g in self.gravity:
-            _finite(g, "gravity", minimum=None)
+            _finite(g, "gravity")
 
 
+_PHYSICS_ADAPTERS = MappingProxyType({"global_damping": _adapter(PhysicsSpec, "global_damping")})
 
-def physics_model_params(spec) -> PhysicsParams:
-    """The model's parameters from a validated :class:`tissue.scene.PhysicsSpec`.
+PhysicsParams = _derive(
+    PhysicsSpec, "PhysicsParams", {"mass": 1.0, "fixed": "corners", "global_damping": 0.0},
+    required=[("families", dict[str, Any]), ("virtual", Any)],
+    extra=[("gravity", Any, dataclasses.field(default=(0.0, 0.0, 0.0))),
+           ("skip_fixed_springs", Any, dataclasses.field(default=True))],
+    bases=(_PhysicsMethods,), doc="""All parameters of one mass-spring model.
 
-    The one place the scene schema becomes the model's value (scenes, the
-    simulation, the step choice, the experiments all come through here). The
-    physics lattice, step and accuracy fields are the simulation's, not the model's.
-    """
-    fams = {}
-    for name in FAMILY_NAMES:
-        f = getattr(spec, name)
-        fams[name] = FamilyParams(enabled=f.enabled, k=f.k, c=f.c, law=f.law, h=f.h)
-    v = spec.virtual
-    virtual = VirtualParams(enabled=v.enabled, creep=tuple(v.creep), relax=tuple(v.relax),
-                            c=v.c, eps=v.eps, continuous=v.continuous)
-    fixed = spec.fixed if isinstance(spec.fixed, str) else list(spec.fixed)
-    return PhysicsParams(families=fams, virtual=virtual, mass=spec.mass, fixed=fixed,
-                         global_damping=spec.global_damping)
+    families: family name -> FamilyParams (missing names are not built); no default.
+    virtual: VirtualParams; no default (``VirtualParams(enabled=False)`` for none).
+    mass, fixed, global_damping: :class:`tissue.spec.PhysicsSpec`'s fields (neutral
+    defaults: unit mass, corners fixed, no damping); mass may also be an array of shape
+    (P, Q) / (N,); fixed a list of flat particle indices (row-major ``i * Q + j``). Fixed
+    particles follow the rest lattice; global damping is mass-proportional, force
+    ``-gamma m v`` (1/time).
+    gravity: (3,) acceleration (length/time^2), force ``m g``.
+    skip_fixed_springs: do not build springs whose two ends are both fixed
+        (they cannot act on a free particle).
+    """)
+
+
+def physics_model_params(spec: PhysicsSpec) -> PhysicsParams:
+    """The model's parameters from a validated :class:`tissue.spec.PhysicsSpec`, field by
+    field from the tables' own field lists (nothing restated).
+
+    The one place the scene schema becomes the model's value (scenes, the simulation, the
+    step choice, the experiments all come through here). The physics lattice, step and
+    accuracy fields are the simulation's, not the model's."""
+    fams = {name: FamilyParams(**dict(getattr(spec, name))) for name in FAMILY_NAMES}
+    virtual = VirtualParams(**dict(spec.virtual))
+    shared = {key: getattr(spec, key) for key in MODEL_FIELDS}
+    if not isinstance(shared["fixed"], str):
+        shared["fixed"] = list(shared["fixed"])
+    return PhysicsParams(families=fams, virtual=virtual, **shared)
 
 
 def default_params() -> PhysicsParams:
     """The scene schema's default physics (the built-in heart's) as the model's value."""
-    from tissue.scene import PhysicsSpec
-
     return physics_model_params(PhysicsSpec())
-
-
-def experiment_physics(table: Mapping[str, Any], source: str = "physics") -> PhysicsParams:
-    """An experiment's ``[physics]`` table (scene dialect) through the scene schema.
-
-    Raises ParameterError naming ``source``, the field and the value."""
-    from pydantic import ValidationError
-
-    from tissue.scene import PhysicsSpec, format_validation_error
-
-    try:
-        spec = PhysicsSpec.model_validate(dict(table))
-    except ValidationError as err:
-        raise ParameterError(format_validation_error(err, source, prefix="physics.",
-                                                     root=PhysicsSpec)) from None
-    return physics_model_params(spec)
-
-
-def experiment_config(path, options: Mapping[str, Any] | None = None) -> dict:
-    """Read an experiment scene file (plain TOML) and apply run options.
-
-    path: the ``tissue/scenes/experiments/eN.toml`` file. ``options`` override
-    keys of its ``[run]`` table by name (``run(dt=0.01)``); an unknown name
-    raises ParameterError listing the accepted ones. A ``[physics]`` table is
-    checked through the scene schema here (:func:`experiment_physics`), so a bad
-    value is refused on load naming the file and field. Returns the whole table.
-    """
-    import tomllib
-    from pathlib import Path
-
-    p = Path(path)
-    try:
-        cfg = tomllib.loads(p.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ParameterError(f"{p}: cannot read the experiment scene: {exc}") from exc
-    if "physics" in cfg:
-        experiment_physics(cfg["physics"], p.name)
-    run = cfg.setdefault("run", {})
-    for key, value in (options or {}).items():
-        if key not in run:
-            raise ParameterError(
-                f"{p.name}: unknown option {key!r}; expected one of {sorted(run)} (the [run] table)"
-            )
-        run[key] = value
-    return cfg

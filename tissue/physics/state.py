@@ -21,6 +21,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from tissue.errors import ParameterError
+from tissue.spec import InteractionSpec
+
+#: the one set of drag defaults: the scene's ``[interaction]`` table (force/length, force
+#: time/length, force)
+DRAG_STIFFNESS, DRAG_DAMPING, DRAG_MAX_FORCE = (
+    InteractionSpec.model_fields[key].default for key in ("drag_stiffness", "drag_damping", "max_force"))
 
 __all__ = ["Control", "DragForce", "State", "grab_weights"]
 
@@ -116,9 +122,9 @@ class DragForce:
     weights: np.ndarray
     target: np.ndarray
     offsets: np.ndarray | None = None
-    stiffness: float = 10.0
-    damping: float = 1.0
-    max_force: float = 100.0
+    stiffness: float = DRAG_STIFFNESS
+    damping: float = DRAG_DAMPING
+    max_force: float = DRAG_MAX_FORCE
 
     def __post_init__(self) -> None:
         self.indices = np.asarray(self.indices, dtype=np.int64).reshape(-1)
@@ -147,9 +153,9 @@ class DragForce:
         point: np.ndarray,
         radius: float,
         target: np.ndarray | None = None,
-        stiffness: float = 10.0,
-        damping: float = 1.0,
-        max_force: float = 100.0,
+        stiffness: float = DRAG_STIFFNESS,
+        damping: float = DRAG_DAMPING,
+        max_force: float = DRAG_MAX_FORCE,
         free: np.ndarray | None = None,
     ) -> DragForce:
         """Grab the particles near ``point`` (3,): the nearest one plus a smooth falloff.

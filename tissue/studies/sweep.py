@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tissue.data.files import atomic_output, finite_json, write_file_text
 from tissue.errors import ParameterError
+from tissue.files import atomic_output, finite_json, write_file_text
 from tissue.physics.equilibrium import run_to_equilibrium
 from tissue.physics.stability import SimulationDiverged
 from tissue.physics.state import Control

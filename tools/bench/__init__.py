@@ -23,7 +23,7 @@ never single timings):
     autostep    the automatic choice vs the cheapest hand-tuned setting that
                 meets the same tolerance on a drag transient
     step_cost   ns per particle-step of each integrator beside the work policy's
-                table (tissue.budget.COST_NS): :mod:`tissue_tools.bench.step_cost`
+                table (tissue.stepping.budget.COST_NS): :mod:`tissue_tools.bench.step_cost`
     stability   (--stability: the whole matrix; otherwise not run) see
                 :func:`stability_matrix`
     peers       (--peers) the project's explicit step beside NumPy (bincount, sparse),
@@ -49,7 +49,7 @@ import sys
 import time
 from pathlib import Path
 
-from tissue.data.files import write_file_text
+from tissue.files import write_file_text
 from tissue_tools.bench.autostep import bench_autostep
 from tissue_tools.bench.common import jsonable, numba_threads
 from tissue_tools.bench.frame import bench_frame, bench_scene_cost, bench_startup

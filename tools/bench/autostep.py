@@ -29,20 +29,20 @@ def _drag_transient(model, frames):
 
 def _transient_error(model, integrator, substeps, frame_dt, frames, control, ref_traj, backend="auto"):
     """Trajectory error (autostep's metric: worst frame, relative to the largest displacement)."""
-    from tissue.physics.autostep import _rel_error, _run
     from tissue.physics.integrators import make_integrator
     from tissue.physics.stability import SimulationDiverged
+    from tissue.stepping.autostep import rel_error, run_frames
 
     integ = make_integrator(integrator, model, backend=backend)
     start = model.initial_state()
     t0 = time.perf_counter()
     try:
         with np.errstate(all="ignore"):
-            traj = _run(model, integ, start, control, frame_dt / substeps, substeps, frames)
+            traj = run_frames(model, integ, start, control, frame_dt / substeps, substeps, frames)
     except SimulationDiverged:
         return float("inf"), (time.perf_counter() - t0) / (substeps * frames)
     per = (time.perf_counter() - t0) / (substeps * frames)
-    return _rel_error(traj, ref_traj, start.x), per
+    return rel_error(traj, ref_traj, start.x), per
 
 
 #: accuracy levels bench_autostep compares (tests may shorten it)
@@ -62,10 +62,10 @@ def bench_autostep(quick, log=print):
     substep count of SUBSTEP_GRID meeting the tolerance (bisection, the error
     being monotone in the substeps), cost = measured time per step x substeps.
     """
-    from tissue.physics.autostep import ACCURACY_TOLERANCES, choose_step
     from tissue.physics.integrators import make_integrator
     from tissue.scene import resolve_scene
     from tissue.simulation import Simulation
+    from tissue.stepping.autostep import ACCURACY_TOLERANCES, choose_step
 
     scene = resolve_scene("heart")
     sim = Simulation(scene)
@@ -74,9 +74,9 @@ def bench_autostep(quick, log=print):
     frames = 15 if quick else 30
     control = _drag_transient(model, frames)
     ref_sub = 2048 if quick else 4096
-    from tissue.physics.autostep import _run
+    from tissue.stepping.autostep import run_frames
 
-    ref_x = _run(model, make_integrator("verlet", model), model.initial_state(), control,
+    ref_x = run_frames(model, make_integrator("verlet", model), model.initial_state(), control,
                  frame_dt / ref_sub, ref_sub, frames)  # reference trajectory (frames, N, 3)
     rows = []
     levels = AUTOSTEP_LEVELS

@@ -46,11 +46,11 @@ def bench_frame(rounds=7, log=print):
     fns = {}
     for be, sim in sims.items():
         sub = sim.scene.physics.substeps
-        target = sim._drags["bench"].force.target.copy()
+        target = sim.interaction.grab("bench").force.target.copy()
 
         def drag_phase(sim=sim, target=target, be=be):
             sim.move_drag("bench", target)
-            control = sim._control()
+            control = sim.control()
             if be == "numba":  # the kernel's force accumulator is SoA, (3, N)
                 sim.integrator._fast._add_drags(sim.state.x, sim.state.v, control, np.zeros((3, sim.model.n)))
             else:
@@ -60,7 +60,7 @@ def bench_frame(rounds=7, log=print):
                                 d.stiffness, d.damping, d.max_force, out)  # fmt: skip
 
         def substeps_phase(sim=sim, sub=sub):
-            sim._substeps(sub)
+            sim.substeps(sub)
             sim.state.x[:] = sim.model.rest  # stay near the same state every call
             sim.state.v[:] = 0.0
 
@@ -175,6 +175,6 @@ def bench_scene_cost(N=64, rounds=7, log=print):
     for case, t in m2.items():
         rows.append({"case": case, "backend": sim.integrator.backend, "n": sim.shape[0],
                      "median_us": t * 1e6, "relative_time": t / m2["vertices + frame info"],
-                     "physics_active": bool(sim._active)})  # fmt: skip
+                     "physics_active": bool(sim.physics_active)})  # fmt: skip
     log("scene cost: " + "; ".join(f"{r['case']}/{r['backend']} {r['median_us']:.0f} us" for r in rows))
     return rows

@@ -8,7 +8,7 @@ choice's calibration (playback paused: the physics,
 the display surface and the frame record, i.e. what the viewer's loop calls). Rows per
 (N, variant): ``full_ms`` the median frame time with the frame budget off (all substeps),
 ``fps_full`` = 1000 / full_ms; ``budget_ms`` / ``substeps_run`` / ``speed`` with the budget on
-(:mod:`tissue.frame_budget`). Variants: ``float64`` and ``float32`` (physics.precision).
+(:mod:`tissue.stepping.frame_budget`). Variants: ``float64`` and ``float32`` (physics.precision).
 Works on older trees too (no precision, no frame budget: those rows are skipped), so the
 same function measures the "before" of a checkout (``python -m tissue_tools.bench.interactive``).
 """
@@ -72,7 +72,7 @@ def bench_interactive(sizes=INTERACTIVE_SIZES, frames: int = 9, precisions=("flo
     "fps_budget", "substeps_run", "speed"}`` (medians over ``frames`` frames after two warm-up
     frames; ``watchdog_cuts``: full-substep frames the watchdog cut, so ``full_ms`` is a lower
     bound there), or ``{"n", "precision", "refused"}`` for a scene the work policy refuses
-    (:mod:`tissue.budget`): the bench never stops on one."""
+    (:mod:`tissue.stepping.budget`): the bench never stops on one."""
     from tissue.errors import TissueError
     from tissue.scene import PhysicsSpec
 
@@ -84,7 +84,7 @@ def bench_interactive(sizes=INTERACTIVE_SIZES, frames: int = 9, precisions=("flo
                 continue
             try:
                 sim = _sim(N, prec)
-            except TissueError as exc:  # refused by the work policy (tissue.budget): a row, no crash
+            except TissueError as exc:  # refused by the work policy (tissue.stepping.budget): a row, no crash
                 rows.append({"n": N, "precision": prec, "refused": str(exc)})
                 log(f"interactive N={N} {prec}: refused: {exc}")
                 continue

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tissue.data.files import atomic_output
+from tissue.files import atomic_output
 
 
 def _finish_axis(ax, ticks, xlabel: str, ylabel: str, title: str) -> None:

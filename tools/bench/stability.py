@@ -120,8 +120,8 @@ def _plane_model(N=8, k=1.0, mass=1.0, c=0.0, gamma=0.0, law="linear", virtual=N
 def _run_guarded(model, integrator, dt, steps, control=None, bound=None):
     """Run ``steps`` requested steps of dt through GuardedStepper (guard_step + re-guard on
     divergence); outcome dict: bounded | auto-<action> | diverged | FAIL."""
-    from tissue.physics.autostep import GuardedStepper
     from tissue.physics.stability import SimulationDiverged
+    from tissue_tools.guarded import GuardedStepper
 
     stepper = GuardedStepper(model, integrator, dt)
     first = stepper.decision
@@ -288,8 +288,8 @@ def stability_matrix(quick: bool = False, log=print) -> list:
 def dt_limit_table(quick: bool = False, log=print) -> list:
     """Predicted (2 / sqrt(lambda_max(M^-1 K)), power iteration and Gershgorin) vs measured
     (bisection) explicit limits of symplectic Euler on undamped models; ratio measured/predicted."""
-    from tissue.physics.autostep import damped_critical_dt
     from tissue.physics.stability import critical_dt
+    from tissue.stepping.autostep import damped_critical_dt
 
     cases = [("4x4 k=1 m=1", dict(N=4)), ("8x8 k=1 m=1", dict(N=8)),
              ("8x8 k=1e4 m=1e-2", dict(N=8, k=1e4, mass=1e-2)),

@@ -1,5 +1,5 @@
 """``tissue bench`` part ``step_cost``: ns per particle-step of each integrator, measured beside
-the work policy's table (:data:`tissue.budget.COST_NS`, via :func:`tissue.budget.cost_ns`).
+the work policy's table (:data:`tissue.stepping.budget.COST_NS`, via :func:`tissue.stepping.budget.cost_ns`).
 
 The heart scene's model with an N x N physics lattice (its laws, damping, virtual springs,
 fixed corners), a small random displacement, one step of 1/960 s from the same state
@@ -40,8 +40,8 @@ def _heart_model(N: int):
 
 def bench_step_cost(sizes=STEP_COST_SIZES, seconds: float = 1.0, log=print) -> list[dict]:
     """The rows above, one per (N, integrator)."""
-    from tissue.budget import cost_ns
     from tissue.physics.integrators import make_integrator
+    from tissue.stepping.budget import cost_ns
 
     rows = []
     for N in sizes:

@@ -3,7 +3,7 @@
 A frame asks for ``substeps`` integrator steps on ``particles`` particles. Three mechanisms
 bound what it costs the simulation thread, and together they decide what is accepted:
 
-1. **Scheduled** (:class:`tissue.frame_budget.FrameBudget`): a frame whose steps do not fit
+1. **Scheduled** (:class:`tissue.stepping.frame_budget.FrameBudget`): a frame whose steps do not fit
    the physics budget (25 ms) runs fewer steps, each as long as the stability guard
    allows, and slower than real time when the guard caps dt; the frame record's message
    says so (substeps run, dt, model speed). Any ``substeps`` count is therefore accepted

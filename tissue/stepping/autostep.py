@@ -59,13 +59,17 @@ __all__ = [
     "StepChoice",
     "StepChoiceCancelled",
     "GuardDecision",
-    "GuardedStepper",
     "choose_step",
     "explicit_article_dt",
     "guard_step",
     "damped_critical_dt",
     "parse_accuracy",
+    "normal_at",
+    "pilot_drag",
     "pilot_error",
+    "probe_particle",
+    "rel_error",
+    "run_frames",
 ]
 
 #: integrators the automatic choice considers (order of accuracy in dt); the article's
@@ -215,33 +219,60 @@ def damped_critical_dt(model, state=None, control=None, iterations: int = 60) ->
     return (math.sqrt(lam_c * lam_c + 4.0 * lam_k) - lam_c) / lam_k, lam_k, lam_c
 
 
+def probe_particle(model) -> int:
+    """The pilot's probe: the free particle nearest the lattice centre (-1 when none is free)."""
+    P, Q = model.shape
+    free = model.free_index
+    if len(free) == 0:
+        return -1
+    ij = np.stack(np.divmod(free, Q), axis=1).astype(float)
+    centre = np.array([(P - 1) / 2.0, (Q - 1) / 2.0])
+    return int(free[np.argmin(((ij - centre) ** 2).sum(1))])
+
+
+def pilot_drag(model, interaction):
+    """``(stiffness, damping, max_force)`` of the pilot's drag: ``interaction`` as given, or
+    for ``("auto", damping)`` (the scene's ``interaction.auto``) the setting a grab at the
+    probe particle gets (:func:`tissue.physics.drag.auto_drag_setting`), so the step is tuned
+    for the pull the user will really make. None stays None (the model's own default)."""
+    if interaction is None or interaction[0] != "auto":
+        return interaction
+    from tissue.physics.drag import auto_drag_setting
+
+    i = probe_particle(model)
+    if i < 0:
+        return None
+    st = auto_drag_setting(model, model.initial_state(), model.rest[i], interaction[1])
+    return st.stiffness, st.damping, st.max_force
+
+
 def _probe(model, interaction=None) -> Control:
     """The pilot's excitation: a drag (the viewer's pull) of the free particle nearest the
     lattice centre towards a point one median spring length out along the surface normal.
 
-    interaction: ``(stiffness, damping, max_force)`` of the scene's drag; default
-    ``(k_max, 0, 0.5 k_max l_median)`` from the model's own stiffest spring.
+    interaction: ``(stiffness, damping, max_force)`` of the scene's drag, or ``("auto",
+    damping)`` (:func:`pilot_drag`); default ``(k_max, 0, 0.5 k_max l_median)`` from the
+    model's own stiffest spring.
     """
     from tissue.physics.state import DragForce
 
-    P, Q = model.shape
-    free = model.free_index
-    if len(free) == 0:
+    i = probe_particle(model)
+    if i < 0:
         return Control()
-    ij = np.stack(np.divmod(free, Q), axis=1).astype(float)
-    centre = np.array([(P - 1) / 2.0, (Q - 1) / 2.0])
-    i = int(free[np.argmin(((ij - centre) ** 2).sum(1))])
     s = model.springs
     kmax = float(s.k.max()) if s.count else 1.0
     span = max(float(np.median(s.rest)) if s.count else 1.0, 1e-12)
+    interaction = pilot_drag(model, interaction)
     stiffness, damping, max_force = interaction if interaction is not None else (kmax, 0.0, 0.5 * kmax * span)
     x = model.rest
-    drag = DragForce.grab(x, x[i], radius=1.5 * span, target=x[i] + span * _normal_at(model, i),
+    drag = DragForce.grab(x, x[i], radius=1.5 * span, target=x[i] + span * normal_at(model, i),
                           stiffness=stiffness, damping=damping, max_force=max_force, free=model.free)
     return Control(drags=(drag,))
 
 
-def _normal_at(model, i):
+def normal_at(model, i):
+    """Unit normal (3,) of the rest lattice at particle ``i`` (central differences of the
+    lattice directions; +z where they are parallel)."""
     lat = model.lattice(model.rest)
     P, Q = model.shape
     a, b = divmod(i, Q)
@@ -256,7 +287,7 @@ class StepChoiceCancelled(Exception):
     """The step choice was cancelled (a newer choice or a scene switch superseded it)."""
 
 
-def _run(model, integ, state, control, dt, substeps, frames, cancel=None):
+def run_frames(model, integ, state, control, dt, substeps, frames, cancel=None):
     """Positions at the end of every frame, (frames, N, 3) float64 (``substeps`` steps of dt each).
 
     cancel: an object with ``is_set()`` (a ``threading.Event``), checked before every step;
@@ -282,7 +313,7 @@ def pilot_error(model, integrator: str, substeps: int, frame_dt: float, control=
     (the worst position error over the frames shown, relative to the largest
     displacement). control: excitation (default: the probe drag). reference: an
     already computed reference trajectory (frames, N, 3) (else computed here).
-    cancel: see :func:`_run`.
+    cancel: see :func:`run_frames`.
     Returns ``(error, reference, seconds_per_step)``; error is inf when the run diverges.
     """
     control = _probe(model) if control is None else control
@@ -294,15 +325,15 @@ def pilot_error(model, integrator: str, substeps: int, frame_dt: float, control=
     t0 = time.perf_counter()
     try:
         with np.errstate(all="ignore"):
-            traj = _run(model, integ, start, control, frame_dt / substeps, substeps, frames,
+            traj = run_frames(model, integ, start, control, frame_dt / substeps, substeps, frames,
                         cancel)
     except SimulationDiverged:
         return float("inf"), reference, (time.perf_counter() - t0) / steps
     per_step = (time.perf_counter() - t0) / steps
-    return _rel_error(traj, reference, start.x), reference, per_step
+    return rel_error(traj, reference, start.x), reference, per_step
 
 
-def _rel_error(traj, ref, x0) -> float:
+def rel_error(traj, ref, x0) -> float:
     """``max |traj - ref| / max |ref - x0|`` over frames and particles (inf when non-finite)."""
     amp = float(np.abs(ref - x0[None]).max())
     err = float(np.abs(traj - ref).max())
@@ -318,14 +349,14 @@ def _reference(model, start, control, frame_dt, frames, tol, n0=None, backend="a
     dtc, _, _ = damped_critical_dt(model)
     n = n0 or max(8, int(math.ceil(frame_dt / (0.25 * dtc))) if math.isfinite(dtc) else 8)
     integ = make_integrator("verlet", model, backend=backend)
-    prev = _run(model, integ, start, control, frame_dt / n, n, frames, cancel)
+    prev = run_frames(model, integ, start, control, frame_dt / n, n, frames, cancel)
     used = n * frames
     est = float("inf")
     for _ in range(6):
         n *= 2
-        cur = _run(model, integ, start, control, frame_dt / n, n, frames, cancel)
+        cur = run_frames(model, integ, start, control, frame_dt / n, n, frames, cancel)
         used += n * frames
-        est = _rel_error(prev, cur, start.x) / 3.0  # error of cur ~ |prev - cur| / (2^2 - 1)
+        est = rel_error(prev, cur, start.x) / 3.0  # error of cur ~ |prev - cur| / (2^2 - 1)
         prev = cur
         if est < tol / 20.0 or used > 4 * PILOT_STEP_BUDGET or time.perf_counter() > deadline:
             break
@@ -341,7 +372,8 @@ def choose_step(model, accuracy="balanced", frame_dt: float = 1.0 / 60.0, manual
     (float or ``"tol:1e-4"``) or ``"manual"`` with ``manual = (integrator, dt,
     substeps)`` passed through. frame_dt: model time per display frame (s).
     control: the pilot's excitation (default: a drag of the centre particle, see _probe,
-    with ``interaction = (stiffness, damping, max_force)``, the scene's drag). Returns a
+    with ``interaction = (stiffness, damping, max_force)``, the scene's drag, or ``("auto",
+    damping)``: the drag derived from the model, :func:`pilot_drag`). Returns a
     StepChoice. cancel: a ``threading.Event``; once set, the pilot stops within one
     integrator step and raises :class:`StepChoiceCancelled`. Never raises for a hard model: when no setting meets the
     tolerance within MAX_SUBSTEPS it returns the most accurate one tried and
@@ -530,87 +562,3 @@ def guard_step(model, integrator: str, dt: float, max_substeps: int = MAX_SUBSTE
     return GuardDecision("implicit", dt, 1, "implicit",
                          f"dt {dt:.3g} would need {n} > {max_substeps} substeps of {integrator} "
                          f"(dt_crit {dtc:.3g}): implicit Euler instead")
-
-
-class GuardedStepper:
-    """Run requested steps of ``dt`` safely: guard_step first, and on a divergence re-guard
-    at the last good state (its stiffness: stiffening laws under load) with half the safety
-    factor, up to ``retries`` times, then implicit Euler. Never returns a non-finite state;
-    raises SimulationDiverged with a clear message only when implicit Euler fails too.
-
-    A result farther than ``runaway`` x the lattice diagonal from rest counts as a
-    divergence too (as in tissue.simulation). model, integrator (name), dt (s, one
-    requested step), backend. ``decision`` is the
-    GuardDecision in force; ``regards`` counts the re-guards (see ``messages``).
-    """
-
-    def __init__(self, model, integrator: str, dt: float, backend: str = "auto", retries: int = 3,
-                 runaway: float = 50.0):  # fmt: skip
-        self.model = model
-        size = float(np.linalg.norm(np.ptp(model.rest, axis=0))) if model.n else 1.0
-        #: a result farther than this from rest (length) counts as diverged (runaway)
-        self.bound = runaway * (size if size > 0 else 1.0)
-        self.requested = (integrator, float(dt))
-        self.backend = backend
-        self.retries = int(retries)
-        self.regards = 0
-        self.messages: list[str] = []
-        self._set(guard_step(model, integrator, dt))
-
-    def _set(self, decision: GuardDecision) -> None:
-        self.decision = decision
-        self.integrator = make_integrator(decision.integrator, self.model, backend=self.backend)
-        self._buf = None
-
-    def advance(self, state, control=None):
-        """One requested step from ``state`` (not modified); returns a new State.
-
-        On a divergence: re-guard at ``state`` with half the safety factor (``retries``
-        times, at least doubling the substeps), then implicit Euler with the substeps
-        doubled on each further failure (3 times); then SimulationDiverged (clear message).
-        """
-        safety = STABILITY_SAFETY
-        name, dt = self.requested
-        implicit_tries = 0
-        while True:
-            d = self.decision
-            a = state.copy()
-            b = state.copy()
-            try:
-                with np.errstate(all="ignore"):
-                    for _ in range(d.substeps):
-                        self.integrator.step(a, b, control, d.dt)
-                        a, b = b, a
-                dev = float(np.abs(a.x - self.model.rest).max()) if self.model.n else 0.0
-                if not dev <= self.bound:
-                    raise SimulationDiverged(f"runaway: deviation {dev:.3g} > {self.bound:.3g}", t=state.t, dt=d.dt)
-                return a
-            except SimulationDiverged as exc:
-                self.regards += 1
-                if d.integrator == "implicit":
-                    implicit_tries += 1
-                    if implicit_tries > 3 or 2 * d.substeps > 64 * MAX_SUBSTEPS:
-                        raise SimulationDiverged(
-                            f"{name} dt={dt:g}: diverged even with implicit Euler at {d.substeps} "
-                            f"substeps after {self.regards} re-guards ({exc}); the model is too stiff "
-                            "for this load: lower the load, the stiffness law's growth (h) or dt",
-                            t=state.t, dt=dt) from None  # fmt: skip
-                    n = 2 * d.substeps
-                    new = GuardDecision("implicit", dt / n, n, "implicit", f"implicit Euler, {n} substeps")
-                elif self.regards > self.retries:
-                    n = max(1, d.substeps)
-                    new = GuardDecision("implicit", dt / n, n, "implicit",
-                                        f"diverged {self.regards} times: implicit Euler, {n} substeps")
-                else:
-                    safety *= 0.5
-                    new = guard_step(self.model, name, dt, state=state, control=control, safety=safety)
-                    if new.integrator == d.integrator and new.substeps < 2 * d.substeps:
-                        n = 2 * d.substeps
-                        if n <= MAX_SUBSTEPS:
-                            new = GuardDecision(d.integrator, dt / n, n, "substepped",
-                                                f"diverged: {n} substeps")
-                        else:
-                            new = GuardDecision("implicit", dt / d.substeps, d.substeps, "implicit",
-                                                f"diverged at {d.substeps} substeps: implicit Euler")
-                self.messages.append(f"step at t={state.t:.4g} diverged; re-guarded: {new.message}")
-                self._set(new)

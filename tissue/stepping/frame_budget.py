@@ -5,15 +5,15 @@ real time at the scene's rate). When the measured cost of a step times ``substep
 exceeds :data:`PHYSICS_BUDGET_S` (the physics' share of a 30 frames/s frame), the frame
 runs fewer steps, ``n = floor(budget / step cost)`` (at least 1), each as long as the
 stability guard allows: ``dt' = min(T / n, max(dt, dt_guard))`` with ``dt_guard = 0.9
-dt_crit`` (:func:`tissue.physics.autostep.damped_critical_dt`; implicit Euler: no limit).
+dt_crit`` (:func:`tissue.stepping.autostep.damped_critical_dt`; implicit Euler: no limit).
 When ``n dt' < T`` the model runs slower than real time (``speed = n dt' / T`` < 1, said
 in :attr:`FrameBudget.note`) instead of the frame rate collapsing: the loop never freezes.
 The step cost is the median over the last :data:`COST_FRAMES` frames of each frame's wall time
 per step (one load spike does not cut the substeps), so the plan follows the machine and grows
 back to the full substeps when steps get cheaper; before the first frame is measured it is
-``prior_s`` (the simulation passes :func:`tissue.budget.step_ms`, an idle machine's estimate,
+``prior_s`` (the simulation passes :func:`tissue.stepping.budget.step_ms`, an idle machine's estimate,
 so a first frame of a huge setting is planned too; the watchdog cuts it if the machine is
-slower). What is accepted, scheduled or refused: :mod:`tissue.budget`. Times in seconds.
+slower). What is accepted, scheduled or refused: :mod:`tissue.stepping.budget`. Times in seconds.
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ class FrameBudget:
             if integrator == "implicit":
                 self._dt_guard = math.inf
             else:
-                from tissue.physics.autostep import STABILITY_SAFETY, damped_critical_dt
+                from tissue.stepping.autostep import STABILITY_SAFETY, damped_critical_dt
 
                 self._dt_guard = STABILITY_SAFETY * float(damped_critical_dt(model)[0])
         return self._dt_guard
@@ -73,6 +73,12 @@ class FrameBudget:
                      f"guard {self._dt_guard:.3g} s) to keep the frame rate; model time at "
                      f"{self.speed:.2f} x real time")  # fmt: skip
         return n, dt_new
+
+    def model_changed(self) -> None:
+        """The model's coefficients or the step changed in place: the stability guard is
+        recomputed at the next plan that needs it (the measured step cost stays: it depends on
+        the lattice and the scheme, not on the coefficients)."""
+        self._dt_guard = None
 
     def record(self, steps: int, seconds: float) -> None:
         """Account ``steps`` steps that took ``seconds`` of wall time."""

@@ -1,6 +1,6 @@
 """The automatic step choice's background pilot: at most one per simulation (issue 11).
 
-:func:`tissue.physics.autostep.choose_step` measures candidate settings for
+:func:`tissue.stepping.autostep.choose_step` measures candidate settings for
 0.3-5 s, so it runs on a worker thread on its own copy of the model. A
 :class:`PilotRunner` owns that thread: starting a new choice cancels the one
 still running (its ``threading.Event`` is checked before every pilot step, so a
@@ -36,8 +36,8 @@ class PilotRunner:
         cancel = threading.Event()
 
         def work() -> None:
-            from tissue.physics.autostep import StepChoiceCancelled, choose_step
             from tissue.physics.model import build_model
+            from tissue.stepping.autostep import StepChoiceCancelled, choose_step
 
             try:
                 future.set_result(choose_step(build_model(rest, params), accuracy, frame_dt,

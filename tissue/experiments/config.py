@@ -1,0 +1,61 @@
+"""Experiment scene files: ``tissue/scenes/experiments/eN.toml`` read and checked.
+
+An experiment file states its physics in the scene dialect (``[physics]``,
+``[physics.structural]``, ``[physics.virtual]``), checked through the scene schema
+(:class:`tissue.spec.PhysicsSpec`) here, above the physics: :func:`experiment_physics`
+gives the model's parameters, :func:`experiment_config` the whole file with run options.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from pydantic import ValidationError
+
+from tissue.errors import ParameterError
+from tissue.physics.params import PhysicsParams, physics_model_params
+from tissue.scene import format_validation_error
+from tissue.spec import PhysicsSpec
+
+__all__ = ["experiment_config", "experiment_physics"]
+
+
+def experiment_physics(table: Mapping[str, Any], source: str = "physics") -> PhysicsParams:
+    """An experiment's ``[physics]`` table (scene dialect) through the scene schema.
+
+    Raises ParameterError naming ``source``, the field and the value."""
+    try:
+        spec = PhysicsSpec.model_validate(dict(table))
+    except ValidationError as err:
+        raise ParameterError(format_validation_error(err, source, prefix="physics.",
+                                                     root=PhysicsSpec)) from None
+    return physics_model_params(spec)
+
+
+def experiment_config(path, options: Mapping[str, Any] | None = None) -> dict:
+    """Read an experiment scene file (plain TOML) and apply run options.
+
+    path: the ``tissue/scenes/experiments/eN.toml`` file. ``options`` override
+    keys of its ``[run]`` table by name (``run(dt=0.01)``); an unknown name
+    raises ParameterError listing the accepted ones. A ``[physics]`` table is
+    checked through the scene schema here (:func:`experiment_physics`), so a bad
+    value is refused on load naming the file and field. Returns the whole table.
+    """
+    p = Path(path)
+    try:
+        cfg = tomllib.loads(p.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ParameterError(f"{p}: cannot read the experiment scene: {exc}") from exc
+    if "physics" in cfg:
+        experiment_physics(cfg["physics"], p.name)
+    run = cfg.setdefault("run", {})
+    for key, value in (options or {}).items():
+        if key not in run:
+            raise ParameterError(
+                f"{p.name}: unknown option {key!r}; expected one of {sorted(run)} (the [run] table)"
+            )
+        run[key] = value
+    return cfg
