@@ -149,3 +149,23 @@ def test_step_bounds(api):
 
 def test_screenshot_unavailable_is_503(api):
     assert api.get("/api/screenshot.png").status_code == 503
+
+
+def test_the_openapi_document_shows_the_parameter_tables(api):
+    """GET/PATCH /api/params carry the scene's own tables: every field, its bounds and its
+    panel metadata are in /openapi.json (not an opaque object)."""
+    doc = api.get("/openapi.json").json()
+    defs = doc["components"]["schemas"]
+    tables = [v for k, v in defs.items() if k.startswith("PhysicsSpec") and "Patch" not in k]
+    assert tables and all({"structural", "virtual", "dt", "mass"} <= set(t["properties"]) for t in tables)
+    patch = defs["PhysicsSpecPatch"]["properties"]
+    assert patch["dt"]["maximum"] == 1.0 and patch["dt"]["x-ui"]["label"] == "dt"
+    assert defs["FamilySpecPatch"]["properties"]["k"]["minimum"] == 0.0
+    body = doc["paths"]["/api/params"]["patch"]["requestBody"]["content"]["application/json"]
+    assert body["schema"]["$ref"].endswith("/ParamsPatch")
+
+
+def test_a_null_inside_a_table_is_a_value_and_a_null_table_no_change(api):
+    assert api.patch("/api/params", json={"physics": {"tolerance": 0.01}}).status_code == 200
+    r = api.patch("/api/params", json={"physics": {"tolerance": None}, "geometry": None})
+    assert r.status_code == 200 and r.json()["physics"]["tolerance"] is None
