@@ -19,7 +19,7 @@ import os
 
 # One BLAS thread: the per-frame products are tall and thin, and on these 2-core machines
 # OpenBLAS's threads cost 7-40 ms per 256 x 256 surface instead of ~1 ms (measured, see
-# README "Performance"). Set before numpy loads; a user's own setting wins.
+# docs/performance.md). Set before numpy loads; a user's own setting wins.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
@@ -184,6 +184,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
         admin_token_file=args.admin_token_file,
         connections_per_client=args.connections_per_client,
         sessions_per_client=args.sessions_per_client,
+        trusted_proxies=tuple(args.trusted_proxy),
+        behind_pool=args.behind_pool,
     )
 
 
@@ -345,8 +347,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--admin-token-file", default=None, metavar="FILE",
                    help="read the lecturer's token from FILE (one line)")
     p.add_argument("--connections-per-client", type=int, default=32, metavar="N",
-                   help="open connections one client address may hold (default 32; raise it "
-                        "behind a reverse proxy, whose address every client shares)")
+                   help="open connections one client address may hold (default 32; a "
+                        "--trusted-proxy is exempt)")
+    p.add_argument("--trusted-proxy", action="append", default=[], metavar="ADDR[/BITS]",
+                   help="a reverse proxy in front of this server (repeatable): its "
+                        "X-Forwarded-For names the client, for the per-client bounds")
     p.add_argument("--sessions-per-client", type=int, default=None, metavar="N",
                    help="live sessions (tabs and REST) one client address may make per "
                         "process (default 4)")
@@ -358,7 +363,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-sessions", type=int, default=None,
                    help="most sessions (tissues) this process runs, the default one included; "
                    "a tab beyond it is told the class is full (default 5: 4 tabs at >= 30 "
-                   "updates/s; README Classroom)")
+                   "updates/s; docs/classroom.md)")
     p.add_argument("--idle-minutes", type=float, default=5.0,
                    help="release a session with no tab and no REST use for this long "
                    "(default 5; fractions allowed)")
@@ -366,6 +371,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="private mode: processes holding the sessions, behind the one port "
                    "(default auto: one per core; each holds --max-sessions)")
     p.add_argument("--session-prefix", default="", help=argparse.SUPPRESS)  # a worker's "wK-"
+    p.add_argument("--behind-pool", action="store_true", help=argparse.SUPPRESS)  # a worker
 
     p = add("screenshot", cmd_screenshot, "render a scene in headless Chromium to a PNG")
     p.add_argument("--scene", default="heart")

@@ -41,6 +41,7 @@ from tissue_app.connections import (
     PER_CLIENT,
     ConnectionLimits,
     guarded_protocols,
+    parse_networks,
     raise_file_limit,
 )
 from tissue_app.context import TOKEN_HOWTO, AppContext, ScreenshotBusy, Settings, resolve_tokens
@@ -64,6 +65,10 @@ log = logging.getLogger("tissue.server")
 SCREENSHOT_WAIT_S = 2.0
 #: an idle keep-alive connection is closed after this long (s)
 KEEP_ALIVE_S = 5.0
+#: ``stop()`` (SIGTERM, Ctrl-C) ends the server within about this long (s)
+STOP_BUDGET_S = 2.5
+#: on stop, requests still running get this long before the front closes them (s)
+GRACE_S = 1.0
 FULL_NOTICE = "## {title}\n\n{why}. Close another tab, or try again in a few minutes."
 
 
@@ -142,7 +147,8 @@ class TissueServer:
                  admin_token: str | None = None, token_file: str | None = None,
                  admin_token_file: str | None = None,
                  connections_per_client: int = PER_CLIENT,
-                 sessions_per_client: int | None = None, behind_pool: bool = False) -> None:
+                 sessions_per_client: int | None = None, behind_pool: bool = False,
+                 trusted_proxies: tuple[str, ...] = ()) -> None:
         from tissue_app.sessions import DEFAULT_MAX_SESSIONS, SESSIONS_PER_CLIENT, check_limits
         from tissue_app.workers import PREFIX_RE, check_workers
 
@@ -184,6 +190,7 @@ class TissueServer:
         self.connections_per_client = connections_per_client
         self.sessions_per_client = sessions_per_client
         self.behind_pool = behind_pool
+        self.trusted_proxies = parse_networks(trusted_proxies)
         self.data_dir = ddir
         self.mode, self.max_sessions, self.idle_minutes = mode, max_sessions, idle_minutes
         self.workers, self.session_prefix = workers, session_prefix
@@ -193,6 +200,7 @@ class TissueServer:
         self.viewer = self.gui = None  # shared mode: that view's viewer and control panel
         self.viewer_url = ""
         self.api_url = ""
+        self.api = None  # the front's ASGI app (FastAPI), from start()
         self._uvicorn = None
         self._front_thread: threading.Thread | None = None
         self._screenshot_lock = threading.Lock()
@@ -318,6 +326,7 @@ class TissueServer:
         port = free_port(self.host, self.port)
         settings = Settings(host=self.host, token=self.token, admin_token=self.admin_token,
                             behind_pool=self.behind_pool, data_dir=self.data_dir,
+                            trusted_proxies=self.trusted_proxies,
                             allowed_hosts=allowed_hosts(self.host, port, self.allow_hosts),
                             port=port)
         # Private mode: no page shows the default session, and a headless page would be a
@@ -326,16 +335,17 @@ class TissueServer:
                          build_simulation=build_simulation,
                          screenshot_png=self.screenshot_png if self.mode == "shared" else None,
                          sessions=self.sessions, workers=self.pool)
-        api = create_api(ctx)
+        self.api = api = create_api(ctx)
         add_viewer_routes(api, self.viser.get_port(), secret, pool=self.pool)
         self.connection_limits = limits = ConnectionLimits(
             per_client=self.connections_per_client,
-            total=max(64, raise_file_limit() - FD_RESERVE), header_timeout_s=HEADER_TIMEOUT_S)
+            total=max(64, raise_file_limit() - FD_RESERVE), header_timeout_s=HEADER_TIMEOUT_S,
+            exempt=self.trusted_proxies)
         http_protocol, ws_protocol = guarded_protocols(limits)
         config = uvicorn.Config(api, host=self.host, port=port, log_level="warning",
                                 http=http_protocol, ws=ws_protocol,
                                 log_config=None,  # uvicorn logs through ours (tokens redacted)
-                                timeout_keep_alive=KEEP_ALIVE_S,
+                                timeout_keep_alive=KEEP_ALIVE_S, timeout_graceful_shutdown=GRACE_S,
                                 access_log=False, lifespan="off", proxy_headers=False,
                                 server_header=False, ws_ping_interval=PING_INTERVAL_S,
                                 ws_ping_timeout=PING_TIMEOUT_S, ws_max_size=CLIENT_MAX_MESSAGE,
@@ -355,22 +365,38 @@ class TissueServer:
         shown = "127.0.0.1" if self.host in ("0.0.0.0", "::") else self.host
         self.viewer_url = self.api_url = f"http://{shown}:{port}/"
 
-    def stop(self) -> None:
+    def stop(self, budget: float = STOP_BUDGET_S) -> None:
+        """Stop everything within about ``budget`` seconds: what can be told to stop is told
+        at once (calibration jobs cancelled, worker processes sent SIGTERM, the front asked
+        to exit), then each part is waited for with what is left of the budget (worker
+        processes still running then are killed)."""
+        deadline = time.monotonic() + budget
+
+        def left() -> float:
+            return max(0.1, deadline - time.monotonic())
+
+        jobs = self.api.state.calibration_jobs if self.api is not None else None
+        if jobs is not None:
+            jobs.close()
         if self.pool is not None:
-            self.pool.stop()
+            self.pool.terminate()
+        if self._uvicorn is not None:
+            self._uvicorn.should_exit = True
         if self.sessions is not None:
             self.sessions.stop()
         if self.session is not None:
             self.session.stop()
-        if self._uvicorn is not None:
-            self._uvicorn.should_exit = True
-            if self._front_thread is not None:
-                self._front_thread.join(5)
+        if self._front_thread is not None:
+            self._front_thread.join(left())
         if getattr(self, "viser", None) is not None:
             # viser prints "(viser) Server stopped" on stdout: not ours to show (a
             # `tissue screenshot` prints only what it wrote).
             with contextlib.redirect_stdout(io.StringIO()):
                 self.viser.stop()
+        if jobs is not None:
+            jobs.join(left())
+        if self.pool is not None:
+            self.pool.wait(left())
 
     # ------------------------------------------------------------------ rendering
     def login_url(self) -> str:
@@ -409,13 +435,15 @@ def serve(scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
           session_prefix: str = "", token_file: str | None = None,
           admin_token: str | None = None, admin_token_file: str | None = None,
           connections_per_client: int = PER_CLIENT,
-          sessions_per_client: int | None = None) -> int:
+          sessions_per_client: int | None = None,
+          trusted_proxies: tuple[str, ...] = (), behind_pool: bool = False) -> int:
     """Run until Ctrl-C / SIGTERM. Prints the real URL (a busy port moves to the next).
 
     mode: "shared" | "private" (see :mod:`tissue_app.sessions`); None: the scene file's
     ``[serve] mode``, else shared. workers: processes of a private-mode server
     (:mod:`tissue_app.workers`); None: one per core in private mode, else 1.
-    session_prefix: this process's session-id prefix (a worker's, set by its pool)."""
+    session_prefix: this process's session-id prefix, behind_pool: it is a worker process
+    (both set by its pool, :mod:`tissue_app.workers`)."""
     from tissue_app.workers import auto_workers, check_workers
 
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -429,7 +457,8 @@ def serve(scene: str = "heart", host: str = "127.0.0.1", port: int = 8080,
                        session_prefix=session_prefix, token_file=token_file,
                        admin_token=admin_token, admin_token_file=admin_token_file,
                        connections_per_client=connections_per_client,
-                       sessions_per_client=sessions_per_client)
+                       sessions_per_client=sessions_per_client,
+                       trusted_proxies=trusted_proxies, behind_pool=behind_pool)
     for handler in logging.getLogger().handlers:  # no log line may carry a token
         handler.addFilter(RedactTokens(srv.token, srv.admin_token))
     if mode is None:

@@ -167,7 +167,7 @@ class StepInfo(BaseModel):
 class Params(BaseModel):
     """The adjustable parameters: the scene schema's own ``geometry``, ``physics``,
     ``interaction`` and ``playback`` tables (:mod:`tissue.spec`: every field with its
-    default, bounds and description; see README, scene format), and ``step``, read-only:
+    default, bounds and description; see docs/scenes.md), and ``step``, read-only:
     the step the simulation uses (``integrator``, ``dt``, ``substeps``, ``source`` manual /
     provisional / chosen, ``reason``); a PATCH naming it is refused."""
 
@@ -183,7 +183,7 @@ class ParamsPatch(BaseModel):
     """A partial parameter change: any of the ``geometry``, ``physics``, ``interaction`` and
     ``playback`` tables, each partial: the scene tables with every field optional
     (:func:`tissue.spec.partial_model`), so every bound is the scene format's (and the whole
-    merged scene is validated again; see README). ``step`` is read-only and not accepted here."""
+    merged scene is validated again; see docs/scenes.md). ``step`` is read-only and not accepted here."""
 
     model_config = ConfigDict(extra="forbid")
     geometry: partial_model(GeometrySpec) | None = None  # type: ignore[valid-type]

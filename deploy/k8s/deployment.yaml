@@ -26,7 +26,11 @@ spec:
           # probes use the pod IP, which a 0.0.0.0 bind accepts.
           args: ["tissue", "serve", "--host", "0.0.0.0", "--headless", "--port", "8080",
                  "--allow-host", "tissue.example.org",
-                 "--mode", "private", "--workers", "2", "--max-sessions", "5", "--idle-minutes", "10"]
+                 "--mode", "private", "--workers", "2", "--max-sessions", "5", "--idle-minutes", "10",
+                 # the Ingress controller's X-Forwarded-For names each student (per-client
+                 # bounds); the pods are reached only through it (ClusterIP Service)
+                 "--trusted-proxy", "10.0.0.0/8", "--trusted-proxy", "172.16.0.0/12",
+                 "--trusted-proxy", "192.168.0.0/16"]
           env:
             - name: TISSUE_TOKEN
               valueFrom:
@@ -45,7 +49,7 @@ spec:
             failureThreshold: 3
           resources:
             # --workers 2: two processes (one uses at most ~1.2 cores: Python's GIL), 4 tabs
-            # each at >= 30 updates/s (README "Classroom"); set --workers to the pod's cores
+            # each at >= 30 updates/s (docs/classroom.md); set --workers to the pod's cores
             # (auto reads the cgroup CPU quota; a request is no quota). Memory: ~280 MiB per process + ~9 MiB per tab.
             requests: {cpu: "2", memory: 1Gi}
             limits: {memory: 2Gi}

@@ -82,13 +82,18 @@ def test_a_cancelled_job_stops(api):
     meas = json.loads((E2 / "e2_measurement.json").read_text())
     ids = [api.post("/api/calibrate", json={"measurement": meas, "fit": FIT, "starts": 8}
                     ).json()["id"] for _ in range(2)]
-    for job_id in ids:
-        assert api.delete(f"/api/calibrate/{job_id}").json()["status"] == "cancelled"
+    for job_id in ids:  # the running one stops inside its start, the queued one at once
+        assert api.delete(f"/api/calibrate/{job_id}").json()["status"] in ("cancelling",
+                                                                           "cancelled")
     assert api.delete("/api/calibrate/nope").status_code == 404
-    time.sleep(0.5)
-    assert api.post("/api/calibrate", json={"measurement": meas, "fit": FIT[:1]}
-                    ).status_code == 202  # the cancelled ones no longer count
+    t0 = time.perf_counter()
+    while any(api.get(f"/api/calibrate/{i}").json()["status"] != "cancelled" for i in ids):
+        assert time.perf_counter() - t0 < 30, "a cancelled job did not stop"
+        time.sleep(0.05)
+    again = api.post("/api/calibrate", json={"measurement": meas, "fit": FIT[:1]})
+    assert again.status_code == 202  # the cancelled ones no longer count
     assert [api.get(f"/api/calibrate/{i}").json()["status"] for i in ids] == ["cancelled"] * 2
+    api.delete(f"/api/calibrate/{again.json()['id']}")  # no job left running at exit
 
 
 def test_a_scene_naming_a_measurement_outside_the_data_dir_is_refused(tmp_path):
@@ -99,3 +104,14 @@ def test_a_scene_naming_a_measurement_outside_the_data_dir_is_refused(tmp_path):
         assert r.status_code == 403 and "measurement" in r.json()["detail"]
     finally:
         session.stop()
+
+
+def test_a_load_on_a_particle_the_model_lacks_is_a_422_at_post(api):
+    """The particle count is checked when the job is asked for, not when it runs."""
+    pos = api.get("/api/state").json()["rest_positions"]
+    r = api.post("/api/calibrate", json={"measurement": {"sigma": 0.1, "cases": [
+        {"loads": [{"particle": len(pos) + 6, "force": [0.0, 0.0, 1.0]}], "positions": pos}]},
+        "fit": ["structural.k"]})
+    assert r.status_code == 422, r.text
+    assert f"particle = {len(pos) + 6}" in r.json()["detail"], r.text
+    assert f"0..{len(pos) - 1}" in r.json()["detail"], r.text
