@@ -139,3 +139,21 @@ def test_a_held_drags_setting_follows_an_interaction_change():
     assert (info.setting.stiffness, info.setting.max_force) == (55.0, 70.0)
     force = sim.interaction.grab("d").force
     assert (force.stiffness, force.max_force) == (55.0, 70.0)
+
+
+def test_the_margin_check_continues_from_the_last_stiffest_mode():
+    """A few power iterations from the last estimate's vector give the cold start's dt_crit
+    after a coefficient change (to well inside the margin), and a cold call is unchanged."""
+    from tissue.stepping.autostep import damped_critical_dt, stiffest_mode
+    from tissue.stepping.stepper import MARGIN_CHECK_ITERATIONS
+
+    sim = Simulation(_heart(accuracy="fast"))
+    st = sim.stepper
+    assert st._mode is not None
+    assert stiffest_mode(sim.model)[:3] == damped_critical_dt(sim.model)
+    for k in (44.0, 80.0):
+        sim.model.set_family_values("structural", k=k)
+        warm = stiffest_mode(sim.model, iterations=MARGIN_CHECK_ITERATIONS, start=st._mode)[0]
+        cold = damped_critical_dt(sim.model)[0]
+        assert abs(warm / cold - 1.0) < 0.25 * PILOT_RERUN_MARGIN, (k, warm, cold)
+    sim.close()

@@ -63,6 +63,7 @@ __all__ = [
     "explicit_article_dt",
     "guard_step",
     "damped_critical_dt",
+    "stiffest_mode",
     "parse_accuracy",
     "normal_at",
     "pilot_drag",
@@ -181,7 +182,8 @@ def parse_accuracy(accuracy) -> tuple[str, float | None]:
 
 
 def damped_critical_dt(model, state=None, control=None, iterations: int = 60) -> tuple[float, float, float]:
-    """Leapfrog stability limit with damping, ``(dt_crit, lambda_K, lambda_C)``.
+    """Leapfrog stability limit with damping, ``(dt_crit, lambda_K, lambda_C)``
+    (:func:`stiffest_mode` from its fixed random start).
 
     ``dt_crit = (sqrt(lambda_C^2 + 4 lambda_K) - lambda_C) / lambda_K`` (s): the
     limit of symplectic Euler for the stiffest mode ``x'' = -lambda_K x - lambda_C x'``
@@ -191,18 +193,30 @@ def damped_critical_dt(model, state=None, control=None, iterations: int = 60) ->
     Rayleigh quotient ``y^T M^-1/2 C M^-1/2 y`` of its (unit) iteration vector
     y. Without stiffness: ``2 / lambda_C`` (inf without damping either).
     """
+    return stiffest_mode(model, state, control, iterations)[:3]
+
+
+def stiffest_mode(model, state=None, control=None, iterations: int = 60,
+                  start: np.ndarray | None = None) -> tuple[float, float, float, np.ndarray | None]:
+    """:func:`damped_critical_dt` and the stiffest mode's (unit) iteration vector over the
+    free dofs. ``start``: a vector to continue from (a previous call's, on the same free
+    particles): after a small coefficient change a few iterations from it estimate as well as
+    the cold start's 60 (the power iteration only moves closer to the true lambda_K)."""
     from tissue.physics.forces import force_jacobians
 
     free = model.free_index
     if len(free) == 0:
-        return float("inf"), 0.0, 0.0
+        return float("inf"), 0.0, 0.0, None
     st = model.initial_state() if state is None else state
     Kx, Cv = force_jacobians(model, st, control, definite=True)
     dofs = (3 * free[:, None] + np.arange(3)).ravel()
     K = (-Kx[dofs][:, dofs]).tocsr()
     C = (-Cv[dofs][:, dofs]).tocsr()
     s = 1.0 / np.sqrt(np.repeat(model.mass[free], 3))
-    y = np.random.default_rng(12345).standard_normal(len(dofs))
+    if start is not None and len(start) == len(dofs) and np.isfinite(start).all():
+        y = np.array(start, dtype=np.float64)
+    else:
+        y = np.random.default_rng(12345).standard_normal(len(dofs))
     y /= np.linalg.norm(y)
     lam_k = 0.0
     for _ in range(iterations):
@@ -215,8 +229,8 @@ def damped_critical_dt(model, state=None, control=None, iterations: int = 60) ->
     lam_k = max(lam_k, 0.0)
     lam_c = max(float(y @ (s * (C @ (s * y)))), 0.0) if C.nnz else 0.0
     if lam_k <= 0:
-        return (float("inf") if lam_c <= 0 else 2.0 / lam_c), lam_k, lam_c
-    return (math.sqrt(lam_c * lam_c + 4.0 * lam_k) - lam_c) / lam_k, lam_k, lam_c
+        return (float("inf") if lam_c <= 0 else 2.0 / lam_c), lam_k, lam_c, y
+    return (math.sqrt(lam_c * lam_c + 4.0 * lam_k) - lam_c) / lam_k, lam_k, lam_c, y
 
 
 def probe_particle(model) -> int:

@@ -18,7 +18,8 @@ buffers, the last good state and the step-choice pilot.
   the integrator and kernel (version counters; :meth:`Integrator.notify_model_changed`), resets
   the frame budget's stability guard, and decides whether the step choice reruns: only when
   the damped critical step ``dt_crit`` (:func:`tissue.stepping.autostep.damped_critical_dt`)
-  moved by more than :data:`PILOT_RERUN_MARGIN` (10 %) from the one the pilot measured.
+  moved by more than :data:`PILOT_RERUN_MARGIN` (10 %) from the one the pilot measured
+  (estimated in a few power iterations continued from the last estimate's stiffest mode).
 
 Arrays: positions / velocities (N, 3) float64. Times in seconds.
 """
@@ -38,7 +39,8 @@ from tissue.stepping.budget import WATCHDOG_MS, check_step_work, step_ms
 from tissue.stepping.frame_budget import FrameBudget
 from tissue.stepping.pilot import PilotRunner
 
-__all__ = ["PILOT_RERUN_MARGIN", "RUNAWAY_FACTOR", "STEP_FAILURES", "Stepper"]
+__all__ = ["MARGIN_CHECK_ITERATIONS", "PILOT_RERUN_MARGIN", "RUNAWAY_FACTOR", "STEP_FAILURES",
+           "Stepper"]
 
 #: a state whose deviation from rest exceeds this many lattice diagonals has blown up
 RUNAWAY_FACTOR = 50.0
@@ -49,6 +51,9 @@ STEP_FAILURES = (SimulationDiverged, RuntimeError, ArithmeticError, np.linalg.Li
 #: step moved by more than this fraction (the chosen dt keeps the 0.9 dt_crit safety factor's
 #: room: a 10 % smaller dt_crit still leaves the chosen leapfrog step at <= 1.0 dt_crit)
 PILOT_RERUN_MARGIN = 0.10
+#: power iterations of that check, continued from the last estimate's stiffest-mode vector
+#: (as close to the converged lambda_K as the cold start's 60 after a small change)
+MARGIN_CHECK_ITERATIONS = 10
 
 
 def _automatic(physics) -> bool:
@@ -73,6 +78,7 @@ class Stepper:
         self.step_choice = None
         self._pilot = PilotRunner()
         self._pilot_dtc: float | None = None  # dt_crit of the model the pilot measures
+        self._mode = None  # the stiffest-mode vector of the last dt_crit estimate
         self.state = state if state is not None and state.n == model.n else model.initial_state()
         self._scratch = self.state.copy()
         size = np.ptp(model.rest, axis=0)
@@ -97,10 +103,11 @@ class Stepper:
     def _provisional(self, physics, frame_dt: float) -> tuple[StepSetting, float]:
         """Symplectic Euler at half the damped critical step, checked against the work budget
         (SceneError when one step is over it), and that dt_crit (s; the rerun margin's
-        reference). Changes nothing."""
-        from tissue.stepping.autostep import damped_critical_dt
+        reference). Changes nothing but the cached stiffest-mode vector."""
+        from tissue.stepping.autostep import stiffest_mode
 
-        dtc = float(damped_critical_dt(self.model)[0])
+        dtc, _, _, self._mode = stiffest_mode(self.model)
+        dtc = float(dtc)
         sub = 1 if not np.isfinite(dtc) else int(np.ceil(frame_dt / (0.5 * dtc)))
         sub = min(max(sub, 1), MAX_SUBSTEPS)
         check_step_work(self.shape, "symplectic",
@@ -210,10 +217,12 @@ class Stepper:
         self._length_scale = float(np.linalg.norm(np.ptp(self.model.rest, axis=0))) or 1.0
         if not self._auto:
             return False
-        from tissue.stepping.autostep import damped_critical_dt
+        from tissue.stepping.autostep import stiffest_mode
 
         try:
-            dtc = float(damped_critical_dt(self.model)[0])
+            dtc, _, _, self._mode = stiffest_mode(self.model, iterations=MARGIN_CHECK_ITERATIONS,
+                                                  start=self._mode)
+            dtc = float(dtc)
         except (ArithmeticError, ValueError, np.linalg.LinAlgError):
             dtc = float("nan")  # no estimate: choose again
         ref = self._pilot_dtc
