@@ -22,6 +22,13 @@ wins), beside the same window without changes (``variant`` ``none``).
 
 Runs on older trees too (only ``Simulation.update_params`` / ``params`` and the session's
 ``post``), so ``python -m tissue_tools.bench.params`` measures a checkout's "before".
+
+Side by side (:func:`side_by_side`): ``python -m tissue_tools.bench.params --before
+OTHER_PYTHON [N ...]`` runs this file in fresh processes under the other checkout's
+interpreter and under this one, alternating (``--alternations``, default 2), and reports
+per row the median over the runs of each side and the ratio before / after. The "before"
+rows are what that tree's clients sent (``full`` patches from the GUI), the "after" rows
+what this one's send (``field`` from both the GUI and the REST API).
 """
 
 from __future__ import annotations
@@ -29,7 +36,9 @@ from __future__ import annotations
 import copy
 import json
 import os
+import subprocess
 import sys
+import tempfile
 import threading
 import time
 
@@ -37,7 +46,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-__all__ = ["PARAMS_SIZES", "bench_params"]
+__all__ = ["PARAMS_SIZES", "bench_params", "side_by_side"]
 
 #: physics lattice sides measured (16: the heart's own)
 PARAMS_SIZES = (16, 64)
@@ -181,7 +190,85 @@ def bench_params(sizes=PARAMS_SIZES, rounds: int = 7, seconds: float = 3.0, log=
     return {"patch": patch, "slider": slider}
 
 
-if __name__ == "__main__":  # python -m tissue_tools.bench.params [N ...] (e.g. on a checkout)
-    sizes = tuple(int(a) for a in sys.argv[1:]) or PARAMS_SIZES
-    res = bench_params(sizes, log=lambda m: print(m, file=sys.stderr, flush=True))
+def _run_side(python: str, sizes, rounds: int, seconds: float) -> dict:
+    """One fresh process running this file's :func:`bench_params` under ``python`` (its own
+    tree's ``tissue``: the file is run by path, outside both trees, adding nothing to sys.path)."""
+    code = ("import runpy, sys; sys.argv = sys.argv[1:]; "
+            "runpy.run_path(sys.argv[0], run_name='__main__')")
+    args = [python, "-c", code, os.path.abspath(__file__), "--rounds", str(rounds),
+            "--seconds", str(seconds), *map(str, sizes)]
+    with tempfile.TemporaryDirectory() as cwd:
+        out = subprocess.run(args, cwd=cwd, capture_output=True, text=True, check=True)
+    return json.loads(out.stdout)
+
+
+#: (metric, the before side's variant, the after side's): what each tree's clients send
+_PAIRS = (("patch", "full", "field"), ("patch", "field", "field"), ("slider", "full", "field"),
+          ("slider", "none", "none"))
+
+
+def side_by_side(before_python: str, sizes=PARAMS_SIZES, alternations: int = 2, rounds: int = 7,
+                 seconds: float = 3.0, log=print) -> dict:
+    """Before (``before_python``'s tree) and after (this interpreter's), ``alternations``
+    fresh runs each, interleaved; ``rows``: per measurement the median over each side's runs
+    and ``ratio`` = before / after (see the module doc)."""
+    runs: dict[str, list[dict]] = {"before": [], "after": []}
+    for i in range(alternations):
+        for side, python in (("before", before_python), ("after", sys.executable)):
+            log(f"params side by side: run {i + 1}/{alternations}, {side} ({python})")
+            runs[side].append(_run_side(python, sizes, rounds, seconds))
+
+    def med(side, table, key, match):
+        vals = [r[key] for run in runs[side] for r in run[table]
+                if all(r.get(k) == v for k, v in match.items())]
+        return float(np.median(vals)) if vals else None
+
+    rows = []
+    for table, vb, va in _PAIRS:
+        accs = ("manual", "balanced") if table == "patch" else ("manual",)
+        keys = (("median_ms", "max_ms", "pilot_reruns") if table == "patch"
+                else ("frame_ms_median", "frame_ms_p95", "fps"))
+        for N in sizes:
+            for acc in accs:
+                base = {"n": N} if table == "slider" else {"n": N, "accuracy": acc}
+                row = {"measure": table, **base, "before_variant": vb, "after_variant": va}
+                for key in keys:
+                    b, a = med("before", table, key, {**base, "variant": vb}), \
+                        med("after", table, key, {**base, "variant": va})
+                    row[key] = {"before": b, "after": a, "ratio": b / a if a and b is not None else None}
+                rows.append(row)
+                m = row[keys[0]]
+                log(f"{table} N={N}{' ' + acc if table == 'patch' else ''} {vb} -> {va}: "
+                    f"{keys[0]} {m['before']} -> {m['after']} (x{m['ratio']})")
+    return {"before_python": before_python, "after_python": sys.executable,
+            "alternations": alternations, "rounds": rounds, "seconds": seconds,
+            "load_avg": list(os.getloadavg()), "rows": rows, "runs": runs}
+
+
+def _main(argv: list[str]) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m tissue_tools.bench.params",
+                                description="what a parameter change costs (JSON on stdout)")
+    p.add_argument("sizes", nargs="*", type=int, help=f"lattice sides (default {PARAMS_SIZES})")
+    p.add_argument("--rounds", type=int, default=7, help="changes per patch row")
+    p.add_argument("--seconds", type=float, default=3.0, help="length of each slider window")
+    p.add_argument("--before", metavar="PYTHON", help="side by side: the interpreter of the "
+                   "checkout to compare with (e.g. main/.venv/bin/python)")
+    p.add_argument("--alternations", type=int, default=2, help="side by side: runs per side")
+    args = p.parse_args(argv)
+    sizes = tuple(args.sizes) or PARAMS_SIZES
+
+    def log(m):
+        print(m, file=sys.stderr, flush=True)
+
+    if args.before:
+        res = side_by_side(args.before, sizes, args.alternations, args.rounds, args.seconds, log)
+    else:
+        res = bench_params(sizes, rounds=args.rounds, seconds=args.seconds, log=log)
     print(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":  # python -m tissue_tools.bench.params [--before PYTHON] [N ...]
+    sys.exit(_main(sys.argv[1:]))
