@@ -46,7 +46,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-__all__ = ["PARAMS_SIZES", "bench_params", "side_by_side"]
+__all__ = ["PARAMS_SIZES", "bench_params", "side_by_side", "summarize"]
 
 #: physics lattice sides measured (16: the heart's own)
 PARAMS_SIZES = (16, 64)
@@ -168,11 +168,11 @@ def _slider_rows(N, seconds, log) -> list[dict]:
                 ms = [m for _, m in frames[start:]]
             row = {"n": N, "variant": variant, "seconds": elapsed, "ticks": ticks if variant != "none" else 0,
                    "frames": len(ms), "fps": len(ms) / elapsed,
-                   "frame_ms_median": float(np.median(ms)) if ms else float("nan"),
-                   "frame_ms_p95": float(np.percentile(ms, 95)) if ms else float("nan")}
+                   "frame_ms_median": float(np.median(ms)) if ms else None,  # no frame published
+                   "frame_ms_p95": float(np.percentile(ms, 95)) if ms else None}
             rows.append(row)
-            log(f"params slider N={N} {variant}: frame {row['frame_ms_median']:.2f} ms median, "
-                f"{row['frame_ms_p95']:.2f} p95, {row['fps']:.0f} fps")
+            log(f"params slider N={N} {variant}: frame {row['frame_ms_median']} ms median, "
+                f"{row['frame_ms_p95']} p95, {row['fps']:.0f} fps")
             time.sleep(0.5)
     finally:
         session.stop()
@@ -217,17 +217,27 @@ def side_by_side(before_python: str, sizes=PARAMS_SIZES, alternations: int = 2, 
         for side, python in (("before", before_python), ("after", sys.executable)):
             log(f"params side by side: run {i + 1}/{alternations}, {side} ({python})")
             runs[side].append(_run_side(python, sizes, rounds, seconds))
+    return {"before_python": before_python, "after_python": sys.executable,
+            "alternations": alternations, "rounds": rounds, "seconds": seconds,
+            "load_avg": list(os.getloadavg()), "rows": summarize(runs, sizes, log), "runs": runs}
+
+
+def summarize(runs: dict[str, list[dict]], sizes=PARAMS_SIZES, log=print) -> list[dict]:
+    """The side-by-side rows of ``{"before": [bench_params results], "after": [...]}``: per
+    measurement the median over each side's runs (a window that published no frame has no
+    frame time: its median is left out, its ``fps`` of 0 is kept) and before / after."""
 
     def med(side, table, key, match):
         vals = [r[key] for run in runs[side] for r in run[table]
                 if all(r.get(k) == v for k, v in match.items())]
+        vals = [v for v in vals if v is not None and np.isfinite(v)]
         return float(np.median(vals)) if vals else None
 
     rows = []
     for table, vb, va in _PAIRS:
         accs = ("manual", "balanced") if table == "patch" else ("manual",)
         keys = (("median_ms", "max_ms", "pilot_reruns") if table == "patch"
-                else ("frame_ms_median", "frame_ms_p95", "fps"))
+                else ("frame_ms_median", "frame_ms_p95", "fps", "frames"))
         for N in sizes:
             for acc in accs:
                 base = {"n": N} if table == "slider" else {"n": N, "accuracy": acc}
@@ -235,14 +245,13 @@ def side_by_side(before_python: str, sizes=PARAMS_SIZES, alternations: int = 2, 
                 for key in keys:
                     b, a = med("before", table, key, {**base, "variant": vb}), \
                         med("after", table, key, {**base, "variant": va})
-                    row[key] = {"before": b, "after": a, "ratio": b / a if a and b is not None else None}
+                    row[key] = {"before": b, "after": a,
+                                "ratio": b / a if a and b is not None else None}
                 rows.append(row)
                 m = row[keys[0]]
                 log(f"{table} N={N}{' ' + acc if table == 'patch' else ''} {vb} -> {va}: "
                     f"{keys[0]} {m['before']} -> {m['after']} (x{m['ratio']})")
-    return {"before_python": before_python, "after_python": sys.executable,
-            "alternations": alternations, "rounds": rounds, "seconds": seconds,
-            "load_avg": list(os.getloadavg()), "rows": rows, "runs": runs}
+    return rows
 
 
 def _main(argv: list[str]) -> int:
