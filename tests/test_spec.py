@@ -125,3 +125,20 @@ def test_one_set_of_drag_defaults():
     it = InteractionSpec()
     d = DragForce(indices=[0], weights=[1.0], target=[0.0, 0.0, 0.0])
     assert (d.stiffness, d.damping, d.max_force) == (it.drag_stiffness, it.drag_damping, it.max_force)
+
+
+def test_the_patch_models_take_json_at_its_word():
+    """A JSON body is what its schema says: 0 is not false, "1.5" not a number, true not an
+    integer; an array is a tuple and 7.0 an integer (schemathesis' negative checks)."""
+    from tissue.spec import PlaybackSpec
+
+    physics, playback = partial_model(PhysicsSpec), partial_model(PlaybackSpec)
+    for model, body in ((playback, {"playing": 0}), (physics, {"dt": "0.1"}),
+                        (physics, {"substeps": True}), (physics, {"structural": {"enabled": 1}})):
+        with pytest.raises(ValidationError):
+            model.model_validate(body)
+    given = physics.model_validate({"virtual": {"creep": [1, 2, 3]}, "substeps": 16.0,
+                                    "lattice": [8, 8], "fixed": [0, 3], "mass": 1})
+    assert given.model_dump(exclude_unset=True) == {
+        "virtual": {"creep": (1.0, 2.0, 3.0)}, "substeps": 16, "lattice": (8, 8),
+        "fixed": [0, 3], "mass": 1.0}

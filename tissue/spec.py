@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from functools import cache
 from typing import Annotated, Any, Literal, Optional, get_args, get_origin
 
-from pydantic import BaseModel, ConfigDict, Field, create_model, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, create_model, model_validator
 
 from tissue.names import (
     ACCURACY_NAMES,
@@ -372,7 +372,11 @@ def partial_model(model: type[BaseModel]) -> type[BaseModel]:
     types, choices, descriptions and panel metadata are the table's. A field's own bounds
     are shown in its JSON schema (``minimum`` ...) and checked where every change is: by the
     whole merged scene's validation (one message naming the field and value). Unknown keys
-    are refused."""
+    are refused.
+
+    A JSON body is taken at its word, as its schema says (strict types): ``0`` is not
+    ``false``, ``"1.5"`` not a number, ``true`` not an integer; an integer is a number, an
+    array a tuple, and an integral float (``7.0``) an integer."""
     fields: dict[str, Any] = {}
     for name, field in model.model_fields.items():
         if field.exclude:
@@ -380,11 +384,45 @@ def partial_model(model: type[BaseModel]) -> type[BaseModel]:
         ann = field.annotation
         if isinstance(ann, type) and issubclass(ann, BaseModel):
             ann = partial_model(ann)
+        else:
+            ann = Annotated[ann, BeforeValidator(_from_json(ann))]
         extra = {**(field.json_schema_extra or {}), **_bounds_schema(field)}
         fields[name] = (Optional[ann], Field(None, description=field.description,  # noqa: UP045
                                              json_schema_extra=extra or None))
-    return create_model(f"{model.__name__}Patch", __config__=ConfigDict(extra="forbid"),
+    return create_model(f"{model.__name__}Patch",
+                        __config__=ConfigDict(extra="forbid", strict=True),
                         __doc__=f"A partial {model.__name__}: any of its fields.", **fields)
+
+
+def _kinds(ann: Any) -> set[type]:
+    """The container / scalar types an annotation admits (through Annotated, unions)."""
+    origin = get_origin(ann)
+    if origin is Annotated:
+        return _kinds(get_args(ann)[0])
+    if origin is Literal:
+        return {type(a) for a in get_args(ann)}
+    if origin in (tuple, list):
+        return {origin}
+    if origin is not None:  # a union
+        return set().union(*(_kinds(a) for a in get_args(ann)))
+    return {ann} if isinstance(ann, type) else set()
+
+
+def _from_json(ann: Any):
+    """What strict validation would refuse but JSON cannot say otherwise: an array where a
+    tuple is expected, an integral float where an integer is (never a bool)."""
+    kinds = _kinds(ann)
+    to_tuple = tuple in kinds and list not in kinds
+    to_int = int in kinds and float not in kinds
+
+    def convert(v: Any) -> Any:
+        if to_tuple and isinstance(v, list):
+            return tuple(v)
+        if to_int and isinstance(v, float) and v.is_integer():
+            return int(v)
+        return v
+
+    return convert
 
 
 _JSON_BOUNDS = {"ge": "minimum", "gt": "exclusiveMinimum", "le": "maximum", "lt": "exclusiveMaximum"}
