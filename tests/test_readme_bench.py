@@ -15,3 +15,13 @@ def test_the_peer_and_interactive_tables_are_the_committed_json():
     page = set((ROOT / "docs" / "performance.md").read_text().splitlines())
     missing = [ln for ln in markdown_tables(result).splitlines() if ln and ln not in page]
     assert not missing, f"docs/performance.md lines not from docs/bench.json (regenerate them): {missing[:3]}"
+
+
+def test_the_parameter_change_table_is_the_committed_json():
+    from tissue_tools.bench.params import markdown_table
+
+    result = json.loads((ROOT / "docs" / "bench_params.json").read_text())
+    assert result["runs"]["before"] and result["runs"]["after"]  # a side-by-side run
+    page = set((ROOT / "docs" / "performance.md").read_text().splitlines())
+    missing = [ln for ln in markdown_table(result).splitlines() if ln and ln not in page]
+    assert not missing, f"docs/performance.md lines not from docs/bench_params.json: {missing[:3]}"

@@ -46,7 +46,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
 
-__all__ = ["PARAMS_SIZES", "bench_params", "side_by_side", "summarize"]
+__all__ = ["PARAMS_SIZES", "bench_params", "markdown_table", "side_by_side", "summarize"]
 
 #: physics lattice sides measured (16: the heart's own)
 PARAMS_SIZES = (16, 64)
@@ -252,6 +252,36 @@ def summarize(runs: dict[str, list[dict]], sizes=PARAMS_SIZES, log=print) -> lis
                 log(f"{table} N={N}{' ' + acc if table == 'patch' else ''} {vb} -> {va}: "
                     f"{keys[0]} {m['before']} -> {m['after']} (x{m['ratio']})")
     return rows
+
+
+def _fmt(v, digits: int = 1) -> str:
+    return "-" if v is None else f"{v:.{digits}f}"
+
+
+def markdown_table(result: dict) -> str:
+    """The side-by-side rows of ``result`` (:func:`side_by_side`) as the Markdown table
+    docs/performance.md shows: patch to first frame (ms, median over the runs of each run's
+    median), pilot reruns per ``rounds`` changes, slider-drag frame time (ms) and frame rate."""
+    out = ["| measure | N | step | before -> after (sent) | before | after | before / after |",
+           "|---|---|---|---|---|---|---|"]
+    for r in result["rows"]:
+        if r["measure"] == "patch":
+            m, reruns = r["median_ms"], r["pilot_reruns"]
+            what = (f"patch to first frame, ms (pilot reruns {_fmt(reruns['before'], 0)} -> "
+                    f"{_fmt(reruns['after'], 0)} of {result['rounds']})")
+            step = r["accuracy"]
+        elif r["before_variant"] == "none":
+            continue
+        else:
+            m = r["frame_ms_median"]
+            fps = r["fps"]
+            what = (f"frame time during a {SLIDER_HZ:.0f} ticks/s drag, ms "
+                    f"({_fmt(fps['before'], 0)} -> {_fmt(fps['after'], 0)} frames/s)")
+            step = "manual"
+        ratio = "-" if m["ratio"] is None else f"{m['ratio']:.2f}"
+        out.append(f"| {what} | {r['n']} | {step} | {r['before_variant']} -> "
+                   f"{r['after_variant']} | {_fmt(m['before'])} | {_fmt(m['after'])} | {ratio} |")
+    return "\n".join(out)
 
 
 def _main(argv: list[str]) -> int:
