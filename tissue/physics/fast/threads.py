@@ -1,42 +1,24 @@
 """Serial or parallel passes, chosen by measurement: :class:`ThreadChoice`.
 
 A ``prange`` region pays on an idle multi-core machine at large lattices and stalls when
-the other cores are busy (a thread of the region waits for a time slice: measured ~10 ms
-per step under load on the shared 2-core machines, against 0.04-0.6 ms serial). So the
-kernel decides per model from its own steps:
+the other cores are busy (a thread of the region waits for a time slice), so each kernel
+decides from its own steps. The measurements behind every rule: docs/decisions/threads.md.
 
-1. calibrating: the first steps run serial (at least ``trials`` of them, and for at least
-   ``window_s`` seconds) while the machine's idle CPU time is read (Linux ``/proc/stat``,
-   :func:`cpu_idle_seconds`). When less than ``min_idle`` cores stood idle beside the
-   caller over that window, the other cores are busy: serial is chosen without any parallel
-   step (a region there waits for time slices of busy cores). Otherwise one wake-up step
-   and parallel steps follow, at least ``trials`` of them and at least ``trial_s`` seconds
-   of them (the wake-up step is not a measurement: after the serial window numba's OpenMP
-   threads sleep, and the first region waits for them to wake: measured 2-4x a warm
-   parallel step at N = 64, which ended every trial at once through the abort rule below;
-   and 4 steps were too few: steps 2-5 of a trial at N = 128 ran 0.80-0.92x serial, steps
-   6-64 0.80x, so the 10 % margin was a coin toss). :data:`ABORT_STEPS` (2) steps in a
-   row, each slower than :data:`ABORT_FACTOR` x the slowest of the last ``trials`` serial
-   steps, end the trial at once (two stalled steps are the whole price; one alone is a
-   preemption, not a stall). Parallel is chosen only if its median step
-   time is below ``margin`` x the serial median. The serial
-   steps come first and in one block: a serial step right after a parallel one shares the
-   cores with numba's OpenMP workers, which spin ~2 ms after each region (libgomp's default
-   wait policy; measured), so interleaved serial samples were inflated (a serial step
-   right after a parallel one: 1.9-2.7x the median serial step at load 9.5, N = 96 / 64)
-   and fired false "serial got faster" re-checks, each costing another trial. The window
-   starts at the first measured step (not at the kernel's construction: in the peer bench
-   the kernels are built seconds before their first steps, so the window was over after 4
-   cold samples, 2.4x the warm serial step, and parallel was chosen where it did not pay).
-2. settled: the chosen mode's step time is followed by an exponential average; when it
-   drifts by more than ``drift`` (relative) from its calibrated value in the direction
-   that could change the answer (parallel got slower: the cores got busy; serial got
-   faster: they may have become idle), or every ``recheck_s`` seconds (``retry_s`` after an
-   inconclusive trial: parallel within the margin of serial, either way), calibration runs
-   again - but only while the time lost in parallel trials that did not pay stays below
-   ``budget`` (2 %) of all the stepping time so far. That bounds what the choice can cost
-   against plain serial: nothing while the machine is busy, else one stalled trial step,
-   then at most 2 % of the run.
+1. calibrating: the first steps run serial (at least ``trials`` of them, for at least
+   ``window_s`` seconds, in one block: a serial step right after a region shares the
+   cores with its still-spinning workers) while the machine's idle CPU time is read
+   (Linux ``/proc/stat``, :func:`cpu_idle_seconds`). Less than ``min_idle`` idle cores
+   beside the caller: serial, without a parallel step (a region would wait for busy cores).
+   Otherwise one wake-up step (the pool's threads sleep after the serial window) and at
+   least ``trials`` parallel steps lasting ``trial_s`` seconds (fewer decide by noise).
+   :data:`ABORT_STEPS` steps in a row slower than :data:`ABORT_FACTOR` x the slowest
+   recent serial step end the trial (a stall; one slow step alone is a preemption).
+   Parallel is chosen when its median step is below ``margin`` x the serial median.
+2. settled: the chosen mode's step time is followed by an exponential average; a drift by
+   more than ``drift`` in the direction that could change the answer, or ``recheck_s``
+   seconds (``retry_s`` after an inconclusive trial: within the margin either way),
+   calibrate again, while the time lost in parallel trials that did not pay stays below
+   ``budget`` of all the stepping time (the bound on what the choice can cost).
 
 ``TISSUE_THREADS`` forces: ``1`` serial, ``2`` (or any k > 1) parallel with k chunks,
 ``auto`` (the default) the measurement above. Models below :data:`PARALLEL_MIN_SPRINGS`
@@ -54,15 +36,11 @@ from tissue.errors import ParameterError
 __all__ = ["ABORT_FACTOR", "ABORT_STEPS", "PARALLEL_MIN_SPRINGS", "WAKE_GAP_S", "ThreadChoice", "cpu_idle_seconds",
            "threads_setting"]
 
-#: springs below which a model always runs serial (N = 48: ~17 000 springs; a 2-thread
-#: region's hand-off is ~5-20 us idle, a step there ~150 us)
+#: springs below which a model always runs serial (a region's hand-off costs more than it saves)
 PARALLEL_MIN_SPRINGS = 16_000
 
 #: ABORT_STEPS parallel trial steps in a row, each slower than ABORT_FACTOR x the slowest
-#: recent serial one, end the trial (a stalled region under load: ~10 ms, 15-250x a serial
-#: step, every step; a jittery step of an idle machine's trial stays under 2x, but one
-#: preempted step among the ~100-800 of a 20 ms trial happens on a shared VM: it ended a
-#: trial at N = 64 whose median was 0.8x serial, so one slow step alone does not abort)
+#: recent serial one, end the trial (a stalled region is 15-250x; a jittery one under 2x)
 ABORT_FACTOR = 3.0
 ABORT_STEPS = 2
 
@@ -181,10 +159,7 @@ class ThreadChoice:
         self._ref = par if mode == "parallel" else ser
         self._avg = self._ref
         self._since = self.clock()
-        # a trial within the margin either way (parallel median between margin x and 1 /
-        # margin x the serial one) is inconclusive: one preempted stretch of a 20 ms trial
-        # decides it (peer runs at N = 128: first trials at 0.92-1.03x serial where the other
-        # kernels' trials a second later measured 0.55-0.65x): asked again soon
+        # within the margin either way the trial is inconclusive (one preempted stretch decides it)
         self.retry = mode == "serial" and par is not None and par < ser / self.margin
         self._wait = self.retry_s if self.retry else self.recheck_s
         self.history = [*self.history[-19:], (self._since, mode, ser, par)]
@@ -204,10 +179,8 @@ class ThreadChoice:
         """Account one step of ``seconds`` run with the ``parallel`` variant, just ended;
         ``compiled``: that call compiled or loaded a kernel. Neither such a step nor one that
         started more than :data:`WAKE_GAP_S` after the previous one ended is a measurement
-        (dropped): after a pause numba's OpenMP threads sleep and the first region waits for
-        them (measured, N = 64: +50-70 % after a 2-20 ms pause), as after every frame of the
-        viewer, whose substeps come in bursts, or a block of the bench's interleaved rounds;
-        counted, those steps read as "parallel got slower" and fired re-calibrations."""
+        (dropped): after a pause the first region waits for the pool's sleeping threads,
+        which would read as "parallel got slower"."""
         now = self.clock()
         paused = self._last_end is not None and now - seconds - self._last_end > WAKE_GAP_S
         self._last_end = now
