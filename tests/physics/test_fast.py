@@ -13,6 +13,7 @@ import pytest
 
 from tissue.errors import ParameterError
 from tissue.physics import fast
+from tissue.physics.fast.springs import BLOCK_BASE, BLOCK_I0, BLOCK_I1, COEF_H, COEF_K, COEF_UNIFORM
 from tissue.physics.forces import compute_forces
 from tissue.physics.integrators import make_integrator
 from tissue.physics.laws import LinearLaw
@@ -304,7 +305,7 @@ def test_layout_lattice_for_full_families_pairs_otherwise():
     corners = fast.FastKernel(random_model("linear", 30))
     blocks, (lo, _hi, _code) = corners.layout()
     assert len(blocks) == 8 and len(lo) == 0  # 4 families x 2 offsets
-    assert blocks[:, 6].min() == 0 and (blocks[:, 3] - blocks[:, 2]).min() > 0
+    assert blocks[:, BLOCK_BASE].min() == 0 and (blocks[:, BLOCK_I1] - blocks[:, BLOCK_I0]).min() > 0
     border = fast.FastKernel(random_model("linear", 30, fixed="border"))
     blocks, (lo, _hi, _code) = border.layout()
     assert len(blocks) == 0 and len(lo) == 4
@@ -355,7 +356,7 @@ def test_block_constants_follow_the_coefficients(parallel):
 
     def check(uniform):
         bc = kern.block_coefficients()
-        assert bc[:, 3].tolist() == uniform
+        assert bc[:, COEF_UNIFORM].tolist() == uniform
         assert rel(kern.forces(state), compute_forces(model, state)) < 1e-12
         a, b = state.copy(), state.copy()
         make_integrator("symplectic", model, backend="numpy").step(state, a, None, 1e-3)
@@ -364,13 +365,13 @@ def test_block_constants_follow_the_coefficients(parallel):
         return bc
 
     bc = check([1.0] * 8)
-    assert bc[:2, :3].tolist() == [[10.0, 1.0, 3.0]] * 2  # structural: dynamic, its h
-    assert bc[2:, 2].tolist() == [0.0] * 6  # linear blocks: h 0 whatever the array holds
+    assert bc[:2, COEF_K:COEF_H + 1].tolist() == [[10.0, 1.0, 3.0]] * 2  # structural: dynamic, its h
+    assert bc[2:, COEF_H].tolist() == [0.0] * 6  # linear blocks: h 0 whatever the array holds
     sl = model.families["shear"]
     model.set_family_values("shear", k=np.linspace(4.0, 6.0, sl.stop - sl.start))
     check([1.0, 1.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0])
     model.set_family_values("shear", k=5.5)
-    assert check([1.0] * 8)[2, 0] == 5.5
+    assert check([1.0] * 8)[2, COEF_K] == 5.5
     model.set_rest(model.lattice(model.rest) * 1.01)  # a new rest state: constants kept, rest read
     check([1.0] * 8)
 
@@ -567,10 +568,10 @@ def test_warmup_compiles_the_banded_step(monkeypatch):
     real = kernel_module._banded_step
 
     def spy(*args):
-        calls.append(args[10].dtype)  # the accumulator's dtype: the precision
+        calls.append("float32" if "float32" in str(args[0]._type) else "float64")  # the pack's precision
         return real(*args)
 
     monkeypatch.setattr(kernel_module, "_banded_step", spy)
     fast.warmup()
     if num_threads() > 1:
-        assert {str(d) for d in calls} == {"float64", "float32"}
+        assert set(calls) == {"float64", "float32"}

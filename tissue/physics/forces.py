@@ -3,8 +3,8 @@
     F_i = sum_springs f_s e_s + f_virtual,i - gamma m_i v_i + m_i g + f_external,i + f_drag,i
 
 Everything is vectorised over flat arrays. :func:`compute_forces` composes the
-pure array kernels below; a compiled backend (numba, issue 5) can replace any
-of them with the same signature:
+pure array kernels below; the compiled backend (:mod:`tissue.physics.fast`) computes
+the same sum:
 
     spring_forces(x, v, pairs, rest, k, c, h, segments, out, incidence=None)
     virtual_forces(x, v, anchors, anchor_v, extending, free_index, creep, relax, eps, c, out)
@@ -14,7 +14,9 @@ of them with the same signature:
 Conventions: positions x and velocities v are (N, 3) float64; ``pairs`` (S, 2)
 int64 with ``e_s = (x_b - x_a) / l`` so a spring in tension (f > 0) pulls a
 towards b; damping along the spring is ``c (v_b - v_a) . e``. Fixed particles
-get forces too (reactions); integrators ignore them.
+get forces too (reactions); integrators ignore them. The anchors and their velocities
+come from the step's :class:`~tissue.physics.state.Kinematics` (``control.kinematics``,
+else the model's own: :func:`~tissue.physics.state.kinematics_of`).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from tissue.physics.laws import virtual_energy, virtual_magnitude
+from tissue.physics.state import kinematics_of
 
 __all__ = [
     "compute_forces",
@@ -198,9 +201,9 @@ def drag_forces(
 def compute_forces(model, state, control=None, out: np.ndarray | None = None) -> np.ndarray:
     """Total force on every particle, (N, 3) float64 (article eq. 20). THE single force sum.
 
-    model: Model; state: State (x, v, extending); control: Control or None.
-    out: optional (N, 3) float64 buffer (overwritten). Fixed particles' rows hold
-    their reaction forces (integrators ignore them).
+    model: Model; state: State (x, v, extending); control: Control or None (its
+    kinematics, else the model's, gives the anchors). out: optional (N, 3) float64 buffer
+    (overwritten). Fixed particles' rows hold their reaction forces (integrators ignore them).
     """
     x, v = state.x, state.v
     if out is None:
@@ -213,8 +216,9 @@ def compute_forces(model, state, control=None, out: np.ndarray | None = None) ->
     spring_forces(x, v, s.pairs, s.rest, s.k, s.c, s.h, s.segments, out, model.incidence)
     vp = model.virtual
     if vp is not None:
+        kin = kinematics_of(model, control)
         virtual_forces(
-            x, v, model.rest, model.anchor_velocity, state.extending, state.relax_scale,
+            x, v, kin.rest, kin.velocity, state.extending, state.relax_scale,
             model.free_index,
             model.creep, model.relax, vp.eps, vp.c, out,
         )  # fmt: skip
@@ -259,19 +263,21 @@ def relax_scales(
     return out
 
 
-def update_directions(model, state) -> None:
+def update_directions(model, state, kinematics=None) -> None:
     """Update ``state.extending`` (and ``relax_scale``) in place from the sign test.
 
     See :func:`virtual_directions` and :func:`relax_scales`
-    (the latter only with ``VirtualParams.continuous``).
+    (the latter only with ``VirtualParams.continuous``). kinematics: the step's
+    Kinematics (None: the model's own).
     """
     vp = model.virtual
     if vp is None:
         return
-    new = virtual_directions(state.x, state.v, model.rest, model.anchor_velocity, state.extending)
+    kin = model.kinematics if kinematics is None else kinematics
+    new = virtual_directions(state.x, state.v, kin.rest, kin.velocity, state.extending)
     if vp.continuous:
         state.relax_scale[:] = relax_scales(
-            state.x, model.rest, state.extending, new, state.relax_scale,
+            state.x, kin.rest, state.extending, new, state.relax_scale,
             model.creep, model.relax, vp.eps,
         )  # fmt: skip
     state.extending[:] = new
@@ -317,7 +323,7 @@ def potential_energy(model, state, control=None) -> float:
     vp = model.virtual
     if vp is not None:
         idx = model.free_index
-        d = x[idx] - model.rest[idx]
+        d = x[idx] - kinematics_of(model, control).rest[idx]
         ln = np.sqrt(np.einsum("ij,ij->i", d, d))
         h1, h2, h3 = _virtual_coeffs(
             state.extending[idx], state.relax_scale[idx], model.creep, model.relax
@@ -420,7 +426,7 @@ def force_jacobians(
     vp = model.virtual
     if vp is not None:
         idx = model.free_index
-        d = x[idx] - model.rest[idx]
+        d = x[idx] - kinematics_of(model, control).rest[idx]
         ln = np.sqrt(np.einsum("ij,ij->i", d, d))
         inv_l = np.divide(1.0, ln, out=np.zeros_like(ln), where=ln > _TINY)
         e = d * inv_l[:, None]

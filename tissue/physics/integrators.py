@@ -13,7 +13,8 @@
                 solved on the free particles by CG with a Jacobi preconditioner
                 (``solver="cg"``) or a direct sparse solve (``solver="direct"``).
 
-Fixed particles are prescribed (x = model.rest, v = model.anchor_velocity):
+Fixed particles are prescribed by the step's kinematics (x = rest, v = velocity of
+``control.kinematics``, else of ``model.kinematics``: :func:`~tissue.physics.state.kinematics_of`):
 they get zero inverse mass in the explicit schemes and are eliminated from the
 implicit system (their velocity change moved to the right-hand side).
 After every step the virtual springs' direction flags are updated from the new
@@ -34,7 +35,7 @@ import scipy.sparse.linalg as spla
 from tissue.errors import ParameterError
 from tissue.physics.forces import compute_forces, force_jacobians, update_directions
 from tissue.physics.stability import SimulationDiverged
-from tissue.physics.state import State
+from tissue.physics.state import State, kinematics_of
 
 __all__ = [
     "INTEGRATORS",
@@ -64,7 +65,10 @@ class Integrator:
         self.force_evaluations = 0
 
     def step(self, state_in: State, state_out: State, control=None, dt: float = 1e-3) -> State:
-        """Advance ``state_in`` by ``dt`` (time) into ``state_out``; returns ``state_out``."""
+        """Advance ``state_in`` by ``dt`` (time) into ``state_out``; returns ``state_out``.
+
+        control: a Control (loads, drags, and the step's Kinematics: None there means the
+        model's own) or None."""
         if not (dt > 0 and np.isfinite(dt)):
             raise ParameterError(f"dt: expected a finite time step > 0, got {dt!r}")
         t0 = state_in.t
@@ -84,7 +88,7 @@ class Integrator:
             np.copyto(state_out.relax_scale, state_in.relax_scale)
         with np.errstate(over="ignore", invalid="ignore"):  # non-finite -> SimulationDiverged
             self._advance(state_in, state_out, control, dt)
-        self._finish(state_out, t0, dt)
+        self._finish(state_out, t0, dt, kinematics_of(self.model, control))
         return state_out
 
     def forces(self, state: State, control=None) -> np.ndarray:
@@ -120,13 +124,13 @@ class Integrator:
         self.force_evaluations += 1
         return F * self.model.inv_mass[:, None]
 
-    def _finish(self, out: State, t0: float, dt: float) -> None:
+    def _finish(self, out: State, t0: float, dt: float, kin) -> None:
         model = self.model
-        model.apply_fixed(out)
+        model.apply_fixed(out, kin)
         if not out.is_finite():
             bad = np.nonzero(~(np.isfinite(out.x).all(1) & np.isfinite(out.v).all(1)))[0]
             raise self._diverged(t0, dt, int(bad[0]), len(bad))
-        update_directions(model, out)
+        update_directions(model, out, kin)
         out.t = t0 + dt
 
     def _diverged(self, t0: float, dt: float, first: int, count: int) -> SimulationDiverged:
@@ -183,7 +187,7 @@ class VelocityVerlet(Integrator):
         np.copyto(mid.extending, s.extending)
         np.copyto(mid.relax_scale, s.relax_scale)
         mid.t = s.t + dt
-        self.model.apply_fixed(mid)
+        self.model.apply_fixed(mid, kinematics_of(self.model, control))
         a1 = self._accel(mid, control)
         out.v[:] = s.v + (0.5 * dt) * (a0 + a1)
         out.x[:] = mid.x
@@ -238,7 +242,7 @@ class ImplicitEuler(Integrator):
         fd, cd = self._fdofs, self._cdofs
         dv = np.zeros_like(v0)
         if len(cd):
-            dv[cd] = model.anchor_velocity.reshape(-1)[cd] - v0[cd]
+            dv[cd] = kinematics_of(model, control).velocity.reshape(-1)[cd] - v0[cd]
         if len(fd):
             A_ff = A[fd][:, fd]
             b_f = b[fd]

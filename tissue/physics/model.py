@@ -10,13 +10,22 @@ A family that is disabled or has zero stiffness is not built at all, nor are
 springs whose two ends are both fixed (``skip_fixed_springs``).
 
 During playback the rest lattice follows the current data frame:
-:meth:`Model.set_rest` recomputes the rest lengths and moves the virtual-spring
-anchors (and the fixed particles' prescribed positions) to the new lattice.
+:meth:`Model.set_rest` recomputes the rest lengths and moves the model's
+:class:`~tissue.physics.state.Kinematics` (the virtual-spring anchors and the fixed
+particles' prescribed positions, with their velocities) to the new lattice. The
+kinematics is an input of every step, not model data: a compiled kernel packs the
+model's arrays once and never the kinematics.
+
+Every edit of the model's data goes through a method that records what it changed
+(:class:`ModelChange`: coefficients, rest lengths, particles, virtual springs,
+topology; :meth:`Model.notify_changed` for code that writes the arrays itself), so a
+kernel repacks only that part (``Model.revision``, :meth:`Model.changes_since`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import IntFlag
 
 import numpy as np
 import scipy.sparse as sp
@@ -25,10 +34,11 @@ from tissue.errors import ParameterError
 from tissue.names import FAMILY_NAMES
 from tissue.physics.laws import StiffnessLaw, get_law
 from tissue.physics.params import FAMILY_OFFSETS, PhysicsParams, default_params
-from tissue.physics.state import State
+from tissue.physics.state import Kinematics, State
 
 __all__ = [
     "Model",
+    "ModelChange",
     "SpringSet",
     "build_model",
     "build_model_from_data",
@@ -36,6 +46,32 @@ __all__ = [
     "fixed_mask",
     "sample_rest_lattice",
 ]
+
+
+class ModelChange(IntFlag):
+    """What an edit of a Model changed (the parts a compiled kernel repacks).
+
+    COEFFICIENTS: the values of the springs' k, c, h (the same springs; arrays written in
+    place); REST_LENGTHS: the springs' rest lengths (in place); PARTICLES: the values of
+    mass, inverse mass (arrays in place or new ones), gravity, global damping; VIRTUAL: the
+    virtual springs' values (``virtual``, ``creep``, ``relax``); TOPOLOGY: anything else (the
+    spring set, its pairs, families or laws, the fixed set: new arrays). A kernel refreshes
+    the first four in place and rebuilds its pack for TOPOLOGY. Moving the kinematics (the
+    rest lattice) is not a model change.
+    """
+
+    NONE = 0
+    COEFFICIENTS = 1
+    REST_LENGTHS = 2
+    PARTICLES = 4
+    VIRTUAL = 8
+    TOPOLOGY = 16
+    ALL = 31
+
+
+#: the single-bit members of ModelChange, in bit order
+_CHANGE_BITS = (ModelChange.COEFFICIENTS, ModelChange.REST_LENGTHS, ModelChange.PARTICLES,
+                ModelChange.VIRTUAL, ModelChange.TOPOLOGY)  # fmt: skip
 
 
 @dataclass
@@ -48,13 +84,9 @@ class SpringSet:
     law_code: (S,) int64 (0 linear, 1 dynamic, 2 exponential, -1 custom);
     family: (S,) int64 index into FAMILY_NAMES.
     segments: tuple of (family name, law, start, stop): contiguous slices that
-    share one law (one per built family).
-    version: bumped whenever rest / k / c change in place (set_rest, set_family_values),
-    so copies (the compiled kernel's float32 parameters) know when to refresh.
-    coef_version: bumped whenever k / c / h change in place (set_family_values; not by a
-    new rest state), so what is derived from the coefficients alone (the compiled kernel's
-    per-block constants) is not recomputed at every playback frame. Code that writes k, c
-    or h directly bumps both counters.
+    share one law (one per built family). Written through the Model's methods, which
+    record the change (:class:`ModelChange`); code writing these arrays directly calls
+    :meth:`Model.notify_changed`.
     """
 
     pairs: np.ndarray
@@ -65,8 +97,6 @@ class SpringSet:
     law_code: np.ndarray
     family: np.ndarray
     segments: tuple[tuple[str, StiffnessLaw, int, int], ...]
-    version: int = 0
-    coef_version: int = 0
 
     @property
     def count(self) -> int:
@@ -142,9 +172,12 @@ class Model:
 
     Attributes (N = P * Q particles, S springs):
         shape: (P, Q); n: N
+        kinematics: the model's own Kinematics (the default prescribed motion of a step
+            whose Control carries none): moved by :meth:`set_rest`
         rest: (N, 3) float64 rest positions (= virtual-spring anchors, and the
-            prescribed positions of fixed particles)
-        anchor_velocity: (N, 3) float64 velocity of the rest lattice (playback)
+            prescribed positions of fixed particles): ``kinematics.rest``, read-only
+        anchor_velocity: (N, 3) float64 velocity of the rest lattice (playback):
+            ``kinematics.velocity``, read-only
         mass: (N,) float64; inv_mass: (N,) float64 (0 for fixed particles)
         fixed: (N,) bool; free: (N,) bool; free_index: (N_free,) int64
         springs: SpringSet; families: dict name -> slice into springs
@@ -152,6 +185,7 @@ class Model:
         global_damping: float (1/time); gravity: (3,) float64
         incidence: (N, S) CSR with +1 at (a, s), -1 at (b, s): F = incidence @ f_vec
         params: the PhysicsParams it was built from
+        revision: int, bumped by every recorded change (:meth:`notify_changed`)
     """
 
     def __init__(self, rest_lattice: np.ndarray, params: PhysicsParams):
@@ -161,8 +195,10 @@ class Model:
         self.params = params
         self.shape = (P, Q)
         self.n = P * Q
-        self.rest = lattice.reshape(-1, 3).copy()
-        self.anchor_velocity = np.zeros_like(self.rest)
+        self.revision = 0
+        self._changed_at = [0] * len(_CHANGE_BITS)  # revision of each ModelChange bit's last change
+        rest = lattice.reshape(-1, 3).copy()
+        self.kinematics = Kinematics._unchecked(rest, np.zeros_like(rest))
         m = np.asarray(params.mass, dtype=np.float64)
         if m.ndim == 0:
             self.mass = np.full(self.n, float(m))
@@ -257,30 +293,63 @@ class Model:
         self.incidence = sp.csr_matrix((vals, (rows, cols)), shape=(self.n, S))
 
     def _update_rest_lengths(self) -> None:
+        """Spring rest lengths ``|rest_b - rest_a|`` (length) from the kinematics' rest
+        positions, written in place into ``springs.rest`` (S,) float64."""
         p = self.springs.pairs
-        d = self.rest[p[:, 1]] - self.rest[p[:, 0]]
+        rest = self.kinematics.rest
+        d = rest[p[:, 1]] - rest[p[:, 0]]
         self.springs.rest[:] = np.sqrt(np.einsum("ij,ij->i", d, d))
-        self.springs.version += 1
+
+    # ------------------------------------------------------------------ change records
+    @property
+    def rest(self) -> np.ndarray:
+        """(N, 3) float64 rest positions: ``kinematics.rest``."""
+        return self.kinematics.rest
+
+    @property
+    def anchor_velocity(self) -> np.ndarray:
+        """(N, 3) float64 velocities of the rest positions: ``kinematics.velocity``."""
+        return self.kinematics.velocity
+
+    def notify_changed(self, flags: ModelChange) -> None:
+        """Record that the ``flags`` parts of the model changed. The editing methods call
+        it; code that writes the arrays itself (e.g. ``springs.k[:] = ...``) must call it
+        too, or a compiled kernel keeps stepping its old pack of those arrays."""
+        flags = ModelChange(flags)
+        if not flags:
+            return
+        self.revision += 1
+        for i, bit in enumerate(_CHANGE_BITS):
+            if flags & bit:
+                self._changed_at[i] = self.revision
+
+    def changes_since(self, revision: int) -> ModelChange:
+        """What changed after ``revision`` (a value of :attr:`revision` seen earlier)."""
+        out = ModelChange.NONE
+        for i, bit in enumerate(_CHANGE_BITS):
+            if self._changed_at[i] > revision:
+                out |= bit
+        return out
 
     # ------------------------------------------------------------------ playback
     def set_rest(self, rest_lattice: np.ndarray, dt: float | None = None) -> None:
         """Make ``rest_lattice`` (P, Q, 3) float64 the rest state (a new data frame).
 
-        Rest lengths are recomputed from it, the virtual-spring anchors and the
-        fixed particles' prescribed positions move to it. With ``dt`` (time since
-        the previous frame) the anchor velocity ``(new - old) / dt`` is stored
-        (used by the virtual-spring damping and the fixed particles); without it
-        the anchors are taken as momentarily at rest. Apply to a state with
-        :meth:`apply_fixed`.
+        The model's kinematics moves to it (the virtual-spring anchors and the fixed
+        particles' prescribed positions; new arrays, read by every step, packed by no
+        kernel) and the rest lengths are recomputed from it (recorded as
+        ``ModelChange.REST_LENGTHS``). With ``dt`` (time since the previous frame) the
+        anchor velocity ``(new - old) / dt`` is stored (used by the virtual-spring damping
+        and the fixed particles); without it the anchors are taken as momentarily at rest.
+        Apply to a state with :meth:`apply_fixed`.
         """
         lattice = _check_lattice(rest_lattice, self.shape)
         new = lattice.reshape(-1, 3)
-        if dt is not None and dt > 0:
-            self.anchor_velocity = (new - self.rest) / dt
-        else:
-            self.anchor_velocity = np.zeros_like(new)
-        self.rest = new.copy()
+        old = self.kinematics.rest
+        vel = (new - old) / dt if dt is not None and dt > 0 else np.zeros_like(new)
+        self.kinematics = Kinematics._unchecked(new.copy(), vel)
         self._update_rest_lengths()
+        self.notify_changed(ModelChange.REST_LENGTHS)
 
     def set_data(self, data_lattice: np.ndarray, dt: float | None = None) -> None:
         """Set the rest lattice from a data frame (m, n, 3) through the model's data operator.
@@ -293,11 +362,13 @@ class Model:
         data = _check_lattice(data_lattice, self.data_shape, "data frame")
         self.set_rest(sample_rest_lattice(data, self.shape, self.data_operator), dt)
 
-    def apply_fixed(self, state: State) -> State:
-        """Put the fixed particles of ``state`` at their prescribed positions / velocities."""
+    def apply_fixed(self, state: State, kinematics: Kinematics | None = None) -> State:
+        """Put the fixed particles of ``state`` at their prescribed positions / velocities:
+        those of ``kinematics`` (None: the model's own)."""
+        kin = self.kinematics if kinematics is None else kinematics
         f = self.fixed
-        state.x[f] = self.rest[f]
-        state.v[f] = self.anchor_velocity[f]
+        state.x[f] = kin.rest[f]
+        state.v[f] = kin.velocity[f]
         return state
 
     # ------------------------------------------------------------------ helpers
@@ -309,17 +380,17 @@ class Model:
         """View of flat positions (N, 3) as the lattice (P, Q, 3)."""
         return np.asarray(x).reshape(self.shape + (3,))
 
-    def set_family_values(self, name: str, k=None, c=None) -> None:
-        """Per-spring stiffness / damping of a built family: scalars or (S_family,) arrays."""
+    def set_family_values(self, name: str, k=None, c=None, h=None) -> None:
+        """Per-spring stiffness k (force/length), damping c (force*time/length) and law
+        parameter h of a built family, in place: scalars or (S_family,) float64 arrays;
+        None leaves one as it is. Recorded as ``ModelChange.COEFFICIENTS``."""
         if name not in self.families:
             raise ParameterError(f"family {name!r} is not built in this model; built: {list(self.families)}")
         sl = self.families[name]
-        if k is not None:
-            self.springs.k[sl] = k
-        if c is not None:
-            self.springs.c[sl] = c
-        self.springs.version += 1
-        self.springs.coef_version += 1
+        for arr, val in ((self.springs.k, k), (self.springs.c, c), (self.springs.h, h)):
+            if val is not None:
+                arr[sl] = val
+        self.notify_changed(ModelChange.COEFFICIENTS)
 
     def __repr__(self) -> str:
         fams = ", ".join(f"{k}:{v.stop - v.start}" for k, v in self.families.items())

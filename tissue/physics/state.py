@@ -1,4 +1,4 @@
-"""What changes every step (State) and what comes from outside (Control).
+"""What changes every step (State) and what comes from outside (Kinematics, Control).
 
 State
     x (N, 3) float64 positions (length), v (N, 3) float64 velocities
@@ -9,9 +9,16 @@ State
     Integrators read one State and write another (two buffers, swapped by the
     caller).
 
+Kinematics
+    the prescribed motion (the heartbeat): rest (N, 3) float64 rest positions (the
+    virtual springs' anchors and the fixed particles' positions, length) and velocity
+    (N, 3) float64 their velocities (length/time). An input of every step, like the
+    loads: moving it changes no packed model data.
+
 Control
-    forces (N, 3) float64 constant external forces (force units) or None, and an
-    optional DragForce (the viewer's pull).
+    forces (N, 3) float64 constant external forces (force units) or None, DragForces
+    (the viewers' pulls), and optionally the Kinematics of this step (None: the model's
+    own, :attr:`tissue.physics.model.Model.kinematics`).
 """
 
 from __future__ import annotations
@@ -22,7 +29,7 @@ import numpy as np
 
 from tissue.errors import ParameterError
 
-__all__ = ["Control", "DragForce", "State", "grab_weights"]
+__all__ = ["Control", "DragForce", "Kinematics", "State", "grab_weights", "kinematics_of"]
 
 
 @dataclass
@@ -72,6 +79,81 @@ class State:
     def is_finite(self) -> bool:
         """True when every position and velocity is finite."""
         return bool(np.isfinite(self.x).all() and np.isfinite(self.v).all())
+
+
+@dataclass(frozen=True)
+class Kinematics:
+    """The prescribed motion of one step: where the rest lattice is and how fast it moves.
+
+    rest: (N, 3) float64, C-ordered: the rest positions (length), i.e. the virtual springs'
+    anchors and the positions the fixed particles are held at. velocity: (N, 3) float64,
+    C-ordered: their velocities (length/time), used by the virtual springs' damping
+    ``c (v_i - velocity_i)``, the direction test ``(v_i - velocity_i).(x_i - rest_i)`` and the
+    fixed particles (``v = velocity``). Frozen: a new frame is a new Kinematics
+    (:meth:`moved`); the arrays are read at every step, never copied into a kernel.
+    Raises ParameterError naming the field for a wrong shape or a non-finite value.
+    """
+
+    rest: np.ndarray
+    velocity: np.ndarray
+
+    def __post_init__(self) -> None:
+        rest = _checked_points(self.rest, "kinematics.rest")
+        vel = _checked_points(self.velocity, "kinematics.velocity")
+        if vel.shape != rest.shape:
+            raise ParameterError(f"kinematics.velocity: expected shape {rest.shape} (as rest), got {vel.shape}")
+        object.__setattr__(self, "rest", rest)
+        object.__setattr__(self, "velocity", vel)
+
+    @classmethod
+    def at_rest(cls, positions: np.ndarray) -> Kinematics:
+        """The rest lattice at ``positions`` (N, 3) float64 (copied), not moving."""
+        rest = np.array(positions, dtype=np.float64).reshape(-1, 3)
+        return cls(rest, np.zeros_like(rest))
+
+    def moved(self, positions: np.ndarray, dt: float | None = None) -> Kinematics:
+        """The rest lattice moved to ``positions`` (N, 3) float64 (copied): with ``dt`` (time
+        since this one, > 0) the velocity ``(positions - rest) / dt``, without it zero (the
+        anchors momentarily at rest)."""
+        new = np.array(positions, dtype=np.float64).reshape(self.rest.shape)
+        vel = (new - self.rest) / dt if dt is not None and dt > 0 else np.zeros_like(new)
+        return Kinematics(new, vel)
+
+    @classmethod
+    def _unchecked(cls, rest: np.ndarray, velocity: np.ndarray) -> Kinematics:
+        """A Kinematics of arrays the caller has checked (C-ordered (N, 3) float64, finite):
+        the model's per-frame move, whose lattice ``set_rest`` has already checked."""
+        kin = object.__new__(cls)
+        object.__setattr__(kin, "rest", rest)
+        object.__setattr__(kin, "velocity", velocity)
+        return kin
+
+    @property
+    def n(self) -> int:
+        """Number of particles."""
+        return len(self.rest)
+
+
+def _checked_points(arr, what: str) -> np.ndarray:
+    """``arr`` as a C-ordered (N, 3) float64 array (no copy when it already is one)."""
+    a = np.ascontiguousarray(arr, dtype=np.float64)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ParameterError(f"{what}: expected an array of shape (N, 3), got shape {a.shape}")
+    if not np.isfinite(a).all():
+        raise ParameterError(f"{what}: non-finite value at particle {int(np.nonzero(~np.isfinite(a).all(1))[0][0])}")
+    return a
+
+
+def kinematics_of(model, control) -> Kinematics:
+    """The Kinematics a step of ``model`` under ``control`` (a Control or None) uses:
+    ``control.kinematics`` when set, else ``model.kinematics``. Raises ParameterError when
+    the control's has another particle count than the model."""
+    kin = None if control is None else control.kinematics
+    if kin is None:
+        return model.kinematics
+    if kin.n != model.n:
+        raise ParameterError(f"control.kinematics: expected {model.n} particles, got {kin.n}")
+    return kin
 
 
 def grab_weights(positions: np.ndarray, point: np.ndarray, radius: float,
@@ -176,12 +258,14 @@ class DragForce:
 
 @dataclass
 class Control:
-    """External inputs: constant forces (N, 3) float64 or None, an optional drag, and any
-    number of further simultaneous drags (one per browser client), all summed."""
+    """External inputs: constant forces (N, 3) float64 or None, an optional drag, any
+    number of further simultaneous drags (one per browser client), all summed, and the
+    step's prescribed motion ``kinematics`` (None: the model's own, see :func:`kinematics_of`)."""
 
     forces: np.ndarray | None = None
     drag: DragForce | None = None
     drags: tuple[DragForce, ...] = ()
+    kinematics: Kinematics | None = None
 
     def all_drags(self) -> tuple[DragForce, ...]:
         """``drag`` (if set) followed by ``drags``: every drag acting this step."""

@@ -41,11 +41,20 @@ def _floor_terms(model, kernel=None) -> dict:
     shared = np.zeros(s.count, bool)
     paired = s.count
     if kernel is not None:
+        from tissue.physics.fast.springs import (
+            BLOCK_BASE,
+            BLOCK_I0,
+            BLOCK_I1,
+            BLOCK_J0,
+            BLOCK_J1,
+            COEF_UNIFORM,
+        )
+
         blocks, _generic = kernel.layout()
         covered = 0
-        for (_di, _dj, i0, i1, j0, j1, base, _code), uniform in zip(blocks, kernel.block_coefficients()[:, 3],
-                                                                  strict=True):  # fmt: skip
-            size = (i1 - i0) * (j1 - j0)
+        for row, uniform in zip(blocks, kernel.block_coefficients()[:, COEF_UNIFORM], strict=True):
+            base = int(row[BLOCK_BASE])
+            size = int((row[BLOCK_I1] - row[BLOCK_I0]) * (row[BLOCK_J1] - row[BLOCK_J0]))
             shared[base : base + size] = bool(uniform)
             covered += size
         paired = s.count - int(covered)

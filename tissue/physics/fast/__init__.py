@@ -1,4 +1,4 @@
-"""Compiled (numba) backend of the force sum and the integrators (issue 5; a package since issue 10).
+"""Compiled (numba) backend of the force sum and the integrators.
 
 The NumPy code in :mod:`tissue.physics.forces` / :mod:`tissue.physics.integrators`
 is the REFERENCE; this package computes the same quantities with numba kernels
@@ -23,13 +23,24 @@ One module per pass (chosen by measurement, see ``tissue bench``):
   finiteness count, the direction flags and relaxation factors (branch-free); and the
   drags (a short serial pass over the grabbed particles). A whole explicit step is two
   passes over memory.
+* :mod:`.banded` - one parallel integration stage (spring and particle passes) as one
+  region on row bands.
 * :mod:`.implicit` - implicit Euler, matrix-free: per step the 3x3 spring blocks and the
   diagonal particle blocks, then Jacobi-preconditioned CG (the reference's equations,
   tolerance and start vector).
-* :mod:`.kernel` - :class:`FastKernel`: one model's layout, buffers and dispatch;
-  ``step(scheme, ...)`` / ``implicit_step(..., cg_rtol=..., cg_maxiter=..., definite=...)``
-  return a :class:`StepResult` (ok / fallback / non-finite with the first bad particle).
+* :mod:`.pack` - the packed model: every array and constant the passes read that does not
+  change per step, in one typed structure (a numba structref) every pass takes instead of
+  10-40 arguments; the lattice block layout (named columns).
+* :mod:`.kernel` - :class:`FastKernel`: one model's pack, its change tracking (the model
+  records each edit as a :class:`~tissue.physics.model.ModelChange`; the kernel repacks
+  only that part before its next call) and the dispatch; ``step(scheme, ...)`` /
+  ``implicit_step(..., cg_rtol=..., cg_maxiter=..., definite=...)`` return a
+  :class:`StepResult` (ok / fallback / non-finite with the first bad particle).
 * :mod:`._numba` - the only ``import numba`` (optional: without it ``njit`` is a no-op).
+
+The step's kinematics (the rest lattice and its velocity: ``control.kinematics``, else
+``model.kinematics``) and its loads are arguments of every call, never packed: the
+heartbeat moving the rest lattice costs no repack (only its new rest lengths do).
 
 The seam: integrators import this package, never the other way round. An integrator
 owns its settings, asks its kernel for a step and handles the result itself (falls

@@ -1,4 +1,5 @@
-"""numba, optional: the one place that imports it (``NUMBA_AVAILABLE``, ``njit``, ``prange``).
+"""numba, optional: the one place that imports it (``NUMBA_AVAILABLE``, ``njit``, ``prange``,
+``structref`` and ``types`` for the packed model of :mod:`tissue.physics.fast.pack`).
 
 Without numba (``import numba`` fails) ``njit`` returns the plain Python function and
 ``prange`` is ``range``, so the kernel modules still import; nothing runs them then
@@ -17,10 +18,12 @@ from __future__ import annotations
 try:
     import numba
     from numba import njit, prange
+    from numba.core import types
+    from numba.experimental import structref
 
     NUMBA_AVAILABLE = True
 except ImportError:  # exercised by tests/physics/test_fast_package.py (numba blocked)
-    numba = None
+    numba = types = structref = None
     NUMBA_AVAILABLE = False
 
     def njit(*args, **kwargs):  # type: ignore[no-redef]
@@ -31,7 +34,7 @@ except ImportError:  # exercised by tests/physics/test_fast_package.py (numba bl
 
     prange = range
 
-__all__ = ["JIT", "NUMBA_AVAILABLE", "njit", "num_threads", "prange", "start_thread_pool"]
+__all__ = ["JIT", "NUMBA_AVAILABLE", "njit", "num_threads", "prange", "start_thread_pool", "structref", "types"]
 
 #: numba options of every kernel: cached, no fast-math (IEEE results, comparable to the
 #: reference), NumPy's error model (x / 0 gives inf / NaN like the reference instead of a

@@ -15,7 +15,7 @@ join per step instead of two (spring pass, particle pass), and the private buffe
 summed only over the boundary rows. Other bands' springs never read rows a thread
 integrates, so an output state sharing memory with the input is fine.
 
-Drag forces go into ``out`` before the call: thread t > 0 adds ``out``'s entries of its
+Drag forces go into ``p.F`` before the call: thread t > 0 adds ``p.F``'s entries of its
 rows to its own accumulator (the particle loop's ``buf`` argument) and zeroes them.
 
 The step compiles ``springs._lattice_rows`` and ``particles._particle_pass_serial`` into
@@ -39,15 +39,20 @@ def band_rows(P: int, T: int, reach: int) -> bool:
 
 
 @njit(**JIT, parallel=True)
-def _banded_step(Q, blocks, bcoef, reach, XS, VS, rest, k, c, h, out, buf, rows, one, tiny,
-                 mode, dt, x, v, v0, no_buf, a0, mass, inv_mass, fixed, gravity, use_gravity,
-                 anchors, anchor_v, ext_in, sc_in, virtual_on, continuous, creep, relax, eps, cvirt,
-                 gamma, fext, has_fext, x_out, v_out, ext_out, sc_out, a_out):  # fmt: skip
-    """One stage (``mode`` of the particle loop) of a lattice model on T = len(buf) + 1
-    threads; returns the non-finite count. XS, VS (T, 3, R Q): each band's SoA ring; rows
-    (T, 3, Q) scratch; out (3, N) and buf (T - 1, 3, N): the accumulators, zero on entry
-    except the drag forces in ``out``, zero again on return; no_buf (0, 3, N): the empty
-    buffer list. The other arguments: those of the particle loop."""
+def _banded_step(p, mode, dt, x, v, v0, ext_in, sc_in, anchors, anchor_v, fext, has_fext, x_out, v_out, ext_out,
+                 sc_out, a_out):  # fmt: skip
+    """One stage (``mode`` of the particle loop) of a lattice model on T = len(p.buf) + 1
+    threads; returns the non-finite count.
+
+    p: the packed model (its lattice blocks, the per-band rings p.PXS / p.PVS (T, 3, R Q),
+    p.rows (T, 3, Q) scratch, the accumulators p.F (3, N) and p.buf (T - 1, 3, N): zero on
+    entry except the drag forces in p.F, zero again on return). The other arguments: those
+    of the particle loop (x, v, v0, x_out, v_out, anchors, anchor_v, fext, a_out (N, 3)
+    float64; ext_in, ext_out (N,) bool; sc_in, sc_out (N,) float64; dt time), as
+    ``FastKernel._stage`` passes them."""
+    out, buf, XS, VS, rows, no_buf = p.F, p.buf, p.PXS, p.PVS, p.rows, p.no_buf
+    reach = p.reach
+    Q = p.Q
     T = buf.shape[0] + 1
     n = len(x)
     P = n // Q
@@ -57,22 +62,18 @@ def _banded_step(Q, blocks, bcoef, reach, XS, VS, rest, k, c, h, out, buf, rows,
         r0 = t * P // T
         r1 = (t + 1) * P // T
         acc = out if t == 0 else buf[t - 1]
-        _lattice_rows(r0, r1, Q, blocks, bcoef, reach, x, v, XS[t], VS[t], rest, k, c, h,
-                      acc, rows[t], one, tiny)  # fmt: skip
+        _lattice_rows(p, r0, r1, x, v, XS[t], VS[t], acc, rows[t])
         lo = 0 if t == 0 else r0 + reach
         hi = P if t == T - 1 else r1 - reach
         extra = no_buf if t == 0 else out_list
-        nb[t] = _particle_pass_serial(lo * Q, hi * Q, mode, dt, x, v, v0, acc, extra, a0, mass, inv_mass, fixed,
-                                      gravity, use_gravity, anchors, anchor_v, ext_in, sc_in, virtual_on,
-                                      continuous, creep, relax, eps, cvirt, gamma, fext, has_fext, x_out, v_out,
-                                      ext_out, sc_out, a_out)  # fmt: skip
+        nb[t] = _particle_pass_serial(p, lo * Q, hi * Q, mode, dt, x, v, v0, acc, extra, anchors, anchor_v, ext_in,
+                                      sc_in, fext, has_fext, x_out, v_out, ext_out, sc_out, a_out)  # fmt: skip
     nbad = 0
     for t in range(T):
         nbad += nb[t]
     for t in range(1, T):
         r = t * P // T
-        nbad += _particle_pass_serial((r - reach) * Q, (r + reach) * Q, mode, dt, x, v, v0, out, buf, a0, mass,
-                                      inv_mass, fixed, gravity, use_gravity, anchors, anchor_v, ext_in, sc_in,
-                                      virtual_on, continuous, creep, relax, eps, cvirt, gamma, fext, has_fext,
-                                      x_out, v_out, ext_out, sc_out, a_out)  # fmt: skip
+        nbad += _particle_pass_serial(p, (r - reach) * Q, (r + reach) * Q, mode, dt, x, v, v0, out, buf, anchors,
+                                      anchor_v, ext_in, sc_in, fext, has_fext, x_out, v_out, ext_out, sc_out,
+                                      a_out)  # fmt: skip
     return nbad

@@ -9,7 +9,10 @@ drags, global damping) are computed once (:func:`_implicit_blocks`,
 :func:`_implicit_diag_virtual`, :func:`drag_blocks`); CG then applies
 ``A p = M p + sum_s ...`` spring by spring (:func:`_amul_free`). Same equations,
 tolerance and start vector as the reference's CG. Blocks are stored symmetric
-(K, 6) float64 in the order xx yy zz xy xz yz.
+(K, 6) float64 in the order xx yy zz xy xz yz. The model's arrays come from the packed
+model ``p`` (:mod:`tissue.physics.fast.pack`; the springs' float64 arrays ``rest64`` ..
+``h64`` whatever the spring pass's precision), the anchors and their velocities from the
+step's kinematics.
 """
 
 from __future__ import annotations
@@ -24,15 +27,17 @@ from tissue.physics.fast.springs import _law, _law_derivative, _unit
 
 
 @njit(**JIT)
-def _implicit_blocks(x, v, pairs, rest, k, c, h, seg_lo, seg_hi, seg_code, dt, definite, Bs, kv):
+def _implicit_blocks(p, x, v, dt, definite, Bs, kv):
     """Per spring the symmetric block B_s = dt c e e^T + dt^2 J_s, stored (S, 6): xx yy zz xy xz yz,
     and -- in the same pass -- the springs' part of ``-K v`` added to kv (N, 3):
     ``kv[a] += J_s (v_a - v_b)``, ``kv[b] -= J_s (v_a - v_b)``.
 
     J_s = f' e e^T + (g/l)(I - e e^T) (force/length), with ``definite`` both factors
     clamped at 0 (the reference's ``definite=True`` linearisation). x, v (N, 3) float64;
-    pairs (S, 2) uint32.
+    the springs: p.pairs (S, 2) uint32, p.rest64 / k64 / c64 / h64, every segment of p.
     """
+    pairs, rest, k, c, h = p.pairs, p.rest64, p.k64, p.c64, p.h64
+    seg_lo, seg_hi, seg_code = p.seg_lo, p.seg_hi, p.seg_code
     dt2 = dt * dt
     for q in range(len(seg_lo)):
         code = seg_code[q]
@@ -77,8 +82,11 @@ def _implicit_blocks(x, v, pairs, rest, k, c, h, seg_lo, seg_hi, seg_code, dt, d
 
 
 @njit(**JIT)
-def _implicit_diag_virtual(x, anchors, ext_in, sc_in, fixed, creep, relax, eps, cvirt, dt, Dg):
-    """Add the virtual springs' blocks dt^2 Kv + dt c I (Kv = phi' e e^T + phi/l (I - e e^T)) to Dg (N, 6)."""
+def _implicit_diag_virtual(p, x, anchors, ext_in, sc_in, cvirt, dt, Dg):
+    """Add the virtual springs' blocks dt^2 Kv + dt cvirt I (Kv = phi' e e^T + phi/l (I - e e^T))
+    of the free particles to Dg (N, 6); x, anchors (N, 3) float64 (the law: p's creep,
+    relax, eps; cvirt: the damping to add, 0 for the stiffness part alone)."""
+    fixed, creep, relax, eps = p.fixed, p.creep, p.relax, p.eps
     dt2 = dt * dt
     for i in range(len(x)):
         if fixed[i]:
@@ -121,17 +129,20 @@ def _bmul(bxx, byy, bzz, bxy, bxz, byz, p0, p1, p2):
 
 
 @njit(**JIT)
-def _implicit_solve(x, v, F, pairs, Bs, Dg, mass, fixed, anchor_v, dt, rtol, maxiter, dv,
-                    r, z, p, ap, diag):  # fmt: skip
+def _implicit_solve(pk, v, F, anchor_v, dt, rtol, maxiter, Bs, Dg, dv, r, z, p, ap, diag):
     """Solve ``(M - dt C - dt^2 K) dv = dt F`` for the free particles, dv prescribed on the fixed ones.
 
+    pk: the packed model (pairs, mass, fixed flags). v, anchor_v (N, 3) float64: the
+    velocities and the kinematics' velocities. dv, r, z, p, ap, diag (N, 3) float64: the
+    solution and CG's work arrays.
     F (N, 3): the caller passes ``F + dt K v`` (the linearised right-hand side).
     The matrix is ``M + Laplacian(Bs) + blockdiag(Dg)`` (Bs (S, 6), Dg (N, 6) symmetric
     3x3 blocks, see _implicit_blocks). Jacobi-preconditioned CG from ``x0 = b / diag``
     (the reference's start), stopping at ``|r| <= rtol |b|``. Returns the iteration
     count, or -1 when CG did not converge in ``maxiter`` (the caller falls back).
     """
-    n = len(x)
+    pairs, mass, fixed = pk.pairs, pk.mass, pk.fixed
+    n = len(v)
     # b = dt * F (F already holds F + dt K v); subtract A dv_fixed
     for i in range(n):
         if fixed[i]:
@@ -288,8 +299,11 @@ def _amul_free(p, pairs, Bs, Dg, mass, fixed, y):
 
 
 @njit(**JIT)
-def _implicit_finish(x, v, dv, dt, fixed, anchors, anchor_v, ext_in, sc_in, virtual_on, continuous, creep,
-                     relax, eps, x_out, v_out, ext_out, sc_out):  # fmt: skip
+def _implicit_finish(p, x, v, dv, dt, anchors, anchor_v, ext_in, sc_in, x_out, v_out, ext_out, sc_out):
+    """``v' = v + dv``, ``x' = x + dt v'`` (fixed particles: the kinematics' anchors, anchor_v),
+    then the virtual springs' direction flags and relaxation factors as the particle pass
+    updates them; returns the non-finite count. Arrays (N, 3) float64, (N,) bool / float64."""
+    fixed, virtual_on, continuous, creep, relax, eps = p.fixed, p.virtual_on, p.continuous, p.creep, p.relax, p.eps
     nbad = 0
     for i in range(len(x)):
         vo0 = v[i, 0] + dv[i, 0]

@@ -1,13 +1,18 @@
-"""The compiled kernel object: one Model's layout, scratch buffers and pass dispatch.
+"""The compiled kernel object: one Model's packed data, its change tracking and the dispatch.
 
-:class:`FastKernel` runs the passes of :mod:`~tissue.physics.fast.springs`,
-:mod:`~tissue.physics.fast.particles` and :mod:`~tissue.physics.fast.implicit` for one
-model and reports what happened in a :class:`StepResult`; it never raises on a bad step
-and knows nothing about integrator objects. The caller (``tissue.physics.integrators``)
-passes the scheme and its settings explicitly and handles the status: ``FALLBACK`` ->
-run the NumPy reference, ``NONFINITE`` -> raise SimulationDiverged (one message, the
-integrator's). The kernel writes ``x``, ``v``, ``extending`` and ``relax_scale`` of the
-output state; the time ``t`` is the caller's.
+:class:`FastKernel` packs the model once (:func:`~tissue.physics.fast.pack.pack_model`:
+one typed structure), refreshes or repacks only what the model records as changed
+(:class:`~tissue.physics.model.ModelChange`, read once per call), and runs a stage as a
+few compiled passes (:mod:`~tissue.physics.fast.springs`, :mod:`~tissue.physics.fast.particles`,
+:mod:`~tissue.physics.fast.banded`; implicit Euler: :mod:`~tissue.physics.fast.implicit`),
+each taking the pack. The step's kinematics (rest positions and their velocities) and its
+loads are arguments of every call, never packed.
+It reports what happened in a :class:`StepResult`; it never raises on a bad step and knows
+nothing about integrator objects. The caller (``tissue.physics.integrators``) passes the
+scheme and its settings explicitly and handles the status: ``FALLBACK`` -> run the NumPy
+reference, ``NONFINITE`` -> raise SimulationDiverged (one message, the integrator's). The
+kernel writes ``x``, ``v``, ``extending`` and ``relax_scale`` of the output state; the
+time ``t`` is the caller's.
 """
 
 from __future__ import annotations
@@ -29,6 +34,16 @@ from tissue.physics.fast.implicit import (
     _implicit_solve,
     drag_blocks,
 )
+from tissue.physics.fast.pack import (
+    DRAG_DAMPING,
+    DRAG_MAX_FORCE,
+    DRAG_STIFFNESS,
+    block_coefficients,
+    pack_model,
+    refresh_particles,
+    refresh_virtual,
+    set_drags,
+)
 from tissue.physics.fast.particles import (
     MODE_EXPLICIT,
     MODE_FORCES,
@@ -40,13 +55,14 @@ from tissue.physics.fast.particles import (
     _particle_pass_serial,
 )
 from tissue.physics.fast.springs import (
-    LATTICE_CONSTANTS,
     _lattice_pass_parallel,
     _lattice_pass_serial,
     _spring_pass_parallel,
     _spring_pass_serial,
 )
 from tissue.physics.fast.threads import PARALLEL_MIN_SPRINGS, default_choice, threads_setting
+from tissue.physics.model import ModelChange
+from tissue.physics.state import kinematics_of
 
 __all__ = ["EXPLICIT_SCHEMES", "PARALLEL_MIN_SPRINGS", "PRECISIONS", "FastKernel", "StepResult"]
 
@@ -58,7 +74,9 @@ PRECISIONS = PRECISION_NAMES
 #: schemes :meth:`FastKernel.step` implements (implicit Euler: :meth:`FastKernel.implicit_step`)
 EXPLICIT_SCHEMES = ("explicit", "symplectic", "verlet")
 
-_SCHEME_MODE = {"explicit": MODE_EXPLICIT, "symplectic": MODE_SYMPLECTIC}
+#: the particle pass's mode of each explicit scheme's (first) stage
+_SCHEME_MODE = {"explicit": MODE_EXPLICIT, "symplectic": MODE_SYMPLECTIC, "verlet": MODE_VERLET1}
+
 
 
 @dataclass(frozen=True, slots=True)
@@ -103,37 +121,47 @@ def _outcome(nbad: int, state_out, evaluations: int, iterations: int = 0) -> Ste
                       first_bad=int(bad[0]) if len(bad) else -1, bad_count=int(nbad))  # fmt: skip
 
 
+#: the compiled passes of an explicit stage
+_STAGE_PASSES = (_lattice_pass_serial, _lattice_pass_parallel, _spring_pass_serial, _spring_pass_parallel, _drag_pass,
+                 _particle_pass_serial, _particle_pass_parallel, _banded_step)  # fmt: skip
+
+
 def _compiled_count() -> int:
-    """Compiled specialisations of the explicit passes (a change: the last call compiled or
-    loaded one from the cache, so its time is not a step time)."""
-    return sum(len(d.signatures) for d in (_lattice_pass_serial, _lattice_pass_parallel, _banded_step,
-                                           _particle_pass_serial, _particle_pass_parallel))  # fmt: skip
+    """Compiled specialisations of the explicit stages' passes (a change: the last call
+    compiled or loaded one from the cache, so its time is not a step time)."""
+    return sum(len(fn.signatures) for fn in _STAGE_PASSES)
 
 
 class FastKernel:
     """Compiled force sum and fused integrator steps for one Model.
 
-    model: a built Model (its arrays are read at every call, so ``set_rest``,
-    ``set_family_values`` and playback stay in effect). parallel: True / False force the
-    prange / serial passes; None (default) lets a :class:`~tissue.physics.fast.threads.ThreadChoice`
-    pick per step from measurement (``TISSUE_THREADS`` = 1 | k | auto forces it; see
-    :mod:`tissue.physics.fast.threads`). lattice: use the lattice (stencil) kernel for the
-    families laid out as ``family_pairs`` (default); False sends every spring through the
-    index-pair kernel (for comparison and tests). banded: the parallel step as one region
-    (:mod:`tissue.physics.fast.banded`, default, where it applies); False keeps the parallel
-    spring and particle passes as two regions (for comparison and tests).
+    model: a built Model. Its data is packed once (:mod:`tissue.physics.fast.pack`); every
+    edit the model records (``set_family_values``, ``set_rest``, ``notify_changed``)
+    reaches the kernel before its next call, which refreshes only that part in place or,
+    for a topology change, packs the model anew (:meth:`notify_model_changed`). The
+    kinematics (``control.kinematics``, else ``model.kinematics``) and the loads are read
+    at every call. parallel: True / False force the prange / serial passes; None (default)
+    lets a :class:`~tissue.physics.fast.threads.ThreadChoice` pick per step from
+    measurement (``TISSUE_THREADS`` = 1 | k | auto forces it; see
+    :mod:`tissue.physics.fast.threads`).
+    lattice: use the lattice (stencil) kernel for the families laid out as ``family_pairs``
+    (default); False sends every spring through the index-pair kernel (for comparison and
+    tests). banded: the parallel step as one region (:mod:`tissue.physics.fast.banded`,
+    default, where it applies); False keeps the parallel spring and particle passes as two
+    regions (for comparison and tests).
 
     precision: ``"float64"`` (default) or ``"float32"``: the spring pass reads float32
-    copies of rest / k / c / h (refreshed when ``model.springs.version`` changes), works on
-    float32 SoA copies of x, v and scatters into a float32 force accumulator (16 instead of
-    32 B per spring read per step); the particle pass adds the particle forces to it
+    copies of rest / k / c / h (refreshed when the model records a change of them), works
+    on float32 SoA copies of x, v and scatters into a float32 force accumulator (16 instead
+    of 32 B per spring read per step); the particle pass adds the particle forces to it
     (float32-rounded total force) and integrates in float64. The public arrays (State x, v,
     the forces returned) stay float64: the kernel converts at its edge. The implicit step's
     system blocks stay float64.
 
-    ``supported`` is False when a family uses a custom law (code -1): callers
-    then keep the NumPy reference. ``threads`` is the chunk count of the parallel passes,
-    ``choice`` the ThreadChoice (``choice.describe()``: the current mode).
+    ``supported`` is False when a family uses a custom law (code -1): callers then keep
+    the NumPy reference (the kernel's own calls fall back to it too). ``threads`` is the
+    chunk count of the parallel passes, ``choice`` the ThreadChoice
+    (``choice.describe()``: the current mode).
     """
 
     def __init__(self, model, parallel: bool | None = None, lattice: bool = True,
@@ -146,49 +174,25 @@ class FastKernel:
         self.precision = precision
         self.lattice = bool(lattice)  # False: every family through the index-pair kernel
         self.banded = bool(banded)  # False: the parallel step as two regions (comparison, tests)
-        s = model.springs
-        self.supported = all(law.code in (0, 1, 2) for _n, law, _a, _b in s.segments)
         forced = threads_setting() if parallel is None else None
         threads = forced if forced is not None and forced > 1 else num_threads()
         self.threads = threads
-        self.choice = default_choice(s.count, threads, parallel)
+        self.choice = default_choice(model.springs.count, threads, parallel)
         if self.choice.timing:
             start_thread_pool()  # the pool's one-time launch is not a trial step
         self._par = self.choice.parallel_next()
         self._ran: set[bool] = set()  # the variants (parallel True / False) stepped so far
+        self._bands = threads if threads > 1 and (self.choice.timing or self._par) else 1
         n = model.n
-        ft = np.float32 if precision == "float32" else np.float64
-        self._consts = LATTICE_CONSTANTS[precision]
-        self._F = np.zeros((3, n), ft)  # spring + drag force accumulator (SoA), zero between steps
-        self._dirty = False  # True while _F holds a partial sum (a pass was interrupted)
-        self._ft = ft
-        self._ring = None  # (XS, VS) rings of 2 reach + 1 rows for the serial lattice kernel
-        self._pring = None  # ... and (T, 3, R Q) per-band rings for the parallel one
-        may_par = threads > 1 and (self.choice.timing or self._par)
-        self._rows = np.zeros((threads if may_par else 1, 3, model.shape[1]), ft)
-        self._a0 = np.zeros((n, 3))
-        self._mx = np.zeros((n, 3))
+        self._mx = np.zeros((n, 3))  # the Verlet predicted state (and forces()' unused outputs)
         self._mv = np.zeros((n, 3))
         self._mext = np.zeros(n, dtype=bool)
         self._msc = np.ones(n)
         self._zero_mass = np.zeros(n)  # _amul_full without M: the stiffness product K v
         self._no_pairs = np.zeros((0, 2), np.uint32)  # ... and without springs: Dk v only
         self._no_blocks = np.zeros((0, 6))
-        self._buf = np.zeros((threads - 1 if may_par else 0, 3, n), ft)  # the parallel scatter's
-        self._no_buf = np.zeros((0, 3, n), ft)  # ... private buffers; serial passes read none
         self._dummy3 = np.zeros((1, 3))
-        self._segkey = None
-        self._layout_key = None
-        self._drag_key = None
-        self._drag_pack = None
-        self._p32_src = None
-        self._p32 = np.zeros((0, 2), np.int32)
-        self._params_key = None
-        self._params = None
-        self._bcoef_key = None
-        self._bcoef = None
-        self._implicit = None
-        self._segments()
+        self._repack()
 
     @property
     def parallel(self) -> bool:
@@ -196,17 +200,93 @@ class FastKernel:
         return self._par
 
     # ------------------------------------------------------------------ packing
-    def _segments(self):
-        s = self.model.springs
-        key = (id(s), s.segments)
-        if key != self._segkey:
-            seg = s.segments
-            self._seg_lo = np.array([a for _n, _l, a, _b in seg], dtype=np.int64)
-            self._seg_hi = np.array([b for _n, _l, _a, b in seg], dtype=np.int64)
-            self._seg_code = np.array([law.code for _n, law, _a, _b in seg], dtype=np.int64)
-            self._segkey = key
-        return self._seg_lo, self._seg_hi, self._seg_code
+    def _repack(self) -> None:
+        """Pack the whole model anew (layout, parameters, particle data, scratch)."""
+        m = self.model
+        self._revision = m.revision
+        self._springs = m.springs
+        self.supported = all(law.code in (0, 1, 2) for _n, law, _a, _b in m.springs.segments)
+        self._pack, self._arr = pack_model(m, self.precision, self._bands, self.lattice)
+        a = self._arr
+        self._F, self._buf, self._no_buf, self._a0 = a["F"], a["buf"], a["no_buf"], a["a0"]
+        self._lat = len(a["pairs"]) > 0 and len(a["blocks"]) > 0  # the stage's spring passes
+        self._gen = len(a["pairs"]) > 0 and len(a["gen_lo"]) > 0
+        self._ndrag = 0  # drag entries packed
+        self._can_band = (self.banded and len(a["pairs"]) > 0 and len(a["blocks"]) > 0 and len(a["gen_lo"]) == 0
+                          and band_rows(m.shape[0], self._bands, a["reach"]))  # fmt: skip
+        self._drag_refs: tuple = ()  # the drags packed: (DragForce, indices, weights, offsets) each
+        self._implicit = None  # the implicit step's work arrays (sized by the spring count)
 
+    def _aliases(self) -> bool:
+        """True when the pack still holds the model's own spring arrays (float64: no copy)."""
+        s, a = self.model.springs, self._arr
+        return s is self._springs and all(a[f"{f}64"] is getattr(s, f) for f in ("rest", "k", "c", "h"))
+
+    def notify_model_changed(self, flags) -> None:
+        """Bring the pack up to date after the model's ``flags`` (a ModelChange) changed:
+        TOPOLOGY (or spring arrays the pack does not hold) rebuilds it; the others refresh
+        it in place: COEFFICIENTS the lattice blocks' constants (and the float32 copies of
+        k, c, h), REST_LENGTHS the float32 copy of the rest lengths, PARTICLES the masses,
+        gravity and global damping, VIRTUAL the virtual springs' values. Called before every
+        call that finds the model's ``revision`` moved on; callable directly too (as
+        Newton's solvers are told)."""
+        flags = ModelChange(flags)
+        if flags & ModelChange.TOPOLOGY or not self._aliases():
+            self._repack()
+            return
+        s, a = self.model.springs, self._arr
+        copies = self.precision != "float64"
+        if flags & ModelChange.COEFFICIENTS:
+            if copies:
+                for f in ("k", "c", "h"):
+                    np.copyto(a[f], getattr(s, f), casting="same_kind")
+            np.copyto(a["bcoef"], block_coefficients(s, a["blocks"], a["bcoef"].dtype.type))
+        if flags & ModelChange.REST_LENGTHS and copies:
+            np.copyto(a["rest"], s.rest, casting="same_kind")
+        if flags & ModelChange.PARTICLES:
+            refresh_particles(self._pack, a, self.model)
+        if flags & ModelChange.VIRTUAL:
+            refresh_virtual(self._pack, a, self.model)
+
+    def _sync(self) -> None:
+        """Apply what the model recorded since the pack was last brought up to date."""
+        m = self.model
+        flags = m.changes_since(self._revision)
+        self._revision = m.revision
+        if flags:
+            self.notify_model_changed(flags)
+
+    def spring_params(self):
+        """``(rest, k, c, h)`` (S,) arrays the spring pass reads: the model's float64 arrays,
+        or (precision float32) the float32 copies."""
+        if self.model.revision != self._revision:
+            self._sync()
+        a = self._arr
+        return a["rest"], a["k"], a["c"], a["h"]
+
+    def block_coefficients(self) -> np.ndarray:
+        """``(B, COEF_COLUMNS)`` per lattice block of :meth:`layout`: ``(k, c, h, uniform)``
+        (see :func:`tissue.physics.fast.pack.block_coefficients`), as packed."""
+        if self.model.revision != self._revision:
+            self._sync()
+        return self._arr["bcoef"]
+
+    def layout(self):
+        """``(blocks (B, BLOCK_COLUMNS) int64, generic (lo, hi, code) arrays)``: how the
+        springs are swept (see :func:`tissue.physics.fast.pack.lattice_layout`)."""
+        if self.model.revision != self._revision:
+            self._sync()
+        a = self._arr
+        return a["blocks"], (a["gen_lo"], a["gen_hi"], a["gen_code"])
+
+    def _banded(self) -> bool:
+        """True when the parallel step runs banded: springs, all of them in lattice blocks,
+        and bands of at least 2 reach + 1 rows (:func:`banded.band_rows`)."""
+        if self.model.revision != self._revision:
+            self._sync()
+        return self._can_band
+
+    # ------------------------------------------------------------------ per-call inputs
     def _fext(self, control):
         f = None if control is None else control.forces
         if f is None:
@@ -216,194 +296,74 @@ class FastKernel:
             raise ParameterError(f"control.forces: expected shape ({self.model.n}, 3), got {f.shape}")
         return np.ascontiguousarray(f), True
 
-    def _add_drags(self, x, v, control, out):
+    def _drags(self, control) -> None:
+        """Pack the drags of ``control`` (a new set of them: :func:`pack.set_drags`) and write
+        their targets, stiffness, damping and force limit, which may change between calls."""
         drags = () if control is None else control.all_drags()
-        if not drags:
+        refs = self._drag_refs
+        if not drags and not refs:
             return
-        # indices / weights / offsets are fixed per DragForce (packed once); target, stiffness,
-        # damping and max_force may change between calls (move_drag) and are read every time
-        key = tuple((id(d), id(d.indices), id(d.weights), id(d.offsets)) for d in drags)
-        if key != self._drag_key:
-            self._drag_pack = (
-                np.concatenate([d.indices for d in drags]).astype(np.int64),
-                np.concatenate([d.weights for d in drags]),
-                np.ascontiguousarray(np.concatenate([d.offsets for d in drags])),
-                np.concatenate([np.full(len(d.indices), j, np.int64) for j, d in enumerate(drags)]),
-                np.zeros((len(drags), 3)),
-                np.zeros((4, len(drags))),
-            )
-            self._drag_key = key
-        idx, w, offs, did, targets, par = self._drag_pack
+        if len(drags) != len(refs) or any(r[0] is not d or r[1] is not d.indices or r[2] is not d.weights
+                                          or r[3] is not d.offsets for r, d in zip(refs, drags, strict=True)):  # fmt: skip
+            set_drags(self._pack, self._arr, drags)
+            self._drag_refs = tuple((d, d.indices, d.weights, d.offsets) for d in drags)
+            self._ndrag = len(self._arr["drag_idx"])
+        targets, par = self._arr["drag_target"], self._arr["drag_par"]
         for j, d in enumerate(drags):
             targets[j] = d.target
-            par[0, j] = d.stiffness
-            par[1, j] = d.damping
-            par[2, j] = d.max_force
-        _drag_pass(x, v, idx, w, offs, did, targets, par[0], par[1], par[2], out)
+            par[DRAG_STIFFNESS, j] = d.stiffness
+            par[DRAG_DAMPING, j] = d.damping
+            par[DRAG_MAX_FORCE, j] = d.max_force
 
-    def _pairs32(self):
-        """The spring pairs as uint32 (8 B per spring instead of 16: less memory traffic)."""
-        p = self.model.springs.pairs
-        if self._p32_src is not p or self._p32.shape != p.shape:
-            self._p32 = np.ascontiguousarray(p, dtype=np.uint32)
-            self._p32_src = p
-        return self._p32
+    def _add_drags(self, x, v, control, out) -> None:
+        """Add the drag forces of ``control`` at (x, v) to out (3, N) (the frame bench times
+        this part alone)."""
+        self._drags(control)
+        if self._ndrag:
+            _drag_pass(self._pack, x, v, out)
 
-    def spring_params(self):
-        """``(rest, k, c, h)`` (S,) arrays the spring pass reads: the model's float64 arrays,
-        or (precision float32) float32 copies refreshed when the spring set or its version
-        changes."""
-        s = self.model.springs
-        if self.precision == "float64":
-            return s.rest, s.k, s.c, s.h
-        key = (id(s), s.version, s.count)
-        if key != self._params_key:
-            self._params = tuple(np.ascontiguousarray(a, dtype=np.float32) for a in (s.rest, s.k, s.c, s.h))
-            self._params_key = key
-        return self._params
+    def _stage(self, mode, dt, x, v, v0, ext_in, sc_in, anchors, anchor_v, fext, has_fext, x_out, v_out, ext_out,
+               sc_out, a_out, banded=True):  # fmt: skip
+        """One integration stage (``mode`` of the particle pass) at (x, v); returns the
+        non-finite count. The drags of the call must be packed (:meth:`_drags`).
 
-    def block_coefficients(self) -> np.ndarray:
-        """``(B, 4)`` array of the scratch precision, one row per lattice block of
-        :meth:`layout`: ``(k, c, h, uniform)``, uniform 1 when every spring of the block has
-        exactly those k, c, h (the default: one value per family), else 0 (the block reads the
-        per-spring arrays: ``set_family_values`` with arrays). Recomputed when the spring set,
-        its layout or ``springs.coef_version`` changes (one pass over k, c, h: not per step,
-        not per playback frame). float32: the float32-rounded values, compared as such.
+        Serial: the spring passes (lattice blocks, then the generic segments) and the drags
+        into the accumulator, then the particle pass, which re-zeroes it. Parallel: the same
+        as two regions (the spring passes' privatised scatter, then the particle pass, which
+        sums and re-zeroes the private buffers), or with ``banded`` where it applies the
+        banded step (one region, the drags first: :mod:`tissue.physics.fast.banded`). The
+        passes are called from here, not from a compiled stage: each compiled layer
+        re-optimises everything it calls (numba links and optimises the callees again), so a
+        fused stage cost ~40 % more compile time for ~1 dispatch (a few us) less per stage.
+
+        x, v, v0 (N, 3) float64 (v0: the step's start velocity, Verlet stage 2); ext_in,
+        sc_in (N,) bool / float64; anchors, anchor_v (N, 3) float64: the kinematics; fext
+        (N, 3) float64 read when has_fext; the outputs x_out, v_out (N, 3), ext_out, sc_out
+        (N,), a_out (N, 3): the total force (mode 0) or the acceleration (Verlet stage 1).
         """
-        s = self.model.springs
-        blocks, _generic = self.layout()
-        key = (self._layout_key[0], s.coef_version, s.count)  # holds the pairs array (see layout)
-        if self._bcoef_key is None or key[0] is not self._bcoef_key[0] or key[1:] != self._bcoef_key[1:]:
-            out = np.zeros((len(blocks), 4), self._ft)
-            for r, (_di, _dj, i0, i1, j0, j1, base, code) in enumerate(blocks):
-                sl = slice(base, base + (i1 - i0) * (j1 - j0))
-                # the linear law reads no h (its h is 0 here, whatever the array holds)
-                vals = [np.asarray(a[sl], self._ft) for a in ((s.k, s.c, s.h) if code == 1 else (s.k, s.c))]
-                if all(len(a) and a.min() == a.max() for a in vals):
-                    out[r] = (vals[0][0], vals[1][0], vals[2][0] if code == 1 else 0.0, 1)
-            self._bcoef = out
-            self._bcoef_key = key
-        return self._bcoef
-
-    def layout(self):
-        """``(blocks (B, 8) int64, generic (lo, hi, code) arrays)``: how the springs are swept.
-
-        A family with a linear or dynamic law whose springs are exactly
-        ``model.family_pairs(shape, name)`` (every spring built: nothing skipped) runs
-        through the lattice kernel, one block per lattice offset (see
-        :func:`_lattice_rows`); any other segment (the exponential law, whose expm1 call
-        keeps a loop scalar; springs skipped between fixed particles; a hand-made
-        SpringSet) through the generic index-pair kernel. Cached per spring set.
-        """
-        s = self.model.springs
-        key = (s.pairs, s.segments)  # holds the pairs array: an id cannot be reused while cached
-        if self._layout_key is None or key[0] is not self._layout_key[0] or key[1] != self._layout_key[1]:
-            from tissue.physics.model import family_pairs
-            from tissue.physics.params import FAMILY_OFFSETS
-
-            P, Q = self.model.shape
-            blocks, glo, ghi, gcode = [], [], [], []
-            for name, law, lo, hi in s.segments:
-                stencil = self.lattice and name in FAMILY_OFFSETS and law.code in (0, 1)
-                expected = family_pairs((P, Q), name)[0] if stencil else None
-                if expected is None or not np.array_equal(s.pairs[lo:hi], expected):
-                    glo.append(lo), ghi.append(hi), gcode.append(law.code)
-                    continue
-                base = lo
-                for di, dj in FAMILY_OFFSETS[name]:
-                    i0, i1 = max(0, -di), min(P, P - di)
-                    j0, j1 = max(0, -dj), min(Q, Q - dj)
-                    if i1 > i0 and j1 > j0:
-                        blocks.append((di, dj, i0, i1, j0, j1, base, law.code))
-                        base += (i1 - i0) * (j1 - j0)
-            self._blocks = np.array(blocks, dtype=np.int64).reshape(-1, 8)
-            self._reach = int(np.abs(self._blocks[:, 0]).max()) if len(blocks) else 0
-            self._generic = (np.array(glo, np.int64), np.array(ghi, np.int64), np.array(gcode, np.int64))
-            self._layout_key = key
-        return self._blocks, self._generic
-
-    def _start_sum(self):
-        """Mark ``_F`` as holding a partial sum from here on; if an earlier call stopped
-        between its passes (``_dirty``), zero ``_F`` and the private buffers first."""
-        if self._dirty:
-            self._F[:] = 0.0
-            self._buf[:] = 0.0
-        self._dirty = True
-
-    def _banded(self) -> bool:
-        """True when the parallel step can run banded: springs, all of them in lattice
-        blocks, and bands of at least 2 reach + 1 rows (:func:`banded.band_rows`)."""
-        if not self.banded or self.model.springs.count == 0:
-            return False
-        blocks, generic = self.layout()
-        return len(blocks) > 0 and len(generic[0]) == 0 and band_rows(self.model.shape[0], self._buf.shape[0] + 1,
-                                                                      self._reach)  # fmt: skip
-
-    def _ring_shape(self) -> tuple[int, int]:
-        """``(3, R Q)``: one SoA ring of the lattice pass, R = min(P, 2 reach + 1) rows."""
-        P, Q = self.model.shape
-        return 3, min(P, 2 * self._reach + 1) * Q
-
-    def _serial_ring(self):
-        """The serial lattice pass's SoA rings of x and v, (3, R Q) each."""
-        shape = self._ring_shape()
-        if self._ring is None or self._ring[0].shape != shape:
-            self._ring = (np.zeros(shape, self._ft), np.zeros(shape, self._ft))
-        return self._ring
-
-    def _par_ring(self):
-        """The parallel lattice pass's per-band SoA rings of x and v, (T, 3, R Q) each."""
-        shape = (self._buf.shape[0] + 1, *self._ring_shape())
-        if self._pring is None or self._pring[0].shape != shape:
-            self._pring = (np.zeros(shape, self._ft), np.zeros(shape, self._ft))
-        return self._pring
-
-    def _spring_pass(self, x, v, out):
-        """Spring forces into out (3, N): the lattice blocks, then any generic segments."""
-        s = self.model.springs
-        self._start_sum()
-        if s.count == 0:
-            return
-        blocks, (lo, hi, code) = self.layout()
-        rest, k, c, h = self.spring_params()
-        Q = self.model.shape[1]
-        if len(blocks):
-            bc = self.block_coefficients()
-            if self._par:
-                _lattice_pass_parallel(Q, blocks, bc, self._reach, x, v, *self._par_ring(), rest, k, c, h,
-                                       out, self._buf, self._rows, *self._consts)  # fmt: skip
-            else:
-                _lattice_pass_serial(Q, blocks, bc, self._reach, x, v, *self._serial_ring(), rest, k, c, h,
-                                     out, self._rows, *self._consts)  # fmt: skip
-        if len(lo):
-            pairs = self._pairs32()
-            if self._par:
-                _spring_pass_parallel(x, v, pairs, rest, k, c, h, lo, hi, code, out, self._buf)
-            else:
-                _spring_pass_serial(x, v, pairs, rest, k, c, h, lo, hi, code, out)
-
-    def _virtual(self):
-        vp = self.model.virtual
-        if vp is None:
-            return False, False, 1.0, 0.0
-        return True, bool(vp.continuous), float(vp.eps), float(vp.c)
-
-    def _particle_args(self, ext_in, sc_in, fext, has_fext, x_out, v_out, ext_out, sc_out, a_out) -> tuple:
-        """The particle loop's arguments from ``a0`` on (the model's particle arrays and
-        parameters, the stage's inputs and outputs): the tail shared by the particle pass and
-        the banded step."""
-        m = self.model
-        virtual_on, continuous, eps, cvirt = self._virtual()
-        return (self._a0, m.mass, m.inv_mass, m.fixed, m.gravity, bool(m.gravity.any()), m.rest,
-                m.anchor_velocity, ext_in, sc_in, virtual_on, continuous, m.creep, m.relax, eps, cvirt,
-                float(m.global_damping), fext, has_fext, x_out, v_out, ext_out, sc_out, a_out)  # fmt: skip
-
-    def _particle_pass(self, mode, dt, x, v, v0, ext_in, sc_in, fext, has_fext, x_out, v_out, ext_out,
-                       sc_out, a_out):  # fmt: skip
-        kern = _particle_pass_parallel if self._par else _particle_pass_serial
-        tail = self._particle_args(ext_in, sc_in, fext, has_fext, x_out, v_out, ext_out, sc_out, a_out)
-        self._dirty = False  # the particle pass reads and re-zeroes _F and _buf
-        return kern(0, self.model.n, mode, dt, x, v, v0, self._F, self._buf if self._par else self._no_buf, *tail)
+        p, F = self._pack, self._F
+        if not self._par:
+            if self._lat:
+                _lattice_pass_serial(p, x, v, F)
+            if self._gen:
+                _spring_pass_serial(p, x, v, F)
+            if self._ndrag:
+                _drag_pass(p, x, v, F)
+            return _particle_pass_serial(p, 0, len(x), mode, dt, x, v, v0, F, self._no_buf, anchors, anchor_v, ext_in,
+                                         sc_in, fext, has_fext, x_out, v_out, ext_out, sc_out, a_out)  # fmt: skip
+        if banded and self._can_band:
+            if self._ndrag:
+                _drag_pass(p, x, v, F)
+            return _banded_step(p, mode, dt, x, v, v0, ext_in, sc_in, anchors, anchor_v, fext, has_fext, x_out, v_out,
+                                ext_out, sc_out, a_out)  # fmt: skip
+        if self._lat:
+            _lattice_pass_parallel(p, x, v, F)
+        if self._gen:
+            _spring_pass_parallel(p, x, v, F)
+        if self._ndrag:
+            _drag_pass(p, x, v, F)
+        return _particle_pass_parallel(p, 0, len(x), mode, dt, x, v, v0, F, self._buf, anchors, anchor_v, ext_in,
+                                       sc_in, fext, has_fext, x_out, v_out, ext_out, sc_out, a_out)  # fmt: skip
 
     # ------------------------------------------------------------------ API
     def forces(self, state, control=None, out: np.ndarray | None = None) -> np.ndarray:
@@ -411,24 +371,27 @@ class FastKernel:
         x, v = state.x, state.v
         if out is None:
             out = np.zeros((self.model.n, 3))
-        if not _c_contiguous(x, v, out):  # the kernels take flat views: other layouts via NumPy
+        if self.model.revision != self._revision:
+            self._sync()
+        if not self.supported or not _c_contiguous(x, v, out):  # the kernels take flat views
             from tissue.physics.forces import compute_forces as reference
 
             return reference(self.model, state, control, out)
-        F = self._F
-        self._spring_pass(x, v, F)
-        self._add_drags(x, v, control, F)
+        kin = kinematics_of(self.model, control)
         fext, has = self._fext(control)
-        self._particle_pass(MODE_FORCES, 0.0, x, v, v, state.extending, state.relax_scale,
-                            fext, has, self._mx, self._mv, self._mext, self._msc, out)  # fmt: skip
+        self._drags(control)
+        self._stage(MODE_FORCES, 0.0, x, v, v, state.extending, state.relax_scale, kin.rest, kin.velocity, fext, has,
+                    self._mx, self._mv, self._mext, self._msc, out, banded=False)  # fmt: skip
         return out
 
     def step(self, scheme: str, state_in, state_out, control, dt: float) -> StepResult:
         """One fused step of ``scheme`` (one of :data:`EXPLICIT_SCHEMES`) from ``state_in``
-        into ``state_out`` (States; x, v, extending, relax_scale written, t left alone).
+        into ``state_out`` (States; x, v, extending, relax_scale written, t left alone),
+        under ``control`` (loads, drags, kinematics; None: none, the model's kinematics),
+        ``dt`` (time).
 
-        FALLBACK for another scheme or arrays that are not C-ordered float64 (the
-        kernels take flat views); NONFINITE when the result holds inf / NaN. With an
+        FALLBACK for another scheme, a custom law or arrays that are not C-ordered float64
+        (the kernels take flat views); NONFINITE when the result holds inf / NaN. With an
         automatic thread choice (``self.choice.timing``) the step is timed and reported to
         it, which picks the serial or parallel passes of the next step.
         """
@@ -436,14 +399,14 @@ class FastKernel:
         if not ch.timing:
             return self._step(scheme, state_in, state_out, control, dt)
         # only a variant's first step in this kernel can compile (or load) it: counting the
-        # specialisations costs ~13 us (measured, N = 64: a step is ~150 us), so not every step
+        # specialisations every step would cost a tenth of a small step
         first = self._par not in self._ran
         before = _compiled_count() if first else 0
         t0 = time.perf_counter()
         res = self._step(scheme, state_in, state_out, control, dt)
         elapsed = time.perf_counter() - t0
         # not a step time: a call that compiled (or loaded) a kernel, or the kernel's first step
-        # (page faults on its fresh buffers: measured 5-10x a warm step at N = 64)
+        # (page faults on its fresh buffers: several times a warm step)
         cold = not self._ran or (first and _compiled_count() != before)
         self._ran.add(self._par)
         ch.record(self._par, elapsed, compiled=cold)
@@ -451,40 +414,30 @@ class FastKernel:
         return res
 
     def _step(self, scheme, state_in, state_out, control, dt):
-        if scheme not in EXPLICIT_SCHEMES:
+        mode = _SCHEME_MODE.get(scheme)
+        if mode is None:
             return StepResult(StepResult.FALLBACK, reason=f"scheme {scheme!r} has no fused step")
-        if not _c_contiguous(state_in.x, state_in.v, state_out.x, state_out.v):
+        if self.model.revision != self._revision:
+            self._sync()
+        if not self.supported:
+            return StepResult(StepResult.FALLBACK, reason="a custom stiffness law")
+        x, v, xo, vo = state_in.x, state_in.v, state_out.x, state_out.v
+        if not _c_contiguous(x, v, xo, vo):
             return StepResult(StepResult.FALLBACK, reason="arrays not C-ordered float64")
-        x, v, ext, sc = state_in.x, state_in.v, state_in.extending, state_in.relax_scale
+        kin = kinematics_of(self.model, control)
+        rest, vel = kin.rest, kin.velocity
         fext, has = self._fext(control)
-        out = (state_out.x, state_out.v, state_out.extending, state_out.relax_scale)
-        if scheme in _SCHEME_MODE:
-            nbad = self._stage(_SCHEME_MODE[scheme], dt, x, v, v, ext, sc, fext, has, control, *out)
+        self._drags(control)
+        stage, ext, sc, a0 = self._stage, state_in.extending, state_in.relax_scale, self._a0
+        if mode != MODE_VERLET1:
+            nbad = stage(mode, dt, x, v, v, ext, sc, rest, vel, fext, has, xo, vo, state_out.extending,
+                         state_out.relax_scale, a0)  # fmt: skip
             return _outcome(nbad, state_out, 1)
-        mx, mv, mext, msc = self._mx, self._mv, self._mext, self._msc  # verlet: predicted state
-        self._stage(MODE_VERLET1, dt, x, v, v, ext, sc, fext, has, control, mx, mv, mext, msc)
-        nbad = self._stage(MODE_VERLET2, dt, mx, mv, v, ext, sc, fext, has, control, *out)
+        mx, mv = self._mx, self._mv  # verlet: the predicted state, then the forces there
+        stage(MODE_VERLET1, dt, x, v, v, ext, sc, rest, vel, fext, has, mx, mv, self._mext, self._msc, a0)
+        nbad = stage(MODE_VERLET2, dt, mx, mv, v, ext, sc, rest, vel, fext, has, xo, vo, state_out.extending,
+                     state_out.relax_scale, a0)  # fmt: skip
         return _outcome(nbad, state_out, 2)
-
-    def _stage(self, mode, dt, x, v, v0, ext, sc, fext, has, control, x_out, v_out, ext_out, sc_out):
-        """One integration stage (``mode`` of the particle pass) at (x, v): the spring pass, the
-        drags and the particle pass, or in parallel the banded step (one region, see
-        :mod:`tissue.physics.fast.banded`) when every spring is in a lattice block and each
-        band has an interior row. Returns the non-finite count."""
-        F = self._F
-        if self._par and self._banded():
-            self._start_sum()
-            self._add_drags(x, v, control, F)
-            blocks, _generic = self.layout()
-            rest, k, c, h = self.spring_params()
-            tail = self._particle_args(ext, sc, fext, has, x_out, v_out, ext_out, sc_out, self._a0)
-            self._dirty = False  # the banded step reads and re-zeroes _F and _buf
-            return _banded_step(self.model.shape[1], blocks, self.block_coefficients(), self._reach, *self._par_ring(),
-                                rest, k, c, h, F, self._buf, self._rows, *self._consts, mode, dt, x, v, v0,
-                                self._no_buf, *tail)  # fmt: skip
-        self._spring_pass(x, v, F)
-        self._add_drags(x, v, control, F)
-        return self._particle_pass(mode, dt, x, v, v0, ext, sc, fext, has, x_out, v_out, ext_out, sc_out, self._a0)
 
     # ------------------------------------------------------------------ implicit
     def implicit_step(self, state_in, state_out, control, dt: float, *, cg_rtol: float,
@@ -493,13 +446,18 @@ class FastKernel:
         (see :mod:`tissue.physics.fast.implicit`), the reference's CG settings passed in:
         ``cg_rtol`` (relative residual), ``cg_maxiter`` (None: 30 N iterations) and
         ``definite`` (clamp the compressive terms of K). ``iterations`` of the result: CG
-        iterations. FALLBACK when CG does not converge or the arrays are not C-ordered
-        float64 (the caller's reference then solves, with its direct-solve fallback).
+        iterations. FALLBACK when CG does not converge, a law is custom or the arrays are
+        not C-ordered float64 (the caller's reference then solves, with its direct-solve
+        fallback).
         """
         s, out = state_in, state_out
+        if self.model.revision != self._revision:
+            self._sync()
+        if not self.supported:
+            return StepResult(StepResult.FALLBACK, reason="a custom stiffness law")
         if not _c_contiguous(s.x, s.v, out.x, out.v):
             return StepResult(StepResult.FALLBACK, reason="arrays not C-ordered float64")
-        m = self.model
+        m, p, a = self.model, self._pack, self._arr
         n = m.n
         if self._implicit is None:
             S = m.springs.count
@@ -510,18 +468,15 @@ class FastKernel:
                 "diag": np.zeros((n, 3)), "kv": np.zeros((n, 3)),
             }  # fmt: skip
         w = self._implicit
-        sp_ = m.springs
-        pairs = self._pairs32()  # unsigned: no negative-index wrap-around code in the loops
-        lo, hi, code = self._segments()
         F = self.forces(s, control, out=w["r"].copy())
-        virtual_on, continuous, eps, cvirt = self._virtual()
+        kin = kinematics_of(m, control)
         sc = s.relax_scale
         # -K v of the right-hand side: the particle blocks (virtual springs, drags; dt = 1,
         # no damping) here, the springs' part while their system blocks are built below
         Dk = w["Dk"]
         Dk[:] = 0.0
-        if virtual_on:
-            _implicit_diag_virtual(s.x, m.rest, s.extending, sc, m.fixed, m.creep, m.relax, eps, 0.0, 1.0, Dk)
+        if a["virtual_on"]:
+            _implicit_diag_virtual(p, s.x, kin.rest, s.extending, sc, 0.0, 1.0, Dk)
         drags = drag_blocks(s.x, s.v, () if control is None else control.all_drags())
         for idx, Dk6, _Dc6 in drags:
             np.add.at(Dk, idx, Dk6)
@@ -529,12 +484,11 @@ class FastKernel:
         _amul_full(s.v, self._no_pairs, self._no_blocks, Dk, self._zero_mass, kv)  # kv = Dk v
         # system blocks: A = M + Lap(dt c ee^T + dt^2 J) + diag(dt^2 Kv + dt (cv + gamma m))
         Bs, Dg = w["Bs"], w["Dg"]
-        _implicit_blocks(s.x, s.v, pairs, sp_.rest, sp_.k, sp_.c, sp_.h, lo, hi, code, dt, bool(definite),
-                         Bs, kv)  # fmt: skip
+        _implicit_blocks(p, s.x, s.v, dt, bool(definite), Bs, kv)
         rhs = F - dt * kv  # F + dt K v (kv = -K v)
         Dg[:] = 0.0
-        if virtual_on:
-            _implicit_diag_virtual(s.x, m.rest, s.extending, sc, m.fixed, m.creep, m.relax, eps, cvirt, dt, Dg)
+        if a["virtual_on"]:
+            _implicit_diag_virtual(p, s.x, kin.rest, s.extending, sc, a["cvirt"], dt, Dg)
         for idx, Dk6, Dc6 in drags:
             np.add.at(Dg, idx, (dt * dt) * Dk6 + dt * Dc6)
         if m.global_damping:
@@ -543,12 +497,10 @@ class FastKernel:
             Dg[:, 1] += gm
             Dg[:, 2] += gm
         maxiter = int(cg_maxiter) if cg_maxiter else 10 * 3 * n
-        iters = _implicit_solve(s.x, s.v, rhs, pairs, Bs, Dg, m.mass, m.fixed, m.anchor_velocity,
-                                dt, float(cg_rtol), maxiter, w["dv"], w["r"], w["z"],
-                                w["p"], w["ap"], w["diag"])  # fmt: skip
+        iters = _implicit_solve(p, s.v, rhs, kin.velocity, dt, float(cg_rtol), maxiter, Bs, Dg, w["dv"], w["r"],
+                                w["z"], w["p"], w["ap"], w["diag"])  # fmt: skip
         if iters < 0:
             return StepResult(StepResult.FALLBACK, evaluations=1, reason="CG did not converge")
-        nbad = _implicit_finish(s.x, s.v, w["dv"], dt, m.fixed, m.rest, m.anchor_velocity, s.extending,
-                                sc, virtual_on, continuous, m.creep, m.relax, eps, out.x, out.v,
+        nbad = _implicit_finish(p, s.x, s.v, w["dv"], dt, kin.rest, kin.velocity, s.extending, sc, out.x, out.v,
                                 out.extending, out.relax_scale)  # fmt: skip
         return _outcome(nbad, out, 1, iters)

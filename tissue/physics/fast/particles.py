@@ -8,8 +8,10 @@ d = x_i - anchor_i (length), phi the virtual law (creep where extending, else
 relax_scale x relax; SPEC 2.2). Then ``a = F / m`` and the stage of ``mode``:
 0 forces only; 1 explicit ``x' = x + v dt + a dt^2/2, v' = v + a dt``; 2 symplectic
 ``v' = v + a dt, x' = x + v' dt``; 3 / 4 the two Verlet stages. Fixed particles take
-``x' = anchor, v' = anchor velocity``. Arrays (N, 3) float64 C-ordered, flags (N,) bool,
-relax scales (N,) float64. :func:`_drag_pass` adds the drags (few particles) to S.
+``x' = anchor, v' = anchor velocity`` (the anchors and their velocities: the step's
+kinematics). Arrays (N, 3) float64 C-ordered, flags (N,) bool, relax scales (N,) float64;
+the model's arrays and constants come from the packed model ``p``
+(:mod:`tissue.physics.fast.pack`). :func:`_drag_pass` adds the drags (few particles) to S.
 
 The scalar :func:`_direction_update` is shared with the implicit pass.
 """
@@ -64,8 +66,11 @@ def _direction_update(prev, sco, sd, q0, q1, q2, continuous, cr1, cr2, cr3, rl1,
 
 
 @njit(**JIT)
-def _drag_pass(x, v, idx, w, offs, did, targets, stiff, damp, maxf, out):
-    """Add every drag entry q to out (3, N): f = w r min(1, max_force/|r|), r = k (target + off - x) - c v."""
+def _drag_pass(p, x, v, out):
+    """Add every drag entry q of ``p`` to out (3, N): ``f = w r min(1, max_force / |r|)``,
+    ``r = k (target + off - x) - c v`` (force units; k, c, max_force: the entry's drag's)."""
+    idx, w, offs, did, targets = p.drag_idx, p.drag_w, p.drag_offs, p.drag_id, p.drag_target
+    stiff, damp, maxf = p.drag_par[0], p.drag_par[1], p.drag_par[2]
     for q in range(len(idx)):
         i = idx[q]
         j = did[q]
@@ -88,11 +93,15 @@ def _drag_pass(x, v, idx, w, offs, did, targets, stiff, damp, maxf, out):
 _CHUNK = 256
 
 
-def _particle_loop(lo, hi, mode, dt, x, v, v0, F, buf, a0, mass, inv_mass, fixed, gravity, use_gravity,
-                   anchors, anchor_v, ext_in, sc_in, virtual_on, continuous, creep, relax, eps, cvirt,
-                   gamma, fext, has_fext, x_out, v_out, ext_out, sc_out, a_out):  # fmt: skip
+def _particle_loop(p, lo, hi, mode, dt, x, v, v0, F, buf, anchors, anchor_v, ext_in, sc_in, fext, has_fext,
+                   x_out, v_out, ext_out, sc_out, a_out):  # fmt: skip
     """Per particle lo <= i < hi: total force, then (mode > 0) one integration stage; returns
     the non-finite count.
+
+    p: the packed model (mass, inverse mass, fixed flags, gravity, global damping gamma, the
+    virtual law's creep / relax / eps / damping, the first Verlet stage's acceleration a0).
+    anchors, anchor_v (N, 3) float64: the kinematics (rest positions, their velocities).
+    fext (N, 3) float64 (read when has_fext). dt: time step.
 
     mode 0 forces only (into a_out); 1 explicit; 2 symplectic; 3 Verlet stage 1 (a0 -> a_out,
     predicted state -> x_out, v_out); 4 Verlet stage 2 (forces at the predicted state x, v;
@@ -114,6 +123,9 @@ def _particle_loop(lo, hi, mode, dt, x, v, v0, F, buf, a0, mass, inv_mass, fixed
     so they stay fused. No calls with array arguments and no views inside the loops (numba
     reference-counts each of them).
     """
+    a0, mass, inv_mass, fixed, gravity, use_gravity = p.a0, p.mass, p.inv_mass, p.fixed, p.gravity, p.use_gravity
+    virtual_on, continuous, creep, relax, eps, cvirt = p.virtual_on, p.continuous, p.creep, p.relax, p.eps, p.cvirt
+    gamma = p.gamma
     nbad = 0
     # flat (3N,) views: one data pointer per array in the loops
     xf, vf, v0f, a0f = x.reshape(-1), v.reshape(-1), v0.reshape(-1), a0.reshape(-1)

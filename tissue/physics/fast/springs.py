@@ -14,7 +14,8 @@ Two layouts (chosen per family by :meth:`FastKernel.layout <tissue.physics.fast.
   (:func:`_springs_range`, every law).
 
 Both have a serial and a ``prange`` variant (privatised scatter: thread 0 into ``out``,
-thread t > 0 into ``buf[t - 1]``; the particle pass adds and re-zeroes ``buf``).
+thread t > 0 into ``buf[t - 1]``; the particle pass adds and re-zeroes ``buf``). The
+passes read the model from the packed model ``p`` (:mod:`tissue.physics.fast.pack`).
 The scalar helpers :func:`_law`, :func:`_law_derivative`, :func:`_unit` are shared with
 the implicit pass.
 """
@@ -33,6 +34,17 @@ TINY = 1e-300
 #: (one, tiny) constants of the lattice kernel per scratch precision: float32 (its tiny:
 #: 1e-38, near float32's smallest normal) keeps the spring arithmetic in float32 lanes
 LATTICE_CONSTANTS = {"float64": (1.0, TINY), "float32": (np.float32(1.0), np.float32(1e-38))}
+
+#: columns of a lattice block (a row of ``blocks``, (B, BLOCK_COLUMNS) int64): the lattice
+#: offset (di, dj) from a to b, the a ends' rows i0 <= i < i1 and columns j0 <= j < j1, the
+#: index of the block's first spring, its law code
+BLOCK_DI, BLOCK_DJ, BLOCK_I0, BLOCK_I1, BLOCK_J0, BLOCK_J1, BLOCK_BASE, BLOCK_LAW = range(8)
+BLOCK_COLUMNS = 8
+
+#: columns of a block's coefficients (a row of ``bcoef``, (B, COEF_COLUMNS)): the k, c, h
+#: its springs share and ``uniform`` (non-zero when they share them: only rest is read)
+COEF_K, COEF_C, COEF_H, COEF_UNIFORM = range(4)
+COEF_COLUMNS = 4
 
 
 @njit(**JIT)
@@ -98,13 +110,20 @@ def _springs_range(lo, hi, code, x, v, pairs, rest, k, c, h, out):
 
 
 @njit(**JIT)
-def _spring_pass_serial(x, v, pairs, rest, k, c, h, seg_lo, seg_hi, seg_code, out):
+def _spring_pass_serial(p, x, v, out):
+    """The generic segments of ``p`` (gen_lo / gen_hi / gen_code) into out (3, N)."""
+    pairs, rest, k, c, h = p.pairs, p.rest, p.k, p.c, p.h
+    seg_lo, seg_hi, seg_code = p.gen_lo, p.gen_hi, p.gen_code
     for q in range(len(seg_lo)):
         _springs_range(seg_lo[q], seg_hi[q], seg_code[q], x, v, pairs, rest, k, c, h, out)
 
 
 @njit(**JIT, parallel=True)
-def _spring_pass_parallel(x, v, pairs, rest, k, c, h, seg_lo, seg_hi, seg_code, out, buf):
+def _spring_pass_parallel(p, x, v, out):
+    """The generic segments in T = len(p.buf) + 1 chunks of the spring index: chunk 0 into
+    out (3, N), chunk t > 0 into p.buf[t - 1]."""
+    pairs, rest, k, c, h, buf = p.pairs, p.rest, p.k, p.c, p.h, p.buf
+    seg_lo, seg_hi, seg_code = p.gen_lo, p.gen_hi, p.gen_code
     T = buf.shape[0] + 1
     S = len(pairs)
     for t in prange(T):
@@ -161,14 +180,15 @@ def _pair_force(d0, d1, d2, w0, w1, w2, rest, k, c, h, one, tiny):
 
 
 @njit(**JIT)
-def _lattice_rows(r0, r1, Q, blocks, bcoef, reach, x, v, XS, VS, rest, k, c, h, out, row, one, tiny):
-    """Scatter the springs whose a end lies in lattice rows r0..r1-1 into out (3, N) float64.
+def _lattice_rows(p, r0, r1, x, v, XS, VS, out, row):
+    """Scatter the springs whose a end lies in lattice rows r0..r1-1 into out (3, N) of the
+    scratch precision (``p``: the packed model; x, v (N, 3) float64).
 
-    blocks (B, 8) int64 rows ``(di, dj, i0, i1, j0, j1, base, code)``: the springs
-    ``(i, j) - (i + di, j + dj)`` for i0 <= i < i1, j0 <= j < j1 are stored row-major
-    from index ``base`` (the layout of ``model.family_pairs``), so a block row is W = j1 - j0
-    consecutive springs joining two contiguous particle ranges: no index arrays are read.
-    Laws 0 (linear) and 1 (dynamic) only. bcoef (B, 4) of the scratch precision: per block
+    ``p.blocks`` (B, BLOCK_COLUMNS) int64, one row per block (the BLOCK_* columns): the
+    springs ``(i, j) - (i + di, j + dj)`` for i0 <= i < i1, j0 <= j < j1 are stored
+    row-major from index ``base`` (the layout of ``model.family_pairs``), so a block row is
+    W = j1 - j0 consecutive springs joining two contiguous particle ranges: no index arrays
+    are read. Laws 0 (linear) and 1 (dynamic) only. ``p.bcoef`` (B, COEF_COLUMNS): per block
     ``(k, c, h, uniform)``; uniform != 0 when every spring of the block has those k, c, h
     (then only ``rest`` is read per spring: 8 B instead of 32), else the (S,) arrays k, c, h
     are read. Per block row, the forces on the a ends go to
@@ -179,9 +199,11 @@ def _lattice_rows(r0, r1, Q, blocks, bcoef, reach, x, v, XS, VS, rest, k, c, h, 
     SoA copies of x, v (N, 3), lattice row r in slot ``r % R``, R = min(P, 2 reach + 1)
     (``reach`` = max |di|), filled here just before a row is first needed (from row r0 -
     reach on), so the copies stay in L1 / L2 instead of costing 48 B per particle of memory
-    traffic. No array views
+    traffic. row (3, Q) scratch. No array views
     and no calls with array arguments in the loops (numba reference-counts each of them).
     """
+    Q, reach, blocks, bcoef = p.Q, p.reach, p.blocks, p.bcoef
+    rest, k, c, h, one, tiny = p.rest, p.k, p.c, p.h, p.one, p.tiny
     P = len(x) // Q
     R = XS.shape[1] // Q  # rows of the SoA ring (P: no wrap)
     zero = one - one  # one, tiny: scalars of the scratch precision (float32 math stays float32)
@@ -192,26 +214,28 @@ def _lattice_rows(r0, r1, Q, blocks, bcoef, reach, x, v, XS, VS, rest, k, c, h, 
             _transpose_ring(x, v, XS, VS, done, need, Q)
             done = need
         for r in range(len(blocks)):
-            di = blocks[r, 0]
-            i0 = blocks[r, 2]
-            i1 = blocks[r, 3]
+            di = blocks[r, BLOCK_DI]
+            dj = blocks[r, BLOCK_DJ]
+            i0 = blocks[r, BLOCK_I0]
+            i1 = blocks[r, BLOCK_I1]
             if i < i0 or i >= i1:
                 continue
-            j0 = blocks[r, 4]
-            W = np.uint64(blocks[r, 5] - j0)
-            s0 = np.uint64(blocks[r, 6] + (i - i0) * (blocks[r, 5] - j0))
+            j0 = blocks[r, BLOCK_J0]
+            j1 = blocks[r, BLOCK_J1]
+            W = np.uint64(j1 - j0)
+            s0 = np.uint64(blocks[r, BLOCK_BASE] + (i - i0) * (j1 - j0))
             a0 = np.uint64(i * Q + j0)
-            b0 = np.uint64((i + di) * Q + j0 + blocks[r, 1])
+            b0 = np.uint64((i + di) * Q + j0 + dj)
             xa0 = np.uint64((i % R) * Q + j0)  # the same particles' slots in the SoA ring
-            xb0 = np.uint64(((i + di) % R) * Q + j0 + blocks[r, 1])
+            xb0 = np.uint64(((i + di) % R) * Q + j0 + dj)
             # three copies of the block-row loop on purpose, one load pattern each (LLVM does not
-            # unswitch them reliably): a block whose springs share k, c, h (bcoef[r, 3] set: the
+            # unswitch them reliably): a block whose springs share k, c, h (COEF_UNIFORM set: the
             # default, one value per family) reads only rest (8 B per spring); a dynamic one its
             # four arrays; a linear one no h (h = 0 is exact: (k + 0 |dl|) dl = k dl)
-            if bcoef[r, 3] != zero:
-                kb = bcoef[r, 0]
-                cb = bcoef[r, 1]
-                hb = bcoef[r, 2]
+            if bcoef[r, COEF_UNIFORM] != zero:
+                kb = bcoef[r, COEF_K]
+                cb = bcoef[r, COEF_C]
+                hb = bcoef[r, COEF_H]
                 for jj in range(W):
                     a = xa0 + jj
                     b = xb0 + jj
@@ -219,7 +243,7 @@ def _lattice_rows(r0, r1, Q, blocks, bcoef, reach, x, v, XS, VS, rest, k, c, h, 
                         XS[0, b] - XS[0, a], XS[1, b] - XS[1, a], XS[2, b] - XS[2, a],
                         VS[0, b] - VS[0, a], VS[1, b] - VS[1, a], VS[2, b] - VS[2, a],
                         rest[s0 + jj], kb, cb, hb, one, tiny)  # fmt: skip
-            elif blocks[r, 7] == 1:  # dynamic: (k + h |dl|) dl
+            elif blocks[r, BLOCK_LAW] == 1:  # dynamic: (k + h |dl|) dl
                 for jj in range(W):
                     a = xa0 + jj
                     b = xb0 + jj
@@ -245,20 +269,21 @@ def _lattice_rows(r0, r1, Q, blocks, bcoef, reach, x, v, XS, VS, rest, k, c, h, 
 
 
 @njit(**JIT)
-def _lattice_pass_serial(Q, blocks, bcoef, reach, x, v, XS, VS, rest, k, c, h, out, rows, one, tiny):
-    _lattice_rows(0, len(x) // Q, Q, blocks, bcoef, reach, x, v, XS, VS, rest, k, c, h, out, rows[0], one, tiny)
+def _lattice_pass_serial(p, x, v, out):
+    """Every lattice block of ``p`` into out (3, N), through the serial ring p.XS / p.VS."""
+    _lattice_rows(p, 0, len(x) // p.Q, x, v, p.XS, p.VS, out, p.rows[0])
 
 
 @njit(**JIT, parallel=True)
-def _lattice_pass_parallel(Q, blocks, bcoef, reach, x, v, XS, VS, rest, k, c, h, out, buf, rows, one, tiny):
-    """Row bands in parallel: band 0 into out, band t > 0 into buf[t - 1] (privatised scatter).
+def _lattice_pass_parallel(p, x, v, out):
+    """Row bands in parallel: band 0 into out, band t > 0 into p.buf[t - 1] (privatised scatter).
 
-    XS, VS (T, 3, R Q): each band's own SoA ring (R = 2 reach + 1 rows, filled lazily as in the
-    serial pass, from ``reach`` rows before its first row), so one parallel region per pass
-    and no full SoA copy of x, v (48 B per particle of memory traffic less)."""
+    p.PXS, p.PVS (T, 3, R Q): each band's own SoA ring (R = 2 reach + 1 rows, filled lazily as
+    in the serial pass, from ``reach`` rows before its first row), so one parallel region per
+    pass and no full SoA copy of x, v (48 B per particle of memory traffic less)."""
+    buf, XS, VS, rows = p.buf, p.PXS, p.PVS, p.rows
     T = buf.shape[0] + 1
-    P = len(x) // Q
+    P = len(x) // p.Q
     for t in prange(T):
         target = out if t == 0 else buf[t - 1]
-        _lattice_rows(t * P // T, (t + 1) * P // T, Q, blocks, bcoef, reach, x, v, XS[t], VS[t], rest, k, c, h,
-                      target, rows[t], one, tiny)  # fmt: skip
+        _lattice_rows(p, t * P // T, (t + 1) * P // T, x, v, XS[t], VS[t], target, rows[t])
