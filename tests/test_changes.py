@@ -8,6 +8,7 @@ import pytest
 
 from tissue.changes import classify, plan_change
 from tissue.errors import DataError, SceneError
+from tissue.physics.model import ModelChange
 from tissue.scene import resolve_scene
 from tissue.simulation import Simulation
 from tissue.stepping.stepper import PILOT_RERUN_MARGIN
@@ -24,12 +25,14 @@ def _heart(**physics):
 def test_a_coefficient_change_is_in_place_and_steps_like_a_rebuilt_model():
     sim = Simulation(_heart())
     model, integ, state = sim.model, sim.integrator, sim.state
-    version = model.springs.coef_version
+    version = model.revision
     sim.update_params({"physics": {"structural": {"k": 41.0, "h": 21.0}, "shear": {"c": 0.25},
                                    "mass": 0.02, "global_damping": 4.0,
                                    "virtual": {"creep": [2.5, 1.0, 0.02], "c": 0.2}}})
     assert sim.model is model and sim.integrator is integ and sim.state is state
-    assert model.springs.coef_version > version
+    changed = model.changes_since(version)
+    assert ModelChange.COEFFICIENTS in changed and ModelChange.PARTICLES in changed
+    assert ModelChange.VIRTUAL in changed and ModelChange.TOPOLOGY not in changed
     sl = model.families["structural"]
     assert (model.springs.k[sl] == 41.0).all() and (model.springs.h[sl] == 21.0).all()
     # the same numbers as a model built with them from the start, bit for bit
