@@ -1,5 +1,5 @@
 """Names and limits defined once: the scene schema, the physics, the GUI and the REST API
-import them from here (issue 10: no second copy of a name list anywhere).
+import them from here (no second copy of a name list anywhere).
 
 The registries that implement the names (``tissue.physics.laws.LAWS``,
 ``tissue.physics.integrators.INTEGRATORS``) are checked against these tuples by
@@ -31,7 +31,7 @@ MAX_PHYSICS_LATTICE = 256
 MAX_SUBSTEPS = 1000
 #: constant loads of a scene (each a particle and a force)
 MAX_LOADS = 1024
-# Data files (issue 11): checked before reading / decoding, so a file cannot take unbounded
+# Data files: checked before reading / decoding, so a file cannot take unbounded
 # memory or time. A data lattice is limited like the physics lattice.
 MAX_DATA_LATTICE = MAX_PHYSICS_LATTICE
 #: points of a whole frame sequence (frames x m x n): 2 M points = 48 MB as float64

@@ -62,14 +62,14 @@ class DragInfo:
 
 @dataclass(frozen=True)
 class StepSetting:
-    """The step the simulation loop uses, owned by the simulation (issue 10).
+    """The step the simulation loop uses, owned by the simulation.
 
     The user's ``physics.integrator / dt / substeps`` stay as the user set them;
     this is what runs: ``source`` is ``"manual"`` (the user's values),
     ``"provisional"`` (a safe setting while the automatic choice measures) or
     ``"chosen"`` (the automatic choice's answer); ``reason`` says why. dt in
     seconds, substeps per display frame; precision the compiled kernel's
-    (``"float64"`` | ``"float32"``, issue 15)."""
+    (``"float64"`` | ``"float32"``)."""
 
     integrator: str
     dt: float

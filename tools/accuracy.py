@@ -1,4 +1,4 @@
-"""``tissue accuracy``: error against cost of every integrator, and time to equilibrium (issue 5).
+"""``tissue accuracy``: error against cost of every integrator, and time to equilibrium.
 
 Standard scenes (``heart``: the default scene's 16 x 16 physics, dynamic law,
 damped; ``lattice``: the bench model, 16 x 16, --quick skips it), two regimes:
@@ -204,7 +204,7 @@ def equilibrium_times(scene: str = "heart", quick: bool = False, log=print) -> d
 
 
 def precision_errors(scene: str = "heart", T: float = 0.5, quick: bool = False, log=print) -> dict:
-    """The float32 spring path against float64 (``physics.precision``, issue 15).
+    """The float32 spring path against float64 (``physics.precision``).
 
     Per explicit integrator at dt = 0.5 dt_crit: the transient of :func:`transient_front`
     (the drag held for T) in both precisions -> ``transient_error`` = ``max |x32(T) -

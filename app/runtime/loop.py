@@ -157,7 +157,7 @@ class SimulationLoop:
             self._sim = sim
             close = getattr(old, "close", None)
             if close is not None:
-                close()  # a scene switch cancels the old scene's background work (issue 11)
+                close()  # a scene switch cancels the old scene's background work
             for fn in list(self._scene_listeners):
                 fn(sim)
             self._publish(sim.frame_info(), 0.0)

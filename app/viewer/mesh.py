@@ -34,7 +34,7 @@ loop (``async``, so phases arrive in order) and must only post a command.
 
 Size (~770 lines): one class and the private-API plumbing it needs (carrier GLB, keeper JS,
 frame validation) kept together so the pinned-viser surface is in one file, plus the
-drag's markers and the "follow" frame (issue 12); the camera framing and the follow's
+drag's markers and the "follow" frame; the camera framing and the follow's
 low-pass are in :mod:`tissue_app.viewer.camera`, the demo in :mod:`tissue_tools.viewer_demo`.
 """
 

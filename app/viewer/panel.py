@@ -303,7 +303,7 @@ class TissueGui:
     _T_LABEL = f"t (s, 0 = now, last {WINDOW_S:g} s)"
 
     def _build_plots(self) -> None:
-        """Scientific plots (issue 12): numeric x axes (never uPlot's clock time), units and
+        """Scientific plots: numeric x axes (never uPlot's clock time), units and
         engineering factors in the labels (app/viewer/plots.py says why), data scaled to match."""
         gui = self.server.gui
         empty2 = (np.zeros(1), np.zeros(1))

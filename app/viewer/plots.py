@@ -1,4 +1,4 @@
-"""The data behind the GUI's live plots (issue 12: plots you can read).
+"""The data behind the GUI's live plots (plots you can read).
 
 Pure bookkeeping, no viser: :class:`PlotHistory` is fed one sample per plot
 period by the GUI (in the simulation thread) and returns the arrays the uPlot

@@ -249,10 +249,11 @@ def test_set_rest_moves_the_model_kinematics():
     model = _model()
     kin = model.kinematics
     new = model.lattice(model.rest) + 0.1
+    r0 = model.revision
     model.set_rest(new, dt=0.5)
     assert model.kinematics is not kin and np.array_equal(model.rest, new.reshape(-1, 3))
     np.testing.assert_allclose(model.anchor_velocity, np.full((model.n, 3), 0.2))
-    assert model.changes_since(0) == ModelChange.REST_LENGTHS
+    assert model.changes_since(r0) == ModelChange.REST_LENGTHS
     with pytest.raises(AttributeError):
         model.rest = new.reshape(-1, 3)  # read-only: the kinematics is moved by set_rest
 

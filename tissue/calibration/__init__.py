@@ -1,4 +1,4 @@
-"""Calibration from measurements (issue 14): fit physics parameters to tracked points.
+"""Calibration from measurements: fit physics parameters to tracked points.
 
     measurement   the measurement file schema (pydantic; docs/measurement.schema.json)
     parameters    fit parameter names (structural.k, virtual.creep.1, ...) and bounds

@@ -1,4 +1,4 @@
-"""Calibration: fit a scene's physics parameters to a measurement (issue 14).
+"""Calibration: fit a scene's physics parameters to a measurement.
 
 Nonlinear least squares, ``scipy.optimize.least_squares(method="trf")`` with
 bounds, on the residuals of :class:`tissue.calibration.problem.Problem`

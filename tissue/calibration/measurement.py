@@ -1,4 +1,4 @@
-"""Measurement files for calibration (issue 14): tracked points at rest and under known loads.
+"""Measurement files for calibration: tracked points at rest and under known loads.
 
 A measurement is one JSON object (schema: ``docs/measurement.schema.json``,
 regenerate with ``python -m tissue.calibration.measurement``):

@@ -30,7 +30,7 @@ File formats (:func:`load_frames` picks by suffix):
     frames, each frame a list of m rows, each row a list of n points
     ``[x, y, z]``; a single frame (a list of rows of points) is accepted too.
 
-Limits (``tissue.names``, issue 11), checked before the content is parsed so
+Limits (``tissue.names``), checked before the content is parsed so
 peak memory stays bounded: a regular file of at most ``MAX_DATA_FILE_BYTES``
 bytes (read with that hard cap, :func:`tissue.files.read_file_bytes`, so a
 device, a FIFO or a file whose size ``stat`` misreports cannot take more), a

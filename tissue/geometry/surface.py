@@ -143,7 +143,7 @@ class DisplaySurface:
 
     def fold_free_offsets(self, smooth: np.ndarray, normals: np.ndarray) -> np.ndarray:
         """The base offsets ``b`` (R*R,) float64, reduced where the relief would fold the
-        displayed surface over itself (issue 12: a capped pull folded the sheet).
+        displayed surface over itself (a capped pull folded the sheet).
 
         ``V = S + b N`` is a surface only while the relief stays on its side of the
         centres of curvature: where the sheet bends tighter than the relief is high

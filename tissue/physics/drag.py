@@ -1,4 +1,4 @@
-"""The drag's settings derived from the model at the grab point (issue 12, "the poke").
+"""The drag's settings derived from the model at the grab point ("the poke").
 
 The viewer's drag is a spring of stiffness ``k_d`` (force/length) pulling the grabbed
 material point towards a target, its total force clamped to ``F_max``

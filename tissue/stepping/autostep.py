@@ -1,4 +1,4 @@
-"""Automatic step choice: an accuracy (or a tolerance) -> integrator, dt, substeps (issue 5).
+"""Automatic step choice: an accuracy (or a tolerance) -> integrator, dt, substeps.
 
 The user asks for ``accuracy = "fast" | "balanced" | "accurate"`` (relative
 position-error tolerances :data:`ACCURACY_TOLERANCES`) or a tolerance; the
@@ -305,7 +305,7 @@ def run_frames(model, integ, state, control, dt, substeps, frames, cancel=None):
     """Positions at the end of every frame, (frames, N, 3) float64 (``substeps`` steps of dt each).
 
     cancel: an object with ``is_set()`` (a ``threading.Event``), checked before every step;
-    when set, raises :class:`StepChoiceCancelled` (issue 11: a pilot never outlives its use)."""
+    when set, raises :class:`StepChoiceCancelled` (a pilot never outlives its use)."""
     a, b = state.copy(), state.copy()
     out = np.empty((frames, model.n, 3))
     for f in range(frames):

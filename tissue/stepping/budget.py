@@ -1,4 +1,4 @@
-"""The interactive work policy (issues 11 and 15): what one display frame may cost, in one place.
+"""The interactive work policy: what one display frame may cost, in one place.
 
 A frame asks for ``substeps`` integrator steps on ``particles`` particles. Three mechanisms
 bound what it costs the simulation thread, and together they decide what is accepted:

@@ -1,4 +1,4 @@
-"""Large lattices stay interactive: a frame's physics kept within a time budget (issue 15).
+"""Large lattices stay interactive: a frame's physics kept within a time budget.
 
 A frame asks for ``substeps`` steps of ``dt`` (model time ``T = substeps * dt`` per frame,
 real time at the scene's rate). When the measured cost of a step times ``substeps``

@@ -1,4 +1,4 @@
-"""The automatic step choice's background pilot: at most one per simulation (issue 11).
+"""The automatic step choice's background pilot: at most one per simulation.
 
 :func:`tissue.stepping.autostep.choose_step` measures candidate settings for
 0.3-5 s, so it runs on a worker thread on its own copy of the model. A

@@ -1,4 +1,4 @@
-"""Parameter studies on Dask (issue 14).
+"""Parameter studies on Dask.
 
     runner   run_tasks(fn, tasks, scheduler): serial, an embedded LocalCluster or a cluster
     scenes   scenes as task payloads (TOML text, dotted values) and THE scene -> model call

@@ -3,7 +3,7 @@
 A study task (a sweep point, a calibration start) carries only picklable data:
 the scene as TOML text plus the values to set. This module is the one place
 that turns a :class:`tissue.scene.Scene` into a physics model for studies and
-calibration (:func:`scene_model`), so the unified physics schema (issue 10) is
+calibration (:func:`scene_model`), so the unified physics schema is
 a one-line change here.
 
 Dotted paths address scene fields: ``physics.structural.k``,

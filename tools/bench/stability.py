@@ -1,4 +1,4 @@
-"""The stability matrix and the dt-limit table (``tissue bench --stability``, issue 5).
+"""The stability matrix and the dt-limit table (``tissue bench --stability``).
 
 ``growth_rate`` / ``measured_dt_limit`` measure the linearised step map's growth (1/step) and
 the largest stable dt (s) by bisection; ``stability_matrix`` runs every extreme case through
@@ -163,7 +163,7 @@ def _refused(fn):
 
 
 def stability_matrix(quick: bool = False, log=print) -> list:
-    """The stability matrix (issue 5). Every row: {"case", "outcome", ...}; outcome is
+    """The stability matrix. Every row: {"case", "outcome", ...}; outcome is
     ``bounded`` | ``auto-substepped`` | ``auto-implicit`` | ``auto-symplectic`` |
     ``auto-re-guarded`` (a step diverged under load and was redone with more substeps /
     implicit) | ``refused`` (refused up front: the input was rejected) | ``diverged`` (accepted,

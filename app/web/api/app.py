@@ -34,7 +34,7 @@ from tissue_app.web.context import AppContext, ScreenshotBusy
 from tissue_app.web.gateway import Guard, Policy, is_authenticated, redact, role_of
 
 #: ``POST /api/step`` runs in slices of at most this much simulation-thread time, so frames,
-#: drags and other requests interleave with a long request (reliability issue 6).
+#: drags and other requests interleave with a long request.
 STEP_SLICE_S = 0.01
 #: Wall-clock budget of one ``POST /api/step``: it returns the steps done by then.
 STEP_BUDGET_S = 60.0

@@ -14,7 +14,7 @@ from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, Strict
 
 from tissue.spec import GeometrySpec, InteractionSpec, PhysicsSpec, PlaybackSpec, partial_model
 
-# Strict: a JSON ``false`` is not the number 0 (schemathesis' negative checks, issue 11)
+# Strict: a JSON ``false`` is not the number 0 (schemathesis' negative checks)
 Finite = Annotated[float, Strict(), Field(allow_inf_nan=False)]
 BoundedForce = Annotated[float, Strict(), Field(ge=-1e6, le=1e6, allow_inf_nan=False)]
 
