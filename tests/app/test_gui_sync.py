@@ -1,9 +1,9 @@
-"""The panel (tissue_app.gui) sends one field per change and, after a change, re-sends only
+"""The panel (tissue_app.viewer.panel) sends one field per change and, after a change, re-sends only
 the controls whose value changed (no viser server needed: the handles are stand-ins)."""
 
 from tissue.scene import resolve_scene
 from tissue.simulation import Simulation
-from tissue_app.gui import TissueGui, _patch
+from tissue_app.viewer.panel import TissueGui, _patch
 
 
 class Handle:

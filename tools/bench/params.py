@@ -1,6 +1,6 @@
 """``tissue bench`` part ``params``: what a parameter change costs the running simulation.
 
-Two measurements on a :class:`tissue_app.session.SimulationSession` stepping the built-in heart
+Two measurements on a :class:`tissue_app.runtime.loop.SimulationLoop` stepping the built-in heart
 scene at 60 frames/s in its own thread, with a drag held on the lattice centre (so the physics
 runs every frame, as while a user pulls the tissue):
 
@@ -15,7 +15,7 @@ sent per slider tick before parameter changes became typed diffs). ``accuracy``:
 changes after which the step went back to the provisional setting, i.e. the 0.3-5 s pilot
 ran again).
 
-``slider`` rows: the frame time (ms, ``SimulationSession.stats`` style: command time plus
+``slider`` rows: the frame time (ms, ``SimulationLoop.stats`` style: command time plus
 the frame, median and 95th percentile) and the achieved frame rate while k changes 30 times
 per second for ``seconds`` seconds (a slider drag through the GUI's keyed post: latest
 wins), beside the same window without changes (``variant`` ``none``).
@@ -57,7 +57,10 @@ SLIDER_HZ = 30.0
 def _session(N: int, accuracy: str):
     from tissue.scene import resolve_scene
     from tissue.simulation import Simulation
-    from tissue_app.session import SimulationSession
+    try:
+        from tissue_app.runtime.loop import SimulationLoop
+    except ImportError:  # a checkout from before the app's rooms
+        from tissue_app.session import SimulationSession as SimulationLoop
 
     scene = resolve_scene("heart").model_copy(deep=True)
     scene.physics.lattice = (N, N)
@@ -68,7 +71,7 @@ def _session(N: int, accuracy: str):
     centre = sim.model.rest[sim.model.n // 2 + N // 2]
     sim.begin_drag("bench", centre)
     sim.move_drag("bench", centre + np.array([0.0, 0.0, 1.0]))
-    session = SimulationSession(sim, fps=60.0, name="bench-params")
+    session = SimulationLoop(sim, fps=60.0, name="bench-params")
     frames: list[tuple[float, float]] = []  # (publish time, frame_ms)
     lock = threading.Lock()
 

@@ -30,8 +30,8 @@ import viser.uplot
 
 from tissue.names import FAMILY_NAMES
 from tissue.spec import ParamControl, controls
-from tissue_app.plots import WINDOW_S, PlotHistory, engineering_exponent, scaled_label
-from tissue_app.session import SimulationSession
+from tissue_app.runtime.loop import SimulationLoop
+from tissue_app.viewer.plots import WINDOW_S, PlotHistory, engineering_exponent, scaled_label
 
 log = logging.getLogger("tissue.gui")
 
@@ -100,11 +100,11 @@ def _get_attr(obj: Any, path: tuple[str, ...]) -> Any:
 class TissueGui:
     """Builds the control panel on ``server.gui`` and keeps it in sync with the simulation."""
 
-    def __init__(self, server: viser.ViserServer, session: SimulationSession,
+    def __init__(self, server: viser.ViserServer, session: SimulationLoop,
                  on_view: Callable[[str], None] | None = None,
                  on_follow: Callable[[bool], None] | None = None) -> None:
         self.server = server
-        self.session = session
+        self.loop = session
         self._on_view = on_view
         self._on_follow = on_follow
         self._handles: dict[tuple[str, ...], Any] = {}
@@ -158,13 +158,13 @@ class TissueGui:
                 log.warning("GUI value refused: %s", sim.message)
                 self._sync(sim.params(), only=path)
 
-        self.session.post(apply, key=("param",) + path)
+        self.loop.post(apply, key=("param",) + path)
 
     def _build(self, params: dict) -> None:
         gui = self.server.gui
         with gui.add_folder("Playback"):
             self._bind(_control("playback", "playing"), params)
-            sim = self.session.simulation
+            sim = self.loop.simulation
             nframes = len(sim.frames)
             self.frame_slider = gui.add_slider("frame", min=0, max=max(nframes - 1, 1), step=1,
                                                initial_value=0)
@@ -174,10 +174,10 @@ class TissueGui:
                 if event.client is None:
                     return
                 k = self.frame_slider.value
-                if not isinstance(k, int) or not 0 <= k < len(self.session.simulation.frames):
+                if not isinstance(k, int) or not 0 <= k < len(self.loop.simulation.frames):
                     log.warning("GUI frame %r refused", k)
                     return
-                self.session.post(lambda s: s.set_playback(frame=k), key=("frame",))
+                self.loop.post(lambda s: s.set_playback(frame=k), key=("frame",))
 
             self._bind(_control("playback", "speed"), params)
             gui.add_markdown("Data: *synthetic* sample (800 frames generated from the "
@@ -212,7 +212,7 @@ class TissueGui:
 
             @reset.on_click
             def _(_event: viser.GuiEvent) -> None:
-                self.session.post(lambda s: s.reset())
+                self.loop.post(lambda s: s.reset())
 
         with gui.add_folder("Interaction"):
             self._bind(_control("interaction", "auto"), params)
@@ -259,7 +259,7 @@ class TissueGui:
         self._last_plot = now
         self.frame_slider.value = int(info.frame)
         self._update_plots(info, sim)
-        st = self.session.stats()
+        st = self.loop.stats()
         msg = f"\n\n**{info.message}**" if info.message else ""
         ph, used = sim.scene.physics, sim.step_setting
         step = f"{used.integrator}, dt = {used.dt:.3g} s x {used.substeps} ({used.source})"
@@ -304,7 +304,7 @@ class TissueGui:
 
     def _build_plots(self) -> None:
         """Scientific plots (issue 12): numeric x axes (never uPlot's clock time), units and
-        engineering factors in the labels (app/plots.py says why), data scaled to match."""
+        engineering factors in the labels (app/viewer/plots.py says why), data scaled to match."""
         gui = self.server.gui
         empty2 = (np.zeros(1), np.zeros(1))
         # y from 0 (both are >= 0) to 10 % over the top: a steady value near 9.462e-24
