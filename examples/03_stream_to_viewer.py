@@ -1,7 +1,7 @@
 """03 - streaming a surface to a viewer: the beating heart patch in the browser, no REST, no GUI.
 
 The library computes each frame (`Simulation.advance`); the product's viewer
-(`tissue_app.viewer.TissueViewer`, needs `pip install 'tissue-sim[app]'`) sends the
+(`tissue_app.viewer.mesh.TissueViewer`, needs `pip install 'tissue-sim[app]'`) sends the
 texture and UVs once and then only the vertex positions, (R*R, 3) float32.
 Open the printed URL; Ctrl-C stops.
 
@@ -13,7 +13,7 @@ import time
 
 from tissue.simulation import build_simulation
 from tissue.texture import load_texture
-from tissue_app.viewer import TissueViewer, create_server, server_url
+from tissue_app.viewer.mesh import TissueViewer, create_server, server_url
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -35,7 +35,9 @@ def start_server() -> tuple[subprocess.Popen, str]:
         line = proc.stdout.readline()
         if not line:
             break
-        m = re.match(r"\s*(api|viewer):\s+(http://\S+?)/?(\s|$)", line)
+        # the banner's "api:" line names the API's own URL (.../api); the routes below
+        # are written from the server's root (/api/...)
+        m = re.match(r"\s*(api|viewer):\s+(http://\S+?)(/api)?/?(\s|$)", line)
         if m and m.group(1) == "api":
             return proc, m.group(2) + "/"
     proc.kill()

@@ -80,7 +80,7 @@ def test_importing_every_app_module_loads_no_instrument():
 
 # ------------------------------------------------------------------ layers inside the library
 #: tissue's layers, bottom first: a module may import its own layer and the ones below, never
-#: one above (docs/design.md, "Rooms"). Lazy imports inside functions count too.
+#: one above (docs/design.md, "Rooms of the library"). Lazy imports inside functions count too.
 LAYERS = (
     ("tissue", "tissue.errors", "tissue.names", "tissue.files"),  # the base: messages, limits, files
     ("tissue.spec", "tissue.texture", "tissue.records"),  # the scene's tables, the texture, records

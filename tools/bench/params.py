@@ -57,7 +57,10 @@ SLIDER_HZ = 30.0
 def _session(N: int, accuracy: str):
     from tissue.scene import resolve_scene
     from tissue.simulation import Simulation
-    from tissue_app.runtime.loop import SimulationLoop
+    try:
+        from tissue_app.runtime.loop import SimulationLoop
+    except ImportError:  # a checkout from before the app's rooms
+        from tissue_app.session import SimulationSession as SimulationLoop
 
     scene = resolve_scene("heart").model_copy(deep=True)
     scene.physics.lattice = (N, N)
