@@ -225,6 +225,17 @@ class Follower:
         self.shift = np.asarray(centroid, dtype=np.float64).reshape(3) - self._ref
         self._t = None
 
+    def hold(self, now: float) -> None:
+        """Keep the shift where it is up to wall time ``now`` (s): the view holds still (a
+        drag is held: the grabbed point's target must stay under the pointer)."""
+        self._t = now
+
+    def snap(self, centroid: np.ndarray) -> None:
+        """Jump to the followed position of ``centroid`` (3,) at once (follow turned on)."""
+        if self._ref is not None:
+            self.shift = np.asarray(centroid, dtype=np.float64).reshape(3) - self._ref
+        self._t = None
+
     def step(self, centroid: np.ndarray, now: float) -> bool:
         """Advance to wall time ``now`` (s) with the current centroid (3,); True when the
         shift changed."""

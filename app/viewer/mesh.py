@@ -404,7 +404,9 @@ class TissueViewer:
             self._mesh.vertices = v32
             self._last_good[...] = v32
             self.n_updates += 1
-            if self.follower.step(v32.mean(axis=0, dtype=np.float64), t0):
+            if self._active_drags:  # hold the view: the target stays under the pointer
+                self.follower.hold(t0)
+            elif self.follower.step(v32.mean(axis=0, dtype=np.float64), t0):
                 self._place_root()
         self.last_update_ms = (time.perf_counter() - t0) * 1000.0
         return True
@@ -782,8 +784,13 @@ class TissueViewer:
 
     def set_follow(self, enabled: bool) -> None:
         """"Follow the tissue" on / off (on: the view keeps the sliding patch in place;
-        off: the tissue moves in a still view from where it is now)."""
-        self.follower.enabled = bool(enabled)
+        off: the tissue moves in a still view from where it is now). Applied at once, also
+        while paused (no frame needs to come); during a held drag from its end."""
+        with self._lock:
+            self.follower.enabled = bool(enabled)
+            if enabled and not self._active_drags:
+                self.follower.snap(self._last_good.mean(axis=0, dtype=np.float64))
+                self._place_root(force=True)
 
     def set_view(
         self,

@@ -9,6 +9,7 @@ import base64
 import io
 import json
 import math
+import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -228,3 +229,39 @@ def test_share_button_is_off(server):
         themes = [m for m in buffer.message_from_id.values() if type(m).__name__ == "ThemeConfigurationMessage"]
     assert themes, "no theme message"
     assert themes[-1].show_share_button is False
+
+
+def _slide(viewer, frames: int, step: float, start: float = 0.0) -> float:
+    """Stream ``frames`` frames of the grid sliding along x by ``step`` each, 10 ms apart."""
+    x = start
+    for _ in range(frames):
+        x += step
+        viewer.update(grid_surface(16, 0.0) + np.array([x, 0.0, 0.0], dtype=np.float32))
+        time.sleep(0.01)
+    return x
+
+
+def test_follow_holds_the_view_still_while_a_drag_is_held(viewer):
+    """With "follow the tissue" on, the frame the tissue hangs under does not move while a
+    drag is held (the grabbed point's target stays under the pointer), and follows again after."""
+    viewer.set_view("front")  # framing starts the follow
+    x = _slide(viewer, 10, 0.2)
+    before = np.array(viewer._root.position)
+    viewer._forward_drag(3, "start", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    x = _slide(viewer, 20, 0.2, x)
+    np.testing.assert_array_equal(np.array(viewer._root.position), before)
+    viewer._forward_drag(3, "end", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    _slide(viewer, 20, 0.2, x)
+    assert np.abs(np.array(viewer._root.position) - before).max() > 0.5
+
+
+def test_turning_follow_on_applies_at_once_without_a_new_frame(viewer):
+    viewer.set_view("front")
+    viewer.set_follow(False)
+    _slide(viewer, 10, 1.0)  # the tissue moves 10 units in a still view
+    still = np.array(viewer._root.position)
+    viewer.set_follow(True)  # paused: no frame comes after this
+    now = np.array(viewer._root.position)
+    assert np.abs(now - still).max() > 5.0  # moved at the toggle, not at the next frame
+    drawn = viewer.vertices.mean(axis=0) + now  # where the tissue's centre is drawn
+    np.testing.assert_allclose(drawn, viewer.follower._ref, atol=1e-4)
