@@ -19,8 +19,8 @@ import time
 import numpy as np
 import websockets
 
-from tissue_app.front import UPSTREAM_HEADER
 from tissue_app.server import TissueServer
+from tissue_app.web.proxy import UPSTREAM_HEADER
 from tissue_tools.load import free_port
 from tissue_tools.viser_client import MESH_NAME, camera_message, decode_frame, viser_subprotocol
 
@@ -52,14 +52,14 @@ async def run(srv: TissueServer, clients: int, seconds: float) -> dict:
     tasks += [client(direct, {UPSTREAM_HEADER: srv.upstream_secret}, seconds, via_direct)
               for _ in range(clients)]
     await asyncio.sleep(0)
-    srv.session._frame_times.clear()  # noqa: SLF001 - measure this window only
+    srv.loop._frame_times.clear()  # noqa: SLF001 - measure this window only
     await asyncio.gather(*tasks)
     front_rate = statistics.median(via_front)
     direct_rate = statistics.median(via_direct)
     return {"clients_each": clients, "seconds": seconds,
             "front_mesh_updates_per_s": via_front, "direct_mesh_updates_per_s": via_direct,
             "ratio_front_over_direct": front_rate / direct_rate,
-            "server_fps": srv.session.stats()["fps"]}
+            "server_fps": srv.loop.stats()["fps"]}
 
 
 def main() -> None:
@@ -75,9 +75,9 @@ def main() -> None:
             p = sim.state.x[k]
             sim.begin_drag("measure", p, target=p + np.array([0.0, 0.0, 1.5]))
 
-        srv.session.call(grab, timeout=300)
+        srv.loop.call(grab, timeout=300)
         time.sleep(2.0)
-        idle_fps = srv.session.stats()["fps"]
+        idle_fps = srv.loop.stats()["fps"]
         result = asyncio.run(run(srv, args.clients, args.seconds))
         print(json.dumps({"scene": args.scene, "server_fps_before_clients": idle_fps,
                           **result}, indent=1))

@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from tissue_app.browser import headless_page, wait_for_scene_ready
+from tissue_app.rendering.chromium import headless_page, wait_for_scene_ready
 from tissue_app.server import TissueServer
 from tissue_tools.viewer_demo import measure_update_rate
 
@@ -33,15 +33,15 @@ def main() -> None:
             p = sim.state.x[k]
             sim.begin_drag("measure", p, target=p + np.array([0.0, 0.0, 1.5]))
 
-        srv.session.call(grab)
+        srv.loop.call(grab)
         with headless_page(srv.login_url(), 800, 600) as page:
             wait_for_scene_ready(page, 60)
             time.sleep(2.0)
-            srv.session._frame_times.clear()  # measure only the window below
+            srv.loop._frame_times.clear()  # measure only the window below
             rate = measure_update_rate(page, args.seconds)
-            stats = srv.session.stats()
-            info = srv.session.latest()
-        sim = srv.session.simulation
+            stats = srv.loop.stats()
+            info = srv.loop.latest()
+        sim = srv.loop.simulation
         print(json.dumps({
             "scene": args.scene, "physics_lattice": list(sim.shape),
             "display_resolution": sim.scene.geometry.resolution,

@@ -16,10 +16,15 @@ import sys
 import time
 from pathlib import Path
 
-from tissue_app.browser import hide_overlays, launch_context, route_local_only, viewer_url
-from tissue_app.browser import wait_for_scene_ready as ready
+from tissue_app.rendering.chromium import (
+    hide_overlays,
+    launch_context,
+    route_local_only,
+    viewer_url,
+)
+from tissue_app.rendering.chromium import wait_for_scene_ready as ready
+from tissue_app.rendering.shots import hold_pull
 from tissue_app.server import TissueServer
-from tissue_app.shots import hold_pull
 
 W, H = 1280, 800
 PULL_PX = 150.0
@@ -68,7 +73,7 @@ def main(out_dir: str = "docs") -> None:
     try:
         with launch_context(W, H) as ctx:
             for view, name in (("side", "screenshot.png"), ("front", "screenshot_front.png")):
-                srv.session.call(lambda sim: sim.end_all_drags())
+                srv.loop.call(lambda sim: sim.end_all_drags())
                 srv.viewer.set_view(view)
                 pose = srv.viewer.camera_pose(view)
                 hold_pull(srv, pose, PULL_PX, H, drag_id="readme")
