@@ -35,6 +35,7 @@ MAX_KEY_CHARS = 128
 #: the child's response headers passed back
 ANSWER_HEADERS = ("content-type", "content-disposition", "retry-after", "allow")
 
+
 def _json(status: int, detail: str, headers: dict[str, str] | None = None):
     from fastapi.responses import JSONResponse
 

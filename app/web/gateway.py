@@ -1,12 +1,13 @@
-"""The public front: one ASGI app (FastAPI) on ``--host:--port`` for the REST API and the viewer.
+"""The gateway: one ASGI app (FastAPI) on ``--host:--port`` for the REST API and the viewer.
 
 Design (docs/exposure.md): viser 1.1.1 has no authentication hook, so it listens on
 127.0.0.1 on a port of its own and this app stands in front of it:
 
 - ``/api/...``, ``/docs``, ``/openapi.json``: the REST API (:mod:`tissue_app.web.api.app`);
 - every other ``GET``: viser's bundled client files, read from the installed wheel
-  (``viser/client/build``; the same files viser's own HTTP handler serves);
-- a websocket on any path: proxied to viser's websocket (:func:`proxy_viewer_socket`).
+  (``viser/client/build``; :mod:`tissue_app.web.proxy`);
+- a websocket on any path: proxied to viser's websocket
+  (:func:`tissue_app.web.proxy.proxy_viewer_socket`).
 
 :class:`Guard` checks every request and websocket handshake *before* any of that runs:
 
