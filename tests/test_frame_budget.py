@@ -107,3 +107,22 @@ def test_many_substeps_on_a_large_lattice_are_scheduled_from_the_first_frame(mon
     info = sim.advance(1 / 60)
     assert info.physics_active and "of 1000 substeps per frame" in info.message, info.message
     assert np.isfinite(sim.state.x).all()
+
+
+def test_a_recovery_message_outlives_the_watchdogs_warning(monkeypatch):
+    """The last good state restored, then a frame over the watchdog: the user still reads what
+    happened for KEEP_RECOVERY_S; after that the watchdog's own warning shows again."""
+    import tissue.stepping.stepper as stepper_module
+
+    scene = resolve_scene("heart").model_copy(deep=True)
+    scene.playback.playing = False
+    sim = Simulation(scene)
+    st = sim.stepper
+    st.restore_last_good("the step diverged: restored the last good state")
+    monkeypatch.setattr(stepper_module, "WATCHDOG_MS", 0.0)  # every frame runs over
+    control = sim.control()
+    assert st.substeps(4, control) < 4 and st.watchdog_cuts >= 1
+    assert "restored the last good state" in st.message
+    st._recovered_at -= stepper_module.KEEP_RECOVERY_S + 1.0
+    st.substeps(4, control)
+    assert "the frame ran over" in st.message

@@ -44,6 +44,9 @@ __all__ = ["MARGIN_CHECK_ITERATIONS", "PILOT_RERUN_MARGIN", "RUNAWAY_FACTOR", "S
 
 #: a state whose deviation from rest exceeds this many lattice diagonals has blown up
 RUNAWAY_FACTOR = 50.0
+#: a recovery's message (the last good state restored) is not replaced by the watchdog's
+#: lesser warning for this long (s, wall time), so the user reads what happened
+KEEP_RECOVERY_S = 5.0
 #: What an integrator step may raise on a hopeless state, handled like a divergence: the
 #: implicit solver's SuperLU ``RuntimeError`` (singular factor), a CG breakdown, overflow.
 STEP_FAILURES = (SimulationDiverged, RuntimeError, ArithmeticError, np.linalg.LinAlgError)
@@ -75,6 +78,7 @@ class Stepper:
         self.shape = shape
         self.watchdog_cuts = 0  # frames / step calls the watchdog cut between substeps
         self.message = ""
+        self._recovered_at = -float("inf")  # wall time of the last restore (time.monotonic)
         self.step_choice = None
         self._pilot = PilotRunner()
         self._pilot_dtc: float | None = None  # dt_crit of the model the pilot measures
@@ -267,8 +271,10 @@ class Stepper:
                     done += 1
                     if done < count and time.perf_counter() > deadline:
                         self.watchdog_cuts += 1
-                        self.message = (f"the frame ran over {WATCHDOG_MS:.0f} ms: {done} of "
-                                        f"{count} steps done (lower substeps or the lattice)")
+                        if time.monotonic() - self._recovered_at >= KEEP_RECOVERY_S:
+                            self.message = (f"the frame ran over {WATCHDOG_MS:.0f} ms: {done} "
+                                            f"of {count} steps done (lower substeps or the "
+                                            "lattice)")
                         break
         except STEP_FAILURES as exc:
             # The integrator raised mid-loop: ``self.state`` may be the half-written buffer.
@@ -315,6 +321,7 @@ class Stepper:
         self.state.x += self.model.rest
         self.state.v[:] = 0.0
         self.message = message
+        self._recovered_at = time.monotonic()
 
     def reset_state(self) -> None:
         """Particles at rest, that state the last good one."""
