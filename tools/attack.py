@@ -50,8 +50,10 @@ def raw(addr: str, port: int, timeout: float = 30.0) -> socket.socket:
 
 
 def closed_by_server(s: socket.socket) -> bool:
+    """Whether the server answered or closed ``s`` (an answer then a close, e.g. 408, counts)."""
     try:
-        return s.recv(65536) == b"" or True  # any answer then close (e.g. 408) counts
+        s.recv(65536)
+        return True
     except (TimeoutError, BlockingIOError):
         return False
     except OSError:

@@ -110,13 +110,8 @@ def scene_to_toml(scene: Scene, absolute_paths: bool = True) -> str:
     """
     d = scene.model_dump(mode="json")
     if absolute_paths and scene.path:
-        for fields in FILE_FIELDS:
-            node = d
-            for f in fields[:-1]:
-                node = node.get(f) or {}
-            val = node.get(fields[-1])
-            if isinstance(val, str) and val not in _NO_FILE:
-                node[fields[-1]] = str(scene.resolve(val).resolve())
+        for fields, node, val in _named_files(d):
+            node[fields[-1]] = str(scene.resolve(val).resolve())
     out: list[str] = []
     _toml_table(d, "", out)
     return "\n".join(out).lstrip() + "\n"
@@ -126,15 +121,21 @@ def scene_input_files(scene: Scene) -> list[tuple[str, Path]]:
     """The files running ``scene`` reads, as (field, path): ``scene`` (the scene file itself, or
     the data file it was made for), then each :data:`FILE_FIELDS` field naming a file."""
     out = [("scene", Path(scene.path))] if scene.path else []
-    d = scene.model_dump(mode="json")
+    out += [(".".join(fields), scene.resolve(val))
+            for fields, _node, val in _named_files(scene.model_dump(mode="json"))]
+    return out
+
+
+def _named_files(d: dict):
+    """(fields, the table holding the last field, value) of each :data:`FILE_FIELDS` field of
+    the scene dump ``d`` that names a file."""
     for fields in FILE_FIELDS:
         node = d
         for f in fields[:-1]:
             node = node.get(f) or {}
         val = node.get(fields[-1])
         if isinstance(val, str) and val not in _NO_FILE:
-            out.append((".".join(fields), scene.resolve(val)))
-    return out
+            yield fields, node, val
 
 
 def scene_from_toml(text: str, source: str = "<scene text>") -> Scene:
