@@ -127,7 +127,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from tissue.batch import run_batch
+    from tissue.batch import NOTHING_TO_DO, run_batch
 
     result = run_batch(
         args.scene,
@@ -138,9 +138,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         progress=not args.json and sys.stderr.isatty() or args.progress,
     )
     if result.get("steps") == 0:
-        print(f"tissue run: warning: {args.scene}: nothing to do, the tissue starts at "
-              "equilibrium (the scene has no load: add [[loads]] to it, or push it with "
-              "POST /api/forces in `tissue serve`)", file=sys.stderr)
+        print(f"tissue run: warning: {args.scene}: {NOTHING_TO_DO}", file=sys.stderr)
     if args.json:
         _print_json(result)
     else:

@@ -2,6 +2,7 @@
 do not fit the budget runs fewer, longer steps within the stability guard, never freezing."""
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -126,3 +127,33 @@ def test_a_recovery_message_outlives_the_watchdogs_warning(monkeypatch):
     st._recovered_at -= stepper_module.KEEP_RECOVERY_S + 1.0
     st.substeps(4, control)
     assert "the frame ran over" in st.message
+
+
+def test_the_live_warning_says_when_and_clears_when_it_no_longer_holds(monkeypatch):
+    """The watchdog's warning shows while frames run over and clears SHOW_CONDITION_S after
+    the last cut; an event (a restored state) shows with its age for SHOW_EVENT_S. Before,
+    "the frame ran over 100 ms" stayed in the Status for good after one slow frame."""
+    import tissue.stepping.stepper as stepper_module
+
+    scene = resolve_scene("heart").model_copy(deep=True)
+    scene.playback.playing = False
+    sim = Simulation(scene)
+    st, control = sim.stepper, sim.control()
+    monkeypatch.setattr(stepper_module, "WATCHDOG_MS", 0.0)  # this frame runs over
+    st.substeps(4, control)
+    now = time.monotonic()
+    assert st.live_message(now).startswith("the frame ran over") and "(now)" in st.live_message(now)
+    assert "last 2 s ago" in st.live_message(now + 2.0)
+    later = now + stepper_module.SHOW_CONDITION_S + 0.5
+    assert st.live_message(later) == ""  # no frame ran over since: it no longer holds
+    assert "ran over" in st.message  # the record stays for reports
+    assert sim.frame_info().message == "" or "ran over" in sim.frame_info().message
+
+    st.restore_last_good("the step diverged: restored the last good state")
+    now = time.monotonic()
+    assert st.live_message(now + 12.0).endswith("(12 s ago)")
+    assert st.live_message(now + stepper_module.SHOW_EVENT_S + 1.0) == ""
+    # a stepper built for a new model keeps the message and when it happened
+    sim.update_params({"physics": {"reinforcing": {"k": 0.0}}})  # a family off: new objects
+    assert sim.stepper is not st
+    assert sim.stepper.live_message(now + 12.0).endswith("(12 s ago)")

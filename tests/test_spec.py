@@ -59,7 +59,7 @@ PANEL = [
     ('physics.virtual.relax.1', 'relax h2 (force/mm)', 'slider', (0.0, 20.0, 0.01), 'f = h1 l^2 + h2 l + h3 while shortening'),
     ('physics.virtual.relax.2', 'relax h3 (force)', 'slider', (0.0, 20.0, 0.01), 'f = h1 l^2 + h2 l + h3 while shortening'),
     ('physics.virtual.c', 'c (force s/mm)', 'slider', (0.0, 2.0, 0.01), None),
-    ('interaction.auto', 'drag from the model', 'checkbox', None, 'stiffness, force limit and grab radius derived from the tissue at each grab; off uses the three below'),
+    ('interaction.auto', 'drag from the model', 'checkbox', None, 'stiffness, force limit and grab radius derived from the tissue as the scene started (a softer tissue then moves further); off uses the three below'),
     ('interaction.lift', 'lift towards viewer', 'slider', (0.0, 2.0, 0.05), None),
     ('interaction.drag_stiffness', 'drag stiffness (force/mm)', 'slider', (0.0, 200.0, 0.5), None),
     ('interaction.max_force', 'force limit', 'slider', (0.1, 500.0, 0.1), None),

@@ -17,6 +17,11 @@ import numpy as np
 from tissue.errors import ParameterError
 from tissue.simulation import Simulation, build_simulation
 
+#: what a run or a sweep that starts (and stays) at equilibrium says
+NOTHING_TO_DO = ("nothing to do, the tissue starts at equilibrium (the scene has no load: add "
+                 "[[loads]] to it as the built-in heart-loaded does, or push it with "
+                 "POST /api/forces in `tissue serve`)")
+
 
 def _progress(done: int, total: int, residual: float, stream=sys.stderr) -> None:
     width = 30

@@ -4,8 +4,8 @@ Loads: a constant force (3,) per physics particle (at most ``MAX_LOADS``). Drags
 :class:`tissue.physics.drag.Grab` per drag id (every client's drag is its own force, all
 summed), each holding a material point that moves with the beating rest lattice. The drag's
 stiffness, force limit and radius are the scene's ``[interaction]`` numbers, or with
-``interaction.auto`` derived from the model at the grab point
-(:func:`tissue.physics.drag.auto_drag_setting`); :meth:`Interaction.retune` applies a changed
+``interaction.auto`` derived at the grab point from the tissue as the scene started
+(:func:`tissue.physics.drag.auto_drag_setting`; a tissue made softer later moves further); :meth:`Interaction.retune` applies a changed
 ``[interaction]`` table to the drags held, their forces and their ``setting`` alike.
 
 Units: data units (mm for the sample), force units of the model; arrays (3,) / (N, 3) float64.
@@ -29,10 +29,13 @@ __all__ = ["Interaction"]
 
 class Interaction:
     """The loads and drags of one simulation. ``spec``: the scene's ``[interaction]`` table;
-    ``loads``: the scene's ``[[loads]]`` (LoadSpec rows)."""
+    ``loads``: the scene's ``[[loads]]`` (LoadSpec rows); ``reference``: a callable returning
+    the Model a drag derived from the model (``interaction.auto``) is derived from (None: the
+    live model)."""
 
-    def __init__(self, spec, loads=()) -> None:
+    def __init__(self, spec, loads=(), reference=None) -> None:
         self.spec = spec
+        self.reference = reference
         self._loads: dict[int, np.ndarray] = {}
         self._drags: dict[str, Grab] = {}
         self.reset(loads)
@@ -85,10 +88,16 @@ class Interaction:
 
     # ------------------------------------------------------------------ drags
     def setting(self, model, state, hit: np.ndarray) -> DragSetting:
-        """The drag setting a grab at ``hit`` (3,) gets now."""
+        """The drag setting a grab at ``hit`` (3,) gets now: with ``interaction.auto``,
+        derived at ``hit`` from the reference model (the tissue as the scene started), so
+        the same mouse pull is the same spring on a tissue made softer since: it moves
+        further, with less force."""
         it = self.spec
         if it.auto:
-            return auto_drag_setting(model, state, hit, it.drag_damping)
+            ref = model if self.reference is None else self.reference()
+            if ref.n != model.n:
+                ref = model
+            return auto_drag_setting(ref, state, hit, it.drag_damping)
         return DragSetting(it.drag_stiffness, it.max_force, it.radius, it.drag_damping)
 
     def begin_drag(self, drag_id: str, model, state, hit_point) -> None:

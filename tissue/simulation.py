@@ -74,13 +74,25 @@ class Simulation:
         self.topology = 0
         self.params_version = 0
         self.set_display(self.new_display(scene, self.base), self.base)
-        self.interaction = Interaction(scene.interaction, scene.loads)
+        self.interaction = Interaction(scene.interaction, scene.loads,
+                                       reference=self._start_tissue)
         rest = self.player.seek(scene.playback.frame / scene.data.fps)
         model = build_model(rest, physics_model_params(scene.physics))
+        self._start = (rest, scene.physics, None)  # rest lattice, [physics], its Model (lazy)
         self.stepper = Stepper(model, self.shape, scene.physics, scene.interaction,
                                1.0 / scene.playback.fps)
         self.stepper.start()
         self._active = False
+
+    def _start_tissue(self) -> Model:
+        """The tissue as the scene started: a Model of its ``[physics]`` table then, on its
+        start rest lattice (built at the first grab; coefficient changes edit the live model
+        in place and leave this one). What a drag from the model is derived from."""
+        rest, physics, model = self._start
+        if model is None:
+            model = build_model(rest, physics_model_params(physics))
+            self._start = (rest, physics, model)
+        return model
 
     # ------------------------------------------------------------------ parts
     @property
@@ -196,7 +208,7 @@ class Simulation:
         """Swap in a stepper built for a new model; the old one's pilot stops."""
         old, self.stepper = self.stepper, stepper
         old.close()
-        stepper.message = old.message
+        stepper.inherit_message(old)
         stepper.start()
 
     def close(self) -> None:
@@ -229,8 +241,8 @@ class Simulation:
         ``target`` (3,): the pointer on the camera-facing plane through the hit point
         (default: the hit point); ``eye`` (3,): the camera position, for the lift towards
         the viewer (:func:`tissue.physics.drag.lifted_target`; None: no lift). With
-        ``interaction.auto`` the stiffness, force limit and radius come from the model at
-        the grab point (:func:`tissue.physics.drag.auto_drag_setting`)."""
+        ``interaction.auto`` the stiffness, force limit and radius come from the tissue as the
+        scene started, at the grab point (:func:`tissue.physics.drag.auto_drag_setting`)."""
         self.interaction.begin_drag(drag_id, self.model, self.state, hit_point)
         if target is not None:
             self.move_drag(drag_id, target, eye)
@@ -407,7 +419,7 @@ class Simulation:
             residual=residual, kinetic_energy=ke if np.isfinite(ke) else 0.0,
             physics_active=self._active, frame_ms=frame_ms, topology=self.topology,
             params_version=self.params_version, drags=self.interaction.drag_infos(self.state),
-            message=self.message or (self.frame_budget.note if self._active else ""))
+            message=self.stepper.live_message() or (self.frame_budget.note if self._active else ""))
 
     def describe(self) -> dict:
         return {"name": self.scene.name, "title": self.scene.title, "particles": self.model.n,

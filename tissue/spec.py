@@ -238,16 +238,18 @@ class InteractionSpec(Table):
     (defaults: the heart's, ours; :class:`tissue.physics.state.DragForce` takes its
     defaults from here too).
 
-    ``auto`` (default): stiffness, force limit and grab radius are derived from the model
-    at each grab (:mod:`tissue.physics.drag`); the three numbers below are used only with
-    ``auto = false``. ``lift``: the pull also rises towards the viewer by ``lift`` times
+    ``auto`` (default): stiffness, force limit and grab radius are derived at each grab
+    point from the tissue as the scene started (:mod:`tissue.physics.drag`), so a tissue
+    made softer later moves further under the same pull; the three numbers below are used
+    only with ``auto = false``. ``lift``: the pull also rises towards the viewer by ``lift`` times
     the pointer's offset (on the pointer's ray; 0 = in the camera-facing plane)."""
 
     auto: bool = Field(True, description="derive drag stiffness, force limit and grab radius "
-                                         "from the model at each grab",
+                                         "from the tissue as the scene started",
                        json_schema_extra=ui("drag from the model", help="stiffness, force limit "
-                                            "and grab radius derived from the tissue at each "
-                                            "grab; off uses the three below"))
+                                            "and grab radius derived from the tissue as the "
+                                            "scene started (a softer tissue then moves "
+                                            "further); off uses the three below"))
     lift: Annotated[float, Field(ge=0.0, le=5.0, allow_inf_nan=False)] = Field(
         1.0, description="rise towards the viewer per unit of pointer offset",
         json_schema_extra=ui("lift towards viewer", "", 0.0, 2.0, 0.05))

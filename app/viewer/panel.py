@@ -31,7 +31,13 @@ import viser.uplot
 from tissue.names import FAMILY_NAMES
 from tissue.spec import ParamControl, controls
 from tissue_app.runtime.loop import SimulationLoop
-from tissue_app.viewer.plots import WINDOW_S, PlotHistory, engineering_exponent, scaled_label
+from tissue_app.viewer.plots import (
+    WINDOW_S,
+    PlotHistory,
+    axis_top,
+    engineering_exponent,
+    scaled_label,
+)
 
 log = logging.getLogger("tissue.gui")
 
@@ -97,6 +103,21 @@ def _get_attr(obj: Any, path: tuple[str, ...]) -> Any:
     return obj
 
 
+def pull_line(drags: dict) -> str:
+    """The Status line of the first held pull: its force (force units), how far it moved
+    the grabbed point (mm) and the spring's stiffness and origin; "" without a pull."""
+    if not drags:
+        return ""
+    d = next(iter(drags.values()))
+    moved = float(np.linalg.norm(d.anchor - d.rest)) if d.rest is not None else 0.0
+    st = d.setting
+    origin = ("from the tissue as the scene started" if getattr(st, "source", "") == "model"
+              else "the Interaction numbers")
+    k = f", spring {st.stiffness:.3g} fu/mm {origin}" if st is not None else ""
+    return (f"pull: {float(np.linalg.norm(d.force)):.3g} fu, grabbed point moved "
+            f"{moved:.3g} mm{k}  \n")
+
+
 class TissueGui:
     """Builds the control panel on ``server.gui`` and keeps it in sync with the simulation."""
 
@@ -113,6 +134,7 @@ class TissueGui:
         self._hist = PlotHistory()
         self._exp: dict[str, int] = {}  # plot -> engineering exponent in use
         self._labels: dict[str, tuple[str, str]] = {}  # plot -> axis labels sent
+        self._tops: dict[str, tuple[float | None, float]] = {}  # plot -> (x top, y top) sent
         self.overlays: dict[str, bool] = {"points": False, "lattice": False, "measured": False}
         self.overlays.update({f: False for f in FAMILY_NAMES})
         params = session.call(lambda sim: sim.params())
@@ -220,6 +242,11 @@ class TissueGui:
             self._bind(_control("interaction", "drag_stiffness"), params)
             self._bind(_control("interaction", "max_force"), params)
             self._bind(_control("interaction", "radius"), params)
+            self._enable_drag_numbers(params)
+            gui.add_markdown("The pull is a spring from the grabbed point (cyan) to the "
+                             "pointer (yellow); the Status gives its force. From the model, "
+                             "the spring is set by the tissue as the scene started: make the "
+                             "tissue softer and the same pull moves it further.")
             if self._on_view is not None:
                 view = gui.add_dropdown("camera", ("front", "top", "side"), initial_value="front")
 
@@ -252,7 +279,9 @@ class TissueGui:
         """Called in the simulation thread after each frame."""
         if info.params_version != self._params_version:
             self._params_version = info.params_version
-            self._sync(sim.params())
+            params = sim.params()
+            self._sync(params)
+            self._enable_drag_numbers(params)
         now = time.perf_counter()
         if now - self._last_plot < PLOT_PERIOD_S:
             return
@@ -270,11 +299,24 @@ class TissueGui:
             step += f"  \nasked: {ph.integrator}, dt = {ph.dt:.3g} s x {ph.substeps}"
         self.status.content = (
             f"frame {info.frame} / {len(sim.frames)} &nbsp; t = {info.time:.2f} s  \n"
+            f"{pull_line(info.drags)}"
             f"physics: {'running' if info.physics_active else 'at rest (skipped)'}, "
             f"{sim.model.n} particles, {len(sim.model.springs.pairs)} springs  \n"
             f"step: {step}  \n"
             f"server frame {st['frame_ms_median']:.2f} ms (median), {st['fps']:.0f} fps"
             f"{msg}")
+
+    #: the drag's own numbers: used only with "drag from the model" off
+    _DRAG_NUMBERS = (("interaction", "drag_stiffness"), ("interaction", "max_force"),
+                     ("interaction", "radius"))
+
+    def _enable_drag_numbers(self, params: dict) -> None:
+        """Grey out the drag's own numbers while the drag is derived from the model."""
+        auto = bool(_get(params, ("interaction", "auto")))
+        for path in self._DRAG_NUMBERS:
+            h = self._handles.get(path)
+            if h is not None and h.disabled != auto:
+                h.disabled = auto
 
     def _sync(self, params: dict, only: tuple[str, ...] | None = None) -> None:
         """Set the controls (or just the one at path ``only``) to ``params``' values; a
@@ -307,16 +349,12 @@ class TissueGui:
         engineering factors in the labels (app/viewer/plots.py says why), data scaled to match."""
         gui = self.server.gui
         empty2 = (np.zeros(1), np.zeros(1))
-        # y from 0 (both are >= 0) to 10 % over the top: a steady value near 9.462e-24
-        # otherwise got a range so tight that every tick read "9.462"
-        x_time = {"x": {"time": False, "range": (-WINDOW_S, 0.0)},
-                  "y": {"range": {"min": {"pad": 0.0, "soft": 0.0, "mode": 2},
-                                  "max": {"pad": 0.1, "soft": 0.0, "mode": 3}}}}
         for attr, title, name, unit, colour in self._TIME_PLOTS:
             handle = gui.add_uplot(
                 empty2, (viser.uplot.Series(label="t (s)"),
                          viser.uplot.Series(label=name, stroke=colour, width=2)),
-                scales=x_time, axes=self._axes(self._T_LABEL, scaled_label(name, unit, 0)),
+                scales=self._scales(None, 1.0),
+                axes=self._axes(self._T_LABEL, scaled_label(name, unit, 0)),
                 title=title, aspect=PLOT_ASPECT, padding=PLOT_PADDING, legend={"show": False})
             setattr(self, attr, handle)
         self.plot_fd = gui.add_uplot(
@@ -324,9 +362,27 @@ class TissueGui:
             (viser.uplot.Series(label="displacement"),
              viser.uplot.Series(label="loading", stroke="green", width=2),
              viser.uplot.Series(label="unloading", stroke="orange", width=2, dash=(6.0, 4.0))),
-            scales={"x": {"time": False}},
+            scales=self._scales(1.0, 1.0),
             axes=self._axes(scaled_label("displacement", "mm", 0), scaled_label("|f|", "fu", 0)),
             title="Loaded / dragged point: |f| vs displacement", aspect=PLOT_ASPECT, padding=PLOT_PADDING)
+
+    @staticmethod
+    def _scales(x_top: float | None, y_top: float) -> dict:
+        """Fixed ranges from 0 (every plotted quantity is >= 0): viser's uPlot keeps a
+        chart's first range on data updates, so the server sends each new one. x_top None:
+        wall time, -WINDOW_S .. 0 s."""
+        x = (-WINDOW_S, 0.0) if x_top is None else (0.0, x_top)
+        return {"x": {"time": False, "range": x}, "y": {"range": (0.0, y_top)}}
+
+    def _set_ranges(self, handle, key: str, x, y) -> None:
+        """Re-send a chart's ranges when the data leaves them (:func:`axis_top`); x None:
+        the wall-time axis."""
+        x_old, y_old = self._tops.get(key, (None, None))
+        x_top = None if x is None else axis_top(x, x_old)
+        y_top = axis_top(y, y_old)
+        if self._tops.get(key) != (x_top, y_top):
+            self._tops[key] = (x_top, y_top)
+            handle.scales = self._scales(x_top, y_top)
 
     @staticmethod
     def _axes(xlabel: str, ylabel: str) -> tuple:
@@ -368,6 +424,7 @@ class TissueGui:
             e = self._exp[attr] = engineering_exponent(y, self._exp.get(attr))
             handle = getattr(self, attr)
             self._set_axes(handle, attr, xlabel, scaled_label(name, unit, e))
+            self._set_ranges(handle, attr, None, y / 10.0**e)
             handle.data = (t, y / 10.0**e)
         x, up, down = h.fd.branches()
         ex = self._exp["fd_x"] = engineering_exponent(x, self._exp.get("fd_x"))
@@ -375,4 +432,6 @@ class TissueGui:
                                                       self._exp.get("fd_y"))
         self._set_axes(self.plot_fd, "fd", scaled_label("displacement", "mm", ex),
                        scaled_label("|f|", "fu", ey))
-        self.plot_fd.data = (x / 10.0**ex, up / 10.0**ey, down / 10.0**ey)
+        xs, ups, downs = x / 10.0**ex, up / 10.0**ey, down / 10.0**ey
+        self._set_ranges(self.plot_fd, "fd", xs, np.concatenate([ups, downs]))
+        self.plot_fd.data = (xs, ups, downs)

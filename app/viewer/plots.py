@@ -56,6 +56,29 @@ def engineering_exponent(values: np.ndarray, current: int | None = None) -> int:
     return 3 * math.floor(math.log10(vmax) / 3.0)
 
 
+#: the axis tops :func:`axis_top` chooses from, per decade
+_NICE = (1.0, 2.0, 5.0)
+#: a range is kept while the data's maximum fills at least this share of it
+_FILL = 0.3
+
+
+def axis_top(values: np.ndarray, current: float | None = None) -> float:
+    """The top of an axis that starts at 0 and shows ``values`` (>= 0, any shape): the
+    smallest of 1, 2, 5 x 10**k at or above 1.05 x max (room for the line at the top).
+
+    viser's uPlot never re-ranges an axis on a data update, so the server sends each
+    range; ``current`` (the top in use) is kept while the maximum lies in
+    [:data:`_FILL` x top, top], so the chart is not rebuilt at every sample."""
+    vmax = float(np.max(values, initial=0.0)) if np.size(values) else 0.0
+    if not math.isfinite(vmax) or vmax <= 0.0:
+        return 1.0 if current is None else current
+    if current is not None and _FILL * current <= vmax <= current:
+        return current
+    want = 1.05 * vmax
+    decade = 10.0 ** math.floor(math.log10(want))
+    return next(m * decade for m in (*_NICE, 10.0) if m * decade >= want * (1 - 1e-12))
+
+
 def scaled_label(name: str, unit: str, exponent: int) -> str:
     """Axis label with the engineering factor, e.g. ``|F| (1e-3 fu)``."""
     factor = "" if exponent == 0 else f"1e{exponent} "

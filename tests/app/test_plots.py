@@ -7,6 +7,7 @@ from tissue_app.viewer.plots import (
     RELEASE_S,
     WINDOW_S,
     PlotHistory,
+    axis_top,
     engineering_exponent,
     scaled_label,
 )
@@ -19,6 +20,22 @@ def test_engineering_exponent_brings_the_max_into_1_to_1000(vmax, exp):
     assert e == exp and e % 3 == 0
     if vmax:
         assert 1.0 <= vmax / 10.0**e < 1000.0
+
+
+@pytest.mark.parametrize(("vmax", "top"), [(0.5, 1.0), (0.95, 1.0), (0.97, 2.0), (1.7, 2.0),
+                                           (3.0, 5.0), (4.7e-3, 5e-3), (780.0, 1000.0),
+                                           (20.0, 50.0)])
+def test_axis_top_is_a_round_number_just_over_the_data(vmax, top):
+    assert axis_top(np.array([0.0, vmax])) == pytest.approx(top)
+
+
+def test_axis_top_follows_the_data_up_and_down_with_some_hysteresis():
+    top = axis_top(np.array([4.7e-3]))  # the first samples of a pull
+    top = axis_top(np.array([1.7]), top)  # the pull grows: the range grows with it
+    assert top == pytest.approx(2.0)
+    assert axis_top(np.array([0.9]), top) == top  # still fills the range: kept
+    assert axis_top(np.array([0.2]), top) == pytest.approx(0.5)  # much smaller: shrinks
+    assert axis_top(np.array([]), 2.0) == 2.0 and axis_top(np.array([np.nan])) == 1.0
 
 
 def test_engineering_exponent_keeps_its_value_near_a_boundary():

@@ -314,3 +314,52 @@ def test_slider_tooltips_come_back_after_a_drag(page, server):
         page.mouse.move(20, PAGE_H - 20)
         server.loop.post(lambda s: s.update_params({"geometry": {"resolution": r0}}))
         server.loop.call(lambda s: s.set_playback(playing=True))
+
+
+#: The force-displacement chart as uPlot holds it: its scales and the data's maxima.
+_FD_JS = """() => Object.values((window.__viserTestpoints || {}).uplots || {})
+  .map(({chart}) => ({title: chart.root.querySelector('.u-title')?.textContent || '',
+                      x: [chart.scales.x.min, chart.scales.x.max],
+                      y: [chart.scales.y.min, chart.scales.y.max],
+                      dx: Math.max(...chart.data[0]),
+                      dy: Math.max(...chart.data.slice(1).map((c) => Math.max(...c)))}))
+  .find((c) => c.title.includes('displacement'))"""
+
+
+def test_the_force_displacement_chart_rescales_during_a_real_drag(page, server):
+    """Mouse drags of 30 px and then 150 px: at each, the chart's x and y axes start at 0
+    and the data's maximum fills at least 30 % of each (and stays inside). Fails before the
+    server sent the ranges: viser's uPlot keeps its first range on data updates (the pull's
+    line left the top, or a range set by the first samples)."""
+    from .test_plots_browser import _open_folder
+
+    _textured(page)
+    hide_overlays(page)
+    _open_folder(page, "Plots")
+    server.loop.call(lambda s: s.set_playback(playing=False))
+    seen = []
+
+    def fills() -> bool:
+        c = page.evaluate(_FD_JS)
+        if not c:
+            return False
+        seen.append(c)
+        return all(lo == 0 and 0.3 * hi <= top <= hi * (1 + 1e-9) and top > 0
+                   for (lo, hi), top in ((c["x"], c["dx"]), (c["y"], c["dy"])))
+
+    try:
+        st = server.loop.latest()
+        (x0, y0), _right, sign = _grab_point(page, st.positions, 30, 0, 5)
+        _press_and_move(page, x0, y0, sign * 6, 0)  # 30 px
+        assert _wait(lambda: bool(server.loop.latest().drags), 30)
+        assert _wait(fills, 20, 0.5), f"30 px: {seen[-1:]}"
+        first = seen[-1]
+        for k in range(1, 6):  # on to 150 px, the button still down
+            page.mouse.move(x0 + sign * (30 + 24 * k), y0, steps=3)
+            page.wait_for_timeout(80)
+        assert _wait(lambda: fills() and seen[-1]["dx"] > 2 * first["dx"], 20, 0.5), \
+            f"150 px: first {first}, last {seen[-1:]}"
+        print(f"\nforce-displacement chart: 30 px {first}, 150 px {seen[-1]}")
+    finally:
+        page.mouse.up()
+        server.loop.call(lambda s: (s.end_all_drags(), s.set_playback(playing=True)))

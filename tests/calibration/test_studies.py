@@ -111,3 +111,22 @@ def test_library_imports_without_dask():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout
     assert "pip install 'tissue-sim[studies]'" in out
+
+
+def test_a_sweep_with_nothing_to_do_says_so_and_a_loaded_scene_measures(capsys):
+    """On heart (no load) every point starts at equilibrium: every metric is 0, and the
+    sweep says why (stderr and the JSON's warnings). heart-loaded (the README's example)
+    measures a displacement that falls with the stiffness."""
+    from tissue.scene import resolve_scene
+
+    assert main(["sweep", "heart", "--vary", "physics.structural.k=10,20",
+                 "--scheduler", "serial", "--json", "-"]) == 0
+    captured = capsys.readouterr()
+    assert "nothing to do" in captured.err and "heart-loaded" in captured.err
+    doc = json.loads(captured.out[captured.out.index("{"):])
+    assert any("nothing to do" in w for w in doc["warnings"])
+    loaded = sweep(resolve_scene("heart-loaded"), parse_vary(["physics.structural.k=10,40"]),
+                   scheduler="serial")
+    assert "warnings" not in loaded and all(p["steps"] > 0 for p in loaded["points"])
+    d = [p["max_displacement"] for p in loaded["points"]]
+    assert d[0] > d[1] > 0.0, d

@@ -160,3 +160,31 @@ def test_a_pull_at_the_force_cap_does_not_fold_the_displayed_sheet(sim):
     n = disp.operator.normals(info.positions.reshape(shape))
     kept = disp.fold_free_offsets(smooth, n) == disp.base_offsets
     assert kept.mean() > 0.98, kept.mean()
+
+
+def _softened(sim, scale: float) -> None:
+    """Every spring coefficient of the tissue (the four families' k, the virtual springs'
+    creep and relax laws) times ``scale``, as the sliders change them."""
+    ph = sim.scene.physics
+    patch = {f: {"k": getattr(ph, f).k * scale}
+             for f in ("structural", "shear", "bending", "reinforcing")}
+    patch["virtual"] = {"creep": [h * scale for h in ph.virtual.creep],
+                        "relax": [h * scale for h in ph.virtual.relax]}
+    sim.update_params({"physics": patch})
+
+
+def test_a_softer_tissue_moves_further_under_the_same_pull(sim):
+    """The pull's spring is derived from the tissue as the scene started: a tissue made 4x
+    softer with the sliders gets the same spring, moves further with less force. Before,
+    the spring was re-derived from the softened tissue at each grab: it moved 0.99x as far."""
+    stiff, _ = _pull(sim, POINTER_OFFSET_MM)
+    soft_sim = build_simulation("heart")
+    soft_sim.set_playback(playing=False)
+    _softened(soft_sim, 0.25)
+    soft, _ = _pull(soft_sim, POINTER_OFFSET_MM)
+    assert soft.setting.stiffness == pytest.approx(stiff.setting.stiffness)
+    moved = [float(np.linalg.norm(d.anchor - d.rest)) for d in (stiff, soft)]
+    force = [float(np.linalg.norm(d.force)) for d in (stiff, soft)]
+    print(f"\nsame pull, 4x softer: moved {moved[0]:.3f} -> {moved[1]:.3f} mm "
+          f"({moved[1] / moved[0]:.2f}x), force {force[0]:.1f} -> {force[1]:.1f} fu")
+    assert moved[1] >= 1.2 * moved[0] and force[1] <= 0.6 * force[0], (moved, force)

@@ -47,6 +47,10 @@ RUNAWAY_FACTOR = 50.0
 #: a recovery's message (the last good state restored) is not replaced by the watchdog's
 #: lesser warning for this long (s, wall time), so the user reads what happened
 KEEP_RECOVERY_S = 5.0
+#: the live view shows an event (a restored state, a refused value) this long (s, wall time)
+SHOW_EVENT_S = 30.0
+#: the watchdog's warning holds while frames run over; it clears this long (s) after the last
+SHOW_CONDITION_S = 3.0
 #: What an integrator step may raise on a hopeless state, handled like a divergence: the
 #: implicit solver's SuperLU ``RuntimeError`` (singular factor), a CG breakdown, overflow.
 STEP_FAILURES = (SimulationDiverged, RuntimeError, ArithmeticError, np.linalg.LinAlgError)
@@ -77,7 +81,8 @@ class Stepper:
         self.model = model
         self.shape = shape
         self.watchdog_cuts = 0  # frames / step calls the watchdog cut between substeps
-        self.message = ""
+        self._message, self._message_at = "", -float("inf")  # the text, when (time.monotonic)
+        self._cut_at = None  # wall time of the watchdog's last cut while its warning is shown
         self._recovered_at = -float("inf")  # wall time of the last restore (time.monotonic)
         self.step_choice = None
         self._pilot = PilotRunner()
@@ -237,6 +242,36 @@ class Stepper:
         return True
 
     # ------------------------------------------------------------------ stepping
+    @property
+    def message(self) -> str:
+        """The last problem worth reporting (a refused value, a restored state, a frame cut
+        by the watchdog), or "": kept until replaced (batch results report it)."""
+        return self._message
+
+    @message.setter
+    def message(self, value: str) -> None:
+        self._message, self._message_at, self._cut_at = value, time.monotonic(), None
+
+    def inherit_message(self, old: Stepper) -> None:
+        """Keep ``old``'s message, and when it happened, in this (replacing) stepper."""
+        self._message, self._message_at, self._cut_at = old._message, old._message_at, old._cut_at
+
+    def live_message(self, now: float | None = None) -> str:
+        """:attr:`message` as the live view shows it: said with how long ago it happened,
+        and "" once it no longer holds: an event after :data:`SHOW_EVENT_S`, the
+        watchdog's warning :data:`SHOW_CONDITION_S` after the last frame it cut.
+        ``now``: time.monotonic() (default: the current one)."""
+        if not self._message:
+            return ""
+        now = time.monotonic() if now is None else now
+        if self._cut_at is not None:
+            if now - self._cut_at > SHOW_CONDITION_S:
+                return ""
+            age = now - self._cut_at
+            return f"{self._message} ({'now' if age < 1.0 else f'last {age:.0f} s ago'})"
+        age = now - self._message_at
+        return "" if age > SHOW_EVENT_S else f"{self._message} ({age:.0f} s ago)"
+
     def needs_physics(self, enabled: bool, pulled: bool) -> bool:
         """Whether this frame steps: physics on, and a load / drag acting (``pulled``) or the
         particles away from rest (beyond 1e-6 lattice diagonals; else they are put at rest)."""
@@ -271,10 +306,12 @@ class Stepper:
                     done += 1
                     if done < count and time.perf_counter() > deadline:
                         self.watchdog_cuts += 1
-                        if time.monotonic() - self._recovered_at >= KEEP_RECOVERY_S:
+                        now = time.monotonic()
+                        if now - self._recovered_at >= KEEP_RECOVERY_S:
                             self.message = (f"the frame ran over {WATCHDOG_MS:.0f} ms: {done} "
                                             f"of {count} steps done (lower substeps or the "
                                             "lattice)")
+                            self._cut_at = now  # a condition: it holds while frames run over
                         break
         except STEP_FAILURES as exc:
             # The integrator raised mid-loop: ``self.state`` may be the half-written buffer.

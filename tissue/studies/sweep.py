@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tissue.batch import NOTHING_TO_DO
 from tissue.errors import ParameterError
 from tissue.files import atomic_output, finite_json, write_file_text
 from tissue.physics.equilibrium import run_to_equilibrium
@@ -168,8 +169,11 @@ def sweep(scene: Scene, vary: list[tuple[str, list]], scheduler: str | None = No
     info: dict = {}
     points = run_tasks(sweep_point, tasks, scheduler=scheduler, workers=workers,
                        progress=progress, info=info)
-    return {"scene": scene.name, "vary": {p: v for p, v in vary}, "metrics": list(METRICS),
-            "points": points, "runner": info, "wall_time": time.perf_counter() - t0}
+    out = {"scene": scene.name, "vary": {p: v for p, v in vary}, "metrics": list(METRICS),
+           "points": points, "runner": info, "wall_time": time.perf_counter() - t0}
+    if points and all(pt.get("steps") == 0 for pt in points):  # every metric is then 0
+        out["warnings"] = [f"{scene.name}: every point: {NOTHING_TO_DO}"]
+    return out
 
 
 def csv_output(json_path: str | None, csv_path: str | None) -> str | None:
@@ -258,6 +262,8 @@ def main(scene: str, vary: list[str], metrics: list[str] | None = None,
     result = sweep(resolve_scene(scene), parse_vary(vary), scheduler=scheduler, tol=tol,
                    max_steps=max_steps, workers=workers,
                    progress=terminal_progress("sweep"))
+    for note in result.get("warnings", []):
+        print(f"tissue sweep: warning: {note}", file=sys.stderr)
     paths = list(result["vary"])
     print("  ".join(f"{c:>18}" for c in paths + metrics))
     for pt in result["points"]:
