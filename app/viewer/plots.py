@@ -47,10 +47,10 @@ def engineering_exponent(values: np.ndarray, current: int | None = None) -> int:
 
     ``current`` (the exponent in use) is kept while the maximum stays within
     [0.5, 2000) of it, so the label does not flap at a boundary. 0 for no data
-    or all zeros."""
+    or all zeros (an empty chart carries no factor: "fu", not "1e-6 fu")."""
     vmax = float(np.max(np.abs(values), initial=0.0)) if len(values) else 0.0
     if not math.isfinite(vmax) or vmax <= 0.0:
-        return 0 if current is None else current
+        return 0
     if current is not None and 0.5 <= vmax / 10.0**current < 2000.0:
         return current
     return 3 * math.floor(math.log10(vmax) / 3.0)

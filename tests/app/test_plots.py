@@ -42,6 +42,8 @@ def test_engineering_exponent_keeps_its_value_near_a_boundary():
     assert engineering_exponent(np.array([0.9e-3]), current=-3) == -3  # no flapping
     assert engineering_exponent(np.array([0.9e-3]), current=None) == -6
     assert scaled_label("E", "fu mm", -6) == "E (1e-6 fu mm)"
+    # an empty (all-zero) chart drops its factor: "fu", not the last drag's "1e-6 fu"
+    assert engineering_exponent(np.zeros(5), current=-6) == 0
     assert scaled_label("|F|", "fu", 0) == "|F| (fu)"
 
 

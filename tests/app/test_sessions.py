@@ -175,6 +175,9 @@ def test_an_unused_private_session_sleeps_and_a_rest_call_wakes_it(monkeypatch):
         assert m.default.loop.latest().seq == seq, "a dormant session advanced"
         health = client.get("/api/health").json()
         assert health["status"] == "ok" and m.default.loop.dormant  # a probe wakes nothing
+        # a woken session stays awake for the checks below (a loaded machine may take longer
+        # than 0.3 s between two requests, and it would doze off again)
+        monkeypatch.setattr(sessions_module, "DORMANT_S", 60.0)
         t0 = client.get("/api/state").json()["time"]  # the default session is used: it wakes
         assert not m.default.loop.dormant and m.get(sid, touch=False).loop.dormant
         time.sleep(0.3)

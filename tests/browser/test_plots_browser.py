@@ -198,9 +198,17 @@ def test_every_y_axis_shows_its_whole_label_and_three_ticks(page, app_server):
         print(f"\n{a['title']}: y label {a['label']!r} {a['labelW']:.0f} px along a "
               f"{a['plotH']:.0f} px plot, ticks {a['ticks']}")
         assert a["labelW"] <= a["plotH"], f"{a['title']}: y label cut off {a}"
-        assert len(set(a["ticks"])) == len(a["ticks"]) >= 3, f"{a['title']}: y ticks {a['ticks']}"
+        assert len(set(a["ticks"])) == len(a["ticks"]) >= 3, f"{a['title']}: y ticks {a['ticks']} {page.evaluate(_CHART_STATE_JS)}"
         assert all(_is_number(t) for t in a["ticks"]), a["ticks"]
         assert a["tickW"] <= a["room"], f"{a['title']}: tick labels wider than the axis {a}"
+
+
+#: every chart as uPlot holds it (scales, last samples, ticks): printed when a check fails
+_CHART_STATE_JS = """() => Object.values((window.__viserTestpoints||{}).uplots||{}).map(({chart, createCount}) => ({
+ title: chart.root.querySelector('.u-title')?.textContent||'', created: createCount, h: chart.root.getBoundingClientRect().height,
+ x:[chart.scales.x.min, chart.scales.x.max], y:[chart.scales.y.min, chart.scales.y.max], n: chart.data[0].length,
+ d0: Array.from(chart.data[0]).slice(-3), d1: Array.from(chart.data[1]).slice(-3), d2: Array.from(chart.data[2]||[]).slice(-3),
+ ticks: (chart.axes[1]._values||[]).map(String), xticks: (chart.axes[0]._values||[]).map(String)}))"""
 
 
 def _is_number(text: str) -> bool:

@@ -55,3 +55,18 @@ def test_e3_reports_the_claim_honestly(result, tmp_path):
 def test_e3_unknown_option():
     with pytest.raises(ParameterError, match="unknown option 'stiffness'"):
         e3.run(stiffness=3)
+
+
+def test_e3_summary_gives_a_verdict_only_on_the_articles_claim(result):
+    """The sensitivity rows (stiffnesses the article does not state) are not the article's
+    claim: no "does NOT hold" under a claim that holds. Before, three such rows read
+    "both parts hold here too ... does NOT hold"."""
+    sens = [{"name": "no virtual springs", "claim_parts": {"along_force": False, "oblique": True},
+             "claim_holds": False}]
+    lines = e3.summary({**result, "sensitivity": sens}).splitlines()
+    assert "the article's claim is the first two rows" in lines[0]
+    claim_rows, sens_rows = lines[3:5], lines[5:]
+    assert all(r.rstrip().endswith("holds") for r in claim_rows), claim_rows
+    assert len(sens_rows) == 1 and "does NOT hold" not in sens_rows[0]
+    assert "sensitivity, not the claim: not both parts" in sens_rows[0]
+    assert "along_force A <= B, oblique A > B" in sens_rows[0]

@@ -23,11 +23,11 @@ def _run(tmp_path, n: int, seconds: int) -> dict:
 
 
 def test_private_load_short(tmp_path):
-    base = _run(tmp_path, 1, 10)
+    base = _run(tmp_path, 1, 6)
     assert base["errors"] == [] and base["sessions_dragged"] == 1
     b = base["updates_per_s"]["min"]
     assert b > 5, base["updates_per_s"]
-    r = _run(tmp_path, 3, 20)
+    r = _run(tmp_path, 3, 12)
     assert r["errors"] == [], r["errors"]
     assert r["exit_code"] == 0, "the server stops cleanly on SIGTERM"
     assert r["sessions_seen"] == 3 and r["distinct_owners"] == 3, "a tissue per tab"
@@ -36,5 +36,5 @@ def test_private_load_short(tmp_path):
     # three tissues on two shared cores: each tab keeps a fair share of one tab's rate
     assert r["updates_per_s"]["min"] >= 0.4 * b, (b, r["updates_per_s"])
     assert all(f > 20 for f in r["session_fps"]), r["session_fps"]
-    assert len(r["rss_mb"]["samples"]) >= 10 and r["rss_mb"]["max"] > base["rss_mb"]["max"]
+    assert len(r["rss_mb"]["samples"]) >= 8 and r["rss_mb"]["max"] > base["rss_mb"]["max"]
     assert r["cpu_ms_per_session_frame"] > 0

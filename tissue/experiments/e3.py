@@ -216,6 +216,8 @@ def summary(result: dict) -> str:
              "A moves more obliquely", a["oblique"] > b["oblique"])]
     for s in result.get("sensitivity", []):  # stiffnesses the article does not state
         parts = ", ".join(f"{k} {'A > B' if v else 'A <= B'}" for k, v in s["claim_parts"].items())
-        rows.append((f"{s['name']}: {parts}", "both parts hold here too", bool(s["claim_holds"])))
+        both = "both parts hold" if s["claim_holds"] else "not both parts"
+        rows.append((f"{s['name']}: {parts}", f"sensitivity, not the claim: {both}", None))
     return claim_table("E3: reinforcing vs bending stiffness (4 x 4 lattice, force on point "
-                       f"{result['point']})", rows)
+                       f"{result['point']}); the article's claim is the first two rows, the "
+                       "others vary stiffnesses it does not state", rows)
