@@ -313,6 +313,8 @@ class TissueViewer:
         self._arrow_handle: viser.ArrowsHandle | None = None
         self._marker_handles: dict[str, viser.IcosphereHandle] = {}
         self._extent: np.ndarray | None = None  # (K, 3) points to keep in view
+        self._view: tuple[View, float] = ("front", 50.0)  # the view framed last, its fov
+        self._pages: dict[int, tuple[int, int]] = {}  # client -> canvas (w, h) it is framed for
         self.follower = Follower()
         self._drag_shift: dict[int, np.ndarray] = {}  # client -> follow shift at its grab
         self._sent_shift = np.zeros(3)
@@ -336,7 +338,7 @@ class TissueViewer:
         server.on_client_connect(self._on_connect)
         server.on_client_disconnect(self._on_disconnect)
         for client in list(server.get_clients().values()):
-            self._send_keeper(client)
+            self._on_connect(client)
 
     # ---------------------------------------------------------------- mesh
 
@@ -486,12 +488,33 @@ class TissueViewer:
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
         self._send_keeper(client)
+        client.camera.on_update(lambda _cam, client=client: self.fit_client(client))
+
+    def _page(self, client: viser.ClientHandle) -> tuple[int, int]:
+        """The client's canvas (width, height) px as it reported it (the default page until
+        its first camera message)."""
+        w, h = int(client.camera.image_width), int(client.camera.image_height)
+        return (w, h) if w > 0 and h > 0 else DEFAULT_PAGE
+
+    def fit_client(self, client: viser.ClientHandle) -> bool:
+        """Frame ``client``'s camera for its own canvas once it reports a size other than the
+        one it is framed for (the GUI panel covers a larger share of a small window: at
+        1024 x 700 the default framing put the patch's edge under it). True when moved."""
+        page = self._page(client)
+        with self._lock:
+            if self._closed or self._extent is None or self._pages.get(client.client_id, DEFAULT_PAGE) == page:
+                return False
+            self._pages[client.client_id] = page
+            view, fov = self._view
+        self._aim([client], view, fov)
+        return True
 
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
         # A client that leaves mid-drag never sends "end": synthesise it so no
         # force is left behind.
         with self._lock:
             last = self._active_drags.pop(client.client_id, None)
+            self._pages.pop(client.client_id, None)
         if last is not None:
             self._call_drag(client.client_id, "end", last[0], last[1])
 
@@ -811,6 +834,7 @@ class TissueViewer:
             ref = now if self._extent is None else self._extent.mean(axis=0)
             self.follower.reset(ref, now if self.follower.enabled else ref)
             self._place_root(force=True)
+            self._view = (view, fov_deg)
         pose = self.camera_pose(view, fov_deg=fov_deg)
         if client is None:
             cam = self.server.initial_camera
@@ -821,8 +845,17 @@ class TissueViewer:
             targets = list(self.server.get_clients().values())
         else:
             targets = [client]
-        for c in targets:
+        self._aim(targets, view, fov_deg)
+        return pose
+
+    def _aim(self, clients: list, view: View, fov_deg: float) -> None:
+        """Point each client's camera at the surface, framed for its own canvas."""
+        for c in clients:
             try:
+                page = self._page(c)
+                pose = self.camera_pose(view, fov_deg=fov_deg, page=page)
+                with self._lock:
+                    self._pages[c.client_id] = page
                 with c.atomic():
                     c.camera.fov = math.radians(fov_deg)
                     c.camera.up_direction = pose.up
@@ -830,4 +863,3 @@ class TissueViewer:
                     c.camera.look_at = pose.look_at
             except Exception:
                 log.debug("could not move camera of client %s", c.client_id)
-        return pose

@@ -321,6 +321,7 @@ _FD_JS = """() => Object.values((window.__viserTestpoints || {}).uplots || {})
   .map(({chart}) => ({title: chart.root.querySelector('.u-title')?.textContent || '',
                       x: [chart.scales.x.min, chart.scales.x.max],
                       y: [chart.scales.y.min, chart.scales.y.max],
+                      labels: chart.axes.map((a) => a.label || ''),
                       dx: Math.max(...chart.data[0]),
                       dy: Math.max(...chart.data.slice(1).map((c) => Math.max(...c)))}))
   .find((c) => c.title.includes('displacement'))"""
@@ -331,7 +332,7 @@ def test_the_force_displacement_chart_rescales_during_a_real_drag(page, server):
     and the data's maximum fills at least 30 % of each (and stays inside). Fails before the
     server sent the ranges: viser's uPlot keeps its first range on data updates (the pull's
     line left the top, or a range set by the first samples)."""
-    from .test_plots_browser import _open_folder
+    from .test_plots_browser import _exp, _open_folder
 
     _textured(page)
     hide_overlays(page)
@@ -357,9 +358,44 @@ def test_the_force_displacement_chart_rescales_during_a_real_drag(page, server):
         for k in range(1, 6):  # on to 150 px, the button still down
             page.mouse.move(x0 + sign * (30 + 24 * k), y0, steps=3)
             page.wait_for_timeout(80)
-        assert _wait(lambda: fills() and seen[-1]["dx"] > 2 * first["dx"], 20, 0.5), \
+        def mm(c):  # the displacement axis' maximum in mm (its label names the factor)
+            return c["dx"] * 10.0 ** _exp(c["labels"][0])
+
+        assert _wait(lambda: fills() and mm(seen[-1]) > 2 * mm(first), 20, 0.5), \
             f"150 px: first {first}, last {seen[-1:]}"
         print(f"\nforce-displacement chart: 30 px {first}, 150 px {seen[-1]}")
     finally:
         page.mouse.up()
         server.loop.call(lambda s: (s.end_all_drags(), s.set_playback(playing=True)))
+
+
+def test_a_small_window_frames_the_patch_clear_of_the_panel(page, server):
+    """The page resized to 1024 x 700: the camera is framed again for the page's own size,
+    and in every view the patch over its whole cycle stays on the canvas, left of the GUI
+    panel. Before, every page got the 1280 x 800 framing: at 1024 x 700 the front view ran
+    off the canvas's left edge (x = -24 px)."""
+    w, h = 1024, 700
+    _textured(page)
+    hide_overlays(page)
+    page.set_viewport_size({"width": w, "height": h})
+    pts = server.loop.simulation.cycle_points(samples=16, stride=8)
+    server.loop.call(lambda s: s.set_playback(playing=False))
+    seen = {}
+    try:
+        time.sleep(2.0)  # the page reports its new size; its camera is framed again
+        left = _panel_left(page)
+        for view in ("front", "top", "side"):
+            server.viewer.set_view(view)  # as the camera dropdown does
+            time.sleep(2.0)
+            seen[view], _ = _screen(page, pts)
+    finally:
+        server.viewer.set_view("front")
+        server.loop.call(lambda s: s.set_playback(playing=True))
+        page.set_viewport_size({"width": PAGE_W, "height": PAGE_H})
+    assert 0 < left < w, left
+    for view, screen in seen.items():
+        x, y = screen[:, 0], screen[:, 1]
+        print(f"\n1024 x 700, {view}: patch x {x.min():.0f}..{x.max():.0f} px, "
+              f"y {y.min():.0f}..{y.max():.0f} px, panel from x = {left:.0f} px")
+        assert x.min() > 0 and y.min() > 0 and y.max() < h, (view, x.min(), y.min(), y.max())
+        assert x.max() < left, f"{view}: tissue reaches x = {x.max():.0f} px, the panel at {left:.0f}"
