@@ -269,15 +269,18 @@ class Simulation:
     def speed(self) -> float:
         return self.scene.playback.speed
 
-    def cycle_points(self, samples: int = 32, stride: int = 4) -> np.ndarray:
+    def cycle_points(self, samples: int = 32, stride: int = 4,
+                     frames: tuple[int, ...] | None = None) -> np.ndarray:
         """The display surface at rest over the whole playback cycle, (K, 3) float64: every
         ``stride``-th vertex per grid direction (and the last row / column) at ``samples``
-        evenly spaced data frames. What a camera must keep in view (camera framing)."""
+        evenly spaced data frames, or at the data frames ``frames``. What a camera must keep
+        in view (camera framing)."""
         R = self.display.resolution
         keep = np.unique(np.r_[np.arange(0, R, stride), R - 1])
         idx = (keep[:, None] * R + keep[None, :]).reshape(-1)
         nf = len(self.frames)
-        ks = np.unique(np.linspace(0, nf, max(1, samples), endpoint=False).astype(int))
+        ks = (np.unique(np.asarray(frames, dtype=int) % nf) if frames else
+              np.unique(np.linspace(0, nf, max(1, samples), endpoint=False).astype(int)))
         return np.concatenate([self.display.evaluate(self.player.rest_lattice(self.frames[k]))[idx]
                                for k in ks])
 

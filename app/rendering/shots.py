@@ -13,7 +13,8 @@ thread), the page loads once, and every further shot only moves playback and the
 camera: it waits until the page has drawn exactly the vertices of the requested frame
 (a sample of them compared in the page) with the requested camera, then reads the
 canvas back. Playback is paused and "follow" is off, so every frame is framed the same
-way (on the patch over its whole cycle, no GUI panel: ``panel_px = 0``).
+way (on the patch at the frames asked for, or over its whole cycle; no GUI panel:
+``panel_px = 0``).
 
 Layering: shots -> server -> screenshot / browser (server never imports this module).
 """
@@ -168,7 +169,11 @@ class Screenshotter:
             srv.loop.call(hold)  # not started yet: runs inline
             self.timings["scene"] = (t2 := time.perf_counter()) - t1
             srv.start()
+            srv.viewer.panel_px = 0.0  # the canvas alone: framed without the GUI panel
             srv.viewer.set_follow(False)
+            if self._check_frames:  # framed on the frames asked for: one frame is centred
+                shots = self._check_frames
+                srv.viewer.set_extent(srv.loop.call(lambda sim: sim.cycle_points(frames=shots)))
             srv.viewer.set_view(self._shown[1])
             self.timings["server"] = time.perf_counter() - t2
         except BaseException:

@@ -160,6 +160,10 @@ def project_ndc(pose: CameraPose, points: np.ndarray, fov_deg: float,
     return np.stack([x, y], axis=1)
 
 
+#: passes of fit_points' centring (each moves the look-at by the projected box's offset)
+CENTRE_PASSES = 4
+
+
 def fit_points(points: np.ndarray, direction: np.ndarray, up: np.ndarray, *,
                fov_deg: float, page: tuple[int, int], panel_px: float = 0.0,
                margin: float = 0.8) -> CameraPose:
@@ -167,34 +171,54 @@ def fit_points(points: np.ndarray, direction: np.ndarray, up: np.ndarray, *,
     points (K, 3) in the part of a ``page = (width, height)`` px canvas left of a panel
     ``panel_px`` wide: in NDC the free part is ``x in [-1, 1 - 2 phi]``, ``phi =
     panel_px / width``; every point ends within ``margin`` of its half-extents around its
-    centre. The look-at is the points' box centre moved along the camera's right by
+    centre. The look-at starts at the points' box centre moved along the camera's right by
     ``phi d tan(hfov / 2)`` (so that centre projects to the free part's centre); the
-    distance ``d`` is the smallest that fits (bisection; perspective exact)."""
+    distance ``d`` is the smallest that fits (bisection; perspective exact). Seen
+    obliquely, the box centre does not project to the middle of the points' projection
+    (the near side looks larger), so the look-at is then moved by the projected box's
+    offset and the distance fitted again (:data:`CENTRE_PASSES` passes at most)."""
     w, h = float(page[0]), float(page[1])
     aspect = w / h
     phi = min(max(float(panel_px) / w, 0.0), 0.45)
     right = np.cross(-direction, up)
     right /= np.linalg.norm(right)
+    screen_up = np.cross(right, -direction)
+    screen_up /= np.linalg.norm(screen_up)
     centre = 0.5 * (points.min(axis=0) + points.max(axis=0))
     span = float(np.linalg.norm(np.ptp(points, axis=0))) or 1.0
-    tx = math.tan(math.radians(fov_deg) / 2.0) * aspect
+    ty = math.tan(math.radians(fov_deg) / 2.0)
+    tx = ty * aspect
 
-    def pose_at(d: float) -> CameraPose:
-        look = centre + phi * d * tx * right
+    def pose_at(c: np.ndarray, d: float) -> CameraPose:
+        look = c + phi * d * tx * right
         return CameraPose(position=look + d * direction, look_at=look, up=up)
 
-    def fits(d: float) -> bool:
-        ndc = project_ndc(pose_at(d), points, fov_deg, aspect)
+    def fits(c: np.ndarray, d: float) -> bool:
+        ndc = project_ndc(pose_at(c, d), points, fov_deg, aspect)
         return bool(np.all(np.abs(ndc[:, 0] + phi) <= margin * (1.0 - phi))
                     and np.all(np.abs(ndc[:, 1]) <= margin))
 
-    lo, hi = 0.05 * span, 0.5 * span
-    while not fits(hi) and hi < 1e4 * span:
-        lo, hi = hi, 2.0 * hi
-    for _ in range(40):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (lo, mid) if fits(mid) else (mid, hi)
-    return pose_at(hi)
+    def distance(c: np.ndarray) -> float:
+        lo, hi = 0.05 * span, 0.5 * span
+        while not fits(c, hi) and hi < 1e4 * span:
+            lo, hi = hi, 2.0 * hi
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (lo, mid) if fits(c, mid) else (mid, hi)
+        return hi
+
+    d = distance(centre)
+    for _ in range(CENTRE_PASSES):
+        ndc = project_ndc(pose_at(centre, d), points, fov_deg, aspect)
+        if not np.isfinite(ndc).all():
+            break
+        ox = 0.5 * (ndc[:, 0].min() + ndc[:, 0].max()) + phi  # from the free part's centre
+        oy = 0.5 * (ndc[:, 1].min() + ndc[:, 1].max())
+        if max(abs(ox), abs(oy)) < 1e-3:
+            break
+        centre = centre + ox * d * tx * right + oy * d * ty * screen_up
+        d = distance(centre)
+    return pose_at(centre, d)
 
 
 class Follower:

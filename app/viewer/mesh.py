@@ -315,6 +315,7 @@ class TissueViewer:
         self._extent: np.ndarray | None = None  # (K, 3) points to keep in view
         self._view: tuple[View, float] = ("front", 50.0)  # the view framed last, its fov
         self._pages: dict[int, tuple[int, int]] = {}  # client -> canvas (w, h) it is framed for
+        self.panel_px = PANEL_PX  # the GUI panel's width over the canvas (0: none, screenshots)
         self.follower = Follower()
         self._drag_shift: dict[int, np.ndarray] = {}  # client -> follow shift at its grab
         self._sent_shift = np.zeros(3)
@@ -790,11 +791,12 @@ class TissueViewer:
 
     def camera_pose(self, view: View = "front", *, fov_deg: float = 50.0,
                     page: tuple[int, int] | None = DEFAULT_PAGE,
-                    panel_px: float = PANEL_PX) -> CameraPose:
+                    panel_px: float | None = None) -> CameraPose:
         """The :func:`camera_for_surface` pose for the current frame, in world coordinates
         (not following: the frozen "follow" shift applied). With an extent (:meth:`set_extent`) and ``page``
         (width, height px) it frames the extent left of a GUI panel ``panel_px`` wide
-        (0 for a canvas without the panel)."""
+        (0 for a canvas without the panel; None: :attr:`panel_px`)."""
+        panel_px = self.panel_px if panel_px is None else panel_px
         with self._lock:
             pose = camera_for_surface(
                 self._last_good, self._faces, view, uv=self._uv, fov_deg=fov_deg,

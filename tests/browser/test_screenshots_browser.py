@@ -43,3 +43,32 @@ def test_further_screenshots_from_one_browser_are_fast(tmp_path):
     for key in ("import_server", "scene", "server", "browser", "page_load", "page_client",
                 "page_mesh", "page_texture", "page_drawn", "start", "shot1_png", "close"):
         assert shots.timings[key] >= 0.0, key
+
+
+def _tissue_box(png: bytes) -> tuple[float, float, float, float]:
+    """The tissue's bounding box (x0, y0, x1, y1) px in a screenshot on a white canvas."""
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    with Image.open(io.BytesIO(png)) as im:
+        a = np.asarray(im.convert("RGB"), dtype=np.int32)
+    ys, xs = np.nonzero((a < 235).any(axis=2))
+    return float(xs.min()), float(ys.min()), float(xs.max()), float(ys.max())
+
+
+def test_a_screenshot_of_one_frame_is_centred_in_every_view(tmp_path):
+    """`tissue screenshot --frame 10 --view side` frames the patch at that frame: centred
+    within 3 % of the picture's width and height. Before, it was framed on the whole cycle:
+    the side view's patch sat at x = 528-920 of 1280 (its centre 6.6 % right)."""
+    from tissue_app.rendering.shots import Screenshotter
+
+    w, h = 640, 400
+    for view in ("side", "front"):
+        with Screenshotter("heart", w, h, frames=(10,), view=view) as shots:
+            x0, y0, x1, y1 = _tissue_box(shots.shot(frame=10, view=view))
+        cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+        print(f"\n{view}: tissue x {x0:.0f}..{x1:.0f}, y {y0:.0f}..{y1:.0f} of {w} x {h}")
+        assert abs(cx - w / 2) < 0.03 * w and abs(cy - h / 2) < 0.03 * h, (view, x0, y0, x1, y1)
+        assert x1 - x0 > 0.3 * w or y1 - y0 > 0.3 * h, "the patch fills the picture"
