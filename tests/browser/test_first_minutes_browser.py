@@ -23,7 +23,7 @@ from tissue_app.rendering.chromium import (
 )
 
 from .conftest import start_logged_server
-from .test_app_browser import _grab_point, _press_and_move, _screen, _wait
+from .test_app_browser import _SCREEN_JS, _grab_point, _press_and_move, _screen, _wait
 
 pytestmark = pytest.mark.browser
 
@@ -399,3 +399,42 @@ def test_a_small_window_frames_the_patch_clear_of_the_panel(page, server):
               f"y {y.min():.0f}..{y.max():.0f} px, panel from x = {left:.0f} px")
         assert x.min() > 0 and y.min() > 0 and y.max() < h, (view, x.min(), y.min(), y.max())
         assert x.max() < left, f"{view}: tissue reaches x = {x.max():.0f} px, the panel at {left:.0f}"
+
+
+def test_the_pulled_points_target_stays_under_the_pointer_in_every_mode(page, server):
+    """A 150 px mouse pull held still, with "follow the tissue" on (playing and paused) and
+    off: the drawn target (yellow sphere) projects within 12 px of the pointer. Before, with
+    follow on it sat 80-100 px away (the view kept following the tissue under a held drag)."""
+    from tissue_app.viewer.mesh import TARGET_NAME
+
+    _textured(page)
+    hide_overlays(page)
+    out = {}
+    try:
+        for follow, playing in ((True, True), (True, False), (False, True)):
+            server.viewer.set_follow(follow)
+            server.loop.call(lambda s: s.set_playback(playing=False))  # a still grab point
+            time.sleep(1.0)
+            st = server.loop.latest()
+            (x0, y0), _right, sign = _grab_point(page, st.positions, 30, 0, 5)
+            server.loop.call(lambda s, p=playing: s.set_playback(playing=p))
+            _press_and_move(page, x0, y0, sign * 30, 0)
+            pointer = np.array([x0 + sign * 150, y0])
+            assert _wait(lambda: TARGET_NAME in server.viewer._marker_handles
+                         and server.loop.latest().drags, 30)
+            time.sleep(1.5)  # held still: the tissue beats, the view must not move
+            dist = []
+            for _ in range(3):
+                tgt = np.asarray(server.viewer._marker_handles[TARGET_NAME].position, float)
+                px = np.asarray(page.evaluate(_SCREEN_JS, [tgt.tolist()])["screen"][0])
+                dist.append(float(np.linalg.norm(px - pointer)))
+                page.wait_for_timeout(300)
+            page.mouse.up()
+            assert _wait(lambda: not server.loop.latest().drags, 15)
+            out[(follow, playing)] = max(dist)
+    finally:
+        page.mouse.up()
+        server.viewer.set_follow(True)
+        server.loop.call(lambda s: (s.end_all_drags(), s.set_playback(playing=True)))
+    print(f"\ntarget to pointer, px (follow, playing): {out}")
+    assert all(d < 12.0 for d in out.values()), out

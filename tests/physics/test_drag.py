@@ -96,16 +96,18 @@ def test_the_pull_rises_towards_the_viewer_and_bends_smoothly(sim):
     np.testing.assert_allclose(t, [1, 0, 1])  # on the ray to the eye, |d| towards it
 
 
-def test_the_grab_holds_a_material_point_while_the_heart_beats(sim):
+def test_a_still_pointer_holds_its_target_while_the_heart_beats(sim):
+    """Forceps held still: the target stays where the pointer is (drawn under the cursor)
+    while the heart beats and slides under it; the grabbed point's rest is carried with the
+    beating lattice (the drag's displacement is anchor - rest)."""
     sim.set_playback(playing=True)
     drag0, _ = _pull(sim, POINTER_OFFSET_MM, frames=30)
-    pull0 = drag0.target - drag0.rest
-    rest0 = drag0.rest
+    rest0, target0 = drag0.rest, drag0.target
     for _ in range(60):  # one second of beating with the pointer still
         info = sim.advance(1 / 60)
     drag = info.drags["d"]
     assert np.linalg.norm(drag.rest - rest0) > 0.2  # the heart moved the grabbed point's rest
-    np.testing.assert_allclose(drag.target - drag.rest, pull0, atol=1e-12)  # same pull
+    np.testing.assert_array_equal(drag.target, target0)  # the target did not move
     # the rest point is the grabbed particles' weighted rest position, carried
     g = sim.interaction.grab("d").force
     np.testing.assert_allclose(drag.rest, g.weights @ (info.rest_positions[g.indices] - g.offsets),

@@ -182,23 +182,22 @@ def lifted_target(hit: np.ndarray, pointer: np.ndarray, eye: np.ndarray | None,
 
 
 class Grab:
-    """One held drag: a :class:`DragForce` on a material point that moves with the heart.
+    """One held drag: a :class:`DragForce` on a material point of the beating heart.
 
     The grabbed material point is ``sum_q w_q (x_q - o_q)`` (particles ``q`` with weights
     ``w_q`` and grab offsets ``o_q``, fixed at the grab; it is ``hit`` then). Its rest
     position ``rest = hit + carry`` is carried with the beating rest lattice
-    (``carry += sum_q w_q dX0_q`` each frame, :meth:`carry_by`), and the target is
-    ``rest + pull`` with ``pull`` set from the pointer (:meth:`pull_to`). So the user
-    holds tissue that beats with the heart: a still pointer keeps pulling the same
-    material point by the same offset, instead of a world point the heart moves away
-    from. Lengths in data units; arrays (3,) float64.
+    (``carry += sum_q w_q dX0_q`` each frame, :meth:`carry_by`): ``anchor - rest`` is the
+    drag's displacement. The target is where the pointer is (:meth:`pull_to`) and stays
+    there while the pointer is still, as forceps held still: the heart beats and slides
+    under the pull, and the drawn target stays under the cursor. Lengths in data units;
+    arrays (3,) float64.
     """
 
     def __init__(self, force, hit: np.ndarray, setting: DragSetting) -> None:
         self.force = force
         self.hit = np.asarray(hit, dtype=np.float64).reshape(3).copy()
         self.carry = np.zeros(3)
-        self.pull = np.asarray(force.target, dtype=np.float64).reshape(3) - self.hit
         self.setting = setting
 
     @property
@@ -212,12 +211,11 @@ class Grab:
         return f.weights @ (x[f.indices] - f.offsets)
 
     def carry_by(self, delta: np.ndarray) -> None:
-        """The rest lattice moved by delta (N, 3): move the rest point and the target with it."""
+        """The rest lattice moved by delta (N, 3): move the grabbed point's rest with it (the
+        target stays where the pointer is)."""
         f = self.force
         self.carry += f.weights @ delta[f.indices]
-        f.target = self.rest + self.pull
 
     def pull_to(self, target: np.ndarray) -> None:
-        """A new pointer target (3,) in world coordinates, relative to the grab-time hit point."""
-        self.pull = np.asarray(target, dtype=np.float64).reshape(3) - self.hit
-        self.force.target = self.rest + self.pull
+        """A new pointer target (3,) in the tissue's coordinates."""
+        self.force.target = np.asarray(target, dtype=np.float64).reshape(3).copy()
