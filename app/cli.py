@@ -145,6 +145,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         for key in ("scene", "steps", "time", "residual", "converged", "wall_seconds"):
             if key in result:
                 print(f"{key:>14}: {result[key]}")
+    if args.until_equilibrium and not result.get("converged"):
+        print(f"tissue run: {args.scene}: not at equilibrium after {result.get('steps')} steps "
+              f"(residual {result.get('residual')}, --tol {args.tol:g}): raise --max-steps, or "
+              "lower dt / raise damping if it diverged", file=sys.stderr)
+        return 1
     return 0
 
 

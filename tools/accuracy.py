@@ -330,6 +330,24 @@ def _summary(out) -> dict:
     return summ
 
 
+def summary_text(summ: dict) -> str:
+    """:func:`_summary` as lines for a person: per scene, the cheapest stable setting per
+    error level, the unstable settings and the fastest equilibrium per tolerance."""
+    lines = []
+    for scene, s in summ.items():
+        lines.append(f"{scene}:")
+        for tol, b in s.get("cheapest_for_error", {}).items():
+            lines.append(f"  error <= {tol}: {b['integrator']} at dt = {b['dt_over_crit']:.3g} "
+                         f"dt_crit, {b['wall_s']:.3g} s (error {b['error']:.2g})")
+        if s.get("unstable"):
+            lines.append("  unstable: " + ", ".join(f"{u['integrator']} at {u['dt_over_crit']:g} "
+                                                    "dt_crit" for u in s["unstable"]))
+        for tol, b in s.get("fastest_equilibrium", {}).items():
+            lines.append(f"  equilibrium to {tol}: {b['method']} at {b['dt_over_crit']:.3g} "
+                         f"dt_crit, {b['wall_s']:.3g} s")
+    return "\n".join(lines)
+
+
 def plot(result: dict, path) -> None:
     """Transient fronts (error vs wall time) and equilibrium times, one row per scene (PNG)."""
     import matplotlib
@@ -404,5 +422,5 @@ def main(json_path=None, plot_path=None, quick: bool = False, scheduler: str | N
     else:
         write_file_text(json_path, text)
         log(f"wrote {json_path}")
-    log(json.dumps(jsonable(result["summary"]), indent=1))
+    log(summary_text(result["summary"]))  # the JSON went to its file (or is stdout)
     return 0

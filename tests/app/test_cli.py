@@ -117,6 +117,16 @@ def test_until_equilibrium_counts_real_steps(tmp_path):
     assert at["positions"] == res["positions"]
 
 
+def test_a_run_that_does_not_reach_equilibrium_exits_1(tmp_path):
+    """--until-equilibrium that stops at --max-steps short of it exits 1 and says so (the
+    JSON is still printed, converged false). Before, it exited 0."""
+    out = tissue("run", _small_loaded_scene(tmp_path), "--until-equilibrium", "--max-steps", "5",
+                 "--json")
+    assert out.returncode == 1, (out.returncode, out.stderr)
+    assert json.loads(out.stdout)["converged"] is False
+    assert "not at equilibrium after 5 steps" in out.stderr and "--max-steps" in out.stderr
+
+
 def test_unknown_scene_key_suggests_the_closest(tmp_path):
     path = tmp_path / "typo.toml"
     path.write_text('name = "x"\n[physics.strucural]\nk = 3\n[interaction]\nradiuss = 1.0\n')
