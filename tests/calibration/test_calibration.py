@@ -181,3 +181,28 @@ def test_example_measurement_is_valid_and_scene_toml_round_trips():
     assert len(meas.cases) == 3
     scene = _scene()
     assert scene_from_toml(scene_to_toml(scene)) == scene
+
+
+def test_a_measurement_in_metres_is_converted_to_mm_and_an_unknown_unit_refused(tmp_path):
+    """`units` converts (m, cm, um -> mm: the scene's data units) or is refused naming the
+    value. Before, "m" was accepted and printed, nothing rescaled."""
+    from tissue.calibration.measurement import load_measurement
+
+    src = pathlib.Path(__file__).resolve().parents[2] / "examples" / "calibration"
+    data = json.loads((src / "e2_measurement.json").read_text())
+    mm = load_measurement(src / "e2_measurement.json")
+    metres = json.loads(json.dumps(data))
+    metres["units"], metres["sigma"] = "m", data["sigma"] / 1000.0
+    for case in metres["cases"]:
+        case["positions"] = [None if p is None else [c / 1000.0 for c in p]
+                             for p in case["positions"]]
+    (tmp_path / "m.json").write_text(json.dumps(metres))
+    m = load_measurement(tmp_path / "m.json")
+    assert m.units == "mm" and m.sigma == pytest.approx(mm.sigma)
+    for a, b in zip(m.cases, mm.cases, strict=True):
+        for p, q in zip(a.positions, b.positions, strict=True):
+            assert (p is None) == (q is None) and (p is None or np.allclose(p, q, rtol=1e-12))
+    metres["units"] = "furlong"
+    (tmp_path / "f.json").write_text(json.dumps(metres))
+    with pytest.raises(DataError, match="units: 'furlong' is not a length unit"):
+        load_measurement(tmp_path / "f.json")

@@ -66,6 +66,14 @@ SIGMA_RANGE = (1e-9, 1e3)
 FORCE_BOUND = 1e6
 
 
+#: length units a measurement file may use, and their size in mm (the scene's data units)
+LENGTH_UNITS = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "um": 1e-3, "µm": 1e-3}
+
+
+def _scaled(points: list, f: float) -> list:
+    return [None if p is None else tuple(f * c for c in p) for p in points]
+
+
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -120,12 +128,33 @@ class Measurement(_Strict):
 
     name: str = ""
     description: str = ""
-    units: str = Field("mm", description="length unit of every position and sigma")
+    units: str = Field("mm", description="length unit of every position and sigma: mm, cm, m or "
+                                         "um, converted to mm (the scene's data units) on load")
     rest: list[list[Vec3]] | None = Field(
         None, description="(m, n, 3) rest lattice, row-major; absent = the scene's")
     sigma: Positive | None = Field(None, description="default standard deviation (length)")
     cases: list[LoadCase] = Field(default_factory=list)
     series: list[TimeSeries] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _in_mm(self) -> Measurement:
+        """Every length converted to mm (positions, rest, sigma): the model's data units."""
+        f = LENGTH_UNITS.get(self.units)
+        if f is None:
+            raise ValueError(f"units: {self.units!r} is not a length unit this reads; expected "
+                             f"one of {', '.join(LENGTH_UNITS)} (converted to mm)")
+        if f != 1.0:
+            for c in self.cases:
+                c.positions = _scaled(c.positions, f)
+                c.sigma = None if c.sigma is None else c.sigma * f
+            for t in self.series:
+                t.positions = [_scaled(row, f) for row in t.positions]
+                t.sigma = None if t.sigma is None else t.sigma * f
+            if self.rest is not None:
+                self.rest = [_scaled(row, f) for row in self.rest]
+            self.sigma = None if self.sigma is None else self.sigma * f
+            self.units = "mm"
+        return self
 
     @model_validator(mode="after")
     def _consistent(self) -> Measurement:
