@@ -206,3 +206,29 @@ def test_a_measurement_in_metres_is_converted_to_mm_and_an_unknown_unit_refused(
     (tmp_path / "f.json").write_text(json.dumps(metres))
     with pytest.raises(DataError, match="units: 'furlong' is not a length unit"):
         load_measurement(tmp_path / "f.json")
+
+
+def test_a_fitted_scene_runs_as_written_when_the_fit_is_much_stiffer(tmp_path):
+    """Fitted stiffness 40-80 x the template's: the template's explicit dt 0.02 s diverges
+    on the fitted model (`tissue run` ended "converged: False"), so the fitted scene is
+    written with a guarded step (substeps, the frame's time kept) and reaches equilibrium."""
+    from tissue.batch import run_batch
+    from tissue.calibration.report import write_fitted_scene
+    from tissue.scene import load_scene_file
+    from tissue.studies.scenes import scene_rest_lattice, scene_with
+
+    src = ROOT / "examples" / "calibration" / "e2.toml"
+    template = load_scene_file(src)
+    truth = scene_with(template, {"physics.structural.k": 400.0, "physics.shear.k": 200.0})
+    meas = synthetic_measurement(truth, scene_rest_lattice(template), [[(4, (0.0, 10.0, 20.0))]])
+    (tmp_path / "m.json").write_text(meas.model_dump_json())
+    report = calibrate(template, meas, ["structural.k", "shear.k"])
+    said = []
+    out = tmp_path / "fitted.toml"
+    write_fitted_scene(template, report, str(out), str(tmp_path / "m.json"), True, log=said.append)
+    fitted = load_scene_file(out)
+    ph = fitted.physics
+    assert said and "unstable for the fitted model" in said[0], said
+    assert ph.dt < template.physics.dt
+    assert ph.dt * ph.substeps == pytest.approx(template.physics.dt * template.physics.substeps)
+    assert run_batch(str(out), until_equilibrium=True, max_steps=200_000)["converged"]

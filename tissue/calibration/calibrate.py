@@ -36,7 +36,8 @@ from tissue.scene import Scene
 from tissue.studies.runner import run_tasks
 from tissue.studies.scenes import scene_from_toml, scene_model, scene_to_toml, scene_with
 
-__all__ = ["Cancelled", "calibrate", "fit_task", "fitted_scene", "start_points", "synthetic_measurement"]
+__all__ = ["Cancelled", "calibrate", "fit_task", "fitted_scene", "stable_as_written", "start_points",
+           "synthetic_measurement"]
 
 
 def start_points(x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, starts: int,
@@ -172,6 +173,29 @@ def fitted_scene(scene: Scene, report: dict, measurement_file: str | None = None
     if measurement_file is not None:
         values["measurement"] = measurement_file
     return scene_with(scene, values, source="fitted scene")
+
+
+def stable_as_written(scene: Scene, rest: np.ndarray) -> tuple[Scene, str | None]:
+    """``scene`` with a step its own model is stable at: the fitted stiffness may be far
+    above the template's, whose explicit dt then diverges. With ``physics.accuracy =
+    manual`` the step is guarded (:func:`tissue.stepping.autostep.guard_step`: split into
+    substeps, or another integrator) and the frame's time kept (dt x substeps); an automatic
+    accuracy chooses its own step. Returns the scene and a sentence saying what changed
+    (None: nothing). rest: the rest lattice (P, Q, 3) float64."""
+    from tissue.stepping.autostep import guard_step
+
+    ph = scene.physics
+    if ph.accuracy != "manual" or ph.tolerance is not None:
+        return scene, None
+    d = guard_step(scene_model(scene, rest), ph.integrator, ph.dt)
+    if d.action == "ok":
+        return scene, None
+    fixed = scene_with(scene, {"physics.integrator": d.integrator, "physics.dt": d.dt,
+                               "physics.substeps": ph.substeps * d.substeps},
+                       source="fitted scene")
+    return fixed, (f"the template's step ({ph.integrator}, dt = {ph.dt:g} s) is unstable for the "
+                   f"fitted model: written as {d.integrator}, dt = {d.dt:.6g} s x "
+                   f"{ph.substeps * d.substeps} substeps ({d.message})")
 
 
 def synthetic_measurement(scene: Scene, rest: np.ndarray, cases: list[list[tuple[int, tuple]]],

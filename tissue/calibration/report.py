@@ -14,12 +14,12 @@ from pathlib import Path
 
 import numpy as np
 
-from tissue.calibration.calibrate import calibrate, fitted_scene
+from tissue.calibration.calibrate import calibrate, fitted_scene, stable_as_written
 from tissue.calibration.measurement import check_measurement, load_measurement
 from tissue.files import atomic_output, write_file_text
 from tissue.scene import Scene, resolve_scene
 from tissue.studies.runner import terminal_progress
-from tissue.studies.scenes import scene_to_toml, scene_with
+from tissue.studies.scenes import scene_rest_lattice, scene_to_toml, scene_with
 from tissue.studies.sweep import write_json
 
 __all__ = ["fitted_data_path", "main", "plot_report", "summary", "write_fitted_scene"]
@@ -95,8 +95,9 @@ def fitted_data_path(out: str) -> Path:
 
 
 def write_fitted_scene(scene: Scene, report: dict, out: str, measurement_path: str,
-                       own_rest: bool) -> list[str]:
-    """Write the fitted scene TOML (and its rest frame when the measurement had one).
+                       own_rest: bool, log=print) -> list[str]:
+    """Write the fitted scene TOML (and its rest frame when the measurement had one), with a
+    step its fitted model is stable at (:func:`stable_as_written`; ``log`` says a change).
 
     File fields are written as absolute paths (the scene opens from anywhere); each file is
     written atomically."""
@@ -112,6 +113,11 @@ def write_fitted_scene(scene: Scene, report: dict, out: str, measurement_path: s
         fitted = scene_with(fitted, {"data.source": str(data_p.resolve()),
                                      "data.lattice": list(shape), "physics.lattice": "data"},
                             source="fitted scene")
+    else:
+        rest = scene_rest_lattice(fitted)
+    fitted, note = stable_as_written(fitted, rest)
+    if note:
+        log(f"{out_p}: {note}")
     write_file_text(out_p, scene_to_toml(fitted))
     return [str(out_p)] + written
 
