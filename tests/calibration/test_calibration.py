@@ -232,3 +232,27 @@ def test_a_fitted_scene_runs_as_written_when_the_fit_is_much_stiffer(tmp_path):
     assert ph.dt < template.physics.dt
     assert ph.dt * ph.substeps == pytest.approx(template.physics.dt * template.physics.substeps)
     assert run_batch(str(out), until_equilibrium=True, max_steps=200_000)["converged"]
+
+
+def test_a_failed_solve_is_a_rejected_step_not_a_failed_fit(monkeypatch):
+    """One model solve at a trial point fails (SuperLU's singular factor): the optimiser
+    rejects that step and goes on to the truth. Before, one failed solve aborted the start
+    ("calibration failed from every start")."""
+    from tissue.scene import load_scene_file
+    from tissue.studies.scenes import scene_rest_lattice, scene_with
+
+    template = load_scene_file(ROOT / "examples" / "calibration" / "e2.toml")
+    truth = scene_with(template, {"physics.structural.k": 10.0})
+    meas = synthetic_measurement(truth, scene_rest_lattice(template), [[(4, (0.0, 10.0, 20.0))]])
+    real, calls = Problem.residuals, []
+
+    def flaky(self, p):
+        calls.append(1)
+        if len(calls) == 2:  # the first trial step
+            raise RuntimeError("Factor is exactly singular")
+        return real(self, p)
+
+    monkeypatch.setattr(Problem, "residuals", flaky)
+    report = calibrate(template, meas, ["structural.k"])
+    assert report["starts"][0]["rejected_steps"] == 1
+    assert report["parameters"][0]["value"] == pytest.approx(10.0, rel=1e-6)

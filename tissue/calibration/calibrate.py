@@ -51,18 +51,53 @@ def start_points(x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, starts: int,
     return [np.clip(p, lo, hi) for p in pts]
 
 
+#: what a model solve at a trial point may raise: that point is a rejected step
+SOLVE_FAILURES = (TissueError, SimulationDiverged, np.linalg.LinAlgError, RuntimeError,
+                  ArithmeticError)
+#: a rejected point's residuals: this many times the start's largest residual
+REJECTED_SCALE = 1e3
+
+
+class _RejectFailedSolves:
+    """``prob.residuals`` for the optimiser, with a failed solve (or non-finite residuals)
+    answered by large residuals (:data:`REJECTED_SCALE` x the start's largest), so the
+    trust-region step is rejected and shrunk instead of the whole fit aborting. A failure
+    at the start itself is raised (there is no step to reject)."""
+
+    def __init__(self, prob: Problem) -> None:
+        self.prob, self.rejected, self._bad = prob, 0, None
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        try:
+            r = self.prob.residuals(x)
+        except SOLVE_FAILURES:
+            if self._bad is None:
+                raise
+            r = None
+        if r is not None and np.isfinite(r).all():
+            if self._bad is None:
+                self._bad = np.full(len(r), REJECTED_SCALE * max(1.0, float(np.abs(r).max())))
+            return r
+        if self._bad is None:
+            raise SimulationDiverged("the residuals at the start are not finite")
+        self.rejected += 1
+        return self._bad
+
+
 def _fit(prob: Problem, x0: np.ndarray, max_nfev: int) -> dict:
     t0, s0 = time.perf_counter(), prob.solves
     out = {"x0": x0.tolist(), "x": None, "cost": None, "nfev": 0, "njev": 0, "success": False}
+    fun = _RejectFailedSolves(prob)
     try:
-        res = least_squares(prob.residuals, x0, jac=prob.jacobian,
+        res = least_squares(fun, x0, jac=prob.jacobian,
                             bounds=(prob.lower, prob.upper), method="trf", x_scale="jac",
                             ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=max_nfev)
         out.update(x=res.x.tolist(), cost=float(2.0 * res.cost), nfev=int(res.nfev),
                    njev=int(res.njev or 0), success=bool(res.status > 0), message=res.message)
-    except (TissueError, SimulationDiverged, np.linalg.LinAlgError, RuntimeError) as exc:
+    except SOLVE_FAILURES as exc:
         out["message"] = f"{type(exc).__name__}: {exc}"
-    out.update(solves=prob.solves - s0, wall_time=time.perf_counter() - t0)
+    out.update(solves=prob.solves - s0, wall_time=time.perf_counter() - t0,
+               rejected_steps=fun.rejected)
     return out
 
 
