@@ -220,6 +220,23 @@
     }, true);
     w.addEventListener("pointercancel", endPress, true);
     w.addEventListener("dragend", endPress, true);
+
+    // Not texture work either: viser 1.1.1's uPlot wrapper (uplot-react, resetScales
+    // false) redraws a chart on new data without recalculating its axes (uPlot's
+    // redraw(true, false)), so a chart whose axes came out empty (made while the page was
+    // busy: seen under load in headless Chromium) kept no tick labels for good. Once a
+    // second, a chart with data and a size and an axis without ticks gets its axes
+    // recalculated (charts found through the client's own e2e hook, as the meshes are).
+    setInterval(() => {
+      const reg = (w.__viserTestpoints || {}).uplots || {};
+      for (const { chart } of Object.values(reg)) {
+        const x = chart && chart.data && chart.data[0];
+        if (!x || x.length < 2 || !chart.bbox || chart.bbox.width <= 0) continue;
+        if (chart.axes.some((a) => a.show !== false && !(a._values && a._values.length))) {
+          chart.redraw(false, true);
+        }
+      }
+    }, 1000);
   }
   if (cfg) K.register(cfg);
 })

@@ -217,3 +217,25 @@ def _is_number(text: str) -> bool:
     except ValueError:
         return False
     return True
+
+
+def test_a_chart_whose_axes_came_out_empty_gets_them_back(page, app_server):
+    """viser's uPlot wrapper redraws on new data without recalculating the axes, so a chart
+    whose ticks came out empty (seen under load: the last CI run) kept empty axes. The
+    page keeper recalculates them: emptied by hand here, they are back within seconds."""
+    with httpx.Client(base_url=app_server.api_url, timeout=30) as api:
+        api.post("/api/forces", json={"particle": 136, "force": [0.0, 0.0, 2.0]})
+        try:
+            if not page.evaluate(_SHOWN_JS):
+                _open_folder(page, "Plots")
+            _charts(page)  # drawn, with data and ticks
+            page.evaluate("""() => Object.values(window.__viserTestpoints.uplots)
+                               .forEach(({chart}) => chart.axes.forEach((a) => { a._values = []; }))""")
+            end = time.monotonic() + timing.limit(10.0)
+            axes = page.evaluate(_Y_AXIS_JS)
+            while time.monotonic() < end and not all(a["ticks"] for a in axes):
+                page.wait_for_timeout(250)
+                axes = page.evaluate(_Y_AXIS_JS)
+        finally:
+            api.delete("/api/forces")
+    assert len(axes) >= 3 and all(len(a["ticks"]) >= 3 for a in axes), axes
