@@ -78,20 +78,22 @@ class Simulation:
                                        reference=self._start_tissue)
         rest = self.player.seek(scene.playback.frame / scene.data.fps)
         model = build_model(rest, physics_model_params(scene.physics))
-        self._start = (rest, scene.physics, None)  # rest lattice, [physics], its Model (lazy)
+        self._start = (scene.physics, None)  # the start's [physics], its Model (lazy)
         self.stepper = Stepper(model, self.shape, scene.physics, scene.interaction,
                                1.0 / scene.playback.fps)
         self.stepper.start()
         self._active = False
 
     def _start_tissue(self) -> Model:
-        """The tissue as the scene started: a Model of its ``[physics]`` table then, on its
-        start rest lattice (built at the first grab; coefficient changes edit the live model
-        in place and leave this one). What a drag from the model is derived from."""
-        rest, physics, model = self._start
-        if model is None:
-            model = build_model(rest, physics_model_params(physics))
-            self._start = (rest, physics, model)
+        """The tissue as the scene started: a Model of its ``[physics]`` table then, on the
+        current rest lattice (the beat moves it; ~1-2 ms to build, at a grab). Coefficient
+        changes edit the live model in place and leave this one: what a drag from the model
+        is derived from."""
+        physics, model = self._start
+        rest = self.model.rest
+        if model is None or not np.array_equal(model.rest, rest):
+            model = build_model(self.model.lattice(rest), physics_model_params(physics))
+            self._start = (physics, model)
         return model
 
     # ------------------------------------------------------------------ parts

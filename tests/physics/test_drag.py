@@ -190,3 +190,18 @@ def test_a_softer_tissue_moves_further_under_the_same_pull(sim):
     print(f"\nsame pull, 4x softer: moved {moved[0]:.3f} -> {moved[1]:.3f} mm "
           f"({moved[1] / moved[0]:.2f}x), force {force[0]:.1f} -> {force[1]:.1f} fu")
     assert moved[1] >= 1.2 * moved[0] and force[1] <= 0.6 * force[0], (moved, force)
+
+
+def test_an_unchanged_tissue_gets_the_spring_of_the_live_model_at_any_frame(sim):
+    """The reference tissue sits on the current rest lattice: at frame 120 (the beat has
+    moved the rest lattice since the start) an unchanged tissue's pull is the one derived
+    from the live model. Before, it was derived on the start frame's lattice: 861 instead
+    of 470 force/mm (the dynamic law read the beat's stretch as strain)."""
+    from tissue.physics.drag import auto_drag_setting
+
+    sim.set_playback(playing=False, frame=120)
+    p = sim.state.x[_centre(sim)].copy()
+    live = auto_drag_setting(sim.model, sim.state, p, 0.1)
+    ref = sim.interaction.setting(sim.model, sim.state, p)
+    assert ref.stiffness == pytest.approx(live.stiffness, rel=1e-9)
+    assert ref.max_force == pytest.approx(live.max_force, rel=1e-9)
