@@ -851,11 +851,15 @@ class TissueViewer:
         return pose
 
     def _aim(self, clients: list, view: View, fov_deg: float) -> None:
-        """Point each client's camera at the surface, framed for its own canvas."""
+        """Point each client's camera at the surface, framed for its own canvas (one pose per
+        canvas size: a class's tabs mostly share a few)."""
+        poses: dict[tuple[int, int], CameraPose] = {}
         for c in clients:
             try:
                 page = self._page(c)
-                pose = self.camera_pose(view, fov_deg=fov_deg, page=page)
+                pose = poses.get(page)
+                if pose is None:
+                    pose = poses[page] = self.camera_pose(view, fov_deg=fov_deg, page=page)
                 with self._lock:
                     self._pages[c.client_id] = page
                 with c.atomic():
