@@ -112,7 +112,11 @@ def test_a_worker_that_dies_is_restarted(two_workers):
         if s["id"] != "default":
             http.delete(f"/api/sessions/{s['id']}")
     (old,) = worker1()
-    made = [create(), create()]  # one per process (each goes where there is most room)
+    # each goes where there is most room, as the status thread last counted it (it lags the
+    # deletions above by up to a poll): create until one is on worker 1
+    made = [create(), create()]
+    while not any(i.startswith("w1-") for i in made) and len(made) < 4:
+        made.append(create())
     before = [i for i in made if i.startswith("w1-")]
     assert before, made
     old.kill()
