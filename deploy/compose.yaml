@@ -4,8 +4,9 @@
 #   docker compose -f deploy/compose.yaml up --build
 #   open http://localhost:8088/?token=$TISSUE_TOKEN   (every tab its own tissue; REST: /api/...)
 #
-# Served under another name than localhost:8088, set TISSUE_PUBLIC_HOST to the name:port the
-# browsers use (each replica refuses other Host names: DNS rebinding).
+# Served under another name than localhost:8088 or 127.0.0.1:8088 (both answered), set
+# TISSUE_PUBLIC_HOST to the name:port the browsers use (each replica refuses other Host
+# names: DNS rebinding).
 #
 # Each replica runs `tissue serve --mode private` (a tissue per browser tab) and holds its
 # sessions in memory only (nothing on disk is shared), so replicas are interchangeable; the
@@ -20,6 +21,7 @@ x-replica: &replica
   image: tissue:latest
   command: ["tissue", "serve", "--host", "0.0.0.0", "--headless", "--port", "8080",
             "--allow-host", "${TISSUE_PUBLIC_HOST:-localhost:8088}",
+            "--allow-host", "localhost:8088", "--allow-host", "127.0.0.1:8088",
             "--mode", "private", "--workers", "2", "--max-sessions", "5", "--idle-minutes", "10",
             # the proxy's X-Forwarded-For names each student (per-client bounds); only the
             # proxy reaches the replicas (no published port), so its network is trusted

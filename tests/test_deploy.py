@@ -79,9 +79,21 @@ def test_compose_runs_private_replicas_behind_the_sticky_proxy():
     assert "hash $tissue_route;" in body and "consistent" not in body
     assert re.findall(r"server ([\w-]+):(\d+);", body) == [(r, "8080") for r in replicas]
     assert "proxy_set_header Host $http_host;" in conf  # the replicas check the public Host
+    from tissue_app.web.gateway import Policy, allowed_hosts
+
     for n in replicas:
         cmd = doc["services"][n]["command"]
         assert "--allow-host" in cmd and "--api-port" not in cmd
+        # the names a browser opens the published port by (TISSUE_PUBLIC_HOST unset) pass
+        # the replica's Host check; another name does not
+        extra = [re.sub(r"\$\{TISSUE_PUBLIC_HOST:-([^}]*)\}", r"\1", cmd[i + 1])
+                 for i, a in enumerate(cmd) if a == "--allow-host"]
+        port = int(cmd[cmd.index("--port") + 1])
+        policy = Policy(hosts=allowed_hosts("0.0.0.0", port, extra), port=port, wildcard=True)
+        published = proxy["ports"][0].split(":")[0]
+        for host in (f"localhost:{published}", f"127.0.0.1:{published}"):
+            assert policy.host_ok(host), (host, extra)
+        assert not policy.host_ok(f"evil.example:{published}")
 
 
 def test_kubernetes_manifests_validate_and_a_broken_one_does_not():

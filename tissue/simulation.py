@@ -175,6 +175,16 @@ class Simulation:
         """Whether the last frame stepped the physics."""
         return self._active
 
+    @property
+    def frame_rate(self) -> float:
+        """Frames per second the next frame needs (1/s): ``playback.fps`` while the physics
+        runs or a drag is held, ``playback.watch_fps`` (at most fps; 0: fps) while the
+        tissue only follows the beat: the heartbeat is smooth at 30 Hz, a drag wants 60."""
+        pb = self.scene.playback
+        if self._active or self.interaction.active or not pb.watch_fps:
+            return pb.fps
+        return min(pb.watch_fps, pb.fps)
+
     # ------------------------------------------------------------------ building
     def _check_scene_indices(self) -> None:
         n = self.shape[0] * self.shape[1]

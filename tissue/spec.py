@@ -19,7 +19,15 @@ from dataclasses import dataclass
 from functools import cache
 from typing import Annotated, Any, Literal, Optional, get_args, get_origin
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, create_model, model_validator
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    create_model,
+    field_validator,
+    model_validator,
+)
 
 from tissue.names import (
     ACCURACY_NAMES,
@@ -271,6 +279,16 @@ class PlaybackSpec(Table):
     fps: Annotated[float, Field(gt=0.0, le=240.0, allow_inf_nan=False)] = Field(
         60.0, description="simulation / display frame rate"
     )
+    watch_fps: Annotated[float, Field(ge=0.0, le=240.0, allow_inf_nan=False)] = Field(
+        30.0, description="frame rate while the tissue only follows the beat (nothing "
+        "dragged, loaded or settling), at most fps; 0: fps; else at least 1")
+
+    @field_validator("watch_fps")
+    @classmethod
+    def _watch_rate(cls, v: float) -> float:
+        if 0.0 < v < 1.0:  # a frame a minute would stall the loop's commands' frames
+            raise ValueError(f"{v}: expected 0 (the full rate) or 1..240 frames/s")
+        return v
 
 
 class ServeSpec(Table):

@@ -76,8 +76,8 @@ def private_drag_message(phase: str, hit, pointer, owner: str, name: str = MESH_
 class TabClient(ViewerClient):
     """A viewer client that knows its own tissue: ``owner`` (the scope id of the streamed
     mesh it was sent), ``vertices`` (V, 3) float32 of the first mesh it received, and
-    ``session_id`` (from the panel's session label). Counts mesh updates from ``t_count``
-    on (``counted``)."""
+    ``session_id`` (from the panel's session label). Counts mesh updates and received bytes
+    from ``t_count`` on (``counted``, ``bytes_counted``); ``drags`` False: it only watches."""
 
     def __init__(self, url: str, name: str = "client") -> None:
         super().__init__(url, decode=True, name=name)
@@ -88,12 +88,15 @@ class TabClient(ViewerClient):
         self.markdown: list[str] = []  # the panel's markdown texts received (first 200 chars)
         self.t_count = math.inf
         self.counted = 0
+        self.bytes_counted = 0  # websocket payload bytes received from t_count on
+        self.drags = True  # False: the tab only watches
 
     def _inspect(self, raw: bytes) -> None:
         before = self.mesh_updates
         super()._inspect(raw)
-        if self.mesh_updates > before and time.perf_counter() >= self.t_count:
+        if time.perf_counter() >= self.t_count:
             self.counted += self.mesh_updates - before
+            self.bytes_counted += len(raw)
         if self.owner is not None and self.session_id is not None:
             return
         try:
@@ -203,11 +206,14 @@ async def _sample_process(pid: int, t0: float, every: float, out: list,
             last = now
 
 
-async def _run(server: ServerProcess, seconds: float, n: int, sample_s: float) -> dict:
+async def _run(server: ServerProcess, seconds: float, n: int, sample_s: float,
+               dragging: int) -> dict:
     t0 = time.perf_counter()
     stop = asyncio.Event()
     errors: list[str] = []
     clients = [TabClient(server.viewer_url, name=f"client-{i}") for i in range(n)]
+    for c in clients[dragging:]:
+        c.drags = False
     for c in clients:
         try:
             await c.connect()
@@ -215,7 +221,8 @@ async def _run(server: ServerProcess, seconds: float, n: int, sample_s: float) -
             errors.append(f"{c.name}: could not connect: {type(exc).__name__}: {exc}")
     sessions: list = []
     proc: list = []
-    tasks = [asyncio.ensure_future(_drive(c, stop, 0.05 * i)) for i, c in enumerate(clients)]
+    tasks = [asyncio.ensure_future(_drive(c, stop, 0.05 * i))
+             for i, c in enumerate(clients) if c.drags]
     tasks += [asyncio.ensure_future(_poll_sessions(server.api_url, t0, sessions, errors, stop)),
               asyncio.ensure_future(_sample_process(server.pid, t0, sample_s, proc, stop))]
     t_count = t0 + min(WARMUP_S, 0.3 * seconds)
@@ -249,7 +256,7 @@ async def _physics_active(api_url: str, clients: list[TabClient]) -> dict[str, b
     async with httpx.AsyncClient(base_url=api_url.rstrip("/"), timeout=10.0) as http:
         for _ in range(6):
             for c in clients:
-                if c.session_id and not out.get(c.session_id):
+                if c.drags and c.session_id and not out.get(c.session_id):
                     r = await http.get(f"/api/sessions/{c.session_id}/state")
                     out[c.session_id] = r.status_code == 200 and r.json()["physics_active"]
             await asyncio.sleep(0.25)
@@ -257,21 +264,24 @@ async def _physics_active(api_url: str, clients: list[TabClient]) -> dict[str, b
 
 
 def run_private(clients: int = 4, seconds: float = 60.0, scene: str = "heart",
-                sample_s: float = 2.0, workers: str = "auto") -> dict:
+                sample_s: float = 2.0, workers: str = "auto", dragging: int | None = None) -> dict:
     """One capacity run against a fresh private-mode server (``workers``: its
-    ``--workers``, each process allowed every client); returns the report."""
+    ``--workers``, each process allowed every client); ``dragging`` of the ``clients``
+    drag (default all), the others watch; returns the report."""
+    dragging = clients if dragging is None else dragging
     server = ServerProcess(scene, extra_args=["--mode", "private", "--max-sessions",
                                               str(clients + 1), "--workers", str(workers)])
     load_start = os.getloadavg()
     server.start()
     try:
-        res = asyncio.run(_run(server, seconds, clients, sample_s))
+        res = asyncio.run(_run(server, seconds, clients, sample_s, dragging))
     finally:
         code = server.stop()
     load_end = os.getloadavg()
     problems = log_problems(server.log())
     cl: list[TabClient] = res["clients"]
     rates = [c.counted / res["counted_s"] for c in cl]
+    bytes_s = [c.bytes_counted / res["counted_s"] for c in cl]
     last = res["sessions"][-1][1] if res["sessions"] else []
     tabs = [s for s in last if s["origin"] == "tab"]
     steady = [p for p in res["proc"] if p[0] >= min(WARMUP_S, 0.3 * seconds)] or res["proc"]
@@ -288,6 +298,10 @@ def run_private(clients: int = 4, seconds: float = 60.0, scene: str = "heart",
         "loadavg_start": load_start, "loadavg_end": load_end,
         "updates_per_s": {**percentiles(rates), "min": min(rates, default=0.0),
                           "per_client": [round(r, 2) for r in rates]},
+        "dragging": dragging, "watching": clients - dragging,
+        "updates_per_s_by_role": _by_role(rates, cl),
+        # websocket payload bytes per second received by each tab (after the warm-up)
+        "bytes_per_s": {**_by_role(bytes_s, cl), "per_client": [round(b) for b in bytes_s]},
         "target_updates_per_s": TARGET_UPDATES_PER_S,
         "held": bool(rates) and min(rates) >= TARGET_UPDATES_PER_S and not errors,
         "sessions_seen": len(tabs), "distinct_owners": len({(c.session_id, c.owner) for c in cl}),
@@ -306,8 +320,19 @@ def run_private(clients: int = 4, seconds: float = 60.0, scene: str = "heart",
         "errors": errors[:200], "error_count": len(errors),
     }
     report["passed"] = report["held"] and report["nonfinite"] == 0 and \
-        report["sessions_dragged"] == clients
+        report["sessions_dragged"] == dragging
     return report
+
+
+def _by_role(values: list[float], clients: list[TabClient]) -> dict:
+    """min / median / max of ``values`` (one per client) for the dragging and the watching
+    tabs (None for a role no tab has)."""
+    out = {}
+    for role, drags in (("dragging", True), ("watching", False)):
+        v = [x for x, c in zip(values, clients, strict=True) if c.drags == drags]
+        out[role] = ({"min": round(min(v), 2), "median": round(float(np.median(v)), 2),
+                      "max": round(max(v), 2)} if v else None)
+    return out
 
 
 def compare_scheduling(n: int = 8, seconds: float = 10.0, scene: str = "heart",
@@ -389,7 +414,9 @@ def _check(clients: int, seconds: float, sample_s: float) -> None:
 def table_row(r: dict) -> str:
     """One line of the capacity table in docs/classroom.md."""
     u = r["updates_per_s"]
-    return (f"| {r['clients']} | {u['min']:.1f} / {u['median']:.1f} | "
+    k = r.get("dragging", r["clients"])
+    n = r["clients"] if k == r["clients"] else f"{r['clients']} ({k} dragging)"
+    return (f"| {n} | {u['min']:.1f} / {u['median']:.1f} | "
             f"{r['session_frame_ms']['p95_max']:.2f} | {r['server_cpu_pct_one_core']:.0f} % | "
             f"{r['cpu_ms_per_session_frame']:.2f} | {r['rss_mb']['max']:.0f} | "
             f"{'yes' if r['held'] else 'no'} | {r['loadavg_end'][0]:.1f} |")
@@ -400,27 +427,57 @@ TABLE_HEAD = ("| clients | updates/s per client (min / median) | p95 frame ms (w
               "| machine load (1 min) |\n|---|---|---|---|---|---|---|---|")
 
 
+def dragging_count(spec: str | None, clients: int) -> int:
+    """How many of ``clients`` drag: ``spec`` None or "all" (every one), an integer K
+    (0..clients) or a fraction "A/B" of the clients (rounded, at least 1)."""
+    if spec is None or spec == "all":
+        return clients
+    try:
+        if "/" in spec:
+            a, b = (float(x) for x in spec.split("/", 1))
+            if not (a >= 0 and b > 0 and a <= b):
+                raise ValueError
+            return max(1, round(clients * a / b))
+        k = int(spec)
+    except ValueError:
+        raise ParameterError(f"--dragging {spec!r}: expected all, a count or a fraction "
+                             "such as 1/3") from None
+    if not 0 <= k <= clients:
+        raise ParameterError(f"--dragging {k}: expected 0..{clients} (the --clients)")
+    return k
+
+
 def main(clients: int = 4, minutes: float = 1.0, seconds: float | None = None,
          scene: str = "heart", json_path: str | None = None, sample_s: float = 2.0,
-         sweep: str | None = None, workers: str = "auto") -> int:
-    """``tissue load --mode private``: one run (or a sweep), the JSON, a summary."""
+         sweep: str | None = None, workers: str = "auto", dragging: str | None = None) -> int:
+    """``tissue load --mode private``: one run (or a sweep), the JSON, a summary.
+    A sweep also reports ``largest_held``: the largest client count whose run held."""
     duration = float(seconds) if seconds is not None else float(minutes) * 60.0
     counts = [int(x) for x in sweep.split(",")] if sweep else [clients]
     for n in counts:
         _check(n, duration, sample_s)
+        dragging_count(dragging, n)
     from tissue.scene import resolve_scene
 
     resolve_scene(scene)
     reports = []
     print(TABLE_HEAD, flush=True)
     for n in counts:
-        r = run_private(n, duration, scene, sample_s, workers)
+        r = run_private(n, duration, scene, sample_s, workers, dragging_count(dragging, n))
         reports.append(r)
         print(table_row(r), flush=True)
+        b = r["bytes_per_s"]
+        print("  bytes/s per tab: " + ", ".join(
+            f"{role} median {b[role]['median'] / 1e6:.2f} MB/s (max {b[role]['max'] / 1e6:.2f})"
+            for role in ("dragging", "watching") if b[role]), flush=True)
         for e in r["errors"][:5]:
             print(f"  error: {e}", flush=True)
+    held = [r["clients"] for r in reports if r["passed"]]
+    if len(reports) > 1:
+        print(f"largest client count that held: {max(held) if held else 'none'}", flush=True)
     if json_path:
-        write_report(reports[0] if len(reports) == 1 else {"runs": reports}, json_path)
+        write_report(reports[0] if len(reports) == 1 else
+                     {"runs": reports, "largest_held": max(held, default=None)}, json_path)
     return 0 if all(r["passed"] for r in reports) else 1
 
 
@@ -474,5 +531,5 @@ def measure_memory(counts: tuple[int, ...] = (1, 5, 10), scene: str = "heart",
     return out
 
 
-__all__ = ["TabClient", "private_drag_message", "run_private", "main", "table_row",
+__all__ = ["TabClient", "private_drag_message", "run_private", "main", "table_row", "dragging_count",
            "compare_scheduling", "measure_memory"]

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import threading
 import time
 from collections import OrderedDict, deque
@@ -34,6 +35,8 @@ log = logging.getLogger("tissue.loop")
 FAILURE_LOG_PERIOD_S = 10.0
 #: a dormant loop looks at its dormancy this often (s) even without a command
 DORMANT_POLL_S = 1.0
+#: the frame rates a loop runs at, whatever a scene asks (frames/s)
+MIN_FPS, MAX_FPS = 1.0, 240.0
 
 
 Listener = Callable[[FrameInfo], None]
@@ -248,15 +251,27 @@ class SimulationLoop:
             log.exception("could not restore the last good state; showing the last frame")
             return self._latest
 
+    def _period(self) -> float:
+        """Seconds to the next frame: the simulation's ``frame_rate`` (lower while its
+        tissue only follows the beat), else the loop's ``fps``; within 1 .. 240 frames/s
+        whatever a scene says (the loop must come round to its commands)."""
+        try:
+            rate = float(getattr(self._sim, "frame_rate", self.fps))
+        except Exception:  # noqa: BLE001 - a frame rate that cannot be read: the loop's own
+            rate = self.fps
+        if not math.isfinite(rate) or rate <= 0:
+            rate = self.fps
+        return 1.0 / min(max(rate, MIN_FPS), MAX_FPS)
+
     def _loop(self) -> None:
-        period = 1.0 / self.fps
-        next_tick = time.perf_counter()
+        period = self._period()  # the wall time the next frame advances by
+        next_tick = last_tick = time.perf_counter()
         while self._running.is_set():
             if self._dormant:
                 self._wake.wait(DORMANT_POLL_S)  # a command or set_dormant wakes it
                 self._wake.clear()
                 self._drain()
-                next_tick = time.perf_counter()
+                next_tick = last_tick = time.perf_counter()
                 continue
             now = time.perf_counter()
             if now < next_tick:
@@ -264,6 +279,9 @@ class SimulationLoop:
                 self._wake.wait(next_tick - now)
                 self._wake.clear()
                 self._drain()
+                faster = self._period()
+                if faster < period:  # e.g. a drag began: its first frame comes sooner
+                    period, next_tick = faster, min(next_tick, last_tick + faster)
                 continue
             t0 = now
             self._drain()
@@ -275,6 +293,7 @@ class SimulationLoop:
             self._frame_times.append(ms)
             self._tick_times.append(t0)
             self._publish(info, ms)
+            last_tick, period = t0, self._period()
             next_tick += period
             if next_tick < time.perf_counter() - period:
                 next_tick = time.perf_counter()  # fell behind: no catch-up burst

@@ -180,7 +180,7 @@ def test_mouse_drag_moves_the_tissue_and_release_lets_it_return(page, api, app_s
     st = _state(api)
     (x0, y0), right, sign = _grab_point(page, st["positions"], 30, 0, 5)
     right = sign * right  # the drag's direction in the world
-    _press_and_move(page, x0, y0, sign * 30, 0)
+    _press_and_move(page, x0, y0, sign * 15, 0)  # 75 px: within the pull's force cap
     assert _wait(lambda: len(_drag_ids(app_server)) == 1, 20), (
         f"the drag did not reach the model: viser delivered {app_server.drag_log[-5:]}")
     moved = {}

@@ -134,7 +134,9 @@ def test_the_camera_keeps_the_whole_cycle_clear_of_the_panel(page, server):
     assert x.max() < left, f"tissue reaches x = {x.max():.0f} px, the panel starts at {left:.0f}"
 
 
-def test_a_150px_drag_moves_the_grab_point_most_of_the_pointer_offset(page, server):
+def test_a_75px_drag_moves_the_grab_point_most_of_the_pointer_offset(page, server):
+    """A short pull follows the pointer (a long one is held at the pull's force cap, so a
+    softer tissue goes further: tests/physics/test_drag.py)."""
     _textured(page)
     hide_overlays(page)
     server.loop.call(lambda s: s.set_playback(playing=False))
@@ -142,7 +144,7 @@ def test_a_150px_drag_moves_the_grab_point_most_of_the_pointer_offset(page, serv
         st = server.loop.latest()
         (x0, y0), _right, sign = _grab_point(page, st.positions, 30, 0, 5)
         server.drag_log.clear()
-        _press_and_move(page, x0, y0, sign * 30, 0)  # 5 x 30 px = 150 px
+        _press_and_move(page, x0, y0, sign * 15, 0)  # 5 x 15 px = 75 px
         assert _wait(lambda: bool(server.loop.latest().drags), 30), server.drag_log[-3:]
         pointer = {}
 
@@ -157,7 +159,7 @@ def test_a_150px_drag_moves_the_grab_point_most_of_the_pointer_offset(page, serv
             return pointer["offset"] > 0 and pointer["moved"] >= 0.5 * pointer["offset"]
 
         ok = _wait(followed, 20, 0.25)
-        print(f"\n150 px drag: pointer offset {pointer.get('offset', 0):.2f} mm, grab point moved "
+        print(f"\n75 px drag: pointer offset {pointer.get('offset', 0):.2f} mm, grab point moved "
               f"{pointer.get('moved', 0):.2f} mm")
         assert ok, pointer
         # the grab point and the target are shown
@@ -361,7 +363,8 @@ def test_the_force_displacement_chart_rescales_during_a_real_drag(page, server):
         def mm(c):  # the displacement axis' maximum in mm (its label names the factor)
             return c["dx"] * 10.0 ** _exp(c["labels"][0])
 
-        assert _wait(lambda: fills() and mm(seen[-1]) > 2 * mm(first), 20, 0.5), \
+        # (the pull's force cap holds the displacement near 1 mm: 2x the 30 px one)
+        assert _wait(lambda: fills() and mm(seen[-1]) > 1.5 * mm(first), 20, 0.5), \
             f"150 px: first {first}, last {seen[-1:]}"
         print(f"\nforce-displacement chart: 30 px {first}, 150 px {seen[-1]}")
     finally:
@@ -382,7 +385,10 @@ def test_a_small_window_frames_the_patch_clear_of_the_panel(page, server):
     server.loop.call(lambda s: s.set_playback(playing=False))
     seen = {}
     try:
-        time.sleep(2.0)  # the page reports its new size; its camera is framed again
+        # the page reports its new size and its camera is framed again for it
+        assert _wait(lambda: (w, h) in server.viewer._pages.values(), 20, 0.1), \
+            server.viewer._pages
+        time.sleep(1.0)
         left = _panel_left(page)
         for view in ("front", "top", "side"):
             server.viewer.set_view(view)  # as the camera dropdown does

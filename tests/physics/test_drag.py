@@ -177,8 +177,9 @@ def _softened(sim, scale: float) -> None:
 
 def test_a_softer_tissue_moves_further_under_the_same_pull(sim):
     """The pull's spring is derived from the tissue as the scene started: a tissue made 4x
-    softer with the sliders gets the same spring, moves further with less force. Before,
-    the spring was re-derived from the softened tissue at each grab: it moved 0.99x as far."""
+    softer with the sliders gets the same spring and force cap and moves at least twice as
+    far under a 1.5 mm pull. Before, the spring was re-derived from the softened tissue at
+    each grab (0.99x as far), then the cap reached a quarter of the patch (1.31x)."""
     stiff, _ = _pull(sim, POINTER_OFFSET_MM)
     soft_sim = build_simulation("heart")
     soft_sim.set_playback(playing=False)
@@ -189,7 +190,7 @@ def test_a_softer_tissue_moves_further_under_the_same_pull(sim):
     force = [float(np.linalg.norm(d.force)) for d in (stiff, soft)]
     print(f"\nsame pull, 4x softer: moved {moved[0]:.3f} -> {moved[1]:.3f} mm "
           f"({moved[1] / moved[0]:.2f}x), force {force[0]:.1f} -> {force[1]:.1f} fu")
-    assert moved[1] >= 1.2 * moved[0] and force[1] <= 0.6 * force[0], (moved, force)
+    assert moved[1] >= 2.0 * moved[0], (moved, force)
 
 
 def test_an_unchanged_tissue_gets_the_spring_of_the_live_model_at_any_frame(sim):

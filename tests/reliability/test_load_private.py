@@ -1,7 +1,7 @@
 """Issue 13: a short ``tissue load --mode private`` (the capacity run's small sibling).
 
 Runs the real command (it starts its own ``tissue serve --mode private`` child): first one
-tab alone for a baseline, then three tabs, each dragging its own tissue. The machine is
+tab alone for a baseline, then three tabs, two dragging their own tissue, one watching. The machine is
 shared, so the rate bound is relative to the baseline measured the same minute; the absolute
 capacity (>= 30 updates/s per tab) is the full run in docs/classroom.md.
 """
@@ -10,13 +10,15 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from .conftest import tissue
 
 
-def _run(tmp_path, n: int, seconds: int) -> dict:
+def _run(tmp_path, n: int, seconds: int, *extra: str) -> dict:
     out_json = tmp_path / f"private-{n}.json"
     out = tissue("load", "--mode", "private", "--clients", str(n), "--seconds", str(seconds),
-                 "--sample", "1", "--json", str(out_json), timeout=60 + 4 * seconds)
+                 "--sample", "1", "--json", str(out_json), *extra, timeout=60 + 4 * seconds)
     assert out.returncode in (0, 1), out.stderr
     assert "Traceback" not in out.stderr and "| clients |" in out.stdout
     return json.loads(out_json.read_text())
@@ -27,14 +29,33 @@ def test_private_load_short(tmp_path):
     assert base["errors"] == [] and base["sessions_dragged"] == 1
     b = base["updates_per_s"]["min"]
     assert b > 5, base["updates_per_s"]
-    r = _run(tmp_path, 3, 12)
+    r = _run(tmp_path, 3, 12, "--dragging", "2")
     assert r["errors"] == [], r["errors"]
     assert r["exit_code"] == 0, "the server stops cleanly on SIGTERM"
     assert r["sessions_seen"] == 3 and r["distinct_owners"] == 3, "a tissue per tab"
-    assert r["sessions_dragged"] == 3, "every tab's drag reached its own session"
+    assert (r["dragging"], r["watching"]) == (2, 1)
+    assert r["sessions_dragged"] == 2, "every dragging tab's drag reached its own session"
+    # every tab's traffic is measured; a watching tab receives the beating mesh too
+    traffic = r["bytes_per_s"]
+    assert len(traffic["per_client"]) == 3 and min(traffic["per_client"]) > 10_000, traffic
+    assert traffic["watching"]["min"] > 0 and traffic["dragging"]["min"] > 0, traffic
     assert r["nonfinite"] == 0
+    # a tissue that only beats is streamed at the watch rate (30 frames/s), never faster
+    assert r["updates_per_s_by_role"]["watching"]["max"] <= 33, r["updates_per_s_by_role"]
     # three tissues on two shared cores: each tab keeps a fair share of one tab's rate
     assert r["updates_per_s"]["min"] >= 0.4 * b, (b, r["updates_per_s"])
     assert all(f > 20 for f in r["session_fps"]), r["session_fps"]
     assert len(r["rss_mb"]["samples"]) >= 8 and r["rss_mb"]["max"] > base["rss_mb"]["max"]
     assert r["cpu_ms_per_session_frame"] > 0
+
+
+def test_dragging_is_a_count_a_fraction_or_all():
+    from tissue.errors import ParameterError
+    from tissue_tools.capacity import dragging_count
+
+    assert dragging_count(None, 30) == 30 and dragging_count("all", 30) == 30
+    assert dragging_count("10", 30) == 10 and dragging_count("1/3", 30) == 10
+    assert dragging_count("1/3", 1) == 1 and dragging_count("0", 5) == 0
+    for bad, needle in (("31", "0..30"), ("-1", "0..30"), ("x", "'x'"), ("3/2", "'3/2'")):
+        with pytest.raises(ParameterError, match=needle):
+            dragging_count(bad, 30)

@@ -18,8 +18,11 @@ material point towards a target, its total force clamped to ``F_max``
   ``k_d / (k_d + k_t) = 3/4`` of the pointer's offset in its stiffest direction, and
   more in the softer ones (out of the surface).
 - **Force cap** ``F_max = k_t * REACH_FRACTION * L`` with ``L`` the patch's shorter side:
-  the cap stops the pull where the linear tissue would be displaced by a quarter of
-  the patch, so pulls up to about that far follow the pointer; a harder pull saturates.
+  the cap stops the pull where the linear tissue would be displaced by a tenth of the
+  patch, so short pulls follow the pointer and a longer one holds the force: the same
+  mouse pull on a tissue made softer after the scene started moves it further (the
+  setting is derived from the tissue as the scene started, 4x softer moves 2x as far
+  under a 1.5 mm pull on the sample).
 
 Units: data units (mm for the sample), force units of the model. Costs one sparse
 solve of at most ``3 (2 LOCAL_RINGS + 1 + ...)^2`` unknowns per grab (~1 ms at 16 x 16,
@@ -51,7 +54,7 @@ __all__ = [
 
 GRAB_RADIUS_SPACINGS = 2.5
 STIFFNESS_RATIO = 3.0
-REACH_FRACTION = 0.25
+REACH_FRACTION = 0.1  # a quarter moved a 4x softer tissue only 1.3x as far
 LOCAL_RINGS = 6
 
 
