@@ -97,3 +97,9 @@ def test_the_classroom_capacity_tables_are_the_committed_json():
         lines = [*TABLE_HEAD.splitlines(), *(table_row(r) for r in runs)]
         missing = [ln for ln in lines if ln not in page]
         assert not missing, f"docs/classroom.md lines not from docs/{name} (regenerate): {missing[:3]}"
+    from tissue_tools.capacity import ROLE_TABLE_HEAD, role_row
+
+    runs = json.loads((ROOT / "docs" / "capacity_watch.json").read_text())["runs"]
+    lines = [*ROLE_TABLE_HEAD.splitlines(), *(role_row(r, r["variant"]) for r in runs)]
+    missing = [ln for ln in lines if ln not in page]
+    assert runs and not missing, f"docs/classroom.md not from docs/capacity_watch.json: {missing[:3]}"

@@ -427,6 +427,28 @@ TABLE_HEAD = ("| clients | updates/s per client (min / median) | p95 frame ms (w
               "| machine load (1 min) |\n|---|---|---|---|---|---|---|---|")
 
 
+ROLE_TABLE_HEAD = ("| run | clients | dragging tabs: updates/s (min / median) | watching tabs: "
+                   "updates/s (min / median) | p95 frame ms (worst session) | server CPU | "
+                   "CPU ms per session frame | MB/s per tab (dragging / watching, median) | "
+                   "machine load (1 min) |\n|---|---|---|---|---|---|---|---|---|")
+
+
+def role_row(r: dict, label: str = "") -> str:
+    """One line of docs/classroom.md's table of runs with dragging and watching tabs."""
+    u, b = r["updates_per_s_by_role"], r["bytes_per_s"]
+
+    def rates(role):
+        return f"{u[role]['min']:.1f} / {u[role]['median']:.1f}" if u[role] else "-"
+
+    def mb(role):
+        return f"{b[role]['median'] / 1e6:.2f}" if b[role] else "-"
+
+    return (f"| {label} | {r['clients']} ({r['dragging']} dragging) | {rates('dragging')} | "
+            f"{rates('watching')} | {r['session_frame_ms']['p95_max']:.1f} | "
+            f"{r['server_cpu_pct_one_core']:.0f} % | {r['cpu_ms_per_session_frame']:.2f} | "
+            f"{mb('dragging')} / {mb('watching')} | {r['loadavg_end'][0]:.1f} |")
+
+
 def dragging_count(spec: str | None, clients: int) -> int:
     """How many of ``clients`` drag: ``spec`` None or "all" (every one), an integer K
     (0..clients) or a fraction "A/B" of the clients (rounded, at least 1)."""
@@ -531,5 +553,5 @@ def measure_memory(counts: tuple[int, ...] = (1, 5, 10), scene: str = "heart",
     return out
 
 
-__all__ = ["TabClient", "private_drag_message", "run_private", "main", "table_row", "dragging_count",
+__all__ = ["TabClient", "private_drag_message", "run_private", "main", "table_row", "dragging_count", "role_row",
            "compare_scheduling", "measure_memory"]
