@@ -26,6 +26,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy.optimize import least_squares
 
+from tissue.calibration.diagnostics import fit_warnings, no_effect_reason
 from tissue.calibration.measurement import Load, LoadCase, Measurement, measurement_from_dict
 from tissue.calibration.parameters import FitParam, parse_fit
 from tissue.calibration.problem import Cancelled, Problem, equilibrium
@@ -169,8 +170,15 @@ def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitP
     r = prob.residuals(p)
     J = prob.jacobian(p)
     names = [q.name for q in params]
-    st = fit_statistics(J, r, names, prob.absolute_sigma)
+    model = prob.model_at(p)
+    built = {f: sl.stop - sl.start for f, sl in model.families.items()}
+    static_only = not measurement.series
+    shape = tuple(prob.rest.shape[:2])
+    why = {q.name: no_effect_reason(q, scene, built, shape, static_only) for q in params}
+    st = fit_statistics(J, r, names, prob.absolute_sigma, no_effect=why)
     pts = prob.point_residuals(p)
+    warnings = st["warnings"] + fit_warnings(params, p, x0, st["stderr"], float(r @ r),
+                                             st["dof"], prob.absolute_sigma, pts)
     dist = np.array([q["residual"] for q in pts])
     cases = [{"name": c.name or f"case {i}", "measured": [None if q is None else list(q)
                                                          for q in c.positions],
@@ -181,7 +189,7 @@ def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitP
                         "lo": _clean(q.lo), "hi": _clean(q.hi)}
                        for q, v, se, i in zip(params, p, st["stderr"], x0, strict=True)],
         "correlation": st["correlation"],
-        "warnings": st["warnings"],
+        "warnings": warnings,
         "unidentifiable": st["unidentifiable"],
         "residual": {"rms": float(np.sqrt(np.mean(dist ** 2))), "max": float(dist.max()),
                      "points": pts, "units": measurement.units},

@@ -30,13 +30,14 @@ def _finite_or_none(x: float) -> float | None:
 
 
 def fit_statistics(J: np.ndarray, r: np.ndarray, names: list[str],
-                   absolute_sigma: bool) -> dict:
+                   absolute_sigma: bool, no_effect: dict[str, str] | None = None) -> dict:
     """Standard errors, correlation matrix and identifiability warnings of a fit.
 
     J: (M, P) float64, r: (M,) float64 (both divided by the sigmas when
     ``absolute_sigma``). Returns ``{"stderr": [P], "correlation": [[P x P]],
     "sigma_scale": s, "dof": M - P, "singular_values": [P], "warnings": [str],
-    "unidentifiable": [names]}`` with None where a value is undetermined.
+    "unidentifiable": [names]}`` with None where a value is undetermined. no_effect: name ->
+    why that parameter cannot change the data (said when its column is zero).
     """
     m, p = J.shape
     dof = m - p
@@ -45,8 +46,8 @@ def fit_statistics(J: np.ndarray, r: np.ndarray, names: list[str],
     Js = J[:, ~dead] / norms[~dead]
     warnings, bad = [], set()
     for j in np.nonzero(dead)[0]:
-        warnings.append(f"{names[j]} has no effect on the data (e.g. damping or mass on static "
-                        "equilibria): it cannot be determined")
+        why = (no_effect or {}).get(names[j], "the measured points do not move when it changes")
+        warnings.append(f"{names[j]} has no effect on the data ({why}): it cannot be determined")
         bad.add(names[j])
     live = [names[j] for j in np.nonzero(~dead)[0]]
     sv = np.zeros(0)

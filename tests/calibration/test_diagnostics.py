@@ -1,0 +1,82 @@
+"""Fit warnings (tissue.calibration.diagnostics): each fires on its case, with the reason,
+and stays silent on a well-posed fit of the same scene."""
+
+import numpy as np
+import pytest
+
+from tissue.calibration.calibrate import calibrate, synthetic_measurement
+from tissue.calibration.diagnostics import fit_warnings
+from tissue.calibration.parameters import parse_fit
+from tissue.scene import scene_from_dict
+from tissue.studies.scenes import scene_rest_lattice, scene_with
+
+CASES = [[(4, (0.0, 10.0, 20.0))], [(1, (0.0, -5.0, 10.0)), (7, (5.0, 0.0, 0.0))],
+         [(3, (0.0, 0.0, 15.0))]]
+
+
+def _scene(**physics):
+    ph = {"lattice": "data", "mass": 1.0, "global_damping": 0.0, "structural": {"k": 10.0},
+          "shear": {"k": 5.0}, "bending": {"k": 2.0}, "virtual": {"creep": [1.0, 0.5, 0.0]}}
+    ph.update(physics)
+    return scene_from_dict({"name": "diagnostics", "physics": ph})
+
+
+@pytest.fixture(scope="module")
+def posed():
+    """A well-posed fit: sigma stated and true, noise at that sigma."""
+    scene = _scene()
+    truth = scene_with(scene, {"physics.structural.k": 12.0, "physics.shear.k": 4.0})
+    meas = synthetic_measurement(truth, scene_rest_lattice(scene), CASES, noise=0.01, seed=3,
+                                 sigma=0.01)
+    return scene, meas
+
+
+def test_a_well_posed_fit_has_no_warning(posed):
+    scene, meas = posed
+    rep = calibrate(scene, meas, ["structural.k", "shear.k"])
+    assert rep["warnings"] == [], rep["warnings"]
+
+
+def test_a_sigma_far_below_the_residuals_is_said_with_the_worst_points(posed):
+    scene, meas = posed
+    bad = meas.model_copy(deep=True)
+    p = list(bad.cases[0].positions[4])
+    p[1] += 1.0  # one coordinate off by 1 mm against a stated sigma of 0.01 mm
+    bad.cases[0].positions[4] = tuple(p)
+    rep = calibrate(scene, bad, ["structural.k", "shear.k"])
+    chi = [w for w in rep["warnings"] if w.startswith("chi^2/dof")]
+    assert len(chi) == 1 and "particle 4 in case 0" in chi[0], rep["warnings"]
+
+
+def test_a_parameter_at_its_bound_is_said(posed):
+    scene, meas = posed
+    rep = calibrate(scene, meas, ["structural.k", "shear.k=6:50"])  # the truth (4) is below
+    assert rep["parameters"][1]["value"] == pytest.approx(6.0)
+    assert any(w.startswith("shear.k = 6 is at its lower bound 6") for w in rep["warnings"]), \
+        rep["warnings"]
+
+
+def test_no_effect_says_why():
+    scene = _scene()  # 3 x 3: no reinforcing springs; shear's law is linear
+    meas = synthetic_measurement(scene, scene_rest_lattice(scene), CASES)
+    rep = calibrate(scene, meas, ["structural.k", "reinforcing.k", "shear.h", "mass",
+                                  "virtual.relax.0"])
+    text = "\n".join(rep["warnings"])
+    assert "reinforcing.k has no effect on the data (the model has no reinforcing springs: " \
+           "a 3 x 3 lattice has none" in text, text
+    assert "shear.h has no effect on the data (the shear law is linear" in text, text
+    assert "mass has no effect on the data (mass and damping do not change a static" in text
+    assert "virtual.relax.0 has no effect on the data (relaxation coefficients act only" in text
+    assert "damping or mass" not in text
+
+
+def test_huge_errors_and_implausible_ratios_are_said_and_sound_values_are_not():
+    params = parse_fit(["structural.k", "bending.k"])
+    pts = [{"case": "case 0", "time": None, "particle": 4, "residual": 0.01}]
+    quiet = fit_warnings(params, np.array([10.0, 2.0]), np.array([5.0, 5.0]), [0.5, 0.1],
+                         cost=3.0, dof=3, absolute_sigma=True, points=pts)
+    assert quiet == []
+    loud = fit_warnings(params, np.array([1.8e9, 2.0]), np.array([5.0, 5.0]), [6.7e6, 30.0],
+                        cost=3.0, dof=3, absolute_sigma=True, points=pts)
+    assert any(w.startswith("bending.k = 2 +- 30: the standard error is 15x") for w in loud), loud
+    assert any(w.startswith("structural.k / bending.k = 9e+08") for w in loud), loud
