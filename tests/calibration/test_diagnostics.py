@@ -80,3 +80,19 @@ def test_huge_errors_and_implausible_ratios_are_said_and_sound_values_are_not():
                         cost=3.0, dof=3, absolute_sigma=True, points=pts)
     assert any(w.startswith("bending.k = 2 +- 30: the standard error is 15x") for w in loud), loud
     assert any(w.startswith("structural.k / bending.k = 9e+08") for w in loud), loud
+
+
+def test_measured_fixed_points_are_left_out_and_said(posed):
+    scene, free_only = posed
+    truth = scene_with(scene, {"physics.structural.k": 12.0, "physics.shear.k": 4.0})
+    every = synthetic_measurement(truth, scene_rest_lattice(scene), CASES, noise=0.01, seed=3,
+                                  sigma=0.01, measured=range(9))
+    a = calibrate(scene, free_only, ["structural.k", "shear.k"])
+    b = calibrate(scene, every, ["structural.k", "shear.k"])
+    assert any(w.startswith("4 measured points are on fixed particles (0, 2, 6, 8): left out")
+               for w in b["warnings"]), b["warnings"]
+    # the corners count for nothing: the same residual points, dof and standard errors
+    assert b["dof"] == a["dof"] and len(b["residual"]["points"]) == len(a["residual"]["points"])
+    assert {p["particle"] for p in b["residual"]["points"]}.isdisjoint({0, 2, 6, 8})
+    for pa, pb in zip(a["parameters"], b["parameters"], strict=True):
+        assert pb["stderr"] == pytest.approx(pa["stderr"], rel=1e-9), (pa, pb)

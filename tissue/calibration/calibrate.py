@@ -179,6 +179,11 @@ def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitP
     pts = prob.point_residuals(p)
     warnings = st["warnings"] + fit_warnings(params, p, x0, st["stderr"], float(r @ r),
                                              st["dof"], prob.absolute_sigma, pts)
+    if prob.fixed_measured:
+        warnings.append(f"{len(prob.fixed_measured)} measured points are on fixed particles "
+                        f"({', '.join(map(str, prob.fixed_measured))}): left out of the fit, "
+                        "since they cannot move (as data they would shrink the standard "
+                        "errors and dilute the RMS)")
     dist = np.array([q["residual"] for q in pts])
     cases = [{"name": c.name or f"case {i}", "measured": [None if q is None else list(q)
                                                          for q in c.positions],
@@ -249,12 +254,12 @@ def synthetic_measurement(scene: Scene, rest: np.ndarray, cases: list[list[tuple
     rest: (P, Q, 3) rest lattice (kept in the measurement); cases: per case a
     list of (particle, force (3,)); noise: standard deviation of the Gaussian
     noise added to every coordinate (length); measured: particle indices that
-    are measured (default all); sigma: the sigma written into the file;
+    are measured (default every particle that is not fixed); sigma: the sigma written into the file;
     include_rest: write ``rest`` (else the measurement uses the scene's).
     """
     rng = np.random.default_rng(seed)
     model = scene_model(scene, rest)
-    idx = set(range(model.n) if measured is None else measured)
+    idx = set(np.nonzero(~model.fixed)[0].tolist() if measured is None else measured)
     out = []
     for k, loads in enumerate(cases):
         f = np.zeros((model.n, 3))

@@ -80,8 +80,10 @@ class _Target:
     particles: np.ndarray  # (K // 3,) particle of every measured point
 
 
-def _target(points, sigma: float) -> _Target:
-    idx = np.array([i for i, p in enumerate(points) if p is not None], dtype=np.int64)
+def _target(points, sigma: float, fixed: frozenset[int] = frozenset()) -> _Target:
+    """The measured points of one case / time, leaving out those on ``fixed`` particles."""
+    idx = np.array([i for i, p in enumerate(points) if p is not None and i not in fixed],
+                   dtype=np.int64)
     vals = np.array([points[i] for i in idx], dtype=np.float64).reshape(-1)
     dofs = (3 * idx[:, None] + np.arange(3)).reshape(-1)
     return _Target(dofs, vals, sigma, idx)
@@ -178,12 +180,23 @@ class Problem:
         items = [*measurement.cases, *measurement.series]
         self.absolute_sigma = all((it.sigma or measurement.sigma) is not None for it in items)
         sig = [float(it.sigma or measurement.sigma or 1.0) for it in items]
-        self.cases = [(_forces(c.loads, self.n), _target(c.positions, s))
+        # a fixed particle cannot move: as data it would only shrink the standard errors
+        fixed = frozenset(int(i) for i in np.nonzero(scene_model(scene, rest).fixed)[0])
+        rows = [c.positions for c in measurement.cases] + \
+            [row for s in measurement.series for row in s.positions]
+        #: fixed particles the measurement gives positions for (left out of the fit)
+        self.fixed_measured = sorted({i for row in rows for i, q in enumerate(row)
+                                      if q is not None and i in fixed})
+        self.cases = [(_forces(c.loads, self.n), _target(c.positions, s, fixed))
                       for c, s in zip(measurement.cases, sig, strict=False)]
         self.series = [(_forces(s.initial_loads, self.n), _forces(s.loads, self.n),
                         np.asarray(s.times, dtype=np.float64),
-                        [_target(row, sg) for row in s.positions])
+                        [_target(row, sg, fixed) for row in s.positions])
                        for s, sg in zip(measurement.series, sig[len(self.cases):], strict=True)]
+        if rows and not any(len(tg.dofs) for _, tg in self.cases) and \
+                not any(len(tg.dofs) for ser in self.series for tg in ser[3]):
+            raise DataError("measurement: every measured point is on a fixed particle "
+                            f"({', '.join(map(str, self.fixed_measured))}): nothing to fit")
         dt = scene.physics.dt
         for i, s in enumerate(measurement.series):
             if s.times[-1] / dt > MAX_SERIES_STEPS:
