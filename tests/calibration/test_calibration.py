@@ -80,13 +80,19 @@ def test_standard_errors_cover_the_truth_under_noise():
     truth = scene_with(guess, {f"physics.{n}": TRUTH[n] for n in names})
     rest = _rest(guess)
     hits = 0
+    inside: list[bool] = []
     trials = 10
     for seed in range(trials):
         meas = synthetic_measurement(truth, rest, CASES, noise=0.05, seed=seed, sigma=0.05)
         rep = calibrate(guess, meas, names)
         hits += all(abs(p["value"] - TRUTH[p["name"]]) <= 3 * p["stderr"]
                     for p in rep["parameters"])
+        inside += [p["interval"]["lo"] <= TRUTH[p["name"]] <= p["interval"]["hi"]
+                   for p in rep["parameters"]]
     assert hits >= 0.9 * trials
+    # the stated 95 % intervals (log scale): 30 intervals, at most 4 misses (binomial
+    # p = 0.05: P(5 or more) = 2 %)
+    assert sum(inside) >= len(inside) - 4, inside
 
 
 def test_identifiability_warning_fires_for_an_unseparable_pair_and_not_otherwise():

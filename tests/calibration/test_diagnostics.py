@@ -96,3 +96,24 @@ def test_measured_fixed_points_are_left_out_and_said(posed):
     assert {p["particle"] for p in b["residual"]["points"]}.isdisjoint({0, 2, 6, 8})
     for pa, pb in zip(a["parameters"], b["parameters"], strict=True):
         assert pb["stderr"] == pytest.approx(pa["stderr"], rel=1e-9), (pa, pb)
+
+
+def test_a_positive_parameter_gets_a_log_scale_interval_and_a_signed_one_a_symmetric_one():
+    from tissue.calibration.stats import INTERVAL_Z, interval
+
+    iv = interval(2.0, 1.0, 0.0)
+    assert iv["scale"] == "log" and iv["lo"] > 0  # a symmetric one would reach below 0
+    assert iv["lo"] * iv["hi"] == pytest.approx(4.0)  # symmetric in log p around the value
+    assert iv["hi"] == pytest.approx(2.0 * np.exp(INTERVAL_Z * 0.5))
+    assert interval(2.0, 1.0, -5.0) == {"lo": 2.0 - INTERVAL_Z, "hi": 2.0 + INTERVAL_Z,
+                                        "scale": "linear"}
+    assert interval(1e-3, 1e3, 0.0)["hi"] is None  # beyond any float: unbounded above
+    assert interval(2.0, None, 0.0)["lo"] is None
+
+
+def test_the_stated_intervals_hold_the_truth(posed):
+    scene, meas = posed
+    rep = calibrate(scene, meas, ["structural.k", "shear.k"])
+    for p, truth in zip(rep["parameters"], (12.0, 4.0), strict=True):
+        iv = p["interval"]
+        assert iv["scale"] == "log" and iv["lo"] <= truth <= iv["hi"], p

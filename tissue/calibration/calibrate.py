@@ -30,7 +30,7 @@ from tissue.calibration.diagnostics import fit_warnings, no_effect_reason
 from tissue.calibration.measurement import Load, LoadCase, Measurement, measurement_from_dict
 from tissue.calibration.parameters import FitParam, parse_fit
 from tissue.calibration.problem import Cancelled, Problem, equilibrium
-from tissue.calibration.stats import fit_statistics
+from tissue.calibration.stats import fit_statistics, interval
 from tissue.errors import ParameterError, TissueError
 from tissue.physics.stability import SimulationDiverged
 from tissue.scene import Scene
@@ -127,7 +127,8 @@ def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitP
               should_stop: Callable[[], bool] | None = None) -> dict:
     """Fit ``fit`` parameters of ``scene`` to ``measurement``; returns a JSON-ready report.
 
-    Report keys: ``parameters`` [{name, value, stderr, initial, lo, hi}],
+    Report keys: ``parameters`` [{name, value, stderr, initial, lo, hi, interval {lo, hi,
+    scale}}] (the 95 % interval: :func:`tissue.calibration.stats.interval`),
     ``correlation`` (P x P), ``warnings``, ``unidentifiable``, ``residual``
     {rms, max, points [{case, time, particle, residual}]} (length units),
     ``cost`` (sum of squared weighted residuals), ``dof``, ``sigma_scale``,
@@ -191,7 +192,8 @@ def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitP
              for i, (c, x) in enumerate(zip(measurement.cases, prob.equilibria(p), strict=True))]
     return {
         "parameters": [{"name": q.name, "value": float(v), "stderr": se, "initial": float(i),
-                        "lo": _clean(q.lo), "hi": _clean(q.hi)}
+                        "lo": _clean(q.lo), "hi": _clean(q.hi),
+                        "interval": interval(float(v), se, q.lo)}
                        for q, v, se, i in zip(params, p, st["stderr"], x0, strict=True)],
         "correlation": st["correlation"],
         "warnings": warnings,

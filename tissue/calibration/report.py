@@ -31,10 +31,15 @@ def _fmt(x) -> str:
 
 def summary(report: dict) -> str:
     """Human-readable table of a calibration report."""
-    lines = [f"{'parameter':<20} {'fitted':>14} {'std. error':>14} {'initial':>12}"]
+    lines = [f"{'parameter':<20} {'fitted':>14} {'std. error':>14} {'initial':>12}   "
+             "95 % interval"]
     for p in report["parameters"]:
+        iv = p.get("interval") or {}
+        span = ("undetermined" if iv.get("lo") is None else
+                f"{iv['lo']:.4g} .. {'inf' if iv['hi'] is None else format(iv['hi'], '.4g')}"
+                + (" (log scale)" if iv.get("scale") == "log" else ""))
         lines.append(f"{p['name']:<20} {p['value']:>14.8g} {_fmt(p['stderr']):>14} "
-                     f"{p['initial']:>12.6g}")
+                     f"{p['initial']:>12.6g}   {span}")
     names = [p["name"] for p in report["parameters"]]
     if len(names) > 1:
         lines.append("correlation:")

@@ -19,10 +19,29 @@ import math
 
 import numpy as np
 
-__all__ = ["CORR_TOL", "RANK_TOL", "fit_statistics"]
+__all__ = ["CORR_TOL", "INTERVAL_Z", "RANK_TOL", "fit_statistics", "interval"]
 
 CORR_TOL = 0.99
 RANK_TOL = 1e-8
+
+
+#: the intervals' half-width in standard errors (95 % of a normal distribution)
+INTERVAL_Z = 1.96
+
+
+def interval(value: float, stderr: float | None, lower_bound: float) -> dict:
+    """The 95 % interval of a fitted value: on a log scale for a parameter bounded below by
+    0 (``value * exp(+-z se / value)``: the delta method in ``log p``, whose curvature is the
+    better guide for a stiffness; never below 0), else ``value +- z se``. Returns
+    ``{"lo", "hi", "scale": "log" | "linear"}`` (None bounds when ``stderr`` is undetermined)."""
+    if stderr is None or not math.isfinite(stderr):
+        return {"lo": None, "hi": None, "scale": "linear"}
+    if lower_bound >= 0.0 and value > 0.0:
+        w = INTERVAL_Z * stderr / value
+        hi = value * math.exp(w) if w < 700 else math.inf
+        return {"lo": value * math.exp(-w), "hi": _finite_or_none(hi), "scale": "log"}
+    return {"lo": value - INTERVAL_Z * stderr, "hi": value + INTERVAL_Z * stderr,
+            "scale": "linear"}
 
 
 def _finite_or_none(x: float) -> float | None:
