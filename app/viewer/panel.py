@@ -304,6 +304,7 @@ class TissueGui:
             f"{sim.model.n} particles, {len(sim.model.springs.pairs)} springs  \n"
             f"step: {step}  \n"
             f"server frame {st['frame_ms_median']:.2f} ms (median), {st['fps']:.0f} fps"
+            f"{' (the beat alone; a drag gets the full rate)' if sim.frame_rate < sim.scene.playback.fps else ''}"
             f"{msg}")
 
     #: the drag's own numbers: used only with "drag from the model" off
