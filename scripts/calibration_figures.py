@@ -3,7 +3,8 @@
     python scripts/calibration_figures.py [--trials 50] [--json docs/calibration_figures.json]
 
 1. noise-free recovery (3 load cases, 2..5 parameters): fitted vs true
-2. 0.05 mm Gaussian noise, sigma given: standard-error coverage over seeded trials
+2. 0.05 mm Gaussian noise, sigma given: standard-error coverage over seeded trials, and the
+   coverage of the reported 95 % intervals (log scale) against symmetric +-1.96 SE ones
 3. IFT vs finite-difference gradients: Jacobian time and whole-fit wall time / solves
 4. a sweep serial vs on an embedded LocalCluster (2 workers), including its start
 """
@@ -56,6 +57,7 @@ def main() -> None:
     names = list(TRUTH)[:4]
     truth = scene_with(guess, {f"physics.{n}": TRUTH[n] for n in names})
     inside = {n: 0 for n in names}
+    in95 = {n: {"log": 0, "symmetric": 0} for n in names}
     joint, fits, ses = 0, [], []
     t0 = time.perf_counter()
     for seed in range(args.trials):
@@ -65,12 +67,19 @@ def main() -> None:
               for p in rep["parameters"]}
         for n in names:
             inside[n] += ok[n]
+        for p in rep["parameters"]:
+            t, iv = TRUTH[p["name"]], p["interval"]
+            in95[p["name"]]["log"] += iv["lo"] <= t <= (iv["hi"] if iv["hi"] is not None
+                                                        else np.inf)
+            in95[p["name"]]["symmetric"] += abs(p["value"] - t) <= 1.96 * p["stderr"]
         joint += all(ok.values())
         fits.append([p["value"] for p in rep["parameters"]])
         ses.append([p["stderr"] for p in rep["parameters"]])
     fits, ses = np.array(fits), np.array(ses)
     out["coverage"] = {"trials": args.trials, "joint": joint / args.trials,
                        "per_parameter": {n: inside[n] / args.trials for n in names},
+                       "interval95": {n: {k: v / args.trials for k, v in in95[n].items()}
+                                      for n in names},
                        "mean_fitted": dict(zip(names, fits.mean(0).tolist(), strict=True)),
                        "sd_fitted": dict(zip(names, fits.std(0, ddof=1).tolist(), strict=True)),
                        "mean_stderr": dict(zip(names, ses.mean(0).tolist(), strict=True)),
