@@ -1,7 +1,7 @@
 """deploy/: the compose file and the Kubernetes manifests validate against their schemas
 (the compose-spec JSON schema vendored in deploy/schemas/, the Kubernetes schemas shipped by
 the ``kubernetes-validate`` package), say what the classroom needs (private mode, token from
-the environment / a Secret, readiness on /api/ready, sticky routing), and the nginx config
+the environment / a Secret, readiness on /api/health, sticky routing), and the nginx config
 really keeps a browser on one replica: two ``tissue serve`` processes behind a local nginx
 (Debian's ``nginx-light``; skipped only when nginx is missing and CI is unset)."""
 
@@ -116,7 +116,9 @@ def test_kubernetes_manifests_validate_and_a_broken_one_does_not():
 def test_kubernetes_readiness_token_and_affinity():
     docs = _k8s()
     c = docs["Deployment"]["spec"]["template"]["spec"]["containers"][0]
-    assert c["readinessProbe"]["httpGet"]["path"] == "/api/ready"
+    # ready = serving: a full pod must stay in the Service, or its students lose their
+    # tissue on a reload (tests/app/test_sessions.py: a reload on a full server)
+    assert c["readinessProbe"]["httpGet"]["path"] == "/api/health"
     assert c["livenessProbe"]["httpGet"]["path"] == "/api/health"
     env = {e["name"]: e for e in c["env"]}
     assert env["TISSUE_TOKEN"]["valueFrom"]["secretKeyRef"]["name"] == \

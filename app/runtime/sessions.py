@@ -318,8 +318,10 @@ class SessionManager:
         """A browser tab connected. Shared mode: it watches the default session (already on
         ``server.scene``). Private mode: the tab's browser (``owner``) gets back its session
         that no tab shows (a reload keeps the tissue), else a new session of its own shown
-        on ``target`` (the tab's :class:`~tissue_app.viewer.view.ClientTarget`); SessionLimitError
-        when the class is full or ``client`` runs ``sessions_per_client`` already."""
+        on ``target`` (the tab's :class:`~tissue_app.viewer.view.ClientTarget`); when there
+        is no room for one, the session another tab of that browser shows (a reload that
+        connects before its old tab closed); SessionLimitError when the class is full or
+        ``client`` runs ``sessions_per_client`` already and the browser has no session."""
         released = None
         if self.mode == "shared":
             entry = self.default
@@ -329,6 +331,10 @@ class SessionManager:
                               e.origin == "tab" and e.owner == owner and not e.clients), None)
                 released = self._released.pop(owner, None) if owner and entry is None \
                     else None
+            if entry is None and not self._has_room(client):
+                # a reload whose old tab has not closed yet (or a second tab of the same
+                # browser) shows that browser's own tissue rather than "the class is full"
+                entry = self._shown_to(owner)
             if entry is None:
                 entry = self.create(origin="tab", owner=owner, client=client)
         with self._lock:
@@ -341,6 +347,22 @@ class SessionManager:
             self._tell(client_id, f"Your earlier tissue is gone ({released}); this is a new "
                        "one.", ended=False)
         return entry
+
+    def _has_room(self, client: str | None) -> bool:
+        """Whether :meth:`create` would make a session for ``client`` now."""
+        with self._lock:
+            mine = sum(e.client == client for e in self._sessions.values()) \
+                if client is not None else 0
+            return self._counted() < self.max_sessions and mine < self.sessions_per_client
+
+    def _shown_to(self, owner: str | None) -> Session | None:
+        """The newest tab session of browser ``owner`` that a tab shows now, or None."""
+        if owner is None:
+            return None
+        with self._lock:
+            mine = [e for e in self._sessions.values()
+                    if e.origin == "tab" and e.owner == owner and e.clients]
+        return mine[-1] if mine else None
 
     def detach(self, client_id: int) -> None:
         """A tab went away: its view stops; its session stays until idle (a REST client may

@@ -1,7 +1,9 @@
 # Identical tissue replicas, a tissue per browser tab (--mode private). A session lives in one
 # pod's memory only, so pods are interchangeable and the Ingress keeps a browser on its pod
-# (ingress.yaml). A pod that runs --max-sessions sessions answers 503 on /api/ready and
-# leaves the Service's endpoints until one is released: new browsers go to the others.
+# (ingress.yaml). Ready means "serving": a full pod stays in the Service's endpoints, so a
+# student on it who reloads comes back to their own tissue (a new browser routed to a full pod
+# is told the class is full). /api/ready (503 when full) is the "takes new sessions" signal
+# for a balancer or autoscaler that can act on it; size replicas so that pods are rarely full.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -38,10 +40,10 @@ spec:
           ports:
             - {name: http, containerPort: 8080}  # the viewer, its websocket and /api
           readinessProbe:
-            # 200 while the pod can take another session, 503 when it is full.
-            httpGet: {path: /api/ready, port: http}
+            # serving (not "has room": a full pod keeps its students, see the top)
+            httpGet: {path: /api/health, port: http}
             periodSeconds: 5
-            failureThreshold: 1
+            failureThreshold: 2
           livenessProbe:
             httpGet: {path: /api/health, port: http}
             initialDelaySeconds: 30

@@ -180,6 +180,38 @@ def test_a_tab_beyond_max_sessions_is_told_the_class_is_full():
         srv.stop()
 
 
+def test_a_reload_on_a_full_server_shows_the_same_tissue_over_real_sockets():
+    """--max-sessions 1, one browser (its owner cookie from the page): a reload whose new
+    websocket opens before the old one closed gets the tissue back, not "the class is full"."""
+    from tissue_app.web.gateway import OWNER_COOKIE
+
+    srv = _server("private", max_sessions=1)
+    try:
+        page = httpx.get(srv.viewer_url)
+        assert OWNER_COOKIE in page.cookies, page.cookies
+        cookie = f"{OWNER_COOKIE}={page.cookies[OWNER_COOKIE]}"
+
+        async def run():
+            old = TabClient(srv.viewer_url, name="old")
+            await old.connect(headers={"Cookie": cookie})
+            assert await _await(lambda: old.session_id is not None, 30), old.types
+            new = TabClient(srv.viewer_url, name="reload")
+            await new.connect(headers={"Cookie": cookie})
+            assert await _await(lambda: new.session_id is not None or new.full_notice, 30)
+            assert not new.full_notice and new.session_id == old.session_id
+            await old.close()
+            await asyncio.sleep(1.0)
+            assert await _await(lambda: new.mesh_updates > 0, 20), "the reload shows the tissue"
+            await new.close()
+            return old.session_id
+
+        sid = asyncio.run(run())
+        assert srv.sessions.refused == 0 and [e["id"] for e in srv.sessions.list()] == \
+            ["default", sid]
+    finally:
+        srv.stop()
+
+
 def test_a_session_left_by_its_tab_is_released_after_idle_minutes():
     srv = _server("private", max_sessions=4, idle_minutes=0.02)  # 1.2 s
     try:

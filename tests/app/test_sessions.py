@@ -224,3 +224,21 @@ def test_private_max_sessions_counts_the_tabs_a_user_sees():
             m.create(owner="o3")
     finally:
         m.stop()
+
+
+def test_a_reload_on_a_full_server_gets_its_own_tissue_back():
+    """A full server (--max-sessions 1): a reload of Alice's tab whose new connection comes
+    before the old one closed shows Alice's tissue (before: "the class is full"); Bob's new
+    tab is still refused."""
+    m = SessionManager(build_simulation, "heart", mode="private", max_sessions=1)
+    m.start()
+    try:
+        first = m.attach(object(), 1, owner="alice")
+        again = m.attach(object(), 2, owner="alice")  # tab 1 not detached yet
+        assert again.id == first.id and again.clients == {1, 2}
+        with pytest.raises(SessionLimitError):
+            m.attach(object(), 3, owner="bob")
+        m.detach(1)  # the old tab closes: the tissue stays with the reloaded one
+        assert m.get(first.id, touch=False).clients == {2}
+    finally:
+        m.stop()
