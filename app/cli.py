@@ -108,7 +108,20 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     from tissue.experiments import load_experiment
 
     module = load_experiment(args.name)
-    result = module.run()
+    options = {}
+    if args.physics:
+        from tissue.experiments.config import coefficients_of
+        from tissue.names import FAMILY_NAMES
+        from tissue.scene import load_scene_file
+
+        coeffs = coefficients_of(load_scene_file(args.physics).physics)
+        options["physics"] = coeffs
+        if not args.json:
+            print(f"coefficients from {args.physics}: " + ", ".join(
+                f"{f}.k {coeffs[f]['k']:.4g}" for f in FAMILY_NAMES)
+                + ", virtual creep (" + ", ".join(f"{h:.4g}" for h in coeffs["virtual"]["creep"])
+                + ")")
+    result = module.run(**options)
     if args.plot:
         if not hasattr(module, "plot"):
             raise TissueError(f"experiment {args.name.upper()} has no plot")
@@ -408,6 +421,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("experiment", cmd_experiment, "run one of the article's experiments E1..E7")
     p.add_argument("name", help="E1 .. E7")
+    p.add_argument("--physics", metavar="SCENE.toml",
+                   help="run with the coefficients of this scene (springs, virtual springs, "
+                   "mass, damping; e.g. a fitted scene from calibrate --out), the experiment's "
+                   "own lattice, fixed points and step kept")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--plot", metavar="FILE.png", help="draw the experiment's figure")
 

@@ -174,3 +174,25 @@ def test_a_run_with_nothing_to_do_says_so():
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["steps"] == 0
     assert "nothing to do" in out.stderr and "[[loads]]" in out.stderr
+
+
+def test_an_experiment_reruns_with_a_fitted_scenes_coefficients(tmp_path):
+    """`tissue experiment E2 --physics fitted.toml`: E2's own points, corners and step, the
+    fitted scene's coefficients (a stiffer structural k moves point 5 less)."""
+    from tissue.scene import load_scene_file
+    from tissue.studies.scenes import scene_to_toml, scene_with
+
+    e2 = load_scene_file("examples/calibration/e2.toml")
+    stiff = tmp_path / "stiff.toml"
+    stiff.write_text(scene_to_toml(scene_with(e2, {"physics.structural.k": 40.0})))
+    base = json.loads(tissue("experiment", "E2", "--json").stdout)
+    out = tissue("experiment", "E2", "--physics", str(stiff), "--json")
+    assert out.returncode == 0, out.stderr
+    got = json.loads(out.stdout)
+    assert got["loaded_displacement_norm"] < 0.95 * base["loaded_displacement_norm"], (got, base)
+    assert got["recovered_max_error"] < 1e-3 and len(got["initial"]) == 9
+    text = tissue("experiment", "E2", "--physics", str(stiff))
+    assert text.stdout.startswith(f"coefficients from {stiff}: structural.k 40,")
+    refused = tissue("experiment", "E1", "--physics", str(stiff))
+    assert refused.returncode == 2 and "e1.toml: this experiment has no [physics] table" in \
+        refused.stderr

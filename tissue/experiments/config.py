@@ -16,11 +16,23 @@ from typing import Any
 from pydantic import ValidationError
 
 from tissue.errors import ParameterError
+from tissue.names import FAMILY_NAMES
 from tissue.physics.params import PhysicsParams, physics_model_params
 from tissue.scene import format_validation_error
 from tissue.spec import PhysicsSpec
 
-__all__ = ["experiment_config", "experiment_physics"]
+__all__ = ["COEFFICIENT_KEYS", "coefficients_of", "experiment_config", "experiment_physics"]
+
+#: the [physics] tables ``tissue experiment --physics FILE`` takes from another scene: its
+#: coefficients, never the experiment's lattice, fixed points or step
+COEFFICIENT_KEYS = (*FAMILY_NAMES, "virtual", "mass", "global_damping")
+
+
+def coefficients_of(physics: PhysicsSpec) -> dict[str, Any]:
+    """A scene's coefficient tables (``COEFFICIENT_KEYS``, scene dialect, JSON types): the
+    spring families (k, c, law, h, enabled), the virtual springs, mass, global damping."""
+    d = physics.model_dump(mode="json")
+    return {k: d[k] for k in COEFFICIENT_KEYS}
 
 
 def experiment_physics(table: Mapping[str, Any], source: str = "physics") -> PhysicsParams:
@@ -40,7 +52,9 @@ def experiment_config(path, options: Mapping[str, Any] | None = None) -> dict:
 
     path: the ``tissue/scenes/experiments/eN.toml`` file. ``options`` override
     keys of its ``[run]`` table by name (``run(dt=0.01)``); an unknown name
-    raises ParameterError listing the accepted ones. A ``[physics]`` table is
+    raises ParameterError listing the accepted ones. The option ``physics`` (a dict of
+    whole ``[physics]`` tables, e.g. :func:`coefficients_of` another scene) replaces those
+    tables of the file's ``[physics]`` (ParameterError when the file has none). A ``[physics]`` table is
     checked through the scene schema here (:func:`experiment_physics`), so a bad
     value is refused on load naming the file and field. Returns the whole table.
     """
@@ -49,10 +63,17 @@ def experiment_config(path, options: Mapping[str, Any] | None = None) -> dict:
         cfg = tomllib.loads(p.read_text())
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise ParameterError(f"{p}: cannot read the experiment scene: {exc}") from exc
+    options = dict(options or {})
+    physics = options.pop("physics", None)
+    if physics is not None:
+        if "physics" not in cfg:
+            raise ParameterError(f"{p.name}: this experiment has no [physics] table: "
+                                 "there are no coefficients to replace")
+        cfg["physics"].update(physics)
     if "physics" in cfg:
         experiment_physics(cfg["physics"], p.name)
     run = cfg.setdefault("run", {})
-    for key, value in (options or {}).items():
+    for key, value in options.items():
         if key not in run:
             raise ParameterError(
                 f"{p.name}: unknown option {key!r}; expected one of {sorted(run)} (the [run] table)"
