@@ -253,8 +253,7 @@ class SessionManager:
                 self.refused += 1
                 raise SessionLimitError(
                     f"the server is full: {self.max_sessions} sessions (--max-sessions)")
-            mine = sum(e.client == client for e in self._sessions.values()) \
-                if client is not None else 0
+            mine = self._made_by(client)
             if mine >= self.sessions_per_client:
                 self.refused += 1
                 raise ClientLimitError(
@@ -348,12 +347,15 @@ class SessionManager:
                        "one.", ended=False)
         return entry
 
+    def _made_by(self, client: str | None) -> int:
+        """Live sessions made by ``client`` (an address key; None: not counted). Lock held."""
+        return 0 if client is None else sum(e.client == client for e in self._sessions.values())
+
     def _has_room(self, client: str | None) -> bool:
         """Whether :meth:`create` would make a session for ``client`` now."""
         with self._lock:
-            mine = sum(e.client == client for e in self._sessions.values()) \
-                if client is not None else 0
-            return self._counted() < self.max_sessions and mine < self.sessions_per_client
+            return self._counted() < self.max_sessions and \
+                self._made_by(client) < self.sessions_per_client
 
     def _shown_to(self, owner: str | None) -> Session | None:
         """The newest tab session of browser ``owner`` that a tab shows now, or None."""

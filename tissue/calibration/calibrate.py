@@ -171,11 +171,10 @@ def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitP
     r = prob.residuals(p)
     J = prob.jacobian(p)
     names = [q.name for q in params]
-    model = prob.model_at(p)
-    built = {f: sl.stop - sl.start for f, sl in model.families.items()}
     static_only = not measurement.series
     shape = tuple(prob.rest.shape[:2])
-    why = {q.name: no_effect_reason(q, scene, built, shape, static_only) for q in params}
+    why = {q.name: no_effect_reason(q, scene, prob.springs_built, shape, static_only)
+           for q in params}
     st = fit_statistics(J, r, names, prob.absolute_sigma, no_effect=why)
     pts = prob.point_residuals(p)
     warnings = st["warnings"] + fit_warnings(params, p, x0, st["stderr"], float(r @ r),

@@ -181,7 +181,10 @@ class Problem:
         self.absolute_sigma = all((it.sigma or measurement.sigma) is not None for it in items)
         sig = [float(it.sigma or measurement.sigma or 1.0) for it in items]
         # a fixed particle cannot move: as data it would only shrink the standard errors
-        fixed = frozenset(int(i) for i in np.nonzero(scene_model(scene, rest).fixed)[0])
+        start = scene_model(scene, rest)
+        fixed = frozenset(int(i) for i in np.nonzero(start.fixed)[0])
+        #: springs per family in the model (the fitted coefficients never change which exist)
+        self.springs_built = {f: sl.stop - sl.start for f, sl in start.families.items()}
         rows = [c.positions for c in measurement.cases] + \
             [row for s in measurement.series for row in s.positions]
         #: fixed particles the measurement gives positions for (left out of the fit)
