@@ -28,11 +28,13 @@ import difflib  # noqa: E402
 import importlib  # noqa: E402
 import io  # noqa: E402
 import json  # noqa: E402
+import math  # noqa: E402
 import sys  # noqa: E402
 from collections.abc import Callable, Sequence  # noqa: E402
+from pathlib import Path  # noqa: E402
 from types import ModuleType  # noqa: E402
 
-from tissue.errors import TissueError  # noqa: E402
+from tissue.errors import ParameterError, TissueError  # noqa: E402
 from tissue_app.file_args import check_output_paths  # noqa: E402
 from tissue_app.serve_settings import DEFAULTS  # noqa: E402
 
@@ -142,6 +144,11 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from tissue.batch import NOTHING_TO_DO, run_batch
 
+    if args.protocol:
+        return _run_protocol(args)
+    if args.out:
+        raise ParameterError("--out: only with --protocol (a run writes no file otherwise)")
+
     result = run_batch(
         args.scene,
         steps=args.steps,
@@ -163,6 +170,26 @@ def cmd_run(args: argparse.Namespace) -> int:
               f"(residual {result.get('residual')}, --tol {args.tol:g}): raise --max-steps, or "
               "lower dt / raise damping if it diverged", file=sys.stderr)
         return 1
+    return 0
+
+
+def _run_protocol(args: argparse.Namespace) -> int:
+    """``tissue run SCENE --protocol P.json --out M.json``: the model's own measurement."""
+    from tissue.calibration.calibrate import protocol_measurement
+    from tissue.data.loaders import read_json
+    from tissue.scene import resolve_scene
+    from tissue.studies.scenes import scene_rest_lattice
+    from tissue.studies.sweep import write_json
+
+    if not args.out:
+        raise ParameterError("--protocol: name the measurement file to write with --out FILE")
+    if not (math.isfinite(args.noise) and args.noise >= 0):
+        raise ParameterError(f"--noise {args.noise}: expected a finite value >= 0")
+    scene = resolve_scene(args.scene)
+    meas = protocol_measurement(scene, scene_rest_lattice(scene),
+                                read_json(Path(args.protocol), "protocol file"),
+                                noise=args.noise, seed=args.seed, sigma=args.sigma)
+    write_json(meas.model_dump(mode="json", exclude_defaults=True), args.out)
     return 0
 
 
@@ -306,7 +333,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
     return calibrate_main(args.measurement, args.scene, args.fit, starts=args.starts,
                           seed=args.seed, scheduler=args.scheduler, json_path=args.json,
-                          plot_path=args.plot, out=args.out, gradient=args.gradient)
+                          plot_path=args.plot, out=args.out, gradient=args.gradient,
+                          scale=args.scale, loss=args.loss, f_scale=args.loss_scale)
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -408,8 +436,17 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_mutually_exclusive_group(required=True)
     g.add_argument("--steps", type=int, help="number of physics steps")
     g.add_argument("--until-equilibrium", action="store_true", help="run until the residual < tol")
+    g.add_argument("--protocol", metavar="PROTOCOL.json",
+                   help="run a load protocol (phases of loads, sample times; docs/calibration.md)"
+                        " and write the positions as a measurement file (--out)")
     p.add_argument("--tol", type=float, default=1e-6, help="residual force tolerance")
     p.add_argument("--max-steps", type=int, default=1_000_000)
+    p.add_argument("--out", metavar="MEASUREMENT.json",
+                   help="with --protocol: the measurement file to write ('-': stdout)")
+    p.add_argument("--noise", type=float, default=0.0,
+                   help="with --protocol: Gaussian noise added to each coordinate (length)")
+    p.add_argument("--sigma", type=float, help="with --protocol: the sigma written to --out")
+    p.add_argument("--seed", type=int, default=0, help="with --protocol: the noise's seed")
     p.add_argument("--json", action="store_true")
     p.add_argument("--progress", action="store_true", help="force the progress bar")
 
@@ -456,6 +493,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="serial (default), local (a Dask LocalCluster) or tcp://host:8786")
     p.add_argument("--gradient", choices=["ift", "fd"], default="ift",
                    help="equilibrium gradients: implicit function theorem or finite differences")
+    p.add_argument("--scale", choices=["log", "linear"], default="log",
+                   help="fit parameters bounded below by 0 as log p (default) or as p")
+    p.add_argument("--loss", choices=["linear", "soft_l1", "huber"], default="linear",
+                   help="robust loss: soft_l1 / huber count residuals beyond --loss-scale less")
+    p.add_argument("--loss-scale", type=float, default=3.0, metavar="F",
+                   help="where the robust loss starts, in sigmas (or length without sigma)")
     p.add_argument("--json", metavar="FILE", help="write the report here ('-': stdout)")
     p.add_argument("--plot", metavar="FILE.png", help="measured vs fitted positions, residuals")
     p.add_argument("--out", metavar="FITTED.toml", help="write the scene with the fitted values")

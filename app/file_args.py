@@ -78,7 +78,7 @@ FILE_ROLES: dict[str, FileRoles] = {
     "serve": FileRoles(scenes=("scene",)),
     "screenshot": FileRoles(scenes=("scene",), outputs=("out",), derived=_screenshot_files),
     "scenes": FileRoles(),
-    "run": FileRoles(scenes=("scene",)),
+    "run": FileRoles(inputs=("protocol",), scenes=("scene",), outputs=("out",)),
     "export": FileRoles(scenes=("scene",), outputs=("out",), derived=_export_files),
     "experiment": FileRoles(outputs=("plot",)),
     "bench": FileRoles(outputs=("json",)),

@@ -19,7 +19,9 @@ forces in model units, masses in model units per particle.
 from __future__ import annotations
 
 import difflib
+import math
 import tomllib
+from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any
@@ -63,6 +65,9 @@ __all__ = [
     "builtin_scene_names",
     "builtin_scene_path",
     "format_validation_error",
+    "builtin_experiment_names",
+    "experiment_scene",
+    "load_particle",
     "load_scene_file",
     "resolve_scene",
     "scene_for_data_file",
@@ -233,6 +238,9 @@ def load_scene_file(path: str | Path) -> Scene:
         raise SceneError(f"{p}: not valid TOML: {exc}") from None
     except RecursionError:
         raise SceneError(f"{p}: not valid TOML: arrays or tables nested too deeply") from None
+    if "run" in data and "name" not in data:  # an article experiment's file loads as its scene
+        title = next((ln.lstrip("# ").strip() for ln in text.splitlines() if ln.startswith("#")), "")
+        return experiment_scene(data, p.resolve(), title)
     return scene_from_dict(data, source=str(p), path=str(p.resolve()))
 
 
@@ -240,6 +248,12 @@ def builtin_scene_names() -> list[str]:
     """Names of the built-in scenes (``tissue/scenes/*.toml``)."""
     root = resources.files("tissue") / "scenes"
     return sorted(f.name[:-5] for f in root.iterdir() if f.name.endswith(".toml"))
+
+
+def builtin_experiment_names() -> list[str]:
+    """Names of the article's experiments with a scene file (``E1`` .. ``E7``)."""
+    root = resources.files("tissue") / "scenes" / "experiments"
+    return sorted(f.name[:-5].upper() for f in root.iterdir() if f.name.endswith(".toml"))
 
 
 def builtin_scene_path(name: str) -> Path:
@@ -259,9 +273,12 @@ def scene_for_data_file(path: str | Path) -> Scene:
 
 
 def resolve_scene(spec: str) -> Scene:
-    """Resolve what a user typed: a built-in scene name, a scene file path, or a data file path."""
+    """Resolve what a user typed: a built-in scene name, an experiment's name (``E2``: its
+    scene), a scene file path, or a data file path."""
     if spec in builtin_scene_names():
         return load_scene_file(builtin_scene_path(spec))
+    if spec.upper() in builtin_experiment_names():
+        return load_scene_file(builtin_scene_path(f"experiments/{spec.lower()}"))
     p = Path(spec).expanduser()
     if p.suffix.lower() in DATA_SUFFIXES:
         if not p.exists():
@@ -275,3 +292,56 @@ def resolve_scene(spec: str) -> Scene:
         f"unknown scene {spec!r}: expected a built-in scene ({', '.join(builtin_scene_names())}), "
         f"a .toml scene file, or a data file ({', '.join(DATA_SUFFIXES)})"
     )
+
+
+# ------------------------------------------------------------------ experiment files
+def load_particle(cfg: Mapping[str, Any], source: str) -> int:
+    """The 0-based row-major particle of an experiment's ``[load]`` table.
+
+    Raises SceneError naming ``source`` for a missing index or the old 1-based ``point``."""
+    load = cfg.get("load") or {}
+    if "point" in load:
+        p = load["point"]
+        hint = f"particle = {p - 1}" if isinstance(p, int) and p >= 1 else "particle = INDEX"
+        raise SceneError(f"{source}: load.point = {p!r}: particles are 0-based like a "
+                             f"scene's [[loads]] and a measurement's loads; write {hint}")
+    p = load.get("particle")
+    if not isinstance(p, int) or isinstance(p, bool) or p < 0:
+        raise SceneError(f"{source}: load.particle = {p!r}: expected a 0-based particle index")
+    return p
+
+
+def experiment_scene(cfg: Mapping[str, Any], path: Path, title: str = "") -> Scene:
+    """The scene of an experiment table with measured ``points``, ``[physics]`` and one
+    ``[load]`` force (E2, E5, E7): its points as the one inline frame and the physics
+    lattice (m x n, m = n = sqrt(len(points))), its physics as written with ``[run]``'s
+    integrator and dt as the manual step, its load as the scene's one constant load,
+    paused. Raises SceneError naming the file for an experiment that is not one scene
+    (a sweep of forces, two cases, a force evaluation, a timing)."""
+    p = Path(path)
+    if not isinstance(cfg.get("load"), dict | None) or not isinstance(cfg.get("physics"), dict | None):
+        raise SceneError(f"{p.name}: [load] and [physics] must be tables")
+    missing = [k for k in ("points", "physics") if k not in cfg]
+    if missing or "force" not in (cfg.get("load") or {}):
+        what = ", ".join(missing) or "[load] force"
+        raise SceneError(f"{p.name}: this experiment is not one scene (it has no "
+                             f"{what}); run it with `tissue experiment {p.stem.upper()}`")
+    points = cfg["points"]
+    side = math.isqrt(len(points)) if isinstance(points, list) else 0
+    if side * side != len(points) or side < 2:
+        raise SceneError(f"{p.name}: points: expected a square lattice of [x, y, z] points")
+    run = cfg.get("run") or {}
+    physics = {**cfg["physics"], "lattice": "data", "accuracy": "manual", "substeps": 1}
+    for key in ("integrator", "dt"):
+        if key in run:
+            physics[key] = run[key]
+    data = {
+        "name": p.stem,
+        "title": title or p.stem.upper(),
+        "data": {"source": "inline", "lattice": [side, side], "frames": 1, "points": points},
+        "geometry": {"base_surface": {"enabled": False}},
+        "physics": physics,
+        "loads": [{"particle": load_particle(cfg, p.name), "force": cfg["load"]["force"]}],
+        "playback": {"playing": False},
+    }
+    return scene_from_dict(data, p.name, path=str(p))

@@ -35,6 +35,7 @@ from tissue.names import (
     FIXED_NAMES,
     INTEGRATOR_NAMES,
     LAW_NAMES,
+    MAX_DATA_COORDINATE,
     MAX_DISPLAY_RESOLUTION,
     MAX_PHYSICS_LATTICE,
     MAX_SUBSTEPS,
@@ -63,6 +64,9 @@ Finite = Annotated[float, Field(allow_inf_nan=False)]
 NonNeg = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
 Positive = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 Vec3 = tuple[Finite, Finite, Finite]
+#: a data coordinate (length units): bounded like every data file's
+Coordinate = Annotated[float, Field(ge=-MAX_DATA_COORDINATE, le=MAX_DATA_COORDINATE,
+                                    allow_inf_nan=False)]
 
 
 #: the JSON-schema key of a field's panel metadata (an OpenAPI extension keyword)
@@ -89,12 +93,32 @@ class Table(BaseModel):
 
 
 class DataSpec(Table):
-    """Where the frames come from."""
+    """Where the frames come from: the sample, a file, or one frame written in the scene
+    (``source = "inline"``: ``points``, m x n [x, y, z] row-major in data units, mm)."""
 
-    source: str = Field("sample", description='"sample" or a path to a CSV / NPY / JSON sequence')
+    source: str = Field("sample", description='"sample", "inline" (the points below) or a path '
+                        "to a CSV / NPY / JSON sequence")
     lattice: tuple[Annotated[int, Field(ge=2, le=16)], Annotated[int, Field(ge=2, le=16)]] = (3, 3)
     frames: Annotated[int, Field(ge=1, le=100_000)] = 800
     fps: Positive = Field(40.0, description="data frame rate, frames per second")
+    points: list[tuple[Coordinate, Coordinate, Coordinate]] | None = Field(
+        None, max_length=16 * 16, description='one frame, row-major, with source = "inline"')
+
+    @model_validator(mode="after")
+    def _inline(self) -> DataSpec:
+        if self.source == "inline":
+            m, n = self.lattice
+            if self.points is None:
+                raise ValueError('points: source = "inline" needs the points of its one frame')
+            if len(self.points) != m * n:
+                raise ValueError(f"points: {len(self.points)} points for a {m} x {n} lattice "
+                                 f"(expected {m * n}, row-major)")
+            if self.frames != 1:
+                raise ValueError(f"frames: an inline frame is one frame, got frames = {self.frames}")
+        elif self.points is not None:
+            raise ValueError(f'points: given with source = {self.source!r}; inline points need '
+                             'source = "inline"')
+        return self
 
 
 class BaseSurfaceSpec(Table):

@@ -196,3 +196,35 @@ def test_an_experiment_reruns_with_a_fitted_scenes_coefficients(tmp_path):
     refused = tissue("experiment", "E1", "--physics", str(stiff))
     assert refused.returncode == 2 and "e1.toml: this experiment has no [physics] table" in \
         refused.stderr
+
+
+def test_run_a_protocol_writes_a_measurement_that_calibrates(tmp_path):
+    """`tissue run E2 --protocol P --out M`: load 2 s, release 3 s; the file it writes is a
+    measurement `tissue calibrate` fits back to E2's creep coefficient."""
+    protocol = tmp_path / "release.json"
+    protocol.write_text(json.dumps({
+        "phases": [{"loads": [{"particle": 4, "force": [0, 10, 20]}], "duration": 2.0},
+                   {"duration": 3.0}],
+        "times": [0.25 * k for k in range(1, 21)]}))
+    meas = tmp_path / "m.json"
+    out = tissue("run", "E2", "--protocol", str(protocol), "--out", str(meas), "--noise", "0.002",
+                 "--sigma", "0.002")
+    assert out.returncode == 0, out.stderr
+    data = json.loads(meas.read_text())
+    series = data["series"][0]
+    assert len(series["positions"]) == 20 and series["positions"][0][0] is None  # corner fixed
+    x4 = [row[4] for row in series["positions"]]
+    rest4 = data["rest"][1][1]
+    moved = [sum((a - b) ** 2 for a, b in zip(p, rest4, strict=True)) ** 0.5 for p in x4]
+    assert moved[7] > 1.0 and moved[-1] < 0.3 * moved[7], moved  # loaded, then recovering
+    fit = tissue("calibrate", str(meas), "--scene", "E2", "--fit", "virtual.creep.0=0.1:10",
+                 "--json", "-")
+    assert fit.returncode == 0, fit.stderr
+    got = json.loads(fit.stdout[fit.stdout.index("{"):])["parameters"][0]
+    assert got["interval"]["lo"] < 1.0 < got["interval"]["hi"], got
+    same = tissue("run", "E2", "--protocol", str(meas), "--out", str(meas))
+    assert same.returncode == 2 and "would overwrite the protocol" in same.stderr
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"phases": [{"duration": 1.0}], "times": [0.5, 2.0]}))
+    refused = tissue("run", "E2", "--protocol", str(bad), "--out", str(tmp_path / "x.json"))
+    assert refused.returncode == 2 and "after the protocol's end at 1 s" in refused.stderr

@@ -117,3 +117,39 @@ def test_the_stated_intervals_hold_the_truth(posed):
     for p, truth in zip(rep["parameters"], (12.0, 4.0), strict=True):
         iv = p["interval"]
         assert iv["scale"] == "log" and iv["lo"] <= truth <= iv["hi"], p
+
+
+def test_a_robust_loss_names_the_outlier_and_keeps_the_fit(posed):
+    """One coordinate off by 1 mm (100 sigma): least squares is pulled away from the truth,
+    soft_l1 keeps it and names the point it down-weighted; on clean data it names none."""
+    scene, meas = posed
+    bad = meas.model_copy(deep=True)
+    p = list(bad.cases[0].positions[4])
+    p[1] += 1.0
+    bad.cases[0].positions[4] = tuple(p)
+    plain = calibrate(scene, bad, ["structural.k", "shear.k"])
+    robust = calibrate(scene, bad, ["structural.k", "shear.k"], loss="soft_l1")
+    err = {name: [abs(r["parameters"][i]["value"] - t) for i, t in enumerate((12.0, 4.0))]
+           for name, r in (("plain", plain), ("robust", robust))}
+    assert max(err["robust"]) < 0.2 * max(err["plain"]), err
+    assert robust["loss"]["down_weighted"] == [{"case": "case 0", "time": None, "particle": 4}]
+    assert any("soft_l1 loss down-weighted 1 measured points" in w and "particle 4 in case 0"
+               in w for w in robust["warnings"]), robust["warnings"]
+    clean = calibrate(scene, meas, ["structural.k", "shear.k"], loss="huber")
+    assert clean["loss"]["down_weighted"] == [] and clean["warnings"] == []
+    with pytest.raises(Exception, match="loss: expected one of linear, soft_l1, huber"):
+        calibrate(scene, meas, ["structural.k"], loss="cauchy")
+
+
+def test_log_and_linear_scales_reach_the_same_optimum_and_log_stays_positive(posed):
+    scene, meas = posed
+    far = scene_with(scene, {"physics.structural.k": 0.05, "physics.shear.k": 400.0})
+    lin = calibrate(scene, meas, ["structural.k", "shear.k"], scale="linear")
+    log = calibrate(scene, meas, ["structural.k", "shear.k"], scale="log")
+    for a, b in zip(lin["parameters"], log["parameters"], strict=True):
+        assert b["value"] == pytest.approx(a["value"], rel=1e-6)
+        assert b["stderr"] == pytest.approx(a["stderr"], rel=1e-4)
+    assert log["scale"] == "log" and lin["scale"] == "linear"
+    far_fit = calibrate(far, meas, ["structural.k", "shear.k"])  # starts 240x and 100x off
+    for p, truth in zip(far_fit["parameters"], (12.0, 4.0), strict=True):
+        assert p["value"] == pytest.approx(truth, rel=0.05), far_fit["parameters"]

@@ -24,20 +24,27 @@ import time
 from collections.abc import Callable
 
 import numpy as np
+from pydantic import ValidationError
 from scipy.optimize import least_squares
 
-from tissue.calibration.diagnostics import fit_warnings, no_effect_reason
-from tissue.calibration.measurement import Load, LoadCase, Measurement, measurement_from_dict
+from tissue.calibration.diagnostics import cancelling_scale, fit_warnings, no_effect_reason
+from tissue.calibration.measurement import (
+    Load,
+    LoadCase,
+    Measurement,
+    TimeSeries,
+    measurement_from_dict,
+)
 from tissue.calibration.parameters import FitParam, parse_fit
-from tissue.calibration.problem import Cancelled, Problem, equilibrium
+from tissue.calibration.problem import Cancelled, Problem, equilibrium, simulate
 from tissue.calibration.stats import fit_statistics, interval
-from tissue.errors import ParameterError, TissueError
+from tissue.errors import DataError, ParameterError, TissueError
 from tissue.physics.stability import SimulationDiverged
-from tissue.scene import Scene
+from tissue.scene import Scene, format_validation_error
 from tissue.studies.runner import run_tasks
 from tissue.studies.scenes import scene_from_toml, scene_model, scene_to_toml, scene_with
 
-__all__ = ["Cancelled", "calibrate", "fit_task", "fitted_scene", "stable_as_written", "start_points",
+__all__ = ["DOWN_WEIGHT", "LOSSES", "Cancelled", "calibrate", "loss_weights", "fit_task", "fitted_scene", "protocol_measurement", "stable_as_written", "start_points",
            "synthetic_measurement"]
 
 
@@ -85,15 +92,61 @@ class _RejectFailedSolves:
         return self._bad
 
 
-def _fit(prob: Problem, x0: np.ndarray, max_nfev: int) -> dict:
+#: robust losses (scipy's ``least_squares``): rho(z) of z = (r / f)^2 and its weight rho'(z)
+LOSSES = ("linear", "soft_l1", "huber")
+#: a point is named as down-weighted when a coordinate's weight rho'(z) falls below this
+DOWN_WEIGHT = 0.5
+
+
+def loss_weights(r: np.ndarray, loss: str, f_scale: float) -> np.ndarray:
+    """Weights rho'(z) (M,) of residuals ``r`` (M,) under ``loss`` with z = (r / f_scale)^2:
+    1 (linear), 1 / sqrt(1 + z) (soft_l1), min(1, 1 / sqrt(z)) (huber)."""
+    z = (np.asarray(r, dtype=np.float64) / f_scale) ** 2
+    if loss == "soft_l1":
+        return 1.0 / np.sqrt(1.0 + z)
+    if loss == "huber":
+        return np.where(z <= 1.0, 1.0, 1.0 / np.sqrt(np.maximum(z, 1.0)))
+    return np.ones_like(z)
+
+
+class _Scale:
+    """The optimiser's variables: ``u = log p`` for a parameter bounded below by 0 that
+    starts above 0 (its natural scale: a stiffness is as likely halved as doubled, and a
+    step can never cross 0), ``u = p`` for the others. ``log`` (P,) bool."""
+
+    def __init__(self, prob: Problem, x0: np.ndarray, scale: str) -> None:
+        self.log = (np.array([q.lo >= 0.0 for q in prob.params]) & (x0 > 0.0)
+                    if scale == "log" else np.zeros(len(x0), dtype=bool))
+        with np.errstate(divide="ignore"):
+            self.lower = np.where(self.log, np.log(np.maximum(prob.lower, 0.0)), prob.lower)
+            self.upper = np.where(self.log, np.log(prob.upper), prob.upper)
+
+    def u(self, p: np.ndarray) -> np.ndarray:
+        return np.where(self.log, np.log(np.where(self.log, p, 1.0)), p)
+
+    def p(self, u: np.ndarray) -> np.ndarray:
+        return np.where(self.log, np.exp(np.where(self.log, u, 0.0)), u)
+
+
+def _fit(prob: Problem, x0: np.ndarray, max_nfev: int, scale: str = "log",
+         loss: str = "linear", f_scale: float = 1.0) -> dict:
     t0, s0 = time.perf_counter(), prob.solves
     out = {"x0": x0.tolist(), "x": None, "cost": None, "nfev": 0, "njev": 0, "success": False}
     fun = _RejectFailedSolves(prob)
+    sc = _Scale(prob, x0, scale)
+
+    def jac(u: np.ndarray) -> np.ndarray:
+        p = sc.p(u)
+        return prob.jacobian(p) * np.where(sc.log, p, 1.0)  # dp/du = p on the log scale
+
     try:
-        res = least_squares(fun, x0, jac=prob.jacobian,
-                            bounds=(prob.lower, prob.upper), method="trf", x_scale="jac",
+        u0 = np.clip(sc.u(x0), sc.lower, sc.upper)
+        res = least_squares(lambda u: fun(sc.p(u)), u0, jac=jac,
+                            bounds=(sc.lower, sc.upper), method="trf", x_scale="jac",
+                            loss=loss, f_scale=f_scale,
                             ftol=1e-12, xtol=1e-12, gtol=1e-12, max_nfev=max_nfev)
-        out.update(x=res.x.tolist(), cost=float(2.0 * res.cost), nfev=int(res.nfev),
+        x = np.clip(sc.p(res.x), prob.lower, prob.upper)  # exp's last bit
+        out.update(x=x.tolist(), cost=float(2.0 * res.cost), nfev=int(res.nfev),
                    njev=int(res.njev or 0), success=bool(res.status > 0), message=res.message)
     except SOLVE_FAILURES as exc:
         out["message"] = f"{type(exc).__name__}: {exc}"
@@ -106,14 +159,16 @@ def fit_task(task: dict, should_stop: Callable[[], bool] | None = None) -> dict:
     """One start of a calibration as a study task (plain data in, plain data out).
 
     task: ``{"scene": TOML text, "measurement": dict (with its rest lattice),
-    "params": [[name, path, lo, hi], ...], "x0": [P], "gradient", "max_nfev"}``;
+    "params": [[name, path, lo, hi], ...], "x0": [P], "gradient", "max_nfev", "scale",
+    "loss", "f_scale"}`` (:func:`calibrate`'s arguments);
     should_stop: see the module docstring (in-process schedulers only).
     """
     scene = scene_from_toml(task["scene"], "calibration task scene")
     meas = measurement_from_dict(task["measurement"], "calibration task measurement")
     params = [FitParam(*p) for p in task["params"]]
     prob = Problem(scene, meas, params, gradient=task["gradient"], should_stop=should_stop)
-    return _fit(prob, np.asarray(task["x0"], dtype=np.float64), int(task["max_nfev"]))
+    return _fit(prob, np.asarray(task["x0"], dtype=np.float64), int(task["max_nfev"]),
+                task.get("scale", "log"), task.get("loss", "linear"), task.get("f_scale", 1.0))
 
 
 def _clean(x):
@@ -124,7 +179,8 @@ def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitP
               starts: int = 1, seed: int = 0, scheduler: str | None = "serial",
               gradient: str = "ift", max_nfev: int = 100, workers: int | None = None,
               progress: Callable[[int, int], None] | None = None,
-              should_stop: Callable[[], bool] | None = None) -> dict:
+              should_stop: Callable[[], bool] | None = None, scale: str = "log",
+              loss: str = "linear", f_scale: float = 3.0) -> dict:
     """Fit ``fit`` parameters of ``scene`` to ``measurement``; returns a JSON-ready report.
 
     Report keys: ``parameters`` [{name, value, stderr, initial, lo, hi, interval {lo, hi,
@@ -136,7 +192,19 @@ def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitP
     ``wall_time`` (s), ``gradient``, ``runner`` (scheduler timings), ``cases``
     [{name, measured (N x 3 or null), fitted (N x 3)}] and ``rest`` (N x 3).
     should_stop: () -> bool; True stops the fit where it is (:class:`Cancelled`).
+    scale: ``"log"`` (default: a parameter bounded below by 0 that starts above 0 is fitted
+    as ``log p``) or ``"linear"``. loss: ``"linear"`` (least squares), ``"soft_l1"`` or
+    ``"huber"`` (robust: a residual beyond ``f_scale`` counts less, in the residuals' units:
+    sigmas when the measurement states them, else length); the report names the points
+    down-weighted (a coordinate's weight below :data:`DOWN_WEIGHT`), and its standard
+    errors use the weighted residuals and Jacobian at the optimum.
     """
+    if scale not in ("log", "linear"):
+        raise ParameterError(f"scale: expected 'log' or 'linear', got {scale!r}")
+    if loss not in LOSSES:
+        raise ParameterError(f"loss: expected one of {', '.join(LOSSES)}, got {loss!r}")
+    if not (math.isfinite(f_scale) and f_scale > 0):
+        raise ParameterError(f"loss scale: expected a finite value > 0, got {f_scale!r}")
     t0 = time.perf_counter()
     params = parse_fit(fit) if fit and isinstance(fit[0], str) else list(fit)
     prob = Problem(scene, measurement, params, gradient=gradient, should_stop=should_stop)
@@ -147,7 +215,8 @@ def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitP
     text = scene_to_toml(scene)
     rows = [[q.name, q.path, q.lo, q.hi] for q in params]
     tasks = [{"scene": text, "measurement": meas, "params": rows, "x0": p.tolist(),
-              "gradient": gradient, "max_nfev": max_nfev} for p in points]
+              "gradient": gradient, "max_nfev": max_nfev, "scale": scale, "loss": loss,
+              "f_scale": f_scale} for p in points]
     info: dict = {}
     task_fn, report = fit_task, progress
     if should_stop is not None:
@@ -170,6 +239,8 @@ def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitP
     p = np.asarray(best["x"])
     r = prob.residuals(p)
     J = prob.jacobian(p)
+    w = np.sqrt(loss_weights(r, loss, f_scale))  # robust: the weights at the optimum
+    r, J = w * r, w[:, None] * J
     names = [q.name for q in params]
     static_only = not measurement.series
     shape = tuple(prob.rest.shape[:2])
@@ -177,8 +248,24 @@ def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitP
            for q in params}
     st = fit_statistics(J, r, names, prob.absolute_sigma, no_effect=why)
     pts = prob.point_residuals(p)
+    down = []
+    if loss != "linear":  # residuals come three per point, in the order of the points
+        low = (w.reshape(-1, 3) ** 2).min(axis=1) < DOWN_WEIGHT
+        down = [pt for pt, flag in zip(pts, low, strict=True) if flag]
     warnings = st["warnings"] + fit_warnings(params, p, x0, st["stderr"], float(r @ r),
                                              st["dof"], prob.absolute_sigma, pts)
+    unidentifiable = set(st["unidentifiable"])
+    cancel = cancelling_scale(params, p, scene)
+    if cancel is not None:
+        warnings.append(cancel)
+        unidentifiable.update(q.name for q in params if q.name.startswith("virtual.relax."))
+    if down:
+        named = ", ".join(f"particle {q['particle']} in {q['case']}"
+                          + (f" at {q['time']:g} s" if q["time"] is not None else "")
+                          + f" ({q['residual']:.3g})" for q in down[:8])
+        more = f" and {len(down) - 8} more" if len(down) > 8 else ""
+        warnings.append(f"the {loss} loss down-weighted {len(down)} measured points (residual "
+                        f"beyond {f_scale:g} x sigma): {named}{more}")
     if prob.fixed_measured:
         warnings.append(f"{len(prob.fixed_measured)} measured points are on fixed particles "
                         f"({', '.join(map(str, prob.fixed_measured))}): left out of the fit, "
@@ -196,7 +283,7 @@ def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitP
                        for q, v, se, i in zip(params, p, st["stderr"], x0, strict=True)],
         "correlation": st["correlation"],
         "warnings": warnings,
-        "unidentifiable": st["unidentifiable"],
+        "unidentifiable": sorted(unidentifiable),
         "residual": {"rms": float(np.sqrt(np.mean(dist ** 2))), "max": float(dist.max()),
                      "points": pts, "units": measurement.units},
         "cost": float(r @ r),
@@ -209,6 +296,10 @@ def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitP
         "solves": int(sum(s["solves"] for s in results) + prob.solves),
         "wall_time": time.perf_counter() - t0,
         "gradient": gradient,
+        "scale": scale,
+        "loss": {"name": loss, "f_scale": f_scale,
+                 "down_weighted": [{k: q[k] for k in ("case", "time", "particle")}
+                                   for q in down]},
         "runner": info,
         "cases": cases,
         "rest": prob.rest.reshape(-1, 3).tolist(),
@@ -273,3 +364,46 @@ def synthetic_measurement(scene: Scene, rest: np.ndarray, cases: list[list[tuple
                                        for i in range(model.n)]))
     return Measurement(rest=np.asarray(rest).tolist() if include_rest else None, sigma=sigma,
                        cases=out)
+
+
+def protocol_measurement(scene: Scene, rest: np.ndarray, protocol: dict, noise: float = 0.0,
+                         seed: int = 0, sigma: float | None = None) -> Measurement:
+    """A measurement made by the model itself under a load protocol.
+
+    protocol: one time series without positions (``initial_loads``, ``loads`` or
+    ``phases`` [{loads, duration s}], ``times`` s; :class:`TimeSeries` fields) and optional
+    ``measured`` (particle indices; default every free particle); rest: (P, Q, 3) float64.
+    The scene's integrator and dt run it; noise: Gaussian standard deviation added to every
+    coordinate (length); sigma: written into the file. DataError naming the field."""
+    if not isinstance(protocol, dict):
+        raise DataError(f"protocol: expected a JSON object, got {type(protocol).__name__}")
+    model = scene_model(scene, rest)
+    spec = {k: v for k, v in protocol.items() if k != "measured"}
+    times = spec.get("times")
+    at_rest = [tuple(q) for q in np.asarray(rest, dtype=np.float64).reshape(-1, 3)]
+    spec["positions"] = [at_rest] * len(times) if isinstance(times, list) else []  # to fill
+    try:
+        series = TimeSeries.model_validate(spec)
+    except ValidationError as err:
+        raise DataError(format_validation_error(err, "protocol")) from None
+    measured = protocol.get("measured")
+    idx = set(np.nonzero(~model.fixed)[0].tolist() if measured is None else measured)
+    if not all(isinstance(i, int) and 0 <= i < model.n for i in idx):
+        raise DataError(f"protocol: measured = {measured!r}: expected particle indices "
+                        f"0..{model.n - 1}")
+    meas = Measurement(rest=np.asarray(rest).tolist(), sigma=sigma, series=[series])
+    Problem(scene, meas, parse_fit(["structural.k"]))  # counts and bounds, as a fit checks them
+    n = model.n
+
+    def f_of(loads) -> np.ndarray:
+        f = np.zeros((n, 3))
+        for ld in loads:
+            f[ld.particle] += ld.force
+        return f
+
+    xs = simulate(model, f_of(series.initial_loads),
+                  [(t0, f_of(loads)) for t0, loads in series.schedule()],
+                  np.asarray(series.times), scene.physics.integrator, scene.physics.dt)
+    xs = xs + noise * np.random.default_rng(seed).standard_normal(xs.shape)
+    series.positions = [[tuple(x[i]) if i in idx else None for i in range(n)] for x in xs]
+    return Measurement(rest=np.asarray(rest).tolist(), sigma=sigma, series=[series])

@@ -11,6 +11,10 @@ Each names the parameter or the points, the value and the reason:
 - **undetermined**: ``stderr_j > SE_RTOL * |p_j|``: the data hardly determine ``p_j``.
 - **implausible**: fitted stiffnesses ``<family>.k`` whose largest / smallest ratio is over
   ``STIFFNESS_RATIO_TOL`` (one tissue's spring families are within a few orders of magnitude).
+- **cancelling scale**: with ``virtual.continuous`` the relaxation law is rescaled at each
+  switch so that the force is continuous (``phi_relax * phi_creep(l) / phi_relax(l)``): its
+  overall scale cancels exactly, so fitting every non-zero ``virtual.relax`` coefficient
+  leaves one direction (all of them scaled together) that no data can see.
 - **no effect**, with the reason: a family the model has no springs of, an ``h`` under a
   linear law, damping or mass on static equilibria, relaxation coefficients where nothing
   is released.
@@ -26,8 +30,8 @@ import numpy as np
 
 from tissue.calibration.parameters import FitParam
 
-__all__ = ["BOUND_RTOL", "CHI2_DOF_TOL", "SE_RTOL", "STIFFNESS_RATIO_TOL", "fit_warnings",
-           "no_effect_reason"]
+__all__ = ["BOUND_RTOL", "CHI2_DOF_TOL", "SE_RTOL", "STIFFNESS_RATIO_TOL", "cancelling_scale",
+           "fit_warnings", "no_effect_reason"]
 
 BOUND_RTOL = 1e-6
 CHI2_DOF_TOL = 4.0
@@ -63,6 +67,25 @@ def no_effect_reason(param: FitParam, scene, springs_built: dict[str, int],
     if param.name in ("mass", "global_damping") and static_only:
         return "mass and damping do not change a static equilibrium"
     return "the measured points do not move when it changes"
+
+
+def cancelling_scale(params: list[FitParam], values: np.ndarray, scene) -> str | None:
+    """The warning when the fitted relaxation coefficients' common scale cancels (module
+    docstring), else None. values: (P,) float64, the fitted values."""
+    vp = scene.physics.virtual
+    if not (vp.enabled and vp.continuous):
+        return None
+    fitted = {int(q.name.split(".")[2]): v for q, v in zip(params, values, strict=True)
+              if q.name.startswith("virtual.relax.")}
+    relax = [fitted.get(i, h) for i, h in enumerate(vp.relax)]
+    live = {i for i, h in enumerate(relax) if h != 0.0}
+    if not fitted or not live <= set(fitted):
+        return None
+    names = ", ".join(f"virtual.relax.{i}" for i in sorted(fitted))
+    return (f"{names}: with virtual.continuous = true the relaxation law is rescaled at each "
+            "switch to keep the force continuous, so its overall scale cancels: scaled "
+            "together they give the same residuals, and only their ratios are determined "
+            "(fix one of them, e.g. at its current value)")
 
 
 def fit_warnings(params: list[FitParam], values: np.ndarray, initial: np.ndarray,

@@ -9,8 +9,10 @@ regenerate with ``python -m tissue.calibration.measurement``):
              particle (row-major), ``[x, y, z]`` or ``null`` (not measured), the measured
              static equilibrium under those loads; optional ``sigma``
     series   time series: the model starts at equilibrium under ``initial_loads`` (none =
-             at rest), ``loads`` act from t = 0 on (creep: a load; relaxation: none), and
-             ``positions[k]`` are measured at ``times[k]`` (s); optional ``sigma``
+             at rest), ``loads`` act from t = 0 on (creep: a load; relaxation: none), or a
+             protocol of ``phases`` [{loads, duration}] one after the other (load, then
+             release: the loads change at the first integrator step at or after a phase's
+             start); ``positions[k]`` are measured at ``times[k]`` (s from t = 0); optional ``sigma``
 
 Units: lengths in the data's units (mm for the sample), forces in model units,
 times in seconds. Every number must be finite. Validation errors name the file,
@@ -47,7 +49,7 @@ from tissue.names import FAMILY_NAMES, MAX_DATA_COORDINATE
 from tissue.scene import Scene, format_validation_error
 from tissue.studies.scenes import scene_rest_lattice
 
-__all__ = ["FORCE_BOUND", "POSITION_BOUND", "SIGMA_RANGE", "LoadCase", "Measurement",
+__all__ = ["FORCE_BOUND", "POSITION_BOUND", "SIGMA_RANGE", "LoadCase", "Measurement", "Phase",
            "TimeSeries", "check_measurement", "load_measurement", "measured_points",
            "measurement_from_dict", "measurement_schema"]
 
@@ -59,6 +61,7 @@ Points = list[Vec3 | None]
 #: size limits that bound the work of one calibration (REST input passes through here)
 MAX_PARTICLES = 256 * 256
 MAX_TIMES = 10_000
+MAX_PHASES = 100
 #: value bounds against the scene, in diagonals D of the rest lattice (module docstring)
 POSITION_BOUND = 1e3
 SIGMA_RANGE = (1e-9, 1e3)
@@ -100,13 +103,24 @@ class LoadCase(_Strict):
         return self
 
 
+class Phase(_Strict):
+    """One phase of a protocol: constant loads for ``duration`` seconds."""
+
+    name: str = ""
+    loads: list[Load] = Field(default_factory=list, description="loads during this phase")
+    duration: Positive = Field(description="length of the phase (s)")
+
+
 class TimeSeries(_Strict):
-    """Measured positions over time after a change of loads (creep or relaxation)."""
+    """Measured positions over time after a change of loads: one change (``loads`` from
+    t = 0: creep, or a release with none) or a protocol (``phases``: load, then release, ...)."""
 
     name: str = ""
     initial_loads: list[Load] = Field(default_factory=list,
                                       description="loads at equilibrium before t = 0")
     loads: list[Load] = Field(default_factory=list, description="loads from t = 0 on")
+    phases: list[Phase] = Field(default_factory=list, max_length=MAX_PHASES, description=(
+        "a protocol instead of `loads`: each phase's loads act for its duration, from t = 0"))
     times: list[Annotated[float, Field(ge=0.0, allow_inf_nan=False)]] = Field(
         min_length=1, max_length=MAX_TIMES, description="strictly increasing (s)")
     positions: list[Points] = Field(description="positions[k]: the particles at times[k]")
@@ -118,9 +132,31 @@ class TimeSeries(_Strict):
             raise ValueError("times: expected strictly increasing times")
         if len(self.positions) != len(self.times):
             raise ValueError(f"positions: {len(self.positions)} rows for {len(self.times)} times")
+        if self.phases and self.loads:
+            raise ValueError("loads: give either loads (one change at t = 0) or phases (a "
+                             "protocol), not both")
+        end = sum(ph.duration for ph in self.phases)
+        if self.phases and self.times[-1] > end * (1 + 1e-12):
+            raise ValueError(f"times: the last time {self.times[-1]:g} s is after the "
+                             f"protocol's end at {end:g} s")
         if all(p is None for row in self.positions for p in row):
             raise ValueError("positions: every entry is null; measure at least one point")
         return self
+
+    def schedule(self) -> list[tuple[float, list[Load]]]:
+        """(start time s, loads) of each phase in order: the protocol, or ``loads`` from 0."""
+        if not self.phases:
+            return [(0.0, self.loads)]
+        starts = np.concatenate([[0.0], np.cumsum([ph.duration for ph in self.phases])[:-1]])
+        return [(float(t), ph.loads) for t, ph in zip(starts, self.phases, strict=True)]
+
+    def all_loads(self) -> list[tuple[str, Load]]:
+        """(field path, load) of every load this series names."""
+        out = [(f"initial_loads[{j}]", ld) for j, ld in enumerate(self.initial_loads)]
+        out += [(f"loads[{j}]", ld) for j, ld in enumerate(self.loads)]
+        out += [(f"phases[{k}].loads[{j}]", ld) for k, ph in enumerate(self.phases)
+                for j, ld in enumerate(ph.loads)]
+        return out
 
 
 class Measurement(_Strict):
@@ -176,8 +212,8 @@ class Measurement(_Strict):
                  for k, row in enumerate(s.positions)]
         loads = [(f"cases[{i}].loads[{j}]", ld) for i, c in enumerate(self.cases)
                  for j, ld in enumerate(c.loads)]
-        loads += [(f"series[{i}].{kind}[{j}]", ld) for i, s in enumerate(self.series)
-                  for kind in ("loads", "initial_loads") for j, ld in enumerate(getattr(s, kind))]
+        loads += [(f"series[{i}].{where}", ld) for i, s in enumerate(self.series)
+                  for where, ld in s.all_loads()]
         for where, row in rows:
             if len(row) != n:
                 raise ValueError(f"{where}: {len(row)} entries, expected one per particle ({n})")
@@ -276,8 +312,8 @@ def check_measurement(measurement: Measurement, scene: Scene, rest: np.ndarray |
     strongest = FORCE_BOUND * k * diag
     loads = [(f"cases[{i}].loads[{j}]", ld) for i, c in enumerate(measurement.cases)
              for j, ld in enumerate(c.loads)]
-    loads += [(f"series[{i}].{kind}[{j}]", ld) for i, s in enumerate(measurement.series)
-              for kind in ("initial_loads", "loads") for j, ld in enumerate(getattr(s, kind))]
+    loads += [(f"series[{i}].{where}", ld) for i, s in enumerate(measurement.series)
+              for where, ld in s.all_loads()]
     for where, load in loads:
         size = float(_lengths(np.array([load.force], dtype=np.float64))[0])
         if not size <= strongest:

@@ -15,8 +15,14 @@ theorem through the static solver's Jacobian, never from re-solving:
 LU per case and Jacobian), ``dF/dp`` a central difference of the FORCE sum at
 the fixed ``x*`` (cheap; exact for k and the virtual coefficients, in which the
 force is linear). Time series: ``x_model(t_k)`` from the scene's integrator at
-its ``dt`` (linear interpolation between steps), derivatives by forward
-differences of whole simulations (P + 1 simulations per Jacobian).
+its ``dt`` (linear interpolation between steps) through the series' load phases,
+derivatives by forward differences of whole simulations (P + 1 simulations per
+Jacobian) that follow the nominal run's virtual-spring branches step by step
+(:class:`Branches`): a perturbed run whose creep / relax switch moves by one step would
+jump by an amount that does not shrink with the difference step, so a derivative across
+the switch would grow like 1/h; with the branches held, it is the derivative of the smooth
+trajectory between switches (exact as dt -> 0 when the force is continuous at the switch,
+``continuous = true``; without it the switch-timing term is left out).
 
 Shapes: a model has N particles; ``p`` is (P,) float64 in the scene's units;
 ``r`` (M,), ``J`` (M, P) float64.
@@ -28,6 +34,7 @@ column; when it answers True the computation raises :class:`Cancelled` (not a us
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -39,18 +46,20 @@ from tissue.calibration.measurement import Load, Measurement, check_measurement
 from tissue.calibration.parameters import FitParam
 from tissue.errors import DataError, ParameterError
 from tissue.physics.equilibrium import static_solve
-from tissue.physics.forces import compute_forces, force_jacobians
+from tissue.physics.forces import compute_forces, force_jacobians, relax_scales
 from tissue.physics.integrators import make_integrator
 from tissue.physics.state import Control
 from tissue.scene import Scene
 from tissue.studies.scenes import get_path, scene_model, scene_rest_lattice, scene_with
 
-__all__ = ["MAX_SERIES_STEPS", "Cancelled", "Problem", "equilibrium", "simulate"]
+__all__ = ["MAX_SERIES_STEPS", "Branches", "Cancelled", "Problem", "equilibrium", "simulate"]
 
 #: integrator steps one time series may take per simulation (bounds the work)
 MAX_SERIES_STEPS = 2_000_000
 #: a time-series simulation asks ``should_stop`` every this many integrator steps
 SERIES_CHECK_STEPS = 256
+#: the branch flags one series' Jacobian replays are kept up to this many bytes
+MAX_BRANCH_BYTES = 64 * 2**20
 
 
 class Cancelled(Exception):
@@ -123,30 +132,82 @@ def equilibrium(model, forces: np.ndarray, warm: np.ndarray | None = None,
     return res.state, control, solves
 
 
-def simulate(model, initial_forces: np.ndarray, forces: np.ndarray, times: np.ndarray,
+class Branches:
+    """The virtual springs' branch flags of one simulation, step by step: recorded by the
+    nominal run, replayed by the runs of a finite-difference Jacobian (module docstring).
+
+    Only the steps where the flags change are kept, (N,) bool each, at most
+    ``MAX_BRANCH_BYTES`` in all; past that the record is ``complete = False`` and a replay
+    leaves the later steps' flags to the run itself."""
+
+    def __init__(self) -> None:
+        self.changes: dict[int, np.ndarray] = {}
+        self.complete, self._bytes = True, 0
+
+    def record(self, step: int, flags: np.ndarray, previous: np.ndarray) -> None:
+        if self.complete and not np.array_equal(flags, previous):
+            self._bytes += flags.nbytes
+            if self._bytes > MAX_BRANCH_BYTES:
+                self.complete = False
+                return
+            self.changes[step] = flags.copy()
+
+    def flags(self, step: int, previous: np.ndarray) -> np.ndarray:
+        return self.changes.get(step, previous)
+
+
+def _replay(model, branches: Branches, step: int, before, after) -> None:
+    """Force the nominal run's flags on ``after`` (the state after ``step``), its relaxation
+    factors recomputed at the forced switches with this model's laws."""
+    if not branches.complete and step > max(branches.changes, default=-1):
+        return
+    forced = branches.flags(step, before.extending)
+    if np.array_equal(forced, after.extending):
+        return
+    vp = model.virtual
+    if vp is not None and vp.continuous:
+        after.relax_scale[:] = relax_scales(after.x, model.kinematics.rest, before.extending,
+                                            forced, before.relax_scale, model.creep,
+                                            model.relax, vp.eps)
+    after.extending[:] = forced
+
+
+def simulate(model, initial_forces: np.ndarray, schedule, times: np.ndarray,
              integrator: str, dt: float,
-             should_stop: Callable[[], bool] | None = None) -> np.ndarray:
-    """Positions (T, N, 3) at ``times`` (T,) s after the loads change at t = 0.
+             should_stop: Callable[[], bool] | None = None,
+             record: Branches | None = None, replay: Branches | None = None) -> np.ndarray:
+    """Positions (T, N, 3) at ``times`` (T,) s of a load protocol starting at t = 0.
 
     Starts at the static equilibrium under ``initial_forces`` (N, 3) (at rest when
-    zero), at zero velocity; ``forces`` (N, 3) act from t = 0; the integrator
-    steps at ``dt`` (s) and positions are interpolated linearly between steps.
-    should_stop: asked every ``SERIES_CHECK_STEPS`` steps (:class:`Cancelled`).
+    zero), at zero velocity. schedule: [(t_start s, forces (N, 3))] in order (the first at
+    0), or one (N, 3) array acting from t = 0; a step starting at ``k dt`` uses the phase
+    that has begun by then. The integrator steps at ``dt`` (s) and positions are
+    interpolated linearly between steps. record / replay: the virtual springs' branch
+    flags of every step kept into / forced from a :class:`Branches`. should_stop: asked
+    every ``SERIES_CHECK_STEPS`` steps (:class:`Cancelled`).
     """
+    if isinstance(schedule, np.ndarray):
+        schedule = [(0.0, schedule)]
     check = _checker(should_stop)
     state = (equilibrium(model, initial_forces, should_stop=should_stop)[0]
              if initial_forces.any() else model.initial_state())
     state.v[:] = 0.0
-    control = Control(forces=forces) if forces.any() else None
+    controls = [(t0, Control(forces=f) if f.any() else None) for t0, f in schedule]
     integ = make_integrator(integrator, model)
     a, b = state.copy(), state.copy()
     prev = a.x.copy()
     out = np.empty((len(times), model.n, 3))
-    steps = 0
+    steps, phase = 0, 0
     for k, t in enumerate(times):
         while steps * dt < t - 1e-9 * dt:
+            while phase + 1 < len(controls) and controls[phase + 1][0] <= steps * dt + 1e-9 * dt:
+                phase += 1
             prev[:] = a.x
-            integ.step(a, b, control, dt)
+            integ.step(a, b, controls[phase][1], dt)
+            if replay is not None:
+                _replay(model, replay, steps, a, b)
+            elif record is not None:
+                record.record(steps, b.extending, a.extending)
             a, b = b, a
             steps += 1
             if check is not None and steps % SERIES_CHECK_STEPS == 0:
@@ -192,7 +253,8 @@ class Problem:
                                       if q is not None and i in fixed})
         self.cases = [(_forces(c.loads, self.n), _target(c.positions, s, fixed))
                       for c, s in zip(measurement.cases, sig, strict=False)]
-        self.series = [(_forces(s.initial_loads, self.n), _forces(s.loads, self.n),
+        self.series = [(_forces(s.initial_loads, self.n),
+                        [(t0, _forces(loads, self.n)) for t0, loads in s.schedule()],
                         np.asarray(s.times, dtype=np.float64),
                         [_target(row, sg, fixed) for row in s.positions])
                        for s, sg in zip(measurement.series, sig[len(self.cases):], strict=True)]
@@ -210,7 +272,8 @@ class Problem:
         self.should_stop = should_stop
         self._check = _checker(should_stop) or (lambda: None)
         self._warm: dict[int, np.ndarray] = {}
-        #: (p bytes, model, case equilibria, case residuals, series residuals) at the last p
+        #: (p bytes, model, case equilibria, case residuals, series residuals, series
+        #: branches) at the last p
         self._last: tuple | None = None
 
     # ------------------------------------------------------------------ parameters
@@ -242,16 +305,23 @@ class Problem:
         self.solves += solves
         return state, control
 
-    def _simulate(self, model, series) -> np.ndarray:
-        f0, f1, times, _ = series
+    def _simulate(self, model, series, record=None, replay=None) -> np.ndarray:
+        f0, schedule, times, _ = series
         self.solves += 1 + int(f0.any())
         ph = self.scene.physics
-        return simulate(model, f0, f1, times, ph.integrator, ph.dt, self.should_stop)
+        return simulate(model, f0, schedule, times, ph.integrator, ph.dt, self.should_stop,
+                        record=record, replay=replay)
 
-    def _series_residuals(self, model) -> list[np.ndarray]:
+    def _series_residuals(self, model, record: list | None = None,
+                          replay: list | None = None) -> list[np.ndarray]:
+        """Residuals of every series; record: a list that gets each series' Branches;
+        replay: such a list, whose branch flags the simulations are made to follow."""
         out = []
-        for ser in self.series:
-            xs = self._simulate(model, ser)
+        for i, ser in enumerate(self.series):
+            rec = Branches() if record is not None else None
+            xs = self._simulate(model, ser, rec, replay[i] if replay is not None else None)
+            if record is not None:
+                record.append(rec)
             for x, tg in zip(xs, ser[3], strict=True):
                 out.append((x.reshape(-1)[tg.dofs] - tg.values) / tg.sigma)
         return out
@@ -267,9 +337,10 @@ class Problem:
             states.append((state, control))
             out.append((state.x.reshape(-1)[tg.dofs] - tg.values) / tg.sigma)
         ncase = sum(len(x) for x in out)
-        out += self._series_residuals(model)
+        branches: list[Branches] = []
+        out += self._series_residuals(model, record=branches)
         r = np.concatenate(out)
-        self._last = (p.tobytes(), model, states, r[:ncase], r[ncase:])
+        self._last = (p.tobytes(), model, states, r[:ncase], r[ncase:], branches)
         return r
 
     def jacobian(self, p: np.ndarray) -> np.ndarray:
@@ -277,7 +348,7 @@ class Problem:
         p = np.asarray(p, dtype=np.float64)
         if self._last is None or self._last[0] != p.tobytes():
             self.residuals(p)
-        _, model, states, r_cases, r_series = self._last
+        _, model, states, r_cases, r_series, branches = self._last
         blocks = []
         if self.cases:
             if self.gradient == "ift":
@@ -287,7 +358,8 @@ class Problem:
             else:
                 blocks.append(self._fd(p, self._case_residuals, r_cases))
         if self.series:
-            blocks.append(self._fd(p, self._series_residuals, r_series))
+            blocks.append(self._fd(p, functools.partial(self._series_residuals,
+                                                        replay=branches), r_series))
         return np.vstack(blocks)
 
     def _case_residuals(self, model) -> list[np.ndarray]:

@@ -51,7 +51,9 @@ def summary(report: dict) -> str:
                  f" over {len(res['points'])} points")
     lines.append(f"{report['solves']} solves, {report['wall_time']:.2f} s wall, "
                  f"{len(report['starts'])} start(s) ({report['runner'].get('scheduler')}), "
-                 f"gradient {report['gradient']}")
+                 f"gradient {report['gradient']}, {report.get('scale', 'log')} scale"
+                 + (f", {report['loss']['name']} loss (f_scale {report['loss']['f_scale']:g})"
+                    if report.get("loss", {}).get("name", "linear") != "linear" else ""))
     lines += [f"warning: {w}" for w in report["warnings"]]
     return "\n".join(lines)
 
@@ -129,13 +131,15 @@ def write_fitted_scene(scene: Scene, report: dict, out: str, measurement_path: s
 
 def main(measurement: str, scene: str, fit: list[str], starts: int = 1, seed: int = 0,
          scheduler: str | None = "serial", json_path: str | None = None,
-         plot_path: str | None = None, out: str | None = None, gradient: str = "ift") -> int:
+         plot_path: str | None = None, out: str | None = None, gradient: str = "ift",
+         scale: str = "log", loss: str = "linear", f_scale: float = 3.0) -> int:
     """The ``tissue calibrate`` command; returns the exit status."""
     sc = resolve_scene(scene)
     meas = load_measurement(measurement)
     check_measurement(meas, sc, source=measurement)  # refused now, not null results later
     report = calibrate(sc, meas, fit, starts=starts, seed=seed, scheduler=scheduler,
-                       gradient=gradient, progress=terminal_progress("starts"))
+                       gradient=gradient, progress=terminal_progress("starts"), scale=scale,
+                       loss=loss, f_scale=f_scale)
     print(summary(report))
     if json_path:
         write_json(report, json_path)

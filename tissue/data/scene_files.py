@@ -23,6 +23,9 @@ def load_scene_frames(scene: Scene) -> np.ndarray:
     if scene.data.source == "sample":
         m, n = scene.data.lattice
         return sample_sequence(scene.data.frames, m, n)
+    if scene.data.source == "inline":
+        m, n = scene.data.lattice
+        return np.asarray(scene.data.points, dtype=np.float64).reshape(1, m, n, 3)
     path = scene.resolve(scene.data.source)
     return load_frames(path)
 

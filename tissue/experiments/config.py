@@ -4,6 +4,13 @@ An experiment file states its physics in the scene dialect (``[physics]``,
 ``[physics.structural]``, ``[physics.virtual]``), checked through the scene schema
 (:class:`tissue.spec.PhysicsSpec`) here, above the physics: :func:`experiment_physics`
 gives the model's parameters, :func:`experiment_config` the whole file with run options.
+
+Particles are named 0-based in row-major order everywhere (``[load] particle = 4``, as in a
+scene's ``[[loads]]`` and a measurement's ``loads``); the article's 1-based point numbers
+appear only in comments and printed labels. An experiment with measured points, physics
+and one load loads as a scene (:func:`tissue.scene.experiment_scene`, through
+:func:`tissue.scene.load_scene_file`): ``tissue calibrate --scene E2``,
+``tissue run E2`` and the viewer take it like any scene file.
 """
 
 from __future__ import annotations
@@ -18,10 +25,11 @@ from pydantic import ValidationError
 from tissue.errors import ParameterError
 from tissue.names import FAMILY_NAMES
 from tissue.physics.params import PhysicsParams, physics_model_params
-from tissue.scene import format_validation_error
+from tissue.scene import format_validation_error, load_particle
 from tissue.spec import PhysicsSpec
 
-__all__ = ["COEFFICIENT_KEYS", "coefficients_of", "experiment_config", "experiment_physics"]
+__all__ = ["COEFFICIENT_KEYS", "coefficients_of", "experiment_config", "experiment_physics",
+           "load_particle"]
 
 #: the [physics] tables ``tissue experiment --physics FILE`` takes from another scene: its
 #: coefficients, never the experiment's lattice, fixed points or step

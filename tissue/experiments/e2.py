@@ -25,7 +25,7 @@ import numpy as np
 
 from tissue.errors import ParameterError
 from tissue.experiments import claim_table
-from tissue.experiments.config import experiment_config, experiment_physics
+from tissue.experiments.config import experiment_config, experiment_physics, load_particle
 from tissue.physics.equilibrium import run_to_equilibrium, static_solve
 from tissue.physics.model import build_model
 from tissue.physics.state import Control
@@ -41,8 +41,7 @@ def setup(cfg: dict):
     if pts.shape != (9, 3):
         raise ParameterError(f"e2.toml: points: expected 9 points [x, y, z], got shape {pts.shape}")
     model = build_model(pts.reshape(3, 3, 3), experiment_physics(cfg["physics"], "e2.toml"))
-    point = int(cfg["load"]["point"])
-    control = Control.point_force(model.n, point - 1, cfg["load"]["force"])
+    control = Control.point_force(model.n, load_particle(cfg, "e2.toml"), cfg["load"]["force"])
     return model, control
 
 
@@ -59,7 +58,7 @@ def run(**options) -> dict:
     loaded = run_to_equilibrium(model, start, control, **common)
     recovered = run_to_equilibrium(model, loaded.state, None, **common)
     x0 = model.rest
-    idx = int(cfg["load"]["point"]) - 1
+    idx = load_particle(cfg, "e2.toml")
     result = {
         "initial": x0.tolist(),
         "loaded": loaded.state.x.tolist(),
@@ -80,7 +79,7 @@ def run(**options) -> dict:
         "integrator": loaded.method,
         "dt": loaded.dt,
         "force": list(map(float, cfg["load"]["force"])),
-        "point": idx + 1,
+        "particle": idx,
     }
     if rc.get("static_check", False):
         st = static_solve(model, start, control, tol=1e-10, branch="creep")
@@ -112,7 +111,7 @@ def plot(result: dict, path) -> None:
     _lattice_lines(ax, result["recovered"], color="tab:green", lw=1, ls="--", label="recovered")
     x0 = np.asarray(result["initial"])
     xl = np.asarray(result["loaded"])
-    k = result["point"] - 1
+    k = result["particle"]
     f = np.asarray(result["force"])
     f = f / np.linalg.norm(f) * 2.0
     ax.quiver(xl[k, 0], xl[k, 1], xl[k, 2], f[0], f[1], f[2], color="k", lw=1.5)
@@ -124,7 +123,7 @@ def plot(result: dict, path) -> None:
     ax.set_ylabel("y (mm)")
     ax.set_zlabel("z (mm)")
     ax.legend(fontsize=7, loc="upper left")
-    ax.set_title(f"E2: force {tuple(result['force'])} on point {result['point']}", fontsize=9)
+    ax.set_title(f"E2: force {tuple(result['force'])} on particle {k} (point {k + 1})", fontsize=9)
     ax2 = fig.add_subplot(1, 2, 2)
     disp = np.linalg.norm(xl - x0, axis=1)
     err = np.abs(np.asarray(result["recovered"]) - x0).max(axis=1)
@@ -153,9 +152,10 @@ def plot(result: dict, path) -> None:
 
 def summary(result: dict) -> str:
     """The CLI's human summary: loaded displacement, recovery error, the claim's verdict."""
-    return claim_table(f"E2: load {result['force']} on point {result['point']} and recovery "
+    k = result["particle"]
+    return claim_table(f"E2: load {result['force']} on particle {k} (point {k + 1}) and recovery "
                        f"({result['integrator']}, dt = {result['dt']:.3g} s)", [
-        (f"point {result['point']} loaded |d| = {result['loaded_displacement_norm']:.4g} mm "
+        (f"particle {k} loaded |d| = {result['loaded_displacement_norm']:.4g} mm "
          f"({result['steps_loaded']} steps)", "reaches an equilibrium", bool(result["converged"])),
         (f"max |recovered - initial| = {result['recovered_max_error']:.2g} mm "
          f"({result['steps_recovered']} steps)", "recovers the initial shape (< 1e-3 mm)",

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from tissue.experiments import claim_table
-from tissue.experiments.config import experiment_config, experiment_physics
+from tissue.experiments.config import experiment_config, experiment_physics, load_particle
 from tissue.physics.equilibrium import run_to_equilibrium, static_solve
 from tissue.physics.model import build_model
 from tissue.physics.state import Control
@@ -91,7 +91,7 @@ def run(**options) -> dict:
     cfg = experiment_config(SCENE, options)
     rc = cfg["run"]
     lat0 = lattice(cfg)
-    idx = int(cfg["load"]["point"]) - 1
+    idx = load_particle(cfg, "e3.toml")
     force = cfg["load"]["force"]
     result: dict = {}
     meas = {}
@@ -123,7 +123,7 @@ def run(**options) -> dict:
     result["claim_parts"] = parts
     result["symmetry_error"] = max(result["A"]["symmetry_error"], result["B"]["symmetry_error"])
     result["initial"] = lat0.reshape(-1, 3).tolist()
-    result["point"] = idx + 1
+    result["particle"] = idx
     result["force"] = list(map(float, force))
     sens = []
     if rc.get("sensitivity", False):
@@ -159,7 +159,7 @@ def plot(result: dict, path) -> None:
     x0 = np.asarray(result["initial"]).reshape(4, 4, 3)
     fig, axes = plt.subplots(1, 3, figsize=(13, 4.3), dpi=110)
     colors = {"A": "tab:red", "B": "tab:blue"}
-    k = result["point"] - 1
+    k = result["particle"]
     for case in ("A", "B"):
         P = np.asarray(result[case]["positions"]).reshape(4, 4, 3)
         lab = f"{case}: bending {result[case]['bending']:g}, reinforcing {result[case]['reinforcing']:g}"
@@ -218,6 +218,6 @@ def summary(result: dict) -> str:
         parts = ", ".join(f"{k} {'A > B' if v else 'A <= B'}" for k, v in s["claim_parts"].items())
         both = "both parts hold" if s["claim_holds"] else "not both parts"
         rows.append((f"{s['name']}: {parts}", f"sensitivity, not the claim: {both}", None))
-    return claim_table("E3: reinforcing vs bending stiffness (4 x 4 lattice, force on point "
-                       f"{result['point']}); the article's claim is the first two rows, the "
+    return claim_table("E3: reinforcing vs bending stiffness (4 x 4 lattice, force on particle "
+                       f"{result['particle']}, point {result['particle'] + 1}); the article's claim is the first two rows, the "
                        "others vary stiffnesses it does not state", rows)

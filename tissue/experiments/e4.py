@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from tissue.experiments import claim_table
-from tissue.experiments.config import experiment_config, experiment_physics
+from tissue.experiments.config import experiment_config, experiment_physics, load_particle
 from tissue.names import FAMILY_NAMES
 from tissue.physics.equilibrium import static_solve
 from tissue.physics.model import build_model
@@ -66,7 +66,7 @@ def run(**options) -> dict:
     """Run E4 (options override the scene's [run] table)."""
     cfg = experiment_config(SCENE, options)
     lat = np.asarray(cfg["points"], dtype=float).reshape(3, 3, 3)
-    point = int(cfg["load"]["point"]) - 1
+    point = load_particle(cfg, "e4.toml")
     forces = [float(f) for f in cfg["load"]["forces"]]
     res: dict = {"forces": forces}
     ok_all = True
@@ -85,7 +85,7 @@ def run(**options) -> dict:
     res["converged"] = bool(ok_all)
     res["direction"] = list(map(float, cfg["load"]["direction"]))
     res["h_over_k"] = float(cfg["families"]["h_over_k"])
-    res["point"] = point + 1
+    res["particle"] = point
     return res
 
 
@@ -117,7 +117,7 @@ def plot(result: dict, path) -> None:
 def summary(result: dict) -> str:
     """The CLI's human summary: displacements per force for both laws, the verdict."""
     f, lin, dyn = result["forces"], result["linear"], result["dynamic"]
-    return claim_table(f"E4: force vs displacement of point {result['point']} "
+    return claim_table(f"E4: force vs displacement of particle {result['particle']} (point {result['particle'] + 1}) "
                        f"(static equilibria, h = {result['h_over_k']:g} k)", [
         (f"largest force {f[-1]:.3g}: classical {lin[-1]:.4g} mm, dynamic {dyn[-1]:.4g} mm",
          "parameter dynamics displaces less", bool(result["dynamic_smaller"])),

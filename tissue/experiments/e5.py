@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from tissue.experiments import claim_table
-from tissue.experiments.config import experiment_config, experiment_physics
+from tissue.experiments.config import experiment_config, experiment_physics, load_particle
 from tissue.physics.equilibrium import static_solve
 from tissue.physics.integrators import make_integrator
 from tissue.physics.laws import virtual_magnitude
@@ -99,7 +99,7 @@ def run(**options) -> dict:
     cfg = experiment_config(SCENE, options)
     rc = cfg["run"]
     lat = np.asarray(cfg["points"], dtype=float).reshape(3, 3, 3)
-    point = int(cfg["load"]["point"]) - 1
+    point = load_particle(cfg, "e5.toml")
     F = np.asarray(cfg["load"]["force"], dtype=float)
     dt, integ, backend = float(rc["dt"]), str(rc["integrator"]), str(rc["backend"])
     every = int(rc["sample_every"])
@@ -175,7 +175,7 @@ def run(**options) -> dict:
         "t_release": t_rel,
         "cycle_time": t_cyc,
         "force": F.tolist(),
-        "point": point + 1,
+        "particle": point,
         "virtual": {"creep": list(vp.creep), "relax": list(vp.relax), "c": vp.c, "eps": vp.eps},
     }
 
@@ -195,7 +195,7 @@ def plot(result: dict, path) -> None:
     ax.text(result["t_load"], 0.02, " load removed", fontsize=8, color="0.4")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("offset of point 5 from rest (mm)")
-    ax.set_title(f"E5: step load {tuple(result['force'])} on point {result['point']}, then release", fontsize=9)
+    ax.set_title(f"E5: step load {tuple(result['force'])} on particle {result['particle']}, then release", fontsize=9)
     ax.legend(fontsize=7, loc="center right")
     cyc = result["cycle"]
     f = np.asarray(cyc["force"])

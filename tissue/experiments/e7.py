@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from tissue.experiments import claim_table
-from tissue.experiments.config import experiment_config, experiment_physics
+from tissue.experiments.config import experiment_config, experiment_physics, load_particle
 from tissue.physics.equilibrium import run_to_equilibrium
 from tissue.physics.model import build_model
 from tissue.physics.state import Control
@@ -82,7 +82,7 @@ def run(**options) -> dict:
     rc = cfg["run"]
     lat = np.asarray(cfg["points"], dtype=float).reshape(3, 3, 3)
     model = build_model(lat, experiment_physics(cfg["physics"], "e7.toml"))
-    point = int(cfg["load"]["point"]) - 1
+    point = load_particle(cfg, "e7.toml")
     control = Control.point_force(model.n, point, cfg["load"]["force"])
     eq = run_to_equilibrium(
         model, model.initial_state(), control, integrator=rc["integrator"], dt=float(rc["dt"]),
@@ -116,7 +116,7 @@ def run(**options) -> dict:
         "max_displacement": float(np.linalg.norm(eq.state.x - model.rest, axis=1).max()),
         "surface_max_displacement": float(np.linalg.norm(va - vb, axis=1).max()),
         "force": list(map(float, cfg["load"]["force"])),
-        "point": point + 1,
+        "particle": point,
     }
 
 
@@ -167,7 +167,7 @@ def plot(result: dict, path) -> None:
     ax3.set_xlabel("display resolution R (R x R grid)")
     ax3.set_ylabel("largest angle between neighbouring triangle normals (deg)")
     ax3.legend(fontsize=7)
-    ax3.set_title(f"E7: force {tuple(result['force'])} on point {result['point']}; colour = displacement",
+    ax3.set_title(f"E7: force {tuple(result['force'])} on particle {result['particle']}; colour = displacement",
                   fontsize=8)  # fmt: skip
     fig.tight_layout()
     fig.savefig(path)

@@ -24,6 +24,7 @@ from tissue.errors import ParameterError, SceneError
 from tissue.scene import Scene, scene_from_dict
 
 __all__ = [
+    "NO_FILE_SOURCES",
     "get_path",
     "scene_input_files",
     "scene_from_toml",
@@ -35,7 +36,8 @@ __all__ = [
 
 #: scene fields that name a file, resolved relative to the scene file
 FILE_FIELDS = (("data", "source"), ("geometry", "base_surface", "source"), ("measurement",))
-_NO_FILE = ("sample", "generated", "", "none")
+#: scene ``source`` values that name no file
+NO_FILE_SOURCES = ("sample", "inline", "generated", "", "none")
 
 
 def scene_model(scene: Scene, rest_lattice: np.ndarray):
@@ -134,7 +136,7 @@ def _named_files(d: dict):
         for f in fields[:-1]:
             node = node.get(f) or {}
         val = node.get(fields[-1])
-        if isinstance(val, str) and val not in _NO_FILE:
+        if isinstance(val, str) and val not in NO_FILE_SOURCES:
             yield fields, node, val
 
 

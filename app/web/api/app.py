@@ -26,6 +26,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 import tissue
 from tissue.errors import TissueError
 from tissue.scene import Scene, builtin_scene_names, resolve_scene
+from tissue.studies.scenes import NO_FILE_SOURCES
 from tissue_app.web.api import schemas as s
 from tissue_app.web.api.calibrate import CalibrationJobs, build_calibrate_router
 from tissue_app.web.api.limits import BodySizeLimit, StepQueue
@@ -38,8 +39,6 @@ from tissue_app.web.gateway import Guard, Policy, is_authenticated, redact, role
 STEP_SLICE_S = 0.01
 #: Wall-clock budget of one ``POST /api/step``: it returns the steps done by then.
 STEP_BUDGET_S = 60.0
-#: Scene / base-surface ``source`` values that name no file.
-NO_FILE_SOURCES = ("sample", "generated", "", "none")
 
 #: ``/api/health`` says "degraded" when the loop has not published a frame for this long.
 HEALTH_STALE_S = 2.0
