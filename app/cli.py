@@ -196,7 +196,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
         session_prefix=args.session_prefix,
         connections_per_client=args.connections_per_client,
         sessions_per_client=args.sessions_per_client,
-        trusted_proxies=tuple(args.trusted_proxy), behind_pool=args.behind_pool)
+        trusted_proxies=tuple(args.trusted_proxy), behind_pool=args.behind_pool,
+        journal_dir=args.journal_dir)
     return serve(args.scene, settings)
 
 
@@ -386,6 +387,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "(default auto: one per core; each holds --max-sessions)")
     p.add_argument("--session-prefix", default="", help=argparse.SUPPRESS)  # a worker's "wK-"
     p.add_argument("--behind-pool", action="store_true", help=argparse.SUPPRESS)  # a worker
+    p.add_argument("--journal-dir", default=None, help=argparse.SUPPRESS)  # a worker's records
 
     p = add("screenshot", cmd_screenshot, "render a scene in headless Chromium to a PNG")
     p.add_argument("--scene", default="heart")

@@ -25,8 +25,9 @@ class ServeSettings:
     """One server's options (the CLI's flags of the same names; checked by TissueServer).
 
     mode None: the scene file's ``[serve] mode``, else shared; workers None: one per core in
-    private mode, else 1; session_prefix / behind_pool: set by a worker pool for its
-    children (:mod:`tissue_app.runtime.workers`)."""
+    private mode, else 1; session_prefix / behind_pool / journal_dir: set by a worker pool
+    for its children (:mod:`tissue_app.runtime.workers`; journal_dir: where a child records
+    its sessions, :mod:`tissue_app.runtime.journal`)."""
 
     host: str = "127.0.0.1"
     port: int = 8080
@@ -47,6 +48,7 @@ class ServeSettings:
     sessions_per_client: int = SESSIONS_PER_CLIENT
     trusted_proxies: tuple[str, ...] = ()
     behind_pool: bool = False
+    journal_dir: str | None = None
 
     def replace(self, **changes) -> ServeSettings:
         """A copy with ``changes`` (None values keep this one's, so optional flags compose)."""

@@ -167,6 +167,7 @@ class TissueServer:
         self.connections_per_client = connections_per_client
         self.sessions_per_client = sessions_per_client
         self.behind_pool = st.behind_pool
+        self.journal_dir = st.journal_dir
         self.trusted_proxies = parse_networks(st.trusted_proxies)
         self.data_dir = ddir
         self.mode, self.max_sessions, self.idle_minutes = mode, max_sessions, idle_minutes
@@ -209,9 +210,10 @@ class TissueServer:
                                        idle_minutes=self.idle_minutes, show=self._show,
                                        id_prefix=self.session_prefix,
                                        sessions_per_client=self.sessions_per_client,
-                                       notify=self.tabs.notify)
+                                       notify=self.tabs.notify, journal=self._journal())
         self.tabs.sessions = self.sessions
         default = self.sessions.start(self.loop)
+        self.sessions.restore(self._restorable_scene)  # before the front answers anyone
         if self.mode == "shared":
             # One tissue for every browser, on the shared (replayed) scene and GUI.
             self.view = default.views[-1] = self._show(self.viser, default)
@@ -239,6 +241,31 @@ class TissueServer:
                 raise TissueError(f"--workers {self.workers}: worker process(es) {dead} did "
                                   "not start")
         return self
+
+    def _journal(self):
+        """A worker process's session journal (private mode with ``--journal-dir``), else None."""
+        if not self.journal_dir or self.mode != "private":
+            return None
+        from tissue_app.runtime.journal import SessionJournal
+
+        return SessionJournal(self.journal_dir, self.session_prefix)
+
+    def _restorable_scene(self, spec: str) -> bool:
+        """Whether a journal record's scene is one this server may load: its own, a built-in
+        one, or a file in its data directory (what ``POST /scene`` accepts)."""
+        from tissue.scene import builtin_scene_names, builtin_scene_path
+
+        names = builtin_scene_names()
+        if spec in names or spec == str(self.scene_spec):
+            return True
+        try:
+            target = Path(spec).resolve()
+            known = {builtin_scene_path(n).resolve() for n in names}
+            known.add(Path(str(self.scene_spec)).resolve())
+        except (OSError, ValueError):
+            return False
+        return target in known or (self.data_dir is not None and
+                                   target.is_relative_to(self.data_dir))
 
     def _worker_argv(self) -> list[str]:
         """The flags a worker process gets besides host, port, mode and token."""

@@ -55,6 +55,7 @@ class SimulationLoop:
         self._queue: deque[tuple[Callable[[Any], Any], Future | None]] = deque()
         self._listeners: list[Listener] = []
         self._scene_listeners: list[Callable[[Any], None]] = []
+        self._command_listeners: list[Callable[[Any], None]] = []
         self._thread: threading.Thread | None = None
         self._running = threading.Event()
         self._dormant = False
@@ -153,6 +154,12 @@ class SimulationLoop:
             if fn in self._scene_listeners:
                 self._scene_listeners.remove(fn)
 
+    def add_command_listener(self, fn: Callable[[Any], None]) -> None:
+        """``fn(sim)`` runs in the simulation thread after each batch of commands (a
+        parameter change, a load, a scene switch: whatever may have changed the session)."""
+        with self._lock:
+            self._command_listeners.append(fn)
+
     def replace_simulation(self, sim: Any) -> None:
         """Swap in a new (already built) simulation; runs in the simulation thread."""
 
@@ -208,6 +215,12 @@ class SimulationLoop:
             self._run_command(fn, fut)
         for fn in keyed:
             self._run_command(fn, None)
+        if queued or keyed:
+            for listener in list(self._command_listeners):
+                try:
+                    listener(self._sim)
+                except Exception:  # noqa: BLE001 - a listener must not stop the loop
+                    log.exception("command listener failed")
 
     def _run_command(self, fn: Callable[[Any], Any], fut: Future | None) -> None:
         try:

@@ -12,8 +12,11 @@ Modes (``tissue serve --mode``; a scene file may set ``[serve] mode``):
 
 Every session is one :class:`~tissue_app.runtime.loop.SimulationLoop` (its own simulation
 thread: thread-per-session was measured against a round-robin pool, see
-docs/decisions/classroom.md). A session lives in this process only, nothing is written to disk:
-replicas behind a balancer with sticky websocket routing share nothing (``deploy/``).
+docs/decisions/classroom.md). A session lives in this process only: replicas behind a
+balancer with sticky websocket routing share nothing (``deploy/``). A worker process of a
+``--workers N`` server also keeps a small record of each session in its journal
+(:mod:`tissue_app.runtime.journal`: id, key, owner, scene, parameters, loads), from which the
+worker started in its place restores them (:meth:`SessionManager.restore`, from rest).
 
 Ownership: a session belongs to whoever made it: the browser whose tab made it (its signed
 owner cookie, :class:`tissue_app.web.gateway.Policy`) and whoever holds its ``key`` (the answer of
@@ -50,6 +53,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from tissue.errors import ParameterError
+from tissue_app.runtime.journal import Record, SessionJournal
 from tissue_app.runtime.loop import SimulationLoop
 from tissue_app.serve_settings import DEFAULT_MAX_SESSIONS, IDLE_MINUTES, SESSIONS_PER_CLIENT
 
@@ -145,14 +149,17 @@ class SessionManager:
     from; show: ``show(target, session)`` -> a view object with ``close()`` (builds the
     viewer + GUI on a viser target; None for a REST-only manager, e.g. in tests);
     notify: ``notify(client_id, text, ended)`` tells a tab something about its session
-    (``ended``: the session it showed is gone, offer a new one)."""
+    (``ended``: the session it showed is gone, offer a new one); journal: where every session
+    but the default one is recorded (a worker process's, None: nowhere)."""
 
     def __init__(self, build: Callable[[str], Any], scene: str, *, mode: str = "shared",
                  max_sessions: int = DEFAULT_MAX_SESSIONS, idle_minutes: float = IDLE_MINUTES,
                  show: Callable[[Any, Session], Any] | None = None,
                  id_prefix: str = "", sessions_per_client: int = SESSIONS_PER_CLIENT,
-                 notify: Callable[[int, str, bool], None] | None = None) -> None:
+                 notify: Callable[[int, str, bool], None] | None = None,
+                 journal: SessionJournal | None = None) -> None:
         check_limits(mode, max_sessions, idle_minutes, sessions_per_client)
+        self.journal = journal
         self.sessions_per_client = sessions_per_client
         self.notify = notify
         self._released: OrderedDict[str, str] = OrderedDict()  # owner -> what happened
@@ -273,6 +280,7 @@ class SessionManager:
         with self._lock:
             self._reserved -= 1
             self._sessions[sid] = entry
+        self._record(entry)
         sess.start()
         log.info("session %s created (%s); %d sessions", sid, origin, self.count())
         return entry
@@ -291,6 +299,8 @@ class SessionManager:
             if entry.owner is not None and not entry.clients:
                 self._remember(entry.owner, why)
         self._close(entry)
+        if self.journal is not None:  # after its loop stopped: no later write brings it back
+            self.journal.remove(sid)
         for cid in sorted(entry.clients):
             self._tell(cid, f"Your tissue (session `{sid}`) is gone: {why}.", ended=True)
         log.info("session %s released (%s); %d sessions", sid, why, self.count())
@@ -380,6 +390,74 @@ class SessionManager:
         if view is not None:
             view.close()
         entry.touch()
+
+    # ------------------------------------------------------------------ journal
+    def _record(self, entry: Session) -> None:
+        """Write ``entry``'s journal record now (its loop not started yet: on this thread)
+        and again after each batch of its commands that changed its scene, parameters or
+        loads (in its simulation thread)."""
+        journal = self.journal
+        if journal is None or entry.id == DEFAULT_ID:
+            return
+        written: list[tuple] = []  # the description last written (one element at most)
+
+        def record(sim) -> None:
+            desc = journal.describe(sim)
+            if written and written[0] == desc:
+                return
+            with self._lock:
+                live = self._sessions.get(entry.id) is entry
+            if live and journal.write(Record(entry.id, entry.key, entry.owner, entry.client,
+                                             entry.origin, entry.created, *desc)):
+                written[:] = [desc]
+
+        record(entry.loop.simulation)
+        entry.loop.add_command_listener(record)
+
+    def restore(self, scene_ok: Callable[[str], bool] = lambda spec: True) -> list[str]:
+        """Bring back the sessions the journal records (a worker process started in place of
+        one that died): each with its id, key, owner, maker's address, origin, scene
+        (``scene_ok(spec)`` must accept it), parameters and loads, its tissue at rest; at
+        most ``max_sessions`` (the newest records). A record that cannot be restored is
+        skipped, logged with its id and removed. The restored ids."""
+        if self.journal is None:
+            return []
+        done = []
+        for rec in self.journal.read():
+            if not self._has_room(None):
+                log.warning("journal record %s skipped and removed: already %d sessions "
+                            "(--max-sessions)", rec.id, self.max_sessions)
+                self.journal.remove(rec.id)
+                continue
+            try:
+                done.append(self._restore(rec, scene_ok).id)
+            except Exception as exc:  # noqa: BLE001 - one bad record must not stop the worker
+                log.warning("journal record %s skipped and removed: %s: %s", rec.id,
+                            type(exc).__name__, exc)
+                self.journal.remove(rec.id)
+        return done
+
+    def _restore(self, rec: Record, scene_ok: Callable[[str], bool]) -> Session:
+        if not scene_ok(rec.scene):
+            raise ValueError(f"scene {rec.scene[:200]!r} is not one this server may load")
+        with self._lock:
+            if rec.id in self._sessions:
+                raise ValueError("its id is in use")
+        sim = self.build(rec.scene)
+        sim.update_params(rec.params)
+        for load in rec.loads:
+            sim.set_load(load["particle"], load["force"])
+        loop = SimulationLoop(sim, fps=sim.scene.playback.fps, name=f"sim-{rec.id}")
+        entry = Session(rec.id, loop, rec.origin, owner=rec.owner, client=rec.client,
+                        key=rec.key, created=rec.created)
+        with self._lock:
+            self._sessions[rec.id] = entry
+        self._record(entry)
+        loop.start()
+        log.info("session %s restored from its journal (%s, scene %s, its parameters, %d "
+                 "constant loads, its owner and key kept); its positions and velocities "
+                 "restart from rest", rec.id, rec.origin, sim.scene.name, len(rec.loads))
+        return entry
 
     # ------------------------------------------------------------------ internals
     def _new_simulation_session(self, sid: str) -> SimulationLoop:

@@ -29,10 +29,17 @@ forwarded body is read in full (within the front's size limit and body deadline,
 forwarded call gets ``FORWARD_TIMEOUT_S`` (``ROUTE_TIMEOUT_S`` for the routes that
 legitimately take longer) and is then answered 503 "worker K did not answer within S s".
 A child that stops answering (its last status read failed, e.g. SIGSTOP) gets no new tabs
-and its sessions answer 503 with Retry-After until it answers again; one that dies loses
-its sessions (404) and is restarted in its place (at most ``RESPAWN_MAX`` times per
-``RESPAWN_WINDOW_S``). Stopping the server stops the children: SIGTERM to all at once, and
-SIGKILL to any still running ``STOP_TIMEOUT_S`` later.
+and its sessions answer 503 with Retry-After until it answers again. One that dies is
+restarted in its place (at most ``RESPAWN_MAX`` times per ``RESPAWN_WINDOW_S``; its
+sessions answer 503 with Retry-After meanwhile, 404 once it is given up): every child K
+records its sessions in a journal directory of its own under :attr:`WorkerPool.journal_root`
+(:mod:`tissue_app.runtime.journal`; at most ``--max-sessions`` records of at most 128 KiB
+each), and the new child K restores them before it answers: the same ids, keys and owners,
+scenes, parameters and loads, each tissue at rest. A browser's tab goes back to the process
+that holds its browser's tissue (:meth:`WorkerPool.pick_tab`; asked to retry while it
+restarts).
+Stopping the server stops the children: SIGTERM to all at once, and SIGKILL to any still
+running ``STOP_TIMEOUT_S`` later; then the journals are removed.
 """
 
 from __future__ import annotations
@@ -42,11 +49,14 @@ import math
 import os
 import re
 import secrets
+import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 from tissue.errors import ParameterError
@@ -71,6 +81,11 @@ STOP_TIMEOUT_S = 2.0
 MAX_LOG_LINE = 2000
 #: a child that dies is restarted, at most this many times per index per window (s)
 RESPAWN_MAX, RESPAWN_WINDOW_S = 3, 60.0
+#: browsers remembered with the process their last tab went to (most recent first out)
+MAX_HOMES = 4096
+#: a tab whose browser's tissue is on a child started this recently that does not answer yet
+#: is asked to retry rather than sent elsewhere (s)
+HOME_WAIT_S = 30.0
 #: session ids of child K start with this (the main process's ids have no prefix)
 PREFIX = "w{k}-"
 PREFIX_RE = re.compile(r"w([1-9][0-9]?)-")
@@ -141,6 +156,14 @@ def worker_of(session_id: str) -> int | None:
     return int(m.group(1)) if m.group(1) else 0
 
 
+class WorkerRestarting(Exception):
+    """The process holding a tab's tissue is restarting: the tab should retry shortly."""
+
+    def __init__(self, index: int) -> None:
+        super().__init__(f"worker {index} is restarting")
+        self.index = index
+
+
 @dataclass
 class Worker:
     """One child process and what its last ``/api/ready`` said."""
@@ -154,6 +177,7 @@ class Worker:
     gave_up: bool = False  # died too often: not restarted (logged once)
     #: when tabs / sessions were sent here that its last status did not count yet (monotonic)
     picked: list[float] = field(default_factory=list)
+    started: float = field(default_factory=time.monotonic)
 
     @property
     def room(self) -> int:
@@ -161,7 +185,7 @@ class Worker:
 
     @property
     def exited(self) -> bool:
-        """The process has ended (its sessions are gone)."""
+        """The process has ended (its sessions wait for the child started in its place)."""
         return self.proc is not None and self.proc.poll() is not None
 
 
@@ -185,11 +209,14 @@ class WorkerPool:
         self._poller: threading.Thread | None = None
         self._local_picks: list[float] = []  # when tabs went to the main process (monotonic)
         self._respawns: dict[int, list[float]] = {}  # child index -> restart times (monotonic)
+        self._homes: OrderedDict[str, int] = OrderedDict()  # browser owner id -> process index
+        self.journal_root: str | None = None  # the children's session journals, from start()
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> WorkerPool:
         """Start the children (in parallel) and the status thread; returns at once: a child
         gets tabs once its first status read succeeds."""
+        self.journal_root = tempfile.mkdtemp(prefix="tissue-sessions-")  # mode 0700
         self.workers = [self._launch(k) for k in range(1, self.size)]
         self._poller = threading.Thread(target=self._poll_loop, name="worker-status",
                                         daemon=True)
@@ -204,7 +231,7 @@ class WorkerPool:
         cmd = [sys.executable, "-m", "tissue_app.cli", "serve", "--headless",
                "--host", "127.0.0.1", "--port", str(_free_port()), "--mode", "private",
                "--workers", "1", "--session-prefix", PREFIX.format(k=k), "--behind-pool",
-               *self._argv]
+               "--journal-dir", os.path.join(self.journal_root, f"w{k}"), *self._argv]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                 stdin=subprocess.DEVNULL, text=True, errors="replace",
                                 env=env)
@@ -251,6 +278,8 @@ class WorkerPool:
             w.alive = False
         if self._poller is not None:
             self._poller.join(max(0.1, deadline - time.monotonic()))
+        if self.journal_root is not None:  # the children are gone: nothing restores them now
+            shutil.rmtree(self.journal_root, ignore_errors=True)
 
     # ------------------------------------------------------------------ routing
     def pick(self) -> Worker | None:
@@ -269,6 +298,46 @@ class WorkerPool:
                 return None
             best.picked.append(now)  # counted until its status shows it (see _poll)
             return best
+
+    def pick_tab(self, owner: str | None) -> Worker | None:
+        """The child a new tab of browser ``owner`` goes to (None: the main process): the
+        process its browser's last tab went to (its tissue is there: a reload, or a tab whose
+        worker was restarted, gets it back), else :meth:`pick` (remembered for the browser).
+        WorkerRestarting when that child is restarting or starting (for up to
+        ``HOME_WAIT_S``): its tissue comes back there."""
+        k = self.home(owner)
+        if k == 0:
+            return None
+        w = self.worker(k) if k is not None else None
+        if w is not None and not w.gave_up:
+            if w.alive and w.url and not w.exited:
+                return w
+            if self.restarting(w) or not w.exited and \
+                    time.monotonic() - w.started < HOME_WAIT_S:
+                raise WorkerRestarting(k)
+        best = self.pick()
+        self.remember(owner, best.index if best is not None else 0)
+        return best
+
+    def home(self, owner: str | None) -> int | None:
+        """The process index (0: the main one) that browser ``owner``'s last tab went to,
+        or None when unknown."""
+        with self._lock:
+            return self._homes.get(owner) if owner is not None else None
+
+    def remember(self, owner: str | None, index: int) -> None:
+        """Browser ``owner``'s tab went to process ``index`` (its tissue lives there)."""
+        if owner is None:
+            return
+        with self._lock:
+            self._homes[owner] = index
+            self._homes.move_to_end(owner)
+            while len(self._homes) > MAX_HOMES:
+                self._homes.popitem(last=False)
+
+    def restarting(self, w: Worker) -> bool:
+        """Whether child ``w`` ended and will be (or is being) started again."""
+        return w.exited and not w.gave_up and not self._stop.is_set()
 
     def worker(self, index: int) -> Worker | None:
         """Child ``index`` (the current process of that index, whatever its state), or None."""
@@ -320,8 +389,8 @@ class WorkerPool:
         # stdout closed: the child ended
 
     def _respawn(self, dead: Worker) -> None:
-        """Start a new child in place of ``dead`` (its sessions are lost; new tabs go to
-        the new one), at most ``RESPAWN_MAX`` times per ``RESPAWN_WINDOW_S`` per index, so a
+        """Start a new child in place of ``dead`` (it restores ``dead``'s sessions from their
+        journal; new tabs go to it), at most ``RESPAWN_MAX`` times per ``RESPAWN_WINDOW_S`` per index, so a
         child that keeps dying is not restarted in a tight loop. Under the pool's lock, with
         the stop flag checked there: :meth:`stop` never misses a child started here."""
         now = time.monotonic()
@@ -339,7 +408,8 @@ class WorkerPool:
             times.append(now)
             new = self._launch(dead.index)
             self.workers = [new if w is dead else w for w in self.workers]
-        log.warning("worker %d restarted (pid %d)", dead.index, new.proc.pid)
+        log.warning("worker %d restarted (pid %d); it restores its sessions from their journal "
+                    "(their tissues at rest)", dead.index, new.proc.pid)
 
     def _poll_loop(self) -> None:
         import httpx
@@ -352,8 +422,7 @@ class WorkerPool:
     def _poll(self, http, w: Worker) -> None:
         if w.proc.poll() is not None:
             if w.alive:
-                log.error("worker %d exited (%s): its sessions are gone", w.index,
-                          w.proc.returncode)
+                log.error("worker %d exited (%s): restarting it", w.index, w.proc.returncode)
             w.alive = False
             self._respawn(w)
             return

@@ -53,9 +53,10 @@ class WorkerRoutes:
     holds no slot; the front's BodySizeLimit answers 408 / 413). Forwarded: the method,
     the query, the body, ``content-type``, ``accept``, ``X-Session-Key`` (up to
     ``MAX_KEY_CHARS``) and the caller's identity and role's token
-    (:meth:`WorkerPool.upstream_headers`). A child whose process ended: 404 (its sessions
-    are gone); one starting, or whose last status read failed: 503 with Retry-After; one
-    that does not answer within the route's timeout: 503 naming it."""
+    (:meth:`WorkerPool.upstream_headers`). A child whose process ended and is being
+    restarted, one starting (it restores its sessions first), or one whose last status read
+    failed: 503 with Retry-After; one given up (it died too often): 404; one that does not
+    answer within the route's timeout: 503 naming it."""
 
     def __init__(self, app, pool: WorkerPool, max_forwards: int = MAX_FORWARDS) -> None:
         self.app = app
@@ -130,6 +131,9 @@ class WorkerRoutes:
         from fastapi.responses import Response
 
         w = self.pool.worker(k)
+        if w is not None and self.pool.restarting(w):
+            return _json(503, f"worker {k} is restarting; its sessions come back within "
+                         "seconds (from rest); retry shortly", {"Retry-After": "2"})
         if w is None or w.exited:
             return _json(404, f"no session {sid!r}: its worker process "
                          f"{'ended' if w is not None else 'does not exist'}; GET "
@@ -156,7 +160,7 @@ class WorkerRoutes:
             return _json(503, f"worker {k} did not answer within {timeout:g} s; retry "
                          "shortly", {"Retry-After": "5"})
         except httpx.HTTPError as exc:
-            if w.exited:
+            if w.exited and not self.pool.restarting(w):
                 return _json(404, f"no session {sid!r}: its worker process ended")
             return _json(503, f"worker {k} did not answer: {type(exc).__name__}",
                          {"Retry-After": "2"})

@@ -16,7 +16,15 @@ from pathlib import Path
 
 from fastapi import WebSocket
 
-from tissue_app.web.gateway import CLIENT_HEADER, OWNER_HEADER, OWNER_RE, identity_headers, role_of
+from tissue_app.runtime.workers import WorkerRestarting
+from tissue_app.web.gateway import (
+    CLIENT_HEADER,
+    OWNER_HEADER,
+    OWNER_RE,
+    identity_headers,
+    owner_of,
+    role_of,
+)
 
 log = logging.getLogger("tissue.front")
 
@@ -121,7 +129,14 @@ def add_viewer_routes(api, upstream_port: int, secret: str, pool=None) -> None:
     url = f"ws://127.0.0.1:{upstream_port}/"
 
     async def socket(ws: WebSocket) -> None:
-        worker = pool.pick() if pool is not None else None
+        try:
+            worker = pool.pick_tab(owner_of(ws.scope)) if pool is not None else None
+        except WorkerRestarting as exc:
+            # refused at once: viser's client retries every second, and one held open would
+            # be abandoned by the browser and then take the tissue from its next try
+            log.info("a tab waits for worker %d, which holds its tissue and is restarting", exc.index)
+            await ws.close(1013)
+            return
         who = identity_headers(ws.scope)  # the tab's owner and address go along
         if worker is None:
             await proxy_viewer_socket(ws, url, {UPSTREAM_HEADER: secret, **who})

@@ -90,8 +90,9 @@ def test_tabs_spread_over_the_workers_and_stay_isolated(two_workers):
 
 
 def test_a_worker_that_dies_is_restarted(two_workers):
-    """SIGKILL worker 1: its sessions are gone (404), a new child takes its place within
-    seconds (the server counts both processes again) and new sessions land on it."""
+    """SIGKILL worker 1: a new child takes its place within seconds (the server counts both
+    processes again), its sessions come back on it (tests/reliability/test_worker_restore.py
+    checks their parameters and owners) and new sessions land on it."""
     http = httpx.Client(base_url=two_workers.viewer_url, headers={"Authorization": f"Bearer {ADMIN}"},
                         timeout=30)
 
@@ -125,7 +126,7 @@ def test_a_worker_that_dies_is_restarted(two_workers):
     assert waits(lambda: [p.pid for p in worker1()] not in ([], [old.pid]), 20)
     assert waits(lambda: http.get("/api/ready").json()["max_sessions"] == 6, 90)  # both again
     for sid in before:
-        assert http.get(f"/api/sessions/{sid}/state").status_code == 404
+        assert http.get(f"/api/sessions/{sid}/state").status_code == 200, sid
     ids = [create() for _ in range(2)]
     assert any(i.startswith("w1-") for i in ids), ids
     for i in [*ids, *made]:
@@ -167,6 +168,9 @@ def test_forwarded_calls_in_flight_are_bounded(monkeypatch):
 
         def upstream_headers(self, scope, headers):
             return headers
+
+        def restarting(self, w):
+            return False
 
     async def inner(scope, receive, send):  # the main process's own routes: not used here
         raise AssertionError("a wK- session call must not reach the local app")
