@@ -335,7 +335,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return calibrate_main(args.measurement, args.scene, args.fit, starts=args.starts,
                           seed=args.seed, scheduler=args.scheduler, json_path=args.json,
                           plot_path=args.plot, out=args.out, gradient=args.gradient,
-                          scale=args.scale, loss=args.loss, f_scale=args.loss_scale)
+                          scale=args.scale, loss=args.loss, f_scale=args.loss_scale,
+                          profile=args.profile)
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
@@ -501,6 +502,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="robust loss: soft_l1 / huber count residuals beyond --loss-scale less")
     p.add_argument("--loss-scale", type=float, default=3.0, metavar="F",
                    help="where the robust loss starts, in sigmas (or length without sigma)")
+    p.add_argument("--profile", action="store_true",
+                   help="also profile-likelihood 95 %% intervals (a refit per point: ~2 x 15 "
+                        "refits per parameter)")
     p.add_argument("--json", metavar="FILE", help="write the report here ('-': stdout)")
     p.add_argument("--plot", metavar="FILE.png", help="measured vs fitted positions, residuals")
     p.add_argument("--out", metavar="FITTED.toml", help="write the scene with the fitted values")

@@ -155,3 +155,35 @@ def test_a_release_recovers_what_it_can_and_names_the_cancelling_scale():
                                        noise=0.005, seed=0, sigma=0.005, load_s=2.0)
     rep = calibrate(plain, meas_plain, ["virtual.creep.0", *every])
     assert not any("cancels" in w for w in rep["warnings"])
+
+
+def test_a_profile_interval_ends_where_the_cost_has_risen_by_the_chi2_point():
+    """The committed release example. One relaxation coefficient: its profile ends lie where
+    the cost is 3.84 above the optimum (chi^2, 1 dof, sigma stated), and its nearly parabolic
+    cost draws no warning. Two of them: the cost is far from a parabola, the profile interval
+    of relax.2 holds its true 0.02 where the curvature interval does not, and both are said."""
+    from tissue.calibration.measurement import load_measurement
+    from tissue.calibration.profile import CHI2_95
+
+    scene = resolve_scene("E2")
+    meas = load_measurement("examples/calibration/release_measurement.json")
+    rep = calibrate(scene, meas, ["virtual.relax.1"], profile=True)
+    q = rep["parameters"][0]
+    prob = Problem(scene, meas, parse_fit(["virtual.relax.1"]))
+
+    def rise(v):
+        r = prob.residuals(np.array([v]))
+        return float(r @ r) - rep["cost"]
+
+    pr = q["profile"]
+    assert pr["lo"] < q["value"] < pr["hi"] and pr["fits"] <= 2 * 15
+    for end in (pr["lo"], pr["hi"]):
+        assert rise(end) == pytest.approx(CHI2_95, rel=0.03), (end, rise(end))
+    assert not any("profile" in w for w in rep["warnings"]), rep["warnings"]
+
+    two = calibrate(scene, meas, ["virtual.relax.1", "virtual.relax.2"], profile=True)
+    relax2 = two["parameters"][1]
+    assert not relax2["interval"]["lo"] <= 0.02 <= relax2["interval"]["hi"], relax2
+    assert relax2["profile"]["lo"] <= 0.02 <= relax2["profile"]["hi"], relax2
+    said = [w for w in two["warnings"] if "profile-likelihood interval" in w]
+    assert {w.split(":")[0] for w in said} == {"virtual.relax.1", "virtual.relax.2"}, said

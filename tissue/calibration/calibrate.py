@@ -37,6 +37,7 @@ from tissue.calibration.measurement import (
 )
 from tissue.calibration.parameters import FitParam, parse_fit
 from tissue.calibration.problem import Cancelled, Problem, equilibrium, simulate
+from tissue.calibration.profile import CHI2_95, profile_interval
 from tissue.calibration.stats import fit_statistics, interval
 from tissue.errors import DataError, ParameterError, TissueError
 from tissue.physics.stability import SimulationDiverged
@@ -107,6 +108,19 @@ def loss_weights(r: np.ndarray, loss: str, f_scale: float) -> np.ndarray:
     if loss == "huber":
         return np.where(z <= 1.0, 1.0, 1.0 / np.sqrt(np.maximum(z, 1.0)))
     return np.ones_like(z)
+
+
+def loss_cost(r: np.ndarray, loss: str, f_scale: float) -> float:
+    """The fit's cost of residuals ``r`` (M,): ``sum f^2 rho((r / f)^2)`` with scipy's rho
+    (linear: z; soft_l1: 2 (sqrt(1 + z) - 1); huber: z up to 1, then 2 sqrt(z) - 1)."""
+    z = (np.asarray(r, dtype=np.float64) / f_scale) ** 2
+    if loss == "soft_l1":
+        rho = 2.0 * (np.sqrt(1.0 + z) - 1.0)
+    elif loss == "huber":
+        rho = np.where(z <= 1.0, z, 2.0 * np.sqrt(np.maximum(z, 1.0)) - 1.0)
+    else:
+        rho = z
+    return float(f_scale ** 2 * rho.sum())
 
 
 class _Scale:
@@ -180,7 +194,7 @@ def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitP
               gradient: str = "ift", max_nfev: int = 100, workers: int | None = None,
               progress: Callable[[int, int], None] | None = None,
               should_stop: Callable[[], bool] | None = None, scale: str = "log",
-              loss: str = "linear", f_scale: float = 3.0) -> dict:
+              loss: str = "linear", f_scale: float = 3.0, profile: bool = False) -> dict:
     """Fit ``fit`` parameters of ``scene`` to ``measurement``; returns a JSON-ready report.
 
     Report keys: ``parameters`` [{name, value, stderr, initial, lo, hi, interval {lo, hi,
@@ -197,7 +211,10 @@ def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitP
     ``"huber"`` (robust: a residual beyond ``f_scale`` counts less, in the residuals' units:
     sigmas when the measurement states them, else length); the report names the points
     down-weighted (a coordinate's weight below :data:`DOWN_WEIGHT`), and its standard
-    errors use the weighted residuals and Jacobian at the optimum.
+    errors use the weighted residuals and Jacobian at the optimum. profile: also each
+    parameter's 95 % profile-likelihood interval (``parameters[j].profile`` {lo, hi, fits};
+    :mod:`tissue.calibration.profile`), with a warning where it and the curvature interval
+    disagree.
     """
     if scale not in ("log", "linear"):
         raise ParameterError(f"scale: expected 'log' or 'linear', got {scale!r}")
@@ -271,6 +288,20 @@ def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitP
                         f"({', '.join(map(str, prob.fixed_measured))}): left out of the fit, "
                         "since they cannot move (as data they would shrink the standard "
                         "errors and dilute the RMS)")
+    intervals = [interval(float(v), se, q.lo) for q, v, se in zip(params, p, st["stderr"],
+                                                                  strict=True)]
+    profiles: list[dict | None] = [None] * len(params)
+    if profile:
+        ctx = dict(gradient=gradient, should_stop=should_stop, max_nfev=max_nfev, scale=scale,
+                   loss=loss, f_scale=f_scale)
+        cost_min = loss_cost(prob.residuals(p), loss, f_scale)
+        delta = CHI2_95 * (1.0 if prob.absolute_sigma else cost_min / max(st["dof"], 1))
+        for j in range(len(params)):
+            profiles[j] = _profile(scene, measurement, params, j, p, cost_min, delta,
+                                   intervals[j], ctx)
+            gap = _interval_gap(params[j].name, intervals[j], profiles[j])
+            if gap is not None:
+                warnings.append(gap)
     dist = np.array([q["residual"] for q in pts])
     cases = [{"name": c.name or f"case {i}", "measured": [None if q is None else list(q)
                                                          for q in c.positions],
@@ -278,9 +309,10 @@ def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitP
              for i, (c, x) in enumerate(zip(measurement.cases, prob.equilibria(p), strict=True))]
     return {
         "parameters": [{"name": q.name, "value": float(v), "stderr": se, "initial": float(i),
-                        "lo": _clean(q.lo), "hi": _clean(q.hi),
-                        "interval": interval(float(v), se, q.lo)}
-                       for q, v, se, i in zip(params, p, st["stderr"], x0, strict=True)],
+                        "lo": _clean(q.lo), "hi": _clean(q.hi), "interval": iv,
+                        **({"profile": pr} if pr is not None else {})}
+                       for q, v, se, i, iv, pr in zip(params, p, st["stderr"], x0, intervals,
+                                                      profiles, strict=True)],
         "correlation": st["correlation"],
         "warnings": warnings,
         "unidentifiable": sorted(unidentifiable),
@@ -305,6 +337,62 @@ def calibrate(scene: Scene, measurement: Measurement, fit: list[str] | list[FitP
         "rest": prob.rest.reshape(-1, 3).tolist(),
         "rest_shape": list(prob.rest.shape[:2]),
     }
+
+
+def _profile(scene: Scene, measurement: Measurement, params: list[FitParam], j: int,
+             p: np.ndarray, cost_min: float, delta: float, iv: dict, ctx: dict) -> dict:
+    """The profile interval of ``params[j]`` around the optimum ``p`` (P,): each point a
+    refit of the others with ``params[j]`` held (:func:`profile_interval`)."""
+    q = params[j]
+    others = [o for i, o in enumerate(params) if i != j]
+    rest = np.delete(p, j)
+
+    def cost_at(v: float, start: np.ndarray) -> tuple[float, np.ndarray]:
+        held = scene_with(scene, {q.path: float(v)}, source="profile")
+        if not others:
+            prob = Problem(held, measurement, [q], gradient=ctx["gradient"],
+                           should_stop=ctx["should_stop"])
+            try:
+                return loss_cost(prob.residuals(np.array([v])), ctx["loss"], ctx["f_scale"]), start
+            except SOLVE_FAILURES:
+                return math.inf, start
+        prob = Problem(held, measurement, others, gradient=ctx["gradient"],
+                       should_stop=ctx["should_stop"])
+        out = _fit(prob, start, ctx["max_nfev"], ctx["scale"], ctx["loss"], ctx["f_scale"])
+        if out["x"] is None:
+            return math.inf, start
+        return out["cost"], np.asarray(out["x"])
+
+    log = iv["scale"] == "log"
+    half = None
+    if iv["lo"] is not None and iv["hi"] is not None:
+        half = (math.log(iv["hi"] / iv["lo"]) if log else iv["hi"] - iv["lo"]) / 2.0
+    return profile_interval(cost_at, float(p[j]), rest, cost_min, delta, half, log, q.lo, q.hi)
+
+
+#: the curvature and profile intervals disagree when an end moves by more than this
+#: fraction of the curvature interval's width (on its scale)
+PROFILE_GAP = 0.25
+
+
+def _interval_gap(name: str, iv: dict, pr: dict) -> str | None:
+    """The warning when the curvature interval ``iv`` and the profile interval ``pr``
+    disagree (:data:`PROFILE_GAP`), else None."""
+    if iv["lo"] is None or iv["hi"] is None:
+        return None
+    log = iv["scale"] == "log"
+    t = (lambda x: math.log(x) if x > 0 else -math.inf) if log else float
+    width = t(iv["hi"]) - t(iv["lo"])
+    ends = ((iv["lo"], pr["lo"]), (iv["hi"], pr["hi"]))
+    if all(b is not None and abs(t(b) - t(a)) <= PROFILE_GAP * width for a, b in ends):
+        return None
+
+    def fmt(x):
+        return "open" if x is None else f"{x:.4g}"
+
+    return (f"{name}: the profile-likelihood interval {fmt(pr['lo'])} .. {fmt(pr['hi'])} and the "
+            f"curvature interval {iv['lo']:.4g} .. {iv['hi']:.4g} disagree: the cost is not a "
+            "parabola here, so quote the profile one")
 
 
 def fitted_scene(scene: Scene, report: dict, measurement_file: str | None = None) -> Scene:

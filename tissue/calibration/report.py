@@ -38,6 +38,10 @@ def summary(report: dict) -> str:
         span = ("undetermined" if iv.get("lo") is None else
                 f"{iv['lo']:.4g} .. {'inf' if iv['hi'] is None else format(iv['hi'], '.4g')}"
                 + (" (log scale)" if iv.get("scale") == "log" else ""))
+        pr = p.get("profile")
+        if pr is not None:
+            span += ("; profile " + ("open" if pr["lo"] is None else f"{pr['lo']:.4g}") + " .. "
+                     + ("open" if pr["hi"] is None else f"{pr['hi']:.4g}"))
         lines.append(f"{p['name']:<20} {p['value']:>14.8g} {_fmt(p['stderr']):>14} "
                      f"{p['initial']:>12.6g}   {span}")
     names = [p["name"] for p in report["parameters"]]
@@ -132,14 +136,15 @@ def write_fitted_scene(scene: Scene, report: dict, out: str, measurement_path: s
 def main(measurement: str, scene: str, fit: list[str], starts: int = 1, seed: int = 0,
          scheduler: str | None = "serial", json_path: str | None = None,
          plot_path: str | None = None, out: str | None = None, gradient: str = "ift",
-         scale: str = "log", loss: str = "linear", f_scale: float = 3.0) -> int:
+         scale: str = "log", loss: str = "linear", f_scale: float = 3.0,
+         profile: bool = False) -> int:
     """The ``tissue calibrate`` command; returns the exit status."""
     sc = resolve_scene(scene)
     meas = load_measurement(measurement)
     check_measurement(meas, sc, source=measurement)  # refused now, not null results later
     report = calibrate(sc, meas, fit, starts=starts, seed=seed, scheduler=scheduler,
                        gradient=gradient, progress=terminal_progress("starts"), scale=scale,
-                       loss=loss, f_scale=f_scale)
+                       loss=loss, f_scale=f_scale, profile=profile)
     print(summary(report))
     if json_path:
         write_json(report, json_path)
