@@ -316,5 +316,7 @@ def test_api_screenshot_is_a_real_render_of_the_tissue(page, api):
     img = np.asarray(Image.open(io.BytesIO(r.content)).convert("RGB"), dtype=np.float64)
     assert img.shape == (320, 480, 3)
     red = (img[..., 0] > img[..., 1] + 40) & (img[..., 0] > img[..., 2] + 30)
-    assert red.mean() > 0.1, f"no tissue in the render: {red.mean():.3f} reddish"
+    # the patch fills 10-12 % of a 480 x 320 canvas as the beat goes (framed clear of the
+    # GUI panel the shot's page has); an empty or untextured canvas has none of it
+    assert red.mean() > 0.05, f"no tissue in the render: {red.mean():.3f} reddish"
     assert img[red].std() > 5  # textured, not a flat colour

@@ -561,8 +561,8 @@ def test_warmup_compiles_the_banded_step(monkeypatch):
     """fast.warmup() (the bench's and the accuracy front's first call) also runs the banded
     parallel step, in both precisions: the first trial step of a session would otherwise
     compile it (~6 s on a fresh install, measured)."""
+    from tissue.jit import num_threads
     from tissue.physics.fast import kernel as kernel_module
-    from tissue.physics.fast._numba import num_threads
 
     calls = []
     real = kernel_module._banded_step

@@ -34,7 +34,7 @@ def _imported_modules(path):
 
 def test_fast_package_never_imports_the_integrators():
     files = sorted(FAST_DIR.glob("*.py"))
-    expected = {"__init__.py", "_numba.py", "springs.py", "particles.py", "implicit.py", "kernel.py"}
+    expected = {"__init__.py", "springs.py", "particles.py", "implicit.py", "kernel.py"}
     assert expected <= {p.name for p in files}
     offenders = [f"{p.name}: {m}" for p in files for m in _imported_modules(p)
                  if m.startswith("tissue.physics.integrators")]  # fmt: skip

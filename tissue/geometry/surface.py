@@ -10,7 +10,8 @@ Per frame::
     V = S                       (base surface off)  exactly the plain surface
 
 ``W, W_u, W_v`` come from :func:`tissue.geometry.operators.surface_operator`
-(cached). The faces, UVs and the base-surface offsets ``b`` (R*R,) are
+(cached). With numba the normals, the fold check and ``V`` are one compiled pass
+(:mod:`tissue.geometry.display_kernel`; ``compiled = False`` takes the NumPy path). The faces, UVs and the base-surface offsets ``b`` (R*R,) are
 computed once. Vertex order: ``a * R + b`` for ``u = a/(R-1), v = b/(R-1)``.
 """
 
@@ -20,6 +21,7 @@ import numpy as np
 
 from tissue.errors import ParameterError
 from tissue.geometry.base_surface import BaseSurface
+from tissue.geometry.display_kernel import NUMBA_AVAILABLE, displaced_vertices
 from tissue.geometry.mesh import grid_face_normals, grid_faces, grid_uv, grid_vertex_normals
 from tissue.geometry.operators import MAX_RESOLUTION, SurfaceOperator, surface_operator
 
@@ -67,6 +69,8 @@ class DisplaySurface:
         self._base = None
         self._offsets = None
         self._base_enabled = False
+        #: displace, normals and fold check in one compiled pass (numba; else NumPy)
+        self.compiled = NUMBA_AVAILABLE
         self.set_base(base)
 
     def set_base(self, base: BaseSurface | None) -> None:
@@ -115,6 +119,10 @@ class DisplaySurface:
         smooth = self.operator.apply(lattice)
         if not self._base_enabled:
             return smooth
+        if self.compiled:
+            su, sv = self.operator.partials(lattice)
+            r = self.resolution
+            return displaced_vertices(smooth, su, sv, self._offsets, r, r, FOLD_ITERATIONS)
         normals = self.operator.normals(lattice)
         return smooth + self.fold_free_offsets(smooth, normals)[:, None] * normals
 

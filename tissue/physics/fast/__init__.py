@@ -36,7 +36,7 @@ One module per pass (chosen by measurement, see ``tissue bench``):
   only that part before its next call) and the dispatch; ``step(scheme, ...)`` /
   ``implicit_step(..., cg_rtol=..., cg_maxiter=..., definite=...)`` return a
   :class:`StepResult` (ok / fallback / non-finite with the first bad particle).
-* :mod:`._numba` - the only ``import numba`` (optional: without it ``njit`` is a no-op).
+* :mod:`tissue.jit` - the only ``import numba`` (optional: without it ``njit`` is a no-op).
 
 The step's kinematics (the rest lattice and its velocity: ``control.kinematics``, else
 ``model.kinematics``) and its loads are arguments of every call, never packed: the
@@ -65,7 +65,7 @@ import warnings
 import numpy as np
 
 from tissue.errors import ParameterError
-from tissue.physics.fast._numba import NUMBA_AVAILABLE
+from tissue.jit import NUMBA_AVAILABLE
 from tissue.physics.fast.kernel import (
     EXPLICIT_SCHEMES,
     PARALLEL_MIN_SPRINGS,

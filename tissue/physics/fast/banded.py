@@ -20,14 +20,14 @@ rows to its own accumulator (the particle loop's ``buf`` argument) and zeroes th
 
 The step compiles ``springs._lattice_rows`` and ``particles._particle_pass_serial`` into
 itself: numba's cache checks only this file's timestamp, so after editing those touch this
-file (or clear ``__pycache__``), as :mod:`tissue.physics.fast._numba` says.
+file (or clear ``__pycache__``), as :mod:`tissue.jit` says.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from tissue.physics.fast._numba import JIT, njit, prange
+from tissue.jit import JIT, njit, prange
 from tissue.physics.fast.particles import _particle_pass_serial
 from tissue.physics.fast.springs import _lattice_rows
 

@@ -21,7 +21,7 @@ import math
 
 import numpy as np
 
-from tissue.physics.fast._numba import JIT, njit
+from tissue.jit import JIT, njit
 from tissue.physics.fast.particles import _direction_update
 from tissue.physics.fast.springs import _law, _law_derivative, _unit
 

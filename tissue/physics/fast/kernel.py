@@ -23,8 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from tissue.errors import ParameterError
+from tissue.jit import NUMBA_AVAILABLE, num_threads, start_thread_pool
 from tissue.names import PRECISION_NAMES
-from tissue.physics.fast._numba import NUMBA_AVAILABLE, num_threads, start_thread_pool
 from tissue.physics.fast.banded import _banded_step, band_rows
 from tissue.physics.fast.implicit import (
     _amul_full,

@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tissue.physics.fast._numba import JIT, NUMBA_AVAILABLE, njit, structref, types
+from tissue.jit import JIT, NUMBA_AVAILABLE, njit, structref, types
 from tissue.physics.fast.springs import (
     BLOCK_BASE,
     BLOCK_COLUMNS,

@@ -23,7 +23,7 @@ import types
 
 import numpy as np
 
-from tissue.physics.fast._numba import JIT, njit, prange
+from tissue.jit import JIT, njit, prange
 from tissue.physics.fast.springs import TINY
 
 #: the particle pass's stages (``mode`` argument)

@@ -26,7 +26,7 @@ import math
 
 import numpy as np
 
-from tissue.physics.fast._numba import JIT, njit, prange
+from tissue.jit import JIT, njit, prange
 
 #: lengths at or below this have no direction (coincident ends: no force)
 TINY = 1e-300

@@ -1,10 +1,12 @@
 """numba, optional: the one place that imports it (``NUMBA_AVAILABLE``, ``njit``, ``prange``,
-``structref`` and ``types`` for the packed model of :mod:`tissue.physics.fast.pack`).
+``structref`` and ``types`` for the packed model of :mod:`tissue.physics.fast.pack`), at the
+base of the library so that geometry's display kernel (:mod:`tissue.geometry.display_kernel`)
+and physics' kernels share it.
 
 Without numba (``import numba`` fails) ``njit`` returns the plain Python function and
 ``prange`` is ``range``, so the kernel modules still import; nothing runs them then
 (:func:`tissue.physics.fast.resolve_backend` turns ``"auto"`` into ``"numpy"`` with one
-warning and refuses an explicit ``"numba"``).
+warning and refuses an explicit ``"numba"``; the display surface takes its NumPy path).
 
 Every kernel is compiled with :data:`JIT` (``cache=True``: the machine code is stored
 in ``__pycache__`` next to each module and reloaded by later processes). numba checks a
