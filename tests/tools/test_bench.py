@@ -101,6 +101,10 @@ def test_other_parts(result):
     geo = data["geometry"]
     assert {r["data"] for r in geo} == {"3x3", "4x4", "8x8"}
     assert {r["method"] for r in geo} == {"naive", "operator", "W-product"}
+    disp = data["display"]
+    assert {(r["state"], r["method"]) for r in disp} == {(s, m) for s in ("rest", "folding")
+                                                          for m in ("numpy", "compiled")}
+    assert all(r["median_us"] > 0 for r in disp)
     phases = {(r["phase"], r["backend"]) for r in data["frame"]}
     for ph in ("drag", "substeps", "surface", "payload", "frame_total", "fps"):
         assert (ph, "numba") in phases and (ph, "numpy") in phases
@@ -115,8 +119,8 @@ def test_other_parts(result):
     a = auto[0]
     assert a["auto_integrator"] in ("symplectic", "verlet", "implicit") and a["auto_substeps"] >= 1
     assert a["auto_meets"] is True and "cost_ratio" in a and a["hand"]
-    assert set(data["part_seconds"]) >= {"explicit", "floor", "implicit", "geometry", "frame", "startup",
-                                         "scene_cost", "autostep"}
+    assert set(data["part_seconds"]) >= {"explicit", "floor", "implicit", "geometry", "display",
+                                         "frame", "startup", "scene_cost", "autostep"}
 
 
 def test_step_cost_rows_beside_the_policy_table(result):

@@ -15,6 +15,9 @@ never single timings):
     implicit    one implicit-Euler step (CG), NumPy (scipy) vs numba (matrix-free)
     geometry    naive (solve + evaluate) vs the operator (through its factors, and as
                 one product W @ D) per frame, 3x3, 4x4, 8x8 data, R = 16..256
+    display     one display frame with the base surface on (relief, normals, fold check)
+                from a 16 x 16 lattice, NumPy vs the compiled pass, R = 32, 64, 128, at rest
+                and folding
     frame       one interactive frame split into phases (drag, substeps,
                 surface, vertex payload) at 32 x 32 physics / 64 x 64 display /
                 16 substeps, both backends
@@ -53,7 +56,7 @@ from tissue.files import write_file_text
 from tissue_tools.bench.autostep import bench_autostep
 from tissue_tools.bench.common import jsonable, numba_threads
 from tissue_tools.bench.frame import bench_frame, bench_scene_cost, bench_startup
-from tissue_tools.bench.geometry import bench_geometry
+from tissue_tools.bench.geometry import bench_display, bench_geometry
 from tissue_tools.bench.kernel import bench_explicit, bench_floor, bench_implicit
 from tissue_tools.bench.report import text_table, write_plots
 from tissue_tools.bench.stability import dt_limit_table, stability_matrix
@@ -94,6 +97,7 @@ def run_bench(quick: bool = False, stability: bool = False, log=print, peers: bo
     part("floor", lambda: bench_floor(max(sizes), result["explicit"], rounds=15, log=log))
     part("implicit", lambda: bench_implicit(sizes if not quick else (16, 32), rounds=3 if quick else 5, log=log))
     part("geometry", lambda: bench_geometry(quick, log=log))
+    part("display", lambda: bench_display(quick, log=log))
     part("frame", lambda: bench_frame(rounds=5 if quick else 7, log=log))
     part("startup", lambda: bench_startup(repeats=1 if quick else 3, log=log))
     part("scene_cost", lambda: bench_scene_cost(N=32 if quick else 64, rounds=5, log=log))

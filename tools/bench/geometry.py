@@ -37,3 +37,40 @@ def bench_geometry(quick, log=print):
         log(f"geometry {m}x{m}: " + ", ".join(
             f"R={r['r']} {r['method']} {r['median_us']:.0f}" for r in rows if r["data"] == f"{m}x{m}"))
     return rows
+
+
+def bench_display(quick, log=print):
+    """Rows {"r", "state", "method", "median_us", "speedup"}: one display frame with the
+    base surface on (relief along the normals, fold check; what every session computes per
+    frame) from a 16 x 16 physics lattice, the NumPy path vs the compiled pass
+    (:mod:`tissue.geometry.display_kernel`), at rest and with the relief folding over a dent.
+    """
+    from tissue.geometry.base_surface import generated_prior
+    from tissue.geometry.display_kernel import NUMBA_AVAILABLE
+    from tissue.geometry.surface import DisplaySurface
+
+    if not NUMBA_AVAILABLE:
+        log("display: numba not importable, no compiled pass to compare")
+        return []
+    u, v = np.meshgrid(np.linspace(0, 9, 16), np.linspace(0, 9, 16), indexing="ij")
+    flat = np.stack([u, v, 0.3 * np.sin(u) * np.cos(v)], axis=-1)
+    dent = flat.copy()
+    dent[..., 2] -= 4.0 * np.exp(-((u - 4.8) ** 2 + (v - 4.8) ** 2) / (2 * 0.6 ** 2))
+    rows = []
+    for R in ((32, 64) if quick else (32, 64, 128)):
+        for state, lat, relief in (("rest", flat, 1.0), ("folding", dent, 20.0)):
+            disp = DisplaySurface(16, 16, R, generated_prior())
+            disp._offsets = disp.base_offsets * relief  # a relief this high folds over the dent
+
+            def run(compiled, disp=disp, lat=lat):
+                disp.compiled = compiled
+                disp.evaluate(lat)
+
+            med = side_by_side({"numpy": lambda run=run: run(False),
+                                "compiled": lambda run=run: run(True)}, rounds=5, block_s=0.01)
+            for name, t in med.items():
+                rows.append({"r": R, "state": state, "method": name, "median_us": t * 1e6,
+                             "speedup": med["numpy"] / t})
+            log(f"display R={R} {state}: numpy {med['numpy'] * 1e6:.0f} us, compiled "
+                f"{med['compiled'] * 1e6:.0f} us ({med['numpy'] / med['compiled']:.1f}x)")
+    return rows
