@@ -72,16 +72,16 @@ def test_ift_gradient_equals_finite_differences_of_whole_solves():
 
 
 def test_standard_errors_cover_the_truth_under_noise():
-    """0.05 mm noise, given as sigma: every true value within 3 standard errors in >= 90 % of
-    the trials. CI runs 10 seeded trials (3 x 3 lattice, 3 parameters, a few seconds); the
-    figures in docs/calibration.md run 50."""
+    """0.05 mm noise, given as sigma, 100 seeded trials (3 x 3 lattice, 3 parameters): every
+    true value within 3 standard errors in >= 90 % of the trials, and the stated 95 %
+    intervals (log scale) hold the truth within the binomial band of 300 intervals."""
     guess = _scene()
     names = ["structural.k", "bending.k", "virtual.creep.1"]
     truth = scene_with(guess, {f"physics.{n}": TRUTH[n] for n in names})
     rest = _rest(guess)
     hits = 0
     inside: list[bool] = []
-    trials = 10
+    trials = 100
     for seed in range(trials):
         meas = synthetic_measurement(truth, rest, CASES, noise=0.05, seed=seed, sigma=0.05)
         rep = calibrate(guess, meas, names)
@@ -90,9 +90,10 @@ def test_standard_errors_cover_the_truth_under_noise():
         inside += [p["interval"]["lo"] <= TRUTH[p["name"]] <= p["interval"]["hi"]
                    for p in rep["parameters"]]
     assert hits >= 0.9 * trials
-    # the stated 95 % intervals (log scale): 30 intervals, at most 4 misses (binomial
-    # p = 0.05: P(5 or more) = 2 %)
-    assert sum(inside) >= len(inside) - 4, inside
+    # 300 intervals at 95 %: 15 misses expected, P(>= 28) = 0.1 % (binomial): more would say
+    # the intervals are too narrow. Measured: 4 misses (98.7 %): on the safe side here.
+    misses = len(inside) - sum(inside)
+    assert misses <= 27, misses
 
 
 def test_identifiability_warning_fires_for_an_unseparable_pair_and_not_otherwise():
