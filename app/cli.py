@@ -400,9 +400,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "process (default %(default)s)")
     p.add_argument("--data-dir", default=None,
                    help="folder the API may load scene/data files from (default: none)")
-    p.add_argument("--mode", choices=["shared", "private"], default=None,
+    p.add_argument("--mode", choices=["shared", "private", "class"], default=None,
                    help="shared: one tissue for every browser (the projector); private: a "
-                   "tissue per browser tab (default: the scene's [serve] mode, else shared)")
+                   "tissue per browser tab; class: every student's tab watches the "
+                   "lecturer's tissue until it takes its own (needs --token and "
+                   "--admin-token; one process) (default: the scene's [serve] mode, else "
+                   "shared)")
     p.add_argument("--max-sessions", type=int, default=DEFAULTS.max_sessions,
                    help="most sessions (tissues) this process runs (tabs and REST sessions); "
                    "a tab beyond it is told the class is full (default %(default)s: 4 tabs at >= 30 "

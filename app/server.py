@@ -140,6 +140,10 @@ class TissueServer:
                                  "expected 1..10000")
         check_limits(mode, max_sessions, idle_minutes, sessions_per_client)
         check_workers(workers, mode)
+        if mode == "class":
+            from tissue_app.runtime.classroom import check_class_tokens
+
+            check_class_tokens(token, admin_token)
         if session_prefix and not PREFIX_RE.fullmatch(session_prefix):
             raise ParameterError(f"--session-prefix {session_prefix!r}: expected wK- (a worker's)")
         if not is_loopback(host) and not token:
@@ -174,6 +178,7 @@ class TissueServer:
         self.workers, self.session_prefix = workers, session_prefix
         self.pool = None  # the WorkerPool of a --workers N server, from start()
         self.sessions = None  # the SessionManager, from start()
+        self.classroom = None  # class mode: the Classroom (the lecturer's session), from start()
         self.view = None  # shared mode: the TissueView on viser's shared scene / GUI
         self.viewer = self.gui = None  # shared mode: that view's viewer and control panel
         self.viewer_url = ""
@@ -196,7 +201,6 @@ class TissueServer:
     def start(self) -> TissueServer:
         from tissue_app.runtime.sessions import SessionManager
         from tissue_app.viewer.mesh import create_server, texture_carrier_glb
-        from tissue_app.viewer.tabs import Tabs
 
         self.prepare()
         # The front proves itself to viser with this (viser listens on loopback only).
@@ -204,14 +208,14 @@ class TissueServer:
         self.viser = create_server("127.0.0.1", 0)  # loopback, a free port: the front's upstream
         guard_upstream(self.viser, secret)
         self._texture = texture_carrier_glb(load_texture())  # encoded once for every tab
-        self.tabs = Tabs(self.viser, lambda cid: upstream_identity(self.viser, cid))
         self.sessions = SessionManager(build_simulation, self.scene_spec, mode=self.mode,
                                        max_sessions=self.max_sessions,
                                        idle_minutes=self.idle_minutes, show=self._show,
                                        id_prefix=self.session_prefix,
                                        sessions_per_client=self.sessions_per_client,
-                                       notify=self.tabs.notify, journal=self._journal())
-        self.tabs.sessions = self.sessions
+                                       notify=lambda *a: self.tabs.notify(*a),
+                                       journal=self._journal())
+        self.tabs = self._tabs()
         default = self.sessions.start(self.loop)
         self.sessions.restore(self._restorable_scene)  # before the front answers anyone
         if self.mode == "shared":
@@ -241,6 +245,33 @@ class TissueServer:
                 raise TissueError(f"--workers {self.workers}: worker process(es) {dead} did "
                                   "not start")
         return self
+
+    def _tabs(self):
+        """The tabs of viser's clients: private mode's (a session per tab) or class mode's
+        (the lecturer's session watched, a student's own on request)."""
+        from tissue_app.viewer.tabs import Tabs
+
+        identify = lambda cid: upstream_identity(self.viser, cid)  # noqa: E731
+        if self.mode != "class":
+            return Tabs(self.viser, identify, self.sessions)
+        from tissue_app.runtime.classroom import Classroom
+        from tissue_app.viewer.classtabs import ClassTabs
+        from tissue_app.web.proxy import upstream_role
+
+        self.classroom = Classroom(self.sessions, build_simulation)
+        self.sessions.start_from = self.classroom.fork_simulation  # a student's: the lecturer's
+        return ClassTabs(self.viser, identify, lambda cid: upstream_role(self.viser, cid),
+                         self.classroom, self._show_class)
+
+    def _show_class(self, target, entry, readonly: bool):
+        """Class mode: session ``entry`` on a tab (``readonly``: a student watching)."""
+        from tissue_app.viewer.view import TissueView
+
+        who = ("the lecturer's: you watch it" if readonly else
+               "the lecturer's: every student's tab watches it" if entry.id == "default"
+               else "your own")
+        return TissueView(target, entry.loop, self._texture, readonly=readonly,
+                          label=f"**session** `{entry.id}` (class, {who})")
 
     def _journal(self):
         """A worker process's session journal (private mode with ``--journal-dir``), else None."""
@@ -302,7 +333,7 @@ class TissueServer:
         ctx = AppContext(loop=self.loop, settings=settings,
                          build_simulation=build_simulation,
                          screenshot_png=self.screenshot_png if self.mode == "shared" else None,
-                         sessions=self.sessions, workers=self.pool)
+                         sessions=self.sessions, workers=self.pool, classroom=self.classroom)
         self.api = api = create_api(ctx)
         add_viewer_routes(api, self.viser.get_port(), secret, pool=self.pool)
         self.connection_limits = limits = ConnectionLimits(
@@ -415,6 +446,7 @@ def serve(scene: str = "heart", settings: ServeSettings = DEFAULTS) -> int:
         handler.addFilter(RedactTokens(srv.token, srv.admin_token))
     if mode is None:
         srv.mode = srv.prepare().simulation.scene.serve.mode
+    # class mode runs in one process: the lecturer's session must be in the watchers' process
     srv.workers = (auto_workers() if srv.mode == "private" else 1) if workers is None \
         else workers
     check_workers(srv.workers, srv.mode)

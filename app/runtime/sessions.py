@@ -26,7 +26,7 @@ may use and end every session; the class token alone opens no session but one's 
 whose session is ended while it shows it, or that comes back after its session was
 released, is told so (``notify``) and offered a new one.
 
-Limits: ``max_sessions`` counts the sessions users see (in private mode not the hidden
+Limits: ``max_sessions`` counts the sessions users see (in private and class mode not the
 default one); a tab beyond it
 gets a "class is full" notice instead of a tissue, ``POST /api/sessions`` a 503.
 ``sessions_per_client`` bounds the live sessions one client address made in this process
@@ -59,8 +59,8 @@ from tissue_app.serve_settings import DEFAULT_MAX_SESSIONS, IDLE_MINUTES, SESSIO
 
 log = logging.getLogger("tissue.sessions")
 
-Mode = Literal["shared", "private"]
-MODES: tuple[str, ...] = ("shared", "private")
+Mode = Literal["shared", "private", "class"]
+MODES: tuple[str, ...] = ("shared", "private", "class")
 DEFAULT_ID = "default"
 #: How often the reaper looks for idle sessions (s); a smaller idle limit checks faster.
 REAP_PERIOD_S = 5.0
@@ -150,15 +150,19 @@ class SessionManager:
     viewer + GUI on a viser target; None for a REST-only manager, e.g. in tests);
     notify: ``notify(client_id, text, ended)`` tells a tab something about its session
     (``ended``: the session it showed is gone, offer a new one); journal: where every session
-    but the default one is recorded (a worker process's, None: nowhere)."""
+    but the default one is recorded (a worker process's, None: nowhere); start_from: builds
+    the Simulation of every new session but the default one (None: ``build(scene)``; class
+    mode: a copy of the lecturer's, :mod:`tissue_app.runtime.classroom`)."""
 
     def __init__(self, build: Callable[[str], Any], scene: str, *, mode: str = "shared",
                  max_sessions: int = DEFAULT_MAX_SESSIONS, idle_minutes: float = IDLE_MINUTES,
                  show: Callable[[Any, Session], Any] | None = None,
                  id_prefix: str = "", sessions_per_client: int = SESSIONS_PER_CLIENT,
                  notify: Callable[[int, str, bool], None] | None = None,
-                 journal: SessionJournal | None = None) -> None:
+                 journal: SessionJournal | None = None,
+                 start_from: Callable[[], Any] | None = None) -> None:
         check_limits(mode, max_sessions, idle_minutes, sessions_per_client)
+        self.start_from = start_from  # a new session's Simulation (class mode: the lecturer's copy)
         self.journal = journal
         self.sessions_per_client = sessions_per_client
         self.notify = notify
@@ -236,7 +240,7 @@ class SessionManager:
             return self._counted()
 
     def _counted(self) -> int:
-        hidden = self.mode == "private" and DEFAULT_ID in self._sessions
+        hidden = self.mode != "shared" and DEFAULT_ID in self._sessions
         return len(self._sessions) - hidden + self._reserved
 
     @property
@@ -357,6 +361,23 @@ class SessionManager:
                        "one.", ended=False)
         return entry
 
+    def own_tab_session(self, owner: str | None) -> Session | None:
+        """Browser ``owner``'s tab session that no tab shows (a reload gets it back), or None."""
+        if owner is None:
+            return None
+        with self._lock:
+            return next((e for e in self._sessions.values() if e.origin == "tab" and
+                         e.owner == owner and not e.clients), None)
+
+    def watch(self, entry: Session, client_id: int, show: Callable[[], Any]) -> None:
+        """Tab ``client_id`` shows ``entry`` through the view ``show()`` builds (class mode:
+        a student watching the lecturer's session); :meth:`detach` ends it."""
+        with self._lock:
+            entry.clients.add(int(client_id))
+            self._by_client[int(client_id)] = entry.id
+        entry.views[int(client_id)] = show()
+        entry.touch()
+
     def _made_by(self, client: str | None) -> int:
         """Live sessions made by ``client`` (an address key; None: not counted). Lock held."""
         return 0 if client is None else sum(e.client == client for e in self._sessions.values())
@@ -461,7 +482,8 @@ class SessionManager:
 
     # ------------------------------------------------------------------ internals
     def _new_simulation_session(self, sid: str) -> SimulationLoop:
-        sim = self.build(self.scene)
+        sim = self.start_from() if self.start_from is not None and sid != DEFAULT_ID \
+            else self.build(self.scene)
         return SimulationLoop(sim, fps=sim.scene.playback.fps, name=f"sim-{sid}")
 
     @staticmethod
@@ -486,9 +508,9 @@ class SessionManager:
         return done
 
     def doze(self) -> list[str]:
-        """Private mode: put every session without a tab and unused for ``DORMANT_S`` to
+        """Private and class mode: put every session without a tab and unused for ``DORMANT_S`` to
         sleep (no frames, no CPU) until its next use; their ids."""
-        if self.mode != "private":
+        if self.mode == "shared":
             return []
         with self._lock:
             entries = [e for e in self._sessions.values()
@@ -499,7 +521,7 @@ class SessionManager:
         return [e.id for e in entries]
 
     def _reap_loop(self) -> None:
-        soonest = min(self.idle_s, DORMANT_S) if self.mode == "private" else self.idle_s  # doze: private only
+        soonest = min(self.idle_s, DORMANT_S) if self.mode != "shared" else self.idle_s  # doze: not shared
         period = min(REAP_PERIOD_S, max(0.2, soonest / 4))
         while not self._stop.wait(period):
             try:

@@ -99,6 +99,10 @@ def check_workers(workers: int, mode: str) -> None:
     if isinstance(workers, bool) or not isinstance(workers, int) or \
             not 1 <= workers <= MAX_WORKERS:
         raise ParameterError(f"--workers {workers!r}: expected 1..{MAX_WORKERS}")
+    if workers > 1 and mode == "class":
+        raise ParameterError(f"--workers {workers}: --mode class runs in one process (every "
+                             "student's tab watches the lecturer's session, which lives in "
+                             "one process); use --workers 1")
     if workers > 1 and mode != "private":
         raise ParameterError(f"--workers {workers}: worker processes hold private sessions; "
                              "use --mode private (a shared tissue lives in one process)")

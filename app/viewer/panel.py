@@ -123,9 +123,13 @@ class TissueGui:
 
     def __init__(self, server: viser.ViserServer, session: SimulationLoop,
                  on_view: Callable[[str], None] | None = None,
-                 on_follow: Callable[[bool], None] | None = None) -> None:
+                 on_follow: Callable[[bool], None] | None = None,
+                 readonly: bool = False) -> None:
+        """``readonly``: the controls show the session's values but are disabled and their
+        messages ignored (a student watching the lecturer's session in class mode)."""
         self.server = server
         self.loop = session
+        self.readonly = bool(readonly)
         self._on_view = on_view
         self._on_follow = on_follow
         self._handles: dict[tuple[str, ...], Any] = {}
@@ -144,22 +148,27 @@ class TissueGui:
     def _bind(self, c: ParamControl, params: dict) -> Any:
         gui = self.server.gui
         value = _get(params, c.path)
+        off = self.readonly
         if c.kind == "checkbox":
-            h = gui.add_checkbox(c.text, bool(value), hint=c.help)
+            h = gui.add_checkbox(c.text, bool(value), hint=c.help, disabled=off)
         elif c.kind == "dropdown":
-            h = gui.add_dropdown(c.text, c.options, initial_value=str(value), hint=c.help)
+            h = gui.add_dropdown(c.text, c.options, initial_value=str(value), hint=c.help,
+                                 disabled=off)
         elif c.kind == "number":
-            h = gui.add_number(c.text, value, min=c.min, max=c.max, step=c.step, hint=c.help)
+            h = gui.add_number(c.text, value, min=c.min, max=c.max, step=c.step, hint=c.help,
+                               disabled=off)
         else:
             integer = isinstance(value, int) and not isinstance(value, bool)
             lo, hi, st = (int(c.min), int(c.max), int(c.step)) if integer else (c.min, c.max, c.step)
             h = gui.add_slider(c.text, min=lo, max=hi, step=st,
-                               initial_value=min(max(value, lo), hi), hint=c.help)
+                               initial_value=min(max(value, lo), hi), hint=c.help, disabled=off)
         self._handles[c.path] = h
 
         @h.on_update
         def _(event: viser.GuiEvent, c=c, h=h) -> None:
-            if event.client is None:  # our own sync assignment
+            # our own sync assignment; or a watcher's (a disabled control's message can
+            # still be sent by a client: it changes nothing)
+            if event.client is None or self.readonly:
                 return
             self._post_param(c, h.value)
 
@@ -189,11 +198,11 @@ class TissueGui:
             sim = self.loop.simulation
             nframes = len(sim.frames)
             self.frame_slider = gui.add_slider("frame", min=0, max=max(nframes - 1, 1), step=1,
-                                               initial_value=0)
+                                               initial_value=0, disabled=self.readonly)
 
             @self.frame_slider.on_update
             def _(event: viser.GuiEvent) -> None:
-                if event.client is None:
+                if event.client is None or self.readonly:
                     return
                 k = self.frame_slider.value
                 if not isinstance(k, int) or not 0 <= k < len(self.loop.simulation.frames):
@@ -230,11 +239,12 @@ class TissueGui:
             with gui.add_folder("Virtual springs", expand_by_default=False):
                 for c in _controls(("physics", "virtual")):
                     self._bind(c, params)
-            reset = gui.add_button("Reset")
+            if not self.readonly:
+                reset = gui.add_button("Reset")
 
-            @reset.on_click
-            def _(_event: viser.GuiEvent) -> None:
-                self.loop.post(lambda s: s.reset())
+                @reset.on_click
+                def _(_event: viser.GuiEvent) -> None:
+                    self.loop.post(lambda s: s.reset())
 
         with gui.add_folder("Interaction"):
             self._bind(_control("interaction", "auto"), params)
@@ -313,7 +323,7 @@ class TissueGui:
 
     def _enable_drag_numbers(self, params: dict) -> None:
         """Grey out the drag's own numbers while the drag is derived from the model."""
-        auto = bool(_get(params, ("interaction", "auto")))
+        auto = bool(_get(params, ("interaction", "auto"))) or self.readonly
         for path in self._DRAG_NUMBERS:
             h = self._handles.get(path)
             if h is not None and h.disabled != auto:

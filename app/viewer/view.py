@@ -99,12 +99,15 @@ class TissueView:
     address the tissue this page shows: ``/api/sessions/{id}/...``)."""
 
     def __init__(self, target: Any, session: SimulationLoop, texture: np.ndarray | bytes,
-                 label: str = "") -> None:
+                 label: str = "", readonly: bool = False) -> None:
+        """``readonly``: a watcher's view (class mode): the panel shows the session's values
+        with its controls disabled, and drags on the mesh change nothing."""
         from tissue_app.viewer.mesh import TissueViewer
         from tissue_app.viewer.panel import TissueGui
 
         self.target = target
         self.loop = session
+        self.readonly = bool(readonly)
 
         def snapshot(sim):
             """What the view starts from, read in one go (the frame, its mesh, the extent
@@ -124,7 +127,7 @@ class TissueView:
         self.viewer.set_extent(extent)
         self.pose = self.viewer.set_view("front")
         self.gui = TissueGui(target, session, on_view=lambda v: self.viewer.set_view(v),
-                             on_follow=self.viewer.set_follow)
+                             on_follow=self.viewer.set_follow, readonly=self.readonly)
         self._closed = False
         self._sent: np.ndarray | None = np.array(info.vertices)  # last streamed, (V, 3) float64
         self._measurement: tuple[str, object] | None = None  # (path, Measurement or None)
@@ -145,6 +148,8 @@ class TissueView:
         """viser drag event -> a command for this session's simulation thread (no physics
         here). One drag per client id, so two pages on a shared tissue drag separately.
         The client's camera position goes along for the pull's lift towards the viewer."""
+        if self.readonly:  # a watcher's drag never reaches the session it watches
+            return
         key = f"client-{client_id}"
         eye = self.viewer.client_eye(client_id) if phase != "end" else None
         if phase == "start":

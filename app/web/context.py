@@ -119,3 +119,5 @@ class AppContext:
     #: the worker processes of a ``--workers N`` private-mode server
     #: (:class:`tissue_app.runtime.workers.WorkerPool`); None: this process only.
     workers: Any = None
+    #: class mode: the :class:`tissue_app.runtime.classroom.Classroom`; None: another mode
+    classroom: Any = None

@@ -30,6 +30,8 @@ log = logging.getLogger("tissue.front")
 
 #: Header the front sends upstream; viser drops websocket connections without it.
 UPSTREAM_HEADER = "X-Tissue-Upstream"
+#: the tab's role ("admin" / "user") on the front -> viser hop (class mode: lecturer or student)
+ROLE_HEADER = "X-Tissue-Role"
 #: A viewer connection whose client takes longer than this to accept one message
 #: (it stopped reading: crashed, suspended, unplugged; or it takes < ~17 kB/s) is
 #: closed and its drag ended. While the mesh streams this is what detects a dead client
@@ -139,7 +141,8 @@ def add_viewer_routes(api, upstream_port: int, secret: str, pool=None) -> None:
             return
         who = identity_headers(ws.scope)  # the tab's owner and address go along
         if worker is None:
-            await proxy_viewer_socket(ws, url, {UPSTREAM_HEADER: secret, **who})
+            role = {ROLE_HEADER: role_of(ws.scope) or ""}
+            await proxy_viewer_socket(ws, url, {UPSTREAM_HEADER: secret, **who, **role})
         else:
             await proxy_viewer_socket(ws, worker.url.replace("http", "ws", 1),
                                       {**pool.headers(role_of(ws.scope)), **who})
@@ -158,6 +161,15 @@ def upstream_identity(viser_server, client_id: int) -> tuple[str | None, str | N
     owner, addr = headers.get(OWNER_HEADER), headers.get(CLIENT_HEADER)
     return (owner if owner and OWNER_RE.fullmatch(owner) else None,
             addr[:64] if addr else None)
+
+
+def upstream_role(viser_server, client_id: int) -> str | None:
+    """The role ("admin" / "user") the front gave viser client ``client_id``'s websocket
+    (trusted like :func:`upstream_identity`); None when the connection is gone."""
+    infra = viser_server._websock_server  # noqa: SLF001 - private, pinned viser
+    live = infra._live_connections.get(client_id)  # noqa: SLF001
+    role = live.request.headers.get(ROLE_HEADER) if live is not None and live.request else None
+    return role if role in ("admin", "user") else None
 
 
 def guard_upstream(viser_server, secret: str) -> None:

@@ -29,6 +29,7 @@ from tissue.scene import Scene, builtin_scene_names, resolve_scene
 from tissue.studies.scenes import NO_FILE_SOURCES
 from tissue_app.web.api import schemas as s
 from tissue_app.web.api.calibrate import CalibrationJobs, build_calibrate_router
+from tissue_app.web.api.classroom import build_class_router
 from tissue_app.web.api.limits import BodySizeLimit, StepQueue
 from tissue_app.web.api.sessions import build_sessions_router, health_sessions, session_context
 from tissue_app.web.context import AppContext, ScreenshotBusy
@@ -389,6 +390,7 @@ def create_api(ctx: AppContext) -> FastAPI:
     api.include_router(build_calibrate_router(_ctx, resolve_scene_request,
                                               api.state.calibration_jobs))
     api.include_router(build_sessions_router(build_router))
+    api.include_router(build_class_router(resolve_scene_request, check_scene_files))
     # last added = outermost: the body limit runs before anything reads the body
     api.add_middleware(BodySizeLimit)
     return api

@@ -41,7 +41,7 @@ class SessionLoad(BaseModel):
     """One session of this process (``GET /api/sessions``)."""
 
     id: str
-    mode: Literal["shared", "private"]
+    mode: Literal["shared", "private", "class"]
     origin: Literal["default", "tab", "rest"]
     clients: int = Field(description="browser tabs showing it")
     client_ids: list[int]
@@ -73,7 +73,7 @@ class Health(BaseModel):
     version: str
     watchdog_cuts: int = Field(0, description="frames and step calls the simulation "
                                "thread's watchdog cut between substeps (over their time budget)")
-    mode: Literal["shared", "private"] = "shared"
+    mode: Literal["shared", "private", "class"] = "shared"
     sessions: int = Field(1, description="sessions running in this process")
     max_sessions: int = 1
     accepting: bool = Field(True, description="whether this replica can take another session "

@@ -117,10 +117,10 @@ def session_context(request: Request) -> AppContext:
     sid = request.path_params.get("session_id")
     path = request.url.path
     if sid is None:
-        if ctx.sessions is not None and ctx.sessions.mode == "private" and \
+        if ctx.sessions is not None and ctx.sessions.mode in ("private", "class") and \
                 not is_admin(request) and not path.startswith(SERVER_ROUTES):
             raise HTTPException(status_code=403, detail=(
-                f"{path}: in private mode /api/... is the lecturer's session; make your own "
+                f"{path}: in {ctx.sessions.mode} mode /api/... is the lecturer's session; make your own "
                 "with POST /api/sessions and use /api/sessions/{id}/... with the header "
                 "X-Session-Key: {key} from its answer"))
         if ctx.sessions is not None and not path.startswith(UNTOUCHED):
