@@ -166,13 +166,20 @@ class TissueGui:
 
         @h.on_update
         def _(event: viser.GuiEvent, c=c, h=h) -> None:
-            # our own sync assignment; or a watcher's (a disabled control's message can
-            # still be sent by a client: it changes nothing)
-            if event.client is None or self.readonly:
+            if event.client is None:  # our own sync assignment
+                return
+            if self.readonly:  # a watcher's message for a disabled control: shown back
+                self._show_back(c.path)
                 return
             self._post_param(c, h.value)
 
         return h
+
+    def _show_back(self, path: tuple[str, ...]) -> None:
+        """Set this panel's control at ``path`` to the session's value again (read in the
+        session's thread; latest wins per control, so a flood of messages is one read)."""
+        self.loop.post(lambda sim: self._sync(sim.params(), only=path),
+                       key=("show back", id(self)) + path)
 
     def _post_param(self, c: ParamControl, value: Any) -> None:
         """Apply one control's new value in the simulation thread, or refuse and revert it."""
