@@ -49,7 +49,8 @@ def test_export_writes_a_loadable_file(tmp_path):
 @pytest.mark.parametrize("args,needle", [
     (("serve", "--headless", "--max-sessions", "0"), "--max-sessions 0: expected 1..1000"),
     (("serve", "--headless", "--idle-minutes", "-1"), "--idle-minutes -1.0"),
-    (("serve", "--headless", "--mode", "class"), "invalid choice: 'class'"),
+    (("serve", "--headless", "--mode", "lecture"), "invalid choice: 'lecture'"),
+    (("serve", "--headless", "--mode", "class"), "--mode class needs --token"),
     (("load", "--mode", "private", "--clients", "0"), "--clients 0: expected 1..200"),
 ])
 def test_user_errors_exit_2_without_traceback(args, needle):

@@ -36,7 +36,7 @@ def api(manager):
 
 
 def test_limits_are_checked_with_the_flag_named():
-    for args, flag in ((("class", 4, 5.0), "--mode"), (("private", 0, 5.0), "--max-sessions"),
+    for args, flag in ((("lecture", 4, 5.0), "--mode"), (("private", 0, 5.0), "--max-sessions"),
                        (("private", 4, 0.0), "--idle-minutes"),
                        (("private", 4, float("nan")), "--idle-minutes")):
         with pytest.raises(ParameterError, match=flag):
