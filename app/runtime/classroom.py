@@ -129,8 +129,7 @@ class Classroom:
 
     def students(self) -> list[Session]:
         """Every session but the lecturer's (forked tabs and REST-made ones)."""
-        return [e for e in (self.sessions.get(s["id"], touch=False)
-                            for s in self.sessions.list()) if e is not None and e.id != DEFAULT_ID]
+        return [e for e in self.sessions.entries() if e.id != DEFAULT_ID]
 
     def tab_joined(self, client_id: int, lecturer: bool) -> None:
         with self._lock:

@@ -233,6 +233,11 @@ class SessionManager:
         return [e.summary(self.mode) for e in entries
                 if everyone or e.owned_by(owner, key)]
 
+    def entries(self) -> list[Session]:
+        """Every session of this process (a snapshot of the table)."""
+        with self._lock:
+            return list(self._sessions.values())
+
     def count(self) -> int:
         """Sessions counted against ``max_sessions``: what users count (in private mode the
         hidden default session, which no tab shows, is not one of them)."""

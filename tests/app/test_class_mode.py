@@ -137,6 +137,15 @@ def _cookie(browser: httpx.Client) -> dict[str, str]:
     return {"Cookie": "; ".join(f"{k}={v}" for k, v in browser.cookies.items())}
 
 
+def _poll(pred, timeout: float) -> bool:
+    end = time.time() + timeout
+    while time.time() < end:
+        if pred():
+            return True
+        time.sleep(0.05)
+    return pred()
+
+
 def _k(params: dict, fam: str = "shear") -> float:
     return params["physics"][fam]["k"]
 
@@ -236,7 +245,13 @@ def test_take_my_own_forks_the_lecturers_tissue_and_leaves_the_others(server):
         assert lecturer.post("/api/forces", json={"particle": 120, "force": [0, 0, 2.0]}
                              ).status_code == 200
         assert lecturer.post("/api/step", json={"steps": 300}).status_code == 200
-        moved = np.array(lecturer.get("/api/state").json()["positions"])
+
+        def pulled() -> np.ndarray:  # /state is the last published frame: poll the next one
+            st = lecturer.get("/api/state").json()
+            return np.array(st["positions"]) - np.array(st["rest_positions"])
+
+        assert _poll(lambda: np.abs(pulled()).max() > 0.1, 10), np.abs(pulled()).max()
+        moved = np.abs(pulled()).max()
 
         async def run():
             a = await _tab(server, _cookie(alice))
@@ -260,8 +275,7 @@ def test_take_my_own_forks_the_lecturers_tissue_and_leaves_the_others(server):
         state = alice.get(f"/api/sessions/{own}/state").json()
         rest = np.array(state["rest_positions"])
         # it starts where the lecturer's tissue was (pulled by the load), not from rest
-        assert np.abs(np.array(state["positions"]) - rest).max() > \
-            0.5 * np.abs(moved - rest).max() > 0
+        assert np.abs(np.array(state["positions"]) - rest).max() > 0.5 * moved
         # the student's change stays in the student's session
         assert alice.patch(f"/api/sessions/{own}/params",
                            json={"physics": {"shear": {"k": 3.0}}}).status_code == 200
@@ -300,19 +314,20 @@ def test_push_reaches_every_student_session_and_reset_brings_back_the_lecturers(
             st.post(f"/api/sessions/{sid}/forces", headers=key,
                     json={"particle": 30, "force": [0, 0, 3.0]})
             st.post(f"/api/sessions/{sid}/step", headers=key, json={"steps": 200})
-            pulled = np.array(st.get(f"/api/sessions/{sid}/state", headers=key).json()
-                              ["positions"])
+            ours = np.array(lecturer.get("/api/state").json()["positions"])
+
+            def off() -> float:  # /state is the last published frame: the next one shows it
+                theirs = np.array(st.get(f"/api/sessions/{sid}/state", headers=key).json()
+                                  ["positions"])
+                return float(np.abs(theirs - ours).max())
+
+            assert _poll(lambda: off() > 0.1, 10), off()  # the student's pull moved theirs
             r = lecturer.post("/api/class/reset")
             assert r.status_code == 200 and sorted(r.json()["sessions"]) == \
                 sorted(i for i, _ in students)
             assert k_of(sid, key) == 9.0
             assert st.get(f"/api/sessions/{sid}/forces", headers=key).json()["forces"] == []
-            theirs = np.array(st.get(f"/api/sessions/{sid}/state", headers=key).json()
-                              ["positions"])
-            ours = np.array(lecturer.get("/api/state").json()["positions"])
-            # back at the lecturer's tissue (both still settling alike: read a moment apart)
-            assert np.abs(theirs - ours).max() < 0.05 * np.abs(pulled - ours).max(), \
-                (np.abs(theirs - ours).max(), np.abs(pulled - ours).max())
+            assert _poll(lambda: off() < 1e-9, 10), off()  # back at the lecturer's tissue
             # a scene push: every session runs it
             r = lecturer.post("/api/class/push", json={"scene": "heart-loaded"})
             assert r.status_code == 200, r.text
@@ -342,6 +357,10 @@ def test_a_refused_push_changes_nothing_and_names_the_field(server):
                              "exactly one")):
             r = lecturer.post("/api/class/push", json=body)
             assert r.status_code == 422 and field in r.text, (body, r.text)
+        # a file outside the data directory is refused as PATCH /api/params refuses it
+        r = lecturer.post("/api/class/push", json={"params": {"geometry": {"base_surface": {
+            "source": "/etc/passwd"}}}})
+        assert r.status_code == 403 and "outside" in r.text, r.text
         assert both() == before and _k(before[1]) == 3.0
 
 

@@ -83,7 +83,13 @@ def build_class_router(resolve_scene_request: Callable[[Any, str], str],
             if spec not in builtin_scene_names():
                 check_scene_files(ctx, resolve_scene(spec), f"scene {body.scene!r}")
             return ClassDone(sessions=room.push_scene(spec))
-        return ClassDone(sessions=room.push_params(body.params.to_patch()))
+        patch = body.params.to_patch()
+        src = ((patch.get("geometry") or {}).get("base_surface") or {}).get("source")
+        if isinstance(src, str):  # the file guard of PATCH /api/params
+            probe = room.lecturer.loop.simulation.scene.model_copy(deep=True)
+            probe.geometry.base_surface.source = src
+            check_scene_files(ctx, probe, "params")
+        return ClassDone(sessions=room.push_params(patch))
 
     @r.post("/api/class/reset", response_model=ClassDone)
     def reset(request: Request):
