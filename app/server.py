@@ -12,7 +12,9 @@ that steps its scene and streams its mesh. Callbacks only post commands.
 Sessions (:mod:`tissue_app.runtime.sessions`): ``--mode shared`` shows the ``default`` session
 to every browser on viser's shared scene and GUI; ``--mode private`` gives every browser
 tab a session of its own on that tab's ``client.scene`` / ``client.gui``
-(:class:`tissue_app.viewer.view.TissueView`).
+(:class:`tissue_app.viewer.view.TissueView`); ``--mode class`` shows the lecturer's
+(``default``) session read-only on every student tab until the student takes a copy of their
+own (:mod:`tissue_app.runtime.classroom`, :mod:`tissue_app.viewer.classtabs`).
 """
 
 from __future__ import annotations
@@ -113,7 +115,7 @@ class TissueServer:
     ``viewer_url`` and ``api_url`` are the same origin (``http://HOST:PORT/``);
     ``allow_hosts``: extra ``Host`` names the front answers to (``--allow-host``, e.g.
     the name a reverse proxy forwards). ``api_port`` is accepted for compatibility and
-    ignored (the API is served on ``port``). ``mode``: "shared" | "private", with
+    ignored (the API is served on ``port``). ``mode``: "shared" | "private" | "class", with
     ``max_sessions`` and ``idle_minutes`` (:mod:`tissue_app.runtime.sessions`)."""
 
     def __init__(self, scene: str = "heart", settings: ServeSettings | None = None,
