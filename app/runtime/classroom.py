@@ -33,6 +33,9 @@ from tissue_app.runtime.sessions import DEFAULT_ID, Session, SessionManager
 
 #: rows of the lecturer's table at most (watching tabs and students' sessions)
 MAX_ROWS = 200
+#: student tabs watching the lecturer's session at most (one process holds ~16 at 30 updates/s
+#: and ~24 at 21, docs/classroom.md); one more is told the class is full
+MAX_WATCHERS = 40
 #: the lecturer's table is rebuilt at most this often (s); pages poll every 0.5 s
 TABLE_EVERY_S = 0.25
 
@@ -118,6 +121,7 @@ class Classroom:
         self.sessions = sessions
         self.build = build
         self._lock = threading.Lock()
+        self.max_watchers = MAX_WATCHERS
         self._lecturer_tabs: set[int] = set()
         self._watching: set[int] = set()
         self._table: tuple[float, dict] | None = None  # (monotonic time built, table)
@@ -131,9 +135,14 @@ class Classroom:
         """Every session but the lecturer's (forked tabs and REST-made ones)."""
         return [e for e in self.sessions.entries() if e.id != DEFAULT_ID]
 
-    def tab_joined(self, client_id: int, lecturer: bool) -> None:
+    def tab_joined(self, client_id: int, lecturer: bool) -> bool:
+        """Count tab ``client_id`` on the lecturer's session; False (not counted) for a
+        student's beyond ``max_watchers``."""
         with self._lock:
+            if not lecturer and len(self._watching) >= self.max_watchers:
+                return False
             (self._lecturer_tabs if lecturer else self._watching).add(int(client_id))
+            return True
 
     def tab_left(self, client_id: int) -> None:
         with self._lock:
@@ -211,7 +220,7 @@ class Classroom:
                "lecturer": {**_row(lecturer, "lecturer"), "tabs": lecturer_tabs},
                "watching": sum(r["kind"] == "watching" for r in rows),
                "forked": sum(r["kind"] != "watching" for r in rows),
-               "max_sessions": self.sessions.max_sessions,
+               "max_sessions": self.sessions.max_sessions, "max_watchers": self.max_watchers,
                "rows": rows[:MAX_ROWS], "truncated": max(0, len(rows) - MAX_ROWS)}
         with self._lock:
             self._table = (now, out)

@@ -48,11 +48,13 @@ class ClassTabs(Tabs):
         own = None if lecturer else m.own_tab_session(owner)
         entry = m.default if own is None else own
         readonly = own is None and not lecturer
+        if own is None and not self.classroom.tab_joined(cid, lecturer=lecturer):
+            show_full_notice(client, SessionLimitError(
+                f"the class is full: {self.classroom.max_watchers} students watch already"))
+            return
         if readonly:
             self._watch_panel(client)
         m.watch(entry, cid, lambda: self.show(ClientTarget(client), entry, readonly))
-        if own is None:
-            self.classroom.tab_joined(cid, lecturer=lecturer)
         if cid not in self.viser.get_clients():
             self.disconnect(client)  # left while its view was built
 

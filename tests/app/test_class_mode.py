@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from timing import until
 
-from tissue_app.runtime.classroom import MAX_ROWS, TABLE_EVERY_S
+from tissue_app.runtime.classroom import MAX_ROWS, MAX_WATCHERS, TABLE_EVERY_S
 from tissue_app.web.api.limits import MAX_BODY_BYTES
 from tissue_app.web.gateway import OWNER_COOKIE
 from tissue_tools.capacity import TabClient
@@ -388,3 +388,36 @@ def test_the_class_bounds_sessions_body_size_and_refresh(server):
         c = lecturer.get("/api/class").json()
         assert c["generated"] > a["generated"]
         assert len(c["rows"]) <= MAX_ROWS and c["forked"] == MAX_SESSIONS
+        assert c["max_watchers"] == MAX_WATCHERS
+
+
+def test_watching_tabs_are_bounded_per_class(tmp_path):
+    """One more student tab than ``max_watchers`` is told the class is full (the lecturer's
+    tabs are not counted); in-process, so the bound can be set low."""
+    from tissue_app.server import TissueServer
+
+    srv = TissueServer("heart", port=free_port(), mode="class", token=TOKEN,
+                       admin_token=ADMIN).start()
+    try:
+        srv.classroom.max_watchers = 2
+
+        async def run():
+            tabs = []
+            try:
+                for _ in range(2):
+                    tabs.append(await _tab(srv, STUDENT))
+                tabs.append(await _tab(srv, LECTURER))
+                extra = ClassTab(srv.viewer_url)
+                tabs.append(extra)
+                await extra.connect(headers=STUDENT)
+                assert await until(lambda: extra.full_notice, 30), extra.texts[-3:]
+                assert extra.session_id is None and FORK not in extra.buttons
+                assert srv.classroom.watching() == sorted(int(t.owner) for t in tabs[:2])
+            finally:
+                for t in tabs:
+                    await t.close()
+
+        asyncio.run(run())
+        assert _poll(lambda: srv.classroom.watching() == [], 10)
+    finally:
+        srv.stop()
