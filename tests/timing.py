@@ -78,6 +78,16 @@ def rate(per_second: float) -> float:
     return per_second / slowness()
 
 
+def poll(pred, timeout: float = 10.0, every: float = 0.05) -> bool:
+    """Call ``pred()`` every ``every`` s for ``limit(timeout)`` seconds; whether it came true."""
+    end = time.time() + limit(timeout)
+    while time.time() < end:
+        if pred():
+            return True
+        time.sleep(every)
+    return bool(pred())
+
+
 async def until(pred, timeout: float) -> bool:
     """Poll ``pred()`` every 50 ms for ``limit(timeout)`` seconds, yielding to the event loop
     between tries (websocket clients read meanwhile); whether it came true."""

@@ -16,14 +16,14 @@ import time
 import httpx
 import numpy as np
 import pytest
-from timing import until
+from tabs import RecordingTab
+from timing import poll, until
 
 from tissue_app.runtime.classroom import MAX_ROWS, MAX_WATCHERS, TABLE_EVERY_S
 from tissue_app.web.api.limits import MAX_BODY_BYTES
 from tissue_app.web.gateway import OWNER_COOKIE
-from tissue_tools.capacity import TabClient
 from tissue_tools.load import ServerProcess, free_port
-from tissue_tools.viser_client import decode_frame, encode_client_message
+from tissue_tools.viser_client import encode_client_message
 
 TOKEN = "class-" + "c" * 26
 ADMIN = "admin-" + "a" * 26
@@ -76,29 +76,8 @@ def server(srv):
         lecturer.post("/api/reset")
 
 
-class ClassTab(TabClient):
-    """A tab client that keeps the markdown texts, buttons and sliders it is sent."""
-
-    def __init__(self, url: str) -> None:
-        super().__init__(url)
-        self.texts: list[str] = []
-        self.buttons: dict[str, str] = {}  # label -> uuid
-        self.sliders: list[tuple[str, str]] = []  # (label, uuid) in the order sent
-        self.values: dict[str, object] = {}  # uuid -> the last value the server set
-
-    def _inspect(self, raw: bytes) -> None:
-        super()._inspect(raw)
-        for m in decode_frame(raw)[0]:
-            props = m.get("props") or {}
-            if m.get("type") == "GuiMarkdownMessage":
-                self.texts.append(str(props.get("_markdown", "")))
-            elif m.get("type") == "GuiButtonMessage":
-                self.buttons[str(props.get("label"))] = m["uuid"]
-            elif m.get("type") == "GuiSliderMessage":
-                self.sliders.append((str(props.get("label")), m["uuid"]))
-                self.values[m["uuid"]] = m.get("value")
-            elif m.get("type") == "GuiUpdateMessage" and "value" in (m.get("updates") or {}):
-                self.values[m["uuid"]] = m["updates"]["value"]
+class ClassTab(RecordingTab):
+    """A recording tab that can press a button of its panel."""
 
     async def press(self, label: str) -> None:
         from viser import _messages as vm
@@ -137,13 +116,6 @@ def _cookie(browser: httpx.Client) -> dict[str, str]:
     return {"Cookie": "; ".join(f"{k}={v}" for k, v in browser.cookies.items())}
 
 
-def _poll(pred, timeout: float) -> bool:
-    end = time.time() + timeout
-    while time.time() < end:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return pred()
 
 
 def _k(params: dict, fam: str = "shear") -> float:
@@ -250,7 +222,7 @@ def test_take_my_own_forks_the_lecturers_tissue_and_leaves_the_others(server):
             st = lecturer.get("/api/state").json()
             return np.array(st["positions"]) - np.array(st["rest_positions"])
 
-        assert _poll(lambda: np.abs(pulled()).max() > 0.1, 10), np.abs(pulled()).max()
+        assert poll(lambda: np.abs(pulled()).max() > 0.1, 10), np.abs(pulled()).max()
         moved = np.abs(pulled()).max()
 
         async def run():
@@ -321,13 +293,13 @@ def test_push_reaches_every_student_session_and_reset_brings_back_the_lecturers(
                                   ["positions"])
                 return float(np.abs(theirs - ours).max())
 
-            assert _poll(lambda: off() > 0.1, 10), off()  # the student's pull moved theirs
+            assert poll(lambda: off() > 0.1, 10), off()  # the student's pull moved theirs
             r = lecturer.post("/api/class/reset")
             assert r.status_code == 200 and sorted(r.json()["sessions"]) == \
                 sorted(i for i, _ in students)
             assert k_of(sid, key) == 9.0
             assert st.get(f"/api/sessions/{sid}/forces", headers=key).json()["forces"] == []
-            assert _poll(lambda: off() < 1e-9, 10), off()  # back at the lecturer's tissue
+            assert poll(lambda: off() < 1e-9, 10), off()  # back at the lecturer's tissue
             # a scene push: every session runs it
             r = lecturer.post("/api/class/push", json={"scene": "heart-loaded"})
             assert r.status_code == 200, r.text
@@ -418,6 +390,6 @@ def test_watching_tabs_are_bounded_per_class(tmp_path):
                     await t.close()
 
         asyncio.run(run())
-        assert _poll(lambda: srv.classroom.watching() == [], 10)
+        assert poll(lambda: srv.classroom.watching() == [], 10)
     finally:
         srv.stop()

@@ -6,25 +6,15 @@ Browsers: tests/browser/test_sessions_browser.py."""
 from __future__ import annotations
 
 import asyncio
-import time
 
 import httpx
 import numpy as np
 import pytest
-from timing import until
+from timing import poll, until
 
 from tissue_app.server import TissueServer
 from tissue_tools.capacity import TabClient
 from tissue_tools.load import free_port
-
-
-def _wait(pred, timeout=20.0):
-    end = time.time() + timeout
-    while time.time() < end:
-        if pred():
-            return True
-        time.sleep(0.05)
-    return pred()
 
 
 async def _await(pred, timeout=30.0):
@@ -57,7 +47,7 @@ def private(private_server):
     """The module's private-mode server; the sessions a test's tabs left are released after
     it (so a failing test does not fill the next one's class)."""
     yield private_server
-    assert _wait(lambda: all(not e["clients"] for e in private_server.sessions.list()), 10)
+    assert poll(lambda: all(not e["clients"] for e in private_server.sessions.list()), 10)
     for e in private_server.sessions.list():
         if e["id"] != "default":
             private_server.sessions.delete(e["id"])
@@ -117,7 +107,7 @@ def _isolation(srv: TissueServer, n: int) -> None:
 
     asyncio.run(run())
     # the tabs left: their sessions stay (idle clock running) with no tab
-    assert _wait(lambda: all(not e["clients"] for e in srv.sessions.list()), 10)
+    assert poll(lambda: all(not e["clients"] for e in srv.sessions.list()), 10)
     assert len(srv.sessions.list()) == n + 1
 
 
@@ -223,7 +213,7 @@ def test_a_session_left_by_its_tab_is_released_after_idle_minutes():
             return c.session_id
 
         sid = asyncio.run(run())
-        assert _wait(lambda: srv.sessions.get(sid, touch=False) is None, 10)
+        assert poll(lambda: srv.sessions.get(sid, touch=False) is None, 10)
         assert [s["id"] for s in srv.sessions.list()] == ["default"]
     finally:
         srv.stop()

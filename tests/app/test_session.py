@@ -5,18 +5,10 @@ import threading
 import time
 
 import numpy as np
+from timing import poll
 
 from tissue.simulation import build_simulation
 from tissue_app.runtime.loop import SimulationLoop
-
-
-def _wait(pred, timeout=5.0):
-    t0 = time.time()
-    while time.time() - t0 < timeout:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return False
 
 
 def test_commands_run_in_the_simulation_thread_and_frames_publish():
@@ -25,10 +17,10 @@ def test_commands_run_in_the_simulation_thread_and_frames_publish():
     try:
         names = []
         session.post(lambda sim: names.append(threading.current_thread().name))
-        assert _wait(lambda: names)
+        assert poll(lambda: names)
         assert names == ["sim-loop"]
         seq = session.latest().seq
-        assert _wait(lambda: session.latest().seq > seq + 5)
+        assert poll(lambda: session.latest().seq > seq + 5)
         assert session.call(lambda sim: 41 + 1) == 42
     finally:
         session.stop()
@@ -60,7 +52,7 @@ def test_a_failing_frame_restores_and_the_loop_keeps_running():
     sim.advance = flaky
     session.start()
     try:
-        assert _wait(lambda: calls["n"] > 10)
+        assert poll(lambda: calls["n"] > 10)
         info = session.latest()
         assert np.isfinite(info.vertices).all()
         # read the state in the simulation thread (never mid-frame)

@@ -219,3 +219,14 @@ def page_record(browser_context, demo_app):
 @pytest.fixture(scope="module")
 def page(page_record):
     return page_record.page
+
+
+#: Every vertex the page draws, (3 V,) (the tissue's surface mesh, as the browser holds it).
+ALL_POSITIONS_JS = """
+() => {
+  const root = window.__viserMutable.nodeRefFromName["/tissue/surface"];
+  let mesh = null;
+  root.traverse((o) => { if (!mesh && o.isMesh) mesh = o; });
+  return Array.from(mesh.geometry.attributes.position.array);
+}
+"""

@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import contextlib
 import io
-import time
 
 import httpx
 import numpy as np
 import pytest
-import timing
 from PIL import Image
+from timing import poll
 
 from tissue_app.rendering.chromium import canvas_png, hide_overlays, launch_context
 
@@ -68,14 +67,6 @@ def page(context, app_server):
             rec.page.close()
 
 
-def _wait(pred, timeout=10.0, step=0.1):
-    """Poll ``pred`` for ``timeout`` reference seconds (scaled by tests/timing.py)."""
-    t0, timeout = time.time(), timing.limit(timeout)
-    while time.time() - t0 < timeout:
-        if pred():
-            return True
-        time.sleep(step)
-    return False
 
 
 _SCREEN_JS = """
@@ -181,7 +172,7 @@ def test_mouse_drag_moves_the_tissue_and_release_lets_it_return(page, api, app_s
     (x0, y0), right, sign = _grab_point(page, st["positions"], 30, 0, 5)
     right = sign * right  # the drag's direction in the world
     _press_and_move(page, x0, y0, sign * 15, 0)  # 75 px: within the pull's force cap
-    assert _wait(lambda: len(_drag_ids(app_server)) == 1, 20), (
+    assert poll(lambda: len(_drag_ids(app_server)) == 1, 20), (
         f"the drag did not reach the model: viser delivered {app_server.drag_log[-5:]}")
     moved = {}
 
@@ -192,16 +183,16 @@ def test_mouse_drag_moves_the_tissue_and_release_lets_it_return(page, api, app_s
         moved.update(dev=dev[k], along=float(dev[k] @ right))
         return moved["along"] > 0.1
 
-    assert _wait(pulled, 10), f"tissue did not move right: {moved}"
+    assert poll(pulled, 10), f"tissue did not move right: {moved}"
     assert moved["along"] > 0.5 * np.linalg.norm(moved["dev"]), moved  # mostly along the drag
     page.mouse.up()
-    assert _wait(lambda: _drag_ids(app_server) == [], 10), "release did not remove the force"
+    assert poll(lambda: _drag_ids(app_server) == [], 10), "release did not remove the force"
 
     def returned():
         s = _state(api)
         return np.abs(s["positions"] - s["rest_positions"]).max() < 1e-3
 
-    assert _wait(returned, 20), "the tissue did not return to rest after release"
+    assert poll(returned, 20), "the tissue did not return to rest after release"
 
 
 def _set_gui_number(page, label: str, value: float) -> None:
@@ -230,10 +221,10 @@ def _set_gui_number(page, label: str, value: float) -> None:
 
 def test_gui_control_change_reaches_the_model(page, api):
     _set_gui_number(page, "drag stiffness (force/mm)", 33)
-    assert _wait(lambda: api.get("/api/params").json()["interaction"]["drag_stiffness"] == 33, 10)
+    assert poll(lambda: api.get("/api/params").json()["interaction"]["drag_stiffness"] == 33, 10)
     # ... and a change through the API shows in the GUI.
     api.patch("/api/params", json={"interaction": {"drag_stiffness": 21}})
-    assert _wait(lambda: page.evaluate(
+    assert poll(lambda: page.evaluate(
         """() => Array.from(document.querySelectorAll('input[type=text]'))
                       .some(i => i.getAttribute('data-test-target') ===
                                  'drag stiffness (force/mm)' && i.value === '21')"""), 10)
@@ -256,7 +247,7 @@ def _synced(page, app_server, timeout: float = 30.0) -> None:
         want = app_server.viewer.vertices.reshape(-1)[: len(got)]
         return len(got) == len(want) and np.abs(got - want).max() < 1e-5
 
-    assert _wait(same, timeout, 0.25), "the page never caught up with the server's frame"
+    assert poll(same, timeout, 0.25), "the page never caught up with the server's frame"
     page.wait_for_timeout(500)  # and drew it
 
 
@@ -270,7 +261,7 @@ def test_base_surface_toggle_changes_the_rendered_image(page, api, app_server, p
         a, b = _canvas(page), (page.wait_for_timeout(700), _canvas(page))[1]
         still = np.abs(a - b).mean()
         page.get_by_label("base surface").click()
-        assert _wait(lambda: api.get("/api/params").json()["geometry"]["base_surface"]["enabled"]
+        assert poll(lambda: api.get("/api/params").json()["geometry"]["base_surface"]["enabled"]
                      is False, 10)
         _synced(page, app_server)
         c = _canvas(page)
@@ -304,10 +295,10 @@ def test_a_page_closed_mid_drag_leaves_no_force(context, api, app_server, paused
     st = _state(api)
     (x0, y0), _right, sign = _grab_point(rec.page, st["positions"], 0, -25, 3)
     _press_and_move(rec.page, x0, y0, 0, sign * -25, moves=3)
-    assert _wait(lambda: len(_drag_ids(app_server)) == 1, 20), (
+    assert poll(lambda: len(_drag_ids(app_server)) == 1, 20), (
         f"the drag did not start: viser delivered {app_server.drag_log[-5:]}, press at {(x0, y0)}")
     rec.page.close()  # no mouse up: the browser goes away mid-drag
-    assert _wait(lambda: _drag_ids(app_server) == [], 15), "a force was left behind"
+    assert poll(lambda: _drag_ids(app_server) == [], 15), "a force was left behind"
 
 
 def test_api_screenshot_is_a_real_render_of_the_tissue(page, api):

@@ -12,12 +12,13 @@ import re
 import httpx
 import numpy as np
 import pytest
+from timing import poll
 
 from tissue_app.rendering.chromium import hide_overlays, launch_context
 from tissue_app.server import TissueServer
 
-from .conftest import free_port, open_page
-from .test_app_browser import APP_H, APP_W, _wait
+from .conftest import ALL_POSITIONS_JS, free_port, open_page
+from .test_app_browser import APP_H, APP_W
 
 pytestmark = pytest.mark.browser
 
@@ -26,14 +27,6 @@ ADMIN = "admin-" + "a" * 26
 LECTURER = {"Authorization": f"Bearer {ADMIN}"}
 PAGE_TIMEOUT_S = 90.0
 SPEED = "speed (x real time)"  # the playback speed slider's label
-_ALL_POSITIONS_JS = """
-() => {
-  const root = window.__viserMutable.nodeRefFromName["/tissue/surface"];
-  let mesh = null;
-  root.traverse((o) => { if (!mesh && o.isMesh) mesh = o; });
-  return Array.from(mesh.geometry.attributes.position.array);
-}
-"""
 #: the number box of the panel's slider labelled ``{label}``
 _SLIDER_BOX = ("xpath=//*[normalize-space(text())='{label}']/following::input"
                "[contains(@class, 'NumberInput-input')][1]")
@@ -80,12 +73,12 @@ def _box(page, label: str) -> str:
 
 
 def _positions(page) -> np.ndarray:
-    return np.asarray(page.evaluate(_ALL_POSITIONS_JS))
+    return np.asarray(page.evaluate(ALL_POSITIONS_JS))
 
 
 def test_a_lecturers_change_reaches_every_watching_students_tab(room):
     srv, _ctx, pages, api, _shots = room
-    assert _wait(lambda: all(_session_label(p) == "default the lecturer's: you watch it"
+    assert poll(lambda: all(_session_label(p) == "default the lecturer's: you watch it"
                              for p in pages), 30), [_session_label(p) for p in pages]
     assert [len(srv.sessions.list())] == [1]  # the two pages compute nothing of their own
     for p in pages:
@@ -95,7 +88,7 @@ def test_a_lecturers_change_reaches_every_watching_students_tab(room):
     assert api.patch("/api/params", json={"playback": {"speed": 2.5},
                                          "geometry": {"base_surface": {"enabled": False}}}
                      ).status_code == 200
-    assert _wait(lambda: all(_box(p, SPEED) == "2.5" for p in pages), 30), \
+    assert poll(lambda: all(_box(p, SPEED) == "2.5" for p in pages), 30), \
         [_box(p, SPEED) for p in pages]
 
     def shows_the_lecturers_mesh(page, old) -> bool:
@@ -103,7 +96,7 @@ def test_a_lecturers_change_reaches_every_watching_students_tab(room):
         want = srv.classroom.lecturer.loop.latest().vertices.reshape(-1)
         return np.abs(now - old).max() > 0.05 and np.abs(now - want).max() < 1e-3
 
-    assert _wait(lambda: all(shows_the_lecturers_mesh(p, b) for p, b in zip(pages, before,
+    assert poll(lambda: all(shows_the_lecturers_mesh(p, b) for p, b in zip(pages, before,
                                                                             strict=True)),
                  45, 0.25), "a student's mesh does not show the lecturer's change"
 
@@ -112,17 +105,17 @@ def test_take_my_own_leaves_the_other_student_on_the_lecturers_values(room):
     srv, _ctx, (a, b), api, shots = room
     a.bring_to_front()
     a.get_by_role("button", name="Take my own tissue").click()
-    assert _wait(lambda: _session_label(a).endswith("your own"), 60), _panel(a)[:300]
+    assert poll(lambda: _session_label(a).endswith("your own"), 60), _panel(a)[:300]
     own = _session_label(a).split()[0]
     assert own != "default"
     # the copy starts with the lecturer's values (speed 2.5 from the test before, or 1)
     speed = api.get("/api/params").json()["playback"]["speed"]
     assert api.get(f"/api/sessions/{own}/params").json()["playback"]["speed"] == speed
-    assert _wait(lambda: _box(a, SPEED) == f"{speed:g}", 30)
+    assert poll(lambda: _box(a, SPEED) == f"{speed:g}", 30)
     box = a.locator(_SLIDER_BOX.format(label=SPEED))
     box.fill("4")
     box.press("Enter")
-    assert _wait(lambda: api.get(f"/api/sessions/{own}/params").json()["playback"]["speed"]
+    assert poll(lambda: api.get(f"/api/sessions/{own}/params").json()["playback"]["speed"]
                  == 4.0, 30), "student A's slider did not reach A's session"
     assert api.get("/api/params").json()["playback"]["speed"] == speed  # not the lecturer's
     b.wait_for_timeout(1000)
@@ -154,7 +147,7 @@ def test_the_lecturers_page_lists_every_session(room):
             return "lecturer" in text and text.count("watching") == len(watching) and \
                 all(sid in text for sid in want)
 
-        assert _wait(listed, 20, 0.25), page.locator("#rows").inner_text()
+        assert poll(listed, 20, 0.25), page.locator("#rows").inner_text()
         page.screenshot(path=str(shots / "lecturer.png"), full_page=True)
         assert (shots / "lecturer.png").stat().st_size > 10_000
         # a student's browser (the class cookie alone) gets no lecturer's page

@@ -10,24 +10,17 @@ import re
 import httpx
 import numpy as np
 import pytest
+from timing import poll
 
 from tissue_app.rendering.chromium import hide_overlays, launch_context
 from tissue_app.server import TissueServer
 
-from .conftest import free_port, open_page
-from .test_app_browser import APP_H, APP_W, _grab_point, _press_and_move, _wait
+from .conftest import ALL_POSITIONS_JS, free_port, open_page
+from .test_app_browser import APP_H, APP_W, _grab_point, _press_and_move
 
 pytestmark = pytest.mark.browser
 
-#: Every vertex the page draws, (3 V,) (software WebGL under load: pages get 90 s to be ready).
-_ALL_POSITIONS_JS = """
-() => {
-  const root = window.__viserMutable.nodeRefFromName["/tissue/surface"];
-  let mesh = null;
-  root.traverse((o) => { if (!mesh && o.isMesh) mesh = o; });
-  return Array.from(mesh.geometry.attributes.position.array);
-}
-"""
+#: software WebGL under load: pages get 90 s to be ready
 PAGE_TIMEOUT_S = 90.0
 
 
@@ -48,7 +41,7 @@ def _session_id(page) -> str:
             found["id"] = m.group(1)
         return bool(m)
 
-    assert _wait(shown, 20, 0.25), "the panel shows no session id"
+    assert poll(shown, 20, 0.25), "the panel shows no session id"
     return found["id"]
 
 
@@ -93,13 +86,13 @@ def test_private_mode_a_drag_in_one_page_moves_only_that_pages_tissue(context):
                                 json={"playing": False}).status_code == 200
             a, b = pages
             _drag_in(a.page, api, ids[0])
-            assert _wait(lambda: _drags(srv, ids[0]) != [], 20), "the drag did not reach page A's session"
-            assert _wait(lambda: _deviation(api, ids[0]) > 0.1, 10), "page A's tissue did not move"
+            assert poll(lambda: _drags(srv, ids[0]) != [], 20), "the drag did not reach page A's session"
+            assert poll(lambda: _deviation(api, ids[0]) > 0.1, 10), "page A's tissue did not move"
             assert _drags(srv, ids[1]) == [] and _deviation(api, ids[1]) < 1e-6, \
                 "page B's tissue moved with page A's drag"
             assert _drags(srv, "default") == []
             a.page.mouse.up()
-            assert _wait(lambda: _drags(srv, ids[0]) == [], 10), "release did not end the drag"
+            assert poll(lambda: _drags(srv, ids[0]) == [], 10), "release did not end the drag"
     finally:
         for rec in pages:
             with contextlib.suppress(Exception):
@@ -118,22 +111,22 @@ def test_shared_mode_a_drag_in_one_page_moves_the_tissue_both_pages_show(context
             a, b = pages
 
             def b_synced():  # page B shows the paused frame (software WebGL lags)
-                got = np.asarray(b.page.evaluate(_ALL_POSITIONS_JS))
+                got = np.asarray(b.page.evaluate(ALL_POSITIONS_JS))
                 want = srv.viewer.vertices.reshape(-1)
                 return len(got) == len(want) and np.abs(got - want).max() < 1e-5
 
-            assert _wait(b_synced, 30, 0.25), "page B never showed the paused frame"
-            rest = np.asarray(b.page.evaluate(_ALL_POSITIONS_JS))
+            assert poll(b_synced, 30, 0.25), "page B never showed the paused frame"
+            rest = np.asarray(b.page.evaluate(ALL_POSITIONS_JS))
             _drag_in(a.page, api, "default")
-            assert _wait(lambda: _drags(srv, "default") != [], 20), "the drag did not reach the model"
-            assert _wait(lambda: _deviation(api, "default") > 0.1, 10), "the tissue did not move"
+            assert poll(lambda: _drags(srv, "default") != [], 20), "the drag did not reach the model"
+            assert poll(lambda: _deviation(api, "default") > 0.1, 10), "the tissue did not move"
 
             def b_moved():
-                return np.abs(np.asarray(b.page.evaluate(_ALL_POSITIONS_JS)) - rest).max() > 0.05
+                return np.abs(np.asarray(b.page.evaluate(ALL_POSITIONS_JS)) - rest).max() > 0.05
 
-            assert _wait(b_moved, 30, 0.25), "page B does not show page A's drag"
+            assert poll(b_moved, 30, 0.25), "page B does not show page A's drag"
             a.page.mouse.up()
-            assert _wait(lambda: _drags(srv, "default") == [], 10)
+            assert poll(lambda: _drags(srv, "default") == [], 10)
     finally:
         for rec in pages:
             with contextlib.suppress(Exception):

@@ -15,10 +15,10 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
+from timing import poll
 
 from tissue_tools.load import free_port
 
@@ -37,13 +37,8 @@ def tissue(*args: str, timeout: float = 60.0, env: dict | None = None,
 
 
 def wait_for(pred, timeout: float = 10.0, every: float = 0.02) -> bool:
-    """Poll ``pred()`` until it is true or ``timeout`` seconds pass."""
-    t0 = time.time()
-    while time.time() - t0 < timeout:
-        if pred():
-            return True
-        time.sleep(every)
-    return bool(pred())
+    """Poll ``pred()`` until it is true or ``timeout`` seconds (scaled: timing.poll) pass."""
+    return poll(pred, timeout, every)
 
 
 def make_api(token=None, data_dir=None, scene="heart", host="127.0.0.1",

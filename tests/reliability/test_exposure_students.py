@@ -13,13 +13,13 @@ import asyncio
 
 import httpx
 import pytest
+from tabs import RecordingTab
 from timing import until
 
 from tissue_app.server import TissueServer
 from tissue_app.web.gateway import COOKIE_NAME, OWNER_COOKIE
-from tissue_tools.capacity import TabClient
 from tissue_tools.load import free_port
-from tissue_tools.viser_client import decode_frame, encode_client_message
+from tissue_tools.viser_client import encode_client_message
 
 TOKEN = "class-" + "c" * 26
 ADMIN = "admin-" + "a" * 26
@@ -129,23 +129,6 @@ def _browser(srv, source: str) -> httpx.Client:
     assert r.status_code == 303 and OWNER_COOKIE in h.cookies
     return h
 
-
-class RecordingTab(TabClient):
-    """A tab client that keeps every markdown text and button it is sent."""
-
-    def __init__(self, url: str) -> None:
-        super().__init__(url)
-        self.texts: list[str] = []
-        self.buttons: dict[str, str] = {}  # label -> uuid
-
-    def _inspect(self, raw: bytes) -> None:
-        super()._inspect(raw)
-        for m in decode_frame(raw)[0]:
-            props = m.get("props") or {}
-            if m.get("type") == "GuiMarkdownMessage":
-                self.texts.append(str(props.get("_markdown", "")))
-            elif m.get("type") == "GuiButtonMessage":
-                self.buttons[str(props.get("label"))] = m["uuid"]
 
 
 def test_a_tab_belongs_to_its_browser_and_is_told_when_the_lecturer_ends_it(server):
