@@ -2,7 +2,8 @@
 
 ``tissue load --mode private --clients N [--minutes M | --seconds S] [--json FILE]``
 
-Starts ``tissue serve --headless --mode private --max-sessions N+1`` as a child process on
+Starts ``tissue serve --headless --mode private --max-sessions N+1 --sessions-per-client N+1``
+(every tab comes from one address here) as a child process on
 free 127.0.0.1 ports, then from this process:
 
 - N websocket viewer clients (:class:`TabClient`, viser's protocol as far as a browser
@@ -269,8 +270,10 @@ def run_private(clients: int = 4, seconds: float = 60.0, scene: str = "heart",
     ``--workers``, each process allowed every client); ``dragging`` of the ``clients``
     drag (default all), the others watch; returns the report."""
     dragging = clients if dragging is None else dragging
+    # every tab comes from 127.0.0.1 here: one address may hold them all (a class has many)
     server = ServerProcess(scene, extra_args=["--mode", "private", "--max-sessions",
-                                              str(clients + 1), "--workers", str(workers)])
+                                              str(clients + 1), "--workers", str(workers),
+                                              "--sessions-per-client", str(clients + 1)])
     load_start = os.getloadavg()
     server.start()
     try:
@@ -518,6 +521,7 @@ def measure_memory(counts: tuple[int, ...] = (1, 5, 10), scene: str = "heart",
     out: dict = {"rest": {}, "tab": {}, "base": {}}
     for kind in ("rest", "tab"):
         server = ServerProcess(scene, extra_args=["--mode", "private", "--max-sessions",
+                                                  str(top + 1), "--sessions-per-client",
                                                   str(top + 1)])
         server.start()
         try:
