@@ -35,6 +35,7 @@ from pathlib import Path  # noqa: E402
 from types import ModuleType  # noqa: E402
 
 from tissue.errors import ParameterError, TissueError  # noqa: E402
+from tissue.names import SERVE_MODES  # noqa: E402
 from tissue_app.file_args import check_output_paths  # noqa: E402
 from tissue_app.serve_settings import DEFAULTS  # noqa: E402
 
@@ -401,7 +402,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "process (default %(default)s)")
     p.add_argument("--data-dir", default=None,
                    help="folder the API may load scene/data files from (default: none)")
-    p.add_argument("--mode", choices=["shared", "private", "class"], default=None,
+    p.add_argument("--mode", choices=list(SERVE_MODES), default=None,
                    help="shared: one tissue for every browser (the projector); private: a "
                    "tissue per browser tab; class: every student's tab watches the "
                    "lecturer's tissue until it takes its own (needs --token and "

@@ -448,6 +448,10 @@ def serve(scene: str = "heart", settings: ServeSettings = DEFAULTS) -> int:
         handler.addFilter(RedactTokens(srv.token, srv.admin_token))
     if mode is None:
         srv.mode = srv.prepare().simulation.scene.serve.mode
+        if srv.mode == "class":  # the scene's [serve] mode: checked as --mode class is
+            from tissue_app.runtime.classroom import check_class_tokens
+
+            check_class_tokens(srv.token, srv.admin_token)
     # class mode runs in one process: the lecturer's session must be in the watchers' process
     srv.workers = (auto_workers() if srv.mode == "private" else 1) if workers is None \
         else workers

@@ -24,6 +24,8 @@ ACCURACY_NAMES: tuple[str, ...] = (*ACCURACY_TOLERANCES, "manual")
 PRECISION_NAMES: tuple[str, ...] = ("float64", "float32")
 #: the named sets of fixed particles (``physics.fixed`` also takes a list of indices)
 FIXED_NAMES: tuple[str, ...] = ("corners", "border", "none")
+#: how ``tissue serve`` shows a scene: one tissue for all, one per tab, or a lecturer's class
+SERVE_MODES: tuple[str, ...] = ("shared", "private", "class")
 
 # Limits that keep memory and per-frame work bounded (REST input passes through the schema too).
 MAX_DISPLAY_RESOLUTION = 256
@@ -51,6 +53,7 @@ __all__ = [
     "ACCURACY_TOLERANCES",
     "FAMILY_NAMES",
     "FIXED_NAMES",
+    "SERVE_MODES",
     "INTEGRATOR_NAMES",
     "LAW_NAMES",
     "MAX_DATA_COORDINATE",

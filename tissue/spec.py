@@ -40,6 +40,7 @@ from tissue.names import (
     MAX_PHYSICS_LATTICE,
     MAX_SUBSTEPS,
     PRECISION_NAMES,
+    SERVE_MODES,
 )
 
 __all__ = [
@@ -318,8 +319,10 @@ class PlaybackSpec(Table):
 class ServeSpec(Table):
     """How ``tissue serve`` shows the scene when its ``--mode`` is not given."""
 
-    mode: Literal["shared", "private"] = Field(
-        "shared", description="shared: one tissue for every browser; private: one per tab")
+    mode: Literal[SERVE_MODES] = Field(  # type: ignore[valid-type]
+        "shared", description="shared: one tissue for every browser; private: one per tab; "
+        "class: every student's tab watches the lecturer's tissue until it takes its own "
+        "(needs --token and --admin-token)")
 
 
 #: the tables a running simulation's parameters are made of (``Simulation.params``), by key

@@ -53,14 +53,15 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from tissue.errors import ParameterError
+from tissue.names import SERVE_MODES
 from tissue_app.runtime.journal import Record, SessionJournal
 from tissue_app.runtime.loop import SimulationLoop
 from tissue_app.serve_settings import DEFAULT_MAX_SESSIONS, IDLE_MINUTES, SESSIONS_PER_CLIENT
 
 log = logging.getLogger("tissue.sessions")
 
-Mode = Literal["shared", "private", "class"]
-MODES: tuple[str, ...] = ("shared", "private", "class")
+Mode = Literal[SERVE_MODES]  # type: ignore[valid-type]
+MODES: tuple[str, ...] = SERVE_MODES
 DEFAULT_ID = "default"
 #: How often the reaper looks for idle sessions (s); a smaller idle limit checks faster.
 REAP_PERIOD_S = 5.0

@@ -393,3 +393,23 @@ def test_watching_tabs_are_bounded_per_class(tmp_path):
         assert poll(lambda: srv.classroom.watching() == [], 10)
     finally:
         srv.stop()
+
+
+def test_a_scenes_serve_mode_class_is_checked_and_served_as_the_flag_is(tmp_path):
+    """`[serve] mode = "class"` in a scene file: refused without both tokens like --mode
+    class, and with them the lecturer's /api/class answers."""
+    from tissue.scene import builtin_scene_path
+
+    scene = tmp_path / "lecture.toml"
+    scene.write_text(builtin_scene_path("heart").read_text().replace(
+        'name = "heart"', 'name = "lecture"') + '\n[serve]\nmode = "class"\n')
+    out = _serve("--scene", str(scene), "--token", TOKEN)
+    assert out.returncode == 2 and "--mode class needs --admin-token" in out.stderr, out.stderr
+    srv = ServerProcess(str(scene), extra_args=["--token", TOKEN, "--admin-token", ADMIN])
+    srv.start()
+    try:
+        with _http(srv) as lecturer, _http(srv, STUDENT) as student:
+            assert lecturer.get("/api/class").status_code == 200
+            assert student.get("/api/class").status_code == 403
+    finally:
+        assert srv.stop() == 0

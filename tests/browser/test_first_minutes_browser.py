@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 import pytest
+from timing import poll
 
 from tissue_app.rendering.chromium import (
     hide_overlays,
@@ -23,7 +24,7 @@ from tissue_app.rendering.chromium import (
 )
 
 from .conftest import start_logged_server
-from .test_app_browser import _SCREEN_JS, _grab_point, _press_and_move, _screen, _wait
+from .test_app_browser import _SCREEN_JS, _grab_point, _press_and_move, _screen
 
 pytestmark = pytest.mark.browser
 
@@ -145,7 +146,7 @@ def test_a_75px_drag_moves_the_grab_point_most_of_the_pointer_offset(page, serve
         (x0, y0), _right, sign = _grab_point(page, st.positions, 30, 0, 5)
         server.drag_log.clear()
         _press_and_move(page, x0, y0, sign * 15, 0)  # 5 x 15 px = 75 px
-        assert _wait(lambda: bool(server.loop.latest().drags), 30), server.drag_log[-3:]
+        assert poll(lambda: bool(server.loop.latest().drags), 30), server.drag_log[-3:]
         pointer = {}
 
         def followed():
@@ -158,7 +159,7 @@ def test_a_75px_drag_moves_the_grab_point_most_of_the_pointer_offset(page, serve
                            moved=float(np.linalg.norm(drag.anchor - drag.rest)))
             return pointer["offset"] > 0 and pointer["moved"] >= 0.5 * pointer["offset"]
 
-        ok = _wait(followed, 20, 0.25)
+        ok = poll(followed, 20, 0.25)
         print(f"\n75 px drag: pointer offset {pointer.get('offset', 0):.2f} mm, grab point moved "
               f"{pointer.get('moved', 0):.2f} mm")
         assert ok, pointer
@@ -166,7 +167,7 @@ def test_a_75px_drag_moves_the_grab_point_most_of_the_pointer_offset(page, serve
         assert server.viewer._marker_handles and all(
             h.visible for h in server.viewer._marker_handles.values())
         page.mouse.up()
-        assert _wait(lambda: not server.loop.latest().drags, 15), "release kept the drag"
+        assert poll(lambda: not server.loop.latest().drags, 15), "release kept the drag"
     finally:
         server.loop.call(lambda s: s.set_playback(playing=True))
 
@@ -197,7 +198,7 @@ def test_the_grab_sphere_shows_on_the_textured_tissue(page, server):
     hide_overlays(page)
     try:
         hold_pull(server, server.viewer.camera_pose("front"), 150.0, PAGE_H, drag_id="sphere")
-        assert _wait(lambda: server.loop.latest().drags and GRAB_NAME in
+        assert poll(lambda: server.loop.latest().drags and GRAB_NAME in
                      server.viewer._marker_handles, 30)
         time.sleep(3.0)  # the tissue follows the pull; the follow frame settles
         grab = np.asarray(server.viewer._marker_handles[GRAB_NAME].position, float)
@@ -300,7 +301,7 @@ def test_slider_tooltips_come_back_after_a_drag(page, server):
         }""", [cx, cy])
         # React applies the press's state update on its next render, not inside dispatchEvent
         # (in one CI run the state was read before it: False)
-        assert _wait(lambda: page.evaluate(_DRAGGING_JS, [cx, cy]) is True, timeout=5.0), \
+        assert poll(lambda: page.evaluate(_DRAGGING_JS, [cx, cy]) is True, timeout=5.0), \
             "the press did not start a drag"
         # a real cancel comes tens of ms after the press at the earliest: let the render that
         # set the state also run its effects (the Slider's window mouseup listener) first
@@ -309,7 +310,7 @@ def test_slider_tooltips_come_back_after_a_drag(page, server):
           new PointerEvent('pointercancel', {bubbles: true, pointerType: 'mouse'}))""", [cx, cy])
         # polled, not read once after 500 ms: the state changes on React's next render, and a
         # software-WebGL frame takes 0.1-0.9 s (without the keeper it stays set for good)
-        assert _wait(lambda: page.evaluate(_DRAGGING_JS, [cx, cy]) is False, timeout=5.0), \
+        assert poll(lambda: page.evaluate(_DRAGGING_JS, [cx, cy]) is False, timeout=5.0), \
             "pointercancel left it dragging"
         assert _tooltip_on_hover(page, cx, cy), "no tooltip after a cancelled press"
     finally:
@@ -354,8 +355,8 @@ def test_the_force_displacement_chart_rescales_during_a_real_drag(page, server):
         st = server.loop.latest()
         (x0, y0), _right, sign = _grab_point(page, st.positions, 30, 0, 5)
         _press_and_move(page, x0, y0, sign * 6, 0)  # 30 px
-        assert _wait(lambda: bool(server.loop.latest().drags), 30)
-        assert _wait(fills, 20, 0.5), f"30 px: {seen[-1:]}"
+        assert poll(lambda: bool(server.loop.latest().drags), 30)
+        assert poll(fills, 20, 0.5), f"30 px: {seen[-1:]}"
         first = seen[-1]
         for k in range(1, 6):  # on to 150 px, the button still down
             page.mouse.move(x0 + sign * (30 + 24 * k), y0, steps=3)
@@ -364,7 +365,7 @@ def test_the_force_displacement_chart_rescales_during_a_real_drag(page, server):
             return c["dx"] * 10.0 ** _exp(c["labels"][0])
 
         # (the pull's force cap holds the displacement near 1 mm: 2x the 30 px one)
-        assert _wait(lambda: fills() and mm(seen[-1]) > 1.5 * mm(first), 20, 0.5), \
+        assert poll(lambda: fills() and mm(seen[-1]) > 1.5 * mm(first), 20, 0.5), \
             f"150 px: first {first}, last {seen[-1:]}"
         print(f"\nforce-displacement chart: 30 px {first}, 150 px {seen[-1]}")
     finally:
@@ -386,7 +387,7 @@ def test_a_small_window_frames_the_patch_clear_of_the_panel(page, server):
     seen = {}
     try:
         # the page reports its new size and its camera is framed again for it
-        assert _wait(lambda: (w, h) in server.viewer._pages.values(), 20, 0.1), \
+        assert poll(lambda: (w, h) in server.viewer._pages.values(), 20, 0.1), \
             server.viewer._pages
         time.sleep(1.0)
         left = _panel_left(page)
@@ -426,7 +427,7 @@ def test_the_pulled_points_target_stays_under_the_pointer_in_every_mode(page, se
             server.loop.call(lambda s, p=playing: s.set_playback(playing=p))
             _press_and_move(page, x0, y0, sign * 30, 0)
             pointer = np.array([x0 + sign * 150, y0])
-            assert _wait(lambda: TARGET_NAME in server.viewer._marker_handles
+            assert poll(lambda: TARGET_NAME in server.viewer._marker_handles
                          and server.loop.latest().drags, 30)
             time.sleep(1.5)  # held still: the tissue beats, the view must not move
             dist = []
@@ -436,7 +437,7 @@ def test_the_pulled_points_target_stays_under_the_pointer_in_every_mode(page, se
                 dist.append(float(np.linalg.norm(px - pointer)))
                 page.wait_for_timeout(300)
             page.mouse.up()
-            assert _wait(lambda: not server.loop.latest().drags, 15)
+            assert poll(lambda: not server.loop.latest().drags, 15)
             out[(follow, playing)] = max(dist)
     finally:
         page.mouse.up()

@@ -13,14 +13,13 @@ import time
 import httpx
 import psutil
 import pytest
-from timing import limit
+from timing import limit, poll
 
 from tissue.scene import builtin_scene_path
 from tissue_app.rendering.chromium import launch_context
 from tissue_tools.load import ServerProcess
 
 from .conftest import SMALL_H, SMALL_W, open_page
-from .test_app_browser import _wait
 
 pytestmark = pytest.mark.browser
 
@@ -51,24 +50,24 @@ def test_a_page_whose_worker_is_killed_comes_back_to_its_tissue(tmp_path):
                                                 "--max-sessions", "3"]).start()
     try:
         http = httpx.Client(base_url=srv.viewer_url, timeout=limit(30))  # loopback: lecturer
-        assert _wait(lambda: http.get("/api/ready").json()["max_sessions"] == 6, 60, 0.2)
+        assert poll(lambda: http.get("/api/ready").json()["max_sessions"] == 6, 60, 0.2)
         filler = http.post("/api/sessions").json()["id"]  # the main process: w1 has more room
         assert "-" not in filler, filler
         time.sleep(0.6)  # the pool's counts follow its next status read
         with launch_context(SMALL_W, SMALL_H) as ctx:
             page = open_page(ctx, srv.viewer_url, size=(SMALL_W, SMALL_H),
                              timeout=PAGE_TIMEOUT_S).page
-            assert _wait(lambda: _shown_session(page) is not None, 20, 0.25)
+            assert poll(lambda: _shown_session(page) is not None, 20, 0.25)
             sid = _shown_session(page)
             assert sid.startswith("w1-"), sid
             r = http.patch(f"/api/sessions/{sid}/params",
                            json={"physics": {"structural": {"k": K_TAB}}})
             assert r.status_code == 200, r.text
-            assert _wait(lambda: _shows_k(page), 20, 0.2), "the panel follows the PATCH"
+            assert poll(lambda: _shows_k(page), 20, 0.2), "the panel follows the PATCH"
             (old,) = [p for p in psutil.Process(srv.pid).children() if "w1-" in p.cmdline()]
             t0 = time.monotonic()
             os.kill(old.pid, signal.SIGKILL)
-            assert _wait(lambda: _shown_session(page) is None, 10, 0.1), \
+            assert poll(lambda: _shown_session(page) is None, 10, 0.1), \
                 "the page never lost its worker's connection"
 
             def back() -> bool:
@@ -76,7 +75,7 @@ def test_a_page_whose_worker_is_killed_comes_back_to_its_tissue(tmp_path):
                 return listed.get(sid, {}).get("clients") == 1 and \
                     _shown_session(page) == sid and _shows_k(page)
 
-            assert _wait(back, BACK_S, 0.2), (_shown_session(page), srv.log()[-3000:])
+            assert poll(back, BACK_S, 0.2), (_shown_session(page), srv.log()[-3000:])
             print(f"the page showed its tissue again {time.monotonic() - t0:.2f} s after the "
                   "kill")
             ids = sorted(e["id"] for e in http.get("/api/sessions").json())

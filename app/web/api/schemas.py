@@ -12,6 +12,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, Strict
 
+from tissue.names import SERVE_MODES
 from tissue.spec import GeometrySpec, InteractionSpec, PhysicsSpec, PlaybackSpec, partial_model
 
 # Strict: a JSON ``false`` is not the number 0 (schemathesis' negative checks)
@@ -41,7 +42,7 @@ class SessionLoad(BaseModel):
     """One session of this process (``GET /api/sessions``)."""
 
     id: str
-    mode: Literal["shared", "private", "class"]
+    mode: Literal[SERVE_MODES]  # type: ignore[valid-type]
     origin: Literal["default", "tab", "rest"]
     clients: int = Field(description="browser tabs showing it")
     client_ids: list[int]
@@ -73,7 +74,7 @@ class Health(BaseModel):
     version: str
     watchdog_cuts: int = Field(0, description="frames and step calls the simulation "
                                "thread's watchdog cut between substeps (over their time budget)")
-    mode: Literal["shared", "private", "class"] = "shared"
+    mode: Literal[SERVE_MODES] = "shared"  # type: ignore[valid-type]
     sessions: int = Field(1, description="sessions running in this process")
     max_sessions: int = 1
     accepting: bool = Field(True, description="whether this replica can take another session "
