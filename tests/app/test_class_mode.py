@@ -16,6 +16,7 @@ import time
 import httpx
 import numpy as np
 import pytest
+from servers import still_heart
 from tabs import RecordingTab
 from timing import poll, until
 
@@ -37,11 +38,7 @@ K = "k (force/mm)"  # the families' k sliders' label (structural's first in the 
 
 @pytest.fixture(scope="module")
 def srv(tmp_path_factory):
-    from tissue.scene import builtin_scene_path
-
-    scene = tmp_path_factory.mktemp("scene") / "heart-still.toml"  # still: cheap tabs
-    scene.write_text(builtin_scene_path("heart").read_text().replace(
-        'name = "heart"', 'name = "heart-still"') + "\n[playback]\nplaying = false\n")
+    scene = still_heart(tmp_path_factory.mktemp("scene"))  # still: cheap tabs
     s = ServerProcess(str(scene), extra_args=[
         "--mode", "class", "--token", TOKEN, "--admin-token", ADMIN,
         "--max-sessions", str(MAX_SESSIONS), "--sessions-per-client", "8",

@@ -229,3 +229,8 @@ def test_run_a_protocol_writes_a_measurement_that_calibrates(tmp_path):
     bad.write_text(json.dumps({"phases": [{"duration": 1.0}], "times": [0.5, 2.0]}))
     refused = tissue("run", "E2", "--protocol", str(bad), "--out", str(tmp_path / "x.json"))
     assert refused.returncode == 2 and "after the protocol's end at 1 s" in refused.stderr
+    bad.write_text(json.dumps({"phases": [{"duration": 1.0}], "times": [0.5],
+                               "measured": [[4]]}))
+    refused = tissue("run", "E2", "--protocol", str(bad), "--out", str(tmp_path / "x.json"))
+    assert refused.returncode == 2 and "measured = [[4]]: expected a list of particle" in \
+        refused.stderr, refused.stderr

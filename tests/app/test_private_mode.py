@@ -10,6 +10,7 @@ import asyncio
 import httpx
 import numpy as np
 import pytest
+from servers import still_heart
 from timing import poll, until
 
 from tissue_app.server import TissueServer
@@ -31,11 +32,7 @@ def _server(mode: str, **kw) -> TissueServer:
 def private_server(tmp_path_factory):
     """Private mode on the heart scene held still: tabs at rest send no mesh updates, so ten
     of them stay cheap on a busy machine (a drag makes its own tissue move and stream)."""
-    from tissue.scene import builtin_scene_path
-
-    scene = tmp_path_factory.mktemp("scene") / "heart-still.toml"
-    scene.write_text(builtin_scene_path("heart").read_text().replace(
-        'name = "heart"', 'name = "heart-still"') + "\n[playback]\nplaying = false\n")
+    scene = still_heart(tmp_path_factory.mktemp("scene"))
     srv = TissueServer(str(scene), port=free_port(), api_port=free_port(), mode="private",
                        max_sessions=12).start()
     yield srv

@@ -14,9 +14,9 @@ import httpx
 import numpy as np
 import psutil
 import pytest
+from servers import still_heart
 from timing import until
 
-from tissue.scene import builtin_scene_path
 from tissue_tools.capacity import TabClient
 from tissue_tools.load import ServerProcess
 
@@ -26,9 +26,7 @@ ADMIN = "workers-admin-token"  # the lecturer's: lists and drives every session
 
 @pytest.fixture(scope="module")
 def two_workers(tmp_path_factory):
-    scene = tmp_path_factory.mktemp("scene") / "heart-still.toml"
-    scene.write_text(builtin_scene_path("heart").read_text().replace(
-        'name = "heart"', 'name = "heart-still"') + "\n[playback]\nplaying = false\n")
+    scene = still_heart(tmp_path_factory.mktemp("scene"))
     srv = ServerProcess(str(scene), extra_args=["--mode", "private", "--workers", "2",
                                                 "--max-sessions", "3", "--token", TOKEN,
                                                 "--admin-token", ADMIN])

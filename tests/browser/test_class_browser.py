@@ -12,6 +12,7 @@ import re
 import httpx
 import numpy as np
 import pytest
+from servers import still_heart
 from timing import poll
 
 from tissue_app.rendering.chromium import hide_overlays, launch_context
@@ -35,11 +36,7 @@ _SLIDER_BOX = ("xpath=//*[normalize-space(text())='{label}']/following::input"
 @pytest.fixture(scope="module")
 def room(tmp_path_factory):
     """A class-mode server on a still heart, one Chromium, two student pages watching."""
-    from tissue.scene import builtin_scene_path
-
-    scene = tmp_path_factory.mktemp("scene") / "heart-still.toml"
-    scene.write_text(builtin_scene_path("heart").read_text().replace(
-        'name = "heart"', 'name = "heart-still"') + "\n[playback]\nplaying = false\n")
+    scene = still_heart(tmp_path_factory.mktemp("scene"))
     srv = TissueServer(str(scene), port=free_port(), mode="class", token=TOKEN,
                        admin_token=ADMIN).start()
     pages = []

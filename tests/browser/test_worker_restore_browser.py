@@ -13,9 +13,9 @@ import time
 import httpx
 import psutil
 import pytest
+from servers import still_heart
 from timing import limit, poll
 
-from tissue.scene import builtin_scene_path
 from tissue_app.rendering.chromium import launch_context
 from tissue_tools.load import ServerProcess
 
@@ -43,9 +43,7 @@ def _shows_k(page) -> bool:
 
 
 def test_a_page_whose_worker_is_killed_comes_back_to_its_tissue(tmp_path):
-    scene = tmp_path / "heart-still.toml"  # still: cheap sessions
-    scene.write_text(builtin_scene_path("heart").read_text().replace(
-        'name = "heart"', 'name = "heart-still"') + "\n[playback]\nplaying = false\n")
+    scene = still_heart(tmp_path)  # still: cheap sessions
     srv = ServerProcess(str(scene), extra_args=["--mode", "private", "--workers", "2",
                                                 "--max-sessions", "3"]).start()
     try:

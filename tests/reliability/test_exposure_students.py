@@ -13,6 +13,7 @@ import asyncio
 
 import httpx
 import pytest
+from servers import still_heart
 from tabs import RecordingTab
 from timing import until
 
@@ -29,11 +30,7 @@ LECTURER = {"Authorization": f"Bearer {ADMIN}"}
 
 @pytest.fixture(scope="module")
 def srv(tmp_path_factory):
-    from tissue.scene import builtin_scene_path
-
-    scene = tmp_path_factory.mktemp("scene") / "heart-still.toml"  # still: cheap tabs
-    scene.write_text(builtin_scene_path("heart").read_text().replace(
-        'name = "heart"', 'name = "heart-still"') + "\n[playback]\nplaying = false\n")
+    scene = still_heart(tmp_path_factory.mktemp("scene"))  # still: cheap tabs
     s = TissueServer(str(scene), port=free_port(), mode="private", max_sessions=8,
                      token=TOKEN, admin_token=ADMIN, sessions_per_client=3).start()
     try:

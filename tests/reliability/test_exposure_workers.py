@@ -25,6 +25,7 @@ import time
 
 import httpx
 import pytest
+from servers import still_heart
 from timing import limit
 
 import tissue_app.runtime.workers as workers_module
@@ -44,11 +45,7 @@ ANSWER_S = 8.0
 @pytest.fixture(scope="module")
 def pooled(tmp_path_factory):
     """A private-mode server with two worker processes and a lecturer's session on each."""
-    from tissue.scene import builtin_scene_path
-
-    scene = tmp_path_factory.mktemp("scene") / "heart-still.toml"  # still: cheap sessions
-    scene.write_text(builtin_scene_path("heart").read_text().replace(
-        'name = "heart"', 'name = "heart-still"') + "\n[playback]\nplaying = false\n")
+    scene = still_heart(tmp_path_factory.mktemp("scene"))  # still: cheap sessions
     srv = TissueServer(str(scene), port=free_port(), mode="private", max_sessions=4,
                        token=TOKEN, admin_token=ADMIN, workers=3).start()
     try:

@@ -21,9 +21,9 @@ import time
 import httpx
 import psutil
 import pytest
+from servers import still_heart
 from timing import limit, until
 
-from tissue.scene import builtin_scene_path
 from tissue_tools.capacity import TabClient
 from tissue_tools.load import ServerProcess
 from tissue_tools.viser_client import decode_frame
@@ -41,9 +41,7 @@ LOAD = {"particle": 5, "force": [0.0, 0.0, 3.25]}
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    scene = tmp_path_factory.mktemp("scene") / "heart-still.toml"  # still: cheap sessions
-    scene.write_text(builtin_scene_path("heart").read_text().replace(
-        'name = "heart"', 'name = "heart-still"') + "\n[playback]\nplaying = false\n")
+    scene = still_heart(tmp_path_factory.mktemp("scene"))  # still: cheap sessions
     srv = ServerProcess(str(scene), extra_args=["--mode", "private", "--workers", "2",
                                                 "--max-sessions", "3", "--token", TOKEN,
                                                 "--admin-token", ADMIN])

@@ -36,7 +36,7 @@ from tissue.calibration.measurement import (
     measurement_from_dict,
 )
 from tissue.calibration.parameters import FitParam, parse_fit
-from tissue.calibration.problem import Cancelled, Problem, equilibrium, simulate
+from tissue.calibration.problem import Cancelled, Problem, equilibrium, forces_of, simulate
 from tissue.calibration.profile import CHI2_95, profile_interval
 from tissue.calibration.stats import fit_statistics, interval
 from tissue.errors import DataError, ParameterError, TissueError
@@ -45,8 +45,9 @@ from tissue.scene import Scene, format_validation_error
 from tissue.studies.runner import run_tasks
 from tissue.studies.scenes import scene_from_toml, scene_model, scene_to_toml, scene_with
 
-__all__ = ["DOWN_WEIGHT", "LOSSES", "Cancelled", "calibrate", "loss_weights", "fit_task", "fitted_scene", "protocol_measurement", "stable_as_written", "start_points",
-           "synthetic_measurement"]
+__all__ = ["DOWN_WEIGHT", "LOSSES", "Cancelled", "calibrate", "fit_task", "fitted_scene",
+           "loss_cost", "loss_weights", "protocol_measurement", "stable_as_written",
+           "start_points", "synthetic_measurement"]
 
 
 def start_points(x0: np.ndarray, lo: np.ndarray, hi: np.ndarray, starts: int,
@@ -143,7 +144,7 @@ class _Scale:
 
 
 def _fit(prob: Problem, x0: np.ndarray, max_nfev: int, scale: str = "log",
-         loss: str = "linear", f_scale: float = 1.0) -> dict:
+         loss: str = "linear", f_scale: float = 3.0) -> dict:
     t0, s0 = time.perf_counter(), prob.solves
     out = {"x0": x0.tolist(), "x": None, "cost": None, "nfev": 0, "njev": 0, "success": False}
     fun = _RejectFailedSolves(prob)
@@ -182,7 +183,7 @@ def fit_task(task: dict, should_stop: Callable[[], bool] | None = None) -> dict:
     params = [FitParam(*p) for p in task["params"]]
     prob = Problem(scene, meas, params, gradient=task["gradient"], should_stop=should_stop)
     return _fit(prob, np.asarray(task["x0"], dtype=np.float64), int(task["max_nfev"]),
-                task.get("scale", "log"), task.get("loss", "linear"), task.get("f_scale", 1.0))
+                task.get("scale", "log"), task.get("loss", "linear"), task.get("f_scale", 3.0))
 
 
 def _clean(x):
@@ -475,22 +476,18 @@ def protocol_measurement(scene: Scene, rest: np.ndarray, protocol: dict, noise: 
     except ValidationError as err:
         raise DataError(format_validation_error(err, "protocol")) from None
     measured = protocol.get("measured")
-    idx = set(np.nonzero(~model.fixed)[0].tolist() if measured is None else measured)
-    if not all(isinstance(i, int) and 0 <= i < model.n for i in idx):
-        raise DataError(f"protocol: measured = {measured!r}: expected particle indices "
-                        f"0..{model.n - 1}")
-    meas = Measurement(rest=np.asarray(rest).tolist(), sigma=sigma, series=[series])
-    Problem(scene, meas, parse_fit(["structural.k"]))  # counts and bounds, as a fit checks them
     n = model.n
-
-    def f_of(loads) -> np.ndarray:
-        f = np.zeros((n, 3))
-        for ld in loads:
-            f[ld.particle] += ld.force
-        return f
-
-    xs = simulate(model, f_of(series.initial_loads),
-                  [(t0, f_of(loads)) for t0, loads in series.schedule()],
+    if measured is not None and not (isinstance(measured, list) and all(
+            isinstance(i, int) and not isinstance(i, bool) and 0 <= i < n for i in measured)):
+        text = repr(measured)
+        raise DataError(f"protocol: measured = {text[:80]}{'...' if len(text) > 80 else ''}: "
+                        f"expected a list of particle indices 0..{n - 1}")
+    idx = set(np.nonzero(~model.fixed)[0].tolist() if measured is None else measured)
+    meas = Measurement(rest=np.asarray(rest).tolist(), sigma=sigma, series=[series])
+    # the particle counts, value bounds and the series' step bound, as a fit checks them
+    Problem(scene, meas, parse_fit(["structural.k"]))
+    xs = simulate(model, forces_of(series.initial_loads, n),
+                  [(t0, forces_of(loads, n)) for t0, loads in series.schedule()],
                   np.asarray(series.times), scene.physics.integrator, scene.physics.dt)
     xs = xs + noise * np.random.default_rng(seed).standard_normal(xs.shape)
     series.positions = [[tuple(x[i]) if i in idx else None for i in range(n)] for x in xs]

@@ -52,7 +52,8 @@ from tissue.physics.state import Control
 from tissue.scene import Scene
 from tissue.studies.scenes import get_path, scene_model, scene_rest_lattice, scene_with
 
-__all__ = ["MAX_SERIES_STEPS", "Branches", "Cancelled", "Problem", "equilibrium", "simulate"]
+__all__ = ["MAX_SERIES_STEPS", "Branches", "Cancelled", "Problem", "equilibrium", "forces_of",
+           "simulate"]
 
 #: integrator steps one time series may take per simulation (bounds the work)
 MAX_SERIES_STEPS = 2_000_000
@@ -98,7 +99,8 @@ def _target(points, sigma: float, fixed: frozenset[int] = frozenset()) -> _Targe
     return _Target(dofs, vals, sigma, idx)
 
 
-def _forces(loads: list[Load], n: int) -> np.ndarray:
+def forces_of(loads: list[Load], n: int) -> np.ndarray:
+    """The (n, 3) float64 external forces of ``loads`` (several on one particle add up)."""
     f = np.zeros((n, 3))
     for load in loads:
         f[load.particle] += load.force
@@ -251,10 +253,10 @@ class Problem:
         #: fixed particles the measurement gives positions for (left out of the fit)
         self.fixed_measured = sorted({i for row in rows for i, q in enumerate(row)
                                       if q is not None and i in fixed})
-        self.cases = [(_forces(c.loads, self.n), _target(c.positions, s, fixed))
+        self.cases = [(forces_of(c.loads, self.n), _target(c.positions, s, fixed))
                       for c, s in zip(measurement.cases, sig, strict=False)]
-        self.series = [(_forces(s.initial_loads, self.n),
-                        [(t0, _forces(loads, self.n)) for t0, loads in s.schedule()],
+        self.series = [(forces_of(s.initial_loads, self.n),
+                        [(t0, forces_of(loads, self.n)) for t0, loads in s.schedule()],
                         np.asarray(s.times, dtype=np.float64),
                         [_target(row, sg, fixed) for row in s.positions])
                        for s, sg in zip(measurement.series, sig[len(self.cases):], strict=True)]
