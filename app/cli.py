@@ -28,10 +28,8 @@ import difflib  # noqa: E402
 import importlib  # noqa: E402
 import io  # noqa: E402
 import json  # noqa: E402
-import math  # noqa: E402
 import sys  # noqa: E402
 from collections.abc import Callable, Sequence  # noqa: E402
-from pathlib import Path  # noqa: E402
 from types import ModuleType  # noqa: E402
 
 from tissue.errors import ParameterError, TissueError  # noqa: E402
@@ -113,17 +111,11 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     module = load_experiment(args.name)
     options = {}
     if args.physics:
-        from tissue.experiments.config import coefficients_of
-        from tissue.names import FAMILY_NAMES
-        from tissue.scene import load_scene_file
+        from tissue.experiments.config import coefficients_line, scene_coefficients
 
-        coeffs = coefficients_of(load_scene_file(args.physics).physics)
-        options["physics"] = coeffs
+        options["physics"] = coeffs = scene_coefficients(args.physics)
         if not args.json:
-            print(f"coefficients from {args.physics}: " + ", ".join(
-                f"{f}.k {coeffs[f]['k']:.4g}" for f in FAMILY_NAMES)
-                + ", virtual creep (" + ", ".join(f"{h:.4g}" for h in coeffs["virtual"]["creep"])
-                + ")")
+            print(f"coefficients from {args.physics}: {coefficients_line(coeffs)}")
     result = module.run(**options)
     if args.plot:
         if not hasattr(module, "plot"):
@@ -175,23 +167,10 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _run_protocol(args: argparse.Namespace) -> int:
-    """``tissue run SCENE --protocol P.json --out M.json``: the model's own measurement."""
-    from tissue.calibration.calibrate import protocol_measurement
-    from tissue.data.loaders import read_json
-    from tissue.scene import resolve_scene
-    from tissue.studies.scenes import scene_rest_lattice
-    from tissue.studies.sweep import write_json
+    from tissue.calibration.report import protocol_main
 
-    if not args.out:
-        raise ParameterError("--protocol: name the measurement file to write with --out FILE")
-    if not (math.isfinite(args.noise) and args.noise >= 0):
-        raise ParameterError(f"--noise {args.noise}: expected a finite value >= 0")
-    scene = resolve_scene(args.scene)
-    meas = protocol_measurement(scene, scene_rest_lattice(scene),
-                                read_json(Path(args.protocol), "protocol file"),
-                                noise=args.noise, seed=args.seed, sigma=args.sigma)
-    write_json(meas.model_dump(mode="json", exclude_defaults=True), args.out)
-    return 0
+    return protocol_main(args.scene, args.protocol, args.out, noise=args.noise, seed=args.seed,
+                         sigma=args.sigma)
 
 
 def cmd_export(args: argparse.Namespace) -> int:

@@ -10,12 +10,19 @@ serve --scene fitted.toml`` and ``tissue run fitted.toml`` open it directly.
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
 
-from tissue.calibration.calibrate import calibrate, fitted_scene, stable_as_written
+from tissue.calibration.calibrate import (
+    calibrate,
+    fitted_scene,
+    protocol_measurement,
+    stable_as_written,
+)
 from tissue.calibration.measurement import check_measurement, load_measurement
+from tissue.errors import ParameterError
 from tissue.files import atomic_output, write_file_text
 from tissue.scene import Scene, resolve_scene
 from tissue.studies.runner import terminal_progress
@@ -154,4 +161,22 @@ def main(measurement: str, scene: str, fit: list[str], starts: int = 1, seed: in
     if out:
         for path in write_fitted_scene(sc, report, out, measurement, meas.rest is not None):
             print(f"wrote {path}")
+    return 0
+
+
+def protocol_main(scene: str, protocol: str, out: str | None, noise: float = 0.0,
+                  seed: int = 0, sigma: float | None = None) -> int:
+    """``tissue run SCENE --protocol P.json --out M.json``: the model's own measurement of a
+    load protocol (:func:`tissue.calibration.calibrate.protocol_measurement`); exit status."""
+    from tissue.data.loaders import read_json
+
+    if not out:
+        raise ParameterError("--protocol: name the measurement file to write with --out FILE")
+    if not (math.isfinite(noise) and noise >= 0):
+        raise ParameterError(f"--noise {noise}: expected a finite value >= 0")
+    sc = resolve_scene(scene)
+    meas = protocol_measurement(sc, scene_rest_lattice(sc),
+                                read_json(Path(protocol), "protocol file"),
+                                noise=noise, seed=seed, sigma=sigma)
+    write_json(meas.model_dump(mode="json", exclude_defaults=True), out)
     return 0

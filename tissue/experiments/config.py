@@ -25,11 +25,11 @@ from pydantic import ValidationError
 from tissue.errors import ParameterError
 from tissue.names import FAMILY_NAMES
 from tissue.physics.params import PhysicsParams, physics_model_params
-from tissue.scene import format_validation_error, load_particle
+from tissue.scene import format_validation_error, load_particle, load_scene_file
 from tissue.spec import PhysicsSpec
 
-__all__ = ["COEFFICIENT_KEYS", "coefficients_of", "experiment_config", "experiment_physics",
-           "load_particle"]
+__all__ = ["COEFFICIENT_KEYS", "coefficients_line", "coefficients_of", "experiment_config",
+           "experiment_physics", "load_particle", "scene_coefficients"]
 
 #: the [physics] tables ``tissue experiment --physics FILE`` takes from another scene: its
 #: coefficients, never the experiment's lattice, fixed points or step
@@ -41,6 +41,17 @@ def coefficients_of(physics: PhysicsSpec) -> dict[str, Any]:
     spring families (k, c, law, h, enabled), the virtual springs, mass, global damping."""
     d = physics.model_dump(mode="json")
     return {k: d[k] for k in COEFFICIENT_KEYS}
+
+
+def scene_coefficients(path) -> dict[str, Any]:
+    """:func:`coefficients_of` the scene file at ``path`` (``tissue experiment --physics``)."""
+    return coefficients_of(load_scene_file(path).physics)
+
+
+def coefficients_line(coeffs: dict[str, Any]) -> str:
+    """One line naming the families' k and the creep law of :func:`coefficients_of`'s dict."""
+    return (", ".join(f"{f}.k {coeffs[f]['k']:.4g}" for f in FAMILY_NAMES) + ", virtual creep ("
+            + ", ".join(f"{h:.4g}" for h in coeffs["virtual"]["creep"]) + ")")
 
 
 def experiment_physics(table: Mapping[str, Any], source: str = "physics") -> PhysicsParams:
