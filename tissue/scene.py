@@ -304,7 +304,7 @@ def load_particle(cfg: Mapping[str, Any], source: str) -> int:
         p = load["point"]
         hint = f"particle = {p - 1}" if isinstance(p, int) and p >= 1 else "particle = INDEX"
         raise SceneError(f"{source}: load.point = {p!r}: particles are 0-based like a "
-                             f"scene's [[loads]] and a measurement's loads; write {hint}")
+                         f"scene's [[loads]] and a measurement's loads; write {hint}")
     p = load.get("particle")
     if not isinstance(p, int) or isinstance(p, bool) or p < 0:
         raise SceneError(f"{source}: load.particle = {p!r}: expected a 0-based particle index")
@@ -319,16 +319,16 @@ def experiment_scene(cfg: Mapping[str, Any], path: Path, title: str = "") -> Sce
     paused. Raises SceneError naming the file for an experiment that is not one scene
     (a sweep of forces, two cases, a force evaluation, a timing)."""
     p = Path(path)
-    if not isinstance(cfg.get("load"), dict | None) or not isinstance(cfg.get("physics"), dict | None):
-        raise SceneError(f"{p.name}: [load] and [physics] must be tables")
+    if not all(isinstance(cfg.get(k), dict | None) for k in ("load", "physics", "run")):
+        raise SceneError(f"{p.name}: [load], [physics] and [run] must be tables")
     missing = [k for k in ("points", "physics") if k not in cfg]
     if missing or "force" not in (cfg.get("load") or {}):
         what = ", ".join(missing) or "[load] force"
         raise SceneError(f"{p.name}: this experiment is not one scene (it has no "
-                             f"{what}); run it with `tissue experiment {p.stem.upper()}`")
+                         f"{what}); run it with `tissue experiment {p.stem.upper()}`")
     points = cfg["points"]
     side = math.isqrt(len(points)) if isinstance(points, list) else 0
-    if side * side != len(points) or side < 2:
+    if side < 2 or side * side != len(points):
         raise SceneError(f"{p.name}: points: expected a square lattice of [x, y, z] points")
     run = cfg.get("run") or {}
     physics = {**cfg["physics"], "lattice": "data", "accuracy": "manual", "substeps": 1}

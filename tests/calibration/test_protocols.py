@@ -55,6 +55,18 @@ def test_an_experiment_loads_as_a_scene_with_its_own_model():
     assert again.data.points == scene.data.points and again.loads == scene.loads
 
 
+def test_a_hostile_experiment_file_is_refused_naming_the_file(tmp_path):
+    bad = tmp_path / "bad.toml"
+    for body, says in (("points = 5\n[physics]\n[load]\nforce = [0, 0, 1]\nparticle = 0\n[run]\n",
+                        "points: expected a square lattice"),
+                       ("run = 5\npoints = []\n[physics]\n", "must be tables"),
+                       ("points = [[0, 0, 0]]\n[physics]\n[load]\nforce = [0, 0, 1]\n[run]\n",
+                        "points: expected a square lattice")):
+        bad.write_text(body)
+        with pytest.raises(SceneError, match=says):
+            load_scene_file(bad)
+
+
 def test_experiments_that_are_not_one_scene_say_why():
     for name in ("E1", "E3", "E4", "E6"):
         with pytest.raises(SceneError, match=f"not one scene.*tissue experiment {name}"):
