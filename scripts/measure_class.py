@@ -5,6 +5,7 @@ in this process (viser's protocol, no rendering); CPU is the server process's us
 time over the window (one core = 100 %).
 
     python scripts/measure_class.py --students 8 --seconds 20
+    python scripts/measure_class.py --students 39 --seconds 20 --class-only
 
 Prints one JSON line per run (docs/classroom.md, "Class mode").
 """
@@ -42,11 +43,13 @@ async def _run(srv: ServerProcess, tabs: list[tuple[str, str]], seconds: float) 
     procs = [proc, *proc.children(recursive=True)]
     cpu0 = sum(p.cpu_times().user + p.cpu_times().system for p in procs)
     n0 = [c.mesh_updates for c in clients]
+    b0 = [c.bytes for c in clients]
     t0 = time.perf_counter()
     await asyncio.sleep(seconds)
     dt = time.perf_counter() - t0
     cpu1 = sum(p.cpu_times().user + p.cpu_times().system for p in procs)
     rates = sorted((c.mesh_updates - n) / dt for c, n in zip(clients, n0, strict=True))
+    per_tab = sorted((c.bytes - b) / dt for c, b in zip(clients, b0, strict=True))
     sessions = sorted({c.session_id for c in clients})
     for c in clients:
         await c.close()
@@ -54,12 +57,15 @@ async def _run(srv: ServerProcess, tabs: list[tuple[str, str]], seconds: float) 
             "server_cpu_pct": round(100 * (cpu1 - cpu0) / dt, 1),
             "updates_per_s_min": round(rates[0], 1),
             "updates_per_s_median": round(rates[len(rates) // 2], 1),
+            "kb_per_s_per_tab_median": round(per_tab[len(per_tab) // 2] / 1e3, 1),
             "load_1min": round(os.getloadavg()[0], 2)}
 
 
 def measure(mode: str, students: int, seconds: float) -> dict:
     if mode == "class":
-        args = ["--mode", "class", "--token", TOKEN, "--admin-token", ADMIN]
+        # every tab comes from this one address: let it hold them all
+        args = ["--mode", "class", "--token", TOKEN, "--admin-token", ADMIN,
+                "--connections-per-client", str(students + 8)]
         tabs = [("lecturer", ADMIN)] + [("student", TOKEN)] * students
     else:
         args = ["--mode", "private", "--workers", "1", "--max-sessions", str(students + 1),
@@ -77,8 +83,11 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--students", type=int, default=8)
     p.add_argument("--seconds", type=float, default=20.0)
+    p.add_argument("--class-only", action="store_true", help="only the class-mode run")
     args = p.parse_args()
-    for mode, n in (("class", 0), ("class", args.students), ("private", args.students)):
+    runs = ((("class", args.students),) if args.class_only else
+            (("class", 0), ("class", args.students), ("private", args.students)))
+    for mode, n in runs:
         print(json.dumps(measure(mode, n, args.seconds)), flush=True)
 
 

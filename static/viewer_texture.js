@@ -51,6 +51,7 @@
       });
       return found;
     };
+    K.findSurface = findSurface; // the surface evaluator (viewer_surface.js) finds it so too
     const findTexture = (root) => {
       let found = null;
       root.traverse((o) => {

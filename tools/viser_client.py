@@ -20,6 +20,9 @@ from typing import Any
 import numpy as np
 
 from tissue_app.viewer import MESH_NAME, ROOT_NAME
+from tissue_app.viewer.surface_stream import LATTICE_SUFFIX
+
+LATTICE_NAME = MESH_NAME + LATTICE_SUFFIX
 
 GAP_REPORT_S = 0.5  # waits longer than this are listed (with their time) in the report
 
@@ -186,9 +189,10 @@ class ViewerClient:
         for m in msgs:
             typ = str(m.get("type"))
             self.types[typ] = self.types.get(typ, 0) + 1
-            if typ == "SceneNodeUpdateMessage" and m.get("name") == MESH_NAME and \
-                    "vertices" in (m.get("updates") or {}):
-                self.mesh_updates += 1
+            if typ == "SceneNodeUpdateMessage" and (
+                    (m.get("name") == MESH_NAME and "vertices" in (m.get("updates") or {}))
+                    or (m.get("name") == LATTICE_NAME and "points" in (m.get("updates") or {}))):
+                self.mesh_updates += 1  # a new surface: its vertices, or the lattice they come from
             elif typ == "ThemeConfigurationMessage":
                 self.theme = m
             elif typ == "SetPositionMessage" and m.get("name") == ROOT_NAME:

@@ -33,8 +33,8 @@ from tissue_app.runtime.sessions import DEFAULT_ID, Session, SessionManager
 
 #: rows of the lecturer's table at most (watching tabs and students' sessions)
 MAX_ROWS = 200
-#: student tabs watching the lecturer's session at most (one process holds ~16 at 30 updates/s
-#: and ~24 at 21, docs/classroom.md); one more is told the class is full
+#: student tabs watching the lecturer's session at most (one process holds ~24 at 29 updates/s
+#: and 39 at 19, docs/classroom.md); one more is told the class is full
 MAX_WATCHERS = 40
 #: the lecturer's table is rebuilt at most this often (s); pages poll every 0.5 s
 TABLE_EVERY_S = 0.25

@@ -20,6 +20,12 @@ flicker. So:
    ``material.map`` on the simple mesh, and re-attaches from the mesh's
    ``onBeforeRender`` whenever viser re-creates geometry or material.
 
+4. With a display program (:meth:`TissueViewer.set_program`, from the simulation's
+   display surface), a frame is the m x n lattice, not the mesh: a hidden float32 point
+   cloud whose rows ``static/viewer_surface.js`` evaluates in the browser into the mesh's
+   buffer, the server's own products and fold check (:mod:`.surface_stream`; 3 KB a frame
+   instead of 48 KB at 64 x 64). Without one (the demo grid) the vertices are streamed.
+
 Late joiners: scene nodes replay from viser's buffer; the keeper JS is sent
 per client from ``server.on_client_connect`` (never broadcast, so stale UVs
 never pile up in the replay buffer). ``tests/browser`` fails if the texture is
@@ -67,6 +73,7 @@ from tissue_app.viewer.camera import (
     camera_for_surface,
     surface_frame,
 )
+from tissue_app.viewer.surface_stream import LATTICE_SUFFIX, lattice_rows, program_source
 
 log = logging.getLogger(__name__)
 
@@ -308,6 +315,10 @@ class TissueViewer:
         self.n_updates = 0
         self.n_rejected = 0
         self.last_update_ms = 0.0
+        # The display program the browser evaluates (None: vertices are streamed instead)
+        # and the hidden point cloud that carries the lattice for it.
+        self._program: dict | None = None
+        self._lattice_handle: viser.PointCloudHandle | None = None
         self._line_handles: dict[str, viser.LineSegmentsHandle] = {}
         self._points_handles: dict[str, viser.PointCloudHandle] = {}
         self._arrow_handle: viser.ArrowsHandle | None = None
@@ -383,15 +394,17 @@ class TissueViewer:
         """Current triangles, (F, 3) uint32 (a copy)."""
         return self._faces.copy()
 
-    def update(self, vertices: np.ndarray) -> bool:
+    def update(self, vertices: np.ndarray, lattice: np.ndarray | None = None) -> bool:
         """Stream one frame: vertices (V, 3) float (float64 from the library).
 
-        Cast to float32 here. A frame with NaN / inf (before or after the
-        cast) or the wrong vertex count is refused: the last good frame stays
-        on screen and False is returned. True when the frame was sent.
-        Toggling the base surface is just a different vertex array here.
-        Cost: about 0.17 ms median at 64 x 64 (0.25 ms at 128 x 128), measured
-        on the shared 2-core dev machine.
+        With ``lattice`` (m, n, 3) float64 and a program set (:meth:`set_program`), only the
+        lattice goes to the browser, which evaluates the same vertices from it (3 KB a frame
+        instead of 48 KB at 64 x 64); otherwise the vertices are sent, cast to float32.
+        A frame with NaN / inf (before or after the cast) or the wrong vertex count is
+        refused: the last good frame stays on screen and False is returned. True when the
+        frame was sent. Toggling the base surface is a new program (or vertex array) here.
+        Cost: about 0.17 ms median at 64 x 64 with the vertices (0.25 ms at 128 x 128),
+        measured on the shared 2-core dev machine.
         """
         t0 = time.perf_counter()
         v = np.asarray(vertices)
@@ -404,7 +417,14 @@ class TissueViewer:
             if not np.isfinite(v32).all():
                 self.n_rejected += 1
                 return False
-            self._mesh.vertices = v32
+            if lattice is not None and self._program is not None and self.attach_texture:
+                rows = lattice_rows(lattice, self._program["key"])
+                if rows is None:
+                    self.n_rejected += 1
+                    return False
+                self._stream_lattice(rows)
+            else:
+                self._mesh.vertices = v32
             self._last_good[...] = v32
             self.n_updates += 1
             if self._active_drags:  # hold the view: the target stays under the pointer
@@ -413,6 +433,28 @@ class TissueViewer:
                 self._place_root()
         self.last_update_ms = (time.perf_counter() - t0) * 1000.0
         return True
+
+    def _stream_lattice(self, rows: np.ndarray) -> None:
+        h = self._lattice_handle
+        if h is not None and h.points.shape == rows.shape:
+            h.points = rows
+            return
+        if h is not None:
+            h.remove()
+        self._lattice_handle = self.server.scene.add_point_cloud(
+            self.name + LATTICE_SUFFIX, rows, colors=(0, 0, 0), point_size=0.0,
+            precision="float32", visible=False)
+
+    def set_program(self, config: dict) -> None:
+        """Let the browser evaluate the display surface: ``config`` from
+        :func:`tissue_app.viewer.surface_stream.program_config` (sent to every client now and
+        to every client that connects later); later :meth:`update` calls with a lattice
+        stream only the lattice."""
+        with self._lock:
+            self._program = config
+            clients = list(self.server.get_clients().values())
+        for client in clients:
+            self._send_program(client)
 
     def set_topology(self, faces: np.ndarray, uv: np.ndarray, vertices: np.ndarray) -> None:
         """Replace the mesh (e.g. a new display resolution): faces (F, 3) int,
@@ -457,7 +499,7 @@ class TissueViewer:
         """Remove every scene node this viewer added (the server keeps running)."""
         with self._lock:
             self._closed = True
-            for handle in [self._mesh, self._carrier, self._arrow_handle,
+            for handle in [self._mesh, self._carrier, self._arrow_handle, self._lattice_handle,
                            *self._points_handles.values(), *self._line_handles.values(),
                            *self._marker_handles.values()]:
                 if handle is not None:
@@ -487,8 +529,19 @@ class TissueViewer:
         except Exception:  # client gone meanwhile
             log.debug("could not send texture keeper to client %s", client.client_id)
 
+    def _send_program(self, client: viser.ClientHandle) -> None:
+        with self._lock:
+            config = self._program
+        if config is None or not self.attach_texture or self._closed:
+            return
+        try:
+            run_javascript(client, program_source(self.name, config))
+        except Exception:  # client gone meanwhile
+            log.debug("could not send the display program to client %s", client.client_id)
+
     def _on_connect(self, client: viser.ClientHandle) -> None:
         self._send_keeper(client)
+        self._send_program(client)
         client.camera.on_update(lambda _cam, client=client: self.fit_client(client))
 
     def _page(self, client: viser.ClientHandle) -> tuple[int, int]:

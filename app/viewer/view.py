@@ -15,6 +15,7 @@ GUI status. Drags on its mesh become commands for that session only (docs/design
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from collections.abc import Callable
 from typing import Any
@@ -24,6 +25,7 @@ import numpy as np
 from tissue.errors import TissueError
 from tissue.simulation import FrameInfo, Simulation
 from tissue_app.runtime.loop import SimulationLoop
+from tissue_app.viewer.surface_stream import program_config
 
 log = logging.getLogger("tissue.tab")
 
@@ -69,6 +71,10 @@ class ClientTarget:
 
     def get_clients(self) -> dict[int, Any]:
         return {} if self._gone else {self.client_id: self.client}
+
+    def atomic(self):
+        """viser's ``atomic()`` of this tab's connection (messages sent as one)."""
+        return self.client.atomic()
 
     def on_client_connect(self, cb: Callable) -> Callable:
         self._client_connect_cb.append(cb)
@@ -130,6 +136,8 @@ class TissueView:
                              on_follow=self.viewer.set_follow, readonly=self.readonly)
         self._closed = False
         self._sent: np.ndarray | None = np.array(info.vertices)  # last streamed, (V, 3) float64
+        self._program: tuple[int, bool, int] | None = None  # (topology, base on, display id)
+        self._program_key = 0
         self._measurement: tuple[str, object] | None = None  # (path, Measurement or None)
         session.add_scene_listener(self.on_scene)
         session.add_listener(self.on_frame)
@@ -167,19 +175,29 @@ class TissueView:
         self.viewer.set_view("front")
 
     def on_frame(self, info: FrameInfo) -> None:
-        """Runs in the simulation thread after every frame: stream the mesh."""
+        """Runs in the simulation thread after every frame: stream the mesh. The frame's
+        messages (lattice, follow shift, drag markers, panel) go out together: one wake-up
+        of viser's sender per frame instead of one per message."""
         if self._closed:
             return
-        sim: Simulation = self.loop.simulation
+        with self._atomic():
+            self._publish(info, self.loop.simulation)
+
+    def _atomic(self):
+        atomic = getattr(self.target, "atomic", None)  # a viser server or a ClientTarget
+        return atomic() if atomic is not None else contextlib.nullcontext()
+
+    def _publish(self, info: FrameInfo, sim: Simulation) -> None:
         self.viewer.expire_drags(DRAG_LEASE_S)
         if info.topology != self._topology:
             self._topology = info.topology
             self.viewer.set_topology(sim.display.faces, sim.display.uv, info.vertices)
             self._sent = None
-        elif self._sent is None or not np.array_equal(info.vertices, self._sent):
+        self._check_program(info, sim)
+        if self._sent is None or not np.array_equal(info.vertices, self._sent):
             # A tissue at rest (paused, nothing to simulate) sends nothing: ~10 us to compare
             # instead of a websocket message per frame per tab.
-            if self.viewer.update(info.vertices):
+            if self.viewer.update(info.vertices, lattice=sim.model.lattice(info.positions)):
                 self._sent = np.array(info.vertices, copy=True)
         if info.drags:
             drag = next(iter(info.drags.values()))
@@ -188,6 +206,15 @@ class TissueView:
             self.viewer.hide_drag()
         self._overlays(info, sim)
         self.gui.on_frame(info, sim)
+
+    def _check_program(self, info: FrameInfo, sim: Simulation) -> None:
+        """Give the browser the display's program again when it changed (a new topology or
+        scene, the base surface toggled): it evaluates the streamed lattice with it."""
+        ident = (info.topology, sim.display.base_enabled, id(sim.display))
+        if ident != self._program:
+            self._program = ident
+            self._program_key += 1
+            self.viewer.set_program(program_config(sim.display, self._program_key))
 
     def _overlays(self, info: FrameInfo, sim: Simulation) -> None:
         ov = self.gui.overlays

@@ -47,3 +47,12 @@ def test_evaluate_takes_the_compiled_pass_with_the_same_result():
     disp.base_enabled = False
     disp.compiled = True
     assert np.array_equal(disp.evaluate(lat), disp.operator.apply(lat))  # base off: exactly S
+
+
+def test_apply_with_partials_is_apply_and_partials():
+    disp = DisplaySurface(16, 16, 64, generated_prior())
+    lat = _dented()
+    s, su, sv = disp.operator.apply_with_partials(lat)
+    pu, pv = disp.operator.partials(lat)
+    assert np.array_equal(s, disp.operator.apply(lat))
+    assert np.array_equal(su, pu) and np.array_equal(sv, pv)

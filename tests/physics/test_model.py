@@ -136,3 +136,16 @@ def test_params_come_from_the_scene_schema_and_the_model_guards_its_inputs():
         e2_params(virtual=e2_virtual(eps=0.0)).check()
     with pytest.raises(ParameterError, match="mass"):
         e2_params(mass=0.0).check()
+
+
+def test_set_rest_recomputes_every_spring_length_as_the_distance_of_its_ends():
+    """The compiled rest-length pass (every frame of a beating scene) gives |rest_b - rest_a|."""
+    from tissue.simulation import build_simulation
+
+    model = build_simulation("heart").model
+    rng = np.random.default_rng(3)
+    moved = model.lattice(model.rest) + 0.2 * rng.standard_normal((*model.shape, 3))
+    model.set_rest(moved)
+    p, rest = model.springs.pairs, moved.reshape(-1, 3)
+    want = np.linalg.norm(rest[p[:, 1]] - rest[p[:, 0]], axis=1)
+    np.testing.assert_allclose(model.springs.rest, want, rtol=1e-14, atol=0)

@@ -246,6 +246,15 @@ def _readonly(mat):
     return mat
 
 
+def _inner(B, D) -> np.ndarray:
+    """The first factor of :func:`_separable`: ``V[i, b] = sum_j B[b, j] D[i, j]`` laid out
+    (m, rv*3) for the second product. B (rv, n), D (m, n, 3) float64."""
+    m, n = D.shape[:2]
+    rv = B.shape[0]
+    V = np.asarray(B @ D.transpose(1, 0, 2).reshape(n, m * 3))  # (rv, m*3)
+    return V.reshape(rv, m, 3).transpose(1, 0, 2).reshape(m, rv * 3)
+
+
 def _separable(A, B, D) -> np.ndarray:
     """``kron(A, B) @ D.reshape(m*n, 3)`` without forming the Kronecker product.
 
@@ -256,11 +265,7 @@ def _separable(A, B, D) -> np.ndarray:
     the (ru*rv, m*n) W is never read and nothing of size R^2 is copied.
     """
     D = np.asarray(D, dtype=np.float64)
-    m, n = D.shape[:2]
-    ru, rv = A.shape[0], B.shape[0]
-    V = np.asarray(B @ D.transpose(1, 0, 2).reshape(n, m * 3))  # (rv, m*3)
-    V = V.reshape(rv, m, 3).transpose(1, 0, 2).reshape(m, rv * 3)
-    return np.asarray(A @ V).reshape(ru * rv, 3)
+    return np.asarray(A @ _inner(B, D)).reshape(A.shape[0] * B.shape[0], 3)
 
 
 @dataclass(frozen=True, eq=False)
@@ -318,6 +323,17 @@ class SurfaceOperator:
         """
         self._flat(D)
         return _separable(self.Lu, self.Lv, D)
+
+    def apply_with_partials(self, D) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(S, S_u, S_v)`` of :meth:`apply` and :meth:`partials` at once, each (ru*rv, 3)
+        float64: S and S_u share their first factor ``D Lv^T``, so three products of the
+        second kind and two of the first instead of three of each."""
+        self._flat(D)
+        D = np.asarray(D, dtype=np.float64)
+        r = self.ru * self.rv
+        V, Vd = _inner(self.Lv, D), _inner(self.dLv, D)
+        return ((self.Lu @ V).reshape(r, 3), (self.dLu @ V).reshape(r, 3),
+                (self.Lu @ Vd).reshape(r, 3))
 
     def partials(self, D) -> tuple[np.ndarray, np.ndarray]:
         """Tangents ``(S_u, S_v) = (W_u D, W_v D)``, each (ru*rv, 3) float64."""

@@ -116,13 +116,13 @@ class DisplaySurface:
         lattice : (m, n, 3) float64 -> (R*R, 3) float64. With the base surface
         off this is exactly ``operator.apply(lattice)``.
         """
-        smooth = self.operator.apply(lattice)
         if not self._base_enabled:
-            return smooth
+            return self.operator.apply(lattice)
         if self.compiled:
-            su, sv = self.operator.partials(lattice)
+            smooth, su, sv = self.operator.apply_with_partials(lattice)
             r = self.resolution
             return displaced_vertices(smooth, su, sv, self._offsets, r, r, FOLD_ITERATIONS)
+        smooth = self.operator.apply(lattice)
         normals = self.operator.normals(lattice)
         return smooth + self.fold_free_offsets(smooth, normals)[:, None] * normals
 

@@ -31,6 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from tissue.errors import ParameterError
+from tissue.jit import JIT, NUMBA_AVAILABLE, njit
 from tissue.names import FAMILY_NAMES
 from tissue.physics.laws import StiffnessLaw, get_law
 from tissue.physics.params import FAMILY_OFFSETS, PhysicsParams, default_params
@@ -47,6 +48,18 @@ __all__ = [
     "sample_rest_lattice",
 ]
 
+
+
+@njit(**JIT)
+def _rest_lengths(rest, pairs, out):
+    """out[s] = |rest[b] - rest[a]| for spring s = (a, b): rest (N, 3) float64, pairs (S, 2)
+    int, out (S,) float64 written in place (lengths in data units)."""
+    for s in range(pairs.shape[0]):
+        a, b = pairs[s, 0], pairs[s, 1]
+        x = rest[b, 0] - rest[a, 0]
+        y = rest[b, 1] - rest[a, 1]
+        z = rest[b, 2] - rest[a, 2]
+        out[s] = np.sqrt(x * x + y * y + z * z)
 
 class ModelChange(IntFlag):
     """What an edit of a Model changed (the parts a compiled kernel repacks).
@@ -294,6 +307,9 @@ class Model:
         positions, written in place into ``springs.rest`` (S,) float64."""
         p = self.springs.pairs
         rest = self.kinematics.rest
+        if NUMBA_AVAILABLE:  # ~20x faster: every frame of a beating scene comes here
+            _rest_lengths(rest, p, self.springs.rest)
+            return
         d = rest[p[:, 1]] - rest[p[:, 0]]
         self.springs.rest[:] = np.sqrt(np.einsum("ij,ij->i", d, d))
 

@@ -1,0 +1,47 @@
+"""What a tab receives for its surface: the lattice its browser evaluates (16 x 16 rows of
+float32, ~3 KB a frame), not the 48 KB display mesh, in shared and private mode; never a
+non-finite number. Real servers, websocket clients decoding every message. That the browser
+draws the server's vertices from it: tests/browser/test_surface_stream.py."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import time
+
+import pytest
+from timing import until
+
+from tissue_app.server import TissueServer
+from tissue_tools.capacity import TabClient
+from tissue_tools.load import free_port
+
+#: bytes per surface update: the lattice rows (257 x 3 float32 = 3 KB) and the message around
+#: them, with the panel's plot and status updates of the same frames (the mesh was 48 KB)
+MAX_BYTES_PER_UPDATE = 8_000
+
+
+@pytest.mark.parametrize("mode", ["shared", "private"])
+def test_a_watching_tab_receives_the_lattice_not_the_mesh(mode):
+    srv = TissueServer("heart", port=free_port(), api_port=free_port(), mode=mode).start()
+
+    async def run():
+        tab = TabClient(srv.viewer_url)
+        await tab.connect()
+        try:
+            assert await until(lambda: tab.vertices is not None and tab.mesh_updates > 5, 30)
+            assert tab.vertices.shape == (64 * 64, 3)  # the mesh itself came once
+            tab.t_count = time.perf_counter() + 0.5
+            await asyncio.sleep(3.5)
+            return tab.counted, tab.bytes_counted, tab.nonfinite, tab.errors
+        finally:
+            with contextlib.suppress(Exception):
+                await tab.close()
+
+    try:
+        n, b, nonfinite, errors = asyncio.run(run())
+    finally:
+        srv.stop()
+    assert not errors and nonfinite == 0
+    assert n > 30, n  # watch_fps 30 for 3 s
+    assert b / n < MAX_BYTES_PER_UPDATE, (b, n)
