@@ -27,7 +27,7 @@
   if (!E) {
     E = w.__tissueSurface = {
       programs: {}, // mesh name -> [program] (latest few keys)
-      stats: {}, // mesh name -> {evaluations, lastMs, key, missing}
+      stats: {}, // mesh name -> {evaluations, lastMs, key, missing, errors}
       loop: false,
     };
 
@@ -174,7 +174,11 @@
       if (vm && vm.nodeRefFromName) {
         let drawn = false;
         for (const name of Object.keys(E.programs)) {
-          if (refresh(vm, name, E.stats[name])) drawn = true;
+          try {
+            if (refresh(vm, name, E.stats[name])) drawn = true;
+          } catch (err) { // one bad frame must not stop the loop (the next one is drawn)
+            E.stats[name].errors += 1;
+          }
         }
         if (drawn && typeof vm.requestRender === "function") vm.requestRender();
       }
@@ -196,7 +200,7 @@
       while (progs.length > 4) progs.shift();
       if (!E.stats[c.mesh]) {
         E.stats[c.mesh] = {
-          evaluations: 0, lastMs: 0, key: -1, missing: 0,
+          evaluations: 0, lastMs: 0, key: -1, missing: 0, errors: 0,
           latArray: null, latVersion: -1, geom: null, posVersion: -1,
         };
       }

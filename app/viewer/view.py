@@ -76,6 +76,16 @@ class ClientTarget:
         """viser's ``atomic()`` of this tab's connection (messages sent as one)."""
         return self.client.atomic()
 
+    def backlogged(self) -> bool:
+        """Whether messages queued for this tab are still waiting to be sent (its link, or
+        the server's sender, is behind): a new frame now would only replace the waiting one.
+        Reads viser's per-client buffer (private API, pinned viser==1.1.1)."""
+        try:
+            buf = self.client._websock_connection.get_message_buffer()  # noqa: SLF001
+            return len(buf.message_from_id) > 0
+        except AttributeError:  # another viser: never skip
+            return False
+
     def on_client_connect(self, cb: Callable) -> Callable:
         self._client_connect_cb.append(cb)
         return cb
@@ -137,6 +147,8 @@ class TissueView:
         self._closed = False
         self._sent: np.ndarray | None = np.array(info.vertices)  # last streamed, (V, 3) float64
         self._program: tuple[int, bool, int] | None = None  # (topology, base on, display id)
+        self.skipped = 0  # frames not published: the tab was still waiting for the last
+        self._params_seen = -1  # the params_version of the last published frame
         self._program_key = 0
         self._measurement: tuple[str, object] | None = None  # (path, Measurement or None)
         session.add_scene_listener(self.on_scene)
@@ -180,15 +192,25 @@ class TissueView:
         of viser's sender per frame instead of one per message."""
         if self._closed:
             return
+        self.viewer.expire_drags(DRAG_LEASE_S)  # a drag's lease runs whether or not we send
+        backlogged = getattr(self.target, "backlogged", None)
+        if backlogged is not None and backlogged() and not self._must_publish(info):
+            self.skipped += 1  # the frame waiting for this tab is sent instead (it culls)
+            return
         with self._atomic():
             self._publish(info, self.loop.simulation)
+
+    def _must_publish(self, info: FrameInfo) -> bool:
+        """A frame that changes what the tab is built from (a new topology, parameters) is
+        published even to a tab that is behind."""
+        return info.topology != self._topology or info.params_version != self._params_seen
 
     def _atomic(self):
         atomic = getattr(self.target, "atomic", None)  # a viser server or a ClientTarget
         return atomic() if atomic is not None else contextlib.nullcontext()
 
     def _publish(self, info: FrameInfo, sim: Simulation) -> None:
-        self.viewer.expire_drags(DRAG_LEASE_S)
+        self._params_seen = info.params_version
         if info.topology != self._topology:
             self._topology = info.topology
             self.viewer.set_topology(sim.display.faces, sim.display.uv, info.vertices)

@@ -81,20 +81,23 @@ def test_the_browser_evaluates_the_servers_vertices(blank, relief, base):
 def test_a_page_draws_the_beating_frame_from_the_lattice(context):
     srv = start_logged_server()
     try:
-        if True:
-            rec = open_page(context, srv.viewer_url, size=(900, 600))
-            page = rec.page
-            stats = "() => (window.__tissueSurface.stats['/tissue/surface'] || {}).evaluations || 0"
-            n0 = page.evaluate(stats)
-            assert poll(lambda: page.evaluate(stats) > n0 + 5, 30), "the page never evaluated"
-            srv.loop.post(lambda s: s.set_playback(playing=False))
+        rec = open_page(context, srv.viewer_url, size=(900, 600))
+        page = rec.page
+        stats = "() => (window.__tissueSurface.stats['/tissue/surface'] || {}).evaluations || 0"
+        n0 = page.evaluate(stats)
+        assert poll(lambda: page.evaluate(stats) > n0 + 5, 30), "the page never evaluated"
+        srv.loop.post(lambda s: s.set_playback(playing=False))
 
-            def same():
-                got = np.asarray(page.evaluate(ALL_POSITIONS_JS))
-                want = srv.viewer.vertices.reshape(-1)
-                return len(got) == len(want) and np.abs(got - want).max() < 1e-4
+        def same():
+            got = np.asarray(page.evaluate(ALL_POSITIONS_JS))
+            want = srv.viewer.vertices.reshape(-1)
+            return len(got) == len(want) and np.abs(got - want).max() < 1e-4
 
-            assert poll(same, 30, 0.25), "the page never drew the server's frame"
-            rec.page.close()
+        assert poll(same, 30, 0.25), "the page never drew the server's frame"
+        errors, key = page.evaluate(
+            "() => { const s = window.__tissueSurface.stats['/tissue/surface'];"
+            " return [s.errors, s.key]; }")
+        assert errors == 0 and key >= 1, (errors, key)
+        page.close()
     finally:
         srv.stop()
