@@ -115,8 +115,9 @@ def count_nonfinite(obj: Any, buffers: Sequence[memoryview]) -> int:
 class ViewerClient:
     """One websocket viewer client (no rendering): connects, reads and counts.
 
-    ``decode=True`` decodes every frame: ``mesh_updates`` counts vertex updates
-    of :data:`MESH_NAME`, ``nonfinite`` counts NaN / inf numbers received,
+    ``decode=True`` decodes every frame: ``mesh_updates`` counts surface updates (the
+    vertices of :data:`MESH_NAME`, or the lattice of :data:`LATTICE_NAME` the page evaluates
+    them from), ``nonfinite`` counts NaN / inf numbers received,
     ``types`` counts message types. ``gaps_max_s`` is the longest wait between
     two frames once streaming started."""
 
