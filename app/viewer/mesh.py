@@ -417,7 +417,7 @@ class TissueViewer:
             if not np.isfinite(v32).all():
                 self.n_rejected += 1
                 return False
-            if lattice is not None and self._program is not None and self.attach_texture:
+            if lattice is not None and self._program is not None:
                 rows = lattice_rows(lattice, self._program["key"])
                 if rows is None:
                     self.n_rejected += 1
@@ -449,7 +449,10 @@ class TissueViewer:
         """Let the browser evaluate the display surface: ``config`` from
         :func:`tissue_app.viewer.surface_stream.program_config` (sent to every client now and
         to every client that connects later); later :meth:`update` calls with a lattice
-        stream only the lattice."""
+        stream only the lattice. Without the keeper (``attach_texture=False``) nothing runs
+        the program in the page, so the vertices stay streamed."""
+        if not self.attach_texture:
+            return
         with self._lock:
             self._program = config
             clients = list(self.server.get_clients().values())
@@ -532,7 +535,7 @@ class TissueViewer:
     def _send_program(self, client: viser.ClientHandle) -> None:
         with self._lock:
             config = self._program
-        if config is None or not self.attach_texture or self._closed:
+        if config is None or self._closed:
             return
         try:
             run_javascript(client, program_source(self.name, config))

@@ -146,7 +146,7 @@ class TissueView:
                              on_follow=self.viewer.set_follow, readonly=self.readonly)
         self._closed = False
         self._sent: np.ndarray | None = np.array(info.vertices)  # last streamed, (V, 3) float64
-        self._program: tuple[int, bool, int] | None = None  # (topology, base on, display id)
+        self._program: tuple[int, bool] | None = None  # (topology, base on) of the program sent
         self.skipped = 0  # frames not published: the tab was still waiting for the last
         self._params_seen = -1  # the params_version of the last published frame
         self._program_key = 0
@@ -232,7 +232,7 @@ class TissueView:
     def _check_program(self, info: FrameInfo, sim: Simulation) -> None:
         """Give the browser the display's program again when it changed (a new topology or
         scene, the base surface toggled): it evaluates the streamed lattice with it."""
-        ident = (info.topology, sim.display.base_enabled, id(sim.display))
+        ident = (info.topology, sim.display.base_enabled)  # a new display bumps the topology
         if ident != self._program:
             self._program = ident
             self._program_key += 1

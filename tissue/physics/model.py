@@ -49,7 +49,6 @@ __all__ = [
 ]
 
 
-
 @njit(**JIT)
 def _rest_lengths(rest, pairs, out):
     """out[s] = |rest[b] - rest[a]| for spring s = (a, b): rest (N, 3) float64, pairs (S, 2)
@@ -60,6 +59,7 @@ def _rest_lengths(rest, pairs, out):
         y = rest[b, 1] - rest[a, 1]
         z = rest[b, 2] - rest[a, 2]
         out[s] = np.sqrt(x * x + y * y + z * z)
+
 
 class ModelChange(IntFlag):
     """What an edit of a Model changed (the parts a compiled kernel repacks).
