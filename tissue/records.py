@@ -7,16 +7,24 @@ viewer, the GUI and the REST API.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+
+from tissue.errors import TissueError
 
 
 @dataclass(frozen=True)
 class FrameInfo:
     """What one frame produced (read-only; published to the viewer and the API).
 
-    vertices: display vertices (V, 3) float64, always finite.
+    vertices: display vertices (V, 3) float64, always finite (TissueError otherwise);
+    evaluated from the lattice of ``positions`` by ``surface`` (the display surface as it
+    stood at the frame, :meth:`tissue.geometry.surface.DisplaySurface.snapshot`) when first
+    read, then kept: a frame no one reads the vertices of (a browser evaluates its own
+    surface from the lattice) costs no server-side surface evaluation.
     positions, rest_positions: physics particles (N, 3) float64.
+    lattice: ``positions`` viewed as the (m, n, 3) lattice.
     residual: max |F| over free particles (force units); kinetic_energy.
     topology: counter bumped when faces / UVs change (resolution, scene).
     params_version: counter bumped when a parameter changes (GUI sync).
@@ -25,7 +33,6 @@ class FrameInfo:
     seq: int
     time: float
     frame: int
-    vertices: np.ndarray
     positions: np.ndarray
     rest_positions: np.ndarray
     residual: float
@@ -34,8 +41,24 @@ class FrameInfo:
     frame_ms: float
     topology: int
     params_version: int
+    surface: Any = field(repr=False, compare=False)
     message: str = ""
     drags: dict[str, DragInfo] = field(default_factory=dict)  # drag id -> DragInfo
+    _vertices: np.ndarray | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def lattice(self) -> np.ndarray:
+        return self.positions.reshape(self.surface.m, self.surface.n, 3)
+
+    @property
+    def vertices(self) -> np.ndarray:
+        v = self._vertices
+        if v is None:
+            v = self.surface.evaluate(self.lattice)
+            if not np.isfinite(v).all():  # cannot happen with a good state; never let it out
+                raise TissueError("non-finite display vertices")
+            object.__setattr__(self, "_vertices", v)  # a cache: the record stays read-only
+        return v
 
 
 @dataclass(frozen=True)

@@ -428,8 +428,10 @@ class Simulation:
         if not np.isfinite(ke):
             self.restore_last_good("the kinetic energy overflowed: restored the last good state")
             ke = float(F.kinetic_energy(self.model, self.state))
+        if not np.isfinite(self.state.x).all():  # the frame's vertices come from these
+            raise TissueError("non-finite particle positions")
         return FrameInfo(
-            seq=0, time=self.time, frame=self.frame, vertices=self.vertices(),
+            seq=0, time=self.time, frame=self.frame, surface=self.display.snapshot(),
             positions=self.state.x.copy(), rest_positions=self.model.rest.copy(),
             residual=residual, kinetic_energy=ke if np.isfinite(ke) else 0.0,
             physics_active=self._active, frame_ms=frame_ms, topology=self.topology,

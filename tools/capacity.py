@@ -291,6 +291,9 @@ def run_private(clients: int = 4, seconds: float = 60.0, scene: str = "heart",
     cpu = float(np.median([p[2] for p in steady])) if steady else 0.0
     fps = sum(s["fps"] for s in tabs) or 1.0
     ms_per_frame = 10.0 * cpu / fps  # cpu % of one core -> ms of CPU per second / frames
+    # per update a tab received: the figure frames a session leaves out (no tab would be sent
+    # them) do not flatter, unlike the one per frame computed
+    ms_per_update = 10.0 * cpu / (sum(rates) or 1.0)
     errors = res["errors"] + [f"server log: {ln}" for ln in problems[:50]]
     p95 = [s["frame_ms_p95"] for s in tabs]
     report = {
@@ -315,6 +318,7 @@ def run_private(clients: int = 4, seconds: float = 60.0, scene: str = "heart",
                              "p95_max": max(p95, default=0.0)},
         "session_fps": [round(s["fps"], 1) for s in tabs],
         "server_cpu_pct_one_core": cpu, "cpu_ms_per_session_frame": round(ms_per_frame, 3),
+        "cpu_ms_per_update": round(ms_per_update, 3),
         "client_cpu_pct_one_core": float(np.median([p[3] for p in steady])) if steady else 0.0,
         "rss_mb": {"samples": [(p[0], p[1]) for p in res["proc"]],
                    "max": max((p[1] for p in res["proc"]), default=0.0)},
@@ -494,7 +498,8 @@ def main(clients: int = 4, minutes: float = 1.0, seconds: float | None = None,
         b = r["bytes_per_s"]
         print("  bytes/s per tab: " + ", ".join(
             f"{role} median {b[role]['median'] / 1e6:.2f} MB/s (max {b[role]['max'] / 1e6:.2f})"
-            for role in ("dragging", "watching") if b[role]), flush=True)
+            for role in ("dragging", "watching") if b[role])
+            + f"; server CPU per tab update {r['cpu_ms_per_update']:.2f} ms", flush=True)
         for e in r["errors"][:5]:
             print(f"  error: {e}", flush=True)
     held = [r["clients"] for r in reports if r["passed"]]

@@ -25,8 +25,6 @@ from collections.abc import Callable, Hashable
 from concurrent.futures import Future
 from typing import Any
 
-import numpy as np
-
 from tissue.simulation import FrameInfo
 
 log = logging.getLogger("tissue.loop")
@@ -37,9 +35,23 @@ FAILURE_LOG_PERIOD_S = 10.0
 DORMANT_POLL_S = 1.0
 #: the frame rates a loop runs at, whatever a scene asks (frames/s)
 MIN_FPS, MAX_FPS = 1.0, 240.0
+#: a tissue at rest that no viewer would show a frame of now skips its frames, but computes
+#: one at least this often (s)
+SKIP_MAX_S = 0.25
 
 
 Listener = Callable[[FrameInfo], None]
+
+
+def _quantile(ordered: list[float], q: float) -> float:
+    """The ``q`` quantile (0..1) of an ascending list, interpolated linearly between the
+    two nearest ranks (numpy's default, ``np.quantile``); 0.0 for an empty list."""
+    if not ordered:
+        return 0.0
+    pos = q * (len(ordered) - 1)
+    lo = int(pos)
+    hi = min(lo + 1, len(ordered) - 1)
+    return float(ordered[lo] + (ordered[hi] - ordered[lo]) * (pos - lo))
 
 
 class SimulationLoop:
@@ -56,6 +68,8 @@ class SimulationLoop:
         self._listeners: list[Listener] = []
         self._scene_listeners: list[Callable[[Any], None]] = []
         self._command_listeners: list[Callable[[Any], None]] = []
+        self._gates: list[Callable[[], bool]] = []
+        self.skipped_frames = 0  # frames not computed: at rest, and no viewer would show them
         self._thread: threading.Thread | None = None
         self._running = threading.Event()
         self._dormant = False
@@ -143,6 +157,23 @@ class SimulationLoop:
             if fn in self._listeners:
                 self._listeners.remove(fn)
 
+    def add_frame_gate(self, fn: Callable[[], bool]) -> None:
+        """``fn()`` (any thread's state, read in the simulation thread; quick): whether its
+        viewer would show a frame made now. While every gate says no and the tissue is at
+        rest (the last frame simulated nothing: no drag, no load, particles at rest, so a
+        frame is a function of the clock alone) and no command came, the loop computes no
+        frame; the next one it computes advances the clock by the ticks it skipped. At most
+        ``SKIP_MAX_S`` go by without a frame. Without gates (a session only the API uses)
+        every frame is computed."""
+        with self._lock:
+            self._gates.append(fn)
+
+    def remove_frame_gate(self, fn: Callable[[], bool]) -> None:
+        """Forget a gate (its viewer went away); unknown ``fn``: no-op."""
+        with self._lock:
+            if fn in self._gates:
+                self._gates.remove(fn)
+
     def add_scene_listener(self, fn: Callable[[Any], None]) -> None:
         """``fn(sim)`` runs in the simulation thread after a new scene is swapped in."""
         with self._lock:
@@ -191,13 +222,13 @@ class SimulationLoop:
         """Server-side frame time (median / p95 / max ms over the last 240 frames), the
         achieved frame rate, ``frame_age_s``: seconds since the last frame was published
         (grows when the loop is stuck, or while dormant), and ``dormant``."""
-        ft = list(self._frame_times)
+        ft = sorted(self._frame_times)  # one sort in Python: a few us, not numpy's ~60 for three
         ticks = list(self._tick_times)
         rate = (len(ticks) - 1) / (ticks[-1] - ticks[0]) if len(ticks) > 2 else 0.0
         return {
-            "frame_ms_median": float(np.median(ft)) if ft else 0.0,
-            "frame_ms_p95": float(np.percentile(ft, 95)) if ft else 0.0,
-            "frame_ms_max": float(np.max(ft)) if ft else 0.0,
+            "frame_ms_median": _quantile(ft, 0.5),
+            "frame_ms_p95": _quantile(ft, 0.95),
+            "frame_ms_max": ft[-1] if ft else 0.0,
             "fps": rate,
             "target_fps": self.fps,
             "frame_age_s": time.perf_counter() - self._published_at,
@@ -205,7 +236,8 @@ class SimulationLoop:
         }
 
     # ---------------------------------------------------------------- loop
-    def _drain(self) -> None:
+    def _drain(self) -> bool:
+        """Run the commands posted since the last drain; whether there were any."""
         with self._lock:
             keyed = list(self._keyed.values())
             self._keyed.clear()
@@ -221,6 +253,22 @@ class SimulationLoop:
                     listener(self._sim)
                 except Exception:  # noqa: BLE001 - a listener must not stop the loop
                     log.exception("command listener failed")
+        return bool(queued or keyed)
+
+    def _unseen(self, since_s: float) -> bool:
+        """Whether the frame due now can be left out (:meth:`add_frame_gate`); ``since_s``:
+        seconds since the last frame computed."""
+        latest = self._latest
+        with self._lock:
+            gates = list(self._gates)
+        if not gates or latest is None or latest.physics_active or latest.drags \
+                or since_s >= SKIP_MAX_S:
+            return False
+        try:
+            return not any(gate() for gate in gates)
+        except Exception:  # noqa: BLE001 - a gate that fails: compute the frame
+            log.exception("frame gate failed")
+            return False
 
     def _run_command(self, fn: Callable[[Any], Any], fut: Future | None) -> None:
         try:
@@ -278,6 +326,7 @@ class SimulationLoop:
 
     def _loop(self) -> None:
         period = self._period()  # the wall time the next frame advances by
+        owed = 0.0  # wall time of the frames skipped since the last one computed (s)
         next_tick = last_tick = time.perf_counter()
         while self._running.is_set():
             if self._dormant:
@@ -285,6 +334,7 @@ class SimulationLoop:
                 self._wake.clear()
                 self._drain()
                 next_tick = last_tick = time.perf_counter()
+                owed = 0.0
                 continue
             now = time.perf_counter()
             if now < next_tick:
@@ -297,16 +347,21 @@ class SimulationLoop:
                     period, next_tick = faster, min(next_tick, last_tick + faster)
                 continue
             t0 = now
-            self._drain()
-            try:
-                info = self._sim.advance(period)
-            except Exception as exc:  # noqa: BLE001 - keep the loop alive
-                info = self._recover(exc)
-            ms = (time.perf_counter() - t0) * 1e3
-            self._frame_times.append(ms)
-            self._tick_times.append(t0)
-            self._publish(info, ms)
-            last_tick, period = t0, self._period()
+            if not self._drain() and self._unseen(t0 - last_tick):
+                self.skipped_frames += 1
+                owed += period  # the next frame computed catches the clock up
+            else:
+                try:
+                    info = self._sim.advance(period + owed)
+                except Exception as exc:  # noqa: BLE001 - keep the loop alive
+                    info = self._recover(exc)
+                owed = 0.0
+                ms = (time.perf_counter() - t0) * 1e3
+                self._frame_times.append(ms)
+                self._tick_times.append(t0)
+                self._publish(info, ms)
+                last_tick = t0
+            period = self._period()
             next_tick += period
             if next_tick < time.perf_counter() - period:
                 next_tick = time.perf_counter()  # fell behind: no catch-up burst

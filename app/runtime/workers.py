@@ -65,6 +65,8 @@ log = logging.getLogger("tissue.workers")
 
 #: most processes one server runs (main included)
 MAX_WORKERS = 64
+#: calls to children in flight at once through :meth:`WorkerPool.call` (more wait for one)
+MAX_CALLS = 16
 #: how often the status thread reads each child's /api/ready (s)
 POLL_S = 0.5
 #: a child that does not print its URL within this long failed to start (s)
@@ -215,6 +217,7 @@ class WorkerPool:
         self._respawns: dict[int, list[float]] = {}  # child index -> restart times (monotonic)
         self._homes: OrderedDict[str, int] = OrderedDict()  # browser owner id -> process index
         self.journal_root: str | None = None  # the children's session journals, from start()
+        self._http = None  # the httpx.Client of :meth:`call` (made on first use)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> WorkerPool:
@@ -282,6 +285,8 @@ class WorkerPool:
             w.alive = False
         if self._poller is not None:
             self._poller.join(max(0.1, deadline - time.monotonic()))
+        if self._http is not None:
+            self._http.close()
         if self.journal_root is not None:  # the children are gone: nothing restores them now
             shutil.rmtree(self.journal_root, ignore_errors=True)
 
@@ -379,11 +384,23 @@ class WorkerPool:
         import httpx
 
         try:
-            return httpx.request(method, w.url + path, timeout=timeout,
-                                 headers=self.upstream_headers(scope, headers))
+            return self._client().request(method, w.url + path, timeout=timeout,
+                                          headers=self.upstream_headers(scope, headers))
         except httpx.HTTPError as exc:
             log.warning("worker %d did not answer %s %s: %s", w.index, method, path, exc)
             return None
+
+    def _client(self):
+        """One client for every call (thread-safe): ``httpx.request`` would build a client, and
+        with it a TLS context (~60 ms of CPU), per call. The children speak plain HTTP on
+        127.0.0.1, so nothing is verified."""
+        import httpx
+
+        with self._lock:
+            if self._http is None:
+                self._http = httpx.Client(verify=False, limits=httpx.Limits(
+                    max_connections=MAX_CALLS, max_keepalive_connections=4))
+            return self._http
 
     # ------------------------------------------------------------------ internals
     def _read_url(self, w: Worker) -> None:
@@ -418,7 +435,7 @@ class WorkerPool:
     def _poll_loop(self) -> None:
         import httpx
 
-        with httpx.Client(timeout=2.0, headers=self.headers()) as http:
+        with httpx.Client(timeout=2.0, headers=self.headers(), verify=False) as http:
             while not self._stop.wait(POLL_S):
                 for w in self.workers:
                     self._poll(http, w)

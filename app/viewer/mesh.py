@@ -62,6 +62,7 @@ import numpy as np
 import viser
 from viser import _messages as viser_messages  # private: RunJavascriptMessage
 
+from tissue.errors import TissueError
 from tissue.texture import STATIC_PATH
 from tissue_app.viewer import MESH_NAME, ROOT_NAME
 from tissue_app.viewer.camera import (
@@ -337,6 +338,12 @@ class TissueViewer:
         self._faces = _as_faces(faces, len(verts))
         self._uv = _as_uv(uv, len(verts))
         self._last_good = verts.copy()
+        #: the last frame's vertices when only its lattice was sent: evaluated on first need
+        self._pending: Callable[[], np.ndarray] | None = None
+        #: vertex centroid - lattice centroid, measured at the first frame of a program: the
+        #: follower's centroid while the lattice streams is the lattice's plus this
+        self._centroid_offset: np.ndarray | None = None
+        self._centre: np.ndarray | None = None  # the last frame's centroid as "follow" saw it
         self._radius: float | None = None  # bounding radius for marker sizes (_marker_scale)
         self._grab_vertex: int | None = None  # the drawn vertex the grab sphere sits on
         glb = texture if isinstance(texture, bytes) else texture_carrier_glb(texture)
@@ -387,34 +394,33 @@ class TissueViewer:
     def vertices(self) -> np.ndarray:
         """The last frame sent to the browser, (V, 3) float32 (a copy)."""
         with self._lock:
-            return self._last_good.copy()
+            return self._good().copy()
 
     @property
     def faces(self) -> np.ndarray:
         """Current triangles, (F, 3) uint32 (a copy)."""
         return self._faces.copy()
 
-    def update(self, vertices: np.ndarray, lattice: np.ndarray | None = None) -> bool:
-        """Stream one frame: vertices (V, 3) float (float64 from the library).
+    def update(self, vertices, lattice: np.ndarray | None = None) -> bool:
+        """Stream one frame: vertices (V, 3) float (float64 from the library), or a
+        zero-argument callable that returns them.
 
         With ``lattice`` (m, n, 3) float64 and a program set (:meth:`set_program`), only the
         lattice goes to the browser, which evaluates the same vertices from it (3 KB a frame
-        instead of 48 KB at 64 x 64); otherwise the vertices are sent, cast to float32.
-        A frame with NaN / inf (before or after the cast) or the wrong vertex count is
-        refused: the last good frame stays on screen and False is returned. True when the
-        frame was sent. Toggling the base surface is a new program (or vertex array) here.
+        instead of 48 KB at 64 x 64); a callable is then called only when the server needs
+        the vertices (the grab sphere, the camera, :attr:`vertices`), and "follow" follows
+        the lattice's centroid (plus the vertex - lattice offset of the program's first
+        frame). Otherwise the vertices are sent, cast to float32. A frame with NaN / inf
+        (before or after the cast), the wrong vertex count or a lattice with NaN / inf is
+        refused: the last good frame stays on screen and False is returned (vertices
+        evaluated later that turn out bad are dropped the same way). True when the frame
+        was sent. Toggling the base surface is a new program (or vertex array) here.
         Cost: about 0.17 ms median at 64 x 64 with the vertices (0.25 ms at 128 x 128),
         measured on the shared 2-core dev machine.
         """
         t0 = time.perf_counter()
-        v = np.asarray(vertices)
         with self._lock:
-            if self._closed or v.shape != self._last_good.shape:
-                self.n_rejected += 1
-                return False
-            with np.errstate(over="ignore", invalid="ignore"):
-                v32 = v.astype(np.float32, copy=False)
-            if not np.isfinite(v32).all():
+            if self._closed:
                 self.n_rejected += 1
                 return False
             if lattice is not None and self._program is not None:
@@ -423,16 +429,54 @@ class TissueViewer:
                     self.n_rejected += 1
                     return False
                 self._stream_lattice(rows)
+                self._pending = vertices if callable(vertices) else np.asarray(vertices)
+                centre = np.asarray(lattice, dtype=np.float64).reshape(-1, 3).mean(axis=0)
+                if self._centroid_offset is None:
+                    self._centroid_offset = self._good().mean(axis=0, dtype=np.float64) - centre
+                centre = centre + self._centroid_offset
             else:
+                v32 = self._checked(vertices() if callable(vertices) else vertices)
+                if v32 is None:
+                    self.n_rejected += 1
+                    return False
                 self._mesh.vertices = v32
-            self._last_good[...] = v32
+                self._last_good[...] = v32
+                self._pending = None
+                centre = v32.mean(axis=0, dtype=np.float64)
+            self._centre = centre
             self.n_updates += 1
             if self._active_drags:  # hold the view: the target stays under the pointer
                 self.follower.hold(t0)
-            elif self.follower.step(v32.mean(axis=0, dtype=np.float64), t0):
+            elif self.follower.step(centre, t0):
                 self._place_root()
         self.last_update_ms = (time.perf_counter() - t0) * 1000.0
         return True
+
+    def _checked(self, vertices) -> np.ndarray | None:
+        """``vertices`` as (V, 3) float32 when finite and of the mesh's vertex count, else None."""
+        v = np.asarray(vertices)
+        if v.shape != self._last_good.shape:
+            return None
+        with np.errstate(over="ignore", invalid="ignore"):
+            v32 = v.astype(np.float32, copy=False)
+        return v32 if np.isfinite(v32).all() else None
+
+    def _good(self) -> np.ndarray:
+        """The last good frame's vertices (V, 3) float32, evaluated now when only its lattice
+        was sent (a frame whose vertices cannot be evaluated, or are bad, is counted in
+        ``n_rejected`` and the frame before stays). Call with ``self._lock`` held."""
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            try:
+                v32 = self._checked(pending() if callable(pending) else pending)
+            except TissueError as exc:
+                log.warning("a frame's vertices could not be evaluated: %s", exc)
+                v32 = None
+            if v32 is None:
+                self.n_rejected += 1
+            else:
+                self._last_good[...] = v32
+        return self._last_good
 
     def _stream_lattice(self, rows: np.ndarray) -> None:
         h = self._lattice_handle
@@ -455,6 +499,7 @@ class TissueViewer:
             return
         with self._lock:
             self._program = config
+            self._centroid_offset = None  # measured again at the program's first frame
             clients = list(self.server.get_clients().values())
         for client in clients:
             self._send_program(client)
@@ -482,6 +527,7 @@ class TissueViewer:
             self._mesh.remove()
             self._mesh = self._add_mesh(verts, f)
             self._last_good = verts.copy()
+            self._pending, self._centroid_offset, self._centre = None, None, None
             self._radius = None
             self._grab_vertex = None
 
@@ -607,6 +653,13 @@ class TissueViewer:
             else:
                 self._active_drags[client_id] = (hit_a, ptr_a, time.perf_counter())
         self._call_drag(client_id, phase, hit_a, ptr_a)
+
+    def _centroid(self) -> np.ndarray:
+        """The centroid (3,) float64 "follow" follows, as :meth:`update` last stepped it
+        (before any frame: the vertex mean). Call with ``self._lock`` held."""
+        if self._centre is None:
+            return self._good().mean(axis=0, dtype=np.float64)
+        return self._centre.copy()
 
     def _place_root(self, force: bool = False) -> None:
         """Move the tissue frame to ``-shift`` when it moved more than FOLLOW_SEND_TOL."""
@@ -786,7 +839,7 @@ class TissueViewer:
         64 x 64, twice a frame while a drag is shown), so markers keep their size while the
         tissue beats. Call with ``self._lock`` held."""
         if self._radius is None:
-            self._radius = float(surface_frame(self._last_good, self._faces)[4])
+            self._radius = float(surface_frame(self._good(), self._faces)[4])
         return self._radius
 
     def show_drag(self, grab: np.ndarray, target: np.ndarray) -> None:
@@ -806,9 +859,9 @@ class TissueViewer:
             return
         with self._lock:
             if self._grab_vertex is None:
-                d2 = ((self._last_good - pts[GRAB_NAME]) ** 2).sum(axis=1)
+                d2 = ((self._good() - pts[GRAB_NAME]) ** 2).sum(axis=1)
                 self._grab_vertex = int(np.argmin(d2))
-            pts[GRAB_NAME] = self._last_good[self._grab_vertex].astype(np.float64)
+            pts[GRAB_NAME] = self._good()[self._grab_vertex].astype(np.float64)
         self.show_force_arrow(pts[GRAB_NAME], pts[TARGET_NAME])
         with self._lock:
             size = self._marker_scale()
@@ -855,7 +908,7 @@ class TissueViewer:
         panel_px = self.panel_px if panel_px is None else panel_px
         with self._lock:
             pose = camera_for_surface(
-                self._last_good, self._faces, view, uv=self._uv, fov_deg=fov_deg,
+                self._good(), self._faces, view, uv=self._uv, fov_deg=fov_deg,
                 extent=self._extent, page=page if self._extent is not None else None,
                 panel_px=panel_px)
             # Following, the tissue is held around the extent's middle: frame the extent
@@ -870,7 +923,7 @@ class TissueViewer:
         with self._lock:
             self.follower.enabled = bool(enabled)
             if enabled and not self._active_drags:
-                self.follower.snap(self._last_good.mean(axis=0, dtype=np.float64))
+                self.follower.snap(self._centroid())
                 self._place_root(force=True)
 
     def set_view(
@@ -888,7 +941,7 @@ class TissueViewer:
         # Framing starts the follow afresh: the tissue is held (smoothly) at the middle
         # of the framed extent, starting from where it is now.
         with self._lock:
-            now = self._last_good.mean(axis=0, dtype=np.float64)
+            now = self._centroid()
             ref = now if self._extent is None else self._extent.mean(axis=0)
             self.follower.reset(ref, now if self.follower.enabled else ref)
             self._place_root(force=True)

@@ -138,6 +138,7 @@ class TissueGui:
         self._hist = PlotHistory()
         self._exp: dict[str, int] = {}  # plot -> engineering exponent in use
         self._labels: dict[str, tuple[str, str]] = {}  # plot -> axis labels sent
+        self._drawn: dict[str, object] = {}  # plot -> its data sent ("flat": 0 across the window)
         self._tops: dict[str, tuple[float | None, float]] = {}  # plot -> (x top, y top) sent
         self.overlays: dict[str, bool] = {"points": False, "lattice": False, "measured": False}
         self.overlays.update({f: False for f in FAMILY_NAMES})
@@ -420,6 +421,19 @@ class TissueGui:
             self._labels[key] = (xlabel, ylabel)
             handle.axes = self._axes(xlabel, ylabel)
 
+    def _set_data(self, handle, key: str, data: tuple, flat: bool = False) -> None:
+        """Send a chart's data unless the chart would draw what it shows already: the same
+        arrays again, or (``flat``: a time plot whose values are all 0 across its whole
+        window) a flat line again. A tissue at rest then sends no plot 5 times a second."""
+        last = self._drawn.get(key)
+        if flat and last == "flat":
+            return
+        if isinstance(last, tuple) and len(last) == len(data) and \
+                all(np.array_equal(a, b, equal_nan=True) for a, b in zip(last, data, strict=True)):
+            return
+        self._drawn[key] = "flat" if flat else tuple(np.array(a, copy=True) for a in data)
+        handle.data = data
+
     def _update_plots(self, info, sim) -> None:
         now = time.monotonic()
         h = self._hist
@@ -443,7 +457,8 @@ class TissueGui:
             handle = getattr(self, attr)
             self._set_axes(handle, attr, xlabel, scaled_label(name, unit, e))
             self._set_ranges(handle, attr, None, y / 10.0**e)
-            handle.data = (t, y / 10.0**e)
+            full = len(t) > 0 and t[0] <= -WINDOW_S + 2 * PLOT_PERIOD_S
+            self._set_data(handle, attr, (t, y / 10.0**e), flat=full and not y.any())
         x, up, down = h.fd.branches()
         ex = self._exp["fd_x"] = engineering_exponent(x, self._exp.get("fd_x"))
         ey = self._exp["fd_y"] = engineering_exponent(np.concatenate([up, down]),
@@ -452,4 +467,4 @@ class TissueGui:
                        scaled_label("|f|", "fu", ey))
         xs, ups, downs = x / 10.0**ex, up / 10.0**ey, down / 10.0**ey
         self._set_ranges(self.plot_fd, "fd", xs, np.concatenate([ups, downs]))
-        self.plot_fd.data = (xs, ups, downs)
+        self._set_data(self.plot_fd, "fd", (xs, ups, downs))

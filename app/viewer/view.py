@@ -145,7 +145,7 @@ class TissueView:
         self.gui = TissueGui(target, session, on_view=lambda v: self.viewer.set_view(v),
                              on_follow=self.viewer.set_follow, readonly=self.readonly)
         self._closed = False
-        self._sent: np.ndarray | None = np.array(info.vertices)  # last streamed, (V, 3) float64
+        self._sent: np.ndarray | None = info.positions  # positions last streamed, (N, 3) float64
         self._program: tuple[int, bool] | None = None  # (topology, base on) of the program sent
         self.skipped = 0  # frames not published: the tab was still waiting for the last
         self._params_seen = -1  # the params_version of the last published frame
@@ -153,12 +153,14 @@ class TissueView:
         self._measurement: tuple[str, object] | None = None  # (path, Measurement or None)
         session.add_scene_listener(self.on_scene)
         session.add_listener(self.on_frame)
+        session.add_frame_gate(self.wants_frame)
 
     def close(self) -> None:
         """Stop streaming (the target's nodes are left to the target: a gone client's scene
         goes with it)."""
         self._closed = True
         self.loop.remove_listener(self.on_frame)
+        self.loop.remove_frame_gate(self.wants_frame)
         self.loop.remove_scene_listener(self.on_scene)
         if isinstance(self.target, ClientTarget):
             self.target.disconnected()
@@ -200,6 +202,13 @@ class TissueView:
         with self._atomic():
             self._publish(info, self.loop.simulation)
 
+    def wants_frame(self) -> bool:
+        """Whether this tab would be sent a frame made now: not while its last one still
+        waits to be sent (the loop leaves out the frames of a tissue at rest that no tab
+        would be sent: :meth:`SimulationLoop.add_frame_gate`)."""
+        backlogged = getattr(self.target, "backlogged", None)
+        return not self._closed and not (backlogged is not None and backlogged())
+
     def _must_publish(self, info: FrameInfo) -> bool:
         """A frame that changes what the tab is built from (a new topology, parameters) is
         published even to a tab that is behind."""
@@ -216,11 +225,13 @@ class TissueView:
             self.viewer.set_topology(sim.display.faces, sim.display.uv, info.vertices)
             self._sent = None
         self._check_program(info, sim)
-        if self._sent is None or not np.array_equal(info.vertices, self._sent):
-            # A tissue at rest (paused, nothing to simulate) sends nothing: ~10 us to compare
-            # instead of a websocket message per frame per tab.
-            if self.viewer.update(info.vertices, lattice=sim.model.lattice(info.positions)):
-                self._sent = np.array(info.vertices, copy=True)
+        if self._sent is None or not np.array_equal(info.positions, self._sent):
+            # A tissue at rest (paused, nothing to simulate) sends nothing: a few us to compare
+            # instead of a websocket message per frame per tab. The vertices are a function of
+            # the positions while the program stands (a new one resets ``_sent``); the viewer
+            # evaluates them only when it needs them.
+            if self.viewer.update(lambda: info.vertices, lattice=info.lattice):
+                self._sent = info.positions
         if info.drags:
             drag = next(iter(info.drags.values()))
             self.viewer.show_drag(drag.anchor, drag.target)
@@ -234,7 +245,7 @@ class TissueView:
         scene, the base surface toggled): it evaluates the streamed lattice with it."""
         ident = (info.topology, sim.display.base_enabled)  # a new display bumps the topology
         if ident != self._program:
-            self._program = ident
+            self._program, self._sent = ident, None
             self._program_key += 1
             self.viewer.set_program(program_config(sim.display, self._program_key))
 

@@ -119,7 +119,7 @@ class WorkerRoutes:
 
         loop = asyncio.get_running_loop()
         if self._http is None or self._http[0] is not loop:
-            self._http = (loop, httpx.AsyncClient(limits=httpx.Limits(
+            self._http = (loop, httpx.AsyncClient(verify=False, limits=httpx.Limits(
                 max_connections=self.max_forwards, max_keepalive_connections=4)))
         return self._http[1]
 

@@ -100,3 +100,44 @@ def test_a_record_outliving_its_scene_is_dropped_not_indexed():
     assert h.fd.key is None and len(h.fd.samples) == 0
     h.track(1.0, ("load", 17), 17, 2.0, small + 0.2, small)  # a new record starts cleanly
     assert h.fd.particle == 17 and len(h.fd.samples) == 1
+
+
+class _Chart:
+    """A uPlot handle stand-in: counts the data sent."""
+
+    def __init__(self):
+        self.sent = []
+
+    @property
+    def data(self):
+        return self.sent[-1]
+
+    @data.setter
+    def data(self, value):
+        self.sent.append(value)
+
+
+def test_a_chart_that_would_draw_the_same_is_not_sent_again():
+    """A tissue at rest: residual and energy 0 across the whole window, a force record
+    that does not change: the panel sends each chart once, not 5 times a second per tab;
+    the first non-zero value, or a new record, is sent at once."""
+    from tissue_app.viewer.panel import TissueGui
+
+    gui = TissueGui.__new__(TissueGui)  # the chart logic alone, without a server
+    gui._drawn = {}  # noqa: SLF001
+    chart, t = _Chart(), np.linspace(-WINDOW_S, 0.0, 50)
+    for _ in range(5):
+        gui._set_data(chart, "plot_ke", (t, np.zeros(50)), flat=True)  # noqa: SLF001
+    assert len(chart.sent) == 1
+    y = np.zeros(50)
+    y[-1] = 1e-3
+    gui._set_data(chart, "plot_ke", (t, y), flat=False)  # noqa: SLF001
+    gui._set_data(chart, "plot_ke", (t, np.zeros(50)), flat=True)  # noqa: SLF001
+    assert len(chart.sent) == 3, "leaving the flat line and coming back are both drawn"
+    fd = _Chart()
+    rec = (np.array([0.0, 0.1]), np.array([0.0, 2.0]), np.array([np.nan, np.nan]))
+    gui._set_data(fd, "fd", rec)  # noqa: SLF001
+    gui._set_data(fd, "fd", tuple(a.copy() for a in rec))  # noqa: SLF001
+    assert len(fd.sent) == 1
+    gui._set_data(fd, "fd", (np.array([0.0, 0.2]), rec[1], rec[2]))  # noqa: SLF001
+    assert len(fd.sent) == 2

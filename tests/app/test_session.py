@@ -155,3 +155,62 @@ def test_a_watch_rate_below_one_frame_per_second_is_refused():
     assert sim.scene.playback.watch_fps == 30.0
     sim.update_params({"playback": {"watch_fps": 0.0}})
     assert sim.frame_rate == 60.0
+
+
+def test_loop_stats_are_numpys_quantiles_of_the_frame_times():
+    """The frame-time median / p95 / max the GUI and the API show equal numpy's over the
+    loop's window (they are computed without numpy, one sort, for every status update)."""
+    loop = SimulationLoop(build_simulation("heart"), fps=60)
+    assert loop.stats()["frame_ms_median"] == 0.0  # no frame yet
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 7, 240):
+        times = rng.exponential(2.0, n).tolist()
+        loop._frame_times.clear()  # noqa: SLF001 - the loop's own window, filled by hand
+        loop._frame_times.extend(times)  # noqa: SLF001
+        st = loop.stats()
+        assert abs(st["frame_ms_median"] - np.median(times)) <= 1e-12 * max(times)
+        assert abs(st["frame_ms_p95"] - np.percentile(times, 95)) <= 1e-12 * max(times)
+        assert st["frame_ms_max"] == max(times)
+
+
+def test_a_tissue_at_rest_no_viewer_would_show_computes_no_frame_but_keeps_its_clock():
+    """Every frame gate says "not now" (its tab is still sending the last frame) and the
+    heart only beats: the loop leaves the frames out, but computes one at least every
+    ``SKIP_MAX_S`` and each advances the clock by the ticks it skipped (the beat keeps its
+    pace). A gate that says yes, or a drag, gets every frame."""
+    from tissue_app.runtime.loop import SKIP_MAX_S
+
+    sim = build_simulation("heart")
+    loop = SimulationLoop(sim, fps=60)
+    frames: list = []
+    loop.add_listener(frames.append)
+    want = {"now": False}
+    loop.add_frame_gate(lambda: want["now"])
+    loop.start()
+    try:
+        period = 1.0 / sim.frame_rate
+        t0, wall0 = loop.latest().time, time.perf_counter()
+        time.sleep(1.5)
+        t1, wall1 = loop.latest().time, time.perf_counter()
+        skipped = loop.skipped_frames
+        gaps = np.diff([f.time for f in frames])
+        assert skipped > 0 and len(frames) <= 1.5 / SKIP_MAX_S + 3, (skipped, len(frames))
+        # each frame computed is at most SKIP_MAX_S (plus the tick it is due at) after the last
+        assert gaps.max() <= SKIP_MAX_S + 2 * period + 1e-9, gaps.max()
+        # the clock kept the beat's pace: the playback time moved with the wall time
+        assert t1 - t0 >= 0.7 * (wall1 - wall0) - SKIP_MAX_S, (t1 - t0, wall1 - wall0)
+        want["now"] = True
+        n = len(frames)
+        assert poll(lambda: len(frames) > n, timeout=2.0)  # a tick that read "no" has passed
+        n, skipped = len(frames), loop.skipped_frames
+        assert poll(lambda: len(frames) - n >= 10, timeout=2.0), "a gate that says yes gets frames"
+        assert loop.skipped_frames == skipped
+        want["now"] = False
+        hit = sim.state.x[100].copy()
+        loop.post(lambda s: s.begin_drag("d", hit, target=hit + 0.5))
+        assert poll(lambda: loop.latest().physics_active, timeout=5.0)
+        skipped, n = loop.skipped_frames, len(frames)
+        assert poll(lambda: len(frames) - n >= 10, timeout=2.0)
+        assert loop.skipped_frames == skipped, "a simulating tissue skips no frame"
+    finally:
+        loop.stop()

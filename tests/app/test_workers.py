@@ -232,3 +232,55 @@ def test_auto_workers_respects_a_container_cpu_quota(tmp_path):
     assert cg({}) is None and cg({"cpu.max": "garbage"}) is None
     assert auto_workers(quota=lambda: 0.5) == 1  # a half-core container: one process
     assert auto_workers(quota=lambda: None) == auto_workers(quota=lambda: 1e6) >= 1
+
+
+def test_calls_to_children_share_one_client_and_its_connections(monkeypatch):
+    """``WorkerPool.call`` (the lecturer's session list asks every child) reuses one HTTP
+    client and its keep-alive connections: a client per call built a TLS context each time
+    (~60 ms of CPU per call). 20 calls to a live loopback server: one client, at most 4
+    connections, every call answered."""
+    import http.server
+    import threading
+
+    from tissue_app.runtime.workers import Worker, WorkerPool
+
+    connections = []
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        protocol_version = "HTTP/1.1"  # keep-alive
+
+        def setup(self):
+            connections.append(self.client_address)
+            super().setup()
+
+        def do_GET(self):  # noqa: N802 - the http.server API
+            body = b"[]"
+            self.send_response(200)
+            self.send_header("content-length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *args):
+            pass
+
+    srv = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    made = []
+    real_init = httpx.Client.__init__
+
+    def counting_init(self, *a, **kw):
+        made.append(kw)
+        real_init(self, *a, **kw)
+
+    monkeypatch.setattr(httpx.Client, "__init__", counting_init)
+    pool = WorkerPool(2, [], local_room=lambda: 0)
+    w = Worker(index=1, proc=None, url=f"http://127.0.0.1:{srv.server_address[1]}/",
+               sessions=0, max_sessions=3, alive=True)
+    try:
+        answers = [pool.call(w, "GET", "api/sessions", timeout=5.0) for _ in range(20)]
+    finally:
+        pool.wait(0.1)  # no children: closes the pool's client
+        srv.shutdown()
+    assert all(r is not None and r.json() == [] for r in answers)
+    assert len(made) == 1, f"{len(made)} HTTP clients for 20 calls"
+    assert len(connections) <= 4, f"{len(connections)} connections for 20 calls"

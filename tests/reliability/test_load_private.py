@@ -46,7 +46,7 @@ def test_private_load_short(tmp_path):
     assert r["updates_per_s"]["min"] >= 0.4 * b, (b, r["updates_per_s"])
     assert all(f > 20 for f in r["session_fps"]), r["session_fps"]
     assert len(r["rss_mb"]["samples"]) >= 8 and r["rss_mb"]["max"] > base["rss_mb"]["max"]
-    assert r["cpu_ms_per_session_frame"] > 0
+    assert r["cpu_ms_per_session_frame"] > 0 and r["cpu_ms_per_update"] > 0
 
 
 def test_dragging_is_a_count_a_fraction_or_all():

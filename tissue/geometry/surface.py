@@ -17,6 +17,8 @@ computed once. Vertex order: ``a * R + b`` for ``u = a/(R-1), v = b/(R-1)``.
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 
 from tissue.errors import ParameterError
@@ -85,6 +87,7 @@ class DisplaySurface:
             offsets = base.offsets(self.operator.u, self.operator.v).ravel()
             offsets.setflags(write=False)
         self._base, self._offsets, self._base_enabled = base, offsets, base is not None
+        self._snapshot = None
 
     @property
     def method(self) -> str:
@@ -108,7 +111,19 @@ class DisplaySurface:
         value = bool(value)
         if value and self._base is None:
             raise ParameterError("base_enabled: no base surface was given to this DisplaySurface")
-        self._base_enabled = value
+        if value != self._base_enabled:
+            self._base_enabled, self._snapshot = value, None
+
+    def snapshot(self) -> DisplaySurface:
+        """This surface as it stands now: a shallow copy sharing the operator, faces and the
+        read-only offsets, which a later :meth:`set_base` or base toggle of this one does not
+        change (a frame's vertices can be evaluated later, on demand, as they were). Kept
+        until the next such change, so every frame between two changes shares one."""
+        snap = self._snapshot
+        if snap is None:
+            snap = self._snapshot = copy.copy(self)
+            snap._snapshot = snap
+        return snap
 
     def evaluate(self, lattice) -> np.ndarray:
         """Display vertices for one lattice.

@@ -19,8 +19,7 @@ slower). What is accepted, scheduled or refused: :mod:`tissue.stepping.budget`. 
 from __future__ import annotations
 
 import math
-
-import numpy as np
+import statistics
 
 __all__ = ["COST_FRAMES", "PHYSICS_BUDGET_S", "FrameBudget"]
 
@@ -85,7 +84,7 @@ class FrameBudget:
         if steps <= 0 or not seconds >= 0:
             return
         self._costs = [*self._costs[-(COST_FRAMES - 1):], seconds / steps]
-        self.step_s = float(np.median(self._costs))
+        self.step_s = float(statistics.median(self._costs))  # 9 numbers: ~1 us, numpy's ~40
 
     def describe(self) -> dict:
         return {"step_ms": self.step_s * 1e3, "speed": self.speed, "note": self.note,
