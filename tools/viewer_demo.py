@@ -180,9 +180,9 @@ def demo_surface(
     def on_drag(client_id: int, phase: str, hit: np.ndarray, pointer: np.ndarray) -> None:
         log.info("drag client=%s %s hit=%s pointer=%s", client_id, phase, hit, pointer)
         if phase == "end":
-            viewer.hide_force_arrow()
+            viewer.overlays.hide_force_arrow()
         else:
-            viewer.show_force_arrow(hit, pointer)
+            viewer.overlays.show_force_arrow(hit, pointer)
 
     viewer.set_drag_callback(on_drag)
     viewer.set_view("front")

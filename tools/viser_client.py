@@ -20,9 +20,9 @@ from typing import Any
 import numpy as np
 
 from tissue_app.viewer import MESH_NAME, ROOT_NAME
-from tissue_app.viewer.surface_stream import LATTICE_SUFFIX
+from tissue_app.viewer.surface_stream import lattice_name
 
-LATTICE_NAME = MESH_NAME + LATTICE_SUFFIX
+LATTICE_NAME = lattice_name(MESH_NAME)
 
 GAP_REPORT_S = 0.5  # waits longer than this are listed (with their time) in the report
 

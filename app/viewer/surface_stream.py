@@ -24,8 +24,12 @@ from tissue.geometry.surface import FOLD_ITERATIONS
 from tissue.texture import STATIC_PATH
 
 SURFACE_JS_PATH = STATIC_PATH / "viewer_surface.js"
-#: the hidden point cloud that carries the lattice, beside the surface mesh it feeds
-LATTICE_SUFFIX = "_lattice"
+
+
+def lattice_name(mesh_name: str) -> str:
+    """The scene name of the hidden point cloud that carries the lattice of the surface mesh
+    ``mesh_name``, beside the mesh it feeds."""
+    return mesh_name + "_lattice"
 
 
 def _b64(arr) -> str:
@@ -47,7 +51,7 @@ def program_config(display, key: int) -> dict:
 
 def program_source(mesh_name: str, config: dict) -> str:
     """The evaluator JS (static/viewer_surface.js) called with one program for ``mesh_name``."""
-    cfg = dict(config, mesh=mesh_name, lattice=mesh_name + LATTICE_SUFFIX)
+    cfg = dict(config, mesh=mesh_name, lattice=lattice_name(mesh_name))
     return _surface_js_text() + "(" + json.dumps(cfg) + ");\n"
 
 

@@ -234,9 +234,9 @@ class TissueView:
                 self._sent = info.positions
         if info.drags:
             drag = next(iter(info.drags.values()))
-            self.viewer.show_drag(drag.anchor, drag.target)
+            self.viewer.overlays.show_drag(drag.anchor, drag.target)
         else:
-            self.viewer.hide_drag()
+            self.viewer.overlays.hide_drag()
         self._overlays(info, sim)
         self.gui.on_frame(info, sim)
 
@@ -252,26 +252,26 @@ class TissueView:
     def _overlays(self, info: FrameInfo, sim: Simulation) -> None:
         ov = self.gui.overlays
         if ov["points"]:
-            self.viewer.show_points(sim.data_points())
+            self.viewer.overlays.show_points(sim.data_points())
         else:
-            self.viewer.hide_points()
+            self.viewer.overlays.hide_points()
         measured = self._measured_points(sim) if ov["measured"] else None
         if measured is not None and len(measured):
-            self.viewer.show_points(measured, color=(255, 140, 0), key="measured")
+            self.viewer.overlays.show_points(measured, color=(255, 140, 0), key="measured")
         else:
-            self.viewer.hide_points("measured")
+            self.viewer.overlays.hide_points("measured")
         if ov["lattice"]:
             pairs = sim.model.springs.pairs[sim.model.families.get("structural", slice(0, 0))]
-            self.viewer.show_lines("lattice", info.positions, pairs, color=(60, 60, 60))
+            self.viewer.overlays.show_lines("lattice", info.positions, pairs, color=(60, 60, 60))
         else:
-            self.viewer.hide_lines("lattice")
+            self.viewer.overlays.hide_lines("lattice")
         for fam, color in FAMILY_COLORS.items():
             sl = sim.model.families.get(fam)
             if ov[fam] and sl is not None:
-                self.viewer.show_lines(fam, info.positions, sim.model.springs.pairs[sl],
+                self.viewer.overlays.show_lines(fam, info.positions, sim.model.springs.pairs[sl],
                                        color=color)
             else:
-                self.viewer.hide_lines(fam)
+                self.viewer.overlays.hide_lines(fam)
 
     def _measured_points(self, sim: Simulation):
         """The scene's measurement file's points for the current loads (K, 3), or None.

@@ -33,9 +33,9 @@ def test_overlay_toggle_shows_the_measured_points():
         assert "measured" in srv.gui.overlays
         srv.gui.overlays["measured"] = True
         t0 = time.perf_counter()
-        while "measured" not in srv.viewer._points_handles and time.perf_counter() - t0 < 10:
+        while "measured" not in srv.viewer.overlays._points_handles and time.perf_counter() - t0 < 10:
             time.sleep(0.05)
-        h = srv.viewer._points_handles["measured"]
+        h = srv.viewer.overlays._points_handles["measured"]
         meas = load_measurement(E2 / "e2_measurement.json")
         assert np.allclose(h.points, measured_points(meas, {4: (0, 10, 20)}), atol=1e-5)
         assert h.visible

@@ -164,8 +164,8 @@ def test_a_75px_drag_moves_the_grab_point_most_of_the_pointer_offset(page, serve
               f"{pointer.get('moved', 0):.2f} mm")
         assert ok, pointer
         # the grab point and the target are shown
-        assert server.viewer._marker_handles and all(
-            h.visible for h in server.viewer._marker_handles.values())
+        assert server.viewer.overlays._marker_handles and all(
+            h.visible for h in server.viewer.overlays._marker_handles.values())
         page.mouse.up()
         assert poll(lambda: not server.loop.latest().drags, 15), "release kept the drag"
     finally:
@@ -192,16 +192,16 @@ def test_the_grab_sphere_shows_on_the_textured_tissue(page, server):
     the lattice's smooth surface under the relief (hidden: ~0 cyan pixels at the branch
     start for the README's 150 px pull at the centre)."""
     from tissue_app.rendering.shots import hold_pull
-    from tissue_app.viewer.mesh import GRAB_NAME
+    from tissue_app.viewer.overlays import GRAB_NAME
 
     _textured(page)
     hide_overlays(page)
     try:
         hold_pull(server, server.viewer.camera_pose("front"), 150.0, PAGE_H, drag_id="sphere")
         assert poll(lambda: server.loop.latest().drags and GRAB_NAME in
-                     server.viewer._marker_handles, 30)
+                     server.viewer.overlays._marker_handles, 30)
         time.sleep(3.0)  # the tissue follows the pull; the follow frame settles
-        grab = np.asarray(server.viewer._marker_handles[GRAB_NAME].position, float)
+        grab = np.asarray(server.viewer.overlays._marker_handles[GRAB_NAME].position, float)
         (centre,), _ = _screen(page, grab[None])
         page.wait_for_timeout(1500)
         n = _cyan_pixels(page.screenshot(timeout=120_000), centre)
@@ -412,7 +412,7 @@ def test_the_pulled_points_target_stays_under_the_pointer_in_every_mode(page, se
     """A 150 px mouse pull held still, with "follow the tissue" on (playing and paused) and
     off: the drawn target (yellow sphere) projects within 12 px of the pointer. Before, with
     follow on it sat 80-100 px away (the view kept following the tissue under a held drag)."""
-    from tissue_app.viewer.mesh import TARGET_NAME
+    from tissue_app.viewer.overlays import TARGET_NAME
 
     _textured(page)
     hide_overlays(page)
@@ -427,12 +427,12 @@ def test_the_pulled_points_target_stays_under_the_pointer_in_every_mode(page, se
             server.loop.call(lambda s, p=playing: s.set_playback(playing=p))
             _press_and_move(page, x0, y0, sign * 30, 0)
             pointer = np.array([x0 + sign * 150, y0])
-            assert poll(lambda: TARGET_NAME in server.viewer._marker_handles
+            assert poll(lambda: TARGET_NAME in server.viewer.overlays._marker_handles
                          and server.loop.latest().drags, 30)
             time.sleep(1.5)  # held still: the tissue beats, the view must not move
             dist = []
             for _ in range(3):
-                tgt = np.asarray(server.viewer._marker_handles[TARGET_NAME].position, float)
+                tgt = np.asarray(server.viewer.overlays._marker_handles[TARGET_NAME].position, float)
                 px = np.asarray(page.evaluate(_SCREEN_JS, [tgt.tolist()])["screen"][0])
                 dist.append(float(np.linalg.norm(px - pointer)))
                 page.wait_for_timeout(300)

@@ -17,7 +17,6 @@ import pytest
 
 from tissue_app.viewer.camera import OBLIQUE_VIEW_DEG, camera_for_surface, surface_frame
 from tissue_app.viewer.mesh import (
-    GRAB_NAME,
     MESH_NAME,
     TissueViewer,
     _keeper_source,
@@ -25,6 +24,7 @@ from tissue_app.viewer.mesh import (
     server_url,
     texture_carrier_glb,
 )
+from tissue_app.viewer.overlays import GRAB_NAME
 from tissue_tools.viewer_demo import grid_surface, grid_topology, procedural_texture
 
 from .conftest import free_port
@@ -115,15 +115,15 @@ def test_grab_sphere_sits_on_the_drawn_vertex_nearest_the_grab_for_the_whole_dra
     viewer.update(frame)
     k = 5 * 16 + 7
     under = frame[k] - np.array([0.0, 0.0, 0.3])  # a grab point under the drawn surface
-    viewer.show_drag(under, under + 1.0)
-    np.testing.assert_allclose(viewer._marker_handles[GRAB_NAME].position, frame[k], atol=1e-6)
+    viewer.overlays.show_drag(under, under + 1.0)
+    np.testing.assert_allclose(viewer.overlays._marker_handles[GRAB_NAME].position, frame[k], atol=1e-6)
     moved = frame + np.array([0.5, 0.0, 0.0])  # the drawn tissue moves: the sphere with it
     viewer.update(moved)
-    viewer.show_drag(under + 10.0, under + 1.0)  # the same drag: the vertex is kept
-    np.testing.assert_allclose(viewer._marker_handles[GRAB_NAME].position, moved[k], atol=1e-6)
-    viewer.hide_drag()
-    viewer.show_drag(moved[3], moved[3] + 1.0)  # a new drag picks its own vertex
-    np.testing.assert_allclose(viewer._marker_handles[GRAB_NAME].position, moved[3], atol=1e-6)
+    viewer.overlays.show_drag(under + 10.0, under + 1.0)  # the same drag: the vertex is kept
+    np.testing.assert_allclose(viewer.overlays._marker_handles[GRAB_NAME].position, moved[k], atol=1e-6)
+    viewer.overlays.hide_drag()
+    viewer.overlays.show_drag(moved[3], moved[3] + 1.0)  # a new drag picks its own vertex
+    np.testing.assert_allclose(viewer.overlays._marker_handles[GRAB_NAME].position, moved[3], atol=1e-6)
 
 
 def test_drag_forwarding_and_disconnect_releases(viewer):
