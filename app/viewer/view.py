@@ -268,8 +268,8 @@ class TissueView:
         for fam, color in FAMILY_COLORS.items():
             sl = sim.model.families.get(fam)
             if ov[fam] and sl is not None:
-                self.viewer.overlays.show_lines(fam, info.positions, sim.model.springs.pairs[sl],
-                                       color=color)
+                self.viewer.overlays.show_lines(fam, info.positions,
+                                                sim.model.springs.pairs[sl], color=color)
             else:
                 self.viewer.overlays.hide_lines(fam)
 
