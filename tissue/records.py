@@ -54,11 +54,19 @@ class FrameInfo:
     def vertices(self) -> np.ndarray:
         v = self._vertices
         if v is None:
-            v = self.surface.evaluate(self.lattice)
-            if not np.isfinite(v).all():  # cannot happen with a good state; never let it out
-                raise TissueError("non-finite display vertices")
+            v = display_vertices(self.surface, self.lattice)
             object.__setattr__(self, "_vertices", v)  # a cache: the record stays read-only
         return v
+
+
+def display_vertices(surface, lattice: np.ndarray) -> np.ndarray:
+    """``surface.evaluate(lattice)`` (a DisplaySurface; lattice (m, n, 3) float64), the
+    display vertices (R*R, 3) float64; TissueError when one is not finite (cannot happen
+    with a good state: never let it out)."""
+    v = surface.evaluate(lattice)
+    if not np.isfinite(v).all():
+        raise TissueError("non-finite display vertices")
+    return v
 
 
 @dataclass(frozen=True)
@@ -106,4 +114,4 @@ class StepSetting:
                 "source": self.source, "reason": self.reason, "precision": self.precision}
 
 
-__all__ = ["DragInfo", "FrameInfo", "StepSetting"]
+__all__ = ["DragInfo", "FrameInfo", "StepSetting", "display_vertices"]

@@ -48,7 +48,7 @@ from tissue.physics import forces as F
 from tissue.physics.model import Model, build_model
 from tissue.physics.params import physics_model_params
 from tissue.playback import Playback
-from tissue.records import DragInfo, FrameInfo, StepSetting
+from tissue.records import DragInfo, FrameInfo, StepSetting, display_vertices
 from tissue.scene import Scene
 from tissue.stepping.budget import check_step_work
 from tissue.stepping.stepper import RUNAWAY_FACTOR, STEP_FAILURES, Stepper
@@ -415,10 +415,7 @@ class Simulation:
 
     def vertices(self) -> np.ndarray:
         """Display vertices (R*R, 3) float64 of the current particle positions."""
-        v = self.display.evaluate(self.model.lattice(self.state.x))
-        if not np.isfinite(v).all():  # cannot happen with a good state; never let it out
-            raise TissueError("non-finite display vertices")
-        return v
+        return display_vertices(self.display, self.model.lattice(self.state.x))
 
     def frame_info(self, frame_ms: float = 0.0) -> FrameInfo:
         # the residual first: a state with non-finite forces is restored by it (no NaN out)

@@ -195,8 +195,7 @@ class TissueView:
         if self._closed:
             return
         self.viewer.expire_drags(DRAG_LEASE_S)  # a drag's lease runs whether or not we send
-        backlogged = getattr(self.target, "backlogged", None)
-        if backlogged is not None and backlogged() and not self._must_publish(info):
+        if not self.wants_frame() and not self._must_publish(info):
             self.skipped += 1  # the frame waiting for this tab is sent instead (it culls)
             return
         with self._atomic():
