@@ -58,6 +58,18 @@ class FrameInfo:
             object.__setattr__(self, "_vertices", v)  # a cache: the record stays read-only
         return v
 
+    def vertex(self, k: int) -> np.ndarray:
+        """Display vertex ``k`` of :attr:`vertices`, (3,) float64, evaluated alone when they
+        were not (:meth:`tissue.geometry.surface.DisplaySurface.vertex`, ~0.1 of the ~0.27 ms
+        of all 64 x 64); TissueError when it is not finite."""
+        v = self._vertices
+        if v is not None:
+            return v[k].copy()
+        p = self.surface.vertex(self.lattice, k)
+        if not np.isfinite(p).all():
+            raise TissueError("non-finite display vertex")
+        return p
+
 
 def display_vertices(surface, lattice: np.ndarray) -> np.ndarray:
     """``surface.evaluate(lattice)`` (a DisplaySurface; lattice (m, n, 3) float64), the

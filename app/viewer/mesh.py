@@ -38,7 +38,7 @@ Threads: ``update()`` / ``set_topology()`` may be called from the simulation
 thread; a lock serialises handle swaps. Drag callbacks run on viser's event
 loop (``async``, so phases arrive in order) and must only post a command.
 
-Size (~780 lines): one class and the private-API plumbing it needs (carrier GLB, keeper JS,
+Size (~800 lines): one class and the private-API plumbing it needs (carrier GLB, keeper JS,
 frame validation) kept together so the pinned-viser surface is in one file, plus the
 "follow" frame; the overlays (points, lines, the drag's markers) are in
 :mod:`tissue_app.viewer.overlays` (``viewer.overlays``), the camera framing and the follow's
@@ -332,12 +332,14 @@ class TissueViewer:
         self._last_good = verts.copy()
         #: the last frame's vertices when only its lattice was sent: evaluated on first need
         self._pending: Callable[[], np.ndarray] | None = None
+        self._pending_vertex: Callable[[int], np.ndarray] | None = None  # one of _pending's
         #: vertex centroid - lattice centroid, measured at the first frame of a program: the
         #: follower's centroid while the lattice streams is the lattice's plus this
         self._centroid_offset: np.ndarray | None = None
         self._centre: np.ndarray | None = None  # the last frame's centroid as "follow" saw it
         #: points, line families, the drag's spheres and arrow, drawn over the surface
-        self.overlays = Overlays(server, self._lock, self._good, lambda: self._faces)
+        self.overlays = Overlays(server, self._lock, self._good, lambda: self._faces,
+                                 vertex=self._vertex)
         glb = texture if isinstance(texture, bytes) else texture_carrier_glb(texture)
         self._carrier = server.scene.add_glb(
             self.carrier_name, glb, visible=False,
@@ -393,7 +395,7 @@ class TissueViewer:
         """Current triangles, (F, 3) uint32 (a copy)."""
         return self._faces.copy()
 
-    def update(self, vertices, lattice: np.ndarray | None = None) -> bool:
+    def update(self, vertices, lattice: np.ndarray | None = None, vertex=None) -> bool:
         """Stream one frame: vertices (V, 3) float (float64 from the library), or a
         zero-argument callable that returns them.
 
@@ -402,11 +404,12 @@ class TissueViewer:
         instead of 48 KB at 64 x 64); a callable is then called only when the server needs
         the vertices (the grab sphere, the camera, :attr:`vertices`), and "follow" follows
         the lattice's centroid (plus the vertex - lattice offset of the program's first
-        frame). Otherwise the vertices are sent, cast to float32. A frame with NaN / inf
-        (before or after the cast), the wrong vertex count or a lattice with NaN / inf is
-        refused: the last good frame stays on screen and False is returned (vertices
-        evaluated later that turn out bad are dropped the same way). True when the frame
-        was sent. Toggling the base surface is a new program (or vertex array) here.
+        frame); ``vertex(k)``, when given, is one of them, (3,) float64, for the grab sphere
+        without evaluating the rest. Otherwise the vertices are sent, cast to float32. A
+        frame with NaN / inf (before or after the cast), the wrong vertex count or a lattice
+        with NaN / inf is refused: the last good frame stays on screen and False is returned
+        (vertices evaluated later that turn out bad are dropped the same way). True when the
+        frame was sent. Toggling the base surface is a new program (or vertex array) here.
         Cost: about 0.17 ms median at 64 x 64 with the vertices (0.25 ms at 128 x 128),
         measured on the shared 2-core dev machine.
         """
@@ -422,6 +425,7 @@ class TissueViewer:
                     return False
                 self._stream_lattice(rows)
                 self._pending = vertices if callable(vertices) else np.asarray(vertices)
+                self._pending_vertex = vertex
                 centre = np.asarray(lattice, dtype=np.float64).reshape(-1, 3).mean(axis=0)
                 if self._centroid_offset is None:
                     self._centroid_offset = self._good().mean(axis=0, dtype=np.float64) - centre
@@ -452,6 +456,19 @@ class TissueViewer:
         with np.errstate(over="ignore", invalid="ignore"):
             v32 = v.astype(np.float32, copy=False)
         return v32 if np.isfinite(v32).all() else None
+
+    def _vertex(self, k: int) -> np.ndarray:
+        """Vertex ``k`` (3,) float64 of the last good frame, alone when only its lattice was
+        sent and the frame can evaluate one (else from :meth:`_good`). Call with the lock held."""
+        one = self._pending_vertex if self._pending is not None else None
+        if one is not None:
+            try:
+                p = np.asarray(one(k), dtype=np.float64)
+                if p.shape == (3,) and np.isfinite(p).all():
+                    return p
+            except TissueError:
+                pass  # the whole frame is evaluated, and refused, below
+        return self._good()[k].astype(np.float64)
 
     def _good(self) -> np.ndarray:
         """The last good frame's vertices (V, 3) float32, evaluated now when only its lattice

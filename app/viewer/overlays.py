@@ -27,14 +27,17 @@ class Overlays:
 
     ``lock``: the viewer's (re-entrant) lock, held around every handle change;
     ``vertices()`` (called with it held): the drawn frame's vertices (V, 3) float32;
-    ``faces()``: its triangles (F, 3)."""
+    ``faces()``: its triangles (F, 3); ``vertex(k)`` (with it held): one of those vertices,
+    (3,) float64, without the rest where the viewer can (default: from ``vertices()``)."""
 
     def __init__(self, server, lock: threading.RLock, vertices: Callable[[], np.ndarray],
-                 faces: Callable[[], np.ndarray]) -> None:
+                 faces: Callable[[], np.ndarray],
+                 vertex: Callable[[int], np.ndarray] | None = None) -> None:
         self.server = server
         self._lock = lock
         self._vertices = vertices
         self._faces = faces
+        self._vertex = vertex or (lambda k: self._vertices()[k].astype(np.float64))
         self._line_handles: dict[str, viser.LineSegmentsHandle] = {}
         self._points_handles: dict[str, viser.PointCloudHandle] = {}
         self._arrow_handle: viser.ArrowsHandle | None = None
@@ -178,7 +181,8 @@ class Overlays:
                 # In place: a drag updates the arrow every frame.
                 h.points = pts
                 h.head_length = head_len
-                h.visible = True
+                if not h.visible:
+                    h.visible = True
                 return
             if h is not None:
                 h.remove()
@@ -215,7 +219,7 @@ class Overlays:
             if self._grab_vertex is None:
                 d2 = ((self._vertices() - pts[GRAB_NAME]) ** 2).sum(axis=1)
                 self._grab_vertex = int(np.argmin(d2))
-            pts[GRAB_NAME] = self._vertices()[self._grab_vertex].astype(np.float64)
+            pts[GRAB_NAME] = self._vertex(self._grab_vertex)  # one vertex, not all, a frame
         self.show_force_arrow(pts[GRAB_NAME], pts[TARGET_NAME])
         with self._lock:
             size = self._marker_scale()
@@ -227,7 +231,8 @@ class Overlays:
                         name, radius=float(frac * size), color=color, subdivisions=2,
                         cast_shadow=False, receive_shadow=False)
                 h.position = tuple(pts[name])
-                h.visible = True
+                if not h.visible:  # a setter call costs ~15 us even when nothing changes
+                    h.visible = True
 
     def hide_drag(self) -> None:
         """Hide the drag's spheres and arrow (kept for the next drag)."""

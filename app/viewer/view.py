@@ -229,7 +229,8 @@ class TissueView:
             # instead of a websocket message per frame per tab. The vertices are a function of
             # the positions while the program stands (a new one resets ``_sent``); the viewer
             # evaluates them only when it needs them.
-            if self.viewer.update(lambda: info.vertices, lattice=info.lattice):
+            if self.viewer.update(lambda: info.vertices, lattice=info.lattice,
+                                  vertex=info.vertex):
                 self._sent = info.positions
         if info.drags:
             drag = next(iter(info.drags.values()))

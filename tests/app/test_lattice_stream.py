@@ -45,3 +45,50 @@ def test_a_watching_tab_receives_the_lattice_not_the_mesh(mode):
     assert not errors and nonfinite == 0
     assert n > 30, n  # watch_fps 30 for 3 s
     assert b / n < MAX_BYTES_PER_UPDATE, (b, n)
+
+
+def test_a_drag_evaluates_one_vertex_a_frame_not_the_surface(monkeypatch):
+    """While a tab drags, the grab sphere sits on one display vertex: each frame evaluates
+    that vertex alone (DisplaySurface.vertex), not the whole 64 x 64 surface (~2.6x the
+    work), which only the drag's first frame reads (to find the nearest vertex)."""
+    from tissue.geometry.surface import DisplaySurface
+    from tissue_tools import capacity
+
+    calls = {"evaluate": 0, "vertex": 0}
+    evaluate, vertex = DisplaySurface.evaluate, DisplaySurface.vertex
+
+    def counted(name, fn):
+        def wrapper(self, *args):
+            calls[name] += 1
+            return fn(self, *args)
+        return wrapper
+
+    monkeypatch.setattr(DisplaySurface, "evaluate", counted("evaluate", evaluate))
+    monkeypatch.setattr(DisplaySurface, "vertex", counted("vertex", vertex))
+    monkeypatch.setattr(capacity, "DRAG_S", 1000.0)  # one long drag
+    srv = TissueServer("heart", port=free_port(), api_port=free_port(), mode="private").start()
+
+    async def run():
+        tab = TabClient(srv.viewer_url)
+        await tab.connect()
+        stop = asyncio.Event()
+        try:
+            assert await until(lambda: tab.vertices is not None and tab.owner is not None, 30)
+            drive = asyncio.ensure_future(capacity._drive(tab, stop, 0.0))
+            assert await until(lambda: calls["vertex"] > 5, 30)
+            before = dict(calls)
+            await asyncio.sleep(2.0)
+            stop.set()
+            await drive
+            return before, dict(calls), tab.nonfinite
+        finally:
+            with contextlib.suppress(Exception):
+                await tab.close()
+
+    try:
+        before, after, nonfinite = asyncio.run(run())
+    finally:
+        srv.stop()
+    assert after["vertex"] - before["vertex"] >= 30, (before, after)  # ~60 dragging frames
+    assert after["evaluate"] - before["evaluate"] <= 2, (before, after)
+    assert nonfinite == 0

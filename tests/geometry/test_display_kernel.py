@@ -4,6 +4,7 @@ same vertices at rest and where the relief folds (halved, then flattened, corner
 import numpy as np
 import pytest
 
+from tissue.errors import ParameterError
 from tissue.geometry.base_surface import generated_prior
 from tissue.geometry.display_kernel import NUMBA_AVAILABLE, displaced_vertices
 from tissue.geometry.surface import FOLD_ITERATIONS, DisplaySurface
@@ -56,3 +57,28 @@ def test_apply_with_partials_is_apply_and_partials():
     pu, pv = disp.operator.partials(lat)
     assert np.array_equal(s, disp.operator.apply(lat))
     assert np.array_equal(su, pu) and np.array_equal(sv, pv)
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+@pytest.mark.parametrize("relief", [0.0, 1.0, 20.0, 500.0])
+def test_one_vertex_is_the_whole_grids_vertex(relief, compiled):
+    """DisplaySurface.vertex(k) on its patch equals evaluate()[k] for every k, where the
+    relief folds over the dent (halved, flattened: a patch too small would differ near the
+    fold) and with the base off; a bad index is refused."""
+    disp = DisplaySurface(16, 16, 64, generated_prior())
+    disp.compiled = compiled
+    lat = _dented()
+    if relief == 0.0:
+        disp.base_enabled = False
+    else:
+        disp._offsets = disp.base_offsets * relief
+    whole = disp.evaluate(lat)
+    one = np.array([disp.vertex(lat, k) for k in range(len(whole))])
+    assert np.abs(one - whole).max() <= 1e-12 * np.abs(whole).max()
+    if relief > 100.0:
+        smooth = disp.operator.apply(lat)
+        normals = disp.operator.normals(lat)
+        assert np.count_nonzero(disp.fold_free_offsets(smooth, normals) != disp._offsets) > 100
+    for bad in (-1, len(whole), 2.0, True):
+        with pytest.raises(ParameterError, match="vertex"):
+            disp.vertex(lat, bad)

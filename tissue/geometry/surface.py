@@ -25,13 +25,17 @@ from tissue.errors import ParameterError
 from tissue.geometry.base_surface import BaseSurface
 from tissue.geometry.display_kernel import NUMBA_AVAILABLE, displaced_vertices
 from tissue.geometry.mesh import grid_face_normals, grid_faces, grid_uv, grid_vertex_normals
-from tissue.geometry.operators import MAX_RESOLUTION, SurfaceOperator, surface_operator
+from tissue.geometry.operators import MAX_RESOLUTION, SurfaceOperator, _inner, surface_operator
 
 __all__ = ["FOLD_ITERATIONS", "DisplaySurface"]
 
 #: Halvings of the relief at a folded triangle's corners before it is flattened there
 #: (:meth:`DisplaySurface.fold_free_offsets`).
 FOLD_ITERATIONS = 6
+#: Rings of grid vertices around one that :meth:`DisplaySurface.vertex` evaluates: a pass of
+#: the fold check changes a vertex's relief only from the triangles around it (one ring), and
+#: there are at most FOLD_ITERATIONS + 1 passes, so the vertex comes out as in the whole grid.
+VERTEX_RINGS = FOLD_ITERATIONS + 2
 
 
 class DisplaySurface:
@@ -141,6 +145,40 @@ class DisplaySurface:
         normals = self.operator.normals(lattice)
         return smooth + self.fold_free_offsets(smooth, normals)[:, None] * normals
 
+    def vertex(self, lattice, k: int) -> np.ndarray:
+        """Display vertex ``k`` of :meth:`evaluate`, (3,) float64, without the rest of the grid.
+
+        ``k = a R + b``. Base off: ``S_k = sum_ij Lu[a, i] Lv[b, j] X_ij``. Base on: the
+        displaced surface (normals, relief, fold check) of the grid patch within
+        ``VERTEX_RINGS`` rows and columns of ``(a, b)`` only, of which vertex k is exactly
+        the whole grid's (see VERTEX_RINGS; a test compares on a folded pull): 17 x 17 of
+        64 x 64 vertices. For one marker on the surface (the drag's grab sphere) every frame.
+        """
+        r = self.resolution
+        if isinstance(k, bool) or not isinstance(k, int | np.integer) or not 0 <= k < r * r:
+            raise ParameterError(f"vertex: got {k!r}, expected an index in [0, {r * r - 1}]")
+        op = self.operator
+        op._flat(lattice)  # the shape check
+        X = np.asarray(lattice, dtype=np.float64)
+        a, b = divmod(int(k), r)
+        if not self._base_enabled:
+            return np.einsum("i,ijc,j->c", op.Lu[a], X, op.Lv[b])
+        a0, a1 = max(0, a - VERTEX_RINGS), min(r, a + VERTEX_RINGS + 1)
+        b0, b1 = max(0, b - VERTEX_RINGS), min(r, b + VERTEX_RINGS + 1)
+        pu, pv = a1 - a0, b1 - b0
+        V, Vd = _inner(op.Lv[b0:b1], X), _inner(op.dLv[b0:b1], X)
+        smooth = (op.Lu[a0:a1] @ V).reshape(-1, 3)
+        su, sv = (op.dLu[a0:a1] @ V).reshape(-1, 3), (op.Lu[a0:a1] @ Vd).reshape(-1, 3)
+        offsets = self._offsets.reshape(r, r)[a0:a1, b0:b1].ravel()
+        if self.compiled:
+            patch = displaced_vertices(smooth, su, sv, offsets, pu, pv, FOLD_ITERATIONS)
+        else:
+            from tissue.geometry.mesh import unit_cross
+
+            normals = unit_cross(su, sv)
+            patch = smooth + _fold_free(smooth, normals, offsets, pu, pv)[:, None] * normals
+        return patch[(a - a0) * pv + (b - b0)].copy()
+
     def normals(self, lattice, vertices=None) -> np.ndarray:
         """Unit vertex normals, (R*R, 3) float64.
 
@@ -181,18 +219,24 @@ class DisplaySurface:
 
         smooth, normals: (R*R, 3) float64, ``S`` and its unit normals ``N``.
         """
-        b = self._offsets
-        f = self.faces
         r = self.resolution
-        ref = grid_face_normals(smooth, r, r)
-        out = b
-        for it in range(FOLD_ITERATIONS + 1):
-            folded = np.einsum("ij,ij->i", grid_face_normals(smooth + out[:, None] * normals, r, r),
-                               ref) <= 0.0
-            if not folded.any():
-                return out
-            if out is b:
-                out = b.copy()
-            corners = np.unique(f[folded])
-            out[corners] *= 0.5 if it < FOLD_ITERATIONS - 1 else 0.0
-        return out
+        return _fold_free(smooth, normals, self._offsets, r, r, self.faces)
+
+
+def _fold_free(smooth: np.ndarray, normals: np.ndarray, b: np.ndarray, ru: int, rv: int,
+               faces: np.ndarray | None = None) -> np.ndarray:
+    """:meth:`DisplaySurface.fold_free_offsets` on a ru x rv grid (vertex ``a * rv + c``;
+    smooth, normals (ru*rv, 3), b (ru*rv,) float64; ``faces``: its grid_faces, made when None)."""
+    f = grid_faces(ru, rv) if faces is None else faces
+    ref = grid_face_normals(smooth, ru, rv)
+    out = b
+    for it in range(FOLD_ITERATIONS + 1):
+        folded = np.einsum("ij,ij->i", grid_face_normals(smooth + out[:, None] * normals, ru, rv),
+                           ref) <= 0.0
+        if not folded.any():
+            return out
+        if out is b:
+            out = b.copy()
+        corners = np.unique(f[folded])
+        out[corners] *= 0.5 if it < FOLD_ITERATIONS - 1 else 0.0
+    return out
