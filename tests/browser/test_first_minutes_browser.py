@@ -377,13 +377,16 @@ def test_a_small_window_frames_the_patch_clear_of_the_panel(page, server):
     """The page resized to 1024 x 700: the camera is framed again for the page's own size,
     and in every view the patch over its whole cycle stays on the canvas, left of the GUI
     panel. Before, every page got the 1280 x 800 framing: at 1024 x 700 the front view ran
-    off the canvas's left edge (x = -24 px)."""
+    off the canvas's left edge (x = -24 px). "Follow" is off here: following, the patch is
+    drawn moved by the shift of the phase it was paused at, which the whole cycle's points are
+    not (they went up to ~150 px either way with the phase), and the framing is of the cycle."""
     w, h = 1024, 700
     _textured(page)
     hide_overlays(page)
     page.set_viewport_size({"width": w, "height": h})
     pts = server.loop.simulation.cycle_points(samples=16, stride=8)
     server.loop.call(lambda s: s.set_playback(playing=False))
+    server.viewer.set_follow(False)
     seen = {}
     try:
         # the page reports its new size and its camera is framed again for it
@@ -396,6 +399,7 @@ def test_a_small_window_frames_the_patch_clear_of_the_panel(page, server):
             time.sleep(2.0)
             seen[view], _ = _screen(page, pts)
     finally:
+        server.viewer.set_follow(True)
         server.viewer.set_view("front")
         server.loop.call(lambda s: s.set_playback(playing=True))
         page.set_viewport_size({"width": PAGE_W, "height": PAGE_H})
