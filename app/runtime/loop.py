@@ -205,6 +205,12 @@ class SimulationLoop:
 
         self.call(swap)
 
+    def publish_now(self) -> None:
+        """Publish the simulation's frame as it stands. Call inside a command (the simulation
+        thread) that changed the state: a read right after it (:meth:`latest`, ``GET
+        /api/state``) sees what it did, not the frame of the last tick before it."""
+        self._publish(self._sim.frame_info(), 0.0)
+
     # ---------------------------------------------------------------- reading
     def latest(self) -> FrameInfo:
         """The last published frame (never blocks on the simulation)."""

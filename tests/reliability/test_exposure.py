@@ -347,6 +347,35 @@ def test_reset_removes_user_loads_and_returns_to_rest():
         session.stop()
 
 
+def test_a_state_read_after_a_step_or_a_reset_shows_it():
+    """GET /api/state answers the last published frame: after POST /api/step or /api/reset
+    it is the frame those published, not the last tick's (here a tick a second, so the
+    tick's frame would be up to 1 s old; the test above raced 60 ticks a second)."""
+    import numpy as np
+
+    client, session = make_api()
+
+    def slow(sim):
+        sim.set_playback(playing=False)
+        sim.scene.playback.fps = sim.scene.playback.watch_fps = 1.0
+
+    try:
+        session.call(slow)
+        time.sleep(1.2)  # the loop's next tick is a second away from here on
+        assert client.post("/api/forces", json={"particle": 40,
+                                                "force": [0.0, 0.0, 5.0]}).status_code == 200
+        assert client.post("/api/step", json={"steps": 200}).status_code == 200
+        st = client.get("/api/state").json()
+        moved = np.abs(np.array(st["positions"]) - np.array(st["rest_positions"])).max()
+        assert moved > 1e-3
+        assert client.post("/api/reset").status_code == 200
+        st = client.get("/api/state").json()
+        assert np.abs(np.array(st["positions"]) - np.array(st["rest_positions"])).max() \
+            < 1e-9 * max(1.0, moved)
+    finally:
+        session.stop()
+
+
 def test_health_reports_degraded_when_the_loop_stops_publishing():
     client, session = make_api()
     try:

@@ -133,12 +133,13 @@ def mesh_file_bytes(vertices, faces, uv, fmt: str) -> bytes:
         return main.read_bytes()
 
 
-def _step_slice(remaining: int):
-    """A simulation-thread command: up to ``remaining`` steps, for at most ``STEP_SLICE_S``.
+def _step_slice(remaining: int, loop):
+    """A simulation-thread command: up to ``remaining`` steps, for at most ``STEP_SLICE_S``,
+    then the frame published (``loop.publish_now``: a state read after the answer sees them).
 
     Returns (steps done, diverged, last ``Simulation.step`` answer)."""
 
-    def run(sim):
+    def steps(sim):
         t_end = time.perf_counter() + STEP_SLICE_S
         chunk = max(1, min(sim.step_setting.substeps, remaining))
         done = 0
@@ -152,6 +153,11 @@ def _step_slice(remaining: int):
                 return done, False, out
             if done >= remaining or time.perf_counter() >= t_end:
                 return done, False, out
+
+    def run(sim):
+        result = steps(sim)
+        loop.publish_now()
+        return result
 
     return run
 
@@ -272,7 +278,7 @@ def build_router(prefix: str = "/api", server_routes: bool = True,
             while done < body.steps and not stopped and \
                     time.perf_counter() - t0 < STEP_BUDGET_S:
                 n, stopped, out = await asyncio.wait_for(asyncio.wrap_future(
-                    ctx.loop.submit(_step_slice(body.steps - done))), 30.0)
+                    ctx.loop.submit(_step_slice(body.steps - done, ctx.loop))), 30.0)
                 done += n
         finally:
             queue.leave()
@@ -283,6 +289,7 @@ def build_router(prefix: str = "/api", server_routes: bool = True,
     def reset(ctx: Ctx):
         def apply(sim):
             sim.reset()
+            ctx.loop.publish_now()  # a state read after the answer shows the reset
             return sim.playback()
 
         return ctx.loop.call(apply)
