@@ -202,7 +202,8 @@ class TissueServer:
 
     def start(self) -> TissueServer:
         from tissue_app.runtime.sessions import SessionManager
-        from tissue_app.viewer.mesh import create_server, texture_carrier_glb
+        from tissue_app.viewer.texture_carrier import texture_carrier_glb
+        from tissue_app.viewer.viser_server import create_server
 
         self.prepare()
         # The front proves itself to viser with this (viser listens on loopback only).

@@ -13,7 +13,8 @@ import time
 
 from tissue.simulation import build_simulation
 from tissue.texture import load_texture
-from tissue_app.viewer.mesh import TissueViewer, create_server, server_url
+from tissue_app.viewer.mesh import TissueViewer
+from tissue_app.viewer.viser_server import create_server, server_url
 
 
 def main(argv: list[str] | None = None) -> int:

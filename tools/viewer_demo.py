@@ -22,7 +22,9 @@ import numpy as np
 import viser
 
 from tissue_app.rendering.chromium import DEFAULT_MESH_NAME
-from tissue_app.viewer.mesh import STATIC_DIR, TissueViewer, create_server, server_url
+from tissue_app.viewer.mesh import TissueViewer
+from tissue_app.viewer.texture_carrier import STATIC_DIR
+from tissue_app.viewer.viser_server import create_server, server_url
 
 log = logging.getLogger(__name__)
 

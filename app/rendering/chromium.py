@@ -13,7 +13,7 @@ What the page exposes (viser 1.1.1 client, pinned):
   scene node (the client's own end-to-end test hook),
 - ``window.__viserTestpoints.rendererInfo`` - three.js ``renderer.info``
   (``render.frame`` counts drawn frames),
-- ``window.__tissueTexture`` - installed by ``app/viewer/mesh.py`` (see
+- ``window.__tissueTexture`` - installed by the texture keeper (``app/viewer/texture_carrier.py``, see
   ``static/viewer_texture.js``): per-mesh texture-attachment state and draw
   statistics.
 

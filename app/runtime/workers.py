@@ -214,6 +214,7 @@ class WorkerPool:
         self._lock = threading.Lock()
         self._poller: threading.Thread | None = None
         self._local_picks: list[float] = []  # when tabs went to the main process (monotonic)
+        self._local_seen: int | None = None  # the main process's room at the last pick
         self._respawns: dict[int, list[float]] = {}  # child index -> restart times (monotonic)
         self._homes: OrderedDict[str, int] = OrderedDict()  # browser owner id -> process index
         self.journal_root: str | None = None  # the children's session journals, from start()
@@ -297,9 +298,15 @@ class WorkerPool:
         shows the "class is full" notice)."""
         now = time.monotonic()
         with self._lock:
-            # tabs just sent to the main process whose session is not built yet count too
+            # tabs just sent to the main process whose session is not built yet count too;
+            # the room it lost since the last pick is picks it has built, not to count twice
+            # (a burst of tabs, a class logging in, would go 1 in 3 to the main process)
+            room = self._local_room()
+            seen = room if self._local_seen is None else self._local_seen
+            del self._local_picks[:max(0, seen - room)]
+            self._local_seen = room
             self._local_picks = [t for t in self._local_picks if now - t < PENDING_S]
-            local = self._local_room() - len(self._local_picks)
+            local = room - len(self._local_picks)
             best = max((w for w in self.workers if w.room > 0), key=lambda w: w.room,
                        default=None)
             if best is None or best.room <= local:

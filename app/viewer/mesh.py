@@ -8,14 +8,14 @@ no UVs and no texture; textured GLBs are re-sent whole on every change and
 flicker. So:
 
 1. The texture image is sent ONCE inside a tiny hidden "carrier" GLB (a
-   textured quad, ``scene.add_glb(..., visible=False)``); the browser's
+   textured quad, ``scene.add_glb(..., visible=False)``,
+   :func:`~tissue_app.viewer.texture_carrier.texture_carrier_glb`); the browser's
    GLTFLoader decodes it into a THREE.Texture (sRGB, ``flipY = false``).
 2. The streamed surface is an ``add_mesh_simple`` mesh (white, smooth,
    double-sided); ``update()`` assigns its ``.vertices``.
-3. A small JavaScript keeper (``static/viewer_texture.js``) is sent to each
-   client through viser's PRIVATE ``_messages.RunJavascriptMessage`` (queued on
-   the client's private ``_websock_connection``), with the UVs (base64
-   float32). It finds both nodes through ``window.__viserMutable
+3. A small JavaScript keeper (``static/viewer_texture.js``) is run in each client's page
+   (:func:`~tissue_app.viewer.pinned.run_javascript`, viser's private API) with the UVs
+   (base64 float32). It finds both nodes through ``window.__viserMutable
    .nodeRefFromName`` (the client's e2e-test hook), sets ``geometry.uv`` and
    ``material.map`` on the simple mesh, and re-attaches from the mesh's
    ``onBeforeRender`` whenever viser re-creates geometry or material.
@@ -38,20 +38,15 @@ Threads: ``update()`` / ``set_topology()`` may be called from the simulation
 thread; a lock serialises handle swaps. Drag callbacks run on viser's event
 loop (``async``, so phases arrive in order) and must only post a command.
 
-Size (~800 lines): one class and the private-API plumbing it needs (carrier GLB, keeper JS,
-frame validation) kept together so the pinned-viser surface is in one file, plus the
-"follow" frame; the overlays (points, lines, the drag's markers) are in
-:mod:`tissue_app.viewer.overlays` (``viewer.overlays``), the camera framing and the follow's
-low-pass in :mod:`tissue_app.viewer.camera`, the demo in :mod:`tissue_tools.viewer_demo`.
+Around it: the server's set-up in :mod:`.viser_server`, the carrier and keeper in
+:mod:`.texture_carrier`, viser's private API in :mod:`.pinned`, the overlays (points, lines,
+the drag's markers) in :mod:`.overlays` (``viewer.overlays``), the camera framing and the
+follow's low-pass in :mod:`.camera`, the demo in :mod:`tissue_tools.viewer_demo`.
 """
 
 from __future__ import annotations
 
-import base64
 import contextlib
-import functools
-import io
-import json
 import logging
 import math
 import threading
@@ -61,10 +56,8 @@ from typing import Literal
 
 import numpy as np
 import viser
-from viser import _messages as viser_messages  # private: RunJavascriptMessage
 
 from tissue.errors import TissueError
-from tissue.texture import STATIC_PATH
 from tissue_app.viewer import MESH_NAME, ROOT_NAME
 from tissue_app.viewer.camera import (
     DEFAULT_PAGE,
@@ -75,13 +68,12 @@ from tissue_app.viewer.camera import (
     camera_for_surface,
 )
 from tissue_app.viewer.overlays import Overlays
+from tissue_app.viewer.pinned import put_array, put_position, run_javascript
 from tissue_app.viewer.surface_stream import lattice_name, lattice_rows, program_source
+from tissue_app.viewer.texture_carrier import keeper_source, texture_carrier_glb
 
 log = logging.getLogger(__name__)
 
-
-STATIC_DIR = STATIC_PATH  # the installed package data tissue.static (static/ in the repository)
-KEEPER_JS_PATH = STATIC_DIR / "viewer_texture.js"
 
 #: The follow shift is re-sent when it moved more than this (data units: 0.1 um).
 FOLLOW_SEND_TOL = 1e-4
@@ -89,65 +81,6 @@ FOLLOW_SEND_TOL = 1e-4
 DragPhase = Literal["start", "update", "end"]
 #: on_drag(client_id, phase, hit_point (3,) float64, pointer_point (3,) float64)
 DragCallback = Callable[[int, str, np.ndarray, np.ndarray], None]
-
-
-# --------------------------------------------------------------------------- server
-
-
-def create_server(
-    host: str = "127.0.0.1",
-    port: int = 8080,
-    *,
-    label: str | None = "Heart soft tissue",
-    verbose: bool = False,
-) -> viser.ViserServer:
-    """Start a viser server bound to ``host`` (default 127.0.0.1), share button off.
-
-    viser silently moves to port + 1 (+2, ...) when ``port`` is busy: read the
-    real one with ``server.get_port()`` (or :func:`server_url`).
-    ``verbose=False`` also swallows viser's start-up URL panel (printed to
-    stdout during construction, whatever its own ``verbose`` says).
-    """
-    quiet = contextlib.nullcontext() if verbose else contextlib.redirect_stdout(io.StringIO())
-    with quiet:
-        server = viser.ViserServer(host=host, port=int(port), label=label, verbose=verbose)
-    # The share button reaches the internet; the viewer works offline.
-    server.gui.configure_theme(show_share_button=False, dark_mode=False)
-    configure_lighting(server)
-    return server
-
-
-#: Ambient light that stands in for viser's default environment map (its mean brightness
-#: on the tissue: measured on the default scene's front view, see docs/decisions/viewer.md).
-ENV_FILL_INTENSITY = 0.6
-
-
-def configure_lighting(server: viser.ViserServer) -> None:
-    """viser's default lights without shadows and without its environment map.
-
-    Nothing in the scene casts a shadow (every mesh is added with ``cast_shadow=False``),
-    so the default key light's three shadow cascades only cost render passes and shader
-    size. The default environment map (an HDRI turned into a PMREM cube and sampled per
-    pixel by every standard material) costs seconds in a software-WebGL browser (headless
-    screenshots: the page's first textured frame came 9.6 s after load with it, 3.3 s
-    without) and a few ms per frame on a GPU; an ambient light of the same mean
-    brightness on the tissue replaces it (the texture is matte: no reflections are lost
-    that a viewer would see).
-    """
-    server.scene.configure_default_lights(enabled=True, cast_shadow=False)
-    server.scene.configure_environment_map(hdri=None)
-    server.scene.add_light_ambient("/lights/environment", intensity=ENV_FILL_INTENSITY)
-
-
-def server_url(server: viser.ViserServer, host: str | None = None) -> str:
-    """``http://HOST:PORT/`` of a running server, with the real (possibly shifted) port.
-
-    A server bound to 0.0.0.0 is reported as 127.0.0.1 (reachable locally).
-    """
-    h = host or server.get_host()
-    if h in ("0.0.0.0", "::", ""):
-        h = "127.0.0.1"
-    return f"http://{h}:{server.get_port()}/"
 
 
 # --------------------------------------------------------------------------- helpers
@@ -186,83 +119,6 @@ def _as_vertices(vertices: np.ndarray) -> np.ndarray:
         v32 = np.ascontiguousarray(v, dtype=np.float32)
     _check_finite("vertices (as float32)", v32)
     return v32
-
-
-def _as_texture(texture: np.ndarray) -> np.ndarray:
-    t = np.asarray(texture)
-    if t.ndim != 3 or t.shape[2] != 3 or t.dtype != np.uint8:
-        raise ValueError(f"texture: expected (H, W, 3) uint8, got {t.shape} {t.dtype}")
-    return np.ascontiguousarray(t)
-
-
-def texture_carrier_glb(texture: np.ndarray) -> bytes:
-    """A GLB holding one tiny textured quad whose material's base colour texture is ``texture``.
-
-    texture (H, W, 3) uint8, stored as JPEG (trimesh re-encodes it at quality 75: 113 KB
-    for the 1024 x 1024 texture instead of a 1.3 MB PNG, so it
-    arrives and decodes sooner; no Draco: its decoder would be fetched from the
-    internet). Only the decoded texture is used by the browser; the quad itself stays
-    hidden.
-    """
-    import trimesh
-    from PIL import Image
-
-    tex = _as_texture(texture)
-    quad = np.array([[0, 0, 0], [1e-3, 0, 0], [1e-3, 1e-3, 0], [0, 1e-3, 0]], dtype=np.float64)
-    quad_uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=np.float64)
-    buf = io.BytesIO()
-    Image.fromarray(tex, mode="RGB").save(buf, format="JPEG", quality=92)
-    image = Image.open(io.BytesIO(buf.getvalue()))  # format JPEG: trimesh keeps the bytes
-    material = trimesh.visual.material.PBRMaterial(
-        baseColorTexture=image,
-        metallicFactor=0.0,
-        roughnessFactor=1.0,
-    )
-    mesh = trimesh.Trimesh(
-        vertices=quad,
-        faces=np.array([[0, 1, 2], [0, 2, 3]]),
-        visual=trimesh.visual.TextureVisuals(uv=quad_uv, material=material),
-        process=False,
-    )
-    return mesh.export(file_type="glb")
-
-
-def _keeper_source(mesh_name: str, carrier_name: str, uv: np.ndarray, key: int) -> str:
-    """The keeper JS (static/viewer_texture.js) called with this mesh's config.
-
-    uv (V, 2) in the OpenGL / trimesh convention (v = 0 is the BOTTOM row of
-    the texture image) is flipped to glTF's (v = 0 top row) because the
-    carrier's texture comes from GLTFLoader with ``flipY = false``.
-    """
-    gl_uv = np.empty((len(uv), 2), dtype=np.float32)
-    gl_uv[:, 0] = uv[:, 0]
-    gl_uv[:, 1] = 1.0 - uv[:, 1]
-    cfg = {
-        "mesh": mesh_name,
-        "tex": carrier_name,
-        "uv": base64.b64encode(gl_uv.tobytes()).decode("ascii"),
-        "count": int(len(uv)),
-        "key": int(key),
-    }
-    return _keeper_js_text() + "(" + json.dumps(cfg) + ");\n"
-
-
-@functools.cache
-def _keeper_js_text() -> str:
-    return KEEPER_JS_PATH.read_text(encoding="utf-8")
-
-
-def run_javascript(client: viser.ClientHandle, source: str) -> None:
-    """Run ``source`` in one client's page (viser private API, pinned viser==1.1.1).
-
-    Uses ``viser._messages.RunJavascriptMessage`` (the client runs it with
-    ``new Function(source)()``) queued on ``client._websock_connection``, then
-    flushed so it is on the wire before any later scene message.
-    """
-    client._websock_connection.queue_message(  # noqa: SLF001 - private viser API
-        viser_messages.RunJavascriptMessage(source=source)
-    )
-    client.flush()
 
 
 # --------------------------------------------------------------------------- viewer
@@ -346,7 +202,7 @@ class TissueViewer:
             cast_shadow=False, receive_shadow=False,
         )
         self._mesh = self._add_mesh(verts, self._faces)
-        self._keeper_js = _keeper_source(self.name, self.carrier_name, self._uv, 0)
+        self._keeper_js = keeper_source(self.name, self.carrier_name, self._uv, 0)
 
         server.on_client_connect(self._on_connect)
         server.on_client_disconnect(self._on_disconnect)
@@ -490,7 +346,7 @@ class TissueViewer:
     def _stream_lattice(self, rows: np.ndarray) -> None:
         h = self._lattice_handle
         if h is not None and h.points.shape == rows.shape:
-            h.points = rows
+            put_array(h, "points", rows)  # a fresh array a frame: no setter's cast and copies
             return
         if h is not None:
             h.remove()
@@ -527,7 +383,7 @@ class TissueViewer:
         with self._lock:
             self._topology_key += 1
             self._faces, self._uv = f, u
-            self._keeper_js = _keeper_source(self.name, self.carrier_name, u, self._topology_key)
+            self._keeper_js = keeper_source(self.name, self.carrier_name, u, self._topology_key)
             clients = list(self.server.get_clients().values())
             # UVs first (the keeper holds UV sets per vertex count, so the old
             # mesh keeps its own until the new one arrives), then the mesh.
@@ -668,7 +524,7 @@ class TissueViewer:
         """Move the tissue frame to ``-shift`` when it moved more than FOLLOW_SEND_TOL."""
         shift = self.follower.shift
         if force or np.abs(shift - self._sent_shift).max() > FOLLOW_SEND_TOL:
-            self._root.position = tuple(-shift)
+            put_position(self._root, tuple((-shift).tolist()))  # sent while the tissue drifts
             self._sent_shift = shift.copy()
 
     def client_eye(self, client_id: int) -> np.ndarray | None:

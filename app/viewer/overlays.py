@@ -14,6 +14,7 @@ import numpy as np
 import viser
 
 from tissue_app.viewer.camera import surface_frame
+from tissue_app.viewer.pinned import put_array, put_position, put_scalar
 
 POINTS_NAME = "/tissue/data_points"
 LINES_PREFIX = "/tissue/lines"
@@ -41,6 +42,8 @@ class Overlays:
         self._line_handles: dict[str, viser.LineSegmentsHandle] = {}
         self._points_handles: dict[str, viser.PointCloudHandle] = {}
         self._arrow_handle: viser.ArrowsHandle | None = None
+        self._arrow_look: tuple[float, tuple] | None = None  # (shaft radius, colour) it has
+        self._marker_at: dict[str, tuple[float, float, float]] = {}  # sphere -> position sent
         self._marker_handles: dict[str, viser.IcosphereHandle] = {}
         self._radius: float | None = None  # bounding radius for marker sizes (_marker_scale)
         self._grab_vertex: int | None = None  # the drawn vertex the grab sphere sits on
@@ -62,7 +65,8 @@ class Overlays:
             self._line_handles.clear()
             self._points_handles.clear()
             self._marker_handles.clear()
-            self._arrow_handle = None
+            self._marker_at.clear()
+            self._arrow_handle, self._arrow_look = None, None
 
     def show_points(
         self,
@@ -177,10 +181,12 @@ class Overlays:
                 radius = 0.008 * self._marker_scale()
             head_len = float(min(6.0 * radius, 0.5 * length) if length > 0 else 6.0 * radius)
             h = self._arrow_handle
-            if h is not None and h.shaft_radius == float(radius) and tuple(h.colors) == color:
+            look = (float(radius), tuple(color))
+            if h is not None and self._arrow_look == look:
                 # In place: a drag updates the arrow every frame.
-                h.points = pts
-                h.head_length = head_len
+                put_array(h, "points", pts)
+                if h.head_length != head_len:
+                    put_scalar(h, "head_length", head_len)
                 if not h.visible:
                     h.visible = True
                 return
@@ -190,6 +196,7 @@ class Overlays:
                 ARROW_NAME, pts, colors=color, shaft_radius=float(radius),
                 head_radius=float(2.5 * radius), head_length=head_len,
             )
+            self._arrow_look = look
 
     def _marker_scale(self) -> float:
         """The surface's bounding radius (scene units) that sizes points, arrows and drag
@@ -230,7 +237,10 @@ class Overlays:
                     h = self._marker_handles[name] = self.server.scene.add_icosphere(
                         name, radius=float(frac * size), color=color, subdivisions=2,
                         cast_shadow=False, receive_shadow=False)
-                h.position = tuple(pts[name])
+                at = tuple(pts[name].tolist())
+                if self._marker_at.get(name) != at:
+                    put_position(h, at)
+                    self._marker_at[name] = at
                 if not h.visible:  # a setter call costs ~15 us even when nothing changes
                     h.visible = True
 

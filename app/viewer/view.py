@@ -25,6 +25,7 @@ import numpy as np
 from tissue.errors import TissueError
 from tissue.simulation import FrameInfo, Simulation
 from tissue_app.runtime.loop import SimulationLoop
+from tissue_app.viewer.pinned import message_backlog
 from tissue_app.viewer.surface_stream import program_config
 
 log = logging.getLogger("tissue.tab")
@@ -79,12 +80,8 @@ class ClientTarget:
     def backlogged(self) -> bool:
         """Whether messages queued for this tab are still waiting to be sent (its link, or
         the server's sender, is behind): a new frame now would only replace the waiting one.
-        Reads viser's per-client buffer (private API, pinned viser==1.1.1)."""
-        try:
-            buf = self.client._websock_connection.get_message_buffer()  # noqa: SLF001
-            return len(buf.message_from_id) > 0
-        except AttributeError:  # another viser: never skip
-            return False
+        Reads viser's per-client buffer (:func:`~tissue_app.viewer.pinned.message_backlog`)."""
+        return message_backlog(self.client)
 
     def on_client_connect(self, cb: Callable) -> Callable:
         self._client_connect_cb.append(cb)

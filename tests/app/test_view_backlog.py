@@ -12,8 +12,8 @@ import pytest
 from tissue.simulation import build_simulation
 from tissue.texture import load_texture
 from tissue_app.runtime.loop import SimulationLoop
-from tissue_app.viewer.mesh import create_server
 from tissue_app.viewer.view import TissueView
+from tissue_app.viewer.viser_server import create_server
 from tissue_tools.load import free_port
 
 

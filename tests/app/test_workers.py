@@ -284,3 +284,24 @@ def test_calls_to_children_share_one_client_and_its_connections(monkeypatch):
     assert all(r is not None and r.json() == [] for r in answers)
     assert len(made) == 1, f"{len(made)} HTTP clients for 20 calls"
     assert len(connections) <= 4, f"{len(connections)} connections for 20 calls"
+
+
+def test_a_burst_of_tabs_is_split_evenly_between_the_processes():
+    """Thirty tabs arriving at once (a class logging in), each main-process session built
+    before the next tab comes: the main process's new sessions were counted twice (as built
+    and as pending for 2 s), so it took 1 tab in 3 and the worker, with 20, ran at half the
+    frame rate; the draggers among the first tabs split 4 / 6."""
+    from tissue_app.runtime.workers import Worker, WorkerPool
+
+    main = {"sessions": 0}
+    pool = WorkerPool(2, [], local_room=lambda: 31 - main["sessions"])
+    worker = Worker(index=1, proc=None, url="http://127.0.0.1:1/", max_sessions=31, alive=True)
+    pool.workers.append(worker)
+    where = []
+    for _ in range(30):
+        best = pool.pick()
+        if best is None:
+            main["sessions"] += 1  # built at once, as a tab of the main process is
+        where.append(0 if best is None else best.index)
+    assert where.count(0) == 15 and worker.room == 31 - 15, where
+    assert where[:10].count(0) == 5, where  # the first tabs too (the load test's draggers)

@@ -28,7 +28,8 @@ from tissue_app.rendering.chromium import (
     viewer_url,
     wait_for_scene_ready,
 )
-from tissue_app.viewer.mesh import TissueViewer, create_server, server_url
+from tissue_app.viewer.mesh import TissueViewer
+from tissue_app.viewer.viser_server import create_server, server_url
 from tissue_tools.viewer_demo import DemoStreamer, demo_texture, grid_surface, grid_topology
 
 VIEW_W, VIEW_H = 800, 560

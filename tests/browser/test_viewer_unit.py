@@ -1,4 +1,4 @@
-"""app/viewer/mesh.py without a browser: frame validation, topology, camera, drag plumbing, server.
+"""The viewer (app/viewer/mesh.py and its server, carrier and keeper) without a browser: frame validation, topology, camera, drag plumbing, server.
 
 (These need a viser server but no Chromium, so they are not marked ``browser``.)
 """
@@ -16,15 +16,10 @@ import numpy as np
 import pytest
 
 from tissue_app.viewer.camera import OBLIQUE_VIEW_DEG, camera_for_surface, surface_frame
-from tissue_app.viewer.mesh import (
-    MESH_NAME,
-    TissueViewer,
-    _keeper_source,
-    create_server,
-    server_url,
-    texture_carrier_glb,
-)
+from tissue_app.viewer.mesh import MESH_NAME, TissueViewer
 from tissue_app.viewer.overlays import GRAB_NAME
+from tissue_app.viewer.texture_carrier import keeper_source, texture_carrier_glb
+from tissue_app.viewer.viser_server import create_server, server_url
 from tissue_tools.viewer_demo import grid_surface, grid_topology, procedural_texture
 
 from .conftest import free_port
@@ -144,7 +139,7 @@ def test_drag_forwarding_and_disconnect_releases(viewer):
 
 def test_keeper_source_flips_v_for_gltf_texture():
     _, uv = grid_topology(4)
-    src = _keeper_source(MESH_NAME, MESH_NAME + "_texture", uv, 3)
+    src = keeper_source(MESH_NAME, MESH_NAME + "_texture", uv, 3)
     cfg = json.loads(src[src.rindex("(") + 1 : src.rindex(")")])
     assert cfg["mesh"] == MESH_NAME and cfg["count"] == 16 and cfg["key"] == 3
     sent = np.frombuffer(base64.b64decode(cfg["uv"]), dtype=np.float32).reshape(-1, 2)

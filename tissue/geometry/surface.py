@@ -24,7 +24,13 @@ import numpy as np
 from tissue.errors import ParameterError
 from tissue.geometry.base_surface import BaseSurface
 from tissue.geometry.display_kernel import NUMBA_AVAILABLE, displaced_vertices
-from tissue.geometry.mesh import grid_face_normals, grid_faces, grid_uv, grid_vertex_normals
+from tissue.geometry.mesh import (
+    grid_face_normals,
+    grid_faces,
+    grid_uv,
+    grid_vertex_normals,
+    unit_cross,
+)
 from tissue.geometry.operators import MAX_RESOLUTION, SurfaceOperator, _inner, surface_operator
 
 __all__ = ["FOLD_ITERATIONS", "DisplaySurface"]
@@ -173,8 +179,6 @@ class DisplaySurface:
         if self.compiled:
             patch = displaced_vertices(smooth, su, sv, offsets, pu, pv, FOLD_ITERATIONS)
         else:
-            from tissue.geometry.mesh import unit_cross
-
             normals = unit_cross(su, sv)
             patch = smooth + _fold_free(smooth, normals, offsets, pu, pv)[:, None] * normals
         return patch[(a - a0) * pv + (b - b0)].copy()

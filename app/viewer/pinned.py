@@ -1,0 +1,72 @@
+"""viser's private API, in one place (pinned ``viser==1.1.1`` in pyproject.toml).
+
+- :func:`run_javascript`: run JavaScript in one client's page (the texture keeper, the
+  display program): viser 1.1.1 has no public call for it.
+- :func:`message_backlog`: whether a client's messages still wait to be sent.
+- :func:`put_array` / :func:`put_position`: a handle's array property or position set
+  without viser's generic setter. The setter re-derives the property's type from typing
+  hints, casts, compares with the value held (``np.allclose`` for a position) and copies the
+  array twice: ~0.1 ms a message, which is a tenth of a streamed frame's CPU when a frame
+  sends 2-6 such messages. These build the message the setter would queue and queue it the
+  same way (stamped with the handle's owner, so private scenes stay private); the caller
+  has already decided that the value changed and made it the right dtype.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from viser import _messages as viser_messages
+
+
+def run_javascript(client: Any, source: str) -> None:
+    """Run ``source`` in one client's page (the client runs it with ``new Function(source)()``),
+    on the wire before any later scene message."""
+    client._websock_connection.queue_message(  # noqa: SLF001
+        viser_messages.RunJavascriptMessage(source=source)
+    )
+    client.flush()
+
+
+def message_backlog(client: Any) -> bool:
+    """Whether messages queued for ``client`` (a ``viser.ClientHandle``) still wait to be sent
+    (its link, or the server's sender, is behind). False for a viser without that buffer."""
+    try:
+        buf = client._websock_connection.get_message_buffer()  # noqa: SLF001
+        return len(buf.message_from_id) > 0
+    except AttributeError:
+        return False
+
+
+def put_array(handle: Any, prop: str, value: np.ndarray) -> None:
+    """``handle.<prop> = value`` for an array property (a point cloud's or an arrow set's
+    ``points``), ``value`` already of the property's dtype and owned by the caller's frame:
+    it is queued as is and never written again (the handle keeps a copy, which viser's own
+    setter may later update in place)."""
+    impl = handle._impl  # noqa: SLF001
+    if impl.removed:
+        raise RuntimeError(f"cannot set {prop!r} on a removed {type(handle).__name__}")
+    setattr(impl.props, prop, value.copy())
+    impl.api._queue_scene_message(  # noqa: SLF001
+        viser_messages.SceneNodeUpdateMessage(impl.name, {prop: value}))
+
+
+def put_scalar(handle: Any, prop: str, value: float) -> None:
+    """``handle.<prop> = value`` for a float property (an arrow's ``head_length``)."""
+    impl = handle._impl  # noqa: SLF001
+    if impl.removed:
+        raise RuntimeError(f"cannot set {prop!r} on a removed {type(handle).__name__}")
+    setattr(impl.props, prop, float(value))
+    impl.api._queue_scene_message(  # noqa: SLF001
+        viser_messages.SceneNodeUpdateMessage(impl.name, {prop: float(value)}))
+
+
+def put_position(handle: Any, position: tuple[float, float, float]) -> None:
+    """``handle.position = position`` (three Python floats), sent even when unchanged."""
+    impl = handle._impl  # noqa: SLF001
+    if impl.removed:
+        raise RuntimeError(f"cannot move a removed {type(handle).__name__}")
+    impl.position[:] = position
+    impl.api._queue_scene_message(  # noqa: SLF001
+        viser_messages.SetPositionMessage(impl.name, position))

@@ -1,0 +1,117 @@
+"""The per-frame setters that bypass viser's generic ones (tissue_app.viewer.pinned): what a
+real client receives over a real socket is what viser's own setter sends (same message, same
+values), only to the tab whose scene the handle is in, and the handle reads the new value."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+from timing import poll, until
+
+from tissue_app.viewer.pinned import put_array, put_position, put_scalar
+from tissue_app.viewer.viser_server import create_server
+from tissue_tools.load import free_port
+from tissue_tools.viser_client import ViewerClient, decode_frame
+
+
+class _Recording(ViewerClient):
+    """A viewer client that keeps every scene message it decodes (name -> list of them)."""
+
+    def __init__(self, url: str) -> None:
+        super().__init__(url, decode=True)
+        self.seen: list[tuple[dict, list]] = []
+
+    def _inspect(self, raw: bytes) -> None:
+        msgs, bufs = decode_frame(raw)
+        self.seen.extend((m, bufs) for m in msgs)
+
+    def updates(self, name: str, typ: str) -> list[tuple[dict, list]]:
+        return [(m, b) for m, b in self.seen if m.get("type") == typ and m.get("name") == name]
+
+
+def _array(msg: dict, bufs: list, prop: str) -> np.ndarray:
+    ref = msg["updates"][prop]
+    return np.frombuffer(bufs[int(ref["__binary_index"])], dtype=np.dtype(ref["dtype"]))
+
+
+@pytest.fixture
+def two_tabs():
+    server = create_server("127.0.0.1", free_port())
+    loop = asyncio.new_event_loop()
+    tabs = [_Recording(f"http://127.0.0.1:{server.get_port()}/") for _ in range(2)]
+    try:
+        for tab in tabs:
+            loop.run_until_complete(tab.connect())
+        assert poll(lambda: len(server.get_clients()) == 2, 10.0)
+        clients = sorted(server.get_clients().values(), key=lambda c: c.client_id)
+        yield server, loop, tabs, clients
+    finally:
+        for tab in tabs:
+            loop.run_until_complete(tab.close())
+        loop.close()
+        server.stop()
+
+
+def _pump(loop, pred) -> None:
+    """Let the clients read until ``pred()`` holds (a few seconds at most on a loaded machine)."""
+    assert loop.run_until_complete(until(pred, 5.0))
+
+
+def test_put_array_and_put_position_send_what_the_setters_send_to_that_tab_only(two_tabs):
+    server, loop, (mine, other), (client, _) = two_tabs
+    cloud = client.scene.add_point_cloud("/t/lattice", np.zeros((5, 3), np.float32),
+                                         colors=(0, 0, 0), point_size=0.0, precision="float32")
+    frame = client.scene.add_frame("/t", show_axes=False)
+    arrow = client.scene.add_arrows("/t/arrow", np.zeros((1, 2, 3), np.float32), colors=(1, 2, 3),
+                                    shaft_radius=0.1, head_radius=0.2, head_length=0.5)
+    rows_a = np.arange(15, dtype=np.float32).reshape(5, 3)
+    rows_b = rows_a + 100.0
+    cloud.points = rows_a  # viser's setter, for comparison
+    frame.position = (1.0, 2.0, 3.0)
+    client.flush()
+    _pump(loop, lambda: mine.updates("/t", "SetPositionMessage"))
+    put_array(cloud, "points", rows_b)
+    put_position(frame, (4.0, 5.0, 6.0))
+    put_scalar(arrow, "head_length", 0.25)
+    client.flush()
+    _pump(loop, lambda: mine.updates("/t/arrow", "SceneNodeUpdateMessage"))
+
+    sets = mine.updates("/t/lattice", "SceneNodeUpdateMessage")
+    assert len(sets) == 2, [m for m, _ in mine.seen if m.get("name") == "/t/lattice"]
+    (by_setter, b1), (by_put, b2) = sets
+    assert by_setter.keys() == by_put.keys()  # same fields, owner stamp included
+    assert by_setter["owner"] == by_put["owner"] != ""  # a private scene's stamp
+    assert np.array_equal(_array(by_setter, b1, "points"), rows_a.ravel())
+    assert np.array_equal(_array(by_put, b2, "points"), rows_b.ravel())
+    moves = mine.updates("/t", "SetPositionMessage")
+    assert [tuple(m["position"]) for m, _ in moves] == [(1.0, 2.0, 3.0), (4.0, 5.0, 6.0)]
+    assert moves[0][0].keys() == moves[1][0].keys()
+    heads = mine.updates("/t/arrow", "SceneNodeUpdateMessage")
+    assert [m["updates"] for m, _ in heads] == [{"head_length": 0.25}]
+
+    # the handles read what was put, from a copy the caller's array is not
+    assert np.array_equal(cloud.points, rows_b) and cloud.points is not rows_b
+    assert tuple(frame.position) == (4.0, 5.0, 6.0) and arrow.head_length == 0.25
+    # nothing of a tab's private scene reaches the other tab
+    assert not [m for m, _ in other.seen if str(m.get("name", "")).startswith("/t")]
+
+
+def test_put_on_a_removed_handle_raises_and_sends_nothing(two_tabs):
+    server, loop, (mine, _), (client, _) = two_tabs
+    cloud = client.scene.add_point_cloud("/gone", np.zeros((2, 3), np.float32), colors=(0, 0, 0),
+                                         point_size=0.0, precision="float32")
+    frame = client.scene.add_frame("/gone_frame", show_axes=False)
+    cloud.remove()
+    frame.remove()
+    marker = client.scene.add_frame("/after", show_axes=False)
+    with pytest.raises(RuntimeError, match="removed"):
+        put_array(cloud, "points", np.ones((2, 3), np.float32))
+    with pytest.raises(RuntimeError, match="removed"):
+        put_position(frame, (1.0, 1.0, 1.0))
+    put_position(marker, (2.0, 2.0, 2.0))  # queued after the refused ones
+    client.flush()
+    _pump(loop, lambda: mine.updates("/after", "SetPositionMessage"))
+    assert not mine.updates("/gone", "SceneNodeUpdateMessage")
+    assert not mine.updates("/gone_frame", "SetPositionMessage")
