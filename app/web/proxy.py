@@ -89,10 +89,11 @@ async def proxy_viewer_socket(ws, upstream_url: str, headers: dict[str, str]) ->
     async def down() -> None:
         while True:
             msg = await queue.get()
-            if isinstance(msg, bytes):
-                await asyncio.wait_for(ws.send_bytes(msg), SEND_STALL_S)
-            else:
-                await asyncio.wait_for(ws.send_text(msg), SEND_STALL_S)
+            async with asyncio.timeout(SEND_STALL_S):  # not wait_for: no task per message
+                if isinstance(msg, bytes):
+                    await ws.send_bytes(msg)
+                else:
+                    await ws.send_text(msg)
 
     async def up() -> None:
         while True:

@@ -1,0 +1,74 @@
+"""A viewer client that stops taking messages (suspended, or a link slower than the stream)
+while its socket stays open is dropped by the front's proxy once one message has waited
+``SEND_STALL_S``: both ends are closed and viser forgets the client. The proxy pumps a real
+viser server's stream to a client whose sends never complete (filling real socket buffers
+takes ~30 s at the stream's ~0.2 MB/s; the front's ping would drop it first)."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+
+from timing import limit, poll
+
+import tissue_app.web.proxy as proxy_module
+from tissue_app.viewer.viser_server import create_server
+from tissue_tools.load import free_port
+from tissue_tools.viser_client import camera_message, viser_subprotocol
+
+
+class _StalledClient:
+    """The client side of the proxy (a Starlette WebSocket's methods): it says hello with a
+    camera message, then never takes a message and never says anything more."""
+
+    def __init__(self) -> None:
+        self.scope = {"subprotocols": [viser_subprotocol()]}
+        self.sent = 0
+        self.closed: int | None = None
+        self._hello = True
+
+    async def accept(self, subprotocol=None) -> None:
+        return None
+
+    async def receive(self) -> dict:
+        if self._hello:
+            self._hello = False
+            return {"type": "websocket.receive", "bytes": camera_message()}
+        await asyncio.Event().wait()  # silent for good
+
+    async def send_bytes(self, data: bytes) -> None:
+        self.sent += 1
+        await asyncio.Event().wait()  # the link never drains
+
+    send_text = send_bytes
+
+    async def close(self, code: int = 1000) -> None:
+        self.closed = code
+
+
+def test_a_client_that_stops_taking_messages_is_dropped_after_the_send_stall(monkeypatch,
+                                                                            caplog):
+    monkeypatch.setattr(proxy_module, "SEND_STALL_S", 0.5)
+    caplog.set_level(logging.WARNING, logger="tissue.front")
+    viser = create_server("127.0.0.1", free_port())
+    viser.scene.add_frame("/beat", show_axes=False)
+    client = _StalledClient()
+
+    async def run() -> float:
+        pump = asyncio.ensure_future(proxy_module.proxy_viewer_socket(
+            client, f"ws://127.0.0.1:{viser.get_port()}/", {}))
+        t0 = time.perf_counter()
+        await asyncio.wait_for(pump, limit(10.0))  # hangs without the stall's timeout
+        return time.perf_counter() - t0
+
+    try:
+        took = asyncio.run(run())
+        gone = poll(lambda: not viser.get_clients(), 10.0)
+    finally:
+        viser.stop()
+    assert client.sent >= 1 and client.closed == 1001, (client.sent, client.closed)
+    assert took < limit(3.0), took
+    assert gone, "viser kept the dropped client"
+    assert any("stopped reading" in r.getMessage() for r in caplog.records), \
+        [r.getMessage() for r in caplog.records]
