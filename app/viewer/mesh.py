@@ -68,7 +68,7 @@ from tissue_app.viewer.camera import (
     camera_for_surface,
 )
 from tissue_app.viewer.overlays import Overlays
-from tissue_app.viewer.pinned import put_array, put_position, run_javascript
+from tissue_app.viewer.pinned import put_position, put_prop, run_javascript
 from tissue_app.viewer.surface_stream import lattice_name, lattice_rows, program_source
 from tissue_app.viewer.texture_carrier import keeper_source, texture_carrier_glb
 
@@ -346,7 +346,7 @@ class TissueViewer:
     def _stream_lattice(self, rows: np.ndarray) -> None:
         h = self._lattice_handle
         if h is not None and h.points.shape == rows.shape:
-            put_array(h, "points", rows)  # a fresh array a frame: no setter's cast and copies
+            put_prop(h, "points", rows)  # a fresh array a frame: no setter's cast and copies
             return
         if h is not None:
             h.remove()

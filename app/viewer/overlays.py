@@ -14,7 +14,7 @@ import numpy as np
 import viser
 
 from tissue_app.viewer.camera import surface_frame
-from tissue_app.viewer.pinned import put_array, put_position, put_scalar
+from tissue_app.viewer.pinned import put_position, put_prop
 
 POINTS_NAME = "/tissue/data_points"
 LINES_PREFIX = "/tissue/lines"
@@ -184,9 +184,9 @@ class Overlays:
             look = (float(radius), tuple(color))
             if h is not None and self._arrow_look == look:
                 # In place: a drag updates the arrow every frame.
-                put_array(h, "points", pts)
+                put_prop(h, "points", pts)
                 if h.head_length != head_len:
-                    put_scalar(h, "head_length", head_len)
+                    put_prop(h, "head_length", head_len)
                 if not h.visible:
                     h.visible = True
                 return

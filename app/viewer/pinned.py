@@ -3,7 +3,7 @@
 - :func:`run_javascript`: run JavaScript in one client's page (the texture keeper, the
   display program): viser 1.1.1 has no public call for it.
 - :func:`message_backlog`: whether a client's messages still wait to be sent.
-- :func:`put_array` / :func:`put_position`: a handle's array property or position set
+- :func:`put_prop` / :func:`put_position`: a handle's property or position set
   without viser's generic setter. The setter re-derives the property's type from typing
   hints, casts, compares with the value held (``np.allclose`` for a position) and copies the
   array twice: ~0.1 ms a message, which is a tenth of a streamed frame's CPU when a frame
@@ -39,34 +39,29 @@ def message_backlog(client: Any) -> bool:
         return False
 
 
-def put_array(handle: Any, prop: str, value: np.ndarray) -> None:
-    """``handle.<prop> = value`` for an array property (a point cloud's or an arrow set's
-    ``points``), ``value`` already of the property's dtype and owned by the caller's frame:
-    it is queued as is and never written again (the handle keeps a copy, which viser's own
-    setter may later update in place)."""
+def _live(handle: Any, what: str):
+    """The handle's state; RuntimeError for a removed handle (viser's setters refuse it too:
+    an update to a removed node would re-create it on the client)."""
     impl = handle._impl  # noqa: SLF001
     if impl.removed:
-        raise RuntimeError(f"cannot set {prop!r} on a removed {type(handle).__name__}")
-    setattr(impl.props, prop, value.copy())
+        raise RuntimeError(f"cannot {what} on a removed {type(handle).__name__}")
+    return impl
+
+
+def put_prop(handle: Any, prop: str, value: np.ndarray | float) -> None:
+    """``handle.<prop> = value``: an array property (a point cloud's or an arrow set's
+    ``points``) already of the property's dtype and owned by the caller's frame, queued as is
+    and never written again (the handle keeps a copy, which viser's own setter may later
+    update in place), or a float one (an arrow's ``head_length``)."""
+    impl = _live(handle, f"set {prop!r}")
+    setattr(impl.props, prop, value.copy() if isinstance(value, np.ndarray) else value)
     impl.api._queue_scene_message(  # noqa: SLF001
         viser_messages.SceneNodeUpdateMessage(impl.name, {prop: value}))
 
 
-def put_scalar(handle: Any, prop: str, value: float) -> None:
-    """``handle.<prop> = value`` for a float property (an arrow's ``head_length``)."""
-    impl = handle._impl  # noqa: SLF001
-    if impl.removed:
-        raise RuntimeError(f"cannot set {prop!r} on a removed {type(handle).__name__}")
-    setattr(impl.props, prop, float(value))
-    impl.api._queue_scene_message(  # noqa: SLF001
-        viser_messages.SceneNodeUpdateMessage(impl.name, {prop: float(value)}))
-
-
 def put_position(handle: Any, position: tuple[float, float, float]) -> None:
     """``handle.position = position`` (three Python floats), sent even when unchanged."""
-    impl = handle._impl  # noqa: SLF001
-    if impl.removed:
-        raise RuntimeError(f"cannot move a removed {type(handle).__name__}")
+    impl = _live(handle, "move")
     impl.position[:] = position
     impl.api._queue_scene_message(  # noqa: SLF001
         viser_messages.SetPositionMessage(impl.name, position))

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from timing import poll, until
 
-from tissue_app.viewer.pinned import put_array, put_position, put_scalar
+from tissue_app.viewer.pinned import put_position, put_prop
 from tissue_app.viewer.viser_server import create_server
 from tissue_tools.load import free_port
 from tissue_tools.viser_client import ViewerClient, decode_frame
@@ -59,7 +59,7 @@ def _pump(loop, pred) -> None:
     assert loop.run_until_complete(until(pred, 5.0))
 
 
-def test_put_array_and_put_position_send_what_the_setters_send_to_that_tab_only(two_tabs):
+def test_put_prop_and_put_position_send_what_the_setters_send_to_that_tab_only(two_tabs):
     server, loop, (mine, other), (client, _) = two_tabs
     cloud = client.scene.add_point_cloud("/t/lattice", np.zeros((5, 3), np.float32),
                                          colors=(0, 0, 0), point_size=0.0, precision="float32")
@@ -72,9 +72,9 @@ def test_put_array_and_put_position_send_what_the_setters_send_to_that_tab_only(
     frame.position = (1.0, 2.0, 3.0)
     client.flush()
     _pump(loop, lambda: mine.updates("/t", "SetPositionMessage"))
-    put_array(cloud, "points", rows_b)
+    put_prop(cloud, "points", rows_b)
     put_position(frame, (4.0, 5.0, 6.0))
-    put_scalar(arrow, "head_length", 0.25)
+    put_prop(arrow, "head_length", 0.25)
     client.flush()
     _pump(loop, lambda: mine.updates("/t/arrow", "SceneNodeUpdateMessage"))
 
@@ -107,7 +107,7 @@ def test_put_on_a_removed_handle_raises_and_sends_nothing(two_tabs):
     frame.remove()
     marker = client.scene.add_frame("/after", show_axes=False)
     with pytest.raises(RuntimeError, match="removed"):
-        put_array(cloud, "points", np.ones((2, 3), np.float32))
+        put_prop(cloud, "points", np.ones((2, 3), np.float32))
     with pytest.raises(RuntimeError, match="removed"):
         put_position(frame, (1.0, 1.0, 1.0))
     put_position(marker, (2.0, 2.0, 2.0))  # queued after the refused ones
