@@ -20,9 +20,11 @@ own (:mod:`tissue_app.runtime.classroom`, :mod:`tissue_app.viewer.classtabs`).
 from __future__ import annotations
 
 import contextlib
+import faulthandler
 import io
 import ipaddress
 import logging
+import os
 import secrets
 import signal
 import socket
@@ -68,6 +70,9 @@ KEEP_ALIVE_S = 5.0
 STOP_BUDGET_S = 2.5
 #: on stop, requests still running get this long before the front closes them (s)
 GRACE_S = 1.0
+#: a process still alive this long after SIGTERM / Ctrl-C writes every thread's stack to
+#: stderr and exits with code 1 (a thread blocked somewhere must not keep it alive) (s)
+EXIT_DEADLINE_S = 10.0
 def is_loopback(host: str) -> bool:
     if host in ("localhost", ""):
         return host == "localhost"
@@ -479,7 +484,22 @@ def serve(scene: str = "heart", settings: ServeSettings = DEFAULTS) -> int:
         while not stop.is_set():
             stop.wait(0.5)
     finally:
+        exit_guard(EXIT_DEADLINE_S)
         srv.stop()
         print("stopped", flush=True)
     return 0
 
+
+def exit_guard(after_s: float) -> None:
+    """End the process ``after_s`` seconds from now if it is still alive then (stopping, or
+    the interpreter waiting for a thread at exit): every thread's stack goes to stderr, so
+    the log names what held it, and the exit code is 1."""
+    def guard() -> None:
+        time.sleep(after_s)
+        print(f"ERROR the server did not stop within {after_s:g} s; every thread's stack:",
+              file=sys.stderr, flush=True)
+        faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+        sys.stderr.flush()
+        os._exit(1)
+
+    threading.Thread(target=guard, name="exit-guard", daemon=True).start()

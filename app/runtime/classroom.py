@@ -29,6 +29,7 @@ from typing import Any
 
 from tissue.changes import plan_change
 from tissue.names import FAMILY_NAMES
+from tissue_app.runtime.loop import SimulationStopped
 from tissue_app.runtime.sessions import DEFAULT_ID, Session, SessionManager
 
 #: rows of the lecturer's table at most (watching tabs and students' sessions)
@@ -173,12 +174,23 @@ class Classroom:
         """Apply ``patch`` (``Simulation.update_params``' layout) to the lecturer's and every
         student's session; SceneError naming the field (and nothing changed) when any
         session refuses it. The ids of the sessions changed."""
-        targets = self._targets()
-        for e in targets:  # every check before any change: a refused push changes nothing
-            e.loop.call(lambda sim: plan_change(sim, patch))
+        targets = self._live(self._targets(), lambda sim: plan_change(sim, patch))
+        # every check before any change: a refused push changes nothing
+        return [e.id for e in self._live(targets, lambda sim: sim.update_params(patch))]
+
+    def _live(self, targets: list[Session], fn: Callable[[Any], Any]) -> list[Session]:
+        """Run ``fn`` in each target's simulation thread; the targets it ran in. A student's
+        session that ended meanwhile is left out; the lecturer's raises (the server stops)."""
+        done = []
         for e in targets:
-            e.loop.call(lambda sim: sim.update_params(patch))
-        return [e.id for e in targets]
+            try:
+                e.loop.call(fn)
+            except SimulationStopped:
+                if e is self.lecturer:
+                    raise
+                continue
+            done.append(e)
+        return done
 
     def push_scene(self, spec: Any) -> list[str]:
         """Load scene ``spec`` in the lecturer's and every student's session (each its own
@@ -195,9 +207,12 @@ class Classroom:
         snap = self.snapshot()
         done = []
         for e in self.students():
-            if e.loop.simulation.scene.name != snap.scene.name:
-                e.loop.replace_simulation(self.build(snap.scene.model_copy(deep=True)))
-            e.loop.call(lambda sim: adopt(sim, snap))
+            try:
+                if e.loop.simulation.scene.name != snap.scene.name:
+                    e.loop.replace_simulation(self.build(snap.scene.model_copy(deep=True)))
+                e.loop.call(lambda sim: adopt(sim, snap))
+            except SimulationStopped:
+                continue  # ended meanwhile: nothing to reset
             done.append(e.id)
         return done
 

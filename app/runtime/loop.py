@@ -43,6 +43,11 @@ SKIP_MAX_S = 0.25
 Listener = Callable[[FrameInfo], None]
 
 
+class SimulationStopped(RuntimeError):
+    """A command reached a loop that has been stopped (a session ended, or the server is
+    stopping): nothing ran, and nobody waits for an answer that cannot come."""
+
+
 def _quantile(ordered: list[float], q: float) -> float:
     """The ``q`` quantile (0..1) of an ascending list, interpolated linearly between the
     two nearest ranks (numpy's default, ``np.quantile``); 0.0 for an empty list."""
@@ -72,6 +77,7 @@ class SimulationLoop:
         self.skipped_frames = 0  # frames not computed: at rest, and no viewer would show them
         self._thread: threading.Thread | None = None
         self._running = threading.Event()
+        self._stopped = False  # set once by stop(): no command is queued after it
         self._dormant = False
         self._latest: FrameInfo | None = None
         self._frame_times: deque[float] = deque(maxlen=240)
@@ -92,11 +98,16 @@ class SimulationLoop:
         self._thread.start()
 
     def stop(self, timeout: float = 5.0) -> None:
+        """Stop the thread (waiting up to ``timeout`` s for its frame to end); every command
+        still queued, and every later one, fails with :class:`SimulationStopped`."""
+        with self._lock:
+            self._stopped = True
         self._running.clear()
         self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout)
             self._thread = None
+        self._fail_pending()
         close = getattr(self._sim, "close", None)
         if close is not None:
             close()
@@ -138,14 +149,30 @@ class SimulationLoop:
         """Queue ``fn(sim)`` for the simulation thread; the future gets its result. An async
         caller awaits it (``asyncio.wrap_future``) without holding a worker thread."""
         fut: Future = Future()
-        if not self.running:
+        with self._lock:
+            if self._stopped:
+                fut.set_exception(SimulationStopped(f"the {self._name} simulation has stopped"))
+                return fut
+            queued = self.running
+            if queued:
+                self._queue.append((fn, fut))
+        if not queued:
             # Not started (tests, batch): run inline, there is no other thread.
             self._run_command(fn, fut)
             return fut
-        with self._lock:
-            self._queue.append((fn, fut))
         self._wake.set()
         return fut
+
+    def _fail_pending(self) -> None:
+        """After the thread's last frame: fail the commands nobody will run (their callers
+        would wait out their timeouts, and a server's stop would wait for those callers)."""
+        with self._lock:
+            queued = list(self._queue)
+            self._queue.clear()
+            self._keyed.clear()
+        for _fn, fut in queued:
+            if fut is not None and not fut.done():
+                fut.set_exception(SimulationStopped(f"the {self._name} simulation has stopped"))
 
     def add_listener(self, fn: Listener) -> None:
         with self._lock:
@@ -371,3 +398,4 @@ class SimulationLoop:
             next_tick += period
             if next_tick < time.perf_counter() - period:
                 next_tick = time.perf_counter()  # fell behind: no catch-up burst
+        self._fail_pending()

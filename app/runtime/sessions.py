@@ -55,7 +55,7 @@ from typing import Any, Literal
 from tissue.errors import ParameterError
 from tissue.names import SERVE_MODES
 from tissue_app.runtime.journal import Record, SessionJournal
-from tissue_app.runtime.loop import SimulationLoop
+from tissue_app.runtime.loop import SimulationLoop, SimulationStopped
 from tissue_app.serve_settings import DEFAULT_MAX_SESSIONS, IDLE_MINUTES, SESSIONS_PER_CLIENT
 
 log = logging.getLogger("tissue.sessions")
@@ -88,7 +88,8 @@ class Session:
     time of the last REST call or client event (the idle clock). ``key``: the secret that
     makes its holder an owner; ``owner``: the browser-owner id of the tab or REST client
     that made it (None: unknown); ``client``: the address key of its maker (counted by
-    ``sessions_per_client``; None for the lecturer's and the default session)."""
+    ``sessions_per_client``; None for the lecturer's and the default session). ``views``
+    and ``ended`` change under the manager's lock."""
 
     id: str
     loop: SimulationLoop
@@ -100,6 +101,7 @@ class Session:
     last_used: float = field(default_factory=time.monotonic)
     clients: set[int] = field(default_factory=set)
     views: dict[int, Any] = field(default_factory=dict)  # client id (or -1: shared) -> view
+    ended: bool = False  # released (or the server stopped): no view is added any more
 
     def touch(self) -> None:
         """Count as used now (the idle clock restarts) and wake the session if dormant."""
@@ -203,6 +205,8 @@ class SessionManager:
             entries = list(self._sessions.values())
             self._sessions.clear()
             self._by_client.clear()
+            for e in entries:
+                e.ended = True
         for e in entries:
             self._close(e)
         if self._reaper is not None:
@@ -266,6 +270,8 @@ class SessionManager:
         (the maker's address key; None: not counted) made ``sessions_per_client`` live
         sessions already."""
         with self._lock:
+            if self._stop.is_set():
+                raise SimulationStopped("the server is stopping: no new session")
             if self._counted() >= self.max_sessions:
                 self.refused += 1
                 raise SessionLimitError(
@@ -289,7 +295,12 @@ class SessionManager:
         entry = Session(sid, sess, origin, owner=owner, client=client)
         with self._lock:
             self._reserved -= 1
-            self._sessions[sid] = entry
+            stopping = self._stop.is_set()
+            if not stopping:
+                self._sessions[sid] = entry
+        if stopping:  # stop() ran while this one was built: it is never started
+            sess.stop()
+            raise SimulationStopped("the server is stopping: no new session")
         self._record(entry)
         sess.start()
         log.info("session %s created (%s); %d sessions", sid, origin, self.count())
@@ -304,6 +315,8 @@ class SessionManager:
             entry = self._sessions.pop(sid, None)
             if entry is None:
                 return False
+            entry.ended = True
+            shown = sorted(entry.views)  # a tab whose view is still being built: _show tells it
             for cid in entry.clients:
                 self._by_client.pop(cid, None)
             if entry.owner is not None and not entry.clients:
@@ -311,7 +324,7 @@ class SessionManager:
         self._close(entry)
         if self.journal is not None:  # after its loop stopped: no later write brings it back
             self.journal.remove(sid)
-        for cid in sorted(entry.clients):
+        for cid in shown:
             self._tell(cid, f"Your tissue (session `{sid}`) is gone: {why}.", ended=True)
         log.info("session %s released (%s); %d sessions", sid, why, self.count())
         return True
@@ -356,11 +369,10 @@ class SessionManager:
                 entry = self._shown_to(owner)
             if entry is None:
                 entry = self.create(origin="tab", owner=owner, client=client)
-        with self._lock:
-            entry.clients.add(int(client_id))
-            self._by_client[int(client_id)] = entry.id
         if self.mode == "private" and self.show is not None:
-            entry.views[int(client_id)] = self.show(target, entry)
+            self._show(entry, client_id, lambda: self.show(target, entry))
+        else:
+            self._add_client(entry, client_id)
         entry.touch()
         if released is not None:
             self._tell(client_id, f"Your earlier tissue is gone ({released}); this is a new "
@@ -378,11 +390,40 @@ class SessionManager:
     def watch(self, entry: Session, client_id: int, show: Callable[[], Any]) -> None:
         """Tab ``client_id`` shows ``entry`` through the view ``show()`` builds (class mode:
         a student watching the lecturer's session); :meth:`detach` ends it."""
+        self._show(entry, client_id, show)
+        entry.touch()
+
+    def _add_client(self, entry: Session, client_id: int) -> None:
         with self._lock:
             entry.clients.add(int(client_id))
             self._by_client[int(client_id)] = entry.id
-        entry.views[int(client_id)] = show()
-        entry.touch()
+
+    def _show(self, entry: Session, client_id: int, show: Callable[[], Any]) -> None:
+        """Count tab ``client_id`` on ``entry`` and keep the view ``show()`` builds. When the
+        session ends while the view is built (its owner or the lecturer ended it, the server
+        stops) the view is closed, the tab is counted nowhere, and SimulationStopped tells
+        the caller, who tells the tab (:meth:`delete` tells only the tabs with a view)."""
+        cid = int(client_id)
+        self._add_client(entry, cid)
+        try:
+            view = show()
+        except BaseException:
+            self._uncount(entry, cid)
+            raise
+        with self._lock:
+            ended = entry.ended
+            if not ended:
+                entry.views[cid] = view
+        if ended:
+            view.close()
+            self._uncount(entry, cid)
+            raise SimulationStopped(f"session {entry.id} ended while its view was built")
+
+    def _uncount(self, entry: Session, cid: int) -> None:
+        with self._lock:
+            entry.clients.discard(cid)
+            if self._by_client.get(cid) == entry.id:
+                del self._by_client[cid]
 
     def _made_by(self, client: str | None) -> int:
         """Live sessions made by ``client`` (an address key; None: not counted). Lock held."""

@@ -11,6 +11,7 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
+from tissue_app.runtime.loop import SimulationStopped
 from tissue_app.runtime.sessions import SessionLimitError
 from tissue_app.viewer.tabs import Tabs, show_full_notice
 from tissue_app.viewer.view import ClientTarget
@@ -54,7 +55,12 @@ class ClassTabs(Tabs):
             return
         if readonly:
             self._watch_panel(client)
-        m.watch(entry, cid, lambda: self.show(ClientTarget(client), entry, readonly))
+        try:
+            m.watch(entry, cid, lambda: self.show(ClientTarget(client), entry, readonly))
+        except SimulationStopped:  # its own session ended meanwhile, or the server stops
+            self.classroom.tab_left(cid)
+            self.lost(cid)
+            return
         if cid not in self.viser.get_clients():
             self.disconnect(client)  # left while its view was built
 
@@ -84,13 +90,19 @@ class ClassTabs(Tabs):
             except SessionLimitError as exc:
                 show_full_notice(client, exc)
                 return
+            except SimulationStopped:
+                return  # the server is stopping: the tab is about to lose its connection
             self.sessions.detach(cid)  # the watching view stops
             self.classroom.tab_left(cid)
             if cid not in self.viser.get_clients():
                 return  # left meanwhile: the session waits for its reload (or idles out)
             client.gui.reset()
-            self.sessions.watch(entry, cid, lambda: self.show(ClientTarget(client), entry,
-                                                              False))
+            try:
+                self.sessions.watch(entry, cid, lambda: self.show(ClientTarget(client), entry,
+                                                                  False))
+            except SimulationStopped:  # the lecturer ended it while its view was built
+                self.lost(cid)
+                return
             log.info("client %s took its own tissue: session %s", cid, entry.id)
         finally:
             with self._lock:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 
+from tissue_app.runtime.loop import SimulationStopped
 from tissue_app.runtime.sessions import ClientLimitError, SessionLimitError
 from tissue_app.viewer.view import ClientTarget
 
@@ -52,8 +53,16 @@ class Tabs:
         except SessionLimitError as exc:
             show_full_notice(client, exc)
             return
+        except SimulationStopped:
+            self.lost(client.client_id)
+            return
         if client.client_id not in self.viser.get_clients():
             self.sessions.detach(client.client_id)  # left while its session was built
+
+    def lost(self, client_id: int) -> None:
+        """The session a tab was opening ended meanwhile (ended by its owner or the lecturer,
+        or the server is stopping): the tab is told and offered a new one."""
+        self.notify(client_id, "Your tissue ended while it was being opened.", ended=True)
 
     def notify(self, client_id: int, text: str, ended: bool) -> None:
         """Tell tab ``client_id`` about its session in a modal; ``ended``: the session it

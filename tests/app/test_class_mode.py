@@ -333,6 +333,43 @@ def test_a_refused_push_changes_nothing_and_names_the_field(server):
         assert both() == before and _k(before[1]) == 3.0
 
 
+def _told(tab: ClassTab) -> str | None:
+    """The notice that the tab's session ended, if it has one."""
+    return next((t for t in tab.texts if "ended while" in t or "is gone" in t), None)
+
+
+def test_a_fork_the_lecturer_ends_while_it_opens_is_told_to_its_tab(server):
+    """The lecturer ends a student's new session the moment it is listed, while its tab's
+    view is still being built (round after round): the tab is told either way, and the
+    module's server logs no traceback and still stops at once (its fixture checks)."""
+    async def one_round(lecturer: httpx.AsyncClient) -> str | None:
+        tab = await _tab(server, STUDENT)
+        try:
+            assert await until(lambda: FORK in tab.buttons, 20)
+            await tab.press(FORK)
+            ended, deadline = None, time.monotonic() + 30
+            while ended is None and time.monotonic() < deadline:
+                ids = [e["id"] for e in (await lecturer.get("/api/sessions")).json()
+                       if e["id"] != "default"]
+                if ids:
+                    ended = ids[0]
+                    r = await lecturer.delete(f"/api/sessions/{ended}")
+                    assert r.status_code == 204, r.text
+            assert ended is not None
+            assert await until(lambda: _told(tab) is not None, 20), tab.texts[-3:]
+            return _told(tab)
+        finally:
+            await tab.close()
+
+    async def run() -> list[str | None]:
+        async with httpx.AsyncClient(base_url=server.api_url, headers=LECTURER,
+                                     timeout=60) as lecturer:
+            return [await one_round(lecturer) for _ in range(4)]
+
+    assert all(asyncio.run(run()))
+    assert "Traceback" not in server.log(), server.log()[-3000:]
+
+
 def test_the_class_bounds_sessions_body_size_and_refresh(server):
     with _http(server) as lecturer, _http(server, STUDENT, "127.0.0.40") as st:
         made = [st.post("/api/sessions") for _ in range(MAX_SESSIONS + 1)]

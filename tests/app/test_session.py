@@ -5,10 +5,11 @@ import threading
 import time
 
 import numpy as np
+import pytest
 from timing import poll
 
 from tissue.simulation import build_simulation
-from tissue_app.runtime.loop import SimulationLoop
+from tissue_app.runtime.loop import SimulationLoop, SimulationStopped
 
 
 def test_commands_run_in_the_simulation_thread_and_frames_publish():
@@ -78,6 +79,33 @@ def test_call_propagates_errors():
         assert session.running
     finally:
         session.stop()
+
+
+def test_a_command_the_stopped_loop_will_never_run_fails_at_once():
+    """A caller waiting on a loop that stops (a session ended, the server stopping) is told at
+    once rather than waiting out its timeout: a server's stop waits for such callers."""
+    session = SimulationLoop(build_simulation("heart"), fps=60)
+    session.start()
+    gate, busy = threading.Event(), threading.Event()
+
+    def hold(_sim):
+        busy.set()
+        gate.wait(10)
+
+    first = session.submit(hold)
+    assert busy.wait(10)  # the thread is inside a command: the next one queues
+    queued = session.submit(lambda sim: sim.params())
+    t0 = time.perf_counter()
+    session.stop(timeout=0.2)  # the thread is still busy when stop returns
+    try:
+        with pytest.raises(SimulationStopped, match="stopped"):
+            queued.result(timeout=2)
+        with pytest.raises(SimulationStopped):
+            session.call(lambda sim: sim.params(), timeout=2)
+        assert time.perf_counter() - t0 < 2.0
+    finally:
+        gate.set()
+    first.result(timeout=10)  # the command running when stop came still ends normally
 
 
 @dataclasses.dataclass(frozen=True)

@@ -9,6 +9,7 @@ from fastapi.testclient import TestClient
 
 from tissue.errors import ParameterError
 from tissue.simulation import build_simulation
+from tissue_app.runtime.loop import SimulationStopped
 from tissue_app.runtime.sessions import SessionLimitError, SessionManager, check_limits
 from tissue_app.web.api import create_api
 from tissue_app.web.context import AppContext, Settings
@@ -242,3 +243,30 @@ def test_a_reload_on_a_full_server_gets_its_own_tissue_back():
         assert m.get(first.id, touch=False).clients == {2}
     finally:
         m.stop()
+
+
+def test_a_session_ended_while_its_tabs_view_is_built_leaves_the_tab_nowhere(manager):
+    """The lecturer (or the owner) ends a session while a tab's view of it is being built:
+    the view's first read fails at once with SimulationStopped (not after the 30 s call
+    timeout, which held a stopping server past its SIGKILL), and the tab is counted on no
+    session; a REST request to it is a 503 that says so, and a stopped manager makes none."""
+    entry = manager.create()
+
+    def show():
+        manager.delete(entry.id, "ended by the lecturer")
+        return entry.loop.call(lambda sim: sim.params())  # what a view's panel reads first
+
+    t0 = time.perf_counter()
+    with pytest.raises(SimulationStopped):
+        manager.watch(entry, 7, show)
+    assert time.perf_counter() - t0 < 5.0
+    assert manager.for_client(7) is None and 7 not in entry.clients and not entry.views
+    manager.stop()
+    with pytest.raises(SimulationStopped, match="stopping"):
+        manager.create()
+
+
+def test_a_request_to_a_stopped_simulation_is_a_503_naming_it(manager, api):
+    manager.default.loop.stop()
+    r = api.get("/api/params")
+    assert r.status_code == 503 and "has stopped" in r.json()["detail"], r.text

@@ -7,6 +7,9 @@ from __future__ import annotations
 
 import asyncio
 import signal
+import subprocess
+import sys
+import textwrap
 import time
 
 import httpx
@@ -75,3 +78,27 @@ def test_sigterm_stops_a_busy_server_within_3_s():
         assert "Traceback" not in srv.log(), srv.log()[-2000:]
     finally:
         srv.stop()
+
+
+def test_a_thread_that_would_keep_a_stopping_server_alive_is_named_and_the_process_ends():
+    """The backstop behind every bounded stop: a process still alive ``after_s`` after its stop
+    began (here a non-daemon thread the interpreter would wait for at exit forever) writes
+    every thread's stack to stderr and exits with code 1."""
+    code = textwrap.dedent("""
+        import threading, time
+        from tissue_app.server import exit_guard
+
+        def stuck_in_a_call():
+            time.sleep(120)
+
+        threading.Thread(target=stuck_in_a_call, name="stuck").start()  # not a daemon
+        exit_guard(1.0)
+    """)
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=60)
+    took = time.perf_counter() - t0
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    assert "did not stop within 1 s" in proc.stderr
+    assert "stuck_in_a_call" in proc.stderr  # the stack names what held the process
+    assert took < 1.0 + limit(10.0), f"{took:.1f} s"

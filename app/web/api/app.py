@@ -27,6 +27,7 @@ import tissue
 from tissue.errors import TissueError
 from tissue.scene import Scene, builtin_scene_names, resolve_scene
 from tissue.studies.scenes import NO_FILE_SOURCES
+from tissue_app.runtime.loop import SimulationStopped
 from tissue_app.web.api import schemas as s
 from tissue_app.web.api.calibrate import CalibrationJobs, build_calibrate_router
 from tissue_app.web.api.classroom import build_class_router
@@ -386,6 +387,11 @@ def create_api(ctx: AppContext) -> FastAPI:
             headers["Allow"] = ", ".join(methods)
         return JSONResponse(status_code=exc.status_code, content={"detail": exc.detail},
                             headers=headers)
+
+    @api.exception_handler(SimulationStopped)
+    async def _stopped(_request: Request, exc: SimulationStopped):
+        return JSONResponse(status_code=503, content={"detail": f"{exc} (the session ended, or "
+                                                      "the server is stopping)"})
 
     @api.exception_handler(TimeoutError)
     async def _timeout(_request: Request, exc: TimeoutError):
