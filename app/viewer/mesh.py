@@ -40,8 +40,9 @@ loop (``async``, so phases arrive in order) and must only post a command.
 
 Around it: the server's set-up in :mod:`.viser_server`, the carrier and keeper in
 :mod:`.texture_carrier`, viser's private API in :mod:`.pinned`, the overlays (points, lines,
-the drag's markers) in :mod:`.overlays` (``viewer.overlays``), the camera framing and the
-follow's low-pass in :mod:`.camera`, the demo in :mod:`tissue_tools.viewer_demo`.
+the drag's markers) in :mod:`.overlays` (``viewer.overlays``), the tabs' drags in
+:mod:`.drags` (``viewer.drags``), the camera framing and the follow's low-pass in
+:mod:`.camera`, the demo in :mod:`tissue_tools.viewer_demo`.
 """
 
 from __future__ import annotations
@@ -52,7 +53,6 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from typing import Literal
 
 import numpy as np
 import viser
@@ -67,6 +67,7 @@ from tissue_app.viewer.camera import (
     View,
     camera_for_surface,
 )
+from tissue_app.viewer.drags import DragCallback, PointerDrags
 from tissue_app.viewer.overlays import Overlays
 from tissue_app.viewer.pinned import put_position, put_prop, run_javascript
 from tissue_app.viewer.surface_stream import lattice_name, lattice_rows, program_source
@@ -77,10 +78,6 @@ log = logging.getLogger(__name__)
 
 #: The follow shift is re-sent when it moved more than this (data units: 0.1 um).
 FOLLOW_SEND_TOL = 1e-4
-
-DragPhase = Literal["start", "update", "end"]
-#: on_drag(client_id, phase, hit_point (3,) float64, pointer_point (3,) float64)
-DragCallback = Callable[[int, str, np.ndarray, np.ndarray], None]
 
 
 # --------------------------------------------------------------------------- helpers
@@ -160,9 +157,6 @@ class TissueViewer:
         self.carrier_name = f"{name}_texture"
         self.attach_texture = bool(attach_texture)
         self._lock = threading.RLock()
-        self._drag_cb: DragCallback | None = on_drag
-        # client id -> (hit, pointer, perf_counter time of its last start / update)
-        self._active_drags: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
         self._topology_key = 0
         self._closed = False
         self.n_updates = 0
@@ -177,7 +171,7 @@ class TissueViewer:
         self._pages: dict[int, tuple[int, int]] = {}  # client -> canvas (w, h) it is framed for
         self.panel_px = PANEL_PX  # the GUI panel's width over the canvas (0: none, screenshots)
         self.follower = Follower()
-        self._drag_shift: dict[int, np.ndarray] = {}  # client -> follow shift at its grab
+        self.drags = PointerDrags(self._lock, lambda: self.follower.shift, on_drag)
         self._sent_shift = np.zeros(3)
         # The frame all tissue nodes hang under; "follow" moves it by -shift.
         self._root = server.scene.add_frame(ROOT_NAME, show_axes=False)
@@ -229,9 +223,8 @@ class TissueViewer:
 
         @handle.on_drag("left")
         async def _drag(event: viser.SceneNodeDragEvent) -> None:
-            self._forward_drag(
-                event.client_id, event.phase, event.start_position, event.end_position
-            )
+            self.drags.forward(event.client_id, event.phase, event.start_position,
+                               event.end_position)
 
         return handle
 
@@ -297,7 +290,7 @@ class TissueViewer:
                 centre = v32.mean(axis=0, dtype=np.float64)
             self._centre = centre
             self.n_updates += 1
-            if self._active_drags:  # hold the view: the target stays under the pointer
+            if self.drags.held():  # hold the view: the target stays under the pointer
                 self.follower.hold(t0)
             elif self.follower.step(centre, t0):
                 self._place_root()
@@ -472,46 +465,15 @@ class TissueViewer:
         return True
 
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
-        # A client that leaves mid-drag never sends "end": synthesise it so no
-        # force is left behind.
         with self._lock:
-            last = self._active_drags.pop(client.client_id, None)
             self._pages.pop(client.client_id, None)
-        if last is not None:
-            self._call_drag(client.client_id, "end", last[0], last[1])
+        self.drags.left(client.client_id)
 
     # ---------------------------------------------------------------- drag
 
     def set_drag_callback(self, callback: DragCallback | None) -> None:
-        """Set ``callback(client_id, phase, hit_point, pointer_point)`` for drags on the mesh.
-
-        phase: "start" | "update" | "end". hit_point (3,) float64: world point
-        where the press hit the surface (viser's ``start_position``, live).
-        pointer_point (3,) float64: the pointer projected on the camera-facing
-        plane through the hit point (``end_position``). Called on viser's event
-        loop: only post a command (no physics, no blocking). A client that
-        disconnects mid-drag gets a synthetic "end", as does one whose drag outlives
-        its lease (:meth:`expire_drags`).
-        """
-        self._drag_cb = callback
-
-    def _forward_drag(self, client_id: int, phase: str, hit, pointer) -> None:
-        # viser gives world points; the tissue is drawn moved by -shift ("follow"), so its
-        # own coordinates are world + shift, with the shift of the grab's start for the
-        # whole drag (the pointer's offset is what the user sees on screen).
-        with self._lock:
-            if phase == "start" or client_id not in self._drag_shift:
-                self._drag_shift[client_id] = self.follower.shift.copy()
-            shift = self._drag_shift[client_id]
-        hit_a = np.asarray(hit, dtype=np.float64).reshape(3) + shift
-        ptr_a = np.asarray(pointer, dtype=np.float64).reshape(3) + shift
-        with self._lock:
-            if phase == "end":
-                self._active_drags.pop(client_id, None)
-                self._drag_shift.pop(client_id, None)
-            else:
-                self._active_drags[client_id] = (hit_a, ptr_a, time.perf_counter())
-        self._call_drag(client_id, phase, hit_a, ptr_a)
+        """Set the :data:`~tissue_app.viewer.drags.DragCallback` of drags on the mesh."""
+        self.drags.callback = callback
 
     def _centroid(self) -> np.ndarray:
         """The centroid (3,) float64 "follow" follows, as :meth:`update` last stepped it
@@ -533,36 +495,13 @@ class TissueViewer:
         client = self.server.get_clients().get(client_id)
         if client is None:
             return None
-        with self._lock:
-            shift = self._drag_shift.get(client_id, self.follower.shift)
+        shift = self.drags.shift_of(client_id)
         try:
             cam = client.camera.position
         except AssertionError:  # viser: this client never reported a camera (no browser)
             return None
         eye = np.asarray(cam, dtype=np.float64).reshape(3) + shift
         return eye if np.isfinite(eye).all() else None
-
-    def expire_drags(self, lease_s: float) -> list[int]:
-        """End (synthetic "end") every drag whose last start / update is older than
-        ``lease_s`` seconds; returns their client ids. The drag lease: a client that holds
-        a drag without a single pointer update for that long loses it."""
-        now = time.perf_counter()
-        with self._lock:
-            stale = [cid for cid, d in self._active_drags.items() if now - d[2] > lease_s]
-            ended = [(cid, self._active_drags.pop(cid)) for cid in stale]
-        for cid, (hit, ptr, _t) in ended:
-            log.info("drag of client %s ended: no update for %.0f s", cid, lease_s)
-            self._call_drag(cid, "end", hit, ptr)
-        return stale
-
-    def _call_drag(self, client_id: int, phase: str, hit: np.ndarray, ptr: np.ndarray) -> None:
-        cb = self._drag_cb
-        if cb is None:
-            return
-        try:
-            cb(client_id, phase, hit, ptr)
-        except Exception:
-            log.exception("drag callback failed (client %s, phase %s)", client_id, phase)
 
     # ---------------------------------------------------------------- camera
 
@@ -597,7 +536,7 @@ class TissueViewer:
         while paused (no frame needs to come); during a held drag from its end."""
         with self._lock:
             self.follower.enabled = bool(enabled)
-            if enabled and not self._active_drags:
+            if enabled and not self.drags.held():
                 self.follower.snap(self._centroid())
                 self._place_root(force=True)
 

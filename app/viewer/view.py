@@ -191,7 +191,7 @@ class TissueView:
         of viser's sender per frame instead of one per message."""
         if self._closed:
             return
-        self.viewer.expire_drags(DRAG_LEASE_S)  # a drag's lease runs whether or not we send
+        self.viewer.drags.expire(DRAG_LEASE_S)  # a drag's lease runs whether or not we send
         if not self.wants_frame() and not self._must_publish(info):
             self.skipped += 1  # the frame waiting for this tab is sent instead (it culls)
             return

@@ -124,8 +124,8 @@ def test_grab_sphere_sits_on_the_drawn_vertex_nearest_the_grab_for_the_whole_dra
 def test_drag_forwarding_and_disconnect_releases(viewer):
     calls = []
     viewer.set_drag_callback(lambda cid, phase, hit, ptr: calls.append((cid, phase, hit, ptr)))
-    viewer._forward_drag(7, "start", (1.0, 2.0, 3.0), (1.0, 2.0, 3.0))
-    viewer._forward_drag(7, "update", (1.0, 2.0, 3.0), (1.5, 2.0, 3.0))
+    viewer.drags.forward(7, "start", (1.0, 2.0, 3.0), (1.0, 2.0, 3.0))
+    viewer.drags.forward(7, "update", (1.0, 2.0, 3.0), (1.5, 2.0, 3.0))
     assert [c[1] for c in calls] == ["start", "update"]
     assert calls[1][3].dtype == np.float64 and calls[1][3].shape == (3,)
     # Client 7 disconnects mid-drag: a synthetic "end" releases its force.
@@ -242,10 +242,10 @@ def test_follow_holds_the_view_still_while_a_drag_is_held(viewer):
     viewer.set_view("front")  # framing starts the follow
     x = _slide(viewer, 10, 0.2)
     before = np.array(viewer._root.position)
-    viewer._forward_drag(3, "start", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    viewer.drags.forward(3, "start", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
     x = _slide(viewer, 20, 0.2, x)
     np.testing.assert_array_equal(np.array(viewer._root.position), before)
-    viewer._forward_drag(3, "end", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    viewer.drags.forward(3, "end", (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
     _slide(viewer, 20, 0.2, x)
     assert np.abs(np.array(viewer._root.position) - before).max() > 0.5
 
