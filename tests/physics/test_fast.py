@@ -8,6 +8,8 @@ forces, and every integrator. Tolerance: 1e-12 relative to the largest value
 implicit Euler 1e-10 (both solve the same system by CG to rtol 1e-13).
 """
 
+import math
+
 import numpy as np
 import pytest
 
@@ -575,3 +577,70 @@ def test_warmup_compiles_the_banded_step(monkeypatch):
     fast.warmup()
     if num_threads() > 1:
         assert set(calls) == {"float64", "float32"}
+
+
+# ------------------------------------------------------------------ a frame's substeps in one call
+# Integrator.steps (what the frame loop runs) against as many calls of Integrator.step: bit
+# for bit the same states, times and force counts on every scheme and backend; the watchdog's
+# deadline stops it between steps; a step that goes non-finite raises what step raises.
+
+BACKENDS = ("numpy", "numba")
+COUNT = 7  # odd: the newest state is the second buffer
+
+
+def _each(integ, a, b, control, dt, count):
+    for _ in range(count):
+        integ.step(a, b, control, dt)
+        a, b = b, a
+    return a
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("scheme", SCHEMES)
+def test_steps_equal_as_many_steps_bit_for_bit(backend, scheme):
+    model = random_model("dynamic", 3)
+    start = random_state(model, 4, scale=0.05)
+    control = full_control(model, start)
+    runs = []
+    for batch in (True, False):
+        integ = make_integrator(scheme, model, backend=backend)
+        a, b = start.copy(), start.copy()
+        if batch:
+            done, newest, other = integ.steps(a, b, control, 1e-3, COUNT)
+            assert done == COUNT and newest is b and other is a
+        else:
+            newest = _each(integ, a, b, control, 1e-3, COUNT)
+        runs.append((newest, integ.force_evaluations))
+    (x, ex), (y, ey) = runs
+    for name in ("x", "v", "extending", "relax_scale"):
+        np.testing.assert_array_equal(getattr(x, name), getattr(y, name), err_msg=name)
+    assert x.t == y.t and ex == ey > 0
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_passed_deadline_stops_after_one_step(backend):
+    model = random_model("linear", 5)
+    integ = make_integrator("symplectic", model, backend=backend)
+    s = random_state(model, 6, scale=0.05)
+    done, newest, _ = integ.steps(s, s.copy(), None, 1e-3, 16, deadline=0.0)
+    assert done == 1 and newest.t == pytest.approx(s.t + 1e-3)
+    assert integ.steps(s, s.copy(), None, 1e-3, 0)[0] == 0
+    with pytest.raises(Exception, match="dt"):
+        integ.steps(s, s.copy(), None, math.nan, 3)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_step_that_goes_non_finite_raises_what_step_raises(backend):
+    model = random_model("linear", 19, damping=False)
+    start = random_state(model, 20)
+    errors = []
+    for batch in (True, False):
+        integ = make_integrator("explicit", model, backend=backend)
+        a, b = start.copy(), start.copy()
+        with pytest.raises(SimulationDiverged) as err, np.errstate(all="ignore"):
+            if batch:
+                integ.steps(a, b, None, 10.0, 50)  # far past the stable dt: blows up
+            else:
+                _each(integ, a, b, None, 10.0, 50)
+        errors.append((str(err.value), err.value.t))
+    assert errors[0] == errors[1] and "non-finite" in errors[0][0]

@@ -120,7 +120,12 @@ def test_other_parts(result):
     assert a["auto_integrator"] in ("symplectic", "verlet", "implicit") and a["auto_substeps"] >= 1
     assert a["auto_meets"] is True and "cost_ratio" in a and a["hand"]
     assert set(data["part_seconds"]) >= {"explicit", "floor", "implicit", "geometry", "display",
-                                         "frame", "startup", "scene_cost", "autostep"}
+                                         "frame", "substep_batch", "startup", "scene_cost",
+                                         "autostep"}
+    batch = data["substep_batch"]
+    assert {(r["n"], r["mode"]) for r in batch} == {(16, "batch"), (16, "each"), (32, "batch"),
+                                                   (32, "each")}
+    assert all(r["same_state"] and r["median_us"] > 0 for r in batch)
 
 
 def test_step_cost_rows_beside_the_policy_table(result):

@@ -25,6 +25,8 @@ State as input and output is allowed but then loses that guarantee.)
 
 from __future__ import annotations
 
+import math
+import time
 from collections.abc import Mapping
 from types import MappingProxyType
 
@@ -91,6 +93,39 @@ class Integrator:
         self._finish(state_out, t0, dt, kinematics_of(self.model, control))
         return state_out
 
+    def steps(self, a: State, b: State, control=None, dt: float = 1e-3, count: int = 1,
+              deadline: float = math.inf) -> tuple[int, State, State]:
+        """Up to ``count`` steps of ``dt`` (time) from ``a``, alternating between the States
+        ``a`` and ``b`` as :meth:`step` into the other one would; stops early, between steps,
+        once ``time.perf_counter()`` passes ``deadline`` (the frame watchdog). Returns
+        (done, newest, other). Bit for bit ``done`` calls of :meth:`step`; on the compiled
+        backend the per-call work (checks, kinematics, the drags) is done once for all of
+        them (a 16 x 16 frame of 16 substeps: see docs/performance.md). Raises as
+        :meth:`step` does (SimulationDiverged at the step that went non-finite)."""
+        if not (dt > 0 and np.isfinite(dt)):
+            raise ParameterError(f"dt: expected a finite time step > 0, got {dt!r}")
+        dt = float(dt)
+        done = 0
+        batch = self._kernel_steps(a, b, control, dt, count, deadline) \
+            if self._fast is not None else None
+        if batch is not None:
+            done, res = batch
+            self.force_evaluations += res.evaluations * (done + (res.status != res.OK))
+            if done % 2:
+                a, b = b, a
+            if res.status == res.NONFINITE:  # a: the failing step's (intact) input
+                raise self._diverged(a.t, dt, res.first_bad, res.bad_count)
+            if res.status == res.OK or done >= count:
+                return done, a, b
+            # FALLBACK: the per-step path below says why and runs the NumPy reference
+        while done < count:
+            self.step(a, b, control, dt)
+            a, b = b, a
+            done += 1
+            if done < count and time.perf_counter() > deadline:
+                break
+        return done, a, b
+
     def forces(self, state: State, control=None) -> np.ndarray:
         """Total force (N, 3) float64 on ``state`` with this integrator's backend (the
         compiled kernel when attached, else the NumPy reference; equal to 1e-12)."""
@@ -123,6 +158,12 @@ class Integrator:
         """This scheme's step on the compiled kernel: a ``fast.StepResult``, or None when
         this integrator's settings need the NumPy reference (explicit schemes: the fused step)."""
         return self._fast.step(self.name, s, out, control, dt)
+
+    def _kernel_steps(self, a, b, control, dt, count, deadline):
+        """:meth:`steps` on the compiled kernel: (done, last StepResult), or None when each
+        step must go through :meth:`step` (this integrator's settings, a timed thread
+        choice)."""
+        return self._fast.steps(self.name, a, b, control, dt, count, deadline)
 
     def _advance(self, s, out, control, dt):  # pragma: no cover - abstract
         raise NotImplementedError
@@ -234,6 +275,9 @@ class ImplicitEuler(Integrator):
     def notify_model_changed(self) -> None:
         """The masses may have changed: the system's mass diagonal is re-read."""
         self._mass3 = np.repeat(self.model.mass, 3)
+
+    def _kernel_steps(self, a, b, control, dt, count, deadline):
+        return None  # one solve a step: nothing per call to share
 
     def _kernel_step(self, s, out, control, dt):
         if self.solver != "cg":

@@ -300,19 +300,16 @@ class Stepper:
         done = 0
         try:
             with np.errstate(all="ignore"):  # a non-finite result is caught by check_good
-                while done < count:
-                    self.integrator.step(state, scratch, control, dt)
-                    state, scratch = scratch, state
-                    done += 1
-                    if done < count and time.perf_counter() > deadline:
-                        self.watchdog_cuts += 1
-                        now = time.monotonic()
-                        if now - self._recovered_at >= KEEP_RECOVERY_S:
-                            self.message = (f"the frame ran over {WATCHDOG_MS:.0f} ms: {done} "
-                                            f"of {count} steps done (lower substeps or the "
-                                            "lattice)")
-                            self._cut_at = now  # a condition: it holds while frames run over
-                        break
+                if count > 0:
+                    done, state, scratch = self.integrator.steps(state, scratch, control, dt,
+                                                                 count, deadline)
+            if done < count:  # the watchdog cut it
+                self.watchdog_cuts += 1
+                now = time.monotonic()
+                if now - self._recovered_at >= KEEP_RECOVERY_S:
+                    self.message = (f"the frame ran over {WATCHDOG_MS:.0f} ms: {done} "
+                                    f"of {count} steps done (lower substeps or the lattice)")
+                    self._cut_at = now  # a condition: it holds while frames run over
         except STEP_FAILURES as exc:
             # The integrator raised mid-loop: ``self.state`` may be the half-written buffer.
             self.restore_last_good(f"the step failed ({type(exc).__name__}: {exc}): restored "

@@ -21,6 +21,9 @@ never single timings):
     frame       one interactive frame split into phases (drag, substeps,
                 surface, vertex payload) at 32 x 32 physics / 64 x 64 display /
                 16 substeps, both backends
+    substep_batch  a frame's 16 substeps in one Integrator.steps call vs one
+                Integrator.step call each (the compiled backend, heart scene, a drag;
+                N = 16, 32; CPU time)
     startup     fresh-process time to the first physics frame (warm numba cache)
     scene_cost  only what a scene requires: families off, virtual off, at rest
     autostep    the automatic choice vs the cheapest hand-tuned setting that
@@ -55,7 +58,12 @@ from pathlib import Path
 from tissue.files import write_file_text
 from tissue_tools.bench.autostep import bench_autostep
 from tissue_tools.bench.common import jsonable, numba_threads
-from tissue_tools.bench.frame import bench_frame, bench_scene_cost, bench_startup
+from tissue_tools.bench.frame import (
+    bench_frame,
+    bench_scene_cost,
+    bench_startup,
+    bench_substep_batch,
+)
 from tissue_tools.bench.geometry import bench_display, bench_geometry
 from tissue_tools.bench.kernel import bench_explicit, bench_floor, bench_implicit
 from tissue_tools.bench.report import text_table, write_plots
@@ -99,6 +107,7 @@ def run_bench(quick: bool = False, stability: bool = False, log=print, peers: bo
     part("geometry", lambda: bench_geometry(quick, log=log))
     part("display", lambda: bench_display(quick, log=log))
     part("frame", lambda: bench_frame(rounds=5 if quick else 7, log=log))
+    part("substep_batch", lambda: bench_substep_batch(rounds=5 if quick else 9, log=log))
     part("startup", lambda: bench_startup(repeats=1 if quick else 3, log=log))
     part("scene_cost", lambda: bench_scene_cost(N=32 if quick else 64, rounds=5, log=log))
     part("autostep", lambda: bench_autostep(quick, log=log))

@@ -91,6 +91,61 @@ def bench_frame(rounds=7, log=print):
     return rows
 
 
+def _substep_runs(n: int, substeps: int) -> tuple[dict, dict]:
+    """The two contenders of :func:`bench_substep_batch` at N x N, each on a simulation of
+    its own, and the dict each writes its end state's positions to."""
+    ends: dict = {}
+
+    def run(mode: str):
+        sim = _frame_sim("numba", physics=(n, n), substeps=substeps)
+        st = sim.stepper
+
+        def frame():
+            control, dt = sim.control(), sim.scene.physics.dt
+            if mode == "batch":
+                _done, st.state, st._scratch = st.integrator.steps(st.state, st._scratch, control,
+                                                                   dt, substeps)
+            else:
+                a, b = st.state, st._scratch
+                for _ in range(substeps):
+                    st.integrator.step(a, b, control, dt)
+                    a, b = b, a
+                st.state, st._scratch = a, b
+            ends[mode] = st.state.x.copy()
+            sim.state.x[:] = sim.model.rest  # stay near the same state every call
+            sim.state.v[:] = 0.0
+
+        return frame
+
+    return {mode: run(mode) for mode in ("batch", "each")}, ends
+
+
+def bench_substep_batch(sizes=(16, 32), substeps: int = 16, rounds: int = 7, log=print):
+    """A frame's substeps in one :meth:`Integrator.steps` call beside ``substeps`` calls of
+    :meth:`Integrator.step` (what the frame loop did before), on the heart scene at N x N
+    physics with a drag, the compiled backend: rows {"n", "mode" ("batch" | "each"),
+    "median_us" (CPU time of a frame's substeps), "per_substep_us", "substeps",
+    "same_state" (the two ended bit for bit in the same positions)}."""
+    from tissue.physics import fast
+
+    if not fast.NUMBA_AVAILABLE:
+        return []
+    rows = []
+    for n in sizes:
+        fns, ends = _substep_runs(n, substeps)
+        cpu: dict = {}
+        side_by_side(fns, rounds=rounds, block_s=0.02, cpu=cpu)
+        same = bool(np.array_equal(ends["batch"], ends["each"]))
+        for mode in ("batch", "each"):
+            rows.append({"n": n, "mode": mode, "median_us": cpu[mode] * 1e6,
+                         "per_substep_us": cpu[mode] * 1e6 / substeps, "substeps": substeps,
+                         "same_state": same})
+        log(f"substep batch N={n}: {cpu['batch'] * 1e6:.0f} us per frame's {substeps} substeps "
+            f"in one call vs {cpu['each'] * 1e6:.0f} us one call each "
+            f"({cpu['each'] / cpu['batch']:.2f}x), same state: {same}")
+    return rows
+
+
 _STARTUP_CODE = r"""
 import time, json, os
 t0 = time.perf_counter()

@@ -17,6 +17,7 @@ time ``t`` is the caller's.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -414,6 +415,49 @@ class FastKernel:
         return res
 
     def _step(self, scheme, state_in, state_out, control, dt):
+        inputs = self._inputs(scheme, state_in, state_out, control)
+        if isinstance(inputs, StepResult):
+            return inputs
+        return self._run(dt, state_in, state_out, *inputs)
+
+    def steps(self, scheme: str, a, b, control, dt: float, count: int,
+              deadline: float = math.inf) -> tuple[int, StepResult] | None:
+        """Up to ``count`` steps of ``scheme`` from State ``a``, alternating between ``a``
+        and ``b`` (a -> b -> a ...; x, v, extending, relax_scale written and t advanced by
+        ``dt`` each step), the same, bit for bit, as ``count`` calls of :meth:`step` with
+        the per-call work (the checks, kinematics, external forces, the drags' packing) done
+        once for all of them: a frame's substeps share one Control. Stops, between steps,
+        once ``time.perf_counter()`` passes ``deadline``, and at a step that is not OK.
+
+        Returns (done, result): ``done`` steps completed (the newest state is ``b`` when
+        ``done`` is odd, else ``a``); ``result`` the last step's: OK, NONFINITE (that
+        step's output, the other State, holds inf / NaN) or FALLBACK before any step. None
+        when the thread choice is timing steps (each is timed alone: step one at a time).
+        """
+        if self.choice.timing:
+            return None
+        inputs = self._inputs(scheme, a, b, control)
+        if isinstance(inputs, StepResult):
+            return 0, inputs
+        src, dst, t = a, b, a.t
+        done, res = 0, _OK_EVALS[1]
+        while done < count:
+            res = self._run(dt, src, dst, *inputs)
+            if res.status != StepResult.OK:
+                break
+            t += dt
+            dst.t = t
+            src, dst = dst, src
+            done += 1
+            if done < count and time.perf_counter() > deadline:
+                break
+        return done, res
+
+    def _inputs(self, scheme, state_in, state_out, control):
+        """What an explicit step of ``scheme`` needs besides its states, (mode, anchors (N, 3),
+        anchor velocities (N, 3), external forces (N, 3) float64, whether there are any),
+        with the drags of ``control`` packed; a FALLBACK StepResult when the fused step does
+        not apply."""
         mode = _SCHEME_MODE.get(scheme)
         if mode is None:
             return StepResult(StepResult.FALLBACK, reason=f"scheme {scheme!r} has no fused step")
@@ -421,14 +465,17 @@ class FastKernel:
             self._sync()
         if not self.supported:
             return StepResult(StepResult.FALLBACK, reason="a custom stiffness law")
-        x, v, xo, vo = state_in.x, state_in.v, state_out.x, state_out.v
-        if not _c_contiguous(x, v, xo, vo):
+        if not _c_contiguous(state_in.x, state_in.v, state_out.x, state_out.v):
             return StepResult(StepResult.FALLBACK, reason="arrays not C-ordered float64")
         kin = kinematics_of(self.model, control)
-        rest, vel = kin.rest, kin.velocity
         fext, has = self._fext(control)
         self._drags(control)
+        return mode, kin.rest, kin.velocity, fext, has
+
+    def _run(self, dt, state_in, state_out, mode, rest, vel, fext, has) -> StepResult:
+        """One explicit step from :meth:`_inputs`' inputs (t left alone)."""
         stage, ext, sc, a0 = self._stage, state_in.extending, state_in.relax_scale, self._a0
+        x, v, xo, vo = state_in.x, state_in.v, state_out.x, state_out.v
         if mode != MODE_VERLET1:
             nbad = stage(mode, dt, x, v, v, ext, sc, rest, vel, fext, has, xo, vo, state_out.extending,
                          state_out.relax_scale, a0)  # fmt: skip
