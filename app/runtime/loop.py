@@ -90,7 +90,9 @@ class SimulationLoop:
 
     # ---------------------------------------------------------------- lifecycle
     def start(self) -> None:
-        if self._thread is not None:
+        """Start the thread (once; a stopped loop stays stopped: its session was released
+        while it was being built)."""
+        if self._thread is not None or self._stopped:
             return
         self._running.set()
         self._publish(self._sim.frame_info(), 0.0)
@@ -132,8 +134,10 @@ class SimulationLoop:
         """Run ``fn(sim)`` in the simulation thread before the next frame.
 
         With a ``key``, a later post with the same key replaces this one if it
-        has not run yet (latest wins)."""
+        has not run yet (latest wins). A stopped loop drops it (nothing would run it)."""
         with self._lock:
+            if self._stopped:
+                return
             if key is None:
                 self._queue.append((fn, None))
             else:

@@ -101,7 +101,11 @@ class Session:
     last_used: float = field(default_factory=time.monotonic)
     clients: set[int] = field(default_factory=set)
     views: dict[int, Any] = field(default_factory=dict)  # client id (or -1: shared) -> view
-    ended: bool = False  # released (or the server stopped): no view is added any more
+    ended: str | None = None  # why it was released (or the server stopped): no view is added
+
+    def gone_text(self) -> str:
+        """What a tab of this ended session is told (the reason it was released with)."""
+        return f"Your tissue (session `{self.id}`) is gone: {self.ended or 'it ended'}."
 
     def touch(self) -> None:
         """Count as used now (the idle clock restarts) and wake the session if dormant."""
@@ -206,7 +210,7 @@ class SessionManager:
             self._sessions.clear()
             self._by_client.clear()
             for e in entries:
-                e.ended = True
+                e.ended = "the server is stopping"
         for e in entries:
             self._close(e)
         if self._reaper is not None:
@@ -315,7 +319,7 @@ class SessionManager:
             entry = self._sessions.pop(sid, None)
             if entry is None:
                 return False
-            entry.ended = True
+            entry.ended = why
             shown = sorted(entry.views)  # a tab whose view is still being built: _show tells it
             for cid in entry.clients:
                 self._by_client.pop(cid, None)
@@ -325,7 +329,7 @@ class SessionManager:
         if self.journal is not None:  # after its loop stopped: no later write brings it back
             self.journal.remove(sid)
         for cid in shown:
-            self._tell(cid, f"Your tissue (session `{sid}`) is gone: {why}.", ended=True)
+            self._tell(cid, entry.gone_text(), ended=True)
         log.info("session %s released (%s); %d sessions", sid, why, self.count())
         return True
 
@@ -407,17 +411,20 @@ class SessionManager:
         self._add_client(entry, cid)
         try:
             view = show()
+        except SimulationStopped:  # the session's loop stopped under the view's first reads
+            self._uncount(entry, cid)
+            raise SimulationStopped(entry.gone_text()) from None
         except BaseException:
             self._uncount(entry, cid)
             raise
         with self._lock:
-            ended = entry.ended
+            ended = entry.ended is not None
             if not ended:
                 entry.views[cid] = view
         if ended:
             view.close()
             self._uncount(entry, cid)
-            raise SimulationStopped(f"session {entry.id} ended while its view was built")
+            raise SimulationStopped(entry.gone_text())
 
     def _uncount(self, entry: Session, cid: int) -> None:
         with self._lock:

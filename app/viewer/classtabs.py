@@ -57,9 +57,9 @@ class ClassTabs(Tabs):
             self._watch_panel(client)
         try:
             m.watch(entry, cid, lambda: self.show(ClientTarget(client), entry, readonly))
-        except SimulationStopped:  # its own session ended meanwhile, or the server stops
+        except SimulationStopped as exc:  # its own session ended meanwhile, or the server stops
             self.classroom.tab_left(cid)
-            self.lost(cid)
+            self.lost(cid, str(exc))
             return
         if cid not in self.viser.get_clients():
             self.disconnect(client)  # left while its view was built
@@ -100,8 +100,8 @@ class ClassTabs(Tabs):
             try:
                 self.sessions.watch(entry, cid, lambda: self.show(ClientTarget(client), entry,
                                                                   False))
-            except SimulationStopped:  # the lecturer ended it while its view was built
-                self.lost(cid)
+            except SimulationStopped as exc:  # the lecturer ended it while its view was built
+                self.lost(cid, str(exc))
                 return
             log.info("client %s took its own tissue: session %s", cid, entry.id)
         finally:

@@ -53,16 +53,16 @@ class Tabs:
         except SessionLimitError as exc:
             show_full_notice(client, exc)
             return
-        except SimulationStopped:
-            self.lost(client.client_id)
+        except SimulationStopped as exc:  # it ended while its view was built, or the server stops
+            self.lost(client.client_id, str(exc))
             return
         if client.client_id not in self.viser.get_clients():
             self.sessions.detach(client.client_id)  # left while its session was built
 
-    def lost(self, client_id: int) -> None:
+    def lost(self, client_id: int, text: str) -> None:
         """The session a tab was opening ended meanwhile (ended by its owner or the lecturer,
-        or the server is stopping): the tab is told and offered a new one."""
-        self.notify(client_id, "Your tissue ended while it was being opened.", ended=True)
+        or the server is stopping): the tab is told ``text`` (why) and offered a new one."""
+        self.notify(client_id, text, ended=True)
 
     def notify(self, client_id: int, text: str, ended: bool) -> None:
         """Tell tab ``client_id`` about its session in a modal; ``ended``: the session it

@@ -335,12 +335,12 @@ def test_a_refused_push_changes_nothing_and_names_the_field(server):
 
 def _told(tab: ClassTab) -> str | None:
     """The notice that the tab's session ended, if it has one."""
-    return next((t for t in tab.texts if "ended while" in t or "is gone" in t), None)
+    return next((t for t in tab.texts if "is gone: ended by the lecturer" in t), None)
 
 
 def test_a_fork_the_lecturer_ends_while_it_opens_is_told_to_its_tab(server):
     """The lecturer ends a student's new session the moment it is listed, while its tab's
-    view is still being built (round after round): the tab is told either way, and the
+    view is still being built (round after round): the tab is told why either way, and the
     module's server logs no traceback and still stops at once (its fixture checks)."""
     async def one_round(lecturer: httpx.AsyncClient) -> str | None:
         tab = await _tab(server, STUDENT)
@@ -354,9 +354,10 @@ def test_a_fork_the_lecturer_ends_while_it_opens_is_told_to_its_tab(server):
                 if ids:
                     ended = ids[0]
                     r = await lecturer.delete(f"/api/sessions/{ended}")
-                    assert r.status_code == 204, r.text
-            assert ended is not None
-            assert await until(lambda: _told(tab) is not None, 20), tab.texts[-3:]
+                    assert r.status_code == 204, (r.text, server.log()[-2000:])
+            assert ended is not None, server.log()[-2000:]
+            assert await until(lambda: _told(tab) is not None, 20), \
+                (tab.texts[-3:], server.log()[-2000:])
             return _told(tab)
         finally:
             await tab.close()

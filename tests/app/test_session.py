@@ -106,6 +106,9 @@ def test_a_command_the_stopped_loop_will_never_run_fails_at_once():
     finally:
         gate.set()
     first.result(timeout=10)  # the command running when stop came still ends normally
+    assert poll(lambda: not session.running, 10)
+    session.start()  # a session released while it was being built is never started
+    assert not session.running
 
 
 @dataclasses.dataclass(frozen=True)

@@ -257,7 +257,7 @@ def test_a_session_ended_while_its_tabs_view_is_built_leaves_the_tab_nowhere(man
         return entry.loop.call(lambda sim: sim.params())  # what a view's panel reads first
 
     t0 = time.perf_counter()
-    with pytest.raises(SimulationStopped):
+    with pytest.raises(SimulationStopped, match=f"{entry.id}`\\) is gone: ended by the lecturer"):
         manager.watch(entry, 7, show)
     assert time.perf_counter() - t0 < 5.0
     assert manager.for_client(7) is None and 7 not in entry.clients and not entry.views

@@ -233,3 +233,10 @@ def bench_scene_cost(N=64, rounds=7, log=print):
                      "physics_active": bool(sim.physics_active)})  # fmt: skip
     log("scene cost: " + "; ".join(f"{r['case']}/{r['backend']} {r['median_us']:.0f} us" for r in rows))
     return rows
+
+
+if __name__ == "__main__":  # python -m tissue_tools.bench.frame: the substep_batch part alone
+    print(json.dumps({"command": "python -m tissue_tools.bench.frame",
+                      "load_avg": list(os.getloadavg()),
+                      "rows": bench_substep_batch(rounds=15, log=lambda m: print(
+                          m, file=sys.stderr, flush=True))}, indent=1))
