@@ -64,9 +64,7 @@ class GuardedStepper:
             b = state.copy()
             try:
                 with np.errstate(all="ignore"):
-                    for _ in range(d.substeps):
-                        self.integrator.step(a, b, control, d.dt)
-                        a, b = b, a
+                    _done, a, b = self.integrator.steps(a, b, control, d.dt, d.substeps)
                 dev = float(np.abs(a.x - self.model.rest).max()) if self.model.n else 0.0
                 if not dev <= self.bound:
                     raise SimulationDiverged(f"runaway: deviation {dev:.3g} > {self.bound:.3g}", t=state.t, dt=d.dt)

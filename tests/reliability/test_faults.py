@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import threading
 import time
 
@@ -150,19 +151,19 @@ def test_an_exception_in_one_step_is_logged_restored_and_the_loop_keeps_running(
         server, monkeypatch, caplog):
     sim = server.loop.simulation
     failures = server.loop.failures
-    real = sim.integrator.step
+    real = sim.integrator.steps  # a frame's substeps, in one call
     calls = {"n": 0}
 
     def flaky(*args, **kwargs):
         calls["n"] += 1
-        if calls["n"] == 40:
+        if calls["n"] == 3:
             raise IndexError("injected integrator failure")  # a bug (RuntimeError = solver failure, handled like divergence)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(sim.integrator, "step", flaky)
+    monkeypatch.setattr(sim.integrator, "steps", flaky)
     caplog.set_level(logging.ERROR, logger="tissue.loop")
     t, box = _drag_in_background(server, 1.5)
-    assert wait_for(lambda: calls["n"] > 40, 10), "physics did not run"
+    assert wait_for(lambda: calls["n"] > 3, 10), "physics did not run"
     seq = server.loop.latest().seq
     assert wait_for(lambda: server.loop.latest().seq > seq + 10, 5), "the loop stopped"
     t.join(15)
@@ -179,23 +180,23 @@ def test_an_exception_in_one_step_is_logged_restored_and_the_loop_keeps_running(
 def test_nan_or_inf_once_never_reaches_a_client(server, monkeypatch, poison):
     sim = server.loop.simulation
     failures = server.loop.failures
-    real = sim.integrator.step
+    real = sim.integrator.steps  # a frame's substeps, in one call
     calls = {"n": 0}
 
-    def poisoned(state_in, state_out, control=None, dt=1e-3):
+    def poisoned(a, b, control=None, dt=1e-3, count=1, deadline=math.inf):
         calls["n"] += 1
-        out = real(state_in, state_out, control, dt)
-        if calls["n"] == 30:
+        done, newest, other = real(a, b, control, dt, count, deadline)
+        if calls["n"] == 2:
             if poison == "nan-position":
-                state_out.x[5] = np.nan
+                newest.x[5] = np.nan
             elif poison == "inf-velocity":
-                state_out.v[7] = np.inf
-                state_out.x[7] = 1e300
+                newest.v[7] = np.inf
+                newest.x[7] = 1e300
             else:
-                raise SimulationDiverged("injected divergence", t=state_in.t, dt=dt)
-        return out
+                raise SimulationDiverged("injected divergence", t=a.t, dt=dt)
+        return done, newest, other
 
-    monkeypatch.setattr(sim.integrator, "step", poisoned)
+    monkeypatch.setattr(sim.integrator, "steps", poisoned)
     api = server.api_url.rstrip("/")
     states = []
     stop = threading.Event()
@@ -209,7 +210,7 @@ def test_nan_or_inf_once_never_reaches_a_client(server, monkeypatch, poison):
     p = threading.Thread(target=poll, daemon=True)
     p.start()
     t, box = _drag_in_background(server, 1.5)
-    assert wait_for(lambda: calls["n"] > 30, 10)
+    assert wait_for(lambda: calls["n"] > 2, 10)
     t.join(15)
     stop.set()
     p.join(5)
