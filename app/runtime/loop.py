@@ -155,7 +155,7 @@ class SimulationLoop:
         fut: Future = Future()
         with self._lock:
             if self._stopped:
-                fut.set_exception(SimulationStopped(f"the {self._name} simulation has stopped"))
+                fut.set_exception(self._stopped_error())
                 return fut
             queued = self.running
             if queued:
@@ -167,6 +167,9 @@ class SimulationLoop:
         self._wake.set()
         return fut
 
+    def _stopped_error(self) -> SimulationStopped:
+        return SimulationStopped(f"the {self._name} simulation has stopped")
+
     def _fail_pending(self) -> None:
         """After the thread's last frame: fail the commands nobody will run (their callers
         would wait out their timeouts, and a server's stop would wait for those callers)."""
@@ -176,7 +179,7 @@ class SimulationLoop:
             self._keyed.clear()
         for _fn, fut in queued:
             if fut is not None and not fut.done():
-                fut.set_exception(SimulationStopped(f"the {self._name} simulation has stopped"))
+                fut.set_exception(self._stopped_error())
 
     def add_listener(self, fn: Listener) -> None:
         with self._lock:

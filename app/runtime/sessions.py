@@ -60,6 +60,9 @@ from tissue_app.serve_settings import DEFAULT_MAX_SESSIONS, IDLE_MINUTES, SESSIO
 
 log = logging.getLogger("tissue.sessions")
 
+#: what a session asked for after the manager began to stop is refused with
+NO_NEW_SESSION = "the server is stopping: no new session"
+
 Mode = Literal[SERVE_MODES]  # type: ignore[valid-type]
 MODES: tuple[str, ...] = SERVE_MODES
 DEFAULT_ID = "default"
@@ -275,7 +278,7 @@ class SessionManager:
         sessions already."""
         with self._lock:
             if self._stop.is_set():
-                raise SimulationStopped("the server is stopping: no new session")
+                raise SimulationStopped(NO_NEW_SESSION)
             if self._counted() >= self.max_sessions:
                 self.refused += 1
                 raise SessionLimitError(
@@ -304,7 +307,7 @@ class SessionManager:
                 self._sessions[sid] = entry
         if stopping:  # stop() ran while this one was built: it is never started
             sess.stop()
-            raise SimulationStopped("the server is stopping: no new session")
+            raise SimulationStopped(NO_NEW_SESSION)
         self._record(entry)
         sess.start()
         log.info("session %s created (%s); %d sessions", sid, origin, self.count())
