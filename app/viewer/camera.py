@@ -173,10 +173,12 @@ def fit_points(points: np.ndarray, direction: np.ndarray, up: np.ndarray, *,
     panel_px / width``; every point ends within ``margin`` of its half-extents around its
     centre. The look-at starts at the points' box centre moved along the camera's right by
     ``phi d tan(hfov / 2)`` (so that centre projects to the free part's centre); the
-    distance ``d`` is the smallest that fits (bisection; perspective exact). Seen
+    distance ``d`` is the smallest that fits (in closed form, perspective exact: one pass
+    over the points, where a bisection took ~45 projections of them). Seen
     obliquely, the box centre does not project to the middle of the points' projection
     (the near side looks larger), so the look-at is then moved by the projected box's
     offset and the distance fitted again (:data:`CENTRE_PASSES` passes at most)."""
+    direction = np.asarray(direction, dtype=np.float64) / np.linalg.norm(direction)
     w, h = float(page[0]), float(page[1])
     aspect = w / h
     phi = min(max(float(panel_px) / w, 0.0), 0.45)
@@ -193,19 +195,19 @@ def fit_points(points: np.ndarray, direction: np.ndarray, up: np.ndarray, *,
         look = c + phi * d * tx * right
         return CameraPose(position=look + d * direction, look_at=look, up=up)
 
-    def fits(c: np.ndarray, d: float) -> bool:
-        ndc = project_ndc(pose_at(c, d), points, fov_deg, aspect)
-        return bool(np.all(np.abs(ndc[:, 0] + phi) <= margin * (1.0 - phi))
-                    and np.all(np.abs(ndc[:, 1]) <= margin))
-
     def distance(c: np.ndarray) -> float:
-        lo, hi = 0.05 * span, 0.5 * span
-        while not fits(c, hi) and hi < 1e4 * span:
-            lo, hi = hi, 2.0 * hi
-        for _ in range(40):
-            mid = 0.5 * (lo + hi)
-            lo, hi = (lo, mid) if fits(c, mid) else (mid, hi)
-        return hi
+        # Closed form of the smallest fitting distance: with q = (p - c).direction,
+        # r = (p - c).right, u = (p - c).screen_up, a point at distance d has depth d - q
+        # and ndc (r - phi d tx) / ((d - q) tx), (u) / ((d - q) ty): inside the free part
+        # iff d - q >= |r - phi q tx| / (margin (1 - phi) tx) and d - q >= |u| / (margin ty).
+        rel = points - c
+        q, r, u = rel @ direction, rel @ right, rel @ screen_up
+        need = q + np.maximum(np.abs(r - phi * q * tx) / (margin * (1.0 - phi) * tx),
+                              np.abs(u) / (margin * ty))
+        d = float(need.max(initial=0.0))
+        # the depth must stay > 0 (a point on the camera plane does not project), and
+        # never nearer than a twentieth of the points' span
+        return max(d + 1e-12 * span, 0.05 * span)
 
     d = distance(centre)
     for _ in range(CENTRE_PASSES):
