@@ -10,10 +10,13 @@
   sends 2-6 such messages. These build the message the setter would queue and queue it the
   same way (stamped with the handle's owner, so private scenes stay private); the caller
   has already decided that the value changed and made it the right dtype.
+- :func:`guard_message_events`: viser's message buffers made safe to push to from our
+  threads (below).
 """
 
 from __future__ import annotations
 
+import asyncio
 from typing import Any
 
 import numpy as np
@@ -65,3 +68,42 @@ def put_position(handle: Any, position: tuple[float, float, float]) -> None:
     impl.position[:] = position
     impl.api._queue_scene_message(  # noqa: SLF001
         viser_messages.SetPositionMessage(impl.name, position))
+
+
+class _LoopOnlyEvent(asyncio.Event):
+    """A message buffer's wake-up event whose ``set()`` acts only in the buffer's own event
+    loop. viser 1.1.1's ``AsyncMessageBuffer.push`` calls ``message_event.set()`` in the
+    pushing thread (a session's simulation thread) as well as through
+    ``call_soon_threadsafe``; ``asyncio.Event`` is not thread-safe, and that direct call
+    walks the waiters while the loop adds one ("RuntimeError: deque mutated during
+    iteration" in a frame's publish, the frame lost). Every push is followed by the
+    thread-safe call (at once, or at the end of its ``atomic()`` block), so the direct one
+    can be left out: it has no other reader."""
+
+    _owner: asyncio.AbstractEventLoop | None = None
+
+    def set(self) -> None:
+        try:
+            running = asyncio.get_running_loop()
+        except RuntimeError:
+            running = None
+        if running is not None and running is self._owner:
+            super().set()
+
+
+def _guard(buffer: Any) -> None:
+    event = buffer.message_event
+    if type(event) is asyncio.Event:
+        # the same object (its waiters kept), so a producer already waiting on it still wakes
+        event.__class__ = _LoopOnlyEvent
+        event._owner = buffer.event_loop  # noqa: SLF001
+
+
+def guard_message_events(server: Any) -> None:
+    """Make the broadcast buffer of ``server`` (a ``viser.ViserServer``) and the buffer of
+    every client that connects to it safe against pushes from other threads
+    (:class:`_LoopOnlyEvent`). A client's buffer is guarded in viser's own connect step, in
+    its event loop, first of viser's connect hooks (before any thread can push to it)."""
+    infra = server._websock_server  # noqa: SLF001
+    _guard(infra.get_message_buffer())
+    infra._client_connect_cb.insert(0, lambda conn: _guard(conn.get_message_buffer()))  # noqa: SLF001

@@ -8,6 +8,8 @@ import io
 
 import viser
 
+from tissue_app.viewer.pinned import guard_message_events
+
 
 def create_server(
     host: str = "127.0.0.1",
@@ -26,6 +28,7 @@ def create_server(
     quiet = contextlib.nullcontext() if verbose else contextlib.redirect_stdout(io.StringIO())
     with quiet:
         server = viser.ViserServer(host=host, port=int(port), label=label, verbose=verbose)
+    guard_message_events(server)  # our threads push messages: viser's wake-up is not thread-safe
     # The share button reaches the internet; the viewer works offline.
     server.gui.configure_theme(show_share_button=False, dark_mode=False)
     configure_lighting(server)

@@ -115,3 +115,56 @@ def test_put_on_a_removed_handle_raises_and_sends_nothing(two_tabs):
     _pump(loop, lambda: mine.updates("/after", "SetPositionMessage"))
     assert not mine.updates("/gone", "SceneNodeUpdateMessage")
     assert not mine.updates("/gone_frame", "SetPositionMessage")
+
+
+def test_a_push_from_another_thread_leaves_the_buffers_wake_up_to_its_loop():
+    """viser's push sets the buffer's asyncio.Event from the pushing thread too; guarded, a
+    foreign set() never touches the waiters (the thread-safe wake-up that follows does)."""
+    import threading
+
+    from tissue_app.viewer.pinned import _guard
+
+    loop = asyncio.new_event_loop()
+    thread = threading.Thread(target=loop.run_forever, daemon=True)
+    thread.start()
+    try:
+        class Buffer:
+            event_loop = loop
+            message_event = asyncio.Event()
+
+        buf = Buffer()
+        _guard(buf)
+        waiter = asyncio.run_coroutine_threadsafe(buf.message_event.wait(), loop)
+        assert poll(lambda: len(buf.message_event._waiters) == 1, 5.0)
+        buf.message_event.set()  # this (foreign) thread: left to the loop
+        assert not buf.message_event.is_set() and not waiter.done()
+        assert len(buf.message_event._waiters) == 1
+        loop.call_soon_threadsafe(buf.message_event.set)  # what viser queues after a push
+        assert waiter.result(5.0) is True
+    finally:
+        loop.call_soon_threadsafe(loop.stop)
+        thread.join(5.0)
+        loop.close()
+
+
+def test_every_buffer_of_a_server_is_guarded_and_a_threads_messages_arrive(two_tabs):
+    import threading
+
+    from tissue_app.viewer.pinned import _LoopOnlyEvent
+
+    server, loop, (mine, _), (client, _) = two_tabs
+    assert type(server._websock_server.get_message_buffer().message_event) is _LoopOnlyEvent
+    assert type(client._websock_connection.get_message_buffer().message_event) is _LoopOnlyEvent
+    frame = client.scene.add_frame("/pushed", show_axes=False)
+
+    def push():
+        for i in range(200):  # a simulation thread's frames, as fast as it can
+            put_position(frame, (float(i), 0.0, 0.0))
+
+    t = threading.Thread(target=push)
+    t.start()
+    while t.is_alive():
+        loop.run_until_complete(asyncio.sleep(0.01))
+    t.join()
+    _pump(loop, lambda: any(m["position"][0] == 199.0
+                            for m, _ in mine.updates("/pushed", "SetPositionMessage")))
