@@ -91,10 +91,13 @@ class TabClient(ViewerClient):
         self.counted = 0
         self.bytes_counted = 0  # websocket payload bytes received from t_count on
         self.drags = True  # False: the tab only watches
+        self.first_update = math.inf  # perf_counter() of the first mesh update received
 
     def _inspect(self, raw: bytes) -> None:
         before = self.mesh_updates
         super()._inspect(raw)
+        if self.mesh_updates > before and self.first_update == math.inf:
+            self.first_update = time.perf_counter()
         if time.perf_counter() >= self.t_count:
             self.counted += self.mesh_updates - before
             self.bytes_counted += len(raw)
@@ -244,7 +247,7 @@ async def _run(server: ServerProcess, seconds: float, n: int, sample_s: float,
         errors.extend(c.errors)
         await c.close()
     return {"clients": clients, "counted_s": counted_s, "sessions": sessions, "proc": proc,
-            "errors": errors, "dragged": dragged}
+            "errors": errors, "dragged": dragged, "t0": t0, "t_count": t_count}
 
 
 async def _physics_active(api_url: str, clients: list[TabClient]) -> dict[str, bool]:
@@ -284,6 +287,7 @@ def run_private(clients: int = 4, seconds: float = 60.0, scene: str = "heart",
     problems = log_problems(server.log())
     cl: list[TabClient] = res["clients"]
     rates = [c.counted / res["counted_s"] for c in cl]
+    first = [round(c.first_update - res["t0"], 2) for c in cl if c.first_update < math.inf]
     bytes_s = [c.bytes_counted / res["counted_s"] for c in cl]
     last = res["sessions"][-1][1] if res["sessions"] else []
     tabs = [s for s in last if s["origin"] == "tab"]
@@ -304,6 +308,10 @@ def run_private(clients: int = 4, seconds: float = 60.0, scene: str = "heart",
         "loadavg_start": load_start, "loadavg_end": load_end,
         "updates_per_s": {**percentiles(rates), "min": min(rates, default=0.0),
                           "per_client": [round(r, 2) for r in rates]},
+        # seconds from the first tab's connect to each tab's first mesh update (a class
+        # logging in at once), and the warm-up after which updates are counted
+        "first_update_s": {**percentiles(first), "never": len(cl) - len(first)},
+        "count_from_s": round(res["t_count"] - res["t0"], 2),
         "dragging": dragging, "watching": clients - dragging,
         "updates_per_s_by_role": _by_role(rates, cl),
         # websocket payload bytes per second received by each tab (after the warm-up)
@@ -500,6 +508,10 @@ def main(clients: int = 4, minutes: float = 1.0, seconds: float | None = None,
             f"{role} median {b[role]['median'] / 1e6:.2f} MB/s (max {b[role]['max'] / 1e6:.2f})"
             for role in ("dragging", "watching") if b[role])
             + f"; server CPU per tab update {r['cpu_ms_per_update']:.2f} ms", flush=True)
+        f = r["first_update_s"]
+        print(f"  first mesh update after the first tab connected: median {f['median']:.2f} s, "
+              f"max {f['max']:.2f} s" + (f", {f['never']} tabs none" if f["never"] else ""),
+              flush=True)
         for e in r["errors"][:5]:
             print(f"  error: {e}", flush=True)
     held = [r["clients"] for r in reports if r["passed"]]

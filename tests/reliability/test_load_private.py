@@ -47,6 +47,11 @@ def test_private_load_short(tmp_path):
     assert all(f > 20 for f in r["session_fps"]), r["session_fps"]
     assert len(r["rss_mb"]["samples"]) >= 8 and r["rss_mb"]["max"] > base["rss_mb"]["max"]
     assert r["cpu_ms_per_session_frame"] > 0 and r["cpu_ms_per_update"] > 0
+    # every tab got its first frame, after the first connect and before the run's end
+    first = r["first_update_s"]
+    assert first["never"] == 0 and first["n"] == 3, first
+    assert 0 < first["median"] <= first["max"] < 12, first
+    assert r["count_from_s"] == pytest.approx(min(5.0, 0.3 * 12), abs=0.01)  # the warm-up
 
 
 def test_dragging_is_a_count_a_fraction_or_all():
