@@ -62,8 +62,17 @@ def test_resampling_passes_through_grid_and_is_smooth():
 
 
 def test_generated_prior_deterministic_vessel_like():
-    a, b = generated_prior(), generated_prior()
-    assert (a.heights == b.heights).all()
+    from tissue.geometry.base_surface import _prior
+
+    a = generated_prior()
+    assert generated_prior() is a, "built once per process and shared"
+    assert not a.heights.flags.writeable, "shared, so read-only"
+    fresh = _prior.__wrapped__(128, 0.45, 0.25, 0.08, 20230214)  # built again, not from the cache
+    assert fresh is not a and (fresh.heights == a.heights).all(), "the same arguments, the same field"
+    assert generated_prior(relief=0.04) is not a and generated_prior(relief=0.04).amplitude != a.amplitude
+    for bad in (True, 7, 64.0, "128"):
+        with pytest.raises(ParameterError, match="prior resolution"):
+            generated_prior(resolution=bad)
     assert 0.3 <= a.amplitude <= 0.8
     assert a.heights.max() > 0.3  # the ridge
     row = a.heights[64]

@@ -31,6 +31,7 @@ Sources:
 from __future__ import annotations
 
 import csv
+import functools
 import io
 import warnings
 from pathlib import Path
@@ -366,12 +367,22 @@ def generated_prior(
     Heights in data units (mm) along the surface normal. Default peak-to-peak
     amplitude ~0.55 mm. Returns a BaseSurface of shape (resolution, resolution),
     ``heights[a, b]`` at ``u = a / (res - 1)``, ``v = b / (res - 1)``; the same
-    arguments always give the same field.
+    arguments always give the same field, and the same object: it is built once per
+    process for each set of arguments (~0.17 s) and shared, a BaseSurface being read-only
+    (every session of a built-in scene would otherwise build its own).
     """
-    from tissue.texture import vessel_centrelines
-
     if isinstance(resolution, bool) or not isinstance(resolution, int) or resolution < 8:
         raise ParameterError(f"prior resolution: got {resolution!r}, expected an integer >= 8")
+    return _prior(int(resolution), float(ridge_height), float(branch_height), float(relief),
+                  int(seed))
+
+
+@functools.lru_cache(maxsize=4)
+def _prior(resolution: int, ridge_height: float, branch_height: float, relief: float,
+           seed: int) -> BaseSurface:
+    """:func:`generated_prior`'s field, built (its arguments checked by it)."""
+    from tissue.texture import vessel_centrelines
+
     g = np.linspace(0.0, 1.0, resolution)
     uu, vv = np.meshgrid(g, g, indexing="ij")
     pts = np.stack([uu.ravel(), vv.ravel()], axis=1)
