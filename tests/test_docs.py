@@ -101,8 +101,14 @@ def test_the_classroom_capacity_tables_are_the_committed_json():
 
     for name in ("capacity_watch.json", "capacity_lattice.json", "capacity_backlog.json",
                  "capacity_lazy.json", "capacity_vertex.json", "capacity_pinned.json",
-                 "capacity_front.json", "capacity_substeps.json"):
+                 "capacity_front.json", "capacity_substeps.json", "capacity_login.json"):
         runs = json.loads((ROOT / "docs" / name).read_text())["runs"]
         lines = [*ROLE_TABLE_HEAD.splitlines(), *(role_row(r, r["variant"]) for r in runs)]
         missing = [ln for ln in lines if ln not in page]
         assert runs and not missing, f"docs/classroom.md not from docs/{name}: {missing[:3]}"
+    from tissue_tools.capacity import LOGIN_TABLE_HEAD, login_row
+
+    login = json.loads((ROOT / "docs" / "capacity_login.json").read_text())["login"]
+    lines = [*LOGIN_TABLE_HEAD.splitlines(), *(login_row(r, r["variant"]) for r in login)]
+    missing = [ln for ln in lines if ln not in page]
+    assert login and not missing, f"docs/classroom.md not from docs/capacity_login.json: {missing[:3]}"

@@ -464,6 +464,21 @@ def role_row(r: dict, label: str = "") -> str:
             f"{mb('dragging')} / {mb('watching')} | {r['loadavg_end'][0]:.1f} |")
 
 
+LOGIN_TABLE_HEAD = ("| run | clients | first mesh update, s after the first connect (median / "
+                    "last tab) | watching tabs: updates/s (min / median) | server CPU | RSS MiB "
+                    "| machine load (1 min) |\n|---|---|---|---|---|---|---|")
+
+
+def login_row(r: dict, label: str = "") -> str:
+    """One line of docs/classroom.md's table of a class logging in (every tab connecting at
+    the run's start: how soon each has its tissue on screen)."""
+    f, w = r["first_update_s"], r["updates_per_s_by_role"]["watching"]
+    rates = f"{w['min']:.1f} / {w['median']:.1f}" if w else "-"
+    return (f"| {label} | {r['clients']} ({r['dragging']} dragging) | {f['median']:.2f} / "
+            f"{f['max']:.2f} | {rates} | {r['server_cpu_pct_one_core']:.0f} % | "
+            f"{r['rss_mb']['max']:.0f} | {r['loadavg_end'][0]:.1f} |")
+
+
 def dragging_count(spec: str | None, clients: int) -> int:
     """How many of ``clients`` drag: ``spec`` None or "all" (every one), an integer K
     (0..clients) or a fraction "A/B" of the clients (rounded, at least 1)."""
