@@ -47,7 +47,7 @@ import logging
 import secrets
 import threading
 import time
-from collections import OrderedDict
+from collections import Counter, OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -187,6 +187,9 @@ class SessionManager:
         self._lock = threading.Lock()
         self._sessions: dict[str, Session] = {}
         self._reserved = 0  # sessions being built (counted against the limit)
+        # ... and by the address that asked for each (against its own limit): a burst of
+        # connections from one address must not all pass the check before any is built
+        self._reserved_by: Counter[str] = Counter()
         self._by_client: dict[int, str] = {}
         self._stop = threading.Event()
         self._reaper: threading.Thread | None = None
@@ -289,7 +292,7 @@ class SessionManager:
                 raise ClientLimitError(
                     f"this computer ({client}) already runs {mine} sessions here "
                     f"(--sessions-per-client {self.sessions_per_client}); close one first")
-            self._reserved += 1
+            self._reserve(client, +1)
             sid = self.id_prefix + secrets.token_hex(4)
             while sid in self._sessions:
                 sid = self.id_prefix + secrets.token_hex(4)
@@ -297,11 +300,11 @@ class SessionManager:
             sess = self._new_simulation_session(sid)
         except BaseException:
             with self._lock:
-                self._reserved -= 1
+                self._reserve(client, -1)
             raise
         entry = Session(sid, sess, origin, owner=owner, client=client)
         with self._lock:
-            self._reserved -= 1
+            self._reserve(client, -1)
             stopping = self._stop.is_set()
             if not stopping:
                 self._sessions[sid] = entry
@@ -436,8 +439,19 @@ class SessionManager:
                 del self._by_client[cid]
 
     def _made_by(self, client: str | None) -> int:
-        """Live sessions made by ``client`` (an address key; None: not counted). Lock held."""
-        return 0 if client is None else sum(e.client == client for e in self._sessions.values())
+        """Live sessions made by ``client`` (an address key; None: not counted), those being
+        built included. Lock held."""
+        if client is None:
+            return 0
+        return self._reserved_by[client] + sum(e.client == client for e in self._sessions.values())
+
+    def _reserve(self, client: str | None, change: int) -> None:
+        """A session for ``client`` starts (+1) or ends (-1) being built. Lock held."""
+        self._reserved += change
+        if client is not None:
+            self._reserved_by[client] += change
+            if self._reserved_by[client] <= 0:
+                del self._reserved_by[client]  # bounded by the addresses building one now
 
     def _has_room(self, client: str | None) -> bool:
         """Whether :meth:`create` would make a session for ``client`` now."""

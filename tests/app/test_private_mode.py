@@ -34,7 +34,7 @@ def private_server(tmp_path_factory):
     of them stay cheap on a busy machine (a drag makes its own tissue move and stream)."""
     scene = still_heart(tmp_path_factory.mktemp("scene"))
     srv = TissueServer(str(scene), port=free_port(), api_port=free_port(), mode="private",
-                       max_sessions=12).start()
+                       max_sessions=12, sessions_per_client=12).start()  # ten tabs, one address
     yield srv
     srv.stop()
 

@@ -270,3 +270,43 @@ def test_a_request_to_a_stopped_simulation_is_a_503_naming_it(manager, api):
     manager.default.loop.stop()
     r = api.get("/api/params")
     assert r.status_code == 503 and "has stopped" in r.json()["detail"], r.text
+
+
+def test_a_burst_from_one_address_gets_no_more_than_its_sessions_per_client():
+    """Eight tabs of one address asking at once, each session slow to build: the ones still
+    being built count against the address's limit (before, every request passed the check
+    before any was built, and all eight got a session)."""
+    import threading
+
+    from tissue_app.runtime.sessions import ClientLimitError
+
+    def slow(spec):
+        time.sleep(0.3)
+        return build_simulation(spec)
+
+    m = SessionManager(slow, "heart", mode="private", max_sessions=10, idle_minutes=60,
+                       sessions_per_client=3)
+    m.start()
+    made, refused = [], []
+    go = threading.Barrier(8)
+
+    def ask():
+        go.wait()
+        try:
+            made.append(m.create(origin="tab", client="10.0.0.7"))
+        except ClientLimitError as exc:
+            refused.append(str(exc))
+
+    try:
+        threads = [threading.Thread(target=ask) for _ in range(8)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(30)
+        assert len(made) == 3 and len(refused) == 5, (len(made), refused)
+        assert all("10.0.0.7" in r and "--sessions-per-client 3" in r for r in refused)
+        assert m.create(origin="tab", client="10.0.0.8") is not None  # another address
+        m.delete(made[0].id)
+        assert m.create(origin="tab", client="10.0.0.7") is not None  # room again
+    finally:
+        m.stop()
