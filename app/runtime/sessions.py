@@ -186,10 +186,9 @@ class SessionManager:
         self.show = show
         self._lock = threading.Lock()
         self._sessions: dict[str, Session] = {}
-        self._reserved = 0  # sessions being built (counted against the limit)
-        # ... and by the address that asked for each (against its own limit): a burst of
-        # connections from one address must not all pass the check before any is built
-        self._reserved_by: Counter[str] = Counter()
+        # sessions being built, by the address that asked (None: not counted per address):
+        # they count against both limits, so a burst cannot pass the checks before any is built
+        self._building: Counter[str | None] = Counter()
         self._by_client: dict[int, str] = {}
         self._stop = threading.Event()
         self._reaper: threading.Thread | None = None
@@ -261,7 +260,7 @@ class SessionManager:
 
     def _counted(self) -> int:
         hidden = self.mode != "shared" and DEFAULT_ID in self._sessions
-        return len(self._sessions) - hidden + self._reserved
+        return len(self._sessions) - hidden + self._building.total()
 
     @property
     def room(self) -> int:
@@ -443,15 +442,13 @@ class SessionManager:
         built included. Lock held."""
         if client is None:
             return 0
-        return self._reserved_by[client] + sum(e.client == client for e in self._sessions.values())
+        return self._building[client] + sum(e.client == client for e in self._sessions.values())
 
     def _reserve(self, client: str | None, change: int) -> None:
         """A session for ``client`` starts (+1) or ends (-1) being built. Lock held."""
-        self._reserved += change
-        if client is not None:
-            self._reserved_by[client] += change
-            if self._reserved_by[client] <= 0:
-                del self._reserved_by[client]  # bounded by the addresses building one now
+        self._building[client] += change
+        if self._building[client] <= 0:
+            del self._building[client]  # holds only the addresses building one now
 
     def _has_room(self, client: str | None) -> bool:
         """Whether :meth:`create` would make a session for ``client`` now."""
