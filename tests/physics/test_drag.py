@@ -206,3 +206,34 @@ def test_an_unchanged_tissue_gets_the_spring_of_the_live_model_at_any_frame(sim)
     ref = sim.interaction.setting(sim.model, sim.state, p)
     assert ref.stiffness == pytest.approx(live.stiffness, rel=1e-9)
     assert ref.max_force == pytest.approx(live.max_force, rel=1e-9)
+
+
+@pytest.mark.parametrize("n, half", [(90, 7), (60, 40)])  # banded; wide band -> SuperLU
+def test_the_local_solve_matches_a_sparse_lu(n, half):
+    """The grab's local solve (banded LU, SuperLU past a wide band) against SuperLU itself."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from tissue.physics.drag import _solve_local
+
+    rng = np.random.default_rng(3)
+    dense = np.zeros((n, n))
+    for k in range(-half, half + 1):
+        dense += np.diag(rng.normal(size=n - abs(k)), k)
+    dense = dense @ dense.T + n * np.eye(n)  # SPD like a tangent; band 2 * half
+    A = sp.csc_matrix(dense)
+    B = rng.normal(size=(n, 3))
+    got = _solve_local(A, B)
+    want = spla.splu(A).solve(B)
+    assert got.shape == (n, 3)
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+
+
+def test_a_singular_local_tangent_raises_what_the_grab_falls_back_on():
+    import scipy.sparse as sp
+
+    from tissue.physics.drag import _solve_local
+
+    A = sp.csc_matrix(np.diag([1.0, 0.0, 2.0] * 10))  # a free dof with no spring
+    with pytest.raises((np.linalg.LinAlgError, RuntimeError)):
+        _solve_local(A, np.ones((30, 3)))

@@ -24,9 +24,9 @@ material point towards a target, its total force clamped to ``F_max``
   setting is derived from the tissue as the scene started, 4x softer moves 2x as far
   under a 1.5 mm pull on the sample).
 
-Units: data units (mm for the sample), force units of the model. Costs one sparse
-solve of at most ``3 (2 LOCAL_RINGS + 1 + ...)^2`` unknowns per grab (~1 ms at 16 x 16,
-bounded at any lattice size).
+Units: data units (mm for the sample), force units of the model. Costs the tangent and one
+banded solve of at most ``3 (2 LOCAL_RINGS + 1 + ...)^2`` unknowns per grab (~10 ms at
+16 x 16 on the 2-core machine, in the simulation thread; bounded at any lattice size).
 """
 
 from __future__ import annotations
@@ -123,7 +123,7 @@ def effective_stiffness(model, state, indices: np.ndarray, weights: np.ndarray,
             W[3 * pos[int(q)]:3 * pos[int(q)] + 3] += wq * np.eye(3)
     scale = float(np.abs(K.diagonal()).max(initial=0.0)) or 1.0
     try:
-        U = spla.splu((K + 1e-9 * scale * _eye(len(dofs))).tocsc()).solve(W)
+        U = _solve_local((K + 1e-9 * scale * _eye(len(dofs))).tocsc(), W)
         C = W.T @ U
         C = 0.5 * (C + C.T)
         Kt = np.linalg.inv(C)
@@ -136,6 +136,27 @@ def effective_stiffness(model, state, indices: np.ndarray, weights: np.ndarray,
                 Kt += wq * K[a:a + 3, a:a + 3].toarray()
     Kt = 0.5 * (Kt + Kt.T)
     return Kt if np.isfinite(Kt).all() else np.zeros((3, 3))
+
+
+def _solve_local(A, B: np.ndarray) -> np.ndarray:
+    """``A^-1 B`` for the local tangent ``A`` (n, n) sparse and B (n, 3) float64.
+
+    The particles are numbered along the lattice's rows, so ``A`` is banded (half-width
+    ~3 (reach Q + reach) dofs): a banded LU (LAPACK gbsv) then costs ~1.4-1.7 ms at
+    16 x 16 (507 dofs) against ~3.9-4.5 ms for SuperLU, whose column ordering fills the band
+    in. A wide band (springs a scene adds across the lattice) goes to SuperLU. Raises
+    LinAlgError or RuntimeError when A is singular."""
+    import scipy.linalg as sla
+
+    coo = A.tocoo()  # one entry per position: a CSC sum has merged duplicates
+    n = A.shape[0]
+    off = coo.col - coo.row
+    lower, upper = (int(max(0, -off.min())), int(max(0, off.max()))) if len(off) else (0, 0)
+    if lower + upper + 1 > n // 2:
+        return spla.splu(A).solve(B)
+    ab = np.zeros((lower + upper + 1, n))
+    ab[upper + coo.row - coo.col, coo.col] = coo.data
+    return sla.solve_banded((lower, upper), ab, B, check_finite=False)
 
 
 def _eye(n: int):
