@@ -39,6 +39,7 @@ from uvicorn.protocols.http.h11_impl import H11Protocol
 from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
 
 from tissue_app.serve_settings import PER_CLIENT
+from tissue_app.web import passthrough
 
 log = logging.getLogger("tissue.front")
 
@@ -277,5 +278,20 @@ def guarded_protocols(limits: ConnectionLimits) -> tuple[type, type]:
         def connection_lost(self, exc) -> None:
             limits.release(self._key, self.transport)
             super().connection_lost(exc)
+
+        def handle_connect(self, event) -> None:
+            super().handle_connect(event)
+            scope = getattr(self, "scope", None)  # none when the handshake was refused
+            if scope is not None:
+                scope["extensions"][passthrough.EXTENSION] = self
+
+        def send_frames(self, data: bytes) -> bool:
+            """Write whole websocket frames as they are (a relay's; see
+            :mod:`tissue_app.web.passthrough`); False once the connection is gone."""
+            if self.disconnected or self.close_sent or self.transport.is_closing() \
+                    or not self.handshake_complete:
+                return False
+            self.transport.write(data)
+            return True
 
     return GuardedHTTP, GuardedWebSocket

@@ -17,6 +17,7 @@ from pathlib import Path
 from fastapi import WebSocket
 
 from tissue_app.runtime.workers import WorkerRestarting
+from tissue_app.web import passthrough
 from tissue_app.web.gateway import (
     CLIENT_HEADER,
     OWNER_HEADER,
@@ -41,8 +42,8 @@ SEND_STALL_S = 3.0
 #: ``PING_TIMEOUT_S``: a silent client on an idle stream is dropped within ~6 s.
 PING_INTERVAL_S = 2.0
 PING_TIMEOUT_S = 4.0
-#: Messages from viser waiting to be sent to one client (each ~50 kB at 64 x 64).
-DOWN_QUEUE = 4
+#: bytes read from viser's stream at a time for one client
+DOWN_CHUNK = 1 << 16
 #: Largest client -> server websocket message (camera, GUI and drag messages are < 1 kB).
 CLIENT_MAX_MESSAGE = 1 << 20
 
@@ -55,45 +56,47 @@ def viser_client_dir() -> Path:
 
 
 async def proxy_viewer_socket(ws, upstream_url: str, headers: dict[str, str]) -> None:
-    """Pump one viewer websocket (``ws``, a FastAPI / Starlette WebSocket) to viser's and back until either ends.
+    """Pump one viewer websocket (``ws``, a FastAPI / Starlette WebSocket on the front's own
+    websocket protocol) to viser's and back until either ends.
 
-    Both directions run as tasks, viser -> client through a queue of ``DOWN_QUEUE``
-    messages (bounded: a slow client slows viser's sender for it). A client that does not take a
-    message within ``SEND_STALL_S`` has stopped reading: both ends are closed, viser sees
-    the disconnect and the viewer ends that client's drag."""
-    import websockets
-
+    viser -> client: viser's frames relayed as raw bytes (:mod:`tissue_app.web.passthrough`),
+    read only while the client's transport takes them (a slow client stops the reading, and
+    with it viser's sender for that client: viser then coalesces its updates). A client that
+    takes nothing for ``SEND_STALL_S`` has stopped reading: both ends are closed, viser sees
+    the disconnect and the viewer ends that client's drag. Client -> viser: the messages
+    uvicorn decoded (at most ``CLIENT_MAX_MESSAGE`` bytes), framed again for viser."""
+    raw = (ws.scope.get("extensions") or {}).get(passthrough.EXTENSION)
+    if raw is None:  # not the front's websocket protocol (connections.guarded_protocols)
+        log.error("viewer socket without the %s extension: refused", passthrough.EXTENSION)
+        await ws.close(1011)
+        return
     offered = ws.scope.get("subprotocols") or []
     proto = next((p for p in offered if p.startswith("viser-v")), None)
     try:
-        upstream = await websockets.connect(
-            upstream_url, subprotocols=[proto] if proto else None, max_size=None,
-            compression=None, ping_interval=None, open_timeout=10,
-            additional_headers=headers)
-    except (OSError, TimeoutError, websockets.InvalidHandshake) as exc:
+        reader, writer = await passthrough.open_upstream(upstream_url, headers, proto)
+    except (OSError, TimeoutError, passthrough.ProtocolError) as exc:
         log.warning("viewer upstream unavailable: %s", exc)
         await ws.close(1011)
         return
     await ws.accept(subprotocol=proto)
-
-    # viser -> client in two tasks joined by a small bounded queue, so reading the next
-    # message from viser overlaps sending the previous one (one task doing both in turn
-    # halved the messages a client got); a full queue stops the reader, which stops viser's
-    # sender for this client (viser then coalesces its updates, as for a slow browser).
-    queue: asyncio.Queue = asyncio.Queue(DOWN_QUEUE)
-
-    async def read_upstream() -> None:
-        async for msg in upstream:
-            await queue.put(msg)
+    splitter = passthrough.FrameSplitter()
 
     async def down() -> None:
         while True:
-            msg = await queue.get()
-            async with asyncio.timeout(SEND_STALL_S):  # not wait_for: no task per message
-                if isinstance(msg, bytes):
-                    await ws.send_bytes(msg)
-                else:
-                    await ws.send_text(msg)
+            if not raw.writable.is_set():
+                async with asyncio.timeout(SEND_STALL_S):  # not wait_for: no task per wait
+                    await raw.writable.wait()
+            chunk = await reader.read(DOWN_CHUNK)
+            if not chunk:
+                return  # viser closed the connection
+            data, controls = splitter.feed(chunk)
+            if data and not raw.send_frames(data):
+                return  # the client is gone
+            for opcode, payload in controls:
+                if opcode == passthrough.Opcode.PING:
+                    writer.write(passthrough.pong(payload))
+                elif opcode == passthrough.Opcode.CLOSE:
+                    return
 
     async def up() -> None:
         while True:
@@ -101,15 +104,19 @@ async def proxy_viewer_socket(ws, upstream_url: str, headers: dict[str, str]) ->
             if msg["type"] == "websocket.disconnect":
                 return
             data = msg.get("bytes")
-            await upstream.send(data if data is not None else msg.get("text", ""))
+            writer.write(passthrough.client_frame(data if data is not None else msg.get("text", "")))
+            await writer.drain()
 
-    tasks = [asyncio.create_task(t()) for t in (read_upstream, down, up)]
+    tasks = [asyncio.create_task(t()) for t in (down, up)]
     try:
         done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
         for t in done:
-            if isinstance(t.exception(), TimeoutError):
+            exc = t.exception()
+            if isinstance(exc, TimeoutError):
                 log.warning("viewer client stopped reading for %.0f s: disconnected",
                             SEND_STALL_S)
+            elif isinstance(exc, passthrough.ProtocolError):
+                log.error("viewer upstream: %s; disconnected", exc)
     finally:
         for t in tasks:
             t.cancel()
@@ -117,7 +124,7 @@ async def proxy_viewer_socket(ws, upstream_url: str, headers: dict[str, str]) ->
         # Abort, not a close handshake: the upstream may be paused (its reader stopped with
         # the stalled client), so viser's close reply could never arrive. viser sees the
         # connection drop at once and runs its disconnect hooks (the drag ends).
-        upstream.transport.abort()
+        writer.transport.abort()
         with contextlib.suppress(Exception):
             await asyncio.wait_for(ws.close(1001), 1.0)
 

@@ -14,19 +14,29 @@ from timing import limit, poll
 
 import tissue_app.web.proxy as proxy_module
 from tissue_app.viewer.viser_server import create_server
+from tissue_app.web import passthrough
 from tissue_tools.load import free_port
 from tissue_tools.viser_client import camera_message, viser_subprotocol
 
 
 class _StalledClient:
-    """The client side of the proxy (a Starlette WebSocket's methods): it says hello with a
-    camera message, then never takes a message and never says anything more."""
+    """The client side of the proxy (a Starlette WebSocket's methods, and the front
+    protocol's raw frames): it says hello with a camera message, then never takes a message
+    and never says anything more: its transport's buffer stays full after the first write."""
 
     def __init__(self) -> None:
-        self.scope = {"subprotocols": [viser_subprotocol()]}
+        self.scope = {"subprotocols": [viser_subprotocol()],
+                      "extensions": {passthrough.EXTENSION: self}}
         self.sent = 0
         self.closed: int | None = None
         self._hello = True
+        self.writable = asyncio.Event()
+        self.writable.set()
+
+    def send_frames(self, data: bytes) -> bool:
+        self.sent += 1
+        self.writable.clear()  # the link never drains
+        return True
 
     async def accept(self, subprotocol=None) -> None:
         return None
@@ -36,12 +46,6 @@ class _StalledClient:
             self._hello = False
             return {"type": "websocket.receive", "bytes": camera_message()}
         await asyncio.Event().wait()  # silent for good
-
-    async def send_bytes(self, data: bytes) -> None:
-        self.sent += 1
-        await asyncio.Event().wait()  # the link never drains
-
-    send_text = send_bytes
 
     async def close(self, code: int = 1000) -> None:
         self.closed = code
