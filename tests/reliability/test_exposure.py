@@ -175,6 +175,34 @@ def test_break3_duplicate_host_header_fails_closed(server):
     assert b" 101 " not in status and (b" 400 " in status or b" 403 " in status), status
 
 
+def test_a_viewer_message_over_the_limit_closes_that_socket_only(server):
+    """A client message over ``CLIENT_MAX_MESSAGE`` ends that websocket (1009, before the
+    relay sees it); a second tab on the same server keeps getting frames."""
+    from tissue_app.web.proxy import CLIENT_MAX_MESSAGE
+
+    async def main():
+        other = ViewerClient(server.viewer_url, decode=True)
+        await other.connect(token=TOKEN)
+        ws = await websockets.connect(server.viewer_url.replace("http", "ws"),
+                                      additional_headers=AUTH, open_timeout=10,
+                                      subprotocols=[f"viser-v{_viser_version()}"],
+                                      max_size=None, ping_interval=None)
+        await ws.send(b"\x00" * (CLIENT_MAX_MESSAGE + 1))
+        with pytest.raises(websockets.ConnectionClosed) as closed:
+            async with asyncio.timeout(10):
+                while True:
+                    await ws.recv()
+        n0 = other.mesh_updates
+        await asyncio.sleep(1.0)
+        n1 = other.mesh_updates
+        await other.close()
+        return closed.value.rcvd, n1 - n0
+
+    rcvd, updates = asyncio.run(main())
+    assert rcvd is not None and rcvd.code == 1009, rcvd
+    assert updates > 5, f"the other tab got {updates} updates in 1 s after the refusal"
+
+
 def test_break9_screenshots_one_at_a_time_with_the_token_and_a_size_limit(server, monkeypatch):
     """Two concurrent screenshots: one renders, the other gets 429 (no 500, never through
     another browser); 4096 px is refused by the schema; no token, no render."""
