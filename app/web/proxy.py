@@ -78,7 +78,11 @@ async def proxy_viewer_socket(ws, upstream_url: str, headers: dict[str, str]) ->
         log.warning("viewer upstream unavailable: %s", exc)
         await ws.close(1011)
         return
-    await ws.accept(subprotocol=proto)
+    try:
+        await ws.accept(subprotocol=proto)
+    except BaseException:
+        writer.transport.abort()  # the client went away before the accept: drop viser's end too
+        raise
     splitter = passthrough.FrameSplitter()
 
     async def down() -> None:

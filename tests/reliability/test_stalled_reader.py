@@ -10,6 +10,7 @@ import asyncio
 import logging
 import time
 
+import pytest
 from timing import limit, poll
 
 import tissue_app.web.proxy as proxy_module
@@ -76,3 +77,27 @@ def test_a_client_that_stops_taking_messages_is_dropped_after_the_send_stall(mon
     assert gone, "viser kept the dropped client"
     assert any("stopped reading" in r.getMessage() for r in caplog.records), \
         [r.getMessage() for r in caplog.records]
+
+
+def test_a_client_gone_before_the_accept_leaves_no_connection_at_viser():
+    """The browser hangs up while the front connects to viser: viser's end is dropped too
+    (viser would otherwise hold a connection that never says hello)."""
+    viser = create_server("127.0.0.1", free_port())
+    client = _StalledClient()
+
+    async def gone(subprotocol=None):
+        raise OSError("the client hung up")
+
+    client.accept = gone
+
+    async def run() -> None:
+        await proxy_module.proxy_viewer_socket(client, f"ws://127.0.0.1:{viser.get_port()}/", {})
+
+    try:
+        with pytest.raises(OSError, match="hung up"):
+            asyncio.run(run())
+        live = viser._websock_server._live_connections  # noqa: SLF001 - what viser holds
+        closed = poll(lambda: not live, 10.0)
+    finally:
+        viser.stop()
+    assert closed, f"viser still holds {len(live)} connection(s) of a client that never came"
