@@ -65,7 +65,8 @@ async def proxy_viewer_socket(ws, upstream_url: str, headers: dict[str, str]) ->
     takes nothing for ``SEND_STALL_S`` has stopped reading: both ends are closed, viser sees
     the disconnect and the viewer ends that client's drag. Client -> viser: the messages
     uvicorn decoded (at most ``CLIENT_MAX_MESSAGE`` bytes), framed again for viser."""
-    raw = (ws.scope.get("extensions") or {}).get(passthrough.EXTENSION)
+    raw: passthrough.RawFrames | None = (ws.scope.get("extensions") or {}).get(
+        passthrough.EXTENSION)
     if raw is None:  # not the front's websocket protocol (connections.guarded_protocols)
         log.error("viewer socket without the %s extension: refused", passthrough.EXTENSION)
         await ws.close(1011)
