@@ -285,7 +285,8 @@ def cmd_load(args: argparse.Namespace) -> int:
         capacity_main = load_wing("load", "tools", "tissue_tools.capacity").main
         return capacity_main(clients=args.clients, minutes=args.minutes, seconds=args.seconds,
                              scene=args.scene, json_path=args.json, sample_s=args.sample,
-                             sweep=args.sweep, workers=args.workers, dragging=args.dragging)
+                             sweep=args.sweep, workers=args.workers, dragging=args.dragging,
+                             page_beat=not args.stream_all)
     load_main = load_wing("load", "tools", "tissue_tools.load").main
     return load_main(minutes=args.minutes, seconds=args.seconds, clients=args.clients,
                      rest_hz=args.rest_hz, scene=args.scene, json_path=args.json,
@@ -527,6 +528,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dragging", default=None, metavar="K|A/B|all",
                    help="private mode: how many clients drag (a count, or a fraction of each "
                    "run's clients such as 1/3; default all); the others watch")
+    p.add_argument("--stream-all", action="store_true",
+                   help="private mode: the tabs do not play the beat of a tissue at rest "
+                   "themselves, as a browser does: every frame is streamed to them")
 
     p = add("soak", cmd_soak, "soak test: random drags and releases on the beating scene")
     p.add_argument("--minutes", type=float, default=30.0, help="duration (default 30)")

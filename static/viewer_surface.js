@@ -21,18 +21,30 @@
 // CONFIG = {mesh: surface mesh name, lattice: point-cloud name, key: program key (int),
 //           m, n, ru, rv, it: fold iterations, Lu, Lv, dLu, dLv: base64 float64 row-major
 //           (ru x m, rv x n), b: base64 float64 (ru*rv) or null (base surface off)}
+//
+// The beat played here (app/viewer/page_beat.py): E.beat(cfg) keeps a scene's data frames
+// and playback factors and acknowledges them (a hidden button's click); E.play(cfg) a play.
+// While the streamed lattice's last row is (key, play id, 0) with that play here, every
+// animation frame draws X(t) = Lu D(t) Lv^T + e at the page's own clock, D(t) linear between
+// the recorded frames around t * fps (looping), as tissue/playback.py computes it, and
+// follows it with the server's low-pass (app/viewer/camera.py: Follower) moving the vertices
+// by (root shift - own shift) instead of the root.
 (function (cfg) {
   const w = window;
   let E = w.__tissueSurface;
   if (!E) {
     E = w.__tissueSurface = {
       programs: {}, // mesh name -> [program] (latest few keys)
-      stats: {}, // mesh name -> {evaluations, lastMs, key, missing, errors}
+      stats: {}, // mesh name -> {evaluations, lastMs, key, missing, errors, played, play}
+      beats: {}, // mesh name -> [beat] (latest few keys)
+      plays: {}, // mesh name -> {play id -> play} (latest few)
+      acks: [], // button uuids to press once viser's sendMessage is there
       loop: false,
     };
 
-    const decodeF64 = (b64) =>
-      new Float64Array(Uint8Array.from(atob(b64), (ch) => ch.charCodeAt(0)).buffer);
+    const bytesOf = (b64) => Uint8Array.from(atob(b64), (ch) => ch.charCodeAt(0)).buffer;
+    const decodeF64 = (b64) => new Float64Array(bytesOf(b64));
+    const decodeF32 = (b64) => new Float32Array(bytesOf(b64));
     const findPoints = (root) => {
       let found = null;
       root.traverse((o) => {
@@ -128,7 +140,42 @@
       return V;
     };
 
-    // One mesh: evaluate when its lattice (or the geometry viser holds) changed.
+    // The played lattice rows (P*Q*3) of play pl, beat bt at the page's clock now; steps its
+    // follow and sets pl.comp (the vertex shift that stands for it).
+    // X(t) = Lu D(t) Lv^T of beat bt at playback time t (s): P*Q*3 rows.
+    const beatAt = (bt, t) => {
+      const nf = bt.F, sz = bt.m * bt.n * 3, fr = bt.frames;
+      let pos = (t * bt.fps) % nf;
+      if (pos < 0) pos += nf;
+      const k = Math.floor(pos) % nf, a = pos - Math.floor(pos), k1 = (k + 1) % nf;
+      const D = new Float64Array(sz);
+      for (let i = 0; i < sz; i++) D[i] = (1 - a) * fr[k * sz + i] + a * fr[k1 * sz + i];
+      return bt.Lu === null ? D : outer(inner(D, bt.Lv, bt.m, bt.n, bt.Q), bt.Lu, bt.m, bt.P, bt.Q);
+    };
+    const played = (vm, pl, bt) => {
+      const now = performance.now();
+      const X = beatAt(bt, pl.t + ((now - pl.recv) / 1000) * pl.speed);
+      if (pl.offset !== null) for (let i = 0; i < X.length; i++) X[i] += pl.offset[i];
+      pl.comp = [0, 0, 0];
+      const f = pl.follow;
+      if (f !== null) {
+        const cnt = X.length / 3, c = [0, 0, 0];
+        for (let i = 0; i < cnt; i++) for (let d = 0; d < 3; d++) c[d] += X[3 * i + d] / cnt;
+        const dt = Math.max(0, (now - pl.last) / 1000);
+        const alpha = 1 - Math.exp(-dt / f.tau);
+        const root = vm.nodeRefFromName[f.root];
+        for (let d = 0; d < 3; d++) {
+          pl.shift[d] += alpha * (c[d] - f.ref[d] - pl.shift[d]);
+          const rootShift = root ? -root.position.getComponent(d) : pl.shift[d];
+          pl.comp[d] = rootShift - pl.shift[d];
+        }
+      }
+      pl.last = now;
+      return X;
+    };
+
+    // One mesh: evaluate when its lattice (or the geometry viser holds) changed, or every
+    // animation frame while it plays the beat.
     const refresh = (vm, name, st) => {
       const progs = E.programs[name];
       const last = progs[progs.length - 1];
@@ -144,10 +191,14 @@
       const geom = mesh.geometry;
       const pos = geom && geom.attributes.position;
       if (!lat || !pos) return false;
-      if (lat.array === st.latArray && lat.version === st.latVersion && geom === st.geom &&
-          pos.version === st.posVersion) return false;
       const D = lat.array;
-      const key = Math.round(D[D.length - 3]); // the last row: (program key, 0, 0)
+      const playId = Math.round(D[D.length - 2]); // the last row: (program key, play id, 0)
+      const pl = playId > 0 ? (E.plays[name] || {})[playId] : undefined;
+      const bt = pl ? (E.beats[name] || []).find((b) => b.key === pl.beat) : undefined;
+      st.play = bt ? playId : 0;
+      if (!bt && lat.array === st.latArray && lat.version === st.latVersion && geom === st.geom &&
+          pos.version === st.posVersion) return false;
+      const key = Math.round(D[D.length - 3]);
       const p = progs.find((c) => c.key === key);
       st.latArray = lat.array; st.latVersion = lat.version; st.geom = geom;
       if (!p || D.length !== (p.m * p.n + 1) * 3 || pos.count !== p.ru * p.rv) {
@@ -156,7 +207,12 @@
         return false;
       }
       const t0 = performance.now();
-      const V = evaluate(p, D);
+      const fromBeat = bt && bt.P * bt.Q === p.m * p.n;
+      const V = evaluate(p, fromBeat ? played(vm, pl, bt) : D);
+      if (fromBeat) {
+        for (let i = 0; i < V.length; i++) V[i] += pl.comp[i % 3];
+        st.played += 1;
+      }
       pos.array.set(V);
       pos.needsUpdate = true;
       if (geom.attributes.normal) geom.computeVertexNormals();
@@ -171,6 +227,11 @@
 
     const tick = () => {
       const vm = w.__viserMutable;
+      if (vm && typeof vm.sendMessage === "function") {
+        while (E.acks.length) { // "press" the beat's hidden button: this page plays it
+          vm.sendMessage({ type: "GuiUpdateMessage", uuid: E.acks.shift(), updates: { value: true } });
+        }
+      }
       if (vm && vm.nodeRefFromName) {
         let drawn = false;
         for (const name of Object.keys(E.programs)) {
@@ -186,6 +247,10 @@
     };
 
     E.evaluate = evaluate; // (program, lattice rows) -> vertices: the browser tests call it
+    E.beatAt = (mesh, t) => { // the latest beat's rest lattice at playback time t (tests)
+      const beats = E.beats[mesh] || [];
+      return beats.length ? Array.from(beatAt(beats[beats.length - 1], t)) : null;
+    };
     E.decode = decodeF64;
 
     E.register = (c) => {
@@ -200,11 +265,37 @@
       while (progs.length > 4) progs.shift();
       if (!E.stats[c.mesh]) {
         E.stats[c.mesh] = {
-          evaluations: 0, lastMs: 0, key: -1, missing: 0, errors: 0,
+          evaluations: 0, lastMs: 0, key: -1, missing: 0, errors: 0, played: 0, play: 0,
           latArray: null, latVersion: -1, geom: null, posVersion: -1,
         };
       }
       E.stats[c.mesh].latArray = null; // re-evaluate with the new program
+    };
+    E.beat = (c) => {
+      const beats = (E.beats[c.mesh] = E.beats[c.mesh] || []);
+      if (!beats.some((b) => b.key === c.key)) {
+        beats.push({
+          key: c.key, F: c.F, m: c.m, n: c.n, P: c.P, Q: c.Q, fps: c.fps,
+          frames: decodeF32(c.frames),
+          Lu: c.Lu === null ? null : decodeF64(c.Lu), Lv: c.Lv === null ? null : decodeF64(c.Lv),
+        });
+        beats.sort((a, b) => a.key - b.key);
+        while (beats.length > 2) beats.shift();
+      }
+      E.acks.push(c.ack);
+    };
+    E.play = (c) => { // a new play, or the same id anchored again
+      const plays = (E.plays[c.mesh] = E.plays[c.mesh] || {});
+      const now = performance.now();
+      const old = plays[c.id]; // anchored again: its own follow goes on (it is the smoother)
+      const keep = old && old.follow !== null && c.follow !== null;
+      plays[c.id] = {
+        beat: c.beat, t: c.t, speed: c.speed, recv: now, last: keep ? old.last : now,
+        offset: c.offset === null ? null : decodeF32(c.offset), follow: c.follow,
+        shift: keep ? old.shift : c.follow ? c.follow.shift.slice() : [0, 0, 0], comp: [0, 0, 0],
+      };
+      const ids = Object.keys(plays).map(Number).sort((a, b) => a - b);
+      while (ids.length > 4) delete plays[ids.shift()];
     };
     if (!E.loop) {
       E.loop = true;

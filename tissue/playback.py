@@ -39,6 +39,12 @@ class Playback:
         self.data_frame = frames[0]
 
     @property
+    def operator(self):
+        """The data -> physics lattice operator (its ``Lu`` (P, m), ``Lv`` (Q, n) float64
+        factors: ``X0 = Lu D Lv^T``), or None when the physics lattice is the data lattice."""
+        return self._op
+
+    @property
     def period(self) -> float:
         """Length of the sequence (s): it loops after this."""
         return len(self.frames) / self.fps

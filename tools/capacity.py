@@ -38,10 +38,13 @@ import re
 import time
 
 import numpy as np
+from viser._messages import GuiUpdateMessage
 
 from tissue.errors import ParameterError
+from tissue_app.viewer.page_beat import parse_call
 from tissue_tools.load import ServerProcess, log_problems, percentiles, write_report
 from tissue_tools.viser_client import (
+    LATTICE_NAME,
     MESH_NAME,
     ViewerClient,
     decode_frame,
@@ -80,8 +83,13 @@ class TabClient(ViewerClient):
     ``session_id`` (from the panel's session label). Counts mesh updates and received bytes
     from ``t_count`` on (``counted``, ``bytes_counted``); ``drags`` False: it only watches."""
 
-    def __init__(self, url: str, name: str = "client") -> None:
+    def __init__(self, url: str, name: str = "client", page_beat: bool = False) -> None:
         super().__init__(url, decode=True, name=name)
+        #: act as a page that plays the beat (tissue_app.viewer.page_beat): acknowledge it,
+        #: and count the time the server leaves the tab to play it (``played_s``)
+        self.page_beat = page_beat
+        self.played_s = 0.0
+        self._play_from: float | None = None  # perf_counter() the current play began
         self.owner: str | None = None
         self.vertices: np.ndarray | None = None
         self.session_id: str | None = None
@@ -93,9 +101,39 @@ class TabClient(ViewerClient):
         self.drags = True  # False: the tab only watches
         self.first_update = math.inf  # perf_counter() of the first mesh update received
 
+    def played_until(self, now: float) -> float:
+        """Seconds of the counted window the page played the beat itself, up to ``now``."""
+        extra = 0.0 if self._play_from is None else now - max(self._play_from, self.t_count)
+        return self.played_s + max(0.0, extra)
+
+    def _beat(self, msgs: list[dict], bufs) -> None:
+        """What a page that plays the beat does with a frame: press a beat's hidden button,
+        and note when a lattice hands the beat over (play id > 0) or takes it back."""
+        for m in msgs:
+            typ = m.get("type")
+            if typ == "RunJavascriptMessage":
+                cfg = parse_call(str(m.get("source", "")), "beat")
+                if cfg is not None and cfg.get("ack"):
+                    ack = GuiUpdateMessage(str(cfg["ack"]), {"value": True})
+                    asyncio.ensure_future(self.send(encode_client_message(ack)))
+            elif typ == "SceneNodeUpdateMessage" and m.get("name") == LATTICE_NAME:
+                pts = (m.get("updates") or {}).get("points")
+                if not (isinstance(pts, dict) and "__binary_index" in pts):
+                    continue
+                rows = np.frombuffer(bufs[int(pts["__binary_index"])], dtype="<f4")
+                now = time.perf_counter()
+                if rows[-2] > 0 and self._play_from is None:
+                    self._play_from = now
+                elif rows[-2] <= 0 and self._play_from is not None:
+                    self.played_s = self.played_until(now)
+                    self._play_from = None
+
     def _inspect(self, raw: bytes) -> None:
         before = self.mesh_updates
         super()._inspect(raw)
+        if self.page_beat:
+            with contextlib.suppress(Exception):  # an undecodable frame is counted by the base
+                self._beat(*decode_frame(raw))
         if self.mesh_updates > before and self.first_update == math.inf:
             self.first_update = time.perf_counter()
         if time.perf_counter() >= self.t_count:
@@ -211,11 +249,12 @@ async def _sample_process(pid: int, t0: float, every: float, out: list,
 
 
 async def _run(server: ServerProcess, seconds: float, n: int, sample_s: float,
-               dragging: int) -> dict:
+               dragging: int, page_beat: bool = True) -> dict:
     t0 = time.perf_counter()
     stop = asyncio.Event()
     errors: list[str] = []
-    clients = [TabClient(server.viewer_url, name=f"client-{i}") for i in range(n)]
+    clients = [TabClient(server.viewer_url, name=f"client-{i}", page_beat=page_beat)
+               for i in range(n)]
     for c in clients[dragging:]:
         c.drags = False
     for c in clients:
@@ -242,8 +281,11 @@ async def _run(server: ServerProcess, seconds: float, n: int, sample_s: float,
         errors.append("the server process exited")
     stop.set()
     await asyncio.gather(*tasks, return_exceptions=True)
-    counted_s = time.perf_counter() - t_count
+    t_end = time.perf_counter()
+    counted_s = t_end - t_count
     for c in clients:
+        c.played_s = c.played_until(t_end)
+        c.counted_s = counted_s
         errors.extend(c.errors)
         await c.close()
     return {"clients": clients, "counted_s": counted_s, "sessions": sessions, "proc": proc,
@@ -267,11 +309,26 @@ async def _physics_active(api_url: str, clients: list[TabClient]) -> dict[str, b
     return out
 
 
+def _streamed_rate(c: TabClient) -> float | None:
+    """Mesh updates per second a tab received while its frames were streamed (the rest of
+    the counted window its page played the beat itself); None when it was streamed for
+    less than a second."""
+    streamed = c.counted_s - c.played_s
+    return c.counted / streamed if streamed >= 1.0 else None
+
+
 def run_private(clients: int = 4, seconds: float = 60.0, scene: str = "heart",
-                sample_s: float = 2.0, workers: str = "auto", dragging: int | None = None) -> dict:
+                sample_s: float = 2.0, workers: str = "auto", dragging: int | None = None,
+                page_beat: bool = True) -> dict:
     """One capacity run against a fresh private-mode server (``workers``: its
     ``--workers``, each process allowed every client); ``dragging`` of the ``clients``
-    drag (default all), the others watch; returns the report."""
+    drag (default all), the others watch; ``page_beat``: the tabs play the beat of a tissue
+    at rest themselves, as a browser does (False: every frame is streamed to them, as to a
+    client without the page's evaluator); returns the report.
+
+    A tab's ``updates_per_s`` is counted over the time it was streamed; ``page_played_share``
+    is the share of the window its page played the beat (at the page's own display rate:
+    tests/browser/test_page_beat.py)."""
     dragging = clients if dragging is None else dragging
     # every tab comes from 127.0.0.1 here: one address may hold them all (a class has many)
     server = ServerProcess(scene, extra_args=["--mode", "private", "--max-sessions",
@@ -280,13 +337,16 @@ def run_private(clients: int = 4, seconds: float = 60.0, scene: str = "heart",
     load_start = os.getloadavg()
     server.start()
     try:
-        res = asyncio.run(_run(server, seconds, clients, sample_s, dragging))
+        res = asyncio.run(_run(server, seconds, clients, sample_s, dragging, page_beat))
     finally:
         code = server.stop()
     load_end = os.getloadavg()
     problems = log_problems(server.log())
     cl: list[TabClient] = res["clients"]
-    rates = [c.counted / res["counted_s"] for c in cl]
+    streamed = [_streamed_rate(c) for c in cl]
+    rates = [r for r in streamed if r is not None]  # the tabs played throughout hold
+    shares = [c.played_s / res["counted_s"] for c in cl]
+    received = [c.counted / res["counted_s"] for c in cl]
     first = [round(c.first_update - res["t0"], 2) for c in cl if c.first_update < math.inf]
     bytes_s = [c.bytes_counted / res["counted_s"] for c in cl]
     last = res["sessions"][-1][1] if res["sessions"] else []
@@ -297,7 +357,7 @@ def run_private(clients: int = 4, seconds: float = 60.0, scene: str = "heart",
     ms_per_frame = 10.0 * cpu / fps  # cpu % of one core -> ms of CPU per second / frames
     # per update a tab received: the figure frames a session leaves out (no tab would be sent
     # them) do not flatter, unlike the one per frame computed
-    ms_per_update = 10.0 * cpu / (sum(rates) or 1.0)
+    ms_per_update = 10.0 * cpu / (sum(received) or 1.0)
     errors = res["errors"] + [f"server log: {ln}" for ln in problems[:50]]
     p95 = [s["frame_ms_p95"] for s in tabs]
     report = {
@@ -307,17 +367,21 @@ def run_private(clients: int = 4, seconds: float = 60.0, scene: str = "heart",
         # The machine's load averages (1, 5, 15 min): other work on it lowers the rates.
         "loadavg_start": load_start, "loadavg_end": load_end,
         "updates_per_s": {**percentiles(rates), "min": min(rates, default=0.0),
-                          "per_client": [round(r, 2) for r in rates]},
+                          "per_client": [None if r is None else round(r, 2) for r in streamed]},
+        "page_beat": page_beat,
+        "page_played_share": {**_by_role(shares, cl), "per_client": [round(x, 3) for x in shares]},
+        "updates_received_per_s": [round(r, 2) for r in received],
         # seconds from the first tab's connect to each tab's first mesh update (a class
         # logging in at once), and the warm-up after which updates are counted
         "first_update_s": {**percentiles(first), "never": len(cl) - len(first)},
         "count_from_s": round(res["t_count"] - res["t0"], 2),
         "dragging": dragging, "watching": clients - dragging,
-        "updates_per_s_by_role": _by_role(rates, cl),
+        "updates_per_s_by_role": _by_role(streamed, cl),
         # websocket payload bytes per second received by each tab (after the warm-up)
         "bytes_per_s": {**_by_role(bytes_s, cl), "per_client": [round(b) for b in bytes_s]},
         "target_updates_per_s": TARGET_UPDATES_PER_S,
-        "held": bool(rates) and min(rates) >= TARGET_UPDATES_PER_S and not errors,
+        "held": bool(cl) and min(rates, default=TARGET_UPDATES_PER_S) >= TARGET_UPDATES_PER_S
+        and not errors and all(c.first_update < math.inf for c in cl),
         "sessions_seen": len(tabs), "distinct_owners": len({(c.session_id, c.owner) for c in cl}),
         # (a mesh's owner is a viser client id: unique per process, so with the session id)
         "sessions_dragged": sum(res["dragged"].values()),
@@ -326,6 +390,7 @@ def run_private(clients: int = 4, seconds: float = 60.0, scene: str = "heart",
                              "p95_max": max(p95, default=0.0)},
         "session_fps": [round(s["fps"], 1) for s in tabs],
         "server_cpu_pct_one_core": cpu, "cpu_ms_per_session_frame": round(ms_per_frame, 3),
+        "server_cpu_pct_per_tab": round(cpu / max(1, clients), 2),
         "cpu_ms_per_update": round(ms_per_update, 3),
         "client_cpu_pct_one_core": float(np.median([p[3] for p in steady])) if steady else 0.0,
         "rss_mb": {"samples": [(p[0], p[1]) for p in res["proc"]],
@@ -339,12 +404,12 @@ def run_private(clients: int = 4, seconds: float = 60.0, scene: str = "heart",
     return report
 
 
-def _by_role(values: list[float], clients: list[TabClient]) -> dict:
-    """min / median / max of ``values`` (one per client) for the dragging and the watching
-    tabs (None for a role no tab has)."""
+def _by_role(values: list[float | None], clients: list[TabClient]) -> dict:
+    """min / median / max of ``values`` (one per client, None: none for that tab) for the
+    dragging and the watching tabs (None for a role no tab has a value for)."""
     out = {}
     for role, drags in (("dragging", True), ("watching", False)):
-        v = [x for x, c in zip(values, clients, strict=True) if c.drags == drags]
+        v = [x for x, c in zip(values, clients, strict=True) if c.drags == drags and x is not None]
         out[role] = ({"min": round(min(v), 2), "median": round(float(np.median(v)), 2),
                       "max": round(max(v), 2)} if v else None)
     return out
@@ -451,9 +516,14 @@ ROLE_TABLE_HEAD = ("| run | clients | dragging tabs: updates/s (min / median) | 
 def role_row(r: dict, label: str = "") -> str:
     """One line of docs/classroom.md's table of runs with dragging and watching tabs."""
     u, b = r["updates_per_s_by_role"], r["bytes_per_s"]
+    share = r.get("page_played_share", {})
 
     def rates(role):
-        return f"{u[role]['min']:.1f} / {u[role]['median']:.1f}" if u[role] else "-"
+        played = (share.get(role) or {}).get("median", 0.0)
+        if not u[role]:
+            return f"in the page ({played:.0%})" if played else "-"
+        text = f"{u[role]['min']:.1f} / {u[role]['median']:.1f}"
+        return text + (f" (in the page {played:.0%})" if played >= 0.005 else "")
 
     def mb(role):
         return f"{b[role]['median'] / 1e6:.2f}" if b[role] else "-"
@@ -501,7 +571,8 @@ def dragging_count(spec: str | None, clients: int) -> int:
 
 def main(clients: int = 4, minutes: float = 1.0, seconds: float | None = None,
          scene: str = "heart", json_path: str | None = None, sample_s: float = 2.0,
-         sweep: str | None = None, workers: str = "auto", dragging: str | None = None) -> int:
+         sweep: str | None = None, workers: str = "auto", dragging: str | None = None,
+         page_beat: bool = True) -> int:
     """``tissue load --mode private``: one run (or a sweep), the JSON, a summary.
     A sweep also reports ``largest_held``: the largest client count whose run held."""
     duration = float(seconds) if seconds is not None else float(minutes) * 60.0
@@ -515,7 +586,8 @@ def main(clients: int = 4, minutes: float = 1.0, seconds: float | None = None,
     reports = []
     print(TABLE_HEAD, flush=True)
     for n in counts:
-        r = run_private(n, duration, scene, sample_s, workers, dragging_count(dragging, n))
+        r = run_private(n, duration, scene, sample_s, workers, dragging_count(dragging, n),
+                        page_beat)
         reports.append(r)
         print(table_row(r), flush=True)
         b = r["bytes_per_s"]
@@ -523,6 +595,11 @@ def main(clients: int = 4, minutes: float = 1.0, seconds: float | None = None,
             f"{role} median {b[role]['median'] / 1e6:.2f} MB/s (max {b[role]['max'] / 1e6:.2f})"
             for role in ("dragging", "watching") if b[role])
             + f"; server CPU per tab update {r['cpu_ms_per_update']:.2f} ms", flush=True)
+        if page_beat:
+            s = r["page_played_share"]
+            print("  share of the time the page played the beat itself: " + ", ".join(
+                f"{role} median {s[role]['median']:.0%}" for role in ("dragging", "watching")
+                if s[role]), flush=True)
         f = r["first_update_s"]
         print(f"  first mesh update after the first tab connected: median {f['median']:.2f} s, "
               f"max {f['max']:.2f} s" + (f", {f['never']} tabs none" if f["never"] else ""),

@@ -243,6 +243,11 @@ class Follower:
         self._ref: np.ndarray | None = None
         self._t: float | None = None
 
+    @property
+    def reference(self) -> np.ndarray | None:
+        """The centroid (3,) the tissue is held at (None before framing)."""
+        return None if self._ref is None else self._ref.copy()
+
     def reset(self, reference: np.ndarray, centroid: np.ndarray) -> None:
         """Frame again: hold the tissue at ``reference`` (3,) (e.g. its mean position over
         the playback cycle, the middle of the framed box), starting from the current

@@ -68,7 +68,9 @@ from tissue_app.viewer.camera import (
     camera_for_surface,
 )
 from tissue_app.viewer.drags import DragCallback, PointerDrags
+from tissue_app.viewer.mesh_input import as_faces, as_uv, as_vertices
 from tissue_app.viewer.overlays import Overlays
+from tissue_app.viewer.page_beat import PageBeat
 from tissue_app.viewer.pinned import put_position, put_prop, run_javascript
 from tissue_app.viewer.surface_stream import lattice_name, lattice_rows, program_source
 from tissue_app.viewer.texture_carrier import keeper_source, texture_carrier_glb
@@ -78,44 +80,6 @@ log = logging.getLogger(__name__)
 
 #: The follow shift is re-sent when it moved more than this (data units: 0.1 um).
 FOLLOW_SEND_TOL = 1e-4
-
-
-# --------------------------------------------------------------------------- helpers
-
-
-def _check_finite(name: str, arr: np.ndarray) -> None:
-    if not np.isfinite(arr).all():
-        bad = int(np.flatnonzero(~np.isfinite(arr).reshape(len(arr), -1).all(axis=1))[0])
-        raise ValueError(f"{name}: row {bad} is not finite ({arr[bad]!r}); expected finite values")
-
-
-def _as_faces(faces: np.ndarray, n_vertices: int) -> np.ndarray:
-    f = np.asarray(faces)
-    if f.ndim != 2 or f.shape[1] != 3 or not np.issubdtype(f.dtype, np.integer):
-        raise ValueError(f"faces: expected (F, 3) integer array, got {f.shape} {f.dtype}")
-    if len(f) and (f.min() < 0 or f.max() >= n_vertices):
-        raise ValueError(
-            f"faces: indices must be in [0, {n_vertices}), got [{f.min()}, {f.max()}]"
-        )
-    return np.ascontiguousarray(f, dtype=np.uint32)
-
-
-def _as_uv(uv: np.ndarray, n_vertices: int) -> np.ndarray:
-    u = np.asarray(uv, dtype=np.float64)
-    if u.shape != (n_vertices, 2):
-        raise ValueError(f"uv: expected ({n_vertices}, 2), got {u.shape}")
-    _check_finite("uv", u)
-    return u
-
-
-def _as_vertices(vertices: np.ndarray) -> np.ndarray:
-    v = np.asarray(vertices)
-    if v.ndim != 2 or v.shape[1] != 3:
-        raise ValueError(f"vertices: expected (V, 3) array, got shape {v.shape}")
-    with np.errstate(over="ignore", invalid="ignore"):
-        v32 = np.ascontiguousarray(v, dtype=np.float32)
-    _check_finite("vertices (as float32)", v32)
-    return v32
 
 
 # --------------------------------------------------------------------------- viewer
@@ -176,9 +140,9 @@ class TissueViewer:
         # The frame all tissue nodes hang under; "follow" moves it by -shift.
         self._root = server.scene.add_frame(ROOT_NAME, show_axes=False)
 
-        verts = _as_vertices(vertices)
-        self._faces = _as_faces(faces, len(verts))
-        self._uv = _as_uv(uv, len(verts))
+        verts = as_vertices(vertices)
+        self._faces = as_faces(faces, len(verts))
+        self._uv = as_uv(uv, len(verts))
         self._last_good = verts.copy()
         #: the last frame's vertices when only its lattice was sent: evaluated on first need
         self._pending: Callable[[], np.ndarray] | None = None
@@ -197,6 +161,8 @@ class TissueViewer:
         )
         self._mesh = self._add_mesh(verts, self._faces)
         self._keeper_js = keeper_source(self.name, self.carrier_name, self._uv, 0)
+        #: the beat the page plays while the tissue is at rest (:mod:`.page_beat`)
+        self.beat = PageBeat(server, self.name, run_javascript, self.follow_state)
 
         server.on_client_connect(self._on_connect)
         server.on_client_disconnect(self._on_disconnect)
@@ -244,7 +210,8 @@ class TissueViewer:
         """Current triangles, (F, 3) uint32 (a copy)."""
         return self._faces.copy()
 
-    def update(self, vertices, lattice: np.ndarray | None = None, vertex=None) -> bool:
+    def update(self, vertices, lattice: np.ndarray | None = None, vertex=None,
+               play: int = 0) -> bool:
         """Stream one frame: vertices (V, 3) float (float64 from the library), or a
         zero-argument callable that returns them.
 
@@ -259,6 +226,8 @@ class TissueViewer:
         with NaN / inf is refused: the last good frame stays on screen and False is returned
         (vertices evaluated later that turn out bad are dropped the same way). True when the
         frame was sent. Toggling the base surface is a new program (or vertex array) here.
+        ``play``: the id of the page's play this lattice hands the beat to (0: none;
+        :mod:`.page_beat`).
         Cost: about 0.17 ms median at 64 x 64 with the vertices (0.25 ms at 128 x 128),
         measured on the shared 2-core dev machine.
         """
@@ -268,7 +237,7 @@ class TissueViewer:
                 self.n_rejected += 1
                 return False
             if lattice is not None and self._program is not None:
-                rows = lattice_rows(lattice, self._program["key"])
+                rows = lattice_rows(lattice, self._program["key"], play)
                 if rows is None:
                     self.n_rejected += 1
                     return False
@@ -296,6 +265,40 @@ class TissueViewer:
                 self._place_root()
         self.last_update_ms = (time.perf_counter() - t0) * 1000.0
         return True
+
+    def plays_beat(self) -> bool:
+        """Whether the page can be left to play the beat: the lattice streams (a program)
+        and every client registered the beat (:meth:`PageBeat.ready`)."""
+        return self._program is not None and self.beat.ready()
+
+    def follow_along(self, lattice: np.ndarray) -> None:
+        """A frame the page plays itself, lattice (m, n, 3): "follow" steps with it (the
+        shift is not sent: the page follows on its own and the shift is where a drag's
+        points are taken from)."""
+        with self._lock:
+            if self._closed or self._centroid_offset is None:
+                return
+            centre = np.asarray(lattice, np.float64).reshape(-1, 3).mean(axis=0)
+            self._centre = centre + self._centroid_offset
+            if not self.drags.held():
+                self.follower.step(self._centre, time.perf_counter())
+
+    def sync_root(self) -> None:
+        """The page stops playing the beat: move the tissue frame to the server's follow
+        shift now (the page followed on its own; a drag's points are taken with this one)."""
+        with self._lock:
+            self._place_root(force=True)
+
+    def follow_state(self) -> dict | None:
+        """What the page's own "follow" starts from: ``{tau (s), ref, shift, root}`` with
+        ``ref`` the lattice centroid the tissue is held at (3 data units) and ``root`` the
+        frame the shift moves, or None when off."""
+        with self._lock:
+            ref = self.follower.reference
+            if not self.follower.enabled or ref is None or self._centroid_offset is None:
+                return None
+            return {"tau": self.follower.tau, "ref": (ref - self._centroid_offset).tolist(),
+                    "shift": self.follower.shift.tolist(), "root": ROOT_NAME}
 
     def _checked(self, vertices) -> np.ndarray | None:
         """``vertices`` as (V, 3) float32 when finite and of the mesh's vertex count, else None."""
@@ -370,9 +373,9 @@ class TissueViewer:
         every connected client gets the keeper JS with the new UVs; the
         texture itself is not re-sent.
         """
-        verts = _as_vertices(vertices)
-        f = _as_faces(faces, len(verts))
-        u = _as_uv(uv, len(verts))
+        verts = as_vertices(vertices)
+        f = as_faces(faces, len(verts))
+        u = as_uv(uv, len(verts))
         with self._lock:
             self._topology_key += 1
             self._faces, self._uv = f, u
@@ -443,6 +446,7 @@ class TissueViewer:
     def _on_connect(self, client: viser.ClientHandle) -> None:
         self._send_keeper(client)
         self._send_program(client)
+        self.beat.connected(client)
         client.camera.on_update(lambda _cam, client=client: self.fit_client(client))
 
     def _page(self, client: viser.ClientHandle) -> tuple[int, int]:
@@ -467,6 +471,7 @@ class TissueViewer:
     def _on_disconnect(self, client: viser.ClientHandle) -> None:
         with self._lock:
             self._pages.pop(client.client_id, None)
+        self.beat.left(client.client_id)
         self.drags.left(client.client_id)
 
     # ---------------------------------------------------------------- drag
@@ -539,6 +544,7 @@ class TissueViewer:
             if enabled and not self.drags.held():
                 self.follower.snap(self._centroid())
                 self._place_root(force=True)
+        self.beat.anchor()  # a page playing the beat follows (or not) from here
 
     def set_view(
         self,

@@ -140,6 +140,8 @@ class TissueGui:
         self._labels: dict[str, tuple[str, str]] = {}  # plot -> axis labels sent
         self._drawn: dict[str, object] = {}  # plot -> its data sent ("flat": 0 across the window)
         self._tops: dict[str, tuple[float | None, float]] = {}  # plot -> (x top, y top) sent
+        #: the page plays the beat itself (the tissue is at rest): the view says so each frame
+        self.beat_in_page = False
         self.overlays: dict[str, bool] = {"points": False, "lattice": False, "measured": False}
         self.overlays.update({f: False for f in FAMILY_NAMES})
         params = session.call(lambda sim: sim.params())
@@ -322,8 +324,15 @@ class TissueGui:
             f"{sim.model.n} particles, {len(sim.model.springs.pairs)} springs  \n"
             f"step: {step}  \n"
             f"server frame {st['frame_ms_median']:.2f} ms (median), {st['fps']:.0f} fps"
-            f"{' (the beat alone; a drag gets the full rate)' if sim.frame_rate < sim.scene.playback.fps else ''}"
+            f"{self._rate_note(sim)}"
             f"{msg}")
+
+    def _rate_note(self, sim) -> str:
+        if self.beat_in_page:
+            return " (at rest: this page plays the beat; a drag streams frames again)"
+        if sim.frame_rate < sim.scene.playback.fps:
+            return " (the beat alone; a drag gets the full rate)"
+        return ""
 
     #: the drag's own numbers: used only with "drag from the model" off
     _DRAG_NUMBERS = (("interaction", "drag_stiffness"), ("interaction", "max_force"),

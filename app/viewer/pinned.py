@@ -3,6 +3,7 @@
 - :func:`run_javascript`: run JavaScript in one client's page (the texture keeper, the
   display program): viser 1.1.1 has no public call for it.
 - :func:`message_backlog`: whether a client's messages still wait to be sent.
+- :func:`gui_uuid`: a GUI element's id on the wire.
 - :func:`put_prop` / :func:`put_position`: a handle's property or position set
   without viser's generic setter. The setter re-derives the property's type from typing
   hints, casts, compares with the value held (``np.allclose`` for a position) and copies the
@@ -40,6 +41,12 @@ def message_backlog(client: Any) -> bool:
         return len(buf.message_from_id) > 0
     except AttributeError:
         return False
+
+
+def gui_uuid(handle: Any) -> str:
+    """The id viser names a GUI element by on the wire (a page "presses" a hidden button
+    by sending a ``GuiUpdateMessage`` with it: :mod:`tissue_app.viewer.page_beat`)."""
+    return str(handle._impl.uuid)  # noqa: SLF001
 
 
 def _live(handle: Any, what: str):

@@ -5,7 +5,7 @@ computed from is 3 KB. So a viewer that knows the display's *program* (the surfa
 1-D factors, the base surface's offsets, the fold-check iterations: what
 :class:`tissue.geometry.surface.DisplaySurface` evaluates) sends it once per client and then
 streams only the lattice, as a hidden float32 point cloud whose last row is
-``(program key, 0, 0)``. ``static/viewer_surface.js`` evaluates exactly
+``(program key, play id, 0)`` (a tissue at rest is played by the page: :mod:`.page_beat`). ``static/viewer_surface.js`` evaluates exactly
 :func:`tissue.geometry.display_kernel.displaced_vertices` (same products, same fold check) and
 writes the result into the surface mesh's buffer.
 
@@ -60,12 +60,13 @@ def _surface_js_text() -> str:
     return SURFACE_JS_PATH.read_text(encoding="utf-8")
 
 
-def lattice_rows(lattice: np.ndarray, key: int) -> np.ndarray | None:
+def lattice_rows(lattice: np.ndarray, key: int, play: int = 0) -> np.ndarray | None:
     """The point cloud's rows for one frame, (m*n + 1, 3) float32, or None when a value is
-    not finite (before or after the cast: nothing non-finite reaches the browser)."""
+    not finite (before or after the cast: nothing non-finite reaches the browser). The last
+    row is ``(key, play, 0)``: ``play`` > 0 hands the beat to the page (:mod:`.page_beat`)."""
     lat = np.asarray(lattice, dtype=np.float64).reshape(-1, 3)
     rows = np.zeros((len(lat) + 1, 3), dtype=np.float32)
     with np.errstate(over="ignore", invalid="ignore"):
         rows[:-1] = lat
-    rows[-1, 0] = key
+    rows[-1, 0], rows[-1, 1] = key, play
     return rows if np.isfinite(rows).all() else None

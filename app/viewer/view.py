@@ -25,6 +25,7 @@ import numpy as np
 from tissue.errors import TissueError
 from tissue.simulation import FrameInfo, Simulation
 from tissue_app.runtime.loop import SimulationLoop
+from tissue_app.viewer.page_beat import beat_config
 from tissue_app.viewer.pinned import message_backlog
 from tissue_app.viewer.surface_stream import program_config
 
@@ -143,7 +144,7 @@ class TissueView:
                              on_follow=self.viewer.set_follow, readonly=self.readonly)
         self._closed = False
         self._sent: np.ndarray | None = info.positions  # positions last streamed, (N, 3) float64
-        self._program: tuple[int, bool] | None = None  # (topology, base on) of the program sent
+        self._program: tuple | None = None  # (topology, base on, simulation) of the program sent
         self.skipped = 0  # frames not published: the tab was still waiting for the last
         self._params_seen = -1  # the params_version of the last published frame
         self._program_key = 0
@@ -192,7 +193,7 @@ class TissueView:
         if self._closed:
             return
         self.viewer.drags.expire(DRAG_LEASE_S)  # a drag's lease runs whether or not we send
-        if not self.wants_frame() and not self._must_publish(info):
+        if self._behind() and not self._must_publish(info):
             self.skipped += 1  # the frame waiting for this tab is sent instead (it culls)
             return
         with self._atomic():
@@ -200,10 +201,13 @@ class TissueView:
 
     def wants_frame(self) -> bool:
         """Whether this tab would be sent a frame made now: not while its last one still
-        waits to be sent (the loop leaves out the frames of a tissue at rest that no tab
-        would be sent: :meth:`SimulationLoop.add_frame_gate`)."""
+        waits to be sent, nor while its page plays the beat (the loop leaves out the frames
+        of a tissue at rest that no tab would be sent: :meth:`SimulationLoop.add_frame_gate`)."""
+        return not self._closed and not self._behind() and not self.viewer.beat.play_id
+
+    def _behind(self) -> bool:
         backlogged = getattr(self.target, "backlogged", None)
-        return not self._closed and not (backlogged is not None and backlogged())
+        return backlogged is not None and backlogged()
 
     def _must_publish(self, info: FrameInfo) -> bool:
         """A frame that changes what the tab is built from (a new topology, parameters) is
@@ -221,7 +225,10 @@ class TissueView:
             self.viewer.set_topology(sim.display.faces, sim.display.uv, info.vertices)
             self._sent = None
         self._check_program(info, sim)
-        if self._sent is None or not np.array_equal(info.positions, self._sent):
+        self.gui.beat_in_page = self._in_page(info, sim)
+        if self.gui.beat_in_page:
+            pass  # the page draws this frame itself
+        elif self._sent is None or not np.array_equal(info.positions, self._sent):
             # A tissue at rest (paused, nothing to simulate) sends nothing: a few us to compare
             # instead of a websocket message per frame per tab. The vertices are a function of
             # the positions while the program stands (a new one resets ``_sent``); the viewer
@@ -239,12 +246,42 @@ class TissueView:
 
     def _check_program(self, info: FrameInfo, sim: Simulation) -> None:
         """Give the browser the display's program again when it changed (a new topology or
-        scene, the base surface toggled): it evaluates the streamed lattice with it."""
-        ident = (info.topology, sim.display.base_enabled)  # a new display bumps the topology
+        scene, the base surface toggled): it evaluates the streamed lattice with it. The
+        scene's beat follows it (the page plays it with the program)."""
+        ident = (info.topology, sim.display.base_enabled, id(sim))
         if ident != self._program:
             self._program, self._sent = ident, None
             self._program_key += 1
             self.viewer.set_program(program_config(sim.display, self._program_key))
+            pb = sim.player
+            op = pb.operator
+            self.viewer.beat.set_beat(beat_config(
+                pb.frames, pb.fps, sim.shape, None if op is None else (op.Lu, op.Lv),
+                self._program_key))
+
+    def _in_page(self, info: FrameInfo, sim: Simulation) -> bool:
+        """Whether the page draws this frame itself (:mod:`~tissue_app.viewer.page_beat`): a
+        tissue at rest, playing, with no overlay that moves, on a page that has the beat.
+        The first such frame hands the beat over with its lattice; the ones after it send
+        nothing while the play still shows them. Any other frame takes the beat back."""
+        beat = self.viewer.beat
+        still = (not info.physics_active and not info.drags and sim.playing and sim.speed > 0
+                 and not any(self.gui.overlays.values()) and self.viewer.plays_beat())
+        if not still:
+            if beat.play_id:
+                beat.stop()  # the next lattice (play id 0) takes the beat back
+                self.viewer.sync_root()
+            return False
+        offset = info.positions - info.rest_positions
+        if beat.play_id and beat.holds(info.time, sim.speed, offset):
+            self.viewer.follow_along(info.lattice)
+            return True
+        play = beat.start(info.time, sim.speed, sim.player.period, offset)
+        self._sent = None  # when the beat comes back, the next frame is streamed
+        if not self.viewer.update(lambda: info.vertices, lattice=info.lattice,
+                                  vertex=info.vertex, play=play):
+            beat.stop()
+        return True
 
     def _overlays(self, info: FrameInfo, sim: Simulation) -> None:
         ov = self.gui.overlays

@@ -8,13 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from tissue.simulation import build_simulation
-from tissue.texture import load_texture
-from tissue_app.runtime.loop import SimulationLoop
-from tissue_app.viewer.view import TissueView
-from tissue_app.viewer.viser_server import create_server
-from tissue_tools.load import free_port
+from views import heart_view
 
 
 class _Target:
@@ -35,15 +29,8 @@ class _Target:
 
 @pytest.fixture
 def view():
-    server = create_server("127.0.0.1", free_port())
-    sim = build_simulation("heart")
-    target = _Target(server)
-    v = TissueView(target, SimulationLoop(sim), load_texture())
-    try:
-        yield v, target, sim
-    finally:
-        v.close()
-        server.stop()
+    with heart_view(_Target) as out:
+        yield out
 
 
 def test_a_tab_that_is_behind_gets_no_new_frame_until_it_drains(view):

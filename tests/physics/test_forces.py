@@ -70,6 +70,10 @@ def test_jacobians_equal_finite_differences(make_model):
     scale = np.abs(fdx).max()
     np.testing.assert_allclose(Kx, fdx, atol=2e-6 * scale)
     np.testing.assert_allclose(Cv, fdv, atol=2e-6 * np.abs(fdv).max())
+    # Kx alone (a grab's stiffness): the same Kx, no Cv assembled
+    Kx_only, none = force_jacobians(model, s, ctrl, geometric_damping=True, velocity=False)
+    assert none is None
+    np.testing.assert_array_equal(Kx_only.toarray(), Kx)
     # Baraff-Witkin form (no geometric damping term) is exact at zero velocity and symmetric
     s0 = s.copy()
     s0.v[:] = 0.0

@@ -35,16 +35,20 @@ def test_private_load_short(tmp_path):
     assert r["sessions_seen"] == 3 and r["distinct_owners"] == 3, "a tissue per tab"
     assert (r["dragging"], r["watching"]) == (2, 1)
     assert r["sessions_dragged"] == 2, "every dragging tab's drag reached its own session"
-    # every tab's traffic is measured; a watching tab receives the beating mesh too
-    traffic = r["bytes_per_s"]
-    assert len(traffic["per_client"]) == 3 and min(traffic["per_client"]) > 10_000, traffic
-    assert traffic["watching"]["min"] > 0 and traffic["dragging"]["min"] > 0, traffic
+    # every tab's traffic is measured; a watching tab plays the beat itself (as a page does)
+    traffic, played = r["bytes_per_s"], r["page_played_share"]
+    assert len(traffic["per_client"]) == 3 and traffic["dragging"]["min"] > 10_000, traffic
+    assert 0 < traffic["watching"]["max"] < 0.1 * traffic["dragging"]["min"], traffic
+    assert played["watching"]["min"] > 0.8 and played["dragging"]["max"] < 0.5, played
     assert r["nonfinite"] == 0
-    # a tissue that only beats is streamed at the watch rate (30 frames/s), never faster
-    assert r["updates_per_s_by_role"]["watching"]["max"] <= 33, r["updates_per_s_by_role"]
+    # streamed, a tissue that only beats comes at the watch rate (30 frames/s), never faster
+    s = _run(tmp_path, 1, 8, "--dragging", "0", "--stream-all")
+    assert s["page_played_share"]["watching"]["max"] == 0 and s["bytes_per_s"]["watching"]["min"] > 10_000
+    assert 20 < s["updates_per_s_by_role"]["watching"]["max"] <= 33, s["updates_per_s_by_role"]
     # three tissues on two shared cores: each tab keeps a fair share of one tab's rate
     assert r["updates_per_s"]["min"] >= 0.4 * b, (b, r["updates_per_s"])
-    assert all(f > 20 for f in r["session_fps"]), r["session_fps"]
+    fps = sorted(r["session_fps"])  # the watcher's session computes a frame every 0.25 s
+    assert fps[0] < 8 and all(f > 20 for f in fps[1:]), r["session_fps"]
     assert len(r["rss_mb"]["samples"]) >= 8 and r["rss_mb"]["max"] > base["rss_mb"]["max"]
     assert r["cpu_ms_per_session_frame"] > 0 and r["cpu_ms_per_update"] > 0
     # every tab got its first frame, after the first connect and before the run's end

@@ -112,7 +112,7 @@ def effective_stiffness(model, state, indices: np.ndarray, weights: np.ndarray,
     grabbed = np.asarray(indices)[np.isin(indices, sub)]
     if len(grabbed) == 0:
         return np.zeros((3, 3))
-    kx, _ = force_jacobians(model, state)
+    kx, _ = force_jacobians(model, state, velocity=False)
     dofs = (3 * sub[:, None] + np.arange(3)).reshape(-1)
     K = -kx[dofs][:, dofs]
     K = 0.5 * (K + K.T)

@@ -359,8 +359,9 @@ def _blocks_to_coo(p, q, blocks):
 
 
 def force_jacobians(
-    model, state, control=None, geometric_damping: bool = False, definite: bool = False
-) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+    model, state, control=None, geometric_damping: bool = False, definite: bool = False,
+    velocity: bool = True,
+) -> tuple[sp.csr_matrix, sp.csr_matrix | None]:
     """Jacobians of compute_forces: ``Kx = dF/dx`` and ``Cv = dF/dv``, each (3N, 3N) CSR.
 
     Row/column ``3 i + k`` is particle i, component k. Spring block (a, b):
@@ -374,6 +375,7 @@ def force_jacobians(
         (non-symmetric; Baraff-Witkin drop it). Without it ``g`` is the law force only.
     definite: clamp ``f' >= 0`` and ``g / l >= 0`` (compressed springs) so that
         ``-Kx`` is positive semi-definite (for CG); not the exact derivative then.
+    velocity: False skips ``Cv`` (returned as None), for a caller that needs ``Kx`` alone.
     """
     n3 = 3 * model.n
     x, v = state.x, state.v
@@ -416,7 +418,7 @@ def force_jacobians(
             rows.append(r_)
             cols.append(c_)
             vals.append(v_)
-        if s.c.any():
+        if velocity and s.c.any():
             C = s.c[:, None, None] * ee
             for p, q, sign in ((a, b, 1.0), (b, a, 1.0), (a, a, -1.0), (b, b, -1.0)):
                 r_, c_, v_ = _blocks_to_coo(p, q, sign * C)
@@ -481,4 +483,4 @@ def force_jacobians(
             (np.concatenate(vv), (np.concatenate(rr), np.concatenate(cc))), shape=(n3, n3)
         )
 
-    return _csr(rows, cols, vals), _csr(crow, ccol, cval)
+    return _csr(rows, cols, vals), (_csr(crow, ccol, cval) if velocity else None)
