@@ -310,7 +310,9 @@ class TissueServer:
         """The flags a worker process gets besides host, port, mode and token."""
         argv = ["--scene", str(self.scene_spec), "--max-sessions", str(self.max_sessions),
                 "--idle-minutes", repr(float(self.idle_minutes)),
-                "--sessions-per-client", str(self.sessions_per_client)]
+                "--sessions-per-client", str(self.sessions_per_client),
+                # the front forwards each tab's address: a worker counts it as the front does
+                "--connections-per-client", str(self.connections_per_client)]
         return argv + (["--data-dir", str(self.data_dir)] if self.data_dir else [])
 
     def _front_pose(self):

@@ -31,9 +31,14 @@ def main() -> int:
     ap.add_argument("--sweep", default="30,36,45", help="client counts (a third dragging); '' for none")
     ap.add_argument("--pause", type=float, default=15.0, help="seconds between runs")
     ap.add_argument("--json", default="docs/capacity_page_beat.json")
+    ap.add_argument("--keep-runs", action="store_true",
+                    help="keep the side-by-side runs of the JSON file, run the sweep only")
     args = ap.parse_args()
     runs = []
-    for variant in (PAGE, STREAMED, STREAMED, PAGE):
+    if args.keep_runs:
+        with open(args.json, encoding="utf-8") as f:
+            runs = json.load(f)["runs"]
+    for variant in () if args.keep_runs else (PAGE, STREAMED, STREAMED, PAGE):
         r = run_private(args.clients, args.seconds, dragging=args.dragging,
                         page_beat=variant == PAGE)
         r["variant"] = variant

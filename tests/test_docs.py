@@ -107,6 +107,11 @@ def test_the_classroom_capacity_tables_are_the_committed_json():
         lines = [*ROLE_TABLE_HEAD.splitlines(), *(role_row(r, r["variant"]) for r in runs)]
         missing = [ln for ln in lines if ln not in page]
         assert runs and not missing, f"docs/classroom.md not from docs/{name}: {missing[:3]}"
+    beat = json.loads((ROOT / "docs" / "capacity_page_beat.json").read_text())
+    runs = beat["runs"] + beat["sweep"]
+    lines = [*ROLE_TABLE_HEAD.splitlines(), *(role_row(r, r["variant"]) for r in runs)]
+    missing = [ln for ln in lines if ln not in page]
+    assert runs and not missing, f"docs/classroom.md not from docs/capacity_page_beat.json: {missing[:3]}"
     from tissue_tools.capacity import LOGIN_TABLE_HEAD, login_row
 
     login = json.loads((ROOT / "docs" / "capacity_login.json").read_text())["login"]

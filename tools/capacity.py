@@ -333,7 +333,8 @@ def run_private(clients: int = 4, seconds: float = 60.0, scene: str = "heart",
     # every tab comes from 127.0.0.1 here: one address may hold them all (a class has many)
     server = ServerProcess(scene, extra_args=["--mode", "private", "--max-sessions",
                                               str(clients + 1), "--workers", str(workers),
-                                              "--sessions-per-client", str(clients + 1)])
+                                              "--sessions-per-client", str(clients + 1),
+                                              "--connections-per-client", str(clients + 8)])
     load_start = os.getloadavg()
     server.start()
     try:

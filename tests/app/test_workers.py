@@ -305,3 +305,15 @@ def test_a_burst_of_tabs_is_split_evenly_between_the_processes():
         where.append(0 if best is None else best.index)
     assert where.count(0) == 15 and worker.room == 31 - 15, where
     assert where[:10].count(0) == 5, where  # the first tabs too (the load test's draggers)
+
+
+def test_a_worker_gets_the_fronts_per_address_limits():
+    """The front forwards each tab's address, so a worker must count connections and sessions
+    per address with the front's limits (a class behind one address got 32 tabs a worker)."""
+    from tissue_app.server import TissueServer
+
+    srv = TissueServer("heart", port=18080, mode="private", workers=2, connections_per_client=90,
+                       sessions_per_client=40, max_sessions=50)
+    argv = srv._worker_argv()  # noqa: SLF001 - the flags each worker process is started with
+    assert argv[argv.index("--connections-per-client") + 1] == "90"
+    assert argv[argv.index("--sessions-per-client") + 1] == "40"
