@@ -186,7 +186,14 @@ def test_a_viewer_message_over_the_limit_closes_that_socket_only(server):
         ws = await websockets.connect(server.viewer_url.replace("http", "ws"),
                                       additional_headers=AUTH, open_timeout=10,
                                       subprotocols=[f"viser-v{_viser_version()}"],
-                                      max_size=None, ping_interval=None)
+                                      max_size=None, ping_interval=None, max_queue=None)
+        # read as a browser does (never pausing: max_queue=None), what a page is sent first
+        # included: a client that stops reading is dropped after SEND_STALL_S without a close
+        # frame, which two full suite runs saw here while this client sat in its send
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(1.5):
+                while True:
+                    await ws.recv()
         await ws.send(b"\x00" * (CLIENT_MAX_MESSAGE + 1))
         with pytest.raises(websockets.ConnectionClosed) as closed:
             async with asyncio.timeout(10):
