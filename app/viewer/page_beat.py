@@ -121,7 +121,8 @@ class PageBeat:
     ``get_clients()``): which clients play it, and the current play.
 
     ``send(client, source)``: run JS in one client's page; ``follow()``: the follow state the
-    page continues from (``{tau, ref, shift}`` in lattice-centroid terms) or None (off)."""
+    page continues from (``{tau, ref, shift, root}``: :meth:`TissueViewer.follow_state`) or
+    None (off)."""
 
     def __init__(self, target: Any, mesh: str, send: Callable[[Any, str], None],
                  follow: Callable[[], dict | None]) -> None:
