@@ -33,9 +33,8 @@ from collections.abc import Callable, Sequence  # noqa: E402
 from types import ModuleType  # noqa: E402
 
 from tissue.errors import ParameterError, TissueError  # noqa: E402
-from tissue.names import SERVE_MODES  # noqa: E402
 from tissue_app.file_args import check_output_paths  # noqa: E402
-from tissue_app.serve_settings import DEFAULTS  # noqa: E402
+from tissue_app.serve_settings import add_serve_arguments, settings_from_args  # noqa: E402
 
 EXIT_USER_ERROR = 2
 
@@ -181,31 +180,10 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def _workers_arg(text: str) -> int | None:
-    """``--workers``: a count, or ``auto`` (None: one per core in private mode)."""
-    if text == "auto":
-        return None
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a number or auto") from None
-
-
 def cmd_serve(args: argparse.Namespace) -> int:
     serve = load_wing("serve", "app", "tissue_app.server").serve
 
-    settings = DEFAULTS.replace(  # unset flags keep the default
-        host=args.host, port=args.port, api_port=args.api_port, headless=args.headless,
-        token=args.token, token_file=args.token_file, admin_token=args.admin_token,
-        admin_token_file=args.admin_token_file, data_dir=args.data_dir,
-        allow_hosts=tuple(args.allow_host), mode=args.mode, max_sessions=args.max_sessions,
-        idle_minutes=args.idle_minutes, workers=args.workers,
-        session_prefix=args.session_prefix,
-        connections_per_client=args.connections_per_client,
-        sessions_per_client=args.sessions_per_client,
-        trusted_proxies=tuple(args.trusted_proxy), behind_pool=args.behind_pool,
-        journal_dir=args.journal_dir)
-    return serve(args.scene, settings)
+    return serve(args.scene, settings_from_args(args))
 
 
 def cmd_screenshot(args: argparse.Namespace) -> int:
@@ -350,57 +328,7 @@ def build_parser() -> argparse.ArgumentParser:
         return p
 
     p = add("serve", cmd_serve, "run the viewer and the REST API (one port)")
-    p.add_argument("--scene", default="heart", help="built-in scene name, scene .toml or data file")
-    p.add_argument("--host", default=DEFAULTS.host, help="bind address (default %(default)s)")
-    p.add_argument("--port", type=int, default=DEFAULTS.port,
-                   help="port of the viewer and the REST API (default %(default)s)")
-    p.add_argument("--api-port", type=int, default=None,
-                   help="deprecated and ignored: the API is served on --port under /api")
-    p.add_argument("--allow-host", action="append", default=[], metavar="NAME",
-                   help="also answer to this Host name (e.g. the name a reverse proxy "
-                        "forwards; repeatable). Other names are refused (DNS rebinding)")
-    p.add_argument("--headless", action="store_true", help="never open a browser or read stdin")
-    p.add_argument("--token", default=None,
-                   help="the class token every request needs (>= 16 characters; the browser "
-                        "opens /?token=T once); mandatory with a non-loopback --host. Prefer "
-                        "$TISSUE_TOKEN or --token-file: a flag shows in ps")
-    p.add_argument("--token-file", default=None, metavar="FILE",
-                   help="read the class token from FILE (one line)")
-    p.add_argument("--admin-token", default=None,
-                   help="the lecturer's token: lists, reads and ends every session (env "
-                        "TISSUE_ADMIN_TOKEN; prefer it or --admin-token-file)")
-    p.add_argument("--admin-token-file", default=None, metavar="FILE",
-                   help="read the lecturer's token from FILE (one line)")
-    p.add_argument("--connections-per-client", type=int, default=DEFAULTS.connections_per_client, metavar="N",
-                   help="open connections one client address may hold (default %(default)s; a "
-                        "--trusted-proxy is exempt)")
-    p.add_argument("--trusted-proxy", action="append", default=[], metavar="ADDR[/BITS]",
-                   help="a reverse proxy in front of this server (repeatable): its "
-                        "X-Forwarded-For names the client, for the per-client bounds")
-    p.add_argument("--sessions-per-client", type=int, default=DEFAULTS.sessions_per_client, metavar="N",
-                   help="live sessions (tabs and REST) one client address may make per "
-                        "process (default %(default)s)")
-    p.add_argument("--data-dir", default=None,
-                   help="folder the API may load scene/data files from (default: none)")
-    p.add_argument("--mode", choices=list(SERVE_MODES), default=None,
-                   help="shared: one tissue for every browser (the projector); private: a "
-                   "tissue per browser tab; class: every student's tab watches the "
-                   "lecturer's tissue until it takes its own (needs --token and "
-                   "--admin-token; one process) (default: the scene's [serve] mode, else "
-                   "shared)")
-    p.add_argument("--max-sessions", type=int, default=DEFAULTS.max_sessions,
-                   help="most sessions (tissues) this process runs (tabs and REST sessions); "
-                   "a tab beyond it is told the class is full (default %(default)s: 4 tabs at >= 30 "
-                   "updates/s; docs/classroom.md)")
-    p.add_argument("--idle-minutes", type=float, default=DEFAULTS.idle_minutes,
-                   help="release a session with no tab and no REST use for this long "
-                   "(default %(default)s; fractions allowed)")
-    p.add_argument("--workers", type=_workers_arg, default=None, metavar="N|auto",
-                   help="private mode: processes holding the sessions, behind the one port "
-                   "(default auto: one per core; each holds --max-sessions)")
-    p.add_argument("--session-prefix", default="", help=argparse.SUPPRESS)  # a worker's "wK-"
-    p.add_argument("--behind-pool", action="store_true", help=argparse.SUPPRESS)  # a worker
-    p.add_argument("--journal-dir", default=None, help=argparse.SUPPRESS)  # a worker's records
+    add_serve_arguments(p)
 
     p = add("screenshot", cmd_screenshot, "render a scene in headless Chromium to a PNG")
     p.add_argument("--scene", default="heart")
