@@ -47,7 +47,6 @@ from tissue_tools.viser_client import (
     LATTICE_NAME,
     MESH_NAME,
     ViewerClient,
-    decode_frame,
     encode_client_message,
 )
 
@@ -89,6 +88,7 @@ class TabClient(ViewerClient):
         #: and count the time the server leaves the tab to play it (``played_s``)
         self.page_beat = page_beat
         self.played_s = 0.0
+        self.counted_s = 0.0  # the counted window's length, set at the end of a run
         self._play_from: float | None = None  # perf_counter() the current play began
         self.owner: str | None = None
         self.vertices: np.ndarray | None = None
@@ -131,19 +131,16 @@ class TabClient(ViewerClient):
     def _inspect(self, raw: bytes) -> None:
         before = self.mesh_updates
         super()._inspect(raw)
-        if self.page_beat:
-            with contextlib.suppress(Exception):  # an undecodable frame is counted by the base
-                self._beat(*decode_frame(raw))
         if self.mesh_updates > before and self.first_update == math.inf:
             self.first_update = time.perf_counter()
         if time.perf_counter() >= self.t_count:
             self.counted += self.mesh_updates - before
             self.bytes_counted += len(raw)
+
+    def _messages(self, msgs: list[dict], bufs) -> None:
+        if self.page_beat:
+            self._beat(msgs, bufs)
         if self.owner is not None and self.session_id is not None:
-            return
-        try:
-            msgs, bufs = decode_frame(raw)
-        except Exception:  # noqa: BLE001 - counted by the base class
             return
         for m in msgs:
             typ = m.get("type")

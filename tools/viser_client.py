@@ -199,6 +199,11 @@ class ViewerClient:
             elif typ == "SetPositionMessage" and m.get("name") == ROOT_NAME:
                 self.root_position = np.asarray(m["position"], dtype=float).reshape(3)
             self.nonfinite += count_nonfinite(m, bufs)
+        self._messages(msgs, bufs)
+
+    def _messages(self, msgs: list[dict], bufs: Sequence[memoryview]) -> None:
+        """A decoded frame's messages and binary buffers, after the counts (a subclass reads
+        more of them here without decoding the frame again)."""
 
     async def send(self, data: bytes) -> None:
         await self.ws.send(data)
