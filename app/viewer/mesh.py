@@ -226,8 +226,7 @@ class TissueViewer:
         with NaN / inf is refused: the last good frame stays on screen and False is returned
         (vertices evaluated later that turn out bad are dropped the same way). True when the
         frame was sent. Toggling the base surface is a new program (or vertex array) here.
-        ``play``: the id of the page's play this lattice hands the beat to (0: none;
-        :mod:`.page_beat`).
+        ``play``: the page's play this lattice hands the beat to (0: none; :mod:`.page_beat`).
         Cost: about 0.17 ms median at 64 x 64 with the vertices (0.25 ms at 128 x 128),
         measured on the shared 2-core dev machine.
         """
@@ -244,10 +243,7 @@ class TissueViewer:
                 self._stream_lattice(rows)
                 self._pending = vertices if callable(vertices) else np.asarray(vertices)
                 self._pending_vertex = vertex
-                centre = np.asarray(lattice, dtype=np.float64).reshape(-1, 3).mean(axis=0)
-                if self._centroid_offset is None:
-                    self._centroid_offset = self._good().mean(axis=0, dtype=np.float64) - centre
-                centre = centre + self._centroid_offset
+                centre = self._lattice_centre(lattice)
             else:
                 v32 = self._checked(vertices() if callable(vertices) else vertices)
                 if v32 is None:
@@ -257,35 +253,39 @@ class TissueViewer:
                 self._last_good[...] = v32
                 self._pending = None
                 centre = v32.mean(axis=0, dtype=np.float64)
-            self._centre = centre
             self.n_updates += 1
-            if self.drags.held():  # hold the view: the target stays under the pointer
-                self.follower.hold(t0)
-            elif self.follower.step(centre, t0):
-                self._place_root()
+            self._follow(centre, t0, send=True)
         self.last_update_ms = (time.perf_counter() - t0) * 1000.0
         return True
 
     def plays_beat(self) -> bool:
-        """Whether the page can be left to play the beat: the lattice streams (a program)
-        and every client registered the beat (:meth:`PageBeat.ready`)."""
+        """Whether the page may play the beat: a program, and :meth:`PageBeat.ready`."""
         return self._program is not None and self.beat.ready()
 
     def follow_along(self, lattice: np.ndarray) -> None:
-        """A frame the page plays itself, lattice (m, n, 3): "follow" steps with it (the
-        shift is not sent: the page follows on its own and the shift is where a drag's
-        points are taken from)."""
+        """A frame the page plays itself, lattice (m, n, 3): "follow" steps with it, unsent
+        (the page follows on its own; a drag's points are taken with this shift)."""
         with self._lock:
-            if self._closed or self._centroid_offset is None:
-                return
-            centre = np.asarray(lattice, np.float64).reshape(-1, 3).mean(axis=0)
-            self._centre = centre + self._centroid_offset
-            if not self.drags.held():
-                self.follower.step(self._centre, time.perf_counter())
+            if not self._closed and self._centroid_offset is not None:
+                self._follow(self._lattice_centre(lattice), time.perf_counter(), send=False)
+
+    def _lattice_centre(self, lattice: np.ndarray) -> np.ndarray:
+        """A lattice's (m, n, 3) vertex centroid (3,): + the program's first-frame offset."""
+        centre = np.asarray(lattice, dtype=np.float64).reshape(-1, 3).mean(axis=0)
+        if self._centroid_offset is None:
+            self._centroid_offset = self._good().mean(axis=0, dtype=np.float64) - centre
+        return centre + self._centroid_offset
+
+    def _follow(self, centre: np.ndarray, now: float, send: bool) -> None:
+        """"Follow" the centroid (3,) at ``now`` (s), held under a drag; sent when ``send``."""
+        self._centre = centre
+        if self.drags.held():
+            self.follower.hold(now)
+        elif self.follower.step(centre, now) and send:
+            self._place_root()
 
     def sync_root(self) -> None:
-        """The page stops playing the beat: move the tissue frame to the server's follow
-        shift now (the page followed on its own; a drag's points are taken with this one)."""
+        """The page stops playing the beat: the tissue frame to the server's follow shift."""
         with self._lock:
             self._place_root(force=True)
 
