@@ -19,13 +19,13 @@ from __future__ import annotations
 
 try:
     import numba
-    from numba import njit, prange
+    from numba import njit, prange, typeof
     from numba.core import types
     from numba.experimental import structref
 
     NUMBA_AVAILABLE = True
 except ImportError:  # exercised by tests/physics/test_fast_package.py (numba blocked)
-    numba = types = structref = None
+    numba = types = structref = typeof = None
     NUMBA_AVAILABLE = False
 
     def njit(*args, **kwargs):  # type: ignore[no-redef]
@@ -36,7 +36,8 @@ except ImportError:  # exercised by tests/physics/test_fast_package.py (numba bl
 
     prange = range
 
-__all__ = ["JIT", "NUMBA_AVAILABLE", "njit", "num_threads", "prange", "start_thread_pool", "structref", "types"]
+__all__ = ["JIT", "NUMBA_AVAILABLE", "njit", "num_threads", "prange", "start_thread_pool", "structref", "typeof",
+           "types"]
 
 #: numba options of every kernel: cached, no fast-math (IEEE results, comparable to the
 #: reference), NumPy's error model (x / 0 gives inf / NaN like the reference instead of a

@@ -9,6 +9,8 @@ implicit Euler 1e-10 (both solve the same system by CG to rtol 1e-13).
 """
 
 import math
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -584,8 +586,17 @@ def test_warmup_compiles_the_banded_step(monkeypatch):
 # for bit the same states, times and force counts on every scheme and backend; the watchdog's
 # deadline stops it between steps; a step that goes non-finite raises what step raises.
 
-BACKENDS = ("numpy", "numba")
+BACKENDS = ("numpy", "numba", "numba-fused")
 COUNT = 7  # odd: the newest state is the second buffer
+
+
+def _integrator(scheme, model, backend, a, b):
+    """``backend`` "numba-fused": the compiled kernel with its fused serial substeps ready
+    (a kernel otherwise steps a stage at a time until they are: tissue.physics.fast.serial)."""
+    integ = make_integrator(scheme, model, backend=backend.removesuffix("-fused"))
+    if backend.endswith("-fused"):  # the explicit schemes' (implicit Euler has no fused step)
+        assert integ._fast.compile_fused(scheme, a, b) == (scheme != "implicit")
+    return integ
 
 
 def _each(integ, a, b, control, dt, count):
@@ -603,8 +614,8 @@ def test_steps_equal_as_many_steps_bit_for_bit(backend, scheme):
     control = full_control(model, start)
     runs = []
     for batch in (True, False):
-        integ = make_integrator(scheme, model, backend=backend)
         a, b = start.copy(), start.copy()
+        integ = _integrator(scheme, model, backend, a, b)
         if batch:
             done, newest, other = integ.steps(a, b, control, 1e-3, COUNT)
             assert done == COUNT and newest is b and other is a
@@ -617,11 +628,35 @@ def test_steps_equal_as_many_steps_bit_for_bit(backend, scheme):
     assert x.t == y.t and ex == ey > 0
 
 
+@pytest.mark.parametrize("scheme", ("symplectic", "verlet"))
+def test_fused_substeps_in_chunks_before_a_deadline_equal_one_call(scheme):
+    """Before a deadline the fused substeps go in calls of the steps that fit by the last
+    call's time per step: 3 steps, then the 4 left (the states swap after an odd count)."""
+    model = random_model("dynamic", 3)
+    start = random_state(model, 4, scale=0.05)
+    control = full_control(model, start)
+    runs = []
+    for chunked in (False, True):
+        a, b = start.copy(), start.copy()
+        integ = _integrator(scheme, model, "numba-fused", a, b)
+        assert not integ._fast.parallel
+        deadline = math.inf
+        if chunked:
+            deadline = time.perf_counter() + 600.0
+            integ._fast._step_s = 170.0  # as if a step took 170 s: the first call takes 3
+        done, newest, _ = integ.steps(a, b, control, 1e-3, COUNT, deadline=deadline)
+        assert done == COUNT
+        runs.append(newest)
+    for name in ("x", "v", "extending", "relax_scale"):
+        np.testing.assert_array_equal(getattr(runs[0], name), getattr(runs[1], name), err_msg=name)
+    assert runs[0].t == runs[1].t
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_a_passed_deadline_stops_after_one_step(backend):
     model = random_model("linear", 5)
-    integ = make_integrator("symplectic", model, backend=backend)
     s = random_state(model, 6, scale=0.05)
+    integ = _integrator("symplectic", model, backend, s, s.copy())
     done, newest, _ = integ.steps(s, s.copy(), None, 1e-3, 16, deadline=0.0)
     assert done == 1 and newest.t == pytest.approx(s.t + 1e-3)
     assert integ.steps(s, s.copy(), None, 1e-3, 0)[0] == 0
@@ -635,8 +670,8 @@ def test_a_step_that_goes_non_finite_raises_what_step_raises(backend):
     start = random_state(model, 20)
     errors = []
     for batch in (True, False):
-        integ = make_integrator("explicit", model, backend=backend)
         a, b = start.copy(), start.copy()
+        integ = _integrator("explicit", model, backend, a, b)
         with pytest.raises(SimulationDiverged) as err, np.errstate(all="ignore"):
             if batch:
                 integ.steps(a, b, None, 10.0, 50)  # far past the stable dt: blows up
@@ -644,3 +679,27 @@ def test_a_step_that_goes_non_finite_raises_what_step_raises(backend):
                 _each(integ, a, b, None, 10.0, 50)
         errors.append((str(err.value), err.value.t))
     assert errors[0] == errors[1] and "non-finite" in errors[0][0]
+
+
+def test_the_fused_compile_runs_once_per_pack_type_and_a_failure_keeps_the_stages(caplog):
+    from tissue.physics.fast.fused import FusedCompile
+
+    record, calls, done = FusedCompile(), [], threading.Event()
+
+    def compile_it(tag):
+        calls.append(tag)
+        done.set()
+        if tag == "bad":
+            raise RuntimeError("no code")
+
+    for _ in range(3):
+        record.start("type-a", lambda: compile_it("a"))
+    assert done.wait(10) and calls == ["a"]
+    done.clear()
+    record.start("type-b", lambda: compile_it("bad"))
+    assert done.wait(10)
+    deadline = time.perf_counter() + 10
+    while "compiling the fused substeps failed" not in caplog.text and time.perf_counter() < deadline:
+        time.sleep(0.01)
+    assert "compiling the fused substeps failed" in caplog.text and calls == ["a", "bad"]
+    assert not FusedCompile.ready("type-c")

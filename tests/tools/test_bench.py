@@ -123,8 +123,8 @@ def test_other_parts(result):
                                          "frame", "substep_batch", "startup", "scene_cost",
                                          "autostep"}
     batch = data["substep_batch"]
-    assert {(r["n"], r["mode"]) for r in batch} == {(16, "batch"), (16, "each"), (32, "batch"),
-                                                   (32, "each")}
+    assert {(r["n"], r["mode"]) for r in batch} == {(n, mode) for n in (16, 32)
+                                                   for mode in ("batch", "stages", "each")}
     assert all(r["same_state"] and r["median_us"] > 0 for r in batch)
 
 

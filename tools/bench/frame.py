@@ -99,10 +99,14 @@ def _substep_runs(n: int, substeps: int) -> tuple[dict, dict]:
     def run(mode: str):
         sim = _frame_sim("numba", physics=(n, n), substeps=substeps)
         st = sim.stepper
+        kern = st.integrator._fast
+        if mode == "batch":  # the batch as one compiled call (compiled here, not in the background)
+            assert kern.parallel or kern.compile_fused(st.integrator.name, st.state, st._scratch)
+        kern.fuse = mode == "batch"
 
         def frame():
             control, dt = sim.control(), sim.scene.physics.dt
-            if mode == "batch":
+            if mode != "each":
                 _done, st.state, st._scratch = st.integrator.steps(st.state, st._scratch, control,
                                                                    dt, substeps)
             else:
@@ -117,15 +121,16 @@ def _substep_runs(n: int, substeps: int) -> tuple[dict, dict]:
 
         return frame
 
-    return {mode: run(mode) for mode in ("batch", "each")}, ends
+    return {mode: run(mode) for mode in ("batch", "stages", "each")}, ends
 
 
 def bench_substep_batch(sizes=(16, 32), substeps: int = 16, rounds: int = 7, log=print):
-    """A frame's substeps in one :meth:`Integrator.steps` call beside ``substeps`` calls of
-    :meth:`Integrator.step` (what the frame loop did before), on the heart scene at N x N
-    physics with a drag, the compiled backend: rows {"n", "mode" ("batch" | "each"),
-    "median_us" (CPU time of a frame's substeps), "per_substep_us", "substeps",
-    "same_state" (the two ended bit for bit in the same positions)}."""
+    """A frame's substeps in one :meth:`Integrator.steps` call, as one compiled call of every
+    substep ("batch": :mod:`tissue.physics.fast.serial` on the serial passes) and dispatched a
+    stage at a time ("stages"), beside ``substeps`` calls of :meth:`Integrator.step`
+    ("each"), on the heart scene at N x N physics with a drag, the compiled backend: rows
+    {"n", "mode", "median_us" (CPU time of a frame's substeps), "per_substep_us",
+    "substeps", "same_state" (the three ended bit for bit in the same positions)}."""
     from tissue.physics import fast
 
     if not fast.NUMBA_AVAILABLE:
@@ -135,13 +140,14 @@ def bench_substep_batch(sizes=(16, 32), substeps: int = 16, rounds: int = 7, log
         fns, ends = _substep_runs(n, substeps)
         cpu: dict = {}
         side_by_side(fns, rounds=rounds, block_s=0.02, cpu=cpu)
-        same = bool(np.array_equal(ends["batch"], ends["each"]))
-        for mode in ("batch", "each"):
+        same = bool(np.array_equal(ends["batch"], ends["each"]) and np.array_equal(ends["stages"], ends["each"]))
+        for mode in ("batch", "stages", "each"):
             rows.append({"n": n, "mode": mode, "median_us": cpu[mode] * 1e6,
                          "per_substep_us": cpu[mode] * 1e6 / substeps, "substeps": substeps,
                          "same_state": same})
         log(f"substep batch N={n}: {cpu['batch'] * 1e6:.0f} us per frame's {substeps} substeps "
-            f"in one call vs {cpu['each'] * 1e6:.0f} us one call each "
+            f"in one compiled call, {cpu['stages'] * 1e6:.0f} us a stage at a time "
+            f"({cpu['stages'] / cpu['batch']:.2f}x), {cpu['each'] * 1e6:.0f} us one call each "
             f"({cpu['each'] / cpu['batch']:.2f}x), same state: {same}")
     return rows
 

@@ -153,10 +153,12 @@ def text_table(result: dict) -> str:
         lines.append(f"  {N:>4} " + ", ".join(f"{b} {r['median_us']:.0f} ({r['cg_iterations']} it)"
                                                for b, r in rs.items()))
     if result.get("substep_batch"):
-        lines.append("a frame's 16 substeps (us CPU): one steps() call / one step() call each")
+        lines.append("a frame's 16 substeps (us CPU): one compiled call / steps() a stage at a "
+                     "time / one step() call each")
         by = {(r["n"], r["mode"]): r["median_us"] for r in result["substep_batch"]}
         for n in sorted({n for n, _m in by}):
-            lines.append(f"  {n:>4} {by[n, 'batch']:8.0f} / {by[n, 'each']:8.0f} "
+            stages = by.get((n, "stages"), float("nan"))
+            lines.append(f"  {n:>4} {by[n, 'batch']:8.0f} / {stages:8.0f} / {by[n, 'each']:8.0f} "
                          f"({by[n, 'each'] / by[n, 'batch']:.2f}x)")
     if result.get("step_cost"):
         lines.append("step cost (ns per particle-step, fastest / median; the work policy's table):")

@@ -205,6 +205,7 @@ def warmup() -> float:
         kern.forces(a)
         for scheme in EXPLICIT_SCHEMES:
             kern.step(scheme, a, b, None, 1e-3)
+            kern.compile_fused(scheme, a, b)  # a frame's substeps in one call
         kern.implicit_step(a, b, None, 1e-3, cg_rtol=1e-10)
         par = FastKernel(model, parallel=True, precision=prec)  # what the thread choice may try
         if par.parallel:

@@ -24,9 +24,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from tissue.errors import ParameterError
-from tissue.jit import NUMBA_AVAILABLE, num_threads, start_thread_pool
+from tissue.jit import NUMBA_AVAILABLE, num_threads, start_thread_pool, typeof
 from tissue.names import PRECISION_NAMES
 from tissue.physics.fast.banded import _banded_step, band_rows
+from tissue.physics.fast.fused import FUSED, chunked_steps
 from tissue.physics.fast.implicit import (
     _amul_full,
     _implicit_blocks,
@@ -55,6 +56,7 @@ from tissue.physics.fast.particles import (
     _particle_pass_parallel,
     _particle_pass_serial,
 )
+from tissue.physics.fast.serial import serial_steps
 from tissue.physics.fast.springs import (
     _lattice_pass_parallel,
     _lattice_pass_serial,
@@ -193,6 +195,8 @@ class FastKernel:
         self._no_pairs = np.zeros((0, 2), np.uint32)  # ... and without springs: Dk v only
         self._no_blocks = np.zeros((0, 6))
         self._dummy3 = np.zeros((1, 3))
+        self._step_s = 1e-4  # seconds a serial step took in the last call (sizes the next)
+        self._fused, self.fuse = False, True  # compiled for the pack; False: a stage at a time
         self._repack()
 
     @property
@@ -208,6 +212,7 @@ class FastKernel:
         self._springs = m.springs
         self.supported = all(law.code in (0, 1, 2) for _n, law, _a, _b in m.springs.segments)
         self._pack, self._arr = pack_model(m, self.precision, self._bands, self.lattice)
+        self._packed_type = None  # numba's type of the pack (the fused substeps' compile key)
         a = self._arr
         self._F, self._buf, self._no_buf, self._a0 = a["F"], a["buf"], a["no_buf"], a["a0"]
         self._lat = len(a["pairs"]) > 0 and len(a["blocks"]) > 0  # the stage's spring passes
@@ -439,6 +444,8 @@ class FastKernel:
         inputs = self._inputs(scheme, a, b, control)
         if isinstance(inputs, StepResult):
             return 0, inputs
+        if not self._par and self._fused_ready():
+            return self._serial_steps(a, b, dt, count, deadline, *inputs)
         src, dst, t = a, b, a.t
         done, res = 0, _OK_EVALS[1]
         while done < count:
@@ -451,7 +458,47 @@ class FastKernel:
             done += 1
             if done < count and time.perf_counter() > deadline:
                 break
+        if not self._par and done:  # this call's passes are compiled: now the fused substeps
+            FUSED.start(self._packed_type, lambda: self._compile_fused(a, b, *inputs))
         return done, res
+
+    def _fused_ready(self) -> bool:
+        """Whether :meth:`steps` runs the serial substeps as one compiled call (compiled or
+        loaded in this process: :class:`~tissue.physics.fast.fused.FusedCompile`)."""
+        if not self._fused and self.fuse:
+            if self._packed_type is None:
+                self._packed_type = typeof(self._pack)
+            self._fused = FUSED.ready(self._packed_type)
+        return self._fused and self.fuse
+
+    def compile_fused(self, scheme: str, a, b) -> bool:
+        """Compile (or load) the fused substeps for steps of ``scheme`` between the States
+        ``a`` and ``b`` with no control, now, on this thread (:func:`warmup`, tests; a kernel
+        otherwise starts it on a thread of its own). True when :meth:`steps` runs them."""
+        inputs = self._inputs(scheme, a, b, None)
+        if isinstance(inputs, StepResult):
+            return False
+        self._compile_fused(a, b, *inputs)
+        return self._fused_ready()
+
+    def _compile_fused(self, a, b, mode, *kin) -> None:
+        """A fused call of no step (it touches no array): compiles or loads the code for these
+        arguments' types (:meth:`_inputs`' of a step a -> b)."""
+        self._fused_call(a, b, mode, 0.0, 0, *kin)
+
+    def _fused_call(self, src, dst, mode, dt, k, rest, vel, fext, has) -> tuple[int, int]:
+        return serial_steps(self._pack, self._lat, self._gen, self._ndrag > 0, mode, dt, k, src.x, src.v,
+                            src.extending, src.relax_scale, dst.x, dst.v, dst.extending, dst.relax_scale, self._F,
+                            self._no_buf, rest, vel, fext, has, self._mx, self._mv, self._mext, self._msc,
+                            self._a0)  # fmt: skip
+
+    def _serial_steps(self, a, b, dt, count, deadline, mode, *kin):
+        """:meth:`steps` on the serial passes as fused calls of several steps each
+        (:func:`~tissue.physics.fast.fused.chunked_steps`)."""
+        done, nbad, dst, self._step_s = chunked_steps(
+            lambda src, out, k: self._fused_call(src, out, mode, dt, k, *kin), a, b, dt, count, deadline,
+            self._step_s)  # fmt: skip
+        return done, _outcome(nbad, dst, 2 if mode == MODE_VERLET1 else 1)
 
     def _inputs(self, scheme, state_in, state_out, control):
         """What an explicit step of ``scheme`` needs besides its states, (mode, anchors (N, 3),
