@@ -161,10 +161,8 @@ class Interaction:
         out = {}
         for key, g in self._drags.items():
             d = g.force
-            f = F.drag_forces(state.x, state.v, d.indices, d.weights, d.offsets,
-                              np.asarray(d.target, float), d.stiffness, d.damping, d.max_force,
-                              np.zeros_like(state.x))
-            out[key] = DragInfo(g.anchor(state.x), np.asarray(d.target, float).copy(),
-                                np.asarray(f[d.indices].sum(axis=0), float), g.rest.copy(),
-                                g.setting)
+            target = np.asarray(d.target, float)
+            f = F.drag_total(state.x, state.v, d.indices, d.weights, d.offsets, target,
+                             d.stiffness, d.damping, d.max_force)
+            out[key] = DragInfo(g.anchor(state.x), target.copy(), f, g.rest.copy(), g.setting)
         return out

@@ -30,6 +30,7 @@ from tissue.physics.state import kinematics_of
 __all__ = [
     "compute_forces",
     "drag_forces",
+    "drag_total",
     "force_jacobians",
     "kinetic_energy",
     "potential_energy",
@@ -184,13 +185,24 @@ def drag_forces(
     ``f_q = w_q r_q min(1, max_force / |r_q|)`` on particle ``indices[q]``
     (K,) int64 (unique), weights (K,) summing to 1, offsets (K, 3), target (3,).
     """
+    out[indices] += _drag_terms(x, v, indices, weights, offsets, target, stiffness, damping, max_force)
+    return out
+
+
+def drag_total(x, v, indices, weights, offsets, target, stiffness, damping, max_force) -> np.ndarray:
+    """``sum_q f_q`` (3,) float64 of :func:`drag_forces` (the same arguments, no ``out``): the
+    drag's total force, computed on its K particles only."""
+    return _drag_terms(x, v, indices, weights, offsets, target, stiffness, damping, max_force).sum(axis=0)
+
+
+def _drag_terms(x, v, indices, weights, offsets, target, stiffness, damping, max_force) -> np.ndarray:
+    """The drag's ``f_q`` (K, 3) float64 (:func:`drag_forces`)."""
     r = stiffness * (target[None, :] + offsets - x[indices])
     if damping and v is not None:
         r -= damping * v[indices]
     n = np.sqrt(np.einsum("ij,ij->i", r, r))
     scale = np.minimum(1.0, np.divide(max_force, n, out=np.ones_like(n), where=n > max_force))
-    out[indices] += (weights * scale)[:, None] * r
-    return out
+    return (weights * scale)[:, None] * r
 
 
 # ---------------------------------------------------------------------------
