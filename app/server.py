@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import faulthandler
+import gc
 import io
 import ipaddress
 import logging
@@ -465,6 +466,9 @@ def serve(scene: str = "heart", settings: ServeSettings = DEFAULTS) -> int:
         else workers
     check_workers(srv.workers, srv.mode)
     srv.start()
+    # What start-up made (modules, compiled kernels, the server) stays: a full collection that
+    # walked it all again stalled every session's frames ~150 ms (docs/classroom.md)
+    gc.freeze()
     print(f"viewer: {srv.viewer_url}", flush=True)
     print(f"api:    {srv.api_url}api  (its documentation: {srv.api_url}docs)", flush=True)
     print(f"mode:   {srv.mode} (max {srv.max_sessions} sessions per process, "

@@ -36,8 +36,8 @@ DORMANT_POLL_S = 1.0
 #: the frame rates a loop runs at, whatever a scene asks (frames/s)
 MIN_FPS, MAX_FPS = 1.0, 240.0
 #: a tissue at rest that no viewer would show a frame of now skips its frames, but computes
-#: one at least this often (s)
-SKIP_MAX_S = 0.25
+#: one at least this often (s): its clock, status line and published state stay this fresh
+SKIP_MAX_S = 1.0
 
 
 Listener = Callable[[FrameInfo], None]

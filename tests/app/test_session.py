@@ -221,11 +221,11 @@ def test_a_tissue_at_rest_no_viewer_would_show_computes_no_frame_but_keeps_its_c
     try:
         period = 1.0 / sim.frame_rate
         t0, wall0 = loop.latest().time, time.perf_counter()
-        time.sleep(1.5)
+        time.sleep(3.5 * SKIP_MAX_S)
         t1, wall1 = loop.latest().time, time.perf_counter()
         skipped = loop.skipped_frames
         gaps = np.diff([f.time for f in frames])
-        assert skipped > 0 and len(frames) <= 1.5 / SKIP_MAX_S + 3, (skipped, len(frames))
+        assert skipped > 0 and len(frames) <= 3.5 + 3, (skipped, len(frames))
         # each frame computed is at most SKIP_MAX_S (plus the tick it is due at) after the last
         assert gaps.max() <= SKIP_MAX_S + 2 * period + 1e-9, gaps.max()
         # the clock kept the beat's pace: the playback time moved with the wall time
