@@ -243,6 +243,10 @@ def run_private(clients: int = 4, seconds: float = 60.0, scene: str = "heart",
     ms_per_update = 10.0 * cpu / (sum(received) or 1.0)
     errors = res["errors"] + [f"server log: {ln}" for ln in problems[:50]]
     p95 = [s["frame_ms_p95"] for s in tabs]
+    # each tab's session's p95 by the tab's role (a watching tab's session computes ~1 frame/s,
+    # so its 240 frames span its whole life, the session's start included)
+    by_id = {s["id"]: s["frame_ms_p95"] for s in tabs}
+    tab_p95 = [by_id.get(c.session_id) for c in cl]
     report = {
         "command": "load --mode private", "scene": scene, "clients": clients, "workers": workers,
         "duration_s": seconds, "counted_s": round(res["counted_s"], 2),
@@ -270,7 +274,8 @@ def run_private(clients: int = 4, seconds: float = 60.0, scene: str = "heart",
         "sessions_dragged": sum(res["dragged"].values()),
         "session_frame_ms": {"median": [round(s["frame_ms"], 3) for s in tabs],
                              "p95": [round(x, 3) for x in p95],
-                             "p95_max": max(p95, default=0.0)},
+                             "p95_max": max(p95, default=0.0),
+                             "p95_by_role": _by_role(tab_p95, cl)},
         "session_fps": [round(s["fps"], 1) for s in tabs],
         "server_cpu_pct_one_core": cpu, "cpu_ms_per_session_frame": round(ms_per_frame, 3),
         "server_cpu_pct_per_tab": round(cpu / max(1, clients), 2),

@@ -47,8 +47,13 @@ def test_private_load_short(tmp_path):
     assert 20 < s["updates_per_s_by_role"]["watching"]["max"] <= 33, s["updates_per_s_by_role"]
     # three tissues on two shared cores: each tab keeps a fair share of one tab's rate
     assert r["updates_per_s"]["min"] >= 0.4 * b, (b, r["updates_per_s"])
-    fps = sorted(r["session_fps"])  # the watcher's session computes a frame every 0.25 s
-    assert fps[0] < 8 and all(f > 20 for f in fps[1:]), r["session_fps"]
+    fps = sorted(r["session_fps"])  # the watcher's session computes a frame a second
+    assert fps[0] < 3 and all(f > 20 for f in fps[1:]), r["session_fps"]
+    # every tab's session's p95, by the tab's role
+    roles = r["session_frame_ms"]["p95_by_role"]
+    assert roles["dragging"]["max"] > 0 and roles["watching"]["max"] > 0, roles
+    top = max(roles["dragging"]["max"], roles["watching"]["max"])
+    assert top == pytest.approx(r["session_frame_ms"]["p95_max"], abs=0.01), roles
     assert len(r["rss_mb"]["samples"]) >= 8 and r["rss_mb"]["max"] > base["rss_mb"]["max"]
     assert r["cpu_ms_per_session_frame"] > 0 and r["cpu_ms_per_update"] > 0
     # every tab got its first frame, after the first connect and before the run's end
