@@ -100,8 +100,9 @@ def _substep_runs(n: int, substeps: int) -> tuple[dict, dict]:
         sim = _frame_sim("numba", physics=(n, n), substeps=substeps)
         st = sim.stepper
         kern = st.integrator._fast
-        if mode == "batch":  # the batch as one compiled call (compiled here, not in the background)
-            assert kern.parallel or kern.compile_fused(st.integrator.name, st.state, st._scratch)
+        if mode == "batch" and not kern.parallel:  # one compiled call (compiled here, not later)
+            if not kern.compile_fused(st.integrator.name, st.state, st._scratch):
+                raise RuntimeError(f"the fused substeps do not apply to {st.integrator.name}")
         kern.fuse = mode == "batch"
 
         def frame():
