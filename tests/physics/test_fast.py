@@ -599,6 +599,13 @@ def _integrator(scheme, model, backend, a, b):
     return integ
 
 
+def _assert_same_state(x, y):
+    """Two States equal bit for bit: positions, velocities, direction flags, relax scales, time."""
+    for name in ("x", "v", "extending", "relax_scale"):
+        np.testing.assert_array_equal(getattr(x, name), getattr(y, name), err_msg=name)
+    assert x.t == y.t
+
+
 def _each(integ, a, b, control, dt, count):
     for _ in range(count):
         integ.step(a, b, control, dt)
@@ -623,9 +630,8 @@ def test_steps_equal_as_many_steps_bit_for_bit(backend, scheme):
             newest = _each(integ, a, b, control, 1e-3, COUNT)
         runs.append((newest, integ.force_evaluations))
     (x, ex), (y, ey) = runs
-    for name in ("x", "v", "extending", "relax_scale"):
-        np.testing.assert_array_equal(getattr(x, name), getattr(y, name), err_msg=name)
-    assert x.t == y.t and ex == ey > 0
+    _assert_same_state(x, y)
+    assert ex == ey > 0
 
 
 @pytest.mark.parametrize("scheme", ("symplectic", "verlet"))
@@ -647,9 +653,7 @@ def test_fused_substeps_in_chunks_before_a_deadline_equal_one_call(scheme):
         done, newest, _ = integ.steps(a, b, control, 1e-3, COUNT, deadline=deadline)
         assert done == COUNT
         runs.append(newest)
-    for name in ("x", "v", "extending", "relax_scale"):
-        np.testing.assert_array_equal(getattr(runs[0], name), getattr(runs[1], name), err_msg=name)
-    assert runs[0].t == runs[1].t
+    _assert_same_state(*runs)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
