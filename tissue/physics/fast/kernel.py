@@ -458,7 +458,7 @@ class FastKernel:
             done += 1
             if done < count and time.perf_counter() > deadline:
                 break
-        if not self._par and done:  # this call's passes are compiled: now the fused substeps
+        if not self._par and self.fuse and done:  # this call's passes are compiled: now the fused ones
             FUSED.start(self._packed_type, lambda: self._compile_fused(a, b, *inputs))
         return done, res
 
