@@ -35,7 +35,16 @@ FIGURES = {
     "p95_frame_ms_worst_slow_session": lambda r: _p95(r, fast=False, worst=True),
     "server_cpu_pct_one_core": lambda r: r["server_cpu_pct_one_core"],
     "cpu_ms_per_session_frame": lambda r: r["cpu_ms_per_session_frame"],
+    # a session frame's CPU in the process that computes it: the main process (which also runs
+    # the front) and worker 1 (its sessions only)
+    "main_cpu_ms_per_session_frame": lambda r: _process(r, "main"),
+    "worker_cpu_ms_per_session_frame": lambda r: _process(r, "w1-"),
 }
+
+
+def _process(r: dict, key: str) -> float | None:
+    """A process's CPU ms per session frame (None: a report without it)."""
+    return ((r.get("by_process") or {}).get(key) or {}).get("cpu_ms_per_session_frame")
 
 
 #: a session computing more frames/s than this is a dragging tab's (dragging or relaxing); the

@@ -34,6 +34,7 @@ import asyncio
 import contextlib
 import math
 import os
+import re
 import time
 
 import numpy as np
@@ -101,21 +102,34 @@ async def _poll_sessions(api_url: str, t0: float, out: list, errors: list,
                 await asyncio.wait_for(stop.wait(), 1.0)
 
 
+#: a worker's session id starts with its prefix ("w1-"); the main process's have none
+_WORKER_ID = re.compile(r"w[1-9][0-9]?-")
+
+
+def _process_key(proc) -> str:
+    """Which of the server's processes ``proc`` (psutil) is: "main", or a worker's session
+    prefix ("w1-", ...), from its command line."""
+    argv = proc.cmdline()
+    if "--session-prefix" in argv[:-1]:
+        return argv[argv.index("--session-prefix") + 1] or "main"
+    return "main"
+
+
 async def _sample_process(pid: int, t0: float, every: float, out: list,
                           stop: asyncio.Event) -> None:
     """(s since t0, RSS MiB, server CPU % of one core since the last sample, this process's
-    CPU %) every ``every`` seconds. The server's figures include its worker processes
-    (``--workers``: its children)."""
+    CPU %, {process key: its CPU %}) every ``every`` seconds. The server's figures include
+    its worker processes (``--workers``: its children; keys as :func:`_process_key`)."""
     import psutil
 
     srv, me = psutil.Process(pid), psutil.Process(os.getpid())
-    procs = [srv, *srv.children(recursive=True)]
+    procs = {_process_key(p): p for p in [srv, *srv.children(recursive=True)]}
 
-    def cpu() -> float:
-        return sum(sum(p.cpu_times()[:2]) for p in procs)
+    def cpu() -> dict[str, float]:
+        return {k: sum(p.cpu_times()[:2]) for k, p in procs.items()}
 
     def rss() -> float:
-        return sum(p.memory_info().rss for p in procs)
+        return sum(p.memory_info().rss for p in procs.values())
 
     last = (time.perf_counter(), cpu(), sum(me.cpu_times()[:2]))
     while not stop.is_set():
@@ -124,10 +138,25 @@ async def _sample_process(pid: int, t0: float, every: float, out: list,
         with contextlib.suppress(Exception):
             now = (time.perf_counter(), cpu(), sum(me.cpu_times()[:2]))
             dt = now[0] - last[0]
+            each = {k: round(100 * (now[1][k] - last[1][k]) / dt, 1) for k in now[1]}
             out.append((round(now[0] - t0, 2), round(rss() / 2**20, 1),
-                        round(100 * (now[1] - last[1]) / dt, 1),
-                        round(100 * (now[2] - last[2]) / dt, 1)))
+                        round(sum(each.values()), 1),
+                        round(100 * (now[2] - last[2]) / dt, 1), each))
             last = now
+
+
+def _by_process(steady: list, tabs: list[dict]) -> dict:
+    """Each server process's median CPU (% of one core) over the ``steady`` samples, its tab
+    sessions' frames per second and the CPU per frame (ms): the cost of a session frame in
+    the process that computes it (a worker's; the main process also runs the front)."""
+    out = {}
+    for key in sorted({k for p in steady for k in p[4]}):
+        cpu = float(np.median([p[4][key] for p in steady if key in p[4]]))
+        fps = sum(s["fps"] for s in tabs
+                  if (key == "main" and not _WORKER_ID.match(s["id"])) or s["id"].startswith(key))
+        out[key] = {"cpu_pct_one_core": round(cpu, 1), "session_fps": round(fps, 1),
+                    "cpu_ms_per_session_frame": round(10.0 * cpu / fps, 3) if fps else None}
+    return out
 
 
 async def _run(server: ServerProcess, seconds: float, n: int, sample_s: float,
@@ -278,6 +307,7 @@ def run_private(clients: int = 4, seconds: float = 60.0, scene: str = "heart",
                              "p95_by_role": _by_role(tab_p95, cl)},
         "session_fps": [round(s["fps"], 1) for s in tabs],
         "server_cpu_pct_one_core": cpu, "cpu_ms_per_session_frame": round(ms_per_frame, 3),
+        "by_process": _by_process(steady, tabs),
         "server_cpu_pct_per_tab": round(cpu / max(1, clients), 2),
         "cpu_ms_per_update": round(ms_per_update, 3),
         "client_cpu_pct_one_core": float(np.median([p[3] for p in steady])) if steady else 0.0,
@@ -488,6 +518,10 @@ def main(clients: int = 4, minutes: float = 1.0, seconds: float | None = None,
             print("  share of the time the page played the beat itself: " + ", ".join(
                 f"{role} median {s[role]['median']:.0%}" for role in ("dragging", "watching")
                 if s[role]), flush=True)
+        print("  per process (CPU, its sessions' frames/s, CPU ms per frame): " + ", ".join(
+            f"{k} {p['cpu_pct_one_core']:.0f} % {p['session_fps']:.0f}/s "
+            f"{p['cpu_ms_per_session_frame'] or 0:.2f} ms" for k, p in r["by_process"].items()),
+            flush=True)
         f = r["first_update_s"]
         print(f"  first mesh update after the first tab connected: median {f['median']:.2f} s, "
               f"max {f['max']:.2f} s" + (f", {f['never']} tabs none" if f["never"] else ""),

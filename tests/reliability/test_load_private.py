@@ -56,6 +56,16 @@ def test_private_load_short(tmp_path):
     assert top == pytest.approx(r["session_frame_ms"]["p95_max"], abs=0.01), roles
     assert len(r["rss_mb"]["samples"]) >= 8 and r["rss_mb"]["max"] > base["rss_mb"]["max"]
     assert r["cpu_ms_per_session_frame"] > 0 and r["cpu_ms_per_update"] > 0
+    # each process's CPU per frame of its own sessions (--workers auto: one per core)
+    procs = r["by_process"]
+    assert "main" in procs and set(procs) - {"main"} <= {f"w{k}-" for k in range(1, 64)}, procs
+    assert sum(p["session_fps"] for p in procs.values()) == pytest.approx(
+        sum(r["session_fps"]), abs=0.1 * len(procs)), (procs, r["session_fps"])
+    for key, p in procs.items():
+        assert p["cpu_pct_one_core"] > 0, (key, p)
+        if p["session_fps"]:
+            assert p["cpu_ms_per_session_frame"] == pytest.approx(
+                10 * p["cpu_pct_one_core"] / p["session_fps"], rel=0.01), (key, p)
     # every tab got its first frame, after the first connect and before the run's end
     first = r["first_update_s"]
     assert first["never"] == 0 and first["n"] == 3, first
