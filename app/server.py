@@ -40,6 +40,7 @@ from tissue.simulation import build_simulation
 from tissue.texture import load_texture
 from tissue_app.rendering import capture as _screenshot
 from tissue_app.runtime.loop import SimulationLoop
+from tissue_app.runtime.workers import UPSTREAM_ENV
 from tissue_app.serve_settings import DEFAULTS, ServeSettings
 from tissue_app.web.api import create_api
 from tissue_app.web.connections import (
@@ -191,6 +192,7 @@ class TissueServer:
         self.viewer = self.gui = None  # shared mode: that view's viewer and control panel
         self.viewer_url = ""
         self.api_url = ""
+        self.upstream_url = ""  # a worker's viser port, for its pool's front (from start())
         self.api = None  # the front's ASGI app (FastAPI), from start()
         self._uvicorn = None
         self._front_thread: threading.Thread | None = None
@@ -212,9 +214,12 @@ class TissueServer:
         from tissue_app.viewer.viser_server import create_server
 
         self.prepare()
-        # The front proves itself to viser with this (viser listens on loopback only).
-        self.upstream_secret = secret = secrets.token_urlsafe(32)
+        # The front proves itself to viser with this (viser listens on loopback only); a
+        # worker's comes from its pool, whose front then connects the worker's tabs here.
+        pooled = os.environ.get(UPSTREAM_ENV, "") if self.behind_pool else ""
+        self.upstream_secret = secret = pooled or secrets.token_urlsafe(32)
         self.viser = create_server("127.0.0.1", 0)  # loopback, a free port: the front's upstream
+        self.upstream_url = f"ws://127.0.0.1:{self.viser.get_port()}/" if pooled else ""
         guard_upstream(self.viser, secret)
         self._texture = texture_carrier_glb(load_texture())  # encoded once for every tab
         self.sessions = SessionManager(build_simulation, self.scene_spec, mode=self.mode,
@@ -470,6 +475,8 @@ def serve(scene: str = "heart", settings: ServeSettings = DEFAULTS) -> int:
     # walked it all again stalled every session's frames ~150 ms (docs/classroom.md)
     gc.freeze()
     print(f"viewer: {srv.viewer_url}", flush=True)
+    if srv.upstream_url:  # a worker: its pool's front connects its tabs to viser there
+        print(f"upstream: {srv.upstream_url}", flush=True)
     print(f"api:    {srv.api_url}api  (its documentation: {srv.api_url}docs)", flush=True)
     print(f"mode:   {srv.mode} (max {srv.max_sessions} sessions per process, "
           f"{srv.workers} process{'es' if srv.workers > 1 else ''}, idle ones released after "

@@ -13,7 +13,11 @@ student's calls, ``$TISSUE_ADMIN_TOKEN`` for the lecturer's) and session ids pre
 Then the main process's front:
 
 - gives a new viewer websocket to the process with the most free sessions (its own
-  included; :meth:`WorkerPool.pick`) and pumps it there through the child's own front;
+  included; :meth:`WorkerPool.pick`) and pumps it straight to the child's viser, with the
+  pool's upstream secret (``$TISSUE_UPSTREAM_SECRET``, which the child's viser then takes
+  instead of one of its own) and the tab's identity: the child's front would only relay
+  it again (one more websocket parse and write per message, ~8 % of a child's CPU with
+  15 tabs);
 - forwards a worker session's routes to child K (:class:`WorkerRoutes`, inside the Guard:
   the caller's token is checked first). Only ids that match :data:`SESSION_ID_RE` and only
   the route names of :data:`SESSION_ROUTES` (and ``DELETE`` of the session) are forwarded;
@@ -91,6 +95,8 @@ HOME_WAIT_S = 30.0
 #: session ids of child K start with this (the main process's ids have no prefix)
 PREFIX = "w{k}-"
 PREFIX_RE = re.compile(r"w([1-9][0-9]?)-")
+#: the environment variable a child's viser port takes the front's upstream secret from
+UPSTREAM_ENV = "TISSUE_UPSTREAM_SECRET"
 #: THE session id: ``default``, or what :meth:`tissue_app.runtime.sessions.SessionManager.create`
 #: makes (its process's prefix, then 8 hex digits); group 1 is the worker index K
 SESSION_ID_RE = re.compile(r"default|(?:w([1-9][0-9]?)-)?[0-9a-f]{8}")
@@ -177,6 +183,7 @@ class Worker:
     index: int
     proc: subprocess.Popen
     url: str = ""  # http://127.0.0.1:PORT/ once started
+    upstream: str = ""  # its viser's ws://127.0.0.1:PORT/ (the pool's secret), once started
     sessions: int = 0
     max_sessions: int = 0
     alive: bool = False  # its last status read succeeded
@@ -207,6 +214,8 @@ class WorkerPool:
         self.size = workers
         self.token = secrets.token_urlsafe(32)
         self.admin_token = secrets.token_urlsafe(32)
+        #: what the children's viser ports take from the front (proxy.UPSTREAM_HEADER)
+        self.upstream_secret = secrets.token_urlsafe(32)
         self._argv = list(argv)
         self._local_room = local_room
         self.workers: list[Worker] = []
@@ -235,7 +244,7 @@ class WorkerPool:
         """Start child ``k`` on a free loopback port (its URL is read from its stdout, its
         stderr goes to this process's log)."""
         env = dict(os.environ, TISSUE_TOKEN=self.token, TISSUE_ADMIN_TOKEN=self.admin_token,
-                   PYTHONUNBUFFERED="1")
+                   PYTHONUNBUFFERED="1", **{UPSTREAM_ENV: self.upstream_secret})
         cmd = [sys.executable, "-m", "tissue_app.cli", "serve", "--headless",
                "--host", "127.0.0.1", "--port", str(_free_port()), "--mode", "private",
                "--workers", "1", "--session-prefix", PREFIX.format(k=k), "--behind-pool",
@@ -414,6 +423,8 @@ class WorkerPool:
         for line in w.proc.stdout:  # type: ignore[union-attr]
             if line.startswith("viewer:") and not w.url:
                 w.url = line.split(None, 1)[1].strip()
+            elif line.startswith("upstream:") and not w.upstream:
+                w.upstream = line.split(None, 1)[1].strip()
         # stdout closed: the child ended
 
     def _respawn(self, dead: Worker) -> None:

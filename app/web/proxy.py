@@ -153,10 +153,13 @@ def add_viewer_routes(api, upstream_port: int, secret: str, pool=None) -> None:
             await ws.close(1013)
             return
         who = identity_headers(ws.scope)  # the tab's owner and address go along
+        role = {ROLE_HEADER: role_of(ws.scope) or ""}
         if worker is None:
-            role = {ROLE_HEADER: role_of(ws.scope) or ""}
             await proxy_viewer_socket(ws, url, {UPSTREAM_HEADER: secret, **who, **role})
-        else:
+        elif worker.upstream:  # straight to the child's viser: its front would only relay
+            await proxy_viewer_socket(ws, worker.upstream,
+                                      {UPSTREAM_HEADER: pool.upstream_secret, **who, **role})
+        else:  # a child that has not said where its viser is: through its front
             await proxy_viewer_socket(ws, worker.url.replace("http", "ws", 1),
                                       {**pool.headers(role_of(ws.scope)), **who})
 

@@ -7,6 +7,7 @@ websocket viewer clients."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import subprocess
 import sys
 
@@ -14,11 +15,13 @@ import httpx
 import numpy as np
 import psutil
 import pytest
+import websockets
 from servers import still_heart
 from timing import until
 
 from tissue_tools.capacity import TabClient
 from tissue_tools.load import ServerProcess
+from tissue_tools.viser_client import ViewerClient
 
 TOKEN = "workers-test-token"
 ADMIN = "workers-admin-token"  # the lecturer's: lists and drives every session
@@ -85,6 +88,63 @@ def test_tabs_spread_over_the_workers_and_stay_isolated(two_workers):
     assert http.delete(f"/api/sessions/{remote}").status_code == 204
     assert http.get(f"/api/sessions/{remote}/state").status_code == 404
     assert http.get("/api/sessions/w9-00000000/state").status_code == 404  # no such worker
+
+
+def _child(srv, prefix: str = "w1-") -> psutil.Process:
+    (child,) = [p for p in psutil.Process(srv.proc.pid).children()
+                if prefix in " ".join(p.cmdline())]
+    return child
+
+
+def test_a_workers_tabs_go_straight_to_its_viser_which_takes_only_the_front(two_workers):
+    """A tab the front gives to worker 1 is pumped to that child's viser port (its own front
+    would only relay it again), and that port still refuses a connection without the pool's
+    upstream secret: none, or a wrong one of the same length."""
+    from tissue_app.web.proxy import UPSTREAM_HEADER
+
+    url = two_workers.viewer_url
+    child = _child(two_workers)
+    argv = child.cmdline()
+    front_port = int(argv[argv.index("--port") + 1])
+    listening = {c.laddr.port for c in child.net_connections("tcp") if c.status == "LISTEN"}
+    (viser_port,) = listening - {front_port}
+    parent = psutil.Process(two_workers.proc.pid)
+
+    def to(port):
+        return [c for c in parent.net_connections("tcp")
+                if c.status == "ESTABLISHED" and c.raddr and c.raddr.port == port]
+
+    async def run():
+        tabs = [TabClient(url, name=f"tab-{i}") for i in range(2)]
+        for t in tabs:
+            await t.connect(token=TOKEN)
+        try:
+            assert await until(lambda: all(t.session_id for t in tabs), 60), \
+                [t.errors for t in tabs]
+            on_child = [t for t in tabs if t.session_id.startswith("w1-")]
+            assert on_child, [t.session_id for t in tabs]
+            assert await until(lambda: on_child[0].vertices is not None, 30)
+            direct = len(to(viser_port))
+        finally:
+            for t in tabs:
+                await t.close()
+        return len(on_child), direct
+
+    n_child, direct = asyncio.run(run())
+    assert direct >= n_child, (direct, n_child)
+
+    async def bypass(headers):
+        c = ViewerClient(f"http://127.0.0.1:{viser_port}/", decode=True)
+        with contextlib.suppress(websockets.ConnectionClosed):  # closed at once: either call
+            await c.connect(headers=headers)
+            await c.drag("start", [0, 0, 0], [0, 0, 5])
+        await asyncio.sleep(1.0)
+        closed = c.closed_by_server or c.ws is None or c.ws.close_code is not None
+        await c.close()
+        return c.messages, closed
+
+    for headers in ({}, {UPSTREAM_HEADER: "x" * 43}):  # token_urlsafe(32): 43 characters
+        assert asyncio.run(bypass(headers)) == (0, True), headers
 
 
 def test_a_worker_that_dies_is_restarted(two_workers):
