@@ -130,11 +130,15 @@ class SimulationLoop:
         self._dormant = bool(dormant)
         self._wake.set()
 
-    def post(self, fn: Callable[[Any], Any], key: Hashable | None = None) -> None:
+    def post(self, fn: Callable[[Any], Any], key: Hashable | None = None,
+             wake: bool = True) -> None:
         """Run ``fn(sim)`` in the simulation thread before the next frame.
 
         With a ``key``, a later post with the same key replaces this one if it
-        has not run yet (latest wins). A stopped loop drops it (nothing would run it)."""
+        has not run yet (latest wins). ``wake`` False: the thread is not woken for it, it
+        runs with the next frame's commands (a pointer update changes nothing before the
+        next frame, and 30-60 of them a second each woke a thread that had nothing else
+        to do). A stopped loop drops it (nothing would run it)."""
         with self._lock:
             if self._stopped:
                 return
@@ -143,7 +147,8 @@ class SimulationLoop:
             else:
                 self._keyed.pop(key, None)
                 self._keyed[key] = fn
-        self._wake.set()
+        if wake:
+            self._wake.set()
 
     def call(self, fn: Callable[[Any], Any], timeout: float = 30.0) -> Any:
         """Run ``fn(sim)`` in the simulation thread and return its result (or raise its error)."""

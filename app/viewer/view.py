@@ -175,7 +175,8 @@ class TissueView:
         if phase == "start":
             self.loop.post(lambda s: s.begin_drag(key, hit, target=pointer, eye=eye))
         elif phase == "update":
-            self.loop.post(lambda s: s.move_drag(key, pointer, eye), key=("drag", key))
+            self.loop.post(lambda s: s.move_drag(key, pointer, eye), key=("drag", key),
+                           wake=False)  # the next frame takes it: nothing to do before
         else:
             self.loop.post(lambda s: s.end_drag(key))
 

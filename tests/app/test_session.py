@@ -157,6 +157,37 @@ def test_a_tissue_that_only_beats_gets_the_watch_rate_and_a_drag_the_full_rate()
         loop.stop()
 
 
+class _Slow(_Beat):
+    """A stand-in simulation at one frame a second."""
+
+    frame_rate = 1.0
+
+
+def test_a_post_without_wake_runs_with_the_next_frame_and_one_with_wake_at_once():
+    sim = _Slow()
+    loop = SimulationLoop(sim, fps=60)
+    loop.start()
+    try:
+        ran: dict[str, tuple[float, int]] = {}
+        for name, wake in (("later", False), ("now", True)):
+            n = len(sim.dts)
+            assert poll(lambda n=n: len(sim.dts) > n, 5, every=0.002)  # just after a frame
+            t_post, frames = time.perf_counter(), len(sim.dts)
+            loop.post(lambda s, name=name: ran.setdefault(
+                name, (time.perf_counter(), len(sim.dts))), key=name, wake=wake)
+            assert poll(lambda name=name: name in ran, 5)
+            t_ran, frames_then = ran[name]
+            if wake:  # woken: it ran in the second between two frames
+                assert frames_then == frames and t_ran - t_post < 0.5, (t_ran - t_post, frames)
+            else:  # with the next frame's commands, just before its advance, ~1 s on
+                assert poll(lambda frames=frames: len(sim.dts) > frames, 5)
+                t_frame = sim.dts[frames][0]
+                assert t_ran - t_post > 0.5 and 0 <= t_frame - t_ran < 0.25, \
+                    (t_ran - t_post, t_frame - t_ran)
+    finally:
+        loop.stop()
+
+
 def test_the_simulation_asks_the_full_rate_only_while_it_simulates():
     sim = build_simulation("heart")
     assert sim.scene.playback.watch_fps == 30.0
