@@ -31,6 +31,7 @@ import viser.uplot
 from tissue.names import FAMILY_NAMES
 from tissue.spec import ParamControl, controls
 from tissue_app.runtime.loop import SimulationLoop
+from tissue_app.viewer.pinned import put_gui_prop
 from tissue_app.viewer.plots import (
     WINDOW_S,
     PlotHistory,
@@ -440,8 +441,9 @@ class TissueGui:
         if isinstance(last, tuple) and len(last) == len(data) and \
                 all(np.array_equal(a, b, equal_nan=True) for a, b in zip(last, data, strict=True)):
             return
-        self._drawn[key] = "flat" if flat else tuple(np.array(a, copy=True) for a in data)
-        handle.data = data
+        data = tuple(np.array(a, dtype=np.float64) for a in data)  # the chart's own copies
+        self._drawn[key] = "flat" if flat else data
+        put_gui_prop(handle, "data", data)
 
     def _update_plots(self, info, sim) -> None:
         now = time.monotonic()

@@ -4,7 +4,8 @@
   display program): viser 1.1.1 has no public call for it.
 - :func:`message_backlog`: whether a client's messages still wait to be sent.
 - :func:`gui_uuid`: a GUI element's id on the wire.
-- :func:`put_prop` / :func:`put_position`: a handle's property or position set
+- :func:`put_prop` / :func:`put_position` / :func:`put_gui_prop`: a handle's property or
+  position set
   without viser's generic setter. The setter re-derives the property's type from typing
   hints, casts, compares with the value held (``np.allclose`` for a position) and copies the
   array twice: ~0.1 ms a message, which is a tenth of a streamed frame's CPU when a frame
@@ -75,6 +76,17 @@ def put_position(handle: Any, position: tuple[float, float, float]) -> None:
     impl.position[:] = position
     impl.api._queue_scene_message(  # noqa: SLF001
         viser_messages.SetPositionMessage(impl.name, position))
+
+
+def put_gui_prop(handle: Any, prop: str, value: Any) -> None:
+    """``handle.<prop> = value`` for a GUI element's plain property (a chart's ``data``: a
+    tuple of float64 arrays the caller owns and never writes again), queued to the clients
+    the element's GUI belongs to as viser's setter queues it (~75 us a chart for the
+    setter's cast of each array, against ~16)."""
+    impl = _live(handle, f"set {prop!r}")
+    setattr(impl.props, prop, value)
+    impl.gui_api._websock_interface.queue_message(  # noqa: SLF001
+        viser_messages.GuiUpdateMessage(impl.uuid, {prop: value}))
 
 
 class _LoopOnlyEvent(asyncio.Event):

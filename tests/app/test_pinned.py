@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from timing import poll, until
 
-from tissue_app.viewer.pinned import put_position, put_prop
+from tissue_app.viewer.pinned import put_gui_prop, put_position, put_prop
 from tissue_app.viewer.viser_server import create_server
 from tissue_tools.load import free_port
 from tissue_tools.viser_client import ViewerClient, decode_frame
@@ -96,6 +96,41 @@ def test_put_prop_and_put_position_send_what_the_setters_send_to_that_tab_only(t
     assert tuple(frame.position) == (4.0, 5.0, 6.0) and arrow.head_length == 0.25
     # nothing of a tab's private scene reaches the other tab
     assert not [m for m, _ in other.seen if str(m.get("name", "")).startswith("/t")]
+
+
+def test_put_gui_prop_sends_what_the_setter_sends_to_that_tab_only(two_tabs):
+    import viser
+
+    server, loop, (mine, other), (client, _) = two_tabs
+    series = (viser.uplot.Series(label="t"), viser.uplot.Series(label="y"))
+    chart = client.gui.add_uplot((np.zeros(1), np.zeros(1)), series, title="chart")
+    a = (np.linspace(-1.0, 0.0, 4), np.arange(4.0))
+    b = (np.linspace(-2.0, 0.0, 3), np.array([5.0, 6.0, 7.0]))
+
+    def sets():
+        return [(m, bufs) for m, bufs in mine.seen if m.get("type") == "GuiUpdateMessage"
+                and "data" in m.get("updates", {})]
+
+    chart.data = a  # viser's setter, for comparison
+    client.flush()
+    _pump(loop, lambda: len(sets()) == 1)  # sent apart: the buffer keeps one update a prop
+    put_gui_prop(chart, "data", b)
+    client.flush()
+    _pump(loop, lambda: len(sets()) == 2)
+    (by_setter, b1), (by_put, b2) = sets()
+    assert by_setter.keys() == by_put.keys() and by_setter["uuid"] == by_put["uuid"]
+
+    def arrays(msg, bufs):
+        return [np.frombuffer(bufs[int(r["__binary_index"])], dtype=np.dtype(r["dtype"]))
+                for r in msg["updates"]["data"]]
+
+    for got, want in ((arrays(by_setter, b1), a), (arrays(by_put, b2), b)):
+        assert len(got) == 2 and all(np.array_equal(g, w) for g, w in zip(got, want, strict=True))
+    assert all(np.array_equal(x, y) for x, y in zip(chart.data, b, strict=True))
+    assert not [m for m, _ in other.seen if m.get("type") == "GuiUpdateMessage"]
+    chart.remove()
+    with pytest.raises(RuntimeError, match="removed"):
+        put_gui_prop(chart, "data", a)
 
 
 def test_put_on_a_removed_handle_raises_and_sends_nothing(two_tabs):

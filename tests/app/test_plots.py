@@ -117,11 +117,14 @@ class _Chart:
         self.sent.append(value)
 
 
-def test_a_chart_that_would_draw_the_same_is_not_sent_again():
+def test_a_chart_that_would_draw_the_same_is_not_sent_again(monkeypatch):
     """A tissue at rest: residual and energy 0 across the whole window, a force record
     that does not change: the panel sends each chart once, not 5 times a second per tab;
     the first non-zero value, or a new record, is sent at once."""
+    from tissue_app.viewer import panel
     from tissue_app.viewer.panel import TissueGui
+
+    monkeypatch.setattr(panel, "put_gui_prop", lambda h, prop, value: setattr(h, prop, value))
 
     gui = TissueGui.__new__(TissueGui)  # the chart logic alone, without a server
     gui._drawn = {}  # noqa: SLF001
