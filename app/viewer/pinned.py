@@ -81,8 +81,9 @@ def put_position(handle: Any, position: tuple[float, float, float]) -> None:
 def put_gui_prop(handle: Any, prop: str, value: Any) -> None:
     """``handle.<prop> = value`` for a GUI element's plain property (a chart's ``data``: a
     tuple of float64 arrays the caller owns and never writes again), queued to the clients
-    the element's GUI belongs to as viser's setter queues it (~75 us a chart for the
-    setter's cast of each array, against ~16)."""
+    the element's GUI belongs to as viser's setter queues it, without the setter's cast of
+    each array (its typing-hint comparisons: 2-3 % of a worker's GIL samples in a py-spy
+    profile at 30 tabs, for the charts' 5 updates a second)."""
     impl = _live(handle, f"set {prop!r}")
     setattr(impl.props, prop, value)
     impl.gui_api._websock_interface.queue_message(  # noqa: SLF001

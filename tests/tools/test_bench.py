@@ -137,3 +137,17 @@ def test_step_cost_rows_beside_the_policy_table(result):
         (n, i) for n in (16, 32) for i in ("symplectic", "explicit", "verlet", "implicit")}
     for r in rows:
         assert 0 < r["min_ns"] <= r["median_ns"] and r["table_ns"] == cost_ns(r["integrator"], r["n"] ** 2)
+
+
+def test_the_pointer_bench_runs_both_conditions_side_by_side(capsys):
+    """``python -m tissue_tools.bench.pointer``: alternating blocks, each computing frames at
+    the loop's rate, and a ratio of the two medians (its value is the machine's to say)."""
+    from tissue_tools.bench import pointer
+
+    assert pointer.main(["--rounds", "2", "--seconds", "1", "--hz", "60"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["command"] == "python -m tissue_tools.bench.pointer"
+    assert [r["wake"] for r in out["rows"]] == [True, False, False, True]
+    assert all(r["fps"] > 10 and r["cpu_ms_per_frame"] > 0 for r in out["rows"]), out["rows"]
+    assert out["no_wake_over_wake"] == pytest.approx(
+        out["no_wake_ms_per_frame"] / out["wake_ms_per_frame"], rel=1e-3)
