@@ -16,8 +16,8 @@ Then the main process's front:
   included; :meth:`WorkerPool.pick`) and pumps it straight to the child's viser, with the
   pool's upstream secret (``$TISSUE_UPSTREAM_SECRET``, which the child's viser then takes
   instead of one of its own) and the tab's identity: the child's front would only relay
-  it again (one more websocket parse and write per message, ~8 % of a child's CPU with
-  15 tabs);
+  it again (one more websocket parse and write per message: 9 % of a child's samples
+  holding the GIL with 15 tabs, py-spy);
 - forwards a worker session's routes to child K (:class:`WorkerRoutes`, inside the Guard:
   the caller's token is checked first). Only ids that match :data:`SESSION_ID_RE` and only
   the route names of :data:`SESSION_ROUTES` (and ``DELETE`` of the session) are forwarded;

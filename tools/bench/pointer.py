@@ -35,7 +35,7 @@ def bench_pointer(rounds: int = 3, seconds: float = 5.0, hz: float = 60.0) -> di
     try:
         hit = sim.state.x[sim.model.n // 2 + sim.shape[1] // 2].copy()
         loop.post(lambda s: s.begin_drag("bench", hit, target=hit))
-        time.sleep(1.0)  # the drag's first frames and the fused call's compile out of the way
+        time.sleep(1.0)  # the drag's first frames out of the way (run with a warm numba cache)
         for r in range(rounds):
             for wake in ((True, False) if r % 2 == 0 else (False, True)):
                 seq0, cpu0, t0 = loop.latest().seq, time.process_time(), time.perf_counter()
