@@ -5,9 +5,9 @@
 - :func:`message_backlog`: whether a client's messages still wait to be sent.
 - :func:`gui_uuid`: a GUI element's id on the wire.
 - :func:`put_prop` / :func:`put_position` / :func:`put_gui_prop`: a handle's property or
-  position set without viser's generic setter. The setter re-derives the property's type from typing
-  hints, casts, compares with the value held (``np.allclose`` for a position) and copies the
-  array twice: ~0.1 ms a message, which is a tenth of a streamed frame's CPU when a frame
+  position set without viser's generic setter. The setter re-derives the property's type
+  from typing hints, casts, compares with the value held (``np.allclose`` for a position)
+  and copies the array twice: ~0.1 ms a message, which is a tenth of a streamed frame's CPU when a frame
   sends 2-6 such messages. These build the message the setter would queue and queue it the
   same way (stamped with the handle's owner, so private scenes stay private); the caller
   has already decided that the value changed and made it the right dtype.
