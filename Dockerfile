@@ -6,8 +6,7 @@ FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
-    PIP_NO_CACHE_DIR=1 \
-    NUMBA_CACHE_DIR=/tmp/numba-cache
+    PIP_NO_CACHE_DIR=1
 
 # Debian's chromium renders screenshots (tissue screenshot, GET /api/screenshot.png).
 RUN apt-get update \
@@ -26,6 +25,11 @@ RUN pip install '.[app]'
 
 RUN useradd --create-home --uid 1000 tissue
 USER tissue
+# numba's kernels compiled once here, by the user that serves, into a cache it owns: a new
+# container's first drag then does not wait for them (docs/deploy.md; a host whose CPU
+# differs from the builder's compiles them again on first use)
+ENV NUMBA_CACHE_DIR=/home/tissue/.cache/numba
+RUN python -c "from tissue.physics import fast; print(f'numba kernels compiled in {fast.warmup():.0f} s')"
 
 EXPOSE 8080
 # Refuses to start without a token: every request (viewer page, websocket, REST) needs it.

@@ -424,6 +424,24 @@ def test_health_reports_degraded_when_the_loop_stops_publishing():
         session.stop()
 
 
+def test_the_image_compiles_numbas_kernels_as_the_user_that_serves():
+    """The build's warm-up runs after ``USER`` (the cache is the serving user's, so a run can
+    read and extend it), into a cache under that user's home, and calls what exists."""
+    lines = [ln.strip() for ln in (Path(REPO) / "Dockerfile").read_text().splitlines()]
+    user = next(i for i, ln in enumerate(lines) if ln.startswith("USER "))
+    name = lines[user].split()[1]
+    env = next(i for i, ln in enumerate(lines) if ln.startswith("ENV NUMBA_CACHE_DIR="))
+    run = next(i for i, ln in enumerate(lines) if ln.startswith("RUN ") and "warmup" in ln)
+    assert user < env < run < next(i for i, ln in enumerate(lines) if ln.startswith("CMD "))
+    assert lines[env].split("=", 1)[1].startswith(f"/home/{name}/")
+    assert not [ln for ln in lines[:user] if "NUMBA_CACHE_DIR" in ln]
+    code = lines[run].split('python -c "', 1)[1].rsplit('"', 1)[0]
+    compile(code, "Dockerfile", "exec")
+    from tissue.physics import fast
+
+    assert "fast.warmup()" in code and callable(fast.warmup)
+
+
 def test_docker_default_command_refuses_to_start_without_a_token():
     text = (Path(REPO) / "Dockerfile").read_text()
     cmd = json.loads(next(ln for ln in text.splitlines() if ln.startswith("CMD "))[4:])
