@@ -707,3 +707,16 @@ def test_the_fused_compile_runs_once_per_pack_type_and_a_failure_keeps_the_stage
         time.sleep(0.01)
     assert "compiling the fused substeps failed" in caplog.text and calls == ["a", "bad"]
     assert not FusedCompile.ready("type-c")
+
+
+def test_waiting_for_the_fused_compiles_is_bounded_and_says_whether_they_ended():
+    from tissue.physics.fast.fused import FusedCompile
+
+    record, release = FusedCompile(), threading.Event()
+    assert record.wait(0.0)  # none started
+    record.start("slow", lambda: release.wait(30))
+    t0 = time.perf_counter()
+    assert not record.wait(0.2)  # still compiling: the wait ends at its bound
+    assert time.perf_counter() - t0 < 5
+    release.set()
+    assert record.wait(10)

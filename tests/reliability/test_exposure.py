@@ -154,11 +154,11 @@ def test_break2_gui_refuses_values_its_sliders_forbid(server):
 def test_break3_foreign_origin_websocket_refused_at_the_handshake(server):
     """Refused before viser sees it: no GUI state, no mesh, even with the token and
     without ever sending a camera message."""
-    before = len(server.viser.get_clients())
+    before = set(server.viser.get_clients())  # an earlier test's client may still be leaving
     port = _port(server)
     for origin in (f"http://{EVIL}", f"http://{EVIL}:{port}", "null"):
         assert asyncio.run(_handshake_status(server, {**AUTH, "Origin": origin})) == 403
-    assert len(server.viser.get_clients()) == before
+    assert set(server.viser.get_clients()) <= before, "a refused handshake reached viser"
     assert server.viser._websock_server._live_connections.keys() <= {  # noqa: SLF001
         c for c in server.viser.get_clients()}
 

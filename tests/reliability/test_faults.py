@@ -23,6 +23,7 @@ import pytest
 import timing
 
 import tissue_app.web.api.app as api_module
+from tissue.physics.fast.fused import FUSED
 from tissue.physics.stability import SimulationDiverged
 from tissue_tools.viser_client import ViewerClient
 
@@ -296,6 +297,10 @@ def test_api_and_viewer_stay_responsive_during_a_long_step(server, monkeypatch):
     takes here, and a quiet machine finished it inside the budget."""
     api = server.api_url.rstrip("/")
     with httpx.Client(base_url=api, timeout=60) as c:
+        c.post("/api/step", json={"steps": 50})  # the first steps start the fused compile
+        # the rate is probed once it is done: probed while it compiled, the steps ran several
+        # times slower than the long call's, which then finished inside its budget
+        assert FUSED.wait(180), "the fused substeps' compile did not end within 180 s"
         probe = c.post("/api/step", json={"steps": 3000}).json()
     full = 100_000 * probe["wall_seconds"] / probe["steps"]
     budget = min(4.0, max(1.5, 0.5 * full))

@@ -47,6 +47,7 @@ class FusedCompile:
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._started: set = set()  # pack types whose compile was started (at most 2: precisions)
+        self._threads: list[threading.Thread] = []  # their compile threads (at most 2)
 
     @staticmethod
     def ready(pack_type) -> bool:
@@ -68,7 +69,20 @@ class FusedCompile:
             except Exception:  # noqa: BLE001 - the per-stage path stays
                 logging.getLogger(__name__).exception("compiling the fused substeps failed")
 
-        threading.Thread(target=work, name="fused-steps-compile", daemon=True).start()
+        t = threading.Thread(target=work, name="fused-steps-compile", daemon=True)
+        with self._lock:
+            self._threads.append(t)
+        t.start()
+
+    def wait(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` seconds in all for the compiles started so far; whether none
+        is still running (a caller that times steps wants them all at the same speed)."""
+        end = time.perf_counter() + timeout
+        with self._lock:
+            threads = list(self._threads)
+        for t in threads:
+            t.join(max(0.0, end - time.perf_counter()))
+        return not any(t.is_alive() for t in threads)
 
 
 #: this process's record of the fused substeps' compiles
