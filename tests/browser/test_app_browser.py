@@ -260,9 +260,13 @@ def test_base_surface_toggle_changes_the_rendered_image(page, api, app_server, p
         _synced(page, app_server)
         a, b = _canvas(page), (page.wait_for_timeout(700), _canvas(page))[1]
         still = np.abs(a - b).mean()
+        shown = np.array(app_server.viewer.vertices, copy=True)
         page.get_by_label("base surface").click()
         assert poll(lambda: api.get("/api/params").json()["geometry"]["base_surface"]["enabled"]
                      is False, 10)
+        # the frame without it: a tissue at rest whose page plays the beat computes ~1 a second
+        assert poll(lambda: not np.array_equal(app_server.viewer.vertices, shown), 10), \
+            "no frame without the base surface"
         _synced(page, app_server)
         c = _canvas(page)
         changed = np.abs(a - c).mean()
