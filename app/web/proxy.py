@@ -153,15 +153,16 @@ def add_viewer_routes(api, upstream_port: int, secret: str, pool=None) -> None:
             await ws.close(1013)
             return
         who = identity_headers(ws.scope)  # the tab's owner and address go along
-        role = {ROLE_HEADER: role_of(ws.scope) or ""}
+        role = role_of(ws.scope)
+        as_role = {ROLE_HEADER: role or ""}
         if worker is None:
-            await proxy_viewer_socket(ws, url, {UPSTREAM_HEADER: secret, **who, **role})
+            await proxy_viewer_socket(ws, url, {UPSTREAM_HEADER: secret, **who, **as_role})
         elif worker.upstream:  # straight to the child's viser: its front would only relay
             await proxy_viewer_socket(ws, worker.upstream,
-                                      {UPSTREAM_HEADER: pool.upstream_secret, **who, **role})
+                                      {UPSTREAM_HEADER: pool.upstream_secret, **who, **as_role})
         else:  # a child that has not said where its viser is: through its front
             await proxy_viewer_socket(ws, worker.url.replace("http", "ws", 1),
-                                      {**pool.headers(role_of(ws.scope)), **who})
+                                      {**pool.headers(role), **who})
 
     api.add_api_websocket_route("/{path:path}", socket)
     api.mount("/", StaticFiles(directory=viser_client_dir(), html=True))

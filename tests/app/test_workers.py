@@ -7,7 +7,6 @@ websocket viewer clients."""
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import subprocess
 import sys
 
@@ -15,13 +14,12 @@ import httpx
 import numpy as np
 import psutil
 import pytest
-import websockets
 from servers import still_heart
+from tabs import bypass_front
 from timing import until
 
 from tissue_tools.capacity import TabClient
 from tissue_tools.load import ServerProcess
-from tissue_tools.viser_client import ViewerClient
 
 TOKEN = "workers-test-token"
 ADMIN = "workers-admin-token"  # the lecturer's: lists and drives every session
@@ -133,18 +131,8 @@ def test_a_workers_tabs_go_straight_to_its_viser_which_takes_only_the_front(two_
     n_child, direct = asyncio.run(run())
     assert direct >= n_child, (direct, n_child)
 
-    async def bypass(headers):
-        c = ViewerClient(f"http://127.0.0.1:{viser_port}/", decode=True)
-        with contextlib.suppress(websockets.ConnectionClosed):  # closed at once: either call
-            await c.connect(headers=headers)
-            await c.drag("start", [0, 0, 0], [0, 0, 5])
-        await asyncio.sleep(1.0)
-        closed = c.closed_by_server or c.ws is None or c.ws.close_code is not None
-        await c.close()
-        return c.messages, closed
-
     for headers in ({}, {UPSTREAM_HEADER: "x" * 43}):  # token_urlsafe(32): 43 characters
-        assert asyncio.run(bypass(headers)) == (0, True), headers
+        assert asyncio.run(bypass_front(viser_port, headers)) == (0, True), headers
 
 
 def test_a_worker_that_dies_is_restarted(two_workers):

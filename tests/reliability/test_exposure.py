@@ -26,6 +26,7 @@ from pathlib import Path
 import httpx
 import pytest
 import websockets
+from tabs import bypass_front
 
 import tissue_app.rendering.capture as screenshot_module
 import tissue_app.server as server_module
@@ -91,18 +92,7 @@ def test_break1_viewer_websocket_needs_the_token_and_refuses_rebound_hosts(serve
     assert asyncio.run(_handshake_status(server, AUTH)) is None, "the token opens the viewer"
 
     # viser's own port (loopback) takes no connection that bypasses the front.
-    async def direct():
-        c = ViewerClient(f"http://127.0.0.1:{server.viser.get_port()}/", decode=True)
-        with contextlib.suppress(websockets.ConnectionClosed):  # closed at once: either call
-            await c.connect()
-            await c.drag("start", [0, 0, 0], [0, 0, 5])
-        await asyncio.sleep(1.0)
-        closed = c.closed_by_server or c.ws is None or c.ws.close_code is not None
-        await c.close()
-        return c, closed
-
-    c, closed = asyncio.run(direct())
-    assert c.messages == 0 and closed
+    assert asyncio.run(bypass_front(server.viser.get_port())) == (0, True)
     assert not server.loop.latest().drags
     # REST, docs and the viewer page need the token too (health is public, scene-free).
     with httpx.Client(base_url=server.api_url) as h:  # the same origin as viewer_url now
