@@ -298,8 +298,8 @@ def test_api_and_viewer_stay_responsive_during_a_long_step(server, monkeypatch):
     api = server.api_url.rstrip("/")
     with httpx.Client(base_url=api, timeout=60) as c:
         c.post("/api/step", json={"steps": 50})  # the first steps start the fused compile
-        # the rate is probed once it is done: probed while it compiled, the steps ran several
-        # times slower than the long call's, which then finished inside its budget
+        # the rate is probed once it is done: in a CI run that probed while it (likely) ran,
+        # the probe's rate was ~8x below the long call's, which then finished in its budget
         assert FUSED.wait(180), "the fused substeps' compile did not end within 180 s"
         probe = c.post("/api/step", json={"steps": 3000}).json()
     full = 100_000 * probe["wall_seconds"] / probe["steps"]
