@@ -19,8 +19,8 @@ import numpy as np
 
 from tissue.errors import ParameterError
 from tissue.names import MAX_LOADS
-from tissue.physics import forces as F
 from tissue.physics.drag import DragSetting, Grab, auto_drag_setting, lifted_target
+from tissue.physics.measures import drag_reading
 from tissue.physics.state import Control, DragForce
 from tissue.records import DragInfo
 
@@ -160,9 +160,7 @@ class Interaction:
         """Each drag as a frame shows it (anchor, target, total force, rest, setting)."""
         out = {}
         for key, g in self._drags.items():
-            d = g.force
-            target = np.asarray(d.target, float)
-            f = F.drag_total(state.x, state.v, d.indices, d.weights, d.offsets, target,
-                             d.stiffness, d.damping, d.max_force)
-            out[key] = DragInfo(g.anchor(state.x), target.copy(), f, g.rest.copy(), g.setting)
+            force, anchor = drag_reading(state.x, state.v, g.force)
+            out[key] = DragInfo(anchor, np.array(g.force.target, float), force, g.rest.copy(),
+                                g.setting)
         return out

@@ -44,7 +44,7 @@ from tissue.data.scene_files import load_base_surface, load_scene_frames
 from tissue.errors import DataError, ParameterError, SceneError, TissueError
 from tissue.geometry.surface import DisplaySurface
 from tissue.interaction import Interaction
-from tissue.physics import forces as F
+from tissue.physics.measures import frame_measures
 from tissue.physics.model import Model, build_model
 from tissue.physics.params import physics_model_params
 from tissue.playback import Playback
@@ -400,37 +400,42 @@ class Simulation:
 
         Never NaN / inf: a state whose forces are not finite (e.g. an exponential law
         overflowing) is replaced by the last good one, then by the rest state, with a message."""
-        control = self.control()
+        return self._read_out(with_residual=True)[0]
+
+    def _read_out(self, with_residual: bool) -> tuple[float, float]:
+        """``(residual, kinetic energy)`` of the state (:func:`frame_measures`, one pass;
+        residual 0.0 without ``with_residual``), both finite: a state whose forces or
+        energy are not is replaced by the last good one, then by the rest state, with a
+        message. TissueError when even that has non-finite positions (no NaN out)."""
+        control = self.control() if with_residual else None
         for fallback in ("last good", "rest", None):
             with np.errstate(all="ignore"):
-                forces = self.integrator.forces(self.state, control)
-                r = float(F.residual(self.model, self.state, control, forces=forces))
-            if np.isfinite(r) or fallback is None:
+                forces = self.integrator.forces(self.state, control) if with_residual else None
+                r, ke, dev = frame_measures(self.model, self.state, forces)
+            if np.isfinite(r) and np.isfinite(ke) or fallback is None:
                 break
             if fallback == "rest":
                 self.stepper.forget_good()
-            self.restore_last_good(f"the forces were not finite (residual {r}): restored the "
-                                   f"{fallback} state; lower the loads or the stiffness law")
-        return r if np.isfinite(r) else 0.0
+            what = (f"the forces were not finite (residual {r})" if not np.isfinite(r) else
+                    f"the kinetic energy was not finite ({ke})")
+            self.restore_last_good(f"{what}: restored the {fallback} state; lower the loads "
+                                   "or the stiffness law")
+        # the frame's vertices come from the positions (dev is NaN when x or v is not finite)
+        if not np.isfinite(dev) and not np.isfinite(self.state.x).all():
+            raise TissueError("non-finite particle positions")
+        return (r if np.isfinite(r) else 0.0), (ke if np.isfinite(ke) else 0.0)
 
     def vertices(self) -> np.ndarray:
         """Display vertices (R*R, 3) float64 of the current particle positions."""
         return display_vertices(self.display, self.model.lattice(self.state.x))
 
     def frame_info(self, frame_ms: float = 0.0) -> FrameInfo:
-        # the residual first: a state with non-finite forces is restored by it (no NaN out)
-        residual = self.residual() if self._active or self.interaction.has_loads else 0.0
-        with np.errstate(all="ignore"):
-            ke = float(F.kinetic_energy(self.model, self.state))
-        if not np.isfinite(ke):
-            self.restore_last_good("the kinetic energy overflowed: restored the last good state")
-            ke = float(F.kinetic_energy(self.model, self.state))
-        if not np.isfinite(self.state.x).all():  # the frame's vertices come from these
-            raise TissueError("non-finite particle positions")
+        # first: a state with non-finite forces or energy is restored by it (no NaN out)
+        residual, ke = self._read_out(self._active or self.interaction.has_loads)
         return FrameInfo(
             seq=0, time=self.time, frame=self.frame, surface=self.display.snapshot(),
             positions=self.state.x.copy(), rest_positions=self.model.rest.copy(),
-            residual=residual, kinetic_energy=ke if np.isfinite(ke) else 0.0,
+            residual=residual, kinetic_energy=ke,
             physics_active=self._active, frame_ms=frame_ms, topology=self.topology,
             params_version=self.params_version, drags=self.interaction.drag_infos(self.state),
             message=self.stepper.live_message() or (self.frame_budget.note if self._active else ""))

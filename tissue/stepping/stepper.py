@@ -33,6 +33,7 @@ import numpy as np
 from tissue.errors import SceneError
 from tissue.names import MAX_SUBSTEPS
 from tissue.physics.integrators import make_integrator
+from tissue.physics.measures import deviation
 from tissue.physics.stability import SimulationDiverged
 from tissue.records import StepSetting
 from tissue.stepping.budget import WATCHDOG_MS, check_step_work, step_ms
@@ -320,12 +321,8 @@ class Stepper:
 
     def check_good(self) -> bool:
         """Keep the state as the last good one when it is finite and bounded; else restore."""
-        x = self.state.x
-        ok = self.state.is_finite()
-        if ok:
-            dev = np.abs(x - self.model.rest).max(initial=0.0)
-            ok = dev < RUNAWAY_FACTOR * self._length_scale
-        if ok:
+        # NaN when not finite: the comparison is False then
+        if deviation(self.model, self.state) < RUNAWAY_FACTOR * self._length_scale:
             self.remember_good()
             return True
         self.restore_last_good(

@@ -187,8 +187,10 @@ def warmup() -> float:
     passes and, on a lattice of 5 rows per thread, the banded step),
     so this package never imports the integrators.
     """
+    from tissue.physics.measures import drag_reading, frame_measures
     from tissue.physics.model import build_model
     from tissue.physics.params import FamilyParams, PhysicsParams, VirtualParams
+    from tissue.physics.state import DragForce
 
     if not NUMBA_AVAILABLE:
         raise ParameterError("warmup: numba is not importable (pip install numba)")
@@ -207,6 +209,8 @@ def warmup() -> float:
             kern.step(scheme, a, b, None, 1e-3)
             kern.compile_fused(scheme, a, b)  # a frame's substeps in one call
         kern.implicit_step(a, b, None, 1e-3, cg_rtol=1e-10)
+        frame_measures(model, a, kern.forces(a))  # a frame's read-outs and a drag's
+        drag_reading(a.x, a.v, DragForce([0, 1], [0.5, 0.5], target=np.zeros(3)))
         par = FastKernel(model, parallel=True, precision=prec)  # what the thread choice may try
         if par.parallel:
             for scheme in EXPLICIT_SCHEMES:
