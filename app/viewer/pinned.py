@@ -12,12 +12,13 @@
   same way (stamped with the handle's owner, so private scenes stay private); the caller
   has already decided that the value changed and made it the right dtype.
 - :func:`guard_message_events`: viser's message buffers made safe to push to from our
-  threads (below).
+  threads, and their wake-ups of viser's event loop coalesced (below).
 """
 
 from __future__ import annotations
 
 import asyncio
+import threading
 from typing import Any
 
 import numpy as np
@@ -110,19 +111,73 @@ class _LoopOnlyEvent(asyncio.Event):
             super().set()
 
 
-def _guard(buffer: Any) -> None:
+class CoalescedWakeups:
+    """Stands for viser's event loop in its message buffers: their wake-ups from other
+    threads coalesced. A buffer wakes the loop with ``call_soon_threadsafe(event.set)`` after
+    every push or ``atomic()`` block; asyncio then writes a byte to its self-pipe each time,
+    a syscall that also lets the GIL go, per frame of every session (~5 % of a worker's
+    busy samples at 30 tabs, py-spy). Here a wake-up asked for while an earlier one has not
+    run yet joins it: one loop callback sets them all, in the order asked. The pending set
+    holds each distinct (callback, args) once, so it is bounded by the buffers' events (two
+    per client). Everything else (``create_task``...) is the loop's own."""
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+        self._lock = threading.Lock()
+        self._pending: dict[tuple, None] = {}
+        self._scheduled = False
+        self.asked = self.scheduled = 0  # wake-ups asked for and loop callbacks made
+
+    def call_soon_threadsafe(self, callback, *args) -> None:
+        with self._lock:
+            self.asked += 1
+            self._pending[(callback, args)] = None
+            if self._scheduled:
+                return
+            self._scheduled = True
+            self.scheduled += 1
+        try:
+            self._loop.call_soon_threadsafe(self._run)
+        except RuntimeError:  # the loop closed: nothing will run them (viser tolerates it)
+            with self._lock:
+                self._pending.clear()
+                self._scheduled = False
+            raise
+
+    def _run(self) -> None:
+        with self._lock:
+            pending, self._pending, self._scheduled = self._pending, {}, False
+        for callback, args in pending:
+            try:
+                callback(*args)
+            except Exception as exc:  # as asyncio's own handle would: reported, the rest run
+                self._loop.call_exception_handler({"message": "wake-up callback failed",
+                                                   "exception": exc})
+
+    def __getattr__(self, name: str):
+        return getattr(self._loop, name)
+
+
+def _guard(buffer: Any, wakeups: CoalescedWakeups) -> None:
     event = buffer.message_event
     if type(event) is asyncio.Event:
         # the same object (its waiters kept), so a producer already waiting on it still wakes
         event.__class__ = _LoopOnlyEvent
-        event._owner = buffer.event_loop  # noqa: SLF001
+        event._owner = wakeups._loop  # noqa: SLF001
+    if buffer.event_loop is wakeups._loop:  # noqa: SLF001
+        buffer.event_loop = wakeups
 
 
-def guard_message_events(server: Any) -> None:
+def guard_message_events(server: Any) -> CoalescedWakeups:
     """Make the broadcast buffer of ``server`` (a ``viser.ViserServer``) and the buffer of
     every client that connects to it safe against pushes from other threads
-    (:class:`_LoopOnlyEvent`). A client's buffer is guarded in viser's own connect step, in
-    its event loop, first of viser's connect hooks (before any thread can push to it)."""
+    (:class:`_LoopOnlyEvent`), their wake-ups of the server's event loop coalesced
+    (:class:`CoalescedWakeups`, returned: one per server). A client's buffer is guarded in
+    viser's own connect step, in its event loop, first of viser's connect hooks (before any
+    thread can push to it)."""
     infra = server._websock_server  # noqa: SLF001
-    _guard(infra.get_message_buffer())
-    infra._client_connect_cb.insert(0, lambda conn: _guard(conn.get_message_buffer()))  # noqa: SLF001
+    broadcast = infra.get_message_buffer()
+    wakeups = CoalescedWakeups(broadcast.event_loop)
+    _guard(broadcast, wakeups)
+    infra._client_connect_cb.insert(0, lambda conn: _guard(conn.get_message_buffer(), wakeups))  # noqa: SLF001
+    return wakeups

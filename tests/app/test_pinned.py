@@ -157,7 +157,7 @@ def test_a_push_from_another_thread_leaves_the_buffers_wake_up_to_its_loop():
     foreign set() never touches the waiters (the thread-safe wake-up that follows does)."""
     import threading
 
-    from tissue_app.viewer.pinned import _guard
+    from tissue_app.viewer.pinned import CoalescedWakeups, _guard
 
     loop = asyncio.new_event_loop()
     thread = threading.Thread(target=loop.run_forever, daemon=True)
@@ -168,7 +168,8 @@ def test_a_push_from_another_thread_leaves_the_buffers_wake_up_to_its_loop():
             message_event = asyncio.Event()
 
         buf = Buffer()
-        _guard(buf)
+        _guard(buf, CoalescedWakeups(loop))
+        assert isinstance(buf.event_loop, CoalescedWakeups)
         waiter = asyncio.run_coroutine_threadsafe(buf.message_event.wait(), loop)
         assert poll(lambda: len(buf.message_event._waiters) == 1, 5.0)
         buf.message_event.set()  # this (foreign) thread: left to the loop
@@ -185,11 +186,13 @@ def test_a_push_from_another_thread_leaves_the_buffers_wake_up_to_its_loop():
 def test_every_buffer_of_a_server_is_guarded_and_a_threads_messages_arrive(two_tabs):
     import threading
 
-    from tissue_app.viewer.pinned import _LoopOnlyEvent
+    from tissue_app.viewer.pinned import CoalescedWakeups, _LoopOnlyEvent
 
     server, loop, (mine, _), (client, _) = two_tabs
-    assert type(server._websock_server.get_message_buffer().message_event) is _LoopOnlyEvent
-    assert type(client._websock_connection.get_message_buffer().message_event) is _LoopOnlyEvent
+    for buf in (server._websock_server.get_message_buffer(),
+                client._websock_connection.get_message_buffer()):
+        assert type(buf.message_event) is _LoopOnlyEvent
+        assert isinstance(buf.event_loop, CoalescedWakeups)
     frame = client.scene.add_frame("/pushed", show_axes=False)
 
     def push():
@@ -203,3 +206,37 @@ def test_every_buffer_of_a_server_is_guarded_and_a_threads_messages_arrive(two_t
     t.join()
     _pump(loop, lambda: any(m["position"][0] == 199.0
                             for m, _ in mine.updates("/pushed", "SetPositionMessage")))
+
+
+def test_wake_ups_asked_for_while_one_is_pending_join_it_and_all_run_in_order():
+    """A burst of wake-ups from a thread while the loop is busy: one loop callback runs them
+    all (each distinct one once, in the order first asked), then a new one schedules again."""
+    import threading
+
+    from tissue_app.viewer.pinned import CoalescedWakeups
+
+    loop = asyncio.new_event_loop()
+    thread = threading.Thread(target=loop.run_forever, daemon=True)
+    thread.start()
+    try:
+        wake = CoalescedWakeups(loop)
+        busy, ran = threading.Event(), []
+        loop.call_soon_threadsafe(busy.wait, 10.0)  # the loop is busy until released
+        for i in range(50):
+            wake.call_soon_threadsafe(ran.append, i % 5)
+        assert (wake.asked, wake.scheduled) == (50, 1)
+        busy.set()
+        assert poll(lambda: len(ran) == 5, 5.0)
+        assert ran == [0, 1, 2, 3, 4]
+        wake.call_soon_threadsafe(ran.append, 9)
+        assert poll(lambda: ran[-1:] == [9], 5.0) and wake.scheduled == 2
+        task = asyncio.run_coroutine_threadsafe(asyncio.sleep(0, "through"), loop)
+        assert task.result(5.0) == "through"  # what is not a wake-up is the loop's own
+        assert wake.create_task.__self__ is loop
+    finally:
+        loop.call_soon_threadsafe(loop.stop)
+        thread.join(5.0)
+        loop.close()
+    with pytest.raises(RuntimeError):  # a closed loop: as asyncio says, and nothing kept
+        wake.call_soon_threadsafe(ran.append, 1)
+    assert wake._pending == {} and not wake._scheduled
