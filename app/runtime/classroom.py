@@ -157,7 +157,7 @@ class Classroom:
     # ------------------------------------------------------------------ forks
     def snapshot(self) -> Snapshot:
         """The lecturer's tissue now (read by its simulation thread)."""
-        return self.lecturer.loop.call(_snapshot)
+        return self.lecturer.loop.call(_snapshot, reads=True)
 
     def fork_simulation(self):
         """A new Simulation that is the lecturer's tissue now (the manager's ``start_from``)."""

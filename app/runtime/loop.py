@@ -69,7 +69,8 @@ class SimulationLoop:
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._keyed: OrderedDict[Hashable, Callable[[Any], Any]] = OrderedDict()
-        self._queue: deque[tuple[Callable[[Any], Any], Future | None]] = deque()
+        # (fn, future or None, whether fn only reads: it gives no reason for a frame)
+        self._queue: deque[tuple[Callable[[Any], Any], Future | None, bool]] = deque()
         self._listeners: list[Listener] = []
         self._scene_listeners: list[Callable[[Any], None]] = []
         self._command_listeners: list[Callable[[Any], None]] = []
@@ -143,20 +144,26 @@ class SimulationLoop:
             if self._stopped:
                 return
             if key is None:
-                self._queue.append((fn, None))
+                self._queue.append((fn, None, False))
             else:
                 self._keyed.pop(key, None)
                 self._keyed[key] = fn
         if wake:
             self._wake.set()
 
-    def call(self, fn: Callable[[Any], Any], timeout: float = 30.0) -> Any:
-        """Run ``fn(sim)`` in the simulation thread and return its result (or raise its error)."""
-        return self.submit(fn).result(timeout=timeout)
+    def call(self, fn: Callable[[Any], Any], timeout: float = 30.0, reads: bool = False) -> Any:
+        """Run ``fn(sim)`` in the simulation thread and return its result (or raise its error).
+        ``reads``: see :meth:`submit`."""
+        return self.submit(fn, reads).result(timeout=timeout)
 
-    def submit(self, fn: Callable[[Any], Any]) -> Future:
+    def submit(self, fn: Callable[[Any], Any], reads: bool = False) -> Future:
         """Queue ``fn(sim)`` for the simulation thread; the future gets its result. An async
-        caller awaits it (``asyncio.wrap_future``) without holding a worker thread."""
+        caller awaits it (``asyncio.wrap_future``) without holding a worker thread.
+
+        Any command makes the next frame computed, even one a frame gate would leave out
+        (a tissue at rest whose tabs play the beat themselves): it may have changed what
+        they show. ``reads=True`` says ``fn`` only reads (a REST GET, a snapshot), so a
+        client that polls does not buy frames."""
         fut: Future = Future()
         with self._lock:
             if self._stopped:
@@ -164,7 +171,7 @@ class SimulationLoop:
                 return fut
             queued = self.running
             if queued:
-                self._queue.append((fn, fut))
+                self._queue.append((fn, fut, reads))
         if not queued:
             # Not started (tests, batch): run inline, there is no other thread.
             self._run_command(fn, fut)
@@ -182,7 +189,7 @@ class SimulationLoop:
             queued = list(self._queue)
             self._queue.clear()
             self._keyed.clear()
-        for _fn, fut in queued:
+        for _fn, fut, _reads in queued:
             if fut is not None and not fut.done():
                 fut.set_exception(self._stopped_error())
 
@@ -282,13 +289,14 @@ class SimulationLoop:
 
     # ---------------------------------------------------------------- loop
     def _drain(self) -> bool:
-        """Run the commands posted since the last drain; whether there were any."""
+        """Run the commands posted since the last drain; whether one of them may have changed
+        the simulation (any but a ``reads`` one)."""
         with self._lock:
             keyed = list(self._keyed.values())
             self._keyed.clear()
             queued = list(self._queue)
             self._queue.clear()
-        for fn, fut in queued:
+        for fn, fut, _reads in queued:
             self._run_command(fn, fut)
         for fn in keyed:
             self._run_command(fn, None)
@@ -298,7 +306,7 @@ class SimulationLoop:
                     listener(self._sim)
                 except Exception:  # noqa: BLE001 - a listener must not stop the loop
                     log.exception("command listener failed")
-        return bool(queued or keyed)
+        return bool(keyed) or not all(reads for _fn, _fut, reads in queued)
 
     def _unseen(self, since_s: float) -> bool:
         """Whether the frame due now can be left out (:meth:`add_frame_gate`); ``since_s``:
@@ -372,12 +380,13 @@ class SimulationLoop:
     def _loop(self) -> None:
         period = self._period()  # the wall time the next frame advances by
         owed = 0.0  # wall time of the frames skipped since the last one computed (s)
+        changed = False  # a command that may change the frame ran since the last one computed
         next_tick = last_tick = time.perf_counter()
         while self._running.is_set():
             if self._dormant:
                 self._wake.wait(DORMANT_POLL_S)  # a command or set_dormant wakes it
                 self._wake.clear()
-                self._drain()
+                changed |= self._drain()
                 next_tick = last_tick = time.perf_counter()
                 owed = 0.0
                 continue
@@ -386,13 +395,14 @@ class SimulationLoop:
                 # Between frames: run commands as they arrive, advance only on the tick.
                 self._wake.wait(next_tick - now)
                 self._wake.clear()
-                self._drain()
+                changed |= self._drain()
                 faster = self._period()
                 if faster < period:  # e.g. a drag began: its first frame comes sooner
                     period, next_tick = faster, min(next_tick, last_tick + faster)
                 continue
             t0 = now
-            if not self._drain() and self._unseen(t0 - last_tick):
+            changed |= self._drain()
+            if not changed and self._unseen(t0 - last_tick):
                 self.skipped_frames += 1
                 owed += period  # the next frame computed catches the clock up
             else:
@@ -400,7 +410,7 @@ class SimulationLoop:
                     info = self._sim.advance(period + owed)
                 except Exception as exc:  # noqa: BLE001 - keep the loop alive
                     info = self._recover(exc)
-                owed = 0.0
+                owed, changed = 0.0, False
                 ms = (time.perf_counter() - t0) * 1e3
                 self._frame_times.append(ms)
                 self._tick_times.append(t0)

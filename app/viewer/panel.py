@@ -145,7 +145,7 @@ class TissueGui:
         self.beat_in_page = False
         self.overlays: dict[str, bool] = {"points": False, "lattice": False, "measured": False}
         self.overlays.update({f: False for f in FAMILY_NAMES})
-        params = session.call(lambda sim: sim.params())
+        params = session.call(lambda sim: sim.params(), reads=True)
         self._build(params)
 
     # ------------------------------------------------------------------ building

@@ -130,7 +130,7 @@ class TissueView:
 
         # A running session is read in its own thread (between frames): a scene or
         # resolution change there cannot swap the display under this read.
-        info, faces, uv, extent = (session.call(snapshot) if session.running
+        info, faces, uv, extent = (session.call(snapshot, reads=True) if session.running
                                    else snapshot(session.simulation))
         if label:
             self.label = target.gui.add_markdown(label)

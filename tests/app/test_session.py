@@ -276,3 +276,39 @@ def test_a_tissue_at_rest_no_viewer_would_show_computes_no_frame_but_keeps_its_c
         assert loop.skipped_frames == skipped, "a simulating tissue skips no frame"
     finally:
         loop.stop()
+
+
+def test_a_command_between_ticks_makes_the_next_frame_but_a_read_does_not():
+    """A tissue at rest whose tabs play the beat themselves (every gate says "not now")
+    computes ~1 frame a second; a parameter change posted between two ticks is shown at the
+    next tick, not up to ``SKIP_MAX_S`` later; a REST read (``reads=True``) buys no frame."""
+    from tissue_app.runtime.loop import SKIP_MAX_S
+
+    sim = build_simulation("heart")
+    loop = SimulationLoop(sim, fps=60)
+    frames: list = []
+    loop.add_listener(frames.append)
+    loop.add_frame_gate(lambda: False)
+    loop.start()
+    try:
+        period = 1.0 / sim.frame_rate
+        assert poll(lambda: loop.skipped_frames > 3, timeout=5.0)  # leaving frames out now
+        for _ in range(5):
+            n, t0 = len(frames), time.perf_counter()
+            loop.call(lambda s: s.params(), reads=True)
+            time.sleep(4 * period)
+            if len(frames) == n:  # no frame due to the clock came in between: none bought
+                break
+        else:
+            raise AssertionError("a read was followed by a frame five times out of five")
+        n = len(frames)
+        assert poll(lambda: len(frames) > n, timeout=3 * SKIP_MAX_S, every=0.005)
+        # just after a frame computed: the next one the clock forces is ~SKIP_MAX_S away
+        n, t0 = len(frames), time.perf_counter()
+        loop.call(lambda s: s.update_params({"physics": {"global_damping": 3.0}}))
+        assert poll(lambda: len(frames) > n, timeout=3 * SKIP_MAX_S, every=0.005)
+        waited = time.perf_counter() - t0
+        assert frames[-1].params_version == sim.params_version
+        assert waited < 0.5 * SKIP_MAX_S, waited  # the next tick's frame, not the 1 s one
+    finally:
+        loop.stop()

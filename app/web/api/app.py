@@ -223,7 +223,7 @@ def build_router(prefix: str = "/api", server_routes: bool = True,
 
     @r.get("/params", response_model=s.Params)
     def get_params(ctx: Ctx):
-        return ctx.loop.call(lambda sim: sim.params())
+        return ctx.loop.call(lambda sim: sim.params(), reads=True)
 
     @r.patch("/params", response_model=s.Params,
              responses={422: {"model": s.ErrorBody}})
@@ -242,7 +242,7 @@ def build_router(prefix: str = "/api", server_routes: bool = True,
 
     @r.get("/forces", response_model=s.Forces)
     def get_forces(ctx: Ctx):
-        return {"forces": ctx.loop.call(lambda sim: sim.loads())}
+        return {"forces": ctx.loop.call(lambda sim: sim.loads(), reads=True)}
 
     @r.post("/forces", response_model=s.Forces,
             responses={422: {"model": s.ErrorBody}})
@@ -297,7 +297,7 @@ def build_router(prefix: str = "/api", server_routes: bool = True,
 
     @r.get("/playback", response_model=s.Playback)
     def get_playback(ctx: Ctx):
-        return ctx.loop.call(lambda sim: sim.playback())
+        return ctx.loop.call(lambda sim: sim.playback(), reads=True)
 
     @r.post("/playback", response_model=s.Playback,
             responses={422: {"model": s.ErrorBody}})
@@ -321,7 +321,8 @@ def build_router(prefix: str = "/api", server_routes: bool = True,
             # Only the snapshot runs in the simulation thread (~1 ms); encoding the file (a
             # GLB with its texture: ~0.7 s) runs here, so the viewer does not freeze.
             verts, faces, uv = ctx.loop.call(
-                lambda sim: (sim.vertices(), sim.display.faces.copy(), sim.display.uv.copy()))
+                lambda sim: (sim.vertices(), sim.display.faces.copy(), sim.display.uv.copy()),
+                reads=True)
             data = mesh_file_bytes(verts, faces, uv, format)
         finally:
             mesh_slots.release()

@@ -258,7 +258,7 @@ def build_calibrate_router(get_ctx: Callable, resolve_file: Callable,
         else:
             meas = measurement_from_dict(body.measurement, "measurement")
         parse_fit(body.fit)  # a bad name is a 422 now, not a failed job
-        scene = ctx.loop.call(lambda sim: sim.scene.model_copy(deep=True))
+        scene = ctx.loop.call(lambda sim: sim.scene.model_copy(deep=True), reads=True)
         # values beyond the scene's bounds are a 422 now, not a job "done" with null results
         check_measurement(meas, scene, source=body.measurement if isinstance(
             body.measurement, str) else "measurement")
