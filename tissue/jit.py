@@ -36,7 +36,7 @@ except ImportError:  # exercised by tests/physics/test_fast_package.py (numba bl
 
     prange = range
 
-__all__ = ["JIT", "NUMBA_AVAILABLE", "njit", "num_threads", "prange", "start_thread_pool", "structref", "typeof",
+__all__ = ["JIT", "JIT_HELD", "NUMBA_AVAILABLE", "njit", "num_threads", "prange", "start_thread_pool", "structref", "typeof",
            "types"]
 
 #: numba options of every kernel: cached, no fast-math (IEEE results, comparable to the
@@ -44,6 +44,12 @@ __all__ = ["JIT", "NUMBA_AVAILABLE", "njit", "num_threads", "prange", "start_thr
 #: ZeroDivisionError check: no branch per division, so loops can vectorize), and no GIL
 #: (the kernels touch arrays only: other sessions' threads run Python meanwhile)
 JIT = {"cache": True, "fastmath": False, "error_model": "numpy", "nogil": True}
+
+#: :data:`JIT` holding the GIL, for kernels of a few microseconds called once a frame (a
+#: frame's read-outs, the rest lengths): a thread that lets the GIL go while other threads
+#: want it waits for it to come back, up to the interpreter's switch interval (5 ms), which
+#: is far more than such a call gives the others (``python -m tissue_tools.bench.gil``)
+JIT_HELD = {**JIT, "nogil": False}
 
 
 def num_threads() -> int:

@@ -151,3 +151,19 @@ def test_the_pointer_bench_runs_both_conditions_side_by_side(capsys):
     assert all(r["fps"] > 10 and r["cpu_ms_per_frame"] > 0 for r in out["rows"]), out["rows"]
     assert out["no_wake_over_wake"] == pytest.approx(
         out["no_wake_ms_per_frame"] / out["wake_ms_per_frame"], rel=1e-3)
+
+
+def test_the_gil_bench_shows_what_releasing_the_gil_costs_a_tiny_kernel(capsys):
+    """``python -m tissue_tools.bench.gil``: the shipped read-out kernel (GIL held) and the
+    same code releasing the GIL, side by side, alone and beside two busy Python threads."""
+    from tissue_tools.bench import gil
+
+    assert gil.main(["--rounds", "2", "--seconds", "0.4", "--busy", "2"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["command"] == "python -m tissue_tools.bench.gil"
+    assert {(r["variant"], r["busy"]) for r in out["rows"]} == {
+        (v, b) for v in ("held", "released") for b in (0, 2)}
+    assert all(r["frames"] > 0 and 0 < r["median_ms"] <= r["p95_ms"] for r in out["rows"])
+    # beside busy threads a call that lets the GIL go waits for it to come back: the two
+    # variants' own medians in this run are the baseline (measured: ~260x)
+    assert out["summary"]["2"]["released_over_held"] > 3, out["summary"]

@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from tissue.jit import JIT, NUMBA_AVAILABLE, njit
+from tissue.jit import JIT_HELD, NUMBA_AVAILABLE, njit
 
 __all__ = ["deviation", "drag_reading", "frame_measures"]
 
@@ -73,7 +73,7 @@ def drag_reading(x: np.ndarray, v: np.ndarray, drag) -> tuple[np.ndarray, np.nda
     return force, drag.weights @ (x[drag.indices] - drag.offsets)
 
 
-@njit(**JIT)
+@njit(**JIT_HELD)
 def _drag_reading(x, v, indices, weights, offsets, target, stiffness, damping, max_force, force,
                   anchor):  # pragma: no cover - compiled
     """Writes :func:`drag_reading`'s force and anchor (3,) float64 (the reference's terms:
@@ -98,7 +98,7 @@ def _drag_reading(x, v, indices, weights, offsets, target, stiffness, damping, m
             anchor[c] += w * (x[i, c] - offsets[q, c])
 
 
-@njit(**JIT)
+@njit(**JIT_HELD)
 def _measures(x, v, rest, forces, mass, free):  # pragma: no cover - compiled
     """x, v, rest (N, 3) float64; forces (N, 3) or (0, 3) float64; mass (N,) float64; free
     (N,) bool -> (residual, kinetic energy, deviation), as in :func:`frame_measures`."""

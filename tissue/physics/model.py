@@ -31,7 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from tissue.errors import ParameterError
-from tissue.jit import JIT, NUMBA_AVAILABLE, njit
+from tissue.jit import JIT_HELD, NUMBA_AVAILABLE, njit
 from tissue.names import FAMILY_NAMES
 from tissue.physics.laws import StiffnessLaw, get_law
 from tissue.physics.params import FAMILY_OFFSETS, PhysicsParams, default_params
@@ -49,7 +49,7 @@ __all__ = [
 ]
 
 
-@njit(**JIT)
+@njit(**JIT_HELD)
 def _rest_lengths(rest, pairs, out):
     """out[s] = |rest[b] - rest[a]| for spring s = (a, b): rest (N, 3) float64, pairs (S, 2)
     int, out (S,) float64 written in place (lengths in data units)."""
