@@ -17,6 +17,8 @@ touch or clear the caller's cache (``find tissue -name '*.nbi' -delete``).
 
 from __future__ import annotations
 
+import types as _pytypes
+
 try:
     import numba
     from numba import njit, prange, typeof
@@ -36,7 +38,7 @@ except ImportError:  # exercised by tests/physics/test_fast_package.py (numba bl
 
     prange = range
 
-__all__ = ["JIT", "JIT_HELD", "NUMBA_AVAILABLE", "njit", "num_threads", "prange", "start_thread_pool", "structref", "typeof",
+__all__ = ["JIT", "JIT_HELD", "NUMBA_AVAILABLE", "clone_function", "njit", "num_threads", "prange", "start_thread_pool", "structref", "typeof",
            "types"]
 
 #: numba options of every kernel: cached, no fast-math (IEEE results, comparable to the
@@ -46,10 +48,19 @@ __all__ = ["JIT", "JIT_HELD", "NUMBA_AVAILABLE", "njit", "num_threads", "prange"
 JIT = {"cache": True, "fastmath": False, "error_model": "numpy", "nogil": True}
 
 #: :data:`JIT` holding the GIL, for kernels of a few microseconds called once a frame (a
-#: frame's read-outs, the rest lengths): a thread that lets the GIL go while other threads
+#: frame's read-outs, the rest lengths of a small lattice): a thread that lets the GIL go while other threads
 #: want it waits for it to come back, up to the interpreter's switch interval (5 ms), which
 #: is far more than such a call gives the others (``python -m tissue_tools.bench.gil``)
 JIT_HELD = {**JIT, "nogil": False}
+
+
+def clone_function(fn, name: str):
+    """A copy of a plain function under another name, to compile it twice with different
+    options (two dispatchers, two cache entries)."""
+    g = _pytypes.FunctionType(fn.__code__, fn.__globals__, name, fn.__defaults__, fn.__closure__)
+    g.__qualname__ = name
+    g.__doc__ = fn.__doc__
+    return g
 
 
 def num_threads() -> int:

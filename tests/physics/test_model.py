@@ -105,6 +105,28 @@ def test_set_rest_moves_rest_lengths_anchors_and_fixed_particles():
         model.set_rest(bad)
 
 
+@pytest.mark.parametrize("threshold, expect", [(10**9, "held"), (0, "released")])
+def test_rest_lengths_hold_the_gil_only_for_a_small_spring_set(monkeypatch, threshold, expect):
+    """A small spring set's pass (a few us) keeps the GIL, a large one's lets other threads
+    run; both give the reference lengths."""
+    from tissue.physics import model as M
+
+    assert M.NUMBA_AVAILABLE  # a dependency (pyproject.toml)
+    called = []
+    for name, tag in (("_rest_lengths", "held"), ("_rest_lengths_released", "released")):
+        real = getattr(M, name)
+        monkeypatch.setattr(M, name, lambda *a, _real=real, _tag=tag: (called.append(_tag), _real(*a)))
+    monkeypatch.setattr(M, "RELEASE_GIL_SPRINGS", threshold)
+    lat = lattice(6, 7)
+    model = build_model(lat, mixed_params())
+    new = lat * 1.3
+    called.clear()
+    model.set_rest(new)
+    assert called == [expect]
+    d = new.reshape(-1, 3)[model.springs.pairs[:, 1]] - new.reshape(-1, 3)[model.springs.pairs[:, 0]]
+    np.testing.assert_allclose(model.springs.rest, np.linalg.norm(d, axis=1), rtol=1e-15)
+
+
 def test_physics_lattice_sampled_on_the_interpolating_surface(article_lattice):
     model = build_model_from_data(article_lattice, e2_params(), shape=(5, 5))
     assert model.shape == (5, 5)

@@ -31,7 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from tissue.errors import ParameterError
-from tissue.jit import JIT_HELD, NUMBA_AVAILABLE, njit
+from tissue.jit import JIT, JIT_HELD, NUMBA_AVAILABLE, clone_function, njit
 from tissue.names import FAMILY_NAMES
 from tissue.physics.laws import StiffnessLaw, get_law
 from tissue.physics.params import FAMILY_OFFSETS, PhysicsParams, default_params
@@ -59,6 +59,14 @@ def _rest_lengths(rest, pairs, out):
         y = rest[b, 1] - rest[a, 1]
         z = rest[b, 2] - rest[a, 2]
         out[s] = np.sqrt(x * x + y * y + z * z)
+
+
+# the same loop letting the GIL go, for spring sets whose pass is long enough that the
+# other threads should run meanwhile (~5 ms at 256 x 256, measured; ~12 us at 16 x 16)
+_rest_lengths_released = njit(**JIT)(clone_function(getattr(_rest_lengths, "py_func", _rest_lengths),
+                                                    "_rest_lengths_released"))
+#: spring count from which the rest lengths are computed without the GIL (~40 x 40 lattice)
+RELEASE_GIL_SPRINGS = 20_000
 
 
 class ModelChange(IntFlag):
@@ -308,7 +316,8 @@ class Model:
         p = self.springs.pairs
         rest = self.kinematics.rest
         if NUMBA_AVAILABLE:  # ~20x faster: every frame of a beating scene comes here
-            _rest_lengths(rest, p, self.springs.rest)
+            fn = _rest_lengths if len(p) < RELEASE_GIL_SPRINGS else _rest_lengths_released
+            fn(rest, p, self.springs.rest)
             return
         d = rest[p[:, 1]] - rest[p[:, 0]]
         self.springs.rest[:] = np.sqrt(np.einsum("ij,ij->i", d, d))

@@ -28,12 +28,11 @@ import numpy as np
 
 def _kernels():
     """The shipped read-out kernel (GIL held) and the same code releasing the GIL."""
-    from tissue.jit import JIT, njit
+    from tissue.jit import JIT, clone_function, njit
     from tissue.physics import measures
-    from tissue.physics.fast.particles import _clone
 
     held = measures._measures  # noqa: SLF001 - the kernel itself
-    released = njit(**{**JIT, "cache": False})(_clone(held.py_func, "_measures_released"))
+    released = njit(**{**JIT, "cache": False})(clone_function(held.py_func, "_measures_released"))
     return {"held": held, "released": released}
 
 

@@ -19,11 +19,10 @@ The scalar :func:`_direction_update` is shared with the implicit pass.
 from __future__ import annotations
 
 import math
-import types
 
 import numpy as np
 
-from tissue.jit import JIT, njit, prange
+from tissue.jit import JIT, clone_function, njit, prange
 from tissue.physics.fast.springs import TINY
 
 #: the particle pass's stages (``mode`` argument)
@@ -270,15 +269,7 @@ def _particle_loop(p, lo, hi, mode, dt, x, v, v0, F, buf, anchors, anchor_v, ext
     return nbad
 
 
-def _clone(fn, name):
-    """A copy of a plain function under another name (two dispatchers, two cache entries)."""
-    g = types.FunctionType(fn.__code__, fn.__globals__, name, fn.__defaults__, fn.__closure__)
-    g.__qualname__ = name
-    g.__doc__ = fn.__doc__
-    return g
-
-
-_particle_pass_serial = njit(**JIT)(_clone(_particle_loop, "_particle_pass_serial"))
+_particle_pass_serial = njit(**JIT)(clone_function(_particle_loop, "_particle_pass_serial"))
 _particle_pass_parallel = njit(**JIT, parallel=True)(
-    _clone(_particle_loop, "_particle_pass_parallel")
+    clone_function(_particle_loop, "_particle_pass_parallel")
 )
