@@ -103,7 +103,8 @@ def test_the_classroom_capacity_tables_are_the_committed_json():
                  "capacity_lazy.json", "capacity_vertex.json", "capacity_pinned.json",
                  "capacity_front.json", "capacity_substeps.json", "capacity_login.json",
                  "capacity_relay.json", "capacity_frame_cost.json",
-                 "capacity_direct_hop.json", "capacity_pointer_charts.json"):
+                 "capacity_direct_hop.json", "capacity_pointer_charts.json",
+                 "capacity_read_outs.json"):
         runs = json.loads((ROOT / "docs" / name).read_text())["runs"]
         lines = [*ROLE_TABLE_HEAD.splitlines(), *(role_row(r, r["variant"]) for r in runs)]
         missing = [ln for ln in lines if ln not in page]

@@ -131,6 +131,7 @@ def test_interactive_rows_and_the_largest_lattice():
                                                          (12, "float32")}
     for r in rows:
         assert r["substeps"] == 16 and r["full_ms"] > 0 and r["fps_full"] == pytest.approx(1e3 / r["full_ms"])
+        assert 0 < r["cpu_ms"] < 10 * r["full_ms"]  # the thread's CPU: about the wall time alone
         assert 1 <= r["substeps_run"] <= 16 and r["speed"] <= 1.0
     fast_enough = [r["n"] for r in rows if r["precision"] == "float64" and r["fps_full"] >= 1.0]
     assert largest_interactive(rows, 1.0) == max(fast_enough)

@@ -7,7 +7,7 @@ For each N the built-in heart scene with an N x N physics lattice (its own integ
 choice's calibration (playback paused: the physics,
 the display surface and the frame record, i.e. what the viewer's loop calls). Rows per
 (N, variant): ``full_ms`` the median frame time with the frame budget off (all substeps),
-``fps_full`` = 1000 / full_ms; ``budget_ms`` / ``substeps_run`` / ``speed`` with the budget on
+``cpu_ms`` the median CPU time of those frames (the thread's), ``fps_full`` = 1000 / full_ms; ``budget_ms`` / ``substeps_run`` / ``speed`` with the budget on
 (:mod:`tissue.stepping.frame_budget`). Variants: ``float64`` and ``float32`` (physics.precision).
 Works on older trees too (no precision, no frame budget: those rows are skipped), so the
 same function measures the "before" of a checkout (``python -m tissue_tools.bench.interactive``).
@@ -59,16 +59,23 @@ def _settle(sim, max_s: float = 3.0) -> None:
         sim.advance(1.0 / 60.0)
 
 
-def _frames(sim, frames: int) -> list[float]:
+def _frames(sim, frames: int, cpu: list | None = None) -> list[float]:
+    """``frames`` frames' ``frame_ms`` (wall ms); their CPU ms (``time.thread_time``: what a
+    loaded machine's waits for a core leave out) appended to ``cpu`` when given."""
+    import time
+
     out = []
     for _ in range(frames):
+        c0 = time.thread_time()
         out.append(sim.advance(1.0 / 60.0).frame_ms)
+        if cpu is not None:
+            cpu.append(1e3 * (time.thread_time() - c0))
     return out
 
 
 def bench_interactive(sizes=INTERACTIVE_SIZES, frames: int = 9, precisions=("float64", "float32"),
                       log=print) -> list[dict]:  # fmt: skip
-    """Rows ``{"n", "precision", "substeps", "full_ms", "fps_full", "watchdog_cuts", "budget_ms",
+    """Rows ``{"n", "precision", "substeps", "full_ms", "cpu_ms", "fps_full", "watchdog_cuts", "budget_ms",
     "fps_budget", "substeps_run", "speed"}`` (medians over ``frames`` frames after two warm-up
     frames; ``watchdog_cuts``: full-substep frames the watchdog cut, so ``full_ms`` is a lower
     bound there), or ``{"n", "precision", "refused"}`` for a scene the work policy refuses
@@ -93,9 +100,11 @@ def bench_interactive(sizes=INTERACTIVE_SIZES, frames: int = 9, precisions=("flo
                 budget.enabled = False
             _frames(sim, 2)  # compile
             _settle(sim)
-            full = float(np.median(_frames(sim, frames)))
+            cpu: list[float] = []
+            full = float(np.median(_frames(sim, frames, cpu)))
             row = {"n": N, "precision": prec, "substeps": sim.step_setting.substeps, "full_ms": full,
-                   "fps_full": 1e3 / full, "watchdog_cuts": sim.watchdog_cuts}  # fmt: skip
+                   "cpu_ms": float(np.median(cpu)), "fps_full": 1e3 / full,
+                   "watchdog_cuts": sim.watchdog_cuts}  # fmt: skip
             if budget is not None:
                 budget.enabled = True
                 _frames(sim, 2)
@@ -123,8 +132,14 @@ def largest_interactive(rows, fps: float, precision: str = "float64") -> int | N
     return max(ok) if ok else None
 
 
-if __name__ == "__main__":  # python -m tissue_tools.bench.interactive [N ...] (e.g. on a checkout)
-    sizes = tuple(int(a) for a in sys.argv[1:]) or INTERACTIVE_SIZES
-    res = bench_interactive(sizes, log=lambda m: print(m, file=sys.stderr, flush=True))
+if __name__ == "__main__":
+    # python -m tissue_tools.bench.interactive [--frames F] [N ...]; on another checkout's
+    # code: that checkout's python running this file (it imports only numpy and tissue)
+    args = sys.argv[1:]
+    nframes = 9
+    if args[:1] == ["--frames"]:
+        nframes, args = int(args[1]), args[2:]
+    sizes = tuple(int(a) for a in args) or INTERACTIVE_SIZES
+    res = bench_interactive(sizes, frames=nframes, log=lambda m: print(m, file=sys.stderr, flush=True))
     print(json.dumps({"rows": res, "largest_60fps": largest_interactive(res, 60),
                       "largest_30fps": largest_interactive(res, 30)}, indent=1))
