@@ -5,12 +5,12 @@ Every interactive frame reads the same few numbers off the state: the equilibriu
 (force*length) and the largest deviation from the rest lattice ``max_i,c |x_ic - rest_ic|``
 (length), with whether every position and velocity is finite; and for each drag its total
 force and where its grabbed point is (:func:`drag_reading`). As NumPy expressions these are
-~10 array calls and temporaries (~45 us a frame on the 16 x 16 heart, measured); compiled,
-one loop (~2 us). The NumPy reference of each is :func:`tissue.physics.forces.residual`,
+~10 array calls and their temporaries; compiled, one loop of ~2 us that holds the GIL
+(:data:`tissue.jit.JIT_HELD`). The heart's interactive frame went 617 -> 466 us of CPU with
+them (docs/bench_read_outs.json). The NumPy reference of each is :func:`tissue.physics.forces.residual`,
 :func:`tissue.physics.forces.kinetic_energy` and ``np.abs(x - rest).max()``
 (tests/physics/test_measures.py compares them); without numba that reference runs here.
-A drag's reading is :func:`tissue.physics.forces.drag_total` and its grab's anchor
-(~30 us in NumPy, ~2 us compiled).
+A drag's reading is :func:`tissue.physics.forces.drag_total` and its grab's anchor.
 """
 
 from __future__ import annotations
