@@ -264,7 +264,7 @@ def test_base_surface_toggle_changes_the_rendered_image(page, api, app_server, p
         page.get_by_label("base surface").click()
         assert poll(lambda: api.get("/api/params").json()["geometry"]["base_surface"]["enabled"]
                      is False, 10)
-        # the frame without it: a tissue at rest whose page plays the beat computes ~1 a second
+        # the frame without it: the next tick computes it (the page shows it once drawn)
         assert poll(lambda: not np.array_equal(app_server.viewer.vertices, shown), 10), \
             "no frame without the base surface"
         _synced(page, app_server)
