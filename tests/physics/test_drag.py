@@ -209,8 +209,12 @@ def test_an_unchanged_tissue_gets_the_spring_of_the_live_model_at_any_frame(sim)
 
 
 @pytest.mark.parametrize("n, half", [(90, 7), (60, 40)])  # banded; wide band -> SuperLU
-def test_the_local_solve_matches_a_sparse_lu(n, half):
-    """The grab's local solve (banded LU, SuperLU past a wide band) against SuperLU itself."""
+@pytest.mark.parametrize("definite", [True, False])
+@pytest.mark.parametrize("cholesky", [True, False])
+def test_the_local_solve_matches_a_sparse_lu(monkeypatch, n, half, definite, cholesky):
+    """The grab's local solve (banded Cholesky for a definite tangent, else banded LU;
+    SuperLU past a wide band) against SuperLU itself."""
+    import scipy.linalg as sla
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
 
@@ -221,12 +225,24 @@ def test_the_local_solve_matches_a_sparse_lu(n, half):
     for k in range(-half, half + 1):
         dense += np.diag(rng.normal(size=n - abs(k)), k)
     dense = dense @ dense.T + n * np.eye(n)  # SPD like a tangent; band 2 * half
+    if not definite:
+        dense[0, 0] = -dense[0, 0]  # symmetric, nonsingular, one negative pivot
+    calls = []
+    for name in ("solveh_banded", "solve_banded"):
+        real = getattr(sla, name)
+        monkeypatch.setattr(sla, name, lambda *a, _real=real, _n=name, **k: (calls.append(_n), _real(*a, **k))[1])
     A = sp.csc_matrix(dense)
     B = rng.normal(size=(n, 3))
-    got = _solve_local(A, B)
+    got = _solve_local(A, B, cholesky=cholesky)
     want = spla.splu(A).solve(B)
     assert got.shape == (n, 3)
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+    if 4 * half + 1 > n // 2:
+        assert calls == []  # SuperLU
+    elif cholesky:
+        assert calls == (["solveh_banded"] if definite else ["solveh_banded", "solve_banded"])
+    else:
+        assert calls == ["solve_banded"]
 
 
 def test_a_singular_local_tangent_raises_what_the_grab_falls_back_on():

@@ -167,3 +167,21 @@ def test_the_gil_bench_shows_what_releasing_the_gil_costs_a_tiny_kernel(capsys):
     # beside busy threads a call that lets the GIL go waits for it to come back: the two
     # variants' own medians in this run are the baseline (measured: ~260x)
     assert out["summary"]["2"]["released_over_held"] > 3, out["summary"]
+
+
+def test_the_grab_bench_times_both_solvers_and_they_agree(capsys):
+    """``python -m tissue_tools.bench.grab``: a grab's drag setting with the banded Cholesky
+    (shipped) and the banded LU, side by side, at rest and pulled; the same stiffness."""
+    from tissue_tools.bench import grab
+
+    assert grab.main(["--rounds", "2"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["command"] == "python -m tissue_tools.bench.grab"
+    rows = {(r["state"], r["solver"]): r for r in out["rows"]}
+    assert set(rows) == {(s, v) for s in ("rest", "pulled") for v in ("cholesky", "lu")}
+    for state in ("rest", "pulled"):
+        a, b = rows[(state, "cholesky")], rows[(state, "lu")]
+        assert a["stiffness"] == pytest.approx(b["stiffness"], rel=1e-9) and a["stiffness"] > 0
+        assert a["ms"] > 0 and b["ms"] > 0
+        assert out["lu_over_cholesky_cpu"][state] == pytest.approx(b["cpu_ms"] / a["cpu_ms"], rel=0.01)
+    assert rows[("rest", "cholesky")]["stiffness"] != rows[("pulled", "cholesky")]["stiffness"]

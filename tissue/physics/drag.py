@@ -138,14 +138,17 @@ def effective_stiffness(model, state, indices: np.ndarray, weights: np.ndarray,
     return Kt if np.isfinite(Kt).all() else np.zeros((3, 3))
 
 
-def _solve_local(A, B: np.ndarray) -> np.ndarray:
-    """``A^-1 B`` for the local tangent ``A`` (n, n) sparse and B (n, 3) float64.
+def _solve_local(A, B: np.ndarray, cholesky: bool = True) -> np.ndarray:
+    """``A^-1 B`` for the local tangent ``A`` (n, n) sparse, symmetric, and B (n, 3) float64.
 
     The particles are numbered along the lattice's rows, so ``A`` is banded (half-width
-    ~3 (reach Q + reach) dofs): a banded LU (LAPACK gbsv) then costs ~1.4-1.7 ms at
-    16 x 16 (507 dofs) against ~3.9-4.5 ms for SuperLU, whose column ordering fills the band
-    in. A wide band (springs a scene adds across the lattice) goes to SuperLU. Raises
-    LinAlgError or RuntimeError when A is singular."""
+    ~3 (reach Q + reach) dofs). A tangent that is positive definite (springs in tension: the
+    usual grab) is solved by a banded Cholesky (LAPACK pbsv, the upper band only); one that
+    is not (compressed springs of a nonlinear law), or with ``cholesky=False``, by a banded
+    LU (gbsv). On the 16 x 16 heart the Cholesky takes about half the LU's time
+    (``python -m tissue_tools.bench.grab``); both beat SuperLU, whose column ordering fills
+    the band in. A wide band (springs a scene adds across the lattice) goes to SuperLU.
+    Raises LinAlgError or RuntimeError when A is singular."""
     import scipy.linalg as sla
 
     coo = A.tocoo()  # one entry per position: a CSC sum has merged duplicates
@@ -154,6 +157,14 @@ def _solve_local(A, B: np.ndarray) -> np.ndarray:
     lower, upper = (int(max(0, -off.min())), int(max(0, off.max()))) if len(off) else (0, 0)
     if lower + upper + 1 > n // 2:
         return spla.splu(A).solve(B)
+    if cholesky and lower == upper:
+        up = off >= 0
+        ab = np.zeros((upper + 1, n))
+        ab[upper + coo.row[up] - coo.col[up], coo.col[up]] = coo.data[up]
+        try:
+            return sla.solveh_banded(ab, B, check_finite=False)
+        except np.linalg.LinAlgError:
+            pass  # not positive definite: the LU below
     ab = np.zeros((lower + upper + 1, n))
     ab[upper + coo.row - coo.col, coo.col] = coo.data
     return sla.solve_banded((lower, upper), ab, B, check_finite=False)
