@@ -145,9 +145,9 @@ def _solve_local(A, B: np.ndarray, cholesky: bool = True) -> np.ndarray:
     ~3 (reach Q + reach) dofs). A tangent that is positive definite (springs in tension: the
     usual grab) is solved by a banded Cholesky (LAPACK pbsv, the upper band only); one that
     is not (compressed springs of a nonlinear law), or with ``cholesky=False``, by a banded
-    LU (gbsv). On the 16 x 16 heart the Cholesky takes about half the LU's time
-    (``python -m tissue_tools.bench.grab``); both beat SuperLU, whose column ordering fills
-    the band in. A wide band (springs a scene adds across the lattice) goes to SuperLU.
+    LU (gbsv). With the Cholesky a grab's start on the 16 x 16 heart took 12.5 ms against
+    17.2 (``python -m tissue_tools.bench.grab``); both beat SuperLU, whose column ordering
+    fills the band in. A wide band (springs a scene adds across the lattice) goes to SuperLU.
     Raises LinAlgError or RuntimeError when A is singular."""
     import scipy.linalg as sla
 
