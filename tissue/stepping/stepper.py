@@ -280,7 +280,7 @@ class Stepper:
             return False
         if pulled:
             return True
-        dev = np.abs(self.state.x - self.model.rest).max(initial=0.0)
+        dev = deviation(self.model, self.state)  # NaN when not finite: then it steps
         vel = np.abs(self.state.v).max(initial=0.0)
         tol = 1e-6 * self._length_scale
         if dev < tol and vel < tol:
