@@ -11,8 +11,8 @@ warning and refuses an explicit ``"numba"``; the display surface takes its NumPy
 Every kernel is compiled with :data:`JIT` (``cache=True``: the machine code is stored
 in ``__pycache__`` next to each module and reloaded by later processes). numba checks a
 cached kernel against the timestamp of ITS OWN file only: after editing a scalar helper
-another module inlines (``springs._unit`` / ``_law``, ``particles._direction_update``),
-touch or clear the caller's cache (``find tissue -name '*.nbi' -delete``).
+another module inlines (``springs._unit`` / ``_law``, ``particles._direction_update`` /
+``drag_term``), touch or clear the caller's cache (``find tissue -name '*.nbi' -delete``).
 """
 
 from __future__ import annotations

@@ -20,6 +20,7 @@ import math
 import numpy as np
 
 from tissue.jit import JIT_HELD, NUMBA_AVAILABLE, njit
+from tissue.physics.fast.particles import drag_term
 
 __all__ = ["deviation", "drag_reading", "frame_measures"]
 
@@ -76,24 +77,16 @@ def drag_reading(x: np.ndarray, v: np.ndarray, drag) -> tuple[np.ndarray, np.nda
 @njit(**JIT_HELD)
 def _drag_reading(x, v, indices, weights, offsets, target, stiffness, damping, max_force, force,
                   anchor):  # pragma: no cover - compiled
-    """Writes :func:`drag_reading`'s force and anchor (3,) float64 (the reference's terms:
-    ``r_q = k (target + offset_q - x_q) - c v_q``, ``f_q = w_q r_q min(1, max_force / |r_q|)``)."""
+    """Writes :func:`drag_reading`'s force and anchor (3,) float64: the sum of the drag pass's
+    terms (:func:`tissue.physics.fast.particles.drag_term`) and ``sum_q w_q (x_q - off_q)``."""
     force[:] = 0.0
     anchor[:] = 0.0
     for q in range(indices.shape[0]):
         i, w = indices[q], weights[q]
-        r0 = stiffness * (target[0] + offsets[q, 0] - x[i, 0])
-        r1 = stiffness * (target[1] + offsets[q, 1] - x[i, 1])
-        r2 = stiffness * (target[2] + offsets[q, 2] - x[i, 2])
-        if damping != 0.0:
-            r0 -= damping * v[i, 0]
-            r1 -= damping * v[i, 1]
-            r2 -= damping * v[i, 2]
-        n = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
-        s = w * (max_force / n if n > max_force else 1.0)
-        force[0] += s * r0
-        force[1] += s * r1
-        force[2] += s * r2
+        f0, f1, f2 = drag_term(x, v, i, target, offsets[q], stiffness, damping, max_force, w)
+        force[0] += f0
+        force[1] += f1
+        force[2] += f2
         for c in range(3):
             anchor[c] += w * (x[i, c] - offsets[q, c])
 

@@ -65,27 +65,36 @@ def _direction_update(prev, sco, sd, q0, q1, q2, continuous, cr1, cr2, cr3, rl1,
 
 
 @njit(**JIT)
+def drag_term(x, v, i, target, off, k, c, max_force, w):
+    """One drag entry's force on particle ``i`` of x, v (N, 3) float64, as a 3-tuple (force
+    units): ``f = w r min(1, max_force / |r|)``, ``r = k (target + off - x_i) - c v_i``;
+    target, off (3,) float64. The drag pass and a frame's drag read-out
+    (:func:`tissue.physics.measures.drag_reading`) both inline it."""
+    r0 = k * (target[0] + off[0] - x[i, 0])
+    r1 = k * (target[1] + off[1] - x[i, 1])
+    r2 = k * (target[2] + off[2] - x[i, 2])
+    if c != 0.0:
+        r0 -= c * v[i, 0]
+        r1 -= c * v[i, 1]
+        r2 -= c * v[i, 2]
+    n = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
+    ws = w * (max_force / n if n > max_force else 1.0)
+    return ws * r0, ws * r1, ws * r2
+
+
+@njit(**JIT)
 def _drag_pass(p, x, v, out):
-    """Add every drag entry q of ``p`` to out (3, N): ``f = w r min(1, max_force / |r|)``,
-    ``r = k (target + off - x) - c v`` (force units; k, c, max_force: the entry's drag's)."""
+    """Add every drag entry q of ``p`` to out (3, N) (:func:`drag_term`; k, c, max_force: the
+    entry's drag's)."""
     idx, w, offs, did, targets = p.drag_idx, p.drag_w, p.drag_offs, p.drag_id, p.drag_target
     stiff, damp, maxf = p.drag_par[0], p.drag_par[1], p.drag_par[2]
     for q in range(len(idx)):
         i = idx[q]
         j = did[q]
-        r0 = stiff[j] * (targets[j, 0] + offs[q, 0] - x[i, 0])
-        r1 = stiff[j] * (targets[j, 1] + offs[q, 1] - x[i, 1])
-        r2 = stiff[j] * (targets[j, 2] + offs[q, 2] - x[i, 2])
-        if damp[j] != 0.0:
-            r0 -= damp[j] * v[i, 0]
-            r1 -= damp[j] * v[i, 1]
-            r2 -= damp[j] * v[i, 2]
-        n = math.sqrt(r0 * r0 + r1 * r1 + r2 * r2)
-        scale = maxf[j] / n if n > maxf[j] else 1.0
-        ws = w[q] * scale
-        out[0, i] += ws * r0
-        out[1, i] += ws * r1
-        out[2, i] += ws * r2
+        f0, f1, f2 = drag_term(x, v, i, targets[j], offs[q], stiff[j], damp[j], maxf[j], w[q])
+        out[0, i] += f0
+        out[1, i] += f1
+        out[2, i] += f2
 
 
 #: particles per chunk of the particle pass (both phases of a chunk run while it is in L1)
