@@ -38,8 +38,8 @@ except ImportError:  # exercised by tests/physics/test_fast_package.py (numba bl
 
     prange = range
 
-__all__ = ["JIT", "JIT_HELD", "NUMBA_AVAILABLE", "clone_function", "njit", "num_threads", "prange", "start_thread_pool", "structref", "typeof",
-           "types"]
+__all__ = ["JIT", "JIT_HELD", "NUMBA_AVAILABLE", "clone_function", "njit", "num_threads", "prange",
+           "start_thread_pool", "structref", "typeof", "types"]
 
 #: numba options of every kernel: cached, no fast-math (IEEE results, comparable to the
 #: reference), NumPy's error model (x / 0 gives inf / NaN like the reference instead of a
@@ -48,9 +48,10 @@ __all__ = ["JIT", "JIT_HELD", "NUMBA_AVAILABLE", "clone_function", "njit", "num_
 JIT = {"cache": True, "fastmath": False, "error_model": "numpy", "nogil": True}
 
 #: :data:`JIT` holding the GIL, for kernels of a few microseconds called once a frame (a
-#: frame's read-outs, the rest lengths of a small lattice): a thread that lets the GIL go while other threads
-#: want it waits for it to come back, up to the interpreter's switch interval (5 ms), which
-#: is far more than such a call gives the others (``python -m tissue_tools.bench.gil``)
+#: frame's read-outs, the rest lengths of a small lattice): a thread that lets the GIL go
+#: while other threads want it waits for it to come back, up to the interpreter's switch
+#: interval (5 ms), far more than such a call gives the others (``python -m
+#: tissue_tools.bench.gil``)
 JIT_HELD = {**JIT, "nogil": False}
 
 

@@ -7,7 +7,8 @@ For each N the built-in heart scene with an N x N physics lattice (its own integ
 choice's calibration (playback paused: the physics,
 the display surface and the frame record, i.e. what the viewer's loop calls). Rows per
 (N, variant): ``full_ms`` the median frame time with the frame budget off (all substeps),
-``cpu_ms`` the median CPU time of those frames (the thread's), ``fps_full`` = 1000 / full_ms; ``budget_ms`` / ``substeps_run`` / ``speed`` with the budget on
+``cpu_ms`` the median CPU time of those frames (the thread's), ``fps_full`` = 1000 /
+full_ms; ``budget_ms`` / ``substeps_run`` / ``speed`` with the budget on
 (:mod:`tissue.stepping.frame_budget`). Variants: ``float64`` and ``float32`` (physics.precision).
 Works on older trees too (no precision, no frame budget: those rows are skipped), so the
 same function measures the "before" of a checkout (``python -m tissue_tools.bench.interactive``).
@@ -75,8 +76,8 @@ def _frames(sim, frames: int, cpu: list | None = None) -> list[float]:
 
 def bench_interactive(sizes=INTERACTIVE_SIZES, frames: int = 9, precisions=("float64", "float32"),
                       log=print) -> list[dict]:  # fmt: skip
-    """Rows ``{"n", "precision", "substeps", "full_ms", "cpu_ms", "fps_full", "watchdog_cuts", "budget_ms",
-    "fps_budget", "substeps_run", "speed"}`` (medians over ``frames`` frames after two warm-up
+    """Rows ``{"n", "precision", "substeps", "full_ms", "cpu_ms", "fps_full", "watchdog_cuts",
+    "budget_ms", "fps_budget", "substeps_run", "speed"}`` (medians over ``frames`` frames after two warm-up
     frames; ``watchdog_cuts``: full-substep frames the watchdog cut, so ``full_ms`` is a lower
     bound there), or ``{"n", "precision", "refused"}`` for a scene the work policy refuses
     (:mod:`tissue.stepping.budget`): the bench never stops on one."""
